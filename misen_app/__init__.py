@@ -1,0 +1,8 @@
+"""MISEN Planner: CT planning and image-to-patient registration for robot-assisted emergency neurosurgery.
+
+Layering (checked by ``tests/unit/test_layering.py``): ``io``, ``core``, ``model``, ``pipelines`` and
+``phantoms`` never import Qt or ``misen_app.gui``. Coordinates inside are DICOM patient coordinates
+(LPS, millimetres); a volume is an array plus a 4x4 voxel-to-LPS matrix (:class:`misen_app.core.volume.Volume`).
+"""
+
+__version__ = "0.1.0"

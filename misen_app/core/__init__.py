@@ -1,0 +1,1 @@
+"""Algorithms and data models: geometry, registration, error theory, landmarks, planning (no Qt)."""

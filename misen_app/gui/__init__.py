@@ -1,0 +1,1 @@
+"""The Qt layer: main window, views (pyvistaqt), panels, workers, error display."""

@@ -1,0 +1,1 @@
+"""Application state without Qt (case, layers, plan, registration session), with change events."""

@@ -1,0 +1,154 @@
+"""The open case: the volume being viewed, the cursor, window/level, and the layers drawn over it.
+
+Views (MPR and 3D, in ``misen_app.gui``) take a :class:`CaseModel` and subscribe to its events; panels
+(landmarks, registration, planning) put what they want drawn into :class:`Layer` objects and call
+``case.set_layer(layer)``. Nothing here imports Qt.
+
+Layer kinds the views render (all coordinates LPS mm):
+
+- :class:`PointsLayer`  labelled points (landmarks, markers, targets); optionally draggable. Views call
+  ``layer.on_drag(label, new_lps)`` when the user drags a point (3D: slides on ``drag_surface``; MPR:
+  moves in the slice plane); the owner updates its model and the layer.
+- :class:`LinesLayer`   line segments (trajectories), optional tube radius for 3D.
+- :class:`MeshLayer`    a ``pyvista.PolyData`` in LPS (skin surface, iso-surfaces), with optional
+  per-vertex scalars (curvature maps).
+- :class:`FieldLayer`   a scalar field ``f(points_lps (N,3)) -> (N,)`` drawn as isocontours at ``levels``
+  over the MPR slices (the TRE overlay) and optionally as iso-surfaces in 3D.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from misen_app.core.volume import Volume
+from misen_app.model.events import Event
+
+# CT window presets: name -> (window width, level) in HU.
+WINDOW_PRESETS: dict[str, tuple[float, float]] = {
+    "brain": (80.0, 40.0),
+    "subdural": (200.0, 75.0),
+    "stroke": (40.0, 40.0),
+    "bone": (2800.0, 600.0),
+    "soft tissue": (400.0, 40.0),
+}
+
+
+@dataclass
+class Layer:
+    """Base of everything drawn over the images. ``name`` is unique within a case."""
+
+    name: str
+    visible: bool = True
+    color: tuple[float, float, float] = (1.0, 1.0, 0.0)
+    opacity: float = 1.0
+    show_in_mpr: bool = True
+    show_in_3d: bool = True
+
+
+@dataclass
+class PointsLayer(Layer):
+    """Labelled points in LPS mm. ``colors`` optionally per label; ``draggable`` enables drag-to-correct."""
+
+    points_lps: dict[str, np.ndarray] = field(default_factory=dict)
+    colors: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    radius_mm: float = 2.0
+    draggable: bool = False
+    on_drag: Callable[[str, np.ndarray], None] | None = None
+    drag_surface: Any = None  # pyvista.PolyData the 3D glyphs slide on, or None
+
+
+@dataclass
+class LinesLayer(Layer):
+    """Segments ``[(label, start_lps, end_lps), ...]``; ``radius_mm`` > 0 draws tubes in 3D."""
+
+    segments: list[tuple[str, np.ndarray, np.ndarray]] = field(default_factory=list)
+    radius_mm: float = 0.0
+    width_px: float = 2.0
+
+
+@dataclass
+class MeshLayer(Layer):
+    """A surface in LPS mm (``pyvista.PolyData``). ``scalars`` names point data to colour by (with ``cmap``
+    and ``clim``), else the mesh is drawn in ``color``. MPR views draw its intersection with the plane."""
+
+    mesh: Any = None
+    scalars: str | None = None
+    cmap: str = "coolwarm"
+    clim: tuple[float, float] | None = None
+
+
+@dataclass
+class FieldLayer(Layer):
+    """A scalar field over LPS space, drawn as isocontours at ``levels`` (mm for TRE) in the MPR views and,
+    if ``iso_surfaces_3d``, as semi-transparent iso-surfaces in 3D (sampled on a grid over ``bounds_lps``)."""
+
+    func: Callable[[np.ndarray], np.ndarray] | None = None
+    levels: tuple[float, ...] = (1.0, 2.0, 3.0, 5.0, 10.0)
+    cmap: str = "plasma"
+    iso_surfaces_3d: bool = True
+    bounds_lps: np.ndarray | None = None  # [[xmin,ymin,zmin],[xmax,ymax,zmax]]; default: the volume's
+    units: str = "mm"
+
+
+class CaseModel:
+    """State of the open case. Events:
+
+    - ``volume_changed(volume)``
+    - ``cursor_changed(cursor_lps)``              the crosshair position, LPS mm
+    - ``window_level_changed(window, level)``
+    - ``layer_changed(name)``                     a layer was added, replaced or updated
+    - ``layer_removed(name)``
+    - ``status(message)``                         a line for the status bar
+    """
+
+    def __init__(self) -> None:
+        self.volume: Volume | None = None
+        self.cursor_lps = np.zeros(3)
+        self.window = 80.0
+        self.level = 40.0
+        self.layers: dict[str, Layer] = {}
+        self.extras: dict[str, Any] = {}  # e.g. "ground_truth" of a phantom, the skin mesh cache
+        self.volume_changed = Event("volume_changed")
+        self.cursor_changed = Event("cursor_changed")
+        self.window_level_changed = Event("window_level_changed")
+        self.layer_changed = Event("layer_changed")
+        self.layer_removed = Event("layer_removed")
+        self.status = Event("status")
+
+    def set_volume(self, volume: Volume, extras: dict[str, Any] | None = None) -> None:
+        self.volume = volume
+        self.extras = dict(extras or {})
+        self.cursor_lps = volume.center_lps()
+        self.volume_changed.emit(volume)
+        self.cursor_changed.emit(self.cursor_lps.copy())
+
+    def set_cursor(self, cursor_lps) -> None:
+        p = np.asarray(cursor_lps, dtype=float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            return
+        self.cursor_lps = p
+        self.cursor_changed.emit(p.copy())
+
+    def set_window_level(self, window: float, level: float) -> None:
+        self.window = max(1.0, float(window))
+        self.level = float(level)
+        self.window_level_changed.emit(self.window, self.level)
+
+    def apply_preset(self, name: str) -> None:
+        w, l = WINDOW_PRESETS[name]
+        self.set_window_level(w, l)
+
+    def set_layer(self, layer: Layer) -> None:
+        self.layers[layer.name] = layer
+        self.layer_changed.emit(layer.name)
+
+    def update_layer(self, name: str) -> None:
+        if name in self.layers:
+            self.layer_changed.emit(name)
+
+    def remove_layer(self, name: str) -> None:
+        if self.layers.pop(name, None) is not None:
+            self.layer_removed.emit(name)

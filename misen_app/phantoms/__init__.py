@@ -1,0 +1,1 @@
+"""Digital phantoms with ground truth: the head CT phantom (demo case) and the anthropomorphic skull."""
