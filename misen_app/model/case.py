@@ -102,6 +102,8 @@ class CaseModel:
     - ``layer_changed(name)``                     a layer was added, replaced or updated
     - ``layer_removed(name)``
     - ``status(message)``                         a line for the status bar
+    - ``landmarks_changed()``, ``registration_changed()``, ``plan_changed()``: the attributes of the same
+      names were replaced or edited (emitted by their owners)
     """
 
     def __init__(self) -> None:
@@ -111,16 +113,26 @@ class CaseModel:
         self.level = 40.0
         self.layers: dict[str, Layer] = {}
         self.extras: dict[str, Any] = {}  # e.g. "ground_truth" of a phantom, the skin mesh cache
+        # Owned by the areas that fill them (types live in their modules, set to None on a new volume):
+        self.landmarks: Any = None      # misen_app.model.landmarks.LandmarkSet (landmarks panel)
+        self.registration: Any = None   # registration session/result (registration panel)
+        self.plan: Any = None           # misen_app.core.planning plan (planning panel)
         self.volume_changed = Event("volume_changed")
         self.cursor_changed = Event("cursor_changed")
         self.window_level_changed = Event("window_level_changed")
         self.layer_changed = Event("layer_changed")
         self.layer_removed = Event("layer_removed")
         self.status = Event("status")
+        self.landmarks_changed = Event("landmarks_changed")
+        self.registration_changed = Event("registration_changed")
+        self.plan_changed = Event("plan_changed")
 
     def set_volume(self, volume: Volume, extras: dict[str, Any] | None = None) -> None:
         self.volume = volume
         self.extras = dict(extras or {})
+        self.landmarks = None
+        self.registration = None
+        self.plan = None
         self.cursor_lps = volume.center_lps()
         self.volume_changed.emit(volume)
         self.cursor_changed.emit(self.cursor_lps.copy())
