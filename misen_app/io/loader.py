@@ -1,0 +1,1067 @@
+"""Import CT studies: DICOM folders (recursive), DICOMDIR, single and multi-frame files, and
+NIfTI/NRRD/MetaImage volumes, into :class:`~misen_app.core.volume.Volume` (HU, voxel-to-LPS).
+
+Two steps:
+
+- :func:`scan_path` reads headers only (``stop_before_pixels``), groups files by study and series,
+  splits a series with mixed image sizes/orientations into sub-stacks, sorts slices by their position
+  projected on the slice normal (never by file name or InstanceNumber), and plans the geometry:
+  slice spacings, gaps, duplicates, gantry tilt, the output grid (``shape``, ``voxel_to_lps``).
+  Every file it cannot use is listed in ``skipped_files`` with the reason; nothing raises.
+- :func:`load_volume` / :func:`load_series` read the pixels (a thread pool; uncompressed slices are
+  read straight into a preallocated array, compressed ones through pydicom's pixel handlers,
+  i.e. pylibjpeg / GDCM), convert to HU with RescaleSlope/Intercept, and, when the slices do not form
+  a regular orthogonal grid (gantry tilt, non-uniform spacing, missing slices), resample them onto one.
+
+Geometry (DICOM PS3.3 C.7.6.2.1.1; ``/shared/docs/algorithms.md`` section 2): a pixel (i, j) of a slice
+lies at ``IPP + i * dc * r + j * dr * c`` with r, c the two ImageOrientationPatient triplets and
+PixelSpacing = [dr, dc]. The slice normal is ``n = r x c``; slices are ordered by ``IPP . n``.
+The *stacking direction* s is the line through the slice positions. With gantry tilt s is not parallel
+to n, so stacking the slices with a step along n would shear the anatomy (the error "a naive loader"
+makes). The regular output grid here has its third axis along s and its first two orthogonal to s
+(``e1`` = r made orthogonal to s, ``e2 = s x e1``); each output voxel is placed at its LPS position,
+located in the original slices (solve ``P = IPP0 + i dc r + j dr c + t s`` for i, j, t) and
+interpolated trilinearly: bilinearly in-plane and linearly between the two neighbouring slices along s.
+The row spacing of the output is ``dr * (c . e2)`` so that output rows coincide with original rows:
+a point on an original slice is then reproduced exactly up to the interpolation along s.
+
+Why hand-written: SimpleITK/GDCM's series reader assumes a regular stack (it shears tilted series and
+does not report gaps), pydicom reads single files only, and dicom2nifti/dcm2niix write files rather than
+returning arrays with per-file diagnostics. The reader here uses pydicom for parsing and decoding.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from misen_app.core.volume import Volume
+from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report, sub_progress
+
+log = logging.getLogger(__name__)
+
+#: File suffixes read with SimpleITK instead of pydicom.
+SITK_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".hdr")
+
+#: Transfer syntaxes whose pixel data can be read straight from the file (little endian, not deflated,
+#: not encapsulated).
+_RAW_SYNTAXES = {"1.2.840.10008.1.2", "1.2.840.10008.1.2.1"}
+
+_PIXEL_TAGS_LE = (b"\xe0\x7f\x10\x00", b"\xe0\x7f\x08\x00", b"\xe0\x7f\x09\x00")
+
+#: Slices closer than this along the normal (mm) are duplicates.
+DUPLICATE_TOL_MM = 0.01
+#: Relative and absolute tolerance for "uniform" slice spacing.
+SPACING_RTOL = 0.01
+SPACING_ATOL_MM = 0.01
+#: Tilt below this (degrees) is treated as none.
+TILT_TOL_DEG = 0.05
+
+
+class LoadError(ValueError):
+    """Nothing loadable at the given path, or the requested series is not there."""
+
+
+# --------------------------------------------------------------------------------------------------
+# scan result data
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SkippedFile:
+    """A file (or frame) the scan could not use, and why."""
+
+    path: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class SliceInfo:
+    """One 2D image: a single-frame file or one frame of a multi-frame file. LPS mm."""
+
+    path: str
+    frame: int | None
+    sop_instance_uid: str
+    instance_number: int | None
+    position_lps: tuple[float, float, float]
+    orientation: tuple[float, float, float, float, float, float]
+    pixel_spacing: tuple[float, float]  # (row spacing dr, column spacing dc), mm
+    rows: int
+    columns: int
+    slope: float
+    intercept: float
+    bits_allocated: int
+    bits_stored: int
+    pixel_representation: int
+    samples_per_pixel: int
+    transfer_syntax: str
+    pixel_offset: int | None  # byte offset of the (7FE0,0010) element for raw little-endian data
+    slice_thickness: float | None
+    number_of_frames: int = 1
+
+
+@dataclass
+class SeriesInfo:
+    """One stack of parallel images of one series, sorted along the slice normal, with its geometry plan.
+
+    ``voxel_to_lps`` maps the output voxel index (i, j, k, 1) of the volume :func:`load_series` will
+    return to LPS mm; ``shape`` is its ``(n_slices, rows, columns)``. ``resample`` says whether the
+    slices are resampled (tilt, non-uniform spacing, gaps) or stacked as they are.
+    """
+
+    series_instance_uid: str
+    stack_id: str
+    study_instance_uid: str
+    modality: str
+    description: str
+    series_number: int | None
+    study_date: str
+    study_description: str
+    patient_name: str
+    patient_id: str
+    frame_of_reference_uid: str
+    source_path: str
+    slices: list[SliceInfo]
+    rows: int = 0
+    columns: int = 0
+    pixel_spacing: tuple[float, float] = (1.0, 1.0)
+    orientation: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    stacking_direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    slice_positions: list[float] = field(default_factory=list)
+    slice_spacings: list[float] = field(default_factory=list)
+    uniform_spacing: bool = True
+    gantry_tilt_deg: float = 0.0
+    missing_slices: int = 0
+    duplicates: list[SkippedFile] = field(default_factory=list)
+    resample: bool = False
+    shape: tuple[int, int, int] = (0, 0, 0)
+    voxel_to_lps: np.ndarray = field(default_factory=lambda: np.eye(4))
+    warnings: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+    @property
+    def n_slices(self) -> int:
+        return len(self.slices)
+
+    @property
+    def output_spacing(self) -> tuple[float, float, float]:
+        """Voxel size along (i, j, k) of the output volume, mm."""
+        return tuple(float(v) for v in np.linalg.norm(self.voxel_to_lps[:3, :3], axis=0))  # type: ignore
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``misen info`` record (no patient name or ID)."""
+        return {
+            "series_instance_uid": self.series_instance_uid,
+            "stack_id": self.stack_id,
+            "study_instance_uid": self.study_instance_uid,
+            "modality": self.modality,
+            "description": self.description,
+            "series_number": self.series_number,
+            "study_date": self.study_date,
+            "n_slices": self.n_slices,
+            "rows": self.rows,
+            "columns": self.columns,
+            "pixel_spacing": list(self.pixel_spacing),
+            "image_orientation": list(self.orientation),
+            "slice_normal": list(self.normal),
+            "stacking_direction": list(self.stacking_direction),
+            "slice_positions": list(self.slice_positions),
+            "slice_spacings": list(self.slice_spacings),
+            "uniform_spacing": bool(self.uniform_spacing),
+            "missing_slices": int(self.missing_slices),
+            "gantry_tilt_deg": float(self.gantry_tilt_deg),
+            "resampled": bool(self.resample),
+            "shape": list(self.shape),
+            "output_spacing": list(self.output_spacing),
+            "voxel_to_lps": self.voxel_to_lps.tolist(),
+            "source_path": self.source_path,
+            "files": sorted({s.path for s in self.slices}),
+            "warnings": list(self.warnings),
+            "errors": list(self.errors),
+        }
+
+
+@dataclass
+class ScanResult:
+    """What :func:`scan_path` found: loadable stacks (largest first) and unusable files."""
+
+    path: str
+    series: list[SeriesInfo] = field(default_factory=list)
+    skipped_files: list[SkippedFile] = field(default_factory=list)
+
+    def find(self, series_uid: str | None = None) -> SeriesInfo:
+        """The stack with this ``stack_id`` or SeriesInstanceUID (its largest stack), or the largest
+        stack overall when ``series_uid`` is None. Raises :class:`LoadError`."""
+        if not self.series:
+            reasons = "; ".join(f"{Path(s.path).name}: {s.reason}" for s in self.skipped_files[:5])
+            raise LoadError(f"no loadable image series in {self.path}" + (f" ({reasons})" if reasons else ""))
+        if series_uid is None:
+            return self.series[0]
+        for s in self.series:
+            if s.stack_id == series_uid:
+                return s
+        for s in self.series:
+            if s.series_instance_uid == series_uid:
+                return s
+        known = ", ".join(s.stack_id for s in self.series)
+        raise LoadError(f"series {series_uid} not found in {self.path} (found: {known})")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": self.path,
+            "series": [s.to_dict() for s in self.series],
+            "skipped_files": [{"path": s.path, "reason": s.reason} for s in self.skipped_files],
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# header reading
+# --------------------------------------------------------------------------------------------------
+def _is_sitk_path(path: Path) -> bool:
+    name = path.name.lower()
+    return any(name.endswith(s) for s in SITK_SUFFIXES)
+
+
+def _float_list(value, n: int) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        return None
+    if len(vals) != n or not all(np.isfinite(vals)):
+        return None
+    return vals
+
+
+def _get(ds, name, default=None):
+    try:
+        value = ds.get(name, default)
+    except Exception:  # noqa: BLE001 - a malformed element is treated as absent
+        return default
+    return default if value is None or value == "" else value
+
+
+def _first_item(ds, seq_name):
+    seq = _get(ds, seq_name)
+    if seq is None:
+        return None
+    try:
+        return seq[0] if len(seq) else None
+    except (TypeError, IndexError):
+        return None
+
+
+def _fg_value(frame_fg, shared_fg, seq_name: str, attr: str):
+    """An attribute from a functional-group sequence: per-frame first, then shared."""
+    for fg in (frame_fg, shared_fg):
+        if fg is None:
+            continue
+        item = _first_item(fg, seq_name)
+        if item is not None:
+            v = _get(item, attr)
+            if v is not None:
+                return v
+    return None
+
+
+def _read_header(path: str) -> tuple[Any, int | None, bool]:
+    """Header dataset, byte offset of the pixel data element (or None), and whether pixel data exist."""
+    import pydicom
+
+    with open(path, "rb") as fp:
+        ds = pydicom.dcmread(fp, stop_before_pixels=True)
+        pos = fp.tell()
+        tag = fp.read(4)
+    has_pixels = len(tag) == 4
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
+    offset = pos if (has_pixels and ts in _RAW_SYNTAXES and tag == _PIXEL_TAGS_LE[0]) else None
+    return ds, offset, has_pixels
+
+
+def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceInfo], list[SkippedFile]]:
+    """SliceInfo records (one per frame) of an image file, or skip reasons."""
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
+    rows = int(_get(ds, "Rows", 0) or 0)
+    cols = int(_get(ds, "Columns", 0) or 0)
+    if rows <= 0 or cols <= 0:
+        return [], [SkippedFile(path, "no image size (Rows/Columns missing)")]
+    spp = int(_get(ds, "SamplesPerPixel", 1) or 1)
+    if spp != 1:
+        return [], [SkippedFile(path, f"colour image (SamplesPerPixel={spp}), not a CT/MR slice")]
+    bits_alloc = int(_get(ds, "BitsAllocated", 16) or 16)
+    bits_stored = int(_get(ds, "BitsStored", bits_alloc) or bits_alloc)
+    pixrep = int(_get(ds, "PixelRepresentation", 0) or 0)
+    n_frames = int(_get(ds, "NumberOfFrames", 1) or 1)
+    sop = str(_get(ds, "SOPInstanceUID", path))
+    inst = _get(ds, "InstanceNumber")
+    try:
+        inst = int(inst) if inst is not None else None
+    except (TypeError, ValueError):
+        inst = None
+
+    top_ipp = _float_list(_get(ds, "ImagePositionPatient"), 3)
+    top_iop = _float_list(_get(ds, "ImageOrientationPatient"), 6)
+    top_ps = _float_list(_get(ds, "PixelSpacing"), 2)
+    top_slope = float(_get(ds, "RescaleSlope", 1.0) or 1.0)
+    top_inter = float(_get(ds, "RescaleIntercept", 0.0) or 0.0)
+    thick = _get(ds, "SliceThickness")
+    try:
+        thick = float(thick) if thick is not None else None
+    except (TypeError, ValueError):
+        thick = None
+
+    shared = _first_item(ds, "SharedFunctionalGroupsSequence")
+    per_frame = _get(ds, "PerFrameFunctionalGroupsSequence")
+    out: list[SliceInfo] = []
+    skipped: list[SkippedFile] = []
+    common = dict(path=path, sop_instance_uid=sop, instance_number=inst, rows=rows, columns=cols,
+                  bits_allocated=bits_alloc, bits_stored=bits_stored, pixel_representation=pixrep,
+                  samples_per_pixel=spp, transfer_syntax=ts, number_of_frames=n_frames)
+
+    if n_frames > 1 or per_frame is not None:
+        # Multi-frame (enhanced) image: geometry and rescale per frame from the functional groups
+        # (PS3.3 C.7.6.16), falling back to the top level and to GridFrameOffsetVector.
+        grid = _get(ds, "GridFrameOffsetVector")
+        for f in range(n_frames):
+            fg = per_frame[f] if per_frame is not None and f < len(per_frame) else None
+            ipp = _float_list(_fg_value(fg, shared, "PlanePositionSequence", "ImagePositionPatient"), 3)
+            iop = _float_list(_fg_value(fg, shared, "PlaneOrientationSequence", "ImageOrientationPatient"), 6)
+            ps = _float_list(_fg_value(fg, shared, "PixelMeasuresSequence", "PixelSpacing"), 2)
+            th = _fg_value(fg, shared, "PixelMeasuresSequence", "SliceThickness")
+            slope = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleSlope")
+            inter = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleIntercept")
+            iop = iop or top_iop
+            ps = ps or top_ps
+            if ipp is None and top_ipp is not None and iop is not None and grid is not None:
+                try:
+                    n = np.cross(iop[:3], iop[3:])
+                    ipp = tuple(float(v) for v in np.asarray(top_ipp) + float(grid[f]) * n)
+                except (IndexError, TypeError, ValueError):
+                    ipp = None
+            if ipp is None or iop is None:
+                skipped.append(SkippedFile(f"{path}#frame{f}", "frame without ImagePositionPatient/"
+                                           "ImageOrientationPatient (not part of a 3D stack)"))
+                continue
+            out.append(SliceInfo(frame=f, position_lps=ipp, orientation=iop,
+                                 pixel_spacing=ps or (1.0, 1.0),
+                                 slope=float(slope) if slope is not None else top_slope,
+                                 intercept=float(inter) if inter is not None else top_inter,
+                                 pixel_offset=None,
+                                 slice_thickness=float(th) if th is not None else thick, **common))
+        return out, skipped
+
+    if top_ipp is None or top_iop is None:
+        return [], [SkippedFile(path, "no ImagePositionPatient/ImageOrientationPatient "
+                                      "(not a slice of a 3D stack, e.g. a localizer or screenshot)")]
+    if top_ps is None:
+        top_ps = _float_list(_get(ds, "ImagerPixelSpacing"), 2)
+    return [SliceInfo(frame=None, position_lps=top_ipp, orientation=top_iop,
+                      pixel_spacing=top_ps or (1.0, 1.0), slope=top_slope, intercept=top_inter,
+                      pixel_offset=offset, slice_thickness=thick, **common)], skipped
+
+
+@dataclass
+class _FileScan:
+    path: str
+    ds: Any = None
+    slices: list[SliceInfo] = field(default_factory=list)
+    skipped: list[SkippedFile] = field(default_factory=list)
+    ignore: bool = False
+
+
+def _scan_file(path: str) -> _FileScan:
+    from pydicom.errors import InvalidDicomError
+
+    res = _FileScan(path)
+    try:
+        ds, offset, has_pixels = _read_header(path)
+    except InvalidDicomError:
+        res.skipped.append(SkippedFile(path, "not a DICOM file"))
+        return res
+    except Exception as exc:  # noqa: BLE001 - any parse failure is reported, never raised
+        res.skipped.append(SkippedFile(path, f"corrupt DICOM file ({type(exc).__name__}: {exc})"))
+        return res
+    if _get(ds, "DirectoryRecordSequence") is not None:
+        res.ignore = True  # a DICOMDIR index found in a folder: its images are scanned directly
+        return res
+    res.ds = ds
+    if not has_pixels:
+        modality = _get(ds, "Modality", "?")
+        res.skipped.append(SkippedFile(path, f"no pixel data (modality {modality})"))
+        return res
+    if offset is not None:
+        # Check that the raw pixel data are complete (a truncated copy is reported here, not at load).
+        try:
+            size = os.path.getsize(path)
+            with open(path, "rb") as fp:
+                fp.seek(offset)
+                head = fp.read(12)
+            ts = str(ds.file_meta.TransferSyntaxUID)
+            length = int.from_bytes(head[4:8] if ts == "1.2.840.10008.1.2" else head[8:12], "little")
+            start = offset + (8 if ts == "1.2.840.10008.1.2" else 12)
+            if length != 0xFFFFFFFF and start + length > size:
+                res.skipped.append(SkippedFile(path, f"truncated pixel data ({size - start} of {length} bytes)"))
+                return res
+        except (OSError, AttributeError, ValueError) as exc:
+            res.skipped.append(SkippedFile(path, f"unreadable pixel data ({exc})"))
+            return res
+    try:
+        res.slices, skipped = _slices_from_header(path, ds, offset)
+        res.skipped.extend(skipped)
+    except Exception as exc:  # noqa: BLE001
+        res.skipped.append(SkippedFile(path, f"malformed image header ({type(exc).__name__}: {exc})"))
+    return res
+
+
+def _dicomdir_files(path: Path) -> tuple[list[str], list[SkippedFile]]:
+    """Image files referenced by a DICOMDIR (PS3.10 file-set), and the missing ones."""
+    import pydicom
+
+    ds = pydicom.dcmread(str(path))
+    root = path.parent
+    files: list[str] = []
+    missing: list[SkippedFile] = []
+    for rec in _get(ds, "DirectoryRecordSequence", []) or []:
+        ref = _get(rec, "ReferencedFileID")
+        if ref is None:
+            continue
+        parts = [ref] if isinstance(ref, str) else [str(p) for p in ref]
+        f = root.joinpath(*parts)
+        if not f.is_file():
+            # File IDs are upper case on ISO 9660 media; try a case-insensitive match.
+            alt = _case_insensitive(root, parts)
+            if alt is None:
+                missing.append(SkippedFile(str(f), "referenced by DICOMDIR but missing"))
+                continue
+            f = alt
+        files.append(str(f))
+    return files, missing
+
+
+def _case_insensitive(root: Path, parts: list[str]) -> Path | None:
+    cur = root
+    for p in parts:
+        try:
+            match = [c for c in cur.iterdir() if c.name.lower() == p.lower()]
+        except OSError:
+            return None
+        if not match:
+            return None
+        cur = match[0]
+    return cur if cur.is_file() else None
+
+
+def _list_files(path: Path) -> list[str]:
+    out = []
+    for dirpath, dirnames, filenames in os.walk(path):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            if name.startswith("."):
+                continue
+            out.append(os.path.join(dirpath, name))
+    return out
+
+
+def _is_dicomdir(path: Path) -> bool:
+    if path.name.upper() == "DICOMDIR":
+        return True
+    return False
+
+
+# --------------------------------------------------------------------------------------------------
+# grouping and geometry
+# --------------------------------------------------------------------------------------------------
+def _stack_key(s: SliceInfo) -> tuple:
+    return (s.rows, s.columns, tuple(round(v, 3) for v in s.orientation),
+            tuple(round(v, 4) for v in s.pixel_spacing))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def _regular_step(steps: np.ndarray) -> float:
+    """The regular slice step of a stack: the median of the steps that are not gaps or outliers."""
+    med = float(np.median(steps))
+    ok = steps[(steps >= 0.5 * med) & (steps <= 1.5 * med)]
+    return float(np.median(ok)) if ok.size else med
+
+
+def _count_missing(steps: np.ndarray) -> int:
+    """Slices missing in gaps: a step more than 1.5x the typical step of its neighbours (up to 3 each
+    side) stands for ``round(step / local) - 1`` missing slices. A change of slice spacing is not a gap."""
+    missing = 0
+    for k, st in enumerate(steps):
+        nb = np.concatenate([steps[max(0, k - 3):k], steps[k + 1:k + 4]])
+        if nb.size == 0:
+            continue
+        local = float(np.median(nb))
+        if local > 0 and st > 1.5 * local:
+            missing += max(0, int(round(st / local)) - 1)
+    return missing
+
+
+def _plan_geometry(info: SeriesInfo) -> None:
+    """Sort, de-duplicate and check the slices of ``info``; set its output grid (in place)."""
+    s0 = info.slices[0]
+    r = _unit(np.asarray(s0.orientation[:3], float))
+    c = _unit(np.asarray(s0.orientation[3:], float))
+    n = _unit(np.cross(r, c))
+    dr, dc = (float(v) for v in s0.pixel_spacing)
+    info.rows, info.columns = s0.rows, s0.columns
+    info.pixel_spacing = (dr, dc)
+    info.orientation = tuple(float(v) for v in s0.orientation)
+    info.normal = tuple(float(v) for v in n)
+
+    if abs(float(np.dot(r, c))) > 1e-3:
+        info.warnings.append(f"ImageOrientationPatient axes are not orthogonal (r.c = {np.dot(r, c):.4f})")
+
+    # Sort by position along the normal; ties by InstanceNumber, then file name.
+    pos = np.array([s.position_lps for s in info.slices], float)
+    d = pos @ n
+    order = sorted(range(len(info.slices)), key=lambda k: (d[k], info.slices[k].instance_number or 0,
+                                                           info.slices[k].path, info.slices[k].frame or 0))
+    slices = [info.slices[k] for k in order]
+    pos = pos[order]
+    d = d[order]
+
+    # Duplicates: same position (and same in-plane offset) as the previous kept slice.
+    keep = [0]
+    for k in range(1, len(slices)):
+        if abs(d[k] - d[keep[-1]]) < DUPLICATE_TOL_MM:
+            first = slices[keep[-1]]
+            same = "same SOPInstanceUID" if slices[k].sop_instance_uid == first.sop_instance_uid else \
+                "different image at the same position"
+            ref = Path(first.path).name + (f"#frame{first.frame}" if first.frame is not None else "")
+            where = slices[k].path + (f"#frame{slices[k].frame}" if slices[k].frame is not None else "")
+            info.duplicates.append(SkippedFile(where, f"duplicate slice at {d[k]:.2f} mm along the normal "
+                                                      f"({same} as {ref}); kept the first"))
+        else:
+            keep.append(k)
+    if info.duplicates:
+        info.warnings.append(f"{len(info.duplicates)} duplicate slice(s) at the same position ignored")
+    slices = [slices[k] for k in keep]
+    pos = pos[keep]
+    d = d[keep]
+    info.slices = slices
+    info.slice_positions = [float(v) for v in d]
+    nk = len(slices)
+
+    if nk == 1:
+        step = float(slices[0].slice_thickness or 1.0)
+        if step <= 0:
+            step = 1.0
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = r * dc, c * dr, n * step, pos[0]
+        info.voxel_to_lps = m
+        info.shape = (1, s0.rows, s0.columns)
+        info.stacking_direction = info.normal
+        info.warnings.append(f"single slice: slice spacing set to {step:g} mm (SliceThickness)")
+        return
+
+    # Stacking direction: the line through the slice positions (first to last), pointing along +n.
+    s = _unit(pos[-1] - pos[0])
+    if float(np.dot(s, n)) < 0:
+        s = -s
+    info.stacking_direction = tuple(float(v) for v in s)
+    t = (pos - pos[0]) @ s  # slice positions along s, increasing
+    resid = np.linalg.norm((pos - pos[0]) - np.outer(t, s), axis=1)
+    if resid.max() > 0.05:
+        info.warnings.append(f"slice positions are not on one line (max deviation {resid.max():.2f} mm); "
+                             "positions projected on the stacking direction")
+    cos_tilt = float(np.clip(np.dot(s, n), -1.0, 1.0))
+    tilt = float(np.degrees(np.arccos(cos_tilt)))
+    info.gantry_tilt_deg = tilt if tilt > TILT_TOL_DEG else 0.0
+
+    steps = np.diff(d)
+    info.slice_spacings = [float(v) for v in steps]
+    reg = _regular_step(steps)
+    uniform = bool(np.all(np.abs(steps - reg) <= SPACING_ATOL_MM + SPACING_RTOL * reg))
+    info.uniform_spacing = uniform
+    if not uniform:
+        info.missing_slices = _count_missing(steps)
+        distinct = sorted({round(float(v), 2) for v in steps})
+        shown = ", ".join(f"{v:g}" for v in distinct[:6]) + (", ..." if len(distinct) > 6 else "")
+        msg = f"non-uniform slice spacing ({shown} mm along the normal)"
+        if info.missing_slices:
+            msg += f"; about {info.missing_slices} missing slice(s)"
+        info.warnings.append(msg)
+    if info.gantry_tilt_deg:
+        info.warnings.append(f"gantry tilt {info.gantry_tilt_deg:.2f} deg (slice normal not parallel to the "
+                             "stacking direction)")
+
+    if not info.gantry_tilt_deg and uniform:
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = r * dc, c * dr, n * reg, pos[0]
+        info.voxel_to_lps = m
+        info.shape = (nk, s0.rows, s0.columns)
+        info.resample = False
+        return
+
+    # Output grid: third axis along s, first two orthogonal to s (see the module docstring).
+    e1 = _unit(r - np.dot(r, s) * s)
+    e2 = _unit(np.cross(s, e1))
+    step_s = reg / cos_tilt  # the regular step measured along s
+    d1 = dc
+    d2 = dr * abs(float(np.dot(c, e2))) or dr
+    basis = np.stack([e1, e2, s], axis=1)
+    corners = np.array([i * dc * r + j * dr * c + tt * s for i in (0, s0.columns - 1)
+                        for j in (0, s0.rows - 1) for tt in (t[0], t[-1])])
+    proj = corners @ basis  # coordinates along e1, e2, s relative to IPP0
+    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    steps3 = np.array([d1, d2, step_s])
+    dims = np.floor((hi - lo) / steps3 + 1e-6).astype(int) + 1
+    m = np.eye(4)
+    m[:3, :3] = basis * steps3
+    m[:3, 3] = pos[0] + basis @ lo
+    info.voxel_to_lps = m
+    info.shape = (int(dims[2]), int(dims[1]), int(dims[0]))
+    info.resample = True
+    why = []
+    if info.gantry_tilt_deg:
+        why.append(f"gantry tilt {info.gantry_tilt_deg:.2f} deg")
+    if not uniform:
+        why.append("non-uniform slice spacing")
+    info.warnings.append(f"resampled onto an orthogonal grid along the stacking direction ({' and '.join(why)}): "
+                         f"{info.shape[0]} slices of {step_s:.3g} mm; each voxel at its true LPS position")
+
+
+def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo], list[SkippedFile]]:
+    groups: dict[tuple[str, str], list[tuple[_FileScan, SliceInfo]]] = {}
+    skipped: list[SkippedFile] = []
+    for fs in file_scans:
+        skipped.extend(fs.skipped)
+        for sl in fs.slices:
+            ds = fs.ds
+            key = (str(_get(ds, "StudyInstanceUID", "")), str(_get(ds, "SeriesInstanceUID", "") or fs.path))
+            groups.setdefault(key, []).append((fs, sl))
+
+    series: list[SeriesInfo] = []
+    for (study_uid, series_uid), members in groups.items():
+        stacks: dict[tuple, list[SliceInfo]] = {}
+        for _, sl in members:
+            stacks.setdefault(_stack_key(sl), []).append(sl)
+        ordered = sorted(stacks.values(), key=len, reverse=True)
+        ds = members[0][0].ds
+        split_msg = None
+        if len(ordered) > 1:
+            desc = "; ".join(f"{len(st)} x {st[0].rows}x{st[0].columns}, orientation "
+                             f"{tuple(round(v, 2) for v in st[0].orientation)}" for st in ordered)
+            split_msg = f"series with mixed image sizes/orientations split into {len(ordered)} stacks ({desc})"
+        for idx, sl_list in enumerate(ordered):
+            paths = sorted({s.path for s in sl_list})
+            try:
+                src = os.path.commonpath(paths) if len(paths) > 1 else os.path.dirname(paths[0])
+            except ValueError:
+                src = root
+            sn = _get(ds, "SeriesNumber")
+            try:
+                sn = int(sn) if sn is not None else None
+            except (TypeError, ValueError):
+                sn = None
+            info = SeriesInfo(
+                series_instance_uid=series_uid,
+                stack_id=series_uid if idx == 0 else f"{series_uid}#{idx + 1}",
+                study_instance_uid=study_uid,
+                modality=str(_get(ds, "Modality", "")),
+                description=str(_get(ds, "SeriesDescription", "")),
+                series_number=sn,
+                study_date=str(_get(ds, "StudyDate", "")),
+                study_description=str(_get(ds, "StudyDescription", "")),
+                patient_name=str(_get(ds, "PatientName", "")),
+                patient_id=str(_get(ds, "PatientID", "")),
+                frame_of_reference_uid=str(_get(ds, "FrameOfReferenceUID", "")),
+                source_path=src,
+                slices=list(sl_list),
+            )
+            if split_msg:
+                info.warnings.append(split_msg)
+            try:
+                _plan_geometry(info)
+            except Exception as exc:  # noqa: BLE001 - a broken stack is reported, not raised
+                info.errors.append(f"geometry could not be computed ({type(exc).__name__}: {exc})")
+                skipped.extend(SkippedFile(s.path, f"series {series_uid}: geometry error ({exc})") for s in sl_list)
+                continue
+            skipped.extend(info.duplicates)
+            series.append(info)
+    series.sort(key=lambda s: (-s.n_slices, s.study_instance_uid, s.series_number or 0, s.stack_id))
+    return series, skipped
+
+
+def scan_path(path: str | os.PathLike, progress: ProgressFn | None = None,
+              cancel: CancelToken | None = None) -> ScanResult:
+    """Scan a folder (recursively), a DICOMDIR or a single file (headers only). Never raises for bad
+    files: they are listed in ``skipped_files``. Raises :class:`LoadError` only if ``path`` does not exist,
+    and :class:`~misen_app.pipelines.progress.Cancelled` if cancelled."""
+    p = Path(path)
+    if not p.exists():
+        raise LoadError(f"no such file or folder: {p}")
+    result = ScanResult(path=str(p))
+    report(progress, 0.0, "listing files")
+    pre_skipped: list[SkippedFile] = []
+    if p.is_dir():
+        files = _list_files(p)
+    elif _is_dicomdir(p):
+        try:
+            files, pre_skipped = _dicomdir_files(p)
+        except Exception as exc:  # noqa: BLE001
+            result.skipped_files.append(SkippedFile(str(p), f"unreadable DICOMDIR ({exc})"))
+            return result
+    else:
+        files = [str(p)]
+    check_cancel(cancel)
+
+    scans: list[_FileScan] = []
+    n = max(1, len(files))
+    with ThreadPoolExecutor(max_workers=_n_workers()) as pool:
+        for k, fs in enumerate(pool.map(_scan_file, files)):
+            scans.append(fs)
+            if k % 16 == 0:
+                check_cancel(cancel)
+                report(progress, 0.9 * (k + 1) / n, f"reading headers {k + 1}/{len(files)}")
+    check_cancel(cancel)
+    series, skipped = _group([s for s in scans if not s.ignore], str(p))
+    result.series = series
+    result.skipped_files = pre_skipped + skipped
+    report(progress, 1.0, f"found {len(series)} series")
+    log.info("scanned %d files: %d series, %d skipped", len(files), len(series), len(result.skipped_files))
+    return result
+
+
+def _n_workers() -> int:
+    return max(2, min(8, (os.cpu_count() or 2) * 2))
+
+
+# --------------------------------------------------------------------------------------------------
+# pixel loading
+# --------------------------------------------------------------------------------------------------
+def _output_dtype(slices: list[SliceInfo]) -> np.dtype:
+    """int16 when every slice's HU are integers within int16 range, else float32."""
+    for s in slices:
+        if s.slope != 1.0 or s.intercept != round(s.intercept) or s.bits_allocated not in (8, 16):
+            return np.dtype(np.float32)
+        if s.pixel_representation == 1:
+            lo, hi = -(2 ** (s.bits_stored - 1)), 2 ** (s.bits_stored - 1) - 1
+        else:
+            lo, hi = 0, 2 ** s.bits_stored - 1
+        if lo + s.intercept < -32768 or hi + s.intercept > 32767:
+            return np.dtype(np.float32)
+    return np.dtype(np.int16)
+
+
+def _raw_dtype(s: SliceInfo) -> np.dtype:
+    if s.bits_allocated == 8:
+        return np.dtype(np.int8 if s.pixel_representation else np.uint8)
+    return np.dtype("<i2" if s.pixel_representation else "<u2")
+
+
+def _fix_bits(arr: np.ndarray, s: SliceInfo) -> np.ndarray:
+    """Mask unused high bits / sign-extend when BitsStored < BitsAllocated (PS3.5 8.1.1)."""
+    if s.bits_stored >= s.bits_allocated:
+        return arr
+    if s.pixel_representation:
+        shift = s.bits_allocated - s.bits_stored
+        wide = arr.astype(np.int32) << shift
+        return (wide.astype(arr.dtype) >> shift).astype(arr.dtype)
+    return arr & np.array((1 << s.bits_stored) - 1, dtype=arr.dtype)
+
+
+def _read_raw_into(s: SliceInfo, out: np.ndarray) -> bool:
+    """Read an uncompressed little-endian slice straight from the file into ``out`` (HU). False if the
+    fast path does not apply."""
+    if s.pixel_offset is None or s.frame is not None or s.number_of_frames != 1:
+        return False
+    raw_dtype = _raw_dtype(s)
+    nbytes = s.rows * s.columns * raw_dtype.itemsize
+    implicit = s.transfer_syntax == "1.2.840.10008.1.2"
+    with open(s.path, "rb") as fp:
+        fp.seek(s.pixel_offset)
+        head = fp.read(8 if implicit else 12)
+        length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
+        if length == 0xFFFFFFFF or length < nbytes:
+            return False
+        if out.dtype == np.int16 and raw_dtype.itemsize == 2 and (s.pixel_representation or s.bits_stored <= 15):
+            buf = out.reshape(-1).view(np.uint8)
+            if fp.readinto(memoryview(buf)) != nbytes:
+                raise OSError("short read of pixel data")
+            raw = out.view(raw_dtype)
+            if s.bits_stored < s.bits_allocated:
+                raw[...] = _fix_bits(raw, s)
+            if s.intercept:
+                out += np.int16(s.intercept)
+            return True
+        data = fp.read(nbytes)
+    if len(data) != nbytes:
+        raise OSError("short read of pixel data")
+    raw = _fix_bits(np.frombuffer(data, dtype=raw_dtype).reshape(s.rows, s.columns), s)
+    _rescale_into(raw, s, out)
+    return True
+
+
+def _rescale_into(raw: np.ndarray, s: SliceInfo, out: np.ndarray) -> None:
+    if out.dtype == np.float32:
+        np.multiply(raw, np.float32(s.slope), out=out, casting="unsafe")
+        out += np.float32(s.intercept)
+    else:
+        np.add(raw, int(s.intercept), out=out, casting="unsafe")
+
+
+def _decode_file(path: str) -> np.ndarray:
+    """All frames of a file via pydicom's pixel handlers (compressed syntaxes: pylibjpeg / GDCM / RLE)."""
+    import pydicom
+
+    ds = pydicom.dcmread(path)
+    if "PixelData" not in ds:
+        raise ValueError("no pixel data")
+    return ds.pixel_array
+
+
+def _read_stack(slices: list[SliceInfo], out: np.ndarray, progress: ProgressFn | None,
+                cancel: CancelToken | None) -> list[tuple[int, str]]:
+    """Fill ``out[k]`` with slice k (HU). Returns (index, reason) for the slices that failed."""
+    failures: list[tuple[int, str]] = []
+    # Multi-frame files are decoded once and distributed to their frames.
+    by_file: dict[str, list[int]] = {}
+    single: list[int] = []
+    for k, s in enumerate(slices):
+        if s.frame is not None:
+            by_file.setdefault(s.path, []).append(k)
+        else:
+            single.append(k)
+
+    def _one(k: int) -> tuple[int, str | None]:
+        if cancel is not None and cancel.cancelled:
+            return k, "cancelled"
+        s = slices[k]
+        try:
+            if not _read_raw_into(s, out[k]):
+                arr = _decode_file(s.path)
+                if arr.ndim != 2 or arr.shape != (s.rows, s.columns):
+                    raise ValueError(f"decoded pixel array has shape {arr.shape}")
+                _rescale_into(arr, s, out[k])
+            return k, None
+        except Exception as exc:  # noqa: BLE001 - reported per file
+            return k, f"{type(exc).__name__}: {exc}"
+
+    def _multi(path: str) -> list[tuple[int, str | None]]:
+        idx = by_file[path]
+        try:
+            arr = _decode_file(path)
+            if arr.ndim == 2:
+                arr = arr[None]
+            res = []
+            for k in idx:
+                s = slices[k]
+                if s.frame >= arr.shape[0] or arr.shape[1:] != (s.rows, s.columns):
+                    res.append((k, f"frame {s.frame} missing from decoded array {arr.shape}"))
+                    continue
+                _rescale_into(arr[s.frame], s, out[k])
+                res.append((k, None))
+            return res
+        except Exception as exc:  # noqa: BLE001
+            return [(k, f"{type(exc).__name__}: {exc}") for k in idx]
+
+    total = max(1, len(slices))
+    done = 0
+    with ThreadPoolExecutor(max_workers=_n_workers()) as pool:
+        futures = [pool.submit(_multi, f) for f in by_file]
+        for k, err in pool.map(_one, single):
+            done += 1
+            if err:
+                failures.append((k, err))
+            if done % 8 == 0:
+                report(progress, done / total, f"reading slices {done}/{total}")
+                if cancel is not None and cancel.cancelled:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    check_cancel(cancel)
+        for fut in futures:
+            for k, err in fut.result():
+                done += 1
+                if err:
+                    failures.append((k, err))
+            report(progress, done / total, f"reading frames {done}/{total}")
+    check_cancel(cancel)
+    return failures
+
+
+def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
+              cancel: CancelToken | None) -> np.ndarray:
+    """Resample the sorted original slices onto ``info``'s output grid (see the module docstring)."""
+    from scipy import ndimage
+
+    s0 = info.slices[0]
+    r = _unit(np.asarray(s0.orientation[:3], float))
+    c = _unit(np.asarray(s0.orientation[3:], float))
+    s = np.asarray(info.stacking_direction, float)
+    dr, dc = info.pixel_spacing
+    pos = np.array([sl.position_lps for sl in info.slices], float)
+    t_k = (pos - pos[0]) @ s
+    # Original continuous coordinates (i, j, t) of an LPS point P: P - IPP0 = [dc r, dr c, s] (i, j, t).
+    orig = np.stack([r * dc, c * dr, s], axis=1)
+    to_orig = np.linalg.inv(orig) @ info.voxel_to_lps[:3, :]  # (3, 4): output (i', j', k', 1) -> (i, j, t)
+    to_orig[:, 3] -= np.linalg.inv(orig) @ pos[0]
+    nk, nj, ni = info.shape
+    out = np.empty(info.shape, dtype=np.float32)
+    fill = float(stack.min()) if stack.size else 0.0
+    jj, ii = np.meshgrid(np.arange(nj, dtype=float), np.arange(ni, dtype=float), indexing="ij")
+    base = to_orig[:, 0, None, None] * ii + to_orig[:, 1, None, None] * jj + to_orig[:, 3, None, None]
+    n_orig = stack.shape[0]
+    src = stack if stack.dtype == np.float32 else stack.astype(np.float32)
+    tol = 1e-4
+    for k in range(nk):
+        if k % 4 == 0:
+            check_cancel(cancel)
+            report(progress, k / nk, f"resampling {k}/{nk}")
+        coords = base + to_orig[:, 2, None, None] * k
+        i_o, j_o, t_o = coords
+        kf = np.interp(t_o, t_k, np.arange(n_orig, dtype=float))
+        inside = ((t_o >= t_k[0] - tol) & (t_o <= t_k[-1] + tol) & (i_o >= -tol) & (i_o <= s0.columns - 1 + tol)
+                  & (j_o >= -tol) & (j_o <= s0.rows - 1 + tol))
+        vals = ndimage.map_coordinates(src, [kf.ravel(), np.clip(j_o, 0, s0.rows - 1).ravel(),
+                                             np.clip(i_o, 0, s0.columns - 1).ravel()],
+                                       order=1, mode="nearest", prefilter=False).reshape(nj, ni)
+        vals[~inside] = fill
+        out[k] = vals
+    report(progress, 1.0, "resampled")
+    return out
+
+
+def load_series(info: SeriesInfo, progress: ProgressFn | None = None,
+                cancel: CancelToken | None = None) -> Volume:
+    """Read the pixels of a scanned stack into a :class:`Volume` (HU) on ``info``'s output grid."""
+    if info.errors:
+        raise LoadError(f"series {info.stack_id} cannot be loaded: {'; '.join(info.errors)}")
+    slices = info.slices
+    nk = len(slices)
+    dtype = _output_dtype(slices)
+    warnings = list(info.warnings)
+    read_prog = sub_progress(progress, 0.0, 0.8 if info.resample else 1.0)
+    # Preallocated, filled slice by slice: peak memory is the volume plus a few slices in flight.
+    stack = np.empty((nk, info.rows, info.columns), dtype=dtype)
+    failures = _read_stack(slices, stack, read_prog, cancel)
+    if failures:
+        bad = {k for k, _ in failures}
+        for k, why in failures:
+            warnings.append(f"slice {Path(slices[k].path).name}: pixel data unreadable ({why}); left out")
+        good = [k for k in range(nk) if k not in bad]
+        if not good:
+            raise LoadError(f"no slice of series {info.stack_id} could be decoded ({failures[0][1]})")
+        replanned = SeriesInfo(**{**info.__dict__, "slices": [slices[k] for k in good], "warnings": [],
+                                  "duplicates": [], "errors": []})
+        _plan_geometry(replanned)
+        warnings.extend(w for w in replanned.warnings if w not in warnings)
+        stack = stack[good]
+        info = replanned
+    check_cancel(cancel)
+    if info.resample:
+        array = _resample(stack, info, sub_progress(progress, 0.8, 1.0), cancel)
+        del stack
+    else:
+        array = stack
+    metadata = {
+        "source": "dicom",
+        "source_path": info.source_path,
+        "series_instance_uid": info.series_instance_uid,
+        "stack_id": info.stack_id,
+        "study_instance_uid": info.study_instance_uid,
+        "frame_of_reference_uid": info.frame_of_reference_uid,
+        "modality": info.modality,
+        "description": info.description,
+        "series_number": info.series_number,
+        "study_date": info.study_date,
+        "study_description": info.study_description,
+        "patient_name": info.patient_name,  # for display only; never log it
+        "patient_id": info.patient_id,
+        "n_slices": info.n_slices,
+        "slice_positions": list(info.slice_positions),
+        "slice_spacings": list(info.slice_spacings),
+        "uniform_spacing": info.uniform_spacing,
+        "gantry_tilt_deg": info.gantry_tilt_deg,
+        "resampled": info.resample,
+        "original_pixel_spacing": list(info.pixel_spacing),
+        "original_orientation": list(info.orientation),
+    }
+    report(progress, 1.0, "loaded")
+    return Volume(array=array, voxel_to_lps=info.voxel_to_lps.copy(), metadata=metadata, warnings=warnings)
+
+
+def load_volume(path: str | os.PathLike, series_uid: str | None = None, progress: ProgressFn | None = None,
+                cancel: CancelToken | None = None) -> Volume:
+    """Load a CT/MR volume (HU for CT) from a DICOM folder, DICOMDIR, DICOM file or NIfTI/NRRD/MetaImage.
+
+    ``series_uid`` picks a series (SeriesInstanceUID or a ``stack_id`` from :func:`scan_path`); by default
+    the stack with the most slices. Raises :class:`LoadError` if nothing can be loaded.
+    """
+    p = Path(path)
+    if p.is_file() and _is_sitk_path(p):
+        return load_sitk(p, progress=progress, cancel=cancel)
+    scan = scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
+    info = scan.find(series_uid)
+    vol = load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
+    others = [s for s in scan.series if s is not info]
+    if series_uid is None and others:
+        vol.warnings.append(f"{len(scan.series)} series found; loaded the largest ({info.stack_id}, "
+                            f"{info.n_slices} slices)")
+    if scan.skipped_files:
+        vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
+    return vol
+
+
+# --------------------------------------------------------------------------------------------------
+# NIfTI / NRRD / MetaImage
+# --------------------------------------------------------------------------------------------------
+def load_sitk(path: str | os.PathLike, progress: ProgressFn | None = None,
+              cancel: CancelToken | None = None) -> Volume:
+    """Read a NIfTI/NRRD/MetaImage volume with SimpleITK.
+
+    ITK's physical space is LPS (it converts NIfTI's RAS on reading), its direction matrix has the unit
+    index axes as columns, and ``GetArrayFromImage`` returns ``array[k, j, i]``, so
+    ``voxel_to_lps = [D @ diag(spacing) | origin]`` directly.
+    """
+    import SimpleITK as sitk
+
+    report(progress, 0.0, "reading")
+    check_cancel(cancel)
+    try:
+        img = sitk.ReadImage(str(path))
+    except RuntimeError as exc:
+        raise LoadError(f"cannot read {path}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else exc}") \
+            from None
+    warnings: list[str] = []
+    if img.GetDimension() == 4:
+        size = list(img.GetSize())
+        warnings.append(f"4D image ({size[3]} volumes): loaded the first")
+        size[3] = 0
+        img = sitk.Extract(img, size, [0, 0, 0, 0])
+    if img.GetDimension() == 2:
+        img = sitk.JoinSeries(img)
+        warnings.append("2D image loaded as a single slice")
+    if img.GetDimension() != 3:
+        raise LoadError(f"{path}: {img.GetDimension()}D images are not supported")
+    if img.GetNumberOfComponentsPerPixel() > 1:
+        warnings.append(f"{img.GetNumberOfComponentsPerPixel()} components per voxel: loaded the first")
+        img = sitk.VectorIndexSelectionCast(img, 0)
+    check_cancel(cancel)
+    array = sitk.GetArrayFromImage(img)
+    if array.dtype not in (np.int16, np.float32):
+        if np.issubdtype(array.dtype, np.integer) and array.size and \
+                array.min() >= -32768 and array.max() <= 32767:
+            array = array.astype(np.int16)
+        else:
+            array = array.astype(np.float32)
+    d = np.asarray(img.GetDirection(), float).reshape(3, 3)
+    m = np.eye(4)
+    m[:3, :3] = d * np.asarray(img.GetSpacing(), float)
+    m[:3, 3] = img.GetOrigin()
+    p = Path(path)
+    metadata = {"source": "sitk", "source_path": str(p), "description": p.name, "modality": "",
+                "series_instance_uid": "", "stack_id": str(p)}
+    report(progress, 1.0, "loaded")
+    return Volume(array=array, voxel_to_lps=m, metadata=metadata, warnings=warnings)
