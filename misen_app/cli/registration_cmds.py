@@ -1,7 +1,248 @@
-"""CLI commands of the registration area (filled in by its issue)."""
+"""CLI commands of the registration area: ``misen register``, ``misen tre``, ``misen demo skull``,
+``misen report registration`` and the ``misen bench tre-overlay`` benchmark."""
 
 from __future__ import annotations
+
+import argparse
+
+
+def _parse_ids(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    ids = [t.strip() for t in text.split(",") if t.strip()]
+    if not ids:
+        raise ValueError("--fiducials is empty")
+    return ids
+
+
+def _parse_weights(text: str | None) -> dict[str, float] | None:
+    if not text:
+        return None
+    out = {}
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        if "=" not in item:
+            raise ValueError(f"--weights expects id=w pairs, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ValueError(f"weight for {k.strip()!r} is not a number: {v!r}") from None
+    return out
+
+
+def _fmt_register(p: dict) -> str:
+    lines = ["Rigid registration (moving -> fixed)"]
+    lines.append("fiducial  FRE mm   leave-one-out mm")
+    for k, v in p["fre"]["per_fiducial"].items():
+        loo = p["leave_one_out"].get(k)
+        lines.append(f"  {k:<8}{v:7.3f}   {'' if loo is None or loo != loo else f'{loo:7.3f}'}")
+    lines.append(f"FRE mean {p['fre']['mean']:.3f} mm, RMS {p['fre']['rms']:.3f} mm; "
+                 f"FLE estimate {p['fle_estimate']:.3f} mm")
+    if p["tre"]["per_target"]:
+        lines.append("target    TRE mm   predicted mm")
+        for k, v in p["tre"]["per_target"].items():
+            pr = p["predicted_tre"]["per_target"].get(k)
+            lines.append(f"  {k:<8}{v:7.3f}   {'' if pr is None else f'{pr:7.3f}'}")
+        t = p["tre"]
+        lines.append(f"TRE mean {t['mean']:.3f} mm (sd {t['sd']:.3f}, range {t['min']:.3f}-{t['max']:.3f})")
+    for w in p["warnings"]:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
+
+
+def cmd_register(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.registration.analysis import analyse, read_points_csv
+
+    moving = read_points_csv(args.moving)
+    fixed = read_points_csv(args.fixed)
+    an = analyse(moving, fixed, _parse_ids(args.fiducials), _parse_weights(args.weights),
+                 fle_mm=args.fle)
+    payload = an.payload()
+    if args.report:
+        from misen_app.core.registration.report import write_registration_report
+
+        write_registration_report(args.report, an)
+        payload["report"] = str(args.report)
+    emit(args, payload, lambda: _fmt_register(payload))
+    return 0
+
+
+def cmd_tre(args) -> int:
+    from misen_app.cli._output import emit, parse_points
+    from misen_app.core.registration.analysis import read_points_csv
+    from misen_app.core.registration.errors import tre_model
+
+    fid = read_points_csv(args.fiducials)
+    pts = parse_points(args.points)
+    if not args.fle >= 0:
+        raise ValueError("--fle must be a non-negative number of mm")
+    model = tre_model(list(fid.values()), 1.0)
+    tre = [float(v) for v in model.tre_rms_mm(pts, args.fle)]
+    payload = {"tre": tre, "fle": args.fle, "points": pts.tolist(), "fiducials": list(fid),
+               "fre_expected": float(args.fle) * (1 - 2 / len(fid)) ** 0.5}
+    emit(args, payload, lambda: "\n".join(
+        f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})  predicted RMS TRE {t:.3f} mm" for p, t in zip(pts, tre)))
+    return 0
+
+
+def _fmt_skull(p: dict) -> str:
+    lines = []
+    a = p["published"]
+    lines.append(f"(a) published Table 2: FRE mean {a['fre_mean']:.3f} mm ({a['fre_min']:.2f}-{a['fre_max']:.2f}); "
+                 f"TRE mean {a['tre_mean']:.3f} mm (sd {a['tre_sd']:.3f}, {a['tre_min']:.2f}-{a['tre_max']:.2f}); "
+                 "thesis 0.18 / 0.28 mm")
+    d = p["detected"]
+    if "error" in d:
+        lines.append(f"(b) detected markers: unavailable ({d['error']})")
+    else:
+        lines.append(f"(b) detected markers ({d['n_detected']} found): FRE mean {d['fre_mean']:.3f} mm; "
+                     f"TRE mean {d['tre_mean']:.3f} mm (sd {d['tre_sd']:.3f}, {d['tre_min']:.2f}-{d['tre_max']:.2f})")
+    c = p["fle_experiment"]
+    lines.append(f"(c) FLE {c['fle_mm']:g} mm, {c['trials']} trials: FRE mean {c['fre_mean']:.2f} mm "
+                 f"(RMS {c['fre_rms']:.2f}, analytic {c['analytic']['fre_rms']:.2f}); TRE mean {c['tre_mean']:.2f} mm "
+                 f"(RMS {c['tre_rms']:.2f}, analytic {c['analytic']['tre_rms']:.2f}); thesis one trial 3.4 / 3.4 mm")
+    ft = c["first_trial"]
+    lines.append(f"    first trial: FRE mean {ft['fre_mean']:.2f}, TRE mean {ft['tre_mean']:.2f} "
+                 f"({ft['tre_min']:.2f}-{ft['tre_max']:.2f})")
+    return "\n".join(lines)
+
+
+def cmd_demo_skull(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.registration.skull_demo import run_skull_demo
+
+    payload = run_skull_demo(fle_mm=args.fle, trials=args.trials, seed=args.seed)
+    if args.report:
+        from misen_app.core.registration.report import write_skull_report
+
+        write_skull_report(args.report, payload)
+        payload["report"] = str(args.report)
+    emit(args, payload, lambda: _fmt_skull(payload))
+    return 0
+
+
+def cmd_report_registration(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.registration.analysis import analyse, read_points_csv
+    from misen_app.core.registration.report import write_registration_report
+
+    an = analyse(read_points_csv(args.moving), read_points_csv(args.fixed), _parse_ids(args.fiducials),
+                 _parse_weights(args.weights), fle_mm=args.fle)
+    write_registration_report(args.output, an, title=args.title)
+    emit(args, {"report": str(args.output), "fre_mean": an.result.fre_mean_mm,
+                "tre_mean": an.tre_stats()["mean"]}, f"wrote {args.output}")
+    return 0
+
+
+def bench_tre_overlay(args) -> int:
+    """Time the overlay's per-slider-move work on a 512x512 plane: the cached geometry factor times the
+    FLE versus recomputing the first-order model and evaluating it."""
+    import time
+
+    import numpy as np
+
+    from misen_app.cli._output import emit
+    from misen_app.core.registration.analysis import load_skull_table
+    from misen_app.core.registration.errors import TreField, tre_fitzpatrick_1998, tre_model
+
+    _r, ct, _c = load_skull_table()
+    fid = np.array([ct[k] for k in ("1", "3", "4", "7")])
+    u = np.linspace(0, 250, args.size)
+    g = np.stack(np.meshgrid(u, u, indexing="xy"), -1).reshape(-1, 2)
+    plane = np.column_stack([g[:, 0], g[:, 1], np.full(len(g), 80.0)])
+    field = TreField(tre_model(fid, 1.0), 5.0)
+
+    def timeit(fn, n):
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts) * 1000)
+
+    field(plane)
+    fles = iter(np.linspace(1, 10, 10 ** 6))
+
+    def slider_move():
+        field.fle_scale = next(fles)
+        return field(plane)
+
+    cached = timeit(slider_move, args.repeat)
+    uncached = timeit(lambda: tre_model(fid, 1.0).tre_rms_mm(plane, 5.0), args.repeat)
+    formula98 = timeit(lambda: tre_fitzpatrick_1998(fid, 5.0, plane), args.repeat)
+    payload = {"plane": [args.size, args.size], "slider_move_cached_ms": cached,
+               "recompute_model_and_evaluate_ms": uncached, "fitzpatrick_1998_evaluate_ms": formula98,
+               "speedup_cached_vs_recompute": uncached / cached if cached > 0 else None}
+    emit(args, payload, "\n".join(f"{k}: {v}" for k, v in payload.items()))
+    return 0
 
 
 def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
+    p = sub.add_parser("register", help="point-based rigid registration with FRE/FLE/TRE analysis")
+    p.add_argument("--moving", required=True, help="CSV id,x,y,z of image (CT, LPS mm) points")
+    p.add_argument("--fixed", required=True, help="CSV id,x,y,z of patient-space points (mm)")
+    p.add_argument("--fiducials", help="comma-separated ids to register on (default: all common ids)")
+    p.add_argument("--weights", help="per-fiducial weights omega (thesis Eq. 3.8) as id=w,...")
+    p.add_argument("--fle", type=float, default=None,
+                   help="RMS FLE (mm) for the predicted TRE (default: estimated from FRE)")
+    p.add_argument("--report", help="also write an HTML registration report to this file")
+    p.add_argument("--json", action="store_true", help="JSON output")
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("tre", help="predicted RMS TRE (Fitzpatrick 1998) at points for a fiducial set and FLE")
+    p.add_argument("--fiducials", required=True, help="CSV id,x,y,z of fiducial positions (mm)")
+    p.add_argument("--fle", type=float, required=True, help="RMS FLE in mm (isotropic)")
+    p.add_argument("--points", required=True, help='target points "x,y,z;x,y,z" (use --points=...)')
+    p.add_argument("--json", action="store_true", help="JSON output")
+    p.set_defaults(func=cmd_tre)
+
+    choices = getattr(sub, "choices", {})
+    if "demo" in choices:
+        demo_parser = choices["demo"]
+    else:
+        demo_parser = sub.add_parser("demo", help="built-in demonstrations")
+        demo_parser.set_defaults(func=lambda args: (demo_parser.print_help(), 2)[1])
+    demo_sub = _subparsers_of(demo_parser, "demo_command")
+    p = demo_sub.add_parser("skull", help="the thesis phantom-skull registration experiment (Table 2)")
+    p.add_argument("--fle", type=float, default=5.0, help="FLE magnitude for the experiment (mm, default 5)")
+    p.add_argument("--trials", type=int, default=1000, help="Monte Carlo trials (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--report", help="also write an HTML report with the bar charts to this file")
+    p.add_argument("--json", action="store_true", help="JSON output")
+    p.set_defaults(func=cmd_demo_skull)
+
+    if "report" in choices:
+        report_parser = choices["report"]
+    else:
+        report_parser = sub.add_parser("report", help="write reports")
+        report_parser.set_defaults(func=lambda args: (report_parser.print_help(), 2)[1])
+    report_sub = _subparsers_of(report_parser, "report_command")
+    p = report_sub.add_parser("registration", help="HTML registration report from two point CSVs")
+    p.add_argument("--moving", required=True)
+    p.add_argument("--fixed", required=True)
+    p.add_argument("--fiducials")
+    p.add_argument("--weights")
+    p.add_argument("--fle", type=float, default=None)
+    p.add_argument("--title", default="Registration report")
+    p.add_argument("--output", "-o", required=True, help="HTML file to write")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_report_registration)
+
+    b = bench.add_parser("tre-overlay", help="TRE overlay redraw on a 512x512 plane: cached vs recomputed")
+    b.add_argument("--size", type=int, default=512)
+    b.add_argument("--repeat", type=int, default=20)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=bench_tre_overlay)
+
+
+def _subparsers_of(parser: argparse.ArgumentParser, dest: str):
+    """The sub-parser set of ``parser`` (created once; other areas may add to ``demo``/``report`` too)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    return parser.add_subparsers(dest=dest, metavar="NAME")
