@@ -1,0 +1,126 @@
+"""Hand a plan to a robot controller or 3D Slicer over OpenIGTLink (pyigtl client).
+
+Messages sent (device names are at most 20 characters, as OpenIGTLink requires):
+
+- ``TRANSFORM`` ``CTToPatient``: the registration's 4x4 ``ct_to_patient`` (when the plan has one).
+- ``POINT`` ``Plan``: for each trajectory two points named ``"<name>:entry"`` and ``"<name>:target"``
+  (group = the trajectory name, diameter = the instrument diameter).
+- ``STRING`` ``PlanInfo``: a JSON line with the plan id, frame, coordinate convention and per-trajectory
+  length and direction, so a receiver can check what it got.
+
+``frame="ct"`` sends CT coordinates (and the transform, so the receiver maps them), ``frame="patient"``
+sends the points already mapped through the registration. ``coordinates="LPS"`` (DICOM) or ``"RAS"``
+(3D Slicer's world convention: x and y negated; the transform is conjugated with diag(-1, -1, 1)).
+
+Connections are loopback/LAN TCP with bounded waits: :class:`IGTLSendError` if the peer does not accept
+the connection within ``connect_timeout_s`` or the messages are not sent within ``send_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from misen_app.core.planning.plan_file import Plan
+
+_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+class IGTLSendError(RuntimeError):
+    """The plan could not be delivered (no peer, timeout, nothing to send)."""
+
+
+@dataclass(frozen=True)
+class SendReport:
+    host: str
+    port: int
+    messages: tuple[str, ...]  # "TYPE:device" in send order
+    n_points: int
+    frame: str
+    coordinates: str
+
+
+def build_messages(plan: Plan, frame: str = "ct", coordinates: str = "LPS") -> list:
+    """The pyigtl messages for ``plan`` (see the module docstring)."""
+    import pyigtl
+
+    frame = frame.lower()
+    coordinates = coordinates.upper()
+    if frame not in ("ct", "patient"):
+        raise ValueError(f"frame must be 'ct' or 'patient', got {frame!r}")
+    if coordinates not in ("LPS", "RAS"):
+        raise ValueError(f"coordinates must be 'LPS' or 'RAS', got {coordinates!r}")
+    if not plan.trajectories:
+        raise IGTLSendError("the plan has no trajectories to send")
+    reg = plan.registration
+    if frame == "patient" and reg is None:
+        raise IGTLSendError("frame 'patient' needs a registration in the plan")
+    msgs = []
+    if reg is not None:
+        m = reg.ct_to_patient
+        if coordinates == "RAS":
+            m = _FLIP @ m @ _FLIP
+        msgs.append(pyigtl.TransformMessage(m, device_name="CTToPatient"))
+    pts, names, groups, diam = [], [], [], []
+    info = []
+    for t in plan.trajectories:
+        e, g = t.entry_lps, t.target_lps
+        d = t.direction
+        if frame == "patient":
+            e, g = reg.to_patient(np.stack([e, g]))
+            d = reg.ct_to_patient[:3, :3] @ d
+        if coordinates == "RAS":
+            e, g, d = e * [-1, -1, 1], g * [-1, -1, 1], d * [-1, -1, 1]
+        pts += [e, g]
+        names += [f"{t.name}:entry", f"{t.name}:target"]
+        groups += [t.name, t.name]
+        diam += [t.diameter_mm, t.diameter_mm]
+        info.append({"name": t.name, "length_mm": round(t.length_mm, 3),
+                     "direction": [round(float(v), 6) for v in d], "diameter_mm": t.diameter_mm})
+    msgs.append(pyigtl.PointMessage(positions=np.asarray(pts, dtype=float), names=names, groups=groups,
+                                    diameters=diam, rgba_colors=[[255, 255, 0, 255]] * len(pts),
+                                    device_name="Plan"))
+    msgs.append(pyigtl.StringMessage(json.dumps({"plan_id": plan.plan_id, "frame": frame,
+                                                 "coordinates": coordinates, "units": "mm",
+                                                 "trajectories": info}), device_name="PlanInfo"))
+    return msgs
+
+
+def send_plan(plan: Plan, host: str = "127.0.0.1", port: int = 18944, *, frame: str = "ct",
+              coordinates: str = "LPS", connect_timeout_s: float = 5.0, send_timeout_s: float = 5.0
+              ) -> SendReport:
+    """Connect to an OpenIGTLink server at ``host:port``, send the plan's messages, disconnect."""
+    import pyigtl
+
+    if not (0 < int(port) < 65536):
+        raise ValueError(f"port must be 1..65535, got {port}")
+    msgs = build_messages(plan, frame=frame, coordinates=coordinates)
+    client = pyigtl.OpenIGTLinkClient(host=host, port=int(port), start_now=True)
+    try:
+        t0 = time.monotonic()
+        while not client.is_connected():
+            if time.monotonic() - t0 > connect_timeout_s:
+                raise IGTLSendError(f"no OpenIGTLink peer accepted a connection at {host}:{port} "
+                                    f"within {connect_timeout_s:.0f} s")
+            time.sleep(0.02)
+        for m in msgs:
+            client.send_message(m, wait=False)
+        t0 = time.monotonic()
+        while True:
+            with client.lock_outgoing_messages:
+                pending = len(client.outgoing_messages)
+            if pending == 0:
+                break
+            if time.monotonic() - t0 > send_timeout_s or not client.is_connected():
+                raise IGTLSendError(f"{pending} message(s) not sent to {host}:{port} within "
+                                    f"{send_timeout_s:.0f} s")
+            time.sleep(0.01)
+        time.sleep(0.2)  # the client thread pops a message before sendall(); let the last one finish
+    finally:
+        client.stop()
+    n_pts = 2 * len(plan.trajectories)
+    return SendReport(host, int(port), tuple(f"{m._message_type}:{m.device_name}" for m in msgs), n_pts,
+                      frame.lower(), coordinates.upper())

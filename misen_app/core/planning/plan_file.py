@@ -1,0 +1,355 @@
+"""The surgical plan and its file: a versioned JSON document bound to the images it was made on.
+
+Schema ``{"schema": "misen-plan", "version": 1, ...}``:
+
+- ``volume``: ``study_uid``, ``series_uid``, ``shape`` (slices, rows, columns), ``spacing_mm`` (i, j, k),
+  ``voxel_to_lps`` (4x4) and ``sha256`` (:meth:`misen_app.core.volume.Volume.content_sha256`, over the
+  voxels and the geometry). :func:`check_volume_matches` refuses a different volume with a
+  :class:`PlanMismatchError` naming each difference.
+- ``trajectories``: ``[{"name", "entry_lps", "target_lps", "diameter_mm", "kind", "notes"}]``.
+- ``landmarks``: ``[{"name", "position_lps", "status" (auto/corrected/validated), "by", "at"}]``.
+- ``registration``: ``{"ct_to_patient", "fiducials_ct", "fle_mm", "fre_mm", "source"}`` or null.
+- ``coronal_suture_lps``: points the user marked along the coronal suture (motor-strip check).
+- ``author`` (login name), ``created``/``modified`` (ISO 8601 UTC), ``notes``, ``saved_path``.
+
+Saving is atomic: the JSON goes to a temporary file in the destination folder, is flushed and fsync'ed,
+replaces the destination with ``os.replace`` (atomic on POSIX and Windows), then the folder is fsync'ed
+(POSIX) so the rename survives a power cut. Autosaves go to ``paths.data_dir()/autosave/`` (one file per
+plan id); :func:`find_recovery` offers an autosave that is newer than the saved file after a crash.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import getpass
+import json
+import os
+import tempfile
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from misen_app.core.planning.patient_space import PlanRegistration, registration_from_mapping
+from misen_app.core.planning.trajectory import Trajectory, TrajectoryError
+
+SCHEMA = "misen-plan"
+VERSION = 1
+
+
+class PlanFileError(ValueError):
+    """A plan file that cannot be read (not JSON, wrong schema, unsupported version, malformed)."""
+
+
+class PlanMismatchError(PlanFileError):
+    """The plan was made on another volume. ``differences`` lists what differs."""
+
+    def __init__(self, differences: list[str]):
+        self.differences = list(differences)
+        super().__init__("the plan does not belong to this volume: " + "; ".join(differences))
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _author() -> str:
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001 - no login name (containers): not fatal
+        return "unknown"
+
+
+_UID_KEYS = {"study_uid": ("study_uid", "StudyInstanceUID", "study_instance_uid"),
+             "series_uid": ("series_uid", "SeriesInstanceUID", "series_instance_uid")}
+
+
+def volume_identity(volume) -> dict[str, Any]:
+    """What a plan stores about its volume (see the module docstring)."""
+    md = volume.metadata or {}
+    ident: dict[str, Any] = {}
+    for key, names in _UID_KEYS.items():
+        ident[key] = next((str(md[n]) for n in names if md.get(n)), None)
+    ident.update(shape=list(volume.shape), spacing_mm=[float(v) for v in volume.spacing],
+                 voxel_to_lps=np.asarray(volume.voxel_to_lps).tolist(), sha256=volume.content_sha256())
+    return ident
+
+
+def compare_identity(stored: dict, actual: dict) -> list[str]:
+    """Human-readable differences between two volume identities (empty when they match)."""
+    diffs = []
+    for key, label in (("series_uid", "series UID"), ("study_uid", "study UID")):
+        a, b = stored.get(key), actual.get(key)
+        if a and b and a != b:
+            diffs.append(f"{label} differs (plan {a}, volume {b})")
+    if list(stored.get("shape", [])) != list(actual.get("shape", [])):
+        diffs.append(f"shape differs (plan {stored.get('shape')}, volume {actual.get('shape')})")
+    sp_a, sp_b = stored.get("spacing_mm"), actual.get("spacing_mm")
+    if sp_a is not None and sp_b is not None and not np.allclose(sp_a, sp_b, atol=1e-4):
+        diffs.append("spacing differs (plan %s mm, volume %s mm)" % (
+            ", ".join(f"{v:.3f}" for v in sp_a), ", ".join(f"{v:.3f}" for v in sp_b)))
+    m_a, m_b = stored.get("voxel_to_lps"), actual.get("voxel_to_lps")
+    if m_a is not None and m_b is not None and np.shape(m_a) == np.shape(m_b):
+        if (sp_a is None or np.allclose(sp_a, sp_b, atol=1e-4)) and not np.allclose(m_a, m_b, atol=1e-4):
+            dm = np.asarray(m_a, float) - np.asarray(m_b, float)
+            diffs.append(f"geometry differs (origin moved {np.linalg.norm(dm[:3, 3]):.2f} mm, orientation "
+                         f"change {np.abs(dm[:3, :3]).max():.4f})")
+    if stored.get("sha256") and actual.get("sha256") and stored["sha256"] != actual["sha256"] and not diffs:
+        diffs.append("voxel values differ (SHA-256 %s... in the plan, %s... in the volume)" % (
+            stored["sha256"][:12], actual["sha256"][:12]))
+    return diffs
+
+
+@dataclass
+class PlanLandmark:
+    name: str
+    position_lps: np.ndarray
+    status: str = "auto"
+    by: str | None = None
+    at: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "position_lps": [float(v) for v in self.position_lps],
+                "status": self.status, "by": self.by, "at": self.at}
+
+
+@dataclass
+class Plan:
+    """A surgical plan: trajectories on one volume, with the landmarks, registration and suture used."""
+
+    volume: dict[str, Any] = field(default_factory=dict)
+    trajectories: list[Trajectory] = field(default_factory=list)
+    landmarks: list[PlanLandmark] = field(default_factory=list)
+    registration: PlanRegistration | None = None
+    coronal_suture_lps: list[np.ndarray] = field(default_factory=list)
+    author: str = field(default_factory=_author)
+    created: str = field(default_factory=_now)
+    modified: str = field(default_factory=_now)
+    notes: str = ""
+    plan_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    saved_path: str | None = None
+
+    @classmethod
+    def for_volume(cls, volume, **kw) -> "Plan":
+        return cls(volume=volume_identity(volume), **kw)
+
+    # --- trajectories ---------------------------------------------------------------------
+    def names(self) -> list[str]:
+        return [t.name for t in self.trajectories]
+
+    def get(self, name: str) -> Trajectory:
+        for t in self.trajectories:
+            if t.name == name:
+                return t
+        raise KeyError(f"no trajectory named {name!r} (have {self.names()})")
+
+    def add(self, traj: Trajectory) -> Trajectory:
+        if traj.name in self.names():
+            raise TrajectoryError(f"a trajectory named {traj.name!r} already exists")
+        self.trajectories.append(traj)
+        self.touch()
+        return traj
+
+    def replace(self, name: str, traj: Trajectory) -> None:
+        i = self.names().index(name) if name in self.names() else None
+        if i is None:
+            raise KeyError(f"no trajectory named {name!r}")
+        if traj.name != name and traj.name in self.names():
+            raise TrajectoryError(f"a trajectory named {traj.name!r} already exists")
+        self.trajectories[i] = traj
+        self.touch()
+
+    def remove(self, name: str) -> None:
+        self.trajectories = [t for t in self.trajectories if t.name != name]
+        self.touch()
+
+    def unique_name(self, base: str = "trajectory") -> str:
+        names = set(self.names())
+        if base not in names:
+            return base
+        i = 2
+        while f"{base} {i}" in names:
+            i += 1
+        return f"{base} {i}"
+
+    def touch(self) -> None:
+        self.modified = _now()
+
+    def landmarks_dict(self, validated_only: bool = False) -> dict[str, np.ndarray]:
+        return {lm.name: lm.position_lps for lm in self.landmarks
+                if not validated_only or lm.status == "validated"}
+
+    # --- serialisation ---------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": SCHEMA, "version": VERSION, "plan_id": self.plan_id, "author": self.author,
+                "created": self.created, "modified": self.modified, "notes": self.notes,
+                "volume": self.volume, "trajectories": [t.to_dict() for t in self.trajectories],
+                "landmarks": [lm.to_dict() for lm in self.landmarks],
+                "registration": self.registration.to_dict() if self.registration is not None else None,
+                "coronal_suture_lps": [[float(v) for v in p] for p in self.coronal_suture_lps],
+                "saved_path": self.saved_path}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Plan":
+        if not isinstance(d, dict) or d.get("schema") != SCHEMA:
+            raise PlanFileError(f"not a MISEN plan (schema {d.get('schema') if isinstance(d, dict) else None!r})")
+        version = d.get("version")
+        if not isinstance(version, int) or version < 1:
+            raise PlanFileError(f"plan version {version!r} is invalid")
+        if version > VERSION:
+            raise PlanFileError(f"plan version {version} is newer than this program supports ({VERSION})")
+        try:
+            trajs = [Trajectory.from_dict(t) for t in d.get("trajectories", [])]
+            lms = [PlanLandmark(str(lm["name"]), np.asarray(lm["position_lps"], float), str(lm.get("status", "auto")),
+                                lm.get("by"), lm.get("at")) for lm in d.get("landmarks", [])]
+            reg = registration_from_mapping(d["registration"]) if d.get("registration") else None
+            suture = [np.asarray(p, float).reshape(3) for p in d.get("coronal_suture_lps", [])]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PlanFileError(f"plan file is malformed: {exc}") from None
+        names = [t.name for t in trajs]
+        if len(set(names)) != len(names):
+            raise PlanFileError("plan file has duplicate trajectory names")
+        return cls(volume=dict(d.get("volume") or {}), trajectories=trajs, landmarks=lms, registration=reg,
+                   coronal_suture_lps=suture, author=str(d.get("author", "unknown")),
+                   created=str(d.get("created", _now())), modified=str(d.get("modified", _now())),
+                   notes=str(d.get("notes", "")), plan_id=str(d.get("plan_id") or uuid.uuid4().hex),
+                   saved_path=d.get("saved_path"))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+def check_volume_matches(plan: Plan, volume) -> None:
+    """Raise :class:`PlanMismatchError` naming what differs between the plan's volume and ``volume``."""
+    diffs = compare_identity(plan.volume, volume_identity(volume))
+    if diffs:
+        raise PlanMismatchError(diffs)
+
+
+# --- files ---------------------------------------------------------------------------------------
+
+def atomic_write_text(path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (temp file in the same folder, fsync, os.replace, fsync dir)."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    if os.name == "posix":
+        dfd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    return path
+
+
+def save_plan(plan: Plan, path) -> Path:
+    """Save atomically; sets ``plan.saved_path``. Removes this plan's autosave (it is now older)."""
+    path = Path(path).expanduser().resolve()
+    plan.saved_path = str(path)
+    plan.touch()
+    atomic_write_text(path, plan.to_json())
+    try:
+        autosave_path(plan).unlink()
+    except OSError:
+        pass
+    return path
+
+
+def read_plan(path) -> Plan:
+    """Read a plan file (no volume check)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise PlanFileError(f"cannot read plan {p}: {exc.strerror or exc}") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise PlanFileError(f"plan {p.name} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return Plan.from_dict(d)
+
+
+def load_plan(path, volume=None) -> Plan:
+    """Read a plan file and, with ``volume``, check it belongs to it (:class:`PlanMismatchError`)."""
+    plan = read_plan(path)
+    if volume is not None:
+        check_volume_matches(plan, volume)
+    return plan
+
+
+# --- autosave and recovery -----------------------------------------------------------------------
+
+def autosave_dir() -> Path:
+    from misen_app import paths
+
+    d = paths.data_dir() / "autosave"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def autosave_path(plan: Plan) -> Path:
+    return autosave_dir() / f"plan-{plan.plan_id}.json"
+
+
+def autosave(plan: Plan) -> Path:
+    """Write the plan to its autosave file (atomic). The saved file is untouched."""
+    return atomic_write_text(autosave_path(plan), plan.to_json())
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """An autosave newer than the saved plan (or with no saved file) that the user may restore."""
+
+    autosave_path: Path
+    plan: Plan
+    saved_path: Path | None
+    autosave_mtime: float
+    saved_mtime: float | None
+
+
+def find_recovery(saved_path=None, volume=None) -> list[Recovery]:
+    """Autosaves to offer after a crash, newest first: with ``saved_path``, the autosaves of that
+    file newer than it; otherwise all autosaves (for ``volume``: only those that match it)."""
+    target = Path(saved_path).expanduser().resolve() if saved_path else None
+    actual = volume_identity(volume) if volume is not None else None
+    found = []
+    for p in autosave_dir().glob("plan-*.json"):
+        try:
+            plan = read_plan(p)
+            mtime = p.stat().st_mtime
+        except (PlanFileError, OSError):
+            continue
+        sp = Path(plan.saved_path).resolve() if plan.saved_path else None
+        if target is not None and sp != target:
+            continue
+        if actual is not None and compare_identity(plan.volume, actual):
+            continue
+        smt = sp.stat().st_mtime if sp is not None and sp.exists() else None
+        if smt is not None and smt >= mtime:
+            continue
+        found.append(Recovery(p, plan, sp, mtime, smt))
+    found.sort(key=lambda r: -r.autosave_mtime)
+    return found
+
+
+def discard_autosave(plan_or_path) -> None:
+    p = plan_or_path if isinstance(plan_or_path, Path) else autosave_path(plan_or_path)
+    try:
+        p.unlink()
+    except OSError:
+        pass

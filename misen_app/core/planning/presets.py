@@ -1,0 +1,512 @@
+"""Trajectory presets: ventriculostomy at Kocher's point, and haematoma evacuation.
+
+Head frame (from the four facial landmarks of thesis chapter 4: medial canthi and tragi): the left axis
+is the mean of the tragus-to-tragus and canthus-to-canthus directions (right -> left), the anterior axis
+the tragi midpoint -> canthi midpoint direction made orthogonal to it, superior = left x posterior. The
+mid-sagittal plane passes through the centroid of the four landmarks with the left axis as normal.
+
+Midline skin curve: rays are cast in the mid-sagittal plane from a centre inside the cranium (the tragi
+midpoint raised by ``centre_height_mm``) every 0.5 deg from below the face round the vertex to the occiput;
+on each ray the skin is the outermost crossing of -400 HU (marching inward from outside, trilinear
+samples every 0.5 mm). The nasion is the deepest (most posterior) point of this profile in the window
+from 10 mm below to 30 mm above the canthi (the soft-tissue concavity between forehead and nose); if
+the profile has no concavity there (a face without a nose) the profile point at the height of the
+canthi is used and a warning says so.
+
+Kocher's point (thesis 2.3.1.1 footnote 13: "2-4 cm lateral to the midline and 11 cm posterior to the
+nasion"): ``posterior_mm`` (110) of arc length along the midline skin curve from the nasion, then
+``lateral_mm`` (30, 20..40 allowed) along the skin curve in the plane through that point spanned by the
+left axis and the direction from the centre, toward the chosen side.
+
+Target, the ipsilateral foramen of Monro (:func:`estimate_foramen_of_monro`): the ventricles are segmented
+as CSF (smoothed HU below ``csf_max_hu``, 20 HU: half way between CSF ~5 HU and brain ~35 HU) inside the
+brain at least ``deep_mm`` from the inner table, the components that reach within 10 mm of the midline
+and hold >= 1 mL. The foramina connect each lateral ventricle with the midline third ventricle, so the
+estimate per side is the middle of the shortest CSF path (geodesic distance inside the ventricle mask,
+``skimage.graph.MCP_Geometric``) from the midline voxels (|lateral| < 1.5 mm) to the core of that side's
+lateral ventricle (>= 3 mm inside its wall, > 4 mm lateral). When no midline third ventricle is seen
+(slit ventricles) it falls back to the lateral ventricle's voxel nearest the midline in its anterior
+third, and says so. Accuracy on the head phantom is measured in ``tests/unit/test_planning_presets.py``.
+
+Haematoma (:func:`propose_haematoma`): seeded region growing of voxels whose smoothed value is within
+``hu_range`` (+40..+90 HU, fresh blood) and at least 2 mm from bone (the partial-volume rim of the
+skull passes through the same values), the connected component containing the seed (or the nearest
+component within 5 mm). The target is its centroid; the entry is the skin point nearest to the
+target (skin = boundary of the head mask) whose straight path keeps the instrument clear of the
+critical structures by the margin, lies above the face (with landmarks: more than 10 mm above the
+canthi) and enters within 60 deg of the outward direction from the head's centre.
+
+The searches are hand-written (numpy over ``Volume.sample``, scipy.ndimage labelling) because they are
+specific to this geometry; no library offers a Kocher-point or foramen-of-Monro locator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from misen_app.core.planning.safety import (CriticalStructures, DEFAULT_MARGIN_MM, clearance_profile,
+                                            intracranial_mask)
+from misen_app.core.planning.trajectory import SKIN_HU, ReferencePlanes, Trajectory
+from misen_app.core.volume import Volume
+
+LANDMARK_NAMES = ("right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus")
+
+
+class PresetError(ValueError):
+    """A preset cannot be computed (missing landmarks, no skin found, no haematoma at the seed)."""
+
+
+# --- head frame ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class HeadFrame:
+    """Unit axes (LPS) ``left``, ``anterior``, ``superior``; ``tragi_mid``/``canthi_mid`` LPS mm."""
+
+    left: np.ndarray
+    anterior: np.ndarray
+    superior: np.ndarray
+    tragi_mid: np.ndarray
+    canthi_mid: np.ndarray
+    midsagittal_point: np.ndarray
+
+    @property
+    def planes(self) -> ReferencePlanes:
+        return ReferencePlanes(self.midsagittal_point, self.left, self.superior, "landmarks")
+
+    def to_frame(self, p) -> np.ndarray:
+        """LPS -> (left, anterior, superior) coordinates relative to the tragi midpoint."""
+        q = np.atleast_2d(np.asarray(p, float)) - self.tragi_mid
+        return np.stack([q @ self.left, q @ self.anterior, q @ self.superior], axis=1)
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, float)
+    n = np.linalg.norm(v)
+    if n < 1e-9:
+        raise PresetError("degenerate landmark geometry (coincident points)")
+    return v / n
+
+
+def head_frame_from_landmarks(landmarks: dict) -> HeadFrame:
+    """Head frame from ``{"right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus"}``."""
+    missing = [n for n in LANDMARK_NAMES if n not in landmarks or landmarks[n] is None]
+    if missing:
+        raise PresetError(f"landmarks missing: {', '.join(missing)}")
+    p = {n: np.asarray(landmarks[n], float).reshape(3) for n in LANDMARK_NAMES}
+    if not all(np.all(np.isfinite(v)) for v in p.values()):
+        raise PresetError("landmarks contain non-finite coordinates")
+    lt, rt, lc, rc = p["left_tragus"], p["right_tragus"], p["left_medial_canthus"], p["right_medial_canthus"]
+    left = _unit(_unit(lt - rt) + _unit(lc - rc))
+    tm, cm = (lt + rt) / 2, (lc + rc) / 2
+    a = cm - tm
+    anterior = _unit(a - (a @ left) * left)
+    superior = np.cross(left, -anterior)
+    if np.linalg.norm(lt - rt) < 60 or np.linalg.norm(cm - tm) < 40:
+        raise PresetError("landmarks are implausibly close together for a head")
+    return HeadFrame(left, anterior, superior, tm, cm, (lt + rt + lc + rc) / 4)
+
+
+# --- skin curves ---------------------------------------------------------------------------------
+
+def _cast_skin(volume: Volume, centre: np.ndarray, dirs: np.ndarray, max_mm: float = 170.0,
+               step_mm: float = 0.5, level: float = SKIN_HU) -> np.ndarray:
+    """Outermost crossing of ``level`` along each ray ``centre + r * dir`` (NaN where none)."""
+    r = np.arange(0.0, max_mm + step_mm, step_mm)
+    pts = centre[None, None, :] + dirs[:, None, :] * r[None, :, None]
+    v = volume.sample(pts.reshape(-1, 3), outside=-1000.0).reshape(len(dirs), len(r))
+    inside = v >= level
+    out = np.full((len(dirs), 3), np.nan)
+    for k in range(len(dirs)):
+        idx = np.flatnonzero(inside[k])
+        if idx.size == 0 or idx[-1] == len(r) - 1:
+            continue
+        i = idx[-1]
+        v0, v1 = v[k, i], v[k, i + 1]
+        t = (v0 - level) / (v0 - v1) if v0 != v1 else 0.0
+        out[k] = centre + dirs[k] * (r[i] + np.clip(t, 0, 1) * step_mm)
+    return out
+
+
+def _arc(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
+def _walk(points: np.ndarray, start_index: float, distance_mm: float) -> np.ndarray:
+    """Point ``distance_mm`` of arc length along ``points`` from (fractional) index ``start_index``."""
+    s = _arc(points)
+    s0 = np.interp(start_index, np.arange(len(points)), s)
+    target = s0 + distance_mm
+    if target > s[-1] + 1e-6:
+        raise PresetError(f"the skin curve is too short for {distance_mm:.0f} mm (scan range?)")
+    return np.array([np.interp(target, s, points[:, c]) for c in range(3)])
+
+
+def _smooth_curve(points: np.ndarray, window: int = 5) -> np.ndarray:
+    ok = np.all(np.isfinite(points), axis=1)
+    pts = points[ok]
+    if len(pts) < window:
+        return pts
+    from scipy.ndimage import uniform_filter1d
+
+    return uniform_filter1d(pts, size=window, axis=0, mode="nearest")
+
+
+@dataclass(frozen=True)
+class MidlineProfile:
+    centre_lps: np.ndarray
+    angles_deg: np.ndarray
+    points_lps: np.ndarray  # (N, 3) smoothed, ordered anterior-inferior -> vertex -> occiput
+
+
+def midline_skin_profile(volume: Volume, frame: HeadFrame, centre_height_mm: float = 40.0,
+                         step_deg: float = 0.5) -> MidlineProfile:
+    centre = frame.tragi_mid + centre_height_mm * frame.superior
+    centre = centre - ((centre - frame.midsagittal_point) @ frame.left) * frame.left  # onto the plane
+    ang = np.arange(-60.0, 200.0 + step_deg, step_deg)
+    t = np.radians(ang)
+    dirs = np.cos(t)[:, None] * frame.anterior + np.sin(t)[:, None] * frame.superior
+    pts = _cast_skin(volume, centre, dirs)
+    ok = np.all(np.isfinite(pts), axis=1)
+    if ok.sum() < 50:
+        raise PresetError("no skin found along the midline (is this a head CT?)")
+    return MidlineProfile(centre, ang[ok], _smooth_curve(pts))
+
+
+@dataclass(frozen=True)
+class NasionEstimate:
+    nasion_lps: np.ndarray
+    index: float  # in the profile
+    method: str
+    warnings: tuple[str, ...] = ()
+
+
+def estimate_nasion(profile: MidlineProfile, frame: HeadFrame) -> NasionEstimate:
+    """Deepest point of the midline skin profile between 10 mm below and 30 mm above the canthi."""
+    f = frame.to_frame(profile.points_lps)
+    c = frame.to_frame(frame.canthi_mid)[0]
+    # anterior-facing part only (in front of the canthi's coronal plane minus 10 mm)
+    sel = np.flatnonzero((f[:, 2] >= c[2] - 10) & (f[:, 2] <= c[2] + 30) & (f[:, 1] > c[1] - 10))
+    if sel.size < 5:
+        raise PresetError("the midline skin profile does not cover the face near the canthi")
+    seg = f[sel, 1]
+    i_min = int(np.argmin(seg))
+    warnings: list[str] = []
+    if 2 <= i_min <= len(seg) - 3 and seg[i_min] < max(seg[0], seg[-1]) - 1.0:
+        idx = float(sel[i_min])
+        method = "deepest point of the midline skin profile between forehead and nose"
+    else:
+        # No concavity: the profile point at the canthi's height.
+        k = int(np.argmin(np.abs(f[sel, 2] - c[2])))
+        idx = float(sel[k])
+        method = "midline skin point at the height of the canthi (no nasal concavity found)"
+        warnings.append("no soft-tissue concavity at the nasion: nasion placed at the canthi's height")
+    return NasionEstimate(profile.points_lps[int(idx)], idx, method, tuple(warnings))
+
+
+# --- foramen of Monro ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VentricleEstimate:
+    foramen_lps: dict[str, np.ndarray]  # "left"/"right"
+    method: dict[str, str]
+    ventricle_volume_ml: float
+    warnings: tuple[str, ...] = ()
+
+
+def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max_hu: float = 20.0,
+                       deep_mm: float = 12.0, sigma_mm: float = 1.0) -> np.ndarray:
+    """CSF components deep in the brain that reach the midline (bool mask, volume grid)."""
+    from scipy import ndimage
+
+    sp = volume.spacing
+    sm = ndimage.gaussian_filter(volume.array.astype(np.float32), sigma=[sigma_mm / s for s in sp[::-1]])
+    inside = intracranial_mask(volume, erode_mm=0.0)
+    if not inside.any():
+        raise PresetError("no intracranial space found (no skull in the image?)")
+    depth = ndimage.distance_transform_edt(inside, sampling=sp[::-1])
+    csf = (sm < csf_max_hu) & (sm > -100.0) & (depth >= deep_mm)
+    lab, n = ndimage.label(csf)
+    if n == 0:
+        raise PresetError("no CSF found deep in the brain: ventricles not visible")
+    vox_ml = float(np.prod(sp)) / 1000.0
+    sizes = np.bincount(lab.ravel())
+    kk, jj, ii = np.nonzero(lab)
+    lat = frame_planes.signed_lateral_mm(volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)))
+    near = np.zeros(n + 1, bool)
+    np.maximum.at(near, lab[kk, jj, ii], np.abs(lat) < 10.0)
+    keep = near & (sizes * vox_ml >= 1.0)
+    keep[0] = False
+    if not keep.any():
+        raise PresetError("no ventricle-sized CSF component near the midline")
+    return keep[lab]
+
+
+def _geodesic_mm(mask: np.ndarray, starts: np.ndarray, spacing_kji) -> np.ndarray:
+    """Geodesic distance (mm) inside ``mask`` from the voxels ``starts`` (M, 3) as (k, j, i)."""
+    from skimage.graph import MCP_Geometric
+
+    costs = np.where(mask, 1.0, np.inf)
+    mcp = MCP_Geometric(costs, sampling=tuple(float(v) for v in spacing_kji))
+    dist, _ = mcp.find_costs([tuple(int(v) for v in p) for p in starts])
+    return dist
+
+
+def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.ndarray | None = None
+                              ) -> VentricleEstimate:
+    """Per side, the middle of the shortest CSF path (geodesic, inside the ventricle mask) from the
+    midline third ventricle (|lateral| < 1.5 mm) to the core of that side's lateral ventricle (voxels at
+    least 3 mm inside the ventricle wall, more than 4 mm lateral): the interventricular foramen is the
+    narrow channel this path runs through. Fallback without a visible third ventricle: the lateral
+    ventricle's voxel nearest the midline in its anterior third."""
+    from scipy import ndimage
+
+    planes = frame.planes
+    vent = segment_ventricles(volume, planes) if ventricles is None else ventricles
+    sp_kji = volume.spacing[::-1]
+    kk, jj, ii = np.nonzero(vent)
+    if len(kk) == 0:
+        raise PresetError("empty ventricle mask")
+    lo = np.maximum(np.array([kk.min(), jj.min(), ii.min()]) - 2, 0)
+    hi = np.array([kk.max(), jj.max(), ii.max()]) + 3
+    sub = vent[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    sk, sj, si = np.nonzero(sub)
+    pts = volume.voxel_to_lps_points(np.stack([si + lo[2], sj + lo[1], sk + lo[0]], 1))
+    lat = planes.signed_lateral_mm(pts)
+    lat_grid = np.zeros(sub.shape)
+    lat_grid[sk, sj, si] = lat
+    core = ndimage.distance_transform_edt(sub, sampling=sp_kji) >= 3.0
+    vol_ml = len(pts) * float(np.prod(volume.spacing)) / 1000.0
+    midline = sub & (np.abs(lat_grid) < 1.5)
+    warnings: list[str] = []
+    foramen, method = {}, {}
+    d_mid = _geodesic_mm(sub, np.argwhere(midline), sp_kji) if midline.any() else None
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        body = sub & core & (sign * lat_grid > 4.0)
+        if d_mid is not None and body.any():
+            d_body = _geodesic_mm(sub, np.argwhere(body), sp_kji)
+            total = d_mid + d_body
+            best = float(np.min(total[sub]))
+            if np.isfinite(best):
+                path = sub & (total <= best + 1.5 * float(np.max(sp_kji)))
+                with np.errstate(invalid="ignore"):
+                    middle = path & (np.abs(d_mid - d_body) <= float(np.max(sp_kji)))
+                sel = middle if middle.any() else path
+                idx = np.argwhere(sel) + lo
+                foramen[side] = volume.voxel_to_lps_points(idx[:, ::-1]).mean(axis=0)
+                method[side] = ("middle of the shortest CSF path from the midline third ventricle to the "
+                                "lateral ventricle")
+                continue
+        side_mask = sign * lat > 1.5
+        side_pts = pts[side_mask]
+        if len(side_pts) < 10:
+            raise PresetError(f"no {side} lateral ventricle found")
+        fa = frame.to_frame(side_pts)
+        a0, a1 = fa[:, 1].min(), fa[:, 1].max()
+        front = fa[:, 1] >= a1 - (a1 - a0) / 3.0
+        cand = side_pts[front]
+        k = int(np.argmin(np.abs(planes.signed_lateral_mm(cand))))
+        foramen[side] = cand[k]
+        method[side] = "lateral ventricle voxel nearest the midline in its anterior third (no third ventricle seen)"
+        warnings.append(f"{side} foramen of Monro: no connection to a midline third ventricle visible; "
+                        "estimate is approximate")
+    return VentricleEstimate(foramen, method, vol_ml, tuple(warnings))
+
+
+# --- Kocher --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class KocherProposal:
+    trajectory: Trajectory
+    side: str
+    entry_lps: np.ndarray
+    target_lps: np.ndarray
+    nasion_lps: np.ndarray
+    midline_point_lps: np.ndarray  # posterior_mm behind the nasion on the midline
+    midsagittal_point_lps: np.ndarray
+    midsagittal_normal: np.ndarray
+    frame: HeadFrame
+    evidence: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+
+def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterior_mm: float = 110.0,
+                 lateral_mm: float = 30.0, profile: MidlineProfile | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, NasionEstimate, MidlineProfile]:
+    """(entry, midline point, nasion estimate, profile) on the skin; see the module docstring."""
+    side = side.lower()
+    if side not in ("left", "right"):
+        raise PresetError(f"side must be 'left' or 'right', got {side!r}")
+    if not 20.0 <= lateral_mm <= 40.0:
+        raise PresetError(f"Kocher's point lies 20-40 mm lateral to the midline, got {lateral_mm} mm")
+    if not 80.0 <= posterior_mm <= 140.0:
+        raise PresetError(f"posterior distance {posterior_mm} mm is outside 80-140 mm")
+    prof = profile or midline_skin_profile(volume, frame)
+    nas = estimate_nasion(prof, frame)
+    mid = _walk(prof.points_lps, nas.index, posterior_mm)
+    u = _unit(mid - prof.centre_lps)
+    lat_axis = frame.left if side == "left" else -frame.left
+    lat_axis = _unit(lat_axis - (lat_axis @ u) * u)
+    phi = np.radians(np.arange(0.0, 70.0, 0.25))
+    dirs = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * lat_axis
+    pts = _smooth_curve(_cast_skin(volume, prof.centre_lps, dirs))
+    pts = np.vstack([mid, pts[1:]]) if len(pts) else pts
+    entry = _walk(pts, 0.0, lateral_mm)
+    return entry, mid, nas, prof
+
+
+def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, posterior_mm: float = 110.0,
+                   lateral_mm: float = 30.0, diameter_mm: float = 3.0, progress=None, cancel=None
+                   ) -> KocherProposal:
+    """Ventriculostomy at Kocher's point toward the ipsilateral foramen of Monro (module docstring)."""
+    from misen_app.pipelines.progress import check_cancel, report
+
+    report(progress, 0.0, "head frame from landmarks")
+    frame = head_frame_from_landmarks(landmarks)
+    report(progress, 0.1, "midline skin curve and nasion")
+    entry, mid, nas, prof = kocher_entry(volume, frame, side, posterior_mm, lateral_mm)
+    check_cancel(cancel)
+    report(progress, 0.4, "segmenting ventricles")
+    vent = estimate_foramen_of_monro(volume, frame)
+    check_cancel(cancel)
+    target = vent.foramen_lps[side.lower()]
+    warnings = list(nas.warnings) + list(vent.warnings)
+    depth = float(np.linalg.norm(target - entry))
+    if not 35.0 <= depth <= 90.0:
+        warnings.append(f"entry-to-target distance {depth:.0f} mm is unusual for a ventriculostomy (45-70 mm)")
+    lat_entry = float(frame.planes.signed_lateral_mm(entry)[0])
+    traj = Trajectory(f"Kocher {side.lower()}", entry, target, diameter_mm=diameter_mm, kind="kocher",
+                      notes=[nas.method, vent.method[side.lower()]])
+    evidence = {"nasion_method": nas.method, "target_method": vent.method[side.lower()],
+                "ventricle_volume_ml": vent.ventricle_volume_ml, "entry_lateral_mm": lat_entry,
+                "posterior_mm": posterior_mm, "lateral_mm": lateral_mm,
+                "foramen_of_monro_lps": {k: v for k, v in vent.foramen_lps.items()},
+                "landmark_frame": {"left": frame.left, "anterior": frame.anterior, "superior": frame.superior}}
+    report(progress, 1.0, "done")
+    return KocherProposal(traj, side.lower(), entry, target, nas.nasion_lps, mid, frame.midsagittal_point,
+                          frame.left, frame, evidence, tuple(warnings))
+
+
+# --- haematoma -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class HaematomaProposal:
+    trajectory: Trajectory
+    mask: np.ndarray
+    volume_ml: float
+    centroid_lps: np.ndarray
+    entry_lps: np.ndarray
+    min_clearance_mm: float
+    candidates_checked: int
+    warnings: tuple[str, ...] = ()
+
+
+def segment_haematoma(volume: Volume, seed_lps, hu_range=(40.0, 90.0), *, bone_hu: float = 250.0,
+                      bone_gap_mm: float = 2.0, sigma_mm: float = 0.7, search_mm: float = 5.0) -> np.ndarray:
+    """Seeded region growing (connected component of the in-range voxels containing the seed)."""
+    from scipy import ndimage
+
+    seed = np.asarray(seed_lps, float).reshape(3)
+    sp = volume.spacing
+    a = volume.array.astype(np.float32)
+    sm = ndimage.gaussian_filter(a, sigma=[sigma_mm / s for s in sp[::-1]]) if sigma_mm > 0 else a
+    cand = (sm >= hu_range[0]) & (sm <= hu_range[1])
+    bone = a >= bone_hu
+    if bone.any() and bone_gap_mm > 0:
+        cand &= ndimage.distance_transform_edt(~bone, sampling=sp[::-1]) > bone_gap_mm
+    lab, n = ndimage.label(cand)
+    ijk = np.round(volume.lps_to_voxel_points(seed)[0]).astype(int)
+    dims = np.array(volume.dims_ijk)
+    if np.any(ijk < 0) or np.any(ijk >= dims):
+        raise PresetError("the haematoma seed lies outside the volume")
+    i, j, k = ijk
+    value = lab[k, j, i]
+    if value == 0:
+        r = [int(math.ceil(search_mm / s)) for s in sp]
+        sl = (slice(max(k - r[2], 0), k + r[2] + 1), slice(max(j - r[1], 0), j + r[1] + 1),
+              slice(max(i - r[0], 0), i + r[0] + 1))
+        sub = lab[sl]
+        nz = np.argwhere(sub > 0)
+        if nz.size == 0:
+            raise PresetError(f"no voxels of {hu_range[0]:.0f}..{hu_range[1]:.0f} HU within {search_mm:.0f} mm "
+                              "of the seed: is the seed in the haematoma?")
+        off = np.array([s.start for s in sl])
+        d = np.linalg.norm((nz + off - [k, j, i]) * sp[::-1], axis=1)
+        kk, jj, ii = nz[int(np.argmin(d))] + off
+        value = lab[kk, jj, ii]
+    return lab == value
+
+
+def skin_points(volume: Volume, level: float = SKIN_HU, stride: int = 2) -> np.ndarray:
+    """LPS centres of the head mask's boundary voxels (largest component above ``level``), subsampled."""
+    from scipy import ndimage
+
+    head = volume.array >= level
+    lab, n = ndimage.label(head)
+    if n == 0:
+        raise PresetError("no head found in the image")
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    head = lab == int(np.argmax(sizes))
+    for k in range(head.shape[0]):
+        head[k] = ndimage.binary_fill_holes(head[k])
+    border = head & ~ndimage.binary_erosion(head)
+    kk, jj, ii = np.nonzero(border)
+    sel = slice(None, None, max(1, stride))
+    return volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)[sel])
+
+
+def propose_haematoma(volume: Volume, seed_lps, *, critical: CriticalStructures | None = None,
+                      landmarks: dict | None = None, hu_range=(40.0, 90.0), margin_mm: float = DEFAULT_MARGIN_MM,
+                      diameter_mm: float = 3.0, max_candidates: int = 400, max_angle_deg: float = 60.0,
+                      name: str = "Haematoma", progress=None, cancel=None) -> HaematomaProposal:
+    """Target = centroid of the seeded haematoma; entry = nearest safe skin point (module docstring)."""
+    from misen_app.pipelines.progress import check_cancel, report
+
+    report(progress, 0.0, "segmenting haematoma")
+    mask = segment_haematoma(volume, seed_lps, hu_range)
+    kk, jj, ii = np.nonzero(mask)
+    centroid = volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)).mean(axis=0)
+    vol_ml = mask.sum() * float(np.prod(volume.spacing)) / 1000.0
+    warnings: list[str] = []
+    if vol_ml > 200:
+        warnings.append(f"segmented region is {vol_ml:.0f} mL: region growing may have leaked")
+    check_cancel(cancel)
+    report(progress, 0.3, "skin candidates")
+    skin = skin_points(volume)
+    if landmarks:
+        frame = head_frame_from_landmarks(landmarks)
+        f = frame.to_frame(skin)
+        c = frame.to_frame(frame.canthi_mid)[0]
+        skin = skin[f[:, 2] > c[2] + 10.0]  # above the eyes: no transfacial entries
+    order = np.argsort(np.linalg.norm(skin - centroid, axis=1))
+    # Angle with the outward skin normal, approximated by the direction from the head centre.
+    head_c = skin.mean(axis=0)
+    checked = 0
+    best = None
+    for idx in order[:max_candidates]:
+        check_cancel(cancel)
+        e = skin[idx]
+        d = centroid - e
+        if np.linalg.norm(d) < 5:
+            continue
+        normal = _unit(e - head_c)
+        ang = math.degrees(math.acos(np.clip(-(d / np.linalg.norm(d)) @ normal, -1, 1)))
+        if ang > max_angle_deg:
+            continue
+        checked += 1
+        t = Trajectory(name, e, centroid, diameter_mm=diameter_mm, kind="haematoma")
+        clear = clearance_profile(t, critical, margin_mm=margin_mm).min_clearance_mm if critical is not None else math.inf
+        if clear >= margin_mm:
+            best = (t, clear)
+            break
+    if best is None:
+        raise PresetError(f"no skin entry within the {max_candidates} nearest keeps {margin_mm:.1f} mm from the "
+                          "critical structures")
+    report(progress, 1.0, "done")
+    traj, clear = best
+    traj.notes.append(f"haematoma {vol_ml:.1f} mL, target at its centroid; nearest safe skin entry")
+    return HaematomaProposal(traj, mask, float(vol_ml), centroid, traj.entry_lps, float(clear), checked,
+                             tuple(warnings))
