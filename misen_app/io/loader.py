@@ -608,7 +608,11 @@ def _plan_geometry(info: SeriesInfo) -> None:
     # Output grid: third axis along s, first two orthogonal to s (see the module docstring).
     e1 = _unit(r - np.dot(r, s) * s)
     e2 = _unit(np.cross(s, e1))
-    step_s = reg / cos_tilt  # the regular step measured along s
+    # The regular step measured along s; halved for tilted stacks, whose original slices cut the output
+    # slices obliquely: a point on an original slice is then at most a quarter step from an output
+    # sample, which halves the error of interpolating twice (measured on the GE tilt series: median
+    # error in the head 6.9 HU with the full step, 3.6 HU with half).
+    step_s = reg / cos_tilt / (2.0 if info.gantry_tilt_deg else 1.0)
     d1 = dc
     d2 = dr * abs(float(np.dot(c, e2))) or dr
     basis = np.stack([e1, e2, s], axis=1)
@@ -617,7 +621,7 @@ def _plan_geometry(info: SeriesInfo) -> None:
     proj = corners @ basis  # coordinates along e1, e2, s relative to IPP0
     lo, hi = proj.min(axis=0), proj.max(axis=0)
     steps3 = np.array([d1, d2, step_s])
-    dims = np.floor((hi - lo) / steps3 + 1e-6).astype(int) + 1
+    dims = np.ceil((hi - lo) / steps3 - 1e-6).astype(int) + 1  # cover the whole slab
     m = np.eye(4)
     m[:3, :3] = basis * steps3
     m[:3, 3] = pos[0] + basis @ lo
@@ -914,7 +918,11 @@ def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
     base = to_orig[:, 0, None, None] * ii + to_orig[:, 1, None, None] * jj + to_orig[:, 3, None, None]
     n_orig = stack.shape[0]
     src = stack if stack.dtype == np.float32 else stack.astype(np.float32)
-    tol = 1e-4
+    # Output voxels up to one output step beyond the first/last slice (and half a pixel beyond the image
+    # edge) take the nearest edge value, so that points on the outer slices are interpolated from data
+    # on both sides; farther out they get the fill value (the stack's minimum, i.e. air/padding).
+    margin_t = float(np.linalg.norm(info.voxel_to_lps[:3, 2])) * (1 + 1e-6)
+    tol = 0.5
     for k in range(nk):
         if k % 4 == 0:
             check_cancel(cancel)
@@ -922,7 +930,8 @@ def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
         coords = base + to_orig[:, 2, None, None] * k
         i_o, j_o, t_o = coords
         kf = np.interp(t_o, t_k, np.arange(n_orig, dtype=float))
-        inside = ((t_o >= t_k[0] - tol) & (t_o <= t_k[-1] + tol) & (i_o >= -tol) & (i_o <= s0.columns - 1 + tol)
+        inside = ((t_o >= t_k[0] - margin_t) & (t_o <= t_k[-1] + margin_t) & (i_o >= -tol)
+                  & (i_o <= s0.columns - 1 + tol)
                   & (j_o >= -tol) & (j_o <= s0.rows - 1 + tol))
         vals = ndimage.map_coordinates(src, [kf.ravel(), np.clip(j_o, 0, s0.rows - 1).ravel(),
                                              np.clip(i_o, 0, s0.columns - 1).ravel()],
