@@ -271,3 +271,62 @@ def test_fle_experiment_is_seeded():
     c = fle_experiment(5.0, 50, seed=4)
     assert a["tre_mean"] == b["tre_mean"]
     assert a["tre_mean"] != c["tre_mean"]
+
+
+def test_session_recomputes_live_and_colours():
+    from misen_app.core.registration.session import RegistrationSession
+
+    _roles, ct, cmm = load_skull_table()
+    s = RegistrationSession()
+    events = []
+    s.changed.connect(lambda: events.append(1))
+    with s.batch():
+        s.set_moving_points(ct, source="table")
+        s.set_fixed_points(cmm)
+        for k in ct:
+            if k not in ("1", "3", "4", "7"):
+                s.set_role(k, "target")
+    assert len(events) == 1
+    assert s.fiducial_ids() == ["1", "3", "4", "7"]
+    assert s.analysis.result.fre_mean_mm == pytest.approx(0.181, abs=0.001)
+    assert s.analysis.tre_stats()["mean"] == pytest.approx(0.275, abs=0.001)
+    assert all(s.colour_of(k) == "green" for k in s.fiducial_ids())
+    s.set_fixed("3", cmm["3"] + [3.0, 0, 0])        # one edit, one recompute
+    assert len(events) == 2 and s.colour_of("3") in ("amber", "red")
+    s.set_included("3", False)
+    assert s.fiducial_ids() == ["1", "4", "7"] and "3" in s.target_ids()
+    s.set_included("4", False)
+    assert s.analysis is None and "at least 3" in s.error
+    s2 = RegistrationSession.from_dict(s.to_dict())
+    assert s2.fiducial_ids() == s.fiducial_ids() and s2.error == s.error
+
+
+def test_session_simulated_measurement_recovers_transform():
+    from misen_app.core.registration.session import RegistrationSession
+
+    _roles, ct, _cmm = load_skull_table()
+    s = RegistrationSession()
+    s.set_moving_points({k: ct[k] for k in ("1", "3", "4", "7", "11")})
+    s.set_role("11", "target")
+    m = s.simulate_patient_measurement(0.0, seed=1)
+    np.testing.assert_allclose(s.ct_to_patient, m, atol=1e-9)
+    s.simulate_patient_measurement(5.0, seed=1)
+    assert 0.5 < s.analysis.result.fre_rms_mm < 8.0
+    model = s.tre_model()
+    assert model.tre_rms_mm(ct["11"], 5.0) == pytest.approx(
+        float(np.asarray(__import__("misen_app.core.registration", fromlist=["x"]).tre_fitzpatrick_1998(
+            np.array([ct[k] for k in ("1", "3", "4", "7")]), 5.0, ct["11"]))), rel=1e-9)
+
+
+def test_html_report(tmp_path):
+    from misen_app.core.registration.report import write_registration_report, write_skull_report
+    from misen_app.core.registration.skull_demo import fle_experiment, published
+
+    _roles, ct, cmm = load_skull_table()
+    path = write_registration_report(tmp_path / "r.html", analyse(ct, cmm, ["1", "3", "4", "7"]))
+    text = path.read_text()
+    assert text.count("data:image/png;base64,") == 2
+    assert "0.110" in text and "0.287" in text  # FRE of marker 1, TRE of target 2
+    demo = {"published": published(), "detected": {"error": "no phantom"}, "fle_experiment": fle_experiment(5, 50, 0)}
+    text2 = write_skull_report(tmp_path / "s.html", demo).read_text()
+    assert text2.count("data:image/png;base64,") == 5 and "no phantom" in text2
