@@ -1,0 +1,535 @@
+"""The main window: study browser, three linked MPR views and a 3D view (2x2), window/level presets,
+a status-bar read-out, background jobs with progress and Cancel, and the panels of the other areas.
+
+Panel API (what ``create_panel(window)`` may use):
+
+- ``window.case``                       the :class:`~misen_app.model.case.CaseModel`
+- ``window.run_job(title, fn, on_done, on_error=None) -> Job``   ``fn(progress, cancel)`` on a worker thread;
+  ``on_done(result)`` / ``on_error(exc)`` on the GUI thread (default errors go to ``notify``); a cancelled
+  job (``Cancelled``) is reported as "cancelled".
+- ``window.add_menu_action(menu_title, text, callback) -> QAction``
+- ``window.notify(message, level="info"|"warning"|"error")``
+- ``window.mpr_views`` ({"axial", "coronal", "sagittal"} -> MprView), ``window.view3d`` (View3D, ``.plotter``)
+- ``window.load_path(path, series_uid=None)``, ``window.load_volume(volume, extras=None)``
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from misen_app.gui.errors import install_excepthooks, route_vtk_output_to_logging
+from misen_app.gui.jobs import Job, start_job
+from misen_app.gui.mpr_view import MprView
+from misen_app.gui.study_browser import StudyBrowser, connect_open_buttons
+from misen_app.gui.view3d import RENDER_MODES, View3D
+from misen_app.model.case import WINDOW_PRESETS, CaseModel
+from misen_app.pipelines.progress import sub_progress
+
+log = logging.getLogger(__name__)
+
+_PRESET_SHORTCUTS = {"brain": "1", "subdural": "2", "stroke": "3", "bone": "4", "soft tissue": "5"}
+
+
+def _load_job(path: str, series_uid: str | None):
+    """The loading job: scan (for DICOM) then read the chosen series. Returns (volume, scan or None)."""
+
+    def fn(progress, cancel):
+        from misen_app.io import loader
+
+        p = Path(path)
+        if p.is_file() and loader._is_sitk_path(p):  # NIfTI/NRRD/MHA: no series to pick
+            return loader.load_volume(p, progress=progress, cancel=cancel), None
+        scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
+        info = scan.find(series_uid or None)
+        vol = loader.load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
+        if scan.skipped_files:
+            vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
+        vol.metadata.setdefault("stack_id", info.stack_id)
+        return vol, scan
+
+    return fn
+
+
+class MainWindow(QtWidgets.QMainWindow):
+    """The MISEN Planner main window. ``case`` defaults to a new empty CaseModel. ``load_panels=False``
+    skips the other areas' panels (fast tests of the views alone)."""
+
+    job_finished = QtCore.Signal(object)  # Job
+
+    def __init__(self, case: CaseModel | None = None, load_panels: bool = True,
+                 parent: QtWidgets.QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.case = case if case is not None else CaseModel()
+        self.notifications: list[tuple[str, str]] = []   # (level, message), newest last
+        self.jobs: list[Job] = []
+        self.panels: dict[str, QtWidgets.QWidget] = {}
+        self.panel_errors: dict[str, str] = {}
+        self._menus: dict[str, QtWidgets.QMenu] = {}
+        self._message_boxes: list[QtWidgets.QMessageBox] = []
+        self._pool = QtCore.QThreadPool(self)
+        self._pool.setMaxThreadCount(2)
+        self.setWindowTitle("MISEN Planner")
+        self.resize(1600, 1000)
+        self.setDockOptions(QtWidgets.QMainWindow.DockOption.AnimatedDocks
+                            | QtWidgets.QMainWindow.DockOption.AllowTabbedDocks)
+
+        route_vtk_output_to_logging()
+        install_excepthooks(self.notify)
+
+        self._build_views()
+        self._build_status_bar()
+        self._build_menus_and_toolbar()
+        self._build_study_browser()
+        if load_panels:
+            self._load_panels()
+        self.case.volume_changed.connect(self._on_volume_changed)
+        self.case.cursor_changed.connect(self._on_cursor_changed)
+        self.case.status.connect(lambda msg: self.statusBar().showMessage(str(msg), 8000))
+        self.study_browser.refresh()
+
+    # ================================================================== panel API
+    def run_job(self, title: str, fn: Callable, on_done: Callable | None = None,
+                on_error: Callable | None = None) -> Job:
+        """Run ``fn(progress, cancel)`` on a worker thread with the progress bar and Cancel button.
+        ``on_done(result)`` runs on the GUI thread; errors go to ``on_error(exc)`` if given, else to
+        ``notify`` (level "error"); ``Cancelled`` shows "<title>: cancelled"."""
+        job = start_job(self._pool, title, fn, self._on_job_progress, self._on_job_finished, on_done, on_error,
+                        self)
+        self.jobs.append(job)
+        self._show_progress(job)
+        return job
+
+    def add_menu_action(self, menu_title: str, text: str, callback: Callable) -> QtGui.QAction:
+        """Add ``text`` to the menu ``menu_title`` (created if needed); ``callback()`` on trigger."""
+        menu = self._menu(menu_title)
+        action = QtGui.QAction(text, self)
+        action.triggered.connect(lambda checked=False: callback())
+        menu.addAction(action)
+        return action
+
+    def notify(self, message: str, level: str = "info") -> None:
+        """Show a message: always in the status bar; warnings and errors also in a non-modal box."""
+        level = level if level in ("info", "warning", "error") else "info"
+        self.notifications.append((level, str(message)))
+        getattr(log, {"info": "info", "warning": "warning", "error": "error"}[level])("%s", message)
+        prefix = {"info": "", "warning": "Warning: ", "error": "Error: "}[level]
+        self.statusBar().showMessage(prefix + str(message), 15000 if level != "info" else 8000)
+        if level in ("warning", "error") and not getattr(self, "_quiet", False):
+            box = QtWidgets.QMessageBox(self)
+            box.setIcon(QtWidgets.QMessageBox.Icon.Critical if level == "error"
+                        else QtWidgets.QMessageBox.Icon.Warning)
+            box.setWindowTitle("MISEN Planner")
+            box.setText(str(message))
+            box.setModal(False)
+            box.setWindowModality(QtCore.Qt.WindowModality.NonModal)
+            box.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose, True)
+            box.finished.connect(lambda *_: self._message_boxes.remove(box) if box in self._message_boxes else None)
+            self._message_boxes.append(box)
+            box.show()
+
+    def load_path(self, path: str | Path, series_uid: str | None = None) -> Job:
+        """Load a DICOM folder/file/DICOMDIR or NIfTI/NRRD/MHA in a job; the series picker lists what
+        the scan found. Errors name the path."""
+        path = str(path)
+        name = Path(path).name or path
+
+        def done(result):
+            vol, scan = result
+            if scan is not None:
+                self.study_browser.show_scan(scan, vol.metadata.get("stack_id"))
+                if len(scan.series) > 1 and not series_uid:
+                    self.notify(f"{len(scan.series)} series found in {name}; loaded the largest. "
+                                "Pick another in the study browser.", "info")
+            self.load_volume(vol, {"source_path": path})
+            self._index_study(path)
+
+        def error(exc):
+            self.notify(f"Could not load {path}: {exc}", "error")
+
+        return self.run_job(f"Loading {name}", _load_job(path, series_uid), done, error)
+
+    def load_volume(self, volume, extras: dict | None = None) -> None:
+        """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case."""
+        self.case.set_volume(volume, extras)
+        for w in volume.warnings:
+            self.notify(w, "info")
+
+    # ================================================================== helpers for tests and the CLI
+    def wait_for_jobs(self, timeout_s: float = 60.0) -> bool:
+        """Process events until no job runs (True) or the timeout passes (False)."""
+        app = QtWidgets.QApplication.instance()
+        end = time.monotonic() + timeout_s
+        while any(j.running for j in self.jobs):
+            if time.monotonic() > end:
+                return False
+            app.processEvents(QtCore.QEventLoop.ProcessEventsFlag.AllEvents, 50)
+            time.sleep(0.005)
+        app.processEvents()
+        return True
+
+    def cancel_jobs(self) -> None:
+        for job in self.jobs:
+            if job.running:
+                job.cancel()
+
+    def grab_window(self) -> QtGui.QImage:
+        """An image of the whole window with the 3D view's rendering composited in (a plain
+        ``grab()`` can miss OpenGL content)."""
+        self.view3d.flush()
+        image = self.grab().toImage().convertToFormat(QtGui.QImage.Format.Format_RGB32)
+        rgb = self.view3d.render_image()
+        if rgb is not None and self.view3d.isVisible():
+            rgb = np.ascontiguousarray(rgb[..., :3].astype(np.uint8))
+            h, w = rgb.shape[:2]
+            shot = QtGui.QImage(rgb.data, w, h, 3 * w, QtGui.QImage.Format.Format_RGB888).copy()
+            widget = self.view3d.plotter.interactor
+            top_left = widget.mapTo(self, QtCore.QPoint(0, 0))
+            painter = QtGui.QPainter(image)
+            painter.drawImage(QtCore.QRect(top_left, widget.size()), shot)
+            painter.end()
+        return image
+
+    def save_screenshot(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.grab_window().save(str(path)):
+            raise OSError(f"could not write {path}")
+        return path
+
+    # ================================================================== demo cases
+    def open_demo(self) -> Job:
+        """The built-in demo case (the digital head phantom) in a job."""
+
+        def fn(progress, cancel):
+            from misen_app.phantoms.demo import load_demo_case
+
+            return load_demo_case(progress, cancel)
+
+        try:
+            importlib.import_module("misen_app.phantoms.demo")
+        except ImportError:
+            from misen_app.gui.demo_fallback import synthetic_head
+
+            def fn(progress, cancel):  # noqa: F811 - fallback while the phantom module is absent
+                return synthetic_head(progress, cancel)
+
+        return self.run_job("Opening the demo head", fn, lambda r: self.load_volume(*r))
+
+    def open_skull(self) -> Job | None:
+        try:
+            from misen_app.phantoms.demo import load_skull_case
+        except ImportError:
+            self.notify("The phantom skull case is not available in this build.", "warning")
+            return None
+        return self.run_job("Opening the phantom skull", lambda p, c: load_skull_case(p, c),
+                            lambda r: self.load_volume(*r))
+
+    # ================================================================== building
+    def _build_views(self) -> None:
+        self.mpr_views: dict[str, MprView] = {o: MprView(self.case, o) for o in ("axial", "coronal", "sagittal")}
+        self.view3d = View3D(self.case, run_job=self.run_job)
+        for view in self.mpr_views.values():
+            view.hovered.connect(self._on_hover)
+        central = QtWidgets.QWidget()
+        grid = QtWidgets.QGridLayout(central)
+        grid.setContentsMargins(2, 2, 2, 2)
+        grid.setSpacing(3)
+        grid.addWidget(self.mpr_views["axial"], 0, 0)
+        grid.addWidget(self.view3d, 0, 1)
+        grid.addWidget(self.mpr_views["coronal"], 1, 0)
+        grid.addWidget(self.mpr_views["sagittal"], 1, 1)
+        for i in (0, 1):
+            grid.setRowStretch(i, 1)
+            grid.setColumnStretch(i, 1)
+        self.view_grid = grid
+        self.setCentralWidget(central)
+
+    def _build_status_bar(self) -> None:
+        bar = self.statusBar()
+        self.readout = QtWidgets.QLabel("")
+        self.readout.setMinimumWidth(460)
+        font = QtGui.QFontDatabase.systemFont(QtGui.QFontDatabase.SystemFont.FixedFont)
+        self.readout.setFont(font)
+        self.progress_label = QtWidgets.QLabel("")
+        self.progress_bar = QtWidgets.QProgressBar()
+        self.progress_bar.setRange(0, 1000)
+        self.progress_bar.setFixedWidth(220)
+        self.progress_bar.setTextVisible(True)
+        self.cancel_button = QtWidgets.QPushButton("Cancel")
+        self.cancel_button.clicked.connect(self.cancel_jobs)
+        bar.addPermanentWidget(self.readout)
+        bar.addPermanentWidget(self.progress_label)
+        bar.addPermanentWidget(self.progress_bar)
+        bar.addPermanentWidget(self.cancel_button)
+        self._set_progress_visible(False)
+
+    def _menu(self, title: str) -> QtWidgets.QMenu:
+        key = title.replace("&", "")
+        if key not in self._menus:
+            self._menus[key] = self.menuBar().addMenu(title)
+        return self._menus[key]
+
+    def _build_menus_and_toolbar(self) -> None:
+        file_menu = self._menu("&File")
+        self.add_menu_action("&File", "Open folder…", self._open_folder_dialog).setShortcut("Ctrl+Shift+O")
+        self.add_menu_action("&File", "Open file…", self._open_file_dialog).setShortcut("Ctrl+O")
+        self.add_menu_action("&File", "Open DICOMDIR…", self._open_dicomdir_dialog)
+        file_menu.addSeparator()
+        self.add_menu_action("&File", "Open demo head", self.open_demo)
+        self.add_menu_action("&File", "Open phantom skull", self.open_skull)
+        file_menu.addSeparator()
+        self.add_menu_action("&File", "Save screenshot…", self._screenshot_dialog)
+        file_menu.addSeparator()
+        self.add_menu_action("&File", "Quit", self.close).setShortcut("Ctrl+Q")
+
+        tb = self.addToolBar("Window/level")
+        tb.setObjectName("window_level_toolbar")
+        tb.setMovable(False)
+        tb.addWidget(QtWidgets.QLabel(" Window: "))
+        self.preset_actions: dict[str, QtGui.QAction] = {}
+        group = QtGui.QActionGroup(self)
+        view_menu = self._menu("&View")
+        for name, (w, l) in WINDOW_PRESETS.items():
+            act = QtGui.QAction(name.capitalize(), self)
+            act.setCheckable(True)
+            act.setToolTip(f"{name}: W {w:g} / L {l:g} HU (key {_PRESET_SHORTCUTS.get(name, '')})")
+            if name in _PRESET_SHORTCUTS:
+                act.setShortcut(_PRESET_SHORTCUTS[name])
+            act.triggered.connect(lambda checked=False, n=name: self.case.apply_preset(n))
+            group.addAction(act)
+            tb.addAction(act)
+            view_menu.addAction(act)
+            self.preset_actions[name] = act
+        self.case.window_level_changed.connect(self._sync_preset_buttons)
+        tb.addSeparator()
+        tb.addWidget(QtWidgets.QLabel(" 3D: "))
+        self.render_mode_combo = QtWidgets.QComboBox()
+        for mode in RENDER_MODES:
+            self.render_mode_combo.addItem({"skin": "Skin (volume)", "bone": "Bone (volume)",
+                                            "isosurface": "Isosurface", "off": "Off"}[mode], mode)
+        self.render_mode_combo.currentIndexChanged.connect(
+            lambda i: self.view3d.set_render_mode(self.render_mode_combo.itemData(i)))
+        tb.addWidget(self.render_mode_combo)
+        self.iso_spin = QtWidgets.QSpinBox()
+        self.iso_spin.setRange(-1000, 3000)
+        self.iso_spin.setSingleStep(50)
+        self.iso_spin.setValue(int(self.view3d.iso_level_hu))
+        self.iso_spin.setSuffix(" HU")
+        self.iso_spin.setToolTip("Isosurface level")
+        self.iso_spin.editingFinished.connect(lambda: self.view3d.set_iso_level(self.iso_spin.value()))
+        tb.addWidget(self.iso_spin)
+        self.planes_action = QtGui.QAction("Slices in 3D", self)
+        self.planes_action.setCheckable(True)
+        self.planes_action.toggled.connect(self.view3d.set_show_planes)
+        tb.addAction(self.planes_action)
+        tb.addSeparator()
+        reset = QtGui.QAction("Reset views", self)
+        reset.triggered.connect(self.reset_views)
+        tb.addAction(reset)
+        view_menu.addSeparator()
+        view_menu.addAction(reset)
+        view_menu.addAction(self.planes_action)
+        self._menu("&Help")
+        self.add_menu_action("&Help", "Mouse and keys", self._show_help)
+
+    def _build_study_browser(self) -> None:
+        self.study_browser = StudyBrowser()
+        connect_open_buttons(self.study_browser, self._open_folder_dialog, self._open_file_dialog,
+                             self._open_dicomdir_dialog)
+        self.study_browser.open_requested.connect(lambda p, s: self.load_path(p, s or None))
+        dock = QtWidgets.QDockWidget("Studies", self)
+        dock.setObjectName("studies_dock")
+        dock.setWidget(self.study_browser)
+        dock.setFeatures(QtWidgets.QDockWidget.DockWidgetFeature.DockWidgetMovable
+                         | QtWidgets.QDockWidget.DockWidgetFeature.DockWidgetClosable)
+        self.addDockWidget(QtCore.Qt.DockWidgetArea.LeftDockWidgetArea, dock)
+        self.resizeDocks([dock], [260], QtCore.Qt.Orientation.Horizontal)
+        self.study_dock = dock
+        self._menu("&View").addAction(dock.toggleViewAction())
+
+    def _load_panels(self) -> None:
+        from misen_app.gui.panels import PANEL_MODULES
+
+        first: QtWidgets.QDockWidget | None = None
+        failures = []
+        for module_name in PANEL_MODULES:
+            short = module_name.rsplit(".", 1)[-1]
+            try:
+                module = importlib.import_module(module_name)
+                widget = module.create_panel(self)
+            except ModuleNotFoundError as exc:
+                if exc.name == module_name:
+                    log.info("panel %s is not installed", module_name)
+                    self.panel_errors[short] = "not installed"
+                else:
+                    log.exception("panel %s failed to load", module_name)
+                    self.panel_errors[short] = str(exc)
+                    failures.append(f"{short}: {exc}")
+                continue
+            except Exception as exc:  # noqa: BLE001 - one broken panel must not stop the app
+                log.exception("panel %s failed to load", module_name)
+                self.panel_errors[short] = f"{type(exc).__name__}: {exc}"
+                failures.append(f"{short}: {type(exc).__name__}: {exc}")
+                continue
+            title = getattr(widget, "panel_title", None) or short.replace("_", " ").capitalize()
+            dock = QtWidgets.QDockWidget(title, self)
+            dock.setObjectName(f"panel_{short}")
+            dock.setWidget(widget)
+            self.addDockWidget(QtCore.Qt.DockWidgetArea.RightDockWidgetArea, dock)
+            if first is None:
+                first = dock
+            else:
+                self.tabifyDockWidget(first, dock)
+            self.panels[short] = widget
+            self._menu("&View").addAction(dock.toggleViewAction())
+        if first is not None:
+            first.raise_()
+            self.resizeDocks([first], [380], QtCore.Qt.Orientation.Horizontal)
+        missing = [k for k, v in self.panel_errors.items() if v == "not installed"]
+        if failures:
+            self.statusBar().showMessage("Panel failed to load: " + "; ".join(failures), 20000)
+        elif missing:
+            self.statusBar().showMessage("Panels not installed: " + ", ".join(missing), 8000)
+
+    # ================================================================== slots
+    def _on_job_progress(self, job: Job) -> None:
+        self._show_progress(job)
+
+    def _on_job_finished(self, job: Job, on_done: Callable | None, on_error: Callable | None) -> None:
+        try:
+            if job.status == "done" and on_done is not None:
+                try:
+                    on_done(job.result)
+                except Exception as exc:  # noqa: BLE001
+                    log.exception("on_done of job %r failed", job.title)
+                    self.notify(f"{job.title} failed while showing its result: {exc}", "error")
+            elif job.status == "failed":
+                if on_error is not None:
+                    try:
+                        on_error(job.error)
+                    except Exception:  # noqa: BLE001
+                        log.exception("on_error of job %r failed", job.title)
+                else:
+                    self.notify(f"{job.title} failed: {job.error}", "error")
+            elif job.status == "cancelled":
+                self.notify(f"{job.title}: cancelled", "info")
+        finally:
+            running = [j for j in self.jobs if j.running]
+            self.jobs = running + [job]  # keep the last finished one for inspection
+            if running:
+                self._show_progress(running[-1])
+            else:
+                self._set_progress_visible(False)
+            self.job_finished.emit(job)
+
+    def _show_progress(self, job: Job) -> None:
+        if not job.running:
+            return
+        self._set_progress_visible(True)
+        self.progress_bar.setValue(int(1000 * job.fraction))
+        self.progress_bar.setFormat(f"{100 * job.fraction:.0f}%")
+        n = sum(1 for j in self.jobs if j.running)
+        more = f" (+{n - 1})" if n > 1 else ""
+        self.progress_label.setText(f"{job.title}{more}: {job.message}"[:80])
+
+    def _set_progress_visible(self, visible: bool) -> None:
+        self.progress_bar.setVisible(visible)
+        self.cancel_button.setVisible(visible)
+        self.progress_label.setVisible(visible)
+        if not visible:
+            self.progress_label.setText("")
+            self.progress_bar.setValue(0)
+
+    def _on_hover(self, info: dict) -> None:
+        self.readout.setText(info.get("text", ""))
+
+    def _on_cursor_changed(self, cursor) -> None:
+        if self.case.volume is not None:
+            view = self.mpr_views["axial"]
+            self.readout.setText("Cursor " + view.readout(cursor)["text"])
+
+    def _on_volume_changed(self, volume) -> None:
+        desc = volume.metadata.get("description") or volume.metadata.get("series_description") or ""
+        dims = "x".join(str(d) for d in volume.dims_ijk)
+        sp = " x ".join(f"{s:.2f}" for s in volume.spacing)
+        self.setWindowTitle(f"MISEN Planner — {desc} ({dims}, {sp} mm)" if desc else
+                            f"MISEN Planner — {dims}, {sp} mm")
+        self._sync_preset_buttons(self.case.window, self.case.level)
+
+    def _sync_preset_buttons(self, window, level) -> None:
+        for name, act in self.preset_actions.items():
+            w, l = WINDOW_PRESETS[name]
+            act.setChecked(abs(w - window) < 1e-6 and abs(l - level) < 1e-6)
+
+    def reset_views(self) -> None:
+        for v in self.mpr_views.values():
+            v.reset_view()
+        self.view3d.reset_camera()
+
+    def _index_study(self, path: str) -> None:
+        try:
+            from misen_app.io import study_index
+        except ImportError:
+            return
+        fn = getattr(study_index, "index_path", None)
+        try:
+            if callable(fn):
+                fn(path)
+            else:
+                index = study_index.StudyIndex()
+                add = getattr(index, "add_path", None) or getattr(index, "import_path", None)
+                if callable(add):
+                    add(path)
+            self.study_browser.refresh()
+        except Exception:  # noqa: BLE001 - the index is a convenience
+            log.exception("adding the study to the index failed")
+
+    # ---------------------------------------------------------------- dialogs
+    def _open_folder_dialog(self) -> None:
+        path = QtWidgets.QFileDialog.getExistingDirectory(self, "Open DICOM folder")
+        if path:
+            self.load_path(path)
+
+    def _open_file_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Open image file", "", "Images (*.dcm *.nii *.nii.gz *.nrrd *.nhdr *.mha *.mhd);;All files (*)")
+        if path:
+            self.load_path(path)
+
+    def _open_dicomdir_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Open DICOMDIR", "", "DICOMDIR (DICOMDIR*);;All (*)")
+        if path:
+            self.load_path(path)
+
+    def _screenshot_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "misen.png", "PNG (*.png)")
+        if path:
+            self.save_screenshot(path)
+            self.notify(f"Screenshot saved to {path}")
+
+    def _show_help(self) -> None:
+        QtWidgets.QMessageBox.information(
+            self, "Mouse and keys",
+            "Slice views: left click/drag moves the cursor (all views follow), or drags a marker;\n"
+            "wheel or Up/Down scrolls slices (PageUp/PageDown by 10); right drag or Ctrl+left drag changes "
+            "window/level;\nmiddle drag or Shift+left drag pans; Ctrl+wheel zooms; R resets zoom.\n"
+            "Window presets: 1 brain, 2 subdural, 3 stroke, 4 bone, 5 soft tissue.\n"
+            "3D view: left drag rotates, wheel zooms, middle drag pans; markers can be dragged.")
+
+    def closeEvent(self, event) -> None:  # noqa: N802
+        self.cancel_jobs()
+        self._pool.waitForDone(3000)
+        for v in self.mpr_views.values():
+            v.detach()
+        self.view3d.detach()
+        self.view3d.close_plotter()
+        for box in list(self._message_boxes):
+            box.close()
+        super().closeEvent(event)

@@ -1,0 +1,176 @@
+"""The study browser dock: imported studies from the study index (with thumbnails), open actions, and the
+series found by the last scan (double-click or "Load series" loads one)."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import numpy as np
+from PySide6 import QtCore, QtGui, QtWidgets
+
+log = logging.getLogger(__name__)
+
+ROLE_PATH = QtCore.Qt.ItemDataRole.UserRole
+ROLE_SERIES = QtCore.Qt.ItemDataRole.UserRole + 1
+
+
+def _thumbnail_icon(thumb: Any) -> QtGui.QIcon | None:
+    """A QIcon from a thumbnail given as PNG bytes, a file path, or a 2D uint8 array."""
+    try:
+        if thumb is None:
+            return None
+        if isinstance(thumb, (bytes, bytearray, memoryview)):
+            pix = QtGui.QPixmap()
+            if pix.loadFromData(bytes(thumb)):
+                return QtGui.QIcon(pix)
+            return None
+        if isinstance(thumb, str):
+            return QtGui.QIcon(thumb)
+        a = np.ascontiguousarray(np.asarray(thumb))
+        if a.ndim == 2:
+            if a.dtype != np.uint8:
+                lo, hi = np.nanpercentile(a, (1, 99)) if a.size else (0, 1)
+                a = np.clip((a - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+            h, w = a.shape
+            img = QtGui.QImage(a.data, w, h, w, QtGui.QImage.Format.Format_Grayscale8).copy()
+            return QtGui.QIcon(QtGui.QPixmap.fromImage(img))
+    except Exception:  # noqa: BLE001 - a bad thumbnail is not worth an error
+        log.debug("thumbnail failed", exc_info=True)
+    return None
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    if isinstance(obj, dict):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+class StudyBrowser(QtWidgets.QWidget):
+    """Signals: ``open_requested(path, series_uid or "")``."""
+
+    open_requested = QtCore.Signal(str, str)
+
+    def __init__(self, parent: QtWidgets.QWidget | None = None) -> None:
+        super().__init__(parent)
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.setContentsMargins(4, 4, 4, 4)
+        buttons = QtWidgets.QHBoxLayout()
+        self.open_folder_button = QtWidgets.QPushButton("Folder…")
+        self.open_file_button = QtWidgets.QPushButton("File…")
+        self.open_dicomdir_button = QtWidgets.QPushButton("DICOMDIR…")
+        for b in (self.open_folder_button, self.open_file_button, self.open_dicomdir_button):
+            buttons.addWidget(b)
+        layout.addLayout(buttons)
+        layout.addWidget(QtWidgets.QLabel("Studies"))
+        self.studies = QtWidgets.QListWidget()
+        self.studies.setIconSize(QtCore.QSize(56, 56))
+        self.studies.setUniformItemSizes(False)
+        self.studies.itemActivated.connect(self._study_activated)
+        layout.addWidget(self.studies, 3)
+        layout.addWidget(QtWidgets.QLabel("Series in the last scan"))
+        self.series = QtWidgets.QListWidget()
+        self.series.itemActivated.connect(self._series_activated)
+        layout.addWidget(self.series, 2)
+        self.load_series_button = QtWidgets.QPushButton("Load series")
+        self.load_series_button.clicked.connect(lambda: self._series_activated(self.series.currentItem()))
+        layout.addWidget(self.load_series_button)
+        self._scan_path = ""
+
+    # ------------------------------------------------------------------ study index
+    def refresh(self) -> None:
+        """Reload the list from the study index (``misen_app.io.study_index.StudyIndex``), if available."""
+        self.studies.clear()
+        try:
+            from misen_app.io.study_index import StudyIndex
+        except ImportError:
+            item = QtWidgets.QListWidgetItem("(study index not available)")
+            item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
+            self.studies.addItem(item)
+            return
+        try:
+            index = StudyIndex()
+            rows = self._index_rows(index)
+        except Exception as exc:  # noqa: BLE001
+            log.exception("reading the study index failed")
+            item = QtWidgets.QListWidgetItem(f"(study index unreadable: {exc})")
+            item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
+            self.studies.addItem(item)
+            return
+        for row in rows:
+            desc = _get(row, "description") or _get(row, "series_description") or ""
+            study = _get(row, "study_description") or ""
+            date = _get(row, "study_date") or _get(row, "date") or ""
+            modality = _get(row, "modality") or ""
+            n = _get(row, "n_slices") or _get(row, "slice_count") or ""
+            spacing = _get(row, "spacing") or _get(row, "pixel_spacing")
+            sp = ""
+            if spacing is not None:
+                try:
+                    sp = " x ".join(f"{float(s):.2g}" for s in spacing) + " mm"
+                except (TypeError, ValueError):
+                    sp = str(spacing)
+            text = f"{study or 'Study'}  {date}\n{modality} {desc}  {n} slices  {sp}".strip()
+            item = QtWidgets.QListWidgetItem(text)
+            icon = _thumbnail_icon(_get(row, "thumbnail") or _get(row, "thumbnail_png"))
+            if icon is not None:
+                item.setIcon(icon)
+            item.setData(ROLE_PATH, str(_get(row, "source_path") or _get(row, "path") or ""))
+            item.setData(ROLE_SERIES, str(_get(row, "series_instance_uid") or _get(row, "stack_id") or ""))
+            self.studies.addItem(item)
+        if not rows:
+            item = QtWidgets.QListWidgetItem("(no studies imported yet: open a folder, file or DICOMDIR)")
+            item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
+            self.studies.addItem(item)
+
+    @staticmethod
+    def _index_rows(index) -> list[Any]:
+        for name in ("list_series", "series", "list", "rows", "all"):
+            fn = getattr(index, name, None)
+            if callable(fn):
+                return list(fn())
+        return []
+
+    def _study_activated(self, item) -> None:
+        if item is None:
+            return
+        path = item.data(ROLE_PATH)
+        if path:
+            self.open_requested.emit(str(path), str(item.data(ROLE_SERIES) or ""))
+
+    # ------------------------------------------------------------------ scan results
+    def show_scan(self, scan: Any, loaded_uid: str | None = None) -> None:
+        """List the series of a ``ScanResult``; the loaded one is selected."""
+        self.series.clear()
+        self._scan_path = str(_get(scan, "path", ""))
+        for info in _get(scan, "series", []) or []:
+            uid = str(_get(info, "stack_id") or _get(info, "series_instance_uid") or "")
+            desc = _get(info, "description") or "(no description)"
+            text = f"{_get(info, 'modality', '')} {desc} — {_get(info, 'n_slices', '?')} slices"
+            tilt = _get(info, "gantry_tilt_deg", 0.0) or 0.0
+            if abs(float(tilt)) > 0.05:
+                text += f", tilt {float(tilt):.1f}°"
+            item = QtWidgets.QListWidgetItem(text)
+            item.setData(ROLE_PATH, self._scan_path)
+            item.setData(ROLE_SERIES, uid)
+            item.setToolTip(uid)
+            self.series.addItem(item)
+            if loaded_uid and uid == loaded_uid:
+                self.series.setCurrentItem(item)
+        skipped = _get(scan, "skipped_files", []) or []
+        if skipped:
+            item = QtWidgets.QListWidgetItem(f"{len(skipped)} file(s) skipped (see log)")
+            item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
+            item.setToolTip("\n".join(f"{_get(s, 'path')}: {_get(s, 'reason')}" for s in skipped[:30]))
+            self.series.addItem(item)
+
+    def _series_activated(self, item) -> None:
+        if item is None or not item.data(ROLE_PATH):
+            return
+        self.open_requested.emit(str(item.data(ROLE_PATH)), str(item.data(ROLE_SERIES) or ""))
+
+
+def connect_open_buttons(browser: StudyBrowser, folder: Callable, file: Callable, dicomdir: Callable) -> None:
+    browser.open_folder_button.clicked.connect(folder)
+    browser.open_file_button.clicked.connect(file)
+    browser.open_dicomdir_button.clicked.connect(dicomdir)

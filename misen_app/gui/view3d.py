@@ -1,0 +1,512 @@
+"""The 3D view: a pyvistaqt ``QtInteractor`` showing the case's volume and layers in LPS millimetres.
+
+- Volume rendering presets ("skin", "bone") with opacity/colour transfer functions in HU, on a block-averaged
+  copy of the volume (at most ``MAX_RENDER_DIM`` voxels a side) so rotating stays interactive; an
+  "isosurface" mode (flying edges at a chosen HU on the same copy, run as a job off the GUI thread when the
+  window provides ``run_job``); "off".
+- Optional textured MPR planes through the cursor; an orientation marker labelled L, P, S.
+- Layers: PointsLayer as labelled spheres (draggable ones are sphere widgets; with ``drag_surface`` set the
+  sphere snaps to the closest surface point while it is dragged and ``layer.on_drag`` is called when it is
+  released), LinesLayer as lines or tubes, MeshLayer (with scalars and cmap), FieldLayer as semi-transparent
+  iso-surfaces sampled on a coarse grid.
+
+Layer updates are coalesced and applied on the next event-loop turn (``flush()`` applies them now).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+
+from misen_app.core.volume import Volume
+from misen_app.model.case import CaseModel, FieldLayer, LinesLayer, MeshLayer, PointsLayer
+
+log = logging.getLogger(__name__)
+
+MAX_RENDER_DIM = 160
+FIELD_GRID_3D = 40
+RENDER_MODES = ("skin", "bone", "isosurface", "off")
+BACKGROUND = (0.08, 0.09, 0.12)
+
+# HU transfer functions: (HU, opacity) and (HU, r, g, b).
+_TRANSFER = {
+    "skin": {
+        "opacity": [(-1024, 0.0), (-500, 0.0), (-250, 0.0), (-120, 0.35), (100, 0.55), (300, 0.8), (3000, 0.85)],
+        "color": [(-1024, 0.0, 0.0, 0.0), (-500, 0.55, 0.25, 0.15), (-120, 0.93, 0.71, 0.58),
+                  (100, 0.95, 0.76, 0.64), (300, 1.0, 0.95, 0.85), (3000, 1.0, 1.0, 1.0)],
+        "unit_distance": 1.0,
+    },
+    "bone": {
+        "opacity": [(-1024, 0.0), (140, 0.0), (250, 0.25), (500, 0.75), (1500, 0.9), (3000, 0.95)],
+        "color": [(-1024, 0.0, 0.0, 0.0), (140, 0.55, 0.35, 0.25), (250, 0.9, 0.82, 0.7),
+                  (600, 1.0, 0.97, 0.9), (3000, 1.0, 1.0, 1.0)],
+        "unit_distance": 1.0,
+    },
+}
+
+
+def downsample_volume(volume: Volume, max_dim: int = MAX_RENDER_DIM) -> Volume:
+    """Block-average ``volume`` by an integer factor per axis so that no side exceeds ``max_dim`` voxels;
+    the voxel-to-LPS matrix is adjusted so every block sits at the mean position of its voxels."""
+    dims = np.array(volume.dims_ijk)
+    f = np.maximum(1, np.ceil(dims / max_dim).astype(int))  # factors along (i, j, k)
+    if np.all(f == 1):
+        return volume
+    fi, fj, fk = (int(x) for x in f)
+    nk, nj, ni = volume.shape[0] // fk, volume.shape[1] // fj, volume.shape[2] // fi
+    a = np.asarray(volume.array[:nk * fk, :nj * fj, :ni * fi], dtype=np.float32)
+    a = a.reshape(nk, fk, nj, fj, ni, fi).mean(axis=(1, 3, 5), dtype=np.float32)
+    m = volume.voxel_to_lps.copy()
+    shift = np.array([(fi - 1) / 2.0, (fj - 1) / 2.0, (fk - 1) / 2.0])
+    m[:3, 3] = volume.voxel_to_lps_points(shift)[0]
+    m[:3, :3] = volume.voxel_to_lps[:3, :3] * np.array([fi, fj, fk], dtype=float)
+    return Volume(a, m, dict(volume.metadata), list(volume.warnings))
+
+
+def isosurface(image, level_hu: float, progress=None, cancel=None):
+    """Flying edges at ``level_hu`` on a pyvista ImageData (LPS geometry); largest piece kept, normals
+    computed. Runs in a worker thread."""
+    import vtk
+
+    from misen_app.pipelines.progress import check_cancel, report
+
+    vtk.vtkSMPTools.SetBackend("STDThread")
+    report(progress, 0.1, "extracting isosurface")
+    check_cancel(cancel)
+    surf = image.contour([float(level_hu)], method="flying_edges")
+    check_cancel(cancel)
+    report(progress, 0.7, "cleaning isosurface")
+    if surf.n_points:
+        surf = surf.connectivity("largest").extract_surface().compute_normals(auto_orient_normals=True)
+    report(progress, 1.0, "isosurface done")
+    return surf
+
+
+class View3D(QtWidgets.QWidget):
+    """3D view of a case. ``plotter`` is the pyvistaqt QtInteractor (None if no OpenGL context could be
+    made; then the view shows why and its methods do nothing). ``run_job`` (the main window's) runs the
+    isosurface off the GUI thread; without it the isosurface is computed inline."""
+
+    def __init__(self, case: CaseModel, parent: QtWidgets.QWidget | None = None,
+                 run_job: Callable | None = None) -> None:
+        super().__init__(parent)
+        self.case = case
+        self.run_job = run_job
+        self.render_mode = "skin"
+        self.iso_level_hu = -300.0
+        self.show_planes = False
+        self.plotter = None
+        self.error: str | None = None
+        self._image = None          # downsampled pyvista ImageData of the volume
+        self._volume_actor = None
+        self._iso_actor = None
+        self._iso_mesh = None
+        self._plane_actors: list[Any] = []
+        self._layer_actors: dict[str, list[Any]] = {}
+        self._layer_widgets: dict[str, dict[str, Any]] = {}
+        self._pending: set[str] = set()
+        self._pending_planes = False
+        self._camera_set = False
+        layout = QtWidgets.QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        try:
+            from pyvistaqt import QtInteractor
+
+            self.plotter = QtInteractor(self, auto_update=False)
+            self.plotter.set_background(BACKGROUND)
+            self.plotter.add_axes(xlabel="L", ylabel="P", zlabel="S", line_width=3)
+            layout.addWidget(self.plotter.interactor)
+        except Exception as exc:  # noqa: BLE001 - no OpenGL: keep the app usable without 3D
+            log.exception("3D view unavailable")
+            self.error = f"3D view unavailable: {exc}"
+            label = QtWidgets.QLabel(self.error)
+            label.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
+            label.setWordWrap(True)
+            layout.addWidget(label)
+        self._timer = QtCore.QTimer(self)
+        self._timer.setSingleShot(True)
+        self._timer.setInterval(0)
+        self._timer.timeout.connect(self.flush)
+        self._plane_timer = QtCore.QTimer(self)
+        self._plane_timer.setSingleShot(True)
+        self._plane_timer.setInterval(60)
+        self._plane_timer.timeout.connect(self._update_planes)
+        case.volume_changed.connect(self._on_volume_changed)
+        case.layer_changed.connect(self._schedule_layer)
+        case.layer_removed.connect(self._schedule_layer)
+        case.cursor_changed.connect(self._on_cursor_changed)
+        case.window_level_changed.connect(self._on_window_level_changed)
+        if case.volume is not None:
+            self._on_volume_changed(case.volume)
+
+    # ------------------------------------------------------------------ public API
+    def set_render_mode(self, mode: str) -> None:
+        """"skin" or "bone" (volume rendering), "isosurface" (at ``iso_level_hu``), or "off"."""
+        if mode not in RENDER_MODES:
+            raise ValueError(f"unknown 3D mode {mode!r}; expected one of {RENDER_MODES}")
+        self.render_mode = mode
+        self._apply_render_mode()
+
+    def set_iso_level(self, level_hu: float) -> None:
+        self.iso_level_hu = float(level_hu)
+        self._iso_mesh = None
+        if self.render_mode == "isosurface":
+            self._apply_render_mode()
+
+    def set_show_planes(self, show: bool) -> None:
+        self.show_planes = bool(show)
+        self._update_planes()
+
+    def reset_camera(self) -> None:
+        """Anterior-left oblique view of the face, head up."""
+        if self.plotter is None:
+            return
+        self.plotter.view_vector((0.55, -1.0, 0.25), viewup=(0.0, 0.0, 1.0))
+        self.plotter.reset_camera()
+        self.plotter.render()
+
+    def render_image(self) -> np.ndarray | None:
+        """The rendered 3D view as an (H, W, 3) uint8 array (None without a plotter)."""
+        if self.plotter is None:
+            return None
+        self.flush()
+        self.plotter.render()
+        return np.asarray(self.plotter.screenshot(return_img=True))
+
+    def flush(self) -> None:
+        """Apply pending layer updates now."""
+        pending, self._pending = self._pending, set()
+        for name in pending:
+            try:
+                self._update_layer(name)
+            except Exception:  # noqa: BLE001
+                log.exception("3D update of layer %r failed", name)
+        if pending and self.plotter is not None:
+            self.plotter.render()
+
+    def simulate_drag(self, layer_name: str, label: str, target_lps) -> np.ndarray:
+        """Drag a point of a PointsLayer to ``target_lps`` through the same code path as the sphere widget
+        (snapping to ``drag_surface`` if set, then ``layer.on_drag``). Returns the committed position."""
+        return self._commit_drag(layer_name, label, np.asarray(target_lps, dtype=float))
+
+    def close_plotter(self) -> None:
+        if self.plotter is not None:
+            try:
+                self.plotter.close()
+            except Exception:  # noqa: BLE001
+                log.debug("closing plotter failed", exc_info=True)
+
+    # ------------------------------------------------------------------ volume
+    def _on_volume_changed(self, volume) -> None:
+        if self.plotter is None:
+            return
+        for actor in [self._volume_actor, self._iso_actor, *self._plane_actors]:
+            if actor is not None:
+                self.plotter.remove_actor(actor, render=False)
+        self._volume_actor = self._iso_actor = None
+        self._plane_actors = []
+        self._iso_mesh = None
+        self._image = None
+        if volume is None:
+            return
+        small = downsample_volume(volume)
+        self._image = small.to_pyvista("HU")
+        self._apply_render_mode()
+        self._camera_set = False
+        self.reset_camera()
+        self._camera_set = True
+        self._update_planes()
+
+    def _apply_render_mode(self) -> None:
+        if self.plotter is None:
+            return
+        for attr in ("_volume_actor", "_iso_actor"):
+            actor = getattr(self, attr)
+            if actor is not None:
+                self.plotter.remove_actor(actor, render=False)
+                setattr(self, attr, None)
+        if self._image is None:
+            self.plotter.render()
+            return
+        mode = self.render_mode
+        if mode in _TRANSFER:
+            self._volume_actor = self._add_volume(mode)
+        elif mode == "isosurface":
+            if self._iso_mesh is not None:
+                self._show_iso(self._iso_mesh)
+            else:
+                image, level = self._image, self.iso_level_hu
+
+                def job(progress, cancel):
+                    return isosurface(image, level, progress, cancel)
+
+                if self.run_job is not None:
+                    self.run_job(f"Isosurface at {level:.0f} HU", job, self._show_iso)
+                else:
+                    self._show_iso(job(None, None))
+        self.plotter.render()
+
+    def _add_volume(self, preset: str):
+        import vtk
+
+        tf = _TRANSFER[preset]
+        actor = self.plotter.add_volume(self._image, scalars="HU", clim=(-1024, 3000), opacity="linear",
+                                        cmap="bone", show_scalar_bar=False, shade=True, name="ct-volume")
+        otf = vtk.vtkPiecewiseFunction()
+        for hu, a in tf["opacity"]:
+            otf.AddPoint(hu, a)
+        ctf = vtk.vtkColorTransferFunction()
+        for hu, r, g, b in tf["color"]:
+            ctf.AddRGBPoint(hu, r, g, b)
+        prop = actor.GetProperty()
+        prop.SetScalarOpacity(otf)
+        prop.SetColor(ctf)
+        prop.SetScalarOpacityUnitDistance(float(tf["unit_distance"]) * float(np.mean(self._image.spacing)))
+        prop.ShadeOn()
+        prop.SetAmbient(0.3)
+        prop.SetDiffuse(0.7)
+        prop.SetSpecular(0.15)
+        prop.SetInterpolationTypeToLinear()
+        return actor
+
+    def _show_iso(self, mesh) -> None:
+        if self.plotter is None or mesh is None:
+            return
+        self._iso_mesh = mesh
+        if self.render_mode != "isosurface":
+            return
+        if self._iso_actor is not None:
+            self.plotter.remove_actor(self._iso_actor, render=False)
+        color = (0.95, 0.8, 0.68) if self.iso_level_hu < 150 else (0.95, 0.93, 0.85)
+        self._iso_actor = self.plotter.add_mesh(mesh, color=color, smooth_shading=True, name="ct-isosurface",
+                                                specular=0.2)
+        self.plotter.render()
+
+    def _on_cursor_changed(self, cursor) -> None:
+        if self.show_planes:
+            self._plane_timer.start()
+
+    def _on_window_level_changed(self, *args) -> None:
+        if self.show_planes:
+            self._plane_timer.start()
+
+    def _update_planes(self) -> None:
+        if self.plotter is None:
+            return
+        for actor in self._plane_actors:
+            self.plotter.remove_actor(actor, render=False)
+        self._plane_actors = []
+        if self.show_planes and self._image is not None:
+            c = self.case.cursor_lps
+            lo = self.case.level - self.case.window / 2
+            hi = self.case.level + self.case.window / 2
+            for normal in ((0, 0, 1), (0, 1, 0), (1, 0, 0)):
+                try:
+                    cut = self._image.slice(normal=normal, origin=tuple(c))
+                except Exception:  # noqa: BLE001
+                    log.debug("plane slice failed", exc_info=True)
+                    continue
+                if cut.n_points:
+                    self._plane_actors.append(self.plotter.add_mesh(
+                        cut, scalars="HU", cmap="gray", clim=(lo, hi), show_scalar_bar=False, lighting=False,
+                        name=f"mpr-plane-{normal}"))
+        self.plotter.render()
+
+    # ------------------------------------------------------------------ layers
+    def _schedule_layer(self, name) -> None:
+        self._pending.add(name)
+        self._timer.start()
+
+    def _remove_layer_actors(self, name: str) -> None:
+        for actor in self._layer_actors.pop(name, []):
+            self.plotter.remove_actor(actor, render=False)
+
+    def _remove_layer_widgets(self, name: str) -> None:
+        for widget in self._layer_widgets.pop(name, {}).values():
+            widget.Off()
+            if widget in self.plotter.sphere_widgets:
+                self.plotter.sphere_widgets.remove(widget)
+
+    def _update_layer(self, name: str) -> None:
+        if self.plotter is None:
+            return
+        layer = self.case.layers.get(name)
+        self._remove_layer_actors(name)
+        visible = layer is not None and layer.visible and layer.show_in_3d
+        if not (visible and isinstance(layer, PointsLayer) and layer.draggable):
+            self._remove_layer_widgets(name)
+        if not visible:
+            return
+        actors: list[Any] = []
+        if isinstance(layer, PointsLayer):
+            actors = self._add_points(layer)
+        elif isinstance(layer, LinesLayer):
+            actors = self._add_lines(layer)
+        elif isinstance(layer, MeshLayer):
+            if layer.mesh is not None and layer.mesh.n_points:
+                kw: dict[str, Any] = {"opacity": layer.opacity, "smooth_shading": True, "name": f"layer-{name}"}
+                if layer.scalars and layer.scalars in layer.mesh.point_data:
+                    kw.update(scalars=layer.scalars, cmap=layer.cmap, clim=layer.clim,
+                              scalar_bar_args={"title": layer.scalars})
+                else:
+                    kw.update(color=layer.color)
+                actors = [self.plotter.add_mesh(layer.mesh, **kw)]
+        elif isinstance(layer, FieldLayer):
+            actors = self._add_field(layer)
+        self._layer_actors[name] = [a for a in actors if a is not None]
+
+    def _add_points(self, layer: PointsLayer) -> list[Any]:
+        import pyvista as pv
+
+        labels = [k for k, v in layer.points_lps.items() if np.all(np.isfinite(np.asarray(v, float)))]
+        if not labels:
+            self._remove_layer_widgets(layer.name)
+            return []
+        pts = np.array([np.asarray(layer.points_lps[k], float) for k in labels])
+        actors = []
+        if layer.draggable:
+            widgets = self._layer_widgets.get(layer.name, {})
+            if set(widgets) != set(labels):
+                self._remove_layer_widgets(layer.name)
+                widgets = {}
+                for label, p in zip(labels, pts):
+                    widgets[label] = self._make_sphere_widget(layer, label, p)
+                self._layer_widgets[layer.name] = widgets
+            else:
+                for label, p in zip(labels, pts):
+                    widgets[label].SetCenter(*p)
+                    widgets[label].SetRadius(layer.radius_mm)
+        else:
+            blocks = []
+            for label, p in zip(labels, pts):
+                s = pv.Sphere(radius=layer.radius_mm, center=p, theta_resolution=16, phi_resolution=16)
+                rgb = np.array(layer.colors.get(label, layer.color), float)
+                s.point_data["rgb"] = np.tile((rgb * 255).astype(np.uint8), (s.n_points, 1))
+                blocks.append(s)
+            merged = pv.merge(blocks) if len(blocks) > 1 else blocks[0]
+            actors.append(self.plotter.add_mesh(merged, scalars="rgb", rgb=True, opacity=layer.opacity,
+                                                smooth_shading=True, name=f"layer-{layer.name}"))
+        actors.append(self.plotter.add_point_labels(
+            pts + np.array([0.0, 0.0, layer.radius_mm * 1.5]), [str(x) for x in labels], font_size=14,
+            text_color="white", shape=None, show_points=False, always_visible=True,
+            name=f"layer-{layer.name}-labels"))
+        return actors
+
+    def _make_sphere_widget(self, layer: PointsLayer, label: str, center: np.ndarray):
+        name = layer.name
+        color = layer.colors.get(label, layer.color)
+
+        def moving(c):
+            self._on_widget_moving(name, label, np.asarray(c, float))
+
+        widget = self.plotter.add_sphere_widget(moving, center=tuple(center), radius=layer.radius_mm,
+                                                color=color, interaction_event="always", test_callback=False,
+                                                selected_color="white")
+
+        def released(obj, event):
+            self._commit_drag(name, label, np.asarray(obj.GetCenter(), float), deferred=True)
+
+        widget.AddObserver("EndInteractionEvent", released)
+        return widget
+
+    def _snap(self, layer: PointsLayer, p: np.ndarray) -> np.ndarray:
+        surf = layer.drag_surface
+        if surf is None or not getattr(surf, "n_points", 0):
+            return p
+        try:
+            _, closest = surf.find_closest_cell(p, return_closest_point=True)
+            return np.asarray(closest, float).reshape(3)
+        except Exception:  # noqa: BLE001
+            idx = surf.find_closest_point(p)
+            return np.asarray(surf.points[idx], float)
+
+    def _on_widget_moving(self, layer_name: str, label: str, center: np.ndarray) -> None:
+        layer = self.case.layers.get(layer_name)
+        if not isinstance(layer, PointsLayer) or layer.drag_surface is None:
+            return
+        snapped = self._snap(layer, center)
+        widget = self._layer_widgets.get(layer_name, {}).get(label)
+        if widget is not None and np.linalg.norm(snapped - center) > 1e-6:
+            widget.SetCenter(*snapped)
+
+    def _commit_drag(self, layer_name: str, label: str, target: np.ndarray, deferred: bool = False) -> np.ndarray:
+        layer = self.case.layers.get(layer_name)
+        if not isinstance(layer, PointsLayer):
+            raise KeyError(f"no points layer {layer_name!r}")
+        if label not in layer.points_lps:
+            raise KeyError(f"layer {layer_name!r} has no point {label!r}")
+        new = self._snap(layer, np.asarray(target, float).reshape(3)).copy()
+
+        def apply():
+            if layer.on_drag is not None:
+                layer.on_drag(label, new.copy())
+            else:
+                layer.points_lps[label] = new.copy()
+                self.case.update_layer(layer_name)
+
+        if deferred:
+            QtCore.QTimer.singleShot(0, apply)
+        else:
+            apply()
+        return new
+
+    def _add_lines(self, layer: LinesLayer) -> list[Any]:
+        import pyvista as pv
+
+        if not layer.segments:
+            return []
+        blocks = []
+        for _, p0, p1 in layer.segments:
+            line = pv.Line(np.asarray(p0, float), np.asarray(p1, float))
+            blocks.append(line.tube(radius=layer.radius_mm, n_sides=16) if layer.radius_mm > 0 else line)
+        merged = pv.merge(blocks) if len(blocks) > 1 else blocks[0]
+        actors = [self.plotter.add_mesh(merged, color=layer.color, opacity=layer.opacity,
+                                        line_width=layer.width_px, name=f"layer-{layer.name}")]
+        labelled = [(str(lab), np.asarray(p1, float)) for lab, p0, p1 in layer.segments if lab]
+        if labelled:
+            actors.append(self.plotter.add_point_labels(
+                np.array([p for _, p in labelled]), [t for t, _ in labelled], font_size=12, text_color="white",
+                shape=None, show_points=False, always_visible=True, name=f"layer-{layer.name}-labels"))
+        return actors
+
+    def _add_field(self, layer: FieldLayer) -> list[Any]:
+        import pyvista as pv
+
+        if layer.func is None or not layer.iso_surfaces_3d:
+            return []
+        if layer.bounds_lps is not None:
+            b = np.asarray(layer.bounds_lps, float)
+        elif self.case.volume is not None:
+            b = self.case.volume.bounds_lps()
+        else:
+            return []
+        n = FIELD_GRID_3D
+        spacing = np.maximum((b[1] - b[0]) / (n - 1), 1e-6)
+        grid = pv.ImageData(dimensions=(n, n, n), spacing=tuple(spacing), origin=tuple(b[0]))
+        vals = np.asarray(layer.func(np.asarray(grid.points)), float).ravel()
+        if not np.isfinite(vals).any():
+            return []
+        vals = np.where(np.isfinite(vals), vals, np.nanmax(vals) + 1.0)
+        grid.point_data["field"] = vals
+        levels = [float(v) for v in sorted(layer.levels) if vals.min() < v < vals.max()]
+        if not levels:
+            return []
+        surf = grid.contour(levels, scalars="field")
+        if not surf.n_points:
+            return []
+        lo, hi = min(layer.levels), max(layer.levels)
+        return [self.plotter.add_mesh(surf, scalars="field", cmap=layer.cmap, clim=(lo, hi if hi > lo else lo + 1),
+                                      opacity=min(0.35, layer.opacity), show_scalar_bar=False,
+                                      smooth_shading=True, name=f"layer-{layer.name}")]
+
+    def detach(self) -> None:
+        """Stop listening to the case (before the widget goes away)."""
+        for ev, cb in ((self.case.volume_changed, self._on_volume_changed),
+                       (self.case.layer_changed, self._schedule_layer),
+                       (self.case.layer_removed, self._schedule_layer),
+                       (self.case.cursor_changed, self._on_cursor_changed),
+                       (self.case.window_level_changed, self._on_window_level_changed)):
+            ev.disconnect(cb)
