@@ -1,0 +1,166 @@
+"""The study index: imported series listed in an embedded SQLite database in the app's data folder.
+
+One row per stack (see :class:`~misen_app.io.loader.SeriesInfo`): patient, study, series, modality,
+slice count, spacing, date, where the files are, and a small PNG thumbnail of the middle slice.
+No pixel data are copied: loading goes back to ``source_path``. Patient names and IDs are stored here
+(the user's own data folder) and are never written to logs.
+
+Each call opens its own connection, so the index can be used from a worker thread and the GUI thread.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from misen_app import paths
+
+log = logging.getLogger(__name__)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS series (
+    stack_id TEXT PRIMARY KEY,
+    series_instance_uid TEXT NOT NULL,
+    study_instance_uid TEXT,
+    patient_name TEXT,
+    patient_id TEXT,
+    study_date TEXT,
+    study_description TEXT,
+    modality TEXT,
+    description TEXT,
+    series_number INTEGER,
+    n_slices INTEGER,
+    rows INTEGER,
+    columns INTEGER,
+    pixel_spacing TEXT,
+    output_spacing TEXT,
+    slice_spacing_min REAL,
+    slice_spacing_max REAL,
+    gantry_tilt_deg REAL,
+    warnings TEXT,
+    source_path TEXT,
+    n_files INTEGER,
+    added_at TEXT,
+    thumbnail_png BLOB
+);
+CREATE INDEX IF NOT EXISTS series_study ON series (study_instance_uid);
+"""
+
+_COLUMNS = ("stack_id", "series_instance_uid", "study_instance_uid", "patient_name", "patient_id", "study_date",
+            "study_description", "modality", "description", "series_number", "n_slices", "rows", "columns",
+            "pixel_spacing", "output_spacing", "slice_spacing_min", "slice_spacing_max", "gantry_tilt_deg",
+            "warnings", "source_path", "n_files", "added_at", "thumbnail_png")
+_JSON_COLUMNS = ("pixel_spacing", "output_spacing", "warnings")
+
+#: Window for thumbnails (soft tissue/brain-ish): level 40 HU, width 400 HU.
+THUMB_LEVEL_HU = 40.0
+THUMB_WIDTH_HU = 400.0
+THUMB_MAX_PX = 128
+
+
+def make_thumbnail_png(slice_hu: np.ndarray, max_px: int = THUMB_MAX_PX, level: float = THUMB_LEVEL_HU,
+                       width: float = THUMB_WIDTH_HU) -> bytes:
+    """PNG bytes of a windowed, downscaled 2D slice (row 0 at the top), made with OpenCV."""
+    import cv2
+
+    a = np.asarray(slice_hu, dtype=np.float32)
+    if a.ndim != 2 or a.size == 0:
+        raise ValueError(f"thumbnail needs a non-empty 2D slice, got shape {a.shape}")
+    img = np.clip((a - (level - width / 2)) / width * 255.0, 0, 255).astype(np.uint8)
+    scale = max_px / max(img.shape)
+    if scale < 1:
+        img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale))),
+                         interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _middle_slice_hu(info) -> np.ndarray:
+    from misen_app.io.loader import _output_dtype, _read_stack
+
+    mid = info.slices[len(info.slices) // 2]
+    out = np.empty((1, mid.rows, mid.columns), dtype=_output_dtype([mid]))
+    failures = _read_stack([mid], out, None, None)
+    if failures:
+        raise ValueError(failures[0][1])
+    return out[0]
+
+
+class StudyIndex:
+    """SQLite index of imported series, by default ``paths.data_dir() / "studies.sqlite"``."""
+
+    def __init__(self, db_path: str | Path | None = None) -> None:
+        self.db_path = Path(db_path) if db_path is not None else paths.data_dir() / "studies.sqlite"
+        self.db_path.parent.mkdir(parents=True, exist_ok=True)
+        with self._connect() as con:
+            con.executescript(_SCHEMA)
+
+    def _connect(self) -> sqlite3.Connection:
+        con = sqlite3.connect(self.db_path, timeout=10)
+        con.row_factory = sqlite3.Row
+        return con
+
+    def add_scan(self, scan_result, thumbnails: bool = True) -> list[str]:
+        """Add (or refresh) every stack of a :class:`~misen_app.io.loader.ScanResult`; returns the stack ids.
+        A thumbnail that cannot be made is left empty (the series is still indexed)."""
+        now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        rows = []
+        for info in scan_result.series:
+            thumb = None
+            if thumbnails:
+                try:
+                    thumb = make_thumbnail_png(_middle_slice_hu(info))
+                except Exception as exc:  # noqa: BLE001 - a missing thumbnail is not an import failure
+                    log.warning("no thumbnail for a series: %s", type(exc).__name__)
+            spacings = info.slice_spacings or [float(np.linalg.norm(info.voxel_to_lps[:3, 2]))]
+            rows.append((info.stack_id, info.series_instance_uid, info.study_instance_uid, info.patient_name,
+                         info.patient_id, info.study_date, info.study_description, info.modality,
+                         info.description, info.series_number, info.n_slices, info.rows, info.columns,
+                         json.dumps(list(info.pixel_spacing)), json.dumps(list(info.output_spacing)),
+                         float(min(spacings)), float(max(spacings)), float(info.gantry_tilt_deg),
+                         json.dumps(list(info.warnings)), str(info.source_path),
+                         len({s.path for s in info.slices}), now, thumb))
+        with self._connect() as con:
+            con.executemany(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
+                            f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
+        log.info("study index: %d series added", len(rows))
+        return [r[0] for r in rows]
+
+    def list_series(self) -> list[dict[str, Any]]:
+        """All indexed stacks (newest study first), as dicts with the columns above (JSON columns decoded)."""
+        with self._connect() as con:
+            cur = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM series "
+                              "ORDER BY study_date DESC, study_instance_uid, series_number, stack_id")
+            out = []
+            for row in cur.fetchall():
+                d = dict(row)
+                for c in _JSON_COLUMNS:
+                    d[c] = json.loads(d[c]) if d[c] else []
+                out.append(d)
+        return out
+
+    def get(self, stack_id: str) -> dict[str, Any] | None:
+        """One indexed stack by ``stack_id`` (or SeriesInstanceUID), or None."""
+        for d in self.list_series():
+            if d["stack_id"] == stack_id:
+                return d
+        for d in self.list_series():
+            if d["series_instance_uid"] == stack_id:
+                return d
+        return None
+
+    def remove(self, uid: str) -> int:
+        """Remove stacks whose stack id, SeriesInstanceUID or StudyInstanceUID is ``uid``; returns how many.
+        The image files themselves are never touched."""
+        with self._connect() as con:
+            cur = con.execute("DELETE FROM series WHERE stack_id = ? OR series_instance_uid = ? "
+                              "OR study_instance_uid = ?", (uid, uid, uid))
+            return int(cur.rowcount)
