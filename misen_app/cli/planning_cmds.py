@@ -1,7 +1,449 @@
-"""CLI commands of the planning area (filled in by its issue)."""
+"""CLI commands of the planning area: ``misen plan new|add|check|kocher|haematoma|send``.
+
+Coordinates are LPS mm of the CT (``--entry=x,y,z``). ``plan check`` refuses a volume that is not the
+plan's (exit 1, the message names what differs). Landmarks for ``kocher`` come from ``--landmarks FILE``
+(``{"name": [x, y, z]}``, ``{"landmarks": {...}}`` or a list of ``{"name", "position_lps"}``), else the
+landmark finder (``misen_app.core.landmarks.localize_landmarks``), else a phantom's ``ground_truth.json``
+beside the volume (said so in the output).
+"""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+def _volume_path(path) -> Path:
+    p = Path(path)
+    if p.is_dir() and (p / "dicom").is_dir() and (p / "ground_truth.json").is_file():
+        return p / "dicom"  # a phantom folder written by write_head_phantom
+    return p
+
+
+def load_volume_for_cli(path):
+    from misen_app.io.loader import load_volume
+
+    return load_volume(_volume_path(path))
+
+
+def _ground_truth_near(path) -> dict | None:
+    p = Path(path)
+    for cand in (p / "ground_truth.json", p.parent / "ground_truth.json", p.parent.parent / "ground_truth.json"):
+        if cand.is_file():
+            try:
+                return json.loads(cand.read_text(encoding="utf-8"))
+            except (OSError, json.JSONDecodeError):
+                return None
+    return None
+
+
+def parse_landmarks_mapping(d) -> dict[str, np.ndarray]:
+    """Landmarks from the JSON forms in the module docstring."""
+    if isinstance(d, dict) and isinstance(d.get("landmarks"), (dict, list)):
+        d = d["landmarks"]
+    out: dict[str, np.ndarray] = {}
+    if isinstance(d, list):
+        for item in d:
+            if isinstance(item, dict) and "name" in item:
+                pos = item.get("position_lps", item.get("position"))
+                if pos is not None:
+                    out[str(item["name"])] = np.asarray(pos, float)
+    elif isinstance(d, dict):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                v = v.get("position_lps", v.get("position"))
+            if v is not None:
+                arr = np.asarray(v, float).reshape(-1)
+                if arr.shape == (3,):
+                    out[str(k)] = arr
+    if not out:
+        raise ValueError("no landmarks found in the landmarks JSON")
+    return out
+
+
+def _read_landmarks(path) -> dict[str, np.ndarray]:
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read landmarks {path}: {exc}") from None
+    return parse_landmarks_mapping(d)
+
+
+def resolve_landmarks(volume, volume_path, landmarks_file=None, source: str = "auto"
+                      ) -> tuple[dict[str, np.ndarray], str, list[str]]:
+    """(landmarks, source description, notes)."""
+    notes: list[str] = []
+    if landmarks_file:
+        return _read_landmarks(landmarks_file), f"file {Path(landmarks_file).name}", notes
+    if source in ("auto", "finder"):
+        try:
+            from misen_app.core.landmarks import localize_landmarks  # engineer 5's finder
+
+            res = localize_landmarks(volume)
+            pos = getattr(res, "positions_lps", None) or getattr(res, "positions", None)
+            if isinstance(pos, dict) and pos:
+                return ({k: np.asarray(v, float) for k, v in pos.items() if v is not None},
+                        "automatic landmark finder (not validated)", notes)
+            notes.append("landmark finder returned no positions")
+        except ImportError:
+            notes.append("landmark finder not available")
+        except Exception as exc:  # noqa: BLE001 - fall back to the phantom truth, say why
+            notes.append(f"landmark finder failed: {exc}")
+        if source == "finder":
+            raise ValueError("landmarks: " + "; ".join(notes))
+    gt = _ground_truth_near(volume_path)
+    if gt and gt.get("landmarks"):
+        notes.append("landmarks taken from the phantom's ground_truth.json (not from the image)")
+        return parse_landmarks_mapping(gt["landmarks"]), "phantom ground truth", notes
+    raise ValueError("no landmarks: pass --landmarks FILE.json (" + "; ".join(notes) + ")")
+
+
+def _critical_from_args(args, volume):
+    from misen_app.core.planning.safety import CriticalStructures, critical_from_labels, threshold_mask
+
+    if getattr(args, "critical_threshold", None) is not None:
+        hu = float(args.critical_threshold)
+        high = getattr(args, "critical_max", None)
+        return CriticalStructures(volume, threshold_mask(volume, hu, high), name=f"voxels >= {hu:.0f} HU",
+                                  description=f"intracranial voxels >= {hu:.0f} HU")
+    if getattr(args, "critical_labels", None):
+        from misen_app.io.loader import load_volume
+
+        lab_vol = load_volume(args.critical_labels)
+        labels = np.rint(lab_vol.array).astype(np.int32)
+        if labels.shape != volume.shape:
+            raise ValueError(f"label volume shape {labels.shape} does not match the CT {volume.shape}")
+        names = None
+        gt = _ground_truth_near(args.critical_labels)
+        if gt and isinstance(gt.get("label_names"), dict):
+            names = {int(k): v for k, v in gt["label_names"].items()}
+        chosen = [v for v in (args.critical_label_values or "").split(",") if v.strip()] or None
+        return critical_from_labels(volume, labels, names, chosen)
+    return None
+
+
+def _fmt_vec(v) -> str:
+    return "(" + ", ".join(f"{float(x):.1f}" for x in v) + ")"
+
+
+# --- evaluation ------------------------------------------------------------------------------------
+
+def evaluate_trajectory(traj, volume, *, planes, critical=None, registration=None, suture=None,
+                        margin_mm: float = 3.0) -> dict:
+    """The per-trajectory report of ``plan check`` (also used by the GUI)."""
+    from misen_app.core.planning.patient_space import trajectory_in_patient_space
+    from misen_app.core.planning.safety import clearance_profile, motor_strip_check
+    from misen_app.core.planning.trajectory import depths_along, trajectory_angles
+
+    warnings: list[str] = []
+    depth = depths_along(volume, traj)
+    warnings += list(depth.warnings)
+    out = {"name": traj.name, "entry": traj.entry_lps, "target": traj.target_lps, "length_mm": traj.length_mm,
+           "direction": traj.direction, "angles_deg": trajectory_angles(traj, planes),
+           "angle_reference": planes.source, "diameter_mm": traj.diameter_mm, "kind": traj.kind,
+           "depth_from_skin_mm": depth.depth_from_skin_mm,
+           "depth_from_outer_table_mm": depth.depth_from_outer_table_mm,
+           "skull_thickness_mm": depth.skull_thickness_mm,
+           "skin_crossing": depth.skin_lps, "outer_table_crossing": depth.outer_table_lps,
+           "min_distance_to_critical_mm": None, "min_distance_at_mm": None, "critical_structures": None,
+           "predicted_tre_at_target_mm": None}
+    if critical is not None:
+        prof = clearance_profile(traj, critical, margin_mm=margin_mm)
+        out.update(min_distance_to_critical_mm=prof.min_clearance_mm, min_distance_at_mm=prof.min_at_s_mm,
+                   critical_structures=critical.name, safety_margin_mm=margin_mm)
+        warnings += list(prof.warnings)
+    if suture is not None and len(suture):
+        ms = motor_strip_check(traj.entry_lps, suture, np.cross(planes.midsagittal_normal, planes.axial_normal)
+                               if planes.source == "landmarks" else (0.0, -1.0, 0.0))
+        out["entry_anterior_to_coronal_suture_mm"] = ms.anterior_mm
+        warnings += list(ms.warnings)
+    if registration is not None:
+        ps = trajectory_in_patient_space(traj, registration)
+        out.update(entry_patient=ps.entry_patient, target_patient=ps.target_patient,
+                   direction_patient=ps.direction_patient,
+                   predicted_tre_at_target_mm=None if not np.isfinite(ps.predicted_tre_at_target_mm)
+                   else ps.predicted_tre_at_target_mm,
+                   max_predicted_tre_along_path_mm=None if not np.isfinite(ps.max_tre_along_path_mm)
+                   else ps.max_tre_along_path_mm)
+        if not registration.can_predict_tre:
+            warnings.append("registration has no fiducial positions/FLE: TRE not predicted")
+    out["warnings"] = warnings
+    return out
+
+
+def reference_planes_for(volume, landmarks: dict | None):
+    from misen_app.core.planning.presets import PresetError, head_frame_from_landmarks
+    from misen_app.core.planning.trajectory import ReferencePlanes
+
+    if landmarks:
+        try:
+            return head_frame_from_landmarks(landmarks).planes
+        except PresetError:
+            pass
+    return ReferencePlanes.from_volume(volume)
+
+
+# --- handlers --------------------------------------------------------------------------------------
+
+def _traj_from_args(args):
+    from misen_app.cli._output import parse_point
+    from misen_app.core.planning.trajectory import Trajectory
+
+    return Trajectory(args.name, parse_point(args.entry), parse_point(args.target), diameter_mm=args.diameter)
+
+
+def _plan_new(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.planning.plan_file import Plan, save_plan
+
+    traj = _traj_from_args(args)
+    volume = load_volume_for_cli(args.volume)
+    plan = Plan.for_volume(volume)
+    plan.add(traj)
+    path = save_plan(plan, args.out)
+    emit(args, {"plan": str(path), "trajectories": [t.to_dict() for t in plan.trajectories],
+                "volume": {k: plan.volume.get(k) for k in ("series_uid", "shape", "sha256")}},
+         f"wrote {path} with trajectory {traj.name!r} ({traj.length_mm:.1f} mm)")
+    return 0
+
+
+def _plan_add(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.planning.plan_file import load_plan, save_plan
+
+    plan = load_plan(args.plan)
+    traj = _traj_from_args(args)
+    plan.add(traj)
+    path = save_plan(plan, args.plan)
+    emit(args, {"plan": str(path), "trajectories": [t.to_dict() for t in plan.trajectories]},
+         f"added {traj.name!r} to {path} ({len(plan.trajectories)} trajectories)")
+    return 0
+
+
+def _plan_check(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.planning.patient_space import registration_from_json
+    from misen_app.core.planning.plan_file import load_plan
+
+    volume = load_volume_for_cli(args.volume)
+    plan = load_plan(args.plan, volume=volume)  # PlanMismatchError -> exit 1 naming the difference
+    reg = registration_from_json(args.registration) if args.registration else plan.registration
+    landmarks = _read_landmarks(args.landmarks) if args.landmarks else plan.landmarks_dict()
+    planes = reference_planes_for(volume, landmarks)
+    critical = _critical_from_args(args, volume)
+    rows = [evaluate_trajectory(t, volume, planes=planes, critical=critical, registration=reg,
+                                suture=plan.coronal_suture_lps, margin_mm=args.margin)
+            for t in plan.trajectories]
+    payload = {"plan": str(args.plan), "volume_matches": True, "angle_reference": planes.source,
+               "critical_structures": None if critical is None else critical.description or critical.name,
+               "registration": None if reg is None else reg.source or "plan", "trajectories": rows}
+
+    def text():
+        lines = []
+        for r in rows:
+            lines.append(f"{r['name']}: {r['length_mm']:.1f} mm, axial {r['angles_deg']['axial']:.1f} deg, "
+                         f"mid-sagittal {r['angles_deg']['midsagittal']:.1f} deg, depth from skin "
+                         f"{r['depth_from_skin_mm']:.1f} mm, from outer table {r['depth_from_outer_table_mm']:.1f} mm")
+            if r["min_distance_to_critical_mm"] is not None:
+                lines.append(f"  min distance to {r['critical_structures']}: {r['min_distance_to_critical_mm']:.1f} mm")
+            if r["predicted_tre_at_target_mm"] is not None:
+                lines.append(f"  predicted TRE at target: {r['predicted_tre_at_target_mm']:.2f} mm")
+            lines += [f"  WARNING: {w}" for w in r["warnings"]]
+        return "\n".join(lines) or "plan has no trajectories"
+
+    emit(args, payload, text)
+    return 0
+
+
+def _plan_kocher(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.planning.plan_file import Plan, PlanLandmark, save_plan
+    from misen_app.core.planning.presets import propose_kocher
+
+    volume = load_volume_for_cli(args.path)
+    landmarks, source, notes = resolve_landmarks(volume, args.path, args.landmarks, args.landmarks_from)
+    prop = propose_kocher(volume, landmarks, side=args.side, posterior_mm=args.posterior_mm,
+                          lateral_mm=args.lateral_mm, diameter_mm=args.diameter)
+    t = prop.trajectory
+    payload = {"side": prop.side, "name": t.name, "entry": prop.entry_lps, "target": prop.target_lps,
+               "length_mm": t.length_mm, "direction": t.direction, "nasion": prop.nasion_lps,
+               "midline_point": prop.midline_point_lps,
+               "midsagittal_plane": {"point": prop.midsagittal_point_lps, "normal": prop.midsagittal_normal},
+               "landmarks": landmarks, "landmark_source": source, "evidence": prop.evidence,
+               "warnings": list(notes) + list(prop.warnings)}
+    if args.out:
+        plan = Plan.for_volume(volume)
+        plan.landmarks = [PlanLandmark(k, v, "auto" if "finder" in source else "truth") for k, v in landmarks.items()]
+        plan.add(t)
+        payload["plan"] = str(save_plan(plan, args.out))
+    emit(args, payload, lambda: "\n".join(
+        [f"{t.name}: entry {_fmt_vec(prop.entry_lps)} -> target (foramen of Monro) {_fmt_vec(prop.target_lps)}, "
+         f"{t.length_mm:.1f} mm", f"nasion {_fmt_vec(prop.nasion_lps)}; landmarks: {source}"]
+        + [f"WARNING: {w}" for w in payload["warnings"]]))
+    return 0
+
+
+def _plan_haematoma(args) -> int:
+    from misen_app.cli._output import emit, parse_point
+    from misen_app.core.planning.plan_file import Plan, save_plan
+    from misen_app.core.planning.presets import propose_haematoma
+
+    volume = load_volume_for_cli(args.path)
+    critical = _critical_from_args(args, volume)
+    landmarks = _read_landmarks(args.landmarks) if args.landmarks else None
+    prop = propose_haematoma(volume, parse_point(args.seed), critical=critical, landmarks=landmarks,
+                             hu_range=(args.min_hu, args.max_hu), margin_mm=args.margin, diameter_mm=args.diameter)
+    t = prop.trajectory
+    payload = {"name": t.name, "entry": t.entry_lps, "target": t.target_lps, "length_mm": t.length_mm,
+               "direction": t.direction, "haematoma_volume_ml": prop.volume_ml, "centroid": prop.centroid_lps,
+               "min_distance_to_critical_mm": None if not np.isfinite(prop.min_clearance_mm) else prop.min_clearance_mm,
+               "warnings": list(prop.warnings)}
+    if args.out:
+        plan = Plan.for_volume(volume)
+        plan.add(t)
+        payload["plan"] = str(save_plan(plan, args.out))
+    emit(args, payload, lambda: f"{t.name}: haematoma {prop.volume_ml:.1f} mL, entry {_fmt_vec(t.entry_lps)} -> "
+         f"target {_fmt_vec(t.target_lps)}, {t.length_mm:.1f} mm")
+    return 0
+
+
+def _plan_send(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.core.planning.igtl import send_plan
+    from misen_app.core.planning.patient_space import registration_from_json
+    from misen_app.core.planning.plan_file import load_plan
+
+    plan = load_plan(args.plan)
+    if args.registration:
+        plan.registration = registration_from_json(args.registration)
+    rep = send_plan(plan, args.host, args.port, frame=args.frame, coordinates="RAS" if args.ras else "LPS",
+                    connect_timeout_s=args.timeout, send_timeout_s=args.timeout)
+    emit(args, {"host": rep.host, "port": rep.port, "messages": list(rep.messages), "points": rep.n_points,
+                "frame": rep.frame, "coordinates": rep.coordinates},
+         f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}")
+    return 0
+
+
+def _bench_clearance(args) -> int:
+    """EDT once per mask (cached) vs recomputing it for each trajectory, on a synthetic 1 mm grid."""
+    import time
+
+    from misen_app.cli._output import emit
+    from misen_app.core.planning import safety
+    from misen_app.core.planning.trajectory import Trajectory
+    from misen_app.core.volume import Volume
+
+    n = args.size
+    rng = np.random.default_rng(0)
+    mask = np.zeros((n, n, n), bool)
+    for _ in range(20):
+        c = rng.integers(10, n - 10, 3)
+        mask[c[0] - 2:c[0] + 2, c[1] - 2:c[1] + 2, :] = True
+    vol = Volume.from_spacing(np.zeros((n, n, n), np.float32))
+    trajs = [Trajectory(f"t{i}", rng.uniform(0, n - 1, 3), rng.uniform(0, n - 1, 3)) for i in range(args.trajectories)]
+    safety._EDT_CACHE.clear()
+    t0 = time.perf_counter()
+    crit = safety.CriticalStructures(vol, mask)
+    for t in trajs:
+        safety.clearance_profile(t, crit)
+    cached = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for t in trajs:
+        safety._EDT_CACHE.clear()
+        safety.clearance_profile(t, crit)
+    uncached = time.perf_counter() - t0
+    emit(args, {"grid": [n, n, n], "trajectories": len(trajs), "cached_s": cached, "recomputed_s": uncached,
+                "speedup": uncached / cached},
+         f"{len(trajs)} trajectories on {n}^3: cached EDT {cached:.3f} s, recomputed {uncached:.3f} s "
+         f"({uncached / cached:.1f}x)")
+    return 0
 
 
 def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
+    plan = sub.add_parser("plan", help="trajectory planning: plans, checks, Kocher/haematoma presets, hand-off")
+    ps = plan.add_subparsers(dest="plan_command", metavar="PLAN_COMMAND")
+    plan.set_defaults(func=lambda args: (plan.print_help(), 2)[1])
+
+    def traj_opts(p):
+        p.add_argument("--name", required=True, help="trajectory name")
+        p.add_argument("--entry", required=True, help="entry point x,y,z (LPS mm); write --entry=x,y,z")
+        p.add_argument("--target", required=True, help="target point x,y,z (LPS mm)")
+        p.add_argument("--diameter", type=float, default=3.0, help="instrument diameter mm (default 3)")
+        p.add_argument("--json", action="store_true")
+
+    def critical_opts(p):
+        g = p.add_mutually_exclusive_group()
+        g.add_argument("--critical-threshold", type=float, metavar="HU",
+                       help="critical = intracranial voxels >= HU (e.g. 150 for contrast-filled vessels)")
+        g.add_argument("--critical-labels", metavar="FILE", help="label volume (NIfTI/NRRD/MHA) on the CT grid")
+        p.add_argument("--critical-max", type=float, default=None, metavar="HU", help="upper HU for --critical-threshold")
+        p.add_argument("--critical-label-values", default=None,
+                       help="comma-separated label values or names to treat as critical (default: vessel-like names)")
+        p.add_argument("--margin", type=float, default=3.0, help="safety margin mm (default 3)")
+
+    p = ps.add_parser("new", help="create a plan with one trajectory")
+    p.add_argument("--volume", required=True, help="the CT (DICOM folder/file, NIfTI, ...)")
+    p.add_argument("--out", required=True, help="plan JSON to write")
+    traj_opts(p)
+    p.set_defaults(func=_plan_new)
+
+    p = ps.add_parser("add", help="add a trajectory to a plan")
+    p.add_argument("plan", help="plan JSON")
+    traj_opts(p)
+    p.set_defaults(func=_plan_add)
+
+    p = ps.add_parser("check", help="numbers and safety warnings for each trajectory of a plan")
+    p.add_argument("plan", help="plan JSON")
+    p.add_argument("--volume", required=True, help="the CT the plan was made on")
+    p.add_argument("--registration", help="REG.json (misen register --json, or ct_to_patient/fiducials_ct/fle_mm)")
+    p.add_argument("--landmarks", help="landmarks JSON (for the mid-sagittal plane)")
+    critical_opts(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_plan_check)
+
+    p = ps.add_parser("kocher", help="propose a ventriculostomy at Kocher's point")
+    p.add_argument("path", help="the CT (or a phantom folder)")
+    p.add_argument("--side", choices=["left", "right"], default="right")
+    p.add_argument("--landmarks", help="landmarks JSON (canthi and tragi, LPS mm)")
+    p.add_argument("--landmarks-from", choices=["auto", "finder", "truth"], default="auto",
+                   help="without --landmarks: the landmark finder, falling back to a phantom's truth (auto)")
+    p.add_argument("--posterior-mm", type=float, default=110.0, help="arc length behind the nasion (110)")
+    p.add_argument("--lateral-mm", type=float, default=30.0, help="lateral arc length, 20-40 (30)")
+    p.add_argument("--diameter", type=float, default=3.0)
+    p.add_argument("--out", help="also write a plan with this trajectory")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_plan_kocher)
+
+    p = ps.add_parser("haematoma", help="propose a haematoma evacuation trajectory from a seed point")
+    p.add_argument("path", help="the CT")
+    p.add_argument("--seed", required=True, help="a point inside the haematoma x,y,z (LPS mm)")
+    p.add_argument("--min-hu", type=float, default=40.0)
+    p.add_argument("--max-hu", type=float, default=90.0)
+    p.add_argument("--landmarks", help="landmarks JSON (excludes entries through the face)")
+    p.add_argument("--diameter", type=float, default=3.0)
+    p.add_argument("--out", help="also write a plan with this trajectory")
+    critical_opts(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_plan_haematoma)
+
+    p = ps.add_parser("send", help="send a plan over OpenIGTLink (robot controller, 3D Slicer)")
+    p.add_argument("plan", help="plan JSON")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=18944)
+    p.add_argument("--registration", help="REG.json to send (default: the plan's)")
+    p.add_argument("--frame", choices=["ct", "patient"], default="ct")
+    p.add_argument("--ras", action="store_true", help="send RAS coordinates (3D Slicer) instead of LPS")
+    p.add_argument("--timeout", type=float, default=5.0, help="connect/send timeout s (default 5)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_plan_send)
+
+    b = bench.add_parser("planning-clearance", help="clearance: cached EDT vs recomputed per trajectory")
+    b.add_argument("--size", type=int, default=96)
+    b.add_argument("--trajectories", type=int, default=10)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_bench_clearance)

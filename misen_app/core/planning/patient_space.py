@@ -104,6 +104,8 @@ def registration_from_mapping(d: dict, source: str = "") -> PlanRegistration:
         if items and isinstance(items[0], dict):
             fid = [_first(it, ("ct", "moving", "image", "position_ct")) for it in items]
             fid = None if any(v is None for v in fid) else fid
+        elif items and all(isinstance(v, str) for v in items):
+            fid = None  # ids only (``misen register --json``): positions come from "fiducials_ct"
         else:
             fid = items
     fle = _first(reg, ("fle_mm", "fle_estimate_mm", "fle_estimate", "fle_rms_mm", "fle"))

@@ -62,8 +62,8 @@ def _author() -> str:
         return "unknown"
 
 
-_UID_KEYS = {"study_uid": ("study_uid", "StudyInstanceUID", "study_instance_uid"),
-             "series_uid": ("series_uid", "SeriesInstanceUID", "series_instance_uid")}
+_UID_KEYS = {"study_uid": ("study_instance_uid", "study_uid", "StudyInstanceUID"),
+             "series_uid": ("series_instance_uid", "series_uid", "SeriesInstanceUID")}
 
 
 def volume_identity(volume) -> dict[str, Any]:
