@@ -1,0 +1,364 @@
+"""The head phantom's anatomy as signed distance fields in *head coordinates*.
+
+Head coordinates (mm): origin midway between the two external ear canal openings, x toward the
+head's left, y posterior, z superior (LPS-aligned when the pose is neutral). Left/right structures are
+written for the left side and mirrored by evaluating them at ``|x|``, so the phantom is symmetric.
+
+Dimensions follow adult norms (head length ~190 mm, breadth ~150 mm, intercanthal width 28-38 mm,
+bitragal width 130-160 mm); :func:`sample_anatomy` draws them from a seeded generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from misen_app.phantoms import sdf as S
+from misen_app.phantoms.sdf import F32
+
+
+@dataclass(frozen=True)
+class Anatomy:
+    """Shape parameters of one phantom head (mm, head coordinates)."""
+
+    scale: float = 1.0
+    cranium_center: tuple = (0.0, 6.0, 38.0)
+    cranium_radii: tuple = (72.0, 95.0, 90.0)
+    intercanthal_mm: float = 32.0
+    eye_y: float = -64.0
+    eye_z: float = 17.0
+    eye_radius: float = 12.0
+    lid_thickness: float = 1.6
+    ear_y: float = 0.0
+    ear_z: float = 0.0
+    ear_tilt_deg: float = 25.0
+    ear_length: float = 60.0
+    nose_length: float = 50.0
+    nose_projection: float = 22.0
+    scalp_mm: float = 6.0
+    skull_mm: float = 7.0
+    eyes: str = "open"
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
+    """Anatomical variation within adult ranges, drawn from ``numpy.random.default_rng(seed)``."""
+    if seed == 0:
+        return Anatomy(eyes=eyes)
+    rng = np.random.default_rng(seed)
+    s = float(rng.uniform(0.95, 1.05))
+    breadth = float(rng.uniform(66.0, 76.0))
+    return Anatomy(
+        scale=s,
+        cranium_center=(0.0, 6.0 + float(rng.uniform(-3, 3)), 38.0 + float(rng.uniform(-3, 3))),
+        cranium_radii=(breadth, 95.0 * s, 90.0 * s),
+        intercanthal_mm=float(rng.uniform(29.0, 37.0)),
+        eye_y=-64.0 * s + float(rng.uniform(-2, 2)),
+        eye_z=17.0 + float(rng.uniform(-2.5, 2.5)),
+        eye_radius=float(rng.uniform(11.5, 12.5)),
+        ear_y=float(rng.uniform(-3, 3)),
+        ear_z=float(rng.uniform(-3, 3)),
+        ear_tilt_deg=float(rng.uniform(18, 32)),
+        ear_length=float(rng.uniform(55, 66)),
+        nose_length=float(rng.uniform(45, 55)),
+        nose_projection=float(rng.uniform(18, 25)),
+        scalp_mm=float(rng.uniform(5.0, 7.0)),
+        skull_mm=float(rng.uniform(6.0, 8.0)),
+        eyes=eyes,
+    )
+
+
+EYE_OPENING = {"open": (5.2, 3.6), "partial": (2.4, 1.8), "closed": (0.3, 0.3)}
+
+
+class HeadModel:
+    """Distance fields of one head. Every field maps float32 arrays (x, y, z) to a float32 array."""
+
+    def __init__(self, a: Anatomy, haematoma=None, vessels: bool = True):
+        self.a = a
+        self.haematoma = haematoma
+        self.vessels_on = vessels
+        ic = a.intercanthal_mm
+        self.R_eye = a.eye_radius
+        self.R_lid = a.eye_radius + a.lid_thickness
+        # medial canthus at azimuth theta_m (rad, medial of forward) on the lid sphere
+        self.theta_m = 1.12
+        self.theta_l = 1.22
+        self.eye_x = ic / 2.0 + self.R_lid * np.sin(self.theta_m) * 0.93
+        self.eye_c = (self.eye_x, a.eye_y, a.eye_z)
+        self.cr_c = a.cranium_center
+        self.cr_r = a.cranium_radii
+        self.ear_x = self._side_x(a.ear_y, a.ear_z)
+
+    # ----------------------------------------------------------------- skin
+    def _base(self, x, y, z):
+        """Cranium, face, jaw and neck without eyes, nose, mouth and ears."""
+        a = self.a
+        s = a.scale
+        ax = np.abs(x)
+        f = S.ellipsoid(x, y, z, self.cr_c, self.cr_r)
+        # midface and cheeks
+        f = S.smin(f, S.ellipsoid(x, y, z, (0, -30 * s, -10), (self.cr_r[0] * 0.80, 62 * s, 50 * s)), 14)
+        # lower face / mandible
+        f = S.smin(f, S.ellipsoid(x, y, z, (0, -38 * s, -48 * s), (self.cr_r[0] * 0.70, 50 * s, 30 * s)), 12)
+        # chin
+        f = S.smin(f, S.ellipsoid(x, y, z, (0, -74 * s, -74 * s), (19, 14, 14)), 9)
+        # neck
+        f = S.smin(f, self._neck(x, y, z), 18)
+        # supraorbital ridges (brows)
+        f = S.smin(f, S.ellipsoid(ax, y, z, (self.eye_x - 2, a.eye_y - 17, a.eye_z + 15), (20, 9, 7)), 7)
+        # zygomatic prominence
+        f = S.smin(f, S.ellipsoid(ax, y, z, (self.eye_x + 12, a.eye_y + 4, a.eye_z - 20), (18, 16, 14)), 9)
+        return f
+
+    def _neck(self, x, y, z):
+        rx, ry = self.cr_r[0] * 0.74, 50.0
+        px, py = x / F32(rx), (y - F32(22)) / F32(ry)
+        k0 = np.sqrt(px * px + py * py)
+        k1 = np.sqrt((px / F32(rx)) ** 2 + (py / F32(ry)) ** 2)
+        d2 = k0 * (k0 - 1.0) / np.maximum(k1, F32(1e-6))
+        return np.maximum(d2, z + F32(25))
+
+    def _side_x(self, y0, z0) -> float:
+        """x of the base skin surface at (y0, z0) on the left side (bisection)."""
+        lo, hi = 20.0, 120.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            v = float(self._base(*(np.array([t], dtype=np.float32) for t in (mid, y0, z0)))[0])
+            lo, hi = (mid, hi) if v < 0 else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    def _eye_angles(self, ax, y, z):
+        """Eye-local spherical coordinates: r, azimuth (+ lateral), elevation (rad)."""
+        ex, ey, ez = self.eye_c
+        dx, dy, dz = ax - F32(ex), y - F32(ey), z - F32(ez)
+        r = np.sqrt(dx * dx + dy * dy + dz * dz)
+        az = np.arctan2(dx, -dy)
+        el = np.arctan2(dz, np.sqrt(dx * dx + dy * dy))
+        return r, az, el
+
+    def _fissure(self, ax, y, z):
+        """Distance-like field of the palpebral fissure cut (negative inside the opening)."""
+        hu, hl = EYE_OPENING.get(self.a.eyes, EYE_OPENING["open"])
+        r, az, el = self._eye_angles(ax, y, z)
+        R = F32(self.R_lid)
+        u = az * R       # arc length, + lateral
+        v = el * R
+        um, ul = F32(-self.theta_m * self.R_lid), F32(self.theta_l * self.R_lid)
+        s = np.clip((F32(2.0) * u - (um + ul)) / (ul - um), -1.0, 1.0)
+        base = F32(1.0) - s * s
+        tilt = F32(1.2) * (s + 1.0)                       # lateral canthus ~2 mm higher
+        centre = tilt
+        upper = centre + F32(hu) * np.power(base, 0.8) + F32(0.0)
+        lower = centre - F32(hl) * np.power(base, 1.1)
+        d = np.maximum(v - upper, lower - v)
+        d = np.maximum(d, (np.abs(F32(2.0) * u - (um + ul)) - (ul - um)) * F32(0.5))
+        radial = np.maximum(F32(self.R_eye - 0.4) - r, r - F32(self.R_lid + 3.0))
+        return np.maximum(d, radial)
+
+    def skin(self, x, y, z):
+        """Outer skin surface (the -400 HU isosurface of the CT)."""
+        a = self.a
+        s = a.scale
+        ax = np.abs(x)
+        f = self._base(x, y, z)
+        ex, ey, ez = self.eye_c
+        # orbital recess in front of the eye
+        f = S.smax(f, -S.ellipsoid(ax, y, z, (ex, ey - 9, ez), (16, 13, 12)), 6)
+        # lids: a shell over the globe, with the palpebral fissure cut in
+        f = S.smin(f, S.sphere(ax, y, z, self.eye_c, self.R_lid), 3.0)
+        f = S.smax(f, -self._fissure(ax, y, z), 0.7)
+        f = np.minimum(f, S.sphere(ax, y, z, self.eye_c, self.R_eye))
+        # nose
+        f = S.smin(f, self._nose(x, y, z), 4.0)
+        # lips and mouth
+        lips = S.smin(S.ellipsoid(x, y, z, (0, -88 * s, -43 * s), (25, 9, 6.5)),
+                      S.ellipsoid(x, y, z, (0, -86 * s, -53 * s), (23, 9, 6.5)), 2.0)
+        f = S.smin(f, lips, 3.0)
+        f = S.smax(f, -S.ellipsoid(x, y, z, (0, -94 * s, -48 * s), (22, 10, 0.9)), 1.0)
+        # ears
+        f = self._ears(f, ax, y, z)
+        return f
+
+    def _nose(self, x, y, z):
+        a = self.a
+        ex, ey, ez = self.eye_c
+        top = np.array([0.0, ey - 22.0, ez + 8.0])
+        tip = np.array([0.0, top[1] - a.nose_projection, top[2] - a.nose_length + 6.0])
+        ax = np.abs(x)
+        n = S.capsule(x, y, z, top, tip, 4.0, 7.5)
+        side = S.ellipsoid(x, y, z, (0, tip[1] + 14, tip[2] + 16), (12, 14, 20))
+        n = S.smin(n, side, 5.0)
+        n = S.smin(n, S.sphere(x, y, z, tip + np.array([0, 1.5, -1.0]), 7.0), 3.0)
+        ala = S.ellipsoid(ax, y, z, (12.5, tip[1] + 11, tip[2] - 4), (7.0, 8.0, 6.5))
+        n = S.smin(n, ala, 3.0)
+        nostril = S.ellipsoid(ax, y, z, (6.0, tip[1] + 7, tip[2] - 10), (3.2, 6.0, 3.2))
+        n = S.smax(n, -nostril, 1.0)
+        return n
+
+    def _ears(self, f, ax, y, z):
+        a = self.a
+        xs, y0, z0 = self.ear_x, a.ear_y, a.ear_z
+        L = a.ear_length / 60.0
+        al = np.radians(a.ear_tilt_deg)
+        e1 = np.array([np.cos(al), -np.sin(al), 0.0])      # plate normal (lateral)
+        e2 = np.array([np.sin(al), np.cos(al), 0.0])       # along the ear, posterior
+        e3 = np.array([0.0, 0.0, 1.0])
+        rot = np.stack([e2, e3, e1], axis=1)               # local (u: posterior, v: up, w: out)
+        c = np.array([xs + 4.0, y0 + 15.0 * L, z0 + 7.0 * L])
+        # evaluate only near the ear
+        m = (ax > xs - 30) & (np.abs(y - F32(y0 + 12)) < 40) & (np.abs(z - F32(z0 + 5)) < 45)
+        if not np.any(m):
+            return f
+        f = f.copy()
+        axm, ym, zm = ax[m], y[m], z[m]
+        g = f[m]
+        u, v, w = S.local(axm, ym, zm, c, rot)
+        ru, rv = 14.0 * L, 28.0 * L
+        plate = S.ellipsoid(u, v, w, (0, 0, 0), (ru + 1.0, rv + 1.0, 4.0))
+        lob = S.ellipsoid(u, v, w, (-3 * L, -22 * L, -0.5), (9 * L, 8 * L, 4.0))
+        plate = S.smin(plate, lob, 3.0)
+        g = S.smin(g, plate, 3.0)
+        # helix rim and antihelix ridge: tubes along ellipses in the plate
+        g = S.smin(g, self._rim(u, v, w, 0.0, 0.0, ru, rv, 3.0, 3.0, (-1.45, 2.95)), 1.0)
+        g = S.smin(g, self._rim(u, v, w, 1.0 * L, 1.0 * L, 7.5 * L, 16.0 * L, 2.6, 2.2, (-1.2, 1.9)), 1.2)
+        # concha bowl and canal
+        concha = S.ellipsoid(u, v, w, (-6.5 * L, -5 * L, 4.5), (7.5 * L, 9.0 * L, 6.0))
+        g = S.smax(g, -concha, 1.5)
+        # antitragus and tragus
+        g = S.smin(g, S.ellipsoid(u, v, w, (-4 * L, -14 * L, 2.5), (4.5, 3.5, 3.0)), 1.5)
+        g = S.smin(g, self._tragus(axm, ym, zm), 1.2)
+        canal = S.capsule(axm, ym, zm, (xs + 8.0, y0 + 1.0, z0), (xs - 24.0, y0 - 3.0, z0 + 1.0), 3.3, 2.8)
+        g = S.smax(g, -canal, 1.0)
+        f[m] = g
+        return f
+
+    def tragus_center(self) -> np.ndarray:
+        return np.array([self.ear_x + 1.0, self.a.ear_y - 6.5, self.a.ear_z + 0.5])
+
+    def _tragus(self, ax, y, z):
+        c = self.tragus_center()
+        return S.ellipsoid(ax, y, z, c, (4.5, 4.0, 6.0))
+
+    @staticmethod
+    def _rim(u, v, w, cu, cv, ru, rv, w0, rad, arc):
+        pu, pv = (u - F32(cu)) / F32(ru), (v - F32(cv)) / F32(rv)
+        rho = np.sqrt(pu * pu + pv * pv)
+        grad = np.sqrt((pu / F32(ru)) ** 2 + (pv / F32(rv)) ** 2) / np.maximum(rho, F32(1e-6))
+        d_in = (rho - 1.0) / np.maximum(grad, F32(1e-6))
+        phi = np.arctan2(pv, pu)
+        taper = S.smoothstep(arc[0] - 0.1, arc[0] + 0.4, phi) * (1.0 - S.smoothstep(arc[1] - 0.4, arc[1] + 0.1, phi))
+        return np.sqrt(d_in * d_in + (w - F32(w0)) ** 2) - F32(rad) * taper - F32(0.05)
+
+    # ----------------------------------------------------------------- bone and brain
+    def z_base(self, y):
+        """Height of the cranial floor (anterior, middle, posterior fossa) as a function of y."""
+        a = self.a
+        return (F32(a.eye_z + 12) - F32(30) * S.smoothstep(-45, -25, y) - F32(18) * S.smoothstep(0, 18, y))
+
+    def vault(self, x, y, z):
+        """Outer surface of the cranial vault and skull base block."""
+        a = self.a
+        r = tuple(ri - a.scalp_mm for ri in self.cr_r)
+        f = S.ellipsoid(x, y, z, self.cr_c, r)
+        f = S.smax(f, (self.z_base(y) - F32(12)) - z, 3.0)
+        # foramen magnum
+        fm = S.capsule(x, y, z, (0, 22, -60), (0, 22, -5), 15.0)
+        return S.smax(f, -fm, 2.0)
+
+    def intracranial(self, x, y, z):
+        a = self.a
+        r = tuple(ri - a.scalp_mm - a.skull_mm for ri in self.cr_r)
+        f = S.ellipsoid(x, y, z, self.cr_c, r)
+        return S.smax(f, self.z_base(y) - z, 4.0)
+
+    def brain(self, x, y, z):
+        return self.intracranial(x, y, z) + F32(1.5)
+
+    def face_bone(self, x, y, z):
+        """Facial skeleton: a bone layer 4-6 mm under the facial skin, with orbits and the nasal aperture."""
+        s = self.a.scale
+        ax = np.abs(x)
+        ex, ey, ez = self.eye_c
+        region = S.ellipsoid(x, y, z, (0, -40 * s, -5), (self.cr_r[0] * 0.85, 55 * s, 48 * s))
+        f = S.smax(self._base(x, y, z) + F32(5.0), region, 4.0)
+        orbit = S.ellipsoid(ax, y, z, (ex, ey + 6, ez), (17, 22, 16))
+        f = S.smax(f, -orbit, 2.0)
+        aperture = S.ellipsoid(x, y, z, (0, ey - 18, ez - 32), (11, 16, 15))
+        f = S.smax(f, -aperture, 2.0)
+        # mandible: a U-shaped bar under the lower face
+        mand = S.smax(self._base(x, y, z) + F32(6.0),
+                      S.ellipsoid(x, y, z, (0, -40 * s, -60 * s), (self.cr_r[0] * 0.72, 48 * s, 16)), 3.0)
+        mand = S.smax(mand, -S.ellipsoid(x, y, z, (0, -28 * s, -56 * s), (self.cr_r[0] * 0.55, 44 * s, 30)), 2.0)
+        f = S.smin(f, mand, 2.0)
+        return f
+
+    def temporal_bone(self, x, y, z):
+        ax = np.abs(x)
+        xs = self.ear_x
+        return S.ellipsoid(ax, y, z, (xs - 28, self.a.ear_y + 4, self.a.ear_z - 4), (20, 18, 11))
+
+    def sinuses(self, x, y, z):
+        s = self.a.scale
+        ax = np.abs(x)
+        ex, ey, ez = self.eye_c
+        maxi = S.ellipsoid(ax, y, z, (ex - 8, ey + 2, ez - 30), (12, 15, 13))
+        nasal = S.ellipsoid(x, y, z, (0, ey + 5, ez - 25), (8, 26, 17))
+        ethm = S.ellipsoid(x, y, z, (0, ey + 8, ez + 2), (9, 16, 9))
+        front = S.ellipsoid(x, y, z, (0, -80 * s, ez + 32), (12, 5, 8))
+        f = S.smin(S.smin(maxi, nasal, 3.0), S.smin(ethm, front, 1.0), 2.0)
+        return f
+
+    def orbit_fat(self, x, y, z):
+        ax = np.abs(x)
+        ex, ey, ez = self.eye_c
+        return S.ellipsoid(ax, y, z, (ex, ey + 6, ez), (15.5, 20, 14.5))
+
+    def eyeball(self, x, y, z):
+        return S.sphere(np.abs(x), y, z, self.eye_c, self.R_eye)
+
+    def lens(self, x, y, z):
+        ex, ey, ez = self.eye_c
+        return S.ellipsoid(np.abs(x), y, z, (ex, ey - self.R_eye + 3.2, ez), (4.5, 2.0, 4.5))
+
+    # ventricles: lateral ventricles, third ventricle and the two interventricular foramina (Monro)
+    def monro(self) -> np.ndarray:
+        """Left foramen of Monro (head coordinates)."""
+        return np.array([4.0, -14.0 + self.cr_c[1] - 6.0, 41.0 + self.cr_c[2] - 38.0])
+
+    def ventricles(self, x, y, z):
+        ax = np.abs(x)
+        m = self.monro()
+        oy, oz = m[1] + 14.0, m[2] - 41.0
+        fh = S.rotated_ellipsoid(ax, y, z, (11, -28 + oy, 50 + oz), (5.5, 15, 8.0), S.rot_x(-20))
+        body = S.ellipsoid(ax, y, z, (13, 8 + oy, 56 + oz), (6.0, 26, 6.5))
+        atr = S.ellipsoid(ax, y, z, (21, 36 + oy, 44 + oz), (7, 11, 12))
+        occ = S.capsule(ax, y, z, (22, 38 + oy, 42 + oz), (16, 58 + oy, 40 + oz), 4.0, 1.5)
+        temp = S.polyline_tube(ax, y, z, [(22, 38 + oy, 38 + oz), (28, 25 + oy, 22 + oz), (28, 4 + oy, 14 + oz)],
+                               [4.0, 3.2, 2.5])
+        lat = S.smin(S.smin(S.smin(fh, body, 4.0), S.smin(atr, occ, 3.0), 4.0), temp, 3.0)
+        third = S.ellipsoid(x, y, z, (0, -2 + oy, 31 + oz), (2.4, 17, 9))
+        foramen = S.capsule(ax, y, z, (10.5, m[1], m[2] + 4.5), (0.0, m[1] + 1, m[2] - 4.0), 2.3)
+        return np.minimum(np.minimum(lat, third), foramen)
+
+    def vessels(self, x, y, z):
+        """Contrast-filled vessels: middle cerebral arteries (Sylvian fissures), anterior cerebral
+        arteries (midline), superior sagittal sinus."""
+        ax = np.abs(x)
+        cy, cz = self.cr_c[1], self.cr_c[2]
+        mca = S.polyline_tube(ax, y, z, [(3, -16, 22), (16, -14, 24), (32, -10, 28), (46, -4, 34),
+                                         (54, 6, 44)], [2.0, 1.8, 1.6, 1.4, 1.1])
+        aca = S.polyline_tube(ax, y, z, [(2.0, -16, 22), (2.0, -34, 34), (2.0, -40, 52), (2.0, -30, 74),
+                                         (2.0, -10, 86), (2.0, 20, 88)], [1.4, 1.3, 1.2, 1.1, 1.0, 0.9])
+        r_in = tuple(ri - self.a.scalp_mm - self.a.skull_mm - 4.0 for ri in self.cr_r)
+        angs = np.radians(np.linspace(-20, 200, 12))
+        sss_pts = [(0.0, cy - r_in[1] * np.cos(t), cz + r_in[2] * np.sin(t)) for t in angs]
+        sss = S.polyline_tube(x, y, z, sss_pts, 3.5)
+        return np.minimum(np.minimum(mca, aca), sss)
+
+    def haematoma_field(self, x, y, z):
+        c, r = self.haematoma
+        return S.smax(S.sphere(x, y, z, c, r), self.brain(x, y, z), 1.0)

@@ -1,0 +1,127 @@
+"""The app's built-in demo cases: the head phantom and the phantom skull, generated once and cached.
+
+The cache lives in :func:`misen_app.paths.cache_dir` as ``.npz`` files (int16 HU, uint8 labels,
+geometry) plus the ground truth as JSON, keyed by the phantom version and parameters, so a new phantom
+version regenerates automatically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from misen_app import paths
+from misen_app.core.volume import Volume
+from misen_app.pipelines.progress import CancelToken, ProgressFn, report, sub_progress
+
+
+def demo_head_params():
+    """Parameters of the demo head phantom (the defaults: 0.5 mm, 512x512, eyes open)."""
+    from misen_app.phantoms.head import HeadPhantomParams
+
+    return HeadPhantomParams()
+
+
+def _key(kind: str, version: str, params: dict) -> str:
+    h = hashlib.sha256(json.dumps({"kind": kind, "version": version, "params": params},
+                                  sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return f"{kind}_{h}"
+
+
+def _save(path: Path, volume: Volume, labels: np.ndarray | None, extras_json: dict) -> None:
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    arrays = {"hu": np.clip(np.round(volume.array), -32768, 32767).astype(np.int16),
+              "voxel_to_lps": volume.voxel_to_lps,
+              "extras": np.frombuffer(json.dumps(extras_json).encode(), dtype=np.uint8)}
+    if labels is not None:
+        arrays["labels"] = labels.astype(np.uint8)
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    tmp.replace(path)
+
+
+def _load(path: Path):
+    with np.load(path) as z:
+        hu = z["hu"]
+        m = z["voxel_to_lps"]
+        labels = z["labels"] if "labels" in z.files else None
+        extras = json.loads(bytes(z["extras"]).decode())
+    return hu, m, labels, extras
+
+
+def load_demo_case(progress: ProgressFn | None = None, cancel: CancelToken | None = None,
+                   params=None) -> tuple[Volume, dict[str, Any]]:
+    """The demo head phantom as ``(Volume, extras)``; generated on first use, then read from the cache.
+
+    ``extras``: ``ground_truth`` (as ``ground_truth.json``), ``labels`` (uint8 array like the volume),
+    ``label_names`` ({int: name}), ``kind`` = ``"head_phantom"``, ``cache_path``.
+    """
+    from misen_app.phantoms.head import PHANTOM_VERSION, generate_head_phantom
+
+    params = params or demo_head_params()
+    path = paths.cache_dir() / (_key("head_phantom", PHANTOM_VERSION, params.to_dict()) + ".npz")
+    if path.is_file():
+        try:
+            report(progress, 0.1, "reading cached demo phantom")
+            hu, m, labels, ex = _load(path)
+            vol = Volume(hu, m, metadata=ex.get("metadata", {}))
+            report(progress, 1.0, "demo phantom loaded")
+            return vol, _extras(ex, labels, path)
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)
+    ph = generate_head_phantom(params, progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
+    report(progress, 0.92, "caching demo phantom")
+    ex = {"ground_truth": ph.ground_truth, "label_names": {str(k): v for k, v in ph.label_names.items()},
+          "metadata": ph.volume.metadata}
+    _save(path, ph.volume, ph.labels, ex)
+    report(progress, 1.0, "demo phantom ready")
+    vol = Volume(np.clip(np.round(ph.volume.array), -32768, 32767).astype(np.int16), ph.volume.voxel_to_lps,
+                 metadata=dict(ph.volume.metadata))
+    return vol, _extras(ex, ph.labels, path)
+
+
+def _extras(ex: dict, labels, path: Path, kind: str = "head_phantom") -> dict[str, Any]:
+    out = {"ground_truth": ex["ground_truth"], "labels": labels,
+           "label_names": {int(k): v for k, v in ex.get("label_names", {}).items()},
+           "kind": kind, "cache_path": str(path)}
+    for key in ("markers_ct", "markers_cmm", "marker_ids", "marker_roles"):
+        if key in ex:
+            out[key] = ex[key]
+    return out
+
+
+def load_skull_case(progress: ProgressFn | None = None, cancel: CancelToken | None = None,
+                    ) -> tuple[Volume, dict[str, Any]]:
+    """The phantom skull CT (thesis 3.6.7) as ``(Volume, extras)``, cached like the demo head.
+
+    ``extras``: ``ground_truth``, ``labels``, ``label_names``, ``kind`` = ``"skull_phantom"``,
+    ``marker_ids``, ``marker_roles``, ``markers_ct`` (N, 3 true CT/LPS centres) and ``markers_cmm``
+    (N, 3 coordinate-measuring-machine positions).
+    """
+    from misen_app.phantoms.skull import SKULL_VERSION, SkullPhantomParams, generate_skull_phantom
+
+    params = SkullPhantomParams()
+    path = paths.cache_dir() / (_key("skull_phantom", SKULL_VERSION, params.to_dict()) + ".npz")
+    if path.is_file():
+        try:
+            report(progress, 0.1, "reading cached phantom skull")
+            hu, m, labels, ex = _load(path)
+            vol = Volume(hu, m, metadata=ex.get("metadata", {}))
+            report(progress, 1.0, "phantom skull loaded")
+            return vol, _extras(ex, labels, path, kind="skull_phantom")
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)
+    sk = generate_skull_phantom(params, progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
+    ex = {"ground_truth": sk.ground_truth, "label_names": {str(k): v for k, v in sk.label_names.items()},
+          "metadata": sk.volume.metadata, "markers_ct": sk.markers_ct.tolist(),
+          "markers_cmm": sk.markers_cmm.tolist(), "marker_ids": list(sk.marker_ids),
+          "marker_roles": list(sk.marker_roles)}
+    _save(path, sk.volume, sk.labels, ex)
+    report(progress, 1.0, "phantom skull ready")
+    vol = Volume(np.clip(np.round(sk.volume.array), -32768, 32767).astype(np.int16), sk.volume.voxel_to_lps,
+                 metadata=dict(sk.volume.metadata))
+    return vol, _extras(ex, sk.labels, path, kind="skull_phantom")

@@ -1,0 +1,219 @@
+"""Block-sparse rasterisation of layered implicit surfaces into a CT volume with partial-volume effects.
+
+A phantom is a list of *fields* (signed distance functions of head coordinates, mm, negative inside)
+and an ordered list of *layers* ("paint region ``field < -depth`` with ``hu`` and ``label``"); a
+later layer overrides an earlier one where it is present. Rasterising into a scanner grid:
+
+1. The grid is cut into cubic blocks of ``block`` voxels. Every field is evaluated at the block
+   centres only. As the fields are distance bounds, ``|f(centre)| > margin`` (half the block diagonal
+   times a safety factor plus the ramp) proves the block lies wholly inside or outside that layer.
+2. Per block, the last layer that covers the block completely fixes a constant; only blocks where a
+   later layer has a boundary ("mixed" blocks, a few percent of the volume) are evaluated per voxel.
+3. Partial volume: per voxel the occupancy of a layer is the fraction of the voxel's box inside the
+   surface, approximated analytically from the signed distance: ``o = clip(1/2 - f / w, 0, 1)`` with
+   ``w`` the extent of the voxel box along the surface normal (``w = spacing`` for isotropic voxels,
+   from the field's finite-difference gradient for anisotropic ones). A layer blends
+   ``v <- v + o (hu - v)``; the label is the layer's wherever ``o >= 1/2``.
+   Alternatively ``supersampling = n`` averages hard occupancies at ``n^3`` sub-voxel points (the
+   slow reference path used by ``misen bench phantom``).
+
+This is hand-written because no library rasterises CSG distance fields with anti-aliasing into an
+arbitrary oblique grid; the result agrees with supersampling to a few HU (see tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report
+
+FieldFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Layer:
+    """Paint ``hu``/``label`` where ``fields[field](p) < -depth`` (``depth`` mm below that surface)."""
+
+    name: str
+    label: int
+    hu: float
+    field: str
+    depth: float = 0.0
+
+
+@dataclass(frozen=True)
+class RasterStats:
+    n_blocks: int
+    n_mixed_blocks: int
+    field_voxel_evaluations: dict
+
+
+def _voxel_offsets(block: int) -> np.ndarray:
+    """(block^3, 3) offsets (i, j, k) inside a block, in (k, j, i) C order."""
+    r = np.arange(block)
+    kk, jj, ii = np.meshgrid(r, r, r, indexing="ij")
+    return np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1).astype(np.float64)
+
+
+def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head: np.ndarray,
+              shape_kji: tuple[int, int, int], *, background_hu: float = -1000.0, background_label: int = 0,
+              block: int = 8, supersampling: int = 1, lipschitz: float = 1.35,
+              progress: ProgressFn | None = None, cancel: CancelToken | None = None,
+              ) -> tuple[np.ndarray, np.ndarray, RasterStats]:
+    """Rasterise ``layers`` into a ``shape_kji`` float32 HU array and a uint8 label array.
+
+    ``voxel_to_head`` (4x4) maps voxel index (i, j, k, 1) to head coordinates (mm), the frame the
+    fields are written in.
+    """
+    K, J, I = (int(s) for s in shape_kji)
+    B = int(block)
+    if B < 2:
+        raise ValueError("block must be >= 2 voxels")
+    ss = max(1, int(supersampling))
+    A = np.asarray(voxel_to_head, dtype=np.float64)
+    step = A[:3, :3]                      # columns: head-frame step of i, j, k
+    h = np.linalg.norm(step, axis=0)      # voxel size along i, j, k
+    nbk, nbj, nbi = -(-K // B), -(-J // B), -(-I // B)
+    nblocks = nbk * nbj * nbi
+    bk, bj, bi = np.meshgrid(np.arange(nbk), np.arange(nbj), np.arange(nbi), indexing="ij")
+    bidx = np.stack([bi.ravel(), bj.ravel(), bk.ravel()], axis=1).astype(np.float64) * B  # block origins ijk
+    centres = (bidx + (B - 1) / 2.0) @ step.T + A[:3, 3]
+    half_diag = 0.5 * float(np.linalg.norm(step @ np.full(3, B, dtype=float)))
+    half_diag = 0.5 * float(np.sqrt(np.sum((B * h) ** 2)))
+    anisotropic = float(h.max() / h.min()) > 1.05
+    w_iso = float(h.mean())
+    w_max = float(np.sqrt(np.sum(h ** 2)))
+    margin = lipschitz * half_diag + w_max + 0.5
+
+    used_fields = sorted({ly.field for ly in layers})
+    cx, cy, cz = (centres[:, a].astype(np.float32) for a in range(3))
+    centre_vals = {name: np.asarray(fields[name](cx, cy, cz), dtype=np.float32) for name in used_fields}
+    report(progress, 0.03, "classifying blocks")
+    check_cancel(cancel)
+
+    nl = len(layers)
+    inside = np.zeros((nl, nblocks), dtype=bool)
+    boundary = np.zeros((nl, nblocks), dtype=bool)
+    for li, ly in enumerate(layers):
+        v = centre_vals[ly.field] + np.float32(ly.depth)
+        inside[li] = v < -margin
+        boundary[li] = np.abs(v) <= margin
+    # last layer covering each block completely (-1 = none)
+    top = np.full(nblocks, -1, dtype=np.int64)
+    for li in range(nl):
+        top[inside[li]] = li
+    hu_table = np.array([background_hu] + [ly.hu for ly in layers], dtype=np.float32)
+    lab_table = np.array([background_label] + [ly.label for ly in layers], dtype=np.uint8)
+    const_hu = hu_table[top + 1]
+    const_lab = lab_table[top + 1]
+    active = boundary & (np.arange(nl)[:, None] > top[None, :])
+    mixed = np.flatnonzero(active.any(axis=0))
+    n_mixed = len(mixed)
+    pos_in_mixed = np.full(nblocks, -1, dtype=np.int64)
+    pos_in_mixed[mixed] = np.arange(n_mixed)
+    nvox = B ** 3
+    fine = np.repeat(const_hu[mixed][:, None], nvox, axis=1) if n_mixed else np.zeros((0, nvox), np.float32)
+    fine_lab = np.repeat(const_lab[mixed][:, None], nvox, axis=1) if n_mixed else np.zeros((0, nvox), np.uint8)
+    offsets = _voxel_offsets(B)
+
+    if ss > 1:
+        sub = (np.arange(ss) + 0.5) / ss - 0.5
+        sk, sj, si = np.meshgrid(sub, sub, sub, indexing="ij")
+        sub_offsets = np.stack([si.ravel(), sj.ravel(), sk.ravel()], axis=1)
+    else:
+        sub_offsets = np.zeros((1, 3))
+    label_pass = int(np.argmin(np.linalg.norm(sub_offsets, axis=1)))
+
+    # which mixed blocks each field must be evaluated on
+    field_blocks: dict[str, np.ndarray] = {}
+    for name in used_fields:
+        sel = np.zeros(nblocks, dtype=bool)
+        for li, ly in enumerate(layers):
+            if ly.field == name:
+                sel |= active[li]
+        field_blocks[name] = np.flatnonzero(sel)
+    evals = {name: int(len(b) * nvox * len(sub_offsets)) for name, b in field_blocks.items()}
+    total_work = max(1, sum(evals.values()))
+    done_work = 0
+    last_use = {ly.field: li for li, ly in enumerate(layers)}
+
+    acc = np.zeros_like(fine) if ss > 1 else None
+    for pi, so in enumerate(sub_offsets):
+        cur = fine.copy() if ss > 1 else fine
+        cur_lab = fine_lab.copy() if ss > 1 else fine_lab
+        cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for li, ly in enumerate(layers):
+            check_cancel(cancel)
+            blocks_l = np.flatnonzero(active[li])
+            if len(blocks_l) == 0:
+                continue
+            if ly.field not in cache:
+                fb = field_blocks[ly.field]
+                vals = np.empty((len(fb), nvox), dtype=np.float32)
+                chunk = max(1, 2_000_000 // nvox)
+                fn = fields[ly.field]
+                for c0 in range(0, len(fb), chunk):
+                    check_cancel(cancel)
+                    cb = fb[c0:c0 + chunk]
+                    ijk = (bidx[cb][:, None, :] + offsets[None, :, :] + so[None, None, :]).reshape(-1, 3)
+                    p = ijk @ step.T + A[:3, 3]
+                    px, py, pz = (p[:, a].astype(np.float32) for a in range(3))
+                    vals[c0:c0 + len(cb)] = np.asarray(fn(px, py, pz), dtype=np.float32).reshape(len(cb), nvox)
+                    done_work += len(cb) * nvox
+                    report(progress, 0.05 + 0.9 * done_work / total_work, f"evaluating {ly.field}")
+                if ss == 1 and anisotropic:
+                    v4 = vals.reshape(-1, B, B, B)
+                    gk, gj, gi = np.gradient(v4, axis=(1, 2, 3))
+                    w = np.sqrt(gk * gk + gj * gj + gi * gi).reshape(len(fb), nvox)
+                    np.maximum(w, np.float32(1e-3), out=w)
+                else:
+                    w = None
+                pos = np.full(nblocks, -1, dtype=np.int64)
+                pos[fb] = np.arange(len(fb))
+                cache[ly.field] = (vals, pos, w)
+            vals, pos, w = cache[ly.field]
+            rows = pos[blocks_l]
+            f = vals[rows] + np.float32(ly.depth)
+            if ss > 1:
+                o = (f < 0).astype(np.float32)
+            elif w is None:
+                o = np.clip(0.5 - f / np.float32(w_iso), 0.0, 1.0)
+            else:
+                o = np.clip(0.5 - f / w[rows], 0.0, 1.0)
+            mrows = pos_in_mixed[blocks_l]
+            cur[mrows] += o * (np.float32(ly.hu) - cur[mrows])
+            if ss == 1 or pi == label_pass:
+                lab = cur_lab[mrows]
+                lab[o >= 0.5] = ly.label
+                cur_lab[mrows] = lab
+            if last_use[ly.field] == li:
+                del cache[ly.field]
+        if ss > 1:
+            acc += cur
+            if pi == label_pass:
+                fine_lab = cur_lab
+    if ss > 1:
+        fine = acc / np.float32(len(sub_offsets))
+
+    report(progress, 0.96, "assembling volume")
+    out = np.empty((nblocks, nvox), dtype=np.float32)
+    out[:] = const_hu[:, None]
+    out_lab = np.empty((nblocks, nvox), dtype=np.uint8)
+    out_lab[:] = const_lab[:, None]
+    if n_mixed:
+        out[mixed] = fine
+        out_lab[mixed] = fine_lab
+    del fine, fine_lab
+
+    def _unblock(a):
+        a = a.reshape(nbk, nbj, nbi, B, B, B).transpose(0, 3, 1, 4, 2, 5)
+        return np.ascontiguousarray(a.reshape(nbk * B, nbj * B, nbi * B)[:K, :J, :I])
+
+    hu = _unblock(out)
+    del out
+    labels = _unblock(out_lab)
+    stats = RasterStats(n_blocks=int(nblocks), n_mixed_blocks=int(n_mixed), field_voxel_evaluations=evals)
+    return hu, labels, stats
