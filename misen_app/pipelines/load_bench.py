@@ -144,6 +144,8 @@ def _peak_rss_mb() -> float:
 def _child(reader: str, folder: str, dump: str | None) -> dict:
     """One timed load in this (fresh) process."""
     if reader == "misen":
+        import pydicom  # noqa: F401 - library import is not load time (SimpleITK is imported too)
+
         from misen_app.io.loader import load_volume
 
         before = _current_rss_mb()

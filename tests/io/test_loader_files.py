@@ -51,7 +51,9 @@ def test_missing_pixel_data_reported(tmp_path, dicom_factory):
     _, paths = _axial(f, tmp_path)
     ds = pydicom.dcmread(paths[0])
     del ds.PixelData
-    ds.SOPInstanceUID = ds.SOPInstanceUID + ".1"
+    from pydicom.uid import generate_uid
+
+    ds.SOPInstanceUID = generate_uid()
     ds.save_as(tmp_path / "nopixels.dcm")
     ds2 = pydicom.dcmread(paths[1])
     del ds2.ImagePositionPatient

@@ -1,0 +1,78 @@
+"""The SQLite study index: what is stored, thumbnails, removal; no pixel data copied."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from misen_app.io.loader import scan_path
+from misen_app.io.study_index import StudyIndex, make_thumbnail_png
+
+
+def test_index_add_list_remove(tmp_path, dicom_factory):
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(5) * 2.5),
+                   rows=40, cols=30, description="head axial")
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 1, 0), np.arange(3) * 3.0),
+                   iop=(1, 0, 0, 0, 0, -1), names=[f"c{k}.dcm" for k in range(3)], description="coronal")
+    scan = scan_path(tmp_path / "a")
+    db = tmp_path / "idx" / "studies.sqlite"
+    index = StudyIndex(db)
+    ids = index.add_scan(scan)
+    assert len(ids) == 2
+    rows = {r["description"]: r for r in index.list_series()}
+    axial = rows["head axial"]
+    assert axial["patient_name"] == "TEST^PATIENT" and axial["patient_id"] == "ID0001"
+    assert axial["modality"] == "CT" and axial["n_slices"] == 5 and axial["study_date"] == "20261213"
+    assert (axial["rows"], axial["columns"]) == (40, 30)
+    assert axial["pixel_spacing"] == [1.0, 1.0]
+    assert axial["slice_spacing_min"] == pytest.approx(2.5) and axial["slice_spacing_max"] == pytest.approx(2.5)
+    assert axial["source_path"] == str(tmp_path / "a")
+    png = axial["thumbnail_png"]
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    import cv2
+
+    thumb = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert thumb.shape == (40, 30)  # small slices are not upscaled
+    # No pixel data copied: the only stored image is the thumbnail.
+    import sqlite3
+
+    with sqlite3.connect(db) as con:
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+        blob_cols = [r[1] for r in con.execute("PRAGMA table_info(series)") if r[2] == "BLOB"]
+    assert tables == ["series"] and blob_cols == ["thumbnail_png"]
+    # Re-adding the same scan refreshes, not duplicates.
+    index.add_scan(scan)
+    assert len(index.list_series()) == 2
+    assert index.get(ids[0])["stack_id"] == ids[0]
+    assert index.remove(axial["study_instance_uid"]) == 1
+    assert [r["description"] for r in StudyIndex(db).list_series()] == ["coronal"]
+
+
+def test_index_default_location_is_data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "d"))
+    index = StudyIndex()
+    assert index.db_path == tmp_path / "d" / "studies.sqlite" and index.db_path.is_file()
+
+
+def test_thumbnail_window_and_size():
+    hu = np.full((512, 256), -1000.0)
+    hu[:, 128:] = 40.0  # level -> mid grey
+    png = make_thumbnail_png(hu)
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (128, 64)
+    assert img[:, :30].max() == 0 and abs(int(img[:, 40:].mean()) - 127) <= 1
+    with pytest.raises(ValueError):
+        make_thumbnail_png(np.zeros(5))
+
+
+def test_patient_name_not_logged(tmp_path, dicom_factory, caplog):
+    import logging
+
+    f = dicom_factory
+    f.write_series(tmp_path / "s", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(3) * 2.0))
+    with caplog.at_level(logging.DEBUG):
+        StudyIndex(tmp_path / "x.sqlite").add_scan(scan_path(tmp_path / "s"))
+    assert "TEST^PATIENT" not in caplog.text and "ID0001" not in caplog.text
