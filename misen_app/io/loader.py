@@ -898,8 +898,6 @@ def _read_stack(slices: list[SliceInfo], out: np.ndarray, progress: ProgressFn |
 def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
               cancel: CancelToken | None) -> np.ndarray:
     """Resample the sorted original slices onto ``info``'s output grid (see the module docstring)."""
-    from scipy import ndimage
-
     s0 = info.slices[0]
     r = _unit(np.asarray(s0.orientation[:3], float))
     c = _unit(np.asarray(s0.orientation[3:], float))
@@ -914,22 +912,63 @@ def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
     nk, nj, ni = info.shape
     out = np.empty(info.shape, dtype=np.float32)
     fill = float(stack.min()) if stack.size else 0.0
-    jj, ii = np.meshgrid(np.arange(nj, dtype=float), np.arange(ni, dtype=float), indexing="ij")
-    base = to_orig[:, 0, None, None] * ii + to_orig[:, 1, None, None] * jj + to_orig[:, 3, None, None]
     n_orig = stack.shape[0]
-    src = stack if stack.dtype == np.float32 else stack.astype(np.float32)
+    k_index = np.arange(n_orig, dtype=float)
     # Output voxels up to one output step beyond the first/last slice (and half a pixel beyond the image
     # edge) take the nearest edge value, so that points on the outer slices are interpolated from data
     # on both sides; farther out they get the fill value (the stack's minimum, i.e. air/padding).
     margin_t = float(np.linalg.norm(info.voxel_to_lps[:3, 2])) * (1 + 1e-6)
     tol = 0.5
+
+    # Fast path (gantry tilt about the row axis, gaps): output columns and rows coincide with original
+    # ones (i = i' + a, j = j' + b with integers a, b), so only the interpolation along s remains:
+    # a gather of the two neighbouring slices per output voxel.
+    a_ij = to_orig[:2, :3]
+    off = to_orig[:2, 3]
+    if np.allclose(a_ij, [[1, 0, 0], [0, 1, 0]], atol=1e-6) and np.allclose(off, np.round(off), atol=1e-4):
+        oi, oj = (int(v) for v in np.round(off))
+        i_src = np.arange(ni) + oi
+        j_src = np.arange(nj) + oj
+        ok_i = (i_src >= 0) & (i_src < s0.columns)
+        ok_j = (j_src >= 0) & (j_src < s0.rows)
+        i_cl = np.clip(i_src, 0, s0.columns - 1)[None, :]
+        j_cl = np.clip(j_src, 0, s0.rows - 1)[:, None]
+        ok_ij = ok_j[:, None] & ok_i[None, :]
+        ti, tj, tk, t0 = to_orig[2]
+        use_i = abs(ti) > 1e-12
+        ii = np.arange(ni, dtype=float)[None, :] if use_i else np.zeros((1, 1))
+        jj = np.arange(nj, dtype=float)[:, None]
+        for k in range(nk):
+            if k % 8 == 0:
+                check_cancel(cancel)
+                report(progress, k / nk, f"resampling {k}/{nk}")
+            t_o = ti * ii + tj * jj + tk * k + t0  # (nj, 1) or (nj, ni)
+            kf = np.interp(t_o, t_k, k_index)
+            k0 = np.minimum(np.floor(kf).astype(np.intp), max(n_orig - 2, 0))
+            w = (kf - k0).astype(np.float32)
+            k1 = np.minimum(k0 + 1, n_orig - 1)
+            v0 = stack[k0, j_cl, i_cl].astype(np.float32)
+            v1 = stack[k1, j_cl, i_cl].astype(np.float32)
+            vals = v0 + w * (v1 - v0)
+            inside = ok_ij & (t_o >= t_k[0] - margin_t) & (t_o <= t_k[-1] + margin_t)
+            vals[~inside] = fill
+            out[k] = vals
+        report(progress, 1.0, "resampled")
+        return out
+
+    # General case (any shear): trilinear interpolation in the original (slice, row, column) index space.
+    from scipy import ndimage
+
+    jj, ii = np.meshgrid(np.arange(nj, dtype=float), np.arange(ni, dtype=float), indexing="ij")
+    base = to_orig[:, 0, None, None] * ii + to_orig[:, 1, None, None] * jj + to_orig[:, 3, None, None]
+    src = stack if stack.dtype == np.float32 else stack.astype(np.float32)
     for k in range(nk):
         if k % 4 == 0:
             check_cancel(cancel)
             report(progress, k / nk, f"resampling {k}/{nk}")
         coords = base + to_orig[:, 2, None, None] * k
         i_o, j_o, t_o = coords
-        kf = np.interp(t_o, t_k, np.arange(n_orig, dtype=float))
+        kf = np.interp(t_o, t_k, k_index)
         inside = ((t_o >= t_k[0] - margin_t) & (t_o <= t_k[-1] + margin_t) & (i_o >= -tol)
                   & (i_o <= s0.columns - 1 + tol)
                   & (j_o >= -tol) & (j_o <= s0.rows - 1 + tol))
