@@ -15,8 +15,9 @@ from misen_app.io.loader import load_volume, scan_path
 ATOL_HU = 0.3  # storage quantisation: slope 0.5 -> rounding error <= 0.25 HU
 
 
-def _random_points_in_slab(positions, iop, spacing, rows, cols, n, rng, t_margin=0.0):
-    """Random LPS points inside the slab spanned by the slices (between first and last slice)."""
+def _random_points_in_slab(positions, iop, spacing, rows, cols, n, rng, t_margin=0.0, px_margin=0.0):
+    """Random LPS points inside the slab spanned by the slices (between first and last slice), at least
+    ``t_margin`` mm from the outer slices and ``px_margin`` pixels from the image edges."""
     pos = np.asarray(positions, float)
     r, c = np.asarray(iop[:3], float), np.asarray(iop[3:], float)
     order = np.argsort(pos @ np.cross(r, c))
@@ -24,8 +25,8 @@ def _random_points_in_slab(positions, iop, spacing, rows, cols, n, rng, t_margin
     s = pos[-1] - pos[0]
     length = np.linalg.norm(s)
     s = s / length
-    i = rng.uniform(0, cols - 1, n)
-    j = rng.uniform(0, rows - 1, n)
+    i = rng.uniform(px_margin, cols - 1 - px_margin, n)
+    j = rng.uniform(px_margin, rows - 1 - px_margin, n)
     t = rng.uniform(t_margin, length - t_margin, n)
     return pos[0] + i[:, None] * spacing[1] * r + j[:, None] * spacing[0] * c + t[:, None] * s
 
@@ -205,3 +206,40 @@ def test_mixed_sizes_in_one_series_split(tmp_path, dicom_factory):
     assert all("split into 2 stacks" in " ".join(s.warnings) for s in scan.series)
     assert load_volume(tmp_path, series_uid=uid).shape == (6, 12, 10)
     assert load_volume(tmp_path, series_uid=f"{uid}#2").shape == (2, 6, 6)
+
+
+def test_sheared_stack_along_both_axes(tmp_path, dicom_factory):
+    """A stack sheared along rows and columns (general trilinear path), oblique orientation."""
+    f = dicom_factory
+    rot = f.rotation((1.0, 2.0, 0.5), 25.0)
+    r, c = rot[:, 0], rot[:, 1]
+    n = np.cross(r, c)
+    s = n + 0.25 * r - 0.3 * c
+    s /= np.linalg.norm(s)
+    iop = (*r, *c)
+    pos = f.positions_along((3.0, -4.0, 5.0), s, np.arange(8) * 2.0)
+    f.write_series(tmp_path, pos, iop=iop, rows=14, cols=12)
+    info = scan_path(tmp_path).series[0]
+    expected_tilt = np.degrees(np.arccos(s @ n))
+    assert info.gantry_tilt_deg == pytest.approx(expected_tilt, abs=1e-3) and info.resample
+    vol = load_volume(tmp_path)
+    np.testing.assert_allclose(vol.direction[:, 2], s, atol=1e-9)
+    np.testing.assert_allclose(vol.direction.T @ vol.direction, np.eye(3), atol=1e-9)
+    # Away from the slab's edges, which cut the output grid obliquely (edge voxels hold edge values).
+    _check_linear(vol, _random_points_in_slab(pos, iop, (1, 1), 14, 12, 300, np.random.default_rng(9),
+                                              t_margin=2.0, px_margin=1.5), f.linear_field)
+
+
+def test_progress_and_cancel(tmp_path, dicom_factory):
+    from misen_app.pipelines.progress import CancelToken, Cancelled
+
+    f = dicom_factory
+    f.write_series(tmp_path, f.positions_along((0, 0, 0), (0, 0, 1), np.arange(20) * 1.0))
+    seen = []
+    load_volume(tmp_path, progress=lambda frac, msg: seen.append(frac))
+    assert seen and seen[-1] == 1.0 and all(0.0 <= v <= 1.0 for v in seen)
+    assert all(b >= a - 1e-9 for a, b in zip(seen, seen[1:]))
+    token = CancelToken()
+    token.cancel()
+    with pytest.raises(Cancelled):
+        load_volume(tmp_path, cancel=token)
