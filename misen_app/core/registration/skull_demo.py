@@ -98,7 +98,9 @@ def detected(volume=None, extras: dict | None = None, fiducials=FIDUCIALS, thres
     out["pairing_rms"] = pairing.rms_mm
     out["warnings"] = list(out["warnings"]) + list(det.warnings) + list(pairing.warnings)
     truth = None
-    if isinstance(gt, dict):
+    if extras.get("markers_ct") is not None and extras.get("marker_ids") is not None:
+        truth = {str(k): v for k, v in zip(extras["marker_ids"], extras["markers_ct"])}
+    elif isinstance(gt, dict):
         truth = gt.get("markers") or gt.get("markers_lps")
     if isinstance(truth, dict):
         err = {}

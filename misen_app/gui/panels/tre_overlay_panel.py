@@ -1,0 +1,350 @@
+"""FLE/TRE overlay panel: predicted TRE isocontours (user-chosen levels) over the three MPR views and as
+semi-transparent iso-surfaces in 3D, for an FLE set on a slider (per-landmark values allowed) or the FLE
+estimated from the current FRE; the TRE map on the landmarks' principal-axis planes (thesis Figure 18);
+predicted TRE at the cursor and at plan targets. Hovering any MPR point shows its predicted TRE (the
+views' read-out of FieldLayer values).
+
+Speed: the first-order TRE model (Danilchenko & Fitzpatrick 2011) is built once per fiducial geometry
+for unit FLE; the slider only changes the scale (TRE is proportional to FLE), so a redraw is one
+quadratic-form evaluation on the views' grids plus contouring.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+
+from misen_app.core.registration.errors import TreField, tre_model
+from misen_app.core.registration.rigid import RegistrationError
+from misen_app.model.case import FieldLayer
+
+log = logging.getLogger(__name__)
+
+LAYER_NAME = "Predicted TRE"
+DEFAULT_LEVELS = (1.0, 2.0, 3.0, 5.0, 10.0)
+SLIDER_STEPS_PER_MM = 10
+
+
+def parse_levels(text: str) -> tuple[float, ...]:
+    vals = []
+    for part in text.replace(";", ",").replace(" ", ",").split(","):
+        if part.strip():
+            v = float(part)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError("levels must be positive numbers of mm")
+            vals.append(v)
+    if not vals:
+        raise ValueError("give at least one level, e.g. 1, 2, 3, 5, 10")
+    return tuple(sorted(set(vals)))
+
+
+def plan_targets(plan: Any) -> dict[str, np.ndarray]:
+    """Named target points (LPS) of a ``misen_app.core.planning`` plan, read defensively (trajectories
+    with ``target_lps``/``target`` and ``name``; or a ``targets`` mapping)."""
+    if plan is None:
+        return {}
+    out: dict[str, np.ndarray] = {}
+    targets = getattr(plan, "targets", None)
+    if isinstance(targets, dict):
+        for k, v in targets.items():
+            try:
+                out[str(k)] = np.asarray(getattr(v, "position_lps", v), float).reshape(3)
+            except (TypeError, ValueError):
+                continue
+    trajs = getattr(plan, "trajectories", None)
+    if isinstance(trajs, dict):
+        trajs = list(trajs.values())
+    for i, t in enumerate(trajs or []):
+        p = None
+        for attr in ("target_lps", "target"):
+            p = t.get(attr) if isinstance(t, dict) else getattr(t, attr, None)
+            if p is not None:
+                break
+        if p is None:
+            continue
+        name = (t.get("name") if isinstance(t, dict) else getattr(t, "name", None)) or f"trajectory {i + 1}"
+        try:
+            out[str(name)] = np.asarray(p, float).reshape(3)
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
+class TreOverlayPanel(QtWidgets.QWidget):
+    panel_title = "TRE overlay"
+
+    def __init__(self, window) -> None:
+        super().__init__()
+        self.window = window
+        self.case = window.case
+        self.field: TreField | None = None
+        self.fiducial_ids: list[str] = []
+        self.fiducials = np.zeros((0, 3))
+        self._geometry_key = None
+        self.last_update_ms = float("nan")
+        self.figure_dialog = None
+        self._build()
+        self.case.registration_changed.connect(self.rebuild)
+        self.case.landmarks_changed.connect(self.rebuild)
+        self.case.volume_changed.connect(lambda *_: self.rebuild())
+        self.case.cursor_changed.connect(self._update_readouts)
+        self.case.plan_changed.connect(self._update_readouts)
+        self.rebuild()
+
+    # ------------------------------------------------------------------ UI
+    def _build(self) -> None:
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
+        self.show_box = QtWidgets.QCheckBox("Show predicted TRE isocontours")
+        self.show_box.setChecked(True)
+        lay.addWidget(self.show_box)
+        grp = QtWidgets.QGroupBox("FLE (RMS localisation error)")
+        g = QtWidgets.QGridLayout(grp)
+        self.rb_user = QtWidgets.QRadioButton("Set:")
+        self.rb_estimate = QtWidgets.QRadioButton("Estimated from FRE")
+        self.rb_per = QtWidgets.QRadioButton("Per landmark:")
+        self.rb_user.setChecked(True)
+        self.slider = QtWidgets.QSlider(QtCore.Qt.Orientation.Horizontal)
+        self.slider.setRange(1, 20 * SLIDER_STEPS_PER_MM)
+        self.slider.setValue(5 * SLIDER_STEPS_PER_MM)
+        self.slider_label = QtWidgets.QLabel("5.0 mm")
+        self.estimate_label = QtWidgets.QLabel("–")
+        g.addWidget(self.rb_user, 0, 0)
+        g.addWidget(self.slider, 0, 1)
+        g.addWidget(self.slider_label, 0, 2)
+        g.addWidget(self.rb_estimate, 1, 0)
+        g.addWidget(self.estimate_label, 1, 1, 1, 2)
+        g.addWidget(self.rb_per, 2, 0, 1, 3)
+        self.per_table = QtWidgets.QTableWidget(0, 2)
+        self.per_table.setHorizontalHeaderLabels(["Landmark", "FLE mm"])
+        self.per_table.verticalHeader().setVisible(False)
+        self.per_table.horizontalHeader().setStretchLastSection(True)
+        self.per_table.setMaximumHeight(130)
+        g.addWidget(self.per_table, 3, 0, 1, 3)
+        lay.addWidget(grp)
+        row = QtWidgets.QHBoxLayout()
+        row.addWidget(QtWidgets.QLabel("Levels (mm):"))
+        self.levels_edit = QtWidgets.QLineEdit(", ".join(f"{v:g}" for v in DEFAULT_LEVELS))
+        row.addWidget(self.levels_edit)
+        self.iso3d_box = QtWidgets.QCheckBox("3D iso-surfaces")
+        self.iso3d_box.setChecked(True)
+        row.addWidget(self.iso3d_box)
+        lay.addLayout(row)
+        self.source_label = QtWidgets.QLabel("")
+        self.source_label.setWordWrap(True)
+        lay.addWidget(self.source_label)
+        self.cursor_label = QtWidgets.QLabel("")
+        self.cursor_label.setWordWrap(True)
+        lay.addWidget(self.cursor_label)
+        self.targets_label = QtWidgets.QLabel("")
+        self.targets_label.setWordWrap(True)
+        lay.addWidget(self.targets_label)
+        self.btn_fig18 = QtWidgets.QPushButton("TRE on principal-axis planes (Fig. 18)…")
+        self.btn_fig18.setToolTip("The predicted TRE map on the planes spanned by the landmarks' principal axes")
+        lay.addWidget(self.btn_fig18)
+        lay.addStretch(1)
+
+        self.slider.valueChanged.connect(self._on_slider)
+        for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+            rb.toggled.connect(lambda checked: checked and self.rebuild())
+        self.show_box.toggled.connect(lambda _c: self.rebuild())
+        self.iso3d_box.toggled.connect(lambda _c: self.rebuild(force=True))
+        self.levels_edit.editingFinished.connect(lambda: self.rebuild(force=True))
+        self.per_table.itemChanged.connect(lambda _it: self.rb_per.isChecked() and self.rebuild(force=True))
+        self.btn_fig18.clicked.connect(self.show_principal_planes)
+
+    # ------------------------------------------------------------------ fiducials and FLE
+    def _current_fiducials(self) -> tuple[np.ndarray, np.ndarray, list[str], str]:
+        sess = self.case.registration
+        if sess is not None and hasattr(sess, "overlay_fiducials"):
+            pts, w, ids = sess.overlay_fiducials()
+            if len(ids) >= 3:
+                return pts, w, ids, "registration fiducials"
+        if self.case.landmarks is not None:
+            from misen_app.gui.panels.registration_panel import validated_landmarks
+
+            lm = validated_landmarks(self.case.landmarks)
+            if len(lm) >= 3:
+                ids = list(lm)
+                return np.array([lm[k] for k in ids]), np.ones(len(ids)), ids, "validated landmarks"
+        return np.zeros((0, 3)), np.zeros(0), [], ""
+
+    def fle_mm(self) -> float | None:
+        """The global FLE in use (slider or estimate); None in per-landmark mode or without an estimate."""
+        if self.rb_estimate.isChecked():
+            sess = self.case.registration
+            return getattr(sess, "fle_estimate_mm", None) if sess is not None else None
+        if self.rb_per.isChecked():
+            return None
+        return self.slider.value() / SLIDER_STEPS_PER_MM
+
+    def set_fle(self, fle_mm: float) -> None:
+        """Set the slider (the user-set FLE) and redraw."""
+        self.rb_user.setChecked(True)
+        self.slider.setValue(int(round(float(fle_mm) * SLIDER_STEPS_PER_MM)))
+
+    def _per_landmark_values(self, ids: list[str]) -> np.ndarray:
+        vals = {}
+        for r in range(self.per_table.rowCount()):
+            k = self.per_table.item(r, 0)
+            v = self.per_table.item(r, 1)
+            if k is not None and v is not None:
+                try:
+                    vals[k.text()] = max(0.0, float(v.text()))
+                except ValueError:
+                    continue
+        default = self.slider.value() / SLIDER_STEPS_PER_MM
+        return np.array([vals.get(k, default) for k in ids])
+
+    def _sync_per_table(self, ids: list[str]) -> None:
+        current = [self.per_table.item(r, 0).text() for r in range(self.per_table.rowCount())
+                   if self.per_table.item(r, 0)]
+        if current == ids:
+            return
+        old = {k: v for k, v in zip(current, self._per_landmark_values(current))} if current else {}
+        self.per_table.blockSignals(True)
+        self.per_table.setRowCount(len(ids))
+        default = self.slider.value() / SLIDER_STEPS_PER_MM
+        for r, k in enumerate(ids):
+            it = QtWidgets.QTableWidgetItem(k)
+            it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled)
+            self.per_table.setItem(r, 0, it)
+            self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{old.get(k, default):.1f}"))
+        self.per_table.blockSignals(False)
+
+    # ------------------------------------------------------------------ field layer
+    def rebuild(self, *args, force: bool = False) -> None:
+        """Rebuild the TRE model if the fiducial geometry (or per-landmark FLE) changed, then redraw."""
+        pts, w, ids, source = self._current_fiducials()
+        self._sync_per_table(ids)
+        sess = self.case.registration
+        est = getattr(sess, "fle_estimate_mm", None) if sess is not None else None
+        self.estimate_label.setText("–" if est is None else f"{est:.2f} mm (from FRE)")
+        if not self.show_box.isChecked() or len(ids) < 3 or self.case.volume is None:
+            self.field = None
+            self.case.remove_layer(LAYER_NAME)
+            self.source_label.setText("Predicted TRE needs 3 or more landmarks (registration fiducials or "
+                                      "validated landmarks)." if len(ids) < 3 else "")
+            self._update_readouts()
+            return
+        per = self.rb_per.isChecked()
+        fle_vec = self._per_landmark_values(ids) if per else None
+        key = (tuple(ids), pts.tobytes(), w.tobytes(), None if fle_vec is None else fle_vec.tobytes())
+        try:
+            if force or key != self._geometry_key or self.field is None:
+                model = tre_model(pts, fle_vec if per else 1.0, weights=w)
+                self.field = TreField(model, 1.0)
+                self._geometry_key = key
+        except RegistrationError as exc:
+            self.field = None
+            self.case.remove_layer(LAYER_NAME)
+            self.source_label.setText(f"No TRE prediction: {exc}")
+            return
+        self.fiducials, self.fiducial_ids = pts, ids
+        self.source_label.setText(f"From {len(ids)} {source}: {', '.join(ids)}")
+        try:
+            levels = parse_levels(self.levels_edit.text())
+        except ValueError as exc:
+            self.window.notify(str(exc), "warning")
+            levels = DEFAULT_LEVELS
+        vol = self.case.volume
+        layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="plasma",
+                           iso_surfaces_3d=self.iso3d_box.isChecked(), bounds_lps=vol.bounds_lps(), units="mm",
+                           opacity=0.9)
+        self._set_scale()
+        self.case.set_layer(layer)
+        self._update_readouts()
+
+    def _set_scale(self) -> bool:
+        if self.field is None:
+            return False
+        if self.rb_per.isChecked():
+            self.field.fle_scale = 1.0
+            return True
+        fle = self.fle_mm()
+        if fle is None:
+            return False
+        self.field.fle_scale = float(fle)
+        return True
+
+    def _on_slider(self, value: int) -> None:
+        self.slider_label.setText(f"{value / SLIDER_STEPS_PER_MM:.1f} mm")
+        if self.rb_per.isChecked():
+            return
+        if not self.rb_user.isChecked():
+            self.rb_user.setChecked(True)   # rebuild through the toggle
+            return
+        t0 = time.perf_counter()
+        if self._set_scale() and LAYER_NAME in self.case.layers:
+            self.case.update_layer(LAYER_NAME)
+        self.last_update_ms = (time.perf_counter() - t0) * 1000
+        self._update_readouts()
+
+    # ------------------------------------------------------------------ read-outs
+    def tre_at(self, point_lps) -> float | None:
+        if self.field is None or (not self.rb_per.isChecked() and self.fle_mm() is None):
+            return None
+        return float(self.field.model.tre_rms_mm(np.asarray(point_lps, float).reshape(3), self.field.fle_scale))
+
+    def _update_readouts(self, *args) -> None:
+        v = self.tre_at(self.case.cursor_lps) if self.field is not None else None
+        self.cursor_label.setText("" if v is None else f"Predicted TRE at the cursor: <b>{v:.1f} mm</b>")
+        targets = plan_targets(self.case.plan)
+        if targets and self.field is not None:
+            lines = [f"{k}: predicted TRE {self.tre_at(p):.1f} mm" for k, p in targets.items()]
+            self.targets_label.setText("Plan targets — " + "; ".join(lines))
+        else:
+            self.targets_label.setText("")
+
+    # ------------------------------------------------------------------ Figure 18
+    def principal_planes_figure(self):
+        from misen_app.core.registration.overlay import tre_plane_figure
+
+        if self.field is None:
+            raise RegistrationError("no TRE prediction (3 or more landmarks needed)")
+        fle_txt = ("per-landmark FLE" if self.rb_per.isChecked() else f"FLE {self.field.fle_scale:.1f} mm")
+        return tre_plane_figure(self.field.model, self.field.fle_scale, self.fiducials, self.case.volume,
+                                levels=parse_levels(self.levels_edit.text()), window=(self.case.window,
+                                                                                       self.case.level),
+                                title=f"Predicted TRE ({fle_txt}) on the principal-axis planes of "
+                                      f"{', '.join(self.fiducial_ids)}")
+
+    def show_principal_planes(self):
+        try:
+            fig = self.principal_planes_figure()
+        except (RegistrationError, ValueError) as exc:
+            self.window.notify(str(exc), "warning")
+            return None
+        from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg
+
+        dlg = QtWidgets.QDialog(self)
+        dlg.setWindowTitle("Predicted TRE on the principal-axis planes")
+        dlg.resize(1200, 520)
+        lay = QtWidgets.QVBoxLayout(dlg)
+        canvas = FigureCanvasQTAgg(fig)
+        lay.addWidget(canvas, 1)
+        row = QtWidgets.QHBoxLayout()
+        save = QtWidgets.QPushButton("Save PNG…")
+
+        def do_save():
+            path, _ = QtWidgets.QFileDialog.getSaveFileName(dlg, "Save figure", "tre_principal_planes.png",
+                                                            "PNG (*.png)")
+            if path:
+                fig.savefig(path, dpi=150)
+
+        save.clicked.connect(do_save)
+        row.addStretch(1)
+        row.addWidget(save)
+        lay.addLayout(row)
+        dlg.figure = fig
+        dlg.show()
+        self.figure_dialog = dlg
+        return dlg
+
+
+def create_panel(window) -> QtWidgets.QWidget:
+    return TreOverlayPanel(window)
