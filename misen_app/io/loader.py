@@ -270,18 +270,30 @@ def _fg_value(frame_fg, shared_fg, seq_name: str, attr: str):
     return None
 
 
-def _read_header(path: str) -> tuple[Any, int | None, bool]:
-    """Header dataset, byte offset of the pixel data element (or None), and whether pixel data exist."""
+def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
+    """Header dataset, byte offset of the raw pixel data element (or None), whether pixel data exist, and
+    a problem with the raw pixel data (truncated file) or None. One open per file."""
     import pydicom
 
     with open(path, "rb") as fp:
         ds = pydicom.dcmread(fp, stop_before_pixels=True)
         pos = fp.tell()
-        tag = fp.read(4)
-    has_pixels = len(tag) == 4
+        head = fp.read(12)
+        size = os.fstat(fp.fileno()).st_size
+    has_pixels = len(head) >= 4
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
-    offset = pos if (has_pixels and ts in _RAW_SYNTAXES and tag == _PIXEL_TAGS_LE[0]) else None
-    return ds, offset, has_pixels
+    offset = pos if (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]) else None
+    problem = None
+    if offset is not None:
+        implicit = ts == "1.2.840.10008.1.2"
+        if len(head) < (8 if implicit else 12):
+            problem = "truncated pixel data (element header cut)"
+        else:
+            length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
+            start = pos + (8 if implicit else 12)
+            if length != 0xFFFFFFFF and start + length > size:
+                problem = f"truncated pixel data ({size - start} of {length} bytes)"
+    return ds, offset, has_pixels, problem
 
 
 def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceInfo], list[SkippedFile]]:
@@ -380,7 +392,7 @@ def _scan_file(path: str) -> _FileScan:
 
     res = _FileScan(path)
     try:
-        ds, offset, has_pixels = _read_header(path)
+        ds, offset, has_pixels, problem = _read_header(path)
     except InvalidDicomError:
         res.skipped.append(SkippedFile(path, "not a DICOM file"))
         return res
@@ -395,22 +407,9 @@ def _scan_file(path: str) -> _FileScan:
         modality = _get(ds, "Modality", "?")
         res.skipped.append(SkippedFile(path, f"no pixel data (modality {modality})"))
         return res
-    if offset is not None:
-        # Check that the raw pixel data are complete (a truncated copy is reported here, not at load).
-        try:
-            size = os.path.getsize(path)
-            with open(path, "rb") as fp:
-                fp.seek(offset)
-                head = fp.read(12)
-            ts = str(ds.file_meta.TransferSyntaxUID)
-            length = int.from_bytes(head[4:8] if ts == "1.2.840.10008.1.2" else head[8:12], "little")
-            start = offset + (8 if ts == "1.2.840.10008.1.2" else 12)
-            if length != 0xFFFFFFFF and start + length > size:
-                res.skipped.append(SkippedFile(path, f"truncated pixel data ({size - start} of {length} bytes)"))
-                return res
-        except (OSError, AttributeError, ValueError) as exc:
-            res.skipped.append(SkippedFile(path, f"unreadable pixel data ({exc})"))
-            return res
+    if problem is not None:
+        res.skipped.append(SkippedFile(path, problem))
+        return res
     try:
         res.slices, skipped = _slices_from_header(path, ds, offset)
         res.skipped.extend(skipped)
