@@ -102,6 +102,7 @@ class SliceInfo:
     pixel_offset: int | None  # byte offset of the (7FE0,0010) element for raw little-endian data
     slice_thickness: float | None
     number_of_frames: int = 1
+    spacing_known: bool = True
 
 
 @dataclass
@@ -361,7 +362,7 @@ def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceIn
                                            "ImageOrientationPatient (not part of a 3D stack)"))
                 continue
             out.append(SliceInfo(frame=f, position_lps=ipp, orientation=iop,
-                                 pixel_spacing=ps or (1.0, 1.0),
+                                 pixel_spacing=ps or (1.0, 1.0), spacing_known=ps is not None,
                                  slope=float(slope) if slope is not None else top_slope,
                                  intercept=float(inter) if inter is not None else top_inter,
                                  pixel_offset=None,
@@ -374,7 +375,8 @@ def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceIn
     if top_ps is None:
         top_ps = _float_list(_get(ds, "ImagerPixelSpacing"), 2)
     return [SliceInfo(frame=None, position_lps=top_ipp, orientation=top_iop,
-                      pixel_spacing=top_ps or (1.0, 1.0), slope=top_slope, intercept=top_inter,
+                      pixel_spacing=top_ps or (1.0, 1.0), spacing_known=top_ps is not None,
+                      slope=top_slope, intercept=top_inter,
                       pixel_offset=offset, slice_thickness=thick, **common)], skipped
 
 
@@ -476,9 +478,24 @@ def _is_dicomdir(path: Path) -> bool:
 # --------------------------------------------------------------------------------------------------
 # grouping and geometry
 # --------------------------------------------------------------------------------------------------
-def _stack_key(s: SliceInfo) -> tuple:
-    return (s.rows, s.columns, tuple(round(v, 3) for v in s.orientation),
-            tuple(round(v, 4) for v in s.pixel_spacing))
+def _same_stack(a: SliceInfo, b: SliceInfo) -> bool:
+    """Same image size, orientation (within 1e-3 per direction cosine) and pixel spacing (within 1e-3 mm)."""
+    return (a.rows == b.rows and a.columns == b.columns
+            and max(abs(x - y) for x, y in zip(a.orientation, b.orientation)) < 1e-3
+            and max(abs(x - y) for x, y in zip(a.pixel_spacing, b.pixel_spacing)) < 1e-3)
+
+
+def _split_stacks(slices: list[SliceInfo]) -> list[list[SliceInfo]]:
+    """Slices of one series grouped into stacks of parallel, equal-size images; largest first."""
+    stacks: list[list[SliceInfo]] = []
+    for sl in slices:
+        for st in stacks:
+            if _same_stack(st[0], sl):
+                st.append(sl)
+                break
+        else:
+            stacks.append([sl])
+    return sorted(stacks, key=len, reverse=True)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -519,6 +536,8 @@ def _plan_geometry(info: SeriesInfo) -> None:
     info.orientation = tuple(float(v) for v in s0.orientation)
     info.normal = tuple(float(v) for v in n)
 
+    if not s0.spacing_known:
+        info.warnings.append("no PixelSpacing in the files: 1 mm pixels assumed (distances are not reliable)")
     if abs(float(np.dot(r, c))) > 1e-3:
         info.warnings.append(f"ImageOrientationPatient axes are not orthogonal (r.c = {np.dot(r, c):.4f})")
 
@@ -648,10 +667,7 @@ def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo]
 
     series: list[SeriesInfo] = []
     for (study_uid, series_uid), members in groups.items():
-        stacks: dict[tuple, list[SliceInfo]] = {}
-        for _, sl in members:
-            stacks.setdefault(_stack_key(sl), []).append(sl)
-        ordered = sorted(stacks.values(), key=len, reverse=True)
+        ordered = _split_stacks([sl for _, sl in members])
         ds = members[0][0].ds
         split_msg = None
         if len(ordered) > 1:
@@ -686,6 +702,10 @@ def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo]
             )
             if split_msg:
                 info.warnings.append(split_msg)
+                if idx > 0:
+                    names = [Path(p).name for p in paths]
+                    shown = ", ".join(names[:8]) + (f", ... ({len(names)} files)" if len(names) > 8 else "")
+                    info.warnings.append(f"stack {idx + 1} of the series (not the main stack): {shown}")
             try:
                 _plan_geometry(info)
             except Exception as exc:  # noqa: BLE001 - a broken stack is reported, not raised
