@@ -164,3 +164,15 @@ class StudyIndex:
             cur = con.execute("DELETE FROM series WHERE stack_id = ? OR series_instance_uid = ? "
                               "OR study_instance_uid = ?", (uid, uid, uid))
             return int(cur.rowcount)
+
+    def add_path(self, path, progress=None, cancel=None) -> list[str]:
+        """Scan ``path`` (folder, DICOMDIR or file) and add what it holds; returns the stack ids.
+        Prefer :meth:`add_scan` when a :class:`~misen_app.io.loader.ScanResult` is at hand (no second scan)."""
+        from misen_app.io.loader import scan_path
+
+        return self.add_scan(scan_path(path, progress=progress, cancel=cancel))
+
+
+def index_path(path, progress=None, cancel=None) -> list[str]:
+    """Scan ``path`` and add its series to the default study index; returns the stack ids."""
+    return StudyIndex().add_path(path, progress=progress, cancel=cancel)

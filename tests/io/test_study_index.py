@@ -76,3 +76,13 @@ def test_patient_name_not_logged(tmp_path, dicom_factory, caplog):
     with caplog.at_level(logging.DEBUG):
         StudyIndex(tmp_path / "x.sqlite").add_scan(scan_path(tmp_path / "s"))
     assert "TEST^PATIENT" not in caplog.text and "ID0001" not in caplog.text
+
+
+def test_index_path(tmp_path, dicom_factory, monkeypatch):
+    from misen_app.io.study_index import index_path
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "d"))
+    f = dicom_factory
+    f.write_series(tmp_path / "s", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(4) * 2.0))
+    ids = index_path(tmp_path / "s")
+    assert len(ids) == 1 and [r["stack_id"] for r in StudyIndex().list_series()] == ids
