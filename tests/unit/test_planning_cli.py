@@ -70,8 +70,10 @@ def test_new_add_check(case, capsys, tmp_path):
                 "warnings", "predicted_tre_at_target_mm"):
         assert key in rows["through"]
     assert rows["through"]["length_mm"] == pytest.approx(70.0, abs=1e-9)
-    # the landmark head frame is pitched by atan(5 / 90.7) (canthi 5 mm above the tragi)
-    assert rows["through"]["angles_deg"]["axial"] == pytest.approx(90.0 - np.degrees(np.arctan2(5, 90.7)), abs=0.1)
+    # the landmark head frame: the tragi -> canthi line rises atan(5 / 90.7), tilted down by the nominal
+    # canthomeatal angle of 10 deg
+    tilt = 10.0 - np.degrees(np.arctan2(5, 90.7))
+    assert rows["through"]["angles_deg"]["axial"] == pytest.approx(90.0 - tilt, abs=0.1)
     assert rows["through"]["angles_deg"]["midsagittal"] == pytest.approx(0.0, abs=1e-6)
     assert rows["through"]["min_distance_to_critical_mm"] < 0
     assert any("passes through" in w for w in rows["through"]["warnings"])
@@ -94,8 +96,9 @@ def test_check_refuses_other_volume(case, capsys, tmp_path):
 
 def test_kocher_cli(case, capsys, tmp_path):
     d, ct, _, lm_file, truth = case
+    nasion = synth.nasion_truth(np.eye(3))
     code, out, _ = run(capsys, "plan", "kocher", str(ct), "--side", "left", "--landmarks", str(lm_file), "--json",
-                       "--out", str(tmp_path / "k.json"))
+                       "--nasion=%.3f,%.3f,%.3f" % tuple(nasion), "--out", str(tmp_path / "k.json"))
     assert code == 0
     r = json.loads(out)
     entry_true, _ = synth.kocher_truth("left", np.eye(3))

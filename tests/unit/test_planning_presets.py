@@ -68,6 +68,12 @@ def build_head(spacing=1.5, yaw_deg=0.0):
     return vol, lm, truth
 
 
+def nasion_truth(rot):
+    """The nasion used for the synthetic head (no nose): the midline skin point at the canthi's height."""
+    t0 = np.arcsin(C_S / R_HEAD[2])
+    return rot @ np.array([0.0, -R_HEAD[1] * np.cos(t0), C_S])
+
+
 def _ellipse_walk(a_ax, b_ax, t0, dist, sign=1):
     """Point on the ellipse (a cos t, b sin t) after arc length ``dist`` from angle t0."""
     t = np.linspace(t0, t0 + sign * np.pi, 20001)
@@ -78,15 +84,15 @@ def _ellipse_walk(a_ax, b_ax, t0, dist, sign=1):
 
 def kocher_truth(side, rot):
     """Nasion at the canthi height on the midline ellipse (AP 92, SI 88), 110 mm over the top, then 30 mm
-    lateral along the ellipsoid's cross-section through the head centre (our centre is the tragi midpoint
-    raised 40 mm: for the truth use the same plane construction)."""
+    lateral along the ellipsoid's cross-section by the coronal plane through that point (head frame
+    pitched by the landmarks' 3 deg is ignored here: < 1 mm at 30 mm)."""
     ay, az = R_HEAD[1], R_HEAD[2]
     t0 = np.arcsin(C_S / az)  # angle of (y=-ay cos t, z=az sin t)
     yz = _ellipse_walk(ay, az, t0, 110.0)  # (anterior coordinate, superior)
     mid = np.array([0.0, -yz[0], yz[1]])
-    # Lateral walk: in the plane through the centre c (tragi midpoint + 40 superior) spanned by u and x.
-    c = np.array([0.0, 0.0, C_S - 5.0 + 40.0])
-    u = (mid - c) / np.linalg.norm(mid - c)
+    # Lateral walk: in the coronal plane through the midline point (rays from 60 mm below it).
+    c = mid - np.array([0.0, 0.0, 60.0])
+    u = np.array([0.0, 0.0, 1.0])
     lat = np.array([1.0 if side == "left" else -1.0, 0, 0])
     phi = np.radians(np.linspace(0, 70, 70001))
     dirs = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * lat
@@ -109,9 +115,11 @@ def test_head_frame_axes(head):
     vol, lm, truth = head
     f = presets.head_frame_from_landmarks(lm)
     np.testing.assert_allclose(f.left, truth["rot"] @ [1, 0, 0], atol=1e-9)
-    # anterior: tragi midpoint -> canthi midpoint (here 5 mm higher over ~91 mm: tilted up ~3.1 deg)
+    # anterior: tragi midpoint -> canthi midpoint (here 5 mm higher over ~91 mm: tilted up ~3.1 deg),
+    # tilted down by the canthomeatal angle (10 deg)
     tilt = np.degrees(np.arccos(f.anterior @ (truth["rot"] @ [0, -1, 0])))
-    assert tilt == pytest.approx(np.degrees(np.arctan2(5.0, 90.7)), abs=0.2)
+    assert tilt == pytest.approx(10.0 - np.degrees(np.arctan2(5.0, 90.7)), abs=0.2)
+    assert f.anterior[2] < 0  # points slightly downward
     np.testing.assert_allclose(f.superior, np.cross(f.left, -f.anterior), atol=1e-12)
     assert abs(f.anterior @ f.left) < 1e-12
 
@@ -127,15 +135,31 @@ def test_head_frame_rejects_missing_landmark(head):
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_kocher_on_synthetic_head(head, side):
     vol, lm, truth = head
-    prop = presets.propose_kocher(vol, lm, side=side)
+    prop = presets.propose_kocher(vol, lm, side=side, nasion_lps=nasion_truth(truth["rot"]))
     entry_true, mid_true = kocher_truth(side, truth["rot"])
     assert np.linalg.norm(prop.midline_point_lps - mid_true) < 2.5
     assert np.linalg.norm(prop.entry_lps - entry_true) < 3.0
     assert np.linalg.norm(prop.target_lps - truth[f"foramen_{side}"]) < 2.0
-    assert any("canthi" in w for w in prop.warnings)  # no nose: the fallback nasion is reported
+    assert prop.evidence["nasion_method"] == "nasion given by the user"
     assert prop.trajectory.kind == "kocher"
     lateral = prop.evidence["entry_lateral_mm"]
     assert (lateral > 20) == (side == "left") and abs(lateral) == pytest.approx(29.0, abs=3.0)
+
+
+def test_nasion_is_the_deepest_point_of_the_profile():
+    lm = {"right_tragus": [-70, 0, 0], "left_tragus": [70, 0, 0], "right_medial_canthus": [-15, -80, 0],
+          "left_medial_canthus": [15, -80, 0]}
+    frame = presets.head_frame_from_landmarks(lm, pitch_deg=0.0)
+    sup = np.linspace(-40, 80, 600)
+    # forehead and nose bulge forward; the concavity (4 mm deep) lies 12 mm above the canthi
+    ant = 95.0 - 4.0 * np.exp(-((sup - 12.0) / 7.0) ** 2) + 0.002 * (sup - 12.0) ** 2
+    pts = np.stack([np.zeros_like(sup), -ant, sup], 1)
+    prof = presets.MidlineProfile(np.zeros(3), np.zeros(len(sup)), pts)
+    nas = presets.estimate_nasion(prof, frame)
+    assert nas.nasion_lps[2] == pytest.approx(12.0, abs=0.5) and not nas.warnings
+    flat = np.stack([np.zeros_like(sup), -np.full_like(sup, 95.0) + 0.01 * sup, sup], 1)
+    nas2 = presets.estimate_nasion(presets.MidlineProfile(np.zeros(3), np.zeros(len(sup)), flat), frame)
+    assert nas2.warnings and "shallow" in nas2.warnings[0]
 
 
 def test_kocher_rejects_lateral_out_of_range(head):

@@ -124,6 +124,35 @@ def registration_from_mapping(d: dict, source: str = "") -> PlanRegistration:
         raise PlanRegistrationError(f"registration JSON is malformed: {exc}") from None
 
 
+def registration_from_case(reg) -> PlanRegistration | None:
+    """A :class:`PlanRegistration` from whatever ``case.registration`` holds: a PlanRegistration, a
+    registration session/result with ``ct_to_patient`` (or ``matrix``), fiducials from
+    ``overlay_fiducials()`` or ``moving_points``, and ``fle_estimate_mm``; None when it has no transform."""
+    if reg is None or isinstance(reg, PlanRegistration):
+        return reg
+    m = getattr(reg, "ct_to_patient", None)
+    if m is None:
+        m = getattr(reg, "matrix", None)
+    if m is None:
+        return None
+    fid = np.zeros((0, 3))
+    fn = getattr(reg, "overlay_fiducials", None)
+    if callable(fn):
+        try:
+            fid = np.asarray(fn()[0], float).reshape(-1, 3)
+        except Exception:  # noqa: BLE001 - no fiducials: no TRE prediction, the transform still applies
+            fid = np.zeros((0, 3))
+    elif getattr(reg, "moving_points", None) is not None:
+        fid = np.asarray(reg.moving_points, float).reshape(-1, 3)
+    fle = getattr(reg, "fle_estimate_mm", None)
+    fre = getattr(reg, "fre_rms_mm", None)
+    try:
+        return PlanRegistration(np.asarray(m, float), fid, float(fle) if fle is not None else float("nan"),
+                                float(fre) if fre is not None else float("nan"), source="registration panel")
+    except PlanRegistrationError:
+        return None
+
+
 def registration_from_json(path) -> PlanRegistration:
     p = Path(path)
     try:

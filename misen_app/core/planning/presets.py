@@ -15,8 +15,8 @@ canthi is used and a warning says so.
 
 Kocher's point (thesis 2.3.1.1 footnote 13: "2-4 cm lateral to the midline and 11 cm posterior to the
 nasion"): ``posterior_mm`` (110) of arc length along the midline skin curve from the nasion, then
-``lateral_mm`` (30, 20..40 allowed) along the skin curve in the plane through that point spanned by the
-left axis and the direction from the centre, toward the chosen side.
+``lateral_mm`` (30, 20..40 allowed) along the skin curve in the head's coronal plane through that point
+(spanned by the left and superior axes), toward the chosen side.
 
 Target, the ipsilateral foramen of Monro (:func:`estimate_foramen_of_monro`): the ventricles are segmented
 as CSF (smoothed HU below ``csf_max_hu``, 20 HU: half way between CSF ~5 HU and brain ~35 HU) inside the
@@ -90,8 +90,17 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-def head_frame_from_landmarks(landmarks: dict) -> HeadFrame:
-    """Head frame from ``{"right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus"}``."""
+#: Angle (deg) between the tragus-canthus line and the Frankfort horizontal: the orbitomeatal (canthomeatal)
+#: baseline lies about 10 deg above Reid's / the Frankfort plane (radiographic baselines).
+CANTHOMEATAL_PITCH_DEG = 10.0
+
+
+def head_frame_from_landmarks(landmarks: dict, pitch_deg: float = CANTHOMEATAL_PITCH_DEG) -> HeadFrame:
+    """Head frame from ``{"right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus"}``.
+
+    The anterior axis is the tragi -> canthi direction tilted down by ``pitch_deg`` about the left axis
+    (the canthomeatal line rises about 10 deg over the Frankfort horizontal), so "superior" is close to
+    the head's vertical and "axial" to the Frankfort plane."""
     missing = [n for n in LANDMARK_NAMES if n not in landmarks or landmarks[n] is None]
     if missing:
         raise PresetError(f"landmarks missing: {', '.join(missing)}")
@@ -104,6 +113,9 @@ def head_frame_from_landmarks(landmarks: dict) -> HeadFrame:
     a = cm - tm
     anterior = _unit(a - (a @ left) * left)
     superior = np.cross(left, -anterior)
+    t = np.radians(pitch_deg)
+    anterior, superior = (np.cos(t) * anterior - np.sin(t) * superior,
+                          np.sin(t) * anterior + np.cos(t) * superior)
     if np.linalg.norm(lt - rt) < 60 or np.linalg.norm(cm - tm) < 40:
         raise PresetError("landmarks are implausibly close together for a head")
     return HeadFrame(left, anterior, superior, tm, cm, (lt + rt + lc + rc) / 4)
@@ -183,27 +195,27 @@ class NasionEstimate:
     warnings: tuple[str, ...] = ()
 
 
-def estimate_nasion(profile: MidlineProfile, frame: HeadFrame) -> NasionEstimate:
-    """Deepest point of the midline skin profile between 10 mm below and 30 mm above the canthi."""
+def estimate_nasion(profile: MidlineProfile, frame: HeadFrame, below_mm: float = 8.0,
+                    above_mm: float = 30.0) -> NasionEstimate:
+    """Soft-tissue nasion: the most posterior (deepest) point of the midline skin profile in front of
+    the eyes, between ``below_mm`` under and ``above_mm`` over the canthi, along the head frame's
+    anterior axis (Frankfort-based, see :func:`head_frame_from_landmarks`). A warning says when the
+    deepest point lies at the window's edge (no concavity: flat or receding forehead, where the nasion
+    is ill-defined along the profile)."""
     f = frame.to_frame(profile.points_lps)
     c = frame.to_frame(frame.canthi_mid)[0]
-    # anterior-facing part only (in front of the canthi's coronal plane minus 10 mm)
-    sel = np.flatnonzero((f[:, 2] >= c[2] - 10) & (f[:, 2] <= c[2] + 30) & (f[:, 1] > c[1] - 10))
+    sel = np.flatnonzero((f[:, 2] >= c[2] - below_mm) & (f[:, 2] <= c[2] + above_mm) & (f[:, 1] > c[1] - 10))
     if sel.size < 5:
         raise PresetError("the midline skin profile does not cover the face near the canthi")
-    seg = f[sel, 1]
-    i_min = int(np.argmin(seg))
+    ant = f[sel, 1]
+    k = int(np.argmin(ant))
     warnings: list[str] = []
-    if 2 <= i_min <= len(seg) - 3 and seg[i_min] < max(seg[0], seg[-1]) - 1.0:
-        idx = float(sel[i_min])
-        method = "deepest point of the midline skin profile between forehead and nose"
-    else:
-        # No concavity: the profile point at the canthi's height.
-        k = int(np.argmin(np.abs(f[sel, 2] - c[2])))
-        idx = float(sel[k])
-        method = "midline skin point at the height of the canthi (no nasal concavity found)"
-        warnings.append("no soft-tissue concavity at the nasion: nasion placed at the canthi's height")
-    return NasionEstimate(profile.points_lps[int(idx)], idx, method, tuple(warnings))
+    depth = min(ant[0], ant[-1]) - ant[k]
+    method = f"most posterior midline skin point in front of the eyes ({depth:.1f} mm concavity)"
+    if depth < 1.0:
+        warnings.append(f"nasion concavity is shallow ({depth:.1f} mm): the nasion's position along the "
+                        "profile is uncertain, and so is Kocher's point")
+    return NasionEstimate(profile.points_lps[int(sel[k])], float(sel[k]), method, tuple(warnings))
 
 
 # --- foramen of Monro ----------------------------------------------------------------------------
@@ -226,7 +238,11 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
     inside = intracranial_mask(volume, erode_mm=0.0)
     if not inside.any():
         raise PresetError("no intracranial space found (no skull in the image?)")
-    depth = ndimage.distance_transform_edt(inside, sampling=sp[::-1])
+    # Depth below the inner table on a 2x coarser grid (8x fewer voxels; +-1 voxel is fine for a 12 mm cut).
+    coarse = inside[::2, ::2, ::2]
+    depth_c = ndimage.distance_transform_edt(coarse, sampling=2.0 * sp[::-1])
+    depth = np.repeat(np.repeat(np.repeat(depth_c, 2, 0), 2, 1), 2, 2)[:inside.shape[0], :inside.shape[1],
+                                                                        :inside.shape[2]]
     csf = (sm < csf_max_hu) & (sm > -100.0) & (depth >= deep_mm)
     lab, n = ndimage.label(csf)
     if n == 0:
@@ -333,9 +349,11 @@ class KocherProposal:
 
 
 def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterior_mm: float = 110.0,
-                 lateral_mm: float = 30.0, profile: MidlineProfile | None = None
+                 lateral_mm: float = 30.0, profile: MidlineProfile | None = None, nasion_lps=None
                  ) -> tuple[np.ndarray, np.ndarray, NasionEstimate, MidlineProfile]:
-    """(entry, midline point, nasion estimate, profile) on the skin; see the module docstring."""
+    """(entry, midline point, nasion estimate, profile) on the skin; see the module docstring.
+    ``nasion_lps`` (a user-placed or validated nasion) replaces the estimate: the profile point nearest
+    to it is used."""
     side = side.lower()
     if side not in ("left", "right"):
         raise PresetError(f"side must be 'left' or 'right', got {side!r}")
@@ -344,29 +362,37 @@ def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterio
     if not 80.0 <= posterior_mm <= 140.0:
         raise PresetError(f"posterior distance {posterior_mm} mm is outside 80-140 mm")
     prof = profile or midline_skin_profile(volume, frame)
-    nas = estimate_nasion(prof, frame)
+    if nasion_lps is not None:
+        given = np.asarray(nasion_lps, float).reshape(3)
+        k = int(np.argmin(np.linalg.norm(prof.points_lps - given, axis=1)))
+        gap = float(np.linalg.norm(prof.points_lps[k] - given))
+        nas = NasionEstimate(prof.points_lps[k], float(k), "nasion given by the user",
+                             (f"the given nasion lies {gap:.1f} mm from the midline skin profile",) if gap > 3 else ())
+    else:
+        nas = estimate_nasion(prof, frame)
     mid = _walk(prof.points_lps, nas.index, posterior_mm)
-    u = _unit(mid - prof.centre_lps)
+    # Lateral walk in the head's coronal plane through the midline point (spanned by superior and left):
+    # rays from a centre 60 mm below it fan out from straight up (through the midline point) to the side.
+    c2 = mid - 60.0 * frame.superior
     lat_axis = frame.left if side == "left" else -frame.left
-    lat_axis = _unit(lat_axis - (lat_axis @ u) * u)
     phi = np.radians(np.arange(0.0, 70.0, 0.25))
-    dirs = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * lat_axis
-    pts = _smooth_curve(_cast_skin(volume, prof.centre_lps, dirs))
+    dirs = np.cos(phi)[:, None] * frame.superior + np.sin(phi)[:, None] * lat_axis
+    pts = _smooth_curve(_cast_skin(volume, c2, dirs))
     pts = np.vstack([mid, pts[1:]]) if len(pts) else pts
     entry = _walk(pts, 0.0, lateral_mm)
     return entry, mid, nas, prof
 
 
 def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, posterior_mm: float = 110.0,
-                   lateral_mm: float = 30.0, diameter_mm: float = 3.0, progress=None, cancel=None
-                   ) -> KocherProposal:
+                   lateral_mm: float = 30.0, diameter_mm: float = 3.0, nasion_lps=None, progress=None,
+                   cancel=None) -> KocherProposal:
     """Ventriculostomy at Kocher's point toward the ipsilateral foramen of Monro (module docstring)."""
     from misen_app.pipelines.progress import check_cancel, report
 
     report(progress, 0.0, "head frame from landmarks")
     frame = head_frame_from_landmarks(landmarks)
     report(progress, 0.1, "midline skin curve and nasion")
-    entry, mid, nas, prof = kocher_entry(volume, frame, side, posterior_mm, lateral_mm)
+    entry, mid, nas, prof = kocher_entry(volume, frame, side, posterior_mm, lateral_mm, nasion_lps=nasion_lps)
     check_cancel(cancel)
     report(progress, 0.4, "segmenting ventricles")
     vent = estimate_foramen_of_monro(volume, frame)

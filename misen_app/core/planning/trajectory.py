@@ -231,3 +231,40 @@ def depths_along(volume: Volume, traj: Trajectory, *, skin_hu: float = SKIN_HU, 
         warnings.append(f"entry lies {abs(entry_to_skin):.1f} mm {where} the skin along the trajectory")
     return DepthResult(at(s_skin), at(s_outer), at(s_inner), float(depth_skin), float(depth_outer),
                        float(thick), float(entry_to_skin), tuple(warnings))
+
+
+# --- trajectory views --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ViewPlane:
+    """A display plane: centre ``origin_lps``, screen-right ``u``, screen-down ``v`` (unit, LPS)."""
+
+    origin_lps: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
+def perpendicular_axes(direction) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to ``direction`` and to each other: ``e1`` is the patient-left
+    axis (+x) made perpendicular (the posterior axis when the trajectory runs left-right), ``e2 = d x e1``."""
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - (ref @ d) * d
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    return e1, e2
+
+
+def trajectory_view_planes(traj: Trajectory, s_mm: float) -> dict[str, ViewPlane]:
+    """Planes of the trajectory views at arc length ``s_mm`` from the entry:
+
+    - ``"probe"``: the probe's-eye view, perpendicular to the trajectory through the point at ``s_mm``
+      (screen right = e1, screen down = e2);
+    - ``"inline1"`` / ``"inline2"``: the two orthogonal planes containing the trajectory, centred on the
+      same point, with the trajectory running down the screen from the entry (top) to the target."""
+    s = float(np.clip(s_mm, 0.0, traj.length_mm))
+    p = traj.point_at(s)
+    d = traj.direction
+    e1, e2 = perpendicular_axes(d)
+    return {"probe": ViewPlane(p, e1, e2), "inline1": ViewPlane(p, e1, d), "inline2": ViewPlane(p, e2, d)}
