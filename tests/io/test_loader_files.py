@@ -214,3 +214,38 @@ def test_nifti_ras_header_read_as_lps(tmp_path):
     np.testing.assert_array_equal(vol.array, arr)
     expected = np.diag([-1.0, -1.0, 1.0, 1.0]) @ affine_ras
     np.testing.assert_allclose(vol.voxel_to_lps, expected, atol=1e-5)
+
+
+def test_undecodable_slice_left_out_and_gap_interpolated(tmp_path, dicom_factory):
+    """A slice whose compressed pixel data cannot be decoded is reported; the rest loads, the gap is
+    interpolated (linear field -> exact)."""
+    import pydicom
+    from pydicom.uid import RLELossless
+
+    f = dicom_factory
+    pos, paths = _axial(f, tmp_path, n=7, compress=RLELossless)
+    ds = pydicom.dcmread(paths[3])
+    ds.PixelData = ds.PixelData[:40]  # broken RLE stream
+    ds.save_as(paths[3])
+    vol = load_volume(tmp_path)
+    assert any(paths[3].name in w and "left out" in w for w in vol.warnings)
+    assert any("missing slice" in w for w in vol.warnings)
+    assert vol.shape == (7, 12, 10)
+    np.testing.assert_allclose(vol.array, _expected_stack(f, pos), atol=ATOL_HU)
+
+
+def test_dicomdir_with_missing_file(tmp_path, dicom_factory):
+    from pydicom import dcmread
+    from pydicom.fileset import FileSet
+
+    f = dicom_factory
+    _, paths = _axial(f, tmp_path / "src")
+    fs = FileSet()
+    for p in paths:
+        fs.add(dcmread(p))
+    fs.write(tmp_path / "media")
+    victim = next(p for p in sorted((tmp_path / "media").rglob("*")) if p.is_file() and p.name != "DICOMDIR")
+    victim.unlink()
+    scan = scan_path(tmp_path / "media" / "DICOMDIR")
+    assert scan.series[0].n_slices == 5
+    assert [s.reason for s in scan.skipped_files] == ["referenced by DICOMDIR but missing"]
