@@ -216,6 +216,7 @@ def test_nifti_ras_header_read_as_lps(tmp_path):
     np.testing.assert_allclose(vol.voxel_to_lps, expected, atol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:The number of bytes of compressed pixel data")
 def test_undecodable_slice_left_out_and_gap_interpolated(tmp_path, dicom_factory):
     """A slice whose compressed pixel data cannot be decoded is reported; the rest loads, the gap is
     interpolated (linear field -> exact)."""
