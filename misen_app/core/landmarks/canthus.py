@@ -1,0 +1,102 @@
+"""Step 6a: the medial canthi (thesis §4.3.6-4.3.7).
+
+For each eye region the candidate clusters' curve skeletons are computed (``skeleton``). The thesis's
+rule: a cluster whose skeleton has two branch points is the eye (open or partly open); otherwise the
+cluster with the longest skeleton and no branch points (closed eye); otherwise retry at another
+threshold. Its most medial vertex is the medial canthus.
+
+Departures:
+- "Most medial" is measured in the head frame (distance to the mid-sagittal plane along the head's
+  lateral axis, refined from the detected ear canals), not along the image x axis, so a rolled or
+  yawed head gives the same vertex.
+- A cluster must look like a palpebral fissure: skeleton length >= ``MIN_FISSURE_MM`` and its
+  end-to-end direction within ``MAX_FISSURE_TILT_DEG`` of the lateral axis; the vertical valley
+  beside the nose passes the curvature test too and would otherwise win on length.
+- Sub-vertex refinement: the medial tip of a thresholded cluster is where C_mean crosses the threshold,
+  so it depends on the threshold. We take the vertices within ``TIP_BAND_MM`` of the most medial one
+  (measured laterally) and return their C_mean-weighted centroid, which follows the valley floor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from misen_app.core.landmarks.skeleton import curve_skeleton
+
+MIN_FISSURE_MM = 8.0
+MAX_FISSURE_TILT_DEG = 35.0
+TIP_BAND_MM = 1.5
+
+
+@dataclass(frozen=True)
+class CanthusPick:
+    found: bool
+    position_lps: np.ndarray | None
+    vertex_id: int | None
+    cluster_size: int
+    n_branch_points: int
+    skeleton_length_mm: float
+    rule: str
+    reason: str
+
+
+def _fissure_like(points_head: np.ndarray, skel) -> tuple[bool, float]:
+    ext = points_head.max(axis=0) - points_head.min(axis=0)
+    # end-to-end direction: principal axis of the cluster
+    c = points_head - points_head.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    axis = vt[0]
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(axis[0]) / max(np.linalg.norm(axis[[0, 2]]), 1e-12)))))
+    long_enough = max(skel.length_mm, float(ext[0])) >= MIN_FISSURE_MM
+    return (long_enough and tilt <= MAX_FISSURE_TILT_DEG), tilt
+
+
+def choose_eye_cluster(clusters, points_lps: np.ndarray, to_head):
+    """Apply the thesis's skeleton rule to one eye region's clusters.
+
+    Returns (cluster | None, skeleton | None, rule, reason). rule: "two_branch_points" |
+    "longest_unbranched" | "none".
+    """
+    two, unbranched, rejected = [], [], []
+    for c in clusters:
+        pts = points_lps[c.vertex_ids]
+        skel = curve_skeleton(pts)
+        ok, tilt = _fissure_like(to_head(pts), skel)
+        if not ok:
+            rejected.append((c, skel, tilt))
+            continue
+        if skel.n_branch_points == 2:
+            two.append((c, skel))
+        elif skel.n_branch_points == 0:
+            unbranched.append((c, skel))
+    if two:
+        c, s = max(two, key=lambda t: t[0].size)
+        return c, s, "two_branch_points", "cluster with two skeleton branch points (open or partly open eye)"
+    if unbranched:
+        c, s = max(unbranched, key=lambda t: t[1].length_mm)
+        return c, s, "longest_unbranched", "longest unbranched skeleton (closed eye)"
+    return None, None, "none", (f"{len(clusters)} cluster(s), none fissure-like with 0 or 2 branch points"
+                                if clusters else "no valley cluster in this eye region")
+
+
+def medial_tip(points_lps: np.ndarray, mean_curv: np.ndarray, ids: np.ndarray, to_head) -> tuple[np.ndarray, int]:
+    """Most medial vertex of the cluster (head frame |x|) and its refined position."""
+    h = to_head(points_lps[ids])
+    med = np.abs(h[:, 0])
+    i0 = int(np.argmin(med))
+    band = med <= med[i0] + TIP_BAND_MM
+    w = np.clip(-mean_curv[ids[band]], 0, None)
+    if w.sum() <= 0 or band.sum() < 2:
+        return points_lps[ids[i0]].copy(), int(ids[i0])
+    pos = (points_lps[ids[band]] * w[:, None]).sum(axis=0) / w.sum()
+    return pos, int(ids[i0])
+
+
+def pick_canthus(clusters, points_lps: np.ndarray, mean_curv: np.ndarray, to_head) -> CanthusPick:
+    c, skel, rule, reason = choose_eye_cluster(clusters, points_lps, to_head)
+    if c is None:
+        return CanthusPick(False, None, None, 0, -1, 0.0, rule, reason)
+    pos, vid = medial_tip(points_lps, mean_curv, c.vertex_ids, to_head)
+    return CanthusPick(True, pos, vid, c.size, skel.n_branch_points, skel.length_mm, rule, reason)

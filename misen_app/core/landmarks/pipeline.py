@@ -1,0 +1,347 @@
+"""Automatic localisation of the medial canthi and tragi in CT (thesis Chapter 4, Fig. 51).
+
+Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
+
+1. ``segmentation`` / ``orientation``: Otsu (+ isodata) threshold, largest component, hole filling,
+   in-plane orientation from the stacked axial masks (Eq. 4.15).
+2. ``ear_canals``: both ear canals in 3D (``tragus.find_ear_canals``). Beyond the thesis: when both are
+   found the head frame's lateral axis is re-estimated as the line through the two canal openings
+   (absorbs roll and refines yaw) and the mid-sagittal plane passes through their midpoint.
+   Steps 1-2 run on a ~``SEGMENT_GRID_MM`` grid (strided): the mask only needs to separate head from
+   air and find the canals, and full-resolution morphology on a 512x512x300 CT would take most of the
+   10 s budget.
+3. ``surface``: the CT masked to the head, internal air filled above the threshold (the thesis's
+   grey-level fill, so sinuses and the airway give no surface), cropped to a slab of +-``SLAB_MM``
+   around the ear canals' level (the face and ears; crown and neck are not needed), resampled to
+   about ``MESH_GRID_MM`` by striding (curvature thresholds are calibrated at this resolution), and
+   contoured at the segmentation threshold (``core.surface``).
+4. ``curvature``: Eq. 4.17 with a ball of 1/100 of the bounding-box diagonal of the (uncropped) head
+   and 10-ring averaging.
+5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules; threshold retries in the thesis's
+   order when a side is not found or the bilateral checks fail (canthi 15-40 mm apart, tragi
+   100-200 mm apart, left/right mirror images within ``MIRROR_TOL_MM`` in the head frame).
+7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing`` with
+   the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from misen_app.core.volume import Volume
+from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report
+
+LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
+SLAB_MM = 65.0
+MESH_GRID_MM = 1.0
+SEGMENT_GRID_MM = 2.0
+MIRROR_TOL_MM = 12.0
+CANTHI_RANGE_MM = (15.0, 40.0)
+TRAGI_RANGE_MM = (100.0, 200.0)
+LOW_CONFIDENCE = 0.5
+
+
+class LandmarkError(ValueError):
+    """The input cannot be processed at all (not a head CT, empty image)."""
+
+
+@dataclass(frozen=True)
+class Landmark:
+    name: str
+    position_lps: np.ndarray
+    confidence: float
+    status: str
+    evidence: dict[str, Any]
+
+    @property
+    def flagged(self) -> bool:
+        return bool(self.evidence.get("flagged", False))
+
+
+@dataclass(frozen=True)
+class LandmarkResult:
+    landmarks: dict[str, Landmark]
+    missing: dict[str, str]
+    timings_s: dict[str, float]
+    warnings: tuple[str, ...] = ()
+    threshold_hu: float = float("nan")
+    head_to_lps: np.ndarray | None = None      # 3x3, columns lateral/posterior/superior in LPS
+    head_centre_lps: np.ndarray | None = None
+    skin_mesh: Any = field(default=None, compare=False, repr=False)  # pyvista.PolyData with curvature
+
+    def to_dict(self) -> dict[str, Any]:
+        """The CLI payload: ``{"landmarks": {name: {position, confidence, status, evidence}}, "missing",
+        "timings_s", "warnings"}``."""
+        return {
+            "landmarks": {n: {"position": lm.position_lps.tolist(), "confidence": float(lm.confidence),
+                              "status": lm.status, "evidence": lm.evidence}
+                          for n, lm in self.landmarks.items()},
+            "missing": dict(self.missing),
+            "timings_s": dict(self.timings_s),
+            "warnings": list(self.warnings),
+            "threshold_hu": self.threshold_hu,
+        }
+
+
+class _Frame:
+    """Head frame: origin ``centre`` and rotation ``r`` (columns = head axes in LPS)."""
+
+    def __init__(self, r: np.ndarray, centre: np.ndarray) -> None:
+        self.r = np.asarray(r, float)
+        self.centre = np.asarray(centre, float)
+
+    def to_head(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, float) - self.centre) @ self.r
+
+
+def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
+    r0 = orientation.head_to_lps
+    if canals["right"].found and canals["left"].found:
+        a, b = canals["right"].opening_lps, canals["left"].opening_lps
+        lat = b - a
+        dist = float(np.linalg.norm(lat))
+        if 80.0 <= dist <= 220.0:
+            lat /= dist
+            post = r0[:, 1] - np.dot(r0[:, 1], lat) * lat
+            post /= np.linalg.norm(post)
+            sup = np.cross(lat, post)
+            centre = 0.5 * (a + b)
+            centre = centre + np.dot(orientation.centre_lps - centre, post) * post
+            return _Frame(np.stack([lat, post, sup], axis=1), centre), "ear canals"
+    return _Frame(r0, orientation.centre_lps), "axial moments (Eq. 4.15)"
+
+
+def _strided(volume: Volume, grid_mm: float) -> tuple[Volume, np.ndarray]:
+    """``volume`` sampled every ~``grid_mm`` along each axis; returns (volume, stride (i, j, k))."""
+    f = np.maximum(1, np.round(grid_mm / volume.spacing)).astype(int)
+    m = volume.voxel_to_lps.copy()
+    m[:3, :3] = m[:3, :3] * f
+    return Volume(array=volume.array[::f[2], ::f[1], ::f[0]], voxel_to_lps=m), f
+
+
+def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centre: float | None, step: int,
+                 thr: float) -> Volume:
+    """The CT for the skin surface: slices within SLAB_MM of ``z_centre`` (LPS z), strided by ``step``,
+    with the thesis's grey-level fill (air inside the filled head, away from the skin, set above the
+    threshold, so sinuses and the airway give no surface) and everything outside the dilated head set
+    to air (headrest, table). ``mask_c`` is the head mask on the coarse grid of ``stride``."""
+    from scipy import ndimage
+
+    nk = volume.shape[0]
+    ks = np.arange(nk)
+    centre_ij = (np.array(volume.dims_ijk[:2], float) - 1) / 2
+    zc = volume.voxel_to_lps_points(np.stack([np.full(nk, centre_ij[0]), np.full(nk, centre_ij[1]), ks], 1))[:, 2]
+    keep = np.ones(nk, bool) if z_centre is None else np.abs(zc - z_centre) <= SLAB_MM
+    if keep.sum() < 3:
+        keep = np.ones(nk, bool)
+    k0, k1 = int(ks[keep].min()), int(ks[keep].max()) + 1
+    m = volume.voxel_to_lps.copy()
+    m[:3, 3] = volume.voxel_to_lps_points(np.array([[0.0, 0.0, k0]]))[0]
+    m[:3, :3] = m[:3, :3] * step
+    a = volume.array[k0:k1:step, ::step, ::step].astype(np.float32, copy=True)
+    # coarse masks -> this grid (nearest coarse voxel)
+    inner_c = ndimage.binary_erosion(mask_c, iterations=2, border_value=1)
+    outer_c = ndimage.binary_dilation(mask_c, iterations=2)
+    kk = np.minimum((np.arange(k0, k1, step) + stride[2] // 2) // stride[2], mask_c.shape[0] - 1)
+    jj = np.minimum((np.arange(0, volume.shape[1], step) + stride[1] // 2) // stride[1], mask_c.shape[1] - 1)
+    ii = np.minimum((np.arange(0, volume.shape[2], step) + stride[0] // 2) // stride[0], mask_c.shape[2] - 1)
+    grid = np.ix_(kk, jj, ii)
+    inner = inner_c[grid]
+    a[inner & (a <= thr)] = thr + 300.0
+    a[~outer_c[grid]] = min(-1000.0, float(np.min(a)))
+    return Volume(array=a, voxel_to_lps=m)
+
+
+def _mirror_error(right: np.ndarray, left: np.ndarray, frame: _Frame) -> float:
+    r, l = frame.to_head(np.stack([right, left]))
+    return float(np.linalg.norm(r * np.array([-1.0, 1.0, 1.0]) - l))
+
+
+def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cancel: CancelToken | None = None,
+                       keep_mesh: bool = True) -> LandmarkResult:
+    """Find the right/left tragus and medial canthus in a head CT (LPS mm). See the module docstring."""
+    from misen_app.core.landmarks import candidates as cand
+    from misen_app.core.landmarks.canthus import pick_canthus
+    from misen_app.core.landmarks.clustering import cluster_candidates, vertex_density_per_mm2
+    from misen_app.core.landmarks.curvature import compute_curvature
+    from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
+    from misen_app.core.landmarks.tragus import SEARCH_MM, find_ear_canals, pick_tragus
+    from misen_app.core.surface import extract_isosurface
+
+    if not isinstance(volume, Volume):
+        raise TypeError("volume must be a misen_app.core.volume.Volume")
+    if min(volume.shape) < 8:
+        raise LandmarkError(f"volume too small for landmark localisation: {volume.shape}")
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    missing: dict[str, str] = {}
+    t_all = time.perf_counter()
+
+    def tick(name, t0):
+        timings[name] = round(time.perf_counter() - t0, 4)
+
+    report(progress, 0.02, "segmenting the head")
+    t0 = time.perf_counter()
+    coarse, stride = _strided(volume, SEGMENT_GRID_MM)
+    thr = otsu_threshold_hu(volume)
+    head = segment_head(coarse, threshold_hu=thr)
+    tick("segmentation", t0)
+    check_cancel(cancel)
+    t0 = time.perf_counter()
+    orient = estimate_orientation(coarse, head)
+    tick("orientation", t0)
+    if orient.eccentricity < 0.2:
+        warnings.append("head outline nearly circular: in-plane orientation (Eq. 4.15) unreliable")
+    check_cancel(cancel)
+
+    report(progress, 0.12, "finding the ear canals")
+    t0 = time.perf_counter()
+    canals = find_ear_canals(coarse, head.mask, orient, grid_mm=SEGMENT_GRID_MM)
+    frame, frame_source = _refined_frame(orient, canals)
+    tick("ear_canals", t0)
+    check_cancel(cancel)
+
+    report(progress, 0.25, "extracting the skin surface")
+    t0 = time.perf_counter()
+    found_z = [c.opening_lps[2] for c in canals.values() if c.found]
+    z_centre = float(np.mean(found_z)) + 15.0 if found_z else None
+    step = max(1, int(round(MESH_GRID_MM / float(np.min(volume.spacing)))))
+    filled = _skin_volume(volume, head.mask, stride, z_centre, step, thr)
+    mesh = extract_isosurface(filled, thr, largest=True)
+    tick("surface", t0)
+    check_cancel(cancel)
+
+    report(progress, 0.45, "computing surface curvature")
+    t0 = time.perf_counter()
+    diag = float(np.linalg.norm(np.ptp(_mask_corners(coarse, head.mask), axis=0)))
+    curv = compute_curvature(mesh, radius_mm=diag / 100.0)
+    tick("curvature", t0)
+    check_cancel(cancel)
+
+    pts = np.asarray(mesh.points)
+    hp = frame.to_head(pts)
+    half_w = float(np.max(np.abs(hp[:, 0])))
+    half_d = float(-np.min(hp[:, 1]))
+    density = vertex_density_per_mm2(mesh)
+    landmarks: dict[str, Landmark] = {}
+
+    # --- medial canthi -------------------------------------------------------------------------
+    report(progress, 0.65, "medial canthi")
+    t0 = time.perf_counter()
+    best = None
+    for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
+        mask = cand.canthus_candidates(curv, t_mean)
+        cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
+        picks = {side: pick_canthus(cl.in_region(f"{side}_eye"), pts, curv.mean, frame.to_head)
+                 for side in ("right", "left")}
+        checks = []
+        if picks["right"].found and picks["left"].found:
+            d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
+            mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
+            ok = CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1] and mirror <= MIRROR_TOL_MM
+            checks = [("intercanthal_mm", d), ("mirror_error_mm", mirror)]
+        else:
+            ok = False
+        n_found = int(picks["right"].found) + int(picks["left"].found)
+        score = (ok, n_found, -attempt)
+        if best is None or score > best[0]:
+            best = (score, t_mean, picks, dict(checks), cl, attempt)
+        if ok:
+            break
+        check_cancel(cancel)
+    (ok, n_found, _), t_mean, picks, checks, cl, attempt = best
+    for side in ("right", "left"):
+        p = picks[side]
+        name = f"{side}_medial_canthus"
+        if not p.found:
+            missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
+            continue
+        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8}.get(p.rule, 0.5)
+        conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
+        ev = {"step": "canthus", "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
+              "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
+              "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
+              "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
+              "frame": frame_source}
+        ev["flagged"] = conf < LOW_CONFIDENCE
+        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
+    if n_found == 2 and not ok:
+        warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
+    tick("canthus", t0)
+    check_cancel(cancel)
+
+    # --- tragi ---------------------------------------------------------------------------------
+    report(progress, 0.8, "tragi")
+    t0 = time.perf_counter()
+    best = None
+    for attempt, t_g in enumerate(cand.TRAGUS_GAUSS_STEPS_MM2):
+        mask = cand.tragus_candidates(curv, t_g)
+        cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
+        picks = {side: pick_tragus(pts, curv.gaussian, curv.normals, cl.in_region(f"{side}_ear"), canals[side],
+                                   frame.to_head) for side in ("right", "left")}
+        checks = {}
+        if picks["right"].found and picks["left"].found:
+            d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
+            mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
+            ok = TRAGI_RANGE_MM[0] <= d <= TRAGI_RANGE_MM[1] and mirror <= MIRROR_TOL_MM
+            checks = {"intertragal_mm": d, "mirror_error_mm": mirror}
+        else:
+            ok = False
+        n_found = int(picks["right"].found) + int(picks["left"].found)
+        # one side alone cannot be checked bilaterally; accept it if the other ear is genuinely absent
+        single_ok = n_found == 1 and sum(c.found for c in canals.values()) == 1
+        score = (ok or single_ok, n_found, -attempt)
+        if best is None or score > best[0]:
+            best = (score, t_g, picks, checks, attempt)
+        if ok or single_ok:
+            break
+        check_cancel(cancel)
+    (ok, n_found, _), t_g, picks, checks, attempt = best
+    for side in ("right", "left"):
+        p = picks[side]
+        name = f"{side}_tragus"
+        if not p.found:
+            missing[name] = f"tragus not found: {p.reason}"
+            continue
+        conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
+        if p.distance_to_estimate_mm > SEARCH_MM:
+            conf *= 0.7
+        ev = {"step": "tragus", "rule": "largest convex-peak cluster near the ear canal, max C_gauss",
+              "reason": p.reason, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
+              "peak_gaussian_mm2": round(p.peak_gaussian, 5), "vertex_id": p.vertex_id,
+              "distance_to_canal_opening_mm": round(p.distance_to_estimate_mm, 2),
+              "ear_canal_depth_mm": round(canals[side].depth_mm, 1), "sagittal_euler": canals[side].sagittal_euler,
+              "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()}, "frame": frame_source}
+        ev["flagged"] = conf < LOW_CONFIDENCE
+        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
+    tick("tragus", t0)
+
+    if keep_mesh:
+        mesh.point_data["mean_curvature"] = curv.mean
+        mesh.point_data["gaussian_curvature"] = curv.gaussian
+        mesh.point_data["canthus_candidate"] = cand.canthus_candidates(curv, cand.CANTHUS_MEAN_STEPS_MM[0]).astype(np.uint8)
+        mesh.point_data["tragus_candidate"] = cand.tragus_candidates(curv, cand.TRAGUS_GAUSS_STEPS_MM2[0]).astype(np.uint8)
+    for name, lm in landmarks.items():
+        if lm.flagged:
+            warnings.append(f"{name}: low confidence {lm.confidence:.2f}; check it before validating")
+    timings["total"] = round(time.perf_counter() - t_all, 4)
+    report(progress, 1.0, "landmarks done")
+    ordered = {n: landmarks[n] for n in LANDMARK_NAMES if n in landmarks}
+    return LandmarkResult(landmarks=ordered, missing={n: missing[n] for n in LANDMARK_NAMES if n in missing},
+                          timings_s=timings, warnings=tuple(warnings), threshold_hu=float(thr),
+                          head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
+                          skin_mesh=mesh if keep_mesh else None)
+
+
+def _mask_corners(volume: Volume, mask: np.ndarray) -> np.ndarray:
+    """LPS corners of the mask's index bounding box (8, 3)."""
+    idx = [np.flatnonzero(mask.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1))]  # k, j, i
+    k0, k1 = idx[0][[0, -1]]
+    j0, j1 = idx[1][[0, -1]]
+    i0, i1 = idx[2][[0, -1]]
+    c = np.array([[i, j, k] for i in (i0, i1) for j in (j0, j1) for k in (k0, k1)], float)
+    return volume.voxel_to_lps_points(c)

@@ -1,0 +1,209 @@
+"""Step 6b: the tragi (thesis §4.3.8-4.3.9).
+
+Coarse estimate from the ear canals. The thesis looks for the axial and coronal slices whose 2D
+skeleton end points come nearest the mid-sagittal plane (where the canal is longest) and for the first
+sagittal slice, lateral to medial, whose largest region has Euler number <= 0. Those three 2D searches
+only work with the head square to the image axes. We find the same structure directly in 3D, which
+works for any pose: the canal is a deep air cavity open to the outside, so it is the set difference
+between a morphological closing of the head mask (ball of ``CLOSING_MM``, on a ~2 mm grid) and the
+mask. Per side (head frame, lateral third) the component reaching deepest into the closed head is the
+canal; its voxels within ``OPENING_DEPTH_MM`` of the closed surface are its opening, whose centroid is
+the coarse tragus estimate (the tragus overhangs the canal opening from the front). The Euler-number
+test survives as evidence: the sagittal section of the head mask through the opening must contain a
+hole (Euler number <= 0) when the canal is enclosed there.
+
+Fine localisation (thesis): the largest candidate cluster (C_gauss >= t, C_mean > 0) within 10 mm of
+the estimate; its vertex of highest Gaussian curvature is the apex. We widen the search to
+``SEARCH_MM`` because our estimate is the opening's centre, not the tragus, prefer clusters in front of
+the opening (the helix and antihelix behind it are also convex peaks), and refine the apex below the
+vertex spacing by a quadratic height-field fit around the peak along the bump's axis (``refine_peak``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from misen_app.core.volume import Volume
+
+CLOSING_MM = 8.0
+OPENING_DEPTH_MM = 3.0
+MIN_CANAL_DEPTH_MM = 5.0
+SEARCH_MM = 15.0
+APEX_FIT_MM = 3.0
+
+
+@dataclass(frozen=True)
+class EarCanal:
+    side: str                   # "right" | "left"
+    found: bool
+    opening_lps: np.ndarray | None
+    deepest_lps: np.ndarray | None
+    depth_mm: float
+    volume_mm3: float
+    sagittal_euler: int | None
+    reason: str
+
+
+def _ball(radius_vox: int) -> np.ndarray:
+    r = int(radius_vox)
+    z, y, x = np.ogrid[-r:r + 1, -r:r + 1, -r:r + 1]
+    return (x * x + y * y + z * z) <= r * r
+
+
+def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm: float = 2.0) -> dict[str, EarCanal]:
+    """Locate both ear canals from the head mask (see module docstring)."""
+    sp = volume.spacing                              # (i, j, k)
+    f = np.maximum(1, np.round(grid_mm / sp)).astype(int)   # per axis (i, j, k)
+    m = head_mask[::f[2], ::f[1], ::f[0]]
+    vox = sp * f
+    r_vox = int(np.ceil(CLOSING_MM / float(np.min(vox))))
+    pad = r_vox + 1
+    mp = np.pad(m, pad, mode="edge")                 # the scan-range cut stays open-ended, not closed
+    closed = ndimage.binary_closing(mp, structure=_ball(r_vox))[pad:-pad, pad:-pad, pad:-pad]
+    closed = ndimage.binary_fill_holes(closed)
+    cavity = closed & ~m
+    lab, n = ndimage.label(cavity)
+    out: dict[str, EarCanal] = {}
+    if n == 0:
+        for side in ("right", "left"):
+            out[side] = EarCanal(side, False, None, None, 0.0, 0.0, None, "no cavity open to the outside near the ears")
+        return out
+    depth = ndimage.distance_transform_edt(closed, sampling=vox[::-1])
+    k, j, i = np.nonzero(lab)
+    labels = lab[k, j, i]
+    ijk_full = np.stack([i * f[0], j * f[1], k * f[2]], axis=1).astype(float)
+    lps = volume.voxel_to_lps_points(ijk_full)
+    head = orientation.to_head(lps)
+    dvals = depth[k, j, i]
+    hm_pts = volume.voxel_to_lps_points(np.stack(np.nonzero(m)[::-1], axis=1)[:: max(1, int(m.sum() // 200000))] * f)
+    half_w = float(np.max(np.abs(orientation.to_head(hm_pts)[:, 0])))
+    voxel_mm3 = float(np.prod(vox))
+    for side, sign in (("right", -1.0), ("left", 1.0)):
+        lateral = sign * head[:, 0] > 0.45 * half_w
+        best = None
+        for lb in np.unique(labels[lateral]):
+            sel = (labels == lb) & lateral
+            dmax = float(dvals[sel].max())
+            if best is None or dmax > best[1]:
+                best = (lb, dmax)
+        if best is None or best[1] < MIN_CANAL_DEPTH_MM:
+            out[side] = EarCanal(side, False, None, None, 0.0 if best is None else best[1], 0.0, None,
+                                 "no ear canal found on this side (ear outside the scan range or covered)")
+            continue
+        sel = (labels == best[0]) & lateral
+        dv = dvals[sel]
+        pts = lps[sel]
+        opening = pts[dv <= OPENING_DEPTH_MM]
+        if opening.shape[0] == 0:
+            opening = pts[dv <= np.percentile(dv, 20)]
+        opening_lps = opening.mean(axis=0)
+        deepest = pts[int(np.argmax(dv))]
+        euler = _sagittal_euler(m, volume, f, orientation, opening_lps, deepest)
+        out[side] = EarCanal(side, True, opening_lps, deepest, best[1], float(sel.sum()) * voxel_mm3, euler,
+                             "ear canal found")
+    return out
+
+
+def _sagittal_euler(m: np.ndarray, volume: Volume, f: np.ndarray, orientation, opening_lps, deepest_lps) -> int | None:
+    """Euler number of the largest region in the array's sagittal (i = const) section midway between
+    the opening and the deepest point: <= 0 when the canal is enclosed there (thesis Fig. 49)."""
+    from skimage.measure import euler_number, label
+
+    mid = 0.5 * (np.asarray(opening_lps) + np.asarray(deepest_lps))
+    ijk = volume.lps_to_voxel_points(mid[None])[0] / f
+    i = int(round(ijk[0]))
+    if not 0 <= i < m.shape[2]:
+        return None
+    sl = m[:, :, i]
+    lab = label(sl, connectivity=2)
+    if lab.max() == 0:
+        return None
+    big = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    return int(euler_number(big, connectivity=2))
+
+
+@dataclass(frozen=True)
+class TragusPick:
+    found: bool
+    position_lps: np.ndarray | None
+    vertex_id: int | None
+    cluster_size: int
+    peak_gaussian: float
+    distance_to_estimate_mm: float
+    reason: str
+
+
+def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, normals: np.ndarray, clusters, canal: EarCanal,
+                to_head) -> TragusPick:
+    """Largest tragus-candidate cluster near the canal opening, preferring clusters in front of it;
+    apex = highest C_gauss, refined sub-vertex (module docstring)."""
+    if not canal.found:
+        return TragusPick(False, None, None, 0, 0.0, np.inf, canal.reason)
+    est = canal.opening_lps
+    est_head = to_head(est[None])[0]
+    scored = []
+    for c in clusters:
+        d = np.linalg.norm(points_lps[c.vertex_ids] - est, axis=1)
+        dmin = float(d.min())
+        if dmin > SEARCH_MM:
+            continue
+        front = float(c.centroid_head[1]) <= float(est_head[1]) + 2.0
+        scored.append((front, c.size, dmin, c))
+    if not scored:
+        return TragusPick(False, None, None, 0, 0.0, np.inf,
+                          f"no convex-peak cluster within {SEARCH_MM:.0f} mm of the ear canal opening")
+    scored.sort(key=lambda s: (not s[0], -s[1]))
+    front, size, dmin, c = scored[0]
+    ids = c.vertex_ids
+    top = ids[int(np.argmax(gaussian[ids]))]
+    pos = refine_peak(points_lps, gaussian, normals, ids, top)
+    return TragusPick(True, pos, int(top), int(size), float(gaussian[top]),
+                      float(np.linalg.norm(pos - est)), "largest convex-peak cluster in front of the ear canal"
+                      if front else "largest convex-peak cluster near the ear canal (none in front)")
+
+
+def _fit_apex(points_lps: np.ndarray, n: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Quadratic height field along ``n`` around ``centre``; its maximum (or the highest vertex)."""
+    near = np.flatnonzero(np.linalg.norm(points_lps - centre, axis=1) <= APEX_FIT_MM)
+    if near.size < 8:
+        return centre.copy(), False
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    q = points_lps[near] - centre
+    x, y, z = q @ u, q @ v, q @ n
+    a = np.stack([x * x, y * y, x * y, x, y, np.ones_like(x)], axis=1)
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    hess = np.array([[2 * coef[0], coef[2]], [coef[2], 2 * coef[1]]])
+    if np.all(np.linalg.eigvalsh(hess) < 0):
+        st = np.linalg.solve(hess, -coef[3:5])
+        if np.linalg.norm(st) <= 0.6 * APEX_FIT_MM:
+            hz = coef[0] * st[0] ** 2 + coef[1] * st[1] ** 2 + coef[2] * st[0] * st[1] + coef[3] * st[0] \
+                + coef[4] * st[1] + coef[5]
+            return centre + st[0] * u + st[1] * v + hz * n, True
+    return centre.copy(), False
+
+
+def refine_peak(points_lps: np.ndarray, weight: np.ndarray, normals: np.ndarray, ids: np.ndarray, top: int) -> np.ndarray:
+    """Sub-vertex apex of a convex peak (cluster ``ids``, highest-C_gauss vertex ``top``).
+
+    The bump's axis n is the mean normal of the cluster (a cap thresholded on C_gauss is roughly
+    symmetric about its tip, so its normals average to the axis; a local average around an off-centre
+    vertex would tilt away from the tip). The apex is the extreme point along n: the highest cluster
+    vertex near ``top``, refined by a least-squares quadratic height field over the tangent plane
+    (its stationary point when that is a maximum inside the patch). Less sensitive to curvature noise
+    than the arg-max of C_gauss alone (a 5 mm bump is only 5 voxels wide at 1 mm spacing).
+    """
+    n = normals[ids].mean(axis=0)
+    norm = float(np.linalg.norm(n))
+    if norm < 1e-6:
+        return points_lps[top].copy()
+    n /= norm
+    p0 = points_lps[top]
+    cand = ids[np.linalg.norm(points_lps[ids] - p0, axis=1) <= 2 * APEX_FIT_MM]
+    c0 = points_lps[cand[int(np.argmax(points_lps[cand] @ n))]]
+    c, _ok = _fit_apex(points_lps, n, c0)
+    return c
