@@ -271,18 +271,42 @@ def _fg_value(frame_fg, shared_fg, seq_name: str, attr: str):
     return None
 
 
+def _transfer_syntax(ds) -> str:
+    """The file's transfer syntax UID; for files without one, the encoding pydicom found."""
+    ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
+    if ts:
+        return str(ts)
+    implicit, little = getattr(ds, "original_encoding", (True, True))
+    if not little:
+        return "1.2.840.10008.1.2.2"
+    return "1.2.840.10008.1.2" if implicit or implicit is None else "1.2.840.10008.1.2.1"
+
+
 def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
     """Header dataset, byte offset of the raw pixel data element (or None), whether pixel data exist, and
     a problem with the raw pixel data (truncated file) or None. One open per file."""
     import pydicom
+    from pydicom.errors import InvalidDicomError
 
     with open(path, "rb") as fp:
-        ds = pydicom.dcmread(fp, stop_before_pixels=True)
+        try:
+            ds = pydicom.dcmread(fp, stop_before_pixels=True)
+        except InvalidDicomError:
+            # No preamble/"DICM" (old ACR-NEMA style files): accept only if it parses as an image header.
+            fp.seek(0)
+            try:
+                ds = pydicom.dcmread(fp, stop_before_pixels=True, force=True)
+                looks_like_image = "Rows" in ds and "Columns" in ds and ("SOPClassUID" in ds or "Modality" in ds)
+            except Exception:  # noqa: BLE001 - not DICOM at all
+                looks_like_image = False
+            if not looks_like_image:
+                raise InvalidDicomError("not a DICOM file") from None
         pos = fp.tell()
         head = fp.read(12)
         size = os.fstat(fp.fileno()).st_size
-    has_pixels = len(head) >= 4
-    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
+    ts = _transfer_syntax(ds)
+    # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
+    has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
     offset = pos if (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]) else None
     problem = None
     if offset is not None:
@@ -299,7 +323,7 @@ def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
 
 def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceInfo], list[SkippedFile]]:
     """SliceInfo records (one per frame) of an image file, or skip reasons."""
-    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
+    ts = _transfer_syntax(ds)
     rows = int(_get(ds, "Rows", 0) or 0)
     cols = int(_get(ds, "Columns", 0) or 0)
     if rows <= 0 or cols <= 0:
@@ -839,10 +863,18 @@ def _rescale_into(raw: np.ndarray, s: SliceInfo, out: np.ndarray) -> None:
 def _decode_file(path: str) -> np.ndarray:
     """All frames of a file via pydicom's pixel handlers (compressed syntaxes: pylibjpeg / GDCM / RLE)."""
     import pydicom
+    from pydicom.errors import InvalidDicomError
 
-    ds = pydicom.dcmread(path)
+    try:
+        ds = pydicom.dcmread(path)
+    except InvalidDicomError:
+        ds = pydicom.dcmread(path, force=True)  # accepted as an image header during the scan
     if "PixelData" not in ds:
         raise ValueError("no pixel data")
+    if "TransferSyntaxUID" not in ds.file_meta:
+        from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+        ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian if ds.original_encoding[0] else ExplicitVRLittleEndian
     return ds.pixel_array
 
 

@@ -250,3 +250,25 @@ def test_dicomdir_with_missing_file(tmp_path, dicom_factory):
     scan = scan_path(tmp_path / "media" / "DICOMDIR")
     assert scan.series[0].n_slices == 5
     assert [s.reason for s in scan.skipped_files] == ["referenced by DICOMDIR but missing"]
+
+
+def test_file_without_preamble(tmp_path, dicom_factory):
+    """Old files without the 128-byte preamble and 'DICM' are read; plain text is still 'not DICOM'."""
+    import pydicom
+    from pydicom.filewriter import write_dataset
+
+    f = dicom_factory
+    pos, paths = _axial(f, tmp_path, n=4)
+    ds = pydicom.dcmread(paths[1])
+    paths[1].unlink()
+    with open(tmp_path / "old_style", "wb") as fh:
+        ds.file_meta = pydicom.dataset.FileMetaDataset()
+        out = pydicom.filebase.DicomFileLike(fh)
+        out.is_little_endian, out.is_implicit_VR = True, False
+        write_dataset(out, ds)
+    (tmp_path / "plain.txt").write_text("Rows Columns\n" * 20)
+    scan = scan_path(tmp_path)
+    assert scan.series[0].n_slices == 4
+    assert [(s.path.rsplit("/", 1)[-1], s.reason) for s in scan.skipped_files] == [("plain.txt", "not a DICOM file")]
+    vol = load_volume(tmp_path)
+    np.testing.assert_allclose(vol.array, _expected_stack(f, pos), atol=ATOL_HU)
