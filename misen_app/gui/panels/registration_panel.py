@@ -121,6 +121,12 @@ class RegistrationPanel(QtWidgets.QWidget):
             log.debug("no menus for the registration panel")
         self.refresh()
 
+    def detach(self) -> None:
+        """Stop listening to the case and the session (before the panel goes away)."""
+        self.session.changed.disconnect(self._on_session_changed)
+        self.case.volume_changed.disconnect(self._on_volume_changed)
+        self.case.landmarks_changed.disconnect(self._on_landmarks_changed)
+
     # ------------------------------------------------------------------ UI
     def _build(self) -> None:
         lay = QtWidgets.QVBoxLayout(self)

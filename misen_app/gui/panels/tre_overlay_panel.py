@@ -88,12 +88,19 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.last_update_ms = float("nan")
         self.figure_dialog = None
         self._build()
-        self.case.registration_changed.connect(self.rebuild)
-        self.case.landmarks_changed.connect(self.rebuild)
-        self.case.volume_changed.connect(lambda *_: self.rebuild())
-        self.case.cursor_changed.connect(self._update_readouts)
-        self.case.plan_changed.connect(self._update_readouts)
+        self._connections = [(self.case.registration_changed, self.rebuild),
+                             (self.case.landmarks_changed, self.rebuild),
+                             (self.case.volume_changed, self.rebuild),
+                             (self.case.cursor_changed, self._update_readouts),
+                             (self.case.plan_changed, self._update_readouts)]
+        for event, cb in self._connections:
+            event.connect(cb)
         self.rebuild()
+
+    def detach(self) -> None:
+        """Stop listening to the case (before the panel goes away)."""
+        for event, cb in self._connections:
+            event.disconnect(cb)
 
     # ------------------------------------------------------------------ UI
     def _build(self) -> None:
@@ -217,7 +224,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.per_table.blockSignals(False)
 
     # ------------------------------------------------------------------ field layer
-    def rebuild(self, *args, force: bool = False) -> None:
+    def rebuild(self, *_args, force: bool = False) -> None:
         """Rebuild the TRE model if the fiducial geometry (or per-landmark FLE) changed, then redraw."""
         pts, w, ids, source = self._current_fiducials()
         self._sync_per_table(ids)
