@@ -202,7 +202,10 @@ class ScanResult:
             reasons = "; ".join(f"{Path(s.path).name}: {s.reason}" for s in self.skipped_files[:5])
             raise LoadError(f"no loadable image series in {self.path}" + (f" ({reasons})" if reasons else ""))
         if series_uid is None:
-            return self.series[0]
+            loadable = [s for s in self.series if not s.errors]
+            if not loadable:
+                raise LoadError(f"no loadable image series in {self.path} ({'; '.join(self.series[0].errors)})")
+            return loadable[0]
         for s in self.series:
             if s.stack_id == series_uid:
                 return s
@@ -551,10 +554,15 @@ def _count_missing(steps: np.ndarray) -> int:
 def _plan_geometry(info: SeriesInfo) -> None:
     """Sort, de-duplicate and check the slices of ``info``; set its output grid (in place)."""
     s0 = info.slices[0]
-    r = _unit(np.asarray(s0.orientation[:3], float))
-    c = _unit(np.asarray(s0.orientation[3:], float))
+    r_raw, c_raw = np.asarray(s0.orientation[:3], float), np.asarray(s0.orientation[3:], float)
+    if min(np.linalg.norm(r_raw), np.linalg.norm(c_raw)) < 0.5 or \
+            np.linalg.norm(np.cross(_unit(r_raw), _unit(c_raw))) < 0.5:
+        raise ValueError(f"degenerate ImageOrientationPatient {list(s0.orientation)}")
+    r, c = _unit(r_raw), _unit(c_raw)
     n = _unit(np.cross(r, c))
     dr, dc = (float(v) for v in s0.pixel_spacing)
+    if dr <= 0 or dc <= 0:
+        raise ValueError(f"non-positive PixelSpacing {list(s0.pixel_spacing)}")
     info.rows, info.columns = s0.rows, s0.columns
     info.pixel_spacing = (dr, dc)
     info.orientation = tuple(float(v) for v in s0.orientation)
@@ -733,8 +741,10 @@ def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo]
             try:
                 _plan_geometry(info)
             except Exception as exc:  # noqa: BLE001 - a broken stack is reported, not raised
-                info.errors.append(f"geometry could not be computed ({type(exc).__name__}: {exc})")
-                skipped.extend(SkippedFile(s.path, f"series {series_uid}: geometry error ({exc})") for s in sl_list)
+                info.errors.append(f"geometry could not be computed ({exc})")
+                info.rows, info.columns = sl_list[0].rows, sl_list[0].columns
+                skipped.extend(SkippedFile(s.path, f"series {series_uid}: {exc}") for s in sl_list)
+                series.append(info)
                 continue
             skipped.extend(info.duplicates)
             series.append(info)

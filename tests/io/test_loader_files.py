@@ -272,3 +272,18 @@ def test_file_without_preamble(tmp_path, dicom_factory):
     assert [(s.path.rsplit("/", 1)[-1], s.reason) for s in scan.skipped_files] == [("plain.txt", "not a DICOM file")]
     vol = load_volume(tmp_path)
     np.testing.assert_allclose(vol.array, _expected_stack(f, pos), atol=ATOL_HU)
+
+
+def test_degenerate_orientation_reported_as_series_error(tmp_path, dicom_factory):
+    f = dicom_factory
+    _axial(f, tmp_path / "good")
+    f.write_series(tmp_path / "bad", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(3) * 2.0),
+                   iop=(1, 0, 0, 1, 0, 0), description="broken")
+    scan = scan_path(tmp_path)
+    bad = next(s for s in scan.series if s.description == "broken")
+    assert bad.errors and "degenerate ImageOrientationPatient" in bad.errors[0]
+    assert sum("degenerate" in s.reason for s in scan.skipped_files) == 3
+    assert bad.to_dict()["errors"] == bad.errors
+    assert load_volume(tmp_path).shape == (6, 12, 10)  # the good series still loads
+    with pytest.raises(LoadError, match="degenerate"):
+        load_volume(tmp_path, series_uid=bad.stack_id)
