@@ -212,14 +212,6 @@ class MainWindow(QtWidgets.QMainWindow):
 
             return load_demo_case(progress, cancel)
 
-        try:
-            importlib.import_module("misen_app.phantoms.demo")
-        except ImportError:
-            from misen_app.gui.demo_fallback import synthetic_head
-
-            def fn(progress, cancel):  # noqa: F811 - fallback while the phantom module is absent
-                return synthetic_head(progress, cancel)
-
         return self.run_job("Opening the demo head", fn, lambda r: self.load_volume(*r))
 
     def open_skull(self) -> Job | None:
@@ -314,6 +306,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for mode in RENDER_MODES:
             self.render_mode_combo.addItem({"skin": "Skin (volume)", "bone": "Bone (volume)",
                                             "isosurface": "Isosurface", "off": "Off"}[mode], mode)
+        self.render_mode_combo.setCurrentIndex(RENDER_MODES.index(self.view3d.render_mode))
         self.render_mode_combo.currentIndexChanged.connect(
             lambda i: self.view3d.set_render_mode(self.render_mode_combo.itemData(i)))
         tb.addWidget(self.render_mode_combo)
@@ -350,7 +343,6 @@ class MainWindow(QtWidgets.QMainWindow):
         dock.setFeatures(QtWidgets.QDockWidget.DockWidgetFeature.DockWidgetMovable
                          | QtWidgets.QDockWidget.DockWidgetFeature.DockWidgetClosable)
         self.addDockWidget(QtCore.Qt.DockWidgetArea.LeftDockWidgetArea, dock)
-        self.resizeDocks([dock], [260], QtCore.Qt.Orientation.Horizontal)
         self.study_dock = dock
         self._menu("&View").addAction(dock.toggleViewAction())
 
@@ -391,7 +383,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self._menu("&View").addAction(dock.toggleViewAction())
         if first is not None:
             first.raise_()
-            self.resizeDocks([first], [380], QtCore.Qt.Orientation.Horizontal)
+            self._panel_dock = first
         missing = [k for k, v in self.panel_errors.items() if v == "not installed"]
         if failures:
             self.statusBar().showMessage("Panel failed to load: " + "; ".join(failures), 20000)
@@ -522,6 +514,16 @@ class MainWindow(QtWidgets.QMainWindow):
             "window/level;\nmiddle drag or Shift+left drag pans; Ctrl+wheel zooms; R resets zoom.\n"
             "Window presets: 1 brain, 2 subdural, 3 stroke, 4 bone, 5 soft tissue.\n"
             "3D view: left drag rotates, wheel zooms, middle drag pans; markers can be dragged.")
+
+    def showEvent(self, event) -> None:  # noqa: N802
+        super().showEvent(event)
+        if not getattr(self, "_docks_sized", False):
+            self._docks_sized = True
+            docks, sizes = [self.study_dock], [230]
+            if getattr(self, "_panel_dock", None) is not None:
+                docks.append(self._panel_dock)
+                sizes.append(max(320, int(0.22 * self.width())))
+            self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
 
     def closeEvent(self, event) -> None:  # noqa: N802
         self.cancel_jobs()

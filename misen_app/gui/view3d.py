@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 MAX_RENDER_DIM = 160
 FIELD_GRID_3D = 40
-RENDER_MODES = ("skin", "bone", "isosurface", "off")
+RENDER_MODES = ("isosurface", "skin", "bone", "off")
 BACKGROUND = (0.08, 0.09, 0.12)
 
 # HU transfer functions: (HU, opacity) and (HU, r, g, b).
@@ -69,6 +69,7 @@ def downsample_volume(volume: Volume, max_dim: int = MAX_RENDER_DIM) -> Volume:
 def isosurface(image, level_hu: float, progress=None, cancel=None):
     """Flying edges at ``level_hu`` on a pyvista ImageData (LPS geometry); largest piece kept, normals
     computed. Runs in a worker thread."""
+    import pyvista as pv
     import vtk
 
     from misen_app.pipelines.progress import check_cancel, report
@@ -80,9 +81,20 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
     check_cancel(cancel)
     report(progress, 0.7, "cleaning isosurface")
     if surf.n_points:
-        surf = surf.connectivity("largest").extract_surface().compute_normals(auto_orient_normals=True)
+        surf = surf.connectivity("largest")
+        if not isinstance(surf, pv.PolyData):
+            surf = surf.extract_surface(algorithm="dataset_surface")
+        surf = surf.compute_normals(auto_orient_normals=True)
     report(progress, 1.0, "isosurface done")
     return surf
+
+
+def _is_software_gl(plotter) -> bool:
+    try:
+        caps = plotter.render_window.ReportCapabilities() or ""
+    except Exception:  # noqa: BLE001
+        return False
+    return any(k in caps.lower() for k in ("llvmpipe", "softpipe", "swrast", "software rasterizer"))
 
 
 class View3D(QtWidgets.QWidget):
@@ -95,10 +107,11 @@ class View3D(QtWidgets.QWidget):
         super().__init__(parent)
         self.case = case
         self.run_job = run_job
-        self.render_mode = "skin"
-        self.iso_level_hu = -300.0
+        self.render_mode = "isosurface"
+        self.iso_level_hu = -300.0  # skin
         self.show_planes = False
         self.plotter = None
+        self.software_gl = False
         self.error: str | None = None
         self._image = None          # downsampled pyvista ImageData of the volume
         self._volume_actor = None
@@ -115,9 +128,11 @@ class View3D(QtWidgets.QWidget):
         try:
             from pyvistaqt import QtInteractor
 
-            self.plotter = QtInteractor(self, auto_update=False)
+            self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
             self.plotter.set_background(BACKGROUND)
-            self.plotter.add_axes(xlabel="L", ylabel="P", zlabel="S", line_width=3)
+            self.software_gl = _is_software_gl(self.plotter)
+            self.plotter.add_axes(xlabel="L", ylabel="P", zlabel="S", line_width=4, viewport=(0.0, 0.0, 0.22, 0.22),
+                                  label_size=(0.35, 0.16))
             layout.addWidget(self.plotter.interactor)
         except Exception as exc:  # noqa: BLE001 - no OpenGL: keep the app usable without 3D
             log.exception("3D view unavailable")
@@ -164,8 +179,8 @@ class View3D(QtWidgets.QWidget):
         """Anterior-left oblique view of the face, head up."""
         if self.plotter is None:
             return
-        self.plotter.view_vector((0.55, -1.0, 0.25), viewup=(0.0, 0.0, 1.0))
-        self.plotter.reset_camera()
+        self.plotter.view_vector((0.55, -1.0, 0.25), viewup=(0.0, 0.0, 1.0), render=False)
+        self._reset_camera_to_volume()
         self.plotter.render()
 
     def render_image(self) -> np.ndarray | None:
@@ -214,11 +229,23 @@ class View3D(QtWidgets.QWidget):
             return
         small = downsample_volume(volume)
         self._image = small.to_pyvista("HU")
-        self._apply_render_mode()
-        self._camera_set = False
-        self.reset_camera()
-        self._camera_set = True
-        self._update_planes()
+        with self._no_render():
+            self._apply_render_mode()
+            self._update_planes()
+            self.plotter.view_vector((0.55, -1.0, 0.25), viewup=(0.0, 0.0, 1.0), render=False)
+            self._reset_camera_to_volume()
+        self.plotter.render()
+
+    def _reset_camera_to_volume(self) -> None:
+        if self._image is not None:
+            self.plotter.reset_camera(bounds=self._image.bounds, render=False)
+            self.plotter.camera.zoom(1.5)
+        else:
+            self.plotter.reset_camera(render=False)
+
+    def _no_render(self):
+        """Context: suppress renders (each costs a full software ray cast under Xvfb); render once after."""
+        return QtCore.QSignalBlocker(self.plotter)
 
     def _apply_render_mode(self) -> None:
         if self.plotter is None:
@@ -233,7 +260,8 @@ class View3D(QtWidgets.QWidget):
             return
         mode = self.render_mode
         if mode in _TRANSFER:
-            self._volume_actor = self._add_volume(mode)
+            with self._no_render():
+                self._volume_actor = self._add_volume(mode)
         elif mode == "isosurface":
             if self._iso_mesh is not None:
                 self._show_iso(self._iso_mesh)
@@ -254,7 +282,7 @@ class View3D(QtWidgets.QWidget):
 
         tf = _TRANSFER[preset]
         actor = self.plotter.add_volume(self._image, scalars="HU", clim=(-1024, 3000), opacity="linear",
-                                        cmap="bone", show_scalar_bar=False, shade=True, name="ct-volume")
+                                        cmap="bone", show_scalar_bar=False, name="ct-volume")
         otf = vtk.vtkPiecewiseFunction()
         for hu, a in tf["opacity"]:
             otf.AddPoint(hu, a)
@@ -265,7 +293,8 @@ class View3D(QtWidgets.QWidget):
         prop.SetScalarOpacity(otf)
         prop.SetColor(ctf)
         prop.SetScalarOpacityUnitDistance(float(tf["unit_distance"]) * float(np.mean(self._image.spacing)))
-        prop.ShadeOn()
+        # Gradient shading triples the cost of a software ray cast (Mesa llvmpipe under Xvfb): only on a GPU.
+        prop.SetShade(0 if self.software_gl else 1)
         prop.SetAmbient(0.3)
         prop.SetDiffuse(0.7)
         prop.SetSpecular(0.15)

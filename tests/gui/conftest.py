@@ -1,0 +1,69 @@
+"""GUI test fixtures (pytest-qt under Xvfb). Every test in ``tests/gui`` is skipped cleanly when there is no
+display (run them with ``xvfb-run -a python -m pytest tests/gui``): pyvistaqt's QtInteractor needs an X
+server, ``QT_QPA_PLATFORM=offscreen`` is not enough."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from misen_app.core.volume import Volume
+
+HAVE_DISPLAY = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("win32",
+                                                                                                      "darwin")
+#: The synthetic test volume's known geometry (LPS mm).
+SPHERE_CENTER_LPS = np.array([12.0, -8.0, 6.0])
+SPHERE_RADIUS_MM = 7.0
+SPHERE_HU = 1000.0
+BACKGROUND_HU = 0.0
+
+
+def pytest_collection_modifyitems(config, items):
+    here = os.path.dirname(__file__)
+    for item in items:
+        if str(item.fspath).startswith(here):
+            item.add_marker(pytest.mark.gui)
+            if not HAVE_DISPLAY:
+                item.add_marker(pytest.mark.skip(reason="no display: run GUI tests under xvfb-run"))
+
+
+def make_sphere_volume() -> Volume:
+    """80 x 90 x 40 voxels of 1 x 1 x 1.5 mm, water (0 HU) with a 1000 HU sphere (radius 7 mm) centred
+    at ``SPHERE_CENTER_LPS``; air (-1000 HU) in the outer 5 voxels of every side."""
+    shape = (40, 90, 80)  # k, j, i
+    vol = Volume.from_spacing(np.zeros(shape, np.float32), spacing_ijk=(1.0, 1.0, 1.5), origin_lps=(-40.0, -45.0, -30.0),
+                              metadata={"description": "test sphere", "modality": "CT"})
+    k, j, i = np.indices(shape)
+    lps = vol.voxel_to_lps_points(np.stack([i.ravel(), j.ravel(), k.ravel()], 1)).reshape(shape + (3,))
+    arr = np.full(shape, BACKGROUND_HU, np.float32)
+    arr[np.linalg.norm(lps - SPHERE_CENTER_LPS, axis=-1) <= SPHERE_RADIUS_MM] = SPHERE_HU
+    edge = np.zeros(shape, bool)
+    edge[:, :5, :] = edge[:, -5:, :] = edge[:, :, :5] = edge[:, :, -5:] = True
+    arr[edge] = -1000.0
+    vol.array = arr
+    return vol
+
+
+@pytest.fixture(scope="session")
+def sphere_volume() -> Volume:
+    return make_sphere_volume()
+
+
+@pytest.fixture
+def window(qtbot, sphere_volume):
+    """A main window (no panels) of 1200 x 900 px showing the sphere volume, cursor at the volume centre."""
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow(load_panels=False)
+    w._quiet = True  # no message boxes during tests; notifications are still recorded
+    qtbot.addWidget(w)
+    w.resize(1200, 900)
+    w.show()
+    qtbot.waitExposed(w)
+    w.load_volume(sphere_volume, {})
+    qtbot.wait(20)
+    yield w
+    w.close()
