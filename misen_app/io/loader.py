@@ -777,11 +777,14 @@ def scan_path(path: str | os.PathLike, progress: ProgressFn | None = None,
 
     scans: list[_FileScan] = []
     n = max(1, len(files))
-    with ThreadPoolExecutor(max_workers=_n_workers()) as pool:
+    # Header parsing holds the GIL; a few threads only overlap the file reads.
+    with ThreadPoolExecutor(max_workers=min(4, _n_workers())) as pool:
         for k, fs in enumerate(pool.map(_scan_file, files)):
             scans.append(fs)
             if k % 16 == 0:
-                check_cancel(cancel)
+                if cancel is not None and cancel.cancelled:
+                    pool.shutdown(wait=True, cancel_futures=True)  # drop the queued files, then raise
+                    check_cancel(cancel)
                 report(progress, 0.9 * (k + 1) / n, f"reading headers {k + 1}/{len(files)}")
     check_cancel(cancel)
     series, skipped = _group([s for s in scans if not s.ignore], str(p))

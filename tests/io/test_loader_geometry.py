@@ -243,3 +243,31 @@ def test_progress_and_cancel(tmp_path, dicom_factory):
     token.cancel()
     with pytest.raises(Cancelled):
         load_volume(tmp_path, cancel=token)
+
+
+def test_cancel_during_scan_stops_early(tmp_path, dicom_factory, monkeypatch):
+    import time
+
+    from misen_app.io import loader
+    from misen_app.pipelines.progress import CancelToken, Cancelled
+
+    f = dicom_factory
+    f.write_series(tmp_path, f.positions_along((0, 0, 0), (0, 0, 1), np.arange(120) * 1.0), rows=4, cols=4)
+    token = CancelToken()
+    scanned = []
+    real = loader._scan_file
+
+    def slow_scan(path):
+        scanned.append(path)
+        time.sleep(0.005)
+        return real(path)
+
+    monkeypatch.setattr(loader, "_scan_file", slow_scan)
+
+    def progress(frac, msg):
+        if msg.startswith("reading headers"):
+            token.cancel()
+
+    with pytest.raises(Cancelled):
+        scan_path(tmp_path, progress=progress, cancel=token)
+    assert len(scanned) < 60  # queued files are dropped, not all 120 read
