@@ -13,7 +13,7 @@ Two steps:
   i.e. pylibjpeg / GDCM), convert to HU with RescaleSlope/Intercept, and, when the slices do not form
   a regular orthogonal grid (gantry tilt, non-uniform spacing, missing slices), resample them onto one.
 
-Geometry (DICOM PS3.3 C.7.6.2.1.1; ``/shared/docs/algorithms.md`` section 2): a pixel (i, j) of a slice
+Geometry (DICOM PS3.3 C.7.6.2.1.1, Image Plane Module): a pixel (i, j) of a slice
 lies at ``IPP + i * dc * r + j * dr * c`` with r, c the two ImageOrientationPatient triplets and
 PixelSpacing = [dr, dc]. The slice normal is ``n = r x c``; slices are ordered by ``IPP . n``.
 The *stacking direction* s is the line through the slice positions. With gantry tilt s is not parallel
@@ -25,9 +25,17 @@ interpolated trilinearly: bilinearly in-plane and linearly between the two neigh
 The row spacing of the output is ``dr * (c . e2)`` so that output rows coincide with original rows:
 a point on an original slice is then reproduced exactly up to the interpolation along s.
 
-Why hand-written: SimpleITK/GDCM's series reader assumes a regular stack (it shears tilted series and
-does not report gaps), pydicom reads single files only, and dicom2nifti/dcm2niix write files rather than
-returning arrays with per-file diagnostics. The reader here uses pydicom for parsing and decoding.
+Along s the output step is the regular slice spacing (halved for tilted stacks). Output voxels up to one
+step beyond the outer slices hold the edge slice's values; farther out, the stack's minimum (air).
+
+Measured on the real GE series in ``tests/io/test_ge_gantry_tilt.py`` (18.5 deg, 4/7 mm): HU at points on
+the original slices are reproduced with a median error of 0.5 HU (3 HU on points inside the head),
+against a median of 61 HU and a mean of ~360 HU in the head for a shear-ignoring stack.
+
+Why hand-written: SimpleITK/GDCM's series reader assumes a regular stack (the first slice's orientation
+and one spacing: a tilted series comes out sheared, a series with gaps stretched; it only warns),
+pydicom reads single files only, and dicom2nifti/dcm2niix write files rather than returning arrays
+with per-file diagnostics. The reader here uses pydicom for parsing and decoding.
 """
 
 from __future__ import annotations
