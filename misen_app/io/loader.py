@@ -33,7 +33,8 @@ the original slices are reproduced with a median error of 0.5 HU (3 HU on points
 against a median of 61 HU and a mean of ~360 HU in the head for a shear-ignoring stack.
 
 Why hand-written: SimpleITK/GDCM's series reader assumes a regular stack (the first slice's orientation
-and one spacing: a tilted series comes out sheared, a series with gaps stretched; it only warns),
+and one average spacing along its normal: a tilted series comes out sheared, a series with gaps or a
+change of spacing distorted; it only warns),
 pydicom reads single files only, and dicom2nifti/dcm2niix write files rather than returning arrays
 with per-file diagnostics. The reader here uses pydicom for parsing and decoding.
 """
