@@ -23,6 +23,7 @@ def register(sub, bench) -> None:
     p = sub.add_parser("studies", help="the study index (SQLite in the app's data folder)")
     p.add_argument("action", choices=("list", "add", "remove"))
     p.add_argument("target", nargs="?", help="add: a path to scan; remove: a SeriesInstanceUID or stack id")
+    p.add_argument("--copy", action="store_true", help="add: copy the files into the app's data folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_studies)
 
@@ -115,7 +116,7 @@ def cmd_studies(args) -> int:
         from misen_app.io.loader import scan_path
 
         scan = scan_path(args.target)
-        added = index.add_scan(scan)
+        added = index.add_scan(scan, copy_files=args.copy)
         payload = {"added": added, "skipped_files": [{"path": s.path, "reason": s.reason}
                                                       for s in scan.skipped_files]}
         emit(args, payload, f"indexed {len(added)} series from {args.target}")

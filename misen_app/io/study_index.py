@@ -108,12 +108,18 @@ class StudyIndex:
         con.row_factory = sqlite3.Row
         return con
 
-    def add_scan(self, scan_result, thumbnails: bool = True) -> list[str]:
+    def add_scan(self, scan_result, thumbnails: bool = True, copy_files: bool = False) -> list[str]:
         """Add (or refresh) every stack of a :class:`~misen_app.io.loader.ScanResult`; returns the stack ids.
-        A thumbnail that cannot be made is left empty (the series is still indexed)."""
+        A thumbnail that cannot be made is left empty (the series is still indexed). Files are referenced
+        where they are, unless ``copy_files`` (the user asked, e.g. for a CD): then the series' files are
+        copied to ``<data folder>/dicom/<study>/<series>/`` and the index points there."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         rows = []
         for info in scan_result.series:
+            if info.errors:
+                continue
+            if copy_files:
+                info = self._copy_series(info)
             thumb = None
             if thumbnails:
                 try:
@@ -133,6 +139,20 @@ class StudyIndex:
                             f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
         log.info("study index: %d series added", len(rows))
         return [r[0] for r in rows]
+
+    def _copy_series(self, info):
+        import dataclasses
+        import shutil
+
+        from misen_app.io.loader import scan_path
+
+        dest = self.db_path.parent / "dicom" / _safe(info.study_instance_uid) / _safe(info.stack_id)
+        dest.mkdir(parents=True, exist_ok=True)
+        for k, src in enumerate(sorted({s.path for s in info.slices})):
+            shutil.copy2(src, dest / f"{k:05d}_{Path(src).name}")
+        copied = next((s for s in scan_path(dest).series if s.series_instance_uid == info.series_instance_uid),
+                      None)
+        return copied if copied is not None else dataclasses.replace(info, source_path=str(dest))
 
     def list_series(self) -> list[dict[str, Any]]:
         """All indexed stacks (newest study first), as dicts with the columns above (JSON columns decoded)."""
@@ -171,6 +191,10 @@ class StudyIndex:
         from misen_app.io.loader import scan_path
 
         return self.add_scan(scan_path(path, progress=progress, cancel=cancel))
+
+
+def _safe(uid: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in ".-_" else "_" for ch in uid) or "unknown"
 
 
 def index_path(path, progress=None, cancel=None) -> list[str]:

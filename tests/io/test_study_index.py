@@ -86,3 +86,22 @@ def test_index_path(tmp_path, dicom_factory, monkeypatch):
     f.write_series(tmp_path / "s", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(4) * 2.0))
     ids = index_path(tmp_path / "s")
     assert len(ids) == 1 and [r["stack_id"] for r in StudyIndex().list_series()] == ids
+
+
+def test_index_copy_files_on_request(tmp_path, dicom_factory):
+    import shutil
+
+    f = dicom_factory
+    f.write_series(tmp_path / "cd", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(4) * 2.0))
+    index = StudyIndex(tmp_path / "data" / "studies.sqlite")
+    scan = scan_path(tmp_path / "cd")
+    ids = index.add_scan(scan)
+    assert index.get(ids[0])["source_path"] == str(tmp_path / "cd")  # referenced, not copied
+    assert not (tmp_path / "data" / "dicom").exists()
+    index.add_scan(scan, copy_files=True)
+    row = index.get(ids[0])
+    assert row["source_path"].startswith(str(tmp_path / "data" / "dicom"))
+    shutil.rmtree(tmp_path / "cd")  # the medium is gone; the copy loads
+    from misen_app.io.loader import load_volume
+
+    assert load_volume(row["source_path"], series_uid=row["stack_id"]).shape == (4, 12, 10)
