@@ -1,0 +1,204 @@
+"""The landmark set of a case: positions (LPS mm), status, who and when, with undo/redo (no Qt).
+
+Status of each landmark:
+
+- ``"auto"``       found by ``misen_app.core.landmarks.localize_landmarks`` and not yet reviewed;
+- ``"corrected"``  moved by the user (drag in 3D or in a slice, or typed);
+- ``"validated"``  accepted by the user (a clinician check, thesis §4.5: the human validates);
+- ``"missing"``    not found; ``reason`` says why.
+
+Registration uses only :meth:`LandmarkSet.validated`. Every edit records ``who`` (``getpass.getuser()``
+unless given) and ``when`` (ISO 8601, UTC) and is undoable; ``changed`` is emitted after every edit,
+undo and redo with the names affected.
+"""
+
+from __future__ import annotations
+
+import copy
+import getpass
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from typing import Any, Iterable
+
+import numpy as np
+
+from misen_app.model.events import Event
+
+STATUSES = ("auto", "corrected", "validated", "missing")
+
+
+class LandmarkEditError(ValueError):
+    """An edit that cannot be applied (unknown landmark, bad position, missing landmark validated)."""
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001 - no login name in some sandboxes
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class LandmarkEntry:
+    """One landmark. ``position_lps`` is None only when ``status == "missing"``."""
+
+    name: str
+    position_lps: np.ndarray | None
+    status: str
+    confidence: float | None = None
+    who: str = ""
+    when: str = ""
+    evidence: dict[str, Any] = field(default_factory=dict)
+    reason: str = ""
+    auto_position_lps: np.ndarray | None = None    # where the algorithm put it (kept after corrections)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name,
+                "position": None if self.position_lps is None else [float(v) for v in self.position_lps],
+                "status": self.status, "confidence": self.confidence, "who": self.who, "when": self.when,
+                "evidence": self.evidence, "reason": self.reason,
+                "auto_position": None if self.auto_position_lps is None else [float(v) for v in self.auto_position_lps]}
+
+
+class LandmarkSet:
+    """Ordered landmarks with an undo/redo stack and a ``changed(names)`` event."""
+
+    def __init__(self, entries: Iterable[LandmarkEntry] = ()) -> None:
+        self._entries: dict[str, LandmarkEntry] = {e.name: e for e in entries}
+        self._undo: list[tuple[str, dict[str, LandmarkEntry]]] = []
+        self._redo: list[tuple[str, dict[str, LandmarkEntry]]] = []
+        self.changed = Event("landmarks_changed")
+
+    # --- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_result(cls, result, who: str | None = None) -> "LandmarkSet":
+        """From a ``misen_app.core.landmarks.LandmarkResult``: found ones "auto", the rest "missing"."""
+        who = who or _user()
+        when = _now()
+        entries = []
+        for name, lm in result.landmarks.items():
+            pos = np.asarray(lm.position_lps, float).copy()
+            entries.append(LandmarkEntry(name, pos, "auto", float(lm.confidence), who, when, dict(lm.evidence),
+                                         "", pos.copy()))
+        for name, reason in result.missing.items():
+            entries.append(LandmarkEntry(name, None, "missing", None, who, when, {}, str(reason), None))
+        order = {n: i for i, n in enumerate(("right_tragus", "right_medial_canthus", "left_medial_canthus",
+                                             "left_tragus"))}
+        entries.sort(key=lambda e: order.get(e.name, 99))
+        return cls(entries)
+
+    # --- queries --------------------------------------------------------------------------
+    def names(self) -> list[str]:
+        return list(self._entries)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._entries
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, name: str) -> LandmarkEntry:
+        if name not in self._entries:
+            raise LandmarkEditError(f"no landmark named {name!r}")
+        return self._entries[name]
+
+    def entries(self) -> list[LandmarkEntry]:
+        return list(self._entries.values())
+
+    def positions(self, include_missing: bool = False) -> dict[str, np.ndarray]:
+        return {n: e.position_lps.copy() for n, e in self._entries.items()
+                if e.position_lps is not None or include_missing}
+
+    def validated(self) -> dict[str, np.ndarray]:
+        """Only the validated landmarks (registration uses only these)."""
+        return {n: e.position_lps.copy() for n, e in self._entries.items() if e.status == "validated"}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"landmarks": {n: e.to_dict() for n, e in self._entries.items()}}
+
+    # --- edits (undoable) -----------------------------------------------------------------
+    def _apply(self, label: str, new: dict[str, LandmarkEntry]) -> None:
+        before = {n: self._entries[n] for n in new if n in self._entries}
+        self._undo.append((label, before | {n: None for n in new if n not in self._entries}))  # type: ignore[operator]
+        self._redo.clear()
+        self._entries.update(new)
+        self.changed.emit(list(new))
+
+    def move(self, name: str, position_lps, who: str | None = None) -> LandmarkEntry:
+        """Set a new position (drag or typed): status becomes "corrected"."""
+        e = self.get(name)
+        p = np.asarray(position_lps, dtype=float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise LandmarkEditError("position must be finite")
+        new = replace(e, position_lps=p.copy(), status="corrected", who=who or _user(), when=_now(), reason="")
+        self._apply(f"move {name}", {name: new})
+        return new
+
+    def validate(self, name: str, who: str | None = None) -> LandmarkEntry:
+        e = self.get(name)
+        if e.position_lps is None:
+            raise LandmarkEditError(f"{name} is missing: place it before validating")
+        new = replace(e, status="validated", who=who or _user(), when=_now())
+        self._apply(f"validate {name}", {name: new})
+        return new
+
+    def validate_all(self, who: str | None = None) -> list[str]:
+        """Validate every landmark that has a position; returns the names validated."""
+        who = who or _user()
+        when = _now()
+        new = {n: replace(e, status="validated", who=who, when=when) for n, e in self._entries.items()
+               if e.position_lps is not None and e.status != "validated"}
+        if new:
+            self._apply("validate all", new)
+        return list(new)
+
+    def unvalidate(self, name: str, who: str | None = None) -> LandmarkEntry:
+        e = self.get(name)
+        if e.status != "validated":
+            return e
+        back = "corrected" if (e.auto_position_lps is None or not np.allclose(e.position_lps, e.auto_position_lps)) else "auto"
+        new = replace(e, status=back, who=who or _user(), when=_now())
+        self._apply(f"unvalidate {name}", {name: new})
+        return new
+
+    # --- undo / redo ----------------------------------------------------------------------
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
+
+    def undo(self) -> bool:
+        if not self._undo:
+            return False
+        label, before = self._undo.pop()
+        after = {n: self._entries.get(n) for n in before}
+        self._redo.append((label, after))
+        self._restore(before)
+        return True
+
+    def redo(self) -> bool:
+        if not self._redo:
+            return False
+        label, after = self._redo.pop()
+        before = {n: self._entries.get(n) for n in after}
+        self._undo.append((label, before))
+        self._restore(after)
+        return True
+
+    def _restore(self, state: dict[str, LandmarkEntry | None]) -> None:
+        for n, e in state.items():
+            if e is None:
+                self._entries.pop(n, None)
+            else:
+                self._entries[n] = e
+        self.changed.emit(list(state))
+
+    def copy(self) -> "LandmarkSet":
+        return LandmarkSet(copy.deepcopy(self.entries()))
