@@ -49,6 +49,12 @@ def _load_job(path: str, series_uid: str | None):
         scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
         info = scan.find(series_uid or None)
         vol = loader.load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
+        try:  # the study index is a convenience: never fail a load for it
+            from misen_app.io.study_index import StudyIndex
+
+            StudyIndex().add_scan(scan)
+        except Exception:  # noqa: BLE001
+            log.exception("adding the scan to the study index failed")
         if scan.skipped_files:
             vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
         vol.metadata.setdefault("stack_id", info.stack_id)
@@ -148,7 +154,7 @@ class MainWindow(QtWidgets.QMainWindow):
                     self.notify(f"{len(scan.series)} series found in {name}; loaded the largest. "
                                 "Pick another in the study browser.", "info")
             self.load_volume(vol, {"source_path": path})
-            self._index_study(path)
+            self.study_browser.refresh()
 
         def error(exc):
             self.notify(f"Could not load {path}: {exc}", "error")
@@ -373,7 +379,11 @@ class MainWindow(QtWidgets.QMainWindow):
             title = getattr(widget, "panel_title", None) or short.replace("_", " ").capitalize()
             dock = QtWidgets.QDockWidget(title, self)
             dock.setObjectName(f"panel_{short}")
-            dock.setWidget(widget)
+            scroll = QtWidgets.QScrollArea()  # lets the dock be narrower than the panel's minimum
+            scroll.setWidgetResizable(True)
+            scroll.setFrameShape(QtWidgets.QFrame.Shape.NoFrame)
+            scroll.setWidget(widget)
+            dock.setWidget(scroll)
             self.addDockWidget(QtCore.Qt.DockWidgetArea.RightDockWidgetArea, dock)
             if first is None:
                 first = dock
@@ -465,24 +475,6 @@ class MainWindow(QtWidgets.QMainWindow):
             v.reset_view()
         self.view3d.reset_camera()
 
-    def _index_study(self, path: str) -> None:
-        try:
-            from misen_app.io import study_index
-        except ImportError:
-            return
-        fn = getattr(study_index, "index_path", None)
-        try:
-            if callable(fn):
-                fn(path)
-            else:
-                index = study_index.StudyIndex()
-                add = getattr(index, "add_path", None) or getattr(index, "import_path", None)
-                if callable(add):
-                    add(path)
-            self.study_browser.refresh()
-        except Exception:  # noqa: BLE001 - the index is a convenience
-            log.exception("adding the study to the index failed")
-
     # ---------------------------------------------------------------- dialogs
     def _open_folder_dialog(self) -> None:
         path = QtWidgets.QFileDialog.getExistingDirectory(self, "Open DICOM folder")
@@ -519,11 +511,15 @@ class MainWindow(QtWidgets.QMainWindow):
         super().showEvent(event)
         if not getattr(self, "_docks_sized", False):
             self._docks_sized = True
-            docks, sizes = [self.study_dock], [230]
-            if getattr(self, "_panel_dock", None) is not None:
-                docks.append(self._panel_dock)
-                sizes.append(max(320, int(0.22 * self.width())))
-            self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
+            QtCore.QTimer.singleShot(0, self._size_docks)
+
+    def _size_docks(self) -> None:
+        """Give the views most of the width: study browser ~230 px, panels ~22 % of the window."""
+        docks, sizes = [self.study_dock], [230]
+        if getattr(self, "_panel_dock", None) is not None:
+            docks.append(self._panel_dock)
+            sizes.append(max(320, int(0.22 * self.width())))
+        self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
 
     def closeEvent(self, event) -> None:  # noqa: N802
         self.cancel_jobs()

@@ -98,25 +98,30 @@ class StudyBrowser(QtWidgets.QWidget):
             self.studies.addItem(item)
             return
         for row in rows:
-            desc = _get(row, "description") or _get(row, "series_description") or ""
-            study = _get(row, "study_description") or ""
-            date = _get(row, "study_date") or _get(row, "date") or ""
+            desc = _get(row, "description") or ""
+            patient = _get(row, "patient_name") or ""
+            date = _get(row, "study_date") or ""
+            if len(date) == 8 and date.isdigit():
+                date = f"{date[:4]}-{date[4:6]}-{date[6:]}"
             modality = _get(row, "modality") or ""
-            n = _get(row, "n_slices") or _get(row, "slice_count") or ""
-            spacing = _get(row, "spacing") or _get(row, "pixel_spacing")
+            n = _get(row, "n_slices") or ""
             sp = ""
-            if spacing is not None:
+            spacing = _get(row, "output_spacing") or _get(row, "pixel_spacing")
+            if spacing:
                 try:
-                    sp = " x ".join(f"{float(s):.2g}" for s in spacing) + " mm"
+                    sp = " x ".join(f"{float(v):.2g}" for v in spacing) + " mm"
                 except (TypeError, ValueError):
-                    sp = str(spacing)
-            text = f"{study or 'Study'}  {date}\n{modality} {desc}  {n} slices  {sp}".strip()
-            item = QtWidgets.QListWidgetItem(text)
-            icon = _thumbnail_icon(_get(row, "thumbnail") or _get(row, "thumbnail_png"))
+                    sp = ""
+            tilt = float(_get(row, "gantry_tilt_deg") or 0.0)
+            text = f"{patient or _get(row, 'study_description') or 'Study'}  {date}\n" \
+                   f"{modality} {desc} — {n} slices, {sp}" + (f", tilt {tilt:.1f}°" if abs(tilt) > 0.05 else "")
+            item = QtWidgets.QListWidgetItem(text.strip())
+            icon = _thumbnail_icon(_get(row, "thumbnail_png"))
             if icon is not None:
                 item.setIcon(icon)
-            item.setData(ROLE_PATH, str(_get(row, "source_path") or _get(row, "path") or ""))
-            item.setData(ROLE_SERIES, str(_get(row, "series_instance_uid") or _get(row, "stack_id") or ""))
+            item.setToolTip(str(_get(row, "source_path") or ""))
+            item.setData(ROLE_PATH, str(_get(row, "source_path") or ""))
+            item.setData(ROLE_SERIES, str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
             self.studies.addItem(item)
         if not rows:
             item = QtWidgets.QListWidgetItem("(no studies imported yet: open a folder, file or DICOMDIR)")
@@ -125,11 +130,7 @@ class StudyBrowser(QtWidgets.QWidget):
 
     @staticmethod
     def _index_rows(index) -> list[Any]:
-        for name in ("list_series", "series", "list", "rows", "all"):
-            fn = getattr(index, name, None)
-            if callable(fn):
-                return list(fn())
-        return []
+        return list(index.list_series())
 
     def _study_activated(self, item) -> None:
         if item is None:

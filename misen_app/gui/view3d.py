@@ -84,9 +84,28 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
         surf = surf.connectivity("largest")
         if not isinstance(surf, pv.PolyData):
             surf = surf.extract_surface(algorithm="dataset_surface")
-        surf = surf.compute_normals(auto_orient_normals=True)
+        check_cancel(cancel)
+        # light Taubin smoothing (no shrinkage) hides the staircase of thick slices and block averaging
+        surf = surf.smooth_taubin(n_iter=15, pass_band=0.08).compute_normals(auto_orient_normals=True)
     report(progress, 1.0, "isosurface done")
     return surf
+
+
+def _orientation_cube():
+    """The radiological orientation cube: faces labelled L/R, P/A, S/I (LPS axes)."""
+    import vtk
+
+    cube = vtk.vtkAnnotatedCubeActor()
+    for face, text in (("XPlus", "L"), ("XMinus", "R"), ("YPlus", "P"), ("YMinus", "A"), ("ZPlus", "S"),
+                       ("ZMinus", "I")):
+        getattr(cube, f"Set{face}FaceText")(text)
+    cube.SetFaceTextScale(0.6)
+    cube.GetCubeProperty().SetColor(0.22, 0.26, 0.34)
+    cube.GetTextEdgesProperty().SetColor(0.9, 0.9, 0.9)
+    for getter, rgb in (("XPlus", (1.0, 0.55, 0.55)), ("XMinus", (1.0, 0.55, 0.55)), ("YPlus", (0.55, 1.0, 0.55)),
+                        ("YMinus", (0.55, 1.0, 0.55)), ("ZPlus", (0.6, 0.7, 1.0)), ("ZMinus", (0.6, 0.7, 1.0))):
+        getattr(cube, f"Get{getter}FaceProperty")().SetColor(*rgb)
+    return cube
 
 
 def _is_software_gl(plotter) -> bool:
@@ -131,8 +150,8 @@ class View3D(QtWidgets.QWidget):
             self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
             self.plotter.set_background(BACKGROUND)
             self.software_gl = _is_software_gl(self.plotter)
-            self.plotter.add_axes(xlabel="L", ylabel="P", zlabel="S", line_width=4, viewport=(0.0, 0.0, 0.22, 0.22),
-                                  label_size=(0.35, 0.16))
+            self._orientation_cube = _orientation_cube()
+            self.plotter.add_orientation_widget(self._orientation_cube, viewport=(0.0, 0.0, 0.16, 0.22))
             layout.addWidget(self.plotter.interactor)
         except Exception as exc:  # noqa: BLE001 - no OpenGL: keep the app usable without 3D
             log.exception("3D view unavailable")

@@ -241,7 +241,8 @@ def test_loading_a_bad_file_names_the_file(qtbot, window, tmp_path):
 def test_load_a_dicom_series_off_the_gui_thread(qtbot, window, sphere_volume, tmp_path):
     from misen_app.io.dicom_writer import write_ct_series
 
-    write_ct_series(sphere_volume, tmp_path / "series", series_description="sphere series")
+    write_ct_series(sphere_volume, tmp_path / "series", series_description="sphere series",
+                    patient_name="TEST^SPHERE")
     job = window.load_path(tmp_path / "series")
     assert window.wait_for_jobs(60)
     assert job.status == "done", window.notifications
@@ -251,6 +252,10 @@ def test_load_a_dicom_series_off_the_gui_thread(qtbot, window, sphere_volume, tm
     axial = window.mpr_views["axial"]
     assert axial.hu_at(SPHERE_CENTER_LPS) == pytest.approx(SPHERE_HU, abs=2)
     assert window.study_browser.series.count() >= 1
+    # the study browser lists the imported series from the study index, with a thumbnail
+    items = [window.study_browser.studies.item(i) for i in range(window.study_browser.studies.count())]
+    mine = [it for it in items if "sphere series" in it.text()]
+    assert mine and "40 slices" in mine[0].text() and not mine[0].icon().isNull()
 
 
 def test_excepthook_goes_to_the_notifier(qtbot, window):
