@@ -19,9 +19,9 @@ nasion"): ``posterior_mm`` (110) of arc length along the midline skin curve from
 (spanned by the left and superior axes), toward the chosen side.
 
 Target, the ipsilateral foramen of Monro (:func:`estimate_foramen_of_monro`): the ventricles are segmented
-as CSF (smoothed HU below ``csf_max_hu``, 20 HU: half way between CSF ~5 HU and brain ~35 HU) inside the
-brain at least ``deep_mm`` from the inner table, the components that reach within 10 mm of the midline
-and hold >= 1 mL. The foramina connect each lateral ventricle with the midline third ventricle, so the
+as CSF (smoothed HU in -30..20 HU: CSF ~5 HU, brain 25-40 HU, fat -100 HU) at least 25 mm below the
+skin and away from air and bone (:func:`segment_ventricles`), the components that reach within 10 mm of the midline
+and hold >= 1 mL (plus midline components >= 0.2 mL: the third ventricle). The foramina connect each lateral ventricle with the midline third ventricle, so the
 estimate per side is the middle of the shortest CSF path (geodesic distance inside the ventricle mask,
 ``skimage.graph.MCP_Geometric``) from the midline voxels (|lateral| < 1.5 mm) to the core of that side's
 lateral ventricle (>= 3 mm inside its wall, > 4 mm lateral). When no midline third ventricle is seen
@@ -47,8 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from misen_app.core.planning.safety import (CriticalStructures, DEFAULT_MARGIN_MM, clearance_profile,
-                                            intracranial_mask)
+from misen_app.core.planning.safety import CriticalStructures, DEFAULT_MARGIN_MM, clearance_profile
 from misen_app.core.planning.trajectory import SKIN_HU, ReferencePlanes, Trajectory
 from misen_app.core.volume import Volume
 
@@ -228,22 +227,54 @@ class VentricleEstimate:
     warnings: tuple[str, ...] = ()
 
 
+def _coarse_edt(mask: np.ndarray, spacing_kji) -> np.ndarray:
+    """EDT (mm) of ``mask`` computed on a 2x coarser grid and repeated back (8x fewer voxels; +-1 voxel)."""
+    from scipy import ndimage
+
+    c = mask[::2, ::2, ::2]
+    d = ndimage.distance_transform_edt(c, sampling=2.0 * np.asarray(spacing_kji, float))
+    d = np.repeat(np.repeat(np.repeat(d, 2, 0), 2, 1), 2, 2)
+    return d[:mask.shape[0], :mask.shape[1], :mask.shape[2]]
+
+
+def head_mask(volume: Volume, level: float = SKIN_HU) -> np.ndarray:
+    """The head: largest connected component above ``level`` with its holes (air cavities) filled in
+    axial slices."""
+    from scipy import ndimage
+
+    head = volume.array >= level
+    lab, n = ndimage.label(head)
+    if n == 0:
+        raise PresetError("no head found in the image")
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    head = lab == int(np.argmax(sizes))
+    for k in range(head.shape[0]):
+        if head[k].any():
+            head[k] = ndimage.binary_fill_holes(head[k])
+    return head
+
+
 def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max_hu: float = 20.0,
-                       deep_mm: float = 12.0, sigma_mm: float = 1.0) -> np.ndarray:
-    """CSF components deep in the brain that reach the midline (bool mask, volume grid)."""
+                       csf_min_hu: float = -30.0, deep_mm: float = 25.0, sigma_mm: float = 1.0) -> np.ndarray:
+    """CSF components deep in the head that reach the midline (bool mask, volume grid).
+
+    CSF-like = smoothed HU in (``csf_min_hu``, ``csf_max_hu``) (fat at -100 HU and brain at 25-40 HU
+    excluded), at least ``deep_mm`` below the skin (drops the subarachnoid CSF under the skull, which lies
+    ~10-15 mm deep), at least 4 mm from air and 3 mm from bone (drops the partial-volume shells around the
+    sinuses and the skull base). The depth is measured from the skin rather than the inner table because
+    the skull base has openings (foramina, fissures) that defeat hole filling inside the skull."""
     from scipy import ndimage
 
     sp = volume.spacing
-    sm = ndimage.gaussian_filter(volume.array.astype(np.float32), sigma=[sigma_mm / s for s in sp[::-1]])
-    inside = intracranial_mask(volume, erode_mm=0.0)
-    if not inside.any():
-        raise PresetError("no intracranial space found (no skull in the image?)")
-    # Depth below the inner table on a 2x coarser grid (8x fewer voxels; +-1 voxel is fine for a 12 mm cut).
-    coarse = inside[::2, ::2, ::2]
-    depth_c = ndimage.distance_transform_edt(coarse, sampling=2.0 * sp[::-1])
-    depth = np.repeat(np.repeat(np.repeat(depth_c, 2, 0), 2, 1), 2, 2)[:inside.shape[0], :inside.shape[1],
-                                                                        :inside.shape[2]]
-    csf = (sm < csf_max_hu) & (sm > -100.0) & (depth >= deep_mm)
+    sp_kji = sp[::-1]
+    a = volume.array.astype(np.float32)
+    sm = ndimage.gaussian_filter(a, sigma=[sigma_mm / s for s in sp_kji])
+    head = head_mask(volume)
+    deep = _coarse_edt(head, sp_kji) >= deep_mm
+    far_air = _coarse_edt(~(sm < -200.0), sp_kji) >= 4.0
+    far_bone = _coarse_edt(~(a >= 300.0), sp_kji) >= 3.0
+    csf = (sm < csf_max_hu) & (sm > csf_min_hu) & deep & far_air & far_bone
     lab, n = ndimage.label(csf)
     if n == 0:
         raise PresetError("no CSF found deep in the brain: ventricles not visible")
@@ -253,7 +284,11 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
     lat = frame_planes.signed_lateral_mm(volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)))
     near = np.zeros(n + 1, bool)
     np.maximum.at(near, lab[kk, jj, ii], np.abs(lat) < 10.0)
-    keep = near & (sizes * vox_ml >= 1.0)
+    on_mid = np.zeros(n + 1, bool)
+    np.maximum.at(on_mid, lab[kk, jj, ii], np.abs(lat) < 1.5)
+    # lateral ventricles (>= 1 mL reaching within 10 mm of the midline) and the thin third ventricle
+    # (>= 0.2 mL on the midline), which partial volume may cut off from the foramina
+    keep = (near & (sizes * vox_ml >= 1.0)) | (on_mid & (sizes * vox_ml >= 0.2))
     keep[0] = False
     if not keep.any():
         raise PresetError("no ventricle-sized CSF component near the midline")
@@ -261,10 +296,12 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
 
 
 def _geodesic_mm(mask: np.ndarray, starts: np.ndarray, spacing_kji) -> np.ndarray:
-    """Geodesic distance (mm) inside ``mask`` from the voxels ``starts`` (M, 3) as (k, j, i)."""
+    """Geodesic distance (mm, ventricle-weighted) from the voxels ``starts`` (M, 3) as (k, j, i)."""
     from skimage.graph import MCP_Geometric
 
-    costs = np.where(mask, 1.0, np.inf)
+    # Inside the ventricles 1 per mm; across tissue 10 per mm, so that a foramen cut by partial volume
+    # is bridged where the gap is thinnest.
+    costs = np.where(mask, 1.0, 10.0)
     mcp = MCP_Geometric(costs, sampling=tuple(float(v) for v in spacing_kji))
     dist, _ = mcp.find_costs([tuple(int(v) for v in p) for p in starts])
     return dist
@@ -466,18 +503,10 @@ def segment_haematoma(volume: Volume, seed_lps, hu_range=(40.0, 90.0), *, bone_h
 
 
 def skin_points(volume: Volume, level: float = SKIN_HU, stride: int = 2) -> np.ndarray:
-    """LPS centres of the head mask's boundary voxels (largest component above ``level``), subsampled."""
+    """LPS centres of the head mask's boundary voxels, subsampled by ``stride``."""
     from scipy import ndimage
 
-    head = volume.array >= level
-    lab, n = ndimage.label(head)
-    if n == 0:
-        raise PresetError("no head found in the image")
-    sizes = np.bincount(lab.ravel())
-    sizes[0] = 0
-    head = lab == int(np.argmax(sizes))
-    for k in range(head.shape[0]):
-        head[k] = ndimage.binary_fill_holes(head[k])
+    head = head_mask(volume, level)
     border = head & ~ndimage.binary_erosion(head)
     kk, jj, ii = np.nonzero(border)
     sel = slice(None, None, max(1, stride))

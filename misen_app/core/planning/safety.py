@@ -156,17 +156,23 @@ def clearance_profile(traj: Trajectory, critical: CriticalStructures, *, margin_
 # --- building masks ----------------------------------------------------------------------------
 
 def intracranial_mask(volume: Volume, bone_hu: float = 300.0, erode_mm: float = 2.0) -> np.ndarray:
-    """Voxels inside the skull: the bone mask's holes filled slice by slice (axial slices, where the
-    skull is a closed ring above the skull base), minus the bone, eroded by ``erode_mm`` to drop the
-    partial-volume rim at the inner table."""
+    """Voxels inside the skull: the bone mask (closed by 2 voxels) has its holes filled slice by slice along each of the three
+    array axes (a slice where the skull is a closed ring encloses the brain; near the skull base and the
+    foramen magnum only some orientations close, so the union is taken), minus the bone, eroded by
+    ``erode_mm`` to drop the partial-volume rim at the inner table."""
     from scipy import ndimage
 
     bone = volume.array >= bone_hu
+    # Close gaps of up to ~2 voxels (thin temporal squama, partial volume) so the rings are closed.
+    closed = ndimage.binary_closing(bone, iterations=2, border_value=0) | bone
     filled = np.zeros_like(bone)
-    for k in range(bone.shape[0]):
-        if bone[k].any():
-            filled[k] = ndimage.binary_fill_holes(bone[k])
-    inside = filled & ~bone
+    for axis in range(3):
+        b = np.moveaxis(closed, axis, 0)
+        f = np.moveaxis(filled, axis, 0)
+        for k in range(b.shape[0]):
+            if b[k].any():
+                f[k] |= ndimage.binary_fill_holes(b[k])
+    inside = filled & ~closed
     if erode_mm > 0:
         r = max(1, int(round(erode_mm / float(np.min(volume.spacing)))))
         inside = ndimage.binary_erosion(inside, iterations=r)
