@@ -123,3 +123,22 @@ def test_pairing_wrong_set_fails(skull_markers):
     rng = np.random.default_rng(3)
     with pytest.raises(MarkerPairingError, match="no rigid pairing"):
         pair_markers(rng.uniform(0, 200, (16, 3)), cmm)
+
+
+@pytest.mark.slow
+def test_detected_route_on_phantom_skull():
+    """Thesis 3.6.7 with detected markers: the phantom skull CT (0.5 mm voxels, 2 mm markers at the Table 2
+    CT positions), markers detected and paired with the CMM set without order; TRE mean below 0.6 mm."""
+    skull = pytest.importorskip("misen_app.phantoms.skull")
+    from misen_app.core.registration.skull_demo import detected
+
+    sk = skull.generate_skull_phantom(skull.SkullPhantomParams())
+    extras = {"ground_truth": sk.ground_truth, "markers_ct": sk.markers_ct.tolist(),
+              "marker_ids": list(sk.marker_ids)}
+    d = detected(volume=sk.volume, extras=extras)
+    assert d["n_detected"] == 16
+    assert d["tre_mean"] < 0.6
+    assert d["fre_mean"] < 0.4
+    # Sub-voxel localisation against the phantom's truth (voxels are 0.5 mm).
+    assert d["localisation_error_mean"] < 0.15
+    assert max(d["localisation_error"].values()) < 0.3

@@ -1,10 +1,11 @@
 """Radiopaque marker detection in CT and order-free pairing with a measured marker set.
 
 Detection (:func:`detect_markers`): threshold at a high density (default 2000 HU, above cortical bone in
-most scanners), label 26-connected components (``scipy.ndimage.label``), keep the roughly spherical ones
-of the expected size (second-moment eigenvalue ratio and volume), and locate each at the sub-voxel
-intensity-weighted centroid of its component grown by one voxel (to include the partial-volume rim),
-weighting by HU above the local background (median of the rim). Centroids are returned in LPS mm.
+most scanners), label 26-connected components (``scipy.ndimage.label``), grow each by one voxel to take
+in the partial-volume rim, weight voxels by HU above the local background (median of the next shell),
+and keep the roughly spherical blobs of the expected size (weighted second-moment eigenvalue ratio;
+partial-volume volume). Each marker is at the sub-voxel intensity-weighted centroid, LPS mm. Markers
+need a few voxels across: a 2 mm marker in 1 mm voxels peaks near cortical-bone HU and is missed.
 
 Pairing (:func:`pair_markers`): the correspondence between detected markers and a measured set (e.g.
 coordinate-measuring-machine points) is unknown. Rigid motion preserves inter-point distances, so for a
@@ -55,8 +56,8 @@ def detect_markers(volume, threshold_hu: float = 2000.0, diameter_mm: float | No
                    progress=None, cancel=None) -> DetectedMarkers:
     """Detect spherical high-density markers in ``volume`` (a :class:`misen_app.core.volume.Volume`, HU).
 
-    ``diameter_mm``: expected marker diameter; accepted volumes are 0.3-2.5x the ball's volume (the
-    threshold cuts partial-volume voxels). Without it, ``volume_range_mm3`` (default 2-4000 mm^3).
+    ``diameter_mm``: expected marker diameter; accepted partial-volume (effective) volumes are 0.4-2.5x
+    the ball's. Without it, ``volume_range_mm3`` (default 1-4000 mm^3).
     """
     from scipy import ndimage
 
@@ -69,11 +70,11 @@ def detect_markers(volume, threshold_hu: float = 2000.0, diameter_mm: float | No
         if not diameter_mm > 0:
             raise ValueError("diameter_mm must be positive")
         ball = np.pi / 6.0 * diameter_mm ** 3
-        vmin, vmax = 0.3 * ball, 2.5 * ball
+        vmin, vmax = 0.4 * ball, 2.5 * ball
     elif volume_range_mm3 is not None:
         vmin, vmax = volume_range_mm3
     else:
-        vmin, vmax = 2.0, 4000.0
+        vmin, vmax = 1.0, 4000.0
     report(progress, 0.05, "thresholding")
     mask = arr > threshold_hu
     labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
@@ -86,47 +87,42 @@ def detect_markers(volume, threshold_hu: float = 2000.0, diameter_mm: float | No
             continue
         if lab % 50 == 0:
             check_cancel(cancel)
-        # Grow the box by 2 voxels for the rim.
-        sl2 = tuple(slice(max(s.start - 2, 0), min(s.stop + 2, dim)) for s, dim in zip(sl, arr.shape))
+        # Grow the box by 3 voxels for the rim and the background shell.
+        sl2 = tuple(slice(max(s.start - 3, 0), min(s.stop + 3, dim)) for s, dim in zip(sl, arr.shape))
         sub_lab = labels[sl2] == lab
-        count = int(sub_lab.sum())
-        vol = count * voxel_mm3
-        kk, jj, ii = np.nonzero(sub_lab)
         offs = np.array([s.start for s in sl2])
-        ijk = np.stack([ii + offs[2], jj + offs[1], kk + offs[0]], axis=1).astype(float)
-        centre_guess = volume.voxel_to_lps_points(ijk.mean(0))[0]
-        if not (vmin <= vol <= vmax):
-            rejected.append((tuple(float(c) for c in centre_guess), f"volume {vol:.1f} mm3 outside "
-                             f"[{vmin:.1f}, {vmax:.1f}]"))
-            continue
-        # Shape: second moments in mm (voxel discretisation adds spacing^2/12 per axis).
-        p_mm = volume.voxel_to_lps_points(ijk)
-        if count >= 4:
-            cov = np.cov(p_mm.T)
-            ev = np.clip(np.linalg.eigvalsh(cov), 0, None)
-            ev = ev + float(np.mean(spacing ** 2)) / 12.0
-            s = float(np.sqrt(ev[0] / ev[-1])) if ev[-1] > 0 else 0.0
-        else:
-            s = 1.0
-        if s < min_sphericity:
-            rejected.append((tuple(float(c) for c in centre_guess), f"not spherical (ratio {s:.2f})"))
-            continue
-        # Sub-voxel intensity-weighted centroid over the component dilated by one voxel.
-        grown = ndimage.binary_dilation(sub_lab, structure=np.ones((3, 3, 3), dtype=bool))
-        rim = grown & ~sub_lab
         sub = arr[sl2].astype(float)
+        # Partial-volume region: the component grown by one voxel; local background: the next shell.
+        grown = ndimage.binary_dilation(sub_lab, structure=np.ones((3, 3, 3), dtype=bool))
         shell = ndimage.binary_dilation(grown, structure=np.ones((3, 3, 3), dtype=bool)) & ~grown
-        background = float(np.median(sub[shell])) if shell.any() else float(np.median(sub[rim]))
+        background = float(np.median(sub[shell])) if shell.any() else float(sub[~sub_lab].min(initial=0.0))
+        peak = float(sub[sub_lab].max())
         wts = np.clip(sub - background, 0.0, None) * grown
         if wts.sum() <= 0:
             wts = sub_lab.astype(float)
         kk, jj, ii = np.nonzero(wts)
         wv = wts[kk, jj, ii]
-        ijk_c = np.array([(ii + offs[2]) @ wv, (jj + offs[1]) @ wv, (kk + offs[0]) @ wv]) / wv.sum()
-        pts.append(volume.voxel_to_lps_points(ijk_c)[0])
+        ijk = np.stack([ii + offs[2], jj + offs[1], kk + offs[0]], axis=1).astype(float)
+        centre_ijk = (ijk * wv[:, None]).sum(0) / wv.sum()
+        centre = volume.voxel_to_lps_points(centre_ijk)[0]
+        # Size: partial-volume (effective) volume, each voxel counted by its fraction of the peak contrast.
+        vol = float(np.clip(wv / max(peak - background, 1e-6), 0.0, 1.0).sum() * voxel_mm3)
+        if not (vmin <= vol <= vmax):
+            rejected.append((tuple(float(c) for c in centre), f"volume {vol:.1f} mm3 outside "
+                             f"[{vmin:.1f}, {vmax:.1f}]"))
+            continue
+        # Shape: intensity-weighted second moments in mm (plus the voxel's own spread, spacing^2/12).
+        p_mm = volume.voxel_to_lps_points(ijk) - centre
+        cov = (p_mm * wv[:, None]).T @ p_mm / wv.sum()
+        ev = np.clip(np.linalg.eigvalsh(cov), 0, None) + float(np.mean(spacing ** 2)) / 12.0
+        s = float(np.sqrt(ev[0] / ev[-1])) if ev[-1] > 0 else 0.0
+        if s < min_sphericity:
+            rejected.append((tuple(float(c) for c in centre), f"not spherical (ratio {s:.2f})"))
+            continue
+        pts.append(centre)
         vols.append(vol)
         sph.append(s)
-        peaks.append(float(sub[sub_lab].max()))
+        peaks.append(peak)
     report(progress, 1.0, f"{len(pts)} markers")
     warnings = []
     if not pts:
