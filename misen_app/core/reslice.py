@@ -103,6 +103,9 @@ def reslice_plane(volume: Volume, origin_lps, u_lps, v_lps, shape, pixel_mm, ord
     base = inv[:3, :3] @ corner + inv[:3, 3]
     dc = inv[:3, :3] @ (u * pc)
     dr = inv[:3, :3] @ (v * pr)
+    fast = _reslice_axis_aligned(volume, base, dr, dc, h, w, order, outside)
+    if fast is not None:
+        return fast
     rr = np.arange(h, dtype=np.float32)[:, None]
     cc = np.arange(w, dtype=np.float32)[None, :]
     dims = np.array(volume.dims_ijk, dtype=float)
@@ -121,6 +124,57 @@ def reslice_plane(volume: Volume, origin_lps, u_lps, v_lps, shape, pixel_mm, ord
     vals = ndimage.map_coordinates(volume.array, pts, order=order, mode="nearest", output=np.float32,
                                    prefilter=order > 1)
     out[inside] = vals
+    return out
+
+
+def _reslice_axis_aligned(volume: Volume, base, dr, dc, h, w, order, outside):
+    """Fast path when image rows and columns run along voxel axes (the usual axial/coronal/sagittal views
+    of an axial scan): interpolate once along the normal between two slices, then sample the 2D slice
+    (direct indexing for whole-voxel steps). Returns None when the plane is not axis-aligned."""
+    eps = 1e-9
+    ar, ac = int(np.argmax(np.abs(dr))), int(np.argmax(np.abs(dc)))
+    if ar == ac or np.abs(np.delete(dr, ar)).max() > eps or np.abs(np.delete(dc, ac)).max() > eps:
+        return None
+    an = 3 - ar - ac
+    dims = volume.dims_ijk
+    tol = 1e-4
+    out = np.full((h, w), outside, dtype=np.float32)
+    tn = float(base[an])
+    if tn < -tol or tn > dims[an] - 1 + tol:
+        return out
+    tn = min(max(tn, 0.0), dims[an] - 1.0)
+    arr = volume.array
+    axis_n = 2 - an  # array axes are (k, j, i)
+    if order == 0:
+        two_d = np.take(arr, int(round(tn)), axis=axis_n).astype(np.float32)
+    else:
+        k0 = int(np.floor(tn))
+        f = tn - k0
+        two_d = np.take(arr, k0, axis=axis_n).astype(np.float32)
+        if f > 1e-6 and k0 + 1 < dims[an]:
+            two_d = (1.0 - f) * two_d + f * np.take(arr, k0 + 1, axis=axis_n).astype(np.float32)
+    # remaining array axes in (k, j, i) order; put them as (row axis, column axis)
+    remaining = [a for a in (2, 1, 0) if a != an]
+    if remaining.index(ar) == 1:
+        two_d = two_d.T
+    r_idx = base[ar] + np.arange(h) * dr[ar]
+    c_idx = base[ac] + np.arange(w) * dc[ac]
+    r_ok = (r_idx >= -tol) & (r_idx <= dims[ar] - 1 + tol)
+    c_ok = (c_idx >= -tol) & (c_idx <= dims[ac] - 1 + tol)
+    if not (r_ok.any() and c_ok.any()):
+        return out
+    whole = all(abs(abs(d) - 1.0) < 1e-6 and abs(b - round(b)) < 1e-4
+                for d, b in ((dr[ar], base[ar]), (dc[ac], base[ac])))
+    if whole or order == 0:
+        ri = np.clip(np.round(r_idx[r_ok]).astype(int), 0, dims[ar] - 1)
+        ci = np.clip(np.round(c_idx[c_ok]).astype(int), 0, dims[ac] - 1)
+        out[np.ix_(r_ok, c_ok)] = two_d[np.ix_(ri, ci)]
+        return out
+    rr, cc = np.meshgrid(np.clip(r_idx[r_ok], 0, dims[ar] - 1), np.clip(c_idx[c_ok], 0, dims[ac] - 1),
+                         indexing="ij")
+    vals = ndimage.map_coordinates(two_d, np.stack([rr, cc]).astype(np.float32), order=1, mode="nearest",
+                                   output=np.float32, prefilter=False)
+    out[np.ix_(r_ok, c_ok)] = vals
     return out
 
 

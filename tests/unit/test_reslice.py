@@ -103,3 +103,21 @@ def test_invalid_inputs_raise():
         reslice_plane(vol, (0, 0, 0), (1, 0, 0), (0, 1, 0), (4, 4), 0.0)
     with pytest.raises(ValueError):
         standard_plane(vol, "transverse", (0, 0, 0))
+
+
+@pytest.mark.parametrize("orientation", ["axial", "coronal", "sagittal"])
+@pytest.mark.parametrize("pixel_mm", [1.0, 0.7])
+def test_axis_aligned_fast_path_matches_trilinear_sampling(orientation, pixel_mm):
+    rng = np.random.default_rng(3)
+    vol = Volume.from_spacing(rng.normal(size=(12, 15, 18)).astype(np.float32), spacing_ijk=(1.0, 1.0, 2.5),
+                              origin_lps=(-5.0, 3.0, 7.0))
+    point = vol.center_lps() + np.array([0.3, -1.2, 1.7])  # between voxel centres along every axis
+    plane = standard_plane(vol, orientation, point)
+    (h, w), _ = plane_grid_for_volume(vol, plane)
+    img = reslice_plane(vol, plane.origin_lps, plane.u_lps, plane.v_lps, (h, w), pixel_mm)
+    ref = vol.sample(plane_points(plane.origin_lps, plane.u_lps, plane.v_lps, (h, w), pixel_mm).reshape(-1, 3))
+    ref = ref.reshape(h, w)
+    np.testing.assert_array_equal(np.isnan(img), np.isnan(ref))
+    ok = np.isfinite(ref)
+    assert ok.sum() > 50
+    np.testing.assert_allclose(img[ok], ref[ok], atol=1e-4)
