@@ -1,0 +1,316 @@
+"""Landmarks panel: automatic medial canthi and tragi, drag to correct, clinician validation.
+
+"Find landmarks" runs ``misen_app.core.landmarks.localize_landmarks`` off the GUI thread
+(``window.run_job``: progress bar and Cancel). The result becomes ``case.landmarks`` (a
+``misen_app.model.landmarks.LandmarkSet``) and is drawn as the draggable ``PointsLayer`` "Landmarks":
+in 3D the glyphs slide on the skin surface the algorithm used (``drag_surface``), in the slices they
+move in the plane; the views call :meth:`LandmarksPanel.on_drag`, which marks the landmark "corrected".
+The table shows position, confidence, status, who and when; "Validate" / "Validate all" record the
+clinician's acceptance (registration uses only validated landmarks); undo/redo cover every edit.
+The skin's mean or Gaussian curvature map and the candidate vertices explain the result.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from PySide6 import QtCore, QtGui, QtWidgets
+
+from misen_app.model.case import MeshLayer, PointsLayer
+from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
+
+log = logging.getLogger(__name__)
+
+LAYER_POINTS = "Landmarks"
+LAYER_CURVATURE = "Skin curvature"
+LAYER_CANDIDATES = "Landmark candidates"
+STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
+FLAGGED_COLOR = (0.95, 0.1, 0.1)
+COLUMNS = ("Landmark", "x", "y", "z", "Conf.", "Status", "Who", "When")
+CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
+                  "Gaussian curvature": ("gaussian_curvature", (-0.02, 0.02))}
+
+
+class LandmarksPanel(QtWidgets.QWidget):
+    panel_title = "Landmarks"
+
+    def __init__(self, window) -> None:
+        super().__init__()
+        self.window = window
+        self.case = window.case
+        self.result = None
+        self.job = None
+        self._set: LandmarkSet | None = None
+        self._build()
+        self.case.volume_changed.connect(self._on_volume_changed)
+        try:
+            window.add_menu_action("&Tools", "Find landmarks", self.find_landmarks)
+        except Exception:  # noqa: BLE001 - a window without menus (tests)
+            log.debug("no menus for the landmarks panel")
+        self.refresh()
+
+    def detach(self) -> None:
+        """Stop listening to the case and the landmark set (before the panel goes away)."""
+        self.case.volume_changed.disconnect(self._on_volume_changed)
+        if self._set is not None:
+            self._set.changed.disconnect(self._on_set_changed)
+
+    # ------------------------------------------------------------------ UI
+    def _build(self) -> None:
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
+        self.btn_find = QtWidgets.QPushButton("Find landmarks")
+        self.btn_find.setToolTip("Locate the medial canthi and tragi on the skin surface (thesis chapter 4)")
+        self.btn_find.clicked.connect(self.find_landmarks)
+        lay.addWidget(self.btn_find)
+        self.table = QtWidgets.QTableWidget(0, len(COLUMNS))
+        self.table.setHorizontalHeaderLabels(COLUMNS)
+        self.table.verticalHeader().setVisible(False)
+        self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
+        self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.SingleSelection)
+        self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
+        self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        self.table.setMinimumHeight(150)
+        self.table.cellDoubleClicked.connect(self._go_to_row)
+        lay.addWidget(self.table)
+        row = QtWidgets.QHBoxLayout()
+        self.btn_validate = QtWidgets.QPushButton("Validate")
+        self.btn_validate.setToolTip("Accept the selected landmark (registration uses validated landmarks only)")
+        self.btn_validate.clicked.connect(self.validate_selected)
+        self.btn_validate_all = QtWidgets.QPushButton("Validate all")
+        self.btn_validate_all.clicked.connect(self.validate_all)
+        self.btn_undo = QtWidgets.QPushButton("Undo")
+        self.btn_undo.clicked.connect(self.undo)
+        self.btn_redo = QtWidgets.QPushButton("Redo")
+        self.btn_redo.clicked.connect(self.redo)
+        for b in (self.btn_validate, self.btn_validate_all, self.btn_undo, self.btn_redo):
+            row.addWidget(b)
+        lay.addLayout(row)
+        row2 = QtWidgets.QHBoxLayout()
+        self.combo_map = QtWidgets.QComboBox()
+        self.combo_map.addItems(list(CURVATURE_MAPS))
+        self.combo_map.currentTextChanged.connect(lambda _t: self._update_explanation_layers())
+        self.chk_candidates = QtWidgets.QCheckBox("Candidates")
+        self.chk_candidates.setToolTip("Canthus (blue) and tragus (red) candidate vertices at the first thresholds")
+        self.chk_candidates.toggled.connect(lambda _c: self._update_explanation_layers())
+        row2.addWidget(self.combo_map)
+        row2.addWidget(self.chk_candidates)
+        lay.addLayout(row2)
+        self.info = QtWidgets.QLabel("")
+        self.info.setWordWrap(True)
+        lay.addWidget(self.info)
+        lay.addStretch(1)
+        for seq, fn in ((QtGui.QKeySequence.StandardKey.Undo, self.undo), (QtGui.QKeySequence.StandardKey.Redo, self.redo)):
+            sc = QtGui.QShortcut(QtGui.QKeySequence(seq), self)
+            sc.setContext(QtCore.Qt.ShortcutContext.WidgetWithChildrenShortcut)
+            sc.activated.connect(fn)
+
+    # ------------------------------------------------------------------ actions
+    def find_landmarks(self):
+        if self.case.volume is None:
+            self.window.notify("Load a CT first", "warning")
+            return None
+        from misen_app.core.landmarks import localize_landmarks
+
+        volume = self.case.volume
+        self.btn_find.setEnabled(False)
+
+        def fn(progress, cancel):
+            return localize_landmarks(volume, progress=progress, cancel=cancel)
+
+        def failed(exc):
+            self.btn_find.setEnabled(True)
+            self.window.notify(f"Find landmarks failed: {exc}", "error")
+
+        self.job = self.window.run_job("Find landmarks", fn, self._on_result, failed)
+        # a cancelled job calls neither callback: re-enable the button when the job ends
+        QtCore.QTimer.singleShot(200, self._poll_job)
+        return self.job
+
+    def _poll_job(self) -> None:
+        job = self.job
+        if job is not None and getattr(job, "running", False):
+            QtCore.QTimer.singleShot(200, self._poll_job)
+            return
+        self.btn_find.setEnabled(True)
+
+    def set_result(self, result) -> None:
+        """Show a ``LandmarkResult`` (also used by tests and scripts)."""
+        self._on_result(result)
+
+    def _on_result(self, result) -> None:
+        self.btn_find.setEnabled(True)
+        self.result = result
+        if self._set is not None:
+            self._set.changed.disconnect(self._on_set_changed)
+        self._set = LandmarkSet.from_result(result)
+        self._set.changed.connect(self._on_set_changed)
+        self.case.landmarks = self._set
+        if result.skin_mesh is not None:
+            self.case.extras["skin_mesh"] = result.skin_mesh
+        self._update_points_layer()
+        self._update_explanation_layers()
+        self.refresh()
+        self.case.landmarks_changed.emit()
+        n = len(result.landmarks)
+        msg = f"Landmarks: {n} found"
+        if result.missing:
+            msg += "; missing: " + "; ".join(f"{k} ({v})" for k, v in result.missing.items())
+        flagged = [k for k, lm in result.landmarks.items() if lm.flagged]
+        if flagged:
+            self.window.notify(msg + "; LOW CONFIDENCE: " + ", ".join(flagged) + ". Check before validating.", "warning")
+        else:
+            self.window.notify(msg + ". Check each one and validate it.", "info")
+
+    def on_drag(self, label: str, new_lps) -> None:
+        """Called by the views when a landmark glyph is dragged (3D: on the skin; MPR: in the plane)."""
+        if self._set is None or label not in self._set:
+            return
+        try:
+            self._set.move(label, np.asarray(new_lps, float))
+        except LandmarkEditError as exc:
+            self.window.notify(str(exc), "warning")
+
+    def selected_name(self) -> str | None:
+        rows = self.table.selectionModel().selectedRows() if self.table.selectionModel() else []
+        if not rows:
+            return None
+        item = self.table.item(rows[0].row(), 0)
+        return item.data(QtCore.Qt.ItemDataRole.UserRole) if item else None
+
+    def select(self, name: str) -> None:
+        for r in range(self.table.rowCount()):
+            item = self.table.item(r, 0)
+            if item and item.data(QtCore.Qt.ItemDataRole.UserRole) == name:
+                self.table.selectRow(r)
+                return
+
+    def validate_selected(self) -> None:
+        name = self.selected_name()
+        if self._set is None or name is None:
+            self.window.notify("Select a landmark in the table to validate it", "info")
+            return
+        try:
+            self._set.validate(name)
+        except LandmarkEditError as exc:
+            self.window.notify(str(exc), "warning")
+
+    def validate_all(self) -> None:
+        if self._set is None:
+            return
+        flagged = [e.name for e in self._set.entries() if e.status == "auto" and e.evidence.get("flagged")]
+        done = self._set.validate_all()
+        if flagged:
+            self.window.notify("Validated low-confidence landmarks: " + ", ".join(flagged), "warning")
+        elif done:
+            self.window.notify(f"Validated {len(done)} landmark(s)", "info")
+
+    def undo(self) -> None:
+        if self._set is not None:
+            self._set.undo()
+
+    def redo(self) -> None:
+        if self._set is not None:
+            self._set.redo()
+
+    # ------------------------------------------------------------------ model -> views
+    def _on_set_changed(self, names=None) -> None:
+        self._update_points_layer()
+        self.refresh()
+        self.case.landmarks_changed.emit()
+
+    def _on_volume_changed(self, _volume) -> None:
+        if self._set is not None:
+            self._set.changed.disconnect(self._on_set_changed)
+        self._set = None
+        self.result = None
+        for name in (LAYER_POINTS, LAYER_CURVATURE, LAYER_CANDIDATES):
+            self.case.remove_layer(name)
+        self.refresh()
+
+    def _update_points_layer(self) -> None:
+        if self._set is None:
+            self.case.remove_layer(LAYER_POINTS)
+            return
+        pts, colors = {}, {}
+        for e in self._set.entries():
+            if e.position_lps is None:
+                continue
+            pts[e.name] = np.asarray(e.position_lps, float).copy()
+            flagged = e.status == "auto" and bool(e.evidence.get("flagged"))
+            colors[e.name] = FLAGGED_COLOR if flagged else STATUS_COLORS.get(e.status, (1, 1, 1))
+        skin = self.result.skin_mesh if self.result is not None else None
+        self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
+                                        draggable=True, on_drag=self.on_drag, drag_surface=skin,
+                                        color=(1.0, 0.85, 0.1)))
+
+    def _update_explanation_layers(self) -> None:
+        skin = self.result.skin_mesh if self.result is not None else None
+        choice = CURVATURE_MAPS.get(self.combo_map.currentText())
+        if skin is None or choice is None:
+            self.case.remove_layer(LAYER_CURVATURE)
+        else:
+            scalars, clim = choice
+            self.case.set_layer(MeshLayer(name=LAYER_CURVATURE, mesh=skin, scalars=scalars, clim=clim,
+                                          cmap="coolwarm", show_in_mpr=False))
+        if skin is None or not self.chk_candidates.isChecked():
+            self.case.remove_layer(LAYER_CANDIDATES)
+        else:
+            import pyvista as pv
+
+            c = np.asarray(skin.point_data.get("canthus_candidate", np.zeros(skin.n_points)), bool)
+            t = np.asarray(skin.point_data.get("tragus_candidate", np.zeros(skin.n_points)), bool)
+            sel = c | t
+            cloud = pv.PolyData(np.asarray(skin.points)[sel])
+            cloud.point_data["candidate"] = np.where(t[sel], 1.0, -1.0)
+            self.case.set_layer(MeshLayer(name=LAYER_CANDIDATES, mesh=cloud, scalars="candidate", clim=(-1.0, 1.0),
+                                          cmap="coolwarm", show_in_mpr=False))
+
+    def refresh(self) -> None:
+        s = self._set
+        entries = s.entries() if s is not None else []
+        self.table.setRowCount(len(entries))
+        for r, e in enumerate(entries):
+            pos = e.position_lps
+            vals = [e.name.replace("_", " "),
+                    *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
+                    "-" if e.confidence is None else f"{e.confidence:.2f}",
+                    e.status + (" (low!)" if e.status == "auto" and e.evidence.get("flagged") else ""),
+                    e.who, e.when.replace("T", " ").split("+")[0]]
+            for c, v in enumerate(vals):
+                item = QtWidgets.QTableWidgetItem(v)
+                if c == 0:
+                    item.setData(QtCore.Qt.ItemDataRole.UserRole, e.name)
+                tip = e.reason or (e.evidence.get("reason", "") if e.evidence else "")
+                if tip:
+                    item.setToolTip(str(tip))
+                if e.status == "missing":
+                    item.setForeground(QtGui.QBrush(QtGui.QColor(160, 160, 160)))
+                self.table.setItem(r, c, item)
+        has = s is not None
+        self.btn_validate.setEnabled(has)
+        self.btn_validate_all.setEnabled(has)
+        self.btn_undo.setEnabled(has and s.can_undo)
+        self.btn_redo.setEnabled(has and s.can_redo)
+        if self.result is not None:
+            t = self.result.timings_s.get("total", float("nan"))
+            n_val = len(s.validated()) if s else 0
+            text = f"{len(self.result.landmarks)} found, {n_val} validated ({t:.1f} s)."
+            if self.result.missing:
+                text += " Missing: " + "; ".join(f"{k}: {v}" for k, v in self.result.missing.items())
+            self.info.setText(text)
+        else:
+            self.info.setText("Find the landmarks, check each one on the skin, drag to correct, then validate.")
+
+    def _go_to_row(self, row: int, _col: int) -> None:
+        item = self.table.item(row, 0)
+        if item is None or self._set is None:
+            return
+        e = self._set.get(item.data(QtCore.Qt.ItemDataRole.UserRole))
+        if e.position_lps is not None:
+            self.case.set_cursor(e.position_lps)
+
+
+def create_panel(window) -> QtWidgets.QWidget:
+    return LandmarksPanel(window)
