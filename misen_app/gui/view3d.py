@@ -290,10 +290,14 @@ class View3D(QtWidgets.QWidget):
                 def job(progress, cancel):
                     return isosurface(image, level, progress, cancel)
 
+                def show(mesh, image=image, level=level):
+                    if image is self._image and level == self.iso_level_hu:  # not a stale result
+                        self._show_iso(mesh)
+
                 if self.run_job is not None:
-                    self.run_job(f"Isosurface at {level:.0f} HU", job, self._show_iso)
+                    self.run_job(f"Isosurface at {level:.0f} HU", job, show)
                 else:
-                    self._show_iso(job(None, None))
+                    show(job(None, None))
         self.plotter.render()
 
     def _add_volume(self, preset: str):

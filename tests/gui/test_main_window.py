@@ -316,3 +316,25 @@ def test_screenshot_command_writes_the_whole_window(qtbot, sphere_volume, tmp_pa
     # the axial view (top left) shows the image: grey levels of the CT
     grays = {QtGui.qGray(img.pixel(x, y)) for x in range(80, 400, 4) for y in range(80, 330, 4)}
     assert len(grays) > 5
+
+
+def test_series_picker_lists_every_series_and_loads_the_chosen_one(qtbot, window, sphere_volume, tmp_path):
+    from misen_app.core.volume import Volume
+    from misen_app.io.dicom_writer import write_ct_series
+
+    small = Volume(sphere_volume.array[::2].copy(), sphere_volume.voxel_to_lps @ np.diag([1, 1, 2, 1]))
+    write_ct_series(sphere_volume, tmp_path / "study" / "a", series_description="thin", series_number=1)
+    write_ct_series(small, tmp_path / "study" / "b", series_description="thick", series_number=2)
+    window.load_path(tmp_path / "study")
+    assert window.wait_for_jobs(60)
+    assert window.case.volume.shape[0] == 40  # the largest series first
+    picker = window.study_browser.series
+    texts = [picker.item(i).text() for i in range(picker.count())]
+    assert any("thin" in t and "40 slices" in t for t in texts)
+    assert any("thick" in t and "20 slices" in t for t in texts)
+    thick = next(picker.item(i) for i in range(picker.count()) if "thick" in picker.item(i).text())
+    picker.setCurrentItem(thick)
+    qtbot.mouseClick(window.study_browser.load_series_button, QtCore.Qt.MouseButton.LeftButton)
+    assert window.wait_for_jobs(60)
+    assert window.case.volume.shape[0] == 20
+    assert window.mpr_views["axial"].hu_at(SPHERE_CENTER_LPS) > 500
