@@ -294,28 +294,43 @@ def _transfer_syntax(ds) -> str:
     return "1.2.840.10008.1.2" if implicit or implicit is None else "1.2.840.10008.1.2.1"
 
 
-def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
-    """Header dataset, byte offset of the raw pixel data element (or None), whether pixel data exist, and
-    a problem with the raw pixel data (truncated file) or None. One open per file."""
+def _pydicom_header(fp) -> tuple[Any, int, bytes]:
+    """pydicom's header parse of an open file: (dataset, position after the header, next 12 bytes)."""
     import pydicom
     from pydicom.errors import InvalidDicomError
 
-    with open(path, "rb") as fp:
+    fp.seek(0)
+    try:
+        ds = pydicom.dcmread(fp, stop_before_pixels=True)
+    except InvalidDicomError:
+        # No preamble/"DICM" (old ACR-NEMA style files): accept only if it parses as an image header.
+        fp.seek(0)
         try:
-            ds = pydicom.dcmread(fp, stop_before_pixels=True)
-        except InvalidDicomError:
-            # No preamble/"DICM" (old ACR-NEMA style files): accept only if it parses as an image header.
-            fp.seek(0)
-            try:
-                ds = pydicom.dcmread(fp, stop_before_pixels=True, force=True)
-                looks_like_image = "Rows" in ds and "Columns" in ds and ("SOPClassUID" in ds or "Modality" in ds)
-            except Exception:  # noqa: BLE001 - not DICOM at all
-                looks_like_image = False
-            if not looks_like_image:
-                raise InvalidDicomError("not a DICOM file") from None
-        pos = fp.tell()
-        head = fp.read(12)
+            ds = pydicom.dcmread(fp, stop_before_pixels=True, force=True)
+            looks_like_image = "Rows" in ds and "Columns" in ds and ("SOPClassUID" in ds or "Modality" in ds)
+        except Exception:  # noqa: BLE001 - not DICOM at all
+            looks_like_image = False
+        if not looks_like_image:
+            raise InvalidDicomError("not a DICOM file") from None
+    pos = fp.tell()
+    return ds, pos, fp.read(12)
+
+
+def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
+    """Header dataset, byte offset of the raw pixel data element (or None), whether pixel data exist, and
+    a problem with the raw pixel data (truncated file) or None. One open per file. Plain little-endian
+    files go through :mod:`misen_app.io.fast_header`, everything else through pydicom."""
+    from misen_app.io.fast_header import read_fast_header
+
+    with open(path, "rb") as fp:
         size = os.fstat(fp.fileno()).st_size
+        fast = read_fast_header(fp, size)
+        if fast is not None:
+            ds, pos = fast
+            fp.seek(pos)
+            head = fp.read(12)
+        else:
+            ds, pos, head = _pydicom_header(fp)
     ts = _transfer_syntax(ds)
     # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
     has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
