@@ -205,9 +205,11 @@ def _parse(buf: bytes, size: int) -> tuple[FastHeader, int]:
         if vr in _LONG_VRS:
             length = _U32.unpack_from(buf, pos + 8)[0]
             pos += 12
-        else:
+        elif vr in _ALL_VRS:
             length = _U16.unpack_from(buf, pos + 6)[0]
             pos += 8
+        else:
+            raise _Unsupported("file meta not in explicit VR")
         if e == 0x0010:
             ts = buf[pos:pos + length].decode("ascii").strip("\x00 ")
         pos += length
