@@ -26,7 +26,7 @@ class Anatomy:
     cranium_center: tuple = (0.0, 6.0, 38.0)
     cranium_radii: tuple = (72.0, 95.0, 90.0)
     intercanthal_mm: float = 32.0
-    eye_y: float = -64.0
+    eye_y: float = -62.0
     eye_z: float = 17.0
     eye_radius: float = 12.0
     lid_thickness: float = 1.6
@@ -56,7 +56,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
         cranium_center=(0.0, 6.0 + float(rng.uniform(-3, 3)), 38.0 + float(rng.uniform(-3, 3))),
         cranium_radii=(breadth, 95.0 * s, 90.0 * s),
         intercanthal_mm=float(rng.uniform(29.0, 37.0)),
-        eye_y=-64.0 * s + float(rng.uniform(-2, 2)),
+        eye_y=-62.0 * s + float(rng.uniform(-2, 2)),
         eye_z=17.0 + float(rng.uniform(-2.5, 2.5)),
         eye_radius=float(rng.uniform(11.5, 12.5)),
         ear_y=float(rng.uniform(-3, 3)),
@@ -71,7 +71,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
     )
 
 
-EYE_OPENING = {"open": (5.2, 3.6), "partial": (2.4, 1.8), "closed": (0.3, 0.3)}
+EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (0.3, 0.3)}
 
 
 class HeadModel:
@@ -99,24 +99,29 @@ class HeadModel:
         a = self.a
         s = a.scale
         ax = np.abs(x)
+        crx = self.cr_r[0]
         f = S.ellipsoid(x, y, z, self.cr_c, self.cr_r)
         # midface and cheeks
-        f = S.smin(f, S.ellipsoid(x, y, z, (0, -30 * s, -10), (self.cr_r[0] * 0.80, 62 * s, 50 * s)), 14)
-        # lower face / mandible
-        f = S.smin(f, S.ellipsoid(x, y, z, (0, -38 * s, -48 * s), (self.cr_r[0] * 0.70, 50 * s, 30 * s)), 12)
-        # chin
-        f = S.smin(f, S.ellipsoid(x, y, z, (0, -74 * s, -74 * s), (19, 14, 14)), 9)
+        f = S.smin(f, S.ellipsoid(x, y, z, (0, -30 * s, -8), (crx * 0.78, 60 * s, 48 * s)), 14)
+        # lower face / mandible body
+        f = S.smin(f, S.ellipsoid(x, y, z, (0, -40 * s, -46 * s), (crx * 0.62, 48 * s, 30 * s)), 12)
         # neck
         f = S.smin(f, self._neck(x, y, z), 18)
-        # supraorbital ridges (brows)
-        f = S.smin(f, S.ellipsoid(ax, y, z, (self.eye_x - 2, a.eye_y - 17, a.eye_z + 15), (20, 9, 7)), 7)
-        # zygomatic prominence
-        f = S.smin(f, S.ellipsoid(ax, y, z, (self.eye_x + 12, a.eye_y + 4, a.eye_z - 20), (18, 16, 14)), 9)
-        return f
+        ex, ey, ez = self.eye_c
+
+        def local_features(g, i):
+            X, AX, Y, Z = x[i], ax[i], y[i], z[i]
+            g = S.smin(g, S.ellipsoid(AX, Y, Z, (crx * 0.60, -14 * s, -50 * s), (9, 20, 14)), 10)   # jaw angle
+            g = S.smin(g, S.ellipsoid(X, Y, Z, (0, -72 * s, -72 * s), (17, 13, 13)), 10)             # chin
+            g = S.smin(g, S.ellipsoid(AX, Y, Z, (ex - 1, ey - 18, ez + 15), (21, 8, 6.5)), 9)        # brow
+            return S.smin(g, S.ellipsoid(AX, Y, Z, (ex + 13, ey + 3, ez - 19), (17, 15, 13)), 10)  # cheek
+
+        m = (y < F32(15)) & (z < F32(ez + 35)) & (z > F32(-100))
+        return self._gate(f, m, local_features)
 
     def _neck(self, x, y, z):
-        rx, ry = self.cr_r[0] * 0.74, 50.0
-        px, py = x / F32(rx), (y - F32(22)) / F32(ry)
+        rx, ry = self.cr_r[0] * 0.64, 48.0
+        px, py = x / F32(rx), (y - F32(20)) / F32(ry)
         k0 = np.sqrt(px * px + py * py)
         k1 = np.sqrt((px / F32(rx)) ** 2 + (py / F32(ry)) ** 2)
         d2 = k0 * (k0 - 1.0) / np.maximum(k1, F32(1e-6))
@@ -149,15 +154,24 @@ class HeadModel:
         v = el * R
         um, ul = F32(-self.theta_m * self.R_lid), F32(self.theta_l * self.R_lid)
         s = np.clip((F32(2.0) * u - (um + ul)) / (ul - um), -1.0, 1.0)
-        base = F32(1.0) - s * s
-        tilt = F32(1.2) * (s + 1.0)                       # lateral canthus ~2 mm higher
-        centre = tilt
-        upper = centre + F32(hu) * np.power(base, 0.8) + F32(0.0)
-        lower = centre - F32(hl) * np.power(base, 1.1)
+        base = np.maximum(F32(1.0) - s * s, F32(0.0))
+        centre = F32(1.0) * (s + 1.0) + F32(0.8) * base      # lateral canthus ~2 mm higher
+        upper = centre + F32(hu) * np.power(base, 0.7)
+        lower = centre - F32(hl) * np.power(base, 1.0)
         d = np.maximum(v - upper, lower - v)
         d = np.maximum(d, (np.abs(F32(2.0) * u - (um + ul)) - (ul - um)) * F32(0.5))
         radial = np.maximum(F32(self.R_eye - 0.4) - r, r - F32(self.R_lid + 3.0))
         return np.maximum(d, radial)
+
+    @staticmethod
+    def _gate(f, mask, fn):
+        """Apply ``fn(f_sub, idx)`` only where ``mask`` (features that do not reach elsewhere)."""
+        idx = np.flatnonzero(mask)
+        if len(idx) == 0:
+            return f
+        f = f.copy()
+        f[idx] = fn(f[idx], idx)
+        return f
 
     def skin(self, x, y, z):
         """Outer skin surface (the -400 HU isosurface of the CT)."""
@@ -166,40 +180,59 @@ class HeadModel:
         ax = np.abs(x)
         f = self._base(x, y, z)
         ex, ey, ez = self.eye_c
-        # orbital recess in front of the eye
-        f = S.smax(f, -S.ellipsoid(ax, y, z, (ex, ey - 9, ez), (16, 13, 12)), 6)
-        # lids: a shell over the globe, with the palpebral fissure cut in
-        f = S.smin(f, S.sphere(ax, y, z, self.eye_c, self.R_lid), 3.0)
-        f = S.smax(f, -self._fissure(ax, y, z), 0.7)
-        f = np.minimum(f, S.sphere(ax, y, z, self.eye_c, self.R_eye))
-        # nose
-        f = S.smin(f, self._nose(x, y, z), 4.0)
-        # lips and mouth
-        lips = S.smin(S.ellipsoid(x, y, z, (0, -88 * s, -43 * s), (25, 9, 6.5)),
-                      S.ellipsoid(x, y, z, (0, -86 * s, -53 * s), (23, 9, 6.5)), 2.0)
-        f = S.smin(f, lips, 3.0)
-        f = S.smax(f, -S.ellipsoid(x, y, z, (0, -94 * s, -48 * s), (22, 10, 0.9)), 1.0)
-        # ears
-        f = self._ears(f, ax, y, z)
+
+        def eyes(g, i):
+            X, Y, Z = ax[i], y[i], z[i]
+            g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex, ey - 9, ez), (15, 11, 11)), 8)
+            g = S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_lid), 6.0)
+            g = S.smax(g, -self._fissure(X, Y, Z), 0.6)
+            return np.minimum(g, S.sphere(X, Y, Z, self.eye_c, self.R_eye))
+
+        m = (np.abs(ax - F32(ex)) < 30) & (np.abs(y - F32(ey - 8)) < 28) & (np.abs(z - F32(ez)) < 28)
+        f = self._gate(f, m, eyes)
+        nb = self._nose_box()
+        m = (ax < nb[0]) & (y < F32(nb[1])) & (z > F32(nb[2])) & (z < F32(nb[3]))
+        f = self._gate(f, m, lambda g, i: S.smin(g, self._nose(x[i], y[i], z[i]), 4.0))
+
+        def mouth(g, i):
+            X, Y, Z = x[i], y[i], z[i]
+            lips = S.smin(S.ellipsoid(X, Y, Z, (0, -84 * s, -43 * s), (21, 6.5, 4.5)),
+                          S.ellipsoid(X, Y, Z, (0, -82 * s, -51.5 * s), (19, 6.5, 4.5)), 2.0)
+            g = S.smin(g, lips, 5.0)
+            return S.smax(g, -S.ellipsoid(X, Y, Z, (0, -90 * s, -47.3 * s), (19, 10, 0.7)), 0.8)
+
+        m = (ax < 40) & (y < F32(-60)) & (z > F32(-70)) & (z < F32(-25))
+        f = self._gate(f, m, mouth)
+        xs = self.ear_x
+        m = (ax > xs - 32) & (np.abs(y - F32(a.ear_y + 12)) < 42) & (np.abs(z - F32(a.ear_z + 5)) < 46)
+        f = self._gate(f, m, lambda g, i: self._ears(g, ax[i], y[i], z[i]))
         return f
 
-    def _nose(self, x, y, z):
+    def _nose_geom(self):
         a = self.a
         ex, ey, ez = self.eye_c
-        top = np.array([0.0, ey - 22.0, ez + 8.0])
+        top = np.array([0.0, ey - 22.0, ez + 7.0])
         tip = np.array([0.0, top[1] - a.nose_projection, top[2] - a.nose_length + 6.0])
+        return top, tip
+
+    def _nose_box(self):
+        top, tip = self._nose_geom()
+        return (30.0, float(top[1] + 40.0), float(tip[2] - 20.0), float(top[2] + 15.0))
+
+    def _nose(self, x, y, z):
+        top, tip = self._nose_geom()
         ax = np.abs(x)
-        n = S.capsule(x, y, z, top, tip, 4.0, 7.5)
-        side = S.ellipsoid(x, y, z, (0, tip[1] + 14, tip[2] + 16), (12, 14, 20))
-        n = S.smin(n, side, 5.0)
-        n = S.smin(n, S.sphere(x, y, z, tip + np.array([0, 1.5, -1.0]), 7.0), 3.0)
-        ala = S.ellipsoid(ax, y, z, (12.5, tip[1] + 11, tip[2] - 4), (7.0, 8.0, 6.5))
-        n = S.smin(n, ala, 3.0)
-        nostril = S.ellipsoid(ax, y, z, (6.0, tip[1] + 7, tip[2] - 10), (3.2, 6.0, 3.2))
+        n = S.capsule(x, y, z, top, tip, 3.5, 6.0)
+        side = S.ellipsoid(x, y, z, (0, tip[1] + 15, tip[2] + 15), (11, 14, 19))
+        n = S.smin(n, side, 6.0)
+        n = S.smin(n, S.sphere(x, y, z, tip + np.array([0, 2.0, -1.0]), 6.5), 3.0)
+        ala = S.ellipsoid(ax, y, z, (10.5, tip[1] + 12, tip[2] - 3.5), (6.0, 7.5, 5.5))
+        n = S.smin(n, ala, 4.0)
+        nostril = S.ellipsoid(ax, y, z, (5.5, tip[1] + 8, tip[2] - 9.0), (2.8, 5.5, 3.0))
         n = S.smax(n, -nostril, 1.0)
         return n
 
-    def _ears(self, f, ax, y, z):
+    def _ear_frame(self):
         a = self.a
         xs, y0, z0 = self.ear_x, a.ear_y, a.ear_z
         L = a.ear_length / 60.0
@@ -208,40 +241,40 @@ class HeadModel:
         e2 = np.array([np.sin(al), np.cos(al), 0.0])       # along the ear, posterior
         e3 = np.array([0.0, 0.0, 1.0])
         rot = np.stack([e2, e3, e1], axis=1)               # local (u: posterior, v: up, w: out)
-        c = np.array([xs + 4.0, y0 + 15.0 * L, z0 + 7.0 * L])
-        # evaluate only near the ear
-        m = (ax > xs - 30) & (np.abs(y - F32(y0 + 12)) < 40) & (np.abs(z - F32(z0 + 5)) < 45)
-        if not np.any(m):
-            return f
-        f = f.copy()
-        axm, ym, zm = ax[m], y[m], z[m]
-        g = f[m]
-        u, v, w = S.local(axm, ym, zm, c, rot)
-        ru, rv = 14.0 * L, 28.0 * L
-        plate = S.ellipsoid(u, v, w, (0, 0, 0), (ru + 1.0, rv + 1.0, 4.0))
-        lob = S.ellipsoid(u, v, w, (-3 * L, -22 * L, -0.5), (9 * L, 8 * L, 4.0))
+        ru, rv = 15.0 * L, 30.0 * L
+        front = np.array([xs - 3.0, y0 + 1.0, z0 + 6.0 * L])  # anterior edge of the auricle (in the scalp)
+        c = front + ru * e2 + 3.5 * e1
+        return c, rot, ru, rv, L
+
+    def _ears(self, g, ax, y, z):
+        a = self.a
+        xs, y0, z0 = self.ear_x, a.ear_y, a.ear_z
+        c, rot, ru, rv, L = self._ear_frame()
+        u, v, w = S.local(ax, y, z, c, rot)
+        plate = S.ellipsoid(u, v, w, (0, 0, 0), (ru, rv, 3.2))
+        lob = S.ellipsoid(u, v, w, (-3 * L, -23 * L, -0.5), (9 * L, 8 * L, 3.8))
         plate = S.smin(plate, lob, 3.0)
-        g = S.smin(g, plate, 3.0)
+        g = S.smin(g, plate, 2.5)
         # helix rim and antihelix ridge: tubes along ellipses in the plate
-        g = S.smin(g, self._rim(u, v, w, 0.0, 0.0, ru, rv, 3.0, 3.0, (-1.45, 2.95)), 1.0)
-        g = S.smin(g, self._rim(u, v, w, 1.0 * L, 1.0 * L, 7.5 * L, 16.0 * L, 2.6, 2.2, (-1.2, 1.9)), 1.2)
-        # concha bowl and canal
-        concha = S.ellipsoid(u, v, w, (-6.5 * L, -5 * L, 4.5), (7.5 * L, 9.0 * L, 6.0))
+        g = S.smin(g, self._rim(u, v, w, 0.0, 0.0, ru - 2.0, rv - 2.0, 2.2, 2.8, (-1.5, 2.5)), 0.8)
+        g = S.smin(g, self._rim(u, v, w, 1.5 * L, 2.0 * L, 8.0 * L, 17.0 * L, 2.2, 2.0, (-1.3, 2.0)), 1.0)
+        # concha bowl
+        concha = S.ellipsoid(u, v, w, (-6.5 * L, -5 * L, 3.5), (7.5 * L, 9.0 * L, 5.5))
         g = S.smax(g, -concha, 1.5)
         # antitragus and tragus
-        g = S.smin(g, S.ellipsoid(u, v, w, (-4 * L, -14 * L, 2.5), (4.5, 3.5, 3.0)), 1.5)
-        g = S.smin(g, self._tragus(axm, ym, zm), 1.2)
-        canal = S.capsule(axm, ym, zm, (xs + 8.0, y0 + 1.0, z0), (xs - 24.0, y0 - 3.0, z0 + 1.0), 3.3, 2.8)
-        g = S.smax(g, -canal, 1.0)
-        f[m] = g
-        return f
+        g = S.smin(g, S.ellipsoid(u, v, w, (-5 * L, -15 * L, 2.0), (4.0, 3.5, 3.0)), 1.5)
+        g = S.smin(g, self._tragus(ax, y, z), 1.2)
+        canal = S.capsule(ax, y, z, (xs + 8.0, y0 + 1.0, z0), (xs - 24.0, y0 - 3.0, z0 + 1.0), 3.3, 2.8)
+        return S.smax(g, -canal, 1.0)
+
+    TRAGUS_RADII = (5.0, 4.0, 6.0)
 
     def tragus_center(self) -> np.ndarray:
-        return np.array([self.ear_x + 1.0, self.a.ear_y - 6.5, self.a.ear_z + 0.5])
+        return np.array([self.ear_x + 1.0, self.a.ear_y - 5.5, self.a.ear_z + 0.5])
 
     def _tragus(self, ax, y, z):
         c = self.tragus_center()
-        return S.ellipsoid(ax, y, z, c, (4.5, 4.0, 6.0))
+        return S.ellipsoid(ax, y, z, c, self.TRAGUS_RADII)
 
     @staticmethod
     def _rim(u, v, w, cu, cv, ru, rv, w0, rad, arc):
@@ -250,8 +283,8 @@ class HeadModel:
         grad = np.sqrt((pu / F32(ru)) ** 2 + (pv / F32(rv)) ** 2) / np.maximum(rho, F32(1e-6))
         d_in = (rho - 1.0) / np.maximum(grad, F32(1e-6))
         phi = np.arctan2(pv, pu)
-        taper = S.smoothstep(arc[0] - 0.1, arc[0] + 0.4, phi) * (1.0 - S.smoothstep(arc[1] - 0.4, arc[1] + 0.1, phi))
-        return np.sqrt(d_in * d_in + (w - F32(w0)) ** 2) - F32(rad) * taper - F32(0.05)
+        taper = S.smoothstep(arc[0] - 0.1, arc[0] + 0.5, phi) * (1.0 - S.smoothstep(arc[1] - 0.5, arc[1] + 0.1, phi))
+        return np.sqrt(d_in * d_in + (w - F32(w0)) ** 2) - F32(rad) * taper + F32(1.0) * (1.0 - taper)
 
     # ----------------------------------------------------------------- bone and brain
     def z_base(self, y):
@@ -276,7 +309,7 @@ class HeadModel:
         return S.smax(f, self.z_base(y) - z, 4.0)
 
     def brain(self, x, y, z):
-        return self.intracranial(x, y, z) + F32(1.5)
+        return self.intracranial(x, y, z) + F32(2.5)
 
     def face_bone(self, x, y, z):
         """Facial skeleton: a bone layer 4-6 mm under the facial skin, with orbits and the nasal aperture."""
@@ -305,8 +338,8 @@ class HeadModel:
         s = self.a.scale
         ax = np.abs(x)
         ex, ey, ez = self.eye_c
-        maxi = S.ellipsoid(ax, y, z, (ex - 8, ey + 2, ez - 30), (12, 15, 13))
-        nasal = S.ellipsoid(x, y, z, (0, ey + 5, ez - 25), (8, 26, 17))
+        maxi = S.ellipsoid(ax, y, z, (ex - 9, ey + 2, ez - 30), (13, 17, 15))
+        nasal = S.ellipsoid(x, y, z, (0, ey + 2, ez - 25), (9, 28, 18))
         ethm = S.ellipsoid(x, y, z, (0, ey + 8, ez + 2), (9, 16, 9))
         front = S.ellipsoid(x, y, z, (0, -80 * s, ez + 32), (12, 5, 8))
         f = S.smin(S.smin(maxi, nasal, 3.0), S.smin(ethm, front, 1.0), 2.0)

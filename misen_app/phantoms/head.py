@@ -39,7 +39,7 @@ LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus",
 
 # nominal HU per tissue (noise-free)
 HU = {"skin": 40.0, "fat": -100.0, "soft_tissue": 45.0, "bone_cortical": 1500.0, "bone_cancellous": 650.0,
-      "face_bone": 1100.0, "petrous": 1700.0, "csf": 6.0, "grey_matter": 38.0, "white_matter": 27.0,
+      "face_bone": 1100.0, "face_marrow": 250.0, "petrous": 1700.0, "csf": 6.0, "grey_matter": 38.0, "white_matter": 27.0,
       "ventricle": 4.0, "vessel": 260.0, "haematoma": 62.0, "eyeball": 10.0, "lens": 95.0,
       "orbital_fat": -90.0, "air": -1000.0, "headrest": -120.0}
 
@@ -232,9 +232,9 @@ def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
     hits = ray_first_hit(skin, origins, np.tile([-1.0, 0.0, 0.0], (len(origins), 1)), 30.0, 0.1)
     good = np.isfinite(hits[:, 0])
     hits = hits[good]
-    # keep hits on the tragus itself (near its centre), pick the most lateral
-    near = np.linalg.norm((hits - c)[:, 1:], axis=1) < 4.5
-    cand = hits[near] if np.any(near) else hits
+    # keep hits on the tragus eminence itself (its own ellipsoid surface), pick the most lateral
+    own = np.abs(_eval(model._tragus, hits)) < 0.6
+    cand = hits[own] if np.any(own) else hits
     best = cand[np.argmax(cand[:, 0])]
     tr_left = project_to_surface(skin, best)[0]
     mirror = np.array([-1.0, 1.0, 1.0])
@@ -296,15 +296,16 @@ def _kocher_head(model: HeadModel, nasion: np.ndarray, along: float = 110.0, lat
 # ------------------------------------------------------------------------------------- generation
 def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Layer]]:
     L = LABELS
-    fields = {"skin": model.skin, "face_bone": model.face_bone, "temporal": model.temporal_bone,
+    fields = {"skin": model.skin, "base": model._base, "face_bone": model.face_bone, "temporal": model.temporal_bone,
               "vault": model.vault, "intracranial": model.intracranial, "brain": model.brain,
               "orbit": model.orbit_fat, "eyeball": model.eyeball, "lens": model.lens,
               "ventricles": model.ventricles, "sinus": model.sinuses}
     layers = [
-        Layer("skin", L["skin"], HU["skin"], "skin", 0.0),
-        Layer("fat", L["fat"], HU["fat"], "skin", 1.8),
-        Layer("soft_tissue", L["soft_tissue"], HU["soft_tissue"], "skin", 4.6),
+        Layer("skin", L["skin"], HU["skin"], "skin", 0.0, solid=True),
+        Layer("fat", L["fat"], HU["fat"], "base", 2.0),
+        Layer("soft_tissue", L["soft_tissue"], HU["soft_tissue"], "base", 4.6),
         Layer("face_bone", L["bone_cortical"], HU["face_bone"], "face_bone", 0.0),
+        Layer("face_bone_marrow", L["bone_cancellous"], HU["face_marrow"], "face_bone", 2.2),
         Layer("sinus", L["air_cavity"], HU["air"], "sinus", 0.0),
         Layer("temporal_bone", L["bone_cortical"], HU["petrous"], "temporal", 0.0),
         Layer("vault_outer_table", L["bone_cortical"], HU["bone_cortical"], "vault", 0.0),
@@ -315,7 +316,7 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
         Layer("white_matter", L["white_matter"], HU["white_matter"], "brain", 3.5),
         Layer("ventricles", L["ventricle"], HU["ventricle"], "ventricles", 0.0),
         Layer("orbital_fat", L["fat"], HU["orbital_fat"], "orbit", 0.0),
-        Layer("eyeball", L["eyeball"], HU["eyeball"], "eyeball", 0.0),
+        Layer("eyeball", L["eyeball"], HU["eyeball"], "eyeball", 0.0, solid=True),
         Layer("lens", L["lens"], HU["lens"], "lens", 0.0),
     ]
     if params.vessels:
@@ -325,8 +326,7 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
         fields["haematoma"] = model.haematoma_field
         layers.append(Layer("haematoma", L["haematoma"], HU["haematoma"], "haematoma", 0.0))
     # everything outside the skin is air (canals, nostrils included)
-    fields["outside"] = lambda x, y, z: -model.skin(x, y, z)
-    layers.append(Layer("outside", L["air"], HU["air"], "outside", 0.0))
+    layers.append(Layer("outside", L["air"], HU["air"], "skin", 0.0, sign=-1.0))
     return fields, layers
 
 
@@ -378,7 +378,7 @@ def _headrest_field(head_to_lps: np.ndarray, model: HeadModel, z_lo: float, z_hi
         Z = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + np.float32(M[2, 3])
         rr = np.sqrt((X - np.float32(cx)) ** 2 + (Y - np.float32(axis_y)) ** 2)
         shell = np.abs(rr - np.float32(R + 4.0)) - np.float32(4.0)
-        lower = np.float32(axis_y + R * 0.55) - Y            # only the part under the head
+        lower = np.float32(axis_y + R * 0.8) - Y             # only the part under the head
         return np.maximum(shell, lower).astype(np.float32)
 
     return field_fn
@@ -409,7 +409,7 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
         fields["headrest"] = hr
         layers.append(Layer("headrest", LABELS["headrest"], HU["headrest"], "headrest", 0.0))
     check_cancel(cancel)
-    block = params.block or int(np.clip(round(4.0 / params.spacing_mm), 2, 16))
+    block = params.block or int(np.clip(round(2.0 / params.spacing_mm), 4, 16))
     hu, labels, stats = rasterize(fields, layers, v2h, shape, block=block, supersampling=params.supersampling,
                                   progress=sub_progress(progress, 0.02, 0.85), cancel=cancel)
     t_raster = time.perf_counter() - t0
@@ -425,7 +425,8 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
     return HeadPhantom(volume=volume, labels=labels, label_names=dict(LABEL_NAMES), ground_truth=gt,
                        params=params, head_to_lps=h2l, model=model,
                        stats={"seconds": time.perf_counter() - t0, "raster_seconds": t_raster,
-                              "n_blocks": stats.n_blocks, "n_mixed_blocks": stats.n_mixed_blocks})
+                              "n_blocks": stats.n_blocks, "n_mixed_blocks": stats.n_mixed_blocks,
+                              "field_seconds": stats.field_seconds, "field_voxels": stats.field_voxel_evaluations})
 
 
 def _add_noise(hu: np.ndarray, sd: float, seed: int, cancel) -> None:

@@ -11,8 +11,9 @@ later layer overrides an earlier one where it is present. Rasterising into a sca
    later layer has a boundary ("mixed" blocks, a few percent of the volume) are evaluated per voxel.
 3. Partial volume: per voxel the occupancy of a layer is the fraction of the voxel's box inside the
    surface, approximated analytically from the signed distance: ``o = clip(1/2 - f / w, 0, 1)`` with
-   ``w`` the extent of the voxel box along the surface normal (``w = spacing`` for isotropic voxels,
-   from the field's finite-difference gradient for anisotropic ones). A layer blends
+   ``w`` the extent of the voxel box along the surface normal times ``ramp`` (1.5: a slightly wider
+   edge, like a CT's point spread, avoids terracing of isosurfaces; ``w = ramp * spacing`` for isotropic
+   voxels, from the field's finite-difference gradient for anisotropic ones). A layer blends
    ``v <- v + o (hu - v)``; the label is the layer's wherever ``o >= 1/2``.
    Alternatively ``supersampling = n`` averages hard occupancies at ``n^3`` sub-voxel points (the
    slow reference path used by ``misen bench phantom``).
@@ -35,13 +36,17 @@ FieldFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass(frozen=True)
 class Layer:
-    """Paint ``hu``/``label`` where ``fields[field](p) < -depth`` (``depth`` mm below that surface)."""
+    """Paint ``hu``/``label`` where ``sign * fields[field](p) + depth < 0`` (``depth`` mm below that
+    surface; ``sign = -1`` paints the outside of the field's surface, reusing its evaluation)."""
 
     name: str
     label: int
     hu: float
     field: str
     depth: float = 0.0
+    sign: float = 1.0
+    solid: bool = False     # occupancy 1 across the whole edge ramp; a later ``sign=-1`` layer of the
+    #                         same field then applies the partial volume once (no double blending)
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class RasterStats:
     n_blocks: int
     n_mixed_blocks: int
     field_voxel_evaluations: dict
+    field_seconds: dict
 
 
 def _voxel_offsets(block: int) -> np.ndarray:
@@ -58,9 +64,43 @@ def _voxel_offsets(block: int) -> np.ndarray:
     return np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1).astype(np.float64)
 
 
+def _block_centre_values(fields, layers, used_fields, A, B, nb, h, lipschitz, pad):
+    """Each field at every block centre, evaluated coarse-to-fine: on blocks of ``2B`` voxels first;
+    only where a coarse block is near one of the field's surfaces are its eight sub-blocks evaluated
+    (elsewhere the coarse value classifies the sub-blocks correctly, as the coarse block is wholly
+    inside or outside)."""
+    nbk, nbj, nbi = nb
+    step, org = A[:3, :3], A[:3, 3]
+    C = 2
+    nck, ncj, nci = -(-nbk // C), -(-nbj // C), -(-nbi // C)
+    ck, cj, ci = np.meshgrid(np.arange(nck), np.arange(ncj), np.arange(nci), indexing="ij")
+    cidx = np.stack([ci.ravel(), cj.ravel(), ck.ravel()], axis=1).astype(np.float64) * (C * B)
+    cc = (cidx + (C * B - 1) / 2.0) @ step.T + org
+    margin_c = lipschitz * 0.5 * float(np.sqrt(np.sum((C * B * h) ** 2))) + pad
+    bk, bj, bi = np.meshgrid(np.arange(nbk), np.arange(nbj), np.arange(nbi), indexing="ij")
+    parent = ((bk // C) * ncj + (bj // C)) * nci + (bi // C)
+    parent = parent.ravel()
+    fidx = np.stack([bi.ravel(), bj.ravel(), bk.ravel()], axis=1).astype(np.float64) * B
+    fc = (fidx + (B - 1) / 2.0) @ step.T + org
+    out = {}
+    for name in used_fields:
+        fn = fields[name]
+        cv = np.asarray(fn(*(cc[:, a].astype(np.float32) for a in range(3))), dtype=np.float32)
+        near = np.zeros(len(cv), dtype=bool)
+        for ly in layers:
+            if ly.field == name:
+                near |= np.abs(np.float32(ly.sign) * cv + np.float32(ly.depth)) <= margin_c
+        vals = cv[parent].copy()
+        sel = np.flatnonzero(near[parent])
+        if len(sel):
+            vals[sel] = np.asarray(fn(*(fc[sel, a].astype(np.float32) for a in range(3))), dtype=np.float32)
+        out[name] = vals
+    return out
+
+
 def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head: np.ndarray,
               shape_kji: tuple[int, int, int], *, background_hu: float = -1000.0, background_label: int = 0,
-              block: int = 8, supersampling: int = 1, lipschitz: float = 1.35,
+              block: int = 8, supersampling: int = 1, lipschitz: float = 1.15, ramp: float = 2.0,
               progress: ProgressFn | None = None, cancel: CancelToken | None = None,
               ) -> tuple[np.ndarray, np.ndarray, RasterStats]:
     """Rasterise ``layers`` into a ``shape_kji`` float32 HU array and a uint8 label array.
@@ -80,17 +120,15 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
     nblocks = nbk * nbj * nbi
     bk, bj, bi = np.meshgrid(np.arange(nbk), np.arange(nbj), np.arange(nbi), indexing="ij")
     bidx = np.stack([bi.ravel(), bj.ravel(), bk.ravel()], axis=1).astype(np.float64) * B  # block origins ijk
-    centres = (bidx + (B - 1) / 2.0) @ step.T + A[:3, 3]
-    half_diag = 0.5 * float(np.linalg.norm(step @ np.full(3, B, dtype=float)))
     half_diag = 0.5 * float(np.sqrt(np.sum((B * h) ** 2)))
     anisotropic = float(h.max() / h.min()) > 1.05
-    w_iso = float(h.mean())
-    w_max = float(np.sqrt(np.sum(h ** 2)))
-    margin = lipschitz * half_diag + w_max + 0.5
+    w_iso = float(h.mean()) * ramp
+    w_max = float(np.sqrt(np.sum(h ** 2))) * ramp
+    margin = lipschitz * half_diag + 0.5 * w_max + 0.25
 
     used_fields = sorted({ly.field for ly in layers})
-    cx, cy, cz = (centres[:, a].astype(np.float32) for a in range(3))
-    centre_vals = {name: np.asarray(fields[name](cx, cy, cz), dtype=np.float32) for name in used_fields}
+    centre_vals = _block_centre_values(fields, layers, used_fields, A, B, (nbk, nbj, nbi), h, lipschitz,
+                                       0.5 * w_max + 0.25)
     report(progress, 0.03, "classifying blocks")
     check_cancel(cancel)
 
@@ -98,7 +136,7 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
     inside = np.zeros((nl, nblocks), dtype=bool)
     boundary = np.zeros((nl, nblocks), dtype=bool)
     for li, ly in enumerate(layers):
-        v = centre_vals[ly.field] + np.float32(ly.depth)
+        v = np.float32(ly.sign) * centre_vals[ly.field] + np.float32(ly.depth - (w_max if ly.solid else 0.0))
         inside[li] = v < -margin
         boundary[li] = np.abs(v) <= margin
     # last layer covering each block completely (-1 = none)
@@ -118,6 +156,8 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
     fine = np.repeat(const_hu[mixed][:, None], nvox, axis=1) if n_mixed else np.zeros((0, nvox), np.float32)
     fine_lab = np.repeat(const_lab[mixed][:, None], nvox, axis=1) if n_mixed else np.zeros((0, nvox), np.uint8)
     offsets = _voxel_offsets(B)
+    org_blocks = (bidx @ step.T + A[:3, 3]).astype(np.float32)          # head coords of block voxel 0
+    d_head = (offsets @ step.T).T.astype(np.float32)                     # (3, B^3) in-block offsets
 
     if ss > 1:
         sub = (np.arange(ss) + 0.5) / ss - 0.5
@@ -140,6 +180,9 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
     done_work = 0
     last_use = {ly.field: li for li, ly in enumerate(layers)}
 
+    import time as _time
+
+    field_seconds = {name: 0.0 for name in used_fields}
     acc = np.zeros_like(fine) if ss > 1 else None
     for pi, so in enumerate(sub_offsets):
         cur = fine.copy() if ss > 1 else fine
@@ -158,16 +201,20 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
                 for c0 in range(0, len(fb), chunk):
                     check_cancel(cancel)
                     cb = fb[c0:c0 + chunk]
-                    ijk = (bidx[cb][:, None, :] + offsets[None, :, :] + so[None, None, :]).reshape(-1, 3)
-                    p = ijk @ step.T + A[:3, 3]
-                    px, py, pz = (p[:, a].astype(np.float32) for a in range(3))
+                    base = org_blocks[cb]
+                    px = base[:, 0:1] + (d_head[0] + np.float32(so @ step[0]))[None, :]
+                    py = base[:, 1:2] + (d_head[1] + np.float32(so @ step[1]))[None, :]
+                    pz = base[:, 2:3] + (d_head[2] + np.float32(so @ step[2]))[None, :]
+                    px, py, pz = px.ravel(), py.ravel(), pz.ravel()
+                    t_f = _time.perf_counter()
                     vals[c0:c0 + len(cb)] = np.asarray(fn(px, py, pz), dtype=np.float32).reshape(len(cb), nvox)
+                    field_seconds[ly.field] += _time.perf_counter() - t_f
                     done_work += len(cb) * nvox
                     report(progress, 0.05 + 0.9 * done_work / total_work, f"evaluating {ly.field}")
                 if ss == 1 and anisotropic:
                     v4 = vals.reshape(-1, B, B, B)
                     gk, gj, gi = np.gradient(v4, axis=(1, 2, 3))
-                    w = np.sqrt(gk * gk + gj * gj + gi * gi).reshape(len(fb), nvox)
+                    w = np.sqrt(gk * gk + gj * gj + gi * gi).reshape(len(fb), nvox) * np.float32(ramp)
                     np.maximum(w, np.float32(1e-3), out=w)
                 else:
                     w = None
@@ -176,18 +223,19 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
                 cache[ly.field] = (vals, pos, w)
             vals, pos, w = cache[ly.field]
             rows = pos[blocks_l]
-            f = vals[rows] + np.float32(ly.depth)
+            f = np.float32(ly.sign) * vals[rows] + np.float32(ly.depth)
+            shift = np.float32(1.0 if ly.solid else 0.0)
             if ss > 1:
-                o = (f < 0).astype(np.float32)
+                o = (f < 0).astype(np.float32) if not ly.solid else (f < np.float32(0.5 * w_max)).astype(np.float32)
             elif w is None:
-                o = np.clip(0.5 - f / np.float32(w_iso), 0.0, 1.0)
+                o = np.clip(0.5 + shift - f / np.float32(w_iso), 0.0, 1.0)
             else:
-                o = np.clip(0.5 - f / w[rows], 0.0, 1.0)
+                o = np.clip(0.5 + shift - f / w[rows], 0.0, 1.0)
             mrows = pos_in_mixed[blocks_l]
             cur[mrows] += o * (np.float32(ly.hu) - cur[mrows])
             if ss == 1 or pi == label_pass:
                 lab = cur_lab[mrows]
-                lab[o >= 0.5] = ly.label
+                lab[(f < 0) if ly.solid else (o >= 0.5)] = ly.label
                 cur_lab[mrows] = lab
             if last_use[ly.field] == li:
                 del cache[ly.field]
@@ -215,5 +263,6 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
     hu = _unblock(out)
     del out
     labels = _unblock(out_lab)
-    stats = RasterStats(n_blocks=int(nblocks), n_mixed_blocks=int(n_mixed), field_voxel_evaluations=evals)
+    stats = RasterStats(n_blocks=int(nblocks), n_mixed_blocks=int(n_mixed), field_voxel_evaluations=evals,
+                        field_seconds=field_seconds)
     return hu, labels, stats

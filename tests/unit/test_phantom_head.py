@@ -1,0 +1,154 @@
+"""Head phantom truths: landmarks on the skin isosurface, pose, HU per tissue, anatomical ranges, scan range."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from misen_app.phantoms.anatomy import HeadModel, sample_anatomy
+from misen_app.phantoms.head import (LABELS, LANDMARK_NAMES, HeadPhantomParams, _landmarks_head,
+                                     generate_head_phantom, head_rotation)
+
+
+@pytest.fixture(scope="session")
+def head():
+    return generate_head_phantom(HeadPhantomParams(spacing_mm=1.0, rows=256, columns=256, noise_hu=0.0))
+
+
+@pytest.fixture(scope="session")
+def posed_head():
+    return generate_head_phantom(HeadPhantomParams(spacing_mm=1.0, rows=256, columns=256, noise_hu=0.0,
+                                                   yaw_deg=30.0, pitch_deg=-20.0, roll_deg=12.0, headrest=False,
+                                                   vessels=False))
+
+
+def _iso_distance(volume, p, normal, level=-400.0):
+    """Distance from p to the level crossing of the CT along the line p + t normal (|t| <= 3 mm)."""
+    t = np.arange(-3.0, 3.0001, 0.02)
+    vals = volume.sample(p[None] + t[:, None] * normal[None], order=1)
+    s = vals - level
+    idx = np.flatnonzero(np.sign(s[:-1]) != np.sign(s[1:]))
+    assert len(idx), "no isosurface crossing near the landmark"
+    roots = t[idx] - s[idx] * (t[idx + 1] - t[idx]) / (s[idx + 1] - s[idx])
+    return float(np.min(np.abs(roots)))
+
+
+def _normal(ph, p, h=0.05):
+    g = np.array([(ph.skin_sdf_lps(p + d)[0] - ph.skin_sdf_lps(p - d)[0]) / (2 * h) for d in np.eye(3) * h])
+    return g / np.linalg.norm(g)
+
+
+@pytest.mark.parametrize("fixture", ["head", "posed_head"])
+def test_landmarks_on_skin_isosurface(fixture, request):
+    ph = request.getfixturevalue(fixture)
+    for name in LANDMARK_NAMES:
+        p = np.asarray(ph.ground_truth["landmarks"][name])
+        assert abs(ph.skin_sdf_lps(p)[0]) < 1e-3, name          # on the implicit skin surface
+        d = _iso_distance(ph.volume, p, _normal(ph, p))
+        assert d < 0.3, f"{name}: {d:.3f} mm from the -400 HU isosurface"
+
+
+def test_pose_moves_truth_exactly(head, posed_head):
+    R = head_rotation(30.0, -20.0, 12.0)
+    c = np.array([0.0, -8.0, 20.0])
+    for group in ("landmarks", "points"):
+        for name, p in head.ground_truth[group].items():
+            if name in ("ventricle_centroid", "haematoma_centroid"):
+                continue
+            want = R @ (np.asarray(p) - c) + c
+            np.testing.assert_allclose(posed_head.ground_truth[group][name], want, atol=1e-6, err_msg=name)
+    # the image moved with the truth: the eyeball label sits at the posed eye centre
+    eye_head = np.array(head.model.eye_c)
+    eye_lps = R @ (eye_head - c) + c
+    ijk = np.round(posed_head.volume.lps_to_voxel_points(eye_lps)[0]).astype(int)
+    assert posed_head.labels[ijk[2], ijk[1], ijk[0]] == LABELS["eyeball"]
+    # ventricle centroid (from the labels) moves with the pose within a voxel
+    vc = R @ (np.asarray(head.ground_truth["points"]["ventricle_centroid"]) - c) + c
+    np.testing.assert_allclose(posed_head.ground_truth["points"]["ventricle_centroid"], vc, atol=1.0)
+
+
+def test_pose_conventions():
+    R = head_rotation(30.0, 0.0, 0.0)
+    assert (R @ [0, -1, 0])[0] > 0.4           # + yaw: nose toward the patient's left (+x)
+    R = head_rotation(0.0, 20.0, 0.0)
+    assert (R @ [0, -1, 0])[2] < -0.3          # + pitch: nose down
+    R = head_rotation(0.0, 0.0, 20.0)
+    assert (R @ [0, 0, 1])[0] > 0.3            # + roll: vertex toward the patient's left
+
+
+@pytest.mark.parametrize("label,lo,hi", [
+    ("air", -1001, -999), ("skin", 10, 50), ("fat", -110, -80), ("soft_tissue", 35, 55),
+    ("bone_cortical", 1000, 1800), ("bone_cancellous", 200, 900), ("grey_matter", 30, 45),
+    ("white_matter", 20, 35), ("ventricle", 0, 12), ("eyeball", 5, 15),
+    ("vessel", 150, 300), ("lens", 60, 110), ("headrest", -200, 0)])
+def test_hu_per_label(head, label, lo, hi):
+    from scipy import ndimage
+
+    sel = ndimage.binary_erosion(head.labels == LABELS[label])    # away from partial-volume edges
+    assert sel.sum() > 20, label
+    med = float(np.median(head.volume.array[sel]))
+    assert lo <= med <= hi, f"{label}: median {med:.0f} HU"
+
+
+def test_noise_level_in_soft_tissue():
+    ph = generate_head_phantom(HeadPhantomParams(spacing_mm=2.0, rows=128, columns=128, noise_hu=10.0))
+    from scipy import ndimage
+
+    core = ndimage.binary_erosion(ph.labels == LABELS["white_matter"], iterations=2)
+    sd = float(np.std(ph.volume.array[core]))
+    assert 8.0 < sd < 12.0
+
+
+def test_anatomy_ranges_over_seeds():
+    for seed in range(12):
+        lm = _landmarks_head(HeadModel(sample_anatomy(seed)))
+        ic = np.linalg.norm(lm["left_medial_canthus"] - lm["right_medial_canthus"])
+        bt = np.linalg.norm(lm["left_tragus"] - lm["right_tragus"])
+        assert 28.0 <= ic <= 38.0, (seed, ic)
+        assert 130.0 <= bt <= 160.0, (seed, bt)
+
+
+def test_scan_range_cuts_the_ears_and_flags_them():
+    ph = generate_head_phantom(HeadPhantomParams(spacing_mm=2.0, rows=128, columns=128, noise_hu=0.0,
+                                                 scan_range=(8.0, 140.0)))
+    vis = ph.ground_truth["landmark_visibility"]
+    assert not vis["left_tragus"] and not vis["right_tragus"]
+    assert vis["left_medial_canthus"] and vis["right_medial_canthus"]
+    assert "scan range" in ph.ground_truth["landmark_notes"]["left_tragus"]
+    assert ph.volume.bounds_lps()[0, 2] == pytest.approx(8.0)
+
+
+def test_eye_states_and_haematoma():
+    for eyes in ("closed", "partial"):
+        ph = generate_head_phantom(HeadPhantomParams(spacing_mm=2.0, rows=128, columns=128, noise_hu=0.0,
+                                                     eyes=eyes, haematoma=((30.0, 0.0, 60.0), 15.0)))
+        assert ph.ground_truth["parameters"]["eyes"] == eyes
+        hc = np.asarray(ph.ground_truth["points"]["haematoma_centroid"])
+        np.testing.assert_allclose(hc, [30.0, 0.0, 60.0], atol=1.5)
+        vol = (ph.labels == LABELS["haematoma"]).sum() * 8.0
+        assert vol == pytest.approx(4 / 3 * np.pi * 15.0 ** 3, rel=0.1)
+
+
+def test_planning_truths(head):
+    pts = head.ground_truth["points"]
+    for side in ("left", "right"):
+        k = np.asarray(pts[f"kocher_point_{side}"])
+        assert abs(head.skin_sdf_lps(k)[0]) < 0.05                        # on the skin
+        mid = np.asarray(pts["kocher_midline_point"])
+        assert 27.0 < np.linalg.norm(k - mid) < 30.0                       # 30 mm along the curved skin
+        assert (k[0] > 0) == (side == "left")
+        m = np.asarray(pts[f"foramen_of_monro_{side}"])
+        ijk = np.round(head.volume.lps_to_voxel_points(m)[0]).astype(int)
+        assert head.labels[ijk[2], ijk[1], ijk[0]] == LABELS["ventricle"]   # inside the foramen
+    n = np.asarray(pts["nasion"])
+    assert abs(head.skin_sdf_lps(n)[0]) < 0.05 and n[1] < -70
+    assert np.any(head.labels == LABELS["vessel"])
+
+
+def test_invalid_parameters():
+    from misen_app.phantoms.head import PhantomError
+
+    with pytest.raises(PhantomError):
+        generate_head_phantom(HeadPhantomParams(yaw_deg=60.0))
+    with pytest.raises(PhantomError):
+        generate_head_phantom(HeadPhantomParams(eyes="winking"))
