@@ -51,7 +51,11 @@ class TrajectoryViews(QtWidgets.QWidget):
 
     @property
     def position_mm(self) -> float:
-        return self.slider.value() / SLIDER_STEPS_PER_MM
+        """Distance from the entry (mm); the slider's last step is the target itself."""
+        s = self.slider.value() / SLIDER_STEPS_PER_MM
+        if self.trajectory is not None and self.slider.value() >= self.slider.maximum():
+            return self.trajectory.length_mm
+        return s
 
     def set_trajectory(self, traj: Trajectory | None, keep_fraction: bool = True) -> None:
         old = self.trajectory

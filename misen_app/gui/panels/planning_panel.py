@@ -1,0 +1,803 @@
+"""Planning panel: named trajectories (entry/target from the cursor, typed or dragged), their numbers
+(length, angles, depths from skin and outer table, clearance from critical structures, motor strip,
+patient space and predicted TRE), trajectory views (probe's-eye + two in-line), Kocher and haematoma
+presets, plan files (atomic save, autosave, recovery) and the OpenIGTLink hand-off.
+
+All computation is in :mod:`misen_app.core.planning`; this widget gathers parameters, calls it (long work
+through ``window.run_job``) and shows the result. The plan lives in ``case.plan`` (a
+:class:`misen_app.core.planning.plan_file.Plan`); ``case.plan_changed`` is emitted after every edit.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+from pathlib import Path
+
+import numpy as np
+from PySide6 import QtCore, QtWidgets
+
+from misen_app.core.planning.evaluate import evaluate_trajectory, reference_planes_for
+from misen_app.core.planning.patient_space import registration_from_case
+from misen_app.core.planning.plan_file import (Plan, PlanFileError, autosave, discard_autosave, find_recovery,
+                                               load_plan, save_plan)
+from misen_app.core.planning.trajectory import Trajectory, TrajectoryError, trajectory_view_planes
+from misen_app.model.case import LinesLayer, PointsLayer
+
+log = logging.getLogger(__name__)
+
+LINES_LAYER = "Plan trajectories"
+POINTS_LAYER = "Plan points"
+REF_LAYER = "Plan references"
+AUTOSAVE_DELAY_MS = 1500
+SELECTED_RGB = (1.0, 0.85, 0.1)
+OTHER_RGB = (0.3, 0.8, 1.0)
+
+
+def _spin(lo=-2000.0, hi=2000.0, dec=1, step=0.5) -> QtWidgets.QDoubleSpinBox:
+    s = QtWidgets.QDoubleSpinBox()
+    s.setRange(lo, hi)
+    s.setDecimals(dec)
+    s.setSingleStep(step)
+    s.setKeyboardTracking(False)
+    return s
+
+
+class PlanningPanel(QtWidgets.QWidget):
+    panel_title = "Planning"
+
+    def __init__(self, window) -> None:
+        super().__init__()
+        self.window = window
+        self.case = window.case
+        self.current: str | None = None
+        self.last_report: dict | None = None
+        self.critical = None
+        self.traj_views_window: QtWidgets.QWidget | None = None
+        self.traj_views = None
+        self._snapped = False
+        self._autosave_timer = QtCore.QTimer(self)
+        self._autosave_timer.setSingleShot(True)
+        self._autosave_timer.timeout.connect(self._do_autosave)
+        self._build()
+        self.case.volume_changed.connect(self._on_volume_changed)
+        self.case.registration_changed.connect(self._on_model_changed)
+        self.case.landmarks_changed.connect(self._on_model_changed)
+        for text, cb in (("Open plan...", self.open_plan_dialog), ("Save plan", self.save_plan),
+                         ("Save plan as...", self.save_plan_as_dialog)):
+            window.add_menu_action("&Plan", text, cb)
+        window.add_menu_action("&Plan", "Trajectory views", self.show_trajectory_views)
+        window.add_menu_action("&Plan", "Send to robot (OpenIGTLink)", self.send_to_robot)
+        if self.case.volume is not None:
+            self._on_volume_changed(self.case.volume)
+
+    # ================================================================== layout
+    def _build(self) -> None:
+        outer = QtWidgets.QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        scroll = QtWidgets.QScrollArea()
+        scroll.setWidgetResizable(True)
+        body = QtWidgets.QWidget()
+        lay = QtWidgets.QVBoxLayout(body)
+        scroll.setWidget(body)
+        outer.addWidget(scroll)
+
+        # recovery banner
+        self.recovery_box = QtWidgets.QFrame()
+        self.recovery_box.setStyleSheet("QFrame { background: #fff3c4; border: 1px solid #d9b200; }")
+        rb = QtWidgets.QHBoxLayout(self.recovery_box)
+        self.recovery_label = QtWidgets.QLabel("")
+        self.recovery_label.setWordWrap(True)
+        self.btn_restore = QtWidgets.QPushButton("Restore")
+        self.btn_discard = QtWidgets.QPushButton("Discard")
+        rb.addWidget(self.recovery_label, 1)
+        rb.addWidget(self.btn_restore)
+        rb.addWidget(self.btn_discard)
+        self.recovery_box.hide()
+        self._recoveries = []
+        self.btn_restore.clicked.connect(self.restore_recovery)
+        self.btn_discard.clicked.connect(self.discard_recovery)
+        lay.addWidget(self.recovery_box)
+
+        # file row
+        row = QtWidgets.QHBoxLayout()
+        self.btn_open = QtWidgets.QPushButton("Open...")
+        self.btn_save = QtWidgets.QPushButton("Save")
+        self.btn_save_as = QtWidgets.QPushButton("Save as...")
+        for b in (self.btn_open, self.btn_save, self.btn_save_as):
+            row.addWidget(b)
+        self.btn_open.clicked.connect(self.open_plan_dialog)
+        self.btn_save.clicked.connect(self.save_plan)
+        self.btn_save_as.clicked.connect(self.save_plan_as_dialog)
+        lay.addLayout(row)
+        self.file_label = QtWidgets.QLabel("Plan: (unsaved)")
+        self.file_label.setWordWrap(True)
+        lay.addWidget(self.file_label)
+
+        # trajectories
+        g = QtWidgets.QGroupBox("Trajectories")
+        gl = QtWidgets.QVBoxLayout(g)
+        self.list = QtWidgets.QListWidget()
+        self.list.setMaximumHeight(110)
+        gl.addWidget(self.list)
+        row = QtWidgets.QHBoxLayout()
+        self.btn_add = QtWidgets.QPushButton("Add")
+        self.btn_rename = QtWidgets.QPushButton("Rename")
+        self.btn_delete = QtWidgets.QPushButton("Delete")
+        for b in (self.btn_add, self.btn_rename, self.btn_delete):
+            row.addWidget(b)
+        gl.addLayout(row)
+        self.btn_add.clicked.connect(lambda: self.add_trajectory())
+        self.btn_rename.clicked.connect(self.rename_dialog)
+        self.btn_delete.clicked.connect(lambda: self.delete_trajectory())
+        self.list.currentTextChanged.connect(self._on_select)
+        lay.addWidget(g)
+
+        # entry / target
+        g = QtWidgets.QGroupBox("Entry and target (LPS mm)")
+        form = QtWidgets.QGridLayout(g)
+        self.spins = {"entry": [_spin() for _ in range(3)], "target": [_spin() for _ in range(3)]}
+        for r, key in enumerate(("entry", "target")):
+            form.addWidget(QtWidgets.QLabel(key.capitalize()), r, 0)
+            for c, s in enumerate(self.spins[key]):
+                form.addWidget(s, r, 1 + c)
+                s.valueChanged.connect(lambda _v, k=key: self._on_spin(k))
+        self.btn_set_entry = QtWidgets.QPushButton("Set entry from cursor")
+        self.btn_set_target = QtWidgets.QPushButton("Set target from cursor")
+        form.addWidget(self.btn_set_entry, 2, 0, 1, 2)
+        form.addWidget(self.btn_set_target, 2, 2, 1, 2)
+        self.btn_set_entry.clicked.connect(lambda: self.set_point_from_cursor("entry"))
+        self.btn_set_target.clicked.connect(lambda: self.set_point_from_cursor("target"))
+        form.addWidget(QtWidgets.QLabel("Diameter (mm)"), 3, 0, 1, 2)
+        self.diameter = _spin(0.5, 30.0, 1, 0.5)
+        self.diameter.setValue(3.0)
+        self.diameter.valueChanged.connect(lambda _v: self._on_spin("diameter"))
+        form.addWidget(self.diameter, 3, 2, 1, 2)
+        lay.addWidget(g)
+
+        # safety
+        g = QtWidgets.QGroupBox("Safety")
+        sl = QtWidgets.QGridLayout(g)
+        self.crit_mode = QtWidgets.QComboBox()
+        self.crit_mode.addItems(["No critical structures", "Threshold (contrast vessels)", "Phantom vessel labels"])
+        self.crit_hu = _spin(-1000, 3000, 0, 10)
+        self.crit_hu.setValue(150)
+        self.margin = _spin(0, 50, 1, 0.5)
+        self.margin.setValue(3.0)
+        sl.addWidget(self.crit_mode, 0, 0, 1, 3)
+        sl.addWidget(QtWidgets.QLabel("Threshold HU"), 1, 0)
+        sl.addWidget(self.crit_hu, 1, 1, 1, 2)
+        sl.addWidget(QtWidgets.QLabel("Margin mm"), 2, 0)
+        sl.addWidget(self.margin, 2, 1, 1, 2)
+        self.btn_suture = QtWidgets.QPushButton("Add coronal-suture point at cursor")
+        self.btn_clear_suture = QtWidgets.QPushButton("Clear suture")
+        sl.addWidget(self.btn_suture, 3, 0, 1, 2)
+        sl.addWidget(self.btn_clear_suture, 3, 2)
+        self.crit_mode.currentIndexChanged.connect(lambda _i: self.update_critical())
+        self.crit_hu.valueChanged.connect(lambda _v: self.update_critical())
+        self.margin.valueChanged.connect(lambda _v: self.refresh_numbers())
+        self.btn_suture.clicked.connect(self.add_suture_point)
+        self.btn_clear_suture.clicked.connect(self.clear_suture)
+        lay.addWidget(g)
+
+        # presets
+        g = QtWidgets.QGroupBox("Presets")
+        pl = QtWidgets.QGridLayout(g)
+        self.btn_kocher_r = QtWidgets.QPushButton("Kocher (right)")
+        self.btn_kocher_l = QtWidgets.QPushButton("Kocher (left)")
+        self.btn_haem = QtWidgets.QPushButton("Haematoma at cursor")
+        pl.addWidget(self.btn_kocher_r, 0, 0)
+        pl.addWidget(self.btn_kocher_l, 0, 1)
+        pl.addWidget(self.btn_haem, 1, 0, 1, 2)
+        self.preset_note = QtWidgets.QLabel("")
+        self.preset_note.setWordWrap(True)
+        pl.addWidget(self.preset_note, 2, 0, 1, 2)
+        self.btn_kocher_r.clicked.connect(lambda: self.run_kocher("right"))
+        self.btn_kocher_l.clicked.connect(lambda: self.run_kocher("left"))
+        self.btn_haem.clicked.connect(self.run_haematoma)
+        lay.addWidget(g)
+
+        # views
+        g = QtWidgets.QGroupBox("Views and hand-off")
+        vl = QtWidgets.QGridLayout(g)
+        self.btn_views = QtWidgets.QPushButton("Trajectory views")
+        self.btn_snap = QtWidgets.QPushButton("Snap MPR to trajectory")
+        self.btn_snap.setCheckable(True)
+        vl.addWidget(self.btn_views, 0, 0)
+        vl.addWidget(self.btn_snap, 0, 1)
+        self.host = QtWidgets.QLineEdit("127.0.0.1")
+        self.port = QtWidgets.QSpinBox()
+        self.port.setRange(1, 65535)
+        self.port.setValue(18944)
+        self.frame = QtWidgets.QComboBox()
+        self.frame.addItems(["ct", "patient"])
+        vl.addWidget(self.host, 1, 0)
+        vl.addWidget(self.port, 1, 1)
+        vl.addWidget(QtWidgets.QLabel("Frame"), 2, 0)
+        vl.addWidget(self.frame, 2, 1)
+        self.btn_send = QtWidgets.QPushButton("Send to robot (OpenIGTLink)")
+        vl.addWidget(self.btn_send, 3, 0, 1, 2)
+        self.btn_views.clicked.connect(self.show_trajectory_views)
+        self.btn_snap.toggled.connect(self.snap_mpr)
+        self.btn_send.clicked.connect(self.send_to_robot)
+        lay.addWidget(g)
+
+        # numbers
+        self.numbers = QtWidgets.QLabel("No trajectory.")
+        self.numbers.setObjectName("planning_numbers")
+        self.numbers.setWordWrap(True)
+        self.numbers.setTextFormat(QtCore.Qt.TextFormat.RichText)
+        self.numbers.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        lay.addWidget(self.numbers)
+        lay.addStretch(1)
+        self._set_enabled()
+
+    # ================================================================== plan state
+    @property
+    def plan(self) -> Plan | None:
+        return self.case.plan if isinstance(self.case.plan, Plan) else None
+
+    def ensure_plan(self) -> Plan:
+        if self.plan is None:
+            if self.case.volume is None:
+                raise TrajectoryError("open a CT first")
+            self.case.plan = Plan.for_volume(self.case.volume)
+        return self.case.plan
+
+    def current_trajectory(self) -> Trajectory | None:
+        plan = self.plan
+        if plan is None or self.current not in plan.names():
+            return None
+        return plan.get(self.current)
+
+    def _changed(self, autosave_now: bool = False) -> None:
+        """After any edit: redraw, recompute, emit plan_changed, schedule an autosave."""
+        self._refresh_list()
+        self._update_layers()
+        self.refresh_numbers()
+        self._sync_traj_views()
+        self.case.plan_changed.emit()
+        if self.plan is not None:
+            self._autosave_timer.start(0 if autosave_now else AUTOSAVE_DELAY_MS)
+
+    def _do_autosave(self) -> None:
+        if self.plan is not None and self.plan.trajectories:
+            try:
+                autosave(self.plan)
+            except OSError as exc:
+                self.window.notify(f"autosave failed: {exc}", "warning")
+
+    # ================================================================== trajectories
+    def add_trajectory(self, name: str | None = None, entry=None, target=None, diameter_mm=None,
+                       kind: str = "manual") -> Trajectory:
+        plan = self.ensure_plan()
+        c = np.asarray(self.case.cursor_lps, float)
+        entry = c + [0.0, 0.0, 40.0] if entry is None else np.asarray(entry, float)
+        target = c if target is None else np.asarray(target, float)
+        t = Trajectory(name or plan.unique_name("Trajectory"), entry, target,
+                       diameter_mm=diameter_mm or self.diameter.value(), kind=kind)
+        plan.add(t)
+        self.current = t.name
+        self._changed()
+        return t
+
+    def rename_trajectory(self, old: str, new: str) -> None:
+        plan = self.ensure_plan()
+        t = plan.get(old)
+        plan.replace(old, t.copy(name=new))
+        if self.current == old:
+            self.current = new.strip()
+        self._changed()
+
+    def rename_dialog(self) -> None:
+        if self.current is None:
+            return
+        new, ok = QtWidgets.QInputDialog.getText(self, "Rename trajectory", "Name:", text=self.current)
+        if ok and new.strip():
+            try:
+                self.rename_trajectory(self.current, new.strip())
+            except (TrajectoryError, KeyError) as exc:
+                self.window.notify(str(exc), "warning")
+
+    def delete_trajectory(self, name: str | None = None) -> None:
+        plan = self.plan
+        name = name or self.current
+        if plan is None or name is None:
+            return
+        plan.remove(name)
+        self.current = plan.names()[0] if plan.trajectories else None
+        self._changed()
+
+    def set_point(self, which: str, point_lps) -> None:
+        t = self.current_trajectory()
+        if t is None:
+            return
+        p = np.asarray(point_lps, float).reshape(3)
+        try:
+            new = t.copy(**({"entry_lps": p} if which == "entry" else {"target_lps": p}))
+        except TrajectoryError as exc:
+            self.window.notify(str(exc), "warning")
+            return
+        self.plan.replace(t.name, new)
+        self._changed()
+
+    def set_point_from_cursor(self, which: str) -> None:
+        if self.current_trajectory() is None:
+            if which == "target":
+                self.add_trajectory(target=self.case.cursor_lps)
+            else:
+                self.add_trajectory(entry=self.case.cursor_lps, target=self.case.cursor_lps - [0.0, 0.0, 40.0])
+            return
+        self.set_point(which, self.case.cursor_lps)
+
+    def _on_spin(self, which: str) -> None:
+        t = self.current_trajectory()
+        if t is None:
+            return
+        try:
+            if which == "diameter":
+                new = t.copy(diameter_mm=self.diameter.value())
+            else:
+                p = np.array([s.value() for s in self.spins[which]])
+                new = t.copy(**({"entry_lps": p} if which == "entry" else {"target_lps": p}))
+        except TrajectoryError as exc:
+            self.window.notify(str(exc), "warning")
+            self._sync_spins()
+            return
+        self.plan.replace(t.name, new)
+        self._changed()
+
+    def _on_drag(self, label: str, new_lps) -> None:
+        name, _, which = label.rpartition(":")
+        if self.plan is None or name not in self.plan.names():
+            return
+        if self.current != name:
+            self.current = name
+        self.set_point(which, new_lps)
+
+    def _on_select(self, name: str) -> None:
+        if name and self.plan is not None and name in self.plan.names():
+            self.current = name
+            self._sync_spins()
+            self._update_layers()
+            self.refresh_numbers()
+            self._sync_traj_views()
+
+    def _refresh_list(self) -> None:
+        names = self.plan.names() if self.plan is not None else []
+        with QtCore.QSignalBlocker(self.list):
+            self.list.clear()
+            self.list.addItems(names)
+            if self.current in names:
+                self.list.setCurrentRow(names.index(self.current))
+        self._sync_spins()
+        self._set_enabled()
+
+    def _sync_spins(self) -> None:
+        t = self.current_trajectory()
+        for key in ("entry", "target"):
+            vals = (t.entry_lps if key == "entry" else t.target_lps) if t is not None else np.zeros(3)
+            for s, v in zip(self.spins[key], vals):
+                with QtCore.QSignalBlocker(s):
+                    s.setValue(float(v))
+        if t is not None:
+            with QtCore.QSignalBlocker(self.diameter):
+                self.diameter.setValue(t.diameter_mm)
+
+    def _set_enabled(self) -> None:
+        has_vol = self.case.volume is not None
+        has_t = self.current_trajectory() is not None
+        for w in (self.btn_add, self.btn_set_entry, self.btn_set_target, self.btn_kocher_l, self.btn_kocher_r,
+                  self.btn_haem, self.btn_open, self.btn_suture):
+            w.setEnabled(has_vol)
+        for w in (self.btn_rename, self.btn_delete, self.btn_views, self.btn_snap, self.btn_send,
+                  *self.spins["entry"], *self.spins["target"], self.diameter):
+            w.setEnabled(has_t)
+        self.btn_save.setEnabled(self.plan is not None)
+        self.btn_save_as.setEnabled(self.plan is not None)
+
+    # ================================================================== drawing
+    def _update_layers(self) -> None:
+        plan = self.plan
+        if plan is None or not plan.trajectories:
+            for n in (LINES_LAYER, POINTS_LAYER):
+                self.case.remove_layer(n)
+        else:
+            sel = self.current_trajectory()
+            segs = [(t.name, t.entry_lps.copy(), t.target_lps.copy()) for t in plan.trajectories]
+            radius = sel.radius_mm if sel is not None else 1.5
+            self.case.set_layer(LinesLayer(LINES_LAYER, color=SELECTED_RGB, segments=segs, radius_mm=radius,
+                                           width_px=2.0))
+            pts, cols = {}, {}
+            for t in plan.trajectories:
+                c = SELECTED_RGB if sel is not None and t.name == sel.name else OTHER_RGB
+                pts[f"{t.name}:entry"] = t.entry_lps.copy()
+                pts[f"{t.name}:target"] = t.target_lps.copy()
+                cols[f"{t.name}:entry"] = c
+                cols[f"{t.name}:target"] = (1.0, 0.35, 0.3) if c == SELECTED_RGB else c
+            self.case.set_layer(PointsLayer(POINTS_LAYER, color=SELECTED_RGB, points_lps=pts, colors=cols,
+                                            radius_mm=2.0, draggable=True, on_drag=self._on_drag,
+                                            drag_surface=self.case.extras.get("skin_mesh")))
+        refs = {}
+        if plan is not None:
+            for i, p in enumerate(plan.coronal_suture_lps):
+                refs[f"suture {i + 1}"] = np.asarray(p, float)
+        nas = self.case.extras.get("planning_nasion")
+        if nas is not None:
+            refs["nasion (est.)"] = np.asarray(nas, float)
+        if refs:
+            self.case.set_layer(PointsLayer(REF_LAYER, color=(0.9, 0.4, 1.0), points_lps=refs, radius_mm=1.5))
+        else:
+            self.case.remove_layer(REF_LAYER)
+
+    # ================================================================== numbers
+    def _landmarks(self) -> dict:
+        lm = {}
+        if self.case.landmarks is not None:
+            try:
+                from misen_app.gui.panels.registration_panel import validated_landmarks
+
+                lm = validated_landmarks(self.case.landmarks)
+            except Exception:  # noqa: BLE001 - the landmarks model may not be there yet
+                lm = {}
+        if not lm and self.plan is not None:
+            lm = self.plan.landmarks_dict()
+        return lm
+
+    def update_critical(self) -> None:
+        vol = self.case.volume
+        mode = self.crit_mode.currentIndex()
+        self.critical = None
+        if vol is None or mode == 0:
+            self.refresh_numbers()
+            return
+        from misen_app.core.planning.safety import CriticalStructures, critical_from_labels, threshold_mask
+
+        if mode == 2:
+            labels = self.case.extras.get("labels")
+            if labels is None:
+                self.window.notify("this case has no phantom label volume", "warning")
+                with QtCore.QSignalBlocker(self.crit_mode):
+                    self.crit_mode.setCurrentIndex(0)
+                return
+            names = self.case.extras.get("label_names") or {}
+            self.critical = critical_from_labels(vol, labels, names)
+            self.refresh_numbers()
+            return
+        hu = self.crit_hu.value()
+
+        def fn(progress, cancel):
+            return CriticalStructures(vol, threshold_mask(vol, hu), name=f"voxels >= {hu:.0f} HU")
+
+        def done(crit):
+            if self.case.volume is vol:
+                self.critical = crit
+                self.refresh_numbers()
+
+        self.window.run_job("Critical structures", fn, done)
+
+    def refresh_numbers(self) -> None:
+        t = self.current_trajectory()
+        vol = self.case.volume
+        if t is None or vol is None:
+            self.last_report = None
+            self.numbers.setText("No trajectory. Click in a view to place the cursor, then "
+                                 "<b>Set target from cursor</b> / <b>Set entry from cursor</b>.")
+            return
+        reg = None
+        try:
+            reg = registration_from_case(self.case.registration)
+        except Exception:  # noqa: BLE001 - a half-made registration session: no patient-space numbers
+            reg = None
+        planes = reference_planes_for(vol, self._landmarks())
+        rep = evaluate_trajectory(t, vol, planes=planes, critical=self.critical, registration=reg,
+                                  suture=self.plan.coronal_suture_lps, margin_mm=self.margin.value())
+        self.last_report = rep
+        self.numbers.setText(self._format(rep))
+
+    @staticmethod
+    def _format(r: dict) -> str:
+        def f(v, unit="mm", d=1):
+            return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{d}f} {unit}"
+
+        rows = [("Length", f(r["length_mm"])),
+                ("Direction", ", ".join(f"{v:+.3f}" for v in r["direction"])),
+                ("Angle to axial plane", f(r["angles_deg"]["axial"], "deg")),
+                ("Angle to mid-sagittal plane", f(r["angles_deg"]["midsagittal"], "deg")),
+                ("Planes from", "landmarks" if r["angle_reference"] == "landmarks" else "volume axes"),
+                ("Depth from skin", f(r["depth_from_skin_mm"])),
+                ("Depth from outer table", f(r["depth_from_outer_table_mm"])),
+                ("Skull thickness", f(r["skull_thickness_mm"])),
+                ("Instrument diameter", f(r["diameter_mm"]))]
+        if r.get("min_distance_to_critical_mm") is not None:
+            rows.append(("Min. distance to critical", f(r["min_distance_to_critical_mm"]) +
+                         f" at {r['min_distance_at_mm']:.0f} mm"))
+        if r.get("entry_anterior_to_coronal_suture_mm") is not None:
+            rows.append(("Entry anterior to suture", f(r["entry_anterior_to_coronal_suture_mm"])))
+        if r.get("entry_patient") is not None:
+            rows.append(("Entry (patient)", ", ".join(f"{v:.1f}" for v in r["entry_patient"])))
+            rows.append(("Target (patient)", ", ".join(f"{v:.1f}" for v in r["target_patient"])))
+            rows.append(("Predicted TRE at target", f(r.get("predicted_tre_at_target_mm"), "mm", 2)))
+            rows.append(("Max. predicted TRE on path", f(r.get("max_predicted_tre_along_path_mm"), "mm", 2)))
+        body = "".join(f"<tr><td>{html.escape(k)}</td><td align='right'><b>{html.escape(v)}</b></td></tr>"
+                       for k, v in rows)
+        warn = "".join(f"<p style='color:#c0392b'><b>Warning:</b> {html.escape(w)}</p>" for w in r["warnings"])
+        ok = "" if r["warnings"] else "<p style='color:#1e8449'>No warnings.</p>"
+        return f"<b>{html.escape(r['name'])}</b><table width='100%'>{body}</table>{warn}{ok}"
+
+    # ================================================================== suture
+    def add_suture_point(self) -> None:
+        plan = self.ensure_plan()
+        plan.coronal_suture_lps.append(np.asarray(self.case.cursor_lps, float).copy())
+        plan.touch()
+        self._changed()
+
+    def clear_suture(self) -> None:
+        if self.plan is not None:
+            self.plan.coronal_suture_lps = []
+            self._changed()
+
+    # ================================================================== presets
+    def _kocher_landmarks(self) -> tuple[dict, str]:
+        lm = self._landmarks()
+        if all(k in lm for k in ("right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus")):
+            return lm, "validated landmarks"
+        gt = self.case.extras.get("ground_truth") or {}
+        if gt.get("landmarks"):
+            return ({k: np.asarray(v, float) for k, v in gt["landmarks"].items()},
+                    "phantom ground-truth landmarks (no validated landmarks: validate them in the Landmarks panel)")
+        return {}, ""
+
+    def run_kocher(self, side: str) -> None:
+        vol = self.case.volume
+        if vol is None:
+            return
+        lm, source = self._kocher_landmarks()
+        if not lm:
+            self.window.notify("Kocher preset needs the canthi and tragi: validate the landmarks first", "warning")
+            return
+        from misen_app.core.planning.presets import propose_kocher
+
+        diameter = self.diameter.value()
+
+        def fn(progress, cancel):
+            return propose_kocher(vol, lm, side=side, diameter_mm=diameter, progress=progress, cancel=cancel)
+
+        def done(prop):
+            plan = self.ensure_plan()
+            t = prop.trajectory.copy(name=plan.unique_name(prop.trajectory.name))
+            plan.add(t)
+            self.current = t.name
+            self.case.extras["planning_nasion"] = prop.nasion_lps
+            self.preset_note.setText(f"{t.name}: landmarks from {source}. " + " ".join(prop.warnings))
+            self._changed()
+
+        self.window.run_job(f"Kocher's point ({side})", fn, done)
+
+    def run_haematoma(self) -> None:
+        vol = self.case.volume
+        if vol is None:
+            return
+        from misen_app.core.planning.presets import propose_haematoma
+
+        seed = np.asarray(self.case.cursor_lps, float).copy()
+        crit, margin = self.critical, self.margin.value()
+        lm = self._landmarks() or None
+        diameter = self.diameter.value()
+
+        def fn(progress, cancel):
+            return propose_haematoma(vol, seed, critical=crit, landmarks=lm, margin_mm=margin, diameter_mm=diameter,
+                                     progress=progress, cancel=cancel)
+
+        def done(prop):
+            plan = self.ensure_plan()
+            t = prop.trajectory.copy(name=plan.unique_name("Haematoma"))
+            plan.add(t)
+            self.current = t.name
+            self.preset_note.setText(f"{t.name}: {prop.volume_ml:.1f} mL haematoma, target at its centroid. "
+                                     + " ".join(prop.warnings))
+            self._changed()
+
+        self.window.run_job("Haematoma trajectory", fn, done)
+
+    # ================================================================== views
+    def show_trajectory_views(self) -> None:
+        from misen_app.gui.trajectory_views import TrajectoryViews
+
+        if self.traj_views_window is None:
+            w = QtWidgets.QWidget(self.window, QtCore.Qt.WindowType.Window)
+            w.setWindowTitle("Trajectory views")
+            lay = QtWidgets.QVBoxLayout(w)
+            self.traj_views = TrajectoryViews(self.case)
+            lay.addWidget(self.traj_views)
+            w.resize(1000, 420)
+            self.traj_views_window = w
+        self._sync_traj_views()
+        self.traj_views_window.show()
+        self.traj_views_window.raise_()
+
+    def _sync_traj_views(self) -> None:
+        t = self.current_trajectory()
+        if self.traj_views is not None:
+            self.traj_views.set_trajectory(t)
+        if self._snapped and t is not None:
+            self._apply_snap(t)
+
+    def snap_mpr(self, on: bool) -> None:
+        """Show the trajectory in the main MPR views (axial -> probe's eye at the target, coronal and
+        sagittal -> the in-line planes); off restores the standard views."""
+        self._snapped = bool(on)
+        views = getattr(self.window, "mpr_views", {})
+        t = self.current_trajectory()
+        if on and t is not None:
+            self._apply_snap(t)
+        else:
+            for o, v in views.items():
+                v.set_orientation(o)
+
+    def _apply_snap(self, t: Trajectory) -> None:
+        views = getattr(self.window, "mpr_views", {})
+        planes = trajectory_view_planes(t, t.length_mm)
+        for o, key in (("axial", "probe"), ("coronal", "inline1"), ("sagittal", "inline2")):
+            if o in views:
+                p = planes[key]
+                views[o].set_plane(p.origin_lps, p.u, p.v, extent_mm=160.0)
+
+    # ================================================================== files
+    def save_plan(self) -> Path | None:
+        plan = self.plan
+        if plan is None:
+            return None
+        if not plan.saved_path:
+            return self.save_plan_as_dialog()
+        return self.save_plan_to(plan.saved_path)
+
+    def save_plan_to(self, path) -> Path:
+        plan = self.ensure_plan()
+        self._capture_landmarks(plan)
+        reg = registration_from_case(self.case.registration) if self.case.registration is not None else None
+        if reg is not None:
+            plan.registration = reg
+        p = save_plan(plan, path)
+        self._autosave_timer.stop()
+        self.file_label.setText(f"Plan: {p}")
+        self.window.notify(f"plan saved to {p.name}")
+        return p
+
+    def _capture_landmarks(self, plan: Plan) -> None:
+        from misen_app.core.planning.plan_file import PlanLandmark
+
+        lm = self.case.landmarks
+        if lm is None:
+            return
+        pos = getattr(lm, "positions", None)
+        pos = pos() if callable(pos) else pos
+        if not isinstance(pos, dict):
+            return
+        status = getattr(lm, "status", None) or getattr(lm, "statuses", None)
+        out = []
+        for k, v in pos.items():
+            if v is None:
+                continue
+            st = status(k) if callable(status) else (dict(status).get(k) if status is not None else "auto")
+            st = getattr(st, "value", st)
+            st = getattr(st, "status", st)
+            out.append(PlanLandmark(str(k), np.asarray(v, float), str(st or "auto")))
+        if out:
+            plan.landmarks = out
+
+    def save_plan_as_dialog(self) -> Path | None:
+        if self.plan is None:
+            return None
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save plan", "plan.json", "MISEN plan (*.json)")
+        return self.save_plan_to(path) if path else None
+
+    def open_plan(self, path) -> Plan:
+        if self.case.volume is None:
+            raise PlanFileError("open the plan's CT first")
+        plan = load_plan(path, volume=self.case.volume)  # PlanMismatchError names the difference
+        self._install_plan(plan)
+        self.file_label.setText(f"Plan: {path}")
+        return plan
+
+    def open_plan_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Open plan", "", "MISEN plan (*.json)")
+        if path:
+            try:
+                self.open_plan(path)
+            except PlanFileError as exc:
+                self.window.notify(str(exc), "error")
+
+    def _install_plan(self, plan: Plan) -> None:
+        self.case.plan = plan
+        self.current = plan.names()[0] if plan.trajectories else None
+        self._changed()
+
+    # ================================================================== recovery
+    def check_recovery(self) -> list:
+        vol = self.case.volume
+        self._recoveries = find_recovery(volume=vol) if vol is not None else []
+        if self._recoveries:
+            r = self._recoveries[0]
+            import datetime
+
+            when = datetime.datetime.fromtimestamp(r.autosave_mtime).strftime("%Y-%m-%d %H:%M")
+            self.recovery_label.setText(f"An unsaved plan for this CT was found (autosaved {when}, "
+                                        f"{len(r.plan.trajectories)} trajectories). Restore it?")
+            self.recovery_box.show()
+        else:
+            self.recovery_box.hide()
+        return self._recoveries
+
+    def restore_recovery(self) -> None:
+        if not self._recoveries:
+            return
+        r = self._recoveries[0]
+        self._install_plan(r.plan)
+        self.file_label.setText(f"Plan: restored from autosave{' of ' + str(r.saved_path) if r.saved_path else ''}")
+        self.recovery_box.hide()
+
+    def discard_recovery(self) -> None:
+        for r in self._recoveries:
+            discard_autosave(r.autosave_path)
+        self._recoveries = []
+        self.recovery_box.hide()
+
+    # ================================================================== hand-off
+    def send_to_robot(self) -> None:
+        plan = self.plan
+        if plan is None or not plan.trajectories:
+            self.window.notify("nothing to send: the plan has no trajectories", "warning")
+            return
+        reg = registration_from_case(self.case.registration) if self.case.registration is not None else None
+        if reg is not None:
+            plan.registration = reg
+        host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
+        from misen_app.core.planning.igtl import send_plan
+
+        def fn(progress, cancel):
+            return send_plan(plan, host, port, frame=frame, connect_timeout_s=5.0, send_timeout_s=5.0)
+
+        def done(rep):
+            self.window.notify(f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}")
+
+        self.window.run_job("Send plan (OpenIGTLink)", fn, done)
+
+    # ================================================================== volume
+    def _on_model_changed(self, *args) -> None:
+        self.refresh_numbers()
+
+    def _on_volume_changed(self, volume) -> None:
+        self.current = None
+        self.critical = None
+        self.case.extras.pop("planning_nasion", None)
+        for n in (LINES_LAYER, POINTS_LAYER, REF_LAYER):
+            self.case.remove_layer(n)
+        if self._snapped:
+            with QtCore.QSignalBlocker(self.btn_snap):
+                self.btn_snap.setChecked(False)
+            self._snapped = False
+        self.file_label.setText("Plan: (unsaved)")
+        self._refresh_list()
+        self.refresh_numbers()
+        if self.traj_views is not None:
+            self.traj_views.set_trajectory(None)
+        if self.crit_mode.currentIndex() != 0:
+            self.update_critical()
+        self.check_recovery()
+
+
+    def detach(self) -> None:
+        """Stop listening to the case (before the widget goes away)."""
+        self.case.volume_changed.disconnect(self._on_volume_changed)
+        self.case.registration_changed.disconnect(self._on_model_changed)
+        self.case.landmarks_changed.disconnect(self._on_model_changed)
+        self._autosave_timer.stop()
+        if self.traj_views is not None:
+            self.traj_views.detach()
+        if self.traj_views_window is not None:
+            self.traj_views_window.close()
+
+
+def create_panel(window) -> QtWidgets.QWidget:
+    return PlanningPanel(window)

@@ -1,0 +1,229 @@
+"""Planning panel: place entry and target, numbers, probe's-eye slider, drag, safety, presets, files,
+recovery, snap and OpenIGTLink (against a real peer)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from misen_app.core.planning.trajectory import Trajectory, depths_along
+
+_UNIT = Path(__file__).resolve().parents[1] / "unit"
+
+
+def _load(name, file):
+    spec = importlib.util.spec_from_file_location(name, _UNIT / file)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+synth = _load("_synth_head_gui", "test_planning_presets.py")
+
+
+@pytest.fixture(scope="module")
+def head():
+    return synth.build_head(spacing=2.0, yaw_deg=0.0)
+
+
+@pytest.fixture(scope="module")
+def shared_window(qapp):
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow(load_panels=False)
+    w._quiet = True
+    w.resize(1400, 950)
+    w.show()
+    qapp.processEvents()
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def window(shared_window, head, qapp):
+    vol, lm, truth = head
+    w = shared_window
+    w.notifications.clear()
+    w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}},
+                        "labels": truth["vessel"].astype(np.uint8) * 11, "label_names": {0: "air", 11: "vessel"}})
+    qapp.processEvents()
+    yield w
+    for p in getattr(w, "_test_panels", []):
+        p.detach()
+        p.deleteLater()
+    w._test_panels = []
+
+
+@pytest.fixture
+def panel(window):
+    from misen_app.gui.panels.planning_panel import create_panel
+
+    p = create_panel(window)
+    window._test_panels = [p]
+    p.resize(420, 900)
+    p.show()
+    return p
+
+
+def _place(panel, window, entry, target):
+    window.case.set_cursor(target)
+    panel.set_point_from_cursor("target")
+    window.case.set_cursor(entry)
+    panel.set_point_from_cursor("entry")
+
+
+def test_place_entry_and_target_and_numbers(panel, window, head):
+    vol = head[0]
+    entry, target = np.array([30.0, -20.0, 80.0]), np.array([5.0, -5.0, 10.0])
+    _place(panel, window, entry, target)
+    t = panel.current_trajectory()
+    np.testing.assert_allclose(t.entry_lps, entry, atol=1e-9)
+    np.testing.assert_allclose(t.target_lps, target, atol=1e-9)
+    assert window.case.plan is panel.plan and len(panel.plan.trajectories) == 1
+    r = panel.last_report
+    assert r["length_mm"] == pytest.approx(np.linalg.norm(entry - target), abs=1e-9)
+    d = depths_along(vol, Trajectory("x", entry, target))
+    assert r["depth_from_skin_mm"] == pytest.approx(d.depth_from_skin_mm, abs=1e-9)
+    assert 2.0 < r["depth_from_skin_mm"] - r["depth_from_outer_table_mm"] < 9.0  # scalp 5 mm, obliquely
+    assert r["angle_reference"] == "volume"  # no validated landmarks: the volume axes (said in the panel)
+    text = panel.numbers.text()
+    assert "Depth from skin" in text and f"{r['length_mm']:.1f} mm" in text
+    # typed coordinates
+    panel.spins["target"][2].setValue(15.0)
+    assert panel.current_trajectory().target_lps[2] == pytest.approx(15.0)
+    assert panel.last_report["length_mm"] == pytest.approx(np.linalg.norm(entry - [5, -5, 15]), abs=1e-9)
+    # the layers: a line and two draggable points
+    layer = window.case.layers["Plan points"]
+    assert layer.draggable and set(layer.points_lps) == {"Trajectory:entry", "Trajectory:target"}
+    layer.on_drag("Trajectory:entry", np.array([32.0, -20.0, 80.0]))
+    assert panel.current_trajectory().entry_lps[0] == pytest.approx(32.0)
+    assert panel.spins["entry"][0].value() == pytest.approx(32.0)
+
+
+def test_probe_eye_slider_moves_along_the_trajectory(panel, window, qtbot):
+    entry, target = np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0])
+    _place(panel, window, entry, target)
+    panel.show_trajectory_views()
+    tv = panel.traj_views
+    t = panel.current_trajectory()
+    for s in (0.0, 20.0, t.length_mm / 2, t.length_mm):
+        tv.set_position_mm(s)
+        qtbot.wait(5)
+        probe = tv.views["probe"].plane
+        expect = t.target_lps if s == t.length_mm else t.point_at(round(s * 2) / 2)
+        np.testing.assert_allclose(probe.origin_lps, expect, atol=1e-6)
+        assert tv.position_mm == pytest.approx(min(round(s * 2) / 2, t.length_mm), abs=1e-9)
+        n = np.cross(probe.u_lps, probe.v_lps)
+        assert abs(abs(n @ t.direction) - 1.0) < 1e-9  # perpendicular to the trajectory
+        for key in ("inline1", "inline2"):
+            pl = tv.views[key].plane
+            assert abs(pl.v_lps @ t.direction - 1.0) < 1e-9  # the trajectory runs down the screen
+    img = tv.views["probe"].slice_image()
+    assert img is not None and np.isfinite(img).any()
+    assert "mm to target" in tv.depth_label.text()
+
+
+def test_vessel_trajectory_flagged(panel, window, head, qtbot):
+    vol, lm, truth = head
+    panel.crit_mode.setCurrentIndex(2)  # phantom vessel labels
+    _place(panel, window, np.array([synth.VESSEL_X, -20.0, 80.0]), np.array([synth.VESSEL_X, -20.0, 10.0]))
+    r = panel.last_report
+    assert r["min_distance_to_critical_mm"] < 0
+    assert any("passes through" in w for w in r["warnings"])
+    assert "Warning" in panel.numbers.text()
+    panel.crit_mode.setCurrentIndex(1)  # threshold 150 HU: a job
+    assert window.wait_for_jobs(60)
+    assert panel.last_report["min_distance_to_critical_mm"] < 0
+
+
+def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
+    panel.run_kocher("right")
+    assert window.wait_for_jobs(120)
+    t = panel.current_trajectory()
+    assert t is not None and t.kind == "kocher" and t.name == "Kocher right"
+    assert "phantom ground-truth" in panel.preset_note.text()
+    assert np.linalg.norm(t.target_lps - head[2]["foramen_right"]) < 3.0
+
+
+def test_save_load_autosave_recovery(panel, window, tmp_path, qtbot):
+    _place(panel, window, np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0]))
+    path = panel.save_plan_to(tmp_path / "plan.json")
+    assert json.loads(path.read_text())["schema"] == "misen-plan"
+    panel.add_trajectory("Second", entry=[-20, -30, 75], target=[0, 0, 12])
+    qtbot.waitUntil(lambda: panel._autosave_timer.isActive() is False, timeout=5000)
+    import os
+    import time
+
+    from misen_app.core.planning.plan_file import autosave_path
+
+    auto = autosave_path(panel.plan)
+    assert auto.exists()
+    os.utime(auto, (time.time() + 5, time.time() + 5))
+    # "crash": reload the volume; the panel offers the newer autosave
+    window.load_volume(window.case.volume, dict(window.case.extras))
+    assert panel.plan is None and panel.recovery_box.isVisibleTo(panel)
+    panel.restore_recovery()
+    assert panel.plan.names() == ["Trajectory", "Second"]
+    # open the saved plan (one trajectory)
+    panel.open_plan(path)
+    assert panel.plan.names() == ["Trajectory"]
+
+
+def test_open_plan_for_another_volume_fails(panel, window, tmp_path):
+    from misen_app.core.planning.plan_file import Plan, PlanMismatchError, save_plan
+    from misen_app.core.volume import Volume
+
+    other = Volume.from_spacing(np.zeros((4, 4, 4), np.float32))
+    plan = Plan.for_volume(other)
+    plan.add(Trajectory("x", [0, 0, 0], [0, 0, 1]))
+    p = save_plan(plan, tmp_path / "other.json")
+    with pytest.raises(PlanMismatchError, match="shape"):
+        panel.open_plan(p)
+
+
+def test_snap_mpr(panel, window):
+    _place(panel, window, np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0]))
+    panel.btn_snap.setChecked(True)
+    t = panel.current_trajectory()
+    ax = window.mpr_views["axial"]
+    assert ax.orientation == "oblique"
+    np.testing.assert_allclose(ax.plane.origin_lps, t.target_lps, atol=1e-6)
+    panel.btn_snap.setChecked(False)
+    assert window.mpr_views["axial"].orientation == "axial"
+
+
+def test_patient_space_numbers(panel, window):
+    from misen_app.core.planning.patient_space import PlanRegistration
+
+    fid = np.array([[60, 0, 0], [-60, 0, 0], [0, -80, 0], [0, 0, 80.0]])
+    m = np.eye(4)
+    m[:3, 3] = [100, 200, 300]
+    window.case.registration = PlanRegistration(m, fid, 1.0)
+    window.case.registration_changed.emit()
+    _place(panel, window, np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0]))
+    r = panel.last_report
+    np.testing.assert_allclose(r["target_patient"], [100, 200, 310], atol=1e-9)
+    assert 0.3 < r["predicted_tre_at_target_mm"] < 1.5
+    assert "Predicted TRE at target" in panel.numbers.text()
+
+
+def test_send_to_robot(panel, window):
+    igtl = _load("_igtl_gui", "test_igtl.py")
+    _place(panel, window, np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0]))
+    proc = subprocess.Popen([sys.executable, "-c", igtl.RECEIVER, "2"], stdout=subprocess.PIPE, text=True)
+    try:
+        panel.port.setValue(int(proc.stdout.readline()))
+        panel.send_to_robot()
+        assert window.wait_for_jobs(30)
+        got = json.loads(proc.communicate(timeout=20)[0].strip().splitlines()[-1])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    np.testing.assert_allclose(got["Plan"]["positions"], [[20, -30, 75], [0, 0, 10]], atol=1e-5)
+    assert any("sent" in m for _, m in window.notifications)
