@@ -31,7 +31,7 @@ def window(shared_window, sphere_volume, qapp):
     """The shared window, reset: the sphere volume reloaded, no layers of ours, no notifications."""
     w = shared_window
     w.notifications.clear()
-    for name in ("Predicted TRE", "Registration points"):
+    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
         w.case.remove_layer(name)
     w.load_volume(sphere_volume, {})
     qapp.processEvents()
@@ -40,7 +40,7 @@ def window(shared_window, sphere_volume, qapp):
         p.detach()
         p.deleteLater()
     w._test_panels = []
-    for name in ("Predicted TRE", "Registration points"):
+    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
         w.case.remove_layer(name)
 
 

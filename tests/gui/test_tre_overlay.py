@@ -34,7 +34,7 @@ def window(shared_window, sphere_volume, qapp):
     """The shared window, reset: the sphere volume reloaded, no layers of ours, no notifications."""
     w = shared_window
     w.notifications.clear()
-    for name in ("Predicted TRE", "Registration points"):
+    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
         w.case.remove_layer(name)
     w.load_volume(sphere_volume, {})
     qapp.processEvents()
@@ -43,7 +43,7 @@ def window(shared_window, sphere_volume, qapp):
         p.detach()
         p.deleteLater()
     w._test_panels = []
-    for name in ("Predicted TRE", "Registration points"):
+    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
         w.case.remove_layer(name)
 
 
@@ -108,9 +108,16 @@ def test_levels_and_hide(window, panels):
     ov.levels_edit.editingFinished.emit()
     assert window.case.layers["Predicted TRE"].levels == (2.0, 4.0)
     ov.show_box.setChecked(False)
-    assert "Predicted TRE" not in window.case.layers
+    assert "Predicted TRE" not in window.case.layers and "Predicted TRE (3D)" not in window.case.layers
     ov.show_box.setChecked(True)
     assert "Predicted TRE" in window.case.layers
+    # 3D iso-surfaces are a separate layer (debounced while the slider moves), hidden from the MPR read-out.
+    surf = window.case.layers["Predicted TRE (3D)"]
+    assert surf.iso_surfaces_3d and not surf.show_in_mpr
+    assert not window.case.layers["Predicted TRE"].show_in_3d
+    assert list(window.mpr_views["axial"].field_values_at(PROBE)) == ["Predicted TRE"]
+    ov.iso3d_box.setChecked(False)
+    assert "Predicted TRE (3D)" not in window.case.layers
 
 
 def test_plan_targets_and_figure(window, panels):

@@ -64,6 +64,11 @@ def test_tre_scales_linearly_with_fle_and_cached_field(skull):
     f.fle_scale = 6.0
     np.testing.assert_allclose(f(targets), 3.0 * a, rtol=1e-12)
     assert f.geometry_factor(targets) is f.geometry_factor(targets)
+    assert f.geometry_factor(targets.copy()) is f.geometry_factor(targets)      # same values, new array
+    moved = targets.copy()
+    moved[3, 1] += 1.0
+    assert f.geometry_factor(moved) is not f.geometry_factor(targets)
+    np.testing.assert_allclose(f(moved), m1.tre_rms_mm(moved, 6.0), rtol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["gaussian", "fixed_magnitude"])

@@ -139,8 +139,13 @@ class TreModel:
         c = self.centroid
         b = 2.0 * (self.lin - self.quad @ c)
         k = float(c @ self.quad @ c - 2.0 * self.lin @ c + self.const)
-        q = np.einsum("ij,ij->i", r @ self.quad, r)
-        q += r @ b
+        # Written out per coordinate: a BLAS (M, 3) @ (3, 3) product is 10-50x slower on a busy machine
+        # (thread start-up and spinning for a tiny inner dimension).
+        m = self.quad
+        x, y, z = r[:, 0], r[:, 1], r[:, 2]
+        q = x * (m[0, 0] * x + 2.0 * m[0, 1] * y + 2.0 * m[0, 2] * z + b[0])
+        q += y * (m[1, 1] * y + 2.0 * m[1, 2] * z + b[1])
+        q += z * (m[2, 2] * z + b[2])
         q += k
         np.maximum(q, 0.0, out=q)
         if fle_scale != 1.0:
@@ -239,14 +244,26 @@ class TreField:
         self._last_points: np.ndarray | None = None
         self._last_shape: tuple | None = None
         self._last_g: np.ndarray | None = None
+        self._last_key: tuple | None = None
+
+    @staticmethod
+    def _fingerprint(points) -> tuple:
+        p = np.asarray(points, dtype=float)
+        flat = p.reshape(-1)
+        step = max(1, flat.size // 48)
+        return (p.shape, float(flat.sum()), float(np.abs(flat).sum()), flat[::step].tobytes())
 
     def geometry_factor(self, points) -> np.ndarray:
-        """sqrt(<TRE^2>) for unit scale, cached on the identity and shape of ``points``."""
-        if (self._last_points is not None and points is self._last_points
-                and np.shape(points) == self._last_shape):
+        """sqrt(<TRE^2>) for unit scale, cached for the last point set (same object, or the same shape,
+        sums and sampled values: a view re-evaluating its unchanged grid hits the cache)."""
+        if self._last_points is not None and points is self._last_points and np.shape(points) == self._last_shape:
+            return self._last_g
+        key = self._fingerprint(points)
+        if self._last_g is not None and key == self._last_key:
+            self._last_points = points
             return self._last_g
         g = self.model.tre_rms_mm(points, 1.0)
-        self._last_points, self._last_shape, self._last_g = points, np.shape(points), g
+        self._last_points, self._last_shape, self._last_g, self._last_key = points, np.shape(points), g, key
         return g
 
     def __call__(self, points) -> np.ndarray:

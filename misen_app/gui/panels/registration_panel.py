@@ -557,12 +557,12 @@ class SkullDemoDialog(QtWidgets.QDialog):
         lay.addWidget(self.canvas, 1)
         axes = self.figure.subplots(2, 3)
 
-        def bars(ax, values, title, colour, ref=None, ref_label=None):
+        def bars(ax, values, title, colour, ref=None, ref_label=None, label="measured"):
             keys = list(values)
             x = np.arange(len(keys))
             w = 0.4 if ref else 0.7
             ax.bar(x - (w / 2 if ref else 0), [values[k] for k in keys], w, color=colour,
-                   label="measured" if ref else None)
+                   label=label if ref else None)
             if ref:
                 ax.bar(x + w / 2, [ref.get(k, np.nan) for k in keys], w, color="#bbbbbb", label=ref_label)
                 ax.legend(fontsize=7)
@@ -577,7 +577,7 @@ class SkullDemoDialog(QtWidgets.QDialog):
         bars(axes[0, 2], pub["tre"], "TRE, published coordinates", "#8c6bb1")
         bars(axes[1, 0], exp["fre"], f"Mean FRE, FLE {exp['fle_mm']:g} mm — Fig. 24", "#3b75af")
         bars(axes[1, 1], exp["tre_rms_per_target"], f"RMS TRE, FLE {exp['fle_mm']:g} mm — Fig. 25", "#d9822b",
-             exp["analytic"]["tre_rms_per_target"], "analytic")
+             exp["analytic"]["tre_rms_per_target"], "analytic (1998)", label="Monte Carlo")
         h = exp["distributions"]["tre_histogram"]
         e = np.asarray(h["edges"])
         ax = axes[1, 2]

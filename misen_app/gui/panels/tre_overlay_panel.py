@@ -24,7 +24,9 @@ from misen_app.model.case import FieldLayer
 
 log = logging.getLogger(__name__)
 
-LAYER_NAME = "Predicted TRE"
+LAYER_NAME = "Predicted TRE"          # MPR isocontours and hover read-out (updated on every slider move)
+LAYER_3D = "Predicted TRE (3D)"       # 3D iso-surfaces (updated once the slider rests: they cost ~0.3 s)
+SURFACE_DEBOUNCE_MS = 250
 DEFAULT_LEVELS = (1.0, 2.0, 3.0, 5.0, 10.0)
 SLIDER_STEPS_PER_MM = 10
 
@@ -87,6 +89,10 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self._geometry_key = None
         self.last_update_ms = float("nan")
         self.figure_dialog = None
+        self._surface_timer = QtCore.QTimer(self)
+        self._surface_timer.setSingleShot(True)
+        self._surface_timer.setInterval(SURFACE_DEBOUNCE_MS)
+        self._surface_timer.timeout.connect(self._update_surfaces)
         self._build()
         self._connections = [(self.case.registration_changed, self.rebuild),
                              (self.case.landmarks_changed, self.rebuild),
@@ -101,6 +107,16 @@ class TreOverlayPanel(QtWidgets.QWidget):
         """Stop listening to the case (before the panel goes away)."""
         for event, cb in self._connections:
             event.disconnect(cb)
+        self._surface_timer.stop()
+
+    def _remove_layers(self) -> None:
+        self.case.remove_layer(LAYER_NAME)
+        self.case.remove_layer(LAYER_3D)
+
+    def _update_surfaces(self) -> None:
+        self._surface_timer.stop()
+        if LAYER_3D in self.case.layers:
+            self.case.update_layer(LAYER_3D)
 
     # ------------------------------------------------------------------ UI
     def _build(self) -> None:
@@ -156,6 +172,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         lay.addStretch(1)
 
         self.slider.valueChanged.connect(self._on_slider)
+        self.slider.sliderReleased.connect(self._update_surfaces)
         for rb in (self.rb_user, self.rb_estimate, self.rb_per):
             rb.toggled.connect(lambda checked: checked and self.rebuild())
         self.show_box.toggled.connect(lambda _c: self.rebuild())
@@ -233,7 +250,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.estimate_label.setText("–" if est is None else f"{est:.2f} mm (from FRE)")
         if not self.show_box.isChecked() or len(ids) < 3 or self.case.volume is None:
             self.field = None
-            self.case.remove_layer(LAYER_NAME)
+            self._remove_layers()
             self.source_label.setText("Predicted TRE needs 3 or more landmarks (registration fiducials or "
                                       "validated landmarks)." if len(ids) < 3 else "")
             self._update_readouts()
@@ -248,7 +265,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
                 self._geometry_key = key
         except RegistrationError as exc:
             self.field = None
-            self.case.remove_layer(LAYER_NAME)
+            self._remove_layers()
             self.source_label.setText(f"No TRE prediction: {exc}")
             return
         self.fiducials, self.fiducial_ids = pts, ids
@@ -259,11 +276,16 @@ class TreOverlayPanel(QtWidgets.QWidget):
             self.window.notify(str(exc), "warning")
             levels = DEFAULT_LEVELS
         vol = self.case.volume
-        layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="plasma",
-                           iso_surfaces_3d=self.iso3d_box.isChecked(), bounds_lps=vol.bounds_lps(), units="mm",
-                           opacity=0.9)
+        layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="RdYlGn_r", iso_surfaces_3d=False,
+                           show_in_3d=False, bounds_lps=vol.bounds_lps(), units="mm", opacity=0.9)
         self._set_scale()
         self.case.set_layer(layer)
+        if self.iso3d_box.isChecked():
+            self.case.set_layer(FieldLayer(name=LAYER_3D, func=self.field, levels=levels, cmap="RdYlGn_r",
+                                           iso_surfaces_3d=True, show_in_mpr=False, bounds_lps=vol.bounds_lps(),
+                                           units="mm", opacity=0.3))
+        else:
+            self.case.remove_layer(LAYER_3D)
         self._update_readouts()
 
     def _set_scale(self) -> bool:
@@ -288,6 +310,8 @@ class TreOverlayPanel(QtWidgets.QWidget):
         t0 = time.perf_counter()
         if self._set_scale() and LAYER_NAME in self.case.layers:
             self.case.update_layer(LAYER_NAME)
+            if LAYER_3D in self.case.layers:
+                self._surface_timer.start()
         self.last_update_ms = (time.perf_counter() - t0) * 1000
         self._update_readouts()
 
