@@ -226,8 +226,11 @@ class MainWindow(QtWidgets.QMainWindow):
         except ImportError:
             self.notify("The phantom skull case is not available in this build.", "warning")
             return None
-        return self.run_job("Opening the phantom skull", lambda p, c: load_skull_case(p, c),
-                            lambda r: self.load_volume(*r))
+        def done(result):
+            self.load_volume(*result)
+            self.case.apply_preset("bone")  # a dry skull: bone is what there is to see
+
+        return self.run_job("Opening the phantom skull", lambda p, c: load_skull_case(p, c), done)
 
     # ================================================================== building
     def _build_views(self) -> None:
@@ -316,6 +319,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.render_mode_combo.currentIndexChanged.connect(
             lambda i: self.view3d.set_render_mode(self.render_mode_combo.itemData(i)))
         tb.addWidget(self.render_mode_combo)
+        self.view3d.render_mode_changed.connect(self._sync_render_mode_combo)
         self.iso_spin = QtWidgets.QSpinBox()
         self.iso_spin.setRange(-1000, 3000)
         self.iso_spin.setSingleStep(50)
@@ -469,6 +473,10 @@ class MainWindow(QtWidgets.QMainWindow):
         for name, act in self.preset_actions.items():
             w, l = WINDOW_PRESETS[name]
             act.setChecked(abs(w - window) < 1e-6 and abs(l - level) < 1e-6)
+
+    def _sync_render_mode_combo(self, mode: str) -> None:
+        with QtCore.QSignalBlocker(self.render_mode_combo):
+            self.render_mode_combo.setCurrentIndex(RENDER_MODES.index(mode))
 
     def reset_views(self) -> None:
         for v in self.mpr_views.values():

@@ -117,9 +117,13 @@ def _is_software_gl(plotter) -> bool:
 
 
 class View3D(QtWidgets.QWidget):
-    """3D view of a case. ``plotter`` is the pyvistaqt QtInteractor (None if no OpenGL context could be
+    """Signal ``render_mode_changed(str)``.
+
+    3D view of a case. ``plotter`` is the pyvistaqt QtInteractor (None if no OpenGL context could be
     made; then the view shows why and its methods do nothing). ``run_job`` (the main window's) runs the
     isosurface off the GUI thread; without it the isosurface is computed inline."""
+
+    render_mode_changed = QtCore.Signal(str)
 
     def __init__(self, case: CaseModel, parent: QtWidgets.QWidget | None = None,
                  run_job: Callable | None = None) -> None:
@@ -183,6 +187,7 @@ class View3D(QtWidgets.QWidget):
             raise ValueError(f"unknown 3D mode {mode!r}; expected one of {RENDER_MODES}")
         self.render_mode = mode
         self._apply_render_mode()
+        self.render_mode_changed.emit(mode)
 
     def set_iso_level(self, level_hu: float) -> None:
         self.iso_level_hu = float(level_hu)
@@ -362,9 +367,12 @@ class View3D(QtWidgets.QWidget):
                     log.debug("plane slice failed", exc_info=True)
                     continue
                 if cut.n_points:
-                    self._plane_actors.append(self.plotter.add_mesh(
-                        cut, scalars="HU", cmap="gray", clim=(lo, hi), show_scalar_bar=False, lighting=False,
-                        name=f"mpr-plane-{normal}"))
+                    # leave out the air so the planes do not hide the rendering behind them
+                    tissue = cut.threshold(-500.0, scalars="HU")
+                    if tissue.n_points:
+                        self._plane_actors.append(self.plotter.add_mesh(
+                            tissue, scalars="HU", cmap="gray", clim=(lo, hi), show_scalar_bar=False,
+                            lighting=False, name=f"mpr-plane-{normal}"))
         self.plotter.render()
 
     # ------------------------------------------------------------------ layers

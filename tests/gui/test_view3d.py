@@ -119,3 +119,16 @@ def test_downsample_keeps_geometry(sphere_volume):
     # block means sit at the mean position of their voxels: the sphere centre still reads high
     assert small.sample(SPHERE_CENTER_LPS[None])[0] > 400
     np.testing.assert_allclose(small.center_lps(), sphere_volume.center_lps(), atol=1.5)
+
+
+def test_mpr_planes_in_3d_follow_the_cursor(qtbot, view3d):
+    case, view = view3d
+    view.set_render_mode("off")
+    view.set_show_planes(True)
+    assert len(view._plane_actors) == 3
+    z_before = view._plane_actors[0].GetMapper().GetInput().bounds[4]
+    case.set_cursor(case.cursor_lps + np.array([0.0, 0.0, 6.0]))
+    qtbot.waitUntil(lambda: abs(view._plane_actors[0].GetMapper().GetInput().bounds[4] - z_before - 6.0) < 1.6,
+                    timeout=3000)
+    view.set_show_planes(False)
+    assert view._plane_actors == []
