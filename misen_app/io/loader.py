@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -610,6 +611,10 @@ def _plan_geometry(info: SeriesInfo) -> None:
     keep = [0]
     for k in range(1, len(slices)):
         if abs(d[k] - d[keep[-1]]) < DUPLICATE_TOL_MM:
+            shift = float(np.linalg.norm(pos[k] - pos[keep[-1]]))
+            if shift > 0.5:
+                raise ValueError(f"slice positions do not form a stack: images at the same height are shifted "
+                                 f"{shift:.1f} mm within the image plane")
             first = slices[keep[-1]]
             same = "same SOPInstanceUID" if slices[k].sop_instance_uid == first.sop_instance_uid else \
                 "different image at the same position"
@@ -652,6 +657,9 @@ def _plan_geometry(info: SeriesInfo) -> None:
                              "positions projected on the stacking direction")
     cos_tilt = float(np.clip(np.dot(s, n), -1.0, 1.0))
     tilt = float(np.degrees(np.arccos(cos_tilt)))
+    if tilt > 45.0:
+        raise ValueError(f"slice positions do not form a stack: they move {tilt:.0f} deg away from the slice "
+                         "normal (images side by side, not one above the other)")
     info.gantry_tilt_deg = tilt if tilt > TILT_TOL_DEG else 0.0
 
     steps = np.diff(d)
@@ -860,7 +868,7 @@ def _fix_bits(arr: np.ndarray, s: SliceInfo) -> np.ndarray:
 def _read_raw_into(s: SliceInfo, out: np.ndarray) -> bool:
     """Read an uncompressed little-endian slice straight from the file into ``out`` (HU). False if the
     fast path does not apply."""
-    if s.pixel_offset is None or s.frame is not None or s.number_of_frames != 1:
+    if s.pixel_offset is None or s.frame is not None or s.number_of_frames != 1 or sys.byteorder != "little":
         return False
     raw_dtype = _raw_dtype(s)
     nbytes = s.rows * s.columns * raw_dtype.itemsize

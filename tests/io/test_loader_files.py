@@ -287,3 +287,12 @@ def test_degenerate_orientation_reported_as_series_error(tmp_path, dicom_factory
     assert load_volume(tmp_path).shape == (6, 12, 10)  # the good series still loads
     with pytest.raises(LoadError, match="degenerate"):
         load_volume(tmp_path, series_uid=bad.stack_id)
+
+
+def test_positions_moving_in_plane_are_not_a_stack(tmp_path, dicom_factory):
+    f = dicom_factory
+    f.write_series(tmp_path, f.positions_along((0, 0, 0), (1, 0, 0), np.arange(3) * 20.0))  # side by side
+    scan = scan_path(tmp_path)
+    assert scan.series[0].errors and "do not form a stack" in scan.series[0].errors[0]
+    with pytest.raises(LoadError, match="do not form a stack"):
+        load_volume(tmp_path)
