@@ -170,3 +170,20 @@ def test_skull_demo_dialog(window, panel):
     assert panel.session.fiducial_ids() == ["1", "3", "4", "7"]
     assert panel.session.analysis.result.fre_mean_mm == pytest.approx(0.181, abs=0.001)
     dlg.close()
+
+
+def test_uses_only_validated_landmarks_and_follows_changes(window, panel):
+    lm_mod = pytest.importorskip("misen_app.model.landmarks")
+    entries = [lm_mod.LandmarkEntry(k, np.array(v), "validated" if k != "d" else "auto") for k, v in FID.items()]
+    window.case.landmarks = lm_mod.LandmarkSet(entries)
+    window.case.landmarks_changed.emit()
+    # "follow landmark changes" is on: the three validated ones arrive, the auto one does not.
+    assert {k for k, p in panel.session.pairs.items() if p.moving is not None} == {"a", "b", "c"}
+    assert all(panel.session.pairs[k].source == "landmarks" for k in ("a", "b", "c"))
+    window.case.landmarks.validate("d")
+    window.case.landmarks_changed.emit()
+    assert panel.session.pairs["d"].moving is not None
+    window.case.landmarks.unvalidate("a")
+    window.case.landmarks_changed.emit()
+    assert panel.session.pairs["a"].moving is None
+    window.case.landmarks = None

@@ -129,3 +129,20 @@ def test_simulate_validates():
         FleModel("uniform")
     with pytest.raises(RegistrationError):
         simulate(fid[:2], FleModel(), 10, np.random.default_rng(0))
+
+
+def test_principal_planes_match_standard_orientations():
+    from misen_app.core.registration.overlay import principal_planes, tre_plane_figure
+
+    fid = np.array([[-70, 0, 0], [70, 0, 2], [-15, -60, 15], [15, -60, 15.0]])  # tragi and canthi-like
+    planes = principal_planes(fid)
+    assert [p.name for p in planes] == ["axial", "coronal", "sagittal"]
+    ax, co, sa = planes
+    np.testing.assert_allclose(ax.origin_lps, fid.mean(0), atol=1e-12)
+    assert ax.u_lps @ [1, 0, 0] > 0.95 and ax.v_lps @ [0, 1, 0] > 0.9
+    assert co.u_lps @ [1, 0, 0] > 0.95 and co.v_lps @ [0, 0, -1] > 0.9
+    assert sa.u_lps @ [0, 1, 0] > 0.9 and sa.v_lps @ [0, 0, -1] > 0.9
+    for p in planes:
+        assert abs(p.u_lps @ p.v_lps) < 1e-12
+    fig = tre_plane_figure(tre_model(fid, 1.0), 5.0, fid, extent_mm=100.0, pixel_mm=2.0)
+    assert len(fig.axes) == 3

@@ -86,7 +86,7 @@ def tre_plane_figure(model, fle_scale: float, fiducials, volume=None, levels=(1,
         else:
             ax.set_facecolor("black")
         a = np.linspace(-half, half, n)
-        cs = ax.contour(a, a, tre, levels=lv, cmap="plasma", linewidths=1.4)
+        cs = ax.contour(a, a, tre, levels=lv, cmap="RdYlGn_r", linewidths=1.4)
         ax.clabel(cs, fmt="%g mm", fontsize=7)
         rel = fid - pl.origin_lps
         ax.plot(rel @ pl.u_lps, rel @ pl.v_lps, "o", color="#2ecc71", ms=5, mec="black")
