@@ -12,9 +12,8 @@ Departures:
 - A cluster must look like a palpebral fissure: skeleton length >= ``MIN_FISSURE_MM`` and its
   end-to-end direction within ``MAX_FISSURE_TILT_DEG`` of the lateral axis; the vertical valley
   beside the nose passes the curvature test too and would otherwise win on length.
-- Sub-vertex refinement: the medial tip of a thresholded cluster is where C_mean crosses the threshold,
-  so it depends on the threshold. We take the vertices within ``TIP_BAND_MM`` of the most medial one
-  (measured laterally) and return their C_mean-weighted centroid, which follows the valley floor.
+- Sub-vertex refinement and ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
+  the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
 """
 
 from __future__ import annotations
@@ -40,6 +39,7 @@ class CanthusPick:
     skeleton_length_mm: float
     rule: str
     reason: str
+    tip_spread_mm: float = 0.0
 
 
 def _fissure_like(points_head: np.ndarray, skel) -> tuple[bool, float]:
@@ -81,22 +81,31 @@ def choose_eye_cluster(clusters, points_lps: np.ndarray, to_head):
                                 if clusters else "no valley cluster in this eye region")
 
 
-def medial_tip(points_lps: np.ndarray, mean_curv: np.ndarray, ids: np.ndarray, to_head) -> tuple[np.ndarray, int]:
-    """Most medial vertex of the cluster (head frame |x|) and its refined position."""
+def medial_tip(points_lps: np.ndarray, mean_curv: np.ndarray, ids: np.ndarray, to_head) -> tuple[np.ndarray, int, float]:
+    """The cluster's medial tip: (position, vertex id, tip spread in mm).
+
+    The most medial vertex (head frame |x|) is the thesis's rule; its position along the valley is
+    refined as the C_mean-weighted centroid of the vertices within ``TIP_BAND_MM`` of the most medial
+    x (it follows the valley floor instead of the threshold's ragged edge). When the cluster's medial
+    end is a wall rather than a point (a valley running vertically beside the nose), every vertex of
+    that wall is "most medial" within a millimetre and the rule is ill-defined: ``spread`` (the size
+    of that medial band) then lowers the confidence (``pipeline``) so the landmark is flagged.
+    """
     h = to_head(points_lps[ids])
     med = np.abs(h[:, 0])
     i0 = int(np.argmin(med))
-    band = med <= med[i0] + TIP_BAND_MM
+    band = np.flatnonzero(med <= med[i0] + TIP_BAND_MM)
+    spread = float(np.max(np.linalg.norm(h[band] - h[band].mean(axis=0), axis=1))) * 2.0 if band.size > 1 else 0.0
     w = np.clip(-mean_curv[ids[band]], 0, None)
-    if w.sum() <= 0 or band.sum() < 2:
-        return points_lps[ids[i0]].copy(), int(ids[i0])
+    if w.sum() <= 0:
+        return points_lps[ids[i0]].copy(), int(ids[i0]), spread
     pos = (points_lps[ids[band]] * w[:, None]).sum(axis=0) / w.sum()
-    return pos, int(ids[i0])
+    return pos, int(ids[i0]), spread
 
 
 def pick_canthus(clusters, points_lps: np.ndarray, mean_curv: np.ndarray, to_head) -> CanthusPick:
     c, skel, rule, reason = choose_eye_cluster(clusters, points_lps, to_head)
     if c is None:
-        return CanthusPick(False, None, None, 0, -1, 0.0, rule, reason)
-    pos, vid = medial_tip(points_lps, mean_curv, c.vertex_ids, to_head)
-    return CanthusPick(True, pos, vid, c.size, skel.n_branch_points, skel.length_mm, rule, reason)
+        return CanthusPick(False, None, None, 0, -1, 0.0, rule, reason, 0.0)
+    pos, vid, spread = medial_tip(points_lps, mean_curv, c.vertex_ids, to_head)
+    return CanthusPick(True, pos, vid, c.size, skel.n_branch_points, skel.length_mm, rule, reason, spread)

@@ -43,6 +43,7 @@ MIRROR_TOL_MM = 12.0
 CANTHI_RANGE_MM = (15.0, 40.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
+TIP_SPREAD_OK_MM = 6.0
 
 
 class LandmarkError(ValueError):
@@ -262,7 +263,9 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             continue
         conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8}.get(p.rule, 0.5)
         conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
-        ev = {"step": "canthus", "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
+        # an ill-defined medial tip (a long medial wall instead of a point) is flagged as uncertain
+        conf *= float(np.clip(1.0 - (p.tip_spread_mm - TIP_SPREAD_OK_MM) / 10.0, 0.3, 1.0))
+        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2), "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
               "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
               "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
               "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
@@ -281,8 +284,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     for attempt, t_g in enumerate(cand.TRAGUS_GAUSS_STEPS_MM2):
         mask = cand.tragus_candidates(curv, t_g)
         cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
-        picks = {side: pick_tragus(pts, curv.gaussian, curv.normals, cl.in_region(f"{side}_ear"), canals[side],
-                                   frame.to_head) for side in ("right", "left")}
+        picks = {side: pick_tragus(pts, curv.gaussian, cl.in_region(f"{side}_ear"), canals[side], frame.to_head,
+                                   frame.r[:, 0] * (1.0 if side == "left" else -1.0)) for side in ("right", "left")}
         checks = {}
         if picks["right"].found and picks["left"].found:
             d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
@@ -310,7 +313,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         if p.distance_to_estimate_mm > SEARCH_MM:
             conf *= 0.7
-        ev = {"step": "tragus", "rule": "largest convex-peak cluster near the ear canal, max C_gauss",
+        ev = {"step": "tragus", "rule": "largest convex-peak cluster in front of the ear canal, most lateral point",
               "reason": p.reason, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
               "peak_gaussian_mm2": round(p.peak_gaussian, 5), "vertex_id": p.vertex_id,
               "distance_to_canal_opening_mm": round(p.distance_to_estimate_mm, 2),

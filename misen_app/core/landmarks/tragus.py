@@ -7,16 +7,18 @@ only work with the head square to the image axes. We find the same structure dir
 works for any pose: the canal is a deep air cavity open to the outside, so it is the set difference
 between a morphological closing of the head mask (ball of ``CLOSING_MM``, on a ~2 mm grid) and the
 mask. Per side (head frame, lateral third) the component reaching deepest into the closed head is the
-canal; its voxels within ``OPENING_DEPTH_MM`` of the closed surface are its opening, whose centroid is
-the coarse tragus estimate (the tragus overhangs the canal opening from the front). The Euler-number
+canal (with the concha); following the canal's axis from its deepest point outward to the closed
+surface gives the entrance, the coarse tragus estimate (the tragus overhangs the entrance from the
+front; the thesis found its estimates within 10 mm, 8 mm on average). The Euler-number
 test survives as evidence: the sagittal section of the head mask through the opening must contain a
 hole (Euler number <= 0) when the canal is enclosed there.
 
 Fine localisation (thesis): the largest candidate cluster (C_gauss >= t, C_mean > 0) within 10 mm of
 the estimate; its vertex of highest Gaussian curvature is the apex. We widen the search to
-``SEARCH_MM`` because our estimate is the opening's centre, not the tragus, prefer clusters in front of
-the opening (the helix and antihelix behind it are also convex peaks), and refine the apex below the
-vertex spacing by a quadratic height-field fit around the peak along the bump's axis (``refine_peak``).
+``SEARCH_MM`` (our estimate is the canal entrance, the tragus lies in front of it), prefer clusters in
+front of the entrance (the antitragus, helix and antihelix behind it are also convex peaks), and take
+the apex as the tragus's most lateral point in the head frame near the C_gauss peak, refined below the
+vertex spacing (``refine_peak``).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ OPENING_DEPTH_MM = 3.0
 MIN_CANAL_DEPTH_MM = 5.0
 SEARCH_MM = 15.0
 APEX_FIT_MM = 3.0
+CAP_MM = 0.6
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,7 @@ class EarCanal:
     volume_mm3: float
     sagittal_euler: int | None
     reason: str
+
 
 
 def _ball(radius_vox: int) -> np.ndarray:
@@ -96,15 +100,44 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
         sel = (labels == best[0]) & lateral
         dv = dvals[sel]
         pts = lps[sel]
-        opening = pts[dv <= OPENING_DEPTH_MM]
-        if opening.shape[0] == 0:
-            opening = pts[dv <= np.percentile(dv, 20)]
-        opening_lps = opening.mean(axis=0)
         deepest = pts[int(np.argmax(dv))]
+        opening_lps = _canal_entrance(pts, dv, deepest, depth, volume, f, sign, orientation)
         euler = _sagittal_euler(m, volume, f, orientation, opening_lps, deepest)
         out[side] = EarCanal(side, True, opening_lps, deepest, best[1], float(sel.sum()) * voxel_mm3, euler,
                              "ear canal found")
     return out
+
+
+def _canal_entrance(pts: np.ndarray, dv: np.ndarray, deepest: np.ndarray, depth: np.ndarray, volume: Volume,
+                    f: np.ndarray, sign: float, orientation) -> np.ndarray:
+    """Where the canal's axis leaves the closed head: the axis is the principal direction of the
+    cavity's deeper half (a straight tube; the shallow concha bowl is excluded), oriented laterally,
+    and is followed from the deepest point outward until the closed-hull depth drops below
+    OPENING_DEPTH_MM. The concha's centroid would lie ~15-20 mm behind the canal; this lands at the
+    entrance, beside the tragus."""
+    deep = pts[dv >= 0.5 * float(dv.max())]
+    if deep.shape[0] >= 3:
+        c = deep - deep.mean(axis=0)
+        axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    else:
+        axis = orientation.head_to_lps[:, 0].copy()
+    lat = orientation.head_to_lps[:, 0] * sign
+    if float(axis @ lat) < 0:
+        axis = -axis
+    if float(axis @ lat) < 0.5:          # not a lateral tube: fall back to the head's lateral axis
+        axis = lat
+    step = 0.5
+    inv = volume.lps_to_voxel
+    p = deepest.astype(float).copy()
+    for _ in range(int(80 / step)):
+        ijk = (inv[:3, :3] @ p + inv[:3, 3]) / f
+        k, j, i = int(round(ijk[2])), int(round(ijk[1])), int(round(ijk[0]))
+        if not (0 <= k < depth.shape[0] and 0 <= j < depth.shape[1] and 0 <= i < depth.shape[2]):
+            break
+        if depth[k, j, i] < OPENING_DEPTH_MM:
+            break
+        p = p + step * axis
+    return p
 
 
 def _sagittal_euler(m: np.ndarray, volume: Volume, f: np.ndarray, orientation, opening_lps, deepest_lps) -> int | None:
@@ -136,8 +169,8 @@ class TragusPick:
     reason: str
 
 
-def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, normals: np.ndarray, clusters, canal: EarCanal,
-                to_head) -> TragusPick:
+def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
+                lateral_lps: np.ndarray) -> TragusPick:
     """Largest tragus-candidate cluster near the canal opening, preferring clusters in front of it;
     apex = highest C_gauss, refined sub-vertex (module docstring)."""
     if not canal.found:
@@ -159,7 +192,7 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, normals: np.ndarra
     front, size, dmin, c = scored[0]
     ids = c.vertex_ids
     top = ids[int(np.argmax(gaussian[ids]))]
-    pos = refine_peak(points_lps, gaussian, normals, ids, top)
+    pos = refine_peak(points_lps, ids, top, lateral_lps)
     return TragusPick(True, pos, int(top), int(size), float(gaussian[top]),
                       float(np.linalg.norm(pos - est)), "largest convex-peak cluster in front of the ear canal"
                       if front else "largest convex-peak cluster near the ear canal (none in front)")
@@ -187,23 +220,25 @@ def _fit_apex(points_lps: np.ndarray, n: np.ndarray, centre: np.ndarray) -> tupl
     return centre.copy(), False
 
 
-def refine_peak(points_lps: np.ndarray, weight: np.ndarray, normals: np.ndarray, ids: np.ndarray, top: int) -> np.ndarray:
-    """Sub-vertex apex of a convex peak (cluster ``ids``, highest-C_gauss vertex ``top``).
+def refine_peak(points_lps: np.ndarray, ids: np.ndarray, top: int, axis: np.ndarray) -> np.ndarray:
+    """Sub-vertex apex of the tragus: its most lateral point along ``axis`` (the head frame's lateral
+    direction on that side, from the ear canals; thesis Fig. 52 shows "the most lateral point of the
+    tragus").
 
-    The bump's axis n is the mean normal of the cluster (a cap thresholded on C_gauss is roughly
-    symmetric about its tip, so its normals average to the axis; a local average around an off-centre
-    vertex would tilt away from the tip). The apex is the extreme point along n: the highest cluster
-    vertex near ``top``, refined by a least-squares quadratic height field over the tangent plane
-    (its stationary point when that is a maximum inside the patch). Less sensitive to curvature noise
-    than the arg-max of C_gauss alone (a 5 mm bump is only 5 voxels wide at 1 mm spacing).
+    The cluster's vertices within ``2 * APEX_FIT_MM`` of the highest-C_gauss vertex ``top`` are the
+    search set; the cap of those within ``CAP_MM`` of the highest one along ``axis`` is averaged (an
+    elongated tragus has a flat top, where the single highest vertex wanders with the mesh), and a
+    least-squares quadratic height field over the plane normal to ``axis`` around that centroid gives
+    the apex when it is a maximum inside the patch; else the cap centroid lifted to the cap's height.
     """
-    n = normals[ids].mean(axis=0)
-    norm = float(np.linalg.norm(n))
-    if norm < 1e-6:
-        return points_lps[top].copy()
-    n /= norm
+    axis = np.asarray(axis, float) / max(float(np.linalg.norm(axis)), 1e-12)
     p0 = points_lps[top]
     cand = ids[np.linalg.norm(points_lps[ids] - p0, axis=1) <= 2 * APEX_FIT_MM]
-    c0 = points_lps[cand[int(np.argmax(points_lps[cand] @ n))]]
-    c, _ok = _fit_apex(points_lps, n, c0)
+    h = points_lps[cand] @ axis
+    cap = cand[h >= h.max() - CAP_MM]
+    c = points_lps[cap].mean(axis=0)
+    c = c + (float(h.max()) - float(c @ axis)) * axis
+    fitted, ok = _fit_apex(points_lps, axis, c)
+    if ok and np.linalg.norm(fitted - c) <= APEX_FIT_MM:
+        return fitted
     return c
