@@ -12,7 +12,6 @@ from typing import Callable
 from PySide6 import QtCore
 
 log = logging.getLogger(__name__)
-vtk_log = logging.getLogger("vtk")
 
 
 class _Bridge(QtCore.QObject):
@@ -75,28 +74,13 @@ def uninstall_excepthooks() -> None:
 
 
 def route_vtk_output_to_logging() -> None:
-    """Send VTK errors/warnings/text to the ``vtk`` logger (never to stderr or a dialog)."""
+    """Send VTK errors and warnings to logging (never to stderr or a dialog): pyvista's output window
+    observer (``pyvista.send_errors_to_logging``), which logs VTK errors as errors, the rest as warnings."""
     if _state.get("vtk_routed"):
         return
     try:
-        import vtk
+        import pyvista as pv
     except ImportError:
         return
-    window = vtk.vtkOutputWindow.GetInstance()
-    try:
-        window.SetDisplayModeToNever()
-    except AttributeError:
-        pass
-
-    def make(level):
-        @vtk.calldata_type(vtk.VTK_STRING)
-        def cb(obj, event, text):
-            vtk_log.log(level, "%s", str(text).strip())
-
-        return cb
-
-    callbacks = [make(logging.ERROR), make(logging.WARNING), make(logging.DEBUG)]
-    window.AddObserver("ErrorEvent", callbacks[0])
-    window.AddObserver("WarningEvent", callbacks[1])
-    window.AddObserver("MessageEvent", callbacks[2])
-    _state["vtk_routed"] = (window, callbacks)
+    pv.send_errors_to_logging()
+    _state["vtk_routed"] = True

@@ -387,8 +387,12 @@ class View3D(QtWidgets.QWidget):
     def _remove_layer_widgets(self, name: str) -> None:
         for widget in self._layer_widgets.pop(name, {}).values():
             widget.Off()
-            if widget in self.plotter.sphere_widgets:
-                self.plotter.sphere_widgets.remove(widget)
+            holder = getattr(self.plotter, "widgets", None)
+            registry = getattr(holder, "sphere_widgets", None)
+            if registry is None:
+                registry = self.plotter.sphere_widgets
+            if widget in registry:
+                registry.remove(widget)
 
     def _update_layer(self, name: str) -> None:
         if self.plotter is None:

@@ -338,3 +338,14 @@ def test_series_picker_lists_every_series_and_loads_the_chosen_one(qtbot, window
     assert window.wait_for_jobs(60)
     assert window.case.volume.shape[0] == 20
     assert window.mpr_views["axial"].hu_at(SPHERE_CENTER_LPS) > 500
+
+
+def test_vtk_output_goes_to_logging(window, caplog):
+    import logging
+
+    import vtk
+
+    with caplog.at_level(logging.WARNING):
+        vtk.vtkOutputWindow.GetInstance().DisplayErrorText("synthetic VTK error for the log")
+    assert any("synthetic VTK error for the log" in r.getMessage() and r.levelno >= logging.WARNING
+               for r in caplog.records)
