@@ -119,6 +119,9 @@ def test_probe_eye_slider_moves_along_the_trajectory(panel, window, qtbot):
         expect = t.target_lps if s == t.length_mm else t.point_at(round(s * 2) / 2)
         np.testing.assert_allclose(probe.origin_lps, expect, atol=1e-6)
         assert tv.position_mm == pytest.approx(min(round(s * 2) / 2, t.length_mm), abs=1e-9)
+        if s > 0:  # the probe marker follows the slider in every view
+            np.testing.assert_allclose(window.case.layers["Plan probe position"].points_lps["probe"], expect,
+                                       atol=1e-6)
         n = np.cross(probe.u_lps, probe.v_lps)
         assert abs(abs(n @ t.direction) - 1.0) < 1e-9  # perpendicular to the trajectory
         for key in ("inline1", "inline2"):

@@ -246,13 +246,16 @@ class ViewPlane:
 
 def perpendicular_axes(direction) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors perpendicular to ``direction`` and to each other: ``e1`` is the patient-left
-    axis (+x) made perpendicular (the posterior axis when the trajectory runs left-right), ``e2 = d x e1``."""
+    axis (+x) made perpendicular (the posterior axis when the trajectory runs left-right), ``e2 = e1 x d``.
+    For a trajectory running down from the vertex, e1 = left and e2 = posterior: the probe's-eye view then
+    looks like an axial slice and the in-line views like coronal (R on screen left) and sagittal (A on
+    screen left) slices, the radiological conventions."""
     d = np.asarray(direction, float)
     d = d / np.linalg.norm(d)
     ref = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = ref - (ref @ d) * d
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
+    e2 = np.cross(e1, d)
     return e1, e2
 
 

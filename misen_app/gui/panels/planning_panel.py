@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 LINES_LAYER = "Plan trajectories"
 POINTS_LAYER = "Plan points"
 REF_LAYER = "Plan references"
+PROBE_LAYER = "Plan probe position"
 AUTOSAVE_DELAY_MS = 1500
 SELECTED_RGB = (1.0, 0.85, 0.1)
 OTHER_RGB = (0.3, 0.8, 1.0)
@@ -569,6 +570,11 @@ class PlanningPanel(QtWidgets.QWidget):
             plan.add(t)
             self.current = t.name
             self.case.extras["planning_nasion"] = prop.nasion_lps
+            if not plan.landmarks:
+                from misen_app.core.planning.plan_file import PlanLandmark
+
+                status = "validated" if source == "validated landmarks" else "phantom truth"
+                plan.landmarks = [PlanLandmark(k, np.asarray(v, float), status) for k, v in lm.items()]
             self.preset_note.setText(f"{t.name}: landmarks from {source}. " + " ".join(prop.warnings))
             self._changed()
 
@@ -609,6 +615,7 @@ class PlanningPanel(QtWidgets.QWidget):
             w.setWindowTitle("Trajectory views")
             lay = QtWidgets.QVBoxLayout(w)
             self.traj_views = TrajectoryViews(self.case)
+            self.traj_views.position_changed.connect(self._on_probe_moved)
             lay.addWidget(self.traj_views)
             w.resize(1000, 420)
             self.traj_views_window = w
@@ -616,10 +623,20 @@ class PlanningPanel(QtWidgets.QWidget):
         self.traj_views_window.show()
         self.traj_views_window.raise_()
 
+    def _on_probe_moved(self, s_mm: float) -> None:
+        """Mark the probe position (the slider's point) in every view."""
+        p = self.traj_views.current_point_lps() if self.traj_views is not None else None
+        if p is None:
+            self.case.remove_layer(PROBE_LAYER)
+            return
+        self.case.set_layer(PointsLayer(PROBE_LAYER, color=(0.2, 1.0, 0.4), points_lps={"probe": p},
+                                        radius_mm=1.5))
+
     def _sync_traj_views(self) -> None:
         t = self.current_trajectory()
         if self.traj_views is not None:
             self.traj_views.set_trajectory(t)
+            self._on_probe_moved(self.traj_views.position_mm)
         if self._snapped and t is not None:
             self._apply_snap(t)
 
@@ -771,7 +788,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self.current = None
         self.critical = None
         self.case.extras.pop("planning_nasion", None)
-        for n in (LINES_LAYER, POINTS_LAYER, REF_LAYER):
+        for n in (LINES_LAYER, POINTS_LAYER, REF_LAYER, PROBE_LAYER):
             self.case.remove_layer(n)
         if self._snapped:
             with QtCore.QSignalBlocker(self.btn_snap):
