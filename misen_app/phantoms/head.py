@@ -479,7 +479,7 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
     a = model.a
     tr = np.asarray(lm_head["left_tragus"]) - np.asarray(lm_head["right_tragus"])
     mc = np.asarray(lm_head["left_medial_canthus"]) - np.asarray(lm_head["right_medial_canthus"])
-    return {
+    gt = {
         "phantom": "head", "phantom_version": PHANTOM_VERSION, "frame": "LPS mm",
         "landmarks": landmarks, "points": points,
         "landmark_visibility": vis, "landmark_notes": notes,
@@ -491,6 +491,7 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
         "label_names": {str(k): v for k, v in LABEL_NAMES.items()},
         "hu_nominal": dict(HU),
     }
+    return json.loads(json.dumps(gt))       # plain JSON types (as read back from ground_truth.json)
 
 
 def _label_centroid(volume: Volume, labels: np.ndarray, label: int):

@@ -31,7 +31,7 @@ from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, 
 
 SKULL_VERSION = "skull-2"
 LABEL_NAMES = {0: "air", 1: "bone_cortical", 2: "bone_cancellous", 3: "marker", 4: "post"}
-HU = {"cortical": 1400.0, "cancellous": 900.0, "marker": 3000.0, "post": 120.0, "air": -1000.0}
+HU = {"cortical": 1400.0, "cancellous": 900.0, "marker": 3500.0, "post": 120.0, "air": -1000.0}
 REGISTRATION_IDS = (1, 3, 4, 7)
 
 
@@ -42,6 +42,7 @@ class SkullPhantomParams:
     noise_hu: float = 8.0
     seed: int = 0
     margin_mm: float = 12.0
+    markers: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -58,6 +59,7 @@ class SkullPhantom:
     markers_cmm: np.ndarray
     ground_truth: dict[str, Any]
     params: SkullPhantomParams = field(default_factory=SkullPhantomParams)
+    model: SkullModel | None = None
 
 
 def read_marker_table(path: Path | None = None):
@@ -105,7 +107,7 @@ class SkullModel:
 
     # vault ellipsoid through the outer-surface markers (6, 11, 14, 15, 16: temporal, vertex, parietal,
     # occipital, frontal), bounded to adult skull dimensions
-    VAULT_IDS = (6, 11, 14, 15, 16)
+    VAULT_IDS = (1, 6, 7, 11, 14, 15, 16)
 
     def _fit_vault(self):
         from scipy.optimize import least_squares
@@ -118,7 +120,7 @@ class SkullModel:
             return np.concatenate([f - self.r_m, 0.05 * (q - prior)])
 
         q = least_squares(res, prior, diff_step=1e-4,
-                          bounds=([-10, -25, 5, 60, 82, 65], [10, 15, 40, 82, 102, 92])).x
+                          bounds=([-10, -25, 5, 62, 84, 68], [10, 15, 40, 80, 96, 90])).x
         self.vault_c, self.vault_r = tuple(float(v) for v in q[:3]), tuple(float(v) for v in q[3:])
         M = self.m.astype(np.float64)
         f = S.ellipsoid(M[:, 0], M[:, 1], M[:, 2], self.vault_c, self.vault_r).astype(float)
@@ -138,7 +140,7 @@ class SkullModel:
         f = S.smin(f, face, 6.0)
         ax = np.abs(x - F32(self.mid_x * 0.0))
         # mastoid / temporal block with the external acoustic opening at the tragus analogues
-        temp = S.ellipsoid(ax, y, z, (self.half_bitragal - 14.0, 6.0, -4.0), (16.0, 17.0, 12.0))
+        temp = S.ellipsoid(ax, y, z, (self.half_bitragal - 17.0, 8.0, -6.0), (12.0, 16.0, 11.0))
         f = S.smin(f, temp, 5.0)
         return f
 
@@ -146,16 +148,18 @@ class SkullModel:
         cy, cz, mx = self.canthus_y, self.canthus_z, self.mid_x
         dx = x - F32(mx)
         # frontal-maxillary block under the orbits and nose
-        block = S.ellipsoid(dx, y, z, (0.0, cy + 22.0, cz - 20.0), (48.0, 34.0, 46.0))
-        zyg = S.ellipsoid(np.abs(dx), y, z, (self.ic / 2 + 38.0, cy + 18.0, cz - 8.0), (12.0, 26.0, 11.0))
-        return S.smin(block, zyg, 6.0)
+        block = S.ellipsoid(dx, y, z, (0.0, cy + 24.0, cz - 22.0), (30.0, 24.0, 26.0))
+        zyg = S.ellipsoid(np.abs(dx), y, z, (self.ic / 2 + 33.0, cy + 22.0, cz - 12.0), (10.0, 18.0, 9.0))
+        arch = S.capsule(np.abs(dx), y, z, (self.ic / 2 + 38.0, cy + 30.0, cz - 12.0),
+                         (self.half_bitragal - 8.0, -8.0, -4.0), 3.5)
+        return S.smin(S.smin(block, zyg, 6.0), arch, 3.0)
 
     def _cavities(self, x, y, z):
         cy, cz, mx = self.canthus_y, self.canthus_z, self.mid_x
         dx = x - F32(mx)
         adx = np.abs(dx)
-        orbit = S.ellipsoid(adx, y, z, (self.ic / 2 + 19.0, cy + 6.0, cz + 2.0), (17.0, 24.0, 17.0))
-        aperture = S.ellipsoid(dx, y, z, (0.0, cy + 4.0, cz - 30.0), (11.0, 18.0, 16.0))
+        orbit = S.ellipsoid(adx, y, z, (self.ic / 2 + 17.0, cy + 10.0, cz + 1.0), (16.0, 24.0, 17.0))
+        aperture = S.ellipsoid(dx, y, z, (0.0, cy + 2.0, cz - 27.0), (10.0, 16.0, 15.0))
         return np.minimum(orbit, aperture)
 
     def z_base(self, y):
@@ -167,7 +171,7 @@ class SkullModel:
         self.bump_ids = [i for i in self.ids if i not in self.internal]
         C = np.array([self.mk[i] for i in self.bump_ids])
         self.bump_c = C
-        self.sigma = 9.0
+        self.sigma = 16.0
         # the surface near markers 1 and 7 carries the acoustic opening: keep bumps there
         f0 = self._cut(*(C[:, a].astype(np.float32) for a in range(3)), bumps=False).astype(float)
         d2 = np.sum((C[:, None, :] - C[None, :, :]) ** 2, axis=-1)
@@ -198,7 +202,7 @@ class SkullModel:
         # external acoustic openings (just posterior of the tragus markers), running medially
         ax = np.abs(x)
         h = self.half_bitragal
-        canal = S.capsule(ax, y, z, (h + 10.0, 6.0, -1.0), (h - 22.0, 4.0, 0.0), 4.0, 3.0)
+        canal = S.capsule(ax, y, z, (h + 10.0, 9.0, -1.0), (h - 22.0, 7.0, 0.0), 4.0, 3.0)
         f = S.smax(f, -canal, 1.0)
         # foramen magnum
         fm = S.capsule(x, y, z, (self.mid_x, 25.0, -70.0), (self.mid_x, 25.0, 0.0), 16.0)
@@ -262,11 +266,12 @@ def generate_skull_phantom(params: SkullPhantomParams | None = None, progress: P
               Layer("diploe", 2, HU["cancellous"], "outer", 1.6),
               Layer("inner_table", 1, HU["cortical"], "inner", -1.6),
               Layer("cavity", 0, HU["air"], "inner"),
-              Layer("posts", 4, HU["post"], "posts"),
-              Layer("markers", 3, HU["marker"], "markers")]
+              Layer("posts", 4, HU["post"], "posts")]
+    if params.markers:
+        layers.append(Layer("markers", 3, HU["marker"], "markers"))
     check_cancel(cancel)
     hu, labels, _ = rasterize(fields, layers, v2s, (int(dims[2]), int(dims[1]), int(dims[0])),
-                              block=int(np.clip(round(4.0 / sp), 2, 16)), lipschitz=2.5,
+                              block=int(np.clip(round(2.0 / sp), 4, 16)), lipschitz=2.5, ramp=1.25,
                               progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
     if params.noise_hu > 0:
         rng = np.random.default_rng(params.seed)
@@ -288,7 +293,8 @@ def generate_skull_phantom(params: SkullPhantomParams | None = None, progress: P
           "seconds": time.perf_counter() - t0}
     report(progress, 1.0, "phantom skull ready")
     return SkullPhantom(volume=vol, labels=labels, label_names=dict(LABEL_NAMES), marker_ids=ids,
-                        marker_roles=roles, markers_ct=ct, markers_cmm=cmm, ground_truth=gt, params=params)
+                        marker_roles=roles, markers_ct=ct, markers_cmm=cmm, ground_truth=gt, params=params,
+                        model=model)
 
 
 def write_skull_phantom(sk: SkullPhantom, outdir, progress: ProgressFn | None = None,
