@@ -137,8 +137,8 @@ def test_detected_route_on_phantom_skull():
               "marker_ids": list(sk.marker_ids)}
     d = detected(volume=sk.volume, extras=extras)
     assert d["n_detected"] == 16
-    assert d["tre_mean"] < 0.6
-    assert d["fre_mean"] < 0.4
+    assert d["tre_mean"] < 0.6, d["tre"]
+    assert d["fre_mean"] < 0.4, d["fre"]
     # Sub-voxel localisation against the phantom's truth (voxels are 0.5 mm).
-    assert d["localisation_error_mean"] < 0.15
-    assert max(d["localisation_error"].values()) < 0.3
+    assert d["localisation_error_mean"] < 0.15, d["localisation_error"]
+    assert max(d["localisation_error"].values()) < 0.3, d["localisation_error"]
