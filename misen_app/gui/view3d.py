@@ -442,11 +442,11 @@ class View3D(QtWidgets.QWidget):
             else:
                 for label, p in zip(labels, pts):
                     widgets[label].SetCenter(*p)
-                    widgets[label].SetRadius(layer.radius_mm)
+                    widgets[label].SetRadius(self._glyph_radius(layer))
         else:
             blocks = []
             for label, p in zip(labels, pts):
-                s = pv.Sphere(radius=layer.radius_mm, center=p, theta_resolution=16, phi_resolution=16)
+                s = pv.Sphere(radius=self._glyph_radius(layer), center=p, theta_resolution=16, phi_resolution=16)
                 rgb = np.array(layer.colors.get(label, layer.color), float)
                 s.point_data["rgb"] = np.tile((rgb * 255).astype(np.uint8), (s.n_points, 1))
                 blocks.append(s)
@@ -454,10 +454,18 @@ class View3D(QtWidgets.QWidget):
             actors.append(self.plotter.add_mesh(merged, scalars="rgb", rgb=True, opacity=layer.opacity,
                                                 smooth_shading=True, name=f"layer-{layer.name}"))
         actors.append(self.plotter.add_point_labels(
-            pts + np.array([0.0, 0.0, layer.radius_mm * 1.5]), [str(x) for x in labels], font_size=14,
+            pts + np.array([0.0, 0.0, self._glyph_radius(layer) * 1.5]), [str(x) for x in labels], font_size=14,
             text_color="white", shape=None, show_points=False, always_visible=True,
             name=f"layer-{layer.name}-labels"))
         return actors
+
+    def _glyph_radius(self, layer: PointsLayer) -> float:
+        """The layer's radius, but at least 0.8 % of the volume diagonal so a marker is visible in 3D."""
+        r = float(layer.radius_mm)
+        if self.case.volume is not None:
+            b = self.case.volume.bounds_lps()
+            r = max(r, 0.008 * float(np.linalg.norm(b[1] - b[0])))
+        return r
 
     def _make_sphere_widget(self, layer: PointsLayer, label: str, center: np.ndarray):
         name = layer.name
@@ -466,7 +474,7 @@ class View3D(QtWidgets.QWidget):
         def moving(c):
             self._on_widget_moving(name, label, np.asarray(c, float))
 
-        widget = self.plotter.add_sphere_widget(moving, center=tuple(center), radius=layer.radius_mm,
+        widget = self.plotter.add_sphere_widget(moving, center=tuple(center), radius=self._glyph_radius(layer),
                                                 color=color, interaction_event="always", test_callback=False,
                                                 selected_color="white")
 
