@@ -78,8 +78,8 @@ def run_gui(args: argparse.Namespace) -> int:
                     "panel_errors": window.panel_errors})
     else:
         sys.stdout.write(f"screenshot saved to {out}\n")
-    for e in errors:
-        sys.stderr.write(f"misen: error: {e}\n")
+    if failed and not errors:
+        sys.stderr.write("misen: error: loading did not finish\n")
     window.close()
     app.processEvents()
     return 1 if failed else 0

@@ -97,7 +97,11 @@ def start_job(pool: QtCore.QThreadPool, title: str, fn: Callable, on_progress: C
 
     def _failed(exc: BaseException, tb: str) -> None:
         job.status, job.error, job.finished = "failed", exc, time.monotonic()
-        log.error("job %r failed:\n%s", title, tb)
+        if isinstance(exc, (ValueError, OSError)):  # bad input: the message says it; traceback for debugging
+            log.info("job %r failed: %s", title, exc)
+            log.debug("%s", tb)
+        else:
+            log.error("job %r failed:\n%s", title, tb)
         on_finished(job, on_done, on_error)
         signals.deleteLater()
 
