@@ -213,6 +213,10 @@ class RegistrationSession:
         """4x4 image (CT LPS) -> patient transform of the current registration, or None."""
         return None if self.analysis is None else self.analysis.result.matrix.copy()
 
+    @property
+    def fre_rms_mm(self) -> float | None:
+        return None if self.analysis is None else float(self.analysis.result.fre_rms_mm)
+
     def fre_by_id(self) -> dict[str, float]:
         return {} if self.analysis is None else self.analysis.result.fre_by_id()
 
@@ -236,10 +240,14 @@ class RegistrationSession:
         return list(self.analysis.warnings)
 
     def overlay_fiducials(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """(positions (N, 3) image space, weights, ids) of the fiducials the overlay should use: the
-        included fiducials with an image point (the patient point is not needed to predict TRE)."""
-        ids = [k for k, p in self.pairs.items() if p.moving is not None and p.include and p.role == "fiducial"
-               and p.weight > 0]
+        """(positions (N, 3) image space, weights, ids) of the fiducials TRE is predicted for: those of the
+        current registration if there is one, else every included fiducial with an image point (the
+        patient point is not needed to predict TRE from the configuration)."""
+        if self.analysis is not None:
+            ids = list(self.analysis.result.ids)
+        else:
+            ids = [k for k, p in self.pairs.items() if p.moving is not None and p.include
+                   and p.role == "fiducial" and p.weight > 0]
         return (np.array([self.pairs[k].moving for k in ids]).reshape(-1, 3),
                 np.array([self.pairs[k].weight for k in ids]), ids)
 
