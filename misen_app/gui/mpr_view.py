@@ -480,6 +480,7 @@ class MprView(QtWidgets.QWidget):
         if self._qimage is None or self._plane is None:
             painter.setPen(QtGui.QColor(150, 150, 150))
             painter.drawText(self.rect(), QtCore.Qt.AlignmentFlag.AlignCenter, "No image loaded")
+            self._text(painter, 8, 6, self.orientation.capitalize(), QtCore.Qt.AlignmentFlag.AlignLeft, frame, 14)
             self._paint_frame(painter, frame)
             return
         painter.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing, True)
