@@ -150,7 +150,11 @@ def registration_report_html(analysis, title: str = "Registration report") -> st
     body.append("<p class='small'>FRE: residual at each fiducial after the least-squares rigid fit (thesis Eq. 3.8). "
                 "FLE estimated from FRE by &lt;FRE&sup2;&gt; = (1&minus;2/N) &lt;FLE&sup2;&gt;; predicted TRE: first-order "
                 "theory (Fitzpatrick, West &amp; Maurer 1998; Danilchenko &amp; Fitzpatrick 2011). Leave-one-out: "
-                "the error at each fiducial when registering without it.</p>")
+                "the error at each fiducial when registering without it. FRE colours: green &le; "
+                f"{FRE_GREEN_MM:g} mm, amber &le; {FRE_AMBER_MM:g} mm, red above. Predicted TRE is a statistical "
+                "expectation for the stated FLE; it does not include robot, tool or brain-shift errors.</p>")
+    body.append("<h2>Review</h2><p>Reviewed by: ______________________ &nbsp; Date/time: ______________ &nbsp; "
+                "Accepted for use: yes / no</p>")
     return _page(title, body)
 
 
