@@ -170,10 +170,13 @@ def _naive(params) -> float:
     p = ijk @ (np.linalg.inv(h2l) @ v2l)[:3, :3].T + (np.linalg.inv(h2l) @ v2l)[:3, 3]
     x, y, z = (p[:, a].astype(np.float32) for a in range(3))
     out = np.full(len(x), -1000.0, dtype=np.float32)
-    w = np.float32(params.spacing_mm)
+    w = np.float32(2.0 * params.spacing_mm)
+    cache = {}
     for ly in layers:
-        f = fields[ly.field](x, y, z) + np.float32(ly.depth)
-        o = np.clip(0.5 - f / w, 0.0, 1.0)
+        if ly.field not in cache:
+            cache[ly.field] = fields[ly.field](x, y, z)
+        f = np.float32(ly.sign) * cache[ly.field] + np.float32(ly.depth)
+        o = np.clip(0.5 + (1.0 if ly.solid else 0.0) - f / w, 0.0, 1.0)
         out += o * (np.float32(ly.hu) - out)
     return float(out.mean())
 

@@ -111,10 +111,10 @@ class HeadModel:
 
         def local_features(g, i):
             X, AX, Y, Z = x[i], ax[i], y[i], z[i]
-            g = S.smin(g, S.ellipsoid(AX, Y, Z, (crx * 0.60, -14 * s, -50 * s), (9, 20, 14)), 10)   # jaw angle
+            g = S.smin(g, S.ellipsoid(AX, Y, Z, (crx * 0.56, -16 * s, -48 * s), (7, 20, 12)), 14)   # jaw angle
             g = S.smin(g, S.ellipsoid(X, Y, Z, (0, -72 * s, -72 * s), (17, 13, 13)), 10)             # chin
             g = S.smin(g, S.ellipsoid(AX, Y, Z, (ex - 1, ey - 18, ez + 15), (21, 8, 6.5)), 9)        # brow
-            return S.smin(g, S.ellipsoid(AX, Y, Z, (ex + 13, ey + 3, ez - 19), (17, 15, 13)), 10)  # cheek
+            return S.smin(g, S.ellipsoid(AX, Y, Z, (ex + 11, ey + 6, ez - 19), (16, 13, 12)), 16)  # cheek
 
         m = (y < F32(15)) & (z < F32(ez + 35)) & (z > F32(-100))
         return self._gate(f, m, local_features)
@@ -196,10 +196,10 @@ class HeadModel:
 
         def mouth(g, i):
             X, Y, Z = x[i], y[i], z[i]
-            lips = S.smin(S.ellipsoid(X, Y, Z, (0, -84 * s, -43 * s), (21, 6.5, 4.5)),
-                          S.ellipsoid(X, Y, Z, (0, -82 * s, -51.5 * s), (19, 6.5, 4.5)), 2.0)
+            lips = S.smin(S.ellipsoid(X, Y, Z, (0, -81 * s, -43 * s), (20, 6.5, 4.2)),
+                          S.ellipsoid(X, Y, Z, (0, -79.5 * s, -51.5 * s), (18, 6.5, 4.5)), 2.0)
             g = S.smin(g, lips, 5.0)
-            return S.smax(g, -S.ellipsoid(X, Y, Z, (0, -90 * s, -47.3 * s), (19, 10, 0.7)), 0.8)
+            return S.smax(g, -S.ellipsoid(X, Y, Z, (0, -87 * s, -47.3 * s), (18, 10, 0.7)), 0.8)
 
         m = (ax < 40) & (y < F32(-60)) & (z > F32(-70)) & (z < F32(-25))
         f = self._gate(f, m, mouth)
@@ -226,8 +226,8 @@ class HeadModel:
         side = S.ellipsoid(x, y, z, (0, tip[1] + 15, tip[2] + 15), (11, 14, 19))
         n = S.smin(n, side, 6.0)
         n = S.smin(n, S.sphere(x, y, z, tip + np.array([0, 2.0, -1.0]), 6.5), 3.0)
-        ala = S.ellipsoid(ax, y, z, (10.5, tip[1] + 12, tip[2] - 3.5), (6.0, 7.5, 5.5))
-        n = S.smin(n, ala, 4.0)
+        ala = S.ellipsoid(ax, y, z, (9.5, tip[1] + 12, tip[2] - 3.5), (5.0, 8.0, 4.8))
+        n = S.smin(n, ala, 5.0)
         nostril = S.ellipsoid(ax, y, z, (5.5, tip[1] + 8, tip[2] - 9.0), (2.8, 5.5, 3.0))
         n = S.smax(n, -nostril, 1.0)
         return n

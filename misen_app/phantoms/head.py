@@ -254,8 +254,8 @@ def _nasion_head(model: HeadModel) -> np.ndarray:
 
 def _curve_points(model: HeadModel, centre, plane_u, plane_v, angles):
     dirs = np.cos(angles)[:, None] * plane_u[None] + np.sin(angles)[:, None] * plane_v[None]
-    origins = centre[None] + 220.0 * dirs
-    return ray_first_hit(model.skin, origins, -dirs, 220.0, 0.5)
+    origins = centre[None] + 170.0 * dirs
+    return ray_first_hit(model.skin, origins, -dirs, 120.0, 0.5)
 
 
 def _walk(points, length):
@@ -275,7 +275,7 @@ def _kocher_head(model: HeadModel, nasion: np.ndarray, along: float = 110.0, lat
     u = np.array([0.0, -1.0, 0.0])
     v = np.array([0.0, 0.0, 1.0])
     a0 = np.arctan2(nasion[2] - centre[2], -(nasion[1] - centre[1]))
-    angles = np.linspace(a0, np.pi, 4000)
+    angles = np.linspace(a0, np.pi, 1500)
     pts = _curve_points(model, centre, u, v, angles)
     pts = pts[np.isfinite(pts[:, 0])]
     pts[0] = nasion
@@ -286,7 +286,7 @@ def _kocher_head(model: HeadModel, nasion: np.ndarray, along: float = 110.0, lat
         u2 = np.array([0.0, 0.0, 1.0])
         v2 = np.array([sx, 0.0, 0.0])
         b0 = np.arctan2(0.0, mid[2] - c2[2])
-        ang = np.linspace(b0, np.pi / 2, 2000)
+        ang = np.linspace(b0, np.pi / 2, 600)
         p2 = _curve_points(model, c2, u2, v2, ang)
         p2 = p2[np.isfinite(p2[:, 0])]
         out[side] = _walk(p2, lateral)
@@ -378,7 +378,7 @@ def _headrest_field(head_to_lps: np.ndarray, model: HeadModel, z_lo: float, z_hi
         Z = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + np.float32(M[2, 3])
         rr = np.sqrt((X - np.float32(cx)) ** 2 + (Y - np.float32(axis_y)) ** 2)
         shell = np.abs(rr - np.float32(R + 4.0)) - np.float32(4.0)
-        lower = np.float32(axis_y + R * 0.8) - Y             # only the part under the head
+        lower = np.float32(axis_y + R * 0.88) - Y            # only the part under the head
         return np.maximum(shell, lower).astype(np.float32)
 
     return field_fn
@@ -430,13 +430,24 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
 
 
 def _add_noise(hu: np.ndarray, sd: float, seed: int, cancel) -> None:
-    """Gaussian noise, sd = ``sd`` in soft tissue, scaled with sqrt of attenuation (Poisson-like)."""
+    """Gaussian noise, sd = ``sd`` in soft tissue, scaled with sqrt of attenuation (Poisson-like:
+    quantum noise grows with the square root of the attenuation along the rays)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 4242]))
-    for k0 in range(0, hu.shape[0], 32):
+    slab = 16
+    buf = np.empty((slab,) + hu.shape[1:], dtype=np.float32)
+    scale = np.empty_like(buf)
+    for k0 in range(0, hu.shape[0], slab):
         check_cancel(cancel)
-        sl = hu[k0:k0 + 32]
-        scale = np.sqrt(np.clip((sl + 1000.0) / 1040.0, 0.02, 4.0)) * np.float32(sd)
-        sl += rng.standard_normal(sl.shape, dtype=np.float32) * scale
+        sl = hu[k0:k0 + slab]
+        n = sl.shape[0]
+        b, sc = buf[:n], scale[:n]
+        rng.standard_normal(out=b, dtype=np.float32)
+        np.add(sl, np.float32(1000.0), out=sc)
+        np.clip(sc, np.float32(0.02 * 1040.0), np.float32(4.0 * 1040.0), out=sc)
+        np.sqrt(sc, out=sc)
+        sc *= np.float32(sd / np.sqrt(1040.0))
+        b *= sc
+        sl += b
 
 
 def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, volume: Volume,
@@ -454,11 +465,14 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
     points = {"nasion": lps(nasion), "foramen_of_monro_left": lps(monro_l),
               "foramen_of_monro_right": lps(monro_l * mirror), "kocher_point_left": lps(kocher["left"]),
               "kocher_point_right": lps(kocher["right"]), "kocher_midline_point": lps(kocher_mid)}
-    vc = _label_centroid(volume, labels, LABELS["ventricle"])
+    m = model.monro()
+    vbox = _apply(h2l, _box_corners(m + [-50, -40, -45], m + [50, 90, 40]))
+    vc = _label_centroid(volume, labels, LABELS["ventricle"], vbox)
     if vc is not None:
         points["ventricle_centroid"] = vc
     if params.haematoma is not None:
-        hc = _label_centroid(volume, labels, LABELS["haematoma"])
+        c, r = np.asarray(params.haematoma[0], dtype=float), float(params.haematoma[1])
+        hc = _label_centroid(volume, labels, LABELS["haematoma"], _apply(h2l, _box_corners(c - r - 2, c + r + 2)))
         if hc is not None:
             points["haematoma_centroid"] = hc
         points["haematoma_center"] = lps(np.asarray(params.haematoma[0], dtype=float))
@@ -494,12 +508,27 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
     return json.loads(json.dumps(gt))       # plain JSON types (as read back from ground_truth.json)
 
 
-def _label_centroid(volume: Volume, labels: np.ndarray, label: int):
-    idx = np.argwhere(labels == label)
+def _label_centroid(volume: Volume, labels: np.ndarray, label: int, box_lps: np.ndarray | None = None):
+    """Centroid (LPS) of the voxels carrying ``label``; searched within ``box_lps`` (8, 3) if given."""
+    sl = (slice(None),) * 3
+    if box_lps is not None:
+        ijk = volume.lps_to_voxel_points(box_lps)
+        lo = np.clip(np.floor(ijk.min(axis=0)).astype(int) - 1, 0, None)
+        hi = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 2, np.array(volume.dims_ijk))
+        if np.any(hi <= lo):
+            return None
+        sl = (slice(lo[2], hi[2]), slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+    else:
+        lo = np.zeros(3, dtype=int)
+    idx = np.argwhere(labels[sl] == label)
     if len(idx) == 0:
         return None
-    kji = idx.mean(axis=0)
+    kji = idx.mean(axis=0) + lo[::-1]
     return [float(v) for v in volume.voxel_to_lps_points(kji[::-1])[0]]
+
+
+def _box_corners(lo, hi) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], float)
 
 
 # ------------------------------------------------------------------------------------- writing

@@ -223,16 +223,22 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
                 cache[ly.field] = (vals, pos, w)
             vals, pos, w = cache[ly.field]
             rows = pos[blocks_l]
-            f = np.float32(ly.sign) * vals[rows] + np.float32(ly.depth)
+            whole = len(rows) == len(vals)        # the layer uses every block of its field (in order)
+            f = vals * np.float32(ly.sign) if whole else vals[rows] * np.float32(ly.sign)
+            if ly.depth:
+                f += np.float32(ly.depth)
             shift = np.float32(1.0 if ly.solid else 0.0)
             if ss > 1:
                 o = (f < 0).astype(np.float32) if not ly.solid else (f < np.float32(0.5 * w_max)).astype(np.float32)
             elif w is None:
                 o = np.clip(0.5 + shift - f / np.float32(w_iso), 0.0, 1.0)
             else:
-                o = np.clip(0.5 + shift - f / w[rows], 0.0, 1.0)
+                o = np.clip(0.5 + shift - f / (w if whole else w[rows]), 0.0, 1.0)
             mrows = pos_in_mixed[blocks_l]
-            cur[mrows] += o * (np.float32(ly.hu) - cur[mrows])
+            c = cur[mrows]
+            c += o * (np.float32(ly.hu) - c)
+            cur[mrows] = c
+            del c
             if ss == 1 or pi == label_pass:
                 lab = cur_lab[mrows]
                 lab[(f < 0) if ly.solid else (o >= 0.5)] = ly.label
@@ -247,22 +253,20 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
         fine = acc / np.float32(len(sub_offsets))
 
     report(progress, 0.96, "assembling volume")
-    out = np.empty((nblocks, nvox), dtype=np.float32)
-    out[:] = const_hu[:, None]
-    out_lab = np.empty((nblocks, nvox), dtype=np.uint8)
-    out_lab[:] = const_lab[:, None]
-    if n_mixed:
-        out[mixed] = fine
-        out_lab[mixed] = fine_lab
+    # write straight into the (padded) output through a block-ordered view: no transposed copies
+    Kp, Jp, Ip = nbk * B, nbj * B, nbi * B
+    hu = np.empty((Kp, Jp, Ip), dtype=np.float32)
+    labels = np.empty((Kp, Jp, Ip), dtype=np.uint8)
+    mk, mj, mi = np.unravel_index(mixed, (nbk, nbj, nbi))
+    for arr, const, data in ((hu, const_hu, fine), (labels, const_lab, fine_lab)):
+        view = arr.reshape(nbk, B, nbj, B, nbi, B).transpose(0, 2, 4, 1, 3, 5)
+        view[...] = const.reshape(nbk, nbj, nbi, 1, 1, 1)
+        if n_mixed:
+            view[mk, mj, mi] = data.reshape(n_mixed, B, B, B)
     del fine, fine_lab
-
-    def _unblock(a):
-        a = a.reshape(nbk, nbj, nbi, B, B, B).transpose(0, 3, 1, 4, 2, 5)
-        return np.ascontiguousarray(a.reshape(nbk * B, nbj * B, nbi * B)[:K, :J, :I])
-
-    hu = _unblock(out)
-    del out
-    labels = _unblock(out_lab)
+    if (Kp, Jp, Ip) != (K, J, I):
+        hu = np.ascontiguousarray(hu[:K, :J, :I])
+        labels = np.ascontiguousarray(labels[:K, :J, :I])
     stats = RasterStats(n_blocks=int(nblocks), n_mixed_blocks=int(n_mixed), field_voxel_evaluations=evals,
                         field_seconds=field_seconds)
     return hu, labels, stats
