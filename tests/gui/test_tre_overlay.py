@@ -116,6 +116,9 @@ def test_levels_and_hide(window, panels):
     assert surf.iso_surfaces_3d and not surf.show_in_mpr
     assert not window.case.layers["Predicted TRE"].show_in_3d
     assert list(window.mpr_views["axial"].field_values_at(PROBE)) == ["Predicted TRE"]
+    ov.iso3d_level.setCurrentIndex(ov.iso3d_level.findData(4.0))
+    assert window.case.layers["Predicted TRE (3D)"].levels == (4.0,)
+    assert window.case.layers["Predicted TRE"].levels == (2.0, 4.0)
     ov.iso3d_box.setChecked(False)
     assert "Predicted TRE (3D)" not in window.case.layers
 

@@ -153,10 +153,16 @@ class TreOverlayPanel(QtWidgets.QWidget):
         row.addWidget(QtWidgets.QLabel("Levels (mm):"))
         self.levels_edit = QtWidgets.QLineEdit(", ".join(f"{v:g}" for v in DEFAULT_LEVELS))
         row.addWidget(self.levels_edit)
-        self.iso3d_box = QtWidgets.QCheckBox("3D iso-surfaces")
-        self.iso3d_box.setChecked(True)
-        row.addWidget(self.iso3d_box)
         lay.addLayout(row)
+        row3 = QtWidgets.QHBoxLayout()
+        self.iso3d_box = QtWidgets.QCheckBox("3D iso-surfaces:")
+        self.iso3d_box.setChecked(True)
+        self.iso3d_level = QtWidgets.QComboBox()
+        self.iso3d_level.setToolTip("Which TRE levels to draw as semi-transparent surfaces in 3D")
+        self._fill_3d_levels(DEFAULT_LEVELS)
+        row3.addWidget(self.iso3d_box)
+        row3.addWidget(self.iso3d_level, 1)
+        lay.addLayout(row3)
         self.source_label = QtWidgets.QLabel("")
         self.source_label.setWordWrap(True)
         lay.addWidget(self.source_label)
@@ -177,9 +183,25 @@ class TreOverlayPanel(QtWidgets.QWidget):
             rb.toggled.connect(lambda checked: checked and self.rebuild())
         self.show_box.toggled.connect(lambda _c: self.rebuild())
         self.iso3d_box.toggled.connect(lambda _c: self.rebuild(force=True))
+        self.iso3d_level.currentIndexChanged.connect(lambda _i: self.rebuild(force=True))
         self.levels_edit.editingFinished.connect(lambda: self.rebuild(force=True))
         self.per_table.itemChanged.connect(lambda _it: self.rb_per.isChecked() and self.rebuild(force=True))
         self.btn_fig18.clicked.connect(self.show_principal_planes)
+
+    def _fill_3d_levels(self, levels) -> None:
+        current = self.iso3d_level.currentData() if self.iso3d_level.count() else None
+        self.iso3d_level.blockSignals(True)
+        self.iso3d_level.clear()
+        self.iso3d_level.addItem("all levels", None)
+        for v in levels:
+            self.iso3d_level.addItem(f"{v:g} mm only", float(v))
+        idx = self.iso3d_level.findData(current) if current is not None else 0
+        self.iso3d_level.setCurrentIndex(max(idx, 0))
+        self.iso3d_level.blockSignals(False)
+
+    def levels_3d(self, levels) -> tuple[float, ...]:
+        v = self.iso3d_level.currentData()
+        return tuple(levels) if v is None or v not in levels else (float(v),)
 
     # ------------------------------------------------------------------ fiducials and FLE
     def _current_fiducials(self) -> tuple[np.ndarray, np.ndarray, list[str], str]:
@@ -275,13 +297,15 @@ class TreOverlayPanel(QtWidgets.QWidget):
         except ValueError as exc:
             self.window.notify(str(exc), "warning")
             levels = DEFAULT_LEVELS
+        self._fill_3d_levels(levels)
         vol = self.case.volume
         layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="RdYlGn_r", iso_surfaces_3d=False,
                            show_in_3d=False, bounds_lps=vol.bounds_lps(), units="mm", opacity=0.9)
         self._set_scale()
         self.case.set_layer(layer)
         if self.iso3d_box.isChecked():
-            self.case.set_layer(FieldLayer(name=LAYER_3D, func=self.field, levels=levels, cmap="RdYlGn_r",
+            self.case.set_layer(FieldLayer(name=LAYER_3D, func=self.field, levels=self.levels_3d(levels),
+                                           cmap="RdYlGn_r",
                                            iso_surfaces_3d=True, show_in_mpr=False, bounds_lps=vol.bounds_lps(),
                                            units="mm", opacity=0.3))
         else:
