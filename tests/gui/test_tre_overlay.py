@@ -143,3 +143,21 @@ def test_too_few_fiducials_removes_layer(window, panels):
     reg.session.set_included("b", False)
     assert "Predicted TRE" not in window.case.layers
     assert "3 or more" in ov.source_label.text()
+
+
+def test_principal_plane_views(window, panels):
+    from misen_app.core.registration.overlay import principal_planes
+
+    reg, ov = panels
+    ov.btn_views.setChecked(True)
+    ax = window.mpr_views["axial"]
+    assert ax.orientation == "oblique"
+    expected = principal_planes(FID_ARR)[0]
+    np.testing.assert_allclose(ax.plane.origin_lps, expected.origin_lps, atol=1e-9)
+    assert abs(ax.plane.normal_lps @ np.cross(expected.u_lps, expected.v_lps)) == pytest.approx(1.0, abs=1e-9)
+    # The TRE contours are drawn on the oblique plane too.
+    ax.repaint()
+    assert ax._field_contours(window.case.layers["Predicted TRE"])
+    ov.btn_views.setChecked(False)
+    assert [window.mpr_views[n].orientation for n in ("axial", "coronal", "sagittal")] == [
+        "axial", "coronal", "sagittal"]

@@ -175,6 +175,11 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.btn_fig18 = QtWidgets.QPushButton("TRE on principal-axis planes (Fig. 18)…")
         self.btn_fig18.setToolTip("The predicted TRE map on the planes spanned by the landmarks' principal axes")
         lay.addWidget(self.btn_fig18)
+        self.btn_views = QtWidgets.QPushButton("Show the principal-axis planes in the views")
+        self.btn_views.setCheckable(True)
+        self.btn_views.setToolTip("Set the three slice views to the landmarks' principal-axis planes through "
+                                  "their centroid (uncheck for axial/coronal/sagittal)")
+        lay.addWidget(self.btn_views)
         lay.addStretch(1)
 
         self.slider.valueChanged.connect(self._on_slider)
@@ -187,6 +192,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.levels_edit.editingFinished.connect(lambda: self.rebuild(force=True))
         self.per_table.itemChanged.connect(lambda _it: self.rb_per.isChecked() and self.rebuild(force=True))
         self.btn_fig18.clicked.connect(self.show_principal_planes)
+        self.btn_views.toggled.connect(self.set_principal_plane_views)
 
     def _fill_3d_levels(self, levels) -> None:
         current = self.iso3d_level.currentData() if self.iso3d_level.count() else None
@@ -367,6 +373,28 @@ class TreOverlayPanel(QtWidgets.QWidget):
                                                                                        self.case.level),
                                 title=f"Predicted TRE ({fle_txt}) on the principal-axis planes of "
                                       f"{', '.join(self.fiducial_ids)}")
+
+    def set_principal_plane_views(self, on: bool) -> bool:
+        """Put the three MPR views on the principal-axis planes (``on``) or back to standard planes."""
+        from misen_app.core.registration.overlay import principal_planes
+
+        views = getattr(self.window, "mpr_views", {}) or {}
+        if on:
+            if len(self.fiducials) < 3:
+                self.window.notify("Principal-axis planes need 3 or more landmarks.", "warning")
+                self.btn_views.blockSignals(True)
+                self.btn_views.setChecked(False)
+                self.btn_views.blockSignals(False)
+                return False
+            for pl in principal_planes(self.fiducials):
+                view = views.get(pl.name)
+                if view is not None:
+                    view.set_plane(pl.origin_lps, pl.u_lps, pl.v_lps, extent_mm=260.0)
+        else:
+            for name, view in views.items():
+                if name in ("axial", "coronal", "sagittal") and getattr(view, "orientation", name) == "oblique":
+                    view.set_orientation(name)
+        return True
 
     def show_principal_planes(self):
         try:
