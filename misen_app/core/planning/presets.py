@@ -227,6 +227,14 @@ class VentricleEstimate:
     warnings: tuple[str, ...] = ()
 
 
+def _lateral_mm(volume: Volume, planes: ReferencePlanes, ii, jj, kk) -> np.ndarray:
+    """Signed distance from the mid-sagittal plane of voxels (i, j, k): affine in the indices."""
+    m = volume.voxel_to_lps
+    g = m[:3, :3].T @ planes.midsagittal_normal
+    c = (m[:3, 3] - planes.midsagittal_point_lps) @ planes.midsagittal_normal
+    return ii * g[0] + jj * g[1] + kk * g[2] + c
+
+
 def _coarse_edt(mask: np.ndarray, spacing_kji) -> np.ndarray:
     """EDT (mm) of ``mask`` computed on a 2x coarser grid and repeated back (8x fewer voxels; +-1 voxel)."""
     from scipy import ndimage
@@ -255,25 +263,52 @@ def head_mask(volume: Volume, level: float = SKIN_HU) -> np.ndarray:
     return head
 
 
+def _roi_slices(volume: Volume, centre_lps, half_mm: float) -> tuple[slice, slice, slice]:
+    """Array slices (k, j, i) of the voxels within the axis-aligned LPS cube around ``centre_lps``."""
+    c = np.asarray(centre_lps, float)
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half_mm + c
+    ijk = volume.lps_to_voxel_points(corners)
+    lo = np.clip(np.floor(ijk.min(0)).astype(int), 0, None)
+    hi = np.minimum(np.ceil(ijk.max(0)).astype(int) + 1, np.array(volume.dims_ijk))
+    if np.any(hi <= lo):
+        raise PresetError("the ventricle search region lies outside the volume")
+    return slice(lo[2], hi[2]), slice(lo[1], hi[1]), slice(lo[0], hi[0])
+
+
 def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max_hu: float = 20.0,
-                       csf_min_hu: float = -30.0, deep_mm: float = 25.0, sigma_mm: float = 1.0) -> np.ndarray:
+                       csf_min_hu: float = -30.0, deep_mm: float = 25.0, sigma_mm: float = 1.0,
+                       roi_centre_lps=None, roi_half_mm: float = 70.0) -> np.ndarray:
     """CSF components deep in the head that reach the midline (bool mask, volume grid).
 
     CSF-like = smoothed HU in (``csf_min_hu``, ``csf_max_hu``) (fat at -100 HU and brain at 25-40 HU
     excluded), at least ``deep_mm`` below the skin (drops the subarachnoid CSF under the skull, which lies
     ~10-15 mm deep), at least 4 mm from air and 3 mm from bone (drops the partial-volume shells around the
     sinuses and the skull base). The depth is measured from the skin rather than the inner table because
-    the skull base has openings (foramina, fissures) that defeat hole filling inside the skull."""
+    the skull base has openings (foramina, fissures) that defeat hole filling inside the skull. The skin
+    depth is computed on a 4x coarser grid over the whole head; the rest only inside the cube of half-side
+    ``roi_half_mm`` around ``roi_centre_lps`` (default: the whole volume)."""
     from scipy import ndimage
 
     sp = volume.spacing
     sp_kji = sp[::-1]
-    a = volume.array.astype(np.float32)
+    # depth below the skin over the whole head, 4x coarser (+-2 mm for a 25 mm cut)
+    coarse = Volume(volume.array[::4, ::4, ::4], volume.voxel_to_lps @ np.diag([4.0, 4.0, 4.0, 1.0]))
+    depth_coarse = ndimage.distance_transform_edt(head_mask(coarse), sampling=coarse.spacing[::-1])
+    roi = (_roi_slices(volume, roi_centre_lps, roi_half_mm) if roi_centre_lps is not None
+           else (slice(0, volume.shape[0]), slice(0, volume.shape[1]), slice(0, volume.shape[2])))
+    off = np.array([roi[2].start, roi[1].start, roi[0].start], float)
+    sub_m = volume.voxel_to_lps.copy()
+    sub_m[:3, 3] = volume.voxel_to_lps_points(off[None])[0]
+    sub = Volume(volume.array[roi], sub_m)
+    a = sub.array.astype(np.float32)
     sm = ndimage.gaussian_filter(a, sigma=[sigma_mm / s for s in sp_kji])
-    head = head_mask(volume)
-    deep = _coarse_edt(head, sp_kji) >= deep_mm
+    # the coarse grid is the full grid strided by 4 (same origin): index arithmetic, no LPS round trip
+    idx = [np.clip(np.rint((np.arange(r.start, r.stop)) / 4.0).astype(int), 0, depth_coarse.shape[d] - 1)
+           for d, r in enumerate(roi)]
+    deep = depth_coarse[np.ix_(*idx)] >= deep_mm
     far_air = _coarse_edt(~(sm < -200.0), sp_kji) >= 4.0
     far_bone = _coarse_edt(~(a >= 300.0), sp_kji) >= 3.0
+    volume_full, volume = volume, sub
     csf = (sm < csf_max_hu) & (sm > csf_min_hu) & deep & far_air & far_bone
     lab, n = ndimage.label(csf)
     if n == 0:
@@ -281,7 +316,7 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
     vox_ml = float(np.prod(sp)) / 1000.0
     sizes = np.bincount(lab.ravel())
     kk, jj, ii = np.nonzero(lab)
-    lat = frame_planes.signed_lateral_mm(volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)))
+    lat = _lateral_mm(volume, frame_planes, ii, jj, kk)
     near = np.zeros(n + 1, bool)
     np.maximum.at(near, lab[kk, jj, ii], np.abs(lat) < 10.0)
     on_mid = np.zeros(n + 1, bool)
@@ -292,7 +327,9 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
     keep[0] = False
     if not keep.any():
         raise PresetError("no ventricle-sized CSF component near the midline")
-    return keep[lab]
+    out = np.zeros(volume_full.shape, bool)
+    out[roi] = keep[lab]
+    return out
 
 
 def _geodesic_mm(mask: np.ndarray, starts: np.ndarray, spacing_kji) -> np.ndarray:
@@ -317,21 +354,28 @@ def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.n
     from scipy import ndimage
 
     planes = frame.planes
-    vent = segment_ventricles(volume, planes) if ventricles is None else ventricles
+    vent = (segment_ventricles(volume, planes, roi_centre_lps=frame.tragi_mid + 38.0 * frame.superior)
+            if ventricles is None else ventricles)
     sp_kji = volume.spacing[::-1]
     kk, jj, ii = np.nonzero(vent)
     if len(kk) == 0:
         raise PresetError("empty ventricle mask")
+    vol_ml = len(kk) * float(np.prod(volume.spacing)) / 1000.0
+    # the foramina lie within a few mm of the midline: search the ventricles within 24 mm of it
+    central = np.abs(_lateral_mm(volume, planes, ii, jj, kk)) < 24.0
+    if central.any():
+        kk, jj, ii = kk[central], jj[central], ii[central]
+        vent = np.zeros_like(vent)
+        vent[kk, jj, ii] = True
     lo = np.maximum(np.array([kk.min(), jj.min(), ii.min()]) - 2, 0)
     hi = np.array([kk.max(), jj.max(), ii.max()]) + 3
     sub = vent[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     sk, sj, si = np.nonzero(sub)
     pts = volume.voxel_to_lps_points(np.stack([si + lo[2], sj + lo[1], sk + lo[0]], 1))
-    lat = planes.signed_lateral_mm(pts)
+    lat = _lateral_mm(volume, planes, si + lo[2], sj + lo[1], sk + lo[0])
     lat_grid = np.zeros(sub.shape)
     lat_grid[sk, sj, si] = lat
     core = ndimage.distance_transform_edt(sub, sampling=sp_kji) >= 3.0
-    vol_ml = len(pts) * float(np.prod(volume.spacing)) / 1000.0
     midline = sub & (np.abs(lat_grid) < 1.5)
     warnings: list[str] = []
     foramen, method = {}, {}
