@@ -10,7 +10,7 @@
   released), LinesLayer as lines or tubes, MeshLayer (with scalars and cmap), FieldLayer as semi-transparent
   iso-surfaces sampled on a coarse grid.
 
-Layer updates are coalesced and applied on the next event-loop turn (``flush()`` applies them now).
+Layer updates are coalesced and applied 150 ms after the last change (``flush()`` applies them now).
 """
 
 from __future__ import annotations
@@ -166,7 +166,9 @@ class View3D(QtWidgets.QWidget):
             layout.addWidget(label)
         self._timer = QtCore.QTimer(self)
         self._timer.setSingleShot(True)
-        self._timer.setInterval(0)
+        # Debounce: layer changes are applied 150 ms after the last one, so that a slider dragged over a
+        # FieldLayer (the TRE overlay) redraws the slice views at once and the 3D view follows when it stops.
+        self._timer.setInterval(150)
         self._timer.timeout.connect(self.flush)
         self._plane_timer = QtCore.QTimer(self)
         self._plane_timer.setSingleShot(True)
