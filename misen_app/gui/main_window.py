@@ -34,6 +34,8 @@ from misen_app.pipelines.progress import sub_progress
 
 log = logging.getLogger(__name__)
 
+_VOLUME_FILE_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
+_MAX_OPEN_MESSAGE_BOXES = 3
 _PRESET_SHORTCUTS = {"brain": "1", "subdural": "2", "stroke": "3", "bone": "4", "soft tissue": "5"}
 
 
@@ -44,7 +46,7 @@ def _load_job(path: str, series_uid: str | None):
         from misen_app.io import loader
 
         p = Path(path)
-        if p.is_file() and loader._is_sitk_path(p):  # NIfTI/NRRD/MHA: no series to pick
+        if p.is_file() and p.name.lower().endswith(_VOLUME_FILE_SUFFIXES):  # NIfTI/NRRD/MHA: no series
             return loader.load_volume(p, progress=progress, cancel=cancel), None
         scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
         info = scan.find(series_uid or None)
@@ -127,7 +129,8 @@ class MainWindow(QtWidgets.QMainWindow):
         getattr(log, {"info": "info", "warning": "warning", "error": "error"}[level])("%s", message)
         prefix = {"info": "", "warning": "Warning: ", "error": "Error: "}[level]
         self.statusBar().showMessage(prefix + str(message), 15000 if level != "info" else 8000)
-        if level in ("warning", "error") and not getattr(self, "_quiet", False):
+        if (level in ("warning", "error") and not getattr(self, "_quiet", False)
+                and len(self._message_boxes) < _MAX_OPEN_MESSAGE_BOXES):
             box = QtWidgets.QMessageBox(self)
             box.setIcon(QtWidgets.QMessageBox.Icon.Critical if level == "error"
                         else QtWidgets.QMessageBox.Icon.Warning)

@@ -349,3 +349,19 @@ def test_vtk_output_goes_to_logging(window, caplog):
         vtk.vtkOutputWindow.GetInstance().DisplayErrorText("synthetic VTK error for the log")
     assert any("synthetic VTK error for the log" in r.getMessage() and r.levelno >= logging.WARNING
                for r in caplog.records)
+
+
+def test_load_a_nifti_file(qtbot, window, sphere_volume, tmp_path):
+    import SimpleITK as sitk
+
+    img = sitk.GetImageFromArray(sphere_volume.array)
+    img.SetSpacing(tuple(float(s) for s in sphere_volume.spacing))
+    img.SetOrigin(tuple(float(o) for o in sphere_volume.origin_lps))
+    img.SetDirection(tuple(float(d) for d in sphere_volume.direction.ravel()))
+    path = tmp_path / "sphere.nii.gz"
+    sitk.WriteImage(img, str(path))
+    job = window.load_path(path)
+    assert window.wait_for_jobs(30)
+    assert job.status == "done", window.notifications
+    assert window.case.volume is not sphere_volume
+    assert window.mpr_views["axial"].hu_at(SPHERE_CENTER_LPS) == pytest.approx(SPHERE_HU, abs=1)
