@@ -263,11 +263,11 @@ class HeadModel:
         g = S.smax(g, -concha, 1.5)
         # antitragus and tragus
         g = S.smin(g, S.ellipsoid(u, v, w, (-5 * L, -15 * L, 2.0), (4.0, 3.5, 3.0)), 1.5)
-        g = S.smin(g, self._tragus(ax, y, z), 1.2)
+        g = S.smin(g, self._tragus(ax, y, z), 2.2)
         canal = S.capsule(ax, y, z, (xs + 8.0, y0 + 1.0, z0), (xs - 24.0, y0 - 3.0, z0 + 1.0), 3.3, 2.8)
         return S.smax(g, -canal, 1.0)
 
-    TRAGUS_RADII = (5.0, 4.0, 6.0)
+    TRAGUS_RADII = (5.0, 4.5, 7.0)
 
     def tragus_center(self) -> np.ndarray:
         return np.array([self.ear_x + 1.0, self.a.ear_y - 5.5, self.a.ear_z + 0.5])
@@ -316,7 +316,7 @@ class HeadModel:
         s = self.a.scale
         ax = np.abs(x)
         ex, ey, ez = self.eye_c
-        region = S.ellipsoid(x, y, z, (0, -40 * s, -5), (self.cr_r[0] * 0.85, 55 * s, 48 * s))
+        region = S.ellipsoid(x, y, z, (0, -64 * s, -8), (self.cr_r[0] * 0.82, 32 * s, 44 * s))
         f = S.smax(self._base(x, y, z) + F32(5.0), region, 4.0)
         orbit = S.ellipsoid(ax, y, z, (ex, ey + 6, ez), (17, 22, 16))
         f = S.smax(f, -orbit, 2.0)
