@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,9 +23,9 @@ BACKGROUND_HU = 0.0
 
 
 def pytest_collection_modifyitems(config, items):
-    here = os.path.dirname(__file__)
+    here = Path(__file__).resolve().parent
     for item in items:
-        if str(item.fspath).startswith(here):
+        if here in Path(str(item.path)).resolve().parents:
             item.add_marker(pytest.mark.gui)
             if not HAVE_DISPLAY:
                 item.add_marker(pytest.mark.skip(reason="no display: run GUI tests under xvfb-run"))
