@@ -58,8 +58,12 @@ def _landmarks(args: argparse.Namespace) -> int:
     return 0
 
 
+SCAN_RANGE_MM = (-45.0, 75.0)  # LPS z of the scanned slab: skull base to above the orbits (keeps the bench short)
+
+
 def bench_cases(n: int, seed: int = 0, rows: int | None = None) -> list[dict]:
-    """Varied phantom parameters: poses within +-30 deg, spacing 0.5-1.0 mm, noise 2-20 HU, eye states."""
+    """Varied phantom parameters: yaw within +-30 deg, pitch +-20, roll +-15, spacing 0.5-1.0 mm,
+    noise 2-20 HU, eye states open/closed/partial in turn, a 120 mm slab (``SCAN_RANGE_MM``)."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
@@ -72,7 +76,7 @@ def bench_cases(n: int, seed: int = 0, rows: int | None = None) -> list[dict]:
         out.append(dict(seed=int(seed * 1000 + i), yaw_deg=float(rng.uniform(-30, 30)),
                         pitch_deg=float(rng.uniform(-20, 20)), roll_deg=float(rng.uniform(-15, 15)),
                         spacing_mm=spacing, rows=r, columns=r, noise_hu=float(rng.uniform(2, 20)),
-                        eyes=eyes[i % 3]))
+                        eyes=eyes[i % 3], scan_range=SCAN_RANGE_MM))
     return out
 
 

@@ -9,9 +9,12 @@ Departures:
 - "Most medial" is measured in the head frame (distance to the mid-sagittal plane along the head's
   lateral axis, refined from the detected ear canals), not along the image x axis, so a rolled or
   yawed head gives the same vertex.
-- A cluster must look like a palpebral fissure: skeleton length >= ``MIN_FISSURE_MM`` and its
-  end-to-end direction within ``MAX_FISSURE_TILT_DEG`` of the lateral axis; the vertical valley
-  beside the nose passes the curvature test too and would otherwise win on length.
+- When no fissure-like cluster has 0 or 2 branch points (a skeleton with 1 or 3+ branches), the
+  largest fissure-like cluster is used at a lower confidence (rule "largest_fissure_like") instead of
+  reporting nothing.
+- A cluster must look like a palpebral fissure: at least ``MIN_FISSURE_MM`` wide and no taller than
+  wide (``FISSURE_ASPECT``); the vertical valley beside the nose passes the curvature test too and
+  would otherwise win on length.
 - Sub-vertex refinement and ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
   the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
 """
@@ -25,7 +28,7 @@ import numpy as np
 from misen_app.core.landmarks.skeleton import curve_skeleton
 
 MIN_FISSURE_MM = 8.0
-MAX_FISSURE_TILT_DEG = 35.0
+FISSURE_ASPECT = 0.9
 TIP_BAND_MM = 1.5
 
 
@@ -43,14 +46,13 @@ class CanthusPick:
 
 
 def _fissure_like(points_head: np.ndarray, skel) -> tuple[bool, float]:
+    """A palpebral fissure (closed eye: a crease; open: the ring around the opening) is at least
+    ``MIN_FISSURE_MM`` wide (head-frame x) and wider than ``FISSURE_ASPECT`` times its height; the
+    valley beside the nose is tall and narrow. Returns (ok, width/height)."""
     ext = points_head.max(axis=0) - points_head.min(axis=0)
-    # end-to-end direction: principal axis of the cluster
-    c = points_head - points_head.mean(axis=0)
-    _, _, vt = np.linalg.svd(c, full_matrices=False)
-    axis = vt[0]
-    tilt = float(np.degrees(np.arccos(min(1.0, abs(axis[0]) / max(np.linalg.norm(axis[[0, 2]]), 1e-12)))))
-    long_enough = max(skel.length_mm, float(ext[0])) >= MIN_FISSURE_MM
-    return (long_enough and tilt <= MAX_FISSURE_TILT_DEG), tilt
+    aspect = float(ext[0] / max(ext[2], 1e-6))
+    wide = max(skel.length_mm, float(ext[0])) >= MIN_FISSURE_MM and float(ext[0]) >= 0.5 * MIN_FISSURE_MM
+    return (wide and aspect >= FISSURE_ASPECT), aspect
 
 
 def choose_eye_cluster(clusters, points_lps: np.ndarray, to_head):
@@ -59,24 +61,30 @@ def choose_eye_cluster(clusters, points_lps: np.ndarray, to_head):
     Returns (cluster | None, skeleton | None, rule, reason). rule: "two_branch_points" |
     "longest_unbranched" | "none".
     """
-    two, unbranched, rejected = [], [], []
+    two, unbranched, other, rejected = [], [], [], []
     for c in clusters:
         pts = points_lps[c.vertex_ids]
         skel = curve_skeleton(pts)
-        ok, tilt = _fissure_like(to_head(pts), skel)
+        ok, aspect = _fissure_like(to_head(pts), skel)
         if not ok:
-            rejected.append((c, skel, tilt))
+            rejected.append((c, skel, aspect))
             continue
         if skel.n_branch_points == 2:
             two.append((c, skel))
         elif skel.n_branch_points == 0:
             unbranched.append((c, skel))
+        else:
+            other.append((c, skel))
     if two:
         c, s = max(two, key=lambda t: t[0].size)
         return c, s, "two_branch_points", "cluster with two skeleton branch points (open or partly open eye)"
     if unbranched:
         c, s = max(unbranched, key=lambda t: t[1].length_mm)
         return c, s, "longest_unbranched", "longest unbranched skeleton (closed eye)"
+    if other:
+        c, s = max(other, key=lambda t: t[0].size)
+        return c, s, "largest_fissure_like", (f"largest fissure-like cluster ({s.n_branch_points} branch points; "
+                                              "the thesis's 0/2 rule did not apply)")
     return None, None, "none", (f"{len(clusters)} cluster(s), none fissure-like with 0 or 2 branch points"
                                 if clusters else "no valley cluster in this eye region")
 

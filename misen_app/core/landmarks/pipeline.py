@@ -17,10 +17,13 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    contoured at the segmentation threshold (``core.surface``).
 4. ``curvature``: Eq. 4.17 with a ball of 1/100 of the bounding-box diagonal of the (uncropped) head
    and 10-ring averaging.
-5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules; threshold retries in the thesis's
+5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules; beyond the thesis, pitch: the
+   nose tip's elevation seen from the ear-canal axis (``nose_elevation_deg``) limits the eye clusters
+   to ``CANTHUS_ABOVE_NOSE_DEG`` above it (brows and the orbit's upper rim are valleys too); threshold retries in the thesis's
    order when a side is not found or the bilateral checks fail (canthi 15-40 mm apart, tragi
    100-200 mm apart, left/right mirror images within ``MIRROR_TOL_MM`` in the head frame).
-7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing`` with
+7. Output: a frozen ``LandmarkResult``. Images with slices more than ``MAX_RELIABLE_SPACING_MM``
+   apart (also the source gaps a gantry-tilt resample interpolated over) flag every landmark. A landmark that cannot be found honestly is in ``missing`` with
    the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
 """
 
@@ -39,11 +42,14 @@ LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus",
 SLAB_MM = 65.0
 MESH_GRID_MM = 1.0
 SEGMENT_GRID_MM = 2.0
-MIRROR_TOL_MM = 12.0
+MIRROR_TOL_MM = 12.0          # tragi: left/right mirror images in the head frame
+CANTHI_MIRROR_TOL_MM = 6.0    # canthi lie 30 mm apart, so a tighter check
 CANTHI_RANGE_MM = (15.0, 40.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
+MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 TIP_SPREAD_OK_MM = 6.0
+CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)  # elevation of the canthi above the nose tip, seen from the canals
 
 
 class LandmarkError(ValueError):
@@ -157,6 +163,43 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
     return Volume(array=a, voxel_to_lps=m)
 
 
+def nose_elevation_deg(points_head: np.ndarray) -> float | None:
+    """Elevation (deg) of the nose tip seen from the ear-canal axis: the farthest peak of the
+    mid-sagittal profile r(phi), phi = atan2(z, -y) in the head frame (origin between the canals).
+    Among the interior peaks (r at least 5 mm above r at phi +- 20 deg on both sides) the farthest one
+    from the canals is the nose tip. None when no such peak is found."""
+    mid = points_head[(np.abs(points_head[:, 0]) < 6.0) & (points_head[:, 1] < 0)]
+    if mid.shape[0] < 50:
+        return None
+    phi = np.degrees(np.arctan2(mid[:, 2], -mid[:, 1]))
+    r = np.hypot(mid[:, 1], mid[:, 2])
+    bins = np.arange(-70.0, 62.0, 2.0)
+    idx = np.digitize(phi, bins) - 1
+    prof = np.full(bins.size, np.nan)
+    ok = (idx >= 0) & (idx < bins.size)
+    np.fmax.at(prof, idx[ok], r[ok])
+    best, best_prom = None, -np.inf
+    for b in range(bins.size):
+        centre = bins[b] + 1.0
+        if not (-50.0 <= centre <= 35.0) or not np.isfinite(prof[b]):
+            continue
+        lo, hi = b - 10, b + 10
+        if lo < 0 or hi >= bins.size:
+            continue
+        if not (np.isfinite(prof[lo]) and np.isfinite(prof[hi])):
+            continue            # a peak at the edge of the cropped surface is not interior: skip it
+        side = max(prof[lo], prof[hi])
+        if prof[b] - side < 5.0:
+            continue            # not a peak
+        if prof[b] > best_prom:
+            best, best_prom = centre, prof[b]
+    return None if best is None else float(best)
+
+
+def _elevation_deg(points_head: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arctan2(points_head[:, 2], -points_head[:, 1]))
+
+
 def _mirror_error(right: np.ndarray, left: np.ndarray, frame: _Frame) -> float:
     r, l = frame.to_head(np.stack([right, left]))
     return float(np.linalg.norm(r * np.array([-1.0, 1.0, 1.0]) - l))
@@ -233,17 +276,28 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     # --- medial canthi -------------------------------------------------------------------------
     report(progress, 0.65, "medial canthi")
     t0 = time.perf_counter()
+    nose_phi = nose_elevation_deg(hp) if frame_source == "ear canals" else None
+    if nose_phi is None:
+        warnings.append("nose tip not found on the mid-sagittal profile: canthus search not limited in elevation")
+
+    def eye_clusters(cl, side):
+        cs = cl.in_region(f"{side}_eye")
+        if nose_phi is None:
+            return cs
+        lo, hi = nose_phi + CANTHUS_ABOVE_NOSE_DEG[0], nose_phi + CANTHUS_ABOVE_NOSE_DEG[1]
+        return [c for c in cs if lo <= float(_elevation_deg(c.centroid_head[None])[0]) <= hi]
+
     best = None
     for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
         mask = cand.canthus_candidates(curv, t_mean)
         cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
-        picks = {side: pick_canthus(cl.in_region(f"{side}_eye"), pts, curv.mean, frame.to_head)
+        picks = {side: pick_canthus(eye_clusters(cl, side), pts, curv.mean, frame.to_head)
                  for side in ("right", "left")}
         checks = []
         if picks["right"].found and picks["left"].found:
             d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
             mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-            ok = CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1] and mirror <= MIRROR_TOL_MM
+            ok = CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1] and mirror <= CANTHI_MIRROR_TOL_MM
             checks = [("intercanthal_mm", d), ("mirror_error_mm", mirror)]
         else:
             ok = False
@@ -261,7 +315,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         if not p.found:
             missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
             continue
-        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8}.get(p.rule, 0.5)
+        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8, "largest_fissure_like": 0.65}.get(p.rule, 0.5)
         conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         # an ill-defined medial tip (a long medial wall instead of a point) is flagged as uncertain
         conf *= float(np.clip(1.0 - (p.tip_spread_mm - TIP_SPREAD_OK_MM) / 10.0, 0.3, 1.0))
@@ -269,7 +323,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
               "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
               "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
               "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
-              "frame": frame_source}
+              "frame": frame_source, "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1)}
         ev["flagged"] = conf < LOW_CONFIDENCE
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
     if n_found == 2 and not ok:
@@ -328,6 +382,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         mesh.point_data["gaussian_curvature"] = curv.gaussian
         mesh.point_data["canthus_candidate"] = cand.canthus_candidates(curv, cand.CANTHUS_MEAN_STEPS_MM[0]).astype(np.uint8)
         mesh.point_data["tragus_candidate"] = cand.tragus_candidates(curv, cand.TRAGUS_GAUSS_STEPS_MM2[0]).astype(np.uint8)
+    quality = _data_quality(volume)
+    if quality:
+        warnings.append(quality + ": every landmark is flagged low-confidence; place them by hand or use a "
+                        "thin-slice reconstruction")
+        landmarks = {n: Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
+                                 {**lm.evidence, "data_quality": quality, "flagged": True})
+                     for n, lm in landmarks.items()}
     for name, lm in landmarks.items():
         if lm.flagged:
             warnings.append(f"{name}: low confidence {lm.confidence:.2f}; check it before validating")
@@ -338,6 +399,23 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
                           timings_s=timings, warnings=tuple(warnings), threshold_hu=float(thr),
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
                           skin_mesh=mesh if keep_mesh else None)
+
+
+def _data_quality(volume: Volume) -> str:
+    """A reason why curvature landmarks cannot be trusted on this image, or ''. Looks at the voxel size
+    and at the reader's notes on the source slices (a gantry-tilt resample interpolates over gaps)."""
+    import re
+
+    gaps = [float(np.max(volume.spacing))]
+    for w in volume.warnings or []:
+        m = re.search(r"slice spacing \(([^)]*?)\s*mm", str(w))
+        if m:
+            gaps.extend(float(v) for v in re.findall(r"[0-9.]+", m.group(1)))
+    worst = max(gaps)
+    if worst > MAX_RELIABLE_SPACING_MM:
+        return (f"slices up to {worst:.1f} mm apart (reliable up to {MAX_RELIABLE_SPACING_MM:.1f} mm): the tragus "
+                f"(~8 mm tall) and the medial canthus are sampled by too few slices for their curvature")
+    return ""
 
 
 def _mask_corners(volume: Volume, mask: np.ndarray) -> np.ndarray:
