@@ -129,13 +129,11 @@ def test_pairing_wrong_set_fails(skull_markers):
 def test_detected_route_on_phantom_skull():
     """Thesis 3.6.7 with detected markers: the phantom skull CT (0.5 mm voxels, 2 mm markers at the Table 2
     CT positions), markers detected and paired with the CMM set without order; TRE mean below 0.6 mm."""
-    skull = pytest.importorskip("misen_app.phantoms.skull")
+    demo = pytest.importorskip("misen_app.phantoms.demo")
     from misen_app.core.registration.skull_demo import detected
 
-    sk = skull.generate_skull_phantom(skull.SkullPhantomParams())
-    extras = {"ground_truth": sk.ground_truth, "markers_ct": sk.markers_ct.tolist(),
-              "marker_ids": list(sk.marker_ids)}
-    d = detected(volume=sk.volume, extras=extras)
+    volume, extras = demo.load_skull_case()   # generated once per test session (cached in the data dir)
+    d = detected(volume=volume, extras=extras)
     assert d["n_detected"] == 16
     assert d["tre_mean"] < 0.6, d["tre"]
     assert d["fre_mean"] < 0.4, d["fre"]

@@ -260,7 +260,14 @@ def test_cli_demo_skull_json(capsys, monkeypatch):
     assert c["distributions"]["fre_trial_mean"]["p5"] < 3.4 < c["distributions"]["fre_trial_mean"]["p95"]
     assert c["distributions"]["tre_trial_mean"]["p5"] < 3.4 < c["distributions"]["tre_trial_mean"]["p95"]
     d = out["detected"]
-    assert "error" in d or d["tre_mean"] < 0.6
+    import importlib.util
+
+    if importlib.util.find_spec("misen_app.phantoms.skull") is not None:
+        assert "error" not in d, d.get("error")
+        assert d["n_detected"] == 16 and d["tre_mean"] < 0.6
+        assert len(d["fre"]) == 4 and len(d["tre"]) == 12
+    else:
+        assert "error" in d and d["fre"] == {}
 
 
 def test_fle_experiment_is_seeded():
