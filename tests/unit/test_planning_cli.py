@@ -71,8 +71,10 @@ def test_new_add_check(case, capsys, tmp_path):
         assert key in rows["through"]
     assert rows["through"]["length_mm"] == pytest.approx(70.0, abs=1e-9)
     # the landmark head frame: the tragi -> canthi line rises atan(5 / 90.7), tilted down by the nominal
-    # canthomeatal angle of 10 deg
-    tilt = 10.0 - np.degrees(np.arctan2(5, 90.7))
+    # canthomeatal angle (15 deg)
+    from misen_app.core.planning.presets import CANTHOMEATAL_PITCH_DEG
+
+    tilt = CANTHOMEATAL_PITCH_DEG - np.degrees(np.arctan2(5, 90.7))
     assert rows["through"]["angles_deg"]["axial"] == pytest.approx(90.0 - tilt, abs=0.1)
     assert rows["through"]["angles_deg"]["midsagittal"] == pytest.approx(0.0, abs=1e-6)
     assert rows["through"]["min_distance_to_critical_mm"] < 0

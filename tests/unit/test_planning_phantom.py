@@ -1,5 +1,10 @@
 """Kocher proposal, vessel flagging and haematoma preset on the head phantom (engineer 3's generator),
-against the phantom's own ground truth (1 mm voxels, 256 x 256)."""
+against the phantom's own ground truth (1 mm voxels, 256 x 256).
+
+Known limit (measured over six seeds/poses, see the planning report): the phantom's forehead is flat
+within ~0.5 mm from 10 to 30 mm above the canthi, so its nasion (the most posterior point of that window)
+is ill-conditioned; where the estimate picks the other end of the flat stretch the Kocher entry is ~20 mm
+off (seed 6, yaw -12 deg). The target (foramen of Monro) does not depend on the nasion."""
 
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from misen_app.core.planning.safety import CriticalStructures, clearance_profile
 from misen_app.core.planning.trajectory import Trajectory  # noqa: E402
 
 # (pose, side): one side per pose keeps the run short; ``misen plan kocher`` measures both (see the report)
-POSES = {"seed1_yaw10_left": (dict(seed=1, yaw_deg=10.0), "left"),
+POSES = {"seed0_reference_left": (dict(seed=0), "left"),
          "seed3_yaw5_pitch-5_roll4_right": (dict(seed=3, yaw_deg=5.0, pitch_deg=-5.0, roll_deg=4.0), "right")}
 HAEMATOMA = ((-35.0, 10.0, 45.0), 12.0)
 

@@ -116,9 +116,9 @@ def test_head_frame_axes(head):
     f = presets.head_frame_from_landmarks(lm)
     np.testing.assert_allclose(f.left, truth["rot"] @ [1, 0, 0], atol=1e-9)
     # anterior: tragi midpoint -> canthi midpoint (here 5 mm higher over ~91 mm: tilted up ~3.1 deg),
-    # tilted down by the canthomeatal angle (10 deg)
+    # tilted down by the canthomeatal angle (15 deg)
     tilt = np.degrees(np.arccos(f.anterior @ (truth["rot"] @ [0, -1, 0])))
-    assert tilt == pytest.approx(10.0 - np.degrees(np.arctan2(5.0, 90.7)), abs=0.2)
+    assert tilt == pytest.approx(presets.CANTHOMEATAL_PITCH_DEG - np.degrees(np.arctan2(5.0, 90.7)), abs=0.2)
     assert f.anterior[2] < 0  # points slightly downward
     np.testing.assert_allclose(f.superior, np.cross(f.left, -f.anterior), atol=1e-12)
     assert abs(f.anterior @ f.left) < 1e-12

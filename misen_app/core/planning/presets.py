@@ -89,17 +89,19 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-#: Angle (deg) between the tragus-canthus line and the Frankfort horizontal: the orbitomeatal (canthomeatal)
-#: baseline lies about 10 deg above Reid's / the Frankfort plane (radiographic baselines).
-CANTHOMEATAL_PITCH_DEG = 10.0
+#: Angle (deg) between the tragus -> medial canthus line and the Frankfort horizontal. The orbitomeatal
+#: (canthomeatal) line lies about 10 deg above the Frankfort / Reid's baseline, and the tragus sits ~5 mm
+#: below the porion over the ~75 mm to the canthi (+4 deg): 15 deg in all. The nasion search (the most
+#: posterior midline point, along this frame's anterior axis) depends on it when the forehead is flat.
+CANTHOMEATAL_PITCH_DEG = 15.0
 
 
 def head_frame_from_landmarks(landmarks: dict, pitch_deg: float = CANTHOMEATAL_PITCH_DEG) -> HeadFrame:
     """Head frame from ``{"right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus"}``.
 
     The anterior axis is the tragi -> canthi direction tilted down by ``pitch_deg`` about the left axis
-    (the canthomeatal line rises about 10 deg over the Frankfort horizontal), so "superior" is close to
-    the head's vertical and "axial" to the Frankfort plane."""
+    (:data:`CANTHOMEATAL_PITCH_DEG`), so "superior" is close to the head's vertical and "axial" to the
+    Frankfort plane."""
     missing = [n for n in LANDMARK_NAMES if n not in landmarks or landmarks[n] is None]
     if missing:
         raise PresetError(f"landmarks missing: {', '.join(missing)}")
