@@ -117,13 +117,15 @@ def _is_software_gl(plotter) -> bool:
 
 
 class View3D(QtWidgets.QWidget):
-    """Signal ``render_mode_changed(str)``.
+    """Signals ``render_mode_changed(str)`` and ``point_picked(lps)`` (key "P" over a surface; the cursor moves
+    there too).
 
     3D view of a case. ``plotter`` is the pyvistaqt QtInteractor (None if no OpenGL context could be
     made; then the view shows why and its methods do nothing). ``run_job`` (the main window's) runs the
     isosurface off the GUI thread; without it the isosurface is computed inline."""
 
     render_mode_changed = QtCore.Signal(str)
+    point_picked = QtCore.Signal(object)  # LPS (3,) of a surface point picked with the "P" key
 
     def __init__(self, case: CaseModel, parent: QtWidgets.QWidget | None = None,
                  run_job: Callable | None = None) -> None:
@@ -154,6 +156,10 @@ class View3D(QtWidgets.QWidget):
             self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
             self.plotter.set_background(BACKGROUND)
             self.software_gl = _is_software_gl(self.plotter)
+            # "P" over a surface picks the point under the mouse: the crosshair goes there (point_picked)
+            self.plotter.enable_surface_point_picking(callback=self._on_picked, show_message=False,
+                                                      show_point=False, left_clicking=False,
+                                                      clear_on_no_selection=False)
             self._orientation_cube = _orientation_cube()
             self.plotter.add_orientation_widget(self._orientation_cube, viewport=(0.0, 0.0, 0.16, 0.22))
             layout.addWidget(self.plotter.interactor)
@@ -232,6 +238,16 @@ class View3D(QtWidgets.QWidget):
         """Drag a point of a PointsLayer to ``target_lps`` through the same code path as the sphere widget
         (snapping to ``drag_surface`` if set, then ``layer.on_drag``). Returns the committed position."""
         return self._commit_drag(layer_name, label, np.asarray(target_lps, dtype=float))
+
+    def _on_picked(self, point, *args) -> None:
+        """A surface point was picked (key "P" under the mouse): move the cursor there, emit ``point_picked``."""
+        if point is None:
+            return
+        p = np.asarray(point, dtype=float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            return
+        self.case.set_cursor(p)
+        self.point_picked.emit(p.copy())
 
     def close_plotter(self) -> None:
         if self.plotter is not None:

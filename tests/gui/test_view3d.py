@@ -132,3 +132,14 @@ def test_mpr_planes_in_3d_follow_the_cursor(qtbot, view3d):
                     timeout=3000)
     view.set_show_planes(False)
     assert view._plane_actors == []
+
+
+def test_picking_a_surface_point_moves_the_cursor(qtbot, view3d):
+    case, view = view3d
+    got = []
+    view.point_picked.connect(got.append)
+    target = SPHERE_CENTER_LPS + np.array([3.0, -2.0, 1.0])
+    view._on_picked(target)
+    np.testing.assert_allclose(case.cursor_lps, target)
+    assert len(got) == 1
+    np.testing.assert_allclose(got[0], target)
