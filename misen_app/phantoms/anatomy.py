@@ -71,7 +71,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
     )
 
 
-EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (0.3, 0.3)}
+EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (0.45, 0.45)}
 
 
 class HeadModel:
@@ -185,8 +185,8 @@ class HeadModel:
             X, Y, Z = ax[i], y[i], z[i]
             g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex, ey - 9, ez), (15, 11, 11)), 8)
             g = S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_lid), 6.0)
-            g = S.smax(g, -self._fissure(X, Y, Z), 0.6)
-            return np.minimum(g, S.sphere(X, Y, Z, self.eye_c, self.R_eye))
+            g = S.smax(g, -self._fissure(X, Y, Z), 0.9)
+            return S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_eye), 0.8)
 
         m = (np.abs(ax - F32(ex)) < 30) & (np.abs(y - F32(ey - 8)) < 28) & (np.abs(z - F32(ez)) < 28)
         f = self._gate(f, m, eyes)

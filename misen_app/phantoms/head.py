@@ -242,6 +242,27 @@ def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
             "left_medial_canthus": mc_left, "left_tragus": tr_left}
 
 
+def surface_curvature(fn, p, h: float = 0.5) -> dict:
+    """Principal, mean and Gaussian curvature (mm^-1, mm^-2) of the implicit surface ``fn = 0`` at ``p``
+    (head coordinates), from the Hessian of ``fn`` by central differences with step ``h`` (a smoothing
+    scale, like a mesh neighbourhood). Convention: outward normal, convex = positive (the thesis's
+    maps use the opposite sign: convex tragus = negative mean curvature)."""
+    p = np.asarray(p, dtype=float)
+    E = np.eye(3) * h
+
+    def f(q):
+        return float(_eval(fn, q)[0])
+
+    g = np.array([(f(p + E[i]) - f(p - E[i])) / (2 * h) for i in range(3)])
+    H = np.array([[(f(p + E[i] + E[j]) - f(p + E[i] - E[j]) - f(p - E[i] + E[j]) + f(p - E[i] - E[j]))
+                   / (4 * h * h) for j in range(3)] for i in range(3)])
+    n = g / np.linalg.norm(g)
+    P = np.eye(3) - np.outer(n, n)
+    k = np.linalg.eigvalsh(P @ H @ P / np.linalg.norm(g))
+    k = k[np.argsort(-np.abs(k))][:2]
+    return {"k1": float(k[0]), "k2": float(k[1]), "mean": float(k.mean()), "gaussian": float(k[0] * k[1])}
+
+
 def _nasion_head(model: HeadModel) -> np.ndarray:
     """Soft-tissue nasion: the deepest midline point between forehead and nasal dorsum."""
     ez = model.eye_c[2]
@@ -462,6 +483,7 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
         return [float(v) for v in _apply(h2l, p)[0]]
 
     landmarks = {name: lps(lm_head[name]) for name in LANDMARK_NAMES}
+    curvature = {name: surface_curvature(model.skin, lm_head[name]) for name in LANDMARK_NAMES}
     points = {"nasion": lps(nasion), "foramen_of_monro_left": lps(monro_l),
               "foramen_of_monro_right": lps(monro_l * mirror), "kocher_point_left": lps(kocher["left"]),
               "kocher_point_right": lps(kocher["right"]), "kocher_midline_point": lps(kocher_mid)}
@@ -497,6 +519,9 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
         "phantom": "head", "phantom_version": PHANTOM_VERSION, "frame": "LPS mm",
         "landmarks": landmarks, "points": points,
         "landmark_visibility": vis, "landmark_notes": notes,
+        "landmark_curvature": curvature,
+        "curvature_convention": "implicit-surface curvature at 0.5 mm scale, outward normal, convex positive "
+                                "(thesis maps: opposite sign)",
         "measurements": {"intercanthal_width_mm": float(np.linalg.norm(mc)),
                          "bitragal_width_mm": float(np.linalg.norm(tr))},
         "parameters": params.to_dict(), "anatomy": a.as_dict(),

@@ -152,3 +152,18 @@ def test_invalid_parameters():
         generate_head_phantom(HeadPhantomParams(yaw_deg=60.0))
     with pytest.raises(PhantomError):
         generate_head_phantom(HeadPhantomParams(eyes="winking"))
+
+
+def test_landmark_surface_shapes():
+    """Thesis 4.3.6: the tragus apex is a convex cap (high Gaussian curvature; negative mean in the thesis's
+    sign), the medial canthus lies in a concave valley (large mean curvature of the other sign)."""
+    from misen_app.phantoms.head import surface_curvature
+
+    for eyes in ("open", "partial", "closed"):
+        m = HeadModel(sample_anatomy(3, eyes))
+        lm = _landmarks_head(m)
+        tr = surface_curvature(m.skin, lm["left_tragus"])
+        assert tr["k1"] > 0.05 and tr["k2"] > 0.05 and tr["gaussian"] > 0.005, tr
+        mc = surface_curvature(m.skin, lm["left_medial_canthus"])
+        assert mc["mean"] < -0.1, mc
+        assert abs(mc["k1"]) > 2.0 * abs(mc["k2"]), mc       # a valley: one dominant bend
