@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from misen_app.core.planning.evaluate import evaluate_trajectory, reference_planes_for
 
 # --- helpers -------------------------------------------------------------------------------------
 
@@ -84,11 +85,16 @@ def resolve_landmarks(volume, volume_path, landmarks_file=None, source: str = "a
             from misen_app.core.landmarks import localize_landmarks  # engineer 5's finder
 
             res = localize_landmarks(volume)
-            pos = getattr(res, "positions_lps", None) or getattr(res, "positions", None)
-            if isinstance(pos, dict) and pos:
-                return ({k: np.asarray(v, float) for k, v in pos.items() if v is not None},
-                        "automatic landmark finder (not validated)", notes)
-            notes.append("landmark finder returned no positions")
+            pos = {k: np.asarray(getattr(v, "position_lps", v), float) for k, v in (res.landmarks or {}).items()}
+            notes += [f"landmark finder: {w}" for w in getattr(res, "warnings", ())]
+            if pos:
+                missing = getattr(res, "missing", {}) or {}
+                if missing:
+                    notes.append("landmark finder missed " + ", ".join(f"{k} ({v})" for k, v in missing.items()))
+                else:
+                    return pos, "automatic landmark finder (not validated)", notes
+            else:
+                notes.append("landmark finder returned no positions")
         except ImportError:
             notes.append("landmark finder not available")
         except Exception as exc:  # noqa: BLE001 - fall back to the phantom truth, say why
@@ -128,9 +134,6 @@ def _critical_from_args(args, volume):
 
 def _fmt_vec(v) -> str:
     return "(" + ", ".join(f"{float(x):.1f}" for x in v) + ")"
-
-
-from misen_app.core.planning.evaluate import evaluate_trajectory, reference_planes_for  # noqa: E402
 
 
 # --- handlers --------------------------------------------------------------------------------------

@@ -230,3 +230,14 @@ def test_send_to_robot(panel, window):
             proc.kill()
     np.testing.assert_allclose(got["Plan"]["positions"], [[20, -30, 75], [0, 0, 10]], atol=1e-5)
     assert any("sent" in m for _, m in window.notifications)
+
+
+def test_haematoma_preset_from_cursor(panel, window, head):
+    vol, lm, truth = head
+    window.case.set_cursor(truth["haematoma_centroid"])
+    panel.run_haematoma()
+    assert window.wait_for_jobs(120)
+    t = panel.current_trajectory()
+    assert t is not None and t.kind == "haematoma"
+    assert np.linalg.norm(t.target_lps - truth["haematoma_centroid"]) < 2.0
+    assert "mL haematoma" in panel.preset_note.text()

@@ -128,3 +128,13 @@ def test_send_cli(case, capsys, tmp_path):
             proc.kill()
     assert code == 0 and json.loads(out)["messages"] == ["POINT:Plan", "STRING:PlanInfo"]
     np.testing.assert_allclose(got["Plan"]["positions"], [[0, 0, 80], [0, 0, 0]], atol=1e-5)
+
+
+def test_haematoma_cli(case, capsys):
+    d, ct, _, lm_file, truth = case
+    seed = truth["haematoma_centroid"]
+    code, out, _ = run(capsys, "plan", "haematoma", str(ct), "--seed=%.2f,%.2f,%.2f" % tuple(seed),
+                       "--critical-threshold", "150", "--landmarks", str(lm_file), "--json")
+    r = json.loads(out)
+    assert code == 0 and np.linalg.norm(np.array(r["target"]) - seed) < 2.0
+    assert r["min_distance_to_critical_mm"] >= 3.0 and r["haematoma_volume_ml"] > 3.0
