@@ -166,8 +166,8 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
 def nose_elevation_deg(points_head: np.ndarray) -> float | None:
     """Elevation (deg) of the nose tip seen from the ear-canal axis: the farthest peak of the
     mid-sagittal profile r(phi), phi = atan2(z, -y) in the head frame (origin between the canals).
-    Among the interior peaks (r at least 5 mm above r at phi +- 20 deg on both sides) the farthest one
-    from the canals is the nose tip. None when no such peak is found."""
+    Among the interior peaks (r at least 5 mm above r at phi +- 20 deg, on the sides the cropped
+    surface covers) the farthest one from the canals is the nose tip. None when no such peak is found."""
     mid = points_head[(np.abs(points_head[:, 0]) < 6.0) & (points_head[:, 1] < 0)]
     if mid.shape[0] < 50:
         return None
@@ -178,18 +178,19 @@ def nose_elevation_deg(points_head: np.ndarray) -> float | None:
     prof = np.full(bins.size, np.nan)
     ok = (idx >= 0) & (idx < bins.size)
     np.fmax.at(prof, idx[ok], r[ok])
+    finite = np.flatnonzero(np.isfinite(prof))
+    if finite.size < 10:
+        return None
+    first, last = int(finite[0]), int(finite[-1])
     best, best_prom = None, -np.inf
     for b in range(bins.size):
         centre = bins[b] + 1.0
         if not (-50.0 <= centre <= 35.0) or not np.isfinite(prof[b]):
             continue
-        lo, hi = b - 10, b + 10
-        if lo < 0 or hi >= bins.size:
-            continue
-        if not (np.isfinite(prof[lo]) and np.isfinite(prof[hi])):
-            continue            # a peak at the edge of the cropped surface is not interior: skip it
-        side = max(prof[lo], prof[hi])
-        if prof[b] - side < 5.0:
+        if b - first < 3 or last - b < 3:
+            continue            # at the edge of the cropped surface: not an interior peak
+        sides = [prof[i] for i in (b - 10, b + 10) if 0 <= i < bins.size and np.isfinite(prof[i])]
+        if not sides or prof[b] - max(sides) < 5.0:
             continue            # not a peak
         if prof[b] > best_prom:
             best, best_prom = centre, prof[b]
@@ -285,7 +286,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         if nose_phi is None:
             return cs
         lo, hi = nose_phi + CANTHUS_ABOVE_NOSE_DEG[0], nose_phi + CANTHUS_ABOVE_NOSE_DEG[1]
-        return [c for c in cs if lo <= float(_elevation_deg(c.centroid_head[None])[0]) <= hi]
+        kept = [c for c in cs if lo <= float(_elevation_deg(c.centroid_head[None])[0]) <= hi]
+        if cs and not kept:
+            unfiltered.add(side)    # the nose estimate and the eye clusters disagree: do not trust it
+            return cs
+        return kept
+
+    unfiltered: set[str] = set()
 
     best = None
     for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
@@ -316,6 +323,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
             continue
         conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8, "largest_fissure_like": 0.65}.get(p.rule, 0.5)
+        if side in unfiltered:
+            conf *= 0.6
         conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         # an ill-defined medial tip (a long medial wall instead of a point) is flagged as uncertain
         conf *= float(np.clip(1.0 - (p.tip_spread_mm - TIP_SPREAD_OK_MM) / 10.0, 0.3, 1.0))

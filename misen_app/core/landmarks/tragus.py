@@ -36,6 +36,7 @@ MIN_CANAL_DEPTH_MM = 5.0
 SEARCH_MM = 15.0
 APEX_FIT_MM = 3.0
 CAP_MM = 0.6
+APEX_SEARCH_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -225,15 +226,15 @@ def refine_peak(points_lps: np.ndarray, ids: np.ndarray, top: int, axis: np.ndar
     direction on that side, from the ear canals; thesis Fig. 52 shows "the most lateral point of the
     tragus").
 
-    The cluster's vertices within ``2 * APEX_FIT_MM`` of the highest-C_gauss vertex ``top`` are the
-    search set; the cap of those within ``CAP_MM`` of the highest one along ``axis`` is averaged (an
+    The cluster's vertices within ``APEX_SEARCH_MM`` of the highest-C_gauss vertex ``top`` are the
+    search set (the C_gauss peak often sits on the tragus's flank, where it meets the incisura); the cap of those within ``CAP_MM`` of the highest one along ``axis`` is averaged (an
     elongated tragus has a flat top, where the single highest vertex wanders with the mesh), and a
     least-squares quadratic height field over the plane normal to ``axis`` around that centroid gives
     the apex when it is a maximum inside the patch; else the cap centroid lifted to the cap's height.
     """
     axis = np.asarray(axis, float) / max(float(np.linalg.norm(axis)), 1e-12)
     p0 = points_lps[top]
-    cand = ids[np.linalg.norm(points_lps[ids] - p0, axis=1) <= 2 * APEX_FIT_MM]
+    cand = ids[np.linalg.norm(points_lps[ids] - p0, axis=1) <= APEX_SEARCH_MM]
     h = points_lps[cand] @ axis
     cap = cand[h >= h.max() - CAP_MM]
     c = points_lps[cap].mean(axis=0)
