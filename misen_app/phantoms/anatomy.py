@@ -309,7 +309,15 @@ class HeadModel:
         return S.smax(f, self.z_base(y) - z, 4.0)
 
     def brain(self, x, y, z):
-        return self.intracranial(x, y, z) + F32(2.5)
+        """Brain surface 2.5 mm inside the inner table, folded into gyri: a smooth pattern of sulci
+        ~2-4 mm deep (a sum of products of sines, period ~20-30 mm), scaled to stay a distance bound."""
+        f = self.intracranial(x, y, z) + F32(2.5)
+        w1, w2, w3 = F32(2 * np.pi / 23.0), F32(2 * np.pi / 29.0), F32(2 * np.pi / 19.0)
+        g = (np.sin(w1 * x + F32(0.7)) * np.sin(w2 * y) * np.sin(w3 * z + F32(1.3))
+             + F32(0.6) * np.sin(w2 * x + w3 * z) * np.sin(w1 * y + F32(0.4)))
+        sulci = F32(1.0) - np.abs(g) / F32(1.6)           # sharp troughs where g crosses zero
+        amp = F32(2.2)
+        return (f + amp * (sulci - F32(0.2))) / F32(1.0 + 2.2 * 0.35)
 
     def face_bone(self, x, y, z):
         """Facial skeleton: a bone layer 4-6 mm under the facial skin, with orbits and the nasal aperture."""
