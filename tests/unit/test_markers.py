@@ -76,6 +76,31 @@ def test_detects_all_markers_subvoxel(skull_volume, skull_markers):
     np.testing.assert_allclose(det.volume_mm3, 4 / 3 * np.pi * 8, rtol=0.35)
 
 
+def test_marker_touching_bone_symmetric_centroid():
+    """A 2 mm marker (2600 HU) resting on a 1400 HU bone plate, 0.5 mm voxels: the plain intensity
+    centroid is pulled toward the plate; the point-symmetry refinement is not."""
+    centre = np.array([60.0, 80.0, 30.0])
+    radius = 1.0
+
+    def plate(arr):
+        # bone below the marker: z < centre_z - radius (tangent), partial voxels left as they are
+        k0 = int(np.floor((centre[2] - radius - 20.0) / 0.5))
+        sub = arr[:k0 + 1]
+        sub[sub < 1.0] = 1400.0
+
+    vol = _ball_volume([centre], spacing=(0.5, 0.5, 0.5), radius=radius, hu=2600.0, origin=(50, 70, 20),
+                       shape=(40, 40, 40), noise=8.0, extra=plate)
+    arr = vol.array
+    arr[arr < -500] = -1000.0
+    plain = detect_markers(vol, diameter_mm=2.0, symmetric=False)
+    sym = detect_markers(vol, diameter_mm=2.0)
+    assert len(plain) == 1 and len(sym) == 1
+    err_plain = np.linalg.norm(plain.points_lps[0] - centre)
+    err_sym = np.linalg.norm(sym.points_lps[0] - centre)
+    assert err_sym < 0.06, (err_sym, err_plain)
+    assert err_sym < err_plain, (err_sym, err_plain)
+
+
 def test_detects_nothing_below_threshold(skull_volume):
     det = detect_markers(skull_volume, threshold_hu=5000)
     assert len(det) == 0 and det.warnings
@@ -138,5 +163,5 @@ def test_detected_route_on_phantom_skull():
     assert d["tre_mean"] < 0.6, d["tre"]
     assert d["fre_mean"] < 0.4, d["fre"]
     # Sub-voxel localisation against the phantom's truth (voxels are 0.5 mm).
-    assert d["localisation_error_mean"] < 0.15, d["localisation_error"]
-    assert max(d["localisation_error"].values()) < 0.3, d["localisation_error"]
+    assert d["localisation_error_mean"] < 0.1, d["localisation_error"]
+    assert max(d["localisation_error"].values()) < 0.2, d["localisation_error"]

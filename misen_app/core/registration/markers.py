@@ -4,7 +4,9 @@ Detection (:func:`detect_markers`): threshold at a high density (default 2000 HU
 most scanners), label 26-connected components (``scipy.ndimage.label``), grow each by one voxel to take
 in the partial-volume rim, weight voxels by HU above the local background (median of the next shell),
 and keep the roughly spherical blobs of the expected size (weighted second-moment eigenvalue ratio;
-partial-volume volume). Each marker is at the sub-voxel intensity-weighted centroid, LPS mm. Markers
+partial-volume volume). Each marker starts at the intensity-weighted centroid and is refined to its
+image's centre of point symmetry (L1 asymmetry minimised over a box of about the marker radius), which
+is insensitive to bone or a support post touching one side; LPS mm. Markers
 need a few voxels across: a 2 mm marker in 1 mm voxels peaks near cortical-bone HU and is missed.
 
 Pairing (:func:`pair_markers`): the correspondence between detected markers and a measured set (e.g.
@@ -51,13 +53,44 @@ class DetectedMarkers:
         return len(self.points_lps)
 
 
+def _symmetric_centroid(contrast: np.ndarray, offs: np.ndarray, start_ijk: np.ndarray, radius_vox: int = 2
+                        ) -> np.ndarray:
+    """Centre of point symmetry of the marker's image: c minimising sum |g(x) - g(2c - x)| (L1, so a
+    contaminated rim on one side, e.g. a marker touching bone or a support post, counts only linearly),
+    over a box of +-``radius_vox`` voxels around the intensity centroid ``start_ijk``. ``contrast`` is HU
+    above background indexed [k, j, i] from ``offs`` (k, j, i); positions are voxel (i, j, k)."""
+    from scipy import ndimage, optimize
+
+    c0 = np.asarray(start_ijk, dtype=float)
+    r = np.arange(-radius_vox, radius_vox + 1)
+    base = np.round(c0).astype(int)
+    ii, jj, kk = np.meshgrid(base[0] + r, base[1] + r, base[2] + r, indexing="ij")
+    pts = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1).astype(float)
+    g = ndimage.map_coordinates(contrast, (pts - offs[::-1])[:, ::-1].T, order=1, mode="constant", cval=0.0)
+    keep = g > 0.05 * g.max() if g.max() > 0 else np.ones(len(g), bool)
+    pts, g = pts[keep], g[keep]
+    scale = float(g.sum()) or 1.0
+
+    def cost(c):
+        gm = ndimage.map_coordinates(contrast, ((2.0 * c - pts) - offs[::-1])[:, ::-1].T, order=1,
+                                     mode="constant", cval=0.0)
+        return float(np.abs(g - gm).sum()) / scale
+
+    res = optimize.minimize(cost, c0, method="Nelder-Mead",
+                            options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 300,
+                                     "initial_simplex": c0 + 0.3 * np.vstack([np.zeros(3), np.eye(3)])})
+    c = np.asarray(res.x, dtype=float)
+    return c if np.linalg.norm(c - c0) < 1.5 else c0
+
+
 def detect_markers(volume, threshold_hu: float = 2000.0, diameter_mm: float | None = None,
                    volume_range_mm3: tuple[float, float] | None = None, min_sphericity: float = 0.6,
-                   progress=None, cancel=None) -> DetectedMarkers:
+                   symmetric: bool = True, progress=None, cancel=None) -> DetectedMarkers:
     """Detect spherical high-density markers in ``volume`` (a :class:`misen_app.core.volume.Volume`, HU).
 
     ``diameter_mm``: expected marker diameter; accepted partial-volume (effective) volumes are 0.4-2.5x
-    the ball's. Without it, ``volume_range_mm3`` (default 1-4000 mm^3).
+    the ball's. Without it, ``volume_range_mm3`` (default 1-4000 mm^3). ``symmetric``: refine each
+    centroid with the point-symmetric weighting of :func:`_symmetric_centroid` (robust to bone contact).
     """
     from scipy import ndimage
 
@@ -104,6 +137,11 @@ def detect_markers(volume, threshold_hu: float = 2000.0, diameter_mm: float | No
         wv = wts[kk, jj, ii]
         ijk = np.stack([ii + offs[2], jj + offs[1], kk + offs[0]], axis=1).astype(float)
         centre_ijk = (ijk * wv[:, None]).sum(0) / wv.sum()
+        if symmetric:
+            # Box half-width: the expected marker radius in the finest voxels (at least 2 voxels). A box
+            # much larger than the marker takes in surrounding bone and degrades the estimate.
+            rad = 2 if diameter_mm is None else int(max(2, np.ceil(0.5 * diameter_mm / float(spacing.min()) - 1e-6)))
+            centre_ijk = _symmetric_centroid(np.clip(sub - background, 0.0, None), offs, centre_ijk, rad)
         centre = volume.voxel_to_lps_points(centre_ijk)[0]
         # Size: partial-volume (effective) volume, each voxel counted by its fraction of the peak contrast.
         vol = float(np.clip(wv / max(peak - background, 1e-6), 0.0, 1.0).sum() * voxel_mm3)
