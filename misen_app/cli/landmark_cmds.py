@@ -26,6 +26,9 @@ def register(sub, bench) -> None:
     b.add_argument("--seed", type=int, default=0, help="seed of the case parameters")
     b.add_argument("--rows", type=int, default=None,
                    help="rows = columns of every phantom (default: 512 at 0.5 mm, scaled to the FOV)")
+    b.add_argument("--timing", action="store_true",
+                   help="instead: one 512x512x300 phantom at 0.5 mm, time per step and peak memory of the "
+                        "pipeline (own process), against the named alternative of a native-resolution mesh")
     b.add_argument("--json", action="store_true", help="machine-readable output")
     b.set_defaults(func=_bench)
 
@@ -80,7 +83,70 @@ def bench_cases(n: int, seed: int = 0, rows: int | None = None) -> list[dict]:
     return out
 
 
+_TIMING_CHILD = """
+import json, resource, sys, time
+import numpy as np
+from misen_app.core.volume import Volume
+import misen_app.core.landmarks.pipeline as PL
+arr = np.load(sys.argv[1], mmap_mode="r")
+m = np.load(sys.argv[2])
+grid = float(sys.argv[3])
+vol = Volume(array=np.ascontiguousarray(arr), voxel_to_lps=m)
+PL.MESH_GRID_MM = grid
+t0 = time.perf_counter()
+res = PL.localize_landmarks(vol, keep_mesh=False)
+wall = time.perf_counter() - t0
+print(json.dumps({"wall_s": wall, "timings_s": res.timings_s, "found": sorted(res.landmarks),
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+"""
+
+
+def _timing(args: argparse.Namespace) -> int:
+    """512x512x300 at 0.5 mm. The pipeline runs in a fresh process per variant so the peak memory is its
+    own (not the phantom generator's); module imports are outside the timed call."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from misen_app.cli._output import emit
+    from misen_app.phantoms.head import HeadPhantomParams, generate_head_phantom
+
+    ph = generate_head_phantom(HeadPhantomParams(seed=1, spacing_mm=0.5, rows=512, columns=512, n_slices=300,
+                                                 yaw_deg=12.0, pitch_deg=-6.0, roll_deg=4.0, noise_hu=8.0))
+    out = {"shape": list(ph.volume.shape), "spacing_mm": ph.volume.spacing.tolist()}
+    with tempfile.TemporaryDirectory() as tmp:
+        a, m = Path(tmp) / "hu.npy", Path(tmp) / "m.npy"
+        np.save(a, ph.volume.array.astype(np.float32))
+        np.save(m, ph.volume.voxel_to_lps)
+        del ph
+        for label, grid in (("ours (1 mm mesh grid)", 1.0), ("alternative: native 0.5 mm mesh", 0.5)):
+            r = subprocess.run([sys.executable, "-c", _TIMING_CHILD, str(a), str(m), str(grid)], capture_output=True,
+                               text=True, check=True)
+            out[label] = json.loads(r.stdout.strip().splitlines()[-1])
+    ours, alt = out["ours (1 mm mesh grid)"], out["alternative: native 0.5 mm mesh"]
+    out["speedup_vs_alternative"] = alt["wall_s"] / ours["wall_s"]
+    out["targets"] = {"wall_s": 10.0, "peak_rss_mb": 4096.0}
+
+    def text() -> str:
+        lines = [f"volume {out['shape']} (slices, rows, columns) at {out['spacing_mm']} mm"]
+        for label in ("ours (1 mm mesh grid)", "alternative: native 0.5 mm mesh"):
+            r = out[label]
+            lines.append(f"{label:34s} {r['wall_s']:6.2f} s  peak {r['peak_rss_mb']:6.0f} MB  found {len(r['found'])}/4")
+            lines.append("    " + ", ".join(f"{k} {v:.2f}" for k, v in r["timings_s"].items()))
+        lines.append(f"speed-up vs the alternative: {out['speedup_vs_alternative']:.2f}x; targets < 10 s, < 4096 MB")
+        return "\n".join(lines)
+
+    emit(args, out, text)
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
+    if getattr(args, "timing", False):
+        return _timing(args)
     import resource
     import time
 
