@@ -37,6 +37,8 @@ OTHER_RGB = (0.3, 0.8, 1.0)
 
 def _spin(lo=-2000.0, hi=2000.0, dec=1, step=0.5) -> QtWidgets.QDoubleSpinBox:
     s = QtWidgets.QDoubleSpinBox()
+    s.setMinimumWidth(60)
+    s.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
     s.setRange(lo, hi)
     s.setDecimals(dec)
     s.setSingleStep(step)
@@ -78,6 +80,7 @@ class PlanningPanel(QtWidgets.QWidget):
         outer.setContentsMargins(4, 4, 4, 4)
         scroll = QtWidgets.QScrollArea()
         scroll.setWidgetResizable(True)
+        scroll.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         body = QtWidgets.QWidget()
         lay = QtWidgets.QVBoxLayout(body)
         scroll.setWidget(body)
@@ -85,7 +88,8 @@ class PlanningPanel(QtWidgets.QWidget):
 
         # recovery banner
         self.recovery_box = QtWidgets.QFrame()
-        self.recovery_box.setStyleSheet("QFrame { background: #fff3c4; border: 1px solid #d9b200; }")
+        self.recovery_box.setObjectName("recovery")
+        self.recovery_box.setStyleSheet("QFrame#recovery { background: #fff3c4; border: 1px solid #d9b200; }")
         rb = QtWidgets.QHBoxLayout(self.recovery_box)
         self.recovery_label = QtWidgets.QLabel("")
         self.recovery_label.setWordWrap(True)
@@ -143,10 +147,12 @@ class PlanningPanel(QtWidgets.QWidget):
             for c, s in enumerate(self.spins[key]):
                 form.addWidget(s, r, 1 + c)
                 s.valueChanged.connect(lambda _v, k=key: self._on_spin(k))
-        self.btn_set_entry = QtWidgets.QPushButton("Set entry from cursor")
-        self.btn_set_target = QtWidgets.QPushButton("Set target from cursor")
+        self.btn_set_entry = QtWidgets.QPushButton("Entry = cursor")
+        self.btn_set_target = QtWidgets.QPushButton("Target = cursor")
         form.addWidget(self.btn_set_entry, 2, 0, 1, 2)
         form.addWidget(self.btn_set_target, 2, 2, 1, 2)
+        self.btn_set_entry.setToolTip("Set the selected trajectory's entry to the cursor (click in any view)")
+        self.btn_set_target.setToolTip("Set the selected trajectory's target to the cursor (click in any view)")
         self.btn_set_entry.clicked.connect(lambda: self.set_point_from_cursor("entry"))
         self.btn_set_target.clicked.connect(lambda: self.set_point_from_cursor("target"))
         form.addWidget(QtWidgets.QLabel("Diameter (mm)"), 3, 0, 1, 2)
@@ -156,11 +162,20 @@ class PlanningPanel(QtWidgets.QWidget):
         form.addWidget(self.diameter, 3, 2, 1, 2)
         lay.addWidget(g)
 
+        # numbers
+        self.numbers = QtWidgets.QLabel("No trajectory.")
+        self.numbers.setObjectName("planning_numbers")
+        self.numbers.setWordWrap(True)
+        self.numbers.setTextFormat(QtCore.Qt.TextFormat.RichText)
+        self.numbers.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        lay.addWidget(self.numbers)
+
         # safety
         g = QtWidgets.QGroupBox("Safety")
         sl = QtWidgets.QGridLayout(g)
         self.crit_mode = QtWidgets.QComboBox()
         self.crit_mode.addItems(["No critical structures", "Threshold (contrast vessels)", "Phantom vessel labels"])
+        self.crit_mode.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
         self.crit_hu = _spin(-1000, 3000, 0, 10)
         self.crit_hu.setValue(150)
         self.margin = _spin(0, 50, 1, 0.5)
@@ -170,8 +185,9 @@ class PlanningPanel(QtWidgets.QWidget):
         sl.addWidget(self.crit_hu, 1, 1, 1, 2)
         sl.addWidget(QtWidgets.QLabel("Margin mm"), 2, 0)
         sl.addWidget(self.margin, 2, 1, 1, 2)
-        self.btn_suture = QtWidgets.QPushButton("Add coronal-suture point at cursor")
+        self.btn_suture = QtWidgets.QPushButton("Suture point = cursor")
         self.btn_clear_suture = QtWidgets.QPushButton("Clear suture")
+        self.btn_suture.setToolTip("Mark a point of the coronal suture (motor strip check: entry >= 10 mm anterior)")
         sl.addWidget(self.btn_suture, 3, 0, 1, 2)
         sl.addWidget(self.btn_clear_suture, 3, 2)
         self.crit_mode.currentIndexChanged.connect(lambda _i: self.update_critical())
@@ -223,13 +239,6 @@ class PlanningPanel(QtWidgets.QWidget):
         self.btn_send.clicked.connect(self.send_to_robot)
         lay.addWidget(g)
 
-        # numbers
-        self.numbers = QtWidgets.QLabel("No trajectory.")
-        self.numbers.setObjectName("planning_numbers")
-        self.numbers.setWordWrap(True)
-        self.numbers.setTextFormat(QtCore.Qt.TextFormat.RichText)
-        self.numbers.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
-        lay.addWidget(self.numbers)
         lay.addStretch(1)
         self._set_enabled()
 
@@ -483,7 +492,7 @@ class PlanningPanel(QtWidgets.QWidget):
         if t is None or vol is None:
             self.last_report = None
             self.numbers.setText("No trajectory. Click in a view to place the cursor, then "
-                                 "<b>Set target from cursor</b> / <b>Set entry from cursor</b>.")
+                                 "<b>Target = cursor</b> / <b>Entry = cursor</b>.")
             return
         reg = None
         try:
@@ -502,7 +511,7 @@ class PlanningPanel(QtWidgets.QWidget):
             return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{d}f} {unit}"
 
         rows = [("Length", f(r["length_mm"])),
-                ("Direction", ", ".join(f"{v:+.3f}" for v in r["direction"])),
+                ("Direction", " ".join(f"{v:+.2f}" for v in r["direction"])),
                 ("Angle to axial plane", f(r["angles_deg"]["axial"], "deg")),
                 ("Angle to mid-sagittal plane", f(r["angles_deg"]["midsagittal"], "deg")),
                 ("Planes from", "landmarks" if r["angle_reference"] == "landmarks" else "volume axes"),
@@ -511,13 +520,13 @@ class PlanningPanel(QtWidgets.QWidget):
                 ("Skull thickness", f(r["skull_thickness_mm"])),
                 ("Instrument diameter", f(r["diameter_mm"]))]
         if r.get("min_distance_to_critical_mm") is not None:
-            rows.append(("Min. distance to critical", f(r["min_distance_to_critical_mm"]) +
-                         f" at {r['min_distance_at_mm']:.0f} mm"))
+            rows.append(("Min. distance to critical", f(r["min_distance_to_critical_mm"])))
+            rows.append(("  ... at depth from entry", f(r["min_distance_at_mm"], "mm", 0)))
         if r.get("entry_anterior_to_coronal_suture_mm") is not None:
             rows.append(("Entry anterior to suture", f(r["entry_anterior_to_coronal_suture_mm"])))
         if r.get("entry_patient") is not None:
-            rows.append(("Entry (patient)", ", ".join(f"{v:.1f}" for v in r["entry_patient"])))
-            rows.append(("Target (patient)", ", ".join(f"{v:.1f}" for v in r["target_patient"])))
+            rows.append(("Entry (patient)", " ".join(f"{v:.1f}" for v in r["entry_patient"])))
+            rows.append(("Target (patient)", " ".join(f"{v:.1f}" for v in r["target_patient"])))
             rows.append(("Predicted TRE at target", f(r.get("predicted_tre_at_target_mm"), "mm", 2)))
             rows.append(("Max. predicted TRE on path", f(r.get("max_predicted_tre_along_path_mm"), "mm", 2)))
         body = "".join(f"<tr><td>{html.escape(k)}</td><td align='right'><b>{html.escape(v)}</b></td></tr>"
