@@ -15,7 +15,11 @@ Departures:
 - A cluster must look like a palpebral fissure: at least ``MIN_FISSURE_MM`` wide and no taller than
   wide (``FISSURE_ASPECT``); the vertical valley beside the nose passes the curvature test too and
   would otherwise win on length.
-- Sub-vertex refinement and ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
+- Final step (``recess_bottom``): the medial canthus lies at the bottom of the recess where the lids
+  meet, medial to the eye; the thresholded cluster's medial tip usually sits on the recess's front
+  wall (2-4 mm anterior on the head phantom). We move to the skin vertex within ``RECESS_MM`` that is
+  deepest along the local face normal (mean over ``FACE_NORMAL_MM``).
+- Ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
   the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
 """
 
@@ -30,6 +34,8 @@ from misen_app.core.landmarks.skeleton import curve_skeleton
 MIN_FISSURE_MM = 8.0
 FISSURE_ASPECT = 0.9
 TIP_BAND_MM = 1.5
+RECESS_MM = 5.0
+FACE_NORMAL_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -111,9 +117,35 @@ def medial_tip(points_lps: np.ndarray, mean_curv: np.ndarray, ids: np.ndarray, t
     return pos, int(ids[i0]), spread
 
 
-def pick_canthus(clusters, points_lps: np.ndarray, mean_curv: np.ndarray, to_head) -> CanthusPick:
+def recess_bottom(points_lps: np.ndarray, normals: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """The bottom of the medial canthal recess near ``start``: the skin vertex within ``RECESS_MM``
+    that lies deepest along the face's local outward direction (the mean normal over
+    ``FACE_NORMAL_MM``). Frame-free (pitch does not matter). Returns (position, vertex, depth moved mm)."""
+    d = np.linalg.norm(points_lps - start, axis=1)
+    face = d <= FACE_NORMAL_MM
+    n = normals[face].mean(axis=0)
+    norm = float(np.linalg.norm(n))
+    near = np.flatnonzero(d <= RECESS_MM)
+    if norm < 1e-6 or near.size == 0:
+        i = int(np.argmin(d))
+        return points_lps[i].copy(), i, 0.0
+    n /= norm
+    depth = (points_lps[near] - start) @ n
+    i = int(near[int(np.argmin(depth))])
+    if d[i] > 0.8 * RECESS_MM:
+        # the deepest point is at the edge of the search ball: the surface keeps descending (a long
+        # crease, not a recess), so there is no bottom here; keep the cluster's medial tip
+        j = int(np.argmin(d))
+        return points_lps[j].copy(), j, 0.0
+    return points_lps[i].copy(), i, float(-depth.min())
+
+
+def pick_canthus(clusters, points_lps: np.ndarray, mean_curv: np.ndarray, to_head,
+                 normals: np.ndarray | None = None) -> CanthusPick:
     c, skel, rule, reason = choose_eye_cluster(clusters, points_lps, to_head)
     if c is None:
         return CanthusPick(False, None, None, 0, -1, 0.0, rule, reason, 0.0)
     pos, vid, spread = medial_tip(points_lps, mean_curv, c.vertex_ids, to_head)
+    if normals is not None:
+        pos, vid, _moved = recess_bottom(points_lps, normals, pos)
     return CanthusPick(True, pos, vid, c.size, skel.n_branch_points, skel.length_mm, rule, reason, spread)

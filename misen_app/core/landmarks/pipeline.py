@@ -298,7 +298,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
         mask = cand.canthus_candidates(curv, t_mean)
         cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
-        picks = {side: pick_canthus(eye_clusters(cl, side), pts, curv.mean, frame.to_head)
+        picks = {side: pick_canthus(eye_clusters(cl, side), pts, curv.mean, frame.to_head, curv.normals)
                  for side in ("right", "left")}
         checks = []
         if picks["right"].found and picks["left"].found:
