@@ -71,7 +71,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
     )
 
 
-EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (0.45, 0.45)}
+EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (1.6, 1.6)}
 
 
 class HeadModel:
@@ -160,7 +160,9 @@ class HeadModel:
         lower = centre - F32(hl) * np.power(base, 1.0)
         d = np.maximum(v - upper, lower - v)
         d = np.maximum(d, (np.abs(F32(2.0) * u - (um + ul)) - (ul - um)) * F32(0.5))
-        radial = np.maximum(F32(self.R_eye - 0.4) - r, r - F32(self.R_lid + 3.0))
+        # closed lids meet in a shallow crease (a CT-resolvable groove), open ones show the globe
+        floor = self.R_lid - 0.7 if self.a.eyes == "closed" else self.R_eye - 0.4
+        radial = np.maximum(F32(floor) - r, r - F32(self.R_lid + 3.0))
         return np.maximum(d, radial)
 
     @staticmethod
@@ -185,7 +187,7 @@ class HeadModel:
             X, Y, Z = ax[i], y[i], z[i]
             g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex, ey - 9, ez), (15, 11, 11)), 8)
             g = S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_lid), 6.0)
-            g = S.smax(g, -self._fissure(X, Y, Z), 0.9)
+            g = S.smax(g, -self._fissure(X, Y, Z), 1.6 if a.eyes == "closed" else 0.9)
             return S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_eye), 0.8)
 
         m = (np.abs(ax - F32(ex)) < 30) & (np.abs(y - F32(ey - 8)) < 28) & (np.abs(z - F32(ez)) < 28)

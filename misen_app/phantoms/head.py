@@ -222,7 +222,7 @@ def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
     ex, ey, ez = model.eye_c
     th = model.theta_m
     el = 0.0
-    r = 0.5 * (model.R_eye + model.R_lid)
+    r = model.R_lid + 0.3 if model.a.eyes == "closed" else 0.5 * (model.R_eye + model.R_lid)
     d = np.array([-np.sin(th) * np.cos(el), -np.cos(th) * np.cos(el), np.sin(el)])
     mc_left = project_to_surface(skin, np.array([ex, ey, ez]) + r * d)[0]
     # tragus apex: the most lateral point of the tragus eminence

@@ -11,9 +11,11 @@ later layer overrides an earlier one where it is present. Rasterising into a sca
    later layer has a boundary ("mixed" blocks, a few percent of the volume) are evaluated per voxel.
 3. Partial volume: per voxel the occupancy of a layer is the fraction of the voxel's box inside the
    surface, approximated analytically from the signed distance: ``o = clip(1/2 - f / w, 0, 1)`` with
-   ``w`` the extent of the voxel box along the surface normal times ``ramp`` (1.5: a slightly wider
-   edge, like a CT's point spread, avoids terracing of isosurfaces; ``w = ramp * spacing`` for isotropic
-   voxels, from the field's finite-difference gradient for anisotropic ones). A layer blends
+   ``w`` the extent of the voxel box along the surface normal times ``ramp`` (2: a slightly wider
+   edge, like a CT's point spread, avoids terracing of isosurfaces). ``w`` comes from the field's
+   finite-difference gradient per voxel, ``w = ramp * |(h_i df/di, h_j df/dj, h_k df/dk)|``, which
+   also normalises CSG results that are distance *bounds* with ``|grad f| != 1`` (subtractions, blends),
+   so ``f / |grad f|`` acts as the distance (``normalise_gradient=False``: ``w = ramp * spacing``). A layer blends
    ``v <- v + o (hu - v)``; the label is the layer's wherever ``o >= 1/2``.
    Alternatively ``supersampling = n`` averages hard occupancies at ``n^3`` sub-voxel points (the
    slow reference path used by ``misen bench phantom``).
@@ -101,6 +103,7 @@ def _block_centre_values(fields, layers, used_fields, A, B, nb, h, lipschitz, pa
 def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head: np.ndarray,
               shape_kji: tuple[int, int, int], *, background_hu: float = -1000.0, background_label: int = 0,
               block: int = 8, supersampling: int = 1, lipschitz: float = 1.15, ramp: float = 2.0,
+              normalise_gradient: bool = True,
               progress: ProgressFn | None = None, cancel: CancelToken | None = None,
               ) -> tuple[np.ndarray, np.ndarray, RasterStats]:
     """Rasterise ``layers`` into a ``shape_kji`` float32 HU array and a uint8 label array.
@@ -211,7 +214,7 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
                     field_seconds[ly.field] += _time.perf_counter() - t_f
                     done_work += len(cb) * nvox
                     report(progress, 0.05 + 0.9 * done_work / total_work, f"evaluating {ly.field}")
-                if ss == 1 and anisotropic:
+                if ss == 1 and (anisotropic or normalise_gradient):
                     v4 = vals.reshape(-1, B, B, B)
                     gk, gj, gi = np.gradient(v4, axis=(1, 2, 3))
                     w = np.sqrt(gk * gk + gj * gj + gi * gi).reshape(len(fb), nvox) * np.float32(ramp)

@@ -38,7 +38,15 @@ def _normal(ph, p, h=0.05):
     return g / np.linalg.norm(g)
 
 
-@pytest.mark.parametrize("fixture", ["head", "posed_head"])
+@pytest.fixture(scope="session")
+def fine_posed_closed():
+    """Default 0.5 mm voxels, eyes closed, oblique pose; a slab around the landmarks keeps it small."""
+    return generate_head_phantom(HeadPhantomParams(spacing_mm=0.5, rows=336, columns=336, noise_hu=0.0,
+                                                   eyes="closed", yaw_deg=-30.0, roll_deg=-15.0, pitch_deg=8.0,
+                                                   scan_range=(-22.0, 38.0), headrest=False, vessels=False))
+
+
+@pytest.mark.parametrize("fixture", ["head", "posed_head", "fine_posed_closed"])
 def test_landmarks_on_skin_isosurface(fixture, request):
     ph = request.getfixturevalue(fixture)
     for name in LANDMARK_NAMES:

@@ -34,7 +34,7 @@ def test_markers_at_table_positions(skull):
         kji = np.array(ndimage.center_of_mass(w)) + np.array([c[2] - 3, c[1] - 3, c[0] - 3])
         got = v.voxel_to_lps_points(kji[::-1])[0]
         assert np.linalg.norm(got - p) < 0.1          # < 0.15 voxel
-        assert 4 / 3 * np.pi * 0.75 < w.sum() * 0.75 ** 3 < 4 / 3 * np.pi * 1.25   # a ~2 mm sphere
+        assert 4 / 3 * np.pi * 0.75 < w.sum() * 0.75 ** 3 < 4 / 3 * np.pi * 1.4    # a ~2 mm sphere (edge-blurred)
 
 
 def test_markers_touch_bone_or_post(skull):
