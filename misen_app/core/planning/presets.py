@@ -157,6 +157,19 @@ def _walk(points: np.ndarray, start_index: float, distance_mm: float) -> np.ndar
     return np.array([np.interp(target, s, points[:, c]) for c in range(3)])
 
 
+def _smooth_radial(centre: np.ndarray, dirs: np.ndarray, points: np.ndarray, sigma_samples: float = 3.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth a ray-cast curve by smoothing its radius along the rays (Gaussian, ``sigma_samples``):
+    image noise jitters each crossing by a few tenths of a mm, which would lengthen the arc by several
+    per cent if summed raw. Returns (points, ray mask) for the rays that hit the skin."""
+    from scipy.ndimage import gaussian_filter1d
+
+    ok = np.all(np.isfinite(points), axis=1)
+    r = np.linalg.norm(points[ok] - centre, axis=1)
+    r = gaussian_filter1d(r, sigma_samples, mode="nearest") if len(r) > 3 else r
+    return centre + dirs[ok] * r[:, None], ok
+
+
 def _smooth_curve(points: np.ndarray, window: int = 5) -> np.ndarray:
     ok = np.all(np.isfinite(points), axis=1)
     pts = points[ok]
@@ -181,11 +194,10 @@ def midline_skin_profile(volume: Volume, frame: HeadFrame, centre_height_mm: flo
     ang = np.arange(-60.0, 200.0 + step_deg, step_deg)
     t = np.radians(ang)
     dirs = np.cos(t)[:, None] * frame.anterior + np.sin(t)[:, None] * frame.superior
-    pts = _cast_skin(volume, centre, dirs)
-    ok = np.all(np.isfinite(pts), axis=1)
+    pts, ok = _smooth_radial(centre, dirs, _cast_skin(volume, centre, dirs))
     if ok.sum() < 50:
         raise PresetError("no skin found along the midline (is this a head CT?)")
-    return MidlineProfile(centre, ang[ok], _smooth_curve(pts))
+    return MidlineProfile(centre, ang[ok], pts)
 
 
 @dataclass(frozen=True)
@@ -460,7 +472,7 @@ def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterio
     lat_axis = frame.left if side == "left" else -frame.left
     phi = np.radians(np.arange(0.0, 70.0, 0.25))
     dirs = np.cos(phi)[:, None] * frame.superior + np.sin(phi)[:, None] * lat_axis
-    pts = _smooth_curve(_cast_skin(volume, c2, dirs))
+    pts, _ = _smooth_radial(c2, dirs, _cast_skin(volume, c2, dirs))
     pts = np.vstack([mid, pts[1:]]) if len(pts) else pts
     entry = _walk(pts, 0.0, lateral_mm)
     return entry, mid, nas, prof
