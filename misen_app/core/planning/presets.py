@@ -170,16 +170,6 @@ def _smooth_radial(centre: np.ndarray, dirs: np.ndarray, points: np.ndarray, sig
     return centre + dirs[ok] * r[:, None], ok
 
 
-def _smooth_curve(points: np.ndarray, window: int = 5) -> np.ndarray:
-    ok = np.all(np.isfinite(points), axis=1)
-    pts = points[ok]
-    if len(pts) < window:
-        return pts
-    from scipy.ndimage import uniform_filter1d
-
-    return uniform_filter1d(pts, size=window, axis=0, mode="nearest")
-
-
 @dataclass(frozen=True)
 class MidlineProfile:
     centre_lps: np.ndarray
