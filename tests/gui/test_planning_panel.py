@@ -145,7 +145,13 @@ def test_vessel_trajectory_flagged(panel, window, head, qtbot):
     assert panel.last_report["min_distance_to_critical_mm"] < 0
 
 
-def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
+def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head, monkeypatch):
+    import misen_app.core.landmarks as lmk
+
+    def no_finder(*a, **k):
+        raise lmk.LandmarkError("no canthus found")
+
+    monkeypatch.setattr(lmk, "localize_landmarks", no_finder)  # the synthetic head has no face
     panel.run_kocher("right")
     assert window.wait_for_jobs(120)
     t = panel.current_trajectory()

@@ -552,28 +552,42 @@ class PlanningPanel(QtWidgets.QWidget):
         lm = self._landmarks()
         if all(k in lm for k in ("right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus")):
             return lm, "validated landmarks"
-        gt = self.case.extras.get("ground_truth") or {}
-        if gt.get("landmarks"):
-            return ({k: np.asarray(v, float) for k, v in gt["landmarks"].items()},
-                    "phantom ground-truth landmarks (no validated landmarks: validate them in the Landmarks panel)")
         return {}, ""
 
     def run_kocher(self, side: str) -> None:
+        """Kocher preset from the validated landmarks; without them the landmark finder runs first (its
+        result is not validated: said in the note), and on a phantom whose finder fails, the phantom's
+        ground-truth landmarks are used (said in the note)."""
         vol = self.case.volume
         if vol is None:
             return
         lm, source = self._kocher_landmarks()
-        if not lm:
-            self.window.notify("Kocher preset needs the canthi and tragi: validate the landmarks first", "warning")
-            return
-        from misen_app.core.planning.presets import propose_kocher
+        gt = self.case.extras.get("ground_truth") or {}
+        truth = {k: np.asarray(v, float) for k, v in (gt.get("landmarks") or {}).items()}
+        from misen_app.core.planning.presets import PresetError, propose_kocher
 
         diameter = self.diameter.value()
 
         def fn(progress, cancel):
-            return propose_kocher(vol, lm, side=side, diameter_mm=diameter, progress=progress, cancel=cancel)
+            use, src = lm, source
+            if not use:
+                try:
+                    from misen_app.core.landmarks import localize_landmarks
 
-        def done(prop):
+                    res = localize_landmarks(vol, cancel=cancel)
+                    found = {k: np.asarray(v.position_lps, float) for k, v in res.landmarks.items()}
+                    if len(found) == 4:
+                        use, src = found, "automatic landmark finder (not validated: check them in the Landmarks panel)"
+                except Exception as exc:  # noqa: BLE001 - fall back to the phantom truth below, say so
+                    log.info("landmark finder failed for the Kocher preset: %s", exc)
+            if not use and truth:
+                use, src = truth, "phantom ground-truth landmarks (the finder did not find all four)"
+            if not use:
+                raise PresetError("Kocher preset needs the canthi and tragi: find and validate the landmarks first")
+            return propose_kocher(vol, use, side=side, diameter_mm=diameter, progress=progress, cancel=cancel), use, src
+
+        def done(result):
+            prop, used, src = result
             plan = self.ensure_plan()
             t = prop.trajectory.copy(name=plan.unique_name(prop.trajectory.name))
             plan.add(t)
@@ -582,9 +596,9 @@ class PlanningPanel(QtWidgets.QWidget):
             if not plan.landmarks:
                 from misen_app.core.planning.plan_file import PlanLandmark
 
-                status = "validated" if source == "validated landmarks" else "phantom truth"
-                plan.landmarks = [PlanLandmark(k, np.asarray(v, float), status) for k, v in lm.items()]
-            self.preset_note.setText(f"{t.name}: landmarks from {source}. " + " ".join(prop.warnings))
+                status = "validated" if src == "validated landmarks" else ("auto" if "finder" in src else "phantom truth")
+                plan.landmarks = [PlanLandmark(k, np.asarray(v, float), status) for k, v in used.items()]
+            self.preset_note.setText(f"{t.name}: landmarks from {src}. " + " ".join(prop.warnings))
             self._changed()
 
         self.window.run_job(f"Kocher's point ({side})", fn, done)
