@@ -2,16 +2,18 @@
 
 Head frame (from the four facial landmarks of thesis chapter 4: medial canthi and tragi): the left axis
 is the mean of the tragus-to-tragus and canthus-to-canthus directions (right -> left), the anterior axis
-the tragi midpoint -> canthi midpoint direction made orthogonal to it, superior = left x posterior. The
-mid-sagittal plane passes through the centroid of the four landmarks with the left axis as normal.
+the tragi midpoint -> canthi midpoint direction made orthogonal to it and tilted down by
+:data:`CANTHOMEATAL_PITCH_DEG` (15 deg, toward the Frankfort horizontal), superior = left x posterior.
+The mid-sagittal plane passes through the centroid of the four landmarks with the left axis as normal.
 
 Midline skin curve: rays are cast in the mid-sagittal plane from a centre inside the cranium (the tragi
 midpoint raised by ``centre_height_mm``) every 0.5 deg from below the face round the vertex to the occiput;
 on each ray the skin is the outermost crossing of -400 HU (marching inward from outside, trilinear
-samples every 0.5 mm). The nasion is the deepest (most posterior) point of this profile in the window
-from 10 mm below to 30 mm above the canthi (the soft-tissue concavity between forehead and nose); if
-the profile has no concavity there (a face without a nose) the profile point at the height of the
-canthi is used and a warning says so.
+samples every 0.5 mm), the radii smoothed along the rays (noise would lengthen the arc). The nasion is
+the most posterior point of this profile along the frame's anterior axis, from 8 mm below to 30 mm
+above the canthi (the soft-tissue concavity between forehead and nose); a warning says when that
+concavity is shallower than 1 mm (then the nasion, and Kocher's point, are uncertain along the profile).
+A user-placed nasion can replace the estimate.
 
 Kocher's point (thesis 2.3.1.1 footnote 13: "2-4 cm lateral to the midline and 11 cm posterior to the
 nasion"): ``posterior_mm`` (110) of arc length along the midline skin curve from the nasion, then
@@ -20,13 +22,13 @@ nasion"): ``posterior_mm`` (110) of arc length along the midline skin curve from
 
 Target, the ipsilateral foramen of Monro (:func:`estimate_foramen_of_monro`): the ventricles are segmented
 as CSF (smoothed HU in -30..20 HU: CSF ~5 HU, brain 25-40 HU, fat -100 HU) at least 25 mm below the
-skin and away from air and bone (:func:`segment_ventricles`), the components that reach within 10 mm of the midline
-and hold >= 1 mL (plus midline components >= 0.2 mL: the third ventricle). The foramina connect each lateral ventricle with the midline third ventricle, so the
-estimate per side is the middle of the shortest CSF path (geodesic distance inside the ventricle mask,
+skin and away from air and bone (:func:`segment_ventricles`), the components that reach within 10 mm
+of the midline and hold >= 1 mL (plus midline components >= 0.2 mL: the third ventricle). The foramina
+connect each lateral ventricle with the midline third ventricle, so the estimate per side is the middle of the shortest CSF path (geodesic distance inside the ventricle mask,
 ``skimage.graph.MCP_Geometric``) from the midline voxels (|lateral| < 1.5 mm) to the core of that side's
 lateral ventricle (>= 3 mm inside its wall, > 4 mm lateral). When no midline third ventricle is seen
 (slit ventricles) it falls back to the lateral ventricle's voxel nearest the midline in its anterior
-third, and says so. Accuracy on the head phantom is measured in ``tests/unit/test_planning_presets.py``.
+third, and says so. Accuracy on the head phantom: ``tests/unit/test_planning_phantom.py`` (1.5-2.7 mm).
 
 Haematoma (:func:`propose_haematoma`): seeded region growing of voxels whose smoothed value is within
 ``hu_range`` (+40..+90 HU, fresh blood) and at least 2 mm from bone (the partial-volume rim of the
