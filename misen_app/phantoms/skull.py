@@ -149,10 +149,10 @@ class SkullModel:
         dx = x - F32(mx)
         # frontal-maxillary block under the orbits and nose
         block = S.ellipsoid(dx, y, z, (0.0, cy + 24.0, cz - 22.0), (30.0, 24.0, 26.0))
-        zyg = S.ellipsoid(np.abs(dx), y, z, (self.ic / 2 + 33.0, cy + 22.0, cz - 12.0), (10.0, 18.0, 9.0))
+        zyg = S.ellipsoid(np.abs(dx), y, z, (self.ic / 2 + 31.0, cy + 20.0, cz - 12.0), (8.0, 15.0, 8.0))
         arch = S.capsule(np.abs(dx), y, z, (self.ic / 2 + 38.0, cy + 30.0, cz - 12.0),
                          (self.half_bitragal - 8.0, -8.0, -4.0), 3.5)
-        return S.smin(S.smin(block, zyg, 6.0), arch, 3.0)
+        return S.smin(S.smin(block, zyg, 9.0), arch, 3.0)
 
     def _cavities(self, x, y, z):
         cy, cz, mx = self.canthus_y, self.canthus_z, self.mid_x
