@@ -51,6 +51,10 @@ class RegistrationAnalysis:
             "rotation": r.rotation.tolist(),
             "translation": r.translation.tolist(),
             "fiducials": list(r.ids),
+            # Fiducial positions in both frames, so the document alone carries a usable registration
+            # (``misen plan check --registration`` predicts TRE from ``fiducials_ct`` and the FLE).
+            "fiducials_ct": r.moving_points.tolist(),
+            "fiducials_patient": r.fixed_points.tolist(),
             "weights": {i: float(w) for i, w in zip(r.ids, r.weights)},
             "fre": {"per_fiducial": r.fre_by_id(), "rms": r.fre_rms_mm, "mean": r.fre_mean_mm,
                     "weighted": r.fre_weighted_mm},
