@@ -148,11 +148,17 @@ class SkullModel:
         cy, cz, mx = self.canthus_y, self.canthus_z, self.mid_x
         dx = x - F32(mx)
         # frontal-maxillary block under the orbits and nose
-        block = S.ellipsoid(dx, y, z, (0.0, cy + 24.0, cz - 22.0), (30.0, 24.0, 26.0))
-        zyg = S.ellipsoid(np.abs(dx), y, z, (self.ic / 2 + 31.0, cy + 20.0, cz - 12.0), (8.0, 15.0, 8.0))
-        arch = S.capsule(np.abs(dx), y, z, (self.ic / 2 + 38.0, cy + 30.0, cz - 12.0),
-                         (self.half_bitragal - 8.0, -8.0, -4.0), 3.5)
-        return S.smin(S.smin(block, zyg, 9.0), arch, 3.0)
+        block = S.ellipsoid(dx, y, z, (0.0, cy + 30.0, cz - 26.0), (30.0, 23.0, 24.0))
+        f = block
+        # zygomatic bones and lateral orbital rims, placed under the lateral-rim markers 2 and 5
+        for mid, sx in ((2, -1.0), (5, 1.0)):
+            mp = self.mk.get(mid, np.array([sx * (self.ic / 2 + 40.0), cy + 14.0, cz + 2.0]))
+            zc = np.array([mp[0] - sx * 6.0, mp[1] + 8.0, mp[2] - 6.0])
+            zyg = S.ellipsoid(x, y, z, zc, (8.0, 12.0, 10.0))
+            rim = S.capsule(x, y, z, zc, (zc[0] - sx * 4.0, zc[1] + 4.0, zc[2] + 26.0), 5.0, 7.0)
+            arch = S.capsule(x, y, z, zc + [0.0, 6.0, -4.0], (sx * (self.half_bitragal - 8.0), -8.0, -4.0), 3.5)
+            f = S.smin(S.smin(S.smin(f, zyg, 8.0), rim, 5.0), arch, 3.0)
+        return f
 
     def _cavities(self, x, y, z):
         cy, cz, mx = self.canthus_y, self.canthus_z, self.mid_x
