@@ -19,6 +19,8 @@ Departures:
   meet, medial to the eye; the thresholded cluster's medial tip usually sits on the recess's front
   wall (2-4 mm anterior on the head phantom). We move to the skin vertex within ``RECESS_MM`` that is
   deepest along the local face normal (mean over ``FACE_NORMAL_MM``).
+- Then (``refine_corner``, run by ``pipeline``) to the sharpest concave point within
+  ``CORNER_SEARCH_MM`` at a fine curvature scale: the pit where the lid margins meet.
 - Ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
   the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
 """
@@ -34,6 +36,9 @@ from misen_app.core.landmarks.skeleton import curve_skeleton
 MIN_FISSURE_MM = 8.0
 FISSURE_ASPECT = 0.9
 TIP_BAND_MM = 1.5
+CORNER_PATCH_MM = 14.0
+CORNER_RADIUS_MM = 1.2
+CORNER_SEARCH_MM = 4.0
 RECESS_MM = 5.0
 FACE_NORMAL_MM = 10.0
 
@@ -138,6 +143,43 @@ def recess_bottom(points_lps: np.ndarray, normals: np.ndarray, start: np.ndarray
         j = int(np.argmin(d))
         return points_lps[j].copy(), j, 0.0
     return points_lps[i].copy(), i, float(-depth.min())
+
+
+def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Sub-cluster refinement: the sharpest concave point near ``start_lps``.
+
+    Where the lid margins meet, the skin forms a small pit, sharper than the broad medial canthal
+    recess around it. The curvature at the landmarks' scale (1/100 of the diagonal, 10 rings) blurs
+    it away, so it is recomputed on a local patch (``CORNER_PATCH_MM``) at a fine scale
+    (``CORNER_RADIUS_MM``, 2 rings), and the C_mean-weighted centroid of the most concave vertices
+    within ``CORNER_SEARCH_MM`` (the 5 % most negative) is taken, projected to the nearest vertex plane.
+    Returns (position, distance moved, fine C_mean there)."""
+    from misen_app.core.landmarks.curvature import compute_curvature
+
+    pts = np.asarray(mesh.points)
+    d = np.linalg.norm(pts - start_lps, axis=1)
+    ids = np.flatnonzero(d <= CORNER_PATCH_MM)
+    if ids.size < 50:
+        return np.asarray(start_lps, float).copy(), 0.0, float("nan")
+    patch = mesh.extract_points(ids, adjacent_cells=False).extract_surface(algorithm=None).triangulate().clean()
+    if patch.n_points < 50 or patch.n_cells < 50:
+        return np.asarray(start_lps, float).copy(), 0.0, float("nan")
+    c = compute_curvature(patch, radius_mm=CORNER_RADIUS_MM, smoothing_rings=2)
+    p = np.asarray(patch.points)
+    near = np.flatnonzero(np.linalg.norm(p - start_lps, axis=1) <= CORNER_SEARCH_MM)
+    if near.size < 5:
+        return np.asarray(start_lps, float).copy(), 0.0, float("nan")
+    h = c.mean[near]
+    k = max(3, int(round(0.05 * near.size)))
+    top = near[np.argsort(h)[:k]]
+    w = np.clip(-c.mean[top], 0, None)
+    if w.sum() <= 0:
+        return np.asarray(start_lps, float).copy(), 0.0, float("nan")
+    pos = (p[top] * w[:, None]).sum(axis=0) / w.sum()
+    best = top[0]
+    n = c.normals[best]
+    pos = pos - float((pos - p[best]) @ n) * n       # onto the tangent plane of the sharpest vertex
+    return pos, float(np.linalg.norm(pos - start_lps)), float(c.mean[best])
 
 
 def pick_canthus(clusters, points_lps: np.ndarray, mean_curv: np.ndarray, to_head,

@@ -30,7 +30,7 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -210,7 +210,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
                        keep_mesh: bool = True) -> LandmarkResult:
     """Find the right/left tragus and medial canthus in a head CT (LPS mm). See the module docstring."""
     from misen_app.core.landmarks import candidates as cand
-    from misen_app.core.landmarks.canthus import pick_canthus
+    from misen_app.core.landmarks.canthus import pick_canthus, refine_corner
     from misen_app.core.landmarks.clustering import cluster_candidates, vertex_density_per_mm2
     from misen_app.core.landmarks.curvature import compute_curvature
     from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
@@ -316,6 +316,12 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             break
         check_cancel(cancel)
     (ok, n_found, _), t_mean, picks, checks, cl, attempt = best
+    corner = {}
+    for side in ("right", "left"):
+        if picks[side].found:
+            pos, moved, h_fine = refine_corner(mesh, picks[side].position_lps)
+            corner[side] = (moved, h_fine)
+            picks[side] = replace(picks[side], position_lps=pos)
     for side in ("right", "left"):
         p = picks[side]
         name = f"{side}_medial_canthus"
@@ -328,7 +334,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         # an ill-defined medial tip (a long medial wall instead of a point) is flagged as uncertain
         conf *= float(np.clip(1.0 - (p.tip_spread_mm - TIP_SPREAD_OK_MM) / 10.0, 0.3, 1.0))
-        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2), "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
+        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2),
+              "corner_refinement_mm": round(corner[side][0], 2), "corner_mean_curvature_fine": corner[side][1], "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
               "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
               "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
               "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
