@@ -68,3 +68,39 @@ def window(qtbot, sphere_volume):
     qtbot.wait(20)
     yield w
     w.close()
+
+
+@pytest.fixture(scope="module")
+def shared_window(qapp, sphere_volume):
+    """One main window (no panels) per test module: building one costs seconds on a loaded machine."""
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow(load_panels=False)
+    w._quiet = True
+    w.resize(1200, 900)
+    w.show()
+    qapp.processEvents()
+    yield w
+    w.close()
+
+
+REGISTRATION_LAYERS = ("Predicted TRE", "Predicted TRE (3D)", "Registration points")
+
+
+@pytest.fixture
+def registration_window(shared_window, sphere_volume, qapp):
+    """The module's shared window, reset for registration/TRE panel tests: the sphere volume reloaded,
+    no registration layers, no notifications; panels in ``w._test_panels`` are detached afterwards."""
+    w = shared_window
+    w.notifications.clear()
+    for name in REGISTRATION_LAYERS:
+        w.case.remove_layer(name)
+    w.load_volume(sphere_volume, {})
+    qapp.processEvents()
+    yield w
+    for p in getattr(w, "_test_panels", []):
+        p.detach()
+        p.deleteLater()
+    w._test_panels = []
+    for name in REGISTRATION_LAYERS:
+        w.case.remove_layer(name)

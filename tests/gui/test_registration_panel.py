@@ -12,36 +12,10 @@ FID = {"a": [-30.0, -30.0, 0.0], "b": [30.0, -30.0, 5.0], "c": [25.0, 30.0, -5.0
 TARGET = {"t": [5.0, 0.0, 10.0]}
 
 
-@pytest.fixture(scope="module")
-def shared_window(qapp, sphere_volume):
-    """One main window (no panels) for the module: building one costs seconds on a loaded machine."""
-    from misen_app.gui.main_window import MainWindow
-
-    w = MainWindow(load_panels=False)
-    w._quiet = True
-    w.resize(1200, 900)
-    w.show()
-    qapp.processEvents()
-    yield w
-    w.close()
-
-
 @pytest.fixture
-def window(shared_window, sphere_volume, qapp):
-    """The shared window, reset: the sphere volume reloaded, no layers of ours, no notifications."""
-    w = shared_window
-    w.notifications.clear()
-    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
-        w.case.remove_layer(name)
-    w.load_volume(sphere_volume, {})
-    qapp.processEvents()
-    yield w
-    for p in getattr(w, "_test_panels", []):
-        p.detach()
-        p.deleteLater()
-    w._test_panels = []
-    for name in ("Predicted TRE", "Predicted TRE (3D)", "Registration points"):
-        w.case.remove_layer(name)
+def window(registration_window):
+    """The shared window of ``tests/gui/conftest.py``, reset for this test."""
+    return registration_window
 
 
 @pytest.fixture
