@@ -216,7 +216,7 @@ def rasterize(fields: dict[str, FieldFn], layers: Sequence[Layer], voxel_to_head
                     report(progress, 0.05 + 0.9 * done_work / total_work, f"evaluating {ly.field}")
                 if ss == 1 and (anisotropic or normalise_gradient):
                     v4 = vals.reshape(-1, B, B, B)
-                    gk, gj, gi = np.gradient(v4, axis=(1, 2, 3))
+                    gk, gj, gi = np.gradient(v4, axis=(1, 2, 3), edge_order=2 if B >= 3 else 1)
                     w = np.sqrt(gk * gk + gj * gj + gi * gi).reshape(len(fb), nvox) * np.float32(ramp)
                     np.maximum(w, np.float32(1e-3), out=w)
                 else:
