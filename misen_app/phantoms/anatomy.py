@@ -50,7 +50,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
         return Anatomy(eyes=eyes)
     rng = np.random.default_rng(seed)
     s = float(rng.uniform(0.95, 1.05))
-    breadth = float(rng.uniform(66.0, 76.0))
+    breadth = float(rng.uniform(67.5, 77.5))
     return Anatomy(
         scale=s,
         cranium_center=(0.0, 6.0 + float(rng.uniform(-3, 3)), 38.0 + float(rng.uniform(-3, 3))),
@@ -112,7 +112,7 @@ class HeadModel:
         def local_features(g, i):
             X, AX, Y, Z = x[i], ax[i], y[i], z[i]
             g = S.smin(g, S.ellipsoid(AX, Y, Z, (crx * 0.56, -16 * s, -48 * s), (7, 20, 12)), 14)   # jaw angle
-            g = S.smin(g, S.ellipsoid(X, Y, Z, (0, -72 * s, -72 * s), (17, 13, 13)), 10)             # chin
+            g = S.smin(g, S.ellipsoid(X, Y, Z, (0, -70 * s, -71 * s), (16, 11, 11)), 12)             # chin
             g = S.smin(g, S.ellipsoid(AX, Y, Z, (ex - 1, ey - 18, ez + 15), (21, 8, 6.5)), 9)        # brow
             return S.smin(g, S.ellipsoid(AX, Y, Z, (ex + 11, ey + 6, ez - 19), (16, 13, 12)), 16)  # cheek
 
@@ -353,7 +353,7 @@ class HeadModel:
         ethm = S.ellipsoid(x, y, z, (0, ey + 8, ez + 2), (9, 16, 9))
         front = S.ellipsoid(x, y, z, (0, -80 * s, ez + 32), (12, 5, 8))
         f = S.smin(S.smin(maxi, nasal, 3.0), S.smin(ethm, front, 1.0), 2.0)
-        return f
+        return S.smax(f, self._base(x, y, z) + F32(4.5), 1.0)     # never closer than 4.5 mm to the skin
 
     def orbit_fat(self, x, y, z):
         ax = np.abs(x)
