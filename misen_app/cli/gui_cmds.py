@@ -26,8 +26,10 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit (screenshot path, errors)")
     p.set_defaults(func=run_gui)
 
-    b = bench.add_parser("mpr-overlay", help="redraw time of a FieldLayer (TRE-like) overlay on a 512x512 slice")
-    b.add_argument("--repeats", type=int, default=20)
+    b = bench.add_parser("mpr-overlay", help="FLE slider step on three slice views (512x512): cached overlay path vs full redraw")
+    b.add_argument("--repeats", type=int, default=30, help="slider steps per path (interleaved in rounds of 5)")
+    b.add_argument("--slices", type=int, default=120, help="slices of the 512x512 test volume")
+    b.add_argument("--views-only", action="store_true", help="three MprViews without the main window")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=bench_mpr_overlay)
 
@@ -86,8 +88,13 @@ def run_gui(args: argparse.Namespace) -> int:
 
 
 def bench_mpr_overlay(args: argparse.Namespace) -> int:
-    """Time one FieldLayer change + repaint of a 512x512 axial MprView (what the FLE slider costs), against
-    the named alternative of evaluating and contouring the field at full slice resolution."""
+    """End-to-end cost of one FLE slider step on the three slice views of a 512x512 (axial) volume: the
+    TRE FieldLayer is updated and the event loop runs until all three views have painted (so paint and
+    the window flush are included). Compared in the same run, interleaved, against the previous
+    full-redraw path (``MprView.paint_cache = False``: the slice image is rescaled, the mesh
+    intersections and all labels are drawn again on every paint), and against evaluating and contouring
+    the field at full slice resolution. Under X (``DISPLAY``) the real main window is used (3D view
+    included); otherwise three views in a plain widget on the offscreen platform."""
     import os
     import time
 
@@ -95,61 +102,120 @@ def bench_mpr_overlay(args: argparse.Namespace) -> int:
 
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # MprView is pure QPainter
+    import pyvista as pv
+    from PySide6 import QtTest, QtWidgets
     from skimage import measure
 
     from misen_app.cli._output import emit
+    from misen_app.core.registration.errors import TreField, tre_model
     from misen_app.core.reslice import plane_points
     from misen_app.core.volume import Volume
     from misen_app.gui.app import ensure_app
     from misen_app.gui.mpr_view import MprView
-    from misen_app.model.case import CaseModel, FieldLayer
+    from misen_app.model.case import CaseModel, FieldLayer, MeshLayer
 
-    ensure_app()
+    app = ensure_app()
     rng = np.random.default_rng(0)
-    vol = Volume.from_spacing(rng.normal(0, 20, size=(40, 512, 512)).astype(np.int16), spacing_ijk=(0.5, 0.5, 2.0),
-                              origin_lps=(-128.0, -128.0, -40.0))
-    case = CaseModel()
-    case.set_volume(vol)
-    view = MprView(case, "axial")
-    view.resize(700, 700)
+    vol = Volume.from_spacing(rng.normal(0, 20, size=(args.slices, 512, 512)).astype(np.int16),
+                              spacing_ijk=(0.5, 0.5, 1.0), origin_lps=(-128.0, -128.0, -args.slices / 2.0))
+    window = None
+    if os.environ.get("DISPLAY") and not args.views_only:
+        from misen_app.gui.main_window import MainWindow
+
+        window = MainWindow(load_panels=False)
+        window.resize(1600, 1000)
+        window.show()
+        case, views = window.case, list(window.mpr_views.values())
+        window.load_volume(vol, {})
+        host = window
+    else:
+        case = CaseModel()
+        case.set_volume(vol)
+        host = QtWidgets.QWidget()
+        grid = QtWidgets.QGridLayout(host)
+        views = [MprView(case, o) for o in ("axial", "coronal", "sagittal")]
+        for i, v in enumerate(views):
+            grid.addWidget(v, i // 2, i % 2)
+        host.resize(1400, 920)
+        host.show()
+    QtTest.QTest.qWaitForWindowExposed(host)
+    case.set_layer(MeshLayer("skin", mesh=pv.Sphere(radius=95.0, theta_resolution=180, phi_resolution=180),
+                             color=(0.95, 0.75, 0.55)))
     fiducials = np.array([[-60.0, -80.0, 0.0], [60.0, -80.0, 0.0], [-90.0, 10.0, -10.0], [90.0, 10.0, -10.0]])
-    centred = fiducials - fiducials.mean(axis=0)
-    _, _, vt = np.linalg.svd(centred)
-    f2 = np.array([np.mean(np.sum((centred - np.outer(centred @ a, a)) ** 2, axis=1)) for a in vt])
-
-    def tre_field(fle):
-        def func(points):  # Fitzpatrick, West & Maurer 1998, Eq. 46 (the TRE overlay's workload)
-            d = (np.asarray(points) - fiducials.mean(axis=0)) @ vt.T
-            dk2 = np.stack([np.sum(d ** 2, axis=1) - d[:, k] ** 2 for k in range(3)], axis=1)
-            return np.sqrt(fle ** 2 / len(fiducials) * (1 + np.sum(dk2 / f2, axis=1) / 3))
-        return func
-
-    layer = FieldLayer("TRE", func=tre_field(1.0), levels=(1, 2, 3, 5, 10))
+    field = TreField(tre_model(fiducials, 1.0), 1.0)
+    layer = FieldLayer("TRE", func=field, levels=(1, 2, 3, 5, 10), cmap="RdYlGn_r", iso_surfaces_3d=False,
+                       show_in_3d=False)
     case.set_layer(layer)
-    view.grab()
-    times = []
-    for r in range(args.repeats):
-        layer.func = tre_field(1.0 + 0.1 * r)
+    if window is not None:
+        window.wait_for_jobs(120)
+
+    def paints() -> int:
+        return sum(v.stats["paints"] for v in views)
+
+    paint_times: dict[bool, list[float]] = {True: [], False: []}
+
+    def slider_step(r: int, cached: bool | None = None) -> float:
+        field.fle_scale = 1.0 + 0.25 * (r % 16)   # what the FLE slider does
+        n0 = paints()
+        p0 = sum(v.stats["paint_s"] for v in views)
         t0 = time.perf_counter()
         case.update_layer("TRE")
-        view.grab()
-        times.append(time.perf_counter() - t0)
-    p = view.plane
-    (h, w), pix = view._grid
+        deadline = t0 + 5.0
+        while paints() < n0 + len(views) and time.perf_counter() < deadline:
+            app.processEvents()
+        dt = time.perf_counter() - t0
+        if cached is not None:
+            paint_times[cached].append(sum(v.stats["paint_s"] for v in views) - p0)
+        return dt
+
+    timings: dict[bool, list[float]] = {True: [], False: []}
+    previous = MprView.paint_cache
+    base_renders = reslices = 0
+    try:
+        for rnd in range(max(1, args.repeats // 5)):
+            for cached in (True, False):
+                MprView.paint_cache = cached
+                slider_step(0)  # warm-up after switching
+                if cached:
+                    b0 = sum(v.stats["base_renders"] for v in views)
+                    s0 = sum(v.stats["reslices"] for v in views)
+                timings[cached].extend(slider_step(r + 1, cached) for r in range(5))
+                if cached:
+                    base_renders += sum(v.stats["base_renders"] for v in views) - b0
+                    reslices += sum(v.stats["reslices"] for v in views) - s0
+    finally:
+        MprView.paint_cache = previous
+    p = views[0].plane
+    (h, w), pix = views[0]._grid
     full = []
-    for r in range(max(3, args.repeats // 4)):
+    for r in range(3):
         t0 = time.perf_counter()
-        vals = tre_field(1.0 + 0.1 * r)(plane_points(p.origin_lps, p.u_lps, p.v_lps, (h, w), pix).reshape(-1, 3))
+        vals = field(plane_points(p.origin_lps, p.u_lps, p.v_lps, (h, w), pix).reshape(-1, 3))
         for lv in layer.levels:
             measure.find_contours(vals.reshape(h, w), lv)
         full.append(time.perf_counter() - t0)
-    ours, alt = float(np.median(times)), float(np.median(full))
-    payload = {"slice_shape": [h, w], "redraw_ms_median": 1000 * ours, "redraw_ms_max": 1000 * max(times),
-               "full_resolution_contour_ms_median": 1000 * alt, "speedup_vs_full_resolution": alt / ours,
+    ours, old = float(np.median(timings[True])), float(np.median(timings[False]))
+    alt = float(np.median(full))
+    pc, po = float(np.median(paint_times[True])), float(np.median(paint_times[False]))
+    payload = {"slice_shape": [h, w], "views": len(views), "main_window": window is not None,
+               "redraw_ms_median": 1000 * ours, "redraw_ms_max": 1000 * max(timings[True]),
+               "full_redraw_ms_median": 1000 * old, "speedup_vs_full_redraw": old / ours,
+               "paint_ms_median": 1000 * pc, "full_redraw_paint_ms_median": 1000 * po,
+               "paint_speedup_vs_full_redraw": po / pc,
+               "base_renders_during_cached_steps": base_renders, "reslices_during_cached_steps": reslices,
+               "full_resolution_contour_ms_median": 1000 * alt, "speedup_vs_full_resolution": alt * len(views) / ours,
                "target_ms": 100.0}
-    emit(args, payload, lambda: (f"FieldLayer redraw on a {h}x{w} slice: median {1000 * ours:.1f} ms "
-                                 f"(max {1000 * max(times):.1f} ms; target < 100 ms)\n"
-                                 f"full-resolution evaluate+contour alone: {1000 * alt:.1f} ms "
-                                 f"({alt / ours:.1f}x slower)"))
-    view.detach()
+    emit(args, payload, lambda: (
+        f"FLE slider step, {len(views)} slice views ({h}x{w} axial), paint + flush included"
+        f"{' (main window)' if window is not None else ''}:\n"
+        f"  cached overlay path: median {1000 * ours:.1f} ms (max {1000 * max(timings[True]):.1f} ms; target < 100 ms;"
+        f" {base_renders} base re-renders, {reslices} reslices)\n"
+        f"  previous full-redraw path: median {1000 * old:.1f} ms ({old / ours:.2f}x the cached path)\n"
+        f"  of which painting the three views: {1000 * pc:.1f} ms cached vs {1000 * po:.1f} ms full redraw "
+        f"({po / pc:.2f}x); the rest is event handling and the window flush\n"
+        f"  full-resolution evaluate+contour alone, one view: {1000 * alt:.1f} ms"))
+    for v in views:
+        v.detach() if window is None else None
+    if window is not None:
+        window.close()
     return 0

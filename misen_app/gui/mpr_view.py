@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import logging
 import math
+import time
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -54,6 +56,7 @@ def _qcolor(rgb, alpha: float = 1.0) -> QtGui.QColor:
     return QtGui.QColor.fromRgbF(min(1, max(0, r)), min(1, max(0, g)), min(1, max(0, b)), min(1, max(0, alpha)))
 
 
+@lru_cache(maxsize=64)
 def _cmap_colors(name: str, n: int) -> list[tuple[float, float, float]]:
     try:
         from matplotlib import colormaps
@@ -64,6 +67,42 @@ def _cmap_colors(name: str, n: int) -> list[tuple[float, float, float]]:
     if n == 1:
         return [tuple(cmap(0.7)[:3])]
     return [tuple(cmap(0.15 + 0.8 * i / (n - 1))[:3]) for i in range(n)]
+
+
+#: Rendered text labels (outlined), keyed by (text, rgba, pixel size, bold, device pixel ratio).
+_TEXT_CACHE: dict[tuple, QtGui.QPixmap] = {}
+_TEXT_CACHE_MAX = 512
+
+
+def _text_pixmap(text: str, color: QtGui.QColor, size: int, bold: bool, font: QtGui.QFont, dpr: float) -> QtGui.QPixmap:
+    """An outlined text label (white-ish text with a 1 px black halo) as a transparent pixmap, cached:
+    labels are redrawn on every paint, and drawing the halo as five extra text runs costs more than a blit."""
+    key = (text, color.rgba(), size, bold, font.family(), round(dpr, 3))
+    pix = _TEXT_CACHE.get(key)
+    if pix is not None:
+        return pix
+    font = QtGui.QFont(font)
+    font.setPixelSize(size)
+    font.setBold(bold)
+    fm = QtGui.QFontMetricsF(font)
+    w, h = fm.boundingRect(text).width() + 4, fm.height()
+    pix = QtGui.QPixmap(max(1, int(math.ceil(w * dpr))), max(1, int(math.ceil(h * dpr))))
+    pix.setDevicePixelRatio(dpr)
+    pix.fill(QtCore.Qt.GlobalColor.transparent)
+    p = QtGui.QPainter(pix)
+    p.setRenderHint(QtGui.QPainter.RenderHint.TextAntialiasing, True)
+    p.setFont(font)
+    box = QtCore.QRectF(0, 0, w, h)
+    p.setPen(QtGui.QColor(0, 0, 0))
+    for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1), (1, 1)):
+        p.drawText(box.translated(dx, dy), QtCore.Qt.AlignmentFlag.AlignCenter, text)
+    p.setPen(color)
+    p.drawText(box, QtCore.Qt.AlignmentFlag.AlignCenter, text)
+    p.end()
+    if len(_TEXT_CACHE) >= _TEXT_CACHE_MAX:
+        _TEXT_CACHE.clear()
+    _TEXT_CACHE[key] = pix
+    return pix
 
 
 def _format_level(level: float, units: str) -> str:
@@ -81,6 +120,11 @@ class MprView(QtWidgets.QWidget):
 
     hovered = QtCore.Signal(object)
     plane_changed = QtCore.Signal()
+
+    #: Paint caches on (the base pixmap: slice image + mesh intersections at widget resolution; outlined
+    #: text labels as pixmaps). ``False`` paints everything from the cached slice image on every paint
+    #: (the previous path; ``misen bench mpr-overlay`` compares the two).
+    paint_cache = True
 
     def __init__(self, case: CaseModel, orientation: str = "axial", parent: QtWidgets.QWidget | None = None,
                  max_pixels: int = 768) -> None:
@@ -103,6 +147,13 @@ class MprView(QtWidgets.QWidget):
         self._slice: np.ndarray | None = None
         self._qimage: QtGui.QImage | None = None
         self._overlay_cache: dict[str, Any] = {}
+        self._base_pixmap: QtGui.QPixmap | None = None
+        self._base_key: tuple | None = None
+        self._base_version = 0
+        self._base_layers: set[str] = set()
+        #: Work counters (tests and benchmarks check what a change recomputed).
+        self.stats = {"reslices": 0, "base_renders": 0, "field_evaluations": 0, "paints": 0,
+                      "paint_s": 0.0}
         self._drag: dict[str, Any] | None = None
         self._last_hover: np.ndarray | None = None
         case.volume_changed.connect(self._on_volume_changed)
@@ -167,7 +218,11 @@ class MprView(QtWidgets.QWidget):
         if p is None:
             u, v = STANDARD_AXES.get(self.orientation, STANDARD_AXES["axial"])
             return edge_labels(u, v)
-        return edge_labels(p.u_lps, p.v_lps)
+        key = ("_edge_labels", p.u_lps.tobytes(), p.v_lps.tobytes())
+        labels = self._overlay_cache.get(key)
+        if labels is None:
+            labels = self._overlay_cache[key] = edge_labels(p.u_lps, p.v_lps)
+        return dict(labels)
 
     def plane_coords(self, points_lps) -> np.ndarray:
         """LPS points (N, 3) -> (N, 3) of (a, b, d): mm along u, along v, and signed distance along the
@@ -309,11 +364,16 @@ class MprView(QtWidgets.QWidget):
 
     def _on_window_level_changed(self, window, level) -> None:
         self._qimage = None
+        self._base_version += 1
         self.update()
 
     def _on_layer_changed(self, name) -> None:
         for key in [k for k in self._overlay_cache if k[0] == name]:
             del self._overlay_cache[key]
+        # Only layers drawn into the base pixmap (mesh intersections) invalidate it: a FieldLayer change
+        # (the FLE slider) repaints the contours over the cached base.
+        if name in self._base_layers or isinstance(self.case.layers.get(name), MeshLayer):
+            self._base_version += 1
         self.update()
 
     # ------------------------------------------------------------------ computation
@@ -344,6 +404,7 @@ class MprView(QtWidgets.QWidget):
     def _invalidate_slice(self) -> None:
         self._slice = None
         self._qimage = None
+        self._base_version += 1
         # plane-dependent overlays (mesh intersections, field contours)
         self._overlay_cache.clear()
         self.update()
@@ -358,6 +419,7 @@ class MprView(QtWidgets.QWidget):
         shape, pix = self._grid
         p = self._plane
         self._slice = reslice_plane(vol, p.origin_lps, p.u_lps, p.v_lps, shape, pix, order=1)
+        self.stats["reslices"] += 1
 
     def _ensure_qimage(self) -> None:
         if self._qimage is not None:
@@ -433,8 +495,13 @@ class MprView(QtWidgets.QWidget):
         gw = gh = FIELD_GRID
         pc, pr = wmm / (gw - 1), hmm / (gh - 1)
         try:
-            pts = plane_points(p.origin_lps, p.u_lps, p.v_lps, (gh, gw), (pr, pc))
-            vals = np.asarray(layer.func(pts.reshape(-1, 3)), dtype=float).reshape(gh, gw)
+            grid_key = ("_grid_points", p.origin_lps.tobytes(), p.u_lps.tobytes(), p.v_lps.tobytes(), gh, gw, pr, pc)
+            pts = self._overlay_cache.get(grid_key)
+            if pts is None:
+                pts = plane_points(p.origin_lps, p.u_lps, p.v_lps, (gh, gw), (pr, pc)).reshape(-1, 3)
+                self._overlay_cache[grid_key] = pts
+            self.stats["field_evaluations"] += 1
+            vals = np.asarray(layer.func(pts), dtype=float).reshape(gh, gw)
         except Exception:  # noqa: BLE001
             log.exception("evaluating field layer %r failed", layer.name)
             self._overlay_cache[key] = out
@@ -465,6 +532,7 @@ class MprView(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------ painting
     def paintEvent(self, event) -> None:  # noqa: N802 - Qt API
+        t0 = time.perf_counter()
         painter = QtGui.QPainter(self)
         try:
             self._paint(painter)
@@ -472,29 +540,68 @@ class MprView(QtWidgets.QWidget):
             log.exception("painting %s view failed", self.orientation)
         finally:
             painter.end()
+            self.stats["paint_s"] += time.perf_counter() - t0
 
     def _paint(self, painter: QtGui.QPainter) -> None:
-        painter.fillRect(self.rect(), QtGui.QColor(0, 0, 0))
         frame = VIEW_COLORS.get(self.orientation, VIEW_COLORS["oblique"])
         self._ensure_qimage()
         if self._qimage is None or self._plane is None:
+            painter.fillRect(self.rect(), QtGui.QColor(0, 0, 0))
             painter.setPen(QtGui.QColor(150, 150, 150))
             painter.drawText(self.rect(), QtCore.Qt.AlignmentFlag.AlignCenter, "No image loaded")
             self._text(painter, 8, 6, self.orientation.capitalize(), QtCore.Qt.AlignmentFlag.AlignLeft, frame, 14)
             self._paint_frame(painter, frame)
             return
+        self.stats["paints"] += 1
+        t = self._transform()
+        if self.paint_cache:
+            painter.drawPixmap(0, 0, self._ensure_base(t))
+        else:
+            self._paint_base(painter, t)
+        painter.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing, True)
+        self._paint_layers(painter, t, (FieldLayer, LinesLayer, PointsLayer))
+        self._paint_crosshair(painter, t)
+        self._paint_labels(painter)
+        self._paint_frame(painter, frame)
+
+    def _base_state(self, t: QtGui.QTransform) -> tuple:
+        meshes = tuple((layer.name, id(layer.mesh), tuple(np.asarray(layer.color, float).ravel().tolist()),
+                        float(layer.opacity))
+                       for layer in list(self.case.layers.values())
+                       if isinstance(layer, MeshLayer) and layer.visible and layer.show_in_mpr)
+        return (self._base_version, self.width(), self.height(), round(self.devicePixelRatioF(), 3),
+                t.m11(), t.dx(), t.dy(), meshes)
+
+    def _ensure_base(self, t: QtGui.QTransform) -> QtGui.QPixmap:
+        """The slice image and mesh intersections at widget resolution, re-rendered only when the plane,
+        window/level, a mesh layer, the widget size, zoom or pan changed (not for FieldLayer updates)."""
+        key = self._base_state(t)
+        if self._base_pixmap is not None and key == self._base_key:
+            return self._base_pixmap
+        dpr = self.devicePixelRatioF()
+        pix = QtGui.QPixmap(max(1, int(round(self.width() * dpr))), max(1, int(round(self.height() * dpr))))
+        pix.setDevicePixelRatio(dpr)
+        p = QtGui.QPainter(pix)
+        try:
+            self._paint_base(p, t)
+        finally:
+            p.end()
+        self._base_pixmap, self._base_key = pix, key
+        self.stats["base_renders"] += 1
+        return pix
+
+    def _paint_base(self, painter: QtGui.QPainter, t: QtGui.QTransform) -> None:
+        """Black background, the window-levelled slice and the mesh intersections."""
+        painter.fillRect(self.rect(), QtGui.QColor(0, 0, 0))
         painter.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing, True)
         painter.setRenderHint(QtGui.QPainter.RenderHint.SmoothPixmapTransform, True)
-        t = self._transform()
         (h, w), pix = self._grid
         painter.save()
         painter.setTransform(t)
         painter.drawImage(QtCore.QRectF(-w * pix / 2.0, -h * pix / 2.0, w * pix, h * pix), self._qimage)
         painter.restore()
-        self._paint_layers(painter, t)
-        self._paint_crosshair(painter, t)
-        self._paint_labels(painter)
-        self._paint_frame(painter, frame)
+        self._base_layers = {layer.name for layer in list(self.case.layers.values()) if isinstance(layer, MeshLayer)}
+        self._paint_layers(painter, t, (MeshLayer,))
 
     def _paint_frame(self, painter, color) -> None:
         painter.setPen(QtGui.QPen(color, 2))
@@ -523,6 +630,21 @@ class MprView(QtWidgets.QWidget):
         painter.drawLine(QtCore.QPointF(c.x(), c.y() + gap), QtCore.QPointF(c.x(), ht))
 
     def _text(self, painter, x, y, text, align, color=QtGui.QColor(255, 255, 255), size=13, bold=True) -> None:
+        if self.paint_cache:
+            pix = _text_pixmap(str(text), QtGui.QColor(color), int(size), bool(bold), painter.font(),
+                               self.devicePixelRatioF())
+            dpr = pix.devicePixelRatio()
+            w, h = pix.width() / dpr, pix.height() / dpr
+            if align & QtCore.Qt.AlignmentFlag.AlignRight:
+                x -= w
+            elif align & QtCore.Qt.AlignmentFlag.AlignHCenter:
+                x -= w / 2
+            if align & QtCore.Qt.AlignmentFlag.AlignBottom:
+                y -= h
+            elif align & QtCore.Qt.AlignmentFlag.AlignVCenter:
+                y -= h / 2
+            painter.drawPixmap(QtCore.QPointF(x, y), pix)
+            return
         font = painter.font()
         font.setPixelSize(size)
         font.setBold(bold)
@@ -565,9 +687,8 @@ class MprView(QtWidgets.QWidget):
             self._text(painter, wd - 8, 6, f"zoom {self.zoom:.1f}x", A.AlignRight | A.AlignTop,
                        QtGui.QColor(200, 200, 200), 12, False)
 
-    def _paint_layers(self, painter, t) -> None:
+    def _paint_layers(self, painter, t, order=(MeshLayer, FieldLayer, LinesLayer, PointsLayer)) -> None:
         layers = [layer for layer in list(self.case.layers.values()) if layer.visible and layer.show_in_mpr]
-        order = (MeshLayer, FieldLayer, LinesLayer, PointsLayer)
         for kind in order:
             for layer in layers:
                 if not isinstance(layer, kind):

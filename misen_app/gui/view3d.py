@@ -226,12 +226,15 @@ class View3D(QtWidgets.QWidget):
     def flush(self) -> None:
         """Apply pending layer updates now."""
         pending, self._pending = self._pending, set()
+        changed = False
         for name in pending:
             try:
-                self._update_layer(name)
+                changed |= self._update_layer(name) is not False
             except Exception:  # noqa: BLE001
+                changed = True
                 log.exception("3D update of layer %r failed", name)
-        if pending and self.plotter is not None:
+        # a layer not shown in 3D (the TRE slice overlay) costs no render when it changes
+        if changed and self.plotter is not None:
             self.plotter.render()
 
     def simulate_drag(self, layer_name: str, label: str, target_lps) -> np.ndarray:
@@ -412,16 +415,19 @@ class View3D(QtWidgets.QWidget):
             if widget in registry:
                 registry.remove(widget)
 
-    def _update_layer(self, name: str) -> None:
+    def _update_layer(self, name: str) -> bool:
+        """Rebuild the actors of layer ``name``; False when the scene did not change (nothing was shown
+        and nothing is to be shown)."""
         if self.plotter is None:
-            return
+            return False
         layer = self.case.layers.get(name)
+        had = bool(self._layer_actors.get(name)) or bool(self._layer_widgets.get(name))
         self._remove_layer_actors(name)
         visible = layer is not None and layer.visible and layer.show_in_3d
         if not (visible and isinstance(layer, PointsLayer) and layer.draggable):
             self._remove_layer_widgets(name)
         if not visible:
-            return
+            return had
         actors: list[Any] = []
         if isinstance(layer, PointsLayer):
             actors = self._add_points(layer)
@@ -439,6 +445,7 @@ class View3D(QtWidgets.QWidget):
         elif isinstance(layer, FieldLayer):
             actors = self._add_field(layer)
         self._layer_actors[name] = [a for a in actors if a is not None]
+        return True
 
     def _add_points(self, layer: PointsLayer) -> list[Any]:
         import pyvista as pv

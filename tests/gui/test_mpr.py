@@ -197,3 +197,61 @@ def test_zoom_and_pan_keep_geometry(qtbot, case_view):
     view.reset_view()
     q2 = view.lps_to_widget(SPHERE_CENTER_LPS)
     assert (q2.x(), q2.y()) == pytest.approx((q0.x(), q0.y()))
+
+
+def _rgb_array(img: QtGui.QImage) -> np.ndarray:
+    a = img.convertToFormat(QtGui.QImage.Format.Format_RGB888)
+    w, h = a.width(), a.height()
+    arr = np.frombuffer(a.constBits(), np.uint8, count=a.bytesPerLine() * h).reshape(h, a.bytesPerLine())
+    return arr[:, :3 * w].reshape(h, w, 3).astype(int)
+
+
+def test_field_change_repaints_over_cached_base(qtbot, case_view):
+    """An FLE-slider-like FieldLayer update re-contours the field only: no reslice, no new base pixmap
+    (slice + mesh intersections), and the picture equals the uncached full redraw; a mesh change or a
+    window/level change does re-render the base."""
+    import pyvista as pv
+
+    from misen_app.gui.mpr_view import MprView
+
+    case, view = case_view
+    sphere = pv.Sphere(radius=10.0, center=SPHERE_CENTER_LPS, theta_resolution=40, phi_resolution=40)
+    case.set_layer(MeshLayer("skin", mesh=sphere, color=(1.0, 0.0, 1.0)))
+    scale = {"k": 1.0}
+    layer = FieldLayer("TRE", func=lambda p: scale["k"] * np.linalg.norm(np.asarray(p) - SPHERE_CENTER_LPS, axis=1),
+                       levels=(15.0,), cmap="viridis")
+    case.set_layer(layer)
+    view.repaint()
+    first = _rgb_array(view.grab().toImage())
+    before = dict(view.stats)
+    scale["k"] = 0.5                      # the 15 mm contour moves from r = 15 to r = 30 mm
+    case.update_layer("TRE")
+    after_img = _rgb_array(view.grab().toImage())
+    assert view.stats["reslices"] == before["reslices"]
+    assert view.stats["base_renders"] == before["base_renders"]
+    assert view.stats["field_evaluations"] > before["field_evaluations"]
+    # the contour moved outwards: pixels at 30 mm from the centre changed, the mesh ring (10 mm) stayed
+    def ring(r):  # a diagonal point (off the crosshair lines) at r mm from the centre, as (row, column) px
+        q = view.lps_to_widget(SPHERE_CENTER_LPS + r * np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0))
+        return int(round(q.y())), int(round(q.x()))
+
+    y, x = ring(30.0)
+    assert np.abs(after_img[y - 2:y + 3, x - 2:x + 3] - first[y - 2:y + 3, x - 2:x + 3]).max() > 60
+    y, x = ring(10.0)
+    assert np.abs(after_img[y - 1:y + 2, x - 1:x + 2] - first[y - 1:y + 2, x - 1:x + 2]).max() < 8
+    # same picture as the previous full-redraw path (text antialiasing may differ by a few levels)
+    MprView.paint_cache = False
+    try:
+        full = _rgb_array(view.grab().toImage())
+    finally:
+        MprView.paint_cache = True
+    assert np.mean(np.abs(full - after_img) > 40) < 0.002
+    # a mesh change or a window/level change re-renders the base
+    n = view.stats["base_renders"]
+    case.update_layer("skin")
+    view.grab()
+    assert view.stats["base_renders"] == n + 1
+    case.set_window_level(400.0, 40.0)
+    view.grab()
+    assert view.stats["base_renders"] == n + 2
+    assert view.stats["reslices"] == before["reslices"]   # window/level reuses the resliced slice
