@@ -25,33 +25,47 @@ _state: dict = {}
 
 def install_excepthooks(notify: Callable[[str, str], None]) -> None:
     """Route ``sys.excepthook`` and ``threading.excepthook`` to ``notify(message, level)`` on the GUI thread
-    (the traceback goes to the log). Calling again replaces the notifier (the last window wins)."""
+    (the traceback goes to the log), chaining to the hooks that were installed before: whoever else
+    watches uncaught exceptions (pytest-qt's capture, which fails a test on an exception in a Qt slot;
+    pytest's thread-exception plugin; a debugger) still sees every one. The interpreter's default hooks
+    are not called (they would only print the traceback the log already has). Calling again replaces
+    the notifier (the last window wins) and re-chains if someone installed a hook in between."""
     bridge = _state.get("bridge")
     if bridge is None:
         bridge = _Bridge()
         _state["bridge"] = bridge
-        _state["previous_sys"] = sys.excepthook
-        _state["previous_threading"] = threading.excepthook
     _state["notify"] = notify
     if not _state.get("connected"):
         bridge.message.connect(_deliver, QtCore.Qt.ConnectionType.QueuedConnection)
         _state["connected"] = True
+    if not getattr(sys.excepthook, "_misen_hook", False):
+        _state["previous_sys"] = sys.excepthook
+    if not getattr(threading.excepthook, "_misen_hook", False):
+        _state["previous_threading"] = threading.excepthook
 
     def sys_hook(exc_type, exc, tb):
+        previous = _state.get("previous_sys", sys.__excepthook__)
         if issubclass(exc_type, KeyboardInterrupt):
-            _state["previous_sys"](exc_type, exc, tb)
+            previous(exc_type, exc, tb)
             return
         log.error("uncaught exception:\n%s", "".join(traceback.format_exception(exc_type, exc, tb)))
         bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}", "error")
+        if previous is not sys.__excepthook__:
+            previous(exc_type, exc, tb)
 
     def thread_hook(args):
+        previous = _state.get("previous_threading", threading.__excepthook__)
         if args.exc_type is SystemExit:
             return
         log.error("uncaught exception in thread %s:\n%s", getattr(args.thread, "name", "?"),
                   "".join(traceback.format_exception(args.exc_type, args.exc_value, args.exc_traceback)))
         bridge.message.emit(f"Unexpected error in a background thread: {args.exc_type.__name__}: "
                             f"{args.exc_value}", "error")
+        if previous is not threading.__excepthook__:
+            previous(args)
 
+    sys_hook._misen_hook = True  # type: ignore[attr-defined]
+    thread_hook._misen_hook = True  # type: ignore[attr-defined]
     sys.excepthook = sys_hook
     threading.excepthook = thread_hook
 
@@ -67,9 +81,11 @@ def _deliver(message: str, level: str) -> None:
 
 
 def uninstall_excepthooks() -> None:
-    """Restore the hooks that were there before :func:`install_excepthooks`."""
-    if "previous_sys" in _state:
+    """Restore the hooks that were there before :func:`install_excepthooks` (only where ours is still the
+    current one: a hook installed on top of ours stays)."""
+    if "previous_sys" in _state and getattr(sys.excepthook, "_misen_hook", False):
         sys.excepthook = _state["previous_sys"]
+    if "previous_threading" in _state and getattr(threading.excepthook, "_misen_hook", False):
         threading.excepthook = _state["previous_threading"]
 
 
