@@ -355,6 +355,32 @@ class HeadModel:
         f = S.smin(S.smin(maxi, nasal, 3.0), S.smin(ethm, front, 1.0), 2.0)
         return S.smax(f, self._base(x, y, z) + F32(4.5), 1.0)     # never closer than 4.5 mm to the skin
 
+    def teeth(self, x, y, z):
+        """Upper and lower dental arches (parabolic tubes behind the lips)."""
+        s = self.a.scale
+        ang = np.radians(np.linspace(-80, 80, 9))
+        out = None
+        for zc in (-43.5 * s, -50.5 * s):
+            pts = np.stack([24.0 * s * np.sin(ang), -74.0 * s + 28.0 * s * (1 - np.cos(ang)),
+                            np.full_like(ang, zc)], axis=1)
+            d = S.polyline_tube(x, y, z, pts, 3.2)
+            out = d if out is None else np.minimum(out, d)
+        return out
+
+    def spine(self, x, y, z):
+        """Upper cervical spine (vertebral bodies and arches) below the foramen magnum."""
+        body = S.capsule(x, y, z, (0.0, 6.0, -95.0), (0.0, 6.0, -32.0), 8.5)
+        arch = S.capsule(x, y, z, (0.0, 28.0, -95.0), (0.0, 28.0, -30.0), 10.5)
+        return S.smin(body, arch, 4.0)
+
+    def spinal_canal(self, x, y, z):
+        return S.capsule(x, y, z, (0.0, 22.0, -100.0), (0.0, 22.0, -20.0), 6.5)
+
+    def airway(self, x, y, z):
+        """Pharynx: air from the back of the nasal cavity down the neck."""
+        return S.polyline_tube(x, y, z, [(0.0, -40.0, -18.0), (0.0, -16.0, -34.0), (0.0, -12.0, -60.0),
+                                         (0.0, -16.0, -100.0)], [5.0, 6.5, 6.0, 6.0])
+
     def orbit_fat(self, x, y, z):
         ax = np.abs(x)
         ex, ey, ez = self.eye_c

@@ -39,7 +39,7 @@ LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus",
 
 # nominal HU per tissue (noise-free)
 HU = {"skin": 40.0, "fat": -100.0, "soft_tissue": 45.0, "bone_cortical": 1500.0, "bone_cancellous": 650.0,
-      "face_bone": 1100.0, "face_marrow": 250.0, "petrous": 1700.0, "csf": 6.0, "grey_matter": 38.0, "white_matter": 27.0,
+      "face_bone": 1100.0, "face_marrow": 250.0, "teeth": 2300.0, "vertebra_marrow": 350.0, "petrous": 1700.0, "csf": 6.0, "grey_matter": 38.0, "white_matter": 27.0,
       "ventricle": 4.0, "vessel": 260.0, "haematoma": 62.0, "eyeball": 10.0, "lens": 95.0,
       "orbital_fat": -90.0, "air": -1000.0, "headrest": -120.0}
 
@@ -320,7 +320,8 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
     fields = {"skin": model.skin, "base": model._base, "face_bone": model.face_bone, "temporal": model.temporal_bone,
               "vault": model.vault, "intracranial": model.intracranial, "brain": model.brain,
               "orbit": model.orbit_fat, "eyeball": model.eyeball, "lens": model.lens,
-              "ventricles": model.ventricles, "sinus": model.sinuses}
+              "ventricles": model.ventricles, "sinus": model.sinuses, "teeth": model.teeth,
+              "spine": model.spine, "spinal_canal": model.spinal_canal, "airway": model.airway}
     layers = [
         Layer("skin", L["skin"], HU["skin"], "skin", 0.0, solid=True),
         Layer("fat", L["fat"], HU["fat"], "base", 2.0),
@@ -328,6 +329,11 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
         Layer("face_bone", L["bone_cortical"], HU["face_bone"], "face_bone", 0.0),
         Layer("face_bone_marrow", L["bone_cancellous"], HU["face_marrow"], "face_bone", 2.2),
         Layer("sinus", L["air_cavity"], HU["air"], "sinus", 0.0),
+        Layer("airway", L["air_cavity"], HU["air"], "airway", 0.0),
+        Layer("teeth", L["bone_cortical"], HU["teeth"], "teeth", 0.0),
+        Layer("spine", L["bone_cortical"], HU["bone_cortical"], "spine", 0.0),
+        Layer("spine_marrow", L["bone_cancellous"], HU["vertebra_marrow"], "spine", 2.0),
+        Layer("spinal_canal", L["csf"], HU["csf"], "spinal_canal", 0.0),
         Layer("temporal_bone", L["bone_cortical"], HU["petrous"], "temporal", 0.0),
         Layer("vault_outer_table", L["bone_cortical"], HU["bone_cortical"], "vault", 0.0),
         Layer("vault_diploe", L["bone_cancellous"], HU["bone_cancellous"], "vault", 1.8),
