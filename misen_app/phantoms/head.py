@@ -228,8 +228,8 @@ def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
     # tragus apex: the most lateral point of the tragus eminence
     c = model.tragus_center()
     yy, zz = np.meshgrid(np.linspace(c[1] - 4, c[1] + 4, 33), np.linspace(c[2] - 5, c[2] + 5, 41), indexing="ij")
-    origins = np.stack([np.full(yy.size, c[0] + 25.0), yy.ravel(), zz.ravel()], axis=1)
-    hits = ray_first_hit(skin, origins, np.tile([-1.0, 0.0, 0.0], (len(origins), 1)), 30.0, 0.1)
+    origins = np.stack([np.full(yy.size, c[0] + 16.0), yy.ravel(), zz.ravel()], axis=1)
+    hits = ray_first_hit(skin, origins, np.tile([-1.0, 0.0, 0.0], (len(origins), 1)), 20.0, 0.25)
     good = np.isfinite(hits[:, 0])
     hits = hits[good]
     # keep hits on the tragus eminence itself (its own ellipsoid surface), pick the most lateral

@@ -108,7 +108,7 @@ def test_noise_level_in_soft_tissue():
 
 
 def test_anatomy_ranges_over_seeds():
-    for seed in range(12):
+    for seed in range(20):
         lm = _landmarks_head(HeadModel(sample_anatomy(seed)))
         ic = np.linalg.norm(lm["left_medial_canthus"] - lm["right_medial_canthus"])
         bt = np.linalg.norm(lm["left_tragus"] - lm["right_tragus"])
