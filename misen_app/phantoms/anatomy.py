@@ -113,7 +113,7 @@ class HeadModel:
             X, AX, Y, Z = x[i], ax[i], y[i], z[i]
             g = S.smin(g, S.ellipsoid(AX, Y, Z, (crx * 0.56, -16 * s, -48 * s), (7, 20, 12)), 14)   # jaw angle
             g = S.smin(g, S.ellipsoid(X, Y, Z, (0, -70 * s, -71 * s), (16, 11, 11)), 12)             # chin
-            g = S.smin(g, S.ellipsoid(AX, Y, Z, (ex - 1, ey - 18, ez + 15), (21, 8, 6.5)), 9)        # brow
+            g = S.smin(g, S.ellipsoid(AX, Y, Z, (ex - 2, ey - 16, ez + 15), (22, 8, 7.5)), 13)       # brow
             return S.smin(g, S.ellipsoid(AX, Y, Z, (ex + 11, ey + 6, ez - 19), (16, 13, 12)), 16)  # cheek
 
         m = (y < F32(15)) & (z < F32(ez + 35)) & (z > F32(-100))
