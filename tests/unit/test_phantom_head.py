@@ -175,3 +175,12 @@ def test_landmark_surface_shapes():
         mc = surface_curvature(m.skin, lm["left_medial_canthus"])
         assert mc["mean"] < -0.1, mc
         assert abs(mc["k1"]) > 2.0 * abs(mc["k2"]), mc       # a valley: one dominant bend
+
+
+def test_rolled_head_loses_one_ear_to_the_scan_range():
+    ph = generate_head_phantom(HeadPhantomParams(spacing_mm=2.0, rows=128, columns=128, noise_hu=0.0,
+                                                 roll_deg=10.0, scan_range=(3.0, 140.0)))
+    vis = ph.ground_truth["landmark_visibility"]
+    assert ph.ground_truth["landmarks"]["left_tragus"][2] < 0 < ph.ground_truth["landmarks"]["right_tragus"][2]
+    assert vis == {"right_tragus": True, "right_medial_canthus": True, "left_medial_canthus": True,
+                   "left_tragus": False}
