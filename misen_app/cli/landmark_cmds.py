@@ -163,6 +163,7 @@ def _bench(args: argparse.Namespace) -> int:
     unflagged_gross = 0
     flagged_gross = 0
     missing_count = 0
+    flagged_total = 0
     for i, kw in enumerate(cases):
         ph = generate_head_phantom(HeadPhantomParams(**kw))
         t0 = time.perf_counter()
@@ -178,6 +179,7 @@ def _bench(args: argparse.Namespace) -> int:
                 missing_count += 1
                 continue
             err = float(np.linalg.norm(res.landmarks[name].position_lps - np.asarray(truth[name], float)))
+            flagged_total += int(res.landmarks[name].flagged)
             errors[name].append(err)
             row["errors_mm"][name] = round(err, 2)
             if err > 5.0:
@@ -205,7 +207,7 @@ def _bench(args: argparse.Namespace) -> int:
         "tragi_mean_mm": float(tragi.mean()) if tragi.size else float("nan"),
         "tragi_max_mm": float(tragi.max()) if tragi.size else float("nan"),
         "gross_errors_flagged": flagged_gross, "gross_errors_unflagged": unflagged_gross,
-        "missing": missing_count,
+        "missing": missing_count, "flagged": flagged_total,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     step_stats = {k: {"mean_s": float(np.mean(v)), "max_s": float(np.max(v))} for k, v in steps.items()}
@@ -218,7 +220,8 @@ def _bench(args: argparse.Namespace) -> int:
             lines.append(f"{name:22s} {t['n']:3d} {t['mean_mm']:8.2f} {t['max_mm']:8.2f} {t['within_2mm']:6.2f}")
         lines.append(f"canthi mean {summary['canthi_mean_mm']:.2f} max {summary['canthi_max_mm']:.2f} mm (target 1.0 / 2.5); "
                      f"tragi mean {summary['tragi_mean_mm']:.2f} max {summary['tragi_max_mm']:.2f} mm (target 0.6 / 2.5)")
-        lines.append(f"errors > 5 mm: {flagged_gross} flagged, {unflagged_gross} NOT flagged; missing {missing_count}")
+        lines.append(f"errors > 5 mm: {flagged_gross} flagged, {unflagged_gross} NOT flagged; missing {missing_count}; "
+                     f"landmarks flagged low-confidence: {flagged_total}")
         lines.append("time per step (mean / max s): " + ", ".join(f"{k} {v['mean_s']:.2f}/{v['max_s']:.2f}"
                                                               for k, v in step_stats.items()))
         lines.append(f"peak memory (RSS, incl. phantom generation): {summary['peak_rss_mb']:.0f} MB")

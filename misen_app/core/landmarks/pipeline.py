@@ -48,7 +48,7 @@ CANTHI_RANGE_MM = (15.0, 40.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
-TIP_SPREAD_OK_MM = 6.0
+FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)  # elevation of the canthi above the nose tip, seen from the canals
 
 
@@ -322,6 +322,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             pos, moved, h_fine = refine_corner(mesh, picks[side].position_lps)
             corner[side] = (moved, h_fine)
             picks[side] = replace(picks[side], position_lps=pos)
+    final_mirror = None
+    if picks["right"].found and picks["left"].found:
+        # the bilateral check again on the refined points: the sharper test of the two
+        final_mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
+        d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
+        checks = {**checks, "intercanthal_mm": d, "final_mirror_error_mm": final_mirror}
+        ok = ok and CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1]
     for side in ("right", "left"):
         p = picks[side]
         name = f"{side}_medial_canthus"
@@ -332,8 +339,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         if side in unfiltered:
             conf *= 0.6
         conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
-        # an ill-defined medial tip (a long medial wall instead of a point) is flagged as uncertain
-        conf *= float(np.clip(1.0 - (p.tip_spread_mm - TIP_SPREAD_OK_MM) / 10.0, 0.3, 1.0))
+        # left/right disagreement of the refined points (mirror images in the head frame): 1 up to
+        # FINAL_MIRROR_OK_MM, falling to 0.4 at CANTHI_MIRROR_TOL_MM; one side alone cannot be checked
+        if final_mirror is None:
+            conf *= 0.6
+        else:
+            conf *= float(np.clip(1.0 - 0.6 * (final_mirror - FINAL_MIRROR_OK_MM)
+                                  / (CANTHI_MIRROR_TOL_MM - FINAL_MIRROR_OK_MM), 0.4, 1.0))
         ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2),
               "corner_refinement_mm": round(corner[side][0], 2), "corner_mean_curvature_fine": corner[side][1], "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
               "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
