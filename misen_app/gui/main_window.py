@@ -277,7 +277,13 @@ class MainWindow(QtWidgets.QMainWindow):
     def _menu(self, title: str) -> QtWidgets.QMenu:
         key = title.replace("&", "")
         if key not in self._menus:
-            self._menus[key] = self.menuBar().addMenu(title)
+            help_menu = self._menus.get("Help")
+            if help_menu is not None:  # Help stays the last menu, whatever the panels add later
+                menu = QtWidgets.QMenu(title, self)
+                self.menuBar().insertMenu(help_menu.menuAction(), menu)
+                self._menus[key] = menu
+            else:
+                self._menus[key] = self.menuBar().addMenu(title)
         return self._menus[key]
 
     def _build_menus_and_toolbar(self) -> None:

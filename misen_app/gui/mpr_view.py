@@ -482,7 +482,8 @@ class MprView(QtWidgets.QWidget):
         return path
 
     def _field_contours(self, layer: FieldLayer):
-        """[(level, color, QPainterPath, label_pos (a, b) or None)] for a field layer on this plane."""
+        """[(level, color, QPainterPath, label candidates [(a, b), ...] or None)] for a field layer on this
+        plane."""
         key = (layer.name, "field", id(layer.func), tuple(layer.levels), layer.cmap)
         if key in self._overlay_cache:
             return self._overlay_cache[key]
@@ -523,8 +524,9 @@ class MprView(QtWidgets.QWidget):
                     for x, y in zip(a[1:], b[1:]):
                         path.lineTo(float(x), float(y))
                     if best is None or len(c) > best[0]:
-                        m = len(c) // 4
-                        best = (len(c), (float(a[m]), float(b[m])))
+                        # label candidates along the longest piece; the painter picks one on screen
+                        idx = (np.arange(12) * len(c)) // 12 + len(c) // 24
+                        best = (len(c), [(float(a[m]), float(b[m])) for m in idx[idx < len(c)]])
                 if not path.isEmpty():
                     out.append((level, color, path, best[1] if best else None))
         self._overlay_cache[key] = out
@@ -733,11 +735,25 @@ class MprView(QtWidgets.QWidget):
             painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
             painter.drawPath(path)
             painter.restore()
-            if label_ab is not None:
-                q = t.map(QtCore.QPointF(*label_ab))
+            q = self._label_position(t, label_ab)
+            if q is not None:
                 self._text(painter, q.x(), q.y(), _format_level(level, layer.units),
                            QtCore.Qt.AlignmentFlag.AlignHCenter | QtCore.Qt.AlignmentFlag.AlignVCenter,
                            _qcolor(color), 11, True)
+
+    def _label_position(self, t: QtGui.QTransform, candidates) -> QtCore.QPointF | None:
+        """The first label candidate (plane mm) whose label fits inside the view, clear of the edge letters
+        and corner texts; None when the contour is off screen."""
+        if not candidates:
+            return None
+        if isinstance(candidates, tuple):
+            candidates = [candidates]
+        wd, ht = self.width(), self.height()
+        for ab in candidates:
+            q = t.map(QtCore.QPointF(*ab))
+            if 34 <= q.x() <= wd - 34 and 26 <= q.y() <= ht - 26:
+                return q
+        return None
 
     def _paint_lines(self, painter, layer: LinesLayer) -> None:
         tol = max(self.slice_step_mm() / 2.0, 0.5)

@@ -4,6 +4,7 @@ series found by the last scan (double-click or "Load series" loads one)."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -13,6 +14,7 @@ log = logging.getLogger(__name__)
 
 ROLE_PATH = QtCore.Qt.ItemDataRole.UserRole
 ROLE_SERIES = QtCore.Qt.ItemDataRole.UserRole + 1
+ROLE_AVAILABLE = QtCore.Qt.ItemDataRole.UserRole + 2
 
 
 def _thumbnail_icon(thumb: Any) -> QtGui.QIcon | None:
@@ -62,15 +64,29 @@ class StudyBrowser(QtWidgets.QWidget):
         for b in (self.open_folder_button, self.open_file_button, self.open_dicomdir_button):
             buttons.addWidget(b)
         layout.addLayout(buttons)
-        layout.addWidget(QtWidgets.QLabel("Studies"))
+        layout.addWidget(QtWidgets.QLabel("Imported series (double-click to open)"))
         self.studies = QtWidgets.QListWidget()
         self.studies.setIconSize(QtCore.QSize(56, 56))
         self.studies.setUniformItemSizes(False)
         self.studies.setWordWrap(True)
         self.studies.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.studies.itemActivated.connect(self._study_activated)
+        self.studies.setContextMenuPolicy(QtCore.Qt.ContextMenuPolicy.CustomContextMenu)
+        self.studies.customContextMenuRequested.connect(self._study_context_menu)
         layout.addWidget(self.studies, 3)
-        layout.addWidget(QtWidgets.QLabel("Series in the last scan"))
+        self.missing_row = QtWidgets.QHBoxLayout()
+        self.missing_label = QtWidgets.QLabel("")
+        self.missing_label.setWordWrap(True)
+        self.missing_label.setStyleSheet("color: #c8a050;")
+        self.remove_missing_button = QtWidgets.QPushButton("Remove")
+        self.remove_missing_button.setToolTip("Remove the series whose files are gone from the study list "
+                                              "(no file is deleted)")
+        self.remove_missing_button.clicked.connect(self.remove_missing)
+        self.missing_row.addWidget(self.missing_label, 1)
+        self.missing_row.addWidget(self.remove_missing_button)
+        layout.addLayout(self.missing_row)
+        self.series_label = QtWidgets.QLabel("Series in the last scan")
+        layout.addWidget(self.series_label)
         self.series = QtWidgets.QListWidget()
         self.series.setWordWrap(True)
         self.series.itemActivated.connect(self._series_activated)
@@ -79,6 +95,54 @@ class StudyBrowser(QtWidgets.QWidget):
         self.load_series_button.clicked.connect(lambda: self._series_activated(self.series.currentItem()))
         layout.addWidget(self.load_series_button)
         self._scan_path = ""
+        self.missing_ids: list[str] = []
+        self._set_series_visible(False)
+        self._set_missing([])
+
+    def _set_series_visible(self, visible: bool) -> None:
+        """The series picker only takes room once a scan found something to pick from."""
+        for w in (self.series_label, self.series, self.load_series_button):
+            w.setVisible(visible)
+
+    def _set_missing(self, ids: list[str]) -> None:
+        self.missing_ids = list(ids)
+        n = len(ids)
+        self.missing_label.setText(f"{n} series not found on disk (moved or deleted): greyed out." if n else "")
+        self.missing_label.setVisible(bool(n))
+        self.remove_missing_button.setVisible(bool(n))
+
+    def remove_missing(self) -> int:
+        """Remove the series whose files are gone from the study index (files are never touched)."""
+        try:
+            from misen_app.io.study_index import StudyIndex
+
+            index = StudyIndex()
+            n = sum(index.remove(uid) for uid in self.missing_ids)
+        except Exception:  # noqa: BLE001
+            log.exception("removing missing series from the study index failed")
+            return 0
+        self.refresh()
+        return n
+
+    def _study_context_menu(self, pos) -> None:
+        item = self.studies.itemAt(pos)
+        if item is None or not item.data(ROLE_SERIES):
+            return
+        menu = QtWidgets.QMenu(self)
+        open_action = menu.addAction("Open")
+        open_action.setEnabled(bool(item.data(ROLE_AVAILABLE)))
+        remove_action = menu.addAction("Remove from the list (keeps the files)")
+        chosen = menu.exec(self.studies.viewport().mapToGlobal(pos))
+        if chosen is open_action:
+            self._study_activated(item)
+        elif chosen is remove_action:
+            try:
+                from misen_app.io.study_index import StudyIndex
+
+                StudyIndex().remove(str(item.data(ROLE_SERIES)))
+            except Exception:  # noqa: BLE001
+                log.exception("removing a series from the study index failed")
+            self.refresh()
 
     # ------------------------------------------------------------------ study index
     def refresh(self) -> None:
@@ -100,43 +164,73 @@ class StudyBrowser(QtWidgets.QWidget):
             item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
             self.studies.addItem(item)
             return
+        missing = []
+        available_items, missing_items = [], []
         for row in rows:
-            desc = _get(row, "description") or ""
-            patient = _get(row, "patient_name") or ""
-            date = _get(row, "study_date") or ""
-            if len(date) == 8 and date.isdigit():
-                date = f"{date[:4]}-{date[4:6]}-{date[6:]}"
-            modality = _get(row, "modality") or ""
-            n = _get(row, "n_slices") or ""
-            sp = ""
-            spacing = _get(row, "output_spacing") or _get(row, "pixel_spacing")
-            if spacing:
-                try:
-                    sp = " x ".join(f"{float(v):.2g}" for v in spacing) + " mm"
-                except (TypeError, ValueError):
-                    sp = ""
-            tilt = float(_get(row, "gantry_tilt_deg") or 0.0)
-            text = f"{patient or _get(row, 'study_description') or 'Study'}  {date}\n" \
-                   f"{modality} {desc} — {n} slices, {sp}" + (f", tilt {tilt:.1f}°" if abs(tilt) > 0.05 else "")
-            item = QtWidgets.QListWidgetItem(text.strip())
-            icon = _thumbnail_icon(_get(row, "thumbnail_png"))
-            if icon is not None:
-                item.setIcon(icon)
-            item.setToolTip(str(_get(row, "source_path") or ""))
-            item.setData(ROLE_PATH, str(_get(row, "source_path") or ""))
-            item.setData(ROLE_SERIES, str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
+            item = self._study_item(row)
+            if item.data(ROLE_AVAILABLE):
+                available_items.append(item)
+            else:
+                missing_items.append(item)
+                missing.append(str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
+        for item in available_items + missing_items:   # what can be opened first
             self.studies.addItem(item)
+        self._set_missing([m for m in missing if m])
         if not rows:
             item = QtWidgets.QListWidgetItem("(no studies imported yet: open a folder, file or DICOMDIR)")
             item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
             self.studies.addItem(item)
+
+    def _study_item(self, row) -> QtWidgets.QListWidgetItem:
+        """A list entry for an index row; greyed out and not openable when its files are gone."""
+        desc = _get(row, "description") or _get(row, "study_description") or ""
+        patient = _get(row, "patient_name") or ""
+        date = _get(row, "study_date") or ""
+        if len(date) == 8 and date.isdigit():
+            date = f"{date[:4]}-{date[4:6]}-{date[6:]}"
+        modality = _get(row, "modality") or ""
+        n = _get(row, "n_slices")
+        spacing = _get(row, "output_spacing") or _get(row, "pixel_spacing")
+        sp = ""
+        if spacing:
+            try:
+                sp = " x ".join(f"{float(v):.2g}" for v in spacing) + " mm"
+            except (TypeError, ValueError):
+                sp = ""
+        tilt = float(_get(row, "gantry_tilt_deg") or 0.0)
+        first = "  ".join(x for x in (patient or "(no name)", date) if x)
+        head = " ".join(x for x in (modality, desc) if x)
+        details = [f"{n} slices" if n else "", sp, f"tilt {tilt:.1f}°" if abs(tilt) > 0.05 else ""]
+        second = ", ".join(x for x in details if x)
+        text = first + "\n" + (f"{head} — {second}" if head and second else head or second)
+        source = str(_get(row, "source_path") or "")
+        available = bool(source) and Path(source).exists()
+        if not available:
+            text += "\nfiles not found"
+        item = QtWidgets.QListWidgetItem(text.strip())
+        icon = _thumbnail_icon(_get(row, "thumbnail_png"))
+        if icon is not None:
+            item.setIcon(icon)
+        item.setData(ROLE_PATH, source)
+        item.setData(ROLE_SERIES, str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
+        item.setData(ROLE_AVAILABLE, available)
+        if available:
+            item.setToolTip(source)
+        else:
+            item.setToolTip(f"{source}\nThe files are no longer there (moved or deleted). Right-click to "
+                            "remove the entry from the list.")
+            item.setForeground(QtGui.QBrush(QtGui.QColor(130, 130, 130)))
+            font = item.font()
+            font.setItalic(True)
+            item.setFont(font)
+        return item
 
     @staticmethod
     def _index_rows(index) -> list[Any]:
         return list(index.list_series())
 
     def _study_activated(self, item) -> None:
-        if item is None:
+        if item is None or not item.data(ROLE_AVAILABLE):
             return
         path = item.data(ROLE_PATH)
         if path:
@@ -146,10 +240,11 @@ class StudyBrowser(QtWidgets.QWidget):
     def show_scan(self, scan: Any, loaded_uid: str | None = None) -> None:
         """List the series of a ``ScanResult``; the loaded one is selected."""
         self.series.clear()
+        self._set_series_visible(True)
         self._scan_path = str(_get(scan, "path", ""))
         for info in _get(scan, "series", []) or []:
             uid = str(_get(info, "stack_id") or _get(info, "series_instance_uid") or "")
-            desc = _get(info, "description") or "(no description)"
+            desc = _get(info, "description") or _get(info, "study_description") or "(no description)"
             text = f"{_get(info, 'modality', '')} {desc} — {_get(info, 'n_slices', '?')} slices"
             tilt = _get(info, "gantry_tilt_deg", 0.0) or 0.0
             if abs(float(tilt)) > 0.05:

@@ -66,6 +66,34 @@ def downsample_volume(volume: Volume, max_dim: int = MAX_RENDER_DIM) -> Volume:
     return Volume(a, m, dict(volume.metadata), list(volume.warnings))
 
 
+#: Display-only smoothing of the render volume before contouring: Gaussian sigma as a fraction of the
+#: coarsest voxel side (mm), the same in mm on every axis. Thick slices (2-7 mm) otherwise give a
+#: terraced skin: between two slice centres the interpolated field is linear along the normal, so a
+#: sloping surface is contoured as a flight of steps one slice high; mesh smoothing alone cannot remove
+#: steps that large without rounding the whole face.
+DISPLAY_SMOOTH_SIGMA = 0.6
+
+
+def display_smoothed(image, sigma_fraction: float | None = None):
+    """A copy of a pyvista ImageData (scalars "HU") Gaussian-smoothed with sigma = ``sigma_fraction`` x
+    the largest spacing (mm, isotropic in mm; default :data:`DISPLAY_SMOOTH_SIGMA`) for the 3D display
+    only; the original is untouched."""
+    from scipy import ndimage
+
+    if sigma_fraction is None:
+        sigma_fraction = DISPLAY_SMOOTH_SIGMA
+    spacing = np.asarray(image.spacing, dtype=float)   # (i, j, k)
+    sigma_mm = sigma_fraction * float(spacing.max())
+    if sigma_mm <= 0 or "HU" not in image.point_data:
+        return image
+    ni, nj, nk = image.dimensions
+    arr = np.asarray(image.point_data["HU"], dtype=np.float32).reshape(nk, nj, ni)
+    sigma_vox = np.clip(sigma_mm / spacing[::-1], 0.0, 4.0)   # (k, j, i)
+    out = image.copy(deep=False)
+    out.point_data["HU"] = ndimage.gaussian_filter(arr, sigma=sigma_vox, mode="nearest").ravel()
+    return out
+
+
 def isosurface(image, level_hu: float, progress=None, cancel=None):
     """Flying edges at ``level_hu`` on a pyvista ImageData (LPS geometry); largest piece kept, normals
     computed. Runs in a worker thread."""
@@ -75,6 +103,9 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
     from misen_app.pipelines.progress import check_cancel, report
 
     vtk.vtkSMPTools.SetBackend("STDThread")
+    report(progress, 0.05, "smoothing for display")
+    check_cancel(cancel)
+    image = display_smoothed(image)
     report(progress, 0.1, "extracting isosurface")
     check_cancel(cancel)
     surf = image.contour([float(level_hu)], method="flying_edges")
@@ -85,8 +116,8 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
         if not isinstance(surf, pv.PolyData):
             surf = surf.extract_surface(algorithm="dataset_surface")
         check_cancel(cancel)
-        # light Taubin smoothing (no shrinkage) hides the staircase of thick slices and block averaging
-        surf = surf.smooth_taubin(n_iter=15, pass_band=0.08).compute_normals(auto_orient_normals=True)
+        # Taubin smoothing (no shrinkage) removes what is left of the staircase and the voxel facets
+        surf = surf.smooth_taubin(n_iter=30, pass_band=0.05).compute_normals(auto_orient_normals=True)
     report(progress, 1.0, "isosurface done")
     return surf
 
@@ -479,10 +510,21 @@ class View3D(QtWidgets.QWidget):
             actors.append(self.plotter.add_mesh(merged, scalars="rgb", rgb=True, opacity=layer.opacity,
                                                 smooth_shading=True, name=f"layer-{layer.name}"))
         actors.append(self.plotter.add_point_labels(
-            pts + np.array([0.0, 0.0, self._glyph_radius(layer) * 1.5]), [str(x) for x in labels], font_size=14,
-            text_color="white", shape=None, show_points=False, always_visible=True,
-            name=f"layer-{layer.name}-labels"))
+            self._label_anchors(pts, self._glyph_radius(layer)), [str(x) for x in labels], font_size=14,
+            text_color="white", shape=None, show_points=False, always_visible=False,
+            name=f"layer-{layer.name}-labels"))  # occluded markers' labels hidden: no label over the wrong spot
         return actors
+
+    def _label_anchors(self, pts: np.ndarray, radius: float) -> np.ndarray:
+        """Where the labels of markers go: just outside each marker, away from the volume centre (for a
+        marker on the skin: off the surface, so the label is not hidden by the head it sits on)."""
+        vol = self.case.volume
+        centre = vol.center_lps() if vol is not None else pts.mean(axis=0)
+        out = pts - np.asarray(centre, float)
+        norm = np.linalg.norm(out, axis=1, keepdims=True)
+        up = np.array([0.0, 0.0, 1.0])
+        direction = np.where(norm > 1e-6, out / np.maximum(norm, 1e-9), up)
+        return pts + direction * (1.6 * radius + 2.0)
 
     def _glyph_radius(self, layer: PointsLayer) -> float:
         """The layer's radius, but at least 0.8 % of the volume diagonal so a marker is visible in 3D."""

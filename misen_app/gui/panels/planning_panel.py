@@ -89,7 +89,8 @@ class PlanningPanel(QtWidgets.QWidget):
         # recovery banner
         self.recovery_box = QtWidgets.QFrame()
         self.recovery_box.setObjectName("recovery")
-        self.recovery_box.setStyleSheet("QFrame#recovery { background: #fff3c4; border: 1px solid #d9b200; }")
+        self.recovery_box.setStyleSheet("QFrame#recovery { background: #4a3c12; border: 1px solid #d9b200; }"
+                                        " QFrame#recovery QLabel { color: #ffe9a8; }")
         rb = QtWidgets.QHBoxLayout(self.recovery_box)
         self.recovery_label = QtWidgets.QLabel("")
         self.recovery_label.setWordWrap(True)

@@ -178,7 +178,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         lay.addWidget(self.summary)
         self.warnings_label = QtWidgets.QLabel("")
         self.warnings_label.setWordWrap(True)
-        self.warnings_label.setStyleSheet("color: #b35c00")
+        self.warnings_label.setStyleSheet("color: #ffb04a")  # amber, readable on the dark palette
         lay.addWidget(self.warnings_label)
         bottom = QtWidgets.QHBoxLayout()
         self.btn_remove = QtWidgets.QPushButton("Remove selected")

@@ -1,0 +1,63 @@
+"""Study browser against the study index: entries whose files are gone are greyed out, listed last, not
+opened, and can be removed from the index; the series picker only appears after a scan; Help stays the
+last menu whatever the panels add."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from PySide6 import QtCore
+
+from misen_app.core.volume import Volume
+
+pytestmark = pytest.mark.gui
+
+
+@pytest.fixture
+def index_with_gone_study(tmp_path, monkeypatch):
+    from misen_app.io.dicom_writer import write_ct_series
+    from misen_app.io.study_index import StudyIndex
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    vol = Volume.from_spacing(np.zeros((3, 16, 16), np.int16), spacing_ijk=(1.0, 1.0, 2.0), origin_lps=(0, 0, 0))
+    index = StudyIndex()
+    for name in ("kept", "gone"):
+        write_ct_series(vol, tmp_path / name, series_description=f"{name} series", patient_name=f"TEST^{name.upper()}")
+        index.add_path(tmp_path / name)
+    shutil.rmtree(tmp_path / "gone")
+    return index
+
+
+def test_study_list_marks_entries_whose_files_are_gone(qtbot, index_with_gone_study):
+    from misen_app.gui.study_browser import ROLE_AVAILABLE, StudyBrowser
+
+    browser = StudyBrowser()
+    qtbot.addWidget(browser)
+    browser.show()
+    browser.refresh()
+    items = [browser.studies.item(i) for i in range(browser.studies.count())]
+    assert [("kept" in it.text(), bool(it.data(ROLE_AVAILABLE))) for it in items] == [(True, True), (False, False)]
+    gone = items[1]
+    assert "files not found" in gone.text() and gone.font().italic()
+    assert gone.foreground().color().lightness() < 160         # greyed out on the dark palette
+    assert browser.missing_label.isVisible() and "1 series" in browser.missing_label.text()
+    assert not browser.series.isVisible()                      # no scan yet: no empty picker
+    opened = []
+    browser.open_requested.connect(lambda p, s: opened.append(p))
+    browser._study_activated(gone)
+    assert opened == []
+    browser._study_activated(items[0])
+    assert len(opened) == 1 and opened[0].endswith("kept")
+    # "Remove" drops the gone entry from the index (the files of the other one stay listed)
+    assert browser.remove_missing() == 1
+    assert len(index_with_gone_study.list_series()) == 1
+    assert browser.studies.count() == 1 and not browser.missing_label.isVisible()
+
+
+def test_help_menu_stays_last(qtbot, shared_window):
+    w = shared_window
+    w.add_menu_action("Extra area", "Do something", lambda: None)
+    titles = [a.text().replace("&", "") for a in w.menuBar().actions()]
+    assert titles[-1] == "Help" and "Extra area" in titles
