@@ -193,11 +193,12 @@ def test_cancel_button_cancels_a_job(qtbot, window):
 
     job = window.run_job("slow job", slow, lambda r: None)
     assert started.wait(5)
-    assert window.cancel_button.isVisible()
+    qtbot.waitUntil(window.cancel_button.isVisible, timeout=2000)
     qtbot.mouseClick(window.cancel_button, QtCore.Qt.MouseButton.LeftButton)
     assert window.wait_for_jobs(10)
     assert job.status == "cancelled"
-    assert window.notifications[-1] == ("info", "slow job: cancelled")
+    assert ("info", "slow job: cancelled") in window.notifications
+    assert not window.cancel_button.isVisible()
 
 
 def test_cancel_a_load(qtbot, window, monkeypatch, tmp_path):
@@ -258,17 +259,26 @@ def test_load_a_dicom_series_off_the_gui_thread(qtbot, window, sphere_volume, tm
     assert mine and "40 slices" in mine[0].text() and not mine[0].icon().isNull()
 
 
-def test_excepthook_goes_to_the_notifier(qtbot, window):
-    try:
-        raise ValueError("stray error for the hook")
-    except ValueError:
-        sys.excepthook(*sys.exc_info())
+def test_excepthook_goes_to_the_notifier(qtbot, window, monkeypatch):
+    from misen_app.gui import errors
+
+    # the hooks chain to the previous ones (pytest-qt's capture here): the exception is captured, not lost
+    with qtbot.captureExceptions() as captured:
+        errors.install_excepthooks(window.notify)
+        try:
+            raise ValueError("stray error for the hook")
+        except ValueError:
+            sys.excepthook(*sys.exc_info())
+    assert [str(e[1]) for e in captured] == ["stray error for the hook"]
     qtbot.waitUntil(lambda: any("stray error for the hook" in m for _, m in window.notifications), timeout=2000)
 
+    seen = []
+    monkeypatch.setitem(errors._state, "previous_threading", lambda args: seen.append(args.exc_value))
     t = threading.Thread(target=lambda: (_ for _ in ()).throw(KeyError("thread trouble")))
     t.start()
     t.join()
     qtbot.waitUntil(lambda: any("thread trouble" in m for _, m in window.notifications), timeout=2000)
+    assert len(seen) == 1 and isinstance(seen[0], KeyError)
 
 
 def test_panel_failures_are_reported_not_fatal(qtbot, monkeypatch, tmp_path):
