@@ -54,7 +54,7 @@ def test_find_shows_landmarks(panel, win, head, qapp):
     layer = case.layers[LAYER_POINTS]
     assert layer.draggable and layer.drag_surface is not None and layer.on_drag is not None
     for name, truth in head.landmarks.items():
-        assert np.linalg.norm(layer.points_lps[name] - truth) < 1.5
+        assert np.linalg.norm(layer.points_lps[name] - truth) < (1.5 if "tragus" in name else 2.5)
         assert case.landmarks.get(name).status == "auto"
     assert panel.table.rowCount() == 4
     assert panel.table.item(0, 5).text().startswith("auto")

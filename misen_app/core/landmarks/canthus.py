@@ -40,7 +40,6 @@ CORNER_PATCH_MM = 14.0
 CORNER_RADIUS_MM = 1.0
 CORNER_SEARCH_MM = 5.5
 CORNER_TOP_FRACTION = 0.10
-CORNER_DISTINCT = 1.3     # the pit must be 30 % sharper (fine C_mean) than the starting point
 RECESS_MM = 5.0
 FACE_NORMAL_MM = 10.0
 
@@ -157,7 +156,9 @@ def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float
     within ``CORNER_SEARCH_MM`` (the ``CORNER_TOP_FRACTION`` most negative) is taken, on the tangent
     plane of the sharpest one. The three constants were chosen on 8 bench phantoms (mean error 1.50 ->
     1.33 mm over the variants tried: search 3-6.5 mm, radius 1.0-1.6 mm, fraction 2-10 %).
-    Only a distinct pit counts (``CORNER_DISTINCT``): along a uniform crease nothing moves.
+    Along a uniform crease (no pit; the analytic test head's groove) the move is arbitrary within
+    ``CORNER_SEARCH_MM``: requiring a distinct pit (30 % sharper) cost 1-2 mm on closed-eye phantoms,
+    whose pits are shallow, so it is not required.
     Returns (position, distance moved, fine C_mean there)."""
     from misen_app.core.landmarks.curvature import compute_curvature
 
@@ -175,10 +176,6 @@ def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float
     if near.size < 5:
         return np.asarray(start_lps, float).copy(), 0.0, float("nan")
     h = c.mean[near]
-    i_start = int(near[int(np.argmin(np.linalg.norm(p[near] - start_lps, axis=1)))])
-    if not float(h.min()) < CORNER_DISTINCT * min(float(c.mean[i_start]), 0.0):
-        # no pit clearly sharper than where we are (a uniform crease): nothing to refine toward
-        return np.asarray(start_lps, float).copy(), 0.0, float(c.mean[i_start])
     k = max(3, int(round(CORNER_TOP_FRACTION * near.size)))
     top = near[np.argsort(h)[:k]]
     w = np.clip(-c.mean[top], 0, None)

@@ -17,14 +17,30 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    contoured at the segmentation threshold (``core.surface``).
 4. ``curvature``: Eq. 4.17 with a ball of 1/100 of the bounding-box diagonal of the (uncropped) head
    and 10-ring averaging.
-5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules; beyond the thesis, pitch: the
-   nose tip's elevation seen from the ear-canal axis (``nose_elevation_deg``) limits the eye clusters
-   to ``CANTHUS_ABOVE_NOSE_DEG`` above it (brows and the orbit's upper rim are valleys too); threshold retries in the thesis's
-   order when a side is not found or the bilateral checks fail (canthi 15-40 mm apart, tragi
-   100-200 mm apart, left/right mirror images within ``MIRROR_TOL_MM`` in the head frame).
-7. Output: a frozen ``LandmarkResult``. Images with slices more than ``MAX_RELIABLE_SPACING_MM``
-   apart (also the source gaps a gantry-tilt resample interpolated over) flag every landmark. A landmark that cannot be found honestly is in ``missing`` with
-   the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
+5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules, with threshold retries in the
+   thesis's order when a side is not found or the bilateral checks fail (canthi 15-40 mm apart, tragi
+   100-200 mm apart, left/right mirror images in the head frame within ``CANTHI_MIRROR_TOL_MM`` /
+   ``MIRROR_TOL_MM``).
+7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing``
+   with the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
+   Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
+   resample interpolated over) flag every landmark.
+
+Departures from the thesis (each explained in its module):
+
+- the head frame (lateral axis through the ear canals, ``_refined_frame``) replaces resampling the CT
+  (Eq. 4.16) and is used for every "medial"/"lateral" rule;
+- pitch: the nose tip's elevation seen from the canal axis (``nose_elevation_deg``) limits the eye
+  clusters to ``CANTHUS_ABOVE_NOSE_DEG`` above it (brows and the orbit's upper rim are valleys too);
+- the canal is found in 3D by morphological closing, not by 2D skeletons of axial/coronal slices;
+- the tragus apex is its most lateral point in the head frame (thesis Fig. 52), refined below the
+  vertex spacing; the thesis's highest-C_gauss vertex often sits on the tragus's flank;
+- the medial canthus is refined after the thesis's "most medial vertex": to the bottom of the medial
+  canthal recess, then to the sharpest concave pit at a fine curvature scale (where the lids meet);
+- curvature thresholds are in mm^-1 / mm^-2 (``candidates``), "C_gauss = 0" is a principal-curvature
+  ratio, clusters need a fissure-like shape, and a 1- or 3-branch skeleton falls back to the largest
+  fissure-like cluster at lower confidence;
+- confidence: rule used, threshold attempt, bilateral checks on the refined points, data quality.
 """
 
 from __future__ import annotations
