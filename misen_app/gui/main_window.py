@@ -532,11 +532,16 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _size_docks(self) -> None:
         """Give the views most of the width: study browser ~230 px, panels ~22 % of the window."""
-        docks, sizes = [self.study_dock], [230]
+        docks, sizes = [self.study_dock], [230 if self.width() >= 1500 else 215]
         if getattr(self, "_panel_dock", None) is not None:
             docks.append(self._panel_dock)
-            sizes.append(max(320, int(0.22 * self.width())))
+            sizes.append(max(350, int(0.22 * self.width())))
         self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
+        # the panel tabs keep their full titles ("Registration", not "Registra..."): the dock is at least
+        # as wide as its tab bar
+        for bar in self.findChildren(QtWidgets.QTabBar):
+            bar.setElideMode(QtCore.Qt.TextElideMode.ElideNone)
+            bar.setUsesScrollButtons(False)
 
     def closeEvent(self, event) -> None:  # noqa: N802
         self.cancel_jobs()

@@ -815,8 +815,17 @@ class MprView(QtWidgets.QWidget):
                 painter.setPen(QtGui.QPen(color, 2))
                 painter.setBrush(fill)
                 painter.drawEllipse(q, r_px, r_px)
-                self._text(painter, q.x() + r_px + 3, q.y(), str(label),
-                           QtCore.Qt.AlignmentFlag.AlignLeft | QtCore.Qt.AlignmentFlag.AlignVCenter, color, 12)
+                # label right of the marker, or above it (kept inside) when it would run off the view
+                font = QtGui.QFont(painter.font())
+                font.setPixelSize(12)
+                font.setBold(True)
+                text_w = QtGui.QFontMetricsF(font).horizontalAdvance(str(label)) + 4
+                A = QtCore.Qt.AlignmentFlag
+                if q.x() + r_px + 3 + text_w > self.width() - 4:
+                    x = max(4.0, min(q.x() - text_w / 2, self.width() - 4 - text_w))
+                    self._text(painter, x, q.y() - r_px - 2, str(label), A.AlignLeft | A.AlignBottom, color, 12)
+                else:
+                    self._text(painter, q.x() + r_px + 3, q.y(), str(label), A.AlignLeft | A.AlignVCenter, color, 12)
             else:
                 faint = QtGui.QColor(color)
                 faint.setAlphaF(0.5 * color.alphaF())

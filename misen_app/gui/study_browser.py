@@ -61,8 +61,13 @@ class StudyBrowser(QtWidgets.QWidget):
         self.open_folder_button = QtWidgets.QPushButton("Folder…")
         self.open_file_button = QtWidgets.QPushButton("File…")
         self.open_dicomdir_button = QtWidgets.QPushButton("DICOMDIR…")
+        buttons.setSpacing(4)
         for b in (self.open_folder_button, self.open_file_button, self.open_dicomdir_button):
-            buttons.addWidget(b)
+            # as narrow as the text allows, so the dock can be narrow on a small screen
+            need = b.fontMetrics().horizontalAdvance(b.text()) + 22
+            b.setMinimumWidth(need)
+            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
+            buttons.addWidget(b, need)   # widths in proportion to the labels
         layout.addLayout(buttons)
         layout.addWidget(QtWidgets.QLabel("Imported series (double-click to open)"))
         self.studies = QtWidgets.QListWidget()
