@@ -39,6 +39,8 @@ class Anatomy:
     scalp_mm: float = 6.0
     skull_mm: float = 7.0
     eyes: str = "open"
+    nasion_height_mm: float = 12.0
+    glabella_mm: float = 4.5
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -68,6 +70,9 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
         scalp_mm=float(rng.uniform(5.0, 7.0)),
         skull_mm=float(rng.uniform(6.0, 8.0)),
         eyes=eyes,
+        # drawn last, so the earlier draws (eyes, ears) are those of older phantom versions
+        nasion_height_mm=float(rng.uniform(10.0, 14.0)),
+        glabella_mm=float(rng.uniform(3.5, 5.5)),
     )
 
 
@@ -91,11 +96,46 @@ class HeadModel:
         self.eye_c = (self.eye_x, a.eye_y, a.eye_z)
         self.cr_c = a.cranium_center
         self.cr_r = a.cranium_radii
+        # soft-tissue nasion and glabella (midline profile), placed on the face without them
+        ez = a.eye_z
+        self.nasion_z = ez + a.nasion_height_mm
+        self.glabella_z = self.nasion_z + 14.0 * a.scale
+        self._yn0 = self._front_y(self.nasion_z)
+        self._yg0 = self._front_y(self.glabella_z)
         self.ear_x = self._side_x(a.ear_y, a.ear_z)
 
     # ----------------------------------------------------------------- skin
+    def _front_y(self, z0) -> float:
+        """y of the midline skin of the face without nasion and glabella at height ``z0`` (bisection)."""
+        lo, hi = -160.0, -40.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            v = float(self._base_face(*(np.array([t], dtype=np.float32) for t in (0.0, mid, z0)))[0])
+            lo, hi = (lo, mid) if v < 0 else (mid, hi)
+        return 0.5 * (lo + hi)
+
+    NASION_DEPTH_MM = 1.5   # groove cut into the face at the nasion (the glabella adds the rest)
+
+    def _forehead(self, g, x, y, z):
+        """Glabella (a midline brow prominence, smooth union) above the nasion groove (smooth
+        subtraction): a soft-tissue nasion ``nasion_height_mm`` above the medial canthi, the glabella
+        ``glabella_mm`` in front of it (Farkas, Anthropometry of the Head and Face, 1994: the nasion
+        lies near the supratarsal fold, ~1 cm above the endocanthion level)."""
+        a = self.a
+        gy = self._yg0 - (a.glabella_mm - self.NASION_DEPTH_MM - 0.2)
+        g = S.smin(g, S.ellipsoid(x, y, z, (0.0, gy + 9.0, self.glabella_z), (17.0, 9.0, 10.0)), 5.0)
+        ny = self._yn0 + self.NASION_DEPTH_MM
+        return S.smax(g, -S.ellipsoid(x, y, z, (0.0, ny - 9.0, self.nasion_z), (13.0, 9.0, 6.0)), 3.0)
+
     def _base(self, x, y, z):
-        """Cranium, face, jaw and neck without eyes, nose, mouth and ears."""
+        """Cranium, face (with nasion and glabella), jaw and neck without eyes, nose, mouth and ears."""
+        f = self._base_face(x, y, z)
+        zn, zg = self.nasion_z, self.glabella_z
+        m = (np.abs(x) < F32(40)) & (y < F32(-50)) & (z > F32(zn - 25)) & (z < F32(zg + 30))
+        return self._gate(f, m, lambda g, i: self._forehead(g, x[i], y[i], z[i]))
+
+    def _base_face(self, x, y, z):
+        """Cranium, face, jaw and neck without nasion/glabella, eyes, nose, mouth and ears."""
         a = self.a
         s = a.scale
         ax = np.abs(x)
@@ -302,7 +342,17 @@ class HeadModel:
         f = S.smax(f, (self.z_base(y) - F32(12)) - z, 3.0)
         # foramen magnum
         fm = S.capsule(x, y, z, (0, 22, -60), (0, 22, -5), 15.0)
-        return S.smax(f, -fm, 2.0)
+        f = S.smax(f, -fm, 2.0)
+        c, r = self._glabella_bone()
+        m = (np.abs(x) < F32(r[0] + 15)) & (np.abs(y - F32(c[1])) < F32(r[1] + 15)) & (np.abs(z - F32(c[2])) < F32(r[2] + 15))
+        return self._gate(f, m, lambda g, i: S.smin(g, S.ellipsoid(x[i], y[i], z[i], c, r), 4.0))
+
+    def _glabella_bone(self):
+        """Bony glabella (centre, radii): its front ~6 mm behind the skin glabella (soft tissue at the
+        glabella ~5-6 mm), merged into the frontal bone."""
+        a = self.a
+        front = self._yg0 - (a.glabella_mm - self.NASION_DEPTH_MM - 0.2) + 6.0
+        return (0.0, front + 6.0, self.glabella_z), (14.0, 6.0, 8.0)
 
     def intracranial(self, x, y, z):
         a = self.a
@@ -351,9 +401,16 @@ class HeadModel:
         maxi = S.ellipsoid(ax, y, z, (ex - 9, ey + 2, ez - 30), (13, 17, 15))
         nasal = S.ellipsoid(x, y, z, (0, ey + 2, ez - 25), (9, 28, 18))
         ethm = S.ellipsoid(x, y, z, (0, ey + 8, ez + 2), (9, 16, 9))
-        front = S.ellipsoid(x, y, z, (0, -80 * s, ez + 32), (12, 5, 8))
-        f = S.smin(S.smin(maxi, nasal, 3.0), S.smin(ethm, front, 1.0), 2.0)
+        f = S.smin(S.smin(maxi, nasal, 3.0), ethm, 2.0)
         return S.smax(f, self._base(x, y, z) + F32(4.5), 1.0)     # never closer than 4.5 mm to the skin
+
+    def frontal_sinus(self, x, y, z):
+        """Frontal sinus behind the glabella, kept inside the frontal bone: >= 2 mm inside its outer
+        surface and >= 2.5 mm outside the cranial cavity (painted within the diploe)."""
+        c, r = self._glabella_bone()
+        f = S.ellipsoid(x, y, z, (0.0, c[1] + 4.0, c[2] + 2.0), (11.0, 5.0, 8.0))
+        f = S.smax(f, self.vault(x, y, z) + F32(2.0), 1.0)
+        return S.smax(f, F32(2.5) - self.intracranial(x, y, z), 1.0)
 
     def teeth(self, x, y, z):
         """Upper and lower dental arches (parabolic tubes behind the lips)."""

@@ -27,7 +27,7 @@ from misen_app.phantoms.anatomy import HeadModel, sample_anatomy
 from misen_app.phantoms.raster import Layer, rasterize
 from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report, sub_progress
 
-PHANTOM_VERSION = "head-3"
+PHANTOM_VERSION = "head-4"
 
 LABEL_NAMES = {
     0: "air", 1: "headrest", 2: "skin", 3: "fat", 4: "soft_tissue", 5: "bone_cortical",
@@ -321,7 +321,7 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
               "vault": model.vault, "intracranial": model.intracranial, "brain": model.brain,
               "orbit": model.orbit_fat, "eyeball": model.eyeball, "lens": model.lens,
               "ventricles": model.ventricles, "sinus": model.sinuses, "teeth": model.teeth,
-              "spine": model.spine, "spinal_canal": model.spinal_canal, "airway": model.airway}
+              "frontal_sinus": model.frontal_sinus, "spine": model.spine, "spinal_canal": model.spinal_canal, "airway": model.airway}
     layers = [
         Layer("skin", L["skin"], HU["skin"], "skin", 0.0, solid=True),
         Layer("fat", L["fat"], HU["fat"], "base", 2.0),
@@ -337,6 +337,7 @@ def _layers(model: HeadModel, params: HeadPhantomParams) -> tuple[dict, list[Lay
         Layer("temporal_bone", L["bone_cortical"], HU["petrous"], "temporal", 0.0),
         Layer("vault_outer_table", L["bone_cortical"], HU["bone_cortical"], "vault", 0.0),
         Layer("vault_diploe", L["bone_cancellous"], HU["bone_cancellous"], "vault", 1.8),
+        Layer("frontal_sinus", L["air_cavity"], HU["air"], "frontal_sinus", 0.0),
         Layer("vault_inner_table", L["bone_cortical"], HU["bone_cortical"], "intracranial", -1.8),
         Layer("csf", L["csf"], HU["csf"], "intracranial", 0.0),
         Layer("grey_matter", L["grey_matter"], HU["grey_matter"], "brain", 0.0),

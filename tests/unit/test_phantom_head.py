@@ -184,3 +184,51 @@ def test_rolled_head_loses_one_ear_to_the_scan_range():
     assert ph.ground_truth["landmarks"]["left_tragus"][2] < 0 < ph.ground_truth["landmarks"]["right_tragus"][2]
     assert vis == {"right_tragus": True, "right_medial_canthus": True, "left_medial_canthus": True,
                    "left_tragus": False}
+
+
+def _midline_profile_y(model, zs):
+    """y of the midline (x = 0) skin at heights ``zs`` (head coordinates), by rays from the front."""
+    from misen_app.phantoms.head import ray_first_hit
+
+    origins = np.stack([np.zeros_like(zs), np.full_like(zs, -160.0), zs], axis=1)
+    return ray_first_hit(model.skin, origins, np.tile([0.0, 1.0, 0.0], (len(zs), 1)), 120.0, 0.2)[:, 1]
+
+
+@pytest.mark.parametrize("seed", [0, 3, 6, 9])
+def test_soft_tissue_nasion_is_a_clear_concavity(seed):
+    """The nasion is the deepest midline point between a glabella 3-6 mm in front of it (above) and the
+    nasal dorsum (below), ~10-14 mm above the medial canthi (Farkas 1994), and a clear minimum: the
+    profile lies >= 0.5 mm in front of it 6 mm above and below (a flat forehead made it wander ~20 mm)."""
+    from misen_app.phantoms.head import _nasion_head
+
+    m = HeadModel(sample_anatomy(seed))
+    n = _nasion_head(m)
+    mc = _landmarks_head(m)["left_medial_canthus"]
+    assert 9.0 < n[2] - mc[2] < 15.0
+    assert abs(n[2] - m.nasion_z) < 2.0                                # the groove (the nose lifts it a little)
+    y = _midline_profile_y(m, np.array([n[2] - 6.0, n[2] + 6.0]))
+    assert np.all(y < n[1] - 0.5), (y, n)
+    above = _midline_profile_y(m, np.arange(n[2], n[2] + 25.0, 0.5))
+    glabella_depth = n[1] - above.min()
+    assert 3.0 < glabella_depth < 6.0, glabella_depth
+    below = _midline_profile_y(m, np.arange(n[2] - 12.0, n[2], 0.5))
+    assert below.min() < n[1] - 3.0                                     # the nasal dorsum rises in front
+
+
+def test_no_air_between_forehead_skin_and_bone(head):
+    """Along y at x = 0 through the forehead (nasion to 45 mm above the canthi), the tissue between the
+    skin and the frontal bone is soft tissue or fat, never air (the frontal sinus stays in the bone)."""
+    from misen_app.phantoms.head import _apply
+
+    m = head.model
+    ez = m.eye_c[2]
+    ys = np.arange(-110.0, -60.0, 0.5)
+    for z in np.arange(ez + 8.0, ez + 45.0, 1.5):
+        pts = np.stack([np.zeros_like(ys), ys, np.full_like(ys, z)], axis=1)
+        hu = head.volume.sample(_apply(head.head_to_lps, pts), order=1)
+        skin = int(np.argmax(hu > -400.0))
+        bone = skin + int(np.argmax(hu[skin:] > 600.0))
+        assert bone > skin + 4, f"z={z:.1f}: bone {0.5 * (bone - skin):.1f} mm under the skin"
+        assert np.all(hu[skin + 2:bone - 1] > -300.0), f"z={z:.1f}: air between skin and bone"
+    labels = head.labels
+    assert np.any(labels == LABELS["air_cavity"])
