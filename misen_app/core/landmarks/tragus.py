@@ -173,7 +173,7 @@ class TragusPick:
 def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
                 lateral_lps: np.ndarray) -> TragusPick:
     """Largest tragus-candidate cluster near the canal opening, preferring clusters in front of it;
-    apex = highest C_gauss, refined sub-vertex (module docstring)."""
+    apex = its most lateral point near the highest C_gauss, refined sub-vertex (module docstring)."""
     if not canal.found:
         return TragusPick(False, None, None, 0, 0.0, np.inf, canal.reason)
     est = canal.opening_lps
