@@ -214,8 +214,9 @@ def bench_mpr_overlay(args: argparse.Namespace) -> int:
         f"  of which painting the three views: {1000 * pc:.1f} ms cached vs {1000 * po:.1f} ms full redraw "
         f"({po / pc:.2f}x); the rest is event handling and the window flush\n"
         f"  full-resolution evaluate+contour alone, one view: {1000 * alt:.1f} ms"))
-    for v in views:
-        v.detach() if window is None else None
     if window is not None:
-        window.close()
+        window.close()   # detaches its views
+    else:
+        for v in views:
+            v.detach()
     return 0
