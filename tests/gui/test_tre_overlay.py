@@ -78,6 +78,8 @@ def test_estimate_and_per_landmark_modes(window, panels):
 
 def test_levels_and_hide(window, panels):
     reg, ov = panels
+    # By default one 3D surface (the level nearest 3 mm), not every level nested over the face.
+    assert window.case.layers["Predicted TRE (3D)"].levels == (3.0,)
     ov.levels_edit.setText("2, 4")
     ov.levels_edit.editingFinished.emit()
     assert window.case.layers["Predicted TRE"].levels == (2.0, 4.0)

@@ -195,7 +195,11 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.btn_views.toggled.connect(self.set_principal_plane_views)
 
     def _fill_3d_levels(self, levels) -> None:
-        current = self.iso3d_level.currentData() if self.iso3d_level.count() else None
+        first_fill = self.iso3d_level.count() == 0
+        current = self.iso3d_level.currentData() if not first_fill else None
+        if first_fill and len(levels):
+            # One surface by default (the level nearest 3 mm): all of them nested over the face hide it.
+            current = float(min(levels, key=lambda v: abs(float(v) - 3.0)))
         self.iso3d_level.blockSignals(True)
         self.iso3d_level.clear()
         self.iso3d_level.addItem("all levels", None)
