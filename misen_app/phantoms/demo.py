@@ -1,14 +1,15 @@
 """The app's built-in demo cases: the head phantom and the phantom skull, generated once and cached.
 
 The cache lives in :func:`misen_app.paths.cache_dir` as ``.npz`` files (int16 HU, uint8 labels,
-geometry) plus the ground truth as JSON, keyed by the phantom version and parameters, so a new phantom
-version regenerates automatically.
+geometry; zip-deflated at level 1) plus the ground truth as JSON, keyed by the phantom version and
+parameters, so a new phantom version regenerates automatically.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +40,12 @@ def _save(path: Path, volume: Volume, labels: np.ndarray | None, extras_json: di
               "extras": np.frombuffer(json.dumps(extras_json).encode(), dtype=np.uint8)}
     if labels is not None:
         arrays["labels"] = labels.astype(np.uint8)
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+    # an .npz (zip of .npy) deflated at level 1: ~4x smaller than np.savez (the air and the labels
+    # compress well), written ~10x faster than np.savez_compressed (level 6), read back by np.load
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.ascontiguousarray(arr), allow_pickle=False)
     tmp.replace(path)
 
 

@@ -26,6 +26,15 @@ def test_demo_case_is_generated_once_then_cached(monkeypatch):
     np.testing.assert_array_equal(vol2.array, vol.array)
     np.testing.assert_allclose(vol2.voxel_to_lps, vol.voxel_to_lps)
     assert extras2["ground_truth"] == extras["ground_truth"]
+    np.testing.assert_array_equal(extras2["labels"], extras["labels"])
+    # the cache is deflated: well under the raw int16 HU + uint8 labels
+    import zipfile
+    from pathlib import Path
+
+    path = Path(extras["cache_path"])
+    with zipfile.ZipFile(path) as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+    assert path.stat().st_size < 0.5 * (vol.array.size * 3)
 
 
 def test_cli_head_json(tmp_path, capsys):
