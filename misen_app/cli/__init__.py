@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         module = importlib.import_module(name)
         module.register(sub, bench)
+    from misen_app.plugins import register_commands
+
+    register_commands(sub, bench)  # entry-point plugins (group "misen_app.plugins")
     return parser
 
 

@@ -15,7 +15,6 @@ Panel API (what ``create_panel(window)`` may use):
 
 from __future__ import annotations
 
-import importlib
 import logging
 import time
 from pathlib import Path
@@ -370,11 +369,15 @@ class MainWindow(QtWidgets.QMainWindow):
 
         first: QtWidgets.QDockWidget | None = None
         failures = []
-        for module_name in PANEL_MODULES:
+        from misen_app import plugins
+
+        # Built-in panels are modules with create_panel; plugin panels are "module:callable" references.
+        sources = [(m, f"{m}:create_panel") for m in PANEL_MODULES]
+        sources += [(ref.partition(":")[0], ref) for _name, ref in plugins.items("panels")]
+        for module_name, reference in sources:
             short = module_name.rsplit(".", 1)[-1]
             try:
-                module = importlib.import_module(module_name)
-                widget = module.create_panel(self)
+                widget = plugins.resolve(reference)(self)
             except ModuleNotFoundError as exc:
                 if exc.name == module_name:
                     log.info("panel %s is not installed", module_name)
