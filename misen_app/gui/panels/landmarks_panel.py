@@ -28,6 +28,8 @@ LAYER_CANDIDATES = "Landmark candidates"
 STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
 FLAGGED_COLOR = (0.95, 0.1, 0.1)
 COLUMNS = ("Landmark", "x", "y", "z", "Conf.", "Status", "Who", "When")
+SHORT_NAMES = {"right_tragus": "R tragus", "left_tragus": "L tragus", "right_medial_canthus": "R med. canthus",
+               "left_medial_canthus": "L med. canthus"}
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
                   "Gaussian curvature": ("gaussian_curvature", (-0.02, 0.02))}
 
@@ -273,16 +275,19 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.table.setRowCount(len(entries))
         for r, e in enumerate(entries):
             pos = e.position_lps
-            vals = [e.name.replace("_", " "),
+            vals = [SHORT_NAMES.get(e.name, e.name.replace("_", " ")),
                     *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
                     "-" if e.confidence is None else f"{e.confidence:.2f}",
                     e.status + (" (low!)" if e.status == "auto" and e.evidence.get("flagged") else ""),
-                    e.who, e.when.replace("T", " ").split("+")[0]]
+                    e.who, e.when.split("T")[-1].split("+")[0]]
             for c, v in enumerate(vals):
                 item = QtWidgets.QTableWidgetItem(v)
                 if c == 0:
                     item.setData(QtCore.Qt.ItemDataRole.UserRole, e.name)
                 tip = e.reason or (e.evidence.get("reason", "") if e.evidence else "")
+                tip = f"{e.name}: {tip}" if tip else e.name
+                if c == 7 and e.when:
+                    tip = e.when
                 if tip:
                     item.setToolTip(str(tip))
                 if e.status == "missing":
