@@ -51,6 +51,8 @@ def register(sub, bench) -> None:
     h.add_argument("--rows", type=int, default=512)
     h.add_argument("--columns", type=int, default=512)
     h.add_argument("--slices", type=int, default=None, help="number of slices (default: cover the head)")
+    h.add_argument("--asymmetry", type=float, default=0.0, metavar="MM",
+                   help="right ear up to MM (0-3) off the mirror image of the left, drawn by seed (default 0)")
     h.add_argument("--json", action="store_true")
     h.set_defaults(func=_head)
 
@@ -79,7 +81,7 @@ def _head(args) -> int:
                                rows=args.rows, columns=args.columns, n_slices=args.slices, noise_hu=args.noise,
                                eyes=args.eyes, scan_range=args.scan_range, haematoma=args.haematoma,
                                vessels=not args.no_vessels, headrest=not args.no_headrest,
-                               supersampling=args.supersampling)
+                               supersampling=args.supersampling, asymmetry_mm=args.asymmetry)
     ph = generate_head_phantom(params)
     files = write_head_phantom(ph, args.outdir)
     gt = ph.ground_truth

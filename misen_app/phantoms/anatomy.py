@@ -41,15 +41,27 @@ class Anatomy:
     eyes: str = "open"
     nasion_height_mm: float = 12.0
     glabella_mm: float = 4.5
+    right_ear_offset: tuple = (0.0, 0.0)   # (dy, dz) mm of the right ear vs the mirrored left one
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
-def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
-    """Anatomical variation within adult ranges, drawn from ``numpy.random.default_rng(seed)``."""
+def _ear_offset(seed: int, asymmetry_mm: float) -> tuple:
+    """Right-ear displacement (dy, dz), 0.5-1 x ``asymmetry_mm`` in a seeded direction (own stream, so
+    the other draws do not change)."""
+    if asymmetry_mm <= 0:
+        return (0.0, 0.0)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7331]))
+    ang, mag = rng.uniform(0.0, 2.0 * np.pi), asymmetry_mm * rng.uniform(0.5, 1.0)
+    return (float(mag * np.cos(ang)), float(mag * np.sin(ang)))
+
+
+def sample_anatomy(seed: int, eyes: str = "open", asymmetry_mm: float = 0.0) -> Anatomy:
+    """Anatomical variation within adult ranges, drawn from ``numpy.random.default_rng(seed)``.
+    ``asymmetry_mm`` > 0 displaces the right ear by up to that much (natural left-right asymmetry)."""
     if seed == 0:
-        return Anatomy(eyes=eyes)
+        return Anatomy(eyes=eyes, right_ear_offset=_ear_offset(seed, asymmetry_mm))
     rng = np.random.default_rng(seed)
     s = float(rng.uniform(0.95, 1.05))
     breadth = float(rng.uniform(67.5, 77.5))
@@ -73,6 +85,7 @@ def sample_anatomy(seed: int, eyes: str = "open") -> Anatomy:
         # drawn last, so the earlier draws (eyes, ears) are those of older phantom versions
         nasion_height_mm=float(rng.uniform(10.0, 14.0)),
         glabella_mm=float(rng.uniform(3.5, 5.5)),
+        right_ear_offset=_ear_offset(seed, asymmetry_mm),
     )
 
 
@@ -103,6 +116,10 @@ class HeadModel:
         self._yn0 = self._front_y(self.nasion_z)
         self._yg0 = self._front_y(self.glabella_z)
         self.ear_x = self._side_x(a.ear_y, a.ear_z)
+        # right ear: the left ear's features evaluated at coordinates shifted by this (|x|, y, z) offset
+        dy, dz = (float(v) for v in a.right_ear_offset)
+        self.right_ear_shift = (0.0, 0.0, 0.0) if dy == dz == 0.0 else (
+            self._side_x(a.ear_y + dy, a.ear_z + dz) - self.ear_x, dy, dz)
 
     # ----------------------------------------------------------------- skin
     def _front_y(self, z0) -> float:
@@ -246,9 +263,20 @@ class HeadModel:
         m = (ax < 40) & (y < F32(-60)) & (z > F32(-70)) & (z < F32(-25))
         f = self._gate(f, m, mouth)
         xs = self.ear_x
-        m = (ax > xs - 32) & (np.abs(y - F32(a.ear_y + 12)) < 42) & (np.abs(z - F32(a.ear_z + 5)) < 46)
-        f = self._gate(f, m, lambda g, i: self._ears(g, ax[i], y[i], z[i]))
+        X, Y, Z = self.ear_coords(x, y, z)
+        m = (X > xs - 32) & (np.abs(Y - F32(a.ear_y + 12)) < 42) & (np.abs(Z - F32(a.ear_z + 5)) < 46)
+        f = self._gate(f, m, lambda g, i: self._ears(g, X[i], Y[i], Z[i]))
         return f
+
+    def ear_coords(self, x, y, z):
+        """Coordinates in which both ears are the left ear's features: (|x|, y, z), shifted on the right
+        side by ``right_ear_shift`` (an asymmetric head)."""
+        ax = np.abs(x)
+        if self.right_ear_shift == (0.0, 0.0, 0.0):
+            return ax, y, z
+        r = x < 0
+        dx, dy, dz = (F32(v) for v in self.right_ear_shift)
+        return ax - r * dx, y - r * dy, z - r * dz
 
     def _nose_geom(self):
         a = self.a
@@ -390,7 +418,7 @@ class HeadModel:
         return f
 
     def temporal_bone(self, x, y, z):
-        ax = np.abs(x)
+        ax, y, z = self.ear_coords(x, y, z)
         xs = self.ear_x
         return S.ellipsoid(ax, y, z, (xs - 28, self.a.ear_y + 4, self.a.ear_z - 4), (20, 18, 11))
 

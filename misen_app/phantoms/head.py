@@ -56,6 +56,8 @@ class HeadPhantomParams:
     origin is midway between the ear canals); None covers chin to vertex. ``n_slices`` overrides the
     slab length (centred on the scan range). ``haematoma``: None or ``((x, y, z), radius)`` in head
     coordinates. ``supersampling`` > 1 uses the (slow) supersampled partial-volume path.
+    ``asymmetry_mm`` (0-3, default 0 = symmetric): the right ear sits up to that far (in y and z, drawn
+    by seed) from the mirror image of the left one; the ground truth is found on each side.
     """
 
     seed: int = 0
@@ -75,6 +77,7 @@ class HeadPhantomParams:
     supersampling: int = 1
     headrest: bool = True
     block: int | None = None
+    asymmetry_mm: float = 0.0
 
     def validate(self) -> None:
         if self.eyes not in ("open", "closed", "partial"):
@@ -102,6 +105,8 @@ class HeadPhantomParams:
                 raise PhantomError("haematoma must be ((x, y, z), radius > 0)")
         if int(self.supersampling) < 1:
             raise PhantomError("supersampling must be >= 1")
+        if not (0.0 <= float(self.asymmetry_mm) <= 3.0):
+            raise PhantomError("asymmetry_mm must be between 0 and 3 mm")
 
     @property
     def thickness(self) -> float:
@@ -225,21 +230,32 @@ def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
     r = model.R_lid + 0.3 if model.a.eyes == "closed" else 0.5 * (model.R_eye + model.R_lid)
     d = np.array([-np.sin(th) * np.cos(el), -np.cos(th) * np.cos(el), np.sin(el)])
     mc_left = project_to_surface(skin, np.array([ex, ey, ez]) + r * d)[0]
-    # tragus apex: the most lateral point of the tragus eminence
+    tr_left = _tragus_apex(model, 1.0)
+    mirror = np.array([-1.0, 1.0, 1.0])
+    shifted = tuple(model.right_ear_shift) != (0.0, 0.0, 0.0)
+    tr_right = _tragus_apex(model, -1.0) if shifted else tr_left * mirror
+    return {"right_tragus": tr_right, "right_medial_canthus": mc_left * mirror,
+            "left_medial_canthus": mc_left, "left_tragus": tr_left}
+
+
+def _tragus_apex(model: HeadModel, side: float) -> np.ndarray:
+    """Tragus apex (head coordinates) of the left (``side`` = 1) or right (-1) ear: the most lateral
+    point of the tragus eminence."""
+    skin = model.skin
     c = model.tragus_center()
+    if side < 0:
+        dx, dy, dz = model.right_ear_shift
+        c = np.array([-(c[0] + dx), c[1] + dy, c[2] + dz])
     yy, zz = np.meshgrid(np.linspace(c[1] - 4, c[1] + 4, 33), np.linspace(c[2] - 5, c[2] + 5, 41), indexing="ij")
-    origins = np.stack([np.full(yy.size, c[0] + 16.0), yy.ravel(), zz.ravel()], axis=1)
-    hits = ray_first_hit(skin, origins, np.tile([-1.0, 0.0, 0.0], (len(origins), 1)), 20.0, 0.25)
+    origins = np.stack([np.full(yy.size, c[0] + side * 16.0), yy.ravel(), zz.ravel()], axis=1)
+    hits = ray_first_hit(skin, origins, np.tile([-side, 0.0, 0.0], (len(origins), 1)), 20.0, 0.25)
     good = np.isfinite(hits[:, 0])
     hits = hits[good]
     # keep hits on the tragus eminence itself (its own ellipsoid surface), pick the most lateral
-    own = np.abs(_eval(model._tragus, hits)) < 0.6
+    own = np.abs(_eval(lambda x, y, z: model._tragus(*model.ear_coords(x, y, z)), hits)) < 0.6
     cand = hits[own] if np.any(own) else hits
-    best = cand[np.argmax(cand[:, 0])]
-    tr_left = project_to_surface(skin, best)[0]
-    mirror = np.array([-1.0, 1.0, 1.0])
-    return {"right_tragus": tr_left * mirror, "right_medial_canthus": mc_left * mirror,
-            "left_medial_canthus": mc_left, "left_tragus": tr_left}
+    best = cand[np.argmax(side * cand[:, 0])]
+    return project_to_surface(skin, best)[0]
 
 
 def surface_curvature(fn, p, h: float = 0.5) -> dict:
@@ -419,7 +435,7 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
     params.validate()
     t0 = time.perf_counter()
     report(progress, 0.0, "building anatomy")
-    anatomy = sample_anatomy(int(params.seed), params.eyes)
+    anatomy = sample_anatomy(int(params.seed), params.eyes, float(params.asymmetry_mm))
     hem = None
     if params.haematoma is not None:
         c, r = params.haematoma

@@ -232,3 +232,25 @@ def test_no_air_between_forehead_skin_and_bone(head):
         assert np.all(hu[skin + 2:bone - 1] > -300.0), f"z={z:.1f}: air between skin and bone"
     labels = head.labels
     assert np.any(labels == LABELS["air_cavity"])
+
+
+def test_opt_in_ear_asymmetry_keeps_truth_exact():
+    """``asymmetry_mm`` moves the right ear (by seed) off the mirror image of the left; the left side and
+    the canthi stay those of the symmetric head, and the right tragus truth follows the ear onto the skin."""
+    sym = _landmarks_head(HeadModel(sample_anatomy(5)))
+    m = HeadModel(sample_anatomy(5, asymmetry_mm=2.0))
+    lm = _landmarks_head(m)
+    dy, dz = m.a.right_ear_offset
+    assert 1.0 <= np.hypot(dy, dz) <= 2.0
+    for name in ("left_tragus", "left_medial_canthus", "right_medial_canthus"):
+        np.testing.assert_allclose(lm[name], sym[name], atol=1e-9)
+    shift = lm["right_tragus"] - sym["right_tragus"]
+    np.testing.assert_allclose(shift[1:], [dy, dz], atol=0.3)
+    assert abs(shift[0]) < 1.0
+    ph = generate_head_phantom(HeadPhantomParams(seed=5, asymmetry_mm=2.0, spacing_mm=1.0, rows=256, columns=256,
+                                                 noise_hu=0.0, scan_range=(-15.0, 25.0), headrest=False,
+                                                 vessels=False))
+    p = np.asarray(ph.ground_truth["landmarks"]["right_tragus"])
+    assert abs(ph.skin_sdf_lps(p)[0]) < 1e-3
+    assert _iso_distance(ph.volume, p, _normal(ph, p)) < 0.3
+    assert ph.ground_truth["parameters"]["asymmetry_mm"] == 2.0
