@@ -30,7 +30,14 @@ def demo_head_params():
 def _key(kind: str, version: str, params: dict) -> str:
     h = hashlib.sha256(json.dumps({"kind": kind, "version": version, "params": params},
                                   sort_keys=True, default=str).encode()).hexdigest()[:16]
-    return f"{kind}_{h}"
+    return f"{kind}_{version}_{h}"
+
+
+def _remove_stale(kind: str, version: str) -> None:
+    """Delete cached cases of ``kind`` made by other phantom versions (each is tens of MB)."""
+    for old in paths.cache_dir().glob(f"{kind}_*.npz"):
+        if not old.name.startswith(f"{kind}_{version}_"):
+            old.unlink(missing_ok=True)
 
 
 def _save(path: Path, volume: Volume, labels: np.ndarray | None, extras_json: dict) -> None:
@@ -58,6 +65,32 @@ def _load(path: Path):
     return hu, m, labels, extras
 
 
+def _cached_case(kind: str, version: str, params, generate, extras_of, progress, cancel, label: str
+                 ) -> tuple[Volume, dict[str, Any]]:
+    """Read ``kind`` from the cache, or ``generate(params, progress, cancel)`` it, cache it and drop stale
+    versions. ``extras_of(phantom)`` gives the JSON-able extras stored beside the arrays."""
+    path = paths.cache_dir() / (_key(kind, version, params.to_dict()) + ".npz")
+    if path.is_file():
+        try:
+            report(progress, 0.1, f"reading cached {label}")
+            hu, m, labels, ex = _load(path)
+            vol = Volume(hu, m, metadata=ex.get("metadata", {}))
+            report(progress, 1.0, f"{label} loaded")
+            return vol, _extras(ex, labels, path, kind=kind)
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)
+    ph = generate(params, progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
+    report(progress, 0.92, f"caching {label}")
+    ex = {"ground_truth": ph.ground_truth, "label_names": {str(k): v for k, v in ph.label_names.items()},
+          "metadata": ph.volume.metadata, **extras_of(ph)}
+    _save(path, ph.volume, ph.labels, ex)
+    _remove_stale(kind, version)
+    report(progress, 1.0, f"{label} ready")
+    vol = Volume(np.clip(np.round(ph.volume.array), -32768, 32767).astype(np.int16), ph.volume.voxel_to_lps,
+                 metadata=dict(ph.volume.metadata))
+    return vol, _extras(ex, ph.labels, path, kind=kind)
+
+
 def load_demo_case(progress: ProgressFn | None = None, cancel: CancelToken | None = None,
                    params=None) -> tuple[Volume, dict[str, Any]]:
     """The demo head phantom as ``(Volume, extras)``; generated on first use, then read from the cache.
@@ -67,26 +100,8 @@ def load_demo_case(progress: ProgressFn | None = None, cancel: CancelToken | Non
     """
     from misen_app.phantoms.head import PHANTOM_VERSION, generate_head_phantom
 
-    params = params or demo_head_params()
-    path = paths.cache_dir() / (_key("head_phantom", PHANTOM_VERSION, params.to_dict()) + ".npz")
-    if path.is_file():
-        try:
-            report(progress, 0.1, "reading cached demo phantom")
-            hu, m, labels, ex = _load(path)
-            vol = Volume(hu, m, metadata=ex.get("metadata", {}))
-            report(progress, 1.0, "demo phantom loaded")
-            return vol, _extras(ex, labels, path)
-        except (OSError, ValueError, KeyError):
-            path.unlink(missing_ok=True)
-    ph = generate_head_phantom(params, progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
-    report(progress, 0.92, "caching demo phantom")
-    ex = {"ground_truth": ph.ground_truth, "label_names": {str(k): v for k, v in ph.label_names.items()},
-          "metadata": ph.volume.metadata}
-    _save(path, ph.volume, ph.labels, ex)
-    report(progress, 1.0, "demo phantom ready")
-    vol = Volume(np.clip(np.round(ph.volume.array), -32768, 32767).astype(np.int16), ph.volume.voxel_to_lps,
-                 metadata=dict(ph.volume.metadata))
-    return vol, _extras(ex, ph.labels, path)
+    return _cached_case("head_phantom", PHANTOM_VERSION, params or demo_head_params(), generate_head_phantom,
+                        lambda ph: {}, progress, cancel, "demo phantom")
 
 
 def _extras(ex: dict, labels, path: Path, kind: str = "head_phantom") -> dict[str, Any]:
@@ -109,24 +124,9 @@ def load_skull_case(progress: ProgressFn | None = None, cancel: CancelToken | No
     """
     from misen_app.phantoms.skull import SKULL_VERSION, SkullPhantomParams, generate_skull_phantom
 
-    params = SkullPhantomParams()
-    path = paths.cache_dir() / (_key("skull_phantom", SKULL_VERSION, params.to_dict()) + ".npz")
-    if path.is_file():
-        try:
-            report(progress, 0.1, "reading cached phantom skull")
-            hu, m, labels, ex = _load(path)
-            vol = Volume(hu, m, metadata=ex.get("metadata", {}))
-            report(progress, 1.0, "phantom skull loaded")
-            return vol, _extras(ex, labels, path, kind="skull_phantom")
-        except (OSError, ValueError, KeyError):
-            path.unlink(missing_ok=True)
-    sk = generate_skull_phantom(params, progress=sub_progress(progress, 0.0, 0.9), cancel=cancel)
-    ex = {"ground_truth": sk.ground_truth, "label_names": {str(k): v for k, v in sk.label_names.items()},
-          "metadata": sk.volume.metadata, "markers_ct": sk.markers_ct.tolist(),
-          "markers_cmm": sk.markers_cmm.tolist(), "marker_ids": list(sk.marker_ids),
-          "marker_roles": list(sk.marker_roles)}
-    _save(path, sk.volume, sk.labels, ex)
-    report(progress, 1.0, "phantom skull ready")
-    vol = Volume(np.clip(np.round(sk.volume.array), -32768, 32767).astype(np.int16), sk.volume.voxel_to_lps,
-                 metadata=dict(sk.volume.metadata))
-    return vol, _extras(ex, sk.labels, path, kind="skull_phantom")
+    def marker_extras(sk) -> dict[str, Any]:
+        return {"markers_ct": sk.markers_ct.tolist(), "markers_cmm": sk.markers_cmm.tolist(),
+                "marker_ids": list(sk.marker_ids), "marker_roles": list(sk.marker_roles)}
+
+    return _cached_case("skull_phantom", SKULL_VERSION, SkullPhantomParams(), generate_skull_phantom,
+                        marker_extras, progress, cancel, "phantom skull")

@@ -14,8 +14,16 @@ from misen_app.phantoms.head import HeadPhantomParams
 def test_demo_case_is_generated_once_then_cached(monkeypatch):
     small = HeadPhantomParams(spacing_mm=2.5, rows=96, columns=96, noise_hu=2.0)
     monkeypatch.setattr(demo, "demo_head_params", lambda: small)
+    from misen_app import paths
+
+    stale = paths.cache_dir() / "head_phantom_head-0_0123456789abcdef.npz"  # an older phantom version
+    stale.write_bytes(b"old")
+    other = paths.cache_dir() / "unrelated_file.npz"
+    other.write_bytes(b"keep")
     seen = []
     vol, extras = demo.load_demo_case(progress=lambda f, m: seen.append(m))
+    assert not stale.exists() and other.exists()  # stale versions are dropped, nothing else is touched
+    other.unlink()
     assert extras["kind"] == "head_phantom"
     assert set(extras["ground_truth"]["landmarks"]) >= {"left_tragus", "right_medial_canthus"}
     assert extras["labels"].shape == vol.shape and extras["label_names"][2] == "skin"
