@@ -1,10 +1,10 @@
 """Kocher proposal, vessel flagging and haematoma preset on the head phantom (engineer 3's generator),
 against the phantom's own ground truth (1 mm voxels, 256 x 256).
 
-Known limit (measured over six seeds/poses, see the planning report): the phantom's forehead is flat
-within ~0.5 mm from 10 to 30 mm above the canthi, so its nasion (the most posterior point of that window)
-is ill-conditioned; where the estimate picks the other end of the flat stretch the Kocher entry is ~20 mm
-off (seed 6, yaw -12 deg). The target (foramen of Monro) does not depend on the nasion."""
+Seed 6 at yaw -12 deg is the regression case of the flat-forehead phantom (head-3), whose nasion was
+ill-conditioned: the Kocher entry was 20 mm off there. The head-4 phantom has a soft-tissue nasion
+(a 1.5 mm groove under a glabella 3.5-5.5 mm in front of it); measured entry errors are now 0.2-1.4 mm over
+seeds 0-6 and the targets 1.9-2.8 mm. The target (foramen of Monro) does not depend on the nasion."""
 
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ from misen_app.core.planning.trajectory import Trajectory  # noqa: E402
 
 # (pose, side): one side per pose keeps the run short; ``misen plan kocher`` measures both (see the report)
 POSES = {"seed0_reference_left": (dict(seed=0), "left"),
-         "seed3_yaw5_pitch-5_roll4_right": (dict(seed=3, yaw_deg=5.0, pitch_deg=-5.0, roll_deg=4.0), "right")}
+         "seed3_yaw5_pitch-5_roll4_right": (dict(seed=3, yaw_deg=5.0, pitch_deg=-5.0, roll_deg=4.0), "right"),
+         "seed6_yaw-12_left": (dict(seed=6, yaw_deg=-12.0), "left")}
 HAEMATOMA = ((-35.0, 10.0, 45.0), 12.0)
 
 
