@@ -110,6 +110,19 @@ def _format_level(level: float, units: str) -> str:
     return f"{text} {units}".strip()
 
 
+
+def _anchor(x: float, y: float, w: float, h: float, align) -> tuple[float, float]:
+    """Top-left corner of a ``w`` x ``h`` box placed at (x, y) with the given Qt alignment."""
+    if align & QtCore.Qt.AlignmentFlag.AlignRight:
+        x -= w
+    elif align & QtCore.Qt.AlignmentFlag.AlignHCenter:
+        x -= w / 2
+    if align & QtCore.Qt.AlignmentFlag.AlignBottom:
+        y -= h
+    elif align & QtCore.Qt.AlignmentFlag.AlignVCenter:
+        y -= h / 2
+    return x, y
+
 class MprView(QtWidgets.QWidget):
     """One slice view. ``orientation`` is "axial", "coronal", "sagittal" or "oblique" (then call
     :meth:`set_plane`). Standard views follow the case cursor; an oblique view keeps its plane.
@@ -636,15 +649,7 @@ class MprView(QtWidgets.QWidget):
             pix = _text_pixmap(str(text), QtGui.QColor(color), int(size), bool(bold), painter.font(),
                                self.devicePixelRatioF())
             dpr = pix.devicePixelRatio()
-            w, h = pix.width() / dpr, pix.height() / dpr
-            if align & QtCore.Qt.AlignmentFlag.AlignRight:
-                x -= w
-            elif align & QtCore.Qt.AlignmentFlag.AlignHCenter:
-                x -= w / 2
-            if align & QtCore.Qt.AlignmentFlag.AlignBottom:
-                y -= h
-            elif align & QtCore.Qt.AlignmentFlag.AlignVCenter:
-                y -= h / 2
+            x, y = _anchor(x, y, pix.width() / dpr, pix.height() / dpr, align)
             painter.drawPixmap(QtCore.QPointF(x, y), pix)
             return
         font = painter.font()
@@ -654,14 +659,7 @@ class MprView(QtWidgets.QWidget):
         fm = QtGui.QFontMetricsF(font)
         rect = fm.boundingRect(text)
         w, h = rect.width() + 4, fm.height()
-        if align & QtCore.Qt.AlignmentFlag.AlignRight:
-            x -= w
-        elif align & QtCore.Qt.AlignmentFlag.AlignHCenter:
-            x -= w / 2
-        if align & QtCore.Qt.AlignmentFlag.AlignBottom:
-            y -= h
-        elif align & QtCore.Qt.AlignmentFlag.AlignVCenter:
-            y -= h / 2
+        x, y = _anchor(x, y, w, h, align)
         box = QtCore.QRectF(x, y, w, h)
         painter.setPen(QtGui.QColor(0, 0, 0))
         for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1), (1, 1)):
