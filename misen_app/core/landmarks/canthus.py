@@ -40,6 +40,7 @@ CORNER_PATCH_MM = 14.0
 CORNER_RADIUS_MM = 1.0
 CORNER_SEARCH_MM = 5.5
 CORNER_TOP_FRACTION = 0.10
+CORNER_SMOOTHING_RINGS = 1
 RECESS_MM = 5.0
 FACE_NORMAL_MM = 10.0
 
@@ -152,7 +153,7 @@ def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float
     Where the lid margins meet, the skin forms a small pit, sharper than the broad medial canthal
     recess around it. The curvature at the landmarks' scale (1/100 of the diagonal, 10 rings) blurs
     it away, so it is recomputed on a local patch (``CORNER_PATCH_MM``) at a fine scale
-    (``CORNER_RADIUS_MM``, 2 rings), and the C_mean-weighted centroid of the most concave vertices
+    (``CORNER_RADIUS_MM``, ``CORNER_SMOOTHING_RINGS`` ring of averaging), and the C_mean-weighted centroid of the most concave vertices
     within ``CORNER_SEARCH_MM`` (the ``CORNER_TOP_FRACTION`` most negative) is taken, on the tangent
     plane of the sharpest one. The three constants were chosen on 8 bench phantoms (mean error 1.50 ->
     1.33 mm over the variants tried: search 3-6.5 mm, radius 1.0-1.6 mm, fraction 2-10 %).
@@ -170,7 +171,7 @@ def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float
     patch = mesh.extract_points(ids, adjacent_cells=False).extract_surface(algorithm=None).triangulate().clean()
     if patch.n_points < 50 or patch.n_cells < 50:
         return np.asarray(start_lps, float).copy(), 0.0, float("nan")
-    c = compute_curvature(patch, radius_mm=CORNER_RADIUS_MM, smoothing_rings=2)
+    c = compute_curvature(patch, radius_mm=CORNER_RADIUS_MM, smoothing_rings=CORNER_SMOOTHING_RINGS)
     p = np.asarray(patch.points)
     near = np.flatnonzero(np.linalg.norm(p - start_lps, axis=1) <= CORNER_SEARCH_MM)
     if near.size < 5:

@@ -65,7 +65,8 @@ TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
-CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)  # elevation of the canthi above the nose tip, seen from the canals
+CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
+WEAK_TIP_SPREAD_MM = 8.0    # medial band of an unbranched cluster narrower than this: a crease fragment  # elevation of the canthi above the nose tip, seen from the canals
 
 
 class LandmarkError(ValueError):
@@ -226,7 +227,6 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
                        keep_mesh: bool = True) -> LandmarkResult:
     """Find the right/left tragus and medial canthus in a head CT (LPS mm). See the module docstring."""
     from misen_app.core.landmarks import candidates as cand
-    from misen_app.core.landmarks.canthus import pick_canthus, refine_corner
     from misen_app.core.landmarks.clustering import cluster_candidates, vertex_density_per_mm2
     from misen_app.core.landmarks.curvature import compute_curvature
     from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
@@ -293,85 +293,10 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     # --- medial canthi -------------------------------------------------------------------------
     report(progress, 0.65, "medial canthi")
     t0 = time.perf_counter()
-    nose_phi = nose_elevation_deg(hp) if frame_source == "ear canals" else None
-    if nose_phi is None:
-        warnings.append("nose tip not found on the mid-sagittal profile: canthus search not limited in elevation")
-
-    def eye_clusters(cl, side):
-        cs = cl.in_region(f"{side}_eye")
-        if nose_phi is None:
-            return cs
-        lo, hi = nose_phi + CANTHUS_ABOVE_NOSE_DEG[0], nose_phi + CANTHUS_ABOVE_NOSE_DEG[1]
-        kept = [c for c in cs if lo <= float(_elevation_deg(c.centroid_head[None])[0]) <= hi]
-        if cs and not kept:
-            unfiltered.add(side)    # the nose estimate and the eye clusters disagree: do not trust it
-            return cs
-        return kept
-
-    unfiltered: set[str] = set()
-
-    best = None
-    for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
-        mask = cand.canthus_candidates(curv, t_mean)
-        cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
-        picks = {side: pick_canthus(eye_clusters(cl, side), pts, curv.mean, frame.to_head, curv.normals)
-                 for side in ("right", "left")}
-        checks = []
-        if picks["right"].found and picks["left"].found:
-            d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
-            mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-            ok = CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1] and mirror <= CANTHI_MIRROR_TOL_MM
-            checks = [("intercanthal_mm", d), ("mirror_error_mm", mirror)]
-        else:
-            ok = False
-        n_found = int(picks["right"].found) + int(picks["left"].found)
-        score = (ok, n_found, -attempt)
-        if best is None or score > best[0]:
-            best = (score, t_mean, picks, dict(checks), cl, attempt)
-        if ok:
-            break
-        check_cancel(cancel)
-    (ok, n_found, _), t_mean, picks, checks, cl, attempt = best
-    corner = {}
-    for side in ("right", "left"):
-        if picks[side].found:
-            pos, moved, h_fine = refine_corner(mesh, picks[side].position_lps)
-            corner[side] = (moved, h_fine)
-            picks[side] = replace(picks[side], position_lps=pos)
-    final_mirror = None
-    if picks["right"].found and picks["left"].found:
-        # the bilateral check again on the refined points: the sharper test of the two
-        final_mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-        d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
-        checks = {**checks, "intercanthal_mm": d, "final_mirror_error_mm": final_mirror}
-        ok = ok and CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1]
-    for side in ("right", "left"):
-        p = picks[side]
-        name = f"{side}_medial_canthus"
-        if not p.found:
-            missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
-            continue
-        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8, "largest_fissure_like": 0.65}.get(p.rule, 0.5)
-        if side in unfiltered:
-            conf *= 0.6
-        conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
-        # left/right disagreement of the refined points (mirror images in the head frame): 1 up to
-        # FINAL_MIRROR_OK_MM, falling to 0.4 at CANTHI_MIRROR_TOL_MM; one side alone cannot be checked
-        if final_mirror is None:
-            conf *= 0.6
-        else:
-            conf *= float(np.clip(1.0 - 0.6 * (final_mirror - FINAL_MIRROR_OK_MM)
-                                  / (CANTHI_MIRROR_TOL_MM - FINAL_MIRROR_OK_MM), 0.4, 1.0))
-        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2),
-              "corner_refinement_mm": round(corner[side][0], 2), "corner_mean_curvature_fine": corner[side][1], "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
-              "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
-              "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
-              "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
-              "frame": frame_source, "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1)}
-        ev["flagged"] = conf < LOW_CONFIDENCE
-        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
-    if n_found == 2 and not ok:
-        warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
+    found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel)
+    landmarks.update(found_c)
+    missing.update(missing_c)
+    warnings.extend(warn_c)
     tick("canthus", t0)
     check_cancel(cancel)
 
@@ -444,6 +369,117 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
                           skin_mesh=mesh if keep_mesh else None)
 
+
+
+def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, half_w: float, half_d: float,
+                cancel: CancelToken | None = None) -> tuple[dict[str, Landmark], dict[str, str], list[str]]:
+    """Steps 4-6 for the medial canthi on the skin ``mesh`` with its curvature ``curv`` (LPS mm):
+    returns (landmarks, missing reasons, warnings). See the module docstring."""
+    from misen_app.core.landmarks import candidates as cand
+    from misen_app.core.landmarks.canthus import pick_canthus, refine_corner
+    from misen_app.core.landmarks.clustering import cluster_candidates
+
+    pts = np.asarray(mesh.points)
+    hp = frame.to_head(pts)
+    landmarks: dict[str, Landmark] = {}
+    missing: dict[str, str] = {}
+    warnings: list[str] = []
+    nose_phi = nose_elevation_deg(hp) if frame_source == "ear canals" else None
+    if nose_phi is None:
+        warnings.append("nose tip not found on the mid-sagittal profile: canthus search not limited in elevation")
+
+    def eye_clusters(cl, side):
+        cs = cl.in_region(f"{side}_eye")
+        if nose_phi is None:
+            return cs
+        lo, hi = nose_phi + CANTHUS_ABOVE_NOSE_DEG[0], nose_phi + CANTHUS_ABOVE_NOSE_DEG[1]
+        kept = [c for c in cs if lo <= float(_elevation_deg(c.centroid_head[None])[0]) <= hi]
+        if cs and not kept:
+            unfiltered.add(side)    # the nose estimate and the eye clusters disagree: do not trust it
+            return cs
+        return kept
+
+    unfiltered: set[str] = set()
+
+    best = None
+    for attempt, t_mean in enumerate(cand.CANTHUS_MEAN_STEPS_MM):
+        mask = cand.canthus_candidates(curv, t_mean)
+        cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
+        picks = {side: pick_canthus(eye_clusters(cl, side), pts, curv.mean, frame.to_head, curv.normals)
+                 for side in ("right", "left")}
+        checks = []
+        if picks["right"].found and picks["left"].found:
+            d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
+            mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
+            ok = CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1] and mirror <= CANTHI_MIRROR_TOL_MM
+            checks = [("intercanthal_mm", d), ("mirror_error_mm", mirror)]
+        else:
+            ok = False
+        n_found = int(picks["right"].found) + int(picks["left"].found)
+        score = (ok, n_found, -attempt)
+        if best is None or score > best[0]:
+            best = (score, t_mean, picks, dict(checks), cl, attempt)
+        if ok:
+            break
+        check_cancel(cancel)
+    (ok, n_found, _), t_mean, picks, checks, cl, attempt = best
+    corner = {}
+    # a short unbranched cluster (medial band under WEAK_TIP_SPREAD_MM) is a fragment of the lid crease,
+    # not the whole fissure: its medial end is not the canthus. When the other side's cluster is not such
+    # a fragment, start this side's corner search at the mirror image of the other side's start.
+    weak = {side: picks[side].found and picks[side].rule == "longest_unbranched"
+            and picks[side].tip_spread_mm < WEAK_TIP_SPREAD_MM for side in ("right", "left")}
+    starts = {side: picks[side].position_lps for side in ("right", "left") if picks[side].found}
+    mirrored = set()
+    for side, other in (("right", "left"), ("left", "right")):
+        if weak[side] and other in starts and not weak[other]:
+            q = frame.to_head(starts[other][None])[0] * np.array([-1.0, 1.0, 1.0])
+            q_lps = frame.centre + frame.r @ q
+            starts[side] = pts[int(np.argmin(np.linalg.norm(pts - q_lps, axis=1)))].copy()
+            mirrored.add(side)
+    for side in ("right", "left"):
+        if picks[side].found:
+            pos, moved, h_fine = refine_corner(mesh, starts[side])
+            corner[side] = (moved, h_fine)
+            picks[side] = replace(picks[side], position_lps=pos)
+    final_mirror = None
+    if picks["right"].found and picks["left"].found:
+        # the bilateral check again on the refined points: the sharper test of the two
+        final_mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
+        d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
+        checks = {**checks, "intercanthal_mm": d, "final_mirror_error_mm": final_mirror}
+        ok = ok and CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1]
+    for side in ("right", "left"):
+        p = picks[side]
+        name = f"{side}_medial_canthus"
+        if not p.found:
+            missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
+            continue
+        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8, "largest_fissure_like": 0.65}.get(p.rule, 0.5)
+        if side in unfiltered:
+            conf *= 0.6
+        if side in mirrored:
+            conf *= 0.8     # found from the other side's cluster (this side's was a crease fragment)
+        conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
+        # left/right disagreement of the refined points (mirror images in the head frame): 1 up to
+        # FINAL_MIRROR_OK_MM, falling to 0.4 at CANTHI_MIRROR_TOL_MM; one side alone cannot be checked
+        if final_mirror is None:
+            conf *= 0.6
+        else:
+            conf *= float(np.clip(1.0 - 0.6 * (final_mirror - FINAL_MIRROR_OK_MM)
+                                  / (CANTHI_MIRROR_TOL_MM - FINAL_MIRROR_OK_MM), 0.4, 1.0))
+        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2), "crease_fragment": bool(weak[side]),
+              "corner_start": "mirror of the other side" if side in mirrored else "own cluster",
+              "corner_refinement_mm": round(corner[side][0], 2), "corner_mean_curvature_fine": corner[side][1], "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
+              "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
+              "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
+              "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
+              "frame": frame_source, "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1)}
+        ev["flagged"] = conf < LOW_CONFIDENCE
+        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
+    if n_found == 2 and not ok:
+        warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
+    return landmarks, missing, warnings
 
 def _data_quality(volume: Volume) -> str:
     """A reason why curvature landmarks cannot be trusted on this image, or ''. Looks at the voxel size
