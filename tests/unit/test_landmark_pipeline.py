@@ -89,3 +89,24 @@ def test_region_assignment():
     assert assign_region(np.array([-25.0, -85.0, 0.0]), 80, 100) == "right_eye"
     assert assign_region(np.array([25.0, -85.0, 0.0]), 80, 100) == "left_eye"
     assert assign_region(np.array([2.0, -95.0, 0.0]), 80, 100) == "nose"
+
+
+def test_local_skin_mesh_is_native_resolution_on_the_same_surface():
+    from misen_app.core.landmarks.pipeline import _local_skin_mesh_fn
+
+    n, sp, radius = 72, 0.5, 14.0
+    g = (np.arange(n) - (n - 1) / 2) * sp
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    arr = np.where(np.sqrt(x * x + y * y + z * z) < radius, 40.0, -1000.0).astype(np.float32)
+    vol = Volume.from_spacing(arr, (sp, sp, sp), origin_lps=(g[0], g[0], g[0]))
+    stride = np.array([2, 2, 2])
+    mask_c = arr[::2, ::2, ::2] > -400.0
+    assert _local_skin_mesh_fn(vol, mask_c, stride, -400.0, 1) is None      # mesh already native
+    local = _local_skin_mesh_fn(vol, mask_c, stride, -400.0, 2)
+    mesh = local(np.array([radius, 0.0, 0.0]))
+    p = np.asarray(mesh.points)
+    assert mesh.n_points > 200
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), radius, atol=0.35)
+    assert np.max(np.linalg.norm(p - [radius, 0.0, 0.0], axis=1)) < 16.0 * np.sqrt(3) + 1.0
+    edges = mesh.extract_all_edges().compute_cell_sizes(length=True, area=False, volume=False)["Length"]
+    assert float(np.mean(edges)) < 0.7      # native 0.5 mm voxels (the strided mesh: ~1 mm)

@@ -20,7 +20,14 @@ Departures:
   wall (2-4 mm anterior on the head phantom). We move to the skin vertex within ``RECESS_MM`` that is
   deepest along the local face normal (mean over ``FACE_NORMAL_MM``).
 - Then (``refine_corner``, run by ``pipeline``) to the sharpest concave point within
-  ``CORNER_SEARCH_MM`` at a fine curvature scale: the pit where the lid margins meet.
+  ``CORNER_SEARCH_MM`` at a fine curvature scale: the pit where the lid margins meet. On scans finer
+  than the skin mesh (0.5-0.6 mm slices, mesh strided to ~1 mm) the pipeline contours a local patch at
+  the CT's own resolution for this step (``pipeline._local_skin_mesh_fn``).
+- Crease fragments (``pipeline.find_canthi``): an unbranched cluster whose medial band is narrower than
+  ``pipeline.WEAK_TIP_SPREAD_MM`` is a piece of the lid crease, and its medial end is not the canthus
+  (all 5 such picks among 80 canthi of bench seeds 0 and 1 were 1.6-4.2 mm off, no other pick had a
+  band under 9 mm); when the other side's cluster is sound, the corner search starts at its mirror
+  image in the head frame instead (confidence x 0.8).
 - Ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
   the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
 """
@@ -157,6 +164,11 @@ def refine_corner(mesh, start_lps: np.ndarray) -> tuple[np.ndarray, float, float
     within ``CORNER_SEARCH_MM`` (the ``CORNER_TOP_FRACTION`` most negative) is taken, on the tangent
     plane of the sharpest one. The three constants were chosen on 8 bench phantoms (mean error 1.50 ->
     1.33 mm over the variants tried: search 3-6.5 mm, radius 1.0-1.6 mm, fraction 2-10 %).
+    ``CORNER_SMOOTHING_RINGS`` = 1 (was 2): on the 80 canthi of bench seeds 0 and 1 (40 each), mean
+    error 1.09 -> 0.95 mm (seed 0) and 1.34 -> 1.11 mm (seed 1), max 3.9 -> 3.1 and 6.1 -> 4.2 mm; a
+    second ring blurs the pit into the recess. Variants tried on the same cases (search 4-7 mm,
+    fraction 3-20 %, squared weights, two iterations, only vertices within 1.5-3 mm of the sharpest)
+    were within 0.05 mm of it or worse on one of the two seed ranges.
     Along a uniform crease (no pit; the analytic test head's groove) the move is arbitrary within
     ``CORNER_SEARCH_MM``: requiring a distinct pit (30 % sharper) cost 1-2 mm on closed-eye phantoms,
     whose pits are shallow, so it is not required.

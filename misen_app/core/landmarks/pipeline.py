@@ -36,7 +36,9 @@ Departures from the thesis (each explained in its module):
 - the tragus apex is its most lateral point in the head frame (thesis Fig. 52), refined below the
   vertex spacing; the thesis's highest-C_gauss vertex often sits on the tragus's flank;
 - the medial canthus is refined after the thesis's "most medial vertex": to the bottom of the medial
-  canthal recess, then to the sharpest concave pit at a fine curvature scale (where the lids meet);
+  canthal recess, then to the sharpest concave pit at a fine curvature scale (where the lids meet),
+  on a patch contoured at the CT's own resolution when the skin mesh is coarser (``_local_skin_mesh_fn``);
+  a side whose cluster is a crease fragment starts that search at the other side's mirror image;
 - curvature thresholds are in mm^-1 / mm^-2 (``candidates``), "C_gauss = 0" is a principal-curvature
   ratio, clusters need a fissure-like shape, and a 1- or 3-branch skeleton falls back to the largest
   fissure-like cluster at lower confidence;
@@ -66,6 +68,7 @@ LOW_CONFIDENCE = 0.5
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
+LOCAL_MESH_HALF_MM = 16.0  # half size of the native-resolution cube for the canthus corner search
 WEAK_TIP_SPREAD_MM = 8.0    # medial band of an unbranched cluster narrower than this: a crease fragment  # elevation of the canthi above the nose tip, seen from the canals
 
 
@@ -178,6 +181,47 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
     a[inner & (a <= thr)] = thr + 300.0
     a[~outer_c[grid]] = min(-1000.0, float(np.min(a)))
     return Volume(array=a, voxel_to_lps=m)
+
+
+
+def _local_skin_mesh_fn(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, thr: float, step: int):
+    """A function ``centre_lps -> pyvista.PolyData``: the skin around ``centre_lps`` (a cube of
+    +-``LOCAL_MESH_HALF_MM``) contoured at the CT's own resolution, or None when the skin mesh is already
+    at that resolution (``step`` 1). The skin mesh is strided to ~``MESH_GRID_MM``, so 0.5-0.6 mm scans
+    give a 1.0-1.2 mm mesh there, which blurs the pit where the lids meet; the corner refinement
+    (``canthus.refine_corner``) is 0.5 mm more accurate on a 0.7-0.8 mm mesh (bench, 40 phantoms).
+    Same grey-level fill and head masking as ``_skin_volume``; the connected surface nearest the centre."""
+    from scipy import ndimage
+
+    from misen_app.core.surface import extract_isosurface
+
+    if step <= 1:
+        return None
+    inner_c = ndimage.binary_erosion(mask_c, iterations=2, border_value=1)
+    outer_c = ndimage.binary_dilation(mask_c, iterations=2)
+    dims = np.array(volume.dims_ijk)
+    half = np.ceil(LOCAL_MESH_HALF_MM / volume.spacing).astype(int)
+
+    def local(centre_lps):
+        c = np.round(volume.lps_to_voxel_points(np.asarray(centre_lps, float)[None])[0]).astype(int)
+        lo = np.clip(c - half, 0, dims - 1)
+        hi = np.clip(c + half + 1, 1, dims)
+        if np.any(hi - lo < 8):
+            return None
+        a = volume.array[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]].astype(np.float32, copy=True)
+        idx = [np.minimum((np.arange(lo[ax], hi[ax]) + stride[ax] // 2) // stride[ax], mask_c.shape[2 - ax] - 1)
+               for ax in range(3)]
+        grid = np.ix_(idx[2], idx[1], idx[0])
+        a[inner_c[grid] & (a <= thr)] = thr + 300.0
+        a[~outer_c[grid]] = min(-1000.0, float(np.min(a)))
+        m = volume.voxel_to_lps.copy()
+        m[:3, 3] = volume.voxel_to_lps_points(lo[None].astype(float))[0]
+        mesh = extract_isosurface(Volume(array=a, voxel_to_lps=m), thr)
+        if mesh.n_points < 50:
+            return None
+        return mesh.connectivity("closest", closest_point=np.asarray(centre_lps, float))
+
+    return local
 
 
 def nose_elevation_deg(points_head: np.ndarray) -> float | None:
@@ -293,7 +337,9 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     # --- medial canthi -------------------------------------------------------------------------
     report(progress, 0.65, "medial canthi")
     t0 = time.perf_counter()
-    found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel)
+    local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step)
+    found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel,
+                                             local_mesh=local)
     landmarks.update(found_c)
     missing.update(missing_c)
     warnings.extend(warn_c)
@@ -372,9 +418,10 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
 
 
 def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, half_w: float, half_d: float,
-                cancel: CancelToken | None = None) -> tuple[dict[str, Landmark], dict[str, str], list[str]]:
+                cancel: CancelToken | None = None, local_mesh=None) -> tuple[dict[str, Landmark], dict[str, str], list[str]]:
     """Steps 4-6 for the medial canthi on the skin ``mesh`` with its curvature ``curv`` (LPS mm):
-    returns (landmarks, missing reasons, warnings). See the module docstring."""
+    returns (landmarks, missing reasons, warnings). ``local_mesh``: optional ``centre_lps -> PolyData | None``
+    giving a finer skin patch for the corner refinement (``_local_skin_mesh_fn``). See the module docstring."""
     from misen_app.core.landmarks import candidates as cand
     from misen_app.core.landmarks.canthus import pick_canthus, refine_corner
     from misen_app.core.landmarks.clustering import cluster_candidates
@@ -439,7 +486,8 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
             mirrored.add(side)
     for side in ("right", "left"):
         if picks[side].found:
-            pos, moved, h_fine = refine_corner(mesh, starts[side])
+            fine = local_mesh(starts[side]) if local_mesh is not None else None
+            pos, moved, h_fine = refine_corner(mesh if fine is None else fine, starts[side])
             corner[side] = (moved, h_fine)
             picks[side] = replace(picks[side], position_lps=pos)
     final_mirror = None
