@@ -61,6 +61,8 @@ SLAB_MM = 65.0
 MESH_GRID_MM = 1.0
 SEGMENT_GRID_MM = 2.0
 MIRROR_TOL_MM = 12.0          # tragi: left/right mirror images in the head frame
+TRAGI_MIRROR_OK_MM = 8.0      # tragi mirror error up to this keeps full confidence (correct picks on bench
+                              # seeds 0-1: <= 7.2 mm; a pick 13 mm off behind the canal: 11.9 mm)
 CANTHI_MIRROR_TOL_MM = 6.0    # canthi lie 30 mm apart, so a tighter check
 CANTHI_RANGE_MM = (15.0, 40.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
@@ -382,6 +384,11 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         if p.distance_to_estimate_mm > SEARCH_MM:
             conf *= 0.7
+        # left/right disagreement (mirror images in the head frame): 1 up to TRAGI_MIRROR_OK_MM, falling to
+        # 0.4 at MIRROR_TOL_MM; which side is wrong cannot be told, so both are lowered
+        if "mirror_error_mm" in checks:
+            conf *= float(np.clip(1.0 - 0.6 * (checks["mirror_error_mm"] - TRAGI_MIRROR_OK_MM)
+                                  / (MIRROR_TOL_MM - TRAGI_MIRROR_OK_MM), 0.4, 1.0))
         ev = {"step": "tragus", "rule": "largest convex-peak cluster in front of the ear canal, most lateral point",
               "reason": p.reason, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
               "peak_gaussian_mm2": round(p.peak_gaussian, 5), "vertex_id": p.vertex_id,
