@@ -30,6 +30,13 @@ Departures:
   image in the head frame instead (confidence x 0.8).
 - Ambiguity (``medial_tip``): C_mean-weighted centroid of the medial band;
   the band's size is reported and lowers the confidence when large (the rule was ambiguous there).
+
+Measured (``misen bench landmarks --cases 20``, 40 canthi; yaw +-30, pitch +-20, roll +-15 deg,
+0.5-1.0 mm, 2-20 HU, open/closed/partial eyes): seed 0 mean 0.79 mm, max 2.16 mm (before the 1-ring
+corner scale, the crease-fragment rule and the native-resolution patch: 1.09 / 3.88); ``--seed 1``
+mean 0.72, max 2.14 (before: 1.34 / 6.10). The errors left are largest at 1.0 mm slices (mean ~1.0-1.1
+mm, no finer patch to be had) and on closed eyes, whose pit tends to lie ~0.5 mm medial of the
+phantom's "medial end of the valley between the lids" (bias measured before the native patch).
 """
 
 from __future__ import annotations
