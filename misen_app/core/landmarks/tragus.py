@@ -18,7 +18,11 @@ the estimate; its vertex of highest Gaussian curvature is the apex. We widen the
 ``SEARCH_MM`` (our estimate is the canal entrance, the tragus lies in front of it), prefer clusters in
 front of the entrance (the antitragus, helix and antihelix behind it are also convex peaks), and take
 the apex as the tragus's most lateral point in the head frame near the C_gauss peak, refined below the
-vertex spacing (``refine_peak``).
+vertex spacing (``refine_peak``). The tragus lies in front of the canal entrance, so the apex is
+searched only among the cluster's vertices at most ``FRONT_MARGIN_MM`` behind the entrance (head frame,
+posterior axis): a cluster can run from the tragus back along the concha's rim, whose most lateral point
+lies behind the canal (bench seed 1, case 12: left tragus 13.5 mm off, 5 mm behind the entrance; 0.04 mm
+with the rule).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ SEARCH_MM = 15.0
 APEX_FIT_MM = 3.0
 CAP_MM = 0.6
 APEX_SEARCH_MM = 10.0
+FRONT_MARGIN_MM = 2.0   # a vertex more than this behind the canal entrance (head frame) is not the tragus
 
 
 @dataclass(frozen=True)
@@ -184,7 +189,7 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
         dmin = float(d.min())
         if dmin > SEARCH_MM:
             continue
-        front = float(c.centroid_head[1]) <= float(est_head[1]) + 2.0
+        front = float(c.centroid_head[1]) <= float(est_head[1]) + FRONT_MARGIN_MM
         scored.append((front, c.size, dmin, c))
     if not scored:
         return TragusPick(False, None, None, 0, 0.0, np.inf,
@@ -193,7 +198,9 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
     front, size, dmin, c = scored[0]
     ids = c.vertex_ids
     top = ids[int(np.argmax(gaussian[ids]))]
-    pos = refine_peak(points_lps, ids, top, lateral_lps)
+    # apex only among the vertices not behind the canal entrance (module docstring)
+    in_front = ids[to_head(points_lps[ids])[:, 1] <= float(est_head[1]) + FRONT_MARGIN_MM]
+    pos = refine_peak(points_lps, ids, top, lateral_lps, allowed=in_front)
     return TragusPick(True, pos, int(top), int(size), float(gaussian[top]),
                       float(np.linalg.norm(pos - est)), "largest convex-peak cluster in front of the ear canal"
                       if front else "largest convex-peak cluster near the ear canal (none in front)")
@@ -221,7 +228,8 @@ def _fit_apex(points_lps: np.ndarray, n: np.ndarray, centre: np.ndarray) -> tupl
     return centre.copy(), False
 
 
-def refine_peak(points_lps: np.ndarray, ids: np.ndarray, top: int, axis: np.ndarray) -> np.ndarray:
+def refine_peak(points_lps: np.ndarray, ids: np.ndarray, top: int, axis: np.ndarray,
+                allowed: np.ndarray | None = None) -> np.ndarray:
     """Sub-vertex apex of the tragus: its most lateral point along ``axis`` (the head frame's lateral
     direction on that side, from the ear canals; thesis Fig. 52 shows "the most lateral point of the
     tragus").
@@ -231,10 +239,16 @@ def refine_peak(points_lps: np.ndarray, ids: np.ndarray, top: int, axis: np.ndar
     elongated tragus has a flat top, where the single highest vertex wanders with the mesh), and a
     least-squares quadratic height field over the plane normal to ``axis`` around that centroid gives
     the apex when it is a maximum inside the patch; else the cap centroid lifted to the cap's height.
+    ``allowed``: optional vertex ids the search set is limited to (those not behind the canal entrance);
+    ignored when that would leave it empty.
     """
     axis = np.asarray(axis, float) / max(float(np.linalg.norm(axis)), 1e-12)
     p0 = points_lps[top]
     cand = ids[np.linalg.norm(points_lps[ids] - p0, axis=1) <= APEX_SEARCH_MM]
+    if allowed is not None:
+        kept = np.intersect1d(cand, allowed)
+        if kept.size:
+            cand = kept
     h = points_lps[cand] @ axis
     cap = cand[h >= h.max() - CAP_MM]
     c = points_lps[cap].mean(axis=0)
