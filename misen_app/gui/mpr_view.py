@@ -568,6 +568,7 @@ class MprView(QtWidgets.QWidget):
             self._paint_frame(painter, frame)
             return
         self.stats["paints"] += 1
+        self._point_labels_drawn: list[tuple[str, float, float]] = []  # (text, x, y) painted this frame
         t = self._transform()
         if self.paint_cache:
             painter.drawPixmap(0, 0, self._ensure_base(t))
@@ -813,6 +814,12 @@ class MprView(QtWidgets.QWidget):
                 painter.setPen(QtGui.QPen(color, 2))
                 painter.setBrush(fill)
                 painter.drawEllipse(q, r_px, r_px)
+                # The same point named by two layers (e.g. a registration target that is also a plan
+                # reference) is labelled once: two copies of a label a pixel apart are unreadable.
+                drawn = getattr(self, "_point_labels_drawn", [])
+                if any(text == str(label) and abs(x - q.x()) < 6 and abs(y - q.y()) < 6 for text, x, y in drawn):
+                    continue
+                drawn.append((str(label), q.x(), q.y()))
                 # label right of the marker, or above it (kept inside) when it would run off the view
                 font = QtGui.QFont(painter.font())
                 font.setPixelSize(12)

@@ -112,6 +112,18 @@ def test_non_draggable_points_are_drawn_but_not_dragged(qtbot, case_view):
     assert _colour_pixels(view.grab().toImage(), (0, 255, 0)) < before / 4
 
 
+def test_same_point_in_two_layers_is_labelled_once(qtbot, case_view):
+    case, view = case_view
+    case.set_layer(PointsLayer("targets", points_lps={"t": SPHERE_CENTER_LPS.copy()}, color=(0.0, 1.0, 0.0)))
+    case.set_layer(PointsLayer("references", points_lps={"t": SPHERE_CENTER_LPS.copy(),
+                                                         "u": SPHERE_CENTER_LPS + np.array([15.0, 0, 0])},
+                               color=(1.0, 0.0, 1.0)))
+    view.grab()
+    assert sorted(text for text, _x, _y in view._point_labels_drawn) == ["t", "u"]
+    case.remove_layer("references")
+    case.remove_layer("targets")
+
+
 def test_field_layer_draws_labelled_contours_and_hover_value(qtbot, case_view):
     case, view = case_view
 
