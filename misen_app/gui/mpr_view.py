@@ -123,6 +123,18 @@ def _anchor(x: float, y: float, w: float, h: float, align) -> tuple[float, float
         y -= h / 2
     return x, y
 
+
+def _stroke_path(painter, t: QtGui.QTransform, path: QtGui.QPainterPath, color: QtGui.QColor, width: float) -> None:
+    """Stroke ``path`` (in slice-pixel coordinates) through ``t`` with a cosmetic pen, no fill."""
+    pen = QtGui.QPen(color, width)
+    pen.setCosmetic(True)
+    painter.save()
+    painter.setTransform(t)
+    painter.setPen(pen)
+    painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
+    painter.drawPath(path)
+    painter.restore()
+
 class MprView(QtWidgets.QWidget):
     """One slice view. ``orientation`` is "axial", "coronal", "sagittal" or "oblique" (then call
     :meth:`set_plane`). Standard views follow the case cursor; an oblique view keeps its plane.
@@ -712,28 +724,14 @@ class MprView(QtWidgets.QWidget):
         path = self._mesh_paths(layer)
         if path is None or path.isEmpty():
             return
-        pen = QtGui.QPen(_qcolor(layer.color, layer.opacity), 1.6)
-        pen.setCosmetic(True)
-        painter.save()
-        painter.setTransform(t)
-        painter.setPen(pen)
-        painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
-        painter.drawPath(path)
-        painter.restore()
+        _stroke_path(painter, t, path, _qcolor(layer.color, layer.opacity), 1.6)
 
     def _paint_field(self, painter, t, layer: FieldLayer) -> None:
         if layer.func is None:
             return
         contours = self._field_contours(layer)
         for level, color, path, label_ab in contours:
-            pen = QtGui.QPen(_qcolor(color, max(0.6, layer.opacity)), 1.8)
-            pen.setCosmetic(True)
-            painter.save()
-            painter.setTransform(t)
-            painter.setPen(pen)
-            painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
-            painter.drawPath(path)
-            painter.restore()
+            _stroke_path(painter, t, path, _qcolor(color, max(0.6, layer.opacity)), 1.8)
             q = self._label_position(t, label_ab)
             if q is not None:
                 self._text(painter, q.x(), q.y(), _format_level(level, layer.units),

@@ -17,18 +17,14 @@ def head():
 
 
 @pytest.fixture(scope="module")
-def win(qapp, head):
-    from misen_app.gui.main_window import MainWindow
-
-    w = MainWindow(load_panels=False)
-    w._quiet = True
+def win(qapp, head, shared_window):
+    """The module's shared window of ``tests/gui/conftest.py``, showing the synthetic head."""
+    w = shared_window
     w.resize(1300, 900)
-    w.show()
     qapp.processEvents()
     w.load_volume(head.volume, {})
     qapp.processEvents()
-    yield w
-    w.close()
+    return w
 
 
 @pytest.fixture(scope="module")

@@ -32,23 +32,12 @@ def head():
     return synth.build_head(spacing=2.0, yaw_deg=0.0)
 
 
-@pytest.fixture(scope="module")
-def shared_window(qapp):
-    from misen_app.gui.main_window import MainWindow
-
-    w = MainWindow(load_panels=False)
-    w._quiet = True
-    w.resize(1400, 950)
-    w.show()
-    qapp.processEvents()
-    yield w
-    w.close()
-
-
 @pytest.fixture
 def window(shared_window, head, qapp):
+    """The module's shared window of ``tests/gui/conftest.py``, showing the synthetic head."""
     vol, lm, truth = head
     w = shared_window
+    w.resize(1400, 950)
     w.notifications.clear()
     w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}},
                         "labels": truth["vessel"].astype(np.uint8) * 11, "label_names": {0: "air", 11: "vessel"}})
