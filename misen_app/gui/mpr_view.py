@@ -581,6 +581,7 @@ class MprView(QtWidgets.QWidget):
             return
         self.stats["paints"] += 1
         self._point_labels_drawn: list[tuple[str, float, float]] = []  # (text, x, y) painted this frame
+        self._point_label_boxes: list[QtCore.QRectF] = []  # their text boxes (widget px)
         t = self._transform()
         if self.paint_cache:
             painter.drawPixmap(0, 0, self._ensure_base(t))
@@ -813,7 +814,7 @@ class MprView(QtWidgets.QWidget):
                 painter.setBrush(fill)
                 painter.drawEllipse(q, r_px, r_px)
                 # The same point named by two layers (e.g. a registration target that is also a plan
-                # reference) is labelled once: two copies of a label a pixel apart are unreadable.
+                # reference) is labelled once, and labels of nearby points are stacked, not overprinted.
                 drawn = getattr(self, "_point_labels_drawn", [])
                 if any(text == str(label) and abs(x - q.x()) < 6 and abs(y - q.y()) < 6 for text, x, y in drawn):
                     continue
@@ -822,13 +823,21 @@ class MprView(QtWidgets.QWidget):
                 font = QtGui.QFont(painter.font())
                 font.setPixelSize(12)
                 font.setBold(True)
-                text_w = QtGui.QFontMetricsF(font).horizontalAdvance(str(label)) + 4
-                A = QtCore.Qt.AlignmentFlag
+                fm = QtGui.QFontMetricsF(font)
+                text_w, text_h = fm.horizontalAdvance(str(label)) + 4, fm.height()
                 if q.x() + r_px + 3 + text_w > self.width() - 4:
-                    x = max(4.0, min(q.x() - text_w / 2, self.width() - 4 - text_w))
-                    self._text(painter, x, q.y() - r_px - 2, str(label), A.AlignLeft | A.AlignBottom, color, 12)
+                    box = QtCore.QRectF(max(4.0, min(q.x() - text_w / 2, self.width() - 4 - text_w)),
+                                        q.y() - r_px - 2 - text_h, text_w, text_h)
                 else:
-                    self._text(painter, q.x() + r_px + 3, q.y(), str(label), A.AlignLeft | A.AlignVCenter, color, 12)
+                    box = QtCore.QRectF(q.x() + r_px + 3, q.y() - text_h / 2, text_w, text_h)
+                boxes = getattr(self, "_point_label_boxes", [])
+                for _ in range(6):
+                    if not any(box.intersects(b) for b in boxes):
+                        break
+                    box.translate(0, text_h)
+                boxes.append(box)
+                self._text(painter, box.x(), box.y(), str(label),
+                           QtCore.Qt.AlignmentFlag.AlignLeft | QtCore.Qt.AlignmentFlag.AlignTop, color, 12)
             else:
                 faint = QtGui.QColor(color)
                 faint.setAlphaF(0.5 * color.alphaF())

@@ -120,6 +120,14 @@ def test_same_point_in_two_layers_is_labelled_once(qtbot, case_view):
                                color=(1.0, 0.0, 1.0)))
     view.grab()
     assert sorted(text for text, _x, _y in view._point_labels_drawn) == ["t", "u"]
+    # labels of points a millimetre apart are stacked, not printed over each other
+    case.set_layer(PointsLayer("pair", points_lps={"foramen_left": SPHERE_CENTER_LPS + np.array([0.5, 0, 0]),
+                                                   "foramen_right": SPHERE_CENTER_LPS - np.array([0.5, 0, 0])}))
+    view.grab()
+    boxes = view._point_label_boxes
+    assert len(boxes) == 4  # t, u and the pair
+    assert not any(a.intersects(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    case.remove_layer("pair")
     case.remove_layer("references")
     case.remove_layer("targets")
 
