@@ -12,6 +12,7 @@ Pixel convention as OpenCV: u right, v down, origin at the centre of the top-lef
 
 from __future__ import annotations
 
+import abc
 import enum
 import threading
 import time
@@ -47,7 +48,7 @@ class Frame:
         return int(self.image.shape[1]), int(self.image.shape[0])
 
 
-class CameraSource:
+class CameraSource(abc.ABC):
     """Base class. Subclasses implement :meth:`_grab` (return the next image or ``None`` at end);
     the base runs it on its own daemon thread after :meth:`start`, keeps the newest frame, and
     tracks the state (a grab that raises -> LOST; no frame for ``stall_timeout_s`` -> STALLED)."""
@@ -71,9 +72,9 @@ class CameraSource:
     def _open(self) -> None:
         """Open the device/file; raise on failure."""
 
+    @abc.abstractmethod
     def _grab(self) -> np.ndarray | None:
         """Return the next image (blocking is fine), or None when a finite source has ended."""
-        raise NotImplementedError
 
     def _close(self) -> None:
         """Release the device/file."""
