@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "misen_app.cli.registration_cmds",
     "misen_app.cli.landmark_cmds",
     "misen_app.cli.planning_cmds",
+    "misen_app.cli.camera_cmds",
 )
 
 

@@ -1,0 +1,60 @@
+"""Calibration from rendered (realistic) ChArUco views of the simulated rig, at low resolution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from misen_app.core.photogrammetry.boards import BoardSpec
+from misen_app.core.photogrammetry.calibrate import calibrate_from_images
+from misen_app.phantoms.camera_rig import SimulatedRig
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    rig = SimulatedRig.arc(3, size=(640, 360), seed=11)
+    board = BoardSpec("charuco", (7, 5), 30.0, 22.0, "DICT_5X5_100")
+    images = rig.calibration_images(board, n_views=21, ss=2)
+    return rig, board, images, calibrate_from_images(images, board)
+
+
+def test_rig_calibration_recovers_intrinsics_and_is_subpixel(calibrated):
+    rig, _board, _images, res = calibrated
+    assert res.rig_rms_px < 0.5
+    for c, true in zip(res.cameras, rig.cameras):
+        assert abs(c.K[0, 0] / true.K[0, 0] - 1) < 0.01
+        assert abs(c.K[1, 1] / true.K[1, 1] - 1) < 0.01
+        assert np.all(np.abs(c.K[:2, 2] - true.K[:2, 2]) / true.K[:2, 2] < 0.01)
+    s = res.summary()
+    assert all(c["views_used"] >= 4 for c in s["cameras"])
+    assert s["spanning_tree"]
+
+
+def test_undistorted_board_corners_are_straight(calibrated):
+    """Undistorted with the calibration, every row and column of detected corners is a straight line."""
+    rig, board, images, res = calibrated
+    worst = 0.0
+    sx, sy = board.squares
+    for c in res.cameras:
+        for key, img in list(images[c.id].items())[:6]:
+            det = board.detect(img, c.K, c.dist)
+            if det is None:
+                continue
+            und = c.undistort_pixels(det.image_points)
+            ids = det.ids
+            for line in [ids // (sx - 1) == r for r in range(sy - 1)] + [ids % (sx - 1) == q for q in range(sx - 1)]:
+                p = und[line]
+                if len(p) < 4:
+                    continue
+                q = p - p.mean(0)
+                _u, s, vt = np.linalg.svd(q, full_matrices=False)
+                d = np.abs(q @ vt[1])
+                worst = max(worst, float(np.sqrt(np.mean(d ** 2))))
+    assert 0 < worst < 0.3
+
+
+def test_legacy_pattern_hint():
+    board = BoardSpec("charuco", (6, 4), 30.0, 22.0, "DICT_5X5_100", legacy=True)
+    img = BoardSpec("charuco", (6, 4), 30.0, 22.0, "DICT_5X5_100").board_image(3.0)
+    assert board.detect(img) is None or len(board.detect(img)) < 6
+    assert "current" in board.missing_corners_hint(img)
