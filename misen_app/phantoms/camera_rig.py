@@ -273,6 +273,18 @@ class SimulatedRig:
                 max_angle_deg: float = 80.0) -> bool:
         """Does ``cam`` see the skin point ``point_ct`` (unoccluded, not grazing, inside the image)?"""
         m = self.ct_to_world if ct_to_world is None else ct_to_world
+        key = (cam.id, np.asarray(point_ct, float).round(6).tobytes(), np.asarray(m, float).round(6).tobytes(),
+               max_angle_deg)
+        with self._lock:
+            cache = self._grids.setdefault("visibility", {})
+            if key in cache:
+                return cache[key]
+            if len(cache) > 5000:
+                cache.clear()
+        cache[key] = self._visible(cam, point_ct, m, max_angle_deg)
+        return cache[key]
+
+    def _visible(self, cam, point_ct, m, max_angle_deg) -> bool:
         scene = self._head()
         pw = m[:3, :3] @ point_ct + m[:3, 3]
         if not cam.in_front(pw[None])[0] or not cam.in_image(cam.project(pw), 2)[0]:

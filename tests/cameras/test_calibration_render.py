@@ -6,16 +6,12 @@ import numpy as np
 import pytest
 
 from misen_app.core.photogrammetry.boards import BoardSpec
-from misen_app.core.photogrammetry.calibrate import calibrate_from_images
-from misen_app.phantoms.camera_rig import SimulatedRig
 
 
 @pytest.fixture(scope="module")
-def calibrated():
-    rig = SimulatedRig.arc(3, size=(640, 360), seed=11)
-    board = BoardSpec("charuco", (7, 5), 30.0, 22.0, "DICT_5X5_100")
-    images = rig.calibration_images(board, n_views=21, ss=2)
-    return rig, board, images, calibrate_from_images(images, board)
+def calibrated(rendered_rig, rig_calibration):
+    rig, board, images = rendered_rig
+    return rig, board, images, rig_calibration
 
 
 def test_rig_calibration_recovers_intrinsics_and_is_subpixel(calibrated):
@@ -58,3 +54,24 @@ def test_legacy_pattern_hint():
     img = BoardSpec("charuco", (6, 4), 30.0, 22.0, "DICT_5X5_100").board_image(3.0)
     assert board.detect(img) is None or len(board.detect(img)) < 6
     assert "current" in board.missing_corners_hint(img)
+
+
+def test_chessboard_single_camera():
+    from misen_app.core.photogrammetry.calibrate import calibrate_from_images
+    from misen_app.phantoms.camera_rig import SimulatedRig
+
+    rig = SimulatedRig.arc(2, size=(640, 360), seed=4)
+    board = BoardSpec("chessboard", (9, 6), 25.0)
+    cam = rig.cameras[0]
+    rng = np.random.default_rng(1)
+    corners = board.corner_positions()
+    poses = [m for m in rig.solo_board_poses(cam, 45, board, rng)      # a chessboard must be seen whole
+             if cam.in_image(cam.project(corners @ m[:3, :3].T + m[:3, 3]), 15).all()][:10]
+    assert len(poses) >= 6
+    views = {f"v{k}": rig.render_board(cam.id, board, m, rng) for k, m in enumerate(poses)}
+    res = calibrate_from_images({cam.id: views}, board)
+    (c,) = res.cameras
+    assert board.chessboard_inner == (8, 5)
+    assert res.rig_rms_px < 0.5
+    assert abs(c.K[0, 0] / cam.K[0, 0] - 1) < 0.01
+    assert np.all(np.abs(c.K[:2, 2] - cam.K[:2, 2]) / cam.K[:2, 2] < 0.015)

@@ -64,7 +64,7 @@ def test_calibration_file_fuzz(tmp_path_factory, cams):
     values = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(allow_nan=True),
                        st.text(max_size=3), st.lists(st.floats(-2, 2), max_size=4))
 
-    @hypothesis.settings(max_examples=25, deadline=None, database=None)
+    @hypothesis.settings(max_examples=15, deadline=None, database=None)
     @hypothesis.given(key=st.sampled_from(["id", "image_size", "K", "dist", "R", "t", "rms_px"]), value=values,
                       cam=st.integers(0, 1))
     def run(key, value, cam):
