@@ -5,6 +5,15 @@ plan's (exit 1, the message names what differs). Landmarks for ``kocher`` come f
 (``{"name": [x, y, z]}``, ``{"landmarks": {...}}`` or a list of ``{"name", "position_lps"}``), else the
 landmark finder (``misen_app.core.landmarks.localize_landmarks``), else a phantom's ``ground_truth.json``
 beside the volume (said so in the output).
+
+Presets plan from validated landmarks only (:func:`misen_app.core.planning.presets.check_planning_landmarks`):
+the finder's landmarks are automatic (status "auto", some flagged low confidence), so ``plan kocher`` on
+them refuses (exit 3, ``{"refused": true, "error", "warnings", "unvalidated"}``) unless
+``--allow-unvalidated``, which plans with a warning naming them (in ``warnings`` and in the plan file).
+A landmarks file may carry statuses (``misen landmarks --json``, a plan's ``landmarks``); positions without
+a status count as supplied (checked) by the user, which the output says. Ground truth of a phantom counts
+as validated. The entry is checked against the head's own mid-sagittal plane (the preset refuses an
+entry on the wrong side: exit 3).
 """
 
 from __future__ import annotations
@@ -66,33 +75,63 @@ def parse_landmarks_mapping(d) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_landmarks(path) -> dict[str, np.ndarray]:
+def _read_landmarks_json(path):
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
+        return json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"cannot read landmarks {path}: {exc}") from None
-    return parse_landmarks_mapping(d)
 
 
-def resolve_landmarks(volume, volume_path, landmarks_file=None, source: str = "auto"
-                      ) -> tuple[dict[str, np.ndarray], str, list[str]]:
-    """(landmarks, source description, notes)."""
+def _read_landmarks(path) -> dict[str, np.ndarray]:
+    return parse_landmarks_mapping(_read_landmarks_json(path))
+
+
+def _statuses_of(d) -> dict[str, dict]:
+    """{name: {"status", "flagged", "confidence", "by", "at"}} for the entries of a landmarks JSON that
+    carry a status (``misen landmarks --json``, a plan's ``landmarks`` list)."""
+    if isinstance(d, dict) and isinstance(d.get("landmarks"), (dict, list)):
+        d = d["landmarks"]
+    items = d.items() if isinstance(d, dict) else ((it.get("name"), it) for it in d if isinstance(it, dict))
+    out = {}
+    for k, v in items:
+        if isinstance(v, dict) and v.get("status"):
+            ev = v.get("evidence") or {}
+            out[str(k)] = {"status": str(v["status"]), "flagged": bool(v.get("flagged", ev.get("flagged", False))),
+                           "confidence": v.get("confidence"), "by": v.get("by", v.get("who")),
+                           "at": v.get("at", v.get("when"))}
+    return out
+
+
+def resolve_plan_landmarks(volume, volume_path, landmarks_file=None, source: str = "auto"):
+    """(list of PlanLandmark with statuses, source description, notes): see the module docstring."""
+    from misen_app.core.planning.plan_file import PlanLandmark
+
     notes: list[str] = []
     if landmarks_file:
-        return _read_landmarks(landmarks_file), f"file {Path(landmarks_file).name}", notes
+        d = _read_landmarks_json(landmarks_file)
+        pos, st = parse_landmarks_mapping(d), _statuses_of(d)
+        unstated = [k for k in pos if k not in st]
+        if unstated:
+            notes.append(f"landmarks file {Path(landmarks_file).name} gives no validation status for "
+                         f"{', '.join(unstated)}: taken as supplied (checked) by the user")
+        out = [PlanLandmark(k, v, st.get(k, {}).get("status", "supplied"), st.get(k, {}).get("by"),
+                            st.get(k, {}).get("at"), st.get(k, {}).get("confidence"),
+                            bool(st.get(k, {}).get("flagged", False))) for k, v in pos.items()]
+        return out, f"file {Path(landmarks_file).name}", notes
     if source in ("auto", "finder"):
         try:
-            from misen_app.core.landmarks import localize_landmarks  # engineer 5's finder
+            from misen_app.core.landmarks import localize_landmarks
 
             res = localize_landmarks(volume)
-            pos = {k: np.asarray(getattr(v, "position_lps", v), float) for k, v in (res.landmarks or {}).items()}
             notes += [f"landmark finder: {w}" for w in getattr(res, "warnings", ())]
-            if pos:
-                missing = getattr(res, "missing", {}) or {}
-                if missing:
-                    notes.append("landmark finder missed " + ", ".join(f"{k} ({v})" for k, v in missing.items()))
-                else:
-                    return pos, "automatic landmark finder (not validated)", notes
+            found = dict(res.landmarks or {})
+            missing = getattr(res, "missing", {}) or {}
+            if found and not missing:
+                return ([PlanLandmark(k, np.asarray(v.position_lps, float), "auto", None, None, float(v.confidence),
+                                      bool(v.evidence.get("flagged", False))) for k, v in found.items()],
+                        "automatic landmark finder (not validated)", notes)
+            if missing:
+                notes.append("landmark finder missed " + ", ".join(f"{k} ({v})" for k, v in missing.items()))
             else:
                 notes.append("landmark finder returned no positions")
         except ImportError:
@@ -104,7 +143,8 @@ def resolve_landmarks(volume, volume_path, landmarks_file=None, source: str = "a
     gt = _ground_truth_near(volume_path)
     if gt and gt.get("landmarks"):
         notes.append("landmarks taken from the phantom's ground_truth.json (not from the image)")
-        return parse_landmarks_mapping(gt["landmarks"]), "phantom ground truth", notes
+        return ([PlanLandmark(k, v, "truth") for k, v in parse_landmarks_mapping(gt["landmarks"]).items()],
+                "phantom ground truth", notes)
     raise ValueError("no landmarks: pass --landmarks FILE.json (" + "; ".join(notes) + ")")
 
 
@@ -187,12 +227,15 @@ def _plan_check(args) -> int:
     rows = [evaluate_trajectory(t, volume, planes=planes, critical=critical, registration=reg,
                                 suture=plan.coronal_suture_lps, margin_mm=args.margin)
             for t in plan.trajectories]
+    plan_warnings = plan_level_warnings(plan)
     payload = {"plan": str(args.plan), "volume_matches": True, "angle_reference": planes.source,
                "critical_structures": None if critical is None else critical.description or critical.name,
-               "registration": None if reg is None else reg.source or "plan", "trajectories": rows}
+               "registration": None if reg is None else reg.source or "plan", "trajectories": rows,
+               "landmarks": [lm.to_dict() for lm in plan.landmarks],
+               "registration_info": plan.registration_info, "warnings": plan_warnings}
 
     def text():
-        lines = []
+        lines = [f"PLAN WARNING: {w}" for w in plan_warnings]
         for r in rows:
             lines.append(f"{r['name']}: {r['length_mm']:.1f} mm, axial {r['angles_deg']['axial']:.1f} deg, "
                          f"mid-sagittal {r['angles_deg']['midsagittal']:.1f} deg, depth from skin "
@@ -208,30 +251,83 @@ def _plan_check(args) -> int:
     return 0
 
 
+REFUSED_EXIT = 3
+
+
+def _refuse(args, exc, source: str, notes: list[str], plan_landmarks) -> int:
+    """A preset that refuses: the reason in JSON (``refused``, ``error``, ``warnings``) and exit 3."""
+    from misen_app.cli._output import emit
+
+    import sys
+
+    payload = {"refused": True, "error": str(exc), "error_type": type(exc).__name__,
+               "unvalidated": dict(getattr(exc, "problems", {}) or {}), "landmark_source": source,
+               "landmarks": {lm.name: lm.to_dict() for lm in plan_landmarks},
+               "warnings": [str(exc)] + list(notes)}
+    emit(args, payload, lambda: "REFUSED: " + str(exc) + "".join(f"\n  note: {n}" for n in notes))
+    if getattr(args, "json", False):
+        sys.stderr.write(f"misen: refused: {exc}\n")
+    return REFUSED_EXIT
+
+
+def plan_level_warnings(plan) -> list[str]:
+    """The plan's stored warnings plus what its landmarks and registration say (unvalidated landmarks,
+    simulated patient points)."""
+    out = list(plan.warnings)
+    bad = [f"{lm.name} ({lm.status}{', flagged low confidence' if lm.flagged else ''})" for lm in plan.landmarks
+           if lm.status not in ("validated", "truth", "supplied")]
+    if bad:
+        text = "plan landmarks not validated: " + ", ".join(bad)
+        if not any("UNVALIDATED" in w for w in out):
+            out.append(text)
+    if plan.registration_info.get("simulated"):
+        out.append("the registration's patient-space points were SIMULATED (not measured on a patient)")
+    return out
+
+
 def _plan_kocher(args) -> int:
     from misen_app.cli._output import emit
-    from misen_app.core.planning.plan_file import Plan, PlanLandmark, save_plan
-    from misen_app.core.planning.presets import propose_kocher
+    from misen_app.core.planning.plan_file import Plan, save_plan
+    from misen_app.core.planning.presets import (ACCEPTED_STATUSES, PresetError, check_planning_landmarks,
+                                                 propose_kocher)
 
     volume = load_volume_for_cli(args.path)
-    landmarks, source, notes = resolve_landmarks(volume, args.path, args.landmarks, args.landmarks_from)
+    plan_landmarks, source, notes = resolve_plan_landmarks(volume, args.path, args.landmarks, args.landmarks_from)
+    try:
+        checked = check_planning_landmarks(
+            [lm if lm.status != "supplied" else _as_status(lm, "validated") for lm in plan_landmarks],
+            allow_unvalidated=args.allow_unvalidated, what="Kocher preset")
+    except PresetError as exc:
+        return _refuse(args, exc, source, notes, plan_landmarks)
+    landmarks = checked.positions
     nasion = None
     if args.nasion:
         from misen_app.cli._output import parse_point
 
         nasion = parse_point(args.nasion)
-    prop = propose_kocher(volume, landmarks, side=args.side, posterior_mm=args.posterior_mm,
-                          lateral_mm=args.lateral_mm, diameter_mm=args.diameter, nasion_lps=nasion)
+    try:
+        prop = propose_kocher(volume, landmarks, side=args.side, posterior_mm=args.posterior_mm,
+                              lateral_mm=args.lateral_mm, diameter_mm=args.diameter, nasion_lps=nasion)
+    except PresetError as exc:
+        if "side check" not in str(exc):
+            raise
+        return _refuse(args, exc, source, list(checked.warnings) + notes, plan_landmarks)
     t = prop.trajectory
+    warnings = list(checked.warnings) + list(prop.warnings) + list(notes)
     payload = {"side": prop.side, "name": t.name, "entry": prop.entry_lps, "target": prop.target_lps,
                "length_mm": t.length_mm, "direction": t.direction, "nasion": prop.nasion_lps,
                "midline_point": prop.midline_point_lps,
                "midsagittal_plane": {"point": prop.midsagittal_point_lps, "normal": prop.midsagittal_normal},
                "landmarks": landmarks, "landmark_source": source, "evidence": prop.evidence,
-               "warnings": list(notes) + list(prop.warnings)}
+               "landmark_status": {lm.name: {"status": lm.status, "flagged": lm.flagged} for lm in plan_landmarks},
+               "unvalidated_landmarks": list(checked.unvalidated), "refused": False,
+               "accepted_statuses": list(ACCEPTED_STATUSES) + ["supplied"],
+               "warnings": warnings}
     if args.out:
         plan = Plan.for_volume(volume)
-        plan.landmarks = [PlanLandmark(k, v, "auto" if "finder" in source else "truth") for k, v in landmarks.items()]
+        plan.landmarks = list(plan_landmarks)
+        for w in list(checked.warnings) + list(prop.warnings):
+            plan.add_warning(w)
         plan.add(t)
         payload["plan"] = str(save_plan(plan, args.out))
     emit(args, payload, lambda: "\n".join(
@@ -239,6 +335,12 @@ def _plan_kocher(args) -> int:
          f"{t.length_mm:.1f} mm", f"nasion {_fmt_vec(prop.nasion_lps)}; landmarks: {source}"]
         + [f"WARNING: {w}" for w in payload["warnings"]]))
     return 0
+
+
+def _as_status(lm, status: str):
+    from dataclasses import replace
+
+    return replace(lm, status=status)
 
 
 def _plan_haematoma(args) -> int:
@@ -370,6 +472,9 @@ def register(sub, bench) -> None:
     p.add_argument("--lateral-mm", type=float, default=30.0, help="lateral arc length, 20-40 (30)")
     p.add_argument("--nasion", help="use this nasion x,y,z (LPS mm) instead of the estimate; --nasion=x,y,z")
     p.add_argument("--diameter", type=float, default=3.0)
+    p.add_argument("--allow-unvalidated", action="store_true",
+                   help="plan even from automatic/flagged landmarks (a warning naming them goes into the output "
+                        "and the plan); without it the preset refuses them (exit 3)")
     p.add_argument("--out", help="also write a plan with this trajectory")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_plan_kocher)

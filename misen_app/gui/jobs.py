@@ -28,7 +28,8 @@ class JobSignals(QtCore.QObject):
 
 @dataclass
 class Job:
-    """A running or finished job. ``status`` is "running", "done", "failed" or "cancelled"."""
+    """A running or finished job. ``status`` is "running", "done", "failed", "cancelled" or "stale" (its
+    volume was replaced before it finished: result discarded). ``volume`` is the volume it is bound to."""
 
     title: str
     token: CancelToken = field(default_factory=CancelToken)
@@ -39,6 +40,7 @@ class Job:
     error: BaseException | None = None
     started: float = field(default_factory=time.monotonic)
     finished: float | None = None
+    volume: Any = None
 
     def cancel(self) -> None:
         self.token.cancel()

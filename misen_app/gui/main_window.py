@@ -4,9 +4,11 @@ a status-bar read-out, background jobs with progress and Cancel, and the panels 
 Panel API (what ``create_panel(window)`` may use):
 
 - ``window.case``                       the :class:`~misen_app.model.case.CaseModel`
-- ``window.run_job(title, fn, on_done, on_error=None) -> Job``   ``fn(progress, cancel)`` on a worker thread;
-  ``on_done(result)`` / ``on_error(exc)`` on the GUI thread (default errors go to ``notify``); a cancelled
-  job (``Cancelled``) is reported as "cancelled".
+- ``window.run_job(title, fn, on_done, on_error=None, bind_volume=False) -> Job``   ``fn(progress, cancel)``
+  on a worker thread; ``on_done(result)`` / ``on_error(exc)`` on the GUI thread (default errors go to
+  ``notify``); a cancelled job (``Cancelled``) is reported as "cancelled". With ``bind_volume=True`` the
+  job belongs to the volume open when it started: if another volume is open when it finishes, its result
+  is discarded (``job.status == "stale"``, said in a notification), never applied to the open one.
 - ``window.add_menu_action(menu_title, text, callback) -> QAction``
 - ``window.notify(message, level="info"|"warning"|"error")``
 - ``window.mpr_views`` ({"axial", "coronal", "sagittal"} -> MprView), ``window.view3d`` (View3D, ``.plotter``)
@@ -46,7 +48,11 @@ def _load_job(path: str, series_uid: str | None):
 
         p = Path(path)
         if p.is_file() and p.name.lower().endswith(_VOLUME_FILE_SUFFIXES):  # NIfTI/NRRD/MHA: no series
-            return loader.load_volume(p, progress=progress, cancel=cancel), None
+            from misen_app.model.identity import identity_of
+
+            vol = loader.load_volume(p, progress=progress, cancel=cancel)
+            identity_of(vol)
+            return vol, None
         scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
         info = scan.find(series_uid or None)
         vol = loader.load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
@@ -59,6 +65,9 @@ def _load_job(path: str, series_uid: str | None):
         if scan.skipped_files:
             vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
         vol.metadata.setdefault("stack_id", info.stack_id)
+        from misen_app.model.identity import identity_of
+
+        identity_of(vol)  # hash the voxels here, off the GUI thread (cached on the volume)
         return vol, scan
 
     return fn
@@ -103,12 +112,14 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ================================================================== panel API
     def run_job(self, title: str, fn: Callable, on_done: Callable | None = None,
-                on_error: Callable | None = None) -> Job:
+                on_error: Callable | None = None, bind_volume: bool = False) -> Job:
         """Run ``fn(progress, cancel)`` on a worker thread with the progress bar and Cancel button.
         ``on_done(result)`` runs on the GUI thread; errors go to ``on_error(exc)`` if given, else to
-        ``notify`` (level "error"); ``Cancelled`` shows "<title>: cancelled"."""
+        ``notify`` (level "error"); ``Cancelled`` shows "<title>: cancelled". ``bind_volume``: see the
+        module docstring (a result of a volume that is no longer open is discarded)."""
         job = start_job(self._pool, title, fn, self._on_job_progress, self._on_job_finished, on_done, on_error,
                         self)
+        job.volume = self.case.volume if bind_volume else None
         self.jobs.append(job)
         self._show_progress(job)
         return job
@@ -216,9 +227,12 @@ class MainWindow(QtWidgets.QMainWindow):
         """The built-in demo case (the digital head phantom) in a job."""
 
         def fn(progress, cancel):
+            from misen_app.model.identity import identity_of
             from misen_app.phantoms.demo import load_demo_case
 
-            return load_demo_case(progress, cancel)
+            vol, extras = load_demo_case(progress, cancel)
+            identity_of(vol)
+            return vol, extras
 
         return self.run_job("Opening the demo head", fn, lambda r: self.load_volume(*r))
 
@@ -422,7 +436,14 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def _on_job_finished(self, job: Job, on_done: Callable | None, on_error: Callable | None) -> None:
         try:
-            if job.status == "done" and on_done is not None:
+            bound = getattr(job, "volume", None)
+            if bound is not None and job.status in ("done", "failed") and self.case.volume is not bound:
+                job.status = "stale"
+                job.result = None
+                desc = bound.metadata.get("series_description") or bound.metadata.get("description") or "the previous CT"
+                self.notify(f"{job.title} finished on {desc} after another volume was opened: "
+                            "its result was discarded (run it again on this volume).", "warning")
+            elif job.status == "done" and on_done is not None:
                 try:
                     on_done(job.result)
                 except Exception as exc:  # noqa: BLE001

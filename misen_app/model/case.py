@@ -25,6 +25,7 @@ import numpy as np
 
 from misen_app.core.volume import Volume
 from misen_app.model.events import Event
+from misen_app.model.identity import VolumeIdentity, VolumeMismatchError, identity_attr, identity_of, stamp
 
 # CT window presets: name -> (window width, level) in HU.
 WINDOW_PRESETS: dict[str, tuple[float, float]] = {
@@ -46,6 +47,11 @@ class Layer:
     opacity: float = 1.0
     show_in_mpr: bool = True
     show_in_3d: bool = True
+    #: The volume this layer's content was computed on (None: geometry-free, e.g. a probe marker).
+    #: :meth:`CaseModel.set_layer` refuses a layer of another volume.
+    volume_identity: VolumeIdentity | None = None
+    #: Optional legend shown once in the views: ``[(rgb, text), ...]`` (e.g. the TRE contour levels).
+    legend: tuple = ()
 
 
 @dataclass
@@ -58,6 +64,7 @@ class PointsLayer(Layer):
     draggable: bool = False
     on_drag: Callable[[str, np.ndarray], None] | None = None
     drag_surface: Any = None  # pyvista.PolyData the 3D glyphs slide on, or None
+    display_names: dict[str, str] = field(default_factory=dict)  # label -> short text shown in the views
 
 
 @dataclass
@@ -104,6 +111,12 @@ class CaseModel:
     - ``status(message)``                         a line for the status bar
     - ``landmarks_changed()``, ``registration_changed()``, ``plan_changed()``: the attributes of the same
       names were replaced or edited (emitted by their owners)
+
+    Results are bound to their volume: ``landmarks``, ``registration`` and ``plan`` are properties that
+    refuse (:class:`~misen_app.model.identity.VolumeMismatchError`) an object whose ``volume_identity``
+    (or, for a plan, whose ``volume`` block) names another volume; an object without one is stamped with
+    the open volume's identity when attached. :meth:`set_layer` does the same for layers that carry a
+    ``volume_identity``; layers of the previous volume are dropped when the volume changes.
     """
 
     def __init__(self) -> None:
@@ -114,9 +127,10 @@ class CaseModel:
         self.layers: dict[str, Layer] = {}
         self.extras: dict[str, Any] = {}  # e.g. "ground_truth" of a phantom, the skin mesh cache
         # Owned by the areas that fill them (types live in their modules, set to None on a new volume):
-        self.landmarks: Any = None      # misen_app.model.landmarks.LandmarkSet (landmarks panel)
-        self.registration: Any = None   # registration session/result (registration panel)
-        self.plan: Any = None           # misen_app.core.planning plan (planning panel)
+        self._landmarks: Any = None     # misen_app.model.landmarks.LandmarkSet (landmarks panel)
+        self._registration: Any = None  # registration session/result (registration panel)
+        self._plan: Any = None          # misen_app.core.planning plan (planning panel)
+        self._identity: VolumeIdentity | None = None
         self.volume_changed = Event("volume_changed")
         self.cursor_changed = Event("cursor_changed")
         self.window_level_changed = Event("window_level_changed")
@@ -127,12 +141,73 @@ class CaseModel:
         self.registration_changed = Event("registration_changed")
         self.plan_changed = Event("plan_changed")
 
+    # --- identity and the results bound to it --------------------------------------------------
+    @property
+    def volume_identity(self) -> VolumeIdentity | None:
+        """The open volume's identity (computed on first use, then cached)."""
+        if self.volume is None:
+            return None
+        if self._identity is None:
+            self._identity = identity_of(self.volume)
+        return self._identity
+
+    def check_identity(self, identity: VolumeIdentity | None, what: str = "the result") -> None:
+        """Raise :class:`VolumeMismatchError` unless ``identity`` is None or names the open volume."""
+        if identity is None:
+            return
+        if self.volume is None or not identity.matches(self.volume_identity):
+            raise VolumeMismatchError(what, identity, self.volume_identity)
+
+    def _bind(self, result, what: str):
+        if result is None:
+            return None
+        ident = identity_attr(result)
+        if ident is None:
+            return stamp(result, self.volume_identity)
+        self.check_identity(ident, what)
+        return result
+
+    @property
+    def landmarks(self) -> Any:
+        return self._landmarks
+
+    @landmarks.setter
+    def landmarks(self, value) -> None:
+        self._landmarks = self._bind(value, "the landmark set")
+
+    @property
+    def registration(self) -> Any:
+        return self._registration
+
+    @registration.setter
+    def registration(self, value) -> None:
+        self._registration = self._bind(value, "the registration")
+
+    @property
+    def plan(self) -> Any:
+        return self._plan
+
+    @plan.setter
+    def plan(self, value) -> None:
+        stored = getattr(value, "volume", None)
+        if value is not None and isinstance(stored, dict) and stored:
+            if self.volume is None or not self.volume_identity.matches_plan_volume(stored):
+                ident = VolumeIdentity(stored.get("series_uid"), str(stored.get("sha256", "")),
+                                       stored.get("study_uid"), tuple(stored.get("shape") or ()))
+                raise VolumeMismatchError("the plan", ident, self.volume_identity)
+        self._plan = value
+
     def set_volume(self, volume: Volume, extras: dict[str, Any] | None = None) -> None:
         self.volume = volume
+        self._identity = None
         self.extras = dict(extras or {})
-        self.landmarks = None
-        self.registration = None
-        self.plan = None
+        self._landmarks = None
+        self._registration = None
+        self._plan = None
+        for name, layer in list(self.layers.items()):  # results of the previous volume go with it
+            ident = layer.volume_identity
+            if ident is not None and not ident.matches(self.volume_identity):
+                self.remove_layer(name)
         self.cursor_lps = volume.center_lps()
         self.volume_changed.emit(volume)
         self.cursor_changed.emit(self.cursor_lps.copy())
@@ -154,6 +229,8 @@ class CaseModel:
         self.set_window_level(w, l)
 
     def set_layer(self, layer: Layer) -> None:
+        """Add or replace ``layer``; :class:`VolumeMismatchError` if it was computed on another volume."""
+        self.check_identity(layer.volume_identity, f"the layer {layer.name!r}")
         self.layers[layer.name] = layer
         self.layer_changed.emit(layer.name)
 

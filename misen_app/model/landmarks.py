@@ -7,7 +7,9 @@ Status of each landmark:
 - ``"validated"``  accepted by the user (a clinician check, thesis §4.5: the human validates);
 - ``"missing"``    not found; ``reason`` says why.
 
-Registration uses only :meth:`LandmarkSet.validated`. Every edit records ``who`` (``getpass.getuser()``
+Registration and the planning presets use only :meth:`LandmarkSet.validated`. A set carries the
+``volume_identity`` (:mod:`misen_app.model.identity`) of the CT it was found on; the case refuses it on
+another volume. Every edit records ``who`` (``getpass.getuser()``
 unless given) and ``when`` (ISO 8601, UTC) and is undoable; ``changed`` is emitted after every edit,
 undo and redo with the names affected.
 """
@@ -72,10 +74,11 @@ class LandmarkSet:
         self._undo: list[tuple[str, dict[str, LandmarkEntry]]] = []
         self._redo: list[tuple[str, dict[str, LandmarkEntry]]] = []
         self.changed = Event("landmarks_changed")
+        self.volume_identity = None  # misen_app.model.identity.VolumeIdentity of the CT they were found on
 
     # --- construction ---------------------------------------------------------------------
     @classmethod
-    def from_result(cls, result, who: str | None = None) -> "LandmarkSet":
+    def from_result(cls, result, who: str | None = None, volume_identity=None) -> "LandmarkSet":
         """From a ``misen_app.core.landmarks.LandmarkResult``: found ones "auto", the rest "missing"."""
         who = who or _user()
         when = _now()
@@ -89,7 +92,9 @@ class LandmarkSet:
         order = {n: i for i, n in enumerate(("right_tragus", "right_medial_canthus", "left_medial_canthus",
                                              "left_tragus"))}
         entries.sort(key=lambda e: order.get(e.name, 99))
-        return cls(entries)
+        out = cls(entries)
+        out.volume_identity = volume_identity
+        return out
 
     # --- queries --------------------------------------------------------------------------
     def names(self) -> list[str]:
@@ -200,5 +205,11 @@ class LandmarkSet:
                 self._entries[n] = e
         self.changed.emit(list(state))
 
+    def flagged(self) -> list[str]:
+        """Names of landmarks the finder flagged as low confidence and nobody has validated or moved."""
+        return [e.name for e in self._entries.values() if e.status == "auto" and e.evidence.get("flagged")]
+
     def copy(self) -> "LandmarkSet":
-        return LandmarkSet(copy.deepcopy(self.entries()))
+        out = LandmarkSet(copy.deepcopy(self.entries()))
+        out.volume_identity = self.volume_identity
+        return out

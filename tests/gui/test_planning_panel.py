@@ -123,7 +123,8 @@ def test_probe_eye_slider_moves_along_the_trajectory(panel, window, qtbot):
 
 def test_vessel_trajectory_flagged(panel, window, head, qtbot):
     vol, lm, truth = head
-    panel.crit_mode.setCurrentIndex(2)  # phantom vessel labels
+    panel.crit_mode.setCurrentIndex(2)  # phantom vessel labels: a job (child process)
+    assert window.wait_for_jobs(60) and panel.critical is not None
     _place(panel, window, np.array([synth.VESSEL_X, -20.0, 80.0]), np.array([synth.VESSEL_X, -20.0, 10.0]))
     r = panel.last_report
     assert r["min_distance_to_critical_mm"] < 0
@@ -134,13 +135,8 @@ def test_vessel_trajectory_flagged(panel, window, head, qtbot):
     assert panel.last_report["min_distance_to_critical_mm"] < 0
 
 
-def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head, monkeypatch):
-    import misen_app.core.landmarks as lmk
-
-    def no_finder(*a, **k):
-        raise lmk.LandmarkError("no canthus found")
-
-    monkeypatch.setattr(lmk, "localize_landmarks", no_finder)  # the synthetic head has no face
+def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
+    # no landmark set: the phantom's ground truth (status "truth") is used, and the note says so
     panel.run_kocher("right")
     assert window.wait_for_jobs(120)
     t = panel.current_trajectory()

@@ -7,8 +7,13 @@ Schema ``{"schema": "misen-plan", "version": 1, ...}``:
   voxels and the geometry). :func:`check_volume_matches` refuses a different volume with a
   :class:`PlanMismatchError` naming each difference.
 - ``trajectories``: ``[{"name", "entry_lps", "target_lps", "diameter_mm", "kind", "notes"}]``.
-- ``landmarks``: ``[{"name", "position_lps", "status" (auto/corrected/validated), "by", "at"}]``.
-- ``registration``: ``{"ct_to_patient", "fiducials_ct", "fle_mm", "fre_mm", "source"}`` or null.
+- ``landmarks``: ``[{"name", "position_lps", "status" (auto/corrected/validated/truth), "by", "at",
+  "confidence", "flagged"}]``: who validated (or moved) each one and when.
+- ``registration``: ``{"ct_to_patient", "fiducials_ct", "fle_mm", "fre_mm", "source"}`` or null;
+  ``registration_info``: ``{"fiducial_ids", "simulated", "simulation"}`` (which points registered, and
+  whether the patient-side points were simulated rather than measured).
+- ``warnings``: plan-level warnings that must travel with the plan (e.g. "planned from unvalidated
+  landmarks"); ``misen plan check`` and the planning panel show them.
 - ``coronal_suture_lps``: points the user marked along the coronal suture (motor-strip check).
 - ``author`` (login name), ``created``/``modified`` (ISO 8601 UTC), ``notes``, ``saved_path``.
 
@@ -109,10 +114,14 @@ class PlanLandmark:
     status: str = "auto"
     by: str | None = None
     at: str | None = None
+    confidence: float | None = None
+    flagged: bool = False
 
     def to_dict(self) -> dict:
         return {"name": self.name, "position_lps": [float(v) for v in self.position_lps],
-                "status": self.status, "by": self.by, "at": self.at}
+                "status": self.status, "by": self.by, "at": self.at,
+                "confidence": None if self.confidence is None else float(self.confidence),
+                "flagged": bool(self.flagged)}
 
 
 @dataclass
@@ -130,6 +139,12 @@ class Plan:
     notes: str = ""
     plan_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     saved_path: str | None = None
+    warnings: list[str] = field(default_factory=list)
+    registration_info: dict[str, Any] = field(default_factory=dict)
+
+    def add_warning(self, text: str) -> None:
+        if text and text not in self.warnings:
+            self.warnings.append(str(text))
 
     @classmethod
     def for_volume(cls, volume, **kw) -> "Plan":
@@ -189,7 +204,8 @@ class Plan:
                 "landmarks": [lm.to_dict() for lm in self.landmarks],
                 "registration": self.registration.to_dict() if self.registration is not None else None,
                 "coronal_suture_lps": [[float(v) for v in p] for p in self.coronal_suture_lps],
-                "saved_path": self.saved_path}
+                "saved_path": self.saved_path, "warnings": list(self.warnings),
+                "registration_info": dict(self.registration_info)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Plan":
@@ -203,7 +219,11 @@ class Plan:
         try:
             trajs = [Trajectory.from_dict(t) for t in d.get("trajectories", [])]
             lms = [PlanLandmark(str(lm["name"]), np.asarray(lm["position_lps"], float), str(lm.get("status", "auto")),
-                                lm.get("by"), lm.get("at")) for lm in d.get("landmarks", [])]
+                                lm.get("by"), lm.get("at"),
+                                None if lm.get("confidence") is None else float(lm["confidence"]),
+                                bool(lm.get("flagged", False))) for lm in d.get("landmarks", [])]
+            warnings = [str(w) for w in (d.get("warnings") or [])]
+            reg_info = dict(d.get("registration_info") or {})
             reg = registration_from_mapping(d["registration"]) if d.get("registration") else None
             suture = [np.asarray(p, float).reshape(3) for p in d.get("coronal_suture_lps", [])]
         except (KeyError, TypeError, ValueError) as exc:
@@ -215,7 +235,7 @@ class Plan:
                    coronal_suture_lps=suture, author=str(d.get("author", "unknown")),
                    created=str(d.get("created", _now())), modified=str(d.get("modified", _now())),
                    notes=str(d.get("notes", "")), plan_id=str(d.get("plan_id") or uuid.uuid4().hex),
-                   saved_path=d.get("saved_path"))
+                   saved_path=d.get("saved_path"), warnings=warnings, registration_info=reg_info)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)

@@ -38,6 +38,21 @@ target (skin = boundary of the head mask) whose straight path keeps the instrume
 critical structures by the margin, lies above the face (with landmarks: more than 10 mm above the
 canthi) and enters within 60 deg of the outward direction from the head's centre.
 
+Landmarks for planning (:func:`check_planning_landmarks`): only validated landmarks (status
+"validated", or the ground truth of a phantom) may drive a preset. Automatic, corrected-but-unchecked or
+flagged low-confidence landmarks make the preset refuse (:class:`UnvalidatedLandmarksError`, naming each
+one and why) unless the caller insists (``allow_unvalidated``); then the proposal carries a warning that
+names them, and the plan file, the panel and ``misen plan check`` show it.
+
+Side and frame check (:func:`image_head_axes`): bad landmarks give a bad mid-sagittal plane (on the real
+GE trauma CT the flagged canthus on the forehead and tragus on the headrest tilted it ~30 deg). The head's
+own axial-moment frame (thesis Eq. 4.15, :mod:`misen_app.core.landmarks.orientation`, on a ~3 mm grid) is
+the independent reference: when the landmark plane is tilted more than :data:`MAX_FRAME_TILT_DEG` from it,
+or lies more than :data:`MAX_MIDLINE_OFFSET_MM` from the head's centre, the head's own plane is used
+instead (with a warning), and a proposal whose entry lies on the wrong side of the head's mid-sagittal
+plane is refused (a "right" Kocher point must lie to the patient's right: x below the head centre's x
+for a head facing -y).
+
 The searches are hand-written (numpy over ``Volume.sample``, scipy.ndimage labelling) because they are
 specific to this geometry; no library offers a Kocher-point or foramen-of-Monro locator.
 """
@@ -58,6 +73,114 @@ LANDMARK_NAMES = ("right_tragus", "left_tragus", "right_medial_canthus", "left_m
 
 class PresetError(ValueError):
     """A preset cannot be computed (missing landmarks, no skin found, no haematoma at the seed)."""
+
+
+class UnvalidatedLandmarksError(PresetError):
+    """The landmarks are not validated (automatic, corrected but unchecked, or flagged low confidence).
+    ``problems`` maps each landmark name to why it may not be used."""
+
+    def __init__(self, problems: dict[str, str], what: str = "the preset"):
+        self.problems = dict(problems)
+        listed = "; ".join(f"{k}: {v}" for k, v in self.problems.items())
+        super().__init__(f"{what} refused: landmarks not validated ({listed}). Check and validate them in the "
+                         "Landmarks panel (or insist: --allow-unvalidated / confirm), and the plan will say so")
+
+
+#: Statuses a preset accepts without insisting: a clinician's validation, or a phantom's ground truth.
+ACCEPTED_STATUSES = ("validated", "truth")
+
+
+@dataclass(frozen=True)
+class LandmarkCheck:
+    """Result of :func:`check_planning_landmarks`: positions to use, warnings for the plan, and the names
+    used without validation (empty when all were validated)."""
+
+    positions: dict
+    warnings: tuple[str, ...]
+    unvalidated: tuple[str, ...]
+
+
+def _landmark_problem(lm) -> str | None:
+    status = str(getattr(lm, "status", "") or "unknown")
+    flagged = getattr(lm, "flagged", None)
+    if flagged is None:
+        flagged = bool((getattr(lm, "evidence", None) or {}).get("flagged", False))
+    conf = getattr(lm, "confidence", None)
+    if status in ACCEPTED_STATUSES:
+        return None
+    why = {"auto": "automatic, not validated", "corrected": "moved by hand but not validated",
+           "missing": "missing"}.get(status, f"status {status!r}, not validated")
+    if flagged:
+        why += ", flagged low confidence" + (f" ({float(conf):.2f})" if conf is not None else "")
+    return why
+
+
+def check_planning_landmarks(landmarks, allow_unvalidated: bool = False, what: str = "the preset",
+                             required=LANDMARK_NAMES) -> LandmarkCheck:
+    """Landmarks a preset may use. ``landmarks``: objects with ``name``, ``position_lps``, ``status`` and
+    ``flagged`` (or ``evidence["flagged"]``) and optionally ``confidence`` -- a plan's
+    :class:`~misen_app.core.planning.plan_file.PlanLandmark` or a ``LandmarkSet``'s entries. Refuses
+    (:class:`UnvalidatedLandmarksError`) unvalidated or flagged ones unless ``allow_unvalidated``; missing
+    required ones are always refused (:class:`PresetError`)."""
+    by_name = {str(lm.name): lm for lm in landmarks}
+    absent = [n for n in required if n not in by_name or getattr(by_name[n], "position_lps", None) is None]
+    if absent:
+        raise PresetError(f"{what} needs the canthi and tragi; missing: {', '.join(absent)}")
+    problems = {n: p for n in required if (p := _landmark_problem(by_name[n])) is not None}
+    if problems and not allow_unvalidated:
+        raise UnvalidatedLandmarksError(problems, what)
+    warnings = []
+    if problems:
+        warnings.append("PLANNED FROM UNVALIDATED LANDMARKS (the user insisted): "
+                        + "; ".join(f"{k} ({v})" for k, v in problems.items()))
+    positions = {n: np.asarray(by_name[n].position_lps, float).reshape(3) for n in required}
+    return LandmarkCheck(positions, tuple(warnings), tuple(problems))
+
+
+#: Largest angle (deg) between the landmark mid-sagittal plane and the head's own before it is not trusted.
+MAX_FRAME_TILT_DEG = 15.0
+#: Largest distance (mm) of the landmark centroid from the head's own mid-sagittal plane.
+MAX_MIDLINE_OFFSET_MM = 20.0
+
+
+@dataclass(frozen=True)
+class ImageHeadAxes:
+    """The head's own frame from the image (no landmarks): centre (LPS mm) and lateral axis (toward the
+    patient's left), from the axial moments of the head mask (thesis Eq. 4.15)."""
+
+    centre_lps: np.ndarray
+    lateral: np.ndarray
+    method: str
+
+
+def image_head_axes(volume: Volume, grid_mm: float = 3.0) -> ImageHeadAxes:
+    """Head centre and lateral axis from the head mask's axial moments on a ~``grid_mm`` grid."""
+    from misen_app.core.landmarks.orientation import HeadSegmentationError, estimate_orientation, segment_head
+
+    f = np.maximum(1, np.round(grid_mm / volume.spacing)).astype(int)
+    m = volume.voxel_to_lps.copy()
+    m[:3, :3] = m[:3, :3] * f
+    coarse = Volume(np.ascontiguousarray(volume.array[::f[2], ::f[1], ::f[0]]), m)
+    try:
+        o = estimate_orientation(coarse, segment_head(coarse))
+    except HeadSegmentationError as exc:
+        raise PresetError(f"no head found for the side check: {exc}") from None
+    return ImageHeadAxes(np.asarray(o.centre_lps, float), _unit(o.head_to_lps[:, 0]),
+                         "axial moments of the head mask (thesis Eq. 4.15)")
+
+
+def _frame_on_midplane(frame: "HeadFrame", axes: ImageHeadAxes) -> "HeadFrame":
+    """``frame`` with its mid-sagittal plane replaced by the head's own (normal ``axes.lateral`` through
+    ``axes.centre_lps``); the landmark points are projected onto that plane."""
+    left = axes.lateral
+    anterior = _unit(frame.anterior - (frame.anterior @ left) * left)
+    superior = np.cross(left, -anterior)
+
+    def onto(p):
+        return p - ((p - axes.centre_lps) @ left) * left
+
+    return HeadFrame(left, anterior, superior, onto(frame.tragi_mid), onto(frame.canthi_mid),
+                     onto(frame.midsagittal_point))
 
 
 # --- head frame ----------------------------------------------------------------------------------
@@ -472,12 +595,34 @@ def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterio
 
 def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, posterior_mm: float = 110.0,
                    lateral_mm: float = 30.0, diameter_mm: float = 3.0, nasion_lps=None, progress=None,
-                   cancel=None) -> KocherProposal:
-    """Ventriculostomy at Kocher's point toward the ipsilateral foramen of Monro (module docstring)."""
+                   cancel=None, check_side: bool = True) -> KocherProposal:
+    """Ventriculostomy at Kocher's point toward the ipsilateral foramen of Monro (module docstring).
+    ``landmarks`` are positions; callers check their validation first (:func:`check_planning_landmarks`).
+    ``check_side``: compare the landmark mid-sagittal plane with the head's own and refuse an entry on
+    the wrong side of the head (module docstring)."""
     from misen_app.pipelines.progress import check_cancel, report
 
     report(progress, 0.0, "head frame from landmarks")
     frame = head_frame_from_landmarks(landmarks)
+    side = str(side).lower()
+    frame_warnings: list[str] = []
+    frame_check: dict = {"source": "landmarks"}
+    axes = None
+    if check_side:
+        report(progress, 0.05, "checking the landmark frame against the head's symmetry")
+        axes = image_head_axes(volume)
+        tilt = float(np.degrees(np.arccos(np.clip(abs(frame.left @ axes.lateral), -1.0, 1.0))))
+        offset = float(abs((frame.midsagittal_point - axes.centre_lps) @ axes.lateral))
+        frame_check.update(tilt_from_head_deg=tilt, offset_from_head_midline_mm=offset, head_method=axes.method,
+                           head_centre_lps=axes.centre_lps, head_lateral=axes.lateral)
+        if tilt > MAX_FRAME_TILT_DEG or offset > MAX_MIDLINE_OFFSET_MM:
+            frame = _frame_on_midplane(frame, axes)
+            frame_check["source"] = "head symmetry (landmark plane implausible)"
+            frame_warnings.append(
+                f"the mid-sagittal plane from the landmarks is implausible (tilted {tilt:.0f} deg and "
+                f"{offset:.0f} mm off the head's own mid-plane): used the head's own mid-sagittal plane "
+                f"({axes.method}) instead; check the landmarks")
+    check_cancel(cancel)
     report(progress, 0.1, "midline skin curve and nasion")
     entry, mid, nas, prof = kocher_entry(volume, frame, side, posterior_mm, lateral_mm, nasion_lps=nasion_lps)
     check_cancel(cancel)
@@ -485,7 +630,15 @@ def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, post
     vent = estimate_foramen_of_monro(volume, frame)
     check_cancel(cancel)
     target = vent.foramen_lps[side.lower()]
-    warnings = list(nas.warnings) + list(vent.warnings)
+    if axes is not None:
+        lat_head = float((entry - axes.centre_lps) @ axes.lateral)  # > 0: patient's left
+        frame_check["entry_lateral_of_head_midline_mm"] = lat_head
+        if (lat_head > 0) != (side == "left") or abs(lat_head) < 5.0:
+            where = "left" if lat_head > 0 else "right"
+            raise PresetError(f"side check failed: the {side} Kocher entry lies {abs(lat_head):.0f} mm to the "
+                              f"patient's {where} of the head's mid-sagittal plane ({axes.method}); the landmarks "
+                              "are probably wrong")
+    warnings = frame_warnings + list(nas.warnings) + list(vent.warnings)
     depth = float(np.linalg.norm(target - entry))
     if not 35.0 <= depth <= 90.0:
         warnings.append(f"entry-to-target distance {depth:.0f} mm is unusual for a ventriculostomy (45-70 mm)")
@@ -496,7 +649,8 @@ def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, post
                 "ventricle_volume_ml": vent.ventricle_volume_ml, "entry_lateral_mm": lat_entry,
                 "posterior_mm": posterior_mm, "lateral_mm": lateral_mm,
                 "foramen_of_monro_lps": {k: v for k, v in vent.foramen_lps.items()},
-                "landmark_frame": {"left": frame.left, "anterior": frame.anterior, "superior": frame.superior}}
+                "landmark_frame": {"left": frame.left, "anterior": frame.anterior, "superior": frame.superior},
+                "frame_check": frame_check}
     report(progress, 1.0, "done")
     return KocherProposal(traj, side.lower(), entry, target, nas.nasion_lps, mid, frame.midsagittal_point,
                           frame.left, frame, evidence, tuple(warnings))

@@ -71,6 +71,23 @@ def distance_map_mm(mask: np.ndarray, spacing_kji) -> np.ndarray:
     return dist
 
 
+def prime_distance_map(mask: np.ndarray, spacing_kji, dist: np.ndarray) -> None:
+    """Put a distance map computed elsewhere (a worker process) into the cache of :func:`distance_map_mm`,
+    so the first clearance query on the GUI thread does not compute it again."""
+    mask = np.asarray(mask, dtype=bool)
+    spacing_kji = tuple(float(s) for s in spacing_kji)
+    dist = np.asarray(dist, dtype=np.float32)
+    if dist.shape != mask.shape:
+        raise SafetyError(f"distance map shape {dist.shape} does not match the mask {mask.shape}")
+    dist.setflags(write=False)
+    key = _edt_key(mask, spacing_kji)
+    with _EDT_LOCK:
+        _EDT_CACHE[key] = dist
+        _EDT_CACHE.move_to_end(key)
+        while len(_EDT_CACHE) > _EDT_CACHE_SIZE:
+            _EDT_CACHE.popitem(last=False)
+
+
 @dataclass
 class CriticalStructures:
     """A critical-structure mask (``mask[k, j, i]``, same shape as ``volume.array``) with a name and the

@@ -18,6 +18,7 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.model.case import MeshLayer, PointsLayer
+from misen_app.model.identity import VolumeMismatchError
 from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         self._set: LandmarkSet | None = None
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
+        self.find_action = None
         try:
-            window.add_menu_action("&Tools", "Find landmarks", self.find_landmarks)
+            self.find_action = window.add_menu_action("&Tools", "Find landmarks", self.find_landmarks)
         except Exception:  # noqa: BLE001 - a window without menus (tests)
             log.debug("no menus for the landmarks panel")
         self.refresh()
@@ -110,45 +112,65 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------ actions
     def find_landmarks(self):
+        """Run the finder in a child process (progress, Cancel). The result belongs to the CT it ran on: if
+        another volume is open when it finishes it is discarded. Button and menu entry are disabled while
+        it runs (one run at a time)."""
         if self.case.volume is None:
             self.window.notify("Load a CT first", "warning")
             return None
-        from misen_app.core.landmarks import localize_landmarks
+        if self.job is not None and getattr(self.job, "running", False):
+            return self.job
+        from misen_app.pipelines.isolated import run_isolated
+        from misen_app.pipelines.planning_jobs import landmarks_job
 
         volume = self.case.volume
-        self.btn_find.setEnabled(False)
+        ident = self.case.volume_identity
 
         def fn(progress, cancel):
-            return localize_landmarks(volume, progress=progress, cancel=cancel)
+            return run_isolated(landmarks_job, volume, progress=progress, cancel=cancel)
 
         def failed(exc):
-            self.btn_find.setEnabled(True)
+            self._set_running(False)
             self.window.notify(f"Find landmarks failed: {exc}", "error")
 
-        self.job = self.window.run_job("Find landmarks", fn, self._on_result, failed)
-        # a cancelled job calls neither callback: re-enable the button when the job ends
+        self.job = self.window.run_job("Find landmarks", fn, lambda r: self._on_result(r, ident), failed,
+                                       bind_volume=True)
+        self._set_running(True)
+        # a cancelled or discarded job calls neither callback: re-enable the button when the job ends
         QtCore.QTimer.singleShot(200, self._poll_job)
         return self.job
+
+    def _set_running(self, running: bool) -> None:
+        ok = not running and self.case.volume is not None
+        self.btn_find.setEnabled(ok)
+        if self.find_action is not None:
+            self.find_action.setEnabled(ok)
 
     def _poll_job(self) -> None:
         job = self.job
         if job is not None and getattr(job, "running", False):
             QtCore.QTimer.singleShot(200, self._poll_job)
             return
-        self.btn_find.setEnabled(True)
+        self._set_running(False)
 
-    def set_result(self, result) -> None:
-        """Show a ``LandmarkResult`` (also used by tests and scripts)."""
-        self._on_result(result)
+    def set_result(self, result, volume_identity=None) -> None:
+        """Show a ``LandmarkResult`` (also used by tests and scripts) found on the volume with
+        ``volume_identity`` (default: the open one). A result of another volume is refused."""
+        self._on_result(result, volume_identity)
 
-    def _on_result(self, result) -> None:
-        self.btn_find.setEnabled(True)
+    def _on_result(self, result, volume_identity=None) -> None:
+        self._set_running(False)
+        new = LandmarkSet.from_result(result, volume_identity=volume_identity or self.case.volume_identity)
+        try:
+            self.case.landmarks = new  # refuses a set found on another volume
+        except VolumeMismatchError as exc:
+            self.window.notify(str(exc), "warning")
+            return
         self.result = result
         if self._set is not None:
             self._set.changed.disconnect(self._on_set_changed)
-        self._set = LandmarkSet.from_result(result)
+        self._set = new
         self._set.changed.connect(self._on_set_changed)
-        self.case.landmarks = self._set
         if result.skin_mesh is not None:
             self.case.extras["skin_mesh"] = result.skin_mesh
         self._update_points_layer()
@@ -193,20 +215,53 @@ class LandmarksPanel(QtWidgets.QWidget):
         if self._set is None or name is None:
             self.window.notify("Select a landmark in the table to validate it", "info")
             return
+        if self._flagged_among([name]) and not self.confirm_flagged([name]):
+            return
         try:
             self._set.validate(name)
         except LandmarkEditError as exc:
             self.window.notify(str(exc), "warning")
 
-    def validate_all(self) -> None:
+    def confirm_flagged(self, names: list[str]) -> bool:
+        """Ask before validating landmarks the finder flagged as low confidence (tests replace this; a
+        quiet window -- no dialogs -- answers no)."""
+        if getattr(self.window, "_quiet", False):
+            return False
+        text = ("The finder flagged these landmarks as LOW CONFIDENCE:\n  "
+                + "\n  ".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n)}" for n in names)
+                + "\n\nHave you checked each one on the images? Validating records your name and the time.")
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Validate low-confidence landmarks?", text,
+                                    QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        ok = box.addButton("I checked them: validate", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is ok
+
+    def _why_flagged(self, name: str) -> str:
+        e = self._set.get(name)
+        conf = "" if e.confidence is None else f"confidence {e.confidence:.2f}"
+        reason = str((e.evidence or {}).get("reason", "") or "")
+        return "; ".join(v for v in (conf, reason) if v)
+
+    def _flagged_among(self, names) -> list[str]:
+        return [n for n in names if n in self._set.flagged()]
+
+    def validate_all(self) -> list[str]:
+        """Validate every placed landmark; flagged low-confidence ones only after a confirmation."""
         if self._set is None:
-            return
-        flagged = [e.name for e in self._set.entries() if e.status == "auto" and e.evidence.get("flagged")]
+            return []
+        flagged = self._set.flagged()
+        if flagged and not self.confirm_flagged(flagged):
+            self.window.notify("Not validated: check the low-confidence landmarks first (" +
+                               ", ".join(SHORT_NAMES.get(n, n) for n in flagged) + ")", "info")
+            return []
         done = self._set.validate_all()
         if flagged:
-            self.window.notify("Validated low-confidence landmarks: " + ", ".join(flagged), "warning")
+            self.window.notify("Validated after confirmation, including low-confidence landmarks: "
+                               + ", ".join(SHORT_NAMES.get(n, n) for n in flagged), "warning")
         elif done:
             self.window.notify(f"Validated {len(done)} landmark(s)", "info")
+        return done
 
     def undo(self) -> None:
         if self._set is not None:
@@ -245,7 +300,8 @@ class LandmarksPanel(QtWidgets.QWidget):
         skin = self.result.skin_mesh if self.result is not None else None
         self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
                                         draggable=True, on_drag=self.on_drag, drag_surface=skin,
-                                        color=(1.0, 0.85, 0.1)))
+                                        color=(1.0, 0.85, 0.1), volume_identity=self._set.volume_identity,
+                                        display_names={n: SHORT_NAMES.get(n, n) for n in pts}))
 
     def _update_explanation_layers(self) -> None:
         skin = self.result.skin_mesh if self.result is not None else None

@@ -46,6 +46,38 @@ def _spin(lo=-2000.0, hi=2000.0, dec=1, step=0.5) -> QtWidgets.QDoubleSpinBox:
     return s
 
 
+def landmark_set_to_plan(lmset) -> list:
+    """``LandmarkSet`` entries (with a position) as plan landmarks: status, who, when, confidence, flagged."""
+    from misen_app.core.planning.plan_file import PlanLandmark
+
+    out = []
+    for e in lmset.entries():
+        if e.position_lps is None:
+            continue
+        out.append(PlanLandmark(e.name, np.asarray(e.position_lps, float), e.status, e.who or None, e.when or None,
+                                e.confidence, bool((e.evidence or {}).get("flagged", False))))
+    return out
+
+
+def registration_info(reg) -> dict:
+    """What the plan records about the registration session it used: fiducial ids and sources, and
+    whether the patient-side points were simulated (``reg.simulation``, set by the registration panel)."""
+    info: dict = {}
+    ids = getattr(reg, "fiducial_ids", None)
+    try:
+        info["fiducial_ids"] = [str(i) for i in (ids() if callable(ids) else ids or [])]
+    except Exception:  # noqa: BLE001 - a registration object without ids
+        info["fiducial_ids"] = []
+    pairs = getattr(reg, "pairs", None)
+    if isinstance(pairs, dict):
+        info["ct_point_sources"] = {str(k): str(getattr(p, "source", "") or "typed") for k, p in pairs.items()}
+    sim = getattr(reg, "simulation", None)
+    info["simulated"] = bool(sim)
+    if sim:
+        info["simulation"] = dict(sim)
+    return info
+
+
 class PlanningPanel(QtWidgets.QWidget):
     panel_title = "Planning"
 
@@ -59,6 +91,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self.traj_views_window: QtWidgets.QWidget | None = None
         self.traj_views = None
         self._snapped = False
+        self._preset_jobs: list = []
         self._autosave_timer = QtCore.QTimer(self)
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.timeout.connect(self._do_autosave)
@@ -66,11 +99,14 @@ class PlanningPanel(QtWidgets.QWidget):
         self.case.volume_changed.connect(self._on_volume_changed)
         self.case.registration_changed.connect(self._on_model_changed)
         self.case.landmarks_changed.connect(self._on_model_changed)
+        if hasattr(window, "job_finished"):  # a cancelled or discarded job calls neither callback
+            window.job_finished.connect(self._on_any_job_finished)
+        self.menu_actions = {}
         for text, cb in (("Open plan...", self.open_plan_dialog), ("Save plan", self.save_plan),
-                         ("Save plan as...", self.save_plan_as_dialog)):
-            window.add_menu_action("&Plan", text, cb)
-        window.add_menu_action("&Plan", "Trajectory views", self.show_trajectory_views)
-        window.add_menu_action("&Plan", "Send to robot (OpenIGTLink)", self.send_to_robot)
+                         ("Save plan as...", self.save_plan_as_dialog), ("Trajectory views", self.show_trajectory_views),
+                         ("Send to robot (OpenIGTLink)", self.send_to_robot)):
+            self.menu_actions[text] = window.add_menu_action("&Plan", text, cb)
+        self._set_enabled()
         if self.case.volume is not None:
             self._on_volume_changed(self.case.volume)
 
@@ -104,6 +140,17 @@ class PlanningPanel(QtWidgets.QWidget):
         self.btn_restore.clicked.connect(self.restore_recovery)
         self.btn_discard.clicked.connect(self.discard_recovery)
         lay.addWidget(self.recovery_box)
+
+        # plan-level warnings (unvalidated landmarks, implausible frame, simulated registration): always
+        # visible at the top, red, until the plan changes
+        self.plan_warnings = QtWidgets.QLabel("")
+        self.plan_warnings.setObjectName("plan_warnings")
+        self.plan_warnings.setWordWrap(True)
+        self.plan_warnings.setTextFormat(QtCore.Qt.TextFormat.RichText)
+        self.plan_warnings.setStyleSheet("QLabel#plan_warnings { background: #5a1a16; color: #ffd9d4; "
+                                         "border: 2px solid #e74c3c; padding: 4px; }")
+        self.plan_warnings.hide()
+        lay.addWidget(self.plan_warnings)
 
         # file row
         row = QtWidgets.QHBoxLayout()
@@ -406,6 +453,15 @@ class PlanningPanel(QtWidgets.QWidget):
             w.setEnabled(has_t)
         self.btn_save.setEnabled(self.plan is not None)
         self.btn_save_as.setEnabled(self.plan is not None)
+        busy = any(j.running for j in self._preset_jobs)
+        for w in (self.btn_kocher_l, self.btn_kocher_r, self.btn_haem):
+            w.setEnabled(has_vol and not busy)
+        acts = getattr(self, "menu_actions", {})
+        for text, ok in (("Open plan...", has_vol), ("Save plan", self.plan is not None),
+                         ("Save plan as...", self.plan is not None), ("Trajectory views", has_t),
+                         ("Send to robot (OpenIGTLink)", has_t)):
+            if text in acts:
+                acts[text].setEnabled(ok)
 
     # ================================================================== drawing
     def _update_layers(self) -> None:
@@ -417,8 +473,9 @@ class PlanningPanel(QtWidgets.QWidget):
             sel = self.current_trajectory()
             segs = [(t.name, t.entry_lps.copy(), t.target_lps.copy()) for t in plan.trajectories]
             radius = sel.radius_mm if sel is not None else 1.5
+            ident = self.case.volume_identity
             self.case.set_layer(LinesLayer(LINES_LAYER, color=SELECTED_RGB, segments=segs, radius_mm=radius,
-                                           width_px=2.0))
+                                           width_px=2.0, volume_identity=ident))
             pts, cols = {}, {}
             for t in plan.trajectories:
                 c = SELECTED_RGB if sel is not None and t.name == sel.name else OTHER_RGB
@@ -428,7 +485,7 @@ class PlanningPanel(QtWidgets.QWidget):
                 cols[f"{t.name}:target"] = (1.0, 0.35, 0.3) if c == SELECTED_RGB else c
             self.case.set_layer(PointsLayer(POINTS_LAYER, color=SELECTED_RGB, points_lps=pts, colors=cols,
                                             radius_mm=2.0, draggable=True, on_drag=self._on_drag,
-                                            drag_surface=self.case.extras.get("skin_mesh")))
+                                            drag_surface=self.case.extras.get("skin_mesh"), volume_identity=ident))
         refs = {}
         if plan is not None:
             for i, p in enumerate(plan.coronal_suture_lps):
@@ -452,17 +509,21 @@ class PlanningPanel(QtWidgets.QWidget):
             except Exception:  # noqa: BLE001 - the landmarks model may not be there yet
                 lm = {}
         if not lm and self.plan is not None:
-            lm = self.plan.landmarks_dict()
+            lm = {l.name: l.position_lps for l in self.plan.landmarks if l.status in ("validated", "truth")}
         return lm
 
-    def update_critical(self) -> None:
+    def update_critical(self):
+        """Critical structures for the clearance numbers: phantom vessel labels or a threshold. The mask
+        and its distance map are computed in a child process (job with progress and Cancel); the map
+        primes the clearance cache so no distance transform runs on the GUI thread."""
         vol = self.case.volume
         mode = self.crit_mode.currentIndex()
         self.critical = None
         if vol is None or mode == 0:
             self.refresh_numbers()
-            return
-        from misen_app.core.planning.safety import CriticalStructures, critical_from_labels, threshold_mask
+            return None
+        from misen_app.pipelines.isolated import run_isolated
+        from misen_app.pipelines import planning_jobs
 
         if mode == 2:
             labels = self.case.extras.get("labels")
@@ -470,24 +531,52 @@ class PlanningPanel(QtWidgets.QWidget):
                 self.window.notify("this case has no phantom label volume", "warning")
                 with QtCore.QSignalBlocker(self.crit_mode):
                     self.crit_mode.setCurrentIndex(0)
-                return
+                return None
             names = self.case.extras.get("label_names") or {}
-            self.critical = critical_from_labels(vol, labels, names)
+            labels = np.asarray(labels)
+
+            def fn(progress, cancel):
+                return run_isolated(planning_jobs.critical_from_labels_job, vol, labels, names, progress=progress,
+                                    cancel=cancel)
+            title = "Critical structures (labels)"
+        else:
+            hu = self.crit_hu.value()
+
+            def fn(progress, cancel):
+                return run_isolated(planning_jobs.critical_from_threshold_job, vol, hu, progress=progress,
+                                    cancel=cancel)
+            title = "Critical structures (threshold)"
+
+        def done(result):
+            from misen_app.core.planning.safety import CriticalStructures, prime_distance_map
+
+            mask, name, description, dist = result
+            if self.case.volume is not vol:
+                return
+            sp = vol.spacing
+            prime_distance_map(mask, (sp[2], sp[1], sp[0]), dist)
+            self.critical = CriticalStructures(vol, mask, name=name, description=description)
             self.refresh_numbers()
-            return
-        hu = self.crit_hu.value()
 
-        def fn(progress, cancel):
-            return CriticalStructures(vol, threshold_mask(vol, hu), name=f"voxels >= {hu:.0f} HU")
+        self._crit_job = self.window.run_job(title, fn, done, bind_volume=True)
+        return self._crit_job
 
-        def done(crit):
-            if self.case.volume is vol:
-                self.critical = crit
-                self.refresh_numbers()
+    def current_plan_warnings(self) -> list[str]:
+        """The plan's stored warnings plus the live ones: simulated registration in use, unvalidated
+        landmarks in the plan."""
+        out = list(self.plan.warnings) if self.plan is not None else []
+        reg = self.case.registration
+        if reg is not None and getattr(reg, "simulation", None) and self.plan is not None and self.plan.trajectories:
+            out.append("the registration's patient points are SIMULATED (not measured on a patient)")
+        return out
 
-        self.window.run_job("Critical structures", fn, done)
+    def _update_plan_warnings(self) -> None:
+        ws = self.current_plan_warnings()
+        self.plan_warnings.setText("<b>Plan warnings</b><br>" + "<br>".join(f"⚠ {html.escape(w)}" for w in ws))
+        self.plan_warnings.setVisible(bool(ws))
 
     def refresh_numbers(self) -> None:
+        self._update_plan_warnings()
         t = self.current_trajectory()
         vol = self.case.volume
         if t is None or vol is None:
@@ -504,10 +593,12 @@ class PlanningPanel(QtWidgets.QWidget):
         rep = evaluate_trajectory(t, vol, planes=planes, critical=self.critical, registration=reg,
                                   suture=self.plan.coronal_suture_lps, margin_mm=self.margin.value())
         self.last_report = rep
-        self.numbers.setText(self._format(rep))
+        plan_ws = [w for w in self.current_plan_warnings()
+                   if not any(w.startswith(f"{n}:") for n in self.plan.names() if n != t.name)]
+        self.numbers.setText(self._format(rep, plan_ws))
 
     @staticmethod
-    def _format(r: dict) -> str:
+    def _format(r: dict, plan_warnings=()) -> str:
         def f(v, unit="mm", d=1):
             return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{d}f} {unit}"
 
@@ -532,8 +623,9 @@ class PlanningPanel(QtWidgets.QWidget):
             rows.append(("Max. predicted TRE on path", f(r.get("max_predicted_tre_along_path_mm"), "mm", 2)))
         body = "".join(f"<tr><td>{html.escape(k)}</td><td align='right'><b>{html.escape(v)}</b></td></tr>"
                        for k, v in rows)
-        warn = "".join(f"<p style='color:#c0392b'><b>Warning:</b> {html.escape(w)}</p>" for w in r["warnings"])
-        ok = "" if r["warnings"] else "<p style='color:#1e8449'>No warnings.</p>"
+        warn = "".join(f"<p style='color:#ff6b5e'><b>Warning:</b> {html.escape(w)}</p>"
+                       for w in list(plan_warnings) + list(r["warnings"]))
+        ok = "" if (r["warnings"] or plan_warnings) else "<p style='color:#2ecc71'>No warnings.</p>"
         return f"<b>{html.escape(r['name'])}</b><table width='100%'>{body}</table>{warn}{ok}"
 
     # ================================================================== suture
@@ -549,86 +641,151 @@ class PlanningPanel(QtWidgets.QWidget):
             self._changed()
 
     # ================================================================== presets
-    def _kocher_landmarks(self) -> tuple[dict, str]:
-        lm = self._landmarks()
-        if all(k in lm for k in ("right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus")):
-            return lm, "validated landmarks"
-        return {}, ""
+    def planning_landmarks(self) -> tuple[list, str]:
+        """(landmarks with statuses as PlanLandmarks, where they came from) for the presets: the landmark
+        set of the Landmarks panel, else the plan's, else a phantom's ground truth (status "truth")."""
+        from misen_app.core.planning.plan_file import PlanLandmark
 
-    def run_kocher(self, side: str) -> None:
-        """Kocher preset from the validated landmarks; without them the landmark finder runs first (its
-        result is not validated: said in the note), and on a phantom whose finder fails, the phantom's
-        ground-truth landmarks are used (said in the note)."""
+        lm = self.case.landmarks
+        if lm is not None and hasattr(lm, "entries"):
+            out = landmark_set_to_plan(lm)
+            if out:
+                return out, "the Landmarks panel"
+        if self.plan is not None and self.plan.landmarks:
+            return list(self.plan.landmarks), "the plan"
+        gt = self.case.extras.get("ground_truth") or {}
+        truth = gt.get("landmarks") or {}
+        if truth:
+            return [PlanLandmark(k, np.asarray(v, float), "truth") for k, v in truth.items()], \
+                "phantom ground-truth landmarks"
+        return [], ""
+
+    def confirm_unvalidated(self, text: str) -> bool:
+        """Ask before planning from unvalidated landmarks (tests replace this method)."""
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Plan from unvalidated landmarks?",
+                                    text, QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        go = box.addButton("Plan anyway (marked in the plan)", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go
+
+    def _set_note(self, text: str, level: str = "info") -> None:
+        colour = {"info": "", "warning": "color:#ffb04a;", "error": "color:#ff6b5e; font-weight:bold;"}[level]
+        self.preset_note.setText(f"<span style='{colour}'>{html.escape(text)}</span>")
+
+    def run_kocher(self, side: str, allow_unvalidated: bool | None = None):
+        """Kocher preset from validated landmarks (or a phantom's ground truth). Unvalidated or flagged
+        landmarks: refused, unless the user confirms (``allow_unvalidated`` True skips the question, False
+        refuses without asking); then the plan and the panel carry a warning naming them. Runs in a child
+        process (progress, Cancel); a result that arrives after the CT changed is discarded."""
         vol = self.case.volume
         if vol is None:
-            return
-        lm, source = self._kocher_landmarks()
-        gt = self.case.extras.get("ground_truth") or {}
-        truth = {k: np.asarray(v, float) for k, v in (gt.get("landmarks") or {}).items()}
-        from misen_app.core.planning.presets import PresetError, propose_kocher
+            return None
+        from misen_app.core.planning.presets import PresetError, UnvalidatedLandmarksError, check_planning_landmarks
+
+        entries, src = self.planning_landmarks()
+        try:
+            try:
+                checked = check_planning_landmarks(entries, False, what=f"Kocher ({side})")
+            except UnvalidatedLandmarksError as exc:
+                if allow_unvalidated is None and not getattr(self.window, "_quiet", False):
+                    allow_unvalidated = self.confirm_unvalidated(str(exc))
+                if not allow_unvalidated:
+                    raise
+                checked = check_planning_landmarks(entries, True, what=f"Kocher ({side})")
+        except PresetError as exc:
+            msg = str(exc) if entries else (f"Kocher ({side}) needs the canthi and tragi: find and validate the "
+                                            "landmarks first (Landmarks panel)")
+            self._set_note(msg, "error")
+            self.window.notify(msg, "warning")
+            return None
+        from misen_app.pipelines.isolated import run_isolated
+        from misen_app.pipelines.planning_jobs import kocher_job
 
         diameter = self.diameter.value()
+        ident = self.case.volume_identity
+        positions = checked.positions
 
         def fn(progress, cancel):
-            use, src = lm, source
-            if not use:
-                try:
-                    from misen_app.core.landmarks import localize_landmarks
+            return run_isolated(kocher_job, vol, positions, side, diameter, progress=progress, cancel=cancel)
 
-                    res = localize_landmarks(vol, cancel=cancel)
-                    found = {k: np.asarray(v.position_lps, float) for k, v in res.landmarks.items()}
-                    if len(found) == 4:
-                        use, src = found, "automatic landmark finder (not validated: check them in the Landmarks panel)"
-                except Exception as exc:  # noqa: BLE001 - fall back to the phantom truth below, say so
-                    log.info("landmark finder failed for the Kocher preset: %s", exc)
-            if not use and truth:
-                use, src = truth, "phantom ground-truth landmarks (the finder did not find all four)"
-            if not use:
-                raise PresetError("Kocher preset needs the canthi and tragi: find and validate the landmarks first")
-            return propose_kocher(vol, use, side=side, diameter_mm=diameter, progress=progress, cancel=cancel), use, src
-
-        def done(result):
-            prop, used, src = result
+        def done(prop):
+            self.case.check_identity(ident, "the Kocher trajectory")
             plan = self.ensure_plan()
             t = prop.trajectory.copy(name=plan.unique_name(prop.trajectory.name))
+            t.notes.extend(checked.warnings)
             plan.add(t)
             self.current = t.name
             self.case.extras["planning_nasion"] = prop.nasion_lps
-            if not plan.landmarks:
-                from misen_app.core.planning.plan_file import PlanLandmark
-
-                status = "validated" if src == "validated landmarks" else ("auto" if "finder" in src else "phantom truth")
-                plan.landmarks = [PlanLandmark(k, np.asarray(v, float), status) for k, v in used.items()]
-            self.preset_note.setText(f"{t.name}: landmarks from {src}. " + " ".join(prop.warnings))
+            plan.landmarks = list(entries)
+            for w in checked.warnings:
+                plan.add_warning(w)
+            for w in prop.warnings:
+                plan.add_warning(f"{t.name}: {w}")
+            note = f"{t.name}: landmarks from {src}."
+            self._set_note(" ".join([note, *checked.warnings, *prop.warnings]),
+                           "error" if checked.warnings else ("warning" if prop.warnings else "info"))
             self._changed()
 
-        self.window.run_job(f"Kocher's point ({side})", fn, done)
+        def failed(exc):
+            self._set_note(f"Kocher ({side}) failed: {exc}", "error")
+            self.window.notify(f"Kocher ({side}) failed: {exc}", "error")
 
-    def run_haematoma(self) -> None:
+        return self._start_preset_job(f"Kocher's point ({side})", fn, done, failed)
+
+    def _start_preset_job(self, title, fn, done, failed):
+        def wrap(cb):
+            def inner(arg):
+                try:
+                    cb(arg)
+                finally:
+                    self._set_enabled()
+            return inner
+
+        job = self.window.run_job(title, fn, wrap(done), wrap(failed), bind_volume=True)
+        self._preset_jobs = [j for j in self._preset_jobs if j.running] + [job]
+        self._set_enabled()
+        return job
+
+    def _on_any_job_finished(self, job) -> None:
+        if job in self._preset_jobs and not job.running:
+            self._set_enabled()
+
+    def run_haematoma(self):
         vol = self.case.volume
         if vol is None:
-            return
-        from misen_app.core.planning.presets import propose_haematoma
+            return None
+        from misen_app.pipelines.isolated import run_isolated
+        from misen_app.pipelines.planning_jobs import haematoma_job
 
         seed = np.asarray(self.case.cursor_lps, float).copy()
-        crit, margin = self.critical, self.margin.value()
-        lm = self._landmarks() or None
+        crit_mask = self.critical.mask if self.critical is not None else None
+        margin = self.margin.value()
+        lm = self._landmarks() or None  # validated only: they only keep the entry off the face
         diameter = self.diameter.value()
+        ident = self.case.volume_identity
 
         def fn(progress, cancel):
-            return propose_haematoma(vol, seed, critical=crit, landmarks=lm, margin_mm=margin, diameter_mm=diameter,
-                                     progress=progress, cancel=cancel)
+            return run_isolated(haematoma_job, vol, seed, crit_mask, lm, margin, diameter, progress=progress,
+                                cancel=cancel)
 
         def done(prop):
+            self.case.check_identity(ident, "the haematoma trajectory")
             plan = self.ensure_plan()
             t = prop.trajectory.copy(name=plan.unique_name("Haematoma"))
             plan.add(t)
             self.current = t.name
-            self.preset_note.setText(f"{t.name}: {prop.volume_ml:.1f} mL haematoma, target at its centroid. "
-                                     + " ".join(prop.warnings))
+            for w in prop.warnings:
+                plan.add_warning(f"{t.name}: {w}")
+            self._set_note(f"{t.name}: {prop.volume_ml:.1f} mL haematoma, target at its centroid. "
+                           + " ".join(prop.warnings), "warning" if prop.warnings else "info")
             self._changed()
 
-        self.window.run_job("Haematoma trajectory", fn, done)
+        def failed(exc):
+            self._set_note(f"Haematoma: {exc}", "error")
+            self.window.notify(f"Haematoma trajectory: {exc}", "warning")
+
+        return self._start_preset_job("Haematoma trajectory", fn, done, failed)
 
     # ================================================================== views
     def show_trajectory_views(self) -> None:
@@ -696,9 +853,7 @@ class PlanningPanel(QtWidgets.QWidget):
     def save_plan_to(self, path) -> Path:
         plan = self.ensure_plan()
         self._capture_landmarks(plan)
-        reg = registration_from_case(self.case.registration) if self.case.registration is not None else None
-        if reg is not None:
-            plan.registration = reg
+        self._capture_registration(plan)
         p = save_plan(plan, path)
         self._autosave_timer.stop()
         self.file_label.setText(f"Plan: {p}")
@@ -706,26 +861,28 @@ class PlanningPanel(QtWidgets.QWidget):
         return p
 
     def _capture_landmarks(self, plan: Plan) -> None:
-        from misen_app.core.planning.plan_file import PlanLandmark
-
+        """The landmark set's status, who and when go into the plan (a plan made from the phantom truth
+        keeps those when there is no landmark set)."""
         lm = self.case.landmarks
-        if lm is None:
+        if lm is not None and hasattr(lm, "entries"):
+            out = landmark_set_to_plan(lm)
+            if out:
+                plan.landmarks = out
+
+    def _capture_registration(self, plan: Plan) -> None:
+        """The registration in use (transform, fiducials, FLE/FRE) and which points it used, and whether
+        the patient points were simulated."""
+        reg_obj = self.case.registration
+        reg = registration_from_case(reg_obj) if reg_obj is not None else None
+        if reg is None:
             return
-        pos = getattr(lm, "positions", None)
-        pos = pos() if callable(pos) else pos
-        if not isinstance(pos, dict):
-            return
-        status = getattr(lm, "status", None) or getattr(lm, "statuses", None)
-        out = []
-        for k, v in pos.items():
-            if v is None:
-                continue
-            st = status(k) if callable(status) else (dict(status).get(k) if status is not None else "auto")
-            st = getattr(st, "value", st)
-            st = getattr(st, "status", st)
-            out.append(PlanLandmark(str(k), np.asarray(v, float), str(st or "auto")))
-        if out:
-            plan.landmarks = out
+        info = registration_info(reg_obj)
+        if info.get("simulated"):
+            from dataclasses import replace
+
+            reg = replace(reg, source=(reg.source + " (SIMULATED patient points)").strip())
+        plan.registration = reg
+        plan.registration_info = info
 
     def save_plan_as_dialog(self) -> Path | None:
         if self.plan is None:
@@ -811,6 +968,7 @@ class PlanningPanel(QtWidgets.QWidget):
     def _on_volume_changed(self, volume) -> None:
         self.current = None
         self.critical = None
+        self.preset_note.setText("")  # the previous CT's note does not describe this one
         self.case.extras.pop("planning_nasion", None)
         for n in (LINES_LAYER, POINTS_LAYER, REF_LAYER, PROBE_LAYER):
             self.case.remove_layer(n)
@@ -833,6 +991,11 @@ class PlanningPanel(QtWidgets.QWidget):
         self.case.volume_changed.disconnect(self._on_volume_changed)
         self.case.registration_changed.disconnect(self._on_model_changed)
         self.case.landmarks_changed.disconnect(self._on_model_changed)
+        if hasattr(self.window, "job_finished"):
+            try:
+                self.window.job_finished.disconnect(self._on_any_job_finished)
+            except (RuntimeError, TypeError):
+                pass
         self._autosave_timer.stop()
         if self.traj_views is not None:
             self.traj_views.detach()
