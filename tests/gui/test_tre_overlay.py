@@ -30,6 +30,8 @@ def panels(window):
     window._test_panels = [reg, ov]
     reg.session.set_moving_points(FID)
     reg.session.simulate_patient_measurement(2.0, seed=1)
+    assert "Predicted TRE" not in window.case.layers  # off until asked for (issue 13)
+    ov.show_box.setChecked(True)
     return reg, ov
 
 
@@ -37,7 +39,12 @@ def test_overlay_layer_matches_theory_and_slider(window, panels):
     reg, ov = panels
     layer = window.case.layers["Predicted TRE"]
     assert layer.levels == (1.0, 2.0, 3.0, 5.0, 10.0)
-    assert layer.func(PROBE[None])[0] == pytest.approx(tre_fitzpatrick_1998(FID_ARR, 5.0, PROBE), abs=1e-9)
+    # with a registration, the overlay starts at its estimated FLE (not a default 5 mm)
+    est = reg.session.fle_estimate_mm
+    assert ov.rb_estimate.isChecked() and est is not None
+    assert layer.func(PROBE[None])[0] == pytest.approx(tre_fitzpatrick_1998(FID_ARR, est, PROBE), abs=1e-9)
+    assert [t for _c, t in layer.legend][1:] == ["1 mm", "2 mm", "3 mm", "5 mm", "10 mm"]
+    assert "estimated" in layer.legend[0][1]
     ov.set_fle(2.0)
     assert layer.func(PROBE[None])[0] == pytest.approx(tre_fitzpatrick_1998(FID_ARR, 2.0, PROBE), abs=1e-9)
     assert ov.last_update_ms == ov.last_update_ms  # measured (not NaN)

@@ -199,6 +199,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.btn_report.clicked.connect(self.export_report_dialog)
         self.btn_demo.clicked.connect(self.run_skull_demo)
         self.table.itemChanged.connect(self._on_item_changed)
+        self.table.itemSelectionChanged.connect(self._set_enabled)
 
     # ------------------------------------------------------------------ session wiring
     def _connect_session(self, session: RegistrationSession) -> None:
@@ -223,6 +224,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.session.recompute()
 
     def _on_landmarks_changed(self) -> None:
+        self._set_enabled()
         if self.follow.isChecked() and self.case.landmarks is not None:
             pts = validated_landmarks(self.case.landmarks)
             current = {k for k, p in self.session.pairs.items() if p.source == "landmarks"}
@@ -286,7 +288,10 @@ class RegistrationPanel(QtWidgets.QWidget):
             msg += f"; not paired with the CMM set ({why})"
         self.window.notify(msg, "info")
 
-    def add_point(self) -> str:
+    def add_point(self) -> str | None:
+        if self.case.volume is None:
+            self.window.notify("Open a CT first: a point is placed at the cursor.", "warning")
+            return None
         n = 1
         while f"P{n}" in self.session.pairs:
             n += 1
@@ -304,6 +309,7 @@ class RegistrationPanel(QtWidgets.QWidget):
     def import_csv(self, path) -> list[str]:
         try:
             ids = self.session.load_fixed_csv(path)
+            self.session.simulation = None  # measured points replace simulated ones
         except (OSError, ValueError) as exc:
             self.window.notify(f"Could not read {path}: {exc}", "error")
             return []
@@ -313,34 +319,37 @@ class RegistrationPanel(QtWidgets.QWidget):
                                "info")
         return ids
 
-    def simulate_measurement(self) -> None:
-        """Patient points = truth through a known transform + FLE. For phantoms the truth is the ground
-        truth (landmarks, and the named points as targets); otherwise the current CT points."""
+    def simulate_measurement(self) -> bool:
+        """Simulated patient points for the VALIDATED landmarks only: their true positions (a phantom's
+        ground truth, else the validated CT points) through a known rigid transform plus a seeded FLE.
+        Refuses without validated landmarks. The session is marked ``simulation`` (shown in the panel,
+        the report and the saved plan). A phantom's named ground-truth points become simulated targets."""
         fle = float(self.sim_fle.value())
         seed = int(self.sim_seed.value())
+        validated = validated_landmarks(self.case.landmarks)
+        if not validated:
+            self.window.notify("No validated landmarks: find and validate them (Landmarks panel) before "
+                               "simulating a patient measurement.", "warning")
+            return False
         gt = _ground_truth(self.case)
-        truth = {}
-        targets = {}
-        if gt.get("landmarks"):
-            truth = {str(k): np.asarray(v, float) for k, v in gt["landmarks"].items()}
-            targets = {str(k): np.asarray(v, float) for k, v in (gt.get("points") or {}).items()
-                       if v is not None and np.size(v) == 3}
+        gt_lm = {str(k): np.asarray(v, float) for k, v in (gt.get("landmarks") or {}).items()}
+        truth = {k: gt_lm.get(k, p) for k, p in validated.items()}
+        targets = {str(k): np.asarray(v, float) for k, v in (gt.get("points") or {}).items()
+                   if v is not None and np.size(v) == 3} if gt_lm else {}
         with self.session.batch():
-            if truth:
-                for k in truth:
-                    if k not in self.session.pairs or self.session.pairs[k].moving is None:
-                        self.session.set_moving(k, truth[k], source="ground truth")
-                m = self.session.simulate_patient_measurement(fle, seed, truth=truth)
-                for k, p in targets.items():
-                    if k not in self.session.pairs or self.session.pairs[k].source in ("", "ground truth"):
-                        self.session.set_moving(k, p, source="ground truth")
-                        self.session.set_role(k, "target")
-                    self.session.set_fixed(k, m[:3, :3] @ p + m[:3, 3])
-            else:
-                if not any(p.moving is not None for p in self.session.pairs.values()):
-                    self.window.notify("No CT points to simulate a measurement of.", "warning")
-                    return
-                self.session.simulate_patient_measurement(fle, seed)
+            self._apply_landmarks(validated)
+            m = self.session.simulate_patient_measurement(fle, seed, truth=truth)
+            for k, p in targets.items():
+                if k not in self.session.pairs or self.session.pairs[k].source in ("", "ground truth"):
+                    self.session.set_moving(k, p, source="ground truth")
+                    self.session.set_role(k, "target")
+                self.session.set_fixed(k, m[:3, :3] @ p + m[:3, 3])
+        self.session.simulation = {"fle_mm": fle, "seed": seed, "landmarks": sorted(validated),
+                                   "truth": "phantom ground truth" if gt_lm else "the validated CT points",
+                                   "targets": sorted(targets)}
+        self.refresh()
+        self.case.registration_changed.emit()
+        return True
 
     def remove_selected(self) -> None:
         rows = sorted({i.row() for i in self.table.selectedIndexes()})
@@ -350,6 +359,7 @@ class RegistrationPanel(QtWidgets.QWidget):
                 self.session.remove(pid)
 
     def clear(self) -> None:
+        self.session.simulation = None
         with self.session.batch():
             for pid in list(self.session.pairs):
                 self.session.remove(pid)
@@ -388,6 +398,23 @@ class RegistrationPanel(QtWidgets.QWidget):
             self._updating = False
         self._update_summary()
 
+    def _set_enabled(self) -> None:
+        """Actions only when they can work: points need a CT; Simulate needs validated landmarks; Remove a
+        selection; Clear some points; the report a registration."""
+        has_vol = self.case.volume is not None
+        has_pairs = bool(self.session.pairs)
+        self.btn_add.setEnabled(has_vol)
+        self.btn_landmarks.setEnabled(has_vol and bool(validated_landmarks(self.case.landmarks)))
+        self.btn_markers.setEnabled(has_vol)
+        self.btn_csv.setEnabled(has_vol)
+        self.btn_sim.setEnabled(has_vol and bool(validated_landmarks(self.case.landmarks)))
+        self.btn_sim.setToolTip("Simulate the patient-side measurement of the validated landmarks (known rigid "
+                                "transform + seeded FLE); labelled SIMULATED everywhere" if self.btn_sim.isEnabled()
+                                else "Needs validated landmarks (Landmarks panel)")
+        self.btn_remove.setEnabled(has_pairs and bool(self.table.selectedIndexes()))
+        self.btn_clear.setEnabled(has_pairs)
+        self.btn_report.setEnabled(self.session.analysis is not None)
+
     def _ro(self, r: int, c: int, text: str, colour: str | None = None) -> None:
         it = QtWidgets.QTableWidgetItem(text)
         it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled | QtCore.Qt.ItemFlag.ItemIsSelectable)
@@ -409,8 +436,13 @@ class RegistrationPanel(QtWidgets.QWidget):
             if an.tre_mm:
                 txt += (f"<br>TRE at {len(an.tre_mm)} target(s): mean {st['mean']:.2f} mm (sd {st['sd']:.2f}), "
                         f"range {st['min']:.2f}–{st['max']:.2f} mm")
+            sim = getattr(s, "simulation", None)
+            if sim:
+                txt += (f"<br><b style='color:#ffb04a'>SIMULATED patient points</b> (FLE {sim['fle_mm']:g} mm, seed "
+                        f"{sim['seed']}, truth: {sim['truth']}): not a measurement on a patient")
             self.summary.setText(txt)
         self.warnings_label.setText("<br>".join(f"⚠ {w}" for w in (s.warnings if an else [])))
+        self._set_enabled()
 
     def _on_item_changed(self, item: QtWidgets.QTableWidgetItem) -> None:
         if self._updating:
@@ -464,10 +496,41 @@ class RegistrationPanel(QtWidgets.QWidget):
         if path:
             self.export_report(path)
 
-    def export_report(self, path) -> str:
-        from misen_app.core.registration.report import write_registration_report
+    def report_header(self) -> str:
+        """HTML naming the patient and series the registration belongs to and whether its patient points
+        were simulated (goes above the report's summary)."""
+        import html as _html
 
-        write_registration_report(path, self.session.analysis)
+        vol = self.case.volume
+        md = vol.metadata if vol is not None else {}
+        rows = [("Patient", md.get("patient_name") or md.get("PatientName") or "(not recorded)"),
+                ("Patient ID", md.get("patient_id") or md.get("PatientID") or "(not recorded)"),
+                ("Series", md.get("series_description") or md.get("description") or "(no description)"),
+                ("Series UID", md.get("series_instance_uid") or md.get("series_uid") or "(none)")]
+        ident = self.case.volume_identity
+        if ident is not None:
+            rows.append(("Voxel hash", ident.sha256[:16]))
+        sim = getattr(self.session, "simulation", None)
+        rows.append(("Patient points", "SIMULATED (FLE {fle_mm:g} mm, seed {seed}; truth: {truth}) — not a "
+                     "measurement on a patient".format(**sim) if sim else "measured / imported"))
+        body = "".join(f"<tr><th style='text-align:left'>{_html.escape(k)}</th><td>{_html.escape(str(v))}</td></tr>"
+                       for k, v in rows)
+        banner = ("<p style='background:#ffe0b2;border:2px solid #e67e22;padding:6px'><b>SIMULATED patient "
+                  "measurement</b>: the patient-space points were generated, not measured.</p>" if sim else "")
+        return f"<h2>Patient and series</h2>{banner}<table>{body}</table>"
+
+    def export_report(self, path) -> str:
+        from pathlib import Path as _Path
+
+        from misen_app.core.planning.plan_file import atomic_write_text
+        from misen_app.core.registration.report import registration_report_html
+
+        sim = getattr(self.session, "simulation", None)
+        title = "Registration report" + (" (SIMULATED patient points)" if sim else "")
+        text = registration_report_html(self.session.analysis, title)
+        marker = "<h2>Summary</h2>"
+        text = text.replace(marker, self.report_header() + marker, 1) if marker in text else text
+        atomic_write_text(_Path(path), text)
         self.window.notify(f"Registration report written to {path}", "info")
         return str(path)
 

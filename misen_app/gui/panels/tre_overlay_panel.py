@@ -123,7 +123,10 @@ class TreOverlayPanel(QtWidgets.QWidget):
         lay = QtWidgets.QVBoxLayout(self)
         lay.setContentsMargins(4, 4, 4, 4)
         self.show_box = QtWidgets.QCheckBox("Show predicted TRE isocontours")
-        self.show_box.setChecked(True)
+        self.show_box.setChecked(False)  # off until asked for
+        self._fle_chosen = False         # the user picked an FLE mode: do not switch to the estimate
+        self._per_edited: set[str] = set()  # per-landmark FLE rows the user typed (others follow the slider)
+        self._last_levels = DEFAULT_LEVELS
         lay.addWidget(self.show_box)
         grp = QtWidgets.QGroupBox("FLE (RMS localisation error)")
         g = QtWidgets.QGridLayout(grp)
@@ -154,6 +157,11 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.levels_edit = QtWidgets.QLineEdit(", ".join(f"{v:g}" for v in DEFAULT_LEVELS))
         row.addWidget(self.levels_edit)
         lay.addLayout(row)
+        self.levels_error = QtWidgets.QLabel("")
+        self.levels_error.setWordWrap(True)
+        self.levels_error.setStyleSheet("color: #ff6b5e")
+        self.levels_error.hide()
+        lay.addWidget(self.levels_error)
         row3 = QtWidgets.QHBoxLayout()
         self.iso3d_box = QtWidgets.QCheckBox("3D iso-surfaces:")
         self.iso3d_box.setChecked(True)
@@ -185,14 +193,51 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.slider.valueChanged.connect(self._on_slider)
         self.slider.sliderReleased.connect(self._update_surfaces)
         for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+            rb.toggled.connect(lambda checked: checked and self._mark_fle_chosen())
             rb.toggled.connect(lambda checked: checked and self.rebuild())
+        self.slider.sliderPressed.connect(self._mark_fle_chosen)
         self.show_box.toggled.connect(lambda _c: self.rebuild())
         self.iso3d_box.toggled.connect(lambda _c: self.rebuild(force=True))
         self.iso3d_level.currentIndexChanged.connect(lambda _i: self.rebuild(force=True))
         self.levels_edit.editingFinished.connect(lambda: self.rebuild(force=True))
-        self.per_table.itemChanged.connect(lambda _it: self.rb_per.isChecked() and self.rebuild(force=True))
+        self.per_table.itemChanged.connect(self._on_per_item_changed)
         self.btn_fig18.clicked.connect(self.show_principal_planes)
         self.btn_views.toggled.connect(self.set_principal_plane_views)
+
+    def _mark_fle_chosen(self, *_a) -> None:
+        self._fle_chosen = True
+
+    def _on_per_item_changed(self, item) -> None:
+        key = self.per_table.item(item.row(), 0)
+        if key is not None and item.column() == 1:
+            self._per_edited.add(key.text())
+        if self.rb_per.isChecked():
+            self.rebuild(force=True)
+
+    def _follow_slider_in_table(self) -> None:
+        """Per-landmark FLE rows the user did not type follow the slider's value."""
+        v = self.slider.value() / SLIDER_STEPS_PER_MM
+        self.per_table.blockSignals(True)
+        for r in range(self.per_table.rowCount()):
+            k = self.per_table.item(r, 0)
+            if k is not None and k.text() not in self._per_edited:
+                self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{v:.1f}"))
+        self.per_table.blockSignals(False)
+
+    def _read_levels(self) -> tuple[float, ...]:
+        """The typed levels; invalid text is refused visibly (red note, text restored)."""
+        try:
+            levels = parse_levels(self.levels_edit.text())
+        except ValueError as exc:
+            bad = self.levels_edit.text()
+            self.levels_error.setText(f"Levels {bad!r} refused: {exc}; kept "
+                                      + ", ".join(f"{v:g}" for v in self._last_levels) + " mm")
+            self.levels_error.show()
+            self.levels_edit.setText(", ".join(f"{v:g}" for v in self._last_levels))
+            return self._last_levels
+        self.levels_error.hide()
+        self._last_levels = levels
+        return levels
 
     def _fill_3d_levels(self, levels) -> None:
         first_fill = self.iso3d_level.count() == 0
@@ -240,6 +285,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
 
     def set_fle(self, fle_mm: float) -> None:
         """Set the slider (the user-set FLE) and redraw."""
+        self._fle_chosen = True
         self.rb_user.setChecked(True)
         self.slider.setValue(int(round(float(fle_mm) * SLIDER_STEPS_PER_MM)))
 
@@ -280,6 +326,19 @@ class TreOverlayPanel(QtWidgets.QWidget):
         sess = self.case.registration
         est = getattr(sess, "fle_estimate_mm", None) if sess is not None else None
         self.estimate_label.setText("–" if est is None else f"{est:.2f} mm (from FRE)")
+        self.rb_estimate.setEnabled(est is not None)
+        if est is not None and not self._fle_chosen and self.rb_user.isChecked():
+            for rb in (self.rb_user, self.rb_estimate):  # the estimate, when there is one, unless the user chose
+                rb.blockSignals(True)
+            self.rb_estimate.setChecked(True)
+            for rb in (self.rb_user, self.rb_estimate):
+                rb.blockSignals(False)
+        elif est is None and self.rb_estimate.isChecked():
+            for rb in (self.rb_user, self.rb_estimate):
+                rb.blockSignals(True)
+            self.rb_user.setChecked(True)
+            for rb in (self.rb_user, self.rb_estimate):
+                rb.blockSignals(False)
         if not self.show_box.isChecked() or len(ids) < 3 or self.case.volume is None:
             self.field = None
             self._remove_layers()
@@ -302,25 +361,37 @@ class TreOverlayPanel(QtWidgets.QWidget):
             return
         self.fiducials, self.fiducial_ids = pts, ids
         self.source_label.setText(f"From {len(ids)} {source}: {', '.join(ids)}")
-        try:
-            levels = parse_levels(self.levels_edit.text())
-        except ValueError as exc:
-            self.window.notify(str(exc), "warning")
-            levels = DEFAULT_LEVELS
+        levels = self._read_levels()
         self._fill_3d_levels(levels)
         vol = self.case.volume
+        ident = getattr(sess, "volume_identity", None) or self.case.volume_identity
+        fle = self.fle_mm()
+        fle_text = "per-landmark FLE" if self.rb_per.isChecked() else (
+            f"FLE {fle:.1f} mm ({'estimated' if self.rb_estimate.isChecked() else 'set'})" if fle is not None else "")
         layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="RdYlGn_r", iso_surfaces_3d=False,
-                           show_in_3d=False, bounds_lps=vol.bounds_lps(), units="mm", opacity=0.9)
+                           show_in_3d=False, bounds_lps=vol.bounds_lps(), units="mm", opacity=0.9,
+                           volume_identity=ident, legend=self._legend(levels, fle_text))
         self._set_scale()
         self.case.set_layer(layer)
         if self.iso3d_box.isChecked():
             self.case.set_layer(FieldLayer(name=LAYER_3D, func=self.field, levels=self.levels_3d(levels),
                                            cmap="RdYlGn_r",
                                            iso_surfaces_3d=True, show_in_mpr=False, bounds_lps=vol.bounds_lps(),
-                                           units="mm", opacity=0.3))
+                                           units="mm", opacity=0.3, volume_identity=ident))
         else:
             self.case.remove_layer(LAYER_3D)
         self._update_readouts()
+
+    @staticmethod
+    def _legend(levels, fle_text: str) -> tuple:
+        """``[(rgb, text), ...]`` for the views: one entry per contour level (colours of the layer's cmap)."""
+        from misen_app.gui.mpr_view import _cmap_colors  # the colours the views draw the contours in
+
+        lv = sorted(levels)
+        out = [((1.0, 1.0, 1.0), "Predicted TRE" + (f", {fle_text}" if fle_text else ""))]
+        for v, c in zip(lv, _cmap_colors("RdYlGn_r", len(lv))):
+            out.append((tuple(float(x) for x in c), f"{v:g} mm"))
+        return tuple(out)
 
     def _set_scale(self) -> bool:
         if self.field is None:
@@ -336,6 +407,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
 
     def _on_slider(self, value: int) -> None:
         self.slider_label.setText(f"{value / SLIDER_STEPS_PER_MM:.1f} mm")
+        self._follow_slider_in_table()
         if self.rb_per.isChecked():
             return
         if not self.rb_user.isChecked():
