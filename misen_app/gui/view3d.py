@@ -122,6 +122,24 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
     return surf
 
 
+def isosurface_arrays(volume, level_hu: float, progress=None, cancel=None) -> dict:
+    """:func:`isosurface` of a :class:`Volume` as plain arrays (points, faces, point data): run in a child
+    process (:func:`misen_app.pipelines.isolated.run_isolated`), because VTK filters hold the GIL and would
+    freeze the GUI from a worker thread; arrays cross the process boundary cheaply."""
+    surf = isosurface(volume.to_pyvista("HU"), level_hu, progress, cancel)
+    return {"points": np.asarray(surf.points, np.float32), "faces": np.asarray(surf.faces),
+            "point_data": {k: np.asarray(surf.point_data[k]) for k in surf.point_data.keys()}}
+
+
+def mesh_from_arrays(d: dict):
+    import pyvista as pv
+
+    mesh = pv.PolyData(np.asarray(d["points"]), np.asarray(d["faces"])) if len(d["points"]) else pv.PolyData()
+    for k, v in d.get("point_data", {}).items():
+        mesh.point_data[k] = v
+    return mesh
+
+
 def _orientation_cube():
     """The radiological orientation cube: faces labelled L/R, P/A, S/I (LPS axes)."""
     import vtk
@@ -170,6 +188,7 @@ class View3D(QtWidgets.QWidget):
         self.software_gl = False
         self.error: str | None = None
         self._image = None          # downsampled pyvista ImageData of the volume
+        self._small = None          # the same as a Volume (sent to the isosurface child process)
         self._volume_actor = None
         self._iso_actor = None
         self._iso_mesh = None
@@ -304,6 +323,7 @@ class View3D(QtWidgets.QWidget):
         if volume is None:
             return
         small = downsample_volume(volume)
+        self._small = small
         self._image = small.to_pyvista("HU")
         with self._no_render():
             self._apply_render_mode()
@@ -342,19 +362,21 @@ class View3D(QtWidgets.QWidget):
             if self._iso_mesh is not None:
                 self._show_iso(self._iso_mesh)
             else:
-                image, level = self._image, self.iso_level_hu
+                image, level, small = self._image, self.iso_level_hu, self._small
 
                 def job(progress, cancel):
-                    return isosurface(image, level, progress, cancel)
+                    from misen_app.pipelines.isolated import run_isolated
 
-                def show(mesh, image=image, level=level):
+                    return run_isolated(isosurface_arrays, small, level, progress=progress, cancel=cancel)
+
+                def show(arrays, image=image, level=level):
                     if image is self._image and level == self.iso_level_hu:  # not a stale result
-                        self._show_iso(mesh)
+                        self._show_iso(mesh_from_arrays(arrays))
 
                 if self.run_job is not None:
-                    self.run_job(f"Isosurface at {level:.0f} HU", job, show)
+                    self.run_job(f"Isosurface at {level:.0f} HU", job, show, bind_volume=True)
                 else:
-                    show(job(None, None))
+                    show(isosurface_arrays(small, level))
         self.plotter.render()
 
     def _add_volume(self, preset: str):

@@ -16,6 +16,11 @@ start method is used (no fork of a process that runs Qt and VTK threads). ``MISE
 
 The standard library's ``concurrent.futures.ProcessPoolExecutor`` has no progress channel and cannot
 stop a running task, which is why this small loop exists.
+
+Large arrays (a CT is ~300 MB) do not go through pickle, which would copy them while holding the GIL
+(seconds of frozen GUI): arrays above :data:`SHARE_MIN_BYTES` -- top-level arguments, ``Volume.array``, and
+the arrays of the result (top-level, in a tuple, or fields of a dataclass) -- travel through
+``multiprocessing.shared_memory`` (numpy copies into and out of it with the GIL released).
 """
 
 from __future__ import annotations
@@ -27,9 +32,157 @@ import queue as _queue
 import time
 from typing import Any, Callable
 
+import numpy as np
+
 from misen_app.pipelines.progress import CancelToken, Cancelled, ProgressFn, report
 
 log = logging.getLogger(__name__)
+
+
+SHARE_MIN_BYTES = 1 << 20
+
+
+class _Shared:
+    """A numpy array in a shared-memory block (name, shape, dtype)."""
+
+    def __init__(self, arr: np.ndarray):
+        from multiprocessing import shared_memory
+
+        arr = np.ascontiguousarray(arr)
+        self.shape, self.dtype = arr.shape, arr.dtype.str
+        self._shm = shared_memory.SharedMemory(create=True, size=max(1, arr.nbytes))
+        self.name = self._shm.name
+        np.copyto(np.ndarray(arr.shape, arr.dtype, buffer=self._shm.buf), arr)  # GIL released in the copy
+
+    def __getstate__(self):
+        return {"name": self.name, "shape": self.shape, "dtype": self.dtype}
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._shm = None
+
+    def load(self) -> np.ndarray:
+        """A private copy of the array (the block is closed afterwards)."""
+        from multiprocessing import shared_memory
+
+        # parent and child share one resource tracker (spawn passes it on); its set of names absorbs the
+        # registration of an attach, and the single unlink() unregisters the block
+        shm = shared_memory.SharedMemory(name=self.name)
+        try:
+            view = np.ndarray(self.shape, np.dtype(self.dtype), buffer=shm.buf)
+            out = np.empty_like(view)
+            np.copyto(out, view)
+            del view
+        finally:
+            shm.close()
+        return out
+
+    def release(self) -> None:
+        if self._shm is not None:
+            self._shm.close()
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+            self._shm = None
+
+
+class _SharedVolume:
+    def __init__(self, volume, array: _Shared):
+        self.array = array
+        self.voxel_to_lps = np.asarray(volume.voxel_to_lps, float)
+        self.metadata = dict(volume.metadata or {})
+        self.warnings = list(volume.warnings or [])
+
+    def load(self):
+        from misen_app.core.volume import Volume
+
+        return Volume(self.array.load(), self.voxel_to_lps, self.metadata, self.warnings)
+
+
+def _big(a) -> bool:
+    return isinstance(a, np.ndarray) and a.dtype != object and a.nbytes >= SHARE_MIN_BYTES
+
+
+def _share(obj, blocks: list):
+    """``obj`` with its big arrays (and a Volume's array) replaced by shared-memory handles."""
+    from misen_app.core.volume import Volume
+
+    if isinstance(obj, Volume) and _big(obj.array):
+        sh = _Shared(obj.array)
+        blocks.append(sh)
+        return _SharedVolume(obj, sh)
+    if _big(obj):
+        sh = _Shared(obj)
+        blocks.append(sh)
+        return sh
+    return obj
+
+
+def _unshare(obj):
+    return obj.load() if isinstance(obj, (_Shared, _SharedVolume)) else obj
+
+
+def _share_result(result, blocks: list):
+    """Share the big arrays of a result: itself, the items of a tuple/list, the fields of a dataclass."""
+    import dataclasses
+
+    if isinstance(result, (tuple, list)):
+        return type(result)(_share(v, blocks) for v in result)
+    if dataclasses.is_dataclass(result) and not isinstance(result, type):
+        changes = {f.name: _share(getattr(result, f.name), blocks) for f in dataclasses.fields(result)
+                   if _big(getattr(result, f.name, None))}
+        if changes:
+            return ("__dataclass__", result, changes)
+        return result
+    return _share(result, blocks)
+
+
+def _unshare_result(result):
+    import dataclasses
+
+    if isinstance(result, tuple) and len(result) == 3 and isinstance(result[0], str) and result[0] == "__dataclass__":
+        _tag, obj, changes = result
+        loaded = {}
+        for k, v in changes.items():
+            loaded[k] = v.load()
+            _unlink(v)
+        return dataclasses.replace(obj, **loaded) if not _has_init_false(obj, loaded) else _setattrs(obj, loaded)
+    if isinstance(result, (tuple, list)):
+        out = []
+        for v in result:
+            out.append(_unshare(v))
+            _unlink(v)
+        return type(result)(out)
+    out = _unshare(result)
+    _unlink(result)
+    return out
+
+
+def _has_init_false(obj, names) -> bool:
+    import dataclasses
+
+    return any(not f.init for f in dataclasses.fields(obj) if f.name in names)
+
+
+def _setattrs(obj, values):
+    for k, v in values.items():
+        object.__setattr__(obj, k, v)
+    return obj
+
+
+def _unlink(handle) -> None:
+    """Remove a block the child created (the parent owns it once it has the result)."""
+    h = handle.array if isinstance(handle, _SharedVolume) else handle
+    if isinstance(h, _Shared):
+        from multiprocessing import shared_memory
+
+        try:
+            shm = shared_memory.SharedMemory(name=h.name)
+            shm.close()
+            shm.unlink()
+        except FileNotFoundError:
+            pass
 
 
 class _ChildProgress:
@@ -46,10 +199,17 @@ class _ChildProgress:
 
 def _child(q, fn, args, kwargs, pass_progress) -> None:  # runs in the child process
     try:
+        args = [_unshare(a) for a in args]
+        kwargs = {k: _unshare(v) for k, v in kwargs.items()}
         if pass_progress:
             kwargs = dict(kwargs, progress=_ChildProgress(q), cancel=None)
         result = fn(*args, **kwargs)
-        q.put(("done", result))
+        blocks: list = []
+        shared = _share_result(result, blocks)
+        for b in blocks:  # the parent unlinks them after loading; this process only closes its handles
+            b._shm.close()
+            b._shm = None
+        q.put(("done", shared))
     except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
         import traceback
 
@@ -72,6 +232,9 @@ def run_isolated(fn: Callable, *args: Any, progress: ProgressFn | None = None, c
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
+    blocks: list = []
+    args = tuple(_share(a, blocks) for a in args)
+    kwargs = {k: _share(v, blocks) for k, v in kwargs.items()}
     proc = ctx.Process(target=_child, args=(q, fn, args, kwargs, pass_progress), daemon=True,
                        name=f"misen-{getattr(fn, '__name__', 'job')}")
     proc.start()
@@ -95,11 +258,13 @@ def run_isolated(fn: Callable, *args: Any, progress: ProgressFn | None = None, c
             if kind == "progress":
                 report(progress, msg[1], msg[2])
             elif kind == "done":
-                return msg[1]
+                return _unshare_result(msg[1])
             elif kind == "error":
                 log.debug("isolated %s failed:\n%s", getattr(fn, "__name__", fn), msg[2])
                 raise msg[1]
     finally:
+        for b in blocks:
+            b.release()
         proc.join(timeout=5.0)
         if proc.is_alive():
             proc.kill()
