@@ -457,7 +457,7 @@ class MainWindow(QtWidgets.QMainWindow):
                         log.exception("on_error of job %r failed", job.title)
                 else:
                     self.notify(f"{job.title} failed: {job.error}", "error")
-            elif job.status == "cancelled":
+            elif job.status == "cancelled" and not getattr(job, "quiet", False):
                 self.notify(f"{job.title}: cancelled", "info")
         finally:
             running = [j for j in self.jobs if j.running]

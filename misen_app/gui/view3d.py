@@ -374,7 +374,11 @@ class View3D(QtWidgets.QWidget):
                         self._show_iso(mesh_from_arrays(arrays))
 
                 if self.run_job is not None:
-                    self.run_job(f"Isosurface at {level:.0f} HU", job, show, bind_volume=True)
+                    prev = getattr(self, "_iso_job", None)
+                    if prev is not None and prev.running:
+                        prev.quiet = True  # superseded, not the user's cancel: no notification
+                        prev.cancel()  # its volume or level is gone: stop its child process now
+                    self._iso_job = self.run_job(f"Isosurface at {level:.0f} HU", job, show, bind_volume=True)
                 else:
                     show(isosurface_arrays(small, level))
         self.plotter.render()
