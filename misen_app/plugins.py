@@ -5,13 +5,25 @@ A plugin package declares, in its ``pyproject.toml``::
     [project.entry-points."misen_app.plugins"]
     my_plugin = "my_package.misen:manifest"
 
-``manifest()`` returns a dict with any of these keys, each a list of ``"module:callable"`` strings that
-are imported only when used:
+``manifest()`` returns a dict with any of these keys (:data:`MANIFEST_KEYS`), each naming
+``"module:callable"`` references that are imported only when used:
 
 - ``"commands"``: ``register(sub, bench)`` callables adding ``misen`` sub-commands (same contract as the
   modules in :data:`misen_app.cli.COMMAND_MODULES`);
 - ``"panels"``: ``create_panel(window) -> QWidget`` callables docked by the main window like the built-in
-  panels in :data:`misen_app.gui.panels.PANEL_MODULES`.
+  panels in :data:`misen_app.gui.panels.PANEL_MODULES`;
+- ``"landmark_detectors"``: ``detect(volume, progress=None, cancel=None) ->
+  misen_app.core.landmarks.LandmarkResult`` (the built-in finder's contract), chosen by name with
+  ``misen landmarks --detector NAME`` and ``misen batch landmarks --detector NAME`` (:func:`landmark_detector`);
+- ``"camera_sources"``: ``factory(spec: str, **kw) -> misen_app.io.cameras.CameraSource``;
+- ``"inspection_classifiers"``: ``factory(**kw) -> classifier`` (the visual-inspection contract);
+- ``"readers"``: ``read(path, progress=None, cancel=None) -> misen_app.core.volume.Volume`` for formats the
+  built-in loader does not read.
+
+``commands`` and ``panels`` are lists of references. The named kinds (detectors, camera sources,
+classifiers, readers) are a dict ``{name: "module:callable"}``, or a list whose items are then named by
+the callable (``"pkg.mod:detect"`` -> ``detect``). :func:`contributions` lists everything with the
+plugin's package, version and origin (the About > Plugins dialog, ``misen plugins``).
 
 A broken plugin is logged and reported (:func:`plugin_errors`), never fatal. No Qt here.
 """
@@ -27,16 +39,57 @@ from typing import Any, Callable
 log = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "misen_app.plugins"
-MANIFEST_KEYS = ("commands", "panels")
+LIST_KINDS = ("commands", "panels")
+NAMED_KINDS = ("landmark_detectors", "camera_sources", "inspection_classifiers", "readers")
+MANIFEST_KEYS = LIST_KINDS + NAMED_KINDS
+BUILTIN_DETECTOR = "builtin"   # misen_app.core.landmarks.localize_landmarks (thesis Chapter 4)
 
 
 @dataclass(frozen=True)
 class PluginManifest:
-    """What one plugin contributes; every item a ``"module:callable"`` reference."""
+    """What one plugin contributes; every item a ``"module:callable"`` reference (named kinds: ``(name, ref)``)."""
 
     name: str
     commands: tuple[str, ...] = field(default_factory=tuple)
     panels: tuple[str, ...] = field(default_factory=tuple)
+    landmark_detectors: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    camera_sources: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    inspection_classifiers: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    readers: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    package: str = ""      # the distribution that installed it ("" when unknown)
+    version: str = ""
+    origin: str = ""       # the entry point ("my_package.misen:manifest") and where the package lives
+
+
+def _check_ref(kind: str, ref: str) -> str:
+    ref = str(ref)
+    if ":" not in ref:
+        raise ValueError(f"{kind} entries must be 'module:callable', got {ref!r}")
+    return ref
+
+
+def _named(kind: str, raw) -> tuple[tuple[str, str], ...]:
+    if isinstance(raw, dict):
+        pairs = [(str(k), _check_ref(kind, v)) for k, v in raw.items()]
+    else:
+        pairs = [(_check_ref(kind, r).rpartition(":")[2].rsplit(".", 1)[-1], str(r)) for r in raw]
+    return tuple(pairs)
+
+
+def _origin(ep) -> tuple[str, str, str]:
+    """(package, version, origin) of an entry point; blanks for test doubles without a distribution."""
+    dist = getattr(ep, "dist", None)
+    package = version = where = ""
+    if dist is not None:
+        try:
+            package = dist.metadata["Name"] or ""
+            version = dist.version or ""
+            where = str(dist.locate_file(""))
+        except Exception:  # noqa: BLE001 - metadata of a broken install: still list the plugin
+            pass
+    value = getattr(ep, "value", "")
+    origin = " in ".join(x for x in (value, where) if x)
+    return package, version, origin
 
 
 _errors: dict[str, str] = {}
@@ -63,14 +116,18 @@ def discover() -> list[PluginManifest]:
             unknown = set(data) - set(MANIFEST_KEYS)
             if unknown:
                 log.warning("plugin %s: unknown manifest keys %s ignored", ep.name, sorted(unknown))
-            items = {}
-            for key in MANIFEST_KEYS:
+            items: dict[str, Any] = {}
+            for key in LIST_KINDS:
                 refs = tuple(str(r) for r in data.get(key, ()))
                 bad = [r for r in refs if ":" not in r]
                 if bad:
                     raise ValueError(f"{key} entries must be 'module:callable', got {bad}")
                 items[key] = refs
-            manifests.append(PluginManifest(name=ep.name, **items))
+            for key in NAMED_KINDS:
+                items[key] = _named(key, data.get(key, ()))
+            package, version, origin = _origin(ep)
+            manifests.append(PluginManifest(name=ep.name, package=package, version=version, origin=origin,
+                                            **items))
         except Exception as exc:  # noqa: BLE001 - a broken plugin must not stop the app
             log.warning("plugin %s failed to load: %s", ep.name, exc)
             _errors[ep.name] = f"{type(exc).__name__}: {exc}"
@@ -92,7 +149,80 @@ def items(kind: str) -> list[tuple[str, str]]:
     """``[(plugin_name, "module:callable"), ...]`` for ``kind`` in :data:`MANIFEST_KEYS`."""
     if kind not in MANIFEST_KEYS:
         raise ValueError(f"unknown plugin item kind {kind!r}")
+    if kind in NAMED_KINDS:
+        return [(m.name, ref) for m in discover() for _n, ref in getattr(m, kind)]
     return [(m.name, ref) for m in discover() for ref in getattr(m, kind)]
+
+
+def named_items(kind: str) -> dict[str, tuple[str, str]]:
+    """``{item_name: (plugin_name, "module:callable")}`` for a named kind (:data:`NAMED_KINDS`). Two plugins
+    giving the same name: the first (by plugin name) wins and the clash is reported in :func:`plugin_errors`."""
+    if kind not in NAMED_KINDS:
+        raise ValueError(f"{kind!r} is not a named plugin kind {NAMED_KINDS}")
+    out: dict[str, tuple[str, str]] = {}
+    for m in discover():
+        for name, ref in getattr(m, kind):
+            if name in out:
+                _errors[f"{m.name}:{name}"] = f"{kind} name {name!r} already given by plugin {out[name][0]!r}"
+                continue
+            out[name] = (m.name, ref)
+    return out
+
+
+def contributions() -> list[dict[str, Any]]:
+    """Every installed plugin with what it contributes, for About > Plugins and ``misen plugins``:
+    ``[{"plugin", "package", "version", "origin", "status", "error", "items": [{"kind", "name", "ref"}]}]``;
+    a plugin that failed to load is listed with status ``"error"`` and the reason."""
+    rows = []
+    manifests = discover()
+    errors = plugin_errors()
+    for m in manifests:
+        entries = [{"kind": k, "name": r.partition(":")[0].rsplit(".", 1)[-1], "ref": r}
+                   for k in LIST_KINDS for r in getattr(m, k)]
+        entries += [{"kind": k, "name": n, "ref": r} for k in NAMED_KINDS for n, r in getattr(m, k)]
+        item_errors = {k: v for k, v in errors.items() if k.startswith(f"{m.name}:")}
+        rows.append({"plugin": m.name, "package": m.package, "version": m.version, "origin": m.origin,
+                     "status": "error" if item_errors else "ok",
+                     "error": "; ".join(f"{k.partition(':')[2]}: {v}" for k, v in item_errors.items()),
+                     "items": entries})
+    loaded = {m.name for m in manifests}
+    for name, reason in errors.items():
+        if ":" not in name and name not in loaded:
+            ep = next((e for e in _entry_points() if e.name == name), None)
+            package, version, origin = _origin(ep) if ep is not None else ("", "", "")
+            rows.append({"plugin": name, "package": package, "version": version, "origin": origin,
+                         "status": "error", "error": reason, "items": []})
+    return rows
+
+
+def detector_names() -> list[str]:
+    """Landmark detectors to choose from: the built-in finder first, then the plugins' ones."""
+    return [BUILTIN_DETECTOR, *sorted(n for n in named_items("landmark_detectors") if n != BUILTIN_DETECTOR)]
+
+
+def landmark_detector(name: str | None = None) -> Callable[..., Any]:
+    """The detector called ``name`` (default/``"builtin"``: the thesis's curvature finder), as
+    ``detect(volume, progress=None, cancel=None) -> LandmarkResult``. Raises ``ValueError`` naming the
+    detectors there are when ``name`` is unknown, or why a plugin's detector could not be imported."""
+    if not name or name == BUILTIN_DETECTOR:
+        from misen_app.core.landmarks import localize_landmarks
+
+        def builtin(volume, progress=None, cancel=None):
+            return localize_landmarks(volume, progress=progress, cancel=cancel, keep_mesh=False)
+
+        builtin.detector_name = BUILTIN_DETECTOR  # type: ignore[attr-defined]
+        return builtin
+    found = named_items("landmark_detectors")
+    if name not in found:
+        raise ValueError(f"unknown landmark detector {name!r}; installed: {', '.join(detector_names())}")
+    plugin, ref = found[name]
+    try:
+        fn = resolve(ref)
+    except Exception as exc:  # noqa: BLE001 - a clear message naming the plugin, not a traceback
+        _errors[f"{plugin}:{ref}"] = f"{type(exc).__name__}: {exc}"
+        raise ValueError(f"landmark detector {name!r} of plugin {plugin!r} ({ref}) cannot be loaded: "
+                         f"{type(exc).__name__}: {exc}") from exc
+    return fn
 
 
 def register_commands(sub, bench) -> None:

@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "misen_app.cli.landmark_cmds",
     "misen_app.cli.planning_cmds",
     "misen_app.cli.camera_cmds",
+    "misen_app.cli.batch_cmds",
+    "misen_app.cli.plugin_cmds",
 )
 
 
