@@ -227,7 +227,7 @@ def _typed(col: str, v: Any) -> Any:
     if isinstance(v, str):
         if v == "":
             return None
-        if col.endswith("_flagged"):
+        if col.endswith("_flagged") and col not in _INT_COLUMNS:
             return v.strip().lower() in ("true", "1")
         try:
             return int(v) if col in _INT_COLUMNS else float(v)
@@ -294,10 +294,10 @@ def _arrow_type(col: str):
 
     if col in _TEXT_COLUMNS:
         return pa.string()
-    if col.endswith("_flagged"):
-        return pa.bool_()
     if col in _INT_COLUMNS:
         return pa.int64()
+    if col.endswith("_flagged"):
+        return pa.bool_()
     return pa.float64()
 
 
