@@ -18,6 +18,8 @@ def register(sub, bench) -> None:
     p = sub.add_parser("landmarks", help="find the medial canthi and tragi automatically (thesis ch. 4)")
     p.add_argument("path", help="CT: DICOM folder/file/DICOMDIR, NIfTI, NRRD or MHA")
     p.add_argument("--series", default=None, help="series instance UID when PATH holds several")
+    p.add_argument("--detector", default=None,
+                   help="landmark detector from a plugin (default: the built-in finder; see `misen plugins`)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_landmarks)
 
@@ -38,8 +40,15 @@ def _landmarks(args: argparse.Namespace) -> int:
     from misen_app.core.landmarks import localize_landmarks
     from misen_app.io.loader import load_volume
 
+    detector = getattr(args, "detector", None)
+    if detector:  # a plugin's detector (misen_app.plugins, kind "landmark_detectors"); same result type
+        from misen_app.plugins import landmark_detector
+
+        detect = landmark_detector(detector)
+    else:
+        detect = lambda vol: localize_landmarks(vol, keep_mesh=False)  # noqa: E731
     volume = load_volume(args.path, series_uid=args.series)
-    res = localize_landmarks(volume, keep_mesh=False)
+    res = detect(volume)
     payload = res.to_dict()
     for w in getattr(volume, "warnings", []) or []:
         payload["warnings"].insert(0, f"input: {w}")

@@ -31,7 +31,7 @@ a = Analysis(  # noqa: F821
     datas=datas,
     hiddenimports=hidden,
     hookspath=[],
-    runtime_hooks=[],
+    runtime_hooks=[str(REPO / "packaging" / "desktop" / "pyi_rth_vtk_numpy.py")],
     excludes=excludes,
     noarchive=False,
 )
