@@ -363,6 +363,12 @@ class MainWindow(QtWidgets.QMainWindow):
         view_menu.addAction(self.planes_action)
         self._menu("&Help")
         self.add_menu_action("&Help", "Mouse and keys", self._show_help)
+        self.add_menu_action("&Help", "About plugins…", self._show_plugins)
+
+    def _show_plugins(self):
+        from misen_app.gui.plugins_dialog import show_plugins_dialog
+
+        return show_plugins_dialog(self)
 
     def _build_study_browser(self) -> None:
         self.study_browser = StudyBrowser()
