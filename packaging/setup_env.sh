@@ -40,5 +40,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing Python packages into .venv (first time takes a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".[test]"
+  .venv/bin/python -m pip install -q --no-deps -e plugins/misen_geometric_landmarks   # the example plugin
   echo "$want" > "$stamp"
 fi
