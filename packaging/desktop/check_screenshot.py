@@ -1,6 +1,6 @@
 """Check the desktop build's screenshot (packaging/smoke_test_app.sh): the app said it loaded the demo
-case without errors, the picture is the window (not tiny, not one colour), and the slice views show a
-head: many pixels of soft-tissue/bone grey in the window. Exit 0 if it passes, 1 with the reason if not."""
+case without errors, the picture is the window (not tiny, not one colour), the slice views show a
+head (many pixels of soft-tissue/bone grey) and the 3D view its skin surface (skin-coloured pixels). Exit 0 if it passes, 1 with the reason if not."""
 
 import json
 import sys
@@ -30,7 +30,12 @@ def main(shot: str, summary: str) -> int:
     levels = len(np.unique(grey[neutral].astype(int)))
     if frac < 0.03 or levels < 60:
         problems.append(f"no head in the slice views ({frac:.1%} of the window in CT grey, {levels} grey levels)")
-    print(f"check: {w}x{h}, grey SD {grey.std():.1f}, {frac:.1%} CT grey in {levels} levels; "
+    # the 3D view: the demo head's skin isosurface is drawn in a warm skin colour
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    skin = float(((r > 150) & (r - b > 40) & (r >= g) & (g > b)).mean())
+    if skin < 0.01:
+        problems.append(f"no skin surface in the 3D view ({skin:.2%} of the window in skin colour)")
+    print(f"check: {w}x{h}, grey SD {grey.std():.1f}, {frac:.1%} CT grey in {levels} levels, {skin:.1%} skin; "
           f"panels: {info.get('panel_errors') or 'all loaded'}")
     for p in problems:
         print(f"check: FAIL {p}")
