@@ -18,7 +18,8 @@ A plugin package declares, in its ``pyproject.toml``::
 - ``"camera_sources"``: ``factory(spec: str, **kw) -> misen_app.io.cameras.CameraSource``;
 - ``"inspection_classifiers"``: ``factory(**kw) -> classifier`` (the visual-inspection contract);
 - ``"readers"``: ``read(path, progress=None, cancel=None) -> misen_app.core.volume.Volume`` for formats the
-  built-in loader does not read.
+  built-in loader does not read, named by the file suffix they read (``{".mnc": "pkg.io:read_minc"}``);
+  ``misen_app.io.loader.load_volume`` uses one for a file with that suffix (:func:`reader_for`).
 
 ``commands`` and ``panels`` are lists of references. The named kinds (detectors, camera sources,
 classifiers, readers) are a dict ``{name: "module:callable"}``, or a list whose items are then named by
@@ -193,6 +194,41 @@ def contributions() -> list[dict[str, Any]]:
             rows.append({"plugin": name, "package": package, "version": version, "origin": origin,
                          "status": "error", "error": reason, "items": []})
     return rows
+
+
+def get(kind: str, name: str) -> Callable[..., Any]:
+    """The callable a plugin gives as ``name`` in the named ``kind`` (e.g. a camera source factory or an
+    inspection classifier). Raises ``ValueError`` naming what there is when ``name`` is unknown."""
+    found = named_items(kind)
+    if name not in found:
+        raise ValueError(f"no {kind.replace('_', ' ')[:-1]} {name!r} in the installed plugins"
+                         f" (there are: {', '.join(sorted(found)) or 'none'})")
+    plugin, ref = found[name]
+    try:
+        return resolve(ref)
+    except Exception as exc:  # noqa: BLE001
+        _errors[f"{plugin}:{ref}"] = f"{type(exc).__name__}: {exc}"
+        raise ValueError(f"{kind} {name!r} of plugin {plugin!r} ({ref}) cannot be loaded: "
+                         f"{type(exc).__name__}: {exc}") from exc
+
+
+def reader_for(path) -> Callable[..., Any] | None:
+    """A plugin reader for ``path``'s suffix (the longest matching, e.g. ``.nii.mnc`` before ``.mnc``), or
+    None. Never raises: a plugin that cannot be listed or imported is recorded in :func:`plugin_errors`."""
+    name = str(path).lower()
+    try:
+        found = named_items("readers")
+    except Exception as exc:  # noqa: BLE001
+        _errors["readers"] = f"{type(exc).__name__}: {exc}"
+        return None
+    for suffix in sorted((s for s in found if s.startswith(".")), key=len, reverse=True):
+        if name.endswith(suffix.lower()):
+            try:
+                return get("readers", suffix)
+            except ValueError as exc:
+                log.warning("%s", exc)
+                return None
+    return None
 
 
 def detector_names() -> list[str]:

@@ -59,7 +59,12 @@ def register(sub, bench) -> None:
 def _quiet_dask(verbose: bool) -> None:
     import logging
 
-    import distributed  # noqa: F401 - configures its loggers on import; then turn them down
+    try:
+        import distributed  # noqa: F401 - configures its loggers on import; then turn them down
+    except ImportError:
+        raise RuntimeError("misen batch needs dask[distributed], which is not installed here (the desktop "
+                           "build leaves it out): run it from a Python environment with misen-planner "
+                           "installed (pip install misen-planner)") from None
 
     if not verbose:
         for name in ("distributed", "bokeh", "tornado"):

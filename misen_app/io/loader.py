@@ -1146,6 +1146,12 @@ def load_volume(path: str | os.PathLike, series_uid: str | None = None, progress
     p = Path(path)
     if p.is_file() and _is_sitk_path(p):
         return load_sitk(p, progress=progress, cancel=cancel)
+    if p.is_file():
+        from misen_app.plugins import reader_for
+
+        reader = reader_for(p)  # a plugin's reader for this suffix (misen_app.plugins, kind "readers")
+        if reader is not None:
+            return reader(p, progress=progress, cancel=cancel)
     scan = scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
     info = scan.find(series_uid)
     vol = load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)

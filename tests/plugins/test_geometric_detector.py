@@ -63,7 +63,7 @@ def test_coarse_slices_flag_everything(geometric_plugin):
 def test_cli_landmarks_and_batch_with_the_plugin_detector(plugin_site, tmp_path):
     db = tmp_path / "db"
     for i, seed in enumerate((13, 14)):
-        ph = generate_head_phantom(HeadPhantomParams(seed=seed, rows=192, columns=192, spacing_mm=1.3333,
+        ph = generate_head_phantom(HeadPhantomParams(seed=seed, rows=128, columns=128, spacing_mm=2.0,
                                                      scan_range=(-45.0, 75.0), yaw_deg=5.0 * i))
         write_head_phantom(ph, db / f"case{i}")
     r = run_misen(plugin_site, tmp_path / "data", "landmarks", str(db / "case0"), "--detector", "geometric", "--json")

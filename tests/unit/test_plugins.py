@@ -67,3 +67,34 @@ def test_plugin_panel_reference_resolves(fake_plugin):
     assert plugins.resolve(ref)("W") == ("panel for", "W")
     with pytest.raises(ValueError):
         plugins.items("nonsense")
+
+
+def test_named_kinds_readers_and_clashes(monkeypatch, tmp_path):
+    """Named kinds: dict or list manifests; a plugin reader is used by load_volume for its suffix; two
+    plugins giving one name: the first wins and the clash is reported."""
+    import numpy as np
+
+    from misen_app.core.volume import Volume
+    from misen_app.io.loader import load_volume
+
+    mod = types.ModuleType("misen_reader_plugin")
+    mod.read_foo = lambda path, progress=None, cancel=None: Volume.from_spacing(np.full((4, 5, 6), 7.0, np.float32))
+    mod.make_cam = lambda spec, **kw: ("camera", spec)
+    monkeypatch.setitem(sys.modules, "misen_reader_plugin", mod)
+    eps = [_EP("a_readers", {"readers": {".foo": "misen_reader_plugin:read_foo"},
+                             "camera_sources": ["misen_reader_plugin:make_cam"]}),
+           _EP("b_clash", {"camera_sources": {"make_cam": "misen_reader_plugin:nothing"}})]
+    monkeypatch.setattr(plugins, "_entry_points", lambda: eps)
+    monkeypatch.setattr(plugins, "_errors", {})
+    assert plugins.get("camera_sources", "make_cam")("usb:0") == ("camera", "usb:0")
+    assert "b_clash:make_cam" in plugins.plugin_errors()
+    with pytest.raises(ValueError, match="no camera source 'x'"):
+        plugins.get("camera_sources", "x")
+    f = tmp_path / "scan.FOO"
+    f.write_bytes(b"anything")
+    vol = load_volume(f)
+    assert vol.shape == (4, 5, 6) and float(vol.array.max()) == 7.0
+    assert plugins.reader_for(tmp_path / "scan.bar") is None
+    rows = {r["plugin"]: r for r in plugins.contributions()}
+    assert rows["a_readers"]["status"] == "ok" and rows["b_clash"]["status"] == "error"
+    assert {"kind": "readers", "name": ".foo", "ref": "misen_reader_plugin:read_foo"} in rows["a_readers"]["items"]
