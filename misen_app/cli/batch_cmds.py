@@ -186,8 +186,11 @@ def _bench(args: argparse.Namespace) -> int:
     from misen_app.phantoms.head import HeadPhantomParams, generate_head_phantom, write_head_phantom
     from misen_app.pipelines import batch
 
+    import os
+
     _quiet_dask(getattr(args, "verbose", False))
-    out: dict = {"cases": args.cases, "rows": args.rows, "spacing_mm": args.spacing, "runs": {}}
+    out: dict = {"cases": args.cases, "rows": args.rows, "spacing_mm": args.spacing, "runs": {},
+                 "cpus": os.cpu_count(), "load_average_start": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory(prefix="misen-bench-batch-") as tmp:
         root = Path(tmp) / "cases"
         t0 = time.perf_counter()
@@ -221,19 +224,24 @@ def _bench(args: argparse.Namespace) -> int:
             for r in rows:
                 per_worker[r["worker"]] = max(per_worker.get(r["worker"], 0.0), float(r["peak_mb"] or 0.0))
             secs = [float(r["seconds"]) for r in rows]
+            cpu = [float(r["cpu_seconds"]) for r in rows]
             run = {"workers": n_workers, "startup_s": round(startup, 2), "warm_up_s": round(warm, 2),
                    "wall_s": round(res["seconds"], 2), "cases_per_min": round(60.0 * len(rows) / res["seconds"], 2),
                    "case_s_mean": round(statistics.mean(secs), 2), "case_s_max": round(max(secs), 2),
+                   "case_cpu_s_mean": round(statistics.mean(cpu), 2),
+                   "cpu_share": round(sum(cpu) / sum(secs), 2),   # 1.0: every case had a core to itself
                    "peak_mb_per_worker": {k: round(v, 0) for k, v in sorted(per_worker.items())},
                    "failed": res["failed"]}
             if overhead is not None:
                 run["scheduler_overhead_ms_per_task"] = round(1000.0 * overhead, 2)
             out["runs"][str(n_workers)] = run
+    out["load_average_end"] = round(os.getloadavg()[0], 2)
     r1, r2 = out["runs"]["1"], out["runs"]["2"]
     out["speedup_2_vs_1"] = round(r1["wall_s"] / r2["wall_s"], 2)
     # cluster model: N cases of t seconds on W workers; the scheduler handles tasks one after the other at
-    # o seconds each, so T(W) = max(N t / W, N o) + t (the last case) and the speed-up S(W) = N t / T(W)
-    t = r1["case_s_mean"]
+    # o seconds each, so T(W) = max(N t / W, N o) + t (the last case) and the speed-up S(W) = N t / T(W).
+    # t is the CPU time per case (what a worker with a core to itself takes), not the contended wall time
+    t = r1["case_cpu_s_mean"]
     o = r2["scheduler_overhead_ms_per_task"] / 1000.0
     n = 1000
     model = {}
@@ -250,13 +258,15 @@ def _bench(args: argparse.Namespace) -> int:
             r = out["runs"][k]
             mem = ", ".join(f"{v:.0f}" for v in r["peak_mb_per_worker"].values())
             lines.append(f"{k} worker{'s' if k != '1' else ' '}: wall {r['wall_s']:6.2f} s  {r['cases_per_min']:6.2f} cases/min  "
-                         f"case {r['case_s_mean']:.2f} s (max {r['case_s_max']:.2f})  peak MB per worker [{mem}]  "
+                         f"case {r['case_s_mean']:.2f} s (max {r['case_s_max']:.2f}, CPU {r['case_cpu_s_mean']:.2f} s, "
+                         f"CPU share {r['cpu_share']:.2f})  peak MB per worker [{mem}]  "
                          f"start-up {r['startup_s']:.1f} s + warm-up {r['warm_up_s']:.1f} s")
-        lines.append(f"speed-up 2 vs 1 worker: {out['speedup_2_vs_1']:.2f}x (2 shared cores)")
+        lines.append(f"speed-up 2 vs 1 worker: {out['speedup_2_vs_1']:.2f}x ({out['cpus']} cores shared; load average "
+                     f"{out['load_average_start']} -> {out['load_average_end']})")
         lines.append(f"scheduler overhead: {r2['scheduler_overhead_ms_per_task']:.2f} ms per task "
                      f"({args.noop_tasks} empty tasks); one scheduler keeps ~{out['expected_cluster_scaling']['workers_saturating_scheduler']} "
                      f"workers busy at {t:.1f} s per case")
-        lines.append("expected on a cluster (1000 cases, I/O not included): " + ", ".join(
+        lines.append(f"expected on a cluster (1000 cases of {t:.1f} s CPU, I/O not included): " + ", ".join(
             f"{w} workers {m['speedup']}x ({m['efficiency']:.0%})" for w, m in model.items()))
         return "\n".join(lines)
 

@@ -10,15 +10,16 @@ dashboard; what is written here is only what it does not do for this job:
 - one row per case whatever happens (a case that fails is a row with its error, never a failed batch);
 - resumable results: every finished row is appended to a journal next to ``--out`` as it arrives
   (``RESULTS.csv.journal.csv``), so a killed batch keeps its finished cases; the final file is written
-  atomically; a rerun with the same ``--out`` skips the cases already done (error rows are retried);
+  atomically; a rerun with the same ``--out`` skips the cases already done by the same detector on the
+  same path (error rows are retried);
 - ground-truth errors (``--truth``) with a per-landmark summary (mean, 95th percentile, max);
 - peak memory per case: the worker process's RSS sampled every 20 ms while the case runs (``ru_maxrss``
   would be the lifetime peak of a worker that has run many cases).
 
 Columns (a contract): ``case, status, error``, then ``<landmark>_x/_y/_z/_confidence/_flagged`` for
 :data:`misen_app.core.landmarks.LANDMARK_NAMES`, then ``seconds, peak_mb, worker`` (the Dask worker
-address), then extras (``detector, path, n_found, n_flagged, content_sha256``: the identity of the volume
-the landmarks belong to) and, with ground truth, ``<landmark>_error_mm``. ``status``: ``ok`` (all four
+address), then extras (``detector, path, n_found, n_flagged, content_sha256`` -- the identity of the volume
+the landmarks belong to -- and ``cpu_seconds``, the worker process's CPU time for the case) and, with ground truth, ``<landmark>_error_mm``. ``status``: ``ok`` (all four
 found), ``partial`` (some missing, reasons in ``error``) or ``error``.
 """
 
@@ -48,7 +49,7 @@ def columns(truth: bool = False) -> list[str]:
     cols = ["case", "status", "error"]
     for n in landmark_names():
         cols += [f"{n}_{f}" for f in LANDMARK_FIELDS]
-    cols += ["seconds", "peak_mb", "worker", "detector", "path", "n_found", "n_flagged", "content_sha256"]
+    cols += ["seconds", "peak_mb", "worker", "detector", "path", "n_found", "n_flagged", "content_sha256", "cpu_seconds"]
     if truth:
         cols += [f"{n}_error_mm" for n in landmark_names()]
     return cols
@@ -176,6 +177,7 @@ def run_case(case: Case, detector: str | None = None) -> dict[str, Any]:
     row: dict[str, Any] = {c: None for c in columns()}
     row.update(case=case.name, path=case.path, detector=detector or "builtin", worker=_worker_address())
     t0 = time.perf_counter()
+    c0 = time.process_time()
     with _PeakRss() as mem:
         try:
             from misen_app.core.landmarks import LandmarkResult
@@ -203,6 +205,7 @@ def run_case(case: Case, detector: str | None = None) -> dict[str, Any]:
             row["status"] = "error"
             row["error"] = _error_text(exc)
     row["seconds"] = round(time.perf_counter() - t0, 3)
+    row["cpu_seconds"] = round(time.process_time() - c0, 3)   # < seconds: the case waited for a CPU or for I/O
     row["peak_mb"] = round(mem.peak_mb, 1)
     return row
 
@@ -470,7 +473,14 @@ def run_batch(cases: list[Case], out: str | os.PathLike, client, detector: str |
     out.parent.mkdir(parents=True, exist_ok=True)
     earlier = read_results(out)
     names = {c.name for c in cases}
-    todo = [c for c in cases if str(earlier.get(c.name, {}).get("status")) not in FINISHED]
+    want = detector or "builtin"
+
+    def finished(c: Case) -> bool:  # done before, by the same detector, on the same path
+        r = earlier.get(c.name, {})
+        return (str(r.get("status")) in FINISHED and (r.get("detector") or "builtin") == want
+                and (not r.get("path") or r.get("path") == c.path))
+
+    todo = [c for c in cases if not finished(c)]
     state = BatchProgress(total=len(cases), skipped=len(cases) - len(todo), started=time.monotonic())
     state.done = state.skipped
     results: dict[str, dict[str, Any]] = {k: v for k, v in earlier.items() if k in names}

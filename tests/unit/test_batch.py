@@ -124,6 +124,8 @@ def test_resume_skips_journaled_cases(tmp_path):
         assert seen[0] == (1, 0) and seen[-1] == (1, 2)
         res = batch.run_batch(cases, out, client)
         assert res["ran"] == 2 and res["skipped"] == 1   # error rows are tried again
+        res = batch.run_batch(cases, out, client, detector="another")
+        assert res["ran"] == 3 and res["skipped"] == 0   # another detector: nothing is finished
     text = batch.format_progress(batch.BatchProgress(total=6, done=4, failed=1, skipped=2, started=0.0))
     assert text.startswith("[") and "4/6 done, 1 failed, 2 skipped, ETA" in text
     assert math.isfinite(batch.BatchProgress(total=2, done=1, started=0.0).eta_s)
