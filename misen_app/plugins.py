@@ -130,7 +130,8 @@ def discover() -> list[PluginManifest]:
             manifests.append(PluginManifest(name=ep.name, package=package, version=version, origin=origin,
                                             **items))
         except Exception as exc:  # noqa: BLE001 - a broken plugin must not stop the app
-            log.warning("plugin %s failed to load: %s", ep.name, exc)
+            if ep.name not in _errors:  # once, not at every discovery
+                log.warning("plugin %s failed to load: %s", ep.name, exc)
             _errors[ep.name] = f"{type(exc).__name__}: {exc}"
     return manifests
 

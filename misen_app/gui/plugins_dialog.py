@@ -17,7 +17,7 @@ class PluginsDialog(QtWidgets.QDialog):
         super().__init__(parent)
         self.setWindowTitle("Plugins")
         self.setObjectName("plugins_dialog")
-        self.resize(900, 420)
+        self.resize(1100, 420)
         layout = QtWidgets.QVBoxLayout(self)
         self.summary = QtWidgets.QLabel()
         self.summary.setWordWrap(True)
@@ -60,8 +60,12 @@ class PluginsDialog(QtWidgets.QDialog):
                                                         item["ref"], ""]))
             self.tree.addTopLevelItem(top)
             top.setExpanded(True)
+            for j in range(top.childCount()):
+                if top.child(j).text(1) == "error":
+                    top.child(j).setFirstColumnSpanned(True)   # the reason across the whole row
         for c in range(len(COLUMNS)):
             self.tree.resizeColumnToContents(c)
+        self.tree.setColumnWidth(0, min(self.tree.columnWidth(0), 260))  # long error lines span the row
         if rows:
             broken = sum(r["status"] != "ok" for r in rows)
             self.summary.setText(f"{len(rows)} plugin(s) installed" + (f", {broken} broken (in red)" if broken else "")
