@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-SHARED = REPO.parent / "shared"
+#: ``../shared`` next to the clone; MISEN_SHARED_DIR points elsewhere (e.g. from a git worktree).
+SHARED = Path(os.environ.get("MISEN_SHARED_DIR") or REPO.parent / "shared")
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -8,8 +8,11 @@ little endian, PS3.5 section 7.1), keeps the wanted ones, skips the rest (sequen
 undefined length, PS3.5 section 7.5) and stops at the pixel data, like ``stop_before_pixels``.
 
 It returns None for anything else (no "DICM", big endian, deflate, character sets other than ASCII /
-Latin-1 / UTF-8, enhanced multi-frame functional groups, DICOMDIR, malformed or cut elements): the caller
-then uses pydicom, which also produces the error message for broken files.
+Latin-1 / UTF-8, enhanced multi-frame functional groups, DICOMDIR, malformed or cut elements, a wanted
+attribute written with another VR than the standard's, e.g. Rows as DS): the caller then uses pydicom,
+which also produces the error message for broken files (top-level elements out of order: pydicom too).
+A wanted attribute that appears twice (two ImagePositionPatient elements, say) raises
+:class:`MalformedHeader`: pydicom would keep one of the two values silently, so the file is refused.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ _EXPLICIT_BAD = {"1.2.840.10008.1.2.2", "1.2.840.10008.1.2.1.99"}
 _LONG_VRS = {b"OB", b"OD", b"OF", b"OL", b"OV", b"OW", b"SQ", b"UC", b"UN", b"UR", b"UT"}
 _ALL_VRS = _LONG_VRS | {b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", b"FD", b"IS", b"LO", b"LT",
                         b"PN", b"SH", b"SL", b"SS", b"ST", b"SV", b"TM", b"UI", b"UL", b"US", b"UV"}
+
+#: The VRs a wanted attribute may have in an explicit VR file (PS3.6); another VR -> pydicom decides.
+_KIND_VRS = {"str": None, "strs": {b"DS"}, "ds": {b"DS"}, "is": {b"IS"}, "us": {b"US"}}
 
 # (group, element) -> (keyword, kind): kind "str", "strs" (multi-valued decimal), "ds", "is", "us"
 WANTED: dict[tuple[int, int], tuple[str, str]] = {
@@ -52,12 +58,14 @@ WANTED: dict[tuple[int, int], tuple[str, str]] = {
     (0x0020, 0x0037): ("ImageOrientationPatient", "strs"),
     (0x0020, 0x0052): ("FrameOfReferenceUID", "str"),
     (0x0028, 0x0002): ("SamplesPerPixel", "us"),
+    (0x0028, 0x0004): ("PhotometricInterpretation", "str"),
     (0x0028, 0x0008): ("NumberOfFrames", "is"),
     (0x0028, 0x0010): ("Rows", "us"),
     (0x0028, 0x0011): ("Columns", "us"),
     (0x0028, 0x0030): ("PixelSpacing", "strs"),
     (0x0028, 0x0100): ("BitsAllocated", "us"),
     (0x0028, 0x0101): ("BitsStored", "us"),
+    (0x0028, 0x0102): ("HighBit", "us"),
     (0x0028, 0x0103): ("PixelRepresentation", "us"),
     (0x0028, 0x1052): ("RescaleIntercept", "ds"),
     (0x0028, 0x1053): ("RescaleSlope", "ds"),
@@ -71,6 +79,10 @@ _CHARSETS = {"", "ISO_IR 6", "ISO_IR 100", "ISO_IR 192"}
 
 class _Unsupported(Exception):
     """The file needs the full parser."""
+
+
+class MalformedHeader(ValueError):
+    """The data set is broken in a way pydicom would accept silently (repeated or unordered tags)."""
 
 
 class _NeedMore(Exception):
@@ -112,6 +124,7 @@ def _walk(buf: bytes, pos: int, implicit: bool, depth: int, out: dict | None, it
     position of the pixel data tag (top level; the file size if the data set ends without one) or the
     position after the item delimiter (inside an item)."""
     n = len(buf)
+    last = (-1, -1)
     while True:
         if out is not None and whole_file and pos == n:
             return n  # a data set without pixel data
@@ -128,6 +141,12 @@ def _walk(buf: bytes, pos: int, implicit: bool, depth: int, out: dict | None, it
             raise _Unsupported("functional groups or directory records")
         if g == 0xFFFE:
             raise _Unsupported("unexpected delimiter")
+        if out is not None:
+            if (g, e) in out:
+                raise MalformedHeader(f"element ({g:04X},{e:04X}) appears twice in the data set")
+            if (g, e) <= last:
+                raise _Unsupported("elements out of order")
+            last = (g, e)
         if implicit:
             vr = None
             length = _U32.unpack_from(buf, pos + 4)[0]
@@ -152,14 +171,17 @@ def _walk(buf: bytes, pos: int, implicit: bool, depth: int, out: dict | None, it
         if out is not None and (g, e) in WANTED:
             if pos + length > n:
                 raise _NeedMore
+            allowed = _KIND_VRS[WANTED[(g, e)][1]]
+            if vr is not None and allowed is not None and vr not in allowed:
+                raise _Unsupported(f"({g:04X},{e:04X}) with VR {vr!r}")
             out[(g, e)] = buf[pos:pos + length]
         pos += length
 
 
 def _decode(raw: bytes, kind: str, encoding: str) -> Any:
     if kind == "us":
-        if len(raw) < 2:
-            raise _Unsupported("short US value")
+        if len(raw) != 2:
+            raise _Unsupported("US value of other than 2 bytes")
         return _U16.unpack_from(raw, 0)[0]
     text = raw.decode(encoding).strip("\x00 ")
     if kind == "str":
@@ -182,6 +204,8 @@ def read_fast_header(fp, size: int) -> tuple[FastHeader, int] | None:
         buf = fp.read(min(size, chunk))
         try:
             return _parse(buf, size)
+        except MalformedHeader:
+            raise
         except _NeedMore:
             if len(buf) >= size or chunk >= (8 << 20):
                 return None  # cut inside the header: pydicom reports it

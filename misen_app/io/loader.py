@@ -41,6 +41,7 @@ with per-file diagnostics. The reader here uses pydicom for parsing and decoding
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -72,6 +73,21 @@ SPACING_RTOL = 0.01
 SPACING_ATOL_MM = 0.01
 #: Tilt below this (degrees) is treated as none.
 TILT_TOL_DEG = 0.05
+
+# Sanity limits, checked on the header before anything is allocated (see "Bad input" above).
+#: Largest image read: 16384 x 16384 pixels (512 MiB as int16); a 32768x32768 or 65535x65535 header is refused.
+MAX_SLICE_PIXELS = 16384 * 16384
+MAX_SLICE_PIXELS_TEXT = "16384x16384 pixels"
+#: Largest NumberOfFrames accepted in one file.
+MAX_FRAMES = 20000
+#: Largest pixel data one file may declare (frames x rows x columns x bytes).
+MAX_FILE_PIXEL_BYTES = 4 << 30
+#: Largest file read (a 2 GiB sparse file of zeros is refused by its header, larger ones unread).
+MAX_FILE_BYTES = 8 << 30
+#: |coordinate| beyond this (mm, i.e. 100 m) is not a patient position (1e308, 1 km typos).
+MAX_COORD_MM = 1e5
+#: Largest output volume (voxels); 2^31 is 8 GiB as float32.
+MAX_OUTPUT_VOXELS = 1 << 31
 
 
 class LoadError(ValueError):
@@ -113,6 +129,8 @@ class SliceInfo:
     slice_thickness: float | None
     number_of_frames: int = 1
     spacing_known: bool = True
+    slope_present: bool = True
+    intercept_present: bool = True
 
 
 @dataclass
@@ -295,19 +313,44 @@ def _transfer_syntax(ds) -> str:
     return "1.2.840.10008.1.2" if implicit or implicit is None else "1.2.840.10008.1.2.1"
 
 
+def _plausible_headerless(first: bytes) -> bool:
+    """Whether a file without preamble/"DICM" may be an old ACR-NEMA style data set: it starts with an
+    element of group 0000, 0002 or 0008 with a sane length. Anything else (zeros, text, random bytes)
+    is refused before pydicom's forced parse, which would otherwise walk a 2 GiB file of zeros element
+    by element."""
+    if len(first) < 8 or not any(first):
+        return False
+    group, elem = int.from_bytes(first[0:2], "little"), int.from_bytes(first[2:4], "little")
+    if group not in (0x0000, 0x0002, 0x0008):
+        return False
+    vr = first[4:6]
+    if vr.isalpha() and vr.isupper():  # explicit VR
+        length = int.from_bytes(first[6:8], "little") if vr not in (b"OB", b"OW", b"SQ", b"UN", b"UT") else 0
+    else:
+        length = int.from_bytes(first[4:8], "little")
+    if group == 0x0000 and elem == 0x0000 and length != 4:
+        return False
+    return length < (1 << 20) or length == 0xFFFFFFFF
+
+
 def _pydicom_header(fp) -> tuple[Any, int, bytes]:
-    """pydicom's header parse of an open file: (dataset, position after the header, next 12 bytes)."""
+    """pydicom's header parse of an open file: (dataset, position after the header, next 12 bytes).
+    Values longer than 64 KiB are deferred (never read): a header claiming a 4 GB element costs nothing."""
     import pydicom
     from pydicom.errors import InvalidDicomError
 
     fp.seek(0)
+    start = fp.read(132)
+    fp.seek(0)
     try:
-        ds = pydicom.dcmread(fp, stop_before_pixels=True)
+        ds = pydicom.dcmread(fp, stop_before_pixels=True, defer_size=1 << 16)
     except InvalidDicomError:
         # No preamble/"DICM" (old ACR-NEMA style files): accept only if it parses as an image header.
+        if not _plausible_headerless(start[:8]):
+            raise InvalidDicomError("not a DICOM file") from None
         fp.seek(0)
         try:
-            ds = pydicom.dcmread(fp, stop_before_pixels=True, force=True)
+            ds = pydicom.dcmread(fp, stop_before_pixels=True, force=True, defer_size=1 << 16)
             looks_like_image = "Rows" in ds and "Columns" in ds and ("SOPClassUID" in ds or "Modality" in ds)
         except Exception:  # noqa: BLE001 - not DICOM at all
             looks_like_image = False
@@ -317,9 +360,18 @@ def _pydicom_header(fp) -> tuple[Any, int, bytes]:
     return ds, pos, fp.read(12)
 
 
-def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
-    """Header dataset, byte offset of the raw pixel data element (or None), whether pixel data exist, and
-    a problem with the raw pixel data (truncated file) or None. One open per file. Plain little-endian
+@dataclass(frozen=True)
+class _PixelElement:
+    """Where the pixel data element of a file is (raw little-endian syntaxes only) and its length."""
+
+    has_pixels: bool
+    offset: int | None = None  # byte offset of the (7FE0,0010) element header
+    length: int | None = None  # value length (0xFFFFFFFF: encapsulated)
+    problem: str | None = None
+
+
+def _read_header(path: str) -> tuple[Any, _PixelElement]:
+    """Header dataset and the pixel data element of a file. One open per file. Plain little-endian
     files go through :mod:`misen_app.io.fast_header`, everything else through pydicom."""
     from misen_app.io.fast_header import read_fast_header
 
@@ -335,49 +387,141 @@ def _read_header(path: str) -> tuple[Any, int | None, bool, str | None]:
     ts = _transfer_syntax(ds)
     # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
     has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
-    offset = pos if (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]) else None
+    if not (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]):
+        return ds, _PixelElement(has_pixels)
+    implicit = ts == "1.2.840.10008.1.2"
+    if len(head) < (8 if implicit else 12):
+        return ds, _PixelElement(True, pos, None, "truncated pixel data (element header cut)")
+    length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
+    start = pos + (8 if implicit else 12)
     problem = None
-    if offset is not None:
-        implicit = ts == "1.2.840.10008.1.2"
-        if len(head) < (8 if implicit else 12):
-            problem = "truncated pixel data (element header cut)"
-        else:
-            length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
-            start = pos + (8 if implicit else 12)
-            if length != 0xFFFFFFFF and start + length > size:
-                problem = f"truncated pixel data ({size - start} of {length} bytes)"
-    return ds, offset, has_pixels, problem
+    if length != 0xFFFFFFFF and start + length > size:
+        problem = f"truncated pixel data ({size - start} of {length} bytes)"
+    return ds, _PixelElement(True, pos, length, problem)
 
 
-def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceInfo], list[SkippedFile]]:
-    """SliceInfo records (one per frame) of an image file, or skip reasons."""
+class _BadFile(ValueError):
+    """A header value that makes the file unusable (the message names the attribute)."""
+
+
+def _int_attr(ds, name: str, default: int | None = None, lo: int = 0, hi: int = 1 << 31) -> int | None:
+    """An integer attribute, checked against [lo, hi]; ``default`` when absent. Raises _BadFile."""
+    value = _get(ds, name)
+    if value is None:
+        return default
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise _BadFile(f"{name} is not a number ({str(value)[:40]!r})") from None
+    if not np.isfinite(f) or f != int(f):
+        raise _BadFile(f"{name} is not an integer ({str(value)[:40]!r})")
+    if not lo <= f <= hi:
+        raise _BadFile(f"{name} {int(f)} out of range ({lo}..{hi})")
+    return int(f)
+
+
+def _rescale_attr(ds, name: str) -> float | None:
+    """RescaleSlope/RescaleIntercept: None when absent; raises _BadFile for NaN, inf or a zero slope."""
+    value = _get(ds, name)
+    if value is None:
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise _BadFile(f"{name} is not a number ({str(value)[:40]!r})") from None
+    if not np.isfinite(f):
+        raise _BadFile(f"{name} is {f} (not a finite number)")
+    if name == "RescaleSlope" and f == 0:
+        raise _BadFile("RescaleSlope is 0 (every pixel would have the same value)")
+    return f
+
+
+def _geometry_attr(ds_or_item, name: str, n: int, value=None) -> tuple[float, ...] | None:
+    """A position/orientation/spacing: None when absent, raises _BadFile when present but unusable
+    (wrong count, not numbers, not finite, |coordinate| beyond MAX_COORD_MM)."""
+    if value is None:
+        value = _get(ds_or_item, name)
+    if value is None:
+        return None
+    vals = _float_list(value, n)
+    if vals is None:
+        raise _BadFile(f"{name} is not {n} finite numbers ({str(value)[:60]})")
+    if max(abs(v) for v in vals) > MAX_COORD_MM:
+        raise _BadFile(f"{name} {list(vals)} is out of range (more than {MAX_COORD_MM / 1000:g} m)")
+    return vals
+
+
+def _slices_from_header(path: str, ds, pixel) -> tuple[list[SliceInfo], list[SkippedFile]]:
+    """SliceInfo records (one per frame) of an image file, or skip reasons.
+
+    ``pixel`` is a :class:`_PixelElement` (or, for callers of the old signature, the byte offset of
+    the raw pixel data element or None)."""
+    try:
+        return _slices_checked(path, ds, pixel if isinstance(pixel, _PixelElement) else
+                               _PixelElement(True, pixel, None))
+    except _BadFile as exc:
+        return [], [SkippedFile(path, str(exc))]
+
+
+def _slices_checked(path: str, ds, pixel: _PixelElement) -> tuple[list[SliceInfo], list[SkippedFile]]:
     ts = _transfer_syntax(ds)
-    rows = int(_get(ds, "Rows", 0) or 0)
-    cols = int(_get(ds, "Columns", 0) or 0)
-    if rows <= 0 or cols <= 0:
+    if _get(ds, "Rows") is None or _get(ds, "Columns") is None:
         return [], [SkippedFile(path, "no image size (Rows/Columns missing)")]
-    spp = int(_get(ds, "SamplesPerPixel", 1) or 1)
-    if spp != 1:
+    rows = _int_attr(ds, "Rows", 0, 0, 65535)
+    cols = _int_attr(ds, "Columns", 0, 0, 65535)
+    if rows <= 0 or cols <= 0:
+        return [], [SkippedFile(path, f"no image size (Rows {rows}, Columns {cols})")]
+    if rows * cols > MAX_SLICE_PIXELS:
+        raise _BadFile(f"image of {rows}x{cols} pixels is larger than the {MAX_SLICE_PIXELS_TEXT} "
+                       "this app reads (refused before reading any pixels)")
+    spp = _int_attr(ds, "SamplesPerPixel", None, 1, 4)
+    if spp is not None and spp != 1:
         return [], [SkippedFile(path, f"colour image (SamplesPerPixel={spp}), not a CT/MR slice")]
-    bits_alloc = int(_get(ds, "BitsAllocated", 16) or 16)
-    bits_stored = int(_get(ds, "BitsStored", bits_alloc) or bits_alloc)
-    pixrep = int(_get(ds, "PixelRepresentation", 0) or 0)
-    n_frames = int(_get(ds, "NumberOfFrames", 1) or 1)
+    missing = [k for k in ("SamplesPerPixel", "BitsAllocated", "BitsStored", "PixelRepresentation",
+                           "PhotometricInterpretation") if _get(ds, k) is None]
+    if missing:
+        raise _BadFile(f"required image attribute(s) missing: {', '.join(missing)}")
+    photometric = str(_get(ds, "PhotometricInterpretation", "")).strip().upper()
+    if photometric not in ("MONOCHROME1", "MONOCHROME2"):
+        return [], [SkippedFile(path, f"PhotometricInterpretation {photometric[:20]!r}, not a grey-scale slice")]
+    bits_alloc = _int_attr(ds, "BitsAllocated", 16, 1, 64)
+    if bits_alloc not in (8, 16, 32):
+        raise _BadFile(f"BitsAllocated {bits_alloc} not supported for CT/MR slices (8, 16 or 32)")
+    bits_stored = _int_attr(ds, "BitsStored", bits_alloc, 1, 64)
+    if bits_stored > bits_alloc:
+        raise _BadFile(f"BitsStored {bits_stored} is more than BitsAllocated {bits_alloc}")
+    pixrep = _int_attr(ds, "PixelRepresentation", 0, 0, 1)
+    n_frames = _int_attr(ds, "NumberOfFrames", 1, 1, MAX_FRAMES)
+    frame_bytes = rows * cols * bits_alloc // 8
+    if n_frames * frame_bytes > MAX_FILE_PIXEL_BYTES:
+        raise _BadFile(f"NumberOfFrames {n_frames} of {rows}x{cols} would need "
+                       f"{n_frames * frame_bytes / 2**30:.1f} GiB (refused before reading any pixels)")
+    if pixel.offset is not None and pixel.length is not None:
+        if pixel.length == 0xFFFFFFFF:
+            raise _BadFile("encapsulated (compressed) pixel data under an uncompressed transfer syntax")
+        expected = n_frames * frame_bytes
+        if pixel.length not in (expected, expected + 1):
+            raise _BadFile(f"pixel data is {pixel.length} bytes, the header declares {expected} "
+                           f"({n_frames} frame(s) of {rows}x{cols} at {bits_alloc} bits)")
     sop = str(_get(ds, "SOPInstanceUID", path))
     inst = _get(ds, "InstanceNumber")
     try:
         inst = int(inst) if inst is not None else None
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         inst = None
 
-    top_ipp = _float_list(_get(ds, "ImagePositionPatient"), 3)
-    top_iop = _float_list(_get(ds, "ImageOrientationPatient"), 6)
-    top_ps = _float_list(_get(ds, "PixelSpacing"), 2)
-    top_slope = float(_get(ds, "RescaleSlope", 1.0) or 1.0)
-    top_inter = float(_get(ds, "RescaleIntercept", 0.0) or 0.0)
+    top_ipp = _geometry_attr(ds, "ImagePositionPatient", 3)
+    top_iop = _geometry_attr(ds, "ImageOrientationPatient", 6)
+    top_ps = _geometry_attr(ds, "PixelSpacing", 2)
+    if top_ps is not None and (min(top_ps) <= 0 or max(top_ps) > 1000):
+        raise _BadFile(f"PixelSpacing {list(top_ps)} is not a positive size up to 1 m")
+    top_slope = _rescale_attr(ds, "RescaleSlope")
+    top_inter = _rescale_attr(ds, "RescaleIntercept")
     thick = _get(ds, "SliceThickness")
     try:
         thick = float(thick) if thick is not None else None
+        if thick is not None and not np.isfinite(thick):
+            thick = None
     except (TypeError, ValueError):
         thick = None
 
@@ -387,49 +531,87 @@ def _slices_from_header(path: str, ds, offset: int | None) -> tuple[list[SliceIn
     skipped: list[SkippedFile] = []
     common = dict(path=path, sop_instance_uid=sop, instance_number=inst, rows=rows, columns=cols,
                   bits_allocated=bits_alloc, bits_stored=bits_stored, pixel_representation=pixrep,
-                  samples_per_pixel=spp, transfer_syntax=ts, number_of_frames=n_frames)
+                  samples_per_pixel=1, transfer_syntax=ts, number_of_frames=n_frames)
 
     if n_frames > 1 or per_frame is not None:
         # Multi-frame (enhanced) image: geometry and rescale per frame from the functional groups
         # (PS3.3 C.7.6.16), falling back to the top level and to GridFrameOffsetVector.
         grid = _get(ds, "GridFrameOffsetVector")
+        n_groups = None
+        if per_frame is not None:
+            try:
+                n_groups = len(per_frame)
+            except TypeError:
+                n_groups = 0
+            if n_groups != n_frames:
+                raise _BadFile(f"NumberOfFrames {n_frames} but {n_groups} per-frame functional group item(s)")
+        if grid is not None:
+            try:
+                grid = [float(v) for v in (grid if not isinstance(grid, (int, float)) else [grid])]
+            except (TypeError, ValueError):
+                raise _BadFile("GridFrameOffsetVector is not numbers") from None
+            if len(grid) != n_frames:
+                raise _BadFile(f"NumberOfFrames {n_frames} but {len(grid)} GridFrameOffsetVector value(s)")
         for f in range(n_frames):
-            fg = per_frame[f] if per_frame is not None and f < len(per_frame) else None
-            ipp = _float_list(_fg_value(fg, shared, "PlanePositionSequence", "ImagePositionPatient"), 3)
-            iop = _float_list(_fg_value(fg, shared, "PlaneOrientationSequence", "ImageOrientationPatient"), 6)
-            ps = _float_list(_fg_value(fg, shared, "PixelMeasuresSequence", "PixelSpacing"), 2)
+            fg = per_frame[f] if per_frame is not None else None
+            try:
+                ipp = _geometry_attr(None, "ImagePositionPatient", 3,
+                                     _fg_value(fg, shared, "PlanePositionSequence", "ImagePositionPatient"))
+                iop = _geometry_attr(None, "ImageOrientationPatient", 6,
+                                     _fg_value(fg, shared, "PlaneOrientationSequence", "ImageOrientationPatient"))
+                ps = _geometry_attr(None, "PixelSpacing", 2,
+                                    _fg_value(fg, shared, "PixelMeasuresSequence", "PixelSpacing"))
+                if ps is not None and (min(ps) <= 0 or max(ps) > 1000):
+                    raise _BadFile(f"PixelSpacing {list(ps)} is not a positive size up to 1 m")
+                slope = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleSlope")
+                inter = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleIntercept")
+                slope = _rescale_attr({"RescaleSlope": slope}, "RescaleSlope") if slope is not None else top_slope
+                inter = _rescale_attr({"RescaleIntercept": inter}, "RescaleIntercept") if inter is not None \
+                    else top_inter
+            except _BadFile as exc:
+                skipped.append(SkippedFile(f"{path}#frame{f}", str(exc)))
+                continue
             th = _fg_value(fg, shared, "PixelMeasuresSequence", "SliceThickness")
-            slope = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleSlope")
-            inter = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleIntercept")
             iop = iop or top_iop
             ps = ps or top_ps
             if ipp is None and top_ipp is not None and iop is not None and grid is not None:
-                try:
-                    n = np.cross(iop[:3], iop[3:])
-                    ipp = tuple(float(v) for v in np.asarray(top_ipp) + float(grid[f]) * n)
-                except (IndexError, TypeError, ValueError):
-                    ipp = None
+                n = np.cross(iop[:3], iop[3:])
+                ipp = tuple(float(v) for v in np.asarray(top_ipp) + float(grid[f]) * n)
             if ipp is None or iop is None:
                 skipped.append(SkippedFile(f"{path}#frame{f}", "frame without ImagePositionPatient/"
                                            "ImageOrientationPatient (not part of a 3D stack)"))
                 continue
+            try:
+                th = float(th) if th is not None else thick
+            except (TypeError, ValueError):
+                th = thick
             out.append(SliceInfo(frame=f, position_lps=ipp, orientation=iop,
                                  pixel_spacing=ps or (1.0, 1.0), spacing_known=ps is not None,
-                                 slope=float(slope) if slope is not None else top_slope,
-                                 intercept=float(inter) if inter is not None else top_inter,
-                                 pixel_offset=None,
-                                 slice_thickness=float(th) if th is not None else thick, **common))
+                                 slope=1.0 if slope is None else slope,
+                                 intercept=0.0 if inter is None else inter,
+                                 slope_present=slope is not None, intercept_present=inter is not None,
+                                 pixel_offset=None, slice_thickness=th, **common))
         return out, skipped
 
     if top_ipp is None or top_iop is None:
         return [], [SkippedFile(path, "no ImagePositionPatient/ImageOrientationPatient "
                                       "(not a slice of a 3D stack, e.g. a localizer or screenshot)")]
     if top_ps is None:
-        top_ps = _float_list(_get(ds, "ImagerPixelSpacing"), 2)
+        try:
+            top_ps = _geometry_attr(ds, "ImagerPixelSpacing", 2)
+        except _BadFile:
+            top_ps = None
+        if top_ps is not None and min(top_ps) <= 0:
+            top_ps = None
+    # The raw fast path reads only what it can read exactly like pydicom: a monochrome single frame of
+    # 8/16/32 bits whose element length matches the header; anything else is decoded by pydicom.
+    raw_ok = pixel.offset is not None and pixel.length is not None and pixel.length != 0xFFFFFFFF
     return [SliceInfo(frame=None, position_lps=top_ipp, orientation=top_iop,
                       pixel_spacing=top_ps or (1.0, 1.0), spacing_known=top_ps is not None,
-                      slope=top_slope, intercept=top_inter,
-                      pixel_offset=offset, slice_thickness=thick, **common)], skipped
+                      slope=1.0 if top_slope is None else top_slope,
+                      intercept=0.0 if top_inter is None else top_inter,
+                      slope_present=top_slope is not None, intercept_present=top_inter is not None,
+                      pixel_offset=pixel.offset if raw_ok else None, slice_thickness=thick, **common)], skipped
 
 
 @dataclass
@@ -441,51 +623,125 @@ class _FileScan:
     ignore: bool = False
 
 
+def _regular_file_problem(path: str) -> str | None:
+    """Why ``path`` is not read (FIFO, device, socket, empty, too large), or None for a regular file."""
+    import stat
+
+    try:
+        st = os.stat(path)  # follows links: a link to /dev/zero is a character device
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    if stat.S_ISFIFO(st.st_mode):
+        return "not a regular file (named pipe); not read"
+    if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode):
+        return "not a regular file (device); not read"
+    if not stat.S_ISREG(st.st_mode):
+        return "not a regular file; not read"
+    if st.st_size == 0:
+        return "empty file"
+    if st.st_size > MAX_FILE_BYTES:
+        return f"file of {st.st_size / 2**30:.1f} GiB is larger than the {MAX_FILE_BYTES / 2**30:g} GiB read"
+    return None
+
+
 def _scan_file(path: str) -> _FileScan:
     from pydicom.errors import InvalidDicomError
 
+    from misen_app.io.fast_header import MalformedHeader
+
     res = _FileScan(path)
+    problem = _regular_file_problem(path)
+    if problem is not None:
+        res.skipped.append(SkippedFile(path, problem))
+        return res
     try:
-        ds, offset, has_pixels, problem = _read_header(path)
+        with _quiet_pydicom():
+            ds, pixel = _read_header(path)
     except InvalidDicomError:
         res.skipped.append(SkippedFile(path, "not a DICOM file"))
         return res
+    except MalformedHeader as exc:
+        res.skipped.append(SkippedFile(path, f"malformed DICOM header ({exc})"))
+        return res
+    except RecursionError:
+        res.skipped.append(SkippedFile(path, "corrupt DICOM file (sequences nested too deep)"))
+        return res
     except Exception as exc:  # noqa: BLE001 - any parse failure is reported, never raised
-        res.skipped.append(SkippedFile(path, f"corrupt DICOM file ({type(exc).__name__}: {exc})"))
+        res.skipped.append(SkippedFile(path, f"corrupt DICOM file ({type(exc).__name__}: {str(exc)[:200]})"))
         return res
     if _get(ds, "DirectoryRecordSequence") is not None:
         res.ignore = True  # a DICOMDIR index found in a folder: its images are scanned directly
         return res
     res.ds = ds
-    if not has_pixels:
+    if not pixel.has_pixels:
         modality = _get(ds, "Modality", "?")
         res.skipped.append(SkippedFile(path, f"no pixel data (modality {modality})"))
         return res
-    if problem is not None:
-        res.skipped.append(SkippedFile(path, problem))
+    if pixel.problem is not None:
+        res.skipped.append(SkippedFile(path, pixel.problem))
         return res
     try:
-        res.slices, skipped = _slices_from_header(path, ds, offset)
+        with _quiet_pydicom():
+            res.slices, skipped = _slices_from_header(path, ds, pixel)
         res.skipped.extend(skipped)
+    except RecursionError:
+        res.skipped.append(SkippedFile(path, "corrupt DICOM file (sequences nested too deep)"))
     except Exception as exc:  # noqa: BLE001
-        res.skipped.append(SkippedFile(path, f"malformed image header ({type(exc).__name__}: {exc})"))
+        res.skipped.append(SkippedFile(path, f"malformed image header ({type(exc).__name__}: {str(exc)[:200]})"))
     return res
 
 
+_PYDICOM_QUIET = False
+
+
+def _quiet_pydicom():
+    """Silence pydicom's own warnings (invalid DS values, excess pixel bytes, ...) once per process:
+    the loader reports every problem itself, once, by file, in ``skipped_files`` or the series warnings.
+    (A process-wide filter rather than ``warnings.catch_warnings``, which is not thread-safe.)"""
+    global _PYDICOM_QUIET
+    if not _PYDICOM_QUIET:
+        import warnings
+
+        warnings.filterwarnings("ignore", module=r"pydicom(\..*)?$")
+        logging.getLogger("pydicom").setLevel(logging.ERROR)
+        _PYDICOM_QUIET = True
+    return contextlib.nullcontext()
+
+
 def _dicomdir_files(path: Path) -> tuple[list[str], list[SkippedFile]]:
-    """Image files referenced by a DICOMDIR (PS3.10 file-set), and the missing ones."""
+    """Image files referenced by a DICOMDIR (PS3.10 file-set), and the missing or refused ones.
+
+    A reference that leaves the DICOMDIR's folder (``..``, an absolute path, a link out) is refused. A
+    DICOMDIR that does not parse to its end (truncated) raises: the caller then scans its folder."""
     import pydicom
 
-    ds = pydicom.dcmread(str(path))
-    root = path.parent
+    with _quiet_pydicom():
+        ds = pydicom.dcmread(str(path))
+    size = path.stat().st_size
+    records = _get(ds, "DirectoryRecordSequence", []) or []
+    # A cut DICOMDIR parses without error up to the cut: check the last record offset it declares.
+    last = _get(ds, "OffsetOfTheLastDirectoryRecordOfTheRootDirectoryEntity")
+    try:
+        if last is not None and int(last) >= size:
+            raise ValueError(f"truncated DICOMDIR (records declared up to byte {int(last)} of a "
+                             f"{size}-byte file)")
+    except (TypeError, ValueError) as exc:
+        if "truncated" in str(exc):
+            raise
+    root = path.parent.resolve()
     files: list[str] = []
     missing: list[SkippedFile] = []
-    for rec in _get(ds, "DirectoryRecordSequence", []) or []:
+    for rec in records:
         ref = _get(rec, "ReferencedFileID")
         if ref is None:
             continue
         parts = [ref] if isinstance(ref, str) else [str(p) for p in ref]
+        parts = [p.replace("\\", "/") for p in parts]
         f = root.joinpath(*parts)
+        if any(p in ("..", "") or p.startswith("/") for part in parts for p in part.split("/")) or \
+                not _inside(f, root):
+            missing.append(SkippedFile(str(f), "DICOMDIR reference outside the DICOMDIR's folder; refused"))
+            continue
         if not f.is_file():
             # File IDs are upper case on ISO 9660 media; try a case-insensitive match.
             alt = _case_insensitive(root, parts)
@@ -493,8 +749,19 @@ def _dicomdir_files(path: Path) -> tuple[list[str], list[SkippedFile]]:
                 missing.append(SkippedFile(str(f), "referenced by DICOMDIR but missing"))
                 continue
             f = alt
+        if not _inside(f, root):
+            missing.append(SkippedFile(str(f), "DICOMDIR reference outside the DICOMDIR's folder; refused"))
+            continue
         files.append(str(f))
     return files, missing
+
+
+def _inside(f: Path, root: Path) -> bool:
+    try:
+        f.resolve().relative_to(root)
+        return True
+    except (ValueError, OSError, RuntimeError):
+        return False
 
 
 def _case_insensitive(root: Path, parts: list[str]) -> Path | None:
@@ -576,6 +843,241 @@ def _count_missing(steps: np.ndarray) -> int:
     return missing
 
 
+#: A stack is cut where consecutive slices are farther apart than both of these (times the regular step / mm).
+GAP_FACTOR = 10.0
+GAP_MIN_MM = 30.0
+#: A part of a series split off (second copy, detached run of slices) is kept as a stack from this size on;
+#: smaller parts are excluded and named as outlier slices.
+MIN_SPLIT_STACK = 3
+
+
+def _where(sl: SliceInfo) -> str:
+    return sl.path + (f"#frame{sl.frame}" if sl.frame is not None else "")
+
+
+def _line_tolerance(slices: list[SliceInfo]) -> float:
+    """Largest in-plane distance (mm) of a slice position from the stack line still taken as on it:
+    half a pixel, at least 0.2 mm (positions are written with ~0.01 mm precision)."""
+    return max(0.2, 0.5 * min(slices[0].pixel_spacing))
+
+
+def _frame_axes(sl: SliceInfo) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r = _unit(np.asarray(sl.orientation[:3], float))
+    c = _unit(np.asarray(sl.orientation[3:], float))
+    return r, c, _unit(np.cross(r, c))
+
+
+def _fit_line(d: np.ndarray, u: np.ndarray, tol: float) -> np.ndarray:
+    """Inlier mask of the best stack line ``u = a + b d`` through slice positions (``d`` along the
+    normal, ``u`` the two in-plane coordinates), found by RANSAC over pairs of slices (all pairs up to
+    64 slices, else 512 random and spread pairs; ``|b| <= 1``, i.e. tilt up to 45 deg) and refined by
+    least squares on the inliers. Most inliers wins, then the smaller residual sum."""
+    m = len(d)
+    if m <= 2:
+        if m == 2 and abs(d[1] - d[0]) > DUPLICATE_TOL_MM and \
+                np.linalg.norm(u[1] - u[0]) <= abs(d[1] - d[0]) + tol:
+            return np.ones(m, bool)
+        if m == 2 and np.linalg.norm(u[1] - u[0]) <= tol:
+            return np.ones(m, bool)
+        mask = np.zeros(m, bool)
+        mask[0] = True
+        return mask
+    if m <= 64:
+        pi, pj = np.triu_indices(m, 1)
+    else:
+        rng = np.random.default_rng(0)
+        order = np.argsort(d, kind="stable")
+        half = m // 2
+        spread = (order[:half], order[half:2 * half])  # pairs half a stack apart: accurate slopes
+        pi = np.concatenate([spread[0][:256], rng.integers(0, m, 512)])
+        pj = np.concatenate([spread[1][:256], rng.integers(0, m, 512)])
+    dd = d[pj] - d[pi]
+    ok = np.abs(dd) > DUPLICATE_TOL_MM
+    b = np.zeros((len(pi), 2))
+    b[ok] = (u[pj][ok] - u[pi][ok]) / dd[ok, None]
+    ok &= np.linalg.norm(b, axis=1) <= 1.0
+    if not ok.any():
+        # All slices at one height (or side by side): the largest group at one in-plane place.
+        near = np.linalg.norm(u[:, None, :] - u[None, :, :], axis=2) <= tol
+        return near[int(np.argmax(near.sum(axis=1)))]
+    pi, b = pi[ok], b[ok]
+    a = u[pi] - b * d[pi, None]
+    best_mask, best_score = None, None
+    for start in range(0, len(pi), 256):  # chunks bound memory: 256 x m x 2
+        sl = slice(start, start + 256)
+        res = np.linalg.norm(u[None, :, :] - a[sl, None, :] - b[sl, None, :] * d[None, :, None], axis=2)
+        count = (res <= tol).sum(axis=1)
+        cost = np.minimum(res, tol).sum(axis=1)
+        k = int(np.lexsort((cost, -count))[0])
+        score = (int(count[k]), -float(cost[k]))
+        if best_score is None or score > best_score:
+            best_score, best_mask = score, res[k] <= tol
+    mask = best_mask
+    # Refine on the inliers (least squares), then re-select.
+    if len(np.unique(np.round(d[mask], 3))) >= 2:
+        A = np.stack([np.ones(int(mask.sum())), d[mask]], axis=1)
+        coef = np.linalg.lstsq(A, u[mask], rcond=None)[0]
+        if np.linalg.norm(coef[1]) <= 1.0:
+            res = np.linalg.norm(u - coef[0] - np.outer(d, coef[1]), axis=1)
+            refined = res <= tol
+            if refined.sum() >= mask.sum():
+                mask = refined
+    return mask
+
+
+def _split_copies(slices: list[SliceInfo], d: np.ndarray, u: np.ndarray, tol: float) -> list[list[int]] | None:
+    """Indices of the copies in a series holding the same slices (InstanceNumbers) more than once at
+    different, overlapping positions (a second copy of the series shifted under the same UID), or None."""
+    from collections import Counter, defaultdict
+
+    inst = [s.instance_number for s in slices]
+    if any(v is None for v in inst):
+        return None
+    cnt = Counter(inst)
+    m = max(cnt.values())
+    if m < 2 or m > 8 or len(cnt) < MIN_SPLIT_STACK:
+        return None
+    if sum(1 for v in cnt.values() if v == m) < 0.8 * len(cnt):
+        return None
+    members: dict[int, list[int]] = defaultdict(list)
+    for k, v in enumerate(inst):
+        members[v].append(k)
+    differ = 0
+    copies: list[list[int]] = [[] for _ in range(m)]
+    for v, ks in members.items():
+        ks.sort(key=lambda k: (round(float(d[k]), 3), round(float(u[k, 0]), 3), round(float(u[k, 1]), 3),
+                               slices[k].path))
+        pts = np.column_stack([d[ks], u[ks]])
+        if len(ks) > 1 and np.max(np.linalg.norm(pts[1:] - pts[0], axis=1)) > tol:
+            differ += 1
+        for rank, k in enumerate(ks):
+            copies[rank].append(k)
+    if differ < 0.8 * len(members):
+        return None  # the same images at the same places: plain duplicates
+    # Copies one after the other along the stack are one acquisition with restarting numbers: no split.
+    ranges = sorted((float(d[c].min()), float(d[c].max())) for c in copies)
+    steps = np.diff(np.sort(d))
+    step = _regular_step(steps[steps > DUPLICATE_TOL_MM]) if np.any(steps > DUPLICATE_TOL_MM) else 0.0
+    overlap = any(ranges[i + 1][0] < ranges[i][1] - 0.5 * step for i in range(len(ranges) - 1))
+    same_line = True
+    for c in copies:
+        if not _fit_line(d[c], u[c], tol).all():
+            same_line = False
+    if not overlap and same_line:
+        return None
+    return [c for c in copies if c]
+
+
+def _partition_stack(slices: list[SliceInfo]) -> tuple[list[list[SliceInfo]], list[SkippedFile], list[str]]:
+    """Split one stack of parallel equal-size images into sound stacks and outlier slices.
+
+    Steps (each part named in the notes, each outlier in the skipped list with its reason):
+    rescale consistency (slices lacking a RescaleIntercept/Slope that the others have are excluded),
+    copies (:func:`_split_copies`), then repeatedly the best stack line (:func:`_fit_line`): slices
+    off every line are excluded; then each line is cut at gaps larger than ``GAP_FACTOR`` regular steps
+    and ``GAP_MIN_MM``. Parts of at least ``MIN_SPLIT_STACK`` slices become stacks, smaller ones outliers.
+    Returns (stacks, largest first; excluded slices; notes for the series warnings)."""
+    skipped: list[SkippedFile] = []
+    notes: list[str] = []
+    for attr, name, default in (("intercept_present", "RescaleIntercept", 0), ("slope_present", "RescaleSlope", 1)):
+        have = [getattr(s, attr) for s in slices]
+        if any(have) and not all(have):
+            for s in slices:
+                if not getattr(s, attr):
+                    skipped.append(SkippedFile(_where(s), f"no {name} while the other slices of the series have "
+                                                          f"one (a default of {default} would be wrong); excluded"))
+            slices = [s for s in slices if getattr(s, attr)]
+            notes.append(f"{len(have) - len(slices)} slice(s) without {name} excluded (the others have one)")
+    if len(slices) < 2:
+        return [slices] if slices else [], skipped, notes
+    r, c, n = _frame_axes(slices[0])
+    pos = np.array([s.position_lps for s in slices], float)
+    d = pos @ n
+    u = np.stack([pos @ r, pos @ c], axis=1)
+    tol = _line_tolerance(slices)
+
+    groups: list[list[int]]
+    copies = _split_copies(slices, d, u, tol)
+    if copies is not None:
+        groups = copies
+        notes.append(f"series holds {len(copies)} copies of its slices (each InstanceNumber {len(copies)} times, "
+                     "at different positions): split into separate stacks")
+    else:
+        groups = [list(range(len(slices)))]
+
+    lines: list[list[int]] = []
+    outliers: dict[int, str] = {}
+    for g in groups:
+        remaining = np.array(g, int)
+        first = True
+        while remaining.size:
+            mask = _fit_line(d[remaining], u[remaining], tol)
+            inl = remaining[mask]
+            if first and len(inl) == 1 and remaining.size > 1:
+                lines.append(list(remaining))  # no two slices form a stack: _plan_geometry says why
+                remaining = remaining[:0]
+                break
+            if first or len(inl) >= MIN_SPLIT_STACK:
+                lines.append(list(inl))
+                remaining = remaining[~mask]
+                first = False
+                continue
+            break
+        if remaining.size and lines:
+            main = lines[-1] if len(lines) == 1 else max(lines, key=len)
+            A = np.stack([np.ones(len(main)), d[main]], axis=1)
+            coef = np.linalg.lstsq(A, u[main], rcond=None)[0] if len(main) >= 2 else np.array([u[main[0]], [0, 0]])
+            for k in remaining:
+                off = float(np.linalg.norm(u[k] - coef[0] - coef[1] * d[k]))
+                outliers[int(k)] = (f"position {off:.1f} mm off the line of the other slices' positions; "
+                                    "excluded (it would distort the whole stack)")
+
+    parts: list[list[int]] = []
+    for line in lines:
+        order = sorted(line, key=lambda k: d[k])
+        dd = d[order]
+        steps = np.diff(dd)
+        real = steps[steps > DUPLICATE_TOL_MM]
+        if real.size == 0:
+            parts.append(order)
+            continue
+        reg = _regular_step(real)
+        cut = max(GAP_FACTOR * reg, GAP_MIN_MM)
+        pieces, cur = [], [order[0]]
+        for k, st in zip(order[1:], steps):
+            if st > cut:
+                pieces.append(cur)
+                cur = []
+            cur.append(k)
+        pieces.append(cur)
+        if len(pieces) == 1:
+            parts.append(order)
+            continue
+        biggest = max(pieces, key=len)
+        lo, hi = float(d[biggest[0]]), float(d[biggest[-1]])
+        for piece in pieces:
+            if piece is biggest or len(piece) >= MIN_SPLIT_STACK:
+                parts.append(piece)
+                if piece is not biggest:
+                    notes.append(f"{len(piece)} slice(s) {min(abs(d[piece[0]] - hi), abs(d[piece[-1]] - lo)):.0f} mm "
+                                 "away from the rest along the normal: a separate stack")
+            else:
+                for k in piece:
+                    far = min(abs(float(d[k]) - hi), abs(float(d[k]) - lo))
+                    outliers[int(k)] = (f"position {far:.0f} mm from the other slices along the slice normal "
+                                        f"(regular step {reg:.3g} mm); excluded")
+    if outliers:
+        notes.append(f"{len(outliers)} slice(s) with an inconsistent ImagePositionPatient excluded: "
+                     + ", ".join(Path(slices[k].path).name for k in sorted(outliers)[:6])
+                     + (" ..." if len(outliers) > 6 else ""))
+        skipped.extend(SkippedFile(_where(slices[k]), why) for k, why in sorted(outliers.items()))
+    if len(parts) > 1:
+        notes.append(f"slice positions form {len(parts)} separate stacks (sizes "
+                     f"{', '.join(str(len(p)) for p in sorted(parts, key=len, reverse=True))})")
+    parts.sort(key=len, reverse=True)
+    return [[slices[k] for k in p] for p in parts], skipped, notes
+
+
 def _plan_geometry(info: SeriesInfo) -> None:
     """Sort, de-duplicate and check the slices of ``info``; set its output grid (in place)."""
     s0 = info.slices[0]
@@ -611,8 +1113,10 @@ def _plan_geometry(info: SeriesInfo) -> None:
     keep = [0]
     for k in range(1, len(slices)):
         if abs(d[k] - d[keep[-1]]) < DUPLICATE_TOL_MM:
+            # (in-plane shifts beyond half a pixel were split off by _partition_stack, unless no two
+            # slices of the stack form a line at all: images side by side)
             shift = float(np.linalg.norm(pos[k] - pos[keep[-1]]))
-            if shift > 0.5:
+            if shift > 2 * _line_tolerance(slices):
                 raise ValueError(f"slice positions do not form a stack: images at the same height are shifted "
                                  f"{shift:.1f} mm within the image plane")
             first = slices[keep[-1]]
@@ -685,6 +1189,7 @@ def _plan_geometry(info: SeriesInfo) -> None:
         info.voxel_to_lps = m
         info.shape = (nk, s0.rows, s0.columns)
         info.resample = False
+        _check_output_size(info)
         return
 
     # Output grid: third axis along s, first two orthogonal to s (see the module docstring).
@@ -710,6 +1215,7 @@ def _plan_geometry(info: SeriesInfo) -> None:
     info.voxel_to_lps = m
     info.shape = (int(dims[2]), int(dims[1]), int(dims[0]))
     info.resample = True
+    _check_output_size(info)
     why = []
     if info.gantry_tilt_deg:
         why.append(f"gantry tilt {info.gantry_tilt_deg:.2f} deg")
@@ -717,6 +1223,18 @@ def _plan_geometry(info: SeriesInfo) -> None:
         why.append("non-uniform slice spacing")
     info.warnings.append(f"resampled onto an orthogonal grid along the stacking direction ({' and '.join(why)}): "
                          f"{info.shape[0]} slices of {step_s:.3g} mm; each voxel at its true LPS position")
+
+
+def _check_output_size(info: SeriesInfo) -> None:
+    """Refuse an output grid larger than MAX_OUTPUT_VOXELS or far more slices than the files hold
+    (positions that survived the outlier checks but still spread the stack absurdly)."""
+    nvox = int(np.prod(np.asarray(info.shape, dtype=np.int64)))
+    if nvox > MAX_OUTPUT_VOXELS:
+        raise ValueError(f"output grid {tuple(info.shape)} ({nvox * 4 / 2**30:.1f} GiB as float32) is larger than "
+                         f"{MAX_OUTPUT_VOXELS} voxels")
+    if info.resample and info.shape[0] > 8 * len(info.slices) + 64:
+        raise ValueError(f"resampling {len(info.slices)} slices would build {info.shape[0]} output slices: the "
+                         "slice positions are too far apart for one stack")
 
 
 def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo], list[SkippedFile]]:
@@ -731,13 +1249,27 @@ def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo]
 
     series: list[SeriesInfo] = []
     for (study_uid, series_uid), members in groups.items():
-        ordered = _split_stacks([sl for _, sl in members])
+        by_kind = _split_stacks([sl for _, sl in members])
         ds = members[0][0].ds
         split_msg = None
-        if len(ordered) > 1:
+        if len(by_kind) > 1:
             desc = "; ".join(f"{len(st)} x {st[0].rows}x{st[0].columns}, orientation "
-                             f"{tuple(round(v, 2) for v in st[0].orientation)}" for st in ordered)
-            split_msg = f"series with mixed image sizes/orientations split into {len(ordered)} stacks ({desc})"
+                             f"{tuple(round(v, 2) for v in st[0].orientation)}" for st in by_kind)
+            split_msg = f"series with mixed image sizes/orientations split into {len(by_kind)} stacks ({desc})"
+        ordered: list[list[SliceInfo]] = []
+        part_notes: list[list[str]] = []
+        for st in by_kind:
+            try:
+                parts, excluded, notes = _partition_stack(st)
+            except Exception as exc:  # noqa: BLE001 - never lose the stack to a bug in the outlier search
+                log.warning("outlier search failed: %s", exc)
+                parts, excluded, notes = [st], [], []
+            skipped.extend(excluded)
+            for p in parts:
+                ordered.append(p)
+                part_notes.append(notes)
+        rank = sorted(range(len(ordered)), key=lambda i: -len(ordered[i]))
+        ordered, part_notes = [ordered[i] for i in rank], [part_notes[i] for i in rank]
         for idx, sl_list in enumerate(ordered):
             paths = sorted({s.path for s in sl_list})
             try:
@@ -764,12 +1296,13 @@ def _group(file_scans: Iterable[_FileScan], root: str) -> tuple[list[SeriesInfo]
                 source_path=src,
                 slices=list(sl_list),
             )
+            info.warnings.extend(part_notes[idx])
             if split_msg:
                 info.warnings.append(split_msg)
-                if idx > 0:
-                    names = [Path(p).name for p in paths]
-                    shown = ", ".join(names[:8]) + (f", ... ({len(names)} files)" if len(names) > 8 else "")
-                    info.warnings.append(f"stack {idx + 1} of the series (not the main stack): {shown}")
+            if idx > 0:
+                names = [Path(p).name for p in paths]
+                shown = ", ".join(names[:8]) + (f", ... ({len(names)} files)" if len(names) > 8 else "")
+                info.warnings.append(f"stack {idx + 1} of the series (not the main stack): {shown}")
             try:
                 _plan_geometry(info)
             except Exception as exc:  # noqa: BLE001 - a broken stack is reported, not raised
@@ -800,9 +1333,10 @@ def scan_path(path: str | os.PathLike, progress: ProgressFn | None = None,
     elif _is_dicomdir(p):
         try:
             files, pre_skipped = _dicomdir_files(p)
-        except Exception as exc:  # noqa: BLE001
-            result.skipped_files.append(SkippedFile(str(p), f"unreadable DICOMDIR ({exc})"))
-            return result
+        except Exception as exc:  # noqa: BLE001 - a broken index: read the folder itself instead
+            files = [f for f in _list_files(p.parent) if Path(f).name.upper() != "DICOMDIR"]
+            pre_skipped = [SkippedFile(str(p), f"unreadable DICOMDIR ({type(exc).__name__}: {str(exc)[:200]}); "
+                                               f"scanned its folder instead ({len(files)} files)")]
     else:
         files = [str(p)]
     check_cancel(cancel)
@@ -849,26 +1383,29 @@ def _output_dtype(slices: list[SliceInfo]) -> np.dtype:
 
 
 def _raw_dtype(s: SliceInfo) -> np.dtype:
-    if s.bits_allocated == 8:
-        return np.dtype(np.int8 if s.pixel_representation else np.uint8)
-    return np.dtype("<i2" if s.pixel_representation else "<u2")
+    """The stored pixel type (PS3.5 8.1.1: little endian, signed when PixelRepresentation is 1)."""
+    kind = "i" if s.pixel_representation else "u"
+    return np.dtype(f"<{kind}{s.bits_allocated // 8}")
 
 
 def _fix_bits(arr: np.ndarray, s: SliceInfo) -> np.ndarray:
-    """Mask unused high bits / sign-extend when BitsStored < BitsAllocated (PS3.5 8.1.1)."""
+    """Mask unused high bits / sign-extend when BitsStored < BitsAllocated (PS3.5 8.1.1), as pydicom does."""
     if s.bits_stored >= s.bits_allocated:
         return arr
     if s.pixel_representation:
         shift = s.bits_allocated - s.bits_stored
-        wide = arr.astype(np.int32) << shift
-        return (wide.astype(arr.dtype) >> shift).astype(arr.dtype)
+        wide = arr.astype(np.int64) << shift
+        wide = wide.astype(arr.dtype)
+        return (wide >> shift).astype(arr.dtype)
     return arr & np.array((1 << s.bits_stored) - 1, dtype=arr.dtype)
 
 
 def _read_raw_into(s: SliceInfo, out: np.ndarray) -> bool:
-    """Read an uncompressed little-endian slice straight from the file into ``out`` (HU). False if the
-    fast path does not apply."""
-    if s.pixel_offset is None or s.frame is not None or s.number_of_frames != 1 or sys.byteorder != "little":
+    """Read an uncompressed little-endian single-frame slice straight from the file into ``out`` (HU).
+    False if the fast path does not apply (the caller then decodes with pydicom). The scan admitted the
+    slice only if its pixel element length equals Rows x Columns x BitsAllocated/8 (+1 pad byte)."""
+    if s.pixel_offset is None or s.frame is not None or s.number_of_frames != 1 or sys.byteorder != "little" \
+            or s.bits_allocated not in (8, 16, 32):
         return False
     raw_dtype = _raw_dtype(s)
     nbytes = s.rows * s.columns * raw_dtype.itemsize
@@ -876,9 +1413,11 @@ def _read_raw_into(s: SliceInfo, out: np.ndarray) -> bool:
     with open(s.path, "rb") as fp:
         fp.seek(s.pixel_offset)
         head = fp.read(8 if implicit else 12)
+        if head[:4] != _PIXEL_TAGS_LE[0] or len(head) < (8 if implicit else 12):
+            raise OSError("pixel data element moved since the scan")
         length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
-        if length == 0xFFFFFFFF or length < nbytes:
-            return False
+        if length not in (nbytes, nbytes + 1):
+            raise OSError(f"pixel data is {length} bytes, expected {nbytes}")
         if out.dtype == np.int16 and raw_dtype.itemsize == 2 and (s.pixel_representation or s.bits_stored <= 15):
             buf = out.reshape(-1).view(np.uint8)
             if fp.readinto(memoryview(buf)) != nbytes:
@@ -898,11 +1437,16 @@ def _read_raw_into(s: SliceInfo, out: np.ndarray) -> bool:
 
 
 def _rescale_into(raw: np.ndarray, s: SliceInfo, out: np.ndarray) -> None:
+    """``out = raw * slope + intercept`` (float32 output: in float64 then rounded once, as pydicom's
+    ``apply_rescale``; int16 output: integer arithmetic, the values were checked to fit)."""
     if out.dtype == np.float32:
-        np.multiply(raw, np.float32(s.slope), out=out, casting="unsafe")
-        out += np.float32(s.intercept)
+        if raw.dtype.itemsize >= 4:
+            out[...] = raw.astype(np.float64) * s.slope + s.intercept
+        else:
+            np.multiply(raw, np.float32(s.slope), out=out, casting="unsafe")
+            out += np.float32(s.intercept)
     else:
-        np.add(raw, int(s.intercept), out=out, casting="unsafe")
+        np.add(raw, np.int32(int(s.intercept)), out=out, casting="unsafe")
 
 
 def _decode_file(path: str) -> np.ndarray:
@@ -1077,6 +1621,18 @@ def _resample(stack: np.ndarray, info: SeriesInfo, progress: ProgressFn | None,
     return out
 
 
+def _available_memory_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo (Linux), else None (no check)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 def load_series(info: SeriesInfo, progress: ProgressFn | None = None,
                 cancel: CancelToken | None = None) -> Volume:
     """Read the pixels of a scanned stack into a :class:`Volume` (HU) on ``info``'s output grid."""
@@ -1088,6 +1644,13 @@ def load_series(info: SeriesInfo, progress: ProgressFn | None = None,
     warnings = list(info.warnings)
     read_prog = sub_progress(progress, 0.0, 0.8 if info.resample else 1.0)
     # Preallocated, filled slice by slice: peak memory is the volume plus a few slices in flight.
+    need = nk * info.rows * info.columns * dtype.itemsize
+    if info.resample:
+        need += int(np.prod(np.asarray(info.shape, dtype=np.int64))) * 4
+    avail = _available_memory_bytes()
+    if avail is not None and need > avail:
+        raise LoadError(f"series {info.stack_id} in {info.source_path} needs {need / 2**30:.1f} GiB of memory, "
+                        f"{avail / 2**30:.1f} GiB are available")
     stack = np.empty((nk, info.rows, info.columns), dtype=dtype)
     failures = _read_stack(slices, stack, read_prog, cancel)
     if failures:
