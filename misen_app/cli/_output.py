@@ -1,9 +1,18 @@
-"""Shared output helpers for CLI commands: JSON for machines, readable text otherwise."""
+"""Shared output helpers for CLI commands: JSON for machines, readable text otherwise.
+
+Output errors never print a traceback: a closed pipe (``misen info X --json | head -1``) ends the command
+quietly with exit status 141 (128 + SIGPIPE, what a shell tool killed by SIGPIPE reports); a full device
+(``> /dev/full``) or another write error gives one ``misen: error: cannot write the output: ...`` line
+on stderr and status 1. In both cases stdout is pointed at /dev/null afterwards, so the interpreter's
+final flush of the unwritten buffer cannot raise again.
+"""
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -35,26 +44,64 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+class OutputClosed(SystemExit):
+    """stdout went away (closed pipe) or cannot be written (full device): the command ends, quietly."""
+
+
+def _stdout_to_devnull() -> None:
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def output_failed(exc: OSError) -> OutputClosed:
+    """The exit for a failed write to stdout (see the module docstring)."""
+    _stdout_to_devnull()
+    if isinstance(exc, BrokenPipeError) or exc.errno == errno.EPIPE:
+        return OutputClosed(141)
+    try:
+        sys.stderr.write(f"misen: error: cannot write the output: {exc.strerror or exc}\n")
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
+    return OutputClosed(1)
+
+
+def write_stdout(text: str) -> None:
+    """Write and flush ``text`` to stdout; raises :class:`OutputClosed` if that fails."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except OSError as exc:
+        raise output_failed(exc) from None
+
+
 def emit(args: Any, payload: dict, text: str | Callable[[], str] | None = None) -> None:
     """Print ``payload`` as JSON if ``args.json``, else ``text`` (or an indented JSON fallback)."""
     if getattr(args, "json", False):
-        json.dump(to_jsonable(payload), sys.stdout, indent=2)
-        sys.stdout.write("\n")
+        out = json.dumps(to_jsonable(payload), indent=2) + "\n"
     else:
         body = text() if callable(text) else text
         if body is None:
             body = json.dumps(to_jsonable(payload), indent=2)
-        sys.stdout.write(body.rstrip("\n") + "\n")
-    sys.stdout.flush()
+        out = body.rstrip("\n") + "\n"
+    write_stdout(out)
 
 
 def fail(args: Any, exc: BaseException, code: int = 1) -> int:
     """Report an error: ``{"error": ...}`` on stdout with ``--json``, one line on stderr always."""
+    if isinstance(exc, OSError) and (isinstance(exc, BrokenPipeError) or exc.errno in (errno.EPIPE, errno.ENOSPC)):
+        raise output_failed(exc)  # a print() to a closed pipe or full device inside a command
     message = f"{type(exc).__name__}: {exc}" if not isinstance(exc, (ValueError, OSError)) else str(exc)
     if getattr(args, "json", False):
-        json.dump({"error": message, "error_type": type(exc).__name__}, sys.stdout)
-        sys.stdout.write("\n")
-    sys.stderr.write(f"misen: error: {message}\n")
+        write_stdout(json.dumps({"error": message, "error_type": type(exc).__name__}) + "\n")
+    try:
+        sys.stderr.write(f"misen: error: {message}\n")
+    except (OSError, ValueError):
+        pass
     return code
 
 

@@ -94,11 +94,14 @@ def cmd_sample(args) -> int:
     values = vol.sample(points)
     payload = {"values": [None if v != v else float(v) for v in values], "points_lps": points.tolist(),
                "series_instance_uid": vol.metadata.get("series_instance_uid", ""),
-               "stack_id": vol.metadata.get("stack_id", ""), "warnings": list(vol.warnings)}
+               "stack_id": vol.metadata.get("stack_id", ""), "warnings": list(vol.warnings),
+               "skipped_files": list(vol.metadata.get("skipped_files", []))}
 
     def text() -> str:
         rows = [f"LPS ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm: " + ("outside" if v != v else f"{v:.1f} HU")
                 for p, v in zip(points, values)]
+        rows += [f"warning: {w}" for w in vol.warnings]
+        rows += [f"skipped {f['path']}: {f['reason']}" for f in vol.metadata.get("skipped_files", [])]
         return "\n".join(rows)
 
     emit(args, payload, text)

@@ -15,6 +15,17 @@ def _parse_ids(text: str | None) -> list[str] | None:
     return ids
 
 
+def _fle_mm(text: str) -> float:
+    """argparse type of ``--fle``: a finite, non-negative number of mm."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v >= 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite non-negative number of mm, got {text!r}")
+    return v
+
+
 def _parse_weights(text: str | None) -> dict[str, float] | None:
     if not text:
         return None
@@ -30,6 +41,8 @@ def _parse_weights(text: str | None) -> dict[str, float] | None:
             out[k.strip()] = float(v)
         except ValueError:
             raise ValueError(f"weight for {k.strip()!r} is not a number: {v!r}") from None
+        if not (out[k.strip()] >= 0 and out[k.strip()] != float("inf")):
+            raise ValueError(f"weight for {k.strip()!r} must be a finite non-negative number, got {v!r}")
     return out
 
 
@@ -188,7 +201,7 @@ def register(sub, bench) -> None:
     p.add_argument("--fixed", required=True, help="CSV id,x,y,z of patient-space points (mm)")
     p.add_argument("--fiducials", help="comma-separated ids to register on (default: all common ids)")
     p.add_argument("--weights", help="per-fiducial weights omega (thesis Eq. 3.8) as id=w,...")
-    p.add_argument("--fle", type=float, default=None,
+    p.add_argument("--fle", type=_fle_mm, default=None,
                    help="RMS FLE (mm) for the predicted TRE (default: estimated from FRE)")
     p.add_argument("--report", help="also write an HTML registration report to this file")
     p.add_argument("--json", action="store_true", help="JSON output")
@@ -196,7 +209,7 @@ def register(sub, bench) -> None:
 
     p = sub.add_parser("tre", help="predicted RMS TRE (Fitzpatrick 1998) at points for a fiducial set and FLE")
     p.add_argument("--fiducials", required=True, help="CSV id,x,y,z of fiducial positions (mm)")
-    p.add_argument("--fle", type=float, required=True, help="RMS FLE in mm (isotropic)")
+    p.add_argument("--fle", type=_fle_mm, required=True, help="RMS FLE in mm (isotropic)")
     p.add_argument("--points", required=True, help='target points "x,y,z;x,y,z" (use --points=...)')
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_tre)
@@ -209,7 +222,7 @@ def register(sub, bench) -> None:
         demo_parser.set_defaults(func=lambda args: (demo_parser.print_help(), 2)[1])
     demo_sub = _subparsers_of(demo_parser, "demo_command")
     p = demo_sub.add_parser("skull", help="the thesis phantom-skull registration experiment (Table 2)")
-    p.add_argument("--fle", type=float, default=5.0, help="FLE magnitude for the experiment (mm, default 5)")
+    p.add_argument("--fle", type=_fle_mm, default=5.0, help="FLE magnitude for the experiment (mm, default 5)")
     p.add_argument("--trials", type=int, default=1000, help="Monte Carlo trials (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--report", help="also write an HTML report with the bar charts to this file")
@@ -227,7 +240,7 @@ def register(sub, bench) -> None:
     p.add_argument("--fixed", required=True)
     p.add_argument("--fiducials")
     p.add_argument("--weights")
-    p.add_argument("--fle", type=float, default=None)
+    p.add_argument("--fle", type=_fle_mm, default=None)
     p.add_argument("--title", default="Registration report")
     p.add_argument("--output", "-o", required=True, help="HTML file to write")
     p.add_argument("--json", action="store_true")

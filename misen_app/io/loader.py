@@ -384,9 +384,15 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
             head = fp.read(12)
         else:
             ds, pos, head = _pydicom_header(fp)
-    ts = _transfer_syntax(ds)
-    # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
-    has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
+        ts = _transfer_syntax(ds)
+        # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
+        has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
+        if has_pixels and ts not in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0] and \
+                head[8:12] == b"\xff\xff\xff\xff":
+            fp.seek(pos + 12)
+            problem = _fragment_problem(fp.read(4096), ts)
+            if problem is not None:
+                return ds, _PixelElement(True, None, None, problem)
     if not (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]):
         return ds, _PixelElement(has_pixels)
     implicit = ts == "1.2.840.10008.1.2"
@@ -398,6 +404,38 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
     if length != 0xFFFFFFFF and start + length > size:
         problem = f"truncated pixel data ({size - start} of {length} bytes)"
     return ds, _PixelElement(True, pos, length, problem)
+
+
+def _fragment_problem(data: bytes, ts: str) -> str | None:
+    """A cheap check of encapsulated pixel data (PS3.5 A.4): the basic offset table item, then a first
+    fragment starting the way its transfer syntax's codestream must (JPEG: SOI marker; JPEG 2000: SOC
+    marker or the JP2 signature box; RLE: a 64-byte header of 1..15 segments). Garbage is refused at the
+    scan, by name, instead of failing at load time inside a decoder."""
+    if len(data) < 16 or data[:4] != b"\xfe\xff\x00\xe0":
+        return "encapsulated pixel data without its offset table item (corrupt)"
+    bot = int.from_bytes(data[4:8], "little")
+    at = 8 + bot
+    if len(data) < at + 12:
+        return None  # a long offset table: the decoder will tell
+    if data[at:at + 4] != b"\xfe\xff\x00\xe0":
+        return "encapsulated pixel data without a fragment item (corrupt)"
+    frag = data[at + 8:at + 8 + 16]
+    family = ("JPEG 2000" if ts in _J2K_SYNTAXES else "JPEG" if ts.startswith("1.2.840.10008.1.2.4.") else
+              "RLE" if ts == "1.2.840.10008.1.2.5" else None)
+    if family == "JPEG 2000":
+        ok = frag[:2] == b"\xff\x4f" or frag[:12] == b"\x00\x00\x00\x0cjP  \r\n\x87\n"
+    elif family == "JPEG":
+        ok = frag[:2] == b"\xff\xd8"
+    elif family == "RLE":
+        ok = len(frag) >= 4 and 1 <= int.from_bytes(frag[:4], "little") <= 15
+    else:
+        return None
+    return None if ok else f"compressed pixel data is not a {family} codestream (garbage fragment)"
+
+
+_J2K_SYNTAXES = {"1.2.840.10008.1.2.4.90", "1.2.840.10008.1.2.4.91", "1.2.840.10008.1.2.4.92",
+                 "1.2.840.10008.1.2.4.93", "1.2.840.10008.1.2.4.201", "1.2.840.10008.1.2.4.202",
+                 "1.2.840.10008.1.2.4.203"}
 
 
 class _BadFile(ValueError):
@@ -703,7 +741,7 @@ def _quiet_pydicom():
         import warnings
 
         warnings.filterwarnings("ignore", module=r"pydicom(\..*)?$")
-        logging.getLogger("pydicom").setLevel(logging.ERROR)
+        logging.getLogger("pydicom").setLevel(logging.CRITICAL)  # decoders log failures with tracebacks
         _PYDICOM_QUIET = True
     return contextlib.nullcontext()
 
@@ -1454,6 +1492,7 @@ def _decode_file(path: str) -> np.ndarray:
     import pydicom
     from pydicom.errors import InvalidDicomError
 
+    _quiet_pydicom()
     try:
         ds = pydicom.dcmread(path)
     except InvalidDicomError:

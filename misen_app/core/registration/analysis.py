@@ -102,33 +102,11 @@ def analyse(moving: Mapping[str, Sequence[float]], fixed: Mapping[str, Sequence[
 
 
 def read_points_csv(path) -> dict[str, np.ndarray]:
-    """Read ``id,x,y,z`` rows (mm). A header row is optional, ``#`` starts a comment, blank lines are
-    skipped; extra columns after z are ignored. Raises ValueError naming the bad line."""
-    from pathlib import Path
+    """Read a point CSV (``id,x,y,z`` mm; header by names, separator detected, every number checked):
+    see :mod:`misen_app.io.points_csv`. Raises ValueError naming the file and line."""
+    from misen_app.io.points_csv import read_points_csv as _read
 
-    out: dict[str, np.ndarray] = {}
-    text = Path(path).read_text(encoding="utf-8-sig")
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = [p.strip() for p in line.replace(";", ",").replace("\t", ",").split(",")]
-        if len(parts) < 4:
-            raise ValueError(f"{Path(path).name}:{lineno}: expected id,x,y,z, got {raw!r}")
-        try:
-            p = np.array([float(v) for v in parts[1:4]])
-        except ValueError:
-            if not out:  # a header row
-                continue
-            raise ValueError(f"{Path(path).name}:{lineno}: coordinates are not numbers: {raw!r}") from None
-        if not np.all(np.isfinite(p)):
-            raise ValueError(f"{Path(path).name}:{lineno}: coordinates are not finite")
-        if parts[0] in out:
-            raise ValueError(f"{Path(path).name}:{lineno}: duplicate id {parts[0]!r}")
-        out[parts[0]] = p
-    if not out:
-        raise ValueError(f"{Path(path).name}: no points")
-    return out
+    return _read(path)
 
 
 def write_points_csv(path, points: Mapping[str, Sequence[float]], comment: str | None = None) -> None:
