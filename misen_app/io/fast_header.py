@@ -35,7 +35,9 @@ _ALL_VRS = _LONG_VRS | {b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", 
                         b"PN", b"SH", b"SL", b"SS", b"ST", b"SV", b"TM", b"UI", b"UL", b"US", b"UV"}
 
 #: The VRs a wanted attribute may have in an explicit VR file (PS3.6); another VR -> pydicom decides.
-_KIND_VRS = {"str": None, "strs": {b"DS"}, "ds": {b"DS"}, "is": {b"IS"}, "us": {b"US"}}
+_TEXT_VRS = {b"AE", b"AS", b"CS", b"DA", b"DT", b"LO", b"LT", b"PN", b"SH", b"ST", b"TM", b"UC", b"UI", b"UR",
+             b"UT"}
+_KIND_VRS = {"str": _TEXT_VRS, "strs": {b"DS"}, "ds": {b"DS"}, "is": {b"IS"}, "us": {b"US"}}
 
 # (group, element) -> (keyword, kind): kind "str", "strs" (multi-valued decimal), "ds", "is", "us"
 WANTED: dict[tuple[int, int], tuple[str, str]] = {
@@ -192,7 +194,10 @@ def _decode(raw: bytes, kind: str, encoding: str) -> Any:
         return None
     if kind == "ds":
         return float(text)
-    return int(float(text))  # IS
+    f = float(text)  # IS
+    if f != int(f):
+        raise _Unsupported("IS value is not an integer")  # pydicom's value, then the loader refuses it
+    return int(f)
 
 
 def read_fast_header(fp, size: int) -> tuple[FastHeader, int] | None:

@@ -86,6 +86,11 @@ MAX_FILE_PIXEL_BYTES = 4 << 30
 MAX_FILE_BYTES = 8 << 30
 #: |coordinate| beyond this (mm, i.e. 100 m) is not a patient position (1e308, 1 km typos).
 MAX_COORD_MM = 1e5
+#: Smallest pixel spacing / slice thickness accepted (mm).
+MIN_SPACING_MM = 1e-3
+#: |RescaleSlope| and |RescaleIntercept| beyond these are not HU (float32 would overflow to inf).
+MAX_RESCALE_SLOPE = 1e4
+MAX_RESCALE_INTERCEPT = 1e6
 #: Largest output volume (voxels); 2^31 is 8 GiB as float32.
 MAX_OUTPUT_VOXELS = 1 << 31
 
@@ -398,6 +403,8 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
     implicit = ts == "1.2.840.10008.1.2"
     if len(head) < (8 if implicit else 12):
         return ds, _PixelElement(True, pos, None, "truncated pixel data (element header cut)")
+    if not implicit and head[4:6] not in (b"OB", b"OW"):
+        return ds, _PixelElement(True, pos, None, f"pixel data element with VR {head[4:6]!r} (not OB/OW)")
     length = int.from_bytes(head[4:8] if implicit else head[8:12], "little")
     start = pos + (8 if implicit else 12)
     problem = None
@@ -471,7 +478,17 @@ def _rescale_attr(ds, name: str) -> float | None:
         raise _BadFile(f"{name} is {f} (not a finite number)")
     if name == "RescaleSlope" and f == 0:
         raise _BadFile("RescaleSlope is 0 (every pixel would have the same value)")
+    if abs(f) > (MAX_RESCALE_SLOPE if name == "RescaleSlope" else MAX_RESCALE_INTERCEPT):
+        raise _BadFile(f"{name} {f:g} is out of range")
     return f
+
+
+def _rescale_pair(slope: float | None, inter: float | None, where: str = "") -> None:
+    """RescaleSlope and RescaleIntercept come together (PS3.3 C.11.1: both Type 1 in the Modality LUT);
+    one without the other is refused (pydicom would ignore the lone value, a default would guess)."""
+    if (slope is None) != (inter is None):
+        have, lack = ("RescaleSlope", "RescaleIntercept") if inter is None else ("RescaleIntercept", "RescaleSlope")
+        raise _BadFile(f"{have} without {lack}{where}")
 
 
 def _geometry_attr(ds_or_item, name: str, n: int, value=None) -> tuple[float, ...] | None:
@@ -551,10 +568,12 @@ def _slices_checked(path: str, ds, pixel: _PixelElement) -> tuple[list[SliceInfo
     top_ipp = _geometry_attr(ds, "ImagePositionPatient", 3)
     top_iop = _geometry_attr(ds, "ImageOrientationPatient", 6)
     top_ps = _geometry_attr(ds, "PixelSpacing", 2)
-    if top_ps is not None and (min(top_ps) <= 0 or max(top_ps) > 1000):
-        raise _BadFile(f"PixelSpacing {list(top_ps)} is not a positive size up to 1 m")
+    if top_ps is not None and (min(top_ps) < MIN_SPACING_MM or max(top_ps) > 1000):
+        raise _BadFile(f"PixelSpacing {list(top_ps)} is not a size from {MIN_SPACING_MM} mm to 1 m")
     top_slope = _rescale_attr(ds, "RescaleSlope")
     top_inter = _rescale_attr(ds, "RescaleIntercept")
+    if _get(ds, "PerFrameFunctionalGroupsSequence") is None:
+        _rescale_pair(top_slope, top_inter)
     thick = _get(ds, "SliceThickness")
     try:
         thick = float(thick) if thick is not None else None
@@ -599,13 +618,14 @@ def _slices_checked(path: str, ds, pixel: _PixelElement) -> tuple[list[SliceInfo
                                      _fg_value(fg, shared, "PlaneOrientationSequence", "ImageOrientationPatient"))
                 ps = _geometry_attr(None, "PixelSpacing", 2,
                                     _fg_value(fg, shared, "PixelMeasuresSequence", "PixelSpacing"))
-                if ps is not None and (min(ps) <= 0 or max(ps) > 1000):
-                    raise _BadFile(f"PixelSpacing {list(ps)} is not a positive size up to 1 m")
+                if ps is not None and (min(ps) < MIN_SPACING_MM or max(ps) > 1000):
+                    raise _BadFile(f"PixelSpacing {list(ps)} is not a size from {MIN_SPACING_MM} mm to 1 m")
                 slope = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleSlope")
                 inter = _fg_value(fg, shared, "PixelValueTransformationSequence", "RescaleIntercept")
                 slope = _rescale_attr({"RescaleSlope": slope}, "RescaleSlope") if slope is not None else top_slope
                 inter = _rescale_attr({"RescaleIntercept": inter}, "RescaleIntercept") if inter is not None \
                     else top_inter
+                _rescale_pair(slope, inter, " (functional groups)")
             except _BadFile as exc:
                 skipped.append(SkippedFile(f"{path}#frame{f}", str(exc)))
                 continue
@@ -639,7 +659,7 @@ def _slices_checked(path: str, ds, pixel: _PixelElement) -> tuple[list[SliceInfo
             top_ps = _geometry_attr(ds, "ImagerPixelSpacing", 2)
         except _BadFile:
             top_ps = None
-        if top_ps is not None and min(top_ps) <= 0:
+        if top_ps is not None and (min(top_ps) < MIN_SPACING_MM or max(top_ps) > 1000):
             top_ps = None
     # The raw fast path reads only what it can read exactly like pydicom: a monochrome single frame of
     # 8/16/32 bits whose element length matches the header; anything else is decoded by pydicom.
@@ -1177,7 +1197,7 @@ def _plan_geometry(info: SeriesInfo) -> None:
 
     if nk == 1:
         step = float(slices[0].slice_thickness or 1.0)
-        if step <= 0:
+        if not MIN_SPACING_MM <= step <= 1000:
             step = 1.0
         m = np.eye(4)
         m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = r * dc, c * dr, n * step, pos[0]
@@ -1695,10 +1715,11 @@ def load_series(info: SeriesInfo, progress: ProgressFn | None = None,
     if failures:
         bad = {k for k, _ in failures}
         for k, why in failures:
-            warnings.append(f"slice {Path(slices[k].path).name}: pixel data unreadable ({why}); left out")
+            warnings.append(f"slice {slices[k].path}: pixel data unreadable ({why[:300]}); left out")
         good = [k for k in range(nk) if k not in bad]
         if not good:
-            raise LoadError(f"no slice of series {info.stack_id} could be decoded ({failures[0][1]})")
+            k0, why0 = failures[0]
+            raise LoadError(f"no slice of series {info.stack_id} could be decoded ({slices[k0].path}: {why0[:300]})")
         replanned = SeriesInfo(**{**info.__dict__, "slices": [slices[k] for k in good], "warnings": [],
                                   "duplicates": [], "errors": []})
         _plan_geometry(replanned)
