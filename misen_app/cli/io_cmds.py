@@ -1,4 +1,5 @@
-"""CLI commands of the io area: ``misen info``, ``misen sample``, ``misen studies`` and ``misen bench load``."""
+"""CLI commands of the io area: ``misen info``, ``misen sample``, ``misen studies``, ``misen bench load`` and
+``misen bench fuzz-dicom``."""
 
 from __future__ import annotations
 
@@ -34,6 +35,49 @@ def register(sub, bench) -> None:
     b.add_argument("--workdir", default=None, help="folder for the temporary series (default: system temp)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_load)
+
+    b = bench.add_parser("fuzz-dicom", help="mutated DICOM files through scan + load: crashes (must be 0), "
+                                            "rejections naming the file, HU against pydicom, slowest rejection")
+    b.add_argument("--n", type=int, default=10000, help="number of mutated files (default 10000)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--classes", default=None, help="comma-separated mutation classes (default: all)")
+    b.add_argument("--workdir", default=None, help="folder for the temporary files (default: system temp)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_fuzz_dicom)
+
+
+def cmd_bench_fuzz_dicom(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.pipelines.dicom_fuzz import MUTATIONS, run_fuzz
+
+    classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
+    unknown = [c for c in classes or [] if c not in MUTATIONS]
+    if unknown:
+        raise ValueError(f"unknown mutation class(es) {unknown}; known: {', '.join(MUTATIONS)}")
+    if args.n < 1:
+        raise ValueError("--n must be at least 1")
+    res = run_fuzz(n=args.n, seed=args.seed, workdir=args.workdir, classes=classes)
+    d = res.to_dict()
+
+    def text() -> str:
+        lines = [f"fuzz-dicom: {d['files_tried']} mutated files in {d['seconds']:.1f} s "
+                 f"({1000 * d['seconds'] / max(1, d['files_tried']):.1f} ms each): {d['loaded']} loaded, "
+                 f"{d['rejected']} rejected with the file named",
+                 f"  crashes (tracebacks): {d['crashes']}   unnamed rejections: {d['unnamed_rejections']}   "
+                 f"HU mismatches against pydicom: {d['mismatches_with_pydicom']}",
+                 f"  slowest rejection {d['slowest_rejection_s'] * 1000:.1f} ms "
+                 f"({d['slowest_rejection'].get('seed', '')} {d['slowest_rejection'].get('mutations', '')}: "
+                 f"{d['slowest_rejection'].get('detail', '')[:120]})",
+                 f"  slowest file {d['slowest_file_s'] * 1000:.1f} ms; peak memory of the process {d['peak_rss_mb']:.0f} MB",
+                 "  class           tried  loaded rejected failures"]
+        for name, b in sorted(d["by_class"].items()):
+            lines.append(f"  {name:14s} {b['tried']:6d} {b['loaded']:7d} {b['rejected']:8d} {b['failures']:8d}")
+        for ex in d["crash_examples"] + d["unnamed_examples"] + d["mismatch_examples"]:
+            lines.append(f"  FAILURE #{ex['index']} {ex['seed']} {ex['mutations']}: {ex['detail'][:300]}")
+        return "\n".join(lines)
+
+    emit(args, d, text)
+    return 0 if not (d["crashes"] or d["unnamed_rejections"] or d["mismatches_with_pydicom"]) else 1
 
 
 def _sitk_record(path: Path) -> dict:

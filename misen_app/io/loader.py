@@ -777,15 +777,16 @@ def _dicomdir_files(path: Path) -> tuple[list[str], list[SkippedFile]]:
         ds = pydicom.dcmread(str(path))
     size = path.stat().st_size
     records = _get(ds, "DirectoryRecordSequence", []) or []
-    # A cut DICOMDIR parses without error up to the cut: check the last record offset it declares.
-    last = _get(ds, "OffsetOfTheLastDirectoryRecordOfTheRootDirectoryEntity")
-    try:
-        if last is not None and int(last) >= size:
-            raise ValueError(f"truncated DICOMDIR (records declared up to byte {int(last)} of a "
-                             f"{size}-byte file)")
-    except (TypeError, ValueError) as exc:
-        if "truncated" in str(exc):
-            raise
+    # A cut DICOMDIR parses without error up to the cut: every record offset it declares (PS3.10 8.5:
+    # next record, lower-level entity, last root record) must lie inside the file.
+    offsets = [_get(ds, "OffsetOfTheFirstDirectoryRecordOfTheRootDirectoryEntity"),
+               _get(ds, "OffsetOfTheLastDirectoryRecordOfTheRootDirectoryEntity")]
+    for rec in records:
+        offsets += [_get(rec, "OffsetOfTheNextDirectoryRecord"),
+                    _get(rec, "OffsetOfReferencedLowerLevelDirectoryEntity")]
+    beyond = [int(o) for o in offsets if isinstance(o, int) and int(o) >= size]
+    if beyond:
+        raise ValueError(f"truncated DICOMDIR (records declared up to byte {max(beyond)} of a {size}-byte file)")
     root = path.parent.resolve()
     files: list[str] = []
     missing: list[SkippedFile] = []
@@ -1523,7 +1524,51 @@ def _decode_file(path: str) -> np.ndarray:
         from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian
 
         ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian if ds.original_encoding[0] else ExplicitVRLittleEndian
-    return ds.pixel_array
+    ts = ds.file_meta.TransferSyntaxUID
+    if not ts.is_compressed:
+        return ds.pixel_array
+    # Compressed: pydicom's plugins in turn, GDCM last and only in a child process. GDCM aborts the whole
+    # process (an uncaught C++ exception) on some corrupt JPEG 2000 fragments; the other plugins raise.
+    from pydicom.pixels import get_decoder
+
+    plugins = [name for name in get_decoder(ts).available_plugins]
+    errors = []
+    for name in plugins:
+        if name == "gdcm":
+            continue
+        try:
+            ds.pixel_array_options(decoding_plugin=name)
+            return ds.pixel_array
+        except Exception as exc:  # noqa: BLE001 - try the next plugin
+            lines = [ln.strip(" :") for ln in str(exc).splitlines() if ln.strip(" :")]
+            errors.append(f"{name}: {lines[-1][:120] if lines else type(exc).__name__}")
+    if "gdcm" in plugins:
+        try:
+            return _decode_in_child(path)
+        except Exception as exc:  # noqa: BLE001
+            errors.append(f"gdcm: {exc}")
+    raise ValueError(f"cannot decode {ts.name} pixel data ({'; '.join(errors) or 'no decoder available'})")
+
+
+def _decode_in_child(path: str, timeout_s: float = 120.0) -> np.ndarray:
+    """``pixel_array`` with pydicom's GDCM plugin in a separate Python process (see :func:`_decode_file`)."""
+    import subprocess
+    import tempfile
+
+    code = ("import sys, numpy, pydicom\n"
+            "ds = pydicom.dcmread(sys.argv[1])\n"
+            "ds.pixel_array_options(decoding_plugin='gdcm')\n"
+            "numpy.save(sys.argv[2], ds.pixel_array)\n")
+    with tempfile.TemporaryDirectory(prefix="misen-decode-") as tmp:
+        out = os.path.join(tmp, "a.npy")
+        try:
+            r = subprocess.run([sys.executable, "-c", code, path, out], capture_output=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise ValueError(f"decoder did not finish in {timeout_s:g} s") from None
+        if r.returncode != 0 or not os.path.exists(out):
+            last = (r.stderr.decode("utf-8", "replace").strip().splitlines() or [""])[-1][:200]
+            raise ValueError(f"decoder failed (exit status {r.returncode}{': ' + last if last else ''})")
+        return np.load(out, allow_pickle=False)
 
 
 def _read_stack(slices: list[SliceInfo], out: np.ndarray, progress: ProgressFn | None,

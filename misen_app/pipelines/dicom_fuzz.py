@@ -3,7 +3,7 @@ or rejected with the file named, never a traceback, a hang or an unbounded alloc
 
 Seeds (:func:`write_seeds`): small valid CT slices written with pydicom in the encodings the loader
 meets (explicit and implicit VR little endian; 16-bit signed and unsigned, 12 of 16 bits stored, 8-bit,
-32-bit; RLE Lossless; an Enhanced CT multi-frame file with functional groups).
+32-bit; RLE Lossless; JPEG 2000 Lossless; an Enhanced CT multi-frame file with functional groups).
 
 Mutation classes (:data:`MUTATIONS`, one or two per mutant, chosen by a seeded generator):
 
@@ -120,6 +120,11 @@ def write_seeds(outdir) -> list[Path]:
     ds = _dataset(16, 16, (0, 0, 8))
     ds.compress(RLELossless, np.frombuffer(ds.PixelData, "<i2").reshape(16, 16))
     seeds.append(_save(ds, outdir / "rle.dcm"))
+    ds = _dataset(32, 32, (0, 0, 10))
+    from pydicom.uid import JPEG2000Lossless
+
+    ds.compress(JPEG2000Lossless, np.frombuffer(ds.PixelData, "<i2").reshape(32, 32))
+    seeds.append(_save(ds, outdir / "j2k.dcm"))
     # Enhanced CT: 3 frames with per-frame positions and rescale.
     ds = _dataset(8, 8, (0, 0, 0), sop_class=ENHANCED_CT_STORAGE)
     for k in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "RescaleSlope",
