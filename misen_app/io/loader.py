@@ -32,6 +32,53 @@ Measured on the real GE series in ``tests/io/test_ge_gantry_tilt.py`` (18.5 deg,
 the original slices are reproduced with a median error of 0.5 HU (3 HU on points inside the head),
 against a median of 61 HU and a mean of ~360 HU in the head for a shear-ignoring stack.
 
+Bad input (issues 14 and 15): never a traceback, a hang or a plausible wrong volume. What the loader does
+for each kind of damage (``misen bench fuzz-dicom`` and ``tests/io/test_dicom_fuzz.py`` mutate valid
+files in these classes; ``tests/io/test_bad_input.py`` has one test per reported case):
+
+- *Not a regular file* (FIFO, a link to /dev/zero or /dev/urandom, a socket), an empty file or one over
+  ``MAX_FILE_BYTES``: listed in ``skipped_files`` by ``os.stat`` before it is opened.
+- *Truncation* anywhere: a cut preamble or meta is "not a DICOM file" / "corrupt DICOM file"; a cut
+  header element is pydicom's error; cut pixel data is "truncated pixel data (n of m bytes)". A file
+  without preamble is parsed with pydicom's ``force`` only if it starts like an ACR-NEMA data set
+  (so a 2 GiB sparse file of zeros is refused after reading 132 bytes).
+- *Wrong VRs*: the fast header reader hands any wanted attribute with a non-standard VR (Rows as DS)
+  to pydicom, which reads it by its VR; values that are then not numbers are refused by name.
+- *Absurd sizes*: Rows/Columns 0 are skipped; more than ``MAX_SLICE_PIXELS`` (16384^2), NumberOfFrames
+  beyond ``MAX_FRAMES`` or non-integer, or frames x pixels over ``MAX_FILE_PIXEL_BYTES`` are refused from
+  the header before any allocation (65535x65535x1000 takes a millisecond); BitsAllocated other than
+  8/16/32, BitsStored > BitsAllocated are refused. The output grid is capped (``MAX_OUTPUT_VOXELS``,
+  at most 8 x the slices + 64 when resampling) and ``load_series`` checks the memory it needs
+  against MemAvailable before allocating.
+- *Missing tags*: no IPP/IOP: skipped as "not a slice of a 3D stack"; a missing pixel-module attribute
+  (SamplesPerPixel, BitsAllocated, BitsStored, PixelRepresentation, PhotometricInterpretation) refuses
+  the file (pydicom refuses it too; a default of unsigned would give 0..65535 HU); no PixelSpacing:
+  1 mm assumed with a warning; RescaleSlope without RescaleIntercept (or the reverse) refuses the file;
+  a slice without rescale in a series whose other slices have one is excluded by name.
+- *Pixel data shorter or longer than declared* (native syntaxes): refused ("pixel data is n bytes,
+  the header declares m"), one pad byte allowed; encapsulated data under a native syntax and a pixel
+  element whose VR is not OB/OW are refused. Compressed data whose first fragment is not a codestream
+  of its syntax is refused at the scan; one that fails to decode is left out at load with a warning
+  naming the file (GDCM, which aborts the process on some corrupt JPEG 2000, runs only in a child
+  process and only for syntaxes no other decoder handles).
+- *Huge element lengths*: pydicom defers values over 64 KiB instead of reading them; lengths past the
+  end of the file are "corrupt DICOM file"; the fast reader never reads past 8 MiB of header.
+- *Deep sequences*: the fast reader gives up past 8 levels; pydicom's RecursionError becomes
+  "sequences nested too deep" for that file.
+- *NaN/inf/absurd decimals*: IPP/IOP/PixelSpacing that are not finite numbers of the right count, or
+  beyond 100 m (``MAX_COORD_MM``: 1e308, 1 km), PixelSpacing below 1 micrometre, RescaleSlope NaN/inf/0
+  or beyond 1e4, RescaleIntercept NaN/inf or beyond 1e6: the file is refused, by name.
+- *Repeated elements*: a wanted attribute present twice (two ImagePositionPatient) refuses the file.
+- *Inconsistent positions within a series* (:func:`_partition_stack`): slices off the robust stack line
+  (RANSAC over slice pairs, tolerance half a pixel) or detached from the stack by more than
+  ``GAP_FACTOR`` regular steps and ``GAP_MIN_MM`` are excluded and named (e.g. one slice moved 500 mm
+  along its normal or 100 mm sideways); a second copy of the series (the same InstanceNumbers at
+  overlapping positions) or a second parallel line of 3+ slices becomes its own stack (``uid#2``).
+  The remaining slices load exactly as if the excluded files were absent.
+
+Every accepted file decodes to the HU pydicom's ``pixel_array`` with rescale gives
+(``tests/io/test_decode_corpus.py``; the fuzz run checks every loaded single-frame mutant too).
+
 Why hand-written: SimpleITK/GDCM's series reader assumes a regular stack (the first slice's orientation
 and one average spacing along its normal: a tilted series comes out sheared, a series with gaps or a
 change of spacing distorted; it only warns),
@@ -389,6 +436,9 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
             head = fp.read(12)
         else:
             ds, pos, head = _pydicom_header(fp)
+            fp.seek(128)
+            if fp.read(4) == b"DICM" and not getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None):
+                return ds, _PixelElement(True, None, None, "file meta without a TransferSyntaxUID (corrupt header)")
         ts = _transfer_syntax(ds)
         # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
         has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
@@ -1527,8 +1577,9 @@ def _decode_file(path: str) -> np.ndarray:
     ts = ds.file_meta.TransferSyntaxUID
     if not ts.is_compressed:
         return ds.pixel_array
-    # Compressed: pydicom's plugins in turn, GDCM last and only in a child process. GDCM aborts the whole
-    # process (an uncaught C++ exception) on some corrupt JPEG 2000 fragments; the other plugins raise.
+    # Compressed: pydicom's plugins in turn except GDCM, which aborts the whole process (an uncaught C++
+    # exception) on some corrupt JPEG 2000 fragments; the others raise. GDCM runs only when it is the
+    # only decoder for the syntax, and then in a child process.
     from pydicom.pixels import get_decoder
 
     plugins = [name for name in get_decoder(ts).available_plugins]
@@ -1542,7 +1593,7 @@ def _decode_file(path: str) -> np.ndarray:
         except Exception as exc:  # noqa: BLE001 - try the next plugin
             lines = [ln.strip(" :") for ln in str(exc).splitlines() if ln.strip(" :")]
             errors.append(f"{name}: {lines[-1][:120] if lines else type(exc).__name__}")
-    if "gdcm" in plugins:
+    if plugins == ["gdcm"]:  # the only decoder for this syntax; else the others' verdict stands
         try:
             return _decode_in_child(path)
         except Exception as exc:  # noqa: BLE001

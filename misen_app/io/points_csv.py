@@ -6,8 +6,9 @@ Rules (each violation raises :class:`PointFileError`, a ValueError naming the fi
 - Only a regular file up to 10 MB is read (UTF-8, an optional BOM). ``#`` starts a comment (whole or
   end of line); blank lines are skipped.
 - The column separator is detected, never guessed from one line: ``csv.Sniffer`` proposes one, and a
-  separator is used only if it gives every row the same number of fields (at least 3) and numbers in
-  the coordinate columns of every data row. Candidates are the sniffed one, then ``,`` ``;`` tab.
+  separator is used only if it gives every row the columns the file needs (id,x,y,z, or the header's)
+  and numbers in the coordinate columns of every data row; two separators that both read the file
+  but give different points are refused as ambiguous. Candidates are the sniffed one, then ``,`` ``;`` tab.
   With ``;`` or tab as separator, decimal commas (``71,5``) are read as decimal points (the
   spreadsheet export of comma-decimal locales); with ``,`` they cannot occur. A file no candidate reads
   consistently (``71,186;179,116``: is that x=71.186 or x=71?) is refused, not read half-way.
@@ -97,12 +98,9 @@ def _rows(lines: list[tuple[int, str]], sep: str) -> list[tuple[int, list[str]]]
 
 def _try(name: str, rows: list[tuple[int, list[str]]], sep: str) -> tuple[dict[str, np.ndarray] | None, str]:
     """Points if ``sep`` reads every row consistently, else (None, why)."""
-    widths = {len(f) for _, f in rows}
-    if len(widths) != 1:
-        return None, f"rows have {sorted(widths)} fields with separator {sep!r}"
-    width = widths.pop()
+    width = min(len(f) for _, f in rows)
     if width < 3:
-        return None, f"{width} field(s) per row with separator {sep!r}"
+        return None, f"{width} field(s) in a row with separator {sep!r}"
     header = _header_columns(rows[0][1])
     data = rows[1:] if header is not None else rows
     if header is None:
@@ -110,6 +108,10 @@ def _try(name: str, rows: list[tuple[int, list[str]]], sep: str) -> tuple[dict[s
             return None, f"no header naming x, y, z and only {width} columns (expected id,x,y,z)"
         header = (0, 1, 2, 3)
     iid, ix, iy, iz = header
+    need = max(i for i in header if i is not None) + 1
+    short = next(((ln, f) for ln, f in data if len(f) < need), None)
+    if short is not None:
+        return None, f"{name}:{short[0]}: {len(short[1])} field(s) with separator {sep!r}, {need} needed"
     out: dict[str, np.ndarray] = {}
     for n, (lineno, fields) in enumerate(data, start=1):
         vals = [_number(fields[i], sep) for i in (ix, iy, iz)]
