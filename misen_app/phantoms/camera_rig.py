@@ -31,6 +31,8 @@ import numpy as np
 from misen_app.core.photogrammetry.camera_model import CameraModel
 
 DEFAULT_SIZE = (1280, 720)
+_SCENES: dict = {}
+_SCENES_LOCK = threading.Lock()
 HEAD_TARGET = np.array([0.0, -20.0, 15.0])       # the point the arc looks at (world mm)
 
 
@@ -102,6 +104,7 @@ class SimulatedRig:
     noise_grey: float = 2.0                       # sensor noise (grey levels, SD)
     ct_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
     head_seed: int = 0
+    mesh_mm: float = 1.0                          # skin mesh resolution of the rendered head
     _grids: dict = field(default_factory=dict, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _scene: object = field(default=None, repr=False)
@@ -256,7 +259,11 @@ class SimulatedRig:
     def _head(self):
         with self._lock:
             if self._scene is None:
-                self._scene = HeadScene(self.head_seed)
+                with _SCENES_LOCK:       # one scene (mesh, off-screen plotter) per head seed and process
+                    key = (self.head_seed, float(self.mesh_mm))
+                    if key not in _SCENES:
+                        _SCENES[key] = HeadScene(self.head_seed, self.mesh_mm)
+                    self._scene = _SCENES[key]
             return self._scene
 
     def landmarks_ct(self) -> dict[str, np.ndarray]:
@@ -464,9 +471,10 @@ class HeadScene:
         mesh = self.mesh()
         W, H = size
         with self._lock:
-            if self._plotter is None or tuple(self._plotter.window_size) != (W, H):
-                if self._plotter is not None:
-                    self._plotter.close()
+            if self._plotter is not None and tuple(self._plotter.window_size) != (W, H):
+                # resized, never closed and rebuilt: closing a render window from another thread crashes
+                self._plotter.window_size = [W, H]
+            if self._plotter is None:
                 p = pv.Plotter(off_screen=True, window_size=(W, H), lighting="none")
                 p.set_background((0.16, 0.18, 0.2))
                 self._actor = p.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True,

@@ -22,6 +22,7 @@ class PaneOverlay:
     """What to draw on one pane (pixel coordinates of the full-resolution image)."""
 
     detections: list[np.ndarray] = field(default_factory=list)      # polygons / point sets (n, 2)
+    corners: np.ndarray | None = None                               # detected board corners (n, 2)
     picks: dict[str, tuple[float, float]] = field(default_factory=dict)
     epipolar: dict[str, np.ndarray] = field(default_factory=dict)   # name -> curve (m, 2)
     reprojections: dict[str, tuple[float, float]] = field(default_factory=dict)
@@ -52,6 +53,9 @@ def draw_overlay(image: np.ndarray, ov: PaneOverlay, scale: float = 1.0) -> np.n
         else:
             for p in poly:
                 cv2.circle(image, pt(p), 3 << sh, DETECT, th, cv2.LINE_AA, sh)
+    if ov.corners is not None and len(ov.corners):
+        for p in np.asarray(ov.corners, float):
+            cv2.circle(image, pt(p), 3 << sh, DETECT, 1, cv2.LINE_AA, sh)
     for name, curve in ov.epipolar.items():
         curve = np.asarray(curve, float)
         if len(curve) >= 2:

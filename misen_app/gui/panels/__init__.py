@@ -7,4 +7,5 @@ PANEL_MODULES = [
     "misen_app.gui.panels.registration_panel",
     "misen_app.gui.panels.tre_overlay_panel",
     "misen_app.gui.panels.planning_panel",
+    "misen_app.gui.panels.camera_panel",
 ]
