@@ -275,6 +275,11 @@ class MainWindow(QtWidgets.QMainWindow):
         font = QtGui.QFontDatabase.systemFont(QtGui.QFontDatabase.SystemFont.FixedFont)
         self.readout.setFont(font)
         self.progress_label = QtWidgets.QLabel("")
+        self.progress_label.setFixedWidth(330)  # text changes do not re-layout the window
+        self._progress_timer = QtCore.QTimer(self)
+        self._progress_timer.setSingleShot(True)
+        self._progress_timer.setInterval(250)
+        self._progress_timer.timeout.connect(self._apply_progress)
         self.progress_bar = QtWidgets.QProgressBar()
         self.progress_bar.setRange(0, 1000)
         self.progress_bar.setFixedWidth(220)
@@ -475,14 +480,31 @@ class MainWindow(QtWidgets.QMainWindow):
             self.job_finished.emit(job)
 
     def _show_progress(self, job: Job) -> None:
+        """Show ``job``'s progress, at most ~4 times a second: ``QProgressBar.setValue`` repaints at once
+        (synchronously), and with the OpenGL 3D view in the window a repaint can cost tens of ms on a
+        software renderer; 20 progress reports a second would then keep the GUI thread busy."""
         if not job.running:
             return
+        self._progress_job = job
+        if not self.progress_bar.isVisible():
+            self._apply_progress()
+        elif not self._progress_timer.isActive():
+            self._progress_timer.start()
+
+    def _apply_progress(self) -> None:
+        job = getattr(self, "_progress_job", None)
+        if job is None or not job.running:
+            return
         self._set_progress_visible(True)
-        self.progress_bar.setValue(int(1000 * job.fraction))
-        self.progress_bar.setFormat(f"{100 * job.fraction:.0f}%")
+        value = int(1000 * job.fraction)
+        if value != self.progress_bar.value():
+            self.progress_bar.setValue(value)
+            self.progress_bar.setFormat(f"{100 * job.fraction:.0f}%")
         n = sum(1 for j in self.jobs if j.running)
         more = f" (+{n - 1})" if n > 1 else ""
-        self.progress_label.setText(f"{job.title}{more}: {job.message}"[:80])
+        text = f"{job.title}{more}: {job.message}"[:80]
+        if text != self.progress_label.text():
+            self.progress_label.setText(text)
 
     def _set_progress_visible(self, visible: bool) -> None:
         self.progress_bar.setVisible(visible)

@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 
 
 SHARE_MIN_BYTES = 1 << 20
+#: Niceness added to the child process (POSIX): background work yields the CPU to the interface.
+CHILD_NICE = 5
 
 
 class _Shared:
@@ -198,6 +200,10 @@ class _ChildProgress:
 
 
 def _child(q, fn, args, kwargs, pass_progress) -> None:  # runs in the child process
+    try:  # below the GUI's priority: on a busy machine the interface keeps its share of the CPU
+        os.nice(CHILD_NICE)
+    except (AttributeError, OSError):
+        pass
     try:
         args = [_unshare(a) for a in args]
         kwargs = {k: _unshare(v) for k, v in kwargs.items()}

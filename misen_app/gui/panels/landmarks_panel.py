@@ -48,6 +48,8 @@ class LandmarksPanel(QtWidgets.QWidget):
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
         self.find_action = None
+        if hasattr(window, "job_finished"):  # a cancelled or discarded job calls neither callback
+            window.job_finished.connect(self._on_any_job_finished)
         try:
             self.find_action = window.add_menu_action("&Tools", "Find landmarks", self.find_landmarks)
         except Exception:  # noqa: BLE001 - a window without menus (tests)
@@ -57,6 +59,11 @@ class LandmarksPanel(QtWidgets.QWidget):
     def detach(self) -> None:
         """Stop listening to the case and the landmark set (before the panel goes away)."""
         self.case.volume_changed.disconnect(self._on_volume_changed)
+        if hasattr(self.window, "job_finished"):
+            try:
+                self.window.job_finished.disconnect(self._on_any_job_finished)
+            except (RuntimeError, TypeError):
+                pass
         if self._set is not None:
             self._set.changed.disconnect(self._on_set_changed)
 
@@ -136,22 +143,17 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.job = self.window.run_job("Find landmarks", fn, lambda r: self._on_result(r, ident), failed,
                                        bind_volume=True)
         self._set_running(True)
-        # a cancelled or discarded job calls neither callback: re-enable the button when the job ends
-        QtCore.QTimer.singleShot(200, self._poll_job)
         return self.job
+
+    def _on_any_job_finished(self, job) -> None:
+        if job is self.job:
+            self._set_running(False)
 
     def _set_running(self, running: bool) -> None:
         ok = not running and self.case.volume is not None
         self.btn_find.setEnabled(ok)
         if self.find_action is not None:
             self.find_action.setEnabled(ok)
-
-    def _poll_job(self) -> None:
-        job = self.job
-        if job is not None and getattr(job, "running", False):
-            QtCore.QTimer.singleShot(200, self._poll_job)
-            return
-        self._set_running(False)
 
     def set_result(self, result, volume_identity=None) -> None:
         """Show a ``LandmarkResult`` (also used by tests and scripts) found on the volume with
@@ -284,6 +286,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.result = None
         for name in (LAYER_POINTS, LAYER_CURVATURE, LAYER_CANDIDATES):
             self.case.remove_layer(name)
+        self._set_running(self.job is not None and self.job.running)
         self.refresh()
 
     def _update_points_layer(self) -> None:
