@@ -28,6 +28,27 @@ def cache_dir() -> Path:
     return path
 
 
+def clear_cache() -> dict:
+    """Delete the re-creatable data in :func:`cache_dir` (demo phantoms, thumbnails, ...). Plans,
+    autosaves, settings, the study index, received images and the audit log are elsewhere and kept.
+    Returns ``{"files": n, "bytes": b}``."""
+    import shutil
+
+    path = data_dir() / "cache"
+    files = size = 0
+    if path.is_dir():
+        for p in path.rglob("*"):
+            try:
+                if p.is_file() and not p.is_symlink():
+                    files += 1
+                    size += p.stat().st_size
+            except OSError:
+                pass
+        shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True, exist_ok=True)
+    return {"files": files, "bytes": size, "path": str(path)}
+
+
 def resources_dir() -> Path:
     """Files shipped with the app (published tables, icons). In a source tree: ``<repo>/resources``;
     installed: ``misen_app/_resources`` if present."""

@@ -23,6 +23,8 @@ COMMAND_MODULES = (
     "misen_app.cli.camera_cmds",
     "misen_app.cli.batch_cmds",
     "misen_app.cli.plugin_cmds",
+    "misen_app.cli.records_cmds",
+    "misen_app.cli.dicom_cmds",
 )
 
 

@@ -105,6 +105,20 @@ def fail(args: Any, exc: BaseException, code: int = 1) -> int:
     return code
 
 
+def finite_float(text: str) -> float:
+    """argparse ``type=`` for a number option that must be finite (``nan``/``inf`` would silently switch
+    checks off)."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
 def parse_point(text: str) -> np.ndarray:
     """``"x,y,z"`` -> array(3). Raises ValueError naming the bad text."""
     parts = [p for p in text.replace(" ", "").split(",") if p != ""]

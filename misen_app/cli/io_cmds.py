@@ -184,7 +184,7 @@ def cmd_studies(args) -> int:
         return "\n".join(f"{r['study_date'] or '-':8} {r['modality'] or '?':3} {r['n_slices']:4d} sl  "
                          f"{r['description']!s:30.30} {r['source_path']}" for r in rows)
 
-    emit(args, {"series": rows}, text)
+    emit(args, {"series": rows, "receiving": index.list_receiving()}, text)
     return 0
 
 

@@ -429,18 +429,21 @@ def register(sub, bench) -> None:
         p.add_argument("--name", required=True, help="trajectory name")
         p.add_argument("--entry", required=True, help="entry point x,y,z (LPS mm); write --entry=x,y,z")
         p.add_argument("--target", required=True, help="target point x,y,z (LPS mm)")
-        p.add_argument("--diameter", type=float, default=3.0, help="instrument diameter mm (default 3)")
+        p.add_argument("--diameter", type=finite_float, default=3.0, help="instrument diameter mm (default 3)")
         p.add_argument("--json", action="store_true")
+
+    from misen_app.cli._output import finite_float
 
     def critical_opts(p):
         g = p.add_mutually_exclusive_group()
-        g.add_argument("--critical-threshold", type=float, metavar="HU",
+        g.add_argument("--critical-threshold", type=finite_float, metavar="HU",
                        help="critical = intracranial voxels >= HU (e.g. 150 for contrast-filled vessels)")
         g.add_argument("--critical-labels", metavar="FILE", help="label volume (NIfTI/NRRD/MHA) on the CT grid")
-        p.add_argument("--critical-max", type=float, default=None, metavar="HU", help="upper HU for --critical-threshold")
+        p.add_argument("--critical-max", type=finite_float, default=None, metavar="HU",
+                       help="upper HU for --critical-threshold")
         p.add_argument("--critical-label-values", default=None,
                        help="comma-separated label values or names to treat as critical (default: vessel-like names)")
-        p.add_argument("--margin", type=float, default=3.0, help="safety margin mm (default 3)")
+        p.add_argument("--margin", type=finite_float, default=3.0, help="safety margin mm (default 3)")
 
     p = ps.add_parser("new", help="create a plan with one trajectory")
     p.add_argument("--volume", required=True, help="the CT (DICOM folder/file, NIfTI, ...)")

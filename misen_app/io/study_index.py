@@ -50,6 +50,15 @@ CREATE TABLE IF NOT EXISTS series (
     thumbnail_png BLOB
 );
 CREATE INDEX IF NOT EXISTS series_study ON series (study_instance_uid);
+CREATE TABLE IF NOT EXISTS receiving (
+    series_instance_uid TEXT PRIMARY KEY,
+    study_instance_uid TEXT,
+    n_instances INTEGER,
+    folder TEXT,
+    calling_aet TEXT,
+    first_at TEXT,
+    last_at TEXT
+);
 """
 
 _COLUMNS = ("stack_id", "series_instance_uid", "study_instance_uid", "patient_name", "patient_id", "study_date",
@@ -139,6 +148,28 @@ class StudyIndex:
                             f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
         log.info("study index: %d series added", len(rows))
         return [r[0] for r in rows]
+
+    # --- series arriving over the network (misen_app.io.dicom_net.scp) -----------------------
+    def mark_receiving(self, series_uid: str, study_uid: str, n_instances: int, folder, calling_aet: str = "") -> None:
+        """Record that ``series_uid`` is arriving (not openable yet: it is not in ``series`` until complete)."""
+        now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        with self._connect() as con:
+            con.execute("INSERT INTO receiving VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT(series_instance_uid) DO "
+                        "UPDATE SET n_instances = excluded.n_instances, last_at = excluded.last_at",
+                        (series_uid, study_uid, int(n_instances), str(folder), calling_aet, now, now))
+
+    def finish_receiving(self, series_uid: str, scan_result=None, thumbnails: bool = True) -> list[str]:
+        """File a received series: add ``scan_result``'s stacks and drop the ``receiving`` row (one step
+        for the browser: the series appears complete or not at all). Returns the stack ids added."""
+        added = self.add_scan(scan_result, thumbnails=thumbnails) if scan_result is not None else []
+        with self._connect() as con:
+            con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
+        return added
+
+    def list_receiving(self) -> list[dict[str, Any]]:
+        """Series still arriving (``series_instance_uid``, ``n_instances``, ``folder``, ``last_at``, ...)."""
+        with self._connect() as con:
+            return [dict(r) for r in con.execute("SELECT * FROM receiving ORDER BY first_at").fetchall()]
 
     def _copy_series(self, info):
         import dataclasses

@@ -17,9 +17,19 @@ Schema ``{"schema": "misen-plan", "version": 1, ...}``:
 - ``coronal_suture_lps``: points the user marked along the coronal suture (motor-strip check).
 - ``author`` (login name), ``created``/``modified`` (ISO 8601 UTC), ``notes``, ``saved_path``.
 
-Saving is atomic: the JSON goes to a temporary file in the destination folder, is flushed and fsync'ed,
-replaces the destination with ``os.replace`` (atomic on POSIX and Windows), then the folder is fsync'ed
-(POSIX) so the rename survives a power cut. Autosaves go to ``paths.data_dir()/autosave/`` (one file per
+Reading validates the whole document against the JSON Schema of
+:mod:`misen_app.core.planning.plan_schema` before building anything: a corrupted, truncated or
+schema-invalid plan (including one whose ``volume`` lacks the UIDs or the SHA-256, a boolean ``version``,
+NaN/Infinity) raises :class:`PlanFileError` naming the file, the field and the problem; it is never
+half-loaded and no Python internals reach the message. A volume without DICOM UIDs (NIfTI, NRRD) gets
+content-derived ones (``sha256:<first 40 hex digits>``, ``uid_source: "content"``).
+
+Saving is atomic (:func:`misen_app.io.atomic.atomic_write_bytes`): the JSON goes to a temporary file in
+the destination folder, is flushed and fsync'ed, takes the destination's file mode, replaces the
+destination with ``os.replace`` (atomic on POSIX and Windows), then the folder is fsync'ed (POSIX) so the
+rename survives a power cut. Temporary files of interrupted saves are removed on the next save or read.
+A document that would not validate is never written. Each save is recorded in the audit log
+(:mod:`misen_app.model.audit`). Autosaves go to ``paths.data_dir()/autosave/`` (one file per
 plan id); :func:`find_recovery` offers an autosave that is newer than the saved file after a crash.
 """
 
@@ -27,9 +37,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import getpass
+import hashlib
 import json
-import os
-import tempfile
+import logging
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +50,11 @@ import numpy as np
 from misen_app.core.planning.patient_space import PlanRegistration, registration_from_mapping
 from misen_app.core.planning.trajectory import Trajectory, TrajectoryError
 
+log = logging.getLogger(__name__)
+
 SCHEMA = "misen-plan"
+#: Plans are small; a bigger file is refused before it is parsed.
+MAX_PLAN_BYTES = 64 * 1024 * 1024
 VERSION = 1
 
 
@@ -77,8 +91,13 @@ def volume_identity(volume) -> dict[str, Any]:
     ident: dict[str, Any] = {}
     for key, names in _UID_KEYS.items():
         ident[key] = next((str(md[n]) for n in names if md.get(n)), None)
-    ident.update(shape=list(volume.shape), spacing_mm=[float(v) for v in volume.spacing],
-                 voxel_to_lps=np.asarray(volume.voxel_to_lps).tolist(), sha256=volume.content_sha256())
+    sha = volume.content_sha256()
+    if not ident["study_uid"] or not ident["series_uid"]:  # NIfTI/NRRD: identity from the content
+        ident["study_uid"] = ident["study_uid"] or f"sha256:{sha[:40]}"
+        ident["series_uid"] = ident["series_uid"] or f"sha256:{sha[:40]}"
+        ident["uid_source"] = "content"
+    ident.update(shape=[int(v) for v in volume.shape], spacing_mm=[float(v) for v in volume.spacing],
+                 voxel_to_lps=np.asarray(volume.voxel_to_lps, dtype=float).tolist(), sha256=sha)
     return ident
 
 
@@ -209,13 +228,19 @@ class Plan:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Plan":
+        from misen_app.core.planning.plan_schema import plan_problems
+
         if not isinstance(d, dict) or d.get("schema") != SCHEMA:
-            raise PlanFileError(f"not a MISEN plan (schema {d.get('schema') if isinstance(d, dict) else None!r})")
+            found = d.get("schema") if isinstance(d, dict) else None
+            raise PlanFileError(f"not a MISEN plan (schema {str(found)[:60]!r})")
         version = d.get("version")
-        if not isinstance(version, int) or version < 1:
-            raise PlanFileError(f"plan version {version!r} is invalid")
+        if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+            raise PlanFileError(f"plan version {str(version)[:30]!r} is invalid (must be a whole number >= 1)")
         if version > VERSION:
             raise PlanFileError(f"plan version {version} is newer than this program supports ({VERSION})")
+        problems = plan_problems(d)
+        if problems:
+            raise PlanFileError("plan file is invalid: " + "; ".join(problems))
         try:
             trajs = [Trajectory.from_dict(t) for t in d.get("trajectories", [])]
             lms = [PlanLandmark(str(lm["name"]), np.asarray(lm["position_lps"], float), str(lm.get("status", "auto")),
@@ -226,8 +251,11 @@ class Plan:
             reg_info = dict(d.get("registration_info") or {})
             reg = registration_from_mapping(d["registration"]) if d.get("registration") else None
             suture = [np.asarray(p, float).reshape(3) for p in d.get("coronal_suture_lps", [])]
-        except (KeyError, TypeError, ValueError) as exc:
+        except (TrajectoryError, ValueError) as exc:  # our own errors carry readable messages
             raise PlanFileError(f"plan file is malformed: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - never half-load, never show Python internals
+            log.debug("plan parse failed", exc_info=True)
+            raise PlanFileError(f"plan file is malformed ({type(exc).__name__} while reading it)") from None
         names = [t.name for t in trajs]
         if len(set(names)) != len(names):
             raise PlanFileError("plan file has duplicate trajectory names")
@@ -251,57 +279,85 @@ def check_volume_matches(plan: Plan, volume) -> None:
 # --- files ---------------------------------------------------------------------------------------
 
 def atomic_write_text(path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same folder, fsync, os.replace, fsync dir)."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    """Write ``text`` to ``path`` atomically (see :mod:`misen_app.io.atomic`)."""
+    from misen_app.io.atomic import atomic_write_text as _write
+
+    return _write(path, text)
+
+
+def _checked_json(plan: Plan) -> str:
+    """The plan as JSON, refused (:class:`PlanFileError`) if it would not load again."""
+    from misen_app.core.planning.plan_schema import plan_problems
+
+    d = plan.to_dict()
+    problems = plan_problems(d)
+    if problems:
+        raise PlanFileError("the plan cannot be saved: " + "; ".join(problems))
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    if os.name == "posix":
-        dfd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    return path
+        return json.dumps(d, indent=2, allow_nan=False)
+    except ValueError:
+        raise PlanFileError("the plan cannot be saved: it contains a non-finite number") from None
 
 
 def save_plan(plan: Plan, path) -> Path:
-    """Save atomically; sets ``plan.saved_path``. Removes this plan's autosave (it is now older)."""
+    """Save atomically; sets ``plan.saved_path``. Removes this plan's autosave (it is now older).
+    Records a ``plan_saved`` event in the audit log."""
     path = Path(path).expanduser().resolve()
+    previous = plan.saved_path
     plan.saved_path = str(path)
     plan.touch()
-    atomic_write_text(path, plan.to_json())
+    try:
+        text = _checked_json(plan)
+    except PlanFileError:
+        plan.saved_path = previous
+        raise
+    atomic_write_text(path, text)
     try:
         autosave_path(plan).unlink()
     except OSError:
         pass
+    from misen_app.model import audit
+
+    audit.record("plan_saved", file=path.name, plan_id=plan.plan_id, volume_sha256=plan.volume.get("sha256"),
+                 series_uid=plan.volume.get("series_uid"), trajectories=plan.names(),
+                 content_sha256=hashlib.sha256(text.encode("utf-8")).hexdigest())
     return path
 
 
 def read_plan(path) -> Plan:
     """Read a plan file (no volume check)."""
+    from misen_app.io.atomic import clean_orphans
+
     p = Path(path)
+    clean_orphans(p)
     try:
-        text = p.read_text(encoding="utf-8")
+        if not p.is_file():
+            raise PlanFileError(f"cannot read plan {p}: " + ("it is not a regular file" if p.exists()
+                                                              else "no such file"))
+        if p.stat().st_size > MAX_PLAN_BYTES:
+            raise PlanFileError(f"plan {p.name} is {p.stat().st_size / 1e6:.0f} MB: too large for a plan file")
+        raw = p.read_bytes()
     except OSError as exc:
         raise PlanFileError(f"cannot read plan {p}: {exc.strerror or exc}") from None
+    if not raw.strip():
+        raise PlanFileError(f"plan {p.name} is empty")
+
+    def _no_constant(name):
+        raise PlanFileError(f"plan {p.name} contains {name}, which a plan may not hold")
+
     try:
-        d = json.loads(text)
+        d = json.loads(raw.decode("utf-8"), parse_constant=_no_constant)
+    except UnicodeDecodeError:
+        raise PlanFileError(f"plan {p.name} is not UTF-8 text (corrupted or not a plan)") from None
     except json.JSONDecodeError as exc:
-        raise PlanFileError(f"plan {p.name} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return Plan.from_dict(d)
+        raise PlanFileError(f"plan {p.name} is not valid JSON ({exc.msg} at line {exc.lineno}; "
+                            "truncated or corrupted?)") from None
+    except RecursionError:
+        raise PlanFileError(f"plan {p.name} is nested too deeply to be a plan") from None
+    try:
+        return Plan.from_dict(d)
+    except PlanFileError as exc:
+        raise PlanFileError(f"plan {p.name}: {exc}") from None
 
 
 def load_plan(path, volume=None) -> Plan:

@@ -1,0 +1,113 @@
+"""Audit log: hash chain over JSON lines; `misen audit verify` detects an edited, removed or truncated line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from misen_app.model import audit
+
+
+def _log(tmp_path, n=5):
+    path = tmp_path / "audit.jsonl"
+    for i in range(n):
+        assert audit.record("landmark_validated", path=path, landmark=f"lm{i}", position_lps=np.array([i, 0.5, 1.0]),
+                            volume_sha256="ab" * 32) is not None
+    return path
+
+
+def test_chain_verifies_and_carries_who_when_what(tmp_path):
+    path = _log(tmp_path)
+    res = audit.verify(path)
+    assert res.ok and res.lines == 5 and res.head_checked, res.problems
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [e["seq"] for e in lines] == [1, 2, 3, 4, 5]
+    assert lines[0]["prev_sha256"] == audit.GENESIS
+    e = lines[2]
+    assert e["who"] and e["at"] and e["event"] == "landmark_validated"
+    assert e["fields"]["volume_sha256"] == "ab" * 32 and e["fields"]["position_lps"] == [2.0, 0.5, 1.0]
+
+
+@pytest.mark.parametrize("tamper,line", [
+    (lambda ls: ls.__setitem__(2, ls[2].replace("lm2", "lmX")), 3),                       # edited content
+    (lambda ls: ls.pop(1), 2),                                                           # removed line
+    (lambda ls: ls.__setitem__(2, ls[2].replace('"seq":3', '"seq":3 ')), 3),              # whitespace edit
+    (lambda ls: ls.pop(), 4),                                                            # last line removed
+    (lambda ls: ls.__setitem__(4, ls[4].replace("lm4", "lmY")), 5),                       # last line edited
+])
+def test_verify_detects_tampering(tmp_path, tamper, line):
+    path = _log(tmp_path)
+    lines = path.read_text().splitlines()
+    tamper(lines)
+    path.write_text("\n".join(lines) + "\n")
+    res = audit.verify(path)
+    assert not res.ok
+    assert any(p["line"] == line for p in res.problems), res.problems
+
+
+def test_edit_with_recomputed_hash_still_breaks_the_chain(tmp_path):
+    path = _log(tmp_path)
+    lines = path.read_text().splitlines()
+    e = json.loads(lines[1])
+    e["fields"]["landmark"] = "forged"
+    body = {k: v for k, v in e.items() if k != "sha256"}
+    e["sha256"] = __import__("hashlib").sha256(audit._canonical(body)).hexdigest()
+    lines[1] = audit._canonical(e).decode()
+    path.write_text("\n".join(lines) + "\n")
+    res = audit.verify(path)
+    assert not res.ok and [p["line"] for p in res.problems] == [3]
+
+
+def test_cli_verify_exit_codes(tmp_path, capsys):
+    from misen_app.cli import main
+
+    path = _log(tmp_path)
+    assert main(["audit", "verify", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] and out["lines"] == 5
+    lines = path.read_text().splitlines()
+    lines[0] = lines[0].replace("lm0", "lmZ")
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["audit", "verify", str(path), "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert not out["ok"] and out["problems"][0]["line"] == 1
+
+
+def test_no_patient_fields_and_torn_tail_recovered(tmp_path):
+    path = _log(tmp_path, 2)
+    with pytest.raises(ValueError, match="patient"):
+        audit.record("x", path=path, patient_name="DOE^JOHN")
+    with open(path, "ab") as fh:
+        fh.write(b'{"seq": 3, "at": "2026')  # a crash in the middle of an append
+    assert audit.record("plan_saved", path=path, file="p.json") is not None
+    assert audit.verify(path).ok
+
+
+def test_plan_save_and_case_edits_are_logged(tmp_path, monkeypatch):
+    from misen_app.core.planning import plan_file as pf
+    from misen_app.core.planning.trajectory import Trajectory
+    from misen_app.core.volume import Volume
+    from misen_app.model.case import CaseModel
+    from misen_app.model.landmarks import LandmarkEntry, LandmarkSet
+
+    log = tmp_path / "a.jsonl"
+    monkeypatch.setenv("MISEN_AUDIT_LOG", str(log))
+    vol = Volume.from_spacing(np.ones((3, 4, 5), np.float32), (1, 1, 1), (0, 0, 0))
+    plan = pf.Plan.for_volume(vol)
+    plan.add(Trajectory("a", [0, 0, 0], [0, 0, 3]))
+    pf.save_plan(plan, tmp_path / "p.json")
+    case = CaseModel()
+    case.set_volume(vol)
+    audit.watch_case(case)
+    case.landmarks = LandmarkSet([LandmarkEntry("left_tragus", np.array([1.0, 2, 3]), "auto")])
+    case.landmarks_changed.emit()
+    case.landmarks.validate("left_tragus")
+    case.landmarks.move("left_tragus", [1.5, 2, 3])
+    events = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [e["event"] for e in events] == ["plan_saved", "landmark_validated", "landmark_corrected"]
+    sha = vol.content_sha256()
+    assert all(e["fields"]["volume_sha256"] == sha for e in events)
+    assert events[0]["fields"]["file"] == "p.json" and events[2]["fields"]["position_lps"] == [1.5, 2.0, 3.0]
+    assert audit.verify(log).ok
