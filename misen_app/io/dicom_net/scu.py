@@ -80,9 +80,19 @@ def _associate(ae, host: str, port: int, called_aet: str, **kw):
     if assoc.is_rejected:
         raise DicomNetError(f"{called_aet} at {host}:{port} rejected the association (our AE title "
                             f"{ae.ae_title!r} is probably not allowed there)")
-    if assoc.is_aborted:
+    if assoc.is_aborted and _listening(host, port, ae.connection_timeout or 5):
         raise DicomNetError(f"{called_aet} at {host}:{port} aborted the association")
     raise DicomNetError(f"no DICOM node answered at {host}:{port} (not listening, or blocked)")
+
+
+def _listening(host: str, port: int, timeout: float) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection((host, int(port)), timeout=min(float(timeout), 5.0)):
+            return True
+    except OSError:
+        return False
 
 
 def echo(host: str, port: int, called_aet: str, calling_aet: str = "MISEN", timeout: float = 10.0) -> dict:
@@ -194,7 +204,7 @@ def _run_retrieve(assoc, responses, res: RetrieveResult, model, progress, cancel
     cancelled_sent = False
     for status, _ident in responses:
         if not status or "Status" not in status:
-            raise DicomNetError(f"{called_aet}: no response to C-{res.method.upper()} (timed out)")
+            raise DicomNetError(f"{called_aet}: no response to C-{res.method.upper()} (the peer aborted or timed out)")
         code = int(status.Status)
         done = int(status.get("NumberOfCompletedSuboperations", 0) or 0)
         left = int(status.get("NumberOfRemainingSuboperations", 0) or 0)
@@ -253,8 +263,8 @@ def retrieve(host: str, port: int, called_aet: str, study_uid: str, series_uid: 
                             cancel)
     if res.status not in (0x0000, 0xB000, 0xFE00, None) and not res.completed:
         raise DicomNetError(f"C-{method.upper()} failed at {called_aet}: status 0x{res.status:04X}"
-                            + (" (is our AE title known to the peer as a move destination?)"
-                               if method == "move" and res.status in (0xA801,) else ""))
+                            + (f" (is our AE title {scp.aet!r} known to the peer as a move destination, "
+                               "with this host and port?)" if method == "move" else ""))
     report(progress, 1.0, f"retrieved {res.completed} instance(s)")
     return res
 
