@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up what MISEN Planner needs on a fresh Debian machine; safe to run again (does only what is missing).
-#  - as root: the Debian packages a Qt/VTK app needs on a headless machine (virtual display, xcb, GL);
+#  - as root: the Debian packages a Qt/VTK app needs on a headless machine (virtual display, xcb, GL),
+#    and the DICOM peers the networking tests start on loopback (Orthanc as PACS, dcmtk as scanner);
 #  - a virtual environment in .venv with the app and its test tools (pip install -e ".[test]").
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,6 +13,7 @@ DEB_PACKAGES=(
   libgl1 libegl1 libgl1-mesa-dri libglu1-mesa libxrender1 libxext6 libsm6 libice6 libxt6
   libfontconfig1 libdbus-1-3 fonts-dejavu-core
   python3-venv
+  orthanc dcmtk
 )
 
 if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then

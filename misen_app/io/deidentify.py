@@ -144,7 +144,7 @@ class Deidentifier:
         ds.PatientName = name
         ds.PatientID = pid
         ds.PatientIdentityRemoved = "YES"
-        ds.DeidentificationMethod = "MISEN PS3.15 Basic Profile; modified dates; consistent pseudonyms"
+        ds.DeidentificationMethod = "PS3.15 Basic Profile, modified dates (MISEN)"
         codes = Sequence()
         for value, meaning in (("113100", "Basic Application Confidentiality Profile"),
                                ("113107", "Retain Longitudinal Temporal Information Modified Dates Option")):

@@ -242,6 +242,13 @@ def verify(path: str | os.PathLike | None = None) -> VerifyResult:
             own = None
         if entry.get("sha256") != own:
             res.add(n, "its sha256 does not match its content: the line was edited")
+        else:
+            try:
+                rewritten = _canonical(entry) != line
+            except (TypeError, ValueError):
+                rewritten = True
+            if rewritten:
+                res.add(n, "the line is not byte-for-byte as written (reformatted or edited)")
         if entry.get("seq") != expected_seq:
             res.add(n, f"sequence number {entry.get('seq')!r}, expected {expected_seq}: lines removed or reordered")
         expected_seq = (entry.get("seq") if isinstance(entry.get("seq"), int) else expected_seq) + 1
