@@ -1896,8 +1896,14 @@ def load_sitk(path: str | os.PathLike, progress: ProgressFn | None = None,
     """
     import SimpleITK as sitk
 
+    from misen_app.io.sitk_guard import SitkHeaderError, check_sitk_file
+
     report(progress, 0.0, "reading")
     check_cancel(cancel)
+    try:
+        check_sitk_file(path)  # refuses absurd or truncated headers before anything is allocated
+    except SitkHeaderError as exc:
+        raise LoadError(str(exc)) from None
     try:
         img = sitk.ReadImage(str(path))
     except RuntimeError as exc:
