@@ -103,6 +103,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self._build_status_bar()
         self._build_menus_and_toolbar()
         self._build_study_browser()
+        from misen_app.gui.network import install_network
+
+        install_network(self)  # Network dialog, "Clear cached data", audit hooks on the case
         if load_panels:
             self._load_panels()
         self.case.volume_changed.connect(self._on_volume_changed)

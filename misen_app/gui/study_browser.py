@@ -178,10 +178,22 @@ class StudyBrowser(QtWidgets.QWidget):
             else:
                 missing_items.append(item)
                 missing.append(str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
+        try:
+            receiving = index.list_receiving() if hasattr(index, "list_receiving") else []
+        except Exception:  # noqa: BLE001 - the receiving list is informative only
+            receiving = []
+        for r in receiving:  # arriving over the network: shown, not openable until filed complete
+            item = QtWidgets.QListWidgetItem(f"receiving… {r.get('n_instances', 0)} image(s) so far"
+                                             f"{' from ' + r['calling_aet'] if r.get('calling_aet') else ''}\n"
+                                             "opens when the series is complete")
+            item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
+            item.setData(ROLE_SERIES, str(r.get("series_instance_uid", "")))
+            item.setData(ROLE_AVAILABLE, False)
+            self.studies.addItem(item)
         for item in available_items + missing_items:   # what can be opened first
             self.studies.addItem(item)
         self._set_missing([m for m in missing if m])
-        if not rows:
+        if not rows and not receiving:
             item = QtWidgets.QListWidgetItem("(no studies imported yet: open a folder, file or DICOMDIR)")
             item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
             self.studies.addItem(item)

@@ -16,7 +16,7 @@ import pytest
 
 from misen_app.io.study_index import StudyIndex
 
-from .conftest import OUR_AET, PATIENT_ID, PATIENT_NAME, free_port, load_indexed, need
+from .peers import OUR_AET, PATIENT_ID, PATIENT_NAME, free_port, load_indexed, need
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -33,7 +33,7 @@ _SNAKE = {"StudyInstanceUID": "study_instance_uid", "SeriesInstanceUID": "series
           "SeriesDescription": "description", "NumberOfSeriesRelatedInstances": "n_instances"}
 
 
-class DicomNetError(RuntimeError):
+class DicomNetError(ConnectionError):
     """A network operation that failed, with the reason."""
 
 
