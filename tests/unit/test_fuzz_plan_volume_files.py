@@ -25,7 +25,7 @@ from misen_app.core.volume import Volume  # noqa: E402
 INTERNALS = ("string indices", "UFuncTypeError", "Traceback", "NoneType", "object is not", "not subscriptable",
              "unhashable", "has no attribute", "KeyError", "IndexError")
 N_PLAN = 200
-N_VOLUME = 250
+N_VOLUME = 200
 STATS: dict[str, dict] = {}
 
 

@@ -122,11 +122,20 @@ def _describe(err) -> str:
     return f"is invalid ({v})"
 
 
+_VALIDATOR: list = []
+
+
+def _validator():
+    if not _VALIDATOR:
+        import jsonschema
+
+        _VALIDATOR.append(jsonschema.Draft202012Validator(PLAN_SCHEMA))
+    return _VALIDATOR[0]
+
+
 def plan_problems(doc: Any, limit: int = 5) -> list[str]:
     """Readable schema violations of a parsed plan document (empty when valid), most relevant first."""
-    import jsonschema
-
-    validator = jsonschema.Draft202012Validator(PLAN_SCHEMA)
+    validator = _validator()
     errors = sorted(validator.iter_errors(doc), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.path))))
     out = []
     for err in errors[:limit]:
