@@ -12,8 +12,8 @@ it, the next line's ``prev_sha256``), and a removed line breaks the next line's 
 ``seq`` count. Removing or rewriting the *last* lines is caught by the head file ``LOG.head`` (written
 atomically after each append: number of lines and hash of the last line); ``verify`` compares it.
 
-Events recorded by the app (``fields`` never carry patient names or IDs: keys containing ``patient`` are
-refused): ``plan_saved`` (plan file name, plan id, volume SHA-256, series UID, trajectory names),
+Events recorded by the app (``fields`` never carry patient names or IDs: keys such as ``patient_name``,
+``patient_id``, ``mrn`` are refused): ``plan_saved`` (plan file name, plan id, volume SHA-256, series UID, trajectory names),
 ``landmark_validated`` / ``landmark_corrected`` / ``landmark_unvalidated`` (name, position, volume
 SHA-256), ``registration`` (matrix, fiducial names, FRE, volume SHA-256), ``override`` (what was
 overridden and why; recorded by the areas that allow overrides through :func:`record`),
@@ -34,6 +34,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import socket
 import threading
 from dataclasses import dataclass, field
@@ -43,6 +44,8 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 GENESIS = "0" * 64
+#: Field names that would carry patient identity (``ct_to_patient`` is a frame name and is fine).
+_PATIENT_KEY = re.compile(r"patient_?(name|id|birth|address|phone)|^(name|mrn|birth_?date)$", re.IGNORECASE)
 _lock = threading.Lock()
 
 
@@ -107,7 +110,7 @@ def _last_line(fh) -> bytes | None:
 
 def record(event: str, path: str | os.PathLike | None = None, **fields: Any) -> dict | None:
     """Append one event (see the module docstring); returns the entry written, or None if it failed."""
-    bad = [k for k in fields if "patient" in k.lower()]
+    bad = [k for k in fields if _PATIENT_KEY.search(k)]
     if bad:
         raise ValueError(f"audit fields may not carry patient data ({', '.join(bad)})")
     target = Path(path) if path is not None else log_path()
@@ -281,6 +284,7 @@ class CaseAuditor:
         self.case = case
         self._sha: tuple[int, str] | None = None
         self._watched = None
+        self._last_reg = None
         case.landmarks_changed.connect(self._on_landmarks_replaced)
         case.registration_changed.connect(self._on_registration)
         self._on_landmarks_replaced()
@@ -319,18 +323,29 @@ class CaseAuditor:
                    volume_sha256=self.volume_sha256())
 
     def _on_registration(self, *args) -> None:
+        """A new or changed CT-to-patient transform (an edit that leaves it unchanged is not logged)."""
+        import numpy as np
+
         reg = self.case.registration
         if reg is None:
             return
         m = getattr(reg, "ct_to_patient", None)
         if m is None:
             m = getattr(reg, "matrix", None)
+        if m is None:
+            return
+        m = np.asarray(m, dtype=float)
+        if m.shape != (4, 4) or (self._last_reg is not None and np.allclose(m, self._last_reg, atol=1e-9)):
+            return
+        self._last_reg = m.copy()
+        ids = getattr(reg, "fiducial_ids", None)
+        ids = ids() if callable(ids) else (ids or getattr(reg, "fiducial_names", None) or [])
         fre = getattr(reg, "fre_rms_mm", None)
         if fre is None:
             fre = getattr(reg, "fre_mm", None)
-        record("registration", ct_to_patient=None if m is None else [[float(v) for v in r] for r in m],
-               fiducials=list(getattr(reg, "fiducial_names", None) or getattr(reg, "names", None) or []),
-               fre_mm=fre if isinstance(fre, (int, float)) else None, volume_sha256=self.volume_sha256())
+        record("registration", ct_to_patient=m.tolist(), fiducials=[str(v) for v in ids],
+               fre_rms_mm=float(fre) if isinstance(fre, (int, float)) else None,
+               volume_sha256=self.volume_sha256())
 
 
 def watch_case(case) -> CaseAuditor:

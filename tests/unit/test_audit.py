@@ -105,8 +105,17 @@ def test_plan_save_and_case_edits_are_logged(tmp_path, monkeypatch):
     case.landmarks_changed.emit()
     case.landmarks.validate("left_tragus")
     case.landmarks.move("left_tragus", [1.5, 2, 3])
+    from misen_app.core.planning.patient_space import PlanRegistration
+
+    m = np.eye(4)
+    m[:3, 3] = [10, 20, 30]
+    case.registration = PlanRegistration(m, np.zeros((3, 3)), 1.0)
+    case.registration_changed.emit()
+    case.registration_changed.emit()  # unchanged transform: not logged twice
     events = [json.loads(x) for x in log.read_text().splitlines()]
-    assert [e["event"] for e in events] == ["plan_saved", "landmark_validated", "landmark_corrected"]
+    assert [e["event"] for e in events] == ["plan_saved", "landmark_validated", "landmark_corrected",
+                                            "registration"]
+    assert events[3]["fields"]["ct_to_patient"][0][3] == 10.0
     sha = vol.content_sha256()
     assert all(e["fields"]["volume_sha256"] == sha for e in events)
     assert events[0]["fields"]["file"] == "p.json" and events[2]["fields"]["position_lps"] == [1.5, 2.0, 3.0]
