@@ -1,12 +1,12 @@
 """CLI commands for DICOM networking: ``misen dicom listen|echo|find|retrieve``.
 
 ``listen`` runs a Storage SCP until SIGINT/SIGTERM; once the port is bound it prints exactly one line
-``listening on PORT as AET`` (flushed), and files received series into the study index of the data
-folder (``MISEN_DATA_DIR``) when they have been quiet for ``--quiet-seconds``. Defaults for the AE title,
-port, bind address, allowed callers and storage folder come from the network settings
-(:mod:`misen_app.io.dicom_net.settings`). ``retrieve --method move`` starts our SCP for the duration of the
-retrieve (the peer must know our AE title at this host and ``--listen-port``); if a ``misen dicom listen``
-already holds that port, it receives instead.
+``listening on PORT as AET`` (flushed) on stdout -- notices of filed series go to stderr -- and files
+received series into the study index of the data folder (``MISEN_DATA_DIR``) when they have been quiet
+for ``--quiet-seconds``. Defaults for the AE title, port, bind address, allowed callers and storage
+folder come from the network settings (:mod:`misen_app.io.dicom_net.settings`). ``retrieve --method
+move`` starts our SCP for the duration of the retrieve (the peer must know our AE title at this host and
+``--listen-port``); if a ``misen dicom listen`` already holds that port, it receives instead.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def register(sub, bench) -> None:
     p.add_argument("--storage", default=None, help="folder for received files (default: <data folder>/dicom/received)")
     p.add_argument("--quiet-seconds", type=float, default=None,
                    help="a series is complete after this long without a new instance (default 3)")
-    p.add_argument("--json", action="store_true", help="print a JSON line per filed series")
+    p.add_argument("--json", action="store_true", help="a JSON line per filed series on stderr")
     p.set_defaults(func=cmd_listen)
 
     def peer(p):
@@ -82,12 +82,12 @@ def cmd_listen(args) -> int:
     allowed = parse_callers(args.allow) if args.allow is not None else st.callers()
     stop = threading.Event()
 
-    def filed(series_uid, ids):
+    def filed(series_uid, ids):  # stdout carries only the "listening on" line; notices go to stderr
         if args.json:
-            sys.stdout.write(json.dumps({"filed": series_uid, "stack_ids": ids}) + "\n")
+            sys.stderr.write(json.dumps({"filed": series_uid, "stack_ids": ids}) + "\n")
         else:
-            sys.stdout.write(f"filed series {series_uid} ({len(ids)} stack(s))\n")
-        sys.stdout.flush()
+            sys.stderr.write(f"misen: filed series {series_uid} ({len(ids)} stack(s))\n")
+        sys.stderr.flush()
 
     scp = StorageSCP(aet=args.aet or st.aet, port=args.port if args.port is not None else st.port,
                      bind=args.bind or st.bind, allowed=allowed, storage_dir=args.storage or st.storage_path(),

@@ -184,7 +184,11 @@ def cmd_studies(args) -> int:
         return "\n".join(f"{r['study_date'] or '-':8} {r['modality'] or '?':3} {r['n_slices']:4d} sl  "
                          f"{r['description']!s:30.30} {r['source_path']}" for r in rows)
 
-    emit(args, {"series": rows, "receiving": index.list_receiving()}, text)
+    payload = {"series": rows}
+    receiving = index.list_receiving()
+    if receiving:  # series still arriving over the network (not openable yet)
+        payload["receiving"] = receiving
+    emit(args, payload, text)
     return 0
 
 

@@ -50,6 +50,10 @@ CREATE TABLE IF NOT EXISTS series (
     thumbnail_png BLOB
 );
 CREATE INDEX IF NOT EXISTS series_study ON series (study_instance_uid);
+"""
+
+#: Series arriving over the network; created on first use (an index that never received stays one table).
+_RECEIVING_SCHEMA = """
 CREATE TABLE IF NOT EXISTS receiving (
     series_instance_uid TEXT PRIMARY KEY,
     study_instance_uid TEXT,
@@ -154,6 +158,7 @@ class StudyIndex:
         """Record that ``series_uid`` is arriving (not openable yet: it is not in ``series`` until complete)."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         with self._connect() as con:
+            con.executescript(_RECEIVING_SCHEMA)
             con.execute("INSERT INTO receiving VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT(series_instance_uid) DO "
                         "UPDATE SET n_instances = excluded.n_instances, last_at = excluded.last_at",
                         (series_uid, study_uid, int(n_instances), str(folder), calling_aet, now, now))
@@ -163,12 +168,15 @@ class StudyIndex:
         for the browser: the series appears complete or not at all). Returns the stack ids added."""
         added = self.add_scan(scan_result, thumbnails=thumbnails) if scan_result is not None else []
         with self._connect() as con:
+            con.executescript(_RECEIVING_SCHEMA)
             con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
         return added
 
     def list_receiving(self) -> list[dict[str, Any]]:
         """Series still arriving (``series_instance_uid``, ``n_instances``, ``folder``, ``last_at``, ...)."""
         with self._connect() as con:
+            if not con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='receiving'").fetchone():
+                return []
             return [dict(r) for r in con.execute("SELECT * FROM receiving ORDER BY first_at").fetchall()]
 
     def _copy_series(self, info):

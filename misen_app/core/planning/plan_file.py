@@ -104,9 +104,10 @@ def volume_identity(volume) -> dict[str, Any]:
 def compare_identity(stored: dict, actual: dict) -> list[str]:
     """Human-readable differences between two volume identities (empty when they match)."""
     diffs = []
+    derived = "content" in (stored.get("uid_source"), actual.get("uid_source"))
     for key, label in (("series_uid", "series UID"), ("study_uid", "study UID")):
         a, b = stored.get(key), actual.get(key)
-        if a and b and a != b:
+        if a and b and a != b and not derived:  # content-derived UIDs: the SHA-256 below says it
             diffs.append(f"{label} differs (plan {a}, volume {b})")
     if list(stored.get("shape", [])) != list(actual.get("shape", [])):
         diffs.append(f"shape differs (plan {stored.get('shape')}, volume {actual.get('shape')})")
