@@ -126,7 +126,8 @@ def test_cli_kocher_refuses_automatic_landmarks_and_insisting_is_recorded(head, 
 
 
 def test_plan_round_trip_keeps_status_who_when_and_registration(tmp_path):
-    plan = Plan(volume={"series_uid": "1.2.3", "sha256": "ab" * 32})
+    plan = Plan(volume={"study_uid": "1.2", "series_uid": "1.2.3", "shape": [2, 3, 4], "spacing_mm": [1.0, 1.0, 1.0],
+                        "voxel_to_lps": np.eye(4).tolist(), "sha256": "ab" * 32})  # a complete identity (issue 15)
     plan.landmarks = [PlanLandmark("right_tragus", np.array([-70.0, 1, 2]), "validated", "dr_a",
                                    "2026-12-17T06:10:00+00:00", 0.81, False),
                       PlanLandmark("left_tragus", np.array([70.0, 1, 2]), "corrected", "dr_b",

@@ -137,7 +137,11 @@ def plan_problems(doc: Any, limit: int = 5) -> list[str]:
     """Readable schema violations of a parsed plan document (empty when valid), most relevant first."""
     validator = _validator()
     errors = sorted(validator.iter_errors(doc), key=lambda e: (len(list(e.absolute_path)), list(map(str, e.path))))
-    out = []
-    for err in errors[:limit]:
-        out.append(f"{_where(err.absolute_path)} {_describe(err)}")
+    out: list[str] = []
+    for err in errors:
+        text = f"{_where(err.absolute_path)} {_describe(err)}"
+        if text not in out:
+            out.append(text)
+        if len(out) >= limit:
+            break
     return out
