@@ -494,11 +494,12 @@ def run_batch(cases: list[Case], out: str | os.PathLike, client, detector: str |
         for fut in as_completed(futures):
             try:
                 row = fut.result()
-            except Exception as exc:  # noqa: BLE001 - the worker died (memory limit, killed): still a row
+            except Exception as exc:  # noqa: BLE001 - the worker died (memory limit, killed) or cannot run
+                # the task (misen_app not installed there): still a row
                 case = todo[futures.index(fut)]
                 row = {c: None for c in columns()}
                 row.update(case=case.name, path=case.path, detector=detector or "builtin", status="error",
-                           error=f"worker lost: {_error_text(exc)}")
+                           error=f"the cluster could not run this case: {_error_text(exc)}")
             results[str(row["case"])] = row
             journal.write(row)
             if row["status"] == "error":
