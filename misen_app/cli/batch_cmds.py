@@ -52,6 +52,7 @@ def register(sub, bench) -> None:
     b.add_argument("--rows", type=int, default=128, help="rows = columns of each phantom (default 128)")
     b.add_argument("--spacing", type=float, default=2.0, help="pixel spacing, mm (default 2.0)")
     b.add_argument("--noop-tasks", type=int, default=200, help="empty tasks for the scheduler overhead (default 200)")
+    b.add_argument("--rounds", type=int, default=2, help="interleaved rounds of 1 and 2 workers (default 2; median wall)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_bench)
 
@@ -174,9 +175,11 @@ def _noop(i: int) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    """Same generated cases through a 1-worker and a 2-worker local cluster. Worker start-up and the first
-    import of the landmark modules are timed separately (a warm-up task on every worker), so the throughput
-    is that of a running cluster; the scheduler's own cost per task is measured with empty tasks."""
+    """Same generated cases through a 1-worker and a 2-worker local cluster, in interleaved rounds (the
+    median wall time per cluster size is reported). Worker start-up and the first import of the landmark
+    modules are timed separately (a warm-up task on every worker), so the throughput is that of a running
+    cluster; the scheduler's own cost per task is measured with empty tasks. ``cpu_share`` (CPU time over
+    wall time of the cases) says how much of a core each case really had on this shared machine."""
     import statistics
     import tempfile
     import time
@@ -201,43 +204,58 @@ def _bench(args: argparse.Namespace) -> int:
             write_head_phantom(ph, root / f"case{i:02d}")
         out["generate_s"] = round(time.perf_counter() - t0, 2)
         cases = batch.discover_cases(root)
-        for n_workers in (1, 2):
-            t0 = time.perf_counter()
-            client = batch.start_client(workers=n_workers, memory_limit="4GiB")
-            try:
-                client.wait_for_workers(n_workers)
-                startup = time.perf_counter() - t0
+        clients = {}
+        startup: dict[int, float] = {}
+        warm: dict[int, float] = {}
+        results: dict[int, list] = {1: [], 2: []}
+        overhead = float("nan")
+        try:
+            for n_workers in (1, 2):       # both clusters up first; idle workers cost no CPU
                 t0 = time.perf_counter()
-                client.run(_warm_up)
-                warm = time.perf_counter() - t0
-                res = batch.run_batch(cases, Path(tmp) / f"w{n_workers}.csv", client)
-                overhead = None
-                if n_workers == 2:
-                    t0 = time.perf_counter()
-                    futs = client.map(_noop, range(args.noop_tasks), pure=False)
-                    client.gather(futs)
-                    overhead = (time.perf_counter() - t0) / args.noop_tasks
-            finally:
-                _close(client)
-            rows = res["rows"]
+                clients[n_workers] = batch.start_client(workers=n_workers, memory_limit="4GiB")
+                clients[n_workers].wait_for_workers(n_workers)
+                startup[n_workers] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                clients[n_workers].run(_warm_up)
+                warm[n_workers] = time.perf_counter() - t0
+            # interleaved rounds (1, 2, 1, 2, ...) so a change in the machine's load hits both alike
+            for rnd in range(args.rounds):
+                for n_workers in (1, 2):
+                    res = batch.run_batch(cases, Path(tmp) / f"w{n_workers}_r{rnd}.csv", clients[n_workers])
+                    results[n_workers].append(res)
+            c2 = clients[2]
+            t0 = time.perf_counter()
+            c2.gather(c2.map(_noop, range(args.noop_tasks), pure=False))
+            overhead = (time.perf_counter() - t0) / args.noop_tasks
+        finally:
+            for c in clients.values():
+                _close(c)
+        for n_workers in (1, 2):
+            runs = results[n_workers]
+            rows = [r for res in runs for r in res["rows"]]
             per_worker: dict[str, float] = {}
             for r in rows:
                 per_worker[r["worker"]] = max(per_worker.get(r["worker"], 0.0), float(r["peak_mb"] or 0.0))
             secs = [float(r["seconds"]) for r in rows]
             cpu = [float(r["cpu_seconds"]) for r in rows]
-            run = {"workers": n_workers, "startup_s": round(startup, 2), "warm_up_s": round(warm, 2),
-                   "wall_s": round(res["seconds"], 2), "cases_per_min": round(60.0 * len(rows) / res["seconds"], 2),
+            walls = [res["seconds"] for res in runs]
+            wall = statistics.median(walls)
+            run = {"workers": n_workers, "startup_s": round(startup[n_workers], 2),
+                   "warm_up_s": round(warm[n_workers], 2), "wall_s": round(wall, 2),
+                   "wall_s_rounds": [round(w, 2) for w in walls],
+                   "cases_per_min": round(60.0 * len(cases) / wall, 2),
                    "case_s_mean": round(statistics.mean(secs), 2), "case_s_max": round(max(secs), 2),
                    "case_cpu_s_mean": round(statistics.mean(cpu), 2),
                    "cpu_share": round(sum(cpu) / sum(secs), 2),   # 1.0: every case had a core to itself
                    "peak_mb_per_worker": {k: round(v, 0) for k, v in sorted(per_worker.items())},
-                   "failed": res["failed"]}
-            if overhead is not None:
+                   "failed": sum(res["failed"] for res in runs)}
+            if n_workers == 2:
                 run["scheduler_overhead_ms_per_task"] = round(1000.0 * overhead, 2)
             out["runs"][str(n_workers)] = run
     out["load_average_end"] = round(os.getloadavg()[0], 2)
     r1, r2 = out["runs"]["1"], out["runs"]["2"]
     out["speedup_2_vs_1"] = round(r1["wall_s"] / r2["wall_s"], 2)
+    out["speedup_2_vs_1_best_rounds"] = round(min(r1["wall_s_rounds"]) / min(r2["wall_s_rounds"]), 2)
     # cluster model: N cases of t seconds on W workers; the scheduler handles tasks one after the other at
     # o seconds each, so T(W) = max(N t / W, N o) + t (the last case) and the speed-up S(W) = N t / T(W).
     # t is the CPU time per case (what a worker with a core to itself takes), not the contended wall time
@@ -257,11 +275,13 @@ def _bench(args: argparse.Namespace) -> int:
         for k in ("1", "2"):
             r = out["runs"][k]
             mem = ", ".join(f"{v:.0f}" for v in r["peak_mb_per_worker"].values())
-            lines.append(f"{k} worker{'s' if k != '1' else ' '}: wall {r['wall_s']:6.2f} s  {r['cases_per_min']:6.2f} cases/min  "
+            lines.append(f"{k} worker{'s' if k != '1' else ' '}: wall {r['wall_s']:6.2f} s (rounds {r['wall_s_rounds']})  "
+                         f"{r['cases_per_min']:6.2f} cases/min  "
                          f"case {r['case_s_mean']:.2f} s (max {r['case_s_max']:.2f}, CPU {r['case_cpu_s_mean']:.2f} s, "
                          f"CPU share {r['cpu_share']:.2f})  peak MB per worker [{mem}]  "
                          f"start-up {r['startup_s']:.1f} s + warm-up {r['warm_up_s']:.1f} s")
-        lines.append(f"speed-up 2 vs 1 worker: {out['speedup_2_vs_1']:.2f}x ({out['cpus']} cores shared; load average "
+        lines.append(f"speed-up 2 vs 1 worker: {out['speedup_2_vs_1']:.2f}x median, {out['speedup_2_vs_1_best_rounds']:.2f}x "
+                     f"best rounds ({out['cpus']} cores shared; load average "
                      f"{out['load_average_start']} -> {out['load_average_end']})")
         lines.append(f"scheduler overhead: {r2['scheduler_overhead_ms_per_task']:.2f} ms per task "
                      f"({args.noop_tasks} empty tasks); one scheduler keeps ~{out['expected_cluster_scaling']['workers_saturating_scheduler']} "

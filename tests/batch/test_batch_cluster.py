@@ -173,3 +173,4 @@ def test_existing_scheduler_and_worker_on_localhost(database):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
