@@ -1,0 +1,654 @@
+"""Labelled synthetic images of the three burr-hole surgical actions (thesis Chapter 6), complete and
+incomplete, with difficulty levels. No cadaver images are available to us; this generator stands in for
+the pig-head experiments. It is deliberately separate from the classifiers (``misen_app.core.inspection``
+never imports it) so that nothing the detectors assume can leak into the ground truth.
+
+What is modelled (per image, drawn from the seed):
+
+- skin: tone (pale pig pink to dark human skin), low-frequency mottling, pores, hair stubble, sheen;
+- camera: ring-light fall-off, lit quadrants (directional shading), white balance gains, exposure,
+  Gaussian blur, sensor noise, JPEG-like quantisation is not modelled (images are saved as PNG);
+- incision (before/after pair, the known start/end of the cut): straight or curved, parted under
+  tension (skin around it is warped outward, which the before/after difference picks up), walls of
+  dermis and yellow fat, whitish galea at the bottom of a marginal cut, and for a complete cut the
+  characteristic dark line (cut down to the cranium) along the bottom, sometimes faint, broken or off
+  centre; blood drops and specular highlights on the moist wound; top-lit and bottom-lit variants
+  (directional lighting, thesis 6.3.2.1.3);
+- retraction: a lens-shaped opening between two dull stainless-steel retractor arms whose prongs hook
+  the lips (known prong spacing in mm -> image scale), exposed pericranium/bone with blood, shadows of
+  the lips, specular streaks on the steel; ground truth = the largest inscribed circle of the free space;
+- burr hole: the exposed skull (ivory bone, periosteum remnants, blood) around a drilled hole with a
+  bevelled wall; incomplete floors are white cortical (smooth) or cancellous (spongy, marrow-red pores)
+  bone, or at the hard level a thin inner table that is already greyish-pink; complete floors show grey
+  membranous dura with small vessels, sometimes stained with blood; deep holes are darker.
+
+Difficulty levels 0 (easy), 1 (medium), 2 (hard) widen every variation above. Images are BGR uint8
+(OpenCV order) like every camera frame of the app.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+GENERATOR_VERSION = 1
+ACTIONS = ("incision", "retraction", "burrhole")
+DIFFICULTIES = (0, 1, 2)
+IMAGE_SIZE = (400, 300)  # (width, height)
+
+# Skin base colours, sRGB 0..1 (pig skin first: the thesis used pig cadavers).
+SKIN_TONES = np.array([
+    [0.86, 0.72, 0.68],  # pale pig pink
+    [0.80, 0.64, 0.58],  # pig / fair
+    [0.88, 0.74, 0.62],  # light human
+    [0.74, 0.56, 0.44],  # medium
+    [0.60, 0.43, 0.32],  # olive / tan
+    [0.42, 0.29, 0.22],  # dark
+])
+
+
+# ----------------------------------------------------------------------------------------- helpers
+def _smooth_noise(rng: np.random.Generator, h: int, w: int, scale: float, octaves: int = 3) -> np.ndarray:
+    """Fractal value noise in [-1, 1] with features of about ``scale`` px."""
+    import cv2
+
+    out = np.zeros((h, w), np.float32)
+    amp, total = 1.0, 0.0
+    scale = max(float(scale), 1.0)
+    s = scale
+    for _ in range(octaves):
+        gh, gw = max(2, int(h / s) + 2), max(2, int(w / s) + 2)
+        g = rng.standard_normal((gh, gw)).astype(np.float32)
+        out += amp * cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+        total += amp
+        amp *= 0.5
+        s /= 2.0
+    out /= total
+    m = float(np.abs(out).max()) or 1.0
+    return out / m
+
+
+def _blend(img: np.ndarray, colour: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    a = np.clip(alpha, 0, 1)[..., None]
+    c = np.asarray(colour, np.float32)
+    if c.ndim == 1:
+        c = c[None, None, :]
+    return (img * (1 - a) + c * a).astype(np.float32)
+
+
+def _skin(rng: np.random.Generator, h: int, w: int, level: int, tone: np.ndarray | None = None) -> np.ndarray:
+    if tone is None:
+        idx = rng.integers(0, 2) if level == 0 else rng.integers(0, len(SKIN_TONES))
+        tone = SKIN_TONES[idx] * rng.uniform(0.95, 1.05, 3)
+    img = np.broadcast_to(tone.astype(np.float32), (h, w, 3)).copy()
+    mott = _smooth_noise(rng, h, w, 60, 3)
+    red = _smooth_noise(rng, h, w, 35, 2)
+    img *= (1 + 0.06 * mott)[..., None]
+    img[..., 0] *= 1 + 0.05 * red  # redness patches (R channel)
+    img += 0.015 * rng.standard_normal((h, w, 1)).astype(np.float32)  # fine grain
+    # pores / follicles
+    n_pores = int(h * w / rng.uniform(250, 600))
+    ys, xs = rng.integers(0, h, n_pores), rng.integers(0, w, n_pores)
+    img[ys, xs] *= rng.uniform(0.80, 0.93, (n_pores, 1)).astype(np.float32)
+    if level >= 1:  # stubble: short dark strokes
+        import cv2
+
+        n_hair = int(rng.integers(0, 60 * level))
+        for _ in range(n_hair):
+            y, x = rng.uniform(0, h), rng.uniform(0, w)
+            ang = rng.uniform(0, np.pi)
+            ln = rng.uniform(2, 6)
+            p0 = (int(x), int(y))
+            p1 = (int(x + ln * np.cos(ang)), int(y + ln * np.sin(ang)))
+            c = tuple(float(v) for v in tone * rng.uniform(0.35, 0.6))
+            cv2.line(img, p0, p1, c, 1, cv2.LINE_AA)
+    return img
+
+
+@dataclass
+class Camera:
+    """Per-image camera and lighting conditions."""
+
+    gains: np.ndarray          # white balance, RGB multipliers
+    exposure: float
+    blur_sigma: float
+    noise_sigma: float          # in 0..1 units
+    light_dir: np.ndarray       # unit 2D vector (x right, y down) of the dominant light, or zeros
+    vignette: float
+
+    @staticmethod
+    def draw(rng: np.random.Generator, level: int) -> "Camera":
+        wb = (0.015, 0.04, 0.07)[level]
+        gains = np.clip(1 + rng.normal(0, wb, 3), 0.8, 1.2)
+        exposure = float(rng.uniform(*((0.97, 1.03), (0.9, 1.08), (0.8, 1.12))[level]))
+        blur = float(rng.uniform(*((0.0, 0.5), (0.3, 1.0), (0.6, 1.6))[level]))
+        noise = float(rng.uniform(*((0.004, 0.01), (0.008, 0.02), (0.015, 0.035))[level]))
+        # ring-light quadrants: all lit (no direction) or a subset lit (a direction)
+        if rng.uniform() < (0.2, 0.4, 0.6)[level]:
+            ang = rng.uniform(0, 2 * np.pi)
+            light = np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(0.3, 1.0)
+        else:
+            light = np.zeros(2)
+        vign = float(rng.uniform(0.05, (0.15, 0.25, 0.35)[level]))
+        return Camera(gains, exposure, blur, noise, light, vign)
+
+    def illumination(self, h: int, w: int) -> np.ndarray:
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+        field_ = 1 - self.vignette * r2 / 2
+        if np.any(self.light_dir):  # brighter towards the lit quadrants
+            field_ *= 1 + 0.12 * (self.light_dir[0] * (xx - w / 2) / (w / 2)
+                                  + self.light_dir[1] * (yy - h / 2) / (h / 2))
+        return field_
+
+    def apply(self, rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
+        """Linear-ish sRGB float image -> BGR uint8 frame as a camera would deliver it."""
+        import cv2
+
+        h, w = rgb.shape[:2]
+        img = rgb * self.illumination(h, w)[..., None] * self.exposure * self.gains[None, None, :]
+        if self.blur_sigma > 0.05:
+            img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)
+        img = img + rng.normal(0, self.noise_sigma, img.shape).astype(np.float32)
+        out = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return out[..., ::-1].copy()
+
+
+# ----------------------------------------------------------------------------------------- incision
+@dataclass
+class IncisionSample:
+    before: np.ndarray
+    after: np.ndarray
+    lit_top: np.ndarray
+    lit_bottom: np.ndarray
+    start: tuple[float, float]
+    end: tuple[float, float]
+    complete: bool
+    subtype: str          # superficial | marginal | complete
+    difficulty: int
+    truth: dict = field(default_factory=dict)
+
+
+def generate_incision(rng: np.random.Generator, complete: bool, level: int,
+                      subtype: str | None = None) -> IncisionSample:
+    """One incision before/after pair with the two directional-light variants."""
+    import cv2
+
+    w, h = IMAGE_SIZE
+    if subtype is None:
+        subtype = "complete" if complete else ("superficial" if rng.uniform() < 0.35 else "marginal")
+    cam = Camera.draw(rng, level)
+    tone_idx = rng.integers(0, 2) if level == 0 else rng.integers(0, len(SKIN_TONES))
+    tone = SKIN_TONES[tone_idx] * rng.uniform(0.95, 1.05, 3)
+    pad = 40
+    big = _skin(rng, h + 2 * pad, w + 2 * pad, level, tone)
+    before_rgb = big[pad:pad + h, pad:pad + w].copy()
+
+    length = rng.uniform(190, 270)
+    ang = np.deg2rad(rng.uniform(-(5, 15, 25)[level], (5, 15, 25)[level]))
+    cx, cy = w / 2 + rng.uniform(-20, 20), h / 2 + rng.uniform(-15, 15)
+    u = np.array([np.cos(ang), np.sin(ang)])
+    nrm = np.array([-u[1], u[0]])
+    p0 = np.array([cx, cy]) - u * length / 2
+    p1 = np.array([cx, cy]) + u * length / 2
+    sag = rng.uniform(-1, 1) * (1.0, 3.0, 6.0)[level]
+    wave_amp = rng.uniform(0, (0.0, 1.0, 2.5)[level])
+    wave_k = rng.uniform(1.5, 3.0)
+    wave_ph = rng.uniform(0, 2 * np.pi)
+
+    if subtype == "superficial":
+        w0 = rng.uniform(1.2, 2.8)
+        depth = 0.15
+    elif subtype == "marginal":
+        w0 = rng.uniform(4.0, 9.0)
+        depth = rng.uniform(0.5, 0.85)
+    else:
+        w0 = rng.uniform(4.5, 10.0)
+        depth = 1.0
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rel_x, rel_y = xx - p0[0], yy - p0[1]
+    along = (rel_x * u[0] + rel_y * u[1]) / length           # t in [0, 1] on the chord
+    perp = rel_x * nrm[0] + rel_y * nrm[1]
+    tc = np.clip(along, 0, 1)
+    centre = sag * 4 * tc * (1 - tc) + wave_amp * np.sin(2 * np.pi * wave_k * tc + wave_ph)
+    d = perp - centre                                          # signed distance from the cut's centre line
+    inside_t = (along > 0) & (along < 1)
+    half = np.where(inside_t, w0 * np.power(np.clip(np.sin(np.pi * tc), 0, 1), 0.6), 0).astype(np.float32)
+    half *= (1 + 0.12 * _smooth_noise(rng, h, w, 40, 2))      # ragged lips
+
+    # skin warped outward by the parting (tension): sample the skin from closer to the cut
+    push = np.where(np.abs(d) > 0, np.sign(d) * half * np.exp(-np.maximum(np.abs(d) - half, 0) / 25.0), 0)
+    map_x = (xx - push * nrm[0] + pad).astype(np.float32)
+    map_y = (yy - push * nrm[1] + pad).astype(np.float32)
+    skin_after = cv2.remap(big, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+    def render(light: np.ndarray) -> np.ndarray:
+        img = skin_after.copy()
+        ad = np.abs(d)
+        inside = (ad < half) & inside_t & (half > 0.3)
+        uu = np.where(half > 0, ad / np.maximum(half, 1e-3), 1.0)   # 0 centre .. 1 lip
+        # wall colours: dermis (pale pink) near the lip -> yellow fat -> galea/bottom
+        dermis = np.array([0.90, 0.70, 0.68]) * rng.uniform(0.95, 1.05)
+        fat = np.array([0.93, 0.84, 0.55]) * rng.uniform(0.92, 1.04)
+        galea = np.array([0.88, 0.82, 0.78]) * rng.uniform(0.92, 1.02)
+        wound = np.array([0.78, 0.36, 0.34]) * rng.uniform(0.9, 1.1)
+        if subtype == "superficial":
+            col = wound[None, None, :] * np.ones_like(img)
+        else:
+            wfat = np.clip((0.85 - uu) / 0.4, 0, 1)[..., None]
+            col = dermis * (1 - wfat) + fat * wfat
+            if depth > 0.6:
+                wg = np.clip((0.4 - uu) / 0.3, 0, 1)[..., None] * 0.8
+                col = col * (1 - wg) + galea * wg
+            col = col * (1 + 0.08 * _smooth_noise(rng, h, w, 6, 2))[..., None]
+            # blood-tinged wound surface
+            col = col * (1 - 0.5) + wound * 0.5
+        # shading of the walls: the wall facing the light is brighter; depth darkens the bottom
+        ln = float(light @ nrm)
+        # smooth (quadratic) darkening towards the bottom: a cut without the dark line has no sharp valley
+        shade = 1 - 0.22 * depth * (1 - uu ** 2) - 0.45 * depth * ln * np.sign(d) * (1 - uu) * (w0 / 8)
+        col = col * np.clip(shade, 0.25, 1.3)[..., None]
+        img = np.where(inside[..., None], col, img)
+        # lip rim: slight shadow/redness at the lip, shadow cast by the lip nearer to the light
+        rim = np.exp(-((ad - half) / 1.2) ** 2) * inside_t * (half > 0.3)
+        img = img * (1 - 0.12 * rim[..., None]) + np.array([0.5, 0.1, 0.1]) * 0.05 * rim[..., None]
+        if subtype == "complete":
+            img = _dark_line(img)
+        elif subtype == "marginal" and level >= 1:
+            img = _pseudo_marks(img, inside)
+        img = _blood(img, inside)
+        img = _specular(img, inside)
+        return img
+
+    line_off = rng.uniform(-1, 1) * (0.05, 0.2, 0.35)[level]
+    line_sig = rng.uniform(0.8, 1.6)
+    contrast = rng.uniform(*((0.55, 0.8), (0.35, 0.7), (0.2, 0.6))[level])
+    line_mod = np.clip(1 + (0.1, 0.3, 0.6)[level] * _smooth_noise(rng, h, w, 30, 2), 0, 1.3)
+    n_breaks = int(rng.integers(0, (1, 2, 4)[level]))
+    breaks = [(rng.uniform(0.1, 0.9), rng.uniform(0.03, 0.09)) for _ in range(n_breaks)]
+    blood_n = int(rng.integers(0, (2, 5, 10)[level]))
+    blood_spots = [(rng.uniform(0.05, 0.95), rng.uniform(-1.5, 1.5), rng.uniform(1.5, 5.0)) for _ in range(blood_n)]
+    spec_n = int(rng.integers(0, (3, 6, 10)[level]))
+    specs = [(rng.uniform(0.05, 0.95), rng.uniform(-0.8, 0.8), rng.uniform(0.8, 2.0)) for _ in range(spec_n)]
+    marks = [(rng.uniform(0.05, 0.95), rng.uniform(-0.9, 0.9), rng.uniform(0.8, 2.0), rng.uniform(0.03, 0.1))
+             for _ in range(int(rng.integers(1, (2, 5, 9)[level])))]
+
+    def _at(t: float, dd: float) -> np.ndarray:
+        """Image point at chord parameter t and signed offset dd (in half-widths) from the centre line."""
+        tcl = float(np.clip(t, 0, 1))
+        c = sag * 4 * tcl * (1 - tcl) + wave_amp * np.sin(2 * np.pi * wave_k * tcl + wave_ph)
+        hw = w0 * np.sin(np.pi * tcl) ** 0.6
+        return p0 + u * (t * length) + nrm * (c + dd * hw)
+
+    def _dark_line(img: np.ndarray) -> np.ndarray:
+        hw = np.maximum(half, 1e-3)
+        prof = np.exp(-((d - line_off * hw) ** 2) / (2 * line_sig ** 2))
+        m = contrast * line_mod * prof * inside_t
+        for tb, wb in breaks:
+            m *= 1 - np.exp(-((along - tb) / wb) ** 2 * 4)
+        taper = np.clip(np.minimum(along, 1 - along) / 0.08, 0, 1)  # the line fades at the cut ends
+        m *= taper
+        dark = np.array([0.28, 0.10, 0.09])
+        return img * (1 - m[..., None]) + dark * m[..., None]
+
+    def _pseudo_marks(img: np.ndarray, inside: np.ndarray) -> np.ndarray:
+        # short dark fibres / clots at random positions inside a marginal cut (not on one line)
+        for t, dd, sg, ln in marks:
+            c = _at(t, dd)
+            r2 = ((xx - c[0]) * u[0] + (yy - c[1]) * u[1]) ** 2 / (ln * length) ** 2 \
+                + ((xx - c[0]) * nrm[0] + (yy - c[1]) * nrm[1]) ** 2 / sg ** 2
+            m = np.exp(-r2) * 0.45 * inside
+            img = img * (1 - m[..., None]) + np.array([0.35, 0.12, 0.1]) * m[..., None]
+        return img
+
+    def _blood(img: np.ndarray, inside: np.ndarray) -> np.ndarray:
+        for t, dd, r in blood_spots:
+            c = _at(t, dd)
+            m = np.exp(-(((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (r ** 2)) ** 2) * 0.85
+            m *= np.clip(1 + 0.5 * np.sin(np.arctan2(yy - c[1], xx - c[0]) * 3 + t * 10), 0.3, 1.2)
+            img = img * (1 - m[..., None]) + np.array([0.45, 0.04, 0.05]) * m[..., None]
+        return img
+
+    def _specular(img: np.ndarray, inside: np.ndarray) -> np.ndarray:
+        for t, dd, r in specs:
+            c = _at(t, dd)
+            m = np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (r ** 2)) * 0.9
+            img = img * (1 - m[..., None]) + np.array([1.0, 1.0, 1.0]) * m[..., None]
+        return img
+
+    ring = np.zeros(2) if not np.any(cam.light_dir) else cam.light_dir
+    after_rgb = render(ring)
+    top_rgb = render(np.array([0.0, -1.0]))
+    bottom_rgb = render(np.array([0.0, 1.0]))
+    sub = np.random.default_rng(rng.integers(2 ** 31))
+    cam_dir = Camera(cam.gains, cam.exposure, cam.blur_sigma, cam.noise_sigma, np.zeros(2), cam.vignette)
+    state = sub.bit_generator.state
+    before = cam.apply(sub, before_rgb)
+    sub.bit_generator.state = state
+    after = cam.apply(sub, after_rgb)
+    top = Camera(cam.gains, cam.exposure * 0.8, cam.blur_sigma, cam.noise_sigma, np.array([0, -1.0]),
+                 cam.vignette).apply(sub, top_rgb)
+    bottom = Camera(cam.gains, cam.exposure * 0.8, cam.blur_sigma, cam.noise_sigma, np.array([0, 1.0]),
+                    cam.vignette).apply(sub, bottom_rgb)
+    del cam_dir
+    truth = {"width_px": 2 * w0, "sagitta_px": sag, "line_contrast": contrast if complete else 0.0,
+             "line_offset": line_off, "angle_deg": float(np.rad2deg(ang))}
+    return IncisionSample(before, after, top, bottom, (float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])),
+                          complete, subtype, level, truth)
+
+
+# ----------------------------------------------------------------------------------------- retraction
+@dataclass
+class RetractionSample:
+    image: np.ndarray
+    complete: bool
+    difficulty: int
+    true_diameter_mm: float
+    true_center_px: tuple[float, float]
+    planned_diameter_mm: float
+    prong_spacing_mm: float
+    mm_per_px: float
+    incision_angle_deg: float
+    truth: dict = field(default_factory=dict)
+
+
+STEEL_RGB = np.array([0.74, 0.71, 0.69])  # dull surgical steel, slightly warm from the surrounding tissue
+
+
+def _steel(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, axis_dist: np.ndarray,
+           half_width: float, level: int) -> np.ndarray:
+    """Paint brushed dull steel over ``mask``; ``axis_dist`` is the signed distance from the bar's axis,
+    used for the cylindrical shading and the specular streak."""
+    h, w = mask.shape
+    s = np.clip(axis_dist / max(half_width, 1e-3), -1, 1)
+    shade = 0.72 + 0.28 * np.sqrt(np.clip(1 - s ** 2, 0, 1))
+    streak = np.exp(-((s - rng.uniform(-0.4, 0.1)) / 0.18) ** 2) * rng.uniform(0.15, (0.3, 0.45, 0.6)[level])
+    brushed = 1 + 0.03 * _smooth_noise(rng, h, w, 3, 2)
+    col = STEEL_RGB * rng.uniform(0.94, 1.06)
+    steel = col[None, None, :] * (shade * brushed)[..., None] + streak[..., None]
+    m = mask.astype(np.float32)
+    return img * (1 - m[..., None]) + steel * m[..., None]
+
+
+def generate_retraction(rng: np.random.Generator, complete: bool, level: int,
+                        planned_diameter_mm: float = 14.0) -> RetractionSample:
+    import cv2
+
+    w, h = IMAGE_SIZE
+    cam = Camera.draw(rng, level)
+    img = _skin(rng, h, w, level)
+    mm_per_px = rng.uniform(0.11, 0.16)
+    prong_mm = 5.0
+    prong_px = prong_mm / mm_per_px
+    ang = rng.uniform(-(3, 8, 12)[level], (3, 8, 12)[level])
+    # target free diameter
+    if complete:
+        free_mm = planned_diameter_mm * rng.uniform(1.06, 1.5)
+    else:
+        free_mm = planned_diameter_mm * rng.uniform(0.45, 0.93)
+    cx, cy = w / 2 + rng.uniform(-15, 15), h / 2 + rng.uniform(-10, 10)
+    a = rng.uniform(105, 135)  # half-length of the opening (px)
+    p_exp = rng.uniform(0.5, 0.8)
+    tooth_in = rng.uniform(1.5, 2.5) / mm_per_px  # how far the prong tips reach into the opening
+    b = free_mm / mm_per_px / 2 + tooth_in * 0.5   # initial guess of the half-opening, refined below
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    th = np.deg2rad(ang)
+    xr = (xx - cx) * np.cos(th) + (yy - cy) * np.sin(th)
+    yr = -(xx - cx) * np.sin(th) + (yy - cy) * np.cos(th)
+    lip_noise_top = _smooth_noise(rng, 1, w, 30, 2)[0]
+    lip_noise_bot = _smooth_noise(rng, 1, w, 30, 2)[0]
+    xi = np.clip((xr + w / 2).astype(int), 0, w - 1)
+    n_prongs = int(rng.integers(3, 5))
+    offs = (np.arange(n_prongs) - (n_prongs - 1) / 2) * prong_px
+    tooth_w = rng.uniform(1.2, 1.8) / mm_per_px / 2
+
+    def layout(bb: float):
+        prof = np.power(np.clip(1 - (xr / a) ** 2, 0, 1), p_exp)
+        top = -bb * prof * (1 + 0.05 * lip_noise_top[xi])
+        bot = bb * prof * (1 + 0.05 * lip_noise_bot[xi])
+        opening = (yr > top) & (yr < bot) & (np.abs(xr) < a)
+        prongs = np.zeros((h, w), bool)
+        for sgn in (-1, 1):
+            lip_y = sgn * bb * np.power(max(0.0, 1 - (0 / a) ** 2), p_exp)
+            for o in offs:
+                lip_here = sgn * bb * np.power(np.clip(1 - (o / a) ** 2, 0, 1), p_exp)
+                tip = lip_here - sgn * tooth_in
+                in_x = np.abs(xr - o) < tooth_w * (1 - 0.4 * np.clip((sgn * (tip - yr)) / tooth_in, 0, 1))
+                in_y = (sgn * yr > sgn * tip) & (sgn * yr < sgn * lip_y + sgn * 0 + 3.0 / mm_per_px)
+                prongs |= in_x & in_y
+        free = opening & ~prongs
+        return opening, prongs, free, top, bot
+
+    for _ in range(8):  # adjust the opening so the free space has the drawn diameter
+        opening, prongs, free, top, bot = layout(b)
+        dt = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
+        d_mm = 2 * float(dt.max()) * mm_per_px
+        if abs(d_mm - free_mm) < 0.1:
+            break
+        b *= free_mm / max(d_mm, 1e-3)
+    dt = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
+    r_true = float(dt.max())
+    iy, ix = np.unravel_index(int(np.argmax(dt)), dt.shape)
+
+    # paint: the opening (pericranium / bone with blood), lip walls, then the retractor
+    bone = np.array([0.86, 0.70, 0.64]) * rng.uniform(0.9, 1.05, 3)
+    tissue = bone[None, None, :] * (1 + 0.1 * _smooth_noise(rng, h, w, 12, 3))[..., None]
+    bn = _smooth_noise(rng, h, w, 25, 3)
+    blood = np.clip((bn - rng.uniform(0.2, (0.6, 0.4, 0.2)[level])) / 0.2, 0, 1) * 0.9
+    tissue = _blend(tissue, np.array([0.55, 0.12, 0.11]) * rng.uniform(0.8, 1.2), blood)
+    # depth shading: the opening is a few mm below the skin
+    dist_in = cv2.distanceTransform(opening.astype(np.uint8), cv2.DIST_L2, 3)
+    wall = np.clip(dist_in / (1.5 / mm_per_px), 0, 1)
+    fat = np.array([0.92, 0.82, 0.56])
+    tissue = tissue * wall[..., None] + fat * 0.8 * (1 - wall[..., None])
+    tissue *= (0.78 + 0.22 * np.clip(dist_in / (4 / mm_per_px), 0, 1))[..., None]
+    img = np.where(opening[..., None], tissue, img)
+    # shadow of the skin lips cast into the opening at the far side of the light
+    if np.any(cam.light_dir):
+        sh = cv2.GaussianBlur(opening.astype(np.float32), (0, 0), 3)
+        img *= (1 - 0.25 * (1 - sh) * opening)[..., None]
+
+    # retractor: two cross-bars outside the lips, prongs across the lips, arms to the image edge
+    bar_gap = rng.uniform(1.0, 2.0) / mm_per_px
+    bar_hw = rng.uniform(1.2, 1.8) / mm_per_px
+    span = (offs[-1] - offs[0]) / 2 + tooth_w + rng.uniform(2, 6)
+    steel_mask = np.zeros((h, w), bool)
+    axis = np.zeros((h, w), np.float32)
+    for sgn in (-1, 1):
+        lip_y = sgn * b * np.power(np.clip(1 - (xr / a) ** 2, 0, 1), p_exp)
+        bar_c = sgn * (b + bar_gap + bar_hw)
+        bar = (np.abs(yr - bar_c) < bar_hw) & (np.abs(xr) < span)
+        arm_dir = sgn * rng.uniform(0.5, 1.2)
+        arm_x = xr * 0 + rng.uniform(-20, 20)
+        arm = (np.abs((xr - arm_x) - (yr - bar_c) / arm_dir * 0.4) < bar_hw * 0.9) & (sgn * (yr - bar_c) > 0)
+        for o in offs:
+            lip_here = sgn * b * np.power(np.clip(1 - (o / a) ** 2, 0, 1), p_exp)
+            conn = (np.abs(xr - o) < tooth_w) & (sgn * yr > sgn * lip_here - 1) & (sgn * yr < sgn * bar_c)
+            steel_mask |= conn
+            axis = np.where(conn, xr - o, axis)
+        steel_mask |= bar | arm
+        axis = np.where(bar, yr - bar_c, axis)
+        axis = np.where(arm & ~bar, (xr - arm_x) - (yr - bar_c) / arm_dir * 0.4, axis)
+        del lip_y
+    steel_mask |= prongs
+    # prong tips: axis across the tine
+    for o in offs:
+        axis = np.where(prongs & (np.abs(xr - o) < tooth_w * 1.2), xr - o, axis)
+    # soft contact shadow around the steel
+    shadow = cv2.GaussianBlur(steel_mask.astype(np.float32), (0, 0), 2.5)
+    img *= (1 - 0.3 * shadow * ~steel_mask)[..., None]
+    img = _steel(rng, img, steel_mask, axis, bar_hw, level)
+    out = cam.apply(rng, img)
+    truth = {"r_true_px": r_true, "half_opening_px": b, "n_prongs": n_prongs, "prong_px": prong_px}
+    return RetractionSample(out, bool(2 * r_true * mm_per_px >= planned_diameter_mm), level,
+                            2 * r_true * mm_per_px, (float(ix), float(iy)), planned_diameter_mm, prong_mm,
+                            float(mm_per_px), float(ang), truth)
+
+
+# ----------------------------------------------------------------------------------------- burr hole
+@dataclass
+class BurrHoleSample:
+    image: np.ndarray
+    complete: bool
+    subtype: str            # cortical | cancellous | thin_inner_table | dura | dura_bloody
+    difficulty: int
+    center_px: tuple[float, float]
+    radius_px: float
+    truth: dict = field(default_factory=dict)
+
+
+def generate_burrhole(rng: np.random.Generator, complete: bool, level: int) -> BurrHoleSample:
+    import cv2
+
+    w, h = IMAGE_SIZE
+    cam = Camera.draw(rng, level)
+    img = _skin(rng, h, w, level)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = w / 2 + rng.uniform(-25, 25), h / 2 + rng.uniform(-15, 15)
+    r = rng.uniform(38, 58)
+    # the retracted opening around the hole: exposed skull
+    ea, eb = rng.uniform(1.9, 2.4) * r, rng.uniform(1.45, 1.8) * r
+    ell = ((xx - cx) / ea) ** 2 + ((yy - cy) / eb) ** 2
+    opening = ell < 1 + 0.05 * _smooth_noise(rng, h, w, 30, 2)
+    skull = np.array([0.90, 0.86, 0.76]) * rng.uniform(0.93, 1.04, 3)
+    bone = skull[None, None, :] * (1 + 0.06 * _smooth_noise(rng, h, w, 15, 3))[..., None]
+    peri = _smooth_noise(rng, h, w, 20, 2) > 0.3   # periosteum remnants (pinkish)
+    bone = np.where(peri[..., None], bone * np.array([0.98, 0.82, 0.80]), bone)
+    bn = _smooth_noise(rng, h, w, 18, 3)
+    blood = np.clip((bn - rng.uniform((0.55, 0.45, 0.3)[level], 0.7)) / 0.2, 0, 1) * 0.9
+    bone = _blend(bone, np.array([0.58, 0.14, 0.12]) * rng.uniform(0.8, 1.2), blood)
+    dist_open = cv2.distanceTransform(opening.astype(np.uint8), cv2.DIST_L2, 3)
+    bone *= (0.7 + 0.3 * np.clip(dist_open / 12, 0, 1))[..., None]
+    lip = np.clip(1 - dist_open / 7, 0, 1) * opening
+    bone = _blend(bone, np.array([0.80, 0.45, 0.36]), lip * 0.8)   # cut scalp wall (dermis/fat, bloody)
+    img = np.where(opening[..., None], bone, img)
+
+    rr = np.hypot(xx - cx, yy - cy)
+    rf = r * rng.uniform(0.78, 0.88)          # floor radius (the wall is bevelled)
+    if complete:
+        subtype = "dura" if (level == 0 or rng.uniform() > (0.1, 0.25, 0.4)[level]) else "dura_bloody"
+    else:
+        opts = ["cortical", "cancellous"] + (["thin_inner_table"] if level == 2 else [])
+        subtype = str(rng.choice(opts))
+    if subtype == "dura":
+        base = np.array([0.52, 0.50, 0.54]) * rng.uniform(0.85, 1.1) * rng.uniform(0.95, 1.05, 3)
+        tex = 1 + 0.05 * _smooth_noise(rng, h, w, 10, 3)
+    elif subtype == "dura_bloody":
+        base = np.array([0.52, 0.38, 0.40]) * rng.uniform(0.85, 1.1) * rng.uniform(0.95, 1.05, 3)
+        tex = 1 + 0.07 * _smooth_noise(rng, h, w, 10, 3)
+    elif subtype == "cortical":
+        base = np.array([0.90, 0.87, 0.80]) * rng.uniform(0.9, 1.05) * rng.uniform(0.97, 1.03, 3)
+        tex = 1 + 0.03 * _smooth_noise(rng, h, w, 12, 2)
+    elif subtype == "cancellous":
+        base = np.array([0.86, 0.74, 0.68]) * rng.uniform(0.88, 1.04) * rng.uniform(0.96, 1.04, 3)
+        pores = _smooth_noise(rng, h, w, 2.5, 2) + 0.5 * _smooth_noise(rng, h, w, 6, 1)
+        tex = 1 - 0.3 * np.clip((pores - 0.15) / 0.5, 0, 1)
+    else:  # thin inner table: bone starting to show the dura through it
+        base = np.array([0.74, 0.66, 0.66]) * rng.uniform(0.9, 1.05) * rng.uniform(0.96, 1.04, 3)
+        tex = 1 + 0.05 * _smooth_noise(rng, h, w, 8, 2)
+    floor = base[None, None, :] * tex[..., None]
+    if subtype == "cancellous":
+        floor = _blend(floor, floor * np.array([0.8, 0.45, 0.42]), np.clip((0.97 - tex) / 0.1, 0, 1))
+    if subtype.startswith("dura"):  # small meningeal vessels and a membranous sheen
+        ves = np.abs(_smooth_noise(rng, h, w, 25, 3)) < 0.025
+        floor = np.where(ves[..., None], floor * np.array([1.1, 0.55, 0.55]), floor)
+        sheen = np.exp(-(((xx - cx - rng.uniform(-0.3, 0.3) * r) ** 2 + (yy - cy + 0.3 * r) ** 2)
+                         / (0.25 * r) ** 2)) * 0.15
+        floor = floor + sheen[..., None]
+    depth = 0.75 if complete else rng.uniform(0.85, 0.98)   # a through-hole is deeper: less light
+    floor *= depth
+    # blood pooling on the floor
+    if rng.uniform() < (0.1, 0.3, 0.5)[level]:
+        pool = np.clip((_smooth_noise(rng, h, w, 15, 2) - rng.uniform(0.3, 0.7)) / 0.15, 0, 1) * (rr < rf)
+        floor = _blend(floor, floor * np.array([0.7, 0.25, 0.25]), pool * 0.9)
+    # bevelled wall with drill striations
+    wall_t = np.clip((rr - rf) / max(r - rf, 1), 0, 1)
+    stri = 1 + 0.06 * np.sin(rr * rng.uniform(1.5, 3.0))
+    wall = skull * 0.95 * (0.55 + 0.4 * wall_t)[..., None] * stri[..., None]
+    if np.any(cam.light_dir):
+        ang = np.arctan2(yy - cy, xx - cx)
+        facing = -(np.cos(ang) * cam.light_dir[0] + np.sin(ang) * cam.light_dir[1])
+        wall *= (1 + 0.25 * facing)[..., None]
+    img = np.where((rr < rf)[..., None], floor, img)
+    img = np.where(((rr >= rf) & (rr < r))[..., None], wall, img)
+    # a few specular glints on wet surfaces
+    for _ in range(int(rng.integers(0, (2, 4, 7)[level]))):
+        gx, gy = cx + rng.uniform(-1.4, 1.4) * r, cy + rng.uniform(-1.2, 1.2) * r
+        m = np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / rng.uniform(1, 4) ** 2) * 0.9
+        img = img * (1 - m[..., None]) + m[..., None]
+    # retractor teeth at the top and bottom of the opening
+    for sgn in (-1, 1):
+        for o in np.linspace(-0.8, 0.8, int(rng.integers(3, 5))) * ea * 0.7:
+            tooth = (np.abs(xx - cx - o) < 5) & (np.abs(yy - (cy + sgn * eb * 0.98)) < 10)
+            img = _steel(rng, img, tooth, xx - cx - o, 5, level)
+    out = cam.apply(rng, img)
+    return BurrHoleSample(out, complete, subtype, level, (float(cx), float(cy)), float(r),
+                          {"floor_radius_px": float(rf)})
+
+
+# ----------------------------------------------------------------------------------------- data sets
+def _level_of(i: int, n: int) -> int:
+    return int(3 * i // max(n, 1)) if n >= 3 else i % 3
+
+
+def iter_samples(action: str, n: int, seed: int) -> Iterator[Any]:
+    """``n`` samples of ``action`` for ``seed``: half complete, difficulties 0/1/2 in equal thirds."""
+    if action not in ACTIONS:
+        raise ValueError(f"unknown action {action!r} (choose from {', '.join(ACTIONS)})")
+    gen = {"incision": generate_incision, "retraction": generate_retraction, "burrhole": generate_burrhole}[action]
+    for i in range(n):
+        rng = np.random.default_rng([seed, ACTIONS.index(action), i])
+        yield gen(rng, complete=bool(i % 2 == 0), level=_level_of(i, n))
+
+
+def write_dataset(action: str, out_dir: str | Path, n: int, seed: int) -> Path:
+    """Write a labelled image set: images + ``labels.csv`` + ``dataset.json`` (format of
+    :mod:`misen_app.core.inspection.dataset`). Returns the CSV path."""
+    import cv2
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    for i, s in enumerate(iter_samples(action, n, seed)):
+        stem = f"{action}_{i:04d}"
+        row: dict[str, Any] = {"image": f"{stem}.png", "action": action, "complete": int(s.complete),
+                               "difficulty": s.difficulty}
+        if action == "incision":
+            cv2.imwrite(str(out / f"{stem}.png"), s.after)
+            cv2.imwrite(str(out / f"{stem}_before.png"), s.before)
+            cv2.imwrite(str(out / f"{stem}_top.png"), s.lit_top)
+            cv2.imwrite(str(out / f"{stem}_bottom.png"), s.lit_bottom)
+            row.update(before=f"{stem}_before.png", lit_top=f"{stem}_top.png", lit_bottom=f"{stem}_bottom.png",
+                       start_x=round(s.start[0], 2), start_y=round(s.start[1], 2),
+                       end_x=round(s.end[0], 2), end_y=round(s.end[1], 2), subtype=s.subtype)
+        elif action == "retraction":
+            cv2.imwrite(str(out / f"{stem}.png"), s.image)
+            row.update(true_diameter_mm=round(s.true_diameter_mm, 3), planned_diameter_mm=s.planned_diameter_mm,
+                       prong_spacing_mm=s.prong_spacing_mm, mm_per_px=round(s.mm_per_px, 5),
+                       incision_angle_deg=round(s.incision_angle_deg, 3),
+                       center_x=round(s.true_center_px[0], 2), center_y=round(s.true_center_px[1], 2))
+        else:
+            cv2.imwrite(str(out / f"{stem}.png"), s.image)
+            row.update(center_x=round(s.center_px[0], 2), center_y=round(s.center_px[1], 2),
+                       radius_px=round(s.radius_px, 2), subtype=s.subtype)
+        rows.append(row)
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    csv_path = out / "labels.csv"
+    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
+        wr = csv.DictWriter(fh, fieldnames=keys)
+        wr.writeheader()
+        wr.writerows(rows)
+    (out / "dataset.json").write_text(json.dumps({
+        "format": "misen-inspection-dataset", "format_version": 1, "action": action, "n": n, "seed": seed,
+        "generator": "misen_app.phantoms.surgical_images", "generator_version": GENERATOR_VERSION,
+    }, indent=2), encoding="utf-8")
+    return csv_path
