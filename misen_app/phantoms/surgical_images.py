@@ -571,7 +571,7 @@ def generate_burrhole(rng: np.random.Generator, complete: bool, level: int) -> B
     # bevelled wall with drill striations
     wall_t = np.clip((rr - rf) / max(r - rf, 1), 0, 1)
     stri = 1 + 0.06 * np.sin(rr * rng.uniform(1.5, 3.0))
-    wall = skull * 0.95 * (0.55 + 0.4 * wall_t)[..., None] * stri[..., None]
+    wall = skull * 0.95 * (0.45 + 0.35 * wall_t)[..., None] * stri[..., None]
     if np.any(cam.light_dir):
         ang = np.arctan2(yy - cy, xx - cx)
         facing = -(np.cos(ang) * cam.light_dir[0] + np.sin(ang) * cam.light_dir[1])
