@@ -445,7 +445,7 @@ def generate_retraction(rng: np.random.Generator, complete: bool, level: int,
     tissue = _blend(tissue, np.array([0.55, 0.12, 0.11]) * rng.uniform(0.8, 1.2), blood)
     # depth shading: the opening is a few mm below the skin
     dist_in = cv2.distanceTransform(opening.astype(np.uint8), cv2.DIST_L2, 3)
-    wall = np.clip(dist_in / (1.5 / mm_per_px), 0, 1)
+    wall = np.clip(dist_in / (rng.uniform(0.3, 0.6) / mm_per_px), 0, 1)  # the cut skin face, seen edge-on
     fat = np.array([0.92, 0.82, 0.56])
     tissue = tissue * wall[..., None] + fat * 0.8 * (1 - wall[..., None])
     tissue *= (0.78 + 0.22 * np.clip(dist_in / (4 / mm_per_px), 0, 1))[..., None]

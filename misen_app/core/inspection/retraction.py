@@ -1,0 +1,398 @@
+"""Retraction inspection (thesis 6.4): is the retracted incision wide enough for the burr hole?
+
+1. Colour segmentation (6.4.1): k-means in CIELAB, the number of clusters and their seeds being the
+   local maxima of a 12-bin-per-axis 3D colour histogram found by 26-neighbour hill climbing.
+2. Retractor recognition (6.4.2): a cluster is retractor if its mean colour is nearer to the retractor
+   colour of Table 6 (L*a*b* 76.17/7.83/5.78) than to the background colour (58.01/3.89/2.77)
+   (``recognition="table6"``, the thesis), or (``"achromatic"``, default, better on varied skin tones:
+   pale pig skin is nearer to Table 6's retractor than its background is) if it is bright and nearly
+   achromatic relative to the scene: chroma below half the scene's median chroma and L* above 45.
+3. Edges (6.4.2-6.4.3): Canny edges of the image plus the boundary of the retractor mask; the incision is
+   turned horizontal (its angle is known from the robot); interior edge pixels are removed by vertical
+   scanning: in every column only the first edge above and below the centre of the opening are kept, so
+   blood and tissue edges inside the opening cannot shrink the circle and the lips/prongs bound it.
+   (The thesis keeps the first and last edge of each column from the outside; in our scenes the skin
+   texture outside the lips then takes their place, so we scan from inside, which errs small = safe.)
+4. Distance transform of the kept edges (OpenCV), the maximum inside a circular region of interest is
+   the centre of the largest inscribed circle, its value the radius.
+5. Image scale from the retractor prong spacing (known in mm): the tines are what remains of the
+   retractor mask after removing its bars (a morphological opening with a horizontal line), and the
+   median spacing of neighbouring tines gives px per mm.
+
+Complete when the circle diameter in mm is at least the planned burr-hole diameter plus a tolerance.
+Hand-written: the histogram hill climbing (no library does it), the vertical scan and the tine spacing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from misen_app.core.inspection.colour import bgr_to_grey, bgr_to_lab, to_bgr
+
+TABLE6_RETRACTOR_LAB = np.array([76.1729, 7.8286, 5.7752])
+TABLE6_BACKGROUND_LAB = np.array([58.0143, 3.8930, 2.7737])
+HIST_BINS = 12
+MIN_PEAK_FRACTION = 0.004     # histogram maxima holding fewer pixels than this are noise, not regions
+DEFAULT_PRONG_SPACING_MM = 5.0
+DEFAULT_PLANNED_DIAMETER_MM = 14.0
+DEFAULT_TOLERANCE_MM = 0.5
+SKIN_Z2_MAX = 40.0            # sum of squared robust z-scores beyond which a pixel is not skin
+MIN_CLUSTERS = 5              # over-segment to at least this many clusters
+
+
+# ----------------------------------------------------------------------------------------- segmentation
+def histogram_seeds(lab: np.ndarray, bins: int = HIST_BINS,
+                    min_fraction: float = MIN_PEAK_FRACTION) -> np.ndarray:
+    """Seeds (k, 3) = mean colours of the local-maximum bins of the 3D L*a*b* histogram, found by hill
+    climbing: every occupied bin climbs to its highest 26-neighbour until no neighbour is higher."""
+    px = lab.reshape(-1, 3)
+    lo = np.percentile(px, 0.5, axis=0)
+    hi = np.percentile(px, 99.5, axis=0)
+    hi = np.where(hi - lo < 1e-3, lo + 1.0, hi)
+    idx = np.clip(((px - lo) / (hi - lo) * bins).astype(int), 0, bins - 1)
+    flat = np.ravel_multi_index(idx.T, (bins,) * 3)
+    counts = np.bincount(flat, minlength=bins ** 3).reshape((bins,) * 3)
+    sums = np.stack([np.bincount(flat, weights=px[:, c], minlength=bins ** 3) for c in range(3)], 1)
+    # the highest neighbour of every bin (26-neighbourhood, itself included)
+    from scipy.ndimage import maximum_filter
+
+    padded = np.pad(counts, 1, constant_values=-1)
+    offsets = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]
+    stack = np.stack([padded[1 + i:1 + i + bins, 1 + j:1 + j + bins, 1 + k:1 + k + bins] for i, j, k in offsets])
+    best = np.argmax(stack, axis=0)              # index into offsets of the highest neighbour
+    off = np.asarray(offsets)[best]              # (b, b, b, 3)
+    grid = np.stack(np.meshgrid(*(np.arange(bins),) * 3, indexing="ij"), -1)
+    nxt = grid + off
+    # a bin is a peak when it is its own highest neighbour (ties resolved to itself first)
+    is_peak = counts >= maximum_filter(counts, size=3, mode="constant", cval=-1)
+    nxt[is_peak] = grid[is_peak]
+    # climb: follow nxt until fixed (at most bins*3 steps)
+    cur = grid.reshape(-1, 3)
+    occupied = counts.reshape(-1) > 0
+    cur = cur[occupied]
+    nflat = nxt.reshape(-1, 3)
+    for _ in range(3 * bins):
+        lin = np.ravel_multi_index(cur.T, (bins,) * 3)
+        new = nflat[lin]
+        if np.array_equal(new, cur):
+            break
+        cur = new
+    peaks = np.unique(np.ravel_multi_index(cur.T, (bins,) * 3))
+    total = px.shape[0]
+    peaks = [p for p in peaks if counts.reshape(-1)[p] >= min_fraction * total]
+    if not peaks:
+        peaks = [int(np.argmax(counts))]
+    return np.array([sums[p] / counts.reshape(-1)[p] for p in peaks])
+
+
+def kmeans_segment(lab: np.ndarray, seeds: np.ndarray, sample: int = 6000,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """k-means (sklearn, initial centroids = ``seeds``) on a pixel sample; labels for every pixel."""
+    from sklearn.cluster import KMeans
+
+    px = lab.reshape(-1, 3).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    sub = px[rng.choice(len(px), min(sample, len(px)), replace=False)]
+    km = KMeans(n_clusters=len(seeds), init=seeds, n_init=1, max_iter=30).fit(sub)
+    labels = km.predict(px).reshape(lab.shape[:2])
+    return labels, km.cluster_centers_
+
+
+def retractor_clusters(centres: np.ndarray, recognition: str = "achromatic") -> np.ndarray:
+    """Boolean per cluster: is it retractor steel?"""
+    c = np.asarray(centres, float)
+    if recognition == "table6":
+        d_r = np.linalg.norm(c - TABLE6_RETRACTOR_LAB, axis=1)
+        d_b = np.linalg.norm(c - TABLE6_BACKGROUND_LAB, axis=1)
+        out = d_r < d_b
+        if not out.any():
+            out[int(np.argmin(d_r))] = True
+        return out
+    if recognition != "achromatic":
+        raise ValueError(f"unknown recognition {recognition!r} (achromatic or table6)")
+    chroma = np.hypot(c[:, 1], c[:, 2])
+    ref = float(np.median(chroma))
+    out = (chroma < 0.6 * ref) & (c[:, 0] > 45)
+    j = int(np.argmin(np.where(c[:, 0] > 45, chroma, np.inf)))
+    if np.isfinite(chroma[j]) and c[j, 0] > 45 and chroma[j] < 0.8 * ref:
+        out[j] = True
+    return out
+
+
+def add_seeds(lab_px: np.ndarray, seeds: np.ndarray, extra: int) -> np.ndarray:
+    """Over-segmentation (thesis 6.4.3.2): add ``extra`` seeds, each the pixel colour farthest from all
+    seeds so far (maximin), so a small region such as the steel is not merged into a large one."""
+    seeds = [np.asarray(x, float) for x in seeds]
+    px = lab_px[:: max(1, len(lab_px) // 4000)]
+    for _ in range(extra):
+        d = np.min(np.stack([np.linalg.norm(px - q, axis=1) for q in seeds]), axis=0)
+        seeds.append(px[int(np.argmax(d))].astype(float))
+    return np.array(seeds)
+
+
+# ----------------------------------------------------------------------------------------- geometry
+def _rotate(img: np.ndarray, angle_deg: float, centre: tuple[float, float]):
+    import cv2
+
+    M = cv2.getRotationMatrix2D(centre, angle_deg, 1.0)
+    h, w = img.shape[:2]
+    interp = cv2.INTER_NEAREST if img.dtype == bool or img.dtype == np.uint8 and img.ndim == 2 else cv2.INTER_LINEAR
+    src = img.astype(np.uint8) if img.dtype == bool else img
+    out = cv2.warpAffine(src, M, (w, h), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+    return (out > 0) if img.dtype == bool else out, M
+
+
+def vertical_scan(edges: np.ndarray, centre_row: np.ndarray | float) -> np.ndarray:
+    """Keep, in every column, only the first edge pixel above and the first below ``centre_row``."""
+    h, w = edges.shape
+    rows = np.arange(h)[:, None]
+    c = np.broadcast_to(np.asarray(centre_row, float), (w,))
+    above = edges & (rows < c[None, :])
+    below = edges & (rows >= c[None, :])
+    keep = np.zeros_like(edges)
+    cols = np.arange(w)
+    has_a = above.any(axis=0)
+    ia = h - 1 - np.argmax(above[::-1], axis=0)
+    keep[ia[has_a], cols[has_a]] = True
+    has_b = below.any(axis=0)
+    ib = np.argmax(below, axis=0)
+    keep[ib[has_b], cols[has_b]] = True
+    return keep
+
+
+def tine_spacing_px(mask: np.ndarray, centre_row: float, bar_kernel_px: int = 31) -> tuple[float | None, list]:
+    """Median spacing (px) of neighbouring retractor tines in a horizontal-incision frame."""
+    import cv2
+
+    m = mask.astype(np.uint8)
+    bars = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((1, bar_kernel_px), np.uint8))
+    tines = cv2.morphologyEx(m & (1 - bars), cv2.MORPH_OPEN, np.ones((5, 3), np.uint8))
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(tines, 8)
+    spacings: list[float] = []
+    found = []
+    for side in (-1, 1):
+        items = []
+        for i in range(1, n):
+            x, y, w, h, area = stats[i]
+            if area < 15 or h < 0.3 * w:
+                continue
+            cy = cents[i][1]
+            if side * (cy - centre_row) <= 0:
+                continue
+            items.append((cents[i][0], cy, area))
+        items.sort()
+        found += items
+        for a, b in zip(items, items[1:]):
+            spacings.append(float(np.hypot(b[0] - a[0], b[1] - a[1])))
+    # spacing from the autocorrelation of the tines' column profile on each side (robust to a missed
+    # or merged tine, which would double or halve a neighbour-to-neighbour spacing)
+    ac_total = None
+    for side in (-1, 1):
+        rows = np.arange(tines.shape[0])
+        sel = (side * (rows - centre_row) > 0)
+        prof = tines[sel].sum(axis=0).astype(float)
+        if prof.sum() < 20:
+            continue
+        prof = prof - prof.mean()
+        ac = np.correlate(prof, prof, mode="full")[len(prof) - 1:]
+        ac_total = ac if ac_total is None else ac_total + ac
+    if ac_total is not None and ac_total[0] > 0:
+        lags = np.arange(len(ac_total))
+        win = (lags >= 15) & (lags <= 90)
+        acw = np.where(win, ac_total, -np.inf)
+        # local maxima in the window; the first strong one is the fundamental spacing
+        locmax = [l for l in range(16, min(90, len(ac_total) - 1))
+                  if acw[l] >= acw[l - 1] and acw[l] >= acw[l + 1] and acw[l] > 0.15 * ac_total[0]]
+        if locmax:
+            top = max(acw[l] for l in locmax)
+            l = next(l for l in locmax if acw[l] >= 0.6 * top)
+            y0, y1, y2 = ac_total[l - 1], ac_total[l], ac_total[l + 1]
+            den = y0 - 2 * y1 + y2
+            frac = 0.5 * (y0 - y2) / den if den < 0 else 0.0
+            return float(l + frac), found
+    if not spacings:
+        return None, found
+    # a missed tine doubles one spacing: take the smallest spacing that others are (near) multiples of
+    base = min(spacings)
+    if base < 0.55 * float(np.median(spacings)):  # a spurious fragment, not a tine
+        base = float(np.median(spacings))
+    spacings = [s / max(1, round(s / base)) for s in spacings]
+    med = float(np.median(spacings))
+    good = [s for s in spacings if 0.7 * med <= s <= 1.3 * med]
+    return (float(np.median(good)) if good else med), found
+
+
+def opening_region(lab: np.ndarray, steel: np.ndarray, centre: tuple[float, float],
+                   edges: np.ndarray | None = None) -> np.ndarray:
+    """The free space of the retracted incision: pixels whose colour is nearer (per-channel robust
+    z-distance) to the opening's colour, sampled around ``centre``, than to the skin's, sampled on the
+    image border; the connected region at the centre with its holes (blood, glints) filled, minus steel."""
+    import cv2
+    from scipy.ndimage import binary_fill_holes
+
+    h, w = lab.shape[:2]
+    sm = cv2.GaussianBlur(lab, (0, 0), 2.0)
+    yy, xx = np.mgrid[0:h, 0:w]
+    border = np.zeros((h, w), bool)
+    border[:12], border[-12:], border[:, :12], border[:, -12:] = True, True, True, True
+    cx, cy = centre
+    disc = (xx - cx) ** 2 + (yy - cy) ** 2 <= 20 ** 2
+    grow = cv2.dilate(steel.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
+    def stats(mask):
+        px = sm[mask & ~grow]
+        if px.shape[0] < 20:
+            px = sm[mask]
+        med = np.median(px, axis=0)
+        mad = 1.4826 * np.median(np.abs(px - med), axis=0)
+        return med, np.maximum(mad, 2.0)
+
+    ms, ss = stats(border)
+    mo, so = stats(disc)
+    d_skin = (((sm - ms) / ss) ** 2).sum(-1)
+    d_open = (((sm - mo) / so) ** 2).sum(-1)
+    # opening = nearer the opening's colour than the skin's, or unlike skin altogether (blood, fat, bone)
+    op = ((d_open < d_skin) | (d_skin > SKIN_Z2_MAX)) & ~grow
+    op = cv2.morphologyEx(op.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, cc = cv2.connectedComponents(op, connectivity=4)
+    lbl = cc[int(round(cy)), int(round(cx))]
+    if lbl == 0:  # the centre itself is not opening-coloured: take the largest component near it
+        near = cc[disc]
+        near = near[near > 0]
+        if near.size == 0:
+            return np.zeros((h, w), bool)
+        lbl = int(np.bincount(near).argmax())
+    region = binary_fill_holes(cc == lbl)
+    if edges is not None:
+        # the lips are edges: the edge-bounded region around the centre (blood and shadowed tissue near
+        # the lips included) is added when it is closed, i.e. does not leak to the image border
+        barrier = cv2.dilate(edges.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        barrier |= steel
+        n2, cc2 = cv2.connectedComponents((~barrier).astype(np.uint8), connectivity=4)
+        labels_in = cc2[region & ~barrier]
+        grown = region.copy()
+        for l2 in np.unique(labels_in[labels_in > 0]):
+            comp = cc2 == l2
+            ys, xs = np.nonzero(comp)
+            if ys.min() == 0 or xs.min() == 0 or ys.max() == h - 1 or xs.max() == w - 1:
+                continue
+            if comp.sum() > 1.5 * region.sum():
+                continue
+            grown |= comp
+        region = binary_fill_holes(cv2.dilate(grown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    ell = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))
+    region = cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_CLOSE, ell) > 0
+    region = binary_fill_holes(region)
+    return region & ~steel
+
+
+@dataclass
+class RetractionResult:
+    complete: bool
+    center_px: tuple[float, float] | None
+    radius_px: float | None
+    diameter_mm: float | None
+    mm_per_px: float | None
+    prong_spacing_px: float | None
+    n_clusters: int
+    retractor_fraction: float
+    reason: str
+    warnings: list[str] = field(default_factory=list)
+    confidence: float = 0.0
+    masks: dict = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict:
+        return {"complete": bool(self.complete),
+                "inscribed_circle": None if self.center_px is None else {
+                    "center_px": [round(self.center_px[0], 2), round(self.center_px[1], 2)],
+                    "radius_px": round(float(self.radius_px), 2)},
+                "diameter_mm": None if self.diameter_mm is None else round(float(self.diameter_mm), 3),
+                "mm_per_px": self.mm_per_px, "prong_spacing_px": self.prong_spacing_px,
+                "n_clusters": self.n_clusters, "retractor_fraction": round(self.retractor_fraction, 4),
+                "reason": self.reason, "warnings": self.warnings, "confidence": float(self.confidence)}
+
+
+def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAULT_PLANNED_DIAMETER_MM,
+                       prong_spacing_mm: float = DEFAULT_PRONG_SPACING_MM,
+                       tolerance_mm: float = DEFAULT_TOLERANCE_MM, incision_angle_deg: float = 0.0,
+                       roi_center_px: tuple[float, float] | None = None, roi_radius_px: float | None = None,
+                       mm_per_px: float | None = None, recognition: str = "achromatic",
+                       method: str = "regions", keep_masks: bool = False) -> RetractionResult:
+    import cv2
+
+    img = to_bgr(image)
+    h, w = img.shape[:2]
+    centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
+    rot, M = _rotate(img, incision_angle_deg, centre)
+    lab = bgr_to_lab(rot)
+    small = cv2.resize(lab, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    seeds = histogram_seeds(small)
+    seeds = add_seeds(small.reshape(-1, 3), seeds, max(1, MIN_CLUSTERS - len(seeds)))
+    labels_s, centres = kmeans_segment(small, seeds)
+    is_ret = retractor_clusters(centres, recognition)
+    labels = cv2.resize(labels_s.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    ret = is_ret[labels]
+    ret = cv2.morphologyEx(ret.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    warnings: list[str] = []
+    # edges: Canny of the grey image and the outline of the retractor mask
+    g8 = cv2.GaussianBlur((bgr_to_grey(rot) * 255).astype(np.uint8), (0, 0), 2.0)
+    edges = cv2.Canny(g8, 15, 40, L2gradient=True) > 0
+    outline = cv2.morphologyEx(ret.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    edges |= outline
+    edges |= ret  # the steel itself is never free space
+    # small isolated edge fragments (blood speckle, glints) are not boundaries
+    n, cc, stats, _ = cv2.connectedComponentsWithStats(edges.astype(np.uint8), 8)
+    small_cc = np.nonzero(stats[:, cv2.CC_STAT_AREA] < 12)[0]
+    edges[np.isin(cc, small_cc[small_cc > 0])] = False
+    cx, cy = centre
+    yy, xx = np.mgrid[0:h, 0:w]
+    r_roi = roi_radius_px if roi_radius_px is not None else 0.3 * min(h, w)
+    roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
+    if method == "edges":  # the thesis: distance map of the (vertically scanned) edge map
+        kept = vertical_scan(edges, cy)
+        dist = cv2.distanceTransform((~kept).astype(np.uint8), cv2.DIST_L2, 5)
+        above = (kept & (yy < cy)).any(axis=0)
+        below = (kept & (yy >= cy)).any(axis=0)
+        closed = np.broadcast_to(above & below, (h, w))
+        cand = np.where(roi & closed & ~ret, dist, 0)
+    elif method == "regions":
+        free = opening_region(lab, ret, (cx, cy), edges & ~ret)
+        kept = cv2.morphologyEx(free.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
+        cand = np.where(roi, dist, 0)
+    else:
+        raise ValueError(f"unknown method {method!r} (regions or edges)")
+    spacing, tines = tine_spacing_px(ret, cy)
+    scale = mm_per_px
+    if scale is None:
+        if spacing is None:
+            warnings.append("retractor prongs not found: no image scale")
+        else:
+            scale = prong_spacing_mm / spacing
+    if cand.max() <= 0:
+        return RetractionResult(False, None, None, None, scale, spacing, len(centres), float(ret.mean()),
+                                "no free space found between the retractors", warnings + ["no circle"])
+    iy, ix = np.unravel_index(int(np.argmax(cand)), cand.shape)
+    r = float(cand[iy, ix])
+    Minv = cv2.invertAffineTransform(M)
+    ox, oy = Minv @ np.array([ix, iy, 1.0])
+    if len(tines) < 4:
+        warnings.append(f"only {len(tines)} retractor prongs recognised")
+    diameter = None if scale is None else 2 * r * scale
+    if diameter is None:
+        complete, reason, conf = False, "no image scale (retractor prongs not recognised)", 0.0
+    else:
+        need = planned_diameter_mm + tolerance_mm
+        complete = diameter >= need
+        reason = (f"free circle {diameter:.1f} mm {'>=' if complete else '<'} planned {planned_diameter_mm:.1f}"
+                  f" + {tolerance_mm:.1f} mm")
+        conf = float(np.clip(abs(diameter - need) / (0.2 * need), 0, 1))
+        if complete and warnings:
+            conf *= 0.5
+    res = RetractionResult(bool(complete), (float(ox), float(oy)), r, diameter, scale, spacing, len(centres),
+                           float(ret.mean()), reason, warnings, conf)
+    if keep_masks:
+        res.masks = {"retractor": ret, "edges": kept, "rotation": M}
+    return res
