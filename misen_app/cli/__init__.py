@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "misen_app.cli.plugin_cmds",
     "misen_app.cli.records_cmds",
     "misen_app.cli.dicom_cmds",
+    "misen_app.cli.inspection_cmds",
 )
 
 

@@ -40,6 +40,10 @@ CLASSIFIERS = ("nb", "lda", "qda")
 STATISTICS = ("mean", "median", "mode")
 CHANNEL_SETS = {"L": [0], "a": [1], "b": [2], "La": [0, 1], "Lb": [0, 2], "ab": [1, 2], "Lab": [0, 1, 2]}
 GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
+#: chosen on tuning seeds 101-103 (LDA: 0 false positives at the fold-wise threshold, 0-1.1 % LOOCV error);
+#: the thesis best, LDA on mean L*a*b*, had one false positive per 90 images on each tuning seed
+DEFAULT_FEATURES = "rel_Lab+glcm"
+DEFAULT_KIND = "lda"
 
 
 # ----------------------------------------------------------------------------------------- circles
@@ -416,7 +420,7 @@ def _gaussians(clf, kind: str, X: np.ndarray, y: np.ndarray):
     return means, covs
 
 
-def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = "lda", features: str = "mean_Lab",
+def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = DEFAULT_KIND, features: str = DEFAULT_FEATURES,
                 trained_on: dict | None = None) -> BurrHoleModel:
     y = np.asarray(y).astype(int)
     if len(np.unique(y)) < 2:

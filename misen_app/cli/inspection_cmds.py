@@ -1,0 +1,302 @@
+"""CLI of the visual-inspection area (thesis Chapters 5-6):
+
+``misen inspect burrhole|incision|retraction``, ``misen train burrhole``, ``misen eval ACTION DATASET``,
+``misen demo inspection``, ``misen phantom surgical ACTION OUTDIR`` (labelled synthetic images) and
+``misen bench inspection`` (per-frame time against named alternatives).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from misen_app.cli._output import emit
+
+
+def parse_xy(text: str) -> tuple[float, float]:
+    parts = [p for p in str(text).replace(" ", "").split(",") if p]
+    if len(parts) != 2:
+        raise ValueError(f"expected a pixel position as x,y, got {text!r}")
+    try:
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"expected numbers in {text!r}") from None
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise ValueError(f"position {text!r} is not finite")
+    return x, y
+
+
+def _src(path: str) -> dict:
+    return {"file": str(Path(path).resolve())}
+
+
+# ------------------------------------------------------------------------------------------- inspect
+def cmd_inspect_burrhole(args) -> int:
+    from misen_app.core.inspection.burrhole import BurrHoleModel, default_model_path, inspect_burrhole
+    from misen_app.core.inspection.dataset import read_image
+
+    img = read_image(args.image)
+    path = args.model or default_model_path()
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no burr-hole model (train one with `misen train burrhole DATASET --out M`)")
+    model = BurrHoleModel.load(path)
+    out = inspect_burrhole(img, model, method=args.method)
+    out["source"] = _src(args.image)
+    out["model_file"] = str(path)
+    c = out["circle"]
+    emit(args, out, lambda: (f"{'COMPLETE' if out['complete'] else 'INCOMPLETE'}  score {out['score']:.3f} "
+                             f"(threshold {out.get('threshold', float('nan')):.3f})\n"
+                             + (f"circle centre {c['center_px']} r {c['radius_px']} px\n" if c else "")
+                             + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])))
+    return 0
+
+
+def cmd_inspect_incision(args) -> int:
+    from misen_app.core.inspection.dataset import read_image
+    from misen_app.core.inspection.incision import detect_incision_line
+
+    before, after = read_image(args.before), read_image(args.after)
+    top = read_image(args.lit_top) if args.lit_top else None
+    bottom = read_image(args.lit_bottom) if args.lit_bottom else None
+    if (top is None) != (bottom is None):
+        raise ValueError("give both --lit-top and --lit-bottom (directional-light images) or neither")
+    r = detect_incision_line(after, parse_xy(args.start), parse_xy(args.end), method=args.method,
+                             before=before, lit_top=top, lit_bottom=bottom)
+    out = r.to_dict()
+    out["source"] = {"before": _src(args.before)["file"], "after": _src(args.after)["file"]}
+    emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  line in {r.segments_with_line}/6 "
+                             f"segments, residual {('%.3f' % r.residual) if r.residual is not None else '-'}\n"
+                             + r.reason))
+    return 0
+
+
+def cmd_inspect_retraction(args) -> int:
+    from misen_app.core.inspection.dataset import read_image
+    from misen_app.core.inspection.retraction import inspect_retraction
+
+    img = read_image(args.image)
+    r = inspect_retraction(img, planned_diameter_mm=args.planned_diameter, prong_spacing_mm=args.prong_spacing,
+                           tolerance_mm=args.tolerance, incision_angle_deg=args.angle, mm_per_px=args.mm_per_px,
+                           method=args.method, recognition=args.recognition)
+    out = r.to_dict()
+    out["source"] = _src(args.image)
+    emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  free diameter "
+                             f"{('%.1f mm' % r.diameter_mm) if r.diameter_mm is not None else 'unknown'}\n"
+                             + r.reason + "".join(f"\nwarning: {w}" for w in r.warnings)))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- train / eval
+def cmd_train_burrhole(args) -> int:
+    from misen_app.core.inspection.burrhole import train_model
+    from misen_app.core.inspection.dataset import load_set
+    from misen_app.core.inspection.evaluate import burrhole_features
+
+    ds = load_set(args.dataset, "burrhole")
+    feats, y, _lv, missed = burrhole_features(ds)
+    model = train_model(feats, y, kind=args.classifier, features=args.features,
+                        trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
+                                    "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "generator",
+                                                                                               "generator_version")
+                                                                      if k in ds.meta}})
+    model.save(args.out)
+    out = {"model": str(Path(args.out).resolve()), "kind": model.kind, "features": model.features,
+           "threshold": model.threshold, "n_train": model.n_train, "n_negative": model.n_negative,
+           "fp_rate_upper_95": model.fp_rate_upper_95, "loocv": model.loocv, "circles_missed": len(missed)}
+    emit(args, out)
+    return 0
+
+
+def _strip_samples(d: dict, keep: bool) -> dict:
+    if not keep:
+        d = {k: v for k, v in d.items() if k != "samples"}
+    return d
+
+
+def cmd_eval(args) -> int:
+    from misen_app.core.inspection.evaluate import evaluate
+
+    kw = {}
+    if args.action == "burrhole":
+        kw = {"tables": args.tables, "iterations": args.iterations}
+        if args.classifier:
+            kw["kind"] = args.classifier
+        if args.features:
+            kw["features"] = args.features
+    elif args.action == "incision" and args.method:
+        kw = {"method": args.method}
+    out = evaluate(args.action, args.dataset, args.model, **kw)
+    emit(args, _strip_samples(out, args.samples))
+    return 0
+
+
+def cmd_demo_inspection(args) -> int:
+    from misen_app.core.inspection.evaluate import run_demo
+
+    t0 = time.perf_counter()
+    out = run_demo(seed=args.seed, n=args.n)
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    emit(args, out, lambda: "\n".join([
+        f"burr hole : LOOCV error {out['burrhole']['loocv_error']:.3f}, FP {out['burrhole']['false_positives']}, "
+        f"n {out['burrhole']['n']}",
+        f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP {out['incision']['false_positives']}, "
+        f"n {out['incision']['n']}",
+        f"retraction: within 10 % {out['retraction']['within_10pct_fraction']:.3f}, n {out['retraction']['n']}"]))
+    return 0
+
+
+def cmd_phantom_surgical(args) -> int:
+    from misen_app.phantoms.surgical_images import write_dataset
+
+    csv = write_dataset(args.action, args.outdir, args.n, args.seed)
+    emit(args, {"labels": str(csv), "n": args.n, "seed": args.seed, "action": args.action})
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- bench
+def bench_inspection(args) -> int:
+    """Per-frame inspection time on generated 400x300 frames, each against a named alternative."""
+    from misen_app.core.inspection import burrhole as B
+    from misen_app.core.inspection.incision import detect_incision_line
+    from misen_app.core.inspection.retraction import inspect_retraction
+    from misen_app.phantoms.surgical_images import iter_samples
+
+    n = args.frames
+
+    def timed(fn, items):
+        ts = []
+        for it in items:
+            t0 = time.perf_counter()
+            fn(it)
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts) * 1000)
+
+    bh = list(iter_samples("burrhole", n, 7))
+    inc = list(iter_samples("incision", n, 7))
+    ret = list(iter_samples("retraction", max(2, n // 2), 7))
+    model = B.BurrHoleModel.load(B.default_model_path()) if B.default_model_path().is_file() else None
+    B.detect_circle(bh[0].image)  # warm-up (imports)
+    res = {
+        "frames": n, "size_px": list(bh[0].image.shape[1::-1]), "target_ms": 50.0,
+        "burrhole_ms": timed(lambda s: B.inspect_burrhole(s.image, model) if model else
+                             B.hole_features(s.image, B.detect_circle(s.image)), bh),
+        "burrhole_alternative": "skimage full-accumulator Hough (hough_circle, smoothed) + same features",
+        "burrhole_alternative_ms": timed(lambda s: B.detect_circle(s.image, method="accumulator"), bh[: max(2, n // 3)]),
+        "incision_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, method="weighted",
+                                                            before=s.before), inc),
+        "incision_alternative": "same with the directional-light fusion (two extra Canny + shadow contrast)",
+        "incision_alternative_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, before=s.before,
+                                                                        lit_top=s.lit_top, lit_bottom=s.lit_bottom),
+                                         inc),
+        "retraction_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg), ret),
+        "retraction_alternative": "thesis edge-map method (vertical scan of Canny edges)",
+        "retraction_alternative_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg,
+                                                                        method="edges"), ret),
+    }
+    res["burrhole_speedup_vs_alternative"] = res["burrhole_alternative_ms"] / max(res["burrhole_ms"], 1e-9)
+    emit(args, res)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- register
+def _subparsers_of(parser: argparse.ArgumentParser, dest: str):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    return parser.add_subparsers(dest=dest, metavar="NAME")
+
+
+def _parser(sub, name: str, help_: str):
+    choices = getattr(sub, "choices", {})
+    if name in choices:
+        return choices[name]
+    p = sub.add_parser(name, help=help_)
+    p.set_defaults(func=lambda args, _p=p: (_p.print_help(), 2)[1])
+    return p
+
+
+def register(sub, bench) -> None:
+    insp = _parser(sub, "inspect", "visual inspection of a surgical action (thesis ch. 6)")
+    isub = _subparsers_of(insp, "inspect_action")
+
+    p = isub.add_parser("burrhole", help="is the burr hole through to the dura?")
+    p.add_argument("image")
+    p.add_argument("--model", help="burr-hole model JSON (default: the shipped model)")
+    p.add_argument("--method", choices=("gradient", "accumulator"), default="gradient",
+                   help="circle candidates: OpenCV gradient Hough (default) or skimage full accumulator")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect_burrhole)
+
+    p = isub.add_parser("incision", help="is the skin incision complete (cut to the cranium)?")
+    p.add_argument("before", help="image before the cut")
+    p.add_argument("after", help="image after the cut")
+    p.add_argument("--start", required=True, help="incision start x,y (pixels; use --start=x,y)")
+    p.add_argument("--end", required=True, help="incision end x,y (pixels)")
+    p.add_argument("--lit-top", help="image lit by the top half of the ring light")
+    p.add_argument("--lit-bottom", help="image lit by the bottom half of the ring light")
+    p.add_argument("--method", choices=("thesis", "weighted"), default="weighted",
+                   help="line detector: the thesis's max 2nd derivative, or centre-weighted valleys (default)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect_incision)
+
+    p = isub.add_parser("retraction", help="is the retracted incision wide enough for the burr hole?")
+    p.add_argument("image")
+    p.add_argument("--planned-diameter", type=float, default=14.0, help="burr-hole diameter, mm (default 14)")
+    p.add_argument("--prong-spacing", type=float, default=5.0, help="retractor prong spacing, mm (default 5)")
+    p.add_argument("--tolerance", type=float, default=0.5, help="required margin over the diameter, mm")
+    p.add_argument("--angle", type=float, default=0.0, help="incision angle in the image, degrees")
+    p.add_argument("--mm-per-px", type=float, default=None, help="image scale, if known (else from the prongs)")
+    p.add_argument("--method", choices=("regions", "edges"), default="regions")
+    p.add_argument("--recognition", choices=("achromatic", "table6"), default="achromatic")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect_retraction)
+
+    tr = _parser(sub, "train", "train models")
+    tsub = _subparsers_of(tr, "train_what")
+    p = tsub.add_parser("burrhole", help="train the burr-hole classifier on a labelled image set")
+    p.add_argument("dataset", help="folder with labels.csv")
+    p.add_argument("--out", required=True, help="model JSON to write")
+    p.add_argument("--classifier", choices=("nb", "lda", "qda"), default="lda")
+    p.add_argument("--features", default="rel_Lab+glcm",
+                   help="feature vector, e.g. mean_Lab (thesis), rel_Lab+glcm (default), median_Lab, delta_e_median")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train_burrhole)
+
+    p = sub.add_parser("eval", help="evaluate an inspector on a labelled image set (per difficulty level)")
+    p.add_argument("action", choices=("incision", "retraction", "burrhole"))
+    p.add_argument("dataset", help="folder with labels.csv")
+    p.add_argument("--model", help="burr-hole model to test on the set (LOOCV on the set is always reported)")
+    p.add_argument("--classifier", choices=("nb", "lda", "qda"))
+    p.add_argument("--features")
+    p.add_argument("--method", choices=("thesis", "weighted"), help="incision line detector")
+    p.add_argument("--tables", action="store_true", help="burr hole: LOOCV error tables like thesis Tables 7-13")
+    p.add_argument("--iterations", type=int, default=3, help="random 90%% subsets for --tables (thesis: 10)")
+    p.add_argument("--samples", action="store_true", help="include the per-sample rows")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    demo = _parser(sub, "demo", "built-in demonstrations")
+    dsub = _subparsers_of(demo, "demo_command")
+    p = dsub.add_parser("inspection", help="all three inspectors on freshly generated labelled images")
+    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; 101-103 were used for tuning)")
+    p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo_inspection)
+
+    ph = _parser(sub, "phantom", "generate digital phantoms")
+    psub = _subparsers_of(ph, "phantom_command")
+    p = psub.add_parser("surgical", help="labelled synthetic images of a surgical action (folder + labels.csv)")
+    p.add_argument("action", choices=("incision", "retraction", "burrhole"))
+    p.add_argument("outdir")
+    p.add_argument("--n", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_phantom_surgical)
+
+    b = bench.add_parser("inspection", help="per-frame inspection time (target < 50 ms) vs named alternatives")
+    b.add_argument("--frames", type=int, default=9)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=bench_inspection)

@@ -1,0 +1,195 @@
+"""Evaluation of the inspectors on labelled image sets, per difficulty level, and the demo on a fresh
+generated set (``misen demo inspection``).
+
+Figures: confusion matrix (rows truth incomplete/complete, columns predicted), correct fraction, false
+positives (incomplete called complete: the dangerous error), false negatives; for the burr hole the
+leave-one-out error at the Bayes decision and at the zero-false-positive threshold chosen inside each
+fold; for the retraction the fraction of circles within 10 % of the true free diameter.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from misen_app.core.inspection.dataset import LabelledImage, LabelledSet, load_set
+
+
+def confusion(y: Sequence[bool], p: Sequence[bool]) -> dict:
+    y, p = np.asarray(y, bool), np.asarray(p, bool)
+    return {"matrix": [[int(np.sum(~y & ~p)), int(np.sum(~y & p))], [int(np.sum(y & ~p)), int(np.sum(y & p))]],
+            "labels": ["incomplete", "complete"], "rows": "truth", "columns": "predicted",
+            "false_positives": int(np.sum(~y & p)), "false_negatives": int(np.sum(y & ~p)),
+            "correct_fraction": float(np.mean(y == p)) if len(y) else None, "n": int(len(y))}
+
+
+def per_level(levels: Sequence[int], fn: Callable[[np.ndarray], dict]) -> dict:
+    lv = np.asarray(levels)
+    return {str(int(l)): fn(lv == l) for l in sorted(set(lv.tolist()))}
+
+
+def _pt(item: LabelledImage, a: str, b: str) -> tuple[float, float]:
+    return item.float(a), item.float(b)
+
+
+def eval_incision(ds: LabelledSet, method: str = "weighted", progress=None) -> dict:
+    from misen_app.core.inspection.incision import detect_incision_line
+
+    y, p, lv, rows = [], [], [], []
+    for i, it in enumerate(ds.items):
+        r = detect_incision_line(
+            it.image(), _pt(it, "start_x", "start_y"), _pt(it, "end_x", "end_y"), method=method,
+            before=it.image("before") if it.has("before") else None,
+            lit_top=it.image("lit_top") if it.has("lit_top") else None,
+            lit_bottom=it.image("lit_bottom") if it.has("lit_bottom") else None)
+        y.append(it.complete), p.append(r.complete), lv.append(it.difficulty)
+        rows.append({"image": it.row["image"], "truth": it.complete, "predicted": r.complete,
+                     "subtype": it.row.get("subtype"), "segments_with_line": r.segments_with_line,
+                     "residual": r.residual, "difficulty": it.difficulty})
+        if progress:
+            progress((i + 1) / len(ds), it.row["image"])
+    y, p = np.asarray(y), np.asarray(p)
+    out = confusion(y, p)
+    out.update(action="incision", method=method,
+               per_difficulty=per_level(lv, lambda m: confusion(y[m], p[m])), samples=rows)
+    return out
+
+
+def eval_retraction(ds: LabelledSet, progress=None, **kw) -> dict:
+    from misen_app.core.inspection.retraction import inspect_retraction
+
+    y, p, lv, rel, rows = [], [], [], [], []
+    for i, it in enumerate(ds.items):
+        r = inspect_retraction(it.image(), planned_diameter_mm=it.float("planned_diameter_mm", 14.0),
+                               prong_spacing_mm=it.float("prong_spacing_mm", 5.0),
+                               incision_angle_deg=it.float("incision_angle_deg", 0.0), **kw)
+        truth_d = it.float("true_diameter_mm", float("nan"))
+        e = (r.diameter_mm - truth_d) / truth_d if (r.diameter_mm is not None and np.isfinite(truth_d)) else np.nan
+        y.append(it.complete), p.append(r.complete), lv.append(it.difficulty), rel.append(e)
+        rows.append({"image": it.row["image"], "truth": it.complete, "predicted": r.complete,
+                     "true_diameter_mm": truth_d, "diameter_mm": r.diameter_mm, "relative_error": e,
+                     "difficulty": it.difficulty, "warnings": r.warnings})
+        if progress:
+            progress((i + 1) / len(ds), it.row["image"])
+    y, p, rel = np.asarray(y), np.asarray(p), np.asarray(rel, float)
+
+    def within(m):
+        v = rel[m]
+        return float(np.mean(np.abs(np.nan_to_num(v, nan=np.inf)) <= 0.10)) if v.size else None
+
+    out = confusion(y, p)
+    out.update(action="retraction", within_10pct_fraction=within(np.ones(len(y), bool)),
+               median_abs_relative_error=float(np.nanmedian(np.abs(rel))) if len(rel) else None,
+               per_difficulty=per_level(lv, lambda m: {**confusion(y[m], p[m]), "within_10pct_fraction": within(m)}),
+               samples=rows)
+    return out
+
+
+def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.ndarray, np.ndarray, list[dict]]:
+    """Features of every sample whose circle was found; samples without a circle are returned in the
+    last list (they count as 'incomplete' predictions, never as complete)."""
+    from misen_app.core.inspection.burrhole import detect_circle, hole_features
+
+    feats, y, lv, missed = [], [], [], []
+    for i, it in enumerate(ds.items):
+        img = it.image()
+        c = detect_circle(img)
+        if c is None:
+            missed.append({"image": it.row["image"], "truth": it.complete, "difficulty": it.difficulty})
+        else:
+            f = hole_features(img, c)
+            f["circle"] = c.to_dict()
+            if it.has("center_x"):
+                f["circle_error_px"] = float(np.hypot(c.center_px[0] - it.float("center_x"),
+                                                      c.center_px[1] - it.float("center_y")))
+            feats.append(f), y.append(int(it.complete)), lv.append(it.difficulty)
+        if progress:
+            progress((i + 1) / len(ds), it.row["image"])
+    return feats, np.asarray(y), np.asarray(lv), missed
+
+
+def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str | None = None,
+                  tables: bool = False, iterations: int = 3, progress=None) -> dict:
+    """LOOCV on the set itself (a model is fitted per fold, threshold included); with ``model`` also the
+    given model's predictions on the set (a held-out test)."""
+    from misen_app.core.inspection import burrhole as B
+
+    features = features or (model.features if model is not None else B.DEFAULT_FEATURES)
+    kind = model.kind if model is not None else kind
+    feats, y, lv, missed = burrhole_features(ds, progress)
+    X = np.stack([B.feature_vector(f, features) for f in feats])
+    lo = B.loocv_at_zero_fp_threshold(X, y, kind)
+    pred = lo["predicted"]
+    # samples without a circle are predicted incomplete
+    y_all = np.concatenate([y, [int(m["truth"]) for m in missed]]).astype(bool)
+    p_all = np.concatenate([pred, np.zeros(len(missed), bool)])
+    lv_all = np.concatenate([lv, [m["difficulty"] for m in missed]]).astype(int)
+    out: dict[str, Any] = {"action": "burrhole", "classifier": kind, "features": features,
+                           "n": int(len(y_all)), "circles_found": int(len(y)), "circles_missed": missed}
+    out["loocv_error"] = float(np.mean(p_all != y_all))
+    out["loocv_error_bayes"] = B.loocv_error(X, y, kind)
+    c = confusion(y_all, p_all)
+    out.update(confusion_matrix=c["matrix"], false_positives=c["false_positives"],
+               false_negatives=c["false_negatives"], correct_fraction=c["correct_fraction"])
+    n_neg = int(np.sum(~y_all))
+    out["fp_rate_upper_95"] = B.clopper_pearson_upper(c["false_positives"], n_neg)
+    out["per_difficulty"] = per_level(lv_all, lambda m: {**confusion(y_all[m], p_all[m]),
+                                                         "loocv_error": float(np.mean(p_all[m] != y_all[m]))})
+    if model is not None:
+        s = np.array([model.score(B.feature_vector(f, model.features)) for f in feats])
+        pm = np.concatenate([s >= model.threshold, np.zeros(len(missed), bool)])
+        cm = confusion(y_all, pm)
+        out["model_on_set"] = {**cm, "threshold": model.threshold,
+                               "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
+                               "per_difficulty": per_level(lv_all, lambda m: confusion(y_all[m], pm[m]))}
+    if tables:
+        out["tables"] = B.error_tables(feats, y, iterations=iterations)
+    return out
+
+
+def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> dict:
+    ds = load_set(dataset, action)
+    if action == "incision":
+        return eval_incision(ds, **kw)
+    if action == "retraction":
+        return eval_retraction(ds, **kw)
+    if action == "burrhole":
+        from misen_app.core.inspection.burrhole import BurrHoleModel
+
+        model = BurrHoleModel.load(model_path) if model_path else None
+        return eval_burrhole(ds, model, **kw)
+    raise ValueError(f"unknown action {action!r} (incision, retraction, burrhole)")
+
+
+def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None) -> dict:
+    """Generate fresh labelled sets (``seed``; the tuning seeds were 101-103) and evaluate every action."""
+    import tempfile
+    from pathlib import Path
+
+    from misen_app.phantoms.surgical_images import write_dataset
+
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        out: dict[str, Any] = {"seed": seed, "n_per_action": n}
+        for action in ("burrhole", "incision", "retraction"):
+            d = Path(tmp) / action
+            write_dataset(action, d, n, seed)
+            ds = load_set(d, action)
+            if action == "burrhole":
+                r = eval_burrhole(ds)
+                out["burrhole"] = {"loocv_error": r["loocv_error"], "false_positives": r["false_positives"],
+                                   "n": r["n"], "loocv_error_bayes": r["loocv_error_bayes"],
+                                   "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
+                                   "features": r["features"], "per_difficulty": r["per_difficulty"]}
+            elif action == "incision":
+                r = eval_incision(ds)
+                out["incision"] = {"correct_fraction": r["correct_fraction"], "false_positives": r["false_positives"],
+                                   "n": r["n"], "false_negatives": r["false_negatives"], "method": r["method"],
+                                   "per_difficulty": r["per_difficulty"]}
+            else:
+                r = eval_retraction(ds)
+                out["retraction"] = {"within_10pct_fraction": r["within_10pct_fraction"], "n": r["n"],
+                                     "false_positives": r["false_positives"],
+                                     "median_abs_relative_error": r["median_abs_relative_error"],
+                                     "per_difficulty": r["per_difficulty"]}
+        return out
