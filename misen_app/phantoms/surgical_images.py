@@ -652,3 +652,58 @@ def write_dataset(action: str, out_dir: str | Path, n: int, seed: int) -> Path:
         "generator": "misen_app.phantoms.surgical_images", "generator_version": GENERATOR_VERSION,
     }, indent=2), encoding="utf-8")
     return csv_path
+
+
+# ----------------------------------------------------------------------------------------- live source
+def make_scene(action: str, complete: bool, level: int = 0, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """One generated scene as (frame image, context for the inspector: start/end, before image, ...)."""
+    rng = np.random.default_rng([seed, 99, ACTIONS.index(action), int(complete), level])
+    if action == "incision":
+        s = generate_incision(rng, complete, level)
+        return s.after, {"incision_start": s.start, "incision_end": s.end, "before": s.before,
+                         "lit_top": s.lit_top, "lit_bottom": s.lit_bottom, "complete": complete}
+    if action == "retraction":
+        s = generate_retraction(rng, complete, level)
+        return s.image, {"incision_angle_deg": s.incision_angle_deg, "prong_spacing_mm": s.prong_spacing_mm,
+                         "planned_diameter_mm": s.planned_diameter_mm, "complete": s.complete,
+                         "true_diameter_mm": s.true_diameter_mm}
+    s = generate_burrhole(rng, complete, level)
+    return s.image, {"complete": complete}
+
+
+def _camera_base():
+    from misen_app.io.cameras.base import CameraSource
+
+    return CameraSource
+
+
+class SimulatedSurgicalCamera(_camera_base()):  # type: ignore[misc]
+    """A camera source that shows a generated surgical scene (set with :meth:`set_scene`) with fresh
+    sensor noise in every frame: the live inspection pane's demo and test source."""
+
+    def __init__(self, camera_id: str = "sim-surgical", fps: float = 10.0, noise: float = 2.0) -> None:
+        super().__init__(camera_id, fps=fps)
+        self._scene: np.ndarray | None = None
+        self.scene_info: dict = {}
+        self._noise = noise
+        self._rng = np.random.default_rng(0)
+        self._scene_lock = __import__("threading").Lock()
+
+    def set_scene(self, action: str, complete: bool, level: int = 0, seed: int = 0) -> dict:
+        img, info = make_scene(action, complete, level, seed)
+        with self._scene_lock:
+            self._scene = img
+            self.scene_info = {"action": action, **info}
+        return self.scene_info
+
+    def _grab(self) -> np.ndarray | None:
+        import time as _t
+
+        with self._scene_lock:
+            img = self._scene
+        if img is None:
+            _t.sleep(0.02)
+            w, h = IMAGE_SIZE
+            return np.full((h, w, 3), 40, np.uint8)
+        n = self._rng.normal(0, self._noise, img.shape)
+        return np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)

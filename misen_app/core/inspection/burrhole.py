@@ -447,10 +447,23 @@ def default_model_path() -> Path:
     return resources_dir() / "inspection" / "burrhole_model.json"
 
 
+_DEFAULT_MODEL: dict = {}
+
+
+def load_default_model() -> BurrHoleModel:
+    """The shipped model (resources/inspection/burrhole_model.json), loaded once."""
+    p = default_model_path()
+    if p not in _DEFAULT_MODEL:
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: the shipped burr-hole model is missing")
+        _DEFAULT_MODEL[p] = BurrHoleModel.load(p)
+    return _DEFAULT_MODEL[p]
+
+
 def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient") -> dict:
     """Detect the burr hole and classify it. Returns the contract dict of ``misen inspect burrhole``."""
     if model is None:
-        model = BurrHoleModel.load(default_model_path())
+        model = load_default_model()
     circle = detect_circle(image, model.radius_range_px, method=method)
     warnings: list[str] = []
     if circle is None:

@@ -8,4 +8,5 @@ PANEL_MODULES = [
     "misen_app.gui.panels.tre_overlay_panel",
     "misen_app.gui.panels.planning_panel",
     "misen_app.gui.panels.camera_panel",
+    "misen_app.gui.panels.inspection_panel",
 ]

@@ -1,0 +1,69 @@
+"""One inspection of one camera frame (what the live pane runs off the GUI thread), no Qt.
+
+:func:`inspect_frame` takes a :class:`misen_app.io.cameras.Frame` and an :class:`InspectionContext`
+(what the robot knows: the incision's start/end, the before-image, the planned burr-hole size, the prong
+spacing) and returns a :class:`~misen_app.core.inspection.verdict.Verdict` that names the camera and frame.
+``details["overlay"]`` holds what to draw: incision line points, the inscribed circle, the burr-hole circle.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from misen_app.core.inspection.verdict import Verdict, frame_source
+
+
+@dataclass
+class InspectionContext:
+    incision_start: tuple[float, float] | None = None
+    incision_end: tuple[float, float] | None = None
+    before: np.ndarray | None = field(default=None, repr=False)
+    lit_top: np.ndarray | None = field(default=None, repr=False)
+    lit_bottom: np.ndarray | None = field(default=None, repr=False)
+    planned_diameter_mm: float = 14.0
+    prong_spacing_mm: float = 5.0
+    incision_angle_deg: float = 0.0
+    burrhole_model: Any = None
+
+
+def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source: dict) -> Verdict:
+    t0 = time.perf_counter()
+    if action == "incision":
+        from misen_app.core.inspection.incision import detect_incision_line
+
+        if ctx.incision_start is None or ctx.incision_end is None:
+            raise ValueError("incision inspection needs the incision's start and end (pixels)")
+        r = detect_incision_line(image, ctx.incision_start, ctx.incision_end, method="weighted",
+                                 before=ctx.before, lit_top=ctx.lit_top, lit_bottom=ctx.lit_bottom)
+        d = r.to_dict()
+        d["overlay"] = {"line_points": d["line_points_px"], "segments": [s["centre_px"] for s in d["segments"]],
+                        "roi_line": [list(ctx.incision_start), list(ctx.incision_end)]}
+        warn = [] if ctx.before is not None else ["no before-image: the superficial-cut check was skipped"]
+        v = Verdict("incision", r.complete, r.score, r.confidence, source, d, warn)
+    elif action == "retraction":
+        from misen_app.core.inspection.retraction import inspect_retraction
+
+        r = inspect_retraction(image, planned_diameter_mm=ctx.planned_diameter_mm,
+                               prong_spacing_mm=ctx.prong_spacing_mm, incision_angle_deg=ctx.incision_angle_deg)
+        d = r.to_dict()
+        d["overlay"] = {"inscribed_circle": d["inscribed_circle"]}
+        v = Verdict("retraction", r.complete, float(r.diameter_mm or 0.0), r.confidence, source, d, list(r.warnings))
+    elif action == "burrhole":
+        from misen_app.core.inspection.burrhole import inspect_burrhole
+
+        d = inspect_burrhole(image, ctx.burrhole_model)
+        d = {k: v for k, v in d.items()}
+        d["overlay"] = {"burrhole_circle": d["circle"]}
+        v = Verdict("burrhole", d["complete"], d["score"], d.get("confidence", 0.0), source, d, list(d["warnings"]))
+    else:
+        raise ValueError(f"unknown action {action!r}")
+    v.details["elapsed_ms"] = (time.perf_counter() - t0) * 1000
+    return v
+
+
+def inspect_frame(action: str, frame: Any, ctx: InspectionContext) -> Verdict:
+    return inspect_image(action, frame.image, ctx, frame_source(frame))
