@@ -10,8 +10,8 @@ override needs a non-empty reason and a user name and is written to the audit lo
 Every vision verdict carries the camera/frame identity it came from; a machine bound to a camera session
 (``camera_ids``) refuses verdicts from any other camera.
 
-Audit: :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` when that module exists,
-otherwise it appends JSON lines to ``<data dir>/audit/inspection_audit.jsonl``.
+Audit: :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` (the app's hash-chained log);
+only if that module were missing would it append JSON lines to ``<data dir>/audit/inspection_audit.jsonl``.
 """
 
 from __future__ import annotations

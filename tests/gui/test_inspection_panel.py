@@ -117,10 +117,11 @@ def test_interrupted_sequence_and_override(qtbot, panel, tmp_path):
     assert panel.override_current("retraction checked by eye: 16 mm free", user="dr test")
     assert m.step("retraction").state is StepState.OVERRIDDEN
     assert m.step("drilling").state is StepState.READY
-    audit = (tmp_path / "audit" / "inspection_audit.jsonl")
-    recs = [json.loads(l) for l in audit.read_text().splitlines()]
-    assert recs[-1]["event"] == "inspection.override" and recs[-1]["user"] == "dr test"
-    assert recs[-1]["sensors"]["vision"]["source"]["camera_id"] == "sim-surgical"
+    from misen_app.model import audit as shared
+
+    recs = [json.loads(l) for l in shared.log_path().read_text().splitlines()]
+    assert recs[-1]["event"] == "inspection.override" and recs[-1]["fields"]["user"] == "dr test"
+    assert recs[-1]["fields"]["sensors"]["vision"]["source"]["camera_id"] == "sim-surgical"
     # drilling interrupted: aborted while running, nothing after it unlocks
     assert panel.start_current()
     assert panel.abort_current("drill stalled")

@@ -52,8 +52,13 @@ def test_override_needs_reason_and_is_audited(tmp_path, monkeypatch):
         m.override("incision", "seen by eye", "")
     m.override("incision", "seen by eye", "dr a")
     assert m.step("incision").state is StepState.OVERRIDDEN and m.can_start("retraction")[0]
-    rec = json.loads((tmp_path / "audit" / "inspection_audit.jsonl").read_text().splitlines()[-1])
-    assert rec["event"] == "inspection.override" and rec["reason"] == "seen by eye"
-    assert rec["sensors"]["vision"] == {"complete": False, "source": SRC}
+    from misen_app.model import audit as shared
+
+    rec = json.loads(shared.log_path().read_text().splitlines()[-1])   # the app's hash-chained audit log
+    assert rec["event"] == "inspection.override" and rec["fields"]["reason"] == "seen by eye"
+    assert rec["fields"]["user"] == "dr a"
+    assert rec["fields"]["sensors"]["vision"]["complete"] is False
+    assert rec["fields"]["sensors"]["vision"]["source"]["camera_id"] == "cam0"
+    assert shared.verify().ok
     # a step without any present sensor (instrument insertion: encoder) can only be confirmed by a person
     assert m.step("instrument_insertion").sensors == ("manual",)
