@@ -55,6 +55,16 @@ def _load_job(path: str, series_uid: str | None):
             return vol, None
         scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
         info = scan.find(series_uid or None)
+        from misen_app.gui.study_browser import is_localizer
+
+        if is_localizer(getattr(info, "n_slices", None)):
+            if series_uid:
+                raise ValueError(f"series '{info.description or info.series_instance_uid}' has {info.n_slices} "
+                                 "slice(s): a localizer/scout or single image, not a volume; pick a CT series")
+            volumes = [s for s in scan.series if not is_localizer(getattr(s, "n_slices", None))]
+            if not volumes:
+                raise ValueError(f"{p.name} holds only localizer/single-image series (1-2 slices): no volume to open")
+            info = max(volumes, key=lambda s: s.n_slices)
         vol = loader.load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
         try:  # the study index is a convenience: never fail a load for it
             from misen_app.io.study_index import StudyIndex
@@ -71,6 +81,19 @@ def _load_job(path: str, series_uid: str | None):
         return vol, scan
 
     return fn
+
+
+def default_window_for(volume) -> str | None:
+    """The window preset for the content: "bone" for a dry skull (little soft tissue next to the bone, as
+    in the phantom skull CT), else None (keep the brain window). Sampled on a coarse grid."""
+    a = np.asarray(volume.array)
+    step = max(1, int(round((a.size / 2e5) ** (1 / 3))))
+    v = a[::step, ::step, ::step].astype(np.float32)
+    soft = np.count_nonzero((v > -200) & (v < 200))
+    bone = np.count_nonzero(v >= 300)
+    if bone > 0.002 * v.size and soft < 0.5 * bone:
+        return "bone"
+    return None
 
 
 class MainWindow(QtWidgets.QMainWindow):
@@ -178,10 +201,36 @@ class MainWindow(QtWidgets.QMainWindow):
         return self.run_job(f"Loading {name}", _load_job(path, series_uid), done, error)
 
     def load_volume(self, volume, extras: dict | None = None) -> None:
-        """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case."""
+        """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case; its
+        warnings go to the persistent strip above the views (not the status bar); the window preset
+        follows the content (bone for a dry skull)."""
         self.case.set_volume(volume, extras)
-        for w in volume.warnings:
-            self.notify(w, "info")
+        preset = default_window_for(volume)
+        if preset is not None:
+            self.case.apply_preset(preset)
+        self._show_series_banner(volume)
+        if volume.warnings:
+            log.info("%d warning(s) for the opened series (shown above the views)", len(volume.warnings))
+
+    def _show_series_banner(self, volume) -> None:
+        md = volume.metadata or {}
+        patient = md.get("patient_name") or ""
+        pid = md.get("patient_id") or ""
+        desc = md.get("series_description") or md.get("description") or "(no description)"
+        uid = md.get("series_instance_uid") or ""
+        dims = "x".join(str(d) for d in volume.dims_ijk)
+        sp = " x ".join(f"{v:.2f}" for v in volume.spacing)
+        parts = [f"Patient: {patient or '(no name)'}" + (f" ({pid})" if pid else ""),
+                 f"Series: {desc}" + (f" #{md.get('series_number')}" if md.get("series_number") not in (None, "") else ""),
+                 f"{dims} voxels, {sp} mm"]
+        if uid:
+            parts.append(f"UID …{uid[-12:]}")
+        self.banner.setText("   ·   ".join(parts))
+        self.banner.setToolTip(uid)
+        ws = list(volume.warnings)
+        self.series_warnings.setText("⚠ " + "<br>⚠ ".join(ws) if ws else "")
+        self.series_warnings.setTextFormat(QtCore.Qt.TextFormat.RichText)
+        self.series_warnings.setVisible(bool(ws))
 
     # ================================================================== helpers for tests and the CLI
     def wait_for_jobs(self, timeout_s: float = 60.0) -> bool:
@@ -246,8 +295,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.notify("The phantom skull case is not available in this build.", "warning")
             return None
         def done(result):
-            self.load_volume(*result)
-            self.case.apply_preset("bone")  # a dry skull: bone is what there is to see
+            self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
 
         return self.run_job("Opening the phantom skull", lambda p, c: load_skull_case(p, c), done)
 
@@ -258,7 +306,29 @@ class MainWindow(QtWidgets.QMainWindow):
         for view in self.mpr_views.values():
             view.hovered.connect(self._on_hover)
         central = QtWidgets.QWidget()
-        grid = QtWidgets.QGridLayout(central)
+        outer = QtWidgets.QVBoxLayout(central)
+        outer.setContentsMargins(0, 0, 0, 0)
+        outer.setSpacing(0)
+        self.banner = QtWidgets.QLabel("No image loaded")
+        self.banner.setObjectName("series_banner")
+        self.banner.setStyleSheet("QLabel#series_banner { background: #1d2330; color: #e8ecf4; padding: 3px 6px; "
+                                  "font-weight: bold; }")
+        self.banner.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.banner.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
+        self.series_warnings = QtWidgets.QLabel("")
+        self.series_warnings.setObjectName("series_warnings")
+        self.series_warnings.setWordWrap(True)
+        self.series_warnings.setStyleSheet("QLabel#series_warnings { background: #3d3012; color: #ffe3a3; "
+                                           "padding: 3px 6px; }")
+        self.series_warnings.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored,
+                                           QtWidgets.QSizePolicy.Policy.Preferred)
+        self.series_warnings.setMaximumHeight(64)
+        self.series_warnings.hide()
+        outer.addWidget(self.banner)
+        outer.addWidget(self.series_warnings)
+        grid_host = QtWidgets.QWidget()
+        outer.addWidget(grid_host, 1)
+        grid = QtWidgets.QGridLayout(grid_host)
         grid.setContentsMargins(2, 2, 2, 2)
         grid.setSpacing(3)
         grid.addWidget(self.mpr_views["axial"], 0, 0)

@@ -582,6 +582,7 @@ class MprView(QtWidgets.QWidget):
         self.stats["paints"] += 1
         self._point_labels_drawn: list[tuple[str, float, float]] = []  # (text, x, y) painted this frame
         self._point_label_boxes: list[QtCore.QRectF] = []  # their text boxes (widget px)
+        self._label_requests: list[tuple] = []  # (text, x, y, marker radius px, colour), placed together
         t = self._transform()
         if self.paint_cache:
             painter.drawPixmap(0, 0, self._ensure_base(t))
@@ -591,6 +592,8 @@ class MprView(QtWidgets.QWidget):
         self._paint_layers(painter, t, (FieldLayer, LinesLayer, PointsLayer))
         self._paint_crosshair(painter, t)
         self._paint_labels(painter)
+        self._paint_legends(painter)
+        self._paint_marker_labels(painter)
         self._paint_frame(painter, frame)
 
     def _base_state(self, t: QtGui.QTransform) -> tuple:
@@ -680,6 +683,57 @@ class MprView(QtWidgets.QWidget):
             painter.drawText(box.translated(dx, dy), QtCore.Qt.AlignmentFlag.AlignCenter, text)
         painter.setPen(color)
         painter.drawText(box, QtCore.Qt.AlignmentFlag.AlignCenter, text)
+
+    def reserved_rects(self) -> list[tuple[float, float, float, float]]:
+        """Screen areas of the fixed texts (edge letters, title, corner read-outs, legends): labels keep off."""
+        wd, ht = float(self.width()), float(self.height())
+        return [(0, ht / 2 - 14, 30, 28), (wd - 30, ht / 2 - 14, 30, 28), (wd / 2 - 15, 0, 30, 28),
+                (wd / 2 - 15, ht - 28, 30, 28), (0, 0, 110, 24), (0, ht - 22, 200, 22), (wd - 130, ht - 22, 130, 22),
+                *getattr(self, "_legend_rects", [])]
+
+    def _paint_marker_labels(self, painter) -> None:
+        """Marker and trajectory labels, placed together by :func:`misen_app.model.label_layout.place_labels`;
+        a label moved away from its marker gets a leader line."""
+        from misen_app.model.label_layout import place_labels
+
+        reqs = getattr(self, "_label_requests", [])
+        if not reqs:
+            self.label_layout = []
+            return
+        font = QtGui.QFont(painter.font())
+        font.setPixelSize(12)
+        font.setBold(True)
+        fm = QtGui.QFontMetricsF(font)
+        sizes = [(fm.horizontalAdvance(t) + 6, fm.height()) for t, *_ in reqs]
+        placed = place_labels([(x, y) for _t, x, y, _r, _c in reqs], sizes, [r for *_a, r, _c in reqs],
+                              (self.width(), self.height()), self.reserved_rects())
+        self.label_layout = [(reqs[p.index][0], p) for p in placed]
+        A = QtCore.Qt.AlignmentFlag
+        for p in placed:
+            text, x, y, r, color = reqs[p.index]
+            if p.leader:
+                cx = min(max(x, p.x), p.x + p.w)
+                cy = min(max(y, p.y), p.y + p.h)
+                painter.setPen(QtGui.QPen(color, 1.0))
+                painter.drawLine(QtCore.QPointF(x, y), QtCore.QPointF(cx, cy))
+            self._text(painter, p.x, p.y, text, A.AlignLeft | A.AlignTop, color, 12)
+            self._point_label_boxes.append(QtCore.QRectF(p.x, p.y, p.w, p.h))
+
+    def _paint_legends(self, painter) -> None:
+        """One legend per overlay that has one (``layer.legend``), stacked in the top-right corner."""
+        A = QtCore.Qt.AlignmentFlag
+        y = 30.0
+        rects = []
+        for layer in list(self.case.layers.values()):
+            legend = getattr(layer, "legend", ())
+            if not (legend and layer.visible and layer.show_in_mpr):
+                continue
+            for color, text in legend:
+                self._text(painter, self.width() - 8, y, str(text), A.AlignRight | A.AlignTop, _qcolor(color), 11)
+                y += 15.0
+            rects.append((self.width() - 190.0, 30.0, 190.0, y - 30.0))
+            y += 6.0
+        self._legend_rects = rects
 
     def _paint_labels(self, painter) -> None:
         A = QtCore.Qt.AlignmentFlag
@@ -778,8 +832,7 @@ class MprView(QtWidgets.QWidget):
                 painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
                 painter.drawEllipse(qx, 6, 6)
             if label:
-                self._text(painter, q1.x() + 6, q1.y() - 6, str(label), QtCore.Qt.AlignmentFlag.AlignLeft,
-                           base, 12, True)
+                self._label_requests.append((str(label), q1.x(), q1.y(), 3.0, base))
 
     def _points_drawn(self, layer: PointsLayer):
         """[(label, point_lps, widget QPointF, in-plane radius px (0 = off plane), distance mm)]."""
@@ -814,30 +867,14 @@ class MprView(QtWidgets.QWidget):
                 painter.setBrush(fill)
                 painter.drawEllipse(q, r_px, r_px)
                 # The same point named by two layers (e.g. a registration target that is also a plan
-                # reference) is labelled once, and labels of nearby points are stacked, not overprinted.
+                # reference) is labelled once; all labels are placed together afterwards
+                # (misen_app.model.label_layout: no label over another or over a marker).
+                text = str(layer.display_names.get(label, label))
                 drawn = getattr(self, "_point_labels_drawn", [])
-                if any(text == str(label) and abs(x - q.x()) < 6 and abs(y - q.y()) < 6 for text, x, y in drawn):
+                if any(t == text and abs(x - q.x()) < 6 and abs(y - q.y()) < 6 for t, x, y in drawn):
                     continue
-                drawn.append((str(label), q.x(), q.y()))
-                # label right of the marker, or above it (kept inside) when it would run off the view
-                font = QtGui.QFont(painter.font())
-                font.setPixelSize(12)
-                font.setBold(True)
-                fm = QtGui.QFontMetricsF(font)
-                text_w, text_h = fm.horizontalAdvance(str(label)) + 4, fm.height()
-                if q.x() + r_px + 3 + text_w > self.width() - 4:
-                    box = QtCore.QRectF(max(4.0, min(q.x() - text_w / 2, self.width() - 4 - text_w)),
-                                        q.y() - r_px - 2 - text_h, text_w, text_h)
-                else:
-                    box = QtCore.QRectF(q.x() + r_px + 3, q.y() - text_h / 2, text_w, text_h)
-                boxes = getattr(self, "_point_label_boxes", [])
-                for _ in range(6):
-                    if not any(box.intersects(b) for b in boxes):
-                        break
-                    box.translate(0, text_h)
-                boxes.append(box)
-                self._text(painter, box.x(), box.y(), str(label),
-                           QtCore.Qt.AlignmentFlag.AlignLeft | QtCore.Qt.AlignmentFlag.AlignTop, color, 12)
+                drawn.append((text, q.x(), q.y()))
+                self._label_requests.append((text, q.x(), q.y(), r_px, color))
             else:
                 faint = QtGui.QColor(color)
                 faint.setAlphaF(0.5 * color.alphaF())

@@ -217,7 +217,8 @@ class StudyBrowser(QtWidgets.QWidget):
         tilt = float(_get(row, "gantry_tilt_deg") or 0.0)
         first = "  ".join(x for x in (patient or "(no name)", date) if x)
         head = " ".join(x for x in (modality, desc) if x)
-        details = [f"{n} slices" if n else "", sp, f"tilt {tilt:.1f}°" if abs(tilt) > 0.05 else ""]
+        details = [series_kind_text(n), sp, f"tilt {tilt:.1f}°" if abs(tilt) > 0.05 else "",
+                   f"#{_get(row, 'series_number')}" if _get(row, "series_number") not in (None, "") else ""]
         second = ", ".join(x for x in details if x)
         text = first + "\n" + (f"{head} — {second}" if head and second else head or second)
         source = str(_get(row, "source_path") or "")
@@ -262,7 +263,10 @@ class StudyBrowser(QtWidgets.QWidget):
         for info in _get(scan, "series", []) or []:
             uid = str(_get(info, "stack_id") or _get(info, "series_instance_uid") or "")
             desc = _get(info, "description") or _get(info, "study_description") or "(no description)"
-            text = f"{_get(info, 'modality', '')} {desc} — {_get(info, 'n_slices', '?')} slices"
+            num = _get(info, "series_number")
+            tail = uid[-6:] if uid else ""
+            text = (f"{_get(info, 'modality', '')} {desc} — {series_kind_text(_get(info, 'n_slices'))}"
+                    + (f", #{num}" if num not in (None, "") else "") + (f" (…{tail})" if tail else ""))
             tilt = _get(info, "gantry_tilt_deg", 0.0) or 0.0
             if abs(float(tilt)) > 0.05:
                 text += f", tilt {float(tilt):.1f}°"
@@ -270,6 +274,9 @@ class StudyBrowser(QtWidgets.QWidget):
             item.setData(ROLE_PATH, self._scan_path)
             item.setData(ROLE_SERIES, uid)
             item.setToolTip(uid)
+            if is_localizer(_get(info, "n_slices")):
+                item.setForeground(QtGui.QBrush(QtGui.QColor(150, 150, 150)))
+                item.setToolTip(f"{uid}\nA localizer/scout or 1-2 slice series: not a volume, not opened.")
             self.series.addItem(item)
             if loaded_uid and uid == loaded_uid:
                 self.series.setCurrentItem(item)
@@ -284,6 +291,27 @@ class StudyBrowser(QtWidgets.QWidget):
         if item is None or not item.data(ROLE_PATH):
             return
         self.open_requested.emit(str(item.data(ROLE_PATH)), str(item.data(ROLE_SERIES) or ""))
+
+
+#: Series with at most this many slices are localizers/scouts (or single images): listed, not opened as volumes.
+MAX_LOCALIZER_SLICES = 2
+
+
+def is_localizer(n_slices) -> bool:
+    try:
+        return n_slices is not None and int(n_slices) <= MAX_LOCALIZER_SLICES
+    except (TypeError, ValueError):
+        return False
+
+
+def series_kind_text(n_slices) -> str:
+    """'N slices', or 'localizer (1 slice)' for a scout / 1-2 image series."""
+    if n_slices in (None, ""):
+        return ""
+    n = int(n_slices)
+    if is_localizer(n):
+        return f"localizer ({n} slice{'s' if n != 1 else ''}, not a volume)"
+    return f"{n} slices"
 
 
 def connect_open_buttons(browser: StudyBrowser, folder: Callable, file: Callable, dicomdir: Callable) -> None:

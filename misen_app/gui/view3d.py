@@ -196,6 +196,11 @@ class View3D(QtWidgets.QWidget):
         self._layer_actors: dict[str, list[Any]] = {}
         self._layer_widgets: dict[str, dict[str, Any]] = {}
         self._pending: set[str] = set()
+        self._label_specs: dict[str, list[tuple[str, np.ndarray, tuple]]] = {}  # layer -> (text, anchor, rgb)
+        self._label_actors: list[Any] = []
+        self.label_layout: list = []  # [(text, PlacedLabel)] of the last layout (display px, y down)
+        self._legend_actor = None
+        self.legend_entries: list = []
         self._pending_planes = False
         self._camera_set = False
         layout = QtWidgets.QVBoxLayout(self)
@@ -213,6 +218,11 @@ class View3D(QtWidgets.QWidget):
             self._orientation_cube = _orientation_cube()
             self.plotter.add_orientation_widget(self._orientation_cube, viewport=(0.0, 0.0, 0.16, 0.22))
             layout.addWidget(self.plotter.interactor)
+            self._label_timer = QtCore.QTimer(self)
+            self._label_timer.setSingleShot(True)
+            self._label_timer.setInterval(0)
+            self._label_timer.timeout.connect(self._relayout_labels_and_render)
+            self.plotter.camera.AddObserver("ModifiedEvent", lambda *_a: self._label_timer.start())
         except Exception as exc:  # noqa: BLE001 - no OpenGL: keep the app usable without 3D
             log.exception("3D view unavailable")
             self.error = f"3D view unavailable: {exc}"
@@ -285,6 +295,8 @@ class View3D(QtWidgets.QWidget):
                 log.exception("3D update of layer %r failed", name)
         # a layer not shown in 3D (the TRE slice overlay) costs no render when it changes
         if changed and self.plotter is not None:
+            self._update_legend()
+            self._relayout_labels()
             self.plotter.render()
 
     def simulate_drag(self, layer_name: str, label: str, target_lps) -> np.ndarray:
@@ -483,6 +495,7 @@ class View3D(QtWidgets.QWidget):
         visible = layer is not None and layer.visible and layer.show_in_3d
         if not (visible and isinstance(layer, PointsLayer) and layer.draggable):
             self._remove_layer_widgets(name)
+        self._label_specs.pop(name, None)
         if not visible:
             return had
         actors: list[Any] = []
@@ -494,8 +507,7 @@ class View3D(QtWidgets.QWidget):
             if layer.mesh is not None and layer.mesh.n_points:
                 kw: dict[str, Any] = {"opacity": layer.opacity, "smooth_shading": True, "name": f"layer-{name}"}
                 if layer.scalars and layer.scalars in layer.mesh.point_data:
-                    kw.update(scalars=layer.scalars, cmap=layer.cmap, clim=layer.clim,
-                              scalar_bar_args={"title": layer.scalars})
+                    kw.update(scalars=layer.scalars, cmap=layer.cmap, clim=layer.clim, show_scalar_bar=False)
                 else:
                     kw.update(color=layer.color)
                 actors = [self.plotter.add_mesh(layer.mesh, **kw)]
@@ -525,6 +537,8 @@ class View3D(QtWidgets.QWidget):
                 for label, p in zip(labels, pts):
                     widgets[label].SetCenter(*p)
                     widgets[label].SetRadius(self._glyph_radius(layer))
+                    # status colours (auto / corrected / validated) as in the slice views
+                    widgets[label].GetSphereProperty().SetColor(*[float(c) for c in layer.colors.get(label, layer.color)])
         else:
             blocks = []
             for label, p in zip(labels, pts):
@@ -535,11 +549,97 @@ class View3D(QtWidgets.QWidget):
             merged = pv.merge(blocks) if len(blocks) > 1 else blocks[0]
             actors.append(self.plotter.add_mesh(merged, scalars="rgb", rgb=True, opacity=layer.opacity,
                                                 smooth_shading=True, name=f"layer-{layer.name}"))
-        actors.append(self.plotter.add_point_labels(
-            self._label_anchors(pts, self._glyph_radius(layer)), [str(x) for x in labels], font_size=14,
-            text_color="white", shape=None, show_points=False, always_visible=False,
-            name=f"layer-{layer.name}-labels"))  # occluded markers' labels hidden: no label over the wrong spot
+        # labels: short display names, placed on screen with the slice views' routine (never dropped)
+        self._label_specs[layer.name] = [(str(layer.display_names.get(k, k)), p,
+                                          tuple(float(c) for c in layer.colors.get(k, layer.color)))
+                                         for k, p in zip(labels, pts)]
         return actors
+
+    def widget_color(self, layer_name: str, label: str):
+        """The colour of a draggable marker's 3D glyph (tests compare it with the slice views)."""
+        w = self._layer_widgets.get(layer_name, {}).get(label)
+        return None if w is None else tuple(w.GetSphereProperty().GetColor())
+
+    def _relayout_labels_and_render(self) -> None:
+        if self._relayout_labels() and self.plotter is not None:
+            self.plotter.render()
+
+    def _relayout_labels(self) -> bool:
+        """Place every marker label in display coordinates (:func:`misen_app.model.label_layout.place_labels`,
+        the slice views' routine), as 2D text actors with leader lines where moved away."""
+        if self.plotter is None:
+            return False
+        import vtk
+
+        from misen_app.model.label_layout import place_labels
+
+        ren = self.plotter.renderer
+        for a in self._label_actors:
+            ren.RemoveViewProp(a)
+        self._label_actors = []
+        specs = [sp for name, lst in self._label_specs.items() if name in self.case.layers for sp in lst]
+        if not specs:
+            self.label_layout = []
+            return True
+        width, height = (int(v) for v in ren.GetSize())
+        anchors, keep = [], []
+        for i, (_t, p, _c) in enumerate(specs):
+            ren.SetWorldPoint(float(p[0]), float(p[1]), float(p[2]), 1.0)
+            ren.WorldToDisplay()
+            x, y, z = ren.GetDisplayPoint()
+            if 0.0 <= z <= 1.0:
+                anchors.append((x, height - y))
+                keep.append(i)
+        specs = [specs[i] for i in keep]
+        font = 14
+        sizes = [(0.62 * font * len(t) + 8, font + 6) for t, _p, _c in specs]
+        # keep off the orientation cube (bottom-left) and the legend (top-right)
+        reserved = [(0, height * 0.78, width * 0.16, height * 0.22), (width * 0.68, 0, width * 0.32, height * 0.22)]
+        placed = place_labels(anchors, sizes, [8.0] * len(specs), (width, height), reserved)
+        self.label_layout = [(specs[pl.index][0], pl) for pl in placed]
+        for pl in placed:
+            text, _p, rgb = specs[pl.index]
+            ta = vtk.vtkTextActor()
+            ta.SetInput(text)
+            tp = ta.GetTextProperty()
+            tp.SetFontSize(font)
+            tp.SetBold(True)
+            tp.SetColor(*rgb)
+            tp.SetShadow(True)
+            ta.SetDisplayPosition(int(pl.x + 2), int(height - pl.y - pl.h + 3))
+            ren.AddViewProp(ta)
+            self._label_actors.append(ta)
+            if pl.leader:
+                ax, ay = anchors[pl.index]
+                cx, cy = min(max(ax, pl.x), pl.x + pl.w), min(max(ay, pl.y), pl.y + pl.h)
+                line = vtk.vtkLineSource()
+                line.SetPoint1(ax, height - ay, 0.0)
+                line.SetPoint2(cx, height - cy, 0.0)
+                mapper = vtk.vtkPolyDataMapper2D()
+                mapper.SetInputConnection(line.GetOutputPort())
+                la = vtk.vtkActor2D()
+                la.SetMapper(mapper)
+                la.GetProperty().SetColor(*rgb)
+                ren.AddViewProp(la)
+                self._label_actors.append(la)
+        return True
+
+    def _update_legend(self) -> None:
+        """One legend for all 3D overlays that have one (``layer.legend``), top right; no scalar bars."""
+        if self.plotter is None:
+            return
+        entries = []
+        for layer in list(self.case.layers.values()):
+            if layer.visible and layer.show_in_3d and getattr(layer, "legend", ()):
+                entries += [(str(text), tuple(float(c) for c in color)) for color, text in layer.legend]
+        if self._legend_actor is not None:
+            self.plotter.remove_actor(self._legend_actor, render=False)
+            self._legend_actor = None
+        if entries:
+            self._legend_actor = self.plotter.add_legend(entries, bcolor=(0.08, 0.09, 0.12), border=False,
+                                                         loc="upper right", size=(0.32, 0.04 * len(entries) + 0.02),
+                                                         face=None, name="overlay-legend")
+        self.legend_entries = entries
 
     def _label_anchors(self, pts: np.ndarray, radius: float) -> np.ndarray:
         """Where the labels of markers go: just outside each marker, away from the volume centre (for a

@@ -28,7 +28,8 @@ LAYER_CURVATURE = "Skin curvature"
 LAYER_CANDIDATES = "Landmark candidates"
 STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
 FLAGGED_COLOR = (0.95, 0.1, 0.1)
-COLUMNS = ("Landmark", "x", "y", "z", "Conf.", "Status", "Who", "When")
+COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
+COLUMNS = ("Landmark", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Conf.\n(0-1)", "Status", "Who", "When\n(UTC)")
 SHORT_NAMES = {"right_tragus": "R tragus", "left_tragus": "L tragus", "right_medial_canthus": "R med. canthus",
                "left_medial_canthus": "L med. canthus"}
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
@@ -81,7 +82,13 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setSelectionMode(QtWidgets.QAbstractItemView.SelectionMode.SingleSelection)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
-        self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hh = self.table.horizontalHeader()
+        hh.setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hh.setSectionResizeMode(0, QtWidgets.QHeaderView.ResizeMode.Stretch)
+        hh.setMinimumSectionSize(24)
+        self.table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.table.setTextElideMode(QtCore.Qt.TextElideMode.ElideRight)
+        self.table.setWordWrap(False)
         self.table.setMinimumHeight(150)
         self.table.cellDoubleClicked.connect(self._go_to_row)
         lay.addWidget(self.table)
@@ -313,8 +320,10 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.case.remove_layer(LAYER_CURVATURE)
         else:
             scalars, clim = choice
+            name = self.combo_map.currentText().lower()
             self.case.set_layer(MeshLayer(name=LAYER_CURVATURE, mesh=skin, scalars=scalars, clim=clim,
-                                          cmap="coolwarm", show_in_mpr=False))
+                                          cmap="coolwarm", show_in_mpr=False, volume_identity=self._identity(),
+                                          legend=((COOL, f"{name} {clim[0]:+g} /mm"), (WARM, f"{name} {clim[1]:+g} /mm"))))
         if skin is None or not self.chk_candidates.isChecked():
             self.case.remove_layer(LAYER_CANDIDATES)
         else:
@@ -326,7 +335,11 @@ class LandmarksPanel(QtWidgets.QWidget):
             cloud = pv.PolyData(np.asarray(skin.points)[sel])
             cloud.point_data["candidate"] = np.where(t[sel], 1.0, -1.0)
             self.case.set_layer(MeshLayer(name=LAYER_CANDIDATES, mesh=cloud, scalars="candidate", clim=(-1.0, 1.0),
-                                          cmap="coolwarm", show_in_mpr=False))
+                                          cmap="coolwarm", show_in_mpr=False, volume_identity=self._identity(),
+                                          legend=((COOL, "canthus candidate vertex"), (WARM, "tragus candidate vertex"))))
+
+    def _identity(self):
+        return self._set.volume_identity if self._set is not None else None
 
     def refresh(self) -> None:
         s = self._set
@@ -338,7 +351,7 @@ class LandmarksPanel(QtWidgets.QWidget):
                     *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
                     "-" if e.confidence is None else f"{e.confidence:.2f}",
                     e.status + (" (low!)" if e.status == "auto" and e.evidence.get("flagged") else ""),
-                    e.who, e.when.split("T")[-1].split("+")[0]]
+                    e.who, e.when.split("T")[-1].split("+")[0][:5]]
             for c, v in enumerate(vals):
                 item = QtWidgets.QTableWidgetItem(v)
                 if c == 0:

@@ -25,8 +25,12 @@ log = logging.getLogger(__name__)
 LAYER_NAME = "Registration points"
 COLOURS = {"green": "#bff0bf", "amber": "#ffd98a", "red": "#f5a09a", "": None}
 POINT_RGB = {"green": (0.2, 0.85, 0.3), "amber": (1.0, 0.7, 0.1), "red": (0.95, 0.2, 0.2), "": (0.6, 0.6, 0.6)}
-COLUMNS = ["Use", "ID", "FRE", "Leave-1-out", "TRE", "Pred. TRE", "Weight", "Role", "CT x, y, z (LPS mm)",
-           "Patient x, y, z (mm)"]
+COLUMNS = ["Use", "ID", "FRE\n(mm)", "LOO\n(mm)", "TRE\n(mm)", "Pred.\n(mm)", "Wt", "Role", "CT x, y, z\n(LPS mm)",
+           "Patient x, y, z\n(mm)"]
+HEADER_TIPS = ["include in the registration", "point id", "fiducial registration error (mm)",
+               "leave-one-out: TRE at this fiducial when it is left out (mm)", "measured target registration error (mm)",
+               "predicted RMS TRE (Fitzpatrick 1998, mm)", "weight", "fiducial (registers) or target (evaluated)",
+               "CT position, LPS mm", "patient-space position, mm"]
 C_USE, C_ID, C_FRE, C_LOO, C_TRE, C_PRED, C_W, C_ROLE, C_CT, C_PAT = range(len(COLUMNS))
 
 
@@ -151,26 +155,52 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.sim_seed.setPrefix("seed ")
         self.follow = QtWidgets.QCheckBox("follow landmark changes")
         self.follow.setChecked(True)
+        # two columns so the panel fits its dock at 1600 x 1000 (no horizontal scrolling)
         src.addWidget(self.btn_landmarks, 0, 0)
         src.addWidget(self.btn_markers, 0, 1)
-        src.addWidget(self.btn_add, 0, 2)
         src.addWidget(self.btn_csv, 1, 0)
-        src.addWidget(self.btn_sim, 1, 1)
+        src.addWidget(self.btn_add, 1, 1)
+        src.addWidget(self.btn_sim, 2, 0)
         row = QtWidgets.QHBoxLayout()
         row.addWidget(self.sim_fle)
         row.addWidget(self.sim_seed)
-        src.addLayout(row, 1, 2)
-        src.addWidget(self.follow, 2, 0, 1, 2)
+        src.addLayout(row, 2, 1)
+        src.addWidget(self.follow, 3, 0, 1, 2)
+        for b in (self.btn_landmarks, self.btn_markers, self.btn_csv, self.btn_add, self.btn_sim):
+            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
+        for w in (self.sim_fle, self.sim_seed):
+            w.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
         lay.addLayout(src)
 
         self.table = QtWidgets.QTableWidget(0, len(COLUMNS))
         self.table.setHorizontalHeaderLabels(COLUMNS)
+        for c, tip in enumerate(HEADER_TIPS):
+            self.table.horizontalHeaderItem(c).setToolTip(tip)
         self.table.verticalHeader().setVisible(False)
-        self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hh = self.table.horizontalHeader()
+        hh.setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hh.setSectionResizeMode(C_ID, QtWidgets.QHeaderView.ResizeMode.Stretch)
+        hh.setMinimumSectionSize(24)
+        self.table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.table.setWordWrap(False)
+        self.table.setTextElideMode(QtCore.Qt.TextElideMode.ElideMiddle)
+        # coordinates are edited below the table (selected row): the columns stay for scripts and tests
+        self.table.setColumnHidden(C_CT, True)
+        self.table.setColumnHidden(C_PAT, True)
         self.table.setSelectionBehavior(QtWidgets.QAbstractItemView.SelectionBehavior.SelectRows)
         self.table.setToolTip("Double-click a coordinate or weight to edit it; untick 'Use' to exclude a "
                               "landmark. FRE: green <= 2 mm, amber <= 4 mm, red above or a leave-one-out outlier.")
         lay.addWidget(self.table, 1)
+        coords = QtWidgets.QFormLayout()
+        self.ct_edit = QtWidgets.QLineEdit()
+        self.pat_edit = QtWidgets.QLineEdit()
+        self.ct_edit.setPlaceholderText("select a row; x, y, z")
+        self.pat_edit.setPlaceholderText("select a row; x, y, z")
+        coords.addRow("CT (LPS mm)", self.ct_edit)
+        coords.addRow("Patient (mm)", self.pat_edit)
+        lay.addLayout(coords)
+        self.ct_edit.editingFinished.connect(lambda: self._edit_selected(C_CT, self.ct_edit))
+        self.pat_edit.editingFinished.connect(lambda: self._edit_selected(C_PAT, self.pat_edit))
 
         self.summary = QtWidgets.QLabel("")
         self.summary.setWordWrap(True)
@@ -180,13 +210,14 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.warnings_label.setWordWrap(True)
         self.warnings_label.setStyleSheet("color: #ffb04a")  # amber, readable on the dark palette
         lay.addWidget(self.warnings_label)
-        bottom = QtWidgets.QHBoxLayout()
         self.btn_remove = QtWidgets.QPushButton("Remove selected")
         self.btn_clear = QtWidgets.QPushButton("Clear")
         self.btn_report = QtWidgets.QPushButton("Export report…")
         self.btn_demo = QtWidgets.QPushButton("Phantom skull demo")
-        for b in (self.btn_remove, self.btn_clear, self.btn_report, self.btn_demo):
-            bottom.addWidget(b)
+        bottom = QtWidgets.QGridLayout()
+        for i, b in enumerate((self.btn_remove, self.btn_clear, self.btn_report, self.btn_demo)):
+            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
+            bottom.addWidget(b, i // 2, i % 2)
         lay.addLayout(bottom)
 
         self.btn_landmarks.clicked.connect(self.use_landmarks)
@@ -200,6 +231,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.btn_demo.clicked.connect(self.run_skull_demo)
         self.table.itemChanged.connect(self._on_item_changed)
         self.table.itemSelectionChanged.connect(self._set_enabled)
+        self.table.itemSelectionChanged.connect(self._sync_coord_edits)
 
     # ------------------------------------------------------------------ session wiring
     def _connect_session(self, session: RegistrationSession) -> None:
@@ -397,6 +429,24 @@ class RegistrationPanel(QtWidgets.QWidget):
         finally:
             self._updating = False
         self._update_summary()
+
+    def _selected_pid(self) -> str | None:
+        rows = sorted({i.row() for i in self.table.selectedIndexes()})
+        item = self.table.item(rows[0], C_ID) if rows else None
+        return item.text() if item is not None else None
+
+    def _sync_coord_edits(self) -> None:
+        pid = self._selected_pid()
+        p = self.session.pairs.get(pid) if pid else None
+        self.ct_edit.setText(_fmt_pt(p.moving) if p is not None else "")
+        self.pat_edit.setText(_fmt_pt(p.fixed) if p is not None else "")
+        self.ct_edit.setEnabled(p is not None)
+        self.pat_edit.setEnabled(p is not None)
+
+    def _edit_selected(self, column: int, edit: QtWidgets.QLineEdit) -> None:
+        rows = sorted({i.row() for i in self.table.selectedIndexes()})
+        if rows and self.table.item(rows[0], column) is not None:
+            self.table.item(rows[0], column).setText(edit.text())
 
     def _set_enabled(self) -> None:
         """Actions only when they can work: points need a CT; Simulate needs validated landmarks; Remove a

@@ -146,7 +146,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         g.addWidget(self.estimate_label, 1, 1, 1, 2)
         g.addWidget(self.rb_per, 2, 0, 1, 3)
         self.per_table = QtWidgets.QTableWidget(0, 2)
-        self.per_table.setHorizontalHeaderLabels(["Landmark", "FLE mm"])
+        self.per_table.setHorizontalHeaderLabels(["Landmark", "FLE (mm)"])
         self.per_table.verticalHeader().setVisible(False)
         self.per_table.horizontalHeader().setStretchLastSection(True)
         self.per_table.setMaximumHeight(130)
