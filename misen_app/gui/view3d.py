@@ -122,6 +122,11 @@ def isosurface(image, level_hu: float, progress=None, cancel=None):
     return surf
 
 
+#: Display images up to this size are contoured in the worker thread (VTK holds the GIL, but for a few
+#: tens of ms); larger ones in a child process (seconds of VTK would freeze the GUI).
+ISO_IN_THREAD_MAX_VOXELS = 400_000
+
+
 def isosurface_arrays(volume, level_hu: float, progress=None, cancel=None) -> dict:
     """:func:`isosurface` of a :class:`Volume` as plain arrays (points, faces, point data): run in a child
     process (:func:`misen_app.pipelines.isolated.run_isolated`), because VTK filters hold the GIL and would
@@ -377,6 +382,8 @@ class View3D(QtWidgets.QWidget):
                 image, level, small = self._image, self.iso_level_hu, self._small
 
                 def job(progress, cancel):
+                    if small.array.size <= ISO_IN_THREAD_MAX_VOXELS:  # a few tens of ms of VTK: no process
+                        return isosurface_arrays(small, level, progress, cancel)
                     from misen_app.pipelines.isolated import run_isolated
 
                     return run_isolated(isosurface_arrays, small, level, progress=progress, cancel=cancel)
@@ -577,7 +584,13 @@ class View3D(QtWidgets.QWidget):
         for a in self._label_actors:
             ren.RemoveViewProp(a)
         self._label_actors = []
-        specs = [sp for name, lst in self._label_specs.items() if name in self.case.layers for sp in lst]
+        specs = []
+        for name, lst in self._label_specs.items():
+            if name not in self.case.layers:
+                continue
+            for sp in lst:  # the same point named by two layers (landmark and registration point): once
+                if not any(t == sp[0] and np.linalg.norm(np.asarray(p) - sp[1]) < 1.0 for t, p, _c in specs):
+                    specs.append(sp)
         if not specs:
             self.label_layout = []
             return True

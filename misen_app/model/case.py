@@ -37,6 +37,20 @@ WINDOW_PRESETS: dict[str, tuple[float, float]] = {
 }
 
 
+#: Short names shown in tables and views for the landmark and phantom point ids.
+SHORT_NAMES = {"right_tragus": "R tragus", "left_tragus": "L tragus", "right_medial_canthus": "R med. canthus",
+               "left_medial_canthus": "L med. canthus", "foramen_of_monro_left": "L foramen Monro",
+               "foramen_of_monro_right": "R foramen Monro", "kocher_point_left": "L Kocher pt",
+               "kocher_point_right": "R Kocher pt", "kocher_midline_point": "Kocher midline",
+               "ventricle_centroid": "ventricles"}
+
+
+def display_name(name: str) -> str:
+    """The short name of an id for display (``left_medial_canthus`` -> "L med. canthus"; else underscores
+    become spaces)."""
+    return SHORT_NAMES.get(str(name), str(name).replace("_", " "))
+
+
 @dataclass
 class Layer:
     """Base of everything drawn over the images. ``name`` is unique within a case."""

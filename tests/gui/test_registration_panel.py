@@ -39,7 +39,7 @@ def _row(panel, pid):
     from misen_app.gui.panels.registration_panel import C_ID
 
     for r in range(panel.table.rowCount()):
-        if panel.table.item(r, C_ID).text() == pid:
+        if panel._pid_at(r) == pid:
             return r
     raise KeyError(pid)
 

@@ -17,7 +17,7 @@ import logging
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from misen_app.model.case import MeshLayer, PointsLayer
+from misen_app.model.case import SHORT_NAMES, MeshLayer, PointsLayer
 from misen_app.model.identity import VolumeMismatchError
 from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
 
@@ -30,8 +30,6 @@ STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "valida
 FLAGGED_COLOR = (0.95, 0.1, 0.1)
 COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
 COLUMNS = ("Landmark", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Conf.\n(0-1)", "Status", "Who", "When\n(UTC)")
-SHORT_NAMES = {"right_tragus": "R tragus", "left_tragus": "L tragus", "right_medial_canthus": "R med. canthus",
-               "left_medial_canthus": "L med. canthus"}
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
                   "Gaussian curvature": ("gaussian_curvature", (-0.02, 0.02))}
 

@@ -485,7 +485,8 @@ class PlanningPanel(QtWidgets.QWidget):
                 cols[f"{t.name}:target"] = (1.0, 0.35, 0.3) if c == SELECTED_RGB else c
             self.case.set_layer(PointsLayer(POINTS_LAYER, color=SELECTED_RGB, points_lps=pts, colors=cols,
                                             radius_mm=2.0, draggable=True, on_drag=self._on_drag,
-                                            drag_surface=self.case.extras.get("skin_mesh"), volume_identity=ident))
+                                            drag_surface=self.case.extras.get("skin_mesh"), volume_identity=ident,
+                                            display_names={k: k.replace(":", " ") for k in pts}))
         refs = {}
         if plan is not None:
             for i, p in enumerate(plan.coronal_suture_lps):

@@ -18,7 +18,7 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.core.registration.session import RegistrationSession
-from misen_app.model.case import PointsLayer
+from misen_app.model.case import PointsLayer, display_name
 
 log = logging.getLogger(__name__)
 
@@ -385,7 +385,7 @@ class RegistrationPanel(QtWidgets.QWidget):
 
     def remove_selected(self) -> None:
         rows = sorted({i.row() for i in self.table.selectedIndexes()})
-        ids = [self.table.item(r, C_ID).text() for r in rows if self.table.item(r, C_ID)]
+        ids = [self._pid_at(r) for r in rows if self.table.item(r, C_ID)]
         with self.session.batch():
             for pid in ids:
                 self.session.remove(pid)
@@ -412,7 +412,9 @@ class RegistrationPanel(QtWidgets.QWidget):
                 use.setFlags(QtCore.Qt.ItemFlag.ItemIsUserCheckable | QtCore.Qt.ItemFlag.ItemIsEnabled)
                 use.setCheckState(QtCore.Qt.CheckState.Checked if p.include else QtCore.Qt.CheckState.Unchecked)
                 self.table.setItem(r, C_USE, use)
-                self._ro(r, C_ID, pid)
+                self._ro(r, C_ID, display_name(pid))
+                self.table.item(r, C_ID).setData(QtCore.Qt.ItemDataRole.UserRole, pid)
+                self.table.item(r, C_ID).setToolTip(pid)
                 role = QtWidgets.QTableWidgetItem("target" if p.role == "target" else "fiducial")
                 role.setToolTip("double-click: fiducial (registers) or target (evaluated only)")
                 self.table.setItem(r, C_ROLE, role)
@@ -432,8 +434,12 @@ class RegistrationPanel(QtWidgets.QWidget):
 
     def _selected_pid(self) -> str | None:
         rows = sorted({i.row() for i in self.table.selectedIndexes()})
-        item = self.table.item(rows[0], C_ID) if rows else None
-        return item.text() if item is not None else None
+        return self._pid_at(rows[0]) if rows and self.table.item(rows[0], C_ID) is not None else None
+
+    def _pid_at(self, row: int) -> str:
+        item = self.table.item(row, C_ID)
+        pid = item.data(QtCore.Qt.ItemDataRole.UserRole)
+        return str(pid) if pid else item.text()
 
     def _sync_coord_edits(self) -> None:
         pid = self._selected_pid()
@@ -501,7 +507,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         id_item = self.table.item(r, C_ID)
         if id_item is None:
             return
-        pid = id_item.text()
+        pid = self._pid_at(r)
         try:
             if c == C_USE:
                 self.session.set_included(pid, item.checkState() == QtCore.Qt.CheckState.Checked)
@@ -534,7 +540,8 @@ class RegistrationPanel(QtWidgets.QWidget):
             self.case.remove_layer(LAYER_NAME)
             return
         self.case.set_layer(PointsLayer(name=LAYER_NAME, points_lps=pts, colors=colours, radius_mm=1.8,
-                                        color=(0.3, 0.8, 1.0)))
+                                        color=(0.3, 0.8, 1.0), display_names={k: display_name(k) for k in pts},
+                                        volume_identity=getattr(self.session, "volume_identity", None)))
 
     # ------------------------------------------------------------------ report and demo
     def export_report_dialog(self) -> None:

@@ -20,7 +20,7 @@ from PySide6 import QtCore, QtWidgets
 
 from misen_app.core.registration.errors import TreField, tre_model
 from misen_app.core.registration.rigid import RegistrationError
-from misen_app.model.case import FieldLayer
+from misen_app.model.case import FieldLayer, display_name
 
 log = logging.getLogger(__name__)
 
@@ -208,9 +208,9 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self._fle_chosen = True
 
     def _on_per_item_changed(self, item) -> None:
-        key = self.per_table.item(item.row(), 0)
+        key = self._per_id(item.row())
         if key is not None and item.column() == 1:
-            self._per_edited.add(key.text())
+            self._per_edited.add(key)
         if self.rb_per.isChecked():
             self.rebuild(force=True)
 
@@ -219,8 +219,8 @@ class TreOverlayPanel(QtWidgets.QWidget):
         v = self.slider.value() / SLIDER_STEPS_PER_MM
         self.per_table.blockSignals(True)
         for r in range(self.per_table.rowCount()):
-            k = self.per_table.item(r, 0)
-            if k is not None and k.text() not in self._per_edited:
+            k = self._per_id(r)
+            if k is not None and k not in self._per_edited:
                 self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{v:.1f}"))
         self.per_table.blockSignals(False)
 
@@ -289,22 +289,28 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.rb_user.setChecked(True)
         self.slider.setValue(int(round(float(fle_mm) * SLIDER_STEPS_PER_MM)))
 
+    def _per_id(self, row: int) -> str | None:
+        k = self.per_table.item(row, 0)
+        if k is None:
+            return None
+        pid = k.data(QtCore.Qt.ItemDataRole.UserRole)
+        return str(pid) if pid else k.text()
+
     def _per_landmark_values(self, ids: list[str]) -> np.ndarray:
         vals = {}
         for r in range(self.per_table.rowCount()):
-            k = self.per_table.item(r, 0)
+            k = self._per_id(r)
             v = self.per_table.item(r, 1)
             if k is not None and v is not None:
                 try:
-                    vals[k.text()] = max(0.0, float(v.text()))
+                    vals[k] = max(0.0, float(v.text()))
                 except ValueError:
                     continue
         default = self.slider.value() / SLIDER_STEPS_PER_MM
         return np.array([vals.get(k, default) for k in ids])
 
     def _sync_per_table(self, ids: list[str]) -> None:
-        current = [self.per_table.item(r, 0).text() for r in range(self.per_table.rowCount())
-                   if self.per_table.item(r, 0)]
+        current = [self._per_id(r) for r in range(self.per_table.rowCount()) if self.per_table.item(r, 0)]
         if current == ids:
             return
         old = {k: v for k, v in zip(current, self._per_landmark_values(current))} if current else {}
@@ -312,7 +318,9 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.per_table.setRowCount(len(ids))
         default = self.slider.value() / SLIDER_STEPS_PER_MM
         for r, k in enumerate(ids):
-            it = QtWidgets.QTableWidgetItem(k)
+            it = QtWidgets.QTableWidgetItem(display_name(k))
+            it.setData(QtCore.Qt.ItemDataRole.UserRole, k)
+            it.setToolTip(k)
             it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled)
             self.per_table.setItem(r, 0, it)
             self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{old.get(k, default):.1f}"))
@@ -360,7 +368,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
             self.source_label.setText(f"No TRE prediction: {exc}")
             return
         self.fiducials, self.fiducial_ids = pts, ids
-        self.source_label.setText(f"From {len(ids)} {source}: {', '.join(ids)}")
+        self.source_label.setText(f"From {len(ids)} {source}: {', '.join(display_name(i) for i in ids)}")
         levels = self._read_levels()
         self._fill_3d_levels(levels)
         vol = self.case.volume
