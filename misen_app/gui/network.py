@@ -4,8 +4,9 @@ node and retrieve (C-MOVE to our receiver, or C-GET) as a job with progress and 
 retrieved series appear in the study browser as soon as they are filed (a series still arriving is listed
 greyed as "receiving").
 
-Also installs, through :func:`install_network`, "File > Clear cached data" and the audit hooks on the case
-(:func:`misen_app.model.audit.watch_case`). Every action here has its CLI twin (``misen dicom ...``,
+Also installs, through :func:`install_network`, "File > Clear cached data", the audit hooks on the case
+(:func:`misen_app.model.audit.watch_case`) and the patient banners of the views
+(:mod:`misen_app.gui.patient_banner`). Every action here has its CLI twin (``misen dicom ...``,
 ``misen cache clear``); the work is done in :mod:`misen_app.io.dicom_net` off the GUI thread.
 """
 
@@ -292,7 +293,10 @@ class ReceiverControl:
         if self.scp is not None:
             self.scp.stop()
             self.scp = None
-        self._timer.stop()
+        try:
+            self._timer.stop()
+        except RuntimeError:  # the window (and Qt) is already gone
+            pass
 
     def _poll(self) -> None:  # "receiving" rows appear while a series arrives
         if self.scp is not None and self.scp.pending():
@@ -350,3 +354,6 @@ def install_network(window) -> None:
     if quit_action is not None:
         menu.insertSeparator(quit_action)
     window._case_auditor = audit.watch_case(window.case)
+    from misen_app.gui.patient_banner import install_banners
+
+    install_banners(window)  # the patient is named in the views (screenshots), never in the title or logs

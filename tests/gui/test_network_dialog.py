@@ -78,6 +78,11 @@ def test_receive_from_storescu_appears_in_browser_and_opens(win, qtbot, series, 
     assert win.case.volume is not None and win.case.volume.shape == (5, 64, 64)
     title = win.windowTitle()
     assert peers.PATIENT_ID not in title and "NETWORK" not in title and "PATIENT" not in title
+    banner = win.patient_banners["axial"]  # the views name the patient (a screenshot says who it is)
+    assert banner.isVisible() and "NETWORK PATIENT" in banner.text() and peers.PATIENT_ID in banner.text()
+    shot = tmp_path / "shot.png"
+    win.save_screenshot(shot)
+    assert shot.stat().st_size > 1000
     dlg.receive_button.setChecked(False)
     assert dlg.receive_status.text() == "not receiving"
 
