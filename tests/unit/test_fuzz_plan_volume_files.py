@@ -2,12 +2,13 @@
 valid files never give a traceback or a hang; every failure is the reader's own error naming the file;
 a plan that loads has a complete volume identity; absurd volume headers are refused before allocation.
 
-Sizes are modest (derandomised, a few hundred examples per target) so the suite stays quick; the counts
-and the slowest rejection are printed (``pytest -s``)."""
+Sizes are modest (derandomised, 200 examples per target) so the suite stays quick; the counts and the
+slowest rejection are printed (``pytest -s``); ``MISEN_FUZZ_EXAMPLES=3000`` runs a longer campaign."""
 
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -24,8 +25,9 @@ from misen_app.core.volume import Volume  # noqa: E402
 
 INTERNALS = ("string indices", "UFuncTypeError", "Traceback", "NoneType", "object is not", "not subscriptable",
              "unhashable", "has no attribute", "KeyError", "IndexError")
-N_PLAN = 200
-N_VOLUME = 200
+# MISEN_FUZZ_EXAMPLES=N runs N examples per target instead (a longer run for the closing note)
+N_PLAN = int(os.environ.get("MISEN_FUZZ_EXAMPLES", 200))
+N_VOLUME = int(os.environ.get("MISEN_FUZZ_EXAMPLES", 200))
 STATS: dict[str, dict] = {}
 
 
