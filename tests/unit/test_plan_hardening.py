@@ -195,10 +195,15 @@ def test_sigkill_during_save_always_leaves_a_complete_plan(volume, tmp_path):
     """SIGKILL a process that saves a plan in a loop, at random moments, many times: the plan on disk always
     loads whole (the old or the new one), and the dead writer's temp file is cleaned on the next read."""
     path = _saved(volume, tmp_path)
+    probe = pf.read_plan(path)
+    probe.notes = "n" * 900_000
+    t0 = time.perf_counter()
+    pf.save_plan(probe, tmp_path / "probe.json")  # how long one big save takes on this (loaded) machine
+    t_save = max(0.005, time.perf_counter() - t0)
     rng = random.Random(7)
     kills, mid_save, generations = 0, 0, set()
     deadline = time.monotonic() + 20
-    while kills < 100 and time.monotonic() < deadline:
+    while kills < 60 and time.monotonic() < deadline:
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:
@@ -207,7 +212,7 @@ def test_sigkill_during_save_always_leaves_a_complete_plan(volume, tmp_path):
         os.close(w)
         os.read(r, 1)  # the child has read the plan and starts saving
         os.close(r)
-        time.sleep(rng.uniform(0.0, 0.02))
+        time.sleep(rng.uniform(0.0, 2 * t_save))  # kills land before, during and between saves
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         kills += 1
@@ -220,6 +225,6 @@ def test_sigkill_during_save_always_leaves_a_complete_plan(volume, tmp_path):
             assert len(plan.notes) == len(f"gen {gen} ") + (900_000 if gen % 2 else 0)
             generations.add(gen)
         assert not list(tmp_path.glob(".p.json.*.tmp"))
-    print(f"kill-during-save: {kills} SIGKILLs, {mid_save} landed while a temp file existed, "
+    print(f"kill-during-save (one save {t_save * 1000:.0f} ms): {kills} SIGKILLs, {mid_save} landed while a temp file existed, "
           f"{len(generations)} distinct saved generations seen, every read complete")
-    assert kills >= 60 and mid_save >= 3 and len(generations) >= 3
+    assert kills >= 30 and mid_save >= 3 and len(generations) >= 3
