@@ -86,6 +86,14 @@ def _origin(ep) -> tuple[str, str, str]:
             package = dist.metadata["Name"] or ""
             version = dist.version or ""
             where = str(dist.locate_file(""))
+            direct = dist.read_text("direct_url.json")   # pip: where an editable / local install came from
+            if direct:
+                import json
+
+                info = json.loads(direct)
+                if info.get("url"):
+                    editable = info.get("dir_info", {}).get("editable")
+                    where = info["url"].removeprefix("file://") + (" (editable)" if editable else "")
         except Exception:  # noqa: BLE001 - metadata of a broken install: still list the plugin
             pass
     value = getattr(ep, "value", "")
