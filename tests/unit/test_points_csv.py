@@ -94,3 +94,21 @@ def test_cli_tre_on_semicolon_file_reads_right_points(tmp_path, capsys):
         assert main(["tre", "--fiducials", str(p), "--fle", "1", "--points=0,0,0", "--json"]) == 0
         out.append(json.loads(capsys.readouterr().out)["tre"][0])
     assert out[0] == pytest.approx(out[1])
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet="0123456789.,;\t -+eE\nabxyzidXYZ#(m)nanif", max_size=200))
+def test_fuzzed_point_files_read_or_refused(tmp_path_factory, text):
+    """Any text is either read as finite points or refused with a PointFileError naming the file."""
+    p = tmp_path_factory.mktemp("csv") / "fuzz.csv"
+    p.write_text(text, encoding="utf-8")
+    try:
+        pts = read_points_csv(p)
+    except PointFileError as exc:
+        assert "fuzz.csv" in str(exc)
+        return
+    assert pts and all(v.shape == (3,) and np.all(np.isfinite(v)) for v in pts.values())
