@@ -68,7 +68,8 @@ def cmd_bench_fuzz_dicom(args) -> int:
                  f"  slowest rejection {d['slowest_rejection_s'] * 1000:.1f} ms "
                  f"({d['slowest_rejection'].get('seed', '')} {d['slowest_rejection'].get('mutations', '')}: "
                  f"{d['slowest_rejection'].get('detail', '')[:120]})",
-                 f"  slowest file {d['slowest_file_s'] * 1000:.1f} ms; peak memory of the process {d['peak_rss_mb']:.0f} MB",
+                 f"  slowest file {d['slowest_file_s'] * 1000:.1f} ms; "
+                 f"peak memory of the process {d['peak_rss_mb']:.0f} MB",
                  "  class           tried  loaded rejected failures"]
         for name, b in sorted(d["by_class"].items()):
             lines.append(f"  {name:14s} {b['tried']:6d} {b['loaded']:7d} {b['rejected']:8d} {b['failures']:8d}")

@@ -119,7 +119,8 @@ def _try(name: str, rows: list[tuple[int, list[str]]], sep: str) -> tuple[dict[s
             bad = next(fields[i] for i, v in zip((ix, iy, iz), vals) if v is None)
             return None, f"{name}:{lineno}: coordinate {bad!r} is not a number"
         if not all(math.isfinite(v) for v in vals):
-            raise PointFileError(f"{name}:{lineno}: coordinates are not finite ({', '.join(fields[i] for i in (ix, iy, iz))})")
+            shown = ", ".join(fields[i] for i in (ix, iy, iz))
+            raise PointFileError(f"{name}:{lineno}: coordinates are not finite ({shown})")
         pid = fields[iid] if iid is not None else str(n)
         if not pid:
             raise PointFileError(f"{name}:{lineno}: empty id")

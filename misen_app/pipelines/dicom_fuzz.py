@@ -27,8 +27,8 @@ the outcome: ``loaded``, ``rejected`` (a LoadError, or the file listed in ``skip
 the file) or a ``crash`` (any other exception: the test and the bench require none), an unnamed
 rejection (rejected without the file named) or a ``mismatch`` (a single-frame file loaded with HU that
 differ from pydicom's ``pixel_array`` with rescale, or loaded although pydicom cannot decode it): both
-also failures. It records the slowest rejection and the
-peak memory of the process. ``misen bench fuzz-dicom --n 10000`` runs it.
+also failures. It records the slowest rejection (after one untimed pass over the seeds, which
+imports the decoders) and the peak memory of the process. ``misen bench fuzz-dicom --n 10000`` runs it.
 """
 
 from __future__ import annotations
@@ -551,6 +551,8 @@ def run_fuzz(n: int = 10000, seed: int = 0, workdir=None, classes: list[str] | N
             implicit = str(pydicom.dcmread(p, stop_before_pixels=True).file_meta.TransferSyntaxUID) == \
                 "1.2.840.10008.1.2"
             seeds.append((p.name, data, implicit))
+        for p in seed_paths:  # warm-up (imports of the decoders), not counted
+            check_one(p)
         case_dir = tmp / "case"
         case_dir.mkdir()
         for i in range(n):
