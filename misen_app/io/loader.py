@@ -68,7 +68,8 @@ files in these classes; ``tests/io/test_bad_input.py`` has one test per reported
 - *NaN/inf/absurd decimals*: IPP/IOP/PixelSpacing that are not finite numbers of the right count, or
   beyond 100 m (``MAX_COORD_MM``: 1e308, 1 km), PixelSpacing below 1 micrometre, RescaleSlope NaN/inf/0
   or beyond 1e4, RescaleIntercept NaN/inf or beyond 1e6: the file is refused, by name.
-- *Repeated elements*: a wanted attribute present twice (two ImagePositionPatient) refuses the file.
+- *Repeated elements*: a wanted attribute present twice (two ImagePositionPatient) refuses the file, and
+  so do elements after the pixel data (which the header scan never sees but pydicom's decoder uses).
 - *Inconsistent positions within a series* (:func:`_partition_stack`): slices off the robust stack line
   (RANSAC over slice pairs, tolerance half a pixel) or detached from the stack by more than
   ``GAP_FACTOR`` regular steps and ``GAP_MIN_MM`` are excluded and named (e.g. one slice moved 500 mm
@@ -445,7 +446,7 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
         if has_pixels and ts not in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0] and \
                 head[8:12] == b"\xff\xff\xff\xff":
             fp.seek(pos + 12)
-            problem = _fragment_problem(fp.read(4096), ts)
+            problem = _fragment_problem(fp.read(4096), ts) or _after_pixels_problem(fp, pos + 12, size, True)
             if problem is not None:
                 return ds, _PixelElement(True, None, None, problem)
     if not (has_pixels and ts in _RAW_SYNTAXES and head[:4] == _PIXEL_TAGS_LE[0]):
@@ -460,7 +461,41 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
     problem = None
     if length != 0xFFFFFFFF and start + length > size:
         problem = f"truncated pixel data ({size - start} of {length} bytes)"
+    elif length != 0xFFFFFFFF:
+        with open(path, "rb") as fp:
+            problem = _after_pixels_problem(fp, start + length, size, False)
     return ds, _PixelElement(True, pos, length, problem)
+
+
+def _after_pixels_problem(fp, at: int, size: int, encapsulated: bool) -> str | None:
+    """Pixel Data is the last element of an image (only trailing padding (FFFC,FFFC) or a digital
+    signature (FFFA,FFFA) may follow, PS3.5 7.1 / PS3.3 C.12.1). Attributes after it are invisible to a
+    header scan that stops at the pixels but used by pydicom's decoder (NumberOfFrames, RescaleSlope
+    after the pixels): such a file is refused. ``at`` is where the pixel value starts (encapsulated:
+    its items are walked to the sequence delimiter) or ends."""
+    if encapsulated:
+        for _ in range(200_000):
+            fp.seek(at)
+            item = fp.read(8)
+            if len(item) < 8:
+                return "encapsulated pixel data without its end (truncated)"
+            tag, length = item[:4], int.from_bytes(item[4:8], "little")
+            at += 8
+            if tag == b"\xfe\xff\xdd\xe0":
+                break
+            if tag != b"\xfe\xff\x00\xe0" or length == 0xFFFFFFFF:
+                return "encapsulated pixel data with a malformed item"
+            at += length
+        else:
+            return "encapsulated pixel data with too many items"
+    if at >= size:
+        return None
+    fp.seek(at)
+    head = fp.read(4)
+    group = int.from_bytes(head[:2], "little") if len(head) >= 2 else 0xFFFF
+    if group < 0xFFFA:
+        return f"{size - at} bytes of other elements after the pixel data (malformed file)"
+    return None
 
 
 def _fragment_problem(data: bytes, ts: str) -> str | None:

@@ -229,7 +229,9 @@ def test_undecodable_slice_left_out_and_gap_interpolated(tmp_path, dicom_factory
     ds.PixelData = ds.PixelData[:40]  # broken RLE stream
     ds.save_as(paths[3])
     vol = load_volume(tmp_path)
-    assert any(paths[3].name in w and "left out" in w for w in vol.warnings)
+    # Named either by the scan (the cut stream has no sequence delimiter) or at load ("left out").
+    assert any(paths[3].name in w and "left out" in w for w in vol.warnings) or \
+        any(s["path"].endswith(paths[3].name) for s in vol.metadata.get("skipped_files", []))
     assert any("missing slice" in w for w in vol.warnings)
     assert vol.shape == (7, 12, 10)
     np.testing.assert_allclose(vol.array, _expected_stack(f, pos), atol=ATOL_HU)
