@@ -11,8 +11,9 @@ It returns None for anything else (no "DICM", big endian, deflate, character set
 Latin-1 / UTF-8, enhanced multi-frame functional groups, DICOMDIR, malformed or cut elements, a wanted
 attribute written with another VR than the standard's, e.g. Rows as DS): the caller then uses pydicom,
 which also produces the error message for broken files (top-level elements out of order: pydicom too).
-A wanted attribute that appears twice (two ImagePositionPatient elements, say) raises
-:class:`MalformedHeader`: pydicom would keep one of the two values silently, so the file is refused.
+A wanted attribute that appears twice (two ImagePositionPatient elements, say), or sequences nested
+more than MAX_SEQUENCE_DEPTH levels, raise :class:`MalformedHeader` and the file is refused: pydicom
+would keep one of the two values silently, or recurse thousands of levels.
 """
 
 from __future__ import annotations
@@ -83,6 +84,11 @@ class _Unsupported(Exception):
     """The file needs the full parser."""
 
 
+#: Deeper nesting than this refuses the file (real objects nest a few levels; pydicom would recurse
+#: thousands of levels before its RecursionError).
+MAX_SEQUENCE_DEPTH = 64
+
+
 class MalformedHeader(ValueError):
     """The data set is broken in a way pydicom would accept silently (repeated or unordered tags)."""
 
@@ -101,8 +107,8 @@ class FastHeader(dict):
 def _skip_undefined(buf: bytes, pos: int, implicit: bool, depth: int = 0) -> int:
     """Skip a sequence of undefined length starting at its first item; returns the position after the
     sequence delimitation item."""
-    if depth > 8:
-        raise _Unsupported("sequences nested too deep")
+    if depth > MAX_SEQUENCE_DEPTH:
+        raise MalformedHeader(f"sequences nested more than {MAX_SEQUENCE_DEPTH} levels deep")
     n = len(buf)
     while True:
         if pos + 8 > n:

@@ -63,7 +63,7 @@ files in these classes; ``tests/io/test_bad_input.py`` has one test per reported
   process and only for syntaxes no other decoder handles).
 - *Huge element lengths*: pydicom defers values over 64 KiB instead of reading them; lengths past the
   end of the file are "corrupt DICOM file"; the fast reader never reads past 8 MiB of header.
-- *Deep sequences*: the fast reader gives up past 8 levels; pydicom's RecursionError becomes
+- *Deep sequences*: more than 64 levels refuse the file (fast reader); pydicom's RecursionError becomes
   "sequences nested too deep" for that file.
 - *NaN/inf/absurd decimals*: IPP/IOP/PixelSpacing that are not finite numbers of the right count, or
   beyond 100 m (``MAX_COORD_MM``: 1e308, 1 km), PixelSpacing below 1 micrometre, RescaleSlope NaN/inf/0
