@@ -436,10 +436,26 @@ def _read_header(path: str) -> tuple[Any, _PixelElement]:
             fp.seek(pos)
             head = fp.read(12)
         else:
-            ds, pos, head = _pydicom_header(fp)
             fp.seek(128)
-            if fp.read(4) == b"DICM" and not getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None):
-                return ds, _PixelElement(True, None, None, "file meta without a TransferSyntaxUID (corrupt header)")
+            if fp.read(4) == b"DICM":
+                # A Part 10 file must name its transfer syntax: checked on the file meta alone, before
+                # pydicom parses (and guesses the encoding of) the whole data set.
+                from pydicom.filereader import read_file_meta_info
+
+                try:
+                    meta = read_file_meta_info(path)
+                except Exception:  # noqa: BLE001 - pydicom's full parse below names the problem
+                    meta = None
+                if meta is not None and not meta.get("TransferSyntaxUID"):
+                    from pydicom.dataset import Dataset
+
+                    return Dataset(), _PixelElement(True, None, None,
+                                                    "file meta without a TransferSyntaxUID (corrupt header)")
+            ds, pos, head = _pydicom_header(fp)
+            if not getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None):
+                fp.seek(128)
+                if fp.read(4) == b"DICM":
+                    return ds, _PixelElement(True, None, None, "file meta without a TransferSyntaxUID (corrupt header)")
         ts = _transfer_syntax(ds)
         # Deflated data sets are parsed from an inflated copy: the file position says nothing; assume pixels.
         has_pixels = len(head) >= 4 or ts == "1.2.840.10008.1.2.1.99"
