@@ -65,7 +65,8 @@ def cmd_bench_fuzz_dicom(args) -> int:
                  f"{d['rejected']} rejected with the file named",
                  f"  crashes (tracebacks): {d['crashes']}   unnamed rejections: {d['unnamed_rejections']}   "
                  f"HU mismatches against pydicom: {d['mismatches_with_pydicom']}",
-                 f"  slowest rejection {d['slowest_rejection_s'] * 1000:.1f} ms "
+                 f"  slowest rejection {d['slowest_rejection_s'] * 1000:.1f} ms re-timed, best of 3 "
+                 f"({d['slowest_rejection_first_run_s'] * 1000:.1f} ms as first measured) "
                  f"({d['slowest_rejection'].get('seed', '')} {d['slowest_rejection'].get('mutations', '')}: "
                  f"{d['slowest_rejection'].get('detail', '')[:120]})",
                  f"  slowest file {d['slowest_file_s'] * 1000:.1f} ms; "

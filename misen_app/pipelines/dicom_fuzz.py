@@ -28,7 +28,8 @@ the file) or a ``crash`` (any other exception: the test and the bench require no
 rejection (rejected without the file named) or a ``mismatch`` (a single-frame file loaded with HU that
 differ from pydicom's ``pixel_array`` with rescale, or loaded although pydicom cannot decode it): both
 also failures. It records the slowest rejection (after one untimed pass over the seeds, which
-imports the decoders) and the peak memory of the process. ``misen bench fuzz-dicom --n 10000`` runs it.
+imports the decoders; the 8 slowest are re-timed, best of 3, since a shared machine can deschedule a
+first timing) and the peak memory of the process. ``misen bench fuzz-dicom --n 10000`` runs it.
 """
 
 from __future__ import annotations
@@ -440,7 +441,8 @@ class FuzzResult:
     unnamed_rejections: list[dict] = field(default_factory=list)
     mismatches: list[dict] = field(default_factory=list)
     by_class: dict[str, dict[str, int]] = field(default_factory=dict)
-    slowest_rejection_s: float = 0.0
+    slowest_rejection_s: float = 0.0  # re-timed, best of 3 (see run_fuzz)
+    slowest_rejection_first_s: float = 0.0  # as first measured in the run
     slowest_rejection: dict = field(default_factory=dict)
     slowest_any_s: float = 0.0
     seconds: float = 0.0
@@ -454,6 +456,7 @@ class FuzzResult:
                 "mismatches_with_pydicom": len(self.mismatches), "mismatch_examples": self.mismatches[:5],
                 "by_class": self.by_class,
                 "slowest_rejection_s": self.slowest_rejection_s, "slowest_rejection": self.slowest_rejection,
+                "slowest_rejection_first_run_s": self.slowest_rejection_first_s,
                 "slowest_file_s": self.slowest_any_s, "seconds": self.seconds, "peak_rss_mb": self.peak_rss_mb}
 
 
@@ -555,6 +558,7 @@ def run_fuzz(n: int = 10000, seed: int = 0, workdir=None, classes: list[str] | N
             check_one(p)
         case_dir = tmp / "case"
         case_dir.mkdir()
+        slow: list[tuple[float, int, bytes, dict]] = []
         for i in range(n):
             if i % 50 == 0:
                 check_cancel(cancel)
@@ -577,9 +581,10 @@ def run_fuzz(n: int = 10000, seed: int = 0, workdir=None, classes: list[str] | N
                 res.loaded += 1
             elif outcome == "rejected":
                 res.rejected += 1
-                if dt > res.slowest_rejection_s:
-                    res.slowest_rejection_s = dt
-                    res.slowest_rejection = {**record, "seconds": dt}
+                res.slowest_rejection_first_s = max(res.slowest_rejection_first_s, dt)
+                slow.append((dt, i, mutant, record))
+                slow.sort(key=lambda t: -t[0])
+                del slow[8:]
             elif outcome == "unnamed":
                 res.unnamed_rejections.append(record)
             elif outcome == "mismatch":
@@ -590,6 +595,20 @@ def run_fuzz(n: int = 10000, seed: int = 0, workdir=None, classes: list[str] | N
                 if keep is not None:
                     shutil.copy(path, keep)
             path.unlink()
+        # The slowest rejections again, best of 3 each: on a shared machine a first timing can include
+        # a descheduled process; the re-timed figure is what the file itself costs.
+        for _, i, mutant, record in slow:
+            path = case_dir / f"retime_{i:06d}.dcm"
+            path.write_bytes(mutant)
+            best = float("inf")
+            for _ in range(3):
+                t0 = time.perf_counter()
+                check_one(path)
+                best = min(best, time.perf_counter() - t0)
+            path.unlink()
+            if best > res.slowest_rejection_s:
+                res.slowest_rejection_s = best
+                res.slowest_rejection = {**record, "seconds": best}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     res.seconds = time.perf_counter() - t_start
