@@ -223,6 +223,7 @@ def register(sub, bench) -> None:
     p.add_argument("--images-out", help="also write each camera's head image with picks and reprojections here")
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_demo_rig)
+    register_skull(demo_sub)
 
     b = bench.add_parser("cameras", help="camera grid: fps per pane with overlays on vs off (simulated cameras)")
     b.add_argument("--cameras", type=int, default=5)
@@ -231,3 +232,36 @@ def register(sub, bench) -> None:
     b.add_argument("--seconds", type=float, default=4.0, help="measuring time per mode")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_cameras)
+
+
+def cmd_demo_skull_cameras(args) -> int:
+    from misen_app.core.photogrammetry.skull_route import run_skull_cameras_demo
+
+    payload = run_skull_cameras_demo(cameras=args.cameras, seed=args.seed, size=_size(args.size),
+                                     calibrate=not args.true_calibration)
+
+    def text():
+        c, m = payload["cameras"], payload["cmm"]
+        lines = [f"CMM route:    FRE mean {m['fre_mean']:.2f} mm, TRE mean {m['tre_mean']:.2f} mm (thesis Table 2)",
+                 f"camera route: FRE mean {c['fre_mean']:.2f} mm, TRE mean {c['tre_mean']:.2f} mm over "
+                 f"{len(c['markers_paired'])} markers seen (TRE vs truth {c['tre_vs_truth_mean']:.2f} mm)",
+                 "marker  role      CMM mm  cameras mm"]
+        for k, r in payload["per_marker"].items():
+            cm = "-" if r["cameras_mm"] is None else f"{r['cameras_mm']:.2f}"
+            lines.append(f"{k:>6}  {r['role']:<8}  {r['cmm_mm']:.2f}    {cm}")
+        return "\n".join(lines)
+
+    emit(args, payload, text)
+    return 0
+
+
+def register_skull(demo_sub) -> None:
+    p = demo_sub.add_parser("skull-cameras", help="the phantom-skull experiment through the simulated cameras, "
+                                                  "beside the CMM route")
+    p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", default="1280x720")
+    p.add_argument("--true-calibration", action="store_true",
+                   help="use the rig's known calibration instead of calibrating from rendered ChArUco views")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo_skull_cameras)

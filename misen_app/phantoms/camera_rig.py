@@ -105,6 +105,7 @@ class SimulatedRig:
     ct_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
     head_seed: int = 0
     mesh_mm: float = 1.0                          # skin mesh resolution of the rendered head
+    subject: str = "head"                         # "head" (the head phantom) or "skull" (the phantom skull)
     _grids: dict = field(default_factory=dict, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _scene: object = field(default=None, repr=False)
@@ -260,9 +261,10 @@ class SimulatedRig:
         with self._lock:
             if self._scene is None:
                 with _SCENES_LOCK:       # one scene (mesh, off-screen plotter) per head seed and process
-                    key = (self.head_seed, float(self.mesh_mm))
+                    key = (self.subject, self.head_seed, float(self.mesh_mm))
                     if key not in _SCENES:
-                        _SCENES[key] = HeadScene(self.head_seed, self.mesh_mm)
+                        _SCENES[key] = (SkullScene(self.mesh_mm) if self.subject == "skull"
+                                        else HeadScene(self.head_seed, self.mesh_mm))
                     self._scene = _SCENES[key]
             return self._scene
 
@@ -507,3 +509,90 @@ class HeadScene:
             p.render()
             rgb = p.screenshot(return_img=True)
         return np.ascontiguousarray(rgb[..., ::-1])
+
+
+class SkullScene(HeadScene):
+    """The phantom skull of thesis 3.6.7 (bone-coloured outer table) with its surface markers rendered
+    as blue 2 mm spheres; ``landmarks_ct`` are the marker centres (Table 2 CT coordinates) by id."""
+
+    MARKER_RGB = (25, 45, 205)
+
+    def __init__(self, spacing_mm: float = 1.0, marker_diameter_mm: float = 2.0) -> None:
+        from misen_app.phantoms.skull import SkullModel, read_marker_table
+
+        ids, _roles, ct, _cmm = read_marker_table()
+        self.model = SkullModel(ids, ct, 0.5 * marker_diameter_mm)
+        self.head_to_ct = self.model.skull_to_lps
+        self.marker_ids = [str(i) for i in ids]
+        self.internal = {str(i) for i in self.model.internal}
+        self.landmarks_ct = {str(i): np.asarray(c, float) for i, c in zip(ids, ct)}
+        self.targets_ct = {}
+        self.spacing = spacing_mm
+        self.occluder_tolerance_mm = 0.0
+        self._mesh = None
+        self._plotter = None
+        self._lock = threading.Lock()
+
+    def sdf_ct(self, p_ct) -> np.ndarray:
+        q = self._head(p_ct).astype(np.float32)
+        return self.model.outer(q[:, 0], q[:, 1], q[:, 2]).astype(float)
+
+    def sees(self, p_ct, centre_ct, max_angle_deg: float = 75.0) -> bool:
+        """A marker centre is visible when the ray from the sphere's surface toward the camera clears the
+        bone and the bone under it faces the camera."""
+        d = np.asarray(centre_ct, float) - p_ct
+        d /= np.linalg.norm(d)
+        h = 0.05
+        g = np.array([(self.sdf_ct(p_ct + e)[0] - self.sdf_ct(p_ct - e)[0]) / (2 * h) for e in np.eye(3) * h])
+        g /= max(np.linalg.norm(g), 1e-9)
+        if g @ d < np.cos(np.radians(max_angle_deg)):
+            return False
+        s = np.arange(self.model.r_m + 0.3, 200.0, 0.5)
+        return bool(np.all(self.sdf_ct(p_ct[None] + s[:, None] * d[None]) > 0.0))
+
+    def _build_mesh(self):
+        import pyvista as pv
+        from skimage.measure import marching_cubes
+
+        h = self.spacing
+        m = self.model
+        c, r = np.asarray(m.vault_c, float), np.asarray(m.vault_r, float)
+        lo = np.minimum(c - r - 15, m.m.min(0) - 15)
+        hi = np.maximum(c + r + 15, m.m.max(0) + 15)
+        lo[2] = min(lo[2], m.canthus_z - 80)
+        xs, ys, zs = (np.arange(lo[a], hi[a], h, dtype=np.float32) for a in range(3))
+        X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
+        f = m.outer(X.ravel(), Y.ravel(), Z.ravel()).reshape(X.shape)
+        v, faces, _n, _ = marching_cubes(f, 0.0, spacing=(h, h, h))
+        v = v + np.array([xs[0], ys[0], zs[0]])
+        bone = pv.PolyData(v.astype(np.float64), np.hstack([np.full((len(faces), 1), 3), faces]).ravel())
+        bone = bone.compute_normals(consistent_normals=True, split_vertices=False)
+        rng = np.random.default_rng(7)
+        col = np.array([226.0, 214.0, 188.0])[None] * (1 + rng.normal(0, 0.02, (bone.n_points, 1)))
+        bone.point_data["rgb"] = np.clip(col, 0, 255).astype(np.uint8)
+        parts = [bone]
+        for mid, p in zip(self.marker_ids, m.m):
+            if mid in self.internal:
+                continue
+            s = pv.Sphere(radius=m.r_m, center=p, theta_resolution=18, phi_resolution=18)
+            s.point_data["rgb"] = np.tile(np.array(self.MARKER_RGB, np.uint8), (s.n_points, 1))
+            parts.append(s)
+        return pv.merge(parts)
+
+
+def detect_blue_markers(image: np.ndarray, min_area: int = 3, max_area: int = 400) -> np.ndarray:
+    """Centres (n, 2) of blue marker blobs (B - max(R, G) > 50), intensity-weighted, OpenCV pixel convention."""
+    import cv2
+
+    img = image.astype(np.int16)
+    blue = np.clip(img[..., 0] - np.maximum(img[..., 1], img[..., 2]), 0, 255).astype(np.uint8)
+    mask = (blue > 50).astype(np.uint8)
+    n, lab, stats, _cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    out = []
+    for k in range(1, n):
+        if not (min_area <= stats[k, cv2.CC_STAT_AREA] <= max_area):
+            continue
+        ys, xs = np.nonzero(lab == k)
+        w = blue[ys, xs].astype(float)
+        out.append([float((xs * w).sum() / w.sum()), float((ys * w).sum() / w.sum())])
+    return np.array(out).reshape(-1, 2)
