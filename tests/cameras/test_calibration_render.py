@@ -27,26 +27,20 @@ def test_rig_calibration_recovers_intrinsics_and_is_subpixel(calibrated):
 
 
 def test_undistorted_board_corners_are_straight(calibrated):
-    """Undistorted with the calibration, every row and column of detected corners is a straight line."""
+    """Undistorted with the calibration, every row and column of detected corners is a straight line,
+    while the raw (distorted) corners are measurably curved."""
+    from misen_app.core.photogrammetry.calibrate import straightness_px
+    from misen_app.core.photogrammetry.camera_model import CameraModel
+
     rig, board, images, res = calibrated
-    worst = 0.0
-    sx, sy = board.squares
+    cal, raw_ = [], []
     for c in res.cameras:
-        for key, img in list(images[c.id].items())[:6]:
-            det = board.detect(img, c.K, c.dist)
-            if det is None:
-                continue
-            und = c.undistort_pixels(det.image_points)
-            ids = det.ids
-            for line in [ids // (sx - 1) == r for r in range(sy - 1)] + [ids % (sx - 1) == q for q in range(sx - 1)]:
-                p = und[line]
-                if len(p) < 4:
-                    continue
-                q = p - p.mean(0)
-                _u, s, vt = np.linalg.svd(q, full_matrices=False)
-                d = np.abs(q @ vt[1])
-                worst = max(worst, float(np.sqrt(np.mean(d ** 2))))
-    assert 0 < worst < 0.3
+        raw = CameraModel(c.id, c.image_size, c.K, np.zeros(5))
+        for det in res.intrinsics[c.id].detections.values():
+            cal.append(straightness_px(c, det, board))
+            raw_.append(straightness_px(raw, det, board))
+    assert 0 < max(cal) < 0.3
+    assert np.mean(cal) < 0.8 * np.mean(raw_)
 
 
 def test_legacy_pattern_hint():

@@ -439,3 +439,23 @@ def calibrate_from_images(images: Mapping[str, Mapping[str, np.ndarray]], board:
         dets = {k: board.detect(im) for k, im in views.items()}
         intr[cid] = calibrate_intrinsics(cid, dets, sizes.pop(), board, views)
     return calibrate_rig(intr, progress=progress)
+
+
+def straightness_px(camera: CameraModel, detection: Detection, board: BoardSpec) -> float:
+    """Worst RMS distance (px) of undistorted board corners from the straight line fitted to their row or
+    column (ChArUco/chessboard corner ids are row-major over (columns-1) per row): 0 for perfect
+    distortion correction, the residual distortion (plus corner noise) otherwise."""
+    cols = board.squares[0] - 1 if board.kind == "charuco" else (board.chessboard_inner or
+                                                                 (board.squares[0] - 1, 0))[0]
+    und = camera.undistort_pixels(detection.image_points)
+    ids = detection.ids
+    worst = 0.0
+    lines = [ids // cols == r for r in range(int(ids.max()) // cols + 1)] + [ids % cols == q for q in range(cols)]
+    for sel in lines:
+        p = und[sel]
+        if len(p) < 4:
+            continue
+        q = p - p.mean(0)
+        _u, _s, vt = np.linalg.svd(q, full_matrices=False)
+        worst = max(worst, float(np.sqrt(np.mean((q @ vt[1]) ** 2))))
+    return worst

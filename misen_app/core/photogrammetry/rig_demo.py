@@ -88,6 +88,10 @@ def run_demo_rig(cameras: int = 5, seed: int = 0, noise_px: float = 0.5, size=(1
                       "principal_point_error_px": float(np.linalg.norm(c.K[:2, 2] - true.K[:2, 2])),
                       "principal_point_error_pct": float(100 * np.max(np.abs(c.K[:2, 2] - true.K[:2, 2])
                                                                       / true.K[:2, 2]))}
+    from misen_app.core.photogrammetry.calibrate import straightness_px
+
+    straight = {c.id: max((straightness_px(c, d, board) for d in cal.intrinsics[c.id].detections.values()),
+                          default=None) for c in cams}
     # ---------------------------------------------------------------- landmarks
     report(progress, 0.6, "picking and triangulating the landmarks")
     ct_to_rig_true = w2r @ rig.ct_to_world
@@ -144,6 +148,7 @@ def run_demo_rig(cameras: int = 5, seed: int = 0, noise_px: float = 0.5, size=(1
         "calibration_rms_px": cal.rig_rms_px,
         "calibration": {"per_camera_rms_px": {c["id"]: c["rms_px"] for c in cal.summary()["cameras"]},
                         "intrinsics_vs_truth": intr,
+                        "undistorted_line_rms_px_worst": straight,
                         "views": {c["id"]: {"used": c["views_used"], "rejected": c["views_rejected"]}
                                   for c in cal.summary()["cameras"]}},
         "triangulation_error_mm": {"mean": float(np.mean(list(errs.values()))) if errs else None,
