@@ -424,9 +424,34 @@ class HeadScene:
         f = m.skin(X.ravel(), Y.ravel(), Z.ravel()).reshape(X.shape)
         v, faces, _n, _ = marching_cubes(f, 0.0, spacing=(h, h, h))
         v = v + np.array([xs[0], ys[0], zs[0]])
+        # the eyes at 0.4 mm (the palpebral fissure narrows to a point at the medial canthus, which a 1 mm
+        # mesh misses by millimetres): coarse triangles inside the eye boxes are replaced by fine ones
+        ex, ey, ez = m.eye_c
+        boxes = [(np.array([sx * ex - 19, ey - 24, ez - 13]), np.array([sx * ex + 19, ey + 4, ez + 13]))
+                 for sx in (-1.0, 1.0)]
+        cen = v[faces].mean(1)
+        inside = np.zeros(len(faces), bool)
+        for lo, hi in boxes:
+            inside |= np.all((cen > lo) & (cen < hi), axis=1)
+        parts_v, parts_f = [v], [faces[~inside]]
+        off = len(v)
+        fine = max(0.4, h / 3.0)
+        for lo, hi in boxes:
+            gx, gy, gz = (np.arange(lo[a] - 1.0, hi[a] + 1.0, fine, dtype=np.float32) for a in range(3))
+            Xf, Yf, Zf = np.meshgrid(gx, gy, gz, indexing="ij")
+            ff = m.skin(Xf.ravel(), Yf.ravel(), Zf.ravel()).reshape(Xf.shape)
+            if ff.min() > 0 or ff.max() < 0:
+                continue
+            vf, fcf, _n2, _ = marching_cubes(ff, 0.0, spacing=(fine, fine, fine))
+            parts_v.append(vf + np.array([gx[0], gy[0], gz[0]]))
+            parts_f.append(fcf + off)
+            off += len(vf)
+        v = np.concatenate(parts_v)
+        faces = np.concatenate(parts_f)
         poly = pv.PolyData(v.astype(np.float64), np.hstack([np.full((len(faces), 1), 3), faces]).ravel())
+        poly = poly.clean()
         poly = poly.compute_normals(auto_orient_normals=False, consistent_normals=True, split_vertices=False)
-        poly.point_data["rgb"] = self._colours(v.astype(np.float32))
+        poly.point_data["rgb"] = self._colours(np.asarray(poly.points, np.float32))
         return poly
 
     def _colours(self, v: np.ndarray) -> np.ndarray:
