@@ -177,7 +177,9 @@ class CalibrationWizard(QtWidgets.QDialog):
             self.table.setCellWidget(r, 2, lab)
             if self.result is not None and cid in self.result.intrinsics:
                 ir = self.result.intrinsics[cid]
-                self.table.setItem(r, 3, QtWidgets.QTableWidgetItem(f"{ir.rms_px:.3f}"))
+                item = QtWidgets.QTableWidgetItem(f"{ir.rms_px:.3f}")
+                item.setToolTip("per view: " + ", ".join(f"{k} {v:.2f} px" for k, v in sorted(ir.per_view_rms.items())))
+                self.table.setItem(r, 3, item)
                 self.table.setItem(r, 4, QtWidgets.QTableWidgetItem(
                     ", ".join(f"{k} ({why})" for k, why in ir.views_rejected.items()) or "none"))
         self.enough_views = ok and bool(self.views)

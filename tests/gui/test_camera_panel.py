@@ -100,6 +100,16 @@ def test_pick_triangulate_register_overlay_and_alarm(panel, qtbot, tmp_path):
     assert any("movement" in m.lower() for _lvl, m in p.window.notifications)
     p.reregister()
     assert not p.session.alarm
+    # --- the registration belongs to its CT: loading another volume drops it
+    import numpy as _np
+
+    from misen_app.core.volume import Volume
+
+    assert p.session.registration is not None
+    other = Volume.from_spacing(_np.zeros((8, 8, 8), _np.float32), spacing_ijk=(1.0, 1.0, 1.0))
+    p.window.load_volume(other, {})
+    qtbot.wait(50)
+    assert p.session.registration is None and p.session.monitor is None
 
 
 def test_calibration_wizard_on_the_simulated_rig(panel, qtbot):
@@ -112,6 +122,7 @@ def test_calibration_wizard_on_the_simulated_rig(panel, qtbot):
     qtbot.waitUntil(lambda: not job.running, timeout=240000)
     assert job.status == "done", job.error
     assert wiz.result.rig_rms_px < 0.5
+    assert "per view" in wiz.table.item(0, 3).toolTip()
     wiz.use()
     assert p.session.calibration_source == "calibration wizard" and not p.session.picks
     assert len(p.session.cameras) == 5

@@ -73,7 +73,9 @@ class CameraPanel(QtWidgets.QWidget):
         self.monitor_timer.timeout.connect(self._monitor_tick)
         self.alarm_hooks: list = [lambda on: QtWidgets.QApplication.beep() if on else None]
         self._build()
+        self.case.volume_changed.connect(self._on_volume_changed)
         try:
+            window.add_menu_action("&Demo", "Phantom skull through the cameras", self.run_skull_cameras_demo)
             window.add_menu_action("&View", "Cameras window", self.show_cameras)
         except Exception:  # noqa: BLE001 - a window without menus (tests)
             log.debug("no menus for the camera panel")
@@ -184,6 +186,10 @@ class CameraPanel(QtWidgets.QWidget):
         self.threshold.valueChanged.connect(self._set_threshold)
 
     def detach(self) -> None:
+        try:
+            self.case.volume_changed.disconnect(self._on_volume_changed)
+        except Exception:  # noqa: BLE001 - already disconnected
+            pass
         self.monitor_timer.stop()
         self.stop_sources()
         self.camera_window.deleteLater()
@@ -455,6 +461,46 @@ class CameraPanel(QtWidgets.QWidget):
             self.auto_pick()
         if self.triangulate() is not None:
             self.register()
+
+    def _on_volume_changed(self, *_args) -> None:
+        """A registration belongs to its CT: another volume drops it (and the monitor), never reuses it."""
+        reg = self.session.registration
+        if reg is None:
+            return
+        self._ct_identity_cache = None
+        if reg.ct_identity != self.ct_identity():
+            self.session.registration = None
+            self.session.monitor = None
+            self.monitor.setChecked(False)
+            self.result_label.setText("Registration dropped: it was made on another CT volume.")
+            self.window.notify("Camera registration dropped: the CT volume changed", "warning")
+            self._refresh()
+
+    def run_skull_cameras_demo(self):
+        """The phantom skull through the simulated cameras, beside the CMM route (a job, then a table)."""
+        from misen_app.core.photogrammetry.skull_route import run_skull_cameras_demo
+
+        def fn(progress, cancel):
+            return run_skull_cameras_demo(progress=progress, cancel=cancel)
+
+        return self.window.run_job("Phantom skull through the cameras", fn, self._show_skull_demo)
+
+    def _show_skull_demo(self, demo: dict) -> None:
+        c, m = demo["cameras"], demo["cmm"]
+        rows = "".join(f"<tr><td>{k}</td><td>{r['role']}</td><td>{r['cmm_mm']:.2f}</td><td>"
+                       f"{'-' if r['cameras_mm'] is None else format(r['cameras_mm'], '.2f')}</td></tr>"
+                       for k, r in demo["per_marker"].items())
+        html = (f"<b>CMM route</b> (thesis Table 2): FRE mean {m['fre_mean']:.2f} mm, TRE mean {m['tre_mean']:.2f} mm"
+                f"<br><b>Camera route</b> ({c['cameras']} simulated cameras, calibrated from ChArUco views, "
+                f"{c['calibration_rms_px']:.2f} px): FRE mean {c['fre_mean']:.2f} mm, TRE mean {c['tre_mean']:.2f} mm "
+                f"on {len(c['markers_paired'])} markers seen; TRE against the true pose {c['tre_vs_truth_mean']:.2f} mm"
+                f"<table border=1 cellpadding=3><tr><th>marker</th><th>role</th><th>CMM FRE/TRE mm</th>"
+                f"<th>cameras FRE/TRE mm</th></tr>{rows}</table>")
+        self.skull_dialog = box = QtWidgets.QMessageBox(self)
+        box.setWindowTitle("Phantom skull: CMM and camera routes")
+        box.setText(html)
+        box.setModal(False)
+        box.show()
 
     # ------------------------------------------------------------------ refresh
     def _refresh_overlays(self) -> None:
