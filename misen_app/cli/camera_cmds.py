@@ -159,13 +159,23 @@ def cmd_bench_cameras(args) -> int:
 
     payload = run_camera_bench(n_cameras=args.cameras, size=_size(args.size), seconds=args.seconds,
                                pane_size=_size(args.pane))
+    if args.gui:
+        from misen_app.gui.camera_grid import bench_grid
+
+        g = bench_grid(args.cameras, _size(args.size), args.seconds)
+        on, off = g["overlays_on"]["fps_per_pane_min"], g["overlays_off"]["fps_per_pane_min"]
+        payload["gui_grid"] = {**g, "ratio_on_off": on / off if off else None, "target_met": on >= 15.0,
+                               "note": "frames painted per second per pane of the Qt camera grid (1500x620 window)"}
 
     def text():
         on, off = payload["overlays_on"], payload["overlays_off"]
         return (f"{payload['cameras']} simulated {payload['image_size'][0]}x{payload['image_size'][1]} cameras: "
                 f"{on['fps_per_pane_min']:.1f} fps per pane (min) with overlays, "
                 f"{off['fps_per_pane_min']:.1f} without (ratio {payload['ratio_on_off']:.2f}); "
-                f"target {payload['target_fps']} fps: {'met' if payload['target_met'] else 'NOT met'}")
+                f"target {payload['target_fps']} fps: {'met' if payload['target_met'] else 'NOT met'}"
+                + ("" if "gui_grid" not in payload else
+                   f"\nQt grid: {payload['gui_grid']['overlays_on']['fps_per_pane_min']:.1f} fps per pane (min) with "
+                   f"overlays, {payload['gui_grid']['overlays_off']['fps_per_pane_min']:.1f} without"))
 
     emit(args, payload, text)
     return 0
@@ -230,6 +240,7 @@ def register(sub, bench) -> None:
     b.add_argument("--size", default="1280x720")
     b.add_argument("--pane", default="640x360", help="pane size WxH the frames are shown at")
     b.add_argument("--seconds", type=float, default=4.0, help="measuring time per mode")
+    b.add_argument("--gui", action="store_true", help="also measure the Qt camera grid itself (needs a display)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_cameras)
 

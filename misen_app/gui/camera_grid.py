@@ -278,3 +278,42 @@ class CameraGrid(QtWidgets.QWidget):
         for pane in self.panes.values():
             pane.set_overlay(replace(pane.overlay, alarm=on))
             pane.update()
+
+
+def bench_grid(n_cameras: int = 5, size=(1280, 720), seconds: float = 4.0, window=(1500, 620),
+               fps: float = 30.0) -> dict:
+    """Frames painted per second per pane of a real :class:`CameraGrid` (simulated cameras), with the full
+    overlay vs none, in the same run (``misen bench cameras --gui``; needs a display, e.g. Xvfb)."""
+    import time as _time
+
+    from misen_app.io.cameras.simulated import rig_sources
+    from misen_app.phantoms.camera_rig import SimulatedRig
+    from misen_app.pipelines.camera_bench import _overlay_for
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    rig = SimulatedRig.arc(n_cameras, size=tuple(size), seed=0)
+    grid = CameraGrid()
+    grid.resize(*window)
+    grid.set_sources(rig_sources(rig, fps=fps))
+    grid.show()
+    grid.start()
+    t0 = _time.monotonic()
+    while any(p.frames_shown == 0 for p in grid.panes.values()) and _time.monotonic() - t0 < 300:
+        app.processEvents()
+        _time.sleep(0.01)
+    out = {}
+    for mode in ("overlays_on", "overlays_off"):
+        for cid, pane in grid.panes.items():
+            pane.set_overlay(_overlay_for(rig.camera(cid), rig) if mode == "overlays_on" else PaneOverlay())
+        start = {cid: p.frames_shown for cid, p in grid.panes.items()}
+        t0 = _time.monotonic()
+        while _time.monotonic() - t0 < seconds:
+            app.processEvents()
+            _time.sleep(0.002)
+        el = _time.monotonic() - t0
+        f = {cid: (p.frames_shown - start[cid]) / el for cid, p in grid.panes.items()}
+        out[mode] = {"fps_per_pane": f, "fps_per_pane_min": min(f.values()),
+                     "fps_per_pane_mean": float(np.mean(list(f.values())))}
+    grid.stop()
+    grid.deleteLater()
+    return out
