@@ -90,8 +90,16 @@ def run_demo_rig(cameras: int = 5, seed: int = 0, noise_px: float = 0.5, size=(1
                                                                       / true.K[:2, 2]))}
     from misen_app.core.photogrammetry.calibrate import straightness_px
 
-    straight = {c.id: max((straightness_px(c, d, board) for d in cal.intrinsics[c.id].detections.values()),
-                          default=None) for c in cams}
+    # per view: worst line of undistorted corners, with the calibration and with the true model (the
+    # floor set by corner detection at oblique views)
+    s_cal, s_true = [], []
+    for c, true in zip(cams, rig.cameras):
+        for d in cal.intrinsics[c.id].detections.values():
+            s_cal.append(straightness_px(c, d, board))
+            s_true.append(straightness_px(true, d, board))
+    straight = {"median": float(np.median(s_cal)), "p95": float(np.percentile(s_cal, 95)),
+                "max": float(np.max(s_cal)), "max_with_true_model": float(np.max(s_true)),
+                "median_with_true_model": float(np.median(s_true)), "views": len(s_cal)}
     # ---------------------------------------------------------------- landmarks
     report(progress, 0.6, "picking and triangulating the landmarks")
     ct_to_rig_true = w2r @ rig.ct_to_world
@@ -148,7 +156,7 @@ def run_demo_rig(cameras: int = 5, seed: int = 0, noise_px: float = 0.5, size=(1
         "calibration_rms_px": cal.rig_rms_px,
         "calibration": {"per_camera_rms_px": {c["id"]: c["rms_px"] for c in cal.summary()["cameras"]},
                         "intrinsics_vs_truth": intr,
-                        "undistorted_line_rms_px_worst": straight,
+                        "undistorted_line_rms_px": straight,
                         "views": {c["id"]: {"used": c["views_used"], "rejected": c["views_rejected"]}
                                   for c in cal.summary()["cameras"]}},
         "triangulation_error_mm": {"mean": float(np.mean(list(errs.values()))) if errs else None,
