@@ -57,10 +57,20 @@ def draw_overlay(image: np.ndarray, ov: PaneOverlay, scale: float = 1.0) -> np.n
         for p in np.asarray(ov.corners, float):
             cv2.circle(image, pt(p), 3 << sh, DETECT, 1, cv2.LINE_AA, sh)
     for name, curve in ov.epipolar.items():
-        curve = np.asarray(curve, float)
-        if len(curve) >= 2:
-            q = np.array([pt(p) for p in curve], np.int32).reshape(-1, 1, 2)
-            cv2.polylines(image, [q], False, EPI, th, cv2.LINE_AA, sh)
+        # keep the part near the pane and at most 16 vertices (the curve is nearly straight; thick
+        # anti-aliased polylines cost per segment: 200 segments took ~7 ms a frame)
+        curve = (np.asarray(curve, float) + 0.5) * scale - 0.5       # pane pixels (as pt())
+        if len(curve) < 2:
+            continue
+        near = (curve[:, 0] > -w) & (curve[:, 0] < 2 * w) & (curve[:, 1] > -h) & (curve[:, 1] < 2 * h)
+        idx = np.nonzero(near)[0]
+        if len(idx) < 2:
+            continue
+        curve = curve[idx[0]:idx[-1] + 1]
+        if len(curve) > 16:
+            curve = curve[np.linspace(0, len(curve) - 1, 16).round().astype(int)]
+        q = np.round(curve * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(image, [q], False, EPI, th, cv2.LINE_AA, sh)
     for name, p in ov.reprojections.items():
         c = pt(p)
         r = 7 << sh
