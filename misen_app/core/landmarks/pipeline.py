@@ -101,6 +101,7 @@ class LandmarkResult:
     head_to_lps: np.ndarray | None = None      # 3x3, columns lateral/posterior/superior in LPS
     head_centre_lps: np.ndarray | None = None
     skin_mesh: Any = field(default=None, compare=False, repr=False)  # pyvista.PolyData with curvature
+    head_check: dict | None = None             # headcheck.HeadCheck.to_dict(): ok, reason, measures
 
     def to_dict(self) -> dict[str, Any]:
         """The CLI payload: ``{"landmarks": {name: {position, confidence, status, evidence}}, "missing",
@@ -113,6 +114,7 @@ class LandmarkResult:
             "timings_s": dict(self.timings_s),
             "warnings": list(self.warnings),
             "threshold_hu": self.threshold_hu,
+            "head_check": self.head_check,
         }
 
 
@@ -276,18 +278,29 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     from misen_app.core.landmarks import candidates as cand
     from misen_app.core.landmarks.clustering import cluster_candidates, vertex_density_per_mm2
     from misen_app.core.landmarks.curvature import compute_curvature
-    from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
+    from misen_app.core.landmarks.orientation import (HeadSegmentationError, estimate_orientation, otsu_threshold_hu,
+                                                       segment_head)
     from misen_app.core.landmarks.tragus import SEARCH_MM, find_ear_canals, pick_tragus
     from misen_app.core.surface import extract_isosurface
 
+    from misen_app.core.landmarks.headcheck import check_head
+
     if not isinstance(volume, Volume):
         raise TypeError("volume must be a misen_app.core.volume.Volume")
-    if min(volume.shape) < 8:
-        raise LandmarkError(f"volume too small for landmark localisation: {volume.shape}")
     timings: dict[str, float] = {}
     warnings: list[str] = []
     missing: dict[str, str] = {}
     t_all = time.perf_counter()
+    report(progress, 0.01, "checking that the image is a head")
+    hc = check_head(volume)
+    timings["head_check"] = round(hc.seconds, 4)
+    if not hc.ok:
+        timings["total"] = round(time.perf_counter() - t_all, 4)
+        report(progress, 1.0, "not a head CT")
+        return LandmarkResult(landmarks={}, missing={n: f"not a head CT: {hc.reason}" for n in LANDMARK_NAMES},
+                              timings_s=timings, warnings=(f"not a head CT: {hc.reason}",), head_check=hc.to_dict())
+    if not hc.measures.get("face_present", True):
+        warnings.append(hc.reason)
 
     def tick(name, t0):
         timings[name] = round(time.perf_counter() - t0, 4)
@@ -295,12 +308,17 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.02, "segmenting the head")
     t0 = time.perf_counter()
     coarse, stride = _strided(volume, SEGMENT_GRID_MM)
-    thr = otsu_threshold_hu(volume)
-    head = segment_head(coarse, threshold_hu=thr)
-    tick("segmentation", t0)
-    check_cancel(cancel)
-    t0 = time.perf_counter()
-    orient = estimate_orientation(coarse, head)
+    try:
+        thr = otsu_threshold_hu(volume)
+        head = segment_head(coarse, threshold_hu=thr)
+        tick("segmentation", t0)
+        check_cancel(cancel)
+        t0 = time.perf_counter()
+        orient = estimate_orientation(coarse, head)
+    except HeadSegmentationError as exc:
+        timings["total"] = round(time.perf_counter() - t_all, 4)
+        return LandmarkResult(landmarks={}, missing={n: f"no head segmented: {exc}" for n in LANDMARK_NAMES},
+                              timings_s=timings, warnings=(f"no head segmented: {exc}",), head_check=hc.to_dict())
     tick("orientation", t0)
     if orient.eccentricity < 0.2:
         warnings.append("head outline nearly circular: in-plane orientation (Eq. 4.15) unreliable")
@@ -412,6 +430,10 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         landmarks = {n: Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
                                  {**lm.evidence, "data_quality": quality, "flagged": True})
                      for n, lm in landmarks.items()}
+    if not hc.measures.get("face_present", True):
+        landmarks = {n: (Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
+                                  {**lm.evidence, "face_check": hc.reason, "flagged": True})
+                         if "canthus" in n else lm) for n, lm in landmarks.items()}
     for name, lm in landmarks.items():
         if lm.flagged:
             warnings.append(f"{name}: low confidence {lm.confidence:.2f}; check it before validating")
@@ -421,7 +443,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     return LandmarkResult(landmarks=ordered, missing={n: missing[n] for n in LANDMARK_NAMES if n in missing},
                           timings_s=timings, warnings=tuple(warnings), threshold_hu=float(thr),
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
-                          skin_mesh=mesh if keep_mesh else None)
+                          skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict())
 
 
 
