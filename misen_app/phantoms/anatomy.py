@@ -19,6 +19,42 @@ from misen_app.phantoms.sdf import F32
 
 
 @dataclass(frozen=True)
+class Side:
+    """Per-side variation of the eye and the ear (mm, degrees; left-side coordinates, x = |x|). The
+    defaults reproduce the classic (mirror-symmetric) phantom.
+
+    Eye: ``eye_d`` shifts the globe and lids (+x lateral, +y posterior = deep-set, -y = prominent);
+    ``theta_m`` / ``theta_l`` (rad, on the lid sphere) set where the palpebral fissure ends medially and
+    laterally (its length); ``open_scale`` scales its height; ``lateral_rise_mm`` is how far the lateral
+    commissure sits above the medial one (the fissure's tilt); ``fold_depth_mm`` / ``fold_height_mm``
+    cut the upper-lid (supratarsal) crease that far above the upper lid margin; ``hood_mm`` lets the
+    skin above that crease hang down over the upper lid margin by that much (a hooded lid);
+    ``epicanthus_mm`` covers the medial end of the fissure with a skin web that far along it (an
+    epicanthic fold); ``swelling_mm`` thickens the lids (peri-orbital oedema) and narrows the fissure.
+    Ear: ``ear_dy``/``ear_dz`` move it, ``ear_length``/``ear_tilt_deg`` (None = the head's) set its size
+    and protrusion, ``tragus_scale``/``tragus_d`` its tragus's size/shape and position,
+    ``canal_d`` (dy, dz) the inner end of the canal (its direction)."""
+
+    eye_d: tuple = (0.0, 0.0, 0.0)
+    theta_m: float = 1.12
+    theta_l: float = 1.22
+    open_scale: float = 1.0
+    lateral_rise_mm: float = 2.0
+    fold_depth_mm: float = 0.0
+    fold_height_mm: float = 7.0
+    hood_mm: float = 0.0
+    epicanthus_mm: float = 0.0
+    swelling_mm: float = 0.0
+    ear_dy: float = 0.0
+    ear_dz: float = 0.0
+    ear_length: float | None = None
+    ear_tilt_deg: float | None = None
+    tragus_scale: tuple = (1.0, 1.0, 1.0)
+    tragus_d: tuple = (0.0, 0.0, 0.0)
+    canal_d: tuple = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class Anatomy:
     """Shape parameters of one phantom head (mm, head coordinates)."""
 
@@ -42,6 +78,12 @@ class Anatomy:
     nasion_height_mm: float = 12.0
     glabella_mm: float = 4.5
     right_ear_offset: tuple = (0.0, 0.0)   # (dy, dz) mm of the right ear vs the mirrored left one
+    nasal_bridge_mm: float = 0.0           # + a higher (more anterior) nasal bridge and dorsum
+    canthal_recess: float = 0.0            # 1: the hollow between nasal side wall and medial canthus that
+    #                                        leaves the commissure visible from the front (classic: 0, the
+    #                                        midface covers it by ~15 mm)
+    left: Side = Side()
+    right: Side = Side()
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -89,7 +131,80 @@ def sample_anatomy(seed: int, eyes: str = "open", asymmetry_mm: float = 0.0) -> 
     )
 
 
+def sample_varied_anatomy(seed: int, eyes: str = "open", asymmetry: bool = True) -> Anatomy:
+    """The landmark bench's population: ``sample_anatomy(seed)`` plus, from an own seeded stream, every
+    eye and ear parameter of :class:`Side` drawn per side (a per-person value and, with ``asymmetry``,
+    an independent per-side part: a few mm of position and shape difference between the two eyes and
+    the two ears), a hooded lid in ~20 % of people, an epicanthic fold in ~10 %, peri-orbital swelling
+    in ~15 % (one side or both), deep-set to prominent eyes, and the nasal bridge height."""
+    from dataclasses import replace
+
+    base = sample_anatomy(seed, eyes)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 90210]))
+    u = rng.uniform
+    j = (lambda lo, hi: u(lo, hi)) if asymmetry else (lambda lo, hi: 0.0)
+    person = dict(depth=u(-3.0, 3.0), open=u(0.75, 1.25), rise=u(-1.0, 4.5), fold=u(0.0, 1.2) * (u() > 0.3),
+                  fold_h=u(5.0, 10.0), hood=u(0.6, 2.5) if u() < 0.2 else 0.0,
+                  epi=u(1.0, 2.5) if u() < 0.1 else 0.0, swell=u(0.8, 3.0) if u() < 0.15 else 0.0,
+                  swell_sides=int(rng.integers(0, 3)), ear_len=base.ear_length, tilt=base.ear_tilt_deg,
+                  tm=u(1.04, 1.2), tl=u(1.12, 1.32))
+    sides = {}
+    for k, name in enumerate(("left", "right")):
+        swell = person["swell"] * (1.0 if person["swell_sides"] in (k, 2) else 0.0)
+        sides[name] = Side(
+            eye_d=(j(-1.2, 1.2), person["depth"] + j(-1.0, 1.0), j(-1.5, 1.5)),
+            theta_m=float(np.clip(person["tm"] + j(-0.04, 0.04), 1.0, 1.24)),
+            theta_l=float(np.clip(person["tl"] + j(-0.05, 0.05), 1.08, 1.36)),
+            open_scale=person["open"] * (1.0 + j(-0.12, 0.12)),
+            lateral_rise_mm=person["rise"] + j(-0.8, 0.8),
+            fold_depth_mm=person["fold"] * (1.0 + j(-0.3, 0.3)),
+            fold_height_mm=person["fold_h"] + j(-1.0, 1.0),
+            hood_mm=person["hood"] * (1.0 + j(-0.3, 0.3)),
+            epicanthus_mm=person["epi"] * (1.0 + j(-0.3, 0.3)),
+            swelling_mm=swell,
+            ear_dy=j(-2.0, 2.0), ear_dz=j(-2.0, 2.0),
+            ear_length=person["ear_len"] + j(-2.5, 2.5),
+            ear_tilt_deg=person["tilt"] + j(-5.0, 5.0),
+            tragus_scale=tuple(float(v) for v in u(0.8, 1.2, 3)),
+            tragus_d=(j(-0.8, 0.8), j(-1.0, 1.0), j(-1.2, 1.2)),
+            canal_d=(u(-4.0, 4.0), u(-4.0, 4.0)),
+        )
+    return replace(base, nasal_bridge_mm=float(u(-3.0, 4.0)), left=sides["left"], right=sides["right"],
+                   canthal_recess=float(u(0.85, 1.15)))
+
+
 EYE_OPENING = {"open": (6.0, 4.0), "partial": (2.6, 1.8), "closed": (1.6, 1.6)}
+
+
+class SideGeom:
+    """One side's eye and ear geometry (left-side coordinates x = |x|), derived from :class:`Side`."""
+
+    def __init__(self, model: "HeadModel", sd: Side, ear_offset=(0.0, 0.0)):
+        a = model.a
+        self.sd = sd
+        self.R_eye = a.eye_radius
+        self.R_lid = a.eye_radius + a.lid_thickness + sd.swelling_mm
+        self.theta_m, self.theta_l = float(sd.theta_m), float(sd.theta_l)
+        ex0 = a.intercanthal_mm / 2.0 + (a.eye_radius + a.lid_thickness) * np.sin(1.12) * 0.93
+        d = np.asarray(sd.eye_d, float)
+        self.eye_c = (ex0 + d[0], a.eye_y + d[1], a.eye_z + d[2])
+        hu, hl = EYE_OPENING.get(a.eyes, EYE_OPENING["open"])
+        k = float(sd.open_scale) * max(0.35, 1.0 - 0.2 * float(sd.swelling_mm))
+        if a.eyes == "closed":
+            k = 1.0
+        self.hu, self.hl = hu * k, hl * k
+        # ear
+        self.ear_y = a.ear_y + float(ear_offset[0]) + sd.ear_dy
+        self.ear_z = a.ear_z + float(ear_offset[1]) + sd.ear_dz
+        self.ear_x = model._side_x(self.ear_y, self.ear_z)
+        self.ear_length = float(sd.ear_length if sd.ear_length is not None else a.ear_length)
+        self.ear_tilt_deg = float(sd.ear_tilt_deg if sd.ear_tilt_deg is not None else a.ear_tilt_deg)
+        self.tragus_radii = tuple(float(r) * float(f) for r, f in zip(HeadModel.TRAGUS_RADII, sd.tragus_scale))
+        t = np.asarray(sd.tragus_d, float)
+        self.tragus_c = np.array([self.ear_x + 1.0 + t[0], self.ear_y - 5.5 + t[1], self.ear_z + 0.5 + t[2]])
+        cd = np.asarray(sd.canal_d, float)
+        self.canal = ((self.ear_x + 8.0, self.ear_y + 1.0, self.ear_z),
+                      (self.ear_x - 24.0, self.ear_y - 3.0 + cd[0], self.ear_z + 1.0 + cd[1]))
 
 
 class HeadModel:
@@ -120,6 +235,9 @@ class HeadModel:
         dy, dz = (float(v) for v in a.right_ear_offset)
         self.right_ear_shift = (0.0, 0.0, 0.0) if dy == dz == 0.0 else (
             self._side_x(a.ear_y + dy, a.ear_z + dz) - self.ear_x, dy, dz)
+        # per-side eye and ear geometry (left: x >= 0, right: x < 0, both in |x| coordinates)
+        self.geo = {"left": SideGeom(self, a.left), "right": SideGeom(self, a.right, a.right_ear_offset)}
+        self.symmetric = a.left == a.right and dy == dz == 0.0
 
     # ----------------------------------------------------------------- skin
     def _front_y(self, z0) -> float:
@@ -193,34 +311,81 @@ class HeadModel:
             lo, hi = (mid, hi) if v < 0 else (lo, mid)
         return 0.5 * (lo + hi)
 
-    def _eye_angles(self, ax, y, z):
+    def _eye_angles(self, ax, y, z, geo: SideGeom | None = None):
         """Eye-local spherical coordinates: r, azimuth (+ lateral), elevation (rad)."""
-        ex, ey, ez = self.eye_c
+        ex, ey, ez = self.eye_c if geo is None else geo.eye_c
         dx, dy, dz = ax - F32(ex), y - F32(ey), z - F32(ez)
         r = np.sqrt(dx * dx + dy * dy + dz * dz)
         az = np.arctan2(dx, -dy)
         el = np.arctan2(dz, np.sqrt(dx * dx + dy * dy))
         return r, az, el
 
-    def _fissure(self, ax, y, z):
+    def fissure_margins(self, geo: SideGeom, s):
+        """Lid margins of the palpebral fissure: (centre, upper, lower) elevation arcs (mm on the lid
+        sphere) at the normalised position ``s`` along it (-1 medial commissure, +1 lateral). Both margins
+        meet the centre line at ``s`` = +-1: the commissures."""
+        s = np.clip(s, -1.0, 1.0)
+        base = np.maximum(1.0 - s * s, 0.0)
+        centre = F32(0.5 * geo.sd.lateral_rise_mm) * (s + F32(1.0)) + F32(0.8) * base
+        upper = centre + F32(geo.hu) * np.power(base, 0.7)
+        lower = centre - F32(geo.hl) * np.power(base, 1.0)
+        return centre, upper, lower
+
+    def _fissure(self, ax, y, z, geo: SideGeom | None = None):
         """Distance-like field of the palpebral fissure cut (negative inside the opening)."""
-        hu, hl = EYE_OPENING.get(self.a.eyes, EYE_OPENING["open"])
-        r, az, el = self._eye_angles(ax, y, z)
-        R = F32(self.R_lid)
+        geo = self.geo["left"] if geo is None else geo
+        r, az, el = self._eye_angles(ax, y, z, geo)
+        R = F32(geo.R_lid)
         u = az * R       # arc length, + lateral
         v = el * R
-        um, ul = F32(-self.theta_m * self.R_lid), F32(self.theta_l * self.R_lid)
+        um, ul = F32(-geo.theta_m * geo.R_lid), F32(geo.theta_l * geo.R_lid)
         s = np.clip((F32(2.0) * u - (um + ul)) / (ul - um), -1.0, 1.0)
-        base = np.maximum(F32(1.0) - s * s, F32(0.0))
-        centre = F32(1.0) * (s + 1.0) + F32(0.8) * base      # lateral canthus ~2 mm higher
-        upper = centre + F32(hu) * np.power(base, 0.7)
-        lower = centre - F32(hl) * np.power(base, 1.0)
+        centre, upper, lower = self.fissure_margins(geo, s)
         d = np.maximum(v - upper, lower - v)
         d = np.maximum(d, (np.abs(F32(2.0) * u - (um + ul)) - (ul - um)) * F32(0.5))
         # closed lids meet in a shallow crease (a CT-resolvable groove), open ones show the globe
-        floor = self.R_lid - 0.7 if self.a.eyes == "closed" else self.R_eye - 0.4
-        radial = np.maximum(F32(floor) - r, r - F32(self.R_lid + 3.0))
+        floor = geo.R_lid - 0.7 if self.a.eyes == "closed" else geo.R_eye - 0.4
+        radial = np.maximum(F32(floor) - r, r - F32(geo.R_lid + 3.0))
         return np.maximum(d, radial)
+
+    def _lid_extras(self, g, ax, y, z, geo: SideGeom):
+        """Upper-lid crease, hooded fold and epicanthic web of one side (``Side``)."""
+        sd = geo.sd
+        if sd.fold_depth_mm <= 0 and sd.hood_mm <= 0 and sd.epicanthus_mm <= 0:
+            return g
+        r, az, el = self._eye_angles(ax, y, z, geo)
+        R = F32(geo.R_lid)
+        u, v = az * R, el * R
+        um, ul = F32(-geo.theta_m * geo.R_lid), F32(geo.theta_l * geo.R_lid)
+        s_raw = (F32(2.0) * u - (um + ul)) / (ul - um)
+        s = np.clip(s_raw, -1.0, 1.0)
+        centre, upper, lower = self.fissure_margins(geo, s)
+        base = np.maximum(1.0 - s * s, 0.0)
+        if sd.fold_depth_mm > 0:
+            # supratarsal crease: a groove fold_height above the upper margin, fading at both ends
+            vf = upper + F32(sd.fold_height_mm) * np.sqrt(base)
+            fade = S.smoothstep(0.0, 0.45, base)
+            crease = np.maximum(np.abs(v - vf) - F32(0.7), np.maximum(
+                F32(geo.R_lid - sd.fold_depth_mm) + (F32(1.0) - fade) * F32(3.0) - r, r - F32(geo.R_lid + 4.0)))
+            crease = np.maximum(crease, np.abs(s_raw) - F32(0.95))
+            g = S.smax(g, -crease, 0.5)
+        if sd.hood_mm > 0:
+            # the skin fold above the crease hangs over the upper lid margin by hood_mm (a flap in front
+            # of the lid, a gap of ~0.7 mm behind it), over the central and lateral part of the fissure
+            vf = upper + F32(max(sd.fold_height_mm, 4.0)) * np.sqrt(base)
+            lo = upper - F32(sd.hood_mm) * S.smoothstep(0.1, 0.6, base * (s + F32(1.2)))
+            flap = np.maximum(np.maximum(lo - v, v - vf), np.abs(r - F32(geo.R_lid + 1.6)) - F32(0.7))
+            flap = np.maximum(flap, np.abs(s_raw) - F32(0.9))
+            g = S.smin(g, flap, 0.6)
+        if sd.epicanthus_mm > 0:
+            # a skin web in front of the medial end of the fissure, epicanthus_mm along it from the
+            # commissure, from above the upper margin to below the lower one
+            e = F32(2.0 * sd.epicanthus_mm) / (ul - um)
+            web = np.maximum(np.maximum(s_raw - (F32(-1.0) + e), F32(-1.15) - s_raw),
+                             np.maximum(np.maximum(v - upper - F32(2.5), lower - F32(2.5) - v),
+                                        np.abs(r - F32(geo.R_lid + 1.2)) - F32(0.6)))
+            g = S.smin(g, web, 0.8)
+        return g
 
     @staticmethod
     def _gate(f, mask, fn):
@@ -238,17 +403,23 @@ class HeadModel:
         s = a.scale
         ax = np.abs(x)
         f = self._base(x, y, z)
-        ex, ey, ez = self.eye_c
+        for side, geo in self.geo.items():
+            ex, ey, ez = geo.eye_c
 
-        def eyes(g, i):
-            X, Y, Z = ax[i], y[i], z[i]
-            g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex, ey - 9, ez), (15, 11, 11)), 8)
-            g = S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_lid), 6.0)
-            g = S.smax(g, -self._fissure(X, Y, Z), 1.6 if a.eyes == "closed" else 0.9)
-            return S.smin(g, S.sphere(X, Y, Z, self.eye_c, self.R_eye), 0.8)
+            def eyes(g, i, geo=geo, ex=ex, ey=ey, ez=ez):
+                X, Y, Z = ax[i], y[i], z[i]
+                g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex, ey - 9, ez), (15, 11, 11)), 8)
+                if a.canthal_recess > 0:
+                    k = float(a.canthal_recess)
+                    g = S.smax(g, -S.ellipsoid(X, Y, Z, (ex - 9.0, ey - 16.0, ez), (11.0 * k, 14.0 * k, 8.0 * k)), 4.0)
+                g = S.smin(g, S.sphere(X, Y, Z, geo.eye_c, geo.R_lid), 6.0)
+                g = S.smax(g, -self._fissure(X, Y, Z, geo), 1.6 if a.eyes == "closed" else 0.9)
+                g = self._lid_extras(g, X, Y, Z, geo)
+                return S.smin(g, S.sphere(X, Y, Z, geo.eye_c, geo.R_eye), 0.8)
 
-        m = (np.abs(ax - F32(ex)) < 30) & (np.abs(y - F32(ey - 8)) < 28) & (np.abs(z - F32(ez)) < 28)
-        f = self._gate(f, m, eyes)
+            half = (x >= 0) if side == "left" else (x < 0)
+            m = half & (np.abs(ax - F32(ex)) < 30) & (np.abs(y - F32(ey - 8)) < 28) & (np.abs(z - F32(ez)) < 28)
+            f = self._gate(f, m, eyes)
         nb = self._nose_box()
         m = (ax < nb[0]) & (y < F32(nb[1])) & (z > F32(nb[2])) & (z < F32(nb[3]))
         f = self._gate(f, m, lambda g, i: S.smin(g, self._nose(x[i], y[i], z[i]), 4.0))
@@ -262,11 +433,18 @@ class HeadModel:
 
         m = (ax < 40) & (y < F32(-60)) & (z > F32(-70)) & (z < F32(-25))
         f = self._gate(f, m, mouth)
-        xs = self.ear_x
-        X, Y, Z = self.ear_coords(x, y, z)
-        m = (X > xs - 32) & (np.abs(Y - F32(a.ear_y + 12)) < 42) & (np.abs(Z - F32(a.ear_z + 5)) < 46)
-        f = self._gate(f, m, lambda g, i: self._ears(g, X[i], Y[i], Z[i]))
+        for side, geo in self.geo.items():
+            xs = geo.ear_x
+            half = (x >= 0) if side == "left" else (x < 0)
+            m = half & (ax > xs - 32) & (np.abs(y - F32(geo.ear_y + 12)) < 42) & (np.abs(z - F32(geo.ear_z + 5)) < 46)
+            f = self._gate(f, m, lambda g, i, geo=geo: self._ears(g, ax[i], y[i], z[i], geo))
         return f
+
+    def _sided(self, x, fn):
+        """``fn(geo)`` evaluated with the left geometry where x >= 0 and the right one where x < 0."""
+        if self.symmetric:
+            return fn(self.geo["left"])
+        return np.where(x >= 0, fn(self.geo["left"]), fn(self.geo["right"])).astype(np.float32, copy=False)
 
     def ear_coords(self, x, y, z):
         """Coordinates in which both ears are the left ear's features: (|x|, y, z), shifted on the right
@@ -281,7 +459,7 @@ class HeadModel:
     def _nose_geom(self):
         a = self.a
         ex, ey, ez = self.eye_c
-        top = np.array([0.0, ey - 22.0, ez + 7.0])
+        top = np.array([0.0, ey - 22.0 - a.nasal_bridge_mm, ez + 7.0])
         tip = np.array([0.0, top[1] - a.nose_projection, top[2] - a.nose_length + 6.0])
         return top, tip
 
@@ -302,11 +480,11 @@ class HeadModel:
         n = S.smax(n, -nostril, 1.0)
         return n
 
-    def _ear_frame(self):
-        a = self.a
-        xs, y0, z0 = self.ear_x, a.ear_y, a.ear_z
-        L = a.ear_length / 60.0
-        al = np.radians(a.ear_tilt_deg)
+    def _ear_frame(self, geo: SideGeom | None = None):
+        geo = self.geo["left"] if geo is None else geo
+        xs, y0, z0 = geo.ear_x, geo.ear_y, geo.ear_z
+        L = geo.ear_length / 60.0
+        al = np.radians(geo.ear_tilt_deg)
         e1 = np.array([np.cos(al), -np.sin(al), 0.0])      # plate normal (lateral)
         e2 = np.array([np.sin(al), np.cos(al), 0.0])       # along the ear, posterior
         e3 = np.array([0.0, 0.0, 1.0])
@@ -316,10 +494,9 @@ class HeadModel:
         c = front + ru * e2 + 3.5 * e1
         return c, rot, ru, rv, L
 
-    def _ears(self, g, ax, y, z):
-        a = self.a
-        xs, y0, z0 = self.ear_x, a.ear_y, a.ear_z
-        c, rot, ru, rv, L = self._ear_frame()
+    def _ears(self, g, ax, y, z, geo: SideGeom | None = None):
+        geo = self.geo["left"] if geo is None else geo
+        c, rot, ru, rv, L = self._ear_frame(geo)
         u, v, w = S.local(ax, y, z, c, rot)
         plate = S.ellipsoid(u, v, w, (0, 0, 0), (ru, rv, 3.2))
         lob = S.ellipsoid(u, v, w, (-3 * L, -23 * L, -0.5), (9 * L, 8 * L, 3.8))
@@ -333,18 +510,18 @@ class HeadModel:
         g = S.smax(g, -concha, 1.5)
         # antitragus and tragus
         g = S.smin(g, S.ellipsoid(u, v, w, (-5 * L, -15 * L, 2.0), (4.0, 3.5, 3.0)), 1.5)
-        g = S.smin(g, self._tragus(ax, y, z), 2.2)
-        canal = S.capsule(ax, y, z, (xs + 8.0, y0 + 1.0, z0), (xs - 24.0, y0 - 3.0, z0 + 1.0), 3.3, 2.8)
+        g = S.smin(g, self._tragus(ax, y, z, geo), 2.2)
+        canal = S.capsule(ax, y, z, geo.canal[0], geo.canal[1], 3.3, 2.8)
         return S.smax(g, -canal, 1.0)
 
     TRAGUS_RADII = (5.0, 4.5, 7.0)
 
-    def tragus_center(self) -> np.ndarray:
-        return np.array([self.ear_x + 1.0, self.a.ear_y - 5.5, self.a.ear_z + 0.5])
+    def tragus_center(self, geo: SideGeom | None = None) -> np.ndarray:
+        return (self.geo["left"] if geo is None else geo).tragus_c.copy()
 
-    def _tragus(self, ax, y, z):
-        c = self.tragus_center()
-        return S.ellipsoid(ax, y, z, c, self.TRAGUS_RADII)
+    def _tragus(self, ax, y, z, geo: SideGeom | None = None):
+        geo = self.geo["left"] if geo is None else geo
+        return S.ellipsoid(ax, y, z, geo.tragus_c, geo.tragus_radii)
 
     @staticmethod
     def _rim(u, v, w, cu, cv, ru, rv, w0, rad, arc):
@@ -406,7 +583,7 @@ class HeadModel:
         ex, ey, ez = self.eye_c
         region = S.ellipsoid(x, y, z, (0, -64 * s, -8), (self.cr_r[0] * 0.82, 32 * s, 44 * s))
         f = S.smax(self._base(x, y, z) + F32(5.0), region, 4.0)
-        orbit = S.ellipsoid(ax, y, z, (ex, ey + 6, ez), (17, 22, 16))
+        orbit = self._sided(x, lambda g: S.ellipsoid(ax, y, z, (g.eye_c[0], g.eye_c[1] + 6, g.eye_c[2]), (17, 22, 16)))
         f = S.smax(f, -orbit, 2.0)
         aperture = S.ellipsoid(x, y, z, (0, ey - 18, ez - 32), (11, 16, 15))
         f = S.smax(f, -aperture, 2.0)
@@ -418,9 +595,8 @@ class HeadModel:
         return f
 
     def temporal_bone(self, x, y, z):
-        ax, y, z = self.ear_coords(x, y, z)
-        xs = self.ear_x
-        return S.ellipsoid(ax, y, z, (xs - 28, self.a.ear_y + 4, self.a.ear_z - 4), (20, 18, 11))
+        ax = np.abs(x)
+        return self._sided(x, lambda g: S.ellipsoid(ax, y, z, (g.ear_x - 28, g.ear_y + 4, g.ear_z - 4), (20, 18, 11)))
 
     def sinuses(self, x, y, z):
         s = self.a.scale
@@ -468,15 +644,16 @@ class HeadModel:
 
     def orbit_fat(self, x, y, z):
         ax = np.abs(x)
-        ex, ey, ez = self.eye_c
-        return S.ellipsoid(ax, y, z, (ex, ey + 6, ez), (15.5, 20, 14.5))
+        return self._sided(x, lambda g: S.ellipsoid(ax, y, z, (g.eye_c[0], g.eye_c[1] + 6, g.eye_c[2]), (15.5, 20, 14.5)))
 
     def eyeball(self, x, y, z):
-        return S.sphere(np.abs(x), y, z, self.eye_c, self.R_eye)
+        ax = np.abs(x)
+        return self._sided(x, lambda g: S.sphere(ax, y, z, g.eye_c, g.R_eye))
 
     def lens(self, x, y, z):
-        ex, ey, ez = self.eye_c
-        return S.ellipsoid(np.abs(x), y, z, (ex, ey - self.R_eye + 3.2, ez), (4.5, 2.0, 4.5))
+        ax = np.abs(x)
+        return self._sided(x, lambda g: S.ellipsoid(ax, y, z, (g.eye_c[0], g.eye_c[1] - g.R_eye + 3.2, g.eye_c[2]),
+                                                    (4.5, 2.0, 4.5)))
 
     # ventricles: lateral ventricles, third ventricle and the two interventricular foramina (Monro)
     def monro(self) -> np.ndarray:

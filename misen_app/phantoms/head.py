@@ -23,6 +23,7 @@ import numpy as np
 
 from misen_app.core.volume import Volume
 from misen_app.phantoms import sdf as S
+from misen_app.phantoms.sdf import F32
 from misen_app.phantoms.anatomy import HeadModel, sample_anatomy
 from misen_app.phantoms.raster import Layer, rasterize
 from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report, sub_progress
@@ -41,7 +42,11 @@ LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus",
 HU = {"skin": 40.0, "fat": -100.0, "soft_tissue": 45.0, "bone_cortical": 1500.0, "bone_cancellous": 650.0,
       "face_bone": 1100.0, "face_marrow": 250.0, "teeth": 2300.0, "vertebra_marrow": 350.0, "petrous": 1700.0, "csf": 6.0, "grey_matter": 38.0, "white_matter": 27.0,
       "ventricle": 4.0, "vessel": 260.0, "haematoma": 62.0, "eyeball": 10.0, "lens": 95.0,
-      "orbital_fat": -90.0, "air": -1000.0, "headrest": -120.0}
+      "orbital_fat": -90.0, "air": -1000.0, "headrest": -120.0,
+      "dressing": -150.0, "collar": 180.0}
+
+
+ARTEFACTS = ("bandage", "collar", "dental", "motion")
 
 
 class PhantomError(ValueError):
@@ -58,6 +63,13 @@ class HeadPhantomParams:
     coordinates. ``supersampling`` > 1 uses the (slow) supersampled partial-volume path.
     ``asymmetry_mm`` (0-3, default 0 = symmetric): the right ear sits up to that far (in y and z, drawn
     by seed) from the mirror image of the left one; the ground truth is found on each side.
+    ``varied`` (default False = the classic head): the landmark bench's population
+    (``anatomy.sample_varied_anatomy``: every eye and ear parameter drawn per side, lid folds, hooded
+    lids, epicanthic folds, swelling, deep-set/prominent eyes, nasal bridge). ``artefacts``: any of
+    ``ARTEFACTS`` (``bandage``: a dressing wound round the forehead; ``collar``: a cervical collar round
+    the neck; ``dental``: metal streaks from dental fillings through the slices at the teeth;
+    ``motion``: blur along z over a band of slices), placed by ``seed``. ``fov_shift_mm``: (x, y) shift
+    of the field of view's centre (LPS mm), so part of the head can lie outside it.
     """
 
     seed: int = 0
@@ -78,8 +90,17 @@ class HeadPhantomParams:
     headrest: bool = True
     block: int | None = None
     asymmetry_mm: float = 0.0
+    varied: bool = False
+    artefacts: tuple = ()
+    fov_shift_mm: tuple = (0.0, 0.0)
 
     def validate(self) -> None:
+        bad = [a for a in self.artefacts if a not in ARTEFACTS]
+        if bad:
+            raise PhantomError(f"unknown artefacts {bad}; choose from {', '.join(ARTEFACTS)}")
+        if len(tuple(self.fov_shift_mm)) != 2 or not all(np.isfinite(float(v)) and abs(float(v)) <= 200
+                                                         for v in self.fov_shift_mm):
+            raise PhantomError("fov_shift_mm must be (x, y) within +-200 mm")
         if self.eyes not in ("open", "closed", "partial"):
             raise PhantomError(f"eyes must be open, closed or partial, got {self.eyes!r}")
         for name in ("yaw_deg", "pitch_deg", "roll_deg"):
@@ -116,6 +137,8 @@ class HeadPhantomParams:
         d = asdict(self)
         if d["scan_range"] is not None:
             d["scan_range"] = [float(v) for v in d["scan_range"]]
+        d["artefacts"] = list(d["artefacts"])
+        d["fov_shift_mm"] = [float(v) for v in d["fov_shift_mm"]]
         if d["haematoma"] is not None:
             c, r = d["haematoma"]
             d["haematoma"] = {"center": [float(v) for v in c], "radius": float(r)}
@@ -221,41 +244,10 @@ def ray_first_hit(fn, origins, dirs, tmax: float, step: float = 0.25) -> np.ndar
 
 # ------------------------------------------------------------------------------------- ground truth
 def _landmarks_head(model: HeadModel) -> dict[str, np.ndarray]:
-    """The four registration landmarks in head coordinates."""
-    skin = model.skin
-    # medial canthus: the medial end of the palpebral fissure (where the lid margins meet)
-    ex, ey, ez = model.eye_c
-    th = model.theta_m
-    el = 0.0
-    r = model.R_lid + 0.3 if model.a.eyes == "closed" else 0.5 * (model.R_eye + model.R_lid)
-    d = np.array([-np.sin(th) * np.cos(el), -np.cos(th) * np.cos(el), np.sin(el)])
-    mc_left = project_to_surface(skin, np.array([ex, ey, ez]) + r * d)[0]
-    tr_left = _tragus_apex(model, 1.0)
-    mirror = np.array([-1.0, 1.0, 1.0])
-    shifted = tuple(model.right_ear_shift) != (0.0, 0.0, 0.0)
-    tr_right = _tragus_apex(model, -1.0) if shifted else tr_left * mirror
-    return {"right_tragus": tr_right, "right_medial_canthus": mc_left * mirror,
-            "left_medial_canthus": mc_left, "left_tragus": tr_left}
+    """The four registration landmarks in head coordinates (defined in :mod:`misen_app.phantoms.truth`)."""
+    from misen_app.phantoms.truth import landmarks_head
 
-
-def _tragus_apex(model: HeadModel, side: float) -> np.ndarray:
-    """Tragus apex (head coordinates) of the left (``side`` = 1) or right (-1) ear: the most lateral
-    point of the tragus eminence."""
-    skin = model.skin
-    c = model.tragus_center()
-    if side < 0:
-        dx, dy, dz = model.right_ear_shift
-        c = np.array([-(c[0] + dx), c[1] + dy, c[2] + dz])
-    yy, zz = np.meshgrid(np.linspace(c[1] - 4, c[1] + 4, 33), np.linspace(c[2] - 5, c[2] + 5, 41), indexing="ij")
-    origins = np.stack([np.full(yy.size, c[0] + side * 16.0), yy.ravel(), zz.ravel()], axis=1)
-    hits = ray_first_hit(skin, origins, np.tile([-side, 0.0, 0.0], (len(origins), 1)), 20.0, 0.25)
-    good = np.isfinite(hits[:, 0])
-    hits = hits[good]
-    # keep hits on the tragus eminence itself (its own ellipsoid surface), pick the most lateral
-    own = np.abs(_eval(lambda x, y, z: model._tragus(*model.ear_coords(x, y, z)), hits)) < 0.6
-    cand = hits[own] if np.any(own) else hits
-    best = cand[np.argmax(side * cand[:, 0])]
-    return project_to_surface(skin, best)[0]
+    return landmarks_head(model)
 
 
 def surface_curvature(fn, p, h: float = 0.5) -> dict:
@@ -399,7 +391,7 @@ def grid_geometry(params: HeadPhantomParams, model: HeadModel, head_to_lps: np.n
         z0 = zc - 0.5 * (n - 1) * th
     else:
         n = int(np.ceil((z1 - z0) / th)) + 1
-    cx, cy = HEAD_CENTRE[0], HEAD_CENTRE[1]
+    cx, cy = HEAD_CENTRE[0] + float(params.fov_shift_mm[0]), HEAD_CENTRE[1] + float(params.fov_shift_mm[1])
     m = np.eye(4)
     m[0, 0], m[1, 1], m[2, 2] = sp, sp, th
     m[:3, 3] = [cx - 0.5 * (int(params.columns) - 1) * sp, cy - 0.5 * (int(params.rows) - 1) * sp, z0]
@@ -435,7 +427,15 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
     params.validate()
     t0 = time.perf_counter()
     report(progress, 0.0, "building anatomy")
-    anatomy = sample_anatomy(int(params.seed), params.eyes, float(params.asymmetry_mm))
+    if params.varied:
+        from dataclasses import replace
+
+        from misen_app.phantoms.anatomy import _ear_offset, sample_varied_anatomy
+
+        anatomy = replace(sample_varied_anatomy(int(params.seed), params.eyes),
+                          right_ear_offset=_ear_offset(int(params.seed), float(params.asymmetry_mm)))
+    else:
+        anatomy = sample_anatomy(int(params.seed), params.eyes, float(params.asymmetry_mm))
     hem = None
     if params.haematoma is not None:
         c, r = params.haematoma
@@ -452,6 +452,13 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
         hr = _headrest_field(h2l, model, z_lo, z_hi)
         fields["headrest"] = hr
         layers.append(Layer("headrest", LABELS["headrest"], HU["headrest"], "headrest", 0.0))
+    art_rng = np.random.default_rng(np.random.SeedSequence([int(params.seed), 5150]))
+    if "bandage" in params.artefacts:
+        fields["bandage"] = _bandage_field(model, art_rng)
+        layers.append(Layer("bandage", LABELS["headrest"], HU["dressing"], "bandage", 0.0))
+    if "collar" in params.artefacts:
+        fields["collar"] = _collar_field(model)
+        layers.append(Layer("collar", LABELS["headrest"], HU["collar"], "collar", 0.0))
     check_cancel(cancel)
     block = params.block or int(np.clip(round(2.0 / params.spacing_mm), 4, 16))
     hu, labels, stats = rasterize(fields, layers, v2h, shape, block=block, supersampling=params.supersampling,
@@ -460,6 +467,10 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
     if params.noise_hu > 0:
         report(progress, 0.86, "adding noise")
         _add_noise(hu, float(params.noise_hu), int(params.seed), cancel)
+    if "dental" in params.artefacts:
+        _dental_streaks(hu, v2l, h2l, model, art_rng)
+    if "motion" in params.artefacts:
+        _motion_blur(hu, v2l, h2l, art_rng)
     check_cancel(cancel)
     report(progress, 0.9, "computing ground truth")
     volume = Volume(hu, v2l, metadata={"modality": "CT", "description": "MISEN digital head phantom",
@@ -471,6 +482,92 @@ def generate_head_phantom(params: HeadPhantomParams | None = None, progress: Pro
                        stats={"seconds": time.perf_counter() - t0, "raster_seconds": t_raster,
                               "n_blocks": stats.n_blocks, "n_mixed_blocks": stats.n_mixed_blocks,
                               "field_seconds": stats.field_seconds, "field_voxels": stats.field_voxel_evaluations})
+
+
+def _bandage_field(model: HeadModel, rng):
+    """A dressing 3-7 mm thick wound round the head above the brows (head coordinates): a band of the
+    cranium's ellipsoid shell, its lower edge 25-40 mm above the eyes, 25-45 mm high, tilted a little."""
+    c, r = np.array(model.cr_c, float), np.array(model.cr_r, float)
+    thick = float(rng.uniform(3.0, 7.0))
+    z0 = float(model.eye_c[2] + rng.uniform(25.0, 40.0))
+    h = float(rng.uniform(25.0, 45.0))
+    tilt = float(rng.uniform(-0.15, 0.15))
+
+    def field_fn(x, y, z):
+        e = S.ellipsoid(x, y, z, c, r + 0.6)
+        shell = np.maximum(e - F32(thick), -e)
+        zz = z - F32(tilt) * y
+        return np.maximum(shell, np.maximum(F32(z0) - zz, zz - F32(z0 + h))).astype(np.float32)
+
+    return field_fn
+
+
+def _collar_field(model: HeadModel):
+    """A cervical collar: a 3-mm plastic shell 6 mm round the neck, from below the chin downward."""
+    rx, ry = model.cr_r[0] * 0.64 + 6.0, 48.0 + 6.0
+
+    def field_fn(x, y, z):
+        px, py = x / F32(rx), (y - F32(20)) / F32(ry)
+        k0 = np.sqrt(px * px + py * py)
+        k1 = np.sqrt((px / F32(rx)) ** 2 + (py / F32(ry)) ** 2)
+        d = k0 * (k0 - 1.0) / np.maximum(k1, F32(1e-6))
+        shell = np.abs(d - F32(1.5)) - F32(1.5)
+        top = F32(-84.0) + F32(0.35) * (y - F32(20))        # lower at the front (under the chin)
+        return np.maximum(shell, np.maximum(z - top, F32(-170.0) - z)).astype(np.float32)
+
+    return field_fn
+
+
+def _dental_streaks(hu: np.ndarray, v2l: np.ndarray, h2l: np.ndarray, model: HeadModel, rng) -> None:
+    """Metal streaks from 1-3 dental fillings: in the slices within 5 mm of each filling, bright and
+    dark rays from it (+-300-900 HU, falling off with distance), and the filling itself at 3000 HU."""
+    s = model.a.scale
+    n = int(rng.integers(1, 4))
+    ang = rng.uniform(-1.2, 1.2, n)
+    zs = rng.choice([-43.5 * s, -50.5 * s], n)
+    pts_h = np.stack([24.0 * s * np.sin(ang), -74.0 * s + 28.0 * s * (1 - np.cos(ang)), zs], axis=1)
+    pts = _apply(h2l, pts_h)
+    inv = np.linalg.inv(v2l)
+    nk, nj, ni = hu.shape
+    jj, ii = np.mgrid[0:nj, 0:ni]
+    for p in pts:
+        ijk = inv[:3, :3] @ p + inv[:3, 3]
+        th = v2l[2, 2]
+        k_lo, k_hi = int(np.floor(ijk[2] - 5.0 / th)), int(np.ceil(ijk[2] + 5.0 / th))
+        if k_hi < 0 or k_lo >= nk:
+            continue
+        dx = (ii - ijk[0]) * v2l[0, 0]
+        dy = (jj - ijk[1]) * v2l[1, 1]
+        rr = np.sqrt(dx * dx + dy * dy)
+        phi = np.arctan2(dy, dx)
+        amp = float(rng.uniform(300.0, 900.0))
+        nrays = int(rng.integers(5, 10))
+        streak = (amp * np.sign(np.sin(nrays * phi + rng.uniform(0, 6.3))) * np.abs(np.sin(nrays * phi)) ** 6
+                  * 25.0 / (rr + 25.0)).astype(np.float32)
+        metal = rr < 1.5
+        for k in range(max(k_lo, 0), min(k_hi, nk - 1) + 1):
+            w = np.float32(max(0.0, 1.0 - abs(k - ijk[2]) * th / 5.0))
+            hu[k] += w * streak
+            hu[k][metal] = np.maximum(hu[k][metal], 3000.0 * w)
+
+
+def _motion_blur(hu: np.ndarray, v2l: np.ndarray, h2l: np.ndarray, rng) -> None:
+    """Patient motion during the scan: a Gaussian blur along z (sd 0.6-1.3 mm) over a 30-60 mm band of
+    slices somewhere between the ear canals and the eyes."""
+    from scipy.ndimage import gaussian_filter1d
+
+    th = float(v2l[2, 2])
+    zc = float(_apply(h2l, np.array([[0.0, -30.0, float(rng.uniform(-10.0, 25.0))]]))[0, 2])
+    half = float(rng.uniform(15.0, 30.0))
+    k0 = int(np.clip((zc - half - v2l[2, 3]) / th, 0, hu.shape[0] - 1))
+    k1 = int(np.clip((zc + half - v2l[2, 3]) / th, 0, hu.shape[0] - 1)) + 1
+    if k1 - k0 < 3:
+        return
+    sd = float(rng.uniform(0.6, 1.3)) / th
+    pad = int(np.ceil(3 * sd))
+    a0, a1 = max(0, k0 - pad), min(hu.shape[0], k1 + pad)
+    blurred = gaussian_filter1d(hu[a0:a1], sd, axis=0, mode="nearest")
+    hu[k0:k1] = blurred[k0 - a0:k1 - a0]
 
 
 def _add_noise(hu: np.ndarray, sd: float, seed: int, cancel) -> None:
@@ -535,6 +632,10 @@ def _ground_truth(model: HeadModel, params: HeadPhantomParams, h2l: np.ndarray, 
             notes[name] = "outside the field of view"
         elif "canthus" in name and params.eyes == "closed":
             notes[name] = "eyes closed: medial end of the lid crease"
+    from misen_app.phantoms.truth import landmark_notes
+
+    for name, note in landmark_notes(model).items():
+        notes[name] = f"{notes[name]}; {note}" if name in notes else note
     a = model.a
     tr = np.asarray(lm_head["left_tragus"]) - np.asarray(lm_head["right_tragus"])
     mc = np.asarray(lm_head["left_medial_canthus"]) - np.asarray(lm_head["right_medial_canthus"])
