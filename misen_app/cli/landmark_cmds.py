@@ -3,9 +3,11 @@
 - ``misen landmarks PATH [--json]``: automatic medial canthi and tragi of a CT (anything
   ``misen_app.io.loader.load_volume`` reads), ``{"landmarks": {name: {"position", "confidence",
   "status", "evidence"}}, "missing": {name: reason}, "timings_s": {step: s}}``.
-- ``misen bench landmarks [--cases N]``: head phantoms over poses (+-30 deg), spacings (0.5-1.0 mm),
-  noise and eye states; error per landmark against the phantoms' ground truth (mean, max), how many
-  errors > 5 mm were flagged, time per step and peak memory.
+- ``misen bench landmarks [--split heldout|tuning] [--cases N]``: varied head phantoms (per-side anatomy,
+  asymmetry, lid folds, artefacts, poses, partial field of view) against their anatomical ground truth;
+  the held-out seeds by default, with the split printed (``misen_app.pipelines.landmark_bench``: the
+  protocol); per landmark mean/median/p95/max of the unflagged, flagged, missing; a reliability table
+  per confidence band. ``--timing``: one 512x512x300 phantom, time per step and peak memory.
 """
 
 from __future__ import annotations
@@ -24,10 +26,15 @@ def register(sub, bench) -> None:
     p.set_defaults(func=_landmarks)
 
     b = bench.add_parser("landmarks", help="landmark accuracy vs phantom ground truth, time per step")
-    b.add_argument("--cases", type=int, default=20, help="number of phantoms (default 20)")
-    b.add_argument("--seed", type=int, default=0, help="seed of the case parameters")
+    b.add_argument("--split", choices=("heldout", "tuning"), default="heldout",
+                   help="held-out seeds 1000-1099 (default; never used for tuning) or tuning seeds 0-99")
+    b.add_argument("--cases", type=int, default=40, help="number of phantoms (default 40)")
+    b.add_argument("--first", type=int, default=0, help="start this many seeds into the split")
+    b.add_argument("--spacing", type=float, default=None,
+                   help="force this voxel size (mm) instead of the drawn 0.5-1.0 mm (quick runs)")
     b.add_argument("--rows", type=int, default=None,
-                   help="rows = columns of every phantom (default: 512 at 0.5 mm, scaled to the FOV)")
+                   help="rows = columns of every phantom (default: a 256 mm field of view)")
+    b.add_argument("--cache", default=None, metavar="DIR", help="cache generated phantoms in DIR (.npy + .json)")
     b.add_argument("--timing", action="store_true",
                    help="instead: one 512x512x300 phantom at 0.5 mm, time per step and peak memory of the "
                         "pipeline (own process), against the named alternative of a native-resolution mesh")
@@ -68,28 +75,6 @@ def _landmarks(args: argparse.Namespace) -> int:
 
     emit(args, payload, text)
     return 0
-
-
-SCAN_RANGE_MM = (-45.0, 75.0)  # LPS z of the scanned slab: skull base to above the orbits (keeps the bench short)
-
-
-def bench_cases(n: int, seed: int = 0, rows: int | None = None) -> list[dict]:
-    """Varied phantom parameters: yaw within +-30 deg, pitch +-20, roll +-15, spacing 0.5-1.0 mm,
-    noise 2-20 HU, eye states open/closed/partial in turn, a 120 mm slab (``SCAN_RANGE_MM``)."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    eyes = ("open", "closed", "partial")
-    out = []
-    for i in range(int(n)):
-        spacing = float(rng.choice([0.5, 0.6, 0.7, 0.8, 1.0]))
-        fov = 256.0
-        r = int(rows) if rows else int(round(fov / spacing))
-        out.append(dict(seed=int(seed * 1000 + i), yaw_deg=float(rng.uniform(-30, 30)),
-                        pitch_deg=float(rng.uniform(-20, 20)), roll_deg=float(rng.uniform(-15, 15)),
-                        spacing_mm=spacing, rows=r, columns=r, noise_hu=float(rng.uniform(2, 20)),
-                        eyes=eyes[i % 3], scan_range=SCAN_RANGE_MM))
-    return out
 
 
 _TIMING_CHILD = """
@@ -154,87 +139,37 @@ def _timing(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    """Held-out (default) or tuning split of the landmark bench (``misen_app.pipelines.landmark_bench``)."""
     if getattr(args, "timing", False):
         return _timing(args)
     import resource
-    import time
-
-    import numpy as np
 
     from misen_app.cli._output import emit
-    from misen_app.core.landmarks import LANDMARK_NAMES, localize_landmarks
-    from misen_app.phantoms.head import HeadPhantomParams, generate_head_phantom
+    from misen_app.pipelines.landmark_bench import (HELDOUT_SEEDS, TUNING_SEEDS, format_report,
+                                                    run_landmark_bench)
 
-    cases = bench_cases(args.cases, args.seed, args.rows)
-    rows = []
-    errors: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
-    steps: dict[str, list[float]] = {}
-    unflagged_gross = 0
-    flagged_gross = 0
-    missing_count = 0
-    flagged_total = 0
-    for i, kw in enumerate(cases):
-        ph = generate_head_phantom(HeadPhantomParams(**kw))
-        t0 = time.perf_counter()
-        res = localize_landmarks(ph.volume, keep_mesh=False)
-        wall = time.perf_counter() - t0
-        for k, v in res.timings_s.items():
-            steps.setdefault(k, []).append(v)
-        truth = ph.ground_truth["landmarks"]
-        row = {"case": i, **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in kw.items()},
-               "shape": list(ph.volume.shape), "time_s": round(wall, 2), "errors_mm": {}, "missing": dict(res.missing)}
-        for name in LANDMARK_NAMES:
-            if name not in res.landmarks:
-                missing_count += 1
-                continue
-            err = float(np.linalg.norm(res.landmarks[name].position_lps - np.asarray(truth[name], float)))
-            flagged_total += int(res.landmarks[name].flagged)
-            errors[name].append(err)
-            row["errors_mm"][name] = round(err, 2)
-            if err > 5.0:
-                if res.landmarks[name].flagged:
-                    flagged_gross += 1
-                else:
-                    unflagged_gross += 1
-        rows.append(row)
-        if not args.json:
-            errs = " ".join(f"{n.split('_')[0][0]}{'t' if 'tragus' in n else 'c'} {row['errors_mm'].get(n, float('nan')):5.2f}"
-                            for n in LANDMARK_NAMES)
-            print(f"case {i:2d}  {kw['spacing_mm']:.1f} mm  yaw {kw['yaw_deg']:+5.1f} pitch {kw['pitch_deg']:+5.1f} "
-                  f"roll {kw['roll_deg']:+5.1f}  eyes {kw['eyes']:7s} {wall:5.2f} s   {errs}", flush=True)
-    table = {}
-    for name, e in errors.items():
-        a = np.asarray(e)
-        table[name] = {"n": int(a.size), "mean_mm": float(a.mean()) if a.size else float("nan"),
-                       "max_mm": float(a.max()) if a.size else float("nan"),
-                       "within_2mm": float(np.mean(a <= 2.0)) if a.size else float("nan")}
-    canthi = np.asarray(errors["right_medial_canthus"] + errors["left_medial_canthus"])
-    tragi = np.asarray(errors["right_tragus"] + errors["left_tragus"])
-    summary = {
-        "canthi_mean_mm": float(canthi.mean()) if canthi.size else float("nan"),
-        "canthi_max_mm": float(canthi.max()) if canthi.size else float("nan"),
-        "tragi_mean_mm": float(tragi.mean()) if tragi.size else float("nan"),
-        "tragi_max_mm": float(tragi.max()) if tragi.size else float("nan"),
-        "gross_errors_flagged": flagged_gross, "gross_errors_unflagged": unflagged_gross,
-        "missing": missing_count, "flagged": flagged_total,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-    }
-    step_stats = {k: {"mean_s": float(np.mean(v)), "max_s": float(np.max(v))} for k, v in steps.items()}
-    payload = {"cases": rows, "errors": table, "summary": summary, "timings_s": step_stats,
-               "targets": {"canthi_mean_mm": 1.0, "tragi_mean_mm": 0.6, "max_mm": 2.5}}
+    seeds_all = HELDOUT_SEEDS if args.split == "heldout" else TUNING_SEEDS
+    first = seeds_all.start + int(args.first)
+    seeds = range(first, min(first + int(args.cases), seeds_all.stop))
 
-    def text() -> str:
-        lines = ["", f"{'landmark':22s} {'n':>3s} {'mean mm':>8s} {'max mm':>8s} {'<=2mm':>6s}"]
-        for name, t in table.items():
-            lines.append(f"{name:22s} {t['n']:3d} {t['mean_mm']:8.2f} {t['max_mm']:8.2f} {t['within_2mm']:6.2f}")
-        lines.append(f"canthi mean {summary['canthi_mean_mm']:.2f} max {summary['canthi_max_mm']:.2f} mm (target 1.0 / 2.5); "
-                     f"tragi mean {summary['tragi_mean_mm']:.2f} max {summary['tragi_max_mm']:.2f} mm (target 0.6 / 2.5)")
-        lines.append(f"errors > 5 mm: {flagged_gross} flagged, {unflagged_gross} NOT flagged; missing {missing_count}; "
-                     f"landmarks flagged low-confidence: {flagged_total}")
-        lines.append("time per step (mean / max s): " + ", ".join(f"{k} {v['mean_s']:.2f}/{v['max_s']:.2f}"
-                                                              for k, v in step_stats.items()))
-        lines.append(f"peak memory (RSS, incl. phantom generation): {summary['peak_rss_mb']:.0f} MB")
-        return "\n".join(lines)
+    def on_case(row):
+        if args.json:
+            return
+        p = row["params"]
+        errs = "  ".join(
+            f"{n.replace('_medial_canthus', '_c').replace('_tragus', '_t')} "
+            + (f"{r['error_mm']:5.2f}{'F' if r['flagged'] else ' '}" if "error_mm" in r
+               else ("MISS " if r["visible"] else "n/v  "))
+            for n, r in row["landmarks"].items())
+        arts = ",".join(p["artefacts"]) or "-"
+        print(f"seed {row['seed']:4d} {p['spacing_mm']:.1f} mm yaw {p['yaw_deg']:+5.1f} pitch {p['pitch_deg']:+5.1f} "
+              f"roll {p['roll_deg']:+5.1f} {p['eyes']:7s} {arts:20s} {row['time_s']:5.1f} s  {errs}", flush=True)
 
-    emit(args, payload, text)
+    out = run_landmark_bench(seeds, spacing_mm=args.spacing, rows=args.rows, cache_dir=args.cache, on_case=on_case)
+    out["split"] = {"name": args.split, "seeds": [seeds.start, seeds.stop - 1],
+                    "tuning_seeds": [TUNING_SEEDS.start, TUNING_SEEDS.stop - 1],
+                    "heldout_seeds": [HELDOUT_SEEDS.start, HELDOUT_SEEDS.stop - 1]}
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    emit(args, out, lambda: format_report(out, f"{args.split} seeds {seeds.start}-{seeds.stop - 1}"
+                                          + (f" (voxels forced to {args.spacing} mm)" if args.spacing else "")))
     return 0

@@ -45,8 +45,10 @@ def medial_commissure(model, side: str) -> np.ndarray:
     el = float(centre) / geo.R_lid
     r = geo.R_lid + 0.3 if model.a.eyes == "closed" else 0.5 * (geo.R_eye + geo.R_lid)
     d = np.array([-np.sin(th) * np.cos(el), -np.cos(th) * np.cos(el), np.sin(el)])
-    p = project_to_surface(model.skin, np.array([ex, ey, ez]) + r * d)[0]   # left-side (|x|) coordinates
-    return p if side == "left" else p * MIRROR
+    q = np.array([ex, ey, ez]) + r * d                  # left-side (|x|) coordinates of the construction
+    if side == "right":
+        q = q * MIRROR                                  # the right side's own geometry lives at x < 0
+    return project_to_surface(model.skin, q)[0]
 
 
 def tragus_apex(model, side: str) -> np.ndarray:

@@ -31,7 +31,12 @@ def test_pipeline_finds_all_four(posed_head):
         # may slide along it (canthus.refine_corner); the head phantom is the accuracy reference
         assert err < (1.2 if "tragus" in name else 2.5), (name, err)
         assert lm.status == "auto"
-        assert lm.confidence >= 0.5 and not lm.flagged
+        if "tragus" in name:
+            assert lm.confidence >= 0.5 and not lm.flagged
+        else:
+            # the analytic head has grooves for eyes and no eyeballs: its canthi cannot be confirmed by a
+            # globe, so they are flagged with that reason (never confidently placed on curvature alone)
+            assert lm.flagged and "eyeball" in lm.evidence["flag_reason"], lm.evidence.get("flag_reason")
         assert lm.evidence["step"] in ("canthus", "tragus")
     for step in ("segmentation", "orientation", "ear_canals", "surface", "curvature", "canthus", "tragus"):
         assert res.timings_s[step] >= 0

@@ -179,7 +179,20 @@ def _face_prominence(volume: Volume, body: np.ndarray, f: np.ndarray) -> float:
     except ValueError:
         return 0.0
     k, j, i = np.nonzero(body)
-    hp = orient.to_head(coarse.voxel_to_lps_points(np.stack([i, j, k], 1).astype(float)))
+    hp0 = orient.to_head(coarse.voxel_to_lps_points(np.stack([i, j, k], 1).astype(float)))
+    best = 0.0
+    # the moments' yaw can be ~10-20 deg off on a posed head: try the midline at a few yaw offsets
+    for dyaw in (-20.0, -10.0, 0.0, 10.0, 20.0):
+        c, s_ = np.cos(np.radians(dyaw)), np.sin(np.radians(dyaw))
+        hp = hp0.copy()
+        hp[:, 0], hp[:, 1] = c * hp0[:, 0] - s_ * hp0[:, 1], s_ * hp0[:, 0] + c * hp0[:, 1]
+        best = max(best, _profile_prominence(hp))
+        if best >= MIN_FACE_PROMINENCE_MM:
+            break
+    return best
+
+
+def _profile_prominence(hp: np.ndarray) -> float:
     front = -hp[:, 1]
     zbin = np.floor(hp[:, 2] / 3.0).astype(int)
     zbin -= zbin.min()

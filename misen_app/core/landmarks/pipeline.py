@@ -65,8 +65,13 @@ TRAGI_MIRROR_OK_MM = 8.0      # tragi mirror error up to this keeps full confide
                               # seeds 0-1: <= 7.2 mm; a pick 13 mm off behind the canal: 11.9 mm)
 CANTHI_MIRROR_TOL_MM = 6.0    # canthi lie 30 mm apart, so a tighter check
 CANTHI_RANGE_MM = (15.0, 40.0)
+# joint shape prior over the four landmarks (adult ranges, issue 9; Farkas 1994): flags, never moves
+INTERCANTHAL_MM = (20.0, 42.0)     # issue: ~25-40; the phantom population reaches 22 (tuning seeds)
+BITRAGAL_MM = (120.0, 165.0)
+CANTHUS_TRAGUS_MM = (70.0, 100.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
+CANAL_AXIS_MAX_DEG = 25.0
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
@@ -135,7 +140,11 @@ def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
         a, b = canals["right"].opening_lps, canals["left"].opening_lps
         lat = b - a
         dist = float(np.linalg.norm(lat))
-        if 80.0 <= dist <= 220.0:
+        # the canal line must run across the head: within CANAL_AXIS_MAX_DEG of the moments' lateral axis
+        # in the axial plane (a nostril or the mouth taken for a canal gives a line at ~40 deg)
+        flat = np.array([lat[0], lat[1], 0.0])
+        cosang = abs(float(flat @ r0[:, 0])) / max(float(np.linalg.norm(flat)), 1e-9)
+        if 80.0 <= dist <= 220.0 and cosang >= np.cos(np.radians(CANAL_AXIS_MAX_DEG)):
             lat /= dist
             post = r0[:, 1] - np.dot(r0[:, 1], lat) * lat
             post /= np.linalg.norm(post)
@@ -359,8 +368,12 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.65, "medial canthi")
     t0 = time.perf_counter()
     local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step)
+    from misen_app.core.landmarks.globe import fissure_end, find_globe
+
+    globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
+    fissure_ends = {side: fissure_end(volume, g, frame, side, thr) for side, g in globes.items() if g.found}
     found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel,
-                                             local_mesh=local)
+                                             local_mesh=local, globes=globes, fissure_ends=fissure_ends)
     landmarks.update(found_c)
     missing.update(missing_c)
     warnings.extend(warn_c)
@@ -380,7 +393,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         if picks["right"].found and picks["left"].found:
             d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
             mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-            ok = TRAGI_RANGE_MM[0] <= d <= TRAGI_RANGE_MM[1] and mirror <= MIRROR_TOL_MM
+            # the bitragal width (shape prior), not a mirror image: real ears are not mirror images
+            ok = BITRAGAL_MM[0] <= d <= BITRAGAL_MM[1]
             checks = {"intertragal_mm": d, "mirror_error_mm": mirror}
         else:
             ok = False
@@ -403,11 +417,6 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
         if p.distance_to_estimate_mm > SEARCH_MM:
             conf *= 0.7
-        # left/right disagreement (mirror images in the head frame): 1 up to TRAGI_MIRROR_OK_MM, falling to
-        # 0.4 at MIRROR_TOL_MM; which side is wrong cannot be told, so both are lowered
-        if "mirror_error_mm" in checks:
-            conf *= float(np.clip(1.0 - 0.6 * (checks["mirror_error_mm"] - TRAGI_MIRROR_OK_MM)
-                                  / (MIRROR_TOL_MM - TRAGI_MIRROR_OK_MM), 0.4, 1.0))
         ev = {"step": "tragus", "rule": "largest convex-peak cluster in front of the ear canal, most lateral point",
               "reason": p.reason, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
               "peak_gaussian_mm2": round(p.peak_gaussian, 5), "vertex_id": p.vertex_id,
@@ -415,8 +424,19 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
               "ear_canal_depth_mm": round(canals[side].depth_mm, 1), "sagittal_euler": canals[side].sagittal_euler,
               "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()}, "frame": frame_source}
         ev["flagged"] = conf < LOW_CONFIDENCE
+        if ev["flagged"]:
+            why = []
+            if not ok:
+                why.append("bitragal width outside the adult range" if "intertragal_mm" in checks
+                           else "the other tragus was not found (no bilateral check)")
+            if attempt:
+                why.append(f"found only at the {attempt + 1}. curvature threshold")
+            if p.distance_to_estimate_mm > SEARCH_MM:
+                why.append("far from the ear canal opening")
+            ev["flag_reason"] = "; ".join(why) or "low confidence"
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
     tick("tragus", t0)
+    landmarks, prior_ev = _shape_prior(landmarks, frame)
 
     if keep_mesh:
         mesh.point_data["mean_curvature"] = curv.mean
@@ -428,11 +448,15 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         warnings.append(quality + ": every landmark is flagged low-confidence; place them by hand or use a "
                         "thin-slice reconstruction")
         landmarks = {n: Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
-                                 {**lm.evidence, "data_quality": quality, "flagged": True})
+                                 {**lm.evidence, "data_quality": quality, "flagged": True,
+                                  "flag_reason": "; ".join(r for r in (lm.evidence.get("flag_reason", ""), quality) if r)})
                      for n, lm in landmarks.items()}
     if not hc.measures.get("face_present", True):
-        landmarks = {n: (Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
-                                  {**lm.evidence, "face_check": hc.reason, "flagged": True})
+        # canthi the eyeball confirmed (rule fissure_end) stand; others lose their face too
+        landmarks = {n: (lm if lm.evidence.get("rule") == "fissure_end" else
+                         Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
+                                  {**lm.evidence, "face_check": hc.reason, "flagged": True,
+                                   "flag_reason": "; ".join(r for r in (lm.evidence.get("flag_reason", ""), hc.reason) if r)})
                          if "canthus" in n else lm) for n, lm in landmarks.items()}
     for name, lm in landmarks.items():
         if lm.flagged:
@@ -448,7 +472,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
 
 
 def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, half_w: float, half_d: float,
-                cancel: CancelToken | None = None, local_mesh=None) -> tuple[dict[str, Landmark], dict[str, str], list[str]]:
+                cancel: CancelToken | None = None, local_mesh=None,
+                globes: dict | None = None, fissure_ends: dict | None = None) -> tuple[dict[str, Landmark], dict[str, str], list[str]]:
     """Steps 4-6 for the medial canthi on the skin ``mesh`` with its curvature ``curv`` (LPS mm):
     returns (landmarks, missing reasons, warnings). ``local_mesh``: optional ``centre_lps -> PolyData | None``
     giving a finer skin patch for the corner refinement (``_local_skin_mesh_fn``). See the module docstring."""
@@ -520,41 +545,68 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
             pos, moved, h_fine = refine_corner(mesh if fine is None else fine, starts[side])
             corner[side] = (moved, h_fine)
             picks[side] = replace(picks[side], position_lps=pos)
-    final_mirror = None
-    if picks["right"].found and picks["left"].found:
-        # the bilateral check again on the refined points: the sharper test of the two
-        final_mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-        d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
-        checks = {**checks, "intercanthal_mm": d, "final_mirror_error_mm": final_mirror}
-        ok = ok and CANTHI_RANGE_MM[0] <= d <= CANTHI_RANGE_MM[1]
+    fissure_ends = fissure_ends or {}
     for side in ("right", "left"):
-        p = picks[side]
         name = f"{side}_medial_canthus"
-        if not p.found:
-            missing[name] = f"medial canthus not found: {p.reason} (eyes covered, outside the scan or ill-defined)"
+        p = picks[side]
+        g = (globes or {}).get(side)
+        fe = fissure_ends.get(side)
+        curv_ev = {"rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean, "attempt": attempt,
+                   "cluster_size": p.cluster_size, "skeleton_branch_points": p.n_branch_points,
+                   "tip_spread_mm": round(p.tip_spread_mm, 2), "crease_fragment": bool(weak[side]),
+                   "corner_refinement_mm": round(corner.get(side, (0.0, None))[0], 2),
+                   "position": None if not p.found else [round(float(v), 2) for v in p.position_lps]}
+        ev: dict[str, Any] = {"step": "canthus", "frame": frame_source,
+                              "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1),
+                              "curvature_pick": curv_ev}
+        if g is not None and g.found and fe is not None and fe.found:
+            from misen_app.core.landmarks.globe import globe_coordinates
+
+            pos = np.asarray(fe.position_lps, float)
+            dr, el, az = globe_coordinates(pos[None], g, frame, side)[0]
+            ev.update(rule="fissure_end", reason=f"nasal end of the palpebral fissure on the eyeball ({fe.mode})",
+                      globe={"radius_mm": round(g.radius_mm, 2), "score": round(g.contrast_hu, 2),
+                             "fit_rms_mm": round(g.fit_rms_mm, 2),
+                             "centre": [round(float(v), 2) for v in g.centre_lps]},
+                      fissure={"mode": fe.mode, "azimuth_deg": round(float(az), 1), "elevation_deg": round(float(el), 1),
+                               "dr_mm": round(float(dr), 2), "end_step_mm": round(fe.contrast_mm, 2)})
+            if p.found:
+                ev["curvature_pick"]["distance_to_fissure_end_mm"] = round(float(np.linalg.norm(p.position_lps - pos)), 2)
+            reasons = []
+            if not (FISSURE_AZ_DEG[0] <= az <= FISSURE_AZ_DEG[1]):
+                reasons.append(f"the fissure ends {az:.0f} deg medial of the eyeball's front (a commissure lies "
+                               f"{FISSURE_AZ_DEG[0]:.0f}-{FISSURE_AZ_DEG[1]:.0f}): lids swollen or covered, or a fold")
+            if not (FISSURE_EL_DEG[0] <= el <= FISSURE_EL_DEG[1]):
+                reasons.append(f"the fissure end lies {el:+.0f} deg above/below the eyeball's centre "
+                               f"(expected {FISSURE_EL_DEG[0]:.0f} to {FISSURE_EL_DEG[1]:+.0f})")
+            if not (FISSURE_DR_MM[0] <= dr <= FISSURE_DR_MM[1]):
+                reasons.append(f"the fissure end lies {dr:+.1f} mm off the eyeball's surface")
+            if np.isfinite(g.fit_rms_mm) and g.fit_rms_mm > GLOBE_RMS_OK_MM:
+                reasons.append(f"eyeball outline irregular (sphere fit rms {g.fit_rms_mm:.2f} mm)")
+            if not np.isfinite(g.fit_rms_mm):
+                reasons.append("eyeball outline not fitted")
+            min_step = MIN_END_STEP_MM if fe.mode != "closed" else 0.3
+            if np.isfinite(fe.contrast_mm) and fe.contrast_mm < min_step:   # NaN: a deep recess beyond the end
+                reasons.append(f"weak lid step at the fissure end ({fe.contrast_mm:.2f} mm)")
+            # graded within the plausible ranges: 0.9 at their centres, 0.6 at their edges (the edges are
+            # where swollen, hooded or covered lids end up); outside them flagged at 0.3
+            u = max(abs(az - 0.5 * sum(FISSURE_AZ_DEG)) / (0.5 * (FISSURE_AZ_DEG[1] - FISSURE_AZ_DEG[0])),
+                    abs(el - 0.5 * sum(FISSURE_EL_DEG)) / (0.5 * (FISSURE_EL_DEG[1] - FISSURE_EL_DEG[0])))
+            conf = round(0.9 - 0.3 * float(np.clip(u, 0.0, 1.0)) ** 2, 3) if not reasons else 0.3
+            landmarks[name] = Landmark(name, pos, conf, "auto", {**ev, "flagged": bool(reasons),
+                                                                  "flag_reason": "; ".join(reasons)})
             continue
-        conf = {"two_branch_points": 0.9, "longest_unbranched": 0.8, "largest_fissure_like": 0.65}.get(p.rule, 0.5)
-        if side in unfiltered:
-            conf *= 0.6
-        if side in mirrored:
-            conf *= 0.8     # found from the other side's cluster (this side's was a crease fragment)
-        conf *= (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
-        # left/right disagreement of the refined points (mirror images in the head frame): 1 up to
-        # FINAL_MIRROR_OK_MM, falling to 0.4 at CANTHI_MIRROR_TOL_MM; one side alone cannot be checked
-        if final_mirror is None:
-            conf *= 0.6
-        else:
-            conf *= float(np.clip(1.0 - 0.6 * (final_mirror - FINAL_MIRROR_OK_MM)
-                                  / (CANTHI_MIRROR_TOL_MM - FINAL_MIRROR_OK_MM), 0.4, 1.0))
-        ev = {"step": "canthus", "tip_spread_mm": round(p.tip_spread_mm, 2), "crease_fragment": bool(weak[side]),
-              "corner_start": "mirror of the other side" if side in mirrored else "own cluster",
-              "corner_refinement_mm": round(corner[side][0], 2), "corner_mean_curvature_fine": corner[side][1], "rule": p.rule, "reason": p.reason, "threshold_mean_mm": t_mean,
-              "gauss_zero_ratio": cand.GAUSS_ZERO_RATIO, "attempt": attempt, "cluster_size": p.cluster_size,
-              "skeleton_branch_points": p.n_branch_points, "skeleton_length_mm": round(p.skeleton_length_mm, 2),
-              "vertex_id": p.vertex_id, "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()},
-              "frame": frame_source, "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1)}
-        ev["flagged"] = conf < LOW_CONFIDENCE
-        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
+        why = (g.reason if g is not None and not g.found else
+               (fe.reason if fe is not None and not fe.found else "eyeball not searched"))
+        if not p.found:
+            missing[name] = (f"medial canthus not found: {p.reason}; {why} (eyes covered, outside the scan or "
+                             f"ill-defined)")
+            continue
+        # the curvature pick alone (thesis rules) cannot be checked against the eyeball: flagged
+        ev.update(rule=p.rule, reason=p.reason)
+        landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), 0.3, "auto",
+                                   {**ev, "flagged": True,
+                                    "flag_reason": f"curvature pick not confirmed by the eyeball: {why}"})
     if n_found == 2 and not ok:
         warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
     return landmarks, missing, warnings
@@ -584,3 +636,131 @@ def _mask_corners(volume: Volume, mask: np.ndarray) -> np.ndarray:
     i0, i1 = idx[2][[0, -1]]
     c = np.array([[i, j, k] for i in (i0, i1) for j in (j0, j1) for k in (k0, k1)], float)
     return volume.voxel_to_lps_points(c)
+
+
+FISSURE_AZ_DEG = (50.0, 78.0)       # where a medial commissure lies seen from the globe centre (tuning seeds:
+FISSURE_EL_DEG = (-14.0, 14.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold
+FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tuning seeds
+GLOBE_RMS_OK_MM = 0.6
+MIN_END_STEP_MM = 0.6
+GLOBE_AZ_EL_DEG = (65.0, -2.0)      # the commissure seen from the globe centre: medial azimuth, elevation
+GLOBE_ANGLE_OK_DEG = 15.0           # a hypothesis farther than this from that direction is not the commissure
+GLOBE_DR_MM = (-3.5, 3.0)           # ... or farther than this from the fitted globe surface
+AGREE_MM = 2.0                      # the curvature pick and the globe-started pit agree within this
+
+
+def _globe_hypotheses(picks, globes, mesh, frame: _Frame, local_mesh) -> dict[str, dict]:
+    """Per side: the curvature pick and a second hypothesis started at the globe's commissure direction
+    (``globe.commissure_prior``, refined to the pit like the pick), each in globe coordinates, their
+    distance, and which one is chosen (``chosen``: the pick when it lies where a commissure can lie
+    relative to the globe, else the globe-started pit when that does, else None). See ``globe``."""
+    from misen_app.core.landmarks.canthus import refine_corner
+    from misen_app.core.landmarks.globe import commissure_prior, globe_coordinates
+
+    out: dict[str, dict] = {}
+    if not globes:
+        return out
+    pts = np.asarray(mesh.points)
+    for side in ("right", "left"):
+        g = globes.get(side)
+        if g is None or not g.found:
+            out[side] = {"globe": {"found": False, "reason": getattr(g, "reason", "not searched")}}
+            continue
+        ev: dict[str, Any] = {"globe": {"found": True, "radius_mm": round(g.radius_mm, 2),
+                                        "score": round(g.contrast_hu, 2), "fit_rms_mm": round(g.fit_rms_mm, 2)}}
+        hyps: dict[str, np.ndarray] = {}
+        if picks[side].found:
+            hyps["curvature"] = np.asarray(picks[side].position_lps, float)
+        vid = commissure_prior(pts, g, frame, side)
+        if vid is not None:
+            start = pts[vid].copy()
+            fine = local_mesh(start) if local_mesh is not None else None
+            pos, _, _ = refine_corner(mesh if fine is None else fine, start)
+            hyps["globe"] = pos
+            hyps["globe_start"] = start
+        ev["hypotheses"] = {}
+        for name, p in hyps.items():
+            dr, el, az = globe_coordinates(p[None], g, frame, side)[0]
+            ang = float(np.degrees(np.arccos(np.clip(
+                np.cos(np.radians(el)) * np.cos(np.radians(GLOBE_AZ_EL_DEG[1])) * np.cos(np.radians(az - GLOBE_AZ_EL_DEG[0]))
+                + np.sin(np.radians(el)) * np.sin(np.radians(GLOBE_AZ_EL_DEG[1])), -1.0, 1.0))))
+            ok = GLOBE_DR_MM[0] <= dr <= GLOBE_DR_MM[1] and ang <= GLOBE_ANGLE_OK_DEG
+            ev["hypotheses"][name] = {"position": [float(v) for v in p], "dr_mm": round(float(dr), 2),
+                                      "elevation_deg": round(float(el), 1), "azimuth_deg": round(float(az), 1),
+                                      "angle_deg": round(ang, 1), "consistent": bool(ok)}
+        h = ev["hypotheses"]
+        if "curvature" in h and "globe" in h:
+            ev["agreement_mm"] = round(float(np.linalg.norm(hyps["curvature"] - hyps["globe"])), 2)
+        if h.get("curvature", {}).get("consistent"):
+            ev["chosen"] = "curvature"
+        elif h.get("globe", {}).get("consistent"):
+            ev["chosen"] = "globe"
+        else:
+            ev["chosen"] = None
+        out[side] = ev
+    return out
+
+
+def _canthus_pick_from_globe(pos: np.ndarray):
+    from misen_app.core.landmarks.canthus import CanthusPick
+
+    return CanthusPick(True, np.asarray(pos, float), None, 0, -1, 0.0, "globe_commissure",
+                       "no fissure cluster; the pit at the globe's commissure direction", 0.0)
+
+
+def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[str, Landmark], dict]:
+    """The joint shape prior over the four landmarks (head frame): intercanthal ``INTERCANTHAL_MM``,
+    bitragal ``BITRAGAL_MM``, each canthus to its own tragus ``CANTHUS_TRAGUS_MM``, the canthi in front of
+    the tragi (>= 40 mm), medial of them (>= 30 mm), on their own side of the mid-sagittal plane and not
+    below them by more than 25 mm (pitch moves them by up to ~20 mm). A landmark in a violated relation
+    is flagged with the reason (both members when which one is wrong cannot be told); nothing is moved."""
+    hp = {n: frame.to_head(lm.position_lps[None])[0] for n, lm in landmarks.items()}
+    bad: dict[str, list[str]] = {}
+
+    def flag(names, why):
+        for n in names:
+            if n in landmarks:
+                bad.setdefault(n, []).append(why)
+
+    def dist(a, b):
+        return float(np.linalg.norm(hp[a] - hp[b]))
+
+    checks = {}
+    rc, lc, rt, lt = "right_medial_canthus", "left_medial_canthus", "right_tragus", "left_tragus"
+    if rc in hp and lc in hp:
+        d = dist(rc, lc)
+        checks["intercanthal_mm"] = round(d, 1)
+        if not (INTERCANTHAL_MM[0] <= d <= INTERCANTHAL_MM[1]):
+            flag((rc, lc), f"intercanthal width {d:.0f} mm outside {INTERCANTHAL_MM[0]:.0f}-{INTERCANTHAL_MM[1]:.0f}")
+    if rt in hp and lt in hp:
+        d = dist(rt, lt)
+        checks["bitragal_mm"] = round(d, 1)
+        if not (BITRAGAL_MM[0] <= d <= BITRAGAL_MM[1]):
+            flag((rt, lt), f"bitragal width {d:.0f} mm outside {BITRAGAL_MM[0]:.0f}-{BITRAGAL_MM[1]:.0f}")
+    for c, t, sx in ((rc, rt, -1.0), (lc, lt, 1.0)):
+        if c in hp and sx * hp[c][0] < 0:
+            flag((c,), "on the wrong side of the mid-sagittal plane")
+        if c in hp and t in hp:
+            d = dist(c, t)
+            checks[f"{c.split('_')[0]}_canthus_tragus_mm"] = round(d, 1)
+            if not (CANTHUS_TRAGUS_MM[0] <= d <= CANTHUS_TRAGUS_MM[1]):
+                flag((c, t), f"canthus-tragus distance {d:.0f} mm outside {CANTHUS_TRAGUS_MM[0]:.0f}-"
+                             f"{CANTHUS_TRAGUS_MM[1]:.0f}")
+            dc, dt = hp[c], hp[t]
+            if dt[1] - dc[1] < 40.0:
+                flag((c, t), "canthus not in front of the tragus")
+            if abs(dt[0]) - abs(dc[0]) < 30.0:
+                flag((c, t), "canthus not medial of the tragus")
+            if dc[2] - dt[2] < -25.0:
+                flag((c, t), "canthus far below the tragus")
+    out = {}
+    for n, lm in landmarks.items():
+        ev = {**lm.evidence, "shape_prior": checks}
+        if n in bad:
+            why = "shape prior: " + "; ".join(bad[n])
+            prev = ev.get("flag_reason", "")
+            ev.update(flagged=True, flag_reason=f"{prev}; {why}" if prev else why)
+            out[n] = Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status, ev)
+        else:
+            out[n] = Landmark(n, lm.position_lps, lm.confidence, lm.status, ev)
+    return out, checks

@@ -1,0 +1,332 @@
+"""The eyeballs in the CT, as anatomical reference for the medial canthi (issue 9, section 4).
+
+The palpebral fissure lies on the front of the globe: its nasal end (the medial commissure, where the
+upper and lower lid margins meet) sits on the globe's medial-anterior surface, about level with the
+globe's centre, a lid's thickness outside the globe. Brow creases lie far above, the upper-lid
+(supratarsal) crease several mm above the fissure on the lid, the recess beside the nose farther from
+the globe. So the globe, which the CT shows directly (vitreous ~10 HU inside orbital fat ~ -90 HU),
+both proposes where to look for the commissure and rejects creases that are not the fissure.
+
+``find_globe``: a matched filter on the CT resampled in the head frame over the orbit region of one
+side: the fraction of a ball of radius R at globe density (``GLOBE_HU``) plus the fraction of its
+posterior shell at fat density (``FAT_HU``; air, bone and muscle count as neither), R in ``RADII_MM``; then a least-squares sphere fit to the -40 HU crossings
+along rays through the posterior hemisphere (where the globe meets fat, not lids), with outliers
+dropped. Returns the centre, radius, filter contrast and fit residual.
+
+``commissure_prior``: the skin point at the globe's medial-anterior surface: direction
+``PRIOR_AZIMUTH_DEG`` medial of the head's anterior axis in the globe's horizontal plane (the
+commissure lies ~55-75 deg from the visual axis on an adult globe), the skin vertex nearest that ray
+within ``PRIOR_SHELL_MM`` of the globe surface.
+
+``globe_coordinates``: (r - R, elevation, medial azimuth) of points seen from the globe's centre, used
+by ``pipeline.find_canthi`` to score hypotheses.
+
+Written by hand: no library detects eyeballs in CT; the pieces (resampling, FFT convolution, least
+squares) are scipy/numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GRID_MM = 1.5
+RADII_MM = (10.5, 11.5, 12.5, 13.5)
+MIN_SCORE = 1.3              # fraction of the ball at globe density + fraction of the shell at fat (max 2)
+GLOBE_HU = (-30.0, 70.0)
+FAT_HU = (-170.0, -45.0)
+FAT_EDGE_HU = -40.0
+PRIOR_AZIMUTH_DEG = 64.0
+PRIOR_SHELL_MM = (-0.5, 5.0)
+REGION_HEAD_MM = {"x": (10.0, 58.0), "y": (-105.0, -25.0), "z": (-40.0, 65.0)}
+
+
+@dataclass(frozen=True)
+class Globe:
+    found: bool
+    centre_lps: np.ndarray | None = None
+    radius_mm: float = float("nan")
+    contrast_hu: float = float("nan")   # matched-filter score (0-2)
+    fit_rms_mm: float = float("nan")
+    reason: str = ""
+
+
+def _sample_region(volume, frame, side: str, grid_mm: float):
+    """The CT on a head-frame grid over one orbit region: (values (nz, ny, nx), axes (xs, ys, zs))."""
+    from scipy import ndimage
+
+    sx = 1.0 if side == "left" else -1.0
+    xs = np.arange(*REGION_HEAD_MM["x"], grid_mm) * sx
+    ys = np.arange(*REGION_HEAD_MM["y"], grid_mm)
+    zs = np.arange(*REGION_HEAD_MM["z"], grid_mm)
+    zz, yy, xx = np.meshgrid(zs, ys, xs, indexing="ij")
+    head = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+    lps = head @ frame.r.T + frame.centre
+    ijk = volume.lps_to_voxel_points(lps)
+    dims = np.array(volume.dims_ijk)
+    lo = np.clip(np.floor(ijk.min(axis=0)).astype(int) - 1, 0, dims - 1)
+    hi = np.clip(np.ceil(ijk.max(axis=0)).astype(int) + 2, 1, dims)
+    if np.any(hi - lo < 2):
+        return None, (xs, ys, zs)
+    crop = np.asarray(volume.array[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], dtype=np.float32)
+    q = ijk - lo
+    inside = np.all((q >= 0) & (q <= (hi - lo - 1)), axis=1)
+    vals = ndimage.map_coordinates(crop, q[:, ::-1].T, order=1, mode="nearest")
+    vals[~inside] = -1000.0
+    return vals.reshape(zz.shape), (xs, ys, zs)
+
+
+def find_globe(volume, frame, side: str) -> Globe:
+    """The eyeball of ``side`` ('left'/'right'); see the module docstring. ``frame``: the head frame
+    (``pipeline._Frame``: columns lateral toward the left, posterior, superior)."""
+    from scipy.signal import fftconvolve
+
+    g = GRID_MM
+    vals, (xs, ys, zs) = _sample_region(volume, frame, side, g)
+    if vals is None:
+        return Globe(False, reason="the orbit region is outside the scan")
+    from scipy.ndimage import gaussian_filter
+
+    v = gaussian_filter(vals, 0.8)
+    inside_ind = ((v > GLOBE_HU[0]) & (v < GLOBE_HU[1])).astype(np.float32)
+    fat_ind = ((v > FAT_HU[0]) & (v < FAT_HU[1])).astype(np.float32)
+    best = None
+    for R in RADII_MM:
+        n = int(np.ceil((R + 3.5) / g))
+        ax = np.arange(-n, n + 1) * g
+        kz, ky, kx = np.meshgrid(ax, ax, ax, indexing="ij")
+        rr = np.sqrt(kx * kx + ky * ky + kz * kz)
+        ball = rr < R - 1.0
+        # posterior/lateral shell only (the lids and skin lie in front); head-frame y is posterior
+        shell = (rr > R + 0.5) & (rr < R + 3.0) & (ky > -0.3 * R)
+        score = (fftconvolve(inside_ind, (ball / ball.sum())[::-1, ::-1, ::-1], mode="same")
+                 + fftconvolve(fat_ind, (shell / shell.sum())[::-1, ::-1, ::-1], mode="same"))
+        # ignore positions whose kernel would reach beyond the region
+        score[:n], score[-n:], score[:, :n], score[:, -n:], score[:, :, :n], score[:, :, -n:] = (-1e9,) * 6
+        i = int(np.argmax(score))
+        if best is None or score.flat[i] > best[0] + 0.01:
+            # the centre of the plateau of near-best positions (the ball fits inside the globe over a
+            # range of ~1 mm; its centre is the globe's)
+            top = np.argwhere(score >= score.flat[i] - 0.03)
+            best = (float(score.flat[i]), R, tuple(top.mean(axis=0)))
+    contrast, R, (iz, iy, ix) = best
+    if contrast < MIN_SCORE:
+        return Globe(False, contrast_hu=contrast,
+                     reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.2f} < {MIN_SCORE})")
+    c_head = np.array([np.interp(ix, np.arange(xs.size), xs), np.interp(iy, np.arange(ys.size), ys),
+                       np.interp(iz, np.arange(zs.size), zs)])
+    c_lps = frame.centre + frame.r @ c_head
+    c_fit, r_fit, rms = _fit_sphere(volume, frame, c_lps, R)
+    if c_fit is None:
+        return Globe(True, c_lps, R, contrast, float("nan"), "sphere fit failed; matched-filter centre")
+    return Globe(True, c_fit, r_fit, contrast, rms, "")
+
+
+def _fit_sphere(volume, frame, c_lps: np.ndarray, R: float):
+    """Least-squares sphere through the -40 HU crossings on rays over the posterior hemisphere."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(400, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 1] > -0.2]                                  # head frame: posterior-ish directions
+    d_lps = d @ frame.r.T
+    ts = np.arange(3.0, R + 8.0, 0.25)
+    pts = c_lps[None, None, :] + ts[None, :, None] * d_lps[:, None, :]
+    vals = volume.sample(pts.reshape(-1, 3), order=1, outside=-1000.0).reshape(len(d), len(ts))
+    above = vals > FAT_EDGE_HU
+    hits = []
+    for row, a in zip(range(len(d)), above):
+        # first transition from globe (above) to fat (below), walking outward
+        idx = np.flatnonzero(a[:-1] & ~a[1:])
+        if idx.size == 0:
+            continue
+        i = int(idx[0])
+        v0, v1 = vals[row, i], vals[row, i + 1]
+        t = ts[i] + (v0 - FAT_EDGE_HU) / max(v0 - v1, 1e-6) * (ts[i + 1] - ts[i])
+        hits.append(c_lps + t * d_lps[row])
+    if len(hits) < 30:
+        return None, R, float("nan")
+    P = np.asarray(hits)
+    keep = np.ones(len(P), bool)
+    c, r = c_lps, R
+    for _ in range(3):
+        A = np.c_[2 * P[keep], np.ones(int(keep.sum()))]
+        b = (P[keep] ** 2).sum(axis=1)
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        c = sol[:3]
+        r = float(np.sqrt(max(sol[3] + c @ c, 1e-6)))
+        res = np.abs(np.linalg.norm(P - c, axis=1) - r)
+        keep = res < max(1.5, 2.5 * float(np.median(res[keep])))
+    if not (9.0 <= r <= 15.0) or np.linalg.norm(c - c_lps) > 8.0:
+        return None, R, float("nan")
+    rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+    return c, r, rms
+
+
+def globe_coordinates(points_lps: np.ndarray, globe: Globe, frame, side: str) -> np.ndarray:
+    """(n, 3): radial distance outside the globe surface (mm), elevation (deg, + up) and medial azimuth
+    (deg from the head's anterior axis toward the midline) of ``points_lps`` seen from the globe centre."""
+    sx = 1.0 if side == "left" else -1.0
+    d = (np.atleast_2d(points_lps) - globe.centre_lps) @ frame.r     # head-frame offsets
+    r = np.linalg.norm(d, axis=1)
+    el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    az = np.degrees(np.arctan2(-sx * d[:, 0], -d[:, 1]))              # + toward the midline
+    return np.stack([r - globe.radius_mm, el, az], axis=1)
+
+
+def commissure_prior(points_lps: np.ndarray, globe: Globe, frame, side: str) -> int | None:
+    """Index of the skin vertex nearest the ray from the globe centre ``PRIOR_AZIMUTH_DEG`` medial of
+    anterior, level with the centre, among vertices within ``PRIOR_SHELL_MM`` of the globe surface."""
+    gc = globe_coordinates(points_lps, globe, frame, side)
+    ok = (gc[:, 0] >= PRIOR_SHELL_MM[0]) & (gc[:, 0] <= PRIOR_SHELL_MM[1])
+    if not np.any(ok):
+        return None
+    ids = np.flatnonzero(ok)
+    # angular distance to the prior direction
+    el, az = np.radians(gc[ids, 1]), np.radians(gc[ids, 2])
+    a0 = np.radians(PRIOR_AZIMUTH_DEG)
+    cosang = np.cos(el) * np.cos(az - a0)
+    j = int(np.argmax(cosang))
+    if np.degrees(np.arccos(np.clip(cosang[j], -1, 1))) > 15.0:
+        return None
+    return int(ids[j])
+
+
+AZ_RANGE_DEG = (-10.0, 105.0)
+EL_RANGE_DEG = (-24.0, 20.0)
+EXPOSED_MM = 1.15         # skin within this of the exposed globe's radius: the fissure (open, or its thin end blurred
+#                          by the voxels); 0.7-2.0 tried on tuning seeds 0-32 at 1 mm: mean 1.48 / 1.19 / 1.19 / 1.33 / 1.90 mm
+MIN_EXPOSED_DEG = 8.0     # an open fissure shows the globe over at least this much azimuth
+GROOVE_MM = 0.25          # a closed fissure's groove is at least this deep below its two sides
+
+
+@dataclass(frozen=True)
+class FissureEnd:
+    found: bool
+    position_lps: np.ndarray | None = None
+    mode: str = ""               # "open" (the globe shows) or "closed" (a groove on the lids)
+    azimuth_deg: float = float("nan")
+    elevation_deg: float = float("nan")
+    contrast_mm: float = float("nan")   # open: lid step at the end; closed: groove depth near the end
+    reason: str = ""
+
+
+def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg: float = 1.0):
+    """Distance from the globe centre to the skin (the first tissue-to-air crossing of ``thr`` outward
+    from inside the globe) over medial azimuth x elevation (deg, globe-centred, head frame). Returns
+    (az, el, r (n_el, n_az), NaN where no crossing)."""
+    sx = 1.0 if side == "left" else -1.0
+    az = np.arange(AZ_RANGE_DEG[0], AZ_RANGE_DEG[1] + 1e-9, step_deg)
+    el = np.arange(EL_RANGE_DEG[0], EL_RANGE_DEG[1] + 1e-9, step_deg)
+    A, E = np.meshgrid(np.radians(az), np.radians(el))
+    # medial azimuth: from anterior (-y) toward the midline (-sx x)
+    d_head = np.stack([-sx * np.sin(A) * np.cos(E), -np.cos(A) * np.cos(E), np.sin(E)], axis=-1).reshape(-1, 3)
+    d = d_head @ frame.r.T
+    ts = np.arange(max(globe.radius_mm - 4.0, 4.0), globe.radius_mm + 14.0, 0.2)
+    pts = globe.centre_lps[None, None, :] + ts[None, :, None] * d[:, None, :]
+    v = volume.sample(pts.reshape(-1, 3), order=1, outside=-1000.0).reshape(len(d), len(ts))
+    air = v < thr
+    first = np.argmax(air, axis=1)
+    ok = air[np.arange(len(d)), first] & (first > 0)
+    i = np.maximum(first - 1, 0)
+    v0, v1 = v[np.arange(len(d)), i], v[np.arange(len(d)), first]
+    t = ts[i] + (v0 - thr) / np.maximum(v0 - v1, 1e-6) * (ts[first] - ts[i])
+    r = np.where(ok, t, np.nan).reshape(E.shape)
+    return az, el, r
+
+
+def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEnd:
+    """The nasal end of the palpebral fissure, found on the radial skin map around the globe.
+
+    Open or partly open eyes: the globe shows (skin within ``EXPOSED_MM`` of the exposed globe's
+    radius) over an azimuth range; the fissure's nasal end is the most medial azimuth, contiguous with
+    that range, at which any elevation still shows the globe; the point is the skin there. Closed eyes
+    (no exposure): the closed fissure is a groove (a local minimum of the radial distance along the
+    elevation, ``GROOVE_MM`` deep) running across the front of the lids; its nasal end is the most
+    medial azimuth the groove reaches, contiguous from the front. Brow and supratarsal creases lie
+    above the elevation window or are not contiguous with the fissure on the globe."""
+    az, el, r = radial_skin_map(volume, globe, frame, side, thr)
+    if np.mean(np.isfinite(r)) < 0.5:
+        return FissureEnd(False, reason="the skin around the eyeball is not resolved")
+    front = (az >= -10.0) & (az <= 40.0)
+    mid = (el >= -16.0) & (el <= 14.0)
+    sub = r[np.ix_(mid, front)]
+    r_exp = float(np.nanpercentile(sub, 3))
+    exposed = r < r_exp + EXPOSED_MM
+    col = exposed[mid].any(axis=0)                    # per azimuth: the globe shows at some elevation
+    j0 = int(np.argmin(np.abs(az - 15.0)))
+    sx = 1.0 if side == "left" else -1.0
+
+    import warnings
+
+    k = 3
+    depth = np.full(r.shape, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)         # all-NaN columns (no skin in range)
+        for i in range(k, el.size - k):
+            side_max = np.fmin(np.nanmax(r[i - k:i], axis=0), np.nanmax(r[i + 1:i + k + 1], axis=0))
+            is_min = (r[i] <= np.nanmin(r[i - k:i + k + 1], axis=0) + 1e-6)
+            depth[i] = np.where(is_min, side_max - r[i], np.nan)
+    g = (depth > GROOVE_MM) & mid[:, None]
+
+    def follow_groove(j, e_deg):
+        """From column ``j`` at elevation ``e_deg``, follow a groove medially (within +-4 deg of elevation
+        per step, gaps of one column): the narrow end of a fissure too thin to show the globe."""
+        jj, ee = j, e_deg
+        while jj + 1 < az.size:
+            nxt = None
+            for dj in (1, 2):
+                if jj + dj >= az.size:
+                    break
+                rows = np.flatnonzero(g[:, jj + dj] & (np.abs(el - ee) <= 4.0))
+                if rows.size:
+                    nxt = (jj + dj, float(el[rows[np.argmax(depth[rows, jj + dj])]]))
+                    break
+            if nxt is None:
+                break
+            jj, ee = nxt
+        return jj, ee
+
+    def point(a_deg, e_deg, rr):
+        a, e = np.radians(a_deg), np.radians(e_deg)
+        dh = np.array([-sx * np.sin(a) * np.cos(e), -np.cos(a) * np.cos(e), np.sin(e)])
+        return globe.centre_lps + rr * (frame.r @ dh)
+
+    # open: a contiguous run of exposed azimuths through the front
+    run = np.zeros_like(col)
+    if col[front].sum() * (az[1] - az[0]) >= MIN_EXPOSED_DEG and col[j0:].any():
+        j = j0
+        if not col[j]:
+            cand = np.flatnonzero(col & front)
+            j = int(cand[np.argmax(az[cand])]) if cand.size else j0
+        while j + 1 < az.size and (col[j + 1] or (j + 2 < az.size and col[j + 2])):
+            j += 1
+        je = j if col[j] else j - 1
+        if az[je] >= az[-1] - 2.0:
+            return FissureEnd(False, mode="open", reason="the exposed globe reaches the end of the search: no nasal end")
+        ie = np.flatnonzero(exposed[:, je] & mid)
+        e_deg = float(np.mean(el[ie]))
+        jg, eg = follow_groove(je, e_deg)
+        mode = "open"
+        if jg > je:
+            je, e_deg, mode = jg, eg, "open+groove"
+        # the end lies between the last azimuth and the next: half a step on
+        a_deg = float(az[je]) + 0.5 * float(az[1] - az[0])
+        i_e = int(np.argmin(np.abs(el - e_deg)))
+        jn = min(je + 1, az.size - 1)
+        rr = float(np.nanmean([r[i_e, je], r[i_e, jn]]))
+        step = float(np.nanmedian(r[mid, jn]) - r_exp) if np.isfinite(r[mid, jn]).any() else float("nan")
+        return FissureEnd(True, point(a_deg, e_deg, rr), mode, a_deg, e_deg, step)
+    # closed: a groove along the elevation profile
+    gcol = g.any(axis=0)
+    if not gcol[front].any():
+        return FissureEnd(False, mode="closed", reason="no open fissure and no lid groove across the front of the eyeball")
+    cand = np.flatnonzero(gcol & front)
+    j = int(cand[np.argmax(az[cand])])
+    while j + 1 < az.size and (gcol[j + 1] or (j + 2 < az.size and gcol[j + 2])):
+        j += 1
+    je = j if gcol[j] else j - 1
+    ie = np.flatnonzero(g[:, je])
+    i_e = int(ie[np.argmax(depth[ie, je])])
+    return FissureEnd(True, point(float(az[je]), float(el[i_e]), float(r[i_e, je])), "closed", float(az[je]),
+                      float(el[i_e]), float(depth[i_e, je]))
