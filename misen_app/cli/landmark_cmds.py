@@ -64,9 +64,11 @@ def _landmarks(args: argparse.Namespace) -> int:
         lines = [f"{'landmark':22s} {'x':>8s} {'y':>8s} {'z':>8s}  conf  status  rule"]
         for name, lm in res.landmarks.items():
             x, y, z = lm.position_lps
-            flag = "  LOW CONFIDENCE" if lm.flagged else ""
+            flag = (f"  LOW CONFIDENCE: {lm.evidence.get('flag_reason') or 'weak evidence'}" if lm.flagged else "")
             lines.append(f"{name:22s} {x:8.2f} {y:8.2f} {z:8.2f}  {lm.confidence:4.2f}  {lm.status:6s}  "
                          f"{lm.evidence.get('rule', '')}{flag}")
+        if res.head_check and not res.head_check.get("ok", True):
+            lines.append(f"head check failed ({res.head_check.get('seconds', 0):.2f} s): {res.head_check.get('reason')}")
         for name, reason in res.missing.items():
             lines.append(f"{name:22s} MISSING: {reason}")
         lines.append("time per step (s): " + ", ".join(f"{k} {v:.2f}" for k, v in res.timings_s.items()))
