@@ -53,7 +53,7 @@ def test_scoring_counts_missing_and_confidently_wrong_as_failures():
     assert out["per_landmark"]["left_medial_canthus"]["n"] == 1
     assert not out["targets_met"]["unflagged_over_3mm"] and not out["targets_met"]["missing_visible"]
     band = {b["band"]: b for b in out["reliability"]}
-    assert band["0.85-1.00"]["n"] == 5 and band["0.85-1.00"]["over_3mm"] == 1
+    assert band["0.85-1.00"]["n"] == 4 and band["0.85-1.00"]["over_3mm"] == 1 and band["0.50-0.70"]["n"] == 1
     assert band["0.00-0.35"]["n"] == 1
 
 

@@ -95,14 +95,14 @@ def test_population_covers_the_variations():
 def test_artefacts_and_field_of_view(tmp_path):
     from misen_app.phantoms.head import HeadPhantomParams, PhantomError, generate_head_phantom
 
-    kw = dict(seed=4, spacing_mm=2.0, rows=128, columns=128, noise_hu=0.0, scan_range=(-100.0, 75.0), varied=True,
+    kw = dict(seed=4, spacing_mm=2.5, rows=100, columns=100, noise_hu=0.0, scan_range=(-100.0, 60.0), varied=True,
               vessels=False)
     plain = generate_head_phantom(HeadPhantomParams(**kw)).volume
     art = generate_head_phantom(HeadPhantomParams(**kw, artefacts=("bandage", "collar", "dental", "motion"))).volume
     diff = np.abs(art.array - plain.array)
     assert diff.max() > 500                               # streaks / metal
     assert (diff > 50).mean() > 0.002
-    shifted = generate_head_phantom(HeadPhantomParams(**{**kw, "rows": 96, "columns": 96}, fov_shift_mm=(60.0, 0.0)))
+    shifted = generate_head_phantom(HeadPhantomParams(**{**kw, "rows": 76, "columns": 76}, fov_shift_mm=(60.0, 0.0)))
     vis = shifted.ground_truth["landmark_visibility"]
     assert not vis["right_tragus"] and shifted.ground_truth["landmark_notes"]["right_tragus"] == "outside the field of view"
     try:

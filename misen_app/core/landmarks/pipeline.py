@@ -1,5 +1,21 @@
 """Automatic localisation of the medial canthi and tragi in CT (thesis Chapter 4, Fig. 51).
 
+Step 0 (``headcheck``): a fast test that the image is a head with skin and a face; on anything else
+(air, noise, a bare skull, a few slices, a tiny cube) all four landmarks are reported missing with the
+reason, in well under a second (issue 15 item 11).
+
+Medial canthi (issue 9): the position comes from the eyeball the CT shows (``globe``): the globe is
+found by a matched filter and a sphere fit, and the canthus is the nasal end of the palpebral fissure
+on the radial skin map around it (where the globe stops showing, or the closed fissure's groove ends).
+The thesis's curvature pick (steps 4-6 below) is kept as evidence (``curvature_pick``) and is the
+answer only when no globe or fissure end is found, and then always flagged. A canthus is flagged,
+with the reason in ``evidence["flag_reason"]``, when its place on the globe is not where a commissure
+lies (azimuth ``FISSURE_AZ_DEG``, elevation ``FISSURE_EL_DEG``, off the surface ``FISSURE_DR_MM``),
+when the globe outline is irregular, or when the joint shape prior fails (``_shape_prior``:
+intercanthal, bitragal, canthus-tragus distances and the canthi in front of / medial of the tragi;
+nothing is mirrored from one side to the other). The constants were set on tuning seeds 0-99 of the
+landmark bench only (``misen_app.pipelines.landmark_bench``).
+
 Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 
 1. ``segmentation`` / ``orientation``: Otsu (+ isodata) threshold, largest component, hole filling,
@@ -18,9 +34,9 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 4. ``curvature``: Eq. 4.17 with a ball of 1/100 of the bounding-box diagonal of the (uncropped) head
    and 10-ring averaging.
 5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules, with threshold retries in the
-   thesis's order when a side is not found or the bilateral checks fail (canthi 15-40 mm apart, tragi
-   100-200 mm apart, left/right mirror images in the head frame within ``CANTHI_MIRROR_TOL_MM`` /
-   ``MIRROR_TOL_MM``).
+   thesis's order when a side is not found or the bilateral checks fail (the curvature canthi: 15-40 mm
+   apart and near mirror images, used only to choose the threshold attempt; the tragi: bitragal width
+   ``BITRAGAL_MM``, no mirror check, since real ears are not mirror images).
 7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing``
    with the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
@@ -713,14 +729,17 @@ def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[st
     bitragal ``BITRAGAL_MM``, each canthus to its own tragus ``CANTHUS_TRAGUS_MM``, the canthi in front of
     the tragi (>= 40 mm), medial of them (>= 30 mm), on their own side of the mid-sagittal plane and not
     below them by more than 25 mm (pitch moves them by up to ~20 mm). A landmark in a violated relation
-    is flagged with the reason (both members when which one is wrong cannot be told); nothing is moved."""
+    is flagged with the reason: the already flagged member when there is one, else both (which one is
+    wrong cannot be told); nothing is moved."""
     hp = {n: frame.to_head(lm.position_lps[None])[0] for n, lm in landmarks.items()}
     bad: dict[str, list[str]] = {}
 
     def flag(names, why):
-        for n in names:
-            if n in landmarks:
-                bad.setdefault(n, []).append(why)
+        names = [n for n in names if n in landmarks]
+        weak = [n for n in names if landmarks[n].flagged]
+        # a relation broken by an already flagged member is blamed on it (the weaker evidence)
+        for n in (weak or names):
+            bad.setdefault(n, []).append(why)
 
     def dist(a, b):
         return float(np.linalg.norm(hp[a] - hp[b]))
