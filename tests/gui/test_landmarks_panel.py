@@ -128,6 +128,10 @@ def test_validate_and_table(panel, win, qapp):
     panel.validate_selected()
     qapp.processEvents()
     assert set(case.landmarks.validated()) == {"right_tragus"}
+    # the analytic head has no eyeballs, so its canthi are flagged (issue 9): validating all asks first
+    flagged = case.landmarks.flagged()
+    assert {"right_medial_canthus", "left_medial_canthus"} <= set(flagged)
+    panel.confirm_flagged = lambda names: True
     panel.validate_all()
     qapp.processEvents()
     assert set(case.landmarks.validated()) == {"right_tragus", "left_tragus", "right_medial_canthus",
