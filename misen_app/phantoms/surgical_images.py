@@ -252,7 +252,10 @@ def generate_incision(rng: np.random.Generator, complete: bool, level: int,
         # shading of the walls: the wall facing the light is brighter; depth darkens the bottom
         ln = float(light @ nrm)
         # smooth (quadratic) darkening towards the bottom: a cut without the dark line has no sharp valley
-        shade = 1 - 0.22 * depth * (1 - uu ** 2) - 0.45 * depth * ln * np.sign(d) * (1 - uu) * (w0 / 8)
+        # a parted cut has a floor (about the inner 40 % of the gap): the walls above it are lit or shadowed
+        # by a directional light, the floor is not, so no step edge runs along the middle of the cut
+        wall_t = np.clip((uu - 0.4) / 0.6, 0, 1)
+        shade = 1 - 0.22 * depth * (1 - uu ** 2) - 0.45 * depth * ln * np.sign(d) * wall_t * (w0 / 8)
         col = col * np.clip(shade, 0.25, 1.3)[..., None]
         img = np.where(inside[..., None], col, img)
         # lip rim: slight shadow/redness at the lip, shadow cast by the lip nearer to the light

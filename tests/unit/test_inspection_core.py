@@ -68,6 +68,22 @@ def test_specular_clamp_equation_6_3():
     assert r.segments_with_line == 0 and not r.complete
 
 
+def test_bright_wound_on_dark_skin_needs_the_robust_clamp():
+    """Dark skin (92), a wider wound brighter than it (140) with the dark line (115) in its middle: the
+    thesis clamp at the segment mean flattens the wound and the line; the robust clamp keeps it."""
+    h, w = 200, 320
+    yy = np.mgrid[0:h, 0:w][0]
+    img = np.full((h, w), 92.0)
+    img[np.abs(yy - 100) <= 7] = 140.0
+    img -= 25 * np.exp(-((yy - 100) ** 2) / (2 * 1.0 ** 2)) * (np.abs(yy - 100) <= 7)
+    img = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    thesis = I.detect_incision_line(img, (40, 100), (280, 100), method="thesis")
+    better = I.detect_incision_line(img, (40, 100), (280, 100), method="weighted")
+    assert better.complete and better.segments_with_line == 6
+    assert all(abs(p[1] - 100) <= 1 for p in better.line_points_px)
+    assert not (thesis.complete and all(abs(p[1] - 100) <= 1 for p in thesis.line_points_px))
+
+
 def test_differencing_threshold_25_grey_levels():
     a = np.full((50, 50, 3), 100, np.uint8)
     b = a.copy()

@@ -13,7 +13,8 @@
     residual divided by the segment spacing must not exceed 0.04.
     ``method="weighted"`` is the improvement the thesis proposes in its discussion (6.3.4.3): the second
     derivative is weighted towards the middle of the segment and must sit in an intensity valley, so the
-    lip edges are less often taken for the line.
+    lip edges are less often taken for the line; and the specular clamp replaces only local outliers,
+    because on dark skin the wound is brighter than the skin and Eq. 6.3 would flatten it, line included.
 (c) :func:`directional_edges`: Canny edges of images lit by the top and by the bottom half of the ring
     light, fused (logical OR), which brings out lip edges that the fully lit image misses (6.3.2.1.3).
 
@@ -161,8 +162,18 @@ def _sample_patch(grey: np.ndarray, centre: np.ndarray, u: np.ndarray, nrm: np.n
                      borderMode=cv2.BORDER_REPLICATE)
 
 
-def segment_profile(patch: np.ndarray) -> np.ndarray:
-    """Eq. 6.3 specular clamp (pixels above the segment mean -> the mean), then the mean across the width."""
+def segment_profile(patch: np.ndarray, clamp: str = "mean") -> np.ndarray:
+    """Eq. 6.3 specular clamp (pixels above the segment mean -> the mean), then the mean across the width.
+
+    ``clamp="robust"`` (the weighted method) replaces only local outliers, pixels brighter than the median
+    of their 5x5 neighbourhood by more than 0.06, with that median (specular glints are small): on dark
+    skin the wound is brighter than the skin around it and the thesis's clamp at the segment mean would
+    flatten the whole wound, dark line included."""
+    if clamp == "robust":
+        from scipy.ndimage import median_filter
+
+        med = median_filter(patch, size=5, mode="nearest")
+        return np.where(patch > med + 0.06, med, patch).mean(axis=0)
     mean = float(patch.mean())
     return np.minimum(patch, mean).mean(axis=0)
 
@@ -204,7 +215,7 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     for k in range(N_SEGMENTS):
         c = p0 + u * spacing * (k + 1)
         patch = _sample_patch(grey, c, u, nrm, half_length_px, SEGMENT_WIDTH_PX)
-        prof = segment_profile(patch)
+        prof = segment_profile(patch, "robust" if method == "weighted" else "mean")
         d2 = second_derivative(prof)
         d2[:2] = d2[-2:] = -np.inf  # spline end effects
         if method == "weighted":
