@@ -183,7 +183,7 @@ def bench_inspection(args) -> int:
         "frames": n, "size_px": list(bh[0].image.shape[1::-1]), "target_ms": 50.0,
         "burrhole_ms": timed(lambda s: B.inspect_burrhole(s.image, model) if model else
                              B.hole_features(s.image, B.detect_circle(s.image)), bh),
-        "burrhole_alternative": "skimage full-accumulator Hough (hough_circle, smoothed) + same features",
+        "burrhole_alternative": "circle detection alone by skimage full-accumulator Hough (hough_circle, smoothed)",
         "burrhole_alternative_ms": timed(lambda s: B.detect_circle(s.image, method="accumulator"), bh[: max(2, n // 3)]),
         "incision_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, method="weighted",
                                                             before=s.before), inc),
