@@ -183,7 +183,7 @@ def cmd_bench_cameras(args) -> int:
 
 def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
-    from misen_app.cli.registration_cmds import _subparsers_of
+    from misen_app.cli._parsers import command_group, subparsers_of
 
     p = sub.add_parser("cameras", help="camera sources (devices, video files, image folders, simulated rig)")
     cs = p.add_subparsers(dest="cameras_command", metavar="NAME")
@@ -216,13 +216,7 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_triangulate)
 
-    choices = getattr(sub, "choices", {})
-    if "demo" in choices:
-        demo_parser = choices["demo"]
-    else:
-        demo_parser = sub.add_parser("demo", help="built-in demonstrations")
-        demo_parser.set_defaults(func=lambda args: (demo_parser.print_help(), 2)[1])
-    demo_sub = _subparsers_of(demo_parser, "demo_command")
+    demo_sub = subparsers_of(command_group(sub, "demo", "built-in demonstrations"), "demo_command")
     p = demo_sub.add_parser("rig", help="the simulated camera rig end to end against ground truth")
     p.add_argument("--cameras", type=int, default=5, help="number of cameras on the arc (default 5)")
     p.add_argument("--seed", type=int, default=0)

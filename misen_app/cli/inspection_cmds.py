@@ -7,13 +7,13 @@
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
 import numpy as np
 
 from misen_app.cli._output import emit
+from misen_app.cli._parsers import command_group, subparsers_of
 
 
 def parse_xy(text: str) -> tuple[float, float]:
@@ -202,25 +202,9 @@ def bench_inspection(args) -> int:
 
 
 # ------------------------------------------------------------------------------------------- register
-def _subparsers_of(parser: argparse.ArgumentParser, dest: str):
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return action
-    return parser.add_subparsers(dest=dest, metavar="NAME")
-
-
-def _parser(sub, name: str, help_: str):
-    choices = getattr(sub, "choices", {})
-    if name in choices:
-        return choices[name]
-    p = sub.add_parser(name, help=help_)
-    p.set_defaults(func=lambda args, _p=p: (_p.print_help(), 2)[1])
-    return p
-
-
 def register(sub, bench) -> None:
-    insp = _parser(sub, "inspect", "visual inspection of a surgical action (thesis ch. 6)")
-    isub = _subparsers_of(insp, "inspect_action")
+    insp = command_group(sub, "inspect", "visual inspection of a surgical action (thesis ch. 6)")
+    isub = subparsers_of(insp, "inspect_action")
 
     p = isub.add_parser("burrhole", help="is the burr hole through to the dura?")
     p.add_argument("image")
@@ -254,8 +238,8 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_retraction)
 
-    tr = _parser(sub, "train", "train models")
-    tsub = _subparsers_of(tr, "train_what")
+    tr = command_group(sub, "train", "train models")
+    tsub = subparsers_of(tr, "train_what")
     p = tsub.add_parser("burrhole", help="train the burr-hole classifier on a labelled image set")
     p.add_argument("dataset", help="folder with labels.csv")
     p.add_argument("--out", required=True, help="model JSON to write")
@@ -278,16 +262,16 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
 
-    demo = _parser(sub, "demo", "built-in demonstrations")
-    dsub = _subparsers_of(demo, "demo_command")
+    demo = command_group(sub, "demo", "built-in demonstrations")
+    dsub = subparsers_of(demo, "demo_command")
     p = dsub.add_parser("inspection", help="all three inspectors on freshly generated labelled images")
     p.add_argument("--seed", type=int, default=0, help="set seed (default 0; 101-103 were used for tuning)")
     p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo_inspection)
 
-    ph = _parser(sub, "phantom", "generate digital phantoms")
-    psub = _subparsers_of(ph, "phantom_command")
+    ph = command_group(sub, "phantom", "generate digital phantoms")
+    psub = subparsers_of(ph, "phantom_command")
     p = psub.add_parser("surgical", help="labelled synthetic images of a surgical action (folder + labels.csv)")
     p.add_argument("action", choices=("incision", "retraction", "burrhole"))
     p.add_argument("outdir")

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from misen_app.cli._parsers import command_group, subparsers_of
 
 
 def _parse_ids(text: str | None) -> list[str] | None:
@@ -214,13 +215,7 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_tre)
 
-    choices = getattr(sub, "choices", {})
-    if "demo" in choices:
-        demo_parser = choices["demo"]
-    else:
-        demo_parser = sub.add_parser("demo", help="built-in demonstrations")
-        demo_parser.set_defaults(func=lambda args: (demo_parser.print_help(), 2)[1])
-    demo_sub = _subparsers_of(demo_parser, "demo_command")
+    demo_sub = subparsers_of(command_group(sub, "demo", "built-in demonstrations"), "demo_command")
     p = demo_sub.add_parser("skull", help="the thesis phantom-skull registration experiment (Table 2)")
     p.add_argument("--fle", type=_fle_mm, default=5.0, help="FLE magnitude for the experiment (mm, default 5)")
     p.add_argument("--trials", type=int, default=1000, help="Monte Carlo trials (default 1000)")
@@ -229,12 +224,7 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_demo_skull)
 
-    if "report" in choices:
-        report_parser = choices["report"]
-    else:
-        report_parser = sub.add_parser("report", help="write reports")
-        report_parser.set_defaults(func=lambda args: (report_parser.print_help(), 2)[1])
-    report_sub = _subparsers_of(report_parser, "report_command")
+    report_sub = subparsers_of(command_group(sub, "report", "write reports"), "report_command")
     p = report_sub.add_parser("registration", help="HTML registration report from two point CSVs")
     p.add_argument("--moving", required=True)
     p.add_argument("--fixed", required=True)
@@ -251,11 +241,3 @@ def register(sub, bench) -> None:
     b.add_argument("--repeat", type=int, default=20)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=bench_tre_overlay)
-
-
-def _subparsers_of(parser: argparse.ArgumentParser, dest: str):
-    """The sub-parser set of ``parser`` (created once; other areas may add to ``demo``/``report`` too)."""
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return action
-    return parser.add_subparsers(dest=dest, metavar="NAME")
