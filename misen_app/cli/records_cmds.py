@@ -63,11 +63,14 @@ def cmd_audit_verify(args) -> int:
     res = audit.verify(args.log)
 
     def text():
+        note = (f"\n  line {res.interrupted['line']}: interrupted append -- {res.interrupted['detail']}"
+                if res.interrupted else "")
         if res.ok:
-            return f"{res.path}: {res.lines} line(s), chain intact" + ("" if res.head_checked else
-                                                                       " (no head file: the end is unchecked)")
+            return (f"{res.path}: {res.lines} line(s), chain intact" + ("" if res.head_checked else
+                                                                        " (no head file: the end is unchecked)")
+                    + note)
         return "\n".join([f"{res.path}: TAMPERED or damaged ({len(res.problems)} problem(s))"] +
-                         [f"  line {p['line']}: {p['problem']}" for p in res.problems])
+                         [f"  line {p['line']}: {p['problem']}" for p in res.problems]) + note
 
     emit(args, res.to_dict(), text)
     return 0 if res.ok else 1

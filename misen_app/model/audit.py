@@ -12,6 +12,15 @@ it, the next line's ``prev_sha256``), and a removed line breaks the next line's 
 ``seq`` count. Removing or rewriting the *last* lines is caught by the head file ``LOG.head`` (written
 atomically after each append: number of lines and hash of the last line); ``verify`` compares it.
 
+Write order (so that a crash is never read as tampering): the head is first rewritten with the append
+announced (``"pending": {"seq": N, "line": "<the exact line>"}``), then the line is appended and
+fsync'ed, then the head is rewritten without ``pending``. A crash at any point leaves either the old
+state, or the announced line wholly or partly (a prefix, no newline) at the end of the log with the head
+still announcing it: :func:`verify` reports that as an *interrupted append* (``interrupted`` in its
+result, ``ok`` stays true), distinct from tampering; any other difference from the head is still a
+problem. The next :func:`record` settles it (a torn prefix is cut off, a complete announced line is
+kept) before appending.
+
 Events recorded by the app (``fields`` never carry patient names or IDs: keys such as ``patient_name``,
 ``patient_id``, ``mrn`` are refused): ``plan_saved`` (plan file name, plan id, volume SHA-256, series UID, trajectory names),
 ``landmark_validated`` / ``landmark_corrected`` / ``landmark_unvalidated`` (name, position, volume
@@ -133,13 +142,22 @@ def record(event: str, path: str | os.PathLike | None = None, **fields: Any) -> 
                          "prev_sha256": prev, "fields": _jsonable(fields)}
                 entry["sha256"] = hashlib.sha256(_canonical(entry)).hexdigest()
                 line = _canonical(entry)
+                from misen_app.io.atomic import atomic_write_text
+
+                head = _head_path(target)
+                # 1. announce the append (a crash from here on reads as an interrupted append)
+                atomic_write_text(head, json.dumps(
+                    {"lines": seq - 1, "last_sha256": None if last is None else prev,
+                     "pending": {"seq": seq, "line": line.decode("ascii")}}) + "\n")
+                _crash_point("announced")
+                # 2. the line itself
                 fh.seek(0, os.SEEK_END)
                 fh.write(line + b"\n")
                 fh.flush()
                 os.fsync(fh.fileno())
-                from misen_app.io.atomic import atomic_write_text
-
-                atomic_write_text(_head_path(target), json.dumps(
+                _crash_point("appended")
+                # 3. the head without the announcement
+                atomic_write_text(head, json.dumps(
                     {"lines": seq, "last_sha256": hashlib.sha256(line).hexdigest()}) + "\n")
             finally:
                 _funlock(fh)
@@ -147,6 +165,15 @@ def record(event: str, path: str | os.PathLike | None = None, **fields: Any) -> 
     except (OSError, ValueError, TypeError) as exc:
         log.warning("audit log not written (%s): %s", target.name, exc)
         return None
+
+
+def _crash_point(name: str) -> None:
+    """Tests simulate a crash between the steps of an append (``MISEN_AUDIT_CRASH_AT=announced|appended``
+    kills the process there with SIGKILL). Does nothing otherwise."""
+    if os.environ.get("MISEN_AUDIT_CRASH_AT") == name:
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _drop_torn_tail(fh, target: Path) -> None:
@@ -199,6 +226,8 @@ class VerifyResult:
     ok: bool = True
     problems: list[dict] = field(default_factory=list)
     head_checked: bool = False
+    #: an append interrupted by a crash (not tampering): {"line", "state", "detail"}, or None
+    interrupted: dict | None = None
 
     def add(self, line: int, problem: str) -> None:
         self.ok = False
@@ -206,7 +235,7 @@ class VerifyResult:
 
     def to_dict(self) -> dict:
         return {"path": self.path, "lines": self.lines, "ok": self.ok, "problems": self.problems,
-                "head_checked": self.head_checked}
+                "head_checked": self.head_checked, "interrupted": self.interrupted}
 
 
 def verify(path: str | os.PathLike | None = None) -> VerifyResult:
@@ -218,11 +247,31 @@ def verify(path: str | os.PathLike | None = None) -> VerifyResult:
     except OSError as exc:
         res.add(0, f"cannot read the log: {exc.strerror or exc}")
         return res
+    head = _head_path(target)
+    head_data, head_error = None, None
+    if head.is_file():
+        try:
+            head_data = json.loads(head.read_text(encoding="utf-8"))
+            if not isinstance(head_data, dict):
+                raise ValueError
+        except (OSError, ValueError):
+            head_data, head_error = None, True
+    pending = head_data.get("pending") if isinstance(head_data, dict) else None
+    pending_line = (pending.get("line").encode("ascii", "replace")
+                    if isinstance(pending, dict) and isinstance(pending.get("line"), str) else None)
     lines = raw.split(b"\n")
     if lines and lines[-1] == b"":
         lines.pop()
     elif raw:
-        res.add(len(lines), "the last line is incomplete (no newline): truncated or edited")
+        torn = lines.pop()
+        if pending_line is not None and pending_line.startswith(torn) and torn != pending_line:
+            res.interrupted = {"line": len(lines) + 1, "state": "torn",
+                               "detail": f"an append was interrupted: {len(torn)} of {len(pending_line) + 1} "
+                                         "bytes of the announced line were written (a crash, not tampering; "
+                                         "the next write removes them)"}
+        else:
+            lines.append(torn)
+            res.add(len(lines), "the last line is incomplete (no newline): truncated or edited")
     prev = GENESIS
     expected_seq = 1
     for n, line in enumerate(lines, start=1):
@@ -256,17 +305,30 @@ def verify(path: str | os.PathLike | None = None) -> VerifyResult:
             res.add(n, f"sequence number {entry.get('seq')!r}, expected {expected_seq}: lines removed or reordered")
         expected_seq = (entry.get("seq") if isinstance(entry.get("seq"), int) else expected_seq) + 1
         prev = hashlib.sha256(line).hexdigest()
-    head = _head_path(target)
-    if head.is_file():
+    if head_error:
         res.head_checked = True
+        res.add(0, f"the head file {head.name} is unreadable")
+    elif head_data is not None:
+        res.head_checked = True
+        h = head_data
         try:
-            h = json.loads(head.read_text(encoding="utf-8"))
+            if (pending_line is not None and res.interrupted is None and lines
+                    and int(h.get("lines", -1)) == len(lines) - 1 and lines[-1] == pending_line):
+                res.interrupted = {"line": len(lines), "state": "written",
+                                   "detail": "an append was interrupted after its line was written and before "
+                                             "the head file was updated (a crash, not tampering; the line is "
+                                             "intact and chained)"}
+                h = {"lines": len(lines), "last_sha256": hashlib.sha256(lines[-1]).hexdigest()}
+            elif pending_line is not None and res.interrupted is None and int(h.get("lines", -1)) == len(lines):
+                res.interrupted = {"line": len(lines) + 1, "state": "announced",
+                                   "detail": "an append was interrupted before its line was written (a crash, "
+                                             "not tampering; nothing is missing)"}
             if int(h.get("lines", -1)) != len(lines):
                 res.add(len(lines), f"the log has {len(lines)} lines but {h.get('lines')} were written: "
                                     "lines at the end were removed or added")
             elif lines and h.get("last_sha256") != hashlib.sha256(lines[-1]).hexdigest():
                 res.add(len(lines), "the last line differs from the one written: it was edited")
-        except (OSError, ValueError, TypeError, AttributeError):
+        except (ValueError, TypeError, AttributeError):
             res.add(0, f"the head file {head.name} is unreadable")
     return res
 

@@ -120,3 +120,54 @@ def test_plan_save_and_case_edits_are_logged(tmp_path, monkeypatch):
     assert all(e["fields"]["volume_sha256"] == sha for e in events)
     assert events[0]["fields"]["file"] == "p.json" and events[2]["fields"]["position_lps"] == [1.5, 2.0, 3.0]
     assert audit.verify(log).ok
+
+
+def _append_killed(path, at):
+    """Run one ``record`` in a child process that is SIGKILLed at step ``at`` of the append."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MISEN_AUDIT_CRASH_AT=at)
+    code = ("import sys; from misen_app.model import audit; "
+            "audit.record('plan_saved', path=sys.argv[1], file='p.json')")
+    proc = subprocess.run([sys.executable, "-c", code, str(path)], env=env, timeout=60)
+    assert proc.returncode == -9  # killed where asked
+
+
+@pytest.mark.parametrize("at,state,lines", [("appended", "written", 4), ("announced", "announced", 3)])
+def test_crash_during_append_reads_as_interrupted_not_tampering(tmp_path, at, state, lines):
+    path = _log(tmp_path, 3)
+    _append_killed(path, at)
+    res = audit.verify(path)
+    assert res.ok, res.problems  # before: "the log has 4 lines but 3 were written ... added"
+    assert res.interrupted is not None and res.interrupted["state"] == state and res.lines == lines
+    # the next append settles it: a clean chain, no interruption reported
+    assert audit.record("plan_saved", path=path, file="q.json") is not None
+    res = audit.verify(path)
+    assert res.ok and res.interrupted is None and res.lines == lines + 1, res.problems
+    assert [json.loads(x)["seq"] for x in path.read_text().splitlines()] == list(range(1, lines + 2))
+
+
+def test_torn_announced_line_is_interrupted_and_tampering_still_caught(tmp_path):
+    path = _log(tmp_path, 3)
+    _append_killed(path, "announced")
+    pending = json.loads((tmp_path / "audit.jsonl.head").read_text())["pending"]["line"]
+    good = path.read_bytes()
+    with open(path, "ab") as fh:  # a crash in the middle of writing the announced line
+        fh.write(pending[:40].encode())
+    res = audit.verify(path)
+    assert res.ok and res.interrupted["state"] == "torn", res.problems
+    # bytes that are not the announced line: tampering, not a crash
+    path.write_bytes(good + b'{"seq":4,"forged":')
+    assert not audit.verify(path).ok
+    # a whole extra line that is not the announced one
+    forged = pending.replace("p.json", "x.json")
+    path.write_bytes(good + forged.encode() + b"\n")
+    res = audit.verify(path)
+    assert not res.ok and res.interrupted is None
+    # the announced line written, then the one before it edited
+    lines = good.decode().splitlines()
+    lines[2] = lines[2].replace("lm2", "lmQ")
+    path.write_text("\n".join(lines + [pending]) + "\n")
+    assert not audit.verify(path).ok
