@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    from misen_app.logs import setup as _setup_logs
+
+    _setup_logs(file=False)  # no user paths or patient data in log lines (issue 14)
     if not getattr(args, "func", None):
         # No command: the GUI on the built-in demo case.
         from misen_app.cli.gui_cmds import run_gui

@@ -44,6 +44,9 @@ def run_gui(args: argparse.Namespace) -> int:
     from misen_app.gui.app import ensure_app
     from misen_app.gui.main_window import MainWindow
 
+    from misen_app.logs import setup as setup_logs
+
+    setup_logs(file=True)  # <data folder>/logs/misen.log, scrubbed of paths and patient data
     app = ensure_app()
     window = MainWindow(load_panels=not getattr(args, "no_panels", False))
     window.resize(getattr(args, "width", 1600) or 1600, getattr(args, "height", 1000) or 1000)

@@ -1,4 +1,5 @@
-"""Error routing for the GUI: uncaught exceptions (GUI and worker threads) go to one notifier, and VTK's
+"""Error routing for the GUI: uncaught exceptions (GUI and worker threads) go to one notifier and to a
+crash report in the data folder (scrubbed of paths and patient data: :mod:`misen_app.logs`), and VTK's
 output window goes to logging instead of stderr or a pop-up (as napari and pyvista do)."""
 
 from __future__ import annotations
@@ -49,7 +50,11 @@ def install_excepthooks(notify: Callable[[str, str], None]) -> None:
             previous(exc_type, exc, tb)
             return
         log.error("uncaught exception:\n%s", "".join(traceback.format_exception(exc_type, exc, tb)))
-        bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}", "error")
+        from misen_app.logs import write_crash_report
+
+        report = write_crash_report(exc_type, exc, tb)  # scrubbed of paths and patient data
+        bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}"
+                            + (f" (report: {report.name} in the data folder)" if report else ""), "error")
         if previous is not sys.__excepthook__:
             previous(exc_type, exc, tb)
 
@@ -59,8 +64,13 @@ def install_excepthooks(notify: Callable[[str, str], None]) -> None:
             return
         log.error("uncaught exception in thread %s:\n%s", getattr(args.thread, "name", "?"),
                   "".join(traceback.format_exception(args.exc_type, args.exc_value, args.exc_traceback)))
+        from misen_app.logs import write_crash_report
+
+        report = write_crash_report(args.exc_type, args.exc_value, args.exc_traceback,
+                                    thread=getattr(args.thread, "name", None))
         bridge.message.emit(f"Unexpected error in a background thread: {args.exc_type.__name__}: "
-                            f"{args.exc_value}", "error")
+                            f"{args.exc_value}" + (f" (report: {report.name} in the data folder)" if report else ""),
+                            "error")
         if previous is not threading.__excepthook__:
             previous(args)
 

@@ -26,6 +26,7 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.gui.errors import install_excepthooks, route_vtk_output_to_logging
+from misen_app.logs import register_sensitive
 from misen_app.gui.jobs import Job, start_job
 from misen_app.gui.mpr_view import MprView
 from misen_app.gui.study_browser import StudyBrowser, connect_open_buttons
@@ -184,6 +185,7 @@ class MainWindow(QtWidgets.QMainWindow):
         the scan found. Errors name the path."""
         path = str(path)
         name = Path(path).name or path
+        register_sensitive(path)  # named on screen, redacted in the log and crash reports
 
         def done(result):
             vol, scan = result
@@ -204,6 +206,8 @@ class MainWindow(QtWidgets.QMainWindow):
         """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case; its
         warnings go to the persistent strip above the views (not the status bar); the window preset
         follows the content (bone for a dry skull)."""
+        md = getattr(volume, "metadata", None) or {}
+        register_sensitive(md.get("patient_name"), md.get("patient_id"), (extras or {}).get("source_path"))
         self.case.set_volume(volume, extras)
         preset = default_window_for(volume)
         if preset is not None:

@@ -37,7 +37,8 @@ def test_exception_in_qt_slot_reaches_pytest_qt_and_the_user(qtbot):
     assert len(exceptions) == 1
     exc_type, exc, _ = exceptions[0]
     assert exc_type is RuntimeError and str(exc) == "boom in a slot"
-    assert ("error", "Unexpected error: RuntimeError: boom in a slot") in w.notifications
+    assert any(lvl == "error" and m.startswith("Unexpected error: RuntimeError: boom in a slot")
+               for lvl, m in w.notifications)
 
     # worker threads: the previous threading hook (here a recorder) is called too
     seen = []
@@ -55,3 +56,52 @@ def test_exception_in_qt_slot_reaches_pytest_qt_and_the_user(qtbot):
         threading.excepthook = previous
     assert len(seen) == 1 and isinstance(seen[0], ValueError)
     w.close()
+
+
+def test_crash_report_and_log_file_do_not_name_the_patient_folder(qtbot, tmp_path, monkeypatch):
+    """A folder named after a patient: the message on screen names it, the crash report and the log file
+    (what is persisted) carry only a hash of the path."""
+    import logging
+
+    from misen_app import logs
+    from misen_app.gui.main_window import MainWindow
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    folder = tmp_path / "SMITH_JANE_1950" / "CT head"
+    folder.mkdir(parents=True)
+    root = logging.getLogger()
+    before = list(root.handlers)
+    logfile = logs.setup(file=True)
+    emitter = _Emitter()
+
+    def broken_slot():
+        raise OSError(f"cannot read {folder / 'IM0001.dcm'}")
+
+    emitter.fired.connect(broken_slot)
+    try:
+        with qtbot.captureExceptions() as exceptions:  # the window's hook sits on pytest-qt's capture
+            w = MainWindow(load_panels=False)
+            w._quiet = True
+            qtbot.addWidget(w)
+            job = w.load_path(folder)  # an empty folder: "Could not load <path>: ..."
+            qtbot.waitUntil(lambda: not job.running, timeout=30000)
+            qtbot.waitUntil(lambda: any(lvl == "error" for lvl, _ in w.notifications), timeout=5000)
+            shown = [m for lvl, m in w.notifications if lvl == "error"]
+            assert any("SMITH_JANE_1950" in m for m in shown), shown  # the user sees which folder failed
+            emitter.fired.emit()
+            qtbot.waitUntil(lambda: any("IM0001" in m for _, m in w.notifications), timeout=5000)
+        assert len(exceptions) == 1
+        w.close()
+    finally:
+        for h in root.handlers:
+            if h not in before:
+                h.close()
+                root.removeHandler(h)
+    reports = list((tmp_path / "data" / "crash").glob("crash-*.txt"))
+    assert len(reports) == 1
+    report = reports[0].read_text()
+    assert "OSError" in report and "broken_slot" in report and "<path#" in report  # still useful
+    text = logfile.read_text()
+    assert "Could not load" in text and "uncaught exception" in text
+    for persisted in (report, text):
+        assert "SMITH" not in persisted.upper() and "JANE" not in persisted.upper()

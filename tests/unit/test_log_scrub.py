@@ -1,0 +1,69 @@
+"""Log lines and crash reports carry no user paths or patient names (misen_app.logs)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import pytest
+
+from misen_app import logs
+
+
+@pytest.fixture(autouse=True)
+def _fresh():
+    logs.clear_sensitive()
+    yield
+    logs.clear_sensitive()
+
+
+def test_absolute_paths_become_stable_hashes_code_paths_stay():
+    a = logs.scrub("Could not load /data/patients/DOE_JOHN/ct/IM1.dcm: no pixel data.")
+    b = logs.scrub("reading /data/patients/DOE_JOHN/ct/IM1.dcm")
+    assert "DOE" not in a and a.startswith("Could not load <path#") and a.endswith(".dcm>: no pixel data.")
+    assert a.split("<path#")[1][:8] == b.split("<path#")[1][:8]  # same file, same tag
+    assert "DOE" not in logs.scrub(r"C:\Users\dr\DOE_JOHN\plan.json saved")
+    assert "DOE" not in logs.scrub("~/DOE_JOHN/ct failed")
+    code = logs.__file__
+    assert code in logs.scrub(f'File "{code}", line 3')  # tracebacks keep the app's own files
+    assert logs.scrub("ratio 1/2 and/or 3 mm/s") == "ratio 1/2 and/or 3 mm/s"
+
+
+def test_registered_names_and_paths_are_redacted_anywhere():
+    logs.register_sensitive("DOE^JOHN", "MRN12345", "scans/Jane Smith CT")
+    out = logs.scrub("Loading Jane Smith CT for john doe (mrn12345), DOE^JOHN, file scans/Jane Smith CT/x")
+    for leak in ("Jane", "Smith", "JOHN", "john", "12345"):
+        assert leak not in out, out
+    assert "<redacted#" in out
+    logs.register_sensitive("CT", None, "")  # too short to redact
+    assert "CT" in logs.scrub("CT loaded")
+
+
+def test_filter_scrubs_message_args_and_traceback(tmp_path):
+    rec_log = logging.getLogger("misen-test-scrub")
+    handler = logging.FileHandler(tmp_path / "l.log")
+    handler.addFilter(logs.ScrubFilter())
+    rec_log.addHandler(handler)
+    rec_log.propagate = False
+    try:
+        try:
+            raise FileNotFoundError("/srv/ROE_RICHARD/ct missing")
+        except FileNotFoundError:
+            rec_log.exception("load of %s failed", "/srv/ROE_RICHARD/ct")
+    finally:
+        handler.close()
+        rec_log.removeHandler(handler)
+    text = (tmp_path / "l.log").read_text()
+    assert "load of <path#" in text and "FileNotFoundError" in text and "ROE" not in text
+
+
+def test_crash_report_is_scrubbed(tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    logs.register_sensitive("ROE^RICHARD")
+    try:
+        raise ValueError("series of ROE^RICHARD at /srv/ROE_RICHARD/ct is bad")
+    except ValueError:
+        path = logs.write_crash_report(*sys.exc_info())
+    assert path is not None and path.parent == tmp_path / "crash"
+    text = path.read_text()
+    assert "ValueError" in text and "test_crash_report_is_scrubbed" in text and "ROE" not in text.upper()
