@@ -183,9 +183,14 @@ class StudyBrowser(QtWidgets.QWidget):
         except Exception:  # noqa: BLE001 - the receiving list is informative only
             receiving = []
         for r in receiving:  # arriving over the network: shown, not openable until filed complete
-            item = QtWidgets.QListWidgetItem(f"receiving… {r.get('n_instances', 0)} image(s) so far"
-                                             f"{' from ' + r['calling_aet'] if r.get('calling_aet') else ''}\n"
-                                             "opens when the series is complete")
+            sender = f"{' from ' + r['calling_aet'] if r.get('calling_aet') else ''}"
+            if (r.get("status") or "receiving") == "interrupted":  # its listener died; nothing openable
+                item = QtWidgets.QListWidgetItem(f"⚠ interrupted: {r.get('n_instances', 0)} image(s){sender}\n"
+                                                 + str(r.get("reason") or "ask the sender to send it again"))
+                item.setToolTip(str(r.get("reason") or ""))
+            else:
+                item = QtWidgets.QListWidgetItem(f"receiving… {r.get('n_instances', 0)} image(s) so far{sender}\n"
+                                                 "opens when the series is complete")
             item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
             item.setData(ROLE_SERIES, str(r.get("series_instance_uid", "")))
             item.setData(ROLE_AVAILABLE, False)

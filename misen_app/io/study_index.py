@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import logging
+import os
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,13 @@ CREATE TABLE IF NOT EXISTS receiving (
     last_at TEXT
 );
 """
+#: Columns added after the first release of the table (ALTER TABLE on first use).
+_RECEIVING_EXTRA = (("pid", "INTEGER"), ("host", "TEXT"), ("status", "TEXT DEFAULT 'receiving'"),
+                    ("reason", "TEXT"))
+#: A row of another host's listener is stale when nothing arrived for this long (we cannot see its process).
+STALE_OTHER_HOST_S = 3600.0
+INTERRUPTED_WARNING = ("reception was interrupted (the listener stopped after {n} image(s)): the series may be "
+                       "incomplete -- ask the sender to send it again")
 
 _COLUMNS = ("stack_id", "series_instance_uid", "study_instance_uid", "patient_name", "patient_id", "study_date",
             "study_description", "modality", "description", "series_number", "n_slices", "rows", "columns",
@@ -154,26 +162,103 @@ class StudyIndex:
         return [r[0] for r in rows]
 
     # --- series arriving over the network (misen_app.io.dicom_net.scp) -----------------------
-    def mark_receiving(self, series_uid: str, study_uid: str, n_instances: int, folder, calling_aet: str = "") -> None:
-        """Record that ``series_uid`` is arriving (not openable yet: it is not in ``series`` until complete)."""
+    def _receiving_table(self, con) -> None:
+        con.executescript(_RECEIVING_SCHEMA)
+        have = {r[1] for r in con.execute("PRAGMA table_info(receiving)").fetchall()}
+        for name, decl in _RECEIVING_EXTRA:
+            if name not in have:
+                con.execute(f"ALTER TABLE receiving ADD COLUMN {name} {decl}")
+
+    def mark_receiving(self, series_uid: str, study_uid: str, n_instances: int, folder, calling_aet: str = "",
+                       pid: int | None = None) -> None:
+        """Record that ``series_uid`` is arriving (not openable yet: it is not in ``series`` until complete),
+        by the listener process ``pid`` (default: this one) on this host."""
+        import socket
+
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         with self._connect() as con:
-            con.executescript(_RECEIVING_SCHEMA)
-            con.execute("INSERT INTO receiving VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT(series_instance_uid) DO "
-                        "UPDATE SET n_instances = excluded.n_instances, last_at = excluded.last_at",
-                        (series_uid, study_uid, int(n_instances), str(folder), calling_aet, now, now))
+            self._receiving_table(con)
+            con.execute("INSERT INTO receiving (series_instance_uid, study_instance_uid, n_instances, folder, "
+                        "calling_aet, first_at, last_at, pid, host, status, reason) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'receiving', NULL) ON CONFLICT(series_instance_uid) DO "
+                        "UPDATE SET n_instances = excluded.n_instances, last_at = excluded.last_at, "
+                        "pid = excluded.pid, host = excluded.host, status = 'receiving', reason = NULL",
+                        (series_uid, study_uid, int(n_instances), str(folder), calling_aet, now, now,
+                         int(pid if pid is not None else os.getpid()), socket.gethostname()))
+
+    def stale_receiving(self, live: set[str] | frozenset = frozenset()) -> list[dict[str, Any]]:
+        """"receiving" rows whose listener is gone: its process (on this host) no longer runs, or is this
+        process but the series is not in ``live`` (the series our running listeners are receiving), or an
+        old row without a process, or another host's row quiet for :data:`STALE_OTHER_HOST_S`."""
+        import socket
+
+        from misen_app.io.atomic import _pid_alive
+
+        host = socket.gethostname()
+        now = _dt.datetime.now(_dt.timezone.utc)
+        out = []
+        for r in self.list_receiving():
+            if (r.get("status") or "receiving") != "receiving":
+                continue
+            pid, rhost = r.get("pid"), r.get("host")
+            if pid is None:
+                stale = True
+            elif rhost and rhost != host:
+                try:
+                    age = (now - _dt.datetime.fromisoformat(str(r.get("last_at")))).total_seconds()
+                except (TypeError, ValueError):
+                    age = float("inf")
+                stale = age > STALE_OTHER_HOST_S
+            elif int(pid) == os.getpid():
+                stale = r["series_instance_uid"] not in live
+            else:
+                stale = not _pid_alive(int(pid))
+            if stale:
+                out.append(r)
+        return out
+
+    def settle_receiving(self, row: dict[str, Any], scan_result=None, thumbnails: bool = True) -> dict[str, Any]:
+        """Settle a stale "receiving" row (:meth:`stale_receiving`): the stacks of ``scan_result`` that
+        belong to its series are filed with a warning that reception was interrupted and the row is
+        dropped; with nothing loadable the row stays, with status ``interrupted`` and the reason (the
+        browser shows it; a new transfer of the series resets it). Returns ``{"series_instance_uid",
+        "status": "filed" | "interrupted", "stack_ids", "reason"}``."""
+        import dataclasses
+
+        uid = str(row["series_instance_uid"])
+        n = int(row.get("n_instances") or 0)
+        warning = INTERRUPTED_WARNING.format(n=n)
+        infos = [] if scan_result is None else [
+            dataclasses.replace(i, warnings=list(i.warnings) + [warning])
+            for i in scan_result.series if i.series_instance_uid == uid and not i.errors]
+        if infos:
+            ids = self.add_scan(dataclasses.replace(scan_result, series=infos), thumbnails=thumbnails)
+            with self._connect() as con:
+                self._receiving_table(con)
+                con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (uid,))
+            return {"series_instance_uid": uid, "status": "filed", "stack_ids": ids, "reason": warning}
+        errors = [] if scan_result is None else [e for i in scan_result.series for e in i.errors]
+        reason = (f"reception was interrupted after {n} image(s) and nothing of it can be opened"
+                  + (f" ({errors[0]})" if errors else "") + ": ask the sender to send it again")
+        with self._connect() as con:
+            self._receiving_table(con)
+            con.execute("UPDATE receiving SET status = 'interrupted', reason = ? WHERE series_instance_uid = ?",
+                        (reason, uid))
+        return {"series_instance_uid": uid, "status": "interrupted", "stack_ids": [], "reason": reason}
 
     def finish_receiving(self, series_uid: str, scan_result=None, thumbnails: bool = True) -> list[str]:
         """File a received series: add ``scan_result``'s stacks and drop the ``receiving`` row (one step
         for the browser: the series appears complete or not at all). Returns the stack ids added."""
         added = self.add_scan(scan_result, thumbnails=thumbnails) if scan_result is not None else []
         with self._connect() as con:
-            con.executescript(_RECEIVING_SCHEMA)
+            self._receiving_table(con)
             con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
         return added
 
     def list_receiving(self) -> list[dict[str, Any]]:
-        """Series still arriving (``series_instance_uid``, ``n_instances``, ``folder``, ``last_at``, ...)."""
+        """Series still arriving (``series_instance_uid``, ``n_instances``, ``folder``, ``last_at``, ``status``
+        -- ``receiving``, or ``interrupted`` with a ``reason`` when its listener died and nothing could be
+        filed -- ...)."""
         with self._connect() as con:
             if not con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='receiving'").fetchone():
                 return []

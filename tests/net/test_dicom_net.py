@@ -203,3 +203,64 @@ def test_settings_round_trip_and_caller_parsing(tmp_path, monkeypatch):
     assert st.load_settings().aet == "MISEN"  # a broken file falls back to the defaults
     with pytest.raises(st.NetworkSettingsError, match="port"):
         st.RemoteNode("x", "A", "h", 70000)
+
+
+def _send_with_pynetdicom(port: int, files) -> None:
+    import pydicom
+    from pynetdicom import AE
+    from pynetdicom.sop_class import CTImageStorage
+
+    ae = AE(ae_title="SCANNER")
+    ae.add_requested_context(CTImageStorage, ["1.2.840.10008.1.2.1", "1.2.840.10008.1.2"])
+    assoc = ae.associate("127.0.0.1", port, ae_title=OUR_AET)
+    assert assoc.is_established
+    try:
+        for f in files:
+            status = assoc.send_c_store(pydicom.dcmread(f))
+            assert status and status.Status == 0
+    finally:
+        assoc.release()
+
+
+def test_listener_killed_mid_series_is_settled_on_next_start(tmp_path, ct_series):
+    """SIGKILL of `misen dicom listen` with 3 of 5 slices received (long before its quiet period): the
+    series stays "receiving"; the next listener files what arrived, with an 'interrupted' warning, and a
+    row of which nothing survived is marked interrupted with its reason (before: "receiving" forever)."""
+    from misen_app.io.dicom_net.scp import StorageSCP
+
+    data = tmp_path / "data"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "misen_app", "dicom", "listen", "--port", str(port), "--aet",
+                             OUR_AET, "--bind", "127.0.0.1", "--quiet-seconds", "600", "--storage",
+                             str(tmp_path / "rx")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env(data))
+    try:
+        assert proc.stdout.readline().strip() == f"listening on {port} as {OUR_AET}"
+        _send_with_pynetdicom(port, ct_series["files"][:3])
+    finally:
+        proc.kill()  # SIGKILL: no flush, no filing
+        proc.wait(timeout=15)
+        proc.stdout.close()
+        proc.stderr.close()
+    index = StudyIndex(data / "studies.sqlite")
+    rows = index.list_receiving()
+    assert [r["series_instance_uid"] for r in rows] == [ct_series["series_uid"]] and index.list_series() == []
+    # a second stale row whose folder is gone (nothing to file)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    index.mark_receiving("1.2.3.999", "1.2.3", 7, tmp_path / "gone", "SCANNER", pid=dead.pid)
+    assert len(index.stale_receiving()) == 2
+
+    with StorageSCP(port=0, bind="127.0.0.1", storage_dir=tmp_path / "rx", index=index, quiet_seconds=600,
+                    thumbnails=False) as scp:
+        assert scp.settling_done.wait(30)
+        by_uid = {r["series_instance_uid"]: r for r in scp.settled}
+    assert by_uid[ct_series["series_uid"]]["status"] == "filed"
+    assert by_uid["1.2.3.999"]["status"] == "interrupted"
+    series = index.list_series()
+    assert len(series) == 1 and series[0]["n_slices"] == 3
+    assert any("interrupted" in w and "incomplete" in w for w in series[0]["warnings"])
+    left = index.list_receiving()
+    assert [(r["series_instance_uid"], r["status"]) for r in left] == [("1.2.3.999", "interrupted")]
+    assert "7 image(s)" in left[0]["reason"] and "send it again" in left[0]["reason"]
+    assert index.stale_receiving() == []  # settled once, not again at every start

@@ -8,6 +8,12 @@ the folder is scanned (:func:`misen_app.io.loader.scan_path`) and filed into the
 (:meth:`~misen_app.io.study_index.StudyIndex.finish_receiving`). :meth:`StorageSCP.flush` files every
 pending series at once (a C-MOVE that has completed needs no quiet period).
 
+A listener killed in the middle of a series (SIGKILL, power cut) leaves its "receiving" row behind.
+When a listener starts, its filing thread first settles such stale rows (rows of a process that no longer
+runs: :meth:`~misen_app.io.study_index.StudyIndex.stale_receiving`): what arrived is filed, with a warning
+that reception was interrupted and the series may be incomplete; a series of which nothing can be opened
+is marked ``interrupted`` with the reason. :attr:`StorageSCP.settled` lists what was done.
+
 Callers: with an allowed list (``AET@HOST``, host ``*`` for any), an association whose calling AE title
 and source address match no entry is rejected (A-ASSOCIATE-RJ, rejected-permanent, "calling AE title not
 recognised") in an ``EVT_REQUESTED`` handler, before anything is negotiated. An empty list accepts
@@ -23,11 +29,15 @@ import os
 import threading
 import time
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 log = logging.getLogger(__name__)
+
+#: The running listeners of this process (their pending series are not stale).
+_running: "weakref.WeakSet[StorageSCP]" = weakref.WeakSet()
 
 #: Status codes (PS3.4 Annex B)
 STATUS_SUCCESS = 0x0000
@@ -85,6 +95,9 @@ class StorageSCP:
         self.received = 0
         self.refused: list[tuple[str, str]] = []
         self.filed: dict[str, list[str]] = {}
+        #: stale "receiving" rows settled at start: [{"series_instance_uid", "status", "stack_ids", "reason"}]
+        self.settled: list[dict] = []
+        self.settling_done = threading.Event()
 
     @property
     def index(self):
@@ -114,6 +127,7 @@ class StorageSCP:
         self._server = ae.start_server((self.bind, self.port), block=False, evt_handlers=handlers)
         self._ae = ae
         self.port = int(self._server.server_address[1])
+        _running.add(self)
         self._thread = threading.Thread(target=self._filing_loop, name="misen-scp-filing", daemon=True)
         self._thread.start()
         log.info("storage SCP %s listening on port %d", self.aet, self.port)
@@ -128,6 +142,7 @@ class StorageSCP:
         if self._thread is not None:
             self._thread.join(timeout=10)
         self.flush()
+        _running.discard(self)
 
     def __enter__(self) -> "StorageSCP":
         return self.start()
@@ -199,7 +214,58 @@ class StorageSCP:
         with self._lock:
             return list(self._pending)
 
+    def settle_stale(self) -> list[dict]:
+        """Settle the "receiving" rows left by a listener that died (see the module docstring)."""
+        from misen_app.io.loader import scan_path
+
+        live: set[str] = set()
+        for scp in list(_running):
+            live.update(scp.pending())
+        out = []
+        try:
+            stale = self.index.stale_receiving(live)
+        except Exception as exc:  # noqa: BLE001 - never stop the listener for this
+            log.warning("could not read the receiving series: %s", type(exc).__name__)
+            return out
+        for row in stale:
+            uid = str(row["series_instance_uid"])
+            with self._file_lock:
+                if uid in self.pending():
+                    continue  # it is arriving again right now
+                try:
+                    folder = Path(str(row.get("folder") or ""))
+                    scan = scan_path(folder) if row.get("folder") and folder.is_dir() else None
+                except Exception as exc:  # noqa: BLE001 - nothing loadable: marked interrupted
+                    log.info("stale receiving series not scannable: %s", type(exc).__name__)
+                    scan = None
+                try:
+                    res = self.index.settle_receiving(row, scan, thumbnails=self.thumbnails)
+                except Exception as exc:  # noqa: BLE001
+                    log.warning("settling an interrupted series failed: %s", type(exc).__name__)
+                    continue
+            out.append(res)
+            log.warning("a series left 'receiving' by a stopped listener (%d image(s) from %s) was settled: %s",
+                        int(row.get("n_instances") or 0), row.get("calling_aet") or "?", res["status"])
+            try:
+                from misen_app.model import audit
+
+                audit.record("dicom_received", series_uid=uid, instances=int(row.get("n_instances") or 0),
+                             calling_aet=row.get("calling_aet"), stacks=res["stack_ids"], interrupted=True)
+            except ValueError:
+                pass
+            if res["status"] == "filed" and self.on_filed is not None:
+                try:
+                    self.on_filed(uid, res["stack_ids"])
+                except Exception:  # noqa: BLE001
+                    log.exception("on_filed callback failed")
+        self.settled.extend(out)
+        return out
+
     def _filing_loop(self) -> None:
+        try:
+            self.settle_stale()
+        finally:
+            self.settling_done.set()
         while not self._stop.wait(0.2):
             now = time.monotonic()
             with self._lock:
