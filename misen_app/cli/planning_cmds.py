@@ -7,8 +7,8 @@ landmark finder (``misen_app.core.landmarks.localize_landmarks``), else a phanto
 beside the volume (said so in the output).
 
 Presets plan from validated landmarks only (:func:`misen_app.core.planning.presets.check_planning_landmarks`):
-the finder's landmarks are automatic (status "auto", some flagged low confidence), so ``plan kocher`` on
-them refuses (exit 3, ``{"refused": true, "error", "warnings", "unvalidated"}``) unless
+the finder's landmarks are automatic (status "auto", some flagged low confidence), so ``plan kocher`` (and
+``plan haematoma --landmarks``) on them refuses (exit 3, ``{"refused": true, "error", "warnings", "unvalidated"}``) unless
 ``--allow-unvalidated``, which plans with a warning naming them (in ``warnings`` and in the plan file).
 A landmarks file may carry statuses (``misen landmarks --json``, a plan's ``landmarks``); positions without
 a status count as supplied (checked) by the user, which the output says. Ground truth of a phantom counts
@@ -348,22 +348,40 @@ def _plan_haematoma(args) -> int:
     from misen_app.core.planning.plan_file import Plan, save_plan
     from misen_app.core.planning.presets import propose_haematoma
 
+    from misen_app.core.planning.presets import PresetError, check_planning_landmarks
+
     volume = load_volume_for_cli(args.path)
     critical = _critical_from_args(args, volume)
-    landmarks = _read_landmarks(args.landmarks) if args.landmarks else None
+    landmarks, plan_landmarks, notes, lm_warnings, unvalidated = None, [], [], [], []
+    source = "none"
+    if args.landmarks:  # the same rules as the Kocher preset: validated only, or insisting with warnings
+        plan_landmarks, source, notes = resolve_plan_landmarks(volume, args.path, args.landmarks)
+        try:
+            checked = check_planning_landmarks(
+                [lm if lm.status != "supplied" else _as_status(lm, "validated") for lm in plan_landmarks],
+                allow_unvalidated=args.allow_unvalidated, what="Haematoma preset")
+        except PresetError as exc:
+            return _refuse(args, exc, source, notes, plan_landmarks)
+        landmarks, lm_warnings, unvalidated = checked.positions, list(checked.warnings), list(checked.unvalidated)
     prop = propose_haematoma(volume, parse_point(args.seed), critical=critical, landmarks=landmarks,
                              hu_range=(args.min_hu, args.max_hu), margin_mm=args.margin, diameter_mm=args.diameter)
     t = prop.trajectory
     payload = {"name": t.name, "entry": t.entry_lps, "target": t.target_lps, "length_mm": t.length_mm,
                "direction": t.direction, "haematoma_volume_ml": prop.volume_ml, "centroid": prop.centroid_lps,
                "min_distance_to_critical_mm": None if not np.isfinite(prop.min_clearance_mm) else prop.min_clearance_mm,
-               "warnings": list(prop.warnings)}
+               "landmark_source": source, "unvalidated_landmarks": unvalidated, "refused": False,
+               "landmark_status": {lm.name: {"status": lm.status, "flagged": lm.flagged} for lm in plan_landmarks},
+               "warnings": lm_warnings + list(prop.warnings) + notes}
     if args.out:
         plan = Plan.for_volume(volume)
+        plan.landmarks = list(plan_landmarks)
+        for w in lm_warnings + list(prop.warnings):
+            plan.add_warning(w)
         plan.add(t)
         payload["plan"] = str(save_plan(plan, args.out))
-    emit(args, payload, lambda: f"{t.name}: haematoma {prop.volume_ml:.1f} mL, entry {_fmt_vec(t.entry_lps)} -> "
-         f"target {_fmt_vec(t.target_lps)}, {t.length_mm:.1f} mm")
+    emit(args, payload, lambda: "\n".join(
+        [f"{t.name}: haematoma {prop.volume_ml:.1f} mL, entry {_fmt_vec(t.entry_lps)} -> "
+         f"target {_fmt_vec(t.target_lps)}, {t.length_mm:.1f} mm"] + [f"WARNING: {w}" for w in payload["warnings"]]))
     return 0
 
 
@@ -487,7 +505,11 @@ def register(sub, bench) -> None:
     p.add_argument("--seed", required=True, help="a point inside the haematoma x,y,z (LPS mm)")
     p.add_argument("--min-hu", type=float, default=40.0)
     p.add_argument("--max-hu", type=float, default=90.0)
-    p.add_argument("--landmarks", help="landmarks JSON (excludes entries through the face)")
+    p.add_argument("--landmarks", help="landmarks JSON (excludes entries through the face); validated ones "
+                                        "only, as for kocher")
+    p.add_argument("--allow-unvalidated", action="store_true",
+                   help="use automatic/flagged --landmarks anyway (a warning naming them goes into the output and "
+                        "the plan); without it the preset refuses them (exit 3)")
     p.add_argument("--diameter", type=float, default=3.0)
     p.add_argument("--out", help="also write a plan with this trajectory")
     critical_opts(p)

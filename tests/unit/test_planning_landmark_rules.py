@@ -171,3 +171,33 @@ def test_ge_trauma_ct_kocher_with_automatic_landmarks(shared_data, capsys, tmp_p
     code, out, _ = _run(capsys, "plan", "kocher", str(ct), "--side", "right", "--landmarks", str(lm_file), "--json")
     ref = json.loads(out)
     assert code == 3 and ref["refused"] and set(flagged) <= set(ref["unvalidated"])
+
+
+def test_cli_haematoma_landmarks_follow_the_kocher_rules(head, capsys, tmp_path):
+    """Before: `plan haematoma --landmarks` used automatic, flagged landmarks silently (exit 0, no warning)."""
+    vol, lm, _ = head
+    ct = _write_mha(vol, tmp_path / "head.mha")
+    lm_file = tmp_path / "lm.json"
+    lm_file.write_text(json.dumps({"landmarks": {
+        k: {"position": list(map(float, v)), "status": "auto", "confidence": 0.1,
+            "evidence": {"flagged": k == "left_tragus"}} for k, v in lm.items()}}))
+    seed = "--seed=-40,20,25"  # the synthetic head's haematoma
+    code, out, err = _run(capsys, "plan", "haematoma", str(ct), seed, "--landmarks", str(lm_file), "--json")
+    r = json.loads(out)
+    assert code == 3 and r["refused"] is True and "refused" in err
+    assert set(r["unvalidated"]) == set(presets.LANDMARK_NAMES) and "flagged" in r["unvalidated"]["left_tragus"]
+    plan_path = tmp_path / "h.json"
+    code, out, _ = _run(capsys, "plan", "haematoma", str(ct), seed, "--landmarks", str(lm_file),
+                        "--allow-unvalidated", "--json", "--out", str(plan_path))
+    r = json.loads(out)
+    assert code == 0 and r["refused"] is False and r["haematoma_volume_ml"] > 3
+    assert any("UNVALIDATED" in w and "left_tragus" in w for w in r["warnings"])
+    saved = json.loads(plan_path.read_text())
+    assert any("UNVALIDATED" in w for w in saved["warnings"])
+    assert {x["name"]: x["status"] for x in saved["landmarks"]} == dict.fromkeys(presets.LANDMARK_NAMES, "auto")
+    # validated landmarks: no refusal, no warning about them
+    lm_file.write_text(json.dumps({"landmarks": {
+        k: {"position": list(map(float, v)), "status": "validated", "by": "dr_a"} for k, v in lm.items()}}))
+    code, out, _ = _run(capsys, "plan", "haematoma", str(ct), seed, "--landmarks", str(lm_file), "--json")
+    r = json.loads(out)
+    assert code == 0 and not any("UNVALIDATED" in w for w in r["warnings"]) and r["unvalidated_landmarks"] == []

@@ -670,25 +670,54 @@ class HaematomaProposal:
     warnings: tuple[str, ...] = ()
 
 
-def segment_haematoma(volume: Volume, seed_lps, hu_range=(40.0, 90.0), *, bone_hu: float = 250.0,
-                      bone_gap_mm: float = 2.0, sigma_mm: float = 0.7, search_mm: float = 5.0) -> np.ndarray:
-    """Seeded region growing (connected component of the in-range voxels containing the seed)."""
+class NoHaematomaError(PresetError):
+    """Nothing at the seed looks like a haematoma (no in-range voxels near it, or too few of them)."""
+
+
+#: A region smaller than this is noise or partial volume, not a haematoma to evacuate (mL).
+MIN_HAEMATOMA_ML = 0.5
+
+
+def _candidates(a: np.ndarray, sp, hu_range, bone_hu: float, bone_gap_mm: float, sigma_mm: float) -> np.ndarray:
     from scipy import ndimage
 
-    seed = np.asarray(seed_lps, float).reshape(3)
-    sp = volume.spacing
-    a = volume.array.astype(np.float32)
+    a = a.astype(np.float32)
     sm = ndimage.gaussian_filter(a, sigma=[sigma_mm / s for s in sp[::-1]]) if sigma_mm > 0 else a
     cand = (sm >= hu_range[0]) & (sm <= hu_range[1])
     bone = a >= bone_hu
     if bone.any() and bone_gap_mm > 0:
         cand &= ndimage.distance_transform_edt(~bone, sampling=sp[::-1]) > bone_gap_mm
-    lab, n = ndimage.label(cand)
+    return cand
+
+
+def segment_haematoma(volume: Volume, seed_lps, hu_range=(40.0, 90.0), *, bone_hu: float = 250.0,
+                      bone_gap_mm: float = 2.0, sigma_mm: float = 0.7, search_mm: float = 5.0) -> np.ndarray:
+    """Seeded region growing (connected component of the in-range voxels containing the seed).
+
+    Early exit: the seed's neighbourhood (``search_mm`` plus the smoothing and bone-gap margins) is
+    checked first, on that block alone; with no in-range voxel near the seed :class:`NoHaematomaError`
+    is raised at once, before the whole-volume smoothing, bone distance map and labelling (tens of
+    seconds on a 512 x 512 x 300 CT)."""
+    from scipy import ndimage
+
+    seed = np.asarray(seed_lps, float).reshape(3)
+    sp = volume.spacing
     ijk = np.round(volume.lps_to_voxel_points(seed)[0]).astype(int)
     dims = np.array(volume.dims_ijk)
     if np.any(ijk < 0) or np.any(ijk >= dims):
         raise PresetError("the haematoma seed lies outside the volume")
     i, j, k = ijk
+    r = [int(math.ceil(search_mm / s)) for s in sp]
+    pad = [int(math.ceil((search_mm + bone_gap_mm + 4 * sigma_mm) / s)) + 1 for s in sp]
+    block = tuple(slice(max(c - p, 0), c + p + 1) for c, p in zip((k, j, i), pad[::-1]))
+    local = _candidates(volume.array[block], sp, hu_range, bone_hu, bone_gap_mm, sigma_mm)
+    off = np.array([b.start for b in block])
+    near = tuple(slice(max(c - rr - o, 0), c + rr + 1 - o) for c, rr, o in zip((k, j, i), r[::-1], off))
+    if not local[near].any():
+        raise NoHaematomaError(f"no haematoma found: no voxels of {hu_range[0]:.0f}..{hu_range[1]:.0f} HU within "
+                               f"{search_mm:.0f} mm of the seed (is the seed in the haematoma?)")
+    cand = _candidates(volume.array, sp, hu_range, bone_hu, bone_gap_mm, sigma_mm)
+    lab, n = ndimage.label(cand)
     value = lab[k, j, i]
     if value == 0:
         r = [int(math.ceil(search_mm / s)) for s in sp]
@@ -697,8 +726,8 @@ def segment_haematoma(volume: Volume, seed_lps, hu_range=(40.0, 90.0), *, bone_h
         sub = lab[sl]
         nz = np.argwhere(sub > 0)
         if nz.size == 0:
-            raise PresetError(f"no voxels of {hu_range[0]:.0f}..{hu_range[1]:.0f} HU within {search_mm:.0f} mm "
-                              "of the seed: is the seed in the haematoma?")
+            raise NoHaematomaError(f"no haematoma found: no voxels of {hu_range[0]:.0f}..{hu_range[1]:.0f} HU "
+                                   f"within {search_mm:.0f} mm of the seed (is the seed in the haematoma?)")
         off = np.array([s.start for s in sl])
         d = np.linalg.norm((nz + off - [k, j, i]) * sp[::-1], axis=1)
         kk, jj, ii = nz[int(np.argmin(d))] + off
@@ -726,9 +755,13 @@ def propose_haematoma(volume: Volume, seed_lps, *, critical: CriticalStructures 
 
     report(progress, 0.0, "segmenting haematoma")
     mask = segment_haematoma(volume, seed_lps, hu_range)
+    vol_ml = mask.sum() * float(np.prod(volume.spacing)) / 1000.0
+    if vol_ml < MIN_HAEMATOMA_ML:  # speckle of noise or partial volume: say so, search no entry for it
+        raise NoHaematomaError(f"no haematoma found at the seed: only {vol_ml * 1000:.0f} mm3 of "
+                               f"{hu_range[0]:.0f}..{hu_range[1]:.0f} HU there (less than {MIN_HAEMATOMA_ML} mL: "
+                               "noise or partial volume)")
     kk, jj, ii = np.nonzero(mask)
     centroid = volume.voxel_to_lps_points(np.stack([ii, jj, kk], 1)).mean(axis=0)
-    vol_ml = mask.sum() * float(np.prod(volume.spacing)) / 1000.0
     warnings: list[str] = []
     if vol_ml > 200:
         warnings.append(f"segmented region is {vol_ml:.0f} mL: region growing may have leaked")
