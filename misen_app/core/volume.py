@@ -15,10 +15,14 @@ This is the same layout as ``pyvista.ImageData`` with ``array.ravel(order="C")``
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+
+_SHA_GUARD = threading.Lock()
 
 
 class GeometryError(ValueError):
@@ -123,6 +127,47 @@ class Volume:
         return out
 
     # --- identity -------------------------------------------------------------------------
+    def identity_sha256(self) -> str:
+        """:meth:`content_sha256`, computed once per array object and cached on the volume (about a second
+        for a 512 x 512 x 300 CT: the app computes it in the loading job, off the GUI thread, and every later
+        user -- a new plan, the audit log, the result identity -- reads the cache). Replacing ``array`` or
+        ``voxel_to_lps`` recomputes it; an array edited in place must be replaced (or call
+        :meth:`content_sha256`, which always hashes). Thread-safe: a second caller waits for the first."""
+        key = (id(self.array), self.array.shape, self.array.dtype.str, self.voxel_to_lps.tobytes())
+        cached = self.__dict__.get("_identity_sha")
+        if cached is not None and cached[0] is self.array and cached[1] == key:
+            return cached[2]
+        with _SHA_GUARD:
+            lock = self.__dict__.setdefault("_identity_sha_lock", threading.Lock())
+        with lock:
+            cached = self.__dict__.get("_identity_sha")
+            if cached is not None and cached[0] is self.array and cached[1] == key:
+                return cached[2]
+            sha = self.content_sha256()
+            self.__dict__["_identity_sha"] = (self.array, key, sha)
+            return sha
+
+    def identity_sha256_cached(self) -> bool:
+        """Is :meth:`identity_sha256` known without hashing?"""
+        cached = self.__dict__.get("_identity_sha")
+        return (cached is not None and cached[0] is self.array
+                and cached[1] == (id(self.array), self.array.shape, self.array.dtype.str, self.voxel_to_lps.tobytes()))
+
+    def __getstate__(self):  # pickling (isolated worker processes): no lock, the cache travels
+        state = dict(self.__dict__)
+        state.pop("_identity_sha_lock", None)
+        return state
+
+    def __setstate__(self, state):
+        cached = state.get("_identity_sha")
+        if cached is not None:  # id() of the unpickled array differs: re-key the cache to it
+            arr = state["array"]
+            if cached[0] is arr:
+                state["_identity_sha"] = (arr, (id(arr),) + tuple(cached[1][1:]), cached[2])
+            else:
+                state.pop("_identity_sha")
+        self.__dict__.update(state)
+
     def content_sha256(self) -> str:
         """SHA-256 over voxel values (as little-endian float32), shape and voxel_to_lps (rounded to 1e-6 mm).
         A plan stores it to refuse loading against another volume."""

@@ -208,6 +208,12 @@ class MainWindow(QtWidgets.QMainWindow):
         follows the content (bone for a dry skull)."""
         md = getattr(volume, "metadata", None) or {}
         register_sensitive(md.get("patient_name"), md.get("patient_id"), (extras or {}).get("source_path"))
+        if hasattr(volume, "identity_sha256_cached") and not volume.identity_sha256_cached():
+            # the loading jobs hash in their worker; a volume handed in directly is hashed on a thread now,
+            # so that the first plan, audit line or result check does not block the GUI thread
+            import threading
+
+            threading.Thread(target=volume.identity_sha256, name="misen-volume-hash", daemon=True).start()
         self.case.set_volume(volume, extras)
         preset = default_window_for(volume)
         if preset is not None:

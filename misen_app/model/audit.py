@@ -356,7 +356,7 @@ class CaseAuditor:
         if vol is None:
             return None
         if self._sha is None or self._sha[0] != id(vol):
-            self._sha = (id(vol), vol.content_sha256())
+            self._sha = (id(vol), vol.identity_sha256() if hasattr(vol, "identity_sha256") else vol.content_sha256())
         return self._sha[1]
 
     def _on_landmarks_replaced(self, *args) -> None:

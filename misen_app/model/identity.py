@@ -83,7 +83,8 @@ def identity_of(volume) -> VolumeIdentity:
     uid = next((str(md[k]) for k in _UID_KEYS if md.get(k)), None)
     study = next((str(md[k]) for k in _STUDY_KEYS if md.get(k)), None)
     desc = str(md.get("series_description") or md.get("description") or "")
-    ident = VolumeIdentity(uid, volume.content_sha256(), study, tuple(volume.shape), desc)
+    sha = volume.identity_sha256() if hasattr(volume, "identity_sha256") else volume.content_sha256()
+    ident = VolumeIdentity(uid, sha, study, tuple(volume.shape), desc)
     try:
         object.__setattr__(volume, _CACHE_ATTR, (volume.array, ident))
     except AttributeError:  # a volume type with slots: no cache

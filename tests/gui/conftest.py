@@ -22,6 +22,45 @@ SPHERE_HU = 1000.0
 BACKGROUND_HU = 0.0
 
 
+_UNIT = Path(__file__).resolve().parents[1] / "unit"
+
+
+def load_unit_module(name: str, file: str):
+    """A module of ``tests/unit`` by file name (its builders and constants), imported under ``name``."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, _UNIT / file)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
+def unit_module():
+    """:func:`load_unit_module` for tests that need another unit-test module (e.g. the IGTL receiver)."""
+    return load_unit_module
+
+
+@pytest.fixture(scope="session")
+def synth():
+    """``tests/unit/test_planning_presets.py``: the synthetic head with ventricles, a vessel (``VESSEL_X``)
+    and a haematoma, with known landmarks (loaded once per session)."""
+    return load_unit_module("_synth_head_gui", "test_planning_presets.py")
+
+
+@pytest.fixture(scope="module")
+def head(synth):
+    """The synthetic head at 2 mm voxels: ``(volume, landmarks, truth)``; one per test module (tests may
+    edit its metadata)."""
+    return synth.build_head(spacing=2.0, yaw_deg=0.0)
+
+
+@pytest.fixture(scope="module")
+def big_head(synth):
+    """The synthetic head at 1.5 mm voxels (the heavier GUI-latency cases)."""
+    return synth.build_head(spacing=1.5, yaw_deg=0.0)
+
+
 def pytest_collection_modifyitems(config, items):
     here = Path(__file__).resolve().parent
     for item in items:

@@ -166,19 +166,23 @@ def test_run_job_progress_done_and_error_on_gui_thread(qtbot, window):
         seen["result"] = result
         seen["thread"] = threading.current_thread()
 
+    # a loaded 2-core machine: wait for conditions (generously), never for a fixed time; other jobs of the
+    # shared window (the 3D isosurface) may share the pool and the notification list meanwhile
     job = window.run_job("counting", fn, done)
     assert window.progress_bar.isVisible() or job.status == "done"
-    assert window.wait_for_jobs(10)
-    assert seen == {"result": 42, "thread": gui_thread}
-    assert not window.progress_bar.isVisible()
+    qtbot.waitUntil(lambda: not job.running, timeout=60000)
+    assert job.status == "done" and seen == {"result": 42, "thread": gui_thread}
+    assert window.wait_for_jobs(60)
+    qtbot.waitUntil(lambda: not window.progress_bar.isVisible(), timeout=10000)
 
     def boom(progress, cancel):
         raise RuntimeError("exploded on purpose")
 
-    window.run_job("failing job", boom, lambda r: None)
-    assert window.wait_for_jobs(10)
-    assert window.notifications[-1][0] == "error"
-    assert "exploded on purpose" in window.notifications[-1][1]
+    failing = window.run_job("failing job", boom, lambda r: None)
+    qtbot.waitUntil(lambda: not failing.running, timeout=60000)
+    assert failing.status == "failed"
+    errors = [m for lvl, m in window.notifications if lvl == "error"]
+    assert errors and "exploded on purpose" in errors[-1]
 
 
 def test_cancel_button_cancels_a_job(qtbot, window):

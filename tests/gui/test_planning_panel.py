@@ -3,34 +3,14 @@ recovery, snap and OpenIGTLink (against a real peer)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from misen_app.core.planning.trajectory import Trajectory, depths_along
-
-_UNIT = Path(__file__).resolve().parents[1] / "unit"
-
-
-def _load(name, file):
-    spec = importlib.util.spec_from_file_location(name, _UNIT / file)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-synth = _load("_synth_head_gui", "test_planning_presets.py")
-
-
-@pytest.fixture(scope="module")
-def head():
-    return synth.build_head(spacing=2.0, yaw_deg=0.0)
-
 
 @pytest.fixture
 def window(shared_window, head, qapp):
@@ -121,7 +101,7 @@ def test_probe_eye_slider_moves_along_the_trajectory(panel, window, qtbot):
     assert "mm to target" in tv.depth_label.text()
 
 
-def test_vessel_trajectory_flagged(panel, window, head, qtbot):
+def test_vessel_trajectory_flagged(panel, window, head, qtbot, synth):
     vol, lm, truth = head
     panel.crit_mode.setCurrentIndex(2)  # phantom vessel labels: a job (child process)
     assert window.wait_for_jobs(60) and panel.critical is not None
@@ -207,20 +187,22 @@ def test_patient_space_numbers(panel, window):
     assert "Predicted TRE at target" in panel.numbers.text()
 
 
-def test_send_to_robot(panel, window):
-    igtl = _load("_igtl_gui", "test_igtl.py")
+def test_send_to_robot(panel, window, unit_module, qtbot):
+    igtl = unit_module("_igtl_gui", "test_igtl.py")
     _place(panel, window, np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0]))
-    proc = subprocess.Popen([sys.executable, "-c", igtl.RECEIVER, "2"], stdout=subprocess.PIPE, text=True)
+    # the receiver waits up to 120 s for both messages (a loaded machine may start the send late)
+    proc = subprocess.Popen([sys.executable, "-c", igtl.RECEIVER, "2", "120"], stdout=subprocess.PIPE, text=True)
     try:
         panel.port.setValue(int(proc.stdout.readline()))
-        panel.send_to_robot()
-        assert window.wait_for_jobs(30)
-        got = json.loads(proc.communicate(timeout=20)[0].strip().splitlines()[-1])
+        job = panel.send_to_robot()
+        if job is not None:
+            qtbot.waitUntil(lambda: not job.running, timeout=120000)
+        qtbot.waitUntil(lambda: any("sent" in m for _, m in window.notifications), timeout=120000)
+        got = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
     finally:
         if proc.poll() is None:
             proc.kill()
     np.testing.assert_allclose(got["Plan"]["positions"], [[20, -30, 75], [0, 0, 10]], atol=1e-5)
-    assert any("sent" in m for _, m in window.notifications)
 
 
 def test_haematoma_preset_from_cursor(panel, window, head):

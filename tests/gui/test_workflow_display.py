@@ -6,8 +6,6 @@ previous CT's planning note cleared."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,17 +13,6 @@ from PySide6 import QtWidgets
 
 from misen_app.core.landmarks.pipeline import Landmark, LandmarkResult
 from misen_app.core.volume import Volume
-
-_UNIT = Path(__file__).resolve().parents[1] / "unit"
-_spec = importlib.util.spec_from_file_location("_synth_head_disp", _UNIT / "test_planning_presets.py")
-synth = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(synth)
-
-
-@pytest.fixture(scope="module")
-def head():
-    return synth.build_head(spacing=2.0, yaw_deg=0.0)
-
 
 @pytest.fixture(scope="module")
 def full_window(qapp, head):

@@ -21,7 +21,8 @@ s = socket.socket(); s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]; s.clos
 srv = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
 print(port, flush=True)
 got, t0 = {}, time.time()
-while time.time() - t0 < 15 and len(got) < int(sys.argv[1]):
+wait_s = float(sys.argv[2]) if len(sys.argv) > 2 else 15.0
+while time.time() - t0 < wait_s and len(got) < int(sys.argv[1]):
     for m in srv.get_latest_messages():
         d = {"type": m._message_type}
         if m._message_type == "TRANSFORM": d["matrix"] = m.matrix.tolist()

@@ -202,8 +202,18 @@ def test_sigkill_during_save_always_leaves_a_complete_plan(volume, tmp_path):
     t_save = max(0.005, time.perf_counter() - t0)
     rng = random.Random(7)
     kills, mid_save, generations = 0, 0, set()
-    deadline = time.monotonic() + 20
-    while kills < 60 and time.monotonic() < deadline:
+    # Until the evidence is there (>= 30 kills, >= 3 inside a save, >= 3 saved generations), not for a fixed
+    # time: on a loaded machine saves slow down, so when no new generation lands the kills wait longer.
+    scale, seen_before = 1.0, 0
+    start = time.monotonic()
+    while kills < 400 and time.monotonic() - start < 240:
+        evidence = kills >= 30 and mid_save >= 3 and len(generations) >= 3
+        if evidence and (kills >= 60 or time.monotonic() - start > 20):
+            break
+        if kills and kills % 10 == 0:
+            if len(generations) == seen_before:
+                scale = min(scale * 1.6, 50.0)
+            seen_before = len(generations)
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:
@@ -212,7 +222,7 @@ def test_sigkill_during_save_always_leaves_a_complete_plan(volume, tmp_path):
         os.close(w)
         os.read(r, 1)  # the child has read the plan and starts saving
         os.close(r)
-        time.sleep(rng.uniform(0.0, 2 * t_save))  # kills land before, during and between saves
+        time.sleep(rng.uniform(0.0, 2 * t_save * scale))  # kills land before, during and between saves
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         kills += 1

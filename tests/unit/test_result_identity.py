@@ -91,3 +91,37 @@ def test_overlay_of_another_volume_is_refused_and_dropped_on_volume_change(two):
     case.layer_removed.connect(removed.append)
     case.set_volume(a)
     assert removed == ["Predicted TRE"] and "probe" in case.layers
+
+
+def test_volume_hash_is_computed_once_for_identity_plan_and_audit(monkeypatch):
+    """Before: Plan.for_volume (and the audit log) re-hashed the whole volume each time -- on the GUI
+    thread when a plan was created there."""
+    import pickle
+
+    from misen_app.core.planning.plan_file import Plan
+    from misen_app.core.volume import Volume
+    from misen_app.model.case import CaseModel
+    from misen_app.model.identity import identity_of
+
+    calls = []
+    real = Volume.content_sha256
+    monkeypatch.setattr(Volume, "content_sha256", lambda self: calls.append(1) or real(self))
+    vol = Volume.from_spacing(np.arange(24 * 20 * 16, dtype=np.float32).reshape(16, 20, 24), (1.0, 1.0, 2.0),
+                              (0.0, 0.0, 0.0), metadata={"series_instance_uid": "1.2.3"})
+    assert not vol.identity_sha256_cached()
+    ident = identity_of(vol)  # what the loading job does, off the GUI thread
+    assert vol.identity_sha256_cached() and len(calls) == 1
+    plan = Plan.for_volume(vol)
+    case = CaseModel()
+    case.set_volume(vol, {})
+    assert case.volume_identity.sha256 == plan.volume["sha256"] == ident.sha256 == real(vol)
+    calls.clear()
+    Plan.for_volume(vol)
+    from misen_app.model import audit
+
+    audit.CaseAuditor(case).volume_sha256()
+    assert calls == []  # nothing re-hashed
+    copy = pickle.loads(pickle.dumps(vol))  # an isolated worker's copy keeps the cache
+    assert copy.identity_sha256_cached() and copy.identity_sha256() == ident.sha256 and calls == []
+    vol.array = vol.array + 1.0  # a new array: a new hash
+    assert not vol.identity_sha256_cached() and vol.identity_sha256() != ident.sha256 and len(calls) == 1

@@ -91,7 +91,8 @@ def volume_identity(volume) -> dict[str, Any]:
     ident: dict[str, Any] = {}
     for key, names in _UID_KEYS.items():
         ident[key] = next((str(md[n]) for n in names if md.get(n)), None)
-    sha = volume.content_sha256()
+    # cached on the volume (computed once, in the loading job): a new plan never re-hashes on the GUI thread
+    sha = volume.identity_sha256() if hasattr(volume, "identity_sha256") else volume.content_sha256()
     if not ident["study_uid"] or not ident["series_uid"]:  # NIfTI/NRRD: identity from the content
         ident["study_uid"] = ident["study_uid"] or f"sha256:{sha[:40]}"
         ident["series_uid"] = ident["series_uid"] or f"sha256:{sha[:40]}"

@@ -943,7 +943,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self.recovery_box.hide()
 
     # ================================================================== hand-off
-    def send_to_robot(self) -> None:
+    def send_to_robot(self):  # -> Job | None
         plan = self.plan
         if plan is None or not plan.trajectories:
             self.window.notify("nothing to send: the plan has no trajectories", "warning")
@@ -960,7 +960,7 @@ class PlanningPanel(QtWidgets.QWidget):
         def done(rep):
             self.window.notify(f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}")
 
-        self.window.run_job("Send plan (OpenIGTLink)", fn, done)
+        return self.window.run_job("Send plan (OpenIGTLink)", fn, done)
 
     # ================================================================== volume
     def _on_model_changed(self, *args) -> None:
