@@ -489,7 +489,8 @@ def generate_retraction(rng: np.random.Generator, complete: bool, level: int,
     img *= (1 - 0.3 * shadow * ~steel_mask)[..., None]
     img = _steel(rng, img, steel_mask, axis, bar_hw, level)
     out = cam.apply(rng, img)
-    truth = {"r_true_px": r_true, "half_opening_px": b, "n_prongs": n_prongs, "prong_px": prong_px}
+    truth = {"r_true_px": r_true, "half_opening_px": b, "n_prongs": n_prongs, "prong_px": prong_px,
+             "free_mask": free, "steel_mask": steel_mask}  # masks: for tests and diagnostics, never written
     return RetractionSample(out, bool(2 * r_true * mm_per_px >= planned_diameter_mm), level,
                             2 * r_true * mm_per_px, (float(ix), float(iy)), planned_diameter_mm, prong_mm,
                             float(mm_per_px), float(ang), truth)

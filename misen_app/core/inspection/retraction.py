@@ -40,6 +40,15 @@ DEFAULT_PLANNED_DIAMETER_MM = 14.0
 DEFAULT_TOLERANCE_MM = 0.5
 SKIN_Z2_MAX = 40.0            # sum of squared robust z-scores beyond which a pixel is not skin
 MIN_CLUSTERS = 5              # over-segment to at least this many clusters
+WORK_SIZE = 200                 # the k-means runs on an image this wide (and a pixel sample of it)
+KMEANS_SAMPLE = 3000
+WS_BLUR_SIGMA = 1.0
+CHROMA_GAIN = 4.0
+LIGHTNESS_GAIN = 1.3
+PRONG_WIDTH_MM = 1.5            # nominal tine width of the retractor: chooses between a pitch and its double
+PITCH_WIDTH_RATIO = (0.6, 1.8)  # accepted (pitch / measured tine width) / (spacing / width) (the measured
+AMBIGUOUS_RATIO = 1.56          # width is a little narrower than the true one); above 1.56 a missed
+                                # middle tine cannot be ruled out when no blade shows more than two tines
 
 
 # ----------------------------------------------------------------------------------------- segmentation
@@ -302,6 +311,10 @@ class RetractionResult:
     warnings: list[str] = field(default_factory=list)
     confidence: float = 0.0
     masks: dict = field(default_factory=dict, repr=False)
+    uncertain: bool = False
+    method: str = "regions"
+    diameter_range_mm: tuple[float, float] | None = None
+    centres: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
         return {"complete": bool(self.complete),
@@ -311,7 +324,10 @@ class RetractionResult:
                 "diameter_mm": None if self.diameter_mm is None else round(float(self.diameter_mm), 3),
                 "mm_per_px": self.mm_per_px, "prong_spacing_px": self.prong_spacing_px,
                 "n_clusters": self.n_clusters, "retractor_fraction": round(self.retractor_fraction, 4),
-                "reason": self.reason, "warnings": self.warnings, "confidence": float(self.confidence)}
+                "reason": self.reason, "warnings": self.warnings, "confidence": float(self.confidence),
+                "uncertain": bool(self.uncertain), "method": self.method,
+                "diameter_range_mm": None if self.diameter_range_mm is None else
+                [round(float(v), 3) for v in self.diameter_range_mm]}
 
 
 def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAULT_PLANNED_DIAMETER_MM,
@@ -319,9 +335,16 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
                        tolerance_mm: float = DEFAULT_TOLERANCE_MM, incision_angle_deg: float = 0.0,
                        roi_center_px: tuple[float, float] | None = None, roi_radius_px: float | None = None,
                        mm_per_px: float | None = None, recognition: str = "achromatic",
-                       method: str = "regions", keep_masks: bool = False) -> RetractionResult:
+                       method: str = "watershed", keep_masks: bool = False,
+                       prong_width_mm: float = PRONG_WIDTH_MM,
+                       centres_hint: np.ndarray | None = None) -> RetractionResult:
     import cv2
 
+    if method == "watershed":
+        return _inspect_fast(image, planned_diameter_mm=planned_diameter_mm, prong_spacing_mm=prong_spacing_mm,
+                             tolerance_mm=tolerance_mm, incision_angle_deg=incision_angle_deg,
+                             roi_center_px=roi_center_px, roi_radius_px=roi_radius_px, mm_per_px=mm_per_px,
+                             keep_masks=keep_masks, prong_width_mm=prong_width_mm, centres_hint=centres_hint)
     img = to_bgr(image)
     h, w = img.shape[:2]
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
@@ -363,7 +386,7 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
         dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
         cand = np.where(roi, dist, 0)
     else:
-        raise ValueError(f"unknown method {method!r} (regions or edges)")
+        raise ValueError(f"unknown method {method!r} (watershed, regions or edges)")
     spacing, tines = tine_spacing_px(ret, cy)
     scale = mm_per_px
     if scale is None:
@@ -395,4 +418,340 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
                            float(ret.mean()), reason, warnings, conf)
     if keep_masks:
         res.masks = {"retractor": ret, "edges": kept, "rotation": M}
+    return res
+
+
+# ----------------------------------------------------------------------------------------- fast pipeline
+# (the default, ``method="watershed"``): the thesis segmentation on a subsampled image, the retractor found
+# from its specular cores, free space by a marker watershed, scale from a robust fit of the prong pitch.
+
+
+def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarray:
+    """Plain k-means (Lloyd) from the given initial centres on a pixel sample (n, 3); returns centres."""
+    c = np.asarray(seeds, np.float32).copy()
+    px = np.asarray(px, np.float32)
+    for _ in range(iters):
+        d = ((px[:, None, :] - c[None]) ** 2).sum(-1)
+        lbl = d.argmin(1)
+        cnt = np.bincount(lbl, minlength=len(c)).astype(np.float32)
+        sums = np.stack([np.bincount(lbl, weights=px[:, j], minlength=len(c)) for j in range(3)], 1)
+        new = np.where(cnt[:, None] > 0, sums / np.maximum(cnt, 1)[:, None], c).astype(np.float32)
+        if float(np.abs(new - c).max()) < 0.05:
+            c = new
+            break
+        c = new
+    return c
+
+
+def nearest_mean(lab: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Label every pixel with its nearest centre (squared Euclidean in L*a*b*)."""
+    px = lab.reshape(-1, 3).astype(np.float32)
+    c = np.asarray(centres, np.float32)
+    d = (px * px).sum(1)[:, None] - 2 * px @ c.T + (c * c).sum(1)[None]
+    return d.argmin(1).reshape(lab.shape[:2])
+
+
+def segment_colours(lab_small: np.ndarray, centres_hint: np.ndarray | None = None, n_min: int = 8,
+                    seed: int = 0) -> np.ndarray:
+    """Cluster centres of the thesis segmentation: 3D-histogram hill-climbing seeds (plus maximin seeds up
+    to ``n_min``: over-segmentation, thesis 6.4.3.2) refined by k-means on a pixel sample. With
+    ``centres_hint`` (the previous frame's centres, live stream) the seeding is skipped."""
+    px = lab_small.reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    sub = px[rng.choice(len(px), min(KMEANS_SAMPLE, len(px)), replace=False)]
+    if centres_hint is not None and len(centres_hint):
+        return kmeans_lloyd(sub, centres_hint, iters=4)
+    seeds = histogram_seeds(sub.reshape(-1, 1, 3))
+    if len(seeds) < n_min:
+        seeds = add_seeds(sub, seeds, n_min - len(seeds))
+    return kmeans_lloyd(sub, seeds)
+
+
+def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
+    """The cluster of the retractor's specular cores: the brightest cluster that is clearly brighter and
+    cooler (less red/yellow along the skin's own hue, so camera white balance cancels) than the skin."""
+    c = np.asarray(centres, float)
+    ab = np.asarray(skin_lab[1:], float)
+    n = float(np.hypot(*ab))
+    u = ab / n if n > 3 else np.array([0.6, 0.8])
+    warm = c[:, 1:] @ u
+    w_s = float(ab @ u)
+    ok = (c[:, 0] > max(skin_lab[0] + 6.0, 50.0)) & (warm < w_s - 3.0)
+    if not ok.any():
+        return None
+    return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
+
+
+def fit_pitch(sides: list[list[tuple[float, float]]], width_px: float | None,
+              prong_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str]]:
+    """Prong pitch (px) from the tine centres of each blade (lists of (x, width)). Every spacing between
+    neighbouring tines must be an integer multiple of the pitch (a missed tine doubles a spacing); the
+    largest pitch that explains all spacings is taken, then checked against the tine width (the pitch /
+    width ratio of the retractor is known: a pitch read twice or half too large fails it). Returns
+    (pitch, the alternative pitches still plausible, problems)."""
+    diffs = []
+    for tines in sides:
+        xs = sorted(t[0] for t in tines)
+        diffs += [b - a for a, b in zip(xs, xs[1:])]
+    problems: list[str] = []
+    if not diffs:
+        return None, [], ["fewer than two prongs found on each blade"]
+    d = np.asarray(diffs, float)
+    best = None
+    for base in sorted(set(d.tolist()), reverse=True):
+        for k in (1, 2, 3):
+            s = base / k
+            if width_px is not None and s < 1.6 * width_px:
+                continue
+            m = d / s
+            if np.all(np.abs(m - np.round(m)) < 0.15) and np.all(np.round(m) >= 1):
+                idx = np.round(m)
+                best = float((d * idx).sum() / (idx * idx).sum())   # least squares pitch
+                break
+        if best is not None:
+            break
+    if best is None:
+        return None, [], [f"prong spacings {np.round(d, 1).tolist()} px are not multiples of one pitch"]
+    alts: list[float] = []
+    if width_px:
+        nominal = prong_spacing_mm / prong_width_mm
+        lo, hi = PITCH_WIDTH_RATIO[0] * nominal, PITCH_WIDTH_RATIO[1] * nominal
+        ratio = best / width_px
+        if ratio > hi:        # a tine missed between every pair found: the pitch is half (or a third)
+            for k in (2, 3):
+                if lo <= ratio / k <= hi:
+                    problems.append(f"prong pitch {best:.1f} px is {ratio:.1f} prong widths: a prong was missed")
+                    best = best / k
+                    break
+            else:
+                problems.append(f"prong pitch {best:.1f} px does not fit the prong width {width_px:.1f} px")
+        elif ratio < lo:      # a gap or a fragment read as a prong
+            problems.append(f"prong pitch {best:.1f} px is only {ratio:.1f} prong widths: a spurious prong?")
+            if lo <= 2 * ratio <= hi:
+                alts.append(2 * best)
+        ratio = best / width_px
+        if ratio > AMBIGUOUS_RATIO * nominal and max(len(t) for t in sides) <= 2 and lo <= ratio / 2:
+            alts.append(best / 2)  # two tines per blade, far apart: the middle one may be missing
+    if len(d) == 1:
+        problems.append("only one prong spacing measured")
+    return best, alts, problems
+
+
+def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, float | None, dict]:
+    """Tines of each blade in the incision frame (incision horizontal): per side of the centre row, the
+    steel columns between the cross-bar and the opening. Returns ([[(x, width), ...] top, bottom],
+    median tine width, debug)."""
+    import cv2
+
+    h, w = steel_rot.shape
+    cx, cy = centre
+    m = steel_rot.astype(np.uint8)
+    k = max(21, int(0.1 * w) | 1)
+    bars = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((1, k), np.uint8)) > 0
+    sides, widths, dbg = [], [], {}
+    rows = np.arange(h)
+    for sgn in (-1, 1):
+        side_rows = sgn * (rows - cy) > 0
+        bar_rows = np.nonzero(bars.any(axis=1) & side_rows)[0]
+        if bar_rows.size == 0:
+            sides.append([])
+            continue
+        inner = bar_rows.max() if sgn < 0 else bar_rows.min()      # the bar edge nearest the opening
+        # the bar's own row band: contiguous rows of bar around ``inner``
+        band = (rows > inner) & (rows < cy) if sgn < 0 else (rows < inner) & (rows > cy)
+        bar_cols = np.nonzero(bars[inner])[0]
+        x0, x1 = bar_cols.min(), bar_cols.max()
+        prof = (steel_rot[band] & ~bars[band]).sum(axis=0).astype(float)
+        prof[: max(0, x0 - 3)] = 0
+        prof[x1 + 4:] = 0
+        if prof.max() < 3:
+            sides.append([])
+            continue
+        on = prof >= 0.25 * prof.max()
+        # runs of columns (tines); runs separated by <= 2 px are one tine
+        on = cv2.morphologyEx(on.astype(np.uint8)[None], cv2.MORPH_CLOSE, np.ones((1, 3), np.uint8))[0] > 0
+        edges = np.diff(np.r_[0, on.astype(int), 0])
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        tines = []
+        for a, b in zip(starts, ends):
+            if b - a < 2:
+                continue
+            wts = prof[a:b]
+            wid = float(np.count_nonzero(wts >= 0.5 * wts.max()))   # full width at half its own height
+            colmask = steel_rot[:, a:b].any(axis=1) & band
+            r_in = np.nonzero(colmask)[0]
+            tip = float(r_in.max() if sgn < 0 else r_in.min()) if r_in.size else float(inner)
+            tines.append((float((np.arange(a, b) * wts).sum() / wts.sum()), wid, tip))
+        if tines:  # fragments much narrower than the others are glints or shadows, not tines
+            wmax = max(t[1] for t in tines)
+            tines = [t for t in tines if t[1] >= 0.4 * wmax]
+        widths += [t[1] for t in tines]
+        sides.append(tines)
+        dbg[f"side{sgn:+d}"] = {"bar_row": int(inner), "bar_x": [int(x0), int(x1)], "tines": tines}
+    return sides, (float(np.median(widths)) if widths else None), dbg
+
+
+def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
+    """Stage A of the fast pipeline: the retractor mask (with the cluster centres, notes, L*a*b* image and
+    the blurred image the watersheds run on)."""
+    import cv2
+    from scipy.ndimage import binary_fill_holes
+
+    h, w = img.shape[:2]
+    f = WORK_SIZE / float(w)
+    small = cv2.resize(img, (WORK_SIZE, max(8, int(round(h * f)))), interpolation=cv2.INTER_AREA)
+    lab_s = bgr_to_lab(small)
+    centres = segment_colours(lab_s, centres_hint)
+    hs, ws_ = lab_s.shape[:2]
+    ring = np.zeros((hs, ws_), bool)
+    ring[:3], ring[-3:], ring[:, :3], ring[:, -3:] = True, True, True, True
+    notes: list[str] = []
+    skin = np.median(lab_s[ring], axis=0)
+    core_k = steel_core_cluster(centres, skin)
+    if core_k is None:
+        return None, centres, ["no retractor highlights found"], None, None
+    lab = bgr_to_lab(img)
+    labels = nearest_mean(lab, centres)
+    cen = np.asarray(centres, float)
+    ab = skin[1:] / max(float(np.hypot(*skin[1:])), 1e-6)
+    warm = cen[:, 1:] @ ab
+    warm_k = warm > 0.5 * (warm[core_k] + float(skin[1:] @ ab))   # clusters nearer skin's warmth than steel's
+    core = (labels == core_k).astype(np.uint8)
+    core = cv2.morphologyEx(core, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
+    # the watersheds run on chromaticity-weighted L*a*b* (a*, b* x4, L* x0.5): boundaries of colour, not of
+    # the shading across a cylindrical blade or the depth shading of the opening
+    sl = cv2.GaussianBlur(lab, (0, 0), WS_BLUR_SIGMA)
+    blur = np.dstack([np.clip(128 + CHROMA_GAIN * sl[..., 1], 0, 255), np.clip(128 + CHROMA_GAIN * sl[..., 2], 0, 255),
+                      np.clip(LIGHTNESS_GAIN * sl[..., 0], 0, 255)]).astype(np.uint8)
+    # stage A, steel against everything else: steel grows from its specular cores; warm-coloured pixels
+    # and pixels far from any core (a blade is narrower than 2 x 14 px) seed the rest
+    far = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (29, 29))) == 0
+    other = cv2.erode(warm_k[labels].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    mk = np.zeros((h, w), np.int32)
+    mk[other | far] = 1
+    mk[core > 0] = 2
+    steel = cv2.watershed(blur, mk) == 2
+    steel = cv2.morphologyEx(steel.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    return steel, centres, notes, lab, blur
+
+
+def _free_space(img, lab, blur, steel, centre, r_roi, opening_hint, notes):
+    """Stage B of the fast pipeline: the opening against the skin with the steel fixed (marker watershed)."""
+    import cv2
+    from scipy.ndimage import binary_fill_holes
+
+    h, w = img.shape[:2]
+    # stage B, opening against skin with the steel fixed: the opening is seeded by the ROI centre and the
+    # clearly-not-skin pixels connected to it (blood, bone, fat), the skin by the image border
+    border = np.zeros((h, w), bool)
+    border[:4], border[-4:], border[:, :4], border[:, -4:] = True, True, True, True
+    sm = cv2.GaussianBlur(lab, (0, 0), 1.5)
+    px = sm[border & ~steel]
+    med = np.median(px, axis=0)
+    mad = np.maximum(1.4826 * np.median(np.abs(px - med), axis=0), 1.5)
+    z2 = (((sm - med) / mad) ** 2).sum(-1)
+    steel_near = cv2.dilate(steel.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    cx, cy = centre
+    yy, xx = np.ogrid[0:h, 0:w]
+    disc = ((xx - cx) ** 2 + (yy - cy) ** 2 <= 6 ** 2) & ~steel_near
+    roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
+    if not disc.any():  # the ROI centre is on steel: seed at the point farthest from steel nearby
+        dt = cv2.distanceTransform((~steel_near).astype(np.uint8), cv2.DIST_L2, 3)
+        iy, ix = np.unravel_index(int(np.argmax(np.where(roi, dt, 0))), dt.shape)
+        disc = (xx - ix) ** 2 + (yy - iy) ** 2 <= 4 ** 2
+        notes.append("the region-of-interest centre is on the retractor: opening seeded beside it")
+    notskin = cv2.erode(((z2 > SKIN_Z2_MAX) & ~steel_near & roi).astype(np.uint8), np.ones((5, 5), np.uint8))
+    n_cc, cc = cv2.connectedComponents(notskin | disc.astype(np.uint8), connectivity=8)
+    ids = np.unique(cc[disc])
+    op_mark = np.isin(cc, ids[ids > 0])
+    if opening_hint is not None:
+        op_mark |= opening_hint & ~steel_near
+    mk = np.zeros((h, w), np.int32)
+    mk[border] = 1
+    mk[op_mark] = 3
+    mk[steel] = 2
+    ws = cv2.watershed(blur, mk)
+    free = (ws == 3) | ((ws == -1) & (cv2.dilate((ws == 3).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0))
+    free = binary_fill_holes(free) & ~steel
+    return free
+
+
+def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
+                  incision_angle_deg: float, roi_center_px, roi_radius_px, mm_per_px, keep_masks: bool,
+                  prong_width_mm: float, centres_hint) -> RetractionResult:
+    import cv2
+
+    img = to_bgr(image)
+    h, w = img.shape[:2]
+    centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
+    r_roi = roi_radius_px if roi_radius_px is not None else 0.3 * min(h, w)
+    steel, centres, notes, lab, blur = _steel_mask(img, centres_hint)
+    warnings = list(notes)
+    if steel is None:
+        return RetractionResult(False, None, None, None, mm_per_px, None, len(centres), 0.0,
+                                "retractor not recognised: no free space or scale", warnings, 0.0,
+                                uncertain=True, method="watershed", centres=centres)
+    cx, cy = centre
+    # tines in the incision frame: the image scale, and the space between opposing tips, which is
+    # inside the opening whatever its colour (the tips hook the lips)
+    M = cv2.getRotationMatrix2D((float(cx), float(cy)), incision_angle_deg, 1.0)
+    steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
+    sides, width_px, dbg = tines_of(steel_rot, (cx, cy))
+    hint = None
+    if len(sides) == 2 and sides[0] and sides[1]:
+        top = max(t[2] for t in sides[0]) + 3
+        bot = min(t[2] for t in sides[1]) - 3
+        xa = max(min(t[0] for t in sd) for sd in sides)
+        xb = min(max(t[0] for t in sd) for sd in sides)
+        if bot > top and xb > xa:
+            rect = np.zeros((h, w), np.uint8)
+            rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
+            hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (w, h), flags=cv2.INTER_NEAREST) > 0
+    free = _free_space(img, lab, blur, steel, centre, r_roi, hint, warnings)
+    yy, xx = np.ogrid[0:h, 0:w]
+    roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
+    dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
+    cand = np.where(roi, dist, 0)
+    n_tines = sum(len(t) for t in sides)
+    if n_tines < 4:
+        warnings.append(f"only {n_tines} retractor prongs recognised")
+    pitch, alts, problems = fit_pitch(sides, width_px, prong_width_mm, prong_spacing_mm)
+    warnings += problems
+    scale = mm_per_px
+    scale_alts: list[float] = []
+    if scale is None and pitch is not None:
+        scale = prong_spacing_mm / pitch
+        scale_alts = [prong_spacing_mm / a for a in alts]
+    if cand.max() <= 0:
+        return RetractionResult(False, None, None, None, scale, pitch, len(centres), float(steel.mean()),
+                                "no free space found between the retractors", warnings + ["no circle"], 0.0,
+                                uncertain=True, method="watershed", centres=centres)
+    iy, ix = np.unravel_index(int(np.argmax(cand)), cand.shape)
+    r = float(cand[iy, ix])
+    uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and any(
+        "pitch" in p or "prongs found" in p for p in problems))
+    if scale is None:
+        diameter, rng_mm = None, None
+        complete, reason, conf = False, "uncertain: no image scale (retractor prongs not recognised)", 0.0
+    else:
+        diameter = 2 * r * scale
+        ds = [2 * r * s for s in [scale] + scale_alts]
+        rng_mm = (min(ds), max(ds))
+        need = planned_diameter_mm + tolerance_mm
+        # conservative: complete only when complete under every plausible scale and the scale is sure
+        complete = rng_mm[0] >= need and not uncertain
+        rel = ">=" if diameter >= need else "<"
+        reason = f"free circle {diameter:.1f} mm {rel} planned {planned_diameter_mm:.1f} + {tolerance_mm:.1f} mm"
+        conf = float(np.clip(abs(diameter - need) / (0.2 * need), 0, 1))
+        if uncertain:
+            reason = "uncertain: " + reason + (f" (image scale ambiguous: {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm)"
+                                               if scale_alts else " (image scale weak: " + "; ".join(problems) + ")")
+            conf = 0.0
+        elif warnings:
+            conf *= 0.5
+    res = RetractionResult(bool(complete), (float(ix), float(iy)), r, diameter, scale, pitch, len(centres),
+                           float(steel.mean()), reason, warnings, conf, uncertain=bool(uncertain),
+                           method="watershed", diameter_range_mm=rng_mm, centres=centres)
+    if keep_masks:
+        res.masks = {"retractor": steel, "free": free, "rotation": M, "tines": dbg}
     return res
