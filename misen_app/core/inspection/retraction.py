@@ -134,10 +134,12 @@ def add_seeds(lab_px: np.ndarray, seeds: np.ndarray, extra: int) -> np.ndarray:
     """Over-segmentation (thesis 6.4.3.2): add ``extra`` seeds, each the pixel colour farthest from all
     seeds so far (maximin), so a small region such as the steel is not merged into a large one."""
     seeds = [np.asarray(x, float) for x in seeds]
-    px = lab_px[:: max(1, len(lab_px) // 4000)]
+    px = np.asarray(lab_px[:: max(1, len(lab_px) // 4000)], np.float32)
+    dmin = _sqdist(px, np.array(seeds)).min(1)
     for _ in range(extra):
-        d = np.min(np.stack([np.linalg.norm(px - q, axis=1) for q in seeds]), axis=0)
-        seeds.append(px[int(np.argmax(d))].astype(float))
+        q = px[int(np.argmax(dmin))].astype(float)
+        seeds.append(q)
+        dmin = np.minimum(dmin, _sqdist(px, q[None])[:, 0])
     return np.array(seeds)
 
 
@@ -426,29 +428,38 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
 # from its specular cores, free space by a marker watershed, scale from a robust fit of the prong pitch.
 
 
+def _sqdist(px: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Squared distances (n, k) of pixels to centres, element-wise (no BLAS: its threads only contend on a
+    loaded machine, and k is small)."""
+    d = np.empty((px.shape[0], len(c)), np.float32)
+    for k, ck in enumerate(np.asarray(c, np.float32)):
+        q = px - ck
+        d[:, k] = np.einsum("ij,ij->i", q, q)
+    return d
+
+
 def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarray:
-    """Plain k-means (Lloyd) from the given initial centres on a pixel sample (n, 3); returns centres."""
-    c = np.asarray(seeds, np.float32).copy()
-    px = np.asarray(px, np.float32)
-    for _ in range(iters):
-        d = ((px[:, None, :] - c[None]) ** 2).sum(-1)
-        lbl = d.argmin(1)
-        cnt = np.bincount(lbl, minlength=len(c)).astype(np.float32)
-        sums = np.stack([np.bincount(lbl, weights=px[:, j], minlength=len(c)) for j in range(3)], 1)
-        new = np.where(cnt[:, None] > 0, sums / np.maximum(cnt, 1)[:, None], c).astype(np.float32)
-        if float(np.abs(new - c).max()) < 0.05:
-            c = new
-            break
-        c = new
-    return c
+    """k-means (Lloyd, OpenCV) started from the given centres: the first assignment is to the nearest seed
+    (``KMEANS_USE_INITIAL_LABELS``), so the result is seeded exactly as the thesis's. Returns centres."""
+    import cv2
+
+    px = np.ascontiguousarray(px, np.float32)
+    init = _sqdist(px, seeds).argmin(1).astype(np.int32)[:, None]
+    k = len(seeds)
+    if k < 2:
+        return np.asarray(seeds, np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, iters, 0.05)
+    _, lbl, c = cv2.kmeans(px, k, init, crit, 1, cv2.KMEANS_USE_INITIAL_LABELS)
+    # OpenCV re-seeds an emptied cluster at random; keep the seed for it instead (deterministic)
+    cnt = np.bincount(lbl.ravel(), minlength=k)
+    c = np.where(cnt[:, None] > 0, c, np.asarray(seeds, np.float32))
+    return c.astype(np.float32)
 
 
 def nearest_mean(lab: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Label every pixel with its nearest centre (squared Euclidean in L*a*b*)."""
-    px = lab.reshape(-1, 3).astype(np.float32)
-    c = np.asarray(centres, np.float32)
-    d = (px * px).sum(1)[:, None] - 2 * px @ c.T + (c * c).sum(1)[None]
-    return d.argmin(1).reshape(lab.shape[:2])
+    px = np.ascontiguousarray(lab.reshape(-1, 3), np.float32)
+    return _sqdist(px, centres).argmin(1).reshape(lab.shape[:2])
 
 
 def segment_colours(lab_small: np.ndarray, centres_hint: np.ndarray | None = None, n_min: int = 8,
@@ -591,70 +602,85 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
     return sides, (float(np.median(widths)) if widths else None), dbg
 
 
-def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
-    """Stage A of the fast pipeline: the retractor mask (with the cluster centres, notes, L*a*b* image and
-    the blurred image the watersheds run on)."""
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Holes of a binary mask filled (OpenCV flood fill of the background from the border; faster than
+    scipy's binary_fill_holes)."""
     import cv2
-    from scipy.ndimage import binary_fill_holes
+
+    m = np.pad(mask.astype(np.uint8), 1)
+    ff = m.copy()
+    cv2.floodFill(ff, np.zeros((m.shape[0] + 2, m.shape[1] + 2), np.uint8), (0, 0), 1)
+    return (m | (1 - ff)).astype(bool)[1:-1, 1:-1]
+
+
+def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
+    """Stage A of the fast pipeline: the retractor mask (with the cluster centres, notes, the L*a*b* image
+    and the chromaticity-weighted image the watersheds run on)."""
+    import cv2
 
     h, w = img.shape[:2]
     f = WORK_SIZE / float(w)
-    small = cv2.resize(img, (WORK_SIZE, max(8, int(round(h * f)))), interpolation=cv2.INTER_AREA)
+    hs, ws_ = max(8, int(round(h * f))), WORK_SIZE
+    small = cv2.resize(img, (ws_, hs), interpolation=cv2.INTER_AREA)
     lab_s = bgr_to_lab(small)
     centres = segment_colours(lab_s, centres_hint)
-    hs, ws_ = lab_s.shape[:2]
     ring = np.zeros((hs, ws_), bool)
     ring[:3], ring[-3:], ring[:, :3], ring[:, -3:] = True, True, True, True
-    notes: list[str] = []
     skin = np.median(lab_s[ring], axis=0)
     core_k = steel_core_cluster(centres, skin)
     if core_k is None:
         return None, centres, ["no retractor highlights found"], None, None
-    lab = bgr_to_lab(img)
-    labels = nearest_mean(lab, centres)
+    labels_s = nearest_mean(lab_s, centres)           # nearest-mean labelling on the reduced image
     cen = np.asarray(centres, float)
     ab = skin[1:] / max(float(np.hypot(*skin[1:])), 1e-6)
     warm = cen[:, 1:] @ ab
     warm_k = warm > 0.5 * (warm[core_k] + float(skin[1:] @ ab))   # clusters nearer skin's warmth than steel's
-    core = (labels == core_k).astype(np.uint8)
-    core = cv2.morphologyEx(core, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
-    # the watersheds run on chromaticity-weighted L*a*b* (a*, b* x4, L* x0.5): boundaries of colour, not of
-    # the shading across a cylindrical blade or the depth shading of the opening
+    core_s = (labels_s == core_k).astype(np.uint8)
+    other_s = warm_k[labels_s].astype(np.uint8)
+    core = cv2.resize(core_s, (w, h), interpolation=cv2.INTER_NEAREST)
+    other = cv2.erode(cv2.resize(other_s, (w, h), interpolation=cv2.INTER_NEAREST), np.ones((3, 3), np.uint8)) > 0
+    lab = bgr_to_lab(img)
+    # the watersheds run on chromaticity-weighted L*a*b* (a*, b* x4, L* x1.3): boundaries of colour more than
+    # of the shading across a cylindrical blade or the depth shading of the opening
     sl = cv2.GaussianBlur(lab, (0, 0), WS_BLUR_SIGMA)
-    blur = np.dstack([np.clip(128 + CHROMA_GAIN * sl[..., 1], 0, 255), np.clip(128 + CHROMA_GAIN * sl[..., 2], 0, 255),
-                      np.clip(LIGHTNESS_GAIN * sl[..., 0], 0, 255)]).astype(np.uint8)
+    feat = cv2.merge([cv2.convertScaleAbs(sl[..., 1], alpha=CHROMA_GAIN, beta=128),
+                      cv2.convertScaleAbs(sl[..., 2], alpha=CHROMA_GAIN, beta=128),
+                      cv2.convertScaleAbs(sl[..., 0], alpha=LIGHTNESS_GAIN)])
     # stage A, steel against everything else: steel grows from its specular cores; warm-coloured pixels
     # and pixels far from any core (a blade is narrower than 2 x 14 px) seed the rest
-    far = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (29, 29))) == 0
-    other = cv2.erode(warm_k[labels].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    far = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3) > 14
     mk = np.zeros((h, w), np.int32)
     mk[other | far] = 1
     mk[core > 0] = 2
-    steel = cv2.watershed(blur, mk) == 2
+    steel = cv2.watershed(feat, mk) == 2
     steel = cv2.morphologyEx(steel.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
-    return steel, centres, notes, lab, blur
+    return steel, centres, [], (lab, sl), feat
 
 
-def _free_space(img, lab, blur, steel, centre, r_roi, opening_hint, notes):
-    """Stage B of the fast pipeline: the opening against the skin with the steel fixed (marker watershed)."""
+def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
+    """Stage B of the fast pipeline: the opening against the skin, the steel fixed (marker watershed).
+    Seeds: the image border (skin); the space between opposing prong tips, the ROI centre and the
+    clearly-not-skin pixels (blood, bone, fat; robust colour distance from the border's skin) connected
+    to it (opening)."""
     import cv2
-    from scipy.ndimage import binary_fill_holes
 
+    lab, sm = labs
     h, w = img.shape[:2]
-    # stage B, opening against skin with the steel fixed: the opening is seeded by the ROI centre and the
-    # clearly-not-skin pixels connected to it (blood, bone, fat), the skin by the image border
     border = np.zeros((h, w), bool)
     border[:4], border[-4:], border[:, :4], border[:, -4:] = True, True, True, True
-    sm = cv2.GaussianBlur(lab, (0, 0), 1.5)
-    px = sm[border & ~steel]
+    px = sm[border & ~steel][::3]
     med = np.median(px, axis=0)
     mad = np.maximum(1.4826 * np.median(np.abs(px - med), axis=0), 1.5)
-    z2 = (((sm - med) / mad) ** 2).sum(-1)
     steel_near = cv2.dilate(steel.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
     cx, cy = centre
     yy, xx = np.ogrid[0:h, 0:w]
     disc = ((xx - cx) ** 2 + (yy - cy) ** 2 <= 6 ** 2) & ~steel_near
     roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
+    z2 = np.zeros((h, w), np.float32)       # robust colour distance from the skin, inside the ROI's box
+    y0, y1 = max(0, int(cy - r_roi)), min(h, int(cy + r_roi) + 1)
+    x0, x1 = max(0, int(cx - r_roi)), min(w, int(cx + r_roi) + 1)
+    q = (sm[y0:y1, x0:x1] - med.astype(np.float32)) / mad.astype(np.float32)
+    z2[y0:y1, x0:x1] = np.einsum("ijk,ijk->ij", q, q)
     if not disc.any():  # the ROI centre is on steel: seed at the point farthest from steel nearby
         dt = cv2.distanceTransform((~steel_near).astype(np.uint8), cv2.DIST_L2, 3)
         iy, ix = np.unravel_index(int(np.argmax(np.where(roi, dt, 0))), dt.shape)
@@ -670,10 +696,10 @@ def _free_space(img, lab, blur, steel, centre, r_roi, opening_hint, notes):
     mk[border] = 1
     mk[op_mark] = 3
     mk[steel] = 2
-    ws = cv2.watershed(blur, mk)
-    free = (ws == 3) | ((ws == -1) & (cv2.dilate((ws == 3).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0))
-    free = binary_fill_holes(free) & ~steel
-    return free
+    ws = cv2.watershed(feat, mk)
+    op = (ws == 3).astype(np.uint8)
+    free = (op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))
+    return fill_holes(free) & ~steel
 
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
@@ -685,7 +711,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     h, w = img.shape[:2]
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
     r_roi = roi_radius_px if roi_radius_px is not None else 0.3 * min(h, w)
-    steel, centres, notes, lab, blur = _steel_mask(img, centres_hint)
+    steel, centres, notes, labs, feat = _steel_mask(img, centres_hint)
     warnings = list(notes)
     if steel is None:
         return RetractionResult(False, None, None, None, mm_per_px, None, len(centres), 0.0,
@@ -707,7 +733,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
             rect = np.zeros((h, w), np.uint8)
             rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
             hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (w, h), flags=cv2.INTER_NEAREST) > 0
-    free = _free_space(img, lab, blur, steel, centre, r_roi, hint, warnings)
+    free = _free_space(img, labs, feat, steel, centre, r_roi, hint, warnings)
     yy, xx = np.ogrid[0:h, 0:w]
     roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
     dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
