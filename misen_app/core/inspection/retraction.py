@@ -44,11 +44,13 @@ WORK_SIZE = 200                 # the k-means runs on an image this wide (and a 
 KMEANS_SAMPLE = 3000
 WS_BLUR_SIGMA = 1.0
 CHROMA_GAIN = 4.0
+FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
+WARM_FRACTION = 0.75            # clusters this far from the steel's warmth towards the skin's seed "not steel"
 LIGHTNESS_GAIN = 1.3
-PRONG_WIDTH_MM = 1.5            # nominal tine width of the retractor: chooses between a pitch and its double
-PITCH_WIDTH_RATIO = (0.6, 1.8)  # accepted (pitch / measured tine width) / (spacing / width) (the measured
-AMBIGUOUS_RATIO = 1.56          # width is a little narrower than the true one); above 1.56 a missed
-                                # middle tine cannot be ruled out when no blade shows more than two tines
+BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (checks the prong pitch)
+PITCH_BAR_RATIO = (0.6, 1.6)    # accepted (pitch / measured bar thickness) / (spacing / bar width)
+AMBIGUOUS_RATIO = 1.45          # above: a missed middle tine cannot be ruled out when no blade shows
+                                # more than two tines
 
 
 # ----------------------------------------------------------------------------------------- segmentation
@@ -338,7 +340,7 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
                        roi_center_px: tuple[float, float] | None = None, roi_radius_px: float | None = None,
                        mm_per_px: float | None = None, recognition: str = "achromatic",
                        method: str = "watershed", keep_masks: bool = False,
-                       prong_width_mm: float = PRONG_WIDTH_MM,
+                       bar_width_mm: float = BAR_WIDTH_MM,
                        centres_hint: np.ndarray | None = None) -> RetractionResult:
     import cv2
 
@@ -346,7 +348,7 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
         return _inspect_fast(image, planned_diameter_mm=planned_diameter_mm, prong_spacing_mm=prong_spacing_mm,
                              tolerance_mm=tolerance_mm, incision_angle_deg=incision_angle_deg,
                              roi_center_px=roi_center_px, roi_radius_px=roi_radius_px, mm_per_px=mm_per_px,
-                             keep_masks=keep_masks, prong_width_mm=prong_width_mm, centres_hint=centres_hint)
+                             keep_masks=keep_masks, bar_width_mm=bar_width_mm, centres_hint=centres_hint)
     img = to_bgr(image)
     h, w = img.shape[:2]
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
@@ -493,56 +495,96 @@ def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
     return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
 
 
-def fit_pitch(sides: list[list[tuple[float, float]]], width_px: float | None,
-              prong_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str]]:
-    """Prong pitch (px) from the tine centres of each blade (lists of (x, width)). Every spacing between
-    neighbouring tines must be an integer multiple of the pitch (a missed tine doubles a spacing); the
-    largest pitch that explains all spacings is taken, then checked against the tine width (the pitch /
-    width ratio of the retractor is known: a pitch read twice or half too large fails it). Returns
-    (pitch, the alternative pitches still plausible, problems)."""
-    diffs = []
-    for tines in sides:
-        xs = sorted(t[0] for t in tines)
-        diffs += [b - a for a, b in zip(xs, xs[1:])]
+def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: float | None, bar_px: float | None,
+              bar_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str]]:
+    """Prong pitch (px) from the tine centres of each blade (lists of (x, width, tip row)).
+
+    Every spacing between neighbouring tines must be an integer multiple of the pitch (a missed tine
+    doubles a spacing); the largest pitch that explains all spacings is taken (least squares over the
+    spacings), then checked against the thickness of the cross-bars, whose ratio to the prong spacing is
+    known for the retractor (nominal ``prong_spacing_mm / bar_width_mm``): a pitch read twice too large
+    (the middle tine missed on every blade) or half too large (a gap read as a tine) fails it. Returns
+    (pitch, the alternative pitches that stay plausible, problems)."""
+    xs_sides = [np.sort([t[0] for t in tines]) for tines in sides if len(tines) >= 2]
     problems: list[str] = []
-    if not diffs:
+    if not xs_sides:
         return None, [], ["fewer than two prongs found on each blade"]
-    d = np.asarray(diffs, float)
-    best = None
-    for base in sorted(set(d.tolist()), reverse=True):
-        for k in (1, 2, 3):
-            s = base / k
-            if width_px is not None and s < 1.6 * width_px:
-                continue
-            m = d / s
-            if np.all(np.abs(m - np.round(m)) < 0.15) and np.all(np.round(m) >= 1):
-                idx = np.round(m)
-                best = float((d * idx).sum() / (idx * idx).sum())   # least squares pitch
-                break
-        if best is not None:
-            break
+    cands = set()
+    for xs in xs_sides:
+        for i in range(len(xs)):
+            for j in range(i + 1, len(xs)):
+                for k in (1, 2, 3):
+                    cands.add(float(xs[j] - xs[i]) / k)
+    min_s = 1.6 * tine_width_px if tine_width_px else 4.0
+
+    def lattice(s: float):
+        """Per side, the tines on one lattice x0 + k s (the anchor with the most inliers)."""
+        fits = []
+        for xs in xs_sides:
+            best_side = None
+            for x0 in xs:
+                m = (xs - x0) / s
+                ok = np.abs(m - np.round(m)) < 0.15
+                # two tines on the same lattice point are one tine read twice: not an inlier
+                if len(set(np.round(m[ok]).astype(int).tolist())) < ok.sum():
+                    continue
+                if best_side is None or ok.sum() > best_side[0].sum():
+                    best_side = (ok, np.round(m).astype(int), x0)
+            fits.append(best_side)
+        return fits
+
+    best, best_key = None, None
+    for s_ in sorted(cands, reverse=True):
+        if s_ < min_s:
+            continue
+        fits = lattice(s_)
+        n_in = sum(int(f[0].sum()) for f in fits if f is not None)
+        n_pairs = sum(max(0, int(f[0].sum()) - 1) for f in fits if f is not None)
+        if n_pairs < 1:
+            continue
+        key = (n_in, s_)   # most tines explained, then the largest pitch (a gap is never a tine)
+        if best_key is None or key > best_key:
+            best_key, best = key, (s_, fits)
     if best is None:
-        return None, [], [f"prong spacings {np.round(d, 1).tolist()} px are not multiples of one pitch"]
+        return None, [], ["prong positions fit no common pitch"]
+    s0, fits = best
+    # least squares pitch over the inliers: x = x0_side + k s
+    num = den = 0.0
+    n_total = sum(len(xs) for xs in xs_sides)
+    for xs, f in zip(xs_sides, fits):
+        if f is None or f[0].sum() < 2:
+            continue
+        k = f[1][f[0]].astype(float)
+        x = xs[f[0]]
+        kc, xc = k - k.mean(), x - x.mean()
+        num += float((kc * xc).sum())
+        den += float((kc * kc).sum())
+    best = num / den if den > 0 else s0
+    if best_key[0] < n_total:
+        problems.append(f"{n_total - best_key[0]} prong candidate(s) off the pitch ignored")
+    d = np.concatenate([np.diff(xs) for xs in xs_sides])
     alts: list[float] = []
-    if width_px:
-        nominal = prong_spacing_mm / prong_width_mm
-        lo, hi = PITCH_WIDTH_RATIO[0] * nominal, PITCH_WIDTH_RATIO[1] * nominal
-        ratio = best / width_px
+    if bar_px:
+        nominal = prong_spacing_mm / bar_width_mm
+        lo, hi = PITCH_BAR_RATIO[0] * nominal, PITCH_BAR_RATIO[1] * nominal
+        ratio = best / bar_px
         if ratio > hi:        # a tine missed between every pair found: the pitch is half (or a third)
             for k in (2, 3):
                 if lo <= ratio / k <= hi:
-                    problems.append(f"prong pitch {best:.1f} px is {ratio:.1f} prong widths: a prong was missed")
+                    problems.append(f"prong pitch {best:.1f} px is {ratio:.2f} bar widths: a prong was missed")
                     best = best / k
                     break
             else:
-                problems.append(f"prong pitch {best:.1f} px does not fit the prong width {width_px:.1f} px")
-        elif ratio < lo:      # a gap or a fragment read as a prong
-            problems.append(f"prong pitch {best:.1f} px is only {ratio:.1f} prong widths: a spurious prong?")
+                problems.append(f"prong pitch {best:.1f} px does not fit the bar width {bar_px:.1f} px")
+        elif ratio < lo:      # a gap or a fragment read as a tine
+            problems.append(f"prong pitch {best:.1f} px is only {ratio:.2f} bar widths: a spurious prong?")
             if lo <= 2 * ratio <= hi:
                 alts.append(2 * best)
-        ratio = best / width_px
+        ratio = best / bar_px
         if ratio > AMBIGUOUS_RATIO * nominal and max(len(t) for t in sides) <= 2 and lo <= ratio / 2:
             alts.append(best / 2)  # two tines per blade, far apart: the middle one may be missing
+    else:
+        problems.append("cross-bar not measured: the prong pitch is not cross-checked")
     if len(d) == 1:
         problems.append("only one prong spacing measured")
     return best, alts, problems
@@ -550,8 +592,8 @@ def fit_pitch(sides: list[list[tuple[float, float]]], width_px: float | None,
 
 def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, float | None, dict]:
     """Tines of each blade in the incision frame (incision horizontal): per side of the centre row, the
-    steel columns between the cross-bar and the opening. Returns ([[(x, width), ...] top, bottom],
-    median tine width, debug)."""
+    steel columns between the cross-bar and the opening. Returns ([[(x, width, tip row), ...] top,
+    bottom], median tine width, median cross-bar thickness, debug)."""
     import cv2
 
     h, w = steel_rot.shape
@@ -559,7 +601,7 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
     m = steel_rot.astype(np.uint8)
     k = max(21, int(0.1 * w) | 1)
     bars = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((1, k), np.uint8)) > 0
-    sides, widths, dbg = [], [], {}
+    sides, widths, dbg, bar_thick = [], [], {}, []
     rows = np.arange(h)
     for sgn in (-1, 1):
         side_rows = sgn * (rows - cy) > 0
@@ -572,6 +614,13 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
         band = (rows > inner) & (rows < cy) if sgn < 0 else (rows < inner) & (rows > cy)
         bar_cols = np.nonzero(bars[inner])[0]
         x0, x1 = bar_cols.min(), bar_cols.max()
+        # thickness of the bar: the contiguous run of bar rows from ``inner`` outward, per column
+        r = inner
+        while 0 <= r + sgn < h and bars[r + sgn, x0:x1 + 1].any():
+            r += sgn
+        r0, r1 = sorted((r, inner))
+        bar_thick += np.count_nonzero(bars[r0:r1 + 1, x0:x1 + 1], axis=0)[
+            np.count_nonzero(bars[r0:r1 + 1, x0:x1 + 1], axis=0) > 0].tolist()
         prof = (steel_rot[band] & ~bars[band]).sum(axis=0).astype(float)
         prof[: max(0, x0 - 3)] = 0
         prof[x1 + 4:] = 0
@@ -599,7 +648,8 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
         widths += [t[1] for t in tines]
         sides.append(tines)
         dbg[f"side{sgn:+d}"] = {"bar_row": int(inner), "bar_x": [int(x0), int(x1)], "tines": tines}
-    return sides, (float(np.median(widths)) if widths else None), dbg
+    return (sides, (float(np.median(widths)) if widths else None),
+            (float(np.median(bar_thick)) if bar_thick else None), dbg)
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -634,7 +684,8 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
     cen = np.asarray(centres, float)
     ab = skin[1:] / max(float(np.hypot(*skin[1:])), 1e-6)
     warm = cen[:, 1:] @ ab
-    warm_k = warm > 0.5 * (warm[core_k] + float(skin[1:] @ ab))   # clusters nearer skin's warmth than steel's
+    w_s = float(skin[1:] @ ab)
+    warm_k = warm > warm[core_k] + WARM_FRACTION * (w_s - warm[core_k])  # about as warm as skin, or warmer
     core_s = (labels_s == core_k).astype(np.uint8)
     other_s = warm_k[labels_s].astype(np.uint8)
     core = cv2.resize(core_s, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -647,8 +698,8 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
                       cv2.convertScaleAbs(sl[..., 2], alpha=CHROMA_GAIN, beta=128),
                       cv2.convertScaleAbs(sl[..., 0], alpha=LIGHTNESS_GAIN)])
     # stage A, steel against everything else: steel grows from its specular cores; warm-coloured pixels
-    # and pixels far from any core (a blade is narrower than 2 x 14 px) seed the rest
-    far = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3) > 14
+    # and pixels farther from any core than a blade is wide seed the rest
+    far = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3) > FAR_FROM_CORE_PX
     mk = np.zeros((h, w), np.int32)
     mk[other | far] = 1
     mk[core > 0] = 2
@@ -704,7 +755,7 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
                   incision_angle_deg: float, roi_center_px, roi_radius_px, mm_per_px, keep_masks: bool,
-                  prong_width_mm: float, centres_hint) -> RetractionResult:
+                  bar_width_mm: float, centres_hint) -> RetractionResult:
     import cv2
 
     img = to_bgr(image)
@@ -722,7 +773,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     # inside the opening whatever its colour (the tips hook the lips)
     M = cv2.getRotationMatrix2D((float(cx), float(cy)), incision_angle_deg, 1.0)
     steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
-    sides, width_px, dbg = tines_of(steel_rot, (cx, cy))
+    sides, width_px, bar_px, dbg = tines_of(steel_rot, (cx, cy))
     hint = None
     if len(sides) == 2 and sides[0] and sides[1]:
         top = max(t[2] for t in sides[0]) + 3
@@ -741,7 +792,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     n_tines = sum(len(t) for t in sides)
     if n_tines < 4:
         warnings.append(f"only {n_tines} retractor prongs recognised")
-    pitch, alts, problems = fit_pitch(sides, width_px, prong_width_mm, prong_spacing_mm)
+    pitch, alts, problems = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
     warnings += problems
     scale = mm_per_px
     scale_alts: list[float] = []
