@@ -44,6 +44,9 @@ WORK_SIZE = 200                 # the k-means runs on an image this wide (and a 
 KMEANS_SAMPLE = 3000
 WS_BLUR_SIGMA = 1.0
 CHROMA_GAIN = 4.0
+NOTCH_CLOSE_PX = 21
+CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
+CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
 WARM_FRACTION = 0.75            # clusters this far from the steel's warmth towards the skin's seed "not steel"
 LIGHTNESS_GAIN = 1.3
@@ -480,16 +483,21 @@ def segment_colours(lab_small: np.ndarray, centres_hint: np.ndarray | None = Non
     return kmeans_lloyd(sub, seeds)
 
 
+WARM_AXIS = np.array([np.cos(np.deg2rad(50.0)), np.sin(np.deg2rad(50.0))])  # a*b* hue of skin, blood, fat
+
+
+def warmth(lab_or_centres: np.ndarray, skin_lab: np.ndarray) -> np.ndarray:
+    """How much warmer (redder/yellower, along hue 50 deg) than the skin a colour is. A camera white balance
+    shifts skin and steel alike, so the difference stays: steel is cooler than any tissue."""
+    c = np.asarray(lab_or_centres, float)
+    return (c[..., 1:] - np.asarray(skin_lab, float)[1:]) @ WARM_AXIS
+
+
 def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
-    """The cluster of the retractor's specular cores: the brightest cluster that is clearly brighter and
-    cooler (less red/yellow along the skin's own hue, so camera white balance cancels) than the skin."""
+    """The cluster of the retractor's specular cores: the brightest cluster that is brighter and clearly
+    cooler than the skin (sampled on the image border)."""
     c = np.asarray(centres, float)
-    ab = np.asarray(skin_lab[1:], float)
-    n = float(np.hypot(*ab))
-    u = ab / n if n > 3 else np.array([0.6, 0.8])
-    warm = c[:, 1:] @ u
-    w_s = float(ab @ u)
-    ok = (c[:, 0] > max(skin_lab[0] + 6.0, 50.0)) & (warm < w_s - 3.0)
+    ok = (c[:, 0] > max(skin_lab[0] + CORE_MIN_DL, 45.0)) & (warmth(c, skin_lab) < -CORE_MIN_COOL)
     if not ok.any():
         return None
     return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
@@ -564,6 +572,10 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         problems.append(f"{n_total - best_key[0]} prong candidate(s) off the pitch ignored")
     d = np.concatenate([np.diff(xs) for xs in xs_sides])
     alts: list[float] = []
+    if bar_px and tine_width_px and bar_px < 1.2 * tine_width_px:
+        problems.append(f"cross-bar {bar_px:.0f} px thinner than a tine ({tine_width_px:.0f} px): not measured, "
+                        "the prong pitch is not cross-checked")
+        bar_px = None
     if bar_px:
         nominal = prong_spacing_mm / bar_width_mm
         lo, hi = PITCH_BAR_RATIO[0] * nominal, PITCH_BAR_RATIO[1] * nominal
@@ -583,7 +595,7 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         ratio = best / bar_px
         if ratio > AMBIGUOUS_RATIO * nominal and max(len(t) for t in sides) <= 2 and lo <= ratio / 2:
             alts.append(best / 2)  # two tines per blade, far apart: the middle one may be missing
-    else:
+    elif not any("cross-bar" in p for p in problems):
         problems.append("cross-bar not measured: the prong pitch is not cross-checked")
     if len(d) == 1:
         problems.append("only one prong spacing measured")
@@ -681,11 +693,8 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
     if core_k is None:
         return None, centres, ["no retractor highlights found"], None, None
     labels_s = nearest_mean(lab_s, centres)           # nearest-mean labelling on the reduced image
-    cen = np.asarray(centres, float)
-    ab = skin[1:] / max(float(np.hypot(*skin[1:])), 1e-6)
-    warm = cen[:, 1:] @ ab
-    w_s = float(skin[1:] @ ab)
-    warm_k = warm > warm[core_k] + WARM_FRACTION * (w_s - warm[core_k])  # about as warm as skin, or warmer
+    warm = warmth(centres, skin)
+    warm_k = warm > warm[core_k] * (1 - WARM_FRACTION)   # about as warm as skin, or warmer
     core_s = (labels_s == core_k).astype(np.uint8)
     other_s = warm_k[labels_s].astype(np.uint8)
     core = cv2.resize(core_s, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -749,8 +758,12 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     mk[steel] = 2
     ws = cv2.watershed(feat, mk)
     op = (ws == 3).astype(np.uint8)
-    free = (op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))
-    return fill_holes(free) & ~steel
+    op = ((op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))).astype(np.uint8)
+    # blood at a lip can be taken for skin and bite a notch into the opening: the lips are smooth, so
+    # notches narrower than the closing disc are filled (the steel is cut out again afterwards)
+    op = cv2.morphologyEx(op | steel.astype(np.uint8), cv2.MORPH_CLOSE,
+                          cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (NOTCH_CLOSE_PX, NOTCH_CLOSE_PX)))
+    return fill_holes(op > 0) & ~steel
 
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
