@@ -51,9 +51,9 @@ FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's sp
 WARM_FRACTION = 0.75            # clusters this far from the steel's warmth towards the skin's seed "not steel"
 LIGHTNESS_GAIN = 1.3
 BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (checks the prong pitch)
-PITCH_BAR_RATIO = (0.6, 1.6)    # accepted (pitch / measured bar thickness) / (spacing / bar width)
-AMBIGUOUS_RATIO = 1.45          # above: a missed middle tine cannot be ruled out when no blade shows
-                                # more than two tines
+PITCH_BAR_RATIO = (0.6, 1.45)   # accepted (pitch / measured bar thickness) / (spacing / bar width); above,
+                                # with no blade showing 3 tines, a missed middle tine is not ruled out
+MISSED_RATIO = 2.2              # above (x nominal), with no blade showing 3 tines: a middle tine was missed
 
 
 # ----------------------------------------------------------------------------------------- segmentation
@@ -495,16 +495,22 @@ def warmth(lab_or_centres: np.ndarray, skin_lab: np.ndarray) -> np.ndarray:
 
 def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
     """The cluster of the retractor's specular cores: the brightest cluster that is brighter and clearly
-    cooler than the skin (sampled on the image border)."""
+    cooler than the skin (sampled on the image border); failing that, the coolest light cluster if it is
+    much cooler than the skin."""
     c = np.asarray(centres, float)
-    ok = (c[:, 0] > max(skin_lab[0] + CORE_MIN_DL, 45.0)) & (warmth(c, skin_lab) < -CORE_MIN_COOL)
-    if not ok.any():
-        return None
-    return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
+    warm = warmth(c, skin_lab)
+    ok = (c[:, 0] > max(skin_lab[0] + CORE_MIN_DL, 45.0)) & (warm < -CORE_MIN_COOL)
+    if ok.any():
+        return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
+    # a matt blade on pale skin has no highlight brighter than the skin: the clearly coolest light cluster
+    ok = (c[:, 0] > 45.0) & (warm < -3 * CORE_MIN_COOL)
+    if ok.any():
+        return int(np.argmin(np.where(ok, warm, np.inf)))
+    return None
 
 
 def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: float | None, bar_px: float | None,
-              bar_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str]]:
+              bar_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str], bool]:
     """Prong pitch (px) from the tine centres of each blade (lists of (x, width, tip row)).
 
     Every spacing between neighbouring tines must be an integer multiple of the pitch (a missed tine
@@ -512,11 +518,12 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
     spacings), then checked against the thickness of the cross-bars, whose ratio to the prong spacing is
     known for the retractor (nominal ``prong_spacing_mm / bar_width_mm``): a pitch read twice too large
     (the middle tine missed on every blade) or half too large (a gap read as a tine) fails it. Returns
-    (pitch, the alternative pitches that stay plausible, problems)."""
+    (pitch, the alternative pitches that stay plausible, problems, weak): ``weak`` when the pitch could not
+    be cross-checked or candidates had to be dropped (the verdict is then 'uncertain')."""
     xs_sides = [np.sort([t[0] for t in tines]) for tines in sides if len(tines) >= 2]
     problems: list[str] = []
     if not xs_sides:
-        return None, [], ["fewer than two prongs found on each blade"]
+        return None, [], ["fewer than two prongs found on each blade"], True
     cands = set()
     for xs in xs_sides:
         for i in range(len(xs)):
@@ -554,7 +561,7 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         if best_key is None or key > best_key:
             best_key, best = key, (s_, fits)
     if best is None:
-        return None, [], ["prong positions fit no common pitch"]
+        return None, [], ["prong positions fit no common pitch"], True
     s0, fits = best
     # least squares pitch over the inliers: x = x0_side + k s
     num = den = 0.0
@@ -580,26 +587,26 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         nominal = prong_spacing_mm / bar_width_mm
         lo, hi = PITCH_BAR_RATIO[0] * nominal, PITCH_BAR_RATIO[1] * nominal
         ratio = best / bar_px
-        if ratio > hi:        # a tine missed between every pair found: the pitch is half (or a third)
-            for k in (2, 3):
-                if lo <= ratio / k <= hi:
-                    problems.append(f"prong pitch {best:.1f} px is {ratio:.2f} bar widths: a prong was missed")
-                    best = best / k
-                    break
-            else:
-                problems.append(f"prong pitch {best:.1f} px does not fit the bar width {bar_px:.1f} px")
-        elif ratio < lo:      # a gap or a fragment read as a tine
+        # three or more tines on one blade at this pitch: no tine can have been missed between them
+        confirmed = max(int(f[0].sum()) for f in fits if f is not None) >= 3
+        if ratio < lo:        # a gap or a fragment read as a tine
             problems.append(f"prong pitch {best:.1f} px is only {ratio:.2f} bar widths: a spurious prong?")
-            if lo <= 2 * ratio <= hi:
-                alts.append(2 * best)
-        ratio = best / bar_px
-        if ratio > AMBIGUOUS_RATIO * nominal and max(len(t) for t in sides) <= 2 and lo <= ratio / 2:
-            alts.append(best / 2)  # two tines per blade, far apart: the middle one may be missing
+            alts.append(2 * best)
+        elif ratio > MISSED_RATIO * nominal and not confirmed:
+            # the middle tine missed on every blade: the pitch is half (or a third)
+            k = 2 if ratio / 2 <= hi else 3
+            problems.append(f"prong pitch {best:.1f} px is {ratio:.2f} bar widths: a prong was missed")
+            alts.append(best)
+            best = best / k
+        elif ratio > hi and not confirmed:
+            problems.append(f"prong pitch {best:.1f} px is {ratio:.2f} bar widths: a middle prong may be missing")
+            alts.append(best / 2)
     elif not any("cross-bar" in p for p in problems):
         problems.append("cross-bar not measured: the prong pitch is not cross-checked")
+    weak = bool(alts) or any(("ignored" in p or "cross-checked" in p) for p in problems)
     if len(d) == 1:
         problems.append("only one prong spacing measured")
-    return best, alts, problems
+    return best, alts, problems, weak
 
 
 def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, float | None, dict]:
@@ -805,7 +812,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     n_tines = sum(len(t) for t in sides)
     if n_tines < 4:
         warnings.append(f"only {n_tines} retractor prongs recognised")
-    pitch, alts, problems = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
+    pitch, alts, problems, weak = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
     warnings += problems
     scale = mm_per_px
     scale_alts: list[float] = []
@@ -818,8 +825,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                                 uncertain=True, method="watershed", centres=centres)
     iy, ix = np.unravel_index(int(np.argmax(cand)), cand.shape)
     r = float(cand[iy, ix])
-    uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and any(
-        "pitch" in p or "prongs found" in p for p in problems))
+    uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak)
     if scale is None:
         diameter, rng_mm = None, None
         complete, reason, conf = False, "uncertain: no image scale (retractor prongs not recognised)", 0.0
