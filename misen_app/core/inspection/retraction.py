@@ -494,14 +494,14 @@ def warmth(lab_or_centres: np.ndarray, skin_lab: np.ndarray) -> np.ndarray:
 
 
 def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
-    """The cluster of the retractor's specular cores: the brightest cluster that is brighter and clearly
-    cooler than the skin (sampled on the image border); failing that, the coolest light cluster if it is
+    """The cluster of the retractor's specular cores: of the clusters brighter and clearly cooler than the
+    skin, the one with the largest L* - warmth (sampled on the image border); failing that, the coolest light cluster if it is
     much cooler than the skin."""
     c = np.asarray(centres, float)
     warm = warmth(c, skin_lab)
     ok = (c[:, 0] > max(skin_lab[0] + CORE_MIN_DL, 45.0)) & (warm < -CORE_MIN_COOL)
-    if ok.any():
-        return int(np.argmax(np.where(ok, c[:, 0], -np.inf)))
+    if ok.any():   # lightest and coolest (a mixed-colour cluster at a blade's edge is less of both)
+        return int(np.argmax(np.where(ok, c[:, 0] - warm, -np.inf)))
     # a matt blade on pale skin has no highlight brighter than the skin: the clearly coolest light cluster
     ok = (c[:, 0] > 45.0) & (warm < -3 * CORE_MIN_COOL)
     if ok.any():
@@ -579,7 +579,7 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         problems.append(f"{n_total - best_key[0]} prong candidate(s) off the pitch ignored")
     d = np.concatenate([np.diff(xs) for xs in xs_sides])
     alts: list[float] = []
-    if bar_px and tine_width_px and bar_px < 1.2 * tine_width_px:
+    if bar_px and tine_width_px and bar_px < 0.9 * tine_width_px:   # a bar is twice as thick as a tine
         problems.append(f"cross-bar {bar_px:.0f} px thinner than a tine ({tine_width_px:.0f} px): not measured, "
                         "the prong pitch is not cross-checked")
         bar_px = None
