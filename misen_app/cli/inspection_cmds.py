@@ -192,13 +192,38 @@ def bench_inspection(args) -> int:
                                                                         lit_top=s.lit_top, lit_bottom=s.lit_bottom),
                                          inc),
         "retraction_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg), ret),
+        "retraction_live_ms": _retraction_live_ms(ret),
+        "retraction_previous": "the previous default (method='regions': sklearn k-means on the full image, "
+                               "colour-region opening)",
+        "retraction_previous_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg,
+                                                                     method="regions"), ret),
         "retraction_alternative": "thesis edge-map method (vertical scan of Canny edges)",
         "retraction_alternative_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg,
                                                                         method="edges"), ret),
     }
     res["burrhole_speedup_vs_alternative"] = res["burrhole_alternative_ms"] / max(res["burrhole_ms"], 1e-9)
+    res["retraction_speedup_vs_previous"] = res["retraction_previous_ms"] / max(res["retraction_ms"], 1e-9)
+    res["retraction_speedup_vs_thesis_edges"] = res["retraction_alternative_ms"] / max(res["retraction_ms"], 1e-9)
     emit(args, res)
     return 0
+
+
+def _retraction_live_ms(samples) -> float:
+    """Median per-frame time of the live path (:func:`inspect_image`, k-means centres carried from frame to
+    frame) on a stream of noisy frames of each scene."""
+    from misen_app.core.inspection.live import InspectionContext, inspect_image
+
+    rng = np.random.default_rng(0)
+    ts = []
+    for s in samples[:3]:
+        ctx = InspectionContext(incision_angle_deg=s.incision_angle_deg)
+        for i in range(6):
+            frame = np.clip(s.image + rng.normal(0, 2.0, s.image.shape), 0, 255).astype(np.uint8)
+            t0 = time.perf_counter()
+            inspect_image("retraction", frame, ctx, {"camera_id": "bench", "frame_index": i, "timestamp_s": 0.0})
+            if i:  # the first frame seeds the stream
+                ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1000)
 
 
 # ------------------------------------------------------------------------------------------- register

@@ -28,6 +28,9 @@ class InspectionContext:
     prong_spacing_mm: float = 5.0
     incision_angle_deg: float = 0.0
     burrhole_model: Any = None
+    # the retraction k-means centres of the previous frame: the next frame of a live stream starts from
+    # them instead of re-seeding from the colour histogram (reset when the retractor is not found)
+    retraction_centres: np.ndarray | None = field(default=None, repr=False)
 
 
 def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source: dict) -> Verdict:
@@ -48,7 +51,9 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
         from misen_app.core.inspection.retraction import inspect_retraction
 
         r = inspect_retraction(image, planned_diameter_mm=ctx.planned_diameter_mm,
-                               prong_spacing_mm=ctx.prong_spacing_mm, incision_angle_deg=ctx.incision_angle_deg)
+                               prong_spacing_mm=ctx.prong_spacing_mm, incision_angle_deg=ctx.incision_angle_deg,
+                               centres_hint=ctx.retraction_centres)
+        ctx.retraction_centres = r.centres if r.center_px is not None else None
         d = r.to_dict()
         d["overlay"] = {"inscribed_circle": d["inscribed_circle"]}
         v = Verdict("retraction", r.complete, float(r.diameter_mm or 0.0), r.confidence, source, d, list(r.warnings))

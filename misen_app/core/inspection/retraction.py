@@ -520,7 +520,7 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
     (the middle tine missed on every blade) or half too large (a gap read as a tine) fails it. Returns
     (pitch, the alternative pitches that stay plausible, problems, weak): ``weak`` when the pitch could not
     be cross-checked or candidates had to be dropped (the verdict is then 'uncertain')."""
-    xs_sides = [np.sort([t[0] for t in tines]) for tines in sides if len(tines) >= 2]
+    xs_sides = [sorted(float(t[0]) for t in tines) for tines in sides if len(tines) >= 2]
     problems: list[str] = []
     if not xs_sides:
         return None, [], ["fewer than two prongs found on each blade"], True
@@ -529,23 +529,25 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         for i in range(len(xs)):
             for j in range(i + 1, len(xs)):
                 for k in (1, 2, 3):
-                    cands.add(float(xs[j] - xs[i]) / k)
+                    cands.add(round(float(xs[j] - xs[i]) / k, 1))
     min_s = 1.6 * tine_width_px if tine_width_px else 4.0
 
     def lattice(s: float):
-        """Per side, the tines on one lattice x0 + k s (the anchor with the most inliers)."""
+        """Per side, the tines on one lattice x0 + k s (the anchor with the most inliers): (inlier flags,
+        lattice indices); plain Python, the lists are a few tines long."""
         fits = []
         for xs in xs_sides:
             best_side = None
             for x0 in xs:
-                m = (xs - x0) / s
-                ok = np.abs(m - np.round(m)) < 0.15
-                # two tines on the same lattice point are one tine read twice: not an inlier
-                if len(set(np.round(m[ok]).astype(int).tolist())) < ok.sum():
+                m = [(x - x0) / s for x in xs]
+                ks = [round(v) for v in m]
+                ok = [abs(v - k) < 0.15 for v, k in zip(m, ks)]
+                kin = [k for k, o in zip(ks, ok) if o]
+                if len(set(kin)) < len(kin):   # two tines on one lattice point: one tine read twice
                     continue
-                if best_side is None or ok.sum() > best_side[0].sum():
-                    best_side = (ok, np.round(m).astype(int), x0)
-            fits.append(best_side)
+                if best_side is None or sum(ok) > sum(best_side[0]):
+                    best_side = (ok, ks)
+            fits.append(None if best_side is None else (np.array(best_side[0]), np.array(best_side[1])))
         return fits
 
     best, best_key = None, None
@@ -570,14 +572,14 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         if f is None or f[0].sum() < 2:
             continue
         k = f[1][f[0]].astype(float)
-        x = xs[f[0]]
+        x = np.asarray(xs)[f[0]]
         kc, xc = k - k.mean(), x - x.mean()
         num += float((kc * xc).sum())
         den += float((kc * kc).sum())
     best = num / den if den > 0 else s0
     if best_key[0] < n_total:
         problems.append(f"{n_total - best_key[0]} prong candidate(s) off the pitch ignored")
-    d = np.concatenate([np.diff(xs) for xs in xs_sides])
+    d = np.concatenate([np.diff(xs) for xs in xs_sides])  # neighbour spacings (for the count below)
     alts: list[float] = []
     if bar_px and tine_width_px and bar_px < 0.9 * tine_width_px:   # a bar is twice as thick as a tine
         problems.append(f"cross-bar {bar_px:.0f} px thinner than a tine ({tine_width_px:.0f} px): not measured, "
@@ -682,6 +684,24 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return (m | (1 - ff)).astype(bool)[1:-1, 1:-1]
 
 
+def _disc(shape: tuple[int, int], centre: tuple[float, float], r: float) -> np.ndarray:
+    import cv2
+
+    m = np.zeros(shape, np.uint8)
+    cv2.circle(m, (int(round(centre[0])), int(round(centre[1]))), int(round(r)), 1, -1)
+    return m > 0
+
+
+def close_disc(mask: np.ndarray, r: float) -> np.ndarray:
+    """Morphological closing with a disc of radius ``r`` by two distance transforms (faster than a large
+    structuring element)."""
+    import cv2
+
+    m = mask.astype(np.uint8)
+    grown = cv2.distanceTransform(1 - m, cv2.DIST_L2, 3) <= r
+    return cv2.distanceTransform(grown.astype(np.uint8), cv2.DIST_L2, 3) > r
+
+
 def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
     """Stage A of the fast pipeline: the retractor mask (with the cluster centres, notes, the L*a*b* image
     and the chromaticity-weighted image the watersheds run on)."""
@@ -740,9 +760,8 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     mad = np.maximum(1.4826 * np.median(np.abs(px - med), axis=0), 1.5)
     steel_near = cv2.dilate(steel.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
     cx, cy = centre
-    yy, xx = np.ogrid[0:h, 0:w]
-    disc = ((xx - cx) ** 2 + (yy - cy) ** 2 <= 6 ** 2) & ~steel_near
-    roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
+    disc = _disc((h, w), centre, 6) & ~steel_near
+    roi = _disc((h, w), centre, r_roi)
     z2 = np.zeros((h, w), np.float32)       # robust colour distance from the skin, inside the ROI's box
     y0, y1 = max(0, int(cy - r_roi)), min(h, int(cy + r_roi) + 1)
     x0, x1 = max(0, int(cx - r_roi)), min(w, int(cx + r_roi) + 1)
@@ -751,12 +770,13 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     if not disc.any():  # the ROI centre is on steel: seed at the point farthest from steel nearby
         dt = cv2.distanceTransform((~steel_near).astype(np.uint8), cv2.DIST_L2, 3)
         iy, ix = np.unravel_index(int(np.argmax(np.where(roi, dt, 0))), dt.shape)
-        disc = (xx - ix) ** 2 + (yy - iy) ** 2 <= 4 ** 2
+        disc = _disc((h, w), (ix, iy), 4)
         notes.append("the region-of-interest centre is on the retractor: opening seeded beside it")
     notskin = cv2.erode(((z2 > SKIN_Z2_MAX) & ~steel_near & roi).astype(np.uint8), np.ones((5, 5), np.uint8))
     n_cc, cc = cv2.connectedComponents(notskin | disc.astype(np.uint8), connectivity=8)
     ids = np.unique(cc[disc])
-    op_mark = np.isin(cc, ids[ids > 0])
+    ids = ids[ids > 0]
+    op_mark = (cc == ids[0]) if len(ids) == 1 else np.isin(cc, ids)
     if opening_hint is not None:
         op_mark |= opening_hint & ~steel_near
     mk = np.zeros((h, w), np.int32)
@@ -768,9 +788,8 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     op = ((op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))).astype(np.uint8)
     # blood at a lip can be taken for skin and bite a notch into the opening: the lips are smooth, so
     # notches narrower than the closing disc are filled (the steel is cut out again afterwards)
-    op = cv2.morphologyEx(op | steel.astype(np.uint8), cv2.MORPH_CLOSE,
-                          cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (NOTCH_CLOSE_PX, NOTCH_CLOSE_PX)))
-    return fill_holes(op > 0) & ~steel
+    op = close_disc(op | steel.astype(np.uint8), NOTCH_CLOSE_PX / 2.0)
+    return fill_holes(op) & ~steel
 
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
@@ -783,6 +802,8 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
     r_roi = roi_radius_px if roi_radius_px is not None else 0.3 * min(h, w)
     steel, centres, notes, labs, feat = _steel_mask(img, centres_hint)
+    if steel is None and centres_hint is not None:   # the scene changed: seed afresh
+        steel, centres, notes, labs, feat = _steel_mask(img, None)
     warnings = list(notes)
     if steel is None:
         return RetractionResult(False, None, None, None, mm_per_px, None, len(centres), 0.0,
