@@ -258,7 +258,9 @@ def register(sub, bench) -> None:
     p.add_argument("--tolerance", type=float, default=0.5, help="required margin over the diameter, mm")
     p.add_argument("--angle", type=float, default=0.0, help="incision angle in the image, degrees")
     p.add_argument("--mm-per-px", type=float, default=None, help="image scale, if known (else from the prongs)")
-    p.add_argument("--method", choices=("regions", "edges"), default="regions")
+    p.add_argument("--method", choices=("watershed", "regions", "edges"), default="watershed",
+                   help="fast marker-watershed pipeline (default), the previous colour-region method, or the "
+                        "thesis edge-map method")
     p.add_argument("--recognition", choices=("achromatic", "table6"), default="achromatic")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_retraction)

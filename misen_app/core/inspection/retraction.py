@@ -19,8 +19,37 @@
    retractor mask after removing its bars (a morphological opening with a horizontal line), and the
    median spacing of neighbouring tines gives px per mm.
 
-Complete when the circle diameter in mm is at least the planned burr-hole diameter plus a tolerance.
-Hand-written: the histogram hill climbing (no library does it), the vertical scan and the tine spacing.
+Steps 2-5 above are ``method="edges"`` (the thesis) and ``method="regions"`` (the previous default: colour
+regions instead of the edge map). Complete when the circle diameter in mm is at least the planned burr-hole
+diameter plus a tolerance.
+
+The default, ``method="watershed"`` (fast, < 50 ms a frame, see ``misen bench inspection``):
+
+a. the thesis segmentation on a 200-px-wide copy: histogram-peak seeds (plus maximin seeds up to 8
+   clusters: the over-segmentation of thesis 6.4.3.2), OpenCV k-means on a 3000-pixel sample started from
+   them, nearest-mean labels; a live stream starts from the previous frame's centres (``centres_hint``);
+b. the retractor is recognised by its specular cores, the lightest and coolest cluster: lighter than the
+   skin and cooler along a fixed warm hue axis *relative to the skin* (white balance shifts both alike; grey
+   dura or bone in shadow is darker, and warmer than steel); grey tissue that looks like steel is not taken
+   because the steel is grown from the cores by a marker watershed on chromaticity-weighted L*a*b*
+   (stage A, seeds of "not steel": warm clusters and pixels farther from any core than a blade is wide);
+c. the tines in the incision frame (steel between each cross-bar and the opening), the prong pitch from
+   the tine lattice with the most inliers (a missed tine doubles one spacing, a spurious candidate is
+   dropped), checked against the cross-bar thickness, whose ratio to the prong spacing is known for the
+   retractor (``bar_width_mm``): a pitch read twice too large (the middle tine missed on every blade) is
+   halved, an ambiguous one keeps both readings;
+d. the free space by a second marker watershed (stage B, the steel fixed): the opening is seeded by the
+   space between opposing prong tips (inside the opening whatever its colour: the tips hook the lips),
+   the ROI centre (moved off the steel if it lands on it) and the clearly-not-skin pixels connected to it;
+   the skin by the image border; notches narrower than 21 px (blood at a lip) are closed;
+e. the largest inscribed circle from OpenCV's distance transform inside the ROI.
+
+The verdict is conservative: ``uncertain`` (and never complete) when the scale is missing, ambiguous
+(``diameter_range_mm`` gives the diameters under each plausible scale) or weak (candidates dropped, the
+cross-bar not measured), unless the scale is given (``mm_per_px``).
+Hand-written: the histogram hill climbing (no library does it), the vertical scan, the tine lattice fit
+(a few numbers; no library fits a 1D lattice with outliers) and the marker choice; k-means, watershed,
+distance transform, morphology and flood fill are OpenCV.
 """
 
 from __future__ import annotations

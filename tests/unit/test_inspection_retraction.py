@@ -1,0 +1,141 @@
+"""Retraction inspection, fast pipeline (method="watershed"): known answers on generated images (true
+free diameter and image scale from the generator), conservative verdicts on half-retracted and
+scale-ambiguous scenes, the prong-pitch fit, and the live path that carries k-means centres."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from misen_app.core.inspection import retraction as R
+from misen_app.phantoms.surgical_images import generate_retraction, iter_samples
+
+
+def _inspect(s, **kw):
+    return R.inspect_retraction(s.image, planned_diameter_mm=s.planned_diameter_mm,
+                                prong_spacing_mm=s.prong_spacing_mm, incision_angle_deg=s.incision_angle_deg, **kw)
+
+
+def test_generated_images_circle_within_10pct_and_no_false_positive():
+    # seed 321 is not one of the tuning seeds (100-107); 9 images, difficulty levels 0, 1, 2 in thirds
+    samples = list(iter_samples("retraction", 9, 321))
+    ok = 0
+    for s in samples:
+        r = _inspect(s)
+        if r.diameter_mm is not None and abs(r.diameter_mm / s.true_diameter_mm - 1) <= 0.10:
+            ok += 1
+            # the scale comes from the prongs: within 10 % of the generator's mm/px
+            assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.1)
+        assert not (r.complete and not s.complete), f"false positive: {r.reason}"
+        if r.complete:
+            assert not r.uncertain and r.diameter_mm >= s.planned_diameter_mm
+    assert ok >= 8, f"only {ok}/9 circles within 10 %"
+
+
+def test_half_retracted_is_not_complete():
+    for level in (0, 1, 2):
+        rng = np.random.default_rng([77, level])
+        s = generate_retraction(rng, complete=False, level=level)
+        assert s.true_diameter_mm < s.planned_diameter_mm
+        r = _inspect(s)
+        assert not r.complete, r.reason
+        if r.diameter_mm is not None and not r.uncertain:
+            assert r.diameter_mm < s.planned_diameter_mm + 0.5
+
+
+def _scene(prong_xs, r_free=40.0, bar_half=7, tine_half=4, sigma=0.8, seed=0):
+    """Pink skin, an elliptic bone-coloured opening, two retractor blades (a bar with tines at
+    ``prong_xs`` hooking each lip) of shaded steel with a specular streak; BGR uint8."""
+    h, w = 300, 400
+    img = np.zeros((h, w, 3), np.float32)
+    img[:] = (150, 160, 205)
+    cv2.ellipse(img, (200, 150), (125, int(r_free + 6)), 0, 0, 360, (170, 200, 225), -1)
+    steel = np.zeros((h, w), np.uint8)
+    streak = np.zeros((h, w), np.uint8)
+    for sgn in (-1, 1):
+        lip = 150 + sgn * (r_free + 6)
+        tip = 150 + sgn * r_free
+        bar = int(lip + sgn * (8 + bar_half))
+        x0, x1 = min(prong_xs) - tine_half - 4, max(prong_xs) + tine_half + 4
+        cv2.rectangle(steel, (x0, bar - bar_half), (x1, bar + bar_half), 1, -1)
+        cv2.line(streak, (x0, bar - 2), (x1, bar - 2), 1, 2)
+        for x in prong_xs:
+            ya, yb = sorted((int(tip), bar))
+            cv2.rectangle(steel, (x - tine_half, ya), (x + tine_half, yb), 1, -1)
+            cv2.line(streak, (x - 1, ya), (x - 1, yb), 1, 2)
+        arm_end = 0 if sgn < 0 else h - 1
+        cv2.line(steel, (200, bar), (230, arm_end), 1, 2 * bar_half - 2)
+        cv2.line(streak, (199, bar), (229, arm_end), 1, 2)
+    img[steel > 0] = (178, 182, 186)
+    img[streak > 0] = (235, 236, 238)
+    img = cv2.GaussianBlur(img, (0, 0), sigma)
+    img += np.random.default_rng(seed).normal(0, 2.0, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_synthetic_scene_known_diameter_and_scale():
+    img = _scene([170, 200, 230])          # pitch 30 px = 5 mm -> 1/6 mm per px, free diameter ~80 px
+    r = R.inspect_retraction(img, prong_spacing_mm=5.0, planned_diameter_mm=10.0)
+    assert r.prong_spacing_px == pytest.approx(30.0, abs=1.0)
+    assert r.radius_px == pytest.approx(40.0, rel=0.1)
+    assert r.diameter_mm == pytest.approx(80 * 5 / 30, rel=0.1)
+    assert r.complete and not r.uncertain
+    assert not R.inspect_retraction(img, prong_spacing_mm=5.0, planned_diameter_mm=16.0).complete
+
+
+def test_scale_ambiguous_scene_is_uncertain_not_complete():
+    # the middle tine of each blade is missing: two tines 60 px apart on each blade, thin bars. The
+    # pitch could be 60 px or 30 px (a missed middle tine): the free diameter is either 6.7 or 13.3 mm
+    img = _scene([170, 230])
+    r = R.inspect_retraction(img, prong_spacing_mm=5.0, planned_diameter_mm=6.0)
+    assert r.uncertain and not r.complete, r.reason
+    assert "uncertain" in r.reason
+    assert r.diameter_range_mm is not None and r.diameter_range_mm[1] > 1.8 * r.diameter_range_mm[0]
+    # one tine per blade: no scale at all
+    one = R.inspect_retraction(_scene([200]), prong_spacing_mm=5.0, planned_diameter_mm=6.0)
+    assert one.uncertain and not one.complete and one.diameter_mm is None
+    # a known scale (calibrated camera) settles it
+    known = R.inspect_retraction(img, prong_spacing_mm=5.0, planned_diameter_mm=6.0, mm_per_px=1 / 6)
+    assert known.complete and not known.uncertain
+
+
+def test_fit_pitch_missed_and_spurious_tines():
+    t = lambda xs: [(float(x), 8.0, 0.0) for x in xs]  # noqa: E731
+    # a tine missed on one blade: the spacing 60 is twice the pitch 30
+    p, alts, probs, weak = R.fit_pitch([t([100, 130, 160]), t([100, 160])], 8.0, 18.0, 3.0, 5.0)
+    assert p == pytest.approx(30.0, abs=0.5) and not alts and not weak
+    # a spurious candidate between tines is ignored (and makes the pitch 'weak')
+    p, alts, probs, weak = R.fit_pitch([t([100, 112, 130, 160, 190])], 8.0, 18.0, 3.0, 5.0)
+    assert p == pytest.approx(30.0, abs=0.5) and weak and any("ignored" in x for x in probs)
+    # two tines per blade 60 px apart with a 14 px bar (pitch/bar 4.3, nominal 5/3 = 1.67): middle tine missed
+    p, alts, probs, weak = R.fit_pitch([t([100, 160]), t([100, 160])], 8.0, 14.0, 3.0, 5.0)
+    assert p == pytest.approx(30.0, abs=0.5) and alts == [60.0] and weak
+    # with an 18 px bar (ratio 3.3) either reading is possible: both are kept, the pitch is weak
+    p, alts, probs, weak = R.fit_pitch([t([100, 160]), t([100, 160])], 8.0, 18.0, 3.0, 5.0)
+    assert p == pytest.approx(60.0) and alts == [30.0] and weak
+    # the same spacing with three tines on a blade is confirmed: nothing can be missing between them
+    p, alts, probs, weak = R.fit_pitch([t([100, 160, 220])], 8.0, 18.0, 3.0, 5.0)
+    assert p == pytest.approx(60.0) and not alts
+    # too few tines
+    assert R.fit_pitch([t([100])], 8.0, 18.0, 3.0, 5.0)[0] is None
+
+
+def test_live_path_reuses_centres_and_matches_a_fresh_inspection():
+    from misen_app.core.inspection.live import InspectionContext, inspect_image
+
+    s = list(iter_samples("retraction", 3, 321))[0]
+    ctx = InspectionContext(incision_angle_deg=s.incision_angle_deg, planned_diameter_mm=s.planned_diameter_mm)
+    src = {"camera_id": "test", "frame_index": 0, "timestamp_s": 0.0}
+    v1 = inspect_image("retraction", s.image, ctx, src)
+    assert ctx.retraction_centres is not None
+    rng = np.random.default_rng(1)
+    frame = np.clip(s.image + rng.normal(0, 2.0, s.image.shape), 0, 255).astype(np.uint8)
+    v2 = inspect_image("retraction", frame, ctx, {**src, "frame_index": 1})
+    assert v2.complete == v1.complete
+    assert v2.details["diameter_mm"] == pytest.approx(v1.details["diameter_mm"], rel=0.05)
+    assert v2.source["frame_index"] == 1
+    # a scene without any retractor (plain skin): no circle, not complete, the stale centres dropped
+    skin = np.full_like(s.image, (150, 160, 205))
+    v3 = inspect_image("retraction", skin, ctx, {**src, "frame_index": 2})
+    assert not v3.complete and ctx.retraction_centres is None
