@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
@@ -97,14 +98,18 @@ def cmd_train_burrhole(args) -> int:
 
     ds = load_set(args.dataset, "burrhole")
     feats, y, _lv, missed = burrhole_features(ds)
-    model = train_model(feats, y, kind=args.classifier, features=args.features,
+    from misen_app.core.inspection.burrhole import DEFAULT_FEATURES
+
+    model = train_model(feats, y, kind=args.classifier, features=args.features or DEFAULT_FEATURES,
+                        margin_z=args.margin_z,
                         trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
                                     "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "generator",
                                                                                                "generator_version")
                                                                       if k in ds.meta}})
     model.save(args.out)
     out = {"model": str(Path(args.out).resolve()), "kind": model.kind, "features": model.features,
-           "threshold": model.threshold, "n_train": model.n_train, "n_negative": model.n_negative,
+           "threshold": model.threshold, "threshold_logit": model.threshold_logit, "margin_z": model.margin_z,
+           "n_train": model.n_train, "n_negative": model.n_negative,
            "fp_rate_upper_95": model.fp_rate_upper_95, "loocv": model.loocv, "circles_missed": len(missed)}
     emit(args, out)
     return 0
@@ -121,7 +126,7 @@ def cmd_eval(args) -> int:
 
     kw = {}
     if args.action == "burrhole":
-        kw = {"tables": args.tables, "iterations": args.iterations}
+        kw = {"tables": not args.no_tables, "iterations": args.iterations, "tables_seed": args.tables_seed}
         if args.classifier:
             kw["kind"] = args.classifier
         if args.features:
@@ -129,7 +134,12 @@ def cmd_eval(args) -> int:
     elif args.action == "incision" and args.method:
         kw = {"method": args.method}
     out = evaluate(args.action, args.dataset, args.model, **kw)
-    emit(args, _strip_samples(out, args.samples))
+    text = None
+    if args.action == "burrhole":
+        from misen_app.core.inspection.evaluate import format_burrhole
+
+        text = lambda: format_burrhole(out)  # noqa: E731
+    emit(args, _strip_samples(out, args.samples), text)
     return 0
 
 
@@ -137,14 +147,25 @@ def cmd_demo_inspection(args) -> int:
     from misen_app.core.inspection.evaluate import run_demo
 
     t0 = time.perf_counter()
-    out = run_demo(seed=args.seed, n=args.n)
+    out = run_demo(seed=args.seed, n=args.n, tables=not args.no_tables)
     out["seconds"] = round(time.perf_counter() - t0, 1)
-    emit(args, out, lambda: "\n".join([
-        f"burr hole : LOOCV error {out['burrhole']['loocv_error']:.3f}, FP {out['burrhole']['false_positives']}, "
-        f"n {out['burrhole']['n']}",
-        f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP {out['incision']['false_positives']}, "
-        f"n {out['incision']['n']}",
-        f"retraction: within 10 % {out['retraction']['within_10pct_fraction']:.3f}, n {out['retraction']['n']}"]))
+
+    def levels(d: dict, key: str) -> str:
+        return "  ".join(f"L{lv} {v[key]:.3f} (FP {v['false_positives']})" for lv, v in d["per_difficulty"].items())
+
+    def text() -> str:
+        from misen_app.core.inspection.tables import format_tables
+
+        b = out["burrhole"]
+        return "\n".join([
+            f"burr hole : LOOCV error {b['loocv_error']:.3f}, FP {b['false_positives']} (FP-rate 95 % bound "
+            f"{b['fp_rate_upper_95']:.3f}), n {b['n']}; per level {levels(b, 'loocv_error')}",
+            f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP {out['incision']['false_positives']}, "
+            f"n {out['incision']['n']}; per level {levels(out['incision'], 'correct_fraction')}",
+            f"retraction: within 10 % {out['retraction']['within_10pct_fraction']:.3f}, n {out['retraction']['n']}"]
+            + (["", format_tables(out["tables"])] if "tables" in out else []))
+
+    emit(args, out, text)
     return 0
 
 
@@ -271,8 +292,11 @@ def register(sub, bench) -> None:
     p.add_argument("dataset", help="folder with labels.csv")
     p.add_argument("--out", required=True, help="model JSON to write")
     p.add_argument("--classifier", choices=("nb", "lda", "qda"), default="lda")
-    p.add_argument("--features", default="rel_Lab+glcm",
-                   help="feature vector, e.g. mean_Lab (thesis), rel_Lab+glcm (default), median_Lab, delta_e_median")
+    p.add_argument("--features", default=None,
+                   help="feature vector, e.g. mean_Lab (thesis), ref_Lab+red_fraction (default: bone-referenced floor "
+                        "colour + blood fraction), median_Lab, delta_e_median, rel_Lab+glcm")
+    p.add_argument("--margin-z", type=float, default=None,
+                   help="safety margin of the operating threshold over the incomplete class (z, default 2.33)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train_burrhole)
 
@@ -283,8 +307,11 @@ def register(sub, bench) -> None:
     p.add_argument("--classifier", choices=("nb", "lda", "qda"))
     p.add_argument("--features")
     p.add_argument("--method", choices=("thesis", "weighted"), help="incision line detector")
-    p.add_argument("--tables", action="store_true", help="burr hole: LOOCV error tables like thesis Tables 7-13")
-    p.add_argument("--iterations", type=int, default=3, help="random 90%% subsets for --tables (thesis: 10)")
+    p.add_argument("--tables", action="store_true", help=argparse.SUPPRESS)  # the tables are on by default now
+    p.add_argument("--no-tables", action="store_true",
+                   help="burr hole: skip the LOOCV error tables laid out as thesis Tables 7-13 (on by default)")
+    p.add_argument("--iterations", type=int, default=3, help="random 90%% subsets for the tables (thesis: 10)")
+    p.add_argument("--tables-seed", type=int, default=0, help="seed of the tables' random subsets (default 0)")
     p.add_argument("--samples", action="store_true", help="include the per-sample rows")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
@@ -292,8 +319,9 @@ def register(sub, bench) -> None:
     demo = command_group(sub, "demo", "built-in demonstrations")
     dsub = subparsers_of(demo, "demo_command")
     p = dsub.add_parser("inspection", help="all three inspectors on freshly generated labelled images")
-    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; 101-103 were used for tuning)")
+    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; 100-104 were used for tuning)")
     p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
+    p.add_argument("--no-tables", action="store_true", help="skip the burr-hole error tables (thesis Tables 7-13)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo_inspection)
 

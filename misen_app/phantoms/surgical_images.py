@@ -17,10 +17,16 @@ What is modelled (per image, drawn from the seed):
 - retraction: a lens-shaped opening between two dull stainless-steel retractor arms whose prongs hook
   the lips (known prong spacing in mm -> image scale), exposed pericranium/bone with blood, shadows of
   the lips, specular streaks on the steel; ground truth = the largest inscribed circle of the free space;
-- burr hole: the exposed skull (ivory bone, periosteum remnants, blood) around a drilled hole with a
-  bevelled wall; incomplete floors are white cortical (smooth) or cancellous (spongy, marrow-red pores)
-  bone, or at the hard level a thin inner table that is already greyish-pink; complete floors show grey
-  membranous dura with small vessels, sometimes stained with blood; deep holes are darker.
+- burr hole (v2, ``BURRHOLE_GENERATOR_VERSION``): the exposed skull (ivory bone, periosteum remnants,
+  blood) around a drilled hole with a bevelled wall, the hole off centre and elliptical (camera oblique up
+  to 30 deg at the hard level, the deeper floor displaced by parallax); incomplete floors are white
+  cortical bone, reddish-yellow spongy cancellous bone (possibly soaked in blood), a thin greyish inner
+  table with the dura showing through, or a pin-hole breakthrough (a small patch of dura, most of the
+  floor still bone); complete floors show grey membranous dura with small vessels, clean, under pooled
+  blood, under bone dust with a thin bone ledge, or dark in a deep hole. Both classes get blood smears,
+  bone dust, the crescent shadow the wall casts when only some ring-light quadrants are lit, specular
+  glints, colour temperature on top of the white balance, and at medium/hard a retractor blade over part
+  of the hole. The subtype is written to the labels (``subtype``) with the difficulty.
 
 Difficulty levels 0 (easy), 1 (medium), 2 (hard) widen every variation above. Images are BGR uint8
 (OpenCV order) like every camera frame of the app.
@@ -497,104 +503,229 @@ def generate_retraction(rng: np.random.Generator, complete: bool, level: int,
 
 
 # ----------------------------------------------------------------------------------------- burr hole
+#: version of the burr-hole scenes alone (v2: realistic/hard floors, nuisances, oblique camera, occlusion)
+BURRHOLE_GENERATOR_VERSION = 2
+BURRHOLE_SUBTYPES_INCOMPLETE = ("cortical", "cancellous", "cancellous_bloody", "thin_inner_table",
+                                "pinhole_breakthrough")
+BURRHOLE_SUBTYPES_COMPLETE = ("dura", "dura_bloody", "dura_bone_dust", "dura_dark")
+_BLOOD_FRESH = np.array([0.56, 0.10, 0.09])
+_BLOOD_CLOT = np.array([0.34, 0.06, 0.06])
+
+
 @dataclass
 class BurrHoleSample:
     image: np.ndarray
     complete: bool
-    subtype: str            # cortical | cancellous | thin_inner_table | dura | dura_bloody
+    subtype: str            # one of BURRHOLE_SUBTYPES_INCOMPLETE / BURRHOLE_SUBTYPES_COMPLETE
     difficulty: int
     center_px: tuple[float, float]
     radius_px: float
     truth: dict = field(default_factory=dict)
 
 
-def generate_burrhole(rng: np.random.Generator, complete: bool, level: int) -> BurrHoleSample:
+def _burrhole_subtype(rng: np.random.Generator, complete: bool, level: int) -> str:
+    if complete:
+        p = ((0.85, 0.15, 0.0, 0.0), (0.45, 0.25, 0.2, 0.1), (0.25, 0.3, 0.25, 0.2))[level]
+        return str(rng.choice(BURRHOLE_SUBTYPES_COMPLETE, p=p))
+    p = ((0.5, 0.5, 0.0, 0.0, 0.0), (0.3, 0.3, 0.2, 0.2, 0.0), (0.15, 0.2, 0.25, 0.25, 0.15))[level]
+    return str(rng.choice(BURRHOLE_SUBTYPES_INCOMPLETE, p=p))
+
+
+def _blood_layer(rng: np.random.Generator, h: int, w: int, coverage: float, scale: float) -> np.ndarray:
+    """Alpha of blood pools/smears covering about ``coverage`` of the image (soft-edged blobs and streaks)."""
+    n = _smooth_noise(rng, h, w, scale, 3)
+    thr = float(np.quantile(n, 1 - np.clip(coverage, 0.0, 0.95)))
+    return np.clip((n - thr) / 0.12, 0, 1).astype(np.float32)
+
+
+def _steel_local(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, axis_dist: np.ndarray,
+                 half_width: float, level: int) -> np.ndarray:
+    """:func:`_steel` on the bounding box of ``mask`` only (a retractor tooth is ~10x20 px; painting the
+    whole frame for each of eight teeth took most of a burr-hole scene's time)."""
+    ys, xs = np.nonzero(mask)
+    if ys.size == 0:
+        return img
+    y0, y1, x0, x1 = max(ys.min() - 2, 0), ys.max() + 3, max(xs.min() - 2, 0), xs.max() + 3
+    img[y0:y1, x0:x1] = _steel(rng, img[y0:y1, x0:x1], mask[y0:y1, x0:x1], axis_dist[y0:y1, x0:x1],
+                               half_width, level)
+    return img
+
+
+def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
+                      subtype: str | None = None) -> BurrHoleSample:
+    """One burr-hole scene: the exposed skull in the retracted opening, the drilled hole (bevelled wall)
+    and its floor: incomplete = bone left (white cortical, reddish-yellow spongy cancellous, possibly
+    blood-soaked, a thin greyish inner table, or a pin-hole breakthrough with only a small patch of dura);
+    complete = grey membranous dura (clean, under pooled blood, under bone dust, or dark in a deep hole).
+    Nuisances in both classes, widening with the level: blood pools and smears, bone dust, the shadow the
+    wall casts on the floor when only some ring-light quadrants are lit, specular glints, white balance
+    and colour temperature, exposure, blur, noise, a retractor blade over part of the hole, the hole off
+    centre and elliptical (camera oblique, the floor displaced by parallax)."""
     import cv2
 
     w, h = IMAGE_SIZE
     cam = Camera.draw(rng, level)
+    # colour temperature of the light / camera white balance (warm-cool axis), on top of the channel gains
+    temp = float(np.clip(rng.normal(0, (0.02, 0.04, 0.07)[level]), -0.14, 0.14))
+    cam.gains = np.clip(cam.gains * np.array([1 + temp, 1.0, 1 - temp]), 0.75, 1.25)
     img = _skin(rng, h, w, level)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    cx, cy = w / 2 + rng.uniform(-25, 25), h / 2 + rng.uniform(-15, 15)
-    r = rng.uniform(38, 58)
+    offx, offy = ((20, 12), (40, 25), (55, 35))[level]
+    cx, cy = w / 2 + rng.uniform(-offx, offx), h / 2 + rng.uniform(-offy, offy)
+    r = float(rng.uniform(36, 56))
+    tilt = np.deg2rad(rng.uniform(0, (6, 18, 30)[level]))     # camera oblique: the circle -> an ellipse
+    phi = rng.uniform(0, np.pi)                               # direction of the foreshortened axis
+    dx, dy = xx - cx, yy - cy
+    u = dx * np.cos(phi) + dy * np.sin(phi)
+    v = -dx * np.sin(phi) + dy * np.cos(phi)
+    u = u / np.cos(tilt)                                      # surface coordinates (the hole is round there)
+    rr = np.hypot(u, v)
+    theta = np.arctan2(v, u)
+
     # the retracted opening around the hole: exposed skull
-    ea, eb = rng.uniform(1.9, 2.4) * r, rng.uniform(1.45, 1.8) * r
-    ell = ((xx - cx) / ea) ** 2 + ((yy - cy) / eb) ** 2
+    ea, eb = rng.uniform(1.9, 2.4) * r, rng.uniform(1.5, 1.8) * r
+    ell = (dx / ea) ** 2 + (dy / eb) ** 2
     opening = ell < 1 + 0.05 * _smooth_noise(rng, h, w, 30, 2)
     skull = np.array([0.90, 0.86, 0.76]) * rng.uniform(0.93, 1.04, 3)
     bone = skull[None, None, :] * (1 + 0.06 * _smooth_noise(rng, h, w, 15, 3))[..., None]
-    peri = _smooth_noise(rng, h, w, 20, 2) > 0.3   # periosteum remnants (pinkish)
+    peri = _smooth_noise(rng, h, w, 20, 2) > rng.uniform(0.1, 0.5)   # periosteum remnants (pinkish)
     bone = np.where(peri[..., None], bone * np.array([0.98, 0.82, 0.80]), bone)
-    bn = _smooth_noise(rng, h, w, 18, 3)
-    blood = np.clip((bn - rng.uniform((0.55, 0.45, 0.3)[level], 0.7)) / 0.2, 0, 1) * 0.9
-    bone = _blend(bone, np.array([0.58, 0.14, 0.12]) * rng.uniform(0.8, 1.2), blood)
+    ann_blood = _blood_layer(rng, h, w, rng.uniform(*((0.0, 0.1), (0.05, 0.25), (0.1, 0.4))[level]), 18)
+    bone = _blend(bone, _BLOOD_FRESH * rng.uniform(0.8, 1.2), ann_blood * 0.9)
     dist_open = cv2.distanceTransform(opening.astype(np.uint8), cv2.DIST_L2, 3)
     bone *= (0.7 + 0.3 * np.clip(dist_open / 12, 0, 1))[..., None]
     lip = np.clip(1 - dist_open / 7, 0, 1) * opening
     bone = _blend(bone, np.array([0.80, 0.45, 0.36]), lip * 0.8)   # cut scalp wall (dermis/fat, bloody)
     img = np.where(opening[..., None], bone, img)
 
-    rr = np.hypot(xx - cx, yy - cy)
-    rf = r * rng.uniform(0.78, 0.88)          # floor radius (the wall is bevelled)
-    if complete:
-        subtype = "dura" if (level == 0 or rng.uniform() > (0.1, 0.25, 0.4)[level]) else "dura_bloody"
-    else:
-        opts = ["cortical", "cancellous"] + (["thin_inner_table"] if level == 2 else [])
-        subtype = str(rng.choice(opts))
-    if subtype == "dura":
-        base = np.array([0.52, 0.50, 0.54]) * rng.uniform(0.85, 1.1) * rng.uniform(0.95, 1.05, 3)
-        tex = 1 + 0.05 * _smooth_noise(rng, h, w, 10, 3)
-    elif subtype == "dura_bloody":
-        base = np.array([0.52, 0.38, 0.40]) * rng.uniform(0.85, 1.1) * rng.uniform(0.95, 1.05, 3)
-        tex = 1 + 0.07 * _smooth_noise(rng, h, w, 10, 3)
-    elif subtype == "cortical":
-        base = np.array([0.90, 0.87, 0.80]) * rng.uniform(0.9, 1.05) * rng.uniform(0.97, 1.03, 3)
-        tex = 1 + 0.03 * _smooth_noise(rng, h, w, 12, 2)
-    elif subtype == "cancellous":
-        base = np.array([0.86, 0.74, 0.68]) * rng.uniform(0.88, 1.04) * rng.uniform(0.96, 1.04, 3)
-        pores = _smooth_noise(rng, h, w, 2.5, 2) + 0.5 * _smooth_noise(rng, h, w, 6, 1)
-        tex = 1 - 0.3 * np.clip((pores - 0.15) / 0.5, 0, 1)
-    else:  # thin inner table: bone starting to show the dura through it
-        base = np.array([0.74, 0.66, 0.66]) * rng.uniform(0.9, 1.05) * rng.uniform(0.96, 1.04, 3)
-        tex = 1 + 0.05 * _smooth_noise(rng, h, w, 8, 2)
-    floor = base[None, None, :] * tex[..., None]
-    if subtype == "cancellous":
-        floor = _blend(floor, floor * np.array([0.8, 0.45, 0.42]), np.clip((0.97 - tex) / 0.1, 0, 1))
-    if subtype.startswith("dura"):  # small meningeal vessels and a membranous sheen
-        ves = np.abs(_smooth_noise(rng, h, w, 25, 3)) < 0.025
-        floor = np.where(ves[..., None], floor * np.array([1.1, 0.55, 0.55]), floor)
-        sheen = np.exp(-(((xx - cx - rng.uniform(-0.3, 0.3) * r) ** 2 + (yy - cy + 0.3 * r) ** 2)
-                         / (0.25 * r) ** 2)) * 0.15
+    drawn = _burrhole_subtype(rng, complete, level)   # drawn even when given: the rest of the scene stays the same
+    subtype = subtype or drawn
+    allowed = BURRHOLE_SUBTYPES_COMPLETE if complete else BURRHOLE_SUBTYPES_INCOMPLETE
+    if subtype not in allowed:
+        raise ValueError(f"burr-hole subtype {subtype!r} is not {'complete' if complete else 'incomplete'} "
+                         f"(choose from {', '.join(allowed)})")
+    rf = r * rng.uniform(0.76, 0.88)                 # floor radius (the wall is bevelled)
+    # parallax: the floor lies deeper than the rim, so an oblique camera sees it displaced along phi
+    depth_px = r * rng.uniform(0.25, 0.45)
+    shift = depth_px * np.sin(tilt) * rng.choice([-1.0, 1.0])
+    rrf = np.hypot(u - shift, v)
+    fl = rrf < rf
+
+    # ---------------------------------------------------------------- floor material
+    def tex(scale, oct_=2):
+        return _smooth_noise(rng, h, w, scale, oct_)
+
+    if subtype.startswith("dura"):
+        grey = rng.uniform(0.42, 0.60)
+        tint = np.array([1.0, 0.97, 1.04]) * rng.uniform(0.95, 1.05, 3)   # bluish-grey, sometimes pinker
+        if rng.uniform() < 0.3:
+            tint = tint * np.array([1.07, 0.96, 0.98])
+        floor = (grey * tint)[None, None, :] * (1 + 0.05 * tex(10, 3))[..., None]
+        # membranous fibres (fine anisotropic streaks) and small meningeal vessels
+        fib = _smooth_noise(rng, h, w, 3, 1)
+        floor *= (1 + 0.03 * fib)[..., None]
+        for _ in range(int(rng.integers(1, 4))):
+            ves = np.abs(tex(25, 3) + rng.uniform(-0.3, 0.3)) < rng.uniform(0.015, 0.035)
+            floor = np.where(ves[..., None], floor * np.array([1.15, 0.55, 0.55]), floor)
+        sheen = np.exp(-(((u - shift - rng.uniform(-0.4, 0.4) * r) ** 2 + (v - rng.uniform(-0.4, 0.4) * r) ** 2)
+                         / (rng.uniform(0.15, 0.35) * r) ** 2)) * rng.uniform(0.05, 0.2)
         floor = floor + sheen[..., None]
-    depth = 0.75 if complete else rng.uniform(0.85, 0.98)   # a through-hole is deeper: less light
-    floor *= depth
-    # blood pooling on the floor
-    if rng.uniform() < (0.1, 0.3, 0.5)[level]:
-        pool = np.clip((_smooth_noise(rng, h, w, 15, 2) - rng.uniform(0.3, 0.7)) / 0.15, 0, 1) * (rr < rf)
-        floor = _blend(floor, floor * np.array([0.7, 0.25, 0.25]), pool * 0.9)
-    # bevelled wall with drill striations
+        depth = rng.uniform(*((0.72, 0.85), (0.62, 0.88), (0.5, 0.9))[level])
+        if subtype == "dura_dark":
+            depth *= rng.uniform(0.6, 0.8)
+        floor *= depth
+        if subtype == "dura_bloody":   # pooled blood over a large part of the dura
+            pool = _blood_layer(rng, h, w, rng.uniform(0.25, 0.6), 14)
+            floor = _blend(floor, _BLOOD_FRESH * rng.uniform(0.65, 1.0) * depth, pool * rng.uniform(0.6, 0.9))
+        if subtype == "dura_bone_dust":  # bone paste left on the dura and a thin ledge at the floor edge
+            dust = np.clip((tex(5, 2) - rng.uniform(0.2, 0.5)) / 0.2, 0, 1) * rng.uniform(0.5, 0.85)
+            floor = _blend(floor, skull * 0.95 * depth, dust)
+            ledge = np.clip((rrf - rf * rng.uniform(0.78, 0.9)) / (0.05 * rf), 0, 1)
+            floor = _blend(floor, skull * 0.85, ledge * 0.9)
+    else:
+        depth = rng.uniform(*((0.85, 0.98), (0.78, 0.98), (0.7, 0.98))[level])
+        if subtype == "cortical":
+            base = np.array([0.90, 0.87, 0.80]) * rng.uniform(0.9, 1.05) * rng.uniform(0.97, 1.03, 3)
+            floor = base[None, None, :] * (1 + 0.03 * tex(12))[..., None]
+            # drill striations (concentric) on the polished outer table
+            floor *= (1 + 0.02 * np.sin(rrf * rng.uniform(1.0, 2.5)))[..., None]
+        elif subtype.startswith("cancellous"):
+            base = np.array([0.88, 0.72, 0.56]) * rng.uniform(0.88, 1.04) * rng.uniform(0.96, 1.04, 3)
+            pores = tex(rng.uniform(2.0, 3.5), 2) + 0.5 * tex(6, 1)
+            pm = np.clip((pores - rng.uniform(0.0, 0.3)) / 0.4, 0, 1)
+            marrow = np.array([0.66, 0.28, 0.20]) * rng.uniform(0.8, 1.1)
+            floor = _blend(base[None, None, :] * np.ones((h, w, 1), np.float32), marrow, pm * 0.85)
+            floor *= (1 - 0.15 * pm)[..., None]
+            if subtype == "cancellous_bloody":   # diploe soaked in blood: dark red, little white left
+                soak = _blood_layer(rng, h, w, rng.uniform(0.4, 0.8), 10)
+                floor = _blend(floor, _BLOOD_CLOT * rng.uniform(0.9, 1.4), soak * rng.uniform(0.5, 0.85))
+        else:  # thin inner table (and the pin-hole breakthrough): smooth, greyish-pink, dura shows through
+            gp = rng.uniform(0.62, 0.78)
+            base = gp * np.array([1.0, 0.91, 0.90]) * rng.uniform(0.96, 1.04, 3)
+            floor = base[None, None, :] * (1 + 0.04 * tex(8))[..., None]
+            floor = _blend(floor, skull * 0.9, np.clip(tex(15) * 0.6, 0, 1) * 0.5)  # patchy translucency
+            if subtype == "pinhole_breakthrough":  # a small patch of dura, far from covering the floor
+                pa, pr = rng.uniform(0, 2 * np.pi), rf * rng.uniform(0.15, 0.3)
+                pc = rf * rng.uniform(0.2, 0.6)
+                patch = np.hypot(u - shift - pc * np.cos(pa), v - pc * np.sin(pa)) < pr
+                dura = np.array([0.48, 0.46, 0.50]) * rng.uniform(0.85, 1.1)
+                floor = np.where(patch[..., None], dura, floor)
+        floor *= depth
+    # ---------------------------------------------------------------- nuisances in both classes
+    if rng.uniform() < (0.15, 0.45, 0.7)[level]:        # blood smears / drops on the floor
+        sm = _blood_layer(rng, h, w, rng.uniform(0.05, (0.15, 0.3, 0.45)[level]), rng.uniform(6, 16))
+        floor = _blend(floor, _BLOOD_FRESH * rng.uniform(0.6, 1.1) * depth, sm * rng.uniform(0.5, 0.9))
+    if rng.uniform() < (0.1, 0.35, 0.6)[level]:         # bone dust: fine pale grains
+        grains = rng.uniform(size=(h, w)) < rng.uniform(0.01, 0.06)
+        gr = cv2.GaussianBlur(grains.astype(np.float32), (0, 0), 0.7) * 3
+        floor = _blend(floor, skull * depth, np.clip(gr, 0, 0.8))
+    # bevelled wall with drill striations, lit from the ring light
     wall_t = np.clip((rr - rf) / max(r - rf, 1), 0, 1)
     stri = 1 + 0.06 * np.sin(rr * rng.uniform(1.5, 3.0))
     wall = skull * 0.95 * (0.45 + 0.35 * wall_t)[..., None] * stri[..., None]
-    if np.any(cam.light_dir):
-        ang = np.arctan2(yy - cy, xx - cx)
-        facing = -(np.cos(ang) * cam.light_dir[0] + np.sin(ang) * cam.light_dir[1])
+    lit = np.any(cam.light_dir) or rng.uniform() < (0.0, 0.2, 0.35)[level]
+    if lit:  # some ring-light quadrants off: the lit wall faces the light, the wall on the lit side shadows the floor
+        la = np.arctan2(cam.light_dir[1], cam.light_dir[0]) if np.any(cam.light_dir) else rng.uniform(0, 2 * np.pi)
+        facing = -np.cos(theta - la)
         wall *= (1 + 0.25 * facing)[..., None]
-    img = np.where((rr < rf)[..., None], floor, img)
-    img = np.where(((rr >= rf) & (rr < r))[..., None], wall, img)
-    # a few specular glints on wet surfaces
-    for _ in range(int(rng.integers(0, (2, 4, 7)[level]))):
-        gx, gy = cx + rng.uniform(-1.4, 1.4) * r, cy + rng.uniform(-1.2, 1.2) * r
-        m = np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / rng.uniform(1, 4) ** 2) * 0.9
+        sh_w = rf * rng.uniform(0.2, (0.3, 0.5, 0.7)[level])
+        # distance of a floor point from the floor rim on the light's side, along the light direction
+        along = (u - shift) * np.cos(la) + v * np.sin(la)
+        rim = np.sqrt(np.clip(rf ** 2 - ((-(u - shift) * np.sin(la) + v * np.cos(la)) ** 2), 0, None))
+        crescent = np.clip(1 - (rim - along) / max(sh_w, 1), 0, 1)
+        crescent = cv2.GaussianBlur(crescent.astype(np.float32), (0, 0), 2.0)
+        floor *= (1 - rng.uniform(0.3, 0.6) * crescent)[..., None]
+    img = np.where(fl[..., None], floor, img)
+    img = np.where(((~fl) & (rr < r))[..., None], wall, img)
+    # specular glints on wet surfaces (more and larger on the moist floor at the hard level)
+    for _ in range(int(rng.integers(0, (3, 5, 9)[level]))):
+        inside = rng.uniform() < 0.5
+        rad = (0.9 if inside else 1.4) * r
+        gx, gy = cx + rng.uniform(-rad, rad), cy + rng.uniform(-0.8 * rad, 0.8 * rad)
+        m = np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / rng.uniform(1, (3, 4, 6)[level]) ** 2) * 0.9
         img = img * (1 - m[..., None]) + m[..., None]
     # retractor teeth at the top and bottom of the opening
     for sgn in (-1, 1):
         for o in np.linspace(-0.8, 0.8, int(rng.integers(3, 5))) * ea * 0.7:
             tooth = (np.abs(xx - cx - o) < 5) & (np.abs(yy - (cy + sgn * eb * 0.98)) < 10)
-            img = _steel(rng, img, tooth, xx - cx - o, 5, level)
+            img = _steel_local(rng, img, tooth, xx - cx - o, 5, level)
+    occluded = 0.0
+    if rng.uniform() < (0.0, 0.2, 0.4)[level]:   # a retractor blade reaching over part of the hole
+        oa = rng.uniform(0, 2 * np.pi)
+        nx, ny = np.cos(oa), np.sin(oa)
+        reach = r * rng.uniform(0.55, 0.85)          # blade edge distance from the hole centre
+        s_along = dx * nx + dy * ny
+        s_perp = -dx * ny + dy * nx
+        hw = r * rng.uniform(0.25, 0.45)
+        blade = (s_along > reach) & (np.abs(s_perp) < hw)
+        img *= (1 - 0.35 * cv2.GaussianBlur(blade.astype(np.float32), (0, 0), 3.0) * ~blade)[..., None]
+        img = _steel(rng, img, blade, s_perp, hw, level)
+        occluded = float(np.sum(blade & (rr < r)) / max(np.sum(rr < r), 1))
     out = cam.apply(rng, img)
-    return BurrHoleSample(out, complete, subtype, level, (float(cx), float(cy)), float(r),
-                          {"floor_radius_px": float(rf)})
+    truth = {"floor_radius_px": float(rf), "tilt_deg": float(np.rad2deg(tilt)), "tilt_axis_deg": float(np.rad2deg(phi)),
+             "occluded_fraction": occluded, "floor_shift_px": float(shift), "light": bool(lit),
+             "generator_version": BURRHOLE_GENERATOR_VERSION}
+    return BurrHoleSample(out, complete, subtype, level, (float(cx), float(cy)), float(r), truth)
 
 
 # ----------------------------------------------------------------------------------------- data sets
@@ -654,6 +785,7 @@ def write_dataset(action: str, out_dir: str | Path, n: int, seed: int) -> Path:
     (out / "dataset.json").write_text(json.dumps({
         "format": "misen-inspection-dataset", "format_version": 1, "action": action, "n": n, "seed": seed,
         "generator": "misen_app.phantoms.surgical_images", "generator_version": GENERATOR_VERSION,
+        **({"burrhole_generator_version": BURRHOLE_GENERATOR_VERSION} if action == "burrhole" else {}),
     }, indent=2), encoding="utf-8")
     return csv_path
 

@@ -110,7 +110,7 @@ def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.nd
 
 
 def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str | None = None,
-                  tables: bool = False, iterations: int = 3, progress=None) -> dict:
+                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0) -> dict:
     """LOOCV on the set itself (a model is fitted per fold, threshold included); with ``model`` also the
     given model's predictions on the set (a held-out test)."""
     from misen_app.core.inspection import burrhole as B
@@ -134,18 +134,46 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str 
                false_negatives=c["false_negatives"], correct_fraction=c["correct_fraction"])
     n_neg = int(np.sum(~y_all))
     out["fp_rate_upper_95"] = B.clopper_pearson_upper(c["false_positives"], n_neg)
-    out["per_difficulty"] = per_level(lv_all, lambda m: {**confusion(y_all[m], p_all[m]),
-                                                         "loocv_error": float(np.mean(p_all[m] != y_all[m]))})
+    def level(m):
+        cm = confusion(y_all[m], p_all[m])
+        return {**cm, "loocv_error": float(np.mean(p_all[m] != y_all[m])),
+                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], int(np.sum(~y_all[m])))}
+
+    out["per_difficulty"] = per_level(lv_all, level)
+    out["operating_threshold"] = {"rule": "zero false positives on the training folds (ROC), raised to "
+                                          f"mean + {B.DEFAULT_MARGIN_Z} sd of the incomplete class's log-odds",
+                                  "margin_z": B.DEFAULT_MARGIN_Z}
     if model is not None:
-        s = np.array([model.score(B.feature_vector(f, model.features)) for f in feats])
-        pm = np.concatenate([s >= model.threshold, np.zeros(len(missed), bool)])
+        pm = np.concatenate([np.array([model.is_complete(B.feature_vector(f, model.features)) for f in feats], bool),
+                             np.zeros(len(missed), bool)])
         cm = confusion(y_all, pm)
         out["model_on_set"] = {**cm, "threshold": model.threshold,
                                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
                                "per_difficulty": per_level(lv_all, lambda m: confusion(y_all[m], pm[m]))}
     if tables:
-        out["tables"] = B.error_tables(feats, y, iterations=iterations)
+        out["tables"] = B.error_tables(feats, y, iterations=iterations, seed=tables_seed)
     return out
+
+
+def format_burrhole(r: dict) -> str:
+    """Readable summary of :func:`eval_burrhole` (and its tables)."""
+    from misen_app.core.inspection.tables import format_tables
+
+    lines = [f"burr hole: {r['classifier']} on {r['features']}, n={r['n']} ({len(r['circles_missed'])} without a circle)",
+             f"  LOOCV error at the operating threshold {100 * r['loocv_error']:.1f} %, false positives "
+             f"{r['false_positives']} (95 % upper bound on the FP rate {100 * r['fp_rate_upper_95']:.1f} %), "
+             f"at the Bayes decision {100 * r['loocv_error_bayes']:.1f} %",
+             f"  confusion [[TN FP] [FN TP]] {r['confusion_matrix']}"]
+    for lv, d in r["per_difficulty"].items():
+        lines.append(f"  difficulty {lv} ({('easy', 'medium', 'hard')[int(lv)] if int(lv) < 3 else lv}): "
+                     f"n={d['n']} error {100 * d['loocv_error']:.1f} % FP {d['false_positives']} "
+                     f"(FP-rate bound {100 * d['fp_rate_upper_95']:.1f} %) FN {d['false_negatives']}")
+    if "model_on_set" in r:
+        m = r["model_on_set"]
+        lines.append(f"  given model on this set: correct {100 * m['correct_fraction']:.1f} %, FP {m['false_positives']}")
+    if "tables" in r:
+        lines += ["", format_tables(r["tables"])]
+    return "\n".join(lines)
 
 
 def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> dict:
@@ -162,8 +190,10 @@ def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> 
     raise ValueError(f"unknown action {action!r} (incision, retraction, burrhole)")
 
 
-def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None) -> dict:
-    """Generate fresh labelled sets (``seed``; the tuning seeds were 101-103) and evaluate every action."""
+def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: bool = True,
+             actions: Sequence[str] = ("burrhole", "incision", "retraction")) -> dict:
+    """Generate fresh labelled sets (``seed``; the tuning seeds were 100-104) and evaluate every action;
+    with ``tables`` also the burr-hole error tables of thesis Tables 7-13 (key ``tables``)."""
     import tempfile
     from pathlib import Path
 
@@ -171,12 +201,14 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None) -> dict:
 
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         out: dict[str, Any] = {"seed": seed, "n_per_action": n}
-        for action in ("burrhole", "incision", "retraction"):
+        for action in actions:
             d = Path(tmp) / action
             write_dataset(action, d, n, seed)
             ds = load_set(d, action)
             if action == "burrhole":
-                r = eval_burrhole(ds)
+                r = eval_burrhole(ds, tables=tables)
+                if tables:
+                    out["tables"] = r["tables"]
                 out["burrhole"] = {"loocv_error": r["loocv_error"], "false_positives": r["false_positives"],
                                    "n": r["n"], "loocv_error_bayes": r["loocv_error_bayes"],
                                    "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
