@@ -129,14 +129,16 @@ def _toy_features(n_per: int, sep: float, seed: int) -> tuple[list[dict], np.nda
                       "delta_e_median": float(30 - lab * sep + rng.normal(0, 3)),
                       "glcm": {"contrast": rng.normal(5, 1), "correlation": rng.normal(0.5, 0.1),
                                "energy": rng.normal(0.3, 0.05), "homogeneity": rng.normal(0.6, 0.05)},
-                      "ref_lab": v.tolist(), "red_fraction": float(rng.uniform(0, 0.2))})
+                      "ref_lab": v.tolist(), "annulus_mean_lab": [90.0, 1.0, 10.0],
+                      "red_fraction": float(rng.uniform(0, 0.2))})
     return feats, y
 
 
 def test_error_tables_have_the_thesis_layout_and_are_reproducible():
-    feats, y = _toy_features(20, 30.0, 1)
+    feats, y = _toy_features(12, 30.0, 1)
     t = T.error_tables(feats, y, iterations=2, seed=3)
     assert t == T.error_tables(feats, y, iterations=2, seed=3)      # fixed seed -> same figures
+    assert t["n_per_iteration"] == 22 and t["iterations"] == 2
     assert set(t["table9_lda"]["ours"]) == {"mean", "median", "mode"}
     assert set(t["table9_lda"]["ours"]["mean"]) == {"L", "a", "b", "La", "Lb", "ab", "Lab"}
     assert set(t["table12_glcm"]["ours"]) == set(T.GLCM_COMBOS) and len(T.GLCM_COMBOS) == 15
@@ -150,6 +152,7 @@ def test_error_tables_have_the_thesis_layout_and_are_reproducible():
     assert t["table9_lda"]["ours"]["mean"]["a"]["average"] >= 30.0
     assert t["table12_glcm"]["ours"]["1234"]["lda"]["average"] >= 20.0   # random texture
     assert len(t["table11_lda_iterations"]["ours"]["mean"]) == 2
+    assert t["operating_point"]["ours"][B.DEFAULT_FEATURES]["lda"]["false_positives"] == 0
     txt = T.format_tables(t)
     assert "Table 7" in txt and "Table 13" in txt and "2.3/3.7]" in txt
     assert "skipped" in T.error_tables(feats[:3] + feats[-3:], np.r_[y[:3], y[-3:]])

@@ -52,13 +52,16 @@ def test_train_eval_inspect_burrhole(capsys, burr_set, tmp_path):
     assert rc == 0
     assert set(out) >= {"confusion_matrix", "loocv_error", "false_positives", "per_difficulty", "model_on_set"}
     assert out["model_on_set"]["false_positives"] == 0  # resubstitution at the zero-FP threshold
-    img = burr_set / "burrhole_0000.png"  # complete (even index)
+    img = burr_set / "burrhole_0002.png"  # complete (even index): clean dura, easy level
     rc, out = _run(capsys, "inspect", "burrhole", str(img), "--json")  # shipped model
     assert rc == 0 and out["complete"] is True and 0 <= out["score"] <= 1
     assert set(out["circle"]) >= {"center_px", "radius_px"} and "mean_lab" in out["features"]
-    row = next(csv.DictReader(open(burr_set / "labels.csv", encoding="utf-8")))
+    row = list(csv.DictReader(open(burr_set / "labels.csv", encoding="utf-8")))[2]
+    assert row["subtype"] == "dura" and row["difficulty"] == "0"
     assert abs(out["circle"]["center_px"][0] - float(row["center_x"])) < 3
-    assert out["source"]["file"].endswith("burrhole_0000.png")
+    assert out["source"]["file"].endswith("burrhole_0002.png")
+    rc, out = _run(capsys, "inspect", "burrhole", str(burr_set / "burrhole_0001.png"), "--json")  # cortical
+    assert rc == 0 and out["complete"] is False
 
 
 def test_inspect_incision_and_retraction_contracts(capsys, tmp_path):

@@ -100,6 +100,7 @@ def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.nd
         else:
             f = hole_features(img, c)
             f["circle"] = c.to_dict()
+            f["image"], f["subtype"] = it.row["image"], it.row.get("subtype")
             if it.has("center_x"):
                 f["circle_error_px"] = float(np.hypot(c.center_px[0] - it.float("center_x"),
                                                       c.center_px[1] - it.float("center_y")))
@@ -121,6 +122,9 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str 
     X = np.stack([B.feature_vector(f, features) for f in feats])
     lo = B.loocv_at_zero_fp_threshold(X, y, kind)
     pred = lo["predicted"]
+    rows = [{"image": f.get("image"), "truth": bool(t), "predicted_loocv": bool(p_), "loocv_logit": float(z),
+             "subtype": f.get("subtype"), "difficulty": int(l), "circle": f.get("circle")}
+            for f, t, p_, z, l in zip(feats, y, pred, lo["logits"], lv)]
     # samples without a circle are predicted incomplete
     y_all = np.concatenate([y, [int(m["truth"]) for m in missed]]).astype(bool)
     p_all = np.concatenate([pred, np.zeros(len(missed), bool)])
@@ -147,11 +151,16 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str 
         pm = np.concatenate([np.array([model.is_complete(B.feature_vector(f, model.features)) for f in feats], bool),
                              np.zeros(len(missed), bool)])
         cm = confusion(y_all, pm)
-        out["model_on_set"] = {**cm, "threshold": model.threshold,
+        for row, f in zip(rows, feats):
+            row["model_logit"] = model.logit(B.feature_vector(f, model.features))
+            row["predicted_model"] = bool(row["model_logit"] >= model.threshold_logit) if model.threshold_logit \
+                is not None else model.is_complete(B.feature_vector(f, model.features))
+        out["model_on_set"] = {**cm, "threshold": model.threshold, "threshold_logit": model.threshold_logit,
                                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
                                "per_difficulty": per_level(lv_all, lambda m: confusion(y_all[m], pm[m]))}
     if tables:
         out["tables"] = B.error_tables(feats, y, iterations=iterations, seed=tables_seed)
+    out["samples"] = rows + [{**m, "predicted_loocv": False, "circle": None} for m in missed]
     return out
 
 
