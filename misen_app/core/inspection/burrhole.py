@@ -3,18 +3,28 @@
 1. Circle detection (6.5.1): Canny edges, circle candidates, and for each candidate the ratio of edge
    pixels on its perimeter to the perimeter length; candidates below 10 % are disregarded and the best
    ratio wins (not the largest accumulator count, which favours big circles). Candidates come from
-   OpenCV's gradient Hough transform (fast, ~5 ms) or, with ``method="accumulator"``, from scikit-image's
-   full accumulator (``hough_circle`` with ``normalize=True`` *is* the edge-pixel/perimeter ratio),
-   smoothed by a Gaussian so one principal circle stands out of the ring of near-duplicates.
+   OpenCV's gradient Hough transform (fast; voted in three radius bands, because it keeps one radius per
+   centre and the outline of the retracted opening around the hole would suppress the hole) or, with
+   ``method="accumulator"``, from scikit-image's full accumulator (``hough_circle`` with
+   ``normalize=True`` *is* the edge-pixel/perimeter ratio), smoothed so one principal circle stands out.
+   A nearly-as-good ring nested inside the best is preferred (the hole inside the opening), and the rim
+   of the bevelled wall is reported when the best ring is the floor edge.
 2. Features (6.5.4-6.6): mean, median and mode CIELAB colour of the hole floor, CIE delta-E (Eq. 6.10)
    against the annulus r..1.5 r, and the GLCM contrast/correlation/energy/homogeneity (8 directions,
-   distance 1) via ``skimage.feature.graycomatrix``/``graycoprops``.
-3. Classification (6.5.2): naive Bayes, LDA or QDA (scikit-learn); leave-one-out error tables like
-   Tables 7-13; the operating threshold from the ROC so that no incomplete hole of the training set is
-   called complete, and the honest (Clopper-Pearson) upper bound on the false-positive rate that zero
-   observed false positives allow.
-4. Model files: JSON (format ``misen-burrhole-model``, versioned) holding the fitted Gaussian class
-   parameters, so no pickle is ever loaded; the score is recomputed from them.
+   distance 1) via ``skimage.feature.graycomatrix``/``graycoprops``; and, beyond the thesis, the floor
+   colour referenced to the bone around the hole (von Kries: the skull is the one surface of known colour
+   in every image, so this removes white balance, colour temperature and exposure), the floor-minus-
+   annulus colour and the fraction of blood-red floor pixels -- the default model's features.
+3. Classification (6.5.2): naive Bayes, LDA or QDA (Gaussian class models with scikit-learn's estimates;
+   the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn);
+   leave-one-out error tables like Tables 7-13 (:mod:`.tables`); the operating threshold from the ROC so
+   that no incomplete hole of the training set is called complete, raised to a margin of 2.33 standard
+   deviations over the incomplete class's log-odds (the bare ROC point lets the next incomplete hole
+   through about once per training set), and the honest (Clopper-Pearson) upper bound on the
+   false-positive rate that the observed false positives allow.
+4. Model files: JSON (format ``misen-burrhole-model``, version 2: the threshold on the log-odds scale;
+   version-1 files still load) holding the fitted Gaussian class parameters, so no pickle is ever
+   loaded; the score is recomputed from them.
 """
 
 from __future__ import annotations
