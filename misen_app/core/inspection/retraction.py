@@ -72,6 +72,7 @@ MIN_CLUSTERS = 5              # over-segment to at least this many clusters
 WORK_SIZE = 200                 # the k-means runs on an image this wide (and a pixel sample of it)
 KMEANS_SAMPLE = 3000
 WS_BLUR_SIGMA = 1.0
+SEG_SCALE = 0.5                 # the watersheds and the tine analysis run at this fraction of the image size
 CHROMA_GAIN = 4.0
 NOTCH_CLOSE_PX = 21
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
@@ -373,14 +374,15 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
                        mm_per_px: float | None = None, recognition: str = "achromatic",
                        method: str = "watershed", keep_masks: bool = False,
                        bar_width_mm: float = BAR_WIDTH_MM,
-                       centres_hint: np.ndarray | None = None) -> RetractionResult:
+                       centres_hint: np.ndarray | None = None, seg_scale: float = SEG_SCALE) -> RetractionResult:
     import cv2
 
     if method == "watershed":
         return _inspect_fast(image, planned_diameter_mm=planned_diameter_mm, prong_spacing_mm=prong_spacing_mm,
                              tolerance_mm=tolerance_mm, incision_angle_deg=incision_angle_deg,
                              roi_center_px=roi_center_px, roi_radius_px=roi_radius_px, mm_per_px=mm_per_px,
-                             keep_masks=keep_masks, bar_width_mm=bar_width_mm, centres_hint=centres_hint)
+                             keep_masks=keep_masks, bar_width_mm=bar_width_mm, centres_hint=centres_hint,
+                             seg_scale=seg_scale)
     img = to_bgr(image)
     h, w = img.shape[:2]
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
@@ -662,15 +664,15 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
         inner = bar_rows.max() if sgn < 0 else bar_rows.min()      # the bar edge nearest the opening
         # the bar's own row band: contiguous rows of bar around ``inner``
         band = (rows > inner) & (rows < cy) if sgn < 0 else (rows < inner) & (rows > cy)
-        bar_cols = np.nonzero(bars[inner])[0]
-        x0, x1 = bar_cols.min(), bar_cols.max()
-        # thickness of the bar: the contiguous run of bar rows from ``inner`` outward, per column
+        # the bar: the contiguous run of bar rows from ``inner`` outward; its extent and thickness
         r = inner
-        while 0 <= r + sgn < h and bars[r + sgn, x0:x1 + 1].any():
+        while 0 <= r + sgn < h and bars[r + sgn].any():
             r += sgn
         r0, r1 = sorted((r, inner))
-        bar_thick += np.count_nonzero(bars[r0:r1 + 1, x0:x1 + 1], axis=0)[
-            np.count_nonzero(bars[r0:r1 + 1, x0:x1 + 1], axis=0) > 0].tolist()
+        counts = np.count_nonzero(bars[r0:r1 + 1], axis=0)
+        bar_cols = np.nonzero(counts)[0]
+        x0, x1 = bar_cols.min(), bar_cols.max()
+        bar_thick += counts[counts > 0].tolist()
         prof = (steel_rot[band] & ~bars[band]).sum(axis=0).astype(float)
         prof[: max(0, x0 - 3)] = 0
         prof[x1 + 4:] = 0
@@ -731,14 +733,14 @@ def close_disc(mask: np.ndarray, r: float) -> np.ndarray:
     return cv2.distanceTransform(grown.astype(np.uint8), cv2.DIST_L2, 3) > r
 
 
-def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
-    """Stage A of the fast pipeline: the retractor mask (with the cluster centres, notes, the L*a*b* image
-    and the chromaticity-weighted image the watersheds run on)."""
+def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None, scale: float = 1.0):
+    """Stage A of the fast pipeline: the retractor mask at ``scale`` x the image size (with the cluster
+    centres, notes, the L*a*b* images and the chromaticity-weighted image the watersheds run on)."""
     import cv2
 
-    h, w = img.shape[:2]
-    f = WORK_SIZE / float(w)
-    hs, ws_ = max(8, int(round(h * f))), WORK_SIZE
+    h0, w0 = img.shape[:2]
+    f = WORK_SIZE / float(w0)
+    hs, ws_ = max(8, int(round(h0 * f))), WORK_SIZE
     small = cv2.resize(img, (ws_, hs), interpolation=cv2.INTER_AREA)
     lab_s = bgr_to_lab(small)
     centres = segment_colours(lab_s, centres_hint)
@@ -753,27 +755,34 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None):
     warm_k = warm > warm[core_k] * (1 - WARM_FRACTION)   # about as warm as skin, or warmer
     core_s = (labels_s == core_k).astype(np.uint8)
     other_s = warm_k[labels_s].astype(np.uint8)
-    core = cv2.resize(core_s, (w, h), interpolation=cv2.INTER_NEAREST)
-    other = cv2.erode(cv2.resize(other_s, (w, h), interpolation=cv2.INTER_NEAREST), np.ones((3, 3), np.uint8)) > 0
-    lab = bgr_to_lab(img)
+    w, h = int(round(w0 * scale)), int(round(h0 * scale))
+    if (w, h) == (ws_, hs):
+        lab, core, other = lab_s, core_s, other_s
+    else:
+        work = img if scale == 1.0 else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        lab = bgr_to_lab(work)
+        core = cv2.resize(core_s, (w, h), interpolation=cv2.INTER_NEAREST)
+        other = cv2.resize(other_s, (w, h), interpolation=cv2.INTER_NEAREST)
+    other = cv2.erode(other, np.ones((3, 3), np.uint8)) > 0
     # the watersheds run on chromaticity-weighted L*a*b* (a*, b* x4, L* x1.3): boundaries of colour more than
     # of the shading across a cylindrical blade or the depth shading of the opening
-    sl = cv2.GaussianBlur(lab, (0, 0), WS_BLUR_SIGMA)
+    sl = cv2.GaussianBlur(lab, (0, 0), max(0.5, WS_BLUR_SIGMA * scale))
     feat = cv2.merge([cv2.convertScaleAbs(sl[..., 1], alpha=CHROMA_GAIN, beta=128),
                       cv2.convertScaleAbs(sl[..., 2], alpha=CHROMA_GAIN, beta=128),
                       cv2.convertScaleAbs(sl[..., 0], alpha=LIGHTNESS_GAIN)])
     # stage A, steel against everything else: steel grows from its specular cores; warm-coloured pixels
     # and pixels farther from any core than a blade is wide seed the rest
-    far = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3) > FAR_FROM_CORE_PX
+    far = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3) > FAR_FROM_CORE_PX * scale
     mk = np.zeros((h, w), np.int32)
     mk[other | far] = 1
     mk[core > 0] = 2
     steel = cv2.watershed(feat, mk) == 2
-    steel = cv2.morphologyEx(steel.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    k = 3 if scale > 0.75 else 2
+    steel = cv2.morphologyEx(steel.astype(np.uint8), cv2.MORPH_OPEN, np.ones((k, k), np.uint8)) > 0
     return steel, centres, [], (lab, sl), feat
 
 
-def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
+def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: float = 1.0):
     """Stage B of the fast pipeline: the opening against the skin, the steel fixed (marker watershed).
     Seeds: the image border (skin); the space between opposing prong tips, the ROI centre and the
     clearly-not-skin pixels (blood, bone, fat; robust colour distance from the border's skin) connected
@@ -781,15 +790,17 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     import cv2
 
     lab, sm = labs
-    h, w = img.shape[:2]
+    h, w = steel.shape
+    b = max(2, int(round(4 * scale)))
     border = np.zeros((h, w), bool)
-    border[:4], border[-4:], border[:, :4], border[:, -4:] = True, True, True, True
+    border[:b], border[-b:], border[:, :b], border[:, -b:] = True, True, True, True
+    k_near = int(7 * scale) | 1
     px = sm[border & ~steel][::3]
     med = np.median(px, axis=0)
     mad = np.maximum(1.4826 * np.median(np.abs(px - med), axis=0), 1.5)
-    steel_near = cv2.dilate(steel.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    steel_near = cv2.dilate(steel.astype(np.uint8), np.ones((k_near, k_near), np.uint8)) > 0
     cx, cy = centre
-    disc = _disc((h, w), centre, 6) & ~steel_near
+    disc = _disc((h, w), centre, 6 * scale) & ~steel_near
     roi = _disc((h, w), centre, r_roi)
     z2 = np.zeros((h, w), np.float32)       # robust colour distance from the skin, inside the ROI's box
     y0, y1 = max(0, int(cy - r_roi)), min(h, int(cy + r_roi) + 1)
@@ -799,9 +810,10 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     if not disc.any():  # the ROI centre is on steel: seed at the point farthest from steel nearby
         dt = cv2.distanceTransform((~steel_near).astype(np.uint8), cv2.DIST_L2, 3)
         iy, ix = np.unravel_index(int(np.argmax(np.where(roi, dt, 0))), dt.shape)
-        disc = _disc((h, w), (ix, iy), 4)
+        disc = _disc((h, w), (ix, iy), 4 * scale)
         notes.append("the region-of-interest centre is on the retractor: opening seeded beside it")
-    notskin = cv2.erode(((z2 > SKIN_Z2_MAX) & ~steel_near & roi).astype(np.uint8), np.ones((5, 5), np.uint8))
+    k_er = int(5 * scale) | 1
+    notskin = cv2.erode(((z2 > SKIN_Z2_MAX) & ~steel_near & roi).astype(np.uint8), np.ones((k_er, k_er), np.uint8))
     n_cc, cc = cv2.connectedComponents(notskin | disc.astype(np.uint8), connectivity=8)
     ids = np.unique(cc[disc])
     ids = ids[ids > 0]
@@ -817,44 +829,52 @@ def _free_space(img, labs, feat, steel, centre, r_roi, opening_hint, notes):
     op = ((op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))).astype(np.uint8)
     # blood at a lip can be taken for skin and bite a notch into the opening: the lips are smooth, so
     # notches narrower than the closing disc are filled (the steel is cut out again afterwards)
-    op = close_disc(op | steel.astype(np.uint8), NOTCH_CLOSE_PX / 2.0)
+    op = close_disc(op | steel.astype(np.uint8), NOTCH_CLOSE_PX / 2.0 * scale)
     return fill_holes(op) & ~steel
 
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
                   incision_angle_deg: float, roi_center_px, roi_radius_px, mm_per_px, keep_masks: bool,
-                  bar_width_mm: float, centres_hint) -> RetractionResult:
+                  bar_width_mm: float, centres_hint, seg_scale: float = 1.0) -> RetractionResult:
     import cv2
 
     img = to_bgr(image)
     h, w = img.shape[:2]
     centre = roi_center_px if roi_center_px is not None else (w / 2.0, h / 2.0)
     r_roi = roi_radius_px if roi_radius_px is not None else 0.3 * min(h, w)
-    steel, centres, notes, labs, feat = _steel_mask(img, centres_hint)
+    f = seg_scale
+    steel, centres, notes, labs, feat = _steel_mask(img, centres_hint, f)
     if steel is None and centres_hint is not None:   # the scene changed: seed afresh
-        steel, centres, notes, labs, feat = _steel_mask(img, None)
+        steel, centres, notes, labs, feat = _steel_mask(img, None, f)
     warnings = list(notes)
     if steel is None:
         return RetractionResult(False, None, None, None, mm_per_px, None, len(centres), 0.0,
                                 "retractor not recognised: no free space or scale", warnings, 0.0,
                                 uncertain=True, method="watershed", centres=centres)
     cx, cy = centre
+    hw, ww = steel.shape                        # the working resolution (``seg_scale`` x the image)
+    cw = (cx * f, cy * f)
     # tines in the incision frame: the image scale, and the space between opposing tips, which is
     # inside the opening whatever its colour (the tips hook the lips)
-    M = cv2.getRotationMatrix2D((float(cx), float(cy)), incision_angle_deg, 1.0)
-    steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
-    sides, width_px, bar_px, dbg = tines_of(steel_rot, (cx, cy))
+    M = cv2.getRotationMatrix2D((float(cw[0]), float(cw[1])), incision_angle_deg, 1.0)
+    steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
+    sides, width_px, bar_px, dbg = tines_of(steel_rot, cw)
     hint = None
     if len(sides) == 2 and sides[0] and sides[1]:
-        top = max(t[2] for t in sides[0]) + 3
-        bot = min(t[2] for t in sides[1]) - 3
+        m = max(1.0, 3 * f)
+        top = max(t[2] for t in sides[0]) + m
+        bot = min(t[2] for t in sides[1]) - m
         xa = max(min(t[0] for t in sd) for sd in sides)
         xb = min(max(t[0] for t in sd) for sd in sides)
         if bot > top and xb > xa:
-            rect = np.zeros((h, w), np.uint8)
+            rect = np.zeros((hw, ww), np.uint8)
             rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
-            hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (w, h), flags=cv2.INTER_NEAREST) > 0
-    free = _free_space(img, labs, feat, steel, centre, r_roi, hint, warnings)
+            hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (ww, hw), flags=cv2.INTER_NEAREST) > 0
+    free = _free_space(labs, feat, steel, cw, r_roi * f, hint, warnings, f)
+    if f != 1.0:   # back to full resolution for the distance map (sub-pixel boundaries by interpolation)
+        free = cv2.resize(free.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+        steel = cv2.resize(steel.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+        free &= ~steel
     yy, xx = np.ogrid[0:h, 0:w]
     roi = (xx - cx) ** 2 + (yy - cy) ** 2 <= r_roi ** 2
     dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
@@ -863,6 +883,8 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     if n_tines < 4:
         warnings.append(f"only {n_tines} retractor prongs recognised")
     pitch, alts, problems, weak = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
+    if pitch is not None:   # working pixels -> image pixels
+        pitch, alts = pitch / f, [a / f for a in alts]
     warnings += problems
     scale = mm_per_px
     scale_alts: list[float] = []
