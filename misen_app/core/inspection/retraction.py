@@ -75,6 +75,7 @@ WS_BLUR_SIGMA = 1.0
 SEG_SCALE = 0.5                 # the watersheds and the tine analysis run at this fraction of the image size
 CHROMA_GAIN = 4.0
 NOTCH_CLOSE_PX = 21
+LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this many prong pitches is a leak
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
 CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
@@ -817,9 +818,12 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
     n_cc, cc = cv2.connectedComponents(notskin | disc.astype(np.uint8), connectivity=8)
     ids = np.unique(cc[disc])
     ids = ids[ids > 0]
-    op_mark = (cc == ids[0]) if len(ids) == 1 else np.isin(cc, ids)
-    if opening_hint is not None:
-        op_mark |= opening_hint & ~steel_near
+    if opening_hint is not None and (opening_hint & ~steel_near).any():
+        # the space between opposing tips is the better seed: clearly-not-skin pixels can be skin in the
+        # shade of a vignette, connected to the opening through a lip
+        op_mark = disc | (opening_hint & ~steel_near)
+    else:
+        op_mark = (cc == ids[0]) if len(ids) == 1 else np.isin(cc, ids)
     mk = np.zeros((h, w), np.int32)
     mk[border] = 1
     mk[op_mark] = 3
@@ -859,11 +863,12 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     M = cv2.getRotationMatrix2D((float(cw[0]), float(cw[1])), incision_angle_deg, 1.0)
     steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
     sides, width_px, bar_px, dbg = tines_of(steel_rot, cw)
-    hint = None
+    hint, tip_gap = None, None
     if len(sides) == 2 and sides[0] and sides[1]:
         m = max(1.0, 3 * f)
         top = max(t[2] for t in sides[0]) + m
         bot = min(t[2] for t in sides[1]) - m
+        tip_gap = (min(t[2] for t in sides[1]) - max(t[2] for t in sides[0])) / f
         xa = max(min(t[0] for t in sd) for sd in sides)
         xb = min(max(t[0] for t in sd) for sd in sides)
         if bot > top and xb > xa:
@@ -897,7 +902,14 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                                 uncertain=True, method="watershed", centres=centres)
     iy, ix = np.unravel_index(int(np.argmax(cand)), cand.shape)
     r = float(cand[iy, ix])
-    uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak)
+    leak = False
+    if tip_gap is not None and pitch is not None and r > tip_gap / 2 + LEAK_PITCHES * pitch:
+        # the prongs hook the lips: the free space cannot be much wider than the gap between opposing
+        # tips; a larger circle means the opening leaked into the skin
+        warnings.append(f"free circle {2 * r:.0f} px wider than the gap between the prong tips "
+                        f"({tip_gap:.0f} px): the opening leaked, circle clamped")
+        r, leak = tip_gap / 2, True
+    uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak) or leak
     if scale is None:
         diameter, rng_mm = None, None
         complete, reason, conf = False, "uncertain: no image scale (retractor prongs not recognised)", 0.0
@@ -912,8 +924,10 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
         reason = f"free circle {diameter:.1f} mm {rel} planned {planned_diameter_mm:.1f} + {tolerance_mm:.1f} mm"
         conf = float(np.clip(abs(diameter - need) / (0.2 * need), 0, 1))
         if uncertain:
-            reason = "uncertain: " + reason + (f" (image scale ambiguous: {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm)"
-                                               if scale_alts else " (image scale weak: " + "; ".join(problems) + ")")
+            why = (f"image scale ambiguous: {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm" if scale_alts else
+                   "the opening is not bounded by the prongs" if leak else
+                   "image scale weak: " + "; ".join(problems))
+            reason = f"uncertain: {reason} ({why})"
             conf = 0.0
         elif warnings:
             conf *= 0.5
