@@ -679,6 +679,7 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
         prof[x1 + 4:] = 0
         if prof.max() < 3:
             sides.append([])
+            dbg[f"side{sgn:+d}"] = {"bar_row": int(inner), "bar_x": [int(x0), int(x1)], "tines": []}
             continue
         on = prof >= 0.25 * prof.max()
         # runs of columns (tines); runs separated by <= 2 px are one tine
@@ -864,13 +865,25 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
     sides, width_px, bar_px, dbg = tines_of(steel_rot, cw)
     hint, tip_gap = None, None
+    m = max(1.0, 3 * f)
+    one_sided = False
+    if len(sides) == 2 and bool(sides[0]) != bool(sides[1]) and "side-1" in dbg and "side+1" in dbg:
+        # tines on one blade only: the other blade's tips are as far from its bar as this blade's
+        # (the blades are alike); the rectangle is then bounded by that estimate, with a margin
+        a, sa = (0, -1) if sides[0] else (1, 1)
+        tip_a = (max if sa < 0 else min)(t[2] for t in sides[a])
+        reach = abs(tip_a - dbg[f"side{sa:+d}"]["bar_row"])
+        tip_b = dbg[f"side{-sa:+d}"]["bar_row"] + sa * reach
+        top, bot = sorted((tip_a - sa * m, tip_b + sa * 2 * m))
+        xa, xb = min(t[0] for t in sides[a]), max(t[0] for t in sides[a])
+        one_sided = True
     if len(sides) == 2 and sides[0] and sides[1]:
-        m = max(1.0, 3 * f)
         top = max(t[2] for t in sides[0]) + m
         bot = min(t[2] for t in sides[1]) - m
         tip_gap = (min(t[2] for t in sides[1]) - max(t[2] for t in sides[0])) / f
-        xa = max(min(t[0] for t in sd) for sd in sides)
-        xb = min(max(t[0] for t in sd) for sd in sides)
+        wide = max(sides, key=len)   # the blade with more tines spans the opening's prong columns
+        xa, xb = min(t[0] for t in wide), max(t[0] for t in wide)
+    if (len(sides) == 2 and sides[0] and sides[1]) or one_sided:
         if bot > top and xb > xa:
             rect = np.zeros((hw, ww), np.uint8)
             rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
