@@ -214,6 +214,12 @@ def bench_inspection(args) -> int:
                                          inc),
         "retraction_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg), ret),
         "retraction_live_ms": _retraction_live_ms(ret),
+        # CPU time of this process per frame: what the frame costs when the machine is shared (wall time
+        # above also counts waiting for a core)
+        "retraction_cpu_ms": _cpu_ms(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg),
+                                     ret),
+        "retraction_previous_cpu_ms": _cpu_ms(lambda s: inspect_retraction(
+            s.image, incision_angle_deg=s.incision_angle_deg, method="regions"), ret),
         "retraction_previous": "the previous default (method='regions': sklearn k-means on the full image, "
                                "colour-region opening)",
         "retraction_previous_ms": timed(lambda s: inspect_retraction(s.image, incision_angle_deg=s.incision_angle_deg,
@@ -225,8 +231,19 @@ def bench_inspection(args) -> int:
     res["burrhole_speedup_vs_alternative"] = res["burrhole_alternative_ms"] / max(res["burrhole_ms"], 1e-9)
     res["retraction_speedup_vs_previous"] = res["retraction_previous_ms"] / max(res["retraction_ms"], 1e-9)
     res["retraction_speedup_vs_thesis_edges"] = res["retraction_alternative_ms"] / max(res["retraction_ms"], 1e-9)
+    res["retraction_cpu_speedup_vs_previous"] = res["retraction_previous_cpu_ms"] / max(res["retraction_cpu_ms"], 1e-9)
     emit(args, res)
     return 0
+
+
+def _cpu_ms(fn, items) -> float:
+    """Median CPU time (this process, all its threads) per item, ms."""
+    ts = []
+    for it in items:
+        t0 = time.process_time()
+        fn(it)
+        ts.append(time.process_time() - t0)
+    return float(np.median(ts) * 1000)
 
 
 def _retraction_live_ms(samples) -> float:
