@@ -27,9 +27,12 @@ def register(sub, bench) -> None:
 
     b = bench.add_parser("landmarks", help="landmark accuracy vs phantom ground truth, time per step")
     b.add_argument("--split", choices=("heldout", "tuning"), default="heldout",
-                   help="held-out seeds 1000-1099 (default; never used for tuning) or tuning seeds 0-99")
+                   help="held-out seeds 1000-1099 (default; never used for tuning; 1000-1039 were looked at in "
+                        "session 2, so the default starts at 1040) or tuning seeds 0-99")
     b.add_argument("--cases", type=int, default=40, help="number of phantoms (default 40)")
-    b.add_argument("--first", type=int, default=0, help="start this many seeds into the split")
+    b.add_argument("--first", type=int, default=None,
+                   help="start this many seeds into the split (default: 40 for heldout, i.e. seed 1040, the "
+                        "unseen part; 0 for tuning)")
     b.add_argument("--spacing", type=float, default=None,
                    help="force this voxel size (mm) instead of the drawn 0.5-1.0 mm (quick runs)")
     b.add_argument("--rows", type=int, default=None,
@@ -147,11 +150,14 @@ def _bench(args: argparse.Namespace) -> int:
     import resource
 
     from misen_app.cli._output import emit
-    from misen_app.pipelines.landmark_bench import (HELDOUT_SEEDS, TUNING_SEEDS, format_report,
+    from misen_app.pipelines.landmark_bench import (DEFAULT_HELDOUT_FIRST, HELDOUT_SEEDS, TUNING_SEEDS, format_report,
                                                     run_landmark_bench)
 
     seeds_all = HELDOUT_SEEDS if args.split == "heldout" else TUNING_SEEDS
-    first = seeds_all.start + int(args.first)
+    first_arg = getattr(args, "first", None)
+    if first_arg is None:
+        first_arg = DEFAULT_HELDOUT_FIRST if args.split == "heldout" else 0
+    first = seeds_all.start + int(first_arg)
     seeds = range(first, min(first + int(args.cases), seeds_all.stop))
 
     def on_case(row):

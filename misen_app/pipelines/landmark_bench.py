@@ -3,8 +3,13 @@
 Protocol (issue 9): a fixed split of phantom seeds.
 
 - ``TUNING_SEEDS`` (0-99) may be used to set constants and rules of the finder;
-- ``HELDOUT_SEEDS`` (1000-1099) are never looked at while tuning; ``misen bench landmarks`` reports them
-  by default and prints the split. Figures from the tuning range are in-sample and say so.
+- ``HELDOUT_SEEDS`` (1000-1099) are never looked at while tuning. Seeds 1000-1039
+  (``SEEN_HELDOUT_SEEDS``) were looked at in session 2 (their failures were studied: the swollen-lid
+  canthi of 1026/1028, a canthus whose eyeball score fell below the cutoff), so they are now a *seen*
+  validation set, used to check for regressions, not a held-out figure. The held-out report uses the
+  unseen part, 1040-1099 (``UNSEEN_HELDOUT_SEEDS``): ``misen bench landmarks`` starts there by default
+  (``--first`` counts from 1000, so ``--first 0`` still selects the seen part) and prints the split.
+  Figures from the tuning range are in-sample and say so.
 
 Every case is a *varied* phantom (``HeadPhantomParams(varied=True)``: per-side eye and ear anatomy,
 asymmetry on, lid folds, hooded lids, epicanthic folds, swelling, nasal bridge) in a random pose (yaw
@@ -35,6 +40,9 @@ import numpy as np
 
 TUNING_SEEDS = range(0, 100)
 HELDOUT_SEEDS = range(1000, 1100)
+SEEN_HELDOUT_SEEDS = range(1000, 1040)      # looked at in session 2: a seen validation set from then on
+UNSEEN_HELDOUT_SEEDS = range(1040, 1100)    # the held-out report (never run while tuning)
+DEFAULT_HELDOUT_FIRST = UNSEEN_HELDOUT_SEEDS.start - HELDOUT_SEEDS.start
 WRONG_MM = 3.0
 TARGETS = {"canthi_mean_mm": 1.0, "tragi_mean_mm": 0.8, "p95_mm": 2.0, "max_mm": 3.0, "unflagged_over_3mm": 0,
            "flagged_fraction": 0.10, "missing_visible": 0}
@@ -212,8 +220,16 @@ def _f(v, w: int = 6) -> str:
 
 def format_report(out: dict, split: str) -> str:
     """The bench's text tables."""
+    seeds = [int(r["seed"]) for r in out.get("cases", [])]
+    seen = sum(s in SEEN_HELDOUT_SEEDS for s in seeds)
     lines = [f"split: {split}  (tuning seeds {TUNING_SEEDS.start}-{TUNING_SEEDS.stop - 1} may set constants; "
-             f"held-out {HELDOUT_SEEDS.start}-{HELDOUT_SEEDS.stop - 1} never looked at while tuning)",
+             f"held-out {HELDOUT_SEEDS.start}-{HELDOUT_SEEDS.stop - 1} never looked at while tuning; "
+             f"{SEEN_HELDOUT_SEEDS.start}-{SEEN_HELDOUT_SEEDS.stop - 1} were looked at in session 2, the held-out "
+             f"report uses {UNSEEN_HELDOUT_SEEDS.start}-{UNSEEN_HELDOUT_SEEDS.stop - 1})"]
+    if seen:
+        lines.append(f"NOTE: {seen} of these cases are in the seen validation range "
+                     f"{SEEN_HELDOUT_SEEDS.start}-{SEEN_HELDOUT_SEEDS.stop - 1}: not a held-out figure")
+    lines += [
              f"cases: {out['summary']['cases']}, varied anatomy, asymmetry on, all variations", "",
              "unflagged landmarks (mm):",
              f"{'landmark':22s} {'n':>3s} {'mean':>6s} {'median':>6s} {'p95':>6s} {'max':>6s}  flagged  missing(visible)  >3mm unflagged"]

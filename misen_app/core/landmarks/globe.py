@@ -34,6 +34,8 @@ import numpy as np
 GRID_MM = 1.5
 RADII_MM = (10.5, 11.5, 12.5, 13.5)
 MIN_SCORE = 1.3              # fraction of the ball at globe density + fraction of the shell at fat (max 2)
+WEAK_MIN_SCORE = 1.0         # a ball of soft tissue with no fat behind it scores exactly 1: above it, some of
+WEAK_FIT_RMS_MM = 0.6        # the shell is fat; a weak globe needs a clean sphere fit (rms) at that boundary
 GLOBE_HU = (-30.0, 70.0)
 FAT_HU = (-170.0, -45.0)
 FAT_EDGE_HU = -40.0
@@ -50,6 +52,7 @@ class Globe:
     contrast_hu: float = float("nan")   # matched-filter score (0-2)
     fit_rms_mm: float = float("nan")
     reason: str = ""
+    weak: bool = False                  # score below MIN_SCORE, accepted on a clean sphere fit (flag it)
 
 
 def _sample_region(volume, frame, side: str, grid_mm: float):
@@ -111,13 +114,22 @@ def find_globe(volume, frame, side: str) -> Globe:
             top = np.argwhere(score >= score.flat[i] - 0.03)
             best = (float(score.flat[i]), R, tuple(top.mean(axis=0)))
     contrast, R, (iz, iy, ix) = best
-    if contrast < MIN_SCORE:
+    if contrast <= WEAK_MIN_SCORE:
         return Globe(False, contrast_hu=contrast,
                      reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.2f} < {MIN_SCORE})")
     c_head = np.array([np.interp(ix, np.arange(xs.size), xs), np.interp(iy, np.arange(ys.size), ys),
                        np.interp(iz, np.arange(zs.size), zs)])
     c_lps = frame.centre + frame.r @ c_head
     c_fit, r_fit, rms = _fit_sphere(volume, frame, c_lps, R)
+    if contrast < MIN_SCORE:
+        # weak: accepted only when the globe-fat boundary behind it fits a sphere cleanly; always flagged
+        if c_fit is None or not rms <= WEAK_FIT_RMS_MM:
+            return Globe(False, contrast_hu=contrast,
+                         reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.2f} < {MIN_SCORE}, and "
+                                "no clean sphere at the globe-fat boundary)")
+        return Globe(True, c_fit, r_fit, contrast, rms,
+                     f"eyeball only weakly detected (globe-in-fat score {contrast:.2f} < {MIN_SCORE}; its "
+                     f"boundary fits a sphere, rms {rms:.2f} mm)", weak=True)
     if c_fit is None:
         return Globe(True, c_lps, R, contrast, float("nan"), "sphere fit failed; matched-filter centre")
     return Globe(True, c_fit, r_fit, contrast, rms, "")
@@ -209,6 +221,8 @@ class FissureEnd:
     elevation_deg: float = float("nan")
     contrast_mm: float = float("nan")   # open: lid step at the end; closed: groove depth near the end
     reason: str = ""
+    lid_mm: float = float("nan")        # lid thickness over the globe: skin of the lids minus the globe radius
+    groove_mm: float = 0.0              # how far (deg of azimuth) the end was followed along a groove past the exposure
 
 
 def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg: float = 1.0):
@@ -235,6 +249,25 @@ def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg
     return az, el, r
 
 
+LID_ROWS_DEG = ((-24.0, -12.0), (12.0, 20.0))   # lower and upper lid over the front of the globe
+
+
+def lid_thickness_mm(az, el, r, exposed, globe: Globe) -> float:
+    """Thickness of the lids over the globe: the median skin distance above and below the fissure
+    (elevations ``LID_ROWS_DEG``, azimuths 0-40 deg, where the globe does not show) minus the globe's
+    radius. Normal lids are ~1.5-2.5 mm thick; peri-orbital swelling (oedema, haematoma) thickens them
+    and narrows the fissure to a slit."""
+    front = (az >= 0.0) & (az <= 40.0)
+    rows = np.zeros(el.size, bool)
+    for lo, hi in LID_ROWS_DEG:
+        rows |= (el >= lo) & (el <= hi)
+    v = r[np.ix_(rows, front)][~exposed[np.ix_(rows, front)]]
+    v = v[np.isfinite(v)]
+    if v.size < 10:
+        return float("nan")
+    return float(np.median(v) - globe.radius_mm)
+
+
 def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEnd:
     """The nasal end of the palpebral fissure, found on the radial skin map around the globe.
 
@@ -253,6 +286,7 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
     sub = r[np.ix_(mid, front)]
     r_exp = float(np.nanpercentile(sub, 3))
     exposed = r < r_exp + EXPOSED_MM
+    lid = lid_thickness_mm(az, el, r, exposed, globe)
     col = exposed[mid].any(axis=0)                    # per azimuth: the globe shows at some elevation
     j0 = int(np.argmin(np.abs(az - 15.0)))
     sx = 1.0 if side == "left" else -1.0
@@ -306,6 +340,8 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
             return FissureEnd(False, mode="open", reason="the exposed globe reaches the end of the search: no nasal end")
         ie = np.flatnonzero(exposed[:, je] & mid)
         e_deg = float(np.mean(el[ie]))
+        r_floor = float(np.nanmean(r[ie, je]))        # the fissure's floor (the globe) at its last exposed azimuth
+        je_exp = je
         jg, eg = follow_groove(je, e_deg)
         mode = "open"
         if jg > je:
@@ -314,9 +350,16 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
         a_deg = float(az[je]) + 0.5 * float(az[1] - az[0])
         i_e = int(np.argmin(np.abs(el - e_deg)))
         jn = min(je + 1, az.size - 1)
-        rr = float(np.nanmean([r[i_e, je], r[i_e, jn]]))
+        # depth: the lid margins rest on the globe, so the commissure lies at the fissure's floor, not on
+        # the lids' front surface (``FissureEnd`` docstring): the skin at the last azimuth that shows the
+        # globe; past a groove (a slit too narrow for the CT) the floor's depth is carried to its end
+        if mode == "open" and np.isfinite(r[i_e, je]):
+            rr = float(r[i_e, je])
+        else:
+            rr = r_floor
         step = float(np.nanmedian(r[mid, jn]) - r_exp) if np.isfinite(r[mid, jn]).any() else float("nan")
-        return FissureEnd(True, point(a_deg, e_deg, rr), mode, a_deg, e_deg, step)
+        return FissureEnd(True, point(a_deg, e_deg, rr), mode, a_deg, e_deg, step, lid_mm=lid,
+                          groove_mm=float(az[je] - az[je_exp]))
     # closed: a groove along the elevation profile
     gcol = g.any(axis=0)
     if not gcol[front].any():
@@ -329,4 +372,4 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
     ie = np.flatnonzero(g[:, je])
     i_e = int(ie[np.argmax(depth[ie, je])])
     return FissureEnd(True, point(float(az[je]), float(el[i_e]), float(r[i_e, je])), "closed", float(az[je]),
-                      float(el[i_e]), float(depth[i_e, je]))
+                      float(el[i_e]), float(depth[i_e, je]), lid_mm=lid)

@@ -562,6 +562,7 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
             corner[side] = (moved, h_fine)
             picks[side] = replace(picks[side], position_lps=pos)
     fissure_ends = fissure_ends or {}
+    unexplained: dict[str, str] = {}
     for side in ("right", "left"):
         name = f"{side}_medial_canthus"
         p = picks[side]
@@ -601,6 +602,8 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                 reasons.append(f"eyeball outline irregular (sphere fit rms {g.fit_rms_mm:.2f} mm)")
             if not np.isfinite(g.fit_rms_mm):
                 reasons.append("eyeball outline not fitted")
+            if g.weak:
+                reasons.append(g.reason)
             min_step = MIN_END_STEP_MM if fe.mode != "closed" else 0.3
             if np.isfinite(fe.contrast_mm) and fe.contrast_mm < min_step:   # NaN: a deep recess beyond the end
                 reasons.append(f"weak lid step at the fissure end ({fe.contrast_mm:.2f} mm)")
@@ -617,15 +620,49 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
         if not p.found:
             missing[name] = (f"medial canthus not found: {p.reason}; {why} (eyes covered, outside the scan or "
                              f"ill-defined)")
+            unexplained[name] = why
             continue
         # the curvature pick alone (thesis rules) cannot be checked against the eyeball: flagged
         ev.update(rule=p.rule, reason=p.reason)
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), 0.3, "auto",
                                    {**ev, "flagged": True,
                                     "flag_reason": f"curvature pick not confirmed by the eyeball: {why}"})
+    _fallback_from_other_side(landmarks, missing, unexplained, pts, frame)
     if n_found == 2 and not ok:
         warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
     return landmarks, missing, warnings
+
+
+def _fallback_from_other_side(landmarks: dict, missing: dict, unexplained: dict, pts: np.ndarray, frame: _Frame) -> None:
+    """A canthus with neither an eyeball nor a curvature cluster is not left missing when the other canthus
+    was placed: it is put at the skin point nearest the other canthus moved by the typical adult
+    intercanthal width (``INTERCANTHAL_TYPICAL_MM``) along the head's lateral axis, always flagged with
+    the reason. Only the axis is used, not the mid-sagittal plane: the frame's centre is what goes wrong
+    when part of the head is outside the field of view. Faces differ (intercanthal 25-40 mm), so this is
+    a starting point for the user, never a confident answer. The estimate is moved onto the face along the
+    head's antero-posterior axis; no skin there (the eye outside the scan): it stays missing."""
+    for side, other in (("right", "left"), ("left", "right")):
+        name, oname = f"{side}_medial_canthus", f"{other}_medial_canthus"
+        if name not in unexplained or oname not in landmarks:
+            continue
+        sx = 1.0 if side == "left" else -1.0
+        q_lps = landmarks[oname].position_lps + sx * INTERCANTHAL_TYPICAL_MM * frame.r[:, 0]
+        # onto the face: the most anterior skin point on the head's antero-posterior line through the estimate
+        rel = pts - q_lps
+        t = rel @ frame.r[:, 1]
+        perp = np.linalg.norm(rel - t[:, None] * frame.r[:, 1][None], axis=1)
+        near = np.flatnonzero((perp <= FALLBACK_LINE_MM) & (np.abs(t) <= FALLBACK_SNAP_MM * 3))
+        if near.size == 0:
+            continue                      # no skin there: the eye region is outside the scanned surface
+        i = int(near[np.argmin(t[near])])
+        d = np.linalg.norm(rel[i:i + 1], axis=1)
+        why = (f"placed {INTERCANTHAL_TYPICAL_MM:.0f} mm (a typical intercanthal width) from the {other} canthus "
+               f"along the head's lateral axis: no eyeball and no lid cluster found on this side "
+               f"({unexplained[name]}); check it")
+        landmarks[name] = Landmark(name, pts[i].copy(), 0.2, "auto",
+                                   {"step": "canthus", "rule": "from_other_canthus", "reason": why, "flagged": True,
+                                    "flag_reason": why, "snap_mm": round(float(d[i]), 2)})
+        missing.pop(name, None)
 
 def _data_quality(volume: Volume) -> str:
     """A reason why curvature landmarks cannot be trusted on this image, or ''. Looks at the voxel size
@@ -658,6 +695,9 @@ FISSURE_AZ_DEG = (50.0, 78.0)       # where a medial commissure lies seen from t
 FISSURE_EL_DEG = (-14.0, 14.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold
 FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tuning seeds
 GLOBE_RMS_OK_MM = 0.6
+FALLBACK_SNAP_MM = 6.0              # the fallback estimate must lie within 3x this of the face along the AP axis
+FALLBACK_LINE_MM = 1.5              # ... and a skin vertex within this of that line
+INTERCANTHAL_TYPICAL_MM = 32.0      # adult mean endocanthion distance (Farkas 1994: ~31-33 mm)
 MIN_END_STEP_MM = 0.6
 GLOBE_AZ_EL_DEG = (65.0, -2.0)      # the commissure seen from the globe centre: medial azimuth, elevation
 GLOBE_ANGLE_OK_DEG = 15.0           # a hypothesis farther than this from that direction is not the commissure
