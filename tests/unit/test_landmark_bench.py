@@ -1,20 +1,27 @@
-"""Issue 9 section 3: the landmark bench's protocol and scoring, and a small held-out sample in CI.
+"""Issue 9 section 3: the landmark bench's protocol and scoring, and a small validation sample in CI.
 
-The held-out sample (``HELDOUT_SEEDS``, never used for tuning) is checked against the targets that must
-hold on every case: no landmark more than 3 mm off without a flag, none missing that the phantom says is
-visible. The accuracy targets (means, p95) are measured by ``misen bench landmarks`` (>= 40 cases)."""
+The CI sample is taken from the *seen* part of the held-out range (``SEEN_HELDOUT_SEEDS``, 1000-1039,
+looked at in session 2), so the unseen part (1040-1099) stays unseen until the lead reports it. It is
+checked against the targets that must hold on every case: no landmark more than 3 mm off without a
+flag, none missing that the phantom says is visible. Seeds 1026 and 1028 are the swollen-lid cases whose
+canthi were confidently wrong (3.2-3.6 mm) in session 2. The accuracy targets (means, p95) are measured
+by ``misen bench landmarks`` (>= 40 cases)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from misen_app.pipelines.landmark_bench import (HELDOUT_SEEDS, TUNING_SEEDS, WRONG_MM, case_params,
+from misen_app.pipelines.landmark_bench import (DEFAULT_HELDOUT_FIRST, HELDOUT_SEEDS, SEEN_HELDOUT_SEEDS, TUNING_SEEDS,
+                                                UNSEEN_HELDOUT_SEEDS, WRONG_MM, case_params, format_report,
                                                 run_landmark_bench, summarise)
 
 
 def test_split_and_case_parameters():
     assert set(TUNING_SEEDS).isdisjoint(HELDOUT_SEEDS)
+    assert set(SEEN_HELDOUT_SEEDS) | set(UNSEEN_HELDOUT_SEEDS) == set(HELDOUT_SEEDS)
+    assert set(SEEN_HELDOUT_SEEDS).isdisjoint(UNSEEN_HELDOUT_SEEDS)
+    assert HELDOUT_SEEDS.start + DEFAULT_HELDOUT_FIRST == UNSEEN_HELDOUT_SEEDS.start == 1040
     a, b = case_params(1003), case_params(1003)
     assert a == b and a["varied"] and a["asymmetry_mm"] > 0
     many = [case_params(s) for s in HELDOUT_SEEDS]
@@ -55,11 +62,35 @@ def test_scoring_counts_missing_and_confidently_wrong_as_failures():
     band = {b["band"]: b for b in out["reliability"]}
     assert band["0.85-1.00"]["n"] == 4 and band["0.85-1.00"]["over_3mm"] == 1 and band["0.50-0.70"]["n"] == 1
     assert band["0.00-0.35"]["n"] == 1
+    assert "NOTE: 0 of" not in format_report(out, "x")
+    rows[0]["seed"] = 1026
+    assert "1 of these cases are in the seen validation range" in format_report(summarise(rows), "x")
+
+
+def test_cli_default_heldout_range_is_the_unseen_part(monkeypatch):
+    import argparse
+
+    import misen_app.cli.landmark_cmds as cmds
+    import misen_app.pipelines.landmark_bench as lb
+
+    seen = {}
+
+    def fake_bench(seeds, **kw):
+        seen["seeds"] = list(seeds)
+        return summarise([])
+
+    monkeypatch.setattr(lb, "run_landmark_bench", fake_bench)
+    base = dict(timing=False, json=True, spacing=None, rows=None, cache=None, cases=3)
+    for split, first, want in (("heldout", None, [1040, 1041, 1042]), ("heldout", 26, [1026, 1027, 1028]),
+                               ("tuning", None, [0, 1, 2])):
+        cmds._bench(argparse.Namespace(split=split, first=first, **base))
+        assert seen["seeds"] == want, (split, first)
 
 
 @pytest.mark.slow
 def test_heldout_sample_has_no_confidently_wrong_landmark(tmp_path):
-    seeds = range(HELDOUT_SEEDS.start, HELDOUT_SEEDS.start + 3)
+    seeds = (1026, 1028)             # seen validation cases (swollen lids), never the unseen 1040-1099
+    assert all(s in SEEN_HELDOUT_SEEDS for s in seeds)
     out = run_landmark_bench(seeds, spacing_mm=1.0)
     s = out["summary"]
     wrong = [(r["seed"], n, round(v["error_mm"], 2)) for r in out["cases"] for n, v in r["landmarks"].items()

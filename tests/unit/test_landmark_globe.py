@@ -45,3 +45,78 @@ def test_no_eyeball_in_a_ball_of_soft_tissue():
     vol = Volume.from_spacing(arr, (sp, sp, sp), origin_lps=(g[0], g[0], g[0]))
     res = find_globe(vol, _Frame(np.eye(3), np.zeros(3)), "left")
     assert not res.found and "no eyeball" in res.reason
+
+
+def _frame(ph):
+    h2l = ph.head_to_lps
+    return _Frame(h2l[:3, :3], h2l[:3, 3])
+
+
+def test_swollen_lids_commissure_at_the_fissure_floor():
+    """Peri-orbital swelling (tuning seed 52: left lids 2.95 mm thicker, right normal). The commissure lies
+    at the fissure's floor, where the lid margins rest on the globe, not on the swollen lids' front
+    surface (session 2: 3.2-3.6 mm off, unflagged, on seen cases 1026/1028); the lid-thickness measure
+    sees the swelling on the swollen side only."""
+    p = head.HeadPhantomParams(seed=52, spacing_mm=0.8, rows=250, columns=250, noise_hu=10.0, eyes="open",
+                               yaw_deg=-10.0, pitch_deg=6.0, roll_deg=-4.0, scan_range=(-20.0, 55.0), varied=True,
+                               asymmetry_mm=2.0, vessels=False)
+    ph = head.generate_head_phantom(p)
+    frame = _frame(ph)
+    swell = {s: ph.model.geo[s].sd.swelling_mm for s in ("left", "right")}
+    assert swell["left"] > 2.5 and swell["right"] == 0.0
+    ends = {}
+    for side in ("left", "right"):
+        g = find_globe(ph.volume, frame, side)
+        assert g.found and not g.weak, g.reason
+        fe = fissure_end(ph.volume, g, frame, side, -450.0)
+        assert fe.found, fe.reason
+        truth = np.asarray(ph.ground_truth["landmarks"][f"{side}_medial_canthus"])
+        err = float(np.linalg.norm(fe.position_lps - truth))
+        assert err < 2.0, (side, err)
+        ends[side] = fe
+    assert ends["left"].lid_mm - ends["right"].lid_mm > 0.6 * swell["left"], (ends["left"].lid_mm, ends["right"].lid_mm)
+
+
+def test_weak_globe_is_accepted_on_a_clean_sphere_and_marked_weak(phantom):
+    """Behind the left globe the orbital fat is replaced by soft tissue (a retrobulbar haematoma) except a
+    2.5-mm rim: the matched filter's score drops below MIN_SCORE, but the globe-fat boundary still fits a
+    sphere, so the globe is found, marked weak, with the reason (the pipeline flags the canthus)."""
+    from misen_app.core.landmarks import globe as G
+
+    frame = _frame(phantom)
+    g0 = find_globe(phantom.volume, frame, "left")
+    assert g0.found and not g0.weak and g0.contrast_hu >= G.MIN_SCORE
+    vol = _with_retrobulbar_tissue(phantom.volume, g0, frame)
+    g = find_globe(vol, frame, "left")
+    assert g.contrast_hu < G.MIN_SCORE, g.contrast_hu
+    assert g.found and g.weak and "weakly" in g.reason, g.reason
+    assert np.linalg.norm(g.centre_lps - g0.centre_lps) < 1.0
+
+
+def _with_retrobulbar_tissue(volume, g, frame):
+    """A copy of ``volume`` with soft tissue (45 HU) 2.5-7 mm outside the globe ``g`` over its posterior half."""
+    ijk = np.indices(volume.array.shape).reshape(3, -1)[::-1].T.astype(float)        # (i, j, k)
+    lps = volume.voxel_to_lps_points(ijk)
+    rel = (lps - g.centre_lps) @ frame.r
+    r = np.linalg.norm(rel, axis=1)
+    sel = (r > g.radius_mm + 2.5) & (r < g.radius_mm + 7.0) & (rel[:, 1] > -0.3 * g.radius_mm)
+    a = np.asarray(volume.array, dtype=np.float32).copy()
+    flat = a.reshape(-1)
+    flat[sel & (flat > -200.0) & (flat < 0.0)] = 45.0      # fat only (not air, bone or the globe)
+    return Volume(array=a, voxel_to_lps=volume.voxel_to_lps.copy())
+
+
+def test_low_globe_score_gives_a_flagged_canthus_not_a_missing_one(phantom):
+    """The whole finder on that CT: the left canthus is placed (it is visible), flagged, and says why."""
+    from misen_app.core.landmarks import localize_landmarks
+
+    frame = _frame(phantom)
+    vol = _with_retrobulbar_tissue(phantom.volume, find_globe(phantom.volume, frame, "left"), frame)
+    res = localize_landmarks(vol, keep_mesh=False)
+    assert "left_medial_canthus" not in res.missing, res.missing
+    lm = res.landmarks["left_medial_canthus"]
+    assert lm.flagged and "weakly" in lm.evidence["flag_reason"], lm.evidence.get("flag_reason")
+    truth = np.asarray(phantom.ground_truth["landmarks"]["left_medial_canthus"])
+    assert np.linalg.norm(lm.position_lps - truth) < 3.0
+    right = res.landmarks["right_medial_canthus"]        # the untouched side keeps its own evidence
+    assert "weakly" not in right.evidence.get("flag_reason", "")

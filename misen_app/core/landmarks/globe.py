@@ -13,6 +13,26 @@ posterior shell at fat density (``FAT_HU``; air, bone and muscle count as neithe
 along rays through the posterior hemisphere (where the globe meets fat, not lids), with outliers
 dropped. Returns the centre, radius, filter contrast and fit residual.
 
+Weak evidence is not a gap: a best match scoring below ``MIN_SCORE`` but above ``WEAK_MIN_SCORE`` (a
+ball of soft tissue with no fat behind it scores exactly 1) is still accepted when the globe-fat boundary
+behind it fits a sphere cleanly (rms <= ``WEAK_FIT_RMS_MM``), marked ``weak`` with the reason (a
+bandage, a retrobulbar haematoma or oedema replacing some of the fat); the pipeline flags its canthus.
+When one side's orbit region holds no globe but the other side's does, the head frame itself may be off
+(part of the head outside the field of view biases the moments and the canals): ``find_other_globe``
+searches a wide region outside the first globe's neighbourhood and accepts a globe at an adult
+interpupillary distance from it (``INTERGLOBE_MM``), also marked ``weak``.
+
+``fissure_end`` places the commissure at the depth of the fissure's floor: the lid margins rest on the
+globe (the posterior lamella against the eyeball), so where the upper and lower margins meet lies at the
+floor of the fissure, not on the lids' front surface. This matters when the lids are thick (peri-orbital
+swelling): the fissure then narrows medially to a slit the CT does not resolve, and the end, found by
+following the groove between the swollen lids, used to be placed at the groove's bottom, 3-4 mm in
+front of the commissure (session 2, seen cases 1026/1028: 3.2-3.6 mm, unflagged). The floor's depth at
+the last azimuth that shows the globe is carried to the groove's end. On tuning seeds 0-39 at 1 mm
+(``fissure_end`` alone, 78 canthi) this took the mean error from 1.13 to 0.83 mm and the 95th percentile
+from 2.9 to 1.7 mm (no constant added). ``lid_thickness_mm``: the lids' skin over the globe minus its
+radius, reported (``lid_mm``) and used by the pipeline to name swelling in a flag.
+
 ``commissure_prior``: the skin point at the globe's medial-anterior surface: direction
 ``PRIOR_AZIMUTH_DEG`` medial of the head's anterior axis in the globe's horizontal plane (the
 commissure lies ~55-75 deg from the visual axis on an adult globe), the skin vertex nearest that ray
@@ -42,6 +62,9 @@ FAT_EDGE_HU = -40.0
 PRIOR_AZIMUTH_DEG = 64.0
 PRIOR_SHELL_MM = (-0.5, 5.0)
 REGION_HEAD_MM = {"x": (10.0, 58.0), "y": (-105.0, -25.0), "z": (-40.0, 65.0)}
+WIDE_REGION_HEAD_MM = {"x": (-30.0, 85.0), "y": (-125.0, 5.0), "z": (-60.0, 85.0)}
+EXCLUDE_MM = 30.0            # a second globe's centre lies at least this far from the first (IPD >= ~50 mm)
+INTERGLOBE_MM = (48.0, 78.0)  # globe centres ~ pupils: adult interpupillary distance ~54-74 mm, with margin
 
 
 @dataclass(frozen=True)
@@ -55,14 +78,15 @@ class Globe:
     weak: bool = False                  # score below MIN_SCORE, accepted on a clean sphere fit (flag it)
 
 
-def _sample_region(volume, frame, side: str, grid_mm: float):
+def _sample_region(volume, frame, side: str, grid_mm: float, region: dict | None = None):
     """The CT on a head-frame grid over one orbit region: (values (nz, ny, nx), axes (xs, ys, zs))."""
     from scipy import ndimage
 
+    region = region or REGION_HEAD_MM
     sx = 1.0 if side == "left" else -1.0
-    xs = np.arange(*REGION_HEAD_MM["x"], grid_mm) * sx
-    ys = np.arange(*REGION_HEAD_MM["y"], grid_mm)
-    zs = np.arange(*REGION_HEAD_MM["z"], grid_mm)
+    xs = np.arange(*region["x"], grid_mm) * sx
+    ys = np.arange(*region["y"], grid_mm)
+    zs = np.arange(*region["z"], grid_mm)
     zz, yy, xx = np.meshgrid(zs, ys, xs, indexing="ij")
     head = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
     lps = head @ frame.r.T + frame.centre
@@ -80,13 +104,15 @@ def _sample_region(volume, frame, side: str, grid_mm: float):
     return vals.reshape(zz.shape), (xs, ys, zs)
 
 
-def find_globe(volume, frame, side: str) -> Globe:
+def find_globe(volume, frame, side: str, region: dict | None = None, exclude_lps=None) -> Globe:
     """The eyeball of ``side`` ('left'/'right'); see the module docstring. ``frame``: the head frame
-    (``pipeline._Frame``: columns lateral toward the left, posterior, superior)."""
+    (``pipeline._Frame``: columns lateral toward the left, posterior, superior). ``region``: head-frame
+    ranges to search (x as |x| toward ``side``; default ``REGION_HEAD_MM``); ``exclude_lps``: a globe
+    already found, whose neighbourhood (``EXCLUDE_MM``) is not searched (``find_other_globe``)."""
     from scipy.signal import fftconvolve
 
     g = GRID_MM
-    vals, (xs, ys, zs) = _sample_region(volume, frame, side, g)
+    vals, (xs, ys, zs) = _sample_region(volume, frame, side, g, region)
     if vals is None:
         return Globe(False, reason="the orbit region is outside the scan")
     from scipy.ndimage import gaussian_filter
@@ -94,6 +120,11 @@ def find_globe(volume, frame, side: str) -> Globe:
     v = gaussian_filter(vals, 0.8)
     inside_ind = ((v > GLOBE_HU[0]) & (v < GLOBE_HU[1])).astype(np.float32)
     fat_ind = ((v > FAT_HU[0]) & (v < FAT_HU[1])).astype(np.float32)
+    excl = None
+    if exclude_lps is not None:
+        e = frame.to_head(np.asarray(exclude_lps, float)[None])[0]
+        zz, yy, xx = np.meshgrid(zs - e[2], ys - e[1], xs - e[0], indexing="ij")
+        excl = np.sqrt(xx * xx + yy * yy + zz * zz) < EXCLUDE_MM
     best = None
     for R in RADII_MM:
         n = int(np.ceil((R + 3.5) / g))
@@ -107,6 +138,8 @@ def find_globe(volume, frame, side: str) -> Globe:
                  + fftconvolve(fat_ind, (shell / shell.sum())[::-1, ::-1, ::-1], mode="same"))
         # ignore positions whose kernel would reach beyond the region
         score[:n], score[-n:], score[:, :n], score[:, -n:], score[:, :, :n], score[:, :, -n:] = (-1e9,) * 6
+        if excl is not None:
+            score[excl] = -1e9
         i = int(np.argmax(score))
         if best is None or score.flat[i] > best[0] + 0.01:
             # the centre of the plateau of near-best positions (the ball fits inside the globe over a
@@ -133,6 +166,27 @@ def find_globe(volume, frame, side: str) -> Globe:
     if c_fit is None:
         return Globe(True, c_lps, R, contrast, float("nan"), "sphere fit failed; matched-filter centre")
     return Globe(True, c_fit, r_fit, contrast, rms, "")
+
+
+def find_other_globe(volume, frame, side: str, other: Globe) -> Globe:
+    """The eyeball of ``side`` when the usual orbit region (in the head frame) holds none but the other
+    eye's globe was found: the head frame itself may be off (part of the head outside the field of view
+    biases the moments and the ear canals), so search a wide region (``WIDE_REGION_HEAD_MM``) outside the
+    other globe's neighbourhood, and accept a globe only ``INTERGLOBE_MM`` from the other one (adult
+    interpupillary distance). Flagged by the pipeline like a weak globe (``weak`` set, reason given)."""
+    from dataclasses import replace
+
+    g = find_globe(volume, frame, side, region=WIDE_REGION_HEAD_MM, exclude_lps=other.centre_lps)
+    if not g.found:
+        return g
+    d = float(np.linalg.norm(g.centre_lps - other.centre_lps))
+    if not (INTERGLOBE_MM[0] <= d <= INTERGLOBE_MM[1]):
+        return Globe(False, contrast_hu=g.contrast_hu,
+                     reason=f"no eyeball in the orbit region; the best globe elsewhere lies {d:.0f} mm from the other "
+                            f"eye's (adult {INTERGLOBE_MM[0]:.0f}-{INTERGLOBE_MM[1]:.0f})")
+    why = (f"eyeball found outside the expected orbit region (head frame unreliable?), {d:.0f} mm from the other "
+           f"eye's" + (f"; {g.reason}" if g.reason else ""))
+    return replace(g, weak=True, reason=why)
 
 
 def _fit_sphere(volume, frame, c_lps: np.ndarray, R: float):

@@ -384,9 +384,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.65, "medial canthi")
     t0 = time.perf_counter()
     local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step)
-    from misen_app.core.landmarks.globe import fissure_end, find_globe
+    from misen_app.core.landmarks.globe import find_globe, find_other_globe, fissure_end
 
     globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
+    for side, other in (("right", "left"), ("left", "right")):
+        if not globes[side].found and globes[other].found and not globes[other].weak:
+            wide = find_other_globe(volume, frame, side, globes[other])
+            globes[side] = wide if wide.found else globes[side]
     fissure_ends = {side: fissure_end(volume, g, frame, side, thr) for side, g in globes.items() if g.found}
     found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel,
                                              local_mesh=local, globes=globes, fissure_ends=fissure_ends)
