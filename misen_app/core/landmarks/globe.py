@@ -276,7 +276,7 @@ class FissureEnd:
     contrast_mm: float = float("nan")   # open: lid step at the end; closed: groove depth near the end
     reason: str = ""
     lid_mm: float = float("nan")        # lid thickness over the globe: skin of the lids minus the globe radius
-    groove_mm: float = 0.0              # how far (deg of azimuth) the end was followed along a groove past the exposure
+    groove_deg: float = 0.0             # how far (azimuth) the end was followed along a groove past the exposure
 
 
 def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg: float = 1.0):
@@ -303,19 +303,19 @@ def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg
     return az, el, r
 
 
-LID_ROWS_DEG = ((-24.0, -12.0), (12.0, 20.0))   # lower and upper lid over the front of the globe
+LID_ROWS_DEG = (-24.0, -14.0)      # the lower lid below the fissure (a hooded upper lid would inflate the upper)
+LID_SWOLLEN_MM = 1.0               # lower lid thicker than this over the globe: swollen (tuning seeds 0-39 at 1 mm:
+#                                    unswollen lids <= 0.5 but for an artefact-degraded case, swollen 0.3-3.0)
 
 
-def lid_thickness_mm(az, el, r, exposed, globe: Globe) -> float:
-    """Thickness of the lids over the globe: the median skin distance above and below the fissure
-    (elevations ``LID_ROWS_DEG``, azimuths 0-40 deg, where the globe does not show) minus the globe's
-    radius. Normal lids are ~1.5-2.5 mm thick; peri-orbital swelling (oedema, haematoma) thickens them
-    and narrows the fissure to a slit."""
+def lid_thickness_mm(az, el, r, globe: Globe) -> float:
+    """Thickness of the lower lid over the globe: the median skin distance below the fissure (elevations
+    ``LID_ROWS_DEG``, azimuths 0-40 deg) minus the globe's fitted radius (which runs ~1.5-2 mm beyond
+    the phantom's nominal globe, so normal lids measure about -1 to +0.5 mm). Peri-orbital swelling
+    (oedema, haematoma) thickens the lids by its own amount and narrows the fissure to a slit."""
     front = (az >= 0.0) & (az <= 40.0)
-    rows = np.zeros(el.size, bool)
-    for lo, hi in LID_ROWS_DEG:
-        rows |= (el >= lo) & (el <= hi)
-    v = r[np.ix_(rows, front)][~exposed[np.ix_(rows, front)]]
+    rows = (el >= LID_ROWS_DEG[0]) & (el <= LID_ROWS_DEG[1])
+    v = r[np.ix_(rows, front)]
     v = v[np.isfinite(v)]
     if v.size < 10:
         return float("nan")
@@ -340,7 +340,7 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
     sub = r[np.ix_(mid, front)]
     r_exp = float(np.nanpercentile(sub, 3))
     exposed = r < r_exp + EXPOSED_MM
-    lid = lid_thickness_mm(az, el, r, exposed, globe)
+    lid = lid_thickness_mm(az, el, r, globe)
     col = exposed[mid].any(axis=0)                    # per azimuth: the globe shows at some elevation
     j0 = int(np.argmin(np.abs(az - 15.0)))
     sx = 1.0 if side == "left" else -1.0
@@ -413,7 +413,7 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
             rr = r_floor
         step = float(np.nanmedian(r[mid, jn]) - r_exp) if np.isfinite(r[mid, jn]).any() else float("nan")
         return FissureEnd(True, point(a_deg, e_deg, rr), mode, a_deg, e_deg, step, lid_mm=lid,
-                          groove_mm=float(az[je] - az[je_exp]))
+                          groove_deg=float(az[je] - az[je_exp]))
     # closed: a groove along the elevation profile
     gcol = g.any(axis=0)
     if not gcol[front].any():

@@ -16,6 +16,13 @@ intercanthal, bitragal, canthus-tragus distances and the canthi in front of / me
 nothing is mirrored from one side to the other). The constants were set on tuning seeds 0-99 of the
 landmark bench only (``misen_app.pipelines.landmark_bench``).
 
+Weak evidence gives a flagged canthus, not a gap (session 3): an eyeball scoring below the cutoff but
+with a clean sphere at its fat boundary (``globe.find_globe``, ``weak``), or found by a wide search when
+the head frame misses one orbit (``globe.find_other_globe``), places the canthus flagged with the reason;
+with no eyeball and no curvature cluster, a canthus is placed a typical intercanthal width from the other
+one along the lateral axis (``_fallback_from_other_side``), flagged. Swollen lids (``FissureEnd.lid_mm``
+over ``globe.LID_SWOLLEN_MM``) cap the confidence at ``SWOLLEN_CONFIDENCE`` and are named in any flag.
+
 Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 
 1. ``segmentation`` / ``orientation``: Otsu (+ isodata) threshold, largest component, hole filling,
@@ -581,7 +588,7 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                               "nose_elevation_deg": None if nose_phi is None else round(nose_phi, 1),
                               "curvature_pick": curv_ev}
         if g is not None and g.found and fe is not None and fe.found:
-            from misen_app.core.landmarks.globe import globe_coordinates
+            from misen_app.core.landmarks.globe import LID_SWOLLEN_MM, globe_coordinates
 
             pos = np.asarray(fe.position_lps, float)
             dr, el, az = globe_coordinates(pos[None], g, frame, side)[0]
@@ -590,7 +597,8 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                              "fit_rms_mm": round(g.fit_rms_mm, 2),
                              "centre": [round(float(v), 2) for v in g.centre_lps]},
                       fissure={"mode": fe.mode, "azimuth_deg": round(float(az), 1), "elevation_deg": round(float(el), 1),
-                               "dr_mm": round(float(dr), 2), "end_step_mm": round(fe.contrast_mm, 2)})
+                               "dr_mm": round(float(dr), 2), "end_step_mm": round(fe.contrast_mm, 2),
+                               "lid_mm": round(fe.lid_mm, 2), "groove_deg": round(fe.groove_deg, 1)})
             if p.found:
                 ev["curvature_pick"]["distance_to_fissure_end_mm"] = round(float(np.linalg.norm(p.position_lps - pos)), 2)
             reasons = []
@@ -616,6 +624,15 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
             u = max(abs(az - 0.5 * sum(FISSURE_AZ_DEG)) / (0.5 * (FISSURE_AZ_DEG[1] - FISSURE_AZ_DEG[0])),
                     abs(el - 0.5 * sum(FISSURE_EL_DEG)) / (0.5 * (FISSURE_EL_DEG[1] - FISSURE_EL_DEG[0])))
             conf = round(0.9 - 0.3 * float(np.clip(u, 0.0, 1.0)) ** 2, 3) if not reasons else 0.3
+            if np.isfinite(fe.lid_mm) and fe.lid_mm > LID_SWOLLEN_MM:
+                # swollen lids: the fissure narrows to a slit and the commissure's depth is carried from the
+                # fissure's floor (``globe.fissure_end``): placed, at a lower confidence; named in any flag
+                swelling = (f"peri-orbital swelling: the lower lid stands {fe.lid_mm:.1f} mm off the eyeball's outline "
+                            f"(normal lids <= {LID_SWOLLEN_MM:.1f} mm)")
+                ev["swelling"] = swelling
+                conf = min(conf, SWOLLEN_CONFIDENCE)
+                if reasons:
+                    reasons.append(swelling)
             landmarks[name] = Landmark(name, pos, conf, "auto", {**ev, "flagged": bool(reasons),
                                                                   "flag_reason": "; ".join(reasons)})
             continue
@@ -699,6 +716,7 @@ FISSURE_AZ_DEG = (50.0, 78.0)       # where a medial commissure lies seen from t
 FISSURE_EL_DEG = (-14.0, 14.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold
 FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tuning seeds
 GLOBE_RMS_OK_MM = 0.6
+SWOLLEN_CONFIDENCE = 0.6           # cap for a canthus behind swollen lids (still unflagged: tuning 0-39 errors <= 1.8 mm)
 FALLBACK_SNAP_MM = 6.0              # the fallback estimate must lie within 3x this of the face along the AP axis
 FALLBACK_LINE_MM = 1.5              # ... and a skin vertex within this of that line
 INTERCANTHAL_TYPICAL_MM = 32.0      # adult mean endocanthion distance (Farkas 1994: ~31-33 mm)
