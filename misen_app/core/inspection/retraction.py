@@ -466,13 +466,20 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
 
 
 def _sqdist(px: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Squared distances (n, k) of pixels to centres, element-wise (no BLAS: its threads only contend on a
-    loaded machine, and k is small)."""
-    d = np.empty((px.shape[0], len(c)), np.float32)
-    for k, ck in enumerate(np.asarray(c, np.float32)):
-        q = px - ck
-        d[:, k] = np.einsum("ij,ij->i", q, q)
-    return d
+    """Squared distances (n, k) of pixels to centres, on the colour planes (no BLAS: its threads only
+    contend on a loaded machine, and k is small)."""
+    planes = np.ascontiguousarray(np.asarray(px, np.float32).T)
+    c = np.asarray(c, np.float32).reshape(-1, 3)
+    d = np.empty((len(c), planes.shape[1]), np.float32)
+    t = np.empty(planes.shape[1], np.float32)
+    for k, ck in enumerate(c):
+        np.subtract(planes[0], ck[0], out=d[k])
+        np.multiply(d[k], d[k], out=d[k])
+        for j in (1, 2):
+            np.subtract(planes[j], ck[j], out=t)
+            np.multiply(t, t, out=t)
+            d[k] += t
+    return d.T
 
 
 def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarray:
@@ -561,25 +568,25 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         for i in range(len(xs)):
             for j in range(i + 1, len(xs)):
                 for k in (1, 2, 3):
-                    cands.add(round(float(xs[j] - xs[i]) / k, 1))
+                    cands.add(round(float(xs[j] - xs[i]) / k))
     min_s = 1.6 * tine_width_px if tine_width_px else 4.0
+
+    xs_arr = [np.asarray(xs) for xs in xs_sides]
+    gaps = [np.abs(x[None, :] - x[:, None]) for x in xs_arr]
 
     def lattice(s: float):
         """Per side, the tines on one lattice x0 + k s (the anchor with the most inliers): (inlier flags,
-        lattice indices); plain Python, the lists are a few tines long."""
+        lattice indices); two tines on one lattice point are one tine read twice (the anchor is void)."""
         fits = []
-        for xs in xs_sides:
-            best_side = None
-            for x0 in xs:
-                m = [(x - x0) / s for x in xs]
-                ks = [round(v) for v in m]
-                ok = [abs(v - k) < 0.15 for v, k in zip(m, ks)]
-                kin = [k for k, o in zip(ks, ok) if o]
-                if len(set(kin)) < len(kin):   # two tines on one lattice point: one tine read twice
-                    continue
-                if best_side is None or sum(ok) > sum(best_side[0]):
-                    best_side = (ok, ks)
-            fits.append(None if best_side is None else (np.array(best_side[0]), np.array(best_side[1])))
+        for x, g in zip(xs_arr, gaps):
+            m = (x[None, :] - x[:, None]) / s            # row: anchor, column: tine
+            k = np.round(m)
+            ok = np.abs(m - k) < 0.15
+            twice = ((g < 0.5 * s) & ~np.eye(len(x), dtype=bool))
+            void = np.array([bool((twice & np.outer(r, r)).any()) for r in ok])
+            n_ok = np.where(void, -1, ok.sum(1))
+            a = int(np.argmax(n_ok))
+            fits.append(None if n_ok[a] < 0 else (ok[a], k[a].astype(int)))
         return fits
 
     best, best_key = None, None
