@@ -42,6 +42,10 @@ APEX_FIT_MM = 3.0
 CAP_MM = 0.6
 APEX_SEARCH_MM = 10.0
 FRONT_MARGIN_MM = 2.0   # a vertex more than this behind the canal entrance (head frame) is not the tragus
+MIN_BASIN_VOLUME_MM3 = 300.0    # the canal's depth basin: ~700-900 mm^3; specks at the scan-range cut: < 50 mm^3
+BASIN_SEPARATION_MM = 12.0      # depth maxima closer than this are one basin
+MAX_DEEP_VOLUME_MM3 = 800.0     # the canal's deep half: <= 490 mm^3; collar/dressing pockets >= 1160 mm^3
+CANAL_AXIS_TOL_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,8 @@ class EarCanal:
     volume_mm3: float
     sagittal_euler: int | None
     reason: str
+    axis_lps: np.ndarray | None = None      # outward canal axis (unit, LPS)
+    axis_source: str = ""                   # "canal" (its deep part) | "inter-canal line"
 
 
 
@@ -64,7 +70,18 @@ def _ball(radius_vox: int) -> np.ndarray:
 
 
 def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm: float = 2.0) -> dict[str, EarCanal]:
-    """Locate both ear canals from the head mask (see module docstring)."""
+    """Locate both ear canals from the head mask (see module docstring).
+
+    Per side, every depth basin of the cavity (a local maximum of the closed-hull depth with its
+    watershed basin, ``BASIN_SEPARATION_MM`` apart) reaching the lateral part of the head is a candidate:
+    a canal can open into a larger cavity (under a dressing, behind the auricle), so whole connected
+    components are not the unit. The canal is the deepest basin shaped like a canal: at least
+    ``MIN_BASIN_VOLUME_MM3`` (specks at the scan-range cut are deep but tiny) and a deep part
+    (depth >= half its maximum) of at most ``MAX_DEEP_VOLUME_MM3`` (a tube of ~3 mm radius). Pockets
+    under a collar or a dressing and the hollow behind the auricle can reach deeper than the canal, but
+    their deep part is a wide slab (tuning seeds 0-32: canals' deep parts <= 490 mm^3, such pockets
+    >= 1160 mm^3). Bench seeds 1005, 1007, 1035 and 1037 took such pockets for the canal (the
+    deepest component) and lost that side's tragus ("no convex-peak cluster within 15 mm")."""
     sp = volume.spacing                              # (i, j, k)
     f = np.maximum(1, np.round(grid_mm / sp)).astype(int)   # per axis (i, j, k)
     m = head_mask[::f[2], ::f[1], ::f[0]]
@@ -82,8 +99,18 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
             out[side] = EarCanal(side, False, None, None, 0.0, 0.0, None, "no cavity open to the outside near the ears")
         return out
     depth = ndimage.distance_transform_edt(closed, sampling=vox[::-1])
-    k, j, i = np.nonzero(lab)
-    labels = lab[k, j, i]
+    # depth basins: a canal can open into a larger cavity (under a dressing, behind the auricle); each
+    # local depth maximum with its watershed basin is one candidate (skimage)
+    from skimage.feature import peak_local_max
+    from skimage.segmentation import watershed
+
+    peaks = peak_local_max(np.where(cavity, depth, 0.0), min_distance=max(1, int(round(BASIN_SEPARATION_MM / float(np.min(vox))))),
+                           threshold_abs=MIN_CANAL_DEPTH_MM, labels=lab)
+    markers = np.zeros(cavity.shape, np.int32)
+    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+    basins = watershed(-depth, markers, mask=cavity)
+    k, j, i = np.nonzero(basins)
+    labels = basins[k, j, i]
     ijk_full = np.stack([i * f[0], j * f[1], k * f[2]], axis=1).astype(float)
     lps = volume.voxel_to_lps_points(ijk_full)
     head = orientation.to_head(lps)
@@ -91,47 +118,73 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     hm_pts = volume.voxel_to_lps_points(np.stack(np.nonzero(m)[::-1], axis=1)[:: max(1, int(m.sum() // 200000))] * f)
     half_w = float(np.max(np.abs(orientation.to_head(hm_pts)[:, 0])))
     voxel_mm3 = float(np.prod(vox))
+    chosen: dict[str, tuple] = {}
     for side, sign in (("right", -1.0), ("left", 1.0)):
         lateral = sign * head[:, 0] > 0.45 * half_w
-        best = None
+        cands = []
         for lb in np.unique(labels[lateral]):
             sel = (labels == lb) & lateral
-            dmax = float(dvals[sel].max())
-            if best is None or dmax > best[1]:
-                best = (lb, dmax)
-        if best is None or best[1] < MIN_CANAL_DEPTH_MM:
-            out[side] = EarCanal(side, False, None, None, 0.0 if best is None else best[1], 0.0, None,
-                                 "no ear canal found on this side (ear outside the scan range or covered)")
+            dv = dvals[sel]
+            dmax = float(dv.max())
+            if dmax < MIN_CANAL_DEPTH_MM:
+                continue
+            vol_mm3 = float(sel.sum()) * voxel_mm3
+            deep_mm3 = float(np.sum(dv >= 0.5 * dmax)) * voxel_mm3
+            cands.append((dmax, vol_mm3, deep_mm3, sel))
+        cands.sort(key=lambda c: -c[0])
+        good = [c for c in cands if c[1] >= MIN_BASIN_VOLUME_MM3 and c[2] <= MAX_DEEP_VOLUME_MM3]
+        if not good:
+            if cands:
+                d0, v0, dp0, _ = cands[0]
+                why = (f"no canal-shaped cavity on this side: the deepest cavity ({d0:.0f} mm deep, {v0:.0f} mm^3, "
+                       f"deep part {dp0:.0f} mm^3) is not a tube (a pocket under a dressing or collar, or the ear "
+                       f"pressed flat or covered)")
+            else:
+                why = "no ear canal found on this side (ear outside the scan range or covered)"
+            out[side] = EarCanal(side, False, None, None, 0.0 if not cands else cands[0][0], 0.0, None, why)
             continue
-        sel = (labels == best[0]) & lateral
+        dmax, vol_mm3, _, sel = good[0]
         dv = dvals[sel]
         pts = lps[sel]
-        deepest = pts[int(np.argmax(dv))]
-        opening_lps = _canal_entrance(pts, dv, deepest, depth, volume, f, sign, orientation)
+        chosen[side] = (sign, pts, dv, pts[int(np.argmax(dv))], dmax, vol_mm3)
+    # the line through both canals' deepest points: the lateral axis with roll (the moments' axis has none)
+    if len(chosen) == 2:
+        line = chosen["left"][3] - chosen["right"][3]
+        line = line / max(float(np.linalg.norm(line)), 1e-9)
+    else:
+        line = orientation.head_to_lps[:, 0].astype(float)
+    for side, (sign, pts, dv, deepest, dmax, vol_mm3) in chosen.items():
+        axis, axis_src = _canal_axis(pts, dv, sign * line)
+        opening_lps = _canal_entrance(deepest, depth, volume, f, axis)
         euler = _sagittal_euler(m, volume, f, orientation, opening_lps, deepest)
-        out[side] = EarCanal(side, True, opening_lps, deepest, best[1], float(sel.sum()) * voxel_mm3, euler,
-                             "ear canal found")
+        out[side] = EarCanal(side, True, opening_lps, deepest, dmax, vol_mm3, euler, "ear canal found",
+                             axis_lps=axis, axis_source=axis_src)
     return out
 
 
-def _canal_entrance(pts: np.ndarray, dv: np.ndarray, deepest: np.ndarray, depth: np.ndarray, volume: Volume,
-                    f: np.ndarray, sign: float, orientation) -> np.ndarray:
-    """Where the canal's axis leaves the closed head: the axis is the principal direction of the
-    cavity's deeper half (a straight tube; the shallow concha bowl is excluded), oriented laterally,
-    and is followed from the deepest point outward until the closed-hull depth drops below
-    OPENING_DEPTH_MM. The concha's centroid would lie ~15-20 mm behind the canal; this lands at the
-    entrance, beside the tragus."""
+def _canal_axis(pts: np.ndarray, dv: np.ndarray, lateral: np.ndarray) -> tuple[np.ndarray, str]:
+    """The canal's outward axis: the principal direction of the cavity's deep part (a straight tube; the
+    shallow concha bowl is excluded) when it lies within ``CANAL_AXIS_TOL_DEG`` of ``lateral`` (the line
+    through both canals, outward), else ``lateral``. On a 2 mm grid the deep part is only 30-60 voxels
+    and its principal direction was 35-65 deg off on bench seeds 1013 and 1032 (the entrance then landed
+    12-22 mm from the tragus); real canals run within ~15 deg of the inter-canal line."""
+    lateral = np.asarray(lateral, float) / max(float(np.linalg.norm(lateral)), 1e-12)
     deep = pts[dv >= 0.5 * float(dv.max())]
     if deep.shape[0] >= 3:
         c = deep - deep.mean(axis=0)
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
-    else:
-        axis = orientation.head_to_lps[:, 0].copy()
-    lat = orientation.head_to_lps[:, 0] * sign
-    if float(axis @ lat) < 0:
-        axis = -axis
-    if float(axis @ lat) < 0.5:          # not a lateral tube: fall back to the head's lateral axis
-        axis = lat
+        if float(axis @ lateral) < 0:
+            axis = -axis
+        if float(axis @ lateral) >= np.cos(np.radians(CANAL_AXIS_TOL_DEG)):
+            return axis, "canal"
+    return lateral.copy(), "inter-canal line"
+
+
+def _canal_entrance(deepest: np.ndarray, depth: np.ndarray, volume: Volume, f: np.ndarray,
+                    axis: np.ndarray) -> np.ndarray:
+    """Where the canal's axis leaves the closed head: followed from the deepest point outward until the
+    closed-hull depth drops below OPENING_DEPTH_MM. The concha's centroid would lie ~15-20 mm behind the
+    canal; this lands at the entrance, beside the tragus."""
     step = 0.5
     inv = volume.lps_to_voxel
     p = deepest.astype(float).copy()
