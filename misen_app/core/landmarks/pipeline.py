@@ -178,6 +178,28 @@ def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
     return _Frame(r0, orientation.centre_lps), "axial moments (Eq. 4.15)"
 
 
+def estimate_missing_canals(canals: dict, frame: _Frame) -> dict:
+    """The ear canals for the tragus search: a side whose canal was not found gets an estimate, the
+    found side's opening and axis mirrored through the head frame's mid-sagittal plane, marked
+    ``axis_source`` "estimated" (its tragus is then flagged with the reason; ears are not mirror images,
+    so the estimate only places the search region). Both missing: unchanged (reported missing)."""
+    from misen_app.core.landmarks.tragus import EarCanal
+
+    out = dict(canals)
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    for side, other in (("right", "left"), ("left", "right")):
+        c, o = canals.get(side), canals.get(other)
+        if c is None or c.found or o is None or not o.found:
+            continue
+        op = frame.centre + frame.r @ (mirror @ frame.to_head(o.opening_lps[None])[0])
+        dp = frame.centre + frame.r @ (mirror @ frame.to_head(o.deepest_lps[None])[0])
+        ax = None if o.axis_lps is None else frame.r @ (mirror @ (frame.r.T @ o.axis_lps))
+        out[side] = EarCanal(side, True, op, dp, 0.0, 0.0, None,
+                             f"{c.reason}; search placed at the mirror image of the {other} canal", axis_lps=ax,
+                             axis_source="estimated")
+    return out
+
+
 def _strided(volume: Volume, grid_mm: float) -> tuple[Volume, np.ndarray]:
     """``volume`` sampled every ~``grid_mm`` along each axis; returns (volume, stride (i, j, k))."""
     f = np.maximum(1, np.round(grid_mm / volume.spacing)).astype(int)
@@ -411,11 +433,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.8, "tragi")
     t0 = time.perf_counter()
     best = None
+    tragus_canals = estimate_missing_canals(canals, frame)
     for attempt, t_g in enumerate(cand.TRAGUS_GAUSS_STEPS_MM2):
         mask = cand.tragus_candidates(curv, t_g)
         cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
-        picks = {side: pick_tragus(pts, curv.gaussian, cl.in_region(f"{side}_ear"), canals[side], frame.to_head,
-                                   frame.r[:, 0] * (1.0 if side == "left" else -1.0)) for side in ("right", "left")}
+        picks = {side: pick_tragus(pts, curv.gaussian, cl.in_region(f"{side}_ear"), tragus_canals[side], frame.to_head,
+                                   frame.r[:, 0] * (1.0 if side == "left" else -1.0), mean=curv.mean)
+                 for side in ("right", "left")}
         checks = {}
         if picks["right"].found and picks["left"].found:
             d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
@@ -427,14 +451,15 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             ok = False
         n_found = int(picks["right"].found) + int(picks["left"].found)
         # one side alone cannot be checked bilaterally; accept it if the other ear is genuinely absent
-        single_ok = n_found == 1 and sum(c.found for c in canals.values()) == 1
-        score = (ok or single_ok, n_found, -attempt)
+        single_ok = n_found == 1 and sum(c.found for c in tragus_canals.values()) == 1
+        n_strong = sum(int(p.found and not p.weak) for p in picks.values())
+        score = (ok or single_ok, n_found, n_strong, -attempt)
         if best is None or score > best[0]:
             best = (score, t_g, picks, checks, attempt)
-        if ok or single_ok:
+        if (ok or single_ok) and n_strong == n_found:
             break
         check_cancel(cancel)
-    (ok, n_found, _), t_g, picks, checks, attempt = best
+    (ok, n_found, _, _), t_g, picks, checks, attempt = best
     for side in ("right", "left"):
         p = picks[side]
         name = f"{side}_tragus"
@@ -442,23 +467,27 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             missing[name] = f"tragus not found: {p.reason}"
             continue
         conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
-        if p.distance_to_estimate_mm > SEARCH_MM:
+        far = bool(np.isfinite(p.distance_to_estimate_mm) and p.distance_to_estimate_mm > SEARCH_MM)
+        if far:
             conf *= 0.7
-        ev = {"step": "tragus", "rule": "largest convex-peak cluster in front of the ear canal, most lateral point",
-              "reason": p.reason, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
+        ev = {"step": "tragus", "rule": f"{p.rule}: most lateral point of the flap in front of the ear canal",
+              "reason": p.reason, "canal_axis": tragus_canals[side].axis_source, "threshold_gauss_mm2": t_g, "attempt": attempt, "cluster_size": p.cluster_size,
               "peak_gaussian_mm2": round(p.peak_gaussian, 5), "vertex_id": p.vertex_id,
-              "distance_to_canal_opening_mm": round(p.distance_to_estimate_mm, 2),
+              "distance_to_canal_opening_mm": (round(p.distance_to_estimate_mm, 2)
+                                               if np.isfinite(p.distance_to_estimate_mm) else None),
               "ear_canal_depth_mm": round(canals[side].depth_mm, 1), "sagittal_euler": canals[side].sagittal_euler,
               "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()}, "frame": frame_source}
-        ev["flagged"] = conf < LOW_CONFIDENCE
+        ev["flagged"] = conf < LOW_CONFIDENCE or bool(p.weak)
+        if p.weak:
+            conf = min(conf, 0.35)
         if ev["flagged"]:
-            why = []
+            why = [p.weak] if p.weak else []
             if not ok:
                 why.append("bitragal width outside the adult range" if "intertragal_mm" in checks
                            else "the other tragus was not found (no bilateral check)")
             if attempt:
                 why.append(f"found only at the {attempt + 1}. curvature threshold")
-            if p.distance_to_estimate_mm > SEARCH_MM:
+            if far and not p.weak:
                 why.append("far from the ear canal opening")
             ev["flag_reason"] = "; ".join(why) or "low confidence"
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)

@@ -46,6 +46,11 @@ MIN_BASIN_VOLUME_MM3 = 300.0    # the canal's depth basin: ~700-900 mm^3; specks
 BASIN_SEPARATION_MM = 12.0      # depth maxima closer than this are one basin
 MAX_DEEP_VOLUME_MM3 = 800.0     # the canal's deep half: <= 490 mm^3; collar/dressing pockets >= 1160 mm^3
 CANAL_AXIS_TOL_DEG = 30.0
+SEARCH_WIDE_MM = 25.0           # second, flagged search radius around the opening
+FLAP_HALF_HEIGHT_MM = 10.0      # the tragus lies at the canal's level (the lobule 15-25 mm below it)
+FLAP_HALF_HEIGHT_WIDE_MM = 15.0
+FLAP_DEPTH_MM = 8.0             # vertices deeper than this inside the canal (along its axis) are its walls
+MIN_FLAP_VERTICES = 5           # fewer convex-peak vertices on the flap: the evidence is weak (flagged)
 
 
 @dataclass(frozen=True)
@@ -226,37 +231,112 @@ class TragusPick:
     peak_gaussian: float
     distance_to_estimate_mm: float
     reason: str
+    weak: str = ""              # why the evidence is weak ('' = none): the pipeline flags the landmark with it
+    rule: str = "flap_cluster"  # flap_cluster | wide_cluster | flap_skin | ear_cluster
+
+
+def canal_frame(canal: EarCanal, head_axes: np.ndarray) -> np.ndarray:
+    """3x3, columns in LPS: the canal's outward axis, anterior and superior perpendicular to it.
+    "In front of the canal" is measured perpendicular to the canal's own axis (from the CT's air canal),
+    so neither roll nor yaw of the head can turn the posterior rim into the front. ``head_axes``: columns
+    lateral (toward the patient's left), posterior, superior."""
+    head_axes = np.asarray(head_axes, float)
+    sign = 1.0 if canal.side == "left" else -1.0
+    a = canal.axis_lps if canal.axis_lps is not None else sign * head_axes[:, 0]
+    a = np.asarray(a, float) / max(float(np.linalg.norm(a)), 1e-12)
+    ant = -head_axes[:, 1] + float(head_axes[:, 1] @ a) * a
+    ant /= max(float(np.linalg.norm(ant)), 1e-12)
+    sup = head_axes[:, 2] - float(head_axes[:, 2] @ a) * a - float(head_axes[:, 2] @ ant) * ant
+    sup /= max(float(np.linalg.norm(sup)), 1e-12)
+    return np.stack([a, ant, sup], axis=1)
+
+
+def _head_axes(to_head) -> np.ndarray:
+    """Columns lateral/posterior/superior in LPS of the affine map ``to_head`` (p -> (p - c) @ r)."""
+    return np.asarray(to_head(np.eye(3)), float) - np.asarray(to_head(np.zeros((1, 3))), float)
+
+
+def _flap_mask(q: np.ndarray, search_mm: float, half_height_mm: float) -> np.ndarray:
+    """Vertices (canal-frame coordinates from the opening: outward, anterior, superior) in the region of
+    the pre-canal flap: in front of the opening (at most ``FRONT_MARGIN_MM`` behind it), at the canal's
+    level (within ``half_height_mm``), within ``search_mm`` of the opening and not deep in the canal."""
+    return ((q[:, 1] >= -FRONT_MARGIN_MM) & (np.abs(q[:, 2]) <= half_height_mm) & (q[:, 0] >= -FLAP_DEPTH_MM)
+            & (np.linalg.norm(q, axis=1) <= search_mm))
 
 
 def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
-                lateral_lps: np.ndarray) -> TragusPick:
-    """Largest tragus-candidate cluster near the canal opening, preferring clusters in front of it;
-    apex = its most lateral point near the highest C_gauss, refined sub-vertex (module docstring)."""
+                lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
+    """The tragus: the convex flap that overhangs the canal opening from the front (module docstring).
+
+    In the canal's own frame (``canal_frame``), the candidate cluster with the most vertices in the flap
+    region (``_flap_mask``: in front of the opening, at the canal's level, within ``SEARCH_MM``) is the
+    tragus; its apex is the most lateral point in the head frame among those vertices (``refine_peak``).
+    Weaker evidence, each flagged with the reason (``weak``): no cluster there but one within
+    ``SEARCH_WIDE_MM`` (rule ``wide_cluster``); no cluster at all: the most lateral convex skin point of
+    the flap region (``flap_skin``; ``mean``: mean curvature per vertex, convex > 0). A canal estimated
+    rather than found (``canal.found`` with ``axis_source`` "estimated") is passed through as weak."""
     if not canal.found:
-        return TragusPick(False, None, None, 0, 0.0, np.inf, canal.reason)
+        if not clusters:
+            return TragusPick(False, None, None, 0, 0.0, np.inf, canal.reason)
+        # no canal on either side: the thesis's rule without its canal estimate (largest cluster of the
+        # ear region, its most lateral point), flagged
+        c = max(clusters, key=lambda c: c.size)
+        ids = c.vertex_ids
+        top = ids[int(np.argmax(gaussian[ids]))]
+        pos = refine_peak(points_lps, ids, top, lateral_lps)
+        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), np.inf,
+                          "largest convex-peak cluster of the ear region (no ear canal)",
+                          f"{canal.reason}: largest convex-peak cluster of the ear region, not checked against "
+                          f"the canal", "ear_cluster")
     est = canal.opening_lps
-    est_head = to_head(est[None])[0]
-    scored = []
-    for c in clusters:
-        d = np.linalg.norm(points_lps[c.vertex_ids] - est, axis=1)
-        dmin = float(d.min())
-        if dmin > SEARCH_MM:
-            continue
-        front = float(c.centroid_head[1]) <= float(est_head[1]) + FRONT_MARGIN_MM
-        scored.append((front, c.size, dmin, c))
-    if not scored:
+    loc = canal_frame(canal, _head_axes(to_head))
+    weak_canal = canal.reason if canal.axis_source == "estimated" else ""
+    best = None
+    for search, half_h, rule in ((SEARCH_MM, FLAP_HALF_HEIGHT_MM, "flap_cluster"),
+                                 (SEARCH_WIDE_MM, FLAP_HALF_HEIGHT_WIDE_MM, "wide_cluster")):
+        for c in clusters:
+            q = (points_lps[c.vertex_ids] - est) @ loc
+            inside = _flap_mask(q, search, half_h)
+            n_in = int(inside.sum())
+            if n_in and (best is None or n_in > best[0]):
+                best = (n_in, c, c.vertex_ids[inside], rule)
+        if best is not None:
+            break
+    if best is not None:
+        n_in, c, ids, rule = best
+        top = ids[int(np.argmax(gaussian[ids]))]
+        # the apex: among the cluster's vertices in front of the canal and at its level, up to
+        # SEARCH_WIDE_MM from the opening (the cluster was chosen by its vertices within ``search``)
+        q = (points_lps[c.vertex_ids] - est) @ loc
+        allowed = c.vertex_ids[_flap_mask(q, SEARCH_WIDE_MM, FLAP_HALF_HEIGHT_WIDE_MM if rule == "wide_cluster"
+                                          else FLAP_HALF_HEIGHT_MM)]
+        pos = refine_peak(points_lps, c.vertex_ids, top, lateral_lps, allowed=allowed)
+        d = float(np.linalg.norm(pos - est))
+        weak = [weak_canal] if weak_canal else []
+        if rule == "wide_cluster":
+            weak.append(f"no convex-peak cluster in front of the ear canal within {SEARCH_MM:.0f} mm; the nearest "
+                        f"one, {d:.0f} mm from the opening")
+        if n_in < MIN_FLAP_VERTICES:
+            weak.append(f"small tragus evidence ({n_in} convex-peak vertices in front of the canal)")
+        reason = ("convex-peak cluster on the flap in front of the ear canal" if rule == "flap_cluster"
+                  else "convex-peak cluster near the ear canal (none on the flap in front of it)")
+        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), d, reason, "; ".join(weak), rule)
+    # no convex-peak cluster near the canal: the most lateral convex skin point of the flap region
+    q = (points_lps - est) @ loc
+    inside = _flap_mask(q, SEARCH_MM, FLAP_HALF_HEIGHT_MM)
+    if mean is not None:
+        inside &= np.asarray(mean) > 0
+    ids = np.flatnonzero(inside)
+    if ids.size == 0:
         return TragusPick(False, None, None, 0, 0.0, np.inf,
-                          f"no convex-peak cluster within {SEARCH_MM:.0f} mm of the ear canal opening")
-    scored.sort(key=lambda s: (not s[0], -s[1]))
-    front, size, dmin, c = scored[0]
-    ids = c.vertex_ids
-    top = ids[int(np.argmax(gaussian[ids]))]
-    # apex only among the vertices not behind the canal entrance (module docstring)
-    in_front = ids[to_head(points_lps[ids])[:, 1] <= float(est_head[1]) + FRONT_MARGIN_MM]
-    pos = refine_peak(points_lps, ids, top, lateral_lps, allowed=in_front)
-    return TragusPick(True, pos, int(top), int(size), float(gaussian[top]),
-                      float(np.linalg.norm(pos - est)), "largest convex-peak cluster in front of the ear canal"
-                      if front else "largest convex-peak cluster near the ear canal (none in front)")
+                          f"no skin in front of the ear canal opening within {SEARCH_MM:.0f} mm (ear not imaged?)")
+    h = points_lps[ids] @ (np.asarray(lateral_lps, float) / max(float(np.linalg.norm(lateral_lps)), 1e-12))
+    top = int(ids[int(np.argmax(h))])
+    pos = refine_peak(points_lps, ids, top, lateral_lps, allowed=ids)
+    weak = [weak_canal] if weak_canal else []
+    weak.append("no convex-peak cluster near the ear canal: the most lateral convex skin point in front of it")
+    return TragusPick(True, pos, top, 0, float(gaussian[top]), float(np.linalg.norm(pos - est)),
+                      "most lateral convex skin point in front of the ear canal", "; ".join(weak), "flap_skin")
 
 
 def _fit_apex(points_lps: np.ndarray, n: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, bool]:
