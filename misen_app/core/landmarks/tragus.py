@@ -45,11 +45,16 @@ FRONT_MARGIN_MM = 2.0   # a vertex more than this behind the canal entrance (hea
 MIN_BASIN_VOLUME_MM3 = 300.0    # the canal's depth basin: ~700-900 mm^3; specks at the scan-range cut: < 50 mm^3
 BASIN_SEPARATION_MM = 12.0      # depth maxima closer than this are one basin
 MAX_DEEP_VOLUME_MM3 = 800.0     # the canal's deep half: <= 490 mm^3; collar/dressing pockets >= 1160 mm^3
-CANAL_AXIS_TOL_DEG = 30.0
+CANAL_AXIS_TOL_DEG = 30.0       # the deep part's direction is used up to this far from the inter-canal line
 SEARCH_WIDE_MM = 25.0           # second, flagged search radius around the opening
 FLAP_HALF_HEIGHT_MM = 10.0      # the tragus lies at the canal's level (the lobule 15-25 mm below it)
 FLAP_HALF_HEIGHT_WIDE_MM = 15.0
 FLAP_DEPTH_MM = 8.0             # vertices deeper than this inside the canal (along its axis) are its walls
+APEX_MIN_ANTERIOR_MM = 2.0      # the apex lies in front of the opening (tuning seeds 0-67: 4.3-9.7 mm) ...
+APEX_HALF_HEIGHT_MM = 7.0       # ... at its level (-4.4..+4.4 mm); the antitragus lies below and behind
+APEX_FAR_MM = 14.0              # ... 6.6-11.7 mm from it: farther is flagged
+ALT_AXIS_DEG = 12.0             # canal axis this far from the inter-canal line: a second hypothesis ...
+HYPOTHESES_AGREE_MM = 3.0       # ... whose tragus must agree within this, else flagged
 MIN_FLAP_VERTICES = 5           # fewer convex-peak vertices on the flap: the evidence is weak (flagged)
 
 
@@ -64,7 +69,8 @@ class EarCanal:
     sagittal_euler: int | None
     reason: str
     axis_lps: np.ndarray | None = None      # outward canal axis (unit, LPS)
-    axis_source: str = ""                   # "canal" (its deep part) | "inter-canal line"
+    axis_source: str = ""                   # "canal" (its deep part) | "inter-canal line" | "estimated"
+    opening_alt_lps: np.ndarray | None = None   # the entrance along the inter-canal line (second hypothesis)
 
 
 
@@ -159,20 +165,27 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     else:
         line = orientation.head_to_lps[:, 0].astype(float)
     for side, (sign, pts, dv, deepest, dmax, vol_mm3) in chosen.items():
-        axis, axis_src = _canal_axis(pts, dv, sign * line)
+        axis, axis_src = _canal_axis(pts, dv, sign * line, deepest, depth, cavity, volume, f)
         opening_lps = _canal_entrance(deepest, depth, volume, f, axis)
+        alt = None
+        if axis_src == "canal" and float(axis @ (sign * line)) < np.cos(np.radians(ALT_AXIS_DEG)):
+            alt = _canal_entrance(deepest, depth, volume, f, sign * line)
         euler = _sagittal_euler(m, volume, f, orientation, opening_lps, deepest)
         out[side] = EarCanal(side, True, opening_lps, deepest, dmax, vol_mm3, euler, "ear canal found",
-                             axis_lps=axis, axis_source=axis_src)
+                             axis_lps=axis, axis_source=axis_src, opening_alt_lps=alt)
     return out
 
 
-def _canal_axis(pts: np.ndarray, dv: np.ndarray, lateral: np.ndarray) -> tuple[np.ndarray, str]:
+def _canal_axis(pts: np.ndarray, dv: np.ndarray, lateral: np.ndarray, deepest: np.ndarray, depth: np.ndarray,
+                cavity: np.ndarray, volume: Volume, f: np.ndarray) -> tuple[np.ndarray, str]:
     """The canal's outward axis: the principal direction of the cavity's deep part (a straight tube; the
-    shallow concha bowl is excluded) when it lies within ``CANAL_AXIS_TOL_DEG`` of ``lateral`` (the line
-    through both canals, outward), else ``lateral``. On a 2 mm grid the deep part is only 30-60 voxels
-    and its principal direction was 35-65 deg off on bench seeds 1013 and 1032 (the entrance then landed
-    12-22 mm from the tragus); real canals run within ~15 deg of the inter-canal line."""
+    shallow concha bowl excluded) when it lies within ``CANAL_AXIS_TOL_DEG`` of ``lateral`` (the line
+    through both canals, outward), else ``lateral``. On a 2 mm grid the deep part is only 30-60 voxels and its
+    principal direction was 30-65 deg off on bench seeds 33, 1013 and 1032 (the entrance landed 12-22 mm
+    from the tragus), while the phantom's canals run up to ~30 deg off the inter-canal line (tuning seeds
+    0-67: with a 20-deg limit the entrance landed 5-10 mm in front of the real one on 9 of 136 canals;
+    30 deg: 1 of 136, seed 33; requiring the walk along it to stay in air rejected good axes on the
+    coarse grid)."""
     lateral = np.asarray(lateral, float) / max(float(np.linalg.norm(lateral)), 1e-12)
     deep = pts[dv >= 0.5 * float(dv.max())]
     if deep.shape[0] >= 3:
@@ -185,23 +198,35 @@ def _canal_axis(pts: np.ndarray, dv: np.ndarray, lateral: np.ndarray) -> tuple[n
     return lateral.copy(), "inter-canal line"
 
 
+def _walk(start: np.ndarray, axis: np.ndarray, depth: np.ndarray, cavity: np.ndarray | None, volume: Volume,
+          f: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """Follow ``axis`` from ``start`` until the closed-hull depth drops below OPENING_DEPTH_MM (the
+    entrance: reached True) or, with ``cavity``, the walk leaves the air (tissue, reached False).
+    Returns (end point, length walked in air, reached)."""
+    step = 0.5
+    inv = volume.lps_to_voxel
+    p = start.astype(float).copy()
+    walked = 0.0
+    for _ in range(int(80 / step)):
+        ijk = (inv[:3, :3] @ p + inv[:3, 3]) / f
+        k, j, i = int(round(ijk[2])), int(round(ijk[1])), int(round(ijk[0]))
+        if not (0 <= k < depth.shape[0] and 0 <= j < depth.shape[1] and 0 <= i < depth.shape[2]):
+            return p, walked, False
+        if depth[k, j, i] < OPENING_DEPTH_MM:
+            return p, walked, True
+        if cavity is not None and not cavity[k, j, i]:
+            return p, walked, False
+        p = p + step * axis
+        walked += step
+    return p, walked, False
+
+
 def _canal_entrance(deepest: np.ndarray, depth: np.ndarray, volume: Volume, f: np.ndarray,
                     axis: np.ndarray) -> np.ndarray:
     """Where the canal's axis leaves the closed head: followed from the deepest point outward until the
     closed-hull depth drops below OPENING_DEPTH_MM. The concha's centroid would lie ~15-20 mm behind the
     canal; this lands at the entrance, beside the tragus."""
-    step = 0.5
-    inv = volume.lps_to_voxel
-    p = deepest.astype(float).copy()
-    for _ in range(int(80 / step)):
-        ijk = (inv[:3, :3] @ p + inv[:3, 3]) / f
-        k, j, i = int(round(ijk[2])), int(round(ijk[1])), int(round(ijk[0]))
-        if not (0 <= k < depth.shape[0] and 0 <= j < depth.shape[1] and 0 <= i < depth.shape[2]):
-            break
-        if depth[k, j, i] < OPENING_DEPTH_MM:
-            break
-        p = p + step * axis
-    return p
+    return _walk(deepest, axis, depth, None, volume, f)[0]
 
 
 def _sagittal_euler(m: np.ndarray, volume: Volume, f: np.ndarray, orientation, opening_lps, deepest_lps) -> int | None:
@@ -233,6 +258,7 @@ class TragusPick:
     reason: str
     weak: str = ""              # why the evidence is weak ('' = none): the pipeline flags the landmark with it
     rule: str = "flap_cluster"  # flap_cluster | wide_cluster | flap_skin | ear_cluster
+    n_flap: int = 0             # convex-peak vertices of the chosen cluster in the flap region
 
 
 def canal_frame(canal: EarCanal, head_axes: np.ndarray) -> np.ndarray:
@@ -266,6 +292,31 @@ def _flap_mask(q: np.ndarray, search_mm: float, half_height_mm: float) -> np.nda
 
 def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
                 lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
+    """``_pick_tragus`` for the canal's entrance; when the canal's own axis and the inter-canal line
+    disagree by more than ``ALT_AXIS_DEG`` the entrance along the line is a second hypothesis: both
+    picks within ``HYPOTHESES_AGREE_MM`` confirm each other, else the one with more flap evidence is
+    kept and flagged (the canal's deep part is only 30-60 voxels: its direction was 30 deg off on
+    tuning seed 33, whose pick then lay 18 mm off)."""
+    from dataclasses import replace
+
+    pick = _pick_tragus(points_lps, gaussian, clusters, canal, to_head, lateral_lps, mean)
+    if not canal.found or canal.opening_alt_lps is None or not pick.found:
+        return pick
+    alt_canal = replace(canal, opening_lps=canal.opening_alt_lps, axis_lps=None, axis_source="inter-canal line",
+                        opening_alt_lps=None)
+    alt = _pick_tragus(points_lps, gaussian, clusters, alt_canal, to_head, lateral_lps, mean)
+    if not alt.found:
+        return pick
+    d = float(np.linalg.norm(alt.position_lps - pick.position_lps))
+    if d <= HYPOTHESES_AGREE_MM:
+        return pick
+    keep = pick if (not pick.weak, pick.n_flap) >= (not alt.weak, alt.n_flap) else alt
+    why = f"the canal's axis and the inter-canal line give tragi {d:.0f} mm apart"
+    return replace(keep, weak="; ".join(w for w in (keep.weak, why) if w))
+
+
+def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
+                 lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
     """The tragus: the convex flap that overhangs the canal opening from the front (module docstring).
 
     In the canal's own frame (``canal_frame``), the candidate cluster with the most vertices in the flap
@@ -275,16 +326,24 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
     ``SEARCH_WIDE_MM`` (rule ``wide_cluster``); no cluster at all: the most lateral convex skin point of
     the flap region (``flap_skin``; ``mean``: mean curvature per vertex, convex > 0). A canal estimated
     rather than found (``canal.found`` with ``axis_source`` "estimated") is passed through as weak."""
-    if not canal.found:
+    estimated = canal.found and canal.axis_source == "estimated"
+    if not canal.found or estimated:
         if not clusters:
             return TragusPick(False, None, None, 0, 0.0, np.inf, canal.reason)
-        # no canal on either side: the thesis's rule without its canal estimate (largest cluster of the
-        # ear region, its most lateral point), flagged
-        c = max(clusters, key=lambda c: c.size)
+        # no canal on this side: the thesis's rule without its canal estimate (largest cluster of the ear
+        # region, its most lateral point), flagged; with an estimate mirrored from the other side (whose
+        # roll is unknown), the largest cluster within SEARCH_WIDE_MM + 15 mm of it
+        pool = clusters
+        if estimated:
+            near = [c for c in clusters if float(np.min(np.linalg.norm(points_lps[c.vertex_ids] - canal.opening_lps,
+                                                                       axis=1))) <= SEARCH_WIDE_MM + 15.0]
+            pool = near or clusters
+        c = max(pool, key=lambda c: c.size)
         ids = c.vertex_ids
         top = ids[int(np.argmax(gaussian[ids]))]
         pos = refine_peak(points_lps, ids, top, lateral_lps)
-        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), np.inf,
+        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]),
+                          float(np.linalg.norm(pos - canal.opening_lps)) if estimated else np.inf,
                           "largest convex-peak cluster of the ear region (no ear canal)",
                           f"{canal.reason}: largest convex-peak cluster of the ear region, not checked against "
                           f"the canal", "ear_cluster")
@@ -308,11 +367,18 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
         # the apex: among the cluster's vertices in front of the canal and at its level, up to
         # SEARCH_WIDE_MM from the opening (the cluster was chosen by its vertices within ``search``)
         q = (points_lps[c.vertex_ids] - est) @ loc
-        allowed = c.vertex_ids[_flap_mask(q, SEARCH_WIDE_MM, FLAP_HALF_HEIGHT_WIDE_MM if rule == "wide_cluster"
-                                          else FLAP_HALF_HEIGHT_MM)]
+        apex_ok = (_flap_mask(q, SEARCH_WIDE_MM, FLAP_HALF_HEIGHT_WIDE_MM if rule == "wide_cluster" else FLAP_HALF_HEIGHT_MM)
+                   & (q[:, 1] >= APEX_MIN_ANTERIOR_MM) & (np.abs(q[:, 2]) <= APEX_HALF_HEIGHT_MM))
+        allowed = c.vertex_ids[apex_ok]
+        if allowed.size and top not in set(allowed.tolist()):
+            top = allowed[int(np.argmax(gaussian[allowed]))]
         pos = refine_peak(points_lps, c.vertex_ids, top, lateral_lps, allowed=allowed)
         d = float(np.linalg.norm(pos - est))
         weak = [weak_canal] if weak_canal else []
+        if not allowed.size:
+            weak.append("no part of the convex-peak cluster lies in front of the canal at its level")
+        if d > APEX_FAR_MM:
+            weak.append(f"apex {d:.0f} mm from the canal opening (the tragus lies 6-12 mm from it)")
         if rule == "wide_cluster":
             weak.append(f"no convex-peak cluster in front of the ear canal within {SEARCH_MM:.0f} mm; the nearest "
                         f"one, {d:.0f} mm from the opening")
@@ -320,7 +386,8 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
             weak.append(f"small tragus evidence ({n_in} convex-peak vertices in front of the canal)")
         reason = ("convex-peak cluster on the flap in front of the ear canal" if rule == "flap_cluster"
                   else "convex-peak cluster near the ear canal (none on the flap in front of it)")
-        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), d, reason, "; ".join(weak), rule)
+        return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), d, reason, "; ".join(weak), rule,
+                          n_in)
     # no convex-peak cluster near the canal: the most lateral convex skin point of the flap region
     q = (points_lps - est) @ loc
     inside = _flap_mask(q, SEARCH_MM, FLAP_HALF_HEIGHT_MM)
