@@ -6,23 +6,38 @@ sagittal slice, lateral to medial, whose largest region has Euler number <= 0. T
 only work with the head square to the image axes. We find the same structure directly in 3D, which
 works for any pose: the canal is a deep air cavity open to the outside, so it is the set difference
 between a morphological closing of the head mask (ball of ``CLOSING_MM``, on a ~2 mm grid) and the
-mask. Per side (head frame, lateral third) the component reaching deepest into the closed head is the
+mask. Per side (head frame, lateral third) the depth basin reaching deepest into the closed head is the
 canal (with the concha); following the canal's axis from its deepest point outward to the closed
 surface gives the entrance, the coarse tragus estimate (the tragus overhangs the entrance from the
 front; the thesis found its estimates within 10 mm, 8 mm on average). The Euler-number
 test survives as evidence: the sagittal section of the head mask through the opening must contain a
 hole (Euler number <= 0) when the canal is enclosed there.
 
+Which cavity is the canal (issue 9): the deepest depth basin shaped like a canal, not the deepest cavity
+(``find_ear_canals``); its axis is the deep part's principal direction when plausible, else the line
+through both canals (``_canal_axis``).
+
 Fine localisation (thesis): the largest candidate cluster (C_gauss >= t, C_mean > 0) within 10 mm of
-the estimate; its vertex of highest Gaussian curvature is the apex. We widen the search to
-``SEARCH_MM`` (our estimate is the canal entrance, the tragus lies in front of it), prefer clusters in
-front of the entrance (the antitragus, helix and antihelix behind it are also convex peaks), and take
-the apex as the tragus's most lateral point in the head frame near the C_gauss peak, refined below the
-vertex spacing (``refine_peak``). The tragus lies in front of the canal entrance, so the apex is
-searched only among the cluster's vertices at most ``FRONT_MARGIN_MM`` behind the entrance (head frame,
-posterior axis): a cluster can run from the tragus back along the concha's rim, whose most lateral point
-lies behind the canal (bench seed 1, case 12: left tragus 13.5 mm off, 5 mm behind the entrance; 0.04 mm
-with the rule).
+the estimate; its vertex of highest Gaussian curvature is the apex. We encode what the tragus is instead:
+the convex flap that overhangs the canal opening from the front. Positions are taken in the canal's own
+frame (``canal_frame``: outward along the canal axis from the CT's air canal, anterior and superior
+perpendicular to it), so roll and yaw cannot turn the posterior rim of the opening (concha side) into
+"the front". The cluster with the most vertices in the flap region (in front of the opening, at the
+canal's level, within ``SEARCH_MM``; ``_flap_mask``) is the tragus, and its apex is the most lateral
+point in the head frame (thesis Fig. 52) among its vertices in front of the opening at its level
+(``APEX_MIN_ANTERIOR_MM``, ``APEX_HALF_HEIGHT_MM``), refined below the vertex spacing (``refine_peak``).
+Tuning seeds 0-67 (truth in the canal frame from the entrance): lateral 1.2-8.5 mm, anterior 4.3-9.7,
+superior -4.4..+4.4, distance 6.6-11.7 mm. The lobule (15-25 mm below), the antitragus (below and
+behind) and the concha's rim (behind) are convex peaks too, and often larger clusters (bench seed 1,
+case 12: the rim; seeds 1013 and 50: the lobule and the antitragus merged into the tragus's cluster).
+
+Weak evidence gives a flagged tragus with the reason (``TragusPick.weak``), never a missing one while
+the ear is imaged: no cluster on the flap but one within ``SEARCH_WIDE_MM``; no cluster at all (the most
+lateral convex skin point in front of the canal); the canal's axis and the inter-canal line giving tragi
+more than ``HYPOTHESES_AGREE_MM`` apart; an apex farther than ``APEX_FAR_MM`` from the opening; no canal
+on this side (the search is placed at the mirror image of the other canal,
+``pipeline.estimate_missing_canals``) or on either side (the largest cluster of the ear region). Without
+a canal and without clusters the tragus is reported missing with the canal's reason.
 """
 
 from __future__ import annotations
@@ -349,7 +364,6 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
                           f"the canal", "ear_cluster")
     est = canal.opening_lps
     loc = canal_frame(canal, _head_axes(to_head))
-    weak_canal = canal.reason if canal.axis_source == "estimated" else ""
     best = None
     for search, half_h, rule in ((SEARCH_MM, FLAP_HALF_HEIGHT_MM, "flap_cluster"),
                                  (SEARCH_WIDE_MM, FLAP_HALF_HEIGHT_WIDE_MM, "wide_cluster")):
@@ -374,7 +388,7 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
             top = allowed[int(np.argmax(gaussian[allowed]))]
         pos = refine_peak(points_lps, c.vertex_ids, top, lateral_lps, allowed=allowed)
         d = float(np.linalg.norm(pos - est))
-        weak = [weak_canal] if weak_canal else []
+        weak = []
         if not allowed.size:
             weak.append("no part of the convex-peak cluster lies in front of the canal at its level")
         if d > APEX_FAR_MM:
@@ -400,8 +414,7 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
     h = points_lps[ids] @ (np.asarray(lateral_lps, float) / max(float(np.linalg.norm(lateral_lps)), 1e-12))
     top = int(ids[int(np.argmax(h))])
     pos = refine_peak(points_lps, ids, top, lateral_lps, allowed=ids)
-    weak = [weak_canal] if weak_canal else []
-    weak.append("no convex-peak cluster near the ear canal: the most lateral convex skin point in front of it")
+    weak = ["no convex-peak cluster near the ear canal: the most lateral convex skin point in front of it"]
     return TragusPick(True, pos, top, 0, float(gaussian[top]), float(np.linalg.norm(pos - est)),
                       "most lateral convex skin point in front of the ear canal", "; ".join(weak), "flap_skin")
 
