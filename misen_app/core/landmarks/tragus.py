@@ -147,16 +147,15 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     chosen: dict[str, tuple] = {}
     for side, sign in (("right", -1.0), ("left", 1.0)):
         lateral = sign * head[:, 0] > 0.45 * half_w
-        cands = []
-        for lb in np.unique(labels[lateral]):
-            sel = (labels == lb) & lateral
-            dv = dvals[sel]
-            dmax = float(dv.max())
-            if dmax < MIN_CANAL_DEPTH_MM:
-                continue
-            vol_mm3 = float(sel.sum()) * voxel_mm3
-            deep_mm3 = float(np.sum(dv >= 0.5 * dmax)) * voxel_mm3
-            cands.append((dmax, vol_mm3, deep_mm3, sel))
+        # per-basin measures, vectorised (a large cavity holds hundreds of basins)
+        lab_l, d_l = labels[lateral], dvals[lateral]
+        nb = int(labels.max()) + 1
+        dmax_b = np.zeros(nb)
+        np.maximum.at(dmax_b, lab_l, d_l)
+        n_b = np.bincount(lab_l, minlength=nb)
+        deep_b = np.bincount(lab_l[d_l >= 0.5 * dmax_b[lab_l]], minlength=nb)
+        cands = [(float(dmax_b[b]), float(n_b[b]) * voxel_mm3, float(deep_b[b]) * voxel_mm3, int(b))
+                 for b in np.flatnonzero((n_b > 0) & (dmax_b >= MIN_CANAL_DEPTH_MM))]
         cands.sort(key=lambda c: -c[0])
         good = [c for c in cands if c[1] >= MIN_BASIN_VOLUME_MM3 and c[2] <= MAX_DEEP_VOLUME_MM3]
         if not good:
@@ -169,7 +168,8 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
                 why = "no ear canal found on this side (ear outside the scan range or covered)"
             out[side] = EarCanal(side, False, None, None, 0.0 if not cands else cands[0][0], 0.0, None, why)
             continue
-        dmax, vol_mm3, _, sel = good[0]
+        dmax, vol_mm3, _, lb = good[0]
+        sel = (labels == lb) & lateral
         dv = dvals[sel]
         pts = lps[sel]
         chosen[side] = (sign, pts, dv, pts[int(np.argmax(dv))], dmax, vol_mm3)
