@@ -57,7 +57,10 @@ Departures from the thesis (each explained in its module):
   clusters to ``CANTHUS_ABOVE_NOSE_DEG`` above it (brows and the orbit's upper rim are valleys too);
 - the canal is found in 3D by morphological closing, not by 2D skeletons of axial/coronal slices;
 - the tragus apex is its most lateral point in the head frame (thesis Fig. 52), refined below the
-  vertex spacing; the thesis's highest-C_gauss vertex often sits on the tragus's flank;
+  vertex spacing; the thesis's highest-C_gauss vertex often sits on the tragus's flank; the tragus is
+  the convex flap in front of the canal opening in the canal's own frame, and weak evidence (no canal on
+  a side: ``estimate_missing_canals``; no cluster on the flap; two canal-axis hypotheses disagreeing)
+  gives a flagged tragus with the reason, not a missing one (``tragus`` module docstring);
 - the medial canthus is refined after the thesis's "most medial vertex": to the bottom of the medial
   canthal recess, then to the sharpest concave pit at a fine curvature scale (where the lids meet),
   on a patch contoured at the CT's own resolution when the skin mesh is coarser (``_local_skin_mesh_fn``);
