@@ -399,6 +399,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.add_menu_action("&File", "Save screenshot…", self._screenshot_dialog)
         file_menu.addSeparator()
         self.add_menu_action("&File", "Quit", self.close).setShortcut("Ctrl+Q")
+        self._menu("&Edit")  # after File: the panels add their undo/redo here
 
         tb = self.addToolBar("Window/level")
         tb.setObjectName("window_level_toolbar")

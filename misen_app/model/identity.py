@@ -107,3 +107,45 @@ def stamp(result, identity: VolumeIdentity | None):
         except (AttributeError, TypeError):
             pass
     return result
+
+
+class KeptByVolume:
+    """Session memory of results by the volume they belong to (the SHA-256 of its identity), so that a
+    user who opens another series and comes back finds the landmarks, validations, registration and plan
+    of this CT as they left them instead of having to redo them. Holds the last ``size`` volumes (results
+    are small; nothing of the image itself is kept). Never hands a result to another volume: the key is
+    the voxel hash."""
+
+    def __init__(self, size: int = 8) -> None:
+        from collections import OrderedDict
+
+        self.size = int(size)
+        self._items: "OrderedDict[str, Any]" = OrderedDict()
+
+    @staticmethod
+    def _key(identity) -> str | None:
+        if identity is None:
+            return None
+        if isinstance(identity, VolumeIdentity):
+            return identity.sha256 or None
+        if isinstance(identity, dict):
+            return str(identity.get("sha256") or "") or None
+        return str(identity) or None
+
+    def keep(self, identity, value) -> None:
+        """Remember ``value`` for the volume ``identity`` (a VolumeIdentity, a plan's volume dict or a hash)."""
+        key = self._key(identity)
+        if key is None or value is None:
+            return
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+    def take(self, identity) -> Any:
+        """The value kept for ``identity`` (removed from the memory), or None."""
+        key = self._key(identity)
+        return None if key is None else self._items.pop(key, None)
+
+    def __len__(self) -> int:
+        return len(self._items)

@@ -179,6 +179,15 @@ class LandmarkSet:
     def can_redo(self) -> bool:
         return bool(self._redo)
 
+    @property
+    def undo_label(self) -> str | None:
+        """What :meth:`undo` would take back (``"move right_tragus"``), or None."""
+        return self._undo[-1][0] if self._undo else None
+
+    @property
+    def redo_label(self) -> str | None:
+        return self._redo[-1][0] if self._redo else None
+
     def undo(self) -> bool:
         if not self._undo:
             return False

@@ -36,3 +36,124 @@ def test_volume_hash_off_the_gui_thread_and_plan_creation_does_not_rehash(window
     plan = Plan.for_volume(window.case.volume)  # what the planning panel does on the GUI thread
     assert plan.volume["sha256"] == window.case.volume_identity.sha256 == real(vol)
     assert len(threads) == n  # nothing re-hashed
+
+
+# ------------------------------------------------------------------ a hurried user, out of order
+def _result(lm, flagged=()):
+    from misen_app.core.landmarks.pipeline import Landmark, LandmarkResult
+
+    return LandmarkResult({k: Landmark(k, np.asarray(v, float), 0.1 if k in flagged else 0.9, "auto",
+                                       {"flagged": k in flagged, "reason": "test"}) for k, v in lm.items()},
+                          {}, {"total": 0.1})
+
+
+@pytest.fixture
+def hurried(shared_window, head, qapp):
+    """The shared window showing the synthetic head, with the landmarks, registration and planning panels."""
+    from misen_app.gui.panels import landmarks_panel, planning_panel, registration_panel
+
+    vol, lm, truth = head
+    w = shared_window
+    w.resize(1400, 950)
+    w.notifications.clear()
+    w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}}})
+    panels = (landmarks_panel.create_panel(w), registration_panel.create_panel(w), planning_panel.create_panel(w))
+    qapp.processEvents()
+    yield w, panels
+    for p in panels:
+        p.detach()
+        p.deleteLater()
+    for name in list(w.case.layers):
+        w.case.remove_layer(name)
+    qapp.processEvents()
+
+
+def _other(head, description="other CT"):
+    vol = head[0]
+    return Volume(vol.array[:, :, ::-1].copy(), vol.voxel_to_lps.copy(), metadata={"description": description})
+
+
+def test_ctrl_z_in_a_slice_view_undoes_the_landmark_drag(hurried, head, qtbot):
+    """Before: Undo was a shortcut of the landmarks panel only; after dragging a landmark in a view (the
+    keyboard focus is there) Ctrl+Z did nothing."""
+    from PySide6 import QtCore, QtWidgets
+
+    w, (lmp, _reg, _plan) = hurried
+    lmp.set_result(_result(head[1]))
+    name = "right_tragus"
+    before = w.case.landmarks.get(name).position_lps.copy()
+    view = w.mpr_views["axial"]
+    w.case.set_cursor(before)
+    view.simulate_drag("Landmarks", name, before + [0.0, 6.0, 0.0])
+    assert w.case.landmarks.get(name).status == "corrected"
+    w.activateWindow()
+    qtbot.waitUntil(lambda: QtWidgets.QApplication.activeWindow() is w, timeout=10000)
+    view.setFocus()
+    qtbot.waitUntil(view.hasFocus, timeout=5000)
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Z, QtCore.Qt.KeyboardModifier.ControlModifier)
+    e = w.case.landmarks.get(name)
+    assert e.status == "auto" and np.allclose(e.position_lps, before)
+    assert "Undone: move R tragus" in w.statusBar().currentMessage()
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Z,
+                   QtCore.Qt.KeyboardModifier.ControlModifier | QtCore.Qt.KeyboardModifier.ShiftModifier)
+    assert w.case.landmarks.get(name).status == "corrected"  # redo
+    # one Undo entry in the Edit menu (panels that went away leave none behind)
+    edit = [a.text() for a in w._menus["Edit"].actions()]
+    assert edit.count("Undo landmark edit") == 1
+
+
+def test_back_on_a_ct_its_landmarks_registration_and_plan_return(hurried, head, qapp, qtbot, tmp_path,
+                                                                monkeypatch):
+    """Before: opening another series and coming back lost the validated landmarks, the registration and
+    the plan of the CT (an edit of the last 1.5 s not even autosaved); they must come back, and never on
+    the other CT."""
+    from misen_app.core.planning import plan_file
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    w, (lmp, reg, plan) = hurried
+    vol = w.case.volume
+    lmp.set_result(_result(head[1]))
+    lmp.validate_all()
+    assert reg.simulate_measurement()
+    plan.add_trajectory("T1", entry=[20.0, -30.0, 75.0], target=[0.0, 0.0, 10.0])
+    assert plan._autosave_timer.isActive()  # the edit is not autosaved yet
+    other = _other(head)
+    w.load_volume(other, {})
+    qapp.processEvents()
+    # the edit was autosaved before its plan left the case
+    assert [r.plan.names() for r in plan_file.find_recovery(volume=vol)] == [["T1"]]
+    assert w.case.landmarks is None and w.case.plan is None and not reg.session.pairs  # nothing on the other CT
+    w.load_volume(vol, {})
+    qtbot.waitUntil(lambda: w.case.plan is not None and w.case.landmarks is not None, timeout=5000)
+    assert {e.status for e in w.case.landmarks.entries()} == {"validated"}
+    assert w.case.plan.names() == ["T1"] and not plan.recovery_box.isVisible()
+    assert len(reg.session.pairs) == 4 and w.case.registration is reg.session
+    texts = [m for _l, m in w.notifications]
+    assert any("Landmarks of this CT restored" in m and "4 validated" in m for m in texts)
+    assert any("Plan of this CT restored" in m for m in texts)
+    # a plan file of this CT opened on the other CT: refused, and the message names the file
+    saved = plan.save_plan_to(tmp_path / "plan_A.json")
+    w.load_volume(other, {})
+    qapp.processEvents()
+    from PySide6 import QtWidgets
+
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getOpenFileName", lambda *a, **k: (str(saved), ""))
+    plan.open_plan_dialog()
+    errors = [m for lvl, m in w.notifications if lvl == "error"]
+    assert errors and "plan_A.json" in errors[-1] and "not opened" in errors[-1] and w.case.plan is None
+
+
+def test_find_landmarks_waits_for_a_ct(qtbot, qapp):
+    """Before: "Find landmarks" (button and Tools menu) was enabled with no CT open."""
+    from misen_app.gui.main_window import MainWindow
+    from misen_app.gui.panels import landmarks_panel
+
+    w = MainWindow(load_panels=False)
+    w._quiet = True
+    qtbot.addWidget(w)
+    lmp = landmarks_panel.create_panel(w)
+    assert not lmp.btn_find.isEnabled() and not lmp.find_action.isEnabled()
+    w.load_volume(_fresh_volume(), {})
+    assert lmp.btn_find.isEnabled() and lmp.find_action.isEnabled()
+    lmp.detach()
+    w.close()

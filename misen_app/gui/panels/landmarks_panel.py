@@ -18,7 +18,7 @@ import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.model.case import SHORT_NAMES, MeshLayer, PointsLayer
-from misen_app.model.identity import VolumeMismatchError
+from misen_app.model.identity import KeptByVolume, VolumeMismatchError
 from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.result = None
         self.job = None
         self._set: LandmarkSet | None = None
+        self._kept = KeptByVolume()  # landmarks of the CTs opened before in this session
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
         self.find_action = None
@@ -53,6 +54,20 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.find_action = window.add_menu_action("&Tools", "Find landmarks", self.find_landmarks)
         except Exception:  # noqa: BLE001 - a window without menus (tests)
             log.debug("no menus for the landmarks panel")
+        # Undo/redo are window-wide (Edit menu, Ctrl+Z / Ctrl+Shift+Z): a landmark is dragged in a view, so
+        # the keyboard focus is there, not in this panel, when the user wants to take the drag back. (A
+        # text field keeps its own Ctrl+Z: Qt gives it the key first.)
+        self.undo_action = self.redo_action = None
+        try:
+            self.undo_action = window.add_menu_action("&Edit", "Undo landmark edit", self.undo)
+            self.undo_action.setShortcut(QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Undo))
+            self.redo_action = window.add_menu_action("&Edit", "Redo landmark edit", self.redo)
+            self.redo_action.setShortcut(QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Redo))
+            for act in (self.undo_action, self.redo_action):
+                act.setShortcutContext(QtCore.Qt.ShortcutContext.WindowShortcut)
+        except Exception:  # noqa: BLE001 - a window without menus (tests)
+            log.debug("no Edit menu for the landmarks panel")
+        self._set_running(False)  # "Find landmarks" waits for a CT
         self.refresh()
 
     def detach(self) -> None:
@@ -65,6 +80,13 @@ class LandmarksPanel(QtWidgets.QWidget):
                 pass
         if self._set is not None:
             self._set.changed.disconnect(self._on_set_changed)
+        for act in (self.find_action, self.undo_action, self.redo_action):  # no dead menu entries/shortcuts
+            if act is not None:
+                for owner in act.associatedObjects():
+                    if isinstance(owner, QtWidgets.QWidget):
+                        owner.removeAction(act)
+                act.deleteLater()
+        self.find_action = self.undo_action = self.redo_action = None
 
     # ------------------------------------------------------------------ UI
     def _build(self) -> None:
@@ -117,10 +139,6 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.info.setWordWrap(True)
         lay.addWidget(self.info)
         lay.addStretch(1)
-        for seq, fn in ((QtGui.QKeySequence.StandardKey.Undo, self.undo), (QtGui.QKeySequence.StandardKey.Redo, self.redo)):
-            sc = QtGui.QShortcut(QtGui.QKeySequence(seq), self)
-            sc.setContext(QtCore.Qt.ShortcutContext.WidgetWithChildrenShortcut)
-            sc.activated.connect(fn)
 
     # ------------------------------------------------------------------ actions
     def find_landmarks(self):
@@ -168,22 +186,8 @@ class LandmarksPanel(QtWidgets.QWidget):
     def _on_result(self, result, volume_identity=None) -> None:
         self._set_running(False)
         new = LandmarkSet.from_result(result, volume_identity=volume_identity or self.case.volume_identity)
-        try:
-            self.case.landmarks = new  # refuses a set found on another volume
-        except VolumeMismatchError as exc:
-            self.window.notify(str(exc), "warning")
+        if not self._install(new, result):
             return
-        self.result = result
-        if self._set is not None:
-            self._set.changed.disconnect(self._on_set_changed)
-        self._set = new
-        self._set.changed.connect(self._on_set_changed)
-        if result.skin_mesh is not None:
-            self.case.extras["skin_mesh"] = result.skin_mesh
-        self._update_points_layer()
-        self._update_explanation_layers()
-        self.refresh()
-        self.case.landmarks_changed.emit()
         n = len(result.landmarks)
         msg = f"Landmarks: {n} found"
         if result.missing:
@@ -193,6 +197,39 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.window.notify(msg + "; LOW CONFIDENCE: " + ", ".join(flagged) + ". Check before validating.", "warning")
         else:
             self.window.notify(msg + ". Check each one and validate it.", "info")
+
+    def _install(self, new: LandmarkSet, result) -> bool:
+        """Make ``new`` (found as ``result``) the case's landmark set; False if it belongs to another CT."""
+        try:
+            self.case.landmarks = new  # refuses a set found on another volume
+        except VolumeMismatchError as exc:
+            self.window.notify(str(exc), "warning")
+            return False
+        self.result = result
+        if self._set is not None:
+            self._set.changed.disconnect(self._on_set_changed)
+        self._set = new
+        self._set.changed.connect(self._on_set_changed)
+        if result is not None and getattr(result, "skin_mesh", None) is not None:
+            self.case.extras["skin_mesh"] = result.skin_mesh
+        self._update_points_layer()
+        self._update_explanation_layers()
+        self.refresh()
+        self.case.landmarks_changed.emit()
+        return True
+
+    def _restore_kept(self, volume) -> None:
+        """Back on a CT whose landmarks were found (and perhaps corrected and validated) earlier in this
+        session: they come back as they were (after every panel has seen the new volume)."""
+        if self.case.volume is not volume or self._set is not None:
+            return
+        kept = self._kept.take(self.case.volume_identity)
+        if kept is None:
+            return
+        lms, result = kept
+        if self._install(lms, result):
+            n_val = len(lms.validated())
+            self.window.notify(f"Landmarks of this CT restored as you left them ({n_val} validated)", "info")
 
     def on_drag(self, label: str, new_lps) -> None:
         """Called by the views when a landmark glyph is dragged (3D: on the skin; MPR: in the plane)."""
@@ -270,13 +307,31 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.window.notify(f"Validated {len(done)} landmark(s)", "info")
         return done
 
-    def undo(self) -> None:
-        if self._set is not None:
-            self._set.undo()
+    def undo(self) -> bool:
+        """Take back the last landmark edit (drag, validation, ...); says what was undone."""
+        if self._set is None or not self._set.can_undo:
+            self.window.statusBar().showMessage("Nothing to undo (landmarks)", 4000)
+            return False
+        label = self._set.undo_label or ""
+        self._set.undo()
+        self.window.statusBar().showMessage(f"Undone: {self._label(label)}", 6000)
+        return True
 
-    def redo(self) -> None:
-        if self._set is not None:
-            self._set.redo()
+    def redo(self) -> bool:
+        if self._set is None or not self._set.can_redo:
+            self.window.statusBar().showMessage("Nothing to redo (landmarks)", 4000)
+            return False
+        label = self._set.redo_label or ""
+        self._set.redo()
+        self.window.statusBar().showMessage(f"Redone: {self._label(label)}", 6000)
+        return True
+
+    @staticmethod
+    def _label(label: str) -> str:
+        """"move right_tragus" -> "move R tragus" (the short names the table and the views use)."""
+        for name, short in sorted(SHORT_NAMES.items(), key=lambda kv: -len(kv[0])):
+            label = label.replace(name, short)
+        return label
 
     # ------------------------------------------------------------------ model -> views
     def _on_set_changed(self, names=None) -> None:
@@ -284,15 +339,18 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.refresh()
         self.case.landmarks_changed.emit()
 
-    def _on_volume_changed(self, _volume) -> None:
+    def _on_volume_changed(self, volume) -> None:
         if self._set is not None:
             self._set.changed.disconnect(self._on_set_changed)
+            self._kept.keep(self._set.volume_identity, (self._set, self.result))
         self._set = None
         self.result = None
         for name in (LAYER_POINTS, LAYER_CURVATURE, LAYER_CANDIDATES):
             self.case.remove_layer(name)
         self._set_running(self.job is not None and self.job.running)
         self.refresh()
+        if volume is not None:
+            QtCore.QTimer.singleShot(0, lambda v=volume: self._restore_kept(v))
 
     def _update_points_layer(self) -> None:
         if self._set is None:
@@ -368,6 +426,10 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.btn_validate_all.setEnabled(has)
         self.btn_undo.setEnabled(has and s.can_undo)
         self.btn_redo.setEnabled(has and s.can_redo)
+        for act, ok in ((getattr(self, "undo_action", None), has and s.can_undo),
+                        (getattr(self, "redo_action", None), has and s.can_redo)):
+            if act is not None:
+                act.setEnabled(bool(ok))
         if self.result is not None:
             t = self.result.timings_s.get("total", float("nan"))
             n_val = len(s.validated()) if s else 0

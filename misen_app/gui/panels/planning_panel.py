@@ -23,6 +23,7 @@ from misen_app.core.planning.plan_file import (Plan, PlanFileError, autosave, di
                                                load_plan, save_plan)
 from misen_app.core.planning.trajectory import Trajectory, TrajectoryError, trajectory_view_planes
 from misen_app.model.case import LinesLayer, PointsLayer
+from misen_app.model.identity import KeptByVolume
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +93,8 @@ class PlanningPanel(QtWidgets.QWidget):
         self.traj_views = None
         self._snapped = False
         self._preset_jobs: list = []
+        self._kept = KeptByVolume()  # plans of the CTs opened before in this session
+        self._last_plan: Plan | None = None  # the plan of the open CT (the case drops it on a volume change)
         self._autosave_timer = QtCore.QTimer(self)
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.timeout.connect(self._do_autosave)
@@ -316,12 +319,14 @@ class PlanningPanel(QtWidgets.QWidget):
         self._sync_traj_views()
         self.case.plan_changed.emit()
         if self.plan is not None:
+            self._last_plan = self.plan
             self._autosave_timer.start(0 if autosave_now else AUTOSAVE_DELAY_MS)
 
-    def _do_autosave(self) -> None:
-        if self.plan is not None and self.plan.trajectories:
+    def _do_autosave(self, plan: Plan | None = None) -> None:
+        plan = plan if plan is not None else self.plan
+        if plan is not None and plan.trajectories:
             try:
-                autosave(self.plan)
+                autosave(plan)
             except OSError as exc:
                 self.window.notify(f"autosave failed: {exc}", "warning")
 
@@ -904,13 +909,32 @@ class PlanningPanel(QtWidgets.QWidget):
         if path:
             try:
                 self.open_plan(path)
-            except PlanFileError as exc:
-                self.window.notify(str(exc), "error")
+            except PlanFileError as exc:  # names the file: the user may have picked the wrong one
+                self.window.notify(f"Plan {Path(path).name} not opened: {exc}", "error")
 
     def _install_plan(self, plan: Plan) -> None:
         self.case.plan = plan
+        self._last_plan = plan
         self.current = plan.names()[0] if plan.trajectories else None
         self._changed()
+
+    def _restore_kept(self, volume) -> None:
+        """Back on a CT planned earlier in this session: its plan comes back (saved or not)."""
+        if self.case.volume is not volume or self.plan is not None:
+            return
+        plan = self._kept.take(self.case.volume_identity)
+        if plan is None:
+            return
+        try:
+            self._install_plan(plan)
+        except ValueError as exc:  # VolumeMismatchError: never on another CT
+            log.warning("kept plan not restored: %s", exc)
+            return
+        if plan.saved_path:
+            self.file_label.setText(f"Plan: {plan.saved_path}")
+        self._recoveries = []  # the autosave of this plan is this plan
+        self.recovery_box.hide()
+        self.window.notify(f"Plan of this CT restored ({len(plan.trajectories)} trajectories)", "info")
 
     # ================================================================== recovery
     def check_recovery(self) -> list:
@@ -967,6 +991,13 @@ class PlanningPanel(QtWidgets.QWidget):
         self.refresh_numbers()
 
     def _on_volume_changed(self, volume) -> None:
+        old = self._last_plan
+        self._last_plan = None
+        if old is not None and old.trajectories:
+            if self._autosave_timer.isActive():  # an edit of the last 1.5 s: saved before the plan goes
+                self._autosave_timer.stop()
+                self._do_autosave(old)
+            self._kept.keep(old.volume, old)
         self.current = None
         self.critical = None
         self.preset_note.setText("")  # the previous CT's note does not describe this one
@@ -985,6 +1016,8 @@ class PlanningPanel(QtWidgets.QWidget):
         if self.crit_mode.currentIndex() != 0:
             self.update_critical()
         self.check_recovery()
+        if volume is not None:
+            QtCore.QTimer.singleShot(0, lambda v=volume: self._restore_kept(v))
 
 
     def detach(self) -> None:

@@ -19,6 +19,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.core.registration.session import RegistrationSession
 from misen_app.model.case import PointsLayer, display_name
+from misen_app.model.identity import KeptByVolume, identity_attr
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.window = window
         self.case = window.case
         self.session = RegistrationSession()
+        self._kept = KeptByVolume()  # sessions of the CTs opened before in this session
         self._updating = False
         self.demo_dialog = None
         self._build()
@@ -251,9 +253,23 @@ class RegistrationPanel(QtWidgets.QWidget):
         self.case.registration_changed.emit()
 
     def _on_volume_changed(self, volume) -> None:
+        old = self.session
+        if old.pairs:  # the patient points measured for that CT come back with it (session memory)
+            self._kept.keep(identity_attr(old), old)
         self.session.changed.disconnect(self._on_session_changed)
         self._connect_session(RegistrationSession())
         self.session.recompute()
+        if volume is not None:
+            QtCore.QTimer.singleShot(0, lambda v=volume: self._restore_kept(v))
+
+    def _restore_kept(self, volume) -> None:
+        if self.case.volume is not volume:
+            return
+        kept = self._kept.take(self.case.volume_identity)
+        if kept is None:
+            return
+        self.set_session(kept)
+        self.window.notify(f"Registration of this CT restored ({len(kept.pairs)} point pair(s))", "info")
 
     def _on_landmarks_changed(self) -> None:
         self._set_enabled()
