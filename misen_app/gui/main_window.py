@@ -151,6 +151,15 @@ class MainWindow(QtWidgets.QMainWindow):
         self._show_progress(job)
         return job
 
+    def running_job(self, title: str) -> Job | None:
+        """The running job called ``title`` (a second click on an action that is still running gets this
+        job back instead of starting the same work twice; the status bar says so), or None."""
+        for job in self.jobs:
+            if job.running and job.title == title:
+                self.statusBar().showMessage(f"{title}: already running", 5000)
+                return job
+        return None
+
     def add_menu_action(self, menu_title: str, text: str, callback: Callable) -> QtGui.QAction:
         """Add ``text`` to the menu ``menu_title`` (created if needed); ``callback()`` on trigger."""
         menu = self._menu(menu_title)
@@ -186,6 +195,10 @@ class MainWindow(QtWidgets.QMainWindow):
         path = str(path)
         name = Path(path).name or path
         register_sensitive(path)  # named on screen, redacted in the log and crash reports
+        for job in self.jobs:  # the same folder clicked twice: one load
+            if job.running and getattr(job, "source", None) == (path, series_uid):
+                self.statusBar().showMessage(f"Loading {name}: already running", 5000)
+                return job
 
         def done(result):
             vol, scan = result
@@ -200,7 +213,9 @@ class MainWindow(QtWidgets.QMainWindow):
         def error(exc):
             self.notify(f"Could not load {path}: {exc}", "error")
 
-        return self.run_job(f"Loading {name}", _load_job(path, series_uid), done, error)
+        job = self.run_job(f"Loading {name}", _load_job(path, series_uid), done, error)
+        job.source = (path, series_uid)
+        return job
 
     def load_volume(self, volume, extras: dict | None = None) -> None:
         """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case; its
@@ -296,7 +311,8 @@ class MainWindow(QtWidgets.QMainWindow):
             identity_of(vol)
             return vol, extras
 
-        return self.run_job("Opening the demo head", fn, lambda r: self.load_volume(*r))
+        return self.running_job("Opening the demo head") or self.run_job("Opening the demo head", fn,
+                                                                         lambda r: self.load_volume(*r))
 
     def open_skull(self) -> Job | None:
         try:
@@ -307,7 +323,8 @@ class MainWindow(QtWidgets.QMainWindow):
         def done(result):
             self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
 
-        return self.run_job("Opening the phantom skull", lambda p, c: load_skull_case(p, c), done)
+        return self.running_job("Opening the phantom skull") or self.run_job(
+            "Opening the phantom skull", lambda p, c: load_skull_case(p, c), done)
 
     # ================================================================== building
     def _build_views(self) -> None:

@@ -157,3 +157,44 @@ def test_find_landmarks_waits_for_a_ct(qtbot, qapp):
     assert lmp.btn_find.isEnabled() and lmp.find_action.isEnabled()
     lmp.detach()
     w.close()
+
+
+def test_a_second_click_while_it_runs_is_the_same_run(hurried, qtbot, tmp_path, monkeypatch):
+    """Before: clicking "Phantom skull registration" (or opening the same folder) twice ran the work twice
+    in parallel and opened two result dialogs."""
+    import time
+
+    import SimpleITK as sitk
+
+    from misen_app.core.registration import skull_demo
+    from misen_app.phantoms import demo
+    from misen_app.pipelines.progress import Cancelled
+
+    w, (_lmp, reg, _plan) = hurried
+
+    def slow_demo(**kw):
+        while not kw["cancel"].cancelled:
+            time.sleep(0.01)
+        raise Cancelled()
+
+    monkeypatch.setattr(skull_demo, "run_skull_demo", slow_demo)
+    monkeypatch.setattr(demo, "load_skull_case", lambda progress=None, cancel=None: (None, None))
+    first, second = reg.run_skull_demo(), reg.run_skull_demo()
+    assert first is second and [j.title for j in w.jobs if j.running].count("Phantom skull registration") == 1
+    assert "already running" in w.statusBar().currentMessage()
+    first.cancel()
+    qtbot.waitUntil(lambda: not first.running, timeout=30000)
+
+    vol = _fresh_volume(7.0)
+    img = sitk.GetImageFromArray(vol.array)
+    img.SetSpacing(tuple(float(s) for s in vol.spacing))
+    img.SetOrigin(tuple(float(v) for v in vol.origin_lps))
+    path = tmp_path / "ct.mha"
+    sitk.WriteImage(img, str(path))
+    loads = []
+    real = w.load_volume
+    monkeypatch.setattr(w, "load_volume", lambda v, extras=None: loads.append(v) or real(v, extras))
+    a, b = w.load_path(path), w.load_path(path)
+    assert a is b
+    qtbot.waitUntil(lambda: not a.running, timeout=60000)
+    assert a.status == "done" and len(loads) == 1

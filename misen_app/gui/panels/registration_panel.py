@@ -266,7 +266,7 @@ class RegistrationPanel(QtWidgets.QWidget):
         if self.case.volume is not volume:
             return
         kept = self._kept.take(self.case.volume_identity)
-        if kept is None:
+        if kept is None or self.session.pairs:  # points entered since (a demo run): those stay
             return
         self.set_session(kept)
         self.window.notify(f"Registration of this CT restored ({len(kept.pairs)} point pair(s))", "info")
@@ -627,6 +627,9 @@ class RegistrationPanel(QtWidgets.QWidget):
                                   progress=sub_progress(progress, 0.6, 1.0), cancel=cancel)
             return volume, extras, demo
 
+        running = getattr(self.window, "running_job", lambda _t: None)("Phantom skull registration")
+        if running is not None:  # a second click while it runs: the same run, not a second one
+            return running
         return self.window.run_job("Phantom skull registration", fn, self._on_skull_demo)
 
     def _on_skull_demo(self, result) -> None:
@@ -634,6 +637,12 @@ class RegistrationPanel(QtWidgets.QWidget):
         if volume is not None:
             self.window.load_volume(volume, extras)
         self._fill_from_demo(demo)
+        if self.demo_dialog is not None:  # one dialog: a new run replaces the previous one's
+            try:
+                self.demo_dialog.close()
+                self.demo_dialog.deleteLater()
+            except RuntimeError:  # already deleted
+                pass
         self.demo_dialog = SkullDemoDialog(demo, self)
         self.demo_dialog.show()
 
