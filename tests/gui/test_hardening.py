@@ -198,3 +198,23 @@ def test_a_second_click_while_it_runs_is_the_same_run(hurried, qtbot, tmp_path, 
     assert a is b
     qtbot.waitUntil(lambda: not a.running, timeout=60000)
     assert a.status == "done" and len(loads) == 1
+
+
+def test_cameras_register_refuses_unvalidated_landmarks_on_an_open_ct(hurried, head):
+    """Before: Cameras > Register on the demo head before any landmark was validated silently registered on
+    the phantom's ground truth (the registration panel then showed it as if measured)."""
+    from misen_app.gui.panels.camera_panel import CameraPanel
+
+    w, (lmp, reg, _plan) = hurried
+    vol, lm, _truth = head
+    w.load_volume(vol, {"ground_truth": {"phantom": "head", "landmarks": {k: list(v) for k, v in lm.items()}}})
+    lmp.set_result(_result(lm))  # found, none validated
+    cams = CameraPanel(w)
+    try:
+        assert cams.register() is None
+        last = [m for lvl, m in w.notifications if lvl == "error"][-1]
+        assert "3 validated CT landmarks" in last and "0 validated" in last
+        assert not reg.session.pairs
+    finally:
+        cams.detach()
+        cams.deleteLater()

@@ -331,17 +331,19 @@ class CameraPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------ registration
     def ct_landmarks(self) -> tuple[dict, str]:
-        """Validated CT landmarks (landmarks panel), else the phantom's ground truth (demo/simulation)."""
+        """Validated CT landmarks (landmarks panel). With a CT open nothing else is used: registering on
+        landmarks nobody checked -- or silently on a phantom's ground truth -- is what a hurried user
+        must not get (the simulation of patient points follows the same rule). Only with no CT open does
+        the simulated rig register on its own phantom's landmarks (the stand-alone camera demo)."""
         from misen_app.gui.panels.registration_panel import validated_landmarks
 
         pts = validated_landmarks(getattr(self.case, "landmarks", None))
         if len(pts) >= 3:
             return pts, "validated CT landmarks"
-        gt = (self.case.extras or {}).get("ground_truth") if getattr(self.case, "extras", None) else None
-        if isinstance(gt, dict) and isinstance(gt.get("landmarks"), dict) and gt.get("phantom") == "head":
-            return {k: np.asarray(v, float) for k, v in gt["landmarks"].items()}, "phantom ground truth"
+        if getattr(self.case, "volume", None) is not None:
+            return pts, "validated CT landmarks"
         if self.rig is not None:
-            return dict(self.rig.landmarks_ct()), "phantom ground truth (simulated rig)"
+            return dict(self.rig.landmarks_ct()), "phantom ground truth (simulated rig, no CT open)"
         return {}, ""
 
     def ct_identity(self) -> dict:
@@ -360,7 +362,8 @@ class CameraPanel(QtWidgets.QWidget):
     def register(self):
         pts, what = self.ct_landmarks()
         if len(pts) < 3:
-            self.window.notify("Registration: no validated CT landmarks (landmarks panel)", "error")
+            self.window.notify(f"Registration needs at least 3 validated CT landmarks; {len(pts)} validated. "
+                               "Find, check and validate them in the Landmarks panel first.", "error")
             return None
         if self.session.triangulation is None and self.triangulate() is None:
             return None
