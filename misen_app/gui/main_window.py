@@ -132,6 +132,9 @@ class MainWindow(QtWidgets.QMainWindow):
         install_network(self)  # Network dialog, "Clear cached data", audit hooks on the case
         if load_panels:
             self._load_panels()
+        edit = self._menus.get("Edit")
+        if edit is not None:  # shown once a panel puts something in it
+            edit.menuAction().setVisible(bool(edit.actions()))
         self.case.volume_changed.connect(self._on_volume_changed)
         self.case.cursor_changed.connect(self._on_cursor_changed)
         self.case.status.connect(lambda msg: self.statusBar().showMessage(str(msg), 8000))

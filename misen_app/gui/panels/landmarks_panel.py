@@ -65,6 +65,9 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.redo_action.setShortcut(QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Redo))
             for act in (self.undo_action, self.redo_action):
                 act.setShortcutContext(QtCore.Qt.ShortcutContext.WindowShortcut)
+                for owner in act.associatedObjects():  # the Edit menu is hidden while empty
+                    if isinstance(owner, QtWidgets.QMenu):
+                        owner.menuAction().setVisible(True)
         except Exception:  # noqa: BLE001 - a window without menus (tests)
             log.debug("no Edit menu for the landmarks panel")
         self._set_running(False)  # "Find landmarks" waits for a CT
