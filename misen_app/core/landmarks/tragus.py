@@ -149,7 +149,7 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
         lateral = sign * head[:, 0] > 0.45 * half_w
         # per-basin measures, vectorised (a large cavity holds hundreds of basins)
         lab_l, d_l = labels[lateral], dvals[lateral]
-        nb = int(labels.max()) + 1
+        nb = int(labels.max()) + 1 if labels.size else 1     # no basin deep enough: no candidates
         dmax_b = np.zeros(nb)
         np.maximum.at(dmax_b, lab_l, d_l)
         n_b = np.bincount(lab_l, minlength=nb)
