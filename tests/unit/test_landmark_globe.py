@@ -52,15 +52,20 @@ def _frame(ph):
     return _Frame(h2l[:3, :3], h2l[:3, 3])
 
 
-def test_swollen_lids_commissure_at_the_fissure_floor():
+@pytest.fixture(scope="module")
+def swollen():
+    p = head.HeadPhantomParams(seed=52, spacing_mm=0.8, rows=250, columns=250, noise_hu=10.0, eyes="open",
+                               yaw_deg=-10.0, pitch_deg=6.0, roll_deg=-4.0, scan_range=(-20.0, 55.0), varied=True,
+                               asymmetry_mm=2.0, vessels=False)
+    return head.generate_head_phantom(p)
+
+
+def test_swollen_lids_commissure_at_the_fissure_floor(swollen):
     """Peri-orbital swelling (tuning seed 52: left lids 2.95 mm thicker, right normal). The commissure lies
     at the fissure's floor, where the lid margins rest on the globe, not on the swollen lids' front
     surface (session 2: 3.2-3.6 mm off, unflagged, on seen cases 1026/1028); the lid-thickness measure
     sees the swelling on the swollen side only."""
-    p = head.HeadPhantomParams(seed=52, spacing_mm=0.8, rows=250, columns=250, noise_hu=10.0, eyes="open",
-                               yaw_deg=-10.0, pitch_deg=6.0, roll_deg=-4.0, scan_range=(-20.0, 55.0), varied=True,
-                               asymmetry_mm=2.0, vessels=False)
-    ph = head.generate_head_phantom(p)
+    ph = swollen
     frame = _frame(ph)
     swell = {s: ph.model.geo[s].sd.swelling_mm for s in ("left", "right")}
     assert swell["left"] > 2.5 and swell["right"] == 0.0
@@ -120,3 +125,21 @@ def test_low_globe_score_gives_a_flagged_canthus_not_a_missing_one(phantom):
     assert np.linalg.norm(lm.position_lps - truth) < 3.0
     right = res.landmarks["right_medial_canthus"]        # the untouched side keeps its own evidence
     assert "weakly" not in right.evidence.get("flag_reason", "")
+
+
+def test_swollen_lids_canthus_within_tolerance_or_flagged_with_the_swelling(swollen):
+    """The whole finder on the swollen-lid head: the swollen side's canthus is within 2.5 mm, or flagged
+    with the swelling named; its confidence is capped (weaker evidence) either way."""
+    from misen_app.core.landmarks import localize_landmarks
+    from misen_app.core.landmarks.pipeline import SWOLLEN_CONFIDENCE
+
+    res = localize_landmarks(swollen.volume, keep_mesh=False)
+    lm = res.landmarks["left_medial_canthus"]
+    err = float(np.linalg.norm(lm.position_lps - np.asarray(swollen.ground_truth["landmarks"]["left_medial_canthus"])))
+    assert "swelling" in lm.evidence, lm.evidence.get("fissure")
+    assert lm.confidence <= SWOLLEN_CONFIDENCE
+    if lm.flagged:
+        assert "swelling" in lm.evidence["flag_reason"], lm.evidence["flag_reason"]
+    else:
+        assert err < 2.5, err
+    assert "swelling" not in res.landmarks["right_medial_canthus"].evidence

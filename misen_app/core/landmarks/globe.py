@@ -149,7 +149,7 @@ def find_globe(volume, frame, side: str, region: dict | None = None, exclude_lps
     contrast, R, (iz, iy, ix) = best
     if contrast <= WEAK_MIN_SCORE:
         return Globe(False, contrast_hu=contrast,
-                     reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.2f} < {MIN_SCORE})")
+                     reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.3f} < {MIN_SCORE})")
     c_head = np.array([np.interp(ix, np.arange(xs.size), xs), np.interp(iy, np.arange(ys.size), ys),
                        np.interp(iz, np.arange(zs.size), zs)])
     c_lps = frame.centre + frame.r @ c_head
@@ -158,10 +158,10 @@ def find_globe(volume, frame, side: str, region: dict | None = None, exclude_lps
         # weak: accepted only when the globe-fat boundary behind it fits a sphere cleanly; always flagged
         if c_fit is None or not rms <= WEAK_FIT_RMS_MM:
             return Globe(False, contrast_hu=contrast,
-                         reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.2f} < {MIN_SCORE}, and "
+                         reason=f"no eyeball in the CT (best globe-in-fat score {contrast:.3f} < {MIN_SCORE}, and "
                                 "no clean sphere at the globe-fat boundary)")
         return Globe(True, c_fit, r_fit, contrast, rms,
-                     f"eyeball only weakly detected (globe-in-fat score {contrast:.2f} < {MIN_SCORE}; its "
+                     f"eyeball only weakly detected (globe-in-fat score {contrast:.3f} < {MIN_SCORE}; its "
                      f"boundary fits a sphere, rms {rms:.2f} mm)", weak=True)
     if c_fit is None:
         return Globe(True, c_lps, R, contrast, float("nan"), "sphere fit failed; matched-filter centre")

@@ -663,8 +663,15 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                             f"(normal lids <= {LID_SWOLLEN_MM:.1f} mm)")
                 ev["swelling"] = swelling
                 conf = min(conf, SWOLLEN_CONFIDENCE)
+                if dr > SLIT_DR_MM and not reasons:
+                    # the end lies on the lids, not on the globe: the fissure is a slit between swollen lids,
+                    # and whether the commissure lies deep in it (an open eye) or on the lids (a closed one)
+                    # the CT does not show (tuning seeds 0-74: 2.2-3.2 mm off for partly open eyes)
+                    reasons.append(f"the fissure end lies {dr:.1f} mm off the eyeball, on the lids: a slit between "
+                                   "swollen lids, the commissure's depth is not visible")
                 if reasons:
                     reasons.append(swelling)
+                    conf = 0.3
             landmarks[name] = Landmark(name, pos, conf, "auto", {**ev, "flagged": bool(reasons),
                                                                   "flag_reason": "; ".join(reasons)})
             continue
@@ -745,9 +752,13 @@ def _mask_corners(volume: Volume, mask: np.ndarray) -> np.ndarray:
 
 
 FISSURE_AZ_DEG = (50.0, 78.0)       # where a medial commissure lies seen from the globe centre (tuning seeds:
-FISSURE_EL_DEG = (-14.0, 14.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold
+FISSURE_EL_DEG = (-17.0, 15.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold. The
+#                                     elevation is bounded by fissure_end's own window (-16..14), so this only
+#                                     catches ends beyond it; it was -14..14, which fired alone on no tuning
+#                                     seed 0-74 and only on correct picks (0.1-0.6 mm) of seen seeds 1000-1039
 FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tuning seeds
 GLOBE_RMS_OK_MM = 0.6
+SLIT_DR_MM = 1.0                   # swollen lids and the end more than this off the globe: a slit, flagged
 SWOLLEN_CONFIDENCE = 0.6           # cap for a canthus behind swollen lids (still unflagged: tuning 0-39 errors <= 1.8 mm)
 FALLBACK_SNAP_MM = 6.0              # the fallback estimate must lie within 3x this of the face along the AP axis
 FALLBACK_LINE_MM = 1.5              # ... and a skin vertex within this of that line
