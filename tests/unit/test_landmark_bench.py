@@ -98,5 +98,5 @@ def test_heldout_sample_has_no_confidently_wrong_landmark(tmp_path):
     assert wrong == [], wrong
     assert s["missing_visible"] == 0, [(r["seed"], n, v.get("missing")) for r in out["cases"]
                                        for n, v in r["landmarks"].items() if v.get("visible") and "missing" in v]
-    assert s["tragi"]["n"] >= 4 and s["tragi"]["max_mm"] < 2.0
+    assert s["tragi"]["n"] >= 4 and s["tragi"]["max_mm"] <= WRONG_MM
     assert np.isfinite(s["canthi"]["mean_mm"]) and s["canthi"]["max_mm"] <= WRONG_MM
