@@ -115,3 +115,26 @@ def test_local_skin_mesh_is_native_resolution_on_the_same_surface():
     assert np.max(np.linalg.norm(p - [radius, 0.0, 0.0], axis=1)) < 16.0 * np.sqrt(3) + 1.0
     edges = mesh.extract_all_edges().compute_cell_sizes(length=True, area=False, volume=False)["Length"]
     assert float(np.mean(edges)) < 0.7      # native 0.5 mm voxels (the strided mesh: ~1 mm)
+
+
+def test_canthus_fallback_from_the_other_side_lands_on_the_face_flagged():
+    """A canthus with no eyeball and no lid cluster is placed 32 mm from the other one along the head's
+    lateral axis, on the most anterior skin point there, and flagged (regression: an index error
+    crashed the whole finder, and with it the batch rows, on small phantoms without eyeballs)."""
+    from misen_app.core.landmarks.pipeline import (FALLBACK_LINE_MM, INTERCANTHAL_TYPICAL_MM, Landmark,
+                                                   _fallback_from_other_side, _Frame)
+
+    x, z = np.meshgrid(np.arange(-40.0, 40.5, 1.0), np.arange(-10.0, 10.5, 1.0))
+    face = np.c_[x.ravel(), np.full(x.size, -80.0), z.ravel()]           # anterior skin (LPS: -y)
+    back = face * np.array([1.0, -1.0, 1.0])                              # posterior skin
+    pts = np.r_[back, face]
+    left = Landmark("left_medial_canthus", np.array([16.0, -83.0, 2.0]), 0.9, "auto", {})
+    landmarks, missing = {"left_medial_canthus": left}, {"right_medial_canthus": "no eyeball"}
+    unexplained = {"right_medial_canthus": "no eyeball and no cluster"}
+    _fallback_from_other_side(landmarks, missing, unexplained, pts, _Frame(np.eye(3), np.zeros(3)))
+    right = landmarks["right_medial_canthus"]
+    p = right.position_lps
+    assert p[1] == -80.0 and np.hypot(p[0] - (16.0 - INTERCANTHAL_TYPICAL_MM), p[2] - 2.0) <= FALLBACK_LINE_MM
+    assert right.evidence["flagged"] and "intercanthal" in right.evidence["flag_reason"]
+    assert 3.0 <= right.evidence["snap_mm"] <= np.hypot(3.0, FALLBACK_LINE_MM) and right.confidence < 0.5
+    assert "right_medial_canthus" not in missing

@@ -715,14 +715,15 @@ def _fallback_from_other_side(landmarks: dict, missing: dict, unexplained: dict,
         if near.size == 0:
             continue                      # no skin there: the eye region is outside the scanned surface
         i = int(near[np.argmin(t[near])])
-        d = np.linalg.norm(rel[i:i + 1], axis=1)
+        snap_mm = float(np.linalg.norm(rel[i]))
         why = (f"placed {INTERCANTHAL_TYPICAL_MM:.0f} mm (a typical intercanthal width) from the {other} canthus "
                f"along the head's lateral axis: no eyeball and no lid cluster found on this side "
                f"({unexplained[name]}); check it")
         landmarks[name] = Landmark(name, pts[i].copy(), 0.2, "auto",
                                    {"step": "canthus", "rule": "from_other_canthus", "reason": why, "flagged": True,
-                                    "flag_reason": why, "snap_mm": round(float(d[i]), 2)})
+                                    "flag_reason": why, "snap_mm": round(snap_mm, 2)})
         missing.pop(name, None)
+
 
 def _data_quality(volume: Volume) -> str:
     """A reason why curvature landmarks cannot be trusted on this image, or ''. Looks at the voxel size
