@@ -10,6 +10,10 @@ Protocol (issue 9): a fixed split of phantom seeds.
   unseen part, 1040-1099 (``UNSEEN_HELDOUT_SEEDS``): ``misen bench landmarks`` starts there by default
   (``--first`` counts from 1000, so ``--first 0`` still selects the seen part) and prints the split.
   Figures from the tuning range are in-sample and say so.
+- Session 3 ran 1040-1099 once, for its held-out report (README), after its tuning was done, and then
+  looked at the four failures (tragi of 1063, 1073, 1076, 1091: error along z, motion blur / dressing).
+  From then on 1040-1099 are seen as well: a later change to the finder needs a fresh held-out range
+  (e.g. 1100-1199, with ``HELDOUT_SEEDS`` and the defaults moved to it) for an honest figure.
 
 Every case is a *varied* phantom (``HeadPhantomParams(varied=True)``: per-side eye and ear anatomy,
 asymmetry on, lid folds, hooded lids, epicanthic folds, swelling, nasal bridge) in a random pose (yaw
