@@ -9,6 +9,8 @@ import pytest
 
 from misen_app.core.volume import Volume
 
+from .helpers import landmark_result as _result
+
 pytestmark = pytest.mark.gui
 
 
@@ -39,12 +41,6 @@ def test_volume_hash_off_the_gui_thread_and_plan_creation_does_not_rehash(window
 
 
 # ------------------------------------------------------------------ a hurried user, out of order
-def _result(lm, flagged=()):
-    from misen_app.core.landmarks.pipeline import Landmark, LandmarkResult
-
-    return LandmarkResult({k: Landmark(k, np.asarray(v, float), 0.1 if k in flagged else 0.9, "auto",
-                                       {"flagged": k in flagged, "reason": "test"}) for k, v in lm.items()},
-                          {}, {"total": 0.1})
 
 
 @pytest.fixture

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 from PySide6 import QtWidgets
 
-from misen_app.core.landmarks.pipeline import Landmark, LandmarkResult
 from misen_app.core.volume import Volume
+
+from .helpers import landmark_result as _result
+
 
 @pytest.fixture(scope="module")
 def full_window(qapp, head):
@@ -36,10 +38,6 @@ def full_window(qapp, head):
     w.close()
 
 
-def _result(lm, flagged=()):
-    return LandmarkResult({k: Landmark(k, np.asarray(v, float), 0.1 if k in flagged else 0.9, "auto",
-                                       {"flagged": k in flagged, "reason": "test"}) for k, v in lm.items()},
-                          {}, {"total": 0.1})
 
 
 # ------------------------------------------------------------------ finding 6: clipped and colliding display

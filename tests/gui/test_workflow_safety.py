@@ -13,12 +13,7 @@ import numpy as np
 import pytest
 from PySide6 import QtCore
 
-from misen_app.core.landmarks.pipeline import Landmark, LandmarkResult
-
-def _result(lm, flagged=()):
-    return LandmarkResult({k: Landmark(k, np.asarray(v, float), 0.1 if k in flagged else 0.9, "auto",
-                                       {"flagged": k in flagged, "reason": "test"}) for k, v in lm.items()},
-                          {}, {"total": 0.1})
+from .helpers import landmark_result as _result
 
 
 @pytest.fixture
