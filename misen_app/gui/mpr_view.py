@@ -484,7 +484,10 @@ class MprView(QtWidgets.QWidget):
         if key in self._overlay_cache:
             return self._overlay_cache[key]
         path = None
+        self._ensure_plane()
         p = self._plane
+        if p is None:
+            return None
         try:
             cut = layer.mesh.slice(normal=tuple(p.normal_lps), origin=tuple(p.origin_lps))
             if cut is not None and cut.n_points > 0:
@@ -515,7 +518,10 @@ class MprView(QtWidgets.QWidget):
         from skimage import measure
 
         out = []
+        self._ensure_plane()
         p = self._plane
+        if p is None or self._grid is None:
+            return out
         (h, w), pix = self._grid
         wmm, hmm = (w - 1) * pix, (h - 1) * pix
         gw = gh = FIELD_GRID
