@@ -157,7 +157,15 @@ def test_uses_only_validated_landmarks_and_follows_changes(window, panel):
     window.case.landmarks.validate("d")
     window.case.landmarks_changed.emit()
     assert panel.session.pairs["d"].moving is not None
-    window.case.landmarks.unvalidate("a")
-    window.case.landmarks_changed.emit()
+    said = []
+    real_notify = window.notify
+    window.notify = lambda msg, level="info": said.append((msg, level))
+    try:
+        window.case.landmarks.unvalidate("a")
+        window.case.landmarks_changed.emit()
+    finally:
+        window.notify = real_notify
     assert panel.session.pairs["a"].moving is None
+    # the landmark leaving the registration is said, not silent (a drag un-validates a landmark)
+    assert [lv for m, lv in said if m.startswith("a: no longer validated")] == ["warning"], said
     window.case.landmarks = None

@@ -275,9 +275,15 @@ class RegistrationPanel(QtWidgets.QWidget):
         self._set_enabled()
         if self.follow.isChecked() and self.case.landmarks is not None:
             pts = validated_landmarks(self.case.landmarks)
-            current = {k for k, p in self.session.pairs.items() if p.source == "landmarks"}
+            current = {k for k, p in self.session.pairs.items() if p.source == "landmarks"
+                       and p.moving is not None}
             if pts or current:
                 self._apply_landmarks(pts)
+            left = sorted(current - set(pts))
+            if left:  # a validated landmark was dragged (now "corrected") or un-validated: say so
+                names = ", ".join(k.replace("_", " ") for k in left)
+                self.window.notify(f"{names}: no longer validated, so left out of the registration "
+                                   f"until validated again (landmarks panel)", "warning")
 
     # ------------------------------------------------------------------ actions
     def _apply_landmarks(self, pts: dict[str, np.ndarray]) -> None:
