@@ -418,7 +418,7 @@ class MainWindow(QtWidgets.QMainWindow):
         file_menu.addSeparator()
         self.add_menu_action("&File", "Save screenshot…", self._screenshot_dialog)
         file_menu.addSeparator()
-        self.add_menu_action("&File", "Quit", self.close).setShortcut("Ctrl+Q")
+        self.add_menu_action("&File", "Quit", self.request_quit).setShortcut("Ctrl+Q")
         self._menu("&Edit")  # after File: the panels add their undo/redo here
 
         tb = self.addToolBar("Window/level")
@@ -699,7 +699,66 @@ class MainWindow(QtWidgets.QMainWindow):
             bar.setElideMode(QtCore.Qt.TextElideMode.ElideNone)
             bar.setUsesScrollButtons(False)
 
+    def quit_concerns(self) -> list[str]:
+        """What quitting now would stop or leave unsaved: running jobs (with their progress) and plans
+        changed since they were saved (the autosave keeps those, but the user should know)."""
+        out = [f"{j.title} is running ({100.0 * j.fraction:.0f} %) and will be cancelled"
+               for j in self.jobs if j.running and not getattr(j, "display_only", False)]
+        planning = self.panels.get("planning_panel")
+        plans = planning.unsaved_plans() if planning is not None and hasattr(planning, "unsaved_plans") else []
+        if plans:
+            n = sum(len(p.trajectories) for p in plans)
+            out.append(f"{len(plans)} plan(s) with {n} trajectory(ies) not saved since the last change "
+                       "(an autosave is kept and offered next time)")
+        return out
+
+    def _ask_quit(self, concerns: list[str]) -> str:
+        """Ask the user; "save" (save the open plan, then quit), "quit" or "cancel"."""
+        box = QtWidgets.QMessageBox(self)
+        box.setIcon(QtWidgets.QMessageBox.Icon.Question)
+        box.setWindowTitle("Quit MISEN Planner?")
+        box.setText("Quit now?")
+        box.setInformativeText("\n".join(f"- {c}" for c in concerns))
+        save = None
+        planning = self.panels.get("planning_panel")
+        if planning is not None and getattr(planning, "plan", None) is not None \
+                and planning.plan in planning.unsaved_plans():
+            save = box.addButton("Save plan and quit", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        quit_b = box.addButton("Quit", QtWidgets.QMessageBox.ButtonRole.DestructiveRole)
+        cancel = box.addButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.setDefaultButton(cancel)
+        box.exec()
+        clicked = box.clickedButton()
+        return "save" if clicked is save and save is not None else ("quit" if clicked is quit_b else "cancel")
+
+    def confirm_quit(self) -> bool:
+        """True when the window may close: nothing running or unsaved, or the user said so."""
+        concerns = self.quit_concerns()
+        if not concerns:
+            return True
+        answer = self._ask_quit(concerns)
+        if answer == "save":
+            planning = self.panels.get("planning_panel")
+            try:
+                return planning.save_plan() is not None  # a cancelled file dialog keeps the window open
+            except (OSError, ValueError) as exc:
+                self.notify(f"plan not saved: {exc}", "error")
+                return False
+        return answer == "quit"
+
+    def request_quit(self) -> bool:
+        """File > Quit: asks first when a job is running or a plan is unsaved; True if the window closed."""
+        if not self.confirm_quit():
+            return False
+        self._quit_confirmed = True
+        return self.close()
+
     def closeEvent(self, event) -> None:  # noqa: N802
+        # The window manager's close button asks like File > Quit; a close() from code (tests, scripts,
+        # --screenshot) does not.
+        if event.spontaneous() and not getattr(self, "_quit_confirmed", False) and not self.confirm_quit():
+            event.ignore()
+            return
         self.cancel_jobs()
         self._pool.waitForDone(3000)
         for v in self.mpr_views.values():

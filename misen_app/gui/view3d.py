@@ -398,6 +398,7 @@ class View3D(QtWidgets.QWidget):
                         prev.quiet = True  # superseded, not the user's cancel: no notification
                         prev.cancel()  # its volume or level is gone: stop its child process now
                     self._iso_job = self.run_job(f"Isosurface at {level:.0f} HU", job, show, bind_volume=True)
+                    self._iso_job.display_only = True  # quitting need not ask about it
                 else:
                     show(isosurface_arrays(small, level))
         self.plotter.render()

@@ -214,3 +214,30 @@ def test_haematoma_preset_from_cursor(panel, window, head):
     assert t is not None and t.kind == "haematoma"
     assert np.linalg.norm(t.target_lps - truth["haematoma_centroid"]) < 2.0
     assert "mL haematoma" in panel.preset_note.text()
+
+
+def test_quit_asks_while_a_plan_is_unsaved_or_a_job_runs(panel, window, tmp_path, qtbot, monkeypatch):
+    window.panels["planning_panel"] = panel
+    asked = []
+    monkeypatch.setattr(window, "_ask_quit", lambda concerns: asked.append(list(concerns)) or "cancel")
+    try:
+        assert window.quit_concerns() == [] and window.confirm_quit() and asked == []  # nothing to lose
+        _place(panel, window, np.array([30.0, -20.0, 80.0]), np.array([5.0, -5.0, 10.0]))
+        assert window.request_quit() is False and window.isVisible()  # "Cancel": the window stays
+        assert len(asked) == 1 and "not saved" in asked[0][0]
+        panel.save_plan_to(tmp_path / "plan.json")
+        assert window.quit_concerns() == []
+        panel.spins["target"][2].setValue(12.0)  # an edit after saving is unsaved again
+        assert len(window.quit_concerns()) == 1
+        # a running job is named with its progress, and "Quit" is the user's answer
+        import threading
+        release = threading.Event()
+        job = window.run_job("Landmark search", lambda progress, cancel: release.wait(10))
+        concerns = window.quit_concerns()
+        assert any(c.startswith("Landmark search is running") for c in concerns), concerns
+        monkeypatch.setattr(window, "_ask_quit", lambda concerns: "quit")
+        assert window.confirm_quit() is True
+        release.set()
+        qtbot.waitUntil(lambda: not job.running, timeout=10000)
+    finally:
+        window.panels.pop("planning_panel", None)

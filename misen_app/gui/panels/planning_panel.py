@@ -95,6 +95,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self._preset_jobs: list = []
         self._kept = KeptByVolume()  # plans of the CTs opened before in this session
         self._last_plan: Plan | None = None  # the plan of the open CT (the case drops it on a volume change)
+        self._unsaved: dict[int, Plan] = {}  # plans (any CT of this session) changed since saved or opened
         self._autosave_timer = QtCore.QTimer(self)
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.timeout.connect(self._do_autosave)
@@ -320,7 +321,14 @@ class PlanningPanel(QtWidgets.QWidget):
         self.case.plan_changed.emit()
         if self.plan is not None:
             self._last_plan = self.plan
+            if self.plan.trajectories or self.plan.saved_path:
+                self._unsaved[id(self.plan)] = self.plan
             self._autosave_timer.start(0 if autosave_now else AUTOSAVE_DELAY_MS)
+
+    def unsaved_plans(self) -> list[Plan]:
+        """The plans of this session (the open CT's and those of CTs opened before) changed since they were
+        last saved or opened: the window asks before quitting (the autosave keeps them either way)."""
+        return [p for p in self._unsaved.values() if p.trajectories or p.saved_path]
 
     def _do_autosave(self, plan: Plan | None = None) -> None:
         plan = plan if plan is not None else self.plan
@@ -862,6 +870,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self._capture_registration(plan)
         p = save_plan(plan, path)
         self._autosave_timer.stop()
+        self._unsaved.pop(id(plan), None)
         self.file_label.setText(f"Plan: {p}")
         self.window.notify(f"plan saved to {p.name}")
         return p
@@ -901,6 +910,7 @@ class PlanningPanel(QtWidgets.QWidget):
             raise PlanFileError("open the plan's CT first")
         plan = load_plan(path, volume=self.case.volume)  # PlanMismatchError names the difference
         self._install_plan(plan)
+        self._unsaved.pop(id(plan), None)
         self.file_label.setText(f"Plan: {path}")
         return plan
 
