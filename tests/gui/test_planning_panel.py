@@ -117,10 +117,12 @@ def test_vessel_trajectory_flagged(panel, window, head, qtbot, synth):
 
 def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
     # no landmark set: the phantom's ground truth (status "truth") is used, and the note says so
-    panel.run_kocher("right")
+    job = panel.run_kocher("right")
+    assert panel.run_kocher("right") is job  # asked twice while running: one job, one trajectory
     assert window.wait_for_jobs(120)
     t = panel.current_trajectory()
     assert t is not None and t.kind == "kocher" and t.name == "Kocher right"
+    assert [n for n in panel.plan.names() if n.startswith("Kocher")] == ["Kocher right"]
     assert "phantom ground-truth" in panel.preset_note.text()
     assert np.linalg.norm(t.target_lps - head[2]["foramen_right"]) < 3.0
 

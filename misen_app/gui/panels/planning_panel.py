@@ -748,6 +748,10 @@ class PlanningPanel(QtWidgets.QWidget):
         return self._start_preset_job(f"Kocher's point ({side})", fn, done, failed)
 
     def _start_preset_job(self, title, fn, done, failed):
+        running = self.window.running_job(title) if hasattr(self.window, "running_job") else None
+        if running is not None:  # the same preset asked twice (a double click, a script): one job
+            return running
+
         def wrap(cb):
             def inner(arg):
                 try:
