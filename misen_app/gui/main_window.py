@@ -7,8 +7,9 @@ Panel API (what ``create_panel(window)`` may use):
 - ``window.run_job(title, fn, on_done, on_error=None, bind_volume=False) -> Job``   ``fn(progress, cancel)``
   on a worker thread; ``on_done(result)`` / ``on_error(exc)`` on the GUI thread (default errors go to
   ``notify``); a cancelled job (``Cancelled``) is reported as "cancelled". With ``bind_volume=True`` the
-  job belongs to the volume open when it started: if another volume is open when it finishes, its result
-  is discarded (``job.status == "stale"``, said in a notification), never applied to the open one.
+  job belongs to the volume open when it started: when another volume is opened it is cancelled (a child
+  process is terminated) and its result discarded (``job.status == "stale"``, said in a notification),
+  never applied to the open one.
 - ``window.add_menu_action(menu_title, text, callback) -> QAction``
 - ``window.notify(message, level="info"|"warning"|"error")``
 - ``window.mpr_views`` ({"axial", "coronal", "sagittal"} -> MprView), ``window.view3d`` (View3D, ``.plotter``)
@@ -552,12 +553,13 @@ class MainWindow(QtWidgets.QMainWindow):
     def _on_job_finished(self, job: Job, on_done: Callable | None, on_error: Callable | None) -> None:
         try:
             bound = getattr(job, "volume", None)
-            if bound is not None and job.status in ("done", "failed") and self.case.volume is not bound:
+            if bound is not None and job.status in ("done", "failed", "cancelled") and self.case.volume is not bound:
                 job.status = "stale"
                 job.result = None
                 desc = bound.metadata.get("series_description") or bound.metadata.get("description") or "the previous CT"
-                self.notify(f"{job.title} finished on {desc} after another volume was opened: "
-                            "its result was discarded (run it again on this volume).", "warning")
+                if not getattr(job, "display_only", False):
+                    self.notify(f"{job.title} on {desc} was stopped when another volume was opened and its result "
+                                "discarded (run it again on this volume).", "warning")
             elif job.status == "done" and on_done is not None:
                 try:
                     on_done(job.result)
@@ -627,6 +629,11 @@ class MainWindow(QtWidgets.QMainWindow):
             self.readout.setText("Cursor " + view.readout(cursor)["text"])
 
     def _on_volume_changed(self, volume) -> None:
+        for job in self.jobs:  # work bound to the previous CT: its result would be discarded, stop it now
+            bound = getattr(job, "volume", None)
+            if job.running and bound is not None and bound is not volume:
+                job.quiet = True
+                job.cancel()  # a child process (run_isolated) is terminated, a thread stops at its next check
         desc = volume.metadata.get("description") or volume.metadata.get("series_description") or ""
         dims = "x".join(str(d) for d in volume.dims_ijk)
         sp = " x ".join(f"{s:.2f}" for s in volume.spacing)

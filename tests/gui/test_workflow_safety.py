@@ -242,3 +242,19 @@ def test_gui_thread_never_blocks_during_distance_map_presets_and_segmentation(wi
     gaps["haematoma"] = best_gap(plan.run_haematoma, lambda: None)
     win.view3d.show()
     assert max(g for g, _runs in gaps.values()) < 200.0, gaps
+
+
+def test_a_bound_child_process_job_is_stopped_when_another_ct_opens(win, head):
+    """A job bound to the CT is cancelled (its child process terminated) when another CT is opened, not
+    left to run to its end for a result that would be discarded."""
+    from misen_app.pipelines.isolated import run_isolated
+
+    started = time.monotonic()
+    job = win.run_job("Slow work", lambda progress, cancel: run_isolated(time.sleep, 60.0, pass_progress=False,
+                                                                          cancel=cancel), bind_volume=True)
+    time.sleep(0.3)
+    win.load_volume(_other_volume(head), {})
+    assert win.wait_for_jobs(20)
+    assert time.monotonic() - started < 20.0  # not the child's 60 s
+    assert job.status == "stale"
+    assert any("was stopped when another volume was opened" in m for _lvl, m in win.notifications)
