@@ -320,7 +320,16 @@ class View3D(QtWidgets.QWidget):
         self.point_picked.emit(p.copy())
 
     def close_plotter(self) -> None:
+        for timer in (self._timer, self._plane_timer, getattr(self, "_label_timer", None)):
+            if timer is not None:  # an update after the close would touch a dead interactor
+                timer.stop()
+        self._pending.clear()
         if self.plotter is not None:
+            for name in list(self._layer_widgets):  # while the interactor still exists
+                try:
+                    self._remove_layer_widgets(name)
+                except Exception:  # noqa: BLE001 - closing must not fail
+                    log.debug("removing widgets of %r failed", name, exc_info=True)
             try:
                 self.plotter.close()
             except Exception:  # noqa: BLE001
