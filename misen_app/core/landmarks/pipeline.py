@@ -43,7 +43,9 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 5-6. ``canthus`` / ``tragus``: candidates, DBSCAN, grouping, rules, with threshold retries in the
    thesis's order when a side is not found or the bilateral checks fail (the curvature canthi: 15-40 mm
    apart and near mirror images, used only to choose the threshold attempt; the tragi: bitragal width
-   ``BITRAGAL_MM``, no mirror check, since real ears are not mirror images).
+   ``BITRAGAL_MM``, no mirror check, since real ears are not mirror images). Each tragus keeps the pick
+   of the first attempt where its own evidence is strong (``_choose_tragi``): a retry made for one side
+   does not replace the other side's pick.
 7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing``
    with the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
@@ -97,6 +99,8 @@ BITRAGAL_MM = (120.0, 165.0)
 CANTHUS_TRAGUS_MM = (70.0, 100.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
+TRAGUS_SHARP_MM = 0.3         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
+TRAGUS_FLAT_FACTOR = 0.6
 CANAL_AXIS_MAX_DEG = 25.0
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
@@ -324,6 +328,60 @@ def _elevation_deg(points_head: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(points_head[:, 2], -points_head[:, 1]))
 
 
+def _apex_sharpness(p) -> float:
+    """Confidence factor of a tragus apex from its lateral profile (``tragus.apex_profile``): 1 when the
+    skin drops at least ``TRAGUS_SHARP_MM`` 3-5 mm above and below it, falling linearly to
+    ``TRAGUS_FLAT_FACTOR`` (a flatter top locates its most lateral point less well along z; below
+    ``tragus.APEX_FLAT_MM`` the pick is flagged). Tuning seeds 0-39: drops 0.28-1.07 mm (5th percentile
+    0.39); the largest z error, 0.83 mm, at the flattest (0.28)."""
+    d = float(p.drop_sup_mm)
+    if not np.isfinite(d):
+        return 1.0
+    return float(np.clip(d / TRAGUS_SHARP_MM, TRAGUS_FLAT_FACTOR, 1.0))
+
+
+def _r2(v: float) -> float | None:
+    return round(float(v), 2) if np.isfinite(v) else None
+
+
+def _tragus_pair_check(picks: dict, canals: dict, frame: _Frame) -> tuple[bool, dict]:
+    """The tragi's joint check: the bitragal width ``BITRAGAL_MM`` (a shape prior, not a mirror image: real
+    ears are not mirror images); one tragus alone passes when the other ear has no canal (not imaged)."""
+    r, l = picks["right"], picks["left"]
+    if r.found and l.found:
+        d = float(np.linalg.norm(r.position_lps - l.position_lps))
+        checks = {"intertragal_mm": d, "mirror_error_mm": _mirror_error(r.position_lps, l.position_lps, frame)}
+        return BITRAGAL_MM[0] <= d <= BITRAGAL_MM[1], checks
+    return int(r.found) + int(l.found) == 1 and sum(c.found for c in canals.values()) == 1, {}
+
+
+def _choose_tragi(history: list, canals: dict, frame: _Frame) -> tuple[dict, dict, bool, dict]:
+    """The tragi from the curvature-threshold attempts so far (``history``: (attempt, t_gauss, picks)).
+
+    Each side keeps the pick of the first attempt where its evidence is strong (else the first where it
+    is found): a retry made for one side must not replace the other side's good pick (bench seeds 36,
+    1063, 1073, 1076, 1091: one side's weak pick sent both to the 0.02 mm^-2 retry, whose shrunken
+    cluster put the good side's apex 3.4-5 mm off, unflagged). When that pair fails the joint check
+    (``_tragus_pair_check``), the best single attempt (passes, found, strong, earliest) as before.
+    Returns (picks, {side: (attempt, t_gauss)}, check passed, check measures)."""
+    picks, tries = {}, {}
+    for side in ("right", "left"):
+        found = [(a, t, p[side]) for a, t, p in history if p[side].found]
+        a, t, pk = ([h for h in found if not h[2].weak] or found or [(history[-1][0], history[-1][1], history[-1][2][side])])[0]
+        picks[side], tries[side] = pk, (a, t)
+    ok, checks = _tragus_pair_check(picks, canals, frame)
+    if ok:
+        return picks, tries, True, checks
+    best = None
+    for a, t, p in history:
+        ok_a, ch = _tragus_pair_check(p, canals, frame)
+        score = (ok_a, sum(int(q.found) for q in p.values()), sum(int(q.found and not q.weak) for q in p.values()), -a)
+        if best is None or score > best[0]:
+            best = (score, p, a, t, ch)
+    (ok_b, _, _, _), p, a, t, ch = best
+    return dict(p), {side: (a, t) for side in p}, ok_b, ch
+
+
 def _mirror_error(right: np.ndarray, left: np.ndarray, frame: _Frame) -> float:
     r, l = frame.to_head(np.stack([right, left]))
     return float(np.linalg.norm(r * np.array([-1.0, 1.0, 1.0]) - l))
@@ -435,41 +493,27 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     # --- tragi ---------------------------------------------------------------------------------
     report(progress, 0.8, "tragi")
     t0 = time.perf_counter()
-    best = None
     tragus_canals = estimate_missing_canals(canals, frame)
+    history = []
     for attempt, t_g in enumerate(cand.TRAGUS_GAUSS_STEPS_MM2):
         mask = cand.tragus_candidates(curv, t_g)
         cl = cluster_candidates(pts, mask, frame.to_head, density, half_w, half_d)
         picks = {side: pick_tragus(pts, curv.gaussian, cl.in_region(f"{side}_ear"), tragus_canals[side], frame.to_head,
                                    frame.r[:, 0] * (1.0 if side == "left" else -1.0), mean=curv.mean)
                  for side in ("right", "left")}
-        checks = {}
-        if picks["right"].found and picks["left"].found:
-            d = float(np.linalg.norm(picks["right"].position_lps - picks["left"].position_lps))
-            mirror = _mirror_error(picks["right"].position_lps, picks["left"].position_lps, frame)
-            # the bitragal width (shape prior), not a mirror image: real ears are not mirror images
-            ok = BITRAGAL_MM[0] <= d <= BITRAGAL_MM[1]
-            checks = {"intertragal_mm": d, "mirror_error_mm": mirror}
-        else:
-            ok = False
-        n_found = int(picks["right"].found) + int(picks["left"].found)
-        # one side alone cannot be checked bilaterally; accept it if the other ear is genuinely absent
-        single_ok = n_found == 1 and sum(c.found for c in tragus_canals.values()) == 1
-        n_strong = sum(int(p.found and not p.weak) for p in picks.values())
-        score = (ok or single_ok, n_found, n_strong, -attempt)
-        if best is None or score > best[0]:
-            best = (score, t_g, picks, checks, attempt)
-        if (ok or single_ok) and n_strong == n_found:
+        history.append((attempt, t_g, picks))
+        picks, tries, ok, checks = _choose_tragi(history, tragus_canals, frame)
+        if ok and all(not p.weak for p in picks.values() if p.found):
             break
         check_cancel(cancel)
-    (ok, n_found, _, _), t_g, picks, checks, attempt = best
     for side in ("right", "left"):
         p = picks[side]
         name = f"{side}_tragus"
         if not p.found:
             missing[name] = f"tragus not found: {p.reason}"
             continue
-        conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt)
+        attempt, t_g = tries[side]
+        conf = 0.9 * (1.0 if ok else 0.4) * (1.0 - 0.1 * attempt) * _apex_sharpness(p)
         far = bool(np.isfinite(p.distance_to_estimate_mm) and p.distance_to_estimate_mm > SEARCH_MM)
         if far:
             conf *= 0.7
@@ -479,6 +523,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
               "distance_to_canal_opening_mm": (round(p.distance_to_estimate_mm, 2)
                                                if np.isfinite(p.distance_to_estimate_mm) else None),
               "ear_canal_depth_mm": round(canals[side].depth_mm, 1), "sagittal_euler": canals[side].sagittal_euler,
+              "apex_climb_mm": round(p.climb_mm, 2), "apex_drop_above_below_mm": _r2(p.drop_sup_mm),
+              "apex_drop_front_back_mm": _r2(p.drop_ant_mm),
               "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()}, "frame": frame_source}
         ev["flagged"] = conf < LOW_CONFIDENCE or bool(p.weak)
         if p.weak:

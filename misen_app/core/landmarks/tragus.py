@@ -31,6 +31,18 @@ superior -4.4..+4.4, distance 6.6-11.7 mm. The lobule (15-25 mm below), the anti
 behind) and the concha's rim (behind) are convex peaks too, and often larger clusters (bench seed 1,
 case 12: the rim; seeds 1013 and 50: the lobule and the antitragus merged into the tragus's cluster).
 
+The apex along z (session 4): the cluster says which bump is the tragus, not where its top is. At a
+higher curvature threshold the cluster can shrink to the tragus's lower flank (where it meets the cheek)
+and its most lateral vertex then lies on the cluster's upper edge, 3-5 mm below the apex (bench seeds
+36, 1063, 1073, 1076, 1091; the artefacts those cases carried, motion blur, a dressing, a collar, were not
+the cause: the tragus looked sharp in their slices). So the apex climbs the skin's lateral height from
+the cluster's apex to the local maximum (``climb_apex``), within the region an apex may occupy, and is
+refined on the connected cap of that top (a flat, z-smeared top gives the centre of its plateau). How
+well the apex is defined is measured (``apex_profile``: the skin's drop 3-5 mm above/below and in
+front/behind it): a drop under ``APEX_FLAT_MM`` flags the pick ("apex ill-defined"), and the pipeline
+lowers the confidence of flat tops (``pipeline._apex_sharpness``). Two canal hypotheses whose picks lie
+on one bump (a free climb from both reaches the same top) agree (``_same_bump``).
+
 Weak evidence gives a flagged tragus with the reason (``TragusPick.weak``), never a missing one while
 the ear is imaged: no cluster on the flap but one within ``SEARCH_WIDE_MM``; no cluster at all (the most
 lateral convex skin point in front of the canal); the canal's axis and the inter-canal line giving tragi
@@ -71,6 +83,12 @@ APEX_FAR_MM = 14.0              # ... 6.6-11.7 mm from it: farther is flagged
 ALT_AXIS_DEG = 12.0             # canal axis this far from the inter-canal line: a second hypothesis ...
 HYPOTHESES_AGREE_MM = 3.0       # ... whose tragus must agree within this, else flagged
 MIN_FLAP_VERTICES = 5           # fewer convex-peak vertices on the flap: the evidence is weak (flagged)
+CLIMB_STEP_MM = 1.5             # apex climb: neighbourhood of one step on the skin (mesh ~1 mm) ...
+CLIMB_MM = 9.0                  # ... staying within this of the cluster's own apex
+PROFILE_MM = (3.0, 5.0)         # apex definition: skin 3-5 mm from the apex, above/below and in front/behind
+PROFILE_SECTOR_DEG = 35.0       # ... within this of the head's superior axis / of the in-plane normal to it
+APEX_FLAT_MM = 0.1              # a drop below this (3-5 mm from the apex) leaves the apex ill-defined: flagged
+_CROP_MM = SEARCH_WIDE_MM + APEX_SEARCH_MM + CLIMB_MM + 1.0   # skin the pick can reach from the opening
 
 
 @dataclass(frozen=True)
@@ -274,6 +292,9 @@ class TragusPick:
     weak: str = ""              # why the evidence is weak ('' = none): the pipeline flags the landmark with it
     rule: str = "flap_cluster"  # flap_cluster | wide_cluster | flap_skin | ear_cluster
     n_flap: int = 0             # convex-peak vertices of the chosen cluster in the flap region
+    climb_mm: float = 0.0       # how far the apex moved off the cluster's own apex (``climb_apex``)
+    drop_sup_mm: float = float("nan")   # apex definition (``apex_profile``): skin drop 3-5 mm above/below it
+    drop_ant_mm: float = float("nan")   # ... and in front of/behind it (smaller side), along the lateral axis
 
 
 def canal_frame(canal: EarCanal, head_axes: np.ndarray) -> np.ndarray:
@@ -307,6 +328,37 @@ def _flap_mask(q: np.ndarray, search_mm: float, half_height_mm: float) -> np.nda
 
 def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
                 lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
+    """``_pick_hypotheses`` on the skin within ``_CROP_MM`` of the canal's entrance (and its second
+    hypothesis): every rule looks no farther (flap ``SEARCH_WIDE_MM``, apex search ``APEX_SEARCH_MM``,
+    climb ``CLIMB_MM``, profile ``PROFILE_MM``), and the skin mesh holds ~150-300k vertices, so the
+    crop makes each pick ~5-10x cheaper than working on the whole mesh (vertex ids are mapped back)."""
+    from dataclasses import replace
+
+    if not canal.found or canal.axis_source == "estimated" or canal.opening_lps is None:
+        return _pick_hypotheses(points_lps, gaussian, clusters, canal, to_head, lateral_lps, mean)
+    centres = [np.asarray(canal.opening_lps, float)]
+    if canal.opening_alt_lps is not None:
+        centres.append(np.asarray(canal.opening_alt_lps, float))
+    lo = np.min(centres, axis=0) - _CROP_MM
+    hi = np.max(centres, axis=0) + _CROP_MM
+    sub = np.flatnonzero(np.all((points_lps >= lo) & (points_lps <= hi), axis=1))
+    lut = np.full(len(points_lps), -1, np.int64)
+    lut[sub] = np.arange(sub.size)
+    local = []
+    for c in clusters:
+        v = lut[np.asarray(c.vertex_ids)]
+        v = v[v >= 0]
+        if v.size:
+            local.append(replace(c, vertex_ids=v))
+    pick = _pick_hypotheses(points_lps[sub], np.asarray(gaussian)[sub], local, canal, to_head, lateral_lps,
+                            None if mean is None else np.asarray(mean)[sub])
+    if pick.vertex_id is not None:
+        pick = replace(pick, vertex_id=int(sub[pick.vertex_id]))
+    return pick
+
+
+def _pick_hypotheses(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
+                     lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
     """``_pick_tragus`` for the canal's entrance; when the canal's own axis and the inter-canal line
     disagree by more than ``ALT_AXIS_DEG`` the entrance along the line is a second hypothesis: both
     picks within ``HYPOTHESES_AGREE_MM`` confirm each other, else the one with more flap evidence is
@@ -325,9 +377,31 @@ def pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: E
     d = float(np.linalg.norm(alt.position_lps - pick.position_lps))
     if d <= HYPOTHESES_AGREE_MM:
         return pick
+    same = _same_bump(points_lps, pick, alt, lateral_lps)
+    if same is not None:
+        return same
     keep = pick if (not pick.weak, pick.n_flap) >= (not alt.weak, alt.n_flap) else alt
     why = f"the canal's axis and the inter-canal line give tragi {d:.0f} mm apart"
     return replace(keep, weak="; ".join(w for w in (keep.weak, why) if w))
+
+
+def _same_bump(points_lps: np.ndarray, a: TragusPick, b: TragusPick, lateral: np.ndarray) -> TragusPick | None:
+    """Two hypotheses' picks more than ``HYPOTHESES_AGREE_MM`` apart that lie on one bump: climbing the
+    skin freely (``climb_apex`` without the canal-frame limits) from both reaches the same top within
+    ``HYPOTHESES_AGREE_MM``, and one of them is at that top (within ``CAP_MM`` + 0.4 mm) with strong
+    evidence: that one is the apex (the other stopped on the flank at its canal frame's height limit:
+    bench seed 1076, a canal axis 30 deg off the inter-canal line put its entrance 6 mm low). Else None."""
+    tops = []
+    for p in (a, b):
+        dd = points_lps - p.position_lps
+        region = np.flatnonzero(np.all(np.abs(dd) <= CLIMB_MM, axis=1))
+        tops.append(climb_apex(points_lps, region, p.position_lps, lateral))
+    if float(np.linalg.norm(tops[0] - tops[1])) > HYPOTHESES_AGREE_MM:
+        return None
+    for p, top in ((a, tops[0]), (b, tops[1])):
+        if not p.weak and float(np.linalg.norm(p.position_lps - top)) <= CAP_MM + 0.4:
+            return p
+    return None
 
 
 def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: EarCanal, to_head,
@@ -387,6 +461,11 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
         if allowed.size and top not in set(allowed.tolist()):
             top = allowed[int(np.argmax(gaussian[allowed]))]
         pos = refine_peak(points_lps, c.vertex_ids, top, lateral_lps, allowed=allowed)
+        pos0 = pos
+        region = _apex_region(points_lps, est, loc, pos,
+                              FLAP_HALF_HEIGHT_WIDE_MM if rule == "wide_cluster" else FLAP_HALF_HEIGHT_MM)
+        pos = climb_apex(points_lps, region, pos, lateral_lps)
+        drops = apex_profile(points_lps, pos, lateral_lps, _head_axes(to_head)[:, 2])
         d = float(np.linalg.norm(pos - est))
         weak = []
         if not allowed.size:
@@ -396,12 +475,16 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
         if rule == "wide_cluster":
             weak.append(f"no convex-peak cluster in front of the ear canal within {SEARCH_MM:.0f} mm; the nearest "
                         f"one, {d:.0f} mm from the opening")
+        for drop, where in zip(drops, ("above/below", "in front of/behind")):
+            if np.isfinite(drop) and drop < APEX_FLAT_MM:
+                weak.append(f"apex ill-defined: the skin {where} it drops only {drop:.2f} mm within "
+                            f"{PROFILE_MM[1]:.0f} mm (a flat or z-smeared tragus: its most lateral point is a plateau)")
         if n_in < MIN_FLAP_VERTICES:
             weak.append(f"small tragus evidence ({n_in} convex-peak vertices in front of the canal)")
         reason = ("convex-peak cluster on the flap in front of the ear canal" if rule == "flap_cluster"
                   else "convex-peak cluster near the ear canal (none on the flap in front of it)")
         return TragusPick(True, pos, int(top), int(c.size), float(gaussian[top]), d, reason, "; ".join(weak), rule,
-                          n_in)
+                          n_in, float(np.linalg.norm(pos - pos0)), *drops)
     # no convex-peak cluster near the canal: the most lateral convex skin point of the flap region
     q = (points_lps - est) @ loc
     inside = _flap_mask(q, SEARCH_MM, FLAP_HALF_HEIGHT_MM)
@@ -417,6 +500,103 @@ def _pick_tragus(points_lps: np.ndarray, gaussian: np.ndarray, clusters, canal: 
     weak = ["no convex-peak cluster near the ear canal: the most lateral convex skin point in front of it"]
     return TragusPick(True, pos, top, 0, float(gaussian[top]), float(np.linalg.norm(pos - est)),
                       "most lateral convex skin point in front of the ear canal", "; ".join(weak), "flap_skin")
+
+
+def _apex_region(points_lps: np.ndarray, est: np.ndarray, loc: np.ndarray, centre: np.ndarray,
+                 half_height_mm: float) -> np.ndarray:
+    """Ids of the skin vertices within ``CLIMB_MM`` + ``APEX_SEARCH_MM`` of ``centre`` (the climb and then
+    the top's cap) where the apex may lie: in front of the canal opening ``est`` at its level (canal
+    frame ``loc``; the apex rules of ``_pick_tragus``)."""
+    reach = CLIMB_MM + APEX_SEARCH_MM
+    d = points_lps - centre
+    near = np.flatnonzero(np.all(np.abs(d) <= reach, axis=1))
+    near = near[np.linalg.norm(d[near], axis=1) <= reach]
+    q = (points_lps[near] - est) @ loc
+    ok = (_flap_mask(q, SEARCH_WIDE_MM, half_height_mm) & (q[:, 1] >= APEX_MIN_ANTERIOR_MM)
+          & (np.abs(q[:, 2]) <= APEX_HALF_HEIGHT_MM))
+    return near[ok]
+
+
+def climb_apex(points_lps: np.ndarray, region: np.ndarray, start: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """The apex as the local maximum of the lateral height on the skin, not only on the cluster.
+
+    The convex-peak cluster says *which* bump is the tragus; its apex is that bump's most lateral point,
+    which need not lie in the cluster: at a higher C_gauss threshold the cluster can shrink to the
+    tragus's lower flank, where it meets the cheek (bench seeds 36, 1063, 1073, 1076, 1091: the retry at
+    0.02 mm^-2 kept 27-64 vertices there and the apex landed 3.4-5 mm below the real one, on the
+    cluster's upper edge). From ``start`` (the cluster's apex) the climb moves to the most lateral skin
+    vertex within ``CLIMB_STEP_MM`` while that rises, inside ``region`` (``_apex_region``: in front of
+    the canal at its level; the climb within ``CLIMB_MM`` of ``start``); the apex is then refined on the top's cap (the skin
+    within ``CAP_MM`` of its height connected to it, ``refine_peak``), so a flat, z-smeared top gives
+    its plateau's centre, not the end the climb arrived at. ``start`` is kept when the result is within
+    0.3 mm of it or lower. Hand-written: a steepest ascent on a point set (no library one)."""
+    from scipy.spatial import cKDTree
+
+    lateral = np.asarray(lateral, float) / max(float(np.linalg.norm(lateral)), 1e-12)
+    if region.size < 8:
+        return start
+    p = points_lps[region]
+    h = p @ lateral
+    tree = cKDTree(p)
+    gap, cur = tree.query(start)
+    cur = int(cur)
+    if gap > CLIMB_STEP_MM:
+        return start                                  # the cluster's apex lies outside the apex region
+    reach = np.linalg.norm(p - start, axis=1) <= CLIMB_MM
+    reach[cur] = True
+    for _ in range(4 * int(CLIMB_MM / CLIMB_STEP_MM) + 4):
+        nb = np.asarray(tree.query_ball_point(p[cur], CLIMB_STEP_MM), int)
+        nb = nb[reach[nb]]
+        nxt = int(nb[int(np.argmax(h[nb]))])
+        if h[nxt] <= h[cur] + 1e-6:
+            break
+        cur = nxt
+    # the top's cap: skin within CAP_MM of its height and connected to it (a flat, z-smeared top is one
+    # plateau whose centre is the apex, not its first vertex; a separate bump of equal height is not in it)
+    cap = np.zeros(len(p), bool)
+    cap[cur] = True
+    front = [cur]
+    high = h >= h[cur] - CAP_MM
+    while front:
+        nb = np.unique(np.concatenate([np.asarray(n, int) for n in tree.query_ball_point(p[front], CLIMB_STEP_MM)]))
+        nb = nb[high[nb] & ~cap[nb]]
+        cap[nb] = True
+        front = nb.tolist()
+    ci = np.flatnonzero(cap)
+    mid = int(ci[int(np.argmin(np.linalg.norm(p[ci] - p[ci].mean(axis=0), axis=1)))])   # the cap's centre
+    pos = refine_peak(points_lps, region[ci], int(region[mid]), lateral, allowed=region[ci])
+    if float(pos @ lateral) < float(start @ lateral) - 0.1 or float(np.linalg.norm(pos - start)) < 0.3:
+        return start                                  # the cluster's apex is the top already
+    return pos
+
+
+def apex_profile(points_lps: np.ndarray, apex: np.ndarray, lateral: np.ndarray,
+                 superior: np.ndarray) -> tuple[float, float]:
+    """How well the apex is defined: the skin's drop along ``lateral`` at ``PROFILE_MM`` from the apex,
+    (above/below: the smaller of the two, along the head's ``superior`` axis; in front/behind: the
+    smaller of the two), each the highest skin vertex in a ``PROFILE_SECTOR_DEG`` sector. A flat
+    lateral profile (a z-smeared or flattened tragus) gives a drop near 0 along that direction: the
+    most lateral point is then ill-defined there. NaN when a sector holds no skin."""
+    lat = np.asarray(lateral, float) / max(float(np.linalg.norm(lateral)), 1e-12)
+    sup = np.asarray(superior, float) - float(np.asarray(superior, float) @ lat) * lat
+    sup /= max(float(np.linalg.norm(sup)), 1e-12)
+    fwd = np.cross(lat, sup)
+    d = points_lps - apex
+    near = np.flatnonzero(np.all(np.abs(d) <= PROFILE_MM[1], axis=1))
+    q = d[near]
+    h, u, v = q @ lat, q @ sup, q @ fwd
+    r = np.hypot(u, v)
+    ring = (r >= PROFILE_MM[0]) & (r <= PROFILE_MM[1])
+    ang = np.degrees(np.arctan2(v, u))
+    out = []
+    for centres in ((0.0, 180.0), (90.0, -90.0)):
+        drops = []
+        for a in centres:
+            da = np.abs((ang - a + 180.0) % 360.0 - 180.0)
+            sel = ring & (da <= PROFILE_SECTOR_DEG)
+            drops.append(float(-np.max(h[sel])) if np.any(sel) else float("nan"))
+        out.append(float(np.min(drops)) if np.all(np.isfinite(drops)) else float("nan"))
+    return out[0], out[1]
 
 
 def _fit_apex(points_lps: np.ndarray, n: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, bool]:
