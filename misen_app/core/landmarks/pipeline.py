@@ -99,7 +99,7 @@ BITRAGAL_MM = (120.0, 165.0)
 CANTHUS_TRAGUS_MM = (70.0, 100.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
 LOW_CONFIDENCE = 0.5
-TRAGUS_SHARP_MM = 0.3         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
+TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
 TRAGUS_FLAT_FACTOR = 0.6
 CANAL_AXIS_MAX_DEG = 25.0
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
@@ -332,8 +332,9 @@ def _apex_sharpness(p) -> float:
     """Confidence factor of a tragus apex from its lateral profile (``tragus.apex_profile``): 1 when the
     skin drops at least ``TRAGUS_SHARP_MM`` 3-5 mm above and below it, falling linearly to
     ``TRAGUS_FLAT_FACTOR`` (a flatter top locates its most lateral point less well along z; below
-    ``tragus.APEX_FLAT_MM`` the pick is flagged). Tuning seeds 0-39: drops 0.28-1.07 mm (5th percentile
-    0.39); the largest z error, 0.83 mm, at the flattest (0.28)."""
+    ``tragus.APEX_FLAT_MM`` the pick is flagged). Tuning seeds 0-39 (80 tragi): drops 0.23-1.07 mm (5th
+    percentile 0.36, median 0.59); the two largest z errors (1.16 and 0.83 mm) at the two flattest tops
+    (0.23 and 0.28 mm; drop vs |z error| r = -0.40), which now get confidence 0.54 and 0.63."""
     d = float(p.drop_sup_mm)
     if not np.isfinite(d):
         return 1.0
