@@ -34,9 +34,10 @@ def _set_smp_backend() -> None:
     if _SMP_SET:
         return
     try:
-        import vtk
+        # vtkmodules, not ``import vtk``: the latter loads every VTK module (~1.3 s CPU on a cold process)
+        from vtkmodules.vtkCommonCore import vtkSMPTools
 
-        vtk.vtkSMPTools.SetBackend("STDThread")
+        vtkSMPTools.SetBackend("STDThread")
     except Exception:  # noqa: BLE001 - an older VTK without the backend keeps its default
         pass
     _SMP_SET = True

@@ -1,6 +1,8 @@
 """Step 5: density-based clustering of candidate vertices in mm and grouping into face/ear regions.
 
-DBSCAN (Ester et al. 1996, sklearn) on the candidate vertices' LPS positions. The thesis used a 5 mm
+DBSCAN (Ester et al. 1996) on the candidate vertices' LPS positions (``dbscan_labels``: scikit-learn's
+algorithm and label numbering on scipy's k-d tree and connected components; importing ``sklearn.cluster``
+cost ~2.5 s CPU, a quarter of the 10-s budget of a cold ``misen landmarks`` run, see the function). The thesis used a 5 mm
 radius and at least 100 vertices per cluster on 0.5 mm CT meshes (about 4-5 vertices per mm^2); we keep
 the *area* those numbers imply and scale them by the measured vertex density of our mesh, so the same
 rule holds at any resolution: ``min_cluster_vertices = MIN_CLUSTER_AREA_MM2 * density``. The DBSCAN
@@ -71,6 +73,53 @@ def assign_region(centroid_head: np.ndarray, half_width_mm: float, half_depth_mm
     return "left_eye" if x > 0 else "right_eye"
 
 
+def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """DBSCAN labels (-1 noise), identical to ``sklearn.cluster.DBSCAN(eps, min_samples).fit(points).labels_``.
+
+    The same definitions as scikit-learn's: a point's neighbourhood is every point within ``eps``
+    (itself included), a core point has at least ``min_samples`` of them, clusters are the connected
+    components of the core points' neighbourhood graph, numbered in the order of their lowest-index core
+    point (sklearn grows clusters from the core points in index order), and a border point (not core,
+    within ``eps`` of a core point) joins the lowest-numbered cluster among its core neighbours (the first
+    cluster to reach it). Hand-written on ``scipy.spatial.cKDTree`` and ``scipy.sparse.csgraph`` because
+    importing ``sklearn.cluster`` (which pulls ``scipy.stats``) took ~2.5 s CPU in a fresh process, longer
+    than the clustering itself. ``tests/unit/test_landmark_clustering.py`` compares with sklearn."""
+    import scipy.sparse as sp
+    from scipy.sparse import csgraph
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, float)
+    n = pts.shape[0]
+    labels = np.full(n, -1, np.int64)
+    if n == 0:
+        return labels
+    pairs = cKDTree(pts).query_pairs(float(eps), output_type="ndarray")
+    i, j = (pairs[:, 0], pairs[:, 1]) if pairs.size else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    count = 1 + np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    core = count >= int(min_samples)
+    if not core.any():
+        return labels
+    cc = core[i] & core[j]
+    g = sp.coo_matrix((np.ones(int(cc.sum()), np.int8), (i[cc], j[cc])), shape=(n, n))
+    _, comp = csgraph.connected_components(g, directed=False)
+    core_ids = np.flatnonzero(core)
+    # components numbered by their lowest core index (core_ids ascending: first occurrence)
+    cores_comp = comp[core_ids]
+    uniq, first_at = np.unique(cores_comp, return_index=True)
+    num = np.full(int(comp.max()) + 1, -1, np.int64)
+    num[uniq[np.argsort(first_at)]] = np.arange(uniq.size)
+    labels[core_ids] = num[cores_comp]
+    # border points: the lowest-numbered cluster among their core neighbours
+    big = np.iinfo(np.int64).max
+    best = np.full(n, big, np.int64)
+    for a, b in ((i, j), (j, i)):
+        sel = core[b] & ~core[a]
+        np.minimum.at(best, a[sel], labels[b[sel]])
+    border = best < big
+    labels[border] = best[border]
+    return labels
+
+
 def cluster_candidates(points_lps: np.ndarray, candidate_mask: np.ndarray, to_head, density_per_mm2: float,
                        half_width_mm: float, half_depth_mm: float, eps_mm: float = EPS_MM,
                        min_cluster_area_mm2: float = MIN_CLUSTER_AREA_MM2) -> Clustering:
@@ -78,15 +127,13 @@ def cluster_candidates(points_lps: np.ndarray, candidate_mask: np.ndarray, to_he
 
     ``to_head`` maps LPS points (n, 3) to head-frame coordinates.
     """
-    from sklearn.cluster import DBSCAN
-
     ids = np.flatnonzero(candidate_mask)
     min_samples = max(3, int(round(np.pi * CORE_RADIUS_MM ** 2 * density_per_mm2)))
     min_size = max(5, int(round(min_cluster_area_mm2 * density_per_mm2)))
     if ids.size == 0:
         return Clustering((), eps_mm, min_samples, min_size, density_per_mm2, 0, 0)
     pts = points_lps[ids]
-    labels = DBSCAN(eps=eps_mm, min_samples=min_samples).fit(pts).labels_
+    labels = dbscan_labels(pts, eps_mm, min_samples)
     clusters = []
     for lab in np.unique(labels):
         if lab < 0:

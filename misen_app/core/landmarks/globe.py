@@ -109,7 +109,7 @@ def find_globe(volume, frame, side: str, region: dict | None = None, exclude_lps
     (``pipeline._Frame``: columns lateral toward the left, posterior, superior). ``region``: head-frame
     ranges to search (x as |x| toward ``side``; default ``REGION_HEAD_MM``); ``exclude_lps``: a globe
     already found, whose neighbourhood (``EXCLUDE_MM``) is not searched (``find_other_globe``)."""
-    from scipy.signal import fftconvolve
+    from misen_app.core.fftconv import fftconvolve  # scipy.signal.fftconvolve without importing scipy.signal
 
     g = GRID_MM
     vals, (xs, ys, zs) = _sample_region(volume, frame, side, g, region)

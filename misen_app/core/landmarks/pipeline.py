@@ -132,6 +132,7 @@ class LandmarkResult:
     missing: dict[str, str]
     timings_s: dict[str, float]
     warnings: tuple[str, ...] = ()
+    cpu_s: dict[str, float] = field(default_factory=dict)   # CPU seconds (process: all threads) per step
     threshold_hu: float = float("nan")
     head_to_lps: np.ndarray | None = None      # 3x3, columns lateral/posterior/superior in LPS
     head_centre_lps: np.ndarray | None = None
@@ -147,6 +148,7 @@ class LandmarkResult:
                           for n, lm in self.landmarks.items()},
             "missing": dict(self.missing),
             "timings_s": dict(self.timings_s),
+            "cpu_s": dict(self.cpu_s),
             "warnings": list(self.warnings),
             "threshold_hu": self.threshold_hu,
             "head_check": self.head_check,
@@ -162,6 +164,11 @@ class _Frame:
 
     def to_head(self, p: np.ndarray) -> np.ndarray:
         return (np.asarray(p, float) - self.centre) @ self.r
+
+
+def _now() -> tuple[float, float]:
+    """(wall, process CPU) seconds, for the per-step timings."""
+    return time.perf_counter(), time.process_time()
 
 
 def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
@@ -215,8 +222,17 @@ def _strided(volume: Volume, grid_mm: float) -> tuple[Volume, np.ndarray]:
     return Volume(array=volume.array[::f[2], ::f[1], ::f[0]], voxel_to_lps=m), f
 
 
+def _head_shells(mask_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inner, outer): the coarse head mask eroded and dilated by 2 voxels, shared by ``_skin_volume`` and
+    ``_local_skin_mesh_fn`` (computed once per run)."""
+    from scipy import ndimage
+
+    return (ndimage.binary_erosion(mask_c, iterations=2, border_value=1),
+            ndimage.binary_dilation(mask_c, iterations=2))
+
+
 def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centre: float | None, step: int,
-                 thr: float) -> Volume:
+                 thr: float, shells: tuple[np.ndarray, np.ndarray] | None = None) -> Volume:
     """The CT for the skin surface: slices within SLAB_MM of ``z_centre`` (LPS z), strided by ``step``,
     with the thesis's grey-level fill (air inside the filled head, away from the skin, set above the
     threshold, so sinuses and the airway give no surface) and everything outside the dilated head set
@@ -236,8 +252,7 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
     m[:3, :3] = m[:3, :3] * step
     a = volume.array[k0:k1:step, ::step, ::step].astype(np.float32, copy=True)
     # coarse masks -> this grid (nearest coarse voxel)
-    inner_c = ndimage.binary_erosion(mask_c, iterations=2, border_value=1)
-    outer_c = ndimage.binary_dilation(mask_c, iterations=2)
+    inner_c, outer_c = shells if shells is not None else _head_shells(mask_c)
     kk = np.minimum((np.arange(k0, k1, step) + stride[2] // 2) // stride[2], mask_c.shape[0] - 1)
     jj = np.minimum((np.arange(0, volume.shape[1], step) + stride[1] // 2) // stride[1], mask_c.shape[1] - 1)
     ii = np.minimum((np.arange(0, volume.shape[2], step) + stride[0] // 2) // stride[0], mask_c.shape[2] - 1)
@@ -249,7 +264,8 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
 
 
 
-def _local_skin_mesh_fn(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, thr: float, step: int):
+def _local_skin_mesh_fn(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, thr: float, step: int,
+                        shells: tuple[np.ndarray, np.ndarray] | None = None):
     """A function ``centre_lps -> pyvista.PolyData``: the skin around ``centre_lps`` (a cube of
     +-``LOCAL_MESH_HALF_MM``) contoured at the CT's own resolution, or None when the skin mesh is already
     at that resolution (``step`` 1). The skin mesh is strided to ~``MESH_GRID_MM``, so 0.5-0.6 mm scans
@@ -263,8 +279,7 @@ def _local_skin_mesh_fn(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, 
 
     if step <= 1:
         return None
-    inner_c = ndimage.binary_erosion(mask_c, iterations=2, border_value=1)
-    outer_c = ndimage.binary_dilation(mask_c, iterations=2)
+    inner_c, outer_c = shells if shells is not None else _head_shells(mask_c)
     dims = np.array(volume.dims_ijk)
     half = np.ceil(LOCAL_MESH_HALF_MM / volume.spacing).astype(int)
 
@@ -406,59 +421,65 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     timings: dict[str, float] = {}
     warnings: list[str] = []
     missing: dict[str, str] = {}
-    t_all = time.perf_counter()
+    cpu: dict[str, float] = {}
+    t_all = _now()
     report(progress, 0.01, "checking that the image is a head")
     hc = check_head(volume)
     timings["head_check"] = round(hc.seconds, 4)
+    cpu["head_check"] = round(time.process_time() - t_all[1], 4)
     if not hc.ok:
-        timings["total"] = round(time.perf_counter() - t_all, 4)
+        timings["total"] = round(time.perf_counter() - t_all[0], 4)
+        cpu["total"] = round(time.process_time() - t_all[1], 4)
         report(progress, 1.0, "not a head CT")
         return LandmarkResult(landmarks={}, missing={n: f"not a head CT: {hc.reason}" for n in LANDMARK_NAMES},
-                              timings_s=timings, warnings=(f"not a head CT: {hc.reason}",), head_check=hc.to_dict())
+                              timings_s=timings, cpu_s=cpu, warnings=(f"not a head CT: {hc.reason}",), head_check=hc.to_dict())
     if not hc.measures.get("face_present", True):
         warnings.append(hc.reason)
 
     def tick(name, t0):
-        timings[name] = round(time.perf_counter() - t0, 4)
+        timings[name] = round(time.perf_counter() - t0[0], 4)
+        cpu[name] = round(time.process_time() - t0[1], 4)
 
     report(progress, 0.02, "segmenting the head")
-    t0 = time.perf_counter()
+    t0 = _now()
     coarse, stride = _strided(volume, SEGMENT_GRID_MM)
     try:
         thr = otsu_threshold_hu(volume)
         head = segment_head(coarse, threshold_hu=thr)
         tick("segmentation", t0)
         check_cancel(cancel)
-        t0 = time.perf_counter()
+        t0 = _now()
         orient = estimate_orientation(coarse, head)
     except HeadSegmentationError as exc:
-        timings["total"] = round(time.perf_counter() - t_all, 4)
+        timings["total"] = round(time.perf_counter() - t_all[0], 4)
+        cpu["total"] = round(time.process_time() - t_all[1], 4)
         return LandmarkResult(landmarks={}, missing={n: f"no head segmented: {exc}" for n in LANDMARK_NAMES},
-                              timings_s=timings, warnings=(f"no head segmented: {exc}",), head_check=hc.to_dict())
+                              timings_s=timings, cpu_s=cpu, warnings=(f"no head segmented: {exc}",), head_check=hc.to_dict())
     tick("orientation", t0)
     if orient.eccentricity < 0.2:
         warnings.append("head outline nearly circular: in-plane orientation (Eq. 4.15) unreliable")
     check_cancel(cancel)
 
     report(progress, 0.12, "finding the ear canals")
-    t0 = time.perf_counter()
+    t0 = _now()
     canals = find_ear_canals(coarse, head.mask, orient, grid_mm=SEGMENT_GRID_MM)
     frame, frame_source = _refined_frame(orient, canals)
     tick("ear_canals", t0)
     check_cancel(cancel)
 
     report(progress, 0.25, "extracting the skin surface")
-    t0 = time.perf_counter()
+    t0 = _now()
     found_z = [c.opening_lps[2] for c in canals.values() if c.found]
     z_centre = float(np.mean(found_z)) + 15.0 if found_z else None
     step = max(1, int(round(MESH_GRID_MM / float(np.min(volume.spacing)))))
-    filled = _skin_volume(volume, head.mask, stride, z_centre, step, thr)
+    shells = _head_shells(head.mask)
+    filled = _skin_volume(volume, head.mask, stride, z_centre, step, thr, shells)
     mesh = extract_isosurface(filled, thr, largest=True)
     tick("surface", t0)
     check_cancel(cancel)
 
     report(progress, 0.45, "computing surface curvature")
-    t0 = time.perf_counter()
+    t0 = _now()
     diag = float(np.linalg.norm(np.ptp(_mask_corners(coarse, head.mask), axis=0)))
     curv = compute_curvature(mesh, radius_mm=diag / 100.0)
     tick("curvature", t0)
@@ -473,8 +494,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
 
     # --- medial canthi -------------------------------------------------------------------------
     report(progress, 0.65, "medial canthi")
-    t0 = time.perf_counter()
-    local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step)
+    t0 = _now()
+    local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step, shells)
     from misen_app.core.landmarks.globe import find_globe, find_other_globe, fissure_end
 
     globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
@@ -493,7 +514,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
 
     # --- tragi ---------------------------------------------------------------------------------
     report(progress, 0.8, "tragi")
-    t0 = time.perf_counter()
+    t0 = _now()
     tragus_canals = estimate_missing_canals(canals, frame)
     history = []
     for attempt, t_g in enumerate(cand.TRAGUS_GAUSS_STEPS_MM2):
@@ -567,11 +588,12 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     for name, lm in landmarks.items():
         if lm.flagged:
             warnings.append(f"{name}: low confidence {lm.confidence:.2f}; check it before validating")
-    timings["total"] = round(time.perf_counter() - t_all, 4)
+    timings["total"] = round(time.perf_counter() - t_all[0], 4)
+    cpu["total"] = round(time.process_time() - t_all[1], 4)
     report(progress, 1.0, "landmarks done")
     ordered = {n: landmarks[n] for n in LANDMARK_NAMES if n in landmarks}
     return LandmarkResult(landmarks=ordered, missing={n: missing[n] for n in LANDMARK_NAMES if n in missing},
-                          timings_s=timings, warnings=tuple(warnings), threshold_hu=float(thr),
+                          timings_s=timings, cpu_s=cpu, warnings=tuple(warnings), threshold_hu=float(thr),
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
                           skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict())
 
