@@ -237,8 +237,6 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
     with the thesis's grey-level fill (air inside the filled head, away from the skin, set above the
     threshold, so sinuses and the airway give no surface) and everything outside the dilated head set
     to air (headrest, table). ``mask_c`` is the head mask on the coarse grid of ``stride``."""
-    from scipy import ndimage
-
     nk = volume.shape[0]
     ks = np.arange(nk)
     centre_ij = (np.array(volume.dims_ijk[:2], float) - 1) / 2
@@ -273,8 +271,6 @@ def _local_skin_mesh_fn(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, 
     (``canthus.refine_corner``) was ~0.5 mm more accurate on the 0.7-0.8 mm meshes of 0.7-0.8 mm scans;
     with this patch the 0.5-0.6 mm scans of bench seeds 0-1 went from mean ~1.2 to ~0.65 mm (30 canthi).
     Same grey-level fill and head masking as ``_skin_volume``; the connected surface nearest the centre."""
-    from scipy import ndimage
-
     from misen_app.core.surface import extract_isosurface
 
     if step <= 1:
