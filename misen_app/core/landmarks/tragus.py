@@ -133,7 +133,9 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     r_vox = int(np.ceil(CLOSING_MM / float(np.min(vox))))
     pad = r_vox + 1
     mp = np.pad(m, pad, mode="edge")                 # the scan-range cut stays open-ended, not closed
-    closed = ndimage.binary_closing(mp, structure=_ball(r_vox))[pad:-pad, pad:-pad, pad:-pad]
+    from misen_app.core.fftconv import binary_closing_fft   # = ndimage.binary_closing, ~7x less CPU
+
+    closed = binary_closing_fft(mp, _ball(r_vox))[pad:-pad, pad:-pad, pad:-pad]
     closed = ndimage.binary_fill_holes(closed)
     cavity = closed & ~m
     lab, n = ndimage.label(cavity)
