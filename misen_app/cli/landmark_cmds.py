@@ -92,18 +92,24 @@ m = np.load(sys.argv[2])
 grid = float(sys.argv[3])
 vol = Volume(array=np.ascontiguousarray(arr), voxel_to_lps=m)
 PL.MESH_GRID_MM = grid
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 res = PL.localize_landmarks(vol, keep_mesh=False)
-wall = time.perf_counter() - t0
-print(json.dumps({"wall_s": wall, "timings_s": res.timings_s, "found": sorted(res.landmarks),
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+print(json.dumps({"wall_s": wall, "cpu_s": cpu, "timings_s": res.timings_s, "cpu_steps_s": dict(res.cpu_s),
+                  "found": sorted(res.landmarks),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
 """
 
 
 def _timing(args: argparse.Namespace) -> int:
     """512x512x300 at 0.5 mm. The pipeline runs in a fresh process per variant so the peak memory is its
-    own (not the phantom generator's); module imports are outside the timed call."""
+    own (not the phantom generator's). The timed call is the first in that process, like a cold
+    ``misen landmarks``: the finder's lazy imports (scipy.ndimage, scikit-image, pyvista/VTK; ~1.5 s CPU)
+    are inside it, numpy and the volume's loading are not. Wall and CPU time (the process's user+sys, all
+    threads) per step: on a machine shared with other work the wall time grows with the load, the CPU
+    time much less, so compare variants by both, measured in the same run."""
     import json
+    import os
     import subprocess
     import sys
     import tempfile
@@ -128,15 +134,27 @@ def _timing(args: argparse.Namespace) -> int:
             out[label] = json.loads(r.stdout.strip().splitlines()[-1])
     ours, alt = out["ours (1 mm mesh grid)"], out["alternative: native 0.5 mm mesh"]
     out["speedup_vs_alternative"] = alt["wall_s"] / ours["wall_s"]
+    out["cpu_speedup_vs_alternative"] = alt["cpu_s"] / max(ours["cpu_s"], 1e-9)
     out["targets"] = {"wall_s": 10.0, "peak_rss_mb": 4096.0}
 
     def text() -> str:
         lines = [f"volume {out['shape']} (slices, rows, columns) at {out['spacing_mm']} mm"]
         for label in ("ours (1 mm mesh grid)", "alternative: native 0.5 mm mesh"):
             r = out[label]
-            lines.append(f"{label:34s} {r['wall_s']:6.2f} s  peak {r['peak_rss_mb']:6.0f} MB  found {len(r['found'])}/4")
-            lines.append("    " + ", ".join(f"{k} {v:.2f}" for k, v in r["timings_s"].items()))
-        lines.append(f"speed-up vs the alternative: {out['speedup_vs_alternative']:.2f}x; targets < 10 s, < 4096 MB")
+            cpu = r.get("cpu_s", float("nan"))
+            lines.append(f"{label:34s} {r['wall_s']:6.2f} s wall  {cpu:6.2f} s CPU  peak {r['peak_rss_mb']:6.0f} MB  "
+                         f"found {len(r['found'])}/4")
+            steps = r.get("cpu_steps_s", {})
+            lines.append("    step (wall / CPU s): " + ", ".join(
+                f"{k} {v:.2f}" + (f"/{steps[k]:.2f}" if k in steps else "") for k, v in r["timings_s"].items()))
+        lines.append(f"speed-up vs the alternative: {out['speedup_vs_alternative']:.2f}x wall, "
+                     f"{out['cpu_speedup_vs_alternative']:.2f}x CPU; targets < 10 s, < 4096 MB")
+        try:
+            load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+            lines.append(f"load average during the run (1/5/15 min): {load} on {os.cpu_count()} CPUs "
+                         "(wall times grow with the load)")
+        except OSError:
+            pass
         return "\n".join(lines)
 
     emit(args, out, text)

@@ -51,6 +51,11 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
    resample interpolated over) flag every landmark.
 
+Time (issue 9: < 10 s for a 512x512x300 CT on 2 cores): ``timings_s`` (wall) and ``cpu_s`` (process CPU,
+all threads) per step. The eyeball search (``globe``; step ``eyeballs``, its own thread's CPU) needs only
+the CT and the head frame, so it runs in a thread beside steps 3-4 (``EYEBALLS_CONCURRENT``; numpy and
+scipy release the GIL in their heavy loops); the other steps' CPU includes its share while they overlap.
+
 Departures from the thesis (each explained in its module):
 
 - the head frame (lateral axis through the ear canals, ``_refined_frame``) replaces resampling the CT
@@ -105,6 +110,7 @@ CANAL_AXIS_MAX_DEG = 25.0
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
+EYEBALLS_CONCURRENT = True  # the eyeball search (globe) runs in a thread beside the surface/curvature steps
 LOCAL_MESH_HALF_MM = 16.0  # half size of the native-resolution cube for the canthus corner search
 WEAK_TIP_SPREAD_MM = 8.0    # medial band of an unbranched cluster narrower than this: a crease fragment  # elevation of the canthi above the nose tip, seen from the canals
 
@@ -164,6 +170,51 @@ class _Frame:
 
     def to_head(self, p: np.ndarray) -> np.ndarray:
         return (np.asarray(p, float) - self.centre) @ self.r
+
+
+class _Background:
+    """``fn(*args)`` in a daemon thread (``concurrent``) or at ``result()`` (serial); ``result()`` returns
+    its value or re-raises its exception. A cancelled run leaves the thread to finish on its own."""
+
+    def __init__(self, fn, *args, concurrent: bool = True) -> None:
+        import threading
+
+        self._fn, self._args, self._out, self._exc, self._thread = fn, args, None, None, None
+        if concurrent:
+            self._thread = threading.Thread(target=self._run, daemon=True, name="misen-landmarks-eyeballs")
+            self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._out = self._fn(*self._args)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread by result()
+            self._exc = exc
+
+    def result(self):
+        if self._thread is None:
+            return self._fn(*self._args)
+        self._thread.join()
+        if self._exc is not None:
+            raise self._exc
+        return self._out
+
+
+def _eyeballs(volume: Volume, frame: _Frame, thr: float, cancel: CancelToken | None = None):
+    """The eyeballs and the palpebral fissures' nasal ends (``globe``): (globes, fissure_ends,
+    (wall s, this thread's CPU s)). Needs only the CT and the head frame, so ``localize_landmarks`` runs
+    it in a thread beside the surface and curvature steps (``EYEBALLS_CONCURRENT``)."""
+    from misen_app.core.landmarks.globe import find_globe, find_other_globe, fissure_end
+
+    t0, c0 = time.perf_counter(), time.thread_time()
+    globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
+    check_cancel(cancel)
+    for side, other in (("right", "left"), ("left", "right")):
+        if not globes[side].found and globes[other].found and not globes[other].weak:
+            wide = find_other_globe(volume, frame, side, globes[other])
+            globes[side] = wide if wide.found else globes[side]
+    check_cancel(cancel)
+    fissure_ends = {side: fissure_end(volume, g, frame, side, thr) for side, g in globes.items() if g.found}
+    return globes, fissure_ends, (time.perf_counter() - t0, time.thread_time() - c0)
 
 
 def _now() -> tuple[float, float]:
@@ -462,6 +513,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     frame, frame_source = _refined_frame(orient, canals)
     tick("ear_canals", t0)
     check_cancel(cancel)
+    # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
+    eyeballs = _Background(_eyeballs, volume, frame, thr, cancel, concurrent=EYEBALLS_CONCURRENT)
 
     report(progress, 0.25, "extracting the skin surface")
     t0 = _now()
@@ -492,14 +545,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.65, "medial canthi")
     t0 = _now()
     local = _local_skin_mesh_fn(volume, head.mask, stride, thr, step, shells)
-    from misen_app.core.landmarks.globe import find_globe, find_other_globe, fissure_end
-
-    globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
-    for side, other in (("right", "left"), ("left", "right")):
-        if not globes[side].found and globes[other].found and not globes[other].weak:
-            wide = find_other_globe(volume, frame, side, globes[other])
-            globes[side] = wide if wide.found else globes[side]
-    fissure_ends = {side: fissure_end(volume, g, frame, side, thr) for side, g in globes.items() if g.found}
+    globes, fissure_ends, (t_eye, c_eye) = eyeballs.result()
+    timings["eyeballs"], cpu["eyeballs"] = round(t_eye, 4), round(c_eye, 4)
     found_c, missing_c, warn_c = find_canthi(mesh, curv, frame, frame_source, density, half_w, half_d, cancel,
                                              local_mesh=local, globes=globes, fissure_ends=fissure_ends)
     landmarks.update(found_c)
