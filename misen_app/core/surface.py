@@ -51,6 +51,22 @@ def _downsampled(volume: Volume, step: int, array: np.ndarray) -> Volume:
     return Volume(array=array[::step, ::step, ::step], voxel_to_lps=m)
 
 
+def _largest_region(mesh):
+    """The largest connected region of a triangle ``PolyData`` (unused points left in; ``clean`` drops
+    them). ``vtkPolyDataConnectivityFilter`` copies the region's cells in their input order, as pyvista's
+    ``connectivity("largest")`` ends up doing after a second, labelling pass over its output (4-5x the CPU:
+    0.37 vs 0.08 s on a 100k-vertex skin); after ``clean`` the meshes are identical
+    (``tests/unit/test_surface.py``)."""
+    import pyvista as pv
+    from vtkmodules.vtkFiltersCore import vtkPolyDataConnectivityFilter
+
+    alg = vtkPolyDataConnectivityFilter()
+    alg.SetInputData(mesh)
+    alg.SetExtractionModeToLargestRegion()
+    alg.Update()
+    return pv.wrap(alg.GetOutput())
+
+
 def orient_outward(mesh, volume: Volume, level_hu: float, n_samples: int = 2000,
                    probe_mm: float | None = None, seed: int = 0):
     """Flip ``mesh``'s faces if their normals point into the bright side of ``volume``.
@@ -133,7 +149,7 @@ def extract_isosurface(volume: Volume, level_hu: float, mask: np.ndarray | None 
         raise SurfaceError("the iso-surface is empty")
     mesh = mesh.triangulate()
     if largest:
-        mesh = mesh.connectivity("largest")
+        mesh = _largest_region(mesh)
     mesh = pv.PolyData(mesh.points.astype(float), faces=mesh.faces)
     if decimate > 0:
         mesh = mesh.decimate(float(decimate))

@@ -61,3 +61,28 @@ def test_errors():
         extract_isosurface(vol, 0.0, mask=np.zeros(vol.shape, bool))
     with pytest.raises(ValueError):
         extract_isosurface(vol, 0.0, step=0)
+
+
+def test_largest_keeps_the_big_ball_and_matches_pyvista_connectivity():
+    import pyvista as pv
+
+    from misen_app.core.surface import _largest_region
+
+    vol = _ball_volume(radius_mm=14.0, centre=(0.0, 0.0, 0.0), n=64)
+    k, j, i = np.indices(vol.shape)
+    p = vol.voxel_to_lps_points(np.stack([i.ravel(), j.ravel(), k.ravel()], 1))
+    r2 = np.linalg.norm(p - np.array([22.0, 22.0, 22.0]), axis=1).reshape(vol.shape)
+    vol.array[:] = np.maximum(vol.array, np.clip((6.0 - r2) * 1000.0, -1000, 1000)).astype(np.float32)
+    both = extract_isosurface(vol, 0.0)
+    big = extract_isosurface(vol, 0.0, largest=True)
+    assert big.n_points < both.n_points
+    np.testing.assert_allclose(np.linalg.norm(big.points, axis=1), 14.0, atol=0.05)   # only the big ball
+    # the same mesh as pyvista's connectivity("largest"), once cleaned (vertex order included)
+    raw = vol.to_pyvista().contour([0.0], scalars="HU", method="flying_edges").triangulate()
+
+    def cleaned(m):
+        return pv.PolyData(np.asarray(m.points, float), faces=m.faces).clean()
+
+    ours, ref = cleaned(_largest_region(raw)), cleaned(raw.connectivity("largest"))
+    np.testing.assert_array_equal(np.asarray(ours.points), np.asarray(ref.points))
+    np.testing.assert_array_equal(ours.faces, ref.faces)
