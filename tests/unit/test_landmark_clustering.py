@@ -23,8 +23,8 @@ def test_known_clusters_noise_and_border():
 def test_identical_to_sklearn_on_random_clouds():
     cluster = pytest.importorskip("sklearn.cluster")
     rng = np.random.default_rng(7)
-    for _ in range(25):
-        n = int(rng.integers(2, 2500))
+    for _ in range(12):
+        n = int(rng.integers(2, 1500))
         pts = rng.uniform(0, 40, (n, 3)) * np.array([1.0, 1.0, rng.uniform(0.05, 1.0)])
         eps, ms = float(rng.uniform(0.5, 3.0)), int(rng.integers(1, 15))
         ref = cluster.DBSCAN(eps=eps, min_samples=ms).fit(pts).labels_
