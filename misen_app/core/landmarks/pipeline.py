@@ -138,12 +138,12 @@ class LandmarkResult:
     missing: dict[str, str]
     timings_s: dict[str, float]
     warnings: tuple[str, ...] = ()
-    cpu_s: dict[str, float] = field(default_factory=dict)   # CPU seconds (process: all threads) per step
     threshold_hu: float = float("nan")
     head_to_lps: np.ndarray | None = None      # 3x3, columns lateral/posterior/superior in LPS
     head_centre_lps: np.ndarray | None = None
     skin_mesh: Any = field(default=None, compare=False, repr=False)  # pyvista.PolyData with curvature
     head_check: dict | None = None             # headcheck.HeadCheck.to_dict(): ok, reason, measures
+    cpu_s: dict[str, float] = field(default_factory=dict)   # CPU seconds (process: all threads) per step
 
     def to_dict(self) -> dict[str, Any]:
         """The CLI payload: ``{"landmarks": {name: {position, confidence, status, evidence}}, "missing",
