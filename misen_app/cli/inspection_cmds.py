@@ -284,8 +284,9 @@ def register(sub, bench) -> None:
     p.add_argument("--end", required=True, help="incision end x,y (pixels)")
     p.add_argument("--lit-top", help="image lit by the top half of the ring light")
     p.add_argument("--lit-bottom", help="image lit by the bottom half of the ring light")
-    p.add_argument("--method", choices=("thesis", "weighted"), default="weighted",
-                   help="line detector: the thesis's max 2nd derivative, or centre-weighted valleys (default)")
+    p.add_argument("--method", choices=("thesis", "weighted", "combined"), default="combined",
+                   help="line detector: the thesis's max 2nd derivative, centre-weighted valleys, or the line traced "
+                        "along the whole cut with the differencing and lighting vetoes (default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_incision)
 
@@ -323,7 +324,7 @@ def register(sub, bench) -> None:
     p.add_argument("--model", help="burr-hole model to test on the set (LOOCV on the set is always reported)")
     p.add_argument("--classifier", choices=("nb", "lda", "qda"))
     p.add_argument("--features")
-    p.add_argument("--method", choices=("thesis", "weighted"), help="incision line detector")
+    p.add_argument("--method", choices=("thesis", "weighted", "combined"), help="incision line detector")
     p.add_argument("--tables", action="store_true", help=argparse.SUPPRESS)  # the tables are on by default now
     p.add_argument("--no-tables", action="store_true",
                    help="burr hole: skip the LOOCV error tables laid out as thesis Tables 7-13 (on by default)")

@@ -33,26 +33,31 @@ def _pt(item: LabelledImage, a: str, b: str) -> tuple[float, float]:
     return item.float(a), item.float(b)
 
 
-def eval_incision(ds: LabelledSet, method: str = "weighted", progress=None) -> dict:
+def eval_incision(ds: LabelledSet, method: str = "combined", progress=None) -> dict:
     from misen_app.core.inspection.incision import detect_incision_line
 
-    y, p, lv, rows = [], [], [], []
+    y, p, lv, un, rows = [], [], [], [], []
     for i, it in enumerate(ds.items):
         r = detect_incision_line(
             it.image(), _pt(it, "start_x", "start_y"), _pt(it, "end_x", "end_y"), method=method,
             before=it.image("before") if it.has("before") else None,
             lit_top=it.image("lit_top") if it.has("lit_top") else None,
             lit_bottom=it.image("lit_bottom") if it.has("lit_bottom") else None)
-        y.append(it.complete), p.append(r.complete), lv.append(it.difficulty)
-        rows.append({"image": it.row["image"], "truth": it.complete, "predicted": r.complete,
+        y.append(it.complete), p.append(r.complete), lv.append(it.difficulty), un.append(r.status == "uncertain")
+        rows.append({"image": it.row["image"], "truth": it.complete, "predicted": r.complete, "status": r.status,
                      "subtype": it.row.get("subtype"), "segments_with_line": r.segments_with_line,
-                     "residual": r.residual, "difficulty": it.difficulty})
+                     "residual": r.residual, "difficulty": it.difficulty,
+                     "line_coverage": None if r.trace is None else r.trace.coverage, "reason": r.reason})
         if progress:
             progress((i + 1) / len(ds), it.row["image"])
-    y, p = np.asarray(y), np.asarray(p)
+    y, p, un = np.asarray(y), np.asarray(p), np.asarray(un, bool)
+
+    def level(m):
+        return {**confusion(y[m], p[m]), "uncertain": int(un[m].sum())}
+
     out = confusion(y, p)
-    out.update(action="incision", method=method,
-               per_difficulty=per_level(lv, lambda m: confusion(y[m], p[m])), samples=rows)
+    out.update(action="incision", method=method, uncertain=int(un.sum()),
+               per_difficulty=per_level(lv, level), samples=rows)
     return out
 
 
@@ -226,7 +231,7 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
                 r = eval_incision(ds)
                 out["incision"] = {"correct_fraction": r["correct_fraction"], "false_positives": r["false_positives"],
                                    "n": r["n"], "false_negatives": r["false_negatives"], "method": r["method"],
-                                   "per_difficulty": r["per_difficulty"]}
+                                   "uncertain": r["uncertain"], "per_difficulty": r["per_difficulty"]}
             else:
                 r = eval_retraction(ds)
                 out["retraction"] = {"within_10pct_fraction": r["within_10pct_fraction"], "n": r["n"],

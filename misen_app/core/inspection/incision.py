@@ -30,6 +30,7 @@ import numpy as np
 
 from misen_app.core.inspection.colour import bgr_to_grey, to_bgr
 
+METHODS = ("thesis", "weighted", "combined")
 N_SEGMENTS = 6
 SEGMENT_WIDTH_PX = 13
 SECOND_DERIVATIVE_THRESHOLD = 0.015
@@ -42,6 +43,21 @@ VALLEY_DEPTH = 0.05                 # ... by at least this much (0..1 grey), tun
 SPLINE_LAMBDA = 1.5                 # smoothing of make_smoothing_spline (px^3 units), tuned on seeds 101-102
 SUPERFICIAL_CHANGED_WIDTH_PX = 4.5  # changed pixels near the cut / cut length below which it is superficial
 SUPERFICIAL_SHADOW_CONTRAST = 0.95  # shadow_contrast below which a cut is superficial
+# method="combined" (the default of the CLI, the evaluation and the live pane), tuned on seeds 100-103
+LINE_ALONG_SIGMA_PX = 3.0           # the straightened band is smoothed this much along the cut
+LINE_VALLEY_R_PX = 2                # the line is darker than the band this far either side of it
+LINE_DEPTH = 0.02                   # ... by at least this much (0..1 grey) where the line is seen
+LINE_COVERAGE_COMPLETE = 0.88       # fraction of the cut's middle 80 % where the traced line is seen
+                                    # (tuning seeds: no incomplete cut above 0.851)
+LINE_COVERAGE_UNCERTAIN = 0.60      # below this: incomplete; between: uncertain (never complete)
+LINE_MAX_GAP = 0.25                 # a stretch without the line longer than this fraction of the cut
+WOUND_DE_MIN = 4.0                  # CIE76 delta-E (after vs before) above which a pixel is wound ...
+WOUND_DE_REL = 0.2                  # ... and above this fraction of the column's maximum
+WOUND_WIDTH_REL = 0.35              # the wound's width counts pixels above this fraction of the maximum
+WOUND_MIN_WIDTH_PX = 8.0            # median wound width below which the cut is superficial
+WOUND_LINE_ZONE = 0.6               # the line is looked for within this fraction of the half-width of the wound
+UNCUT_MAX_GAP = 0.08                # a stretch of the cut this long (fraction) with no wound: not cut there
+SHADOW_VETO = 0.6                   # shadow_contrast below this is a strong sign of a superficial cut
 
 
 @dataclass
@@ -73,6 +89,12 @@ class IncisionResult:
     shadow_contrast: float | None = None
     score: float = 0.0
     confidence: float = 0.0
+    status: str = ""                   # complete | incomplete | uncertain (uncertain is never complete)
+    trace: "LineTrace | None" = None   # method="combined": the dark line traced along the whole cut
+
+    def __post_init__(self) -> None:
+        if not self.status:
+            self.status = "complete" if self.complete else "incomplete"
 
     def to_dict(self) -> dict:
         return {
@@ -89,7 +111,8 @@ class IncisionResult:
             "changed_width_px": self.changed_width_px,
             "superficial": self.superficial, "fused_edge_pixels": self.fused_edge_pixels,
             "shadow_contrast": self.shadow_contrast,
-            "score": float(self.score), "confidence": float(self.confidence),
+            "score": float(self.score), "confidence": float(self.confidence), "status": self.status,
+            "line_trace": None if self.trace is None else self.trace.to_dict(),
             "thresholds": {"second_derivative": SECOND_DERIVATIVE_THRESHOLD,
                            "min_segments_with_line": MIN_SEGMENTS_WITH_LINE, "residual": RESIDUAL_THRESHOLD},
         }
@@ -187,6 +210,145 @@ def second_derivative(profile: np.ndarray, lam: float | None = None) -> np.ndarr
     return spl.derivative(2)(x)
 
 
+# ------------------------------------------------------------------------------------------- (d)
+@dataclass
+class LineTrace:
+    """The complete-incision line traced along the whole cut (``method="combined"``).
+
+    The band around the start-end chord is straightened (rows across the cut, one column per pixel of
+    length), smoothed along the cut, and the dark-valley depth ``min(I[o-r], I[o+r]) - I[o]`` is computed
+    at every pixel; a dynamic programme finds the path (one row per column, moving at most one row per
+    column) through the middle 80 % of the cut that maximises the summed depth, restricted to the wound
+    (pixels changed since the before-image) when there is one. ``coverage`` is the fraction of that path
+    where the valley is at least ``LINE_DEPTH`` deep, ``longest_gap`` the longest stretch (fraction of
+    the cut's length) where it is not; ``wound_width_px`` the median width of the changed band and
+    ``uncut_gap`` the longest stretch with no changed band at all (the skin is not cut there)."""
+
+    coverage: float
+    longest_gap: float
+    wound_width_px: float | None
+    uncut_gap: float | None
+    depth_median: float
+    points_px: list[tuple[float, float]] = field(default_factory=list)
+    depths: np.ndarray | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        return {"coverage": round(float(self.coverage), 4), "longest_gap": round(float(self.longest_gap), 4),
+                "wound_width_px": None if self.wound_width_px is None else round(float(self.wound_width_px), 2),
+                "uncut_gap": None if self.uncut_gap is None else round(float(self.uncut_gap), 4),
+                "depth_median": round(float(self.depth_median), 4),
+                "points_px": [[round(x, 1), round(y, 1)] for x, y in self.points_px]}
+
+
+def _straighten(img: np.ndarray, p0: np.ndarray, u: np.ndarray, nrm: np.ndarray, length: float,
+                half: int) -> np.ndarray:
+    """(2*half+1, length+1) bilinear samples of ``img``: rows across the cut, columns along it."""
+    import cv2
+
+    t = np.arange(0, int(length) + 1, dtype=np.float32)
+    o = np.arange(-half, half + 1, dtype=np.float32)
+    xs = p0[0] + t[None, :] * u[0] + o[:, None] * nrm[0]
+    ys = p0[1] + t[None, :] * u[1] + o[:, None] * nrm[1]
+    return cv2.remap(img, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    """Length of the longest run of True in a 1D boolean array."""
+    if not mask.any():
+        return 0
+    m = np.concatenate([[0], mask.astype(np.int8), [0]])
+    d = np.flatnonzero(np.diff(m))
+    return int((d[1::2] - d[::2]).max())
+
+
+def _runs_around_max(D: np.ndarray, rel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per column of ``D``: the run of rows above ``max(WOUND_DE_MIN, rel * column max)`` that contains the
+    column's maximum, as (last row before it, first row after it, whether the maximum is above)."""
+    ch = D > np.maximum(WOUND_DE_MIN, rel * D.max(axis=0))[None, :]
+    n = D.shape[0]
+    top = D.argmax(axis=0)
+    rows = np.arange(n)[:, None]
+    before_run = np.where(~ch & (rows < top[None, :]), rows, -1).max(axis=0)
+    after_run = np.where(~ch & (rows > top[None, :]), rows, n).min(axis=0)
+    return before_run, after_run, ch[top, np.arange(D.shape[1])]
+
+
+def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of the straightened band: where the dark line may lie, as a boolean (rows, columns) map,
+    and the wound's width in pixels (0 where nothing changed).
+
+    The wound is the run of pixels around the column's largest colour change (delta-E after vs before,
+    above ``WOUND_DE_MIN``): its width counts the pixels above 0.35 of that maximum (superficial cuts are
+    narrow); the line is looked for in the middle 60 % of the wider run above ``WOUND_DE_REL`` of it (the
+    cut's bottom lies between the parted lips; the lips' rims and the shaded wall are dark too)."""
+    import cv2
+
+    from misen_app.core.inspection.colour import bgr_to_lab
+
+    la = cv2.GaussianBlur(bgr_to_lab(after), (0, 0), 1.0)
+    lb = cv2.GaussianBlur(bgr_to_lab(before), (0, 0), 1.0)
+    de = np.sqrt(((la - lb) ** 2).sum(axis=2)).astype(np.float32)
+    D = cv2.GaussianBlur(_straighten(de, p0, u, nrm, length, half), (0, 0), sigmaX=LINE_ALONG_SIGMA_PX,
+                         sigmaY=0.1)
+    a, b, ok = _runs_around_max(D, WOUND_WIDTH_REL)
+    width = np.where(ok, b - a - 1, 0)
+    a, b, ok = _runs_around_max(D, WOUND_DE_REL)
+    centre, hw = (a + b) / 2.0, (b - a - 1) / 2.0
+    rows = np.arange(D.shape[0])[:, None]
+    inside = (np.abs(rows - centre[None, :]) <= np.maximum(2.0, WOUND_LINE_ZONE * hw)[None, :]) & ok[None, :]
+    return inside, width
+
+
+def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
+               half_length_px: int = PROFILE_HALF_LENGTH_PX) -> LineTrace:
+    """Trace the dark complete-incision line along the whole cut (see :class:`LineTrace`)."""
+    import cv2
+    from scipy.ndimage import median_filter
+
+    img = to_bgr(after)
+    p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
+    length = float(np.hypot(*(p1 - p0)))
+    u = (p1 - p0) / length
+    nrm = np.array([-u[1], u[0]])
+    grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
+    R = _straighten(grey, p0, u, nrm, length, half_length_px)
+    med = median_filter(R, size=5, mode="nearest")
+    R = np.where(R > med + 0.06, med, R)            # specular glints (the robust clamp)
+    R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
+    r = LINE_VALLEY_R_PX
+    V = np.full_like(R, -0.05)
+    V[r:-r] = np.minimum(R[:-2 * r], R[2 * r:]) - R[r:-r]
+    j0, j1 = int(0.1 * length), int(0.9 * length)
+    wound_w = uncut = None
+    if before is not None:
+        inside, width = wound_band(img, to_bgr(before), p0, u, nrm, length, half_length_px)
+        V = np.where(inside, V, np.minimum(V, 0.0) - 0.02)
+        mid = width[j0:j1 + 1]
+        wound_w = float(np.median(mid))
+        uncut = _longest_run(mid < 3) / length
+    n = R.shape[0]
+    score = V[:, j0].copy()
+    back = np.zeros((n, j1 - j0 + 1), np.int32)
+    idx = np.arange(n)
+    for k, j in enumerate(range(j0 + 1, j1 + 1), 1):
+        s = np.stack([np.r_[-np.inf, score[:-1]], score, np.r_[score[1:], -np.inf]])
+        a = np.argmax(s, axis=0)
+        back[:, k] = idx + a - 1
+        score = s[a, idx] + V[:, j]
+    i = int(np.argmax(score))
+    path = np.empty(j1 - j0 + 1, np.int32)
+    for k in range(j1 - j0, -1, -1):
+        path[k] = i
+        i = back[i, k]
+    cols = np.arange(j0, j1 + 1)
+    v = V[path, cols]
+    seen = v >= LINE_DEPTH
+    pts = [(float(p0[0] + c * u[0] + (o - half_length_px) * nrm[0]), float(p0[1] + c * u[1] + (o - half_length_px) * nrm[1]))
+           for c, o in zip(cols[::8], path[::8])]
+    return LineTrace(float(seen.mean()), _longest_run(~seen) / length, wound_w, uncut, float(np.median(v)), pts, v)
+
+
 def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis",
                          before: np.ndarray | None = None, lit_top: np.ndarray | None = None,
                          lit_bottom: np.ndarray | None = None,
@@ -194,8 +356,8 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     """Decide whether the incision from ``start`` to ``end`` (pixels, x right / y down) is complete."""
     import cv2
 
-    if method not in ("thesis", "weighted"):
-        raise ValueError(f"unknown method {method!r} (thesis or weighted)")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} ({', '.join(METHODS)})")
     img = to_bgr(after)
     h, w = img.shape[:2]
     p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
@@ -215,10 +377,10 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     for k in range(N_SEGMENTS):
         c = p0 + u * spacing * (k + 1)
         patch = _sample_patch(grey, c, u, nrm, half_length_px, SEGMENT_WIDTH_PX)
-        prof = segment_profile(patch, "robust" if method == "weighted" else "mean")
+        prof = segment_profile(patch, "mean" if method == "thesis" else "robust")
         d2 = second_derivative(prof)
         d2[:2] = d2[-2:] = -np.inf  # spline end effects
-        if method == "weighted":
+        if method != "thesis":
             valley = np.zeros_like(prof, bool)
             valley[1:-1] = (prof[1:-1] <= prof[:-2]) & (prof[1:-1] <= prof[2:])
             # the complete-incision line is a thin dark line: darker than the wound floor 4 px either side
@@ -280,6 +442,8 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
                 result.complete = False
                 result.reason = (f"superficial: directional light casts no shadow in the cut (contrast "
                                  f"{result.shadow_contrast:.2f} < {SUPERFICIAL_SHADOW_CONTRAST}) although {reason}")
+    if method == "combined":
+        return _combined_decision(result, img, p0, p1, before, half_length_px)
     # score in [0, 1]: how many segments found the line, discounted by the residual
     frac = k / N_SEGMENTS
     res_term = 1.0 if residual is None else float(np.clip(1 - residual / (2 * RESIDUAL_THRESHOLD), 0, 1))
@@ -293,4 +457,65 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
             result.confidence = float(np.clip((MIN_SEGMENTS_WITH_LINE - k) / MIN_SEGMENTS_WITH_LINE, 0, 1))
         else:
             result.confidence = float(np.clip((residual - RESIDUAL_THRESHOLD) / RESIDUAL_THRESHOLD, 0, 1))
+    return result
+
+
+def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, half_length_px: int) -> IncisionResult:
+    """``method="combined"``: complete only when every sign agrees; ANY strong sign of an uncut part makes
+    it incomplete, weak evidence makes it ``uncertain`` (never complete).
+
+    Signs of an incomplete cut, in order: no before-image (a superficial cut cannot be ruled out:
+    uncertain); a stretch of the cut with no changed pixels (not cut there); a narrow wound (superficial);
+    no shadow in the cut under directional light (superficial); the traced line missing over a long
+    stretch (a gap along the line) or over too much of the cut (coverage). The thesis's six-segment test
+    (``segments_with_line``, ``residual``) is reported alongside but does not decide: the traced line
+    sees the whole cut, the six segments only six 13-px pieces of it."""
+    tr = trace_line(img, p0, p1, before, half_length_px)
+    result.trace = tr
+    thesis_reason = result.reason
+    signs: list[str] = []
+    uncertain: list[str] = []
+    if before is None:
+        uncertain.append("no before-image: the wound and a superficial cut cannot be measured")
+    else:
+        if tr.uncut_gap is not None and tr.uncut_gap > UNCUT_MAX_GAP:
+            signs.append(f"nothing changed along {100 * tr.uncut_gap:.0f} % of the cut (> {100 * UNCUT_MAX_GAP:.0f} %): "
+                         "not cut there")
+        if tr.wound_width_px is not None and tr.wound_width_px < WOUND_MIN_WIDTH_PX:
+            result.superficial = True
+            signs.append(f"superficial: the wound is {tr.wound_width_px:.0f} px wide (< {WOUND_MIN_WIDTH_PX:.0f} px)")
+        elif result.superficial is not None:
+            result.superficial = False
+    if result.shadow_contrast is not None and result.shadow_contrast < SHADOW_VETO:
+        result.superficial = True
+        signs.append(f"superficial: directional light casts no shadow in the cut (contrast "
+                     f"{result.shadow_contrast:.2f} < {SHADOW_VETO})")
+    if tr.longest_gap > LINE_MAX_GAP:
+        signs.append(f"no dark line along {100 * tr.longest_gap:.0f} % of the cut in one stretch "
+                     f"(> {100 * LINE_MAX_GAP:.0f} %)")
+    if tr.coverage < LINE_COVERAGE_UNCERTAIN:
+        signs.append(f"dark line seen along only {100 * tr.coverage:.0f} % of the cut (< {100 * LINE_COVERAGE_UNCERTAIN:.0f} %)")
+    elif tr.coverage < LINE_COVERAGE_COMPLETE:
+        uncertain.append(f"dark line seen along {100 * tr.coverage:.0f} % of the cut (complete needs "
+                         f">= {100 * LINE_COVERAGE_COMPLETE:.0f} %)")
+    if signs:
+        result.complete, result.status = False, "incomplete"
+        result.reason = "; ".join(signs + uncertain)
+    elif uncertain:
+        result.complete, result.status = False, "uncertain"
+        result.reason = "uncertain: " + "; ".join(uncertain)
+    else:
+        result.complete, result.status = True, "complete"
+        result.reason = (f"dark line along {100 * tr.coverage:.0f} % of the cut, longest gap {100 * tr.longest_gap:.0f} %, "
+                         f"wound {tr.wound_width_px:.0f} px wide")
+    result.reason += f" (thesis test: {thesis_reason})"
+    # score: the line coverage; confidence: the margin to the coverage threshold (0 when uncertain)
+    result.score = float(tr.coverage)
+    if result.status == "complete":
+        result.confidence = float(np.clip((tr.coverage - LINE_COVERAGE_COMPLETE) / (1 - LINE_COVERAGE_COMPLETE), 0, 1))
+    elif result.status == "uncertain":
+        result.confidence = 0.0
+    else:
+        result.confidence = float(np.clip(1 - tr.coverage / LINE_COVERAGE_COMPLETE, 0, 1)) if len(signs) == 1 \
+            and signs[0].startswith("dark line seen") else 1.0
     return result

@@ -40,12 +40,15 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
 
         if ctx.incision_start is None or ctx.incision_end is None:
             raise ValueError("incision inspection needs the incision's start and end (pixels)")
-        r = detect_incision_line(image, ctx.incision_start, ctx.incision_end, method="weighted",
+        r = detect_incision_line(image, ctx.incision_start, ctx.incision_end, method="combined",
                                  before=ctx.before, lit_top=ctx.lit_top, lit_bottom=ctx.lit_bottom)
         d = r.to_dict()
-        d["overlay"] = {"line_points": d["line_points_px"], "segments": [s["centre_px"] for s in d["segments"]],
+        line = d["line_trace"]["points_px"] if d.get("line_trace") else d["line_points_px"]
+        d["overlay"] = {"line_points": line, "segments": [s["centre_px"] for s in d["segments"]],
                         "roi_line": [list(ctx.incision_start), list(ctx.incision_end)]}
-        warn = [] if ctx.before is not None else ["no before-image: the superficial-cut check was skipped"]
+        warn = [] if ctx.before is not None else ["no before-image: a superficial cut cannot be ruled out (uncertain)"]
+        if r.status == "uncertain":
+            warn.append(r.reason)
         v = Verdict("incision", r.complete, r.score, r.confidence, source, d, warn)
     elif action == "retraction":
         from misen_app.core.inspection.retraction import inspect_retraction
