@@ -25,6 +25,7 @@ detector); the filtering, spline, Canny and least squares are library calls (Ope
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -37,6 +38,7 @@ SECOND_DERIVATIVE_THRESHOLD = 0.015
 MIN_SEGMENTS_WITH_LINE = 4          # "incomplete if <= 3 segments have a line"
 RESIDUAL_THRESHOLD = 0.04           # mean LSQ residual / segment spacing
 CHANGE_THRESHOLD_GREY = 25          # grey levels (0..255), differencing
+ROI_MARGIN_PX = 12                  # the crop around the incision's band (filter support: Canny sigma 2)
 PROFILE_HALF_LENGTH_PX = 18         # each segment extends this far either side of the incision axis
 VALLEY_HALF_WIDTH_PX = 4             # weighted method: the line is darker than the floor this far away
 VALLEY_DEPTH = 0.05                 # ... by at least this much (0..1 grey), tuned on seeds 101-102
@@ -193,21 +195,30 @@ def segment_profile(patch: np.ndarray, clamp: str = "mean") -> np.ndarray:
     skin the wound is brighter than the skin around it and the thesis's clamp at the segment mean would
     flatten the whole wound, dark line included."""
     if clamp == "robust":
-        from scipy.ndimage import median_filter
+        import cv2
 
-        med = median_filter(patch, size=5, mode="nearest")
+        med = cv2.medianBlur(np.ascontiguousarray(patch, np.float32), 5)   # edges replicated
         return np.where(patch > med + 0.06, med, patch).mean(axis=0)
     mean = float(patch.mean())
     return np.minimum(patch, mean).mean(axis=0)
 
 
 def second_derivative(profile: np.ndarray, lam: float | None = None) -> np.ndarray:
-    """Second derivative of a cubic smoothing spline through the profile, at the pixel positions."""
+    """Second derivative of a cubic smoothing spline through the profile, at the pixel positions.
+
+    With the knots and ``lam`` fixed the smoothing spline is linear in the data, so the operator (n x n)
+    is built once from SciPy's ``make_smoothing_spline`` on the unit vectors and then applied as a matrix
+    product (the same numbers, ~50x faster per profile)."""
+    y = np.asarray(profile, float)
+    return _d2_operator(len(y), float(SPLINE_LAMBDA if lam is None else lam)) @ y
+
+
+@lru_cache(maxsize=16)
+def _d2_operator(n: int, lam: float) -> np.ndarray:
     from scipy.interpolate import make_smoothing_spline
 
-    x = np.arange(len(profile), dtype=float)
-    spl = make_smoothing_spline(x, np.asarray(profile, float), lam=SPLINE_LAMBDA if lam is None else lam)
-    return spl.derivative(2)(x)
+    x = np.arange(n, dtype=float)
+    return np.stack([make_smoothing_spline(x, e, lam=lam).derivative(2)(x) for e in np.eye(n)], axis=1)
 
 
 # ------------------------------------------------------------------------------------------- (d)
@@ -304,7 +315,6 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
                half_length_px: int = PROFILE_HALF_LENGTH_PX) -> LineTrace:
     """Trace the dark complete-incision line along the whole cut (see :class:`LineTrace`)."""
     import cv2
-    from scipy.ndimage import median_filter
 
     img = to_bgr(after)
     p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
@@ -313,7 +323,7 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     nrm = np.array([-u[1], u[0]])
     grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
     R = _straighten(grey, p0, u, nrm, length, half_length_px)
-    med = median_filter(R, size=5, mode="nearest")
+    med = cv2.medianBlur(R, 5)
     R = np.where(R > med + 0.06, med, R)            # specular glints (the robust clamp)
     R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
     r = LINE_VALLEY_R_PX
@@ -328,14 +338,17 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
         wound_w = float(np.median(mid))
         uncut = _longest_run(mid < 3) / length
     n = R.shape[0]
-    score = V[:, j0].copy()
     back = np.zeros((n, j1 - j0 + 1), np.int32)
-    idx = np.arange(n)
+    idx = np.arange(n, dtype=np.int32)
+    s = np.full((3, n + 2), -np.inf)          # rows: from the row above, the same row, the row below
+    score = V[:, j0].astype(float)
     for k, j in enumerate(range(j0 + 1, j1 + 1), 1):
-        s = np.stack([np.r_[-np.inf, score[:-1]], score, np.r_[score[1:], -np.inf]])
-        a = np.argmax(s, axis=0)
+        s[0, 2:] = score
+        s[1, 1:-1] = score
+        s[2, :-2] = score
+        a = np.argmax(s[:, 1:-1], axis=0)
         back[:, k] = idx + a - 1
-        score = s[a, idx] + V[:, j]
+        score = s[a, idx + 1] + V[:, j]
     i = int(np.argmax(score))
     path = np.empty(j1 - j0 + 1, np.int32)
     for k in range(j1 - j0, -1, -1):
@@ -353,9 +366,11 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
                          before: np.ndarray | None = None, lit_top: np.ndarray | None = None,
                          lit_bottom: np.ndarray | None = None,
                          half_length_px: int = PROFILE_HALF_LENGTH_PX) -> IncisionResult:
-    """Decide whether the incision from ``start`` to ``end`` (pixels, x right / y down) is complete."""
-    import cv2
+    """Decide whether the incision from ``start`` to ``end`` (pixels, x right / y down) is complete.
 
+    Everything runs on the crop of the images around the incision (its band plus ``ROI_MARGIN_PX``: the
+    filters' support), which is what keeps a live frame fast; the points returned are in image pixels.
+    ``changed_fraction`` is the fraction of that crop which changed."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} ({', '.join(METHODS)})")
     img = to_bgr(after)
@@ -367,6 +382,34 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     length = float(np.hypot(*(p1 - p0)))
     if length < 7 * 3:
         raise ValueError(f"incision too short ({length:.1f} px) for six segments")
+    others = {"before": before, "lit_top": lit_top, "lit_bottom": lit_bottom}
+    for name, im in others.items():
+        if im is not None and to_bgr(im).shape != img.shape:
+            raise ValueError(f"{name} and after images differ in size: {to_bgr(im).shape[1::-1]} vs {img.shape[1::-1]}")
+    m = half_length_px + SEGMENT_WIDTH_PX + ROI_MARGIN_PX
+    x0, y0 = max(0, int(np.floor(min(p0[0], p1[0]) - m))), max(0, int(np.floor(min(p0[1], p1[1]) - m)))
+    x1, y1 = min(w, int(np.ceil(max(p0[0], p1[0]) + m)) + 1), min(h, int(np.ceil(max(p0[1], p1[1]) + m)) + 1)
+    crop = {k: None if v is None else to_bgr(v)[y0:y1, x0:x1] for k, v in others.items()}
+    off = np.array([x0, y0], float)
+    r = _detect(img[y0:y1, x0:x1], p0 - off, p1 - off, method, crop["before"], crop["lit_top"],
+                crop["lit_bottom"], half_length_px)
+
+    def sh(pt):
+        return (float(pt[0] + x0), float(pt[1] + y0))
+
+    for s in r.segments:
+        s.centre_px, s.point_px = sh(s.centre_px), sh(s.point_px)
+    r.line_points_px = [sh(p) for p in r.line_points_px]
+    if r.trace is not None:
+        r.trace.points_px = [sh(p) for p in r.trace.points_px]
+    return r
+
+
+def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before, lit_top, lit_bottom,
+            half_length_px: int) -> IncisionResult:
+    import cv2
+
+    length = float(np.hypot(*(p1 - p0)))
     u = (p1 - p0) / length
     nrm = np.array([-u[1], u[0]])
     grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
@@ -421,7 +464,8 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     # (a) differencing: a superficial cut (few changed pixels) is never complete
     if before is not None:
         changed = difference_image(before, img)
-        near = changed & band_mask(changed.shape, p0, p1, half_length_px)
+        band = band_mask(changed.shape, p0, p1, half_length_px)
+        near = changed & band
         result.changed_pixels = int(near.sum())
         result.changed_fraction = float(changed.mean())
         result.changed_width_px = float(near.sum() / length)
@@ -432,7 +476,8 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
                              f"< {SUPERFICIAL_CHANGED_WIDTH_PX} px, > {CHANGE_THRESHOLD_GREY} grey levels) "
                              f"although {reason}")
     if lit_top is not None and lit_bottom is not None:
-        band = band_mask(img.shape[:2], p0, p1, half_length_px)
+        if before is None:
+            band = band_mask(img.shape[:2], p0, p1, half_length_px)
         edges = directional_edges(lit_top, lit_bottom)
         result.fused_edge_pixels = int((edges & band).sum())
         result.shadow_contrast = shadow_contrast(lit_top, lit_bottom, band, length)

@@ -171,11 +171,11 @@ def add_seeds(lab_px: np.ndarray, seeds: np.ndarray, extra: int) -> np.ndarray:
     seeds so far (maximin), so a small region such as the steel is not merged into a large one."""
     seeds = [np.asarray(x, float) for x in seeds]
     px = np.asarray(lab_px[:: max(1, len(lab_px) // 4000)], np.float32)
-    dmin = _sqdist(px, np.array(seeds)).min(1)
+    dmin = _sqdist_kn(px, np.array(seeds)).min(axis=0)
     for _ in range(extra):
         q = px[int(np.argmax(dmin))].astype(float)
         seeds.append(q)
-        dmin = np.minimum(dmin, _sqdist(px, q[None])[:, 0])
+        dmin = np.minimum(dmin, _sqdist_kn(px, q[None])[0])
     return np.array(seeds)
 
 
@@ -467,7 +467,24 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
 
 def _sqdist(px: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Squared distances (n, k) of pixels to centres, on the colour planes (no BLAS: its threads only
-    contend on a loaded machine, and k is small)."""
+    contend on a loaded machine, and k is small). A transposed view of :func:`_sqdist_kn`: reduce it with
+    :func:`_nearest` (along the contiguous axis), not ``.argmin(1)``, which is ~10x slower."""
+    return _sqdist_kn(px, c).T
+
+
+def _nearest(px: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Index of the nearest centre for every pixel (n,) (OpenCV's batchDistance with K=1: ~1.5x faster
+    than the NumPy planes and no BLAS)."""
+    import cv2
+
+    _, idx = cv2.batchDistance(np.ascontiguousarray(px, np.float32),
+                               np.ascontiguousarray(np.asarray(c, np.float32).reshape(-1, 3)), cv2.CV_32F,
+                               normType=cv2.NORM_L2SQR, K=1)
+    return idx.ravel()
+
+
+def _sqdist_kn(px: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Squared distances (k, n), contiguous per centre."""
     planes = np.ascontiguousarray(np.asarray(px, np.float32).T)
     c = np.asarray(c, np.float32).reshape(-1, 3)
     d = np.empty((len(c), planes.shape[1]), np.float32)
@@ -479,7 +496,7 @@ def _sqdist(px: np.ndarray, c: np.ndarray) -> np.ndarray:
             np.subtract(planes[j], ck[j], out=t)
             np.multiply(t, t, out=t)
             d[k] += t
-    return d.T
+    return d
 
 
 def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarray:
@@ -488,7 +505,7 @@ def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarr
     import cv2
 
     px = np.ascontiguousarray(px, np.float32)
-    init = _sqdist(px, seeds).argmin(1).astype(np.int32)[:, None]
+    init = _nearest(px, seeds).astype(np.int32)[:, None]
     k = len(seeds)
     if k < 2:
         return np.asarray(seeds, np.float32)
@@ -503,7 +520,7 @@ def kmeans_lloyd(px: np.ndarray, seeds: np.ndarray, iters: int = 15) -> np.ndarr
 def nearest_mean(lab: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Label every pixel with its nearest centre (squared Euclidean in L*a*b*)."""
     px = np.ascontiguousarray(lab.reshape(-1, 3), np.float32)
-    return _sqdist(px, centres).argmin(1).reshape(lab.shape[:2])
+    return _nearest(px, centres).reshape(lab.shape[:2])
 
 
 def segment_colours(lab_small: np.ndarray, centres_hint: np.ndarray | None = None, n_min: int = 8,
