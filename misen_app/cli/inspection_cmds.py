@@ -208,6 +208,13 @@ def bench_inspection(args) -> int:
         "burrhole_alternative_ms": timed(lambda s: B.detect_circle(s.image, method="accumulator"), bh[: max(2, n // 3)]),
         "incision_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, method="weighted",
                                                             before=s.before), inc),
+        # what the live pane runs: the combined decision with the before-image and both directional lights
+        "incision_combined_ms": timed(lambda s: detect_incision_line(
+            s.after, s.start, s.end, method="combined", before=s.before, lit_top=s.lit_top,
+            lit_bottom=s.lit_bottom), inc),
+        "incision_combined_cpu_ms": _cpu_ms(lambda s: detect_incision_line(
+            s.after, s.start, s.end, method="combined", before=s.before, lit_top=s.lit_top,
+            lit_bottom=s.lit_bottom), inc),
         "incision_alternative": "same with the directional-light fusion (two extra Canny + shadow contrast)",
         "incision_alternative_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, before=s.before,
                                                                         lit_top=s.lit_top, lit_bottom=s.lit_bottom),

@@ -75,7 +75,11 @@ WS_BLUR_SIGMA = 1.0
 SEG_SCALE = 0.5                 # the watersheds and the tine analysis run at this fraction of the image size
 CHROMA_GAIN = 4.0
 NOTCH_CLOSE_PX = 21
-LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this many prong pitches is a leak
+FREE_BOUNDARY_BIAS_PX = 0.75    # subtracted from the free circle's radius (see _inspect_fast)
+LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this many prong pitches may be a leak:
+                                # uncertain (never complete), the circle reported as measured (on seeds 100-106
+                                # 7 of the 8 such circles were right as measured, 0.6-0.7 pitches beyond: the
+                                # circle bulges between the tines to the lips; clamping made them 30-60 % small)
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
 CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
@@ -938,14 +942,16 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                                 "no free space found between the retractors", warnings + ["no circle"], 0.0,
                                 uncertain=True, method="watershed", centres=centres)
     iy, ix = np.unravel_index(int(np.argmax(cand)), cand.shape)
-    r = float(cand[iy, ix])
+    # the free mask keeps the watershed's boundary line and is upsampled from the working resolution: its
+    # inscribed radius is systematically large (median +0.79 px on seeds 100-106, both classes alike)
+    r = max(0.0, float(cand[iy, ix]) - FREE_BOUNDARY_BIAS_PX)
     leak = False
     if tip_gap is not None and pitch is not None and r > tip_gap / 2 + LEAK_PITCHES * pitch:
         # the prongs hook the lips: the free space cannot be much wider than the gap between opposing
         # tips; a larger circle means the opening leaked into the skin
         warnings.append(f"free circle {2 * r:.0f} px wider than the gap between the prong tips "
-                        f"({tip_gap:.0f} px): the opening leaked, circle clamped")
-        r, leak = tip_gap / 2, True
+                        f"({tip_gap:.0f} px): the opening may have leaked (uncertain)")
+        leak = True
     uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak) or leak
     if scale is None:
         diameter, rng_mm = None, None
@@ -953,6 +959,8 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     else:
         diameter = 2 * r * scale
         ds = [2 * r * s for s in [scale] + scale_alts]
+        if leak:   # bounded by the prong tips, the circle would be this small
+            ds += [tip_gap * s for s in [scale] + scale_alts]
         rng_mm = (min(ds), max(ds))
         need = planned_diameter_mm + tolerance_mm
         # conservative: complete only when complete under every plausible scale and the scale is sure
