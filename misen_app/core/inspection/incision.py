@@ -17,6 +17,15 @@
     because on dark skin the wound is brighter than the skin and Eq. 6.3 would flatten it, line included.
 (c) :func:`directional_edges`: Canny edges of images lit by the top and by the bottom half of the ring
     light, fused (logical OR), which brings out lip edges that the fully lit image misses (6.3.2.1.3).
+(d) ``method="combined"`` (the default of the CLI, ``misen eval``/``demo`` and the live pane): the thesis's
+    six segments see six 13-px pieces of the cut; :func:`trace_line` follows the dark line along the whole
+    cut (dynamic programming in the straightened band, inside the wound found by differencing) and the
+    decision takes ANY strong sign of an uncut part as incomplete -- a stretch with no change since the
+    before-image, a wound too narrow to have gaped (superficial), no shadow under directional light, a
+    long gap in the traced line, too little of the cut with the line -- and weak evidence (the line along
+    60-88 % of the cut, or no before-image) as ``uncertain``, which is never complete. Thresholds were
+    chosen on generated seeds 100-103 for zero false positives with a margin (no incomplete cut above
+    0.851 line coverage; complete needs 0.88). The six-segment figures are still reported.
 
 Written by hand: the profile sampling and the decision rule (no library implements the thesis's
 detector); the filtering, spline, Canny and least squares are library calls (OpenCV, SciPy, skimage).
