@@ -10,8 +10,20 @@ from independent :class:`~misen_app.phantoms.anatomy.Side` parameters, so nothin
   ``-theta_m`` and elevation ``centre(-1) = 0`` seen from the globe's centre. That direction, taken at
   the depth of the lid margin (between the globe and the lid surface; for closed eyes just outside the
   lid, i.e. the nasal end of the closed fissure line), is projected onto the skin surface (the
-  -400 HU isosurface). Under an epicanthic fold the commissure is hidden by the web; the point is still
-  the commissure (on the skin nearest to it), which a finder cannot see: it should flag it.
+  -400 HU isosurface) of the *lids*: the projection is made onto the skin without the folds that can
+  hang in front of them (``_lids_only``: no hooded flap, no epicanthic web), since the nearest skin to
+  the construction point may otherwise be a fold's edge. Up to phantom version head-5 it was made onto
+  the full skin, and on hooded closed eyes it could land on the medial tip of the hood's flap (tuning
+  seed 13 left: a sliver 2.7 mm in front of the lids, an island of partial volume in air on the 0.6-1 mm
+  CT) or 1-1.4 mm medial of the fissure on the recess wall (seeds 4, 7, 31; seen 1039, 1048, 1054,
+  1066); only closed eyes were affected (their construction point lies in front of the lids, in air).
+  Epicanthic fold: the web lies ~0.6-1.8 mm in front of the medial end of the fissure; the truth is
+  still the commissure on the lids under it, which the CT shows as the end of the narrow pocket between
+  web and lids when the pocket is resolved; a finder that cannot tell should flag it. (Head-5 put it on
+  the web's back surface, 0.8-2.2 mm off: seeds 1, 34, 37; seen 1024, 1036, 1087.) If a fold were fused
+  onto the commissure (not in this population), the point would be the skin nearest to it.
+  Checked by ``tests/unit/test_landmark_truth.py``: the truth lies on the CT's head skin (the -400 HU
+  surface of the head's own tissue, islands of partial volume excluded) within 0.85 mm at 1 mm voxels.
 - **Tragus** = the apex of the tragus, "the most lateral point of the tragus" in the head frame (thesis
   3.2 and the appended paper): rays along -x (toward the midline) over a grid around the tragus
   eminence; among the first skin hits that lie on the tragus's own surface, the most lateral one,
@@ -34,6 +46,21 @@ def _eval(fn, p):
     return fn(*(p[:, a].astype(np.float32) for a in range(3))).astype(float)
 
 
+def _lids_only(model):
+    """The same head without the skin folds that can lie in front of the lids (the hooded fold's flap and
+    the epicanthic web): their own skin surface, on which the lid margins meet."""
+    from dataclasses import replace
+
+    from misen_app.phantoms.anatomy import HeadModel
+
+    a = model.a
+    if not any(sd.hood_mm > 0 or sd.epicanthus_mm > 0 for sd in (a.left, a.right)):
+        return model
+    bare = replace(a, left=replace(a.left, hood_mm=0.0, epicanthus_mm=0.0),
+                   right=replace(a.right, hood_mm=0.0, epicanthus_mm=0.0))
+    return HeadModel(bare, vessels=False)
+
+
 def medial_commissure(model, side: str) -> np.ndarray:
     """Medial canthus of ``side`` ('left'/'right') in head coordinates (see the module docstring)."""
     from misen_app.phantoms.head import project_to_surface
@@ -48,7 +75,13 @@ def medial_commissure(model, side: str) -> np.ndarray:
     q = np.array([ex, ey, ez]) + r * d                  # left-side (|x|) coordinates of the construction
     if side == "right":
         q = q * MIRROR                                  # the right side's own geometry lives at x < 0
-    return project_to_surface(model.skin, q)[0]
+    if geo.sd.hood_mm <= 0 and geo.sd.epicanthus_mm <= 0:
+        return project_to_surface(model.skin, q)[0]
+    # on the lids' own skin (no fold in front of them: the nearest surface to q may be a fold's edge)
+    p = project_to_surface(_lids_only(model).skin, q)[0]
+    if _eval(model.skin, p)[0] > -0.05:
+        return p                                        # the commissure itself is skin (a fold may hang in front)
+    return project_to_surface(model.skin, p)[0]         # a fold fused over it: the skin nearest to it
 
 
 def tragus_apex(model, side: str) -> np.ndarray:

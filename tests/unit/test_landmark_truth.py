@@ -110,3 +110,48 @@ def test_artefacts_and_field_of_view(tmp_path):
         raise AssertionError("unknown artefact accepted")
     except PhantomError:
         pass
+
+
+def _ct_skin_distance(m, p, sp=1.0, half=8.0, offset=0.0):
+    """Distance (mm) from ``p`` (head coordinates) to the CT's skin of the head around it: the block
+    rasterised as the phantom paints it (skin tissue, outside air, partial volume) at ``sp`` mm voxels,
+    the -400 HU surface of the head's own tissue (the largest component; islands of partial volume in
+    the air are not the head's skin)."""
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    from misen_app.phantoms.raster import Layer, rasterize
+
+    n = int(round(2 * half / sp)) + 1
+    v2h = np.eye(4)
+    v2h[:3, :3] *= sp
+    v2h[:3, 3] = np.asarray(p) - half + offset
+    layers = [Layer("skin", 2, 40.0, "skin", 0.0, solid=True), Layer("outside", 0, -1000.0, "skin", 0.0, sign=-1.0)]
+    hu, _, _ = rasterize({"skin": m.skin}, layers, v2h, (n, n, n), block=8)
+    lab, nl = ndimage.label(hu > -400.0)
+    big = 1 + int(np.argmax(ndimage.sum(np.ones_like(hu), lab, range(1, nl + 1))))
+    verts, *_ = marching_cubes(np.where((lab == big) | (hu <= -400.0), hu, -1000.0), -400.0)
+    return float(np.min(np.linalg.norm(verts[:, ::-1] * sp + v2h[:3, 3] - p, axis=1)))
+
+
+def test_medial_canthus_truth_lies_on_the_ct_skin_of_the_lids():
+    """The commissure is on the skin the CT shows: for varied heads (open, closed, partly open eyes;
+    hooded lids, epicanthic folds, swelling) within 0.85 mm of the head's -400 HU surface at 1 mm voxels
+    (two grid offsets). Head-5 failed this on bench seeds 13 (a hood's sliver in air, 1.5-1.8 mm) and
+    37 (the back of an epicanthic web, 1.0-1.5 mm)."""
+    from misen_app.phantoms.anatomy import _ear_offset
+
+    seen = {"hood": 0, "epicanthus": 0, "swelling": 0, "plain": 0}
+    for seed in (1, 2, 4, 6, 13, 21, 37, 40):          # landmark bench tuning seeds (eyes: seed % 3)
+        eyes = ("open", "closed", "partial")[seed % 3]
+        m = HeadModel(replace(sample_varied_anatomy(seed, eyes), right_ear_offset=_ear_offset(seed, 2.0)))
+        for side in ("left", "right"):
+            sd = m.geo[side].sd
+            kind = ("hood" if sd.hood_mm > 0 else "epicanthus" if sd.epicanthus_mm > 0
+                    else "swelling" if sd.swelling_mm > 0 else "plain")
+            seen[kind] += 1
+            p = medial_commissure(m, side)
+            assert abs(_skin(m, p)) < 1e-3
+            d = max(_ct_skin_distance(m, p), _ct_skin_distance(m, p, offset=0.37))
+            assert d < 0.85, (seed, side, kind, d)
+    assert all(v >= 2 for v in seen.values()), seen
