@@ -33,6 +33,11 @@ the last azimuth that shows the globe is carried to the groove's end. On tuning 
 from 2.9 to 1.7 mm (no constant added). ``lid_thickness_mm``: the lids' skin over the globe minus its
 radius, reported (``lid_mm``) and used by the pipeline to name swelling in a flag.
 
+``cover_mm`` (on ``FissureEnd``): the skin's nearest approach to the globe over the fissure's window
+minus the fitted radius; about -2 to -0.2 mm where the fissure shows the eyeball or normal lids meet over
+it, above ~0.5 mm only where swollen lids cover the whole globe (a closed eye): the pipeline then takes
+an end on the lids as the commissure instead of flagging it as an unresolved slit.
+
 ``commissure_prior``: the skin point at the globe's medial-anterior surface: direction
 ``PRIOR_AZIMUTH_DEG`` medial of the head's anterior axis in the globe's horizontal plane (the
 commissure lies ~55-75 deg from the visual axis on an adult globe), the skin vertex nearest that ray
@@ -277,6 +282,9 @@ class FissureEnd:
     reason: str = ""
     lid_mm: float = float("nan")        # lid thickness over the globe: skin of the lids minus the globe radius
     groove_deg: float = 0.0             # how far (azimuth) the end was followed along a groove past the exposure
+    cover_mm: float = float("nan")      # the skin's nearest approach to the globe in front of it (3rd percentile of
+    #                                     the radial map over the fissure's window) minus the fitted radius: <= ~0
+    #                                     where the fissure shows the eyeball, > 0 where lids cover all of it
 
 
 def radial_skin_map(volume, globe: Globe, frame, side: str, thr: float, step_deg: float = 1.0):
@@ -413,7 +421,7 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
             rr = r_floor
         step = float(np.nanmedian(r[mid, jn]) - r_exp) if np.isfinite(r[mid, jn]).any() else float("nan")
         return FissureEnd(True, point(a_deg, e_deg, rr), mode, a_deg, e_deg, step, lid_mm=lid,
-                          groove_deg=float(az[je] - az[je_exp]))
+                          groove_deg=float(az[je] - az[je_exp]), cover_mm=r_exp - globe.radius_mm)
     # closed: a groove along the elevation profile
     gcol = g.any(axis=0)
     if not gcol[front].any():
@@ -426,4 +434,4 @@ def fissure_end(volume, globe: Globe, frame, side: str, thr: float) -> FissureEn
     ie = np.flatnonzero(g[:, je])
     i_e = int(ie[np.argmax(depth[ie, je])])
     return FissureEnd(True, point(float(az[je]), float(el[i_e]), float(r[i_e, je])), "closed", float(az[je]),
-                      float(el[i_e]), float(depth[i_e, je]), lid_mm=lid)
+                      float(el[i_e]), float(depth[i_e, je]), lid_mm=lid, cover_mm=r_exp - globe.radius_mm)
