@@ -143,3 +143,12 @@ def test_swollen_lids_canthus_within_tolerance_or_flagged_with_the_swelling(swol
     else:
         assert err < 2.5, err
     assert "swelling" not in res.landmarks["right_medial_canthus"].evidence
+    # confidence bands: an unflagged end standing off the eyeball (on the lids, not at the fissure's floor)
+    # is never in the top band; every canthus reports how close the skin comes to its globe (cover_mm)
+    from misen_app.core.landmarks.pipeline import OFF_GLOBE_CONFIDENCE, OFF_GLOBE_DR_MM
+
+    for name in ("left_medial_canthus", "right_medial_canthus"):
+        c = res.landmarks[name]
+        assert np.isfinite(c.evidence["fissure"]["cover_mm"])
+        if not c.flagged and c.evidence["fissure"]["dr_mm"] > OFF_GLOBE_DR_MM:
+            assert c.confidence <= OFF_GLOBE_CONFIDENCE, (name, c.confidence, c.evidence["fissure"])

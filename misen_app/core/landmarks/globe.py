@@ -34,9 +34,9 @@ from 2.9 to 1.7 mm (no constant added). ``lid_thickness_mm``: the lids' skin ove
 radius, reported (``lid_mm``) and used by the pipeline to name swelling in a flag.
 
 ``cover_mm`` (on ``FissureEnd``): the skin's nearest approach to the globe over the fissure's window
-minus the fitted radius; about -2 to -0.2 mm where the fissure shows the eyeball or normal lids meet over
-it, above ~0.5 mm only where swollen lids cover the whole globe (a closed eye): the pipeline then takes
-an end on the lids as the commissure instead of flagging it as an unresolved slit.
+minus the fitted radius: reported as evidence (about -2 to -0.2 mm for open eyes and normal lids, ~1 mm
+where swollen lids cover the globe); it does not tell closed from partly open swollen eyes on the bench
+(tuning 56/64/68 partly open: 0.9-1.2 mm), so no rule uses it.
 
 ``commissure_prior``: the skin point at the globe's medial-anterior surface: direction
 ``PRIOR_AZIMUTH_DEG`` medial of the head's anterior axis in the globe's horizontal plane (the

@@ -22,11 +22,11 @@ the head frame misses one orbit (``globe.find_other_globe``), places the canthus
 with no eyeball and no curvature cluster, a canthus is placed a typical intercanthal width from the other
 one along the lateral axis (``_fallback_from_other_side``), flagged. Swollen lids (``FissureEnd.lid_mm``
 over ``globe.LID_SWOLLEN_MM``) cap the confidence at ``SWOLLEN_CONFIDENCE`` and are named in any flag; an
-end that lies off the globe between swollen lids is flagged as a slit unless the lids cover the whole
-globe (``FissureEnd.cover_mm`` > ``COVERED_MM``: a closed eye, whose commissure is on the lids, where it
-was found). An unflagged end standing off the globe (``OFF_GLOBE_DR_MM``) is capped at
-``OFF_GLOBE_CONFIDENCE``, so the top confidence band holds only ends at the fissure's floor (session 4,
-seen seeds 1040-1099: canthus flags 16 -> 9, top-band canthi max 2.40 -> 1.33 mm; phantom truth head-6).
+end that lies off the globe between swollen lids is flagged as a slit (closed and partly open swollen eyes
+cannot be told apart there: ``FissureEnd.cover_mm``, reported, was tried and overlaps, session 4: closed
+1045 ~1.0 mm, partly open 56/64/68 0.9-1.2 mm, 1.3-3.2 mm off). An unflagged end standing off the globe
+(``OFF_GLOBE_DR_MM``) is capped at ``OFF_GLOBE_CONFIDENCE``, so the top confidence band holds only ends at
+the fissure's floor (seen seeds 1040-1099, phantom truth head-6: top-band canthi max 2.40 -> 1.33 mm).
 
 Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 
@@ -786,14 +786,7 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                             f"(normal lids <= {LID_SWOLLEN_MM:.1f} mm)")
                 ev["swelling"] = swelling
                 conf = min(conf, SWOLLEN_CONFIDENCE)
-                covered = bool(np.isfinite(fe.cover_mm) and fe.cover_mm > COVERED_MM and fe.lid_mm <= COVERED_MAX_LID_MM)
-                ev["lids_cover_the_globe"] = covered
-                # swollen lids that cover the whole globe (``cover_mm`` > COVERED_MM): the eye is closed, and a closed
-                # fissure's commissure lies on the lids, at the end of their groove, which is what was found: placed
-                # unflagged at the swollen cap (tuning seeds 0-74 at 1 mm: 5 such canthi, 0.3-2.2 mm; seen 1040-1099:
-                # 7, 0.1-0.9 mm); a partly open swollen eye shows its globe (cover_mm <= -0.7) and stays flagged, and so
-                # does a "lid" far thicker than swelling makes one (seen 1050: 12 mm, head frame off, 3.2 mm wrong)
-                if dr > SLIT_DR_MM and not reasons and not covered:
+                if dr > SLIT_DR_MM and not reasons:
                     # the end lies on the lids, not on the globe: the fissure is a slit between swollen lids,
                     # and whether the commissure lies deep in it (an open eye) or on the lids (a closed one)
                     # the CT does not show (tuning seeds 0-74: 2.2-3.2 mm off for partly open eyes)
@@ -891,9 +884,6 @@ FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tunin
 GLOBE_RMS_OK_MM = 0.6
 SLIT_DR_MM = 1.0                   # swollen lids and the end more than this off the globe: a slit, flagged
 SWOLLEN_CONFIDENCE = 0.6           # cap for a canthus behind swollen lids (still unflagged: tuning 0-39 errors <= 1.8 mm)
-COVERED_MM = 0.25                  # cover_mm above this: lids over the whole globe, the eye closed (closed swollen
-#                                    eyes 0.5-2.0 mm; partly open swollen <= -0.7; unswollen closed -1.0 to -0.2)
-COVERED_MAX_LID_MM = 7.0           # ... and lids no thicker than this (swollen covered lids: 1.5-5.8 mm)
 OFF_GLOBE_DR_MM = 0.5              # an unflagged end more than this off the fitted globe surface ...
 OFF_GLOBE_CONFIDENCE = 0.75        # ... is capped here (below the top band)
 FALLBACK_SNAP_MM = 6.0              # the fallback estimate must lie within 3x this of the face along the AP axis
