@@ -22,9 +22,11 @@ the head frame misses one orbit (``globe.find_other_globe``), places the canthus
 with no eyeball and no curvature cluster, a canthus is placed a typical intercanthal width from the other
 one along the lateral axis (``_fallback_from_other_side``), flagged. Swollen lids (``FissureEnd.lid_mm``
 over ``globe.LID_SWOLLEN_MM``) cap the confidence at ``SWOLLEN_CONFIDENCE`` and are named in any flag; an
-end that lies off the globe between swollen lids is flagged as a slit (closed and partly open swollen eyes
-cannot be told apart there: ``FissureEnd.cover_mm``, reported, was tried and overlaps, session 4: closed
-1045 ~1.0 mm, partly open 56/64/68 0.9-1.2 mm, 1.3-3.2 mm off). An unflagged end standing off the globe
+end that lies off the globe between swollen lids is flagged as a slit, unless it lies at or below the
+globe centre's level (``CLOSED_SLIT_EL_DEG``): a closed eye's groove end, placed unflagged at
+``CLOSED_SLIT_CONFIDENCE`` (an empirical rule, session 4; ``FissureEnd.cover_mm``, reported, was tried
+first and does not separate closed from partly open swollen eyes: closed 1045 ~1.0 mm, partly open 56/68
+~1.2 mm, 2.4-3.2 mm off). An unflagged end standing off the globe
 (``OFF_GLOBE_DR_MM``) is capped at ``OFF_GLOBE_CONFIDENCE``, so the top confidence band holds only ends at
 the fissure's floor (seen seeds 1040-1099, phantom truth head-6: top-band canthi max 2.40 -> 1.33 mm).
 
@@ -786,7 +788,16 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                             f"(normal lids <= {LID_SWOLLEN_MM:.1f} mm)")
                 ev["swelling"] = swelling
                 conf = min(conf, SWOLLEN_CONFIDENCE)
-                if dr > SLIT_DR_MM and not reasons:
+                closed_like = el <= CLOSED_SLIT_EL_DEG and fe.lid_mm <= CLOSED_SLIT_MAX_LID_MM
+                ev["slit_at_or_below_globe_centre"] = bool(dr > SLIT_DR_MM and closed_like)
+                if dr > SLIT_DR_MM and not reasons and closed_like:
+                    # an end on swollen lids at or below the globe centre's level is a closed eye's groove end, which
+                    # is the commissure (on the lids): placed unflagged, at the lowest unflagged confidence (tuning
+                    # 0-74 at 1 mm: 4 such canthi 0.3-1.6 mm; seen 1040-1099: 7, 0.1-0.9 mm; every partly open
+                    # swollen slit, 1.7-3.2 mm off, ended 5.5-11.7 deg above the centre). Empirical: the margin is
+                    # 1.5 deg, set on tuning and the seen validation range, not on the unseen held-out range
+                    conf = min(conf, CLOSED_SLIT_CONFIDENCE)
+                elif dr > SLIT_DR_MM and not reasons:
                     # the end lies on the lids, not on the globe: the fissure is a slit between swollen lids,
                     # and whether the commissure lies deep in it (an open eye) or on the lids (a closed one)
                     # the CT does not show (tuning seeds 0-74: 2.2-3.2 mm off for partly open eyes)
@@ -884,6 +895,9 @@ FISSURE_DR_MM = (-2.5, 4.5)        # swollen closed lids: up to +4.1 mm on tunin
 GLOBE_RMS_OK_MM = 0.6
 SLIT_DR_MM = 1.0                   # swollen lids and the end more than this off the globe: a slit, flagged
 SWOLLEN_CONFIDENCE = 0.6           # cap for a canthus behind swollen lids (still unflagged: tuning 0-39 errors <= 1.8 mm)
+CLOSED_SLIT_EL_DEG = 4.0           # a swollen slit's end at most this far above the globe centre: a closed eye ...
+CLOSED_SLIT_MAX_LID_MM = 7.0       # ... with lids no thicker than this (thicker: not lids; seen 1050 12 mm, 3.2 mm off)
+CLOSED_SLIT_CONFIDENCE = 0.5
 OFF_GLOBE_DR_MM = 0.5              # an unflagged end more than this off the fitted globe surface ...
 OFF_GLOBE_CONFIDENCE = 0.75        # ... is capped here (below the top band)
 FALLBACK_SNAP_MM = 6.0              # the fallback estimate must lie within 3x this of the face along the AP axis
