@@ -48,7 +48,7 @@ def cmd_inspect_burrhole(args) -> int:
     out["source"] = _src(args.image)
     out["model_file"] = str(path)
     c = out["circle"]
-    emit(args, out, lambda: (f"{'COMPLETE' if out['complete'] else 'INCOMPLETE'}  score {out['score']:.3f} "
+    emit(args, out, lambda: (f"{out.get('outcome', 'complete' if out['complete'] else 'incomplete').upper()}  score {out['score']:.3f} "
                              f"(threshold {out.get('threshold', float('nan')):.3f})\n"
                              + (f"circle centre {c['center_px']} r {c['radius_px']} px\n" if c else "")
                              + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])))
@@ -98,17 +98,16 @@ def cmd_train_burrhole(args) -> int:
 
     ds = load_set(args.dataset, "burrhole")
     feats, y, _lv, missed = burrhole_features(ds)
-    from misen_app.core.inspection.burrhole import DEFAULT_FEATURES
-
-    model = train_model(feats, y, kind=args.classifier, features=args.features or DEFAULT_FEATURES,
-                        margin_z=args.margin_z,
+    model = train_model(feats, y, kind=args.classifier, features=args.features,
+                        margin_z=args.margin_z, tail_k=args.tail_k,
                         trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
                                     "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "generator",
                                                                                                "generator_version")
                                                                       if k in ds.meta}})
     model.save(args.out)
     out = {"model": str(Path(args.out).resolve()), "kind": model.kind, "features": model.features,
-           "threshold": model.threshold, "threshold_logit": model.threshold_logit, "margin_z": model.margin_z,
+           "threshold": model.threshold, "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
+           "margin_z": model.margin_z, "tail_k": model.tail_k,
            "n_train": model.n_train, "n_negative": model.n_negative,
            "fp_rate_upper_95": model.fp_rate_upper_95, "loocv": model.loocv, "circles_missed": len(missed)}
     emit(args, out)
@@ -316,12 +315,16 @@ def register(sub, bench) -> None:
     p = tsub.add_parser("burrhole", help="train the burr-hole classifier on a labelled image set")
     p.add_argument("dataset", help="folder with labels.csv")
     p.add_argument("--out", required=True, help="model JSON to write")
-    p.add_argument("--classifier", choices=("nb", "lda", "qda"), default="lda")
+    p.add_argument("--classifier", choices=("nb", "lda", "qda", "logreg"), default="logreg",
+                   help="logreg (default: logistic regression, the operating model) or a thesis classifier")
     p.add_argument("--features", default=None,
-                   help="feature vector, e.g. mean_Lab (thesis), ref_Lab+red_fraction (default: bone-referenced floor "
-                        "colour + blood fraction), median_Lab, delta_e_median, rel_Lab+glcm")
+                   help="feature vector, e.g. mean_Lab (thesis), ref_Lab+rel_Lab+red_fraction (the thesis kinds' "
+                        "default), median_Lab, delta_e_median, rel_Lab+glcm (default for logreg: the operating set)")
     p.add_argument("--margin-z", type=float, default=None,
-                   help="safety margin of the operating threshold over the incomplete class (z, default 2.33)")
+                   help="safety margin of the operating threshold over the incomplete class (z; default 2.33 "
+                        "for nb/lda/qda, 0 for logreg)")
+    p.add_argument("--tail-k", type=float, default=None,
+                   help="tail margin: threshold >= top + k (top - 10th) of the incomplete logits (default 1 for logreg)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train_burrhole)
 
@@ -329,7 +332,7 @@ def register(sub, bench) -> None:
     p.add_argument("action", choices=("incision", "retraction", "burrhole"))
     p.add_argument("dataset", help="folder with labels.csv")
     p.add_argument("--model", help="burr-hole model to test on the set (LOOCV on the set is always reported)")
-    p.add_argument("--classifier", choices=("nb", "lda", "qda"))
+    p.add_argument("--classifier", choices=("nb", "lda", "qda", "logreg"))
     p.add_argument("--features")
     p.add_argument("--method", choices=("thesis", "weighted", "combined"), help="incision line detector")
     p.add_argument("--tables", action="store_true", help=argparse.SUPPRESS)  # the tables are on by default now

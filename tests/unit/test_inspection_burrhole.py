@@ -4,6 +4,8 @@ cases, and the thesis-layout error tables (known answers, reproducible from a fi
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ def _scene(complete: bool, level: int, subtype: str, seed: int) -> S.BurrHoleSam
 
 # ------------------------------------------------------------------------------------------ generator
 def test_generator_v2_labels_subtypes_and_hard_nuisances():
-    samples = list(S.iter_samples("burrhole", 6, 3))
+    samples = list(S.iter_samples("burrhole", 6, 300))
     assert [s.difficulty for s in samples] == [0, 0, 1, 1, 2, 2]
     for s in samples:
         allowed = S.BURRHOLE_SUBTYPES_COMPLETE if s.complete else S.BURRHOLE_SUBTYPES_INCOMPLETE
@@ -98,14 +100,15 @@ def test_operating_threshold_zero_fp_and_margin():
 
 
 # ------------------------------------------------------------------------------------------ shipped model
-@pytest.mark.parametrize("subtype", ["cancellous", "cancellous_bloody", "cortical"])
+@pytest.mark.parametrize("subtype", ["cancellous", "cancellous_bloody", "cortical", "thin_inner_table",
+                                     "pinhole_breakthrough"])
 def test_shipped_model_does_not_call_hard_incomplete_holes_complete(subtype):
     model = B.load_default_model()
-    assert model.features == B.DEFAULT_FEATURES and model.threshold_logit is not None
-    for seed in (11, 12):
-        s = _scene(False, 2, subtype, seed)
+    assert model.features == B.OPERATING_FEATURES and model.kind == "logreg"
+    for seed, level in ((11, 2), (12, 2), (301, 1)):
+        s = _scene(False, level, subtype, seed)
         r = B.inspect_burrhole(s.image, model)
-        assert r["complete"] is False, (subtype, seed, r["reason"])
+        assert r["complete"] is False and r["outcome"] in ("incomplete", "uncertain"), (subtype, seed, r["reason"])
 
 
 def test_shipped_model_calls_clean_dura_complete():
@@ -156,3 +159,91 @@ def test_error_tables_have_the_thesis_layout_and_are_reproducible():
     txt = T.format_tables(t)
     assert "Table 7" in txt and "Table 13" in txt and "2.3/3.7]" in txt
     assert "skipped" in T.error_tables(feats[:3] + feats[-3:], np.r_[y[:3], y[-3:]])
+
+
+# ------------------------------------------------------------------------------------------ v3: blade, logreg, uncertain
+def _hole_with_blade(blade: bool) -> np.ndarray:
+    """Ivory bone, a grey-bluish dura floor (r 40 at 160,120) and, optionally, a steel blade (neutral grey,
+    bluish against the yellowish bone) reaching from the right over a third of the hole."""
+    img = np.zeros((240, 320, 3), np.float32)
+    img[:] = (0.90, 0.86, 0.76)
+    cv2.circle(img, (160, 120), 40, (0.45, 0.44, 0.48), -1)
+    if blade:
+        img[108:133, 172:320] = (0.70, 0.70, 0.72)
+    return (img[..., ::-1] * 255 + 0.5).astype(np.uint8)
+
+
+def test_blade_over_the_hole_is_masked_out_of_the_floor():
+    c = B.Circle((160.0, 120.0), 40.0, 1.0)
+    free = B.hole_features(_hole_with_blade(False), c)
+    hid = B.hole_features(_hole_with_blade(True), c)
+    assert free["occluded_fraction"] == 0.0
+    assert 0.1 < hid["occluded_fraction"] < 0.6
+    # the steel is excluded: the floor colour is that of the dura, as without the blade
+    assert np.abs(np.subtract(hid["ref_lab"], free["ref_lab"])).max() < 1.5, (hid["ref_lab"], free["ref_lab"])
+    assert abs(hid["fL_p90"] - free["fL_p90"]) < 2.0
+    # live features (no thesis statistics) agree with the full ones
+    live = B.hole_features(_hole_with_blade(True), c, thesis=False)
+    assert "glcm" not in live and live["ref_lab"] == hid["ref_lab"]
+    assert B.needs_thesis_features("mean_Lab+glcm") and not B.needs_thesis_features(B.OPERATING_FEATURES)
+
+
+def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    rng = np.random.default_rng(8)
+    X = np.r_[rng.normal([80, 2, 10], 3, (40, 3)), rng.normal([60, 3, -4], [4, 2, 3], (40, 3))]
+    y = np.r_[np.zeros(40), np.ones(40)].astype(int)
+    p = B.fit_scorer(X, y, "logreg")
+    ref = make_pipeline(StandardScaler(), LogisticRegression(C=B.OPERATING_C, max_iter=5000)).fit(X, y)
+    assert np.allclose(B.scorer_logits(p, X), ref.decision_function(X), atol=1e-6)
+    feats = [{"mean_lab": list(x)} for x in X]
+    m = B.train_model(feats, y, kind="logreg", features="mean_Lab")
+    back = B.BurrHoleModel.load(m.save(tmp_path / "m.json"))
+    z = np.array([back.logit(x) for x in X])
+    assert np.allclose(z, ref.decision_function(X), atol=1e-4)
+    assert back.threshold_cut <= back.threshold_logit and not np.any((z >= back.threshold_logit) & (y == 0))
+    assert back.training_arrays()[0].shape == (80, 3)
+    # the verdict bands: complete above the threshold, uncertain between the bare ROC point and it
+    back.threshold_cut, back.threshold_logit = -1.0, 1.0
+    x0 = X[0]
+    want = {"complete" if v >= 1.0 else "uncertain" if v >= -1.0 else "incomplete" for v in [back.logit(x0)]}
+    assert {back.outcome(x0)} == want and back.is_complete(x0) == (want == {"complete"})
+    # another format version is refused with a message to retrain
+    d = json.loads((tmp_path / "m.json").read_text())
+    d["format_version"] = 2
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="older than this app.*retrain"):
+        B.BurrHoleModel.load(tmp_path / "old.json")
+
+
+def test_tail_margin_and_loocv_with_a_training_corpus():
+    rng = np.random.default_rng(2)
+    z = np.r_[rng.normal(-5, 1, 100), rng.normal(6, 1, 100)]
+    yz = np.r_[np.zeros(100), np.ones(100)].astype(int)
+    s = np.sort(z[yz == 0])[::-1]
+    t = B.operating_threshold(z, yz, margin_z=0.0, tail_k=1.0)
+    assert t == pytest.approx(max(B.zero_fp_cut(z, yz), s[0] + (s[0] - s[9])))
+    # leave-one-out on a small set, each fold helped by a corpus (which is never held out)
+    X0 = np.r_[rng.normal(0, 1, (150, 2)), rng.normal(4, 1, (150, 2))]
+    y0 = np.r_[np.zeros(150), np.ones(150)].astype(int)
+    X = np.r_[rng.normal(0, 1, (10, 2)), rng.normal(4, 1, (10, 2))]
+    y = np.r_[np.zeros(10), np.ones(10)].astype(int)
+    lo = B.loocv_at_zero_fp_threshold(X, y, "logreg", extra=(X0, y0))
+    assert lo["predicted"].shape == (20,) and lo["false_positives"] == 0
+    assert np.all(lo["thresholds"] >= -50) and lo["uncertain"].dtype == bool
+    # held out by hand: fold 3 = corpus + the other 19
+    keep = np.arange(20) != 3
+    p = B.fit_scorer(np.r_[X[keep], X0], np.r_[y[keep], y0], "logreg")
+    assert lo["logits"][3] == pytest.approx(B.scorer_logits(p, X[3:4])[0], rel=1e-6)
+    # a corpus that contains the evaluated images is stripped of them
+    from misen_app.core.inspection.evaluate import _corpus_of
+
+    class _M:
+        def training_arrays(self):
+            return np.r_[X0, X[:5]], np.r_[y0, y[:5]]
+
+    (Xc, yc), dropped = _corpus_of(_M(), X)
+    assert dropped == 5 and len(yc) == 300

@@ -9,22 +9,27 @@
    ``normalize=True`` *is* the edge-pixel/perimeter ratio), smoothed so one principal circle stands out.
    A nearly-as-good ring nested inside the best is preferred (the hole inside the opening), and the rim
    of the bevelled wall is reported when the best ring is the floor edge.
-2. Features (6.5.4-6.6): mean, median and mode CIELAB colour of the hole floor, CIE delta-E (Eq. 6.10)
-   against the annulus r..1.5 r, and the GLCM contrast/correlation/energy/homogeneity (8 directions,
-   distance 1) via ``skimage.feature.graycomatrix``/``graycoprops``; and, beyond the thesis, the floor
-   colour referenced to the bone around the hole (von Kries: the skull is the one surface of known colour
-   in every image, so this removes white balance, colour temperature and exposure), the floor-minus-
-   annulus colour and the fraction of blood-red floor pixels -- the default model's features.
+2. Features (6.5.4-6.6), on the crop of 1.8 r around the circle: mean, median and mode CIELAB colour of
+   the hole floor, CIE delta-E (Eq. 6.10) against the annulus r..1.5 r, and the GLCM contrast/correlation/
+   energy/homogeneity (8 directions, distance 1) via ``skimage.feature.graycomatrix``/``graycoprops``.
+   Beyond the thesis: the floor colour referenced to the bone around the hole (von Kries: the skull is
+   the one surface of known colour in every image, so this removes white balance, colour temperature and
+   exposure), with a retractor blade over the hole masked out (:func:`blade_mask`); on that floor the
+   L*/b* percentiles, centre vs ring medians, the fraction of dura-coloured pixels and its largest
+   connected patch (a pin-hole is one small patch), bluish/yellowish fractions, blood and glint fractions,
+   multi-scale texture (difference-of-Gaussian energy at 1/2/4 px, GLCM contrast at 3 px).
 3. Classification (6.5.2): naive Bayes, LDA or QDA (Gaussian class models with scikit-learn's estimates;
-   the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn);
-   leave-one-out error tables like Tables 7-13 (:mod:`.tables`); the operating threshold from the ROC so
-   that no incomplete hole of the training set is called complete, raised to a margin of 2.33 standard
-   deviations over the incomplete class's log-odds (the bare ROC point lets the next incomplete hole
-   through about once per training set), and the honest (Clopper-Pearson) upper bound on the
-   false-positive rate that the observed false positives allow.
-4. Model files: JSON (format ``misen-burrhole-model``, version 2: the threshold on the log-odds scale;
-   version-1 files still load) holding the fitted Gaussian class parameters, so no pickle is ever
-   loaded; the score is recomputed from them.
+   the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn) for
+   the thesis tables (:mod:`.tables`); the operating model is scikit-learn's logistic regression on the
+   standardised features above. The operating threshold comes from the ROC so that no incomplete hole of
+   the training set is called complete, raised by a tail margin (top + k x (top - 10th highest) of the
+   incomplete class's logits; the bare ROC point lets the next incomplete hole through about once per
+   training set); between the bare ROC point and the threshold the verdict is 'uncertain', which is never
+   complete. Leave-one-out picks the threshold inside each fold (honest), and the Clopper-Pearson upper
+   bound on the false-positive rate is reported with the observed false positives.
+4. Model files: JSON (format ``misen-burrhole-model``, version 3; files of another version are refused
+   with a message to retrain) holding the classifier parameters and the training feature matrix, so no
+   pickle is ever loaded and an evaluation can add the training corpus to each leave-one-out fold.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import numpy as np
 from misen_app.core.inspection.colour import bgr_to_grey, bgr_to_lab, to_bgr
 
 MODEL_FORMAT = "misen-burrhole-model"
-MODEL_VERSION = 2   # 2: threshold_logit + margin_z (format-1 files still load)
+MODEL_VERSION = 3   # 3: any classifier kind (params), threshold_cut, bone-referenced features v3; older files refused
 EDGE_RATIO_MIN = 0.10
 FLOOR_FRACTION = 0.75          # features from the disc of 0.75 r (inside the bevelled wall)
 ANNULUS_OUTER = 1.5
@@ -221,8 +226,9 @@ def _mode(values: np.ndarray, bin_width: float = 1.0) -> float:
     return float((edges[i] + edges[i + 1]) / 2)
 
 
-def glcm_features(grey: np.ndarray, mask: np.ndarray, levels: int = GLCM_LEVELS) -> dict[str, float]:
-    """GLCM contrast/correlation/energy/homogeneity over ``mask`` (8 directions, distance 1).
+def glcm_features(grey: np.ndarray, mask: np.ndarray, levels: int = GLCM_LEVELS,
+                  distance: int = 1, props: Sequence[str] = GLCM_PROPS) -> dict[str, float]:
+    """GLCM contrast/correlation/energy/homogeneity over ``mask`` (8 directions, ``distance`` 1 as the thesis).
 
     Pixels outside the mask get grey level 0 and row/column 0 of the co-occurrence matrix is dropped, so
     only pairs inside the mask count (graycomatrix has no mask argument)."""
@@ -230,43 +236,92 @@ def glcm_features(grey: np.ndarray, mask: np.ndarray, levels: int = GLCM_LEVELS)
 
     ys, xs = np.nonzero(mask)
     if ys.size < 16:
-        return {p: float("nan") for p in GLCM_PROPS}
+        return {p: float("nan") for p in props}
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     g = grey[y0:y1, x0:x1]
     m = mask[y0:y1, x0:x1]
     q = (np.clip(g, 0, 1 - 1e-6) * levels).astype(np.uint8) + 1
     q[~m] = 0
-    P = graycomatrix(q, [1], [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4], levels=levels + 1, symmetric=True)
+    P = graycomatrix(q, [distance], [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4], levels=levels + 1, symmetric=True)
     P = P[1:, 1:].astype(float)
     P = P / P.sum(axis=(0, 1), keepdims=True).clip(1e-12)
-    return {p: float(graycoprops(P, p).mean()) for p in GLCM_PROPS}
+    return {p: float(graycoprops(P, p).mean()) for p in props}
 
 
-def hole_features(image: np.ndarray, circle: Circle) -> dict[str, Any]:
+def _crop_box(shape, circle: Circle, outer: float) -> tuple[int, int, int, int]:
+    """The bounding box (y0, y1, x0, x1) of the disc of ``outer`` r around the circle, inside the image."""
+    h, w = shape[:2]
+    cx, cy = circle.center_px
+    R = outer * circle.radius_px + 2
+    return (max(int(math.floor(cy - R)), 0), min(int(math.ceil(cy + R)) + 1, h),
+            max(int(math.floor(cx - R)), 0), min(int(math.ceil(cx + R)) + 1, w))
+
+
+#: the bone reference is taken from 1.05-1.8 r (wider than the thesis annulus: when the detected ring is the
+#: floor edge, r..1.5 r is all bevelled wall, which is darker than the bone)
+REFERENCE_ZONE = (1.05, 1.8)
+
+
+def hole_features(image: np.ndarray, circle: Circle, thesis: bool = True) -> dict[str, Any]:
+    """All features of the hole, computed on the crop of 1.8 r around it (nothing looks further out).
+
+    Thesis features (on the floor disc and the annulus r..1.5 r, as 6.5.4-6.6): ``mean_lab``,
+    ``median_lab``, ``mode_lab``, ``annulus_mean_lab``, ``delta_e_*``, ``glcm`` (with ``thesis=False`` only
+    the means, for the live pane: the median/mode statistics and the GLCM are for the thesis tables).
+    Ours (on the floor minus an occluding retractor blade, see :func:`blade_mask`):
+    :func:`reference_features` and :func:`floor_structure_features`."""
     img = to_bgr(image)
-    lab = bgr_to_lab(img)
-    h, w = img.shape[:2]
-    yy, xx = np.mgrid[0:h, 0:w]
-    rr = np.hypot(xx - circle.center_px[0], yy - circle.center_px[1])
-    floor = rr <= FLOOR_FRACTION * circle.radius_px
-    annulus = (rr > circle.radius_px) & (rr <= ANNULUS_OUTER * circle.radius_px)
+    y0, y1, x0, x1 = _crop_box(img.shape, circle, REFERENCE_ZONE[1])
+    crop = np.ascontiguousarray(img[y0:y1, x0:x1])
+    lab = bgr_to_lab(crop)
+    h, w = crop.shape[:2]
+    cx, cy = circle.center_px[0] - x0, circle.center_px[1] - y0
+    yy, xx = np.ogrid[0:h, 0:w]
+    dxx, dyy = (xx - cx).astype(np.float32), (yy - cy).astype(np.float32)
+    rr = np.sqrt(dxx ** 2 + dyy ** 2) / max(circle.radius_px, 1e-6)
+    floor = rr <= FLOOR_FRACTION
+    annulus = (rr > 1.0) & (rr <= ANNULUS_OUTER)
     px = lab[floor]
     ann = lab[annulus]
     if px.shape[0] < 10:
         raise ValueError("the detected burr hole is too small to measure")
-    feats: dict[str, Any] = {
-        "mean_lab": px.mean(axis=0).tolist(),
-        "median_lab": np.median(px, axis=0).tolist(),
-        "mode_lab": [_mode(px[:, i]) for i in range(3)],
-        "annulus_mean_lab": ann.mean(axis=0).tolist() if ann.size else [float("nan")] * 3,
-    }
-    for stat in STATISTICS:
-        a_stat = {"mean": ann.mean(axis=0), "median": np.median(ann, axis=0),
-                  "mode": np.array([_mode(ann[:, i]) for i in range(3)])}[stat] if ann.size else np.full(3, np.nan)
-        feats[f"delta_e_{stat}"] = float(np.linalg.norm(np.asarray(feats[f"{stat}_lab"]) - a_stat))
-    feats["glcm"] = glcm_features(bgr_to_grey(img), floor)
+    ann_mean = ann.mean(axis=0) if ann.size else np.full(3, np.nan)
+    feats: dict[str, Any] = {"mean_lab": px.mean(axis=0).tolist(), "annulus_mean_lab": ann_mean.tolist()}
+    grey = bgr_to_grey(crop)
+    if thesis:
+        ann_stats = {"mean": ann_mean, "median": np.median(ann, axis=0) if ann.size else np.full(3, np.nan),
+                     "mode": np.array([_mode(ann[:, i]) for i in range(3)]) if ann.size else np.full(3, np.nan)}
+        feats["median_lab"] = np.median(px, axis=0).tolist()
+        feats["mode_lab"] = [_mode(px[:, i]) for i in range(3)]
+        for stat in STATISTICS:
+            feats[f"delta_e_{stat}"] = float(np.linalg.norm(np.asarray(feats[f"{stat}_lab"]) - ann_stats[stat]))
+        feats["glcm"] = glcm_features(grey, floor)
+    else:
+        feats["delta_e_mean"] = float(np.linalg.norm(px.mean(axis=0) - ann_mean))
     feats["n_floor_pixels"] = int(floor.sum())
-    feats.update(reference_features(img, floor, annulus))
+    # ---- beyond the thesis: bone-referenced colour, with an occluding retractor blade masked out
+    # the bone reference from every other pixel of every other row (4x fewer, the same median to < 0.5 %)
+    zone = (rr > REFERENCE_ZONE[0]) & (rr <= REFERENCE_ZONE[1]) & ((yy % 2 == 0) & (xx % 2 == 0))
+    ref = _reference_rgb(crop, lab, floor, zone)
+    alab = referenced_lab(crop, ref)
+    blade = blade_mask(alab, rr, np.arctan2(dyy, dxx), circle.radius_px)
+    if blade is not None:
+        ref = _reference_rgb(crop, lab, floor, zone & ~blade)
+        alab = referenced_lab(crop, ref)
+        floor_ok = floor & ~blade
+        if floor_ok.sum() < 0.25 * floor.sum():
+            floor_ok = floor
+    else:
+        floor_ok = floor
+    feats["occluded_fraction"] = float(1.0 - floor_ok.sum() / max(floor.sum(), 1))
+    feats["reference_rgb"] = ref.tolist()
+    feats.update(reference_features(alab[floor_ok]))
+    # the floor's own bounding box (+ 8 px for the texture filters)
+    b = int(math.ceil(FLOOR_FRACTION * circle.radius_px)) + 8
+    sy = slice(max(int(cy) - b, 0), min(int(cy) + b + 1, h))
+    sx = slice(max(int(cx) - b, 0), min(int(cx) + b + 1, w))
+    feats.update(floor_structure_features(np.ascontiguousarray(alab[sy, sx]), rr[sy, sx], floor_ok[sy, sx],
+                                          grey[sy, sx]))
     return feats
 
 
@@ -277,44 +332,166 @@ SPECULAR_L = 97.0
 DURA_CHROMA, DURA_L = 10.0, 78.0
 
 
-def reference_features(img: np.ndarray, floor: np.ndarray, annulus: np.ndarray) -> dict[str, Any]:
-    """Colour of the floor referenced to the bone around the hole (von Kries adaptation).
+def _reference_rgb(img: np.ndarray, lab: np.ndarray, floor: np.ndarray, zone: np.ndarray) -> np.ndarray:
+    """The bone colour (RGB, 0..1) around the hole in the BGR frame ``img``: the median of the brightest
+    third of the ``zone`` pixels that are neither blood nor specular (bone, not the wall, the shadows,
+    periosteum or the opening's lip)."""
+    z_lab = lab[zone]
+    if z_lab.shape[0] < 10:
+        ref = np.median(img[floor][:, ::-1].astype(np.float32) / 255.0, axis=0)
+    else:
+        rgb = img[zone][:, ::-1].astype(np.float32) / 255.0
+        chroma = np.hypot(z_lab[:, 1], z_lab[:, 2])
+        ok = ~(((chroma > BLOOD_CHROMA) & (z_lab[:, 1] > z_lab[:, 2])) | (z_lab[:, 0] > SPECULAR_L))
+        px = rgb[ok] if ok.sum() >= 10 else rgb
+        lum = px.sum(axis=1)
+        px = px[lum >= np.partition(lum, (2 * lum.size) // 3)[(2 * lum.size) // 3]]
+        ref = np.median(px, axis=0)
+    return np.clip(ref, 0.05, 1.0).astype(np.float32)
 
-    The skull in the annulus r..1.5 r is the one surface of known colour in every burr-hole image, so
-    dividing the floor's RGB by the annulus bone's median RGB (blood and glints excluded) removes the white
-    balance, colour temperature and exposure of the camera (the bone then maps to grey 0.9, L* ~ 96).
-    On the referenced floor: the median L*a*b* of the pixels that are neither blood nor specular
-    (``ref_lab``), the fraction of blood-red pixels (``red_fraction``) and of dura-like pixels among the
-    rest (``dura_fraction``: achromatic and darker than bone), and the 10th/90th percentiles of the
-    referenced L* (``ref_L_p10``/``ref_L_p90``)."""
+
+def referenced_lab(img: np.ndarray, ref_rgb: np.ndarray) -> np.ndarray:
+    """CIELAB of a BGR frame after von Kries adaptation to the bone colour ``ref_rgb`` (bone -> grey 0.9)."""
     import cv2
 
-    rgb = img[..., ::-1].astype(np.float32) / 255.0
-    lab = cv2.cvtColor(img.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
-    ann_lab = lab[annulus]
-    if ann_lab.shape[0] < 10:
-        ref = np.median(rgb[floor], axis=0)
-    else:
-        chroma = np.hypot(ann_lab[:, 1], ann_lab[:, 2])
-        ok = ~(((chroma > BLOOD_CHROMA) & (ann_lab[:, 1] > ann_lab[:, 2])) | (ann_lab[:, 0] > SPECULAR_L))
-        px = rgb[annulus][ok] if ok.sum() >= 10 else rgb[annulus]
-        # the brighter half: bone, not the shadows, periosteum or lip of the opening
-        lum = px.mean(axis=1)
-        px = px[lum >= np.median(lum)]
-        ref = np.median(px, axis=0)
-    ref = np.clip(ref, 0.05, 1.0)
-    adapted = np.clip(rgb[floor] / ref[None, :] * 0.9, 0, 1.2).astype(np.float32)
-    alab = cv2.cvtColor(adapted[None, :, ::-1].copy(), cv2.COLOR_BGR2Lab)[0]
-    chroma = np.hypot(alab[:, 1], alab[:, 2])
-    red = (chroma > BLOOD_CHROMA) & (alab[:, 1] > alab[:, 2])
-    spec = alab[:, 0] > SPECULAR_L
+    scale = (0.9 / (255.0 * np.asarray(ref_rgb, np.float32)))[::-1]   # per BGR channel
+    adapted = np.minimum(img.astype(np.float32) * scale[None, None, :], 1.2)
+    return cv2.cvtColor(adapted, cv2.COLOR_BGR2Lab)
+
+
+def _classes(alab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Blood (red, saturated) and specular masks of bone-referenced L*a*b* pixels (any shape)."""
+    chroma = np.hypot(alab[..., 1], alab[..., 2])
+    return (chroma > BLOOD_CHROMA) & (alab[..., 1] > alab[..., 2]), alab[..., 0] > SPECULAR_L
+
+
+#: an occluding blade: angular bins of the ring 1.05-1.5 r where most pixels are steel (bluish-grey after
+#: referencing to the yellowish bone, brighter than L* 50; bone, blood, wall and scalp are not bluish)
+BLADE_BINS, BLADE_FRACTION = 36, 0.5
+
+
+def blade_mask(alab: np.ndarray, rr: np.ndarray, theta: np.ndarray, radius_px: float) -> np.ndarray | None:
+    """The band a retractor blade covers, or None. The blade crosses the rim, so it shows as a run of
+    angular bins of the ring 1.05-1.5 r that are mostly steel-coloured; the band is taken from the hole
+    centre outward along the run's mean direction with the half-width the run subtends at 1.3 r (+3 px),
+    so the floor under and beside the blade (and its shadow) is left out of the features."""
+    ring = (rr > 1.05) & (rr <= ANNULUS_OUTER)
+    steel = (alab[..., 2] < -5) & (alab[..., 0] > 50) & (np.hypot(alab[..., 1], alab[..., 2]) < 25)
+    bins = ((theta + np.pi) / (2 * np.pi) * BLADE_BINS).astype(np.int32) % BLADE_BINS
+    tot = np.bincount(bins[ring], minlength=BLADE_BINS)
+    st = np.bincount(bins[ring & steel], minlength=BLADE_BINS)
+    hot = (st >= BLADE_FRACTION * np.maximum(tot, 1)) & (tot > 0)
+    if not hot.any() or hot.all():
+        return None
+    # contiguous circular runs of hot bins
+    start = int(np.nonzero(~hot)[0][0])
+    order = [(start + k) % BLADE_BINS for k in range(BLADE_BINS)]
+    runs, cur = [], []
+    for b in order:
+        if hot[b]:
+            cur.append(b)
+        elif cur:
+            runs.append(cur)
+            cur = []
+    if cur:
+        runs.append(cur)
+    mask = np.zeros(rr.shape, bool)
+    dx, dy = rr * np.cos(theta), rr * np.sin(theta)   # in units of r
+    step = 2 * np.pi / BLADE_BINS
+    for run in runs:
+        if len(run) < 2:   # a blade is wider than 10 degrees at the rim (its half-width is >= 0.25 r)
+            continue
+        ang = -np.pi + (run[0] + len(run) / 2) * step
+        half = min(len(run) * step / 2, np.pi / 2)
+        hw = 1.3 * math.sin(half) + 3.0 / max(radius_px, 1.0)
+        along = dx * math.cos(ang) + dy * math.sin(ang)
+        perp = -dx * math.sin(ang) + dy * math.cos(ang)
+        mask |= (along > 0) & (np.abs(perp) < hw)
+    return mask if mask.any() else None
+
+
+def reference_features(alab_floor: np.ndarray) -> dict[str, Any]:
+    """Colour of the floor referenced to the bone around the hole (von Kries adaptation).
+
+    The skull around the hole is the one surface of known colour in every burr-hole image, so dividing
+    the floor's RGB by the bone's RGB (:func:`_reference_rgb`) removes the white balance, colour
+    temperature and exposure of the camera (the bone then maps to grey 0.9, L* ~ 96). On the referenced
+    floor pixels ``alab_floor`` (N x 3): the median L*a*b* of the pixels that are neither blood nor
+    specular (``ref_lab``), the fraction of blood-red pixels (``red_fraction``), of glints
+    (``specular_fraction``) and of dura-like pixels among the rest (``dura_fraction``: achromatic and
+    darker than bone), and the 10th/90th percentiles of the referenced L* (``ref_L_p10``/``ref_L_p90``)."""
+    red, spec = _classes(alab_floor)
     clean = ~(red | spec)
-    cl = alab[clean] if clean.sum() >= 10 else alab
+    cl = alab_floor[clean] if clean.sum() >= 10 else alab_floor
     dura = (np.hypot(cl[:, 1], cl[:, 2]) < DURA_CHROMA) & (cl[:, 0] < DURA_L)
-    return {"reference_rgb": ref.tolist(), "ref_lab": np.median(cl, axis=0).tolist(),
+    return {"ref_lab": np.median(cl, axis=0).tolist(),
             "red_fraction": float(np.mean(red)), "specular_fraction": float(np.mean(spec)),
             "dura_fraction": float(np.mean(dura)),
             "ref_L_p10": float(np.percentile(cl[:, 0], 10)), "ref_L_p90": float(np.percentile(cl[:, 0], 90))}
+
+
+#: radial zones of the floor (fractions of the rim radius): the centre and the ring inside the wall
+CENTRE_ZONE, RING_ZONE = (0.0, 0.40), (0.40, FLOOR_FRACTION)
+#: dura-coloured after referencing: darker than L* 58 and not yellow/red (b* < 2, chroma < 16); the thin
+#: inner table and the pin-hole's bone floor are brighter (L* ~ 60-75), cortical bone L* ~ 80
+DURA_LIKE_L, DURA_LIKE_B, DURA_LIKE_CHROMA = 58.0, 2.0, 16.0
+
+
+def floor_structure_features(alab: np.ndarray, rr: np.ndarray, floor: np.ndarray, grey: np.ndarray) -> dict:
+    """Where on the floor the dura-coloured pixels are, and how the floor is textured (beyond the thesis).
+
+    A thin inner table is bone-coloured with a faint dura tint all over; a pin-hole breakthrough is a
+    bone floor with one small dark dura spot; a complete hole is dura over most of the floor. So, on the
+    bone-referenced floor ``alab`` within ``floor`` (blood and glints excluded): the L*/b* percentiles,
+    the medians in the centre (< 0.4 r) and in the ring inside the wall (0.4-0.75 r), the fraction of
+    dura-coloured pixels and its largest connected patch (a pin-hole is one small patch, dura one big
+    one), the fraction of bluish and of yellowish pixels, and multi-scale texture (difference-of-Gaussian
+    energy of the referenced L* at 1, 2 and 4 px; GLCM contrast at 3 px)."""
+    import cv2
+
+    red, spec = _classes(alab)
+    clean = ~(red | spec)
+    fc = floor & clean
+    if fc.sum() < 10:
+        fc = floor
+    L, a, b = alab[..., 0], alab[..., 1], alab[..., 2]
+    Lf, bf = L[fc], b[fc]
+    out: dict[str, float] = {}
+    for q, v in zip((10, 25, 50, 75, 90), np.percentile(Lf, (10, 25, 50, 75, 90))):
+        out[f"fL_p{q}"] = float(v)
+    for q, v in zip((25, 50, 75), np.percentile(bf, (25, 50, 75))):
+        out[f"fb_p{q}"] = float(v)
+    out["fa_p50"] = float(np.median(a[fc]))
+    for name, (lo, hi) in (("centre", CENTRE_ZONE), ("ring", RING_ZONE)):
+        m = (rr >= lo) & (rr <= hi) & fc
+        if m.sum() < 5:
+            m = (rr >= lo) & (rr <= hi) & floor
+        out[f"{name}_L"] = float(np.median(L[m])) if m.any() else out["fL_p50"]
+        out[f"{name}_b"] = float(np.median(b[m])) if m.any() else out["fb_p50"]
+    out["centre_minus_ring_L"] = out["centre_L"] - out["ring_L"]
+    like = fc & (L < DURA_LIKE_L) & (b < DURA_LIKE_B) & (np.hypot(a, b) < DURA_LIKE_CHROMA)
+    n_f = max(int(fc.sum()), 1)
+    out["dura_like_fraction"] = float(like.sum() / n_f)
+    cen = fc & (rr <= CENTRE_ZONE[1])
+    out["dura_centre_fraction"] = float((like & cen).sum() / max(int(cen.sum()), 1))
+    m8 = cv2.morphologyEx(like.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    k, _cc, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
+    out["dura_largest_patch_fraction"] = float(stats[1:, cv2.CC_STAT_AREA].max() / n_f) if k > 1 else 0.0
+    out["bluish_fraction"] = float(np.mean(bf < -4))
+    out["yellow_fraction"] = float(np.mean(bf > 8))
+    prev = L
+    for s in (1, 2, 4):
+        g = cv2.GaussianBlur(L, (0, 0), s)
+        out[f"dog{s}"] = float(np.std((prev - g)[fc]))
+        prev = g
+    out["glcm3_contrast"] = glcm_features(grey, floor, distance=3, props=("contrast",))["contrast"]
+    return out
+
+
+def needs_thesis_features(spec: str) -> bool:
+    """Whether a feature vector uses the thesis's median/mode statistics or GLCM (slower to compute)."""
+    return any(p.startswith(("median_", "mode_", "glcm_")) or p in ("glcm", "delta_e_median", "delta_e_mode")
+               for p in spec.split("+"))
 
 
 def feature_vector(feats: dict, spec: str = "mean_lab") -> np.ndarray:
@@ -325,8 +502,8 @@ def feature_vector(feats: dict, spec: str = "mean_lab") -> np.ndarray:
     for p in parts:
         if p.startswith("ref_") and p[4:] in CHANNEL_SETS:  # bone-referenced median colour: ref_Lab, ref_ab ...
             out += [float(feats["ref_lab"][i]) for i in CHANNEL_SETS[p[4:]]]
-        elif p in ("red_fraction", "dura_fraction", "specular_fraction", "ref_L_p10", "ref_L_p90"):
-            out.append(float(feats[p]))
+        elif isinstance(feats.get(p), (int, float)) and not isinstance(feats.get(p), bool):
+            out.append(float(feats[p]))   # any scalar feature by name (red_fraction, dura_loose_fraction, ...)
         elif p.startswith("rel_"):  # floor minus annulus (bone around the hole): exposure/white-balance robust
             chans = p.split("_", 1)[1]
             chans = "Lab" if chans == "lab" else chans
@@ -469,43 +646,121 @@ def zero_fp_cut(scores: np.ndarray, y: np.ndarray) -> float:
     return 0.5 * (top + float(above.min())) if above.size else float(np.nextafter(top, np.inf))
 
 
-def operating_threshold(logits: np.ndarray, y: np.ndarray, margin_z: float | None = None) -> float:
+def operating_threshold(logits: np.ndarray, y: np.ndarray, margin_z: float | None = None,
+                        tail_k: float | None = None) -> float:
     """The operating threshold (logit scale): the zero-false-positive ROC point on the training set, raised
-    if needed to ``margin_z`` standard deviations above the mean logit of the incomplete class.
+    by a safety margin over the incomplete class.
 
     The ROC point alone sits just above the highest training negative, so a new negative slightly beyond
     it -- the next-highest of a larger sample -- is a false positive about once per training set (leave-one-
-    out shows exactly that). The margin treats the negatives' logits as the Gaussian the LDA model assumes
-    them to be and keeps the threshold above its upper 1-Phi(margin_z) tail."""
-    margin_z = DEFAULT_MARGIN_Z if margin_z is None else margin_z
+    out shows exactly that). Two margins: ``margin_z`` keeps the threshold above mean + z sd of the
+    negatives' logits (the Gaussian the LDA model assumes; used by the thesis classifiers), ``tail_k``
+    extrapolates the upper tail of the negatives from their own spacing: top + k (top - 10th highest)
+    (robust to a multi-modal incomplete class: cortical bone far away, thin inner tables close)."""
+    margin_z = (DEFAULT_MARGIN_Z if tail_k is None else 0.0) if margin_z is None else margin_z
     logits, y = np.asarray(logits, float), np.asarray(y)
     t = zero_fp_cut(logits, y)
     neg = logits[y == 0]
     if margin_z > 0 and neg.size >= 3:
         t = max(t, float(neg.mean() + margin_z * neg.std(ddof=1)))
+    if tail_k and neg.size >= 3:
+        s = np.sort(neg)[::-1]
+        t = max(t, float(s[0] + tail_k * (s[0] - s[min(TAIL_RANK, s.size) - 1])))
     return float(t)
 
 
-def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda",
-                               margin_z: float | None = None) -> dict:
+#: the tail margin's spacing is measured from the top negative to the TAIL_RANK-th highest one
+TAIL_RANK = 10
+
+
+# ----------------------------------------------------------------------------------------- operating model
+#: the operating classifier (beyond the thesis): logistic regression (scikit-learn, L2, C=OPERATING_C) on
+#: standardised features of the bone-referenced floor: colour, its percentiles, dura-coloured fraction and
+#: patch, centre vs ring, multi-scale texture. Chosen on tuning seeds 100-105 (leave-one-seed-out: 0 FP,
+#: 9 FN of 600; LDA on the same features 2 FP, 12 FN; on DEFAULT_FEATURES 2 FP, 81 FN).
+OPERATING_KIND = "logreg"
+OPERATING_C = 10.0
+OPERATING_TAIL_K = 1.0
+OPERATING_FEATURES = ("ref_Lab+rel_Lab+red_fraction+fL_p10+fL_p25+fL_p75+fL_p90+fb_p25+fb_p75+fa_p50"
+                      "+dura_like_fraction+dura_largest_patch_fraction+yellow_fraction+bluish_fraction"
+                      "+dog1+dog2+dog4+glcm3_contrast+centre_L+ring_L+centre_b+ring_b+occluded_fraction"
+                      "+specular_fraction")
+KINDS = CLASSIFIERS + ("logreg",)
+
+
+def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float = OPERATING_C) -> dict:
+    """Fit a classifier and return its parameters as plain lists (JSON-able, so no pickle is ever loaded):
+    the Gaussian classes of naive Bayes/LDA/QDA (:func:`gaussian_fit`) or scikit-learn's
+    ``LogisticRegression`` on standardised features (coefficients, intercept, the standardisation)."""
+    X, y = np.asarray(X, float), np.asarray(y).astype(int)
+    if kind in CLASSIFIERS:
+        means, covs, priors = gaussian_fit(X, y, kind)
+        return {"kind": kind, "means": [m.tolist() for m in means], "covs": [c.tolist() for c in covs],
+                "priors": list(priors)}
+    if kind != "logreg":
+        raise ValueError(f"unknown classifier {kind!r} ({', '.join(KINDS)})")
+    from sklearn.linear_model import LogisticRegression
+
+    mu, sd = X.mean(axis=0), X.std(axis=0)
+    sd = np.where(sd > 1e-9, sd, 1.0)
+    lr = LogisticRegression(C=C, max_iter=5000).fit((X - mu) / sd, y)
+    return {"kind": "logreg", "C": C, "mean": mu.tolist(), "scale": sd.tolist(),
+            "coef": lr.coef_[0].tolist(), "intercept": float(lr.intercept_[0])}
+
+
+def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
+    """log P(complete | x) - log P(incomplete | x) of a fitted :func:`fit_scorer` classifier."""
+    X = np.atleast_2d(np.asarray(X, float))
+    if params["kind"] == "logreg":
+        return ((X - np.asarray(params["mean"])) / np.asarray(params["scale"])) @ np.asarray(params["coef"]) \
+            + params["intercept"]
+    return gaussian_logits(X, [np.asarray(m) for m in params["means"]], [np.asarray(c) for c in params["covs"]],
+                           params["priors"])
+
+
+def _margins(kind: str, margin_z: float | None, tail_k: float | None) -> tuple[float, float | None]:
+    if kind == "logreg":
+        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k)
+    return (DEFAULT_MARGIN_Z if margin_z is None else margin_z), tail_k
+
+
+def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", margin_z: float | None = None,
+                               tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None
+                               ) -> dict:
     """Honest leave-one-out: each held-out sample is classified by a model *and* an operating threshold
-    (:func:`operating_threshold`) chosen on the other n-1 samples only (from their resubstitution scores)."""
-    X, y = np.asarray(X, float), np.asarray(y)
+    (:func:`operating_threshold`) chosen on the other samples only (from their resubstitution logits).
+    ``extra`` = (X0, y0): a training corpus added to every fold (the shipped model's training images;
+    they are never held out, so the figures are about the samples of X alone). Also returns, per sample,
+    the bare zero-FP cut of its fold: logits between the cut and the threshold are 'uncertain'."""
+    X, y = np.asarray(X, float), np.asarray(y).astype(int)
+    mz, tk = _margins(kind, margin_z, tail_k)
     n = len(y)
+    if extra is not None and len(extra[1]):
+        X0, y0 = np.asarray(extra[0], float), np.asarray(extra[1]).astype(int)
+    else:
+        X0, y0 = np.zeros((0, X.shape[1])), np.zeros(0, int)
     pred = np.zeros(n, bool)
-    logit = np.zeros(n)
+    logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
     keep = np.ones(n, bool)
+    fast = kind in CLASSIFIERS
     for i in range(n):
         keep[i] = False
-        params = gaussian_fit(X[keep], y[keep], kind)
-        thr = operating_threshold(gaussian_logits(X[keep], *params), y[keep], margin_z)
-        logit[i] = gaussian_logits(X[i:i + 1], *params)[0]
-        pred[i] = logit[i] >= thr
+        Xt, yt = np.concatenate([X[keep], X0]), np.concatenate([y[keep], y0])
+        if fast:
+            params = gaussian_fit(Xt, yt, kind)
+            zt, logit[i] = gaussian_logits(Xt, *params), gaussian_logits(X[i:i + 1], *params)[0]
+        else:
+            p = fit_scorer(Xt, yt, kind)
+            zt, logit[i] = scorer_logits(p, Xt), scorer_logits(p, X[i:i + 1])[0]
+        thr[i] = operating_threshold(zt, yt, mz, tk)
+        cut[i] = zero_fp_cut(zt, yt)
+        pred[i] = logit[i] >= thr[i]
         keep[i] = True
     fp = int(np.sum(pred & (y == 0)))
     fn = int(np.sum(~pred & (y == 1)))
     return {"error": float(np.mean(pred != (y == 1))), "false_positives": fp, "false_negatives": fn,
-            "predicted": pred, "scores": _sigmoid(logit), "logits": logit}
+            "predicted": pred, "scores": _sigmoid(logit), "logits": logit, "thresholds": thr,
+            "uncertain": (~pred) & (logit >= np.minimum(cut, thr))}
 
 
 def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subset: float = 0.9,
@@ -520,45 +775,56 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
 # ----------------------------------------------------------------------------------------- model
 @dataclass
 class BurrHoleModel:
-    """A fitted Gaussian classifier on one feature vector, stored as its parameters (JSON)."""
+    """A fitted classifier on one feature vector, stored as its parameters (JSON, format version 3).
+
+    ``params`` are those of :func:`fit_scorer`; ``threshold_logit`` is the operating threshold and
+    ``threshold_cut`` the bare zero-FP ROC point below it (between them the verdict is 'uncertain');
+    ``training`` optionally holds the training feature matrix and labels, so that an evaluation on a new
+    set can add them to every leave-one-out fold."""
 
     kind: str
     features: str
-    classes_mean: list[list[float]]
-    covariances: list[list[list[float]]]   # per class (qda/nb: own; lda: the pooled one twice)
-    priors: list[float]
-    threshold: float
+    params: dict
+    threshold_logit: float
+    threshold_cut: float
     n_train: int
     n_negative: int
     fp_rate_upper_95: float
+    margin_z: float = 0.0
+    tail_k: float | None = None
     loocv: dict = field(default_factory=dict)
     radius_range_px: tuple[float, float] = (25.0, 80.0)
     trained_on: dict = field(default_factory=dict)
-    #: the operating threshold on the logit scale (format 2; ``None`` in format-1 files: use ``threshold``)
-    threshold_logit: float | None = None
-    margin_z: float = 0.0
+    training: dict = field(default_factory=dict)
+
+    @property
+    def threshold(self) -> float:
+        """The operating threshold on the P(complete) scale."""
+        return float(_sigmoid(self.threshold_logit))
 
     def logit(self, x: np.ndarray) -> float:
-        """log P(complete | x) - log P(incomplete | x) from the stored Gaussians."""
-        x = np.asarray(x, float)
-        logp = []
-        for m, C, p in zip(self.classes_mean, self.covariances, self.priors):
-            C = np.asarray(C)
-            d = x - np.asarray(m)
-            sign, logdet = np.linalg.slogdet(C)
-            logp.append(math.log(p) - 0.5 * logdet - 0.5 * float(d @ np.linalg.solve(C, d)))
-        return float(logp[1] - logp[0])
+        """log P(complete | x) - log P(incomplete | x)."""
+        return float(scorer_logits(self.params, x)[0])
 
     def score(self, x: np.ndarray) -> float:
-        """P(complete | x) from the stored Gaussians (the same value sklearn's predict_proba gives)."""
+        """P(complete | x) (for the Gaussian kinds the value sklearn's predict_proba gives)."""
+        return float(_sigmoid(self.logit(x)))
+
+    def outcome(self, x: np.ndarray) -> str:
+        """'complete' at or above the operating threshold, 'uncertain' between the bare zero-FP ROC point
+        and the threshold (never complete: look again), else 'incomplete'."""
         z = self.logit(x)
-        return float(1.0 / (1.0 + math.exp(-z))) if z > -700 else 0.0
+        if z >= self.threshold_logit:
+            return "complete"
+        return "uncertain" if z >= min(self.threshold_cut, self.threshold_logit) else "incomplete"
 
     def is_complete(self, x: np.ndarray) -> bool:
-        """The verdict at the operating threshold (no false positive on the training set, plus the margin)."""
-        if self.threshold_logit is not None:
-            return bool(self.logit(x) >= self.threshold_logit)
-        return bool(self.score(x) >= self.threshold)
+        return self.outcome(x) == "complete"
+
+    def training_arrays(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if not self.training.get("X"):
+            return None
+        return np.asarray(self.training["X"], float), np.asarray(self.training["y"], int)
 
     def to_json(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -568,46 +834,61 @@ class BurrHoleModel:
     def save(self, path: str | Path) -> Path:
         from misen_app.core.inspection.dataset import atomic_write_text
 
-        return atomic_write_text(Path(path), json.dumps(self.to_json(), indent=1))
+        return atomic_write_text(Path(path), json.dumps(self.to_json(), separators=(",", ":")))
 
     @staticmethod
     def load(path: str | Path) -> "BurrHoleModel":
         p = Path(path)
         try:
             d = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{p}: not a readable burr-hole model ({exc})") from None
-        if d.get("format") != MODEL_FORMAT:
-            raise ValueError(f"{p}: not a burr-hole model file (format {d.get('format')!r})")
-        if int(d.get("format_version", 0)) > MODEL_VERSION:
-            raise ValueError(f"{p}: model format version {d['format_version']} is newer than this app "
-                             f"understands ({MODEL_VERSION})")
+        if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
+            raise ValueError(f"{p}: not a burr-hole model file (format {d.get('format') if isinstance(d, dict) else None!r})")
+        v = d.get("format_version")
+        if v != MODEL_VERSION:
+            age = "newer than this app" if isinstance(v, int) and v > MODEL_VERSION else "older than this app"
+            raise ValueError(f"{p}: burr-hole model format version {v} is {age}, which reads version "
+                             f"{MODEL_VERSION} only (the features and classifiers changed); retrain it with "
+                             "`misen train burrhole DATASET --out M`")
         d.pop("format"), d.pop("format_version")
         d["radius_range_px"] = tuple(d.get("radius_range_px", (25.0, 80.0)))
-        return BurrHoleModel(**d)
+        try:
+            return BurrHoleModel(**d)
+        except TypeError as exc:
+            raise ValueError(f"{p}: malformed burr-hole model ({exc})") from None
 
 
-def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = DEFAULT_KIND, features: str = DEFAULT_FEATURES,
-                trained_on: dict | None = None, margin_z: float | None = None) -> BurrHoleModel:
+def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND, features: str | None = None,
+                trained_on: dict | None = None, margin_z: float | None = None, tail_k: float | None = None,
+                keep_training: bool = True, loocv: bool = True) -> BurrHoleModel:
+    """Fit the classifier on all samples, the operating threshold on its training logits, the honest
+    Clopper-Pearson bound on the FP rate, and (``loocv``) the leave-one-out figures at per-fold thresholds."""
     y = np.asarray(y).astype(int)
     if len(np.unique(y)) < 2:
         raise ValueError("training needs both complete and incomplete burr holes")
+    features = features or (OPERATING_FEATURES if kind == "logreg" else DEFAULT_FEATURES)
     X = np.stack([feature_vector(f, features) for f in feats])
-    means, covs, priors = gaussian_fit(X, y, kind)
-    model = BurrHoleModel(kind, features, [m.tolist() for m in means], [C.tolist() for C in covs], priors,
-                          0.5, int(len(y)), int(np.sum(y == 0)), 1.0, trained_on=trained_on or {})
-    margin_z = DEFAULT_MARGIN_Z if margin_z is None else float(margin_z)
-    z = np.array([model.logit(x) for x in X])
-    model.threshold_logit = operating_threshold(z, y, margin_z)
-    model.margin_z = margin_z
-    model.threshold = float(1.0 / (1.0 + math.exp(-model.threshold_logit))) if model.threshold_logit > -700 else 0.0
-    model.fp_rate_upper_95 = clopper_pearson_upper(int(np.sum((z >= model.threshold_logit) & (y == 0))),
-                                                   model.n_negative)
-    lo = loocv_at_zero_fp_threshold(X, y, kind, margin_z)
-    model.loocv = {"error_bayes": loocv_error(X, y, kind), "error_at_threshold": lo["error"],
-                   "false_positives_at_threshold": lo["false_positives"],
-                   "false_negatives_at_threshold": lo["false_negatives"],
-                   "fp_rate_upper_95": clopper_pearson_upper(lo["false_positives"], model.n_negative)}
+    if not np.all(np.isfinite(X)):
+        raise ValueError("some training features are not finite (holes too small or fully occluded?)")
+    mz, tk = _margins(kind, margin_z, tail_k)
+    params = fit_scorer(X, y, kind)
+    z = scorer_logits(params, X)
+    t = operating_threshold(z, y, mz, tk)
+    n_neg = int(np.sum(y == 0))
+    model = BurrHoleModel(kind, features, params, t, zero_fp_cut(z, y), int(len(y)), n_neg,
+                          clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk,
+                          trained_on=trained_on or {})
+    if keep_training:
+        model.training = {"X": X.round(5).tolist(), "y": y.tolist()}
+    if loocv:
+        lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk)
+        model.loocv = {"error_at_threshold": lo["error"], "false_positives_at_threshold": lo["false_positives"],
+                       "false_negatives_at_threshold": lo["false_negatives"],
+                       "uncertain": int(lo["uncertain"].sum()),
+                       "fp_rate_upper_95": clopper_pearson_upper(lo["false_positives"], n_neg)}
+        if kind in CLASSIFIERS:
+            model.loocv["error_bayes"] = loocv_error(X, y, kind)
     return model
 
 
@@ -630,37 +911,48 @@ def load_default_model() -> BurrHoleModel:
     return _DEFAULT_MODEL[p]
 
 
+#: weak evidence: a circle with fewer edge pixels than this on its perimeter, or most of the floor hidden
+WEAK_EDGE_RATIO, MAX_OCCLUDED = 0.25, 0.5
+
+
 def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient") -> dict:
-    """Detect the burr hole and classify it. Returns the contract dict of ``misen inspect burrhole``."""
+    """Detect the burr hole and classify it. Returns the contract dict of ``misen inspect burrhole`` plus
+    ``outcome`` (complete | incomplete | uncertain; uncertain is never complete)."""
     if model is None:
         model = load_default_model()
     circle = detect_circle(image, model.radius_range_px, method=method)
     warnings: list[str] = []
     if circle is None:
-        return {"complete": False, "score": 0.0, "circle": None, "features": {}, "confidence": 0.0,
-                "reason": f"no circle with edge-pixel/perimeter ratio >= {EDGE_RATIO_MIN:.0%}",
+        return {"complete": False, "outcome": "uncertain", "score": 0.0, "circle": None, "features": {},
+                "confidence": 0.0, "reason": f"no circle with edge-pixel/perimeter ratio >= {EDGE_RATIO_MIN:.0%}",
                 "warnings": ["no burr hole found in the image"]}
-    feats = hole_features(image, circle)
+    feats = hole_features(image, circle, thesis=needs_thesis_features(model.features))
     x = feature_vector(feats, model.features)
-    s = model.score(x)
-    complete = model.is_complete(x)
-    if circle.edge_ratio < 0.25:
-        warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     z = model.logit(x)
-    if model.threshold_logit is not None:
-        # distance from the operating threshold in log-odds: 4 nats away is confident (tanh 0.76)
-        conf = math.tanh(abs(z - model.threshold_logit) / 4.0)
-        margin = f"log-odds {z:.2f} {'>=' if complete else '<'} threshold {model.threshold_logit:.2f}"
-    else:
-        conf = ((s - model.threshold) / max(1 - model.threshold, 1e-9) if complete
-                else (model.threshold - s) / max(model.threshold, 1e-9))
-        margin = f"score {s:.3f} {'>=' if complete else '<'} threshold {model.threshold:.3f}"
-    if conf < 0.25:
+    outcome = model.outcome(x)
+    if circle.edge_ratio < WEAK_EDGE_RATIO:
+        warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
+    if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
+        warnings.append(f"{feats['occluded_fraction']:.0%} of the floor is hidden by an instrument")
+    if outcome == "complete" and warnings:
+        outcome = "uncertain"   # weak evidence never passes the gate
+    complete = outcome == "complete"
+    # distance from the operating threshold in log-odds: 4 nats away is confident (tanh 0.76)
+    conf = math.tanh(abs(z - model.threshold_logit) / 4.0)
+    margin = f"log-odds {z:.2f} {'>=' if z >= model.threshold_logit else '<'} threshold {model.threshold_logit:.2f}"
+    if outcome == "uncertain":
+        conf = 0.0
+        warnings.append(f"uncertain ({margin}, above the bare zero-FP point {model.threshold_cut:.2f} or weak "
+                        "evidence): look again")
+    elif conf < 0.25:
         warnings.append(f"close to the operating threshold ({margin}): weak evidence, look again")
-    return {"complete": complete, "score": float(s), "threshold": float(model.threshold),
-            "logit": float(z), "threshold_logit": model.threshold_logit,
+    s = model.score(x)
+    return {"complete": complete, "outcome": outcome, "score": float(s), "threshold": model.threshold,
+            "logit": float(z), "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
             "circle": circle.to_dict(), "features": feats, "confidence": float(np.clip(conf, 0, 1)),
             "model": {"kind": model.kind, "features": model.features, "n_train": model.n_train,
-                      "fp_rate_upper_95": model.fp_rate_upper_95, "margin_z": model.margin_z},
-            "reason": ("dura visible (" if complete else "no dura (") + margin + ")",
+                      "fp_rate_upper_95": model.fp_rate_upper_95, "margin_z": model.margin_z,
+                      "tail_k": model.tail_k},
+            "reason": {"complete": "dura visible (", "incomplete": "no dura (",
+                       "uncertain": "not shown complete ("}[outcome] + margin + ")",
             "warnings": warnings}

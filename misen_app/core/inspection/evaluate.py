@@ -115,57 +115,112 @@ def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.nd
     return feats, np.asarray(y), np.asarray(lv), missed
 
 
-def eval_burrhole(ds: LabelledSet, model=None, kind: str = "lda", features: str | None = None,
-                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0) -> dict:
-    """LOOCV on the set itself (a model is fitted per fold, threshold included); with ``model`` also the
-    given model's predictions on the set (a held-out test)."""
+def _corpus_of(model, X: np.ndarray):
+    """The model's training corpus minus any image of the evaluated set (exact feature rows), or None."""
+    tr = model.training_arrays() if model is not None else None
+    if tr is None:
+        return None, 0
+    X0, y0 = tr
+    if X0.shape[1] != X.shape[1]:
+        return None, 0
+    seen = {tuple(np.round(r, 4)) for r in X}
+    keep = np.array([tuple(np.round(r, 4)) not in seen for r in X0], bool)
+    return (X0[keep], y0[keep]), int((~keep).sum())
+
+
+def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features: str | None = None,
+                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0,
+                  augment: bool = True) -> dict:
+    """Leave-one-out on the set, a model and its operating threshold fitted per fold.
+
+    Operating protocol (``loocv_error``, ``false_positives``): the operating classifier (``kind``; default
+    the model's, else logistic regression on OPERATING_FEATURES) trained, in each fold, on the other images
+    of the set *plus* the training corpus stored in ``model`` (default: the shipped model's; never holding
+    an image of this set), the zero-FP threshold with its margin chosen on that training part only.
+    ``in_set``: the same with the set alone as training (the thesis protocol: 99 images per fold).
+    ``model_on_set``: the frozen model on the set (a pure held-out test). Samples without a circle are
+    predicted not complete (uncertain)."""
     from misen_app.core.inspection import burrhole as B
 
-    features = features or (model.features if model is not None else B.DEFAULT_FEATURES)
-    kind = model.kind if model is not None else kind
+    if model is None and augment and (kind in (None, B.OPERATING_KIND)) and B.default_model_path().is_file():
+        model = B.load_default_model()
+    kind = kind or (model.kind if model is not None else B.OPERATING_KIND)
+    features = features or (model.features if model is not None and model.kind == kind else
+                            (B.OPERATING_FEATURES if kind == "logreg" else B.DEFAULT_FEATURES))
     feats, y, lv, missed = burrhole_features(ds, progress)
     X = np.stack([B.feature_vector(f, features) for f in feats])
-    lo = B.loocv_at_zero_fp_threshold(X, y, kind)
-    pred = lo["predicted"]
-    rows = [{"image": f.get("image"), "truth": bool(t), "predicted_loocv": bool(p_), "loocv_logit": float(z),
-             "subtype": f.get("subtype"), "difficulty": int(l), "circle": f.get("circle")}
-            for f, t, p_, z, l in zip(feats, y, pred, lo["logits"], lv)]
-    # samples without a circle are predicted incomplete
+    corpus, dropped = (_corpus_of(model, X) if (augment and model is not None and model.features == features)
+                       else (None, 0))
+    lo = B.loocv_at_zero_fp_threshold(X, y, kind, extra=corpus)
+    pred, unc = lo["predicted"], lo["uncertain"]
+    rows = [{"image": f.get("image"), "truth": bool(t), "predicted_loocv": bool(p_), "uncertain": bool(u),
+             "loocv_logit": float(z), "loocv_threshold": float(th), "subtype": f.get("subtype"),
+             "difficulty": int(l), "circle": f.get("circle")}
+            for f, t, p_, u, z, th, l in zip(feats, y, pred, unc, lo["logits"], lo["thresholds"], lv)]
     y_all = np.concatenate([y, [int(m["truth"]) for m in missed]]).astype(bool)
-    p_all = np.concatenate([pred, np.zeros(len(missed), bool)])
     lv_all = np.concatenate([lv, [m["difficulty"] for m in missed]]).astype(int)
+
+    def pad(v):
+        return np.concatenate([np.asarray(v, bool), np.zeros(len(missed), bool)])
+
+    p_all, u_all = pad(pred), np.concatenate([unc, np.ones(len(missed), bool)])
     out: dict[str, Any] = {"action": "burrhole", "classifier": kind, "features": features,
                            "n": int(len(y_all)), "circles_found": int(len(y)), "circles_missed": missed}
+    n_corpus = 0 if corpus is None else int(len(corpus[1]))
+    out["loocv_protocol"] = (f"leave-one-out on this set; each fold trained on the other {len(y_all) - 1} images"
+                             + (f" plus the model's training corpus ({n_corpus} images"
+                                f"{f', {dropped} duplicates of this set removed' if dropped else ''})"
+                                if n_corpus else "")
+                             + "; threshold: zero FP on the fold's training part + tail margin")
+    out["training_corpus_images"] = n_corpus
     out["loocv_error"] = float(np.mean(p_all != y_all))
-    out["loocv_error_bayes"] = B.loocv_error(X, y, kind)
     c = confusion(y_all, p_all)
-    out.update(confusion_matrix=c["matrix"], false_positives=c["false_positives"],
-               false_negatives=c["false_negatives"], correct_fraction=c["correct_fraction"])
     n_neg = int(np.sum(~y_all))
+    out.update(confusion_matrix=c["matrix"], false_positives=c["false_positives"],
+               false_negatives=c["false_negatives"], correct_fraction=c["correct_fraction"],
+               uncertain=int(u_all.sum()))
     out["fp_rate_upper_95"] = B.clopper_pearson_upper(c["false_positives"], n_neg)
-    def level(m):
-        cm = confusion(y_all[m], p_all[m])
-        return {**cm, "loocv_error": float(np.mean(p_all[m] != y_all[m])),
-                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], int(np.sum(~y_all[m])))}
 
-    out["per_difficulty"] = per_level(lv_all, level)
-    out["operating_threshold"] = {"rule": "zero false positives on the training folds (ROC), raised to "
-                                          f"mean + {B.DEFAULT_MARGIN_Z} sd of the incomplete class's log-odds",
-                                  "margin_z": B.DEFAULT_MARGIN_Z}
-    if model is not None:
-        pm = np.concatenate([np.array([model.is_complete(B.feature_vector(f, model.features)) for f in feats], bool),
-                             np.zeros(len(missed), bool)])
+    def level_fn(pp, uu):
+        def level(m):
+            cm = confusion(y_all[m], pp[m])
+            return {**cm, "loocv_error": float(np.mean(pp[m] != y_all[m])), "uncertain": int(uu[m].sum()),
+                    "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], int(np.sum(~y_all[m])))}
+        return level
+
+    out["per_difficulty"] = per_level(lv_all, level_fn(p_all, u_all))
+    mz, tk = B._margins(kind, None, None)
+    out["operating_threshold"] = {"rule": "zero false positives on each fold's training part (ROC), raised to "
+                                          + (f"mean + {mz} sd of the incomplete class's log-odds" if mz else
+                                             f"top + {tk} x (top - {B.TAIL_RANK}th) of the incomplete logits"),
+                                  "margin_z": mz, "tail_k": tk}
+    # the thesis protocol: the set alone
+    if corpus is not None:
+        li = B.loocv_at_zero_fp_threshold(X, y, kind)
+        pi, ui = pad(li["predicted"]), np.concatenate([li["uncertain"], np.ones(len(missed), bool)])
+        ci = confusion(y_all, pi)
+        out["in_set"] = {"loocv_error": float(np.mean(pi != y_all)), "false_positives": ci["false_positives"],
+                         "false_negatives": ci["false_negatives"], "uncertain": int(ui.sum()),
+                         "protocol": f"leave-one-out on this set alone ({len(y_all) - 1} training images per fold)",
+                         "per_difficulty": per_level(lv_all, level_fn(pi, ui))}
+    # the thesis classifier on its best colour features (LDA, Bayes decision), for reference
+    Xt = np.stack([B.feature_vector(f, "mean_Lab") for f in feats])
+    out["loocv_error_bayes"] = B.loocv_error(Xt, y, "lda")
+    out["loocv_error_bayes_rule"] = "thesis: LDA on mean L*a*b*, Bayes decision (P >= 0.5), set alone"
+    if model is not None and model.features == features:
+        pm = pad([model.is_complete(x) for x in X])
         cm = confusion(y_all, pm)
-        for row, f in zip(rows, feats):
-            row["model_logit"] = model.logit(B.feature_vector(f, model.features))
-            row["predicted_model"] = bool(row["model_logit"] >= model.threshold_logit) if model.threshold_logit \
-                is not None else model.is_complete(B.feature_vector(f, model.features))
+        for row, x in zip(rows, X):
+            row["model_logit"] = model.logit(x)
+            row["model_outcome"] = model.outcome(x)
         out["model_on_set"] = {**cm, "threshold": model.threshold, "threshold_logit": model.threshold_logit,
                                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
+                               "error": float(np.mean(pm != y_all)),
+                               "trained_on": model.trained_on,
                                "per_difficulty": per_level(lv_all, lambda m: confusion(y_all[m], pm[m]))}
     if tables:
         out["tables"] = B.error_tables(feats, y, iterations=iterations, seed=tables_seed)
-    out["samples"] = rows + [{**m, "predicted_loocv": False, "circle": None} for m in missed]
+    out["samples"] = rows + [{**m, "predicted_loocv": False, "uncertain": True, "circle": None} for m in missed]
     return out
 
 
@@ -174,17 +229,24 @@ def format_burrhole(r: dict) -> str:
     from misen_app.core.inspection.tables import format_tables
 
     lines = [f"burr hole: {r['classifier']} on {r['features']}, n={r['n']} ({len(r['circles_missed'])} without a circle)",
+             f"  protocol: {r['loocv_protocol']}",
              f"  LOOCV error at the operating threshold {100 * r['loocv_error']:.1f} %, false positives "
              f"{r['false_positives']} (95 % upper bound on the FP rate {100 * r['fp_rate_upper_95']:.1f} %), "
-             f"at the Bayes decision {100 * r['loocv_error_bayes']:.1f} %",
+             f"false negatives {r['false_negatives']} (uncertain {r['uncertain']})",
              f"  confusion [[TN FP] [FN TP]] {r['confusion_matrix']}"]
     for lv, d in r["per_difficulty"].items():
         lines.append(f"  difficulty {lv} ({('easy', 'medium', 'hard')[int(lv)] if int(lv) < 3 else lv}): "
                      f"n={d['n']} error {100 * d['loocv_error']:.1f} % FP {d['false_positives']} "
                      f"(FP-rate bound {100 * d['fp_rate_upper_95']:.1f} %) FN {d['false_negatives']}")
+    if "in_set" in r:
+        i = r["in_set"]
+        lines.append(f"  {i['protocol']}: error {100 * i['loocv_error']:.1f} %, FP {i['false_positives']}, "
+                     f"FN {i['false_negatives']}")
+    lines.append(f"  {r['loocv_error_bayes_rule']}: {100 * r['loocv_error_bayes']:.1f} %")
     if "model_on_set" in r:
         m = r["model_on_set"]
-        lines.append(f"  given model on this set: correct {100 * m['correct_fraction']:.1f} %, FP {m['false_positives']}")
+        lines.append(f"  the model itself on this set: correct {100 * m['correct_fraction']:.1f} %, "
+                     f"FP {m['false_positives']}, FN {m['false_negatives']}")
     if "tables" in r:
         lines += ["", format_tables(r["tables"])]
     return "\n".join(lines)
@@ -224,9 +286,12 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
                 if tables:
                     out["tables"] = r["tables"]
                 out["burrhole"] = {"loocv_error": r["loocv_error"], "false_positives": r["false_positives"],
-                                   "n": r["n"], "loocv_error_bayes": r["loocv_error_bayes"],
+                                   "n": r["n"], "false_negatives": r["false_negatives"],
+                                   "uncertain": r["uncertain"], "loocv_protocol": r["loocv_protocol"],
+                                   "loocv_error_bayes": r["loocv_error_bayes"],
                                    "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
-                                   "features": r["features"], "per_difficulty": r["per_difficulty"]}
+                                   "features": r["features"], "per_difficulty": r["per_difficulty"],
+                                   **{k: r[k] for k in ("in_set", "model_on_set") if k in r}}
             elif action == "incision":
                 r = eval_incision(ds)
                 out["incision"] = {"correct_fraction": r["correct_fraction"], "false_positives": r["false_positives"],

@@ -12,9 +12,11 @@ repeated its training and testing ten times on 108 images, 54 per class). Tables
   (the thesis used a 256-level GLCM, we use ``GLCM_LEVELS``);
 - 13: LDA on mean L*a*b* vs mean L*a*b* + texture, every iteration;
 - and, not in the thesis, ``operating_point``: the error and false positives at the zero-false-positive
-  operating threshold chosen inside each fold, for the thesis's best feature set and ours.
+  operating threshold chosen inside each fold, for the thesis's best feature set, the bone-referenced
+  colour, and the operating features (LDA and the operating logistic regression).
 
-LOOCV is computed by scikit-learn (``cross_val_predict`` with ``LeaveOneOut``), nothing hand-written.
+The Gaussian leave-one-out loops are numpy (:func:`misen_app.core.inspection.burrhole.loocv_logits`; a unit
+test checks them against scikit-learn's estimators), the logistic regression is scikit-learn's.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-CLASSIFIER_NAMES = {"nb": "Naive Bayes", "lda": "LDA", "qda": "QDA"}
+CLASSIFIER_NAMES = {"nb": "Naive Bayes", "lda": "LDA", "qda": "QDA", "logreg": "LogReg"}
 CHANNEL_LABELS = {"L": "L*", "a": "a*", "b": "b*", "La": "L*a*", "Lb": "L*b*", "ab": "a*b*", "Lab": "L*a*b*"}
 STAT_LABELS = {"mean": "Mean", "median": "Median", "mode": "Mode"}
 GLCM_COMBOS = ["".join(map(str, c)) for r in range(1, 5) for c in combinations(range(1, 5), r)]
@@ -138,12 +140,15 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
         out["table13_lda_colour_texture"] = table("table13_lda_colour_texture", {
             "colour": {"iterations": it, **_c(round(float(np.mean(it)), 1), round(float(np.max(it)), 1))},
             "colour+texture": {"iterations": ct, **_c(round(float(np.mean(ct)), 1), round(float(np.max(ct)), 1))}})
-    specs = list(operating_specs or ("mean_Lab", B.DEFAULT_FEATURES))
+    specs = list(operating_specs or ("mean_Lab", B.DEFAULT_FEATURES, B.OPERATING_FEATURES))
     op: dict[str, Any] = {}
     for spec in specs:
-        X = X_of(spec)
+        try:
+            X = X_of(spec)
+        except KeyError:   # features of another version (no floor-structure features): not in this table
+            continue
         op[spec] = {}
-        for kind in B.CLASSIFIERS:
+        for kind in (("lda", "logreg") if spec == B.OPERATING_FEATURES else B.CLASSIFIERS):
             lo = B.loocv_at_zero_fp_threshold(X, y, kind)
             op[spec][kind] = {"error": round(100 * lo["error"], 1), "false_positives": lo["false_positives"],
                               "false_negatives": lo["false_negatives"]}
