@@ -203,6 +203,12 @@ def bench_inspection(args) -> int:
         "frames": n, "size_px": list(bh[0].image.shape[1::-1]), "target_ms": 50.0,
         "burrhole_ms": timed(lambda s: B.inspect_burrhole(s.image, model) if model else
                              B.hole_features(s.image, B.detect_circle(s.image)), bh),
+        # CPU time per frame (what the frame costs on a shared machine) and the stages
+        "burrhole_cpu_ms": _cpu_ms(lambda s: B.inspect_burrhole(s.image, model) if model else None, bh),
+        "burrhole_circle_ms": timed(lambda s: B.detect_circle(s.image), bh),
+        "burrhole_thesis_features_ms": timed(lambda s: B.hole_features(s.image, B.detect_circle(s.image)), bh),
+        "burrhole_thesis_features": "circle + every feature incl. the thesis median/mode/GLCM statistics "
+                                    "(what `misen eval` computes; the live pane skips them)",
         "burrhole_alternative": "circle detection alone by skimage full-accumulator Hough (hough_circle, smoothed)",
         "burrhole_alternative_ms": timed(lambda s: B.detect_circle(s.image, method="accumulator"), bh[: max(2, n // 3)]),
         "incision_ms": timed(lambda s: detect_incision_line(s.after, s.start, s.end, method="weighted",
@@ -347,7 +353,7 @@ def register(sub, bench) -> None:
     demo = command_group(sub, "demo", "built-in demonstrations")
     dsub = subparsers_of(demo, "demo_command")
     p = dsub.add_parser("inspection", help="all three inspectors on freshly generated labelled images")
-    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; 100-104 were used for tuning)")
+    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; burr hole: 100-107 were used for tuning and train the shipped model)")
     p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
     p.add_argument("--no-tables", action="store_true", help="skip the burr-hole error tables (thesis Tables 7-13)")
     p.add_argument("--json", action="store_true")

@@ -188,8 +188,8 @@ def test_model_json_round_trip_matches_sklearn(tmp_path):
 
 def test_shipped_model_loads():
     m = B.load_default_model()
-    # trained on 500 generated images (v2, seeds 101-104): leave-one-out at the operating threshold it
-    # had one false positive (a pin-hole breakthrough) among 250 incomplete holes -- reported, not hidden
+    # trained on 800 generated images (generator v2, seeds 100-107): leave-one-out at the operating threshold
+    # (chosen per fold) it had one false positive among 400 incomplete holes -- reported, not hidden
     assert m.n_train >= 400 and m.loocv["false_positives_at_threshold"] <= 1
     assert m.loocv["error_at_threshold"] <= 0.03 and m.loocv["fp_rate_upper_95"] < 0.02
     assert 0 < m.fp_rate_upper_95 < 0.02 and m.threshold_logit is not None

@@ -268,7 +268,7 @@ def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> 
 
 def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: bool = True,
              actions: Sequence[str] = ("burrhole", "incision", "retraction")) -> dict:
-    """Generate fresh labelled sets (``seed``; the tuning seeds were 100-104) and evaluate every action;
+    """Generate fresh labelled sets (``seed``; the burr-hole tuning seeds, which also train the shipped model, were 100-107) and evaluate every action;
     with ``tables`` also the burr-hole error tables of thesis Tables 7-13 (key ``tables``)."""
     import tempfile
     from pathlib import Path
