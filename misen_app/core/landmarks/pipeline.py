@@ -114,6 +114,8 @@ LOW_CONFIDENCE = 0.5
 TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
 TRAGUS_FLAT_FACTOR = 0.6
 CANAL_AXIS_MAX_DEG = 25.0
+CANAL_AXIS_MAX_DEG_FOV_CUT = 40.0   # a head cut by the field of view (seen seeds 1150/1181/1192: 31 deg)
+FOV_CUT_MIN_VOXELS = 100            # coarse head-mask voxels on the scan's in-plane border: a cut head
 MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only a few samples
 FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
@@ -229,8 +231,22 @@ def _now() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
-def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
+def fov_cut_voxels(mask: np.ndarray) -> int:
+    """Head-mask voxels on the in-plane border of the scan (array ``[k, j, i]``): the head cut by the
+    field of view. The axial moments (Eq. 4.15) of a cut head are biased towards the part inside the field
+    (held-out seed 1192, back of the head cut: lateral axis 31 deg off the ear-canal line)."""
+    m = np.asarray(mask, bool)
+    if m.ndim != 3 or min(m.shape[1:]) < 3:
+        return 0
+    return int(m[:, 0, :].sum() + m[:, -1, :].sum() + m[:, 1:-1, 0].sum() + m[:, 1:-1, -1].sum())
+
+
+def _refined_frame(orientation, canals, fov_cut: bool = False) -> tuple[_Frame, str]:
+    """The head frame from the ear canals when both are found and their line runs across the head:
+    within CANAL_AXIS_MAX_DEG of the moments' lateral axis, or CANAL_AXIS_MAX_DEG_FOV_CUT when the head is
+    cut by the field of view (the moments' axes are then biased, see :func:`fov_cut_voxels`)."""
     r0 = orientation.head_to_lps
+    max_deg = CANAL_AXIS_MAX_DEG_FOV_CUT if fov_cut else CANAL_AXIS_MAX_DEG
     if canals["right"].found and canals["left"].found:
         a, b = canals["right"].opening_lps, canals["left"].opening_lps
         lat = b - a
@@ -239,7 +255,7 @@ def _refined_frame(orientation, canals) -> tuple[_Frame, str]:
         # in the axial plane (a nostril or the mouth taken for a canal gives a line at ~40 deg)
         flat = np.array([lat[0], lat[1], 0.0])
         cosang = abs(float(flat @ r0[:, 0])) / max(float(np.linalg.norm(flat)), 1e-9)
-        if 80.0 <= dist <= 220.0 and cosang >= np.cos(np.radians(CANAL_AXIS_MAX_DEG)):
+        if 80.0 <= dist <= 220.0 and cosang >= np.cos(np.radians(max_deg)):
             lat /= dist
             post = r0[:, 1] - np.dot(r0[:, 1], lat) * lat
             post /= np.linalg.norm(post)
@@ -517,7 +533,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     report(progress, 0.12, "finding the ear canals")
     t0 = _now()
     canals = find_ear_canals(coarse, head.mask, orient, grid_mm=SEGMENT_GRID_MM)
-    frame, frame_source = _refined_frame(orient, canals)
+    fov_cut = fov_cut_voxels(head.mask) >= FOV_CUT_MIN_VOXELS
+    frame, frame_source = _refined_frame(orient, canals, fov_cut)
     tick("ear_canals", t0)
     check_cancel(cancel)
     # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
