@@ -3,15 +3,16 @@
 Protocol (issue 9): a fixed split of phantom seeds.
 
 - ``TUNING_SEEDS`` (0-99) may be used to set constants and rules of the finder;
-- ``HELDOUT_SEEDS`` (1000-1199) are never looked at while tuning. Seeds 1000-1099
+- ``HELDOUT_SEEDS`` (1000-1299) are never looked at while tuning. Seeds 1000-1199
   (``SEEN_HELDOUT_SEEDS``) have been seen: 1000-1039 were looked at in session 2 (the swollen-lid
-  canthi of 1026/1028, a canthus whose eyeball score fell below the cutoff) and 1040-1099 were run
+  canthi of 1026/1028, a canthus whose eyeball score fell below the cutoff); 1040-1099 were run
   once for the session-3 report, after which its four failures were looked at (tragi of 1063, 1073,
-  1076, 1091: error along z, motion blur / dressing). They are a *seen* validation set, used to check
-  for regressions, never a held-out figure. The held-out report uses the unseen part, 1100-1199
-  (``UNSEEN_HELDOUT_SEEDS``): ``misen bench landmarks`` starts there by default (``--first`` counts
-  from 1000, so ``--first 0`` still selects the seen part) and prints the split.
-  Figures from the tuning range are in-sample and say so.
+  1076, 1091); 1100-1199 were run once for the session-4 report, after which its failures were looked
+  at (canthus 1187 right; the heads cut by the field of view 1150, 1181, 1192). They are a *seen*
+  validation set, used to check for regressions, never a held-out figure. The held-out report uses
+  the unseen part, 1200-1299 (``UNSEEN_HELDOUT_SEEDS``): ``misen bench landmarks`` starts there by
+  default (``--first`` counts from 1000, so ``--first 0`` still selects the seen part) and prints the
+  split. Figures from the tuning range are in-sample and say so.
 - When a report has been run on part of the unseen range and its failures studied, that part moves
   into the seen range (and the defaults with it) before the next report.
 
@@ -43,9 +44,9 @@ from typing import Any, Callable
 import numpy as np
 
 TUNING_SEEDS = range(0, 100)
-HELDOUT_SEEDS = range(1000, 1200)
-SEEN_HELDOUT_SEEDS = range(1000, 1100)      # looked at in sessions 2-3: a seen validation set from then on
-UNSEEN_HELDOUT_SEEDS = range(1100, 1200)    # the held-out report (never run while tuning)
+HELDOUT_SEEDS = range(1000, 1300)
+SEEN_HELDOUT_SEEDS = range(1000, 1200)      # looked at in sessions 2-4: a seen validation set from then on
+UNSEEN_HELDOUT_SEEDS = range(1200, 1300)    # the held-out report (never run while tuning)
 DEFAULT_HELDOUT_FIRST = UNSEEN_HELDOUT_SEEDS.start - HELDOUT_SEEDS.start
 WRONG_MM = 3.0
 TARGETS = {"canthi_mean_mm": 1.0, "tragi_mean_mm": 0.8, "p95_mm": 2.0, "max_mm": 3.0, "unflagged_over_3mm": 0,
@@ -228,7 +229,7 @@ def format_report(out: dict, split: str) -> str:
     seen = sum(s in SEEN_HELDOUT_SEEDS for s in seeds)
     lines = [f"split: {split}  (tuning seeds {TUNING_SEEDS.start}-{TUNING_SEEDS.stop - 1} may set constants; "
              f"held-out {HELDOUT_SEEDS.start}-{HELDOUT_SEEDS.stop - 1} never looked at while tuning; "
-             f"{SEEN_HELDOUT_SEEDS.start}-{SEEN_HELDOUT_SEEDS.stop - 1} were looked at in sessions 2-3, the held-out "
+             f"{SEEN_HELDOUT_SEEDS.start}-{SEEN_HELDOUT_SEEDS.stop - 1} were looked at in sessions 2-4, the held-out "
              f"report uses {UNSEEN_HELDOUT_SEEDS.start}-{UNSEEN_HELDOUT_SEEDS.stop - 1})"]
     if seen:
         lines.append(f"NOTE: {seen} of these cases are in the seen validation range "
