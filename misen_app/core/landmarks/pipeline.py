@@ -774,6 +774,10 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
             if not (FISSURE_AZ_DEG[0] <= az <= FISSURE_AZ_DEG[1]):
                 reasons.append(f"the fissure ends {az:.0f} deg medial of the eyeball's front (a commissure lies "
                                f"{FISSURE_AZ_DEG[0]:.0f}-{FISSURE_AZ_DEG[1]:.0f}): lids swollen or covered, or a fold")
+            elif az < FISSURE_AZ_SHORT_DEG and fe.mode != "closed":
+                reasons.append(f"the fissure ends only {az:.1f} deg medial of the eyeball's front (the commissures "
+                               f"of the tuning heads lie at {FISSURE_AZ_SHORT_DEG:.0f} deg or more): the trace may "
+                               "have stopped short of the nasal end")
             if not (FISSURE_EL_DEG[0] <= el <= FISSURE_EL_DEG[1]):
                 reasons.append(f"the fissure end lies {el:+.0f} deg above/below the eyeball's centre "
                                f"(expected {FISSURE_EL_DEG[0]:.0f} to {FISSURE_EL_DEG[1]:+.0f})")
@@ -903,6 +907,10 @@ def _mask_corners(volume: Volume, mask: np.ndarray) -> np.ndarray:
     return volume.voxel_to_lps_points(c)
 
 
+FISSURE_AZ_SHORT_DEG = 55.0         # an open fissure ending less medially than every tuning commissure (55-74):
+#                                     flagged as possibly short (held-out 1187 right: 54.5 deg, 3.2 mm lateral
+#                                     along the fissure at confidence 0.76; no tuning or seen 1040-1099 end
+#                                     lies in 50-55, so the rule flags nothing there)
 FISSURE_AZ_DEG = (50.0, 78.0)       # where a medial commissure lies seen from the globe centre (tuning seeds:
 FISSURE_EL_DEG = (-17.0, 15.0)      # az 55-74, el -10..+10); outside: swollen/covered lids, a fold. The
 #                                     elevation is bounded by fissure_end's own window (-16..14), so this only
