@@ -13,11 +13,8 @@ head = pytest.importorskip("misen_app.phantoms.head")
 
 
 @pytest.fixture(scope="module")
-def phantom():
-    p = head.HeadPhantomParams(seed=21, spacing_mm=1.0, rows=200, columns=200, noise_hu=10.0, eyes="open",
-                               yaw_deg=12.0, pitch_deg=-8.0, roll_deg=5.0, scan_range=(-20.0, 55.0), varied=True,
-                               asymmetry_mm=2.0, vessels=False)
-    return head.generate_head_phantom(p)
+def phantom(eyed_head_phantom):
+    return eyed_head_phantom
 
 
 def test_globe_centre_and_fissure_end(phantom):

@@ -1,0 +1,16 @@
+"""Shared unit-test fixtures."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def eyed_head_phantom():
+    """A small varied head phantom with eyeballs (the analytic synthetic head has none, so no globe search
+    would run): 1 mm voxels, 200 x 200, open eyes, a modest pose, asymmetry on."""
+    head = pytest.importorskip("misen_app.phantoms.head")
+    p = head.HeadPhantomParams(seed=21, spacing_mm=1.0, rows=200, columns=200, noise_hu=10.0, eyes="open",
+                               yaw_deg=12.0, pitch_deg=-8.0, roll_deg=5.0, scan_range=(-20.0, 55.0), varied=True,
+                               asymmetry_mm=2.0, vessels=False)
+    return head.generate_head_phantom(p)
