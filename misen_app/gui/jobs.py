@@ -41,6 +41,8 @@ class Job:
     started: float = field(default_factory=time.monotonic)
     finished: float | None = None
     volume: Any = None
+    quiet: bool = False          # a cancel that is not the user's (superseded work): no notification
+    display_only: bool = False   # only refreshes a view (e.g. an isosurface): quitting need not ask about it
 
     def cancel(self) -> None:
         self.token.cancel()

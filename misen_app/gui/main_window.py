@@ -557,7 +557,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 job.status = "stale"
                 job.result = None
                 desc = bound.metadata.get("series_description") or bound.metadata.get("description") or "the previous CT"
-                if not getattr(job, "display_only", False):
+                if not job.display_only:
                     self.notify(f"{job.title} on {desc} was stopped when another volume was opened and its result "
                                 "discarded (run it again on this volume).", "warning")
             elif job.status == "done" and on_done is not None:
@@ -574,7 +574,7 @@ class MainWindow(QtWidgets.QMainWindow):
                         log.exception("on_error of job %r failed", job.title)
                 else:
                     self.notify(f"{job.title} failed: {job.error}", "error")
-            elif job.status == "cancelled" and not getattr(job, "quiet", False):
+            elif job.status == "cancelled" and not job.quiet:
                 self.notify(f"{job.title}: cancelled", "info")
         finally:
             running = [j for j in self.jobs if j.running]
@@ -710,13 +710,14 @@ class MainWindow(QtWidgets.QMainWindow):
         """What quitting now would stop or leave unsaved: running jobs (with their progress) and plans
         changed since they were saved (the autosave keeps those, but the user should know)."""
         out = [f"{j.title} is running ({100.0 * j.fraction:.0f} %) and will be cancelled"
-               for j in self.jobs if j.running and not getattr(j, "display_only", False)]
+               for j in self.jobs if j.running and not j.display_only]
         planning = self.panels.get("planning_panel")
         plans = planning.unsaved_plans() if planning is not None and hasattr(planning, "unsaved_plans") else []
         if plans:
             n = sum(len(p.trajectories) for p in plans)
-            out.append(f"{len(plans)} plan(s) with {n} trajectory(ies) not saved since the last change "
-                       "(an autosave is kept and offered next time)")
+            what = "a plan" if len(plans) == 1 else f"{len(plans)} plans"
+            out.append(f"{what} with {n} {'trajectory' if n == 1 else 'trajectories'} not saved since the last "
+                       "change (an autosave is kept and offered next time)")
         return out
 
     def _ask_quit(self, concerns: list[str]) -> str:
