@@ -7,10 +7,19 @@ robot provides them, encoder and force readings (which may be simulated). A step
 sensor registered for it has reported complete; one sensor saying "incomplete" blocks it. A manual
 override needs a non-empty reason and a user name and is written to the audit log.
 
-Every vision verdict carries the camera/frame identity it came from; a machine bound to a camera session
-(``camera_ids``) refuses verdicts from any other camera.
+Every vision verdict carries the camera/frame identity it came from. A machine bound to a camera session
+(``session_id``, ``camera_ids``; see :meth:`GatingMachine.bind_session`) refuses a verdict of any other
+session or camera, a verdict of an image file, and a verdict of a frame taken before the robot reported the
+step done (``finish(name, last_frame=...)``). A vision verdict must be for the step's action
+(incision / retraction / burr hole), and an ``uncertain`` one counts as *not complete* (it never lets the
+step advance; only a person can, with a reason). An override can be revoked (with a reason, audited) as long
+as the next step has not started.
 
-Audit: :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` (the app's hash-chained log);
+The machine's state round-trips through :meth:`GatingMachine.to_dict` / :meth:`GatingMachine.from_dict`
+(``misen gate`` keeps it in a JSON file, so the procedure can be driven headless).
+
+Audit: records carry no image paths (a file source is recorded as the SHA-256 of its content) and no
+patient data; :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` (the app's hash-chained log);
 only if that module were missing would it append JSON lines to ``<data dir>/audit/inspection_audit.jsonl``.
 """
 
@@ -22,6 +31,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from misen_app.core.inspection.verdict import outcome_of
 from misen_app.model.events import Event
 
 STEPS = ("incision", "retraction", "drilling", "dura", "instrument_insertion")
@@ -75,6 +85,30 @@ def audit(event: str, **fields: Any) -> None:
         fh.write(line + "\n")
 
 
+#: the identity keys of a camera frame kept in reports and in the audit log
+SOURCE_KEYS = ("camera_id", "frame_index", "timestamp_s", "session")
+
+
+def audit_source(src: dict) -> dict:
+    """``src`` as written to the audit log: the camera/frame identity; an image file only as the SHA-256
+    of its content (a path may name the patient)."""
+    out = {k: src[k] for k in SOURCE_KEYS if k in src}
+    for key in ("file", "before", "after"):
+        if key in src:
+            out[f"{key}_sha256"] = _file_sha256(src[key])
+    return out
+
+
+def _file_sha256(path: Any) -> str | None:
+    import hashlib
+
+    try:
+        with open(path, "rb") as fh:
+            return hashlib.sha256(fh.read()).hexdigest()
+    except (OSError, TypeError, ValueError):
+        return None
+
+
 @dataclass
 class SensorReport:
     sensor: str
@@ -82,6 +116,11 @@ class SensorReport:
     detail: str = ""
     source: dict = field(default_factory=dict)   # camera/frame identity for vision
     time_s: float = field(default_factory=time.time)
+    outcome: str = ""                             # complete | incomplete | uncertain (vision)
+
+    def __post_init__(self) -> None:
+        if not self.outcome:
+            self.outcome = "complete" if self.complete else "incomplete"
 
 
 @dataclass
@@ -91,6 +130,9 @@ class Step:
     state: StepState = StepState.LOCKED
     reports: dict[str, SensorReport] = field(default_factory=dict)
     override_reason: str | None = None
+    # the newest frame of the camera session when the robot reported the step done: a vision verdict must
+    # be of a later frame ({"session", "camera_id", "frame_index"})
+    finished_mark: dict | None = None
 
     def missing(self) -> list[str]:
         return [s for s in self.sensors if s not in self.reports]
@@ -98,21 +140,31 @@ class Step:
     def blocking(self) -> list[str]:
         return [s for s, r in self.reports.items() if not r.complete]
 
+    def blocking_text(self) -> str:
+        return ", ".join(f"{s} reported {self.reports[s].outcome}" for s in self.blocking())
+
 
 class GatingMachine:
     """The procedure's state machine. ``sensors_present`` names the sensors this rig has (vision is
     always required where the step lists it; encoder/force only when present)."""
 
     def __init__(self, sensors_present: tuple[str, ...] = ("vision",), camera_ids: tuple[str, ...] | None = None,
-                 audit_fn: Callable[..., None] | None = None) -> None:
+                 audit_fn: Callable[..., None] | None = None, session_id: str | None = None) -> None:
         self.sensors_present = tuple(sensors_present)
         self.camera_ids = tuple(camera_ids) if camera_ids else None
+        self.session_id = session_id
         self._audit = audit_fn or audit
         self.steps = [Step(n, tuple(s for s in DEFAULT_SENSORS[n] if s in self.sensors_present) or ("manual",))
                       for n in STEPS]
         self.steps[0].state = StepState.READY
         self.changed = Event("gating.changed")
         self.history: list[dict] = []
+
+    def bind_session(self, session_id: str | None, camera_ids: tuple[str, ...] | None) -> None:
+        """Vision verdicts are accepted from this camera session (and these cameras) only from now on."""
+        self.session_id = session_id
+        self.camera_ids = tuple(camera_ids) if camera_ids else None
+        self._log("session", session=session_id, cameras=list(self.camera_ids or ()))
 
     # -------------------------------------------------------------------------------- queries
     def step(self, name: str) -> Step:
@@ -139,17 +191,59 @@ class GatingMachine:
         if i > 0:
             prev = self.steps[i - 1]
             if prev.state not in (StepState.CONFIRMED, StepState.OVERRIDDEN):
-                why = prev.missing() and f"waiting for {', '.join(prev.missing())}" or (
-                    prev.blocking() and f"{', '.join(prev.blocking())} reported incomplete") or prev.state.value
+                why = (prev.blocking() and prev.blocking_text()) or (
+                    prev.missing() and f"waiting for {', '.join(prev.missing())}") or prev.state.value
                 return False, f"{prev.name} is not confirmed by every sensor ({why})"
         return True, "ok"
 
+    def next_action(self) -> str:
+        """What the operator should do next, in words."""
+        cur = self.current
+        if cur is None:
+            return "All steps are done."
+        label = cur.name.replace("_", " ")
+        if cur.state is StepState.READY:
+            return f"Start {label}."
+        if cur.state is StepState.RUNNING:
+            return f"{label.capitalize()} is running: when the robot has finished, press 'Robot: done'."
+        if cur.state is StepState.AWAITING:
+            return f"{label.capitalize()}: waiting for {', '.join(cur.missing())}."
+        if cur.state is StepState.FAILED:
+            why = cur.blocking_text() or "aborted"
+            return (f"{label.capitalize()} is not confirmed ({why}): retry the step and inspect again, "
+                    f"or override with a reason.")
+        return f"{label}: {cur.state.value}"
+
     def to_dict(self) -> dict:
         return {"steps": [{"name": s.name, "state": s.state.value, "sensors": list(s.sensors),
-                           "reports": {k: {"complete": r.complete, "detail": r.detail, "source": r.source}
+                           "reports": {k: {"complete": r.complete, "outcome": r.outcome, "detail": r.detail,
+                                           "source": r.source, "time_s": r.time_s}
                                        for k, r in s.reports.items()},
-                           "override_reason": s.override_reason} for s in self.steps],
-                "current": self.current.name if self.current else None}
+                           "override_reason": s.override_reason, "finished_mark": s.finished_mark}
+                          for s in self.steps],
+                "current": self.current.name if self.current else None,
+                "next_action": self.next_action(),
+                "sensors_present": list(self.sensors_present), "session_id": self.session_id,
+                "camera_ids": list(self.camera_ids) if self.camera_ids else None}
+
+    @classmethod
+    def from_dict(cls, d: dict, audit_fn: Callable[..., None] | None = None) -> "GatingMachine":
+        """The machine saved by :meth:`to_dict` (``misen gate`` state files)."""
+        try:
+            m = cls(tuple(d["sensors_present"]), d.get("camera_ids"), audit_fn, d.get("session_id"))
+            by_name = {s["name"]: s for s in d["steps"]}
+            for st in m.steps:
+                sd = by_name[st.name]
+                st.state = StepState(sd["state"])
+                st.sensors = tuple(sd.get("sensors") or st.sensors)
+                st.override_reason = sd.get("override_reason")
+                st.finished_mark = sd.get("finished_mark")
+                st.reports = {k: SensorReport(k, bool(r["complete"]), r.get("detail", ""), dict(r.get("source") or {}),
+                                              float(r.get("time_s", 0.0)), r.get("outcome", ""))
+                              for k, r in (sd.get("reports") or {}).items()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise GatingError(f"not a gating state ({type(exc).__name__}: {exc})") from None
+        return m
 
     # -------------------------------------------------------------------------------- transitions
     def _log(self, event: str, **fields: Any) -> None:
@@ -167,16 +261,42 @@ class GatingMachine:
         st.reports.clear()
         self._log("started", step=name)
 
-    def finish(self, name: str) -> None:
-        """The robot reports the action done: the step now waits for its sensors."""
+    def finish(self, name: str, last_frame: dict | None = None) -> None:
+        """The robot reports the action done: the step now waits for its sensors. ``last_frame`` (the
+        newest frame's source identity at that moment) makes verdicts of that frame or older ones refused."""
         st = self.step(name)
         if st.state is not StepState.RUNNING:
             raise GatingError(f"{name} is not running ({st.state.value})")
+        st.finished_mark = ({k: last_frame[k] for k in ("session", "camera_id", "frame_index") if k in last_frame}
+                            if last_frame else None)
         st.state = StepState.AWAITING
         self._log("finished", step=name)
         self._evaluate(st)
 
-    def report(self, name: str, sensor: str, complete: bool, detail: str = "", source: dict | None = None) -> None:
+    def _check_vision_source(self, st: Step, src: dict) -> None:
+        cam = src.get("camera_id")
+        if not src:
+            raise GatingError("a vision verdict must name the camera/frame or file it came from")
+        if self.session_id is not None or self.camera_ids is not None:
+            if cam is None:
+                raise GatingError("verdict of an image file, but this procedure is watched by camera "
+                                  f"{', '.join(self.camera_ids or ())} (session {self.session_id}): refused")
+            if self.camera_ids is not None and cam not in self.camera_ids:
+                raise GatingError(f"verdict from camera {cam!r}, but this session uses "
+                                  f"{', '.join(self.camera_ids)}: refused")
+            if self.session_id is not None and src.get("session") != self.session_id:
+                raise GatingError(f"verdict from another camera session ({src.get('session') or 'none'}, camera "
+                                  f"{cam} frame {src.get('frame_index')}), the current session is "
+                                  f"{self.session_id}: refused; inspect a frame of the current camera")
+        mark = st.finished_mark
+        if (mark and mark.get("frame_index") is not None and src.get("frame_index") is not None
+                and src.get("session") == mark.get("session") and cam == mark.get("camera_id")
+                and int(src["frame_index"]) <= int(mark["frame_index"])):
+            raise GatingError(f"verdict of frame {src['frame_index']}, taken before the robot reported "
+                              f"{st.name} done (frame {mark['frame_index']}): refused; inspect a newer frame")
+
+    def report(self, name: str, sensor: str, complete: bool, detail: str = "", source: dict | None = None,
+               outcome: str = "") -> None:
         st = self.step(name)
         if st.state not in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING):
             raise GatingError(f"{name} is {st.state.value}: no sensor report expected")
@@ -184,22 +304,53 @@ class GatingMachine:
             raise GatingError(f"sensor {sensor!r} is not used for {name} (uses {', '.join(st.sensors)})")
         src = dict(source or {})
         if sensor == "vision":
-            cam = src.get("camera_id")
-            if not src:
-                raise GatingError("a vision verdict must name the camera/frame or file it came from")
-            if self.camera_ids is not None and cam is not None and cam not in self.camera_ids:
-                raise GatingError(f"verdict from camera {cam!r}, but this session uses "
-                                  f"{', '.join(self.camera_ids)}: refused")
-        st.reports[sensor] = SensorReport(sensor, bool(complete), detail, src)
-        self._log("report", step=name, sensor=sensor, complete=bool(complete), source=src)
+            self._check_vision_source(st, src)
+        if outcome == "uncertain" and complete:
+            raise GatingError("an uncertain verdict is never complete: refused")
+        st.reports[sensor] = SensorReport(sensor, bool(complete), detail, src, outcome=outcome)
+        self._log("report", step=name, sensor=sensor, complete=bool(complete), outcome=st.reports[sensor].outcome,
+                  source=src)
         if st.state is not StepState.RUNNING:
             self._evaluate(st)
 
     def report_verdict(self, name: str, verdict: Any) -> None:
-        """A :class:`misen_app.core.inspection.Verdict` (or dict with complete/source) as the vision report."""
+        """A :class:`misen_app.core.inspection.Verdict` (or its dict, or the JSON of ``misen inspect``) as
+        the vision report: it must be for this step's action; 'uncertain' counts as not complete."""
         d = verdict.to_dict() if hasattr(verdict, "to_dict") else dict(verdict)
-        self.report(name, "vision", bool(d["complete"]), d.get("details", {}).get("reason", "")
-                    if isinstance(d.get("details"), dict) else "", d.get("source", {}))
+        action = d.get("action") or _action_of(d)
+        want = VISION_ACTION.get(name)
+        if want is None:
+            raise GatingError(f"{name} has no vision inspection")
+        if action != want:
+            raise GatingError(f"the verdict is for {action or 'an unknown action'}, not for {name} "
+                              f"(needs a {want} inspection): refused")
+        details = d.get("details") if isinstance(d.get("details"), dict) else d
+        outcome = outcome_of(d)
+        complete = bool(d["complete"]) and outcome == "complete"
+        self.report(name, "vision", complete, str(details.get("reason", "")), d.get("source", {}), outcome)
+
+    def revoke_override(self, name: str, reason: str, user: str) -> None:
+        """Undo an override while the next step has not started (it locks again). Needs a reason; audited."""
+        if not reason or not reason.strip():
+            raise GatingError("revoking an override needs a reason")
+        if not user or not user.strip():
+            raise GatingError("revoking an override needs the name of the person taking it")
+        st = self.step(name)
+        if st.state is not StepState.OVERRIDDEN:
+            raise GatingError(f"{name} was not overridden ({st.state.value})")
+        i = STEPS.index(name)
+        nxt = self.steps[i + 1] if i + 1 < len(self.steps) else None
+        if nxt is not None and nxt.state not in (StepState.READY, StepState.LOCKED):
+            raise GatingError(f"cannot revoke the override of {name}: {nxt.name} has already started "
+                              f"({nxt.state.value})")
+        if nxt is not None:
+            nxt.state = StepState.LOCKED
+        st.override_reason = None
+        st.state = StepState.FAILED if (st.blocking() or not st.reports) else StepState.AWAITING
+        if st.state is StepState.AWAITING and not st.missing():
+            st.state = StepState.FAILED   # the sensors were complete, yet it was overridden: look again
+        self._audit("inspection.override_revoked", step=name, reason=reason.strip(), user=user.strip())
+        self._log("override_revoked", step=name, reason=reason.strip(), user=user.strip())
 
     def _evaluate(self, st: Step) -> None:
         if st.blocking():
@@ -248,7 +399,19 @@ class GatingMachine:
             raise GatingError(f"{name} is already done")
         st.state = StepState.OVERRIDDEN
         st.override_reason = reason.strip()
-        reports = {k: {"complete": r.complete, "source": r.source} for k, r in st.reports.items()}
+        reports = {k: {"complete": r.complete, "outcome": r.outcome, "source": audit_source(r.source)}
+                   for k, r in st.reports.items()}
         self._audit("inspection.override", step=name, reason=reason.strip(), user=user.strip(), sensors=reports)
         self._log("overridden", step=name, reason=reason.strip(), user=user.strip())
         self._unlock_next(st)
+
+
+def _action_of(d: dict) -> str | None:
+    """The action of ``misen inspect ... --json`` output (it has no action key): from its keys."""
+    if "segments_with_line" in d:
+        return "incision"
+    if "inscribed_circle" in d:
+        return "retraction"
+    if "circle" in d:
+        return "burrhole"
+    return None

@@ -46,9 +46,9 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
         line = d["line_trace"]["points_px"] if d.get("line_trace") else d["line_points_px"]
         d["overlay"] = {"line_points": line, "segments": [s["centre_px"] for s in d["segments"]],
                         "roi_line": [list(ctx.incision_start), list(ctx.incision_end)]}
-        warn = [] if ctx.before is not None else ["no before-image: a superficial cut cannot be ruled out (uncertain)"]
-        if r.status == "uncertain":
-            warn.append(r.reason)
+        # the reason already names weak evidence (e.g. no before-image); warnings add only what it does not say
+        warn = [] if ctx.before is not None or "before-image" in (r.reason or "") else [
+            "no before-image: a superficial cut cannot be ruled out (uncertain)"]
         v = Verdict("incision", r.complete, r.score, r.confidence, source, d, warn)
     elif action == "retraction":
         from misen_app.core.inspection.retraction import inspect_retraction
@@ -59,19 +59,26 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
         ctx.retraction_centres = r.centres if r.center_px is not None else None
         d = r.to_dict()
         d["overlay"] = {"inscribed_circle": d["inscribed_circle"]}
-        v = Verdict("retraction", r.complete, float(r.diameter_mm or 0.0), r.confidence, source, d, list(r.warnings))
+        found = r.center_px is not None
+        v = Verdict("retraction", r.complete, float(r.diameter_mm or 0.0), r.confidence, source, d, list(r.warnings),
+                    outcome="" if found else "not_found")
     elif action == "burrhole":
         from misen_app.core.inspection.burrhole import inspect_burrhole
 
         d = inspect_burrhole(image, ctx.burrhole_model)
         d = {k: v for k, v in d.items()}
         d["overlay"] = {"burrhole_circle": d["circle"]}
-        v = Verdict("burrhole", d["complete"], d["score"], d.get("confidence", 0.0), source, d, list(d["warnings"]))
+        v = Verdict("burrhole", d["complete"], d["score"], d.get("confidence", 0.0), source, d, list(d["warnings"]),
+                    outcome="" if d["circle"] else "not_found")
     else:
         raise ValueError(f"unknown action {action!r}")
     v.details["elapsed_ms"] = (time.perf_counter() - t0) * 1000
     return v
 
 
-def inspect_frame(action: str, frame: Any, ctx: InspectionContext) -> Verdict:
-    return inspect_image(action, frame.image, ctx, frame_source(frame))
+def inspect_frame(action: str, frame: Any, ctx: InspectionContext, session: str | None = None) -> Verdict:
+    """``session`` (the pane's camera-session id) goes into the verdict's source with the camera and frame."""
+    src = frame_source(frame)
+    if session is not None:
+        src["session"] = session
+    return inspect_image(action, frame.image, ctx, src)

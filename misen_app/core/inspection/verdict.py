@@ -6,13 +6,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 ACTIONS = ("incision", "retraction", "burrhole")
+OUTCOMES = ("complete", "incomplete", "uncertain", "not_found")
 
 
 @dataclass
 class Verdict:
     """``complete`` is the decision; ``confidence`` in [0, 1] is how far the evidence is from the decision
     boundary (0 = at the boundary). ``warnings`` name weak evidence. ``source`` identifies the image:
-    ``{"camera_id", "frame_index", "timestamp_s"}`` for a live frame or ``{"file": path}``."""
+    ``{"camera_id", "frame_index", "timestamp_s"}`` (and the pane's ``"session"``) for a live frame or
+    ``{"file": path}``. ``outcome`` is complete | incomplete | uncertain (weak evidence; never complete) |
+    not_found (nothing to judge in the image: no retractor, no circle); derived from ``details``."""
 
     action: str
     complete: bool
@@ -21,10 +24,17 @@ class Verdict:
     source: dict = field(default_factory=dict)
     details: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    outcome: str = ""
 
     def __post_init__(self) -> None:
         if self.action not in ACTIONS:
             raise ValueError(f"unknown action {self.action!r}")
+        if not self.outcome:
+            self.outcome = outcome_of({"complete": self.complete, "details": self.details})
+        if self.outcome not in OUTCOMES:
+            raise ValueError(f"unknown outcome {self.outcome!r}")
+        if self.complete and self.outcome != "complete":
+            raise ValueError(f"a {self.outcome} verdict cannot be complete")
 
     @property
     def camera_id(self) -> str | None:
@@ -33,7 +43,7 @@ class Verdict:
     def to_dict(self) -> dict[str, Any]:
         return {"action": self.action, "complete": bool(self.complete), "score": float(self.score),
                 "confidence": float(self.confidence), "source": dict(self.source), "details": self.details,
-                "warnings": list(self.warnings)}
+                "warnings": list(self.warnings), "outcome": self.outcome}
 
 
 def frame_source(frame: Any) -> dict:
@@ -42,3 +52,15 @@ def frame_source(frame: Any) -> dict:
         return dict(frame)
     return {"camera_id": str(frame.camera_id), "frame_index": int(frame.index),
             "timestamp_s": float(frame.timestamp_s)}
+
+
+def outcome_of(d: dict) -> str:
+    """complete | incomplete | uncertain | not_found of a verdict dict (a :class:`Verdict`'s, or the JSON of
+    ``misen inspect``): the inspectors' own ``outcome``/``status``/``uncertain`` (uncertain never complete)."""
+    if d.get("outcome") in OUTCOMES:
+        return "incomplete" if d["outcome"] == "complete" and not d.get("complete") else d["outcome"]
+    det = d.get("details") if isinstance(d.get("details"), dict) else d
+    o = det.get("outcome") or det.get("status")
+    if o == "uncertain" or det.get("uncertain"):
+        return "uncertain"
+    return "complete" if d.get("complete") else "incomplete"
