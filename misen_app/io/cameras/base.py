@@ -219,13 +219,16 @@ class ImageFolderSource(CameraSource):
     def _grab(self) -> np.ndarray | None:
         import cv2
 
-        while True:
+        unreadable = 0
+        while not self._stop.is_set():
             if self._pos >= len(self._files):
                 if not self.loop:
                     return None
                 self._pos = 0
             path = self._files[self._pos]
             self._pos += 1
+            if unreadable >= len(self._files):   # a whole pass without one image: do not spin for ever
+                raise ValueError(f"none of the {len(self._files)} images can be read (e.g. {path.name})")
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if img is not None:
                 if img.dtype != np.uint8:
@@ -234,3 +237,5 @@ class ImageFolderSource(CameraSource):
                     img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
                 return img
             self._message = f"{path.name}: not a readable image (skipped)"
+            unreadable += 1
+        return None
