@@ -128,3 +128,113 @@ def test_interrupted_sequence_and_override(qtbot, panel, tmp_path):
     assert m.step("drilling").state is StepState.FAILED
     assert m.step("dura").state is StepState.LOCKED
     assert not m.can_start("dura")[0]
+
+
+def test_no_source_then_bad_folder_names_the_file(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+
+    p = InspectionPanel(None)
+    qtbot.addWidget(p)
+    p.inspect_button.click()                        # in a hurry: no camera chosen yet
+    assert "choose a camera first" in p.reason_label.text() and p.last_verdict is None
+    folder = tmp_path / "Doe_John"                  # a folder name may name the patient
+    folder.mkdir()
+    (folder / "img_001.png").write_bytes(b"not a png at all")
+    p.use_folder(str(folder))
+    assert "Doe_John" not in p.source.camera_id
+    qtbot.waitUntil(lambda: "img_001.png" in p.source_label.text(), timeout=5000)
+    p.inspect_button.click()
+    assert "no frame" in p.reason_label.text() and "img_001.png" in p.reason_label.text()
+    assert "lost" in p.source_label.text()          # the folder source gave up instead of spinning
+    p.shutdown()
+
+
+def test_camera_switch_discards_verdict_and_old_frames_are_refused(qtbot, panel):
+    m = panel.machine
+    panel.live_check.setChecked(False)
+    assert panel.start_current()
+    v = _inspect(qtbot, panel, "incision", True)
+    assert v.source["session"] == panel.session_id
+    # a verdict taken while the robot was still cutting does not count once it says done
+    assert panel.finish_current() and panel.last_verdict is None
+    mark = m.step("incision").finished_mark
+    assert mark["session"] == panel.session_id and mark["frame_index"] >= v.source["frame_index"]
+    with pytest.raises(Exception, match="before the robot reported"):
+        m.report_verdict("incision", v)
+    # the camera is switched (same camera id, new session) while a frame is being inspected
+    assert panel.inspect_latest(force=True)
+    old_session = panel.session_id
+    panel.use_simulated_camera()
+    assert panel.session_id != old_session
+    assert panel.wait_idle(20000)
+    qtbot.waitUntil(lambda: "discarded" in panel.reason_label.text(), timeout=5000)
+    assert panel.last_verdict is None and not panel.report_vision()
+    with pytest.raises(Exception, match="another camera session"):
+        m.report_verdict("incision", v)
+    assert m.step("incision").state is StepState.AWAITING and "vision" not in m.step("incision").reports
+
+
+def test_uncertain_verdict_needs_an_override_with_reason(qtbot, panel, monkeypatch):
+    m = panel.machine
+    assert panel.start_current() and panel.finish_current()
+    panel.live_check.setChecked(False)
+    qtbot.waitUntil(lambda: not panel._busy, timeout=20000)
+    panel.show_scene("incision", True, level=0, seed=7)
+    panel.context.before = None                     # no before-image: a superficial cut cannot be ruled out
+    idx = panel.source.read_latest().index if panel.source.read_latest() else -1
+    qtbot.waitUntil(lambda: panel.source.read_latest() is not None and panel.source.read_latest().index > idx + 1,
+                    timeout=5000)
+    old = panel.last_verdict
+    assert panel.inspect_latest(force=True)
+    qtbot.waitUntil(lambda: panel.last_verdict is not old, timeout=20000)
+    v = panel.last_verdict
+    assert v.outcome == "uncertain" and not v.complete, v.details.get("reason")
+    assert "UNCERTAIN" in panel.verdict_label.text() and "Why:" in panel.reason_label.text()
+    assert "never counts as complete" in panel.next_label.text()
+    assert panel.report_vision()
+    _robot(panel)
+    assert m.step("incision").state is StepState.FAILED and m.step("retraction").state is StepState.LOCKED
+    assert "vision ? uncertain" in panel.steps_table.item(0, 2).text()
+    # the override dialog answered with an empty reason: refused and said so
+    monkeypatch.setattr(panel, "_ask_reason", lambda *a: "  ")
+    panel.override_button.click()
+    assert m.step("incision").state is StepState.FAILED and "needs a reason" in panel.gating_label.text()
+    monkeypatch.setattr(panel, "_ask_reason", lambda *a: "cut checked to bone by eye")
+    panel.override_button.click()
+    assert m.step("incision").state is StepState.OVERRIDDEN and "audit" in panel.gating_label.text()
+    # ... and taken back before the retraction starts
+    assert panel.revoke_button.isEnabled()
+    monkeypatch.setattr(panel, "_ask_reason", lambda *a: "second look")
+    panel.revoke_button.click()
+    assert m.step("incision").state is StepState.FAILED and m.step("retraction").state is StepState.LOCKED
+    assert not panel.revoke_button.isEnabled() and panel.retry_button.isEnabled()
+
+
+def test_cameras_panel_source_is_read_not_stopped_and_hidden_pane_pauses(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from types import SimpleNamespace
+
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+    from misen_app.io.cameras.base import CameraState
+    from misen_app.io.cameras.fake import FakeDeviceSource
+
+    rig_cam = FakeDeviceSource("cam3", fps=20.0)
+    rig_cam.start()
+    window = SimpleNamespace(panels={"camera_panel": SimpleNamespace(sources=[rig_cam])}, notify=lambda *a: None)
+    p = InspectionPanel(window)
+    qtbot.addWidget(p)
+    p.show()
+    qtbot.waitExposed(p)
+    assert [p.camera_combo.itemData(i) for i in range(p.camera_combo.count())] == [None, "cam3"]
+    assert p.use_panel_camera("cam3") and p.machine.camera_ids == ("cam3",)
+    qtbot.waitUntil(lambda: p.view.image is not None, timeout=5000)
+    p.hide()
+    assert not p._timer.isActive()                  # dock closed: no live inspection nobody sees
+    p.show()
+    assert p._timer.isActive()
+    p.use_simulated_camera()
+    assert rig_cam.state is CameraState.RUNNING     # the Cameras panel's camera keeps running
+    p.shutdown()
+    assert rig_cam.state is CameraState.RUNNING
+    rig_cam.stop()

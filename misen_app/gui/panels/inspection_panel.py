@@ -6,12 +6,23 @@ inputs, retry, abort and a manual override that needs a reason and is audited.
 
 Frames are polled from the source on a timer; each inspection runs on a worker thread (one at a time,
 newer frames are skipped while one runs), so the GUI never waits for it.
+
+Camera sources: the simulated surgical camera, a folder of images, or any camera started in the Cameras
+panel (the photogrammetry rig, V4L2 devices; the pane reads their frames and never stops them). Choosing
+a source starts a new *camera session*: every verdict names its session, camera and frame, a verdict
+that arrives after the session changed is discarded, and the state machine refuses verdicts of another
+session and of frames taken before the robot reported the step done. The verdict reads COMPLETE,
+INCOMPLETE, UNCERTAIN (weak evidence: never counts as complete) or NOTHING FOUND, with its confidence,
+why, and what to do next. The live polling pauses while the pane is hidden.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import getpass
+import itertools
 import logging
+import uuid
 from typing import Any
 
 import numpy as np
@@ -24,6 +35,18 @@ from misen_app.model.gating import STEPS, VISION_ACTION, GatingError, GatingMach
 log = logging.getLogger(__name__)
 
 ACTION_LABELS = {"incision": "Skin incision", "retraction": "Retraction", "burrhole": "Burr hole"}
+OUTCOME_TEXT = {"complete": ("COMPLETE", "#1a7f37"), "incomplete": ("INCOMPLETE", "#c62828"),
+                "uncertain": ("UNCERTAIN", "#b07000"), "not_found": ("NOTHING FOUND", "#b07000")}
+OUTCOME_HINT = {
+    "complete": "",
+    "incomplete": "The step is not finished: let the robot continue or retry it, then inspect again.",
+    "uncertain": "Weak evidence: this never counts as complete. Inspect again (view, light, focus), or confirm "
+                 "by eye with an override and a reason.",
+    "not_found": "Nothing to judge in the image: check that the camera sees the site and the right action is "
+                 "selected, then inspect again.",
+}
+SENSOR_MARK = {"complete": "✓", "incomplete": "✗", "uncertain": "?"}
+_session_counter = itertools.count(1)
 STATE_COLOURS = {StepState.LOCKED: "#888888", StepState.READY: "#1f5fbf", StepState.RUNNING: "#b07000",
                  StepState.AWAITING: "#b07000", StepState.CONFIRMED: "#1a7f37", StepState.FAILED: "#c62828",
                  StepState.OVERRIDDEN: "#8e24aa"}
@@ -31,22 +54,33 @@ STATE_COLOURS = {StepState.LOCKED: "#888888", StepState.READY: "#1f5fbf", StepSt
 
 class _Signals(QtCore.QObject):
     done = QtCore.Signal(object)
-    failed = QtCore.Signal(str)
+    failed = QtCore.Signal(object)
 
 
 class _InspectRunnable(QtCore.QRunnable):
-    def __init__(self, action: str, frame: Any, ctx: InspectionContext, signals: _Signals) -> None:
+    """One inspection on the pool. ``ctx`` is the pane's context *copied* when the job starts (the GUI may
+    change the scene or the incision ends meanwhile); ``session`` goes into the verdict's source."""
+
+    def __init__(self, action: str, frame: Any, ctx: InspectionContext, signals: _Signals, session: str) -> None:
         super().__init__()
-        self.action, self.frame, self.ctx, self.signals = action, frame, ctx, signals
+        self.action, self.frame, self.ctx, self.signals, self.session = action, frame, ctx, signals, session
         self.setAutoDelete(True)
 
     def run(self) -> None:  # worker thread: no widgets here
         try:
-            v = inspect_frame(self.action, self.frame, self.ctx)
+            v = inspect_frame(self.action, self.frame, self.ctx, session=self.session)
         except Exception as exc:  # noqa: BLE001 - reported in the pane
-            self.signals.failed.emit(f"{type(exc).__name__}: {exc}" if not isinstance(exc, ValueError) else str(exc))
+            msg = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            _emit(self.signals.failed, (self.session, msg))
         else:
-            self.signals.done.emit(v)
+            _emit(self.signals.done, (v, self.ctx))
+
+
+def _emit(signal, payload) -> None:
+    try:
+        signal.emit(payload)
+    except RuntimeError:  # the pane was deleted while the job ran: nobody is waiting for the result
+        log.debug("inspection result dropped: the pane is gone")
 
 
 class FrameView(QtWidgets.QLabel):
@@ -57,7 +91,7 @@ class FrameView(QtWidgets.QLabel):
         self.setMinimumSize(320, 240)
         self.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         self.setStyleSheet("background:#202020; color:#bbbbbb")
-        self.setText("no camera")
+        self.setText("No camera: choose a source above")
         self.image: np.ndarray | None = None
         self.overlay: dict = {}
         self.verdict_complete: bool | None = None
@@ -122,6 +156,9 @@ class InspectionPanel(QtWidgets.QWidget):
         super().__init__()
         self.window = window
         self.source = None
+        self.session_id: str | None = None
+        self._owned_source = False
+        self._camera_panel_ids: list[str] = []
         self.context = InspectionContext()
         self.last_verdict: Verdict | None = None
         self.last_error: str | None = None
@@ -129,9 +166,10 @@ class InspectionPanel(QtWidgets.QWidget):
         self._last_index = -1
         self._pool = QtCore.QThreadPool(self)
         self._pool.setMaxThreadCount(1)
-        self._signals = _Signals(self)
+        self._signals = _Signals()   # not a child: a job still running when the pane is deleted emits safely
+        self._closing = False
         self._signals.done.connect(self._on_verdict, QtCore.Qt.ConnectionType.QueuedConnection)
-        self._signals.failed.connect(self._on_failed, QtCore.Qt.ConnectionType.QueuedConnection)
+        self._signals.failed.connect(self._on_job_failed, QtCore.Qt.ConnectionType.QueuedConnection)
         self.machine = GatingMachine(sensors_present)
         self.machine.changed.connect(lambda *_: QtCore.QTimer.singleShot(0, self._refresh_steps))
         self._build()
@@ -141,6 +179,9 @@ class InspectionPanel(QtWidgets.QWidget):
         if source is not None:
             self.set_source(source)
         self._refresh_steps()
+        app = QtWidgets.QApplication.instance()
+        if app is not None:
+            app.aboutToQuit.connect(self.shutdown)
 
     # ------------------------------------------------------------------------------ layout
     def _build(self) -> None:
@@ -152,10 +193,16 @@ class InspectionPanel(QtWidgets.QWidget):
         self.sim_button.clicked.connect(self.use_simulated_camera)
         self.folder_button = QtWidgets.QPushButton("Image folder…")
         self.folder_button.clicked.connect(self._choose_folder)
+        self.camera_combo = QtWidgets.QComboBox()
+        self.camera_combo.setToolTip("a camera started in the Cameras panel (photogrammetry rig or devices)")
+        self.camera_combo.activated.connect(self._camera_chosen)
+        self.source_label.setWordWrap(True)
         src.addWidget(self.source_label, 1)
         src.addWidget(self.sim_button)
         src.addWidget(self.folder_button)
+        src.addWidget(self.camera_combo)
         lay.addLayout(src)
+        self._refresh_camera_list()
 
         row = QtWidgets.QHBoxLayout()
         row.addWidget(QtWidgets.QLabel("Inspect:"))
@@ -198,6 +245,12 @@ class InspectionPanel(QtWidgets.QWidget):
         self.reason_label = QtWidgets.QLabel("")
         self.reason_label.setWordWrap(True)
         lay.addWidget(self.reason_label)
+        self.next_label = QtWidgets.QLabel("")
+        self.next_label.setWordWrap(True)
+        f = self.next_label.font()
+        f.setBold(True)
+        self.next_label.setFont(f)
+        lay.addWidget(self.next_label)
 
         box = QtWidgets.QGroupBox("Supervisory gating (a step starts only when every sensor confirmed the last)")
         bl = QtWidgets.QVBoxLayout(box)
@@ -236,7 +289,10 @@ class InspectionPanel(QtWidgets.QWidget):
         self.override_button = QtWidgets.QPushButton("Override…")
         self.override_button.setToolTip("confirm the step by hand: needs a reason; written to the audit log")
         self.override_button.clicked.connect(self._override_dialog)
-        for b in (self.retry_button, self.abort_button, self.override_button):
+        self.revoke_button = QtWidgets.QPushButton("Undo override…")
+        self.revoke_button.setToolTip("take back the last override while the next step has not started (audited)")
+        self.revoke_button.clicked.connect(self._revoke_dialog)
+        for b in (self.retry_button, self.abort_button, self.override_button, self.revoke_button):
             b3.addWidget(b)
         bl.addLayout(b3)
         self.gating_label = QtWidgets.QLabel("")
@@ -245,18 +301,75 @@ class InspectionPanel(QtWidgets.QWidget):
         lay.addWidget(box)
 
     # ------------------------------------------------------------------------------ sources
-    def set_source(self, source: Any) -> None:
-        if self.source is not None and self.source is not source:
+    def set_source(self, source: Any, owned: bool = True) -> None:
+        """Watch ``source``; a new camera session starts (verdicts of the previous one no longer apply).
+        ``owned=False`` for a camera of the Cameras panel: it is read, never stopped here."""
+        if self.source is not None and self.source is not source and self._owned_source:
             try:
                 self.source.stop()
             except Exception:  # noqa: BLE001
                 log.exception("stopping the previous camera failed")
         self.source = source
-        self.machine.camera_ids = (str(source.camera_id),)
+        self._owned_source = owned
+        self.session_id = f"{source.camera_id}#{next(_session_counter)}-{uuid.uuid4().hex[:6]}"
+        self.machine.bind_session(self.session_id, (str(source.camera_id),))
+        self.context.retraction_centres = None
         self._last_index = -1
+        if self.last_verdict is not None:
+            self.last_verdict = None
+            self.view.set_overlay({}, None)
+            self._show_verdict_text("Verdict: –", "", "")
         source.start()
-        self.source_label.setText(f"Camera: {source.camera_id}")
+        self._update_source_label()
         self._timer.start()
+
+    def _update_source_label(self) -> None:
+        s = self.source
+        if s is None:
+            self.source_label.setText("Camera: none")
+            return
+        state = getattr(s, "state", None)
+        txt = f"Camera: {s.camera_id}"
+        if state is not None and getattr(state, "value", "running") != "running":
+            txt += f" ({state.value})"
+        msg = getattr(s, "message", "")
+        if msg:
+            txt += f": {msg}"
+        self.source_label.setText(txt)
+
+    def _camera_panel(self):
+        panels = getattr(self.window, "panels", None) or {}
+        return panels.get("camera_panel")
+
+    def _refresh_camera_list(self) -> None:
+        cp = self._camera_panel()
+        ids = [str(s.camera_id) for s in (getattr(cp, "sources", None) or [])]
+        if ids == self._camera_panel_ids and self.camera_combo.count():
+            return
+        self._camera_panel_ids = ids
+        self.camera_combo.blockSignals(True)
+        self.camera_combo.clear()
+        self.camera_combo.addItem("Cameras panel…" if ids else "Cameras panel: none started")
+        for cid in ids:
+            self.camera_combo.addItem(f"Camera {cid}", cid)
+        self.camera_combo.setEnabled(bool(ids))
+        self.camera_combo.blockSignals(False)
+
+    def _camera_chosen(self, index: int) -> None:
+        cid = self.camera_combo.itemData(index)
+        if cid is not None:
+            self.use_panel_camera(str(cid))
+        self.camera_combo.setCurrentIndex(0)
+
+    def use_panel_camera(self, camera_id: str) -> bool:
+        """Watch a camera started in the Cameras panel (read only: it keeps running when the pane switches)."""
+        cp = self._camera_panel()
+        for s in (getattr(cp, "sources", None) or []):
+            if str(s.camera_id) == camera_id:
+                self.set_source(s, owned=False)
+                return True
+        self._say(f"camera {camera_id} is not running in the Cameras panel", "warning")
+        return False
 
     def use_simulated_camera(self) -> Any:
         from misen_app.phantoms.surgical_images import SimulatedSurgicalCamera
@@ -270,6 +383,7 @@ class InspectionPanel(QtWidgets.QWidget):
         """Simulated camera only: show a generated scene and take the robot's context from it."""
         if not hasattr(self.source, "set_scene"):
             raise ValueError("the current camera is not simulated")
+        self.context = dataclasses.replace(self.context, retraction_centres=None)
         info = self.source.set_scene(action, complete, level, seed)
         self.set_action(action)
         if action == "incision":
@@ -290,7 +404,15 @@ class InspectionPanel(QtWidgets.QWidget):
 
         d = QtWidgets.QFileDialog.getExistingDirectory(self, "Folder of camera images")
         if d:
-            self.set_source(ImageFolderSource(d, loop=True, fps=2.0))
+            self.use_folder(d)
+
+    def use_folder(self, folder: str) -> Any:
+        """A folder of images as the camera (its name is not used as the camera id: it may name the patient)."""
+        from misen_app.io.cameras import ImageFolderSource
+
+        src = ImageFolderSource(folder, f"folder-{next(_session_counter)}", loop=True, fps=2.0)
+        self.set_source(src)
+        return src
 
     def _capture_before(self) -> None:
         if self.view.image is None:
@@ -314,8 +436,10 @@ class InspectionPanel(QtWidgets.QWidget):
         return parse_xy(text) if text.strip() else None
 
     def _poll(self) -> None:
+        self._refresh_camera_list()
         if self.source is None:
             return
+        self._update_source_label()
         f = self.source.read_latest()
         if f is None or f.index == self._last_index:
             return
@@ -325,11 +449,23 @@ class InspectionPanel(QtWidgets.QWidget):
             self.inspect_latest()
 
     def inspect_latest(self, force: bool = False) -> bool:
-        """Start an inspection of the newest frame on the worker (False if one is running or no frame)."""
-        if self.source is None or self._busy:
+        """Start an inspection of the newest frame on the worker (False if one is running or no frame;
+        with ``force`` (the button) the pane says why)."""
+        if self.source is None:
+            if force:
+                self._on_failed("choose a camera first: Simulated camera, Image folder… or a camera of the "
+                                "Cameras panel")
+            return False
+        if self._busy:
+            if force:
+                self.reason_label.setText("an inspection is running: its verdict follows")
             return False
         f = self.source.read_latest()
         if f is None:
+            if force:
+                self._update_source_label()
+                self._on_failed(f"no frame from camera {self.source.camera_id} yet"
+                                + (f" ({self.source.message})" if getattr(self.source, "message", "") else ""))
             return False
         try:
             self.context.incision_start = self._parse_xy(self.start_edit.text())
@@ -338,29 +474,52 @@ class InspectionPanel(QtWidgets.QWidget):
             self._on_failed(str(exc))
             return False
         self._busy = True
-        self._pool.start(_InspectRunnable(self.current_action(), f, self.context, self._signals))
+        ctx = dataclasses.replace(self.context)   # the job's own copy: the GUI may change the scene meanwhile
+        self._pool.start(_InspectRunnable(self.current_action(), f, ctx, self._signals, self.session_id))
         return True
 
-    def _on_verdict(self, v: Verdict) -> None:
+    def _on_verdict(self, payload) -> None:
+        v, ctx = payload
         self._busy = False
+        if self._closing:
+            return
+        if v.source.get("session") != self.session_id:
+            # the camera changed while this frame was inspected: it says nothing about the current camera
+            self.reason_label.setText(f"a verdict of camera {v.source.get('camera_id')} (previous session) was "
+                                      "discarded: the camera changed during the inspection")
+            return
+        self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
         self.view.set_overlay(v.details.get("overlay", {}), v.complete)
-        txt = "COMPLETE" if v.complete else "INCOMPLETE"
-        colour = "#1a7f37" if v.complete else "#c62828"
-        self.verdict_label.setText(f"{ACTION_LABELS[v.action]}: {txt}  (confidence {v.confidence:.2f})")
-        self.verdict_label.setStyleSheet(f"color:{colour}")
+        txt, colour = OUTCOME_TEXT[v.outcome]
+        head = f"{ACTION_LABELS[v.action]}: {txt}  (confidence {v.confidence:.2f})"
         src = v.source
-        where = f"camera {src.get('camera_id')} frame {src.get('frame_index')}"
-        reason = v.details.get("reason", "")
-        warn = "".join(f"  ⚠ {w}" for w in v.warnings)
-        self.reason_label.setText(f"{reason} — {where}, {v.details.get('elapsed_ms', 0):.0f} ms{warn}")
+        where = f"camera {src.get('camera_id')}, frame {src.get('frame_index')}"
+        reason = v.details.get("reason", "") or "no reason given"
+        seen = {reason}
+        warn = [w for w in v.warnings if not (w in seen or seen.add(w))]
+        why = f"Why: {reason}" + "".join(f"\n⚠ {w}" for w in warn)
+        why += f"\n({where}, {v.details.get('elapsed_ms', 0):.0f} ms)"
+        self._show_verdict_text(head, why, colour)
+        if self.gating_label.text().startswith("Refused:"):
+            self._say("")   # a refusal about the previous verdict no longer applies
+        self._refresh_next()
+
+    def _show_verdict_text(self, head: str, why: str, colour: str) -> None:
+        self.verdict_label.setText(head)
+        self.verdict_label.setStyleSheet(f"color:{colour}" if colour else "")
+        self.reason_label.setText(why)
+
+    def _on_job_failed(self, payload) -> None:
+        session, message = payload
+        self._busy = False
+        if self._closing or session != self.session_id:
+            return
+        self._on_failed(message)
 
     def _on_failed(self, message: str) -> None:
-        self._busy = False
         self.last_error = message
-        self.verdict_label.setText("Verdict: –")
-        self.verdict_label.setStyleSheet("")
-        self.reason_label.setText(f"cannot inspect: {message}")
+        self._show_verdict_text("Verdict: –", f"Cannot inspect: {message}", "")
 
     def wait_idle(self, timeout_ms: int = 10000) -> bool:
         """Tests: wait for the running inspection and process its result."""
@@ -371,7 +530,8 @@ class InspectionPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------------------ gating
     def _say(self, message: str, level: str = "info") -> None:
-        self.gating_label.setText(message)
+        self.gating_label.setText(message if level == "info" else f"Refused: {message}")
+        self.gating_label.setStyleSheet("" if level == "info" else "color:#c62828")
         if self.window is not None and hasattr(self.window, "notify") and level != "info":
             self.window.notify(message, level)
 
@@ -379,14 +539,21 @@ class InspectionPanel(QtWidgets.QWidget):
         cur = self.machine.current
         return cur.name if cur else None
 
-    def _guard(self, fn, *a) -> bool:
+    def _guard(self, fn, *a, done: str = "") -> bool:
         try:
             fn(*a)
         except GatingError as exc:
             self._say(str(exc), "warning")
             return False
+        self._say(done)
         self._refresh_steps()
         return True
+
+    def _frame_mark(self) -> dict | None:
+        f = self.source.read_latest() if self.source is not None else None
+        if f is None:
+            return None
+        return {"session": self.session_id, "camera_id": str(f.camera_id), "frame_index": int(f.index)}
 
     def start_current(self) -> bool:
         name = self._step_name()
@@ -398,8 +565,17 @@ class InspectionPanel(QtWidgets.QWidget):
         return ok
 
     def finish_current(self) -> bool:
+        """The robot says done: verdicts of the frames seen so far no longer count for this step."""
         name = self._step_name()
-        return name is not None and self._guard(self.machine.finish, name)
+        if name is None:
+            return False
+        ok = self._guard(self.machine.finish, name, self._frame_mark())
+        if ok and self.last_verdict is not None and VISION_ACTION.get(name) == self.last_verdict.action:
+            self.last_verdict = None
+            self.view.set_overlay({}, None)
+            self._show_verdict_text("Verdict: –", "the robot reported the step done: inspect a new frame", "")
+            self._refresh_next()
+        return ok
 
     def report_vision(self) -> bool:
         name = self._step_name()
@@ -410,9 +586,10 @@ class InspectionPanel(QtWidgets.QWidget):
             self._say("no vision verdict yet", "warning")
             return False
         if VISION_ACTION.get(name) != v.action:
-            self._say(f"the last verdict is for {v.action}, not for {name}", "warning")
+            self._say(f"the last verdict is for {ACTION_LABELS[v.action].lower()}, not for {name}", "warning")
             return False
-        return self._guard(self.machine.report_verdict, name, v)
+        return self._guard(self.machine.report_verdict, name, v,
+                           done=f"vision verdict ({v.outcome}, frame {v.source.get('frame_index')}) reported")
 
     def report_robot_sensors(self) -> bool:
         name = self._step_name()
@@ -437,23 +614,57 @@ class InspectionPanel(QtWidgets.QWidget):
         name = self._step_name()
         if name is None:
             return False
-        return self._guard(self.machine.override, name, reason, user or _user())
+        who = user or _user()
+        return self._guard(self.machine.override, name, reason, who,
+                           done=f"{name} confirmed by override ({who}): written to the audit log")
+
+    def _revocable(self) -> str | None:
+        """The overridden step whose next step has not started (the one 'Undo override' takes back)."""
+        cur = self.machine.current
+        steps = self.machine.steps
+        i = steps.index(cur) if cur is not None else len(steps)
+        if i == 0:
+            return None
+        prev = steps[i - 1]
+        if prev.state is StepState.OVERRIDDEN and (cur is None or cur.state is StepState.READY):
+            return prev.name
+        return None
+
+    def revoke_override(self, reason: str, user: str | None = None) -> bool:
+        name = self._revocable()
+        if name is None:
+            self._say("no override to undo (or the next step has started)", "warning")
+            return False
+        return self._guard(self.machine.revoke_override, name, reason, user or _user(),
+                           done=f"override of {name} taken back: written to the audit log")
+
+    def _ask_reason(self, title: str, question: str) -> str | None:
+        reason, ok = QtWidgets.QInputDialog.getText(self, title, question)
+        return reason if ok else None
 
     def _override_dialog(self) -> None:
         name = self._step_name()
         if name is None:
             return
-        reason, ok = QtWidgets.QInputDialog.getText(self, "Manual override",
-                                                    f"Why is '{name}' confirmed without the sensors?")
-        if ok:
+        reason = self._ask_reason("Manual override", f"Why is '{name}' confirmed without the sensors? "
+                                  "(required; written to the audit log)")
+        if reason is not None:
             self.override_current(reason)
+
+    def _revoke_dialog(self) -> None:
+        name = self._revocable()
+        if name is None:
+            return
+        reason = self._ask_reason("Undo override", f"Why is the override of '{name}' taken back? (required)")
+        if reason is not None:
+            self.revoke_override(reason)
 
     def _refresh_steps(self) -> None:
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
             items = [st.name.replace("_", " "), st.state.value,
-                     ", ".join(f"{s}{'✓' if s in st.reports and st.reports[s].complete else '✗' if s in st.reports else '…'}"
-                               for s in st.sensors)]
+                     ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"
+                               if s in st.reports else f"{s}: waiting" for s in st.sensors)]
             for j, t in enumerate(items):
                 it = QtWidgets.QTableWidgetItem(t)
                 if j == 1:
@@ -472,21 +683,50 @@ class InspectionPanel(QtWidgets.QWidget):
         self.retry_button.setEnabled(state is StepState.FAILED)
         self.abort_button.setEnabled(state in (StepState.RUNNING, StepState.AWAITING))
         self.override_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING))
+        self.revoke_button.setEnabled(self._revocable() is not None)
         if cur is None:
             self.gating_label.setText("All steps done.")
+            self.gating_label.setStyleSheet("")
+        self._refresh_next()
+
+    def _refresh_next(self) -> None:
+        """'Next:' what the operator should do, from the state machine and the last verdict."""
+        nxt = self.machine.next_action()
+        v, cur = self.last_verdict, self.machine.current
+        if (v is not None and cur is not None and VISION_ACTION.get(cur.name) == v.action
+                and cur.state in (StepState.AWAITING, StepState.FAILED) and "vision" in cur.missing()):
+            hint = OUTCOME_HINT[v.outcome]
+            nxt = hint if hint else f"{cur.name.capitalize()}: the verdict is complete: press 'Use verdict'."
+        self.next_label.setText(f"Next: {nxt}")
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt API
+        super().showEvent(event)
+        self._refresh_camera_list()
+        if self.source is not None and not self._closing:
+            self._timer.start()
+
+    def hideEvent(self, event) -> None:  # noqa: N802 - Qt API
+        # the dock closed or another tab chosen: no live inspection nobody sees (a running job still reports)
+        self._timer.stop()
+        super().hideEvent(event)
 
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt API
         self.shutdown()
         super().closeEvent(event)
 
     def shutdown(self) -> None:
+        """Stop polling and the pane's own camera; a running inspection finishes on its thread and its
+        result is dropped (the GUI does not wait for it more than briefly)."""
+        self._closing = True
         self._timer.stop()
-        if self.source is not None:
+        if self.source is not None and self._owned_source:
             try:
                 self.source.stop()
             except Exception:  # noqa: BLE001
                 pass
-        self._pool.waitForDone(5000)
+        self._pool.clear()
+        # at most one inspection runs (well under a second): let it end before Qt/Python tear down threads
+        self._pool.waitForDone(3000)
 
 
 def _user() -> str:
