@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 ACTION_LABELS = {"incision": "Skin incision", "retraction": "Retraction", "burrhole": "Burr hole"}
 OUTCOME_TEXT = {"complete": ("COMPLETE", "#1a7f37"), "incomplete": ("INCOMPLETE", "#c62828"),
                 "uncertain": ("UNCERTAIN", "#b07000"), "not_found": ("NOTHING FOUND", "#b07000")}
+OVERLAY_COLOURS = {"complete": "#00e676", "incomplete": "#ff5252", "uncertain": "#ffb300", "not_found": "#ffb300"}
 OUTCOME_HINT = {
     "complete": "",
     "incomplete": "The step is not finished: let the robot continue or retry it, then inspect again.",
@@ -95,14 +96,17 @@ class FrameView(QtWidgets.QLabel):
         self.image: np.ndarray | None = None
         self.overlay: dict = {}
         self.verdict_complete: bool | None = None
+        self.colour: str | None = None
 
     def set_frame(self, image: np.ndarray) -> None:
         self.image = image
         self._redraw()
 
-    def set_overlay(self, overlay: dict, complete: bool | None) -> None:
+    def set_overlay(self, overlay: dict, complete: bool | None, colour: str | None = None) -> None:
+        """``colour`` of the features (default: green when complete, red otherwise)."""
         self.overlay = overlay or {}
         self.verdict_complete = complete
+        self.colour = colour
         self._redraw()
 
     def render_pixmap(self) -> QtGui.QPixmap | None:
@@ -114,7 +118,7 @@ class FrameView(QtWidgets.QLabel):
         qimg = QtGui.QImage(img.data, w, h, img.strides[0], fmt).copy()
         p = QtGui.QPainter(qimg)
         p.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing)
-        col = QtGui.QColor("#00e676" if self.verdict_complete else "#ff5252")
+        col = QtGui.QColor(self.colour or ("#00e676" if self.verdict_complete else "#ff5252"))
         ov = self.overlay
         if ov.get("roi_line"):
             (x0, y0), (x1, y1) = ov["roi_line"]
@@ -186,8 +190,9 @@ class InspectionPanel(QtWidgets.QWidget):
     # ------------------------------------------------------------------------------ layout
     def _build(self) -> None:
         lay = QtWidgets.QVBoxLayout(self)
-        src = QtWidgets.QHBoxLayout()
         self.source_label = QtWidgets.QLabel("Camera: none")
+        lay.addWidget(self.source_label)
+        src = QtWidgets.QHBoxLayout()
         self.sim_button = QtWidgets.QPushButton("Simulated camera")
         self.sim_button.setToolTip("a generated surgical scene with live sensor noise")
         self.sim_button.clicked.connect(self.use_simulated_camera)
@@ -197,7 +202,6 @@ class InspectionPanel(QtWidgets.QWidget):
         self.camera_combo.setToolTip("a camera started in the Cameras panel (photogrammetry rig or devices)")
         self.camera_combo.activated.connect(self._camera_chosen)
         self.source_label.setWordWrap(True)
-        src.addWidget(self.source_label, 1)
         src.addWidget(self.sim_button)
         src.addWidget(self.folder_button)
         src.addWidget(self.camera_combo)
@@ -259,8 +263,12 @@ class InspectionPanel(QtWidgets.QWidget):
         self.steps_table.verticalHeader().setVisible(False)
         self.steps_table.horizontalHeader().setStretchLastSection(True)
         self.steps_table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
-        self.steps_table.setMinimumHeight(170)
+        self.steps_table.setMinimumHeight(150)
         bl.addWidget(self.steps_table)
+        # right under the table: the answer to the last button (refusals in red) stays in view
+        self.gating_label = QtWidgets.QLabel("")
+        self.gating_label.setWordWrap(True)
+        bl.addWidget(self.gating_label)
         b1 = QtWidgets.QHBoxLayout()
         self.start_button = QtWidgets.QPushButton("Start step")
         self.start_button.clicked.connect(self.start_current)
@@ -295,9 +303,6 @@ class InspectionPanel(QtWidgets.QWidget):
         for b in (self.retry_button, self.abort_button, self.override_button, self.revoke_button):
             b3.addWidget(b)
         bl.addLayout(b3)
-        self.gating_label = QtWidgets.QLabel("")
-        self.gating_label.setWordWrap(True)
-        bl.addWidget(self.gating_label)
         lay.addWidget(box)
 
     # ------------------------------------------------------------------------------ sources
@@ -490,7 +495,7 @@ class InspectionPanel(QtWidgets.QWidget):
             return
         self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
-        self.view.set_overlay(v.details.get("overlay", {}), v.complete)
+        self.view.set_overlay(v.details.get("overlay", {}), v.complete, OVERLAY_COLOURS[v.outcome])
         txt, colour = OUTCOME_TEXT[v.outcome]
         head = f"{ACTION_LABELS[v.action]}: {txt}  (confidence {v.confidence:.2f})"
         src = v.source
@@ -669,6 +674,8 @@ class InspectionPanel(QtWidgets.QWidget):
                 it = QtWidgets.QTableWidgetItem(t)
                 if j == 1:
                     it.setForeground(QtGui.QBrush(QtGui.QColor(STATE_COLOURS[st.state])))
+                    if st.override_reason:
+                        it.setToolTip(f"overridden: {st.override_reason}")
                 if cur is not None and st.name == cur.name:
                     f = it.font()
                     f.setBold(True)
