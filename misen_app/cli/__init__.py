@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "misen_app.cli.records_cmds",
     "misen_app.cli.dicom_cmds",
     "misen_app.cli.inspection_cmds",
+    "misen_app.cli.gate_cmds",
 )
 
 

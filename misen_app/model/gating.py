@@ -133,6 +133,7 @@ class Step:
     # the newest frame of the camera session when the robot reported the step done: a vision verdict must
     # be of a later frame ({"session", "camera_id", "frame_index"})
     finished_mark: dict | None = None
+    aborted: bool = False        # interrupted: only a retry (or a person) can go on from here
 
     def missing(self) -> list[str]:
         return [s for s in self.sensors if s not in self.reports]
@@ -191,7 +192,7 @@ class GatingMachine:
         if i > 0:
             prev = self.steps[i - 1]
             if prev.state not in (StepState.CONFIRMED, StepState.OVERRIDDEN):
-                why = (prev.blocking() and prev.blocking_text()) or (
+                why = ("aborted" if prev.aborted else None) or (prev.blocking() and prev.blocking_text()) or (
                     prev.missing() and f"waiting for {', '.join(prev.missing())}") or prev.state.value
                 return False, f"{prev.name} is not confirmed by every sensor ({why})"
         return True, "ok"
@@ -205,11 +206,14 @@ class GatingMachine:
         if cur.state is StepState.READY:
             return f"Start {label}."
         if cur.state is StepState.RUNNING:
-            return f"{label.capitalize()} is running: when the robot has finished, press 'Robot: done'."
+            return f"{label.capitalize()} is running: when the robot has finished, report it done."
         if cur.state is StepState.AWAITING:
+            if "manual" in cur.sensors:
+                return (f"{label.capitalize()}: no sensor of this rig can confirm it: a person confirms it "
+                        f"(override with a reason).")
             return f"{label.capitalize()}: waiting for {', '.join(cur.missing())}."
         if cur.state is StepState.FAILED:
-            why = cur.blocking_text() or "aborted"
+            why = "aborted" if cur.aborted else (cur.blocking_text() or "failed")
             return (f"{label.capitalize()} is not confirmed ({why}): retry the step and inspect again, "
                     f"or override with a reason.")
         return f"{label}: {cur.state.value}"
@@ -219,7 +223,8 @@ class GatingMachine:
                            "reports": {k: {"complete": r.complete, "outcome": r.outcome, "detail": r.detail,
                                            "source": r.source, "time_s": r.time_s}
                                        for k, r in s.reports.items()},
-                           "override_reason": s.override_reason, "finished_mark": s.finished_mark}
+                           "override_reason": s.override_reason, "finished_mark": s.finished_mark,
+                           "aborted": s.aborted}
                           for s in self.steps],
                 "current": self.current.name if self.current else None,
                 "next_action": self.next_action(),
@@ -238,6 +243,7 @@ class GatingMachine:
                 st.sensors = tuple(sd.get("sensors") or st.sensors)
                 st.override_reason = sd.get("override_reason")
                 st.finished_mark = sd.get("finished_mark")
+                st.aborted = bool(sd.get("aborted", False))
                 st.reports = {k: SensorReport(k, bool(r["complete"]), r.get("detail", ""), dict(r.get("source") or {}),
                                               float(r.get("time_s", 0.0)), r.get("outcome", ""))
                               for k, r in (sd.get("reports") or {}).items()}
@@ -303,8 +309,13 @@ class GatingMachine:
         if sensor not in st.sensors:
             raise GatingError(f"sensor {sensor!r} is not used for {name} (uses {', '.join(st.sensors)})")
         src = dict(source or {})
+        if st.aborted:
+            raise GatingError(f"{name} was aborted: retry it (or override with a reason) before reporting sensors")
         if sensor == "vision":
             self._check_vision_source(st, src)
+            if st.state is StepState.RUNNING:
+                raise GatingError(f"the robot has not reported {name} done: a verdict now shows the action "
+                                  "before its end: refused")
         if outcome == "uncertain" and complete:
             raise GatingError("an uncertain verdict is never complete: refused")
         st.reports[sensor] = SensorReport(sensor, bool(complete), detail, src, outcome=outcome)
@@ -374,6 +385,7 @@ class GatingMachine:
             raise GatingError(f"{name} has not failed ({st.state.value})")
         st.state = StepState.RUNNING
         st.reports.clear()
+        st.aborted = False
         self._log("retry", step=name)
 
     def abort(self, name: str, reason: str) -> None:
@@ -382,6 +394,7 @@ class GatingMachine:
         if st.state not in (StepState.RUNNING, StepState.AWAITING):
             raise GatingError(f"{name} is not running ({st.state.value})")
         st.state = StepState.FAILED
+        st.aborted = True
         self._log("aborted", step=name, reason=reason)
         self._audit("inspection.abort", step=name, reason=reason)
 

@@ -154,3 +154,21 @@ def test_revoke_override_and_state_round_trip(tmp_path, monkeypatch):
         m.revoke_override("incision", "too late", "dr a")
     with pytest.raises(GatingError, match="not a gating state"):
         GatingMachine.from_dict({"steps": []})
+
+
+def test_aborted_or_running_steps_take_no_vision_verdict(tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    m = GatingMachine(("vision",))
+    m.start("incision")
+    # a frame taken while the robot still cuts says nothing about the end of the cut
+    with pytest.raises(GatingError, match="has not reported incision done"):
+        m.report("incision", "vision", True, source=SRC)
+    m.abort("incision", "blade stalled")
+    with pytest.raises(GatingError, match="was aborted"):
+        m.report("incision", "vision", True, source=SRC)
+    assert not m.can_start("retraction")[0] and "aborted" in m.can_start("retraction")[1]
+    assert "aborted" in m.next_action()
+    m.retry("incision")
+    m.finish("incision")
+    m.report("incision", "vision", True, source=SRC)
+    assert m.step("incision").state is StepState.CONFIRMED

@@ -1,0 +1,190 @@
+"""CLI of the supervisory gating (the inspection pane's state machine, headless):
+
+``misen gate new STATE`` writes a new procedure state (JSON) for the sensors present; then
+``misen gate start|finish|report|verdict|retry|abort|override|revoke|status STATE ...`` each load it,
+apply one transition of :class:`misen_app.model.gating.GatingMachine` and save it atomically. Every
+command prints the machine (``--json``: its :meth:`~misen_app.model.gating.GatingMachine.to_dict`, with
+``next_action``); a refused transition exits 1 with the reason (``{"error": ...}`` with ``--json``) and
+leaves the state file unchanged. ``verdict`` takes the JSON of ``misen inspect ... --json`` (``-`` reads
+it from stdin), so ``misen inspect burrhole after.png --json | misen gate verdict run.json -`` reports
+the vision sensor of the drilling step; an 'uncertain' verdict never confirms a step. A state bound to a
+camera session (``new --camera ID --session S``) refuses verdicts of image files and of other sessions.
+Overrides and revocations need ``--reason`` and go to the app's audit log (no image paths in it).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from misen_app.cli._output import emit
+
+STATE_FORMAT = "misen-gating-1"
+
+
+def _load(path: str):
+    from misen_app.model.gating import GatingError, GatingMachine
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no gating state (create one with `misen gate new {p}`)")
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: not a gating state file ({exc})") from None
+    if not isinstance(d, dict) or d.get("format") != STATE_FORMAT:
+        raise ValueError(f"{p}: not a gating state file (format {STATE_FORMAT!r} expected)")
+    try:
+        return GatingMachine.from_dict(d["machine"])
+    except (GatingError, KeyError) as exc:
+        raise ValueError(f"{p}: {exc}") from None
+
+
+def _save(path: str, machine) -> None:
+    from misen_app.io.atomic import atomic_write_bytes
+
+    data = {"format": STATE_FORMAT, "machine": machine.to_dict()}
+    atomic_write_bytes(Path(path), (json.dumps(data, indent=2, default=str) + "\n").encode("utf-8"))
+
+
+def _text(m) -> str:
+    rows = []
+    for s in m.steps:
+        sensors = ", ".join(f"{k} {s.reports[k].outcome}" if k in s.reports else f"{k}: waiting"
+                            for k in s.sensors)
+        rows.append(f"{s.name.replace('_', ' '):22s} {s.state.value:22s} {sensors}"
+                    + (f"  (override: {s.override_reason})" if s.override_reason else ""))
+    return "\n".join(rows) + f"\nnext: {m.next_action()}"
+
+
+def _step(m, args) -> str:
+    from misen_app.model.gating import GatingError
+
+    name = getattr(args, "step", None)
+    if name:
+        return name
+    cur = m.current
+    if cur is None:
+        raise GatingError("all steps are done")
+    return cur.name
+
+
+def _apply(args, fn) -> int:
+    """Load, apply ``fn(machine)``, save, print. A refusal (GatingError) leaves the file as it was."""
+    from misen_app.model.gating import GatingError
+
+    m = _load(args.state)
+    try:
+        fn(m)
+    except GatingError as exc:
+        raise ValueError(str(exc) if "refused" in str(exc) else f"refused: {exc}") from None
+    _save(args.state, m)
+    emit(args, {"state_file": str(args.state), **m.to_dict()}, lambda: _text(m))
+    return 0
+
+
+def cmd_new(args) -> int:
+    from misen_app.model.gating import GatingMachine
+
+    p = Path(args.state)
+    if p.exists() and not args.force:
+        raise FileExistsError(f"{p}: exists (use --force to start a new procedure over it)")
+    sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
+    unknown = [s for s in sensors if s not in ("vision", "encoder", "force")]
+    if unknown:
+        raise ValueError(f"unknown sensor(s) {', '.join(unknown)} (vision, encoder, force)")
+    if args.session and not args.camera:
+        raise ValueError("--session needs --camera (the camera ids of the session)")
+    m = GatingMachine(sensors, tuple(args.camera) if args.camera else None, session_id=args.session)
+    _save(args.state, m)
+    emit(args, {"state_file": str(p), **m.to_dict()}, lambda: _text(m))
+    return 0
+
+
+def cmd_status(args) -> int:
+    m = _load(args.state)
+    emit(args, {"state_file": str(args.state), **m.to_dict()}, lambda: _text(m))
+    return 0
+
+
+def _read_verdict(path: str) -> dict:
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such verdict file") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a verdict (JSON of `misen inspect ... --json`)") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{'stdin' if path == '-' else path}: not a verdict (JSON of `misen inspect ... --json`: "
+                         f"{exc})") from None
+    if not isinstance(d, dict) or "complete" not in d:
+        raise ValueError(f"{'stdin' if path == '-' else path}: not a verdict (no 'complete' key)")
+    return d
+
+
+def register(sub, bench) -> None:
+    g = sub.add_parser("gate", help="supervisory gating of the burr-hole procedure (state machine, headless)")
+    g.set_defaults(func=lambda args, _p=g: (_p.print_help(), 2)[1])
+    gs = g.add_subparsers(dest="gate_command", metavar="NAME")
+
+    def cmd(name, help_, func, step=True):
+        p = gs.add_parser(name, help=help_)
+        p.add_argument("state", help="the procedure's state file (JSON)")
+        if step:
+            p.add_argument("--step", help="the step (default: the current one)")
+        p.add_argument("--json", action="store_true")
+        p.set_defaults(func=func)
+        return p
+
+    p = cmd("new", "start a procedure: incision -> retraction -> drilling -> dura -> instrument insertion",
+            cmd_new, step=False)
+    p.add_argument("--sensors", default="vision,encoder,force",
+                   help="sensors present, comma separated (default vision,encoder,force)")
+    p.add_argument("--camera", action="append", help="camera id whose verdicts are accepted (repeatable)")
+    p.add_argument("--session", help="camera session id the verdicts must name (with --camera)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing state file")
+    cmd("status", "print the state and what to do next", cmd_status, step=False)
+    cmd("start", "start the step (refused unless the previous one is confirmed by every sensor)",
+        lambda a: _apply(a, lambda m: m.start(_step(m, a))))
+    cmd("finish", "the robot reports the step done: it waits for its sensors",
+        lambda a: _apply(a, lambda m: m.finish(_step(m, a))))
+    p = cmd("report", "report a robot sensor (encoder, force)",
+            lambda a: _apply(a, lambda m: m.report(_step(m, a), a.sensor, a.result == "complete", a.detail)))
+    p.add_argument("sensor", choices=("encoder", "force"))
+    p.add_argument("result", choices=("complete", "incomplete"))
+    p.add_argument("--detail", default="", help="what the sensor saw")
+    p = cmd("verdict", "report the vision sensor: the JSON of `misen inspect ... --json` (- = stdin)",
+            lambda a: _apply(a, lambda m: m.report_verdict(_step(m, a), _read_verdict(a.verdict))))
+    p.add_argument("verdict", help="verdict JSON file, or - for stdin")
+    cmd("retry", "run a failed step again", lambda a: _apply(a, lambda m: m.retry(_step(m, a))))
+    p = cmd("abort", "interrupt the running step", lambda a: _apply(a, lambda m: m.abort(_step(m, a), a.reason)))
+    p.add_argument("--reason", required=True)
+    p = cmd("override", "confirm the step by hand (needs --reason; audited)",
+            lambda a: _apply(a, lambda m: m.override(_step(m, a), a.reason, a.user or _user())))
+    p.add_argument("--reason", required=True, help="why the step is confirmed without (or against) the sensors")
+    p.add_argument("--user", help="who takes the decision (default: the login name)")
+    p = cmd("revoke", "take back an override while the next step has not started (needs --reason; audited)",
+            lambda a: _apply(a, lambda m: m.revoke_override(a.step or _overridden(m), a.reason, a.user or _user())))
+    p.add_argument("--reason", required=True)
+    p.add_argument("--user")
+
+
+def _overridden(m) -> str:
+    from misen_app.model.gating import GatingError, StepState
+
+    done = [s for s in m.steps if s.state is StepState.OVERRIDDEN]
+    if not done:
+        raise GatingError("no step was overridden")
+    return done[-1].name
+
+
+def _user() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001 - containers without a login name
+        return "operator"
