@@ -347,7 +347,10 @@ def generate_incision(rng: np.random.Generator, complete: bool, level: int,
                     cam.vignette).apply(sub, bottom_rgb)
     del cam_dir
     truth = {"width_px": 2 * w0, "sagitta_px": sag, "line_contrast": contrast if complete else 0.0,
-             "line_offset": line_off, "angle_deg": float(np.rad2deg(ang))}
+             "line_offset": line_off, "angle_deg": float(np.rad2deg(ang)),
+             # where the dark line runs (complete cuts; drawing it consumes no random numbers)
+             "line_points_px": ([[round(float(v), 2) for v in _at(t, line_off)] for t in np.linspace(0, 1, 41)]
+                                if subtype == "complete" else [])}
     return IncisionSample(before, after, top, bottom, (float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])),
                           complete, subtype, level, truth)
 

@@ -22,10 +22,16 @@
     cut (dynamic programming in the straightened band, inside the wound found by differencing) and the
     decision takes ANY strong sign of an uncut part as incomplete -- a stretch with no change since the
     before-image, a wound too narrow to have gaped (superficial), no shadow under directional light, a
-    long gap in the traced line, too little of the cut with the line -- and weak evidence (the line along
-    60-88 % of the cut, or no before-image) as ``uncertain``, which is never complete. Thresholds were
-    chosen on generated seeds 100-103 for zero false positives with a margin (no incomplete cut above
-    0.851 line coverage; complete needs 0.88). The six-segment figures are still reported.
+    long gap in the traced line, too little of the cut with the line -- and weak evidence as
+    ``uncertain``, which is never complete. Version 2 of the trace (this one) uses (c)'s two
+    directional-light frames as two more exposures of the line (their mean cancels the wall shading, their
+    noise is independent), measures the line's depth relative to the brightness around it (exposure,
+    skin tone, shadow), traces it a second time along the smoothed course of the first path (dark marks
+    scattered in an uncut wound make the first path zigzag) and asks for the line in each of eight
+    segments as well as along >= 80 % of the cut (>= 85 % from the after-image alone). Generated tuning
+    seeds 100-106 (700 pairs): no incomplete cut above 0.76 coverage, none with all eight segments above
+    0.64; 90.4 % correct, 0 false positives (v1 on seeds 100-103: 87.3 %). The six-segment figures are
+    still reported.
 
 Written by hand: the profile sampling and the decision rule (no library implements the thesis's
 detector); the filtering, spline, Canny and least squares are library calls (OpenCV, SciPy, skimage).
@@ -55,13 +61,21 @@ SPLINE_LAMBDA = 1.5                 # smoothing of make_smoothing_spline (px^3 u
 SUPERFICIAL_CHANGED_WIDTH_PX = 4.5  # changed pixels near the cut / cut length below which it is superficial
 SUPERFICIAL_SHADOW_CONTRAST = 0.95  # shadow_contrast below which a cut is superficial
 # method="combined" (the default of the CLI, the evaluation and the live pane), tuned on seeds 100-103
+# (v2: frames averaged, relative depth, a second pass along the smoothed path; tuned on seeds 100-103)
 LINE_ALONG_SIGMA_PX = 3.0           # the straightened band is smoothed this much along the cut
 LINE_VALLEY_R_PX = 2                # the line is darker than the band this far either side of it
-LINE_DEPTH = 0.02                   # ... by at least this much (0..1 grey) where the line is seen
-LINE_COVERAGE_COMPLETE = 0.88       # fraction of the cut's middle 80 % where the traced line is seen
-                                    # (tuning seeds: no incomplete cut above 0.851)
-LINE_COVERAGE_UNCERTAIN = 0.60      # below this: incomplete; between: uncertain (never complete)
+LINE_DEPTH = 0.03                   # ... by at least this fraction of the brightness there (relative depth)
+LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
+LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
+LINE_COVERAGE_COMPLETE = 0.80       # fraction of the cut's middle 80 % where the traced line is seen, with the
+                                    # two directional-light frames (tuning seeds 100-103: no incomplete cut
+                                    # above 0.69; complete medium/hard cuts median 1.00/0.87)
+LINE_COVERAGE_COMPLETE_1FRAME = 0.85  # the same from the after-image alone (noisier: no incomplete above 0.74)
+LINE_COVERAGE_UNCERTAIN = 0.50      # below this: incomplete; between: uncertain (never complete)
 LINE_MAX_GAP = 0.25                 # a stretch without the line longer than this fraction of the cut
+LINE_N_SEGMENTS = 8                 # per-segment evidence: the traced line's mean relative depth in 8 pieces
+LINE_SEGMENT_MIN_DEPTH = 0.01       # ... each at least this, else uncertain (tuning seeds 100-106: the highest
+                                    # incomplete coverage 0.76 -> 0.64 with it; costs 12 of 304 complete cuts)
 WOUND_DE_MIN = 4.0                  # CIE76 delta-E (after vs before) above which a pixel is wound ...
 WOUND_DE_REL = 0.2                  # ... and above this fraction of the column's maximum
 WOUND_WIDTH_REL = 0.35              # the wound's width counts pixels above this fraction of the maximum
@@ -236,13 +250,23 @@ class LineTrace:
     """The complete-incision line traced along the whole cut (``method="combined"``).
 
     The band around the start-end chord is straightened (rows across the cut, one column per pixel of
-    length), smoothed along the cut, and the dark-valley depth ``min(I[o-r], I[o+r]) - I[o]`` is computed
-    at every pixel; a dynamic programme finds the path (one row per column, moving at most one row per
-    column) through the middle 80 % of the cut that maximises the summed depth, restricted to the wound
-    (pixels changed since the before-image) when there is one. ``coverage`` is the fraction of that path
-    where the valley is at least ``LINE_DEPTH`` deep, ``longest_gap`` the longest stretch (fraction of
-    the cut's length) where it is not; ``wound_width_px`` the median width of the changed band and
-    ``uncut_gap`` the longest stretch with no changed band at all (the skin is not cut there)."""
+    length). When the two directional-light frames are given, their mean (the top- and bottom-lit wall
+    shading cancel, and their sensor noise is independent of the after-image's) is scaled to the
+    after-image's local brightness and averaged with it: three exposures of the same line. The band is
+    smoothed along the cut and the RELATIVE dark-valley depth ``(min(I[o-r], I[o+r]) - I[o]) / mean(I[o-r],
+    I[o+r])`` is computed at every pixel (the line darkens the floor by a fraction whatever the exposure,
+    skin tone, vignetting or shadow). A dynamic programme finds the path (one row per column, moving at
+    most one row per column) through the middle 80 % of the cut that maximises the summed depth,
+    restricted to the wound (pixels changed since the before-image) when there is one. The line is one
+    smooth course; dark marks that are not a line (clots, fibres, blood drops at random places in the
+    wound) let that first path zigzag from one to the next. So the path is smoothed
+    (``LINE_PATH_SMOOTH_PX``) and a second pass may leave that smooth course by at most
+    ``LINE_PATH_BAND_PX`` rows: ``coverage`` is the fraction of the second path where the valley is at
+    least ``LINE_DEPTH`` deep (``coverage_first_pass`` the same for the free path), ``longest_gap`` the
+    longest stretch (fraction of the cut's length) where it is not, ``segment_depths`` the mean relative
+    depth in ``LINE_N_SEGMENTS`` equal pieces (per-segment evidence); ``wound_width_px`` the median width of
+    the changed band and ``uncut_gap`` the longest stretch with no changed band at all (the skin is not cut
+    there); ``frames`` how many exposures were averaged (1 or 3)."""
 
     coverage: float
     longest_gap: float
@@ -251,9 +275,14 @@ class LineTrace:
     depth_median: float
     points_px: list[tuple[float, float]] = field(default_factory=list)
     depths: np.ndarray | None = field(default=None, repr=False)
+    coverage_first_pass: float | None = None
+    frames: int = 1
+    segment_depths: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"coverage": round(float(self.coverage), 4), "longest_gap": round(float(self.longest_gap), 4),
+                "coverage_first_pass": None if self.coverage_first_pass is None else round(float(self.coverage_first_pass), 4),
+                "frames": int(self.frames), "segment_depths": [round(float(v), 4) for v in self.segment_depths],
                 "wound_width_px": None if self.wound_width_px is None else round(float(self.wound_width_px), 2),
                 "uncut_gap": None if self.uncut_gap is None else round(float(self.uncut_gap), 4),
                 "depth_median": round(float(self.depth_median), 4),
@@ -320,24 +349,63 @@ def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half) 
     return inside, width
 
 
+def _dp_path(V: np.ndarray) -> np.ndarray:
+    """The row per column (moving at most one row per column) maximising the summed ``V``."""
+    n, m = V.shape
+    back = np.zeros((n, m), np.int32)
+    idx = np.arange(n, dtype=np.int32)
+    s = np.full((3, n + 2), -np.inf)          # rows: from the row above, the same row, the row below
+    score = V[:, 0].astype(float)
+    for j in range(1, m):
+        s[0, 2:] = score
+        s[1, 1:-1] = score
+        s[2, :-2] = score
+        a = np.argmax(s[:, 1:-1], axis=0)
+        back[:, j] = idx + a - 1
+        score = s[a, idx + 1] + V[:, j]
+    i = int(np.argmax(score))
+    path = np.empty(m, np.int32)
+    for j in range(m - 1, -1, -1):
+        path[j] = i
+        i = back[i, j]
+    return path
+
+
+def _clamped_band(img: np.ndarray, p0, u, nrm, length: float, half: int) -> np.ndarray:
+    """The straightened grey band (3x3 Gaussian, sigma 0.5) with specular glints clamped (robust clamp)."""
+    import cv2
+
+    grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
+    R = _straighten(grey, p0, u, nrm, length, half)
+    med = cv2.medianBlur(R, 5)
+    return np.where(R > med + 0.06, med, R)
+
+
 def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
-               half_length_px: int = PROFILE_HALF_LENGTH_PX) -> LineTrace:
+               half_length_px: int = PROFILE_HALF_LENGTH_PX, lit_top: np.ndarray | None = None,
+               lit_bottom: np.ndarray | None = None) -> LineTrace:
     """Trace the dark complete-incision line along the whole cut (see :class:`LineTrace`)."""
     import cv2
+    from scipy.ndimage import gaussian_filter1d
 
     img = to_bgr(after)
     p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
     length = float(np.hypot(*(p1 - p0)))
     u = (p1 - p0) / length
     nrm = np.array([-u[1], u[0]])
-    grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
-    R = _straighten(grey, p0, u, nrm, length, half_length_px)
-    med = cv2.medianBlur(R, 5)
-    R = np.where(R > med + 0.06, med, R)            # specular glints (the robust clamp)
+    R = _clamped_band(img, p0, u, nrm, length, half_length_px)
+    frames = 1
+    if lit_top is not None and lit_bottom is not None:
+        lit = (_clamped_band(to_bgr(lit_top), p0, u, nrm, length, half_length_px)
+               + _clamped_band(to_bgr(lit_bottom), p0, u, nrm, length, half_length_px)) / 2
+        gain = cv2.GaussianBlur(R, (0, 0), 6.0) / np.maximum(cv2.GaussianBlur(lit, (0, 0), 6.0), 1e-3)
+        R = (R + lit * gain) / 2
+        frames = 3
     R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
     r = LINE_VALLEY_R_PX
     V = np.full_like(R, -0.05)
-    V[r:-r] = np.minimum(R[:-2 * r], R[2 * r:]) - R[r:-r]
+    lo, hi = R[:-2 * r], R[2 * r:]
+    V[r:-r] = (np.minimum(lo, hi) - R[r:-r]) / np.maximum((lo + hi) / 2, 0.05)
     j0, j1 = int(0.1 * length), int(0.9 * length)
     wound_w = uncut = None
     if before is not None:
@@ -346,29 +414,20 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
         mid = width[j0:j1 + 1]
         wound_w = float(np.median(mid))
         uncut = _longest_run(mid < 3) / length
-    n = R.shape[0]
-    back = np.zeros((n, j1 - j0 + 1), np.int32)
-    idx = np.arange(n, dtype=np.int32)
-    s = np.full((3, n + 2), -np.inf)          # rows: from the row above, the same row, the row below
-    score = V[:, j0].astype(float)
-    for k, j in enumerate(range(j0 + 1, j1 + 1), 1):
-        s[0, 2:] = score
-        s[1, 1:-1] = score
-        s[2, :-2] = score
-        a = np.argmax(s[:, 1:-1], axis=0)
-        back[:, k] = idx + a - 1
-        score = s[a, idx + 1] + V[:, j]
-    i = int(np.argmax(score))
-    path = np.empty(j1 - j0 + 1, np.int32)
-    for k in range(j1 - j0, -1, -1):
-        path[k] = i
-        i = back[i, k]
-    cols = np.arange(j0, j1 + 1)
-    v = V[path, cols]
+    Vm = V[:, j0:j1 + 1]
+    cols = np.arange(Vm.shape[1])
+    first = _dp_path(Vm)
+    cov1 = float((Vm[first, cols] >= LINE_DEPTH).mean())
+    course = gaussian_filter1d(first.astype(float), LINE_PATH_SMOOTH_PX, mode="nearest")
+    rows = np.arange(Vm.shape[0])[:, None]
+    path = _dp_path(np.where(np.abs(rows - course[None, :]) <= LINE_PATH_BAND_PX, Vm, -0.1))
+    v = Vm[path, cols]
     seen = v >= LINE_DEPTH
+    segs = [float(x.mean()) for x in np.array_split(v, LINE_N_SEGMENTS)]
     pts = [(float(p0[0] + c * u[0] + (o - half_length_px) * nrm[0]), float(p0[1] + c * u[1] + (o - half_length_px) * nrm[1]))
-           for c, o in zip(cols[::8], path[::8])]
-    return LineTrace(float(seen.mean()), _longest_run(~seen) / length, wound_w, uncut, float(np.median(v)), pts, v)
+           for c, o in zip((cols + j0)[::8], path[::8])]
+    return LineTrace(float(seen.mean()), _longest_run(~seen) / length, wound_w, uncut, float(np.median(v)), pts, v,
+                     cov1, frames, segs)
 
 
 def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis",
@@ -497,7 +556,7 @@ def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before
                 result.reason = (f"superficial: directional light casts no shadow in the cut (contrast "
                                  f"{result.shadow_contrast:.2f} < {SUPERFICIAL_SHADOW_CONTRAST}) although {reason}")
     if method == "combined":
-        return _combined_decision(result, img, p0, p1, before, half_length_px)
+        return _combined_decision(result, img, p0, p1, before, half_length_px, lit_top, lit_bottom)
     # score in [0, 1]: how many segments found the line, discounted by the residual
     frac = k / N_SEGMENTS
     res_term = 1.0 if residual is None else float(np.clip(1 - residual / (2 * RESIDUAL_THRESHOLD), 0, 1))
@@ -514,18 +573,22 @@ def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before
     return result
 
 
-def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, half_length_px: int) -> IncisionResult:
+def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, half_length_px: int,
+                       lit_top=None, lit_bottom=None) -> IncisionResult:
     """``method="combined"``: complete only when every sign agrees; ANY strong sign of an uncut part makes
     it incomplete, weak evidence makes it ``uncertain`` (never complete).
 
     Signs of an incomplete cut, in order: no before-image (a superficial cut cannot be ruled out:
     uncertain); a stretch of the cut with no changed pixels (not cut there); a narrow wound (superficial);
     no shadow in the cut under directional light (superficial); the traced line missing over a long
-    stretch (a gap along the line) or over too much of the cut (coverage). The thesis's six-segment test
+    stretch (a gap along the line) or over too much of the cut (coverage); uncertain: the line seen along
+    less than ``LINE_COVERAGE_COMPLETE`` of the cut, or one of its eight segments without it (per-segment
+    evidence: marks scattered in an uncut wound leave a piece of the course dark-free). The thesis's six-segment test
     (``segments_with_line``, ``residual``) is reported alongside but does not decide: the traced line
     sees the whole cut, the six segments only six 13-px pieces of it."""
-    tr = trace_line(img, p0, p1, before, half_length_px)
+    tr = trace_line(img, p0, p1, before, half_length_px, lit_top, lit_bottom)
     result.trace = tr
+    need = LINE_COVERAGE_COMPLETE if tr.frames > 1 else LINE_COVERAGE_COMPLETE_1FRAME
     thesis_reason = result.reason
     signs: list[str] = []
     uncertain: list[str] = []
@@ -549,9 +612,13 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
                      f"(> {100 * LINE_MAX_GAP:.0f} %)")
     if tr.coverage < LINE_COVERAGE_UNCERTAIN:
         signs.append(f"dark line seen along only {100 * tr.coverage:.0f} % of the cut (< {100 * LINE_COVERAGE_UNCERTAIN:.0f} %)")
-    elif tr.coverage < LINE_COVERAGE_COMPLETE:
+    elif tr.coverage < need:
         uncertain.append(f"dark line seen along {100 * tr.coverage:.0f} % of the cut (complete needs "
-                         f">= {100 * LINE_COVERAGE_COMPLETE:.0f} %)")
+                         f">= {100 * need:.0f} % with {tr.frames} frame{'s' if tr.frames > 1 else ''})")
+    weak = [k for k, d in enumerate(tr.segment_depths) if d < LINE_SEGMENT_MIN_DEPTH]
+    if weak:
+        uncertain.append(f"no line in segment{'s' if len(weak) > 1 else ''} {', '.join(str(k + 1) for k in weak)} of "
+                         f"{LINE_N_SEGMENTS} (mean relative depth < {LINE_SEGMENT_MIN_DEPTH})")
     if signs:
         result.complete, result.status = False, "incomplete"
         result.reason = "; ".join(signs + uncertain)
@@ -566,10 +633,10 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
     # score: the line coverage; confidence: the margin to the coverage threshold (0 when uncertain)
     result.score = float(tr.coverage)
     if result.status == "complete":
-        result.confidence = float(np.clip((tr.coverage - LINE_COVERAGE_COMPLETE) / (1 - LINE_COVERAGE_COMPLETE), 0, 1))
+        result.confidence = float(np.clip((tr.coverage - need) / (1 - need), 0, 1))
     elif result.status == "uncertain":
         result.confidence = 0.0
     else:
-        result.confidence = float(np.clip(1 - tr.coverage / LINE_COVERAGE_COMPLETE, 0, 1)) if len(signs) == 1 \
+        result.confidence = float(np.clip(1 - tr.coverage / need, 0, 1)) if len(signs) == 1 \
             and signs[0].startswith("dark line seen") else 1.0
     return result
