@@ -201,3 +201,21 @@ def test_generated_samples_no_false_positive(subtype, level):
         assert r.complete, r.reason
     else:
         assert not r.complete, r.reason
+
+
+def test_eval_reports_the_coverage_margin(tmp_path):
+    """``misen eval incision``: the highest line coverage of an incomplete cut and the lowest of a complete cut
+    called complete, overall and per level (4 pairs of tuning seed 190)."""
+    from misen_app.core.inspection.dataset import load_set
+    from misen_app.core.inspection.evaluate import eval_incision
+    from misen_app.phantoms.surgical_images import write_dataset
+
+    write_dataset("incision", tmp_path, 4, seed=190)
+    r = eval_incision(load_set(tmp_path, "incision"))
+    m = r["line_coverage"]
+    cov = {(s["truth"], s["predicted"]): s["line_coverage"] for s in r["samples"]}
+    assert m["incomplete_max"] == max(s["line_coverage"] for s in r["samples"] if not s["truth"])
+    assert r["false_positives"] == 0 and m["incomplete_max"] < I.LINE_COVERAGE_COMPLETE
+    if (True, True) in cov:
+        assert m["complete_accepted_min"] >= I.LINE_COVERAGE_COMPLETE
+    assert set(r["per_difficulty"]["0"]["line_coverage"]) == {"incomplete_max", "complete_accepted_min"}

@@ -51,13 +51,22 @@ def eval_incision(ds: LabelledSet, method: str = "combined", progress=None) -> d
         if progress:
             progress((i + 1) / len(ds), it.row["image"])
     y, p, un = np.asarray(y), np.asarray(p), np.asarray(un, bool)
+    cov = np.array([np.nan if r["line_coverage"] is None else r["line_coverage"] for r in rows], float)
+
+    def margin(m):
+        """The score distributions' gap: the highest line coverage of an incomplete cut against the lowest
+        of a complete cut called complete (None where there is none)."""
+        neg, acc = cov[m & ~y], cov[m & y & p]
+        neg, acc = neg[np.isfinite(neg)], acc[np.isfinite(acc)]
+        return {"incomplete_max": float(neg.max()) if neg.size else None,
+                "complete_accepted_min": float(acc.min()) if acc.size else None}
 
     def level(m):
-        return {**confusion(y[m], p[m]), "uncertain": int(un[m].sum())}
+        return {**confusion(y[m], p[m]), "uncertain": int(un[m].sum()), "line_coverage": margin(m)}
 
     out = confusion(y, p)
     out.update(action="incision", method=method, uncertain=int(un.sum()),
-               per_difficulty=per_level(lv, level), samples=rows)
+               line_coverage=margin(np.ones(len(y), bool)), per_difficulty=per_level(lv, level), samples=rows)
     return out
 
 
@@ -296,7 +305,8 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
                 r = eval_incision(ds)
                 out["incision"] = {"correct_fraction": r["correct_fraction"], "false_positives": r["false_positives"],
                                    "n": r["n"], "false_negatives": r["false_negatives"], "method": r["method"],
-                                   "uncertain": r["uncertain"], "per_difficulty": r["per_difficulty"]}
+                                   "uncertain": r["uncertain"], "line_coverage": r["line_coverage"],
+                                   "per_difficulty": r["per_difficulty"]}
             else:
                 r = eval_retraction(ds)
                 out["retraction"] = {"within_10pct_fraction": r["within_10pct_fraction"], "n": r["n"],
