@@ -215,7 +215,10 @@ def test_eval_reports_the_coverage_margin(tmp_path):
     m = r["line_coverage"]
     cov = {(s["truth"], s["predicted"]): s["line_coverage"] for s in r["samples"]}
     assert m["incomplete_max"] == max(s["line_coverage"] for s in r["samples"] if not s["truth"])
-    assert r["false_positives"] == 0 and m["incomplete_max"] < I.LINE_COVERAGE_COMPLETE
+    assert r["false_positives"] == 0
+    assert m["incomplete_max_by_subtype"].get("marginal", 0.0) < I.LINE_COVERAGE_COMPLETE
+    assert set(m["incomplete_max_by_subtype"]) == {s["subtype"] for s in r["samples"] if not s["truth"]}
     if (True, True) in cov:
         assert m["complete_accepted_min"] >= I.LINE_COVERAGE_COMPLETE
-    assert set(r["per_difficulty"]["0"]["line_coverage"]) == {"incomplete_max", "complete_accepted_min"}
+    assert set(r["per_difficulty"]["0"]["line_coverage"]) == {"incomplete_max", "complete_accepted_min",
+                                                              "incomplete_max_by_subtype"}

@@ -52,14 +52,19 @@ def eval_incision(ds: LabelledSet, method: str = "combined", progress=None) -> d
             progress((i + 1) / len(ds), it.row["image"])
     y, p, un = np.asarray(y), np.asarray(p), np.asarray(un, bool)
     cov = np.array([np.nan if r["line_coverage"] is None else r["line_coverage"] for r in rows], float)
+    sub = np.array([str(r["subtype"] or "") for r in rows])
+
+    def top(v, f):
+        v = v[np.isfinite(v)]
+        return float(f(v)) if v.size else None
 
     def margin(m):
-        """The score distributions' gap: the highest line coverage of an incomplete cut against the lowest
-        of a complete cut called complete (None where there is none)."""
-        neg, acc = cov[m & ~y], cov[m & y & p]
-        neg, acc = neg[np.isfinite(neg)], acc[np.isfinite(acc)]
-        return {"incomplete_max": float(neg.max()) if neg.size else None,
-                "complete_accepted_min": float(acc.min()) if acc.size else None}
+        """The score distributions' gap: the highest line coverage of an incomplete cut (also per labelled
+        subtype: a superficial scratch is dark all along and is rejected by its width, not its coverage)
+        against the lowest of a complete cut called complete (None where there is none)."""
+        return {"incomplete_max": top(cov[m & ~y], np.max), "complete_accepted_min": top(cov[m & y & p], np.min),
+                "incomplete_max_by_subtype": {str(k): top(cov[m & ~y & (sub == k)], np.max)
+                                              for k in sorted(set(sub[m & ~y].tolist()))}}
 
     def level(m):
         return {**confusion(y[m], p[m]), "uncertain": int(un[m].sum()), "line_coverage": margin(m)}
