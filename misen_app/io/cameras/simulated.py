@@ -28,6 +28,7 @@ class SimulatedCameraSource(CameraSource):
         self._version = -1
         self.render_enabled = render
         self.renders = 0
+        self._last_k = -1
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -50,7 +51,12 @@ class SimulatedCameraSource(CameraSource):
                 self._base = np.dstack([(xx * 255 // max(w - 1, 1)), (yy * 255 // max(h - 1, 1)),
                                         np.full_like(xx, 128)]).astype(np.uint8)
             self.renders += 1
-        k = int(self._rng.integers(len(self._bank)))
+        # a different noise field from the last frame's (picking any of 4 repeated a frame one time in 4)
+        n = len(self._bank)
+        k = int(self._rng.integers(n - 1)) if n > 1 else 0
+        if n > 1 and k >= self._last_k >= 0:
+            k += 1
+        self._last_k = k
         noise = self._bank[k]
         out = self._base.astype(np.int16)
         out += noise
