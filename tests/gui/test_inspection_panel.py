@@ -238,3 +238,26 @@ def test_cameras_panel_source_is_read_not_stopped_and_hidden_pane_pauses(qtbot, 
     p.shutdown()
     assert rig_cam.state is CameraState.RUNNING
     rig_cam.stop()
+
+
+def test_closing_the_pane_mid_inspection_drops_the_result(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+
+    p = InspectionPanel(None)
+    qtbot.addWidget(p)
+    p.show()
+    cam = p.use_simulated_camera()
+    p.live_check.setChecked(False)
+    qtbot.waitUntil(lambda: cam.read_latest() is not None, timeout=5000)
+    qtbot.waitUntil(lambda: not p._busy, timeout=20000)
+    p.last_verdict = None
+    assert p.inspect_latest(force=True)
+    thread = p._thread
+    p.close()                                  # the job keeps running on its daemon thread
+    assert not p._timer.isActive() and not cam._thread.is_alive()
+    thread.join(20)
+    from PySide6 import QtCore
+
+    QtCore.QCoreApplication.processEvents()    # the result was queued before the thread ended: delivered, dropped
+    assert not thread.is_alive() and p.last_verdict is None

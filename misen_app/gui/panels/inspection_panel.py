@@ -22,6 +22,7 @@ import dataclasses
 import getpass
 import itertools
 import logging
+import threading
 import uuid
 from typing import Any
 
@@ -58,14 +59,14 @@ class _Signals(QtCore.QObject):
     failed = QtCore.Signal(object)
 
 
-class _InspectRunnable(QtCore.QRunnable):
-    """One inspection on the pool. ``ctx`` is the pane's context *copied* when the job starts (the GUI may
-    change the scene or the incision ends meanwhile); ``session`` goes into the verdict's source."""
+class _InspectRunnable:
+    """One inspection on a daemon thread (not a QThreadPool: a Qt thread still running when the app quits
+    aborts the process, so quitting would have to wait for it). ``ctx`` is the pane's context *copied*
+    when the job starts (the GUI may change the scene or the incision ends meanwhile); ``session`` goes
+    into the verdict's source."""
 
     def __init__(self, action: str, frame: Any, ctx: InspectionContext, signals: _Signals, session: str) -> None:
-        super().__init__()
         self.action, self.frame, self.ctx, self.signals, self.session = action, frame, ctx, signals, session
-        self.setAutoDelete(True)
 
     def run(self) -> None:  # worker thread: no widgets here
         try:
@@ -168,8 +169,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self.last_error: str | None = None
         self._busy = False
         self._last_index = -1
-        self._pool = QtCore.QThreadPool(self)
-        self._pool.setMaxThreadCount(1)
+        self._thread: threading.Thread | None = None
         self._signals = _Signals()   # not a child: a job still running when the pane is deleted emits safely
         self._closing = False
         self._signals.done.connect(self._on_verdict, QtCore.Qt.ConnectionType.QueuedConnection)
@@ -480,7 +480,9 @@ class InspectionPanel(QtWidgets.QWidget):
             return False
         self._busy = True
         ctx = dataclasses.replace(self.context)   # the job's own copy: the GUI may change the scene meanwhile
-        self._pool.start(_InspectRunnable(self.current_action(), f, ctx, self._signals, self.session_id))
+        job = _InspectRunnable(self.current_action(), f, ctx, self._signals, self.session_id)
+        self._thread = threading.Thread(target=job.run, name="inspection", daemon=True)
+        self._thread.start()
         return True
 
     def _on_verdict(self, payload) -> None:
@@ -528,7 +530,10 @@ class InspectionPanel(QtWidgets.QWidget):
 
     def wait_idle(self, timeout_ms: int = 10000) -> bool:
         """Tests: wait for the running inspection and process its result."""
-        ok = self._pool.waitForDone(timeout_ms)
+        t = self._thread
+        if t is not None:
+            t.join(timeout_ms / 1000.0)
+        ok = t is None or not t.is_alive()
         QtCore.QCoreApplication.processEvents()
         QtCore.QCoreApplication.processEvents()
         return ok and not self._busy
@@ -731,9 +736,7 @@ class InspectionPanel(QtWidgets.QWidget):
                 self.source.stop()
             except Exception:  # noqa: BLE001
                 pass
-        self._pool.clear()
-        # at most one inspection runs (well under a second): let it end before Qt/Python tear down threads
-        self._pool.waitForDone(3000)
+        # a running inspection ends on its daemon thread; its result is dropped (_closing)
 
 
 def _user() -> str:
