@@ -114,10 +114,15 @@ def shared_window(qapp, sphere_volume):
     """One main window (no panels) per test module: building one costs seconds on a loaded machine."""
     from misen_app.gui.main_window import MainWindow
 
+    from PySide6 import QtTest
+
     w = MainWindow(load_panels=False)
     w._quiet = True
     w.resize(1200, 900)
     w.show()
+    # exposed (mapped and painted once), not just one event-loop pass: on a busy machine the window may not
+    # be on screen yet, and the 3D view renders nothing / keyboard focus goes nowhere until it is
+    QtTest.QTest.qWaitForWindowExposed(w, 10000)
     qapp.processEvents()
     yield w
     w.close()

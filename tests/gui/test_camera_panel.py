@@ -44,10 +44,13 @@ def test_pick_triangulate_register_overlay_and_alarm(panel, qtbot, tmp_path):
     pane = p.grid.panes["cam3"]
     uv = rig.camera("cam3").project(truth["left_tragus"])[0]
     p.landmark.setCurrentText("left_tragus")
+    s0 = pane._geom[2]
     pane.zoom_at(uv[0], uv[1], 1.25)
     pane.zoom_at(uv[0], uv[1], 1.25)
-    qtbot.waitUntil(lambda: pane._geom[2] > 0, timeout=5000)
-    qtbot.wait(300)
+    # the pick maps through the geometry of the frame on screen: wait until a zoomed frame is shown (a
+    # fixed wait let a slow machine click through the unzoomed geometry, and the zoom went untested)
+    zx, zy = (float(round(c)) for c in pane.zoom[:2])
+    qtbot.waitUntil(lambda: pane._geom[:2] == (zx, zy) and pane._geom[2] > 1.4 * s0, timeout=20000)
     x, y = pane.source_to_widget(*uv)
     qtbot.mouseClick(pane, QtCore.Qt.MouseButton.LeftButton, pos=QtCore.QPoint(int(round(x)), int(round(y))))
     got = p.session.picks["left_tragus"]["cam3"]

@@ -126,10 +126,17 @@ def test_mpr_planes_in_3d_follow_the_cursor(qtbot, view3d):
     view.set_render_mode("off")
     view.set_show_planes(True)
     assert len(view._plane_actors) == 3
-    z_before = view._plane_actors[0].GetMapper().GetInput().bounds[4]
+
+    def plane_z():
+        # the mapper's input is a pipeline output that only a render brings up to date: update it here, so
+        # the test does not depend on the view having been painted (not yet exposed, a busy CI machine)
+        mapper = view._plane_actors[0].GetMapper()
+        mapper.Update()
+        return mapper.GetInput().bounds[4]
+
+    z_before = plane_z()
     case.set_cursor(case.cursor_lps + np.array([0.0, 0.0, 6.0]))
-    qtbot.waitUntil(lambda: abs(view._plane_actors[0].GetMapper().GetInput().bounds[4] - z_before - 6.0) < 1.6,
-                    timeout=3000)
+    qtbot.waitUntil(lambda: view._plane_actors and abs(plane_z() - z_before - 6.0) < 1.6, timeout=15000)
     view.set_show_planes(False)
     assert view._plane_actors == []
 
