@@ -28,10 +28,10 @@
     noise is independent), measures the line's depth relative to the brightness around it (exposure,
     skin tone, shadow), traces it a second time along the smoothed course of the first path (dark marks
     scattered in an uncut wound make the first path zigzag) and asks for the line in each of eight
-    segments as well as along >= 80 % of the cut (>= 85 % from the after-image alone). Generated tuning
-    seeds 100-106 (700 pairs): no incomplete cut above 0.76 coverage, none with all eight segments above
-    0.64; 90.4 % correct, 0 false positives (v1 on seeds 100-103: 87.3 %). The six-segment figures are
-    still reported.
+    segments as well as along >= 85 % of the cut (also from the after-image alone). Generated tuning
+    seeds 100-106 (700 pairs): no incomplete cut above 0.76 coverage, and the highest one whose eight
+    segments all show a line at 0.64; 89.9 % correct, 0 false positives (v1 on seeds 100-103: 87.3 %).
+    The six-segment figures are still reported.
 
 Written by hand: the profile sampling and the decision rule (no library implements the thesis's
 detector); the filtering, spline, Canny and least squares are library calls (OpenCV, SciPy, skimage).
@@ -67,9 +67,10 @@ LINE_VALLEY_R_PX = 2                # the line is darker than the band this far 
 LINE_DEPTH = 0.03                   # ... by at least this fraction of the brightness there (relative depth)
 LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
 LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
-LINE_COVERAGE_COMPLETE = 0.80       # fraction of the cut's middle 80 % where the traced line is seen, with the
-                                    # two directional-light frames (tuning seeds 100-103: no incomplete cut
-                                    # above 0.69; complete medium/hard cuts median 1.00/0.87)
+LINE_COVERAGE_COMPLETE = 0.85       # fraction of the cut's middle 80 % where the traced line is seen, with the
+                                    # two directional-light frames (tuning seeds 100-106: no incomplete cut
+                                    # above 0.762, so a margin of 0.09; complete medium/hard cuts median
+                                    # 1.00/0.87; 0.80 would take 4 more of 350 complete cuts, margin 0.04)
 LINE_COVERAGE_COMPLETE_1FRAME = 0.85  # the same from the after-image alone (noisier: no incomplete above 0.74)
 LINE_COVERAGE_UNCERTAIN = 0.50      # below this: incomplete; between: uncertain (never complete)
 LINE_MAX_GAP = 0.25                 # a stretch without the line longer than this fraction of the cut
