@@ -146,6 +146,26 @@ def test_scattered_marks_are_not_a_line_but_a_curved_off_centre_line_is():
     assert r.complete and r.trace.coverage > 0.95, r.reason
 
 
+def test_the_smooth_floor_of_a_narrow_wound_is_not_a_line():
+    """A 10-px wound whose floor darkens smoothly towards its middle (19 % at the centre, a parabola, like an
+    uncut wound's shaded floor) and no line: 2 px from the middle it is already ~4 % darker, which the
+    relative valley depth alone would take for a faint line along the whole cut; discounting the valley's
+    growth from 2 to 4 px (LINE_BROAD_WEIGHT) rejects it. A thin line (40 grey levels) on the same floor is
+    found. (A still narrower, deeper floor -- half-width 4 px at 19 % -- still passes: see the report.)"""
+    b = _skin()
+    h, w = b.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    d = np.abs(yy - 100) / 5.0
+    shade = np.where(d < 1, 1 - 0.19 * (1 - d ** 2), 1.0)
+    floor = np.clip(_cut(b, 5, 0).astype(np.float32) * shade[..., None], 0, 255)
+    r = I.detect_incision_line(floor.astype(np.uint8), START, END, method="combined", before=b.astype(np.uint8))
+    assert not r.complete and r.trace.coverage < 0.3, r.reason
+    line = _line_mask(b.shape, lambda x: 100 + 0 * x, lambda t: np.ones_like(t))
+    r = I.detect_incision_line(np.clip(floor - 40 * line[..., None], 0, 255).astype(np.uint8), START, END,
+                               method="combined", before=b.astype(np.uint8))
+    assert r.complete and r.trace.coverage > 0.95, r.reason
+
+
 def test_a_segment_without_the_line_is_uncertain():
     """The line missing over 14 % of the cut (chord 0.48-0.62): coverage 0.87 and the gap are below their
     limits, but the fifth of the eight segments has no line: uncertain, never complete."""
@@ -164,7 +184,7 @@ def test_a_segment_without_the_line_is_uncertain():
 # chosen for what they show: the hardest incomplete cuts seen while tuning and hard complete cuts that the
 # first trace left uncertain.
 TUNING_CASES = [
-    ((106, 81), False),   # marginal, hard: the highest incomplete coverage (0.76), one segment without a line
+    ((106, 81), False),   # marginal, hard: the highest incomplete coverage of trace v2 before LINE_BROAD_WEIGHT (0.76)
     ((101, 63), False),   # marginal, medium: clots along the wound (coverage 0.69)
     ((104, 63), False),   # marginal, medium (coverage 0.71)
     ((103, 82), True),    # complete, hard: trace v1 saw the line along 80 % (uncertain), v2 along 100 %

@@ -28,10 +28,13 @@
     noise is independent), measures the line's depth relative to the brightness around it (exposure,
     skin tone, shadow), traces it a second time along the smoothed course of the first path (dark marks
     scattered in an uncut wound make the first path zigzag) and asks for the line in each of eight
-    segments as well as along >= 85 % of the cut (also from the after-image alone). Generated tuning
-    seeds 100-106 (700 pairs): no incomplete cut above 0.76 coverage, and the highest one whose eight
-    segments all show a line at 0.64; 89.9 % correct, 0 false positives (v1 on seeds 100-103: 87.3 %).
-    The six-segment figures are still reported.
+    segments as well as along >= 75 % of the cut (>= 80 % from the after-image alone). The valley depth
+    is discounted by how much it keeps deepening from 2 to 4 px (``LINE_BROAD_WEIGHT``): the smoothly
+    shaded floor of a narrow uncut wound is a broad valley, not a line (a held-out false positive of the
+    first version, seed 151). Generated tuning seeds 100-106 (700 pairs): no incomplete cut above 0.64
+    coverage (0.45 for those whose eight segments all show a line); 89.7 % correct, 0 false positives
+    (v1 on seeds 100-103: 87.3 %). Known limit: a still narrower (half-width <= 4 px), deeper-shaded
+    uncut floor can still pass for a line. The six-segment figures are still reported.
 
 Written by hand: the profile sampling and the decision rule (no library implements the thesis's
 detector); the filtering, spline, Canny and least squares are library calls (OpenCV, SciPy, skimage).
@@ -64,14 +67,18 @@ SUPERFICIAL_SHADOW_CONTRAST = 0.95  # shadow_contrast below which a cut is super
 # (v2: frames averaged, relative depth, a second pass along the smoothed path; tuned on seeds 100-103)
 LINE_ALONG_SIGMA_PX = 3.0           # the straightened band is smoothed this much along the cut
 LINE_VALLEY_R_PX = 2                # the line is darker than the band this far either side of it
+LINE_BROAD_WEIGHT = 0.12            # ... minus this fraction of how much darker still it is 4 px away (the
+                                    # smooth floor of a narrow uncut wound is a broad valley, not a line;
+                                    # seeds 100-106: highest incomplete coverage 0.76 -> 0.64; 0.33 loses
+                                    # most hard complete cuts, whose blurred line is broad too)
 LINE_DEPTH = 0.03                   # ... by at least this fraction of the brightness there (relative depth)
 LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
 LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
-LINE_COVERAGE_COMPLETE = 0.85       # fraction of the cut's middle 80 % where the traced line is seen, with the
+LINE_COVERAGE_COMPLETE = 0.75       # fraction of the cut's middle 80 % where the traced line is seen, with the
                                     # two directional-light frames (tuning seeds 100-106: no incomplete cut
-                                    # above 0.762, so a margin of 0.09; complete medium/hard cuts median
-                                    # 1.00/0.87; 0.80 would take 4 more of 350 complete cuts, margin 0.04)
-LINE_COVERAGE_COMPLETE_1FRAME = 0.85  # the same from the after-image alone (noisier: no incomplete above 0.74)
+                                    # above 0.637, a margin of 0.11; complete medium/hard cuts median 0.99/0.80)
+LINE_COVERAGE_COMPLETE_1FRAME = 0.80  # the same from the after-image alone (noisier; seeds 100-103: no
+                                      # incomplete above 0.662)
 LINE_COVERAGE_UNCERTAIN = 0.50      # below this: incomplete; between: uncertain (never complete)
 LINE_MAX_GAP = 0.25                 # a stretch without the line longer than this fraction of the cut
 LINE_N_SEGMENTS = 8                 # per-segment evidence: the traced line's mean relative depth in 8 pieces
@@ -403,10 +410,14 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
         R = (R + lit * gain) / 2
         frames = 3
     R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
-    r = LINE_VALLEY_R_PX
+    r, r2 = LINE_VALLEY_R_PX, 2 * LINE_VALLEY_R_PX
     V = np.full_like(R, -0.05)
-    lo, hi = R[:-2 * r], R[2 * r:]
-    V[r:-r] = (np.minimum(lo, hi) - R[r:-r]) / np.maximum((lo + hi) / 2, 0.05)
+    lo, hi = R[r2 - r:-r2 - r], R[r2 + r:R.shape[0] - r2 + r]
+    side = np.minimum(lo, hi)
+    # a thin line is as dark against its neighbours 2 px away as 4 px away; the smooth darkening of a
+    # wound's floor towards its middle (a parabola) grows 4x from 2 to 4 px: that growth is not a line
+    broad = np.maximum(np.minimum(R[:-2 * r2], R[2 * r2:]) - side, 0.0)
+    V[r2:-r2] = (side - R[r2:-r2] - LINE_BROAD_WEIGHT * broad) / np.maximum((lo + hi) / 2, 0.05)
     j0, j1 = int(0.1 * length), int(0.9 * length)
     wound_w = uncut = None
     if before is not None:
