@@ -153,6 +153,7 @@ class LandmarkResult:
     skin_mesh: Any = field(default=None, compare=False, repr=False)  # pyvista.PolyData with curvature
     head_check: dict | None = None             # headcheck.HeadCheck.to_dict(): ok, reason, measures
     cpu_s: dict[str, float] = field(default_factory=dict)   # CPU seconds (process: all threads) per step
+    frame_check: dict | None = None            # a head cut by the field of view: frame hypotheses tried (``_cut_head_frame``)
 
     def to_dict(self) -> dict[str, Any]:
         """The CLI payload: ``{"landmarks": {name: {position, confidence, status, evidence}}, "missing",
@@ -167,6 +168,7 @@ class LandmarkResult:
             "warnings": list(self.warnings),
             "threshold_hu": self.threshold_hu,
             "head_check": self.head_check,
+            "frame_check": self.frame_check,
         }
 
 
@@ -264,6 +266,74 @@ def _refined_frame(orientation, canals, fov_cut: bool = False) -> tuple[_Frame, 
             centre = centre + np.dot(orientation.centre_lps - centre, post) * post
             return _Frame(np.stack([lat, post, sup], axis=1), centre), "ear canals"
     return _Frame(r0, orientation.centre_lps), "axial moments (Eq. 4.15)"
+
+
+CUT_FRAME_TURNS_DEG = (-30.0, 30.0, -15.0, 15.0, -45.0, 45.0)   # frame hypotheses of a cut head (moments turned)
+CUT_FRAME_SAME_DEG = 5.0            # a hypothesis whose lateral axis lies within this of one tried: not retried
+
+
+def _strong_globes(eyes) -> int:
+    """Eyeballs found with full evidence (not ``weak``) on the two sides of ``_eyeballs``'s result, 0 when
+    both are found but lie outside the adult inter-globe distance (``globe.INTERGLOBE_MM``)."""
+    from misen_app.core.landmarks.globe import INTERGLOBE_MM
+
+    globes = eyes[0]
+    strong = [g for g in globes.values() if g.found and not g.weak]
+    if len(strong) == 2:
+        d = float(np.linalg.norm(strong[0].centre_lps - strong[1].centre_lps))
+        if not (INTERGLOBE_MM[0] <= d <= INTERGLOBE_MM[1]):
+            return 0
+    return len(strong)
+
+
+def _turned(orientation, deg: float):
+    """``orientation`` with its head axes turned by ``deg`` about the scanner's z axis."""
+    a = np.radians(deg)
+    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return replace(orientation, head_to_lps=rz @ np.asarray(orientation.head_to_lps, float))
+
+
+def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orient, canals: dict, frame: _Frame,
+                    source: str, thr: float, cancel: CancelToken | None = None):
+    """The head frame of a head cut by the field of view, checked by the eyeballs.
+
+    The axial moments (Eq. 4.15) of a cut head are biased, and the ear-canal search looks for each canal in
+    the lateral part of the head *in that frame*: with the moments ~30 deg off (seen seed 1150: back of the
+    head cut, yaw 26 deg) the right "canal" was a cavity of the face, the frame followed it (70 deg off the
+    true lateral axis), no eyeball was found on either side, and all four landmarks were 22-93 mm off. Both
+    eyeballs are in the scan whenever the face is, and the eyeball search finds them only in a frame close
+    to the true one, so they decide between frame hypotheses: when the frame from the canals (or the
+    moments) does not give both eyeballs with full evidence (``_strong_globes``), the canal search is
+    repeated with the moments turned by ``CUT_FRAME_TURNS_DEG`` (the cavity is computed once,
+    ``tragus.canal_cavities``), each canal-line frame is checked the same way, and the first giving both
+    eyeballs replaces it (else the one giving more, else the first). Returns (frame, source, canals,
+    eyeball result, record of the hypotheses tried)."""
+    from misen_app.core.landmarks.tragus import canal_cavities, find_ear_canals
+
+    eyes = _eyeballs(volume, frame, thr, cancel)
+    best = (_strong_globes(eyes), frame, source, canals, eyes, 0.0)
+    tried = [{"turn_deg": 0.0, "frame": source, "eyeballs": best[0]}]
+    if best[0] == 2:
+        return frame, source, canals, eyes, {"tried": tried, "turn_deg": 0.0, "eyeballs": 2}
+    cv = canal_cavities(coarse, head_mask, grid_mm=SEGMENT_GRID_MM)
+    axes = [frame.r[:, 0]]
+    for turn in CUT_FRAME_TURNS_DEG:
+        check_cancel(cancel)
+        o = _turned(orient, turn)
+        c = find_ear_canals(coarse, head_mask, o, grid_mm=SEGMENT_GRID_MM, cavities=cv)
+        fr, src = _refined_frame(o, c, True)
+        if src != "ear canals" or any(float(fr.r[:, 0] @ a) >= np.cos(np.radians(CUT_FRAME_SAME_DEG)) for a in axes):
+            continue
+        axes.append(fr.r[:, 0])
+        e = _eyeballs(volume, fr, thr, cancel)
+        n = _strong_globes(e)
+        tried.append({"turn_deg": turn, "frame": src, "eyeballs": n})
+        if n > best[0]:
+            best = (n, fr, src, c, e, turn)
+        if n == 2:
+            break
+    n, frame, source, canals, eyes, turn = best
+    return frame, source, canals, eyes, {"tried": tried, "turn_deg": turn, "eyeballs": n}
 
 
 def estimate_missing_canals(canals: dict, frame: _Frame) -> dict:
@@ -537,8 +607,21 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     frame, frame_source = _refined_frame(orient, canals, fov_cut)
     tick("ear_canals", t0)
     check_cancel(cancel)
-    # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
-    eyeballs = _Background(_eyeballs, volume, frame, thr, cancel, concurrent=EYEBALLS_CONCURRENT)
+    frame_check = None
+    if fov_cut:
+        # a cut head: the frame is checked by the eyeballs before anything uses it (``_cut_head_frame``)
+        t0 = _now()
+        frame, frame_source, canals, eyes, frame_check = _cut_head_frame(volume, coarse, head.mask, orient, canals,
+                                                                         frame, frame_source, thr, cancel)
+        eyeballs = _Background(lambda: eyes, concurrent=False)
+        tick("cut_head_frame", t0)
+        if frame_check["turn_deg"]:
+            warnings.append(f"head cut by the field of view: the head frame was re-found with the axial moments "
+                            f"turned {frame_check['turn_deg']:+.0f} deg ({frame_check['eyeballs']} of 2 eyeballs "
+                            f"found in it, fewer in the first frame)")
+    else:
+        # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
+        eyeballs = _Background(_eyeballs, volume, frame, thr, cancel, concurrent=EYEBALLS_CONCURRENT)
 
     report(progress, 0.25, "extracting the skin surface")
     t0 = _now()
@@ -662,7 +745,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     return LandmarkResult(landmarks=ordered, missing={n: missing[n] for n in LANDMARK_NAMES if n in missing},
                           timings_s=timings, cpu_s=cpu, warnings=tuple(warnings), threshold_hu=float(thr),
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
-                          skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict())
+                          skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict(), frame_check=frame_check)
 
 
 

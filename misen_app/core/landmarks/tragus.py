@@ -113,19 +113,25 @@ def _ball(radius_vox: int) -> np.ndarray:
     return (x * x + y * y + z * z) <= r * r
 
 
-def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm: float = 2.0) -> dict[str, EarCanal]:
-    """Locate both ear canals from the head mask (see module docstring).
+@dataclass(frozen=True)
+class CanalCavities:
+    """The cavity open to the outside (``find_ear_canals``'s closing and depth basins), which does not
+    depend on the head frame: computed once and shared by several frame hypotheses (a head cut by the
+    field of view, ``pipeline._cut_head_frame``)."""
+    f: np.ndarray
+    vox: np.ndarray
+    m: np.ndarray
+    cavity: np.ndarray
+    depth: np.ndarray
+    n: int
+    labels: np.ndarray
+    lps: np.ndarray
+    dvals: np.ndarray
+    mask_lps: np.ndarray
 
-    Per side, every depth basin of the cavity (a local maximum of the closed-hull depth with its
-    watershed basin, ``BASIN_SEPARATION_MM`` apart) reaching the lateral part of the head is a candidate:
-    a canal can open into a larger cavity (under a dressing, behind the auricle), so whole connected
-    components are not the unit. The canal is the deepest basin shaped like a canal: at least
-    ``MIN_BASIN_VOLUME_MM3`` (specks at the scan-range cut are deep but tiny) and a deep part
-    (depth >= half its maximum) of at most ``MAX_DEEP_VOLUME_MM3`` (a tube of ~3 mm radius). Pockets
-    under a collar or a dressing and the hollow behind the auricle can reach deeper than the canal, but
-    their deep part is a wide slab (tuning seeds 0-32: canals' deep parts <= 490 mm^3, such pockets
-    >= 1160 mm^3). Bench seeds 1005, 1007, 1035 and 1037 took such pockets for the canal (the
-    deepest component) and lost that side's tragus ("no convex-peak cluster within 15 mm")."""
+
+def canal_cavities(volume: Volume, head_mask: np.ndarray, grid_mm: float = 2.0) -> CanalCavities:
+    """The frame-independent part of ``find_ear_canals``: closing, cavity, closed-hull depth, depth basins."""
     sp = volume.spacing                              # (i, j, k)
     f = np.maximum(1, np.round(grid_mm / sp)).astype(int)   # per axis (i, j, k)
     m = head_mask[::f[2], ::f[1], ::f[0]]
@@ -139,11 +145,10 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     closed = ndimage.binary_fill_holes(closed)
     cavity = closed & ~m
     lab, n = ndimage.label(cavity)
-    out: dict[str, EarCanal] = {}
+    hm_pts = volume.voxel_to_lps_points(np.stack(np.nonzero(m)[::-1], axis=1)[:: max(1, int(m.sum() // 200000))] * f)
     if n == 0:
-        for side in ("right", "left"):
-            out[side] = EarCanal(side, False, None, None, 0.0, 0.0, None, "no cavity open to the outside near the ears")
-        return out
+        e = np.zeros((0, 3))
+        return CanalCavities(f, vox, m, cavity, closed.astype(float), 0, np.zeros(0, int), e, np.zeros(0), hm_pts)
     depth = ndimage.distance_transform_edt(closed, sampling=vox[::-1])
     # depth basins: a canal can open into a larger cavity (under a dressing, behind the auricle); each
     # local depth maximum with its watershed basin is one candidate (skimage)
@@ -159,9 +164,34 @@ def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm:
     labels = basins[k, j, i]
     ijk_full = np.stack([i * f[0], j * f[1], k * f[2]], axis=1).astype(float)
     lps = volume.voxel_to_lps_points(ijk_full)
-    head = orientation.to_head(lps)
     dvals = depth[k, j, i]
-    hm_pts = volume.voxel_to_lps_points(np.stack(np.nonzero(m)[::-1], axis=1)[:: max(1, int(m.sum() // 200000))] * f)
+    return CanalCavities(f, vox, m, cavity, depth, int(n), labels, lps, dvals, hm_pts)
+
+
+def find_ear_canals(volume: Volume, head_mask: np.ndarray, orientation, grid_mm: float = 2.0,
+                    cavities: "CanalCavities | None" = None) -> dict[str, EarCanal]:
+    """Locate both ear canals from the head mask (see module docstring).
+
+    Per side, every depth basin of the cavity (a local maximum of the closed-hull depth with its
+    watershed basin, ``BASIN_SEPARATION_MM`` apart) reaching the lateral part of the head is a candidate:
+    a canal can open into a larger cavity (under a dressing, behind the auricle), so whole connected
+    components are not the unit. The canal is the deepest basin shaped like a canal: at least
+    ``MIN_BASIN_VOLUME_MM3`` (specks at the scan-range cut are deep but tiny) and a deep part
+    (depth >= half its maximum) of at most ``MAX_DEEP_VOLUME_MM3`` (a tube of ~3 mm radius). Pockets
+    under a collar or a dressing and the hollow behind the auricle can reach deeper than the canal, but
+    their deep part is a wide slab (tuning seeds 0-32: canals' deep parts <= 490 mm^3, such pockets
+    >= 1160 mm^3). Bench seeds 1005, 1007, 1035 and 1037 took such pockets for the canal (the
+    deepest component) and lost that side's tragus ("no convex-peak cluster within 15 mm")."""
+    cv = cavities if cavities is not None else canal_cavities(volume, head_mask, grid_mm)
+    out: dict[str, EarCanal] = {}
+    if cv.n == 0:
+        for side in ("right", "left"):
+            out[side] = EarCanal(side, False, None, None, 0.0, 0.0, None, "no cavity open to the outside near the ears")
+        return out
+    f, vox, m, depth, cavity = cv.f, cv.vox, cv.m, cv.depth, cv.cavity
+    labels, lps, dvals = cv.labels, cv.lps, cv.dvals
+    head = orientation.to_head(lps)
+    hm_pts = cv.mask_lps
     half_w = float(np.max(np.abs(orientation.to_head(hm_pts)[:, 0])))
     voxel_mm3 = float(np.prod(vox))
     chosen: dict[str, tuple] = {}
