@@ -110,6 +110,20 @@ INTERCANTHAL_MM = (20.0, 42.0)     # issue: ~25-40; the phantom population reach
 BITRAGAL_MM = (120.0, 165.0)
 CANTHUS_TRAGUS_MM = (70.0, 100.0)
 TRAGI_RANGE_MM = (100.0, 200.0)
+# the joint geometry beyond single distances (frame-free; phantom truth, tuning 0-39 and seen 1100-1259,
+# 182 heads: |canthus-tragus right - left| <= 7.8 mm, the canthi's midpoint <= 3.9 mm off the plane
+# bisecting the tragi, the intercanthal line <= 8.1 deg off the bitragal line); generous for real faces
+CANTHUS_TRAGUS_ASYM_MM = 15.0
+CANTHI_MIDPLANE_MM = 12.0
+CANTHI_LINE_DEG = 20.0
+# gross violations: far outside any adult head. A landmark flagged on its own evidence that breaks one is
+# a failed search, not a weak find: it is withheld (reported missing with the reason, ``_withhold_failed``)
+GROSS_INTERCANTHAL_MM = (10.0, 60.0)
+GROSS_BITRAGAL_MM = (90.0, 200.0)
+GROSS_CANTHUS_TRAGUS_MM = (45.0, 130.0)
+GROSS_ASYM_MM = 25.0
+GROSS_MIDPLANE_MM = 20.0
+GROSS_LINE_DEG = 35.0
 LOW_CONFIDENCE = 0.5
 TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
 TRAGUS_FLAT_FACTOR = 0.6
@@ -154,6 +168,7 @@ class LandmarkResult:
     head_check: dict | None = None             # headcheck.HeadCheck.to_dict(): ok, reason, measures
     cpu_s: dict[str, float] = field(default_factory=dict)   # CPU seconds (process: all threads) per step
     frame_check: dict | None = None            # a head cut by the field of view: frame hypotheses tried (``_cut_head_frame``)
+    withheld: dict = field(default_factory=dict)   # name -> the failed search's guess (position, confidence, reason), also in ``missing``
 
     def to_dict(self) -> dict[str, Any]:
         """The CLI payload: ``{"landmarks": {name: {position, confidence, status, evidence}}, "missing",
@@ -169,6 +184,7 @@ class LandmarkResult:
             "threshold_hu": self.threshold_hu,
             "head_check": self.head_check,
             "frame_check": self.frame_check,
+            "withheld": dict(self.withheld),
         }
 
 
@@ -713,6 +729,12 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             ev["flag_reason"] = "; ".join(why) or "low confidence"
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
     tick("tragus", t0)
+    # a failed search is withheld (missing, with the reason), not offered as a flagged guess far away
+    withheld: dict[str, dict] = {}
+    failed = _frame_failed(landmarks, missing, withheld, frame_check)
+    if failed:
+        warnings.append(failed)
+    _withhold_failed(landmarks, missing, withheld)
     landmarks, prior_ev = _shape_prior(landmarks, frame)
 
     if keep_mesh:
@@ -745,7 +767,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     return LandmarkResult(landmarks=ordered, missing={n: missing[n] for n in LANDMARK_NAMES if n in missing},
                           timings_s=timings, cpu_s=cpu, warnings=tuple(warnings), threshold_hu=float(thr),
                           head_to_lps=frame.r.copy(), head_centre_lps=frame.centre.copy(),
-                          skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict(), frame_check=frame_check)
+                          skin_mesh=mesh if keep_mesh else None, head_check=hc.to_dict(), frame_check=frame_check,
+                          withheld=withheld)
 
 
 
@@ -1077,6 +1100,113 @@ def _canthus_pick_from_globe(pos: np.ndarray):
                        "no fissure cluster; the pit at the globe's commissure direction", 0.0)
 
 
+_RT, _RC, _LC, _LT = LANDMARK_NAMES
+
+
+def joint_measures(pos: dict[str, np.ndarray]) -> dict[str, float]:
+    """Frame-free measures of the landmarks' joint geometry (LPS positions by name; those present):
+    intercanthal, bitragal, each canthus to its own tragus, their left/right difference
+    (``canthus_tragus_asym_mm``), the canthi's midpoint off the plane bisecting the tragi
+    (``canthi_midplane_mm``: the mid-sagittal plane, if the face is symmetric) and the angle between the
+    intercanthal and the bitragal lines (``canthi_line_deg``)."""
+    p = {n: np.asarray(v, float) for n, v in pos.items()}
+    out: dict[str, float] = {}
+    if _RC in p and _LC in p:
+        out["intercanthal_mm"] = float(np.linalg.norm(p[_LC] - p[_RC]))
+    if _RT in p and _LT in p:
+        out["bitragal_mm"] = float(np.linalg.norm(p[_LT] - p[_RT]))
+    for c, t, side in ((_RC, _RT, "right"), (_LC, _LT, "left")):
+        if c in p and t in p:
+            out[f"{side}_canthus_tragus_mm"] = float(np.linalg.norm(p[c] - p[t]))
+    if len(p) == 4 and out["bitragal_mm"] > 1e-6 and out["intercanthal_mm"] > 1e-6:
+        out["canthus_tragus_asym_mm"] = abs(out["right_canthus_tragus_mm"] - out["left_canthus_tragus_mm"])
+        u = (p[_LT] - p[_RT]) / out["bitragal_mm"]
+        out["canthi_midplane_mm"] = abs(float((0.5 * (p[_RC] + p[_LC]) - 0.5 * (p[_RT] + p[_LT])) @ u))
+        out["canthi_line_deg"] = float(np.degrees(np.arccos(np.clip(abs(float((p[_LC] - p[_RC]) @ u))
+                                                                   / out["intercanthal_mm"], 0.0, 1.0))))
+    return out
+
+
+def _gross_violations(pos: dict[str, np.ndarray]) -> list[tuple[tuple[str, ...], str]]:
+    """The joint-geometry relations broken far beyond any adult head (``GROSS_*``), frame-free (a failed
+    search often comes with a wrong head frame): [(landmarks involved, why)]."""
+    m = joint_measures(pos)
+    out = []
+
+    def rng(key, lim, names, what):
+        v = m.get(key)
+        if v is not None and not (lim[0] <= v <= lim[1]):
+            out.append((names, f"{what} {v:.0f} mm, far outside any adult head ({lim[0]:.0f}-{lim[1]:.0f})"))
+
+    rng("intercanthal_mm", GROSS_INTERCANTHAL_MM, (_RC, _LC), "intercanthal width")
+    rng("bitragal_mm", GROSS_BITRAGAL_MM, (_RT, _LT), "bitragal width")
+    rng("right_canthus_tragus_mm", GROSS_CANTHUS_TRAGUS_MM, (_RC, _RT), "right canthus-tragus distance")
+    rng("left_canthus_tragus_mm", GROSS_CANTHUS_TRAGUS_MM, (_LC, _LT), "left canthus-tragus distance")
+    if m.get("canthus_tragus_asym_mm", 0.0) > GROSS_ASYM_MM:
+        out.append((LANDMARK_NAMES, f"the two canthus-tragus distances differ by {m['canthus_tragus_asym_mm']:.0f} mm "
+                                    f"(a face: a few mm; over {GROSS_ASYM_MM:.0f} none)"))
+    if m.get("canthi_midplane_mm", 0.0) > GROSS_MIDPLANE_MM:
+        out.append((LANDMARK_NAMES, f"the canthi's midpoint lies {m['canthi_midplane_mm']:.0f} mm off the plane "
+                                    f"midway between the tragi (over {GROSS_MIDPLANE_MM:.0f}: not one face)"))
+    if m.get("canthi_line_deg", 0.0) > GROSS_LINE_DEG:
+        out.append((LANDMARK_NAMES, f"the intercanthal line runs {m['canthi_line_deg']:.0f} deg off the bitragal line "
+                                    f"(over {GROSS_LINE_DEG:.0f}: not one face)"))
+    return out
+
+
+def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict]) -> None:
+    """A landmark flagged on its own evidence that breaks the joint geometry grossly (``_gross_violations``)
+    is a failed search, not a weak find: a flagged guess tens of mm away only has the clinician drag it
+    across the head. It is withheld: reported missing with the reason, its guess kept in ``withheld``.
+    Greedy: while a gross violation remains, the flagged landmark involved in the most of them (ties: the
+    lowest confidence) is withheld; a violation among unflagged landmarks only is left to the shape prior
+    (``_shape_prior`` flags it). In place."""
+    while True:
+        viol = _gross_violations({n: lm.position_lps for n, lm in landmarks.items()})
+        count: dict[str, list[str]] = {}
+        for names, why in viol:
+            for n in names:
+                if n in landmarks and landmarks[n].flagged:
+                    count.setdefault(n, []).append(why)
+        if not count:
+            return
+        n = max(count, key=lambda k: (len(count[k]), -landmarks[k].confidence))
+        _withhold(landmarks, missing, withheld, n, "the search failed: " + "; ".join(count[n]))
+
+
+def _withhold(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict], name: str,
+              why: str) -> None:
+    lm = landmarks.pop(name)
+    guess = lm.evidence.get("flag_reason", "") or lm.evidence.get("reason", "")
+    missing[name] = f"{why}; the flagged guess is withheld (not offered): place it by hand"
+    withheld[name] = {"position": [float(v) for v in lm.position_lps], "confidence": float(lm.confidence),
+                      "reason": why, "flag_reason": guess}
+
+
+def _frame_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict],
+                  frame_check: dict | None) -> str:
+    """A head cut by the field of view in which no eyeball was found in any head frame tried
+    (``_cut_head_frame``): the ear-canal search, which set the frame, has most likely failed (seen 1150
+    before the frame search: a cavity of the face taken for the right canal, the frame 48 deg off, all four
+    landmarks 22-93 mm off while their distances looked adult). Canthi not confirmed by an eyeball and
+    tragi flagged on their own evidence are withheld with the reason; the other tragi are flagged with it.
+    Returns the reason ('' when the frame was confirmed). In place."""
+    if frame_check is None or frame_check.get("eyeballs", 2) > 0:
+        return ""
+    n = len(frame_check.get("tried", []))
+    why = (f"the ear-canal search failed (head cut by the field of view): no eyeball was found in "
+           f"{'the one head frame' if n == 1 else f'any of the {n} head frames'} tried, so the frame that places every search is unconfirmed")
+    for name in list(landmarks):
+        lm = landmarks[name]
+        if "canthus" in name and lm.evidence.get("rule") != "fissure_end" or "tragus" in name and lm.flagged:
+            _withhold(landmarks, missing, withheld, name, why)
+        elif "tragus" in name:
+            prev = lm.evidence.get("flag_reason", "")
+            landmarks[name] = Landmark(name, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
+                                       {**lm.evidence, "flagged": True, "flag_reason": f"{prev}; {why}" if prev else why})
+    return why
+
+
 def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[str, Landmark], dict]:
     """The joint shape prior over the four landmarks (head frame): intercanthal ``INTERCANTHAL_MM``,
     bitragal ``BITRAGAL_MM``, each canthus to its own tragus ``CANTHUS_TRAGUS_MM``, the canthi in front of
@@ -1125,6 +1255,19 @@ def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[st
                 flag((c, t), "canthus not medial of the tragus")
             if dc[2] - dt[2] < -25.0:
                 flag((c, t), "canthus far below the tragus")
+    m = joint_measures({n: lm.position_lps for n, lm in landmarks.items()})
+    for key in ("canthus_tragus_asym_mm", "canthi_midplane_mm", "canthi_line_deg"):
+        if key in m:
+            checks[key] = round(m[key], 1)
+    if m.get("canthus_tragus_asym_mm", 0.0) > CANTHUS_TRAGUS_ASYM_MM:
+        flag(LANDMARK_NAMES, f"the two canthus-tragus distances differ by {m['canthus_tragus_asym_mm']:.0f} mm "
+                             f"(over {CANTHUS_TRAGUS_ASYM_MM:.0f})")
+    if m.get("canthi_midplane_mm", 0.0) > CANTHI_MIDPLANE_MM:
+        flag(LANDMARK_NAMES, f"the canthi's midpoint lies {m['canthi_midplane_mm']:.0f} mm off the plane midway "
+                             f"between the tragi (over {CANTHI_MIDPLANE_MM:.0f})")
+    if m.get("canthi_line_deg", 0.0) > CANTHI_LINE_DEG:
+        flag(LANDMARK_NAMES, f"the intercanthal line runs {m['canthi_line_deg']:.0f} deg off the bitragal line "
+                             f"(over {CANTHI_LINE_DEG:.0f})")
     out = {}
     for n, lm in landmarks.items():
         ev = {**lm.evidence, "shape_prior": checks}

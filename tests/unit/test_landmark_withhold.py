@@ -1,0 +1,156 @@
+"""A failed landmark search is reported missing with the reason, not offered as a flagged guess far away;
+the joint-geometry sanity gate flags what breaks it; a head cut by the field of view has its frame checked
+by the eyeballs (``pipeline._cut_head_frame``, ``_frame_failed``, ``_withhold_failed``, ``_shape_prior``).
+
+Known answers: an adult head's four landmarks built in a known frame (the analytic head's construction:
+intercanthal 32 mm, bitragal 140 mm), and the analytic head (``core.landmarks.synthetic``) with its head
+frame known, whose eyeballs are simulated by a stand-in that finds both only in a frame within 10 deg of
+the true one (the analytic head has eye grooves, no globes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from misen_app.core.landmarks import pipeline as P
+from misen_app.core.landmarks.globe import Globe
+from misen_app.core.landmarks.pipeline import Landmark, _Frame
+
+RT, RC, LC, LT = P.LANDMARK_NAMES
+
+
+def _adult(flagged=(), moved: dict | None = None):
+    """The four landmarks of an adult head in the identity frame (x lateral to the left, y posterior, z up):
+    canthi 16 mm either side of the midline, 62 mm in front of and 16 mm above the tragi, tragi 70 mm out."""
+    pos = {RT: [-70.0, 0.0, 0.0], RC: [-16.0, -62.0, 16.0], LC: [16.0, -62.0, 16.0], LT: [70.0, 0.0, 0.0]}
+    for n, p in (moved or {}).items():
+        pos[n] = p
+    out = {}
+    for n, p in pos.items():
+        ev = {"step": "tragus" if "tragus" in n else "canthus", "rule": "fissure_end" if "canthus" in n else "flap_cluster"}
+        if n in flagged:
+            ev.update(flagged=True, flag_reason="weak evidence")
+        out[n] = Landmark(n, np.asarray(p, float), 0.3 if n in flagged else 0.9, "auto", ev)
+    return out
+
+
+FRAME = _Frame(np.eye(3), np.zeros(3))
+
+
+def test_the_adult_head_passes_every_check():
+    m = P.joint_measures({n: lm.position_lps for n, lm in _adult().items()})
+    assert m["intercanthal_mm"] == pytest.approx(32.0)
+    assert m["bitragal_mm"] == pytest.approx(140.0)
+    assert m["canthus_tragus_asym_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert m["canthi_midplane_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert m["canthi_line_deg"] == pytest.approx(0.0, abs=1e-6)
+    lms = _adult()
+    missing, withheld = {}, {}
+    P._withhold_failed(lms, missing, withheld)
+    assert set(lms) == set(P.LANDMARK_NAMES) and not missing and not withheld
+    out, checks = P._shape_prior(lms, FRAME)
+    assert not any(lm.flagged for lm in out.values())
+
+
+def test_a_flagged_tragus_across_the_head_is_withheld_with_the_reason():
+    # the right "tragus" of a failed canal search: on the face, 80 mm from the true one
+    lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
+    missing, withheld = {}, {}
+    P._withhold_failed(lms, missing, withheld)
+    assert RT not in lms and RT in missing and "search failed" in missing[RT] and "by hand" in missing[RT]
+    assert "canthus-tragus distance" in withheld[RT]["reason"]
+    np.testing.assert_allclose(withheld[RT]["position"], [-10.0, -70.0, 0.0])
+    assert set(lms) == {RC, LC, LT}           # the good ones stay
+
+
+def test_an_unflagged_landmark_breaking_the_gate_is_flagged_never_silently_accepted():
+    # the left canthus 25 mm too far lateral (unflagged): the gross gate does not withhold an unflagged
+    # landmark, the shape prior flags it (with the reason) and the others it cannot blame
+    lms = _adult(moved={LC: [41.0, -62.0, 16.0]})
+    missing, withheld = {}, {}
+    P._withhold_failed(lms, missing, withheld)
+    assert not missing
+    out, checks = P._shape_prior(lms, FRAME)
+    assert out[LC].flagged and "shape prior" in out[LC].evidence["flag_reason"]
+    assert out[LC].confidence <= 0.35
+    assert checks["canthi_midplane_mm"] == pytest.approx(12.5)
+
+
+def test_the_symmetry_gates_catch_what_each_distance_alone_passes():
+    # the right canthus moved 14 mm down the face: intercanthal 35 mm, canthus-tragus 82 mm (both adult),
+    # but the canthi's line tilts 24 deg against the tragi's
+    lms = _adult(moved={RC: [-16.0, -62.0, 2.0]})
+    out, checks = P._shape_prior(lms, FRAME)
+    assert 25.0 <= checks["intercanthal_mm"] <= 40.0 and 70.0 <= checks["right_canthus_tragus_mm"] <= 100.0
+    assert checks["canthi_line_deg"] > P.CANTHI_LINE_DEG
+    assert all(lm.flagged for lm in out.values())    # nothing was flagged before: which one is wrong is unknown
+    assert "intercanthal line" in out[RC].evidence["flag_reason"]
+    # the same with the right canthus already flagged on its own evidence: blamed on it alone
+    out, _ = P._shape_prior(_adult(flagged=(RC,), moved={RC: [-16.0, -62.0, 2.0]}), FRAME)
+    assert out[RC].flagged and not out[LC].flagged and not out[RT].flagged
+
+
+def test_the_greedy_gate_withholds_the_one_flagged_landmark_that_explains_the_violations():
+    # two flagged landmarks; only the left canthus (on the wrong side of the face) breaks the geometry
+    lms = _adult(flagged=(LC, RT), moved={LC: [-70.0, -40.0, 16.0]})
+    missing, withheld = {}, {}
+    P._withhold_failed(lms, missing, withheld)
+    assert set(missing) == {LC} and RT in lms
+
+
+def test_a_cut_head_with_no_eyeball_in_any_frame_withholds_its_unconfirmed_landmarks():
+    lms = _adult(flagged=(RT,))
+    lms[RC] = Landmark(RC, lms[RC].position_lps, 0.3, "auto", {"rule": "longest_unbranched", "flagged": True,
+                                                              "flag_reason": "curvature pick not confirmed"})
+    lms[LC] = Landmark(LC, lms[LC].position_lps, 0.2, "auto", {"rule": "from_other_canthus", "flagged": True,
+                                                              "flag_reason": "placed from the other canthus"})
+    missing, withheld = {}, {}
+    why = P._frame_failed(lms, missing, withheld, {"tried": [{}, {}], "eyeballs": 0, "turn_deg": 0.0})
+    assert "ear-canal search failed" in why and "field of view" in why
+    assert set(missing) == {RT, RC, LC} and all(why in r for r in missing.values())
+    assert lms[LT].flagged and why in lms[LT].evidence["flag_reason"]      # strong evidence: kept, flagged
+    # one eyeball found (or a head not cut: no frame check): nothing is withheld
+    lms2, missing2 = _adult(flagged=(RT,)), {}
+    assert P._frame_failed(lms2, missing2, {}, {"tried": [{}], "eyeballs": 1, "turn_deg": 0.0}) == ""
+    assert P._frame_failed(lms2, missing2, {}, None) == "" and not missing2 and len(lms2) == 4
+
+
+@pytest.fixture(scope="module")
+def analytic_head():
+    from misen_app.core.landmarks.synthetic import make_synthetic_head
+
+    return make_synthetic_head(2.0, yaw_deg=20.0, pitch_deg=4.0, roll_deg=6.0)
+
+
+def test_cut_head_frame_search_recovers_the_true_frame(analytic_head, monkeypatch):
+    """The moments 35 deg off (as on a head cut by the field of view): the first frame misses the eyeballs;
+    the canal search repeated with the moments turned gives the frame in which both are found."""
+    from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
+    from misen_app.core.landmarks.tragus import find_ear_canals
+
+    vol, truth = analytic_head.volume, analytic_head.head_to_lps
+    thr = otsu_threshold_hu(vol)
+    head = segment_head(vol, threshold_hu=thr)
+    biased = P._turned(estimate_orientation(vol, head), 35.0)
+    calls = []
+
+    def eyeballs(volume, frame, thr_, cancel=None):
+        calls.append(frame.r[:, 0].copy())
+        ok = float(frame.r[:, 0] @ truth[:, 0]) >= np.cos(np.radians(10.0))
+        g = {s: (Globe(True, frame.centre + sx * 30.0 * truth[:, 0] - 60.0 * truth[:, 1], 12.0, 1.6, 0.2) if ok
+                 else Globe(False, reason="no eyeball")) for s, sx in (("right", -1.0), ("left", 1.0))}
+        return g, {}, (0.0, 0.0)
+
+    monkeypatch.setattr(P, "_eyeballs", eyeballs)
+    wrong = _Frame(biased.head_to_lps, biased.centre_lps)
+    canals = find_ear_canals(vol, head.mask, biased, grid_mm=P.SEGMENT_GRID_MM)
+    frame, source, canals2, eyes, check = P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong,
+                                                            "axial moments (Eq. 4.15)", thr)
+    assert check["eyeballs"] == 2 and check["turn_deg"] != 0.0 and source == "ear canals"
+    assert float(frame.r[:, 0] @ truth[:, 0]) >= np.cos(np.radians(4.0))
+    assert canals2["right"].found and canals2["left"].found and len(calls) == len(check["tried"])
+    # no frame shows the eyeballs (none in the scan): the first frame is kept and the failure reported
+    monkeypatch.setattr(P, "_eyeballs", lambda *a, **k: ({s: Globe(False, reason="none") for s in ("right", "left")},
+                                                        {}, (0.0, 0.0)))
+    frame, source, _, _, check = P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong, "axial moments", thr)
+    assert check["eyeballs"] == 0 and check["turn_deg"] == 0.0 and frame is wrong and len(check["tried"]) > 1
