@@ -140,3 +140,29 @@ def test_validate_and_table(panel, win, qapp):
     assert all(s == "validated" for s in statuses.values())
     assert panel.table.item(0, 6).text() != ""
     assert set(validated_landmarks(case.landmarks)) == set(case.landmarks.validated())
+
+
+def test_withheld_landmark_shows_missing_with_its_reason_and_is_not_registered(panel, win, qapp):
+    """A failed search (``pipeline._withhold_failed``) reaches the panel as missing with the reason: the row
+    says missing with the reason in its tooltip, the panel's text names it, and registration cannot use it."""
+    from dataclasses import replace
+
+    from misen_app.gui.panels.registration_panel import validated_landmarks
+
+    res = panel.result
+    why = "the search failed: right canthus-tragus distance 20 mm, far outside any adult head (45-130)"
+    lms = {n: lm for n, lm in res.landmarks.items() if n != "right_tragus"}
+    cut = replace(res, landmarks=lms, missing={"right_tragus": why},
+                  withheld={"right_tragus": {"position": [0.0, 0.0, 0.0], "confidence": 0.3, "reason": why}})
+    panel.set_result(cut)
+    qapp.processEvents()
+    row = [r for r in range(panel.table.rowCount()) if panel.table.item(r, 0).data(0x0100) == "right_tragus"][0]
+    assert panel.table.item(row, 5).text() == "missing" and panel.table.item(row, 1).text() == "-"
+    assert why in panel.table.item(row, 0).toolTip()
+    assert why in panel.info.text()
+    assert win.case.landmarks.get("right_tragus").position_lps is None
+    panel.confirm_flagged = lambda names: True
+    panel.validate_all()
+    qapp.processEvents()
+    assert "right_tragus" not in validated_landmarks(win.case.landmarks)
+    assert "right_tragus" not in win.case.landmarks.positions()
