@@ -37,6 +37,11 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
 2. ``ear_canals``: both ear canals in 3D (``tragus.find_ear_canals``). Beyond the thesis: when both are
    found the head frame's lateral axis is re-estimated as the line through the two canal openings
    (absorbs roll and refines yaw) and the mid-sagittal plane passes through their midpoint.
+   A head cut by the field of view (``fov_cut_voxels``) has its frame checked by the eyeballs before
+   anything uses it (``_cut_head_frame``, session 5): without both eyeballs in it, the canal search is
+   repeated with the axial moments turned by ``CUT_FRAME_TURNS_DEG`` and the frame that shows both is used
+   (seen seed 1150: a cavity of the face taken for the right canal, all four landmarks 22-93 mm off and
+   flagged; now 0.1-0.5 mm, the left tragus 3.1 mm and flagged).
    Steps 1-2 run on a ~``SEGMENT_GRID_MM`` grid (strided): the mask only needs to separate head from
    air and find the canals, and full-resolution morphology on a 512x512x300 CT would take most of the
    10 s budget.
@@ -55,6 +60,15 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    does not replace the other side's pick.
 7. Output: a frozen ``LandmarkResult``. A landmark that cannot be found honestly is in ``missing``
    with the reason; a found one whose checks failed keeps a low confidence and ``evidence["flagged"]``.
+   A failed search is not offered as a flagged guess tens of mm away (session 5): it is *withheld*,
+   reported in ``missing`` with the reason and its guess kept in ``withheld`` (never used by
+   registration): on a cut head where no frame tried shows an eyeball (``_frame_failed``: the canthi not
+   confirmed by an eyeball and the tragi flagged on their own evidence), and for any landmark flagged on
+   its own evidence that breaks the joint geometry far beyond an adult head (``_withhold_failed``,
+   ``GROSS_*``, frame-free: distances, left/right canthus-tragus difference, the canthi's midpoint off the
+   plane bisecting the tragi, the intercanthal line's angle to the bitragal line). The sanity gate
+   (``_shape_prior``) then flags, with the reason, any landmark breaking the adult ranges, including
+   those three symmetry measures (``CANTHUS_TRAGUS_ASYM_MM``, ``CANTHI_MIDPLANE_MM``, ``CANTHI_LINE_DEG``).
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
    resample interpolated over) flag every landmark.
 
@@ -1211,7 +1225,10 @@ def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[st
     """The joint shape prior over the four landmarks (head frame): intercanthal ``INTERCANTHAL_MM``,
     bitragal ``BITRAGAL_MM``, each canthus to its own tragus ``CANTHUS_TRAGUS_MM``, the canthi in front of
     the tragi (>= 40 mm), medial of them (>= 30 mm), on their own side of the mid-sagittal plane and not
-    below them by more than 25 mm (pitch moves them by up to ~20 mm). A landmark in a violated relation
+    below them by more than 25 mm (pitch moves them by up to ~20 mm); with all four, the left/right
+    canthus-tragus difference, the canthi's midpoint off the plane bisecting the tragi and the intercanthal
+    line's angle to the bitragal line (``joint_measures``; a wrong canthus or tragus whose distances
+    alone look adult breaks these). A landmark in a violated relation
     is flagged with the reason: the already flagged member when there is one, else both (which one is
     wrong cannot be told); nothing is moved."""
     hp = {n: frame.to_head(lm.position_lps[None])[0] for n, lm in landmarks.items()}
