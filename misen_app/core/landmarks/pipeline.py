@@ -141,6 +141,7 @@ GROSS_LINE_DEG = 35.0
 LOW_CONFIDENCE = 0.5
 TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
 TRAGUS_FLAT_FACTOR = 0.6
+RESOLVED_TRAGUS_CONFIDENCE = 0.7   # a tragus chosen between two disagreeing canal hypotheses (``tragus._pick_hypotheses``)
 CANAL_AXIS_MAX_DEG = 25.0
 CANAL_AXIS_MAX_DEG_FOV_CUT = 40.0   # a head cut by the field of view (seen seeds 1150/1181/1192: 31 deg)
 FOV_CUT_MIN_VOXELS = 100            # coarse head-mask voxels on the scan's in-plane border: a cut head
@@ -728,6 +729,10 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
               "apex_climb_mm": round(p.climb_mm, 2), "apex_drop_above_below_mm": _r2(p.drop_sup_mm),
               "apex_drop_front_back_mm": _r2(p.drop_ant_mm),
               "bilateral_checks_passed": bool(ok), **{k: round(v, 2) for k, v in checks.items()}, "frame": frame_source}
+        if p.resolved:
+            # two canal hypotheses disagreed and the evidence chose this one: placed, not in the top band
+            ev["hypotheses_resolved"] = p.resolved
+            conf = min(conf, RESOLVED_TRAGUS_CONFIDENCE)
         ev["flagged"] = conf < LOW_CONFIDENCE or bool(p.weak)
         if p.weak:
             conf = min(conf, 0.35)

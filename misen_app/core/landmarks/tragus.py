@@ -327,6 +327,7 @@ class TragusPick:
     climb_mm: float = 0.0       # how far the apex moved off the cluster's own apex (``climb_apex``)
     drop_sup_mm: float = float("nan")   # apex definition (``apex_profile``): skin drop 3-5 mm above/below it
     drop_ant_mm: float = float("nan")   # ... and in front of/behind it (smaller side), along the lateral axis
+    resolved: str = ""          # two canal hypotheses disagreed and the evidence chose this one (``_pick_hypotheses``)
 
 
 def canal_frame(canal: EarCanal, head_axes: np.ndarray) -> np.ndarray:
@@ -393,8 +394,10 @@ def _pick_hypotheses(points_lps: np.ndarray, gaussian: np.ndarray, clusters, can
                      lateral_lps: np.ndarray, mean: np.ndarray | None = None) -> TragusPick:
     """``_pick_tragus`` for the canal's entrance; when the canal's own axis and the inter-canal line
     disagree by more than ``ALT_AXIS_DEG`` the entrance along the line is a second hypothesis: both
-    picks within ``HYPOTHESES_AGREE_MM`` confirm each other, else the one with more flap evidence is
-    kept and flagged (the canal's deep part is only 30-60 voxels: its direction was 30 deg off on
+    picks within ``HYPOTHESES_AGREE_MM`` confirm each other (or lie on one bump, ``_same_bump``); when
+    exactly one of them has full evidence (``_strong``) and ``RESOLVE_FLAP_RATIO`` times the other's flap
+    vertices, it is kept unflagged with the reason in ``resolved`` (session 5); else the one with more
+    flap evidence is kept and flagged (the canal's deep part is only 30-60 voxels: its direction was 30 deg off on
     tuning seed 33, whose pick then lay 18 mm off)."""
     from dataclasses import replace
 
@@ -414,7 +417,27 @@ def _pick_hypotheses(points_lps: np.ndarray, gaussian: np.ndarray, clusters, can
         return same
     keep = pick if (not pick.weak, pick.n_flap) >= (not alt.weak, alt.n_flap) else alt
     why = f"the canal's axis and the inter-canal line give tragi {d:.0f} mm apart"
+    other = alt if keep is pick else pick
+    if (_strong(keep) and not _strong(other)
+            and keep.n_flap >= RESOLVE_FLAP_RATIO * max(other.n_flap, 1)):
+        # one hypothesis shows a tragus (a convex-peak cluster on the flap in front of its opening, a defined
+        # apex at the tragus's distance from it), the other does not (no cluster there, an ill-defined apex, a
+        # cluster off the flap): the evidence decides (tuning seeds 30, 33 at 1 mm: the strong one 0.4 and
+        # 0.9 mm off, the weak one 17-19 mm); placed unflagged, its confidence capped by the pipeline
+        src = "canal's axis" if keep is pick else "inter-canal line"
+        return replace(keep, resolved=(f"{why}; the {src} hypothesis shows the tragus ({keep.n_flap} convex-peak "
+                                       f"vertices on the flap), the other not ({other.weak or 'fewer vertices'})"))
     return replace(keep, weak="; ".join(w for w in (keep.weak, why) if w))
+
+
+RESOLVE_FLAP_RATIO = 1.5    # the chosen hypothesis needs this many times the other's flap vertices
+
+
+def _strong(p: TragusPick) -> bool:
+    """A tragus pick with full evidence: a convex-peak cluster on the flap in front of the opening
+    (``flap_cluster``, at least ``MIN_FLAP_VERTICES``) and no weak-evidence reason (apex defined, at the
+    tragus's distance from the opening, in front of it at its level)."""
+    return p.found and not p.weak and p.rule == "flap_cluster" and p.n_flap >= MIN_FLAP_VERTICES
 
 
 def _same_bump(points_lps: np.ndarray, a: TragusPick, b: TragusPick, lateral: np.ndarray) -> TragusPick | None:
