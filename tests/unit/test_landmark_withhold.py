@@ -52,15 +52,23 @@ def test_the_adult_head_passes_every_check():
     assert not any(lm.flagged for lm in out.values())
 
 
-def test_a_flagged_tragus_across_the_head_is_withheld_with_the_reason():
+def test_a_flagged_tragus_across_the_head_is_marked_failed_or_withheld(monkeypatch):
     # the right "tragus" of a failed canal search: on the face, 80 mm from the true one
     lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
     missing, withheld = {}, {}
     P._withhold_failed(lms, missing, withheld)
-    assert RT not in lms and RT in missing and "search failed" in missing[RT] and "by hand" in missing[RT]
+    assert not missing and lms[RT].flagged and lms[RT].confidence <= P.GROSS_CONFIDENCE
+    assert lms[RT].evidence["flag_reason"].startswith("the search most likely failed")
+    assert "canthus-tragus distance" in lms[RT].evidence["gross_violation"]
+    assert not any(lms[n].flagged for n in (RC, LC, LT))      # the good ones are not blamed
+    # withholding mode: reported missing with the reason, the guess kept aside, never registered
+    monkeypatch.setattr(P, "WITHHOLD_GROSS", True)
+    lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
+    P._withhold_failed(lms, missing, withheld)
+    assert RT not in lms and "search most likely failed" in missing[RT] and "by hand" in missing[RT]
     assert "canthus-tragus distance" in withheld[RT]["reason"]
     np.testing.assert_allclose(withheld[RT]["position"], [-10.0, -70.0, 0.0])
-    assert set(lms) == {RC, LC, LT}           # the good ones stay
+    assert set(lms) == {RC, LC, LT}
 
 
 def test_an_unflagged_landmark_breaking_the_gate_is_flagged_never_silently_accepted():
@@ -95,7 +103,8 @@ def test_the_greedy_gate_withholds_the_one_flagged_landmark_that_explains_the_vi
     lms = _adult(flagged=(LC, RT), moved={LC: [-70.0, -40.0, 16.0]})
     missing, withheld = {}, {}
     P._withhold_failed(lms, missing, withheld)
-    assert set(missing) == {LC} and RT in lms
+    assert "gross_violation" in lms[LC].evidence and "gross_violation" not in lms[RT].evidence
+    assert lms[RT].confidence == 0.3
 
 
 def test_a_cut_head_with_no_eyeball_in_any_frame_withholds_its_unconfirmed_landmarks():

@@ -63,10 +63,11 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    A failed search is not offered as a flagged guess tens of mm away (session 5): it is *withheld*,
    reported in ``missing`` with the reason and its guess kept in ``withheld`` (never used by
    registration): on a cut head where no frame tried shows an eyeball (``_frame_failed``: the canthi not
-   confirmed by an eyeball and the tragi flagged on their own evidence), and for any landmark flagged on
-   its own evidence that breaks the joint geometry far beyond an adult head (``_withhold_failed``,
-   ``GROSS_*``, frame-free: distances, left/right canthus-tragus difference, the canthi's midpoint off the
-   plane bisecting the tragi, the intercanthal line's angle to the bitragal line). The sanity gate
+   confirmed by an eyeball and the tragi flagged on their own evidence). A landmark flagged on its own
+   evidence that breaks the joint geometry far beyond an adult head (``_withhold_failed``, ``GROSS_*``,
+   frame-free: distances, left/right canthus-tragus difference, the canthi's midpoint off the plane
+   bisecting the tragi, the intercanthal line's angle to the bitragal line) is flagged "the search most
+   likely failed" at ``GROSS_CONFIDENCE`` (withheld instead with ``WITHHOLD_GROSS``). The sanity gate
    (``_shape_prior``) then flags, with the reason, any landmark breaking the adult ranges, including
    those three symmetry measures (``CANTHUS_TRAGUS_ASYM_MM``, ``CANTHI_MIDPLANE_MM``, ``CANTHI_LINE_DEG``).
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
@@ -131,13 +132,15 @@ CANTHUS_TRAGUS_ASYM_MM = 15.0
 CANTHI_MIDPLANE_MM = 12.0
 CANTHI_LINE_DEG = 20.0
 # gross violations: far outside any adult head. A landmark flagged on its own evidence that breaks one is
-# a failed search, not a weak find: it is withheld (reported missing with the reason, ``_withhold_failed``)
+# most likely a failed search, not a weak find (``_withhold_failed``)
 GROSS_INTERCANTHAL_MM = (10.0, 60.0)
 GROSS_BITRAGAL_MM = (90.0, 200.0)
 GROSS_CANTHUS_TRAGUS_MM = (45.0, 130.0)
 GROSS_ASYM_MM = 25.0
 GROSS_MIDPLANE_MM = 20.0
 GROSS_LINE_DEG = 35.0
+WITHHOLD_GROSS = False         # True: such a landmark is withheld (missing); False: flagged at GROSS_CONFIDENCE
+GROSS_CONFIDENCE = 0.1
 LOW_CONFIDENCE = 0.5
 TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
 TRAGUS_FLAT_FACTOR = 0.6
@@ -1175,22 +1178,36 @@ def _gross_violations(pos: dict[str, np.ndarray]) -> list[tuple[tuple[str, ...],
 
 def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict]) -> None:
     """A landmark flagged on its own evidence that breaks the joint geometry grossly (``_gross_violations``)
-    is a failed search, not a weak find: a flagged guess tens of mm away only has the clinician drag it
-    across the head. It is withheld: reported missing with the reason, its guess kept in ``withheld``.
-    Greedy: while a gross violation remains, the flagged landmark involved in the most of them (ties: the
-    lowest confidence) is withheld; a violation among unflagged landmarks only is left to the shape prior
-    (``_shape_prior`` flags it). In place."""
+    is most likely a failed search, not a weak find. Greedy: while a gross violation remains among the
+    landmarks not yet blamed, the flagged landmark involved in the most of them (ties: the lowest
+    confidence) is blamed; a violation among unflagged landmarks only is left to the shape prior
+    (``_shape_prior`` flags it). A blamed landmark is withheld (missing with the reason, its guess in
+    ``withheld``) when ``WITHHOLD_GROSS``, else kept flagged with the reason at ``GROSS_CONFIDENCE``:
+    ``plan kocher`` needs all four landmarks, and on the real GE CT (slices up to 7 mm apart) this gate
+    blames two of the four (canthus-tragus 138 and 144 mm), which issue 13 plans from, flagged, with
+    ``--allow-unvalidated``; whether such landmarks are withheld is the lead's call. In place."""
+    blamed: dict[str, list[str]] = {}
     while True:
-        viol = _gross_violations({n: lm.position_lps for n, lm in landmarks.items()})
+        viol = _gross_violations({n: lm.position_lps for n, lm in landmarks.items() if n not in blamed})
         count: dict[str, list[str]] = {}
         for names, why in viol:
             for n in names:
-                if n in landmarks and landmarks[n].flagged:
+                if n in landmarks and n not in blamed and landmarks[n].flagged:
                     count.setdefault(n, []).append(why)
         if not count:
-            return
+            break
         n = max(count, key=lambda k: (len(count[k]), -landmarks[k].confidence))
-        _withhold(landmarks, missing, withheld, n, "the search failed: " + "; ".join(count[n]))
+        blamed[n] = count[n]
+    for n, whys in blamed.items():
+        why = "the search most likely failed: " + "; ".join(whys)
+        if WITHHOLD_GROSS:
+            _withhold(landmarks, missing, withheld, n, why)
+            continue
+        lm = landmarks[n]
+        prev = lm.evidence.get("flag_reason", "")
+        landmarks[n] = Landmark(n, lm.position_lps, round(min(lm.confidence, GROSS_CONFIDENCE), 3), lm.status,
+                                {**lm.evidence, "flagged": True, "gross_violation": why,
+                                 "flag_reason": f"{why}; {prev}" if prev else why})
 
 
 def _withhold(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict], name: str,
