@@ -68,6 +68,7 @@ def test_complete_sequence(qtbot, panel, tmp_path):
     v = _inspect(qtbot, panel, "retraction", True, seed=5)
     assert v.complete, v.details.get("reason")
     assert panel.view.overlay["inscribed_circle"]["radius_px"] > 20
+    assert not panel.start_edit.isEnabled() and not panel.before_button.isEnabled()   # incision-only inputs
     assert panel.report_vision()
     _robot(panel)
     assert m.step("retraction").state is StepState.CONFIRMED
@@ -126,6 +127,8 @@ def test_interrupted_sequence_and_override(qtbot, panel, tmp_path):
     assert panel.start_current()
     assert panel.abort_current("drill stalled")
     assert m.step("drilling").state is StepState.FAILED
+    assert not panel.vision_button.isEnabled() and not panel.sensor_button.isEnabled() and panel.retry_button.isEnabled()
+    assert "aborted" in panel.next_label.text()
     assert m.step("dura").state is StepState.LOCKED
     assert not m.can_start("dura")[0]
 

@@ -237,6 +237,9 @@ class InspectionPanel(QtWidgets.QWidget):
         self.before_button.clicked.connect(self._capture_before)
         roi.addWidget(self.before_button)
         lay.addLayout(roi)
+        # the incision's ends and before-image matter to the incision inspection only
+        self.action_combo.currentIndexChanged.connect(self._action_changed)
+        self._action_changed()
 
         self.view = FrameView()
         lay.addWidget(self.view, 1)
@@ -427,6 +430,11 @@ class InspectionPanel(QtWidgets.QWidget):
         self._say("before-image captured")
 
     # ------------------------------------------------------------------------------ inspection
+    def _action_changed(self, *_args) -> None:
+        incision = self.current_action() == "incision"
+        for wdg in (self.start_edit, self.end_edit, self.before_button):
+            wdg.setEnabled(incision)
+
     def current_action(self) -> str:
         return str(self.action_combo.currentData())
 
@@ -689,9 +697,9 @@ class InspectionPanel(QtWidgets.QWidget):
         state = cur.state if cur else None
         self.start_button.setEnabled(state is StepState.READY)
         self.finish_button.setEnabled(state is StepState.RUNNING)
-        self.vision_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED) and cur.name in VISION_ACTION
-                                      and "vision" in cur.sensors)
-        self.sensor_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED))
+        reporting = state in (StepState.AWAITING, StepState.FAILED) and not cur.aborted   # aborted: retry first
+        self.vision_button.setEnabled(reporting and cur.name in VISION_ACTION and "vision" in cur.sensors)
+        self.sensor_button.setEnabled(reporting)
         self.retry_button.setEnabled(state is StepState.FAILED)
         self.abort_button.setEnabled(state in (StepState.RUNNING, StepState.AWAITING))
         self.override_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING))
