@@ -197,7 +197,7 @@ def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
     X = np.r_[rng.normal([80, 2, 10], 3, (40, 3)), rng.normal([60, 3, -4], [4, 2, 3], (40, 3))]
     y = np.r_[np.zeros(40), np.ones(40)].astype(int)
     p = B.fit_scorer(X, y, "logreg")
-    ref = make_pipeline(StandardScaler(), LogisticRegression(C=B.OPERATING_C, max_iter=5000)).fit(X, y)
+    ref = make_pipeline(StandardScaler(), LogisticRegression(C=B.OPERATING_C, tol=1e-10, max_iter=20000)).fit(X, y)
     assert np.allclose(B.scorer_logits(p, X), ref.decision_function(X), atol=1e-6)
     feats = [{"mean_lab": list(x)} for x in X]
     m = B.train_model(feats, y, kind="logreg", features="mean_Lab")
@@ -213,7 +213,7 @@ def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
     assert {back.outcome(x0)} == want and back.is_complete(x0) == (want == {"complete"})
     # another format version is refused with a message to retrain
     d = json.loads((tmp_path / "m.json").read_text())
-    d["format_version"] = 2
+    d["format_version"] = 3
     (tmp_path / "old.json").write_text(json.dumps(d))
     with pytest.raises(ValueError, match="older than this app.*retrain"):
         B.BurrHoleModel.load(tmp_path / "old.json")
@@ -237,7 +237,10 @@ def test_tail_margin_and_loocv_with_a_training_corpus():
     # held out by hand: fold 3 = corpus + the other 19
     keep = np.arange(20) != 3
     p = B.fit_scorer(np.r_[X[keep], X0], np.r_[y[keep], y0], "logreg")
-    assert lo["logits"][3] == pytest.approx(B.scorer_logits(p, X[3:4])[0], rel=1e-6)
+    assert lo["logits"][3] == pytest.approx(B.scorer_logits(p, X[3:4])[0], rel=1e-4, abs=1e-4)
+    # v4: its threshold is the zero-FP point of the fold's cross-validated logits
+    zc = B.cv_logits(np.r_[X[keep], X0], np.r_[y[keep], y0], "logreg", B.OPERATING_THRESHOLD_CV)
+    assert lo["thresholds"][3] == pytest.approx(B.zero_fp_cut(zc, np.r_[y[keep], y0]), abs=1e-3)
     # a corpus that contains the evaluated images is stripped of them
     from misen_app.core.inspection.evaluate import _corpus_of
 
@@ -247,3 +250,42 @@ def test_tail_margin_and_loocv_with_a_training_corpus():
 
     (Xc, yc), dropped = _corpus_of(_M(), X)
     assert dropped == 5 and len(yc) == 300
+
+
+# ------------------------------------------------------------------------------------------ v4: exact logreg, CV threshold
+def _toy_logreg(seed=3):
+    rng = np.random.default_rng(seed)
+    X = np.r_[rng.normal([80, 2, 10], 3, (60, 3)), rng.normal([72, 3, 4], [4, 2, 3], (60, 3))]
+    y = np.r_[np.zeros(60), np.ones(60)].astype(int)
+    return X, y
+
+
+def test_newton_logreg_reaches_scikit_learns_optimum_and_warm_starts():
+    from sklearn.linear_model import LogisticRegression
+
+    X, y = _toy_logreg()
+    p = B.fit_scorer(X, y, "logreg", C=10.0, fast=True)
+    Z = (X - np.asarray(p["mean"])) / np.asarray(p["scale"])
+    ref = LogisticRegression(C=10.0, tol=1e-12, max_iter=10000).fit(Z, y)
+    assert np.allclose(B.scorer_logits(p, X), ref.decision_function(Z), atol=1e-4)
+    # warm start from a fit on a different subset (another standardisation) lands on the same optimum
+    q = B.fit_scorer(X[5:], y[5:], "logreg", C=10.0, fast=True)
+    cold = B.fit_scorer(X[:-3], y[:-3], "logreg", C=10.0, fast=True)
+    warm = B.fit_scorer(X[:-3], y[:-3], "logreg", C=10.0, fast=True, warm=q)
+    assert np.allclose(B.scorer_logits(cold, X), B.scorer_logits(warm, X), atol=1e-6)
+
+
+def test_cv_logits_score_every_sample_out_of_fold():
+    from sklearn.model_selection import StratifiedKFold
+
+    X, y = _toy_logreg(5)
+    z = B.cv_logits(X, y, "logreg", folds=4, seed=1)
+    tr, te = next(iter(StratifiedKFold(4, shuffle=True, random_state=1).split(X, y)))
+    p = B.fit_scorer(X[tr], y[tr], "logreg", fast=True)
+    assert np.allclose(z[te], B.scorer_logits(p, X[te]), atol=1e-8)
+    # out of fold is harsher than resubstitution on the incomplete class (its top logit is higher)
+    resub = B.scorer_logits(B.fit_scorer(X, y, "logreg", fast=True), X)
+    assert z[y == 0].max() >= resub[y == 0].max() - 1e-9
+    # the operating threshold from CV logits leaves no training incomplete above it
+    lo = B.loocv_at_zero_fp_threshold(X[::3], y[::3], "logreg", extra=(X[1::3], y[1::3]), threshold_cv=4)
+    assert lo["predicted"].shape == (40,) and lo["false_positives"] <= 1

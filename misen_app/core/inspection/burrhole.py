@@ -21,13 +21,17 @@
 3. Classification (6.5.2): naive Bayes, LDA or QDA (Gaussian class models with scikit-learn's estimates;
    the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn) for
    the thesis tables (:mod:`.tables`); the operating model is scikit-learn's logistic regression on the
-   standardised features above. The operating threshold comes from the ROC so that no incomplete hole of
-   the training set is called complete, raised by a tail margin (top + k x (top - 10th highest) of the
-   incomplete class's logits; the bare ROC point lets the next incomplete hole through about once per
-   training set); between the bare ROC point and the threshold the verdict is 'uncertain', which is never
-   complete. Leave-one-out picks the threshold inside each fold (honest), and the Clopper-Pearson upper
-   bound on the false-positive rate is reported with the observed false positives.
-4. Model files: JSON (format ``misen-burrhole-model``, version 3; files of another version are refused
+   standardised features above, at its exact optimum (version 4; lbfgs's default tolerance stopped early,
+   and the operating point of version 3 depended on that: at the optimum of the same objective its tail
+   margin gave 13-14 % leave-one-seed-out error on tuning seeds 100-113). The operating threshold comes
+   from the ROC so that no incomplete hole of the training set is called complete -- on the training set's
+   5-fold *cross-validated* logits (how the model scores images it has not seen; its own training logits
+   are optimistic for exactly the incomplete holes near the boundary, which is why version 3 needed a
+   tail margin that one outlier inflated). Logits between the zero-FP point of the training logits and
+   the threshold are 'uncertain' (never complete). Leave-one-out picks the threshold inside each fold
+   (honest; the refits are a warm-started Newton solver, :func:`_logreg_newton`), and the Clopper-Pearson
+   upper bound on the false-positive rate is reported with the observed false positives.
+4. Model files: JSON (format ``misen-burrhole-model``, version 4; files of another version are refused
    with a message to retrain) holding the classifier parameters and the training feature matrix, so no
    pickle is ever loaded and an evaluation can add the training corpus to each leave-one-out fold.
 """
@@ -45,7 +49,7 @@ import numpy as np
 from misen_app.core.inspection.colour import bgr_to_grey, bgr_to_lab, to_bgr
 
 MODEL_FORMAT = "misen-burrhole-model"
-MODEL_VERSION = 3   # 3: any classifier kind (params), threshold_cut, bone-referenced features v3; older files refused
+MODEL_VERSION = 4   # 4: exact logreg optimum, threshold on cross-validated logits (3: tail margin on training logits); others refused
 EDGE_RATIO_MIN = 0.10
 FLOOR_FRACTION = 0.75          # features from the disc of 0.75 r (inside the bevelled wall)
 ANNULUS_OUTER = 1.5
@@ -680,7 +684,10 @@ TAIL_RANK = 10
 #: 9 FN of 600; LDA on the same features 2 FP, 12 FN; on DEFAULT_FEATURES 2 FP, 81 FN).
 OPERATING_KIND = "logreg"
 OPERATING_C = 10.0
-OPERATING_TAIL_K = 1.0
+#: v4: no tail margin: the zero-FP point is taken on cross-validated logits (OPERATING_THRESHOLD_CV folds),
+#: i.e. on how the model scores images it did not see, not on its own (optimistic) training logits
+OPERATING_TAIL_K = 0.0
+OPERATING_THRESHOLD_CV = 5
 OPERATING_FEATURES = ("ref_Lab+rel_Lab+red_fraction+fL_p10+fL_p25+fL_p75+fL_p90+fb_p25+fb_p75+fa_p50"
                       "+dura_like_fraction+dura_largest_patch_fraction+yellow_fraction+bluish_fraction"
                       "+dog1+dog2+dog4+glcm3_contrast+centre_L+ring_L+centre_b+ring_b+occluded_fraction"
@@ -688,24 +695,79 @@ OPERATING_FEATURES = ("ref_Lab+rel_Lab+red_fraction+fL_p10+fL_p25+fL_p75+fL_p90+
 KINDS = CLASSIFIERS + ("logreg",)
 
 
-def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float = OPERATING_C) -> dict:
+def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None, *, fast: bool = False,
+               warm: dict | None = None) -> dict:
     """Fit a classifier and return its parameters as plain lists (JSON-able, so no pickle is ever loaded):
     the Gaussian classes of naive Bayes/LDA/QDA (:func:`gaussian_fit`) or scikit-learn's
-    ``LogisticRegression`` on standardised features (coefficients, intercept, the standardisation)."""
+    ``LogisticRegression`` on standardised features (coefficients, intercept, the standardisation).
+
+    ``fast``: the same L2-penalised logistic regression solved by Newton's method in numpy
+    (:func:`_logreg_newton`, optionally warm-started from ``warm``), for the thousands of refits of the
+    leave-one-out and cross-validation loops; a unit test checks it against scikit-learn."""
     X, y = np.asarray(X, float), np.asarray(y).astype(int)
+    C = OPERATING_C if C is None else C
     if kind in CLASSIFIERS:
         means, covs, priors = gaussian_fit(X, y, kind)
         return {"kind": kind, "means": [m.tolist() for m in means], "covs": [c.tolist() for c in covs],
                 "priors": list(priors)}
     if kind != "logreg":
         raise ValueError(f"unknown classifier {kind!r} ({', '.join(KINDS)})")
-    from sklearn.linear_model import LogisticRegression
-
     mu, sd = X.mean(axis=0), X.std(axis=0)
     sd = np.where(sd > 1e-9, sd, 1.0)
-    lr = LogisticRegression(C=C, max_iter=5000).fit((X - mu) / sd, y)
+    Z = (X - mu) / sd
+    if fast:
+        w0 = None
+        if warm is not None:   # the warm start's coefficients re-expressed in this standardisation
+            wc = np.asarray(warm["coef"]) / np.asarray(warm["scale"]) * sd
+            w0 = np.r_[wc, warm["intercept"] + float(((mu - np.asarray(warm["mean"])) / np.asarray(warm["scale"]))
+                                                     @ np.asarray(warm["coef"]))]
+        w = _logreg_newton(Z, y, C, w0)
+        coef, icpt = w[:-1], float(w[-1])
+    else:
+        from sklearn.linear_model import LogisticRegression
+
+        # tight tolerance: the optimum itself (lbfgs's default tol stops early, which acted as an unnamed
+        # regulariser the operating point depended on), the same as _logreg_newton's to ~1e-6
+        lr = LogisticRegression(C=C, tol=1e-10, max_iter=20000).fit(Z, y)
+        coef, icpt = lr.coef_[0], float(lr.intercept_[0])
     return {"kind": "logreg", "C": C, "mean": mu.tolist(), "scale": sd.tolist(),
-            "coef": lr.coef_[0].tolist(), "intercept": float(lr.intercept_[0])}
+            "coef": np.asarray(coef).tolist(), "intercept": icpt}
+
+
+def _logreg_newton(Z: np.ndarray, y: np.ndarray, C: float, w0: np.ndarray | None = None,
+                   tol: float = 1e-10, max_iter: int = 100) -> np.ndarray:
+    """Minimise 0.5 |w|^2 + C sum log(1 + exp(-s_i (Z_i w + b))) (scikit-learn's objective for
+    ``LogisticRegression(C)``: the intercept b is not penalised) by Newton's method with step halving.
+    Returns [w, b]. Written by hand because the leave-one-out loops refit thousands of times and
+    scikit-learn's lbfgs takes ~30 ms per fit where a warm-started Newton step takes ~1 ms."""
+    n, d = Z.shape
+    A = np.c_[Z, np.ones(n)]
+    t = np.asarray(y, float)
+    reg = np.r_[np.ones(d), 0.0]
+    w = np.zeros(d + 1) if w0 is None else np.asarray(w0, float).copy()
+
+    def objective(w):
+        z = A @ w
+        return 0.5 * float(np.sum(reg * w * w)) + C * float(np.sum(np.logaddexp(0, z) - t * z))
+
+    f = objective(w)
+    for _ in range(max_iter):
+        p = _sigmoid(A @ w)
+        g = reg * w + C * (A.T @ (p - t))
+        H = (A * (C * p * (1 - p))[:, None]).T @ A + np.diag(reg + 1e-12)
+        step = np.linalg.solve(H, g)
+        a = 1.0
+        while True:
+            w_new = w - a * step
+            f_new = objective(w_new)
+            if f_new <= f + 1e-12 or a < 1e-6:
+                break
+            a *= 0.5
+        done = abs(f - f_new) <= tol * max(1.0, abs(f))
+        w, f = w_new, f_new
+        if done:
+            break
+    return w
 
 
 def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
@@ -720,13 +782,41 @@ def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
 
 def _margins(kind: str, margin_z: float | None, tail_k: float | None) -> tuple[float, float | None]:
     if kind == "logreg":
-        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k)
+        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k) or None
     return (DEFAULT_MARGIN_Z if margin_z is None else margin_z), tail_k
 
 
+def cv_logits(X: np.ndarray, y: np.ndarray, kind: str, folds: int = 5, seed: int = 0,
+              warm: list | None = None) -> np.ndarray:
+    """Cross-validated logits: each sample scored by a classifier fitted without its fold (stratified
+    ``folds``-fold, shuffled with a fixed ``seed``), i.e. as the model would score a new image. ``warm``:
+    per-fold fits of a slightly different set (:func:`_cv_models`) to start Newton's method from."""
+    from sklearn.model_selection import StratifiedKFold
+
+    X, y = np.asarray(X, float), np.asarray(y).astype(int)
+    out = np.zeros(len(y))
+    k = int(min(folds, np.bincount(y, minlength=2).min()))
+    if k < 2:
+        return scorer_logits(fit_scorer(X, y, kind, fast=True), X)
+    for j, (tr, te) in enumerate(StratifiedKFold(k, shuffle=True, random_state=seed).split(X, y)):
+        w = warm[j] if warm is not None and j < len(warm) else None
+        out[te] = scorer_logits(fit_scorer(X[tr], y[tr], kind, fast=True, warm=w), X[te])
+    return out
+
+
+def _cv_models(X: np.ndarray, y: np.ndarray, kind: str, folds: int, seed: int = 0) -> list:
+    from sklearn.model_selection import StratifiedKFold
+
+    k = int(min(folds, np.bincount(np.asarray(y).astype(int), minlength=2).min()))
+    if k < 2:
+        return []
+    return [fit_scorer(X[tr], y[tr], kind, fast=True)
+            for tr, _ in StratifiedKFold(k, shuffle=True, random_state=seed).split(X, y)]
+
+
 def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", margin_z: float | None = None,
-                               tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None
-                               ) -> dict:
+                               tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None,
+                               threshold_cv: int | None = None) -> dict:
     """Honest leave-one-out: each held-out sample is classified by a model *and* an operating threshold
     (:func:`operating_threshold`) chosen on the other samples only (from their resubstitution logits).
     ``extra`` = (X0, y0): a training corpus added to every fold (the shipped model's training images;
@@ -743,6 +833,11 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
     logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
     keep = np.ones(n, bool)
     fast = kind in CLASSIFIERS
+    if threshold_cv is None:
+        threshold_cv = 0 if fast else OPERATING_THRESHOLD_CV
+    full = None if fast else fit_scorer(np.concatenate([X, X0]), np.concatenate([y, y0]), kind, fast=True)
+    cv_warm = None if fast or not threshold_cv else _cv_models(np.concatenate([X, X0]), np.concatenate([y, y0]),
+                                                                kind, threshold_cv)
     for i in range(n):
         keep[i] = False
         Xt, yt = np.concatenate([X[keep], X0]), np.concatenate([y[keep], y0])
@@ -750,10 +845,12 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
             params = gaussian_fit(Xt, yt, kind)
             zt, logit[i] = gaussian_logits(Xt, *params), gaussian_logits(X[i:i + 1], *params)[0]
         else:
-            p = fit_scorer(Xt, yt, kind)
+            p = fit_scorer(Xt, yt, kind, fast=True, warm=full)
             zt, logit[i] = scorer_logits(p, Xt), scorer_logits(p, X[i:i + 1])[0]
-        thr[i] = operating_threshold(zt, yt, mz, tk)
         cut[i] = zero_fp_cut(zt, yt)
+        if threshold_cv:
+            zt = cv_logits(Xt, yt, kind, threshold_cv, warm=cv_warm)
+        thr[i] = operating_threshold(zt, yt, mz, tk)
         pred[i] = logit[i] >= thr[i]
         keep[i] = True
     fp = int(np.sum(pred & (y == 0)))
@@ -775,7 +872,7 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
 # ----------------------------------------------------------------------------------------- model
 @dataclass
 class BurrHoleModel:
-    """A fitted classifier on one feature vector, stored as its parameters (JSON, format version 3).
+    """A fitted classifier on one feature vector, stored as its parameters (JSON, format version 4).
 
     ``params`` are those of :func:`fit_scorer`; ``threshold_logit`` is the operating threshold and
     ``threshold_cut`` the bare zero-FP ROC point below it (between them the verdict is 'uncertain');
@@ -873,10 +970,12 @@ def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND
         raise ValueError("some training features are not finite (holes too small or fully occluded?)")
     mz, tk = _margins(kind, margin_z, tail_k)
     params = fit_scorer(X, y, kind)
-    z = scorer_logits(params, X)
+    # logreg: the threshold on cross-validated logits (how the model scores images it has not seen)
+    z = cv_logits(X, y, kind, OPERATING_THRESHOLD_CV) if kind not in CLASSIFIERS else scorer_logits(params, X)
     t = operating_threshold(z, y, mz, tk)
     n_neg = int(np.sum(y == 0))
-    model = BurrHoleModel(kind, features, params, t, zero_fp_cut(z, y), int(len(y)), n_neg,
+    # between the zero-FP point of the training logits and the threshold: 'uncertain'
+    model = BurrHoleModel(kind, features, params, t, min(zero_fp_cut(scorer_logits(params, X), y), t), int(len(y)), n_neg,
                           clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk,
                           trained_on=trained_on or {})
     if keep_training:
