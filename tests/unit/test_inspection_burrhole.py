@@ -197,7 +197,7 @@ def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
     X = np.r_[rng.normal([80, 2, 10], 3, (40, 3)), rng.normal([60, 3, -4], [4, 2, 3], (40, 3))]
     y = np.r_[np.zeros(40), np.ones(40)].astype(int)
     p = B.fit_scorer(X, y, "logreg")
-    ref = make_pipeline(StandardScaler(), LogisticRegression(C=B.OPERATING_C, tol=1e-10, max_iter=20000)).fit(X, y)
+    ref = make_pipeline(StandardScaler(), LogisticRegression(C=B.OPERATING_C, max_iter=5000)).fit(X, y)
     assert np.allclose(B.scorer_logits(p, X), ref.decision_function(X), atol=1e-6)
     feats = [{"mean_lab": list(x)} for x in X]
     m = B.train_model(feats, y, kind="logreg", features="mean_Lab")
@@ -213,7 +213,7 @@ def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
     assert {back.outcome(x0)} == want and back.is_complete(x0) == (want == {"complete"})
     # another format version is refused with a message to retrain
     d = json.loads((tmp_path / "m.json").read_text())
-    d["format_version"] = 3
+    d["format_version"] = 2
     (tmp_path / "old.json").write_text(json.dumps(d))
     with pytest.raises(ValueError, match="older than this app.*retrain"):
         B.BurrHoleModel.load(tmp_path / "old.json")
@@ -237,10 +237,7 @@ def test_tail_margin_and_loocv_with_a_training_corpus():
     # held out by hand: fold 3 = corpus + the other 19
     keep = np.arange(20) != 3
     p = B.fit_scorer(np.r_[X[keep], X0], np.r_[y[keep], y0], "logreg")
-    assert lo["logits"][3] == pytest.approx(B.scorer_logits(p, X[3:4])[0], rel=1e-4, abs=1e-4)
-    # v4: its threshold is the zero-FP point of the fold's cross-validated logits
-    zc = B.cv_logits(np.r_[X[keep], X0], np.r_[y[keep], y0], "logreg", B.OPERATING_THRESHOLD_CV)
-    assert lo["thresholds"][3] == pytest.approx(B.zero_fp_cut(zc, np.r_[y[keep], y0]), abs=1e-3)
+    assert lo["logits"][3] == pytest.approx(B.scorer_logits(p, X[3:4])[0], rel=1e-6)
     # a corpus that contains the evaluated images is stripped of them
     from misen_app.core.inspection.evaluate import _corpus_of
 

@@ -21,17 +21,13 @@
 3. Classification (6.5.2): naive Bayes, LDA or QDA (Gaussian class models with scikit-learn's estimates;
    the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn) for
    the thesis tables (:mod:`.tables`); the operating model is scikit-learn's logistic regression on the
-   standardised features above, at its exact optimum (version 4; lbfgs's default tolerance stopped early,
-   and the operating point of version 3 depended on that: at the optimum of the same objective its tail
-   margin gave 13-14 % leave-one-seed-out error on tuning seeds 100-113). The operating threshold comes
-   from the ROC so that no incomplete hole of the training set is called complete -- on the training set's
-   5-fold *cross-validated* logits (how the model scores images it has not seen; its own training logits
-   are optimistic for exactly the incomplete holes near the boundary, which is why version 3 needed a
-   tail margin that one outlier inflated). Logits between the zero-FP point of the training logits and
-   the threshold are 'uncertain' (never complete). Leave-one-out picks the threshold inside each fold
-   (honest; the refits are a warm-started Newton solver, :func:`_logreg_newton`), and the Clopper-Pearson
-   upper bound on the false-positive rate is reported with the observed false positives.
-4. Model files: JSON (format ``misen-burrhole-model``, version 4; files of another version are refused
+   standardised features above. The operating threshold comes from the ROC so that no incomplete hole of
+   the training set is called complete, raised by a tail margin (top + k x (top - 10th highest) of the
+   incomplete class's logits; the bare ROC point lets the next incomplete hole through about once per
+   training set); between the bare ROC point and the threshold the verdict is 'uncertain', which is never
+   complete. Leave-one-out picks the threshold inside each fold (honest), and the Clopper-Pearson upper
+   bound on the false-positive rate is reported with the observed false positives.
+4. Model files: JSON (format ``misen-burrhole-model``, version 3; files of another version are refused
    with a message to retrain) holding the classifier parameters and the training feature matrix, so no
    pickle is ever loaded and an evaluation can add the training corpus to each leave-one-out fold.
 """
@@ -49,7 +45,7 @@ import numpy as np
 from misen_app.core.inspection.colour import bgr_to_grey, bgr_to_lab, to_bgr
 
 MODEL_FORMAT = "misen-burrhole-model"
-MODEL_VERSION = 4   # 4: exact logreg optimum, threshold on cross-validated logits (3: tail margin on training logits); others refused
+MODEL_VERSION = 3   # 3: any classifier kind (params), threshold_cut, bone-referenced features v3; older files refused
 EDGE_RATIO_MIN = 0.10
 FLOOR_FRACTION = 0.75          # features from the disc of 0.75 r (inside the bevelled wall)
 ANNULUS_OUTER = 1.5
@@ -684,10 +680,7 @@ TAIL_RANK = 10
 #: 9 FN of 600; LDA on the same features 2 FP, 12 FN; on DEFAULT_FEATURES 2 FP, 81 FN).
 OPERATING_KIND = "logreg"
 OPERATING_C = 10.0
-#: v4: no tail margin: the zero-FP point is taken on cross-validated logits (OPERATING_THRESHOLD_CV folds),
-#: i.e. on how the model scores images it did not see, not on its own (optimistic) training logits
-OPERATING_TAIL_K = 0.0
-OPERATING_THRESHOLD_CV = 5
+OPERATING_TAIL_K = 1.0
 OPERATING_FEATURES = ("ref_Lab+rel_Lab+red_fraction+fL_p10+fL_p25+fL_p75+fL_p90+fb_p25+fb_p75+fa_p50"
                       "+dura_like_fraction+dura_largest_patch_fraction+yellow_fraction+bluish_fraction"
                       "+dog1+dog2+dog4+glcm3_contrast+centre_L+ring_L+centre_b+ring_b+occluded_fraction"
@@ -726,9 +719,10 @@ def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None, 
     else:
         from sklearn.linear_model import LogisticRegression
 
-        # tight tolerance: the optimum itself (lbfgs's default tol stops early, which acted as an unnamed
-        # regulariser the operating point depended on), the same as _logreg_newton's to ~1e-6
-        lr = LogisticRegression(C=C, tol=1e-10, max_iter=20000).fit(Z, y)
+        # lbfgs's default tolerance stops short of the optimum, and the operating point depends on that
+        # (measured: at the exact optimum, fast=True, the tail margin gave 13-14 % leave-one-seed-out error
+        # on tuning seeds 100-113 instead of ~1 %): an unnamed regulariser, kept until it is replaced
+        lr = LogisticRegression(C=C, max_iter=5000).fit(Z, y)
         coef, icpt = lr.coef_[0], float(lr.intercept_[0])
     return {"kind": "logreg", "C": C, "mean": mu.tolist(), "scale": sd.tolist(),
             "coef": np.asarray(coef).tolist(), "intercept": icpt}
@@ -782,7 +776,7 @@ def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
 
 def _margins(kind: str, margin_z: float | None, tail_k: float | None) -> tuple[float, float | None]:
     if kind == "logreg":
-        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k) or None
+        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k)
     return (DEFAULT_MARGIN_Z if margin_z is None else margin_z), tail_k
 
 
@@ -816,12 +810,16 @@ def _cv_models(X: np.ndarray, y: np.ndarray, kind: str, folds: int, seed: int = 
 
 def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", margin_z: float | None = None,
                                tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None,
-                               threshold_cv: int | None = None) -> dict:
+                               threshold_cv: int = 0) -> dict:
     """Honest leave-one-out: each held-out sample is classified by a model *and* an operating threshold
     (:func:`operating_threshold`) chosen on the other samples only (from their resubstitution logits).
     ``extra`` = (X0, y0): a training corpus added to every fold (the shipped model's training images;
     they are never held out, so the figures are about the samples of X alone). Also returns, per sample,
-    the bare zero-FP cut of its fold: logits between the cut and the threshold are 'uncertain'."""
+    the bare zero-FP cut of its fold: logits between the cut and the threshold are 'uncertain'.
+    ``threshold_cv`` (opt-in, not the operating protocol): the threshold on the fold's ``threshold_cv``-fold
+    cross-validated logits instead of its training logits (measured on tuning seeds 108-115 with exact fits
+    and no margin: 4 FP instead of 7 of 400 incomplete holes, but 10.1 % error instead of 8.3 %: one
+    outlier incomplete hole of a set, 115, lifted the threshold over 46 of its 50 complete holes)."""
     X, y = np.asarray(X, float), np.asarray(y).astype(int)
     mz, tk = _margins(kind, margin_z, tail_k)
     n = len(y)
@@ -833,11 +831,6 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
     logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
     keep = np.ones(n, bool)
     fast = kind in CLASSIFIERS
-    if threshold_cv is None:
-        threshold_cv = 0 if fast else OPERATING_THRESHOLD_CV
-    full = None if fast else fit_scorer(np.concatenate([X, X0]), np.concatenate([y, y0]), kind, fast=True)
-    cv_warm = None if fast or not threshold_cv else _cv_models(np.concatenate([X, X0]), np.concatenate([y, y0]),
-                                                                kind, threshold_cv)
     for i in range(n):
         keep[i] = False
         Xt, yt = np.concatenate([X[keep], X0]), np.concatenate([y[keep], y0])
@@ -845,11 +838,11 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
             params = gaussian_fit(Xt, yt, kind)
             zt, logit[i] = gaussian_logits(Xt, *params), gaussian_logits(X[i:i + 1], *params)[0]
         else:
-            p = fit_scorer(Xt, yt, kind, fast=True, warm=full)
+            p = fit_scorer(Xt, yt, kind)
             zt, logit[i] = scorer_logits(p, Xt), scorer_logits(p, X[i:i + 1])[0]
         cut[i] = zero_fp_cut(zt, yt)
         if threshold_cv:
-            zt = cv_logits(Xt, yt, kind, threshold_cv, warm=cv_warm)
+            zt = cv_logits(Xt, yt, kind, threshold_cv)
         thr[i] = operating_threshold(zt, yt, mz, tk)
         pred[i] = logit[i] >= thr[i]
         keep[i] = True
@@ -872,7 +865,7 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
 # ----------------------------------------------------------------------------------------- model
 @dataclass
 class BurrHoleModel:
-    """A fitted classifier on one feature vector, stored as its parameters (JSON, format version 4).
+    """A fitted classifier on one feature vector, stored as its parameters (JSON, format version 3).
 
     ``params`` are those of :func:`fit_scorer`; ``threshold_logit`` is the operating threshold and
     ``threshold_cut`` the bare zero-FP ROC point below it (between them the verdict is 'uncertain');
@@ -970,12 +963,10 @@ def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND
         raise ValueError("some training features are not finite (holes too small or fully occluded?)")
     mz, tk = _margins(kind, margin_z, tail_k)
     params = fit_scorer(X, y, kind)
-    # logreg: the threshold on cross-validated logits (how the model scores images it has not seen)
-    z = cv_logits(X, y, kind, OPERATING_THRESHOLD_CV) if kind not in CLASSIFIERS else scorer_logits(params, X)
+    z = scorer_logits(params, X)
     t = operating_threshold(z, y, mz, tk)
     n_neg = int(np.sum(y == 0))
-    # between the zero-FP point of the training logits and the threshold: 'uncertain'
-    model = BurrHoleModel(kind, features, params, t, min(zero_fp_cut(scorer_logits(params, X), y), t), int(len(y)), n_neg,
+    model = BurrHoleModel(kind, features, params, t, zero_fp_cut(z, y), int(len(y)), n_neg,
                           clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk,
                           trained_on=trained_on or {})
     if keep_training:

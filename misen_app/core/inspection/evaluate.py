@@ -204,13 +204,10 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
 
     out["per_difficulty"] = per_level(lv_all, level_fn(p_all, u_all))
     mz, tk = B._margins(kind, None, None)
-    cv = 0 if kind in B.CLASSIFIERS else B.OPERATING_THRESHOLD_CV
-    out["operating_threshold"] = {"rule": "zero false positives on each fold's training part (ROC"
-                                          + (f", on its {cv}-fold cross-validated logits" if cv else "") + ")"
-                                          + (f", raised to mean + {mz} sd of the incomplete class's log-odds" if mz else
-                                             f", raised to top + {tk} x (top - {B.TAIL_RANK}th) of the incomplete logits"
-                                             if tk else ""),
-                                  "margin_z": mz, "tail_k": tk, "threshold_cv_folds": cv}
+    out["operating_threshold"] = {"rule": "zero false positives on each fold's training part (ROC), raised to "
+                                          + (f"mean + {mz} sd of the incomplete class's log-odds" if mz else
+                                             f"top + {tk} x (top - {B.TAIL_RANK}th) of the incomplete logits"),
+                                  "margin_z": mz, "tail_k": tk}
     # the thesis protocol: the set alone
     if corpus is not None:
         li = B.loocv_at_zero_fp_threshold(X, y, kind)
