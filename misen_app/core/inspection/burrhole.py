@@ -720,8 +720,8 @@ def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None, 
         from sklearn.linear_model import LogisticRegression
 
         # lbfgs's default tolerance stops short of the optimum, and the operating point depends on that
-        # (measured: at the exact optimum, fast=True, the tail margin gave 13-14 % leave-one-seed-out error
-        # on tuning seeds 100-113 instead of ~1 %): an unnamed regulariser, kept until it is replaced
+        # (measured: at the exact optimum, fast=True, the tail margin gave 12.9 % leave-one-seed-out error
+        # on tuning seeds 100-110 instead of ~1 %): an unnamed regulariser, kept until it is replaced
         lr = LogisticRegression(C=C, max_iter=5000).fit(Z, y)
         coef, icpt = lr.coef_[0], float(lr.intercept_[0])
     return {"kind": "logreg", "C": C, "mean": mu.tolist(), "scale": sd.tolist(),
