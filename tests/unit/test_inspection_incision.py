@@ -242,3 +242,9 @@ def test_eval_reports_the_coverage_margin(tmp_path):
         assert m["complete_accepted_min"] >= I.LINE_COVERAGE_COMPLETE
     assert set(r["per_difficulty"]["0"]["line_coverage"]) == {"incomplete_max", "complete_accepted_min",
                                                               "incomplete_max_by_subtype"}
+
+
+def test_an_end_outside_the_image_is_named_in_plain_numbers():
+    img = np.zeros((100, 120, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"incision end \(327\.5, 50\) px is outside the 120x100 image"):
+        I.detect_incision_line(img, (10, 10), (np.float64(327.5), 50))

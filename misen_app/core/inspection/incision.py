@@ -458,7 +458,7 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
     p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
     for name, p in (("start", p0), ("end", p1)):
         if not (0 <= p[0] < w and 0 <= p[1] < h):
-            raise ValueError(f"incision {name} {tuple(p)} is outside the {w}x{h} image")
+            raise ValueError(f"incision {name} ({p[0]:g}, {p[1]:g}) px is outside the {w}x{h} image")
     length = float(np.hypot(*(p1 - p0)))
     if length < 7 * 3:
         raise ValueError(f"incision too short ({length:.1f} px) for six segments")
