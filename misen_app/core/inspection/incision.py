@@ -641,7 +641,7 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
         result.complete, result.status = True, "complete"
         result.reason = (f"dark line along {100 * tr.coverage:.0f} % of the cut, longest gap {100 * tr.longest_gap:.0f} %, "
                          f"wound {tr.wound_width_px:.0f} px wide")
-    result.reason += f" (thesis test: {thesis_reason})"
+    result.reason += f" (the thesis method alone, for comparison: {thesis_reason})"
     # score: the line coverage; confidence: the margin to the coverage threshold (0 when uncertain)
     result.score = float(tr.coverage)
     if result.status == "complete":
