@@ -213,8 +213,11 @@ class GatingMachine:
                         f"(override with a reason).")
             return f"{label.capitalize()}: waiting for {', '.join(cur.missing())}."
         if cur.state is StepState.FAILED:
-            why = "aborted" if cur.aborted else (cur.blocking_text() or "failed")
-            return (f"{label.capitalize()} is not confirmed ({why}): retry the step and inspect again, "
+            if cur.aborted:
+                return f"{label.capitalize()} is not confirmed (aborted): retry the step, or override with a reason."
+            why = cur.blocking_text() or "failed"
+            again = "inspect a newer frame (a second look), " if "vision" in cur.sensors else ""
+            return (f"{label.capitalize()} is not confirmed ({why}): {again}retry the step, "
                     f"or override with a reason.")
         return f"{label}: {cur.state.value}"
 

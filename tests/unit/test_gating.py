@@ -172,3 +172,17 @@ def test_aborted_or_running_steps_take_no_vision_verdict(tmp_path, monkeypatch):
     m.finish("incision")
     m.report("incision", "vision", True, source=SRC)
     assert m.step("incision").state is StepState.CONFIRMED
+
+
+def test_next_action_after_an_incomplete_verdict_offers_a_second_look(tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    m = GatingMachine(("vision", "encoder"), camera_ids=("cam0",))
+    m.start("incision")
+    m.finish("incision")
+    m.report("incision", "vision", False, "gap", source=SRC, outcome="incomplete")
+    assert m.step("incision").state is StepState.FAILED
+    assert "second look" in m.next_action()
+    m.report("incision", "vision", True, "line all along", source={**SRC, "frame_index": 9}, outcome="complete")
+    assert m.step("incision").state is StepState.AWAITING   # the second look counts; the encoder is still due
+    m.abort("incision", "hand in the field")
+    assert "second look" not in m.next_action() and "aborted" in m.next_action()
