@@ -145,6 +145,14 @@ class Step:
         return ", ".join(f"{s} reported {self.reports[s].outcome}" for s in self.blocking())
 
 
+def _need_reason_and_user(what: str, reason: str, user: str) -> None:
+    """Refuse an override (or its revocation) without a reason or without the person taking it."""
+    if not reason or not reason.strip():
+        raise GatingError(f"{what} needs a reason")
+    if not user or not user.strip():
+        raise GatingError(f"{what} needs the name of the person taking it")
+
+
 class GatingMachine:
     """The procedure's state machine. ``sensors_present`` names the sensors this rig has (vision is
     always required where the step lists it; encoder/force only when present)."""
@@ -345,10 +353,7 @@ class GatingMachine:
 
     def revoke_override(self, name: str, reason: str, user: str) -> None:
         """Undo an override while the next step has not started (it locks again). Needs a reason; audited."""
-        if not reason or not reason.strip():
-            raise GatingError("revoking an override needs a reason")
-        if not user or not user.strip():
-            raise GatingError("revoking an override needs the name of the person taking it")
+        _need_reason_and_user("revoking an override", reason, user)
         st = self.step(name)
         if st.state is not StepState.OVERRIDDEN:
             raise GatingError(f"{name} was not overridden ({st.state.value})")
@@ -403,10 +408,7 @@ class GatingMachine:
 
     def override(self, name: str, reason: str, user: str) -> None:
         """A person confirms the step without (or against) the sensors. Needs a reason; audited."""
-        if not reason or not reason.strip():
-            raise GatingError("a manual override needs a reason")
-        if not user or not user.strip():
-            raise GatingError("a manual override needs the name of the person taking it")
+        _need_reason_and_user("a manual override", reason, user)
         st = self.step(name)
         if st.state in (StepState.LOCKED,):
             ok, why = self.can_start(name)
