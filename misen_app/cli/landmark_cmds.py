@@ -27,11 +27,11 @@ def register(sub, bench) -> None:
 
     b = bench.add_parser("landmarks", help="landmark accuracy vs phantom ground truth, time per step")
     b.add_argument("--split", choices=("heldout", "tuning"), default="heldout",
-                   help="held-out seeds 1000-1299 (default; never used for tuning; 1000-1259 were looked at in "
-                        "sessions 2-4, so the default starts at 1260) or tuning seeds 0-99")
+                   help="held-out seeds 1000-1399 (default; never used for tuning; 1000-1299 were looked at in "
+                        "sessions 2-5, so the default starts at 1300) or tuning seeds 0-99")
     b.add_argument("--cases", type=int, default=40, help="number of phantoms (default 40)")
     b.add_argument("--first", type=int, default=None,
-                   help="start this many seeds into the split (default: 260 for heldout, i.e. seed 1260, the "
+                   help="start this many seeds into the split (default: 300 for heldout, i.e. seed 1300, the "
                         "unseen part; 0 for tuning)")
     b.add_argument("--spacing", type=float, default=None,
                    help="force this voxel size (mm) instead of the drawn 0.5-1.0 mm (quick runs)")

@@ -3,18 +3,19 @@
 Protocol (issue 9): a fixed split of phantom seeds.
 
 - ``TUNING_SEEDS`` (0-99) may be used to set constants and rules of the finder;
-- ``HELDOUT_SEEDS`` (1000-1299) are never looked at while tuning. Seeds 1000-1259
+- ``HELDOUT_SEEDS`` (1000-1399) are never looked at while tuning. Seeds 1000-1299
   (``SEEN_HELDOUT_SEEDS``) have been seen: 1000-1039 were looked at in session 2 (the swollen-lid
   canthi of 1026/1028, a canthus whose eyeball score fell below the cutoff); 1040-1099 were run
   once for the session-3 report, after which its four failures were looked at (tragi of 1063, 1073,
   1076, 1091); 1100-1199 were run once for the session-4 report, after which its failures were looked
   at (canthus 1187 right; the heads cut by the field of view 1150, 1181, 1192) and two rules added;
-  1200-1259 were then run once on that code (all targets met) and are seen too. They are a *seen*
-  validation set, used to check for regressions, never a held-out figure. The next held-out report
-  uses the unseen part, 1260-1299 (``UNSEEN_HELDOUT_SEEDS``, 40 cases; extend ``HELDOUT_SEEDS`` for
-  more): ``misen bench landmarks`` starts there by default (``--first`` counts from 1000, so
-  ``--first 0`` still selects the seen part) and prints the split. Figures from the tuning range are
-  in-sample and say so.
+  1200-1259 were then run once on that code (all targets met); 1150 was studied again in session 5
+  (the cut-head frame check); 1260-1299 were run once for the session-5 report (all targets met).
+  They are a *seen* validation set, used to check for regressions, never a held-out figure. The next
+  held-out report uses the unseen part, 1300-1399 (``UNSEEN_HELDOUT_SEEDS``, 100 cases; extend
+  ``HELDOUT_SEEDS`` for more): ``misen bench landmarks`` starts there by default (``--first`` counts
+  from 1000, so ``--first 0`` still selects the seen part) and prints the split. Figures from the
+  tuning range are in-sample and say so.
 - When a report has been run on part of the unseen range and its failures studied, that part moves
   into the seen range (and the defaults with it) before the next report.
 
@@ -46,9 +47,9 @@ from typing import Any, Callable
 import numpy as np
 
 TUNING_SEEDS = range(0, 100)
-HELDOUT_SEEDS = range(1000, 1300)
-SEEN_HELDOUT_SEEDS = range(1000, 1260)      # looked at in sessions 2-4: a seen validation set from then on
-UNSEEN_HELDOUT_SEEDS = range(1260, 1300)    # the next held-out report (never run while tuning)
+HELDOUT_SEEDS = range(1000, 1400)
+SEEN_HELDOUT_SEEDS = range(1000, 1300)      # looked at in sessions 2-5: a seen validation set from then on
+UNSEEN_HELDOUT_SEEDS = range(1300, 1400)    # the next held-out report (never run while tuning)
 DEFAULT_HELDOUT_FIRST = UNSEEN_HELDOUT_SEEDS.start - HELDOUT_SEEDS.start
 WRONG_MM = 3.0
 TARGETS = {"canthi_mean_mm": 1.0, "tragi_mean_mm": 0.8, "p95_mm": 2.0, "max_mm": 3.0, "unflagged_over_3mm": 0,

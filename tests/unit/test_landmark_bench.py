@@ -1,7 +1,7 @@
 """Issue 9 section 3: the landmark bench's protocol and scoring, and a small validation sample in CI.
 
-The CI sample is taken from the *seen* part of the held-out range (``SEEN_HELDOUT_SEEDS``, 1000-1259,
-looked at in sessions 2-4), so the unseen part (1260-1299) stays unseen until the lead reports it. It is
+The CI sample is taken from the *seen* part of the held-out range (``SEEN_HELDOUT_SEEDS``, 1000-1299,
+looked at in sessions 2-5), so the unseen part (1300-1399) stays unseen until the lead reports it. It is
 checked against the targets that must hold on every case: no landmark more than 3 mm off without a
 flag, none missing that the phantom says is visible. Seeds 1026 and 1028 are the swollen-lid cases whose
 canthi were confidently wrong (3.2-3.6 mm) in session 2. The accuracy targets (means, p95) are measured
@@ -21,7 +21,7 @@ def test_split_and_case_parameters():
     assert set(TUNING_SEEDS).isdisjoint(HELDOUT_SEEDS)
     assert set(SEEN_HELDOUT_SEEDS) | set(UNSEEN_HELDOUT_SEEDS) == set(HELDOUT_SEEDS)
     assert set(SEEN_HELDOUT_SEEDS).isdisjoint(UNSEEN_HELDOUT_SEEDS)
-    assert HELDOUT_SEEDS.start + DEFAULT_HELDOUT_FIRST == UNSEEN_HELDOUT_SEEDS.start == 1260
+    assert HELDOUT_SEEDS.start + DEFAULT_HELDOUT_FIRST == UNSEEN_HELDOUT_SEEDS.start == 1300
     a, b = case_params(1003), case_params(1003)
     assert a == b and a["varied"] and a["asymmetry_mm"] > 0
     many = [case_params(s) for s in HELDOUT_SEEDS]
@@ -81,7 +81,7 @@ def test_cli_default_heldout_range_is_the_unseen_part(monkeypatch):
 
     monkeypatch.setattr(lb, "run_landmark_bench", fake_bench)
     base = dict(timing=False, json=True, spacing=None, rows=None, cache=None, cases=3)
-    for split, first, want in (("heldout", None, [1260, 1261, 1262]), ("heldout", 26, [1026, 1027, 1028]),
+    for split, first, want in (("heldout", None, [1300, 1301, 1302]), ("heldout", 26, [1026, 1027, 1028]),
                                ("tuning", None, [0, 1, 2])):
         cmds._bench(argparse.Namespace(split=split, first=first, **base))
         assert seen["seeds"] == want, (split, first)
@@ -89,7 +89,7 @@ def test_cli_default_heldout_range_is_the_unseen_part(monkeypatch):
 
 @pytest.mark.slow
 def test_heldout_sample_has_no_confidently_wrong_landmark(tmp_path):
-    seeds = (1026, 1028)             # seen validation cases (swollen lids), never the unseen 1260-1299
+    seeds = (1026, 1028)             # seen validation cases (swollen lids), never the unseen 1300-1399
     assert all(s in SEEN_HELDOUT_SEEDS for s in seeds)
     out = run_landmark_bench(seeds, spacing_mm=1.0)
     s = out["summary"]
