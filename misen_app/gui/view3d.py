@@ -284,9 +284,10 @@ class View3D(QtWidgets.QWidget):
         """The rendered 3D view as an (H, W, 3) uint8 array (None without a plotter)."""
         if self.plotter is None:
             return None
+        from misen_app.core.offscreen import plotter_rgb
+
         self.flush()
-        self.plotter.render()
-        return np.asarray(self.plotter.screenshot(return_img=True))
+        return plotter_rgb(self.plotter)
 
     def flush(self) -> None:
         """Apply pending layer updates now."""

@@ -495,6 +495,8 @@ class HeadScene:
         import pyvista as pv
         import vtk
 
+        from misen_app.core.offscreen import plotter_rgb
+
         mesh = self.mesh()
         W, H = size
         with self._lock:
@@ -531,8 +533,7 @@ class HeadScene:
             vc.SetWindowCenter(float(-2 * (K[0, 2] - (W - 1) / 2) / W), float(2 * (K[1, 2] - (H - 1) / 2) / H))
             vc.SetClippingRange(100.0, 3000.0)
             p.camera_set = True          # or pyvista resets the camera on render
-            p.render()
-            rgb = p.screenshot(return_img=True)
+            rgb = plotter_rgb(p)
         return np.ascontiguousarray(rgb[..., ::-1])
 
 

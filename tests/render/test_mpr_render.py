@@ -11,6 +11,7 @@ if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
 import numpy as np
 import pytest
 
+from misen_app.core.offscreen import plotter_rgb
 from misen_app.core.volume import Volume
 
 
@@ -83,7 +84,7 @@ def test_isosurface_renders_a_sphere_of_the_right_size():
     pl.camera.focal_point = (0, 0, 0)
     pl.camera.position = (0, -200, 0)
     pl.camera.parallel_scale = 30.0  # half the view height in mm: 300 px = 60 mm
-    img = pl.screenshot(return_img=True)
+    img = plotter_rgb(pl)
     pl.close()
     px_per_mm = 300 / 60.0
     area_px = int((img[..., :3].max(axis=-1) > 128).sum())

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from misen_app.core.offscreen import plotter_rgb
+
 pv = pytest.importorskip("pyvista")
 
 
@@ -29,7 +31,7 @@ def _render(surf, direction, focus):
     pl.camera.position = tuple(np.asarray(focus) + 600.0 * np.asarray(direction))
     pl.camera.up = (0.0, 0.0, 1.0)
     pl.camera.view_angle = 30.0
-    img = pl.screenshot(return_img=True)
+    img = plotter_rgb(pl)
     pl.close()
     return img.mean(axis=2)
 
