@@ -1,13 +1,13 @@
-"""A pyvista plotter's picture that a garbage collection cannot break (no Qt).
+"""A pyvista plotter's picture, guarded against a lost OpenGL context (no Qt).
 
-``pyvista.Plotter.screenshot`` renders and then refuses to read the pixels unless the plotter's OpenGL
-context is current on the calling thread. A render window that is never closed (the simulated rig's
-cameras keep theirs: closing one from another thread crashes VTK) is finalized by Python's cyclic
-garbage collector on whatever thread happens to run it; VTK's finalizer makes *its* context current and
-then releases it, so a collection that falls between the render and the read leaves no context current on
-that thread. The screenshot then fails with "Render window is not current" (CI saw it in 8 render tests of
-one run, none in the next). Holding the cyclic collector off for the few milliseconds of render + read
-makes the read deterministic; a failed read is retried once after a fresh render.
+``pyvista.Plotter.screenshot`` makes the plotter's context current and then refuses to read the pixels
+unless it still is ("Render window is not current"). One CI run (session 5) failed 8 render tests that
+way, in the GUI and in plain off-screen plotters; the rerun of the same commit and of those tests alone
+passed. The likely way a context is lost between those two calls on one thread is a VTK render window
+being destroyed there: its finalizer makes its own context current and then releases it, and Python's
+cyclic collector can run that finalizer at any allocation. ``plotter_rgb`` therefore holds the cyclic
+collector off for the render and the read, and retries the read once after a fresh render. The cause of
+that CI run is not proven.
 """
 
 from __future__ import annotations
