@@ -2,8 +2,8 @@
 
 ``pyvista.Plotter.screenshot`` makes the plotter's context current and then refuses to read the pixels
 unless it still is ("Render window is not current"). One CI run (session 5) failed 8 render tests that
-way, in the GUI and in plain off-screen plotters; the rerun of the same commit and of those tests alone
-passed. The likely way a context is lost between those two calls on one thread is a VTK render window
+way, in the GUI and in plain off-screen plotters; those tests alone, and the GUI and camera tests together,
+then passed. The likely way a context is lost between those two calls on one thread is a VTK render window
 being destroyed there: its finalizer makes its own context current and then releases it, and Python's
 cyclic collector can run that finalizer at any allocation. ``plotter_rgb`` therefore holds the cyclic
 collector off for the render and the read, and retries the read once after a fresh render. The cause of
