@@ -129,11 +129,14 @@ class StudyIndex:
         con.row_factory = sqlite3.Row
         return con
 
-    def add_scan(self, scan_result, thumbnails: bool = True, copy_files: bool = False) -> list[str]:
+    def add_scan(self, scan_result, thumbnails: bool = True, copy_files: bool = False,
+                 done_receiving: str | None = None) -> list[str]:
         """Add (or refresh) every stack of a :class:`~misen_app.io.loader.ScanResult`; returns the stack ids.
         A thumbnail that cannot be made is left empty (the series is still indexed). Files are referenced
         where they are, unless ``copy_files`` (the user asked, e.g. for a CD): then the series' files are
-        copied to ``<data folder>/dicom/<study>/<series>/`` and the index points there."""
+        copied to ``<data folder>/dicom/<study>/<series>/`` and the index points there.
+        ``done_receiving``: a series UID whose ``receiving`` row is dropped in the same transaction, so a
+        reader never sees the series both filed and still arriving."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         rows = []
         for info in scan_result.series:
@@ -158,6 +161,9 @@ class StudyIndex:
         with self._connect() as con:
             con.executemany(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
                             f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
+            if done_receiving is not None:
+                self._receiving_table(con)
+                con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (done_receiving,))
         log.info("study index: %d series added", len(rows))
         return [r[0] for r in rows]
 
@@ -232,10 +238,8 @@ class StudyIndex:
             dataclasses.replace(i, warnings=list(i.warnings) + [warning])
             for i in scan_result.series if i.series_instance_uid == uid and not i.errors]
         if infos:
-            ids = self.add_scan(dataclasses.replace(scan_result, series=infos), thumbnails=thumbnails)
-            with self._connect() as con:
-                self._receiving_table(con)
-                con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (uid,))
+            ids = self.add_scan(dataclasses.replace(scan_result, series=infos), thumbnails=thumbnails,
+                                done_receiving=uid)
             return {"series_instance_uid": uid, "status": "filed", "stack_ids": ids, "reason": warning}
         errors = [] if scan_result is None else [e for i in scan_result.series for e in i.errors]
         reason = (f"reception was interrupted after {n} image(s) and nothing of it can be opened"
@@ -249,11 +253,12 @@ class StudyIndex:
     def finish_receiving(self, series_uid: str, scan_result=None, thumbnails: bool = True) -> list[str]:
         """File a received series: add ``scan_result``'s stacks and drop the ``receiving`` row (one step
         for the browser: the series appears complete or not at all). Returns the stack ids added."""
-        added = self.add_scan(scan_result, thumbnails=thumbnails) if scan_result is not None else []
+        if scan_result is not None:
+            return self.add_scan(scan_result, thumbnails=thumbnails, done_receiving=series_uid)
         with self._connect() as con:
             self._receiving_table(con)
             con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
-        return added
+        return []
 
     def list_receiving(self) -> list[dict[str, Any]]:
         """Series still arriving (``series_instance_uid``, ``n_instances``, ``folder``, ``last_at``, ``status``

@@ -105,3 +105,28 @@ def test_index_copy_files_on_request(tmp_path, dicom_factory):
     from misen_app.io.loader import load_volume
 
     assert load_volume(row["source_path"], series_uid=row["stack_id"]).shape == (4, 12, 10)
+
+
+def test_filing_a_received_series_is_one_step_for_a_reader(tmp_path, dicom_factory, monkeypatch):
+    """A browser polling the index never sees a received series both filed and still arriving: the series
+    rows and the end of its "receiving" row are one transaction (CI once caught the gap between them)."""
+    import misen_app.io.study_index as si
+
+    f = dicom_factory
+    f.write_series(tmp_path / "rx", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(3) * 2.5), rows=20, cols=20)
+    scan = scan_path(tmp_path / "rx")
+    uid = scan.series[0].series_instance_uid
+    index = StudyIndex(tmp_path / "s.sqlite")
+    index.mark_receiving(uid, scan.series[0].study_instance_uid, 3, tmp_path / "rx")
+    assert [r["series_instance_uid"] for r in index.list_receiving()] == [uid]
+    seen = []
+    real_info = si.log.info
+
+    def reader_after_the_commit(msg, *args):   # add_scan logs right after its transaction
+        seen.append((len(index.list_series()), len(index.list_receiving())))
+        real_info(msg, *args)
+
+    monkeypatch.setattr(si.log, "info", reader_after_the_commit)
+    index.finish_receiving(uid, scan, thumbnails=False)
+    assert seen and seen[0] == (1, 0)
+    assert len(index.list_series()) == 1 and index.list_receiving() == []
