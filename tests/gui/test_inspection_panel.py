@@ -264,3 +264,42 @@ def test_closing_the_pane_mid_inspection_drops_the_result(qtbot, tmp_path, monke
 
     QtCore.QCoreApplication.processEvents()    # the result was queued before the thread ended: delivered, dropped
     assert not thread.is_alive() and p.last_verdict is None
+
+
+def test_a_camera_restarted_in_the_cameras_panel_is_dropped_not_read_for_ever(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from types import SimpleNamespace
+
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+    from misen_app.io.cameras.fake import FakeDeviceSource
+
+    old = FakeDeviceSource("cam3", fps=20.0)
+    old.start()
+    cp = SimpleNamespace(sources=[old])
+    p = InspectionPanel(SimpleNamespace(panels={"camera_panel": cp}, notify=lambda *a: None))
+    qtbot.addWidget(p)
+    p.show()
+    qtbot.waitExposed(p)
+    assert p.use_panel_camera("cam3")
+    qtbot.waitUntil(lambda: p.view.image is not None, timeout=5000)
+    old.stop()
+    new = FakeDeviceSource("cam3", fps=20.0)      # stop + start in the Cameras panel: same id, a new object
+    cp.sources = [new]
+    qtbot.waitUntil(lambda: p.source is None, timeout=5000)
+    assert p.session_id is None and p.last_verdict is None
+    assert "stopped in the Cameras panel" in p.gating_label.text()
+    assert not p.inspect_latest(force=True)         # nothing to inspect until a camera is chosen again
+    p.shutdown()
+
+
+def test_a_verdict_of_the_previous_simulated_scene_is_discarded(qtbot, panel):
+    panel.live_check.setChecked(False)
+    qtbot.waitUntil(lambda: not panel._busy, timeout=20000)
+    panel.show_scene("burrhole", False, level=0, seed=3)
+    first = panel._scene_first_index
+    qtbot.waitUntil(lambda: panel.source.read_latest() is not None and panel.source.read_latest().index >= first,
+                    timeout=5000)
+    assert panel.inspect_latest(force=True)          # a frame of the incomplete scene is being inspected ...
+    panel.show_scene("burrhole", True, level=0, seed=3)   # ... when the scene changes
+    qtbot.waitUntil(lambda: not panel._busy, timeout=20000)
+    assert panel.last_verdict is None and "previous scene" in panel.reason_label.text()

@@ -169,6 +169,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self.last_error: str | None = None
         self._busy = False
         self._last_index = -1
+        self._scene_first_index = -1   # simulated camera: frames before the current scene's first are stale
         self._thread: threading.Thread | None = None
         self._signals = _Signals()   # not a child: a job still running when the pane is deleted emits safely
         self._closing = False
@@ -322,14 +323,32 @@ class InspectionPanel(QtWidgets.QWidget):
         self.session_id = f"{source.camera_id}#{next(_session_counter)}-{uuid.uuid4().hex[:6]}"
         self.machine.bind_session(self.session_id, (str(source.camera_id),))
         self.context.retraction_centres = None
-        self._last_index = -1
+        self._last_index = self._scene_first_index = -1
+        self._clear_verdict()
+        source.start()
+        self._update_source_label()
+        self._timer.start()
+
+    def _clear_verdict(self) -> None:
         if self.last_verdict is not None:
             self.last_verdict = None
             self.view.set_overlay({}, None)
             self._show_verdict_text("Verdict: –", "", "")
-        source.start()
+
+    def _drop_stopped_panel_camera(self) -> bool:
+        """A Cameras-panel camera that panel has stopped (or replaced by a restart under the same id) is
+        dropped: its last frame would otherwise be inspected for ever under a live session."""
+        if self.source is None or self._owned_source:
+            return False
+        cp = self._camera_panel()
+        if any(s is self.source for s in (getattr(cp, "sources", None) or [])):
+            return False
+        cid = self.source.camera_id
+        self.source, self.session_id = None, None
+        self._clear_verdict()
         self._update_source_label()
-        self._timer.start()
+        self._say(f"camera {cid} was stopped in the Cameras panel: choose a camera again", "warning")
+        return True
 
     def _update_source_label(self) -> None:
         s = self.source
@@ -392,7 +411,10 @@ class InspectionPanel(QtWidgets.QWidget):
         if not hasattr(self.source, "set_scene"):
             raise ValueError("the current camera is not simulated")
         self.context = dataclasses.replace(self.context, retraction_centres=None)
+        latest = self.source.read_latest()
         info = self.source.set_scene(action, complete, level, seed)
+        self._scene_first_index = (latest.index + 1) if latest is not None else -1
+        self._clear_verdict()
         self.set_action(action)
         if action == "incision":
             self.start_edit.setText("%.1f,%.1f" % info["incision_start"])
@@ -450,7 +472,7 @@ class InspectionPanel(QtWidgets.QWidget):
 
     def _poll(self) -> None:
         self._refresh_camera_list()
-        if self.source is None:
+        if self.source is None or self._drop_stopped_panel_camera():
             return
         self._update_source_label()
         f = self.source.read_latest()
@@ -502,6 +524,11 @@ class InspectionPanel(QtWidgets.QWidget):
             # the camera changed while this frame was inspected: it says nothing about the current camera
             self.reason_label.setText(f"a verdict of camera {v.source.get('camera_id')} (previous session) was "
                                       "discarded: the camera changed during the inspection")
+            return
+        fi = v.source.get("frame_index")
+        if fi is not None and int(fi) < self._scene_first_index:
+            self.reason_label.setText("a verdict of the previous scene was discarded: the scene changed "
+                                      "during the inspection")
             return
         self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
