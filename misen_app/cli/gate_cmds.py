@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from misen_app.cli._output import emit
+from misen_app.model.audit import login_name
 
 STATE_FORMAT = "misen-gating-1"
 
@@ -163,11 +164,11 @@ def register(sub, bench) -> None:
     p = cmd("abort", "interrupt the running step", lambda a: _apply(a, lambda m: m.abort(_step(m, a), a.reason)))
     p.add_argument("--reason", required=True)
     p = cmd("override", "confirm the step by hand (needs --reason; audited)",
-            lambda a: _apply(a, lambda m: m.override(_step(m, a), a.reason, a.user or _user())))
+            lambda a: _apply(a, lambda m: m.override(_step(m, a), a.reason, a.user or login_name())))
     p.add_argument("--reason", required=True, help="why the step is confirmed without (or against) the sensors")
     p.add_argument("--user", help="who takes the decision (default: the login name)")
     p = cmd("revoke", "take back an override while the next step has not started (needs --reason; audited)",
-            lambda a: _apply(a, lambda m: m.revoke_override(a.step or _overridden(m), a.reason, a.user or _user())))
+            lambda a: _apply(a, lambda m: m.revoke_override(a.step or _overridden(m), a.reason, a.user or login_name())))
     p.add_argument("--reason", required=True)
     p.add_argument("--user")
 
@@ -179,12 +180,3 @@ def _overridden(m) -> str:
     if not done:
         raise GatingError("no step was overridden")
     return done[-1].name
-
-
-def _user() -> str:
-    import getpass
-
-    try:
-        return getpass.getuser()
-    except Exception:  # noqa: BLE001 - containers without a login name
-        return "operator"

@@ -38,6 +38,7 @@ def _src(path: str) -> dict:
 def cmd_inspect_burrhole(args) -> int:
     from misen_app.core.inspection.burrhole import BurrHoleModel, default_model_path, inspect_burrhole
     from misen_app.core.inspection.dataset import read_image
+    from misen_app.core.inspection.verdict import outcome_of
 
     img = read_image(args.image)
     path = args.model or default_model_path()
@@ -48,7 +49,7 @@ def cmd_inspect_burrhole(args) -> int:
     out["source"] = _src(args.image)
     out["model_file"] = str(path)
     c = out["circle"]
-    emit(args, out, lambda: (f"{out.get('outcome', 'complete' if out['complete'] else 'incomplete').upper()}  score {out['score']:.3f} "
+    emit(args, out, lambda: (f"{outcome_of(out).upper()}  score {out['score']:.3f} "
                              f"(threshold {out.get('threshold', float('nan')):.3f})\n"
                              + (f"circle centre {c['center_px']} r {c['radius_px']} px\n" if c else "")
                              + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])))

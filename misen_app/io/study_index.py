@@ -162,8 +162,7 @@ class StudyIndex:
             con.executemany(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
                             f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
             if done_receiving is not None:
-                self._receiving_table(con)
-                con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (done_receiving,))
+                self._drop_receiving(con, done_receiving)
         log.info("study index: %d series added", len(rows))
         return [r[0] for r in rows]
 
@@ -174,6 +173,10 @@ class StudyIndex:
         for name, decl in _RECEIVING_EXTRA:
             if name not in have:
                 con.execute(f"ALTER TABLE receiving ADD COLUMN {name} {decl}")
+
+    def _drop_receiving(self, con, series_uid: str) -> None:
+        self._receiving_table(con)
+        con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
 
     def mark_receiving(self, series_uid: str, study_uid: str, n_instances: int, folder, calling_aet: str = "",
                        pid: int | None = None) -> None:
@@ -256,8 +259,7 @@ class StudyIndex:
         if scan_result is not None:
             return self.add_scan(scan_result, thumbnails=thumbnails, done_receiving=series_uid)
         with self._connect() as con:
-            self._receiving_table(con)
-            con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (series_uid,))
+            self._drop_receiving(con, series_uid)
         return []
 
     def list_receiving(self) -> list[dict[str, Any]]:

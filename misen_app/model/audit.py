@@ -71,7 +71,8 @@ def _head_path(path: Path) -> Path:
     return path.with_name(path.name + ".head")
 
 
-def _user() -> str:
+def login_name() -> str:
+    """The OS login name of the person at the machine ("unknown" where there is none), for audit records."""
     try:
         return getpass.getuser()
     except Exception:  # noqa: BLE001 - containers without a login name
@@ -138,7 +139,7 @@ def record(event: str, path: str | os.PathLike | None = None, **fields: Any) -> 
                     except (ValueError, AttributeError):
                         seq = 0  # a damaged last line: keep appending, verify will report it
                 entry = {"seq": seq, "at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds"),
-                         "who": _user(), "host": socket.gethostname(), "event": str(event),
+                         "who": login_name(), "host": socket.gethostname(), "event": str(event),
                          "prev_sha256": prev, "fields": _jsonable(fields)}
                 entry["sha256"] = hashlib.sha256(_canonical(entry)).hexdigest()
                 line = _canonical(entry)

@@ -365,9 +365,10 @@ class GatingMachine:
         if nxt is not None:
             nxt.state = StepState.LOCKED
         st.override_reason = None
-        st.state = StepState.FAILED if (st.blocking() or not st.reports) else StepState.AWAITING
-        if st.state is StepState.AWAITING and not st.missing():
-            st.state = StepState.FAILED   # the sensors were complete, yet it was overridden: look again
+        # waiting again only for sensors still missing; with every sensor in (or one blocking) it was
+        # overridden against or without them: it failed, look again
+        ok = st.reports and not st.blocking() and st.missing()
+        st.state = StepState.AWAITING if ok else StepState.FAILED
         self._audit("inspection.override_revoked", step=name, reason=reason.strip(), user=user.strip())
         self._log("override_revoked", step=name, reason=reason.strip(), user=user.strip())
 

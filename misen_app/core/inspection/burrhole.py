@@ -341,8 +341,8 @@ def _reference_rgb(img: np.ndarray, lab: np.ndarray, floor: np.ndarray, zone: np
         ref = np.median(img[floor][:, ::-1].astype(np.float32) / 255.0, axis=0)
     else:
         rgb = img[zone][:, ::-1].astype(np.float32) / 255.0
-        chroma = np.hypot(z_lab[:, 1], z_lab[:, 2])
-        ok = ~(((chroma > BLOOD_CHROMA) & (z_lab[:, 1] > z_lab[:, 2])) | (z_lab[:, 0] > SPECULAR_L))
+        red, spec = _classes(z_lab)
+        ok = ~(red | spec)
         px = rgb[ok] if ok.sum() >= 10 else rgb
         lum = px.sum(axis=1)
         px = px[lum >= np.partition(lum, (2 * lum.size) // 3)[(2 * lum.size) // 3]]

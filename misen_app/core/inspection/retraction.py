@@ -469,13 +469,6 @@ def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAUL
 # from its specular cores, free space by a marker watershed, scale from a robust fit of the prong pitch.
 
 
-def _sqdist(px: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Squared distances (n, k) of pixels to centres, on the colour planes (no BLAS: its threads only
-    contend on a loaded machine, and k is small). A transposed view of :func:`_sqdist_kn`: reduce it with
-    :func:`_nearest` (along the contiguous axis), not ``.argmin(1)``, which is ~10x slower."""
-    return _sqdist_kn(px, c).T
-
-
 def _nearest(px: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Index of the nearest centre for every pixel (n,) (OpenCV's batchDistance with K=1: ~1.5x faster
     than the NumPy planes and no BLAS)."""
@@ -488,7 +481,9 @@ def _nearest(px: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _sqdist_kn(px: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Squared distances (k, n), contiguous per centre."""
+    """Squared distances (k, n) of pixels to centres, contiguous per centre, on the colour planes (no BLAS:
+    its threads only contend on a loaded machine, and k is small); for the nearest centre use
+    :func:`_nearest`."""
     planes = np.ascontiguousarray(np.asarray(px, np.float32).T)
     c = np.asarray(c, np.float32).reshape(-1, 3)
     d = np.empty((len(c), planes.shape[1]), np.float32)

@@ -19,7 +19,6 @@ why, and what to do next. The live polling pauses while the pane is hidden.
 from __future__ import annotations
 
 import dataclasses
-import getpass
 import itertools
 import logging
 import threading
@@ -31,6 +30,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from misen_app.core.inspection.live import InspectionContext, inspect_frame
 from misen_app.core.inspection.verdict import Verdict
+from misen_app.model.audit import login_name
 from misen_app.model.gating import STEPS, VISION_ACTION, GatingError, GatingMachine, StepState
 
 log = logging.getLogger(__name__)
@@ -659,7 +659,7 @@ class InspectionPanel(QtWidgets.QWidget):
         name = self._step_name()
         if name is None:
             return False
-        who = user or _user()
+        who = user or login_name()
         return self._guard(self.machine.override, name, reason, who,
                            done=f"{name} confirmed by override ({who}): written to the audit log")
 
@@ -680,7 +680,7 @@ class InspectionPanel(QtWidgets.QWidget):
         if name is None:
             self._say("no override to undo (or the next step has started)", "warning")
             return False
-        return self._guard(self.machine.revoke_override, name, reason, user or _user(),
+        return self._guard(self.machine.revoke_override, name, reason, user or login_name(),
                            done=f"override of {name} taken back: written to the audit log")
 
     def _ask_reason(self, title: str, question: str) -> str | None:
@@ -772,13 +772,6 @@ class InspectionPanel(QtWidgets.QWidget):
             except Exception:  # noqa: BLE001
                 pass
         # a running inspection ends on its daemon thread; its result is dropped (_closing)
-
-
-def _user() -> str:
-    try:
-        return getpass.getuser()
-    except Exception:  # noqa: BLE001
-        return "operator"
 
 
 def create_panel(window) -> QtWidgets.QWidget:
