@@ -430,7 +430,6 @@ class InspectionPanel(QtWidgets.QWidget):
         self._last_index = -1
 
     def _choose_folder(self) -> None:
-
         d = QtWidgets.QFileDialog.getExistingDirectory(self, "Folder of camera images")
         if d:
             self.use_folder(d)
