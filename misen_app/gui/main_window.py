@@ -233,6 +233,7 @@ class MainWindow(QtWidgets.QMainWindow):
             import threading
 
             threading.Thread(target=volume.identity_sha256, name="misen-volume-hash", daemon=True).start()
+        self.statusBar().clearMessage()   # "4 landmarks found" etc. spoke of the previous CT
         self.case.set_volume(volume, extras)
         preset = default_window_for(volume)
         if preset is not None:

@@ -53,6 +53,13 @@ def _other_volume(head):
 
 
 # ------------------------------------------------------------------ finding 1: results bound to their CT
+def test_the_status_bar_forgets_the_previous_ct_when_another_opens(win, head):
+    win.notify("Landmarks: 4 found. Check each one and validate it.")
+    assert "4 found" in win.statusBar().currentMessage()
+    win.load_volume(_other_volume(head), {})
+    assert "4 found" not in win.statusBar().currentMessage()
+
+
 def test_find_landmarks_finishing_after_another_ct_opened_is_discarded(win, panels, head, monkeypatch):
     lmp, _reg, _plan = panels
     from misen_app.pipelines import planning_jobs
