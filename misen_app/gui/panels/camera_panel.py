@@ -375,6 +375,7 @@ class CameraPanel(QtWidgets.QWidget):
         self._set_threshold(self.threshold.value())
         self.session.entry_ct = self._planned_entry()
         self._push_to_registration_panel()
+        other_head = self._rig_head_mismatch_mm(pts)
         pred = ""
         try:
             gt = (self.case.extras or {}).get("ground_truth") or {}
@@ -383,10 +384,30 @@ class CameraPanel(QtWidgets.QWidget):
                 pred = f"; expected TRE at the ventricles {np.mean(reg.predicted_tre_mm(np.array(targets))):.2f} mm"
         except Exception:  # noqa: BLE001
             pred = ""
-        self.result_label.setText(f"Registered on {len(reg.ids)} landmarks ({what}): FRE RMS "
-                                  f"{reg.fre_rms_mm:.2f} mm{pred}. Magenta crosses = CT landmarks reprojected.")
+        sim = ""
+        if self.rig is not None:
+            sim = "SIMULATED rig (patient points generated, not measured). "
+            if other_head is not None:
+                sim += (f"It films the demo head phantom, not this CT (landmarks up to {other_head:.0f} mm apart): "
+                        "FRE and TRE describe no measurement. ")
+                self.window.notify("Camera registration: the simulated rig films the demo head phantom, not the "
+                                   f"open CT (their landmarks are up to {other_head:.0f} mm apart); its FRE/TRE "
+                                   "are not a measurement of this patient", "warning")
+        self.result_label.setText(f"{sim}Registered on {len(reg.ids)} landmarks ({what}), covariance-weighted: "
+                                  f"FRE RMS {reg.fre_rms_mm:.2f} mm{pred}. Magenta crosses = CT landmarks "
+                                  "reprojected.")
         self._refresh()
         return reg
+
+    def _rig_head_mismatch_mm(self, pts) -> float | None:
+        """With the simulated rig and a CT open: the largest distance (mm) between the rig phantom's true
+        landmarks and the CT's validated ones when they are not the same head (> 5 mm), else None."""
+        if self.rig is None or getattr(self.case, "volume", None) is None:
+            return None
+        truth = dict(self.rig.landmarks_ct())
+        d = [float(np.linalg.norm(np.asarray(truth[k], float) - np.asarray(p, float))) for k, p in pts.items()
+             if k in truth]
+        return max(d) if d and max(d) > 5.0 else None
 
     def _planned_entry(self):
         plan = getattr(self.case, "plan", None)
@@ -402,6 +423,16 @@ class CameraPanel(QtWidgets.QWidget):
         tri = self.session.triangulation
         if not isinstance(sess, RegistrationSession) or tri is None:
             return
+        # the patient points of a simulated rig are generated: the registration panel, its report and a saved
+        # plan say so (real cameras replace a simulation made before)
+        if self.rig is not None:
+            sig = [p.sigma_mm for p in tri.points.values() if p.ok]
+            sess.simulation = {"fle_mm": round(float(np.sqrt(np.mean(np.square(sig)))) if sig else 0.0, 2),
+                               "seed": int(getattr(self.rig, "seed", 0)), "source": "simulated camera rig",
+                               "truth": "the simulated camera rig (demo head phantom)",
+                               "landmarks": sorted(k for k, p in tri.points.items() if p.ok)}
+        else:
+            sess.simulation = None
         with sess.batch():
             missing = {k: v for k, v in self.session.landmarks_ct.items()
                        if k not in sess.pairs or sess.pairs[k].moving is None}

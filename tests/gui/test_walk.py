@@ -1,0 +1,65 @@
+"""A hurried walk through the whole workflow (session 6): faults found by using the app out of order, each
+with the test that failed before its fix."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from .helpers import landmark_result as _result
+
+
+@pytest.fixture
+def walk(shared_window, head, qapp):
+    """The shared window on the synthetic head with the landmarks, registration and planning panels; the
+    head's landmarks found (from its truth) and validated."""
+    from misen_app.gui.panels import landmarks_panel, planning_panel, registration_panel
+
+    vol, lm, _truth = head
+    w = shared_window
+    w.notifications.clear()
+    w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}}})
+    panels = (landmarks_panel.create_panel(w), registration_panel.create_panel(w), planning_panel.create_panel(w))
+    qapp.processEvents()
+    panels[0].set_result(_result(lm))
+    panels[0].validate_all()
+    yield w, panels
+    for p in panels:
+        p.detach()
+        p.deleteLater()
+    for name in list(w.case.layers):
+        w.case.remove_layer(name)
+    qapp.processEvents()
+
+
+def test_a_simulated_rig_registration_is_labelled_simulated_and_its_other_head_named(walk, tmp_path):
+    """Before: Cameras > Register with the simulated rig on an open CT pushed the rig's generated points into
+    the registration session as if measured: the registration panel showed no 'SIMULATED', a saved plan said
+    ``"simulated": false``, and nothing said the rig films the demo head, not this CT (FRE 3.8 mm on the
+    phantom of seed 3, a difference of heads, not a measurement)."""
+    from misen_app.core.photogrammetry.rig_demo import patient_pose
+    from misen_app.gui.panels.camera_panel import CameraPanel
+    from misen_app.phantoms.camera_rig import SimulatedRig
+
+    w, (_lmp, reg, plan) = walk
+    cams = CameraPanel(w)
+    try:
+        cams.rig = SimulatedRig.arc(5, size=(480, 270), seed=0, mesh_mm=1.5)
+        cams.rig.set_pose(patient_pose(0))
+        cams.use_true_calibration()
+        cams.auto_pick()
+        assert cams.register() is not None
+        sim = getattr(reg.session, "simulation", None)
+        assert sim and sim["source"] == "simulated camera rig"
+        assert "SIMULATED" in reg.summary.text()
+        assert "SIMULATED" in cams.result_label.text() and "demo head phantom, not this CT" in cams.result_label.text()
+        assert any(lvl == "warning" and "not the open CT" in m for lvl, m in w.notifications)
+        plan.add_trajectory("T", entry=[0.0, -20.0, 60.0], target=[0.0, 0.0, 10.0])
+        saved = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
+        assert saved["registration_info"]["simulated"] is True
+        assert "SIMULATED" in saved["registration"]["source"]
+    finally:
+        cams.detach()
+        cams.deleteLater()
