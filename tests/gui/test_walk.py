@@ -63,3 +63,64 @@ def test_a_simulated_rig_registration_is_labelled_simulated_and_its_other_head_n
     finally:
         cams.detach()
         cams.deleteLater()
+
+
+def _other(head, description="other CT"):
+    from misen_app.core.volume import Volume
+
+    vol = head[0]
+    return Volume(vol.array[:, :, ::-1].copy(), vol.voxel_to_lps.copy(), metadata={"description": description})
+
+
+def test_an_opened_or_returning_saved_plan_is_not_unsaved_and_leaves_no_recovery(walk, head, qapp, qtbot, tmp_path,
+                                                                               monkeypatch):
+    """Before: opening a saved plan (or coming back to its CT) counted as an edit: 1.5 s later an autosave
+    newer than the file was written, Quit warned 'a plan ... not saved since the last change', and the next
+    session offered 'An unsaved plan for this CT was found' for a plan nobody had changed."""
+    from misen_app.core.planning import plan_file
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setattr("misen_app.gui.panels.planning_panel.AUTOSAVE_DELAY_MS", 50)
+    w, (_lmp, _reg, plan) = walk
+    vol = w.case.volume
+    plan.add_trajectory("T1", entry=[20.0, -30.0, 75.0], target=[0.0, 0.0, 10.0])
+    saved = plan.save_plan_to(tmp_path / "plan.json")
+    assert plan.unsaved_plans() == []
+    plan.open_plan(saved)
+    qtbot.wait(300)
+    assert plan.unsaved_plans() == [] and plan_file.find_recovery(volume=vol) == []
+    w.load_volume(_other(head), {})
+    w.load_volume(vol, {})
+    qtbot.waitUntil(lambda: w.case.plan is not None, timeout=5000)
+    qtbot.wait(300)
+    assert w.case.plan.names() == ["T1"]
+    assert plan.unsaved_plans() == [] and plan_file.find_recovery(volume=vol) == []
+    # an edit still counts, and is autosaved
+    plan.add_trajectory("T2", entry=[-20.0, -30.0, 75.0], target=[0.0, 0.0, 10.0])
+    qtbot.waitUntil(lambda: plan_file.find_recovery(volume=vol) != [], timeout=3000)
+    assert plan.unsaved_plans() == [w.case.plan]
+
+
+def test_restoring_an_autosave_does_not_silently_replace_the_plan_being_made(walk, head, qapp, tmp_path,
+                                                                             monkeypatch):
+    """Before: the 'unsaved plan found, Restore?' strip stayed up while the user planned anew; Restore then
+    replaced the new plan without a word."""
+    from misen_app.core.planning import plan_file
+    from misen_app.core.planning.plan_file import Plan
+    from misen_app.core.planning.trajectory import Trajectory
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    w, (_lmp, _reg, plan) = walk
+    vol = w.case.volume
+    old = Plan.for_volume(vol)
+    old.add(Trajectory("Old", np.array([20.0, -30.0, 75.0]), np.array([0.0, 0.0, 10.0])))
+    plan_file.autosave(old)
+    assert plan.check_recovery()
+    plan.add_trajectory("New", entry=[-20.0, -30.0, 75.0], target=[0.0, 0.0, 10.0])
+    plan.restore_recovery()  # a quiet window answers "no" to the question
+    assert w.case.plan.names() == ["New"]
+    assert any("Restore" in m and "New" in m for _l, m in w.notifications)
+    plan.confirm_replace = lambda text: True
+    plan.restore_recovery()
+    assert w.case.plan.names() == ["Old"]
+    assert plan.unsaved_plans()  # the replaced plan is still one Quit asks about (and its autosave stays)

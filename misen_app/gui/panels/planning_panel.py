@@ -312,8 +312,10 @@ class PlanningPanel(QtWidgets.QWidget):
             return None
         return plan.get(self.current)
 
-    def _changed(self, autosave_now: bool = False) -> None:
-        """After any edit: redraw, recompute, emit plan_changed, schedule an autosave."""
+    def _changed(self, autosave_now: bool = False, edited: bool = True) -> None:
+        """After any edit: redraw, recompute, emit plan_changed, schedule an autosave. ``edited=False`` (a
+        plan opened from its file, or brought back with its CT): redraw only; the plan is no more unsaved than
+        it was, and no autosave newer than its file is written (that would be offered as a recovery)."""
         self._refresh_list()
         self._update_layers()
         self.refresh_numbers()
@@ -321,6 +323,8 @@ class PlanningPanel(QtWidgets.QWidget):
         self.case.plan_changed.emit()
         if self.plan is not None:
             self._last_plan = self.plan
+            if not edited:
+                return
             if self.plan.trajectories or self.plan.saved_path:
                 self._unsaved[id(self.plan)] = self.plan
             self._autosave_timer.start(0 if autosave_now else AUTOSAVE_DELAY_MS)
@@ -683,6 +687,17 @@ class PlanningPanel(QtWidgets.QWidget):
         box.exec()
         return box.clickedButton() is go
 
+    def confirm_replace(self, text: str) -> bool:
+        """Ask before an autosave replaces an unsaved plan (tests replace this; a quiet window answers no)."""
+        if getattr(self.window, "_quiet", False):
+            return False
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Question, "Replace the open plan?", text,
+                                    QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        go = box.addButton("Replace with the autosave", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go
+
     def _set_note(self, text: str, level: str = "info") -> None:
         colour = {"info": "", "warning": "color:#ffb04a;", "error": "color:#ff6b5e; font-weight:bold;"}[level]
         self.preset_note.setText(f"<span style='{colour}'>{html.escape(text)}</span>")
@@ -913,7 +928,7 @@ class PlanningPanel(QtWidgets.QWidget):
         if self.case.volume is None:
             raise PlanFileError("open the plan's CT first")
         plan = load_plan(path, volume=self.case.volume)  # PlanMismatchError names the difference
-        self._install_plan(plan)
+        self._install_plan(plan, edited=False)
         self._unsaved.pop(id(plan), None)
         self.file_label.setText(f"Plan: {path}")
         return plan
@@ -926,11 +941,11 @@ class PlanningPanel(QtWidgets.QWidget):
             except PlanFileError as exc:  # names the file: the user may have picked the wrong one
                 self.window.notify(f"Plan {Path(path).name} not opened: {exc}", "error")
 
-    def _install_plan(self, plan: Plan) -> None:
+    def _install_plan(self, plan: Plan, edited: bool = True) -> None:
         self.case.plan = plan
         self._last_plan = plan
         self.current = plan.names()[0] if plan.trajectories else None
-        self._changed()
+        self._changed(edited=edited)
 
     def _restore_kept(self, volume) -> None:
         """Back on a CT planned earlier in this session: its plan comes back (saved or not)."""
@@ -940,7 +955,7 @@ class PlanningPanel(QtWidgets.QWidget):
         if plan is None:
             return
         try:
-            self._install_plan(plan)
+            self._install_plan(plan, edited=False)  # still unsaved if it was (self._unsaved keeps it)
         except ValueError as exc:  # VolumeMismatchError: never on another CT
             log.warning("kept plan not restored: %s", exc)
             return
@@ -970,6 +985,15 @@ class PlanningPanel(QtWidgets.QWidget):
         if not self._recoveries:
             return
         r = self._recoveries[0]
+        cur = self.plan
+        if cur is not None and cur.trajectories and cur.plan_id != r.plan.plan_id and cur in self.unsaved_plans():
+            names = ", ".join(cur.names())
+            text = (f"Restore replaces the plan being made ({names}), which is not saved. It stays in its "
+                    "autosave and Quit asks about it. Replace it?")
+            if not self.confirm_replace(text):
+                self.window.notify(f"Restore cancelled: the open plan ({names}) is not saved; save it first or "
+                                   "confirm the replacement", "info")
+                return
         self._install_plan(r.plan)
         self.file_label.setText(f"Plan: restored from autosave{' of ' + str(r.saved_path) if r.saved_path else ''}")
         self.recovery_box.hide()
