@@ -218,8 +218,14 @@ def _plan_check(args) -> int:
     from misen_app.core.planning.patient_space import registration_from_json
     from misen_app.core.planning.plan_file import load_plan
 
+    from misen_app.core.planning.plan_file import PlanMismatchError
+
     volume = load_volume_for_cli(args.volume)
-    plan = load_plan(args.plan, volume=volume)  # PlanMismatchError -> exit 1 naming the difference
+    try:
+        plan = load_plan(args.plan, volume=volume)  # PlanMismatchError -> exit 1 naming the difference
+    except PlanMismatchError as exc:  # name both files: the user may have picked the wrong one
+        raise PlanMismatchError([f"plan {Path(args.plan).name} was not made on {args.volume}"]
+                                + exc.differences) from None
     reg = registration_from_json(args.registration) if args.registration else plan.registration
     landmarks = _read_landmarks(args.landmarks) if args.landmarks else plan.landmarks_dict()
     planes = reference_planes_for(volume, landmarks)

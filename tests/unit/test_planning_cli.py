@@ -94,6 +94,7 @@ def test_check_refuses_other_volume(case, capsys, tmp_path):
                "--out", str(plan))[0] == 0
     code, out, err = run(capsys, "plan", "check", str(plan), "--volume", str(ct2), "--json")
     assert code == 1 and "voxel values differ" in err and json.loads(out)["error_type"] == "PlanMismatchError"
+    assert f"plan plan.json was not made on {ct2}" in err  # both files named (session 6: neither was)
 
 
 def test_kocher_cli(case, capsys, tmp_path):
