@@ -142,6 +142,102 @@ def test_validate_and_table(panel, win, qapp):
     assert set(validated_landmarks(case.landmarks)) == set(case.landmarks.validated())
 
 
+def _weak_result(res):
+    """``res`` with the right tragus a failed search (the gross gate's evidence, as on the GE CT) and the left
+    canthus flagged with two reasons; the other two unflagged."""
+    from dataclasses import replace
+
+    from misen_app.core.landmarks.pipeline import Landmark
+
+    failed = ("the search most likely failed: right canthus-tragus distance 138 mm, far outside any adult head "
+              "(45-130)")
+    lms = dict(res.landmarks)
+    rt, lc = lms["right_tragus"], lms["left_medial_canthus"]
+    lms["right_tragus"] = Landmark(rt.name, rt.position_lps, 0.1, "auto",
+                                   {**rt.evidence, "flagged": True, "gross_violation": failed,
+                                    "flag_reason": failed + "; apex 24 mm from the canal opening",
+                                    "reason": "convex-peak cluster near the ear canal"})
+    lms["left_medial_canthus"] = Landmark(lc.name, lc.position_lps, 0.3, "auto",
+                                          {**lc.evidence, "flagged": True, "reason": "longest unbranched skeleton",
+                                           "flag_reason": "curvature pick not confirmed by the eyeball; shape prior: "
+                                                          "canthus-tragus distance 144 mm outside 70-100"})
+    for n in ("left_tragus", "right_medial_canthus"):
+        lm = lms[n]
+        lms[n] = Landmark(n, lm.position_lps, 0.9, "auto", {k: v for k, v in lm.evidence.items()
+                                                            if k not in ("flagged", "flag_reason")})
+    return replace(res, landmarks=lms, missing={}, withheld={})
+
+
+def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(panel, win, qapp, monkeypatch):
+    """Every reason of every flagged landmark is on the panel (not only in a tooltip); a failed search is
+    red and says FAILED in the table, in the views' label and in the validation question, which names the
+    finder's reasons (``flag_reason``), not the rule that placed the point."""
+    from PySide6 import QtWidgets
+
+    from misen_app.gui.panels.landmarks_panel import LAYER_POINTS, ROW_BACKGROUND, LandmarksPanel
+
+    panel.set_result(_weak_result(panel.result))
+    qapp.processEvents()
+    rows = {panel.table.item(r, 0).data(0x0100): r for r in range(panel.table.rowCount())}
+    status = {n: panel.table.item(r, 5).text() for n, r in rows.items()}
+    assert status == {"right_tragus": "auto (FAILED)", "left_medial_canthus": "auto (low!)",
+                      "left_tragus": "auto", "right_medial_canthus": "auto"}
+    bg = {n: panel.table.item(r, 1).background().color().getRgb()[:3] for n, r in rows.items()}
+    assert bg["right_tragus"] == ROW_BACKGROUND["failed"] and bg["left_medial_canthus"] == ROW_BACKGROUND["low"]
+    assert bg["left_tragus"] not in ROW_BACKGROUND.values()
+    assert panel.table.item(rows["right_tragus"], 0).font().bold()
+    text = panel.flags.text()
+    assert panel.flags.isVisibleTo(panel) and "SEARCH MOST LIKELY FAILED" in text
+    for clause in ("right canthus-tragus distance 138 mm, far outside any adult head (45-130)",
+                   "apex 24 mm from the canal opening", "curvature pick not confirmed by the eyeball",
+                   "shape prior: canthus-tragus distance 144 mm outside 70-100"):
+        assert clause in text
+    assert text.index("R tragus") < text.index("L med. canthus")            # the failed search first
+    assert "L tragus" not in text and "1 search failed, 1 low confidence" in panel.info.text()
+    names = win.case.layers[LAYER_POINTS].display_names
+    assert names["right_tragus"] == "R tragus: FAILED?" and names["left_medial_canthus"] == "L med. canthus (low)"
+    assert names["left_tragus"] == "L tragus"
+    # the question before validating names the finder's reasons
+    asked = []
+    monkeypatch.setattr(win, "_quiet", False, raising=False)
+    monkeypatch.setattr(QtWidgets.QMessageBox, "exec", lambda box: asked.append((box.text(), box.detailedText())) or 0)
+    assert LandmarksPanel.confirm_flagged(panel, ["right_tragus", "left_medial_canthus"]) is False   # not clicked
+    question, details = asked[0]
+    assert question.startswith("The search most likely FAILED for: R tragus")
+    assert "R tragus: confidence 0.10; the search most likely failed" in question and "(+1 more)" in question
+    assert "convex-peak cluster" not in question and "longest unbranched" not in question
+    assert "apex 24 mm from the canal opening" in details and "144 mm outside 70-100" in details
+    # dragged: the clinician's landmark now, no longer shown as the finder's failure
+    panel.on_drag("right_tragus", win.case.landmarks.get("right_tragus").position_lps + np.array([0.0, 1.0, 0.0]))
+    qapp.processEvents()
+    assert panel.table.item(rows["right_tragus"], 5).text() == "corrected"
+    assert "R tragus" not in panel.flags.text() and "L med. canthus" in panel.flags.text()
+
+
+def test_place_at_cursor_places_a_missing_landmark_and_undo_takes_it_back(panel, win, qapp):
+    from dataclasses import replace
+
+    res = _weak_result(panel.result)
+    why = "the ear-canal search failed (head cut by the field of view)"
+    panel.set_result(replace(res, landmarks={n: lm for n, lm in res.landmarks.items() if n != "left_tragus"},
+                             missing={"left_tragus": why}))
+    qapp.processEvents()
+    assert "missing: place it by hand" in panel.flags.text() and why in panel.flags.text()
+    spot = np.array([70.0, 2.0, -1.0])
+    win.case.set_cursor(spot)
+    panel.select("left_tragus")
+    panel.place_selected_at_cursor()
+    qapp.processEvents()
+    e = win.case.landmarks.get("left_tragus")
+    assert e.status == "corrected"
+    np.testing.assert_allclose(e.position_lps, spot)
+    assert "left_tragus" in win.case.layers["Landmarks"].points_lps and "L tragus" not in panel.flags.text()
+    assert panel.undo() and win.case.landmarks.get("left_tragus").position_lps is None
+    assert win.statusBar().currentMessage().startswith("Undone: move L tragus")
+    assert panel.redo() and win.statusBar().currentMessage().startswith("Redone: move L tragus")
+    assert win.case.landmarks.get("left_tragus").status == "corrected"
+
+
 def test_withheld_landmark_shows_missing_with_its_reason_and_is_not_registered(panel, win, qapp):
     """A failed search (``pipeline._withhold_failed``) reaches the panel as missing with the reason: the row
     says missing with the reason in its tooltip, the panel's text names it, and registration cannot use it."""

@@ -52,23 +52,17 @@ def test_the_adult_head_passes_every_check():
     assert not any(lm.flagged for lm in out.values())
 
 
-def test_a_flagged_tragus_across_the_head_is_marked_failed_or_withheld(monkeypatch):
+def test_a_flagged_tragus_across_the_head_is_marked_failed_not_withheld():
     # the right "tragus" of a failed canal search: on the face, 80 mm from the true one
     lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
     missing, withheld = {}, {}
     P._withhold_failed(lms, missing, withheld)
-    assert not missing and lms[RT].flagged and lms[RT].confidence <= P.GROSS_CONFIDENCE
+    assert not missing and not withheld and lms[RT].flagged and lms[RT].confidence <= P.GROSS_CONFIDENCE
     assert lms[RT].evidence["flag_reason"].startswith("the search most likely failed")
     assert "canthus-tragus distance" in lms[RT].evidence["gross_violation"]
+    np.testing.assert_allclose(lms[RT].position_lps, [-10.0, -70.0, 0.0])   # kept where it was, to be dragged
     assert not any(lms[n].flagged for n in (RC, LC, LT))      # the good ones are not blamed
-    # withholding mode: reported missing with the reason, the guess kept aside, never registered
-    monkeypatch.setattr(P, "WITHHOLD_GROSS", True)
-    lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
-    P._withhold_failed(lms, missing, withheld)
-    assert RT not in lms and "search most likely failed" in missing[RT] and "by hand" in missing[RT]
-    assert "canthus-tragus distance" in withheld[RT]["reason"]
-    np.testing.assert_allclose(withheld[RT]["position"], [-10.0, -70.0, 0.0])
-    assert set(lms) == {RC, LC, LT}
+    assert not hasattr(P, "WITHHOLD_GROSS")
 
 
 def test_an_unflagged_landmark_breaking_the_gate_is_flagged_never_silently_accepted():
@@ -163,3 +157,94 @@ def test_cut_head_frame_search_recovers_the_true_frame(analytic_head, monkeypatc
                                                         {}, (0.0, 0.0)))
     frame, source, _, _, check = P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong, "axial moments", thr)
     assert check["eyeballs"] == 0 and check["turn_deg"] == 0.0 and frame is wrong and len(check["tried"]) > 1
+
+
+def test_one_table_two_levels_of_the_joint_geometry_checks():
+    """Every joint-geometry check is one row of ``_JOINT_CHECKS`` with an adult and a gross limit: an
+    intercanthal width of 50 mm breaks the adult range (20-42) only, 70 mm breaks both (gross 10-60)."""
+    m = P.joint_measures({n: lm.position_lps for n, lm in _adult(moved={LC: [34.0, -62.0, 16.0]}).items()})
+    assert m["intercanthal_mm"] == pytest.approx(50.0)
+    adult = P.joint_violations(m, P.ADULT)
+    assert ((RC, LC), "intercanthal width 50 mm outside 20-42") in adult
+    assert not any("intercanthal width" in why for _, why in P.joint_violations(m, P.GROSS))
+    m = P.joint_measures({n: lm.position_lps for n, lm in _adult(moved={LC: [54.0, -62.0, 16.0]}).items()})
+    gross = P.joint_violations(m, P.GROSS)
+    assert ((RC, LC), "intercanthal width 70 mm, far outside any adult head (10-60)") in gross
+    assert gross == P._gross_violations({n: lm.position_lps for n, lm in _adult(moved={LC: [54.0, -62.0, 16.0]}).items()})
+    # the frame rows (canthus in front of / medial of / above the tragus, own side) are adult-only
+    frame_rows = [r for r in P._JOINT_CHECKS if r[2][1] is None]
+    assert {r[0] for r in frame_rows} == {f"{s}_canthus_{k}_mm" for s in ("right", "left")
+                                          for k in ("side", "front", "medial", "above")}
+    hp = {n: lm.position_lps for n, lm in _adult(moved={LC: [-5.0, -62.0, 16.0]}).items()}   # across the midline
+    fm = P._frame_measures(hp)
+    assert fm["left_canthus_side_mm"] == pytest.approx(-5.0) and fm["right_canthus_front_mm"] == pytest.approx(62.0)
+    assert ((LC,), "on the wrong side of the mid-sagittal plane") in P.joint_violations(fm, P.ADULT)
+    assert P.joint_violations(fm, P.GROSS) == []
+
+
+def test_cut_head_frame_search_reports_progress_and_stops_on_cancel(analytic_head, monkeypatch):
+    """One progress report per frame hypothesis, in order; Cancel during the first frame's eyeball search
+    stops the search before another starts; the first search's canal cavities are reused."""
+    from misen_app.core.landmarks import tragus as T
+    from misen_app.core.landmarks.orientation import estimate_orientation, otsu_threshold_hu, segment_head
+    from misen_app.pipelines.progress import CancelToken, Cancelled
+
+    vol = analytic_head.volume
+    thr = otsu_threshold_hu(vol)
+    head = segment_head(vol, threshold_hu=thr)
+    biased = P._turned(estimate_orientation(vol, head), 35.0)
+    cavities = T.canal_cavities(vol, head.mask, grid_mm=P.SEGMENT_GRID_MM)
+    canals = T.find_ear_canals(vol, head.mask, biased, grid_mm=P.SEGMENT_GRID_MM, cavities=cavities)
+    wrong = _Frame(biased.head_to_lps, biased.centre_lps)
+
+    def no_second_cavity_search(*a, **k):
+        raise AssertionError("the cavities of the first canal search are reused")
+
+    monkeypatch.setattr(T, "canal_cavities", no_second_cavity_search)
+    tok, calls, seen = CancelToken(), [], []
+
+    def eyeballs(volume, frame, thr_, cancel=None):       # no eyeball in any frame: every hypothesis is tried
+        calls.append(frame)
+        tok.cancel()                                       # Cancel pressed during the first frame's search
+        return {s: Globe(False, reason="none") for s in ("right", "left")}, {}, (0.0, 0.0)
+
+    monkeypatch.setattr(P, "_eyeballs", eyeballs)
+    with pytest.raises(Cancelled):
+        P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong, "axial moments", thr, tok,
+                          progress=lambda f, msg: seen.append((f, msg)), cavities=cavities)
+    assert len(calls) == 1 and len(seen) == 1 and "up to 7" in seen[0][1]
+    # not cancelled: every hypothesis is tried and the progress reaches the last one
+    seen.clear()
+    calls.clear()
+    tok = CancelToken()
+    monkeypatch.setattr(P, "_eyeballs", lambda volume, frame, thr_, cancel=None: (
+        calls.append(frame), ({s: Globe(False, reason="none") for s in ("right", "left")}, {}, (0.0, 0.0)))[1])
+    _, _, _, _, check = P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong, "axial moments", thr, tok,
+                                          progress=lambda f, msg: seen.append((f, msg)), cavities=cavities)
+    assert len(calls) == len(check["tried"]) >= 2 and check["eyeballs"] == 0
+    fr = [f for f, _ in seen]
+    assert len(seen) == 1 + len(P.CUT_FRAME_TURNS_DEG) and fr == sorted(fr) and fr[0] == 0.0
+    assert fr[-1] == pytest.approx(len(P.CUT_FRAME_TURNS_DEG) / (1 + len(P.CUT_FRAME_TURNS_DEG)))
+    assert all("checking head frame" in msg for _, msg in seen) and "turned +45 deg" in seen[-1][1]
+
+
+def test_the_two_sides_of_an_eyeball_search_run_side_by_side(monkeypatch):
+    """``_per_side``: each side's value as a serial run gives it, the right side on its own thread (while
+    the left runs on the caller's), and that thread's CPU counted."""
+    import threading
+
+    names = {}
+
+    def work(side, n):
+        names[side] = threading.current_thread().name
+        x = np.random.default_rng(n).normal(size=(200, 200))
+        return side, float(np.linalg.svd(x, compute_uv=False)[0])
+
+    args = {"right": ("right", 1), "left": ("left", 2)}
+    out, cpu = P._per_side(work, args)
+    assert list(out) == ["right", "left"] and out["right"][0] == "right"
+    assert names["right"] != names["left"] == threading.current_thread().name and cpu > 0.0
+    monkeypatch.setattr(P, "EYEBALL_SIDES_CONCURRENT", False)
+    serial, cpu_serial = P._per_side(work, args)
+    assert serial == out and cpu_serial == 0.0           # all on the caller's thread: counted there
+    assert P._per_side(work, {}) == ({}, 0.0)              # no eyeball found: no fissure search

@@ -67,7 +67,7 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    evidence that breaks the joint geometry far beyond an adult head (``_withhold_failed``, ``GROSS_*``,
    frame-free: distances, left/right canthus-tragus difference, the canthi's midpoint off the plane
    bisecting the tragi, the intercanthal line's angle to the bitragal line) is flagged "the search most
-   likely failed" at ``GROSS_CONFIDENCE`` (withheld instead with ``WITHHOLD_GROSS``). The sanity gate
+   likely failed" at ``GROSS_CONFIDENCE`` (kept, not withheld: see ``_withhold_failed``). The sanity gate
    (``_shape_prior``) then flags, with the reason, any landmark breaking the adult ranges, including
    those three symmetry measures (``CANTHUS_TRAGUS_ASYM_MM``, ``CANTHI_MIDPLANE_MM``, ``CANTHI_LINE_DEG``).
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
@@ -109,7 +109,7 @@ from typing import Any
 import numpy as np
 
 from misen_app.core.volume import Volume
-from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report
+from misen_app.pipelines.progress import CancelToken, ProgressFn, check_cancel, report, sub_progress
 
 LANDMARK_NAMES = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
 SLAB_MM = 65.0
@@ -139,7 +139,6 @@ GROSS_CANTHUS_TRAGUS_MM = (45.0, 130.0)
 GROSS_ASYM_MM = 25.0
 GROSS_MIDPLANE_MM = 20.0
 GROSS_LINE_DEG = 35.0
-WITHHOLD_GROSS = False         # True: such a landmark is withheld (missing); False: flagged at GROSS_CONFIDENCE
 GROSS_CONFIDENCE = 0.1
 LOW_CONFIDENCE = 0.5
 TRAGUS_SHARP_MM = 0.4         # tragus apex: skin drop 3-5 mm above/below it for full confidence (``_apex_sharpness``)
@@ -152,6 +151,7 @@ MAX_RELIABLE_SPACING_MM = 1.5   # coarser slices resolve an 8-mm tragus by only 
 FINAL_MIRROR_OK_MM = 3.0
 CANTHUS_ABOVE_NOSE_DEG = (10.0, 35.0)
 EYEBALLS_CONCURRENT = True  # the eyeball search (globe) runs in a thread beside the surface/curvature steps
+EYEBALL_SIDES_CONCURRENT = True   # ... and its right and left sides side by side (``_per_side``)
 LOCAL_MESH_HALF_MM = 16.0  # half size of the native-resolution cube for the canthus corner search
 WEAK_TIP_SPREAD_MM = 8.0    # medial band of an unbranched cluster narrower than this: a crease fragment  # elevation of the canthi above the nose tip, seen from the canals
 
@@ -244,22 +244,39 @@ class _Background:
         return self._out
 
 
+def _per_side(fn, args_by_side: dict) -> tuple[dict, float]:
+    """``fn(*args)`` for each side of ``args_by_side`` ({side: args}, in that order), all but the last in
+    threads beside this one (``EYEBALL_SIDES_CONCURRENT``; the sides are independent and the eyeball
+    search's FFTs and filters release the GIL): ({side: value}, the CPU seconds of the other threads)."""
+    def timed(*args):
+        c0 = time.thread_time()
+        return fn(*args), time.thread_time() - c0
+
+    sides = list(args_by_side)
+    bg = {s: _Background(timed, *args_by_side[s], concurrent=EYEBALL_SIDES_CONCURRENT) for s in sides[:-1]}
+    last = {sides[-1]: timed(*args_by_side[sides[-1]])} if sides else {}
+    done = {s: (bg[s].result() if s in bg else last[s]) for s in sides}
+    return {s: v for s, (v, _) in done.items()}, sum(done[s][1] for s in bg if bg[s]._thread is not None)
+
+
 def _eyeballs(volume: Volume, frame: _Frame, thr: float, cancel: CancelToken | None = None):
     """The eyeballs and the palpebral fissures' nasal ends (``globe``): (globes, fissure_ends,
-    (wall s, this thread's CPU s)). Needs only the CT and the head frame, so ``localize_landmarks`` runs
-    it in a thread beside the surface and curvature steps (``EYEBALLS_CONCURRENT``)."""
+    (wall s, CPU s of this thread and its side threads)). Needs only the CT and the head frame, so
+    ``localize_landmarks`` runs it in a thread beside the surface and curvature steps
+    (``EYEBALLS_CONCURRENT``); the two sides' globe and fissure searches run side by side (``_per_side``)."""
     from misen_app.core.landmarks.globe import find_globe, find_other_globe, fissure_end
 
     t0, c0 = time.perf_counter(), time.thread_time()
-    globes = {side: find_globe(volume, frame, side) for side in ("right", "left")}
+    globes, c_sides = _per_side(find_globe, {side: (volume, frame, side) for side in ("right", "left")})
     check_cancel(cancel)
     for side, other in (("right", "left"), ("left", "right")):
         if not globes[side].found and globes[other].found and not globes[other].weak:
             wide = find_other_globe(volume, frame, side, globes[other])
             globes[side] = wide if wide.found else globes[side]
     check_cancel(cancel)
-    fissure_ends = {side: fissure_end(volume, g, frame, side, thr) for side, g in globes.items() if g.found}
-    return globes, fissure_ends, (time.perf_counter() - t0, time.thread_time() - c0)
+    fissure_ends, c_ends = _per_side(fissure_end, {side: (volume, g, frame, side, thr)
+                                                   for side, g in globes.items() if g.found})
+    return globes, fissure_ends, (time.perf_counter() - t0, time.thread_time() - c0 + c_sides + c_ends)
 
 
 def _now() -> tuple[float, float]:
@@ -328,7 +345,8 @@ def _turned(orientation, deg: float):
 
 
 def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orient, canals: dict, frame: _Frame,
-                    source: str, thr: float, cancel: CancelToken | None = None):
+                    source: str, thr: float, cancel: CancelToken | None = None, progress: ProgressFn | None = None,
+                    cavities=None):
     """The head frame of a head cut by the field of view, checked by the eyeballs.
 
     The axial moments (Eq. 4.15) of a cut head are biased, and the ear-canal search looks for each canal in
@@ -338,21 +356,31 @@ def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orien
     eyeballs are in the scan whenever the face is, and the eyeball search finds them only in a frame close
     to the true one, so they decide between frame hypotheses: when the frame from the canals (or the
     moments) does not give both eyeballs with full evidence (``_strong_globes``), the canal search is
-    repeated with the moments turned by ``CUT_FRAME_TURNS_DEG`` (the cavity is computed once,
-    ``tragus.canal_cavities``), each canal-line frame is checked the same way, and the first giving both
-    eyeballs replaces it (else the one giving more, else the first). Returns (frame, source, canals,
-    eyeball result, record of the hypotheses tried)."""
+    repeated with the moments turned by ``CUT_FRAME_TURNS_DEG`` (on the cavities of the first search,
+    ``cavities``: ``tragus.canal_cavities`` is frame-free), each canal-line frame is checked the same way,
+    and the first giving both eyeballs replaces it (else the one giving more, else the first). Returns
+    (frame, source, canals, eyeball result, record of the hypotheses tried).
+
+    Cost (session 6): the hypotheses are tried one after the other, because they are not independent: the
+    first showing both eyeballs ends the search (seed 1150 stops at the second of up to seven), so running
+    them side by side would waste one eyeball search per extra worker on every cut head. The parallel work
+    is inside each eyeball search, whose two sides are independent (``_eyeballs``, ``EYEBALL_SIDES_CONCURRENT``).
+    The turned canal searches cost ~0.03 s each on the reused cavities (computing them again was ~0.6 s
+    CPU). One ``progress`` report per hypothesis; ``cancel`` is checked between and inside them."""
     from misen_app.core.landmarks.tragus import canal_cavities, find_ear_canals
 
+    n_hyp = 1 + len(CUT_FRAME_TURNS_DEG)
+    report(progress, 0.0, f"cut head: checking head frame 1 of up to {n_hyp}")
     eyes = _eyeballs(volume, frame, thr, cancel)
     best = (_strong_globes(eyes), frame, source, canals, eyes, 0.0)
     tried = [{"turn_deg": 0.0, "frame": source, "eyeballs": best[0]}]
     if best[0] == 2:
         return frame, source, canals, eyes, {"tried": tried, "turn_deg": 0.0, "eyeballs": 2}
-    cv = canal_cavities(coarse, head_mask, grid_mm=SEGMENT_GRID_MM)
+    cv = cavities if cavities is not None else canal_cavities(coarse, head_mask, grid_mm=SEGMENT_GRID_MM)
     axes = [frame.r[:, 0]]
-    for turn in CUT_FRAME_TURNS_DEG:
+    for i, turn in enumerate(CUT_FRAME_TURNS_DEG, start=1):
         check_cancel(cancel)
+        report(progress, i / n_hyp, f"cut head: checking head frame {i + 1} of up to {n_hyp} (moments turned {turn:+.0f} deg)")
         o = _turned(orient, turn)
         c = find_ear_canals(coarse, head_mask, o, grid_mm=SEGMENT_GRID_MM, cavities=cv)
         fr, src = _refined_frame(o, c, True)
@@ -585,7 +613,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     from misen_app.core.landmarks.curvature import compute_curvature
     from misen_app.core.landmarks.orientation import (HeadSegmentationError, estimate_orientation, otsu_threshold_hu,
                                                        segment_head)
-    from misen_app.core.landmarks.tragus import SEARCH_MM, find_ear_canals, pick_tragus
+    from misen_app.core.landmarks.tragus import SEARCH_MM, canal_cavities, find_ear_canals, pick_tragus
     from misen_app.core.surface import extract_isosurface
 
     from misen_app.core.landmarks.headcheck import check_head
@@ -636,7 +664,8 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
 
     report(progress, 0.12, "finding the ear canals")
     t0 = _now()
-    canals = find_ear_canals(coarse, head.mask, orient, grid_mm=SEGMENT_GRID_MM)
+    cavities = canal_cavities(coarse, head.mask, grid_mm=SEGMENT_GRID_MM)   # frame-free: reused by a cut head's frame search
+    canals = find_ear_canals(coarse, head.mask, orient, grid_mm=SEGMENT_GRID_MM, cavities=cavities)
     fov_cut = fov_cut_voxels(head.mask) >= FOV_CUT_MIN_VOXELS
     frame, frame_source = _refined_frame(orient, canals, fov_cut)
     tick("ear_canals", t0)
@@ -645,8 +674,9 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     if fov_cut:
         # a cut head: the frame is checked by the eyeballs before anything uses it (``_cut_head_frame``)
         t0 = _now()
-        frame, frame_source, canals, eyes, frame_check = _cut_head_frame(volume, coarse, head.mask, orient, canals,
-                                                                         frame, frame_source, thr, cancel)
+        frame, frame_source, canals, eyes, frame_check = _cut_head_frame(
+            volume, coarse, head.mask, orient, canals, frame, frame_source, thr, cancel,
+            progress=sub_progress(progress, 0.12, 0.25), cavities=cavities)
         eyeballs = _Background(lambda: eyes, concurrent=False)
         tick("cut_head_frame", t0)
         if frame_check["turn_deg"]:
@@ -1149,31 +1179,70 @@ def joint_measures(pos: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
+def _frame_measures(hp: dict[str, np.ndarray]) -> dict[str, float]:
+    """Per side, where the canthus lies in the head frame (positions ``hp`` by name, head coordinates):
+    on its own side of the mid-sagittal plane (``*_canthus_side_mm`` >= 0), in front of its tragus
+    (``*_canthus_front_mm``), medial of it (``*_canthus_medial_mm``) and above it (``*_canthus_above_mm``)."""
+    out: dict[str, float] = {}
+    for c, t, side, sx in ((_RC, _RT, "right", -1.0), (_LC, _LT, "left", 1.0)):
+        if c in hp:
+            out[f"{side}_canthus_side_mm"] = float(sx * hp[c][0])
+        if c in hp and t in hp:
+            dc, dt = hp[c], hp[t]
+            out[f"{side}_canthus_front_mm"] = float(dt[1] - dc[1])
+            out[f"{side}_canthus_medial_mm"] = float(abs(dt[0]) - abs(dc[0]))
+            out[f"{side}_canthus_above_mm"] = float(dc[2] - dt[2])
+    return out
+
+
+_INF = float("inf")
+_OUTSIDE = (" outside {lo:.0f}-{hi:.0f}", ", far outside any adult head ({lo:.0f}-{hi:.0f})")
+_OVER = (" (over {hi:.0f})", " (over {hi:.0f}: not one face)")
+_ASYM = "the two canthus-tragus distances differ by {v:.0f} mm"
+_MIDPLANE = "the canthi's midpoint lies {v:.0f} mm off the plane midway between the tragi"
+_LINE = "the intercanthal line runs {v:.0f} deg off the bitragal line"
+# The joint-geometry checks, one row each: (measure, landmarks involved, (adult, gross) limits, (adult, gross)
+# reason). A measure outside its adult limits is flagged by the shape prior (``_shape_prior``); outside its
+# gross limits (far beyond any adult head; ``None``: no gross check) a flagged landmark is taken for a failed
+# search (``_withhold_failed``). Frame measures (``_frame_measures``) have no gross limits: a failed search
+# often comes with a wrong head frame.
+_JOINT_CHECKS = (
+    ("intercanthal_mm", (_RC, _LC), (INTERCANTHAL_MM, GROSS_INTERCANTHAL_MM),
+     tuple("intercanthal width {v:.0f} mm" + x for x in _OUTSIDE)),
+    ("bitragal_mm", (_RT, _LT), (BITRAGAL_MM, GROSS_BITRAGAL_MM), tuple("bitragal width {v:.0f} mm" + x for x in _OUTSIDE)),
+    *((row for c, t, side in ((_RC, _RT, "right"), (_LC, _LT, "left")) for row in (
+        (f"{side}_canthus_side_mm", (c,), ((0.0, _INF), None), ("on the wrong side of the mid-sagittal plane", None)),
+        (f"{side}_canthus_tragus_mm", (c, t), (CANTHUS_TRAGUS_MM, GROSS_CANTHUS_TRAGUS_MM),
+         ("canthus-tragus distance {v:.0f} mm" + _OUTSIDE[0], side + " canthus-tragus distance {v:.0f} mm" + _OUTSIDE[1])),
+        (f"{side}_canthus_front_mm", (c, t), ((40.0, _INF), None), ("canthus not in front of the tragus", None)),
+        (f"{side}_canthus_medial_mm", (c, t), ((30.0, _INF), None), ("canthus not medial of the tragus", None)),
+        (f"{side}_canthus_above_mm", (c, t), ((-25.0, _INF), None), ("canthus far below the tragus", None))))),
+    ("canthus_tragus_asym_mm", LANDMARK_NAMES, ((0.0, CANTHUS_TRAGUS_ASYM_MM), (0.0, GROSS_ASYM_MM)),
+     (_ASYM + _OVER[0], _ASYM + " (a face: a few mm; over {hi:.0f} none)")),
+    ("canthi_midplane_mm", LANDMARK_NAMES, ((0.0, CANTHI_MIDPLANE_MM), (0.0, GROSS_MIDPLANE_MM)),
+     tuple(_MIDPLANE + x for x in _OVER)),
+    ("canthi_line_deg", LANDMARK_NAMES, ((0.0, CANTHI_LINE_DEG), (0.0, GROSS_LINE_DEG)), tuple(_LINE + x for x in _OVER)),
+)
+ADULT, GROSS = 0, 1
+
+
+def joint_violations(measures: dict[str, float], level: int = ADULT) -> list[tuple[tuple[str, ...], str]]:
+    """The joint-geometry checks (``_JOINT_CHECKS``) that ``measures`` (``joint_measures``, and
+    ``_frame_measures`` for the frame rows) break at ``level`` (``ADULT``: the shape prior's adult ranges;
+    ``GROSS``: far beyond any adult head), in the table's order: [(landmarks involved, why)]. A measure
+    not given (a landmark missing, no frame) is not checked."""
+    out = []
+    for key, names, limits, texts in _JOINT_CHECKS:
+        v, lim = measures.get(key), limits[level]
+        if v is not None and lim is not None and not (lim[0] <= v <= lim[1]):
+            out.append((names, texts[level].format(v=v, lo=lim[0], hi=lim[1])))
+    return out
+
+
 def _gross_violations(pos: dict[str, np.ndarray]) -> list[tuple[tuple[str, ...], str]]:
     """The joint-geometry relations broken far beyond any adult head (``GROSS_*``), frame-free (a failed
     search often comes with a wrong head frame): [(landmarks involved, why)]."""
-    m = joint_measures(pos)
-    out = []
-
-    def rng(key, lim, names, what):
-        v = m.get(key)
-        if v is not None and not (lim[0] <= v <= lim[1]):
-            out.append((names, f"{what} {v:.0f} mm, far outside any adult head ({lim[0]:.0f}-{lim[1]:.0f})"))
-
-    rng("intercanthal_mm", GROSS_INTERCANTHAL_MM, (_RC, _LC), "intercanthal width")
-    rng("bitragal_mm", GROSS_BITRAGAL_MM, (_RT, _LT), "bitragal width")
-    rng("right_canthus_tragus_mm", GROSS_CANTHUS_TRAGUS_MM, (_RC, _RT), "right canthus-tragus distance")
-    rng("left_canthus_tragus_mm", GROSS_CANTHUS_TRAGUS_MM, (_LC, _LT), "left canthus-tragus distance")
-    if m.get("canthus_tragus_asym_mm", 0.0) > GROSS_ASYM_MM:
-        out.append((LANDMARK_NAMES, f"the two canthus-tragus distances differ by {m['canthus_tragus_asym_mm']:.0f} mm "
-                                    f"(a face: a few mm; over {GROSS_ASYM_MM:.0f} none)"))
-    if m.get("canthi_midplane_mm", 0.0) > GROSS_MIDPLANE_MM:
-        out.append((LANDMARK_NAMES, f"the canthi's midpoint lies {m['canthi_midplane_mm']:.0f} mm off the plane "
-                                    f"midway between the tragi (over {GROSS_MIDPLANE_MM:.0f}: not one face)"))
-    if m.get("canthi_line_deg", 0.0) > GROSS_LINE_DEG:
-        out.append((LANDMARK_NAMES, f"the intercanthal line runs {m['canthi_line_deg']:.0f} deg off the bitragal line "
-                                    f"(over {GROSS_LINE_DEG:.0f}: not one face)"))
-    return out
+    return joint_violations(joint_measures(pos), GROSS)
 
 
 def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict]) -> None:
@@ -1181,11 +1250,13 @@ def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], wi
     is most likely a failed search, not a weak find. Greedy: while a gross violation remains among the
     landmarks not yet blamed, the flagged landmark involved in the most of them (ties: the lowest
     confidence) is blamed; a violation among unflagged landmarks only is left to the shape prior
-    (``_shape_prior`` flags it). A blamed landmark is withheld (missing with the reason, its guess in
-    ``withheld``) when ``WITHHOLD_GROSS``, else kept flagged with the reason at ``GROSS_CONFIDENCE``:
-    ``plan kocher`` needs all four landmarks, and on the real GE CT (slices up to 7 mm apart) this gate
-    blames two of the four (canthus-tragus 138 and 144 mm), which issue 13 plans from, flagged, with
-    ``--allow-unvalidated``; whether such landmarks are withheld is the lead's call. In place."""
+    (``_shape_prior`` flags it). A blamed landmark is kept, flagged "the search most likely failed" with the
+    reason (``gross_violation``) at ``GROSS_CONFIDENCE``, never withheld (session 6 removed the
+    ``WITHHOLD_GROSS`` switch nothing set): such a landmark cannot reach registration or a plan unseen
+    (validating a flagged landmark asks for a confirmation that names the reason; the presets refuse
+    unvalidated ones), while a withheld one leaves the clinician nothing to drag -- on the real GE CT
+    (slices up to 7 mm apart) this gate blames two of the four (canthus-tragus 138 and 144 mm), and
+    ``plan kocher`` needs all four. The landmarks panel shows such a landmark as a failed search. In place."""
     blamed: dict[str, list[str]] = {}
     while True:
         viol = _gross_violations({n: lm.position_lps for n, lm in landmarks.items() if n not in blamed})
@@ -1200,9 +1271,6 @@ def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], wi
         blamed[n] = count[n]
     for n, whys in blamed.items():
         why = "the search most likely failed: " + "; ".join(whys)
-        if WITHHOLD_GROSS:
-            _withhold(landmarks, missing, withheld, n, why)
-            continue
         lm = landmarks[n]
         prev = lm.evidence.get("flag_reason", "")
         landmarks[n] = Landmark(n, lm.position_lps, round(min(lm.confidence, GROSS_CONFIDENCE), 3), lm.status,
@@ -1254,59 +1322,15 @@ def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[st
     is flagged with the reason: the already flagged member when there is one, else both (which one is
     wrong cannot be told); nothing is moved."""
     hp = {n: frame.to_head(lm.position_lps[None])[0] for n, lm in landmarks.items()}
+    m = joint_measures({n: lm.position_lps for n, lm in landmarks.items()})
+    checks = {k: round(v, 1) for k, v in m.items()}
     bad: dict[str, list[str]] = {}
-
-    def flag(names, why):
+    for names, why in joint_violations({**m, **_frame_measures(hp)}, ADULT):
         names = [n for n in names if n in landmarks]
         weak = [n for n in names if landmarks[n].flagged]
         # a relation broken by an already flagged member is blamed on it (the weaker evidence)
         for n in (weak or names):
             bad.setdefault(n, []).append(why)
-
-    def dist(a, b):
-        return float(np.linalg.norm(hp[a] - hp[b]))
-
-    checks = {}
-    rc, lc, rt, lt = "right_medial_canthus", "left_medial_canthus", "right_tragus", "left_tragus"
-    if rc in hp and lc in hp:
-        d = dist(rc, lc)
-        checks["intercanthal_mm"] = round(d, 1)
-        if not (INTERCANTHAL_MM[0] <= d <= INTERCANTHAL_MM[1]):
-            flag((rc, lc), f"intercanthal width {d:.0f} mm outside {INTERCANTHAL_MM[0]:.0f}-{INTERCANTHAL_MM[1]:.0f}")
-    if rt in hp and lt in hp:
-        d = dist(rt, lt)
-        checks["bitragal_mm"] = round(d, 1)
-        if not (BITRAGAL_MM[0] <= d <= BITRAGAL_MM[1]):
-            flag((rt, lt), f"bitragal width {d:.0f} mm outside {BITRAGAL_MM[0]:.0f}-{BITRAGAL_MM[1]:.0f}")
-    for c, t, sx in ((rc, rt, -1.0), (lc, lt, 1.0)):
-        if c in hp and sx * hp[c][0] < 0:
-            flag((c,), "on the wrong side of the mid-sagittal plane")
-        if c in hp and t in hp:
-            d = dist(c, t)
-            checks[f"{c.split('_')[0]}_canthus_tragus_mm"] = round(d, 1)
-            if not (CANTHUS_TRAGUS_MM[0] <= d <= CANTHUS_TRAGUS_MM[1]):
-                flag((c, t), f"canthus-tragus distance {d:.0f} mm outside {CANTHUS_TRAGUS_MM[0]:.0f}-"
-                             f"{CANTHUS_TRAGUS_MM[1]:.0f}")
-            dc, dt = hp[c], hp[t]
-            if dt[1] - dc[1] < 40.0:
-                flag((c, t), "canthus not in front of the tragus")
-            if abs(dt[0]) - abs(dc[0]) < 30.0:
-                flag((c, t), "canthus not medial of the tragus")
-            if dc[2] - dt[2] < -25.0:
-                flag((c, t), "canthus far below the tragus")
-    m = joint_measures({n: lm.position_lps for n, lm in landmarks.items()})
-    for key in ("canthus_tragus_asym_mm", "canthi_midplane_mm", "canthi_line_deg"):
-        if key in m:
-            checks[key] = round(m[key], 1)
-    if m.get("canthus_tragus_asym_mm", 0.0) > CANTHUS_TRAGUS_ASYM_MM:
-        flag(LANDMARK_NAMES, f"the two canthus-tragus distances differ by {m['canthus_tragus_asym_mm']:.0f} mm "
-                             f"(over {CANTHUS_TRAGUS_ASYM_MM:.0f})")
-    if m.get("canthi_midplane_mm", 0.0) > CANTHI_MIDPLANE_MM:
-        flag(LANDMARK_NAMES, f"the canthi's midpoint lies {m['canthi_midplane_mm']:.0f} mm off the plane midway "
-                             f"between the tragi (over {CANTHI_MIDPLANE_MM:.0f})")
-    if m.get("canthi_line_deg", 0.0) > CANTHI_LINE_DEG:
-        flag(LANDMARK_NAMES, f"the intercanthal line runs {m['canthi_line_deg']:.0f} deg off the bitragal line "
-                             f"(over {CANTHI_LINE_DEG:.0f})")
     out = {}
     for n, lm in landmarks.items():
         ev = {**lm.evidence, "shape_prior": checks}

@@ -8,10 +8,18 @@ move in the plane; the views call :meth:`LandmarksPanel.on_drag`, which marks th
 The table shows position, confidence, status, who and when; "Validate" / "Validate all" record the
 clinician's acceptance (registration uses only validated landmarks); undo/redo cover every edit.
 The skin's mean or Gaussian curvature map and the candidate vertices explain the result.
+
+Weak results are shown so that nobody can take them for good ones (session 6): below the table, every
+flagged or missing landmark is listed with each of its reasons written out (not only in a tooltip). A
+landmark the finder's gross gate blamed (``evidence["gross_violation"]``: "the search most likely failed")
+is a *failed search*: its row is red with the status "auto (FAILED)", its glyph's label says "FAILED?",
+and validating it asks with that reason first; a flagged one is amber, "auto (low!)". "Place at cursor"
+puts the selected landmark (a missing or withheld one too) at the crosshair, as "corrected".
 """
 
 from __future__ import annotations
 
+import html
 import logging
 
 import numpy as np
@@ -28,6 +36,10 @@ LAYER_CURVATURE = "Skin curvature"
 LAYER_CANDIDATES = "Landmark candidates"
 STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
 FLAGGED_COLOR = (0.95, 0.1, 0.1)
+# how a weak landmark looks in the table (row background) and in the views (label suffix)
+ROW_BACKGROUND = {"failed": (255, 200, 200), "low": (255, 234, 170), "missing": (235, 235, 235)}
+STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)"}
+LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)"}
 COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
 COLUMNS = ("Landmark", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Conf.\n(0-1)", "Status", "Who", "When\n(UTC)")
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
@@ -125,9 +137,19 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.btn_undo.clicked.connect(self.undo)
         self.btn_redo = QtWidgets.QPushButton("Redo")
         self.btn_redo.clicked.connect(self.redo)
-        for b in (self.btn_validate, self.btn_validate_all, self.btn_undo, self.btn_redo):
+        self.btn_place = QtWidgets.QPushButton("Place at cursor")
+        self.btn_place.setToolTip("Put the selected landmark at the crosshair (also a missing one): "
+                                  "click the spot in a slice first")
+        self.btn_place.clicked.connect(self.place_selected_at_cursor)
+        for b in (self.btn_validate, self.btn_validate_all, self.btn_place, self.btn_undo, self.btn_redo):
             row.addWidget(b)
         lay.addLayout(row)
+        self.flags = QtWidgets.QLabel("")   # every flagged / missing landmark with its reasons, written out
+        self.flags.setWordWrap(True)
+        self.flags.setTextFormat(QtCore.Qt.TextFormat.RichText)
+        self.flags.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.flags.setVisible(False)
+        lay.addWidget(self.flags)
         row2 = QtWidgets.QHBoxLayout()
         self.combo_map = QtWidgets.QComboBox()
         self.combo_map.addItems(list(CURVATURE_MAPS))
@@ -257,6 +279,19 @@ class LandmarksPanel(QtWidgets.QWidget):
                 self.table.selectRow(r)
                 return
 
+    def place_selected_at_cursor(self) -> None:
+        """Put the selected landmark at the crosshair (``case.cursor_lps``) as "corrected": the way to place
+        a missing or withheld landmark, or to move one to a spot clicked in a slice."""
+        name = self.selected_name()
+        if self._set is None or name is None:
+            self.window.notify("Select a landmark in the table, click its spot in a slice, then Place at cursor",
+                               "info")
+            return
+        try:
+            self._set.move(name, np.asarray(self.case.cursor_lps, float))
+        except LandmarkEditError as exc:
+            self.window.notify(str(exc), "warning")
+
     def validate_selected(self) -> None:
         name = self.selected_name()
         if self._set is None or name is None:
@@ -274,21 +309,48 @@ class LandmarksPanel(QtWidgets.QWidget):
         quiet window -- no dialogs -- answers no)."""
         if getattr(self.window, "_quiet", False):
             return False
-        text = ("The finder flagged these landmarks as LOW CONFIDENCE:\n  "
-                + "\n  ".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n)}" for n in names)
+        failed = [n for n in names if self._kind(self._set.get(n)) == "failed"]
+        text = (("The search most likely FAILED for: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
+                 + ". Do not validate those unless you moved them onto the right spot.\n\n" if failed else "")
+                + "The finder flagged these landmarks as LOW CONFIDENCE:\n  "
+                + "\n  ".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n, first_only=True)}" for n in names)
                 + "\n\nHave you checked each one on the images? Validating records your name and the time.")
         box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Validate low-confidence landmarks?", text,
                                     QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        box.setDetailedText("\n\n".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n)}" for n in names))
         ok = box.addButton("I checked them: validate", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
         box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
         box.exec()
         return box.clickedButton() is ok
 
-    def _why_flagged(self, name: str) -> str:
+    def _why_flagged(self, name: str, first_only: bool = False) -> str:
+        """"confidence 0.10; <why it was flagged>" (the finder's ``flag_reason``; ``first_only``: its first
+        reason, "(+N more)")."""
         e = self._set.get(name)
         conf = "" if e.confidence is None else f"confidence {e.confidence:.2f}"
-        reason = str((e.evidence or {}).get("reason", "") or "")
-        return "; ".join(v for v in (conf, reason) if v)
+        reasons = self._reasons(e)
+        if first_only and len(reasons) > 1:
+            reasons = [f"{reasons[0]} (+{len(reasons) - 1} more)"]
+        return "; ".join(v for v in (conf, *reasons) if v)
+
+    @staticmethod
+    def _kind(e) -> str | None:
+        """"failed" (flagged by the gross gate: the search most likely failed), "low" (flagged), "missing",
+        or None; a landmark somebody moved or validated is the clinician's, not the finder's."""
+        ev = e.evidence or {}
+        if e.status == "missing":
+            return "missing"
+        if e.status != "auto" or not ev.get("flagged"):
+            return None
+        return "failed" if ev.get("gross_violation") else "low"
+
+    @staticmethod
+    def _reasons(e) -> list[str]:
+        """The reasons of a flagged or missing landmark, one per clause of ``flag_reason`` / ``reason``."""
+        text = e.reason if e.status == "missing" else str((e.evidence or {}).get("flag_reason", "") or "")
+        if not text and e.status == "auto" and (e.evidence or {}).get("flagged"):
+            text = "weak evidence"
+        return [r.strip() for r in text.split("; ") if r.strip()]
 
     def _flagged_among(self, names) -> list[str]:
         return [n for n in names if n in self._set.flagged()]
@@ -312,21 +374,19 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     def undo(self) -> bool:
         """Take back the last landmark edit (drag, validation, ...); says what was undone."""
-        if self._set is None or not self._set.can_undo:
-            self.window.statusBar().showMessage("Nothing to undo (landmarks)", 4000)
-            return False
-        label = self._set.undo_label or ""
-        self._set.undo()
-        self.window.statusBar().showMessage(f"Undone: {self._label(label)}", 6000)
-        return True
+        return self._step("undo", "Undone")
 
     def redo(self) -> bool:
-        if self._set is None or not self._set.can_redo:
-            self.window.statusBar().showMessage("Nothing to redo (landmarks)", 4000)
+        return self._step("redo", "Redone")
+
+    def _step(self, verb: str, done: str) -> bool:
+        """``LandmarkSet.undo`` / ``redo`` (``verb``), saying in the status bar what was undone / redone."""
+        if self._set is None or not getattr(self._set, f"can_{verb}"):
+            self.window.statusBar().showMessage(f"Nothing to {verb} (landmarks)", 4000)
             return False
-        label = self._set.redo_label or ""
-        self._set.redo()
-        self.window.statusBar().showMessage(f"Redone: {self._label(label)}", 6000)
+        label = getattr(self._set, f"{verb}_label") or ""
+        getattr(self._set, verb)()
+        self.window.statusBar().showMessage(f"{done}: {self._label(label)}", 6000)
         return True
 
     @staticmethod
@@ -370,7 +430,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
                                         draggable=True, on_drag=self.on_drag, drag_surface=skin,
                                         color=(1.0, 0.85, 0.1), volume_identity=self._set.volume_identity,
-                                        display_names={n: SHORT_NAMES.get(n, n) for n in pts}))
+                                        display_names={e.name: SHORT_NAMES.get(e.name, e.name)
+                                                       + LABEL_SUFFIX.get(self._kind(e), "")
+                                                       for e in self._set.entries() if e.name in pts}))
 
     def _update_explanation_layers(self) -> None:
         skin = self.result.skin_mesh if self.result is not None else None
@@ -409,8 +471,9 @@ class LandmarksPanel(QtWidgets.QWidget):
             vals = [SHORT_NAMES.get(e.name, e.name.replace("_", " ")),
                     *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
                     "-" if e.confidence is None else f"{e.confidence:.2f}",
-                    e.status + (" (low!)" if e.status == "auto" and e.evidence.get("flagged") else ""),
+                    e.status + STATUS_SUFFIX.get(self._kind(e), ""),
                     e.who, e.when.split("T")[-1].split("+")[0][:5]]
+            kind = self._kind(e)
             for c, v in enumerate(vals):
                 item = QtWidgets.QTableWidgetItem(v)
                 if c == 0:
@@ -421,12 +484,18 @@ class LandmarksPanel(QtWidgets.QWidget):
                     tip = e.when
                 if tip:
                     item.setToolTip(str(tip))
-                if e.status == "missing":
-                    item.setForeground(QtGui.QBrush(QtGui.QColor(160, 160, 160)))
+                if kind in ROW_BACKGROUND:
+                    item.setBackground(QtGui.QBrush(QtGui.QColor(*ROW_BACKGROUND[kind])))
+                    item.setForeground(QtGui.QBrush(QtGui.QColor(*((110, 110, 110) if kind == "missing" else (0, 0, 0)))))
+                if kind == "failed":
+                    font = item.font()
+                    font.setBold(True)
+                    item.setFont(font)
                 self.table.setItem(r, c, item)
         has = s is not None
         self.btn_validate.setEnabled(has)
         self.btn_validate_all.setEnabled(has)
+        self.btn_place.setEnabled(has)
         self.btn_undo.setEnabled(has and s.can_undo)
         self.btn_redo.setEnabled(has and s.can_redo)
         for act, ok in ((getattr(self, "undo_action", None), has and s.can_undo),
@@ -436,12 +505,37 @@ class LandmarksPanel(QtWidgets.QWidget):
         if self.result is not None:
             t = self.result.timings_s.get("total", float("nan"))
             n_val = len(s.validated()) if s else 0
-            text = f"{len(self.result.landmarks)} found, {n_val} validated ({t:.1f} s)."
+            kinds = [self._kind(e) for e in entries]
+            weak = [f"{kinds.count(k)} {w}" for k, w in (("failed", "search failed"), ("low", "low confidence"))
+                    if k in kinds]
+            text = (f"{len(self.result.landmarks)} found" + (f" ({', '.join(weak)})" if weak else "")
+                    + f", {n_val} validated ({t:.1f} s).")
             if self.result.missing:
                 text += " Missing: " + "; ".join(f"{k}: {v}" for k, v in self.result.missing.items())
             self.info.setText(text)
         else:
             self.info.setText("Find the landmarks, check each one on the skin, drag to correct, then validate.")
+        self.flags.setText(self._flags_html(entries))
+        self.flags.setVisible(bool(self.flags.text()))
+
+    _HEADINGS = {"failed": ("#b00000", "SEARCH MOST LIKELY FAILED: do not use it; drag it onto the right spot or "
+                                       "place it by hand"),
+                 "low": ("#8a5a00", "low confidence: check it on the images before validating"),
+                 "missing": ("#505050", "missing: place it by hand (select it, click the spot, Place at cursor)")}
+
+    def _flags_html(self, entries) -> str:
+        """Every failed, flagged or missing landmark (worst first) with each reason on its own line."""
+        order = {"failed": 0, "low": 1, "missing": 2}
+        rows = sorted((e for e in entries if self._kind(e) in order), key=lambda e: order[self._kind(e)])
+        parts = []
+        for e in rows:
+            colour, heading = self._HEADINGS[self._kind(e)]
+            conf = "" if e.confidence is None else f" ({e.confidence:.2f})"
+            items = "".join(f"<li>{html.escape(r)}</li>" for r in self._reasons(e))
+            parts.append(f"<p style='margin:4px 0 0 0'><b style='color:{colour}'>"
+                         f"{html.escape(SHORT_NAMES.get(e.name, e.name))}{conf}: {html.escape(heading)}</b></p>"
+                         f"<ul style='margin:0 0 0 -20px'>{items}</ul>")
+        return "".join(parts)
 
     def _go_to_row(self, row: int, _col: int) -> None:
         item = self.table.item(row, 0)
