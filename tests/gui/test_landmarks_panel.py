@@ -194,6 +194,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
         assert clause in text
     assert text.index("R tragus") < text.index("L med. canthus")            # the failed search first
     assert "L tragus" not in text and "1 search failed, 1 low confidence" in panel.info.text()
+    assert "Every flagged landmark" not in text                             # no reason shared by both
     names = win.case.layers[LAYER_POINTS].display_names
     assert names["right_tragus"] == "R tragus: FAILED?" and names["left_medial_canthus"] == "L med. canthus (low)"
     assert names["left_tragus"] == "L tragus"
@@ -223,6 +224,15 @@ def test_place_at_cursor_places_a_missing_landmark_and_undo_takes_it_back(panel,
                              missing={"left_tragus": why}))
     qapp.processEvents()
     assert "missing: place it by hand" in panel.flags.text() and why in panel.flags.text()
+    # a reason both flagged landmarks share (thick slices) is said once, before them
+    thick = "slices up to 7.0 mm apart (reliable up to 1.5 mm)"
+    lms = {n: lm for n, lm in res.landmarks.items() if n != "left_tragus"}
+    for n in ("right_tragus", "left_medial_canthus"):
+        lms[n] = replace(lms[n], evidence={**lms[n].evidence, "flag_reason": lms[n].evidence["flag_reason"] + "; " + thick})
+    panel.set_result(replace(res, landmarks=lms, missing={"left_tragus": why}))
+    qapp.processEvents()
+    text = panel.flags.text()
+    assert text.count(thick) == 1 and text.index(thick) < text.index("R tragus") and "Every flagged landmark" in text
     spot = np.array([70.0, 2.0, -1.0])
     win.case.set_cursor(spot)
     panel.select("left_tragus")

@@ -212,7 +212,7 @@ def test_cut_head_frame_search_reports_progress_and_stops_on_cancel(analytic_hea
     with pytest.raises(Cancelled):
         P._cut_head_frame(vol, vol, head.mask, biased, canals, wrong, "axial moments", thr, tok,
                           progress=lambda f, msg: seen.append((f, msg)), cavities=cavities)
-    assert len(calls) == 1 and len(seen) == 1 and "up to 7" in seen[0][1]
+    assert len(calls) == 1 and len(seen) == 1 and seen[0][1] == "cut head: frame check 1/7"
     # not cancelled: every hypothesis is tried and the progress reaches the last one
     seen.clear()
     calls.clear()
@@ -225,7 +225,7 @@ def test_cut_head_frame_search_reports_progress_and_stops_on_cancel(analytic_hea
     fr = [f for f, _ in seen]
     assert len(seen) == 1 + len(P.CUT_FRAME_TURNS_DEG) and fr == sorted(fr) and fr[0] == 0.0
     assert fr[-1] == pytest.approx(len(P.CUT_FRAME_TURNS_DEG) / (1 + len(P.CUT_FRAME_TURNS_DEG)))
-    assert all("checking head frame" in msg for _, msg in seen) and "turned +45 deg" in seen[-1][1]
+    assert all(msg.startswith("cut head: frame check") for _, msg in seen) and "turned +45 deg" in seen[-1][1]
 
 
 def test_the_two_sides_of_an_eyeball_search_run_side_by_side(monkeypatch):
@@ -237,7 +237,7 @@ def test_the_two_sides_of_an_eyeball_search_run_side_by_side(monkeypatch):
 
     def work(side, n):
         names[side] = threading.current_thread().name
-        x = np.random.default_rng(n).normal(size=(200, 200))
+        x = np.random.default_rng(n).normal(size=(80, 80))
         return side, float(np.linalg.svd(x, compute_uv=False)[0])
 
     args = {"right": ("right", 1), "left": ("left", 2)}
@@ -248,3 +248,24 @@ def test_the_two_sides_of_an_eyeball_search_run_side_by_side(monkeypatch):
     serial, cpu_serial = P._per_side(work, args)
     assert serial == out and cpu_serial == 0.0           # all on the caller's thread: counted there
     assert P._per_side(work, {}) == ({}, 0.0)              # no eyeball found: no fissure search
+
+
+def test_the_finder_reports_the_frame_checks_and_stops_there_on_cancel(analytic_head, monkeypatch):
+    """``localize_landmarks`` on a head taken as cut by the field of view: the frame checks report between
+    the ear canals (0.12) and the skin surface (0.25), and Cancel pressed at the first one stops the run
+    before the surface step."""
+    from misen_app.pipelines.progress import CancelToken, Cancelled
+
+    monkeypatch.setattr(P, "FOV_CUT_MIN_VOXELS", 0)       # every head is "cut"
+    tok, seen = CancelToken(), []
+
+    def progress(f, msg):
+        seen.append((f, msg))
+        if msg.startswith("cut head: frame check"):
+            tok.cancel()
+
+    with pytest.raises(Cancelled):
+        P.localize_landmarks(analytic_head.volume, progress=progress, cancel=tok, keep_mesh=False)
+    checks = [(f, m) for f, m in seen if m.startswith("cut head")]
+    assert checks and all(0.12 <= f < 0.25 for f, _ in checks)
+    assert not any("skin surface" in m for _, m in seen)

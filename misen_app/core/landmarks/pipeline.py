@@ -370,7 +370,7 @@ def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orien
     from misen_app.core.landmarks.tragus import canal_cavities, find_ear_canals
 
     n_hyp = 1 + len(CUT_FRAME_TURNS_DEG)
-    report(progress, 0.0, f"cut head: checking head frame 1 of up to {n_hyp}")
+    report(progress, 0.0, f"cut head: frame check 1/{n_hyp}")   # short: the status bar shows ~30 characters
     eyes = _eyeballs(volume, frame, thr, cancel)
     best = (_strong_globes(eyes), frame, source, canals, eyes, 0.0)
     tried = [{"turn_deg": 0.0, "frame": source, "eyeballs": best[0]}]
@@ -380,7 +380,7 @@ def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orien
     axes = [frame.r[:, 0]]
     for i, turn in enumerate(CUT_FRAME_TURNS_DEG, start=1):
         check_cancel(cancel)
-        report(progress, i / n_hyp, f"cut head: checking head frame {i + 1} of up to {n_hyp} (moments turned {turn:+.0f} deg)")
+        report(progress, i / n_hyp, f"cut head: frame check {i + 1}/{n_hyp} (moments turned {turn:+.0f} deg)")
         o = _turned(orient, turn)
         c = find_ear_canals(coarse, head_mask, o, grid_mm=SEGMENT_GRID_MM, cavities=cv)
         fr, src = _refined_frame(o, c, True)

@@ -524,14 +524,18 @@ class LandmarksPanel(QtWidgets.QWidget):
                  "missing": ("#505050", "missing: place it by hand (select it, click the spot, Place at cursor)")}
 
     def _flags_html(self, entries) -> str:
-        """Every failed, flagged or missing landmark (worst first) with each reason on its own line."""
+        """Every failed, flagged or missing landmark (worst first) with each reason on its own line; a reason
+        every flagged landmark shares (thick slices, no face) is said once, first."""
         order = {"failed": 0, "low": 1, "missing": 2}
         rows = sorted((e for e in entries if self._kind(e) in order), key=lambda e: order[self._kind(e)])
-        parts = []
+        flagged = [self._reasons(e) for e in rows if self._kind(e) != "missing"]
+        common = [r for r in flagged[0] if all(r in f for f in flagged[1:])] if len(flagged) > 1 else []
+        parts = ([f"<p style='margin:0'><b>Every flagged landmark:</b> {html.escape('; '.join(common))}</p>"]
+                 if common else [])
         for e in rows:
             colour, heading = self._HEADINGS[self._kind(e)]
             conf = "" if e.confidence is None else f" ({e.confidence:.2f})"
-            items = "".join(f"<li>{html.escape(r)}</li>" for r in self._reasons(e))
+            items = "".join(f"<li>{html.escape(r)}</li>" for r in self._reasons(e) if r not in common)
             parts.append(f"<p style='margin:4px 0 0 0'><b style='color:{colour}'>"
                          f"{html.escape(SHORT_NAMES.get(e.name, e.name))}{conf}: {html.escape(heading)}</b></p>"
                          f"<ul style='margin:0 0 0 -20px'>{items}</ul>")
