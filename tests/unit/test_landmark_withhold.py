@@ -251,9 +251,9 @@ def test_the_two_sides_of_an_eyeball_search_run_side_by_side(monkeypatch):
 
 
 def test_the_finder_reports_the_frame_checks_and_stops_there_on_cancel(analytic_head, monkeypatch):
-    """``localize_landmarks`` on a head taken as cut by the field of view: the frame checks report between
-    the ear canals (0.12) and the skin surface (0.25), and Cancel pressed at the first one stops the run
-    before the surface step."""
+    """``localize_landmarks`` on a head taken as cut by the field of view: the first frame's eyeballs are
+    searched beside the skin surface and curvature, the frame checks report after them (0.5-0.6), and
+    Cancel pressed at the first one stops the run before the canthi."""
     from misen_app.pipelines.progress import CancelToken, Cancelled
 
     monkeypatch.setattr(P, "FOV_CUT_MIN_VOXELS", 0)       # every head is "cut"
@@ -266,6 +266,33 @@ def test_the_finder_reports_the_frame_checks_and_stops_there_on_cancel(analytic_
 
     with pytest.raises(Cancelled):
         P.localize_landmarks(analytic_head.volume, progress=progress, cancel=tok, keep_mesh=False)
+    msgs = [m for _, m in seen]
     checks = [(f, m) for f, m in seen if m.startswith("cut head")]
-    assert checks and all(0.12 <= f < 0.25 for f, _ in checks)
-    assert not any("skin surface" in m for _, m in seen)
+    assert checks and all(0.5 <= f < 0.6 for f, _ in checks)
+    assert msgs.index("computing surface curvature") < msgs.index(checks[0][1]) and "medial canthi" not in msgs
+
+
+def test_the_skin_is_redone_when_the_frame_check_moves_the_canals(analytic_head, monkeypatch):
+    """The skin slab is centred on the canals' level: when the cut head's frame check settles on canals at
+    another level, the surface and curvature are computed again around it (and only then)."""
+    from dataclasses import replace as dc_replace
+
+    monkeypatch.setattr(P, "FOV_CUT_MIN_VOXELS", 0)
+    real_check, real_skin, levels = P._cut_head_frame, P._skin_volume, []
+
+    def moved_canals(*a, **k):
+        frame, source, canals, eyes, check = real_check(*a, **k)
+        up = {s: dc_replace(c, opening_lps=c.opening_lps + np.array([0.0, 0.0, 10.0])) if c.found else c
+              for s, c in canals.items()}
+        return frame, source, up, eyes, check
+
+    monkeypatch.setattr(P, "_skin_volume", lambda volume, mask, stride, z, *a, **k: (
+        levels.append(z), real_skin(volume, mask, stride, z, *a, **k))[1])
+    monkeypatch.setattr(P, "_cut_head_frame", moved_canals)
+    res = P.localize_landmarks(analytic_head.volume, keep_mesh=False)
+    assert len(levels) == 2 and levels[1] == pytest.approx(levels[0] + 10.0)
+    assert "cut_head_resurface" in res.timings_s and res.frame_check is not None
+    levels.clear()
+    monkeypatch.setattr(P, "_cut_head_frame", real_check)     # the check keeps the canals: one surface
+    res = P.localize_landmarks(analytic_head.volume, keep_mesh=False)
+    assert len(levels) == 1 and "cut_head_resurface" not in res.timings_s

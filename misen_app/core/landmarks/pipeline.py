@@ -38,10 +38,13 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    found the head frame's lateral axis is re-estimated as the line through the two canal openings
    (absorbs roll and refines yaw) and the mid-sagittal plane passes through their midpoint.
    A head cut by the field of view (``fov_cut_voxels``) has its frame checked by the eyeballs before
-   anything uses it (``_cut_head_frame``, session 5): without both eyeballs in it, the canal search is
-   repeated with the axial moments turned by ``CUT_FRAME_TURNS_DEG`` and the frame that shows both is used
-   (seen seed 1150: a cavity of the face taken for the right canal, all four landmarks 22-93 mm off and
-   flagged; now 0.1-0.5 mm, the left tragus 3.1 mm and flagged).
+   any landmark rule uses it (``_cut_head_frame``, session 5): without both eyeballs in it, the canal
+   search is repeated with the axial moments turned by ``CUT_FRAME_TURNS_DEG`` and the frame that shows
+   both is used (seen seed 1150: a cavity of the face taken for the right canal, all four landmarks
+   22-93 mm off and flagged; now 0.1-0.5 mm, the left tragus 3.1 mm and flagged). Session 6: the first
+   frame's eyeball search runs beside steps 3-4 as on any head (they depend on the frame only through the
+   canals' level, and are redone when the check moves it), so a cut head whose first frame shows both
+   eyeballs (every cut head of tuning seeds 0-39) pays nothing for the check.
    Steps 1-2 run on a ~``SEGMENT_GRID_MM`` grid (strided): the mask only needs to separate head from
    air and find the canals, and full-resolution morphology on a 512x512x300 CT would take most of the
    10 s budget.
@@ -346,7 +349,7 @@ def _turned(orientation, deg: float):
 
 def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orient, canals: dict, frame: _Frame,
                     source: str, thr: float, cancel: CancelToken | None = None, progress: ProgressFn | None = None,
-                    cavities=None):
+                    cavities=None, eyes=None):
     """The head frame of a head cut by the field of view, checked by the eyeballs.
 
     The axial moments (Eq. 4.15) of a cut head are biased, and the ear-canal search looks for each canal in
@@ -361,17 +364,19 @@ def _cut_head_frame(volume: Volume, coarse: Volume, head_mask: np.ndarray, orien
     and the first giving both eyeballs replaces it (else the one giving more, else the first). Returns
     (frame, source, canals, eyeball result, record of the hypotheses tried).
 
-    Cost (session 6): the hypotheses are tried one after the other, because they are not independent: the
-    first showing both eyeballs ends the search (seed 1150 stops at the second of up to seven), so running
-    them side by side would waste one eyeball search per extra worker on every cut head. The parallel work
-    is inside each eyeball search, whose two sides are independent (``_eyeballs``, ``EYEBALL_SIDES_CONCURRENT``).
-    The turned canal searches cost ~0.03 s each on the reused cavities (computing them again was ~0.6 s
-    CPU). One ``progress`` report per hypothesis; ``cancel`` is checked between and inside them."""
+    Cost (session 6): ``eyes``, the first frame's eyeball result, is given by ``localize_landmarks``, which
+    searched it beside the skin surface and curvature. The hypotheses are tried one after the other,
+    because they are not independent: the first showing both eyeballs ends the search (seed 1150 stops at
+    the second of up to seven), so running them side by side would waste one eyeball search per extra
+    worker on every cut head. The parallel work is inside each eyeball search, whose two sides are
+    independent (``_eyeballs``, ``EYEBALL_SIDES_CONCURRENT``). The turned canal searches cost ~0.03 s CPU
+    each on the reused cavities (computing them again was ~0.6 s). One ``progress`` report per
+    hypothesis; ``cancel`` is checked between and inside them."""
     from misen_app.core.landmarks.tragus import canal_cavities, find_ear_canals
 
     n_hyp = 1 + len(CUT_FRAME_TURNS_DEG)
     report(progress, 0.0, f"cut head: frame check 1/{n_hyp}")   # short: the status bar shows ~30 characters
-    eyes = _eyeballs(volume, frame, thr, cancel)
+    eyes = eyes if eyes is not None else _eyeballs(volume, frame, thr, cancel)
     best = (_strong_globes(eyes), frame, source, canals, eyes, 0.0)
     tried = [{"turn_deg": 0.0, "frame": source, "eyeballs": best[0]}]
     if best[0] == 2:
@@ -600,6 +605,12 @@ def _choose_tragi(history: list, canals: dict, frame: _Frame) -> tuple[dict, dic
     return dict(p), {side: (a, t) for side in p}, ok_b, ch
 
 
+def _canal_level(canals: dict) -> float | None:
+    """The LPS z the skin slab is centred on: 15 mm above the found ear canals' openings (None: none found)."""
+    found_z = [c.opening_lps[2] for c in canals.values() if c.found]
+    return float(np.mean(found_z)) + 15.0 if found_z else None
+
+
 def _mirror_error(right: np.ndarray, left: np.ndarray, frame: _Frame) -> float:
     r, l = frame.to_head(np.stack([right, left]))
     return float(np.linalg.norm(r * np.array([-1.0, 1.0, 1.0]) - l))
@@ -671,39 +682,48 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     tick("ear_canals", t0)
     check_cancel(cancel)
     frame_check = None
+    # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
+    eyeballs = _Background(_eyeballs, volume, frame, thr, cancel, concurrent=EYEBALLS_CONCURRENT)
+    step = max(1, int(round(MESH_GRID_MM / float(np.min(volume.spacing)))))
+    shells = _head_shells(head.mask)
+    diag = float(np.linalg.norm(np.ptp(_mask_corners(coarse, head.mask), axis=0)))
+
+    def skin(z_centre, redo: bool = False):
+        """The skin surface around the canals' level ``z_centre`` and its curvature (steps 3-4)."""
+        report(progress, 0.6 if redo else 0.25, "cut head: the skin surface again, in the new frame" if redo
+               else "extracting the skin surface")
+        t0 = _now()
+        filled = _skin_volume(volume, head.mask, stride, z_centre, step, thr, shells)
+        mesh = extract_isosurface(filled, thr, largest=True)
+        if not redo:
+            tick("surface", t0)
+            check_cancel(cancel)
+            report(progress, 0.45, "computing surface curvature")
+            t0 = _now()
+        curv = compute_curvature(mesh, radius_mm=diag / 100.0)
+        tick("cut_head_resurface" if redo else "curvature", t0)
+        check_cancel(cancel)
+        return mesh, curv
+
+    z_centre = _canal_level(canals)
+    mesh, curv = skin(z_centre)
     if fov_cut:
-        # a cut head: the frame is checked by the eyeballs before anything uses it (``_cut_head_frame``)
+        # a cut head: the frame is checked by the eyeballs before anything uses it (``_cut_head_frame``). The
+        # first frame's eyeballs were searched beside the surface and curvature, which depend on the frame
+        # only through the canals' level: redone when the check changes that level
+        first = eyeballs.result()
         t0 = _now()
         frame, frame_source, canals, eyes, frame_check = _cut_head_frame(
             volume, coarse, head.mask, orient, canals, frame, frame_source, thr, cancel,
-            progress=sub_progress(progress, 0.12, 0.25), cavities=cavities)
+            progress=sub_progress(progress, 0.5, 0.6), cavities=cavities, eyes=first)
         eyeballs = _Background(lambda: eyes, concurrent=False)
         tick("cut_head_frame", t0)
+        if _canal_level(canals) != z_centre:
+            mesh, curv = skin(_canal_level(canals), redo=True)
         if frame_check["turn_deg"]:
             warnings.append(f"head cut by the field of view: the head frame was re-found with the axial moments "
                             f"turned {frame_check['turn_deg']:+.0f} deg ({frame_check['eyeballs']} of 2 eyeballs "
                             f"found in it, fewer in the first frame)")
-    else:
-        # the eyeballs need only the CT and the head frame: searched beside the surface and curvature steps
-        eyeballs = _Background(_eyeballs, volume, frame, thr, cancel, concurrent=EYEBALLS_CONCURRENT)
-
-    report(progress, 0.25, "extracting the skin surface")
-    t0 = _now()
-    found_z = [c.opening_lps[2] for c in canals.values() if c.found]
-    z_centre = float(np.mean(found_z)) + 15.0 if found_z else None
-    step = max(1, int(round(MESH_GRID_MM / float(np.min(volume.spacing)))))
-    shells = _head_shells(head.mask)
-    filled = _skin_volume(volume, head.mask, stride, z_centre, step, thr, shells)
-    mesh = extract_isosurface(filled, thr, largest=True)
-    tick("surface", t0)
-    check_cancel(cancel)
-
-    report(progress, 0.45, "computing surface curvature")
-    t0 = _now()
-    diag = float(np.linalg.norm(np.ptp(_mask_corners(coarse, head.mask), axis=0)))
-    curv = compute_curvature(mesh, radius_mm=diag / 100.0)
-    tick("curvature", t0)
-    check_cancel(cancel)
 
     pts = np.asarray(mesh.points)
     hp = frame.to_head(pts)
