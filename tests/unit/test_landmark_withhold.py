@@ -274,7 +274,8 @@ def test_the_finder_reports_the_frame_checks_and_stops_there_on_cancel(analytic_
 
 def test_the_skin_is_redone_when_the_frame_check_moves_the_canals(analytic_head, monkeypatch):
     """The skin slab is centred on the canals' level: when the cut head's frame check settles on canals at
-    another level, the surface and curvature are computed again around it (and only then)."""
+    another level that changes the slab's slices, the surface and curvature are computed again (and only
+    then)."""
     from dataclasses import replace as dc_replace
 
     monkeypatch.setattr(P, "FOV_CUT_MIN_VOXELS", 0)
@@ -282,7 +283,7 @@ def test_the_skin_is_redone_when_the_frame_check_moves_the_canals(analytic_head,
 
     def moved_canals(*a, **k):
         frame, source, canals, eyes, check = real_check(*a, **k)
-        up = {s: dc_replace(c, opening_lps=c.opening_lps + np.array([0.0, 0.0, 10.0])) if c.found else c
+        up = {s: dc_replace(c, opening_lps=c.opening_lps + np.array([0.0, 0.0, 30.0])) if c.found else c
               for s, c in canals.items()}
         return frame, source, up, eyes, check
 
@@ -290,7 +291,8 @@ def test_the_skin_is_redone_when_the_frame_check_moves_the_canals(analytic_head,
         levels.append(z), real_skin(volume, mask, stride, z, *a, **k))[1])
     monkeypatch.setattr(P, "_cut_head_frame", moved_canals)
     res = P.localize_landmarks(analytic_head.volume, keep_mesh=False)
-    assert len(levels) == 2 and levels[1] == pytest.approx(levels[0] + 10.0)
+    assert len(levels) == 2 and levels[1] == pytest.approx(levels[0] + 30.0)
+    assert P._slab_range(analytic_head.volume, levels[1]) != P._slab_range(analytic_head.volume, levels[0])
     assert "cut_head_resurface" in res.timings_s and res.frame_check is not None
     levels.clear()
     monkeypatch.setattr(P, "_cut_head_frame", real_check)     # the check keeps the canals: one surface

@@ -43,7 +43,7 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    both is used (seen seed 1150: a cavity of the face taken for the right canal, all four landmarks
    22-93 mm off and flagged; now 0.1-0.5 mm, the left tragus 3.1 mm and flagged). Session 6: the first
    frame's eyeball search runs beside steps 3-4 as on any head (they depend on the frame only through the
-   canals' level, and are redone when the check moves it), so a cut head whose first frame shows both
+   slices around the canals' level, and are redone when the check changes them), so a cut head whose first frame shows both
    eyeballs (every cut head of tuning seeds 0-39) pays nothing for the check.
    Steps 1-2 run on a ~``SEGMENT_GRID_MM`` grid (strided): the mask only needs to separate head from
    air and find the canals, and full-resolution morphology on a 512x512x300 CT would take most of the
@@ -442,12 +442,9 @@ def _head_shells(mask_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             ndimage.binary_dilation(mask_c, iterations=2))
 
 
-def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centre: float | None, step: int,
-                 thr: float, shells: tuple[np.ndarray, np.ndarray] | None = None) -> Volume:
-    """The CT for the skin surface: slices within SLAB_MM of ``z_centre`` (LPS z), strided by ``step``,
-    with the thesis's grey-level fill (air inside the filled head, away from the skin, set above the
-    threshold, so sinuses and the airway give no surface) and everything outside the dilated head set
-    to air (headrest, table). ``mask_c`` is the head mask on the coarse grid of ``stride``."""
+def _slab_range(volume: Volume, z_centre: float | None) -> tuple[int, int]:
+    """The slices ``k0:k1`` within SLAB_MM of ``z_centre`` (LPS z; all of them when None or fewer than 3):
+    all that ``_skin_volume`` takes from ``z_centre``."""
     nk = volume.shape[0]
     ks = np.arange(nk)
     centre_ij = (np.array(volume.dims_ijk[:2], float) - 1) / 2
@@ -455,7 +452,16 @@ def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centr
     keep = np.ones(nk, bool) if z_centre is None else np.abs(zc - z_centre) <= SLAB_MM
     if keep.sum() < 3:
         keep = np.ones(nk, bool)
-    k0, k1 = int(ks[keep].min()), int(ks[keep].max()) + 1
+    return int(ks[keep].min()), int(ks[keep].max()) + 1
+
+
+def _skin_volume(volume: Volume, mask_c: np.ndarray, stride: np.ndarray, z_centre: float | None, step: int,
+                 thr: float, shells: tuple[np.ndarray, np.ndarray] | None = None) -> Volume:
+    """The CT for the skin surface: slices within SLAB_MM of ``z_centre`` (LPS z), strided by ``step``,
+    with the thesis's grey-level fill (air inside the filled head, away from the skin, set above the
+    threshold, so sinuses and the airway give no surface) and everything outside the dilated head set
+    to air (headrest, table). ``mask_c`` is the head mask on the coarse grid of ``stride``."""
+    k0, k1 = _slab_range(volume, z_centre)
     m = volume.voxel_to_lps.copy()
     m[:3, 3] = volume.voxel_to_lps_points(np.array([[0.0, 0.0, k0]]))[0]
     m[:3, :3] = m[:3, :3] * step
@@ -710,7 +716,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     if fov_cut:
         # a cut head: the frame is checked by the eyeballs before anything uses it (``_cut_head_frame``). The
         # first frame's eyeballs were searched beside the surface and curvature, which depend on the frame
-        # only through the canals' level: redone when the check changes that level
+        # only through the slices around the canals' level (``_slab_range``): redone when the check changes them
         first = eyeballs.result()
         t0 = _now()
         frame, frame_source, canals, eyes, frame_check = _cut_head_frame(
@@ -718,7 +724,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
             progress=sub_progress(progress, 0.5, 0.6), cavities=cavities, eyes=first)
         eyeballs = _Background(lambda: eyes, concurrent=False)
         tick("cut_head_frame", t0)
-        if _canal_level(canals) != z_centre:
+        if _slab_range(volume, _canal_level(canals)) != _slab_range(volume, z_centre):
             mesh, curv = skin(_canal_level(canals), redo=True)
         if frame_check["turn_deg"]:
             warnings.append(f"head cut by the field of view: the head frame was re-found with the axial moments "
