@@ -28,7 +28,9 @@
     noise is independent), measures the line's depth relative to the brightness around it (exposure,
     skin tone, shadow), traces it a second time along the smoothed course of the first path (dark marks
     scattered in an uncut wound make the first path zigzag) and asks for the line in each of eight
-    segments as well as along >= 75 % of the cut (>= 80 % from the after-image alone). The valley depth
+    segments as well as along >= 75 % of the cut (>= 80 % from the after-image alone). The combined
+    decision does not use (c)'s fused Canny edges, so it does not compute them (``fused_edge_pixels`` is
+    None there), and the 3x3-smoothed grey after-image is computed once for the six segments and the trace. The valley depth
     is discounted by how much it keeps deepening from 2 to 4 px (``LINE_BROAD_WEIGHT``): the smoothly
     shaded floor of a narrow uncut wound is a broad valley, not a line (a held-out false positive of the
     first version, seed 151). Generated tuning seeds 100-106 (700 pairs): no incomplete cut above 0.64
@@ -379,11 +381,21 @@ def _dp_path(V: np.ndarray) -> np.ndarray:
     return path
 
 
-def _clamped_band(img: np.ndarray, p0, u, nrm, length: float, half: int) -> np.ndarray:
-    """The straightened grey band (3x3 Gaussian, sigma 0.5) with specular glints clamped (robust clamp)."""
+def smoothed_grey(img: np.ndarray) -> np.ndarray:
+    """The thesis's low-pass filtered grey image (3x3 Gaussian, sigma 0.5), 0..1."""
     import cv2
 
-    grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
+    return cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
+
+
+def _clamped_band(img: np.ndarray, p0, u, nrm, length: float, half: int,
+                  grey: np.ndarray | None = None) -> np.ndarray:
+    """The straightened grey band (3x3 Gaussian, sigma 0.5) with specular glints clamped (robust clamp).
+    ``grey``: :func:`smoothed_grey` of ``img`` when the caller has it already."""
+    import cv2
+
+    if grey is None:
+        grey = smoothed_grey(img)
     R = _straighten(grey, p0, u, nrm, length, half)
     med = cv2.medianBlur(R, 5)
     return np.where(R > med + 0.06, med, R)
@@ -391,8 +403,9 @@ def _clamped_band(img: np.ndarray, p0, u, nrm, length: float, half: int) -> np.n
 
 def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
                half_length_px: int = PROFILE_HALF_LENGTH_PX, lit_top: np.ndarray | None = None,
-               lit_bottom: np.ndarray | None = None) -> LineTrace:
-    """Trace the dark complete-incision line along the whole cut (see :class:`LineTrace`)."""
+               lit_bottom: np.ndarray | None = None, grey: np.ndarray | None = None) -> LineTrace:
+    """Trace the dark complete-incision line along the whole cut (see :class:`LineTrace`). ``grey``:
+    :func:`smoothed_grey` of ``after`` if the caller has computed it (the combined detector has)."""
     import cv2
     from scipy.ndimage import gaussian_filter1d
 
@@ -401,7 +414,7 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     length = float(np.hypot(*(p1 - p0)))
     u = (p1 - p0) / length
     nrm = np.array([-u[1], u[0]])
-    R = _clamped_band(img, p0, u, nrm, length, half_length_px)
+    R = _clamped_band(img, p0, u, nrm, length, half_length_px, grey)
     frames = 1
     if lit_top is not None and lit_bottom is not None:
         lit = (_clamped_band(to_bgr(lit_top), p0, u, nrm, length, half_length_px)
@@ -487,12 +500,10 @@ def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis
 
 def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before, lit_top, lit_bottom,
             half_length_px: int) -> IncisionResult:
-    import cv2
-
     length = float(np.hypot(*(p1 - p0)))
     u = (p1 - p0) / length
     nrm = np.array([-u[1], u[0]])
-    grey = cv2.GaussianBlur(bgr_to_grey(img), (3, 3), 0.5)
+    grey = smoothed_grey(img)
     spacing = length / (N_SEGMENTS + 1)
     segs: list[SegmentResult] = []
     s_axis = np.arange(-half_length_px, half_length_px + 1, dtype=float)
@@ -558,8 +569,9 @@ def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before
     if lit_top is not None and lit_bottom is not None:
         if before is None:
             band = band_mask(img.shape[:2], p0, p1, half_length_px)
-        edges = directional_edges(lit_top, lit_bottom)
-        result.fused_edge_pixels = int((edges & band).sum())
+        if method != "combined":   # the combined decision does not use the fused edges: no Canny for nothing
+            edges = directional_edges(lit_top, lit_bottom)
+            result.fused_edge_pixels = int((edges & band).sum())
         result.shadow_contrast = shadow_contrast(lit_top, lit_bottom, band, length)
         if result.shadow_contrast < SUPERFICIAL_SHADOW_CONTRAST:
             result.superficial = True
@@ -568,7 +580,7 @@ def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before
                 result.reason = (f"superficial: directional light casts no shadow in the cut (contrast "
                                  f"{result.shadow_contrast:.2f} < {SUPERFICIAL_SHADOW_CONTRAST}) although {reason}")
     if method == "combined":
-        return _combined_decision(result, img, p0, p1, before, half_length_px, lit_top, lit_bottom)
+        return _combined_decision(result, img, p0, p1, before, half_length_px, lit_top, lit_bottom, grey)
     # score in [0, 1]: how many segments found the line, discounted by the residual
     frac = k / N_SEGMENTS
     res_term = 1.0 if residual is None else float(np.clip(1 - residual / (2 * RESIDUAL_THRESHOLD), 0, 1))
@@ -586,7 +598,7 @@ def _detect(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, method: str, before
 
 
 def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, half_length_px: int,
-                       lit_top=None, lit_bottom=None) -> IncisionResult:
+                       lit_top=None, lit_bottom=None, grey=None) -> IncisionResult:
     """``method="combined"``: complete only when every sign agrees; ANY strong sign of an uncut part makes
     it incomplete, weak evidence makes it ``uncertain`` (never complete).
 
@@ -598,7 +610,7 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
     evidence: marks scattered in an uncut wound leave a piece of the course dark-free). The thesis's six-segment test
     (``segments_with_line``, ``residual``) is reported alongside but does not decide: the traced line
     sees the whole cut, the six segments only six 13-px pieces of it."""
-    tr = trace_line(img, p0, p1, before, half_length_px, lit_top, lit_bottom)
+    tr = trace_line(img, p0, p1, before, half_length_px, lit_top, lit_bottom, grey)
     result.trace = tr
     need = LINE_COVERAGE_COMPLETE if tr.frames > 1 else LINE_COVERAGE_COMPLETE_1FRAME
     thesis_reason = result.reason
