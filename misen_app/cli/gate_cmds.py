@@ -8,8 +8,14 @@ command prints the machine (``--json``: its :meth:`~misen_app.model.gating.Gatin
 leaves the state file unchanged. ``verdict`` takes the JSON of ``misen inspect ... --json`` (``-`` reads
 it from stdin), so ``misen inspect burrhole after.png --json | misen gate verdict run.json -`` reports
 the vision sensor of the drilling step; an 'uncertain' verdict never confirms a step. A state bound to a
-camera session (``new --camera ID --session S``) refuses verdicts of image files and of other sessions.
-Overrides and revocations need ``--reason`` and go to the app's audit log (no image paths in it).
+camera session (``new --camera ID --session S``) refuses verdicts of image files and of other sessions;
+``misen inspect ... --camera ID --frame N --session S --json`` names the camera frame an image file is, and
+``finish --last-frame N`` marks the newest frame when the robot reported the step done, as the pane's
+"Robot: done" does: a verdict of that frame or an older one is refused, as is any verdict *made* before
+the finish (its ``source.inspected_at``). A verdict's ``action`` key must agree with its keys; a verdict
+without it (older JSON) has its action guessed, and the report's ``note`` (and ``warnings``) says so.
+Overrides and revocations need ``--reason`` and go to the app's audit log (no image paths in it); which
+override can be revoked is :meth:`~misen_app.model.gating.GatingMachine.revocable`'s rule, the pane's too.
 """
 
 from __future__ import annotations
@@ -72,17 +78,39 @@ def _step(m, args) -> str:
 
 
 def _apply(args, fn) -> int:
-    """Load, apply ``fn(machine)``, save, print. A refusal (GatingError) leaves the file as it was."""
+    """Load, apply ``fn(machine)``, save, print. A refusal (GatingError) leaves the file as it was.
+    The notes of the transition (e.g. a verdict's action guessed from its keys) are printed as warnings."""
     from misen_app.model.gating import GatingError
 
     m = _load(args.state)
+    n_before = len(m.history)
     try:
         fn(m)
     except GatingError as exc:
         raise ValueError(str(exc) if "refused" in str(exc) else f"refused: {exc}") from None
     _save(args.state, m)
-    emit(args, {"state_file": str(args.state), **m.to_dict()}, lambda: _text(m))
+    warnings = [r["note"] for r in m.history[n_before:] if r.get("note")]
+    out = {"state_file": str(args.state), **m.to_dict(), **({"warnings": warnings} if warnings else {})}
+    emit(args, out, lambda: _text(m) + "".join(f"\nwarning: {w}" for w in warnings))
     return 0
+
+
+def _last_frame(m, args) -> dict | None:
+    """``finish --last-frame N [--camera ID]``: the newest frame when the robot reported done."""
+    if args.last_frame is None:
+        if args.camera:
+            raise ValueError("--camera needs --last-frame N")
+        return None
+    cam = args.camera
+    if cam is None:
+        if not m.camera_ids or len(m.camera_ids) != 1:
+            raise ValueError("--last-frame needs --camera ID" + (f" (one of {', '.join(m.camera_ids)})"
+                                                                 if m.camera_ids else ""))
+        cam = m.camera_ids[0]
+    mark = {"camera_id": str(cam), "frame_index": int(args.last_frame)}
+    if m.session_id is not None:
+        mark["session"] = m.session_id
+    return mark
 
 
 def cmd_new(args) -> int:
@@ -150,8 +178,12 @@ def register(sub, bench) -> None:
     cmd("status", "print the state and what to do next", cmd_status, step=False)
     cmd("start", "start the step (refused unless the previous one is confirmed by every sensor)",
         lambda a: _apply(a, lambda m: m.start(_step(m, a))))
-    cmd("finish", "the robot reports the step done: it waits for its sensors",
-        lambda a: _apply(a, lambda m: m.finish(_step(m, a))))
+    p = cmd("finish", "the robot reports the step done: it waits for its sensors",
+            lambda a: _apply(a, lambda m: m.finish(_step(m, a), _last_frame(m, a))))
+    p.add_argument("--last-frame", type=int, metavar="N",
+                   help="the newest camera frame now (as the pane's 'Robot: done'): verdicts of it or older "
+                        "frames are refused for this step")
+    p.add_argument("--camera", help="the camera of --last-frame (default: the procedure's only camera)")
     p = cmd("report", "report a robot sensor (encoder, force)",
             lambda a: _apply(a, lambda m: m.report(_step(m, a), a.sensor, a.result == "complete", a.detail)))
     p.add_argument("sensor", choices=("encoder", "force"))
@@ -168,15 +200,7 @@ def register(sub, bench) -> None:
     p.add_argument("--reason", required=True, help="why the step is confirmed without (or against) the sensors")
     p.add_argument("--user", help="who takes the decision (default: the login name)")
     p = cmd("revoke", "take back an override while the next step has not started (needs --reason; audited)",
-            lambda a: _apply(a, lambda m: m.revoke_override(a.step or _overridden(m), a.reason, a.user or login_name())))
+            lambda a: _apply(a, lambda m: m.revoke_override(a.step, a.reason, a.user or login_name())))
     p.add_argument("--reason", required=True)
     p.add_argument("--user")
 
-
-def _overridden(m) -> str:
-    from misen_app.model.gating import GatingError, StepState
-
-    done = [s for s in m.steps if s.state is StepState.OVERRIDDEN]
-    if not done:
-        raise GatingError("no step was overridden")
-    return done[-1].name

@@ -3,6 +3,13 @@
 ``misen inspect burrhole|incision|retraction``, ``misen train burrhole``, ``misen eval ACTION DATASET``,
 ``misen demo inspection``, ``misen phantom surgical ACTION OUTDIR`` (labelled synthetic images) and
 ``misen bench inspection`` (per-frame time against named alternatives).
+
+``misen inspect ... --json`` is a verdict for ``misen gate verdict``: besides the contract keys it names its
+``"action"`` (incision | retraction | burrhole) and its ``"source"``: the image files, the SHA-256 of the
+bytes the inspector read (so an override's audit record names the image the verdict came from, not the
+file as it is later) and ``inspected_at`` (the time the verdict was made: a verdict made before the robot
+reported the step done is refused). ``--camera ID --frame N [--session S]`` say that the image is frame N of
+camera ID (saved to a file), for a procedure bound to a camera session.
 """
 
 from __future__ import annotations
@@ -30,23 +37,55 @@ def parse_xy(text: str) -> tuple[float, float]:
     return x, y
 
 
-def _src(path: str) -> dict:
-    return {"file": str(Path(path).resolve())}
+def read_image_hashed(path: str) -> tuple[np.ndarray, str]:
+    """An image file as BGR uint8 and the SHA-256 of the very bytes decoded (read once: the file may be
+    rewritten meanwhile); the errors of :func:`misen_app.core.inspection.dataset.read_image`."""
+    import hashlib
+
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such image file")
+    data = p.read_bytes()
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    if img is None:
+        raise ValueError(f"{p}: not a readable image (PNG, JPEG, BMP or TIFF)")
+    return img, hashlib.sha256(data).hexdigest()
+
+
+def _source(args, files: dict[str, tuple[str, str]]) -> dict:
+    """The verdict's source: ``files`` {key: (path, sha256)}, when it was made, and the camera frame the
+    image is (``--camera/--frame/--session``)."""
+    src: dict = {}
+    for key, (path, digest) in files.items():
+        src[key] = str(Path(path).resolve())
+        src[f"{key}_sha256"] = digest
+    src["inspected_at"] = time.time()
+    cam, frame, session = getattr(args, "camera", None), getattr(args, "frame", None), getattr(args, "session", None)
+    if (cam is None) != (frame is None):
+        raise ValueError("give both --camera and --frame (the image is frame N of camera ID) or neither")
+    if session is not None and cam is None:
+        raise ValueError("--session needs --camera and --frame")
+    if cam is not None:
+        src.update({"camera_id": str(cam), "frame_index": int(frame)})
+        if session is not None:
+            src["session"] = str(session)
+    return src
 
 
 # ------------------------------------------------------------------------------------------- inspect
 def cmd_inspect_burrhole(args) -> int:
     from misen_app.core.inspection.burrhole import BurrHoleModel, default_model_path, inspect_burrhole
-    from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.verdict import outcome_of
 
-    img = read_image(args.image)
+    img, digest = read_image_hashed(args.image)
     path = args.model or default_model_path()
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: no burr-hole model (train one with `misen train burrhole DATASET --out M`)")
     model = BurrHoleModel.load(path)
-    out = inspect_burrhole(img, model, method=args.method)
-    out["source"] = _src(args.image)
+    out = {"action": "burrhole", **inspect_burrhole(img, model, method=args.method)}
+    out["source"] = _source(args, {"file": (args.image, digest)})
     out["model_file"] = str(path)
     c = out["circle"]
     emit(args, out, lambda: (f"{outcome_of(out).upper()}  score {out['score']:.3f} "
@@ -60,7 +99,7 @@ def cmd_inspect_incision(args) -> int:
     from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.incision import detect_incision_line
 
-    before, after = read_image(args.before), read_image(args.after)
+    (before, h_before), (after, h_after) = read_image_hashed(args.before), read_image_hashed(args.after)
     top = read_image(args.lit_top) if args.lit_top else None
     bottom = read_image(args.lit_bottom) if args.lit_bottom else None
     if (top is None) != (bottom is None):
@@ -68,7 +107,7 @@ def cmd_inspect_incision(args) -> int:
     r = detect_incision_line(after, parse_xy(args.start), parse_xy(args.end), method=args.method,
                              before=before, lit_top=top, lit_bottom=bottom)
     out = r.to_dict()
-    out["source"] = {"before": _src(args.before)["file"], "after": _src(args.after)["file"]}
+    out["source"] = _source(args, {"before": (args.before, h_before), "after": (args.after, h_after)})
     emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  line in {r.segments_with_line}/6 "
                              f"segments, residual {('%.3f' % r.residual) if r.residual is not None else '-'}\n"
                              + r.reason))
@@ -76,15 +115,14 @@ def cmd_inspect_incision(args) -> int:
 
 
 def cmd_inspect_retraction(args) -> int:
-    from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.retraction import inspect_retraction
 
-    img = read_image(args.image)
+    img, digest = read_image_hashed(args.image)
     r = inspect_retraction(img, planned_diameter_mm=args.planned_diameter, prong_spacing_mm=args.prong_spacing,
                            tolerance_mm=args.tolerance, incision_angle_deg=args.angle, mm_per_px=args.mm_per_px,
                            method=args.method, recognition=args.recognition)
     out = r.to_dict()
-    out["source"] = _src(args.image)
+    out["source"] = _source(args, {"file": (args.image, digest)})
     emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  free diameter "
                              f"{('%.1f mm' % r.diameter_mm) if r.diameter_mm is not None else 'unknown'}\n"
                              + r.reason + "".join(f"\nwarning: {w}" for w in r.warnings)))
@@ -278,6 +316,13 @@ def _retraction_live_ms(samples) -> float:
 
 
 # ------------------------------------------------------------------------------------------- register
+def _frame_options(p) -> None:
+    p.add_argument("--camera", help="the image is a frame of this camera (for `misen gate verdict` of a procedure "
+                                    "bound to a camera session)")
+    p.add_argument("--frame", type=int, help="... its frame index (with --camera)")
+    p.add_argument("--session", help="... the camera session it belongs to")
+
+
 def register(sub, bench) -> None:
     insp = command_group(sub, "inspect", "visual inspection of a surgical action (thesis ch. 6)")
     isub = subparsers_of(insp, "inspect_action")
@@ -287,6 +332,7 @@ def register(sub, bench) -> None:
     p.add_argument("--model", help="burr-hole model JSON (default: the shipped model)")
     p.add_argument("--method", choices=("gradient", "accumulator"), default="gradient",
                    help="circle candidates: OpenCV gradient Hough (default) or skimage full accumulator")
+    _frame_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_burrhole)
 
@@ -300,6 +346,7 @@ def register(sub, bench) -> None:
     p.add_argument("--method", choices=("thesis", "weighted", "combined"), default="combined",
                    help="line detector: the thesis's max 2nd derivative, centre-weighted valleys, or the line traced "
                         "along the whole cut with the differencing and lighting vetoes (default)")
+    _frame_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_incision)
 
@@ -314,6 +361,7 @@ def register(sub, bench) -> None:
                    help="fast marker-watershed pipeline (default), the previous colour-region method, or the "
                         "thesis edge-map method")
     p.add_argument("--recognition", choices=("achromatic", "table6"), default="achromatic")
+    _frame_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_retraction)
 

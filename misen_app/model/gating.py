@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from misen_app.core.inspection.verdict import outcome_of
+from misen_app.core.inspection.verdict import ACTIONS, outcome_of
 from misen_app.model.events import Event
 
 STEPS = ("incision", "retraction", "drilling", "dura", "instrument_insertion")
@@ -86,22 +86,37 @@ def audit(event: str, **fields: Any) -> None:
 
 
 #: the identity keys of a camera frame kept in reports and in the audit log
-SOURCE_KEYS = ("camera_id", "frame_index", "timestamp_s", "session")
+SOURCE_KEYS = ("camera_id", "frame_index", "timestamp_s", "session", "image_sha256", "inspected_at")
+#: ``audit_source(...)["hashed"]``: when the recorded image hash was taken
+HASHED_AT_VERDICT = "when the verdict was made (the image it came from)"
+HASHED_AT_OVERRIDE = ("now, at the override: the verdict did not record its image's hash (older verdict JSON); "
+                      "the file may have changed since the verdict")
 
 
 def audit_source(src: dict) -> dict:
-    """``src`` as written to the audit log: the camera/frame identity; an image file only as the SHA-256
-    of its content (a path may name the patient)."""
+    """``src`` as written to the audit log: the camera/frame identity; an image only as the SHA-256 of its
+    content (a path may name the patient). The hash is the one the verdict recorded of the image it came
+    from (``image_sha256`` of a live frame's pixels, ``file_sha256``/``before_sha256``/``after_sha256`` of
+    the files ``misen inspect`` read); only a verdict without it (older JSON) has its file hashed now, and
+    ``hashed`` says which of the two it is."""
     out = {k: src[k] for k in SOURCE_KEYS if k in src}
+    late = False
     for key in ("file", "before", "after"):
-        if key in src:
+        if f"{key}_sha256" in src:
+            out[f"{key}_sha256"] = src[f"{key}_sha256"]
+        elif key in src:
             out[f"{key}_sha256"] = _file_sha256(src[key])
+            late = True
+    if any(k.endswith("sha256") for k in out):
+        out["hashed"] = HASHED_AT_OVERRIDE if late else HASHED_AT_VERDICT
     return out
 
 
 def _file_sha256(path: Any) -> str | None:
     import hashlib
 
+    if path is None:
+        return None
     try:
         with open(path, "rb") as fh:
             return hashlib.sha256(fh.read()).hexdigest()
@@ -117,6 +132,7 @@ class SensorReport:
     source: dict = field(default_factory=dict)   # camera/frame identity for vision
     time_s: float = field(default_factory=time.time)
     outcome: str = ""                             # complete | incomplete | uncertain (vision)
+    note: str = ""                                # e.g. the verdict's action was guessed from its keys
 
     def __post_init__(self) -> None:
         if not self.outcome:
@@ -232,7 +248,8 @@ class GatingMachine:
     def to_dict(self) -> dict:
         return {"steps": [{"name": s.name, "state": s.state.value, "sensors": list(s.sensors),
                            "reports": {k: {"complete": r.complete, "outcome": r.outcome, "detail": r.detail,
-                                           "source": r.source, "time_s": r.time_s}
+                                           "source": r.source, "time_s": r.time_s,
+                                           **({"note": r.note} if r.note else {})}
                                        for k, r in s.reports.items()},
                            "override_reason": s.override_reason, "finished_mark": s.finished_mark,
                            "aborted": s.aborted}
@@ -256,7 +273,7 @@ class GatingMachine:
                 st.finished_mark = sd.get("finished_mark")
                 st.aborted = bool(sd.get("aborted", False))
                 st.reports = {k: SensorReport(k, bool(r["complete"]), r.get("detail", ""), dict(r.get("source") or {}),
-                                              float(r.get("time_s", 0.0)), r.get("outcome", ""))
+                                              float(r.get("time_s", 0.0)), r.get("outcome", ""), r.get("note", ""))
                               for k, r in (sd.get("reports") or {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
             raise GatingError(f"not a gating state ({type(exc).__name__}: {exc})") from None
@@ -278,14 +295,25 @@ class GatingMachine:
         st.reports.clear()
         self._log("started", step=name)
 
-    def finish(self, name: str, last_frame: dict | None = None) -> None:
+    def finish(self, name: str, last_frame: dict | None = None, now: float | None = None) -> None:
         """The robot reports the action done: the step now waits for its sensors. ``last_frame`` (the
-        newest frame's source identity at that moment) makes verdicts of that frame or older ones refused."""
+        newest frame's source identity at that moment) makes verdicts of that frame or older ones refused;
+        the time of the report (``now``, default the clock) makes verdicts *made* before it refused (a
+        verdict JSON of ``misen inspect`` records when it was made, ``inspected_at``)."""
         st = self.step(name)
         if st.state is not StepState.RUNNING:
             raise GatingError(f"{name} is not running ({st.state.value})")
-        st.finished_mark = ({k: last_frame[k] for k in ("session", "camera_id", "frame_index") if k in last_frame}
-                            if last_frame else None)
+        if last_frame and self.session_id is not None and last_frame.get("session", self.session_id) != self.session_id:
+            raise GatingError(f"the last frame names session {last_frame.get('session')}, the procedure's camera "
+                              f"session is {self.session_id}")
+        if last_frame and self.camera_ids is not None and last_frame.get("camera_id") not in self.camera_ids:
+            raise GatingError(f"the last frame names camera {last_frame.get('camera_id')!r}, this session uses "
+                              f"{', '.join(self.camera_ids)}")
+        mark = {k: last_frame[k] for k in ("session", "camera_id", "frame_index") if k in last_frame} if last_frame else {}
+        if mark and "session" not in mark and self.session_id is not None:
+            mark["session"] = self.session_id
+        mark["time_s"] = float(time.time() if now is None else now)
+        st.finished_mark = mark
         st.state = StepState.AWAITING
         self._log("finished", step=name)
         self._evaluate(st)
@@ -306,6 +334,10 @@ class GatingMachine:
                                   f"{cam} frame {src.get('frame_index')}), the current session is "
                                   f"{self.session_id}: refused; inspect a frame of the current camera")
         mark = st.finished_mark
+        made = src.get("inspected_at")
+        if mark and mark.get("time_s") is not None and made is not None and float(made) < float(mark["time_s"]):
+            raise GatingError(f"verdict made before the robot reported {st.name} done (it shows the action "
+                              "before its end): refused; inspect an image taken after it")
         if (mark and mark.get("frame_index") is not None and src.get("frame_index") is not None
                 and src.get("session") == mark.get("session") and cam == mark.get("camera_id")
                 and int(src["frame_index"]) <= int(mark["frame_index"])):
@@ -313,7 +345,7 @@ class GatingMachine:
                               f"{st.name} done (frame {mark['frame_index']}): refused; inspect a newer frame")
 
     def report(self, name: str, sensor: str, complete: bool, detail: str = "", source: dict | None = None,
-               outcome: str = "") -> None:
+               outcome: str = "", note: str = "") -> None:
         st = self.step(name)
         if st.state not in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING):
             raise GatingError(f"{name} is {st.state.value}: no sensor report expected")
@@ -329,9 +361,9 @@ class GatingMachine:
                                   "before its end: refused")
         if outcome == "uncertain" and complete:
             raise GatingError("an uncertain verdict is never complete: refused")
-        st.reports[sensor] = SensorReport(sensor, bool(complete), detail, src, outcome=outcome)
+        st.reports[sensor] = SensorReport(sensor, bool(complete), detail, src, outcome=outcome, note=note)
         self._log("report", step=name, sensor=sensor, complete=bool(complete), outcome=st.reports[sensor].outcome,
-                  source=src)
+                  source=src, **({"note": note} if note else {}))
         if st.state is not StepState.RUNNING:
             self._evaluate(st)
 
@@ -339,29 +371,46 @@ class GatingMachine:
         """A :class:`misen_app.core.inspection.Verdict` (or its dict, or the JSON of ``misen inspect``) as
         the vision report: it must be for this step's action; 'uncertain' counts as not complete."""
         d = verdict.to_dict() if hasattr(verdict, "to_dict") else dict(verdict)
-        action = d.get("action") or _action_of(d)
         want = VISION_ACTION.get(name)
         if want is None:
             raise GatingError(f"{name} has no vision inspection")
+        action, note = verdict_action(d)
         if action != want:
             raise GatingError(f"the verdict is for {action or 'an unknown action'}, not for {name} "
                               f"(needs a {want} inspection): refused")
         details = d.get("details") if isinstance(d.get("details"), dict) else d
         outcome = outcome_of(d)
         complete = bool(d["complete"]) and outcome == "complete"
-        self.report(name, "vision", complete, str(details.get("reason", "")), d.get("source", {}), outcome)
+        self.report(name, "vision", complete, str(details.get("reason", "")), d.get("source", {}), outcome, note)
 
-    def revoke_override(self, name: str, reason: str, user: str) -> None:
-        """Undo an override while the next step has not started (it locks again). Needs a reason; audited."""
-        _need_reason_and_user("revoking an override", reason, user)
+    def revocable(self, name: str | None = None) -> tuple[str | None, str]:
+        """THE rule of the revocable override (the CLI and the GUI ask here): an overridden step can be taken
+        back as long as the step after it has not started. Returns ``(step, "")`` -- with no ``name``, the
+        step whose override can be undone now -- or ``(None, why not)``."""
+        if name is None:
+            done = [s for s in self.steps if s.state is StepState.OVERRIDDEN]
+            if not done:
+                return None, "no step was overridden"
+            name = done[-1].name
         st = self.step(name)
         if st.state is not StepState.OVERRIDDEN:
-            raise GatingError(f"{name} was not overridden ({st.state.value})")
+            return None, f"{name} was not overridden ({st.state.value})"
         i = STEPS.index(name)
         nxt = self.steps[i + 1] if i + 1 < len(self.steps) else None
         if nxt is not None and nxt.state not in (StepState.READY, StepState.LOCKED):
-            raise GatingError(f"cannot revoke the override of {name}: {nxt.name} has already started "
-                              f"({nxt.state.value})")
+            return None, f"cannot revoke the override of {name}: {nxt.name} has already started ({nxt.state.value})"
+        return name, ""
+
+    def revoke_override(self, name: str | None, reason: str, user: str) -> str:
+        """Undo an override while the next step has not started (it locks again). Needs a reason; audited.
+        ``name`` None: the step :meth:`revocable` names. Returns the step."""
+        _need_reason_and_user("revoking an override", reason, user)
+        name, why = self.revocable(name)
+        if name is None:
+            raise GatingError(why)
+        st = self.step(name)
+        i = STEPS.index(name)
+        nxt = self.steps[i + 1] if i + 1 < len(self.steps) else None
         if nxt is not None:
             nxt.state = StepState.LOCKED
         st.override_reason = None
@@ -371,6 +420,7 @@ class GatingMachine:
         st.state = StepState.AWAITING if ok else StepState.FAILED
         self._audit("inspection.override_revoked", step=name, reason=reason.strip(), user=user.strip())
         self._log("override_revoked", step=name, reason=reason.strip(), user=user.strip())
+        return name
 
     def _evaluate(self, st: Step) -> None:
         if st.blocking():
@@ -418,15 +468,39 @@ class GatingMachine:
             raise GatingError(f"{name} is already done")
         st.state = StepState.OVERRIDDEN
         st.override_reason = reason.strip()
-        reports = {k: {"complete": r.complete, "outcome": r.outcome, "source": audit_source(r.source)}
+        reports = {k: {"complete": r.complete, "outcome": r.outcome, "source": audit_source(r.source),
+                       **({"note": r.note} if r.note else {})}
                    for k, r in st.reports.items()}
         self._audit("inspection.override", step=name, reason=reason.strip(), user=user.strip(), sensors=reports)
         self._log("overridden", step=name, reason=reason.strip(), user=user.strip())
         self._unlock_next(st)
 
 
+def verdict_action(d: dict) -> tuple[str | None, str]:
+    """The action of a verdict dict (a :class:`~misen_app.core.inspection.verdict.Verdict`'s, or the JSON of
+    ``misen inspect ... --json``) and a note: its explicit ``action`` key (also the one of its ``details``),
+    checked against its contract keys -- an action that contradicts them is refused (GatingError); a
+    verdict without the key (older JSON) has its action guessed from the keys, and the note says so."""
+    inner = d.get("details") if isinstance(d.get("details"), dict) else None
+    declared = [a for a in (d.get("action"), (inner or {}).get("action")) if a is not None]
+    if len(set(declared)) > 1:
+        raise GatingError(f"the verdict says it is for {declared[0]} but its details say {declared[1]}: refused")
+    keyed = _action_of(d) or (_action_of(inner) if inner is not None else None)
+    if declared:
+        action = declared[0]
+        if action not in ACTIONS:
+            raise GatingError(f"the verdict is for an unknown action {action!r} ({', '.join(ACTIONS)}): refused")
+        if keyed is not None and keyed != action:
+            raise GatingError(f"the verdict says it is for {action} but its keys are those of a {keyed} verdict: "
+                              "refused (an edited or mixed-up verdict)")
+        return action, ""
+    if keyed is None:
+        return None, ""
+    return keyed, f"action guessed from the verdict's keys ({keyed}): it has no 'action' key (older verdict JSON)"
+
+
 def _action_of(d: dict) -> str | None:
-    """The action of ``misen inspect ... --json`` output (it has no action key): from its keys."""
+    """The action of a verdict without an ``action`` key (older ``misen inspect`` JSON), from its keys."""
     if "segments_with_line" in d:
         return "incision"
     if "inscribed_circle" in d:

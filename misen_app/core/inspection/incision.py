@@ -133,6 +133,7 @@ class IncisionResult:
 
     def to_dict(self) -> dict:
         return {
+            "action": "incision",
             "complete": bool(self.complete), "segments_with_line": int(self.segments_with_line),
             "residual": None if self.residual is None else float(self.residual),
             "segment_spacing_px": float(self.segment_spacing_px), "method": self.method, "reason": self.reason,

@@ -359,7 +359,7 @@ class RetractionResult:
     centres: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
-        return {"complete": bool(self.complete),
+        return {"action": "retraction", "complete": bool(self.complete),
                 "inscribed_circle": None if self.center_px is None else {
                     "center_px": [round(self.center_px[0], 2), round(self.center_px[1], 2)],
                     "radius_px": round(float(self.radius_px), 2)},

@@ -47,11 +47,28 @@ class Verdict:
 
 
 def frame_source(frame: Any) -> dict:
-    """The identity of a :class:`misen_app.io.cameras.Frame` (or a dict with the same keys)."""
+    """The identity of a :class:`misen_app.io.cameras.Frame` (or a dict with the same keys), with the
+    SHA-256 of its pixels (:func:`image_sha256`: what an override's audit record names, hashed when the
+    verdict is made, not later)."""
     if isinstance(frame, dict):
         return dict(frame)
-    return {"camera_id": str(frame.camera_id), "frame_index": int(frame.index),
-            "timestamp_s": float(frame.timestamp_s)}
+    src = {"camera_id": str(frame.camera_id), "frame_index": int(frame.index),
+           "timestamp_s": float(frame.timestamp_s)}
+    if getattr(frame, "image", None) is not None:
+        src["image_sha256"] = image_sha256(frame.image)
+    return src
+
+
+def image_sha256(image: Any) -> str:
+    """SHA-256 of an image's pixels (shape and dtype included, so a reshaped buffer differs)."""
+    import hashlib
+
+    import numpy as np
+
+    a = np.ascontiguousarray(image)
+    h = hashlib.sha256(f"{a.shape}{a.dtype.str}".encode())
+    h.update(a.data)
+    return h.hexdigest()
 
 
 def outcome_of(d: dict) -> str:

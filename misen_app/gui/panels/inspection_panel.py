@@ -662,21 +662,13 @@ class InspectionPanel(QtWidgets.QWidget):
                            done=f"{name} confirmed by override ({who}): written to the audit log")
 
     def _revocable(self) -> str | None:
-        """The overridden step whose next step has not started (the one 'Undo override' takes back)."""
-        cur = self.machine.current
-        steps = self.machine.steps
-        i = steps.index(cur) if cur is not None else len(steps)
-        if i == 0:
-            return None
-        prev = steps[i - 1]
-        if prev.state is StepState.OVERRIDDEN and (cur is None or cur.state is StepState.READY):
-            return prev.name
-        return None
+        """The step 'Undo override' takes back: the state machine's rule (:meth:`GatingMachine.revocable`)."""
+        return self.machine.revocable()[0]
 
     def revoke_override(self, reason: str, user: str | None = None) -> bool:
-        name = self._revocable()
+        name, why = self.machine.revocable()
         if name is None:
-            self._say("no override to undo (or the next step has started)", "warning")
+            self._say(f"no override to undo: {why}", "warning")
             return False
         return self._guard(self.machine.revoke_override, name, reason, user or login_name(),
                            done=f"override of {name} taken back: written to the audit log")
