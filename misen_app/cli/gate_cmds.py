@@ -27,32 +27,18 @@ from pathlib import Path
 from misen_app.cli._output import emit
 from misen_app.model.audit import login_name
 
-STATE_FORMAT = "misen-gating-1"
 
 
 def _load(path: str):
-    from misen_app.model.gating import GatingError, GatingMachine
+    from misen_app.model.gating import load_state
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no gating state (create one with `misen gate new {p}`)")
-    try:
-        d = json.loads(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: not a gating state file ({exc})") from None
-    if not isinstance(d, dict) or d.get("format") != STATE_FORMAT:
-        raise ValueError(f"{p}: not a gating state file (format {STATE_FORMAT!r} expected)")
-    try:
-        return GatingMachine.from_dict(d["machine"])
-    except (GatingError, KeyError) as exc:
-        raise ValueError(f"{p}: {exc}") from None
+    return load_state(path)
 
 
 def _save(path: str, machine) -> None:
-    from misen_app.io.atomic import atomic_write_bytes
+    from misen_app.model.gating import save_state
 
-    data = {"format": STATE_FORMAT, "machine": machine.to_dict()}
-    atomic_write_bytes(Path(path), (json.dumps(data, indent=2, default=str) + "\n").encode("utf-8"))
+    save_state(path, machine)
 
 
 def _text(m) -> str:

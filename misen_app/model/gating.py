@@ -16,7 +16,10 @@ step advance; only a person can, with a reason). An override can be revoked (wit
 as the next step has not started.
 
 The machine's state round-trips through :meth:`GatingMachine.to_dict` / :meth:`GatingMachine.from_dict`
-(``misen gate`` keeps it in a JSON file, so the procedure can be driven headless).
+and :func:`save_state` / :func:`load_state` (format ``misen-gating-1``): ``misen gate`` keeps it in a JSON
+file, so the procedure can be driven headless, and the inspection pane saves it after every change to
+``<data dir>/inspection/procedure.json`` and takes it up again after a restart (:meth:`GatingMachine.resume`:
+a procedure under way is not lost, nor started over from the incision).
 
 Audit: records carry no image paths (a file source is recorded as the SHA-256 of its content) and no
 patient data; :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` (the app's hash-chained log);
@@ -59,6 +62,38 @@ class StepState(enum.Enum):
 
 class GatingError(RuntimeError):
     """A refused transition (the message says why)."""
+
+
+STATE_FORMAT = "misen-gating-1"
+
+
+def save_state(path: Any, machine: "GatingMachine", **extra: Any) -> None:
+    """Write the machine's state (format ``misen-gating-1``) atomically; ``extra`` keys go alongside."""
+    from pathlib import Path
+
+    from misen_app.io.atomic import atomic_write_bytes
+
+    data = {"format": STATE_FORMAT, "machine": machine.to_dict(), **extra}
+    atomic_write_bytes(Path(path), (json.dumps(data, indent=2, default=str) + "\n").encode("utf-8"))
+
+
+def load_state(path: Any, audit_fn: Callable[..., None] | None = None) -> "GatingMachine":
+    """The machine saved by :func:`save_state`; FileNotFoundError / ValueError naming the file otherwise."""
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no gating state (create one with `misen gate new {p}`)")
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: not a gating state file ({exc})") from None
+    if not isinstance(d, dict) or d.get("format") != STATE_FORMAT:
+        raise ValueError(f"{p}: not a gating state file (format {STATE_FORMAT!r} expected)")
+    try:
+        return GatingMachine.from_dict(d["machine"], audit_fn)
+    except (GatingError, KeyError, TypeError) as exc:
+        raise ValueError(f"{p}: {exc}") from None
 
 
 def _fallback_audit_path():
@@ -279,6 +314,32 @@ class GatingMachine:
             raise GatingError(f"not a gating state ({type(exc).__name__}: {exc})") from None
         return m
 
+    @property
+    def underway(self) -> bool:
+        """Started and not finished: some step has left its initial state, and not every step is done."""
+        fresh = all(s.state is (StepState.READY if i == 0 else StepState.LOCKED) and not s.reports
+                    for i, s in enumerate(self.steps))
+        return not fresh and self.current is not None
+
+    def resume(self) -> list[str]:
+        """Take up a saved procedure after a restart: the camera session is gone (verdicts must name the
+        next one: :meth:`bind_session`), and the vision verdicts of the steps not yet done are dropped (their
+        frames cannot be shown again: inspect again). Confirmations and overrides stand. Returns what was
+        dropped, in words."""
+        dropped = []
+        self.session_id, self.camera_ids = None, None
+        for st in self.steps:
+            if st.state in (StepState.CONFIRMED, StepState.OVERRIDDEN, StepState.LOCKED, StepState.READY):
+                continue
+            st.finished_mark = None
+            if "vision" in st.reports:
+                dropped.append(f"the {st.name} vision verdict ({st.reports['vision'].outcome})")
+                del st.reports["vision"]
+                if st.state in (StepState.AWAITING, StepState.FAILED) and not st.aborted:
+                    self._evaluate(st)
+        self._log("resumed", dropped=dropped)
+        return dropped
+
     # -------------------------------------------------------------------------------- transitions
     def _log(self, event: str, **fields: Any) -> None:
         rec = {"event": event, **fields}
@@ -458,12 +519,20 @@ class GatingMachine:
         self._audit("inspection.abort", step=name, reason=reason)
 
     def override(self, name: str, reason: str, user: str) -> None:
-        """A person confirms the step without (or against) the sensors. Needs a reason; audited."""
+        """A person confirms the step without (or against) the sensors. Needs a reason; audited. Only
+        once the robot has reported the step done (or it was aborted): a step that has not run, or still
+        runs, cannot be confirmed (a hurried override would skip the action itself)."""
         _need_reason_and_user("a manual override", reason, user)
         st = self.step(name)
         if st.state in (StepState.LOCKED,):
             ok, why = self.can_start(name)
             raise GatingError(f"cannot override {name} before it has run: {why}")
+        if st.state is StepState.READY:
+            raise GatingError(f"cannot override {name}: it has not been started (start it; once the robot reports "
+                              "it done, a person can confirm it)")
+        if st.state is StepState.RUNNING:
+            raise GatingError(f"cannot override {name} while it runs: the robot has not reported it done "
+                              "('Robot: done', `misen gate finish`); then confirm it by hand if the sensors cannot")
         if st.state in (StepState.CONFIRMED, StepState.OVERRIDDEN):
             raise GatingError(f"{name} is already done")
         st.state = StepState.OVERRIDDEN

@@ -164,6 +164,26 @@ def test_revocable_is_one_rule(capsys, tmp_path, monkeypatch):
     assert rc == 0 and out["steps"][0]["state"] == "failed"
 
 
+def test_resume_after_a_restart(tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    m = GatingMachine(("vision",), camera_ids=("cam0",), session_id="S1")
+    assert not m.underway
+    _awaiting(m, "incision", last_frame={"session": "S1", "camera_id": "cam0", "frame_index": 3})
+    m.report("incision", "vision", False, source={"session": "S1", "camera_id": "cam0", "frame_index": 4})
+    assert m.underway and m.step("incision").state is StepState.FAILED
+    r = GatingMachine.from_dict(m.to_dict())
+    assert r.resume() == ["the incision vision verdict (incomplete)"]
+    # the verdict of the lost session no longer blocks, nor counts: inspect again on the new session
+    assert r.session_id is None and r.step("incision").state is StepState.AWAITING
+    assert r.step("incision").finished_mark is None
+    for name in ("incision", "retraction", "drilling", "dura", "instrument_insertion"):
+        if r.step(name).state is StepState.READY:
+            r.start(name)
+            r.finish(name)
+        r.override(name, "by eye", "dr a")
+    assert not r.underway                       # all done: nothing to take up after a restart
+
+
 def _sh(script: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "-c", "set -o pipefail\n" + script], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=120)

@@ -14,6 +14,12 @@ that arrives after the session changed is discarded, and the state machine refus
 session and of frames taken before the robot reported the step done. The verdict reads COMPLETE,
 INCOMPLETE, UNCERTAIN (weak evidence: never counts as complete) or NOTHING FOUND, with its confidence,
 why, and what to do next. The live polling pauses while the pane is hidden.
+
+The procedure's state is saved after every change to ``<data dir>/inspection/procedure.json`` (the
+``misen gate`` state format); a procedure under way when the app closed or crashed is taken up again when
+it restarts (:meth:`GatingMachine.resume`: confirmations and overrides stand, the verdicts of unfinished
+steps must be made again on the new camera session) instead of starting over from the incision.
+"New procedure…" starts over (with a reason, audited, while one is under way).
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from misen_app.core.inspection.live import InspectionContext, inspect_frame
 from misen_app.core.inspection.verdict import Verdict
 from misen_app.model.audit import login_name
-from misen_app.model.gating import STEPS, VISION_ACTION, GatingError, GatingMachine, StepState
+from misen_app.model.gating import STEPS, VISION_ACTION, GatingError, GatingMachine, StepState, audit
 
 log = logging.getLogger(__name__)
 
@@ -175,8 +181,11 @@ class InspectionPanel(QtWidgets.QWidget):
         self._closing = False
         self._signals.done.connect(self._on_verdict, QtCore.Qt.ConnectionType.QueuedConnection)
         self._signals.failed.connect(self._on_job_failed, QtCore.Qt.ConnectionType.QueuedConnection)
-        self.machine = GatingMachine(sensors_present)
-        self.machine.changed.connect(lambda *_: QtCore.QTimer.singleShot(0, self._refresh_steps))
+        self._sensors_present = tuple(sensors_present)
+        self._save_error: str | None = None
+        restored, resumed_text = self._restore_procedure()
+        self.machine = restored or GatingMachine(self._sensors_present)
+        self.machine.changed.connect(self._machine_changed)
         self._build()
         self._timer = QtCore.QTimer(self)
         self._timer.setInterval(80)
@@ -184,9 +193,87 @@ class InspectionPanel(QtWidgets.QWidget):
         if source is not None:
             self.set_source(source)
         self._refresh_steps()
+        if resumed_text:
+            self._say(resumed_text)
         app = QtWidgets.QApplication.instance()
         if app is not None:
             app.aboutToQuit.connect(self.shutdown)
+
+    # ------------------------------------------------------------------------------ procedure file
+    @staticmethod
+    def procedure_path():
+        """Where the pane keeps the procedure's state (the app's data folder)."""
+        from misen_app.paths import data_dir
+
+        return data_dir() / "inspection" / "procedure.json"
+
+    def _restore_procedure(self) -> tuple[GatingMachine | None, str]:
+        """The procedure under way when the app last closed, taken up again (None if there is none)."""
+        from misen_app.model.gating import load_state
+
+        path = self.procedure_path()
+        if not path.is_file():
+            return None, ""
+        try:
+            m = load_state(path)
+        except (OSError, ValueError) as exc:
+            log.warning("saved procedure not restored: %s", exc)
+            return None, f"The saved procedure could not be read ({exc}): a new one starts."
+        if not m.underway:
+            return None, ""
+        dropped = m.resume()
+        where = ", ".join(f"{s.name.replace('_', ' ')} {s.state.value}" for s in m.steps
+                          if s.state not in (StepState.LOCKED,))
+        text = (f"Procedure taken up from the last session ({where}). Choose a camera: verdicts come from the "
+                "new camera session.")
+        if dropped:
+            text += f" Dropped: {', '.join(dropped)}: inspect again."
+        return m, text + " 'New procedure…' starts over."
+
+    def _machine_changed(self, *_args) -> None:
+        QtCore.QTimer.singleShot(0, self._refresh_steps)
+
+    def _autosave(self) -> None:
+        from misen_app.model.gating import save_state
+
+        try:
+            save_state(self.procedure_path(), self.machine)
+        except OSError as exc:
+            if self._save_error is None:   # said once, not at every change
+                self._say(f"the procedure state could not be saved ({exc}): a restart would lose it", "warning")
+            self._save_error = str(exc)
+        else:
+            self._save_error = None
+
+    def new_procedure(self, reason: str = "", user: str | None = None) -> bool:
+        """Start over: every step back to the start. While a procedure is under way this needs a reason
+        and goes to the audit log."""
+        old = self.machine
+        if old.underway:
+            who = (user or login_name()).strip()
+            if not reason or not reason.strip():
+                self._say("starting a new procedure while one is under way needs a reason", "warning")
+                return False
+            audit("inspection.procedure_new", reason=reason.strip(), user=who,
+                  previous={s.name: s.state.value for s in old.steps})
+        old.changed.disconnect(self._machine_changed)
+        self.machine = GatingMachine(old.sensors_present)
+        if self.session_id is not None and self.source is not None:
+            self.machine.bind_session(self.session_id, (str(self.source.camera_id),))
+        self.machine.changed.connect(self._machine_changed)
+        self._clear_verdict()
+        self._refresh_steps()
+        self._say("new procedure: start the incision")
+        return True
+
+    def _new_procedure_dialog(self) -> None:
+        reason = ""
+        if self.machine.underway:
+            reason = self._ask_reason("New procedure", "A procedure is under way. Why start over? (required; "
+                                      "written to the audit log)")
+            if reason is None:
+                return
+        self.new_procedure(reason)
 
     # ------------------------------------------------------------------------------ layout
     def _build(self) -> None:
@@ -281,7 +368,11 @@ class InspectionPanel(QtWidgets.QWidget):
         self.vision_button = QtWidgets.QPushButton("Use verdict")
         self.vision_button.setToolTip("report the last vision verdict (with its camera/frame) for this step")
         self.vision_button.clicked.connect(self.report_vision)
-        for b in (self.start_button, self.finish_button, self.vision_button):
+        self.new_button = QtWidgets.QPushButton("New procedure…")
+        self.new_button.setToolTip("start over from the incision (while a procedure is under way: with a reason, "
+                                   "audited)")
+        self.new_button.clicked.connect(self._new_procedure_dialog)
+        for b in (self.start_button, self.finish_button, self.vision_button, self.new_button):
             b1.addWidget(b)
         bl.addLayout(b1)
         b2 = QtWidgets.QHBoxLayout()
@@ -719,21 +810,30 @@ class InspectionPanel(QtWidgets.QWidget):
         self.sensor_button.setEnabled(reporting)
         self.retry_button.setEnabled(state is StepState.FAILED)
         self.abort_button.setEnabled(state in (StepState.RUNNING, StepState.AWAITING))
-        self.override_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING))
+        # a person confirms a step only once the robot has reported it done (or it was aborted)
+        self.override_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED))
         self.revoke_button.setEnabled(self._revocable() is not None)
         if cur is None:
             self.gating_label.setText("All steps done.")
             self.gating_label.setStyleSheet("")
         self._refresh_next()
+        self._autosave()
 
     def _refresh_next(self) -> None:
         """'Next:' what the operator should do, from the state machine and the last verdict."""
         nxt = self.machine.next_action()
         v, cur = self.last_verdict, self.machine.current
-        if (v is not None and cur is not None and VISION_ACTION.get(cur.name) == v.action
-                and cur.state in (StepState.AWAITING, StepState.FAILED) and "vision" in cur.missing()):
+        reporting = (cur is not None and cur.state in (StepState.AWAITING, StepState.FAILED) and not cur.aborted
+                     and "vision" in cur.missing())
+        want = VISION_ACTION.get(cur.name) if cur is not None else None
+        if v is not None and reporting and want == v.action:
             hint = OUTCOME_HINT[v.outcome]
             nxt = hint if hint else f"{cur.name.capitalize()}: the verdict is complete: press 'Use verdict'."
+        elif v is not None and reporting and want is not None:
+            # the verdict shown is of another action: it cannot confirm this step
+            nxt = (f"the verdict shown is a {ACTION_LABELS[v.action].lower()} inspection; {cur.name} needs a "
+                   f"{ACTION_LABELS[want].lower()} inspection: choose '{ACTION_LABELS[want]}' under Inspect "
+                   f"and inspect again.")
         self.next_label.setText(f"Next: {nxt}")
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt API

@@ -1,0 +1,121 @@
+"""What a hurried operator met in the inspection pane (walked under Xvfb): 'Next:' pointing at a disabled
+button after an abort, a verdict of the wrong action shown without a word, an override of a step still
+running, the revocable-override rule asked of the state machine, and a restart that lost the procedure."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from misen_app.core.inspection.verdict import Verdict
+from misen_app.model.gating import GatingError, GatingMachine, StepState
+
+
+@pytest.fixture
+def pane(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+
+    made = []
+
+    def make():
+        p = InspectionPanel(None)
+        qtbot.addWidget(p)
+        p.show()
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.shutdown()
+
+
+def _verdict(action, complete=True, frame=50):
+    return Verdict(action, complete, 1.0, 1.0, {"camera_id": "cam0", "frame_index": frame},
+                   {"reason": "test", "status": "complete" if complete else "incomplete"})
+
+
+def _shown(p, v):
+    p.last_verdict = v
+    p._refresh_steps()
+
+
+def test_next_after_abort_and_for_a_verdict_of_another_action(pane):
+    p = pane()
+    m = p.machine
+    assert p.start_current() and p.finish_current()
+    _shown(p, _verdict("burrhole"))                 # the operator left 'Burr hole' selected
+    assert "burr hole inspection" in p.next_label.text() and "'Skin incision'" in p.next_label.text()
+    assert not p.report_vision() and "not for incision" in p.gating_label.text()
+    _shown(p, _verdict("incision"))
+    assert "press 'Use verdict'" in p.next_label.text() and p.vision_button.isEnabled()
+    assert p.abort_current("hand in the field")
+    # aborted: 'Use verdict' is disabled, and Next no longer tells the operator to press it
+    assert not p.vision_button.isEnabled()
+    assert "Use verdict" not in p.next_label.text() and "aborted" in p.next_label.text()
+    assert m.step("incision").state is StepState.FAILED
+
+
+def test_no_override_of_a_step_not_reported_done(pane):
+    p = pane()
+    m = p.machine
+    with pytest.raises(GatingError, match="has not been started"):
+        m.override("incision", "in a hurry", "dr a")
+    assert p.start_current()
+    assert not p.override_button.isEnabled()
+    assert not p.override_current("looks fine", user="dr a")
+    assert "while it runs" in p.gating_label.text() and m.step("incision").state is StepState.RUNNING
+    assert p.finish_current() and p.override_button.isEnabled()
+    assert p.override_current("cut checked by eye", user="dr a")
+    assert m.step("incision").state is StepState.OVERRIDDEN
+
+
+def test_undo_override_asks_the_state_machine(pane, monkeypatch):
+    p = pane()
+    assert p.start_current() and p.finish_current() and p.override_current("seen", user="dr a")
+    assert p.revoke_button.isEnabled()
+    monkeypatch.setattr(GatingMachine, "revocable", lambda self, name=None: (None, "the rule says no"))
+    p._refresh_steps()
+    assert not p.revoke_button.isEnabled()
+    assert not p.revoke_override("r", user="dr a") and "the rule says no" in p.gating_label.text()
+    monkeypatch.undo()
+    p._refresh_steps()
+    assert p.revoke_button.isEnabled() and p.revoke_override("second look", user="dr a")
+
+
+def test_a_restart_takes_the_procedure_up_again(pane, tmp_path):
+    p = pane()
+    m = p.machine
+    assert p.start_current() and p.finish_current()
+    m.report_verdict("incision", _verdict("incision"))
+    p.encoder_check.setChecked(True)
+    assert p.report_robot_sensors() and m.step("incision").state is StepState.CONFIRMED
+    assert p.start_current() and p.finish_current()
+    m.report_verdict("retraction", Verdict("retraction", True, 20.0, 1.0, {"camera_id": "cam0", "frame_index": 60},
+                                           {"reason": "wide", "inscribed_circle": None}))
+    p._refresh_steps()
+    saved = json.loads(p.procedure_path().read_text())
+    assert saved["format"] == "misen-gating-1"          # the `misen gate` state format
+    p.shutdown()
+    # the app restarts: the incision stays confirmed, the retraction's verdict must be made again
+    q = pane()
+    st = {s.name: s for s in q.machine.steps}
+    assert st["incision"].state is StepState.CONFIRMED and st["retraction"].state is StepState.AWAITING
+    assert "vision" not in st["retraction"].reports
+    assert q.machine.session_id is None and "taken up" in q.gating_label.text()
+    assert "retraction vision verdict" in q.gating_label.text()
+    assert not q.start_button.isEnabled()               # not 'Start incision' again
+    # starting over while under way needs a reason and is audited
+    assert not q.new_procedure("  ", user="dr a") and "needs a reason" in q.gating_label.text()
+    assert q.new_procedure("next patient", user="dr a")
+    assert q.machine.step("incision").state is StepState.READY and q.start_button.isEnabled()
+    from misen_app.model import audit as shared
+
+    rec = json.loads(shared.log_path().read_text().splitlines()[-1])
+    assert rec["event"] == "inspection.procedure_new" and rec["fields"]["previous"]["incision"] == "confirmed"
+    # an unreadable saved state: said, and a new procedure starts
+    q.shutdown()
+    (tmp_path / "inspection" / "procedure.json").write_text("{broken")
+    r = pane()
+    assert r.machine.step("incision").state is StepState.READY and "could not be read" in r.gating_label.text()
