@@ -106,6 +106,7 @@ def test_a_restart_takes_the_procedure_up_again(pane, tmp_path):
     assert q.machine.session_id is None and "taken up" in q.gating_label.text()
     assert "retraction vision verdict" in q.gating_label.text()
     assert not q.start_button.isEnabled()               # not 'Start incision' again
+    assert q.current_action() == "retraction"            # the inspection the step taken up needs
     # starting over while under way needs a reason and is audited
     assert not q.new_procedure("  ", user="dr a") and "needs a reason" in q.gating_label.text()
     assert q.new_procedure("next patient", user="dr a")
@@ -119,3 +120,21 @@ def test_a_restart_takes_the_procedure_up_again(pane, tmp_path):
     (tmp_path / "inspection" / "procedure.json").write_text("{broken")
     r = pane()
     assert r.machine.step("incision").state is StepState.READY and "could not be read" in r.gating_label.text()
+
+
+def test_a_verdict_inspected_before_robot_done_is_not_shown(qtbot, pane):
+    p = pane()
+    cam = p.use_simulated_camera()
+    try:
+        p.live_check.setChecked(False)
+        qtbot.waitUntil(lambda: not p._busy, timeout=20000)
+        idx = cam.read_latest().index if cam.read_latest() else -1
+        qtbot.waitUntil(lambda: cam.read_latest() is not None and cam.read_latest().index > idx + 1, timeout=5000)
+        assert p.start_current()
+        assert p.inspect_latest(force=True)     # the job runs on a frame of the running step ...
+        assert p.finish_current()               # ... when the robot reports done
+        assert p.wait_idle(20000)
+        qtbot.waitUntil(lambda: "taken before 'Robot: done'" in p.reason_label.text(), timeout=5000)
+        assert p.last_verdict is None and "Inspect now" in p.reason_label.text()
+    finally:
+        cam.stop()

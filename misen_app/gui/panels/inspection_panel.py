@@ -195,6 +195,9 @@ class InspectionPanel(QtWidgets.QWidget):
         self._refresh_steps()
         if resumed_text:
             self._say(resumed_text)
+            cur = self.machine.current
+            if cur is not None and cur.name in VISION_ACTION:
+                self.set_action(VISION_ACTION[cur.name])   # inspect what the step taken up needs
         app = QtWidgets.QApplication.instance()
         if app is not None:
             app.aboutToQuit.connect(self.shutdown)
@@ -618,6 +621,17 @@ class InspectionPanel(QtWidgets.QWidget):
         if fi is not None and int(fi) < self._scene_first_index:
             self.reason_label.setText("a verdict of the previous scene was discarded: the scene changed "
                                       "during the inspection")
+            return
+        cur = self.machine.current
+        mark = cur.finished_mark if cur is not None else None
+        if (mark and fi is not None and mark.get("frame_index") is not None
+                and mark.get("session") == v.source.get("session") and mark.get("camera_id") == v.source.get("camera_id")
+                and int(fi) <= int(mark["frame_index"])):
+            # inspected before 'Robot: done' (the job was already running): it would be refused; not shown
+            self.reason_label.setText(f"a verdict of frame {fi}, taken before 'Robot: done' (frame "
+                                      f"{mark['frame_index']}), was discarded: "
+                                      + ("the next frame is being inspected" if self.live_check.isChecked()
+                                         else "press 'Inspect now' for a newer frame"))
             return
         self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
