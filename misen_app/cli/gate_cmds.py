@@ -46,7 +46,8 @@ def _text(m) -> str:
     for s in m.steps:
         sensors = ", ".join(f"{k} {s.reports[k].outcome}" if k in s.reports else f"{k}: waiting"
                             for k in s.sensors)
-        rows.append(f"{s.name.replace('_', ' '):22s} {s.state.value:22s} {sensors}"
+        state = s.state.value + (" (aborted)" if s.aborted else "")
+        rows.append(f"{s.name.replace('_', ' '):22s} {state:22s} {sensors}"
                     + (f"  (override: {s.override_reason})" if s.override_reason else ""))
     return "\n".join(rows) + f"\nnext: {m.next_action()}"
 

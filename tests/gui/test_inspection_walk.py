@@ -54,7 +54,7 @@ def test_next_after_abort_and_for_a_verdict_of_another_action(pane):
     # aborted: 'Use verdict' is disabled, and Next no longer tells the operator to press it
     assert not p.vision_button.isEnabled()
     assert "Use verdict" not in p.next_label.text() and "aborted" in p.next_label.text()
-    assert m.step("incision").state is StepState.FAILED
+    assert m.step("incision").state is StepState.FAILED and p.steps_table.item(0, 1).text() == "failed (aborted)"
 
 
 def test_no_override_of_a_step_not_reported_done(pane):

@@ -802,7 +802,7 @@ class InspectionPanel(QtWidgets.QWidget):
     def _refresh_steps(self) -> None:
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
-            items = [st.name.replace("_", " "), st.state.value,
+            items = [st.name.replace("_", " "), st.state.value + (" (aborted)" if st.aborted else ""),
                      ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"
                                if s in st.reports else f"{s}: waiting" for s in st.sensors)]
             for j, t in enumerate(items):
