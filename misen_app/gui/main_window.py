@@ -42,6 +42,19 @@ _MAX_OPEN_MESSAGE_BOXES = 3
 _PRESET_SHORTCUTS = {"brain": "1", "subdural": "2", "stroke": "3", "bone": "4", "soft tissue": "5"}
 
 
+def _prepare_off_gui_thread(vol) -> None:
+    """In a loading job's worker: what opening the volume would otherwise compute on the GUI thread (the voxel
+    hash, the 3D view's block-averaged copy: ~1 s each for a 512 x 512 x 425 CT; the plan-schema validator the
+    autosave check reads with, ~0.4 s on first use)."""
+    from misen_app.core.planning.plan_schema import prepare_validator
+    from misen_app.gui.view3d import display_volume
+    from misen_app.model.identity import identity_of
+
+    identity_of(vol)
+    display_volume(vol)
+    prepare_validator()
+
+
 def _load_job(path: str, series_uid: str | None):
     """The loading job: scan (for DICOM) then read the chosen series. Returns (volume, scan or None)."""
 
@@ -53,7 +66,7 @@ def _load_job(path: str, series_uid: str | None):
             from misen_app.model.identity import identity_of
 
             vol = loader.load_volume(p, progress=progress, cancel=cancel)
-            identity_of(vol)
+            _prepare_off_gui_thread(vol)
             return vol, None
         scan = loader.scan_path(p, progress=sub_progress(progress, 0.0, 0.15), cancel=cancel)
         info = scan.find(series_uid or None)
@@ -77,9 +90,7 @@ def _load_job(path: str, series_uid: str | None):
         if scan.skipped_files:
             vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
         vol.metadata.setdefault("stack_id", info.stack_id)
-        from misen_app.model.identity import identity_of
-
-        identity_of(vol)  # hash the voxels here, off the GUI thread (cached on the volume)
+        _prepare_off_gui_thread(vol)  # hash the voxels here, off the GUI thread (cached on the volume)
         return vol, scan
 
     return fn
@@ -309,11 +320,10 @@ class MainWindow(QtWidgets.QMainWindow):
         """The built-in demo case (the digital head phantom) in a job."""
 
         def fn(progress, cancel):
-            from misen_app.model.identity import identity_of
             from misen_app.phantoms.demo import load_demo_case
 
             vol, extras = load_demo_case(progress, cancel)
-            identity_of(vol)
+            _prepare_off_gui_thread(vol)
             return vol, extras
 
         return self.running_job("Opening the demo head") or self.run_job("Opening the demo head", fn,
@@ -328,8 +338,12 @@ class MainWindow(QtWidgets.QMainWindow):
         def done(result):
             self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
 
-        return self.running_job("Opening the phantom skull") or self.run_job(
-            "Opening the phantom skull", lambda p, c: load_skull_case(p, c), done)
+        def fn(progress, cancel):
+            vol, extras = load_skull_case(progress, cancel)
+            _prepare_off_gui_thread(vol)
+            return vol, extras
+
+        return self.running_job("Opening the phantom skull") or self.run_job("Opening the phantom skull", fn, done)
 
     # ================================================================== building
     def _build_views(self) -> None:

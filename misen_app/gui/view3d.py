@@ -16,6 +16,8 @@ Layer updates are coalesced and applied 150 ms after the last change (``flush()`
 from __future__ import annotations
 
 import logging
+import threading
+import weakref
 from typing import Any, Callable
 
 import numpy as np
@@ -64,6 +66,30 @@ def downsample_volume(volume: Volume, max_dim: int = MAX_RENDER_DIM) -> Volume:
     m[:3, 3] = volume.voxel_to_lps_points(shift)[0]
     m[:3, :3] = volume.voxel_to_lps[:3, :3] * np.array([fi, fj, fk], dtype=float)
     return Volume(a, m, dict(volume.metadata), list(volume.warnings))
+
+
+_DISPLAY_CACHE: dict[int, tuple] = {}  # id(array) -> (weakref to the array, voxel_to_lps bytes, small volume)
+_DISPLAY_LOCK = threading.Lock()
+
+
+def display_volume(volume: Volume) -> Volume:
+    """:func:`downsample_volume` of ``volume``, cached per voxel array (weakly: the entry dies with the array).
+    The block average takes about a second for a 512 x 512 x 425 CT: the loading jobs call this on their worker
+    thread, so opening a CT does not freeze the GUI thread when the 3D view then asks for it."""
+    arr = volume.array
+    m = volume.voxel_to_lps.tobytes()
+    with _DISPLAY_LOCK:
+        hit = _DISPLAY_CACHE.get(id(arr))
+    if hit is not None and hit[0]() is arr and hit[1] == m:
+        return hit[2]
+    small = downsample_volume(volume)
+    if small is volume:  # nothing to average; caching it would keep the volume alive
+        return small
+    with _DISPLAY_LOCK:
+        for k in [k for k, v in _DISPLAY_CACHE.items() if v[0]() is None]:
+            del _DISPLAY_CACHE[k]
+        _DISPLAY_CACHE[id(arr)] = (weakref.ref(arr), m, small)
+    return small
 
 
 #: Display-only smoothing of the render volume before contouring: Gaussian sigma as a fraction of the
@@ -349,7 +375,7 @@ class View3D(QtWidgets.QWidget):
         self._image = None
         if volume is None:
             return
-        small = downsample_volume(volume)
+        small = display_volume(volume)  # prepared by the loading job (off the GUI thread) when it opened it
         self._small = small
         self._image = small.to_pyvista("HU")
         with self._no_render():

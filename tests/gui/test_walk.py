@@ -124,3 +124,33 @@ def test_restoring_an_autosave_does_not_silently_replace_the_plan_being_made(wal
     plan.restore_recovery()
     assert w.case.plan.names() == ["Old"]
     assert plan.unsaved_plans()  # the replaced plan is still one Quit asks about (and its autosave stays)
+
+
+def test_opening_a_ct_averages_the_3d_copy_in_the_loading_job_not_on_the_gui_thread(shared_window, tmp_path,
+                                                                                    monkeypatch):
+    """Before: the 3D view block-averaged every opened CT on the GUI thread (1.0 s for the 512 x 512 x 425
+    demo head, 0.3 s for the GE CT; the window froze), and the first autosave check imported jsonschema
+    there (0.4 s)."""
+    import threading
+
+    from misen_app.core.volume import Volume
+    from misen_app.gui import view3d
+    from misen_app.io.dicom_writer import write_ct_series
+
+    arr = np.full((12, 30, 170), -1000.0, np.float32)  # i = 170 > MAX_RENDER_DIM: averaged by 2 along i
+    arr[3:9, 8:22, 40:130] = 40.0
+    write_ct_series(Volume.from_spacing(arr, spacing_ijk=(1.0, 1.0, 2.0)), tmp_path / "wide",
+                    series_description="wide series")
+    threads = []
+    real = view3d.downsample_volume
+
+    def spy(volume, *a, **k):
+        threads.append(threading.current_thread() is threading.main_thread())
+        return real(volume, *a, **k)
+
+    monkeypatch.setattr(view3d, "downsample_volume", spy)
+    w = shared_window
+    job = w.load_path(tmp_path / "wide")
+    assert w.wait_for_jobs(60) and job.status == "done", w.notifications
+    assert threads == [False]  # once, in the worker
+    assert w.view3d._small.dims_ijk == (85, 30, 12)

@@ -133,6 +133,12 @@ def _validator():
     return _VALIDATOR[0]
 
 
+def prepare_validator() -> None:
+    """Build the schema validator now (importing jsonschema takes ~0.4 s): the GUI's loading jobs call this on
+    their worker thread, so the first plan or autosave read after opening a CT does not block the GUI."""
+    _validator()
+
+
 def plan_problems(doc: Any, limit: int = 5) -> list[str]:
     """Readable schema violations of a parsed plan document (empty when valid), most relevant first."""
     validator = _validator()
