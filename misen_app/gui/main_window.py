@@ -709,17 +709,22 @@ class MainWindow(QtWidgets.QMainWindow):
             QtCore.QTimer.singleShot(0, self._size_docks)
 
     def _size_docks(self) -> None:
-        """Give the views most of the width: study browser ~230 px, panels ~22 % of the window."""
-        docks, sizes = [self.study_dock], [230 if self.width() >= 1500 else 215]
-        if getattr(self, "_panel_dock", None) is not None:
-            docks.append(self._panel_dock)
-            sizes.append(max(350, int(0.22 * self.width())))
-        self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
-        # the panel tabs keep their full titles ("Registration", not "Registra..."): the dock is at least
-        # as wide as its tab bar
-        for bar in self.findChildren(QtWidgets.QTabBar):
+        """Give the views most of the width: study browser ~230 px, panels ~22 % of the window but at least
+        their tab bar (all six titles in full) while the views keep 45 % of the width. The tab titles are
+        never elided ("Registration", not "Registra..."); in a window too narrow for all of them the tab bar
+        scrolls (before, the tab bar forced a 1100 px wide window, wider than a 1024 px screen)."""
+        bars = self.findChildren(QtWidgets.QTabBar)
+        for bar in bars:
             bar.setElideMode(QtCore.Qt.TextElideMode.ElideNone)
-            bar.setUsesScrollButtons(False)
+            bar.setUsesScrollButtons(True)
+        study = 230 if self.width() >= 1500 else 215
+        docks, sizes = [self.study_dock], [study]
+        if getattr(self, "_panel_dock", None) is not None:
+            tabs = max([b.sizeHint().width() + 12 for b in bars if b.isVisible()] or [0])
+            room = max(350, self.width() - study - int(0.45 * self.width()))
+            docks.append(self._panel_dock)
+            sizes.append(min(room, max(350, int(0.22 * self.width()), tabs)))
+        self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
 
     def quit_concerns(self) -> list[str]:
         """What quitting now would stop or leave unsaved: running jobs (with their progress) and plans

@@ -154,3 +154,26 @@ def test_opening_a_ct_averages_the_3d_copy_in_the_loading_job_not_on_the_gui_thr
     assert w.wait_for_jobs(60) and job.status == "done", w.notifications
     assert threads == [False]  # once, in the worker
     assert w.view3d._small.dims_ijk == (85, 30, 12)
+
+
+def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp):
+    """Before: the panel tabs' bar (six full titles, no scrolling) forced the window to 1100 px: on a
+    1024 x 700 screen its right edge, with the panels, was off the screen."""
+    from PySide6 import QtCore, QtWidgets
+
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow()
+    w._quiet = True
+    try:
+        w.resize(1024, 700)
+        w.show()
+        for _ in range(20):
+            qapp.processEvents()
+        assert w.width() <= 1024 and w.minimumSizeHint().width() <= 1024
+        bars = [b for b in w.findChildren(QtWidgets.QTabBar) if b.isVisible()]
+        assert bars and all(b.elideMode() == QtCore.Qt.TextElideMode.ElideNone for b in bars)
+        views = w.centralWidget().width()
+        assert views >= 0.4 * w.width()  # the views keep most of the room
+    finally:
+        w.close()

@@ -55,6 +55,9 @@ def test_panels_fit_1600x1000_without_horizontal_scrolling_and_headers_carry_uni
         assert scroll.horizontalScrollBar().maximum() == 0, name
         for table in w.panels[name].findChildren(QtWidgets.QTableWidget):
             assert table.horizontalScrollBar().maximum() == 0, (name, table.objectName())
+    # at 1600 px all six panel tabs show in full (no scroll arrows needed)
+    bars = [b for b in w.findChildren(QtWidgets.QTabBar) if b.isVisible()]
+    assert bars and all(b.width() >= b.sizeHint().width() for b in bars)
     reg = w.panels["registration_panel"]
     headers = [reg.table.horizontalHeaderItem(c).text() for c in range(reg.table.columnCount())]
     assert all("(mm)" in h for h in headers if h.split("\n")[0] in ("FRE", "LOO", "TRE", "Pred."))
