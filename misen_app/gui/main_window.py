@@ -217,6 +217,8 @@ class MainWindow(QtWidgets.QMainWindow):
 
         def done(result):
             vol, scan = result
+            if not self._is_latest_open(job):
+                return
             if scan is not None:
                 self.study_browser.show_scan(scan, vol.metadata.get("stack_id"))
                 if len(scan.series) > 1 and not series_uid:
@@ -228,9 +230,28 @@ class MainWindow(QtWidgets.QMainWindow):
         def error(exc):
             self.notify(f"Could not load {path}: {exc}", "error")
 
-        job = self.run_job(f"Loading {name}", _load_job(path, series_uid), done, error)
+        job = self._run_open_job(f"Loading {name}", _load_job(path, series_uid), done, error)
         job.source = (path, series_uid)
         return job
+
+    def _run_open_job(self, title: str, fn: Callable, on_done: Callable, on_error: Callable | None = None) -> Job:
+        """A job that opens a volume. The user's last choice wins: a newer open stops the older one (quietly),
+        and an older one finishing anyway is not shown (before, opening the demo head and then a folder
+        showed whichever finished last -- the demo -- without a word)."""
+        for old in self.jobs:
+            if old.running and getattr(old, "opens_volume", False):
+                old.quiet = True
+                old.cancel()
+        job = self.run_job(title, fn, on_done, on_error)
+        job.opens_volume = True
+        self._latest_open = job
+        return job
+
+    def _is_latest_open(self, job: Job) -> bool:
+        if getattr(self, "_latest_open", None) is job:
+            return True
+        log.info("%s finished after a newer open was asked for: not shown", job.title)
+        return False
 
     def load_volume(self, volume, extras: dict | None = None) -> None:
         """Show ``volume`` (a :class:`~misen_app.core.volume.Volume`) with ``extras`` in the case; its
@@ -326,8 +347,12 @@ class MainWindow(QtWidgets.QMainWindow):
             _prepare_off_gui_thread(vol)
             return vol, extras
 
-        return self.running_job("Opening the demo head") or self.run_job("Opening the demo head", fn,
-                                                                         lambda r: self.load_volume(*r))
+        running = self.running_job("Opening the demo head")
+        if running is not None:
+            return running
+        job = self._run_open_job("Opening the demo head", fn,
+                                 lambda r: self.load_volume(*r) if self._is_latest_open(job) else None)
+        return job
 
     def open_skull(self) -> Job | None:
         try:
@@ -336,14 +361,19 @@ class MainWindow(QtWidgets.QMainWindow):
             self.notify("The phantom skull case is not available in this build.", "warning")
             return None
         def done(result):
-            self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
+            if self._is_latest_open(job):
+                self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
 
         def fn(progress, cancel):
             vol, extras = load_skull_case(progress, cancel)
             _prepare_off_gui_thread(vol)
             return vol, extras
 
-        return self.running_job("Opening the phantom skull") or self.run_job("Opening the phantom skull", fn, done)
+        running = self.running_job("Opening the phantom skull")
+        if running is not None:
+            return running
+        job = self._run_open_job("Opening the phantom skull", fn, done)
+        return job
 
     # ================================================================== building
     def _build_views(self) -> None:

@@ -177,3 +177,39 @@ def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp):
         assert views >= 0.4 * w.width()  # the views keep most of the room
     finally:
         w.close()
+
+
+def test_the_last_ct_asked_for_is_the_one_shown(shared_window, sphere_volume, tmp_path, monkeypatch):
+    """Before: File > Open demo head, then (while it loaded) a folder: the folder opened, then the demo
+    finished and replaced it -- the window showed the CT asked for first, without a word."""
+    import time
+
+    from misen_app.gui import main_window
+    from misen_app.io.dicom_writer import write_ct_series
+
+    write_ct_series(sphere_volume, tmp_path / "first", series_description="first series")
+    write_ct_series(sphere_volume, tmp_path / "second", series_description="second series")
+    real = main_window._load_job
+
+    def slow_for_first(path, uid):
+        fn = real(path, uid)
+        if "first" not in str(path):
+            return fn
+
+        def slow(progress, cancel):
+            out = fn(progress, None)  # finishes whatever the cancel says: its result must still not be shown
+            time.sleep(1.0)
+            return out
+
+        return slow
+
+    monkeypatch.setattr(main_window, "_load_job", slow_for_first)
+    w = shared_window
+    w.notifications.clear()
+    first = w.load_path(tmp_path / "first")
+    second = w.load_path(tmp_path / "second")
+    assert w.wait_for_jobs(60)
+    assert second.status == "done" and first.status in ("done", "cancelled")
+    assert w.case.volume.metadata["source_path"] == str(tmp_path / "second")
+    assert "second series" in w.banner.text()
+    assert not [m for lvl, m in w.notifications if lvl != "info"]
