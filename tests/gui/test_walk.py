@@ -213,3 +213,27 @@ def test_the_last_ct_asked_for_is_the_one_shown(shared_window, sphere_volume, tm
     assert w.case.volume.metadata["source_path"] == str(tmp_path / "second")
     assert "second series" in w.banner.text()
     assert not [m for lvl, m in w.notifications if lvl != "info"]
+
+
+def test_saving_a_plan_where_it_cannot_be_written_says_so_and_keeps_the_last_good_file(walk, tmp_path, monkeypatch):
+    """Before: Save as... into a folder that cannot be written gave 'Unexpected error: FileNotFoundError ...
+    /.q.json.1234.tmp' and a crash report, and the plan then pointed at the bad place: the next Save went
+    there again (and failed again) instead of to the file saved before."""
+    from PySide6 import QtWidgets
+
+    w, (_lmp, _reg, plan) = walk
+    plan.add_trajectory("T", entry=[0.0, -20.0, 60.0], target=[0.0, 0.0, 10.0])
+    good = plan.save_plan_to(tmp_path / "good.json")
+    (tmp_path / "afile").write_text("not a folder")
+    bad = tmp_path / "afile" / "plan.json"
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (str(bad), ""))
+    w.notifications.clear()
+    assert plan.save_plan_as_dialog() is None
+    errors = [m for lvl, m in w.notifications if lvl == "error"]
+    assert len(errors) == 1 and str(bad) in errors[0] and "not saved" in errors[0]
+    assert "Unexpected" not in errors[0] and ".tmp" not in errors[0]
+    assert plan.plan.saved_path == str(good)
+    plan.delete_trajectory("T")
+    plan.add_trajectory("U", entry=[0.0, -20.0, 60.0], target=[0.0, 0.0, 10.0])
+    assert plan.save_plan() == good
+    assert [t["name"] for t in json.loads(good.read_text())["trajectories"]] == ["U"]

@@ -62,6 +62,10 @@ class PlanFileError(ValueError):
     """A plan file that cannot be read (not JSON, wrong schema, unsupported version, malformed)."""
 
 
+class PlanSaveError(OSError):
+    """A plan that could not be written: the message names the file and why (no temporary-file name)."""
+
+
 class PlanMismatchError(PlanFileError):
     """The plan was made on another volume. ``differences`` lists what differs."""
 
@@ -310,10 +314,15 @@ def save_plan(plan: Plan, path) -> Path:
     plan.touch()
     try:
         text = _checked_json(plan)
+        atomic_write_text(path, text)
     except PlanFileError:
         plan.saved_path = previous
         raise
-    atomic_write_text(path, text)
+    except OSError as exc:  # a folder that is gone or not writable: say which, keep where it was saved before
+        plan.saved_path = previous
+        why = exc.strerror or str(exc) or type(exc).__name__
+        raise PlanSaveError(f"cannot save the plan to {path}: {why} (is the folder there and writable?); "
+                            "the plan is not saved there") from None
     try:
         autosave_path(plan).unlink()
     except OSError:

@@ -881,7 +881,15 @@ class PlanningPanel(QtWidgets.QWidget):
             return None
         if not plan.saved_path:
             return self.save_plan_as_dialog()
-        return self.save_plan_to(plan.saved_path)
+        return self._save_reporting(plan.saved_path)
+
+    def _save_reporting(self, path) -> Path | None:
+        """``save_plan_to`` from a menu or button: a failure is said (naming the file), never a crash report."""
+        try:
+            return self.save_plan_to(path)
+        except (PlanFileError, OSError) as exc:
+            self.window.notify(f"Plan not saved: {exc}", "error")
+            return None
 
     def save_plan_to(self, path) -> Path:
         plan = self.ensure_plan()
@@ -922,7 +930,7 @@ class PlanningPanel(QtWidgets.QWidget):
         if self.plan is None:
             return None
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save plan", "plan.json", "MISEN plan (*.json)")
-        return self.save_plan_to(path) if path else None
+        return self._save_reporting(path) if path else None
 
     def open_plan(self, path) -> Plan:
         if self.case.volume is None:
