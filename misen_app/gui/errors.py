@@ -50,11 +50,16 @@ def install_excepthooks(notify: Callable[[str, str], None]) -> None:
             previous(exc_type, exc, tb)
             return
         log.error("uncaught exception:\n%s", "".join(traceback.format_exception(exc_type, exc, tb)))
-        from misen_app.logs import write_crash_report
+        if issubclass(exc_type, OSError) and getattr(exc, "filename", None):
+            # a file the user chose could not be written or read (a folder gone, no permission, disk full):
+            # say which and why; it is not a crash of the program
+            bridge.message.emit(f"Could not write or read {exc.filename}: {exc.strerror or exc}", "error")
+        else:
+            from misen_app.logs import write_crash_report
 
-        report = write_crash_report(exc_type, exc, tb)  # scrubbed of paths and patient data
-        bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}"
-                            + (f" (report: {report.name} in the data folder)" if report else ""), "error")
+            report = write_crash_report(exc_type, exc, tb)  # scrubbed of paths and patient data
+            bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}"
+                                + (f" (report: {report.name} in the data folder)" if report else ""), "error")
         if previous is not sys.__excepthook__:
             previous(exc_type, exc, tb)
 

@@ -333,7 +333,9 @@ class MainWindow(QtWidgets.QMainWindow):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         if not self.grab_window().save(str(path)):
-            raise OSError(f"could not write {path}")
+            import errno
+
+            raise OSError(errno.EIO, "the image could not be written", str(path))
         return path
 
     # ================================================================== demo cases

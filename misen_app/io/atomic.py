@@ -101,13 +101,19 @@ def atomic_write_bytes(path, data: bytes, mode: int | None = None) -> Path:
     gets ``mode``, default 0o666 minus the umask)."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # e.g. a file where the folder should be: name the file the user chose
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     clean_orphans(path)
     try:
         perm = stat.S_IMODE(path.stat().st_mode)
     except OSError:
         perm = (0o666 if mode is None else mode) & ~_current_umask()
-    fd, tmp = tempfile.mkstemp(prefix=f"{_tmp_prefix(path.name)}{os.getpid()}.", suffix=".tmp", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f"{_tmp_prefix(path.name)}{os.getpid()}.", suffix=".tmp", dir=folder)
+    except OSError as exc:  # name the file the user chose, not our temporary one
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -115,11 +121,13 @@ def atomic_write_bytes(path, data: bytes, mode: int | None = None) -> Path:
             os.fsync(fh.fileno())
         os.chmod(tmp, perm)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None and getattr(exc, "filename", None) == tmp:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
     fsync_dir(folder)
     return path

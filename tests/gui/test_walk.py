@@ -237,3 +237,30 @@ def test_saving_a_plan_where_it_cannot_be_written_says_so_and_keeps_the_last_goo
     plan.add_trajectory("U", entry=[0.0, -20.0, 60.0], target=[0.0, 0.0, 10.0])
     assert plan.save_plan() == good
     assert [t["name"] for t in json.loads(good.read_text())["trajectories"]] == ["U"]
+
+
+def test_a_report_written_where_it_cannot_be_says_which_file_not_a_crash(walk, qtbot, tmp_path, monkeypatch):
+    """Before: Export report... into a folder that cannot be written: 'Unexpected error: FileNotFoundError:
+    ... /.registration_report.html.1234.x.tmp' and a crash report (the same for every file written from a
+    dialog)."""
+    from PySide6 import QtWidgets
+
+    w, (_lmp, reg, _plan) = walk
+    assert reg.simulate_measurement()
+    (tmp_path / "afile").write_text("not a folder")
+    bad = tmp_path / "afile" / "report.html"
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (str(bad), ""))
+    button = next(b for b in reg.findChildren(QtWidgets.QPushButton) if b.text().startswith("Export report"))
+    from PySide6 import QtCore
+
+    from misen_app.gui.main_window import MainWindow
+
+    with qtbot.captureExceptions() as caught:
+        hooked = MainWindow(load_panels=False)  # its hooks go on top of pytest-qt's capture (the last window
+        hooked._quiet = True                    # gets the uncaught errors)
+        qtbot.addWidget(hooked)
+        qtbot.mouseClick(button, QtCore.Qt.MouseButton.LeftButton)
+        qtbot.waitUntil(lambda: any(lvl == "error" for lvl, _m in hooked.notifications), timeout=3000)
+    assert len(caught) == 1
+    (msg,) = [m for lvl, m in hooked.notifications if lvl == "error"]
+    assert str(bad) in msg and "Unexpected" not in msg and ".tmp" not in msg and "report:" not in msg
