@@ -506,8 +506,14 @@ def generate_retraction(rng: np.random.Generator, complete: bool, level: int,
 
 
 # ----------------------------------------------------------------------------------------- burr hole
-#: version of the burr-hole scenes alone (v2: realistic/hard floors, nuisances, oblique camera, occlusion)
-BURRHOLE_GENERATOR_VERSION = 2
+#: version of the burr-hole scenes alone (v2: realistic/hard floors, nuisances, oblique camera, occlusion;
+#: v3: the thin inner table and the pin-hole's bone floor re-modelled as bone that scatters light
+#: (predominantly ivory white, dura's grey showing through in patches, matte, blurred vessel shadows,
+#: striations and dust; :func:`_thin_inner_table`). v2 drew them grey-pink in dura's own brightness range
+#: and tint, which white balance erased: images without the information that separates them from dura,
+#: against the thesis (Ch. 6.5: an incomplete hole is "predominantly white", dura "primarily greyish ...
+#: membrane like"). Every other subtype, and the incision and retraction scenes, are unchanged.)
+BURRHOLE_GENERATOR_VERSION = 3
 BURRHOLE_SUBTYPES_INCOMPLETE = ("cortical", "cancellous", "cancellous_bloody", "thin_inner_table",
                                 "pinhole_breakthrough")
 BURRHOLE_SUBTYPES_COMPLETE = ("dura", "dura_bloody", "dura_bone_dust", "dura_dark")
@@ -552,6 +558,43 @@ def _steel_local(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ax
     img[y0:y1, x0:x1] = _steel(rng, img[y0:y1, x0:x1], mask[y0:y1, x0:x1], axis_dist[y0:y1, x0:x1],
                                half_width, level)
     return img
+
+
+#: the thin inner table (v3): dura's bluish grey as it shows through a thin bone layer, and the strongest
+#: share of it in the floor's colour (the rest is the bone's own scattered light)
+_DURA_THROUGH = np.array([0.46, 0.47, 0.53])
+_THIN_TABLE_MAX_SHOW = ((0.15, 0.3), (0.2, 0.4), (0.3, 0.5))
+
+
+def _thin_inner_table(rng: np.random.Generator, h: int, w: int, skull: np.ndarray, rrf: np.ndarray,
+                      level: int, tex) -> np.ndarray:
+    """The floor of a hole stopped on a thin layer of the inner table (generator v3).
+
+    Physics: bone is a strongly scattering medium, so even a thin remaining layer returns most of the
+    light that falls on it as its own ivory white; the grey of the dura behind it contributes only where
+    the layer is thinnest, and then diffused (a bluish-grey translucency, patchy, a minority of the
+    colour: at most ``_THIN_TABLE_MAX_SHOW`` of it at the thinnest spot). The surface is drilled bone:
+    matte (no membrane sheen), with concentric drill striations and often bone dust; vessels on the dura
+    show at most as blurred, faint shadows (sub-surface scattering). Thesis Ch. 6.5: an incomplete hole,
+    cortical or cancellous, is "predominantly white"; dura is "primarily greyish ... membrane like"."""
+    import cv2
+
+    base = skull * rng.uniform(0.86, 1.0) * rng.uniform(0.97, 1.03, 3)
+    floor = base[None, None, :] * (1 + 0.03 * tex(12))[..., None]
+    floor *= (1 + rng.uniform(0.01, 0.03) * np.sin(rrf * rng.uniform(1.0, 2.5)))[..., None]   # striations
+    # where the layer is thin: smooth patches (the drill's last pass is uneven), the dura's share of colour
+    thin = tex(rng.uniform(8, 18), 3)
+    show = np.clip((thin - rng.uniform(-0.2, 0.3)) / 0.6, 0, 1) * rng.uniform(*_THIN_TABLE_MAX_SHOW[level])
+    floor = _blend(floor, _DURA_THROUGH * rng.uniform(0.85, 1.1), show.astype(np.float32))
+    # meningeal vessels behind the bone: blurred faint shadows, never the dura's sharp red lines
+    for _ in range(int(rng.integers(0, 3))):
+        ves = (np.abs(tex(25, 3) + rng.uniform(-0.3, 0.3)) < rng.uniform(0.015, 0.035)).astype(np.float32)
+        ves = cv2.GaussianBlur(ves, (0, 0), rng.uniform(2.5, 4.0)) * rng.uniform(0.08, 0.18)
+        floor *= (1 - ves[..., None] * np.array([0.6, 1.0, 0.9]))
+    if rng.uniform() < 0.6:   # bone dust of the last drill pass: fine white grains
+        grains = (rng.uniform(size=(h, w)) < rng.uniform(0.01, 0.05)).astype(np.float32)
+        floor = _blend(floor, skull, np.clip(cv2.GaussianBlur(grains, (0, 0), 0.7) * 3, 0, 0.7))
+    return floor.astype(np.float32)
 
 
 def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
@@ -662,17 +705,18 @@ def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
             if subtype == "cancellous_bloody":   # diploe soaked in blood: dark red, little white left
                 soak = _blood_layer(rng, h, w, rng.uniform(0.4, 0.8), 10)
                 floor = _blend(floor, _BLOOD_CLOT * rng.uniform(0.9, 1.4), soak * rng.uniform(0.5, 0.85))
-        else:  # thin inner table (and the pin-hole breakthrough): smooth, greyish-pink, dura shows through
-            gp = rng.uniform(0.62, 0.78)
-            base = gp * np.array([1.0, 0.91, 0.90]) * rng.uniform(0.96, 1.04, 3)
-            floor = base[None, None, :] * (1 + 0.04 * tex(8))[..., None]
-            floor = _blend(floor, skull * 0.9, np.clip(tex(15) * 0.6, 0, 1) * 0.5)  # patchy translucency
+        else:  # thin inner table (and the pin-hole breakthrough): v3, see BURRHOLE_GENERATOR_VERSION
+            floor = _thin_inner_table(rng, h, w, skull, rrf, level, tex)
             if subtype == "pinhole_breakthrough":  # a small patch of dura, far from covering the floor
                 pa, pr = rng.uniform(0, 2 * np.pi), rf * rng.uniform(0.15, 0.3)
                 pc = rf * rng.uniform(0.2, 0.6)
-                patch = np.hypot(u - shift - pc * np.cos(pa), v - pc * np.sin(pa)) < pr
+                pd = np.hypot(u - shift - pc * np.cos(pa), v - pc * np.sin(pa))
+                patch = pd < pr
                 dura = np.array([0.48, 0.46, 0.50]) * rng.uniform(0.85, 1.1)
                 floor = np.where(patch[..., None], dura, floor)
+                # the broken edge of the bone: a thin bright ring of fractured cortex around the patch
+                edge = np.clip(1 - np.abs(pd - pr) / 1.2, 0, 1) * rng.uniform(0.3, 0.6)
+                floor = _blend(floor, skull * 0.97, edge.astype(np.float32))
         floor *= depth
     # ---------------------------------------------------------------- nuisances in both classes
     if rng.uniform() < (0.15, 0.45, 0.7)[level]:        # blood smears / drops on the floor
