@@ -138,7 +138,7 @@ def cmd_train_burrhole(args) -> int:
     ds = load_set(args.dataset, "burrhole")
     feats, y, _lv, missed = burrhole_features(ds)
     model = train_model(feats, y, kind=args.classifier, features=args.features,
-                        margin_z=args.margin_z, tail_k=args.tail_k,
+                        margin_z=args.margin_z, tail_k=args.tail_k, pos_quantile=args.pos_quantile,
                         trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
                                     "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "generator",
                                                                                                "generator_version")
@@ -146,7 +146,7 @@ def cmd_train_burrhole(args) -> int:
     model.save(args.out)
     out = {"model": str(Path(args.out).resolve()), "kind": model.kind, "features": model.features,
            "threshold": model.threshold, "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
-           "margin_z": model.margin_z, "tail_k": model.tail_k,
+           "margin_z": model.margin_z, "tail_k": model.tail_k, "pos_quantile": model.pos_quantile,
            "n_train": model.n_train, "n_negative": model.n_negative,
            "fp_rate_upper_95": model.fp_rate_upper_95, "loocv": model.loocv, "circles_missed": len(missed)}
     emit(args, out)
@@ -370,16 +370,18 @@ def register(sub, bench) -> None:
     p = tsub.add_parser("burrhole", help="train the burr-hole classifier on a labelled image set")
     p.add_argument("dataset", help="folder with labels.csv")
     p.add_argument("--out", required=True, help="model JSON to write")
-    p.add_argument("--classifier", choices=("nb", "lda", "qda", "logreg"), default="logreg",
-                   help="logreg (default: logistic regression, the operating model) or a thesis classifier")
+    p.add_argument("--classifier", choices=("nb", "lda", "qda", "logreg"), default="lda",
+                   help="lda (default: the operating model, on the operating features), nb, qda or logreg")
     p.add_argument("--features", default=None,
-                   help="feature vector, e.g. mean_Lab (thesis), ref_Lab+rel_Lab+red_fraction (the thesis kinds' "
-                        "default), median_Lab, delta_e_median, rel_Lab+glcm (default for logreg: the operating set)")
+                   help="feature vector, e.g. mean_Lab (thesis), ref_Lab+rel_Lab+red_fraction (the nb/qda "
+                        "default), median_Lab, delta_e_median, rel_Lab+glcm (default for lda/logreg: the operating set)")
     p.add_argument("--margin-z", type=float, default=None,
                    help="safety margin of the operating threshold over the incomplete class (z; default 2.33 "
                         "for nb/lda/qda, 0 for logreg)")
     p.add_argument("--tail-k", type=float, default=None,
                    help="tail margin: threshold >= top + k (top - 10th) of the incomplete logits (default 1 for logreg)")
+    p.add_argument("--pos-quantile", type=float, default=None,
+                   help="threshold >= this quantile of the complete holes' logits (default 0.01 for lda, else 0)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train_burrhole)
 
@@ -402,7 +404,7 @@ def register(sub, bench) -> None:
     demo = command_group(sub, "demo", "built-in demonstrations")
     dsub = subparsers_of(demo, "demo_command")
     p = dsub.add_parser("inspection", help="all three inspectors on freshly generated labelled images")
-    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; burr hole: 100-107 were used for tuning and train the shipped model)")
+    p.add_argument("--seed", type=int, default=0, help="set seed (default 0; burr hole: 100-139 were used for tuning, 100-111 train the shipped model)")
     p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
     p.add_argument("--no-tables", action="store_true", help="skip the burr-hole error tables (thesis Tables 7-13)")
     p.add_argument("--json", action="store_true")

@@ -563,7 +563,7 @@ def _steel_local(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ax
 #: the thin inner table (v3): dura's bluish grey as it shows through a thin bone layer, and the strongest
 #: share of it in the floor's colour (the rest is the bone's own scattered light)
 _DURA_THROUGH = np.array([0.46, 0.47, 0.53])
-_THIN_TABLE_MAX_SHOW = ((0.15, 0.3), (0.2, 0.4), (0.3, 0.5))
+_THIN_TABLE_MAX_SHOW = ((0.15, 0.3), (0.2, 0.35), (0.25, 0.4))
 
 
 def _thin_inner_table(rng: np.random.Generator, h: int, w: int, skull: np.ndarray, rrf: np.ndarray,
@@ -598,7 +598,7 @@ def _thin_inner_table(rng: np.random.Generator, h: int, w: int, skull: np.ndarra
 
 
 def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
-                      subtype: str | None = None) -> BurrHoleSample:
+                      subtype: str | None = None, skull_rgb: Any = None) -> BurrHoleSample:
     """One burr-hole scene: the exposed skull in the retracted opening, the drilled hole (bevelled wall)
     and its floor: incomplete = bone left (white cortical, reddish-yellow spongy cancellous, possibly
     blood-soaked, a thin greyish inner table, or a pin-hole breakthrough with only a small patch of dura);
@@ -606,7 +606,8 @@ def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
     Nuisances in both classes, widening with the level: blood pools and smears, bone dust, the shadow the
     wall casts on the floor when only some ring-light quadrants are lit, specular glints, white balance
     and colour temperature, exposure, blur, noise, a retractor blade over part of the hole, the hole off
-    centre and elliptical (camera oblique, the floor displaced by parallax)."""
+    centre and elliptical (camera oblique, the floor displaced by parallax). ``skull_rgb``: another base
+    colour of the skull (default ivory 0.90/0.86/0.76; for robustness checks, the draws stay the same)."""
     import cv2
 
     w, h = IMAGE_SIZE
@@ -632,7 +633,7 @@ def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
     ea, eb = rng.uniform(1.9, 2.4) * r, rng.uniform(1.5, 1.8) * r
     ell = (dx / ea) ** 2 + (dy / eb) ** 2
     opening = ell < 1 + 0.05 * _smooth_noise(rng, h, w, 30, 2)
-    skull = np.array([0.90, 0.86, 0.76]) * rng.uniform(0.93, 1.04, 3)
+    skull = np.asarray([0.90, 0.86, 0.76] if skull_rgb is None else skull_rgb, float) * rng.uniform(0.93, 1.04, 3)
     bone = skull[None, None, :] * (1 + 0.06 * _smooth_noise(rng, h, w, 15, 3))[..., None]
     peri = _smooth_noise(rng, h, w, 20, 2) > rng.uniform(0.1, 0.5)   # periosteum remnants (pinkish)
     bone = np.where(peri[..., None], bone * np.array([0.98, 0.82, 0.80]), bone)

@@ -1,4 +1,4 @@
-"""Burr-hole inspection: the realistic generator (v2), the bone-referenced features, the Gaussian
+"""Burr-hole inspection: the realistic generator (v3), the bone-referenced features, the Gaussian
 classifiers against scikit-learn, the operating threshold with its margin, the shipped model on hard
 cases, and the thesis-layout error tables (known answers, reproducible from a fixed seed)."""
 
@@ -20,12 +20,12 @@ def _scene(complete: bool, level: int, subtype: str, seed: int) -> S.BurrHoleSam
 
 
 # ------------------------------------------------------------------------------------------ generator
-def test_generator_v2_labels_subtypes_and_hard_nuisances():
+def test_generator_v3_labels_subtypes_and_hard_nuisances():
     samples = list(S.iter_samples("burrhole", 6, 300))
     assert [s.difficulty for s in samples] == [0, 0, 1, 1, 2, 2]
     for s in samples:
         allowed = S.BURRHOLE_SUBTYPES_COMPLETE if s.complete else S.BURRHOLE_SUBTYPES_INCOMPLETE
-        assert s.subtype in allowed and s.truth["generator_version"] == 2
+        assert s.subtype in allowed and s.truth["generator_version"] == 3
         assert s.image.shape == (300, 400, 3) and s.image.dtype == np.uint8
     # the hard level is oblique (elliptical hole) and can have a retractor blade over the hole
     hard = [S.generate_burrhole(np.random.default_rng([5, i]), bool(i % 2), 2) for i in range(8)]
@@ -47,6 +47,58 @@ def test_generator_floor_colours_follow_the_anatomy():
     dura = floor_lab(_scene(True, 0, "dura", 2))
     assert canc[1] > 2 and canc[2] > 10       # a* and b* > 0: reddish-yellow
     assert dura[0] < canc[0] - 15 and dura[2] < canc[2] - 10
+
+
+def _floor_vs_bone(s: S.BurrHoleSample) -> tuple[float, float, float]:
+    """(floor brightness / skull brightness, median blue chromaticity offset of the floor relative to the
+    skull, fraction of floor pixels clearly bluer than bone), measured here from the image alone."""
+    rgb = s.image[..., ::-1].astype(np.float32) / 255
+    yy, xx = np.mgrid[0:rgb.shape[0], 0:rgb.shape[1]]
+    d = np.hypot(xx - s.center_px[0], yy - s.center_px[1]) / s.radius_px
+    floor, ring = rgb[d < 0.45], rgb[(d > 1.15) & (d < 1.6)]
+    ring = ring[ring.sum(1) >= np.quantile(ring.sum(1), 0.67)]    # the bone, not blood or the lip
+    f = floor / np.median(ring, axis=0)
+    c = f / f.sum(1, keepdims=True) - 1 / 3
+    return float(np.median(f.sum(1)) / 3), float(np.median(c[:, 2])), float(np.mean(c[:, 2] > 0.03))
+
+
+def test_generator_v3_thin_inner_table_is_bone_that_scatters_light():
+    """v3: a thin inner table is predominantly white bone (the skull's chromaticity, bright), with dura's
+    grey showing through only in a minority of the floor; a pin-hole is that bone with a small dura patch;
+    dura is greyer-bluer than bone and darker (thesis 6.5). v2 drew the thin table in dura's colours."""
+    for k in range(4):
+        thin = _floor_vs_bone(S.generate_burrhole(np.random.default_rng([501, k]), False, 1, "thin_inner_table"))
+        pin = _floor_vs_bone(S.generate_burrhole(np.random.default_rng([501, k]), False, 1, "pinhole_breakthrough"))
+        dura = _floor_vs_bone(S.generate_burrhole(np.random.default_rng([501, k]), True, 1, "dura"))
+        assert thin[0] > 0.65 and abs(thin[1]) < 0.008 and thin[2] < 0.05, thin
+        assert pin[0] > 0.65 and abs(pin[1]) < 0.008 and 0.0 < pin[2] < 0.3, pin
+        assert dura[0] < thin[0] - 0.15 and dura[1] > 0.012 and dura[2] > 0.1, dura
+    # the material alone: matte bone without sharp structure -- vessels behind it are blurred shadows,
+    # so the floor has no sharp dark lines (the dura's vessels are 1-2 px red lines at half brightness)
+    rng = np.random.default_rng(3)
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    skull = np.array([0.90, 0.86, 0.76])
+    fl = S._thin_inner_table(rng, h, w, skull, np.hypot(xx - 80, yy - 60), 2,
+                             lambda sc, o=2: S._smooth_noise(rng, h, w, sc, o))
+    lum = fl.mean(axis=2)
+    assert np.median(lum) > 0.75 * skull.mean() and np.percentile(lum, 1) > 0.5 * skull.mean()
+
+
+def test_incision_and_retraction_scenes_are_those_of_generator_v2():
+    """The burr-hole v3 change leaves the other actions' scenes alone: 8x6 block means of seed 501's
+    first incision and retraction images, recorded with the v2 generator (byte-identical when checked)."""
+    want = {"incision": [[156, 165, 166, 171, 172, 172, 173, 166], [165, 169, 171, 172, 177, 174, 169, 167],
+                         [161, 168, 161, 158, 156, 158, 167, 169], [160, 161, 163, 172, 173, 173, 168, 166],
+                         [155, 159, 164, 166, 166, 166, 165, 163], [150, 154, 157, 160, 156, 161, 159, 155]],
+            "retraction": [[187, 192, 189, 187, 187, 182, 176, 177], [188, 191, 192, 183, 173, 182, 182, 176],
+                           [190, 185, 173, 170, 171, 162, 173, 174], [187, 184, 159, 168, 164, 159, 168, 171],
+                           [183, 184, 184, 171, 165, 172, 174, 169], [172, 174, 177, 172, 170, 172, 169, 160]]}
+    for action, ref in want.items():
+        s = next(iter(S.iter_samples(action, 1, 501)))
+        img = s.after if action == "incision" else s.image
+        sig = cv2.resize(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), (8, 6), interpolation=cv2.INTER_AREA)
+        assert np.abs(sig.astype(int) - np.asarray(ref)).max() <= 2, action
 
 
 # ------------------------------------------------------------------------------------------ features
@@ -104,7 +156,7 @@ def test_operating_threshold_zero_fp_and_margin():
                                      "pinhole_breakthrough"])
 def test_shipped_model_does_not_call_hard_incomplete_holes_complete(subtype):
     model = B.load_default_model()
-    assert model.features == B.OPERATING_FEATURES and model.kind == "logreg"
+    assert model.features == B.OPERATING_FEATURES and model.kind == B.OPERATING_KIND == "lda"
     for seed, level in ((11, 2), (12, 2), (301, 1)):
         s = _scene(False, level, subtype, seed)
         r = B.inspect_burrhole(s.image, model)
@@ -249,40 +301,54 @@ def test_tail_margin_and_loocv_with_a_training_corpus():
     assert dropped == 5 and len(yc) == 300
 
 
-# ------------------------------------------------------------------------------------------ v4: exact logreg, CV threshold
-def _toy_logreg(seed=3):
-    rng = np.random.default_rng(seed)
-    X = np.r_[rng.normal([80, 2, 10], 3, (60, 3)), rng.normal([72, 3, 4], [4, 2, 3], (60, 3))]
-    y = np.r_[np.zeros(60), np.ones(60)].astype(int)
-    return X, y
+# ------------------------------------------------------------------------------------------ v4 operating point
+def test_threshold_on_the_corpus_is_robust_to_one_planted_outlier():
+    """One incomplete hole that looks exactly like dura (a complete hole's features, labelled incomplete)
+    planted in a small set: with the fold's threshold on all its training rows it lifts the zero-FP point
+    over about half of the set's complete holes in every other fold; on the training corpus only (the operating
+    protocol), the complete holes still pass and the outlier is the one false positive (its own fold)."""
+    X0, y0 = B.load_default_model().training_arrays()
+    pos, neg = np.nonzero(y0 == 1)[0], np.nonzero(y0 == 0)[0]
+    set_idx = np.r_[pos[:15], neg[:14]]
+    X = np.r_[X0[set_idx], X0[pos[15:16]]]           # the planted one: a complete hole's features ...
+    y = np.r_[y0[set_idx], 0]                        # ... labelled incomplete
+    rest = np.setdiff1d(np.arange(len(y0)), np.r_[set_idx, pos[15]])
+    corpus = (X0[rest], y0[rest])
+    robust = B.loocv_at_zero_fp_threshold(X, y, "lda", extra=corpus)
+    lifted = B.loocv_at_zero_fp_threshold(X, y, "lda", extra=corpus, threshold_on="all")
+    assert robust["threshold_on"] == "corpus" and lifted["threshold_on"] == "all"
+    comp = y == 1
+    assert robust["predicted"][comp].sum() >= 14, robust["predicted"][comp]
+    assert lifted["predicted"][comp].sum() <= 10, lifted["predicted"][comp]   # the failure it fixes (7 of 15)
+    assert robust["false_positives"] == 1 and robust["predicted"][-1]        # the indistinguishable one
+    # an uncertain verdict is never complete, in either protocol
+    for lo in (robust, lifted):
+        assert not np.any(lo["uncertain"] & lo["predicted"])
 
 
-def test_newton_logreg_reaches_scikit_learns_optimum_and_warm_starts():
-    from sklearn.linear_model import LogisticRegression
-
-    X, y = _toy_logreg()
-    p = B.fit_scorer(X, y, "logreg", C=10.0, fast=True)
-    Z = (X - np.asarray(p["mean"])) / np.asarray(p["scale"])
-    ref = LogisticRegression(C=10.0, tol=1e-12, max_iter=10000).fit(Z, y)
-    assert np.allclose(B.scorer_logits(p, X), ref.decision_function(Z), atol=1e-4)
-    # warm start from a fit on a different subset (another standardisation) lands on the same optimum
-    q = B.fit_scorer(X[5:], y[5:], "logreg", C=10.0, fast=True)
-    cold = B.fit_scorer(X[:-3], y[:-3], "logreg", C=10.0, fast=True)
-    warm = B.fit_scorer(X[:-3], y[:-3], "logreg", C=10.0, fast=True, warm=q)
-    assert np.allclose(B.scorer_logits(cold, X), B.scorer_logits(warm, X), atol=1e-6)
+def test_operating_threshold_sits_at_the_lower_edge_of_the_complete_class():
+    z = np.r_[np.linspace(-20, -10, 100), np.linspace(5, 25, 100)]
+    y = np.r_[np.zeros(100), np.ones(100)].astype(int)
+    t0 = B.operating_threshold(z, y, margin_z=0.0)                  # mid-gap
+    t1 = B.operating_threshold(z, y, margin_z=0.0, pos_quantile=0.01)
+    assert t0 == pytest.approx(-2.5) and t1 == pytest.approx(np.quantile(z[y == 1], 0.01)) and t1 > 5
 
 
-def test_cv_logits_score_every_sample_out_of_fold():
-    from sklearn.model_selection import StratifiedKFold
-
-    X, y = _toy_logreg(5)
-    z = B.cv_logits(X, y, "logreg", folds=4, seed=1)
-    tr, te = next(iter(StratifiedKFold(4, shuffle=True, random_state=1).split(X, y)))
-    p = B.fit_scorer(X[tr], y[tr], "logreg", fast=True)
-    assert np.allclose(z[te], B.scorer_logits(p, X[te]), atol=1e-8)
-    # out of fold is harsher than resubstitution on the incomplete class (its top logit is higher)
-    resub = B.scorer_logits(B.fit_scorer(X, y, "logreg", fast=True), X)
-    assert z[y == 0].max() >= resub[y == 0].max() - 1e-9
-    # the operating threshold from CV logits leaves no training incomplete above it
-    lo = B.loocv_at_zero_fp_threshold(X[::3], y[::3], "logreg", extra=(X[1::3], y[1::3]), threshold_cv=4)
-    assert lo["predicted"].shape == (40,) and lo["false_positives"] <= 1
+def test_a_rescaled_frame_finds_the_hole_not_the_opening():
+    """Worst case of the style checks (a frame at 0.6x): the fixed 25-80 px radius range missed the smaller
+    hole and took the outline of the retracted opening for it (on a tuning image this gave a confident
+    false positive); the range now scales with the frame."""
+    model = B.load_default_model()
+    s = S.generate_burrhole(np.random.default_rng([501, 61, 12]), False, 2)
+    small = cv2.resize(s.image, None, fx=0.6, fy=0.6, interpolation=cv2.INTER_AREA)
+    assert B.detect_circle(small, (25, 80)).radius_px > 1.4 * 0.6 * s.radius_px       # the old failure
+    r = B.inspect_burrhole(small, model)
+    assert abs(r["circle"]["radius_px"] - 0.6 * s.radius_px) < 0.1 * 0.6 * s.radius_px
+    assert r["complete"] is False
+    d = S.generate_burrhole(np.random.default_rng([501, 60, 6]), True, 1, "dura")
+    for f in (0.6, 1.5):
+        im = cv2.resize(d.image, None, fx=f, fy=f, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+        r = B.inspect_burrhole(im, model)
+        assert abs(r["circle"]["radius_px"] - f * d.radius_px) < 0.15 * f * d.radius_px, f
+        assert r["complete"], (f, r["reason"])
+    assert B.scaled_radius_range((300, 400)) == pytest.approx(B.RADIUS_RANGE_PX)

@@ -188,10 +188,11 @@ def test_model_json_round_trip_matches_sklearn(tmp_path):
 
 def test_shipped_model_loads():
     m = B.load_default_model()
-    # trained on 800 generated images (generator v2, seeds 100-107): leave-one-out at the operating threshold
-    # (chosen per fold) it had one false positive among 400 incomplete holes -- reported, not hidden
-    assert m.n_train >= 400 and m.loocv["false_positives_at_threshold"] <= 1
-    assert m.loocv["error_at_threshold"] <= 0.03 and m.loocv["fp_rate_upper_95"] < 0.02
+    # trained on 1200 generated images (burr-hole generator v3, tuning seeds 100-111): leave-one-out at the
+    # operating threshold (chosen per fold) no false positive among 600 incomplete holes, 7 false negatives
+    assert m.n_train >= 1200 and m.loocv["false_positives_at_threshold"] == 0
+    assert m.trained_on["burrhole_generator_version"] == 3 and m.pos_quantile == B.OPERATING_POS_Q
+    assert m.loocv["error_at_threshold"] <= 0.01 and m.loocv["fp_rate_upper_95"] < 0.006
     assert 0 < m.fp_rate_upper_95 < 0.02 and m.threshold_logit is not None
 
 

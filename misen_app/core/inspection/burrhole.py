@@ -20,16 +20,22 @@
    multi-scale texture (difference-of-Gaussian energy at 1/2/4 px, GLCM contrast at 3 px).
 3. Classification (6.5.2): naive Bayes, LDA or QDA (Gaussian class models with scikit-learn's estimates;
    the leave-one-out loops are written with numpy for speed, a test checks them against scikit-learn) for
-   the thesis tables (:mod:`.tables`); the operating model is scikit-learn's logistic regression on the
-   standardised features above. The operating threshold comes from the ROC so that no incomplete hole of
-   the training set is called complete, raised by a tail margin (top + k x (top - 10th highest) of the
-   incomplete class's logits; the bare ROC point lets the next incomplete hole through about once per
-   training set); between the bare ROC point and the threshold the verdict is 'uncertain', which is never
-   complete. Leave-one-out picks the threshold inside each fold (honest), and the Clopper-Pearson upper
-   bound on the false-positive rate is reported with the observed false positives.
-4. Model files: JSON (format ``misen-burrhole-model``, version 3; files of another version are refused
+   the thesis tables (:mod:`.tables`); the operating model is LDA too, on the named features above plus
+   the shading-invariant chromaticity of the floor relative to the bone (:func:`chromaticity_features`:
+   bone keeps the skull's chromaticity in any shadow, dura is bluer). Logistic regression (the operating
+   model of model format 3) is still available. The operating threshold (:func:`operating_threshold`) is
+   the ROC point with no incomplete hole of the training set called complete, raised by the z margin over the incomplete
+   class and to the 1 % quantile of the complete class's log-odds (a wide gap between the classes
+   otherwise leaves the threshold mid-gap, where an unseen incomplete hole passes); between the bare ROC
+   point and the threshold the verdict is 'uncertain', which is never complete. Leave-one-out picks the
+   threshold inside each fold (honest); with a training corpus it is taken on the corpus, so a single
+   indistinguishable incomplete hole of the evaluated set cannot lift it over the set's complete holes.
+   The Clopper-Pearson upper bound on the false-positive rate is reported with the observed false positives.
+4. Model files: JSON (format ``misen-burrhole-model``, version 4; files of another version are refused
    with a message to retrain) holding the classifier parameters and the training feature matrix, so no
    pickle is ever loaded and an evaluation can add the training corpus to each leave-one-out fold.
+5. Frames of another size: the radius range (:data:`RADIUS_RANGE_PX`, for a 400 x 300 frame) is scaled
+   by the frame's diagonal; a weak circle or a hidden floor never gives a complete verdict.
 """
 
 from __future__ import annotations
@@ -45,7 +51,10 @@ import numpy as np
 from misen_app.core.inspection.colour import bgr_to_grey, bgr_to_lab, to_bgr
 
 MODEL_FORMAT = "misen-burrhole-model"
-MODEL_VERSION = 3   # 3: any classifier kind (params), threshold_cut, bone-referenced features v3; older files refused
+#: 3: any classifier kind (params), threshold_cut, bone-referenced features v3; 4: pos_quantile, the
+#: chromaticity features, trained on burr-hole generator v3 (a v3 file's threshold and features are of
+#: generator v2's images); older files refused
+MODEL_VERSION = 4
 EDGE_RATIO_MIN = 0.10
 FLOOR_FRACTION = 0.75          # features from the disc of 0.75 r (inside the bevelled wall)
 ANNULUS_OUTER = 1.5
@@ -54,10 +63,8 @@ CLASSIFIERS = ("nb", "lda", "qda")
 STATISTICS = ("mean", "median", "mode")
 CHANNEL_SETS = {"L": [0], "a": [1], "b": [2], "La": [0, 1], "Lb": [0, 2], "ab": [1, 2], "Lab": [0, 1, 2]}
 GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
-#: chosen on tuning seeds 101-104 (n=150, 150, 100, 100; generator v2): LDA on the bone-referenced floor
-#: colour (ref_Lab), the floor-minus-annulus colour (rel_Lab) and the fraction of blood-red floor pixels:
-#: pooled LOOCV error 2.2 % (easy 0.0, medium 0.6, hard 6.0 %), 1 false positive of ~250 incomplete holes
-#: at the operating threshold; the thesis's mean L*a*b* had 11-38 % there (white balance, blood)
+#: the thesis kinds' default (nb/qda; chosen on tuning seeds 101-104 of generator v2): the bone-referenced
+#: floor colour (ref_Lab), the floor-minus-annulus colour (rel_Lab) and the fraction of blood-red pixels
 DEFAULT_FEATURES = "ref_Lab+rel_Lab+red_fraction"
 DEFAULT_KIND = "lda"
 #: safety margin of the operating threshold over the incomplete class (z of its logits), see operating_threshold
@@ -113,13 +120,31 @@ def tolerant_edges(edges: np.ndarray, tol_px: float = 1.0) -> np.ndarray:
     return cv2.dilate(edges.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
 
 
-def detect_circle(image: np.ndarray, radius_range: tuple[float, float] = (25, 80), *,
+#: the radius range of the hole, in pixels of a 400 x 300 frame (the generator's and the thesis camera's
+#: framing, 10 mm hole); frames of another size get it scaled by their diagonal (:func:`scaled_radius_range`)
+RADIUS_RANGE_PX = (25.0, 80.0)
+REFERENCE_DIAGONAL_PX = 500.0
+
+
+def scaled_radius_range(shape, radius_range: tuple[float, float] = RADIUS_RANGE_PX) -> tuple[float, float]:
+    """``radius_range`` (pixels at a 400 x 300 frame) for a frame of ``shape``: scaled by the frame's
+    diagonal, so the same framing at another resolution finds the same hole (measured: at 0.6x the
+    unscaled range missed the smaller holes and took the outline of the retracted opening for the hole,
+    with the floor features of bone, wall and blade together -- a confident false positive)."""
+    f = math.hypot(shape[0], shape[1]) / REFERENCE_DIAGONAL_PX
+    return (radius_range[0] * f, radius_range[1] * f)
+
+
+def detect_circle(image: np.ndarray, radius_range: tuple[float, float] | None = None, *,
                   method: str = "gradient", min_ratio: float = EDGE_RATIO_MIN) -> Circle | None:
     """The burr hole: the candidate circle with the best edge-pixel/perimeter ratio (>= ``min_ratio``); if
-    that is the floor edge of the bevelled wall, the rim around it (:func:`_rim_of`) is reported."""
+    that is the floor edge of the bevelled wall, the rim around it (:func:`_rim_of`) is reported.
+    ``radius_range`` in pixels of this frame (default :data:`RADIUS_RANGE_PX` scaled to the frame)."""
     import cv2
 
     img = to_bgr(image)
+    if radius_range is None:
+        radius_range = scaled_radius_range(img.shape)
     grey = bgr_to_grey(img)
     edges = tolerant_edges(edge_map(grey), 1.0)
     rmin, rmax = int(radius_range[0]), int(radius_range[1])
@@ -316,6 +341,7 @@ def hole_features(image: np.ndarray, circle: Circle, thesis: bool = True) -> dic
     feats["occluded_fraction"] = float(1.0 - floor_ok.sum() / max(floor.sum(), 1))
     feats["reference_rgb"] = ref.tolist()
     feats.update(reference_features(alab[floor_ok]))
+    feats.update(chromaticity_features(crop[floor_ok], ref, alab[floor_ok]))
     # the floor's own bounding box (+ 8 px for the texture filters)
     b = int(math.ceil(FLOOR_FRACTION * circle.radius_px)) + 8
     sy = slice(max(int(cy) - b, 0), min(int(cy) + b + 1, h))
@@ -428,6 +454,39 @@ def reference_features(alab_floor: np.ndarray) -> dict[str, Any]:
             "red_fraction": float(np.mean(red)), "specular_fraction": float(np.mean(spec)),
             "dura_fraction": float(np.mean(dura)),
             "ref_L_p10": float(np.percentile(cl[:, 0], 10)), "ref_L_p90": float(np.percentile(cl[:, 0], 90))}
+
+
+#: chromaticity of the floor relative to the bone: pixels darker than this (sum of bone-referenced RGB,
+#: bone = 3) are too noisy to have a colour
+CHROMA_MIN_SUM = 0.25
+#: a floor pixel has the bone's chromaticity within these (blue and red chromaticity offsets)
+BONE_CHROMA_TOL = 0.02
+
+
+def chromaticity_features(bgr_floor: np.ndarray, ref_rgb: np.ndarray, alab_floor: np.ndarray) -> dict:
+    """Shading-invariant colour of the floor relative to the bone (beyond the thesis).
+
+    A shadow, the depth of the hole or the exposure scale R, G and B alike, so the chromaticity
+    r / (r + g + b) of the bone-referenced RGB does not change with them (CIELAB's a*/b* shrink with L*):
+    any bone -- cortical, a thin inner table in the crescent shadow of the wall -- keeps the skull's
+    chromaticity (1/3, 1/3, 1/3 after referencing), dura is bluer than bone (grey-blue against ivory) and
+    blood redder. On the floor pixels ``bgr_floor`` (N x 3 BGR) that are neither blood nor glints (from
+    ``alab_floor``) and bright enough to have a colour: the median and 75th percentile of the blue
+    offset b/(r+g+b) - 1/3 (``chroma_blue_p50``/``_p75``), the median red offset (``chroma_red_p50``) and
+    the fraction of pixels with the bone's own chromaticity (``bone_chroma_fraction``)."""
+    red, spec = _classes(alab_floor)
+    px = bgr_floor[~(red | spec)] if np.sum(~(red | spec)) >= 10 else bgr_floor
+    rgb = px[:, ::-1].astype(np.float32) / (255.0 * np.asarray(ref_rgb, np.float32))
+    tot = rgb.sum(axis=1)
+    ok = tot > CHROMA_MIN_SUM
+    if ok.sum() < 10:
+        ok = tot > 0
+    c = rgb[ok] / np.maximum(tot[ok, None], 1e-6) - 1.0 / 3.0
+    if c.shape[0] == 0:
+        return {"chroma_blue_p50": 0.0, "chroma_blue_p75": 0.0, "chroma_red_p50": 0.0, "bone_chroma_fraction": 0.0}
+    bone = (np.abs(c[:, 2]) < BONE_CHROMA_TOL) & (np.abs(c[:, 0]) < 1.5 * BONE_CHROMA_TOL)
+    return {"chroma_blue_p50": float(np.median(c[:, 2])), "chroma_blue_p75": float(np.percentile(c[:, 2], 75)),
+            "chroma_red_p50": float(np.median(c[:, 0])), "bone_chroma_fraction": float(np.mean(bone))}
 
 
 #: radial zones of the floor (fractions of the rim radius): the centre and the ring inside the wall
@@ -647,7 +706,7 @@ def zero_fp_cut(scores: np.ndarray, y: np.ndarray) -> float:
 
 
 def operating_threshold(logits: np.ndarray, y: np.ndarray, margin_z: float | None = None,
-                        tail_k: float | None = None) -> float:
+                        tail_k: float | None = None, pos_quantile: float = 0.0) -> float:
     """The operating threshold (logit scale): the zero-false-positive ROC point on the training set, raised
     by a safety margin over the incomplete class.
 
@@ -656,7 +715,12 @@ def operating_threshold(logits: np.ndarray, y: np.ndarray, margin_z: float | Non
     out shows exactly that). Two margins: ``margin_z`` keeps the threshold above mean + z sd of the
     negatives' logits (the Gaussian the LDA model assumes; used by the thesis classifiers), ``tail_k``
     extrapolates the upper tail of the negatives from their own spacing: top + k (top - 10th highest)
-    (robust to a multi-modal incomplete class: cortical bone far away, thin inner tables close)."""
+    (robust to a multi-modal incomplete class: cortical bone far away, thin inner tables close).
+    ``pos_quantile``: and no lower than that quantile of the complete class's logits. When the training
+    classes are separated by a wide gap, the zero-FP point sits in the middle of it, and an unseen
+    incomplete hole landing just below the complete class passes; this moves the threshold up to the
+    lower edge of the complete class, at the price of about that fraction of complete holes becoming
+    'uncertain' (a second look)."""
     margin_z = (DEFAULT_MARGIN_Z if tail_k is None else 0.0) if margin_z is None else margin_z
     logits, y = np.asarray(logits, float), np.asarray(y)
     t = zero_fp_cut(logits, y)
@@ -666,6 +730,9 @@ def operating_threshold(logits: np.ndarray, y: np.ndarray, margin_z: float | Non
     if tail_k and neg.size >= 3:
         s = np.sort(neg)[::-1]
         t = max(t, float(s[0] + tail_k * (s[0] - s[min(TAIL_RANK, s.size) - 1])))
+    pos = logits[y == 1]
+    if pos_quantile > 0 and pos.size:
+        t = max(t, float(np.quantile(pos, pos_quantile)))
     return float(t)
 
 
@@ -674,29 +741,31 @@ TAIL_RANK = 10
 
 
 # ----------------------------------------------------------------------------------------- operating model
-#: the operating classifier (beyond the thesis): logistic regression (scikit-learn, L2, C=OPERATING_C) on
-#: standardised features of the bone-referenced floor: colour, its percentiles, dura-coloured fraction and
-#: patch, centre vs ring, multi-scale texture. Chosen on tuning seeds 100-105 (leave-one-seed-out: 0 FP,
-#: 9 FN of 600; LDA on the same features 2 FP, 12 FN; on DEFAULT_FEATURES 2 FP, 81 FN).
-OPERATING_KIND = "logreg"
+#: the operating classifier: LDA (the thesis's linear classifier, 6.5.2) on named features of the
+#: bone-referenced floor (beyond the thesis): colour, its percentiles, dura-coloured fraction and patch,
+#: centre vs ring, multi-scale texture, and the shading-invariant chromaticity relative to the bone.
+#: Chosen on tuning seeds 100-113 (generator v3; leave-one-seed-out, 1400 images, threshold rule below):
+#: LDA 0 FP, 5-9 FN; logistic regression (L2, C=10, the previous operating model) 1-2 FP, 5-8 FN; it called a
+#: floor brighter than any training bone (an extreme incomplete) complete: a logistic fit extrapolates
+#: its steepest direction, LDA's pooled covariance does not put that weight there.
+OPERATING_KIND = "lda"
 OPERATING_C = 10.0
 OPERATING_TAIL_K = 1.0
+#: the operating threshold is also no lower than this quantile of the training complete holes' logits
+#: (operating_threshold): on tuning seeds 100-113, LDA with the z margin alone 0-4 FP per 600, with it 0
+OPERATING_POS_Q = 0.01
 OPERATING_FEATURES = ("ref_Lab+rel_Lab+red_fraction+fL_p10+fL_p25+fL_p75+fL_p90+fb_p25+fb_p75+fa_p50"
                       "+dura_like_fraction+dura_largest_patch_fraction+yellow_fraction+bluish_fraction"
                       "+dog1+dog2+dog4+glcm3_contrast+centre_L+ring_L+centre_b+ring_b+occluded_fraction"
                       "+specular_fraction")
+OPERATING_FEATURES += "+chroma_blue_p50+chroma_blue_p75+chroma_red_p50+bone_chroma_fraction"
 KINDS = CLASSIFIERS + ("logreg",)
 
 
-def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None, *, fast: bool = False,
-               warm: dict | None = None) -> dict:
+def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None) -> dict:
     """Fit a classifier and return its parameters as plain lists (JSON-able, so no pickle is ever loaded):
     the Gaussian classes of naive Bayes/LDA/QDA (:func:`gaussian_fit`) or scikit-learn's
-    ``LogisticRegression`` on standardised features (coefficients, intercept, the standardisation).
-
-    ``fast``: the same L2-penalised logistic regression solved by Newton's method in numpy
-    (:func:`_logreg_newton`, optionally warm-started from ``warm``), for the thousands of refits of the
-    leave-one-out and cross-validation loops; a unit test checks it against scikit-learn."""
+    ``LogisticRegression`` on standardised features (coefficients, intercept, the standardisation)."""
     X, y = np.asarray(X, float), np.asarray(y).astype(int)
     C = OPERATING_C if C is None else C
     if kind in CLASSIFIERS:
@@ -705,63 +774,17 @@ def fit_scorer(X: np.ndarray, y: np.ndarray, kind: str, C: float | None = None, 
                 "priors": list(priors)}
     if kind != "logreg":
         raise ValueError(f"unknown classifier {kind!r} ({', '.join(KINDS)})")
+    from sklearn.linear_model import LogisticRegression
+
     mu, sd = X.mean(axis=0), X.std(axis=0)
     sd = np.where(sd > 1e-9, sd, 1.0)
     Z = (X - mu) / sd
-    if fast:
-        w0 = None
-        if warm is not None:   # the warm start's coefficients re-expressed in this standardisation
-            wc = np.asarray(warm["coef"]) / np.asarray(warm["scale"]) * sd
-            w0 = np.r_[wc, warm["intercept"] + float(((mu - np.asarray(warm["mean"])) / np.asarray(warm["scale"]))
-                                                     @ np.asarray(warm["coef"]))]
-        w = _logreg_newton(Z, y, C, w0)
-        coef, icpt = w[:-1], float(w[-1])
-    else:
-        from sklearn.linear_model import LogisticRegression
-
-        # lbfgs's default tolerance stops short of the optimum, and the operating point depends on that
-        # (measured: at the exact optimum, fast=True, the tail margin gave 12.9 % leave-one-seed-out error
-        # on tuning seeds 100-110 instead of ~1 %): an unnamed regulariser, kept until it is replaced
-        lr = LogisticRegression(C=C, max_iter=5000).fit(Z, y)
-        coef, icpt = lr.coef_[0], float(lr.intercept_[0])
+    # lbfgs's default tolerance stops short of the optimum, and the operating point depends on that
+    # (measured last session: at the exact optimum the tail margin gave 12.9 % leave-one-seed-out error
+    # on tuning seeds 100-110 instead of ~1 %): an unnamed regulariser, kept until it is replaced
+    lr = LogisticRegression(C=C, max_iter=5000).fit(Z, y)
     return {"kind": "logreg", "C": C, "mean": mu.tolist(), "scale": sd.tolist(),
-            "coef": np.asarray(coef).tolist(), "intercept": icpt}
-
-
-def _logreg_newton(Z: np.ndarray, y: np.ndarray, C: float, w0: np.ndarray | None = None,
-                   tol: float = 1e-10, max_iter: int = 100) -> np.ndarray:
-    """Minimise 0.5 |w|^2 + C sum log(1 + exp(-s_i (Z_i w + b))) (scikit-learn's objective for
-    ``LogisticRegression(C)``: the intercept b is not penalised) by Newton's method with step halving.
-    Returns [w, b]. Written by hand because the leave-one-out loops refit thousands of times and
-    scikit-learn's lbfgs takes ~30 ms per fit where a warm-started Newton step takes ~1 ms."""
-    n, d = Z.shape
-    A = np.c_[Z, np.ones(n)]
-    t = np.asarray(y, float)
-    reg = np.r_[np.ones(d), 0.0]
-    w = np.zeros(d + 1) if w0 is None else np.asarray(w0, float).copy()
-
-    def objective(w):
-        z = A @ w
-        return 0.5 * float(np.sum(reg * w * w)) + C * float(np.sum(np.logaddexp(0, z) - t * z))
-
-    f = objective(w)
-    for _ in range(max_iter):
-        p = _sigmoid(A @ w)
-        g = reg * w + C * (A.T @ (p - t))
-        H = (A * (C * p * (1 - p))[:, None]).T @ A + np.diag(reg + 1e-12)
-        step = np.linalg.solve(H, g)
-        a = 1.0
-        while True:
-            w_new = w - a * step
-            f_new = objective(w_new)
-            if f_new <= f + 1e-12 or a < 1e-6:
-                break
-            a *= 0.5
-        done = abs(f - f_new) <= tol * max(1.0, abs(f))
-        w, f = w_new, f_new
-        if done:
-            break
-    return w
+            "coef": lr.coef_[0].tolist(), "intercept": float(lr.intercept_[0])}
 
 
 def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
@@ -774,83 +797,63 @@ def scorer_logits(params: dict, X: np.ndarray) -> np.ndarray:
                            params["priors"])
 
 
-def _margins(kind: str, margin_z: float | None, tail_k: float | None) -> tuple[float, float | None]:
+def _margins(kind: str, margin_z: float | None, tail_k: float | None,
+             pos_quantile: float | None = None) -> tuple[float, float | None, float]:
+    """(margin_z, tail_k, pos_quantile) of :func:`operating_threshold` for a classifier kind: logistic
+    regression the tail margin, the Gaussian kinds the z margin; the operating kind also the quantile."""
+    q = (OPERATING_POS_Q if kind == OPERATING_KIND else 0.0) if pos_quantile is None else pos_quantile
     if kind == "logreg":
-        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k)
-    return (DEFAULT_MARGIN_Z if margin_z is None else margin_z), tail_k
-
-
-def cv_logits(X: np.ndarray, y: np.ndarray, kind: str, folds: int = 5, seed: int = 0,
-              warm: list | None = None) -> np.ndarray:
-    """Cross-validated logits: each sample scored by a classifier fitted without its fold (stratified
-    ``folds``-fold, shuffled with a fixed ``seed``), i.e. as the model would score a new image. ``warm``:
-    per-fold fits of a slightly different set (:func:`_cv_models`) to start Newton's method from."""
-    from sklearn.model_selection import StratifiedKFold
-
-    X, y = np.asarray(X, float), np.asarray(y).astype(int)
-    out = np.zeros(len(y))
-    k = int(min(folds, np.bincount(y, minlength=2).min()))
-    if k < 2:
-        return scorer_logits(fit_scorer(X, y, kind, fast=True), X)
-    for j, (tr, te) in enumerate(StratifiedKFold(k, shuffle=True, random_state=seed).split(X, y)):
-        w = warm[j] if warm is not None and j < len(warm) else None
-        out[te] = scorer_logits(fit_scorer(X[tr], y[tr], kind, fast=True, warm=w), X[te])
-    return out
-
-
-def _cv_models(X: np.ndarray, y: np.ndarray, kind: str, folds: int, seed: int = 0) -> list:
-    from sklearn.model_selection import StratifiedKFold
-
-    k = int(min(folds, np.bincount(np.asarray(y).astype(int), minlength=2).min()))
-    if k < 2:
-        return []
-    return [fit_scorer(X[tr], y[tr], kind, fast=True)
-            for tr, _ in StratifiedKFold(k, shuffle=True, random_state=seed).split(X, y)]
+        return (0.0 if margin_z is None else margin_z), (OPERATING_TAIL_K if tail_k is None else tail_k), q
+    return (DEFAULT_MARGIN_Z if margin_z is None else margin_z), tail_k, q
 
 
 def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", margin_z: float | None = None,
                                tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None,
-                               threshold_cv: int = 0) -> dict:
+                               threshold_on: str | None = None, pos_quantile: float | None = None) -> dict:
     """Honest leave-one-out: each held-out sample is classified by a model *and* an operating threshold
-    (:func:`operating_threshold`) chosen on the other samples only (from their resubstitution logits).
-    ``extra`` = (X0, y0): a training corpus added to every fold (the shipped model's training images;
-    they are never held out, so the figures are about the samples of X alone). Also returns, per sample,
-    the bare zero-FP cut of its fold: logits between the cut and the threshold are 'uncertain'.
-    ``threshold_cv`` (opt-in, not the operating protocol): the threshold on the fold's ``threshold_cv``-fold
-    cross-validated logits instead of its training logits (measured on tuning seeds 108-115 with exact fits
-    and no margin: 4 FP instead of 7 of 400 incomplete holes, but 10.1 % error instead of 8.3 %: one
-    outlier incomplete hole of a set, 115, lifted the threshold over 46 of its 50 complete holes)."""
+    (:func:`operating_threshold`) chosen without it. ``extra`` = (X0, y0): a training corpus added to every
+    fold (the shipped model's training images; they are never held out, so the figures are about the
+    samples of X alone). ``threshold_on``: where the fold's threshold is taken, on the fold model's logits
+    of ``"corpus"`` (the default when there is a corpus: a single indistinguishable incomplete hole of the
+    set then cannot lift the threshold over the set's complete holes in every other fold -- it is still in
+    every other fold's fit, where it counts as one of ~900) or of ``"all"`` training rows of the fold (the
+    default without a corpus). Also returns, per sample, the bare zero-FP cut of its fold: logits between
+    the cut and the threshold are 'uncertain'."""
     X, y = np.asarray(X, float), np.asarray(y).astype(int)
-    mz, tk = _margins(kind, margin_z, tail_k)
+    mz, tk, q = _margins(kind, margin_z, tail_k, pos_quantile)
     n = len(y)
     if extra is not None and len(extra[1]):
         X0, y0 = np.asarray(extra[0], float), np.asarray(extra[1]).astype(int)
     else:
         X0, y0 = np.zeros((0, X.shape[1])), np.zeros(0, int)
+    on = threshold_on or ("corpus" if len(y0) and np.unique(y0).size == 2 else "all")
+    if on not in ("corpus", "all"):
+        raise ValueError(f"threshold_on must be 'corpus' or 'all', not {on!r}")
+    if on == "corpus" and not (len(y0) and np.unique(y0).size == 2):
+        raise ValueError("a threshold on the training corpus needs a corpus with both classes")
     pred = np.zeros(n, bool)
     logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
     keep = np.ones(n, bool)
-    fast = kind in CLASSIFIERS
     for i in range(n):
         keep[i] = False
         Xt, yt = np.concatenate([X[keep], X0]), np.concatenate([y[keep], y0])
-        if fast:
+        if kind in CLASSIFIERS:
             params = gaussian_fit(Xt, yt, kind)
             zt, logit[i] = gaussian_logits(Xt, *params), gaussian_logits(X[i:i + 1], *params)[0]
         else:
             p = fit_scorer(Xt, yt, kind)
             zt, logit[i] = scorer_logits(p, Xt), scorer_logits(p, X[i:i + 1])[0]
+        if on == "corpus":
+            zt, yt = zt[n - 1:], y0
         cut[i] = zero_fp_cut(zt, yt)
-        if threshold_cv:
-            zt = cv_logits(Xt, yt, kind, threshold_cv)
-        thr[i] = operating_threshold(zt, yt, mz, tk)
+        thr[i] = operating_threshold(zt, yt, mz, tk, q)
         pred[i] = logit[i] >= thr[i]
         keep[i] = True
     fp = int(np.sum(pred & (y == 0)))
     fn = int(np.sum(~pred & (y == 1)))
     return {"error": float(np.mean(pred != (y == 1))), "false_positives": fp, "false_negatives": fn,
             "predicted": pred, "scores": _sigmoid(logit), "logits": logit, "thresholds": thr,
-            "uncertain": (~pred) & (logit >= np.minimum(cut, thr))}
+            "threshold_on": on, "uncertain": (~pred) & (logit >= np.minimum(cut, thr))}
 
 
 def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subset: float = 0.9,
@@ -882,6 +885,7 @@ class BurrHoleModel:
     fp_rate_upper_95: float
     margin_z: float = 0.0
     tail_k: float | None = None
+    pos_quantile: float = 0.0
     loocv: dict = field(default_factory=dict)
     radius_range_px: tuple[float, float] = (25.0, 80.0)
     trained_on: dict = field(default_factory=dict)
@@ -903,7 +907,10 @@ class BurrHoleModel:
     def outcome(self, x: np.ndarray) -> str:
         """'complete' at or above the operating threshold, 'uncertain' between the bare zero-FP ROC point
         and the threshold (never complete: look again), else 'incomplete'."""
-        z = self.logit(x)
+        return self.outcome_of_logit(self.logit(x))
+
+    def outcome_of_logit(self, z: float) -> str:
+        """:meth:`outcome` of an already computed :meth:`logit`."""
         if z >= self.threshold_logit:
             return "complete"
         return "uncertain" if z >= min(self.threshold_cut, self.threshold_logit) else "incomplete"
@@ -950,35 +957,34 @@ class BurrHoleModel:
 
 
 def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND, features: str | None = None,
-                trained_on: dict | None = None, margin_z: float | None = None, tail_k: float | None = None,
-                keep_training: bool = True, loocv: bool = True) -> BurrHoleModel:
+                trained_on: dict | None = None, margin_z: float | None = None,
+                tail_k: float | None = None, pos_quantile: float | None = None) -> BurrHoleModel:
     """Fit the classifier on all samples, the operating threshold on its training logits, the honest
-    Clopper-Pearson bound on the FP rate, and (``loocv``) the leave-one-out figures at per-fold thresholds."""
+    Clopper-Pearson bound on the FP rate, and the leave-one-out figures at per-fold thresholds. The
+    training feature matrix is kept in the model (an evaluation adds it to every fold and takes the
+    fold's threshold on it)."""
     y = np.asarray(y).astype(int)
     if len(np.unique(y)) < 2:
         raise ValueError("training needs both complete and incomplete burr holes")
-    features = features or (OPERATING_FEATURES if kind == "logreg" else DEFAULT_FEATURES)
+    features = features or (OPERATING_FEATURES if kind in (OPERATING_KIND, "logreg") else DEFAULT_FEATURES)
     X = np.stack([feature_vector(f, features) for f in feats])
     if not np.all(np.isfinite(X)):
         raise ValueError("some training features are not finite (holes too small or fully occluded?)")
-    mz, tk = _margins(kind, margin_z, tail_k)
+    mz, tk, q = _margins(kind, margin_z, tail_k, pos_quantile)
     params = fit_scorer(X, y, kind)
     z = scorer_logits(params, X)
-    t = operating_threshold(z, y, mz, tk)
+    t = operating_threshold(z, y, mz, tk, q)
     n_neg = int(np.sum(y == 0))
     model = BurrHoleModel(kind, features, params, t, zero_fp_cut(z, y), int(len(y)), n_neg,
-                          clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk,
+                          clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk, q,
                           trained_on=trained_on or {})
-    if keep_training:
-        model.training = {"X": X.round(5).tolist(), "y": y.tolist()}
-    if loocv:
-        lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk)
-        model.loocv = {"error_at_threshold": lo["error"], "false_positives_at_threshold": lo["false_positives"],
-                       "false_negatives_at_threshold": lo["false_negatives"],
-                       "uncertain": int(lo["uncertain"].sum()),
-                       "fp_rate_upper_95": clopper_pearson_upper(lo["false_positives"], n_neg)}
-        if kind in CLASSIFIERS:
-            model.loocv["error_bayes"] = loocv_error(X, y, kind)
+    model.training = {"X": X.round(5).tolist(), "y": y.tolist()}
+    lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk, pos_quantile=q)
+    model.loocv = {"error_at_threshold": lo["error"], "false_positives_at_threshold": lo["false_positives"],
+                   "false_negatives_at_threshold": lo["false_negatives"], "uncertain": int(lo["uncertain"].sum()),
+                   "fp_rate_upper_95": clopper_pearson_upper(lo["false_positives"], n_neg)}
+    if kind in CLASSIFIERS:
+        model.loocv["error_bayes"] = loocv_error(X, y, kind)
     return model
 
 
@@ -1010,7 +1016,7 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
     ``outcome`` (complete | incomplete | uncertain; uncertain is never complete)."""
     if model is None:
         model = load_default_model()
-    circle = detect_circle(image, model.radius_range_px, method=method)
+    circle = detect_circle(image, scaled_radius_range(np.shape(image), model.radius_range_px), method=method)
     warnings: list[str] = []
     if circle is None:
         return {"complete": False, "outcome": "uncertain", "score": 0.0, "circle": None, "features": {},
@@ -1018,8 +1024,8 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                 "warnings": ["no burr hole found in the image"]}
     feats = hole_features(image, circle, thesis=needs_thesis_features(model.features))
     x = feature_vector(feats, model.features)
-    z = model.logit(x)
-    outcome = model.outcome(x)
+    z = model.logit(x)   # once per frame: the outcome and the score follow from it
+    outcome = model.outcome_of_logit(z)
     if circle.edge_ratio < WEAK_EDGE_RATIO:
         warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
@@ -1036,13 +1042,13 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                         "evidence): look again")
     elif conf < 0.25:
         warnings.append(f"close to the operating threshold ({margin}): weak evidence, look again")
-    s = model.score(x)
+    s = float(_sigmoid(z))
     return {"complete": complete, "outcome": outcome, "score": float(s), "threshold": model.threshold,
             "logit": float(z), "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
             "circle": circle.to_dict(), "features": feats, "confidence": float(np.clip(conf, 0, 1)),
             "model": {"kind": model.kind, "features": model.features, "n_train": model.n_train,
                       "fp_rate_upper_95": model.fp_rate_upper_95, "margin_z": model.margin_z,
-                      "tail_k": model.tail_k},
+                      "tail_k": model.tail_k, "pos_quantile": model.pos_quantile},
             "reason": {"complete": "dura visible (", "incomplete": "no dura (",
                        "uncertain": "not shown complete ("}[outcome] + margin + ")",
             "warnings": warnings}

@@ -115,7 +115,8 @@ def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.nd
         img = it.image()
         c = detect_circle(img)
         if c is None:
-            missed.append({"image": it.row["image"], "truth": it.complete, "difficulty": it.difficulty})
+            missed.append({"image": it.row["image"], "truth": it.complete, "difficulty": it.difficulty,
+                           "subtype": it.row.get("subtype")})
         else:
             f = hole_features(img, c)
             f["circle"] = c.to_dict()
@@ -143,27 +144,27 @@ def _corpus_of(model, X: np.ndarray):
 
 
 def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features: str | None = None,
-                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0,
-                  augment: bool = True) -> dict:
+                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0) -> dict:
     """Leave-one-out on the set, a model and its operating threshold fitted per fold.
 
     Operating protocol (``loocv_error``, ``false_positives``): the operating classifier (``kind``; default
-    the model's, else logistic regression on OPERATING_FEATURES) trained, in each fold, on the other images
-    of the set *plus* the training corpus stored in ``model`` (default: the shipped model's; never holding
-    an image of this set), the zero-FP threshold with its margin chosen on that training part only.
+    the model's, else LDA on OPERATING_FEATURES) trained, in each fold, on the other images of the set
+    *plus* the training corpus stored in ``model`` (default: the shipped model's; never holding an image
+    of this set), the zero-FP threshold with its margins chosen on the fold model's logits of the corpus
+    (one odd image of the set cannot lift it over the set's complete holes).
     ``in_set``: the same with the set alone as training (the thesis protocol: 99 images per fold).
     ``model_on_set``: the frozen model on the set (a pure held-out test). Samples without a circle are
     predicted not complete (uncertain)."""
     from misen_app.core.inspection import burrhole as B
 
-    if model is None and augment and (kind in (None, B.OPERATING_KIND)) and B.default_model_path().is_file():
+    if model is None and (kind in (None, B.OPERATING_KIND)) and B.default_model_path().is_file():
         model = B.load_default_model()
     kind = kind or (model.kind if model is not None else B.OPERATING_KIND)
     features = features or (model.features if model is not None and model.kind == kind else
-                            (B.OPERATING_FEATURES if kind == "logreg" else B.DEFAULT_FEATURES))
+                            (B.OPERATING_FEATURES if kind in (B.OPERATING_KIND, "logreg") else B.DEFAULT_FEATURES))
     feats, y, lv, missed = burrhole_features(ds, progress)
     X = np.stack([B.feature_vector(f, features) for f in feats])
-    corpus, dropped = (_corpus_of(model, X) if (augment and model is not None and model.features == features)
+    corpus, dropped = (_corpus_of(model, X) if (model is not None and model.features == features)
                        else (None, 0))
     lo = B.loocv_at_zero_fp_threshold(X, y, kind, extra=corpus)
     pred, unc = lo["predicted"], lo["uncertain"]
@@ -185,7 +186,9 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
                              + (f" plus the model's training corpus ({n_corpus} images"
                                 f"{f', {dropped} duplicates of this set removed' if dropped else ''})"
                                 if n_corpus else "")
-                             + "; threshold: zero FP on the fold's training part + tail margin")
+                             + "; threshold: zero FP + margins on the fold model's logits of "
+                             + ("the training corpus" if lo["threshold_on"] == "corpus"
+                                else "the fold's training part"))
     out["training_corpus_images"] = n_corpus
     out["loocv_error"] = float(np.mean(p_all != y_all))
     c = confusion(y_all, p_all)
@@ -203,11 +206,20 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
         return level
 
     out["per_difficulty"] = per_level(lv_all, level_fn(p_all, u_all))
-    mz, tk = B._margins(kind, None, None)
-    out["operating_threshold"] = {"rule": "zero false positives on each fold's training part (ROC), raised to "
+    sub_all = np.array([str(f.get("subtype") or "") for f in feats] + [str(m.get("subtype") or "") for m in missed])
+    out["per_subtype"] = {k: {"n": int(np.sum(sub_all == k)), "errors": int(np.sum((p_all != y_all) & (sub_all == k))),
+                              "false_positives": int(np.sum(p_all & ~y_all & (sub_all == k))),
+                              "uncertain": int(np.sum(u_all & (sub_all == k)))}
+                          for k in sorted(set(sub_all.tolist())) if k}
+    mz, tk, q = B._margins(kind, None, None)
+    out["operating_threshold"] = {"rule": "zero false positives (ROC) on each fold model's logits of "
+                                          + ("the training corpus" if lo["threshold_on"] == "corpus"
+                                             else "the fold's training part") + ", raised to "
                                           + (f"mean + {mz} sd of the incomplete class's log-odds" if mz else
-                                             f"top + {tk} x (top - {B.TAIL_RANK}th) of the incomplete logits"),
-                                  "margin_z": mz, "tail_k": tk}
+                                             f"top + {tk} x (top - {B.TAIL_RANK}th) of the incomplete logits")
+                                          + (f", and no lower than the {q:.0%} quantile of the complete holes' "
+                                             "log-odds" if q else ""),
+                                  "margin_z": mz, "tail_k": tk, "pos_quantile": q, "threshold_on": lo["threshold_on"]}
     # the thesis protocol: the set alone
     if corpus is not None:
         li = B.loocv_at_zero_fp_threshold(X, y, kind)
@@ -252,6 +264,10 @@ def format_burrhole(r: dict) -> str:
         lines.append(f"  difficulty {lv} ({('easy', 'medium', 'hard')[int(lv)] if int(lv) < 3 else lv}): "
                      f"n={d['n']} error {100 * d['loocv_error']:.1f} % FP {d['false_positives']} "
                      f"(FP-rate bound {100 * d['fp_rate_upper_95']:.1f} %) FN {d['false_negatives']}")
+    if r.get("per_subtype"):
+        lines.append("  per subtype (errors/n, FP, uncertain): " + ", ".join(
+            f"{k} {v['errors']}/{v['n']} FP {v['false_positives']} unc {v['uncertain']}"
+            for k, v in r["per_subtype"].items()))
     if "in_set" in r:
         i = r["in_set"]
         lines.append(f"  {i['protocol']}: error {100 * i['loocv_error']:.1f} %, FP {i['false_positives']}, "
@@ -282,7 +298,8 @@ def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> 
 
 def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: bool = True,
              actions: Sequence[str] = ("burrhole", "incision", "retraction")) -> dict:
-    """Generate fresh labelled sets (``seed``; the burr-hole tuning seeds, which also train the shipped model, were 100-107) and evaluate every action;
+    """Generate fresh labelled sets (``seed``; the burr-hole tuning seeds were 100-139, the shipped model is
+    trained on 100-111) and evaluate every action;
     with ``tables`` also the burr-hole error tables of thesis Tables 7-13 (key ``tables``)."""
     import tempfile
     from pathlib import Path
@@ -305,6 +322,7 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
                                    "loocv_error_bayes": r["loocv_error_bayes"],
                                    "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
                                    "features": r["features"], "per_difficulty": r["per_difficulty"],
+                                   "per_subtype": r["per_subtype"],
                                    **{k: r[k] for k in ("in_set", "model_on_set") if k in r}}
             elif action == "incision":
                 r = eval_incision(ds)

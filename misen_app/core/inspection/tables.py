@@ -13,7 +13,7 @@ repeated its training and testing ten times on 108 images, 54 per class). Tables
 - 13: LDA on mean L*a*b* vs mean L*a*b* + texture, every iteration;
 - and, not in the thesis, ``operating_point``: the error and false positives at the zero-false-positive
   operating threshold chosen inside each fold, for the thesis's best feature set, the bone-referenced
-  colour, and the operating features (LDA and the operating logistic regression).
+  colour, and the operating features (LDA, the operating classifier, and logistic regression).
 
 The Gaussian leave-one-out loops are numpy (:func:`misen_app.core.inspection.burrhole.loocv_logits`; a unit
 test checks them against scikit-learn's estimators), the logistic regression is scikit-learn's.
