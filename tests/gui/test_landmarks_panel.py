@@ -155,7 +155,9 @@ def _weak_result(res):
     rt, lc = lms["right_tragus"], lms["left_medial_canthus"]
     lms["right_tragus"] = Landmark(rt.name, rt.position_lps, 0.1, "auto",
                                    {**rt.evidence, "flagged": True, "gross_violation": failed,
-                                    "flag_reason": failed + "; apex 24 mm from the canal opening",
+                                    "flag_reason": failed + "; apex 24 mm from the canal opening; the two "
+                                                   "canthus-tragus distances differ by 30 mm (a face: a few mm; "
+                                                   "over 25 none)",
                                     "reason": "convex-peak cluster near the ear canal"})
     lms["left_medial_canthus"] = Landmark(lc.name, lc.position_lps, 0.3, "auto",
                                           {**lc.evidence, "flagged": True, "reason": "longest unbranched skeleton",
@@ -190,8 +192,9 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     assert panel.flags.isVisibleTo(panel) and "SEARCH MOST LIKELY FAILED" in text
     for clause in ("right canthus-tragus distance 138 mm, far outside any adult head (45-130)",
                    "apex 24 mm from the canal opening", "curvature pick not confirmed by the eyeball",
-                   "shape prior: canthus-tragus distance 144 mm outside 70-100"):
-        assert clause in text
+                   "shape prior: canthus-tragus distance 144 mm outside 70-100",
+                   "<li>the two canthus-tragus distances differ by 30 mm (a face: a few mm; over 25 none)</li>"):
+        assert clause in text                                               # one reason per line, whole
     assert text.index("R tragus") < text.index("L med. canthus")            # the failed search first
     assert "L tragus" not in text and "1 search failed, 1 low confidence" in panel.info.text()
     assert "Every flagged landmark" not in text                             # no reason shared by both
@@ -205,7 +208,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     assert LandmarksPanel.confirm_flagged(panel, ["right_tragus", "left_medial_canthus"]) is False   # not clicked
     question, details = asked[0]
     assert question.startswith("The search most likely FAILED for: R tragus")
-    assert "R tragus: confidence 0.10; the search most likely failed" in question and "(+1 more)" in question
+    assert "R tragus: confidence 0.10; the search most likely failed" in question and "(+2 more)" in question
     assert "convex-peak cluster" not in question and "longest unbranched" not in question
     assert "apex 24 mm from the canal opening" in details and "144 mm outside 70-100" in details
     # dragged: the clinician's landmark now, no longer shown as the finder's failure

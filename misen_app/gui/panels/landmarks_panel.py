@@ -350,7 +350,13 @@ class LandmarksPanel(QtWidgets.QWidget):
         text = e.reason if e.status == "missing" else str((e.evidence or {}).get("flag_reason", "") or "")
         if not text and e.status == "auto" and (e.evidence or {}).get("flagged"):
             text = "weak evidence"
-        return [r.strip() for r in text.split("; ") if r.strip()]
+        out, depth, start = [], 0, 0
+        for i, ch in enumerate(text):   # "; " joins reasons; inside parentheses it is part of one
+            depth += (ch == "(") - (ch == ")")
+            if depth == 0 and text.startswith("; ", i):
+                out.append(text[start:i])
+                start = i + 2
+        return [r.strip() for r in (*out, text[start:]) if r.strip()]
 
     def _flagged_among(self, names) -> list[str]:
         return [n for n in names if n in self._set.flagged()]
