@@ -151,12 +151,13 @@ class LandmarkSet:
         self._apply(f"validate {name}", {name: new})
         return new
 
-    def validate_all(self, who: str | None = None) -> list[str]:
-        """Validate every landmark that has a position; returns the names validated."""
+    def validate_all(self, who: str | None = None, except_names=()) -> list[str]:
+        """Validate every landmark that has a position (but ``except_names``), as one edit; returns the names
+        validated."""
         who = who or _user()
         when = _now()
         new = {n: replace(e, status="validated", who=who, when=when) for n, e in self._entries.items()
-               if e.position_lps is not None and e.status != "validated"}
+               if e.position_lps is not None and e.status != "validated" and n not in except_names}
         if new:
             self._apply("validate all", new)
         return list(new)

@@ -211,6 +211,25 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     assert "R tragus: confidence 0.10; the search most likely failed" in question and "(+2 more)" in question
     assert "convex-peak cluster" not in question and "longest unbranched" not in question
     assert "apex 24 mm from the canal opening" in details and "144 mm outside 70-100" in details
+    # "Validate all" leaves the failed search out (and says so); validated on its own, unmoved, it stays marked
+    panel.confirm_flagged = lambda names: asked.append(("confirm", list(names))) or True
+    done = panel.validate_all()
+    qapp.processEvents()
+    assert "right_tragus" not in done and set(done) == {"left_medial_canthus", "left_tragus", "right_medial_canthus"}
+    assert asked[-1] == ("confirm", ["left_medial_canthus"])
+    assert win.case.landmarks.get("right_tragus").status == "auto"
+    assert "NOT validated, the search most likely failed: R tragus" in win.notifications[-1][1]
+    panel.select("right_tragus")
+    panel.validate_selected()
+    qapp.processEvents()
+    assert asked[-1] == ("confirm", ["right_tragus"]) and win.case.landmarks.get("right_tragus").status == "validated"
+    assert panel.table.item(rows["right_tragus"], 5).text() == "validated (finder: FAILED)"
+    assert win.case.layers[LAYER_POINTS].display_names["right_tragus"] == "R tragus (finder: failed)"
+    for _ in range(2):
+        panel.undo()
+    assert win.case.landmarks.get("right_tragus").status == "auto"
+    assert win.case.landmarks.get("left_tragus").status == "auto"
+    del panel.confirm_flagged
     # dragged: the clinician's landmark now, no longer shown as the finder's failure
     panel.on_drag("right_tragus", win.case.landmarks.get("right_tragus").position_lps + np.array([0.0, 1.0, 0.0]))
     qapp.processEvents()

@@ -39,6 +39,14 @@ def test_from_result_and_validation_flow():
     assert events == [["right_tragus"], ["right_medial_canthus", "left_medial_canthus"]]
 
 
+def test_validate_all_but_some_is_one_edit():
+    s = LandmarkSet.from_result(_result())
+    assert s.validate_all(except_names=("right_tragus",)) == ["right_medial_canthus", "left_medial_canthus"]
+    assert s.get("right_tragus").status == "auto" and s.undo_label == "validate all"
+    s.undo()
+    assert s.validated() == {}
+
+
 def test_move_undo_redo():
     s = LandmarkSet.from_result(_result())
     s.move("right_tragus", [-71.0, 1.0, 0.5], who="dr_a")

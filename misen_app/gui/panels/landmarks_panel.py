@@ -13,7 +13,8 @@ Weak results are shown so that nobody can take them for good ones (session 6): b
 flagged or missing landmark is listed with each of its reasons written out (not only in a tooltip). A
 landmark the finder's gross gate blamed (``evidence["gross_violation"]``: "the search most likely failed")
 is a *failed search*: its row is red with the status "auto (FAILED)", its glyph's label says "FAILED?",
-and validating it asks with that reason first; a flagged one is amber, "auto (low!)". "Place at cursor"
+"Validate all" leaves it out, and validating it alone asks with that reason first (validated unmoved, it
+stays marked "validated (finder: FAILED)"); a flagged one is amber, "auto (low!)". "Place at cursor"
 puts the selected landmark (a missing or withheld one too) at the crosshair, as "corrected".
 """
 
@@ -37,9 +38,10 @@ LAYER_CANDIDATES = "Landmark candidates"
 STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
 FLAGGED_COLOR = (0.95, 0.1, 0.1)
 # how a weak landmark looks in the table (row background) and in the views (label suffix)
-ROW_BACKGROUND = {"failed": (255, 200, 200), "low": (255, 234, 170), "missing": (235, 235, 235)}
-STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)"}
-LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)"}
+ROW_BACKGROUND = {"failed": (255, 200, 200), "low": (255, 234, 170), "missing": (235, 235, 235),
+                  "failed_validated": (255, 225, 225)}
+STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)", "failed_validated": " (finder: FAILED)"}
+LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)", "failed_validated": " (finder: failed)"}
 COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
 COLUMNS = ("Landmark", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Conf.\n(0-1)", "Status", "Who", "When\n(UTC)")
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
@@ -340,6 +342,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         ev = e.evidence or {}
         if e.status == "missing":
             return "missing"
+        if (e.status == "validated" and ev.get("gross_violation") and e.auto_position_lps is not None
+                and np.allclose(e.position_lps, e.auto_position_lps)):
+            return "failed_validated"   # validated where the failed search put it: stays marked
         if e.status != "auto" or not ev.get("flagged"):
             return None
         return "failed" if ev.get("gross_violation") else "low"
@@ -362,20 +367,29 @@ class LandmarksPanel(QtWidgets.QWidget):
         return [n for n in names if n in self._set.flagged()]
 
     def validate_all(self) -> list[str]:
-        """Validate every placed landmark; flagged low-confidence ones only after a confirmation."""
+        """Validate every placed landmark; flagged low-confidence ones only after a confirmation. A failed
+        search (``_kind`` "failed") is never validated in bulk: it is left for the clinician to drag onto
+        the right spot, or to validate on its own (``validate_selected``, which asks with its reason)."""
         if self._set is None:
             return []
-        flagged = self._set.flagged()
+        failed = [e.name for e in self._set.entries() if self._kind(e) == "failed"]
+        flagged = [n for n in self._set.flagged() if n not in failed]
         if flagged and not self.confirm_flagged(flagged):
             self.window.notify("Not validated: check the low-confidence landmarks first (" +
                                ", ".join(SHORT_NAMES.get(n, n) for n in flagged) + ")", "info")
             return []
-        done = self._set.validate_all()
+        done = self._set.validate_all(except_names=failed)
+        said = []
         if flagged:
-            self.window.notify("Validated after confirmation, including low-confidence landmarks: "
-                               + ", ".join(SHORT_NAMES.get(n, n) for n in flagged), "warning")
+            said.append("Validated after confirmation, including low-confidence landmarks: "
+                        + ", ".join(SHORT_NAMES.get(n, n) for n in flagged))
         elif done:
-            self.window.notify(f"Validated {len(done)} landmark(s)", "info")
+            said.append(f"Validated {len(done)} landmark(s)")
+        if failed:
+            said.append("NOT validated, the search most likely failed: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
+                        + " (drag each onto the right spot, or select it and Validate on its own)")
+        if said:
+            self.window.notify(". ".join(said), "warning" if flagged or failed else "info")
         return done
 
     def undo(self) -> bool:
