@@ -107,6 +107,10 @@ def test_a_restart_takes_the_procedure_up_again(pane, tmp_path):
     assert "retraction vision verdict" in q.gating_label.text()
     assert not q.start_button.isEnabled()               # not 'Start incision' again
     assert q.current_action() == "retraction"            # the inspection the step taken up needs
+    assert "No camera: choose one" in q.next_label.text()
+    cam = q.use_simulated_camera()
+    assert "No camera" not in q.next_label.text()
+    cam.stop()
     # starting over while under way needs a reason and is audited
     assert not q.new_procedure("  ", user="dr a") and "needs a reason" in q.gating_label.text()
     assert q.new_procedure("next patient", user="dr a")

@@ -421,6 +421,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self._clear_verdict()
         source.start()
         self._update_source_label()
+        self._refresh_next()
         self._timer.start()
 
     def _clear_verdict(self) -> None:
@@ -441,6 +442,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self.source, self.session_id = None, None
         self._clear_verdict()
         self._update_source_label()
+        self._refresh_next()
         self._say(f"camera {cid} was stopped in the Cameras panel: choose a camera again", "warning")
         return True
 
@@ -848,6 +850,9 @@ class InspectionPanel(QtWidgets.QWidget):
             nxt = (f"the verdict shown is a {ACTION_LABELS[v.action].lower()} inspection; {cur.name} needs a "
                    f"{ACTION_LABELS[want].lower()} inspection: choose '{ACTION_LABELS[want]}' under Inspect "
                    f"and inspect again.")
+        elif reporting and want is not None and getattr(self, "source", None) is None:
+            nxt = (f"{nxt} No camera: choose one (Simulated camera, Image folder… or a camera of the Cameras "
+                   "panel), then inspect.")
         self.next_label.setText(f"Next: {nxt}")
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt API
