@@ -219,6 +219,9 @@ class GatingMachine:
         self.steps[0].state = StepState.READY
         self.changed = Event("gating.changed")
         self.history: list[dict] = []
+        # the CT (``VolumeIdentity.to_dict()``) the procedure is planned on, once the GUI has bound it: a
+        # procedure of one patient is not continued on another's
+        self.case: dict | None = None
 
     def bind_session(self, session_id: str | None, camera_ids: tuple[str, ...] | None) -> None:
         """Vision verdicts are accepted from this camera session (and these cameras) only from now on."""
@@ -292,13 +295,15 @@ class GatingMachine:
                 "current": self.current.name if self.current else None,
                 "next_action": self.next_action(),
                 "sensors_present": list(self.sensors_present), "session_id": self.session_id,
-                "camera_ids": list(self.camera_ids) if self.camera_ids else None}
+                "camera_ids": list(self.camera_ids) if self.camera_ids else None,
+                **({"case": self.case} if self.case else {})}
 
     @classmethod
     def from_dict(cls, d: dict, audit_fn: Callable[..., None] | None = None) -> "GatingMachine":
         """The machine saved by :meth:`to_dict` (``misen gate`` state files)."""
         try:
             m = cls(tuple(d["sensors_present"]), d.get("camera_ids"), audit_fn, d.get("session_id"))
+            m.case = dict(d["case"]) if d.get("case") else None
             by_name = {s["name"]: s for s in d["steps"]}
             for st in m.steps:
                 sd = by_name[st.name]

@@ -142,3 +142,32 @@ def test_a_verdict_inspected_before_robot_done_is_not_shown(qtbot, pane):
         assert p.last_verdict is None and "Inspect now" in p.reason_label.text()
     finally:
         cam.stop()
+
+
+def test_the_procedure_is_bound_to_its_ct(qtbot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from misen_app.core.volume import Volume
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+    from misen_app.model.case import CaseModel
+
+    case = CaseModel()
+    case.set_volume(Volume(np.zeros((4, 5, 6), np.int16), np.eye(4), {"description": "patient A"}))
+    p = InspectionPanel(SimpleNamespace(case=case, panels={}, notify=lambda *a: None))
+    qtbot.addWidget(p)
+    try:
+        assert p.start_current() and p.machine.case["description"] == "patient A"
+        # another CT is opened mid-step: the procedure does not go on with it
+        case.set_volume(Volume(np.ones((4, 5, 6), np.int16), np.eye(4), {"description": "patient B"}))
+        qtbot.waitUntil(lambda: "started on 'patient A'" in p.gating_label.text(), timeout=3000)
+        assert not p.finish_current() and p.machine.step("incision").state is StepState.RUNNING
+        assert p.abort_current("wrong patient open")        # stopping the robot is never refused
+        assert p.new_procedure("CT of patient B opened", user="dr a")
+        assert p.start_current() and p.machine.case["description"] == "patient B"
+        saved = json.loads(p.procedure_path().read_text())
+        assert saved["machine"]["case"]["description"] == "patient B"
+    finally:
+        p.shutdown()

@@ -19,7 +19,9 @@ The procedure's state is saved after every change to ``<data dir>/inspection/pro
 ``misen gate`` state format); a procedure under way when the app closed or crashed is taken up again when
 it restarts (:meth:`GatingMachine.resume`: confirmations and overrides stand, the verdicts of unfinished
 steps must be made again on the new camera session) instead of starting over from the incision.
-"New procedure…" starts over (with a reason, audited, while one is under way).
+"New procedure…" starts over (with a reason, audited, while one is under way). The procedure is bound to
+the CT open when its first step starts (its :class:`~misen_app.model.identity.VolumeIdentity`): with
+another CT open, its steps are refused (abort excepted) until a new procedure is started.
 """
 
 from __future__ import annotations
@@ -201,6 +203,36 @@ class InspectionPanel(QtWidgets.QWidget):
         app = QtWidgets.QApplication.instance()
         if app is not None:
             app.aboutToQuit.connect(self.shutdown)
+        case = getattr(window, "case", None)
+        if case is not None and hasattr(case, "volume_changed"):
+            case.volume_changed.connect(lambda *_: QtCore.QTimer.singleShot(0, self._check_case))
+
+    # ------------------------------------------------------------------------------ the CT of the procedure
+    def _open_identity(self):
+        case = getattr(self.window, "case", None)
+        if case is None or getattr(case, "volume", None) is None:
+            return None
+        return case.volume_identity
+
+    def case_mismatch(self) -> str | None:
+        """Why the procedure may not go on with the open CT (None: it may): it was started on another."""
+        from misen_app.model.identity import VolumeIdentity
+
+        mine, open_ = self.machine.case, self._open_identity()
+        if not mine or open_ is None:
+            return None
+        saved = VolumeIdentity.from_dict(mine)
+        if saved.matches(open_):
+            return None
+        return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
+                "'New procedure…' starts one for the open CT")
+
+    def _check_case(self) -> None:
+        if self._closing:
+            return
+        why = self.case_mismatch()
+        if why and self.machine.underway:
+            self._say(why, "warning")
 
     # ------------------------------------------------------------------------------ procedure file
     @staticmethod
@@ -690,6 +722,14 @@ class InspectionPanel(QtWidgets.QWidget):
         return cur.name if cur else None
 
     def _guard(self, fn, *a, done: str = "") -> bool:
+        """Apply one transition; refused while the open CT is not the procedure's (abort excepted). The
+        first start binds the procedure to the open CT."""
+        why = self.case_mismatch() if fn != self.machine.abort else None
+        if why:
+            self._say(why, "warning")
+            return False
+        if self.machine.case is None and fn == self.machine.start and self._open_identity() is not None:
+            self.machine.case = self._open_identity().to_dict()
         try:
             fn(*a)
         except GatingError as exc:
