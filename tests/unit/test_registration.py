@@ -93,6 +93,17 @@ def test_invalid_inputs_raise(moving, fixed, msg):
     assert issubclass(RegistrationError, ValueError)
 
 
+def test_patient_points_that_coincide_or_line_up_are_refused():
+    """Session 6: only the CT side was checked; three patient points read as 0,0,0 (a digitiser writing zeros)
+    registered (exit 0) with a rotation nobody measured."""
+    x = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10.0]])
+    with pytest.raises(RegistrationError, match="patient side.*coincide"):
+        register_points(x, np.zeros((4, 3)))
+    with pytest.raises(RegistrationError, match="patient side.*collinear"):
+        register_points(x, np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0.0]]))
+    assert register_points(x, x + 1.0).fre_rms_mm < 1e-9
+
+
 def test_nearly_collinear_warns():
     x = np.array([[0, 0, 0], [40, 0, 0], [80, 0, 0], [40, 4, 0.0]])
     res = register_points(x, x)

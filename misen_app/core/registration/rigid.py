@@ -154,6 +154,12 @@ def register_points(moving, fixed, weights=None, ids: Sequence[str] | None = Non
     if len(ids_t) != n:
         raise RegistrationError("ids and points differ in length")
     warnings = check_configuration(x[active], w[active])
+    # the other side too: patient points that coincide or lie on a line (a digitiser that wrote zeros, one
+    # point measured three times) would give a rotation nobody measured; before, only the CT side was checked
+    try:
+        check_configuration(y[active], w[active])
+    except RegistrationError as exc:
+        raise RegistrationError(f"the points registered onto (patient side): {exc}") from None
     w2 = w ** 2
     x_bar = (w2[:, None] * x).sum(0) / w2.sum()                       # Eq. 3.9
     y_bar = (w2[:, None] * y).sum(0) / w2.sum()
