@@ -667,6 +667,13 @@ class MprView(QtWidgets.QWidget):
         painter.drawLine(QtCore.QPointF(c.x(), 0), QtCore.QPointF(c.x(), c.y() - gap))
         painter.drawLine(QtCore.QPointF(c.x(), c.y() + gap), QtCore.QPointF(c.x(), ht))
 
+    def _text_size(self, painter, text: str, size: int, bold: bool) -> tuple[float, float]:
+        font = QtGui.QFont(painter.font())
+        font.setPixelSize(int(size))
+        font.setBold(bool(bold))
+        fm = QtGui.QFontMetricsF(font)
+        return fm.horizontalAdvance(str(text)) + 6, fm.height()
+
     def _text(self, painter, x, y, text, align, color=QtGui.QColor(255, 255, 255), size=13, bold=True) -> None:
         if self.paint_cache:
             pix = _text_pixmap(str(text), QtGui.QColor(color), int(size), bool(bold), painter.font(),
@@ -695,7 +702,7 @@ class MprView(QtWidgets.QWidget):
         wd, ht = float(self.width()), float(self.height())
         return [(0, ht / 2 - 14, 30, 28), (wd - 30, ht / 2 - 14, 30, 28), (wd / 2 - 15, 0, 30, 28),
                 (wd / 2 - 15, ht - 28, 30, 28), (0, 0, 110, 24), (0, ht - 22, 200, 22), (wd - 130, ht - 22, 130, 22),
-                *getattr(self, "_legend_rects", [])]
+                *getattr(self, "corner_text_boxes", []), *getattr(self, "_legend_rects", [])]
 
     def _paint_marker_labels(self, painter) -> None:
         """Marker and trajectory labels, placed together by :func:`misen_app.model.label_layout.place_labels`;
@@ -753,10 +760,21 @@ class MprView(QtWidgets.QWidget):
         title = self.orientation.capitalize()
         frame = VIEW_COLORS.get(self.orientation, VIEW_COLORS["oblique"])
         self._text(painter, 8, 6, title, A.AlignLeft | A.AlignTop, frame, 14)
-        self._text(painter, 8, ht - 6, self.slice_position_text(), A.AlignLeft | A.AlignBottom,
-                   QtGui.QColor(230, 230, 230), 12, False)
+        pos = self.slice_position_text()
         wl = f"W {self.case.window:.0f}  L {self.case.level:.0f}"
-        self._text(painter, wd - 8, ht - 6, wl, A.AlignRight | A.AlignBottom, QtGui.QColor(230, 230, 230), 12, False)
+        # the bottom corners' read-outs keep off the bottom edge letter and off each other in a narrow view
+        # (at 1024 x 700 "z = 25.0 mm (S)", the "P" and "W 80 L 40" were written over one another)
+        pw, ph = self._text_size(painter, pos, 12, False)
+        ww, _ = self._text_size(painter, wl, 12, False)
+        lw, lh = self._text_size(painter, lab["bottom"], 18, True)
+        y_pos = ht - 6
+        if 8 + pw > wd / 2 - lw / 2 or wd - 8 - ww < wd / 2 + lw / 2:
+            y_pos = ht - 6 - lh  # one line up, above the edge letter
+        y_wl = y_pos - ph if 8 + pw + 6 > wd - 8 - ww else y_pos  # and stacked when they still meet
+        self.corner_text_boxes = [(8.0, y_pos - ph, pw, ph), (wd - 8.0 - ww, y_wl - ph, ww, ph),
+                                  (wd / 2 - lw / 2, ht - 6.0 - lh, lw, lh)]
+        self._text(painter, 8, y_pos, pos, A.AlignLeft | A.AlignBottom, QtGui.QColor(230, 230, 230), 12, False)
+        self._text(painter, wd - 8, y_wl, wl, A.AlignRight | A.AlignBottom, QtGui.QColor(230, 230, 230), 12, False)
         if abs(self.zoom - 1.0) > 1e-3:
             self._text(painter, wd - 8, 6, f"zoom {self.zoom:.1f}x", A.AlignRight | A.AlignTop,
                        QtGui.QColor(200, 200, 200), 12, False)

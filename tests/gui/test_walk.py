@@ -264,3 +264,31 @@ def test_a_report_written_where_it_cannot_be_says_which_file_not_a_crash(walk, q
     assert len(caught) == 1
     (msg,) = [m for lvl, m in hooked.notifications if lvl == "error"]
     assert str(bad) in msg and "Unexpected" not in msg and ".tmp" not in msg and "report:" not in msg
+
+
+@pytest.mark.parametrize("width", [180, 240, 500])
+def test_slice_view_corner_read_outs_never_overlap_the_edge_letter_or_each_other(qtbot, sphere_volume, width):
+    """Before: in the 1024 x 700 window's slice views (~210 px wide) the slice position, the bottom edge
+    letter ('P') and 'W 80 L 40' were painted over one another."""
+    from misen_app.gui.mpr_view import MprView
+    from misen_app.model.case import CaseModel
+
+    case = CaseModel()
+    view = MprView(case, "axial")
+    qtbot.addWidget(view)
+    view.resize(width, 300)
+    view.show()
+    case.set_volume(sphere_volume)
+    qtbot.waitExposed(view)
+    view.grab()  # paints
+    boxes = view.corner_text_boxes
+    assert len(boxes) == 3
+
+    def meet(a, b):
+        return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
+    assert not any(meet(boxes[i], boxes[j]) for i in range(3) for j in range(i + 1, 3)), boxes
+    assert all(b[1] >= 0 and b[1] + b[3] <= 300 for b in boxes)
+    if width >= 500:  # room enough: all on the bottom line as before
+        assert boxes[0][1] == pytest.approx(boxes[1][1])
+    view.detach()
