@@ -287,7 +287,11 @@ class StudyBrowser(QtWidgets.QWidget):
                 self.series.setCurrentItem(item)
         skipped = _get(scan, "skipped_files", []) or []
         if skipped:
-            item = QtWidgets.QListWidgetItem(f"{len(skipped)} file(s) skipped (see log)")
+            # the file and why, here: the log has them only as hashes (no user paths in logs)
+            first = skipped[0]
+            more = f"; {len(skipped) - 1} more (hover)" if len(skipped) > 1 else ""
+            item = QtWidgets.QListWidgetItem(f"{len(skipped)} file(s) skipped: {Path(str(_get(first, 'path'))).name} "
+                                             f"({_get(first, 'reason')}){more}")
             item.setFlags(QtCore.Qt.ItemFlag.NoItemFlags)
             item.setToolTip("\n".join(f"{_get(s, 'path')}: {_get(s, 'reason')}" for s in skipped[:30]))
             self.series.addItem(item)

@@ -292,3 +292,19 @@ def test_slice_view_corner_read_outs_never_overlap_the_edge_letter_or_each_other
     if width >= 500:  # room enough: all on the bottom line as before
         assert boxes[0][1] == pytest.approx(boxes[1][1])
     view.detach()
+
+
+def test_a_skipped_file_of_the_opened_folder_is_named_with_its_reason(shared_window, sphere_volume, tmp_path):
+    """Before: the study browser said '1 file(s) skipped (see log)', and the log names files only by hash."""
+    from misen_app.io.dicom_writer import write_ct_series
+
+    folder = tmp_path / "cut"
+    write_ct_series(sphere_volume, folder, series_description="cut series")
+    victim = sorted(folder.iterdir())[20]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    w = shared_window
+    job = w.load_path(folder)
+    assert w.wait_for_jobs(60) and job.status == "done", w.notifications
+    texts = [w.study_browser.series.item(i).text() for i in range(w.study_browser.series.count())]
+    skipped = [t for t in texts if "skipped" in t]
+    assert skipped and victim.name in skipped[0] and "truncated" in skipped[0] and "see log" not in skipped[0]
