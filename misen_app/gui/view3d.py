@@ -780,11 +780,11 @@ class View3D(QtWidgets.QWidget):
         merged = pv.merge(blocks) if len(blocks) > 1 else blocks[0]
         actors = [self.plotter.add_mesh(merged, color=layer.color, opacity=layer.opacity,
                                         line_width=layer.width_px, name=f"layer-{layer.name}")]
-        labelled = [(str(lab), np.asarray(p1, float)) for lab, p0, p1 in layer.segments if lab]
+        # the names (a trajectory's) are placed with the markers' labels, never over them (before, a pyvista
+        # point label of its own was drawn over "L tragus" or "Kocher right target")
+        labelled = [(str(lab), np.asarray(p1, float), (1.0, 1.0, 1.0)) for lab, p0, p1 in layer.segments if lab]
         if labelled:
-            actors.append(self.plotter.add_point_labels(
-                np.array([p for _, p in labelled]), [t for t, _ in labelled], font_size=12, text_color="white",
-                shape=None, show_points=False, always_visible=True, name=f"layer-{layer.name}-labels"))
+            self._label_specs[layer.name] = labelled
         return actors
 
     def _add_field(self, layer: FieldLayer) -> list[Any]:

@@ -308,3 +308,26 @@ def test_a_skipped_file_of_the_opened_folder_is_named_with_its_reason(shared_win
     texts = [w.study_browser.series.item(i).text() for i in range(w.study_browser.series.count())]
     skipped = [t for t in texts if "skipped" in t]
     assert skipped and victim.name in skipped[0] and "truncated" in skipped[0] and "see log" not in skipped[0]
+
+
+def test_a_trajectory_name_in_3d_is_placed_with_the_marker_labels_not_over_them(shared_window, sphere_volume, qapp):
+    """Before: the 3D view drew a trajectory's name as a pyvista point label of its own, outside the label
+    layout: 'Kocher right' was written over 'L tragus' (1024 x 700) or 'Kocher right target' (HiDPI)."""
+    from misen_app.model.case import LinesLayer, PointsLayer
+    from misen_app.model.label_layout import _overlap
+
+    w = shared_window
+    w.load_volume(sphere_volume, {})
+    end = np.array([12.0, -8.0, 13.0])  # the top of the sphere: marker and trajectory end meet
+    w.case.set_layer(PointsLayer(name="walk points", points_lps={"target": end}, display_names={"target": "T target"}))
+    w.case.set_layer(LinesLayer(name="walk lines", segments=[("Kocher right", end + [0.0, 0.0, 40.0], end)]))
+    try:
+        w.view3d.flush()
+        w.view3d._relayout_labels()
+        placed = dict(w.view3d.label_layout)
+        assert set(placed) == {"T target", "Kocher right"}
+        assert _overlap(placed["T target"].rect(), placed["Kocher right"].rect()) == 0
+    finally:
+        w.case.remove_layer("walk points")
+        w.case.remove_layer("walk lines")
+        qapp.processEvents()
