@@ -82,8 +82,17 @@ def _read_landmarks_json(path):
         raise ValueError(f"cannot read landmarks {path}: {exc}") from None
 
 
+def _parse_landmarks_file(d, path) -> dict[str, np.ndarray]:
+    """``parse_landmarks_mapping`` of the JSON read from ``path``; a bad entry names the file."""
+    try:
+        return parse_landmarks_mapping(d)
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise ValueError(f"landmarks {Path(path).name}: {exc} (expected {{\"name\": [x, y, z]}}, "
+                         "{\"landmarks\": {...}} or a list of {\"name\", \"position_lps\"})") from None
+
+
 def _read_landmarks(path) -> dict[str, np.ndarray]:
-    return parse_landmarks_mapping(_read_landmarks_json(path))
+    return _parse_landmarks_file(_read_landmarks_json(path), path)
 
 
 def _statuses_of(d) -> dict[str, dict]:
@@ -109,7 +118,7 @@ def resolve_plan_landmarks(volume, volume_path, landmarks_file=None, source: str
     notes: list[str] = []
     if landmarks_file:
         d = _read_landmarks_json(landmarks_file)
-        pos, st = parse_landmarks_mapping(d), _statuses_of(d)
+        pos, st = _parse_landmarks_file(d, landmarks_file), _statuses_of(d)
         unstated = [k for k in pos if k not in st]
         if unstated:
             notes.append(f"landmarks file {Path(landmarks_file).name} gives no validation status for "

@@ -139,3 +139,12 @@ def test_haematoma_cli(case, capsys):
     r = json.loads(out)
     assert code == 0 and np.linalg.norm(np.array(r["target"]) - seed) < 2.0
     assert r["min_distance_to_critical_mm"] >= 3.0 and r["haematoma_volume_ml"] > 3.0
+
+
+def test_a_bad_landmarks_file_is_named(case, capsys, tmp_path):
+    """Session 6: a landmarks entry that is not a number said only "could not convert string to float: 'a'"."""
+    _d, ct, _ct2, _lm_file, _truth = case
+    bad = tmp_path / "lm_bad.json"
+    bad.write_text('{"landmarks": [{"name": "right_tragus", "position_lps": [1, 2, "a"]}]}')
+    code, _out, err = run(capsys, "plan", "kocher", str(ct), "--landmarks", str(bad), "--json")
+    assert code != 0 and "lm_bad.json" in err and "'a'" in err
