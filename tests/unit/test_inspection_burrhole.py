@@ -265,7 +265,7 @@ def test_logreg_scorer_matches_scikit_learn_and_round_trips(tmp_path):
     assert {back.outcome(x0)} == want and back.is_complete(x0) == (want == {"complete"})
     # another format version is refused with a message to retrain
     d = json.loads((tmp_path / "m.json").read_text())
-    d["format_version"] = 2
+    d["format_version"] = 3          # the previous shipped model's version (trained on generator v2)
     (tmp_path / "old.json").write_text(json.dumps(d))
     with pytest.raises(ValueError, match="older than this app.*retrain"):
         B.BurrHoleModel.load(tmp_path / "old.json")
@@ -352,3 +352,17 @@ def test_a_rescaled_frame_finds_the_hole_not_the_opening():
         assert abs(r["circle"]["radius_px"] - f * d.radius_px) < 0.15 * f * d.radius_px, f
         assert r["complete"], (f, r["reason"])
     assert B.scaled_radius_range((300, 400)) == pytest.approx(B.RADIUS_RANGE_PX)
+
+
+def test_a_floor_brighter_than_any_complete_training_floor_is_not_complete():
+    """Style check, skull tone: a white cortical floor in a yellower skull than the generator's looked
+    bluish after referencing to that skull and was called complete with confidence (tuning seed 131); a
+    floor brighter, relative to the bone, than every complete training floor is now uncertain at most."""
+    model = B.load_default_model()
+    bright = model.brightest_complete_floor()
+    assert 50 < bright < 70
+    s = S.generate_burrhole(np.random.default_rng([501, 62, 12]), False, 0, "cortical", skull_rgb=(0.86, 0.78, 0.58))
+    r = B.inspect_burrhole(s.image, model)
+    assert r["logit"] >= r["threshold_logit"]                       # the classifier alone: complete
+    assert r["features"]["ref_lab"][0] > bright + B.BRIGHT_FLOOR_MARGIN_L
+    assert r["outcome"] == "uncertain" and any("as bright as bone" in w for w in r["warnings"]), r["warnings"]

@@ -918,6 +918,15 @@ class BurrHoleModel:
     def is_complete(self, x: np.ndarray) -> bool:
         return self.outcome(x) == "complete"
 
+    def brightest_complete_floor(self) -> float | None:
+        """The highest bone-referenced floor L* of a complete hole in the training corpus (None when the
+        features do not start with ``ref_Lab`` or the corpus is not stored); computed once per model."""
+        if "_brightest" not in self.__dict__:
+            tr = self.training_arrays()
+            ok = tr is not None and self.features.startswith("ref_Lab") and bool(np.any(tr[1] == 1))
+            self.__dict__["_brightest"] = float(tr[0][tr[1] == 1, 0].max()) if ok else None
+        return self.__dict__["_brightest"]
+
     def training_arrays(self) -> tuple[np.ndarray, np.ndarray] | None:
         if not self.training.get("X"):
             return None
@@ -1009,6 +1018,12 @@ def load_default_model() -> BurrHoleModel:
 
 #: weak evidence: a circle with fewer edge pixels than this on its perimeter, or most of the floor hidden
 WEAK_EDGE_RATIO, MAX_OCCLUDED = 0.25, 0.5
+#: weak evidence: a floor brighter, relative to the bone around it, than every complete hole of the
+#: training corpus by this much (L*): bone, whatever the classifier says. Found by the style checks (tuning
+#: seed 131, a yellower skull than the generator's): a white cortical floor referenced to a yellow skull
+#: looked bluish, and LDA called it complete at log-odds 12 with the floor at L* 81 (the brightest complete
+#: training floor: 61). On tuning seeds 112-121, 3 of 500 complete holes are above 61 + 10.
+BRIGHT_FLOOR_MARGIN_L = 15.0
 
 
 def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient") -> dict:
@@ -1030,6 +1045,10 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
         warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
         warnings.append(f"{feats['occluded_fraction']:.0%} of the floor is hidden by an instrument")
+    bright = model.brightest_complete_floor()
+    if bright is not None and "ref_lab" in feats and feats["ref_lab"][0] > bright + BRIGHT_FLOOR_MARGIN_L:
+        warnings.append(f"the floor is as bright as bone (L* {feats['ref_lab'][0]:.0f} relative to the skull; "
+                        f"no complete hole of the training set was brighter than {bright:.0f})")
     if outcome == "complete" and warnings:
         outcome = "uncertain"   # weak evidence never passes the gate
     complete = outcome == "complete"
