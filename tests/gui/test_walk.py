@@ -55,6 +55,11 @@ def test_a_simulated_rig_registration_is_labelled_simulated_and_its_other_head_n
         assert sim and sim["source"] == "simulated camera rig"
         assert "SIMULATED" in reg.summary.text()
         assert "SIMULATED" in cams.result_label.text() and "demo head phantom, not this CT" in cams.result_label.text()
+        # two FREs of one measurement (covariance-weighted here, FLE-weighted in the registration panel): the
+        # label says which one the plan and the robot get, with the registration panel's own figure
+        assert reg.session.fre_rms_mm is not None
+        assert "Sent on (plan, robot): the Registration panel's" in cams.result_label.text()
+        assert f"FRE RMS {reg.session.fre_rms_mm:.2f} mm" in cams.result_label.text()
         assert any(lvl == "warning" and "not the open CT" in m for lvl, m in w.notifications)
         plan.add_trajectory("T", entry=[0.0, -20.0, 60.0], target=[0.0, 0.0, 10.0])
         saved = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())

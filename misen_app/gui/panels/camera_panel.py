@@ -394,10 +394,21 @@ class CameraPanel(QtWidgets.QWidget):
                                    f"open CT (their landmarks are up to {other_head:.0f} mm apart); its FRE/TRE "
                                    "are not a measurement of this patient", "warning")
         self.result_label.setText(f"{sim}Registered on {len(reg.ids)} landmarks ({what}), covariance-weighted: "
-                                  f"FRE RMS {reg.fre_rms_mm:.2f} mm{pred}. Magenta crosses = CT landmarks "
-                                  "reprojected.")
+                                  f"FRE RMS {reg.fre_rms_mm:.2f} mm{pred}.{self._sent_on_text()} Magenta crosses "
+                                  "= CT landmarks reprojected.")
         self._refresh()
         return reg
+
+    def _sent_on_text(self) -> str:
+        """The registration the plan and the robot get is the Registration panel's (each landmark weighted by
+        its FLE, the RMS of its triangulation covariance), not the covariance-weighted one above: its FRE
+        differs, so both are shown, and which one is sent on is said."""
+        sess = getattr(self.case, "registration", None)
+        fre = getattr(sess, "fre_rms_mm", None)
+        if fre is None:
+            return " Nothing is sent on: the Registration panel has no registration (see its message)."
+        return (f" Sent on (plan, robot): the Registration panel's, each landmark weighted by its FLE: "
+                f"FRE RMS {fre:.2f} mm.")
 
     def _rig_head_mismatch_mm(self, pts) -> float | None:
         """With the simulated rig and a CT open: the largest distance (mm) between the rig phantom's true
