@@ -230,6 +230,8 @@ class StudyBrowser(QtWidgets.QWidget):
         available = bool(source) and Path(source).exists()
         if not available:
             text += "\nfiles not found"
+        copy_note, copy_tip = _copies_text(row)
+        text += copy_note
         item = QtWidgets.QListWidgetItem(text.strip())
         icon = _thumbnail_icon(_get(row, "thumbnail_png"))
         if icon is not None:
@@ -238,10 +240,10 @@ class StudyBrowser(QtWidgets.QWidget):
         item.setData(ROLE_SERIES, str(_get(row, "stack_id") or _get(row, "series_instance_uid") or ""))
         item.setData(ROLE_AVAILABLE, available)
         if available:
-            item.setToolTip(source)
+            item.setToolTip(source + copy_tip)
         else:
             item.setToolTip(f"{source}\nThe files are no longer there (moved or deleted). Right-click to "
-                            "remove the entry from the list.")
+                            "remove the entry from the list." + copy_tip)
             item.setForeground(QtGui.QBrush(QtGui.QColor(130, 130, 130)))
             font = item.font()
             font.setItalic(True)
@@ -304,6 +306,28 @@ class StudyBrowser(QtWidgets.QWidget):
 
 #: Series with at most this many slices are localizers/scouts (or single images): listed, not opened as volumes.
 MAX_LOCALIZER_SLICES = 2
+
+
+def _copies_text(row) -> tuple[str, str]:
+    """(lines for the entry, lines for its tooltip): what is wrong with the copy the entry opens, and the
+    other copies of the series the study index knows (``copies``: where, and what is wrong with each)."""
+    own = list(_get(row, "problems") or [])
+    copies = list(_get(row, "copies") or [])
+    note = ("\n⚠ " + ", ".join(q.split(" (")[0].split(": ")[0] for q in own)) if own else ""
+    tip = "".join(f"\n⚠ {p}" for p in own)
+    if copies:
+        first = copies[0]
+        name = Path(str(_get(first, "source_path") or "")).name or str(_get(first, "source_path") or "")
+        probs = list(_get(first, "problems") or [])
+        more = f" (+{len(copies) - 1} more, hover)" if len(copies) > 1 else ""
+        short = ", ".join(q.split(" (")[0].split(": ")[0] for q in probs)   # details in the tooltip
+        note += (f"\n⚠ other copy in {name}: {short}{more}" if probs
+                 else f"\nalso in {name} (complete copy){more}")
+        tip += "\nOpens the copy above (the most complete one)." + "".join(
+            f"\nOther copy: {_get(c, 'source_path')} -- {_get(c, 'n_slices')} slices"
+            + (": " + "; ".join(_get(c, "problems") or []) if _get(c, "problems") else ", nothing wrong found")
+            for c in copies)
+    return note, tip
 
 
 def is_localizer(n_slices) -> bool:

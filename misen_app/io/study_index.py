@@ -6,6 +6,17 @@ No pixel data are copied: loading goes back to ``source_path``. Patient names an
 (the user's own data folder) and are never written to logs.
 
 Each call opens its own connection, so the index can be used from a worker thread and the GUI thread.
+
+Copies of a series. The same series (same ``stack_id``) found in another folder -- a second CD, a copy
+with slices missing or files truncated -- never silently replaces the entry that opens: each scan rates
+its copy by :func:`_copy_rank` (loadable; instances; no unreadable file of the series; no gaps in the
+slice positions) and the entry keeps opening the best copy. A worse copy is recorded in the
+``series_copies`` table with what is wrong with it (``list_series`` returns it under ``copies``, the
+browser shows it and :meth:`StudyIndex.file_scan` reports it); an equal or better copy takes over and
+the previous location is recorded the same way. A re-scan of the entry's own folder always updates the
+entry (a genuinely updated series), and a copy whose entry's folder is gone takes over (with its
+problems). The decision and the writes are one transaction (``BEGIN IMMEDIATE``), with the end of a
+``receiving`` row when a received series is filed.
 """
 
 from __future__ import annotations
@@ -52,6 +63,27 @@ CREATE TABLE IF NOT EXISTS series (
 );
 CREATE INDEX IF NOT EXISTS series_study ON series (study_instance_uid);
 """
+#: Columns of ``series`` added later (ALTER TABLE on first use): the rating of the copy the entry opens.
+_SERIES_EXTRA = (("missing_slices", "INTEGER"), ("n_unreadable", "INTEGER"), ("problems", "TEXT"))
+
+#: Other locations of an indexed series (created when a second copy is first seen).
+_COPIES_SCHEMA = """
+CREATE TABLE IF NOT EXISTS series_copies (
+    stack_id TEXT NOT NULL,
+    source_path TEXT NOT NULL,
+    series_instance_uid TEXT,
+    study_instance_uid TEXT,
+    n_slices INTEGER,
+    n_files INTEGER,
+    n_unreadable INTEGER,
+    missing_slices INTEGER,
+    problems TEXT,
+    seen_at TEXT,
+    PRIMARY KEY (stack_id, source_path)
+)
+"""
+_COPY_COLUMNS = ("stack_id", "source_path", "series_instance_uid", "study_instance_uid", "n_slices", "n_files",
+                 "n_unreadable", "missing_slices", "problems", "seen_at")
 
 #: Series arriving over the network; created on first use (an index that never received stays one table).
 _RECEIVING_SCHEMA = """
@@ -76,8 +108,9 @@ INTERRUPTED_WARNING = ("reception was interrupted (the listener stopped after {n
 _COLUMNS = ("stack_id", "series_instance_uid", "study_instance_uid", "patient_name", "patient_id", "study_date",
             "study_description", "modality", "description", "series_number", "n_slices", "rows", "columns",
             "pixel_spacing", "output_spacing", "slice_spacing_min", "slice_spacing_max", "gantry_tilt_deg",
-            "warnings", "source_path", "n_files", "added_at", "thumbnail_png")
-_JSON_COLUMNS = ("pixel_spacing", "output_spacing", "warnings")
+            "warnings", "source_path", "n_files", "added_at", "thumbnail_png", "missing_slices", "n_unreadable",
+            "problems")
+_JSON_COLUMNS = ("pixel_spacing", "output_spacing", "warnings", "problems")
 
 #: Window for thumbnails (soft tissue/brain-ish): level 40 HU, width 400 HU.
 THUMB_LEVEL_HU = 40.0
@@ -123,6 +156,7 @@ class StudyIndex:
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         with self._connect() as con:
             con.executescript(_SCHEMA)
+            self._series_columns(con)
 
     def _connect(self) -> sqlite3.Connection:
         con = sqlite3.connect(self.db_path, timeout=10)
@@ -136,9 +170,22 @@ class StudyIndex:
         where they are, unless ``copy_files`` (the user asked, e.g. for a CD): then the series' files are
         copied to ``<data folder>/dicom/<study>/<series>/`` and the index points there.
         ``done_receiving``: a series UID whose ``receiving`` row is dropped in the same transaction, so a
-        reader never sees the series both filed and still arriving."""
+        reader never sees the series both filed and still arriving.
+        A worse copy of an indexed series in another folder does not replace its entry (module docstring);
+        :meth:`file_scan` says which copies were kept aside and why."""
+        return self.file_scan(scan_result, thumbnails=thumbnails, copy_files=copy_files,
+                              done_receiving=done_receiving)["stack_ids"]
+
+    def file_scan(self, scan_result, thumbnails: bool = True, copy_files: bool = False,
+                  done_receiving: str | None = None) -> dict[str, Any]:
+        """:meth:`add_scan` with its report: ``{"stack_ids": [...], "kept_aside": [{"stack_id", "source_path",
+        "opens": <the entry's folder>, "problems": [...]}], "took_over": [{"stack_id", "source_path",
+        "previous_source_path", "previous_problems"}]}`` -- ``kept_aside``: copies found worse than the
+        entry's (recorded as other copies, the entry unchanged); ``took_over``: copies that became the
+        entry in place of another folder's (which is kept as another copy)."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         rows = []
+        uid_cache: dict[str, str] = {}
         for info in scan_result.series:
             if info.errors:
                 continue
@@ -151,20 +198,79 @@ class StudyIndex:
                 except Exception as exc:  # noqa: BLE001 - a missing thumbnail is not an import failure
                     log.warning("no thumbnail for a series: %s", type(exc).__name__)
             spacings = info.slice_spacings or [float(np.linalg.norm(info.voxel_to_lps[:3, 2]))]
+            unreadable = _unreadable_files(info, getattr(scan_result, "skipped_files", []) or [], uid_cache)
             rows.append((info.stack_id, info.series_instance_uid, info.study_instance_uid, info.patient_name,
                          info.patient_id, info.study_date, info.study_description, info.modality,
                          info.description, info.series_number, info.n_slices, info.rows, info.columns,
                          json.dumps(list(info.pixel_spacing)), json.dumps(list(info.output_spacing)),
                          float(min(spacings)), float(max(spacings)), float(info.gantry_tilt_deg),
                          json.dumps(list(info.warnings)), str(info.source_path),
-                         len({s.path for s in info.slices}), now, thumb))
+                         len({s.path for s in info.slices}), now, thumb, int(info.missing_slices or 0),
+                         len(unreadable), json.dumps(_own_problems(info, unreadable))))
+        report: dict[str, Any] = {"stack_ids": [r[0] for r in rows], "kept_aside": [], "took_over": []}
         with self._connect() as con:
-            con.executemany(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
-                            f"VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
             if done_receiving is not None:
-                self._drop_receiving(con, done_receiving)
-        log.info("study index: %d series added", len(rows))
-        return [r[0] for r in rows]
+                self._receiving_table(con)   # DDL first: executescript would commit the transaction below
+            self._series_columns(con)
+            con.execute("BEGIN IMMEDIATE")   # the comparison and the writes see one state of the index
+            for row in rows:
+                self._file_row(con, dict(zip(_COLUMNS, row)), report)
+            if done_receiving is not None:
+                con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (done_receiving,))
+        log.info("study index: %d series added, %d copies kept aside (worse than the indexed copy), "
+                 "%d took over", len(rows), len(report["kept_aside"]), len(report["took_over"]))
+        return report
+
+    def _file_row(self, con, new: dict[str, Any], report: dict[str, Any]) -> None:
+        """Inside the transaction of :meth:`file_scan`: file ``new`` as the entry, or as another copy."""
+        cur = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM series WHERE stack_id = ?",
+                          (new["stack_id"],)).fetchone()
+        cur = dict(cur) if cur is not None else None
+        sid, path = new["stack_id"], new["source_path"]
+        if cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists() \
+                and _copy_rank(new) < _copy_rank(cur):
+            problems = _relative_problems(new, cur)
+            self._put_copy(con, new, problems)
+            report["kept_aside"].append({"stack_id": sid, "source_path": path, "opens": cur["source_path"],
+                                         "problems": problems})
+            return
+        if cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists():
+            problems = _relative_problems(cur, new)
+            self._put_copy(con, cur, problems)
+            report["took_over"].append({"stack_id": sid, "source_path": path,
+                                        "previous_source_path": cur["source_path"], "previous_problems": problems})
+        con.execute(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
+                    f"VALUES ({', '.join('?' * len(_COLUMNS))})", [new[c] for c in _COLUMNS])
+        if _has_copies(con):
+            con.execute("DELETE FROM series_copies WHERE stack_id = ? AND source_path = ?", (sid, path))
+
+    @staticmethod
+    def _put_copy(con, row: dict[str, Any], problems: list[str]) -> None:
+        vals = {**{c: row.get(c) for c in _COPY_COLUMNS}, "problems": json.dumps(problems),
+                "seen_at": row.get("added_at")}
+        con.execute(_COPIES_SCHEMA)  # inside the transaction (SQLite DDL is transactional)
+        con.execute(f"INSERT OR REPLACE INTO series_copies ({', '.join(_COPY_COLUMNS)}) "
+                    f"VALUES ({', '.join('?' * len(_COPY_COLUMNS))})", [vals[c] for c in _COPY_COLUMNS])
+
+    @staticmethod
+    def _series_columns(con) -> None:
+        have = {r[1] for r in con.execute("PRAGMA table_info(series)").fetchall()}
+        for name, decl in _SERIES_EXTRA:
+            if name not in have:
+                con.execute(f"ALTER TABLE series ADD COLUMN {name} {decl}")
+
+    def copies(self, stack_id: str | None = None) -> list[dict[str, Any]]:
+        """Other copies of indexed series (not the one their entry opens), with ``problems`` decoded."""
+        with self._connect() as con:
+            if not _has_copies(con):
+                return []
+            q = f"SELECT {', '.join(_COPY_COLUMNS)} FROM series_copies"
+            cur = (con.execute(q + " WHERE stack_id = ? ORDER BY seen_at", (stack_id,)) if stack_id is not None
+                   else con.execute(q + " ORDER BY stack_id, seen_at"))
+            out = [dict(r) for r in cur.fetchall()]
+        for d in out:
+            d["problems"] = json.loads(d["problems"]) if d["problems"] else []
+        return out
 
     # --- series arriving over the network (misen_app.io.dicom_net.scp) -----------------------
     def _receiving_table(self, con) -> None:
@@ -296,6 +402,11 @@ class StudyIndex:
                 for c in _JSON_COLUMNS:
                     d[c] = json.loads(d[c]) if d[c] else []
                 out.append(d)
+        by_stack: dict[str, list[dict[str, Any]]] = {}
+        for c in self.copies():
+            by_stack.setdefault(c["stack_id"], []).append(c)
+        for d in out:
+            d["copies"] = by_stack.get(d["stack_id"], [])
         return out
 
     def get(self, stack_id: str) -> dict[str, Any] | None:
@@ -314,6 +425,9 @@ class StudyIndex:
         with self._connect() as con:
             cur = con.execute("DELETE FROM series WHERE stack_id = ? OR series_instance_uid = ? "
                               "OR study_instance_uid = ?", (uid, uid, uid))
+            if _has_copies(con):
+                con.execute("DELETE FROM series_copies WHERE stack_id = ? OR series_instance_uid = ? "
+                            "OR study_instance_uid = ?", (uid, uid, uid))
             return int(cur.rowcount)
 
     def add_path(self, path, progress=None, cancel=None) -> list[str]:
@@ -322,6 +436,75 @@ class StudyIndex:
         from misen_app.io.loader import scan_path
 
         return self.add_scan(scan_path(path, progress=progress, cancel=cancel))
+
+
+def _has_copies(con) -> bool:
+    return con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='series_copies'").fetchone() \
+        is not None
+
+
+def _unreadable_files(info, skipped, uid_cache: dict[str, str] | None = None) -> list[tuple[str, str]]:
+    """The scan's skipped files that belong to ``info``'s copy: their header names its series, or cannot be
+    read at all and they lie in one of its folders (a truncated or emptied file of the series). Duplicates
+    of a slice, files that are not DICOM (a README) and what is not a regular file (a pipe: never opened)
+    do not count. ``uid_cache`` (path -> SeriesInstanceUID or "") spares re-reading a header for the next
+    series of the same scan. ``[(path, reason)]``."""
+    import stat
+
+    dirs = {os.path.dirname(s.path) for s in info.slices}
+    dup = {d.path for d in getattr(info, "duplicates", []) or []}
+    cache = uid_cache if uid_cache is not None else {}
+    out = []
+    for sk in skipped:
+        if sk.path in dup or os.path.dirname(sk.path) not in dirs or sk.reason.startswith("not a DICOM file"):
+            continue
+        if sk.path not in cache:
+            try:
+                st = os.stat(sk.path)
+            except OSError:
+                st = None
+            if st is None or not stat.S_ISREG(st.st_mode) or st.st_size > (1 << 30):
+                cache[sk.path] = "\0"   # not a file of any series
+            else:
+                try:
+                    import pydicom
+
+                    cache[sk.path] = str(pydicom.dcmread(sk.path, stop_before_pixels=True, force=True,
+                                                         specific_tags=["SeriesInstanceUID"])
+                                         .get("SeriesInstanceUID", "") or "")
+                except Exception:  # noqa: BLE001 - an unreadable header: the file counts by its folder
+                    cache[sk.path] = ""
+        if cache[sk.path] in ("", info.series_instance_uid):
+            out.append((sk.path, sk.reason))
+    return out
+
+
+def _own_problems(info, unreadable: list[tuple[str, str]]) -> list[str]:
+    """What is wrong with one copy on its own (its slice count is judged against the other copies)."""
+    out = []
+    if unreadable:
+        path, reason = unreadable[0]
+        more = f" and {len(unreadable) - 1} more" if len(unreadable) > 1 else ""
+        out.append(f"{len(unreadable)} unreadable file(s): {Path(path).name} ({reason}){more}")
+    if info.missing_slices:
+        out.append(f"about {int(info.missing_slices)} slice(s) missing (gaps in the slice positions)")
+    return out
+
+
+def _copy_rank(row: dict[str, Any]) -> tuple[int, int, int]:
+    """How complete a copy is (higher is better): most instances, then fewest unreadable files of the
+    series, then fewest gaps in the slice positions."""
+    return (int(row.get("n_slices") or 0), -int(row.get("n_unreadable") or 0), -int(row.get("missing_slices") or 0))
+
+
+def _relative_problems(worse: dict[str, Any], better: dict[str, Any]) -> list[str]:
+    """What is wrong with copy ``worse`` (a row or copies dict), next to copy ``better``."""
+    own = worse.get("problems")
+    own = json.loads(own) if isinstance(own, str) and own else list(own or [])
+    n, m = int(worse.get("n_slices") or 0), int(better.get("n_slices") or 0)
+    if n < m:
+        own.insert(0, f"{n} of {m} slices")
+    return own
 
 
 def _safe(uid: str) -> str:

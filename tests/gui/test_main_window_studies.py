@@ -61,3 +61,32 @@ def test_help_menu_stays_last(qtbot, shared_window):
     w.add_menu_action("Extra area", "Do something", lambda: None)
     titles = [a.text().replace("&", "") for a in w.menuBar().actions()]
     assert titles[-1] == "Help" and "Extra area" in titles
+
+
+def test_study_entry_opens_the_complete_copy_and_names_the_damaged_one(qtbot, tmp_path, monkeypatch):
+    """A copy of a series (written with the app's DICOM writer) with 3 slices deleted and one truncated is
+    scanned after the complete one: the single entry opens the complete folder and says where the damaged
+    copy is and what is wrong with it."""
+    from misen_app.gui.study_browser import ROLE_PATH, StudyBrowser
+    from misen_app.io.dicom_writer import write_ct_series
+    from misen_app.io.study_index import StudyIndex
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    vol = Volume.from_spacing(np.zeros((12, 16, 16), np.int16), spacing_ijk=(1.0, 1.0, 2.0), origin_lps=(0, 0, 0))
+    paths = write_ct_series(vol, tmp_path / "cd")
+    shutil.copytree(tmp_path / "cd", tmp_path / "usb")
+    for p in paths[9:]:
+        (tmp_path / "usb" / p.name).unlink()
+    cut = tmp_path / "usb" / paths[4].name
+    cut.write_bytes(cut.read_bytes()[:-64])
+    index = StudyIndex()
+    index.add_path(tmp_path / "cd")
+    index.add_path(tmp_path / "usb")
+    browser = StudyBrowser()
+    qtbot.addWidget(browser)
+    browser.refresh()
+    (item,) = [browser.studies.item(i) for i in range(browser.studies.count())]
+    assert item.data(ROLE_PATH) == str(tmp_path / "cd") and "12 slices" in item.text()
+    assert "⚠ other copy in usb: 8 of 12 slices, 1 unreadable file(s), about 1 slice(s) missing" in item.text()
+    assert str(tmp_path / "usb") in item.toolTip() and paths[4].name in item.toolTip()
+    assert "truncated" in item.toolTip()

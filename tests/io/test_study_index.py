@@ -130,3 +130,92 @@ def test_filing_a_received_series_is_one_step_for_a_reader(tmp_path, dicom_facto
     index.finish_receiving(uid, scan, thumbnails=False)
     assert seen and seen[0] == (1, 0)
     assert len(index.list_series()) == 1 and index.list_receiving() == []
+
+
+def _damaged_copy(src, dst, delete=(3, 4, 5, 18, 19), truncate=10):
+    """Copy of a written series with slices deleted (a gap and the end) and one file cut short."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    for k in delete:
+        (dst / f"im{k:04d}.dcm").unlink()
+    p = dst / f"im{truncate:04d}.dcm"
+    p.write_bytes(p.read_bytes()[:-100])
+
+
+def test_a_damaged_copy_never_replaces_the_complete_series(tmp_path, dicom_factory):
+    """The same series in another folder with 5 slices deleted and a file truncated: the entry keeps opening
+    the complete copy (it used to open the damaged one), lists the damaged copy with what is wrong, and a
+    re-scan of that folder once repaired updates what the index says about it."""
+    import shutil
+
+    from misen_app.io.loader import load_volume
+
+    f = dicom_factory
+    f.write_series(tmp_path / "good", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(20) * 2.0), rows=16, cols=16)
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "good"), thumbnails=False)
+    _damaged_copy(tmp_path / "good", tmp_path / "bad")
+    # Opening the damaged folder (the GUI files what it opened) leaves the entry on the complete copy.
+    assert index.add_scan(scan_path(tmp_path / "bad"), thumbnails=False) == [sid]
+    assert index.get(sid)["source_path"] == str(tmp_path / "good") and index.get(sid)["n_slices"] == 20
+    report = index.file_scan(scan_path(tmp_path / "bad"), thumbnails=False)
+    assert report["stack_ids"] == [sid] and report["took_over"] == []
+    (aside,) = report["kept_aside"]
+    assert aside["source_path"] == str(tmp_path / "bad") and aside["opens"] == str(tmp_path / "good")
+    (row,) = index.list_series()
+    assert row["source_path"] == str(tmp_path / "good") and row["n_slices"] == 20 and row["n_unreadable"] == 0
+    (copy,) = row["copies"]
+    assert copy["source_path"] == str(tmp_path / "bad") and copy["n_slices"] == 14 and copy["n_unreadable"] == 1
+    text = " | ".join(copy["problems"])
+    assert "14 of 20 slices" in text and "im0010.dcm (truncated pixel data" in text and "missing" in text
+    assert load_volume(row["source_path"], series_uid=row["stack_id"]).shape == (20, 16, 16)
+    assert len(index.copies(sid)) == 1  # scanned twice, listed once
+    # The copy is repaired and scanned again: it is complete now, an equal copy takes over (as before the
+    # fix), and the other folder is listed as a copy with nothing wrong.
+    shutil.rmtree(tmp_path / "bad")
+    shutil.copytree(tmp_path / "good", tmp_path / "bad")
+    report = index.file_scan(scan_path(tmp_path / "bad"), thumbnails=False)
+    assert report["kept_aside"] == [] and report["took_over"][0]["previous_problems"] == []
+    (row,) = index.list_series()
+    assert row["source_path"] == str(tmp_path / "bad") and row["n_slices"] == 20
+    assert [(c["source_path"], c["n_slices"], c["problems"]) for c in row["copies"]] == [
+        (str(tmp_path / "good"), 20, [])]
+    assert index.remove(sid) == 1 and index.copies() == []
+
+
+def test_a_complete_copy_takes_over_from_a_damaged_entry(tmp_path, dicom_factory):
+    """Indexed damaged first, then the complete copy: the complete one opens, the damaged one is listed."""
+    f = dicom_factory
+    f.write_series(tmp_path / "good", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(20) * 2.0), rows=8, cols=8)
+    _damaged_copy(tmp_path / "good", tmp_path / "bad")
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "bad"), thumbnails=False)
+    assert index.get(sid)["n_slices"] == 14 and len(index.get(sid)["problems"]) == 2
+    report = index.file_scan(scan_path(tmp_path / "good"), thumbnails=False)
+    assert report["took_over"][0]["previous_source_path"] == str(tmp_path / "bad")
+    row = index.get(sid)
+    assert row["source_path"] == str(tmp_path / "good") and row["n_slices"] == 20 and row["problems"] == []
+    assert [(c["source_path"], c["n_slices"]) for c in row["copies"]] == [(str(tmp_path / "bad"), 14)]
+
+
+def test_same_folder_rescan_and_a_gone_entry_folder_still_update(tmp_path, dicom_factory):
+    """A series updated in its own folder (here: slices removed) updates the entry as before; and when the
+    entry's folder is gone, a worse copy is what there is: it becomes the entry, with its problems."""
+    import shutil
+
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(10) * 2.0), rows=8, cols=8)
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    _damaged_copy(tmp_path / "a", tmp_path / "b", delete=(8, 9), truncate=5)
+    for k in (8, 9):
+        (tmp_path / "a" / f"im{k:04d}.dcm").unlink()
+    index.add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    assert index.get(sid)["n_slices"] == 8 and index.copies() == []
+    shutil.rmtree(tmp_path / "a")
+    report = index.file_scan(scan_path(tmp_path / "b"), thumbnails=False)
+    assert report["kept_aside"] == [] and report["took_over"] == []
+    row = index.get(sid)
+    assert row["source_path"] == str(tmp_path / "b") and row["n_slices"] == 7 and row["n_unreadable"] == 1
+    assert "im0005.dcm" in row["problems"][0]
