@@ -257,7 +257,11 @@ class StudyIndex:
         have = {r[1] for r in con.execute("PRAGMA table_info(series)").fetchall()}
         for name, decl in _SERIES_EXTRA:
             if name not in have:
-                con.execute(f"ALTER TABLE series ADD COLUMN {name} {decl}")
+                try:
+                    con.execute(f"ALTER TABLE series ADD COLUMN {name} {decl}")
+                except sqlite3.OperationalError as exc:  # another process added it a moment ago
+                    if "duplicate column" not in str(exc):
+                        raise
 
     def copies(self, stack_id: str | None = None) -> list[dict[str, Any]]:
         """Other copies of indexed series (not the one their entry opens), with ``problems`` decoded."""

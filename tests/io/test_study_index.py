@@ -219,3 +219,48 @@ def test_same_folder_rescan_and_a_gone_entry_folder_still_update(tmp_path, dicom
     row = index.get(sid)
     assert row["source_path"] == str(tmp_path / "b") and row["n_slices"] == 7 and row["n_unreadable"] == 1
     assert "im0005.dcm" in row["problems"][0]
+
+
+def test_a_damaged_resend_over_the_network_leaves_the_entry_and_ends_the_reception(tmp_path, dicom_factory):
+    """finish_receiving of an incomplete copy of an indexed series: in one transaction the reception ends and
+    the copy is listed aside; the entry still opens the complete folder."""
+    f = dicom_factory
+    f.write_series(tmp_path / "pacs", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(12) * 2.0), rows=8, cols=8)
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "pacs"), thumbnails=False)
+    _damaged_copy(tmp_path / "pacs", tmp_path / "incoming", delete=(10, 11), truncate=6)
+    scan = scan_path(tmp_path / "incoming")
+    index.mark_receiving(sid, scan.series[0].study_instance_uid, 10, tmp_path / "incoming")
+    assert index.finish_receiving(sid, scan, thumbnails=False) == [sid]
+    assert index.list_receiving() == []
+    row = index.get(sid)
+    assert row["source_path"] == str(tmp_path / "pacs") and row["n_slices"] == 12
+    assert [(c["source_path"], c["n_slices"], c["n_unreadable"]) for c in row["copies"]] == [
+        (str(tmp_path / "incoming"), 9, 1)]
+
+
+def test_an_index_written_before_copies_were_rated_still_opens_and_rates(tmp_path, dicom_factory):
+    """An index made by the previous release (no rating columns): opened, its rows read with nothing wrong
+    recorded, and a damaged copy is still kept aside (an unrated entry counts as having no problems)."""
+    import sqlite3
+
+    from misen_app.io import study_index as si
+
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(10) * 2.0), rows=8, cols=8)
+    db = tmp_path / "old.sqlite"
+    old_cols = si._COLUMNS[: si._COLUMNS.index("thumbnail_png") + 1]
+    with sqlite3.connect(db) as con:
+        con.executescript(si._SCHEMA)
+    index = StudyIndex(db)
+    (sid,) = index.add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    with sqlite3.connect(db) as con:   # back to the old table: only the old columns
+        vals = con.execute(f"SELECT {', '.join(old_cols)} FROM series").fetchall()
+        con.execute("DROP TABLE series")
+        con.executescript(si._SCHEMA)
+        con.executemany(f"INSERT INTO series ({', '.join(old_cols)}) VALUES ({', '.join('?' * len(old_cols))})", vals)
+    row = StudyIndex(db).get(sid)
+    assert row["n_slices"] == 10 and row["problems"] == [] and row["n_unreadable"] is None and row["copies"] == []
+    _damaged_copy(tmp_path / "a", tmp_path / "b", delete=(8, 9), truncate=4)
+    assert StudyIndex(db).file_scan(scan_path(tmp_path / "b"), thumbnails=False)["kept_aside"][0]["opens"] == \
+        str(tmp_path / "a")
