@@ -49,12 +49,16 @@ def test_next_after_abort_and_for_a_verdict_of_another_action(pane):
     assert "burr hole inspection" in p.next_label.text() and "'Skin incision'" in p.next_label.text()
     assert not p.report_vision() and "not for incision" in p.gating_label.text()
     _shown(p, _verdict("incision"))
+    p._show_verdict_text("Skin incision: COMPLETE  (confidence 1.00)", "Why: test", "#1a7f37")   # as _on_verdict
     assert "press 'Use verdict'" in p.next_label.text() and p.vision_button.isEnabled()
     assert p.abort_current("hand in the field")
     # aborted: 'Use verdict' is disabled, and Next no longer tells the operator to press it
     assert not p.vision_button.isEnabled()
     assert "Use verdict" not in p.next_label.text() and "aborted" in p.next_label.text()
     assert m.step("incision").state is StepState.FAILED and p.steps_table.item(0, 1).text() == "failed (aborted)"
+    # the COMPLETE shown before the abort is gone (it sat green beside the red 'failed (aborted)' row)
+    assert p.last_verdict is None and "COMPLETE" not in p.verdict_label.text()
+    assert "aborted (hand in the field)" in p.reason_label.text()
 
 
 def test_no_override_of_a_step_not_reported_done(pane):

@@ -797,8 +797,17 @@ class InspectionPanel(QtWidgets.QWidget):
         return name is not None and self._guard(self.machine.retry, name)
 
     def abort_current(self, reason: str) -> bool:
+        """Abort the running step. A verdict shown for it (a green COMPLETE, say) is cleared: it sat beside
+        the red 'failed (aborted)' row, and a retry needs a frame taken after the robot is done again."""
         name = self._step_name()
-        return name is not None and self._guard(self.machine.abort, name, reason)
+        ok = name is not None and self._guard(self.machine.abort, name, reason)
+        if ok and self.last_verdict is not None and VISION_ACTION.get(name) == self.last_verdict.action:
+            self.last_verdict = None
+            self.view.set_overlay({}, None)
+            self._show_verdict_text("Verdict: –", f"{name} aborted ({reason}): retry the step, then inspect a "
+                                    "new frame", "")
+            self._refresh_next()
+        return ok
 
     def override_current(self, reason: str, user: str | None = None) -> bool:
         name = self._step_name()
