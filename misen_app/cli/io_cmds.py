@@ -165,10 +165,17 @@ def cmd_studies(args) -> int:
         from misen_app.io.loader import scan_path
 
         scan = scan_path(args.target)
-        added = index.add_scan(scan, copy_files=args.copy)
+        report = index.file_scan(scan, copy_files=args.copy)
+        added = report["stack_ids"]
         payload = {"added": added, "skipped_files": [{"path": s.path, "reason": s.reason}
-                                                      for s in scan.skipped_files]}
-        emit(args, payload, f"indexed {len(added)} series from {args.target}")
+                                                      for s in scan.skipped_files],
+                   # a worse copy of a series indexed from another folder: the entry still opens that folder
+                   "kept_aside": report["kept_aside"], "took_over": report["took_over"]}
+        lines = [f"indexed {len(added)} series from {args.target}"]
+        lines += [f"kept aside (a more complete copy is indexed, in {k['opens']}): {k['source_path']}: "
+                  + "; ".join(k["problems"]) for k in report["kept_aside"]]
+        lines += [f"now opened from {t['source_path']} (was {t['previous_source_path']})" for t in report["took_over"]]
+        emit(args, payload, "\n".join(lines))
         return 0
     if args.action == "remove":
         if not args.target:

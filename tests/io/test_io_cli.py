@@ -90,3 +90,36 @@ def test_studies_commands(tilted_folder, capsys, tmp_path, monkeypatch):
     assert main(["studies", "remove", added[0], "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["removed"] == 1
     assert (tmp_path / "data" / "studies.sqlite").is_file()
+
+
+def test_studies_add_says_when_a_worse_copy_is_kept_aside(tilted_folder, capsys, tmp_path, monkeypatch):
+    """A copy of an indexed series with slices missing, added from another folder, does not replace the entry;
+    the CLI says so (``kept_aside``, with the folder that still opens and what is wrong), as the browser does."""
+    import shutil
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    folder, _, _ = tilted_folder
+    assert main(["studies", "add", str(folder), "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["kept_aside"] == [] and first["took_over"] == []
+    copy = tmp_path / "usb"
+    shutil.copytree(folder, copy)
+    for f in sorted(p for p in copy.iterdir() if p.is_file())[2:4]:
+        f.unlink()
+    assert main(["studies", "add", str(copy), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["added"] == first["added"] and len(out["kept_aside"]) == 1
+    kept = out["kept_aside"][0]
+    assert kept["source_path"].endswith("usb") and kept["opens"] == _source_of(first["added"][0])
+    assert any("6 of 8" in p for p in kept["problems"]), kept["problems"]
+    assert main(["studies", "list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["series"]
+    assert rows[0]["n_slices"] == 8 and not rows[0]["source_path"].endswith("usb")
+    assert main(["studies", "add", str(copy)]) == 0
+    assert "kept aside" in capsys.readouterr().out
+
+
+def _source_of(stack_id):
+    from misen_app.io.study_index import StudyIndex
+
+    return next(r["source_path"] for r in StudyIndex().list_series() if r["stack_id"] == stack_id)
