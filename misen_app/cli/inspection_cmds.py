@@ -91,7 +91,9 @@ def cmd_inspect_burrhole(args) -> int:
     emit(args, out, lambda: (f"{outcome_of(out).upper()}  score {out['score']:.3f} "
                              f"(threshold {out.get('threshold', float('nan')):.3f})\n"
                              + (f"circle centre {c['center_px']} r {c['radius_px']} px\n" if c else "")
-                             + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])))
+                             + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])
+                             + (f"\nnovelty: distance {out['novelty']['distance']:.1f} to the complete training holes "
+                                f"(limit {out['novelty']['limit']:.1f})" if out.get("novelty") else "")))
     return 0
 
 

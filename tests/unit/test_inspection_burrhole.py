@@ -354,15 +354,69 @@ def test_a_rescaled_frame_finds_the_hole_not_the_opening():
     assert B.scaled_radius_range((300, 400)) == pytest.approx(B.RADIUS_RANGE_PX)
 
 
-def test_a_floor_brighter_than_any_complete_training_floor_is_not_complete():
-    """Style check, skull tone: a white cortical floor in a yellower skull than the generator's looked
-    bluish after referencing to that skull and was called complete with confidence (tuning seed 131); a
-    floor brighter, relative to the bone, than every complete training floor is now uncertain at most."""
+def test_a_floor_unlike_every_complete_training_hole_is_uncertain():
+    """Style check, skull tone (the out-of-distribution guard): a white cortical floor in a darker-yellow
+    skull than the generator's (seed-501 case) is called complete by the classifier alone at log-odds ~26
+    (bone referencing assumes the floor bone has the skull surface's tone); it is far (Mahalanobis) from
+    every complete training hole, so the verdict is 'uncertain' with the reason. The former bright-floor
+    guard's planted case (a yellower skull) is caught by the same rule. An ordinary complete hole still passes."""
     model = B.load_default_model()
-    bright = model.brightest_complete_floor()
-    assert 50 < bright < 70
-    s = S.generate_burrhole(np.random.default_rng([501, 62, 12]), False, 0, "cortical", skull_rgb=(0.86, 0.78, 0.58))
-    r = B.inspect_burrhole(s.image, model)
-    assert r["logit"] >= r["threshold_logit"]                       # the classifier alone: complete
-    assert r["features"]["ref_lab"][0] > bright + B.BRIGHT_FLOOR_MARGIN_L
-    assert r["outcome"] == "uncertain" and any("as bright as bone" in w for w in r["warnings"]), r["warnings"]
+    nov = model.novelty()
+    assert 5 < nov["limit"] < 10 and nov["n_complete"] == int(np.sum(model.training_arrays()[1] == 1))
+    for rng, skull in (([501, 62, 5], (0.84, 0.74, 0.52)), ([501, 62, 12], (0.86, 0.78, 0.58))):
+        s = S.generate_burrhole(np.random.default_rng(rng), False, 1 if rng[2] == 5 else 0, "cortical", skull_rgb=skull)
+        r = B.inspect_burrhole(s.image, model)
+        assert r["logit"] >= r["threshold_logit"] + 5, r["logit"]       # the classifier alone: confidently complete
+        assert r["novelty"]["out_of_distribution"] and r["novelty"]["distance"] > r["novelty"]["limit"]
+        assert r["outcome"] == "uncertain" and not r["complete"] and r["confidence"] == 0.0
+        assert "unlike any complete hole" in r["reason"], r["reason"]
+    d = S.generate_burrhole(np.random.default_rng([501, 60, 6]), True, 1, "dura")
+    r = B.inspect_burrhole(d.image, model)
+    assert r["complete"] and not r["novelty"]["out_of_distribution"], r["reason"]
+    assert r["novelty"]["distance"] < nov["limit"]
+
+
+def test_novelty_distance_and_its_leave_one_out_limit_have_known_answers():
+    """Gaussian complete class N(0, I) in 3-D (standardised by the corpus sd): the distance of a far vector
+    is large and beyond the limit, the limit is close to the chi(3) 99.5 % quantile, and the batched
+    closed-form leave-one-out distances equal the explicit refits."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(7)
+    X = np.r_[rng.normal(0, 1, (800, 3)), rng.normal(0, 1, (800, 3))]
+    y = np.r_[np.ones(800), np.zeros(800)].astype(int)
+    nov = B.novelty_fit(X, y, shrink=0.0)
+    assert nov["limit"] == pytest.approx(np.sqrt(chi2.ppf(0.995, 3)), rel=0.12)
+    assert B.novelty_distance(nov, np.array([[8.0, 0, 0]]))[0] > 2 * nov["limit"]
+    assert B.novelty_distance(nov, np.zeros((1, 3)))[0] < 0.5
+    # explicit leave-one-out for a few rows, with shrinkage
+    nov = B.novelty_fit(X[:60], y[:60], shrink=0.2, quantile=1.0)
+    P = X[:60] / nov["scale"]
+    loo = []
+    for i in range(60):
+        Q = np.delete(P, i, axis=0)
+        C = 0.8 * np.cov(Q.T) + 0.2 * np.eye(3)
+        e = P[i] - Q.mean(0)
+        loo.append(np.sqrt(e @ np.linalg.solve(C, e)))
+    assert nov["limit"] == pytest.approx(max(loo), rel=1e-9)
+    assert B.novelty_fit(X[:5], y[:5]) is None                    # too few complete rows: no guard
+
+
+def test_the_guard_far_off_the_corpus_is_uncertain_in_loocv_too():
+    """The eval/demo protocol applies the same guard per fold: a planted vector far from every complete
+    hole but on the complete side of LDA's boundary is not a true positive but 'uncertain'."""
+    X0, y0 = B.load_default_model().training_arrays()
+    pos, neg = np.nonzero(y0 == 1)[0], np.nonzero(y0 == 0)[0]
+    set_idx = np.r_[pos[:10], neg[:10]]
+    rest = np.setdiff1d(np.arange(len(y0)), set_idx)
+    params = B.fit_scorer(X0[rest], y0[rest], "lda")
+    w = np.linalg.solve(np.asarray(params["covs"][0]), np.asarray(params["means"][1]) - np.asarray(params["means"][0]))
+    far = X0[pos[0]] + 6 * X0.std(0) * np.sign(w)                 # far along LDA's complete direction
+    X = np.r_[X0[set_idx], far[None]]
+    y = np.r_[y0[set_idx], 1]
+    plain = B.loocv_at_zero_fp_threshold(X, y, "lda", extra=(X0[rest], y0[rest]))
+    guarded = B.loocv_at_zero_fp_threshold(X, y, "lda", extra=(X0[rest], y0[rest]), novelty=True)
+    assert plain["predicted"][-1] and plain["logits"][-1] > plain["thresholds"][-1]
+    assert not guarded["predicted"][-1] and guarded["uncertain"][-1] and guarded["novel"][-1]
+    assert guarded["novelty_guarded"] >= 1 and guarded["false_positives"] == 0
+    assert guarded["predicted"][:20].sum() >= 9                   # ordinary complete holes still pass

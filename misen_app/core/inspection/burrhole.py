@@ -36,6 +36,14 @@
    pickle is ever loaded and an evaluation can add the training corpus to each leave-one-out fold.
 5. Frames of another size: the radius range (:data:`RADIUS_RANGE_PX`, for a 400 x 300 frame) is scaled
    by the frame's diagonal; a weak circle or a hidden floor never gives a complete verdict.
+6. Out-of-distribution guard (:func:`novelty_fit`, beyond the thesis): a 'complete' verdict for a feature
+   vector farther (Mahalanobis, regularised) from the complete training holes than the 99.5 % quantile of
+   their own leave-one-out distances is 'uncertain', with the distance and limit in the reason and in the
+   result's ``novelty`` key. The guard is computed from the training matrix stored in the model (no format
+   change) and applied per fold, on the fold's training rows only, in the evaluation's leave-one-out, so
+   the reported figures are those of the operating rule. It replaced the bright-floor guard (it catches its
+   cases). Known limit: an image style that moves an incomplete floor *into* the complete class (gamma 1.6
+   on a thin inner table, tuning seed 131) is not novel and is not caught by it.
 """
 
 from __future__ import annotations
@@ -809,7 +817,8 @@ def _margins(kind: str, margin_z: float | None, tail_k: float | None,
 
 def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", margin_z: float | None = None,
                                tail_k: float | None = None, extra: tuple[np.ndarray, np.ndarray] | None = None,
-                               threshold_on: str | None = None, pos_quantile: float | None = None) -> dict:
+                               threshold_on: str | None = None, pos_quantile: float | None = None,
+                               novelty: bool = False) -> dict:
     """Honest leave-one-out: each held-out sample is classified by a model *and* an operating threshold
     (:func:`operating_threshold`) chosen without it. ``extra`` = (X0, y0): a training corpus added to every
     fold (the shipped model's training images; they are never held out, so the figures are about the
@@ -818,7 +827,9 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
     set then cannot lift the threshold over the set's complete holes in every other fold -- it is still in
     every other fold's fit, where it counts as one of ~900) or of ``"all"`` training rows of the fold (the
     default without a corpus). Also returns, per sample, the bare zero-FP cut of its fold: logits between
-    the cut and the threshold are 'uncertain'."""
+    the cut and the threshold are 'uncertain'. ``novelty``: the operating rule's out-of-distribution guard
+    too (:func:`novelty_fit` on the fold's training rows only): a held-out sample above the threshold but
+    farther from the fold's complete holes than the fold's limit is 'uncertain' (``novel``, ``distances``)."""
     X, y = np.asarray(X, float), np.asarray(y).astype(int)
     mz, tk, q = _margins(kind, margin_z, tail_k, pos_quantile)
     n = len(y)
@@ -833,6 +844,7 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
         raise ValueError("a threshold on the training corpus needs a corpus with both classes")
     pred = np.zeros(n, bool)
     logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
+    dist, novel = np.full(n, np.nan), np.zeros(n, bool)
     keep = np.ones(n, bool)
     for i in range(n):
         keep[i] = False
@@ -843,17 +855,23 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
         else:
             p = fit_scorer(Xt, yt, kind)
             zt, logit[i] = scorer_logits(p, Xt), scorer_logits(p, X[i:i + 1])[0]
+        nov = novelty_fit(Xt, yt) if novelty else None
         if on == "corpus":
             zt, yt = zt[n - 1:], y0
         cut[i] = zero_fp_cut(zt, yt)
         thr[i] = operating_threshold(zt, yt, mz, tk, q)
         pred[i] = logit[i] >= thr[i]
+        if nov is not None:
+            dist[i] = novelty_distance(nov, X[i:i + 1])[0]
+            novel[i] = dist[i] > nov["limit"]
+            pred[i] = pred[i] and not novel[i]
         keep[i] = True
     fp = int(np.sum(pred & (y == 0)))
     fn = int(np.sum(~pred & (y == 1)))
     return {"error": float(np.mean(pred != (y == 1))), "false_positives": fp, "false_negatives": fn,
             "predicted": pred, "scores": _sigmoid(logit), "logits": logit, "thresholds": thr,
-            "threshold_on": on, "uncertain": (~pred) & (logit >= np.minimum(cut, thr))}
+            "threshold_on": on, "uncertain": (~pred) & (logit >= np.minimum(cut, thr)),
+            "novel": novel, "distances": dist, "novelty_guarded": int(np.sum(novel & (logit >= thr)))}
 
 
 def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subset: float = 0.9,
@@ -863,6 +881,58 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
     from misen_app.core.inspection.tables import error_tables as _tables
 
     return _tables(feats, y, iterations=iterations, subset=subset, seed=seed, include_texture=include_texture)
+
+
+# ----------------------------------------------------------------------------------------- novelty
+#: out-of-distribution guard: the Mahalanobis distance of a feature vector to the COMPLETE training holes
+#: (features standardised by the whole corpus's sd, the complete class's covariance shrunk towards the identity
+#: by NOVELTY_SHRINK), against a limit taken from the corpus itself: the NOVELTY_QUANTILE of the complete
+#: training holes' leave-one-out distances. Chosen on tuning seeds (model trained on 100-111, tested on
+#: 112-121): shrink 0.1, 99.5 % -> limit ~7.2, 3 of the 490 complete holes the classifier passes turned
+#: uncertain; the style-check false positive of a darker-yellow skull (501/62/5, log-odds 25.8) at D 10.1.
+#: A 'complete' verdict beyond the limit is 'uncertain': the classifier's log-odds mean nothing that far
+#: from every complete hole it was fitted on (LDA extrapolates linearly). It subsumes the former bright-floor
+#: guard (its two planted cases at D 9.2/9.8).
+NOVELTY_SHRINK = 0.1
+NOVELTY_QUANTILE = 0.995
+
+
+def novelty_fit(X: np.ndarray, y: np.ndarray, shrink: float = NOVELTY_SHRINK,
+                quantile: float = NOVELTY_QUANTILE) -> dict | None:
+    """The novelty model of a training set (X, y): standardisation, the complete class's mean and inverse
+    shrunk covariance, and the distance limit (``quantile`` of the complete rows' leave-one-out distances,
+    each computed with that row left out of the mean and covariance: closed-form rank-one downdates,
+    batched). None with fewer than 10 complete rows."""
+    X, y = np.asarray(X, float), np.asarray(y).astype(int)
+    if int(np.sum(y == 1)) < 10:
+        return None
+    sd = X.std(axis=0)
+    sd = np.where(sd > 1e-9, sd, 1.0)
+    P = X[y == 1] / sd
+    n, d = P.shape
+    mu = P.mean(axis=0)
+    D = P - mu
+    W = D.T @ D
+    eye = np.eye(d)
+    Ci = np.linalg.inv((1 - shrink) * W / (n - 1) + shrink * eye)
+    # leave-one-out: W_-i = W - n/(n-1) D_i D_i^T, mean_-i = (n mu - P_i)/(n-1), so P_i - mean_-i = n/(n-1) D_i
+    Wi = W[None] - (n / (n - 1)) * np.einsum("ni,nj->nij", D, D)
+    Ci_loo = (1 - shrink) * Wi / (n - 2) + shrink * eye[None]
+    e = D * (n / (n - 1))
+    loo = np.sqrt(np.einsum("ni,ni->n", e, np.linalg.solve(Ci_loo, e[..., None])[..., 0]))
+    return {"scale": sd, "mean": mu, "inv_cov": Ci, "limit": float(np.quantile(loo, quantile)),
+            "shrink": shrink, "quantile": quantile, "n_complete": int(n)}
+
+
+def novelty_distance(nov: dict, X: np.ndarray) -> np.ndarray:
+    """Mahalanobis distance of each row of X to the complete training holes (:func:`novelty_fit`)."""
+    D = np.atleast_2d(np.asarray(X, float)) / nov["scale"] - nov["mean"]
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", D, nov["inv_cov"], D), 0.0))
+
+
+def novelty_reason(dist: float, limit: float) -> str:
+    return (f"the floor is unlike any complete hole the model was trained on (distance {dist:.1f} > limit "
+            f"{limit:.1f}): out of the training distribution, the classifier's score is not evidence")
 
 
 # ----------------------------------------------------------------------------------------- model
@@ -918,14 +988,13 @@ class BurrHoleModel:
     def is_complete(self, x: np.ndarray) -> bool:
         return self.outcome(x) == "complete"
 
-    def brightest_complete_floor(self) -> float | None:
-        """The highest bone-referenced floor L* of a complete hole in the training corpus (None when the
-        features do not start with ``ref_Lab`` or the corpus is not stored); computed once per model."""
-        if "_brightest" not in self.__dict__:
+    def novelty(self) -> dict | None:
+        """The out-of-distribution guard of the stored training corpus (:func:`novelty_fit`; None without a
+        corpus); computed once per model."""
+        if "_novelty" not in self.__dict__:
             tr = self.training_arrays()
-            ok = tr is not None and self.features.startswith("ref_Lab") and bool(np.any(tr[1] == 1))
-            self.__dict__["_brightest"] = float(tr[0][tr[1] == 1, 0].max()) if ok else None
-        return self.__dict__["_brightest"]
+            self.__dict__["_novelty"] = novelty_fit(*tr) if tr is not None else None
+        return self.__dict__["_novelty"]
 
     def training_arrays(self) -> tuple[np.ndarray, np.ndarray] | None:
         if not self.training.get("X"):
@@ -988,7 +1057,7 @@ def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND
                           clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk, q,
                           trained_on=trained_on or {})
     model.training = {"X": X.round(5).tolist(), "y": y.tolist()}
-    lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk, pos_quantile=q)
+    lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk, pos_quantile=q, novelty=True)
     model.loocv = {"error_at_threshold": lo["error"], "false_positives_at_threshold": lo["false_positives"],
                    "false_negatives_at_threshold": lo["false_negatives"], "uncertain": int(lo["uncertain"].sum()),
                    "fp_rate_upper_95": clopper_pearson_upper(lo["false_positives"], n_neg)}
@@ -1018,14 +1087,6 @@ def load_default_model() -> BurrHoleModel:
 
 #: weak evidence: a circle with fewer edge pixels than this on its perimeter, or most of the floor hidden
 WEAK_EDGE_RATIO, MAX_OCCLUDED = 0.25, 0.5
-#: weak evidence: a floor brighter, relative to the bone around it, than every complete hole of the
-#: training corpus by this much (L*): bone, whatever the classifier says. Found by the style checks (tuning
-#: seed 131, a yellower skull than the generator's): a white cortical floor referenced to a yellow skull
-#: looked bluish, and LDA called it complete at log-odds 12 with the floor at L* 81 (the brightest complete
-#: training floor: 61). On tuning seeds 112-121, 3 of 500 complete holes are above 61 + 10.
-BRIGHT_FLOOR_MARGIN_L = 15.0
-
-
 def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient") -> dict:
     """Detect the burr hole and classify it. Returns the contract dict of ``misen inspect burrhole`` plus
     ``outcome`` (complete | incomplete | uncertain; uncertain is never complete)."""
@@ -1045,23 +1106,35 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
         warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
         warnings.append(f"{feats['occluded_fraction']:.0%} of the floor is hidden by an instrument")
-    bright = model.brightest_complete_floor()
-    if bright is not None and "ref_lab" in feats and feats["ref_lab"][0] > bright + BRIGHT_FLOOR_MARGIN_L:
-        warnings.append(f"the floor is as bright as bone (L* {feats['ref_lab'][0]:.0f} relative to the skull; "
-                        f"no complete hole of the training set was brighter than {bright:.0f})")
+    nov, novelty, novel = model.novelty(), None, False
+    if nov is not None:
+        dist = float(novelty_distance(nov, x)[0])
+        novel = dist > nov["limit"]
+        novelty = {"distance": round(dist, 3), "limit": round(nov["limit"], 3), "out_of_distribution": bool(novel),
+                   "rule": f"Mahalanobis distance to the {nov['n_complete']} complete training holes (shrink "
+                           f"{nov['shrink']}); limit: the {nov['quantile']:.1%} quantile of their leave-one-out "
+                           "distances"}
+        if novel:
+            warnings.append(novelty_reason(dist, nov["limit"]))
     if outcome == "complete" and warnings:
         outcome = "uncertain"   # weak evidence never passes the gate
     complete = outcome == "complete"
     # distance from the operating threshold in log-odds: 4 nats away is confident (tanh 0.76)
     conf = math.tanh(abs(z - model.threshold_logit) / 4.0)
     margin = f"log-odds {z:.2f} {'>=' if z >= model.threshold_logit else '<'} threshold {model.threshold_logit:.2f}"
-    if outcome == "uncertain":
+    if outcome == "uncertain" and novel and z >= model.threshold_logit:
+        conf = 0.0
+        warnings.append("out of the training distribution (the reason says how far): look again, by eye or "
+                        "from another view")
+    elif outcome == "uncertain":
         conf = 0.0
         warnings.append(f"uncertain ({margin}, above the bare zero-FP point {model.threshold_cut:.2f} or weak "
                         "evidence): look again")
     elif conf < 0.25:
         warnings.append(f"close to the operating threshold ({margin}): weak evidence, look again")
     s = float(_sigmoid(z))
+    if novel and outcome == "uncertain":   # said in the reason (the live pane shows the reason, then the warnings)
+        warnings = [w for w in warnings if w != novelty_reason(novelty["distance"], novelty["limit"])]
     return {"complete": complete, "outcome": outcome, "score": float(s), "threshold": model.threshold,
             "logit": float(z), "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
             "circle": circle.to_dict(), "features": feats, "confidence": float(np.clip(conf, 0, 1)),
@@ -1069,5 +1142,7 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                       "fp_rate_upper_95": model.fp_rate_upper_95, "margin_z": model.margin_z,
                       "tail_k": model.tail_k, "pos_quantile": model.pos_quantile},
             "reason": {"complete": "dura visible (", "incomplete": "no dura (",
-                       "uncertain": "not shown complete ("}[outcome] + margin + ")",
-            "warnings": warnings}
+                       "uncertain": "not shown complete ("}[outcome] + margin
+                      + (f"; {novelty_reason(novelty['distance'], novelty['limit'])}" if novel and outcome == "uncertain"
+                         else "") + ")",
+            "novelty": novelty, "warnings": warnings}

@@ -166,12 +166,13 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     X = np.stack([B.feature_vector(f, features) for f in feats])
     corpus, dropped = (_corpus_of(model, X) if (model is not None and model.features == features)
                        else (None, 0))
-    lo = B.loocv_at_zero_fp_threshold(X, y, kind, extra=corpus)
+    lo = B.loocv_at_zero_fp_threshold(X, y, kind, extra=corpus, novelty=True)
     pred, unc = lo["predicted"], lo["uncertain"]
     rows = [{"image": f.get("image"), "truth": bool(t), "predicted_loocv": bool(p_), "uncertain": bool(u),
              "loocv_logit": float(z), "loocv_threshold": float(th), "subtype": f.get("subtype"),
-             "difficulty": int(l), "circle": f.get("circle")}
-            for f, t, p_, u, z, th, l in zip(feats, y, pred, unc, lo["logits"], lo["thresholds"], lv)]
+             "difficulty": int(l), "circle": f.get("circle"), "novelty_distance": float(dn), "out_of_distribution": bool(nv)}
+            for f, t, p_, u, z, th, l, dn, nv in zip(feats, y, pred, unc, lo["logits"], lo["thresholds"], lv,
+                                                     lo["distances"], lo["novel"])]
     y_all = np.concatenate([y, [int(m["truth"]) for m in missed]]).astype(bool)
     lv_all = np.concatenate([lv, [m["difficulty"] for m in missed]]).astype(int)
 
@@ -196,6 +197,13 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     out.update(confusion_matrix=c["matrix"], false_positives=c["false_positives"],
                false_negatives=c["false_negatives"], correct_fraction=c["correct_fraction"],
                uncertain=int(u_all.sum()))
+    # the out-of-distribution guard of the operating rule (fitted per fold on the fold's training rows):
+    # verdicts above the threshold it turned uncertain, by truth (complete = its cost, incomplete = caught)
+    out["novelty_guard"] = {"rule": "a verdict above the threshold farther (Mahalanobis, shrink "
+                                    f"{B.NOVELTY_SHRINK}) from the fold's complete training holes than the "
+                                    f"{B.NOVELTY_QUANTILE:.1%} quantile of their leave-one-out distances is uncertain",
+                            "complete_turned_uncertain": int(np.sum(lo["novel"] & (lo["logits"] >= lo["thresholds"]) & (y == 1))),
+                            "incomplete_turned_uncertain": int(np.sum(lo["novel"] & (lo["logits"] >= lo["thresholds"]) & (y == 0)))}
     out["fp_rate_upper_95"] = B.clopper_pearson_upper(c["false_positives"], n_neg)
 
     def level_fn(pp, uu):
@@ -222,7 +230,7 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
                                   "margin_z": mz, "tail_k": tk, "pos_quantile": q, "threshold_on": lo["threshold_on"]}
     # the thesis protocol: the set alone
     if corpus is not None:
-        li = B.loocv_at_zero_fp_threshold(X, y, kind)
+        li = B.loocv_at_zero_fp_threshold(X, y, kind, novelty=True)
         pi, ui = pad(li["predicted"]), np.concatenate([li["uncertain"], np.ones(len(missed), bool)])
         ci = confusion(y_all, pi)
         out["in_set"] = {"loocv_error": float(np.mean(pi != y_all)), "false_positives": ci["false_positives"],
@@ -234,11 +242,13 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     out["loocv_error_bayes"] = B.loocv_error(Xt, y, "lda")
     out["loocv_error_bayes_rule"] = "thesis: LDA on mean L*a*b*, Bayes decision (P >= 0.5), set alone"
     if model is not None and model.features == features:
-        pm = pad([model.is_complete(x) for x in X])
+        nov = model.novelty()
+        far = (B.novelty_distance(nov, X) > nov["limit"]) if nov is not None else np.zeros(len(X), bool)
+        pm = pad([model.is_complete(x) and not f_ for x, f_ in zip(X, far)])
         cm = confusion(y_all, pm)
-        for row, x in zip(rows, X):
+        for row, x, f_ in zip(rows, X, far):
             row["model_logit"] = model.logit(x)
-            row["model_outcome"] = model.outcome(x)
+            row["model_outcome"] = "uncertain" if f_ and model.outcome(x) == "complete" else model.outcome(x)
         out["model_on_set"] = {**cm, "threshold": model.threshold, "threshold_logit": model.threshold_logit,
                                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
                                "error": float(np.mean(pm != y_all)),
@@ -322,7 +332,7 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
                                    "loocv_error_bayes": r["loocv_error_bayes"],
                                    "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
                                    "features": r["features"], "per_difficulty": r["per_difficulty"],
-                                   "per_subtype": r["per_subtype"],
+                                   "per_subtype": r["per_subtype"], "novelty_guard": r["novelty_guard"],
                                    **{k: r[k] for k in ("in_set", "model_on_set") if k in r}}
             elif action == "incision":
                 r = eval_incision(ds)
