@@ -7,8 +7,10 @@ import os
 
 import numpy as np
 import pytest
+from PySide6 import QtCore
 
 from misen_app.core.landmarks.synthetic import make_synthetic_head
+from misen_app.gui.panels.landmarks_panel import C_STATUS, C_X
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +44,22 @@ def panel(win):
     p.deleteLater()
 
 
+def test_status_and_confidence_stay_visible_in_a_narrow_dock(panel, qapp):
+    """At 1024 px the panel dock shows ~345 px of the panel (its buttons make it wider; the dock scrolls) and
+    the table's last columns are cut off: 'Status' (FAILED, low!) was cut to 'Stat'. It now comes right after
+    the name, with the confidence."""
+    try:
+        panel.resize(panel.minimumSizeHint().width(), 500)
+        qapp.processEvents()
+        table = panel.table
+        for c in (C_STATUS, C_STATUS + 1):   # the status and the confidence
+            right = table.mapTo(panel, QtCore.QPoint(table.columnViewportPosition(c) + table.columnWidth(c), 0))
+            assert right.x() + table.viewport().x() <= 345, (c, right.x())
+    finally:
+        panel.resize(420, 500)
+        qapp.processEvents()
+
+
 def test_find_shows_landmarks(panel, win, head, qapp):
     from misen_app.gui.panels.landmarks_panel import LAYER_POINTS
 
@@ -56,7 +74,7 @@ def test_find_shows_landmarks(panel, win, head, qapp):
         np.testing.assert_allclose(layer.points_lps[name], panel.result.landmarks[name].position_lps, atol=1e-9)
         assert case.landmarks.get(name).status == "auto"
     assert panel.table.rowCount() == 4
-    assert panel.table.item(0, 5).text().startswith("auto")
+    assert panel.table.item(0, C_STATUS).text().startswith("auto")
     panel.combo_map.setCurrentText("Mean curvature")
     panel.chk_candidates.setChecked(True)
     qapp.processEvents()
@@ -136,7 +154,7 @@ def test_validate_and_table(panel, win, qapp):
     qapp.processEvents()
     assert set(case.landmarks.validated()) == {"right_tragus", "left_tragus", "right_medial_canthus",
                                                "left_medial_canthus"}
-    statuses = {panel.table.item(r, 0).text(): panel.table.item(r, 5).text() for r in range(panel.table.rowCount())}
+    statuses = {panel.table.item(r, 0).text(): panel.table.item(r, C_STATUS).text() for r in range(panel.table.rowCount())}
     assert all(s == "validated" for s in statuses.values())
     assert panel.table.item(0, 6).text() != ""
     assert set(validated_landmarks(case.landmarks)) == set(case.landmarks.validated())
@@ -181,7 +199,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     panel.set_result(_weak_result(panel.result))
     qapp.processEvents()
     rows = {panel.table.item(r, 0).data(0x0100): r for r in range(panel.table.rowCount())}
-    status = {n: panel.table.item(r, 5).text() for n, r in rows.items()}
+    status = {n: panel.table.item(r, C_STATUS).text() for n, r in rows.items()}
     assert status == {"right_tragus": "auto (FAILED)", "left_medial_canthus": "auto (low!)",
                       "left_tragus": "auto", "right_medial_canthus": "auto"}
     bg = {n: panel.table.item(r, 1).background().color().getRgb()[:3] for n, r in rows.items()}
@@ -223,7 +241,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     panel.validate_selected()
     qapp.processEvents()
     assert asked[-1] == ("confirm", ["right_tragus"]) and win.case.landmarks.get("right_tragus").status == "validated"
-    assert panel.table.item(rows["right_tragus"], 5).text() == "validated (finder: FAILED)"
+    assert panel.table.item(rows["right_tragus"], C_STATUS).text() == "validated (finder: FAILED)"
     assert win.case.layers[LAYER_POINTS].display_names["right_tragus"] == "R tragus (finder: failed)"
     for _ in range(2):
         panel.undo()
@@ -233,7 +251,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
     # dragged: the clinician's landmark now, no longer shown as the finder's failure
     panel.on_drag("right_tragus", win.case.landmarks.get("right_tragus").position_lps + np.array([0.0, 1.0, 0.0]))
     qapp.processEvents()
-    assert panel.table.item(rows["right_tragus"], 5).text() == "corrected"
+    assert panel.table.item(rows["right_tragus"], C_STATUS).text() == "corrected"
     assert "R tragus" not in panel.flags.text() and "L med. canthus" in panel.flags.text()
 
 
@@ -285,7 +303,7 @@ def test_withheld_landmark_shows_missing_with_its_reason_and_is_not_registered(p
     panel.set_result(cut)
     qapp.processEvents()
     row = [r for r in range(panel.table.rowCount()) if panel.table.item(r, 0).data(0x0100) == "right_tragus"][0]
-    assert panel.table.item(row, 5).text() == "missing" and panel.table.item(row, 1).text() == "-"
+    assert panel.table.item(row, C_STATUS).text() == "missing" and panel.table.item(row, C_X).text() == "-"
     assert why in panel.table.item(row, 0).toolTip()
     assert why in panel.info.text()
     assert win.case.landmarks.get("right_tragus").position_lps is None

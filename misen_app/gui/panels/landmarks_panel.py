@@ -43,7 +43,10 @@ ROW_BACKGROUND = {"failed": (255, 200, 200), "low": (255, 234, 170), "missing": 
 STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)", "failed_validated": " (finder: FAILED)"}
 LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)", "failed_validated": " (finder: failed)"}
 COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
-COLUMNS = ("Landmark", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Conf.\n(0-1)", "Status", "Who", "When\n(UTC)")
+#: the status (FAILED, low!, validated) and the confidence come right after the name: in a narrow dock the
+#: last columns are cut off, and those two are what a clinician must see (at 1024 px "Status" was cut)
+COLUMNS = ("Landmark", "Status", "Conf.\n(0-1)", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Who", "When\n(UTC)")
+C_STATUS, C_CONF, C_X, C_WHEN = 1, 2, 3, 7
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
                   "Gaussian curvature": ("gaussian_curvature", (-0.02, 0.02))}
 
@@ -489,9 +492,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         for r, e in enumerate(entries):
             pos = e.position_lps
             vals = [SHORT_NAMES.get(e.name, e.name.replace("_", " ")),
-                    *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
-                    "-" if e.confidence is None else f"{e.confidence:.2f}",
                     e.status + STATUS_SUFFIX.get(self._kind(e), ""),
+                    "-" if e.confidence is None else f"{e.confidence:.2f}",
+                    *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
                     e.who, e.when.split("T")[-1].split("+")[0][:5]]
             kind = self._kind(e)
             for c, v in enumerate(vals):
@@ -500,7 +503,7 @@ class LandmarksPanel(QtWidgets.QWidget):
                     item.setData(QtCore.Qt.ItemDataRole.UserRole, e.name)
                 tip = e.reason or (e.evidence.get("reason", "") if e.evidence else "")
                 tip = f"{e.name}: {tip}" if tip else e.name
-                if c == 7 and e.when:
+                if c == C_WHEN and e.when:
                     tip = e.when
                 if tip:
                     item.setToolTip(str(tip))
