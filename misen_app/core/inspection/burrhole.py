@@ -890,6 +890,10 @@ def error_tables(feats: Sequence[dict], y: np.ndarray, iterations: int = 3, subs
 #: training holes' leave-one-out distances. Chosen on tuning seeds (model trained on 100-111, tested on
 #: 112-121): shrink 0.1, 99.5 % -> limit ~7.2, 3 of the 490 complete holes the classifier passes turned
 #: uncertain; the style-check false positive of a darker-yellow skull (501/62/5, log-odds 25.8) at D 10.1.
+#: On 360 planted cortical (incomplete) floors in that skull (skull_rgb 0.84/0.74/0.52, rng [501, 2|60|61|62, k],
+#: levels 0-2) the classifier alone calls 50 complete; with the bright-floor guard 15 stayed 'complete', with
+#: this one 1 (D 6.4, log-odds 11.4): many sit just beyond the limit (7.2-8.5), so a looser limit (the largest
+#: leave-one-out distance, 8.4) would let most of them through.
 #: A 'complete' verdict beyond the limit is 'uncertain': the classifier's log-odds mean nothing that far
 #: from every complete hole it was fitted on (LDA extrapolates linearly). It subsumes the former bright-floor
 #: guard (its two planted cases at D 9.2/9.8).
