@@ -342,39 +342,35 @@ class MainWindow(QtWidgets.QMainWindow):
     def open_demo(self) -> Job:
         """The built-in demo case (the digital head phantom) in a job."""
 
-        def fn(progress, cancel):
+        def load(progress, cancel):
             from misen_app.phantoms.demo import load_demo_case
 
-            vol, extras = load_demo_case(progress, cancel)
-            _prepare_off_gui_thread(vol)
-            return vol, extras
+            return load_demo_case(progress, cancel)
 
-        running = self.running_job("Opening the demo head")
-        if running is not None:
-            return running
-        job = self._run_open_job("Opening the demo head", fn,
-                                 lambda r: self.load_volume(*r) if self._is_latest_open(job) else None)
-        return job
+        return self._open_phantom_case("Opening the demo head", load)
 
     def open_skull(self) -> Job | None:
+        """The phantom skull case (a dry skull: the bone window, see default_window_for) in a job."""
         try:
             from misen_app.phantoms.demo import load_skull_case
         except ImportError:
             self.notify("The phantom skull case is not available in this build.", "warning")
             return None
-        def done(result):
-            if self._is_latest_open(job):
-                self.load_volume(*result)  # a dry skull: the bone window (default_window_for)
+        return self._open_phantom_case("Opening the phantom skull", load_skull_case)
+
+    def _open_phantom_case(self, title: str, load) -> Job:
+        """A built-in case opened in a job (the running one if it is already opening); shown only if it is
+        still the last CT asked for when it is ready."""
 
         def fn(progress, cancel):
-            vol, extras = load_skull_case(progress, cancel)
+            vol, extras = load(progress, cancel)
             _prepare_off_gui_thread(vol)
             return vol, extras
 
-        running = self.running_job("Opening the phantom skull")
+        running = self.running_job(title)
         if running is not None:
             return running
-        job = self._run_open_job("Opening the phantom skull", fn, done)
+        job = self._run_open_job(title, fn, lambda r: self.load_volume(*r) if self._is_latest_open(job) else None)
         return job
 
     # ================================================================== building
