@@ -83,6 +83,10 @@ LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this m
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
 CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
+BLADE_MAX_HALF_PX = 18.0        # the widest blade's half-width (image px; FAR_FROM_CORE_PX is 1.4 of it)
+THICK_CORE_FACTOR = 1.3         # core-coloured regions holding a disc this many half-widths are not steel
+BLOOD_WARMTH = 10.0             # blood is this much warmer than the skin (``warmth``; skin in shade is cooler)
+MIN_CORE_AREA_PX = 16           # core components smaller than this (image px^2) are speckle, not highlights
 WARM_FRACTION = 0.75            # clusters this far from the steel's warmth towards the skin's seed "not steel"
 LIGHTNESS_GAIN = 1.3
 BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (checks the prong pitch)
@@ -758,7 +762,41 @@ def close_disc(mask: np.ndarray, r: float) -> np.ndarray:
     return cv2.distanceTransform(grown.astype(np.uint8), cv2.DIST_L2, 3) > r
 
 
-def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None, scale: float = 1.0):
+def _blade_cores(core: np.ndarray, f: float, blade: np.ndarray | None = None, despeckle: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The specular cores that can be on a blade, and the core-coloured regions that cannot (uint8 masks at
+    the working size; ``f`` = working px per image px).
+
+    A retractor is made of bars, tines and arms no wider than a blade, so its highlight streaks are thin
+    and long. Two things share the cores' colour cluster in hard scenes (strong white balance, pale bone or
+    grey-green tissue in the opening against warm skin: the opening is then as light and as cool relative to
+    the skin as the steel) and let the steel grow over the whole opening: (1) a region of the cluster
+    wider than any blade, which is tissue, not steel (a disc of radius ``THICK_CORE_FACTOR`` x the largest
+    blade half-width fits in it; the factor covers the corner of a bar-tine junction, where the inscribed
+    disc is 1.17x the half-width); it is removed from the cores and seeds "not steel"; (2) isolated speckles
+    (noise pixels of pale tissue), components smaller than ``MIN_CORE_AREA_PX``, removed from the cores."""
+    import cv2
+
+    smooth = cv2.medianBlur(core * 255, 5) > 0
+    r = THICK_CORE_FACTOR * BLADE_MAX_HALF_PX * f
+    solid = smooth if blade is None else smooth | blade
+    centres = (cv2.distanceTransform(solid.astype(np.uint8), cv2.DIST_L2, 3) > r) & smooth
+    if centres.any():
+        thick = (cv2.distanceTransform((~centres).astype(np.uint8), cv2.DIST_L2, 3) <= r + 1.5) & smooth
+    else:
+        thick = np.zeros_like(smooth)
+    kept = (core > 0) & ~thick
+    if despeckle:
+        n, cc, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
+        small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < max(2.0, MIN_CORE_AREA_PX * f * f))[0]
+        small = small[small > 0]
+        if small.size:
+            kept &= ~np.isin(cc, small)
+    if not kept.any():   # nothing thin left: keep the cores as they were (the verdict decides on the tines)
+        return core, np.zeros_like(core)
+    return kept.astype(np.uint8), thick.astype(np.uint8)
+
+
+def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None, scale: float = 1.0, despeckle: bool = True):
     """Stage A of the fast pipeline: the retractor mask at ``scale`` x the image size (with the cluster
     centres, notes, the L*a*b* images and the chromaticity-weighted image the watersheds run on)."""
     import cv2
@@ -780,6 +818,9 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None, scale: float =
     warm_k = warm > warm[core_k] * (1 - WARM_FRACTION)   # about as warm as skin, or warmer
     core_s = (labels_s == core_k).astype(np.uint8)
     other_s = warm_k[labels_s].astype(np.uint8)
+    cool_s = (~warm_k & (centres[:, 0] > skin[0] + CORE_MIN_DL))[labels_s]
+    core_s, thick_s = _blade_cores(core_s, f, cool_s, despeckle)
+    other_s |= thick_s
     w, h = int(round(w0 * scale)), int(round(h0 * scale))
     if (w, h) == (ws_, hs):
         lab, core, other = lab_s, core_s, other_s
@@ -855,6 +896,20 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
     ws = cv2.watershed(feat, mk)
     op = (ws == 3).astype(np.uint8)
     op = ((op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))).astype(np.uint8)
+    if BLOOD_WARMTH:
+        # blood pools at the lips, and the watershed can give it to the skin (a bite out of the circle wider
+        # than the notch closing). Vignette-shaded skin is darker but not redder; blood is much redder than
+        # the skin: clearly-not-skin pixels this much warmer than the skin (``warmth``), in components
+        # touching the opening, are opening
+        wb = np.zeros((h, w), np.float32)
+        wb[y0:y1, x0:x1] = warmth(sm[y0:y1, x0:x1], med)
+        bl = ((notskin > 0) & (wb > BLOOD_WARMTH)).astype(np.uint8)
+        if bl.any():
+            nb, cb = cv2.connectedComponents(bl, connectivity=8)
+            touch = np.unique(cb[(cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0) & (bl > 0)])
+            touch = touch[touch > 0]
+            if touch.size:
+                op = op | np.isin(cb, touch).astype(np.uint8)
     # blood at a lip can be taken for skin and bite a notch into the opening: the lips are smooth, so
     # notches narrower than the closing disc are filled (the steel is cut out again afterwards)
     op = close_disc(op | steel.astype(np.uint8), NOTCH_CLOSE_PX / 2.0 * scale)
@@ -887,6 +942,16 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     M = cv2.getRotationMatrix2D((float(cw[0]), float(cw[1])), incision_angle_deg, 1.0)
     steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
     sides, width_px, bar_px, dbg = tines_of(steel_rot, cw)
+    if not (len(sides) == 2 and sides[0] and sides[1]):
+        # the retractor has two blades: when one shows no tines, the speckle filter may have taken the only
+        # (small) highlights of a dull blade; the unfiltered cores are used if they show more tines
+        alt = _steel_mask(img, centres, f, despeckle=False)
+        if alt[0] is not None:
+            alt_rot = cv2.warpAffine(alt[0].astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
+            alt_t = tines_of(alt_rot, cw)
+            if sum(len(t) for t in alt_t[0]) > sum(len(t) for t in sides):
+                steel, centres, _, labs, feat = alt
+                steel_rot, (sides, width_px, bar_px, dbg) = alt_rot, alt_t
     hint, tip_gap = None, None
     m = max(1.0, 3 * f)
     one_sided = False
