@@ -139,3 +139,45 @@ def test_live_path_reuses_centres_and_matches_a_fresh_inspection():
     skin = np.full_like(s.image, (150, 160, 205))
     v3 = inspect_image("retraction", skin, ctx, {**src, "frame_index": 2})
     assert not v3.complete and ctx.retraction_centres is None
+
+
+def _tuning_sample(seed: int, i: int, n: int = 100):
+    """Image ``i`` of the set ``misen phantom surgical retraction OUT --n n --seed seed`` (tuning seeds 100-139)."""
+    from misen_app.phantoms.surgical_images import ACTIONS, _level_of
+
+    rng = np.random.default_rng([seed, ACTIONS.index("retraction"), i])
+    return generate_retraction(rng, complete=bool(i % 2 == 0), level=_level_of(i, n))
+
+
+@pytest.mark.parametrize("seed, i", [(105, 78), (109, 70)])
+def test_hard_complete_with_pale_tissue_measured_within_10pct(seed, i):
+    # level 2, complete: pale, steel-coloured bone against dark skin; its noise pixels fell into the specular
+    # core cluster and the steel grew over the opening (before: -80 % and -26 %)
+    s = _tuning_sample(seed, i)
+    assert s.difficulty == 2 and s.complete
+    r = _inspect(s)
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
+    assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
+
+
+def test_hard_incomplete_measured_and_still_incomplete():
+    s = _tuning_sample(109, 99)          # level 2, incomplete (before: -12 %)
+    assert s.difficulty == 2 and not s.complete
+    r = _inspect(s)
+    assert not r.complete, r.reason
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
+
+
+def test_blade_cores_drop_thick_tissue_and_speckle_keep_a_thin_blade():
+    core = np.zeros((150, 200), np.uint8)
+    core[20:26, 20:180] = 1                       # a bar's highlight streak, 6 px thick
+    cv2.circle(core, (100, 90), 28, 1, -1)        # a pale tissue blob, thicker than any blade
+    core[30, 100] = 1                             # a speckle
+    kept, thick = R._blade_cores(core, 0.5)
+    assert kept[20:26, 20:180].all()              # the streak stays
+    blob = np.zeros_like(core)
+    cv2.circle(blob, (100, 90), 28, 1, -1)
+    assert not kept[blob > 0].any() and thick[blob > 0].mean() > 0.99
+    assert not kept[30, 100]
+    kept2, _ = R._blade_cores(core, 0.5, despeckle=False)
+    assert kept2[30, 100]
