@@ -119,6 +119,11 @@ def test_fit_pitch_missed_and_spurious_tines():
     assert p == pytest.approx(60.0) and not alts
     # too few tines
     assert R.fit_pitch([t([100])], 8.0, 18.0, 3.0, 5.0)[0] is None
+    # a tine merged with a glint, its centre shifted by half a pitch (seed 118 image 87, an incomplete opening
+    # called complete at twice the scale): a third of the pitch explained every tine, with two empty lattice
+    # points between each pair; the true pitch leaves the shifted tine out and is weak
+    p, alts, probs, weak = R.fit_pitch([t([92, 116]), t([84, 100, 116])], 3.0, 10.0, 3.0, 5.0)
+    assert p == pytest.approx(16.0, abs=0.5) and weak and any("ignored" in x for x in probs)
 
 
 def test_live_path_reuses_centres_and_matches_a_fresh_inspection():
@@ -160,8 +165,10 @@ def test_hard_complete_with_pale_tissue_measured_within_10pct(seed, i):
     assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
 
 
-def test_hard_incomplete_measured_and_still_incomplete():
-    s = _tuning_sample(109, 99)          # level 2, incomplete (before: -12 %)
+@pytest.mark.parametrize("seed, i", [(109, 99), (118, 87)])
+def test_hard_incomplete_measured_and_still_incomplete(seed, i):
+    # before: -12 %; and a false positive (complete, 21.9 mm at twice the image scale: the prong pitch fit)
+    s = _tuning_sample(seed, i)
     assert s.difficulty == 2 and not s.complete
     r = _inspect(s)
     assert not r.complete, r.reason

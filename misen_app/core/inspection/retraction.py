@@ -33,6 +33,12 @@ b. the retractor is recognised by its specular cores, the lightest and coolest c
    dura or bone in shadow is darker, and warmer than steel); grey tissue that looks like steel is not taken
    because the steel is grown from the cores by a marker watershed on chromaticity-weighted L*a*b*
    (stage A, seeds of "not steel": warm clusters and pixels farther from any core than a blade is wide);
+   the cores must be blade-shaped (:func:`_blade_cores`): at the hard level (strong white balance, pale or
+   grey-green bone against warm or dark skin) the opening's tissue is as light and as cool relative to the
+   skin as the steel, its noise pixels fall into the core cluster and the steel grew over the whole opening
+   (no tines, no scale: 'uncertain', or a circle 25-80 % small). A core-coloured region wider than any blade
+   is tissue (it seeds "not steel") and core components smaller than a highlight are speckle; if a blade
+   then shows no tines (a dull blade whose only highlights are small) the unfiltered cores are used;
 c. the tines in the incision frame (steel between each cross-bar and the opening), the prong pitch from
    the tine lattice with the most inliers (a missed tine doubles one spacing, a spurious candidate is
    dropped), checked against the cross-bar thickness, whose ratio to the prong spacing is known for the
@@ -41,7 +47,9 @@ c. the tines in the incision frame (steel between each cross-bar and the opening
 d. the free space by a second marker watershed (stage B, the steel fixed): the opening is seeded by the
    space between opposing prong tips (inside the opening whatever its colour: the tips hook the lips),
    the ROI centre (moved off the steel if it lands on it) and the clearly-not-skin pixels connected to it;
-   the skin by the image border; notches narrower than 21 px (blood at a lip) are closed;
+   the skin by the image border; notches narrower than 21 px (blood at a lip) are closed, and blood pools
+   touching the opening (clearly not skin and much redder than it, ``BLOOD_WARMTH``; skin in shade is darker,
+   not redder) are opening: the watershed gave wider pools at a lip to the skin, a bite out of the circle;
 e. the largest inscribed circle from OpenCV's distance transform inside the ROI.
 
 The verdict is conservative: ``uncertain`` (and never complete) when the scale is missing, ambiguous
@@ -92,6 +100,7 @@ LIGHTNESS_GAIN = 1.3
 BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (checks the prong pitch)
 PITCH_BAR_RATIO = (0.6, 1.45)   # accepted (pitch / measured bar thickness) / (spacing / bar width); above,
                                 # with no blade showing 3 tines, a missed middle tine is not ruled out
+MISSING_TINE_PENALTY = 0.5      # tines explained by a pitch, less this per empty lattice point between them
 MISSED_RATIO = 2.2              # above (x nominal), with no blade showing 3 tines: a middle tine was missed
 
 
@@ -618,9 +627,15 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         n_pairs = sum(max(0, int(f[0].sum()) - 1) for f in fits if f is not None)
         if n_pairs < 1:
             continue
-        key = (n_in, s_)   # most tines explained, then the largest pitch (a gap is never a tine)
+        # most tines explained, less half a tine for every lattice point left empty between explained tines
+        # (a pitch of a half or a third puts empty points between every pair of tines: a tine merged with a
+        # glint, its centre shifted, then fits only such a pitch; a missed tine is one empty point), then the
+        # largest pitch (a gap is never a tine)
+        n_miss = sum(int(f[1][f[0]].max() - f[1][f[0]].min() + 1 - f[0].sum()) for f in fits
+                     if f is not None and f[0].sum() >= 2)
+        key = (n_in - MISSING_TINE_PENALTY * n_miss, s_)
         if best_key is None or key > best_key:
-            best_key, best = key, (s_, fits)
+            best_key, best, best_in = key, (s_, fits), n_in
     if best is None:
         return None, [], ["prong positions fit no common pitch"], True
     s0, fits = best
@@ -636,8 +651,8 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         num += float((kc * xc).sum())
         den += float((kc * kc).sum())
     best = num / den if den > 0 else s0
-    if best_key[0] < n_total:
-        problems.append(f"{n_total - best_key[0]} prong candidate(s) off the pitch ignored")
+    if best_in < n_total:
+        problems.append(f"{n_total - best_in} prong candidate(s) off the pitch ignored")
     d = np.concatenate([np.diff(xs) for xs in xs_sides])  # neighbour spacings (for the count below)
     alts: list[float] = []
     if bar_px and tine_width_px and bar_px < 0.9 * tine_width_px:   # a bar is twice as thick as a tine
@@ -772,8 +787,11 @@ def _blade_cores(core: np.ndarray, f: float, blade: np.ndarray | None = None, de
     the skin as the steel) and let the steel grow over the whole opening: (1) a region of the cluster
     wider than any blade, which is tissue, not steel (a disc of radius ``THICK_CORE_FACTOR`` x the largest
     blade half-width fits in it; the factor covers the corner of a bar-tine junction, where the inscribed
-    disc is 1.17x the half-width); it is removed from the cores and seeds "not steel"; (2) isolated speckles
-    (noise pixels of pale tissue), components smaller than ``MIN_CORE_AREA_PX``, removed from the cores."""
+    disc is 1.17x the half-width; ``blade``, the steel-coloured clusters, bridges the blood holes in such
+    tissue for the width test); it is removed from the cores and seeds "not steel"; (2) isolated speckles
+    (noise pixels of pale tissue), components smaller than ``MIN_CORE_AREA_PX``, removed from the cores
+    (``despeckle``; the caller retries without when a blade then shows no tines: a dull blade's only
+    highlights can be that small). Tuning seeds 100-111: level-2 misses 30 -> 22 of 396, levels 0/1 unchanged."""
     import cv2
 
     smooth = cv2.medianBlur(core * 255, 5) > 0
