@@ -9,6 +9,7 @@ import pytest
 
 from misen_app.core.volume import Volume
 
+from .helpers import close_panels, open_with_panels
 from .helpers import landmark_result as _result
 
 pytestmark = pytest.mark.gui
@@ -46,22 +47,12 @@ def test_volume_hash_off_the_gui_thread_and_plan_creation_does_not_rehash(window
 @pytest.fixture
 def hurried(shared_window, head, qapp):
     """The shared window showing the synthetic head, with the landmarks, registration and planning panels."""
-    from misen_app.gui.panels import landmarks_panel, planning_panel, registration_panel
-
-    vol, lm, truth = head
+    vol, lm, _truth = head
     w = shared_window
     w.resize(1400, 950)
-    w.notifications.clear()
-    w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}}})
-    panels = (landmarks_panel.create_panel(w), registration_panel.create_panel(w), planning_panel.create_panel(w))
-    qapp.processEvents()
+    panels = open_with_panels(w, qapp, vol, lm)
     yield w, panels
-    for p in panels:
-        p.detach()
-        p.deleteLater()
-    for name in list(w.case.layers):
-        w.case.remove_layer(name)
-    qapp.processEvents()
+    close_panels(w, qapp, panels)
 
 
 def _other(head, description="other CT"):

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from .helpers import close_panels, open_with_panels
 from .helpers import landmark_result as _result
 
 
@@ -15,23 +16,13 @@ from .helpers import landmark_result as _result
 def walk(shared_window, head, qapp):
     """The shared window on the synthetic head with the landmarks, registration and planning panels; the
     head's landmarks found (from its truth) and validated."""
-    from misen_app.gui.panels import landmarks_panel, planning_panel, registration_panel
-
     vol, lm, _truth = head
     w = shared_window
-    w.notifications.clear()
-    w.load_volume(vol, {"ground_truth": {"landmarks": {k: list(v) for k, v in lm.items()}}})
-    panels = (landmarks_panel.create_panel(w), registration_panel.create_panel(w), planning_panel.create_panel(w))
-    qapp.processEvents()
+    panels = open_with_panels(w, qapp, vol, lm)
     panels[0].set_result(_result(lm))
     panels[0].validate_all()
     yield w, panels
-    for p in panels:
-        p.detach()
-        p.deleteLater()
-    for name in list(w.case.layers):
-        w.case.remove_layer(name)
-    qapp.processEvents()
+    close_panels(w, qapp, panels)
 
 
 def test_a_simulated_rig_registration_is_labelled_simulated_and_its_other_head_named(walk, tmp_path):
