@@ -221,8 +221,8 @@ class LandmarksPanel(QtWidgets.QWidget):
         n = len(result.landmarks)
         msg = f"Landmarks: {n} found"
         if result.missing:
-            msg += "; missing: " + "; ".join(f"{k} ({v})" for k, v in result.missing.items())
-        flagged = [k for k, lm in result.landmarks.items() if lm.flagged]
+            msg += "; missing: " + "; ".join(f"{SHORT_NAMES.get(k, k)} ({v})" for k, v in result.missing.items())
+        flagged = [SHORT_NAMES.get(k, k) for k, lm in result.landmarks.items() if lm.flagged]
         if flagged:
             self.window.notify(msg + "; LOW CONFIDENCE: " + ", ".join(flagged) + ". Check before validating.", "warning")
         else:
