@@ -1110,7 +1110,7 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
         warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
         warnings.append(f"{feats['occluded_fraction']:.0%} of the floor is hidden by an instrument")
-    nov, novelty, novel = model.novelty(), None, False
+    nov, novelty, novel, nov_text = model.novelty(), None, False, ""
     if nov is not None:
         dist = float(novelty_distance(nov, x)[0])
         novel = dist > nov["limit"]
@@ -1118,10 +1118,11 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                    "rule": f"Mahalanobis distance to the {nov['n_complete']} complete training holes (shrink "
                            f"{nov['shrink']}); limit: the {nov['quantile']:.1%} quantile of their leave-one-out "
                            "distances"}
-        if novel:
-            warnings.append(novelty_reason(dist, nov["limit"]))
-    if outcome == "complete" and warnings:
+        nov_text = novelty_reason(dist, nov["limit"]) if novel else ""
+    if outcome == "complete" and (warnings or novel):
         outcome = "uncertain"   # weak evidence never passes the gate
+    if novel and outcome != "uncertain":   # uncertain: said in the reason (the pane shows it, then the warnings)
+        warnings.append(nov_text)
     complete = outcome == "complete"
     # distance from the operating threshold in log-odds: 4 nats away is confident (tanh 0.76)
     conf = math.tanh(abs(z - model.threshold_logit) / 4.0)
@@ -1137,8 +1138,6 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
     elif conf < 0.25:
         warnings.append(f"close to the operating threshold ({margin}): weak evidence, look again")
     s = float(_sigmoid(z))
-    if novel and outcome == "uncertain":   # said in the reason (the live pane shows the reason, then the warnings)
-        warnings = [w for w in warnings if w != novelty_reason(novelty["distance"], novelty["limit"])]
     return {"complete": complete, "outcome": outcome, "score": float(s), "threshold": model.threshold,
             "logit": float(z), "threshold_logit": model.threshold_logit, "threshold_cut": model.threshold_cut,
             "circle": circle.to_dict(), "features": feats, "confidence": float(np.clip(conf, 0, 1)),
@@ -1147,6 +1146,5 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                       "tail_k": model.tail_k, "pos_quantile": model.pos_quantile},
             "reason": {"complete": "dura visible (", "incomplete": "no dura (",
                        "uncertain": "not shown complete ("}[outcome] + margin
-                      + (f"; {novelty_reason(novelty['distance'], novelty['limit'])}" if novel and outcome == "uncertain"
-                         else "") + ")",
+                      + (f"; {nov_text}" if novel and outcome == "uncertain" else "") + ")",
             "novelty": novelty, "warnings": warnings}
