@@ -173,5 +173,23 @@ def test_the_procedure_is_bound_to_its_ct(qtbot, tmp_path, monkeypatch):
         assert p.start_current() and p.machine.case["description"] == "patient B"
         saved = json.loads(p.procedure_path().read_text())
         assert saved["machine"]["case"]["description"] == "patient B"
+        # the CT closed (or not open yet after a restart): the procedure of patient B does not go on with none
+        p.window.case = CaseModel()   # a window with no CT open
+        assert not p.finish_current() and "no CT is open" in p.gating_label.text()
+        assert p.machine.step("incision").state is StepState.RUNNING
     finally:
         p.shutdown()
+
+
+def test_an_unreadable_saved_procedure_is_kept_aside_not_overwritten(pane, tmp_path):
+    """Before: a procedure.json that could not be read was overwritten by the new blank procedure's first
+    save (the pane saved at every refresh), and what it held was lost."""
+    from misen_app.gui.panels.inspection_panel import InspectionPanel
+
+    path = InspectionPanel.procedure_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text('{"format": "misen-gating-1", "machine": {"steps": [truncated', encoding="utf-8")
+    p = pane()
+    kept = list(path.parent.glob("procedure.unreadable-*.json"))
+    assert len(kept) == 1 and "truncated" in kept[0].read_text()
+    assert "kept as procedure.unreadable-" in p.gating_label.text() + p.next_label.text() + p.reason_label.text()

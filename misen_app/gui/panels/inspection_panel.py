@@ -30,6 +30,7 @@ import dataclasses
 import itertools
 import logging
 import threading
+import time
 import uuid
 from typing import Any
 
@@ -185,6 +186,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self._signals.failed.connect(self._on_job_failed, QtCore.Qt.ConnectionType.QueuedConnection)
         self._sensors_present = tuple(sensors_present)
         self._save_error: str | None = None
+        self._saved_state: dict | None = None
         restored, resumed_text = self._restore_procedure()
         self.machine = restored or GatingMachine(self._sensors_present)
         self.machine.changed.connect(self._machine_changed)
@@ -219,9 +221,12 @@ class InspectionPanel(QtWidgets.QWidget):
         from misen_app.model.identity import VolumeIdentity
 
         mine, open_ = self.machine.case, self._open_identity()
-        if not mine or open_ is None:
+        if not mine:
             return None
         saved = VolumeIdentity.from_dict(mine)
+        if open_ is None:   # e.g. taken up after a restart, before any CT is open: not on nobody's CT
+            return (f"this procedure was started on {saved.describe()}, and no CT is open: open it first, or "
+                    "'New procedure…'")
         if saved.matches(open_):
             return None
         return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
@@ -252,8 +257,15 @@ class InspectionPanel(QtWidgets.QWidget):
         try:
             m = load_state(path)
         except (OSError, ValueError) as exc:
-            log.warning("saved procedure not restored: %s", exc)
-            return None, f"The saved procedure could not be read ({exc}): a new one starts."
+            # kept for whoever reads what happened: the new procedure's first save would overwrite it
+            kept = path.with_name(f"procedure.unreadable-{time.strftime('%Y%m%dT%H%M%S')}.json")
+            try:
+                path.replace(kept)
+            except OSError:
+                kept = None
+            log.warning("saved procedure not restored: %s", type(exc).__name__)
+            return None, (f"The saved procedure could not be read ({exc}): a new one starts"
+                          + (f"; the unreadable file is kept as {kept.name}." if kept else "."))
         if not m.underway:
             return None, ""
         dropped = m.resume()
@@ -269,10 +281,15 @@ class InspectionPanel(QtWidgets.QWidget):
         QtCore.QTimer.singleShot(0, self._refresh_steps)
 
     def _autosave(self) -> None:
+        """Save the procedure after a change (not at every refresh: an unchanged state is not rewritten)."""
         from misen_app.model.gating import save_state
 
+        state = self.machine.to_dict()
+        if state == self._saved_state:
+            return
         try:
             save_state(self.procedure_path(), self.machine)
+            self._saved_state = state
         except OSError as exc:
             if self._save_error is None:   # said once, not at every change
                 self._say(f"the procedure state could not be saved ({exc}): a restart would lose it", "warning")
