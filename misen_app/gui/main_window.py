@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
@@ -63,8 +63,6 @@ def _load_job(path: str, series_uid: str | None):
 
         p = Path(path)
         if p.is_file() and p.name.lower().endswith(_VOLUME_FILE_SUFFIXES):  # NIfTI/NRRD/MHA: no series
-            from misen_app.model.identity import identity_of
-
             vol = loader.load_volume(p, progress=progress, cancel=cancel)
             _prepare_off_gui_thread(vol)
             return vol, None
@@ -170,7 +168,9 @@ class MainWindow(QtWidgets.QMainWindow):
         """The running job called ``title`` (a second click on an action that is still running gets this
         job back instead of starting the same work twice; the status bar says so), or None."""
         for job in self.jobs:
-            if job.running and job.title == title:
+            # a cancelled job still winding down is not "running" for a new click: a demo stopped by a folder
+            # opened after it, then asked for again, was handed back and never shown
+            if job.running and job.title == title and not job.token.cancelled:
                 self.statusBar().showMessage(f"{title}: already running", 5000)
                 return job
         return None

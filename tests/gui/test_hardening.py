@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -205,3 +206,26 @@ def test_cameras_register_refuses_unvalidated_landmarks_on_an_open_ct(hurried, h
     finally:
         cams.detach()
         cams.deleteLater()
+
+
+def test_the_demo_asked_for_again_after_a_folder_opens_anew(shared_window, qtbot, monkeypatch):
+    """Before: demo head, then a folder (which stops the demo quietly), then the demo again: the click got
+    the stopped demo job back ('already running') and no demo was ever shown."""
+    from misen_app.pipelines.progress import Cancelled
+    from misen_app.phantoms import demo
+
+    w = shared_window
+
+    def slow_demo(progress=None, cancel=None):
+        while not cancel.cancelled:
+            time.sleep(0.01)
+        raise Cancelled()
+
+    monkeypatch.setattr(demo, "load_demo_case", slow_demo)
+    first = w.open_demo()
+    folder = w._run_open_job("Opening a folder", lambda progress, cancel: None, lambda r: None)
+    assert first.token.cancelled
+    again = w.open_demo()
+    assert again is not first and again.running and not again.token.cancelled
+    again.cancel()
+    qtbot.waitUntil(lambda: not (first.running or again.running or folder.running), timeout=30000)
