@@ -94,10 +94,7 @@ def _last_frame(m, args) -> dict | None:
             raise ValueError("--last-frame needs --camera ID" + (f" (one of {', '.join(m.camera_ids)})"
                                                                  if m.camera_ids else ""))
         cam = m.camera_ids[0]
-    mark = {"camera_id": str(cam), "frame_index": int(args.last_frame)}
-    if m.session_id is not None:
-        mark["session"] = m.session_id
-    return mark
+    return {"camera_id": str(cam), "frame_index": int(args.last_frame)}   # the machine adds its session
 
 
 def cmd_new(args) -> int:

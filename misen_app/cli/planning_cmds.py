@@ -225,9 +225,7 @@ def _plan_add(args) -> int:
 def _plan_check(args) -> int:
     from misen_app.cli._output import emit
     from misen_app.core.planning.patient_space import registration_from_json
-    from misen_app.core.planning.plan_file import load_plan
-
-    from misen_app.core.planning.plan_file import PlanMismatchError
+    from misen_app.core.planning.plan_file import PlanMismatchError, load_plan
 
     volume = load_volume_for_cli(args.volume)
     try:

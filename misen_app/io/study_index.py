@@ -227,14 +227,15 @@ class StudyIndex:
                           (new["stack_id"],)).fetchone()
         cur = dict(cur) if cur is not None else None
         sid, path = new["stack_id"], new["source_path"]
-        if cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists() \
-                and _copy_rank(new) < _copy_rank(cur):
+        # another folder's copy, still there: a worse new copy is kept aside, an equal or better one takes over
+        other = cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists()
+        if other and _copy_rank(new) < _copy_rank(cur):
             problems = _relative_problems(new, cur)
             self._put_copy(con, new, problems)
             report["kept_aside"].append({"stack_id": sid, "source_path": path, "opens": cur["source_path"],
                                          "problems": problems})
             return
-        if cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists():
+        if other:
             problems = _relative_problems(cur, new)
             self._put_copy(con, cur, problems)
             report["took_over"].append({"stack_id": sid, "source_path": path,

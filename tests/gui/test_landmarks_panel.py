@@ -289,7 +289,7 @@ def test_place_at_cursor_places_a_missing_landmark_and_undo_takes_it_back(panel,
 
 
 def test_withheld_landmark_shows_missing_with_its_reason_and_is_not_registered(panel, win, qapp):
-    """A failed search (``pipeline._withhold_failed``) reaches the panel as missing with the reason: the row
+    """A failed search (``pipeline._blame_failed``) reaches the panel as missing with the reason: the row
     says missing with the reason in its tooltip, the panel's text names it, and registration cannot use it."""
     from dataclasses import replace
 

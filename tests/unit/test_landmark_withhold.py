@@ -1,6 +1,6 @@
 """A failed landmark search is reported missing with the reason, not offered as a flagged guess far away;
 the joint-geometry sanity gate flags what breaks it; a head cut by the field of view has its frame checked
-by the eyeballs (``pipeline._cut_head_frame``, ``_frame_failed``, ``_withhold_failed``, ``_shape_prior``).
+by the eyeballs (``pipeline._cut_head_frame``, ``_frame_failed``, ``_blame_failed``, ``_shape_prior``).
 
 Known answers: an adult head's four landmarks built in a known frame (the analytic head's construction:
 intercanthal 32 mm, bitragal 140 mm), and the analytic head (``core.landmarks.synthetic``) with its head
@@ -45,9 +45,8 @@ def test_the_adult_head_passes_every_check():
     assert m["canthi_midplane_mm"] == pytest.approx(0.0, abs=1e-9)
     assert m["canthi_line_deg"] == pytest.approx(0.0, abs=1e-6)
     lms = _adult()
-    missing, withheld = {}, {}
-    P._withhold_failed(lms, missing, withheld)
-    assert set(lms) == set(P.LANDMARK_NAMES) and not missing and not withheld
+    P._blame_failed(lms)
+    assert set(lms) == set(P.LANDMARK_NAMES)   # nothing withheld
     out, checks = P._shape_prior(lms, FRAME)
     assert not any(lm.flagged for lm in out.values())
 
@@ -55,9 +54,8 @@ def test_the_adult_head_passes_every_check():
 def test_a_flagged_tragus_across_the_head_is_marked_failed_not_withheld():
     # the right "tragus" of a failed canal search: on the face, 80 mm from the true one
     lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
-    missing, withheld = {}, {}
-    P._withhold_failed(lms, missing, withheld)
-    assert not missing and not withheld and lms[RT].flagged and lms[RT].confidence <= P.GROSS_CONFIDENCE
+    P._blame_failed(lms)
+    assert set(lms) == set(P.LANDMARK_NAMES) and lms[RT].flagged and lms[RT].confidence <= P.GROSS_CONFIDENCE
     assert lms[RT].evidence["flag_reason"].startswith("the search most likely failed")
     assert "canthus-tragus distance" in lms[RT].evidence["gross_violation"]
     np.testing.assert_allclose(lms[RT].position_lps, [-10.0, -70.0, 0.0])   # kept where it was, to be dragged
@@ -69,9 +67,8 @@ def test_an_unflagged_landmark_breaking_the_gate_is_flagged_never_silently_accep
     # the left canthus 25 mm too far lateral (unflagged): the gross gate does not withhold an unflagged
     # landmark, the shape prior flags it (with the reason) and the others it cannot blame
     lms = _adult(moved={LC: [41.0, -62.0, 16.0]})
-    missing, withheld = {}, {}
-    P._withhold_failed(lms, missing, withheld)
-    assert not missing
+    P._blame_failed(lms)
+    assert set(lms) == set(P.LANDMARK_NAMES)
     out, checks = P._shape_prior(lms, FRAME)
     assert out[LC].flagged and "shape prior" in out[LC].evidence["flag_reason"]
     assert out[LC].confidence <= 0.35
@@ -95,8 +92,7 @@ def test_the_symmetry_gates_catch_what_each_distance_alone_passes():
 def test_the_greedy_gate_withholds_the_one_flagged_landmark_that_explains_the_violations():
     # two flagged landmarks; only the left canthus (on the wrong side of the face) breaks the geometry
     lms = _adult(flagged=(LC, RT), moved={LC: [-70.0, -40.0, 16.0]})
-    missing, withheld = {}, {}
-    P._withhold_failed(lms, missing, withheld)
+    P._blame_failed(lms)
     assert "gross_violation" in lms[LC].evidence and "gross_violation" not in lms[RT].evidence
     assert lms[RT].confidence == 0.3
 

@@ -67,10 +67,10 @@ Steps (each a module of this package, timed in ``LandmarkResult.timings_s``):
    reported in ``missing`` with the reason and its guess kept in ``withheld`` (never used by
    registration): on a cut head where no frame tried shows an eyeball (``_frame_failed``: the canthi not
    confirmed by an eyeball and the tragi flagged on their own evidence). A landmark flagged on its own
-   evidence that breaks the joint geometry far beyond an adult head (``_withhold_failed``, ``GROSS_*``,
+   evidence that breaks the joint geometry far beyond an adult head (``_blame_failed``, ``GROSS_*``,
    frame-free: distances, left/right canthus-tragus difference, the canthi's midpoint off the plane
    bisecting the tragi, the intercanthal line's angle to the bitragal line) is flagged "the search most
-   likely failed" at ``GROSS_CONFIDENCE`` (kept, not withheld: see ``_withhold_failed``). The sanity gate
+   likely failed" at ``GROSS_CONFIDENCE`` (kept, not withheld: see ``_blame_failed``). The sanity gate
    (``_shape_prior``) then flags, with the reason, any landmark breaking the adult ranges, including
    those three symmetry measures (``CANTHUS_TRAGUS_ASYM_MM``, ``CANTHI_MIDPLANE_MM``, ``CANTHI_LINE_DEG``).
    Images with slices more than ``MAX_RELIABLE_SPACING_MM`` apart (also the source gaps a gantry-tilt
@@ -135,7 +135,7 @@ CANTHUS_TRAGUS_ASYM_MM = 15.0
 CANTHI_MIDPLANE_MM = 12.0
 CANTHI_LINE_DEG = 20.0
 # gross violations: far outside any adult head. A landmark flagged on its own evidence that breaks one is
-# most likely a failed search, not a weak find (``_withhold_failed``)
+# most likely a failed search, not a weak find (``_blame_failed``)
 GROSS_INTERCANTHAL_MM = (10.0, 60.0)
 GROSS_BITRAGAL_MM = (90.0, 200.0)
 GROSS_CANTHUS_TRAGUS_MM = (45.0, 130.0)
@@ -812,7 +812,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
     failed = _frame_failed(landmarks, missing, withheld, frame_check)
     if failed:
         warnings.append(failed)
-    _withhold_failed(landmarks, missing, withheld)
+    _blame_failed(landmarks)
     landmarks, prior_ev = _shape_prior(landmarks, frame)
 
     if keep_mesh:
@@ -1230,7 +1230,7 @@ _LINE = "the intercanthal line runs {v:.0f} deg off the bitragal line"
 # The joint-geometry checks, one row each: (measure, landmarks involved, (adult, gross) limits, (adult, gross)
 # reason). A measure outside its adult limits is flagged by the shape prior (``_shape_prior``); outside its
 # gross limits (far beyond any adult head; ``None``: no gross check) a flagged landmark is taken for a failed
-# search (``_withhold_failed``). Frame measures (``_frame_measures``) have no gross limits: a failed search
+# search (``_blame_failed``). Frame measures (``_frame_measures``) have no gross limits: a failed search
 # often comes with a wrong head frame.
 _JOINT_CHECKS = (
     ("intercanthal_mm", (_RC, _LC), (INTERCANTHAL_MM, GROSS_INTERCANTHAL_MM),
@@ -1271,7 +1271,7 @@ def _gross_violations(pos: dict[str, np.ndarray]) -> list[tuple[tuple[str, ...],
     return joint_violations(joint_measures(pos), GROSS)
 
 
-def _withhold_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict]) -> None:
+def _blame_failed(landmarks: dict[str, Landmark]) -> None:
     """A landmark flagged on its own evidence that breaks the joint geometry grossly (``_gross_violations``)
     is most likely a failed search, not a weak find. Greedy: while a gross violation remains among the
     landmarks not yet blamed, the flagged landmark involved in the most of them (ties: the lowest
