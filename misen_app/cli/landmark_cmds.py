@@ -60,6 +60,11 @@ def _landmarks(args: argparse.Namespace) -> int:
     volume = load_volume(args.path, series_uid=args.series)
     res = detect(volume)
     payload = res.to_dict()
+    from misen_app.core.planning.plan_file import volume_identity
+
+    # the CT these landmarks were found on (a plan's volume block): `misen plan kocher|haematoma|check
+    # --landmarks` refuses them on another CT
+    payload["volume"] = volume_identity(volume)
     for w in getattr(volume, "warnings", []) or []:
         payload["warnings"].insert(0, f"input: {w}")
 

@@ -91,8 +91,28 @@ def _parse_landmarks_file(d, path) -> dict[str, np.ndarray]:
                          "{\"landmarks\": {...}} or a list of {\"name\", \"position_lps\"})") from None
 
 
-def _read_landmarks(path) -> dict[str, np.ndarray]:
-    return _parse_landmarks_file(_read_landmarks_json(path), path)
+def _read_landmarks(path, volume=None, notes: list | None = None) -> dict[str, np.ndarray]:
+    d = _read_landmarks_json(path)
+    if volume is not None:
+        check_result_volume(d, path, volume, "landmarks", notes)
+    return _parse_landmarks_file(d, path)
+
+
+def check_result_volume(d, path, volume, what: str, notes: list | None = None) -> None:
+    """A result file (``misen landmarks --json``, a plan, ``misen register --volume CT --json``) names the
+    CT it was made on in its ``volume`` block (a plan's volume identity): refuse it on another CT
+    (:class:`ForeignResultError`, exit 1, naming the file and what differs). A file that names no CT
+    (hand-written positions, an older file) cannot be checked: said in ``notes``."""
+    from misen_app.core.planning.plan_file import ForeignResultError, compare_identity, volume_identity
+
+    stored = d.get("volume") if isinstance(d, dict) else None
+    if not isinstance(stored, dict) or not (stored.get("sha256") or stored.get("series_uid")):
+        if notes is not None:
+            notes.append(f"{what} file {Path(path).name} names no CT: not checked to be from this CT")
+        return
+    diffs = compare_identity(stored, volume_identity(volume))
+    if diffs:
+        raise ForeignResultError(what, Path(path).name, diffs)
 
 
 def _statuses_of(d) -> dict[str, dict]:
@@ -118,6 +138,7 @@ def resolve_plan_landmarks(volume, volume_path, landmarks_file=None, source: str
     notes: list[str] = []
     if landmarks_file:
         d = _read_landmarks_json(landmarks_file)
+        check_result_volume(d, landmarks_file, volume, "landmarks", notes)
         pos, st = _parse_landmarks_file(d, landmarks_file), _statuses_of(d)
         unstated = [k for k in pos if k not in st]
         if unstated:
@@ -155,6 +176,21 @@ def resolve_plan_landmarks(volume, volume_path, landmarks_file=None, source: str
         return ([PlanLandmark(k, v, "truth") for k, v in parse_landmarks_mapping(gt["landmarks"]).items()],
                 "phantom ground truth", notes)
     raise ValueError("no landmarks: pass --landmarks FILE.json (" + "; ".join(notes) + ")")
+
+
+def _read_json_object(path, what: str):
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read {what} {Path(path).name}: {exc}") from None
+
+
+def registration_for_volume(path, volume, notes: list | None = None):
+    """``registration_from_json(path)`` after checking the file's ``volume`` block names this CT."""
+    from misen_app.core.planning.patient_space import registration_from_json
+
+    check_result_volume(_read_json_object(path, "registration"), path, volume, "registration", notes)
+    return registration_from_json(path)
 
 
 def _critical_from_args(args, volume):
@@ -224,7 +260,6 @@ def _plan_add(args) -> int:
 
 def _plan_check(args) -> int:
     from misen_app.cli._output import emit
-    from misen_app.core.planning.patient_space import registration_from_json
     from misen_app.core.planning.plan_file import PlanMismatchError, load_plan
 
     volume = load_volume_for_cli(args.volume)
@@ -233,14 +268,17 @@ def _plan_check(args) -> int:
     except PlanMismatchError as exc:  # name both files: the user may have picked the wrong one
         raise PlanMismatchError([f"plan {Path(args.plan).name} was not made on {args.volume}"]
                                 + exc.differences) from None
-    reg = registration_from_json(args.registration) if args.registration else plan.registration
-    landmarks = _read_landmarks(args.landmarks) if args.landmarks else plan.landmarks_dict()
+    input_notes: list[str] = []
+    reg = (registration_for_volume(args.registration, volume, input_notes) if args.registration
+           else plan.registration)
+    landmarks = (_read_landmarks(args.landmarks, volume, input_notes) if args.landmarks
+                 else plan.landmarks_dict())
     planes = reference_planes_for(volume, landmarks)
     critical = _critical_from_args(args, volume)
     rows = [evaluate_trajectory(t, volume, planes=planes, critical=critical, registration=reg,
                                 suture=plan.coronal_suture_lps, margin_mm=args.margin)
             for t in plan.trajectories]
-    plan_warnings = plan_level_warnings(plan)
+    plan_warnings = plan_level_warnings(plan) + input_notes
     payload = {"plan": str(args.plan), "volume_matches": True, "angle_reference": planes.source,
                "critical_structures": None if critical is None else critical.description or critical.name,
                "registration": None if reg is None else reg.source or "plan", "trajectories": rows,
@@ -405,7 +443,16 @@ def _plan_send(args) -> int:
     from misen_app.core.planning.plan_file import load_plan
 
     plan = load_plan(args.plan)
-    if args.registration:
+    if args.registration:  # a registration made on another CT than the plan's is refused
+        from misen_app.core.planning.plan_file import ForeignResultError, compare_identity
+
+        d = _read_json_object(args.registration, "registration")
+        stored = d.get("volume") if isinstance(d, dict) else None
+        if isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid")):
+            diffs = compare_identity(stored, plan.volume)
+            if diffs:
+                raise ForeignResultError("registration", Path(args.registration).name, diffs,
+                                         onto=f"the CT of plan {Path(args.plan).name}")
         plan.registration = registration_from_json(args.registration)
     rep = send_plan(plan, args.host, args.port, frame=args.frame, coordinates="RAS" if args.ras else "LPS",
                     connect_timeout_s=args.timeout, send_timeout_s=args.timeout)

@@ -71,11 +71,24 @@ def cmd_register(args) -> int:
     from misen_app.cli._output import emit
     from misen_app.core.registration.analysis import analyse, read_points_csv
 
-    moving = read_points_csv(args.moving)
+    moving, moving_volume, notes = _read_moving(args.moving)
     fixed = read_points_csv(args.fixed)
+    volume_block = moving_volume
+    if getattr(args, "volume", None):  # the CT the moving points are on: stamped, checked against a JSON's
+        from misen_app.cli.planning_cmds import check_result_volume, load_volume_for_cli
+        from misen_app.core.planning.plan_file import volume_identity
+
+        volume = load_volume_for_cli(args.volume)
+        if moving_volume is not None:
+            check_result_volume({"volume": moving_volume}, args.moving, volume, "moving points")
+        volume_block = volume_identity(volume)
     an = analyse(moving, fixed, _parse_ids(args.fiducials), _parse_weights(args.weights),
                  fle_mm=args.fle)
     payload = an.payload()
+    payload["warnings"] = notes + payload["warnings"]
+    # the CT the registration belongs to (None: CSV points without --volume); `misen plan check|send
+    # --registration` refuse it on another CT's plan
+    payload["volume"] = volume_block
     if args.report:
         from misen_app.core.registration.report import write_registration_report
 
@@ -83,6 +96,31 @@ def cmd_register(args) -> int:
         payload["report"] = str(args.report)
     emit(args, payload, lambda: _fmt_register(payload))
     return 0
+
+
+def _read_moving(path):
+    """(points, volume block or None, notes): a point CSV, or a landmarks JSON (``misen landmarks --json``,
+    a plan file) whose ``volume`` block names the CT the points are on; its unvalidated landmarks are
+    named in the notes (they enter the registration as given)."""
+    from pathlib import Path
+
+    from misen_app.core.registration.analysis import read_points_csv
+
+    if Path(path).suffix.lower() != ".json":
+        return read_points_csv(path), None, []
+    from misen_app.cli.planning_cmds import _parse_landmarks_file, _read_landmarks_json, _statuses_of
+
+    d = _read_landmarks_json(path)
+    pts = _parse_landmarks_file(d, path)
+    stored = d.get("volume") if isinstance(d, dict) else None
+    stored = stored if isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid")) else None
+    notes = [] if stored else [f"moving points {Path(path).name} name no CT (no 'volume' block)"]
+    st = _statuses_of(d)
+    bad = [f"{k} ({v['status']}{', flagged' if v['flagged'] else ''})" for k, v in st.items()
+           if k in pts and v["status"] not in ("validated", "truth", "supplied")]
+    if bad:
+        notes.append("moving points not validated: " + ", ".join(bad))
+    return pts, stored, notes
 
 
 def cmd_tre(args) -> int:
@@ -198,13 +236,17 @@ def bench_tre_overlay(args) -> int:
 def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
     p = sub.add_parser("register", help="point-based rigid registration with FRE/FLE/TRE analysis")
-    p.add_argument("--moving", required=True, help="CSV id,x,y,z of image (CT, LPS mm) points")
+    p.add_argument("--moving", required=True, help="CSV id,x,y,z of image (CT, LPS mm) points, or a landmarks "
+                   "JSON (misen landmarks --json, a plan file): its 'volume' block goes into the result")
     p.add_argument("--fixed", required=True, help="CSV id,x,y,z of patient-space points (mm)")
     p.add_argument("--fiducials", help="comma-separated ids to register on (default: all common ids)")
     p.add_argument("--weights", help="per-fiducial weights omega (thesis Eq. 3.8) as id=w,...")
     p.add_argument("--fle", type=_fle_mm, default=None,
                    help="RMS FLE (mm) for the predicted TRE (default: estimated from FRE)")
     p.add_argument("--report", help="also write an HTML registration report to this file")
+    p.add_argument("--volume", default=None, metavar="CT",
+                   help="the CT the moving points are on: its identity goes into the result ('volume'), so "
+                        "`misen plan check|send --registration` refuses it on another CT")
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_register)
 

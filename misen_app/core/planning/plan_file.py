@@ -74,6 +74,17 @@ class PlanMismatchError(PlanFileError):
         super().__init__("the plan does not belong to this volume: " + "; ".join(differences))
 
 
+class ForeignResultError(ValueError):
+    """A result file (landmarks, registration) names another CT than the one it is applied to."""
+
+    def __init__(self, what: str, filename: str, differences: list[str], onto: str = "this CT"):
+        self.what, self.filename = what, filename
+        self.differences = [d.replace("(plan ", "(file ").replace(" in the plan,", " in the file,")
+                            for d in differences]
+        super().__init__(f"{what} {filename} was made on another CT, not applied to {onto}: "
+                         + "; ".join(self.differences))
+
+
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
