@@ -37,6 +37,8 @@ class CameraSession:
     landmarks_ct: dict[str, np.ndarray] = field(default_factory=dict)
     last_movement: MovementState | None = None
     calibration_source: str = ""
+    #: the picks and pixel sigma the triangulation was made from (a pick moved since makes it stale)
+    triangulated_from: tuple | None = field(default=None, repr=False)
 
     @property
     def identity(self) -> dict:
@@ -80,12 +82,25 @@ class CameraSession:
         if not self.cameras:
             raise ValueError("no calibration: load or make one first")
         self.triangulation = triangulate(self.cameras, self.picks, sigma_px=self.sigma_px)
+        self.triangulated_from = self._picks_key()
         return self.triangulation
+
+    def _picks_key(self) -> tuple:
+        return (float(self.sigma_px), tuple(sorted((str(n), tuple(sorted((str(c), tuple(map(float, uv)))
+                                                                        for c, uv in views.items())))
+                                                   for n, views in self.picks.items())))
+
+    @property
+    def triangulation_current(self) -> bool:
+        """True when the triangulation is of the picks (and pixel sigma) as they are now."""
+        return self.triangulation is not None and self.triangulated_from == self._picks_key()
 
     def register(self, landmarks_ct: Mapping[str, Sequence[float]], ct_identity: dict,
                  ct_fle_mm: float = 0.0) -> CameraRegistration:
         if self.triangulation is None:
             raise ValueError("triangulate the landmarks first")
+        if not self.triangulation_current:  # a corrected pick would otherwise be ignored
+            raise ValueError("the picks or the pixel sigma changed since the triangulation: triangulate again")
         check_same_session(self.identity, self.triangulation.session, "the triangulation")
         tri = self.triangulation
         self.landmarks_ct = {k: np.asarray(v, float) for k, v in landmarks_ct.items()}

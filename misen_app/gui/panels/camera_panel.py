@@ -365,7 +365,8 @@ class CameraPanel(QtWidgets.QWidget):
             self.window.notify(f"Registration needs at least 3 validated CT landmarks; {len(pts)} validated. "
                                "Find, check and validate them in the Landmarks panel first.", "error")
             return None
-        if self.session.triangulation is None and self.triangulate() is None:
+        # the picks as they are now: a pick corrected after Triangulate is what the user registers
+        if not self.session.triangulation_current and self.triangulate() is None:
             return None
         try:
             reg = self.session.register(pts, self.ct_identity())

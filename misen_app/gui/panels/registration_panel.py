@@ -319,7 +319,8 @@ class RegistrationPanel(QtWidgets.QWidget):
             except MarkerPairingError as exc:
                 return det, None, None, None, str(exc)
 
-        return self.window.run_job("Detecting markers", fn, self._on_markers_detected)
+        # bound to the CT: markers of a CT closed meanwhile never become points of the one open now
+        return self.window.run_job("Detecting markers", fn, self._on_markers_detected, bind_volume=True)
 
     def _on_markers_detected(self, result) -> None:
         det, pairing, cmm, roles, why = result
