@@ -457,8 +457,9 @@ def _plan_send(args) -> int:
     rep = send_plan(plan, args.host, args.port, frame=args.frame, coordinates="RAS" if args.ras else "LPS",
                     connect_timeout_s=args.timeout, send_timeout_s=args.timeout)
     emit(args, {"host": rep.host, "port": rep.port, "messages": list(rep.messages), "points": rep.n_points,
-                "frame": rep.frame, "coordinates": rep.coordinates},
-         f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}")
+                "frame": rep.frame, "coordinates": rep.coordinates, "warnings": list(rep.warnings)},
+         lambda: "\n".join([f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}"]
+                           + [f"WARNING (sent with the plan): {w}" for w in rep.warnings]))
     return 0
 
 

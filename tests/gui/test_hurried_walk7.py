@@ -45,3 +45,45 @@ def test_markers_detected_on_a_ct_closed_meanwhile_never_become_points_of_the_op
     assert w.wait_for_jobs(30)
     assert len(p.session.pairs) == 3
     monkeypatch.setattr(markers, "detect_markers", real)
+
+
+def test_a_simulated_registration_is_not_sent_to_the_robot_in_the_patient_frame_unasked(
+        shared_window, head, qapp, monkeypatch):
+    """Before: 'Send to robot' in the patient frame after 'Simulate measurement' sent patient positions of no
+    real patient with 'sent ...' and nothing else; the PlanInfo said neither 'simulated' nor the plan's
+    warnings."""
+    from misen_app.core.planning import igtl
+
+    from .helpers import close_panels, landmark_result, open_with_panels
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, reg, plan = panels
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+        assert reg.simulate_measurement()
+        plan.add_trajectory("T", entry=[-60.0, 0, 40], target=[-10.0, 0, 10])
+        plan.frame.setCurrentText("patient")
+        sent = []
+        monkeypatch.setattr(igtl, "send_plan", lambda p, *a, **kw: sent.append((p, kw)))
+        assert plan.send_to_robot() is None and not sent  # the quiet window answers "no"
+        assert any("Not sent" in m and "SIMULATED" in m for _l, m in w.notifications)
+        # insisting sends, and the plan carries the simulated registration (the PlanInfo says so)
+        monkeypatch.setattr(plan, "confirm_send_simulated", lambda: True)
+        job = plan.send_to_robot()
+        assert job is not None and w.wait_for_jobs(30)
+        assert sent and igtl.registration_simulated(sent[0][0])
+        info = next(m for m in igtl.build_messages(sent[0][0], frame="patient") if m.device_name == "PlanInfo")
+        import json
+
+        doc = json.loads(info.string)
+        assert doc["registration"]["simulated"] is True and any("SIMULATED" in x for x in doc["warnings"])
+        # the CT frame is sent without asking (the receiver maps it with the transform it gets, marked)
+        sent.clear()
+        monkeypatch.setattr(plan, "confirm_send_simulated", lambda: False)
+        plan.frame.setCurrentText("ct")
+        assert plan.send_to_robot() is not None and w.wait_for_jobs(30) and sent
+    finally:
+        close_panels(w, qapp, panels)

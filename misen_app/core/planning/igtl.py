@@ -6,7 +6,10 @@ Messages sent (device names are at most 20 characters, as OpenIGTLink requires):
 - ``POINT`` ``Plan``: for each trajectory two points named ``"<name>:entry"`` and ``"<name>:target"``
   (group = the trajectory name, diameter = the instrument diameter).
 - ``STRING`` ``PlanInfo``: a JSON line with the plan id, frame, coordinate convention and per-trajectory
-  length and direction, so a receiver can check what it got.
+  length and direction, so a receiver can check what it got; ``warnings`` (the plan's own -- unvalidated
+  landmarks, an implausible head frame -- and a registration from SIMULATED patient points) and
+  ``registration`` (``source``, ``simulated``, ``fre_mm``, ``fle_mm``; null without one), so a receiver never
+  takes a simulated or unchecked plan for a measured one.
 
 ``frame="ct"`` sends CT coordinates (and the transform, so the receiver maps them), ``frame="patient"``
 sends the points already mapped through the registration. ``coordinates="LPS"`` (DICOM) or ``"RAS"``
@@ -41,6 +44,26 @@ class SendReport:
     n_points: int
     frame: str
     coordinates: str
+    warnings: tuple[str, ...] = ()
+
+
+SIMULATED_REGISTRATION = "the registration's patient-space points were SIMULATED (not measured on a patient)"
+
+
+def registration_simulated(plan: Plan) -> bool:
+    """Does the plan's registration come from simulated patient points (the registration panel's
+    simulation or the simulated camera rig)?"""
+    reg = plan.registration
+    return bool(reg is not None and ((plan.registration_info or {}).get("simulated")
+                                     or "SIMULATED" in str(reg.source or "").upper()))
+
+
+def plan_cautions(plan: Plan) -> list[str]:
+    """What a receiver must be told with the plan: its warnings and a simulated registration."""
+    out = [str(w) for w in plan.warnings]
+    if registration_simulated(plan):
+        out.append(SIMULATED_REGISTRATION)
+    return out
 
 
 def build_messages(plan: Plan, frame: str = "ct", coordinates: str = "LPS") -> list:
@@ -83,9 +106,14 @@ def build_messages(plan: Plan, frame: str = "ct", coordinates: str = "LPS") -> l
     msgs.append(pyigtl.PointMessage(positions=np.asarray(pts, dtype=float), names=names, groups=groups,
                                     diameters=diam, rgba_colors=[[255, 255, 0, 255]] * len(pts),
                                     device_name="Plan"))
+    reg_info = None if reg is None else {
+        "source": str(reg.source or ""), "simulated": registration_simulated(plan),
+        "fre_mm": float(reg.fre_mm) if np.isfinite(reg.fre_mm) else None,
+        "fle_mm": float(reg.fle_mm) if np.isfinite(reg.fle_mm) else None}
     msgs.append(pyigtl.StringMessage(json.dumps({"plan_id": plan.plan_id, "frame": frame,
                                                  "coordinates": coordinates, "units": "mm",
-                                                 "trajectories": info}), device_name="PlanInfo"))
+                                                 "trajectories": info, "warnings": plan_cautions(plan),
+                                                 "registration": reg_info}), device_name="PlanInfo"))
     return msgs
 
 
@@ -123,4 +151,4 @@ def send_plan(plan: Plan, host: str = "127.0.0.1", port: int = 18944, *, frame: 
         client.stop()
     n_pts = 2 * len(plan.trajectories)
     return SendReport(host, int(port), tuple(f"{m._message_type}:{m.device_name}" for m in msgs), n_pts,
-                      frame.lower(), coordinates.upper())
+                      frame.lower(), coordinates.upper(), tuple(plan_cautions(plan)))

@@ -687,6 +687,20 @@ class PlanningPanel(QtWidgets.QWidget):
         box.exec()
         return box.clickedButton() is go
 
+    def confirm_send_simulated(self) -> bool:
+        """Ask before sending patient-frame positions made from a simulated registration (a quiet window
+        answers no; tests replace this)."""
+        if getattr(self.window, "_quiet", False):
+            return False
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Send a simulated registration?",
+                                    "The registration's patient points are SIMULATED: the patient-frame positions "
+                                    "sent to the robot describe no real patient.",
+                                    QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        go = box.addButton("Send anyway (marked simulated)", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go
+
     def confirm_replace(self, text: str) -> bool:
         """Ask before an autosave replaces an unsaved plan (tests replace this; a quiet window answers no)."""
         if getattr(self.window, "_quiet", False):
@@ -1018,16 +1032,26 @@ class PlanningPanel(QtWidgets.QWidget):
         if plan is None or not plan.trajectories:
             self.window.notify("nothing to send: the plan has no trajectories", "warning")
             return
-        reg = registration_from_case(self.case.registration) if self.case.registration is not None else None
-        if reg is not None:
-            plan.registration = reg
+        # the registration in use, with whether its patient points were simulated (plan.registration alone
+        # kept the opened file's "measured" record beside a simulated registration)
+        self._capture_registration(plan)
         host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
-        from misen_app.core.planning.igtl import send_plan
+        from misen_app.core.planning.igtl import registration_simulated, send_plan
+
+        if frame == "patient" and registration_simulated(plan) and not self.confirm_send_simulated():
+            self.window.notify("Not sent: the registration's patient points are SIMULATED, so patient-frame "
+                               "positions describe no real patient (send in the 'ct' frame, or register on "
+                               "measured points)", "warning")
+            return None
 
         def fn(progress, cancel):
             return send_plan(plan, host, port, frame=frame, connect_timeout_s=5.0, send_timeout_s=5.0)
 
         def done(rep):
+            if rep.warnings:  # they went with the plan (PlanInfo); the user is told too
+                self.window.notify(f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port} WITH WARNINGS: "
+                                   + "; ".join(rep.warnings), "warning")
+                return
             self.window.notify(f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}")
 
         return self.window.run_job("Send plan (OpenIGTLink)", fn, done)
