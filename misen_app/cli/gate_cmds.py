@@ -16,6 +16,15 @@ the finish (its ``source.inspected_at``). A verdict's ``action`` key must agree 
 without it (older JSON) has its action guessed, and the report's ``note`` (and ``warnings``) says so.
 Overrides and revocations need ``--reason`` and go to the app's audit log (no image paths in it); which
 override can be revoked is :meth:`~misen_app.model.gating.GatingMachine.revocable`'s rule, the pane's too.
+
+``--volume CT`` names the CT open for the procedure (as the pane's open CT): ``new --volume`` or the first
+``start --volume`` binds the procedure to it, and once bound every transition but ``abort`` needs
+``--volume`` of that CT (another CT, or none, is refused: the machine's
+:meth:`~misen_app.model.gating.GatingMachine.case_refusal`, the pane's rule). The image time a verdict must
+be after is its ``source.taken_at`` (``misen inspect --taken-at``, else the file's modification time, noted
+as a warning). ``resume STATE`` takes a procedure up after a crash as the pane does after a restart: a step
+that was running is ``interrupted`` (``status --json``: the step's ``interrupted`` key and the top-level
+``interrupted`` list) until ``finish`` confirms the robot finished it or ``abort``.
 """
 
 from __future__ import annotations
@@ -29,10 +38,18 @@ from misen_app.model.audit import login_name
 
 
 
-def _load(path: str):
+def _load(path: str, args=None):
+    """The machine of the state file, told which CT is open (``--volume``; None: none given)."""
     from misen_app.model.gating import load_state
 
-    return load_state(path)
+    m = load_state(path)
+    vol = getattr(args, "volume", None)
+    if vol:
+        from misen_app.cli.planning_cmds import load_volume_for_cli
+        from misen_app.model.identity import identity_of
+
+        m.set_open_case(identity_of(load_volume_for_cli(vol)))
+    return m
 
 
 def _save(path: str, machine) -> None:
@@ -46,7 +63,7 @@ def _text(m) -> str:
     for s in m.steps:
         sensors = ", ".join(f"{k} {s.reports[k].outcome}" if k in s.reports else f"{k}: waiting"
                             for k in s.sensors)
-        state = s.state.value + (" (aborted)" if s.aborted else "")
+        state = s.state.value + (" (aborted)" if s.aborted else "") + (" (interrupted)" if s.interrupted else "")
         rows.append(f"{s.name.replace('_', ' '):22s} {state:22s} {sensors}"
                     + (f"  (override: {s.override_reason})" if s.override_reason else ""))
     return "\n".join(rows) + f"\nnext: {m.next_action()}"
@@ -69,7 +86,7 @@ def _apply(args, fn) -> int:
     The notes of the transition (e.g. a verdict's action guessed from its keys) are printed as warnings."""
     from misen_app.model.gating import GatingError
 
-    m = _load(args.state)
+    m = _load(args.state, args)
     n_before = len(m.history)
     try:
         fn(m)
@@ -110,6 +127,11 @@ def cmd_new(args) -> int:
     if args.session and not args.camera:
         raise ValueError("--session needs --camera (the camera ids of the session)")
     m = GatingMachine(sensors, tuple(args.camera) if args.camera else None, session_id=args.session)
+    if args.volume:
+        from misen_app.cli.planning_cmds import load_volume_for_cli
+        from misen_app.model.identity import identity_of
+
+        m.case = identity_of(load_volume_for_cli(args.volume)).to_dict()
     _save(args.state, m)
     emit(args, {"state_file": str(p), **m.to_dict()}, lambda: _text(m))
     return 0
@@ -119,6 +141,14 @@ def cmd_status(args) -> int:
     m = _load(args.state)
     emit(args, {"state_file": str(args.state), **m.to_dict()}, lambda: _text(m))
     return 0
+
+
+def _resume(m, args) -> None:
+    m.resume()
+    if args.camera:
+        m.bind_session(args.session, tuple(args.camera))
+    elif args.session:
+        raise ValueError("--session needs --camera (the camera ids of the new session)")
 
 
 def _read_verdict(path: str) -> dict:
@@ -143,11 +173,15 @@ def register(sub, bench) -> None:
     g.set_defaults(func=lambda args, _p=g: (_p.print_help(), 2)[1])
     gs = g.add_subparsers(dest="gate_command", metavar="NAME")
 
-    def cmd(name, help_, func, step=True):
+    def cmd(name, help_, func, step=True, volume=True):
         p = gs.add_parser(name, help=help_)
         p.add_argument("state", help="the procedure's state file (JSON)")
         if step:
             p.add_argument("--step", help="the step (default: the current one)")
+        if volume:
+            p.add_argument("--volume", metavar="CT",
+                           help="the CT open for the procedure (DICOM folder or file, NIfTI, phantom folder): binds "
+                                "an unbound procedure at its first start; a bound one refuses another CT or none")
         p.add_argument("--json", action="store_true")
         p.set_defaults(func=func)
         return p
@@ -159,7 +193,12 @@ def register(sub, bench) -> None:
     p.add_argument("--camera", action="append", help="camera id whose verdicts are accepted (repeatable)")
     p.add_argument("--session", help="camera session id the verdicts must name (with --camera)")
     p.add_argument("--force", action="store_true", help="overwrite an existing state file")
-    cmd("status", "print the state and what to do next", cmd_status, step=False)
+    cmd("status", "print the state and what to do next", cmd_status, step=False, volume=False)
+    p = cmd("resume", "take the procedure up after a crash: a running step becomes 'interrupted' (confirm it with "
+                      "finish, or abort); verdicts of the old camera session are dropped",
+            lambda a: _apply(a, lambda m: _resume(m, a)), step=False, volume=False)
+    p.add_argument("--camera", action="append", help="camera id of the new session (repeatable)")
+    p.add_argument("--session", help="the new camera session id (with --camera)")
     cmd("start", "start the step (refused unless the previous one is confirmed by every sensor)",
         lambda a: _apply(a, lambda m: m.start(_step(m, a))))
     p = cmd("finish", "the robot reports the step done: it waits for its sensors",

@@ -6,10 +6,13 @@
 
 ``misen inspect ... --json`` is a verdict for ``misen gate verdict``: besides the contract keys it names its
 ``"action"`` (incision | retraction | burrhole) and its ``"source"``: the image files, the SHA-256 of the
-bytes the inspector read (so an override's audit record names the image the verdict came from, not the
-file as it is later) and ``inspected_at`` (the time the verdict was made: a verdict made before the robot
-reported the step done is refused). ``--camera ID --frame N [--session S]`` say that the image is frame N of
-camera ID (saved to a file), for a procedure bound to a camera session.
+bytes the inspector read, the directional-light images of an incision included (so an override's audit
+record names the images the verdict came from, not the files as they are later), ``inspected_at`` (when the
+verdict was made) and ``taken_at`` (when its image was taken: ``--taken-at``, else the file's modification
+time, ``taken_at_from`` = ``file_mtime``, which `misen gate verdict` notes as weaker evidence; an image taken
+before the robot reported the step done is refused). ``--camera ID --frame N [--session S]`` say that the
+image is frame N of camera ID (saved to a file), for a procedure bound to a camera session: the frame index
+then decides against ``misen gate finish --last-frame``.
 """
 
 from __future__ import annotations
@@ -37,31 +40,40 @@ def parse_xy(text: str) -> tuple[float, float]:
     return x, y
 
 
-def read_image_hashed(path: str) -> tuple[np.ndarray, str]:
-    """An image file as BGR uint8 and the SHA-256 of the very bytes decoded (read once: the file may be
-    rewritten meanwhile); the errors of :func:`misen_app.core.inspection.dataset.read_image`."""
-    import hashlib
+def parse_time(text: str) -> float:
+    """``--taken-at``: seconds since the epoch, or an ISO 8601 time (a time without a zone is local)."""
+    import datetime
 
-    import cv2
+    t = str(text).strip()
+    try:
+        return float(t)
+    except ValueError:
+        pass
+    try:
+        d = datetime.datetime.fromisoformat(t.replace("Z", "+00:00"))
+    except ValueError:
+        raise ValueError(f"--taken-at {text!r}: expected seconds since the epoch or an ISO 8601 time "
+                         "(2026-12-17T20:15:00Z)") from None
+    return d.timestamp()
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such image file")
-    data = p.read_bytes()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-    if img is None:
-        raise ValueError(f"{p}: not a readable image (PNG, JPEG, BMP or TIFF)")
-    return img, hashlib.sha256(data).hexdigest()
 
-
-def _source(args, files: dict[str, tuple[str, str]]) -> dict:
-    """The verdict's source: ``files`` {key: (path, sha256)}, when it was made, and the camera frame the
+def _source(args, files: dict[str, tuple[str, str]], taken: tuple[str, ...] = ("file",)) -> dict:
+    """The verdict's source: ``files`` {key: (path, sha256)}, when it was made (``inspected_at``), when its
+    image was taken (``taken_at``: ``--taken-at``, else the oldest modification time of the ``taken`` files,
+    the images that must show the end of the action; ``taken_at_from`` says which) and the camera frame the
     image is (``--camera/--frame/--session``)."""
+    from misen_app.model.gating import TAKEN_FROM_MTIME
+
     src: dict = {}
     for key, (path, digest) in files.items():
         src[key] = str(Path(path).resolve())
         src[f"{key}_sha256"] = digest
     src["inspected_at"] = time.time()
+    if getattr(args, "taken_at", None) is not None:
+        src["taken_at"], src["taken_at_from"] = parse_time(args.taken_at), "given"
+    else:
+        src["taken_at"] = min(Path(files[k][0]).stat().st_mtime for k in taken if k in files)
+        src["taken_at_from"] = TAKEN_FROM_MTIME
     cam, frame, session = getattr(args, "camera", None), getattr(args, "frame", None), getattr(args, "session", None)
     if (cam is None) != (frame is None):
         raise ValueError("give both --camera and --frame (the image is frame N of camera ID) or neither")
@@ -77,9 +89,10 @@ def _source(args, files: dict[str, tuple[str, str]]) -> dict:
 # ------------------------------------------------------------------------------------------- inspect
 def cmd_inspect_burrhole(args) -> int:
     from misen_app.core.inspection.burrhole import BurrHoleModel, default_model_path, inspect_burrhole
+    from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.verdict import outcome_of
 
-    img, digest = read_image_hashed(args.image)
+    img, digest = read_image(args.image, with_sha256=True)
     path = args.model or default_model_path()
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: no burr-hole model (train one with `misen train burrhole DATASET --out M`)")
@@ -101,15 +114,17 @@ def cmd_inspect_incision(args) -> int:
     from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.incision import detect_incision_line
 
-    (before, h_before), (after, h_after) = read_image_hashed(args.before), read_image_hashed(args.after)
-    top = read_image(args.lit_top) if args.lit_top else None
-    bottom = read_image(args.lit_bottom) if args.lit_bottom else None
-    if (top is None) != (bottom is None):
+    if bool(args.lit_top) != bool(args.lit_bottom):
         raise ValueError("give both --lit-top and --lit-bottom (directional-light images) or neither")
-    r = detect_incision_line(after, parse_xy(args.start), parse_xy(args.end), method=args.method,
-                             before=before, lit_top=top, lit_bottom=bottom)
+    files = {"before": args.before, "after": args.after, "lit_top": args.lit_top, "lit_bottom": args.lit_bottom}
+    read = {k: read_image(path, with_sha256=True) for k, path in files.items() if path}
+    img = {k: im for k, (im, _h) in read.items()}
+    r = detect_incision_line(img["after"], parse_xy(args.start), parse_xy(args.end), method=args.method,
+                             before=img["before"], lit_top=img.get("lit_top"), lit_bottom=img.get("lit_bottom"))
     out = r.to_dict()
-    out["source"] = _source(args, {"before": (args.before, h_before), "after": (args.after, h_after)})
+    # the images that show the end of the cut (not the before-image) date the verdict
+    out["source"] = _source(args, {k: (files[k], h) for k, (_im, h) in read.items()},
+                            taken=("after", "lit_top", "lit_bottom"))
     emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  line in {r.segments_with_line}/6 "
                              f"segments, residual {('%.3f' % r.residual) if r.residual is not None else '-'}\n"
                              + r.reason))
@@ -117,9 +132,10 @@ def cmd_inspect_incision(args) -> int:
 
 
 def cmd_inspect_retraction(args) -> int:
+    from misen_app.core.inspection.dataset import read_image
     from misen_app.core.inspection.retraction import inspect_retraction
 
-    img, digest = read_image_hashed(args.image)
+    img, digest = read_image(args.image, with_sha256=True)
     r = inspect_retraction(img, planned_diameter_mm=args.planned_diameter, prong_spacing_mm=args.prong_spacing,
                            tolerance_mm=args.tolerance, incision_angle_deg=args.angle, mm_per_px=args.mm_per_px,
                            method=args.method, recognition=args.recognition)
@@ -323,6 +339,10 @@ def _frame_options(p) -> None:
                                     "bound to a camera session)")
     p.add_argument("--frame", type=int, help="... its frame index (with --camera)")
     p.add_argument("--session", help="... the camera session it belongs to")
+    p.add_argument("--taken-at", metavar="TIME",
+                   help="when the image was taken (seconds since the epoch or ISO 8601; default: the file's "
+                        "modification time): a verdict of an image taken before the robot reported the step "
+                        "done is refused by `misen gate verdict`")
 
 
 def register(sub, bench) -> None:

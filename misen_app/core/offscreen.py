@@ -8,26 +8,45 @@ being destroyed there: its finalizer makes its own context current and then rele
 cyclic collector can run that finalizer at any allocation. ``plotter_rgb`` therefore holds the cyclic
 collector off for the render and the read, and retries the read once after a fresh render. The cause of
 that CI run is not proven.
+
+The collector is process-wide, so :func:`no_cyclic_gc` is depth-counted under a lock: two threads (or nested
+calls) rendering at once share one "off" period, which ends when the last of them leaves; the collector is
+then turned back on only if it was on when the first one entered. (A plain save/disable/restore would let
+the first thread to leave turn it back on while the other still renders, or leave it off for good when they
+leave in the other order.)
 """
 
 from __future__ import annotations
 
 import gc
+import threading
 from contextlib import contextmanager
 
 import numpy as np
 
 
+_gc_lock = threading.Lock()
+_gc_depth = 0           # how many no_cyclic_gc blocks are open, in all threads
+_gc_was_on = False      # was the collector on when the first of them entered?
+
+
 @contextmanager
 def no_cyclic_gc():
-    """Hold Python's cyclic garbage collector off (it is re-enabled afterwards if it was on)."""
-    was = gc.isenabled()
-    gc.disable()
+    """Hold Python's cyclic garbage collector off while any thread is inside (it is re-enabled when the last
+    one leaves, if it was on when the first one entered)."""
+    global _gc_depth, _gc_was_on
+    with _gc_lock:
+        if _gc_depth == 0:
+            _gc_was_on = gc.isenabled()
+        _gc_depth += 1
+        gc.disable()
     try:
         yield
     finally:
-        if was:
-            gc.enable()
+        with _gc_lock:
+            _gc_depth -= 1
+            if _gc_depth == 0 and _gc_was_on:
+                gc.enable()
 
 
 def plotter_rgb(plotter) -> np.ndarray:

@@ -10,7 +10,11 @@ override needs a non-empty reason and a user name and is written to the audit lo
 Every vision verdict carries the camera/frame identity it came from. A machine bound to a camera session
 (``session_id``, ``camera_ids``; see :meth:`GatingMachine.bind_session`) refuses a verdict of any other
 session or camera, a verdict of an image file, and a verdict of a frame taken before the robot reported the
-step done (``finish(name, last_frame=...)``). A vision verdict must be for the step's action
+step done (``finish(name, last_frame=...)``): for a frame of the marked camera session its index decides;
+otherwise the image's own time (``source.taken_at``: the frame's capture time, or the file's modification
+time, which the report's note names as weaker evidence) must be at or after the finish, and a verdict that
+does not say when its image was taken is refused (:meth:`GatingMachine.taken_before_finish`, which the pane
+asks too). A vision verdict must be for the step's action
 (incision / retraction / burr hole), and an ``uncertain`` one counts as *not complete* (it never lets the
 step advance; only a person can, with a reason). An override can be revoked (with a reason, audited) as long
 as the next step has not started.
@@ -19,7 +23,16 @@ The machine's state round-trips through :meth:`GatingMachine.to_dict` / :meth:`G
 and :func:`save_state` / :func:`load_state` (format ``misen-gating-1``): ``misen gate`` keeps it in a JSON
 file, so the procedure can be driven headless, and the inspection pane saves it after every change to
 ``<data dir>/inspection/procedure.json`` and takes it up again after a restart (:meth:`GatingMachine.resume`:
-a procedure under way is not lost, nor started over from the incision).
+a procedure under way is not lost, nor started over from the incision). A step that was *running* when the app
+stopped is taken up as ``interrupted``: nothing goes on until a person confirms the robot finished it
+("Robot: done", ``misen gate finish``) or aborts it; ``to_dict`` says so (the step's ``interrupted`` key, the
+top-level ``interrupted`` list and ``next_action``).
+
+The procedure is bound to the CT it is planned on (:attr:`GatingMachine.case`, a
+:class:`~misen_app.model.identity.VolumeIdentity` dict): the caller says which CT is open
+(:meth:`GatingMachine.set_open_case`: the pane's open CT, ``misen gate ... --volume CT``), the first start binds
+it, and once bound every transition but an abort is refused with another CT open or with none
+(:meth:`GatingMachine.case_refusal`).
 
 Audit: records carry no image paths (a file source is recorded as the SHA-256 of its content) and no
 patient data; :func:`audit` calls ``misen_app.model.audit.record(event, **fields)`` (the app's hash-chained log);
@@ -121,7 +134,14 @@ def audit(event: str, **fields: Any) -> None:
 
 
 #: the identity keys of a camera frame kept in reports and in the audit log
-SOURCE_KEYS = ("camera_id", "frame_index", "timestamp_s", "session", "image_sha256", "inspected_at")
+SOURCE_KEYS = ("camera_id", "frame_index", "timestamp_s", "session", "image_sha256", "inspected_at", "taken_at",
+               "taken_at_from")
+#: the image files a verdict may name (``misen inspect``): each one's SHA-256 goes to the audit log
+IMAGE_KEYS = ("file", "before", "after", "lit_top", "lit_bottom")
+#: ``source["taken_at_from"]`` when the image time is the file's modification time (weaker evidence)
+TAKEN_FROM_MTIME = "file_mtime"
+MTIME_NOTE = ("the image time is the file's modification time (a copied or re-saved file looks newer than the "
+              "picture): give the capture time with `misen inspect ... --taken-at` when it is known")
 #: ``audit_source(...)["hashed"]``: when the recorded image hash was taken
 HASHED_AT_VERDICT = "when the verdict was made (the image it came from)"
 HASHED_AT_OVERRIDE = ("now, at the override: the verdict did not record its image's hash (older verdict JSON); "
@@ -136,7 +156,7 @@ def audit_source(src: dict) -> dict:
     ``hashed`` says which of the two it is."""
     out = {k: src[k] for k in SOURCE_KEYS if k in src}
     late = False
-    for key in ("file", "before", "after"):
+    for key in IMAGE_KEYS:
         if f"{key}_sha256" in src:
             out[f"{key}_sha256"] = src[f"{key}_sha256"]
         elif key in src:
@@ -185,6 +205,9 @@ class Step:
     # be of a later frame ({"session", "camera_id", "frame_index"})
     finished_mark: dict | None = None
     aborted: bool = False        # interrupted: only a retry (or a person) can go on from here
+    # running when the app stopped (taken up by :meth:`GatingMachine.resume`): a person confirms the robot
+    # finished it ("Robot: done") or aborts it before anything else happens
+    interrupted: bool = False
 
     def missing(self) -> list[str]:
         return [s for s in self.sensors if s not in self.reports]
@@ -222,6 +245,36 @@ class GatingMachine:
         # the CT (``VolumeIdentity.to_dict()``) the procedure is planned on, once the GUI has bound it: a
         # procedure of one patient is not continued on another's
         self.case: dict | None = None
+        # the CT open now (set by the caller before a transition: :meth:`set_open_case`); not saved
+        self.open_case: dict | None = None
+
+    # -------------------------------------------------------------------------------- the CT
+    def set_open_case(self, identity: Any) -> None:
+        """The CT open now (a :class:`~misen_app.model.identity.VolumeIdentity` or its dict; None: none).
+        The first :meth:`start` binds the procedure to it; later transitions are checked against it."""
+        self.open_case = identity.to_dict() if hasattr(identity, "to_dict") else (dict(identity) if identity else None)
+
+    def case_refusal(self) -> str | None:
+        """Why the procedure may not go on with the open CT (None: it may): it was started on another CT,
+        or it is bound to one and none is open."""
+        from misen_app.model.identity import VolumeIdentity
+
+        if not self.case:
+            return None
+        saved = VolumeIdentity.from_dict(self.case)
+        if not self.open_case:
+            return (f"this procedure was started on {saved.describe()}, and no CT is open: open it first "
+                    "(`misen gate ... --volume CT`), or start a new procedure")
+        open_ = VolumeIdentity.from_dict(self.open_case)
+        if saved.matches(open_):
+            return None
+        return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
+                "a new procedure ('New procedure…', `misen gate new`) starts one for the open CT")
+
+    def _check_case(self) -> None:
+        why = self.case_refusal()
+        if why:
+            raise GatingError(why)
 
     def bind_session(self, session_id: str | None, camera_ids: tuple[str, ...] | None) -> None:
         """Vision verdicts are accepted from this camera session (and these cameras) only from now on."""
@@ -235,6 +288,11 @@ class GatingMachine:
             if s.name == name:
                 return s
         raise GatingError(f"unknown step {name!r} (steps: {', '.join(STEPS)})")
+
+    def step_after(self, name: str) -> Step | None:
+        """The step that follows ``name`` (None after the last)."""
+        i = STEPS.index(self.step(name).name)
+        return self.steps[i + 1] if i + 1 < len(self.steps) else None
 
     @property
     def current(self) -> Step | None:
@@ -267,6 +325,9 @@ class GatingMachine:
         label = cur.name.replace("_", " ")
         if cur.state is StepState.READY:
             return f"Start {label}."
+        if cur.state is StepState.RUNNING and cur.interrupted:
+            return (f"{label.capitalize()} was running when the app stopped (interrupted): check the robot, then "
+                    f"confirm 'Robot: done' if it finished the step, or abort it.")
         if cur.state is StepState.RUNNING:
             return f"{label.capitalize()} is running: when the robot has finished, report it done."
         if cur.state is StepState.AWAITING:
@@ -290,8 +351,9 @@ class GatingMachine:
                                            **({"note": r.note} if r.note else {})}
                                        for k, r in s.reports.items()},
                            "override_reason": s.override_reason, "finished_mark": s.finished_mark,
-                           "aborted": s.aborted}
+                           "aborted": s.aborted, "interrupted": s.interrupted}
                           for s in self.steps],
+                "interrupted": [s.name for s in self.steps if s.interrupted],
                 "current": self.current.name if self.current else None,
                 "next_action": self.next_action(),
                 "sensors_present": list(self.sensors_present), "session_id": self.session_id,
@@ -312,6 +374,7 @@ class GatingMachine:
                 st.override_reason = sd.get("override_reason")
                 st.finished_mark = sd.get("finished_mark")
                 st.aborted = bool(sd.get("aborted", False))
+                st.interrupted = bool(sd.get("interrupted", False))
                 st.reports = {k: SensorReport(k, bool(r["complete"]), r.get("detail", ""), dict(r.get("source") or {}),
                                               float(r.get("time_s", 0.0)), r.get("outcome", ""), r.get("note", ""))
                               for k, r in (sd.get("reports") or {}).items()}
@@ -329,20 +392,26 @@ class GatingMachine:
     def resume(self) -> list[str]:
         """Take up a saved procedure after a restart: the camera session is gone (verdicts must name the
         next one: :meth:`bind_session`), and the vision verdicts of the steps not yet done are dropped (their
-        frames cannot be shown again: inspect again). Confirmations and overrides stand. Returns what was
-        dropped, in words."""
+        frames cannot be shown again: inspect again). The time of a step's finish is kept (an image taken
+        before it is still refused); its frame mark is dropped (that session's frames are gone). A step that
+        was running is marked ``interrupted``: a person confirms the robot finished it or aborts it; nothing
+        else goes on silently. Confirmations and overrides stand. Returns what was dropped, in words."""
         dropped = []
         self.session_id, self.camera_ids = None, None
         for st in self.steps:
             if st.state in (StepState.CONFIRMED, StepState.OVERRIDDEN, StepState.LOCKED, StepState.READY):
                 continue
-            st.finished_mark = None
+            if st.state is StepState.RUNNING:
+                st.interrupted = True
+            if st.finished_mark:
+                st.finished_mark = ({"time_s": st.finished_mark["time_s"]}
+                                    if st.finished_mark.get("time_s") is not None else None)
             if "vision" in st.reports:
                 dropped.append(f"the {st.name} vision verdict ({st.reports['vision'].outcome})")
                 del st.reports["vision"]
                 if st.state in (StepState.AWAITING, StepState.FAILED) and not st.aborted:
                     self._evaluate(st)
-        self._log("resumed", dropped=dropped)
+        self._log("resumed", dropped=dropped, interrupted=[s.name for s in self.steps if s.interrupted])
         return dropped
 
     # -------------------------------------------------------------------------------- transitions
@@ -352,11 +421,16 @@ class GatingMachine:
         self.changed.emit(rec)
 
     def start(self, name: str) -> None:
+        """Start the step; the first start binds the procedure to the open CT (:meth:`set_open_case`)."""
+        self._check_case()
         ok, why = self.can_start(name)
         if not ok:
             self._log("start_refused", step=name, reason=why)
             raise GatingError(f"cannot start {name}: {why}")
         st = self.step(name)
+        if self.case is None and self.open_case:
+            self.case = dict(self.open_case)
+            self._log("case", case=self.case)
         st.state = StepState.RUNNING
         st.reports.clear()
         self._log("started", step=name)
@@ -365,7 +439,10 @@ class GatingMachine:
         """The robot reports the action done: the step now waits for its sensors. ``last_frame`` (the
         newest frame's source identity at that moment) makes verdicts of that frame or older ones refused;
         the time of the report (``now``, default the clock) makes verdicts *made* before it refused (a
-        verdict JSON of ``misen inspect`` records when it was made, ``inspected_at``)."""
+        verdict JSON of ``misen inspect`` records when its image was taken, ``taken_at``). Finishing an
+        interrupted step (running when the app stopped) is a person's confirmation that the robot finished
+        it: audited."""
+        self._check_case()
         st = self.step(name)
         if st.state is not StepState.RUNNING:
             raise GatingError(f"{name} is not running ({st.state.value})")
@@ -381,6 +458,10 @@ class GatingMachine:
         mark["time_s"] = float(time.time() if now is None else now)
         st.finished_mark = mark
         st.state = StepState.AWAITING
+        if st.interrupted:
+            st.interrupted = False
+            self._audit("inspection.interrupted_confirmed", step=name,
+                        detail="running when the app stopped; the robot's finish confirmed after the restart")
         self._log("finished", step=name)
         self._evaluate(st)
 
@@ -399,22 +480,57 @@ class GatingMachine:
                 raise GatingError(f"verdict from another camera session ({src.get('session') or 'none'}, camera "
                                   f"{cam} frame {src.get('frame_index')}), the current session is "
                                   f"{self.session_id}: refused; inspect a frame of the current camera")
+        why = self._taken_before(st, src)
+        if why:
+            raise GatingError(why)
+
+    def taken_before_finish(self, name: str, source: dict) -> str | None:
+        """Why a vision verdict of the image ``source`` names would be refused for step ``name`` as showing
+        the action before the robot reported it done (None: it was taken after). THE rule, the pane's too."""
+        return self._taken_before(self.step(name), dict(source or {}))
+
+    @staticmethod
+    def _taken_before(st: Step, src: dict) -> str | None:
+        """A frame of the camera session marked at the finish: its index decides. Otherwise the image's own
+        time (``taken_at``: the capture time of a camera frame, the modification time of a file) must be at
+        or after the finish; a verdict that does not say when its image was taken (older JSON) is refused,
+        as is one made before the finish."""
         mark = st.finished_mark
+        if not mark:
+            return None
+        cam = src.get("camera_id")
+        if (mark.get("frame_index") is not None and src.get("frame_index") is not None
+                and src.get("session") == mark.get("session") and cam == mark.get("camera_id")):
+            if int(src["frame_index"]) <= int(mark["frame_index"]):
+                return (f"verdict of frame {src['frame_index']}, taken before the robot reported {st.name} done "
+                        f"(frame {mark['frame_index']}): refused; inspect a newer frame")
+            return None
+        done = mark.get("time_s")
+        if done is None:
+            return None
         made = src.get("inspected_at")
-        if mark and mark.get("time_s") is not None and made is not None and float(made) < float(mark["time_s"]):
-            raise GatingError(f"verdict made before the robot reported {st.name} done (it shows the action "
-                              "before its end): refused; inspect an image taken after it")
-        if (mark and mark.get("frame_index") is not None and src.get("frame_index") is not None
-                and src.get("session") == mark.get("session") and cam == mark.get("camera_id")
-                and int(src["frame_index"]) <= int(mark["frame_index"])):
-            raise GatingError(f"verdict of frame {src['frame_index']}, taken before the robot reported "
-                              f"{st.name} done (frame {mark['frame_index']}): refused; inspect a newer frame")
+        if made is not None and float(made) < float(done):
+            return (f"verdict made before the robot reported {st.name} done (it shows the action before its end): "
+                    "refused; inspect an image taken after it")
+        taken = src.get("taken_at")
+        if taken is None:
+            return (f"the verdict does not say when its image was taken (older verdict JSON?), so it may show "
+                    f"{st.name} before the robot reported it done: refused; inspect an image taken after it")
+        if float(taken) < float(done):
+            what = "file last modified" if src.get("taken_at_from") == TAKEN_FROM_MTIME else "image taken"
+            return (f"{what} {float(done) - float(taken):.1f} s before the robot reported {st.name} done (it shows "
+                    "the action before its end): refused; inspect an image taken after it")
+        return None
 
     def report(self, name: str, sensor: str, complete: bool, detail: str = "", source: dict | None = None,
                outcome: str = "", note: str = "") -> None:
+        self._check_case()
         st = self.step(name)
         if st.state not in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING):
             raise GatingError(f"{name} is {st.state.value}: no sensor report expected")
+        if st.interrupted:
+            raise GatingError(f"{name} was running when the app stopped (interrupted): confirm 'Robot: done' "
+                              "(`misen gate finish`) if the robot finished it, or abort it, first")
         if sensor not in st.sensors:
             raise GatingError(f"sensor {sensor!r} is not used for {name} (uses {', '.join(st.sensors)})")
         src = dict(source or {})
@@ -441,6 +557,9 @@ class GatingMachine:
         if want is None:
             raise GatingError(f"{name} has no vision inspection")
         action, note = verdict_action(d)
+        src = d.get("source") if isinstance(d.get("source"), dict) else {}
+        if src.get("taken_at_from") == TAKEN_FROM_MTIME:
+            note = "; ".join(x for x in (note, MTIME_NOTE) if x)
         if action != want:
             raise GatingError(f"the verdict is for {action or 'an unknown action'}, not for {name} "
                               f"(needs a {want} inspection): refused")
@@ -461,8 +580,7 @@ class GatingMachine:
         st = self.step(name)
         if st.state is not StepState.OVERRIDDEN:
             return None, f"{name} was not overridden ({st.state.value})"
-        i = STEPS.index(name)
-        nxt = self.steps[i + 1] if i + 1 < len(self.steps) else None
+        nxt = self.step_after(name)
         if nxt is not None and nxt.state not in (StepState.READY, StepState.LOCKED):
             return None, f"cannot revoke the override of {name}: {nxt.name} has already started ({nxt.state.value})"
         return name, ""
@@ -471,12 +589,12 @@ class GatingMachine:
         """Undo an override while the next step has not started (it locks again). Needs a reason; audited.
         ``name`` None: the step :meth:`revocable` names. Returns the step."""
         _need_reason_and_user("revoking an override", reason, user)
+        self._check_case()
         name, why = self.revocable(name)
         if name is None:
             raise GatingError(why)
         st = self.step(name)
-        i = STEPS.index(name)
-        nxt = self.steps[i + 1] if i + 1 < len(self.steps) else None
+        nxt = self.step_after(name)     # READY or LOCKED: revocable() said so
         if nxt is not None:
             nxt.state = StepState.LOCKED
         st.override_reason = None
@@ -499,12 +617,13 @@ class GatingMachine:
         self._log("state", step=st.name, state=st.state.value)
 
     def _unlock_next(self, st: Step) -> None:
-        i = STEPS.index(st.name)
-        if i + 1 < len(self.steps) and self.steps[i + 1].state is StepState.LOCKED:
-            self.steps[i + 1].state = StepState.READY
+        nxt = self.step_after(st.name)
+        if nxt is not None and nxt.state is StepState.LOCKED:
+            nxt.state = StepState.READY
 
     def retry(self, name: str) -> None:
         """After a failed inspection (e.g. incision not deep enough): run the step again."""
+        self._check_case()
         st = self.step(name)
         if st.state is not StepState.FAILED:
             raise GatingError(f"{name} has not failed ({st.state.value})")
@@ -514,20 +633,24 @@ class GatingMachine:
         self._log("retry", step=name)
 
     def abort(self, name: str, reason: str) -> None:
-        """Interrupt a running step (the procedure stops there; nothing later unlocks)."""
+        """Interrupt a running step (the procedure stops there; nothing later unlocks). Never refused for the
+        open CT (stopping the robot is always allowed)."""
         st = self.step(name)
         if st.state not in (StepState.RUNNING, StepState.AWAITING):
             raise GatingError(f"{name} is not running ({st.state.value})")
         st.state = StepState.FAILED
         st.aborted = True
+        was_interrupted, st.interrupted = st.interrupted, False
         self._log("aborted", step=name, reason=reason)
-        self._audit("inspection.abort", step=name, reason=reason)
+        self._audit("inspection.abort", step=name, reason=reason,
+                    **({"interrupted": "running when the app stopped"} if was_interrupted else {}))
 
     def override(self, name: str, reason: str, user: str) -> None:
         """A person confirms the step without (or against) the sensors. Needs a reason; audited. Only
         once the robot has reported the step done (or it was aborted): a step that has not run, or still
         runs, cannot be confirmed (a hurried override would skip the action itself)."""
         _need_reason_and_user("a manual override", reason, user)
+        self._check_case()
         st = self.step(name)
         if st.state in (StepState.LOCKED,):
             ok, why = self.can_start(name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 
 import pytest
 
@@ -27,6 +28,7 @@ def incisions(tmp_path_factory):
 
 
 def _inspect(capsys, d, row, out):
+    os.utime(d / row["image"])   # a new picture of the cut (a file older than 'finish' shows it before its end)
     rc, v = _run(capsys, "inspect", "incision", d / row["before"], d / row["image"],
                  f"--start={row['start_x']},{row['start_y']}", f"--end={row['end_x']},{row['end_y']}")
     assert rc == 0
@@ -70,7 +72,7 @@ def test_gate_sequence_headless(capsys, tmp_path, monkeypatch, incisions):
     assert rc == 1 and "not for retraction" in out["error"]
     # an uncertain verdict (retraction without scale) never confirms; an override with a reason does
     (tmp_path / "v_unc.json").write_text(json.dumps({"complete": True, "uncertain": True, "inscribed_circle": None,
-                                                     "source": {"file": str(d / rows[0]["image"])}}))
+                                                     "source": {"file": str(d / rows[0]["image"]), "taken_at": 4e9}}))
     rc, out = _run(capsys, "gate", "verdict", st, tmp_path / "v_unc.json")
     assert out["steps"][1]["reports"]["vision"] == {**out["steps"][1]["reports"]["vision"], "complete": False,
                                                     "outcome": "uncertain"}
@@ -103,7 +105,7 @@ def test_gate_bad_files_and_camera_sessions(capsys, tmp_path, monkeypatch, incis
     rc, out = _run(capsys, "gate", "verdict", st, bad)
     assert rc == 1 and "broken.json: not a verdict" in out["error"]
     v = {"action": "incision", "complete": True, "details": {"status": "complete"},
-         "source": {"camera_id": "cam0", "frame_index": 4, "session": "S0"}}
+         "source": {"camera_id": "cam0", "frame_index": 4, "session": "S0", "taken_at": 4e9}}
     (tmp_path / "v_old.json").write_text(json.dumps(v))
     rc, out = _run(capsys, "gate", "verdict", st, tmp_path / "v_old.json")
     assert rc == 1 and "another camera session" in out["error"]

@@ -51,7 +51,7 @@ def _awaiting(m, name, **finish):
 
 def test_verdict_action_explicit_checked_or_guessed(tmp_path, monkeypatch):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
-    src = {"file": "x.png"}
+    src = {"file": "x.png", "taken_at": 4e9}
     m = GatingMachine(("vision",))
     _awaiting(m, "incision")
     # a verdict that says incision but carries the keys of a retraction verdict: refused
@@ -88,6 +88,7 @@ def test_inspect_json_names_its_action_and_hashes_what_it_read(capsys, tmp_path,
     for args in (("new", st, "--sensors", "vision"), ("start", st), ("finish", st)):
         assert _run(capsys, "gate", *args)[0] == 0
     s, e = info["incision"]["incision_start"], info["incision"]["incision_end"]
+    os.utime(d / "incision.png")     # a picture taken after 'finish'
     rc, i = _run(capsys, "inspect", "incision", d / "before.png", d / "incision.png", "--start=%s,%s" % s,
                  "--end=%s,%s" % e)
     assert rc == 0 and i["action"] == "incision" and {"complete", "segments_with_line", "residual"} <= set(i)
@@ -113,6 +114,7 @@ def test_override_audits_the_hash_taken_with_the_verdict(capsys, tmp_path, monke
     (tmp_path / "g.json").write_text(json.dumps({"format": "misen-gating-1", "machine": m.to_dict()}))
     for args in (("start", st), ("finish", st)):
         assert _run(capsys, "gate", *args)[0] == 0
+    os.utime(img)                    # the picture is taken after 'finish'
     rc, v = _run(capsys, "inspect", "burrhole", img)
     (tmp_path / "v.json").write_text(json.dumps({**v, "complete": False, "outcome": "incomplete"}))
     assert _run(capsys, "gate", "verdict", st, tmp_path / "v.json")[0] == 0
@@ -175,7 +177,8 @@ def test_resume_after_a_restart(tmp_path, monkeypatch):
     assert r.resume() == ["the incision vision verdict (incomplete)"]
     # the verdict of the lost session no longer blocks, nor counts: inspect again on the new session
     assert r.session_id is None and r.step("incision").state is StepState.AWAITING
-    assert r.step("incision").finished_mark is None
+    # the frame mark of the lost session is gone; the time of the robot's 'done' stays (older images refused)
+    assert r.step("incision").finished_mark == {"time_s": m.step("incision").finished_mark["time_s"]}
     for name in ("incision", "retraction", "drilling", "dura", "instrument_insertion"):
         if r.step(name).state is StepState.READY:
             r.start(name)

@@ -8,7 +8,9 @@ import pytest
 
 from misen_app.model.gating import GatingError, GatingMachine, StepState
 
-SRC = {"camera_id": "cam0", "frame_index": 7, "timestamp_s": 1.0}
+#: a frame taken (``taken_at``, epoch s) long after any finish in these tests
+LATER = 4e9
+SRC = {"camera_id": "cam0", "frame_index": 7, "timestamp_s": 1.0, "taken_at": LATER}
 
 
 def test_every_sensor_must_confirm(tmp_path, monkeypatch):
@@ -113,13 +115,13 @@ def test_uncertain_never_confirms(tmp_path, monkeypatch):
     _awaiting(m)
     # a dict claiming complete with an uncertain outcome (e.g. edited JSON) counts as not complete
     m.report_verdict("incision", {"complete": True, "status": "uncertain", "segments_with_line": 6,
-                                  "source": {"file": "a.png"}})
+                                  "source": {"file": "a.png", "taken_at": LATER}})
     st = m.step("incision")
     assert st.state is StepState.FAILED and st.reports["vision"].outcome == "uncertain"
     ok, why = m.can_start("retraction")
     assert not ok and "vision reported uncertain" in why
     with pytest.raises(GatingError, match="never complete"):
-        m.report("incision", "vision", True, source={"file": "a.png"}, outcome="uncertain")
+        m.report("incision", "vision", True, source={"file": "a.png", "taken_at": LATER}, outcome="uncertain")
     assert "override with a reason" in m.next_action()
 
 
@@ -129,7 +131,7 @@ def test_revoke_override_and_state_round_trip(tmp_path, monkeypatch):
     img.write_bytes(b"image bytes")
     m = GatingMachine(("vision",))
     _awaiting(m)
-    m.report_verdict("incision", {"complete": False, "segments_with_line": 2, "source": {"file": str(img)}})
+    m.report_verdict("incision", {"complete": False, "segments_with_line": 2, "source": {"file": str(img), "taken_at": LATER}})
     m.override("incision", "cut seen to bone", "dr a")
     assert m.step("retraction").state is StepState.READY
     from misen_app.model import audit as shared

@@ -84,17 +84,21 @@ class LabelledSet:
         return {i.action for i in self.items}
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """An image file as BGR uint8; a clear error naming the file otherwise."""
+def read_image(path: str | Path, with_sha256: bool = False):
+    """An image file as BGR uint8; a clear error naming the file otherwise. ``with_sha256``: ``(image,
+    sha256)``, the SHA-256 of the very bytes decoded (read once: the file may be rewritten meanwhile)."""
+    import hashlib
+
     import cv2
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such image file")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    data = p.read_bytes()
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if img is None:
         raise ValueError(f"{p}: not a readable image (PNG, JPEG, BMP or TIFF)")
-    return img
+    return (img, hashlib.sha256(data).hexdigest()) if with_sha256 else img
 
 
 def load_set(folder: str | Path, action: str | None = None) -> LabelledSet:

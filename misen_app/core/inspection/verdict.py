@@ -46,14 +46,21 @@ class Verdict:
                 "warnings": list(self.warnings), "outcome": self.outcome}
 
 
-def frame_source(frame: Any) -> dict:
+def frame_source(frame: Any, now: tuple[float, float] | None = None) -> dict:
     """The identity of a :class:`misen_app.io.cameras.Frame` (or a dict with the same keys), with the
     SHA-256 of its pixels (:func:`image_sha256`: what an override's audit record names, hashed when the
-    verdict is made, not later)."""
+    verdict is made, not later) and ``taken_at``, when it was grabbed as wall-clock time (seconds since the
+    epoch, what the state machine compares with the robot's 'done'): the sources stamp frames with
+    ``time.monotonic()`` (:class:`~misen_app.io.cameras.base.CameraSource`), converted here with the two
+    clocks read together (``now`` = (time.time(), time.monotonic()), for tests)."""
+    import time
+
     if isinstance(frame, dict):
         return dict(frame)
+    wall, mono = now if now is not None else (time.time(), time.monotonic())
     src = {"camera_id": str(frame.camera_id), "frame_index": int(frame.index),
-           "timestamp_s": float(frame.timestamp_s)}
+           "timestamp_s": float(frame.timestamp_s),
+           "taken_at": wall - max(0.0, mono - float(frame.timestamp_s)), "taken_at_from": "camera"}
     if getattr(frame, "image", None) is not None:
         src["image_sha256"] = image_sha256(frame.image)
     return src

@@ -198,7 +198,7 @@ class InspectionPanel(QtWidgets.QWidget):
             self.set_source(source)
         self._refresh_steps()
         if resumed_text:
-            self._say(resumed_text)
+            self._say(resumed_text, "attention" if "INTERRUPTED" in resumed_text else "info")
             cur = self.machine.current
             if cur is not None and cur.name in VISION_ACTION:
                 self.set_action(VISION_ACTION[cur.name])   # inspect what the step taken up needs
@@ -217,20 +217,11 @@ class InspectionPanel(QtWidgets.QWidget):
         return case.volume_identity
 
     def case_mismatch(self) -> str | None:
-        """Why the procedure may not go on with the open CT (None: it may): it was started on another."""
-        from misen_app.model.identity import VolumeIdentity
-
-        mine, open_ = self.machine.case, self._open_identity()
-        if not mine:
-            return None
-        saved = VolumeIdentity.from_dict(mine)
-        if open_ is None:   # e.g. taken up after a restart, before any CT is open: not on nobody's CT
-            return (f"this procedure was started on {saved.describe()}, and no CT is open: open it first, or "
-                    "'New procedure…'")
-        if saved.matches(open_):
-            return None
-        return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
-                "'New procedure…' starts one for the open CT")
+        """Why the procedure may not go on with the open CT (None: it may): the state machine's rule
+        (:meth:`GatingMachine.case_refusal`), told which CT is open now."""
+        ident = self._open_identity()
+        self.machine.set_open_case(ident)
+        return self.machine.case_refusal()
 
     def _check_case(self) -> None:
         if self._closing:
@@ -273,6 +264,10 @@ class InspectionPanel(QtWidgets.QWidget):
                           if s.state not in (StepState.LOCKED,))
         text = (f"Procedure taken up from the last session ({where}). Choose a camera: verdicts come from the "
                 "new camera session.")
+        stopped = [s.name.replace("_", " ") for s in m.steps if s.interrupted]
+        if stopped:
+            text += (f" INTERRUPTED: {', '.join(stopped)} was running when the app stopped: check the robot, then "
+                     "'Confirm robot done' if it finished, or Abort.")
         if dropped:
             text += f" Dropped: {', '.join(dropped)}: inspect again."
         return m, text + " 'New procedure…' starts over."
@@ -674,15 +669,12 @@ class InspectionPanel(QtWidgets.QWidget):
                                       "during the inspection")
             return
         cur = self.machine.current
-        mark = cur.finished_mark if cur is not None else None
-        if (mark and fi is not None and mark.get("frame_index") is not None
-                and mark.get("session") == v.source.get("session") and mark.get("camera_id") == v.source.get("camera_id")
-                and int(fi) <= int(mark["frame_index"])):
-            # inspected before 'Robot: done' (the job was already running): it would be refused; not shown
-            self.reason_label.setText(f"a verdict of frame {fi}, taken before 'Robot: done' (frame "
-                                      f"{mark['frame_index']}), was discarded: "
-                                      + ("the next frame is being inspected" if self.live_check.isChecked()
-                                         else "press 'Inspect now' for a newer frame"))
+        why = self.machine.taken_before_finish(cur.name, v.source) if cur is not None else None
+        if why:
+            # inspected before 'Robot: done' (the job was already running): the machine would refuse it; not shown
+            self.reason_label.setText(f"a verdict was discarded: {why} ("
+                                      + ("the next frame is being inspected)" if self.live_check.isChecked()
+                                         else "press 'Inspect now' for a newer frame)"))
             return
         self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
@@ -729,24 +721,21 @@ class InspectionPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------------------ gating
     def _say(self, message: str, level: str = "info") -> None:
-        self.gating_label.setText(message if level == "info" else f"Refused: {message}")
-        self.gating_label.setStyleSheet("" if level == "info" else "color:#c62828")
+        """``level`` info, attention (amber: needs the operator, not a refusal) or warning (a refusal)."""
+        self.gating_label.setText(f"Refused: {message}" if level == "warning" else message)
+        self.gating_label.setStyleSheet({"info": "", "attention": "color:#b07000; font-weight:bold"}.get(
+            level, "color:#c62828"))
         if self.window is not None and hasattr(self.window, "notify") and level != "info":
-            self.window.notify(message, level)
+            self.window.notify(message, "warning")
 
     def _step_name(self) -> str | None:
         cur = self.machine.current
         return cur.name if cur else None
 
     def _guard(self, fn, *a, done: str = "") -> bool:
-        """Apply one transition; refused while the open CT is not the procedure's (abort excepted). The
-        first start binds the procedure to the open CT."""
-        why = self.case_mismatch() if fn != self.machine.abort else None
-        if why:
-            self._say(why, "warning")
-            return False
-        if self.machine.case is None and fn == self.machine.start and self._open_identity() is not None:
-            self.machine.case = self._open_identity().to_dict()
+        """Apply one transition, the state machine told which CT is open (it refuses another CT's, abort
+        excepted, and binds the procedure to the open CT at the first start)."""
+        self.machine.set_open_case(self._open_identity())
         try:
             fn(*a)
         except GatingError as exc:
@@ -870,7 +859,8 @@ class InspectionPanel(QtWidgets.QWidget):
     def _refresh_steps(self) -> None:
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
-            items = [st.name.replace("_", " "), st.state.value + (" (aborted)" if st.aborted else ""),
+            items = [st.name.replace("_", " "), st.state.value + (" (aborted)" if st.aborted else "")
+                     + (" (interrupted)" if st.interrupted else ""),
                      ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"
                                if s in st.reports else f"{s}: waiting" for s in st.sensors)]
             for j, t in enumerate(items):
@@ -887,6 +877,12 @@ class InspectionPanel(QtWidgets.QWidget):
         state = cur.state if cur else None
         self.start_button.setEnabled(state is StepState.READY)
         self.finish_button.setEnabled(state is StepState.RUNNING)
+        interrupted = cur is not None and cur.interrupted
+        self.finish_button.setText("Confirm robot done" if interrupted else "Robot: done")
+        self.finish_button.setToolTip(
+            f"{cur.name.replace('_', ' ')} was running when the app stopped: press only once you have checked "
+            "that the robot finished it (else Abort); audited" if interrupted else
+            "the robot reports the step done: frames from now on are inspected for it")
         reporting = state in (StepState.AWAITING, StepState.FAILED) and not cur.aborted   # aborted: retry first
         self.vision_button.setEnabled(reporting and cur.name in VISION_ACTION and "vision" in cur.sensors)
         self.sensor_button.setEnabled(reporting)
