@@ -32,7 +32,7 @@ def pane(qtbot, tmp_path, monkeypatch):
 
 
 def _verdict(action, complete=True, frame=50):
-    return Verdict(action, complete, 1.0, 1.0, {"camera_id": "cam0", "frame_index": frame},
+    return Verdict(action, complete, 1.0, 1.0, {"camera_id": "cam0", "frame_index": frame, "taken_at": 4e9},
                    {"reason": "test", "status": "complete" if complete else "incomplete"})
 
 
@@ -96,7 +96,8 @@ def test_a_restart_takes_the_procedure_up_again(pane, tmp_path):
     p.encoder_check.setChecked(True)
     assert p.report_robot_sensors() and m.step("incision").state is StepState.CONFIRMED
     assert p.start_current() and p.finish_current()
-    m.report_verdict("retraction", Verdict("retraction", True, 20.0, 1.0, {"camera_id": "cam0", "frame_index": 60},
+    m.report_verdict("retraction", Verdict("retraction", True, 20.0, 1.0, {"camera_id": "cam0", "frame_index": 60,
+                                                                           "taken_at": 4e9},
                                            {"reason": "wide", "inscribed_circle": None}))
     p._refresh_steps()
     saved = json.loads(p.procedure_path().read_text())
@@ -142,7 +143,7 @@ def test_a_verdict_inspected_before_robot_done_is_not_shown(qtbot, pane):
         assert p.inspect_latest(force=True)     # the job runs on a frame of the running step ...
         assert p.finish_current()               # ... when the robot reports done
         assert p.wait_idle(20000)
-        qtbot.waitUntil(lambda: "taken before 'Robot: done'" in p.reason_label.text(), timeout=5000)
+        qtbot.waitUntil(lambda: "taken before the robot reported" in p.reason_label.text(), timeout=5000)
         assert p.last_verdict is None and "Inspect now" in p.reason_label.text()
     finally:
         cam.stop()
