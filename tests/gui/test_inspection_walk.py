@@ -194,3 +194,89 @@ def test_an_unreadable_saved_procedure_is_kept_aside_not_overwritten(pane, tmp_p
     kept = list(path.parent.glob("procedure.unreadable-*.json"))
     assert len(kept) == 1 and "truncated" in kept[0].read_text()
     assert "kept as procedure.unreadable-" in p.gating_label.text() + p.next_label.text() + p.reason_label.text()
+
+
+# ------------------------------------------------------------------------------------------ session 7 walk
+def test_the_pane_asks_the_machine_whether_a_frame_is_before_robot_done(pane, monkeypatch):
+    """Before: the pane had its own copy of the frame-index check (without the image-time part): a verdict
+    the machine refuses -- here an image taken before the robot's 'done' of a step taken up after a restart,
+    whose frame mark is gone -- was shown, and 'Use verdict' then refused it."""
+    from misen_app.core.inspection.live import InspectionContext
+
+    p = pane()
+    assert p.start_current() and p.finish_current()
+    done = p.machine.step("incision").finished_mark["time_s"]
+    p.session_id = "S9"
+    early = Verdict("incision", True, 1.0, 1.0, {"camera_id": "cam0", "frame_index": 5, "session": "S9",
+                                                  "taken_at": done - 3.0}, {"reason": "test", "status": "complete"})
+    p._on_verdict((early, InspectionContext()))
+    assert p.last_verdict is None and "before the robot reported incision done" in p.reason_label.text()
+    monkeypatch.setattr(GatingMachine, "taken_before_finish", lambda self, name, src: "the machine says no")
+    late = Verdict("incision", True, 1.0, 1.0, {**early.source, "taken_at": done + 3.0}, early.details)
+    p._on_verdict((late, InspectionContext()))
+    assert p.last_verdict is None and "the machine says no" in p.reason_label.text()
+    monkeypatch.undo()
+    p._on_verdict((late, InspectionContext()))
+    assert p.last_verdict is late and p.vision_button.isEnabled()
+
+
+def test_restart_mid_step_shows_it_interrupted_in_the_pane_and_the_cli(pane, capsys):
+    """Before: a step running when the app stopped stayed 'running' after the restart, as if nothing had
+    happened; the robot's sensors could be reported for it."""
+    from misen_app.cli import main
+
+    p = pane()
+    assert p.start_current()
+    p.shutdown()                                       # the app stops while the incision runs
+    q = pane()
+    st = q.machine.step("incision")
+    assert st.state is StepState.RUNNING and st.interrupted
+    assert q.steps_table.item(0, 1).text() == "running (interrupted)"
+    assert "INTERRUPTED: incision was running" in q.gating_label.text()
+    assert "interrupted" in q.next_label.text() and "'Robot: done'" in q.next_label.text()
+    assert q.finish_button.text() == "Robot: done" and q.finish_button.isEnabled() and q.abort_button.isEnabled()
+    assert not q.sensor_button.isEnabled() and not q.override_button.isEnabled()
+    assert not q.report_robot_sensors() and "interrupted" in q.gating_label.text()
+    # the state file says it too (`misen gate status --json`)
+    assert main(["gate", "status", str(q.procedure_path()), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["interrupted"] == ["incision"] and out["steps"][0]["interrupted"]
+    assert q.finish_current() and not st.interrupted and st.state is StepState.AWAITING
+    assert q.steps_table.item(0, 1).text() == "awaiting confirmation"
+
+
+def test_a_refusal_stays_readable_while_live_verdicts_arrive(pane):
+    """Before: the next live verdict (several a second) wiped a refusal before anyone could read it."""
+    from misen_app.core.inspection.live import InspectionContext
+
+    p = pane()
+    assert p.start_current()
+    p.session_id = "S1"
+    v = Verdict("incision", True, 1.0, 1.0, {"camera_id": "cam0", "frame_index": 5, "session": "S1",
+                                              "taken_at": 4e9}, {"reason": "test", "status": "complete"})
+    p._on_verdict((v, InspectionContext()))
+    assert not p.vision_button.isEnabled()            # the step still runs: nothing to use the verdict for
+    assert not p.report_vision() and "has not reported incision done" in p.gating_label.text()
+    p._on_verdict((Verdict("incision", True, 1.0, 1.0, {**v.source, "frame_index": 6}, v.details),
+                   InspectionContext()))
+    assert p.gating_label.text().startswith("Refused:")
+
+
+def test_use_verdict_needs_a_verdict_and_a_new_camera_clears_the_old_picture(qtbot, pane):
+    """Before: 'Use verdict' was enabled with no verdict at all (a hurried click was refused), and after a
+    switch to another camera (here a folder that cannot be opened) the previous camera's last frame stayed
+    on screen under the new camera's name."""
+    p = pane()
+    cam = p.use_simulated_camera()
+    try:
+        qtbot.waitUntil(lambda: p.view.image is not None, timeout=5000)
+        assert p.start_current() and p.finish_current()
+        p._clear_verdict()
+        p._refresh_steps()
+        assert not p.vision_button.isEnabled()
+        p.use_folder("/nonexistent-folder-of-the-walk")
+        assert p.view.image is None and "Waiting for the first frame" in p.view.text()
+        qtbot.waitUntil(lambda: "lost" in p.source_label.text(), timeout=5000)
+        assert p.view.image is None and not p.vision_button.isEnabled()
+    finally:
+        cam.stop()

@@ -57,6 +57,8 @@ OUTCOME_HINT = {
                  "selected, then inspect again.",
 }
 SENSOR_MARK = {"complete": "✓", "incomplete": "✗", "uncertain": "?"}
+#: a refusal stays shown at least this long (s) before a new live verdict may clear it
+REFUSAL_HOLD_S = 5.0
 _session_counter = itertools.count(1)
 STATE_COLOURS = {StepState.LOCKED: "#888888", StepState.READY: "#1f5fbf", StepState.RUNNING: "#b07000",
                  StepState.AWAITING: "#b07000", StepState.CONFIRMED: "#1a7f37", StepState.FAILED: "#c62828",
@@ -111,6 +113,13 @@ class FrameView(QtWidgets.QLabel):
     def set_frame(self, image: np.ndarray) -> None:
         self.image = image
         self._redraw()
+
+    def clear_frame(self, text: str) -> None:
+        """No picture (another camera was chosen: its predecessor's last frame must not stay on screen)."""
+        self.image = None
+        self.overlay = {}
+        self.clear()
+        self.setText(text)
 
     def set_overlay(self, overlay: dict, complete: bool | None, colour: str | None = None) -> None:
         """``colour`` of the features (default: green when complete, red otherwise)."""
@@ -187,6 +196,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self._sensors_present = tuple(sensors_present)
         self._save_error: str | None = None
         self._saved_state: dict | None = None
+        self._refused_at = -1e9
         restored, resumed_text = self._restore_procedure()
         self.machine = restored or GatingMachine(self._sensors_present)
         self.machine.changed.connect(self._machine_changed)
@@ -267,7 +277,7 @@ class InspectionPanel(QtWidgets.QWidget):
         stopped = [s.name.replace("_", " ") for s in m.steps if s.interrupted]
         if stopped:
             text += (f" INTERRUPTED: {', '.join(stopped)} was running when the app stopped: check the robot, then "
-                     "'Confirm robot done' if it finished, or Abort.")
+                     "'Robot: done' if it finished, or Abort.")
         if dropped:
             text += f" Dropped: {', '.join(dropped)}: inspect again."
         return m, text + " 'New procedure…' starts over."
@@ -463,6 +473,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self.context.retraction_centres = None
         self._last_index = self._scene_first_index = -1
         self._clear_verdict()
+        self.view.clear_frame(f"Waiting for the first frame of camera {source.camera_id}…")
         source.start()
         self._update_source_label()
         self._refresh_next()
@@ -485,6 +496,7 @@ class InspectionPanel(QtWidgets.QWidget):
         cid = self.source.camera_id
         self.source, self.session_id = None, None
         self._clear_verdict()
+        self.view.clear_frame(f"Camera {cid} was stopped: choose a source above")
         self._update_source_label()
         self._refresh_next()
         self._say(f"camera {cid} was stopped in the Cameras panel: choose a camera again", "warning")
@@ -689,8 +701,10 @@ class InspectionPanel(QtWidgets.QWidget):
         why = f"Why: {reason}" + "".join(f"\n⚠ {w}" for w in warn)
         why += f"\n({where}, {v.details.get('elapsed_ms', 0):.0f} ms)"
         self._show_verdict_text(head, why, colour)
-        if self.gating_label.text().startswith("Refused:"):
-            self._say("")   # a refusal about the previous verdict no longer applies
+        if self.gating_label.text().startswith("Refused:") and time.monotonic() - self._refused_at > REFUSAL_HOLD_S:
+            # a refusal about an earlier verdict no longer applies; a fresh one stays readable (live verdicts
+            # arrive several times a second and wiped it before anyone could read it)
+            self._say("")
         self._refresh_next()
 
     def _show_verdict_text(self, head: str, why: str, colour: str) -> None:
@@ -723,6 +737,8 @@ class InspectionPanel(QtWidgets.QWidget):
     def _say(self, message: str, level: str = "info") -> None:
         """``level`` info, attention (amber: needs the operator, not a refusal) or warning (a refusal)."""
         self.gating_label.setText(f"Refused: {message}" if level == "warning" else message)
+        if level == "warning":
+            self._refused_at = time.monotonic()
         self.gating_label.setStyleSheet({"info": "", "attention": "color:#b07000; font-weight:bold"}.get(
             level, "color:#c62828"))
         if self.window is not None and hasattr(self.window, "notify") and level != "info":
@@ -878,13 +894,12 @@ class InspectionPanel(QtWidgets.QWidget):
         self.start_button.setEnabled(state is StepState.READY)
         self.finish_button.setEnabled(state is StepState.RUNNING)
         interrupted = cur is not None and cur.interrupted
-        self.finish_button.setText("Confirm robot done" if interrupted else "Robot: done")
+        self.finish_button.setStyleSheet("color:#b07000; font-weight:bold" if interrupted else "")
         self.finish_button.setToolTip(
             f"{cur.name.replace('_', ' ')} was running when the app stopped: press only once you have checked "
             "that the robot finished it (else Abort); audited" if interrupted else
             "the robot reports the step done: frames from now on are inspected for it")
         reporting = state in (StepState.AWAITING, StepState.FAILED) and not cur.aborted   # aborted: retry first
-        self.vision_button.setEnabled(reporting and cur.name in VISION_ACTION and "vision" in cur.sensors)
         self.sensor_button.setEnabled(reporting)
         self.retry_button.setEnabled(state is StepState.FAILED)
         self.abort_button.setEnabled(state in (StepState.RUNNING, StepState.AWAITING))
@@ -904,6 +919,8 @@ class InspectionPanel(QtWidgets.QWidget):
         reporting = (cur is not None and cur.state in (StepState.AWAITING, StepState.FAILED) and not cur.aborted
                      and "vision" in cur.missing())
         want = VISION_ACTION.get(cur.name) if cur is not None else None
+        # 'Use verdict' only with a verdict of the step's action to use (not pressed in vain in a hurry)
+        self.vision_button.setEnabled(bool(v is not None and reporting and want == v.action))
         if v is not None and reporting and want == v.action:
             hint = OUTCOME_HINT[v.outcome]
             nxt = hint if hint else f"{cur.name.capitalize()}: the verdict is complete: press 'Use verdict'."
