@@ -202,11 +202,12 @@ def register(sub, bench) -> None:
     cmd("start", "start the step (refused unless the previous one is confirmed by every sensor)",
         lambda a: _apply(a, lambda m: m.start(_step(m, a))))
     p = cmd("finish", "the robot reports the step done: it waits for its sensors",
-            lambda a: _apply(a, lambda m: m.finish(_step(m, a), _last_frame(m, a))))
+            lambda a: _apply(a, lambda m: m.finish(_step(m, a), _last_frame(m, a), None, a.user or login_name())))
     p.add_argument("--last-frame", type=int, metavar="N",
                    help="the newest camera frame now (as the pane's 'Robot: done'): verdicts of it or older "
                         "frames are refused for this step")
     p.add_argument("--camera", help="the camera of --last-frame (default: the procedure's only camera)")
+    p.add_argument("--user", help="who confirms an interrupted step done (audited; default: the login name)")
     p = cmd("report", "report a robot sensor (encoder, force)",
             lambda a: _apply(a, lambda m: m.report(_step(m, a), a.sensor, a.result == "complete", a.detail)))
     p.add_argument("sensor", choices=("encoder", "force"))

@@ -435,7 +435,8 @@ class GatingMachine:
         st.reports.clear()
         self._log("started", step=name)
 
-    def finish(self, name: str, last_frame: dict | None = None, now: float | None = None) -> None:
+    def finish(self, name: str, last_frame: dict | None = None, now: float | None = None,
+               user: str | None = None) -> None:
         """The robot reports the action done: the step now waits for its sensors. ``last_frame`` (the
         newest frame's source identity at that moment) makes verdicts of that frame or older ones refused;
         the time of the report (``now``, default the clock) makes verdicts *made* before it refused (a
@@ -460,7 +461,7 @@ class GatingMachine:
         st.state = StepState.AWAITING
         if st.interrupted:
             st.interrupted = False
-            self._audit("inspection.interrupted_confirmed", step=name,
+            self._audit("inspection.interrupted_confirmed", step=name, user=(user or "").strip() or None,
                         detail="running when the app stopped; the robot's finish confirmed after the restart")
         self._log("finished", step=name)
         self._evaluate(st)

@@ -204,12 +204,13 @@ def test_a_step_running_at_a_crash_is_taken_up_interrupted(capsys, tmp_path, mon
     # nothing goes on silently: a sensor report is refused until a person confirms or aborts
     rc, out = _run(capsys, "gate", "report", st, "encoder", "complete")
     assert rc == 1 and "interrupted" in out["error"]
-    rc, out = _run(capsys, "gate", "finish", st)
+    rc, out = _run(capsys, "gate", "finish", st, "--user", "dr b")
     assert rc == 0 and out["interrupted"] == [] and out["steps"][1]["state"] == "awaiting confirmation"
     from misen_app.model import audit as shared
 
     rec = json.loads(shared.log_path().read_text().splitlines()[-1])
     assert rec["event"] == "inspection.interrupted_confirmed" and rec["fields"]["step"] == "retraction"
+    assert rec["fields"]["user"] == "dr b"
     # or aborted
     r = GatingMachine.from_dict(m.to_dict())
     r.resume()

@@ -19,9 +19,14 @@ The procedure's state is saved after every change to ``<data dir>/inspection/pro
 ``misen gate`` state format); a procedure under way when the app closed or crashed is taken up again when
 it restarts (:meth:`GatingMachine.resume`: confirmations and overrides stand, the verdicts of unfinished
 steps must be made again on the new camera session) instead of starting over from the incision.
-"New procedure…" starts over (with a reason, audited, while one is under way). The procedure is bound to
-the CT open when its first step starts (its :class:`~misen_app.model.identity.VolumeIdentity`): with
-another CT open, its steps are refused (abort excepted) until a new procedure is started.
+"New procedure…" starts over (with a reason, audited, while one is under way). A step that was running
+when the app stopped is shown *interrupted* (state, 'Next:' and the message under the table; 'Robot: done'
+in amber): only 'Robot: done' (a person's confirmation that the robot finished it, audited) or Abort go on.
+The procedure is bound to the CT open when its first step starts (its
+:class:`~misen_app.model.identity.VolumeIdentity`): the state machine holds that binding and refuses, with
+another CT open or none, every step but an abort (:meth:`GatingMachine.case_refusal`, the rule of
+``misen gate --volume`` too). Whether a verdict shows a frame from before 'Robot: done' is asked of the machine
+(:meth:`GatingMachine.taken_before_finish`): such a verdict is discarded, not shown.
 """
 
 from __future__ import annotations
@@ -781,7 +786,7 @@ class InspectionPanel(QtWidgets.QWidget):
         name = self._step_name()
         if name is None:
             return False
-        ok = self._guard(self.machine.finish, name, self._frame_mark())
+        ok = self._guard(self.machine.finish, name, self._frame_mark(), None, login_name())
         if ok and self.last_verdict is not None and VISION_ACTION.get(name) == self.last_verdict.action:
             self.last_verdict = None
             self.view.set_overlay({}, None)
