@@ -36,6 +36,9 @@ from pathlib import Path
 
 _PATH = re.compile(r"""(?<![\w.~/\\-])((?:~|[A-Za-z]:)?[/\\][^\s'"<>|,;:*?()\[\]{}]+)""")
 _SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,6}$")
+#: a path in quotes, as an OSError or a repr() writes it: up to the closing quote, spaces included (a folder
+#: "SMITH JANE" would otherwise be cut at the space and leave "JANE ..." in the report)
+_QUOTED_PATH = re.compile(r"""(?<=['"])((?:~|[A-Za-z]:)?[/\\][^'"\n<>|]*)(?=['"])""")
 _lock = threading.Lock()
 _sensitive: set[str] = set()
 _sensitive_re: re.Pattern | None = None
@@ -112,6 +115,7 @@ def scrub(text) -> str:
     pattern = _sensitive_re
     if pattern is not None:
         s = pattern.sub(lambda m: f"<redacted#{_digest(m.group(0).lower())}>", s)
+    s = _QUOTED_PATH.sub(lambda m: _path_sub(m) if " " in m.group(1) else m.group(1), s)
     return _PATH.sub(_path_sub, s)
 
 

@@ -216,7 +216,18 @@ class CalibrationWizard(QtWidgets.QDialog):
         if path:
             self.save(path)
 
-    def save(self, path) -> None:
+    def save(self, path) -> bool:
+        """Write the calibration to ``path``; a file that cannot be written is said (which and why), False."""
+        from misen_app.gui.errors import file_error_message
+
+        try:
+            self._write(path)
+        except OSError as exc:
+            self.panel.window.notify(file_error_message(path, exc), "error")
+            return False
+        return True
+
+    def _write(self, path) -> None:
         from misen_app.core.photogrammetry.calibration_file import write_calibration
 
         write_calibration(path, self.result.cameras, board=self.board().describe(), rig_rms_px=self.result.rig_rms_px)

@@ -1,6 +1,10 @@
 """Error routing for the GUI: uncaught exceptions (GUI and worker threads) go to one notifier and to a
 crash report in the data folder (scrubbed of paths and patient data: :mod:`misen_app.logs`), and VTK's
-output window goes to logging instead of stderr or a pop-up (as napari and pyvista do)."""
+output window goes to logging instead of stderr or a pop-up (as napari and pyvista do).
+
+An uncaught exception is always a crash (a report is written), whatever its type: the user's own errors
+(a folder that cannot be written, a file that cannot be read) are caught where the file is written or
+read and told with :func:`file_error_message` (the file the user chose and why), never left to the hook."""
 
 from __future__ import annotations
 
@@ -50,16 +54,14 @@ def install_excepthooks(notify: Callable[[str, str], None]) -> None:
             previous(exc_type, exc, tb)
             return
         log.error("uncaught exception:\n%s", "".join(traceback.format_exception(exc_type, exc, tb)))
-        if issubclass(exc_type, OSError) and getattr(exc, "filename", None):
-            # a file the user chose could not be written or read (a folder gone, no permission, disk full):
-            # say which and why; it is not a crash of the program
-            bridge.message.emit(f"Could not write or read {exc.filename}: {exc.strerror or exc}", "error")
-        else:
-            from misen_app.logs import write_crash_report
+        # every uncaught exception is a crash, an OSError with a file name too: the code that reads or
+        # writes a file the user chose reports its own failures (file_error_message); one that got here
+        # was not expected, and hiding it as a "user error" without a report would hide a real bug
+        from misen_app.logs import write_crash_report
 
-            report = write_crash_report(exc_type, exc, tb)  # scrubbed of paths and patient data
-            bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}"
-                                + (f" (report: {report.name} in the data folder)" if report else ""), "error")
+        report = write_crash_report(exc_type, exc, tb)  # scrubbed of paths and patient data
+        bridge.message.emit(f"Unexpected error: {exc_type.__name__}: {exc}"
+                            + (f" (report: {report.name} in the data folder)" if report else ""), "error")
         if previous is not sys.__excepthook__:
             previous(exc_type, exc, tb)
 
@@ -83,6 +85,13 @@ def install_excepthooks(notify: Callable[[str, str], None]) -> None:
     thread_hook._misen_hook = True  # type: ignore[attr-defined]
     sys.excepthook = sys_hook
     threading.excepthook = thread_hook
+
+
+def file_error_message(path, exc: BaseException, verb: str = "write") -> str:
+    """What the user is told when a file they chose cannot be written or read: the file they chose (not a
+    temporary file next to it) and the system's reason ("Permission denied", "No space left on device")."""
+    reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    return f"Could not {verb} {path}: {reason}"
 
 
 def _deliver(message: str, level: str) -> None:

@@ -718,7 +718,13 @@ class MainWindow(QtWidgets.QMainWindow):
     def _screenshot_dialog(self) -> None:
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "misen.png", "PNG (*.png)")
         if path:
-            self.save_screenshot(path)
+            from misen_app.gui.errors import file_error_message
+
+            try:
+                self.save_screenshot(path)
+            except OSError as exc:   # the folder chosen cannot be written: say which file and why
+                self.notify(file_error_message(path, exc), "error")
+                return
             self.notify(f"Screenshot saved to {path}")
 
     def _show_help(self) -> None:

@@ -105,3 +105,34 @@ def test_crash_report_and_log_file_do_not_name_the_patient_folder(qtbot, tmp_pat
     assert "Could not load" in text and "uncaught exception" in text
     for persisted in (report, text):
         assert "SMITH" not in persisted.upper() and "JANE" not in persisted.upper()
+
+
+def test_an_uncaught_oserror_naming_a_file_is_a_crash_with_a_report(qtbot, tmp_path, monkeypatch):
+    """Before: the hook took any OSError with a file name for the user's error ("Could not write or read
+    ...", no crash report), so a real bug -- our code opening a file it should not -- was hidden. The code
+    that writes a file the user chose reports its own failures; what reaches the hook is a crash."""
+    from misen_app.gui.main_window import MainWindow
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    emitter = _Emitter()
+
+    target = tmp_path / ("SMITH JANE" + " 1950") / "settings.json"   # a folder named after a patient
+
+    def buggy_slot():
+        open(target)   # FileNotFoundError, with its file name set
+
+    emitter.fired.connect(buggy_slot)
+    with qtbot.captureExceptions() as exceptions:
+        w = MainWindow(load_panels=False)
+        w._quiet = True
+        qtbot.addWidget(w)
+        emitter.fired.emit()
+        qtbot.waitUntil(lambda: any(lvl == "error" for lvl, _m in w.notifications), timeout=3000)
+    assert len(exceptions) == 1 and exceptions[0][0] is FileNotFoundError
+    (msg,) = [m for lvl, m in w.notifications if lvl == "error"]
+    assert msg.startswith("Unexpected error: FileNotFoundError") and "report: crash-" in msg
+    (report,) = (tmp_path / "data" / "crash").glob("crash-*.txt")
+    text = report.read_text()
+    assert "buggy_slot" in text and "FileNotFoundError" in text
+    assert "SMITH" not in text and "JANE" not in text and "1950" not in text   # the path is redacted, whole
+    w.close()

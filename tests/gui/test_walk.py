@@ -238,28 +238,29 @@ def test_saving_a_plan_where_it_cannot_be_written_says_so_and_keeps_the_last_goo
 def test_a_report_written_where_it_cannot_be_says_which_file_not_a_crash(walk, qtbot, tmp_path, monkeypatch):
     """Before: Export report... into a folder that cannot be written: 'Unexpected error: FileNotFoundError:
     ... /.registration_report.html.1234.x.tmp' and a crash report (the same for every file written from a
-    dialog)."""
-    from PySide6 import QtWidgets
+    dialog). Then the excepthook took every OSError with a file name for a user error (real bugs hidden);
+    now the dialogs that write a file report their own failures, and nothing reaches the hook."""
+    from PySide6 import QtCore, QtWidgets
 
     w, (_lmp, reg, _plan) = walk
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     assert reg.simulate_measurement()
     (tmp_path / "afile").write_text("not a folder")
     bad = tmp_path / "afile" / "report.html"
-    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (str(bad), ""))
+    shot = tmp_path / "afile" / "shot.png"
+    answers = iter([str(bad), str(shot)])
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getSaveFileName", lambda *a, **k: (next(answers), ""))
     button = next(b for b in reg.findChildren(QtWidgets.QPushButton) if b.text().startswith("Export report"))
-    from PySide6 import QtCore
-
-    from misen_app.gui.main_window import MainWindow
-
+    before = len(w.notifications)
     with qtbot.captureExceptions() as caught:
-        hooked = MainWindow(load_panels=False)  # its hooks go on top of pytest-qt's capture (the last window
-        hooked._quiet = True                    # gets the uncaught errors)
-        qtbot.addWidget(hooked)
         qtbot.mouseClick(button, QtCore.Qt.MouseButton.LeftButton)
-        qtbot.waitUntil(lambda: any(lvl == "error" for lvl, _m in hooked.notifications), timeout=3000)
-    assert len(caught) == 1
-    (msg,) = [m for lvl, m in hooked.notifications if lvl == "error"]
-    assert str(bad) in msg and "Unexpected" not in msg and ".tmp" not in msg and "report:" not in msg
+        w._screenshot_dialog()
+    assert caught == []   # reported where the file was written, not an uncaught exception
+    errors = [m for lvl, m in w.notifications[before:] if lvl == "error"]
+    assert len(errors) == 2, w.notifications[before:]
+    for msg, path in zip(errors, (bad, shot)):
+        assert msg.startswith(f"Could not write {path}: ") and ".tmp" not in msg and "Unexpected" not in msg
+    assert not (tmp_path / "data" / "crash").exists()   # a user error is not a crash
 
 
 @pytest.mark.parametrize("width", [180, 240, 500])

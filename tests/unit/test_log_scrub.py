@@ -67,3 +67,16 @@ def test_crash_report_is_scrubbed(tmp_path, monkeypatch):
     assert path is not None and path.parent == tmp_path / "crash"
     text = path.read_text()
     assert "ValueError" in text and "test_crash_report_is_scrubbed" in text and "ROE" not in text.upper()
+
+
+def test_a_quoted_path_with_spaces_is_redacted_whole():
+    """Before: an OSError's "'/data/SMITH JANE 1950/CT head/IM1.dcm'" became "'<path#..> JANE 1950/CT
+    head/IM1.dcm'": the path was cut at the first space and the rest of the patient's name persisted."""
+    from misen_app.logs import scrub
+
+    text = scrub("FileNotFoundError: [Errno 2] No such file or directory: '/data/SMITH JANE 1950/CT head/IM1.dcm'"
+                 ' and "C:\\Users\\DOE JOHN\\scan.nii"')
+    assert "JANE" not in text and "1950" not in text and "head" not in text and "JOHN" not in text, text
+    assert text.count("<path#") == 2 and ".dcm>'" in text and '.nii>"' in text
+    # unquoted text keeps its words (only the path is replaced)
+    assert scrub("could not load /data/x.dcm: bad header").endswith(": bad header")

@@ -268,6 +268,11 @@ class CameraPanel(QtWidgets.QWidget):
         except CalibrationFileError as exc:
             self.window.notify(str(exc), "error")
             return False
+        except OSError as exc:   # a file that cannot be read (no permission, a folder gone)
+            from misen_app.gui.errors import file_error_message
+
+            self.window.notify(file_error_message(path, exc, "read"), "error")
+            return False
         self.set_calibration(cams, Path(path).name)
         return True
 

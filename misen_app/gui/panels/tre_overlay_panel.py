@@ -501,7 +501,12 @@ class TreOverlayPanel(QtWidgets.QWidget):
             path, _ = QtWidgets.QFileDialog.getSaveFileName(dlg, "Save figure", "tre_principal_planes.png",
                                                             "PNG (*.png)")
             if path:
-                fig.savefig(path, dpi=150)
+                from misen_app.gui.errors import file_error_message
+
+                try:
+                    fig.savefig(path, dpi=150)
+                except (OSError, ValueError) as exc:  # a folder that cannot be written, an unknown format
+                    self.window.notify(file_error_message(path, exc), "error")
 
         save.clicked.connect(do_save)
         row.addStretch(1)
