@@ -170,11 +170,17 @@ def cmd_studies(args) -> int:
         payload = {"added": added, "skipped_files": [{"path": s.path, "reason": s.reason}
                                                       for s in scan.skipped_files],
                    # a worse copy of a series indexed from another folder: the entry still opens that folder
-                   "kept_aside": report["kept_aside"], "took_over": report["took_over"]}
+                   "kept_aside": report["kept_aside"], "took_over": report["took_over"],
+                   # the entry's own folder re-scanned with slices lost: updated, and what is now wrong
+                   "got_worse": report["got_worse"]}
         lines = [f"indexed {len(added)} series from {args.target}"]
         lines += [f"kept aside (a more complete copy is indexed, in {k['opens']}): {k['source_path']}: "
-                  + "; ".join(k["problems"]) for k in report["kept_aside"]]
+                  + "; ".join(k["problems"]) for k in report["kept_aside"] if not k.get("equal")]
+        lines += [f"another complete copy (the entry still opens {k['opens']}): {k['source_path']}"
+                  for k in report["kept_aside"] if k.get("equal")]
         lines += [f"now opened from {t['source_path']} (was {t['previous_source_path']})" for t in report["took_over"]]
+        lines += [f"changed since it was indexed: {g['source_path']}: " + "; ".join(g["problems"])
+                  for g in report["got_worse"]]
         emit(args, payload, "\n".join(lines))
         return 0
     if args.action == "remove":

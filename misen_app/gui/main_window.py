@@ -79,17 +79,18 @@ def _load_job(path: str, series_uid: str | None):
                 raise ValueError(f"{p.name} holds only localizer/single-image series (1-2 slices): no volume to open")
             info = max(volumes, key=lambda s: s.n_slices)
         vol = loader.load_series(info, progress=sub_progress(progress, 0.15, 1.0), cancel=cancel)
+        report = None
         try:  # the study index is a convenience: never fail a load for it
             from misen_app.io.study_index import StudyIndex
 
-            StudyIndex().add_scan(scan)
+            report = StudyIndex().file_scan(scan)   # which copy the entry opens, what is wrong with this one
         except Exception:  # noqa: BLE001
             log.exception("adding the scan to the study index failed")
         if scan.skipped_files:
             vol.metadata["skipped_files"] = [{"path": s.path, "reason": s.reason} for s in scan.skipped_files]
         vol.metadata.setdefault("stack_id", info.stack_id)
         _prepare_off_gui_thread(vol)  # hash the voxels here, off the GUI thread (cached on the volume)
-        return vol, scan
+        return vol, scan, report
 
     return fn
 
@@ -216,7 +217,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 return job
 
         def done(result):
-            vol, scan = result
+            vol, scan, *rest = result
             if not self._is_latest_open(job):
                 return
             if scan is not None:
@@ -226,6 +227,10 @@ class MainWindow(QtWidgets.QMainWindow):
                                 "Pick another in the study browser.", "info")
             self.load_volume(vol, {"source_path": path})
             self.study_browser.refresh()
+            if rest and rest[0]:   # a better copy of this series is indexed, or this folder lost slices
+                from misen_app.gui.study_browser import tell_index_report
+
+                tell_index_report(self, rest[0], vol.metadata.get("stack_id"))
 
         def error(exc):
             self.notify(f"Could not load {path}: {exc}", "error")

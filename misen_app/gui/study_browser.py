@@ -308,24 +308,48 @@ class StudyBrowser(QtWidgets.QWidget):
 MAX_LOCALIZER_SLICES = 2
 
 
+def _problem_items(d) -> list[dict]:
+    """The structured problems (``problem_items``: problem, file, detail) of an index row or copy; rows made
+    without them (a plain dict in a test, an older index) fall back to the sentences, each one problem."""
+    items = _get(d, "problem_items")
+    if items is None:
+        from misen_app.io.study_index import problem_items
+
+        items = problem_items(list(_get(d, "problems") or []))
+    return list(items or [])
+
+
+def _problem_line(item) -> str:
+    """One problem in full for a tooltip: what is wrong, then the file with its folder (the entry's line
+    has only the short phrase)."""
+    text = str(item.get("problem", ""))
+    if item.get("detail"):
+        text += f" ({item['detail']})"
+    if item.get("file"):
+        text += f": {item['file']}" + (f" and {item['more']} more" if item.get("more") else "")
+    return text
+
+
 def _copies_text(row) -> tuple[str, str]:
     """(lines for the entry, lines for its tooltip): what is wrong with the copy the entry opens, and the
-    other copies of the series the study index knows (``copies``: where, and what is wrong with each)."""
-    own = list(_get(row, "problems") or [])
+    other copies of the series the study index knows (``copies``: where, and what is wrong with each). The
+    entry shows each problem's short phrase (``problem``), the tooltip the details and the files."""
+    own = _problem_items(row)
     copies = list(_get(row, "copies") or [])
-    note = ("\n⚠ " + ", ".join(q.split(" (")[0].split(": ")[0] for q in own)) if own else ""
-    tip = "".join(f"\n⚠ {p}" for p in own)
+    note = ("\n⚠ " + ", ".join(str(q["problem"]) for q in own)) if own else ""
+    tip = "".join(f"\n⚠ {_problem_line(q)}" for q in own)
     if copies:
         first = copies[0]
         name = Path(str(_get(first, "source_path") or "")).name or str(_get(first, "source_path") or "")
-        probs = list(_get(first, "problems") or [])
+        probs = _problem_items(first)
         more = f" (+{len(copies) - 1} more, hover)" if len(copies) > 1 else ""
-        short = ", ".join(q.split(" (")[0].split(": ")[0] for q in probs)   # details in the tooltip
+        short = ", ".join(str(q["problem"]) for q in probs)   # details in the tooltip
         note += (f"\n⚠ other copy in {name}: {short}{more}" if probs
                  else f"\nalso in {name} (complete copy){more}")
-        tip += "\nOpens the copy above (the most complete one)." + "".join(
+        tip += "\nOpens the copy above" + (" (the most complete one)." if own or probs else ".") + "".join(
             f"\nOther copy: {_get(c, 'source_path')} -- {_get(c, 'n_slices')} slices"
-            + (": " + "; ".join(_get(c, "problems") or []) if _get(c, "problems") else ", nothing wrong found")
+            + (": " + "; ".join(_problem_line(q) for q in _problem_items(c)) if _problem_items(c)
+               else ", nothing wrong found")
             for c in copies)
     return note, tip
 
@@ -351,3 +375,37 @@ def connect_open_buttons(browser: StudyBrowser, folder: Callable, file: Callable
     browser.open_folder_button.clicked.connect(folder)
     browser.open_file_button.clicked.connect(file)
     browser.open_dicomdir_button.clicked.connect(dicomdir)
+
+
+def tell_index_report(window, report: dict, stack_id: str | None) -> QtWidgets.QMessageBox | None:
+    """After a folder was opened directly: what the study index found about the series just opened
+    (:meth:`~misen_app.io.study_index.StudyIndex.file_scan`'s report). A more complete copy of it is indexed
+    elsewhere: a warning naming that folder and what is wrong with this one, and a box that offers to open
+    the better copy (kept as ``window.better_copy_box``; not shown when the window is quiet, as in tests).
+    The series' own folder lost slices since it was indexed: a warning saying what is now wrong (the entry
+    in the study list says it too). Returns the box, or None."""
+    sid = str(stack_id or "")
+    worse = [g for g in report.get("got_worse", []) if not sid or g.get("stack_id") == sid]
+    for g in worse:
+        window.notify(f"This series has changed since {Path(str(g['source_path'])).name} was indexed: "
+                      + "; ".join(g["problems"]), "warning")
+    kept = [k for k in report.get("kept_aside", []) if (not sid or k.get("stack_id") == sid) and not k.get("equal")]
+    if not kept:
+        return None
+    k = kept[0]
+    better = str(k["opens"])
+    text = (f"A more complete copy of this series is indexed, in {better}. The folder opened, "
+            f"{k['source_path']}, has: " + "; ".join(k["problems"]) + ".")
+    window.notify(text + " Open the complete copy from the study list.", "info")   # the box below is the pop-up
+    box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "A better copy is indexed", text,
+                                QtWidgets.QMessageBox.StandardButton.NoButton, window)
+    box.open_better = box.addButton("Open the complete copy", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+    box.keep = box.addButton("Keep this one", QtWidgets.QMessageBox.ButtonRole.RejectRole)
+    box.setDefaultButton(box.open_better)
+    box.setModal(False)
+    box.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose, True)
+    box.open_better.clicked.connect(lambda: window.load_path(better, k.get("stack_id") or None))
+    window.better_copy_box = box
+    if not getattr(window, "_quiet", False):
+        box.show()
+    return box

@@ -12,10 +12,18 @@ with slices missing or files truncated -- never silently replaces the entry that
 its copy by :func:`_copy_rank` (loadable; instances; no unreadable file of the series; no gaps in the
 slice positions) and the entry keeps opening the best copy. A worse copy is recorded in the
 ``series_copies`` table with what is wrong with it (``list_series`` returns it under ``copies``, the
-browser shows it and :meth:`StudyIndex.file_scan` reports it); an equal or better copy takes over and
-the previous location is recorded the same way. A re-scan of the entry's own folder always updates the
-entry (a genuinely updated series), and a copy whose entry's folder is gone takes over (with its
-problems). The decision and the writes are one transaction (``BEGIN IMMEDIATE``), with the end of a
+browser shows it and :meth:`StudyIndex.file_scan` reports it); a better copy takes over and the previous
+location is recorded the same way; an equally good copy is recorded as another copy and the entry stays
+(before, two equal copies swapped at each re-scan). A re-scan of the entry's own folder always updates the
+entry (a genuinely updated series), but not silently: fewer slices than that folder had before become a
+problem of the entry ("14 of 20 slices ...", kept until the folder is whole again) and
+:meth:`StudyIndex.file_scan` reports it under ``got_worse``; a copy whose entry's folder is gone takes over
+(with its problems).
+
+Problems are structured: each is ``{"problem": <short phrase>, "file": <path or None>, "detail": <text>,
+"more": <other files with the same problem>}`` (``problem_items``, stored as JSON), and ``problems`` is
+the same list as sentences (:func:`problem_text`; the JSON contract of ``misen studies``). An index written
+before holds sentences only: they are read as items with no file. The decision and the writes are one transaction (``BEGIN IMMEDIATE``), with the end of a
 ``receiving`` row when a received series is filed.
 """
 
@@ -179,10 +187,13 @@ class StudyIndex:
     def file_scan(self, scan_result, thumbnails: bool = True, copy_files: bool = False,
                   done_receiving: str | None = None) -> dict[str, Any]:
         """:meth:`add_scan` with its report: ``{"stack_ids": [...], "kept_aside": [{"stack_id", "source_path",
-        "opens": <the entry's folder>, "problems": [...]}], "took_over": [{"stack_id", "source_path",
-        "previous_source_path", "previous_problems"}]}`` -- ``kept_aside``: copies found worse than the
-        entry's (recorded as other copies, the entry unchanged); ``took_over``: copies that became the
-        entry in place of another folder's (which is kept as another copy)."""
+        "opens": <the entry's folder>, "problems": [...], "problem_items": [...], "equal": bool}],
+        "took_over": [{"stack_id", "source_path", "previous_source_path", "previous_problems",
+        "previous_problem_items"}], "got_worse": [{"stack_id", "source_path", "problems", "problem_items"}]}``
+        -- ``kept_aside``: copies no better than the entry's (recorded as other copies, the entry unchanged;
+        ``equal``: as good as the entry's, nothing wrong with it); ``took_over``: copies that became the entry
+        in place of another folder's (which is kept as another copy); ``got_worse``: the entry's own folder
+        re-scanned with fewer slices than it had (the entry is updated and says what is now wrong)."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         rows = []
         uid_cache: dict[str, str] = {}
@@ -207,46 +218,59 @@ class StudyIndex:
                          json.dumps(list(info.warnings)), str(info.source_path),
                          len({s.path for s in info.slices}), now, thumb, int(info.missing_slices or 0),
                          len(unreadable), json.dumps(_own_problems(info, unreadable))))
-        report: dict[str, Any] = {"stack_ids": [r[0] for r in rows], "kept_aside": [], "took_over": []}
+        report: dict[str, Any] = {"stack_ids": [r[0] for r in rows], "kept_aside": [], "took_over": [],
+                                  "got_worse": []}
         with self._connect() as con:
             if done_receiving is not None:
                 self._receiving_table(con)   # DDL first: executescript would commit the transaction below
             self._series_columns(con)
             con.execute("BEGIN IMMEDIATE")   # the comparison and the writes see one state of the index
             for row in rows:
-                self._file_row(con, dict(zip(_COLUMNS, row)), report)
+                self._file_row(con, dict(zip(_COLUMNS, row)), report, ties_take_over=copy_files)
             if done_receiving is not None:
                 con.execute("DELETE FROM receiving WHERE series_instance_uid = ?", (done_receiving,))
         log.info("study index: %d series added, %d copies kept aside (worse than the indexed copy), "
                  "%d took over", len(rows), len(report["kept_aside"]), len(report["took_over"]))
         return report
 
-    def _file_row(self, con, new: dict[str, Any], report: dict[str, Any]) -> None:
-        """Inside the transaction of :meth:`file_scan`: file ``new`` as the entry, or as another copy."""
+    def _file_row(self, con, new: dict[str, Any], report: dict[str, Any], ties_take_over: bool = False) -> None:
+        """Inside the transaction of :meth:`file_scan`: file ``new`` as the entry, or as another copy.
+        ``ties_take_over``: an equally good new copy becomes the entry (the files copied into the data folder
+        at the user's request: the copy made to be opened from now on, the CD may go)."""
         cur = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM series WHERE stack_id = ?",
                           (new["stack_id"],)).fetchone()
         cur = dict(cur) if cur is not None else None
         sid, path = new["stack_id"], new["source_path"]
-        # another folder's copy, still there: a worse new copy is kept aside, an equal or better one takes over
+        # another folder's copy, still there: a worse or equal new copy is kept aside, a better one takes over
         other = cur is not None and cur["source_path"] != path and Path(str(cur["source_path"] or "")).exists()
-        if other and _copy_rank(new) < _copy_rank(cur):
-            problems = _relative_problems(new, cur)
-            self._put_copy(con, new, problems)
+        if other and (_copy_rank(new) < _copy_rank(cur) or _copy_rank(new) == _copy_rank(cur) and not ties_take_over):
+            items = _relative_problems(new, cur)
+            self._put_copy(con, new, items)
             report["kept_aside"].append({"stack_id": sid, "source_path": path, "opens": cur["source_path"],
-                                         "problems": problems})
+                                         "problems": [problem_text(i) for i in items], "problem_items": items,
+                                         "equal": _copy_rank(new) == _copy_rank(cur) and not items})
             return
         if other:
-            problems = _relative_problems(cur, new)
-            self._put_copy(con, cur, problems)
+            items = _relative_problems(cur, new)
+            self._put_copy(con, cur, items)
             report["took_over"].append({"stack_id": sid, "source_path": path,
-                                        "previous_source_path": cur["source_path"], "previous_problems": problems})
+                                        "previous_source_path": cur["source_path"],
+                                        "previous_problems": [problem_text(i) for i in items],
+                                        "previous_problem_items": items})
+        elif cur is not None and cur["source_path"] == path:
+            lost = _fewer_slices_than_before(new, cur)
+            if lost is not None:   # the entry's own folder lost slices: updated, and it says so
+                items = [lost, *problem_items(new["problems"])]
+                new = {**new, "problems": json.dumps(items)}
+                report["got_worse"].append({"stack_id": sid, "source_path": path,
+                                            "problems": [problem_text(i) for i in items], "problem_items": items})
         con.execute(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
                     f"VALUES ({', '.join('?' * len(_COLUMNS))})", [new[c] for c in _COLUMNS])
         if _has_copies(con):
             con.execute("DELETE FROM series_copies WHERE stack_id = ? AND source_path = ?", (sid, path))
 
     @staticmethod
-    def _put_copy(con, row: dict[str, Any], problems: list[str]) -> None:
+    def _put_copy(con, row: dict[str, Any], problems: list[dict[str, Any]]) -> None:
         vals = {**{c: row.get(c) for c in _COPY_COLUMNS}, "problems": json.dumps(problems),
                 "seen_at": row.get("added_at")}
         con.execute(_COPIES_SCHEMA)  # inside the transaction (SQLite DDL is transactional)
@@ -265,7 +289,8 @@ class StudyIndex:
                         raise
 
     def copies(self, stack_id: str | None = None) -> list[dict[str, Any]]:
-        """Other copies of indexed series (not the one their entry opens), with ``problems`` decoded."""
+        """Other copies of indexed series (not the one their entry opens), with ``problems`` (sentences) and
+        ``problem_items`` (structured, module docstring) decoded."""
         with self._connect() as con:
             if not _has_copies(con):
                 return []
@@ -274,7 +299,7 @@ class StudyIndex:
                    else con.execute(q + " ORDER BY stack_id, seen_at"))
             out = [dict(r) for r in cur.fetchall()]
         for d in out:
-            d["problems"] = json.loads(d["problems"]) if d["problems"] else []
+            _decode_problems(d)
         return out
 
     # --- series arriving over the network (misen_app.io.dicom_net.scp) -----------------------
@@ -397,7 +422,8 @@ class StudyIndex:
         return copied if copied is not None else dataclasses.replace(info, source_path=str(dest))
 
     def list_series(self) -> list[dict[str, Any]]:
-        """All indexed stacks (newest study first), as dicts with the columns above (JSON columns decoded)."""
+        """All indexed stacks (newest study first), as dicts with the columns above (JSON columns decoded;
+        ``problems`` as sentences, ``problem_items`` structured) and ``copies`` (:meth:`copies`)."""
         with self._connect() as con:
             cur = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM series "
                               "ORDER BY study_date DESC, study_instance_uid, series_number, stack_id")
@@ -406,6 +432,7 @@ class StudyIndex:
                 d = dict(row)
                 for c in _JSON_COLUMNS:
                     d[c] = json.loads(d[c]) if d[c] else []
+                _decode_problems(d)
                 out.append(d)
         by_stack: dict[str, list[dict[str, Any]]] = {}
         for c in self.copies():
@@ -484,15 +511,59 @@ def _unreadable_files(info, skipped, uid_cache: dict[str, str] | None = None) ->
     return out
 
 
-def _own_problems(info, unreadable: list[tuple[str, str]]) -> list[str]:
+def problem_item(problem: str, file: str | None = None, detail: str = "", more: int = 0,
+                 of_slices: int | None = None) -> dict[str, Any]:
+    """One problem of a copy: a short phrase, the file it is about (or None), details, how many more files;
+    ``of_slices`` (slice-count problems): the count the copy falls short of."""
+    item = {"problem": str(problem), "file": None if file is None else str(file), "detail": str(detail or ""),
+            "more": int(more or 0)}
+    if of_slices is not None:
+        item["of_slices"] = int(of_slices)
+    return item
+
+
+def problem_items(value) -> list[dict[str, Any]]:
+    """The structured problems of a stored ``problems`` value (JSON text or a decoded list); a sentence (an
+    index written before problems were structured) becomes an item with no file."""
+    if isinstance(value, str):
+        value = json.loads(value) if value else []
+    out = []
+    for v in value or []:
+        if isinstance(v, dict):
+            out.append(problem_item(v.get("problem", ""), v.get("file"), v.get("detail", ""), v.get("more", 0),
+                                    v.get("of_slices")))
+        else:
+            out.append(problem_item(str(v)))
+    return out
+
+
+def problem_text(item: dict[str, Any]) -> str:
+    """One problem as a sentence: "3 unreadable file(s): IM0005.dcm (truncated pixel data) and 2 more"."""
+    text = item["problem"]
+    if item.get("file"):
+        text += f": {Path(item['file']).name}"
+    if item.get("detail"):
+        text += f" ({item['detail']})"
+    if item.get("more"):
+        text += f" and {item['more']} more"
+    return text
+
+
+def _decode_problems(d: dict[str, Any]) -> None:
+    items = problem_items(d.get("problems"))
+    d["problem_items"] = items
+    d["problems"] = [problem_text(i) for i in items]
+
+
+def _own_problems(info, unreadable: list[tuple[str, str]]) -> list[dict[str, Any]]:
     """What is wrong with one copy on its own (its slice count is judged against the other copies)."""
     out = []
     if unreadable:
         path, reason = unreadable[0]
-        more = f" and {len(unreadable) - 1} more" if len(unreadable) > 1 else ""
-        out.append(f"{len(unreadable)} unreadable file(s): {Path(path).name} ({reason}){more}")
+        out.append(problem_item(f"{len(unreadable)} unreadable file(s)", path, reason, len(unreadable) - 1))
     if info.missing_slices:
-        out.append(f"about {int(info.missing_slices)} slice(s) missing (gaps in the slice positions)")
+        out.append(problem_item(f"about {int(info.missing_slices)} slice(s) missing",
+                                detail="gaps in the slice positions"))
     return out
 
 
@@ -502,14 +573,28 @@ def _copy_rank(row: dict[str, Any]) -> tuple[int, int, int]:
     return (int(row.get("n_slices") or 0), -int(row.get("n_unreadable") or 0), -int(row.get("missing_slices") or 0))
 
 
-def _relative_problems(worse: dict[str, Any], better: dict[str, Any]) -> list[str]:
+def _relative_problems(worse: dict[str, Any], better: dict[str, Any]) -> list[dict[str, Any]]:
     """What is wrong with copy ``worse`` (a row or copies dict), next to copy ``better``."""
-    own = worse.get("problems")
-    own = json.loads(own) if isinstance(own, str) and own else list(own or [])
+    own = problem_items(worse.get("problems"))
     n, m = int(worse.get("n_slices") or 0), int(better.get("n_slices") or 0)
     if n < m:
-        own.insert(0, f"{n} of {m} slices")
+        own.insert(0, problem_item(f"{n} of {m} slices", of_slices=m))
     return own
+
+
+#: The detail of the problem "fewer slices than this folder had" (how it is found again at the next scan).
+FEWER_THAN_BEFORE = "fewer than this folder had when it was indexed before"
+
+
+def _fewer_slices_than_before(new: dict[str, Any], cur: dict[str, Any]) -> dict[str, Any] | None:
+    """The entry's own folder re-scanned: "N of M slices" when it now has fewer slices than it had (M: the
+    count before, or the one an earlier scan already found it short of), else None."""
+    had = int(cur.get("n_slices") or 0)
+    for item in problem_items(cur.get("problems")):
+        if item["detail"] == FEWER_THAN_BEFORE and item.get("of_slices"):
+            had = max(had, int(item["of_slices"]))
+    n = int(new.get("n_slices") or 0)
+    return problem_item(f"{n} of {had} slices", detail=FEWER_THAN_BEFORE, of_slices=had) if n < had else None
 
 
 def _safe(uid: str) -> str:

@@ -90,3 +90,49 @@ def test_study_entry_opens_the_complete_copy_and_names_the_damaged_one(qtbot, tm
     assert "⚠ other copy in usb: 8 of 12 slices, 1 unreadable file(s), about 1 slice(s) missing" in item.text()
     assert str(tmp_path / "usb") in item.toolTip() and paths[4].name in item.toolTip()
     assert "truncated" in item.toolTip()
+    # the problems are the index's structured ones: the tooltip names the damaged file with its folder
+    # (before: the browser cut sentences up, and the sentence had only the file's name)
+    assert f"1 unreadable file(s) (truncated" in item.toolTip() and f": {cut}" in item.toolTip()
+
+
+def test_opening_a_damaged_copy_directly_offers_the_complete_one_and_own_damage_shows(shared_window, tmp_path,
+                                                                                       monkeypatch):
+    """Before: File > Open folder on a damaged copy of a series indexed complete elsewhere opened it without
+    a word (the index kept the entry on the complete copy, silently); and slices lost in the entry's own
+    folder updated the entry silently. Now the first says so and offers the complete copy; the second is a
+    warning and the entry in the study list says what is now wrong."""
+    from misen_app.gui.study_browser import ROLE_PATH
+    from misen_app.io.dicom_writer import write_ct_series
+    from misen_app.io.study_index import StudyIndex
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
+    vol = Volume.from_spacing(np.zeros((12, 16, 16), np.int16), spacing_ijk=(1.0, 1.0, 2.0), origin_lps=(0, 0, 0))
+    paths = write_ct_series(vol, tmp_path / "cd", series_description="copy test")
+    shutil.copytree(tmp_path / "cd", tmp_path / "usb")
+    for p in paths[9:]:
+        (tmp_path / "usb" / p.name).unlink()
+    StudyIndex().add_path(tmp_path / "cd")
+    w = shared_window
+    w.notifications.clear()
+    w.better_copy_box = None
+    job = w.load_path(tmp_path / "usb")
+    assert w.wait_for_jobs(60) and job.status == "done", w.notifications
+    box = w.better_copy_box
+    assert box is not None and str(tmp_path / "cd") in box.text() and "9 of 12 slices" in box.text()
+    assert any(str(tmp_path / "cd") in m for _lvl, m in w.notifications)
+    box.open_better.click()                       # "Open the complete copy"
+    assert w.wait_for_jobs(60), w.notifications
+    assert w.case.volume.metadata["source_path"] == str(tmp_path / "cd") and w.case.volume.shape[0] == 12
+    # the entry's own folder loses its last two slices (no gap: nothing else would tell) and is opened
+    w.notifications.clear()
+    w.better_copy_box = None
+    for p in paths[10:]:
+        p.unlink()
+    job = w.load_path(tmp_path / "cd")
+    assert w.wait_for_jobs(60) and job.status == "done", w.notifications
+    assert w.better_copy_box is None   # the usb copy is worse still: nothing better to offer
+    warned = [m for lvl, m in w.notifications if lvl == "warning" and "changed since" in m]
+    assert warned and "10 of 12 slices" in warned[0], w.notifications
+    items = [w.study_browser.studies.item(i) for i in range(w.study_browser.studies.count())]
+    (entry,) = [it for it in items if it.data(ROLE_PATH) == str(tmp_path / "cd")]
+    assert "⚠ 10 of 12 slices" in entry.text()

@@ -171,16 +171,17 @@ def test_a_damaged_copy_never_replaces_the_complete_series(tmp_path, dicom_facto
     assert "14 of 20 slices" in text and "im0010.dcm (truncated pixel data" in text and "missing" in text
     assert load_volume(row["source_path"], series_uid=row["stack_id"]).shape == (20, 16, 16)
     assert len(index.copies(sid)) == 1  # scanned twice, listed once
-    # The copy is repaired and scanned again: it is complete now, an equal copy takes over (as before the
-    # fix), and the other folder is listed as a copy with nothing wrong.
+    # The copy is repaired and scanned again: it is complete now, an equal copy: the entry stays where it
+    # was (a tie does not take over), and the repaired folder is listed as a copy with nothing wrong.
     shutil.rmtree(tmp_path / "bad")
     shutil.copytree(tmp_path / "good", tmp_path / "bad")
     report = index.file_scan(scan_path(tmp_path / "bad"), thumbnails=False)
-    assert report["kept_aside"] == [] and report["took_over"][0]["previous_problems"] == []
+    assert report["took_over"] == [] and [(k["source_path"], k["problems"], k["equal"])
+                                          for k in report["kept_aside"]] == [(str(tmp_path / "bad"), [], True)]
     (row,) = index.list_series()
-    assert row["source_path"] == str(tmp_path / "bad") and row["n_slices"] == 20
+    assert row["source_path"] == str(tmp_path / "good") and row["n_slices"] == 20
     assert [(c["source_path"], c["n_slices"], c["problems"]) for c in row["copies"]] == [
-        (str(tmp_path / "good"), 20, [])]
+        (str(tmp_path / "bad"), 20, [])]
     assert index.remove(sid) == 1 and index.copies() == []
 
 
@@ -264,3 +265,98 @@ def test_an_index_written_before_copies_were_rated_still_opens_and_rates(tmp_pat
     _damaged_copy(tmp_path / "a", tmp_path / "b", delete=(8, 9), truncate=4)
     assert StudyIndex(db).file_scan(scan_path(tmp_path / "b"), thumbnails=False)["kept_aside"][0]["opens"] == \
         str(tmp_path / "a")
+
+
+def test_two_equally_good_copies_do_not_swap_at_each_rescan(tmp_path, dicom_factory):
+    """Before: a tie took over, so two complete copies of one series (two CDs) swapped the entry at every
+    re-scan, each scan of either folder moving the entry. Now the entry stays on the copy indexed first."""
+    import shutil
+
+    f = dicom_factory
+    f.write_series(tmp_path / "cd1", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(10) * 2.0), rows=8, cols=8)
+    shutil.copytree(tmp_path / "cd1", tmp_path / "cd2")
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "cd1"), thumbnails=False)
+    for folder in ("cd2", "cd1", "cd2", "cd2"):
+        report = index.file_scan(scan_path(tmp_path / folder), thumbnails=False)
+        assert report["took_over"] == [] and report["got_worse"] == []
+        row = index.get(sid)
+        assert row["source_path"] == str(tmp_path / "cd1") and row["problems"] == []
+        assert [(c["source_path"], c["problems"]) for c in row["copies"]] == [(str(tmp_path / "cd2"), [])]
+    # a better copy still takes over: cd1 loses two slices (cd1 is re-scanned: its own folder, updated)
+    for k in (8, 9):
+        (tmp_path / "cd1" / f"im{k:04d}.dcm").unlink()
+    index.file_scan(scan_path(tmp_path / "cd1"), thumbnails=False)
+    report = index.file_scan(scan_path(tmp_path / "cd2"), thumbnails=False)
+    assert [t["previous_source_path"] for t in report["took_over"]] == [str(tmp_path / "cd1")]
+    assert index.get(sid)["source_path"] == str(tmp_path / "cd2")
+
+
+def test_problems_are_structured_file_and_problem(tmp_path, dicom_factory):
+    """Before: a problem was only a sentence ("1 unreadable file(s): im0010.dcm (truncated ...)"), and the
+    browser cut it up at ' (' and ': ' to show it short. Now each problem says its file and what is wrong,
+    and the sentences (the CLI's JSON) are made from them."""
+    from misen_app.io.study_index import problem_text
+
+    f = dicom_factory
+    f.write_series(tmp_path / "good", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(20) * 2.0), rows=8, cols=8)
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "good"), thumbnails=False)
+    _damaged_copy(tmp_path / "good", tmp_path / "bad")
+    (aside,) = index.file_scan(scan_path(tmp_path / "bad"), thumbnails=False)["kept_aside"]
+    (copy,) = index.get(sid)["copies"]
+    for items, texts in ((aside["problem_items"], aside["problems"]), (copy["problem_items"], copy["problems"])):
+        by = {i["problem"]: i for i in items}
+        assert set(by) == {"14 of 20 slices", "1 unreadable file(s)", "about 4 slice(s) missing"}, items
+        unreadable = by["1 unreadable file(s)"]
+        assert unreadable["file"] == str(tmp_path / "bad" / "im0010.dcm")
+        assert unreadable["detail"].startswith("truncated pixel data") and unreadable["more"] == 0
+        assert by["14 of 20 slices"]["file"] is None and by["14 of 20 slices"]["of_slices"] == 20
+        assert texts == [problem_text(i) for i in items]
+        assert any(t.startswith("1 unreadable file(s): im0010.dcm (truncated pixel data") for t in texts)
+
+
+def test_an_index_with_sentence_problems_reads_them_as_items(tmp_path, dicom_factory):
+    """An index written before problems were structured (sentences in the column): read, each sentence an
+    item with no file."""
+    import json
+    import sqlite3
+
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(6) * 2.0), rows=8, cols=8)
+    db = tmp_path / "s.sqlite"
+    (sid,) = StudyIndex(db).add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    with sqlite3.connect(db) as con:
+        con.execute("UPDATE series SET problems = ?", (json.dumps(["2 unreadable file(s): x.dcm (bad) and 1 more"]),))
+    row = StudyIndex(db).get(sid)
+    assert row["problems"] == ["2 unreadable file(s): x.dcm (bad) and 1 more"]
+    assert row["problem_items"] == [{"problem": "2 unreadable file(s): x.dcm (bad) and 1 more", "file": None,
+                                     "detail": "", "more": 0}]
+
+
+def test_slices_lost_in_the_entrys_own_folder_are_a_problem_of_the_entry(tmp_path, dicom_factory):
+    """Before: re-scanning the entry's own folder after slices were lost (deleted from the end: no gap) updated
+    the entry to the smaller series without a word. Now the entry says "8 of 10 slices", the report says
+    ``got_worse``, and this stays until the folder is whole again."""
+    import shutil
+
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(10) * 2.0), rows=8, cols=8)
+    shutil.copytree(tmp_path / "a", tmp_path / "spare")
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    for k in (8, 9):
+        (tmp_path / "a" / f"im{k:04d}.dcm").unlink()
+    report = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    (worse,) = report["got_worse"]
+    assert worse["source_path"] == str(tmp_path / "a") and worse["problems"][0].startswith("8 of 10 slices")
+    row = index.get(sid)
+    assert row["n_slices"] == 8 and row["problem_items"][0]["problem"] == "8 of 10 slices"
+    (tmp_path / "a" / "im0007.dcm").unlink()   # scanned again, one more lost: still measured against 10
+    report = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    assert report["got_worse"][0]["problem_items"][0]["problem"] == "7 of 10 slices"
+    assert index.get(sid)["problems"][0].startswith("7 of 10 slices")
+    for k in (7, 8, 9):   # repaired: nothing wrong any more
+        shutil.copy2(tmp_path / "spare" / f"im{k:04d}.dcm", tmp_path / "a" / f"im{k:04d}.dcm")
+    report = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    assert report["got_worse"] == [] and index.get(sid)["problems"] == [] and index.get(sid)["n_slices"] == 10
