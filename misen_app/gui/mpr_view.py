@@ -285,13 +285,13 @@ class MprView(QtWidgets.QWidget):
             t = vol.corners_lps() @ n
             new_t = float(np.clip(np.dot(new, n), t.min(), t.max()))
             new = new + (new_t - np.dot(new, n)) * n
-            self.case.set_cursor(new)
+            self.case.set_cursor(new, picked=None)   # scrolled on: still the point the user clicked, or not
         else:
             origin = p.origin_lps + steps * step * n
             self._plane = Plane(origin, p.u_lps, p.v_lps)
             self._invalidate_slice()
             c = self.case.cursor_lps
-            self.case.set_cursor(c - np.dot(c - origin, p.normal_lps) * p.normal_lps)
+            self.case.set_cursor(c - np.dot(c - origin, p.normal_lps) * p.normal_lps, picked=None)
             self.plane_changed.emit()
 
     def slice_step_mm(self) -> float:
@@ -941,7 +941,7 @@ class MprView(QtWidgets.QWidget):
                               "grab": self.widget_to_lps(pos.x(), pos.y()) - (pt - d * self.plane.normal_lps)}
             else:
                 self._drag = {"mode": "cursor"}
-                self.case.set_cursor(self.widget_to_lps(pos.x(), pos.y()))
+                self.case.set_cursor(self.widget_to_lps(pos.x(), pos.y()), picked=True)   # a point the user chose
         event.accept()
 
     def mouseMoveEvent(self, event) -> None:  # noqa: N802
@@ -956,7 +956,7 @@ class MprView(QtWidgets.QWidget):
             return
         mode = drag["mode"]
         if mode == "cursor":
-            self.case.set_cursor(self.widget_to_lps(pos.x(), pos.y()))
+            self.case.set_cursor(self.widget_to_lps(pos.x(), pos.y()), picked=True)
         elif mode == "wl":
             dx = pos.x() - drag["start"].x()
             dy = pos.y() - drag["start"].y()

@@ -343,7 +343,7 @@ class View3D(QtWidgets.QWidget):
         p = np.asarray(point, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             return
-        self.case.set_cursor(p)
+        self.case.set_cursor(p, picked=True)   # a point the user chose on a surface
         self.point_picked.emit(p.copy())
 
     def close_plotter(self) -> None:

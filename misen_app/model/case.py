@@ -136,6 +136,7 @@ class CaseModel:
     def __init__(self) -> None:
         self.volume: Volume | None = None
         self.cursor_lps = np.zeros(3)
+        self.cursor_picked = False  # the crosshair is at a point the user chose (set_cursor)
         self.window = 80.0
         self.level = 40.0
         self.layers: dict[str, Layer] = {}
@@ -223,13 +224,19 @@ class CaseModel:
             if ident is not None and not ident.matches(self.volume_identity):
                 self.remove_layer(name)
         self.cursor_lps = volume.center_lps()
+        self.cursor_picked = False
         self.volume_changed.emit(volume)
         self.cursor_changed.emit(self.cursor_lps.copy())
 
-    def set_cursor(self, cursor_lps) -> None:
+    def set_cursor(self, cursor_lps, picked: bool | None = False) -> None:
+        """Move the crosshair. ``picked``: the user chose the point (a click in a slice view, a pick on a 3D
+        surface); False: the app moved it (a new volume, a table row); None: as it was (scrolling on from a
+        clicked point). ``cursor_picked`` says which: "Place at cursor" needs a point the user chose."""
         p = np.asarray(cursor_lps, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             return
+        if picked is not None:
+            self.cursor_picked = bool(picked)
         self.cursor_lps = p
         self.cursor_changed.emit(p.copy())
 

@@ -3,7 +3,8 @@
 Status of each landmark:
 
 - ``"auto"``       found by ``misen_app.core.landmarks.localize_landmarks`` and not yet reviewed;
-- ``"corrected"``  moved by the user (drag in 3D or in a slice, or typed);
+- ``"corrected"``  moved by the user (drag in 3D or in a slice, or typed); ``moved_by`` says how
+  (``"drag"``, ``"cursor"``: placed at a point the user clicked, ``"typed"``);
 - ``"validated"``  accepted by the user (a clinician check, thesis §4.5: the human validates);
 - ``"missing"``    not found; ``reason`` says why.
 
@@ -57,13 +58,15 @@ class LandmarkEntry:
     evidence: dict[str, Any] = field(default_factory=dict)
     reason: str = ""
     auto_position_lps: np.ndarray | None = None    # where the algorithm put it (kept after corrections)
+    moved_by: str = ""                              # how it was last moved: "drag", "cursor", "typed" ("": never)
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name,
                 "position": None if self.position_lps is None else [float(v) for v in self.position_lps],
                 "status": self.status, "confidence": self.confidence, "who": self.who, "when": self.when,
                 "evidence": self.evidence, "reason": self.reason,
-                "auto_position": None if self.auto_position_lps is None else [float(v) for v in self.auto_position_lps]}
+                "auto_position": None if self.auto_position_lps is None else [float(v) for v in self.auto_position_lps],
+                "moved_by": self.moved_by}
 
 
 class LandmarkSet:
@@ -133,13 +136,15 @@ class LandmarkSet:
         self._entries.update(new)
         self.changed.emit(list(new))
 
-    def move(self, name: str, position_lps, who: str | None = None) -> LandmarkEntry:
-        """Set a new position (drag or typed): status becomes "corrected"."""
+    def move(self, name: str, position_lps, who: str | None = None, how: str = "typed") -> LandmarkEntry:
+        """Set a new position: status becomes "corrected"; ``how`` ("drag", "cursor": at a point the user
+        clicked, "typed") is kept in ``moved_by``."""
         e = self.get(name)
         p = np.asarray(position_lps, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             raise LandmarkEditError("position must be finite")
-        new = replace(e, position_lps=p.copy(), status="corrected", who=who or _user(), when=_now(), reason="")
+        new = replace(e, position_lps=p.copy(), status="corrected", who=who or _user(), when=_now(), reason="",
+                      moved_by=str(how))
         self._apply(f"move {name}", {name: new})
         return new
 

@@ -3,6 +3,7 @@ the plane) -> "corrected", undo/redo, validate -> registration sees only validat
 
 from __future__ import annotations
 
+import html
 import os
 
 import numpy as np
@@ -165,26 +166,25 @@ def _weak_result(res):
     canthus flagged with two reasons; the other two unflagged."""
     from dataclasses import replace
 
-    from misen_app.core.landmarks.pipeline import Landmark
+    from misen_app.core.landmarks.pipeline import Landmark, flag_evidence
 
     failed = ("the search most likely failed: right canthus-tragus distance 138 mm, far outside any adult head "
               "(45-130)")
     lms = dict(res.landmarks)
     rt, lc = lms["right_tragus"], lms["left_medial_canthus"]
-    lms["right_tragus"] = Landmark(rt.name, rt.position_lps, 0.1, "auto",
-                                   {**rt.evidence, "flagged": True, "gross_violation": failed,
-                                    "flag_reason": failed + "; apex 24 mm from the canal opening; the two "
-                                                   "canthus-tragus distances differ by 30 mm (a face: a few mm; "
-                                                   "over 25 none)",
-                                    "reason": "convex-peak cluster near the ear canal"})
-    lms["left_medial_canthus"] = Landmark(lc.name, lc.position_lps, 0.3, "auto",
-                                          {**lc.evidence, "flagged": True, "reason": "longest unbranched skeleton",
-                                           "flag_reason": "curvature pick not confirmed by the eyeball; shape prior: "
-                                                          "canthus-tragus distance 144 mm outside 70-100"})
+    plain = {k: v for k, v in rt.evidence.items() if k not in ("flagged", "flag_reason", "flag_reasons")}
+    lms["right_tragus"] = Landmark(rt.name, rt.position_lps, 0.1, "auto", flag_evidence(
+        {**plain, "gross_violation": failed, "reason": "convex-peak cluster near the ear canal"},
+        failed, "apex 24 mm from the canal opening",
+        "the two canthus-tragus distances differ by 30 mm (a face: a few mm; over 25 none)"))
+    plain = {k: v for k, v in lc.evidence.items() if k not in ("flagged", "flag_reason", "flag_reasons")}
+    lms["left_medial_canthus"] = Landmark(lc.name, lc.position_lps, 0.3, "auto", flag_evidence(
+        {**plain, "reason": "longest unbranched skeleton"}, "curvature pick not confirmed by the eyeball",
+        "shape prior: canthus-tragus distance 144 mm outside 70-100"))
     for n in ("left_tragus", "right_medial_canthus"):
         lm = lms[n]
         lms[n] = Landmark(n, lm.position_lps, 0.9, "auto", {k: v for k, v in lm.evidence.items()
-                                                            if k not in ("flagged", "flag_reason")})
+                                                            if k not in ("flagged", "flag_reason", "flag_reasons")})
     return replace(res, landmarks=lms, missing={}, withheld={})
 
 
@@ -247,16 +247,43 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
         panel.undo()
     assert win.case.landmarks.get("right_tragus").status == "auto"
     assert win.case.landmarks.get("left_tragus").status == "auto"
-    del panel.confirm_flagged
-    # dragged: the clinician's landmark now, no longer shown as the finder's failure
-    panel.on_drag("right_tragus", win.case.landmarks.get("right_tragus").position_lps + np.array([0.0, 1.0, 0.0]))
+    # dragged by 1 mm (or 40): still the finder's failure -- marked, left out of Validate all, and said so
+    # (before, a 1 mm nudge made it "corrected", the clinician's, validated with the others)
+    from misen_app.gui.panels.landmarks_panel import FAILED_RULE
+
+    auto = win.case.landmarks.get("right_tragus").position_lps.copy()
+    for shift in (1.0, 40.0):
+        panel.on_drag("right_tragus", auto + np.array([0.0, shift, 0.0]))
+        qapp.processEvents()
+        assert panel.table.item(rows["right_tragus"], C_STATUS).text() == "corrected (finder: FAILED)"
+        assert "SEARCH MOST LIKELY FAILED, dragged" in panel.flags.text()
+        assert html.escape(FAILED_RULE) in panel.flags.text()
+        assert win.case.layers[LAYER_POINTS].display_names["right_tragus"] == "R tragus: FAILED? (dragged)"
+    done = panel.validate_all()
+    assert "right_tragus" not in done and win.case.landmarks.get("right_tragus").status == "corrected"
+    assert "NOT validated, the search most likely failed: R tragus" in win.notifications[-1][1]
+    # validated on its own (it asks first, with the finder's reasons): the clinician's now
+    panel.select("right_tragus")
+    panel.validate_selected()
+    qapp.processEvents()
+    assert asked[-1] == ("confirm", ["right_tragus"]) and win.case.landmarks.get("right_tragus").status == "validated"
+    assert panel.table.item(rows["right_tragus"], C_STATUS).text() == "validated"
+    assert "R tragus" not in panel.flags.text() and FAILED_RULE not in panel.flags.text()
+    # or placed at a point clicked in a slice: corrected, the clinician's
+    panel.undo()
+    spot = win.case.landmarks.get("right_tragus").position_lps + np.array([2.0, 0.0, 0.0])
+    win.case.set_cursor(spot, picked=True)   # what a click in the slice at that spot does
+    assert panel.place_selected_at_cursor()
     qapp.processEvents()
     assert panel.table.item(rows["right_tragus"], C_STATUS).text() == "corrected"
-    assert "R tragus" not in panel.flags.text() and "L med. canthus" in panel.flags.text()
+    assert "R tragus" not in panel.flags.text() and FAILED_RULE not in panel.flags.text()
+    del panel.confirm_flagged
 
 
 def test_place_at_cursor_places_a_missing_landmark_and_undo_takes_it_back(panel, win, qapp):
     from dataclasses import replace
+
+    from misen_app.core.landmarks.pipeline import flag_evidence
 
     res = _weak_result(panel.result)
     why = "the ear-canal search failed (head cut by the field of view)"
@@ -268,13 +295,13 @@ def test_place_at_cursor_places_a_missing_landmark_and_undo_takes_it_back(panel,
     thick = "slices up to 7.0 mm apart (reliable up to 1.5 mm)"
     lms = {n: lm for n, lm in res.landmarks.items() if n != "left_tragus"}
     for n in ("right_tragus", "left_medial_canthus"):
-        lms[n] = replace(lms[n], evidence={**lms[n].evidence, "flag_reason": lms[n].evidence["flag_reason"] + "; " + thick})
+        lms[n] = replace(lms[n], evidence=flag_evidence(lms[n].evidence, thick))
     panel.set_result(replace(res, landmarks=lms, missing={"left_tragus": why}))
     qapp.processEvents()
     text = panel.flags.text()
     assert text.count(thick) == 1 and text.index(thick) < text.index("R tragus") and "Every flagged landmark" in text
     spot = np.array([70.0, 2.0, -1.0])
-    win.case.set_cursor(spot)
+    win.case.set_cursor(spot, picked=True)   # as a click in a slice view does
     panel.select("left_tragus")
     panel.place_selected_at_cursor()
     qapp.processEvents()
@@ -312,3 +339,47 @@ def test_withheld_landmark_shows_missing_with_its_reason_and_is_not_registered(p
     qapp.processEvents()
     assert "right_tragus" not in validated_landmarks(win.case.landmarks)
     assert "right_tragus" not in win.case.landmarks.positions()
+
+
+def test_place_at_cursor_needs_a_point_clicked_in_a_slice(panel, win, head, qapp, qtbot):
+    """Before: "Place at cursor" with no click yet put the landmark where the crosshair starts (the middle of
+    the CT) or where a double-clicked table row sent it. Now it refuses, saying why, until the user clicks
+    the spot in a slice view; and one click places one landmark (a second one there is refused)."""
+    from dataclasses import replace
+
+    from .helpers import landmark_result
+
+    res = landmark_result({k: v for k, v in head.landmarks.items() if k != "left_tragus"})
+    panel.set_result(replace(res, missing={"left_tragus": "not found"}))
+    win.case.set_cursor(win.case.volume.center_lps())   # where the app puts it (a new CT): nobody clicked
+    qapp.processEvents()
+    assert not win.case.cursor_picked
+    panel.select("left_tragus")
+    before = len(win.notifications)
+    assert not panel.place_selected_at_cursor()
+    assert win.case.landmarks.get("left_tragus").position_lps is None
+    (msg,) = [m for _lvl, m in win.notifications[before:]]
+    assert "click the spot of L tragus in a slice view first" in msg
+    # a double-clicked row moves the crosshair too: the app's doing, not a point the user chose
+    panel._go_to_row(0, 0)
+    assert not win.case.cursor_picked and not panel.place_selected_at_cursor()
+    # a real click in the axial view
+    view = win.mpr_views["axial"]
+    view.show()
+    qtbot.waitExposed(view)
+    at = QtCore.QPoint(view.width() // 2 + 15, view.height() // 2 - 10)
+    qtbot.mouseClick(view, QtCore.Qt.MouseButton.LeftButton, pos=at)
+    qapp.processEvents()
+    assert win.case.cursor_picked
+    clicked = win.case.cursor_lps.copy()
+    np.testing.assert_allclose(clicked, view.widget_to_lps(at.x(), at.y()), atol=1e-6)
+    panel.select("left_tragus")
+    assert panel.place_selected_at_cursor()
+    np.testing.assert_allclose(win.case.landmarks.get("left_tragus").position_lps, clicked)
+    assert win.case.landmarks.get("left_tragus").moved_by == "cursor"
+    # the same click for another landmark: refused (two landmarks on one point is a slip, not a placement)
+    panel.select("right_tragus")
+    before = len(win.notifications)
+    assert not panel.place_selected_at_cursor()
+    assert "that click placed a landmark already" in win.notifications[-1][1]
+    assert not np.allclose(win.case.landmarks.get("right_tragus").position_lps, clicked)

@@ -82,3 +82,31 @@ def test_missing_landmark_can_be_placed_by_hand():
     s.move("left_tragus", [70.0, 0, 0])
     assert s.get("left_tragus").status == "corrected"
     assert s.undo() and s.get("left_tragus").status == "missing"
+
+
+def test_a_move_records_how_and_the_cursor_says_whether_the_user_chose_it():
+    """``moved_by`` (drag / cursor / typed) is what the panel's rule for a failed search reads; the case's
+    ``cursor_picked`` is what "Place at cursor" needs (a new volume or a programmatic move clears it)."""
+    from misen_app.core.volume import Volume
+    from misen_app.model.case import CaseModel
+
+    s = LandmarkSet.from_result(LandmarkResult({"right_tragus": Landmark("right_tragus", np.zeros(3), 0.9, "auto", {})},
+                                               {}, {}))
+    assert s.get("right_tragus").moved_by == ""
+    s.move("right_tragus", [1.0, 0, 0], how="drag")
+    assert s.get("right_tragus").moved_by == "drag" and s.get("right_tragus").to_dict()["moved_by"] == "drag"
+    s.move("right_tragus", [2.0, 0, 0])
+    assert s.get("right_tragus").moved_by == "typed"
+    s.undo()
+    assert s.get("right_tragus").moved_by == "drag"
+    case = CaseModel()
+    case.set_volume(Volume.from_spacing(np.zeros((4, 4, 4), np.float32), (1.0, 1.0, 1.0)))
+    assert not case.cursor_picked
+    case.set_cursor([1.0, 1.0, 1.0], picked=True)
+    case.set_cursor([1.0, 1.0, 2.0], picked=None)     # scrolled on from the clicked point
+    assert case.cursor_picked
+    case.set_cursor([0.0, 0.0, 0.0])                  # the app moved it
+    assert not case.cursor_picked
+    case.set_cursor([1.0, 1.0, 1.0], picked=True)
+    case.set_volume(Volume.from_spacing(np.ones((4, 4, 4), np.float32), (1.0, 1.0, 1.0)))
+    assert not case.cursor_picked

@@ -294,3 +294,19 @@ def test_the_skin_is_redone_when_the_frame_check_moves_the_canals(analytic_head,
     monkeypatch.setattr(P, "_cut_head_frame", real_check)     # the check keeps the canals: one surface
     res = P.localize_landmarks(analytic_head.volume, keep_mesh=False)
     assert len(levels) == 1 and "cut_head_resurface" not in res.timings_s
+
+
+def test_the_reasons_are_kept_as_a_list_next_to_the_joined_string():
+    """Before: only ``flag_reason`` (reasons joined by "; "), which the panel cut up again -- and the gross
+    gate's reason ("the search most likely failed: A; B") has "; " inside. Now ``flag_reasons`` is the list
+    (the gate's reason first, whole), ``flag_reason`` the same joined (the JSON contract)."""
+    lms = _adult(flagged=(RT,), moved={RT: [-10.0, -70.0, 0.0]})
+    P._blame_failed(lms)
+    ev = lms[RT].evidence
+    assert ev["flag_reasons"][0] == ev["gross_violation"] and ev["flag_reasons"][1:] == ["weak evidence"]
+    assert "; " in ev["gross_violation"], ev["gross_violation"]   # two broken relations: one reason
+    assert ev["flag_reason"] == "; ".join(ev["flag_reasons"])
+    out, _ = P._shape_prior(lms, FRAME)
+    assert out[RT].evidence["flag_reasons"][:2] == ev["flag_reasons"]
+    assert all(r.startswith("shape prior: ") for r in out[RT].evidence["flag_reasons"][2:])
+    assert out[RT].evidence["flag_reason"] == "; ".join(out[RT].evidence["flag_reasons"])

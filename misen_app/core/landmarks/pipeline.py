@@ -804,7 +804,7 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
                 why.append(f"found only at the {attempt + 1}. curvature threshold")
             if far and not p.weak:
                 why.append("far from the ear canal opening")
-            ev["flag_reason"] = "; ".join(why) or "low confidence"
+            ev = flag_evidence(ev, *why)
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), round(float(conf), 3), "auto", ev)
     tick("tragus", t0)
     # a failed search is withheld (missing, with the reason), not offered as a flagged guess far away
@@ -825,15 +825,13 @@ def localize_landmarks(volume: Volume, progress: ProgressFn | None = None, cance
         warnings.append(quality + ": every landmark is flagged low-confidence; place them by hand or use a "
                         "thin-slice reconstruction")
         landmarks = {n: Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
-                                 {**lm.evidence, "data_quality": quality, "flagged": True,
-                                  "flag_reason": "; ".join(r for r in (lm.evidence.get("flag_reason", ""), quality) if r)})
+                                 flag_evidence({**lm.evidence, "data_quality": quality}, quality))
                      for n, lm in landmarks.items()}
     if not hc.measures.get("face_present", True):
         # canthi the eyeball confirmed (rule fissure_end) stand; others lose their face too
         landmarks = {n: (lm if lm.evidence.get("rule") == "fissure_end" else
                          Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
-                                  {**lm.evidence, "face_check": hc.reason, "flagged": True,
-                                   "flag_reason": "; ".join(r for r in (lm.evidence.get("flag_reason", ""), hc.reason) if r)})
+                                  flag_evidence({**lm.evidence, "face_check": hc.reason}, hc.reason))
                          if "canthus" in n else lm) for n, lm in landmarks.items()}
     for name, lm in landmarks.items():
         if lm.flagged:
@@ -1011,8 +1009,9 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
                 if reasons:
                     reasons.append(swelling)
                     conf = 0.3
-            landmarks[name] = Landmark(name, pos, conf, "auto", {**ev, "flagged": bool(reasons),
-                                                                  "flag_reason": "; ".join(reasons)})
+            landmarks[name] = Landmark(name, pos, conf, "auto",
+                                       flag_evidence(ev, *reasons) if reasons else
+                                       {**ev, "flagged": False, "flag_reasons": [], "flag_reason": ""})
             continue
         why = (g.reason if g is not None and not g.found else
                (fe.reason if fe is not None and not fe.found else "eyeball not searched"))
@@ -1024,8 +1023,7 @@ def find_canthi(mesh, curv, frame: _Frame, frame_source: str, density: float, ha
         # the curvature pick alone (thesis rules) cannot be checked against the eyeball: flagged
         ev.update(rule=p.rule, reason=p.reason)
         landmarks[name] = Landmark(name, np.asarray(p.position_lps, float), 0.3, "auto",
-                                   {**ev, "flagged": True,
-                                    "flag_reason": f"curvature pick not confirmed by the eyeball: {why}"})
+                                   flag_evidence(ev, f"curvature pick not confirmed by the eyeball: {why}"))
     _fallback_from_other_side(landmarks, missing, unexplained, pts, frame)
     if n_found == 2 and not ok:
         warnings.append("medial canthi fail the bilateral checks at every threshold: low confidence")
@@ -1059,9 +1057,22 @@ def _fallback_from_other_side(landmarks: dict, missing: dict, unexplained: dict,
                f"along the head's lateral axis: no eyeball and no lid cluster found on this side "
                f"({unexplained[name]}); check it")
         landmarks[name] = Landmark(name, pts[i].copy(), 0.2, "auto",
-                                   {"step": "canthus", "rule": "from_other_canthus", "reason": why, "flagged": True,
-                                    "flag_reason": why, "snap_mm": round(snap_mm, 2)})
+                                   flag_evidence({"step": "canthus", "rule": "from_other_canthus", "reason": why,
+                                                  "snap_mm": round(snap_mm, 2)}, why))
         missing.pop(name, None)
+
+
+def flag_evidence(evidence: dict, *reasons: str, first: bool = False) -> dict:
+    """``evidence`` flagged, with ``reasons`` added to its list of reasons: ``flag_reasons`` (one string per
+    reason, in order; ``first``: before the earlier ones) and ``flag_reason`` (the same joined with "; ", the
+    JSON contract). Readers take the list: a reason may itself contain "; " (the gross gate's "the search
+    most likely failed: A; B"), so the joined string cannot be split back into reasons. Empty reasons are
+    dropped; a flag with no reason at all says "low confidence"."""
+    prev = list(evidence.get("flag_reasons") or ([evidence["flag_reason"]] if evidence.get("flag_reason") else []))
+    new = [str(r) for r in reasons if r]
+    out = [*new, *prev] if first else [*prev, *new]
+    out = out or ["low confidence"]
+    return {**evidence, "flagged": True, "flag_reasons": out, "flag_reason": "; ".join(out)}
 
 
 def _data_quality(volume: Volume) -> str:
@@ -1298,19 +1309,17 @@ def _blame_failed(landmarks: dict[str, Landmark]) -> None:
     for n, whys in blamed.items():
         why = "the search most likely failed: " + "; ".join(whys)
         lm = landmarks[n]
-        prev = lm.evidence.get("flag_reason", "")
         landmarks[n] = Landmark(n, lm.position_lps, round(min(lm.confidence, GROSS_CONFIDENCE), 3), lm.status,
-                                {**lm.evidence, "flagged": True, "gross_violation": why,
-                                 "flag_reason": f"{why}; {prev}" if prev else why})
+                                flag_evidence({**lm.evidence, "gross_violation": why}, why, first=True))
 
 
 def _withhold(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict], name: str,
               why: str) -> None:
     lm = landmarks.pop(name)
-    guess = lm.evidence.get("flag_reason", "") or lm.evidence.get("reason", "")
+    guess = list(lm.evidence.get("flag_reasons") or []) or [r for r in (lm.evidence.get("reason", ""),) if r]
     missing[name] = f"{why}; the flagged guess is withheld (not offered): place it by hand"
     withheld[name] = {"position": [float(v) for v in lm.position_lps], "confidence": float(lm.confidence),
-                      "reason": why, "flag_reason": guess}
+                      "reason": why, "flag_reason": "; ".join(guess), "flag_reasons": guess}
 
 
 def _frame_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withheld: dict[str, dict],
@@ -1331,9 +1340,8 @@ def _frame_failed(landmarks: dict[str, Landmark], missing: dict[str, str], withh
         if "canthus" in name and lm.evidence.get("rule") != "fissure_end" or "tragus" in name and lm.flagged:
             _withhold(landmarks, missing, withheld, name, why)
         elif "tragus" in name:
-            prev = lm.evidence.get("flag_reason", "")
             landmarks[name] = Landmark(name, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status,
-                                       {**lm.evidence, "flagged": True, "flag_reason": f"{prev}; {why}" if prev else why})
+                                       flag_evidence(lm.evidence, why))
     return why
 
 
@@ -1362,8 +1370,7 @@ def _shape_prior(landmarks: dict[str, Landmark], frame: _Frame) -> tuple[dict[st
         ev = {**lm.evidence, "shape_prior": checks}
         if n in bad:
             why = "shape prior: " + "; ".join(bad[n])
-            prev = ev.get("flag_reason", "")
-            ev.update(flagged=True, flag_reason=f"{prev}; {why}" if prev else why)
+            ev = flag_evidence(ev, why)
             out[n] = Landmark(n, lm.position_lps, round(min(lm.confidence, 0.35), 3), lm.status, ev)
         else:
             out[n] = Landmark(n, lm.position_lps, lm.confidence, lm.status, ev)

@@ -15,7 +15,14 @@ landmark the finder's gross gate blamed (``evidence["gross_violation"]``: "the s
 is a *failed search*: its row is red with the status "auto (FAILED)", its glyph's label says "FAILED?",
 "Validate all" leaves it out, and validating it alone asks with that reason first (validated unmoved, it
 stays marked "validated (finder: FAILED)"); a flagged one is amber, "auto (low!)". "Place at cursor"
-puts the selected landmark (a missing or withheld one too) at the crosshair, as "corrected".
+puts the selected landmark (a missing or withheld one too) at the crosshair, as "corrected" -- only at a
+point the user chose (a click in a slice view, a pick on the 3D skin: ``case.cursor_picked``), never where
+the app put the crosshair (the middle of a new CT, a table row), and one click places one landmark.
+
+A failed search is not corrected by a drag (:data:`FAILED_RULE`, said on the panel): dragged -- by 1 mm or
+by 40 -- it stays marked "corrected (finder: FAILED)" and "Validate all" leaves it out; it becomes the
+clinician's landmark when placed with "Place at cursor" on a point they clicked, or when validated on its
+own (which asks first, with the finder's reasons).
 """
 
 from __future__ import annotations
@@ -40,8 +47,15 @@ FLAGGED_COLOR = (0.95, 0.1, 0.1)
 # how a weak landmark looks in the table (row background) and in the views (label suffix)
 ROW_BACKGROUND = {"failed": (255, 200, 200), "low": (255, 234, 170), "missing": (235, 235, 235),
                   "failed_validated": (255, 225, 225)}
-STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)", "failed_validated": " (finder: FAILED)"}
-LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)", "failed_validated": " (finder: failed)"}
+ROW_BACKGROUND["failed_dragged"] = ROW_BACKGROUND["failed_validated"]
+STATUS_SUFFIX = {"failed": " (FAILED)", "low": " (low!)", "failed_validated": " (finder: FAILED)",
+                 "failed_dragged": " (finder: FAILED)"}
+LABEL_SUFFIX = {"failed": ": FAILED?", "low": " (low)", "failed_validated": " (finder: failed)",
+                "failed_dragged": ": FAILED? (dragged)"}
+#: What it takes for a failed search to count as corrected (said on the panel under a failed landmark).
+FAILED_RULE = ("A drag does not correct a failed search (it stays marked, and Validate all leaves it out): "
+               "click its spot in a slice and Place at cursor, or, once dragged onto the right spot, select it "
+               "and Validate it on its own.")
 COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's "coolwarm"
 #: the status (FAILED, low!, validated) and the confidence come right after the name: in a narrow dock the
 #: last columns are cut off, and those two are what a clinician must see (at 1024 px "Status" was cut)
@@ -62,6 +76,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.job = None
         self._set: LandmarkSet | None = None
         self._kept = KeptByVolume()  # landmarks of the CTs opened before in this session
+        self._used_click = None      # the crosshair position "Place at cursor" last placed a landmark at
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
         self.find_action = None
@@ -266,7 +281,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         if self._set is None or label not in self._set:
             return
         try:
-            self._set.move(label, np.asarray(new_lps, float))
+            self._set.move(label, np.asarray(new_lps, float), how="drag")
         except LandmarkEditError as exc:
             self.window.notify(str(exc), "warning")
 
@@ -284,25 +299,41 @@ class LandmarksPanel(QtWidgets.QWidget):
                 self.table.selectRow(r)
                 return
 
-    def place_selected_at_cursor(self) -> None:
+    def place_selected_at_cursor(self) -> bool:
         """Put the selected landmark at the crosshair (``case.cursor_lps``) as "corrected": the way to place
-        a missing or withheld landmark, or to move one to a spot clicked in a slice."""
+        a missing or withheld landmark, or to move one to a spot clicked in a slice. Refused (with a message)
+        while the crosshair is not at a point the user chose (``case.cursor_picked``: before, with no click
+        yet, the landmark went to the middle of the CT where the crosshair starts), and for a second landmark
+        on the click that placed the first."""
         name = self.selected_name()
         if self._set is None or name is None:
             self.window.notify("Select a landmark in the table, click its spot in a slice, then Place at cursor",
                                "info")
-            return
+            return False
+        cursor = np.asarray(self.case.cursor_lps, float)
+        used = self._used_click
+        if not getattr(self.case, "cursor_picked", False) or (used is not None and np.array_equal(cursor, used)):
+            again = used is not None and np.array_equal(cursor, used)
+            self.window.notify(
+                f"Not placed: click the spot of {SHORT_NAMES.get(name, name)} in a slice view first"
+                + (" (that click placed a landmark already)." if again else
+                   " (the crosshair is where the app put it, not a point you chose)."), "warning")
+            return False
         try:
-            self._set.move(name, np.asarray(self.case.cursor_lps, float))
+            self._set.move(name, cursor, how="cursor")
         except LandmarkEditError as exc:
             self.window.notify(str(exc), "warning")
+            return False
+        self._used_click = cursor.copy()
+        return True
 
     def validate_selected(self) -> None:
         name = self.selected_name()
         if self._set is None or name is None:
             self.window.notify("Select a landmark in the table to validate it", "info")
             return
-        if self._flagged_among([name]) and not self.confirm_flagged([name]):
+        if (self._flagged_among([name]) or self._kind(self._set.get(name)) == "failed_dragged") \
+                and not self.confirm_flagged([name]):
             return
         try:
             self._set.validate(name)
@@ -314,7 +345,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         quiet window -- no dialogs -- answers no)."""
         if getattr(self.window, "_quiet", False):
             return False
-        failed = [n for n in names if self._kind(self._set.get(n)) == "failed"]
+        failed = [n for n in names if self._kind(self._set.get(n)) in ("failed", "failed_dragged")]
         text = (("The search most likely FAILED for: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
                  + ". Do not validate those unless you moved them onto the right spot.\n\n" if failed else "")
                 + "The finder flagged these landmarks as LOW CONFIDENCE:\n  "
@@ -340,11 +371,14 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     @staticmethod
     def _kind(e) -> str | None:
-        """"failed" (flagged by the gross gate: the search most likely failed), "low" (flagged), "missing",
-        or None; a landmark somebody moved or validated is the clinician's, not the finder's."""
+        """"failed" (flagged by the gross gate: the search most likely failed), "failed_dragged" (a failed
+        one moved by a drag only: :data:`FAILED_RULE`), "low" (flagged), "missing", or None; a landmark
+        somebody placed or validated is the clinician's, not the finder's."""
         ev = e.evidence or {}
         if e.status == "missing":
             return "missing"
+        if e.status == "corrected" and ev.get("gross_violation") and getattr(e, "moved_by", "") == "drag":
+            return "failed_dragged"
         if (e.status == "validated" and ev.get("gross_violation") and e.auto_position_lps is not None
                 and np.allclose(e.position_lps, e.auto_position_lps)):
             return "failed_validated"   # validated where the failed search put it: stays marked
@@ -354,17 +388,21 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     @staticmethod
     def _reasons(e) -> list[str]:
-        """The reasons of a flagged or missing landmark, one per clause of ``flag_reason`` / ``reason``."""
-        text = e.reason if e.status == "missing" else str((e.evidence or {}).get("flag_reason", "") or "")
-        if not text and e.status == "auto" and (e.evidence or {}).get("flagged"):
-            text = "weak evidence"
-        out, depth, start = [], 0, 0
-        for i, ch in enumerate(text):   # "; " joins reasons; inside parentheses it is part of one
-            depth += (ch == "(") - (ch == ")")
-            if depth == 0 and text.startswith("; ", i):
-                out.append(text[start:i])
-                start = i + 2
-        return [r.strip() for r in (*out, text[start:]) if r.strip()]
+        """The reasons of a flagged or missing landmark: the finder's list (``evidence["flag_reasons"]``),
+        never the joined ``flag_reason`` cut up again (a reason may contain "; " itself: the gross gate's
+        "the search most likely failed: A; B" is one reason). A missing landmark's ``reason`` and a joined
+        string with no list (a set saved before the list existed) are one reason each."""
+        ev = e.evidence or {}
+        if e.status == "missing":
+            reasons = [e.reason]
+        elif ev.get("flag_reasons"):
+            reasons = [str(r) for r in ev["flag_reasons"]]
+        else:
+            reasons = [str(ev.get("flag_reason", "") or "")]
+        reasons = [r.strip() for r in reasons if r and r.strip()]
+        if not reasons and e.status == "auto" and ev.get("flagged"):
+            reasons = ["weak evidence"]
+        return reasons
 
     def _flagged_among(self, names) -> list[str]:
         return [n for n in names if n in self._set.flagged()]
@@ -375,7 +413,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         the right spot, or to validate on its own (``validate_selected``, which asks with its reason)."""
         if self._set is None:
             return []
-        failed = [e.name for e in self._set.entries() if self._kind(e) == "failed"]
+        failed = [e.name for e in self._set.entries() if self._kind(e) in ("failed", "failed_dragged")]
         flagged = [n for n in self._set.flagged() if n not in failed]
         if flagged and not self.confirm_flagged(flagged):
             self.window.notify("Not validated: check the low-confidence landmarks first (" +
@@ -390,7 +428,7 @@ class LandmarksPanel(QtWidgets.QWidget):
             said.append(f"Validated {len(done)} landmark(s)")
         if failed:
             said.append("NOT validated, the search most likely failed: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
-                        + " (drag each onto the right spot, or select it and Validate on its own)")
+                        + " (click its spot in a slice and Place at cursor, or select it and Validate it on its own)")
         if said:
             self.window.notify(". ".join(said), "warning" if flagged or failed else "info")
         return done
@@ -431,6 +469,7 @@ class LandmarksPanel(QtWidgets.QWidget):
             self._kept.keep(self._set.volume_identity, (self._set, self.result))
         self._set = None
         self.result = None
+        self._used_click = None
         for name in (LAYER_POINTS, LAYER_CURVATURE, LAYER_CANDIDATES):
             self.case.remove_layer(name)
         self._set_running(self.job is not None and self.job.running)
@@ -541,15 +580,17 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.flags.setText(self._flags_html(entries))
         self.flags.setVisible(bool(self.flags.text()))
 
-    _HEADINGS = {"failed": ("#b00000", "SEARCH MOST LIKELY FAILED: do not use it; drag it onto the right spot or "
-                                       "place it by hand"),
+    _HEADINGS = {"failed": ("#b00000", "SEARCH MOST LIKELY FAILED: do not use it; place it by hand (click its "
+                                       "spot, Place at cursor)"),
+                 "failed_dragged": ("#b00000", "SEARCH MOST LIKELY FAILED, dragged: not corrected until validated "
+                                               "on its own or placed at a clicked point"),
                  "low": ("#8a5a00", "low confidence: check it on the images before validating"),
                  "missing": ("#505050", "missing: place it by hand (select it, click the spot, Place at cursor)")}
 
     def _flags_html(self, entries) -> str:
         """Every failed, flagged or missing landmark (worst first) with each reason on its own line; a reason
         every flagged landmark shares (thick slices, no face) is said once, first."""
-        order = {"failed": 0, "low": 1, "missing": 2}
+        order = {"failed": 0, "failed_dragged": 0, "low": 1, "missing": 2}
         rows = sorted((e for e in entries if self._kind(e) in order), key=lambda e: order[self._kind(e)])
         flagged = [self._reasons(e) for e in rows if self._kind(e) != "missing"]
         common = [r for r in flagged[0] if all(r in f for f in flagged[1:])] if len(flagged) > 1 else []
@@ -562,6 +603,8 @@ class LandmarksPanel(QtWidgets.QWidget):
             parts.append(f"<p style='margin:4px 0 0 0'><b style='color:{colour}'>"
                          f"{html.escape(SHORT_NAMES.get(e.name, e.name))}{conf}: {html.escape(heading)}</b></p>"
                          f"<ul style='margin:0 0 0 -20px'>{items}</ul>")
+        if any(self._kind(e) in ("failed", "failed_dragged") for e in rows):
+            parts.append(f"<p style='margin:4px 0 0 0'><i>{html.escape(FAILED_RULE)}</i></p>")
         return "".join(parts)
 
     def _go_to_row(self, row: int, _col: int) -> None:
