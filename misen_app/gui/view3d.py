@@ -622,10 +622,13 @@ class View3D(QtWidgets.QWidget):
             ren.RemoveViewProp(a)
         self._label_actors = []
         specs = []
-        for name, lst in self._label_specs.items():
-            if name not in self.case.layers:
-                continue
-            for sp in lst:  # the same point named by two layers (landmark and registration point): once
+        # the same point named by two layers (a landmark and its registration point): labelled once, by the
+        # draggable layer's label -- the marker's own, coloured by its status (validated green), not grey
+        # because the registration layer, added first, named it too
+        owners = sorted((n for n in self._label_specs if n in self.case.layers),
+                        key=lambda n: not getattr(self.case.layers[n], "draggable", False))
+        for name in owners:
+            for sp in self._label_specs[name]:
                 if not any(t == sp[0] and np.linalg.norm(np.asarray(p) - sp[1]) < 1.0 for t, p, _c in specs):
                     specs.append(sp)
         if not specs:

@@ -328,3 +328,32 @@ def test_a_trajectory_name_in_3d_is_placed_with_the_marker_labels_not_over_them(
         w.case.remove_layer("walk points")
         w.case.remove_layer("walk lines")
         qapp.processEvents()
+
+
+def test_a_validated_landmark_named_by_the_registration_layer_too_keeps_its_status_colour_in_3d(
+        shared_window, sphere_volume, qapp):
+    """Before: a validated landmark (green) that the registration layer -- added first -- also names was
+    labelled once in 3D, in the registration layer's grey: the status colour was lost. The marker's own
+    (draggable) layer's label wins."""
+    from misen_app.model.case import PointsLayer
+
+    w = shared_window
+    w.load_volume(sphere_volume, {})
+    p = np.array([12.0, -8.0, 13.0])
+    grey, green = (0.6, 0.6, 0.6), (0.1, 0.85, 0.2)
+    w.case.set_layer(PointsLayer(name="walk registration", points_lps={"right_tragus": p}, colors={"right_tragus": grey},
+                                 display_names={"right_tragus": "R tragus"}))
+    w.view3d.flush()   # the registration layer drawn first, then the landmark is validated (its layer re-set)
+    w.case.set_layer(PointsLayer(name="walk landmarks", points_lps={"right_tragus": p + 0.2},
+                                 colors={"right_tragus": green}, draggable=True,
+                                 display_names={"right_tragus": "R tragus"}))
+    try:
+        w.view3d.flush()
+        w.view3d._relayout_labels()
+        assert [t for t, _pl in w.view3d.label_layout] == ["R tragus"]   # once
+        (actor,) = [a for a in w.view3d._label_actors if hasattr(a, "GetInput") and a.GetInput() == "R tragus"]
+        assert actor.GetTextProperty().GetColor() == pytest.approx(green)
+    finally:
+        w.case.remove_layer("walk registration")
+        w.case.remove_layer("walk landmarks")
+        qapp.processEvents()
