@@ -156,6 +156,7 @@ class Volume:
     def __getstate__(self):  # pickling (isolated worker processes): no lock, the cache travels
         state = dict(self.__dict__)
         state.pop("_identity_sha_lock", None)
+        state.pop("_misen_display_copy", None)   # the 3D view's copy (misen_app.gui.view3d): the GUI's only
         return state
 
     def __setstate__(self, state):

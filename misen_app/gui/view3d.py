@@ -16,8 +16,6 @@ Layer updates are coalesced and applied 150 ms after the last change (``flush()`
 from __future__ import annotations
 
 import logging
-import threading
-import weakref
 from typing import Any, Callable
 
 import numpy as np
@@ -68,27 +66,30 @@ def downsample_volume(volume: Volume, max_dim: int = MAX_RENDER_DIM) -> Volume:
     return Volume(a, m, dict(volume.metadata), list(volume.warnings))
 
 
-_DISPLAY_CACHE: dict[int, tuple] = {}  # id(array) -> (weakref to the array, voxel_to_lps bytes, small volume)
-_DISPLAY_LOCK = threading.Lock()
+#: The attribute a volume keeps its 3D display copy in: ``(array, voxel_to_lps bytes, small volume)``, the
+#: pattern of :func:`misen_app.model.identity.identity_of` (the copy lives and dies with the volume; a replaced
+#: array or matrix makes a new one).
+_DISPLAY_ATTR = "_misen_display_copy"
 
 
 def display_volume(volume: Volume) -> Volume:
-    """:func:`downsample_volume` of ``volume``, cached per voxel array (weakly: the entry dies with the array).
-    The block average takes about a second for a 512 x 512 x 425 CT: the loading jobs call this on their worker
-    thread, so opening a CT does not freeze the GUI thread when the 3D view then asks for it."""
+    """:func:`downsample_volume` of ``volume``, cached on the volume (recomputed if its ``array`` or
+    ``voxel_to_lps`` was replaced). The block average takes about a second for a 512 x 512 x 425 CT: the
+    loading jobs call this on their worker thread, so opening a CT does not freeze the GUI thread when the 3D
+    view then asks for it. Two threads asking at once may both compute it (the same result; the last one is
+    kept): one attribute assignment, no lock."""
     arr = volume.array
     m = volume.voxel_to_lps.tobytes()
-    with _DISPLAY_LOCK:
-        hit = _DISPLAY_CACHE.get(id(arr))
-    if hit is not None and hit[0]() is arr and hit[1] == m:
+    hit = getattr(volume, _DISPLAY_ATTR, None)
+    if hit is not None and hit[0] is arr and hit[1] == m:
         return hit[2]
     small = downsample_volume(volume)
-    if small is volume:  # nothing to average; caching it would keep the volume alive
+    if small is volume:  # nothing to average
         return small
-    with _DISPLAY_LOCK:
-        for k in [k for k, v in _DISPLAY_CACHE.items() if v[0]() is None]:
-            del _DISPLAY_CACHE[k]
-        _DISPLAY_CACHE[id(arr)] = (weakref.ref(arr), m, small)
+    try:
+        object.__setattr__(volume, _DISPLAY_ATTR, (arr, m, small))
+    except AttributeError:  # a volume type with slots: no cache
+        pass
     return small
 
 

@@ -121,6 +121,34 @@ def test_downsample_keeps_geometry(sphere_volume):
     np.testing.assert_allclose(small.center_lps(), sphere_volume.center_lps(), atol=1.5)
 
 
+def test_the_display_copy_lives_on_the_volume_and_dies_with_it():
+    """Before: a module dict keyed by id(array), with a lock and weak references: the display copy lived as
+    long as the voxel array did, even after its volume was gone. Now it is cached on the volume (the pattern
+    of ``identity_of``): the same copy while the volume's array and matrix are the ones it was made from, a
+    new one when either is replaced, gone with the volume; it does not travel in a pickle."""
+    import gc
+    import pickle
+    import weakref
+
+    from misen_app.core.volume import Volume
+    from misen_app.gui.view3d import display_volume
+
+    arr = np.zeros((40, 40, 300), np.float32)   # 300 wide: averaged (MAX_RENDER_DIM is smaller)
+    vol = Volume.from_spacing(arr, (0.5, 0.5, 0.5))
+    small = display_volume(vol)
+    assert small is not vol and display_volume(vol) is small
+    vol.voxel_to_lps = vol.voxel_to_lps.copy()           # the same values in a new matrix: still valid
+    assert display_volume(vol) is small
+    vol.voxel_to_lps[0, 3] += 5.0                        # moved: a new copy in the new place
+    moved = display_volume(vol)
+    assert moved is not small and moved.voxel_to_lps[0, 3] == pytest.approx(small.voxel_to_lps[0, 3] + 5.0)
+    assert "_misen_display_copy" not in pickle.loads(pickle.dumps(vol)).__dict__
+    gone = weakref.ref(moved)
+    del vol, small, moved
+    gc.collect()
+    assert gone() is None   # the array (``arr``) is still alive here: the copy went with its volume
+
+
 def test_mpr_planes_in_3d_follow_the_cursor(qtbot, view3d):
     case, view = view3d
     view.set_render_mode("off")
