@@ -69,6 +69,29 @@ def _cmap_colors(name: str, n: int) -> list[tuple[float, float, float]]:
     return [tuple(cmap(0.15 + 0.8 * i / (n - 1))[:3]) for i in range(n)]
 
 
+#: Fonts with their metrics, keyed by (family, pixel size, bold, logical DPI of the device): the labels and
+#: read-outs ask for a handful of sizes at every paint, and a QFont + QFontMetricsF per call cost more than
+#: the text they measure.
+_FONT_CACHE: dict[tuple, tuple[QtGui.QFont, QtGui.QFontMetricsF]] = {}
+
+
+def _font(base: QtGui.QFont, size: int, bold: bool, device=None) -> tuple[QtGui.QFont, QtGui.QFontMetricsF]:
+    """``base``'s family at ``size`` px (bold or not) and its metrics on ``device`` (a paint device, or None:
+    the screen), built once per size and DPI."""
+    dpi = int(device.logicalDpiY()) if device is not None else 0
+    key = (base.family(), int(size), bool(bold), dpi)
+    hit = _FONT_CACHE.get(key)
+    if hit is None:
+        font = QtGui.QFont(base)
+        font.setPixelSize(int(size))
+        font.setBold(bool(bold))
+        fm = QtGui.QFontMetricsF(font, device) if device is not None else QtGui.QFontMetricsF(font)
+        if len(_FONT_CACHE) >= 64:
+            _FONT_CACHE.clear()
+        hit = _FONT_CACHE[key] = (font, fm)
+    return hit
+
+
 #: Rendered text labels (outlined), keyed by (text, rgba, pixel size, bold, device pixel ratio).
 _TEXT_CACHE: dict[tuple, QtGui.QPixmap] = {}
 _TEXT_CACHE_MAX = 512
@@ -81,10 +104,7 @@ def _text_pixmap(text: str, color: QtGui.QColor, size: int, bold: bool, font: Qt
     pix = _TEXT_CACHE.get(key)
     if pix is not None:
         return pix
-    font = QtGui.QFont(font)
-    font.setPixelSize(size)
-    font.setBold(bold)
-    fm = QtGui.QFontMetricsF(font)
+    font, fm = _font(font, size, bold)
     w, h = fm.boundingRect(text).width() + 4, fm.height()
     pix = QtGui.QPixmap(max(1, int(math.ceil(w * dpr))), max(1, int(math.ceil(h * dpr))))
     pix.setDevicePixelRatio(dpr)
@@ -668,10 +688,7 @@ class MprView(QtWidgets.QWidget):
         painter.drawLine(QtCore.QPointF(c.x(), c.y() + gap), QtCore.QPointF(c.x(), ht))
 
     def _text_size(self, painter, text: str, size: int, bold: bool) -> tuple[float, float]:
-        font = QtGui.QFont(painter.font())
-        font.setPixelSize(int(size))
-        font.setBold(bool(bold))
-        fm = QtGui.QFontMetricsF(font)
+        _f, fm = _font(painter.font(), size, bold, painter.device())
         return fm.horizontalAdvance(str(text)) + 6, fm.height()
 
     def _text(self, painter, x, y, text, align, color=QtGui.QColor(255, 255, 255), size=13, bold=True) -> None:
@@ -682,11 +699,8 @@ class MprView(QtWidgets.QWidget):
             x, y = _anchor(x, y, pix.width() / dpr, pix.height() / dpr, align)
             painter.drawPixmap(QtCore.QPointF(x, y), pix)
             return
-        font = painter.font()
-        font.setPixelSize(size)
-        font.setBold(bold)
+        font, fm = _font(painter.font(), size, bold, painter.device())
         painter.setFont(font)
-        fm = QtGui.QFontMetricsF(font)
         rect = fm.boundingRect(text)
         w, h = rect.width() + 4, fm.height()
         x, y = _anchor(x, y, w, h, align)
@@ -713,10 +727,7 @@ class MprView(QtWidgets.QWidget):
         if not reqs:
             self.label_layout = []
             return
-        font = QtGui.QFont(painter.font())
-        font.setPixelSize(12)
-        font.setBold(True)
-        fm = QtGui.QFontMetricsF(font)
+        _f, fm = _font(painter.font(), 12, True, painter.device())
         sizes = [(fm.horizontalAdvance(t) + 6, fm.height()) for t, *_ in reqs]
         placed = place_labels([(x, y) for _t, x, y, _r, _c in reqs], sizes, [r for *_a, r, _c in reqs],
                               (self.width(), self.height()), self.reserved_rects())

@@ -275,3 +275,36 @@ def test_field_change_repaints_over_cached_base(qtbot, case_view):
     view.grab()
     assert view.stats["base_renders"] == n + 2
     assert view.stats["reslices"] == before["reslices"]   # window/level reuses the resliced slice
+
+
+def test_fonts_are_built_once_per_size_not_at_every_paint(case_view, monkeypatch):
+    """Before: ``_text_size`` and the marker labels built a QFont and a QFontMetricsF at every paint (three
+    read-outs and the labels: a dozen per paint per view). Now they come from a cache per size and DPI: a
+    second paint of the same view builds none, and the sizes measured are the same."""
+    from misen_app.gui import mpr_view
+
+    case, view = case_view
+    case.set_layer(PointsLayer(name="pts", points_lps={"a": SPHERE_CENTER_LPS}, display_names={"a": "R tragus"}))
+    view.grab()   # the first paint fills the cache
+    built = []
+
+    class CountingMetrics(QtGui.QFontMetricsF):
+        def __init__(self, *a):
+            built.append("metrics")
+            super().__init__(*a)
+
+    class CountingFont(QtGui.QFont):
+        def __init__(self, *a):
+            built.append("font")
+            super().__init__(*a)
+
+    monkeypatch.setattr(QtGui, "QFontMetricsF", CountingMetrics)
+    monkeypatch.setattr(QtGui, "QFont", CountingFont)
+    view.grab()
+    view.grab()
+    assert built == []
+    assert [t for t, _p in view.label_layout] == ["R tragus"] and len(view.corner_text_boxes) == 3
+    mpr_view._FONT_CACHE.clear()   # measured afresh: the same sizes as from the cache
+    boxes = list(view.corner_text_boxes)
+    view.grab()
+    assert built and view.corner_text_boxes == boxes
