@@ -19,6 +19,7 @@ Panel API (what ``create_panel(window)`` may use):
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -748,19 +749,22 @@ class MainWindow(QtWidgets.QMainWindow):
             QtCore.QTimer.singleShot(0, self._size_docks)
 
     def _size_docks(self) -> None:
-        """Give the views most of the width: study browser ~230 px, panels ~22 % of the window but at least
-        their tab bar (all six titles in full) while the views keep 45 % of the width. The tab titles are
+        """Give the views most of the width: study browser ~230 px (at least what its buttons need, ~237 px),
+        panels ~22 % of the window but at least their tab bar (all six titles in full) while the views keep
+        45 % of the width -- where the panels' floor of 350 px leaves that much: from 1090 px wide. At
+        1024 x 700 the views get 1024 - 237 - 350 - the dock separators = 425 px, 41 %. The tab titles are
         never elided ("Registration", not "Registra..."); in a window too narrow for all of them the tab bar
         scrolls (before, the tab bar forced a 1100 px wide window, wider than a 1024 px screen)."""
         bars = self.findChildren(QtWidgets.QTabBar)
         for bar in bars:
             bar.setElideMode(QtCore.Qt.TextElideMode.ElideNone)
             bar.setUsesScrollButtons(True)
-        study = 230 if self.width() >= 1500 else 215
+        study = max(230 if self.width() >= 1500 else 215, self.study_dock.minimumSizeHint().width())
         docks, sizes = [self.study_dock], [study]
         if getattr(self, "_panel_dock", None) is not None:
             tabs = max([b.sizeHint().width() + 12 for b in bars if b.isVisible()] or [0])
-            room = max(350, self.width() - study - int(0.45 * self.width()))
+            seps = 2 * self.style().pixelMetric(QtWidgets.QStyle.PixelMetric.PM_DockWidgetSeparatorExtent, None, self)
+            room = max(350, self.width() - study - seps - int(math.ceil(0.45 * self.width())))
             docks.append(self._panel_dock)
             sizes.append(min(room, max(350, int(0.22 * self.width()), tabs)))
         self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)

@@ -152,9 +152,14 @@ def test_opening_a_ct_averages_the_3d_copy_in_the_loading_job_not_on_the_gui_thr
     assert w.view3d._small.dims_ijk == (85, 30, 12)
 
 
-def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp):
+@pytest.mark.parametrize("size, views_share", [((1024, 700), 0.41), ((1280, 800), 0.45)])
+def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp, size, views_share):
     """Before: the panel tabs' bar (six full titles, no scrolling) forced the window to 1100 px: on a
-    1024 x 700 screen its right edge, with the panels, was off the screen."""
+    1024 x 700 screen its right edge, with the panels, was off the screen. The views keep what
+    ``MainWindow._size_docks`` promises: 45 % of the width where the panels' 350 px floor allows (1280 px;
+    before, the study browser's real width -- 237 px, not the 215 assumed -- left them 42 %), and at
+    1024 px what is left beside the docks' floors: 425 px, 41 % (the test asserted 40 % against a promise of
+    45 %; a screenshot at 1024 x 700 shows 425 px)."""
     from PySide6 import QtCore, QtWidgets
 
     from misen_app.gui.main_window import MainWindow
@@ -162,15 +167,17 @@ def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp):
     w = MainWindow()
     w._quiet = True
     try:
-        w.resize(1024, 700)
+        w.resize(*size)
         w.show()
         for _ in range(20):
             qapp.processEvents()
-        assert w.width() <= 1024 and w.minimumSizeHint().width() <= 1024
+        assert w.width() <= size[0] and w.minimumSizeHint().width() <= 1024
         bars = [b for b in w.findChildren(QtWidgets.QTabBar) if b.isVisible()]
         assert bars and all(b.elideMode() == QtCore.Qt.TextElideMode.ElideNone for b in bars)
         views = w.centralWidget().width()
-        assert views >= 0.4 * w.width()  # the views keep most of the room
+        assert views >= views_share * w.width(), (views, w.width())   # the views keep most of the room
+        if size[0] == 1024:   # the docks at their floors: the study browser's buttons, the panels' 350 px
+            assert w._panel_dock.width() == 350 and w.study_dock.width() == w.study_dock.minimumSizeHint().width()
     finally:
         w.close()
 
