@@ -112,10 +112,12 @@ def _path_sub(m: re.Match) -> str:
 def scrub(text) -> str:
     """``text`` with user paths and registered patient data replaced (see the module docstring)."""
     s = str(text)
+    # quoted paths with spaces first, whole: a registered string redacted inside one first would cut it into
+    # pieces, and the piece after the last one ("/SMITH JANE 1950/x.dcm") would lose its words after a space
+    s = _QUOTED_PATH.sub(lambda m: _path_sub(m) if " " in m.group(1) else m.group(1), s)
     pattern = _sensitive_re
     if pattern is not None:
         s = pattern.sub(lambda m: f"<redacted#{_digest(m.group(0).lower())}>", s)
-    s = _QUOTED_PATH.sub(lambda m: _path_sub(m) if " " in m.group(1) else m.group(1), s)
     return _PATH.sub(_path_sub, s)
 
 

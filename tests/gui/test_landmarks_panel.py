@@ -259,6 +259,7 @@ def test_failed_and_flagged_landmarks_are_written_out_and_cannot_pass_for_good(p
         assert "SEARCH MOST LIKELY FAILED, dragged" in panel.flags.text()
         assert html.escape(FAILED_RULE) in panel.flags.text()
         assert win.case.layers[LAYER_POINTS].display_names["right_tragus"] == "R tragus: FAILED? (dragged)"
+        assert "1 search failed" in panel.info.text()
     done = panel.validate_all()
     assert "right_tragus" not in done and win.case.landmarks.get("right_tragus").status == "corrected"
     assert "NOT validated, the search most likely failed: R tragus" in win.notifications[-1][1]

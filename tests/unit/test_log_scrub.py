@@ -78,5 +78,9 @@ def test_a_quoted_path_with_spaces_is_redacted_whole():
                  ' and "C:\\Users\\DOE JOHN\\scan.nii"')
     assert "JANE" not in text and "1950" not in text and "head" not in text and "JOHN" not in text, text
     assert text.count("<path#") == 2 and ".dcm>'" in text and '.nii>"' in text
+    # with registered strings (the folders opened before) inside the path: still whole
+    logs.register_sensitive("data", "scans")
+    text = scrub("No such file or directory: '/data/scans/SMITH JANE 1950/CT head/IM1.dcm'")
+    assert "JANE" not in text and "1950" not in text and text.count("<path#") == 1, text
     # unquoted text keeps its words (only the path is replaced)
     assert scrub("could not load /data/x.dcm: bad header").endswith(": bad header")

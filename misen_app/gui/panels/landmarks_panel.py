@@ -567,7 +567,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         if self.result is not None:
             t = self.result.timings_s.get("total", float("nan"))
             n_val = len(s.validated()) if s else 0
-            kinds = [self._kind(e) for e in entries]
+            kinds = [{"failed_dragged": "failed"}.get(k, k) for k in (self._kind(e) for e in entries)]
             weak = [f"{kinds.count(k)} {w}" for k, w in (("failed", "search failed"), ("low", "low confidence"))
                     if k in kinds]
             text = (f"{len(self.result.landmarks)} found" + (f" ({', '.join(weak)})" if weak else "")
