@@ -356,7 +356,61 @@ def hole_features(image: np.ndarray, circle: Circle, thesis: bool = True) -> dic
     sx = slice(max(int(cx) - b, 0), min(int(cx) + b + 1, w))
     feats.update(floor_structure_features(np.ascontiguousarray(alab[sy, sx]), rr[sy, sx], floor_ok[sy, sx],
                                           grey[sy, sx]))
+    feats.update(membrane_features(np.ascontiguousarray(crop[sy, sx]), ref, np.ascontiguousarray(alab[sy, sx]),
+                                   floor_ok[sy, sx]))
     return feats
+
+
+#: membrane features: a floor pixel is under blood when its bone-referenced a* exceeds MEMBRANE_BLOOD_A and its
+#: b* by MEMBRANE_BLOOD_AB (red, also a thin film: the blood class of _classes needs chroma > 22); a bone-dust
+#: speck when its referenced L* stands more than MEMBRANE_DUST_L above the grey opening of the floor (a white
+#: top-hat of MEMBRANE_DUST_PX: specks are 1-3 px grains, the dura's sheen and vessels are wider)
+MEMBRANE_BLOOD_A, MEMBRANE_BLOOD_AB = 12.0, 4.0
+MEMBRANE_DUST_L, MEMBRANE_DUST_PX = 6.0, 5
+#: pixels darker than this (sum of bone-referenced RGB, bone = 3) have no usable blue/green ratio
+MEMBRANE_MIN_SUM = 0.25
+
+
+def membrane_features(bgr: np.ndarray, ref_rgb: np.ndarray, alab: np.ndarray, floor: np.ndarray) -> dict:
+    """What the floor looks like where neither blood nor bone dust lies on it (beyond the thesis).
+
+    Why: the complete holes the operating model missed (tuning and unseen sets, model format 4) were dura
+    under pooled blood or under bone dust: the floor's median colour and percentiles are then those of the
+    blood film or the white specks, not of the membrane. So, on the floor pixels of the crop (BGR ``bgr``,
+    bone-referenced ``alab``, mask ``floor``): the fraction under blood (``blood_film_fraction``, red after
+    referencing, thin films included), the fraction of bone-dust specks (``dust_fraction``, white top-hat)
+    and of both with the glints (``excluded_fraction``); the median/25th percentile of referenced L* and the
+    median b* of the rest (``memb_L_p50``, ``memb_L_p25``, ``memb_b_p50``); and the blue/green ratio
+    ``log(B/G)`` of the bone-referenced RGB (bone 0) on every floor pixel bright enough except dust and
+    glints (``bg_p50``, ``bg_p75``, ``bg_p90``): blood is red with nearly equal, small G and B, so a blood
+    film over a pixel mostly darkens its G and B together and leaves their ratio (dura grey-blue > 0,
+    bone ~ 0, cancellous bone and marrow < 0); a darker hole or shadow scales G and B alike."""
+    import cv2
+
+    L, a, b = alab[..., 0], alab[..., 1], alab[..., 2]
+    n_f = max(int(floor.sum()), 1)
+    blood = (a > MEMBRANE_BLOOD_A) & (a > b + MEMBRANE_BLOOD_AB)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (MEMBRANE_DUST_PX, MEMBRANE_DUST_PX))
+    dust = (L - cv2.morphologyEx(np.ascontiguousarray(L, np.float32), cv2.MORPH_OPEN, k)) > MEMBRANE_DUST_L
+    spec = L > SPECULAR_L
+    excl = (blood | dust | spec) & floor
+    out = {"blood_film_fraction": float((blood & floor).sum() / n_f), "dust_fraction": float((dust & floor).sum() / n_f),
+           "excluded_fraction": float(excl.sum() / n_f)}
+    keep = floor & ~excl
+    if keep.sum() < 10:
+        keep = floor & ~(dust | spec) if (floor & ~(dust | spec)).sum() >= 10 else floor
+    Lk = L[keep]
+    out["memb_L_p50"], out["memb_L_p25"] = float(np.median(Lk)), float(np.percentile(Lk, 25))
+    out["memb_b_p50"] = float(np.median(b[keep]))
+    # blue/green of the referenced RGB, blood pixels included (the film leaves the ratio), dust/glints not
+    rgb = bgr[..., ::-1].astype(np.float32) / (255.0 * np.asarray(ref_rgb, np.float32))
+    ok = floor & ~(dust | spec) & (rgb.sum(axis=-1) > MEMBRANE_MIN_SUM)
+    if ok.sum() < 10:
+        ok = floor
+    bg = np.log(np.maximum(rgb[..., 2][ok], 1e-3) / np.maximum(rgb[..., 1][ok], 1e-3))
+    for q, v in zip((50, 75, 90), np.percentile(bg, (50, 75, 90))):
+        out[f"bg_p{q}"] = float(v)
+    return out
 
 
 #: pixels of the bone-referenced image: blood = chroma > 22 with a* > b* (red); specular = L* > 97
@@ -845,6 +899,7 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
     pred = np.zeros(n, bool)
     logit, thr, cut = np.zeros(n), np.zeros(n), np.zeros(n)
     dist, novel = np.full(n, np.nan), np.zeros(n, bool)
+    outc = np.empty(n, object)
     keep = np.ones(n, bool)
     for i in range(n):
         keep[i] = False
@@ -860,17 +915,17 @@ def loocv_at_zero_fp_threshold(X: np.ndarray, y: np.ndarray, kind: str = "lda", 
             zt, yt = zt[n - 1:], y0
         cut[i] = zero_fp_cut(zt, yt)
         thr[i] = operating_threshold(zt, yt, mz, tk, q)
-        pred[i] = logit[i] >= thr[i]
         if nov is not None:
             dist[i] = novelty_distance(nov, X[i:i + 1])[0]
             novel[i] = dist[i] > nov["limit"]
-            pred[i] = pred[i] and not novel[i]
+        outc[i] = operating_outcome(logit[i], thr[i], cut[i], *((dist[i], nov["limit"]) if nov is not None else ()))
+        pred[i] = outc[i] == "complete"
         keep[i] = True
     fp = int(np.sum(pred & (y == 0)))
     fn = int(np.sum(~pred & (y == 1)))
     return {"error": float(np.mean(pred != (y == 1))), "false_positives": fp, "false_negatives": fn,
             "predicted": pred, "scores": _sigmoid(logit), "logits": logit, "thresholds": thr,
-            "threshold_on": on, "uncertain": (~pred) & (logit >= np.minimum(cut, thr)),
+            "threshold_on": on, "uncertain": outc == "uncertain", "outcomes": outc.astype(str),
             "novel": novel, "distances": dist, "novelty_guarded": int(np.sum(novel & (logit >= thr)))}
 
 
@@ -934,6 +989,19 @@ def novelty_distance(nov: dict, X: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", D, nov["inv_cov"], D), 0.0))
 
 
+def operating_outcome(z: float, threshold_logit: float, threshold_cut: float, distance: float | None = None,
+                      limit: float | None = None) -> str:
+    """The operating rule, the one place it is written (``misen inspect``, the live pane, the leave-one-out of
+    ``misen eval``/``misen demo`` and the frozen model on a set all call it): 'complete' at or above the
+    operating threshold unless the feature vector is out of the training distribution (``distance`` >
+    ``limit`` of :func:`novelty_fit`; then 'uncertain'), 'uncertain' between the bare zero-FP ROC point and
+    the threshold (never complete: look again), else 'incomplete'."""
+    if z >= threshold_logit:
+        novel = distance is not None and limit is not None and distance > limit
+        return "uncertain" if novel else "complete"
+    return "uncertain" if z >= min(threshold_cut, threshold_logit) else "incomplete"
+
+
 def novelty_reason(dist: float, limit: float) -> str:
     return (f"the floor is unlike any complete hole the model was trained on (distance {dist:.1f} > limit "
             f"{limit:.1f}): out of the training distribution, the classifier's score is not evidence")
@@ -947,7 +1015,8 @@ class BurrHoleModel:
     ``params`` are those of :func:`fit_scorer`; ``threshold_logit`` is the operating threshold and
     ``threshold_cut`` the bare zero-FP ROC point below it (between them the verdict is 'uncertain');
     ``training`` optionally holds the training feature matrix and labels, so that an evaluation on a new
-    set can add them to every leave-one-out fold."""
+    set can add them to every leave-one-out fold; the out-of-distribution guard (:func:`novelty_fit`) is fitted
+    on it when the model is made (trained or loaded), never on a first frame."""
 
     kind: str
     features: str
@@ -965,6 +1034,10 @@ class BurrHoleModel:
     trained_on: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        tr = self.training_arrays()
+        self._novelty = novelty_fit(*tr) if tr is not None else None
+
     @property
     def threshold(self) -> float:
         """The operating threshold on the P(complete) scale."""
@@ -978,27 +1051,29 @@ class BurrHoleModel:
         """P(complete | x) (for the Gaussian kinds the value sklearn's predict_proba gives)."""
         return float(_sigmoid(self.logit(x)))
 
-    def outcome(self, x: np.ndarray) -> str:
-        """'complete' at or above the operating threshold, 'uncertain' between the bare zero-FP ROC point
-        and the threshold (never complete: look again), else 'incomplete'."""
-        return self.outcome_of_logit(self.logit(x))
+    def assess(self, x: np.ndarray) -> dict:
+        """The operating rule on one feature vector (:func:`operating_outcome`): ``logit``, ``outcome``,
+        and the guard's ``distance``/``limit``/``novel`` (None/None/False without a training corpus)."""
+        z = self.logit(x)
+        nov = self._novelty
+        dist = float(novelty_distance(nov, x)[0]) if nov is not None else None
+        limit = float(nov["limit"]) if nov is not None else None
+        return {"logit": z, "outcome": operating_outcome(z, self.threshold_logit, self.threshold_cut, dist, limit),
+                "distance": dist, "limit": limit, "novel": bool(dist is not None and dist > limit)}
 
-    def outcome_of_logit(self, z: float) -> str:
-        """:meth:`outcome` of an already computed :meth:`logit`."""
-        if z >= self.threshold_logit:
-            return "complete"
-        return "uncertain" if z >= min(self.threshold_cut, self.threshold_logit) else "incomplete"
+    def outcome(self, x: np.ndarray) -> str:
+        """'complete' at or above the operating threshold and inside the training distribution, 'uncertain'
+        above the threshold but out of it or between the bare zero-FP ROC point and the threshold (never
+        complete: look again), else 'incomplete' (:func:`operating_outcome`)."""
+        return self.assess(x)["outcome"]
 
     def is_complete(self, x: np.ndarray) -> bool:
         return self.outcome(x) == "complete"
 
     def novelty(self) -> dict | None:
         """The out-of-distribution guard of the stored training corpus (:func:`novelty_fit`; None without a
-        corpus); computed once per model."""
-        if "_novelty" not in self.__dict__:
-            tr = self.training_arrays()
-            self.__dict__["_novelty"] = novelty_fit(*tr) if tr is not None else None
-        return self.__dict__["_novelty"]
+        corpus), fitted when the model was made."""
+        return self._novelty
 
     def training_arrays(self) -> tuple[np.ndarray, np.ndarray] | None:
         if not self.training.get("X"):
@@ -1006,7 +1081,7 @@ class BurrHoleModel:
         return np.asarray(self.training["X"], float), np.asarray(self.training["y"], int)
 
     def to_json(self) -> dict:
-        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}   # not _novelty: refitted on load
         d["radius_range_px"] = list(self.radius_range_px)
         return {"format": MODEL_FORMAT, "format_version": MODEL_VERSION, **d}
 
@@ -1057,10 +1132,10 @@ def train_model(feats: Sequence[dict], y: np.ndarray, kind: str = OPERATING_KIND
     z = scorer_logits(params, X)
     t = operating_threshold(z, y, mz, tk, q)
     n_neg = int(np.sum(y == 0))
+    # the stored corpus is rounded (JSON size); the guard is fitted on exactly what a loaded model refits on
     model = BurrHoleModel(kind, features, params, t, zero_fp_cut(z, y), int(len(y)), n_neg,
                           clopper_pearson_upper(int(np.sum((z >= t) & (y == 0))), n_neg), mz, tk, q,
-                          trained_on=trained_on or {})
-    model.training = {"X": X.round(5).tolist(), "y": y.tolist()}
+                          trained_on=trained_on or {}, training={"X": X.round(5).tolist(), "y": y.tolist()})
     lo = loocv_at_zero_fp_threshold(X, y, kind, mz, tk, pos_quantile=q, novelty=True)
     model.loocv = {"error_at_threshold": lo["error"], "false_positives_at_threshold": lo["false_positives"],
                    "false_negatives_at_threshold": lo["false_negatives"], "uncertain": int(lo["uncertain"].sum()),
@@ -1104,22 +1179,21 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                 "warnings": ["no burr hole found in the image"]}
     feats = hole_features(image, circle, thesis=needs_thesis_features(model.features))
     x = feature_vector(feats, model.features)
-    z = model.logit(x)   # once per frame: the outcome and the score follow from it
-    outcome = model.outcome_of_logit(z)
+    a = model.assess(x)   # once per frame: the outcome, the guard and the score follow from it
+    z, outcome, novel = a["logit"], a["outcome"], a["novel"]
     if circle.edge_ratio < WEAK_EDGE_RATIO:
         warnings.append(f"weak circle evidence (edge ratio {circle.edge_ratio:.2f})")
     if feats.get("occluded_fraction", 0.0) > MAX_OCCLUDED:
         warnings.append(f"{feats['occluded_fraction']:.0%} of the floor is hidden by an instrument")
-    nov, novelty, novel, nov_text = model.novelty(), None, False, ""
+    nov, novelty, nov_text = model.novelty(), None, ""
     if nov is not None:
-        dist = float(novelty_distance(nov, x)[0])
-        novel = dist > nov["limit"]
-        novelty = {"distance": round(dist, 3), "limit": round(nov["limit"], 3), "out_of_distribution": bool(novel),
+        novelty = {"distance": round(a["distance"], 3), "limit": round(a["limit"], 3),
+                   "out_of_distribution": novel,
                    "rule": f"Mahalanobis distance to the {nov['n_complete']} complete training holes (shrink "
                            f"{nov['shrink']}); limit: the {nov['quantile']:.1%} quantile of their leave-one-out "
                            "distances"}
-        nov_text = novelty_reason(dist, nov["limit"]) if novel else ""
-    if outcome == "complete" and (warnings or novel):
+        nov_text = novelty_reason(a["distance"], a["limit"]) if novel else ""
+    if outcome == "complete" and warnings:
         outcome = "uncertain"   # weak evidence never passes the gate
     if novel and outcome != "uncertain":   # uncertain: said in the reason (the pane shows it, then the warnings)
         warnings.append(nov_text)

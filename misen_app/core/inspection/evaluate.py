@@ -242,13 +242,11 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     out["loocv_error_bayes"] = B.loocv_error(Xt, y, "lda")
     out["loocv_error_bayes_rule"] = "thesis: LDA on mean L*a*b*, Bayes decision (P >= 0.5), set alone"
     if model is not None and model.features == features:
-        nov = model.novelty()
-        far = (B.novelty_distance(nov, X) > nov["limit"]) if nov is not None else np.zeros(len(X), bool)
-        pm = pad([model.is_complete(x) and not f_ for x, f_ in zip(X, far)])
+        assessed = [model.assess(x) for x in X]
+        pm = pad([a["outcome"] == "complete" for a in assessed])
         cm = confusion(y_all, pm)
-        for row, x, f_ in zip(rows, X, far):
-            row["model_logit"] = model.logit(x)
-            row["model_outcome"] = "uncertain" if f_ and model.outcome(x) == "complete" else model.outcome(x)
+        for row, a in zip(rows, assessed):
+            row["model_logit"], row["model_outcome"] = a["logit"], a["outcome"]
         out["model_on_set"] = {**cm, "threshold": model.threshold, "threshold_logit": model.threshold_logit,
                                "fp_rate_upper_95": B.clopper_pearson_upper(cm["false_positives"], n_neg),
                                "error": float(np.mean(pm != y_all)),
