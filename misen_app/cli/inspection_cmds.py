@@ -203,7 +203,8 @@ def cmd_demo_inspection(args) -> int:
     from misen_app.core.inspection.evaluate import run_demo
 
     t0 = time.perf_counter()
-    out = run_demo(seed=args.seed, n=args.n, tables=not args.no_tables)
+    out = run_demo(seed=args.seed, n=args.n, tables=not args.no_tables,
+                   **({"actions": tuple(dict.fromkeys(args.action))} if args.action else {}))
     out["seconds"] = round(time.perf_counter() - t0, 1)
 
     def levels(d: dict, key: str) -> str:
@@ -212,14 +213,19 @@ def cmd_demo_inspection(args) -> int:
     def text() -> str:
         from misen_app.core.inspection.tables import format_tables
 
-        b = out["burrhole"]
-        return "\n".join([
-            f"burr hole : LOOCV error {b['loocv_error']:.3f}, FP {b['false_positives']} (FP-rate 95 % bound "
-            f"{b['fp_rate_upper_95']:.3f}), n {b['n']}; per level {levels(b, 'loocv_error')}",
-            f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP {out['incision']['false_positives']}, "
-            f"n {out['incision']['n']}; per level {levels(out['incision'], 'correct_fraction')}",
-            f"retraction: within 10 % {out['retraction']['within_10pct_fraction']:.3f}, n {out['retraction']['n']}"]
-            + (["", format_tables(out["tables"])] if "tables" in out else []))
+        lines = []
+        if "burrhole" in out:
+            b = out["burrhole"]
+            lines.append(f"burr hole : LOOCV error {b['loocv_error']:.3f}, FP {b['false_positives']} (FP-rate 95 % bound "
+                         f"{b['fp_rate_upper_95']:.3f}), n {b['n']}; per level {levels(b, 'loocv_error')}")
+        if "incision" in out:
+            lines.append(f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP "
+                         f"{out['incision']['false_positives']}, n {out['incision']['n']}; per level "
+                         f"{levels(out['incision'], 'correct_fraction')}")
+        if "retraction" in out:
+            lines.append(f"retraction: within 10 % {out['retraction']['within_10pct_fraction']:.3f}, n "
+                         f"{out['retraction']['n']}")
+        return "\n".join(lines + (["", format_tables(out["tables"])] if "tables" in out else []))
 
     emit(args, out, text)
     return 0
@@ -429,6 +435,8 @@ def register(sub, bench) -> None:
     p.add_argument("--seed", type=int, default=0, help="set seed (default 0; burr hole: 100-139 were used for tuning, 100-111 train the shipped model)")
     p.add_argument("--n", type=int, default=100, help="images per action (default 100)")
     p.add_argument("--no-tables", action="store_true", help="skip the burr-hole error tables (thesis Tables 7-13)")
+    p.add_argument("--action", action="append", choices=("burrhole", "incision", "retraction"),
+                   help="only this action (repeatable; default all three)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo_inspection)
 
