@@ -158,8 +158,10 @@ def cmd_train_burrhole(args) -> int:
     model = train_model(feats, y, kind=args.classifier, features=args.features,
                         margin_z=args.margin_z, tail_k=args.tail_k, pos_quantile=args.pos_quantile,
                         trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
-                                    "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "generator",
-                                                                                               "generator_version")
+                                    "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "seeds", "n_per_seed",
+                                                                                               "generator",
+                                                                                               "generator_version",
+                                                                                               "burrhole_generator_version")
                                                                       if k in ds.meta}})
     model.save(args.out)
     out = {"model": str(Path(args.out).resolve()), "kind": model.kind, "features": model.features,

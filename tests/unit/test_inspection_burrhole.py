@@ -420,3 +420,65 @@ def test_the_guard_far_off_the_corpus_is_uncertain_in_loocv_too():
     assert not guarded["predicted"][-1] and guarded["uncertain"][-1] and guarded["novel"][-1]
     assert guarded["novelty_guarded"] >= 1 and guarded["false_positives"] == 0
     assert guarded["predicted"][:20].sum() >= 9                   # ordinary complete holes still pass
+
+
+# ------------------------------------------------------------------------------------------ one operating rule
+def test_the_operating_rule_has_known_answers():
+    """The one place the verdict is decided (inspect, the live pane, the leave-one-out and the frozen model on
+    a set call it): threshold 5, bare ROC point 1, guard limit 7."""
+    rule = B.operating_outcome
+    assert rule(6.0, 5.0, 1.0, 3.0, 7.0) == "complete"
+    assert rule(5.0, 5.0, 1.0, 7.0, 7.0) == "complete"            # at the threshold and at the limit: in
+    assert rule(40.0, 5.0, 1.0, 7.5, 7.0) == "uncertain"          # far above the threshold, out of distribution
+    assert rule(3.0, 5.0, 1.0, 3.0, 7.0) == "uncertain"           # between the ROC point and the threshold
+    assert rule(3.0, 5.0, 1.0, 30.0, 7.0) == "uncertain"
+    assert rule(0.5, 5.0, 1.0, 30.0, 7.0) == "incomplete"         # below: the guard changes nothing
+    assert rule(6.0, 5.0, 1.0) == "complete"                      # no guard (a model without a corpus)
+    assert rule(4.9, 5.0, 8.0) == "incomplete"                    # a cut above the threshold: no uncertain band
+    assert rule(8.5, 5.0, 8.0) == "complete"
+
+
+def _toy_model(tmp_path):
+    rng = np.random.default_rng(11)
+    X = np.r_[rng.normal([80, 2, 10], 3, (60, 3)), rng.normal([50, 3, -6], [4, 2, 3], (60, 3))]
+    y = np.r_[np.zeros(60), np.ones(60)].astype(int)
+    m = B.train_model([{"mean_lab": list(x)} for x in X], y, kind="lda", features="mean_Lab")
+    return m, B.BurrHoleModel.load(m.save(tmp_path / "m.json")), X, y
+
+
+def test_the_guard_is_fitted_when_the_model_is_made_and_decides_with_the_rule(tmp_path):
+    """A trained model and the same model loaded from its file carry the same guard from the start (fitted on
+    the stored corpus, not on the first frame); assess/outcome/is_complete are the rule on it."""
+    m, back, X, y = _toy_model(tmp_path)
+    for mod in (m, back):
+        assert mod.__dict__.get("_novelty") is not None               # there before any frame
+    ref = B.novelty_fit(*back.training_arrays())
+    assert m.novelty()["limit"] == pytest.approx(ref["limit"]) == pytest.approx(back.novelty()["limit"])
+    assert np.allclose(m.novelty()["inv_cov"], back.novelty()["inv_cov"])
+    assert "_novelty" not in json.loads((tmp_path / "m.json").read_text())    # refitted, never stored
+    far = np.array([20.0, 3.0, -40.0])          # darker and bluer than every complete hole: LDA says complete
+    a = back.assess(far)
+    assert a["logit"] >= back.threshold_logit and a["novel"] and a["distance"] > a["limit"]
+    assert a["outcome"] == back.outcome(far) == "uncertain" and not back.is_complete(far)
+    for x in X[::7]:
+        a = back.assess(x)
+        assert a["outcome"] == B.operating_outcome(a["logit"], back.threshold_logit, back.threshold_cut,
+                                                   a["distance"], a["limit"])
+        assert back.is_complete(x) == (a["outcome"] == "complete")
+    bare = B.BurrHoleModel(**{k: getattr(back, k) for k in back.__dataclass_fields__ if k != "training"})
+    assert bare.novelty() is None and bare.assess(far)["outcome"] == "complete"   # no corpus, no guard
+
+
+def test_the_loocv_verdicts_are_the_rule_per_fold(tmp_path):
+    """The leave-one-out's per-sample outcomes are the same rule with each fold's threshold and guard: a planted
+    far vector on the complete side is 'uncertain', never a true positive; predicted/uncertain follow the
+    outcomes."""
+    m, _back, X, y = _toy_model(tmp_path)
+    Xs = np.r_[X[:8], X[60:68], [[20.0, 3.0, -40.0]]]
+    ys = np.r_[np.zeros(8), np.ones(8), [1]].astype(int)
+    lo = B.loocv_at_zero_fp_threshold(Xs, ys, "lda", extra=(np.r_[X[8:60], X[68:]], np.r_[y[8:60], y[68:]]),
+                                     novelty=True)
+    assert lo["outcomes"][-1] == "uncertain" and lo["novel"][-1] and lo["logits"][-1] >= lo["thresholds"][-1]
+    assert np.array_equal(lo["predicted"], lo["outcomes"] == "complete")
+    assert np.array_equal(lo["uncertain"], lo["outcomes"] == "uncertain")
+    assert lo["false_positives"] == 0 and lo["predicted"][8:16].sum() >= 7

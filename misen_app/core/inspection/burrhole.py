@@ -356,61 +356,7 @@ def hole_features(image: np.ndarray, circle: Circle, thesis: bool = True) -> dic
     sx = slice(max(int(cx) - b, 0), min(int(cx) + b + 1, w))
     feats.update(floor_structure_features(np.ascontiguousarray(alab[sy, sx]), rr[sy, sx], floor_ok[sy, sx],
                                           grey[sy, sx]))
-    feats.update(membrane_features(np.ascontiguousarray(crop[sy, sx]), ref, np.ascontiguousarray(alab[sy, sx]),
-                                   floor_ok[sy, sx]))
     return feats
-
-
-#: membrane features: a floor pixel is under blood when its bone-referenced a* exceeds MEMBRANE_BLOOD_A and its
-#: b* by MEMBRANE_BLOOD_AB (red, also a thin film: the blood class of _classes needs chroma > 22); a bone-dust
-#: speck when its referenced L* stands more than MEMBRANE_DUST_L above the grey opening of the floor (a white
-#: top-hat of MEMBRANE_DUST_PX: specks are 1-3 px grains, the dura's sheen and vessels are wider)
-MEMBRANE_BLOOD_A, MEMBRANE_BLOOD_AB = 12.0, 4.0
-MEMBRANE_DUST_L, MEMBRANE_DUST_PX = 6.0, 5
-#: pixels darker than this (sum of bone-referenced RGB, bone = 3) have no usable blue/green ratio
-MEMBRANE_MIN_SUM = 0.25
-
-
-def membrane_features(bgr: np.ndarray, ref_rgb: np.ndarray, alab: np.ndarray, floor: np.ndarray) -> dict:
-    """What the floor looks like where neither blood nor bone dust lies on it (beyond the thesis).
-
-    Why: the complete holes the operating model missed (tuning and unseen sets, model format 4) were dura
-    under pooled blood or under bone dust: the floor's median colour and percentiles are then those of the
-    blood film or the white specks, not of the membrane. So, on the floor pixels of the crop (BGR ``bgr``,
-    bone-referenced ``alab``, mask ``floor``): the fraction under blood (``blood_film_fraction``, red after
-    referencing, thin films included), the fraction of bone-dust specks (``dust_fraction``, white top-hat)
-    and of both with the glints (``excluded_fraction``); the median/25th percentile of referenced L* and the
-    median b* of the rest (``memb_L_p50``, ``memb_L_p25``, ``memb_b_p50``); and the blue/green ratio
-    ``log(B/G)`` of the bone-referenced RGB (bone 0) on every floor pixel bright enough except dust and
-    glints (``bg_p50``, ``bg_p75``, ``bg_p90``): blood is red with nearly equal, small G and B, so a blood
-    film over a pixel mostly darkens its G and B together and leaves their ratio (dura grey-blue > 0,
-    bone ~ 0, cancellous bone and marrow < 0); a darker hole or shadow scales G and B alike."""
-    import cv2
-
-    L, a, b = alab[..., 0], alab[..., 1], alab[..., 2]
-    n_f = max(int(floor.sum()), 1)
-    blood = (a > MEMBRANE_BLOOD_A) & (a > b + MEMBRANE_BLOOD_AB)
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (MEMBRANE_DUST_PX, MEMBRANE_DUST_PX))
-    dust = (L - cv2.morphologyEx(np.ascontiguousarray(L, np.float32), cv2.MORPH_OPEN, k)) > MEMBRANE_DUST_L
-    spec = L > SPECULAR_L
-    excl = (blood | dust | spec) & floor
-    out = {"blood_film_fraction": float((blood & floor).sum() / n_f), "dust_fraction": float((dust & floor).sum() / n_f),
-           "excluded_fraction": float(excl.sum() / n_f)}
-    keep = floor & ~excl
-    if keep.sum() < 10:
-        keep = floor & ~(dust | spec) if (floor & ~(dust | spec)).sum() >= 10 else floor
-    Lk = L[keep]
-    out["memb_L_p50"], out["memb_L_p25"] = float(np.median(Lk)), float(np.percentile(Lk, 25))
-    out["memb_b_p50"] = float(np.median(b[keep]))
-    # blue/green of the referenced RGB, blood pixels included (the film leaves the ratio), dust/glints not
-    rgb = bgr[..., ::-1].astype(np.float32) / (255.0 * np.asarray(ref_rgb, np.float32))
-    ok = floor & ~(dust | spec) & (rgb.sum(axis=-1) > MEMBRANE_MIN_SUM)
-    if ok.sum() < 10:
-        ok = floor
-    bg = np.log(np.maximum(rgb[..., 2][ok], 1e-3) / np.maximum(rgb[..., 1][ok], 1e-3))
-    for q, v in zip((50, 75, 90), np.percentile(bg, (50, 75, 90))):
-        out[f"bg_p{q}"] = float(v)
-    return out
 
 
 #: pixels of the bone-referenced image: blood = chroma > 22 with a* > b* (red); specular = L* > 97
