@@ -43,7 +43,20 @@
    change) and applied per fold, on the fold's training rows only, in the evaluation's leave-one-out, so
    the reported figures are those of the operating rule. It replaced the bright-floor guard (it catches its
    cases). Known limit: an image style that moves an incomplete floor *into* the complete class (gamma 1.6
-   on a thin inner table, tuning seed 131) is not novel and is not caught by it.
+   on a thin inner table, tuning seed 131) is not novel and is not caught by it. The rule (threshold bands
+   and guard) is written once, :func:`operating_outcome`; the model fits its guard when it is made (trained or
+   loaded) and decides with :meth:`BurrHoleModel.assess`.
+7. Measured and not adopted (session 7, model trained on tuning seeds 100-111, tested frozen on 112-125 =
+   1400 images, and with the demo protocol on 112-116): of the 17 complete holes missed, 7 are circle misses
+   (level 2: the best edge ratio is a ring through blood patches on the bone around the hole, centre 24-46 px
+   off), 4 are dura under heavy blood turned uncertain by the guard (log-odds 32-81, distance 7.6-12.6), 6
+   are just below the threshold. Colour computed on the floor pixels that are neither blood (a* > 12, > b* +
+   4, thin films included) nor bone-dust specks (white top-hat, 5 px), with the fractions excluded, and the
+   blood-film-invariant blue/green ratio log(B/G) of the bone-referenced RGB, added to the operating
+   features: 17 misses again (19 with the ratio), demo protocol 7 vs 8 of 500, 0 FP either way; dropping the
+   blood fractions from the guard's features: 18. Ranking the circles by the perimeter samples whose gradient
+   is radial: 10 -> 8 misplaced circles of 400 level-2 images, 2 new ones at level 0, detection 2x slower.
+   A lower complete-class quantile (0.5 %, 0.3 %): 14 misses, 0 FP; 0 %: 1 FP -- the quantile stays 1 %.
 """
 
 from __future__ import annotations
