@@ -482,3 +482,16 @@ def test_the_loocv_verdicts_are_the_rule_per_fold(tmp_path):
     assert np.array_equal(lo["predicted"], lo["outcomes"] == "complete")
     assert np.array_equal(lo["uncertain"], lo["outcomes"] == "uncertain")
     assert lo["false_positives"] == 0 and lo["predicted"][8:16].sum() >= 7
+
+
+@pytest.mark.parametrize("subtype", ["dura_bloody", "dura_bone_dust"])
+def test_shipped_model_calls_dura_under_blood_or_bone_dust_complete(subtype):
+    """Known answer: dura under pooled blood (a quarter to a half of the floor red) or bone dust, at the easy
+    and medium levels, is complete with a margin and inside the training distribution (the misses under blood
+    are at the hard level, mostly misplaced circles: see the module docstring)."""
+    model = B.load_default_model()
+    for seed in (21, 22):
+        for level in (0, 1):
+            r = B.inspect_burrhole(_scene(True, level, subtype, seed).image, model)
+            assert r["complete"] and r["outcome"] == "complete", (subtype, seed, level, r["reason"])
+            assert r["logit"] >= r["threshold_logit"] + 5 and not r["novelty"]["out_of_distribution"]
