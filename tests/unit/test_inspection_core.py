@@ -188,9 +188,11 @@ def test_model_json_round_trip_matches_sklearn(tmp_path):
 
 def test_shipped_model_loads():
     m = B.load_default_model()
-    # trained on 1200 generated images (burr-hole generator v3, tuning seeds 100-111): leave-one-out at the
-    # operating threshold (chosen per fold) no false positive among 600 incomplete holes, 7 false negatives
+    # trained on 1200 generated images (burr-hole generator v3, tuning seeds 100-111): leave-one-out with the
+    # operating rule (threshold chosen per fold, and the novelty guard fitted per fold) no false positive among
+    # 600 incomplete holes, 10 false negatives (7 before the guard was in the stored figures)
     assert m.n_train >= 1200 and m.loocv["false_positives_at_threshold"] == 0
+    assert m.loocv["false_negatives_at_threshold"] == 10 and m.trained_on["seeds"] == list(range(100, 112))
     assert m.trained_on["burrhole_generator_version"] == 3 and m.pos_quantile == B.OPERATING_POS_Q
     assert m.loocv["error_at_threshold"] <= 0.01 and m.loocv["fp_rate_upper_95"] < 0.006
     assert 0 < m.fp_rate_upper_95 < 0.02 and m.threshold_logit is not None
