@@ -92,3 +92,10 @@ def test_demo_inspection_contract(capsys):
     assert set(out["incision"]) >= {"correct_fraction", "false_positives", "n"}
     assert set(out["retraction"]) >= {"within_10pct_fraction", "n"}
     assert set(out["incision"]["per_difficulty"]) == {"0", "1", "2"}
+
+
+def test_demo_inspection_of_one_action(capsys):
+    rc, out = _run(capsys, "demo", "inspection", "--seed", "502", "--n", "3", "--action", "burrhole", "--no-tables",
+                   "--json")
+    assert rc == 0 and "burrhole" in out and not ({"incision", "retraction", "tables"} & set(out))
+    assert out["burrhole"]["n"] == 3 and out["burrhole"]["false_positives"] == 0
