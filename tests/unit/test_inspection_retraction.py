@@ -44,13 +44,13 @@ def test_half_retracted_is_not_complete():
             assert r.diameter_mm < s.planned_diameter_mm + 0.5
 
 
-def _scene(prong_xs, r_free=40.0, bar_half=7, tine_half=4, sigma=0.8, seed=0):
-    """Pink skin, an elliptic bone-coloured opening, two retractor blades (a bar with tines at
+def _scene(prong_xs, r_free=40.0, bar_half=7, tine_half=4, sigma=0.8, seed=0, opening_bgr=(170, 200, 225)):
+    """Pink skin, an elliptic bone-coloured opening (``opening_bgr``), two retractor blades (a bar with tines at
     ``prong_xs`` hooking each lip) of shaded steel with a specular streak; BGR uint8."""
     h, w = 300, 400
     img = np.zeros((h, w, 3), np.float32)
     img[:] = (150, 160, 205)
-    cv2.ellipse(img, (200, 150), (125, int(r_free + 6)), 0, 0, 360, (170, 200, 225), -1)
+    cv2.ellipse(img, (200, 150), (125, int(r_free + 6)), 0, 0, 360, opening_bgr, -1)
     steel = np.zeros((h, w), np.uint8)
     streak = np.zeros((h, w), np.uint8)
     for sgn in (-1, 1):
@@ -188,3 +188,68 @@ def test_blade_cores_drop_thick_tissue_and_speckle_keep_a_thin_blade():
     assert not kept[30, 100]
     kept2, _ = R._blade_cores(core, 0.5, despeckle=False)
     assert kept2[30, 100]
+
+
+def _sheet_mask(joined: bool = True):
+    """A retractor in the incision frame (150 x 200, centre row 75) whose opening's tissue was taken for steel:
+    bars at rows 40-47 and 103-110, tines at x = 70, 100, 130 (5 px wide) from each bar to the lips, and a
+    'steel' sheet over the opening between the lips (rows 56-94); with ``joined=False`` the sheet stops two
+    rows short of the tines."""
+    m = np.zeros((150, 200), bool)
+    m[40:48, 60:141] = True
+    m[103:111, 60:141] = True
+    for x in (70, 100, 130):
+        m[48:56, x - 2:x + 3] = True
+        m[95:103, x - 2:x + 3] = True
+    if joined:
+        m[56:95, 50:151] = True
+    else:
+        m[58:93, 50:151] = True
+    return m
+
+
+def test_tines_read_through_a_sheet_of_steel_coloured_tissue():
+    # hard scenes: pale bone as light and as cool as the steel grows the steel over the whole opening; the
+    # bar-row search then took the sheet for a bar and found no tine (no scale). Read as a sheet, the tines
+    # are the steel columns in the skin band between each bar and the lip
+    m = _sheet_mask()
+    plain, _, _, _ = R.tines_of(m, (100.0, 75.0), sheet=False)
+    assert sum(len(t) for t in plain) == 0
+    sides, width, bar, dbg = R.tines_of(m, (100.0, 75.0), sheet=True)
+    assert [len(t) for t in sides] == [3, 3]
+    for side in sides:
+        assert [t[0] for t in side] == pytest.approx([70, 100, 130], abs=0.6)
+    assert dbg["side-1"]["lip_row"] == 56 and dbg["side+1"]["lip_row"] == 94
+    assert dbg["side-1"]["bar_row"] == 47 and dbg["side+1"]["bar_row"] == 103
+    assert bar == pytest.approx(8, abs=1)
+    # the sheet and the tines are one reading: _tines_either prefers it (more tines)
+    assert sum(len(t) for t in R._tines_either(m, (100.0, 75.0))[0]) == 6
+    # a sheet apart from the tines (a glint on the tissue) is not read as one
+    sides2, _, _, dbg2 = R.tines_of(_sheet_mask(joined=False), (100.0, 75.0), sheet=True)
+    assert not any("lip_row" in v for v in dbg2.values())
+
+
+def test_steel_cut_to_the_tines_ending_where_their_streak_ends():
+    m = _sheet_mask()
+    sides, width, bar, dbg = R.tines_of(m, (100.0, 75.0), sheet=True)
+    L = np.full(m.shape, 55.0, np.float32)
+    for x in (70, 100, 130):                     # the tines' streaks reach 5 rows past each lip
+        L[40:62, x - 1:x + 1] = 80.0
+        L[89:111, x - 1:x + 1] = 80.0
+    eye = cv2.getRotationMatrix2D((100.0, 75.0), 0.0, 1.0)
+    steel, steel_rot, new_sides = R._steel_from_lattice(m, m.copy(), sides, dbg, L, eye, (100.0, 75.0))
+    assert [t[2] for t in new_sides[0]] == [61.0] * 3 and [t[2] for t in new_sides[1]] == [89.0] * 3
+    assert not steel[62:89].any()                   # the opening between the tips is free
+    assert steel[56:62, 69:72].all() and not steel[56:62, 80:90].any()   # tines kept to their tips, sheet cut
+    assert steel[40:48].sum() == m[40:48].sum()     # the bars untouched
+
+
+def test_hard_pale_bone_sheet_measured_with_its_scale():
+    # seed 107 image 69 (level 2, incomplete): grey-white bone taken for steel over the whole opening; before,
+    # no tine and no scale ('uncertain'); read through the sheet: scale and circle within 10 %, not complete
+    s = _tuning_sample(107, 69)
+    r = _inspect(s)
+    assert any("cut to its tines" in w for w in r.warnings), r.warnings
+    assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10)
+    assert not r.complete

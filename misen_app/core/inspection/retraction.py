@@ -39,7 +39,12 @@ b. the retractor is recognised by its specular cores, the lightest and coolest c
    (no tines, no scale: 'uncertain', or a circle 25-80 % small). A core-coloured region wider than any blade
    is tissue (it seeds "not steel") and core components smaller than a highlight are speckle; if a blade
    then shows no tines (a dull blade whose only highlights are small) the unfiltered cores are used;
-c. the tines in the incision frame (steel between each cross-bar and the opening), the prong pitch from
+c. the tines in the incision frame (steel between each cross-bar and the opening; when the steel grew over the
+   whole opening -- pale bone as light and cool as the steel, its pixels in the core cluster, a solid sheet
+   the tines run into -- the tines are read in the skin band between each bar and the sheet, the steel between
+   the lips is cut to the tines, each to where its specular streak ends, and what the steel marker then
+   floods that is unlike the skin is opening: :func:`_steel_from_lattice`; tuning seeds 100-125 level 2,
+   812 -> 815 of 858 within 10 %, 0 false positives), the prong pitch from
    the tine lattice with the most inliers (a missed tine doubles one spacing, a spurious candidate is
    dropped), checked against the cross-bar thickness, whose ratio to the prong spacing is known for the
    retractor (``bar_width_mm``): a pitch read twice too large (the middle tine missed on every blade) is
@@ -93,6 +98,10 @@ CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
 BLADE_MAX_HALF_PX = 18.0        # the widest blade's half-width (image px; FAR_FROM_CORE_PX is 1.4 of it)
 THICK_CORE_FACTOR = 1.3         # core-coloured regions holding a disc this many half-widths are not steel
+STEEL_FLOOD_Z2 = 10.0           # steel-flooded pixels this unlike the skin (robust z^2) are tissue (see _free_space)
+SHEET_FRACTION = 0.4            # tissue taken for steel: this much of the opening's rows under the bar is 'steel'
+TIP_REACH_PITCHES = 0.6         # a prong tip reaches at most this far past the lip (3 mm at a 5 mm pitch)
+STREAK_DL = 3.0                 # a tine's specular streak is this much lighter (L*) than the tissue beside it
 BLOOD_WARMTH = 10.0             # blood is this much warmer than the skin (``warmth``; skin in shade is cooler)
 MIN_CORE_AREA_PX = 16           # core components smaller than this (image px^2) are speckle, not highlights
 WARM_FRACTION = 0.75            # clusters this far from the steel's warmth towards the skin's seed "not steel"
@@ -685,10 +694,13 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
     return best, alts, problems, weak
 
 
-def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, float | None, dict]:
+def tines_of(steel_rot: np.ndarray, centre: tuple[float, float], sheet: bool = False) -> tuple[list, float | None, dict]:
     """Tines of each blade in the incision frame (incision horizontal): per side of the centre row, the
     steel columns between the cross-bar and the opening. Returns ([[(x, width, tip row), ...] top,
-    bottom], median tine width, median cross-bar thickness, debug)."""
+    bottom], median tine width, median cross-bar thickness, debug). With ``sheet`` a run of 'bar' rows reaching
+    the centre row is read as a sheet of steel-coloured tissue over the opening (see :func:`_steel_from_lattice`):
+    the bar is the next run outward and, when the sheet is solid (:data:`SHEET_FRACTION`) and the tines run into
+    it, the tines are measured between the bar and the sheet, whose first row is the lip (``debug["lip_row"]``)."""
     import cv2
 
     h, w = steel_rot.shape
@@ -705,8 +717,32 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
             sides.append([])
             continue
         inner = bar_rows.max() if sgn < 0 else bar_rows.min()      # the bar edge nearest the opening
+        lip = None
+        if sheet and abs(inner - cy) <= 2:
+            # a 'bar' reaching the centre row is the opening's tissue taken for steel (pale bone as light and
+            # as cool as the steel): the bar is the next run of bar rows outward, the tines are measured in
+            # the skin band between it and the tissue (the first row of the tissue is the lip)
+            r = inner
+            while 0 <= r + sgn < h and bars[r + sgn].any():
+                r += sgn
+            outer = bar_rows[sgn * (bar_rows - r) > 0]
+            if outer.size:
+                o_in = outer.max() if sgn < 0 else outer.min()
+                cols = np.nonzero(bars[o_in])[0]
+                r0_, r1_ = sorted((r, int(round(cy))))
+                # only a solid sheet of 'steel' over the opening (bar-glint speckle in it is not)
+                frac = float(steel_rot[r0_:r1_ + 1, cols.min():cols.max() + 1].mean()) if cols.size else 0.0
+                # and the tines run from the bar into it (every row between them holds steel): a sheet apart
+                # from the tines is something else (a glint on the tissue)
+                g0, g1 = sorted((int(o_in), int(r)))
+                joined = cols.size and bool(steel_rot[g0 + 1:g1, cols.min():cols.max() + 1].any(axis=1).all())
+                inner = o_in     # a bar never reaches the centre row
+                if frac >= SHEET_FRACTION and joined:
+                    lip = r
         # the bar's own row band: contiguous rows of bar around ``inner``
         band = (rows > inner) & (rows < cy) if sgn < 0 else (rows < inner) & (rows > cy)
+        if lip is not None:
+            band &= (rows < lip) if sgn < 0 else (rows > lip)
         # the bar: the contiguous run of bar rows from ``inner`` outward; its extent and thickness
         r = inner
         while 0 <= r + sgn < h and bars[r + sgn].any():
@@ -744,8 +780,72 @@ def tines_of(steel_rot: np.ndarray, centre: tuple[float, float]) -> tuple[list, 
         widths += [t[1] for t in tines]
         sides.append(tines)
         dbg[f"side{sgn:+d}"] = {"bar_row": int(inner), "bar_x": [int(x0), int(x1)], "tines": tines}
+        if lip is not None:
+            dbg[f"side{sgn:+d}"]["lip_row"] = int(lip)
     return (sides, (float(np.median(widths)) if widths else None),
             (float(np.median(bar_thick)) if bar_thick else None), dbg)
+
+
+def _steel_from_lattice(steel, steel_rot, sides, dbg, lightness, M, centre):
+    """The retractor when the opening's tissue was taken for steel (:func:`tines_of` found the lips): between
+    the lips only the tines are steel, each from the lip to its tip. The tip is where the tine's specular streak
+    ends (its lightest column no longer :data:`STREAK_DL` lighter than the tissue a tine width to each side),
+    at most :data:`TIP_REACH_PITCHES` neighbouring-tine spacings past the lip. Returns (steel, the rotated steel,
+    the tines with their tips)."""
+    import cv2
+
+    h, w = steel_rot.shape
+    L = cv2.warpAffine(lightness.astype(np.float32), M, (w, h), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    xs = sorted(t[0] for side in sides for t in side)
+    gaps = np.diff(xs)
+    pitch = float(np.median(gaps[gaps > 2])) if (gaps > 2).any() else 10.0
+    lip = {-1: dbg.get("side-1", {}).get("lip_row"), 1: dbg.get("side+1", {}).get("lip_row")}
+    top = lip[-1] if lip[-1] is not None else int(round(centre[1]))
+    bot = lip[1] if lip[1] is not None else int(round(centre[1]))
+    keep = np.zeros((h, w), bool)
+    new_sides = []
+    for sgn, side in zip((-1, 1), sides):
+        start = lip[sgn]
+        out = []
+        for x, wid, tip in side:
+            if start is None:
+                out.append((x, wid, tip))
+                continue
+            hw_ = max(1.0, wid / 2.0)
+            a, b = int(max(0, np.floor(x - hw_))), int(min(w, np.ceil(x + hw_) + 1))
+            la, lb = int(max(0, round(x - 3 * hw_))), int(min(w - 1, round(x + 3 * hw_)))
+            reach = int(np.ceil(TIP_REACH_PITCHES * pitch))
+            t = start
+            for k in range(reach + 1):
+                row = start - sgn * k      # from the lip towards the centre
+                if not 0 <= row < h:
+                    break
+                d = L[row, a:b].max() - 0.5 * (L[row, la] + L[row, lb])
+                if d < STREAK_DL:
+                    break
+                t = row
+            out.append((x, wid, float(t)))
+            r0, r1 = sorted((start, t))
+            keep[r0:r1 + 1, a:b] = True
+        new_sides.append(out)
+    between = np.zeros((h, w), bool)
+    between[min(top, bot):max(top, bot) + 1] = True
+    cut = between & steel_rot & ~keep
+    steel_rot = steel_rot & ~cut
+    back = cv2.warpAffine(cut.astype(np.uint8), cv2.invertAffineTransform(M), (w, h), flags=cv2.INTER_NEAREST) > 0
+    return steel & ~back, steel_rot, new_sides
+
+
+def _tines_either(steel_rot: np.ndarray, centre: tuple[float, float]):
+    """:func:`tines_of` as the retractor mask is, or as if the opening's tissue had been taken for steel (a
+    sheet over the opening that the tines run into): the reading that shows more tines."""
+    plain = tines_of(steel_rot, centre, sheet=False)
+    sheet = tines_of(steel_rot, centre, sheet=True)
+    if any("lip_row" in v for k, v in sheet[3].items() if k.startswith("side")) and \
+            sum(len(t) for t in sheet[0]) > sum(len(t) for t in plain[0]):
+        return sheet
+    return plain
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -866,7 +966,8 @@ def _steel_mask(img: np.ndarray, centres_hint: np.ndarray | None, scale: float =
     return steel, centres, [], (lab, sl), feat
 
 
-def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: float = 1.0):
+def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: float = 1.0,
+                steel_like_opening: bool = False):
     """Stage B of the fast pipeline: the opening against the skin, the steel fixed (marker watershed).
     Seeds: the image border (skin); the space between opposing prong tips, the ROI centre and the
     clearly-not-skin pixels (blood, bone, fat; robust colour distance from the border's skin) connected
@@ -914,6 +1015,16 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
     ws = cv2.watershed(feat, mk)
     op = (ws == 3).astype(np.uint8)
     op = ((op > 0) | ((ws == -1) & (cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0))).astype(np.uint8)
+    if steel_like_opening:
+        # the opening's tissue looks like steel (the steel was cut to its tines): the steel marker floods it;
+        # what the steel took that is not steel, clearly not skin and touches the opening is opening
+        grab = ((ws == 2) & ~steel & (z2 > STEEL_FLOOD_Z2) & roi).astype(np.uint8)
+        if grab.any():
+            ng, cg = cv2.connectedComponents(grab, connectivity=8)
+            touch = np.unique(cg[(cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0) & (grab > 0)])
+            touch = touch[touch > 0]
+            if touch.size:
+                op = op | np.isin(cg, touch).astype(np.uint8)
     if BLOOD_WARMTH:
         # blood pools at the lips, and the watershed can give it to the skin (a bite out of the circle wider
         # than the notch closing). Vignette-shaded skin is darker but not redder; blood is much redder than
@@ -959,17 +1070,26 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     # inside the opening whatever its colour (the tips hook the lips)
     M = cv2.getRotationMatrix2D((float(cw[0]), float(cw[1])), incision_angle_deg, 1.0)
     steel_rot = cv2.warpAffine(steel.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
-    sides, width_px, bar_px, dbg = tines_of(steel_rot, cw)
+    # the tines as the retractor is, and as if the opening's tissue had been taken for steel (a sheet over the
+    # opening that the tines run into, :func:`tines_of`): the reading that shows more tines
+    sides, width_px, bar_px, dbg = _tines_either(steel_rot, cw)
     if not (len(sides) == 2 and sides[0] and sides[1]):
         # the retractor has two blades: when one shows no tines, the speckle filter may have taken the only
         # (small) highlights of a dull blade; the unfiltered cores are used if they show more tines
         alt = _steel_mask(img, centres, f, despeckle=False)
         if alt[0] is not None:
             alt_rot = cv2.warpAffine(alt[0].astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
-            alt_t = tines_of(alt_rot, cw)
+            alt_t = _tines_either(alt_rot, cw)
             if sum(len(t) for t in alt_t[0]) > sum(len(t) for t in sides):
                 steel, centres, _, labs, feat = alt
                 steel_rot, (sides, width_px, bar_px, dbg) = alt_rot, alt_t
+    lips = {k: v["lip_row"] for k, v in dbg.items() if k.startswith("side") and "lip_row" in v}
+    sheet_cut = bool(lips) and len(sides) == 2 and bool(sides[0]) and bool(sides[1])
+    if sheet_cut:
+        # the opening's tissue was taken for steel; the lips and the tines are known: the steel between the
+        # lips is the tines only, up to their tips (found on the image)
+        steel, steel_rot, sides = _steel_from_lattice(steel, steel_rot, sides, dbg, labs[1][..., 0], M, cw)
+        warnings.append("the opening is as light and cool as the steel: the retractor cut to its tines")
     hint, tip_gap = None, None
     m = max(1.0, 3 * f)
     one_sided = False
@@ -994,7 +1114,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
             rect = np.zeros((hw, ww), np.uint8)
             rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
             hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (ww, hw), flags=cv2.INTER_NEAREST) > 0
-    free = _free_space(labs, feat, steel, cw, r_roi * f, hint, warnings, f)
+    free = _free_space(labs, feat, steel, cw, r_roi * f, hint, warnings, f, steel_like_opening=sheet_cut)
     if f != 1.0:   # back to full resolution for the distance map (sub-pixel boundaries by interpolation)
         free = cv2.resize(free.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
         steel = cv2.resize(steel.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
