@@ -253,3 +253,32 @@ def test_hard_pale_bone_sheet_measured_with_its_scale():
     assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
     assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10)
     assert not r.complete
+
+
+def test_core_cluster_of_dull_blades_on_pale_skin():
+    skin = np.array([65.0, 8.0, 14.0])
+    ax = R.WARM_AXIS
+    def col(dl, warm):   # a colour dl lighter than the skin and ``warm`` along the warm hue axis
+        ab = skin[1:] + warm * ax
+        return [skin[0] + dl, ab[0], ab[1]]
+    tissue = [col(-20, 15), col(-35, 25), col(8, 6), col(0, 0.5)]
+    # a normal highlight: lighter and cooler than the skin
+    assert R.steel_core_cluster(np.array(tissue + [col(12, -6)]), skin) == 4
+    # the highlight only slightly cooler than the skin but far lighter (seed 125 image 88: dL +25, warmth -2.4)
+    assert R.steel_core_cluster(np.array(tissue + [col(25, -2.4)]), skin) == 4
+    # a dull blade as light as the skin, or a little darker, and clearly cooler (seed 122 image 79: -4, -5.8)
+    assert R.steel_core_cluster(np.array(tissue + [col(-4, -5.8)]), skin) == 4
+    # warm or dark clusters alone are no retractor
+    assert R.steel_core_cluster(np.array(tissue + [col(25, 3)]), skin) is None
+    assert R.steel_core_cluster(np.array(tissue + [col(-12, -8)]), skin) is None
+
+
+@pytest.mark.parametrize("seed, i", [(119, 72), (116, 97)])
+def test_hard_dull_blades_found_and_measured(seed, i):
+    # level 2: pale skin, dull blades, no cluster both lighter and cooler than the skin: 'no retractor
+    # highlights found' before; now the blade is found, scale and circle within 10 %, no false positive
+    s = _tuning_sample(seed, i)
+    r = _inspect(s)
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
+    assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
+    assert not (r.complete and not s.complete)

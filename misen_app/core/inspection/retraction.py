@@ -95,6 +95,8 @@ LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this m
                                 # circle bulges between the tines to the lips; clamping made them 30-60 % small)
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
 CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
+BRIGHT_CORE_DL = 15.0           # failing that: a cluster this much lighter than the skin, not warmer, or
+DULL_CORE_DL, DULL_CORE_COOL = 6.0, 5.0   # one at most this much darker and this much cooler (dull blades)
 FAR_FROM_CORE_PX = 26            # no steel pixel is farther from its blade's specular streak (1.4 half-widths)
 BLADE_MAX_HALF_PX = 18.0        # the widest blade's half-width (image px; FAR_FROM_CORE_PX is 1.4 of it)
 THICK_CORE_FACTOR = 1.3         # core-coloured regions holding a disc this many half-widths are not steel
@@ -581,6 +583,15 @@ def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
         return int(np.argmax(np.where(ok, c[:, 0] - warm, -np.inf)))
     # a matt blade on pale skin has no highlight brighter than the skin: the clearly coolest light cluster
     ok = (c[:, 0] > 45.0) & (warm < -3 * CORE_MIN_COOL)
+    if ok.any():
+        return int(np.argmin(np.where(ok, warm, np.inf)))
+    # pale skin, dull blades, a strong white balance (tuning seeds 100-125, level 2: 8 of 43 misses had no
+    # core cluster): a highlight far lighter than the skin and not warmer, or a cluster about as light as the
+    # skin and clearly cooler. The tines and the prong pitch still have to be found on what grows from it
+    bright = (c[:, 0] > skin_lab[0] + BRIGHT_CORE_DL) & (warm < 0)
+    if bright.any():
+        return int(np.argmax(np.where(bright, c[:, 0], -np.inf)))
+    ok = (c[:, 0] > max(45.0, skin_lab[0] - DULL_CORE_DL)) & (warm < -DULL_CORE_COOL)
     if ok.any():
         return int(np.argmin(np.where(ok, warm, np.inf)))
     return None
