@@ -87,3 +87,41 @@ def test_a_simulated_registration_is_not_sent_to_the_robot_in_the_patient_frame_
         assert plan.send_to_robot() is not None and w.wait_for_jobs(30) and sent
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_a_landmark_corrected_while_kocher_runs_does_not_get_the_old_trajectory(shared_window, head, qapp,
+                                                                                 monkeypatch):
+    """Before: Kocher planned from the landmarks as they were when it started; a tragus dragged to its right
+    place meanwhile was saved in the plan beside a trajectory computed from the wrong place."""
+    from misen_app.core.planning import presets
+    from misen_app.pipelines import planning_jobs
+
+    from .helpers import close_panels, landmark_result, open_with_panels
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, _reg, plan = panels
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+
+        def slow_kocher(volume, landmarks, side, diameter_mm, progress=None, cancel=None):
+            time.sleep(0.6)
+            return presets.propose_kocher(volume, landmarks, side=side, diameter_mm=diameter_mm)
+
+        monkeypatch.setenv("MISEN_IN_PROCESS", "1")
+        monkeypatch.setattr(planning_jobs, "kocher_job", slow_kocher)
+        job = plan.run_kocher("right")
+        assert job is not None
+        w.case.landmarks.move("left_tragus", np.asarray(lm["left_tragus"]) + [0.0, 4.0, 0.0], who="dr_b")
+        assert w.wait_for_jobs(120)
+        assert plan.plan is None or not plan.plan.trajectories
+        assert "L tragus moved 4.0 mm" in plan.preset_note.text() and "Run it again" in plan.preset_note.text()
+        # unchanged landmarks: the trajectory is added
+        w.case.landmarks.validate("left_tragus", who="dr_b")
+        plan.run_kocher("right")
+        assert w.wait_for_jobs(120)
+        assert plan.plan is not None and len(plan.plan.trajectories) == 1
+    finally:
+        close_panels(w, qapp, panels)

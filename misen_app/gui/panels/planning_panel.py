@@ -22,7 +22,7 @@ from misen_app.core.planning.patient_space import registration_from_case
 from misen_app.core.planning.plan_file import (Plan, PlanFileError, autosave, discard_autosave, find_recovery,
                                                load_plan, save_plan)
 from misen_app.core.planning.trajectory import Trajectory, TrajectoryError, trajectory_view_planes
-from misen_app.model.case import LinesLayer, PointsLayer
+from misen_app.model.case import LinesLayer, PointsLayer, display_name
 from misen_app.model.identity import KeptByVolume
 
 log = logging.getLogger(__name__)
@@ -77,6 +77,24 @@ def registration_info(reg) -> dict:
     if sim:
         info["simulation"] = dict(sim)
     return info
+
+
+def landmarks_changed_since(before, now, tol_mm: float = 1e-3) -> str:
+    """'' when the planning landmarks ``now`` are those ``before`` (names, positions, statuses), else what
+    changed ("L tragus moved 2.0 mm", "R tragus: auto -> validated")."""
+    a = {lm.name: lm for lm in before}
+    b = {lm.name: lm for lm in now}
+    out = []
+    for name in sorted(set(a) | set(b)):
+        if name not in a or name not in b:
+            out.append(f"{display_name(name)} {'added' if name in b else 'removed'}")
+            continue
+        d = float(np.linalg.norm(np.asarray(a[name].position_lps, float) - np.asarray(b[name].position_lps, float)))
+        if d > tol_mm:
+            out.append(f"{display_name(name)} moved {d:.1f} mm")
+        elif a[name].status != b[name].status:
+            out.append(f"{display_name(name)}: {a[name].status} -> {b[name].status}")
+    return ("the landmarks changed (" + ", ".join(out) + ")") if out else ""
 
 
 class PlanningPanel(QtWidgets.QWidget):
@@ -754,6 +772,13 @@ class PlanningPanel(QtWidgets.QWidget):
 
         def done(prop):
             self.case.check_identity(ident, "the Kocher trajectory")
+            changed = landmarks_changed_since(entries, self.planning_landmarks()[0])
+            if changed:  # a landmark corrected while it ran: the trajectory is of the positions before
+                msg = (f"Kocher ({side}): {changed} while it ran; its trajectory, made from the landmarks as "
+                       "they were, is not added. Run it again.")
+                self._set_note(msg, "warning")
+                self.window.notify(msg, "warning")
+                return
             plan = self.ensure_plan()
             t = prop.trajectory.copy(name=plan.unique_name(prop.trajectory.name))
             t.notes.extend(checked.warnings)
