@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+
 from misen_app.cli._parsers import command_group, subparsers_of
 
 
@@ -72,7 +73,8 @@ def cmd_register(args) -> int:
     from misen_app.core.registration.analysis import analyse, read_points_csv
 
     moving, moving_volume, notes = _read_moving(args.moving)
-    fixed = read_points_csv(args.fixed)
+    fixed, camera_session, fixed_fle, fixed_notes = _read_fixed(args.fixed)
+    notes = notes + fixed_notes
     volume_block = moving_volume
     if getattr(args, "volume", None):  # the CT the moving points are on: stamped, checked against a JSON's
         from misen_app.cli.planning_cmds import check_result_volume, load_volume_for_cli
@@ -89,6 +91,9 @@ def cmd_register(args) -> int:
     # the CT the registration belongs to (None: CSV points without --volume); `misen plan check|send
     # --registration` refuse it on another CT's plan
     payload["volume"] = volume_block
+    if camera_session is not None:  # patient points triangulated by the cameras: their session and FLE
+        payload["camera_session"] = camera_session
+        payload["fle_per_fiducial_mm"] = {k: v for k, v in fixed_fle.items() if k in payload["fiducials"]}
     if args.report:
         from misen_app.core.registration.report import write_registration_report
 
@@ -121,6 +126,49 @@ def _read_moving(path):
     if bad:
         notes.append("moving points not validated: " + ", ".join(bad))
     return pts, stored, notes
+
+
+def _read_fixed(path):
+    """(points, camera session or None, {id: FLE mm}, notes): a point CSV, or the JSON of ``misen
+    triangulate --json`` (the positions of the triangulated points in the rig frame; those not triangulated
+    are named in the notes, never guessed; each point's FLE is the RMS of its covariance)."""
+    from pathlib import Path
+
+    from misen_app.core.registration.analysis import read_points_csv
+
+    if Path(path).suffix.lower() != ".json":
+        return read_points_csv(path), None, {}, []
+    import json
+
+    import numpy as np
+
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read patient points {Path(path).name}: {exc}") from None
+    pts_in = d.get("points") if isinstance(d, dict) else None
+    if not isinstance(pts_in, dict):
+        raise ValueError(f"{Path(path).name}: expected the JSON of `misen triangulate --json` "
+                         "({\"points\": {NAME: {\"position\": [x, y, z], ...}}, \"session\": {...}}) or a CSV")
+    pts, fle, skipped = {}, {}, []
+    for name, v in pts_in.items():
+        pos = v.get("position") if isinstance(v, dict) else v
+        if pos is None:
+            skipped.append(f"{name} ({v.get('message') or v.get('status') or 'no position'})"
+                           if isinstance(v, dict) else str(name))
+            continue
+        arr = np.asarray(pos, dtype=float).reshape(-1)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"{Path(path).name}: point {name!r}: position must be 3 finite numbers")
+        pts[str(name)] = arr
+        cov = v.get("covariance") if isinstance(v, dict) else None
+        if cov is not None:
+            fle[str(name)] = float(np.sqrt(np.trace(np.asarray(cov, float))))
+    notes = [f"patient points not triangulated (left out): {', '.join(skipped)}"] if skipped else []
+    session = d.get("session") if isinstance(d.get("session"), dict) else None
+    if session is None:
+        notes.append(f"patient points {Path(path).name} name no camera session")
+    return pts, session or {}, fle, notes
 
 
 def cmd_tre(args) -> int:
@@ -238,7 +286,8 @@ def register(sub, bench) -> None:
     p = sub.add_parser("register", help="point-based rigid registration with FRE/FLE/TRE analysis")
     p.add_argument("--moving", required=True, help="CSV id,x,y,z of image (CT, LPS mm) points, or a landmarks "
                    "JSON (misen landmarks --json, a plan file): its 'volume' block goes into the result")
-    p.add_argument("--fixed", required=True, help="CSV id,x,y,z of patient-space points (mm)")
+    p.add_argument("--fixed", required=True, help="CSV id,x,y,z of patient-space points (mm), or the JSON of "
+                   "`misen triangulate --json` (its camera session and per-point FLE go into the result)")
     p.add_argument("--fiducials", help="comma-separated ids to register on (default: all common ids)")
     p.add_argument("--weights", help="per-fiducial weights omega (thesis Eq. 3.8) as id=w,...")
     p.add_argument("--fle", type=_fle_mm, default=None,

@@ -137,3 +137,37 @@ def test_misen_landmarks_json_names_its_ct(two_heads, capsys):
     assert code == 0
     doc = json.loads(out)
     assert doc["volume"]["sha256"] == ident_a["sha256"] and doc["volume"]["shape"] == ident_a["shape"]
+
+
+def test_register_ct_landmarks_onto_triangulated_points_carries_the_camera_session(two_heads, capsys, tmp_path):
+    """The camera panel's Register from the command line: `misen triangulate --json` as --fixed (before: a
+    CSV only, so the chain landmarks -> triangulate -> register needed hand conversion and lost the camera
+    session); a point seen by one camera is left out and named, never guessed."""
+    a, _b, lm, ident_a, _ident_b = two_heads
+    shift = np.array([3.0, -2.0, 400.0])
+    tri = {"points": {k: {"position": list(np.asarray(v, float) + shift), "covariance": np.diag([0.04, 0.04, 0.5]).tolist(),
+                          "status": "ok", "views": 2} for k, v in lm.items() if k != "left_tragus"},
+           "session": {"calibration_sha256": "c" * 64, "camera_ids": ["cam0", "cam1"]}}
+    tri["points"]["left_tragus"] = {"position": None, "covariance": None, "status": "too_few_views",
+                                    "message": "seen by 1 camera(s); at least 2 are needed", "views": 1}
+    (tmp_path / "tri.json").write_text(json.dumps(tri))
+    (tmp_path / "lm_a.json").write_text(json.dumps(_landmarks_doc(lm, ident_a)))
+    code, out, _ = _run(capsys, "register", "--moving", tmp_path / "lm_a.json", "--fixed", tmp_path / "tri.json", "--json")
+    r = json.loads(out)
+    assert code == 0 and sorted(r["fiducials"]) == sorted(k for k in lm if k != "left_tragus")
+    np.testing.assert_allclose(np.asarray(r["matrix"])[:3, 3], shift, atol=1e-6)
+    assert r["camera_session"] == tri["session"] and r["volume"]["sha256"] == ident_a["sha256"]
+    assert np.isclose(r["fle_per_fiducial_mm"]["right_tragus"], np.sqrt(0.58))
+    assert any("not triangulated" in w and "left_tragus" in w for w in r["warnings"])
+    (tmp_path / "bad.json").write_text(json.dumps({"points": [1, 2]}))
+    code, out, _ = _run(capsys, "register", "--moving", tmp_path / "lm_a.json", "--fixed", tmp_path / "bad.json", "--json")
+    assert code == 1 and "bad.json" in json.loads(out)["error"]
+
+
+def test_a_registration_file_that_is_not_one_is_named(tmp_path):
+    """Before: 'registration JSON has no ct_to_patient...' without the file (a landmarks file given by mistake)."""
+    from misen_app.core.planning.patient_space import PlanRegistrationError, registration_from_json
+
+    (tmp_path / "lm.json").write_text(json.dumps({"right_tragus": [1.0, 2.0, 3.0]}))
+    with pytest.raises(PlanRegistrationError, match=r"^registration lm\.json: .*no 'ct_to_patient'"):
+        registration_from_json(tmp_path / "lm.json")

@@ -159,7 +159,10 @@ def registration_from_json(path) -> PlanRegistration:
         d = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise PlanRegistrationError(f"cannot read registration {p.name}: {exc}") from None
-    return registration_from_mapping(d, source=p.name)
+    try:
+        return registration_from_mapping(d, source=p.name)
+    except PlanRegistrationError as exc:  # name the file: the user may have given the wrong one
+        raise PlanRegistrationError(f"registration {p.name}: {exc}") from None
 
 
 @dataclass(frozen=True)
