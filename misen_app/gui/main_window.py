@@ -762,12 +762,37 @@ class MainWindow(QtWidgets.QMainWindow):
         study = max(230 if self.width() >= 1500 else 215, self.study_dock.minimumSizeHint().width())
         docks, sizes = [self.study_dock], [study]
         if getattr(self, "_panel_dock", None) is not None:
-            tabs = max([b.sizeHint().width() + 12 for b in bars if b.isVisible()] or [0])
-            seps = 2 * self.style().pixelMetric(QtWidgets.QStyle.PixelMetric.PM_DockWidgetSeparatorExtent, None, self)
-            room = max(350, self.width() - study - seps - int(math.ceil(0.45 * self.width())))
             docks.append(self._panel_dock)
-            sizes.append(min(room, max(350, int(0.22 * self.width()), tabs)))
+            sizes.append(self._panel_dock_width(study))
         self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
+
+    def _panel_dock_width(self, study: int) -> int:
+        bars = [b for b in self.findChildren(QtWidgets.QTabBar) if b.isVisible()]
+        tabs = max([b.sizeHint().width() + 12 for b in bars] or [0])
+        seps = 2 * self.style().pixelMetric(QtWidgets.QStyle.PixelMetric.PM_DockWidgetSeparatorExtent, None, self)
+        room = max(350, self.width() - study - seps - int(math.ceil(0.45 * self.width())))
+        return min(room, max(350, int(0.22 * self.width()), tabs))
+
+    def resizeEvent(self, event) -> None:  # noqa: N802
+        super().resizeEvent(event)
+        if getattr(self, "_docks_sized", False):
+            timer = getattr(self, "_widen_timer", None)
+            if timer is None:
+                timer = self._widen_timer = QtCore.QTimer(self)
+                timer.setSingleShot(True)
+                timer.timeout.connect(self._widen_panel_dock)
+            timer.start(0)
+
+    def _widen_panel_dock(self) -> None:
+        """A window made larger again gives the panels their width back: Qt gives all the growth to the
+        views, so after a shrink (un-maximise, a smaller screen) the dock stayed narrow for good, the
+        landmark table cut at 'Status' behind a horizontal scroll bar even at 2500 px. Only widens."""
+        dock = getattr(self, "_panel_dock", None)
+        if dock is None or not dock.isVisible() or dock.isFloating():
+            return
+        want = self._panel_dock_width(self.study_dock.width() if self.study_dock.isVisible() else 0)
+        if dock.width() < want - 4:
+            self.resizeDocks([dock], [want], QtCore.Qt.Orientation.Horizontal)
 
     def quit_concerns(self) -> list[str]:
         """What quitting now would stop or leave unsaved: running jobs (with their progress) and plans

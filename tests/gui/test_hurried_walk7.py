@@ -125,3 +125,29 @@ def test_a_landmark_corrected_while_kocher_runs_does_not_get_the_old_trajectory(
         assert plan.plan is not None and len(plan.plan.trajectories) == 1
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_the_panel_dock_gets_its_width_back_when_the_window_grows_again(qapp):
+    """Before: shrink the window (un-maximise) and grow it again: the growth all went to the views and the
+    panel dock stayed ~220 px for good (the landmark table cut at 'Status', a horizontal scroll bar)."""
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow()
+    w._quiet = True
+    try:
+        w.resize(1600, 1000)
+        w.show()
+        for _ in range(20):
+            qapp.processEvents()
+        first = w._panel_dock.width()
+        assert first >= 350
+        w.resize(800, 560)
+        for _ in range(20):
+            qapp.processEvents()
+        w.resize(1600, 1000)
+        for _ in range(20):
+            qapp.processEvents()
+        assert w._panel_dock.width() >= first - 8
+        assert w.centralWidget().width() >= 0.4 * w.width()
+    finally:
+        w.close()
