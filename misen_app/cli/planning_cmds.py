@@ -34,10 +34,30 @@ def _volume_path(path) -> Path:
     return p
 
 
-def load_volume_for_cli(path):
+def load_volume_for_cli(path, series: str | None = None):
+    """The CT at ``path`` (``series``: a SeriesInstanceUID or stack id when the folder holds several;
+    default the largest)."""
     from misen_app.io.loader import load_volume
 
-    return load_volume(_volume_path(path))
+    return load_volume(_volume_path(path), series_uid=series or None)
+
+
+def _volume_of_plan(path, plan, series: str | None = None):
+    """The series of the folder ``path`` the plan was made on (its series UID), when ``--series`` does not
+    name one: a folder with a bone and a soft-tissue reconstruction otherwise loaded the largest, and the
+    plan of the other was refused with no way to choose. Falls back to the default series (then the plan
+    check names what differs)."""
+    from misen_app.io.loader import LoadError
+
+    uid = (plan.volume or {}).get("series_uid")
+    if series or not uid or (plan.volume or {}).get("uid_source") == "content" or not _volume_path(path).is_dir():
+        return load_volume_for_cli(path, series)
+    try:
+        return load_volume_for_cli(path, uid)
+    except LoadError as exc:
+        if "not found" not in str(exc):
+            raise
+        return load_volume_for_cli(path)
 
 
 def _ground_truth_near(path) -> dict | None:
@@ -235,7 +255,7 @@ def _plan_new(args) -> int:
     from misen_app.core.planning.plan_file import Plan, save_plan
 
     traj = _traj_from_args(args)
-    volume = load_volume_for_cli(args.volume)
+    volume = load_volume_for_cli(args.volume, args.series)
     plan = Plan.for_volume(volume)
     plan.add(traj)
     path = save_plan(plan, args.out)
@@ -262,7 +282,7 @@ def _plan_check(args) -> int:
     from misen_app.cli._output import emit
     from misen_app.core.planning.plan_file import PlanMismatchError, load_plan
 
-    volume = load_volume_for_cli(args.volume)
+    volume = _volume_of_plan(args.volume, load_plan(args.plan), args.series)
     try:
         plan = load_plan(args.plan, volume=volume)  # PlanMismatchError -> exit 1 naming the difference
     except PlanMismatchError as exc:  # name both files: the user may have picked the wrong one
@@ -342,7 +362,7 @@ def _plan_kocher(args) -> int:
     from misen_app.core.planning.presets import (ACCEPTED_STATUSES, PresetError, check_planning_landmarks,
                                                  propose_kocher)
 
-    volume = load_volume_for_cli(args.path)
+    volume = load_volume_for_cli(args.path, args.series)
     plan_landmarks, source, notes = resolve_plan_landmarks(volume, args.path, args.landmarks, args.landmarks_from)
     try:
         checked = check_planning_landmarks(
@@ -401,7 +421,7 @@ def _plan_haematoma(args) -> int:
 
     from misen_app.core.planning.presets import PresetError, check_planning_landmarks
 
-    volume = load_volume_for_cli(args.path)
+    volume = load_volume_for_cli(args.path, args.series)
     critical = _critical_from_args(args, volume)
     landmarks, plan_landmarks, notes, lm_warnings, unvalidated = None, [], [], [], []
     source = "none"
@@ -527,6 +547,8 @@ def register(sub, bench) -> None:
     p = ps.add_parser("new", help="create a plan with one trajectory")
     p.add_argument("--volume", required=True, help="the CT (DICOM folder/file, NIfTI, ...)")
     p.add_argument("--out", required=True, help="plan JSON to write")
+    p.add_argument("--series", default=None, metavar="UID",
+                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
     traj_opts(p)
     p.set_defaults(func=_plan_new)
 
@@ -538,6 +560,8 @@ def register(sub, bench) -> None:
     p = ps.add_parser("check", help="numbers and safety warnings for each trajectory of a plan")
     p.add_argument("plan", help="plan JSON")
     p.add_argument("--volume", required=True, help="the CT the plan was made on")
+    p.add_argument("--series", default=None, metavar="UID",
+                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest; plan check: the plan's own series when the folder has it)")
     p.add_argument("--registration", help="REG.json (misen register --json, or ct_to_patient/fiducials_ct/fle_mm)")
     p.add_argument("--landmarks", help="landmarks JSON (for the mid-sagittal plane)")
     critical_opts(p)
@@ -559,6 +583,8 @@ def register(sub, bench) -> None:
                         "and the plan); without it the preset refuses them (exit 3)")
     p.add_argument("--out", help="also write a plan with this trajectory")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--series", default=None, metavar="UID",
+                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
     p.set_defaults(func=_plan_kocher)
 
     p = ps.add_parser("haematoma", help="propose a haematoma evacuation trajectory from a seed point")
@@ -575,6 +601,8 @@ def register(sub, bench) -> None:
     p.add_argument("--out", help="also write a plan with this trajectory")
     critical_opts(p)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--series", default=None, metavar="UID",
+                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
     p.set_defaults(func=_plan_haematoma)
 
     p = ps.add_parser("send", help="send a plan over OpenIGTLink (robot controller, 3D Slicer)")

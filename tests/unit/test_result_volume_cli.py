@@ -171,3 +171,30 @@ def test_a_registration_file_that_is_not_one_is_named(tmp_path):
     (tmp_path / "lm.json").write_text(json.dumps({"right_tragus": [1.0, 2.0, 3.0]}))
     with pytest.raises(PlanRegistrationError, match=r"^registration lm\.json: .*no 'ct_to_patient'"):
         registration_from_json(tmp_path / "lm.json")
+
+
+def test_plan_commands_choose_the_series_of_a_folder_with_two(two_heads, capsys, tmp_path):
+    """A trauma head CT folder holds a bone and a soft-tissue reconstruction. Before: the plan commands had
+    no --series (misen landmarks/info/gui do) and loaded the largest series, so a plan made on the other
+    was refused by `plan check` with no way to choose, and `plan new`/`kocher` could not plan on it."""
+    from misen_app.io.dicom_writer import write_ct_series
+    from misen_app.io.loader import load_volume
+
+    a, *_ = two_heads
+    vol = load_volume(a)
+    folder = tmp_path / "study"
+    small = Volume(array=vol.array[10:90].copy(), voxel_to_lps=vol.voxel_to_lps.copy())
+    write_ct_series(vol, folder / "soft", series_description="soft", series_instance_uid="1.2.826.0.1.3680043.8.498.1")
+    write_ct_series(small, folder / "bone", series_description="bone", series_instance_uid="1.2.826.0.1.3680043.8.498.2",
+                    study_instance_uid=None)
+    plan = tmp_path / "bone_plan.json"
+    code, out, _ = _run(capsys, "plan", "new", "--volume", folder, "--series", "1.2.826.0.1.3680043.8.498.2",
+                        "--name", "A", "--entry=-60,0,40", "--target=-10,0,10", "--out", plan, "--json")
+    assert code == 0 and json.loads(out)["volume"]["series_uid"] == "1.2.826.0.1.3680043.8.498.2"
+    code, out, _ = _run(capsys, "plan", "check", plan, "--volume", folder, "--json")
+    r = json.loads(out)
+    assert code == 0 and r["volume_matches"] is True and r["trajectories"][0]["name"] == "A"
+    # naming the other series is still refused, naming what differs
+    code, out, _ = _run(capsys, "plan", "check", plan, "--volume", folder, "--series", "1.2.826.0.1.3680043.8.498.1",
+                        "--json")
+    assert code == 1 and "series UID differs" in json.loads(out)["error"]
