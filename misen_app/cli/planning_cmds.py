@@ -228,6 +228,14 @@ def _critical_from_args(args, volume):
         labels = np.rint(lab_vol.array).astype(np.int32)
         if labels.shape != volume.shape:
             raise ValueError(f"label volume shape {labels.shape} does not match the CT {volume.shape}")
+        # the same shape is common (512 x 512 x N): the grid must be the CT's too, or the critical
+        # structures of another scan would be checked against this one's trajectory
+        m_l, m_v = np.asarray(lab_vol.voxel_to_lps, float), np.asarray(volume.voxel_to_lps, float)
+        moved = float(np.linalg.norm(m_l[:3, 3] - m_v[:3, 3]))
+        if moved > 0.05 or not np.allclose(m_l[:3, :3], m_v[:3, :3], atol=1e-3):
+            raise ValueError(f"label volume {Path(args.critical_labels).name} is not on the CT's grid (origin "
+                             f"{moved:.2f} mm away, axes/spacing differ by up to "
+                             f"{np.abs(m_l[:3, :3] - m_v[:3, :3]).max():.4f}): made on another CT?")
         names = None
         gt = _ground_truth_near(args.critical_labels)
         if gt and isinstance(gt.get("label_names"), dict):

@@ -198,3 +198,31 @@ def test_plan_commands_choose_the_series_of_a_folder_with_two(two_heads, capsys,
     code, out, _ = _run(capsys, "plan", "check", plan, "--volume", folder, "--series", "1.2.826.0.1.3680043.8.498.1",
                         "--json")
     assert code == 1 and "series UID differs" in json.loads(out)["error"]
+
+
+def test_critical_labels_of_another_grid_are_refused(two_heads, capsys, tmp_path):
+    """Before: only the shape was compared; labels of another scan of the same size (512 x 512 x N is common)
+    set the critical structures of this CT's plan check."""
+    import SimpleITK as sitk
+
+    from misen_app.io.loader import load_volume
+
+    a, *_ = two_heads
+    vol = load_volume(a)
+    labels = np.zeros(vol.shape, np.uint8)
+    labels[40:60, 40:60, 40:60] = 11
+    for name, shift in (("own.nii.gz", 0.0), ("other.nii.gz", 12.5)):
+        img = sitk.GetImageFromArray(labels)
+        img.SetSpacing(tuple(float(v) for v in vol.spacing))
+        img.SetOrigin(tuple(float(v) + shift for v in vol.origin_lps))
+        img.SetDirection(tuple(float(v) for v in vol.direction.ravel()))
+        sitk.WriteImage(img, str(tmp_path / name))
+    plan = tmp_path / "p.json"
+    assert _run(capsys, "plan", "new", "--volume", a, "--name", "A", "--entry=-60,0,40", "--target=-10,0,10",
+                "--out", plan)[0] == 0
+    code, out, _ = _run(capsys, "plan", "check", plan, "--volume", a, "--critical-labels", tmp_path / "other.nii.gz",
+                        "--critical-label-values", "11", "--json")
+    assert code == 1 and "other.nii.gz is not on the CT's grid" in json.loads(out)["error"]
+    code, out, _ = _run(capsys, "plan", "check", plan, "--volume", a, "--critical-labels", tmp_path / "own.nii.gz",
+                        "--critical-label-values", "11", "--json")
+    assert code == 0 and json.loads(out)["trajectories"][0]["min_distance_to_critical_mm"] is not None
