@@ -482,6 +482,14 @@ def _plan_send(args) -> int:
                 raise ForeignResultError("registration", Path(args.registration).name, diffs,
                                          onto=f"the CT of plan {Path(args.plan).name}")
         plan.registration = registration_from_json(args.registration)
+        plan.registration_info = {}  # the plan's record described the registration it carried, not this one
+    from misen_app.core.planning.igtl import SimulatedRegistrationError, registration_simulated
+
+    if args.frame == "patient" and registration_simulated(plan) and not args.allow_simulated:
+        exc = SimulatedRegistrationError("the plan's registration comes from SIMULATED patient points: patient-frame positions "
+                          "would describe no real patient (send --frame ct, register on measured points, or "
+                          "--allow-simulated)")
+        return _refuse(args, exc, "plan", [], [])
     rep = send_plan(plan, args.host, args.port, frame=args.frame, coordinates="RAS" if args.ras else "LPS",
                     connect_timeout_s=args.timeout, send_timeout_s=args.timeout)
     emit(args, {"host": rep.host, "port": rep.port, "messages": list(rep.messages), "points": rep.n_points,
@@ -619,6 +627,9 @@ def register(sub, bench) -> None:
     p.add_argument("--port", type=int, default=18944)
     p.add_argument("--registration", help="REG.json to send (default: the plan's)")
     p.add_argument("--frame", choices=["ct", "patient"], default="ct")
+    p.add_argument("--allow-simulated", action="store_true",
+                   help="send patient-frame positions even when the registration's patient points were simulated "
+                        "(PlanInfo says so); without it that is refused (exit 3)")
     p.add_argument("--ras", action="store_true", help="send RAS coordinates (3D Slicer) instead of LPS")
     p.add_argument("--timeout", type=float, default=5.0, help="connect/send timeout s (default 5)")
     p.add_argument("--json", action="store_true")

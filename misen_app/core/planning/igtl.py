@@ -36,6 +36,10 @@ class IGTLSendError(RuntimeError):
     """The plan could not be delivered (no peer, timeout, nothing to send)."""
 
 
+class SimulatedRegistrationError(ValueError):
+    """Patient-frame positions from a registration of simulated patient points (refused unless insisted)."""
+
+
 @dataclass(frozen=True)
 class SendReport:
     host: str
