@@ -151,3 +151,35 @@ def test_the_panel_dock_gets_its_width_back_when_the_window_grows_again(qapp):
         assert w.centralWidget().width() >= 0.4 * w.width()
     finally:
         w.close()
+
+
+def test_a_ct_point_typed_over_a_validated_landmark_is_recorded_as_typed(shared_window, head, qapp):
+    """Before: typing other CT coordinates into a landmark row kept its source 'landmarks', so the saved plan
+    said the registration used the validated landmark, and it was the typed point."""
+    from .helpers import close_panels, landmark_result, open_with_panels
+    from misen_app.gui.panels.planning_panel import registration_info
+    from misen_app.gui.panels.registration_panel import C_CT
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, reg, _plan = panels
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+        assert reg.session.pairs["left_tragus"].source == "landmarks"
+        row = list(reg.session.pairs).index("left_tragus")
+        x, y, z = lm["left_tragus"]
+        reg.table.item(row, C_CT).setText(f"{x:.2f}, {y + 6:.2f}, {z:.2f}")
+        qapp.processEvents()
+        assert np.allclose(reg.session.pairs["left_tragus"].moving, [x, y + 6, z], atol=0.01)
+        assert reg.session.pairs["left_tragus"].source == "typed"
+        assert registration_info(reg.session)["ct_point_sources"]["left_tragus"] == "typed"
+        # the landmark's own position written back unchanged keeps what it was (a re-render, not an edit)
+        row = list(reg.session.pairs).index("right_tragus")
+        before = np.asarray(reg.session.pairs["right_tragus"].moving, float).copy()
+        reg.table.item(row, C_CT).setText(reg.table.item(row, C_CT).text())
+        assert reg.session.pairs["right_tragus"].source == "landmarks"
+        assert np.array_equal(reg.session.pairs["right_tragus"].moving, before)
+    finally:
+        close_panels(w, qapp, panels)

@@ -538,7 +538,14 @@ class RegistrationPanel(QtWidgets.QWidget):
                 t = item.text().strip().lower()
                 self.session.set_role(pid, "target" if t.startswith("t") else "fiducial")
             elif c == C_CT:
-                self.session.set_moving(pid, _parse_pt(item.text()))
+                p_new, old = _parse_pt(item.text()), self.session.pairs[pid].moving
+                # the cell shows 0.1 mm: the same text back (within its rounding, <= 0.087 mm) is no edit
+                changed = (p_new is None) != (old is None) or (
+                    p_new is not None and float(np.linalg.norm(p_new - np.asarray(old, float))) > 0.09)
+                # a typed CT point is the user's, no longer the validated landmark (or the detected marker)
+                # it replaced: the plan's record and the landmark follow-up must not call it that
+                if changed:
+                    self.session.set_moving(pid, p_new, source="typed")
             elif c == C_PAT:
                 self.session.set_fixed(pid, _parse_pt(item.text()))
             elif c == C_W:
