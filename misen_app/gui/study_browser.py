@@ -380,23 +380,30 @@ def connect_open_buttons(browser: StudyBrowser, folder: Callable, file: Callable
 def tell_index_report(window, report: dict, stack_id: str | None) -> QtWidgets.QMessageBox | None:
     """After a folder was opened directly: what the study index found about the series just opened
     (:meth:`~misen_app.io.study_index.StudyIndex.file_scan`'s report). A more complete copy of it is indexed
-    elsewhere: a warning naming that folder and what is wrong with this one, and a box that offers to open
+    elsewhere: a note naming that folder and what is wrong with this one, and a box that offers to open
     the better copy (kept as ``window.better_copy_box``; not shown when the window is quiet, as in tests).
     The series' own folder lost slices since it was indexed: a warning saying what is now wrong (the entry
-    in the study list says it too). Returns the box, or None."""
+    in the study list says it too), and the same box when a more complete copy is recorded elsewhere.
+    Returns the box, or None."""
     sid = str(stack_id or "")
-    worse = [g for g in report.get("got_worse", []) if not sid or g.get("stack_id") == sid]
-    for g in worse:
+    offer = None   # (the better copy's folder, the text of the box)
+    for g in [g for g in report.get("got_worse", []) if not sid or g.get("stack_id") == sid]:
         window.notify(f"This series has changed since {Path(str(g['source_path'])).name} was indexed: "
                       + "; ".join(g["problems"]), "warning")
+        if g.get("better_copy") and offer is None:
+            offer = (str(g["better_copy"]), f"A more complete copy of this series is indexed, in "
+                     f"{g['better_copy']}. The folder opened, {g['source_path']}, now has: "
+                     + "; ".join(g["problems"]) + ".", g.get("stack_id"))
     kept = [k for k in report.get("kept_aside", []) if (not sid or k.get("stack_id") == sid) and not k.get("equal")]
-    if not kept:
+    if kept and offer is None:
+        k = kept[0]
+        text = (f"A more complete copy of this series is indexed, in {k['opens']}. The folder opened, "
+                f"{k['source_path']}, has: " + "; ".join(k["problems"]) + ".")
+        window.notify(text + " Open the complete copy from the study list.", "info")   # the box is the pop-up
+        offer = (str(k["opens"]), text, k.get("stack_id"))
+    if offer is None:
         return None
-    k = kept[0]
-    better = str(k["opens"])
-    text = (f"A more complete copy of this series is indexed, in {better}. The folder opened, "
-            f"{k['source_path']}, has: " + "; ".join(k["problems"]) + ".")
-    window.notify(text + " Open the complete copy from the study list.", "info")   # the box below is the pop-up
+    better, text, offer_sid = offer
     box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "A better copy is indexed", text,
                                 QtWidgets.QMessageBox.StandardButton.NoButton, window)
     box.open_better = box.addButton("Open the complete copy", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
@@ -404,7 +411,7 @@ def tell_index_report(window, report: dict, stack_id: str | None) -> QtWidgets.Q
     box.setDefaultButton(box.open_better)
     box.setModal(False)
     box.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose, True)
-    box.open_better.clicked.connect(lambda: window.load_path(better, k.get("stack_id") or None))
+    box.open_better.clicked.connect(lambda: window.load_path(better, offer_sid or None))
     window.better_copy_box = box
     if not getattr(window, "_quiet", False):
         box.show()

@@ -189,7 +189,8 @@ class StudyIndex:
         """:meth:`add_scan` with its report: ``{"stack_ids": [...], "kept_aside": [{"stack_id", "source_path",
         "opens": <the entry's folder>, "problems": [...], "problem_items": [...], "equal": bool}],
         "took_over": [{"stack_id", "source_path", "previous_source_path", "previous_problems",
-        "previous_problem_items"}], "got_worse": [{"stack_id", "source_path", "problems", "problem_items"}]}``
+        "previous_problem_items"}], "got_worse": [{"stack_id", "source_path", "problems", "problem_items",
+        "better_copy": <a more complete other copy's folder, or None>}]}``
         -- ``kept_aside``: copies no better than the entry's (recorded as other copies, the entry unchanged;
         ``equal``: as good as the entry's, nothing wrong with it); ``took_over``: copies that became the entry
         in place of another folder's (which is kept as another copy); ``got_worse``: the entry's own folder
@@ -263,11 +264,25 @@ class StudyIndex:
                 items = [lost, *problem_items(new["problems"])]
                 new = {**new, "problems": json.dumps(items)}
                 report["got_worse"].append({"stack_id": sid, "source_path": path,
-                                            "problems": [problem_text(i) for i in items], "problem_items": items})
+                                            "problems": [problem_text(i) for i in items], "problem_items": items,
+                                            "better_copy": self._better_copy(con, new)})
         con.execute(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
                     f"VALUES ({', '.join('?' * len(_COLUMNS))})", [new[c] for c in _COLUMNS])
         if _has_copies(con):
             con.execute("DELETE FROM series_copies WHERE stack_id = ? AND source_path = ?", (sid, path))
+
+    @staticmethod
+    def _better_copy(con, row: dict[str, Any]) -> str | None:
+        """The folder of a recorded other copy of ``row``'s series that is more complete than ``row`` and still
+        there (the best one), or None."""
+        if not _has_copies(con):
+            return None
+        cols = ("source_path", "n_slices", "n_unreadable", "missing_slices")
+        found = [dict(zip(cols, r)) for r in con.execute(
+            f"SELECT {', '.join(cols)} FROM series_copies WHERE stack_id = ? AND source_path != ?",
+            (row["stack_id"], row["source_path"])).fetchall()]
+        better = [c for c in found if _copy_rank(c) > _copy_rank(row) and Path(str(c["source_path"])).exists()]
+        return str(max(better, key=_copy_rank)["source_path"]) if better else None
 
     @staticmethod
     def _put_copy(con, row: dict[str, Any], problems: list[dict[str, Any]]) -> None:

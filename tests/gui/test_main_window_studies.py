@@ -136,3 +136,10 @@ def test_opening_a_damaged_copy_directly_offers_the_complete_one_and_own_damage_
     items = [w.study_browser.studies.item(i) for i in range(w.study_browser.studies.count())]
     (entry,) = [it for it in items if it.data(ROLE_PATH) == str(tmp_path / "cd")]
     assert "⚠ 10 of 12 slices" in entry.text()
+    # two more lost: the usb copy (9 slices) is now the more complete one: offered
+    for p in paths[8:10]:
+        p.unlink()
+    job = w.load_path(tmp_path / "cd")
+    assert w.wait_for_jobs(60) and job.status == "done", w.notifications
+    box = w.better_copy_box
+    assert box is not None and str(tmp_path / "usb") in box.text() and "8 of 12 slices" in box.text()

@@ -350,6 +350,7 @@ def test_slices_lost_in_the_entrys_own_folder_are_a_problem_of_the_entry(tmp_pat
     report = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)
     (worse,) = report["got_worse"]
     assert worse["source_path"] == str(tmp_path / "a") and worse["problems"][0].startswith("8 of 10 slices")
+    assert worse["better_copy"] is None   # no other copy known yet
     row = index.get(sid)
     assert row["n_slices"] == 8 and row["problem_items"][0]["problem"] == "8 of 10 slices"
     (tmp_path / "a" / "im0007.dcm").unlink()   # scanned again, one more lost: still measured against 10
@@ -360,3 +361,20 @@ def test_slices_lost_in_the_entrys_own_folder_are_a_problem_of_the_entry(tmp_pat
         shutil.copy2(tmp_path / "spare" / f"im{k:04d}.dcm", tmp_path / "a" / f"im{k:04d}.dcm")
     report = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)
     assert report["got_worse"] == [] and index.get(sid)["problems"] == [] and index.get(sid)["n_slices"] == 10
+
+
+def test_an_entry_that_lost_slices_names_the_more_complete_copy(tmp_path, dicom_factory):
+    """The entry's own folder loses slices while a complete copy is recorded aside (it was an equal copy):
+    ``got_worse`` names that copy (the GUI offers to open it)."""
+    import shutil
+
+    f = dicom_factory
+    f.write_series(tmp_path / "a", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(10) * 2.0), rows=8, cols=8)
+    shutil.copytree(tmp_path / "a", tmp_path / "spare")
+    index = StudyIndex(tmp_path / "s.sqlite")
+    (sid,) = index.add_scan(scan_path(tmp_path / "a"), thumbnails=False)
+    assert index.file_scan(scan_path(tmp_path / "spare"), thumbnails=False)["kept_aside"][0]["equal"]
+    (tmp_path / "a" / "im0009.dcm").unlink()
+    (worse,) = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)["got_worse"]
+    assert worse["better_copy"] == str(tmp_path / "spare") and worse["problems"][0].startswith("9 of 10 slices")
+    assert index.get(sid)["source_path"] == str(tmp_path / "a")
