@@ -364,14 +364,28 @@ def _lateral_mm(volume: Volume, planes: ReferencePlanes, ii, jj, kk) -> np.ndarr
     return ii * g[0] + jj * g[1] + kk * g[2] + c
 
 
-def _coarse_edt(mask: np.ndarray, spacing_kji) -> np.ndarray:
-    """EDT (mm) of ``mask`` computed on a 2x coarser grid and repeated back (8x fewer voxels; +-1 voxel)."""
+def _coarse_edt_at_least(mask: np.ndarray, spacing_kji, mm: float) -> np.ndarray:
+    """``EDT(mask) >= mm`` with the EDT computed on a 2x coarser grid and repeated back (8x fewer voxels;
+    +-1 voxel). Thresholded before the repeat (the same voxels as repeating the distances, in 1/8 of the
+    memory)."""
     from scipy import ndimage
 
     c = mask[::2, ::2, ::2]
-    d = ndimage.distance_transform_edt(c, sampling=2.0 * np.asarray(spacing_kji, float))
+    d = ndimage.distance_transform_edt(c, sampling=2.0 * np.asarray(spacing_kji, float)) >= mm
     d = np.repeat(np.repeat(np.repeat(d, 2, 0), 2, 1), 2, 2)
     return d[:mask.shape[0], :mask.shape[1], :mask.shape[2]]
+
+
+def _nonzero_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:
+    """Slices of the bounding box of a 3-D mask's True voxels (None when there are none): two passes of
+    ``any`` instead of listing every voxel of a whole-CT mask."""
+    ks = np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))
+    if ks.size == 0:
+        return None
+    k0, k1 = int(ks[0]), int(ks[-1]) + 1
+    plane = mask[k0:k1].any(axis=0)
+    js, is_ = np.flatnonzero(plane.any(axis=1)), np.flatnonzero(plane.any(axis=0))
+    return slice(k0, k1), slice(int(js[0]), int(js[-1]) + 1), slice(int(is_[0]), int(is_[-1]) + 1)
 
 
 def head_mask(volume: Volume, level: float = SKIN_HU) -> np.ndarray:
@@ -435,8 +449,8 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
     idx = [np.clip(np.rint((np.arange(r.start, r.stop)) / 4.0).astype(int), 0, depth_coarse.shape[d] - 1)
            for d, r in enumerate(roi)]
     deep = depth_coarse[np.ix_(*idx)] >= deep_mm
-    far_air = _coarse_edt(~(sm < -200.0), sp_kji) >= 4.0
-    far_bone = _coarse_edt(~(a >= 300.0), sp_kji) >= 3.0
+    far_air = _coarse_edt_at_least(~(sm < -200.0), sp_kji, 4.0)
+    far_bone = _coarse_edt_at_least(~(a >= 300.0), sp_kji, 3.0)
     volume_full, volume = volume, sub
     csf = (sm < csf_max_hu) & (sm > csf_min_hu) & deep & far_air & far_bone
     lab, n = ndimage.label(csf)
@@ -462,7 +476,9 @@ def segment_ventricles(volume: Volume, frame_planes: ReferencePlanes, *, csf_max
 
 
 def _geodesic_mm(mask: np.ndarray, starts: np.ndarray, spacing_kji) -> np.ndarray:
-    """Geodesic distance (mm, ventricle-weighted) from the voxels ``starts`` (M, 3) as (k, j, i)."""
+    """Geodesic distance (mm, ventricle-weighted) from the voxels ``starts`` (M, 3) as (k, j, i), over the
+    whole array (the exhaustive search; :class:`_BoundedGeodesic` stops where the foramen search no longer
+    looks)."""
     from skimage.graph import MCP_Geometric
 
     # Inside the ventricles 1 per mm; across tissue 10 per mm, so that a foramen cut by partial volume
@@ -473,32 +489,109 @@ def _geodesic_mm(mask: np.ndarray, starts: np.ndarray, spacing_kji) -> np.ndarra
     return dist
 
 
-def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.ndarray | None = None
-                              ) -> VentricleEstimate:
+class _BoundedGeodesic:
+    """The costs of :func:`_geodesic_mm` (one ``MCP_Geometric``, built once for several searches), with
+    Dijkstra stopped early.
+
+    Dijkstra settles voxels in increasing distance, so a search stopped once it pops a distance above
+    ``cap`` has the exact distance (bit for bit the exhaustive value: the same heap operations in the same
+    order) of every voxel at most ``cap`` away, and ``inf`` beyond. ``goals`` (a ``{name: mask}``) records
+    the distance at which each goal set is first reached (its nearest voxel); the cap is then set to the
+    largest of those plus ``slack``. The foramen search only looks at voxels on near-shortest paths
+    (distance <= shortest + tolerance from both ends), so stopping there changes nothing in its answer but
+    skips the 4 million voxels of the ventricles' bounding box it would otherwise settle three times
+    (13 s each on the demo head). The stop is skimage's ``goal_reached`` hook, the documented way to end
+    a front propagation; it costs one Python call per settled voxel."""
+
+    def __init__(self, mask: np.ndarray, spacing_kji):
+        from skimage.graph import MCP_Geometric
+
+        class _Stoppable(MCP_Geometric):
+            def goal_reached(self, index, cumcost):  # called by skimage for each settled voxel
+                if cumcost > self.cap:
+                    return 2  # stop the whole search
+                if self.pending and self.flags[index] & self.pending:
+                    hit = self.flags[index] & self.pending
+                    for bit, name in self.bits.items():
+                        if hit & bit:
+                            self.found[name] = float(cumcost)
+                    self.pending &= ~hit
+                    if not self.pending:
+                        self.cap = max(self.found.values()) + self.slack
+                return 0
+
+        self.mcp = _Stoppable(np.where(mask, 1.0, 10.0), sampling=tuple(float(v) for v in spacing_kji))
+        self.shape = mask.shape
+
+    def distances(self, starts: np.ndarray, cap: float = math.inf, goals: dict | None = None,
+                  slack: float = 0.0) -> tuple[np.ndarray, dict]:
+        """(distance map, ``{goal name: distance to its nearest voxel}``) from the voxels of the mask
+        ``starts``. Only its border voxels (a neighbour outside, 26-connected) are handed to skimage, which
+        handles each start in Python (~25 us apiece, 50 000 of them): a shortest path from an inner start
+        leaves the set through a border start, which is at distance 0 as well, so every voxel outside the
+        set gets the same distance; the inner ones are set back to 0."""
+        from scipy import ndimage
+
+        inner = ndimage.binary_erosion(starts, np.ones((3, 3, 3), bool), border_value=1)
+        m = self.mcp
+        m.cap, m.found, m.slack, m.pending, m.bits, m.flags = float(cap), {}, float(slack), 0, {}, b""
+        goals = {k: v for k, v in (goals or {}).items() if v.any()}
+        if goals:
+            flags = np.zeros(self.shape, np.uint8)
+            for n, (name, g) in enumerate(goals.items()):
+                flags[g] |= np.uint8(1 << n)
+                m.bits[1 << n] = name
+            m.flags = flags.ravel(order="F").tobytes()  # skimage's flat indices are Fortran-ordered
+            m.pending = (1 << len(goals)) - 1
+        dist, _ = m.find_costs(np.argwhere(starts & ~inner).tolist())
+        dist = np.array(dist)  # a copy: the next search reuses skimage's buffer
+        dist[starts] = 0.0
+        return dist, dict(m.found)
+
+
+#: Geodesic searches of :func:`estimate_foramen_of_monro`: "bounded" stops each Dijkstra search past the
+#: distances the foramen search looks at (:class:`_BoundedGeodesic`, the default); "exhaustive" settles the
+#: whole bounding box of the ventricles three times (the former code, ~13 s a search on the demo head: kept
+#: as the reference for ``misen bench kocher`` and the tests that the answers are the same).
+GEODESIC_MODES = ("bounded", "exhaustive")
+
+
+def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.ndarray | None = None,
+                              *, geodesic: str = "bounded", progress=None, cancel=None) -> VentricleEstimate:
     """Per side, the middle of the shortest CSF path (geodesic, inside the ventricle mask) from the
     midline third ventricle (|lateral| < 1.5 mm) to the core of that side's lateral ventricle (voxels at
     least 3 mm inside the ventricle wall, more than 4 mm lateral): the interventricular foramen is the
     narrow channel this path runs through. Fallback without a visible third ventricle: the lateral
-    ventricle's voxel nearest the midline in its anterior third."""
+    ventricle's voxel nearest the midline in its anterior third. ``geodesic``: see :data:`GEODESIC_MODES`
+    (the same answer either way); ``progress``/``cancel`` as in :mod:`misen_app.pipelines.progress`
+    (fractions 0..1 of this step)."""
     from scipy import ndimage
 
+    from misen_app.pipelines.progress import check_cancel, report
+
+    if geodesic not in GEODESIC_MODES:
+        raise ValueError(f"geodesic must be one of {GEODESIC_MODES}, got {geodesic!r}")
     planes = frame.planes
+    report(progress, 0.0, "segmenting the ventricles")
     vent = (segment_ventricles(volume, planes, roi_centre_lps=frame.tragi_mid + 38.0 * frame.superior)
             if ventricles is None else ventricles)
+    check_cancel(cancel)
+    report(progress, 0.5, "shortest CSF paths to the foramina of Monro")
     sp_kji = volume.spacing[::-1]
-    kk, jj, ii = np.nonzero(vent)
-    if len(kk) == 0:
+    box = _nonzero_box(vent)
+    if box is None:
         raise PresetError("empty ventricle mask")
+    kk, jj, ii = np.nonzero(vent[box])
+    kk, jj, ii = kk + box[0].start, jj + box[1].start, ii + box[2].start
     vol_ml = len(kk) * float(np.prod(volume.spacing)) / 1000.0
     # the foramina lie within a few mm of the midline: search the ventricles within 24 mm of it
     central = np.abs(_lateral_mm(volume, planes, ii, jj, kk)) < 24.0
     if central.any():
         kk, jj, ii = kk[central], jj[central], ii[central]
-        vent = np.zeros_like(vent)
-        vent[kk, jj, ii] = True
     lo = np.maximum(np.array([kk.min(), jj.min(), ii.min()]) - 2, 0)
-    hi = np.array([kk.max(), jj.max(), ii.max()]) + 3
-    sub = vent[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    hi = np.minimum(np.array([kk.max(), jj.max(), ii.max()]) + 3, np.array(vent.shape))
+    sub = np.zeros(tuple(hi - lo), bool)  # the (central) ventricles in their bounding box + 2 voxels
+    sub[kk - lo[0], jj - lo[1], ii - lo[2]] = True
     sk, sj, si = np.nonzero(sub)
     pts = volume.voxel_to_lps_points(np.stack([si + lo[2], sj + lo[1], sk + lo[0]], 1))
     lat = _lateral_mm(volume, planes, si + lo[2], sj + lo[1], sk + lo[0])
@@ -508,11 +601,27 @@ def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.n
     midline = sub & (np.abs(lat_grid) < 1.5)
     warnings: list[str] = []
     foramen, method = {}, {}
-    d_mid = _geodesic_mm(sub, np.argwhere(midline), sp_kji) if midline.any() else None
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        body = sub & core & (sign * lat_grid > 4.0)
+    bodies = {side: sub & core & (sign * lat_grid > 4.0) for side, sign in (("left", 1.0), ("right", -1.0))}
+    # the voxels looked at below lie on near-shortest midline -> body paths: at most best + tol from both
+    # ends (tol = 1.5 voxels); a bounded search stops a voxel past that (same distances there, inf beyond)
+    slack = 2.5 * float(np.max(sp_kji))
+    bounded = _BoundedGeodesic(sub, sp_kji) if geodesic == "bounded" and midline.any() else None
+    nearest: dict = {}
+    d_mid = None
+    if midline.any():
+        if bounded is not None:
+            d_mid, nearest = bounded.distances(midline, goals=bodies, slack=slack)
+        else:
+            d_mid = _geodesic_mm(sub, np.argwhere(midline), sp_kji)
+    for n_side, (side, sign) in enumerate((("left", 1.0), ("right", -1.0))):
+        check_cancel(cancel)
+        report(progress, 0.6 + 0.2 * n_side, f"shortest CSF path to the {side} foramen of Monro")
+        body = bodies[side]
         if d_mid is not None and body.any():
-            d_body = _geodesic_mm(sub, np.argwhere(body), sp_kji)
+            if bounded is not None:
+                d_body, _ = bounded.distances(body, cap=nearest.get(side, math.inf) + slack)
+            else:
+                d_body = _geodesic_mm(sub, np.argwhere(body), sp_kji)
             total = d_mid + d_body
             best = float(np.min(total[sub]))
             if np.isfinite(best):
@@ -595,12 +704,13 @@ def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterio
 
 def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, posterior_mm: float = 110.0,
                    lateral_mm: float = 30.0, diameter_mm: float = 3.0, nasion_lps=None, progress=None,
-                   cancel=None, check_side: bool = True) -> KocherProposal:
+                   cancel=None, check_side: bool = True, geodesic: str = "bounded") -> KocherProposal:
     """Ventriculostomy at Kocher's point toward the ipsilateral foramen of Monro (module docstring).
     ``landmarks`` are positions; callers check their validation first (:func:`check_planning_landmarks`).
     ``check_side``: compare the landmark mid-sagittal plane with the head's own and refuse an entry on
-    the wrong side of the head (module docstring)."""
-    from misen_app.pipelines.progress import check_cancel, report
+    the wrong side of the head (module docstring). ``geodesic``: the foramen search's mode
+    (:data:`GEODESIC_MODES`; "exhaustive" is the former, slower search, same answer)."""
+    from misen_app.pipelines.progress import check_cancel, report, sub_progress
 
     report(progress, 0.0, "head frame from landmarks")
     frame = head_frame_from_landmarks(landmarks)
@@ -627,7 +737,8 @@ def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, post
     entry, mid, nas, prof = kocher_entry(volume, frame, side, posterior_mm, lateral_mm, nasion_lps=nasion_lps)
     check_cancel(cancel)
     report(progress, 0.4, "segmenting ventricles")
-    vent = estimate_foramen_of_monro(volume, frame)
+    vent = estimate_foramen_of_monro(volume, frame, geodesic=geodesic, progress=sub_progress(progress, 0.4, 0.98),
+                                     cancel=cancel)
     check_cancel(cancel)
     target = vent.foramen_lps[side.lower()]
     if axes is not None:
