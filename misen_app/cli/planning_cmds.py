@@ -534,6 +534,111 @@ def _bench_clearance(args) -> int:
     return 0
 
 
+def _bench_kocher(args) -> int:
+    """``propose_kocher`` with the bounded foramen search (new) against the exhaustive one it replaced
+    (old), in this process, CPU seconds of the process (``time.process_time``: the machine may be shared)
+    and wall seconds, and the differences of the answers; then the numbers the planning panel refreshes at
+    each drag of the entry or target (``evaluate_trajectory``) against the former ``Volume.sample`` that
+    copied the whole CT to float32 at each call."""
+    import time
+
+    from misen_app.cli._output import emit
+    from misen_app.core.planning import presets
+    from misen_app.core.planning.evaluate import evaluate_trajectory, reference_planes_for
+    from misen_app.core.volume import Volume
+
+    if args.path:
+        volume = load_volume_for_cli(args.path)
+        if args.landmarks:
+            landmarks = _read_landmarks(args.landmarks)
+        else:
+            gt = _ground_truth_near(_volume_path(args.path)) or {}
+            if not gt.get("landmarks"):
+                raise ValueError(f"{args.path}: no --landmarks and no phantom ground_truth.json beside it")
+            landmarks = parse_landmarks_mapping(gt["landmarks"])
+        source = str(args.path)
+    else:
+        from misen_app.phantoms.demo import load_demo_case
+
+        volume, extras = load_demo_case()
+        landmarks = parse_landmarks_mapping(extras["ground_truth"]["landmarks"])
+        source = "demo head phantom"
+    # imports and first-call set-up outside the timings
+    import scipy.ndimage  # noqa: F401
+    import skimage.graph  # noqa: F401
+    from misen_app.core.landmarks import orientation  # noqa: F401
+
+    sides = ["left", "right"] if args.side == "both" else [args.side]
+    modes = [("bounded", "new: bounded Dijkstra (stops past the distances the foramen search uses)")]
+    if not args.new_only:
+        modes.append(("exhaustive", "old: exhaustive Dijkstra over the ventricles' bounding box"))
+    runs: dict = {}
+    for side in sides:
+        for mode, _label in modes:
+            c0, w0 = time.process_time(), time.perf_counter()
+            prop = presets.propose_kocher(volume, landmarks, side=side, geodesic=mode)
+            runs[(side, mode)] = (time.process_time() - c0, time.perf_counter() - w0, prop)
+    out_sides = {}
+    for side in sides:
+        new_cpu, new_wall, new = runs[(side, "bounded")]
+        row = {"new": {"cpu_s": new_cpu, "wall_s": new_wall, "entry": new.entry_lps, "target": new.target_lps}}
+        if not args.new_only:
+            old_cpu, old_wall, old = runs[(side, "exhaustive")]
+            row["old"] = {"cpu_s": old_cpu, "wall_s": old_wall, "entry": old.entry_lps, "target": old.target_lps}
+            row["cpu_speedup"] = old_cpu / new_cpu
+            row["entry_difference_mm"] = float(np.linalg.norm(new.entry_lps - old.entry_lps))
+            row["target_difference_mm"] = float(np.linalg.norm(new.target_lps - old.target_lps))
+            row["same_warnings"] = list(new.warnings) == list(old.warnings)
+        out_sides[side] = row
+    # the drag refresh: the numbers of the last proposal, the CT as loaded vs sampled through a float32 copy
+    traj = new.trajectory
+    planes = reference_planes_for(volume, landmarks)
+
+    class _CopyingVolume(Volume):  # the former Volume.sample: the whole CT copied to float32 per call
+        def sample(self, points_lps, order=1, outside=np.nan):
+            from scipy import ndimage
+
+            ijk = self.lps_to_voxel_points(points_lps)
+            dims = np.array(self.dims_ijk, dtype=float)
+            inside = np.all((ijk >= -1e-6) & (ijk <= dims - 1 + 1e-6), axis=1)
+            coords = np.clip(ijk, 0, dims - 1)[:, ::-1].T
+            vals = ndimage.map_coordinates(self.array.astype(np.float32, copy=False), coords, order=order,
+                                           mode="nearest").astype(float)
+            vals[~inside] = outside
+            return vals
+
+    old_vol = _CopyingVolume(volume.array, volume.voxel_to_lps)
+    drag = {}
+    for name, vol in (("new", volume), ("old", old_vol)):
+        c0 = time.process_time()
+        for k in range(args.drags):
+            rep = evaluate_trajectory(traj.copy(entry_lps=traj.entry_lps + [0.2 * k, 0.0, 0.0]), vol, planes=planes)
+        drag[name] = {"cpu_ms_per_refresh": 1000.0 * (time.process_time() - c0) / args.drags,
+                      "depth_from_skin_mm": rep["depth_from_skin_mm"]}
+    drag["ct_dtype"] = str(volume.array.dtype)
+    drag["speedup"] = drag["old"]["cpu_ms_per_refresh"] / max(drag["new"]["cpu_ms_per_refresh"], 1e-9)
+    payload = {"volume": source, "shape": list(volume.shape), "sides": out_sides,
+               "modes": dict(modes), "drag_refresh": drag, "drags": args.drags,
+               "timer": "CPU seconds of this process (time.process_time); wall seconds beside them"}
+
+    def text():
+        lines = [f"Kocher preset on {source} {volume.shape}:"]
+        for side, r in out_sides.items():
+            line = f"  {side}: new {r['new']['cpu_s']:.1f} s CPU ({r['new']['wall_s']:.1f} s wall)"
+            if "old" in r:
+                line += (f", old {r['old']['cpu_s']:.1f} s CPU ({r['old']['wall_s']:.1f} s wall): "
+                         f"{r['cpu_speedup']:.1f}x; entry differs by {r['entry_difference_mm']:.2g} mm, "
+                         f"target by {r['target_difference_mm']:.2g} mm, same warnings: {r['same_warnings']}")
+            lines.append(line)
+        lines.append(f"  drag refresh (numbers of a trajectory, {drag['ct_dtype']} CT): new "
+                     f"{drag['new']['cpu_ms_per_refresh']:.1f} ms CPU, old {drag['old']['cpu_ms_per_refresh']:.1f} ms "
+                     f"({drag['speedup']:.1f}x)")
+        return "\n".join(lines)
+
+    emit(args, payload, text)
+    return 0
+
+
 def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
     plan = sub.add_parser("plan", help="trajectory planning: plans, checks, Kocher/haematoma presets, hand-off")
@@ -640,3 +745,12 @@ def register(sub, bench) -> None:
     b.add_argument("--trajectories", type=int, default=10)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_bench_clearance)
+
+    b = bench.add_parser("kocher", help="Kocher preset: bounded foramen search (new) vs exhaustive (old), CPU s")
+    b.add_argument("path", nargs="?", help="CT or phantom folder (default: the demo head)")
+    b.add_argument("--landmarks", help="landmarks JSON (default: the phantom's ground truth)")
+    b.add_argument("--side", choices=["left", "right", "both"], default="right")
+    b.add_argument("--new-only", action="store_true", help="time the new search only (no old run)")
+    b.add_argument("--drags", type=int, default=10, help="drag refreshes timed (default 10)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_bench_kocher)

@@ -120,8 +120,12 @@ class Volume:
         tol = 1e-6
         inside = np.all((ijk >= -tol) & (ijk <= dims - 1 + tol), axis=1)
         coords = np.clip(ijk, 0, dims - 1)[:, ::-1].T  # (k, j, i) rows for map_coordinates
-        vals = ndimage.map_coordinates(self.array.astype(np.float32, copy=False), coords, order=order,
-                                       mode="nearest")
+        a = self.array
+        # 8/16-bit integers (a cached demo CT is int16) are exact in float32: ndimage reads them as they are
+        # into a float32 output, the same values without copying the whole CT (0.1-0.5 s a call) to float32
+        small_int = a.dtype.kind in "iu" and a.dtype.itemsize <= 2
+        vals = ndimage.map_coordinates(a if small_int else a.astype(np.float32, copy=False), coords, order=order,
+                                       mode="nearest", output=np.float32)
         out = vals.astype(float)
         out[~inside] = outside
         return out
