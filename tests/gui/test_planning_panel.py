@@ -115,8 +115,9 @@ def test_vessel_trajectory_flagged(panel, window, head, qtbot, synth):
     assert panel.last_report["min_distance_to_critical_mm"] < 0
 
 
-def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
+def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head, monkeypatch):
     # no landmark set: the phantom's ground truth (status "truth") is used, and the note says so
+    seen = _record_progress(window, monkeypatch)
     job = panel.run_kocher("right")
     assert panel.run_kocher("right") is job  # asked twice while running: one job, one trajectory
     assert window.wait_for_jobs(120)
@@ -125,6 +126,17 @@ def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
     assert [n for n in panel.plan.names() if n.startswith("Kocher")] == ["Kocher right"]
     assert "phantom ground-truth" in panel.preset_note.text()
     assert np.linalg.norm(t.target_lps - head[2]["foramen_right"]) < 3.0
+    # the progress moved on through the foramen search (it used to sit at "segmenting ventricles" for
+    # ~30 s of the demo head's 35 s), in order
+    mine = [(f, m) for title, f, m in seen if title == job.title]
+    assert [f for f, _ in mine] == sorted(f for f, _ in mine), mine
+    assert max(f for f, m in mine if "foramen of Monro" in m) > 0.6, mine
+    # the plan holding the trajectory is bound to this CT and refuses another one
+    from misen_app.core.planning.plan_file import PlanMismatchError, check_volume_matches
+
+    check_volume_matches(panel.plan, window.case.volume)
+    with pytest.raises(PlanMismatchError):
+        check_volume_matches(panel.plan, type(head[0])(head[0].array + np.float32(1.0), head[0].voxel_to_lps))
 
 
 def test_save_load_autosave_recovery(panel, window, tmp_path, qtbot):
@@ -243,3 +255,31 @@ def test_quit_asks_while_a_plan_is_unsaved_or_a_job_runs(panel, window, tmp_path
         qtbot.waitUntil(lambda: not job.running, timeout=10000)
     finally:
         window.panels.pop("planning_panel", None)
+
+
+# ------------------------------------------------------------------ Kocher: progress through the search, Cancel
+# (the foramen search used to sit at "segmenting ventricles" for ~30 s of the demo head's 35 s)
+
+def _record_progress(window, monkeypatch):
+    seen = []
+    original = window._on_job_progress
+
+    def record(job):
+        seen.append((job.title, job.fraction, job.message))
+        original(job)
+
+    monkeypatch.setattr(window, "_on_job_progress", record)
+    return seen
+
+
+def test_kocher_cancel_stops_the_child_with_no_trajectory(panel, window, monkeypatch, qtbot):
+    seen = _record_progress(window, monkeypatch)
+    job = panel.run_kocher("left")
+    assert job is not None and not panel.btn_kocher_l.isEnabled()
+    qtbot.waitUntil(lambda: any(t == job.title for t, _f, _m in seen), timeout=60000)
+    window.cancel_button.click()  # what the user presses
+    assert window.wait_for_jobs(30)
+    assert job.status == "cancelled"
+    assert panel.plan is None or not any(n.startswith("Kocher") for n in panel.plan.names())
+    assert panel.btn_kocher_l.isEnabled() and panel.btn_kocher_r.isEnabled()
+    assert any("cancelled" in m for _lvl, m in window.notifications)

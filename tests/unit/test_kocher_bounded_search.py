@@ -161,3 +161,21 @@ def test_foramen_fallbacks_are_the_same_too():
     vol, frame, mask, _ = _ventricles()
     with pytest.raises(ValueError, match="geodesic"):
         presets.estimate_foramen_of_monro(vol, frame, mask, geodesic="fast")
+
+
+def test_foramen_search_reports_progress_and_honours_cancel():
+    from misen_app.pipelines.progress import CancelToken, Cancelled
+
+    vol, frame, mask, _ = _ventricles()
+    seen = []
+    presets.estimate_foramen_of_monro(vol, frame, mask, progress=lambda f, m="": seen.append((f, m)))
+    assert [f for f, _ in seen] == sorted(f for f, _ in seen) and seen[-1][0] >= 0.8
+    assert any("left foramen" in m for _, m in seen) and any("right foramen" in m for _, m in seen)
+    token = CancelToken()
+
+    def cancel_at_the_left_path(f, m=""):
+        if "left foramen" in m:
+            token.cancel()
+
+    with pytest.raises(Cancelled):  # checked between the searches, not only before and after the step
+        presets.estimate_foramen_of_monro(vol, frame, mask, progress=cancel_at_the_left_path, cancel=token)
