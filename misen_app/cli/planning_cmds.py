@@ -557,6 +557,7 @@ def _bench_kocher(args) -> int:
                 raise ValueError(f"{args.path}: no --landmarks and no phantom ground_truth.json beside it")
             landmarks = parse_landmarks_mapping(gt["landmarks"])
         source = str(args.path)
+        extras: dict = {}
     else:
         from misen_app.phantoms.demo import load_demo_case
 
@@ -617,6 +618,36 @@ def _bench_kocher(args) -> int:
                       "depth_from_skin_mm": rep["depth_from_skin_mm"]}
     drag["ct_dtype"] = str(volume.array.dtype)
     drag["speedup"] = drag["old"]["cpu_ms_per_refresh"] / max(drag["new"]["cpu_ms_per_refresh"], 1e-9)
+    if args.critical:  # with critical structures: the one-time distance map, then the clearance per drag
+        from misen_app.core.planning import safety
+
+        if args.path or extras.get("labels") is None:
+            mask = safety.threshold_mask(volume, 150.0)
+            crit_name = "intracranial voxels >= 150 HU"
+        else:
+            crit_name = "the phantom's vessel labels"
+            mask = safety.critical_from_labels(volume, extras["labels"], extras.get("label_names")).mask
+        c0 = time.process_time()
+        crit = safety.CriticalStructures(volume, mask, name=crit_name)
+        crit.distance_map()
+        drag["critical"] = {"structures": crit_name, "voxels": crit.voxel_count,
+                            "distance_map_cpu_s": time.process_time() - c0}
+
+        class _RehashingCritical(safety.CriticalStructures):  # the former lookup: the mask hashed per query
+            def distance_map(self):
+                sp = self.volume.spacing
+                return safety.distance_map_mm(self.mask, (sp[2], sp[1], sp[0]))
+
+        old_crit = _RehashingCritical(volume, mask, name=crit_name)
+        for name, vol, cr in (("new", volume, crit), ("old", old_vol, old_crit)):
+            c0 = time.process_time()
+            for k in range(args.drags):
+                rep = evaluate_trajectory(traj.copy(entry_lps=traj.entry_lps + [0.2 * k, 0.0, 0.0]), vol,
+                                          planes=planes, critical=cr)
+            drag["critical"][name] = {"cpu_ms_per_refresh": 1000.0 * (time.process_time() - c0) / args.drags,
+                                      "min_distance_to_critical_mm": rep["min_distance_to_critical_mm"]}
+        drag["critical"]["speedup"] = (drag["critical"]["old"]["cpu_ms_per_refresh"]
+                                       / max(drag["critical"]["new"]["cpu_ms_per_refresh"], 1e-9))
     payload = {"volume": source, "shape": list(volume.shape), "sides": out_sides,
                "modes": dict(modes), "drag_refresh": drag, "drags": args.drags,
                "timer": "CPU seconds of this process (time.process_time); wall seconds beside them"}
@@ -633,6 +664,12 @@ def _bench_kocher(args) -> int:
         lines.append(f"  drag refresh (numbers of a trajectory, {drag['ct_dtype']} CT): new "
                      f"{drag['new']['cpu_ms_per_refresh']:.1f} ms CPU, old {drag['old']['cpu_ms_per_refresh']:.1f} ms "
                      f"({drag['speedup']:.1f}x)")
+        if "critical" in drag:
+            c = drag["critical"]
+            lines.append(f"  with critical structures ({c['structures']}, {c['voxels']} voxels): distance map "
+                         f"{c['distance_map_cpu_s']:.1f} s CPU once; per drag new {c['new']['cpu_ms_per_refresh']:.1f} ms "
+                         f"CPU, old {c['old']['cpu_ms_per_refresh']:.1f} ms ({c['speedup']:.1f}x); min distance "
+                         f"{c['new']['min_distance_to_critical_mm']:.2f} / {c['old']['min_distance_to_critical_mm']:.2f} mm")
         return "\n".join(lines)
 
     emit(args, payload, text)
@@ -752,5 +789,8 @@ def register(sub, bench) -> None:
     b.add_argument("--side", choices=["left", "right", "both"], default="right")
     b.add_argument("--new-only", action="store_true", help="time the new search only (no old run)")
     b.add_argument("--drags", type=int, default=10, help="drag refreshes timed (default 10)")
+    b.add_argument("--critical", action="store_true",
+                   help="also time the clearance per drag with critical structures (the demo's vessel labels, "
+                        "else >= 150 HU): the one-time distance map takes ~30 s CPU on the demo head")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_bench_kocher)

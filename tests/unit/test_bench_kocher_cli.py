@@ -16,13 +16,14 @@ def test_bench_kocher_reports_new_vs_old_with_identical_answers(monkeypatch, cap
     from misen_app.cli import main
     from misen_app.phantoms import demo
 
-    ph = head.generate_head_phantom(head.HeadPhantomParams(spacing_mm=1.5, rows=171, columns=171, seed=2))
+    ph = head.generate_head_phantom(head.HeadPhantomParams(spacing_mm=1.5, rows=171, columns=171, seed=2, vessels=True))
     vol = ph.volume
     vol = type(vol)(np.round(vol.array).astype(np.int16), vol.voxel_to_lps)  # as the demo cache holds it
-    monkeypatch.setattr(demo, "load_demo_case", lambda *a, **k: (vol, {"ground_truth": ph.ground_truth}))
-    assert main(["bench", "kocher", "--side", "both", "--drags", "3", "--json"]) == 0
+    monkeypatch.setattr(demo, "load_demo_case", lambda *a, **k: (vol, {"ground_truth": ph.ground_truth,
+                                                                   "labels": ph.labels, "label_names": ph.label_names}))
+    assert main(["bench", "kocher", "--side", "left", "--drags", "2", "--critical", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["volume"] == "demo head phantom" and set(out["sides"]) == {"left", "right"}
+    assert out["volume"] == "demo head phantom" and set(out["sides"]) == {"left"}
     for side, row in out["sides"].items():
         assert row["entry_difference_mm"] == 0.0 and row["target_difference_mm"] == 0.0 and row["same_warnings"]
         assert row["new"]["cpu_s"] > 0 and row["old"]["cpu_s"] > 0 and row["cpu_speedup"] > 0
@@ -31,3 +32,7 @@ def test_bench_kocher_reports_new_vs_old_with_identical_answers(monkeypatch, cap
     d = out["drag_refresh"]
     assert d["ct_dtype"] == "int16" and d["new"]["depth_from_skin_mm"] == d["old"]["depth_from_skin_mm"]
     assert d["new"]["cpu_ms_per_refresh"] > 0 and d["old"]["cpu_ms_per_refresh"] > 0
+    c = d["critical"]
+    assert c["structures"] == "the phantom's vessel labels" and c["voxels"] > 100
+    assert c["new"]["min_distance_to_critical_mm"] == c["old"]["min_distance_to_critical_mm"]
+    assert np.isfinite(c["new"]["min_distance_to_critical_mm"]) and c["distance_map_cpu_s"] > 0

@@ -615,7 +615,7 @@ def estimate_foramen_of_monro(volume: Volume, frame: HeadFrame, ventricles: np.n
             d_mid = _geodesic_mm(sub, np.argwhere(midline), sp_kji)
     for n_side, (side, sign) in enumerate((("left", 1.0), ("right", -1.0))):
         check_cancel(cancel)
-        report(progress, 0.6 + 0.2 * n_side, f"shortest CSF path to the {side} foramen of Monro")
+        report(progress, 0.6 + 0.2 * n_side, f"path to the {side} foramen of Monro")
         body = bodies[side]
         if d_mid is not None and body.any():
             if bounded is not None:

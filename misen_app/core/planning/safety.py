@@ -109,13 +109,25 @@ class CriticalStructures:
         return int(self.mask.sum())
 
     def distance_map(self) -> np.ndarray:
+        """:func:`distance_map_mm` of the mask, looked up once per mask object: the cache's key hashes the
+        whole mask (~25 ms for a 512 x 512 x 425 CT), which every clearance query -- each drag of an entry
+        or target -- paid again. Replace ``mask`` rather than editing it in place (as for a volume's array)."""
+        cached = self.__dict__.get("_distance_map")
+        if cached is not None and cached[0] is self.mask:
+            return cached[1]
         sp = self.volume.spacing  # (i, j, k)
-        return distance_map_mm(self.mask, (sp[2], sp[1], sp[0]))
+        dist = distance_map_mm(self.mask, (sp[2], sp[1], sp[0]))
+        self.__dict__["_distance_map"] = (self.mask, dist, bool(self.mask.any()))
+        return dist
+
+    def _has_voxels(self) -> bool:
+        cached = self.__dict__.get("_distance_map")
+        return cached[2] if cached is not None and cached[0] is self.mask else bool(self.mask.any())
 
     def distance_mm(self, points_lps) -> np.ndarray:
         """Distance (mm) from LPS points to the nearest critical voxel's face (>= 0; 0 inside)."""
         dist = self.distance_map()
-        if not self.mask.any():
+        if not self._has_voxels():
             return np.full(len(np.atleast_2d(points_lps)), np.inf)
         from scipy import ndimage
 
