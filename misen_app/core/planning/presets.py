@@ -26,7 +26,9 @@ skin and away from air and bone (:func:`segment_ventricles`), the components tha
 of the midline and hold >= 1 mL (plus midline components >= 0.2 mL: the third ventricle). The foramina
 connect each lateral ventricle with the midline third ventricle, so the estimate per side is the middle of the shortest CSF path (geodesic distance inside the ventricle mask,
 ``skimage.graph.MCP_Geometric``) from the midline voxels (|lateral| < 1.5 mm) to the core of that side's
-lateral ventricle (>= 3 mm inside its wall, > 4 mm lateral). When no midline third ventricle is seen
+lateral ventricle (>= 3 mm inside its wall, > 4 mm lateral); the Dijkstra searches stop just past the
+distances the path needs (:class:`_BoundedGeodesic`: the same answer as the exhaustive search, which settled
+the ventricles' whole bounding box three times -- 30 of the 35 s CPU on the demo head). When no midline third ventricle is seen
 (slit ventricles) it falls back to the lateral ventricle's voxel nearest the midline in its anterior
 third, and says so. Accuracy on the head phantom: ``tests/unit/test_planning_phantom.py`` (1.5-2.7 mm).
 
