@@ -115,9 +115,8 @@ def test_vessel_trajectory_flagged(panel, window, head, qtbot, synth):
     assert panel.last_report["min_distance_to_critical_mm"] < 0
 
 
-def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head, monkeypatch):
+def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head):
     # no landmark set: the phantom's ground truth (status "truth") is used, and the note says so
-    seen = _record_progress(window, monkeypatch)
     job = panel.run_kocher("right")
     assert panel.run_kocher("right") is job  # asked twice while running: one job, one trajectory
     assert window.wait_for_jobs(120)
@@ -126,11 +125,6 @@ def test_kocher_preset_uses_phantom_truth_with_a_note(panel, window, head, monke
     assert [n for n in panel.plan.names() if n.startswith("Kocher")] == ["Kocher right"]
     assert "phantom ground-truth" in panel.preset_note.text()
     assert np.linalg.norm(t.target_lps - head[2]["foramen_right"]) < 3.0
-    # the progress moved on through the foramen search (it used to sit at "segmenting ventricles" for
-    # ~30 s of the demo head's 35 s), in order
-    mine = [(f, m) for title, f, m in seen if title == job.title]
-    assert [f for f, _ in mine] == sorted(f for f, _ in mine), mine
-    assert max(f for f, m in mine if "foramen of Monro" in m) > 0.6, mine
     # the plan holding the trajectory is bound to this CT and refuses another one
     from misen_app.core.planning.plan_file import PlanMismatchError, check_volume_matches
 
@@ -283,3 +277,24 @@ def test_kocher_cancel_stops_the_child_with_no_trajectory(panel, window, monkeyp
     assert panel.plan is None or not any(n.startswith("Kocher") for n in panel.plan.names())
     assert panel.btn_kocher_l.isEnabled() and panel.btn_kocher_r.isEnabled()
     assert any("cancelled" in m for _lvl, m in window.notifications)
+
+
+def test_kocher_progress_moves_through_the_foramen_search(panel, window, monkeypatch):
+    # progress is passed on at most once per 50 ms; on this small head the foramen steps take less, so in
+    # the worker thread (MISEN_IN_PROCESS) each of its three searches is made to last 0.1 s longer
+    import time
+
+    from misen_app.core.planning import presets
+
+    searches = presets._BoundedGeodesic.distances
+    monkeypatch.setattr(presets._BoundedGeodesic, "distances",
+                        lambda self, *a, **k: (time.sleep(0.1), searches(self, *a, **k))[1])
+    monkeypatch.setenv("MISEN_IN_PROCESS", "1")
+    seen = _record_progress(window, monkeypatch)
+    job = panel.run_kocher("left")
+    assert job is not None and window.wait_for_jobs(120) and job.status == "done"
+    mine = [(f, m) for title, f, m in seen if title == job.title]
+    assert [f for f, _ in mine] == sorted(f for f, _ in mine), mine
+    steps = [m for f, m in mine if 0.6 < f < 1.0]  # inside the foramen search, which used to sit at
+    assert any("left foramen of Monro" in m for m in steps), mine  # "segmenting ventricles" for ~30 s
+    assert any("right foramen of Monro" in m for m in steps), mine
