@@ -89,9 +89,17 @@ LINE_SEGMENT_MIN_DEPTH = 0.01       # ... each at least this, else uncertain (tu
 WOUND_DE_MIN = 4.0                  # CIE76 delta-E (after vs before) above which a pixel is wound ...
 WOUND_DE_REL = 0.2                  # ... and above this fraction of the column's maximum
 WOUND_WIDTH_REL = 0.35              # the wound's width counts pixels above this fraction of the maximum
+WOUND_BRIDGE_PX = 4                 # v3: the width spans dips this long (a floor as pale as the skin between
+                                    # two changed walls); v2 counted one wall only (complete cuts 5-7 px wide)
 WOUND_MIN_WIDTH_PX = 8.0            # median wound width below which the cut is superficial
 WOUND_LINE_ZONE = 0.6               # the line is looked for within this fraction of the half-width of the wound
 UNCUT_MAX_GAP = 0.08                # a stretch of the cut this long (fraction) with no wound: not cut there
+BLOOD_MASK = True                   # v3: blood drops on the line hide it; they are not "no line"
+BLOOD_DA = 10.0                     # a pixel is blood where its a* exceeds the wound's median a* by this ...
+BLOOD_DL = 4.0                      # ... and its L* is below the wound's median L* by this
+BLOOD_DILATE_PX = 1                 # the blood mask grown this much (blurred rims of the drops)
+BLOOD_SEGMENT_MIN_VISIBLE = 0.4     # a segment with less of its length visible is not judged
+BLOOD_HIDDEN_MAX = 0.3              # more of the line's course hidden by blood than this: uncertain
 SHADOW_VETO = 0.6                   # shadow_contrast below this is a strong sign of a superficial cut
 
 
@@ -289,11 +297,17 @@ class LineTrace:
     coverage_first_pass: float | None = None
     frames: int = 1
     segment_depths: list[float] = field(default_factory=list)
+    hidden_fraction: float = 0.0
+    segment_hidden: list[float] = field(default_factory=list)
+    hidden: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
         return {"coverage": round(float(self.coverage), 4), "longest_gap": round(float(self.longest_gap), 4),
                 "coverage_first_pass": None if self.coverage_first_pass is None else round(float(self.coverage_first_pass), 4),
-                "frames": int(self.frames), "segment_depths": [round(float(v), 4) for v in self.segment_depths],
+                "frames": int(self.frames),
+                "segment_depths": [None if not np.isfinite(v) else round(float(v), 4) for v in self.segment_depths],
+                "hidden_fraction": round(float(self.hidden_fraction), 4),
+                "segment_hidden": [round(float(v), 4) for v in self.segment_hidden],
                 "wound_width_px": None if self.wound_width_px is None else round(float(self.wound_width_px), 2),
                 "uncut_gap": None if self.uncut_gap is None else round(float(self.uncut_gap), 4),
                 "depth_median": round(float(self.depth_median), 4),
@@ -322,10 +336,16 @@ def _longest_run(mask: np.ndarray) -> int:
     return int((d[1::2] - d[::2]).max())
 
 
-def _runs_around_max(D: np.ndarray, rel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _runs_around_max(D: np.ndarray, rel: float, bridge: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per column of ``D``: the run of rows above ``max(WOUND_DE_MIN, rel * column max)`` that contains the
-    column's maximum, as (last row before it, first row after it, whether the maximum is above)."""
+    column's maximum, as (last row before it, first row after it, whether the maximum is above).
+    ``bridge``: dips below the threshold at most this many rows long do not end the run."""
     ch = D > np.maximum(WOUND_DE_MIN, rel * D.max(axis=0))[None, :]
+    if bridge > 0:
+        import cv2
+
+        ch = cv2.morphologyEx(ch.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((bridge + 1, 1), np.uint8),
+                              borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
     n = D.shape[0]
     top = D.argmax(axis=0)
     rows = np.arange(n)[:, None]
@@ -334,7 +354,8 @@ def _runs_around_max(D: np.ndarray, rel: float) -> tuple[np.ndarray, np.ndarray,
     return before_run, after_run, ch[top, np.arange(D.shape[1])]
 
 
-def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half) -> tuple[np.ndarray, np.ndarray]:
+def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half,
+               lab_after: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per column of the straightened band: where the dark line may lie, as a boolean (rows, columns) map,
     and the wound's width in pixels (0 where nothing changed).
 
@@ -346,18 +367,54 @@ def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half) 
 
     from misen_app.core.inspection.colour import bgr_to_lab
 
-    la = cv2.GaussianBlur(bgr_to_lab(after), (0, 0), 1.0)
+    la = cv2.GaussianBlur(bgr_to_lab(after), (0, 0), 1.0) if lab_after is None else lab_after
     lb = cv2.GaussianBlur(bgr_to_lab(before), (0, 0), 1.0)
     de = np.sqrt(((la - lb) ** 2).sum(axis=2)).astype(np.float32)
     D = cv2.GaussianBlur(_straighten(de, p0, u, nrm, length, half), (0, 0), sigmaX=LINE_ALONG_SIGMA_PX,
                          sigmaY=0.1)
-    a, b, ok = _runs_around_max(D, WOUND_WIDTH_REL)
+    a, b, ok = _runs_around_max(D, WOUND_WIDTH_REL, WOUND_BRIDGE_PX)
     width = np.where(ok, b - a - 1, 0)
-    a, b, ok = _runs_around_max(D, WOUND_DE_REL)
+    a, b, ok = _runs_around_max(D, WOUND_DE_REL, WOUND_BRIDGE_PX)
     centre, hw = (a + b) / 2.0, (b - a - 1) / 2.0
     rows = np.arange(D.shape[0])[:, None]
     inside = (np.abs(rows - centre[None, :]) <= np.maximum(2.0, WOUND_LINE_ZONE * hw)[None, :]) & ok[None, :]
     return inside, width
+
+
+def blood_band(lab_band: np.ndarray, inside: np.ndarray | None = None) -> np.ndarray:
+    """Blood in the straightened band (rows across, columns along the cut), from the blurred CIELAB band:
+    pixels redder (a*) than the wound's median by ``BLOOD_DA`` and darker (L*) by ``BLOOD_DL``, grown by
+    ``BLOOD_DILATE_PX``. The reference is the wound (``inside``) when known, else the band's middle third.
+    The dark complete-incision line is dark but not redder than the wound floor (it is tissue in shadow,
+    not fresh blood), so it is not taken for blood."""
+    import cv2
+
+    Lb, ab = lab_band[..., 0], lab_band[..., 1]
+    n = Lb.shape[0]
+    ref = inside if inside is not None and inside.sum() >= 20 else np.zeros(Lb.shape, bool)
+    if not ref.any():
+        ref[n // 3: n - n // 3] = True
+    med_a, med_L = float(np.median(ab[ref])), float(np.median(Lb[ref]))
+    b = (ab > med_a + BLOOD_DA) & (Lb < med_L - BLOOD_DL)
+    if BLOOD_DILATE_PX > 0 and b.any():
+        k = 2 * BLOOD_DILATE_PX + 1
+        b = cv2.dilate(b.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    return b
+
+
+def _fill_along(R: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """``R`` with the ``hidden`` pixels replaced, row by row, by linear interpolation ALONG the cut between
+    the nearest visible pixels of the same row: the line runs along the rows of the straightened band, so
+    its course and darkness carry across a drop, and the drop's own darkness does not spread to the
+    valley measure of the visible line beside it."""
+    out = R.copy()
+    x = np.arange(R.shape[1])
+    for i in np.flatnonzero(hidden.any(axis=1)):
+        h = hidden[i]
+        if h.all():
+            continue
+        out[i, h] = np.interp(x[h], x[~h], R[i, ~h])
+    return out
 
 
 def _dp_path(V: np.ndarray) -> np.ndarray:
@@ -410,6 +467,8 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     import cv2
     from scipy.ndimage import gaussian_filter1d
 
+    from misen_app.core.inspection.colour import bgr_to_lab
+
     img = to_bgr(after)
     p0, p1 = np.asarray(start, float).reshape(2), np.asarray(end, float).reshape(2)
     length = float(np.hypot(*(p1 - p0)))
@@ -423,6 +482,18 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
         gain = cv2.GaussianBlur(R, (0, 0), 6.0) / np.maximum(cv2.GaussianBlur(lit, (0, 0), 6.0), 1e-3)
         R = (R + lit * gain) / 2
         frames = 3
+    la = cv2.GaussianBlur(bgr_to_lab(img), (0, 0), 1.0)
+    j0, j1 = int(0.1 * length), int(0.9 * length)
+    wound_w = uncut = None
+    inside = None
+    if before is not None:
+        inside, width = wound_band(img, to_bgr(before), p0, u, nrm, length, half_length_px, la)
+        mid = width[j0:j1 + 1]
+        wound_w = float(np.median(mid))
+        uncut = _longest_run(mid < 3) / length
+    blood = blood_band(_straighten(la, p0, u, nrm, length, half_length_px), inside) if BLOOD_MASK else None
+    if blood is not None and blood.any():
+        R = _fill_along(R, blood)
     R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
     r, r2 = LINE_VALLEY_R_PX, 2 * LINE_VALLEY_R_PX
     V = np.full_like(R, -0.05)
@@ -432,14 +503,8 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     # wound's floor towards its middle (a parabola) grows 4x from 2 to 4 px: that growth is not a line
     broad = np.maximum(np.minimum(R[:-2 * r2], R[2 * r2:]) - side, 0.0)
     V[r2:-r2] = (side - R[r2:-r2] - LINE_BROAD_WEIGHT * broad) / np.maximum((lo + hi) / 2, 0.05)
-    j0, j1 = int(0.1 * length), int(0.9 * length)
-    wound_w = uncut = None
-    if before is not None:
-        inside, width = wound_band(img, to_bgr(before), p0, u, nrm, length, half_length_px)
+    if inside is not None:
         V = np.where(inside, V, np.minimum(V, 0.0) - 0.02)
-        mid = width[j0:j1 + 1]
-        wound_w = float(np.median(mid))
-        uncut = _longest_run(mid < 3) / length
     Vm = V[:, j0:j1 + 1]
     cols = np.arange(Vm.shape[1])
     first = _dp_path(Vm)
@@ -448,12 +513,24 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     rows = np.arange(Vm.shape[0])[:, None]
     path = _dp_path(np.where(np.abs(rows - course[None, :]) <= LINE_PATH_BAND_PX, Vm, -0.1))
     v = Vm[path, cols]
-    seen = v >= LINE_DEPTH
-    segs = [float(x.mean()) for x in np.array_split(v, LINE_N_SEGMENTS)]
+    if blood is not None:
+        # a column is hidden where blood lies on the line (the path's row or the next one either side)
+        bm = blood[:, j0:j1 + 1]
+        hidden = bm[path, cols] | bm[np.maximum(path - 1, 0), cols] | bm[np.minimum(path + 1, bm.shape[0] - 1), cols]
+    else:
+        hidden = np.zeros(len(v), bool)
+    vis = ~hidden
+    seen = (v >= LINE_DEPTH) & vis
+    n_vis = max(int(vis.sum()), 1)
+    segs, seg_hidden = [], []
+    for vv, hh in zip(np.array_split(v, LINE_N_SEGMENTS), np.array_split(hidden, LINE_N_SEGMENTS)):
+        seg_hidden.append(float(hh.mean()))
+        segs.append(float(vv[~hh].mean()) if (~hh).sum() >= BLOOD_SEGMENT_MIN_VISIBLE * len(hh) else float("nan"))
     pts = [(float(p0[0] + c * u[0] + (o - half_length_px) * nrm[0]), float(p0[1] + c * u[1] + (o - half_length_px) * nrm[1]))
            for c, o in zip((cols + j0)[::8], path[::8])]
-    return LineTrace(float(seen.mean()), _longest_run(~seen) / length, wound_w, uncut, float(np.median(v)), pts, v,
-                     cov1, frames, segs)
+    return LineTrace(float(seen.sum() / n_vis), _longest_run((~seen)[vis]) / length, wound_w, uncut,
+                     float(np.median(v[vis])) if vis.any() else float(np.median(v)), pts, v,
+                     cov1, frames, segs, float(hidden.mean()), seg_hidden, hidden)
 
 
 def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis",
@@ -640,7 +717,13 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
     elif tr.coverage < need:
         uncertain.append(f"dark line seen along {100 * tr.coverage:.0f} % of the cut (complete needs "
                          f">= {100 * need:.0f} % with {tr.frames} frame{'s' if tr.frames > 1 else ''})")
+    if tr.hidden_fraction > BLOOD_HIDDEN_MAX:
+        uncertain.append(f"blood hides the line's course along {100 * tr.hidden_fraction:.0f} % of the cut "
+                         f"(> {100 * BLOOD_HIDDEN_MAX:.0f} %)")
     weak = [k for k, d in enumerate(tr.segment_depths) if d < LINE_SEGMENT_MIN_DEPTH]
+    unjudged = [k for k, d in enumerate(tr.segment_depths) if not np.isfinite(d)]
+    if len(unjudged) > 1:
+        uncertain.append(f"segments {', '.join(str(k + 1) for k in unjudged)} of {LINE_N_SEGMENTS} mostly hidden by blood")
     if weak:
         uncertain.append(f"no line in segment{'s' if len(weak) > 1 else ''} {', '.join(str(k + 1) for k in weak)} of "
                          f"{LINE_N_SEGMENTS} (mean relative depth < {LINE_SEGMENT_MIN_DEPTH})")
