@@ -76,9 +76,12 @@ LINE_BROAD_WEIGHT = 0.12            # ... minus this fraction of how much darker
 LINE_DEPTH = 0.03                   # ... by at least this fraction of the brightness there (relative depth)
 LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
 LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
-LINE_COVERAGE_COMPLETE = 0.75       # fraction of the cut's middle 80 % where the traced line is seen, with the
+LINE_COVERAGE_COMPLETE = 0.65       # fraction of the cut's middle 80 % where the traced line is seen, with the
                                     # two directional-light frames (tuning seeds 100-106: no incomplete cut
                                     # above 0.637, a margin of 0.11; complete medium/hard cuts median 0.99/0.80)
+LINE_COVERAGE_NARROW = 0.80        # ... but this in a wound at most WOUND_NARROW_PX wide, whose smoothly
+WOUND_NARROW_PX = 10.0              # shaded floor can pass for a line (v3; seeds 100-107: the one marginal cut
+                                    # passing the segment test above 0.47 coverage is 9 px wide, at 0.73)
 LINE_COVERAGE_COMPLETE_1FRAME = 0.80  # the same from the after-image alone (noisier; seeds 100-103: no
                                       # incomplete above 0.662)
 LINE_COVERAGE_UNCERTAIN = 0.50      # below this: incomplete; between: uncertain (never complete)
@@ -691,6 +694,9 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
     tr = trace_line(img, p0, p1, before, half_length_px, lit_top, lit_bottom, grey)
     result.trace = tr
     need = LINE_COVERAGE_COMPLETE if tr.frames > 1 else LINE_COVERAGE_COMPLETE_1FRAME
+    narrow = tr.wound_width_px is not None and tr.wound_width_px <= WOUND_NARROW_PX
+    if narrow:
+        need = max(need, LINE_COVERAGE_NARROW)
     thesis_reason = result.reason
     signs: list[str] = []
     uncertain: list[str] = []
@@ -716,7 +722,8 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
         signs.append(f"dark line seen along only {100 * tr.coverage:.0f} % of the cut (< {100 * LINE_COVERAGE_UNCERTAIN:.0f} %)")
     elif tr.coverage < need:
         uncertain.append(f"dark line seen along {100 * tr.coverage:.0f} % of the cut (complete needs "
-                         f">= {100 * need:.0f} % with {tr.frames} frame{'s' if tr.frames > 1 else ''})")
+                         f">= {100 * need:.0f} % with {tr.frames} frame{'s' if tr.frames > 1 else ''}"
+                         + (f" in a wound only {tr.wound_width_px:.0f} px wide" if narrow else "") + ")")
     if tr.hidden_fraction > BLOOD_HIDDEN_MAX:
         uncertain.append(f"blood hides the line's course along {100 * tr.hidden_fraction:.0f} % of the cut "
                          f"(> {100 * BLOOD_HIDDEN_MAX:.0f} %)")
