@@ -184,7 +184,8 @@ def test_a_segment_without_the_line_is_uncertain():
 # chosen for what they show: the hardest incomplete cuts seen while tuning and hard complete cuts that the
 # first trace left uncertain.
 TUNING_CASES = [
-    ((106, 81), False),   # marginal, hard: the highest incomplete coverage of trace v2 before LINE_BROAD_WEIGHT (0.76)
+    ((106, 81), False),   # marginal, hard: the highest incomplete coverage of trace v2 before LINE_BROAD_WEIGHT (0.76);
+                          # v3 (blood hidden): 0.73 in a 9-px wound, held by LINE_COVERAGE_NARROW
     ((101, 63), False),   # marginal, medium: clots along the wound (coverage 0.69)
     ((104, 63), False),   # marginal, medium (coverage 0.71)
     ((103, 82), True),    # complete, hard: trace v1 saw the line along 80 % (uncertain), v2 along 100 %
@@ -203,7 +204,8 @@ def test_tuning_cases(key, complete):
                                lit_top=s.lit_top, lit_bottom=s.lit_bottom)
     assert r.complete == complete, r.reason
     if not complete:
-        assert r.trace.coverage < I.LINE_COVERAGE_COMPLETE or min(r.trace.segment_depths) < I.LINE_SEGMENT_MIN_DEPTH
+        need = I.LINE_COVERAGE_NARROW if r.trace.wound_width_px <= I.WOUND_NARROW_PX else I.LINE_COVERAGE_COMPLETE
+        assert r.trace.coverage < need or min(r.trace.segment_depths) < I.LINE_SEGMENT_MIN_DEPTH
 
 
 @pytest.mark.parametrize("subtype,level", [("complete", 0), ("complete", 1), ("marginal", 0), ("marginal", 2),

@@ -76,7 +76,7 @@ LINE_BROAD_WEIGHT = 0.12            # ... minus this fraction of how much darker
 LINE_DEPTH = 0.03                   # ... by at least this fraction of the brightness there (relative depth)
 LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
 LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
-LINE_COVERAGE_COMPLETE = 0.65       # fraction of the cut's middle 80 % where the traced line is seen, with the
+LINE_COVERAGE_COMPLETE = 0.75       # fraction of the cut's middle 80 % where the traced line is seen, with the
                                     # two directional-light frames (tuning seeds 100-106: no incomplete cut
                                     # above 0.637, a margin of 0.11; complete medium/hard cuts median 0.99/0.80)
 LINE_COVERAGE_NARROW = 0.80        # ... but this in a wound at most WOUND_NARROW_PX wide, whose smoothly
@@ -98,8 +98,8 @@ WOUND_MIN_WIDTH_PX = 8.0            # median wound width below which the cut is 
 WOUND_LINE_ZONE = 0.6               # the line is looked for within this fraction of the half-width of the wound
 UNCUT_MAX_GAP = 0.08                # a stretch of the cut this long (fraction) with no wound: not cut there
 BLOOD_MASK = True                   # v3: blood drops on the line hide it; they are not "no line"
-BLOOD_DA = 10.0                     # a pixel is blood where its a* exceeds the wound's median a* by this ...
-BLOOD_DL = 4.0                      # ... and its L* is below the wound's median L* by this
+BLOOD_DA = 10.0                     # a pixel is blood where its a* exceeds the wound floor's a* by this ...
+BLOOD_DL = 4.0                      # ... and its L* is below the floor's L* by this
 BLOOD_DILATE_PX = 1                 # the blood mask grown this much (blurred rims of the drops)
 BLOOD_SEGMENT_MIN_VISIBLE = 0.4     # a segment with less of its length visible is not judged
 BLOOD_HIDDEN_MAX = 0.3              # more of the line's course hidden by blood than this: uncertain
@@ -386,7 +386,8 @@ def wound_band(after: np.ndarray, before: np.ndarray, p0, u, nrm, length, half,
 
 def blood_band(lab_band: np.ndarray, inside: np.ndarray | None = None) -> np.ndarray:
     """Blood in the straightened band (rows across, columns along the cut), from the blurred CIELAB band:
-    pixels redder (a*) than the wound's median by ``BLOOD_DA`` and darker (L*) by ``BLOOD_DL``, grown by
+    pixels redder (a*) than the wound's floor (its 30th a* percentile) by ``BLOOD_DA`` and darker (L*, its
+    70th percentile) by ``BLOOD_DL``, grown by
     ``BLOOD_DILATE_PX``. The reference is the wound (``inside``) when known, else the band's middle third.
     The dark complete-incision line is dark but not redder than the wound floor (it is tissue in shadow,
     not fresh blood), so it is not taken for blood."""
@@ -397,7 +398,8 @@ def blood_band(lab_band: np.ndarray, inside: np.ndarray | None = None) -> np.nda
     ref = inside if inside is not None and inside.sum() >= 20 else np.zeros(Lb.shape, bool)
     if not ref.any():
         ref[n // 3: n - n // 3] = True
-    med_a, med_L = float(np.median(ab[ref])), float(np.median(Lb[ref]))
+    # low quantiles of redness / high of lightness: the floor's colour even where drops cover much of it
+    med_a, med_L = float(np.percentile(ab[ref], 30)), float(np.percentile(Lb[ref], 70))
     b = (ab > med_a + BLOOD_DA) & (Lb < med_L - BLOOD_DL)
     if BLOOD_DILATE_PX > 0 and b.any():
         k = 2 * BLOOD_DILATE_PX + 1
