@@ -23,7 +23,7 @@
     decision takes ANY strong sign of an uncut part as incomplete -- a stretch with no change since the
     before-image, a wound too narrow to have gaped (superficial), no shadow under directional light, a
     long gap in the traced line, too little of the cut with the line -- and weak evidence as
-    ``uncertain``, which is never complete. Version 2 of the trace (this one) uses (c)'s two
+    ``uncertain``, which is never complete. Version 2 of the trace uses (c)'s two
     directional-light frames as two more exposures of the line (their mean cancels the wall shading, their
     noise is independent), measures the line's depth relative to the brightness around it (exposure,
     skin tone, shadow), traces it a second time along the smoothed course of the first path (dark marks
@@ -35,8 +35,30 @@
     shaded floor of a narrow uncut wound is a broad valley, not a line (a held-out false positive of the
     first version, seed 151). Generated tuning seeds 100-106 (700 pairs): no incomplete cut above 0.64
     coverage (0.45 for those whose eight segments all show a line); 89.7 % correct, 0 false positives
-    (v1 on seeds 100-103: 87.3 %). Known limit: a still narrower (half-width <= 4 px), deeper-shaded
-    uncut floor can still pass for a line. The six-segment figures are still reported.
+    (v1 on seeds 100-103: 87.3 %).
+    Version 3 (issue 11, the hard level): the misses of the hard level were grouped by cause from
+    overlays of the straightened band with the generator's true line. (1) Blood drops lying on or beside
+    the line: the drop is darker than the line, so the line pixel beside it is no valley and every drop
+    read as a stretch "without the line" (and pulled the first path to it). :func:`blood_band` finds the
+    drops by colour (redder and darker than the wound floor: the line is dark but not redder), the band is
+    filled along the cut under them (:func:`_fill_along`: the line runs along the rows, so its course
+    carries across) and their columns are left out of the coverage and the per-segment means (``hidden``);
+    more than ``BLOOD_HIDDEN_MAX`` of the course hidden, or two segments mostly hidden, is uncertain.
+    (2) Complete cuts called superficial at 5-7 px wide: the colour change peaks on the two walls and on
+    the line while the floor may be nearly the skin's colour, and the width counted only the run around
+    the maximum (one wall); the run now spans dips of up to ``WOUND_BRIDGE_PX`` (the superficial scratches,
+    one narrow run, measure the same: <= 7 px on the tuning seeds, threshold 8). (3) The rest are faint
+    lines (contrast x modulation well under 0.1 over a segment or more) and breaks: the line is not in the
+    image there; lowering the coverage threshold to 0.65 was tried and let a marginal cut of seed 150
+    through (coverage 0.665, every segment lit), so it stays at 0.75 and a wound <= 10 px wide needs 0.80.
+    Tried and dropped: masking specular glints like blood (no gain), a chromaticity valley (shading keeps
+    G/R, a line of another material lowers it: too weak at the hard level), tracing 15-85 % of the cut
+    (a marginal cut rose to 0.77), a second valley radius of 3 px (with v2's broad discount 9 marginal
+    cuts of 13 seeds called complete; discounted fully, +3 % of hard complete cuts at the same margin but
+    no better than 2 px on a blurred Gaussian line, so no clear reason for the gain). Tuning seeds 100-109 + 150-152 (levels 1 and 2, 792 pairs): medium
+    complete cuts found 151/170 -> 167/170, hard 75/160 -> 99/160, no false positive before or after.
+    Known limits: a narrow (<= 10 px) uncut floor shaded like a line, and marks in an uncut wound lined up
+    by chance, still come within 0.05-0.1 of the thresholds.
 
 Written by hand: the profile sampling and the decision rule (no library implements the thesis's
 detector); the filtering, spline, Canny and least squares are library calls (OpenCV, SciPy, skimage).
@@ -77,11 +99,13 @@ LINE_DEPTH = 0.03                   # ... by at least this fraction of the brigh
 LINE_PATH_SMOOTH_PX = 15.0          # the first path, smoothed this much along the cut, is the line's course
 LINE_PATH_BAND_PX = 1               # the second pass may leave that course by at most this many rows
 LINE_COVERAGE_COMPLETE = 0.75       # fraction of the cut's middle 80 % where the traced line is seen, with the
-                                    # two directional-light frames (tuning seeds 100-106: no incomplete cut
-                                    # above 0.637, a margin of 0.11; complete medium/hard cuts median 0.99/0.80)
-LINE_COVERAGE_NARROW = 0.80        # ... but this in a wound at most WOUND_NARROW_PX wide, whose smoothly
-WOUND_NARROW_PX = 10.0              # shaded floor can pass for a line (v3; seeds 100-107: the one marginal cut
-                                    # passing the segment test above 0.47 coverage is 9 px wide, at 0.73)
+                                    # two directional-light frames (v2, tuning seeds 100-106: no incomplete cut
+                                    # above 0.637). v3 (blood hidden; seeds 100-109 + 150-152, 396 marginal or
+                                    # superficial cuts): the highest marginal cut with every segment lit is
+                                    # 0.665 (seed 150 #87, 11 px wide); 0.65 was tried and let it through
+LINE_COVERAGE_NARROW = 0.80         # ... but this in a wound at most WOUND_NARROW_PX wide, whose smoothly
+WOUND_NARROW_PX = 10.0              # shaded floor can pass for a line (v3: the highest such marginal cut,
+                                    # seed 106 #81, 9 px wide, 0.72-0.73)
 LINE_COVERAGE_COMPLETE_1FRAME = 0.80  # the same from the after-image alone (noisier; seeds 100-103: no
                                       # incomplete above 0.662)
 LINE_COVERAGE_UNCERTAIN = 0.50      # below this: incomplete; between: uncertain (never complete)
@@ -288,7 +312,10 @@ class LineTrace:
     longest stretch (fraction of the cut's length) where it is not, ``segment_depths`` the mean relative
     depth in ``LINE_N_SEGMENTS`` equal pieces (per-segment evidence); ``wound_width_px`` the median width of
     the changed band and ``uncut_gap`` the longest stretch with no changed band at all (the skin is not cut
-    there); ``frames`` how many exposures were averaged (1 or 3)."""
+    there); ``frames`` how many exposures were averaged (1 or 3). v3: ``hidden`` marks the columns where
+    blood lies on the line's course (:func:`blood_band`), ``hidden_fraction`` their share; coverage, gap and
+    the segment means count the visible columns only (a segment less than ``BLOOD_SEGMENT_MIN_VISIBLE``
+    visible has no mean: NaN, ``None`` in :meth:`to_dict`), ``segment_hidden`` the hidden share of each."""
 
     coverage: float
     longest_gap: float
@@ -464,6 +491,22 @@ def _clamped_band(img: np.ndarray, p0, u, nrm, length: float, half: int,
     return np.where(R > med + 0.06, med, R)
 
 
+def _valley(R: np.ndarray, r: int, broad_weight: float | None = None) -> np.ndarray:
+    """Relative dark-valley depth at every pixel of the band ``R`` (rows across the cut) at radius ``r``:
+    ``(min(R[o-r], R[o+r]) - R[o] - LINE_BROAD_WEIGHT * broad) / mean(R[o-r], R[o+r])``, where ``broad`` is
+    how much darker still ``R[o]`` is against ``2r`` away; -0.05 within ``2r`` of the band's edges."""
+    r2 = 2 * r
+    broad_weight = LINE_BROAD_WEIGHT if broad_weight is None else broad_weight
+    V = np.full_like(R, -0.05)
+    lo, hi = R[r2 - r:-r2 - r], R[r2 + r:R.shape[0] - r2 + r]
+    side = np.minimum(lo, hi)
+    # a thin line is as dark against its neighbours r px away as 2r px away; the smooth darkening of a
+    # wound's floor towards its middle (a parabola) grows 4x from r to 2r: that growth is not a line
+    broad = np.maximum(np.minimum(R[:-2 * r2], R[2 * r2:]) - side, 0.0)
+    V[r2:-r2] = (side - R[r2:-r2] - broad_weight * broad) / np.maximum((lo + hi) / 2, 0.05)
+    return V
+
+
 def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
                half_length_px: int = PROFILE_HALF_LENGTH_PX, lit_top: np.ndarray | None = None,
                lit_bottom: np.ndarray | None = None, grey: np.ndarray | None = None) -> LineTrace:
@@ -500,14 +543,7 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     if blood is not None and blood.any():
         R = _fill_along(R, blood)
     R = cv2.GaussianBlur(R, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)
-    r, r2 = LINE_VALLEY_R_PX, 2 * LINE_VALLEY_R_PX
-    V = np.full_like(R, -0.05)
-    lo, hi = R[r2 - r:-r2 - r], R[r2 + r:R.shape[0] - r2 + r]
-    side = np.minimum(lo, hi)
-    # a thin line is as dark against its neighbours 2 px away as 4 px away; the smooth darkening of a
-    # wound's floor towards its middle (a parabola) grows 4x from 2 to 4 px: that growth is not a line
-    broad = np.maximum(np.minimum(R[:-2 * r2], R[2 * r2:]) - side, 0.0)
-    V[r2:-r2] = (side - R[r2:-r2] - LINE_BROAD_WEIGHT * broad) / np.maximum((lo + hi) / 2, 0.05)
+    V = _valley(R, LINE_VALLEY_R_PX)
     if inside is not None:
         V = np.where(inside, V, np.minimum(V, 0.0) - 0.02)
     Vm = V[:, j0:j1 + 1]
