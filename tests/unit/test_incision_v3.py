@@ -142,3 +142,19 @@ def test_a_narrow_wound_needs_more_of_the_line():
     assert wide.trace.wound_width_px > I.WOUND_NARROW_PX >= narrow.trace.wound_width_px
     assert wide.complete, wide.reason
     assert narrow.status == "uncertain" and "9 px wide" in narrow.reason, narrow.reason
+
+
+def test_demo_can_run_the_incision_inspector_alone(capsys):
+    """``misen demo inspection --action incision``: only the incision block (the held-out report of this
+    issue runs it so), with the contract keys and a text form that does not ask for the other two."""
+    import json
+
+    from misen_app.cli import main
+
+    assert main(["demo", "inspection", "--action", "incision", "--seed", "502", "--n", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert "incision" in out and "burrhole" not in out and "retraction" not in out and "tables" not in out
+    assert set(out["incision"]) >= {"correct_fraction", "false_positives", "n"} and out["incision"]["n"] == 3
+    assert main(["demo", "inspection", "--action", "incision", "--seed", "502", "--n", "3"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("incision  : correct") and "burr hole" not in text
