@@ -158,3 +158,23 @@ def test_demo_can_run_the_incision_inspector_alone(capsys):
     assert main(["demo", "inspection", "--action", "incision", "--seed", "502", "--n", "3"]) == 0
     text = capsys.readouterr().out
     assert text.startswith("incision  : correct") and "burr hole" not in text
+
+
+def test_walls_that_do_not_swap_under_directional_light_are_superficial():
+    """A 9-px wound with the line (wide enough for the width test): when the top- and bottom-lit frames swap
+    the walls' brightness (a deep cut) it is complete; when both frames show the same shading (no walls: a
+    superficial scratch, thesis 6.3.2.1.4) it is superficial by ``wall_shading``, whatever the line."""
+    b = _skin()
+    a = _line(_cut(b, 4), 70)
+    deep = I.detect_incision_line(_u8(a), START, END, method="combined", before=_u8(b),
+                                  lit_top=_lit(a, 4, 1), lit_bottom=_lit(a, 4, -1))
+    flat = I.detect_incision_line(_u8(a), START, END, method="combined", before=_u8(b),
+                                  lit_top=_u8(a), lit_bottom=_u8(a))
+    assert deep.complete and deep.trace.wall_shading > 3 * I.WALL_SHADING_MIN, deep.reason
+    assert abs(flat.trace.wall_shading) < 0.01 and not flat.complete and flat.superficial
+    assert "do not swap shading" in flat.reason
+    # a cut along the light's axis (vertical): the swap cannot be seen, the cue is not used
+    tr = lambda im: np.ascontiguousarray(_u8(im).transpose(1, 0, 2))   # noqa: E731
+    v = I.detect_incision_line(tr(a), START[::-1], END[::-1], method="combined", before=tr(b),
+                               lit_top=tr(_lit(a, 4, 1)), lit_bottom=tr(_lit(a, 4, -1)))
+    assert v.trace.frames == 3 and v.trace.wall_shading is None

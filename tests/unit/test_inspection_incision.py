@@ -94,15 +94,19 @@ def _line_mask(shape, centre_y, t_ok):
 
 def test_directional_frames_are_two_more_exposures_of_a_faint_line():
     """A faint line (14 grey levels) under sensor noise (sigma 10): the after-image alone leaves it uncertain;
-    with the top- and bottom-lit frames (the same scene, independent noise) it is traced along the cut."""
+    with the top- and bottom-lit frames (the same scene, independent noise; the walls, 2-7 px from the
+    middle, 30 grey levels brighter on the side facing the lit half of the ring and darker on the other,
+    so their mean is the after-image) it is traced along the cut."""
     b = _skin()
     clean = _cut(b, 7, 14).astype(np.float32)
     rng = np.random.default_rng(5)
+    yy = np.mgrid[0:clean.shape[0], 0:clean.shape[1]][0].astype(np.float32) - 100
+    walls = (30 * np.sign(yy) * ((np.abs(yy) >= 2) & (np.abs(yy) <= 7)))[..., None] * (clean != b)
 
-    def noisy():
-        return np.clip(clean + rng.normal(0, 10, clean.shape[:2])[..., None], 0, 255).astype(np.uint8)
+    def noisy(shade=0):
+        return np.clip(clean + shade * walls + rng.normal(0, 10, clean.shape[:2])[..., None], 0, 255).astype(np.uint8)
 
-    a, top, bottom = noisy(), noisy(), noisy()
+    a, top, bottom = noisy(), noisy(1), noisy(-1)
     one = I.detect_incision_line(a, START, END, method="combined", before=b.astype(np.uint8))
     three = I.detect_incision_line(a, START, END, method="combined", before=b.astype(np.uint8), lit_top=top,
                                    lit_bottom=bottom)

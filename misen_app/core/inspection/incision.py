@@ -51,6 +51,13 @@
     lines (contrast x modulation well under 0.1 over a segment or more) and breaks: the line is not in the
     image there; lowering the coverage threshold to 0.65 was tried and let a marginal cut of seed 150
     through (coverage 0.665, every segment lit), so it stays at 0.75 and a wound <= 10 px wide needs 0.80.
+    (4) Directional lighting where it carries information: the shadow contrast (mean |top - bottom|) is
+    dominated by noise and the two frames' illumination fields at the hard level (superficial scratches up
+    to 1.2, complete cuts from 0.7). What a deep cut shows is that its walls SWAP brightness when the lit
+    half of the ring changes; ``wall_shading`` measures that signed swap beside the traced line (superficial
+    <= 0.026 on the tuning seeds, complete >= 0.11) and below ``WALL_SHADING_MIN`` the cut is superficial.
+    It found a superficial scratch of tuning seed 162 measured 8 px wide (the width test's margin is one
+    pixel) that v2 and v3 without it called complete.
     Tried and dropped: masking specular glints like blood (no gain), a chromaticity valley (shading keeps
     G/R, a line of another material lowers it: too weak at the hard level), tracing 15-85 % of the cut
     (a marginal cut rose to 0.77), a second valley radius of 3 px (with v2's broad discount 9 marginal
@@ -121,6 +128,11 @@ WOUND_BRIDGE_PX = 4                 # v3: the width spans dips this long (a floo
 WOUND_MIN_WIDTH_PX = 8.0            # median wound width below which the cut is superficial
 WOUND_LINE_ZONE = 0.6               # the line is looked for within this fraction of the half-width of the wound
 UNCUT_MAX_GAP = 0.08                # a stretch of the cut this long (fraction) with no wound: not cut there
+WALL_ROWS = 4                       # v3: the walls' shading is read this many rows either side of the line
+WALL_MIN_NORMAL_Y = 0.5             # ... on cuts whose normal is at least this vertical (top/bottom light)
+WALL_SHADING_MIN = 0.06             # below this the walls do not swap: superficial (tuning seeds 100-109 +
+                                    # 150-152, levels 1-2: superficial <= 0.026, complete >= 0.11 but one
+                                    # whose trace missed the line; marginal cuts spread between)
 BLOOD_MASK = True                   # v3: blood drops on the line hide it; they are not "no line"
 BLOOD_DA = 10.0                     # a pixel is blood where its a* exceeds the wound floor's a* by this ...
 BLOOD_DL = 4.0                      # ... and its L* is below the floor's L* by this
@@ -312,7 +324,11 @@ class LineTrace:
     longest stretch (fraction of the cut's length) where it is not, ``segment_depths`` the mean relative
     depth in ``LINE_N_SEGMENTS`` equal pieces (per-segment evidence); ``wound_width_px`` the median width of
     the changed band and ``uncut_gap`` the longest stretch with no changed band at all (the skin is not cut
-    there); ``frames`` how many exposures were averaged (1 or 3). v3: ``hidden`` marks the columns where
+    there); ``frames`` how many exposures were averaged (1 or 3); ``wall_shading`` (v3, with the two
+    directional frames): the median, along the line, of how much brighter (relative) the wall below the
+    line is than the wall above it in the top-lit frame minus the bottom-lit one, per unit of the normal's
+    vertical component -- the walls of a deep cut swap brightness when the lit half of the ring light
+    changes, a superficial scratch has no walls (thesis 6.3.2.1.4). v3: ``hidden`` marks the columns where
     blood lies on the line's course (:func:`blood_band`), ``hidden_fraction`` their share; coverage, gap and
     the segment means count the visible columns only (a segment less than ``BLOOD_SEGMENT_MIN_VISIBLE``
     visible has no mean: NaN, ``None`` in :meth:`to_dict`), ``segment_hidden`` the hidden share of each."""
@@ -330,6 +346,7 @@ class LineTrace:
     hidden_fraction: float = 0.0
     segment_hidden: list[float] = field(default_factory=list)
     hidden: np.ndarray | None = field(default=None, repr=False)
+    wall_shading: float | None = None
 
     def to_dict(self) -> dict:
         return {"coverage": round(float(self.coverage), 4), "longest_gap": round(float(self.longest_gap), 4),
@@ -341,6 +358,7 @@ class LineTrace:
                 "wound_width_px": None if self.wound_width_px is None else round(float(self.wound_width_px), 2),
                 "uncut_gap": None if self.uncut_gap is None else round(float(self.uncut_gap), 4),
                 "depth_median": round(float(self.depth_median), 4),
+                "wall_shading": None if self.wall_shading is None else round(float(self.wall_shading), 4),
                 "points_px": [[round(x, 1), round(y, 1)] for x, y in self.points_px]}
 
 
@@ -524,9 +542,12 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
     nrm = np.array([-u[1], u[0]])
     R = _clamped_band(img, p0, u, nrm, length, half_length_px, grey)
     frames = 1
+    lit_diff = None
     if lit_top is not None and lit_bottom is not None:
-        lit = (_clamped_band(to_bgr(lit_top), p0, u, nrm, length, half_length_px)
-               + _clamped_band(to_bgr(lit_bottom), p0, u, nrm, length, half_length_px)) / 2
+        bt = _clamped_band(to_bgr(lit_top), p0, u, nrm, length, half_length_px)
+        bb = _clamped_band(to_bgr(lit_bottom), p0, u, nrm, length, half_length_px)
+        lit = (bt + bb) / 2
+        lit_diff = (bt - bb) / np.maximum(lit, 0.05)
         gain = cv2.GaussianBlur(R, (0, 0), 6.0) / np.maximum(cv2.GaussianBlur(lit, (0, 0), 6.0), 1e-3)
         R = (R + lit * gain) / 2
         frames = 3
@@ -562,6 +583,16 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
         hidden = np.zeros(len(v), bool)
     vis = ~hidden
     seen = (v >= LINE_DEPTH) & vis
+    wall = None
+    if lit_diff is not None:
+        # the walls swap brightness between the top- and the bottom-lit frame in proportion to the cut's
+        # depth and the normal's vertical component: (lower wall - upper wall) of (top - bottom), relative
+        D = cv2.GaussianBlur(lit_diff, (0, 0), sigmaX=LINE_ALONG_SIGMA_PX, sigmaY=0.5)[:, j0:j1 + 1]
+        n = D.shape[0]
+        up = np.mean([D[np.clip(path - k, 0, n - 1), cols] for k in range(1, WALL_ROWS + 1)], axis=0)
+        dn = np.mean([D[np.clip(path + k, 0, n - 1), cols] for k in range(1, WALL_ROWS + 1)], axis=0)
+        if abs(nrm[1]) >= WALL_MIN_NORMAL_Y and vis.any():   # a cut along the light's axis: no swap to see
+            wall = float(np.median((dn - up)[vis])) / float(nrm[1])
     n_vis = max(int(vis.sum()), 1)
     segs, seg_hidden = [], []
     for vv, hh in zip(np.array_split(v, LINE_N_SEGMENTS), np.array_split(hidden, LINE_N_SEGMENTS)):
@@ -571,7 +602,7 @@ def trace_line(after: np.ndarray, start, end, before: np.ndarray | None = None,
            for c, o in zip((cols + j0)[::8], path[::8])]
     return LineTrace(float(seen.sum() / n_vis), _longest_run((~seen)[vis]) / length, wound_w, uncut,
                      float(np.median(v[vis])) if vis.any() else float(np.median(v)), pts, v,
-                     cov1, frames, segs, float(hidden.mean()), seg_hidden, hidden)
+                     cov1, frames, segs, float(hidden.mean()), seg_hidden, hidden, wall)
 
 
 def detect_incision_line(after: np.ndarray, start, end, *, method: str = "thesis",
@@ -749,6 +780,10 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
             signs.append(f"superficial: the wound is {tr.wound_width_px:.0f} px wide (< {WOUND_MIN_WIDTH_PX:.0f} px)")
         elif result.superficial is not None:
             result.superficial = False
+    if tr.wall_shading is not None and tr.wall_shading < WALL_SHADING_MIN:
+        result.superficial = True
+        signs.append(f"superficial: the walls do not swap shading between the top- and bottom-lit frames "
+                     f"({tr.wall_shading:.3f} < {WALL_SHADING_MIN})")
     if result.shadow_contrast is not None and result.shadow_contrast < SHADOW_VETO:
         result.superficial = True
         signs.append(f"superficial: directional light casts no shadow in the cut (contrast "
