@@ -133,6 +133,18 @@ def check_configuration(points: np.ndarray, weights: np.ndarray | None = None) -
     return warnings
 
 
+def fle_estimate_range(n: int, level: float = 0.95) -> tuple[float, float]:
+    """(low, high) factors of the FRE-based FLE estimate that bracket the true FLE with probability ``level``
+    for ``n`` equally weighted fiducials with isotropic independent errors: the sum of squared FRE is
+    FLE^2/3 * chi^2 with 3n - 6 degrees of freedom (Fitzpatrick, West & Maurer 1998), so
+    FLE_est^2 / FLE^2 ~ chi^2(nu) / nu."""
+    from scipy.stats import chi2
+
+    nu = 3 * int(n) - 6
+    a = (1.0 - level) / 2.0
+    return float(np.sqrt(nu / chi2.ppf(1.0 - a, nu))), float(np.sqrt(nu / chi2.ppf(a, nu)))
+
+
 def register_points(moving, fixed, weights=None, ids: Sequence[str] | None = None) -> RegistrationResult:
     """Weighted rigid registration of ``moving`` (N, 3) onto ``fixed`` (N, 3), thesis Eq. 3.8-3.14.
 
@@ -181,6 +193,12 @@ def register_points(moving, fixed, weights=None, ids: Sequence[str] | None = Non
     fle = float(np.sqrt(np.mean(fre[active] ** 2) / (1 - 2 / n_act))) if n_act > 2 else float("nan")
     if n_act == 3:
         warnings.append("only 3 fiducials: FRE is a weak estimate of FLE and says little about TRE")
+    elif 4 <= n_act <= 6 and np.isfinite(fle):
+        lo, hi = fle_estimate_range(n_act)
+        warnings.append(f"FLE estimated from the FRE of only {n_act} fiducials ({3 * n_act - 6} degrees of "
+                        f"freedom): the true FLE may be {lo:.2f}-{hi:.2f} x the estimate "
+                        f"({lo * fle:.2f}-{hi * fle:.2f} mm, 95 %), and an error common to every fiducial does "
+                        "not show in the FRE at all: a TRE predicted from it is no surer than that")
     if not np.allclose(w[active], w[active][0]):
         warnings.append("fiducials are weighted: the FLE estimate assumes equal weights")
     return RegistrationResult(
