@@ -271,6 +271,11 @@ class GatingMachine:
         return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
                 "a new procedure ('New procedure…', `misen gate new`) starts one for the open CT")
 
+    def _begun(self) -> bool:
+        """Whether any step has been started (or aborted or overridden) yet: only the first start binds."""
+        return any(st.state not in (StepState.LOCKED, StepState.READY) or st.aborted or st.override_reason
+                   for st in self.steps)
+
     def _check_case(self) -> None:
         why = self.case_refusal()
         if why:
@@ -421,7 +426,8 @@ class GatingMachine:
         self.changed.emit(rec)
 
     def start(self, name: str) -> None:
-        """Start the step; the first start binds the procedure to the open CT (:meth:`set_open_case`)."""
+        """Start the step; the procedure's first start binds it to the open CT (:meth:`set_open_case`). A
+        procedure begun with no CT open stays unbound: a CT given later is not bound to steps done before."""
         self._check_case()
         ok, why = self.can_start(name)
         if not ok:
@@ -429,8 +435,13 @@ class GatingMachine:
             raise GatingError(f"cannot start {name}: {why}")
         st = self.step(name)
         if self.case is None and self.open_case:
-            self.case = dict(self.open_case)
-            self._log("case", case=self.case)
+            if self._begun():
+                # begun with no CT open: binding it now would claim the earlier steps for this CT
+                self._log("case_not_bound", step=name,
+                          reason="the procedure began with no CT open; it stays unbound")
+            else:
+                self.case = dict(self.open_case)
+                self._log("case", case=self.case)
         st.state = StepState.RUNNING
         st.reports.clear()
         self._log("started", step=name)

@@ -178,6 +178,13 @@ def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp, size,
         assert views >= views_share * w.width(), (views, w.width())   # the views keep most of the room
         if size[0] == 1024:   # the docks at their floors: the study browser's buttons, the panels' 350 px
             assert w._panel_dock.width() == 350 and w.study_dock.width() == w.study_dock.minimumSizeHint().width()
+        # The landmarks panel fits the dock at its floor: its one row of five buttons put the table's
+        # coordinates and Undo/Redo behind a horizontal scroll bar at 1024 px (the Cameras and Inspection
+        # panels are still wider there, and scroll)
+        scroll = w._panel_dock.widget()
+        lm = w.panels["landmarks_panel"]
+        assert lm.minimumSizeHint().width() <= scroll.viewport().width(), (lm.minimumSizeHint().width(),
+                                                                           scroll.viewport().width())
     finally:
         w.close()
 

@@ -122,6 +122,22 @@ def test_the_machine_binds_the_procedure_to_its_ct_cli_too(capsys, tmp_path, mon
     m.abort("incision", "wrong CT")
 
 
+def test_a_procedure_begun_with_no_ct_is_not_bound_to_a_ct_given_later():
+    """Before (lead's review): the first start *with a CT* bound the procedure, so an incision run with no
+    CT open was later claimed for CT B by ``misen gate start --volume B`` of the retraction."""
+    m = GatingMachine(("vision",))
+    m.start("incision")                    # no CT open: the procedure stays unbound
+    m.finish("incision")
+    m.override("incision", "checked by eye on the monitor", "dr test")
+    m.set_open_case({"sha256": "bb", "series_uid": None, "description": "B"})
+    m.start("retraction")
+    assert m.case is None and m.history[-2]["event"] == "case_not_bound"
+    fresh = GatingMachine(("vision",))      # a fresh one binds at its first start, as before
+    fresh.set_open_case({"sha256": "bb", "series_uid": None, "description": "B"})
+    fresh.start("incision")
+    assert fresh.case["sha256"] == "bb"
+
+
 # ------------------------------------------------------------------------------------------ 5. image time
 def test_the_image_time_is_checked_not_the_verdict_time(capsys, tmp_path, monkeypatch, incision_set):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))

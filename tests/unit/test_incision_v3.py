@@ -178,3 +178,17 @@ def test_walls_that_do_not_swap_under_directional_light_are_superficial():
     v = I.detect_incision_line(tr(a), START[::-1], END[::-1], method="combined", before=tr(b),
                                lit_top=tr(_lit(a, 4, 1)), lit_bottom=tr(_lit(a, 4, -1)))
     assert v.trace.frames == 3 and v.trace.wall_shading is None
+
+
+def test_a_long_stretch_under_blood_is_not_complete():
+    """Lead's review: the columns under blood were left out of the gap test, and blood changes the wound
+    band too, so an uncut stretch under one long run of blood (27 % of the cut, one segment wholly hidden:
+    under the 30 % and two-segment limits) came out complete. A stretch with no line seen, counting the
+    hidden columns, longer than ``LINE_MAX_GAP`` is now uncertain; short drops (the test above) are not."""
+    b = _skin()
+    lo, hi = 0.362, 0.548     # the drops' centres; the line is not drawn under them (uncut there)
+    a = _blood(_line(_cut(b, 7), 40, where=lambda t: (t < lo) | (t > hi)), list(np.arange(lo, hi, 0.012)), radius=4.0)
+    r = _detect(a, b)
+    assert I.LINE_MAX_GAP < r.trace.hidden_fraction < I.BLOOD_HIDDEN_MAX, r.trace.hidden_fraction
+    assert sum(not np.isfinite(d) for d in r.trace.segment_depths) <= 1
+    assert not r.complete and r.status == "uncertain" and "blood hiding" in r.reason, r.reason

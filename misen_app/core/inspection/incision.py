@@ -800,6 +800,15 @@ def _combined_decision(result: IncisionResult, img: np.ndarray, p0, p1, before, 
     if tr.hidden_fraction > BLOOD_HIDDEN_MAX:
         uncertain.append(f"blood hides the line's course along {100 * tr.hidden_fraction:.0f} % of the cut "
                          f"(> {100 * BLOOD_HIDDEN_MAX:.0f} %)")
+    if tr.hidden is not None and tr.hidden.any() and tr.depths is not None:
+        # blood is left out of the gap above; a stretch with no line *or* under blood longer than the gap
+        # allowed is one where nothing shows the cut is there (blood changes the wound band too, so the
+        # uncut-gap test cannot see an uncut stretch under it: lead's review)
+        unseen = (tr.depths < LINE_DEPTH) | tr.hidden
+        blind_gap = _longest_run(unseen) / max(len(unseen), 1)
+        if blind_gap > LINE_MAX_GAP:
+            uncertain.append(f"no line seen along {100 * blind_gap:.0f} % of the cut in one stretch, blood hiding "
+                             f"part of it (> {100 * LINE_MAX_GAP:.0f} %): it may not be cut there")
     weak = [k for k, d in enumerate(tr.segment_depths) if d < LINE_SEGMENT_MIN_DEPTH]
     unjudged = [k for k, d in enumerate(tr.segment_depths) if not np.isfinite(d)]
     if len(unjudged) > 1:

@@ -161,9 +161,16 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.btn_place.setToolTip("Put the selected landmark at the crosshair (also a missing one): "
                                   "click the spot in a slice first")
         self.btn_place.clicked.connect(self.place_selected_at_cursor)
-        for b in (self.btn_validate, self.btn_validate_all, self.btn_place, self.btn_undo, self.btn_redo):
+        # Two rows: five buttons in one row made the panel wider than the dock's 350 px floor, so at
+        # 1024 px the table's coordinates and the Undo/Redo buttons sat behind a horizontal scroll bar.
+        for b in (self.btn_validate, self.btn_validate_all, self.btn_place):
             row.addWidget(b)
         lay.addLayout(row)
+        row_edit = QtWidgets.QHBoxLayout()
+        for b in (self.btn_undo, self.btn_redo):
+            row_edit.addWidget(b)
+        row_edit.addStretch(1)
+        lay.addLayout(row_edit)
         self.flags = QtWidgets.QLabel("")   # every flagged / missing landmark with its reasons, written out
         self.flags.setWordWrap(True)
         self.flags.setTextFormat(QtCore.Qt.TextFormat.RichText)
@@ -303,20 +310,19 @@ class LandmarksPanel(QtWidgets.QWidget):
         """Put the selected landmark at the crosshair (``case.cursor_lps``) as "corrected": the way to place
         a missing or withheld landmark, or to move one to a spot clicked in a slice. Refused (with a message)
         while the crosshair is not at a point the user chose (``case.cursor_picked``: before, with no click
-        yet, the landmark went to the middle of the CT where the crosshair starts), and for a second landmark
-        on the click that placed the first."""
+        yet, the landmark went to the middle of the CT where the crosshair starts); a placement uses the click
+        up, so a second landmark needs a click of its own."""
         name = self.selected_name()
         if self._set is None or name is None:
             self.window.notify("Select a landmark in the table, click its spot in a slice, then Place at cursor",
                                "info")
             return False
         cursor = np.asarray(self.case.cursor_lps, float)
-        used = self._used_click
-        if not getattr(self.case, "cursor_picked", False) or (used is not None and np.array_equal(cursor, used)):
-            again = used is not None and np.array_equal(cursor, used)
+        if not getattr(self.case, "cursor_picked", False):
+            again = self._used_click is not None
             self.window.notify(
                 f"Not placed: click the spot of {SHORT_NAMES.get(name, name)} in a slice view first"
-                + (" (that click placed a landmark already)." if again else
+                + (" (each click places one landmark; the last one placed a landmark already)." if again else
                    " (the crosshair is where the app put it, not a point you chose)."), "warning")
             return False
         try:
@@ -324,6 +330,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         except LandmarkEditError as exc:
             self.window.notify(str(exc), "warning")
             return False
+        # the click is used up: scrolling a slice keeps the crosshair 'picked', so comparing positions let a
+        # second landmark go one slice from the first without a click (lead's review)
+        self.case.cursor_picked = False
         self._used_click = cursor.copy()
         return True
 
