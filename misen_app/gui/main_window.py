@@ -31,7 +31,7 @@ from misen_app.gui.errors import install_excepthooks, route_vtk_output_to_loggin
 from misen_app.logs import register_sensitive
 from misen_app.gui.jobs import Job, start_job
 from misen_app.gui.mpr_view import MprView
-from misen_app.gui.study_browser import StudyBrowser, connect_open_buttons
+from misen_app.gui.study_browser import StudyBrowser, close_better_copy_box, connect_open_buttons
 from misen_app.gui.view3d import RENDER_MODES, View3D
 from misen_app.model.case import WINDOW_PRESETS, CaseModel
 from misen_app.pipelines.progress import sub_progress
@@ -212,6 +212,7 @@ class MainWindow(QtWidgets.QMainWindow):
         path = str(path)
         name = Path(path).name or path
         register_sensitive(path)  # named on screen, redacted in the log and crash reports
+        close_better_copy_box(self)   # an offer about the CT open before is stale now
         for job in self.jobs:  # the same folder clicked twice: one load
             if job.running and getattr(job, "source", None) == (path, series_uid):
                 self.statusBar().showMessage(f"Loading {name}: already running", 5000)

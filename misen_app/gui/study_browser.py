@@ -377,6 +377,18 @@ def connect_open_buttons(browser: StudyBrowser, folder: Callable, file: Callable
     browser.open_dicomdir_button.clicked.connect(dicomdir)
 
 
+def close_better_copy_box(window) -> None:
+    """Close the "better copy" box of an earlier open: once another CT is asked for, its offer is stale
+    (its button would replace whatever CT is open now); quiet windows never showed it, so they piled up."""
+    box = getattr(window, "better_copy_box", None)
+    window.better_copy_box = None
+    if box is not None:
+        try:
+            box.close()
+        except RuntimeError:   # already deleted by Qt (WA_DeleteOnClose)
+            pass
+
+
 def tell_index_report(window, report: dict, stack_id: str | None) -> QtWidgets.QMessageBox | None:
     """After a folder was opened directly: what the study index found about the series just opened
     (:meth:`~misen_app.io.study_index.StudyIndex.file_scan`'s report). A more complete copy of it is indexed
@@ -384,7 +396,8 @@ def tell_index_report(window, report: dict, stack_id: str | None) -> QtWidgets.Q
     the better copy (kept as ``window.better_copy_box``; not shown when the window is quiet, as in tests).
     The series' own folder lost slices since it was indexed: a warning saying what is now wrong (the entry
     in the study list says it too), and the same box when a more complete copy is recorded elsewhere.
-    Returns the box, or None."""
+    Returns the box, or None. An earlier box is closed first (its offer was about the CT opened then)."""
+    close_better_copy_box(window)
     sid = str(stack_id or "")
     offer = None   # (the better copy's folder, the text of the box)
     for g in [g for g in report.get("got_worse", []) if not sid or g.get("stack_id") == sid]:

@@ -48,7 +48,7 @@ def test_markers_detected_on_a_ct_closed_meanwhile_never_become_points_of_the_op
 
 
 def test_a_simulated_registration_is_not_sent_to_the_robot_in_the_patient_frame_unasked(
-        shared_window, head, qapp, monkeypatch):
+        shared_window, head, qapp, monkeypatch, tmp_path):
     """Before: 'Send to robot' in the patient frame after 'Simulate measurement' sent patient positions of no
     real patient with 'sent ...' and nothing else; the PlanInfo said neither 'simulated' nor the plan's
     warnings."""
@@ -67,7 +67,12 @@ def test_a_simulated_registration_is_not_sent_to_the_robot_in_the_patient_frame_
         plan.add_trajectory("T", entry=[-60.0, 0, 40], target=[-10.0, 0, 10])
         plan.frame.setCurrentText("patient")
         sent = []
-        monkeypatch.setattr(igtl, "send_plan", lambda p, *a, **kw: sent.append((p, kw)))
+        def fake_send(p, *a, **kw):   # what the real one reports (before: None, so the result path broke)
+            sent.append((p, kw))
+            return igtl.SendReport("127.0.0.1", 18944, ("STRING:PlanInfo",), 2, kw.get("frame", "ct"), "LPS",
+                                   tuple(igtl.plan_cautions(p)))
+
+        monkeypatch.setattr(igtl, "send_plan", fake_send)
         assert plan.send_to_robot() is None and not sent  # the quiet window answers "no"
         assert any("Not sent" in m and "SIMULATED" in m for _l, m in w.notifications)
         # insisting sends, and the plan carries the simulated registration (the PlanInfo says so)
@@ -75,6 +80,15 @@ def test_a_simulated_registration_is_not_sent_to_the_robot_in_the_patient_frame_
         job = plan.send_to_robot()
         assert job is not None and w.wait_for_jobs(30)
         assert sent and igtl.registration_simulated(sent[0][0])
+        assert any("WITH WARNINGS" in m and "SIMULATED" in m for _l, m in w.notifications), w.notifications
+        assert not any("failed while showing" in m for _l, m in w.notifications), w.notifications
+        # the plan now records the registration it was sent with: unsaved until saved (before: not marked)
+        plan.save_plan_to(tmp_path / "sent.json")
+        assert plan.plan not in plan.unsaved_plans()
+        reg.sim_seed.setValue(reg.sim_seed.value() + 1)   # another simulated measurement: a new registration
+        assert reg.simulate_measurement()
+        assert plan.send_to_robot() is not None and w.wait_for_jobs(30)
+        assert plan.plan in plan.unsaved_plans()
         info = next(m for m in igtl.build_messages(sent[0][0], frame="patient") if m.device_name == "PlanInfo")
         import json
 

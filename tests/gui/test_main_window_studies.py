@@ -121,6 +121,7 @@ def test_opening_a_damaged_copy_directly_offers_the_complete_one_and_own_damage_
     assert box is not None and str(tmp_path / "cd") in box.text() and "9 of 12 slices" in box.text()
     assert any(str(tmp_path / "cd") in m for _lvl, m in w.notifications)
     box.open_better.click()                       # "Open the complete copy"
+    assert w.better_copy_box is None              # its offer is used up: closed (before: left live, stale)
     assert w.wait_for_jobs(60), w.notifications
     assert w.case.volume.metadata["source_path"] == str(tmp_path / "cd") and w.case.volume.shape[0] == 12
     # the entry's own folder loses its last two slices (no gap: nothing else would tell) and is opened

@@ -950,20 +950,26 @@ class PlanningPanel(QtWidgets.QWidget):
             if out:
                 plan.landmarks = out
 
-    def _capture_registration(self, plan: Plan) -> None:
+    def _capture_registration(self, plan: Plan) -> bool:
         """The registration in use (transform, fiducials, FLE/FRE) and which points it used, and whether
-        the patient points were simulated."""
+        the patient points were simulated. Returns whether that changed the plan's record."""
         reg_obj = self.case.registration
         reg = registration_from_case(reg_obj) if reg_obj is not None else None
         if reg is None:
-            return
+            return False
         info = registration_info(reg_obj)
         if info.get("simulated"):
             from dataclasses import replace
 
             reg = replace(reg, source=(reg.source + " (SIMULATED patient points)").strip())
+        old = plan.registration
+        same = (old is not None and plan.registration_info == info and old.source == reg.source
+                and np.array_equal(old.ct_to_patient, reg.ct_to_patient)
+                and np.array_equal(old.fiducials_ct, reg.fiducials_ct)
+                and np.array_equal([old.fle_mm, old.fre_mm], [reg.fle_mm, reg.fre_mm], equal_nan=True))
         plan.registration = reg
         plan.registration_info = info
+        return not same
 
     def save_plan_as_dialog(self) -> Path | None:
         if self.plan is None:
@@ -1059,7 +1065,8 @@ class PlanningPanel(QtWidgets.QWidget):
             return
         # the registration in use, with whether its patient points were simulated (plan.registration alone
         # kept the opened file's "measured" record beside a simulated registration)
-        self._capture_registration(plan)
+        if self._capture_registration(plan):
+            self._changed()   # the plan now records the registration sent with it (before: saved without it)
         host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
         from misen_app.core.planning.igtl import registration_simulated, send_plan
 
