@@ -471,12 +471,19 @@ def _plan_send(args) -> int:
     from misen_app.core.planning.plan_file import load_plan
 
     plan = load_plan(args.plan)
+    notes: list[str] = []
     if args.registration:  # a registration made on another CT than the plan's is refused
         from misen_app.core.planning.plan_file import ForeignResultError, compare_identity
 
         d = _read_json_object(args.registration, "registration")
         stored = d.get("volume") if isinstance(d, dict) else None
-        if isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid")):
+        if not (isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid"))):
+            # as `plan check` says it (before: sent without a word)
+            notes.append(f"registration file {Path(args.registration).name} names no CT: not checked to be "
+                         "from the plan's CT")
+        elif not (isinstance(plan.volume, dict) and (plan.volume.get("sha256") or plan.volume.get("series_uid"))):
+            notes.append(f"plan {Path(args.plan).name} names no CT: the registration was not checked against it")
+        else:
             diffs = compare_identity(stored, plan.volume)
             if diffs:
                 raise ForeignResultError("registration", Path(args.registration).name, diffs,
@@ -493,9 +500,10 @@ def _plan_send(args) -> int:
     rep = send_plan(plan, args.host, args.port, frame=args.frame, coordinates="RAS" if args.ras else "LPS",
                     connect_timeout_s=args.timeout, send_timeout_s=args.timeout)
     emit(args, {"host": rep.host, "port": rep.port, "messages": list(rep.messages), "points": rep.n_points,
-                "frame": rep.frame, "coordinates": rep.coordinates, "warnings": list(rep.warnings)},
+                "frame": rep.frame, "coordinates": rep.coordinates, "warnings": list(rep.warnings) + notes},
          lambda: "\n".join([f"sent {', '.join(rep.messages)} to {rep.host}:{rep.port}"]
-                           + [f"WARNING (sent with the plan): {w}" for w in rep.warnings]))
+                           + [f"WARNING (sent with the plan): {w}" for w in rep.warnings]
+                           + [f"WARNING: {w}" for w in notes]))
     return 0
 
 

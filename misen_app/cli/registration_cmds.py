@@ -168,7 +168,7 @@ def _read_fixed(path):
     session = d.get("session") if isinstance(d.get("session"), dict) else None
     if session is None:
         notes.append(f"patient points {Path(path).name} name no camera session")
-    return pts, session or {}, fle, notes
+    return pts, session, fle, notes   # no session: no camera_session key (before: an empty one)
 
 
 def cmd_tre(args) -> int:

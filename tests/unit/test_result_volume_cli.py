@@ -90,7 +90,7 @@ def test_landmarks_of_another_ct_are_refused_by_the_presets_and_plan_check(two_h
     assert code == 0 and any("lm_bare.json names no CT" in w for w in json.loads(out)["warnings"])
 
 
-def test_registration_carries_its_ct_and_is_refused_on_another(two_heads, capsys, tmp_path):
+def test_registration_carries_its_ct_and_is_refused_on_another(two_heads, capsys, tmp_path, monkeypatch):
     a, b, lm, ident_a, ident_b = two_heads
     theta = np.deg2rad(15)
     rot = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]])
@@ -116,6 +116,7 @@ def test_registration_carries_its_ct_and_is_refused_on_another(two_heads, capsys
     (tmp_path / "reg_a.json").write_text(json.dumps(reg_a))
     code, out, _ = _run(capsys, "register", "--moving", tmp_path / "ct.csv", "--fixed", tmp_path / "pat.csv", "--json")
     assert code == 0 and json.loads(out)["volume"] is None  # CSV points alone name no CT
+    (tmp_path / "reg_none.json").write_text(out)
 
     plan = tmp_path / "p.json"
     assert _run(capsys, "plan", "new", "--volume", a, "--name", "A", "--entry=-60,0,40", "--target=-10,0,10",
@@ -129,6 +130,13 @@ def test_registration_carries_its_ct_and_is_refused_on_another(two_heads, capsys
     # plan send refuses before connecting (nothing listens on this port)
     code, out, _ = _run(capsys, "plan", "send", plan, "--registration", tmp_path / "reg_b.json", "--port", "1", "--json")
     assert code == 1 and "reg_b.json" in json.loads(out)["error"] and "plan p.json" in json.loads(out)["error"]
+    # a registration that names no CT is sent, and says it was not checked, as plan check does (before: silent)
+    from misen_app.core.planning import igtl
+
+    monkeypatch.setattr(igtl, "send_plan", lambda p, host, port, **kw: igtl.SendReport(
+        host, port, ("STRING:PlanInfo",), 2, kw.get("frame", "ct"), "LPS", tuple(igtl.plan_cautions(p))))
+    code, out, _ = _run(capsys, "plan", "send", plan, "--registration", tmp_path / "reg_none.json", "--json")
+    assert code == 0 and any("reg_none.json names no CT" in w for w in json.loads(out)["warnings"]), out
 
 
 def test_misen_landmarks_json_names_its_ct(two_heads, capsys):
@@ -159,6 +167,12 @@ def test_register_ct_landmarks_onto_triangulated_points_carries_the_camera_sessi
     assert r["camera_session"] == tri["session"] and r["volume"]["sha256"] == ident_a["sha256"]
     assert np.isclose(r["fle_per_fiducial_mm"]["right_tragus"], np.sqrt(0.58))
     assert any("not triangulated" in w and "left_tragus" in w for w in r["warnings"])
+    del tri["session"]                    # points that name no session: no camera_session (before: {})
+    (tmp_path / "tri_nosession.json").write_text(json.dumps(tri))
+    code, out, _ = _run(capsys, "register", "--moving", tmp_path / "lm_a.json", "--fixed", tmp_path / "tri_nosession.json",
+                        "--json")
+    r = json.loads(out)
+    assert code == 0 and "camera_session" not in r and any("name no camera session" in w for w in r["warnings"])
     (tmp_path / "bad.json").write_text(json.dumps({"points": [1, 2]}))
     code, out, _ = _run(capsys, "register", "--moving", tmp_path / "lm_a.json", "--fixed", tmp_path / "bad.json", "--json")
     assert code == 1 and "bad.json" in json.loads(out)["error"]

@@ -39,7 +39,7 @@ class Frame:
 
     camera_id: str
     index: int  # 0-based frame counter of this source
-    timestamp_s: float  # time.monotonic() when grabbed (or the file's frame time for videos)
+    timestamp_s: float  # time.monotonic() when grabbed, by every source (frame_source turns it into clock time)
     image: np.ndarray = field(repr=False)
 
     @property
