@@ -192,8 +192,12 @@ def test_a_ct_point_typed_over_a_validated_landmark_is_recorded_as_typed(shared_
         # the landmark's own position written back unchanged keeps what it was (a re-render, not an edit)
         row = list(reg.session.pairs).index("right_tragus")
         before = np.asarray(reg.session.pairs["right_tragus"].moving, float).copy()
-        reg.table.item(row, C_CT).setText(reg.table.item(row, C_CT).text())
+        shown = reg.table.item(row, C_CT).text()
+        # (the same text is no change to Qt, so no signal: within the cell's rounding instead, 0.05 mm)
+        reg.table.item(row, C_CT).setText(f"{before[0] + 0.05:.2f}, {before[1]:.2f}, {before[2]:.2f}")
+        qapp.processEvents()
         assert reg.session.pairs["right_tragus"].source == "landmarks"
         assert np.array_equal(reg.session.pairs["right_tragus"].moving, before)
+        assert reg.table.item(row, C_CT).text() == shown   # the cell shows the point in use again
     finally:
         close_panels(w, qapp, panels)

@@ -546,6 +546,8 @@ class RegistrationPanel(QtWidgets.QWidget):
                 # it replaced: the plan's record and the landmark follow-up must not call it that
                 if changed:
                     self.session.set_moving(pid, p_new, source="typed")
+                else:   # the cell shows the stored point again (before: the typed text stayed, unused)
+                    self.refresh()
             elif c == C_PAT:
                 self.session.set_fixed(pid, _parse_pt(item.text()))
             elif c == C_W:
