@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import threading
 
 import numpy as np
 
@@ -25,14 +25,17 @@ def test_markers_detected_on_a_ct_closed_meanwhile_never_become_points_of_the_op
     w._test_panels = [p]
     real = markers.detect_markers
 
+    go = threading.Event()   # the job finishes only once the other CT is open (no sleep to race)
+
     def slow(volume, *a, **kw):
-        time.sleep(0.6)
+        go.wait(10)
         return markers.DetectedMarkers(points_lps=np.array([[12.0, -8.0, 6.0], [0.0, 0.0, 0.0], [5.0, 5.0, 5.0]]),
                                        volume_mm3=np.ones(3), sphericity=np.ones(3), peak_hu=np.full(3, 3000.0))
 
     monkeypatch.setattr(markers, "detect_markers", slow)
     job = p.detect_markers()
     w.load_volume(_other_volume(sphere_volume), {})
+    go.set()
     assert w.wait_for_jobs(30)
     assert job.status == "stale"
     assert not p.session.pairs and not w.case.registration.pairs
@@ -120,8 +123,10 @@ def test_a_landmark_corrected_while_kocher_runs_does_not_get_the_old_trajectory(
         lmp.set_result(landmark_result(lm))
         w.case.landmarks.validate_all()
 
+        go = threading.Event()   # the preset finishes only after the tragus was moved (no sleep to race)
+
         def slow_kocher(volume, landmarks, side, diameter_mm, progress=None, cancel=None):
-            time.sleep(0.6)
+            go.wait(30)
             return presets.propose_kocher(volume, landmarks, side=side, diameter_mm=diameter_mm)
 
         monkeypatch.setenv("MISEN_IN_PROCESS", "1")
@@ -129,6 +134,7 @@ def test_a_landmark_corrected_while_kocher_runs_does_not_get_the_old_trajectory(
         job = plan.run_kocher("right")
         assert job is not None
         w.case.landmarks.move("left_tragus", np.asarray(lm["left_tragus"]) + [0.0, 4.0, 0.0], who="dr_b")
+        go.set()
         assert w.wait_for_jobs(120)
         assert plan.plan is None or not plan.plan.trajectories
         assert "L tragus moved 4.0 mm" in plan.preset_note.text() and "Run it again" in plan.preset_note.text()

@@ -280,7 +280,6 @@ def test_no_cyclic_gc_is_shared_by_two_threads():
     ta.start()
     tb.start()
     a_out.wait(5)
-    time.sleep(0.05)
     b_may_leave.set()
     ta.join(5)
     tb.join(5)
