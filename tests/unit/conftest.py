@@ -14,3 +14,21 @@ def eyed_head_phantom():
                                yaw_deg=12.0, pitch_deg=-8.0, roll_deg=5.0, scan_range=(-20.0, 55.0), varied=True,
                                asymmetry_mm=2.0, vessels=False)
     return head.generate_head_phantom(p)
+
+
+def _write_mha(vol, path):
+    """A volume as a MetaImage file (SimpleITK), its geometry with it: the CT a CLI test opens."""
+    import SimpleITK as sitk
+
+    img = sitk.GetImageFromArray(vol.array)
+    img.SetSpacing(tuple(float(s) for s in vol.spacing))
+    img.SetOrigin(tuple(float(v) for v in vol.origin_lps))
+    img.SetDirection(tuple(float(v) for v in vol.direction.ravel()))
+    sitk.WriteImage(img, str(path))
+    return path
+
+
+@pytest.fixture(scope="session")
+def write_mha():
+    """``write_mha(volume, path) -> path``: the volume as a MetaImage file for the CLI to open."""
+    return _write_mha

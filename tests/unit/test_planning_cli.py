@@ -18,27 +18,16 @@ synth = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(synth)
 
 
-def _write(vol, path):
-    import SimpleITK as sitk
-
-    img = sitk.GetImageFromArray(vol.array)
-    img.SetSpacing(tuple(float(s) for s in vol.spacing))
-    img.SetOrigin(tuple(float(v) for v in vol.origin_lps))
-    img.SetDirection(tuple(float(v) for v in vol.direction.ravel()))
-    sitk.WriteImage(img, str(path))
-    return path
-
-
 @pytest.fixture(scope="module")
-def case(tmp_path_factory):
+def case(tmp_path_factory, write_mha):
     d = tmp_path_factory.mktemp("plancli")
     vol, lm, truth = synth.build_head(spacing=1.5, yaw_deg=0.0)
-    ct = _write(vol, d / "head.mha")
+    ct = write_mha(vol, d / "head.mha")
     other = vol.array.copy()
     other[0, 0, 0] += 5
     from misen_app.core.volume import Volume
 
-    ct2 = _write(Volume(other, vol.voxel_to_lps), d / "other.mha")
+    ct2 = write_mha(Volume(other, vol.voxel_to_lps), d / "other.mha")
     lm_file = d / "landmarks.json"
     lm_file.write_text(json.dumps({"landmarks": {k: list(map(float, v)) for k, v in lm.items()}}))
     return d, ct, ct2, lm_file, truth

@@ -83,20 +83,9 @@ def _run(capsys, *argv):
     return code, out.out, out.err
 
 
-def _write_mha(vol, path):
-    import SimpleITK as sitk
-
-    img = sitk.GetImageFromArray(vol.array)
-    img.SetSpacing(tuple(float(s) for s in vol.spacing))
-    img.SetOrigin(tuple(float(v) for v in vol.origin_lps))
-    img.SetDirection(tuple(float(v) for v in vol.direction.ravel()))
-    sitk.WriteImage(img, str(path))
-    return path
-
-
-def test_cli_kocher_refuses_automatic_landmarks_and_insisting_is_recorded(head, capsys, tmp_path):
+def test_cli_kocher_refuses_automatic_landmarks_and_insisting_is_recorded(head, capsys, tmp_path, write_mha):
     vol, lm, _ = head
-    ct = _write_mha(vol, tmp_path / "head.mha")
+    ct = write_mha(vol, tmp_path / "head.mha")
     # the form ``misen landmarks --json`` writes: automatic, two flagged
     lm_file = tmp_path / "lm.json"
     lm_file.write_text(json.dumps({"landmarks": {
@@ -173,10 +162,10 @@ def test_ge_trauma_ct_kocher_with_automatic_landmarks(shared_data, capsys, tmp_p
     assert code == 3 and ref["refused"] and set(flagged) <= set(ref["unvalidated"])
 
 
-def test_cli_haematoma_landmarks_follow_the_kocher_rules(head, capsys, tmp_path):
+def test_cli_haematoma_landmarks_follow_the_kocher_rules(head, capsys, tmp_path, write_mha):
     """Before: `plan haematoma --landmarks` used automatic, flagged landmarks silently (exit 0, no warning)."""
     vol, lm, _ = head
-    ct = _write_mha(vol, tmp_path / "head.mha")
+    ct = write_mha(vol, tmp_path / "head.mha")
     lm_file = tmp_path / "lm.json"
     lm_file.write_text(json.dumps({"landmarks": {
         k: {"position": list(map(float, v)), "status": "auto", "confidence": 0.1,

@@ -24,29 +24,18 @@ synth = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(synth)
 
 
-def _write_mha(vol, path):
-    import SimpleITK as sitk
-
-    img = sitk.GetImageFromArray(vol.array)
-    img.SetSpacing(tuple(float(s) for s in vol.spacing))
-    img.SetOrigin(tuple(float(v) for v in vol.origin_lps))
-    img.SetDirection(tuple(float(v) for v in vol.direction.ravel()))
-    sitk.WriteImage(img, str(path))
-    return path
-
-
 @pytest.fixture(scope="module")
-def two_heads(tmp_path_factory):
+def two_heads(tmp_path_factory, write_mha):
     """The synthetic head and a second CT of it that differs (another patient's scan, as far as a
     result is concerned), written as MHA; their identities as the loader sees them."""
     from misen_app.io.loader import load_volume
 
     d = tmp_path_factory.mktemp("heads")
     vol, lm, _ = synth.build_head(spacing=2.0, yaw_deg=0.0)
-    a = _write_mha(vol, d / "a.mha")
+    a = write_mha(vol, d / "a.mha")
     other = Volume(array=vol.array.copy(), voxel_to_lps=vol.voxel_to_lps.copy())
     other.array[2, 3, 4] += 100.0
-    b = _write_mha(other, d / "b.mha")
+    b = write_mha(other, d / "b.mha")
     return a, b, lm, volume_identity(load_volume(a)), volume_identity(load_volume(b))
 
 
