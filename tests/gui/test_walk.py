@@ -185,6 +185,13 @@ def test_the_window_fits_a_1024x700_screen_and_keeps_full_tab_titles(qapp, size,
         lm = w.panels["landmarks_panel"]
         assert lm.minimumSizeHint().width() <= scroll.viewport().width(), (lm.minimumSizeHint().width(),
                                                                            scroll.viewport().width())
+        # ... and the names are not cut to 'R tr...': in the narrow dock Who/When go to the name's tooltip
+        from misen_app.gui.panels.landmarks_panel import C_WHO
+
+        fm = lm.table.fontMetrics()
+        if size[0] == 1024:
+            assert lm.table.isColumnHidden(C_WHO)
+            assert lm.table.columnWidth(0) >= fm.horizontalAdvance("R med. canthus"), lm.table.columnWidth(0)
     finally:
         w.close()
 

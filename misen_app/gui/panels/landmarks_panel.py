@@ -60,7 +60,8 @@ COOL, WARM = (0.23, 0.30, 0.75), (0.71, 0.02, 0.15)  # the ends of matplotlib's 
 #: the status (FAILED, low!, validated) and the confidence come right after the name: in a narrow dock the
 #: last columns are cut off, and those two are what a clinician must see (at 1024 px "Status" was cut)
 COLUMNS = ("Landmark", "Status", "Conf.\n(0-1)", "x\n(mm)", "y\n(mm)", "z\n(mm)", "Who", "When\n(UTC)")
-C_STATUS, C_CONF, C_X, C_WHEN = 1, 2, 3, 7
+C_STATUS, C_CONF, C_X, C_WHO, C_WHEN = 1, 2, 3, 6, 7
+NARROW_PANEL_PX = 440   # below this width Who/When are left to the name's tooltip: the names stay readable
 CURVATURE_MAPS = {"No curvature map": None, "Mean curvature": ("mean_curvature", (-0.12, 0.12)),
                   "Gaussian curvature": ("gaussian_curvature", (-0.02, 0.02))}
 
@@ -533,6 +534,14 @@ class LandmarksPanel(QtWidgets.QWidget):
     def _identity(self):
         return self._set.volume_identity if self._set is not None else None
 
+    def resizeEvent(self, event) -> None:  # noqa: N802 (Qt)
+        """In a narrow dock (1024 px screens: 350 px) the Who and When columns are hidden, and said in the
+        name's tooltip: with them the names were cut to 'R tr...' (which landmark is which is what counts)."""
+        super().resizeEvent(event)
+        narrow = self.width() < NARROW_PANEL_PX
+        for c in (C_WHO, C_WHEN):
+            self.table.setColumnHidden(c, narrow)
+
     def refresh(self) -> None:
         s = self._set
         entries = s.entries() if s is not None else []
@@ -553,6 +562,8 @@ class LandmarksPanel(QtWidgets.QWidget):
                 tip = f"{e.name}: {tip}" if tip else e.name
                 if c == C_WHEN and e.when:
                     tip = e.when
+                if c == 0 and (e.who or e.when):
+                    tip = f"{tip} (by {e.who or '?'}, {e.when or '?'})"
                 if tip:
                     item.setToolTip(str(tip))
                 if kind in ROW_BACKGROUND:
