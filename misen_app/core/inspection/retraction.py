@@ -1029,13 +1029,7 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
     if steel_like_opening:
         # the opening's tissue looks like steel (the steel was cut to its tines): the steel marker floods it;
         # what the steel took that is not steel, clearly not skin and touches the opening is opening
-        grab = ((ws == 2) & ~steel & (z2 > STEEL_FLOOD_Z2) & roi).astype(np.uint8)
-        if grab.any():
-            ng, cg = cv2.connectedComponents(grab, connectivity=8)
-            touch = np.unique(cg[(cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0) & (grab > 0)])
-            touch = touch[touch > 0]
-            if touch.size:
-                op = op | np.isin(cg, touch).astype(np.uint8)
+        op = _add_touching(op, (ws == 2) & ~steel & (z2 > STEEL_FLOOD_Z2) & roi)
     if BLOOD_WARMTH:
         # blood pools at the lips, and the watershed can give it to the skin (a bite out of the circle wider
         # than the notch closing). Vignette-shaded skin is darker but not redder; blood is much redder than
@@ -1043,17 +1037,25 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
         # touching the opening, are opening
         wb = np.zeros((h, w), np.float32)
         wb[y0:y1, x0:x1] = warmth(sm[y0:y1, x0:x1], med)
-        bl = ((notskin > 0) & (wb > BLOOD_WARMTH)).astype(np.uint8)
-        if bl.any():
-            nb, cb = cv2.connectedComponents(bl, connectivity=8)
-            touch = np.unique(cb[(cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0) & (bl > 0)])
-            touch = touch[touch > 0]
-            if touch.size:
-                op = op | np.isin(cb, touch).astype(np.uint8)
+        op = _add_touching(op, (notskin > 0) & (wb > BLOOD_WARMTH))
     # blood at a lip can be taken for skin and bite a notch into the opening: the lips are smooth, so
     # notches narrower than the closing disc are filled (the steel is cut out again afterwards)
     op = close_disc(op | steel.astype(np.uint8), NOTCH_CLOSE_PX / 2.0 * scale)
     return fill_holes(op) & ~steel
+
+
+
+def _add_touching(op: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``op`` (uint8 0/1) with the 8-connected components of ``mask`` that touch it (within one pixel)."""
+    import cv2
+
+    m = mask.astype(np.uint8)
+    if not m.any():
+        return op
+    _n, cc = cv2.connectedComponents(m, connectivity=8)
+    touch = np.unique(cc[(cv2.dilate(op, np.ones((3, 3), np.uint8)) > 0) & (m > 0)])
+    touch = touch[touch > 0]
+    return op | np.isin(cc, touch).astype(np.uint8) if touch.size else op
 
 
 def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacing_mm: float, tolerance_mm: float,
