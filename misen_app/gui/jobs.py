@@ -51,6 +51,12 @@ class Job:
     def running(self) -> bool:
         return self.status == "running"
 
+    @property
+    def live(self) -> bool:
+        """Running and not cancelled: a cancelled job still winding down is not one a new click may be
+        handed back (it will never show its result)."""
+        return self.running and not self.token.cancelled
+
 
 class _Runnable(QtCore.QRunnable):
     def __init__(self, fn: Callable, job: Job, signals: JobSignals) -> None:

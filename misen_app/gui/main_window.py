@@ -172,7 +172,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for job in self.jobs:
             # a cancelled job still winding down is not "running" for a new click: a demo stopped by a folder
             # opened after it, then asked for again, was handed back and never shown
-            if job.running and job.title == title and not job.token.cancelled:
+            if job.live and job.title == title:
                 self.statusBar().showMessage(f"{title}: already running", 5000)
                 return job
         return None
@@ -214,7 +214,7 @@ class MainWindow(QtWidgets.QMainWindow):
         register_sensitive(path)  # named on screen, redacted in the log and crash reports
         close_better_copy_box(self)   # an offer about the CT open before is stale now
         for job in self.jobs:  # the same folder clicked twice: one load
-            if job.running and getattr(job, "source", None) == (path, series_uid):
+            if job.live and getattr(job, "source", None) == (path, series_uid):
                 self.statusBar().showMessage(f"Loading {name}: already running", 5000)
                 return job
 

@@ -229,3 +229,29 @@ def test_the_demo_asked_for_again_after_a_folder_opens_anew(shared_window, qtbot
     assert again is not first and again.running and not again.token.cancelled
     again.cancel()
     qtbot.waitUntil(lambda: not (first.running or again.running or folder.running), timeout=30000)
+
+
+def test_the_same_folder_asked_for_again_after_another_open_loads_anew(shared_window, qtbot, monkeypatch, tmp_path):
+    """The same rule for a folder (lead's review: `load_path`'s 'same folder clicked twice' check still took
+    a cancelled load): folder A, then the demo (which stops A quietly), then A again got the stopped load
+    back ('already running') and A was never shown."""
+    from misen_app.gui import main_window
+    from misen_app.pipelines.progress import Cancelled
+
+    w = shared_window
+
+    def slow_load(path, uid):
+        def fn(progress, cancel):
+            while not cancel.cancelled:
+                time.sleep(0.01)
+            raise Cancelled()
+        return fn
+
+    monkeypatch.setattr(main_window, "_load_job", slow_load)
+    first = w.load_path(tmp_path)
+    other = w._run_open_job("Opening the demo", lambda progress, cancel: None, lambda r: None)
+    assert first.token.cancelled
+    again = w.load_path(tmp_path)
+    assert again is not first and again.running and not again.token.cancelled
+    again.cancel()
+    qtbot.waitUntil(lambda: not (first.running or again.running or other.running), timeout=30000)
