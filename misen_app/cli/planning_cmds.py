@@ -118,21 +118,30 @@ def _read_landmarks(path, volume=None, notes: list | None = None) -> dict[str, n
     return _parse_landmarks_file(d, path)
 
 
-def check_result_volume(d, path, volume, what: str, notes: list | None = None) -> None:
+def named_volume(block) -> dict | None:
+    """A volume identity block (a result file's ``volume``, a plan's identity) when it names a CT (a voxel
+    hash or a series UID), else None."""
+    ok = isinstance(block, dict) and (block.get("sha256") or block.get("series_uid"))
+    return block if ok else None
+
+
+def check_result_volume(d, path, volume, what: str, notes: list | None = None, *, against: dict | None = None,
+                        onto: str = "this CT") -> None:
     """A result file (``misen landmarks --json``, a plan, ``misen register --volume CT --json``) names the
     CT it was made on in its ``volume`` block (a plan's volume identity): refuse it on another CT
-    (:class:`ForeignResultError`, exit 1, naming the file and what differs). A file that names no CT
-    (hand-written positions, an older file) cannot be checked: said in ``notes``."""
+    (:class:`ForeignResultError`, exit 1, naming the file and what differs). ``against``: an identity dict
+    (a plan's) instead of ``volume``'s. A file that names no CT (hand-written positions, an older file) cannot
+    be checked: said in ``notes``."""
     from misen_app.core.planning.plan_file import ForeignResultError, compare_identity, volume_identity
 
-    stored = d.get("volume") if isinstance(d, dict) else None
-    if not isinstance(stored, dict) or not (stored.get("sha256") or stored.get("series_uid")):
+    stored = named_volume(d.get("volume") if isinstance(d, dict) else None)
+    if stored is None:
         if notes is not None:
             notes.append(f"{what} file {Path(path).name} names no CT: not checked to be from this CT")
         return
-    diffs = compare_identity(stored, volume_identity(volume))
+    diffs = compare_identity(stored, against if against is not None else volume_identity(volume))
     if diffs:
-        raise ForeignResultError(what, Path(path).name, diffs)
+        raise ForeignResultError(what, Path(path).name, diffs, onto=onto)
 
 
 def _statuses_of(d) -> dict[str, dict]:
@@ -473,21 +482,12 @@ def _plan_send(args) -> int:
     plan = load_plan(args.plan)
     notes: list[str] = []
     if args.registration:  # a registration made on another CT than the plan's is refused
-        from misen_app.core.planning.plan_file import ForeignResultError, compare_identity
-
         d = _read_json_object(args.registration, "registration")
-        stored = d.get("volume") if isinstance(d, dict) else None
-        if not (isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid"))):
-            # as `plan check` says it (before: sent without a word)
-            notes.append(f"registration file {Path(args.registration).name} names no CT: not checked to be "
-                         "from the plan's CT")
-        elif not (isinstance(plan.volume, dict) and (plan.volume.get("sha256") or plan.volume.get("series_uid"))):
+        if named_volume(plan.volume) is None:
             notes.append(f"plan {Path(args.plan).name} names no CT: the registration was not checked against it")
-        else:
-            diffs = compare_identity(stored, plan.volume)
-            if diffs:
-                raise ForeignResultError("registration", Path(args.registration).name, diffs,
-                                         onto=f"the CT of plan {Path(args.plan).name}")
+        else:   # as `plan check` (a file naming no CT is said in the notes)
+            check_result_volume(d, args.registration, None, "registration", notes, against=plan.volume,
+                                onto=f"the CT of plan {Path(args.plan).name}")
         plan.registration = registration_from_json(args.registration)
         plan.registration_info = {}  # the plan's record described the registration it carried, not this one
     from misen_app.core.planning.igtl import SimulatedRegistrationError, registration_simulated

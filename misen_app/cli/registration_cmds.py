@@ -113,12 +113,11 @@ def _read_moving(path):
 
     if Path(path).suffix.lower() != ".json":
         return read_points_csv(path), None, []
-    from misen_app.cli.planning_cmds import _parse_landmarks_file, _read_landmarks_json, _statuses_of
+    from misen_app.cli.planning_cmds import _parse_landmarks_file, _read_landmarks_json, _statuses_of, named_volume
 
     d = _read_landmarks_json(path)
     pts = _parse_landmarks_file(d, path)
-    stored = d.get("volume") if isinstance(d, dict) else None
-    stored = stored if isinstance(stored, dict) and (stored.get("sha256") or stored.get("series_uid")) else None
+    stored = named_volume(d.get("volume") if isinstance(d, dict) else None)
     notes = [] if stored else [f"moving points {Path(path).name} name no CT (no 'volume' block)"]
     st = _statuses_of(d)
     bad = [f"{k} ({v['status']}{', flagged' if v['flagged'] else ''})" for k, v in st.items()

@@ -963,10 +963,7 @@ class PlanningPanel(QtWidgets.QWidget):
 
             reg = replace(reg, source=(reg.source + " (SIMULATED patient points)").strip())
         old = plan.registration
-        same = (old is not None and plan.registration_info == info and old.source == reg.source
-                and np.array_equal(old.ct_to_patient, reg.ct_to_patient)
-                and np.array_equal(old.fiducials_ct, reg.fiducials_ct)
-                and np.array_equal([old.fle_mm, old.fre_mm], [reg.fle_mm, reg.fre_mm], equal_nan=True))
+        same = old is not None and plan.registration_info == info and old.to_dict() == reg.to_dict()
         plan.registration = reg
         plan.registration_info = info
         return not same
