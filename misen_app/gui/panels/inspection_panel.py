@@ -484,11 +484,14 @@ class InspectionPanel(QtWidgets.QWidget):
         self._refresh_next()
         self._timer.start()
 
-    def _clear_verdict(self) -> None:
-        if self.last_verdict is not None:
-            self.last_verdict = None
-            self.view.set_overlay({}, None)
-            self._show_verdict_text("Verdict: –", "", "")
+    def _clear_verdict(self, why: str = "", step: str | None = None) -> None:
+        """Clear the verdict shown (with ``step``: only a verdict of that step's action), saying ``why``."""
+        if self.last_verdict is None or (step is not None and VISION_ACTION.get(step) != self.last_verdict.action):
+            return
+        self.last_verdict = None
+        self.view.set_overlay({}, None)
+        self._show_verdict_text("Verdict: –", why, "")
+        self._refresh_next()   # 'Use verdict' and 'Next:' follow the verdict
 
     def _drop_stopped_panel_camera(self) -> bool:
         """A Cameras-panel camera that panel has stopped (or replaced by a restart under the same id) is
@@ -787,11 +790,8 @@ class InspectionPanel(QtWidgets.QWidget):
         if name is None:
             return False
         ok = self._guard(self.machine.finish, name, self._frame_mark(), None, login_name())
-        if ok and self.last_verdict is not None and VISION_ACTION.get(name) == self.last_verdict.action:
-            self.last_verdict = None
-            self.view.set_overlay({}, None)
-            self._show_verdict_text("Verdict: –", "the robot reported the step done: inspect a new frame", "")
-            self._refresh_next()
+        if ok:
+            self._clear_verdict("the robot reported the step done: inspect a new frame", name)
         return ok
 
     def report_vision(self) -> bool:
@@ -828,12 +828,8 @@ class InspectionPanel(QtWidgets.QWidget):
         the red 'failed (aborted)' row, and a retry needs a frame taken after the robot is done again."""
         name = self._step_name()
         ok = name is not None and self._guard(self.machine.abort, name, reason)
-        if ok and self.last_verdict is not None and VISION_ACTION.get(name) == self.last_verdict.action:
-            self.last_verdict = None
-            self.view.set_overlay({}, None)
-            self._show_verdict_text("Verdict: –", f"{name} aborted ({reason}): retry the step, then inspect a "
-                                    "new frame", "")
-            self._refresh_next()
+        if ok:
+            self._clear_verdict(f"{name} aborted ({reason}): retry the step, then inspect a new frame", name)
         return ok
 
     def override_current(self, reason: str, user: str | None = None) -> bool:
