@@ -33,7 +33,7 @@ import logging
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from misen_app.model.case import SHORT_NAMES, MeshLayer, PointsLayer
+from misen_app.model.case import SHORT_NAMES, MeshLayer, PointsLayer, display_name
 from misen_app.model.identity import KeptByVolume, VolumeMismatchError
 from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
 
@@ -244,8 +244,8 @@ class LandmarksPanel(QtWidgets.QWidget):
         n = len(result.landmarks)
         msg = f"Landmarks: {n} found"
         if result.missing:
-            msg += "; missing: " + "; ".join(f"{SHORT_NAMES.get(k, k)} ({v})" for k, v in result.missing.items())
-        flagged = [SHORT_NAMES.get(k, k) for k, lm in result.landmarks.items() if lm.flagged]
+            msg += "; missing: " + "; ".join(f"{display_name(k)} ({v})" for k, v in result.missing.items())
+        flagged = [display_name(k) for k, lm in result.landmarks.items() if lm.flagged]
         if flagged:
             self.window.notify(msg + "; LOW CONFIDENCE: " + ", ".join(flagged) + ". Check before validating.", "warning")
         else:
@@ -322,7 +322,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         if not getattr(self.case, "cursor_picked", False):
             again = self._used_click is not None
             self.window.notify(
-                f"Not placed: click the spot of {SHORT_NAMES.get(name, name)} in a slice view first"
+                f"Not placed: click the spot of {display_name(name)} in a slice view first"
                 + (" (each click places one landmark; the last one placed a landmark already)." if again else
                    " (the crosshair is where the app put it, not a point you chose)."), "warning")
             return False
@@ -356,14 +356,14 @@ class LandmarksPanel(QtWidgets.QWidget):
         if getattr(self.window, "_quiet", False):
             return False
         failed = [n for n in names if self._kind(self._set.get(n)) in ("failed", "failed_dragged")]
-        text = (("The search most likely FAILED for: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
+        text = (("The search most likely FAILED for: " + ", ".join(display_name(n) for n in failed)
                  + ". Do not validate those unless you moved them onto the right spot.\n\n" if failed else "")
                 + "The finder flagged these landmarks as LOW CONFIDENCE:\n  "
-                + "\n  ".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n, first_only=True)}" for n in names)
+                + "\n  ".join(f"{display_name(n)}: {self._why_flagged(n, first_only=True)}" for n in names)
                 + "\n\nHave you checked each one on the images? Validating records your name and the time.")
         box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Validate low-confidence landmarks?", text,
                                     QtWidgets.QMessageBox.StandardButton.Cancel, self)
-        box.setDetailedText("\n\n".join(f"{SHORT_NAMES.get(n, n)}: {self._why_flagged(n)}" for n in names))
+        box.setDetailedText("\n\n".join(f"{display_name(n)}: {self._why_flagged(n)}" for n in names))
         ok = box.addButton("I checked them: validate", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
         box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
         box.exec()
@@ -427,17 +427,17 @@ class LandmarksPanel(QtWidgets.QWidget):
         flagged = [n for n in self._set.flagged() if n not in failed]
         if flagged and not self.confirm_flagged(flagged):
             self.window.notify("Not validated: check the low-confidence landmarks first (" +
-                               ", ".join(SHORT_NAMES.get(n, n) for n in flagged) + ")", "info")
+                               ", ".join(display_name(n) for n in flagged) + ")", "info")
             return []
         done = self._set.validate_all(except_names=failed)
         said = []
         if flagged:
             said.append("Validated after confirmation, including low-confidence landmarks: "
-                        + ", ".join(SHORT_NAMES.get(n, n) for n in flagged))
+                        + ", ".join(display_name(n) for n in flagged))
         elif done:
             said.append(f"Validated {len(done)} landmark(s)")
         if failed:
-            said.append("NOT validated, the search most likely failed: " + ", ".join(SHORT_NAMES.get(n, n) for n in failed)
+            said.append("NOT validated, the search most likely failed: " + ", ".join(display_name(n) for n in failed)
                         + " (click its spot in a slice and Place at cursor, or select it and Validate it on its own)")
         if said:
             self.window.notify(". ".join(said), "warning" if flagged or failed else "info")
@@ -502,7 +502,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
                                         draggable=True, on_drag=self.on_drag, drag_surface=skin,
                                         color=(1.0, 0.85, 0.1), volume_identity=self._set.volume_identity,
-                                        display_names={e.name: SHORT_NAMES.get(e.name, e.name)
+                                        display_names={e.name: display_name(e.name)
                                                        + LABEL_SUFFIX.get(self._kind(e), "")
                                                        for e in self._set.entries() if e.name in pts}))
 
@@ -548,7 +548,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.table.setRowCount(len(entries))
         for r, e in enumerate(entries):
             pos = e.position_lps
-            vals = [SHORT_NAMES.get(e.name, e.name.replace("_", " ")),
+            vals = [display_name(e.name),
                     e.status + STATUS_SUFFIX.get(self._kind(e), ""),
                     "-" if e.confidence is None else f"{e.confidence:.2f}",
                     *(["-"] * 3 if pos is None else [f"{v:.1f}" for v in pos]),
@@ -621,7 +621,7 @@ class LandmarksPanel(QtWidgets.QWidget):
             conf = "" if e.confidence is None else f" ({e.confidence:.2f})"
             items = "".join(f"<li>{html.escape(r)}</li>" for r in self._reasons(e) if r not in common)
             parts.append(f"<p style='margin:4px 0 0 0'><b style='color:{colour}'>"
-                         f"{html.escape(SHORT_NAMES.get(e.name, e.name))}{conf}: {html.escape(heading)}</b></p>"
+                         f"{html.escape(display_name(e.name))}{conf}: {html.escape(heading)}</b></p>"
                          f"<ul style='margin:0 0 0 -20px'>{items}</ul>")
         if any(self._kind(e) in ("failed", "failed_dragged") for e in rows):
             parts.append(f"<p style='margin:4px 0 0 0'><i>{html.escape(FAILED_RULE)}</i></p>")
