@@ -6,7 +6,13 @@ text for persisting:
 
 - every absolute path (POSIX, ``~/...``, ``C:\\...``) that is not the app's own code or the Python
   installation becomes ``<path#1a2b3c4d>`` (the first 8 hex digits of the SHA-256 of the path, stable so
-  that lines about the same file can be matched; a short extension such as ``.dcm`` is kept);
+  that lines about the same file can be matched; a short extension such as ``.dcm`` is kept). Folder
+  names hold spaces (``/home/u/Studies/DOE JOHN 1961/CT/IM0001.dcm``), and an unquoted path does not say
+  where it ends, so a path runs on over spaces to the end of its clause (the next ``": "``, comma,
+  semicolon, bracket, quote, line end or another absolute path) -- except that it stops after a word
+  with a file extension when no later word of the clause holds a path separator ("... IM1.dcm loaded in
+  3 s" keeps "loaded in 3 s"). It may swallow a few words after a folder ("/data/ct in 3 s" becomes one
+  tag): more is hidden than needed, never less;
 - every string registered with :func:`register_sensitive` (the paths the user opened, with their last
   folder names, and the patient name and ID of an opened series) becomes ``<redacted#1a2b3c4d>``,
   case-insensitively, wherever it appears (also in a relative path or a job title).
@@ -35,6 +41,10 @@ import traceback
 from pathlib import Path
 
 _PATH = re.compile(r"""(?<![\w.~/\\-])((?:~|[A-Za-z]:)?[/\\][^\s'"<>|,;:*?()\[\]{}]+)""")
+#: the words after an unquoted path's first space-free piece that may still belong to it: each one space
+#: away, none starting a new absolute path, none crossing a clause's end (": ", comma, quote, bracket)
+_PATH_WORD = re.compile(r"""[ ]+(?![/\\~]|[A-Za-z]:[/\\])[^\s'"<>|,;:*?()\[\]{}]+""")
+_TAG = re.compile(r"<path#[0-9a-f]{8}(?:\.[A-Za-z0-9]{1,6})?>")
 _SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,6}$")
 #: a path in quotes, as an OSError or a repr() writes it: up to the closing quote, spaces included (a folder
 #: "SMITH JANE" would otherwise be cut at the space and leave "JANE ..." in the report)
@@ -100,7 +110,11 @@ def clear_sensitive() -> None:
 
 
 def _path_sub(m: re.Match) -> str:
-    raw = m.group(1)
+    return _path_tag(m.group(1))
+
+
+def _path_tag(raw: str) -> str:
+    """``raw`` (a path, perhaps with a sentence's full stop) as its tag, unless it is the app's code."""
     path = raw.rstrip(".")
     tail = raw[len(path):]
     if not path or path in ("/", "\\") or path.startswith(_CODE_ROOTS) or path.startswith("<"):
@@ -109,16 +123,46 @@ def _path_sub(m: re.Match) -> str:
     return f"<path#{_digest(path)}{suffix.group(0) if suffix else ''}>{tail}"
 
 
+def _unquoted_paths(s: str) -> str:
+    """Every unquoted absolute path in ``s`` replaced, with the words after its first piece that belong
+    to it (see the module docstring for where it ends)."""
+    out, pos = [], 0
+    while (m := _PATH.search(s, pos)) is not None:
+        end, words = m.end(), []
+        while (w := _PATH_WORD.match(s, end)) is not None:
+            words.append(w)
+            end = w.end()
+        keep = 0  # how many of the words are part of the path
+        for i, w in enumerate(words):
+            if "/" in w.group(0) or "\\" in w.group(0):
+                keep = i + 1
+        last = words[keep - 1].group(0) if keep else m.group(1)
+        if keep < len(words) and not _SUFFIX.search(last.rstrip(".")):
+            keep = len(words)  # a folder whose name may run on: hide the rest of the clause too
+        end = words[keep - 1].end() if keep else m.end()
+        out.append(s[pos:m.start()])
+        out.append(_path_tag(s[m.start():end]))
+        pos = end
+    out.append(s[pos:])
+    return "".join(out)
+
+
 def scrub(text) -> str:
     """``text`` with user paths and registered patient data replaced (see the module docstring)."""
     s = str(text)
-    # quoted paths with spaces first, whole: a registered string redacted inside one first would cut it into
-    # pieces, and the piece after the last one ("/SMITH JANE 1950/x.dcm") would lose its words after a space
+    # paths first, whole: a registered string redacted inside one first would cut it into pieces, and the
+    # piece after the last one ("/SMITH JANE 1950/x.dcm") would lose its words after a space. Quoted paths
+    # with spaces end at their quote; unquoted ones are found by _unquoted_paths.
     s = _QUOTED_PATH.sub(lambda m: _path_sub(m) if " " in m.group(1) else m.group(1), s)
+    s = _unquoted_paths(s)
     pattern = _sensitive_re
-    if pattern is not None:
-        s = pattern.sub(lambda m: f"<redacted#{_digest(m.group(0).lower())}>", s)
-    return _PATH.sub(_path_sub, s)
+    if pattern is None:
+        return s
+    # registered strings everywhere but inside the path tags ("path" may be a folder name the user opened)
+    parts = _TAG.split(s)
+    tags = _TAG.findall(s)
+    red = [pattern.sub(lambda m: f"<redacted#{_digest(m.group(0).lower())}>", p) for p in parts]
+    return "".join(x for pair in zip(red, tags + [""]) for x in pair)
 
 
 class ScrubFilter(logging.Filter):

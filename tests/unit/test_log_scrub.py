@@ -84,3 +84,46 @@ def test_a_quoted_path_with_spaces_is_redacted_whole():
     assert "JANE" not in text and "1950" not in text and text.count("<path#") == 1, text
     # unquoted text keeps its words (only the path is replaced)
     assert scrub("could not load /data/x.dcm: bad header").endswith(": bad header")
+
+
+@pytest.mark.parametrize("path", [
+    "/home/u/Studies/DOE JOHN 1961/CT/IM0001.dcm",
+    "/home/u/Studies/DOE JOHN 1961/CT head 2 mm/IM0001.dcm",
+    r"C:\Users\dr\Studies\DOE JOHN 1961\CT\IM0001.dcm",
+    r"\\pacs\share\DOE JOHN 1961\CT\IM0001.dcm",
+])
+def test_an_unquoted_path_with_spaces_is_redacted_whole(path):
+    """Before: "Could not load /home/u/Studies/DOE JOHN 1961/CT/IM0001.dcm: ..." became "Could not load
+    <path#..> JOHN 1961/CT/IM0001.dcm: ...": the path ended at the first space, the name persisted."""
+    for line in (f"Could not load {path}: no pixel data.", f"job 'open' failed: Could not read {path}",
+                 f"reading {path} took 3 s", f"{path}, line 3"):
+        out = logs.scrub(line)
+        for leak in ("JOHN", "1961", "IM0001", "head", "Studies"):
+            assert leak not in out, (line, out)
+        assert out.count("<path#") == 1 and ".dcm>" in out, out
+    # the words after a file keep their place, and the tag is the one the path has everywhere
+    assert logs.scrub(f"reading {path} took 3 s").endswith(".dcm> took 3 s")
+    assert logs.scrub(f"Could not load {path}: no pixel data.").endswith(".dcm>: no pixel data.")
+    tags = {logs.scrub(f"x {path}: y").split("<path#")[1][:8], logs.scrub(f"'{path}'").split("<path#")[1][:8]}
+    assert len(tags) == 1
+
+
+def test_an_unquoted_folder_with_spaces_hides_the_rest_of_its_clause():
+    """A folder's name with spaces has no end mark: its clause is hidden up to the next ': ' (or comma,
+    bracket, line end); two paths in one clause stay two tags; text that is no path is untouched."""
+    out = logs.scrub("Could not load /home/u/Studies/DOE JOHN 1961: not a DICOM folder\nnext line")
+    assert "JOHN" not in out and "1961" not in out and out.endswith(">: not a DICOM folder\nnext line"), out
+    out = logs.scrub("no series in /data/ROE JANE.")
+    assert "JANE" not in out and out.endswith(">."), out
+    out = logs.scrub("copied /a/DOE JOHN/x.dcm to /b/ROE JANE/y.dcm, done")
+    assert out.count("<path#") == 2 and "JOHN" not in out and "JANE" not in out and out.endswith(", done")
+    assert " to <path#" in out
+    assert logs.scrub("ratio 1/2 and/or 3 mm/s at 2 mm") == "ratio 1/2 and/or 3 mm/s at 2 mm"
+
+
+def test_registered_strings_do_not_break_path_tags():
+    """A user folder named like a word of the tags ("path") is redacted in the text, not in the tags."""
+    logs.register_sensitive("/home/u/path")
+    out = logs.scrub("Could not load /home/u/path/DOE JOHN/x.dcm: path refused")
+    assert out.startswith("Could not load <path#") and out.count("<path#") == 1 and "JOHN" not in out, out
+    assert out.endswith(" refused") and ": <redacted#" in out, out
