@@ -20,7 +20,11 @@ override can be revoked is :meth:`~misen_app.model.gating.GatingMachine.revocabl
 ``--volume CT`` names the CT open for the procedure (as the pane's open CT): ``new --volume`` or the first
 ``start --volume`` binds the procedure to it, and once bound every transition but ``abort`` needs
 ``--volume`` of that CT (another CT, or none, is refused: the machine's
-:meth:`~misen_app.model.gating.GatingMachine.case_refusal`, the pane's rule). The image time a verdict must
+:meth:`~misen_app.model.gating.GatingMachine.case_refusal`, the pane's rule); ``--series UID`` picks the
+series of a folder that holds several (the plan commands' option, :mod:`misen_app.cli._ct`). The CT's
+identity is remembered in the app's data folder while its files are unchanged
+(:mod:`misen_app.io.identity_cache`): only the first call, or one after the files changed, loads and hashes
+it. The image time a verdict must
 be after is its ``source.taken_at`` (``misen inspect --taken-at``, else the file's modification time, noted
 as a warning). ``resume STATE`` takes a procedure up after a crash as the pane does after a restart: a step
 that was running is ``interrupted`` (``status --json``: the step's ``interrupted`` key and the top-level
@@ -33,6 +37,7 @@ import json
 import sys
 from pathlib import Path
 
+from misen_app.cli._ct import add_series_option, ct_identity, series_needs_volume
 from misen_app.cli._output import emit
 from misen_app.model.audit import login_name
 
@@ -43,12 +48,11 @@ def _load(path: str, args=None):
     from misen_app.model.gating import load_state
 
     m = load_state(path)
+    if args is not None:
+        series_needs_volume(args)
     vol = getattr(args, "volume", None)
     if vol:
-        from misen_app.cli.planning_cmds import load_volume_for_cli
-        from misen_app.model.identity import identity_of
-
-        m.set_open_case(identity_of(load_volume_for_cli(vol)))
+        m.set_open_case(ct_identity(vol, getattr(args, "series", None))[0])
     return m
 
 
@@ -127,11 +131,9 @@ def cmd_new(args) -> int:
     if args.session and not args.camera:
         raise ValueError("--session needs --camera (the camera ids of the session)")
     m = GatingMachine(sensors, tuple(args.camera) if args.camera else None, session_id=args.session)
+    series_needs_volume(args)
     if args.volume:
-        from misen_app.cli.planning_cmds import load_volume_for_cli
-        from misen_app.model.identity import identity_of
-
-        m.case = identity_of(load_volume_for_cli(args.volume)).to_dict()
+        m.case = ct_identity(args.volume, args.series)[0].to_dict()
     _save(args.state, m)
     emit(args, {"state_file": str(p), **m.to_dict()}, lambda: _text(m))
     return 0
@@ -182,6 +184,7 @@ def register(sub, bench) -> None:
             p.add_argument("--volume", metavar="CT",
                            help="the CT open for the procedure (DICOM folder or file, NIfTI, phantom folder): binds "
                                 "an unbound procedure at its first start; a bound one refuses another CT or none")
+            add_series_option(p)
         p.add_argument("--json", action="store_true")
         p.set_defaults(func=func)
         return p

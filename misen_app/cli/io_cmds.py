@@ -17,7 +17,9 @@ def register(sub, bench) -> None:
     p.add_argument("path")
     p.add_argument("--points", required=True, metavar="X,Y,Z;X,Y,Z",
                    help='LPS mm, e.g. --points="-12.5,30,4;0,0,0" (use the = form for negative numbers)')
-    p.add_argument("--series", default=None, metavar="UID", help="SeriesInstanceUID or stack id (default: largest)")
+    from misen_app.cli._ct import add_series_option
+
+    add_series_option(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sample)
 
@@ -132,11 +134,11 @@ def cmd_info(args) -> int:
 
 
 def cmd_sample(args) -> int:
+    from misen_app.cli._ct import load_ct
     from misen_app.cli._output import emit, parse_points
-    from misen_app.io.loader import load_volume
 
     points = parse_points(args.points)
-    vol = load_volume(args.path, series_uid=args.series)
+    vol = load_ct(args.path, args.series)
     values = vol.sample(points)
     payload = {"values": [None if v != v else float(v) for v in values], "points_lps": points.tolist(),
                "series_instance_uid": vol.metadata.get("series_instance_uid", ""),

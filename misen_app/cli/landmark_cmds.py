@@ -19,7 +19,9 @@ def register(sub, bench) -> None:
     """Add this area's commands to the ``misen`` sub-parsers and its benchmarks to ``misen bench``."""
     p = sub.add_parser("landmarks", help="find the medial canthi and tragi automatically (thesis ch. 4)")
     p.add_argument("path", help="CT: DICOM folder/file/DICOMDIR, NIfTI, NRRD or MHA")
-    p.add_argument("--series", default=None, help="series instance UID when PATH holds several")
+    from misen_app.cli._ct import add_series_option
+
+    add_series_option(p)
     p.add_argument("--detector", default=None,
                    help="landmark detector from a plugin (default: the built-in finder; see `misen plugins`)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -48,7 +50,7 @@ def register(sub, bench) -> None:
 def _landmarks(args: argparse.Namespace) -> int:
     from misen_app.cli._output import emit
     from misen_app.core.landmarks import localize_landmarks
-    from misen_app.io.loader import load_volume
+    from misen_app.cli._ct import load_ct
 
     detector = getattr(args, "detector", None)
     if detector:  # a plugin's detector (misen_app.plugins, kind "landmark_detectors"); same result type
@@ -57,7 +59,7 @@ def _landmarks(args: argparse.Namespace) -> int:
         detect = landmark_detector(detector)
     else:
         detect = lambda vol: localize_landmarks(vol, keep_mesh=False)  # noqa: E731
-    volume = load_volume(args.path, series_uid=args.series)
+    volume = load_ct(args.path, args.series)
     res = detect(volume)
     payload = res.to_dict()
     from misen_app.core.planning.plan_file import volume_identity

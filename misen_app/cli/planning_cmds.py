@@ -27,19 +27,9 @@ from misen_app.core.planning.evaluate import evaluate_trajectory, reference_plan
 
 # --- helpers -------------------------------------------------------------------------------------
 
-def _volume_path(path) -> Path:
-    p = Path(path)
-    if p.is_dir() and (p / "dicom").is_dir() and (p / "ground_truth.json").is_file():
-        return p / "dicom"  # a phantom folder written by write_head_phantom
-    return p
-
-
-def load_volume_for_cli(path, series: str | None = None):
-    """The CT at ``path`` (``series``: a SeriesInstanceUID or stack id when the folder holds several;
-    default the largest)."""
-    from misen_app.io.loader import load_volume
-
-    return load_volume(_volume_path(path), series_uid=series or None)
+from misen_app.cli._ct import add_series_option
+from misen_app.cli._ct import ct_path as _volume_path
+from misen_app.cli._ct import load_ct as load_volume_for_cli
 
 
 def _volume_of_plan(path, plan, series: str | None = None):
@@ -713,8 +703,7 @@ def register(sub, bench) -> None:
     p = ps.add_parser("new", help="create a plan with one trajectory")
     p.add_argument("--volume", required=True, help="the CT (DICOM folder/file, NIfTI, ...)")
     p.add_argument("--out", required=True, help="plan JSON to write")
-    p.add_argument("--series", default=None, metavar="UID",
-                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
+    add_series_option(p)
     traj_opts(p)
     p.set_defaults(func=_plan_new)
 
@@ -726,8 +715,7 @@ def register(sub, bench) -> None:
     p = ps.add_parser("check", help="numbers and safety warnings for each trajectory of a plan")
     p.add_argument("plan", help="plan JSON")
     p.add_argument("--volume", required=True, help="the CT the plan was made on")
-    p.add_argument("--series", default=None, metavar="UID",
-                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest; plan check: the plan's own series when the folder has it)")
+    add_series_option(p, "plan check: the plan's own series when the folder has it")
     p.add_argument("--registration", help="REG.json (misen register --json, or ct_to_patient/fiducials_ct/fle_mm)")
     p.add_argument("--landmarks", help="landmarks JSON (for the mid-sagittal plane)")
     critical_opts(p)
@@ -749,8 +737,7 @@ def register(sub, bench) -> None:
                         "and the plan); without it the preset refuses them (exit 3)")
     p.add_argument("--out", help="also write a plan with this trajectory")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--series", default=None, metavar="UID",
-                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
+    add_series_option(p)
     p.set_defaults(func=_plan_kocher)
 
     p = ps.add_parser("haematoma", help="propose a haematoma evacuation trajectory from a seed point")
@@ -767,8 +754,7 @@ def register(sub, bench) -> None:
     p.add_argument("--out", help="also write a plan with this trajectory")
     critical_opts(p)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--series", default=None, metavar="UID",
-                   help="SeriesInstanceUID or stack id when the folder holds several (default: the largest)")
+    add_series_option(p)
     p.set_defaults(func=_plan_haematoma)
 
     p = ps.add_parser("send", help="send a plan over OpenIGTLink (robot controller, 3D Slicer)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+from misen_app.cli._ct import add_series_option
 from misen_app.cli._parsers import command_group, subparsers_of
 
 
@@ -72,15 +73,19 @@ def cmd_register(args) -> int:
     from misen_app.cli._output import emit
     from misen_app.core.registration.analysis import analyse, read_points_csv
 
+    from misen_app.cli._ct import series_needs_volume
+
+    series_needs_volume(args)
     moving, moving_volume, notes = _read_moving(args.moving)
     fixed, camera_session, fixed_fle, fixed_notes = _read_fixed(args.fixed)
     notes = notes + fixed_notes
     volume_block = moving_volume
     if getattr(args, "volume", None):  # the CT the moving points are on: stamped, checked against a JSON's
-        from misen_app.cli.planning_cmds import check_result_volume, load_volume_for_cli
+        from misen_app.cli._ct import load_ct
+        from misen_app.cli.planning_cmds import check_result_volume
         from misen_app.core.planning.plan_file import volume_identity
 
-        volume = load_volume_for_cli(args.volume)
+        volume = load_ct(args.volume, args.series)
         if moving_volume is not None:
             check_result_volume({"volume": moving_volume}, args.moving, volume, "moving points")
         volume_block = volume_identity(volume)
@@ -295,6 +300,7 @@ def register(sub, bench) -> None:
     p.add_argument("--volume", default=None, metavar="CT",
                    help="the CT the moving points are on: its identity goes into the result ('volume'), so "
                         "`misen plan check|send --registration` refuses it on another CT")
+    add_series_option(p)
     p.add_argument("--json", action="store_true", help="JSON output")
     p.set_defaults(func=cmd_register)
 

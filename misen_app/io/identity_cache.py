@@ -1,0 +1,112 @@
+"""The identity of a CT file or folder, remembered across runs while its files are unchanged.
+
+``misen gate ... --volume CT`` runs once per transition of a procedure, and each run needs the identity of
+the open CT (:func:`misen_app.model.identity.identity_of`: the SHA-256 of all voxels and the geometry).
+Loading and hashing a 512 x 512 x 300 CT again at every call costs seconds; its identity is the same as
+long as its files are. :func:`cached_identity` keeps it in ``<data folder>/cache/identities.json``, keyed
+by a SHA-256 over the path, the series asked for and the (relative name, size, modification time in ns)
+of every file the loader may read: the file itself (NIfTI, NRRD, MetaImage), or every file under the
+folder (a DICOM folder; a DICOM file or DICOMDIR: its folder, whose other files it may name). A file
+added, removed, rewritten or touched changes the key, so the CT is loaded and hashed again. Keys are hashes:
+the cache file holds no path or folder name (no patient name), only identities (series UID, voxel hash,
+shape, description).
+
+The standard library does the work (``os.scandir``, ``hashlib``, ``json``); what is written here is only
+what the key covers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+from misen_app.model.identity import VolumeIdentity, identity_of
+
+_FILE = "identities.json"
+_MAX_ENTRIES = 256
+_SITK_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
+
+
+def _files(p: Path):
+    """(relative name, size, mtime_ns) of every file the loader may read for ``p``, sorted."""
+    if p.is_file() and str(p).lower().endswith(_SITK_SUFFIXES):
+        st = p.stat()
+        return [(p.name, st.st_size, st.st_mtime_ns)]
+    root = p if p.is_dir() else p.parent
+    out = []
+    stack = [root]
+    while stack:
+        d = stack.pop()
+        with os.scandir(d) as it:
+            for e in it:
+                if e.is_dir(follow_symlinks=False):
+                    stack.append(Path(e.path))
+                elif e.is_file():
+                    st = e.stat()
+                    out.append((os.path.relpath(e.path, root), st.st_size, st.st_mtime_ns))
+    return sorted(out)
+
+
+def identity_key(path, series: str | None = None) -> str | None:
+    """The cache key of the CT at ``path`` (``series`` as asked for), or None when it cannot be listed."""
+    p = Path(path)
+    if not p.exists():
+        return None  # the loader says what is wrong with it
+    try:
+        h = hashlib.sha256()
+        h.update(f"{p.resolve()}\0{series or ''}\0".encode("utf-8", "surrogateescape"))
+        for name, size, mtime in _files(p):
+            h.update(f"{name}\0{size}\0{mtime}\n".encode("utf-8", "surrogateescape"))
+        return h.hexdigest()
+    except OSError:
+        return None
+
+
+def _cache_file() -> Path:
+    from misen_app import paths
+
+    return paths.cache_dir() / _FILE
+
+
+def _read() -> dict:
+    try:
+        d = json.loads(_cache_file().read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    entries = d.get("entries") if isinstance(d, dict) else None
+    return entries if isinstance(entries, dict) else {}
+
+
+def _write(entries: dict) -> None:
+    from misen_app.io.atomic import atomic_write_text
+
+    if len(entries) > _MAX_ENTRIES:  # the least recently used go
+        keep = sorted(entries.items(), key=lambda kv: kv[1].get("used", 0), reverse=True)[:_MAX_ENTRIES]
+        entries = dict(keep)
+    try:
+        atomic_write_text(_cache_file(), json.dumps({"version": 1, "entries": entries}, indent=1))
+    except OSError:
+        pass  # a cache: not writing it only costs the next call a hash
+
+
+def cached_identity(path, series: str | None, load: Callable[[], object]) -> tuple[VolumeIdentity, bool]:
+    """(identity of the CT at ``path``, whether it came from the cache). ``load()`` loads the volume
+    (the caller's loader, with its series choice), called only when the files changed or were never seen."""
+    key = identity_key(path, series)
+    entries = _read() if key else {}
+    hit = entries.get(key) if key else None
+    if isinstance(hit, dict) and isinstance(hit.get("identity"), dict) and hit["identity"].get("sha256"):
+        ident = VolumeIdentity.from_dict(hit["identity"])
+        hit["used"] = time.time()
+        _write(entries)
+        return ident, True
+    ident = identity_of(load())
+    if key:
+        entries = _read()  # another process may have written meanwhile
+        entries[key] = {"identity": ident.to_dict(), "used": time.time()}
+        _write(entries)
+    return ident, False
