@@ -365,7 +365,7 @@ def plan_level_warnings(plan) -> list[str]:
 
 def _plan_kocher(args) -> int:
     from misen_app.cli._output import emit
-    from misen_app.core.planning.plan_file import Plan, save_plan
+    from misen_app.core.planning.plan_file import Plan, save_plan, volume_identity
     from misen_app.core.planning.presets import (ACCEPTED_STATUSES, PresetError, check_planning_landmarks,
                                                  propose_kocher)
 
@@ -400,9 +400,10 @@ def _plan_kocher(args) -> int:
                "landmark_status": {lm.name: {"status": lm.status, "flagged": lm.flagged} for lm in plan_landmarks},
                "unvalidated_landmarks": list(checked.unvalidated), "refused": False,
                "accepted_statuses": list(ACCEPTED_STATUSES) + ["supplied"],
-               "warnings": warnings}
+               "warnings": warnings, "volume": volume_identity(volume)}   # the CT it was planned on
     if args.out:
         plan = Plan.for_volume(volume)
+        prop.check_volume(plan.volume)
         plan.landmarks = list(plan_landmarks)
         for w in list(checked.warnings) + list(prop.warnings):
             plan.add_warning(w)
@@ -423,7 +424,7 @@ def _as_status(lm, status: str):
 
 def _plan_haematoma(args) -> int:
     from misen_app.cli._output import emit, parse_point
-    from misen_app.core.planning.plan_file import Plan, save_plan
+    from misen_app.core.planning.plan_file import Plan, save_plan, volume_identity
     from misen_app.core.planning.presets import propose_haematoma
 
     from misen_app.core.planning.presets import PresetError, check_planning_landmarks
@@ -449,9 +450,10 @@ def _plan_haematoma(args) -> int:
                "min_distance_to_critical_mm": None if not np.isfinite(prop.min_clearance_mm) else prop.min_clearance_mm,
                "landmark_source": source, "unvalidated_landmarks": unvalidated, "refused": False,
                "landmark_status": {lm.name: {"status": lm.status, "flagged": lm.flagged} for lm in plan_landmarks},
-               "warnings": lm_warnings + list(prop.warnings) + notes}
+               "warnings": lm_warnings + list(prop.warnings) + notes, "volume": volume_identity(volume)}
     if args.out:
         plan = Plan.for_volume(volume)
+        prop.check_volume(plan.volume)
         plan.landmarks = list(plan_landmarks)
         for w in lm_warnings + list(prop.warnings):
             plan.add_warning(w)

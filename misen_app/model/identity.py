@@ -98,6 +98,25 @@ def identity_attr(result) -> VolumeIdentity | None:
     return ident if isinstance(ident, VolumeIdentity) else None
 
 
+def check_result(result, target, what: str = "the result") -> None:
+    """Refuse ``result`` (:class:`VolumeMismatchError`) unless the ``volume_identity`` it carries names
+    ``target``: a volume, a :class:`VolumeIdentity` or a plan's ``volume`` block. A result that carries
+    no identity is refused too: it cannot be shown to belong to this CT."""
+    ident = identity_attr(result)
+    if isinstance(target, VolumeIdentity) or target is None:
+        have = target
+        ok = ident is not None and ident.matches(have)
+    elif isinstance(target, dict):
+        have = VolumeIdentity(target.get("series_uid"), str(target.get("sha256", "")), target.get("study_uid"),
+                              tuple(target.get("shape") or ()), str(target.get("description") or ""))
+        ok = ident is not None and bool(target.get("sha256")) and ident.matches_plan_volume(target)
+    else:
+        have = identity_of(target)
+        ok = ident is not None and ident.matches(have)
+    if not ok:
+        raise VolumeMismatchError(what, ident, have)
+
+
 def stamp(result, identity: VolumeIdentity | None):
     """Give ``result`` a ``volume_identity`` attribute (returns it); objects that refuse attributes are
     returned unchanged."""

@@ -69,6 +69,7 @@ import numpy as np
 from misen_app.core.planning.safety import CriticalStructures, DEFAULT_MARGIN_MM, clearance_profile
 from misen_app.core.planning.trajectory import SKIN_HU, ReferencePlanes, Trajectory
 from misen_app.core.volume import Volume
+from misen_app.model.identity import VolumeIdentity, check_result, identity_of
 
 LANDMARK_NAMES = ("right_tragus", "left_tragus", "right_medial_canthus", "left_medial_canthus")
 
@@ -667,6 +668,13 @@ class KocherProposal:
     frame: HeadFrame
     evidence: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    #: the CT it was planned on (:func:`propose_kocher` sets it); :meth:`check_volume` refuses another
+    volume_identity: VolumeIdentity | None = None
+
+    def check_volume(self, target) -> None:
+        """Refuse (:class:`~misen_app.model.identity.VolumeMismatchError`) to use this proposal on
+        ``target`` (a volume, its identity or a plan's volume block) unless it was planned on it."""
+        check_result(self, target, f"the {self.trajectory.name} trajectory")
 
 
 def kocher_entry(volume: Volume, frame: HeadFrame, side: str = "right", posterior_mm: float = 110.0,
@@ -766,7 +774,7 @@ def propose_kocher(volume: Volume, landmarks: dict, side: str = "right", *, post
                 "frame_check": frame_check}
     report(progress, 1.0, "done")
     return KocherProposal(traj, side.lower(), entry, target, nas.nasion_lps, mid, frame.midsagittal_point,
-                          frame.left, frame, evidence, tuple(warnings))
+                          frame.left, frame, evidence, tuple(warnings), identity_of(volume))
 
 
 # --- haematoma -----------------------------------------------------------------------------------
@@ -781,6 +789,12 @@ class HaematomaProposal:
     min_clearance_mm: float
     candidates_checked: int
     warnings: tuple[str, ...] = ()
+    #: the CT it was planned on (:func:`propose_haematoma` sets it); :meth:`check_volume` refuses another
+    volume_identity: VolumeIdentity | None = None
+
+    def check_volume(self, target) -> None:
+        """As :meth:`KocherProposal.check_volume`."""
+        check_result(self, target, f"the {self.trajectory.name} trajectory")
 
 
 class NoHaematomaError(PresetError):
@@ -914,4 +928,4 @@ def propose_haematoma(volume: Volume, seed_lps, *, critical: CriticalStructures 
     traj, clear = best
     traj.notes.append(f"haematoma {vol_ml:.1f} mL, target at its centroid; nearest safe skin entry")
     return HaematomaProposal(traj, mask, float(vol_ml), centroid, traj.entry_lps, float(clear), checked,
-                             tuple(warnings))
+                             tuple(warnings), identity_of(volume))

@@ -764,14 +764,13 @@ class PlanningPanel(QtWidgets.QWidget):
         from misen_app.pipelines.planning_jobs import kocher_job
 
         diameter = self.diameter.value()
-        ident = self.case.volume_identity
         positions = checked.positions
 
         def fn(progress, cancel):
             return run_isolated(kocher_job, vol, positions, side, diameter, progress=progress, cancel=cancel)
 
         def done(prop):
-            self.case.check_identity(ident, "the Kocher trajectory")
+            prop.check_volume(self.case.volume_identity)   # planned on the CT open now, or refused
             changed = landmarks_changed_since(entries, self.planning_landmarks()[0])
             if changed:  # a landmark corrected while it ran: the trajectory is of the positions before
                 msg = (f"Kocher ({side}): {changed} while it ran; its trajectory, made from the landmarks as "
@@ -835,14 +834,13 @@ class PlanningPanel(QtWidgets.QWidget):
         margin = self.margin.value()
         lm = self._landmarks() or None  # validated only: they only keep the entry off the face
         diameter = self.diameter.value()
-        ident = self.case.volume_identity
 
         def fn(progress, cancel):
             return run_isolated(haematoma_job, vol, seed, crit_mask, lm, margin, diameter, progress=progress,
                                 cancel=cancel)
 
         def done(prop):
-            self.case.check_identity(ident, "the haematoma trajectory")
+            prop.check_volume(self.case.volume_identity)
             plan = self.ensure_plan()
             t = prop.trajectory.copy(name=plan.unique_name("Haematoma"))
             plan.add(t)
