@@ -94,7 +94,7 @@ import logging
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -152,10 +152,15 @@ class LoadError(ValueError):
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SkippedFile:
-    """A file (or frame) the scan could not use, and why."""
+    """A file (or frame) the scan could not use, and why. ``series_uid``: the SeriesInstanceUID its header
+    names ("" none), None when its header was not read; ``not_a_file``: it was not opened (a pipe, a device,
+    too large, not stat-able): a file of no series. The study index counts a skipped file against a series
+    from these, without reading the header again."""
 
     path: str
     reason: str
+    series_uid: str | None = None
+    not_a_file: bool = False
 
 
 @dataclass(frozen=True)
@@ -804,6 +809,19 @@ def _regular_file_problem(path: str) -> str | None:
 
 
 def _scan_file(path: str) -> _FileScan:
+    """What one file holds: its slices, or why (each part of) it was skipped, naming the series its header
+    names when the header was read (:class:`SkippedFile`)."""
+    res = _scan_one_file(path)
+    if res.ds is not None and res.skipped:
+        try:
+            uid = str(_get(res.ds, "SeriesInstanceUID", "") or "")
+        except Exception:  # noqa: BLE001 - a UID that cannot be read: the file counts by its folder
+            uid = None
+        res.skipped = [s if s.series_uid is not None else replace(s, series_uid=uid) for s in res.skipped]
+    return res
+
+
+def _scan_one_file(path: str) -> _FileScan:
     from pydicom.errors import InvalidDicomError
 
     from misen_app.io.fast_header import MalformedHeader
@@ -811,7 +829,7 @@ def _scan_file(path: str) -> _FileScan:
     res = _FileScan(path)
     problem = _regular_file_problem(path)
     if problem is not None:
-        res.skipped.append(SkippedFile(path, problem))
+        res.skipped.append(SkippedFile(path, problem, not_a_file=problem != "empty file"))
         return res
     try:
         with _quiet_pydicom():

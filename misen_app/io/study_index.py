@@ -197,7 +197,6 @@ class StudyIndex:
         re-scanned with fewer slices than it had (the entry is updated and says what is now wrong)."""
         now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         rows = []
-        uid_cache: dict[str, str] = {}
         for info in scan_result.series:
             if info.errors:
                 continue
@@ -210,7 +209,7 @@ class StudyIndex:
                 except Exception as exc:  # noqa: BLE001 - a missing thumbnail is not an import failure
                     log.warning("no thumbnail for a series: %s", type(exc).__name__)
             spacings = info.slice_spacings or [float(np.linalg.norm(info.voxel_to_lps[:3, 2]))]
-            unreadable = _unreadable_files(info, getattr(scan_result, "skipped_files", []) or [], uid_cache)
+            unreadable = _unreadable_files(info, getattr(scan_result, "skipped_files", []) or [])
             rows.append((info.stack_id, info.series_instance_uid, info.study_instance_uid, info.patient_name,
                          info.patient_id, info.study_date, info.study_description, info.modality,
                          info.description, info.series_number, info.n_slices, info.rows, info.columns,
@@ -490,38 +489,21 @@ def _has_copies(con) -> bool:
         is not None
 
 
-def _unreadable_files(info, skipped, uid_cache: dict[str, str] | None = None) -> list[tuple[str, str]]:
-    """The scan's skipped files that belong to ``info``'s copy: their header names its series, or cannot be
-    read at all and they lie in one of its folders (a truncated or emptied file of the series). Duplicates
-    of a slice, files that are not DICOM (a README) and what is not a regular file (a pipe: never opened)
-    do not count. ``uid_cache`` (path -> SeriesInstanceUID or "") spares re-reading a header for the next
-    series of the same scan. ``[(path, reason)]``."""
-    import stat
-
+def _unreadable_files(info, skipped) -> list[tuple[str, str]]:
+    """The scan's skipped files that belong to ``info``'s copy: their header names its series, or could not
+    be read and they lie in one of its folders (a truncated or emptied file of the series). Duplicates of a
+    slice, files that are not DICOM (a README) and what is not a regular file (a pipe: never opened) do not
+    count. The scan read each header once and says what it names (:class:`~misen_app.io.loader.SkippedFile`
+    ``series_uid``, ``not_a_file``). ``[(path, reason)]``."""
     dirs = {os.path.dirname(s.path) for s in info.slices}
     dup = {d.path for d in getattr(info, "duplicates", []) or []}
-    cache = uid_cache if uid_cache is not None else {}
     out = []
     for sk in skipped:
         if sk.path in dup or os.path.dirname(sk.path) not in dirs or sk.reason.startswith("not a DICOM file"):
             continue
-        if sk.path not in cache:
-            try:
-                st = os.stat(sk.path)
-            except OSError:
-                st = None
-            if st is None or not stat.S_ISREG(st.st_mode) or st.st_size > (1 << 30):
-                cache[sk.path] = "\0"   # not a file of any series
-            else:
-                try:
-                    import pydicom
-
-                    cache[sk.path] = str(pydicom.dcmread(sk.path, stop_before_pixels=True, force=True,
-                                                         specific_tags=["SeriesInstanceUID"])
-                                         .get("SeriesInstanceUID", "") or "")
-                except Exception:  # noqa: BLE001 - an unreadable header: the file counts by its folder
-                    cache[sk.path] = ""
-        if cache[sk.path] in ("", info.series_instance_uid):
+        if getattr(sk, "not_a_file", False) or "#frame" in sk.path:
+            continue   # never opened; or one frame of a file whose other frames were read
+        if (getattr(sk, "series_uid", None) or "") in ("", info.series_instance_uid):
             out.append((sk.path, sk.reason))
     return out
 

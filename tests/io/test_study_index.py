@@ -378,3 +378,40 @@ def test_an_entry_that_lost_slices_names_the_more_complete_copy(tmp_path, dicom_
     (worse,) = index.file_scan(scan_path(tmp_path / "a"), thumbnails=False)["got_worse"]
     assert worse["better_copy"] == str(tmp_path / "spare") and worse["problems"][0].startswith("9 of 10 slices")
     assert index.get(sid)["source_path"] == str(tmp_path / "a")
+
+
+def test_skipped_files_are_counted_from_the_scan_without_reading_their_headers_again(tmp_path, dicom_factory,
+                                                                                     monkeypatch):
+    """Before: filing a scan re-read the header of every skipped file (pydicom.dcmread) to find its series;
+    the scan had read it already. Now the scan's SkippedFile names the series (or says the file was never
+    opened), and the counts are the same: the truncated file of this series counts, a truncated file of
+    another series in the same folder does not, nor does a named pipe."""
+    import os
+
+    import pydicom
+
+    f = dicom_factory
+    f.write_series(tmp_path / "s", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(8) * 2.0), rows=8, cols=8)
+    f.write_series(tmp_path / "other", f.positions_along((0, 0, 0), (0, 0, 1), np.arange(6) * 2.0), rows=8, cols=8,
+                   names=[f"x{k}.dcm" for k in range(6)])
+    for k in range(6):   # the other series' files in the same folder, one cut short
+        (tmp_path / "other" / f"x{k}.dcm").rename(tmp_path / "s" / f"x{k}.dcm")
+    for name in ("im0003.dcm", "x2.dcm"):
+        p = tmp_path / "s" / name
+        p.write_bytes(p.read_bytes()[:-60])
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(tmp_path / "s" / "pipe")
+    scan = scan_path(tmp_path / "s")
+    by = {os.path.basename(s.path): s for s in scan.skipped_files}
+    own = next(i for i in scan.series if i.n_slices == 7)
+    assert by["im0003.dcm"].series_uid == own.series_instance_uid and by["x2.dcm"].series_uid not in ("", None)
+    assert not hasattr(os, "mkfifo") or by["pipe"].not_a_file
+    calls = []
+    monkeypatch.setattr(pydicom, "dcmread", lambda *a, **k: calls.append(a) or (_ for _ in ()).throw(OSError("no")))
+    index = StudyIndex(tmp_path / "s.sqlite")
+    index.add_scan(scan, thumbnails=False)
+    assert calls == []
+    rows = {r["n_slices"]: r for r in index.list_series()}
+    assert rows[7]["n_unreadable"] == 1 and "im0003.dcm" in " ".join(rows[7]["problems"])
+    assert rows[5]["n_unreadable"] == 1 and "x2.dcm" in " ".join(rows[5]["problems"])
+    assert "x2.dcm" not in " ".join(rows[7]["problems"]) and "pipe" not in " ".join(rows[7]["problems"])
