@@ -137,6 +137,7 @@ class CaseModel:
         self.volume: Volume | None = None
         self.cursor_lps = np.zeros(3)
         self.cursor_picked = False  # the crosshair is at a point the user chose (set_cursor)
+        self.cursor_used = False    # ... and an "at cursor" action took it (take_picked_cursor)
         self.window = 80.0
         self.level = 40.0
         self.layers: dict[str, Layer] = {}
@@ -224,7 +225,7 @@ class CaseModel:
             if ident is not None and not ident.matches(self.volume_identity):
                 self.remove_layer(name)
         self.cursor_lps = volume.center_lps()
-        self.cursor_picked = False
+        self.cursor_picked = self.cursor_used = False
         self.volume_changed.emit(volume)
         self.cursor_changed.emit(self.cursor_lps.copy())
 
@@ -237,8 +238,23 @@ class CaseModel:
             return
         if picked is not None:
             self.cursor_picked = bool(picked)
+            self.cursor_used = False
         self.cursor_lps = p
         self.cursor_changed.emit(p.copy())
+
+    def take_picked_cursor(self, what: str) -> tuple[np.ndarray | None, str]:
+        """THE rule of every "at cursor" action (Place at cursor, Entry/Target = cursor, Suture point = cursor,
+        Haematoma at cursor): ``(point, "")`` when the crosshair is at a point the user chose, which the action
+        then uses up (a second point needs a click of its own: scrolling a slice keeps the crosshair
+        'picked'); else ``(None, why)``, naming ``what`` -- before, the planning panel's actions took the
+        crosshair wherever the app had put it (the middle of the CT)."""
+        if not self.cursor_picked:
+            why = (f"Not done: click the spot of {what} in a slice view first"
+                   + (" (each click places one point; the last click placed one already)." if self.cursor_used else
+                      " (the crosshair is where the app put it, not a point you chose)."))
+            return None, why
+        self.cursor_picked, self.cursor_used = False, True
+        return np.asarray(self.cursor_lps, float).copy(), ""
 
     def set_window_level(self, window: float, level: float) -> None:
         self.window = max(1.0, float(window))

@@ -47,6 +47,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from misen_app.core.hints import Hinted, Refusal
 from misen_app.core.inspection.verdict import ACTIONS, outcome_of
 from misen_app.model.events import Event
 
@@ -73,8 +74,12 @@ class StepState(enum.Enum):
     OVERRIDDEN = "overridden"  # confirmed by a person, with a reason, against or without the sensors
 
 
-class GatingError(RuntimeError):
-    """A refused transition (the message says why)."""
+class GatingError(Hinted, RuntimeError):
+    """A refused transition (the message says why). ``str()`` is the CLI's text; the pane shows
+    :attr:`~misen_app.core.hints.Hinted.gui_text` (a button to press instead of a command to type)."""
+
+    def __init__(self, message: str, gui_hint: str = "", cli_hint: str = "") -> None:
+        super().__init__(self._hint(message, gui_hint, cli_hint))
 
 
 STATE_FORMAT = "misen-gating-1"
@@ -254,7 +259,7 @@ class GatingMachine:
         The first :meth:`start` binds the procedure to it; later transitions are checked against it."""
         self.open_case = identity.to_dict() if hasattr(identity, "to_dict") else (dict(identity) if identity else None)
 
-    def case_refusal(self) -> str | None:
+    def case_refusal(self) -> Refusal | None:
         """Why the procedure may not go on with the open CT (None: it may): it was started on another CT,
         or it is bound to one and none is open."""
         from misen_app.model.identity import VolumeIdentity
@@ -263,13 +268,14 @@ class GatingMachine:
             return None
         saved = VolumeIdentity.from_dict(self.case)
         if not self.open_case:
-            return (f"this procedure was started on {saved.describe()}, and no CT is open: open it first "
-                    "(`misen gate ... --volume CT`), or start a new procedure")
+            return Refusal(f"this procedure was started on {saved.describe()}, and no CT is open: open it first, "
+                           "or start a new procedure", "File > Open, or 'New procedure…'",
+                           "`misen gate ... --volume CT`, or `misen gate new`")
         open_ = VolumeIdentity.from_dict(self.open_case)
         if saved.matches(open_):
             return None
-        return (f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
-                "a new procedure ('New procedure…', `misen gate new`) starts one for the open CT")
+        return Refusal(f"this procedure was started on {saved.describe()}, the open CT is {open_.describe()}: refused; "
+                       "a new procedure starts one for the open CT", "'New procedure…'", "`misen gate new`")
 
     def _begun(self) -> bool:
         """Whether any step has been started (or aborted or overridden) yet: only the first start binds."""
@@ -279,7 +285,7 @@ class GatingMachine:
     def _check_case(self) -> None:
         why = self.case_refusal()
         if why:
-            raise GatingError(why)
+            raise GatingError(why.message, why.gui_hint, why.cli_hint)
 
     def bind_session(self, session_id: str | None, camera_ids: tuple[str, ...] | None) -> None:
         """Vision verdicts are accepted from this camera session (and these cameras) only from now on."""
@@ -501,6 +507,39 @@ class GatingMachine:
         the action before the robot reported it done (None: it was taken after). THE rule, the pane's too."""
         return self._taken_before(self.step(name), dict(source or {}))
 
+    def verdict_standing(self, action: str, source: dict | None) -> tuple[str, str]:
+        """How a vision verdict of ``action`` (its image named by ``source``) stands now -- THE rule the pane
+        shows a verdict by (before, a green COMPLETE stayed up as if current while the step ran, or after its
+        step was confirmed and the next one ran). ``(standing, why)``:
+
+        - ``"current"``: it may be reported for the current step (awaiting or failed, image after the finish);
+        - ``"preview"``: its step is current but still running (or not started): it shows the action before
+          its end and cannot count -- shown as a preview, never as the verdict;
+        - ``"other"``: a verdict of another action than the current step's (the user chose it);
+        - ``"stale"``: its step is done (confirmed or overridden), every step is done, or its image was taken
+          before the robot reported the step done -- no longer shown."""
+        cur = self.current
+        steps = [s for s in self.steps if VISION_ACTION.get(s.name) == action]
+        own = steps[0] if steps else None
+        if own is not None and own.state in (StepState.CONFIRMED, StepState.OVERRIDDEN):
+            return "stale", f"{own.name.replace('_', ' ')} is {own.state.value}: its verdict is no longer current"
+        if cur is None:
+            return "stale", "every step is done"
+        if own is None or own is not cur:
+            want = VISION_ACTION.get(cur.name)
+            return "other", (f"a {action} inspection; {cur.name.replace('_', ' ')} "
+                             + (f"needs a {want} inspection" if want else "has no vision inspection"))
+        label = cur.name.replace("_", " ")
+        if cur.state is StepState.RUNNING:
+            return "preview", (f"{label} is still running: this shows the action before the robot's end and does "
+                               "not count (inspect again once the robot reports it done)")
+        if cur.state in (StepState.READY, StepState.LOCKED):
+            return "preview", f"{label} has not started: this verdict does not count for it"
+        why = self._taken_before(cur, dict(source or {}))
+        if why:
+            return "stale", why
+        return "current", ""
+
     @staticmethod
     def _taken_before(st: Step, src: dict) -> str | None:
         """A frame of the camera session marked at the finish: its index decides. Otherwise the image's own
@@ -541,8 +580,9 @@ class GatingMachine:
         if st.state not in (StepState.AWAITING, StepState.FAILED, StepState.RUNNING):
             raise GatingError(f"{name} is {st.state.value}: no sensor report expected")
         if st.interrupted:
-            raise GatingError(f"{name} was running when the app stopped (interrupted): confirm 'Robot: done' "
-                              "(`misen gate finish`) if the robot finished it, or abort it, first")
+            raise GatingError(f"{name} was running when the app stopped (interrupted): confirm that the robot finished "
+                              "it, or abort it, first", "'Robot: done', or Abort", "`misen gate finish`, or "
+                              "`misen gate abort`")
         if sensor not in st.sensors:
             raise GatingError(f"sensor {sensor!r} is not used for {name} (uses {', '.join(st.sensors)})")
         src = dict(source or {})
@@ -671,8 +711,9 @@ class GatingMachine:
             raise GatingError(f"cannot override {name}: it has not been started (start it; once the robot reports "
                               "it done, a person can confirm it)")
         if st.state is StepState.RUNNING:
-            raise GatingError(f"cannot override {name} while it runs: the robot has not reported it done "
-                              "('Robot: done', `misen gate finish`); then confirm it by hand if the sensors cannot")
+            raise GatingError(f"cannot override {name} while it runs: the robot has not reported it done; then "
+                              "confirm it by hand if the sensors cannot", "'Robot: done' first", "`misen gate finish` "
+                              "first")
         if st.state in (StepState.CONFIRMED, StepState.OVERRIDDEN):
             raise GatingError(f"{name} is already done")
         st.state = StepState.OVERRIDDEN

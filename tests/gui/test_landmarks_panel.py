@@ -382,7 +382,7 @@ def test_place_at_cursor_needs_a_point_clicked_in_a_slice(panel, win, head, qapp
     panel.select("right_tragus")
     before = len(win.notifications)
     assert not panel.place_selected_at_cursor()
-    assert "the last one placed a landmark already" in win.notifications[-1][1]
+    assert "the last click placed one already" in win.notifications[-1][1]
     assert not np.allclose(win.case.landmarks.get("right_tragus").position_lps, clicked)
     # ... also after scrolling a slice (the crosshair moves, still 'picked'): before, a second landmark went
     # one slice from the first with no click (lead's review)

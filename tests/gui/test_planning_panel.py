@@ -41,9 +41,9 @@ def panel(window):
 
 
 def _place(panel, window, entry, target):
-    window.case.set_cursor(target)
+    window.case.set_cursor(target, picked=True)
     panel.set_point_from_cursor("target")
-    window.case.set_cursor(entry)
+    window.case.set_cursor(entry, picked=True)
     panel.set_point_from_cursor("entry")
 
 
@@ -215,7 +215,7 @@ def test_send_to_robot(panel, window, unit_module, qtbot):
 
 def test_haematoma_preset_from_cursor(panel, window, head):
     vol, lm, truth = head
-    window.case.set_cursor(truth["haematoma_centroid"])
+    window.case.set_cursor(truth["haematoma_centroid"], picked=True)
     panel.run_haematoma()
     assert window.wait_for_jobs(120)
     t = panel.current_trajectory()

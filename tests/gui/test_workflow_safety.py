@@ -245,8 +245,11 @@ def test_gui_thread_never_blocks_during_distance_map_presets_and_segmentation(wi
 
     gaps["vessel labels"] = best_gap(labels, labels_ok)
     gaps["Kocher"] = best_gap(lambda: plan.run_kocher("right"), lambda: None)
-    win.case.set_cursor(truth["haematoma_centroid"])
-    gaps["haematoma"] = best_gap(plan.run_haematoma, lambda: None)
+    def haematoma():   # each run is seeded by a click of its own (an "at cursor" action uses its click up)
+        win.case.set_cursor(truth["haematoma_centroid"], picked=True)
+        return plan.run_haematoma()
+
+    gaps["haematoma"] = best_gap(haematoma, lambda: None)
     win.view3d.show()
     assert max(g for g, _runs in gaps.values()) < 200.0, gaps
 

@@ -62,6 +62,68 @@ def registration_simulated(plan: Plan) -> bool:
                                      or "SIMULATED" in str(reg.source or "").upper()))
 
 
+def describe_ct(block: dict | None) -> str:
+    """A CT identity block (a plan's ``volume``, ``VolumeIdentity.to_dict()``) in words: description, series
+    UID tail, shape and voxel-hash prefix (no patient data)."""
+    b = block or {}
+    parts = [f"'{b['description']}'"] if b.get("description") else []
+    uid = str(b.get("series_uid") or "")
+    if uid and not uid.startswith("sha256:"):
+        parts.append(f"series …{uid[-12:]}")
+    if b.get("shape"):
+        parts.append("x".join(str(int(v)) for v in b["shape"]) + " voxels")
+    if b.get("sha256"):
+        parts.append(f"voxel hash {str(b['sha256'])[:10]}")
+    return ", ".join(parts) or "an unnamed CT"
+
+
+@dataclass(frozen=True)
+class RegistrationRecord:
+    """What a person must see before the registration a plan *file* carries is sent with it (none was made
+    in this session): which CT it was made on, when it was recorded, whether its patient points were
+    simulated, and ``refusal`` (why it may not be sent: it names another CT than the open one; None: it
+    may, once confirmed)."""
+
+    ct: str
+    recorded: str
+    simulated: bool
+    source: str
+    fre_mm: float | None
+    refusal: str | None
+
+    def text(self) -> str:
+        fre = f", FRE {self.fre_mm:.2f} mm" if self.fre_mm is not None else ""
+        return (f"CT: {self.ct}. Recorded: {self.recorded}. Patient points: "
+                f"{'SIMULATED (no real patient)' if self.simulated else 'measured'}. Source: "
+                f"{self.source or 'not named'}{fre}.")
+
+
+def registration_record(plan: Plan, open_volume: dict | None = None) -> RegistrationRecord | None:
+    """The :class:`RegistrationRecord` of ``plan.registration`` (None without one). Its CT is the one
+    ``registration_info["volume"]`` names (recorded with the registration), else the plan's own CT (older
+    files: the registration was saved with this plan). ``open_volume`` (``plan_file.volume_identity`` of
+    the open CT): a registration of another CT gets a ``refusal`` naming the differences."""
+    from misen_app.core.planning.plan_file import compare_identity
+
+    reg = plan.registration
+    if reg is None:
+        return None
+    info = plan.registration_info or {}
+    own = info.get("volume") if isinstance(info.get("volume"), dict) and info["volume"].get("sha256") else None
+    block = own or plan.volume
+    ct = describe_ct(block) + ("" if own else " (the plan's CT: the file names no CT of the registration's own)")
+    when = str(info.get("recorded_at") or "")
+    recorded = when or f"not dated (the plan was last modified {plan.modified})"
+    refusal = None
+    if open_volume is not None and block:
+        diffs = compare_identity(block, open_volume)
+        if diffs:
+            refusal = (f"the registration in the plan was made on another CT ({describe_ct(block)}) than the open one "
+                       f"({describe_ct(open_volume)}): " + "; ".join(diffs).replace("(plan ", "(registration "))
+    fre = float(reg.fre_mm) if np.isfinite(reg.fre_mm) else None
+    return RegistrationRecord(ct, recorded, registration_simulated(plan), str(reg.source or ""), fre, refusal)
+
+
 def plan_cautions(plan: Plan) -> list[str]:
     """What a receiver must be told with the plan: its warnings and a simulated registration."""
     out = [str(w) for w in plan.warnings]

@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from misen_app.core.hints import Hinted
 from misen_app.core.planning.safety import CriticalStructures, DEFAULT_MARGIN_MM, clearance_profile
 from misen_app.core.planning.trajectory import SKIN_HU, ReferencePlanes, Trajectory
 from misen_app.core.volume import Volume
@@ -78,15 +79,18 @@ class PresetError(ValueError):
     """A preset cannot be computed (missing landmarks, no skin found, no haematoma at the seed)."""
 
 
-class UnvalidatedLandmarksError(PresetError):
+class UnvalidatedLandmarksError(Hinted, PresetError):
     """The landmarks are not validated (automatic, corrected but unchecked, or flagged low confidence).
-    ``problems`` maps each landmark name to why it may not be used."""
+    ``problems`` maps each landmark name to why it may not be used. ``str()`` names the CLI's
+    ``--allow-unvalidated``; ``gui_text`` the planning panel's 'Plan anyway'."""
 
     def __init__(self, problems: dict[str, str], what: str = "the preset"):
         self.problems = dict(problems)
         listed = "; ".join(f"{k}: {v}" for k, v in self.problems.items())
-        super().__init__(f"{what} refused: landmarks not validated ({listed}). Check and validate them in the "
-                         "Landmarks panel (or insist: --allow-unvalidated / confirm), and the plan will say so")
+        super().__init__(self._hint(f"{what} refused: landmarks not validated ({listed}). Check and validate them "
+                                    "in the Landmarks panel, or insist, and the plan will say so",
+                                    "to insist, run the preset again and choose 'Plan anyway'",
+                                    "insist: --allow-unvalidated"))
 
 
 #: Statuses a preset accepts without insisting: a clinician's validation, or a phantom's ground truth.

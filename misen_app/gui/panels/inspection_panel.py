@@ -201,11 +201,16 @@ class InspectionPanel(QtWidgets.QWidget):
         self._sensors_present = tuple(sensors_present)
         self._save_error: str | None = None
         self._saved_state: dict | None = None
-        self._refused_at = -1e9
+        self._refusal: tuple[str, float] | None = None   # the refusal shown under the table, and since when
+        self._applying = False   # a transition of this pane is being applied: it refreshes once, after it
         restored, resumed_text = self._restore_procedure()
         self.machine = restored or GatingMachine(self._sensors_present)
         self.machine.changed.connect(self._machine_changed)
         self._build()
+        self._refresh_timer = QtCore.QTimer(self)   # machine changes of one moment: one table rebuild
+        self._refresh_timer.setSingleShot(True)
+        self._refresh_timer.setInterval(0)
+        self._refresh_timer.timeout.connect(self._refresh_steps)
         self._timer = QtCore.QTimer(self)
         self._timer.setInterval(80)
         self._timer.timeout.connect(self._poll)
@@ -236,7 +241,8 @@ class InspectionPanel(QtWidgets.QWidget):
         (:meth:`GatingMachine.case_refusal`), told which CT is open now."""
         ident = self._open_identity()
         self.machine.set_open_case(ident)
-        return self.machine.case_refusal()
+        why = self.machine.case_refusal()
+        return why.gui_text if why is not None else None
 
     def _check_case(self) -> None:
         if self._closing:
@@ -288,7 +294,10 @@ class InspectionPanel(QtWidgets.QWidget):
         return m, text + " 'New procedure…' starts over."
 
     def _machine_changed(self, *_args) -> None:
-        QtCore.QTimer.singleShot(0, self._refresh_steps)
+        """A transition logs several records (e.g. 'finished', then 'state'): the table is rebuilt once for all
+        of them, and not at all while this pane applies one (:meth:`_guard` refreshes after it)."""
+        if not self._applying:
+            self._refresh_timer.start()
 
     def _autosave(self) -> None:
         """Save the procedure after a change (not at every refresh: an unchanged state is not rewritten)."""
@@ -698,22 +707,45 @@ class InspectionPanel(QtWidgets.QWidget):
             return
         self.context.retraction_centres = ctx.retraction_centres   # the live stream's k-means hint
         self.last_verdict, self.last_error = v, None
-        self.view.set_overlay(v.details.get("overlay", {}), v.complete, OVERLAY_COLOURS[v.outcome])
+        self._render_verdict()
+        if self._refusal is not None and time.monotonic() - self._refusal[1] > REFUSAL_HOLD_S:
+            # a refusal about an earlier verdict no longer applies; a fresh one stays readable (live verdicts
+            # arrive several times a second and wiped it before anyone could read it)
+            self._say("")
+        self._refresh_next()
+
+    def verdict_standing(self) -> tuple[str, str]:
+        """The shown verdict's standing for the procedure now (the machine's rule,
+        :meth:`GatingMachine.verdict_standing`); ``("none", "")`` without one."""
+        v = self.last_verdict
+        if v is None:
+            return "none", ""
+        return self.machine.verdict_standing(v.action, v.source)
+
+    def _render_verdict(self) -> None:
+        """Show the last verdict as its standing allows: in its colour only when it can be used for the current
+        step; a preview (the step still runs), or one of another action, in grey and saying why it does not
+        count."""
+        v = self.last_verdict
+        if v is None:
+            return
+        standing, why_not = self.verdict_standing()
         txt, colour = OUTCOME_TEXT[v.outcome]
         head = f"{ACTION_LABELS[v.action]}: {txt}  (confidence {v.confidence:.2f})"
+        overlay_colour = OVERLAY_COLOURS[v.outcome]
+        if standing != "current":
+            head = f"{'Preview' if standing == 'preview' else 'Not for this step'} (does not count): {head}"
+            colour, overlay_colour = "#808080", "#b0b0b0"
+        self.view.set_overlay(v.details.get("overlay", {}), v.complete, overlay_colour)
         src = v.source
         where = f"camera {src.get('camera_id')}, frame {src.get('frame_index')}"
         reason = v.details.get("reason", "") or "no reason given"
         seen = {reason}
         warn = [w for w in v.warnings if not (w in seen or seen.add(w))]
-        why = f"Why: {reason}" + "".join(f"\n⚠ {w}" for w in warn)
+        why = (f"Not counted: {why_not}\n" if standing != "current" else "") + f"Why: {reason}"
+        why += "".join(f"\n⚠ {w}" for w in warn)
         why += f"\n({where}, {v.details.get('elapsed_ms', 0):.0f} ms)"
         self._show_verdict_text(head, why, colour)
-        if self.gating_label.text().startswith("Refused:") and time.monotonic() - self._refused_at > REFUSAL_HOLD_S:
-            # a refusal about an earlier verdict no longer applies; a fresh one stays readable (live verdicts
-            # arrive several times a second and wiped it before anyone could read it)
-            self._say("")
-        self._refresh_next()
 
     def _show_verdict_text(self, head: str, why: str, colour: str) -> None:
         self.verdict_label.setText(head)
@@ -742,11 +774,15 @@ class InspectionPanel(QtWidgets.QWidget):
         return ok and not self._busy
 
     # ------------------------------------------------------------------------------ gating
+    @property
+    def refusal(self) -> str | None:
+        """The refusal shown under the table (None: none is shown)."""
+        return self._refusal[0] if self._refusal is not None else None
+
     def _say(self, message: str, level: str = "info") -> None:
         """``level`` info, attention (amber: needs the operator, not a refusal) or warning (a refusal)."""
         self.gating_label.setText(f"Refused: {message}" if level == "warning" else message)
-        if level == "warning":
-            self._refused_at = time.monotonic()
+        self._refusal = (message, time.monotonic()) if level == "warning" else None
         self.gating_label.setStyleSheet({"info": "", "attention": "color:#b07000; font-weight:bold"}.get(
             level, "color:#c62828"))
         if self.window is not None and hasattr(self.window, "notify") and level != "info":
@@ -760,13 +796,16 @@ class InspectionPanel(QtWidgets.QWidget):
         """Apply one transition, the state machine told which CT is open (it refuses another CT's, abort
         excepted, and binds the procedure to the open CT at the first start)."""
         self.machine.set_open_case(self._open_identity())
+        self._applying = True
         try:
             fn(*a)
         except GatingError as exc:
-            self._say(str(exc), "warning")
+            self._say(exc.gui_text, "warning")   # a button to press, not a command to type
             return False
+        finally:
+            self._applying = False
         self._say(done)
-        self._refresh_steps()
+        self._refresh_steps()   # once (the machine's 'changed' records of this transition are not queued)
         return True
 
     def _frame_mark(self) -> dict | None:
@@ -874,6 +913,8 @@ class InspectionPanel(QtWidgets.QWidget):
             self.revoke_override(reason)
 
     def _refresh_steps(self) -> None:
+        self._refresh_timer.stop()
+        self.table_rebuilds = getattr(self, "table_rebuilds", 0) + 1
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
             items = [st.name.replace("_", " "), st.state.value + (" (aborted)" if st.aborted else "")
@@ -908,8 +949,12 @@ class InspectionPanel(QtWidgets.QWidget):
         self.override_button.setEnabled(state in (StepState.AWAITING, StepState.FAILED))
         self.revoke_button.setEnabled(self._revocable() is not None)
         if cur is None:
-            self.gating_label.setText("All steps done.")
-            self.gating_label.setStyleSheet("")
+            self._say("All steps done.")
+        standing, why = self.verdict_standing()
+        if standing == "stale":   # its step is done (or the image predates the finish): not shown as current
+            self._clear_verdict(f"verdict cleared: {why}")
+        else:
+            self._render_verdict()
         self._refresh_next()
         self._autosave()
 
@@ -921,8 +966,9 @@ class InspectionPanel(QtWidgets.QWidget):
                      and "vision" in cur.missing())
         want = VISION_ACTION.get(cur.name) if cur is not None else None
         # 'Use verdict' only with a verdict of the step's action to use (not pressed in vain in a hurry)
-        self.vision_button.setEnabled(bool(v is not None and reporting and want == v.action))
-        if v is not None and reporting and want == v.action:
+        usable = v is not None and reporting and want == v.action and self.verdict_standing()[0] == "current"
+        self.vision_button.setEnabled(bool(usable))
+        if usable:
             hint = OUTCOME_HINT[v.outcome]
             nxt = hint if hint else f"{cur.name.capitalize()}: the verdict is complete: press 'Use verdict'."
         elif v is not None and reporting and want is not None:

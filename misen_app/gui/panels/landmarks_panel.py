@@ -77,7 +77,6 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.job = None
         self._set: LandmarkSet | None = None
         self._kept = KeptByVolume()  # landmarks of the CTs opened before in this session
-        self._used_click = None      # the crosshair position "Place at cursor" last placed a landmark at
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
         self.find_action = None
@@ -318,23 +317,17 @@ class LandmarksPanel(QtWidgets.QWidget):
             self.window.notify("Select a landmark in the table, click its spot in a slice, then Place at cursor",
                                "info")
             return False
-        cursor = np.asarray(self.case.cursor_lps, float)
-        if not getattr(self.case, "cursor_picked", False):
-            again = self._used_click is not None
-            self.window.notify(
-                f"Not placed: click the spot of {display_name(name)} in a slice view first"
-                + (" (each click places one landmark; the last one placed a landmark already)." if again else
-                   " (the crosshair is where the app put it, not a point you chose)."), "warning")
+        was = (self.case.cursor_picked, self.case.cursor_used)
+        cursor, why = self.case.take_picked_cursor(display_name(name))   # the click is used up
+        if cursor is None:
+            self.window.notify(why, "warning")
             return False
         try:
             self._set.move(name, cursor, how="cursor")
         except LandmarkEditError as exc:
+            self.case.cursor_picked, self.case.cursor_used = was   # not placed: the click still stands
             self.window.notify(str(exc), "warning")
             return False
-        # the click is used up: scrolling a slice keeps the crosshair 'picked', so comparing positions let a
-        # second landmark go one slice from the first without a click (lead's review)
-        self.case.cursor_picked = False
-        self._used_click = cursor.copy()
         return True
 
     def validate_selected(self) -> None:
@@ -479,7 +472,6 @@ class LandmarksPanel(QtWidgets.QWidget):
             self._kept.keep(self._set.volume_identity, (self._set, self.result))
         self._set = None
         self.result = None
-        self._used_click = None
         for name in (LAYER_POINTS, LAYER_CURVATURE, LAYER_CANDIDATES):
             self.case.remove_layer(name)
         self._set_running(self.job is not None and self.job.running)

@@ -10,6 +10,7 @@ through ``window.run_job``) and shows the result. The plan lives in ``case.plan`
 
 from __future__ import annotations
 
+import datetime
 import html
 import logging
 from pathlib import Path
@@ -17,13 +18,14 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore, QtWidgets
 
+from misen_app.core.hints import gui_text
 from misen_app.core.planning.evaluate import evaluate_trajectory, reference_planes_for
 from misen_app.core.planning.patient_space import registration_from_case
 from misen_app.core.planning.plan_file import (Plan, PlanFileError, autosave, discard_autosave, find_recovery,
                                                load_plan, save_plan)
 from misen_app.core.planning.trajectory import Trajectory, TrajectoryError, trajectory_view_planes
 from misen_app.model.case import LinesLayer, PointsLayer, display_name
-from misen_app.model.identity import KeptByVolume
+from misen_app.model.identity import KeptByVolume, identity_attr
 
 log = logging.getLogger(__name__)
 
@@ -414,14 +416,28 @@ class PlanningPanel(QtWidgets.QWidget):
         self.plan.replace(t.name, new)
         self._changed()
 
-    def set_point_from_cursor(self, which: str) -> None:
-        if self.current_trajectory() is None:
+    def _picked_cursor(self, what: str):
+        """The point the user clicked (used up), or None after saying why (:meth:`CaseModel.take_picked_cursor`,
+        the rule "Place at cursor" follows too)."""
+        p, why = self.case.take_picked_cursor(what)
+        if p is None:
+            self.window.notify(why, "warning")
+        return p
+
+    def set_point_from_cursor(self, which: str) -> bool:
+        """Entry/Target = cursor: the point clicked in a view (refused, saying why, without one)."""
+        t = self.current_trajectory()
+        p = self._picked_cursor(f"the {which}" + (f" of {t.name}" if t is not None else ""))
+        if p is None:
+            return False
+        if t is None:
             if which == "target":
-                self.add_trajectory(target=self.case.cursor_lps)
+                self.add_trajectory(target=p)
             else:
-                self.add_trajectory(entry=self.case.cursor_lps, target=self.case.cursor_lps - [0.0, 0.0, 40.0])
-            return
-        self.set_point(which, self.case.cursor_lps)
+                self.add_trajectory(entry=p, target=p - [0.0, 0.0, 40.0])
+            return True
+        self.set_point(which, p)
+        return True
 
     def _on_spin(self, which: str) -> None:
         t = self.current_trajectory()
@@ -665,11 +681,15 @@ class PlanningPanel(QtWidgets.QWidget):
         return f"<b>{html.escape(r['name'])}</b><table width='100%'>{body}</table>{warn}{ok}"
 
     # ================================================================== suture
-    def add_suture_point(self) -> None:
+    def add_suture_point(self) -> bool:
+        p = self._picked_cursor("a point of the coronal suture")
+        if p is None:
+            return False
         plan = self.ensure_plan()
-        plan.coronal_suture_lps.append(np.asarray(self.case.cursor_lps, float).copy())
+        plan.coronal_suture_lps.append(p)
         plan.touch()
         self._changed()
+        return True
 
     def clear_suture(self) -> None:
         if self.plan is not None:
@@ -719,6 +739,21 @@ class PlanningPanel(QtWidgets.QWidget):
         box.exec()
         return box.clickedButton() is go
 
+    def confirm_send_file_registration(self, text: str) -> bool:
+        """Ask before the registration stored in the plan file (none made in this session) goes to the robot,
+        showing which one it is (a quiet window answers no; tests replace this)."""
+        if getattr(self.window, "_quiet", False):
+            return False
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Warning, "Send the plan file's registration?",
+                                    "No registration was made in this session (Registration panel). The plan file "
+                                    "carries one, which would be sent with the plan:\n\n" + text +
+                                    "\n\nIs this the registration of the patient on the table?",
+                                    QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        go = box.addButton("Send with this registration", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go
+
     def confirm_replace(self, text: str) -> bool:
         """Ask before an autosave replaces an unsaved plan (tests replace this; a quiet window answers no)."""
         if getattr(self.window, "_quiet", False):
@@ -750,12 +785,12 @@ class PlanningPanel(QtWidgets.QWidget):
                 checked = check_planning_landmarks(entries, False, what=f"Kocher ({side})")
             except UnvalidatedLandmarksError as exc:
                 if allow_unvalidated is None and not getattr(self.window, "_quiet", False):
-                    allow_unvalidated = self.confirm_unvalidated(str(exc))
+                    allow_unvalidated = self.confirm_unvalidated(exc.message)   # the dialog's button insists
                 if not allow_unvalidated:
                     raise
                 checked = check_planning_landmarks(entries, True, what=f"Kocher ({side})")
         except PresetError as exc:
-            msg = str(exc) if entries else (f"Kocher ({side}) needs the canthi and tragi: find and validate the "
+            msg = gui_text(exc) if entries else (f"Kocher ({side}) needs the canthi and tragi: find and validate the "
                                             "landmarks first (Landmarks panel)")
             self._set_note(msg, "error")
             self.window.notify(msg, "warning")
@@ -829,7 +864,9 @@ class PlanningPanel(QtWidgets.QWidget):
         from misen_app.pipelines.isolated import run_isolated
         from misen_app.pipelines.planning_jobs import haematoma_job
 
-        seed = np.asarray(self.case.cursor_lps, float).copy()
+        seed = self._picked_cursor("the haematoma")
+        if seed is None:
+            return None
         crit_mask = self.critical.mask if self.critical is not None else None
         margin = self.margin.value()
         lm = self._landmarks() or None  # validated only: they only keep the entry off the face
@@ -956,12 +993,18 @@ class PlanningPanel(QtWidgets.QWidget):
         if reg is None:
             return False
         info = registration_info(reg_obj)
+        ident = identity_attr(reg_obj) or self.case.volume_identity
+        if ident is not None:   # the CT it was made on, and when it went into the plan: shown before a send
+            info["volume"] = ident.to_dict()
         if info.get("simulated"):
             from dataclasses import replace
 
             reg = replace(reg, source=(reg.source + " (SIMULATED patient points)").strip())
         old = plan.registration
-        same = old is not None and plan.registration_info == info and old.to_dict() == reg.to_dict()
+        old_info = {k: v for k, v in (plan.registration_info or {}).items() if k != "recorded_at"}
+        same = old is not None and old_info == info and old.to_dict() == reg.to_dict()
+        info["recorded_at"] = (plan.registration_info.get("recorded_at") if same else None) or \
+            datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         plan.registration = reg
         plan.registration_info = info
         return not same
@@ -1063,7 +1106,24 @@ class PlanningPanel(QtWidgets.QWidget):
         if self._capture_registration(plan):
             self._changed()   # the plan now records the registration sent with it (before: saved without it)
         host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
-        from misen_app.core.planning.igtl import registration_simulated, send_plan
+        from misen_app.core.planning.igtl import registration_record, registration_simulated, send_plan
+
+        if registration_from_case(self.case.registration) is None and plan.registration is not None:
+            # none made in this session: the plan file's own goes with the plan (its transform in any frame);
+            # the user sees which one it is and confirms; another CT's is refused (before: sent silently)
+            from misen_app.core.planning.plan_file import volume_identity
+
+            rec = registration_record(plan, volume_identity(self.case.volume) if self.case.volume is not None
+                                      else None)
+            if rec.refusal:
+                self.window.notify(f"Not sent: {rec.refusal}. Register on this CT (Registration panel) first.",
+                                   "error")
+                return None
+            if not self.confirm_send_file_registration(rec.text()):
+                self.window.notify("Not sent: no registration was made in this session, and the one stored in "
+                                   f"the plan file was not confirmed ({rec.text()}) Register in the Registration "
+                                   "panel, or confirm the stored one.", "warning")
+                return None
 
         if frame == "patient" and registration_simulated(plan) and not self.confirm_send_simulated():
             self.window.notify("Not sent: the registration's patient points are SIMULATED, so patient-frame "
