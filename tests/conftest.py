@@ -37,3 +37,14 @@ def thesis_text() -> str:
     if not files:
         pytest.skip("../shared/seed is not present")
     return files[0].read_text(encoding="utf-8", errors="replace")
+
+
+@pytest.fixture(autouse=True)
+def _own_landmark_store(tmp_path_factory, monkeypatch):
+    """Each test keeps its reviewed landmarks in a folder of its own (``misen_app.model.landmark_store``):
+    the synthetic heads have the same voxels in every test, and a set validated in one test must not be
+    restored into the next one's window. A test of the store across restarts reuses one folder itself."""
+    from misen_app.model import landmark_store
+
+    folder = tmp_path_factory.mktemp("landmark-store")
+    monkeypatch.setattr(landmark_store, "store_dir", lambda: folder)

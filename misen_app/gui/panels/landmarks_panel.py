@@ -33,6 +33,7 @@ import logging
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from misen_app.model import landmark_store
 from misen_app.model.case import SHORT_NAMES, MeshLayer, PointsLayer, display_name
 from misen_app.model.identity import KeptByVolume, VolumeMismatchError
 from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
@@ -202,6 +203,15 @@ class LandmarksPanel(QtWidgets.QWidget):
             return None
         if self.job is not None and getattr(self.job, "running", False):
             return self.job
+        if self._set is not None and self._set.user_edited():
+            n_val = len(self._set.validated())
+            n_cor = sum(e.status == "corrected" for e in self._set.entries())
+            text = (f"This CT's landmarks were reviewed ({n_val} validated, {n_cor} corrected). A new search "
+                    "replaces them with the finder's positions, unvalidated, and cannot be undone.")
+            if not self.confirm_search_again(text):
+                self.window.notify("Find landmarks: not run, the reviewed landmarks are kept. " + text.split(". ")[0]
+                                   + ".", "info")
+                return None
         from misen_app.pipelines.isolated import run_isolated
         from misen_app.pipelines.planning_jobs import landmarks_job
 
@@ -219,6 +229,17 @@ class LandmarksPanel(QtWidgets.QWidget):
                                        bind_volume=True)
         self._set_running(True)
         return self.job
+
+    def confirm_search_again(self, text: str) -> bool:
+        """Ask before a new search throws the reviewed landmarks away (a quiet window answers no)."""
+        if getattr(self.window, "_quiet", False):
+            return False
+        box = QtWidgets.QMessageBox(QtWidgets.QMessageBox.Icon.Question, "Search the landmarks again?", text,
+                                    QtWidgets.QMessageBox.StandardButton.Cancel, self)
+        go = box.addButton("Search again (replace them)", QtWidgets.QMessageBox.ButtonRole.DestructiveRole)
+        box.setDefaultButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go
 
     def _on_any_job_finished(self, job) -> None:
         if job is self.job:
@@ -250,8 +271,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         else:
             self.window.notify(msg + ". Check each one and validate it.", "info")
 
-    def _install(self, new: LandmarkSet, result) -> bool:
-        """Make ``new`` (found as ``result``) the case's landmark set; False if it belongs to another CT."""
+    def _install(self, new: LandmarkSet, result, save: bool = True) -> bool:
+        """Make ``new`` (found as ``result``) the case's landmark set; False if it belongs to another CT.
+        ``save``: keep it on disk for the next session (:mod:`misen_app.model.landmark_store`)."""
         try:
             self.case.landmarks = new  # refuses a set found on another volume
         except VolumeMismatchError as exc:
@@ -268,7 +290,18 @@ class LandmarksPanel(QtWidgets.QWidget):
         self._update_explanation_layers()
         self.refresh()
         self.case.landmarks_changed.emit()
+        if save:
+            self._save_kept()
         return True
+
+    def _save_kept(self) -> None:
+        """Write the set to the landmark store (every edit: a quit or a crash must not lose a validation)."""
+        if self._set is None:
+            return
+        try:
+            landmark_store.save(self._set)
+        except OSError as exc:
+            self.window.notify(f"Landmark edits could not be kept for the next session: {exc}", "warning")
 
     def _restore_kept(self, volume) -> None:
         """Back on a CT whose landmarks were found (and perhaps corrected and validated) earlier in this
@@ -276,7 +309,13 @@ class LandmarksPanel(QtWidgets.QWidget):
         if self.case.volume is not volume or self._set is not None:
             return
         kept = self._kept.take(self.case.volume_identity)
-        if kept is None:
+        if kept is None:  # not this session: the set kept on disk by an earlier one (validations, drags)
+            lms = landmark_store.load(self.case.volume_identity)
+            if lms is None or not self._install(lms, None, save=False):
+                return
+            n_val, n_cor = len(lms.validated()), sum(e.status == "corrected" for e in lms.entries())
+            self.window.notify(f"Landmarks of this CT restored from your last session ({n_val} validated, "
+                               f"{n_cor} corrected and not validated)", "info")
             return
         lms, result = kept
         if self._install(lms, result):
@@ -462,6 +501,7 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------ model -> views
     def _on_set_changed(self, names=None) -> None:
+        self._save_kept()
         self._update_points_layer()
         self.refresh()
         self.case.landmarks_changed.emit()

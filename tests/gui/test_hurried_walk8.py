@@ -1,0 +1,92 @@
+"""Hurried users, session 8: what survives a restart, the cameras, plan round trips and the robot hand-off;
+each test failed on the code before its fix."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .helpers import close_panels, landmark_result, open_with_panels
+
+
+def _same_ct_reloaded(vol):
+    """The same CT as a new object (as a reopened folder gives it): same voxels, geometry and metadata."""
+    from misen_app.core.volume import Volume
+
+    return Volume(vol.array.copy(), vol.voxel_to_lps.copy(), metadata=dict(vol.metadata or {}))
+
+
+def _other(vol, description="other CT"):
+    from misen_app.core.volume import Volume
+
+    return Volume(vol.array[:, :, ::-1].copy(), vol.voxel_to_lps.copy(), metadata={"description": description})
+
+
+def test_reviewed_landmarks_survive_quitting_and_come_back_only_on_their_ct(shared_window, head, qapp, qtbot):
+    """Before: landmarks validated and corrected lived only in memory. Quit said nothing about them, and the
+    next session opened the same CT with no landmarks: every check and drag had to be redone (and a hurried
+    user re-validating the finder's output kept its uncorrected tragus)."""
+    from misen_app.gui.main_window import MainWindow
+    from misen_app.gui.panels import landmarks_panel
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp = panels[0]
+    moved = np.asarray(lm["left_tragus"], float) + [0.0, 3.0, 0.0]
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.move("left_tragus", moved, who="dr_a", how="drag")
+        w.case.landmarks.validate("right_tragus", who="dr_a")
+        w.case.landmarks.validate("left_medial_canthus", who="dr_a")
+    finally:
+        close_panels(w, qapp, panels)
+
+    # the next session (a new window, the CT read again from disk)
+    w2 = MainWindow(load_panels=False)
+    w2._quiet = True
+    qtbot.addWidget(w2)
+    p2 = landmarks_panel.create_panel(w2)
+    try:
+        w2.load_volume(_other(vol), {})
+        qapp.processEvents()
+        assert w2.case.landmarks is None          # never on another CT
+        w2.load_volume(_same_ct_reloaded(vol), {})
+        qtbot.waitUntil(lambda: w2.case.landmarks is not None, timeout=5000)
+        got = w2.case.landmarks
+        e = got.get("left_tragus")
+        assert e.status == "corrected" and e.who == "dr_a" and e.moved_by == "drag"
+        assert np.allclose(e.position_lps, moved)
+        assert np.allclose(e.auto_position_lps, lm["left_tragus"])    # where the finder had it
+        assert sorted(got.validated()) == ["left_medial_canthus", "right_tragus"]
+        assert got.get("right_medial_canthus").status == "auto"
+        assert any("restored from your last session (2 validated, 1 corrected" in m for _l, m in w2.notifications)
+        # a second search would throw the review away: asked first (the quiet window answers no)
+        assert p2.find_landmarks() is None and w2.case.landmarks is got
+        assert any("not run, the reviewed landmarks are kept" in m for _l, m in w2.notifications)
+    finally:
+        p2.detach()
+        p2.deleteLater()
+        w2.close()
+
+
+def test_the_landmark_store_refuses_a_file_of_another_series_and_a_broken_file(tmp_path, head):
+    from misen_app.model import landmark_store
+    from misen_app.model.identity import VolumeIdentity, identity_of
+    from misen_app.model.landmarks import LandmarkSet
+
+    vol, lm, _ = head
+    ident = identity_of(vol)
+    s = LandmarkSet.from_result(landmark_result(lm), volume_identity=ident)
+    s.validate_all(who="dr_a")
+    path = landmark_store.save(s)
+    back = landmark_store.load(ident)
+    assert back is not None and sorted(back.validated()) == sorted(lm)
+    assert back.to_dict() == s.to_dict()
+    # same voxels, another series UID: not handed over
+    other = VolumeIdentity("1.2.3.4", ident.sha256, None, ident.shape, "")
+    stored_uid = VolumeIdentity("1.2.3.5", ident.sha256, None, ident.shape, "")
+    s.volume_identity = stored_uid
+    landmark_store.save(s)
+    assert landmark_store.load(other) is None
+    path.write_text("{not json")
+    assert landmark_store.load(ident) is None       # said in the log, never half-read
