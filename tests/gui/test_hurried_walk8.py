@@ -90,3 +90,46 @@ def test_the_landmark_store_refuses_a_file_of_another_series_and_a_broken_file(t
     assert landmark_store.load(other) is None
     path.write_text("{not json")
     assert landmark_store.load(ident) is None       # said in the log, never half-read
+
+
+def test_a_landmark_not_triangulated_again_keeps_no_patient_point_of_the_earlier_measurement(
+        shared_window, head, qapp):
+    """Before: re-registering with the cameras after the patient moved, with one landmark hidden (a drape,
+    a hand), the Registration panel kept that landmark's patient point from before the movement and
+    registered it beside the three new ones: the plan and the robot got a registration mixing two patient
+    poses (the camera panel's own registration, on three points, said nothing of it)."""
+    from misen_app.core.photogrammetry.rig_demo import patient_pose
+    from misen_app.gui.panels.camera_panel import CameraPanel
+    from misen_app.phantoms.camera_rig import SimulatedRig
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, reg, _plan = panels
+    cams = CameraPanel(w)
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+        cams.rig = SimulatedRig.arc(5, size=(480, 270), seed=0, mesh_mm=1.5)
+        cams.rig.set_pose(patient_pose(0))
+        cams.use_true_calibration()
+        cams.auto_pick()
+        assert cams.register() is not None
+        assert sorted(reg.session.fiducial_ids()) == sorted(lm)
+        before = np.asarray(reg.session.pairs["left_tragus"].fixed, float).copy()
+        cams.simulate_shift(3.0)
+        cams.clear_picks()
+        seen = ["right_tragus", "right_medial_canthus", "left_medial_canthus"]
+        cams.session.set_picks(cams.rig.picks(0.3, np.random.default_rng(1), names=seen))
+        assert cams.register() is not None
+        assert reg.session.pairs["left_tragus"].fixed is None, before
+        assert sorted(reg.session.fiducial_ids()) == sorted(seen)
+        assert any("L tragus dropped" in m for _l, m in w.notifications), w.notifications[-3:]
+        # the patient points in use are this triangulation's, all of them
+        tri = cams.session.triangulation.positions()
+        for k in seen:
+            assert np.allclose(reg.session.pairs[k].fixed, tri[k])
+    finally:
+        cams.detach()
+        cams.deleteLater()
+        close_panels(w, qapp, panels)

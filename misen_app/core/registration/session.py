@@ -143,10 +143,20 @@ class RegistrationSession:
                 if roles and str(pid) in roles:
                     self._edit(str(pid), role=roles[str(pid)])
 
-    def set_fixed_points(self, points: Mapping[str, Any]) -> None:
+    def set_fixed_points(self, points: Mapping[str, Any], replace_all: bool = False) -> list[str]:
+        """Set many patient-side points. ``replace_all``: the points are one measurement in one frame (a
+        triangulation): patient points of ids not in ``points`` are dropped (a point of an earlier
+        measurement, a simulation or typed in another frame must not be registered beside them). Returns
+        the ids whose patient point was dropped."""
+        keep = {str(k) for k in points}
+        dropped = [pid for pid, pair in self.pairs.items() if replace_all and pid not in keep
+                   and pair.fixed is not None]
         with self.batch():
+            for pid in dropped:
+                self._edit(pid, fixed=None)
             for pid, p in points.items():
                 self._edit(str(pid), fixed=_pt(p))
+        return dropped
 
     def load_fixed_csv(self, path) -> list[str]:
         """Import patient-space points from an ``id,x,y,z`` CSV; returns the ids read."""

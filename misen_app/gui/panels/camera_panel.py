@@ -25,6 +25,7 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 
 from misen_app.core.photogrammetry.session import SHORT, CameraSession
+from misen_app.model.case import display_name
 
 log = logging.getLogger(__name__)
 
@@ -455,10 +456,16 @@ class CameraPanel(QtWidgets.QWidget):
                        if k not in sess.pairs or sess.pairs[k].moving is None}
             if missing:
                 sess.set_moving_points(missing, source="camera panel")
-            sess.set_fixed_points(tri.positions())
+            # this triangulation is the whole patient side: a landmark not triangulated now keeps no patient
+            # point of an earlier one (before the patient moved), of a simulation or typed in another frame
+            dropped = sess.set_fixed_points(tri.positions(), replace_all=True)
             for k, p in tri.points.items():
                 if p.ok:
                     sess.set_fle(k, p.sigma_mm)
+        if dropped:
+            self.window.notify("Registration: patient points of " + ", ".join(display_name(k) for k in dropped)
+                               + " dropped (not triangulated this time; an older point is not mixed with this "
+                               "measurement)", "warning")
 
     # ------------------------------------------------------------------ movement
     def _set_threshold(self, v: float) -> None:
