@@ -133,3 +133,31 @@ def test_a_landmark_not_triangulated_again_keeps_no_patient_point_of_the_earlier
         cams.detach()
         cams.deleteLater()
         close_panels(w, qapp, panels)
+
+
+def test_back_on_a_ct_its_patient_points_return_in_the_panel_order_of_the_real_window(shared_window, head, qapp,
+                                                                                    qtbot):
+    """Before: in the main window the Landmarks panel restores its set first; the Registration panel then
+    filled a fresh session with those landmarks' CT points and took that for 'points entered since': the
+    patient points measured (or typed) for this CT never came back, and the registration was gone."""
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, reg, _plan = panels
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+        typed = {k: np.asarray(v, float) + [100.0, 5.0, -3.0] for k, v in lm.items()}   # patient points
+        reg.session.set_fixed_points(typed)
+        fre = reg.session.fre_rms_mm
+        assert fre is not None and fre < 1e-6
+        w.load_volume(_other(vol), {})
+        qapp.processEvents()
+        assert not any(p.fixed is not None for p in reg.session.pairs.values())
+        w.load_volume(vol, {})
+        qtbot.waitUntil(lambda: w.case.landmarks is not None and reg.session.fre_rms_mm is not None, timeout=5000)
+        assert all(np.allclose(reg.session.pairs[k].fixed, typed[k]) for k in lm)
+        assert w.case.registration is reg.session
+        assert any("Registration of this CT restored" in m for _l, m in w.notifications)
+    finally:
+        close_panels(w, qapp, panels)

@@ -266,9 +266,15 @@ class RegistrationPanel(QtWidgets.QWidget):
         if self.case.volume is not volume:
             return
         kept = self._kept.take(self.case.volume_identity)
-        if kept is None or self.session.pairs:  # points entered since (a demo run): those stay
+        # points entered since (a demo run) stay; the CT points of the landmarks restored with the CT (the
+        # Landmarks panel restores first, and "follow" copies them in) are not an entry
+        entered = any(p.fixed is not None or p.source != "landmarks" for p in self.session.pairs.values())
+        if kept is None or entered:
+            if kept is not None:
+                self._kept.keep(self.case.volume_identity, kept)
             return
         self.set_session(kept)
+        self._on_landmarks_changed()  # the CT points as the landmarks are now
         self.window.notify(f"Registration of this CT restored ({len(kept.pairs)} point pair(s))", "info")
 
     def _on_landmarks_changed(self) -> None:
