@@ -161,3 +161,48 @@ def test_back_on_a_ct_its_patient_points_return_in_the_panel_order_of_the_real_w
         assert any("Registration of this CT restored" in m for _l, m in w.notifications)
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_a_landmark_corrected_after_kocher_makes_its_trajectory_stale_in_the_panel_and_the_file(
+        shared_window, head, qapp, monkeypatch, tmp_path):
+    """Before: Kocher planned, then the user corrected a tragus (dragged 4 mm, validated): the panel said
+    nothing, and the saved plan listed the corrected, validated tragus beside a trajectory computed from
+    where it was before (``"warnings": []``)."""
+    import json
+
+    from misen_app.core.planning import presets
+    from misen_app.pipelines import planning_jobs
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp, _reg, plan = panels
+    try:
+        lmp.set_result(landmark_result(lm))
+        w.case.landmarks.validate_all()
+        monkeypatch.setenv("MISEN_IN_PROCESS", "1")
+        monkeypatch.setattr(planning_jobs, "kocher_job", lambda volume, landmarks, side, diameter_mm, progress=None,
+                            cancel=None: presets.propose_kocher(volume, landmarks, side=side, diameter_mm=diameter_mm))
+        assert plan.run_kocher("right") is not None and w.wait_for_jobs(120)
+        assert plan.plan is not None and len(plan.plan.trajectories) == 1
+        assert not plan.stale_preset_warnings()
+        # the same positions validated again: not stale
+        w.case.landmarks.unvalidate("right_tragus")
+        w.case.landmarks.validate("right_tragus")
+        assert not plan.stale_preset_warnings()
+        w.case.landmarks.move("left_tragus", np.asarray(lm["left_tragus"]) + [0.0, 4.0, 0.0], who="dr_b")
+        w.case.landmarks.validate("left_tragus", who="dr_b")
+        qapp.processEvents()
+        (warn,) = plan.stale_preset_warnings()
+        assert "Kocher right" in warn and "L tragus moved 4.0 mm" in warn and "plan it again" in warn
+        assert plan.plan_warnings.isVisibleTo(plan) and "L tragus moved 4.0 mm" in plan.plan_warnings.text()
+        doc = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
+        assert any("L tragus moved 4.0 mm" in x for x in doc["warnings"])
+        # planned again from the corrected landmarks: the new trajectory is not stale
+        plan.delete_trajectory(plan.plan.names()[0])
+        assert plan.run_kocher("right") is not None and w.wait_for_jobs(120)
+        assert not plan.stale_preset_warnings()
+        doc = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
+        assert not any("moved 4.0 mm" in x for x in doc["warnings"])   # the stale one went with its trajectory
+    finally:
+        close_panels(w, qapp, panels)

@@ -81,9 +81,13 @@ def registration_info(reg) -> dict:
     return info
 
 
-def landmarks_changed_since(before, now, tol_mm: float = 1e-3) -> str:
+STALE_MARK = ": planned before the landmarks changed "  # a preset trajectory's warning (stale_preset_warnings)
+
+
+def landmarks_changed_since(before, now, tol_mm: float = 1e-3, statuses: bool = True) -> str:
     """'' when the planning landmarks ``now`` are those ``before`` (names, positions, statuses), else what
-    changed ("L tragus moved 2.0 mm", "R tragus: auto -> validated")."""
+    changed ("L tragus moved 2.0 mm", "R tragus: auto -> validated"). ``statuses=False``: positions only
+    (a trajectory made from a landmark is as good once the same point is validated)."""
     a = {lm.name: lm for lm in before}
     b = {lm.name: lm for lm in now}
     out = []
@@ -94,7 +98,7 @@ def landmarks_changed_since(before, now, tol_mm: float = 1e-3) -> str:
         d = float(np.linalg.norm(np.asarray(a[name].position_lps, float) - np.asarray(b[name].position_lps, float)))
         if d > tol_mm:
             out.append(f"{display_name(name)} moved {d:.1f} mm")
-        elif a[name].status != b[name].status:
+        elif statuses and a[name].status != b[name].status:
             out.append(f"{display_name(name)}: {a[name].status} -> {b[name].status}")
     return ("the landmarks changed (" + ", ".join(out) + ")") if out else ""
 
@@ -116,6 +120,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self._kept = KeptByVolume()  # plans of the CTs opened before in this session
         self._last_plan: Plan | None = None  # the plan of the open CT (the case drops it on a volume change)
         self._unsaved: dict[int, Plan] = {}  # plans (any CT of this session) changed since saved or opened
+        self._made_from: dict[int, list] = {}  # id(preset trajectory) -> the landmarks it was planned from
         self._autosave_timer = QtCore.QTimer(self)
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.timeout.connect(self._do_autosave)
@@ -617,9 +622,31 @@ class PlanningPanel(QtWidgets.QWidget):
         """The plan's stored warnings plus the live ones: simulated registration in use, unvalidated
         landmarks in the plan."""
         out = list(self.plan.warnings) if self.plan is not None else []
+        out += [w for w in self.stale_preset_warnings() if w not in out]
         reg = self.case.registration
         if reg is not None and getattr(reg, "simulation", None) and self.plan is not None and self.plan.trajectories:
             out.append("the registration's patient points are SIMULATED (not measured on a patient)")
+        return out
+
+    def stale_preset_warnings(self) -> list[str]:
+        """A preset trajectory of the plan whose landmarks were corrected (moved, removed) after it was
+        planned: it was computed from the positions before, and the saved plan would list the corrected
+        landmarks beside it. One warning per such trajectory (until it is planned again or edited)."""
+        plan = self.plan
+        if plan is None or not self._made_from:
+            return []
+        now = None
+        out = []
+        for t in plan.trajectories:
+            before = self._made_from.get(id(t))
+            if before is None:
+                continue
+            if now is None:
+                now = self.planning_landmarks()[0]
+            changed = landmarks_changed_since(before, now, tol_mm=0.5, statuses=False)
+            if changed:
+                out.append(f"{t.name}{STALE_MARK}{changed.removeprefix('the landmarks changed ')}; it is of "
+                           "the positions before: plan it again")
         return out
 
     def _update_plan_warnings(self) -> None:
@@ -817,6 +844,7 @@ class PlanningPanel(QtWidgets.QWidget):
             t = prop.trajectory.copy(name=plan.unique_name(prop.trajectory.name))
             t.notes.extend(checked.warnings)
             plan.add(t)
+            self._made_from[id(t)] = list(entries)  # a landmark corrected later makes it stale: said
             self.current = t.name
             self.case.extras["planning_nasion"] = prop.nasion_lps
             plan.landmarks = list(entries)
@@ -967,6 +995,14 @@ class PlanningPanel(QtWidgets.QWidget):
 
     def save_plan_to(self, path) -> Path:
         plan = self.ensure_plan()
+        # the file says it too (plan check, the robot's PlanInfo); a stale warning saved before goes once its
+        # trajectory is gone or planned again (one of this session is checked afresh)
+        tracked = {t.name for t in plan.trajectories if id(t) in self._made_from}
+        names = set(plan.names())
+        plan.warnings = [w for w in plan.warnings if STALE_MARK not in w
+                         or (w.split(STALE_MARK)[0] in names and w.split(STALE_MARK)[0] not in tracked)]
+        for w in self.stale_preset_warnings():
+            plan.add_warning(w)
         self._capture_landmarks(plan)
         self._capture_registration(plan)
         p = save_plan(plan, path)
