@@ -129,7 +129,8 @@ def check_result_volume(d, path, volume, what: str, notes: list | None = None, *
         if notes is not None:
             notes.append(f"{what} file {Path(path).name} names no CT: not checked to be from this CT")
         return
-    diffs = compare_identity(stored, against if against is not None else volume_identity(volume))
+    diffs = compare_identity(stored, against if against is not None else volume_identity(volume),
+                             labels=("file", "plan" if against is not None else "volume"))
     if diffs:
         raise ForeignResultError(what, Path(path).name, diffs, onto=onto)
 
@@ -208,8 +209,9 @@ def registration_for_volume(path, volume, notes: list | None = None):
     """``registration_from_json(path)`` after checking the file's ``volume`` block names this CT."""
     from misen_app.core.planning.patient_space import registration_from_json
 
-    check_result_volume(_read_json_object(path, "registration"), path, volume, "registration", notes)
-    return registration_from_json(path)
+    d = _read_json_object(path, "registration")
+    check_result_volume(d, path, volume, "registration", notes)
+    return registration_from_json(path, document=d)
 
 
 def _critical_from_args(args, volume):
@@ -223,18 +225,20 @@ def _critical_from_args(args, volume):
     if getattr(args, "critical_labels", None):
         from misen_app.io.loader import load_volume
 
+        from misen_app.core.planning.plan_file import compare_identity
+
         lab_vol = load_volume(args.critical_labels)
+        # the same shape is common (512 x 512 x N): the grid must be the CT's too (the plan's own test of a
+        # volume's geometry), or the critical structures of another scan would be checked against this one's
+        def grid(v):
+            return {"shape": [int(n) for n in v.shape], "spacing_mm": [float(s) for s in v.spacing],
+                    "voxel_to_lps": np.asarray(v.voxel_to_lps, float).tolist()}
+
+        diffs = compare_identity(grid(lab_vol), grid(volume), labels=("labels", "CT"))
+        if diffs:
+            raise ValueError(f"label volume {Path(args.critical_labels).name} is not on the CT's grid ("
+                             + "; ".join(diffs) + "): made on another CT?")
         labels = np.rint(lab_vol.array).astype(np.int32)
-        if labels.shape != volume.shape:
-            raise ValueError(f"label volume shape {labels.shape} does not match the CT {volume.shape}")
-        # the same shape is common (512 x 512 x N): the grid must be the CT's too, or the critical
-        # structures of another scan would be checked against this one's trajectory
-        m_l, m_v = np.asarray(lab_vol.voxel_to_lps, float), np.asarray(volume.voxel_to_lps, float)
-        moved = float(np.linalg.norm(m_l[:3, 3] - m_v[:3, 3]))
-        if moved > 0.05 or not np.allclose(m_l[:3, :3], m_v[:3, :3], atol=1e-3):
-            raise ValueError(f"label volume {Path(args.critical_labels).name} is not on the CT's grid (origin "
-                             f"{moved:.2f} mm away, axes/spacing differ by up to "
-                             f"{np.abs(m_l[:3, :3] - m_v[:3, :3]).max():.4f}): made on another CT?")
         names = None
         gt = _ground_truth_near(args.critical_labels)
         if gt and isinstance(gt.get("label_names"), dict):
@@ -287,11 +291,12 @@ def _plan_add(args) -> int:
 
 def _plan_check(args) -> int:
     from misen_app.cli._output import emit
-    from misen_app.core.planning.plan_file import PlanMismatchError, load_plan
+    from misen_app.core.planning.plan_file import PlanMismatchError, check_volume_matches, load_plan
 
-    volume = _volume_of_plan(args.volume, load_plan(args.plan), args.series)
+    plan = load_plan(args.plan)
+    volume = _volume_of_plan(args.volume, plan, args.series)
     try:
-        plan = load_plan(args.plan, volume=volume)  # PlanMismatchError -> exit 1 naming the difference
+        check_volume_matches(plan, volume)  # PlanMismatchError -> exit 1 naming the difference
     except PlanMismatchError as exc:  # name both files: the user may have picked the wrong one
         raise PlanMismatchError([f"plan {Path(args.plan).name} was not made on {args.volume}"]
                                 + exc.differences) from None
@@ -480,7 +485,7 @@ def _plan_send(args) -> int:
         else:   # as `plan check` (a file naming no CT is said in the notes)
             check_result_volume(d, args.registration, None, "registration", notes, against=plan.volume,
                                 onto=f"the CT of plan {Path(args.plan).name}")
-        plan.registration = registration_from_json(args.registration)
+        plan.registration = registration_from_json(args.registration, document=d)
         plan.registration_info = {}  # the plan's record described the registration it carried, not this one
     from misen_app.core.planning.igtl import SimulatedRegistrationError, registration_simulated
 

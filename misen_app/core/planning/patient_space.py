@@ -153,10 +153,12 @@ def registration_from_case(reg) -> PlanRegistration | None:
         return None
 
 
-def registration_from_json(path) -> PlanRegistration:
+def registration_from_json(path, document=None) -> PlanRegistration:
+    """The registration of the JSON file ``path`` (``document``: its JSON, already read, not read again);
+    errors name the file."""
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        d = json.loads(p.read_text(encoding="utf-8")) if document is None else document
     except (OSError, json.JSONDecodeError) as exc:
         raise PlanRegistrationError(f"cannot read registration {p.name}: {exc}") from None
     try:

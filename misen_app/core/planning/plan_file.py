@@ -79,8 +79,7 @@ class ForeignResultError(ValueError):
 
     def __init__(self, what: str, filename: str, differences: list[str], onto: str = "this CT"):
         self.what, self.filename = what, filename
-        self.differences = [d.replace("(plan ", "(file ").replace(" in the plan,", " in the file,")
-                            for d in differences]
+        self.differences = list(differences)   # compare_identity(..., labels=("file", ...))
         super().__init__(f"{what} {filename} was made on another CT, not applied to {onto}: "
                          + "; ".join(self.differences))
 
@@ -117,19 +116,21 @@ def volume_identity(volume) -> dict[str, Any]:
     return ident
 
 
-def compare_identity(stored: dict, actual: dict) -> list[str]:
-    """Human-readable differences between two volume identities (empty when they match)."""
+def compare_identity(stored: dict, actual: dict, labels: tuple[str, str] = ("plan", "volume")) -> list[str]:
+    """Human-readable differences between two volume identities (empty when they match). ``labels`` name
+    the two sides in the sentences ("series UID differs (plan ..., volume ...)"; a result file: "file")."""
+    la, lb = labels
     diffs = []
     derived = "content" in (stored.get("uid_source"), actual.get("uid_source"))
     for key, label in (("series_uid", "series UID"), ("study_uid", "study UID")):
         a, b = stored.get(key), actual.get(key)
         if a and b and a != b and not derived:  # content-derived UIDs: the SHA-256 below says it
-            diffs.append(f"{label} differs (plan {a}, volume {b})")
+            diffs.append(f"{label} differs ({la} {a}, {lb} {b})")
     if list(stored.get("shape", [])) != list(actual.get("shape", [])):
-        diffs.append(f"shape differs (plan {stored.get('shape')}, volume {actual.get('shape')})")
+        diffs.append(f"shape differs ({la} {stored.get('shape')}, {lb} {actual.get('shape')})")
     sp_a, sp_b = stored.get("spacing_mm"), actual.get("spacing_mm")
     if sp_a is not None and sp_b is not None and not np.allclose(sp_a, sp_b, atol=1e-4):
-        diffs.append("spacing differs (plan %s mm, volume %s mm)" % (
+        diffs.append(f"spacing differs ({la} %s mm, {lb} %s mm)" % (
             ", ".join(f"{v:.3f}" for v in sp_a), ", ".join(f"{v:.3f}" for v in sp_b)))
     m_a, m_b = stored.get("voxel_to_lps"), actual.get("voxel_to_lps")
     if m_a is not None and m_b is not None and np.shape(m_a) == np.shape(m_b):
@@ -138,7 +139,7 @@ def compare_identity(stored: dict, actual: dict) -> list[str]:
             diffs.append(f"geometry differs (origin moved {np.linalg.norm(dm[:3, 3]):.2f} mm, orientation "
                          f"change {np.abs(dm[:3, :3]).max():.4f})")
     if stored.get("sha256") and actual.get("sha256") and stored["sha256"] != actual["sha256"] and not diffs:
-        diffs.append("voxel values differ (SHA-256 %s... in the plan, %s... in the volume)" % (
+        diffs.append(f"voxel values differ (SHA-256 %s... in the {la}, %s... in the {lb})" % (
             stored["sha256"][:12], actual["sha256"][:12]))
     return diffs
 
