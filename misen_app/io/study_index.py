@@ -74,7 +74,8 @@ CREATE INDEX IF NOT EXISTS series_study ON series (study_instance_uid);
 #: Columns of ``series`` added later (ALTER TABLE on first use): the rating of the copy the entry opens.
 _SERIES_EXTRA = (("missing_slices", "INTEGER"), ("n_unreadable", "INTEGER"), ("problems", "TEXT"))
 
-#: Other locations of an indexed series (created when a second copy is first seen).
+#: Other locations of an indexed series (created with the index; an index of an older release gets it when
+#: opened).
 _COPIES_SCHEMA = """
 CREATE TABLE IF NOT EXISTS series_copies (
     stack_id TEXT NOT NULL,
@@ -88,7 +89,7 @@ CREATE TABLE IF NOT EXISTS series_copies (
     problems TEXT,
     seen_at TEXT,
     PRIMARY KEY (stack_id, source_path)
-)
+);
 """
 _COPY_COLUMNS = ("stack_id", "source_path", "series_instance_uid", "study_instance_uid", "n_slices", "n_files",
                  "n_unreadable", "missing_slices", "problems", "seen_at")
@@ -163,7 +164,7 @@ class StudyIndex:
         self.db_path = Path(db_path) if db_path is not None else paths.data_dir() / "studies.sqlite"
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         with self._connect() as con:
-            con.executescript(_SCHEMA)
+            con.executescript(_SCHEMA + _COPIES_SCHEMA)
             self._series_columns(con)
 
     def _connect(self) -> sqlite3.Connection:
@@ -267,15 +268,12 @@ class StudyIndex:
                                             "better_copy": self._better_copy(con, new)})
         con.execute(f"INSERT OR REPLACE INTO series ({', '.join(_COLUMNS)}) "
                     f"VALUES ({', '.join('?' * len(_COLUMNS))})", [new[c] for c in _COLUMNS])
-        if _has_copies(con):
-            con.execute("DELETE FROM series_copies WHERE stack_id = ? AND source_path = ?", (sid, path))
+        con.execute("DELETE FROM series_copies WHERE stack_id = ? AND source_path = ?", (sid, path))
 
     @staticmethod
     def _better_copy(con, row: dict[str, Any]) -> str | None:
         """The folder of a recorded other copy of ``row``'s series that is more complete than ``row`` and still
         there (the best one), or None."""
-        if not _has_copies(con):
-            return None
         cols = ("source_path", "n_slices", "n_unreadable", "missing_slices")
         found = [dict(zip(cols, r)) for r in con.execute(
             f"SELECT {', '.join(cols)} FROM series_copies WHERE stack_id = ? AND source_path != ?",
@@ -287,7 +285,6 @@ class StudyIndex:
     def _put_copy(con, row: dict[str, Any], problems: list[dict[str, Any]]) -> None:
         vals = {**{c: row.get(c) for c in _COPY_COLUMNS}, "problems": json.dumps(problems),
                 "seen_at": row.get("added_at")}
-        con.execute(_COPIES_SCHEMA)  # inside the transaction (SQLite DDL is transactional)
         con.execute(f"INSERT OR REPLACE INTO series_copies ({', '.join(_COPY_COLUMNS)}) "
                     f"VALUES ({', '.join('?' * len(_COPY_COLUMNS))})", [vals[c] for c in _COPY_COLUMNS])
 
@@ -306,8 +303,6 @@ class StudyIndex:
         """Other copies of indexed series (not the one their entry opens), with ``problems`` (sentences) and
         ``problem_items`` (structured, module docstring) decoded."""
         with self._connect() as con:
-            if not _has_copies(con):
-                return []
             q = f"SELECT {', '.join(_COPY_COLUMNS)} FROM series_copies"
             cur = (con.execute(q + " WHERE stack_id = ? ORDER BY seen_at", (stack_id,)) if stack_id is not None
                    else con.execute(q + " ORDER BY stack_id, seen_at"))
@@ -471,9 +466,8 @@ class StudyIndex:
         with self._connect() as con:
             cur = con.execute("DELETE FROM series WHERE stack_id = ? OR series_instance_uid = ? "
                               "OR study_instance_uid = ?", (uid, uid, uid))
-            if _has_copies(con):
-                con.execute("DELETE FROM series_copies WHERE stack_id = ? OR series_instance_uid = ? "
-                            "OR study_instance_uid = ?", (uid, uid, uid))
+            con.execute("DELETE FROM series_copies WHERE stack_id = ? OR series_instance_uid = ? "
+                        "OR study_instance_uid = ?", (uid, uid, uid))
             return int(cur.rowcount)
 
     def add_path(self, path, progress=None, cancel=None) -> list[str]:
@@ -482,11 +476,6 @@ class StudyIndex:
         from misen_app.io.loader import scan_path
 
         return self.add_scan(scan_path(path, progress=progress, cancel=cancel))
-
-
-def _has_copies(con) -> bool:
-    return con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='series_copies'").fetchone() \
-        is not None
 
 
 def _unreadable_files(info, skipped) -> list[tuple[str, str]]:

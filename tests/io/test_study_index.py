@@ -40,7 +40,8 @@ def test_index_add_list_remove(tmp_path, dicom_factory):
     with sqlite3.connect(db) as con:
         tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
         blob_cols = [r[1] for r in con.execute("PRAGMA table_info(series)") if r[2] == "BLOB"]
-    assert tables == ["series"] and blob_cols == ["thumbnail_png"]
+        copy_blobs = [r[1] for r in con.execute("PRAGMA table_info(series_copies)") if r[2] == "BLOB"]
+    assert tables == ["series", "series_copies"] and blob_cols == ["thumbnail_png"] and copy_blobs == []
     # Re-adding the same scan refreshes, not duplicates.
     index.add_scan(scan)
     assert len(index.list_series()) == 2
@@ -415,3 +416,25 @@ def test_skipped_files_are_counted_from_the_scan_without_reading_their_headers_a
     assert rows[7]["n_unreadable"] == 1 and "im0003.dcm" in " ".join(rows[7]["problems"])
     assert rows[5]["n_unreadable"] == 1 and "x2.dcm" in " ".join(rows[5]["problems"])
     assert "x2.dcm" not in " ".join(rows[7]["problems"]) and "pipe" not in " ".join(rows[7]["problems"])
+
+
+def test_the_copies_table_is_made_with_the_index_and_given_to_an_older_one(tmp_path):
+    """The series_copies table was created lazily, with an 'does it exist?' check before each of its five
+    uses; now the index has it from the start, and an index of an older release gets it when opened."""
+    import sqlite3
+
+    from misen_app.io import study_index as si
+
+    def tables(db):
+        with sqlite3.connect(db) as con:
+            return {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+
+    StudyIndex(tmp_path / "new.sqlite")
+    assert "series_copies" in tables(tmp_path / "new.sqlite")
+    with sqlite3.connect(tmp_path / "old.sqlite") as con:   # the first release: one table
+        con.executescript(si._SCHEMA)
+    assert "series_copies" not in tables(tmp_path / "old.sqlite")
+    index = StudyIndex(tmp_path / "old.sqlite")
+    assert "series_copies" in tables(tmp_path / "old.sqlite")
+    assert index.copies() == [] and index.list_series() == [] and index.remove("1.2.3") == 0
+    assert not hasattr(si, "_has_copies")
