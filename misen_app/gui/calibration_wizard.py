@@ -218,14 +218,9 @@ class CalibrationWizard(QtWidgets.QDialog):
 
     def save(self, path) -> bool:
         """Write the calibration to ``path``; a file that cannot be written is said (which and why), False."""
-        from misen_app.gui.errors import file_error_message
+        from misen_app.gui.errors import file_op
 
-        try:
-            self._write(path)
-        except OSError as exc:
-            self.panel.window.notify(file_error_message(path, exc), "error")
-            return False
-        return True
+        return file_op(self.panel.window.notify, path, lambda: self._write(path))[0]
 
     def _write(self, path) -> None:
         from misen_app.core.photogrammetry.calibration_file import write_calibration

@@ -94,6 +94,17 @@ def file_error_message(path, exc: BaseException, verb: str = "write") -> str:
     return f"Could not {verb} {path}: {reason}"
 
 
+def file_op(notify, path, fn, verb: str = "write", errors=(OSError,)) -> tuple[bool, object]:
+    """``(True, fn())``, or ``(False, None)`` when ``fn`` -- writing or reading the file ``path`` the user
+    chose -- raised one of ``errors``: then ``notify(file_error_message(path, exc, verb), "error")`` has said
+    which file and why (a folder that cannot be written is the user's problem, not a crash)."""
+    try:
+        return True, fn()
+    except errors as exc:
+        notify(file_error_message(path, exc, verb), "error")
+        return False, None
+
+
 def _deliver(message: str, level: str) -> None:
     notify = _state.get("notify")
     if notify is None:

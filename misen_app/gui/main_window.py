@@ -725,14 +725,10 @@ class MainWindow(QtWidgets.QMainWindow):
     def _screenshot_dialog(self) -> None:
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save screenshot", "misen.png", "PNG (*.png)")
         if path:
-            from misen_app.gui.errors import file_error_message
+            from misen_app.gui.errors import file_op
 
-            try:
-                self.save_screenshot(path)
-            except OSError as exc:   # the folder chosen cannot be written: say which file and why
-                self.notify(file_error_message(path, exc), "error")
-                return
-            self.notify(f"Screenshot saved to {path}")
+            if file_op(self.notify, path, lambda: self.save_screenshot(path))[0]:
+                self.notify(f"Screenshot saved to {path}")
 
     def _show_help(self) -> None:
         QtWidgets.QMessageBox.information(

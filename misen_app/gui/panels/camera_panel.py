@@ -264,15 +264,14 @@ class CameraPanel(QtWidgets.QWidget):
     def load_calibration(self, path) -> bool:
         from misen_app.core.photogrammetry.calibration_file import CalibrationFileError, read_calibration
 
-        try:
-            cams = read_calibration(path)
+        from misen_app.gui.errors import file_op
+
+        try:   # a file that cannot be read (no permission, a folder gone) is said by file_op
+            ok, cams = file_op(self.window.notify, path, lambda: read_calibration(path), "read")
         except CalibrationFileError as exc:
             self.window.notify(str(exc), "error")
             return False
-        except OSError as exc:   # a file that cannot be read (no permission, a folder gone)
-            from misen_app.gui.errors import file_error_message
-
-            self.window.notify(file_error_message(path, exc, "read"), "error")
+        if not ok:
             return False
         self.set_calibration(cams, Path(path).name)
         return True

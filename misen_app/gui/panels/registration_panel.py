@@ -589,12 +589,9 @@ class RegistrationPanel(QtWidgets.QWidget):
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Registration report", "registration_report.html",
                                                         "HTML (*.html)")
         if path:
-            from misen_app.gui.errors import file_error_message
+            from misen_app.gui.errors import file_op
 
-            try:
-                self.export_report(path)
-            except OSError as exc:   # the folder chosen cannot be written: say which file and why
-                self.window.notify(file_error_message(path, exc), "error")
+            file_op(self.window.notify, path, lambda: self.export_report(path))
 
     def report_header(self) -> str:
         """HTML naming the patient and series the registration belongs to and whether its patient points
@@ -774,16 +771,12 @@ class SkullDemoDialog(QtWidgets.QDialog):
         path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Phantom skull report", "phantom_skull_report.html",
                                                         "HTML (*.html)")
         if path:
-            from misen_app.gui.errors import file_error_message
+            from misen_app.gui.errors import file_op
 
-            try:
-                self.save_report(path)
-            except OSError as exc:   # the folder chosen cannot be written: say which file and why
-                window = getattr(self.parent(), "window", None)
-                if callable(getattr(window, "notify", None)):
-                    window.notify(file_error_message(path, exc), "error")
-                else:
-                    QtWidgets.QMessageBox.critical(self, "Phantom skull report", file_error_message(path, exc))
+            window = getattr(self.parent(), "window", None)
+            notify = window.notify if callable(getattr(window, "notify", None)) else \
+                (lambda msg, _level: QtWidgets.QMessageBox.critical(self, "Phantom skull report", msg))
+            file_op(notify, path, lambda: self.save_report(path))
 
     def save_report(self, path) -> str:
         from misen_app.core.registration.report import write_skull_report

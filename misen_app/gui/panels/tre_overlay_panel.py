@@ -501,12 +501,10 @@ class TreOverlayPanel(QtWidgets.QWidget):
             path, _ = QtWidgets.QFileDialog.getSaveFileName(dlg, "Save figure", "tre_principal_planes.png",
                                                             "PNG (*.png)")
             if path:
-                from misen_app.gui.errors import file_error_message
+                from misen_app.gui.errors import file_op
 
-                try:
-                    fig.savefig(path, dpi=150)
-                except (OSError, ValueError) as exc:  # a folder that cannot be written, an unknown format
-                    self.window.notify(file_error_message(path, exc), "error")
+                # a folder that cannot be written, an unknown format
+                file_op(self.window.notify, path, lambda: fig.savefig(path, dpi=150), errors=(OSError, ValueError))
 
         save.clicked.connect(do_save)
         row.addStretch(1)
