@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import csv
+import json
+
 import pytest
 
 
@@ -32,3 +35,27 @@ def _write_mha(vol, path):
 def write_mha():
     """``write_mha(volume, path) -> path``: the volume as a MetaImage file for the CLI to open."""
     return _write_mha
+
+
+@pytest.fixture
+def misen_json(capsys):
+    """``misen_json(*argv) -> (exit code, the JSON printed)`` of ``misen ARGV --json``."""
+    from misen_app.cli import main
+
+    def run(*argv):
+        rc = main([*map(str, argv), "--json"])
+        return rc, json.loads(capsys.readouterr().out)
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def incisions_seed7(tmp_path_factory):
+    """Two generated incisions of seed 7 (``write_dataset("incision", d, 2, seed=7)``): ``(folder, rows)``,
+    the first complete, the second not, each with its before image and the two directional-light images."""
+    from misen_app.phantoms.surgical_images import write_dataset
+
+    d = tmp_path_factory.mktemp("incisions7")
+    rows = list(csv.DictReader(open(write_dataset("incision", d, 2, seed=7), encoding="utf-8")))
+    assert [r["complete"] for r in rows] == ["1", "0"] and rows[0]["lit_top"] and rows[0]["lit_bottom"]
+    return d, rows

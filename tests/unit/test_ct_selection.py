@@ -13,15 +13,10 @@ import json
 import numpy as np
 import pytest
 
-from misen_app.cli import build_parser, main
+from misen_app.cli import build_parser
 from misen_app.core.volume import Volume
 
 UID_BIG, UID_SMALL = "1.2.826.0.1.3680043.8.498.11", "1.2.826.0.1.3680043.8.498.12"
-
-
-def _run(capsys, *argv):
-    code = main([*map(str, argv), "--json"])
-    return code, json.loads(capsys.readouterr().out)
 
 
 def _vol(n, value):
@@ -50,22 +45,22 @@ def _points(tmp_path):
     return tmp_path / "moving.csv", tmp_path / "fixed.csv"
 
 
-def test_register_chooses_the_series_as_the_plan_commands_do(two_series, capsys, tmp_path):
+def test_register_chooses_the_series_as_the_plan_commands_do(two_series, misen_json, tmp_path):
     moving, fixed = _points(tmp_path)
     base = ("register", "--moving", moving, "--fixed", fixed, "--volume", two_series)
-    code, out = _run(capsys, *base)
+    code, out = misen_json(*base)
     assert code == 0 and out["volume"]["series_uid"] == UID_BIG        # default: the largest
-    code, out = _run(capsys, *base, "--series", UID_SMALL)
+    code, out = misen_json(*base, "--series", UID_SMALL)
     assert code == 0 and out["volume"]["series_uid"] == UID_SMALL
-    code, out = _run(capsys, "register", "--moving", moving, "--fixed", fixed, "--series", UID_SMALL)
+    code, out = misen_json("register", "--moving", moving, "--fixed", fixed, "--series", UID_SMALL)
     assert code == 1 and "--series needs --volume" in out["error"]
     # the registration of the small series goes with a plan of it and is refused by a plan of the other
     plan = tmp_path / "plan.json"
     reg = tmp_path / "reg.json"
-    reg.write_text(json.dumps(_run(capsys, *base, "--series", UID_SMALL)[1]))
-    assert _run(capsys, "plan", "new", "--volume", two_series, "--series", UID_BIG, "--name", "A",
+    reg.write_text(json.dumps(misen_json(*base, "--series", UID_SMALL)[1]))
+    assert misen_json("plan", "new", "--volume", two_series, "--series", UID_BIG, "--name", "A",
                 "--entry=0,0,0", "--target=5,5,5", "--out", plan)[0] == 0
-    code, out = _run(capsys, "plan", "check", plan, "--volume", two_series, "--registration", reg)
+    code, out = misen_json("plan", "check", plan, "--volume", two_series, "--registration", reg)
     assert code == 1 and "series UID differs" in out["error"] and "reg.json" in out["error"]
 
 
@@ -91,14 +86,14 @@ def test_every_command_that_opens_a_ct_has_the_same_series_option():
         assert opt.help.startswith(SERIES_HELP[:-1]), (path, opt.help)
 
 
-def test_gate_binds_the_series_asked_for(two_series, capsys, tmp_path, monkeypatch):
+def test_gate_binds_the_series_asked_for(two_series, misen_json, tmp_path, monkeypatch):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     st = tmp_path / "g.json"
-    code, out = _run(capsys, "gate", "new", st, "--sensors", "vision", "--volume", two_series, "--series", UID_SMALL)
+    code, out = misen_json("gate", "new", st, "--sensors", "vision", "--volume", two_series, "--series", UID_SMALL)
     assert code == 0 and out["case"]["series_uid"] == UID_SMALL
-    code, out = _run(capsys, "gate", "start", st, "--volume", two_series)   # the default series is another CT
+    code, out = misen_json("gate", "start", st, "--volume", two_series)   # the default series is another CT
     assert code == 1 and "the open CT is" in out["error"]
-    assert _run(capsys, "gate", "start", st, "--volume", two_series, "--series", UID_SMALL)[0] == 0
+    assert misen_json("gate", "start", st, "--volume", two_series, "--series", UID_SMALL)[0] == 0
 
 
 def _mha(vol, path):
@@ -110,7 +105,7 @@ def _mha(vol, path):
     return path
 
 
-def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(capsys, tmp_path, monkeypatch):
+def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(misen_json, tmp_path, monkeypatch):
     import os
 
     from misen_app.cli import _ct
@@ -122,9 +117,9 @@ def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(capsys, tmp_pat
     (tmp_path / "DOE JOHN").mkdir()
     ct = _mha(_vol(6, 20), tmp_path / "DOE JOHN" / "head.mha")
     st = tmp_path / "g.json"
-    code, first = _run(capsys, "gate", "new", st, "--sensors", "vision", "--volume", ct)
+    code, first = misen_json("gate", "new", st, "--sensors", "vision", "--volume", ct)
     assert code == 0 and len(loads) == 1
-    assert _run(capsys, "gate", "start", st, "--volume", ct)[0] == 0
+    assert misen_json("gate", "start", st, "--volume", ct)[0] == 0
     assert len(loads) == 1                                   # the identity came from the cache
     cache = (tmp_path / "data" / "cache" / "identities.json").read_text()
     assert first["case"]["sha256"] in cache
@@ -134,12 +129,12 @@ def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(capsys, tmp_pat
     _mha(_vol(6, 21), ct)
     os.utime(ct, ns=(st_before.st_atime_ns, st_before.st_mtime_ns + 1_000_000))
     assert ct.stat().st_size == st_before.st_size
-    code, out = _run(capsys, "gate", "finish", st, "--volume", ct)
+    code, out = misen_json("gate", "finish", st, "--volume", ct)
     assert len(loads) == 2 and code == 1 and "the open CT is" in out["error"]
     # the same voxels written again (touched): hashed again, the same CT
     _mha(_vol(6, 20), ct)
     os.utime(ct, ns=(st_before.st_atime_ns, st_before.st_mtime_ns + 2_000_000))
-    code, out = _run(capsys, "gate", "finish", st, "--volume", ct)
+    code, out = misen_json("gate", "finish", st, "--volume", ct)
     assert len(loads) == 3 and code == 0, out
 
 

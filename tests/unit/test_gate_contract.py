@@ -17,15 +17,9 @@ import cv2
 import numpy as np
 import pytest
 
-from misen_app.cli import main
 from misen_app.model.gating import HASHED_AT_OVERRIDE, HASHED_AT_VERDICT, GatingError, GatingMachine, StepState
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _run(capsys, *argv):
-    rc = main([*map(str, argv), "--json"])
-    return rc, json.loads(capsys.readouterr().out)
 
 
 @pytest.fixture(scope="module")
@@ -76,31 +70,31 @@ def test_verdict_action_explicit_checked_or_guessed(tmp_path, monkeypatch):
     assert GatingMachine.from_dict(m.to_dict()).step("incision").reports["vision"].note == rep.note
 
 
-def test_inspect_json_names_its_action_and_hashes_what_it_read(capsys, tmp_path, monkeypatch, scenes):
+def test_inspect_json_names_its_action_and_hashes_what_it_read(misen_json, tmp_path, monkeypatch, scenes):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, info = scenes
-    rc, v = _run(capsys, "inspect", "retraction", d / "retraction.png", "--angle", info["retraction"]["incision_angle_deg"])
+    rc, v = misen_json("inspect", "retraction", d / "retraction.png", "--angle", info["retraction"]["incision_angle_deg"])
     assert rc == 0 and v["action"] == "retraction" and {"complete", "inscribed_circle", "diameter_mm"} <= set(v)
     assert v["source"]["file_sha256"] == hashlib.sha256((d / "retraction.png").read_bytes()).hexdigest()
-    rc, b = _run(capsys, "inspect", "burrhole", d / "burrhole.png")
+    rc, b = misen_json("inspect", "burrhole", d / "burrhole.png")
     assert rc == 0 and b["action"] == "burrhole" and {"complete", "score", "circle", "features"} <= set(b)
     st = tmp_path / "g.json"
     for args in (("new", st, "--sensors", "vision"), ("start", st), ("finish", st)):
-        assert _run(capsys, "gate", *args)[0] == 0
+        assert misen_json("gate", *args)[0] == 0
     s, e = info["incision"]["incision_start"], info["incision"]["incision_end"]
     os.utime(d / "incision.png")     # a picture taken after 'finish'
-    rc, i = _run(capsys, "inspect", "incision", d / "before.png", d / "incision.png", "--start=%s,%s" % s,
+    rc, i = misen_json("inspect", "incision", d / "before.png", d / "incision.png", "--start=%s,%s" % s,
                  "--end=%s,%s" % e)
     assert rc == 0 and i["action"] == "incision" and {"complete", "segments_with_line", "residual"} <= set(i)
     assert set(i["source"]) >= {"before", "after", "before_sha256", "after_sha256", "inspected_at"}
     # the gate warns when it has to guess (older JSON without "action")
     old = {k: v for k, v in i.items() if k != "action"}
     (tmp_path / "old.json").write_text(json.dumps(old))
-    rc, out = _run(capsys, "gate", "verdict", st, tmp_path / "old.json")
+    rc, out = misen_json("gate", "verdict", st, tmp_path / "old.json")
     assert rc == 0 and "guessed" in out["warnings"][0] and "guessed" in out["steps"][0]["reports"]["vision"]["note"]
 
 
-def test_override_audits_the_hash_taken_with_the_verdict(capsys, tmp_path, monkeypatch, scenes):
+def test_override_audits_the_hash_taken_with_the_verdict(misen_json, tmp_path, monkeypatch, scenes):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, _info = scenes
     img = tmp_path / "burrhole.png"
@@ -113,14 +107,14 @@ def test_override_audits_the_hash_taken_with_the_verdict(capsys, tmp_path, monke
         m.override(name, "seen", "dr a")
     (tmp_path / "g.json").write_text(json.dumps({"format": "misen-gating-1", "machine": m.to_dict()}))
     for args in (("start", st), ("finish", st)):
-        assert _run(capsys, "gate", *args)[0] == 0
+        assert misen_json("gate", *args)[0] == 0
     os.utime(img)                    # the picture is taken after 'finish'
-    rc, v = _run(capsys, "inspect", "burrhole", img)
+    rc, v = misen_json("inspect", "burrhole", img)
     (tmp_path / "v.json").write_text(json.dumps({**v, "complete": False, "outcome": "incomplete"}))
-    assert _run(capsys, "gate", "verdict", st, tmp_path / "v.json")[0] == 0
+    assert misen_json("gate", "verdict", st, tmp_path / "v.json")[0] == 0
     # the image on disk changes before the override: the audit names the one the verdict came from
     cv2.imwrite(str(img), np.zeros((30, 40, 3), np.uint8))
-    assert _run(capsys, "gate", "override", st, "--reason", "dura seen by eye", "--user", "dr a")[0] == 0
+    assert misen_json("gate", "override", st, "--reason", "dura seen by eye", "--user", "dr a")[0] == 0
     rec = json.loads((tmp_path / "data" / "audit" / "audit.jsonl").read_text().splitlines()[-1])
     src = rec["fields"]["sensors"]["vision"]["source"]
     assert src["file_sha256"] == original and src["hashed"] == HASHED_AT_VERDICT
@@ -139,7 +133,7 @@ def test_override_audits_the_hash_taken_with_the_verdict(capsys, tmp_path, monke
     assert late["file_sha256"] == original and late["hashed"] == HASHED_AT_OVERRIDE
 
 
-def test_revocable_is_one_rule(capsys, tmp_path, monkeypatch):
+def test_revocable_is_one_rule(misen_json, tmp_path, monkeypatch):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
     m = GatingMachine(("vision",))
     assert m.revocable() == (None, "no step was overridden")
@@ -158,11 +152,11 @@ def test_revocable_is_one_rule(capsys, tmp_path, monkeypatch):
     m2.override("incision", "seen", "dr a")
     st.write_text(json.dumps({"format": "misen-gating-1", "machine": m2.to_dict()}))
     monkeypatch.setattr(GatingMachine, "revocable", lambda self, name=None: (None, "the rule says no"))
-    rc, out = _run(capsys, "gate", "revoke", st, "--reason", "r", "--user", "u")
+    rc, out = misen_json("gate", "revoke", st, "--reason", "r", "--user", "u")
     assert rc == 1 and "the rule says no" in out["error"]
     monkeypatch.undo()
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
-    rc, out = _run(capsys, "gate", "revoke", st, "--reason", "r", "--user", "u")
+    rc, out = misen_json("gate", "revoke", st, "--reason", "r", "--user", "u")
     assert rc == 0 and out["steps"][0]["state"] == "failed"
 
 
@@ -192,7 +186,7 @@ def _sh(script: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
                           text=True, timeout=120)
 
 
-def test_whole_procedure_from_the_cli_with_pipes(capsys, tmp_path, monkeypatch, scenes):
+def test_whole_procedure_from_the_cli_with_pipes(misen_json, tmp_path, monkeypatch, scenes):
     """A procedure bound to camera cam0, session S1; frames are files; `finish --last-frame N` is the
     pane's 'Robot: done'. Each vision step: the frame at the boundary is refused, a newer one confirms."""
     d, info = scenes
@@ -200,7 +194,7 @@ def test_whole_procedure_from_the_cli_with_pipes(capsys, tmp_path, monkeypatch, 
     env = {**os.environ, "PYTHONPATH": str(REPO), "MISEN_DATA_DIR": str(tmp_path / "data")}
     misen = f"'{sys.executable}' -m misen_app"
     st = tmp_path / "run.json"
-    assert _run(capsys, "gate", "new", st, "--sensors", "vision,encoder", "--camera", "cam0", "--session", "S1")[0] == 0
+    assert misen_json("gate", "new", st, "--sensors", "vision,encoder", "--camera", "cam0", "--session", "S1")[0] == 0
     s, e = info["incision"]["incision_start"], info["incision"]["incision_end"]
     r = info["retraction"]
     inspect = {
@@ -211,8 +205,8 @@ def test_whole_procedure_from_the_cli_with_pipes(capsys, tmp_path, monkeypatch, 
     }
     frame = 10
     for step in ("incision", "retraction", "drilling"):
-        assert _run(capsys, "gate", "start", st)[0] == 0
-        rc, out = _run(capsys, "gate", "finish", st, "--last-frame", frame)
+        assert misen_json("gate", "start", st)[0] == 0
+        rc, out = misen_json("gate", "finish", st, "--last-frame", frame)
         assert rc == 0 and out["steps"][[x["name"] for x in out["steps"]].index(step)]["finished_mark"]["frame_index"] == frame
         if step == "incision":   # the frame the robot's 'done' was marked at: refused
             res = _sh(f"{misen} {inspect[step]} --camera cam0 --frame {frame} --session S1 --json "
@@ -232,13 +226,13 @@ def test_whole_procedure_from_the_cli_with_pipes(capsys, tmp_path, monkeypatch, 
                       f" | {misen} gate verdict '{st}' - --json", d, env)
             assert res.returncode == 1 and "not for retraction" in json.loads(res.stdout)["error"]
         if "encoder" in row["sensors"]:
-            assert _run(capsys, "gate", "report", st, "encoder", "complete")[0] == 0
+            assert misen_json("gate", "report", st, "encoder", "complete")[0] == 0
         frame += 10
     for step in ("dura", "instrument_insertion"):
         for args in (("start", st), ("finish", st, "--last-frame", frame), ("report", st, "encoder", "complete")):
-            assert _run(capsys, "gate", *args)[0] == 0
+            assert misen_json("gate", *args)[0] == 0
         frame += 10
-    rc, out = _run(capsys, "gate", "status", st)
+    rc, out = misen_json("gate", "status", st)
     assert rc == 0 and out["current"] is None and out["next_action"] == "All steps are done."
     assert [x["state"] for x in out["steps"]] == ["confirmed"] * 5
     # a verdict made before the robot reported done is refused even without a camera frame

@@ -5,7 +5,6 @@ the directional-light images hashed; the cyclic-GC guard safe for two threads.""
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import os
@@ -15,24 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from misen_app.cli import main
 from misen_app.model.gating import GatingError, GatingMachine, StepState
-
-
-def _run(capsys, *argv):
-    rc = main([*map(str, argv), "--json"])
-    return rc, json.loads(capsys.readouterr().out)
-
-
-@pytest.fixture(scope="module")
-def incision_set(tmp_path_factory):
-    """One generated complete incision (after, before and the two directional-light images)."""
-    from misen_app.phantoms.surgical_images import write_dataset
-
-    d = tmp_path_factory.mktemp("inc")
-    row = next(csv.DictReader(open(write_dataset("incision", d, 1, seed=7), encoding="utf-8")))
-    assert row["complete"] == "1" and row["lit_top"] and row["lit_bottom"]
-    return d, row
 
 
 def _incision_args(d, row, *extra):
@@ -92,25 +74,25 @@ def _ct(path, value):
     return path
 
 
-def test_the_machine_binds_the_procedure_to_its_ct_cli_too(capsys, tmp_path, monkeypatch):
+def test_the_machine_binds_the_procedure_to_its_ct_cli_too(misen_json, tmp_path, monkeypatch):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     a, b = _ct(tmp_path / "a.nii.gz", 10), _ct(tmp_path / "b.nii.gz", 20)
     st = tmp_path / "g.json"
-    assert _run(capsys, "gate", "new", st, "--sensors", "vision")[0] == 0
-    rc, out = _run(capsys, "gate", "start", st, "--volume", a)        # the first start binds it
+    assert misen_json("gate", "new", st, "--sensors", "vision")[0] == 0
+    rc, out = misen_json("gate", "start", st, "--volume", a)        # the first start binds it
     assert rc == 0 and out["case"]["sha256"]
-    rc, out = _run(capsys, "gate", "finish", st, "--volume", b)
+    rc, out = misen_json("gate", "finish", st, "--volume", b)
     assert rc == 1 and "the open CT is" in out["error"] and "started on" in out["error"]
-    rc, out = _run(capsys, "gate", "finish", st)                      # bound: no CT given is refused too
+    rc, out = misen_json("gate", "finish", st)                      # bound: no CT given is refused too
     assert rc == 1 and "no CT is open" in out["error"]
     assert json.loads(st.read_text())["machine"]["steps"][0]["state"] == "running"
-    rc, out = _run(capsys, "gate", "abort", st, "--reason", "wrong patient")   # stopping is never refused
+    rc, out = misen_json("gate", "abort", st, "--reason", "wrong patient")   # stopping is never refused
     assert rc == 0 and out["steps"][0]["aborted"]
-    assert _run(capsys, "gate", "retry", st, "--volume", a)[0] == 0
+    assert misen_json("gate", "retry", st, "--volume", a)[0] == 0
     # `gate new --volume` binds at once
     st2 = tmp_path / "g2.json"
-    assert _run(capsys, "gate", "new", st2, "--sensors", "vision", "--volume", b)[0] == 0
-    assert _run(capsys, "gate", "start", st2, "--volume", a)[0] == 1
+    assert misen_json("gate", "new", st2, "--sensors", "vision", "--volume", b)[0] == 0
+    assert misen_json("gate", "start", st2, "--volume", a)[0] == 1
     # the machine alone: the same rule, the pane's too
     m = GatingMachine(("vision",))
     m.set_open_case({"sha256": "aa", "series_uid": None, "description": "A"})
@@ -139,9 +121,9 @@ def test_a_procedure_begun_with_no_ct_is_not_bound_to_a_ct_given_later():
 
 
 # ------------------------------------------------------------------------------------------ 5. image time
-def test_the_image_time_is_checked_not_the_verdict_time(capsys, tmp_path, monkeypatch, incision_set):
+def test_the_image_time_is_checked_not_the_verdict_time(misen_json, tmp_path, monkeypatch, incisions_seed7):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
-    d, row = incision_set
+    d, (row, _) = incisions_seed7
     m = GatingMachine(("vision",))
     m.start("incision")
     m.finish("incision", now=100.0)
@@ -162,46 +144,46 @@ def test_the_image_time_is_checked_not_the_verdict_time(capsys, tmp_path, monkey
     # the CLI: a file older than 'finish' is refused; the file's time is named as such
     st = tmp_path / "g.json"
     for args in (("new", st, "--sensors", "vision"), ("start", st)):
-        assert _run(capsys, "gate", *args)[0] == 0
+        assert misen_json("gate", *args)[0] == 0
     old = time.time() - 600
     for key in ("image", "lit_top", "lit_bottom"):
         os.utime(d / row[key], (old, old))
-    assert _run(capsys, "gate", "finish", st)[0] == 0
-    rc, out = _run(capsys, *_incision_args(d, row))
+    assert misen_json("gate", "finish", st)[0] == 0
+    rc, out = misen_json(*_incision_args(d, row))
     assert out["source"]["taken_at"] == pytest.approx(old) and out["source"]["taken_at_from"] == "file_mtime"
     (tmp_path / "v.json").write_text(json.dumps(out))
-    rc, res = _run(capsys, "gate", "verdict", st, tmp_path / "v.json")
+    rc, res = misen_json("gate", "verdict", st, tmp_path / "v.json")
     assert rc == 1 and "file last modified" in res["error"] and "before the robot reported" in res["error"]
     # the capture time given: it decides (an ISO time before 'finish' is refused, a later one accepted)
-    rc, out = _run(capsys, *_incision_args(d, row, "--taken-at", "2020-01-01T00:00:00Z"))
+    rc, out = misen_json(*_incision_args(d, row, "--taken-at", "2020-01-01T00:00:00Z"))
     assert out["source"]["taken_at"] == 1577836800.0 and out["source"]["taken_at_from"] == "given"
-    rc, out = _run(capsys, *_incision_args(d, row, "--taken-at", str(time.time() + 1)))
+    rc, out = misen_json(*_incision_args(d, row, "--taken-at", str(time.time() + 1)))
     (tmp_path / "v.json").write_text(json.dumps(out))
-    rc, res = _run(capsys, "gate", "verdict", st, tmp_path / "v.json")
+    rc, res = misen_json("gate", "verdict", st, tmp_path / "v.json")
     assert rc == 0 and res["steps"][0]["reports"]["vision"]["outcome"] == "complete"
     # a fresh file: accepted, with the warning that a file's time is weaker evidence
     st2 = tmp_path / "g2.json"
     for args in (("new", st2, "--sensors", "vision"), ("start", st2), ("finish", st2)):
-        assert _run(capsys, "gate", *args)[0] == 0
+        assert misen_json("gate", *args)[0] == 0
     for key in ("image", "lit_top", "lit_bottom"):
         os.utime(d / row[key])
-    rc, out = _run(capsys, *_incision_args(d, row))
+    rc, out = misen_json(*_incision_args(d, row))
     (tmp_path / "v.json").write_text(json.dumps(out))
-    rc, res = _run(capsys, "gate", "verdict", st2, tmp_path / "v.json")
+    rc, res = misen_json("gate", "verdict", st2, tmp_path / "v.json")
     assert rc == 0 and any("modification time" in w for w in res["warnings"])
     # --frame against --last-frame: the frame index decides, whatever the file's time
     st3 = tmp_path / "g3.json"
     for args in (("new", st3, "--sensors", "vision", "--camera", "cam0", "--session", "S1"), ("start", st3),
                  ("finish", st3, "--last-frame", 10)):
-        assert _run(capsys, "gate", *args)[0] == 0
+        assert misen_json("gate", *args)[0] == 0
     os.utime(d / row["image"], (old, old))
-    rc, out = _run(capsys, *_incision_args(d, row, "--camera", "cam0", "--frame", 11, "--session", "S1"))
+    rc, out = misen_json(*_incision_args(d, row, "--camera", "cam0", "--frame", 11, "--session", "S1"))
     (tmp_path / "v.json").write_text(json.dumps(out))
-    assert _run(capsys, "gate", "verdict", st3, tmp_path / "v.json")[0] == 0
+    assert misen_json("gate", "verdict", st3, tmp_path / "v.json")[0] == 0
 
 
 # ------------------------------------------------------------------------------------------ 6. interrupted
-def test_a_step_running_at_a_crash_is_taken_up_interrupted(capsys, tmp_path, monkeypatch):
+def test_a_step_running_at_a_crash_is_taken_up_interrupted(misen_json, tmp_path, monkeypatch):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
     m = GatingMachine(("vision", "encoder"))
     for name in ("incision",):
@@ -211,16 +193,16 @@ def test_a_step_running_at_a_crash_is_taken_up_interrupted(capsys, tmp_path, mon
     m.start("retraction")
     st = tmp_path / "procedure.json"
     st.write_text(json.dumps({"format": "misen-gating-1", "machine": m.to_dict()}))   # then the app crashed
-    rc, out = _run(capsys, "gate", "resume", st)
+    rc, out = misen_json("gate", "resume", st)
     step = out["steps"][1]
     assert rc == 0 and step["state"] == "running" and step["interrupted"] and out["interrupted"] == ["retraction"]
     assert "interrupted" in out["next_action"] and "Robot: done" in out["next_action"]
-    rc, out = _run(capsys, "gate", "status", st)
+    rc, out = misen_json("gate", "status", st)
     assert out["interrupted"] == ["retraction"] and out["steps"][1]["interrupted"]
     # nothing goes on silently: a sensor report is refused until a person confirms or aborts
-    rc, out = _run(capsys, "gate", "report", st, "encoder", "complete")
+    rc, out = misen_json("gate", "report", st, "encoder", "complete")
     assert rc == 1 and "interrupted" in out["error"]
-    rc, out = _run(capsys, "gate", "finish", st, "--user", "dr b")
+    rc, out = misen_json("gate", "finish", st, "--user", "dr b")
     assert rc == 0 and out["interrupted"] == [] and out["steps"][1]["state"] == "awaiting confirmation"
     from misen_app.model import audit as shared
 
@@ -236,10 +218,10 @@ def test_a_step_running_at_a_crash_is_taken_up_interrupted(capsys, tmp_path, mon
 
 
 # ------------------------------------------------------------------------------------------ 7. lit images
-def test_directional_light_images_are_hashed_into_the_verdict(capsys, tmp_path, monkeypatch, incision_set):
+def test_directional_light_images_are_hashed_into_the_verdict(misen_json, tmp_path, monkeypatch, incisions_seed7):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
-    d, row = incision_set
-    rc, out = _run(capsys, *_incision_args(d, row, "--lit-top", d / row["lit_top"], "--lit-bottom",
+    d, (row, _) = incisions_seed7
+    rc, out = misen_json(*_incision_args(d, row, "--lit-top", d / row["lit_top"], "--lit-bottom",
                                            d / row["lit_bottom"]))
     assert rc == 0
     src = out["source"]
