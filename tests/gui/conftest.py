@@ -148,3 +148,18 @@ def registration_window(shared_window, sphere_volume, qapp):
     w._test_panels = []
     for name in REGISTRATION_LAYERS:
         w.case.remove_layer(name)
+
+
+@pytest.fixture
+def walk(shared_window, head, qapp):
+    """``(window, (landmarks, registration, planning panels))``: the shared window on the synthetic head
+    with the three panels open, the head's landmarks found (from its truth) and validated."""
+    from .helpers import close_panels, landmark_result, open_with_panels
+
+    vol, lm, _truth = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    panels[0].set_result(landmark_result(lm))
+    panels[0].validate_all()
+    yield w, panels
+    close_panels(w, qapp, panels)

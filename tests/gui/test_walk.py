@@ -8,22 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from .helpers import close_panels, open_with_panels
-from .helpers import landmark_result as _result
-
-
-@pytest.fixture
-def walk(shared_window, head, qapp):
-    """The shared window on the synthetic head with the landmarks, registration and planning panels; the
-    head's landmarks found (from its truth) and validated."""
-    vol, lm, _truth = head
-    w = shared_window
-    panels = open_with_panels(w, qapp, vol, lm)
-    panels[0].set_result(_result(lm))
-    panels[0].validate_all()
-    yield w, panels
-    close_panels(w, qapp, panels)
-
 
 def test_a_simulated_rig_registration_is_labelled_simulated_and_its_other_head_named(walk, tmp_path):
     """Before: Cameras > Register with the simulated rig on an open CT pushed the rig's generated points into
