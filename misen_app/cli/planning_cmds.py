@@ -505,7 +505,9 @@ def _plan_send(args) -> int:
 
 
 def _bench_clearance(args) -> int:
-    """EDT once per mask (cached) vs recomputing it for each trajectory, on a synthetic 1 mm grid."""
+    """Clearance of N trajectories from one new mask on a synthetic 1 mm grid: the distance index (new,
+    exact where asked) against the whole distance transform (old), each from scratch, in this run; and
+    the largest difference of the minimum clearances (float32 rounding of the old map)."""
     import time
 
     from misen_app.cli._output import emit
@@ -521,21 +523,23 @@ def _bench_clearance(args) -> int:
         mask[c[0] - 2:c[0] + 2, c[1] - 2:c[1] + 2, :] = True
     vol = Volume.from_spacing(np.zeros((n, n, n), np.float32))
     trajs = [Trajectory(f"t{i}", rng.uniform(0, n - 1, 3), rng.uniform(0, n - 1, 3)) for i in range(args.trajectories)]
-    safety._EDT_CACHE.clear()
-    t0 = time.perf_counter()
-    crit = safety.CriticalStructures(vol, mask)
-    for t in trajs:
-        safety.clearance_profile(t, crit)
-    cached = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for t in trajs:
+    import scipy.ndimage  # noqa: F401 - imports outside the timings
+    import scipy.spatial  # noqa: F401
+
+    mins, secs = {}, {}
+    for name, cls in (("new", safety.CriticalStructures), ("old", safety.FullMapCriticalStructures)):
         safety._EDT_CACHE.clear()
-        safety.clearance_profile(t, crit)
-    uncached = time.perf_counter() - t0
-    emit(args, {"grid": [n, n, n], "trajectories": len(trajs), "cached_s": cached, "recomputed_s": uncached,
-                "speedup": uncached / cached},
-         f"{len(trajs)} trajectories on {n}^3: cached EDT {cached:.3f} s, recomputed {uncached:.3f} s "
-         f"({uncached / cached:.1f}x)")
+        c0 = time.process_time()
+        crit = cls(vol, mask)
+        mins[name] = [safety.clearance_profile(t, crit).min_clearance_mm for t in trajs]
+        secs[name] = time.process_time() - c0
+    diff = float(np.max(np.abs(np.subtract(mins["new"], mins["old"]))))
+    emit(args, {"grid": [n, n, n], "trajectories": len(trajs), "index_cpu_s": secs["new"],
+                "full_map_cpu_s": secs["old"], "speedup": secs["old"] / max(secs["new"], 1e-9),
+                "max_min_clearance_difference_mm": diff, "timer": "CPU seconds (time.process_time)"},
+         f"{len(trajs)} trajectories on {n}^3 from one new mask: distance index {secs['new']:.3f} s CPU, whole "
+         f"distance map {secs['old']:.3f} s ({secs['old'] / max(secs['new'], 1e-9):.1f}x); minimum clearances "
+         f"differ by up to {diff:.1e} mm")
     return 0
 
 
@@ -571,6 +575,7 @@ def _bench_kocher(args) -> int:
         source = "demo head phantom"
     # imports and first-call set-up outside the timings
     import scipy.ndimage  # noqa: F401
+    import scipy.spatial  # noqa: F401
     import skimage.graph  # noqa: F401
     from misen_app.core.landmarks import orientation  # noqa: F401
 
@@ -634,16 +639,14 @@ def _bench_kocher(args) -> int:
             mask = safety.critical_from_labels(volume, extras["labels"], extras.get("label_names")).mask
         c0 = time.process_time()
         crit = safety.CriticalStructures(volume, mask, name=crit_name)
-        crit.distance_map()
-        drag["critical"] = {"structures": crit_name, "voxels": crit.voxel_count,
-                            "distance_map_cpu_s": time.process_time() - c0}
-
-        class _RehashingCritical(safety.CriticalStructures):  # the former lookup: the mask hashed per query
-            def distance_map(self):
-                sp = self.volume.spacing
-                return safety.distance_map_mm(self.mask, (sp[2], sp[1], sp[0]))
-
-        old_crit = _RehashingCritical(volume, mask, name=crit_name)
+        crit.nearest()    # new: the distance index (exact where asked)
+        index_cpu = time.process_time() - c0
+        c0 = time.process_time()
+        old_crit = safety.FullMapCriticalStructures(volume, mask, name=crit_name)
+        old_crit.distance_map()   # old: the whole distance transform
+        map_cpu = time.process_time() - c0
+        drag["critical"] = {"structures": crit_name, "voxels": crit.voxel_count, "index_cpu_s": index_cpu,
+                            "distance_map_cpu_s": map_cpu, "one_time_speedup": map_cpu / max(index_cpu, 1e-9)}
         for name, vol, cr in (("new", volume, crit), ("old", old_vol, old_crit)):
             c0 = time.process_time()
             for k in range(args.drags):
@@ -671,8 +674,10 @@ def _bench_kocher(args) -> int:
                      f"({drag['speedup']:.1f}x)")
         if "critical" in drag:
             c = drag["critical"]
-            lines.append(f"  with critical structures ({c['structures']}, {c['voxels']} voxels): distance map "
-                         f"{c['distance_map_cpu_s']:.1f} s CPU once; per drag new {c['new']['cpu_ms_per_refresh']:.1f} ms "
+            lines.append(f"  with critical structures ({c['structures']}, {c['voxels']} voxels): once per mask, new "
+                         f"distance index {c['index_cpu_s']:.2f} s CPU, old whole distance map "
+                         f"{c['distance_map_cpu_s']:.1f} s ({c['one_time_speedup']:.0f}x); per drag new "
+                         f"{c['new']['cpu_ms_per_refresh']:.1f} ms "
                          f"CPU, old {c['old']['cpu_ms_per_refresh']:.1f} ms ({c['speedup']:.1f}x); min distance "
                          f"{c['new']['min_distance_to_critical_mm']:.2f} / {c['old']['min_distance_to_critical_mm']:.2f} mm")
         return "\n".join(lines)
@@ -778,7 +783,7 @@ def register(sub, bench) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_plan_send)
 
-    b = bench.add_parser("planning-clearance", help="clearance: cached EDT vs recomputed per trajectory")
+    b = bench.add_parser("planning-clearance", help="clearance from a new mask: distance index vs whole distance map")
     b.add_argument("--size", type=int, default=96)
     b.add_argument("--trajectories", type=int, default=10)
     b.add_argument("--json", action="store_true")
@@ -791,7 +796,8 @@ def register(sub, bench) -> None:
     b.add_argument("--new-only", action="store_true", help="time the new search only (no old run)")
     b.add_argument("--drags", type=int, default=10, help="drag refreshes timed (default 10)")
     b.add_argument("--critical", action="store_true",
-                   help="also time the clearance per drag with critical structures (the demo's vessel labels, "
-                        "else >= 150 HU): the one-time distance map takes ~30 s CPU on the demo head")
+                   help="also time the critical structures (the demo's vessel labels, else >= 150 HU): once per "
+                        "mask the distance index (new) vs the whole distance map (old, ~30 s CPU on the demo "
+                        "head), then the clearance per drag with each")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_bench_kocher)

@@ -1,14 +1,13 @@
 """The planning panel's heavy steps as module-level functions for :func:`misen_app.pipelines.isolated.run_isolated`
 (a child process: ``scipy.ndimage`` holds the GIL, so in a worker thread they would freeze the GUI).
 
-Each takes what it needs (the volume and parameters) and returns small, picklable results; the distance map
-of a critical-structure mask comes back with its mask so the GUI can prime the cache
-(:func:`misen_app.core.planning.safety.prime_distance_map`) instead of computing it on the GUI thread.
+Each takes what it needs (the volume and parameters) and returns small, picklable results; the distance
+index of a critical-structure mask (:class:`misen_app.core.planning.safety.NearestCritical`) comes back with
+its mask so the GUI hands it to its ``CriticalStructures`` (``use_nearest``) instead of building it on the
+GUI thread.
 """
 
 from __future__ import annotations
-
-import numpy as np
 
 
 def _spacing_kji(volume):
@@ -17,29 +16,29 @@ def _spacing_kji(volume):
 
 
 def critical_from_labels_job(volume, labels, label_names, progress=None, cancel=None):
-    """(mask, name, description, distance map) of the vessel-like labels."""
-    from misen_app.core.planning.safety import critical_from_labels, distance_map_mm
+    """(mask, name, description, distance index) of the vessel-like labels."""
+    from misen_app.core.planning.safety import NearestCritical, critical_from_labels
     from misen_app.pipelines.progress import report
 
     report(progress, 0.05, "critical structures from the labels")
     crit = critical_from_labels(volume, labels, label_names)
-    report(progress, 0.2, "distance map")
-    dist = distance_map_mm(crit.mask, _spacing_kji(volume))
+    report(progress, 0.2, "distance index")
+    near = NearestCritical(crit.mask, _spacing_kji(volume))
     report(progress, 1.0, "done")
-    return crit.mask, crit.name, crit.description, np.asarray(dist)
+    return crit.mask, crit.name, crit.description, near
 
 
 def critical_from_threshold_job(volume, low_hu, progress=None, cancel=None):
-    """(mask, name, description, distance map) of the intracranial voxels >= ``low_hu``."""
-    from misen_app.core.planning.safety import distance_map_mm, threshold_mask
+    """(mask, name, description, distance index) of the intracranial voxels >= ``low_hu``."""
+    from misen_app.core.planning.safety import NearestCritical, threshold_mask
     from misen_app.pipelines.progress import report
 
     report(progress, 0.05, "threshold inside the skull")
     mask = threshold_mask(volume, low_hu)
-    report(progress, 0.4, "distance map")
-    dist = distance_map_mm(mask, _spacing_kji(volume))
+    report(progress, 0.4, "distance index")
+    near = NearestCritical(mask, _spacing_kji(volume))
     report(progress, 1.0, "done")
-    return mask, f"voxels >= {low_hu:.0f} HU", f"intracranial voxels >= {low_hu:.0f} HU", np.asarray(dist)
+    return mask, f"voxels >= {low_hu:.0f} HU", f"intracranial voxels >= {low_hu:.0f} HU", near
 
 
 def kocher_job(volume, landmarks, side, diameter_mm, progress=None, cancel=None):

@@ -34,5 +34,7 @@ def test_bench_kocher_reports_new_vs_old_with_identical_answers(monkeypatch, cap
     assert d["new"]["cpu_ms_per_refresh"] > 0 and d["old"]["cpu_ms_per_refresh"] > 0
     c = d["critical"]
     assert c["structures"] == "the phantom's vessel labels" and c["voxels"] > 100
-    assert c["new"]["min_distance_to_critical_mm"] == c["old"]["min_distance_to_critical_mm"]
+    # the distance index (new) gives the whole transform's (old) figure, up to its float32 rounding
+    assert c["new"]["min_distance_to_critical_mm"] == pytest.approx(c["old"]["min_distance_to_critical_mm"], abs=1e-4)
     assert np.isfinite(c["new"]["min_distance_to_critical_mm"]) and c["distance_map_cpu_s"] > 0
+    assert c["index_cpu_s"] > 0 and c["one_time_speedup"] == pytest.approx(c["distance_map_cpu_s"] / c["index_cpu_s"])

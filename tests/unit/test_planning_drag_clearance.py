@@ -1,6 +1,6 @@
-"""The clearance of a trajectory while its entry or target is dragged: the critical structures' distance
-map is looked up once per mask, not hashed again at every query (the hash of a 512 x 512 x 425 mask took
-~25 ms of each drag refresh); the figures are those of a fresh lookup."""
+"""The clearance of a trajectory while its entry or target is dragged: the critical structures' mask is
+not hashed again at every query (the hash of a 512 x 512 x 425 mask took ~25 ms of each drag refresh; the
+distance index, safety.NearestCritical, needs no hash at all); the figures are those of a fresh lookup."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from misen_app.core.planning.trajectory import Trajectory
 from misen_app.core.volume import Volume
 
 
-def test_clearance_queries_hash_the_mask_once_and_match_a_fresh_lookup(monkeypatch):
+def test_clearance_queries_never_hash_the_mask_and_match_a_fresh_lookup(monkeypatch):
     n = 48
     mask = np.zeros((n, n, n), bool)
     mask[20:24, 10:40, 30:33] = True  # a vessel-like bar
@@ -24,7 +24,7 @@ def test_clearance_queries_hash_the_mask_once_and_match_a_fresh_lookup(monkeypat
     rng = np.random.default_rng(3)
     trajs = [Trajectory(f"t{i}", rng.uniform(0, 40, 3), rng.uniform(0, 40, 3)) for i in range(12)]
     mins = [safety.clearance_profile(t, crit).min_clearance_mm for t in trajs]
-    assert len(calls) == 1
+    assert calls == []
     for t, m in zip(trajs, mins):  # the same figure as a new CriticalStructures (a new lookup) gives
         assert m == safety.clearance_profile(t, safety.CriticalStructures(vol, mask.copy())).min_clearance_mm
     # a known answer: a point 5 mm above the bar's top face along z (k), instrument radius 1.5 mm

@@ -86,7 +86,6 @@ def test_clearance_cylinder_known_distance_and_cache():
         t = Trajectory("p", [30 + offset, 5, 30], [30 + offset, 55, 30], diameter_mm=2.0)
         prof = safety.clearance_profile(t, crit)
         assert prof.min_clearance_mm == pytest.approx(offset - 3.0 - 1.0, abs=0.6)
-    assert len(safety._EDT_CACHE) >= 1
     before = safety.distance_map_mm(mask, (1.0, 1.0, 1.0))
     assert safety.distance_map_mm(mask.copy(), (1.0, 1.0, 1.0)) is before  # cached by content
     near = safety.clearance_profile(Trajectory("n", [35.5, 5, 30], [35.5, 55, 30], diameter_mm=2.0), crit)

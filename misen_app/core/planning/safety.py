@@ -1,13 +1,21 @@
 """Safety of a trajectory: clearance of the instrument tube from critical structures, and the motor strip.
 
 Critical structures are a boolean mask on the volume's voxel grid (a threshold segmentation such as
-contrast-filled vessels, a painted region, or labels of the phantom's label volume). The Euclidean
-distance transform of its complement (``scipy.ndimage.distance_transform_edt`` with the voxel spacing)
-gives, at every voxel centre, the distance (mm) to the nearest critical voxel centre. It is computed
-once per mask (cached by the mask's hash) and sampled trilinearly along the path. The clearance of the
-instrument is ``distance - half a voxel - instrument radius``: the half voxel moves the measurement from
-the critical voxel's centre to its face, the radius from the axis to the tube's wall. Negative clearance
-means the tube intersects the structure.
+contrast-filled vessels, a painted region, or labels of the phantom's label volume). The clearance is
+sampled trilinearly along the path from the distance (mm) of the voxel centres around each point to the
+nearest critical voxel centre: the values of the Euclidean distance transform of the mask's complement
+(``scipy.ndimage.distance_transform_edt`` with the voxel spacing). The transform of the whole CT cost
+26-29 s CPU once per mask on the demo head (512 x 512 x 425); only the few voxels around the path are ever
+read, so :class:`NearestCritical` gives those same values where they are asked for: a k-d tree
+(``scipy.spatial.cKDTree``) over the mask's boundary voxels -- the nearest critical voxel centre to any
+voxel centre outside the mask has a face-neighbour outside the mask (a step from it toward the point
+shortens every non-zero axis gap, which on the grid is at least one voxel), so the boundary suffices and
+the answer is exact. It is built once per mask (in the job that makes the mask; ~0.5 s on the demo head:
+``misen bench kocher --critical`` and ``misen bench planning-clearance`` measure both ways in one run).
+:func:`distance_map_mm` (the whole transform, cached by the mask's hash) stays for what needs a full map.
+The clearance of the instrument is ``distance - half a voxel - instrument radius``: the half voxel moves
+the measurement from the critical voxel's centre to its face, the radius from the axis to the tube's wall.
+Negative clearance means the tube intersects the structure.
 
 Thesis 2.3.1.1: "The entry site must [be] at least 1 cm anterior to the coronal suture to avoid the motor
 strip." :func:`motor_strip_check` measures the entry's distance anterior to a user-marked coronal suture
@@ -71,21 +79,55 @@ def distance_map_mm(mask: np.ndarray, spacing_kji) -> np.ndarray:
     return dist
 
 
-def prime_distance_map(mask: np.ndarray, spacing_kji, dist: np.ndarray) -> None:
-    """Put a distance map computed elsewhere (a worker process) into the cache of :func:`distance_map_mm`,
-    so the first clearance query on the GUI thread does not compute it again."""
-    mask = np.asarray(mask, dtype=bool)
-    spacing_kji = tuple(float(s) for s in spacing_kji)
-    dist = np.asarray(dist, dtype=np.float32)
-    if dist.shape != mask.shape:
-        raise SafetyError(f"distance map shape {dist.shape} does not match the mask {mask.shape}")
-    dist.setflags(write=False)
-    key = _edt_key(mask, spacing_kji)
-    with _EDT_LOCK:
-        _EDT_CACHE[key] = dist
-        _EDT_CACHE.move_to_end(key)
-        while len(_EDT_CACHE) > _EDT_CACHE_SIZE:
-            _EDT_CACHE.popitem(last=False)
+class NearestCritical:
+    """The distance (mm) from voxel centres to the nearest ``True`` voxel centre of ``mask`` -- the values
+    of :func:`distance_map_mm` (0 inside, +inf for an empty mask), computed only where asked (module
+    docstring). Picklable: a worker process builds it and hands it over."""
+
+    def __init__(self, mask: np.ndarray, spacing_kji) -> None:
+        from scipy import ndimage
+        from scipy.spatial import cKDTree
+
+        mask = np.asarray(mask, dtype=bool)
+        self.shape = mask.shape
+        self.spacing_kji = np.asarray([float(s) for s in spacing_kji])
+        self._mask = mask
+        idx = np.argwhere(mask)
+        self.tree = None
+        if len(idx):
+            lo = np.maximum(idx.min(axis=0) - 1, 0)
+            hi = np.minimum(idx.max(axis=0) + 2, mask.shape)
+            box = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+            # face-neighbours only (the default structure); the CT's own border is no outside
+            edge = box & ~ndimage.binary_erosion(box, border_value=1)
+            self.tree = cKDTree((np.argwhere(edge) + lo) * self.spacing_kji)
+
+    def at_voxels(self, kji: np.ndarray) -> np.ndarray:
+        """Distance (mm, float32 as the transform's map) at integer voxel indices ``kji`` (n x 3)."""
+        kji = np.asarray(kji, dtype=np.intp).reshape(-1, 3)
+        if self.tree is None:
+            return np.full(len(kji), np.inf, dtype=np.float32)
+        d, _ = self.tree.query(kji * self.spacing_kji)
+        d = d.astype(np.float32)
+        d[self._mask[kji[:, 0], kji[:, 1], kji[:, 2]]] = 0.0
+        return d
+
+    def interpolate(self, coords_kji: np.ndarray) -> np.ndarray:
+        """Trilinear interpolation of the distances at fractional voxel positions inside the grid (n x 3),
+        as ``ndimage.map_coordinates(distance map, order=1, mode="nearest")`` does on the full map (a
+        non-empty mask: an empty one has no finite distance to interpolate)."""
+        c = np.asarray(coords_kji, dtype=float).reshape(-1, 3)
+        dims = np.asarray(self.shape)
+        base = np.clip(np.floor(c).astype(np.intp), 0, np.maximum(dims - 2, 0))
+        frac = np.clip(c - base, 0.0, 1.0)
+        frac[:, dims < 2] = 0.0
+        corners = np.array([[a, b, g] for a in (0, 1) for b in (0, 1) for g in (0, 1)])
+        vox = np.minimum(base[:, None, :] + corners[None], dims - 1)          # n x 8 x 3
+        flat = np.ravel_multi_index(vox.reshape(-1, 3).T, self.shape)
+        uniq, inv = np.unique(flat, return_inverse=True)
+        vals = self.at_voxels(np.column_stack(np.unravel_index(uniq, self.shape)))[inv].reshape(-1, 8)
+        w = np.where(corners[None], frac[:, None, :], 1.0 - frac[:, None, :]).prod(axis=2)   # n x 8
+        return (w * vals).sum(axis=1)
 
 
 @dataclass
@@ -108,10 +150,28 @@ class CriticalStructures:
     def voxel_count(self) -> int:
         return int(self.mask.sum())
 
+    def nearest(self) -> NearestCritical:
+        """The :class:`NearestCritical` of the mask, built once per mask object (replace ``mask`` rather
+        than editing it in place, as for a volume's array); :meth:`use_nearest` hands over one built
+        elsewhere (a worker process)."""
+        cached = self.__dict__.get("_nearest")
+        if cached is not None and cached[0] is self.mask:
+            return cached[1]
+        sp = self.volume.spacing  # (i, j, k)
+        near = NearestCritical(self.mask, (sp[2], sp[1], sp[0]))
+        self.__dict__["_nearest"] = (self.mask, near)
+        return near
+
+    def use_nearest(self, near: NearestCritical) -> None:
+        """Use ``near`` (built from this mask, e.g. by the job that made it) for the distance queries."""
+        if tuple(near.shape) != tuple(self.mask.shape):
+            raise SafetyError(f"distance index shape {near.shape} does not match the mask {self.mask.shape}")
+        self.__dict__["_nearest"] = (self.mask, near)
+
     def distance_map(self) -> np.ndarray:
-        """:func:`distance_map_mm` of the mask, looked up once per mask object: the cache's key hashes the
-        whole mask (~25 ms for a 512 x 512 x 425 CT), which every clearance query -- each drag of an entry
-        or target -- paid again. Replace ``mask`` rather than editing it in place (as for a volume's array)."""
+        """:func:`distance_map_mm` of the whole mask (the full transform: seconds to half a minute on a CT;
+        the clearance does not need it), looked up once per mask object: the cache's key hashes the whole
+        mask (~25 ms for a 512 x 512 x 425 CT)."""
         cached = self.__dict__.get("_distance_map")
         if cached is not None and cached[0] is self.mask:
             return cached[1]
@@ -126,16 +186,30 @@ class CriticalStructures:
 
     def distance_mm(self, points_lps) -> np.ndarray:
         """Distance (mm) from LPS points to the nearest critical voxel's face (>= 0; 0 inside)."""
-        dist = self.distance_map()
-        if not self._has_voxels():
-            return np.full(len(np.atleast_2d(points_lps)), np.inf)
-        from scipy import ndimage
+        return self._distance_mm(points_lps, full_map=False)
 
+    def distance_mm_from_map(self, points_lps) -> np.ndarray:
+        """:meth:`distance_mm` sampled from the full distance map (:meth:`distance_map`): the former way,
+        the reference the benchmarks and tests compare with."""
+        return self._distance_mm(points_lps, full_map=True)
+
+    def _distance_mm(self, points_lps, full_map: bool) -> np.ndarray:
         ijk = self.volume.lps_to_voxel_points(points_lps)
         dims = np.array(self.volume.dims_ijk, dtype=float)
         inside = np.all((ijk >= -0.5) & (ijk <= dims - 0.5), axis=1)
-        coords = np.clip(ijk, 0, dims - 1)[:, ::-1].T
-        d = ndimage.map_coordinates(dist, coords, order=1, mode="nearest").astype(float)
+        coords = np.clip(ijk, 0, dims - 1)[:, ::-1]
+        if full_map:
+            dist = self.distance_map()
+            if not self._has_voxels():
+                return np.full(len(np.atleast_2d(points_lps)), np.inf)
+            from scipy import ndimage
+
+            d = ndimage.map_coordinates(dist, coords.T, order=1, mode="nearest").astype(float)
+        else:
+            near = self.nearest()
+            if near.tree is None:
+                return np.full(len(np.atleast_2d(points_lps)), np.inf)
+            d = near.interpolate(coords)
         half_voxel = 0.5 * float(np.min(self.volume.spacing))
         d = np.maximum(d - half_voxel, 0.0)
         # Outside the grid the mask says nothing: add the distance to the grid (a lower bound stays valid).
@@ -144,6 +218,14 @@ class CriticalStructures:
             gap = np.linalg.norm((ijk[out] - np.clip(ijk[out], 0, dims - 1)) * self.volume.spacing, axis=1)
             d[out] = d[out] + gap
         return d
+
+
+class FullMapCriticalStructures(CriticalStructures):
+    """:class:`CriticalStructures` whose distances come from the whole distance transform
+    (:meth:`~CriticalStructures.distance_mm_from_map`): the former way, the benchmarks' reference."""
+
+    def distance_mm(self, points_lps) -> np.ndarray:
+        return self.distance_mm_from_map(points_lps)
 
 
 @dataclass(frozen=True)

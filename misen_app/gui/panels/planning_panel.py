@@ -571,8 +571,8 @@ class PlanningPanel(QtWidgets.QWidget):
 
     def update_critical(self):
         """Critical structures for the clearance numbers: phantom vessel labels or a threshold. The mask
-        and its distance map are computed in a child process (job with progress and Cancel); the map
-        primes the clearance cache so no distance transform runs on the GUI thread."""
+        and its distance index (``safety.NearestCritical``) are made in a child process (job with progress
+        and Cancel), so no distance search is built on the GUI thread."""
         vol = self.case.volume
         mode = self.crit_mode.currentIndex()
         self.critical = None
@@ -605,14 +605,13 @@ class PlanningPanel(QtWidgets.QWidget):
             title = "Critical structures (threshold)"
 
         def done(result):
-            from misen_app.core.planning.safety import CriticalStructures, prime_distance_map
+            from misen_app.core.planning.safety import CriticalStructures
 
-            mask, name, description, dist = result
+            mask, name, description, near = result
             if self.case.volume is not vol:
                 return
-            sp = vol.spacing
-            prime_distance_map(mask, (sp[2], sp[1], sp[0]), dist)
             self.critical = CriticalStructures(vol, mask, name=name, description=description)
+            self.critical.use_nearest(near)   # built in the job, not on the GUI thread
             self.refresh_numbers()
 
         self._crit_job = self.window.run_job(title, fn, done, bind_volume=True)
