@@ -4,7 +4,8 @@ Status of each landmark:
 
 - ``"auto"``       found by ``misen_app.core.landmarks.localize_landmarks`` and not yet reviewed;
 - ``"corrected"``  moved by the user (drag in 3D or in a slice, or typed); ``moved_by`` says how
-  (``"drag"``, ``"cursor"``: placed at a point the user clicked, ``"typed"``);
+  (``"drag"``, ``"cursor"``: placed at a point the user clicked, ``"typed"``; ``""``: never moved; None:
+  not known -- an entry saved before ``moved_by`` was recorded, read by :meth:`LandmarkEntry.from_dict`);
 - ``"validated"``  accepted by the user (a clinician check, thesis §4.5: the human validates);
 - ``"missing"``    not found; ``reason`` says why.
 
@@ -58,7 +59,7 @@ class LandmarkEntry:
     evidence: dict[str, Any] = field(default_factory=dict)
     reason: str = ""
     auto_position_lps: np.ndarray | None = None    # where the algorithm put it (kept after corrections)
-    moved_by: str = ""                              # how it was last moved: "drag", "cursor", "typed" ("": never)
+    moved_by: str | None = ""   # how it was last moved: "drag", "cursor", "typed" ("": never; None: not known)
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name,
@@ -67,6 +68,50 @@ class LandmarkEntry:
                 "evidence": self.evidence, "reason": self.reason,
                 "auto_position": None if self.auto_position_lps is None else [float(v) for v in self.auto_position_lps],
                 "moved_by": self.moved_by}
+
+    @property
+    def maybe_dragged(self) -> bool:
+        """Moved by a drag, or moved in a way nobody recorded (:attr:`moved_by` None): a failed search
+        moved so is not taken for corrected."""
+        return self.moved_by == "drag" or (self.moved_by is None and self.status != "auto")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "LandmarkEntry":
+        """The inverse of :meth:`to_dict`. An entry saved before ``moved_by`` was recorded (no key) is read
+        honestly: never moved when it is the finder's ("auto", "missing") or validated where the finder put
+        it; otherwise *not known* (None), not "never moved". Raises :class:`LandmarkEditError` on a
+        malformed entry."""
+        if not isinstance(d, dict):
+            raise LandmarkEditError("a landmark entry is not an object")
+        name = str(d.get("name") or "")
+
+        def point(key):
+            v = d.get(key)
+            if v is None:
+                return None
+            try:
+                a = np.asarray(v, dtype=float).reshape(3)
+            except (TypeError, ValueError):
+                raise LandmarkEditError(f"{name}: {key} is not three numbers") from None
+            if not np.all(np.isfinite(a)):
+                raise LandmarkEditError(f"{name}: {key} is not finite")
+            return a
+
+        status = str(d.get("status", ""))
+        if status not in STATUSES:
+            raise LandmarkEditError(f"{name}: unknown status {status!r}")
+        pos, auto = point("position"), point("auto_position")
+        if pos is None and status != "missing":
+            raise LandmarkEditError(f"{name}: {status} without a position")
+        if "moved_by" in d:
+            moved = None if d["moved_by"] is None else str(d["moved_by"])
+        elif status in ("auto", "missing") or (pos is not None and auto is not None and np.allclose(pos, auto)):
+            moved = ""
+        else:
+            moved = None   # corrected (or validated away from the finder's spot) before moves were recorded
+        conf = d.get("confidence")
+        return cls(name, pos, status, None if conf is None else float(conf), str(d.get("who") or ""),
+                   str(d.get("when") or ""), dict(d.get("evidence") or {}), str(d.get("reason") or ""), auto, moved)
 
 
 class LandmarkSet:

@@ -419,7 +419,7 @@ class LandmarksPanel(QtWidgets.QWidget):
         ev = e.evidence or {}
         if e.status == "missing":
             return "missing"
-        if e.status == "corrected" and ev.get("gross_violation") and getattr(e, "moved_by", "") == "drag":
+        if e.status == "corrected" and ev.get("gross_violation") and e.maybe_dragged:   # (or moved unrecorded)
             return "failed_dragged"
         if (e.status == "validated" and ev.get("gross_violation") and e.auto_position_lps is not None
                 and np.allclose(e.position_lps, e.auto_position_lps)):
