@@ -142,7 +142,8 @@ def cmd_inspect_retraction(args) -> int:
     out = r.to_dict()
     out["source"] = _source(args, {"file": (args.image, digest)})
     emit(args, out, lambda: (f"{'COMPLETE' if r.complete else 'INCOMPLETE'}  free diameter "
-                             f"{('%.1f mm' % r.diameter_mm) if r.diameter_mm is not None else 'unknown'}\n"
+                             f"{('%.1f mm' % r.diameter_mm) if r.diameter_mm is not None else 'unknown'}"
+                             + (f" (doubt: {r.diameter_doubt})" if r.diameter_doubt else "") + "\n"
                              + r.reason + "".join(f"\nwarning: {w}" for w in r.warnings)))
     return 0
 

@@ -58,7 +58,8 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
                                centres_hint=ctx.retraction_centres)
         ctx.retraction_centres = r.centres if r.center_px is not None else None
         d = r.to_dict()
-        d["overlay"] = {"inscribed_circle": d["inscribed_circle"]}
+        # a circle whose diameter is not trusted (ambiguous scale, possible leak) is drawn dashed
+        d["overlay"] = {"inscribed_circle": d["inscribed_circle"], "doubt": d["diameter_trust"] != "measured"}
         found = r.center_px is not None
         v = Verdict("retraction", r.complete, float(r.diameter_mm or 0.0), r.confidence, source, d, list(r.warnings),
                     outcome="" if found else "not_found")

@@ -112,6 +112,11 @@ BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (
 PITCH_BAR_RATIO = (0.6, 1.45)   # accepted (pitch / measured bar thickness) / (spacing / bar width); above,
                                 # with no blade showing 3 tines, a missed middle tine is not ruled out
 MISSING_TINE_PENALTY = 0.5      # tines explained by a pitch, less this per empty lattice point between them
+CLIP_TO_BLADES = True           # the free space is clipped to the band between the cross-bars (_clip_to_blades)
+MIN_PRONGS = 3                  # a blade carries at least this many prongs across its cross-bar (fit_pitch)
+BAR_SEEN_PX = 12.0              # a cross-bar thinner than this (image px) is a sliver of it: its length is not used
+BAR_FIT_SLACK = 1.15            # ... with this slack on the bar length (a bar end cut by the image edge)
+AMBIGUOUS_SPREAD = 1.25         # diameters under the plausible scales this far apart: no diameter is reported
 MISSED_RATIO = 2.2              # above (x nominal), with no blade showing 3 tines: a middle tine was missed
 
 
@@ -381,6 +386,13 @@ class RetractionResult:
     method: str = "regions"
     diameter_range_mm: tuple[float, float] | None = None
     centres: np.ndarray | None = field(default=None, repr=False)
+    #: how far ``diameter_mm`` can be trusted: "measured"; "weak" (uncertain: the scale not cross-checked or
+    #: the circle maybe leaked, the number as measured); "ambiguous" (the plausible scales give diameters
+    #: more than AMBIGUOUS_SPREAD apart: ``diameter_mm`` is None, the range in ``diameter_range_mm``); "none"
+    #: (no scale). ``diameter_doubt`` says why, ``diameter_as_measured_mm`` is the reading under the first scale
+    diameter_trust: str = "measured"
+    diameter_doubt: str | None = None
+    diameter_as_measured_mm: float | None = None
 
     def to_dict(self) -> dict:
         return {"action": "retraction", "complete": bool(self.complete),
@@ -393,7 +405,12 @@ class RetractionResult:
                 "reason": self.reason, "warnings": self.warnings, "confidence": float(self.confidence),
                 "uncertain": bool(self.uncertain), "method": self.method,
                 "diameter_range_mm": None if self.diameter_range_mm is None else
-                [round(float(v), 3) for v in self.diameter_range_mm]}
+                [round(float(v), 3) for v in self.diameter_range_mm],
+                "diameter_trust": self.diameter_trust if self.diameter_mm is not None else
+                ("none" if self.diameter_trust == "measured" else self.diameter_trust),
+                "diameter_doubt": self.diameter_doubt if self.diameter_mm is not None or self.diameter_doubt else self.reason,
+                "diameter_as_measured_mm": None if self.diameter_as_measured_mm is None else
+                round(float(self.diameter_as_measured_mm), 3)}
 
 
 def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAULT_PLANNED_DIAMETER_MM,
@@ -598,7 +615,8 @@ def steel_core_cluster(centres: np.ndarray, skin_lab: np.ndarray) -> int | None:
 
 
 def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: float | None, bar_px: float | None,
-              bar_width_mm: float, prong_spacing_mm: float) -> tuple[float | None, list[float], list[str], bool]:
+              bar_width_mm: float, prong_spacing_mm: float,
+              bar_len_px: float | None = None) -> tuple[float | None, list[float], list[str], bool]:
     """Prong pitch (px) from the tine centres of each blade (lists of (x, width, tip row)).
 
     Every spacing between neighbouring tines must be an integer multiple of the pitch (a missed tine
@@ -607,7 +625,11 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
     known for the retractor (nominal ``prong_spacing_mm / bar_width_mm``): a pitch read twice too large
     (the middle tine missed on every blade) or half too large (a gap read as a tine) fails it. Returns
     (pitch, the alternative pitches that stay plausible, problems, weak): ``weak`` when the pitch could not
-    be cross-checked or candidates had to be dropped (the verdict is then 'uncertain')."""
+    be cross-checked or candidates had to be dropped (the verdict is then 'uncertain'). With ``bar_len_px``
+    (the longest cross-bar's length) a pitch at which fewer than :data:`MIN_PRONGS` prongs fit the bar is
+    implausible (the tines were not read right: tissue merged into them); the pitch the bar's thickness
+    implies (or half the pitch) is then an alternative (seed 103 image 70: a pitch 4.2x too large, one
+    prong candidate ignored, the bar thinner than the merged 'tines')."""
     xs_sides = [sorted(float(t[0]) for t in tines) for tines in sides if len(tines) >= 2]
     problems: list[str] = []
     if not xs_sides:
@@ -675,6 +697,13 @@ def fit_pitch(sides: list[list[tuple[float, float, float]]], tine_width_px: floa
         problems.append(f"{n_total - best_in} prong candidate(s) off the pitch ignored")
     d = np.concatenate([np.diff(xs) for xs in xs_sides])  # neighbour spacings (for the count below)
     alts: list[float] = []
+    bar_px0 = bar_px
+    if bar_len_px and best > BAR_FIT_SLACK * (bar_len_px - (tine_width_px or 0.0)) / (MIN_PRONGS - 1):
+        # a blade carries MIN_PRONGS prongs or more across its cross-bar: this pitch does not fit the blade
+        alt = bar_px0 * prong_spacing_mm / bar_width_mm if bar_px0 else best / 2
+        problems.append(f"prong pitch {best:.1f} px: fewer than {MIN_PRONGS} prongs fit the cross-bar "
+                        f"({bar_len_px:.0f} px long): the tines are not read right (or {alt:.1f} px)")
+        alts.append(alt)
     if bar_px and tine_width_px and bar_px < 0.9 * tine_width_px:   # a bar is twice as thick as a tine
         problems.append(f"cross-bar {bar_px:.0f} px thinner than a tine ({tine_width_px:.0f} px): not measured, "
                         "the prong pitch is not cross-checked")
@@ -1045,6 +1074,29 @@ def _free_space(labs, feat, steel, centre, r_roi, opening_hint, notes, scale: fl
 
 
 
+def _clip_to_blades(free: np.ndarray, sides: list, dbg: dict, M: np.ndarray, centre) -> np.ndarray:
+    """The free space bounded by the retractor's geometry (incision frame): the lips lie between the two
+    cross-bars (the blades sit outside them), so no free pixel is beyond a bar's inner edge. A leak into the
+    skin at a lens end spread above and below the bars (seed 106 image 75: +31 % -> +2 %). Only with a tine
+    lattice (>= 2 tines) on both blades: a 'bar' of a blade without one may be tissue taken for steel (seed
+    116 image 77: the clip cut the opening's upper half). (Also tried: capping the lens ends at the tips +
+    0.6 pitch: no change on seeds 100-119 level 2, the leaks there stay inside that band.)"""
+    import cv2
+
+    a, b = dbg.get("side-1"), dbg.get("side+1")
+    if not (a and b) or not (a["bar_row"] < centre[1] < b["bar_row"]):
+        return free
+    if not (len(sides) == 2 and len(sides[0]) >= 2 and len(sides[1]) >= 2):
+        return free      # a blade without a tine lattice: its 'bar' may be tissue taken for steel
+    hw, ww = free.shape
+    fr = cv2.warpAffine(free.astype(np.uint8), M, (ww, hw), flags=cv2.INTER_NEAREST) > 0
+    allowed = np.zeros((hw, ww), bool)
+    allowed[a["bar_row"] + 1:b["bar_row"]] = True
+    back = cv2.warpAffine(allowed.astype(np.uint8), cv2.invertAffineTransform(M), (ww, hw),
+                          flags=cv2.INTER_NEAREST) > 0
+    return free & back
+
+
 def _add_touching(op: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``op`` (uint8 0/1) with the 8-connected components of ``mask`` that touch it (within one pixel)."""
     import cv2
@@ -1128,6 +1180,8 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
             rect[int(np.ceil(top)):int(bot) + 1, int(np.ceil(xa)):int(xb) + 1] = 1
             hint = cv2.warpAffine(rect, cv2.invertAffineTransform(M), (ww, hw), flags=cv2.INTER_NEAREST) > 0
     free = _free_space(labs, feat, steel, cw, r_roi * f, hint, warnings, f, steel_like_opening=sheet_cut)
+    if CLIP_TO_BLADES:
+        free = _clip_to_blades(free, sides, dbg, M, cw)
     if f != 1.0:   # back to full resolution for the distance map (sub-pixel boundaries by interpolation)
         free = cv2.resize(free.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
         steel = cv2.resize(steel.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
@@ -1139,7 +1193,12 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     n_tines = sum(len(t) for t in sides)
     if n_tines < 4:
         warnings.append(f"only {n_tines} retractor prongs recognised")
-    pitch, alts, problems, weak = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
+    # the bar's length bounds the pitch (fit_pitch) only where the bar is seen whole: a bar a few pixels thick is a
+    # sliver of it (seeds 104/108/114: bars 1-4 px thick and 24-30 px long at the right pitch)
+    bar_len = max((v["bar_x"][1] - v["bar_x"][0] + 1 for k, v in dbg.items() if k.startswith("side")), default=None)
+    if not bar_px or bar_px / f < BAR_SEEN_PX:
+        bar_len = None
+    pitch, alts, problems, weak = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm, bar_len)
     if pitch is not None:   # working pixels -> image pixels
         pitch, alts = pitch / f, [a / f for a in alts]
     warnings += problems
@@ -1164,11 +1223,13 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                         f"({tip_gap:.0f} px): the opening may have leaked (uncertain)")
         leak = True
     uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak) or leak
+    trust, doubt, measured = "measured", None, None
     if scale is None:
         diameter, rng_mm = None, None
         complete, reason, conf = False, "uncertain: no image scale (retractor prongs not recognised)", 0.0
+        trust, doubt = "none", "no image scale: the retractor prongs were not recognised"
     else:
-        diameter = 2 * r * scale
+        diameter = measured = 2 * r * scale
         ds = [2 * r * s for s in [scale] + scale_alts]
         if leak:   # bounded by the prong tips, the circle would be this small
             ds += [tip_gap * s for s in [scale] + scale_alts]
@@ -1185,11 +1246,25 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                    "image scale weak: " + "; ".join(problems))
             reason = f"uncertain: {reason} ({why})"
             conf = 0.0
+            trust = "weak"
+            if scale_alts and rng_mm[1] > AMBIGUOUS_SPREAD * rng_mm[0]:
+                # a confidently wrong number is the worst answer: under the plausible scales the diameter is
+                # anywhere in the range, so none is reported (``diameter_as_measured_mm`` keeps the reading)
+                trust, diameter, scale = "ambiguous", None, None
+                doubt = (f"the image scale is ambiguous: the circle found is {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm "
+                         f"across under the plausible scales ({'; '.join(problems)})")
+                reason = f"uncertain: free diameter unknown, {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm (image scale ambiguous)"
+            elif leak:
+                doubt = (f"the opening may have leaked past the lips: the circle may be too large "
+                         f"(as small as {rng_mm[0]:.1f} mm)")
+            else:
+                doubt = "the image scale is not cross-checked: " + "; ".join(problems)
         elif warnings:
             conf *= 0.5
     res = RetractionResult(bool(complete), (float(ix), float(iy)), r, diameter, scale, pitch, len(centres),
                            float(steel.mean()), reason, warnings, conf, uncertain=bool(uncertain),
-                           method="watershed", diameter_range_mm=rng_mm, centres=centres)
+                           method="watershed", diameter_range_mm=rng_mm, centres=centres, diameter_trust=trust,
+                           diameter_doubt=doubt, diameter_as_measured_mm=measured)
     if keep_masks:
         res.masks = {"retractor": steel, "free": free, "rotation": M, "tines": dbg}
     return res

@@ -61,6 +61,21 @@ OUTCOME_HINT = {
     "not_found": "Nothing to judge in the image: check that the camera sees the site and the right action is "
                  "selected, then inspect again.",
 }
+
+
+def retraction_diameter_text(d: dict) -> str:
+    """The free diameter as the pane shows it: the number only when it is trusted; otherwise the doubt (a
+    range, 'unknown') so that a misleading number is never the headline."""
+    dm, rng, trust = d.get("diameter_mm"), d.get("diameter_range_mm"), d.get("diameter_trust", "measured")
+    if dm is None:
+        return ("Free diameter unknown" + (f" ({rng[0]:.1f}–{rng[1]:.1f} mm, scale ambiguous)" if rng else "")
+                + (f": {d['diameter_doubt']}" if d.get("diameter_doubt") and not rng else ""))
+    if trust != "measured":
+        return (f"Free diameter {dm:.1f} mm?  (doubtful" + (f", {rng[0]:.1f}–{rng[1]:.1f} mm" if rng and rng[1] > rng[0]
+                                                            else "") + ")")
+    return f"Free diameter {dm:.1f} mm"
+
+
 SENSOR_MARK = {"complete": "✓", "incomplete": "✗", "uncertain": "?"}
 #: a refusal stays shown at least this long (s) before a new live verdict may clear it
 REFUSAL_HOLD_S = 5.0
@@ -158,6 +173,7 @@ class FrameView(QtWidgets.QLabel):
         for key in ("inscribed_circle", "burrhole_circle"):
             c = ov.get(key)
             if c:
+                p.setPen(QtGui.QPen(col, 2, QtCore.Qt.PenStyle.DashLine if ov.get("doubt") else QtCore.Qt.PenStyle.SolidLine))
                 (cx, cy), r = c["center_px"], c["radius_px"]
                 p.drawEllipse(QtCore.QPointF(cx, cy), r, r)
                 p.drawLine(QtCore.QPointF(cx - 3, cy), QtCore.QPointF(cx + 3, cy))
@@ -732,6 +748,8 @@ class InspectionPanel(QtWidgets.QWidget):
         standing, why_not = self.verdict_standing()
         txt, colour = OUTCOME_TEXT[v.outcome]
         head = f"{ACTION_LABELS[v.action]}: {txt}  (confidence {v.confidence:.2f})"
+        if v.action == "retraction" and v.outcome != "not_found":
+            head += "\n" + retraction_diameter_text(v.details)
         overlay_colour = OVERLAY_COLOURS[v.outcome]
         if standing != "current":
             head = f"{'Preview' if standing == 'preview' else 'Not for this step'} (does not count): {head}"
