@@ -303,3 +303,25 @@ def test_a_verdict_of_the_previous_simulated_scene_is_discarded(qtbot, panel):
     panel.show_scene("burrhole", True, level=0, seed=3)   # ... when the scene changes
     qtbot.waitUntil(lambda: not panel._busy, timeout=20000)
     assert panel.last_verdict is None and "previous scene" in panel.reason_label.text()
+
+
+def test_retraction_doubt_is_shown_not_a_misleading_number(qtbot, panel):
+    # seed 103 image 70 of the tuning set: the image scale is ambiguous (a pitch 4.2x too large); the pane's
+    # headline says the diameter is unknown with its range, and the circle is drawn dashed
+    import numpy as np
+
+    from misen_app.core.inspection.live import InspectionContext, inspect_image
+    from misen_app.gui.panels.inspection_panel import retraction_diameter_text
+    from misen_app.phantoms.surgical_images import ACTIONS, generate_retraction
+
+    s = generate_retraction(np.random.default_rng([103, ACTIONS.index("retraction"), 70]), complete=True, level=2)
+    ctx = InspectionContext(incision_angle_deg=s.incision_angle_deg)
+    v = inspect_image("retraction", s.image, ctx, {"session": panel.session_id})
+    assert v.outcome == "uncertain" and v.details["diameter_mm"] is None and v.details["overlay"]["doubt"]
+    panel._on_verdict((v, ctx))
+    assert "Free diameter unknown" in panel.verdict_label.text() and "scale ambiguous" in panel.verdict_label.text()
+    assert panel.view.overlay.get("doubt")
+    # a trusted and a doubtful reading
+    assert retraction_diameter_text({"diameter_mm": 15.24, "diameter_trust": "measured"}) == "Free diameter 15.2 mm"
+    txt = retraction_diameter_text({"diameter_mm": 9.1, "diameter_trust": "weak", "diameter_range_mm": [5.2, 9.1]})
+    assert "9.1 mm?" in txt and "doubtful" in txt and "5.2" in txt

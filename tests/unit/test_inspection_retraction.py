@@ -282,3 +282,60 @@ def test_hard_dull_blades_found_and_measured(seed, i):
     assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
     assert r.mm_per_px == pytest.approx(s.mm_per_px, rel=0.05)
     assert not (r.complete and not s.complete)
+
+
+def test_free_space_clipped_to_the_band_between_the_bars():
+    # incision frame (rotation 0), centre row 75, bars' inner edges at rows 47 and 103, tines on both blades
+    sides = [[(70.0, 5.0, 56.0), (100.0, 5.0, 56.0)], [(70.0, 5.0, 94.0), (100.0, 5.0, 94.0)]]
+    dbg = {"side-1": {"bar_row": 47, "bar_x": [60, 140]}, "side+1": {"bar_row": 103, "bar_x": [60, 140]}}
+    eye = cv2.getRotationMatrix2D((100.0, 75.0), 0.0, 1.0)
+    free = np.zeros((150, 200), bool)
+    free[58:93, 40:160] = True                 # the opening
+    free[10:140, 0:40] = True                  # a leak into the skin at a lens end, past both bars
+    out = R._clip_to_blades(free, sides, dbg, eye, (100.0, 75.0))
+    assert out[58:93, 40:160].all()            # the opening untouched
+    assert not out[:48].any() and not out[103:].any()
+    assert out[48:103, 0:40].all()             # the leak kept only between the bars
+    # a blade without a tine lattice: its 'bar' may be tissue taken for steel, nothing is clipped
+    one = [sides[0][:1], sides[1]]
+    assert (R._clip_to_blades(free, one, dbg, eye, (100.0, 75.0)) == free).all()
+
+
+def test_hard_lens_end_leak_past_the_bars_measured_within_10pct():
+    # seed 106 image 75 (level 2, incomplete): the opening leaked into dark skin at a lens end, above the top
+    # bar; the circle sat in the leak (+31 %, 'measured'); clipped to the band between the bars: within 10 %
+    s = _tuning_sample(106, 75)
+    r = _inspect(s)
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
+    assert not r.complete
+
+
+def test_fit_pitch_that_fits_fewer_than_three_prongs_on_the_bar_is_ambiguous():
+    t = lambda xs, w=8.0: [(float(x), w, 0.0) for x in xs]  # noqa: E731
+    # two tines 75 px apart (a third candidate off the pitch) on a 97 px bar 10 px thick, the 'tines' 17 px
+    # wide (tissue merged into them): three prongs cannot fit the bar at 75 px; the bar's thickness says 16.7
+    p, alts, probs, weak = R.fit_pitch([t([62, 110, 137], 17.0)], 17.0, 10.0, 3.0, 5.0, bar_len_px=97.0)
+    assert p == pytest.approx(75.0, abs=0.5) and weak
+    assert alts and alts[0] == pytest.approx(10.0 * 5.0 / 3.0) and any("fit the cross-bar" in x for x in probs)
+    # a pitch that fits three prongs on the bar is not questioned
+    p, alts, probs, weak = R.fit_pitch([t([100, 130, 160])], 8.0, 18.0, 3.0, 5.0, bar_len_px=80.0)
+    assert p == pytest.approx(30.0, abs=0.5) and not alts and not weak
+
+
+def test_ambiguous_scale_reports_no_diameter_but_the_range_and_why():
+    # seed 103 image 70 (level 2, complete, 15.5 mm): pale bone taken for steel, 'tines' of merged tissue and a
+    # pitch 4.2x too large; before: 'uncertain' with diameter_mm 1.6 (a number 90 % wrong). Now no diameter,
+    # the range under the plausible scales, the doubt said, never complete
+    s = _tuning_sample(103, 70)
+    r = _inspect(s)
+    d = r.to_dict()
+    assert not r.complete and r.uncertain
+    assert d["diameter_mm"] is None and d["diameter_trust"] == "ambiguous" and d["mm_per_px"] is None
+    lo, hi = d["diameter_range_mm"]
+    assert hi > R.AMBIGUOUS_SPREAD * lo and lo - 1e-3 <= d["diameter_as_measured_mm"] <= hi + 1e-3
+    assert "ambiguous" in d["diameter_doubt"] and "unknown" in d["reason"]
+    # the contract keys are all there
+    assert set(d) >= {"complete", "inscribed_circle", "diameter_mm"} and d["inscribed_circle"]["radius_px"] > 0
+    # a trusted reading says so
+    t = _inspect(_tuning_sample(106, 75)).to_dict()
+    assert t["diameter_trust"] == "measured" and t["diameter_doubt"] is None and t["diameter_mm"] is not None

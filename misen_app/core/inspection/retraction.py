@@ -93,6 +93,10 @@ LEAK_PITCHES = 0.6              # a free radius beyond half the tip gap + this m
                                 # uncertain (never complete), the circle reported as measured (on seeds 100-106
                                 # 7 of the 8 such circles were right as measured, 0.6-0.7 pitches beyond: the
                                 # circle bulges between the tines to the lips; clamping made them 30-60 % small)
+LENS_END_BEYOND = 0.3           # a circle centred this many pitches beyond the outermost tines is at a lens end,
+LENS_END_PITCHES = 0.33         # ... where its radius is at most half the tip gap + this many pitches, or it leaked
+                                # (tuning seeds 100-129, 476 lens-end circles: 95 % of those within 10 % are <= 0.31,
+                                # the 8 that were > 10 % too large 0.34-0.51; flagged, not clamped: clamping lost more)
 CORE_MIN_DL = 3.0               # the specular cores are this much lighter (L*) than the skin, at least,
 CORE_MIN_COOL = 3.0             # and this much cooler (see ``warmth``)
 BRIGHT_CORE_DL = 15.0           # failing that: a cluster this much lighter than the skin, not warmer, or
@@ -112,6 +116,7 @@ BAR_WIDTH_MM = 3.0              # nominal cross-bar thickness of the retractor (
 PITCH_BAR_RATIO = (0.6, 1.45)   # accepted (pitch / measured bar thickness) / (spacing / bar width); above,
                                 # with no blade showing 3 tines, a missed middle tine is not ruled out
 MISSING_TINE_PENALTY = 0.5      # tines explained by a pitch, less this per empty lattice point between them
+STEEL_ONLY_TINES = True         # between the bars only the prong lattice is steel (_tines_only_between_bars)
 CLIP_TO_BLADES = True           # the free space is clipped to the band between the cross-bars (_clip_to_blades)
 MIN_PRONGS = 3                  # a blade carries at least this many prongs across its cross-bar (fit_pitch)
 BAR_SEEN_PX = 12.0              # a cross-bar thinner than this (image px) is a sliver of it: its length is not used
@@ -393,6 +398,9 @@ class RetractionResult:
     diameter_trust: str = "measured"
     diameter_doubt: str | None = None
     diameter_as_measured_mm: float | None = None
+    #: the circle against the retractor (image px): the gap between opposing prong tips, the prong pitch and how
+    #: far the circle's centre is beyond the outermost tines along the incision (0 between them)
+    geometry: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"action": "retraction", "complete": bool(self.complete),
@@ -410,7 +418,8 @@ class RetractionResult:
                 ("none" if self.diameter_trust == "measured" else self.diameter_trust),
                 "diameter_doubt": self.diameter_doubt if self.diameter_mm is not None or self.diameter_doubt else self.reason,
                 "diameter_as_measured_mm": None if self.diameter_as_measured_mm is None else
-                round(float(self.diameter_as_measured_mm), 3)}
+                round(float(self.diameter_as_measured_mm), 3),
+                "geometry": {k: (None if v is None else round(float(v), 2)) for k, v in self.geometry.items()}}
 
 
 def inspect_retraction(image: np.ndarray, *, planned_diameter_mm: float = DEFAULT_PLANNED_DIAMETER_MM,
@@ -877,6 +886,45 @@ def _steel_from_lattice(steel, steel_rot, sides, dbg, lightness, M, centre):
     return steel & ~back, steel_rot, new_sides
 
 
+def _tines_only_between_bars(steel, steel_rot, sides, dbg, width_px, bar_px, M, bar_width_mm, prong_spacing_mm):
+    """Between the two cross-bars' inner edges only the tines are steel (the bars and arms lie outside the lips):
+    steel there away from every point of the prong lattice (the tines found and the lattice points between and
+    beside them, within the bars' span; a tine's half-width + 2 px) is steel-coloured tissue (pale bone in hard
+    scenes: a blob in the opening bit the circle, seeds 112 image 87 -69 %, 115 image 93 -55 %). Only with a
+    tine lattice on both blades and a pitch that is sure (cross-checked, nothing ignored): with a doubtful pitch a
+    real tine could be cut and the circle grow into it. Returns (steel, rotated steel, pixels cut)."""
+    import cv2
+
+    a, b = dbg.get("side-1"), dbg.get("side+1")
+    if not (a and b) or not (len(sides) == 2 and len(sides[0]) >= 2 and len(sides[1]) >= 2) or not width_px:
+        return steel, steel_rot, 0
+    pitch, alts, _problems, weak = fit_pitch(sides, width_px, bar_px, bar_width_mm, prong_spacing_mm)
+    if pitch is None or alts or weak:
+        return steel, steel_rot, 0
+    h, w = steel_rot.shape
+    r0, r1 = a["bar_row"] + 1, b["bar_row"]
+    if r1 - r0 < 3:
+        return steel, steel_rot, 0
+    x_lo = min(a["bar_x"][0], b["bar_x"][0]) - width_px
+    x_hi = max(a["bar_x"][1], b["bar_x"][1]) + width_px
+    half = max(t[1] for side in sides for t in side) / 2.0 + 2.0
+    keep = np.zeros(w, bool)
+    cols = np.arange(w)
+    for side in sides:
+        for x, _wid, _tip in side:
+            for k in range(-int((x - x_lo) // pitch) - 1, int((x_hi - x) // pitch) + 2):
+                q = x + k * pitch
+                if x_lo <= q <= x_hi:
+                    keep |= np.abs(cols - q) <= half
+    cut = np.zeros((h, w), bool)
+    cut[r0:r1] = steel_rot[r0:r1] & ~keep[None, :]
+    n = int(cut.sum())
+    if n == 0:
+        return steel, steel_rot, 0
+    back = cv2.warpAffine(cut.astype(np.uint8), cv2.invertAffineTransform(M), (w, h), flags=cv2.INTER_NEAREST) > 0
+    return steel & ~back, steel_rot & ~cut, n
+
+
 def _tines_either(steel_rot: np.ndarray, centre: tuple[float, float]):
     """:func:`tines_of` as the retractor mask is, or as if the opening's tissue had been taken for steel (a
     sheet over the opening that the tines run into): the reading that shows more tines."""
@@ -1155,6 +1203,11 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
         # lips is the tines only, up to their tips (found on the image)
         steel, steel_rot, sides = _steel_from_lattice(steel, steel_rot, sides, dbg, labs[1][..., 0], M, cw)
         warnings.append("the opening is as light and cool as the steel: the retractor cut to its tines")
+    if STEEL_ONLY_TINES and not sheet_cut:
+        steel, steel_rot, cut = _tines_only_between_bars(steel, steel_rot, sides, dbg, width_px, bar_px, M,
+                                                         bar_width_mm, prong_spacing_mm)
+        if cut:
+            warnings.append("steel-coloured tissue between the blades (not on a prong) taken for opening")
     hint, tip_gap = None, None
     m = max(1.0, 3 * f)
     one_sided = False
@@ -1215,12 +1268,26 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     # the free mask keeps the watershed's boundary line and is upsampled from the working resolution: its
     # inscribed radius is systematically large (median +0.79 px on seeds 100-106, both classes alike)
     r = max(0.0, float(cand[iy, ix]) - FREE_BOUNDARY_BIAS_PX)
+    geometry = {"tip_gap_px": tip_gap, "pitch_px": pitch}
+    all_tines = [t for side in sides for t in side]
+    if all_tines:
+        # where the circle is along the incision: between the outermost tines, or beyond them (a lens end)
+        xr = float((M @ np.array([ix * f, iy * f, 1.0]))[0])
+        lo_x, hi_x = min(t[0] for t in all_tines), max(t[0] for t in all_tines)
+        geometry["beyond_tines_px"] = max(0.0, lo_x - xr, xr - hi_x) / f
     leak = False
     if tip_gap is not None and pitch is not None and r > tip_gap / 2 + LEAK_PITCHES * pitch:
         # the prongs hook the lips: the free space cannot be much wider than the gap between opposing
         # tips; a larger circle means the opening leaked into the skin
         warnings.append(f"free circle {2 * r:.0f} px wider than the gap between the prong tips "
                         f"({tip_gap:.0f} px): the opening may have leaked (uncertain)")
+        leak = True
+    elif (tip_gap is not None and pitch is not None and geometry.get("beyond_tines_px", 0.0) > LENS_END_BEYOND * pitch
+          and r > tip_gap / 2 + LENS_END_PITCHES * pitch):
+        # a circle at a lens end (beyond the outermost tines) where the lips converge: wider than the lips there
+        # can be, it sits in a leak into the skin (tuning seeds 100-129: every lens-end circle > 10 % too large)
+        warnings.append(f"free circle at a lens end {2 * r:.0f} px wide, more than the lips there allow (gap between "
+                        f"the prong tips {tip_gap:.0f} px): the opening may have leaked (uncertain)")
         leak = True
     uncertain = scale is None or bool(scale_alts) or (mm_per_px is None and weak) or leak
     trust, doubt, measured = "measured", None, None
@@ -1264,7 +1331,7 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
     res = RetractionResult(bool(complete), (float(ix), float(iy)), r, diameter, scale, pitch, len(centres),
                            float(steel.mean()), reason, warnings, conf, uncertain=bool(uncertain),
                            method="watershed", diameter_range_mm=rng_mm, centres=centres, diameter_trust=trust,
-                           diameter_doubt=doubt, diameter_as_measured_mm=measured)
+                           diameter_doubt=doubt, diameter_as_measured_mm=measured, geometry=geometry)
     if keep_masks:
         res.masks = {"retractor": steel, "free": free, "rotation": M, "tines": dbg}
     return res
