@@ -319,7 +319,10 @@ def test_retraction_doubt_is_shown_not_a_misleading_number(qtbot, panel):
     v = inspect_image("retraction", s.image, ctx, {"session": panel.session_id})
     assert v.outcome == "uncertain" and v.details["diameter_mm"] is None and v.details["overlay"]["doubt"]
     panel._on_verdict((v, ctx))
-    assert "Free diameter unknown" in panel.verdict_label.text() and "scale ambiguous" in panel.verdict_label.text()
+    head = panel.verdict_label.text()
+    assert "Free diameter unknown" in head and "scale ambiguous" in head, head
+    lo, hi = v.details["diameter_range_mm"]
+    assert f"{lo:.1f}–{hi:.1f} mm" in head
     assert panel.view.overlay.get("doubt")
     # a trusted and a doubtful reading
     assert retraction_diameter_text({"diameter_mm": 15.24, "diameter_trust": "measured"}) == "Free diameter 15.2 mm"

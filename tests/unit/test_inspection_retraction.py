@@ -339,3 +339,48 @@ def test_ambiguous_scale_reports_no_diameter_but_the_range_and_why():
     # a trusted reading says so
     t = _inspect(_tuning_sample(106, 75)).to_dict()
     assert t["diameter_trust"] == "measured" and t["diameter_doubt"] is None and t["diameter_mm"] is not None
+
+
+def test_only_the_prong_lattice_is_steel_between_the_bars():
+    # incision frame, bars' inner edges at rows 47 / 103, tines every 30 px at x = 70, 100, 130 on the top blade and
+    # 70, 130 on the bottom one (the middle tine missed: a lattice point), and a blob of steel-coloured tissue
+    m = np.zeros((150, 200), bool)
+    m[40:48, 60:141] = True
+    m[103:111, 60:141] = True
+    for x in (70, 100, 130):
+        m[48:60, x - 2:x + 3] = True
+    for x in (70, 100, 130):
+        m[90:103, x - 2:x + 3] = True
+    m[70:85, 80:95] = True                       # pale bone taken for steel between the tines
+    top = [(70.0, 5.0, 59.0), (100.0, 5.0, 59.0), (130.0, 5.0, 59.0)]
+    bottom = [(70.0, 5.0, 90.0), (130.0, 5.0, 90.0)]
+    dbg = {"side-1": {"bar_row": 47, "bar_x": [60, 140]}, "side+1": {"bar_row": 103, "bar_x": [60, 140]}}
+    eye = cv2.getRotationMatrix2D((100.0, 75.0), 0.0, 1.0)
+    steel, rot, n = R._tines_only_between_bars(m, m.copy(), [top, bottom], dbg, 5.0, 9.0, eye, 3.0, 5.0)
+    assert n == 15 * 15 and not steel[70:85, 80:95].any()     # the blob (no lattice point within its reach)
+    for x in (70, 100, 130):                     # every tine kept, the missed one's lattice point too
+        assert steel[48:60, x - 2:x + 3].all() and steel[90:103, x - 2:x + 3].all()
+    assert steel[40:48].sum() == m[40:48].sum()  # the bars untouched
+    # a doubtful pitch (a bar far too thin for it): nothing is cut
+    assert R._tines_only_between_bars(m, m.copy(), [top, bottom], dbg, 5.0, 3.0, eye, 3.0, 5.0)[2] == 0
+
+
+def test_hard_steel_blob_between_the_tines_is_opening():
+    # seed 117 image 68 (level 2, complete): steel-coloured tissue between the tines bit the circle (-14 %)
+    s = _tuning_sample(117, 68)
+    r = _inspect(s)
+    assert r.diameter_mm == pytest.approx(s.true_diameter_mm, rel=0.10), r.reason
+    assert any("not on a prong" in w for w in r.warnings)
+
+
+def test_lens_end_leak_is_flagged_not_measured_confidently():
+    # seed 105 image 69 (level 2, incomplete, 6.3 mm): the opening leaked into the skin at a lens end and the
+    # circle sat there, +47 %, reported as measured. Now flagged: uncertain, the doubt says why, the range
+    # reaches down to the tip-bounded diameter (which brackets the truth), never complete
+    s = _tuning_sample(105, 69)
+    r = _inspect(s)
+    d = r.to_dict()
+    assert r.uncertain and not r.complete and d["diameter_trust"] == "weak"
+    assert "leaked" in d["diameter_doubt"] and any("lens end" in w for w in r.warnings)
+    assert d["diameter_range_mm"][0] <= s.true_diameter_mm <= d["diameter_range_mm"][1]
+    assert d["geometry"]["beyond_tines_px"] > R.LENS_END_BEYOND * d["geometry"]["pitch_px"]

@@ -55,11 +55,19 @@ d. the free space by a second marker watershed (stage B, the steel fixed): the o
    the skin by the image border; notches narrower than 21 px (blood at a lip) are closed, and blood pools
    touching the opening (clearly not skin and much redder than it, ``BLOOD_WARMTH``; skin in shade is darker,
    not redder) are opening: the watershed gave wider pools at a lip to the skin, a bite out of the circle;
+   The retractor's geometry bounds both stages (session 8): between the two cross-bars only the prong
+   lattice is steel (steel-coloured tissue elsewhere there is opening, :func:`_tines_only_between_bars`, with a
+   sure pitch only), and the free space lies between the bars' inner edges (:func:`_clip_to_blades`);
 e. the largest inscribed circle from OpenCV's distance transform inside the ROI.
 
 The verdict is conservative: ``uncertain`` (and never complete) when the scale is missing, ambiguous
 (``diameter_range_mm`` gives the diameters under each plausible scale) or weak (candidates dropped, the
-cross-bar not measured), unless the scale is given (``mm_per_px``).
+cross-bar not measured, a pitch at which fewer than three prongs fit the bar), or when the circle may have
+leaked (wider than the prong tips allow, or at a lens end wider than the converging lips there allow), unless
+the scale is given (``mm_per_px``). A confidently wrong number is the worst answer, so the result says how far
+the diameter can be trusted (``diameter_trust`` measured | weak | ambiguous | none, ``diameter_doubt`` why):
+under an ambiguous scale (diameters more than :data:`AMBIGUOUS_SPREAD` apart) ``diameter_mm`` and ``mm_per_px``
+are None and only the range is given (``diameter_as_measured_mm`` keeps the first reading).
 Hand-written: the histogram hill climbing (no library does it), the vertical scan, the tine lattice fit
 (a few numbers; no library fits a 1D lattice with outliers) and the marker choice; k-means, watershed,
 distance transform, morphology and flood fill are OpenCV.
@@ -1321,6 +1329,8 @@ def _inspect_fast(image: np.ndarray, *, planned_diameter_mm: float, prong_spacin
                 doubt = (f"the image scale is ambiguous: the circle found is {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm "
                          f"across under the plausible scales ({'; '.join(problems)})")
                 reason = f"uncertain: free diameter unknown, {rng_mm[0]:.1f}-{rng_mm[1]:.1f} mm (image scale ambiguous)"
+                if any("centre is on the retractor" in w_ for w_ in warnings):
+                    doubt += "; the circle itself may be too small: the retractor mask covers the opening's centre"
             elif leak:
                 doubt = (f"the opening may have leaked past the lips: the circle may be too large "
                          f"(as small as {rng_mm[0]:.1f} mm)")

@@ -68,7 +68,8 @@ def retraction_diameter_text(d: dict) -> str:
     range, 'unknown') so that a misleading number is never the headline."""
     dm, rng, trust = d.get("diameter_mm"), d.get("diameter_range_mm"), d.get("diameter_trust", "measured")
     if dm is None:
-        return ("Free diameter unknown" + (f" ({rng[0]:.1f}–{rng[1]:.1f} mm, scale ambiguous)" if rng else "")
+        return ("Free diameter unknown" + (f" (scale ambiguous: the circle found is {rng[0]:.1f}–{rng[1]:.1f} mm "
+                                           "under the plausible scales)" if rng else "")
                 + (f": {d['diameter_doubt']}" if d.get("diameter_doubt") and not rng else ""))
     if trust != "measured":
         return (f"Free diameter {dm:.1f} mm?  (doubtful" + (f", {rng[0]:.1f}–{rng[1]:.1f} mm" if rng and rng[1] > rng[0]
