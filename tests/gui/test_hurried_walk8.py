@@ -4,6 +4,7 @@ each test failed on the code before its fix."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from .helpers import close_panels, landmark_result, open_with_panels
 
@@ -206,3 +207,35 @@ def test_a_landmark_corrected_after_kocher_makes_its_trajectory_stale_in_the_pan
         assert not any("moved 4.0 mm" in x for x in doc["warnings"])   # the stale one went with its trajectory
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_the_tre_overlay_uses_the_measurement_s_own_fle_as_the_registration_panel_does(registration_window):
+    """Before: after a camera registration (each point's FLE from its triangulation covariance, ~0.3 mm) the
+    overlay drew the TRE of the FLE guessed from the FRE of 4 residuals (and in 'Per landmark' mode the
+    slider's 5 mm), while the Registration panel's TRE used the measured values: two panels, two answers."""
+    from misen_app.gui.panels import registration_panel, tre_overlay_panel
+
+    w = registration_window
+    reg = registration_panel.create_panel(w)
+    ov = tre_overlay_panel.create_panel(w)
+    w._test_panels = [reg, ov]
+    fid = {"a": [-30.0, -30.0, 0.0], "b": [30.0, -30.0, 5.0], "c": [25.0, 30.0, -5.0], "d": [-30.0, 25.0, 10.0]}
+    measured = {"a": 0.25, "b": 0.3, "c": 0.6, "d": 0.35}
+    reg.session.set_moving_points(fid)
+    reg.session.simulate_patient_measurement(2.0, seed=1)
+    ov.show_box.setChecked(True)
+    assert ov.rb_estimate.isChecked()           # no measured FLE: the estimate, as before
+    with reg.session.batch():
+        for k, v in measured.items():
+            reg.session.set_fle(k, v)
+    probe = np.array([12.0, -8.0, 6.0])
+    expect = reg.session.tre_model(per_landmark_fle=True).tre_rms_mm(probe, 1.0)
+    assert ov.rb_per.isChecked()
+    assert ov.tre_at(probe) == pytest.approx(expect, rel=1e-3)   # the table shows 2 decimals
+    layer = w.case.layers["Predicted TRE"]
+    assert "per-landmark FLE (measured)" in layer.legend[0][1]
+    # another registration without per-point FLE: back to the estimate (not the old camera values)
+    with reg.session.batch():
+        for k in measured:
+            reg.session.set_fle(k, None)
+    assert ov.rb_estimate.isChecked() and ov.fle_mm() == pytest.approx(reg.session.fle_estimate_mm)

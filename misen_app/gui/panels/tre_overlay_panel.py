@@ -125,6 +125,7 @@ class TreOverlayPanel(QtWidgets.QWidget):
         self.show_box = QtWidgets.QCheckBox("Show predicted TRE isocontours")
         self.show_box.setChecked(False)  # off until asked for
         self._fle_chosen = False         # the user picked an FLE mode: do not switch to the estimate
+        self._auto_per = False           # per-landmark mode chosen here for a measured FLE (not by the user)
         self._per_edited: set[str] = set()  # per-landmark FLE rows the user typed (others follow the slider)
         self._last_levels = DEFAULT_LEVELS
         lay.addWidget(self.show_box)
@@ -296,6 +297,20 @@ class TreOverlayPanel(QtWidgets.QWidget):
         pid = k.data(QtCore.Qt.ItemDataRole.UserRole)
         return str(pid) if pid else k.text()
 
+    def measured_fle(self, ids: list[str]) -> dict[str, float]:
+        """The per-landmark FLE the registration session carries for ``ids`` (the RMS of each point's
+        triangulation covariance, set by the Cameras panel): the expected error of this measurement."""
+        sess = self.case.registration
+        pairs = getattr(sess, "pairs", None) if sess is not None else None
+        if not isinstance(pairs, dict):
+            return {}
+        out = {}
+        for k in ids:
+            v = getattr(pairs.get(k), "fle_mm", None)
+            if v is not None and np.isfinite(v):
+                out[k] = float(v)
+        return out
+
     def _per_landmark_values(self, ids: list[str]) -> np.ndarray:
         vals = {}
         for r in range(self.per_table.rowCount()):
@@ -311,7 +326,14 @@ class TreOverlayPanel(QtWidgets.QWidget):
 
     def _sync_per_table(self, ids: list[str]) -> None:
         current = [self._per_id(r) for r in range(self.per_table.rowCount()) if self.per_table.item(r, 0)]
+        measured = self.measured_fle(ids)
         if current == ids:
+            # rows nobody typed show the measurement's FLE when there is one (a new triangulation updates them)
+            self.per_table.blockSignals(True)
+            for r, k in enumerate(current):
+                if k in measured and k not in self._per_edited:
+                    self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{measured[k]:.2f}"))
+            self.per_table.blockSignals(False)
             return
         old = {k: v for k, v in zip(current, self._per_landmark_values(current))} if current else {}
         self.per_table.blockSignals(True)
@@ -323,7 +345,8 @@ class TreOverlayPanel(QtWidgets.QWidget):
             it.setToolTip(k)
             it.setFlags(QtCore.Qt.ItemFlag.ItemIsEnabled)
             self.per_table.setItem(r, 0, it)
-            self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{old.get(k, default):.1f}"))
+            v = measured[k] if k in measured and k not in self._per_edited else old.get(k, default)
+            self.per_table.setItem(r, 1, QtWidgets.QTableWidgetItem(f"{v:.2f}"))
         self.per_table.blockSignals(False)
 
     # ------------------------------------------------------------------ field layer
@@ -335,7 +358,26 @@ class TreOverlayPanel(QtWidgets.QWidget):
         est = getattr(sess, "fle_estimate_mm", None) if sess is not None else None
         self.estimate_label.setText("–" if est is None else f"{est:.2f} mm (from FRE)")
         self.rb_estimate.setEnabled(est is not None)
-        if est is not None and not self._fle_chosen and self.rb_user.isChecked():
+        measured = self.measured_fle(ids)
+        if len(ids) >= 3 and len(measured) == len(ids) and not self._fle_chosen and not self.rb_per.isChecked():
+            # a measurement that knows each point's error (the cameras' covariance): its FLE, not a guess
+            # from 4 residuals (the Registration panel's TRE uses the same values)
+            for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+                rb.blockSignals(True)
+            self.rb_per.setChecked(True)
+            for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+                rb.blockSignals(False)
+            self._auto_per = True
+        elif self._auto_per and self.rb_per.isChecked() and len(measured) < len(ids) and not self._fle_chosen:
+            # that measurement is gone (another registration): back to the estimate / the slider
+            self._auto_per = False
+            for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+                rb.blockSignals(True)
+            (self.rb_estimate if est is not None else self.rb_user).setChecked(True)
+            for rb in (self.rb_user, self.rb_estimate, self.rb_per):
+                rb.blockSignals(False)
+            self._follow_slider_in_table()
+        elif est is not None and not self._fle_chosen and self.rb_user.isChecked():
             for rb in (self.rb_user, self.rb_estimate):  # the estimate, when there is one, unless the user chose
                 rb.blockSignals(True)
             self.rb_estimate.setChecked(True)
@@ -374,7 +416,8 @@ class TreOverlayPanel(QtWidgets.QWidget):
         vol = self.case.volume
         ident = getattr(sess, "volume_identity", None) or self.case.volume_identity
         fle = self.fle_mm()
-        fle_text = "per-landmark FLE" if self.rb_per.isChecked() else (
+        fle_text = ("per-landmark FLE" + (" (measured)" if len(measured) == len(ids) and not self._per_edited
+                                          else "")) if self.rb_per.isChecked() else (
             f"FLE {fle:.1f} mm ({'estimated' if self.rb_estimate.isChecked() else 'set'})" if fle is not None else "")
         layer = FieldLayer(name=LAYER_NAME, func=self.field, levels=levels, cmap="RdYlGn_r", iso_surfaces_3d=False,
                            show_in_3d=False, bounds_lps=vol.bounds_lps(), units="mm", opacity=0.9,
