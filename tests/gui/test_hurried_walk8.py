@@ -199,6 +199,17 @@ def test_a_landmark_corrected_after_kocher_makes_its_trajectory_stale_in_the_pan
         assert plan.plan_warnings.isVisibleTo(plan) and "L tragus moved 4.0 mm" in plan.plan_warnings.text()
         doc = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
         assert any("L tragus moved 4.0 mm" in x for x in doc["warnings"])
+        # and the robot is told with the plan (its PlanInfo carries the plan's warnings)
+        from misen_app.core.planning import igtl
+
+        sent = []
+        monkeypatch.setattr(igtl, "send_plan", lambda p, *a, **kw: sent.append(p) or igtl.SendReport(
+            "127.0.0.1", 18944, ("STRING:PlanInfo",), 1, kw.get("frame", "ct"), "LPS", tuple(igtl.plan_cautions(p))))
+        plan.plan.warnings = [x for x in plan.plan.warnings if "moved 4.0 mm" not in x]   # as before a save
+        plan.frame.setCurrentText("ct")
+        assert plan.send_to_robot() is not None and w.wait_for_jobs(30) and sent
+        assert any("L tragus moved 4.0 mm" in c for c in igtl.plan_cautions(sent[0]))
+        assert any("WITH WARNINGS" in m and "moved 4.0 mm" in m for _l, m in w.notifications)
         # planned again from the corrected landmarks: the new trajectory is not stale
         plan.delete_trajectory(plan.plan.names()[0])
         assert plan.run_kocher("right") is not None and w.wait_for_jobs(120)

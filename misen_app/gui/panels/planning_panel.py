@@ -992,16 +992,22 @@ class PlanningPanel(QtWidgets.QWidget):
             self.window.notify(f"Plan not saved: {exc}", "error")
             return None
 
-    def save_plan_to(self, path) -> Path:
-        plan = self.ensure_plan()
-        # the file says it too (plan check, the robot's PlanInfo); a stale warning saved before goes once its
-        # trajectory is gone or planned again (one of this session is checked afresh)
+    def _capture_stale(self, plan: Plan) -> bool:
+        """The stale-trajectory warnings go into the plan (the file, plan check, the robot's PlanInfo); one
+        saved before goes once its trajectory is gone or planned again (one of this session is checked
+        afresh). Returns whether the plan's warnings changed."""
+        before = list(plan.warnings)
         tracked = {t.name for t in plan.trajectories if id(t) in self._made_from}
         names = set(plan.names())
         plan.warnings = [w for w in plan.warnings if STALE_MARK not in w
                          or (w.split(STALE_MARK)[0] in names and w.split(STALE_MARK)[0] not in tracked)]
         for w in self.stale_preset_warnings():
             plan.add_warning(w)
+        return plan.warnings != before
+
+    def save_plan_to(self, path) -> Path:
+        plan = self.ensure_plan()
+        self._capture_stale(plan)
         self._capture_landmarks(plan)
         self._capture_registration(plan)
         p = save_plan(plan, path)
@@ -1138,7 +1144,7 @@ class PlanningPanel(QtWidgets.QWidget):
             return
         # the registration in use, with whether its patient points were simulated (plan.registration alone
         # kept the opened file's "measured" record beside a simulated registration)
-        if self._capture_registration(plan):
+        if self._capture_registration(plan) | self._capture_stale(plan):
             self._changed()   # the plan now records the registration sent with it (before: saved without it)
         host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
         from misen_app.core.planning.igtl import registration_record, registration_simulated, send_plan
