@@ -250,3 +250,27 @@ def test_the_tre_overlay_uses_the_measurement_s_own_fle_as_the_registration_pane
         for k in measured:
             reg.session.set_fle(k, None)
     assert ov.rb_estimate.isChecked() and ov.fle_mm() == pytest.approx(reg.session.fle_estimate_mm)
+
+
+def test_a_data_folder_that_cannot_be_written_is_said_once_and_the_edits_go_on(shared_window, head, qapp,
+                                                                              monkeypatch):
+    from misen_app.model import landmark_store
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp = panels[0]
+
+    def refuse(_set):
+        raise PermissionError(13, "Permission denied", "/data/landmarks/x.json")
+
+    monkeypatch.setattr(landmark_store, "save", refuse)
+    try:
+        lmp.set_result(landmark_result(lm))
+        for k in lm:
+            w.case.landmarks.validate(k)
+        assert len(w.case.landmarks.validated()) == 4
+        said = [m for lvl, m in w.notifications if "could not be kept for the next session" in m]
+        assert len(said) == 1 and "Permission denied" in said[0]
+    finally:
+        close_panels(w, qapp, panels)

@@ -301,7 +301,11 @@ class LandmarksPanel(QtWidgets.QWidget):
         try:
             landmark_store.save(self._set)
         except OSError as exc:
-            self.window.notify(f"Landmark edits could not be kept for the next session: {exc}", "warning")
+            if getattr(self, "_store_error", None) != str(exc):   # said once, not at every drag
+                self.window.notify(f"Landmark edits could not be kept for the next session: {exc}", "warning")
+            self._store_error = str(exc)
+        else:
+            self._store_error = None
 
     def _restore_kept(self, volume) -> None:
         """Back on a CT whose landmarks were found (and perhaps corrected and validated) earlier in this
