@@ -274,3 +274,22 @@ def test_a_data_folder_that_cannot_be_written_is_said_once_and_the_edits_go_on(s
         assert len(said) == 1 and "Permission denied" in said[0]
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_a_simulation_after_a_camera_registration_does_not_keep_the_cameras_fle():
+    """Before: 'Simulate measurement' after a camera registration replaced the patient points but kept each
+    pair's FLE from the triangulation (0.3 mm): the TRE of a 2 mm simulation was predicted from 0.3 mm."""
+    from misen_app.core.registration.session import RegistrationSession
+
+    s = RegistrationSession()
+    fid = {"a": [-30.0, -30.0, 0.0], "b": [30.0, -30.0, 5.0], "c": [25.0, 30.0, -5.0], "d": [-30.0, 25.0, 10.0]}
+    s.set_moving_points(fid)
+    with s.batch():   # what the Cameras panel pushes: the points, then their FLE
+        s.set_fixed_points({k: np.asarray(v) + 100.0 for k, v in fid.items()}, replace_all=True)
+        for k in fid:
+            s.set_fle(k, 0.3)
+    assert all(s.pairs[k].fle_mm == 0.3 for k in fid)
+    s.set_fixed("a", s.pairs["a"].fixed)            # the same point again (a re-render): kept
+    assert s.pairs["a"].fle_mm == 0.3
+    s.simulate_patient_measurement(2.0, seed=1)
+    assert all(s.pairs[k].fle_mm is None for k in fid)

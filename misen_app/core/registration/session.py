@@ -98,6 +98,12 @@ class RegistrationSession:
     def _edit(self, pid: str, **changes) -> None:
         pid = str(pid)
         cur = self.pairs.get(pid, LandmarkPair(pid))
+        if "fixed" in changes and "fle_mm" not in changes and cur.fle_mm is not None and not (
+                cur.fixed is not None and changes["fixed"] is not None
+                and np.array_equal(cur.fixed, changes["fixed"])):
+            # a pair's FLE is that of its patient point's measurement (a triangulation's covariance): a patient
+            # point from elsewhere (a simulation, a CSV, typed) does not have it (set it again after, if known)
+            changes["fle_mm"] = None
         self.pairs[pid] = replace(cur, **changes)
         if not self._batch:
             self.recompute()
