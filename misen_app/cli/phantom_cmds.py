@@ -1,4 +1,5 @@
-"""CLI commands of the phantom area: ``misen phantom head|skull OUTDIR`` and ``misen bench phantom``."""
+"""CLI commands of the phantom area: ``misen phantom head|skull OUTDIR``, ``misen phantom rendered ACTION
+OUTDIR`` and ``misen bench phantom``."""
 
 from __future__ import annotations
 
@@ -63,6 +64,15 @@ def register(sub, bench) -> None:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_skull)
 
+    r = ps.add_parser("rendered", help="labelled surgical camera images rendered from a 3D scene (VTK), "
+                                       "independent of `phantom surgical`")
+    r.add_argument("action", choices=("incision", "retraction", "burrhole"))
+    r.add_argument("outdir")
+    r.add_argument("--n", type=int, default=30, help="number of samples (default 30)")
+    r.add_argument("--seed", type=int, default=0, help="set seed (0-29 were used to develop the renderer)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_rendered)
+
     b = bench.add_parser("phantom", help="head phantom generation time and peak memory (512x512x400)")
     b.add_argument("--rows", type=int, default=512)
     b.add_argument("--columns", type=int, default=512)
@@ -115,6 +125,18 @@ def _skull(args) -> int:
                "shape": list(sk.volume.shape), "spacing_mm": [float(v) for v in sk.volume.spacing],
                "markers": markers, "landmarks": sk.ground_truth["landmarks"]}
     emit(args, payload, lambda: f"phantom skull written to {args.outdir} ({len(markers)} markers)")
+    return 0
+
+
+def _rendered(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.phantoms.rendered_surgical import write_set
+
+    if args.n < 1:
+        raise SystemExit("misen: error: --n must be >= 1")
+    out = write_set(args.action, args.outdir, args.n, args.seed)
+    emit(args, out, lambda: (f"{out['n']} rendered {args.action} samples ({out['complete']} complete) written to "
+                             f"{out['labels']}"))
     return 0
 
 
