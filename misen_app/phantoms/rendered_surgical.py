@@ -28,10 +28,13 @@ the geometry; the free diameter at skin level is kept as ``lip_diameter_mm``).
 Difficulty levels (``difficulty`` column):
 
 - 0: camera within 4 deg of the surface normal, even ring light, white balance within 3 %, light blur and
-  noise, JPEG quality >= 92, light skin tones, no blood, clear classes (retraction: true diameter <= 0.88 or
-  >= 1.12 x planned; incision: strong dark line; burr hole: shallow cortical vs clean dura).
+  noise, JPEG quality >= 92, light skin tones, no blood, clear classes (retraction: the opening is drawn for
+  a free diameter of 0.6-0.88 or 1.12-1.5 x planned -- the true diameter, computed from the geometry with the
+  lips sagging between the tines, lands a few % below that, and ``complete`` is true >= planned; incision:
+  strong dark line; burr hole: shallow cortical or cancellous floor vs clean dura).
 - 1: tilt up to 10 deg, quadrant intensities +-15 %, white balance +-8 %, exposure +-15 %, blur up to 1.2 px,
-  JPEG 85-92, medium skin tones, blood spots, bone dust; classes closer (retraction 0.80-0.94 / 1.06-1.3).
+  JPEG 85-92, medium skin tones, blood spots, bone dust; classes closer (retraction drawn at 0.80-0.94 /
+  1.06-1.3; burr hole: the floor may be in the inner table, a ledge of inner table at the dura's rim).
 - 2: tilt up to 18 deg, one quadrant possibly dim, white balance +-15 %, blur up to 2 px, strong noise and
   vignetting, JPEG 70-85, all skin tones (incl. dark), pooled blood, hard cases: a faint / interrupted
   complete line, a marginal cut with a blood streak at its bottom, marker-pen line next to the cut,
