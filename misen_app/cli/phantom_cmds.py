@@ -70,6 +70,8 @@ def register(sub, bench) -> None:
     r.add_argument("outdir")
     r.add_argument("--n", type=int, default=30, help="number of samples (default 30)")
     r.add_argument("--seed", type=int, default=0, help="set seed (0-29 were used to develop the renderer)")
+    r.add_argument("--first", type=int, default=0, help="index of the first sample (default 0; sample i of a "
+                                                         "seed is the same whatever --n and --first)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_rendered)
 
@@ -132,9 +134,9 @@ def _rendered(args) -> int:
     from misen_app.cli._output import emit
     from misen_app.phantoms.rendered_surgical import write_set
 
-    if args.n < 1:
-        raise SystemExit("misen: error: --n must be >= 1")
-    out = write_set(args.action, args.outdir, args.n, args.seed)
+    if args.n < 1 or args.first < 0:
+        raise SystemExit("misen: error: --n must be >= 1 and --first >= 0")
+    out = write_set(args.action, args.outdir, args.n, args.seed, first=args.first)
     emit(args, out, lambda: (f"{out['n']} rendered {args.action} samples ({out['complete']} complete) written to "
                              f"{out['labels']}"))
     return 0

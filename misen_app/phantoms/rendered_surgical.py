@@ -41,7 +41,11 @@ Difficulty levels (``difficulty`` column):
   retractor tines not engaged in the wound, near-threshold openings (0.88-0.98 / 1.02-1.15), a drilled
   inner table thin enough to show grey dura through it, blood over part of the dura.
 
-CLI: ``misen phantom rendered incision|retraction|burrhole OUTDIR --n N --seed S [--json]``.
+Known flaws (seen in the report images, left after the freeze): no inter-reflection (a shadowed wall keeps
+42 % of the light, so narrow deep cuts may look darker than wet tissue does), a saw-tooth rim on some burr
+holes (the bone mesh's 0.36 mm vertex steps), a slightly lavender dura, steel more matte than polished steel.
+
+CLI: ``misen phantom rendered incision|retraction|burrhole OUTDIR --n N --seed S [--first K] [--json]``.
 """
 
 from __future__ import annotations
@@ -1030,8 +1034,9 @@ _SAMPLERS = {"incision": incision_sample, "retraction": retraction_sample, "burr
 _PREFIX = {"incision": "inc", "retraction": "ret", "burrhole": "bh"}
 
 
-def write_set(action: str, outdir, n: int, seed: int, progress=None) -> dict:
-    """Write ``n`` rendered samples of ``action`` into ``outdir`` (images + labels.csv + dataset.json)."""
+def write_set(action: str, outdir, n: int, seed: int, progress=None, first: int = 0) -> dict:
+    """Write ``n`` rendered samples of ``action`` into ``outdir`` (images + labels.csv + dataset.json):
+    samples ``first`` .. ``first + n - 1`` of the seed (sample i of a seed is the same whatever n and first)."""
     import cv2
 
     from misen_app.core.inspection.dataset import atomic_write_text
@@ -1043,7 +1048,7 @@ def write_set(action: str, outdir, n: int, seed: int, progress=None) -> dict:
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for i in range(n):
+    for i in range(first, first + n):
         s = _SAMPLERS[action](seed, i)
         row = {}
         for key, img in s.images.items():
@@ -1054,7 +1059,7 @@ def write_set(action: str, outdir, n: int, seed: int, progress=None) -> dict:
         row.update(s.row)
         rows.append(row)
         if progress:
-            progress(i + 1, n)
+            progress(i + 1 - first, n)
     cols = []
     for r in rows:
         for k in r:
@@ -1067,7 +1072,7 @@ def write_set(action: str, outdir, n: int, seed: int, progress=None) -> dict:
         w.writerow(r)
     atomic_write_text(out / "labels.csv", buf.getvalue())
     meta = {"generator": GENERATOR, "generator_version": GENERATOR_VERSION, "action": action, "seed": seed,
-            "n": n, "format_version": 1, "image_size": [WIDTH, HEIGHT],
+            "n": n, "first": first, "format_version": 1, "image_size": [WIDTH, HEIGHT],
             "difficulty_levels": {"0": "easy", "1": "medium", "2": "hard"}}
     atomic_write_text(out / "dataset.json", json.dumps(meta, indent=2))
     levels = {}
