@@ -423,7 +423,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setCentralWidget(central)
 
     def _build_status_bar(self) -> None:
-        bar = self.statusBar()
+        from misen_app.gui.status_bar import MessageStatusBar
+
+        bar = MessageStatusBar(self)   # messages elided beside the read-out, in full in a tooltip and the log
+        self.setStatusBar(bar)
         self.readout = QtWidgets.QLabel("")
         self.readout.setMinimumWidth(460)
         font = QtGui.QFontDatabase.systemFont(QtGui.QFontDatabase.SystemFont.FixedFont)
@@ -491,6 +494,8 @@ class MainWindow(QtWidgets.QMainWindow):
             view_menu.addAction(act)
             self.preset_actions[name] = act
         self.case.window_level_changed.connect(self._sync_preset_buttons)
+        view_menu.addSeparator()
+        view_menu.addAction("Messages…", self.statusBar().show_log)   # the status bar's messages in full
         tb.addSeparator()
         tb.addWidget(QtWidgets.QLabel(" 3D: "))
         self.render_mode_combo = QtWidgets.QComboBox()
@@ -548,6 +553,7 @@ class MainWindow(QtWidgets.QMainWindow):
         from misen_app.gui.panels import PANEL_MODULES
 
         first: QtWidgets.QDockWidget | None = None
+        panel_docks: list[QtWidgets.QDockWidget] = []
         failures = []
         from misen_app import plugins
 
@@ -581,6 +587,7 @@ class MainWindow(QtWidgets.QMainWindow):
             scroll.setWidget(widget)
             dock.setWidget(scroll)
             self.addDockWidget(QtCore.Qt.DockWidgetArea.RightDockWidgetArea, dock)
+            panel_docks.append(dock)
             if first is None:
                 first = dock
             else:
@@ -590,6 +597,10 @@ class MainWindow(QtWidgets.QMainWindow):
         if first is not None:
             first.raise_()
             self._panel_dock = first
+            from misen_app.gui.dock_width import PanelDockWidth
+
+            study = lambda: self.study_dock.width() if self.study_dock.isVisible() else 0  # noqa: E731
+            self._dock_width = PanelDockWidth(self, panel_docks, lambda: self._panel_dock_width(study()))
         missing = [k for k, v in self.panel_errors.items() if v == "not installed"]
         if failures:
             self.statusBar().showMessage("Panel failed to load: " + "; ".join(failures), 20000)
@@ -761,7 +772,11 @@ class MainWindow(QtWidgets.QMainWindow):
         if getattr(self, "_panel_dock", None) is not None:
             docks.append(self._panel_dock)
             sizes.append(self._panel_dock_width(study))
-        self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
+        keeper = getattr(self, "_dock_width", None)
+        if keeper is not None:
+            keeper.apply(docks, sizes)   # the app's sizing, not a width the user chose
+        else:
+            self.resizeDocks(docks, sizes, QtCore.Qt.Orientation.Horizontal)
 
     def _panel_dock_width(self, study: int) -> int:
         bars = [b for b in self.findChildren(QtWidgets.QTabBar) if b.isVisible()]
@@ -772,6 +787,9 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def resizeEvent(self, event) -> None:  # noqa: N802
         super().resizeEvent(event)
+        keeper = getattr(self, "_dock_width", None)
+        if keeper is not None:
+            keeper.window_resized()
         if getattr(self, "_docks_sized", False):
             timer = getattr(self, "_widen_timer", None)
             if timer is None:
@@ -783,13 +801,12 @@ class MainWindow(QtWidgets.QMainWindow):
     def _widen_panel_dock(self) -> None:
         """A window made larger again gives the panels their width back: Qt gives all the growth to the
         views, so after a shrink (un-maximise, a smaller screen) the dock stayed narrow for good, the
-        landmark table cut at 'Status' behind a horizontal scroll bar even at 2500 px. Only widens."""
-        dock = getattr(self, "_panel_dock", None)
-        if dock is None or not dock.isVisible() or dock.isFloating():
-            return
-        want = self._panel_dock_width(self.study_dock.width() if self.study_dock.isVisible() else 0)
-        if dock.width() < want - 4:
-            self.resizeDocks([dock], [want], QtCore.Qt.Orientation.Horizontal)
+        landmark table cut at 'Status' behind a horizontal scroll bar even at 2500 px. Only widens, and to the
+        width the user dragged the dock to once they have (:mod:`misen_app.gui.dock_width`; before, every
+        resize put the app's width back)."""
+        keeper = getattr(self, "_dock_width", None)
+        if keeper is not None:
+            keeper.restore()
 
     def quit_concerns(self) -> list[str]:
         """What quitting now would stop or leave unsaved: running jobs (with their progress) and plans

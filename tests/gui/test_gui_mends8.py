@@ -265,3 +265,99 @@ def test_every_at_cursor_action_of_the_planning_panel_needs_a_clicked_point(plan
     np.testing.assert_allclose(plan.current_trajectory().entry_lps, clicked + [0.0, 30.0, 40.0])
     w.case.set_cursor(clicked + [0.0, 0.0, 50.0], picked=True)
     assert plan.add_suture_point() and len(plan.plan.coronal_suture_lps) == 1
+
+
+# ----------------------------------------------------------------------------------------------- 5. dock
+def _drag_dock_edge(w, qapp, dx: int) -> None:
+    """Drag the separator between the views and the panel dock by ``dx`` px, as a user does."""
+    from PySide6 import QtCore, QtTest
+
+    dock = w._dock_width.visible_dock()
+    x = (w.centralWidget().geometry().right() + dock.geometry().left()) // 2
+    y = dock.geometry().center().y()
+    QtTest.QTest.mousePress(w, QtCore.Qt.MouseButton.LeftButton, QtCore.Qt.KeyboardModifier.NoModifier,
+                            QtCore.QPoint(x, y))
+    for i in range(1, 6):
+        QtTest.QTest.mouseMove(w, QtCore.QPoint(x + dx * i // 5, y))
+        qapp.processEvents()
+    QtTest.QTest.mouseRelease(w, QtCore.Qt.MouseButton.LeftButton, QtCore.Qt.KeyboardModifier.NoModifier,
+                              QtCore.QPoint(x + dx, y))
+    for _ in range(5):
+        qapp.processEvents()
+
+
+def test_inspection_and_cameras_fit_the_narrow_dock_and_a_dragged_dock_width_is_kept(qapp):
+    """Before: at 1024 x 700 the Inspection (509 px) and Cameras (404 px) panels were wider than the 350 px
+    dock and scrolled sideways; and any resize of the window widened the dock back to the app's width, so a
+    width the user had dragged was lost."""
+    from misen_app.gui.main_window import MainWindow
+
+    w = MainWindow()
+    w._quiet = True
+    try:
+        w.resize(1024, 700)
+        w.show()
+        for _ in range(20):
+            qapp.processEvents()
+        docks = {d.objectName(): d for d in w._dock_width.docks}
+        for short in ("inspection_panel", "camera_panel"):
+            dock = docks[f"panel_{short}"]
+            dock.raise_()
+            for _ in range(5):
+                qapp.processEvents()
+            scroll, panel = dock.widget(), w.panels[short]
+            assert dock.width() == 350
+            assert panel.minimumSizeHint().width() <= scroll.viewport().width(), (short, panel.minimumSizeHint())
+            assert not scroll.horizontalScrollBar().isVisible(), short
+        cams = w.panels["camera_panel"]
+        from misen_app.gui.panels.camera_panel import C_REPROJ, C_SIGMA
+
+        assert cams.table.isColumnHidden(C_SIGMA) and cams.table.isColumnHidden(C_REPROJ)
+        assert "σ" in cams.table.item(0, 0).toolTip() or cams.table.item(0, 0).toolTip() == "right_tragus"
+        # the user narrows the dock (more room for the views); a resize of the window keeps that width
+        _drag_dock_edge(w, qapp, 60)
+        narrowed = w._dock_width.visible_dock().width()
+        assert narrowed < 350 - 30 and w._dock_width.user_width == narrowed
+        for size in ((1100, 720), (1024, 700), (1300, 800)):
+            w.resize(*size)
+            for _ in range(10):
+                qapp.processEvents()
+            assert abs(w._dock_width.visible_dock().width() - narrowed) <= 4, (size, w._dock_width.visible_dock().width())
+    finally:
+        w.close()
+
+
+# ----------------------------------------------------------------------------------------------- 6. status bar
+def test_a_long_status_message_is_elided_before_the_read_out_and_kept_whole(shared_window, qapp):
+    """Before: Qt painted a long message in the room left of the cursor read-out and cut it there (a refusal
+    lost its end -- what to do -- behind 'Cursor LPS ...')."""
+    w = shared_window
+    w.resize(1024, 700)
+    try:
+        for _ in range(5):
+            qapp.processEvents()
+        long = ("Not sent: the registration in the plan was made on another CT ('other', series …000000000999, "
+                "voxel hash abababab) than the open one: voxel values differ. Register on this CT first.")
+        w.notify(long, "warning")
+        qapp.processEvents()
+        bar = w.statusBar()
+        label = bar.message_label
+        assert bar.currentMessage() == "Warning: " + long
+        assert label.toolTip() == "Warning: " + long and label.is_elided() and label.text().endswith("…")
+        right = label.mapTo(w, label.rect().topRight()).x()
+        assert right < w.readout.mapTo(w, w.readout.rect().topLeft()).x()
+        assert label.fontMetrics().horizontalAdvance(label.text()) <= label.width()
+        dialog = bar.show_log()
+        assert long in bar._log_view.toPlainText()
+        dialog.close()
+        bar.showMessage("short", 50)
+        qapp.processEvents()
+        assert label.text() == "short" and not label.is_elided()
+        import time
+
+        time.sleep(0.1)
+        for _ in range(5):
+            qapp.processEvents()
+        assert bar.currentMessage() == "" and bar.log[-1][1] == "short"
+    finally:
+        w.resize(1200, 900)

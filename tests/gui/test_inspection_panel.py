@@ -198,7 +198,7 @@ def test_uncertain_verdict_needs_an_override_with_reason(qtbot, panel, monkeypat
     assert panel.report_vision()
     _robot(panel)
     assert m.step("incision").state is StepState.FAILED and m.step("retraction").state is StepState.LOCKED
-    assert "vision ? uncertain" in panel.steps_table.item(0, 2).text()
+    assert "vision ?" in panel.steps_table.item(0, 2).text() and "vision ? uncertain" in panel.steps_table.item(0, 2).toolTip()
     # the override dialog answered with an empty reason: refused and said so
     monkeypatch.setattr(panel, "_ask_reason", lambda *a: "  ")
     panel.override_button.click()

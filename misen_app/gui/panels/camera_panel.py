@@ -30,6 +30,10 @@ from misen_app.model.case import display_name
 log = logging.getLogger(__name__)
 
 LANDMARKS = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
+#: below this width the σ and reprojection columns are left to the landmark's tooltip (the 350 px dock of a
+#: 1024 px screen: before, the panel was 404 px wide and scrolled sideways)
+NARROW_PANEL_PX = 440
+C_SIGMA, C_REPROJ = 3, 4
 
 
 class CameraWindow(QtWidgets.QWidget):
@@ -122,6 +126,10 @@ class CameraPanel(QtWidgets.QWidget):
         self.landmark = QtWidgets.QComboBox()
         self.landmark.setEditable(True)
         self.landmark.addItems(LANDMARKS)
+        # the ids are long ("right_medial_canthus"): the combo takes the room there is, not their length
+        self.landmark.setSizeAdjustPolicy(QtWidgets.QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+        self.landmark.setMinimumContentsLength(8)
+        self.landmark.setSizePolicy(QtWidgets.QSizePolicy.Policy.Expanding, QtWidgets.QSizePolicy.Policy.Fixed)
         self.sigma = QtWidgets.QDoubleSpinBox()
         self.sigma.setRange(0.05, 10.0)
         self.sigma.setSingleStep(0.1)
@@ -133,16 +141,17 @@ class CameraPanel(QtWidgets.QWidget):
         self.btn_reg = QtWidgets.QPushButton("Register")
         g.addWidget(QtWidgets.QLabel("Picking:"), 0, 0)
         g.addWidget(self.landmark, 0, 1)
-        g.addWidget(self.sigma, 0, 2)
-        g.addWidget(self.btn_auto, 1, 0)
-        g.addWidget(self.btn_clear, 1, 1)
-        g.addWidget(self.btn_tri, 2, 0)
-        g.addWidget(self.btn_reg, 2, 1, 1, 2)
+        g.addWidget(self.sigma, 1, 0)
+        g.addWidget(self.btn_auto, 1, 1)
+        g.addWidget(self.btn_clear, 2, 0)
+        g.addWidget(self.btn_tri, 2, 1)
+        g.addWidget(self.btn_reg, 3, 0, 1, 2)
         lay.addWidget(box)
         self.table = QtWidgets.QTableWidget(0, 5)
         self.table.setHorizontalHeaderLabels(["Landmark", "Views", "x, y, z (rig mm)", "σ mm", "Reproj. px"])
         self.table.verticalHeader().setVisible(False)
         self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        self.table.horizontalHeader().setStretchLastSection(True)
         lay.addWidget(self.table, 1)
         self.result_label = QtWidgets.QLabel("")
         self.result_label.setWordWrap(True)
@@ -588,11 +597,23 @@ class CameraPanel(QtWidgets.QWidget):
                     "" if p is None or not p.ok else f"{p.reprojection_rms_px:.2f}"]
             if p is not None and not p.ok:
                 vals[2] = p.status.replace("_", " ")
+            tip = k if not (p is not None and p.ok) else (f"{k}: σ {vals[C_SIGMA]} mm, reprojection RMS "
+                                                         f"{vals[C_REPROJ]} px")
             for c, v in enumerate(vals):
                 item = QtWidgets.QTableWidgetItem(v)
                 item.setFlags(item.flags() & ~QtCore.Qt.ItemFlag.ItemIsEditable)
+                if c == 0:
+                    item.setToolTip(tip)   # the σ and reprojection columns are hidden in a narrow dock
                 self.table.setItem(r, c, item)
         self._refresh_overlays()
+
+    def resizeEvent(self, event) -> None:  # noqa: N802 (Qt)
+        """In a narrow dock the σ and reprojection columns go to the landmark's tooltip (as the landmarks
+        panel's Who/When): the positions stay readable without a sideways scroll."""
+        super().resizeEvent(event)
+        narrow = self.width() < NARROW_PANEL_PX
+        for c in (C_SIGMA, C_REPROJ):
+            self.table.setColumnHidden(c, narrow)
 
 
 def create_panel(window) -> QtWidgets.QWidget:

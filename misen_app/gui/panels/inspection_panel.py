@@ -122,7 +122,7 @@ class FrameView(QtWidgets.QLabel):
 
     def __init__(self) -> None:
         super().__init__()
-        self.setMinimumSize(320, 240)
+        self.setMinimumSize(240, 180)
         self.setAlignment(QtCore.Qt.AlignmentFlag.AlignCenter)
         self.setStyleSheet("background:#202020; color:#bbbbbb")
         self.setText("No camera: choose a source above")
@@ -368,7 +368,9 @@ class InspectionPanel(QtWidgets.QWidget):
         lay = QtWidgets.QVBoxLayout(self)
         self.source_label = QtWidgets.QLabel("Camera: none")
         lay.addWidget(self.source_label)
-        src = QtWidgets.QHBoxLayout()
+        # two rows, and buttons in 2 x 2 grids below: the pane fits the 350 px dock of a 1024 px screen (before,
+        # 509 px wide: a horizontal scroll bar hid the Sensors column and half the buttons)
+        src = QtWidgets.QGridLayout()
         self.sim_button = QtWidgets.QPushButton("Simulated camera")
         self.sim_button.setToolTip("a generated surgical scene with live sensor noise")
         self.sim_button.clicked.connect(self.use_simulated_camera)
@@ -378,9 +380,10 @@ class InspectionPanel(QtWidgets.QWidget):
         self.camera_combo.setToolTip("a camera started in the Cameras panel (photogrammetry rig or devices)")
         self.camera_combo.activated.connect(self._camera_chosen)
         self.source_label.setWordWrap(True)
-        src.addWidget(self.sim_button)
-        src.addWidget(self.folder_button)
-        src.addWidget(self.camera_combo)
+        self.camera_combo.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
+        src.addWidget(self.sim_button, 0, 0)
+        src.addWidget(self.folder_button, 0, 1)
+        src.addWidget(self.camera_combo, 1, 0, 1, 2)
         lay.addLayout(src)
         self._refresh_camera_list()
 
@@ -389,6 +392,8 @@ class InspectionPanel(QtWidgets.QWidget):
         self.action_combo = QtWidgets.QComboBox()
         for a, label in ACTION_LABELS.items():
             self.action_combo.addItem(label, a)
+        self.action_combo.setMinimumWidth(80)
+        self.action_combo.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
         row.addWidget(self.action_combo, 1)
         self.live_check = QtWidgets.QCheckBox("Live")
         self.live_check.setChecked(True)
@@ -399,19 +404,22 @@ class InspectionPanel(QtWidgets.QWidget):
         row.addWidget(self.inspect_button)
         lay.addLayout(row)
 
-        roi = QtWidgets.QHBoxLayout()
-        roi.addWidget(QtWidgets.QLabel("Incision start"))
+        roi = QtWidgets.QGridLayout()
+        roi.addWidget(QtWidgets.QLabel("Incision start"), 0, 0)
         self.start_edit = QtWidgets.QLineEdit()
         self.start_edit.setPlaceholderText("x,y px")
-        roi.addWidget(self.start_edit)
-        roi.addWidget(QtWidgets.QLabel("end"))
+        roi.addWidget(self.start_edit, 0, 1)
+        roi.addWidget(QtWidgets.QLabel("end"), 0, 2)
         self.end_edit = QtWidgets.QLineEdit()
         self.end_edit.setPlaceholderText("x,y px")
-        roi.addWidget(self.end_edit)
+        roi.addWidget(self.end_edit, 0, 3)
+        for e in (self.start_edit, self.end_edit):
+            e.setMinimumWidth(60)
+            e.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
         self.before_button = QtWidgets.QPushButton("Frame = before")
         self.before_button.setToolTip("keep the current frame as the image before the cut (differencing)")
         self.before_button.clicked.connect(self._capture_before)
-        roi.addWidget(self.before_button)
+        roi.addWidget(self.before_button, 1, 0, 1, 4)
         lay.addLayout(roi)
         # the incision's ends and before-image matter to the incision inspection only
         self.action_combo.currentIndexChanged.connect(self._action_changed)
@@ -435,12 +443,20 @@ class InspectionPanel(QtWidgets.QWidget):
         self.next_label.setFont(f)
         lay.addWidget(self.next_label)
 
-        box = QtWidgets.QGroupBox("Supervisory gating (a step starts only when every sensor confirmed the last)")
+        box = QtWidgets.QGroupBox("Supervisory gating")
+        box.setToolTip("a step starts only when every sensor confirmed the last")
         bl = QtWidgets.QVBoxLayout(box)
+        rule = QtWidgets.QLabel("A step starts only when every sensor confirmed the last.")
+        rule.setWordWrap(True)
+        bl.addWidget(rule)
         self.steps_table = QtWidgets.QTableWidget(len(STEPS), 3)
         self.steps_table.setHorizontalHeaderLabels(["Step", "State", "Sensors"])
         self.steps_table.verticalHeader().setVisible(False)
-        self.steps_table.horizontalHeader().setStretchLastSection(True)
+        hdr = self.steps_table.horizontalHeader()
+        hdr.setSectionResizeMode(0, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hdr.setSectionResizeMode(1, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hdr.setSectionResizeMode(2, QtWidgets.QHeaderView.ResizeMode.Stretch)   # compact marks; words in the tooltip
+        self.steps_table.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.steps_table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
         self.steps_table.setMinimumHeight(150)
         bl.addWidget(self.steps_table)
@@ -448,7 +464,7 @@ class InspectionPanel(QtWidgets.QWidget):
         self.gating_label = QtWidgets.QLabel("")
         self.gating_label.setWordWrap(True)
         bl.addWidget(self.gating_label)
-        b1 = QtWidgets.QHBoxLayout()
+        b1 = QtWidgets.QGridLayout()
         self.start_button = QtWidgets.QPushButton("Start step")
         self.start_button.clicked.connect(self.start_current)
         self.finish_button = QtWidgets.QPushButton("Robot: done")
@@ -460,19 +476,20 @@ class InspectionPanel(QtWidgets.QWidget):
         self.new_button.setToolTip("start over from the incision (while a procedure is under way: with a reason, "
                                    "audited)")
         self.new_button.clicked.connect(self._new_procedure_dialog)
-        for b in (self.start_button, self.finish_button, self.vision_button, self.new_button):
-            b1.addWidget(b)
+        for i, b in enumerate((self.start_button, self.finish_button, self.vision_button, self.new_button)):
+            b1.addWidget(b, i // 2, i % 2)
         bl.addLayout(b1)
-        b2 = QtWidgets.QHBoxLayout()
+        b2 = QtWidgets.QGridLayout()
         self.encoder_check = QtWidgets.QCheckBox("encoder OK")
         self.force_check = QtWidgets.QCheckBox("force OK")
         self.sensor_button = QtWidgets.QPushButton("Report encoder/force")
         self.sensor_button.setToolTip("simulated robot sensors: report the ticked ones complete, the others not")
         self.sensor_button.clicked.connect(self.report_robot_sensors)
-        for wdg in (self.encoder_check, self.force_check, self.sensor_button):
-            b2.addWidget(wdg)
+        b2.addWidget(self.encoder_check, 0, 0)
+        b2.addWidget(self.force_check, 0, 1)
+        b2.addWidget(self.sensor_button, 1, 0, 1, 2)
         bl.addLayout(b2)
-        b3 = QtWidgets.QHBoxLayout()
+        b3 = QtWidgets.QGridLayout()
         self.retry_button = QtWidgets.QPushButton("Retry")
         self.retry_button.clicked.connect(self.retry_current)
         self.abort_button = QtWidgets.QPushButton("Abort")
@@ -483,8 +500,8 @@ class InspectionPanel(QtWidgets.QWidget):
         self.revoke_button = QtWidgets.QPushButton("Undo override…")
         self.revoke_button.setToolTip("take back the last override while the next step has not started (audited)")
         self.revoke_button.clicked.connect(self._revoke_dialog)
-        for b in (self.retry_button, self.abort_button, self.override_button, self.revoke_button):
-            b3.addWidget(b)
+        for i, b in enumerate((self.retry_button, self.abort_button, self.override_button, self.revoke_button)):
+            b3.addWidget(b, i // 2, i % 2)
         bl.addLayout(b3)
         lay.addWidget(box)
 
@@ -936,12 +953,16 @@ class InspectionPanel(QtWidgets.QWidget):
         self.table_rebuilds = getattr(self, "table_rebuilds", 0) + 1
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
+            words = ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"
+                              if s in st.reports else f"{s}: waiting" for s in st.sensors)
             items = [st.name.replace("_", " "), st.state.value + (" (aborted)" if st.aborted else "")
                      + (" (interrupted)" if st.interrupted else ""),
-                     ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"
-                               if s in st.reports else f"{s}: waiting" for s in st.sensors)]
+                     " ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?') if s in st.reports else '…'}"
+                              for s in st.sensors)]
             for j, t in enumerate(items):
                 it = QtWidgets.QTableWidgetItem(t)
+                if j == 2:
+                    it.setToolTip(words)   # the marks in full: "vision ✓ complete, encoder: waiting"
                 if j == 1:
                     it.setForeground(QtGui.QBrush(QtGui.QColor(STATE_COLOURS[st.state])))
                     if st.override_reason:
