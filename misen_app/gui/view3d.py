@@ -231,6 +231,7 @@ class View3D(QtWidgets.QWidget):
         self._label_specs: dict[str, list[tuple[str, np.ndarray, tuple]]] = {}  # layer -> (text, anchor, rgb)
         self._label_actors: list[Any] = []
         self.label_layout: list = []  # [(text, PlacedLabel)] of the last layout (display px, y down)
+        self.hidden_labels: list[str] = []  # labels of points behind the surface (ring + leader line)
         self._legend_actor = None
         self.legend_entries: list = []
         self._pending_planes = False
@@ -331,6 +332,11 @@ class View3D(QtWidgets.QWidget):
             self._update_legend()
             self._relayout_labels()
             self.plotter.render()
+            # which points the surface hides is read from this frame's depth buffer: lay out again if it differs
+            hidden = list(self.hidden_labels)
+            self._relayout_labels()
+            if self.hidden_labels != hidden:
+                self.plotter.render()
 
     def simulate_drag(self, layer_name: str, label: str, target_lps) -> np.ndarray:
         """Drag a point of a PointsLayer to ``target_lps`` through the same code path as the sphere widget
@@ -632,16 +638,24 @@ class View3D(QtWidgets.QWidget):
             for sp in self._label_specs[name]:
                 if not any(t == sp[0] and np.linalg.norm(np.asarray(p) - sp[1]) < 1.0 for t, p, _c in specs):
                     specs.append(sp)
+        # a name another label at the same point already says ("Kocher right" beside "Kocher right target",
+        # the trajectory's name at its target): once, the longer label
+        specs = [sp for sp in specs if not any(t != sp[0] and t.startswith(sp[0] + " ")
+                                               and np.linalg.norm(np.asarray(p) - sp[1]) < 1.0
+                                               for t, p, _c in specs)]
         if not specs:
             self.label_layout = []
+            self.hidden_labels = []
             return True
         width, height = (int(v) for v in ren.GetSize())
-        anchors, keep = [], []
+        anchors, keep, hidden = [], [], set()
         for i, (_t, p, _c) in enumerate(specs):
             ren.SetWorldPoint(float(p[0]), float(p[1]), float(p[2]), 1.0)
             ren.WorldToDisplay()
             x, y, z = ren.GetDisplayPoint()
             if 0.0 <= z <= 1.0:
+                if self._occluded(ren, np.asarray(p, float), x, y, width, height):
+                    hidden.add(len(keep))
                 anchors.append((x, height - y))
                 keep.append(i)
         specs = [specs[i] for i in keep]
@@ -651,6 +665,9 @@ class View3D(QtWidgets.QWidget):
         reserved = [(0, height * 0.78, width * 0.16, height * 0.22), (width * 0.68, 0, width * 0.32, height * 0.22)]
         placed = place_labels(anchors, sizes, [8.0] * len(specs), (width, height), reserved)
         self.label_layout = [(specs[pl.index][0], pl) for pl in placed]
+        # a point behind the surface (a target inside the head): its label would float on the skin with nothing
+        # under it; a ring marks where the point projects, and a leader line ties the label to it
+        self.hidden_labels = [specs[i][0] for i in sorted(hidden)]
         for pl in placed:
             text, _p, rgb = specs[pl.index]
             ta = vtk.vtkTextActor()
@@ -663,7 +680,22 @@ class View3D(QtWidgets.QWidget):
             ta.SetDisplayPosition(int(pl.x + 2), int(height - pl.y - pl.h + 3))
             ren.AddViewProp(ta)
             self._label_actors.append(ta)
-            if pl.leader:
+            if pl.index in hidden:
+                ax, ay = anchors[pl.index]
+                ring = vtk.vtkRegularPolygonSource()
+                ring.SetNumberOfSides(20)
+                ring.SetRadius(6.0)
+                ring.SetGeneratePolygon(False)
+                ring.SetCenter(ax, height - ay, 0.0)
+                rm = vtk.vtkPolyDataMapper2D()
+                rm.SetInputConnection(ring.GetOutputPort())
+                ra = vtk.vtkActor2D()
+                ra.SetMapper(rm)
+                ra.GetProperty().SetColor(*rgb)
+                ra.GetProperty().SetLineWidth(2.0)
+                ren.AddViewProp(ra)
+                self._label_actors.append(ra)
+            if pl.leader or pl.index in hidden:
                 ax, ay = anchors[pl.index]
                 cx, cy = min(max(ax, pl.x), pl.x + pl.w), min(max(ay, pl.y), pl.y + pl.h)
                 line = vtk.vtkLineSource()
@@ -677,6 +709,31 @@ class View3D(QtWidgets.QWidget):
                 ren.AddViewProp(la)
                 self._label_actors.append(la)
         return True
+
+    def _occluded(self, ren, p: np.ndarray, x: float, y: float, width: int, height: int) -> bool:
+        """Is the point ``p`` (at display x, y) behind what the last frame drew there (its z-buffer)? Its own
+        marker (a sphere around it, up to ~3 glyph radii) does not count: the point is moved that far toward
+        the camera first."""
+        xi, yi = int(round(x)), int(round(y))
+        if not (0 <= xi < width and 0 <= yi < height):
+            return False
+        try:
+            drawn = float(ren.GetZ(xi, yi))
+        except Exception:  # noqa: BLE001 - no depth buffer (no frame yet): taken as visible, as before
+            return False
+        if drawn >= 1.0:   # nothing drawn there (or no frame yet)
+            return False
+        cam = np.asarray(ren.GetActiveCamera().GetPosition(), float)
+        to_cam = cam - p
+        n = float(np.linalg.norm(to_cam))
+        margin = 2.0
+        if self.case.volume is not None:
+            b = self.case.volume.bounds_lps()
+            margin += 3.0 * 0.008 * float(np.linalg.norm(b[1] - b[0]))
+        q = p + to_cam / max(n, 1e-9) * min(margin, 0.5 * n)
+        ren.SetWorldPoint(float(q[0]), float(q[1]), float(q[2]), 1.0)
+        ren.WorldToDisplay()
+        return float(ren.GetDisplayPoint()[2]) > drawn + 1e-6
 
     def _update_legend(self) -> None:
         """One legend for all 3D overlays that have one (``layer.legend``), top right; no scalar bars."""

@@ -361,3 +361,36 @@ def test_a_long_status_message_is_elided_before_the_read_out_and_kept_whole(shar
         assert bar.currentMessage() == "" and bar.log[-1][1] == "short"
     finally:
         w.resize(1200, 900)
+
+
+# ----------------------------------------------------------------------------------------------- 7. 3D labels
+def test_a_3d_label_of_a_point_inside_the_surface_is_tied_to_where_it_is(shared_window, sphere_volume, qapp):
+    """Before: the Kocher target (inside the head) was labelled twice ('Kocher right' and 'Kocher right
+    target') on the skin with nothing under the labels: they floated away from a point nobody could see."""
+    from misen_app.model.case import LinesLayer, PointsLayer
+
+    w = shared_window
+    w.load_volume(sphere_volume, {})
+    qapp.processEvents()
+    assert w.wait_for_jobs(60)
+    w.view3d.reset_camera()
+    inside = sphere_volume.center_lps()                       # inside the isosurface box
+    d = np.array([0.55, -1.0, 0.25]) / np.linalg.norm([0.55, -1.0, 0.25])
+    outside = inside + 80.0 * d                               # between the surface and the camera
+    w.case.set_layer(PointsLayer(name="m8 points", points_lps={"t": inside, "o": outside},
+                                 display_names={"t": "T target", "o": "O out"}))
+    w.case.set_layer(LinesLayer(name="m8 lines", segments=[("T", inside + [0.0, 0.0, 40.0], inside)]))
+    try:
+        for _ in range(3):
+            w.view3d.flush()
+            qapp.processEvents()
+        w.view3d._relayout_labels()
+        texts = [t for t, _pl in w.view3d.label_layout]
+        assert sorted(texts) == ["O out", "T target"]          # the trajectory's name is not said twice
+        assert w.view3d.hidden_labels == ["T target"]           # inside: marked, not floating
+        rings = [a for a in w.view3d._label_actors if a.GetClassName() == "vtkActor2D"]
+        assert rings, "a ring and a leader line at the hidden point"
+    finally:
+        w.case.remove_layer("m8 points")
+        w.case.remove_layer("m8 lines")
+        qapp.processEvents()
