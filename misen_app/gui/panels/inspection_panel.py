@@ -131,6 +131,13 @@ class FrameView(QtWidgets.QLabel):
         self.verdict_complete: bool | None = None
         self.colour: str | None = None
 
+    def sizeHint(self) -> QtCore.QSize:  # noqa: N802 (Qt)
+        return QtCore.QSize(320, 240)
+
+    def minimumSizeHint(self) -> QtCore.QSize:  # noqa: N802 (Qt)
+        # not the pixmap's size: a frame scaled to the widget then made the pane 608 px wide (a sideways scroll)
+        return QtCore.QSize(240, 180)
+
     def set_frame(self, image: np.ndarray) -> None:
         self.image = image
         self._redraw()
@@ -432,6 +439,7 @@ class InspectionPanel(QtWidgets.QWidget):
         f.setPointSize(f.pointSize() + 2)
         f.setBold(True)
         self.verdict_label.setFont(f)
+        self.verdict_label.setWordWrap(True)   # "Preview (does not count): Skin incision: ..." is wider than the dock
         lay.addWidget(self.verdict_label)
         self.reason_label = QtWidgets.QLabel("")
         self.reason_label.setWordWrap(True)
