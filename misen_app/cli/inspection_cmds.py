@@ -97,7 +97,14 @@ def cmd_inspect_burrhole(args) -> int:
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: no burr-hole model (train one with `misen train burrhole DATASET --out M`)")
     model = BurrHoleModel.load(path)
-    out = {"action": "burrhole", **inspect_burrhole(img, model, method=args.method)}
+    prior = None
+    if (args.expect_center is None) != (args.expect_radius is None):
+        raise ValueError("give both --expect-center=x,y and --expect-radius=r (the plan's hole in pixels) or neither")
+    if args.expect_center is not None:
+        from misen_app.core.inspection.burrhole import HolePrior
+
+        prior = HolePrior(parse_xy(args.expect_center), args.expect_radius)
+    out = {"action": "burrhole", **inspect_burrhole(img, model, method=args.method, prior=prior)}
     out["source"] = _source(args, {"file": (args.image, digest)})
     out["model_file"] = str(path)
     c = out["circle"]
@@ -105,6 +112,9 @@ def cmd_inspect_burrhole(args) -> int:
                              f"(threshold {out.get('threshold', float('nan')):.3f})\n"
                              + (f"circle centre {c['center_px']} r {c['radius_px']} px\n" if c else "")
                              + out["reason"] + "".join(f"\nwarning: {w}" for w in out["warnings"])
+                             + (f"\nprior: {'agrees' if out['prior']['agrees'] else 'DISAGREES'} (centre "
+                                f"{out['prior'].get('center_offset_px', float('nan')):.1f} px off the expected)"
+                                if out.get("prior") else "")
                              + (f"\nnovelty: distance {out['novelty']['distance']:.1f} to the complete training holes "
                                 f"(limit {out['novelty']['limit']:.1f})" if out.get("novelty") else "")))
     return 0
@@ -185,7 +195,8 @@ def cmd_eval(args) -> int:
 
     kw = {}
     if args.action == "burrhole":
-        kw = {"tables": not args.no_tables, "iterations": args.iterations, "tables_seed": args.tables_seed}
+        kw = {"tables": not args.no_tables, "iterations": args.iterations, "tables_seed": args.tables_seed,
+              "use_prior": not args.no_prior}
         if args.classifier:
             kw["kind"] = args.classifier
         if args.features:
@@ -206,7 +217,10 @@ def cmd_demo_inspection(args) -> int:
     from misen_app.core.inspection.evaluate import run_demo
 
     t0 = time.perf_counter()
+    if args.no_prior and args.compare_prior:
+        raise ValueError("--no-prior and --compare-prior exclude each other")
     out = run_demo(seed=args.seed, n=args.n, tables=not args.no_tables,
+                   prior="no" if args.no_prior else "both" if args.compare_prior else "yes",
                    **({"actions": tuple(dict.fromkeys(args.action))} if args.action else {}))
     out["seconds"] = round(time.perf_counter() - t0, 1)
 
@@ -220,7 +234,12 @@ def cmd_demo_inspection(args) -> int:
         if "burrhole" in out:
             b = out["burrhole"]
             lines.append(f"burr hole : LOOCV error {b['loocv_error']:.3f}, FP {b['false_positives']} (FP-rate 95 % bound "
-                         f"{b['fp_rate_upper_95']:.3f}), n {b['n']}; per level {levels(b, 'loocv_error')}")
+                         f"{b['fp_rate_upper_95']:.3f}), n {b['n']}; per level {levels(b, 'loocv_error')}"
+                         + ("" if b["prior"]["used"] else " (without the plan's prior)"))
+        if "burrhole_no_prior" in out:
+            b = out["burrhole_no_prior"]
+            lines.append(f"  no prior: LOOCV error {b['loocv_error']:.3f}, FP {b['false_positives']}, n {b['n']}; "
+                         f"per level {levels(b, 'loocv_error')}")
         if "incision" in out:
             lines.append(f"incision  : correct {out['incision']['correct_fraction']:.3f}, FP "
                          f"{out['incision']['false_positives']}, n {out['incision']['n']}; per level "
@@ -272,6 +291,11 @@ def bench_inspection(args) -> int:
         # CPU time per frame (what the frame costs on a shared machine) and the stages
         "burrhole_cpu_ms": _cpu_ms(lambda s: B.inspect_burrhole(s.image, model) if model else None, bh),
         "burrhole_circle_ms": timed(lambda s: B.detect_circle(s.image), bh),
+        # with the plan's prior of the hole (the search around the expected circle and the ranking)
+        "burrhole_prior_cpu_ms": _cpu_ms(lambda s: B.inspect_burrhole(s.image, model, prior=B.HolePrior(
+            s.expected_center_px, s.expected_radius_px)) if model else None, bh),
+        "burrhole_circle_prior_ms": timed(lambda s: B.detect_circle(s.image, prior=B.HolePrior(
+            s.expected_center_px, s.expected_radius_px)), bh),
         "burrhole_thesis_features_ms": timed(lambda s: B.hole_features(s.image, B.detect_circle(s.image)), bh),
         "burrhole_thesis_features": "circle + every feature incl. the thesis median/mode/GLCM statistics "
                                     "(what `misen eval` computes; the live pane skips them)",
@@ -363,6 +387,11 @@ def register(sub, bench) -> None:
     p.add_argument("--model", help="burr-hole model JSON (default: the shipped model)")
     p.add_argument("--method", choices=("gradient", "accumulator"), default="gradient",
                    help="circle candidates: OpenCV gradient Hough (default) or skimage full accumulator")
+    p.add_argument("--expect-center", metavar="X,Y",
+                   help="the plan's prior: where the hole should be in the image (pixels; the planned entry "
+                        "through the calibrated camera); use --expect-center=x,y")
+    p.add_argument("--expect-radius", type=float, metavar="R",
+                   help="the plan's prior: the hole's expected radius in pixels (the planned drill)")
     _frame_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect_burrhole)
@@ -429,6 +458,8 @@ def register(sub, bench) -> None:
     p.add_argument("--iterations", type=int, default=3, help="random 90%% subsets for the tables (thesis: 10)")
     p.add_argument("--tables-seed", type=int, default=0, help="seed of the tables' random subsets (default 0)")
     p.add_argument("--samples", action="store_true", help="include the per-sample rows")
+    p.add_argument("--no-prior", action="store_true",
+                   help="burr hole: ignore the plan's prior columns (expected_center_x/y, expected_radius_px)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
 
@@ -440,6 +471,10 @@ def register(sub, bench) -> None:
     p.add_argument("--no-tables", action="store_true", help="skip the burr-hole error tables (thesis Tables 7-13)")
     p.add_argument("--action", action="append", choices=("burrhole", "incision", "retraction"),
                    help="only this action (repeatable; default all three)")
+    p.add_argument("--no-prior", action="store_true",
+                   help="burr hole without the plan's prior of the hole (expected centre and radius)")
+    p.add_argument("--compare-prior", action="store_true",
+                   help="burr hole with and without the prior on the same images (key burrhole_no_prior)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo_inspection)
 

@@ -26,7 +26,10 @@ What is modelled (per image, drawn from the seed):
   blood, under bone dust with a thin bone ledge, or dark in a deep hole. Both classes get blood smears,
   bone dust, the crescent shadow the wall casts when only some ring-light quadrants are lit, specular
   glints, colour temperature on top of the white balance, and at medium/hard a retractor blade over part
-  of the hole. The subtype is written to the labels (``subtype``) with the difficulty.
+  of the hole. The subtype is written to the labels (``subtype``) with the difficulty, and the plan's prior
+  of the hole (``expected_center_x/y``, ``expected_radius_px``: where the robot drilled as the calibrated
+  camera sees it) with a realistic error, never the truth (:data:`PRIOR_CENTER_SIGMA_MM` and the rest, drawn
+  after the scene so that the images are those of before the prior existed).
 
 Difficulty levels 0 (easy), 1 (medium), 2 (hard) widen every variation above. Images are BGR uint8
 (OpenCV order) like every camera frame of the app.
@@ -530,6 +533,9 @@ class BurrHoleSample:
     center_px: tuple[float, float]
     radius_px: float
     truth: dict = field(default_factory=dict)
+    #: the plan's prior (where the robot drilled, projected by the calibrated camera), with its error
+    expected_center_px: tuple[float, float] | None = None
+    expected_radius_px: float | None = None
 
 
 def _burrhole_subtype(rng: np.random.Generator, complete: bool, level: int) -> str:
@@ -773,7 +779,40 @@ def generate_burrhole(rng: np.random.Generator, complete: bool, level: int,
     truth = {"floor_radius_px": float(rf), "tilt_deg": float(np.rad2deg(tilt)), "tilt_axis_deg": float(np.rad2deg(phi)),
              "occluded_fraction": occluded, "floor_shift_px": float(shift), "light": bool(lit),
              "generator_version": BURRHOLE_GENERATOR_VERSION}
-    return BurrHoleSample(out, complete, subtype, level, (float(cx), float(cy)), float(r), truth)
+    # the plan's prior, drawn last from the same rng (so every pixel of the scene is what it was without it)
+    ex, ey, er = _burrhole_prior(rng, (float(cx), float(cy)), float(r))
+    return BurrHoleSample(out, complete, subtype, level, (float(cx), float(cy)), float(r), truth, (ex, ey), er)
+
+
+#: the plan's prior of the hole in the image (``expected_center_px``/``expected_radius_px``), in mm of the
+#: skull surface (the hole is 10 mm across, thesis 6.5: so r px <-> 5 mm): the robot drilled at the planned
+#: entry with the planned drill, the camera is calibrated, so the hole is expected at the projection of the
+#: planned entry, of the planned radius, up to the robot's and the calibration's error. The centre error is
+#: isotropic Gaussian, sigma 0.7 mm per axis (radial: median 0.8 mm, 95 % 1.7 mm; robot positioning ~0.5 mm
+#: plus camera-to-robot calibration ~0.5-1 mm, the thesis's sub-millimetre robots and its 1-3 mm registration
+#: errors of Ch. 3), truncated at 2 mm; one prior in ten is worse (a loose clamp, a calibration that drifted):
+#: 2-3.5 mm off. The radius error (calibration scale, an oblique view the plan did not foresee) is Gaussian
+#: with sigma 4 %, clipped to +-10 %; one in ten is 10-20 % off either way.
+PRIOR_HOLE_RADIUS_MM = 5.0
+PRIOR_CENTER_SIGMA_MM, PRIOR_CENTER_MAX_MM, PRIOR_CENTER_WORSE_MM = 0.7, 2.0, (2.0, 3.5)
+PRIOR_RADIUS_SIGMA, PRIOR_RADIUS_MAX, PRIOR_RADIUS_WORSE = 0.04, 0.10, (0.10, 0.20)
+PRIOR_WORSE_P = 0.1
+
+
+def _burrhole_prior(rng: np.random.Generator, center: tuple[float, float], r: float) -> tuple[float, float, float]:
+    """The expected centre (x, y) and radius of the hole in pixels, with the error above (never the truth)."""
+    px_per_mm = r / PRIOR_HOLE_RADIUS_MM
+    ang = rng.uniform(0, 2 * np.pi)
+    if rng.uniform() < PRIOR_WORSE_P:
+        d_mm = rng.uniform(*PRIOR_CENTER_WORSE_MM)
+    else:
+        d_mm = min(float(np.hypot(*rng.normal(0, PRIOR_CENTER_SIGMA_MM, 2))), PRIOR_CENTER_MAX_MM)
+    if rng.uniform() < PRIOR_WORSE_P:
+        rel = rng.choice([-1.0, 1.0]) * rng.uniform(*PRIOR_RADIUS_WORSE)
+    else:
+        rel = float(np.clip(rng.normal(0, PRIOR_RADIUS_SIGMA), -PRIOR_RADIUS_MAX, PRIOR_RADIUS_MAX))
+    return (center[0] + d_mm * px_per_mm * np.cos(ang), center[1] + d_mm * px_per_mm * np.sin(ang),
+            r * (1.0 + rel))
 
 
 # ----------------------------------------------------------------------------------------- data sets
@@ -820,7 +859,10 @@ def write_dataset(action: str, out_dir: str | Path, n: int, seed: int) -> Path:
         else:
             cv2.imwrite(str(out / f"{stem}.png"), s.image)
             row.update(center_x=round(s.center_px[0], 2), center_y=round(s.center_px[1], 2),
-                       radius_px=round(s.radius_px, 2), subtype=s.subtype)
+                       radius_px=round(s.radius_px, 2), subtype=s.subtype,
+                       expected_center_x=round(s.expected_center_px[0], 2),
+                       expected_center_y=round(s.expected_center_px[1], 2),
+                       expected_radius_px=round(s.expected_radius_px, 2))
         rows.append(row)
     keys: list[str] = []
     for r in rows:
@@ -852,7 +894,8 @@ def make_scene(action: str, complete: bool, level: int = 0, seed: int = 0) -> tu
                          "planned_diameter_mm": s.planned_diameter_mm, "complete": s.complete,
                          "true_diameter_mm": s.true_diameter_mm}
     s = generate_burrhole(rng, complete, level)
-    return s.image, {"complete": complete}
+    return s.image, {"complete": complete, "expected_center_px": s.expected_center_px,
+                     "expected_radius_px": s.expected_radius_px}
 
 
 def _camera_base():

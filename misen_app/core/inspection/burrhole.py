@@ -57,6 +57,24 @@
    blood fractions from the guard's features: 18. Ranking the circles by the perimeter samples whose gradient
    is radial: 10 -> 8 misplaced circles of 400 level-2 images, 2 new ones at level 0, detection 2x slower.
    A lower complete-class quantile (0.5 %, 0.3 %): 14 misses, 0 FP; 0 %: 1 FP -- the quantile stays 1 %.
+8. The plan's prior (session 8, beyond the thesis; optional everywhere: :class:`HolePrior`, dataset columns
+   ``expected_center_x/y``/``expected_radius_px``, ``misen inspect burrhole --expect-center/--expect-radius``,
+   the live pane's context): the robot drilled at the planned entry with the planned drill and the camera is
+   calibrated, so the hole is expected at a known place and size, up to the robot's and the calibration's
+   error (the generator draws it with such an error, see ``surgical_images.PRIOR_CENTER_SIGMA_MM``). With it,
+   :func:`locate_circle` adds a search of rims around the expected circle (3-px grid within 0.5 expected
+   radii, radii 0.8-1.3 of the expected: the Hough votes often miss the hole under blood, the missed
+   complete holes of item 7) and ranks the candidates that agree with the prior (centre within 0.8 expected
+   radii = 4 mm, beyond the worst prior error; radius 0.65-1.4 x) by edge ratio less 0.3 x the squared
+   centre offset (in expected radii), without the nested-ring rule (the radius already excludes the
+   opening's outline). A circle that does not agree, or one contradicted by a clearly better ring elsewhere
+   (edge ratio > 0.2 higher, :meth:`HolePrior.conflict`), is 'uncertain', never complete. Without a prior
+   every step is as before (the same circle, the same verdict). Measured on tuning seeds 112-125 (1400
+   images): wrong circles (> 10 px off the truth) 45 without the prior -> 9 with it (the nine mostly floor
+   edges inside the hole); a first version that restricted the candidates with a 0.5-radius tolerance and
+   a penalty of 1.0 took small rings in the floor's texture over a perfect rim when the prior was one of
+   the one-in-ten worse ones (seed 113: 1 -> 4 % LOOCV error) -- hence the wide tolerance, the small
+   penalty and the rim-sized search.
 """
 
 from __future__ import annotations
@@ -157,10 +175,115 @@ def scaled_radius_range(shape, radius_range: tuple[float, float] = RADIUS_RANGE_
 
 
 def detect_circle(image: np.ndarray, radius_range: tuple[float, float] | None = None, *,
-                  method: str = "gradient", min_ratio: float = EDGE_RATIO_MIN) -> Circle | None:
+                  method: str = "gradient", min_ratio: float = EDGE_RATIO_MIN,
+                  prior: "HolePrior | None" = None) -> Circle | None:
     """The burr hole: the candidate circle with the best edge-pixel/perimeter ratio (>= ``min_ratio``); if
     that is the floor edge of the bevelled wall, the rim around it (:func:`_rim_of`) is reported.
-    ``radius_range`` in pixels of this frame (default :data:`RADIUS_RANGE_PX` scaled to the frame)."""
+    ``radius_range`` in pixels of this frame (default :data:`RADIUS_RANGE_PX` scaled to the frame).
+    With the plan's ``prior`` (:class:`HolePrior`) only the candidates that agree with it compete (and a
+    search around the expected circle adds its own); when none does, the best circle of the whole frame is
+    returned and :meth:`HolePrior.agrees` says it disagrees (the caller answers 'uncertain')."""
+    return locate_circle(image, radius_range, method=method, min_ratio=min_ratio, prior=prior)[0]
+
+
+@dataclass
+class HolePrior:
+    """The plan's prior of the hole in the image: the robot drilled at the planned entry with the planned
+    drill and the camera is calibrated, so the hole is expected at ``center_px`` with ``radius_px``, up to
+    the robot's and the calibration's error. A circle agrees with it when its centre is within
+    ``center_tol`` x the expected radius of the expected centre and its radius within ``radius_tol`` of the
+    expected radius (fractions; the floor edge of the bevelled wall is 0.76-0.88 of the rim, an oblique view
+    foreshortens the hole, the calibration's scale is off by up to ~10-20 %)."""
+
+    center_px: tuple[float, float]
+    radius_px: float
+    center_tol: float = 0.8
+    radius_tol: tuple[float, float] = (0.65, 1.4)
+    #: the search around the expected centre covers this fraction of the radius (the hole is there unless
+    #: the robot or the calibration is off by more than ~2.5 mm; farther circles come from the Hough votes)
+    search_tol: float = 0.5
+
+    def __post_init__(self) -> None:
+        c = tuple(float(v) for v in self.center_px)
+        if len(c) != 2 or not all(math.isfinite(v) for v in c):
+            raise ValueError(f"the expected hole centre {self.center_px!r} is not two finite pixel coordinates")
+        if not (math.isfinite(float(self.radius_px)) and float(self.radius_px) > 0):
+            raise ValueError(f"the expected hole radius {self.radius_px!r} is not a positive number of pixels")
+        self.center_px, self.radius_px = (c[0], c[1]), float(self.radius_px)
+
+    def offset(self, circle: Circle) -> tuple[float, float]:
+        """(centre distance in expected radii, radius ratio) of ``circle`` against the prior."""
+        d = math.hypot(circle.center_px[0] - self.center_px[0], circle.center_px[1] - self.center_px[1])
+        return d / self.radius_px, circle.radius_px / self.radius_px
+
+    def agrees(self, circle: Circle | None) -> bool:
+        if circle is None:
+            return False
+        d, q = self.offset(circle)
+        return d <= self.center_tol and self.radius_tol[0] <= q <= self.radius_tol[1]
+
+    def conflict(self, circle: Circle | None, free: Circle | None) -> bool:
+        """The best circle of the whole frame (``free``) disagrees with the prior and is clearly the better
+        ring (edge ratio more than :data:`PRIOR_CONFLICT_MARGIN` above the ``circle`` chosen with it): two
+        candidate holes, the plan's and the image's -- not evidence for either."""
+        return (circle is not None and free is not None and free is not circle and not self.agrees(free)
+                and free.edge_ratio > circle.edge_ratio + PRIOR_CONFLICT_MARGIN)
+
+    def describe(self, circle: Circle | None, free: Circle | None = None) -> dict:
+        """The circle against the prior; ``agrees``: it agrees and no clearly better ring elsewhere
+        contradicts it (:meth:`conflict`)."""
+        conflict = self.conflict(circle, free)
+        out = {"expected_center_px": [round(self.center_px[0], 2), round(self.center_px[1], 2)],
+               "expected_radius_px": round(self.radius_px, 2), "center_tol": self.center_tol,
+               "radius_tol": list(self.radius_tol), "agrees": self.agrees(circle) and not conflict,
+               "better_circle_elsewhere": conflict}
+        if circle is not None:
+            d, q = self.offset(circle)
+            out.update(center_offset_px=round(d * self.radius_px, 2), center_offset_radii=round(d, 3),
+                       radius_ratio=round(q, 3))
+        return out
+
+
+#: the search looks for the rim (the prior's radius is within ~10-20 % of it): smaller rings fit the
+#: texture of a cancellous or dura floor as well as the floor edge does
+PRIOR_SEARCH_RADII = (0.8, 1.3)
+
+
+def _prior_search(edges: np.ndarray, prior: HolePrior, rmin: float, rmax: float) -> list[tuple[float, float, float]]:
+    """Circle candidates around the prior: every centre on a 3-px grid within the centre tolerance and every
+    radius (2-px steps) in the radius tolerance, scored by their edge ratio; the best distinct ones (the
+    Hough transform may have put no vote there: its accumulator threshold is global)."""
+    ex, ey = prior.center_px
+    R = prior.search_tol * prior.radius_px
+    g = np.arange(-R, R + 1e-6, 3.0)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    keep = np.hypot(gx, gy) <= R
+    gx, gy = gx[keep] + ex, gy[keep] + ey
+    lo = max(PRIOR_SEARCH_RADII[0] * prior.radius_px, rmin)
+    hi = min(PRIOR_SEARCH_RADII[1] * prior.radius_px, rmax)
+    if hi < lo:
+        return []
+    radii = np.arange(lo, hi + 1e-6, 2.0)
+    cx = np.repeat(gx, radii.size)
+    cy = np.repeat(gy, radii.size)
+    rr = np.tile(radii, gx.size)
+    rat = perimeter_ratios(edges, cx, cy, rr)
+    out: list[tuple[float, float, float]] = []
+    for i in np.argsort(-rat):
+        if rat[i] < EDGE_RATIO_MIN:
+            break
+        if all(math.hypot(cx[i] - a, cy[i] - b) > 5 or abs(rr[i] - c) > 5 for a, b, c in out):
+            out.append((float(cx[i]), float(cy[i]), float(rr[i])))
+        if len(out) == 8:
+            break
+    return out
+
+
+def locate_circle(image: np.ndarray, radius_range: tuple[float, float] | None = None, *,
+                  method: str = "gradient", min_ratio: float = EDGE_RATIO_MIN,
+                  prior: HolePrior | None = None) -> tuple[Circle | None, Circle | None]:
+    """(the circle :func:`detect_circle` reports, the best circle of the whole frame without the prior);
+    the two are the same circle without a prior."""
     import cv2
 
     img = to_bgr(image)
@@ -197,35 +320,72 @@ def detect_circle(image: np.ndarray, radius_range: tuple[float, float] | None = 
         cands = [(float(x), float(y), float(r)) for x, y, r in zip(xs, ys, rs)]
     else:
         raise ValueError(f"unknown circle method {method!r} (gradient or accumulator)")
+    n_hough = len(cands)
+    if prior is not None:
+        cands += _prior_search(edges, prior, rmin, rmax)
     if not cands:
-        return None
+        return None, None
     c = np.asarray(cands, float)
     coarse = perimeter_ratios(edges, c[:, 0], c[:, 1], c[:, 2])
     dx, dy, dr = (g.ravel() for g in np.meshgrid([-1, 0, 1], [-1, 0, 1], [-2, -1, 0, 1, 2], indexing="ij"))
-    found: list[Circle] = []
     # the 12 best distinct candidates (near-duplicates of one circle -- the Hough transform returns many
     # around a strong ring such as the outline of the retracted opening -- would crowd out the hole)
-    picked: list[int] = []
-    for i in np.argsort(-coarse):
-        if all(np.hypot(c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]) > 5 or abs(c[i, 2] - c[j, 2]) > 5 for j in picked):
-            picked.append(int(i))
-        if len(picked) == 12:
-            break
-    for i in picked:
-        # refine centre and radius locally on the full-resolution edge map
-        cx, cy, r = c[i]
-        rat = perimeter_ratios(edges, cx + dx, cy + dy, r + dr)
-        j = int(np.argmax(rat))
-        if rat[j] >= min_ratio:
-            found.append(Circle((float(cx + dx[j]), float(cy + dy[j])), float(r + dr[j]), float(rat[j])))
-    if not found:
-        return None
-    # the best ratio wins (thesis), but a ring nearly as good (>= NESTED_RATIO of it) lying inside it
-    # is the hole and the outer one the outline of the retracted opening around it (which, with the
-    # blood-stained lip, can be as complete a ring as the rim); tried and dropped: preferring rings with
-    # a concentric partner (19 vs 12 wrong circles of 150 on tuning seed 101)
-    best = max(found, key=lambda f: f.edge_ratio)
-    while True:
+    def pick(idx: np.ndarray) -> list[int]:
+        picked: list[int] = []
+        for i in idx[np.argsort(-coarse[idx])]:
+            if all(np.hypot(c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]) > 5 or abs(c[i, 2] - c[j, 2]) > 5 for j in picked):
+                picked.append(int(i))
+            if len(picked) == 12:
+                break
+        return picked
+
+    def refine(picked: list[int]) -> list[Circle]:
+        out: list[Circle] = []
+        for i in picked:
+            # refine centre and radius locally on the full-resolution edge map
+            cx, cy, r = c[i]
+            rat = perimeter_ratios(edges, cx + dx, cy + dy, r + dr)
+            j = int(np.argmax(rat))
+            if rat[j] >= min_ratio:
+                out.append(Circle((float(cx + dx[j]), float(cy + dy[j])), float(r + dr[j]), float(rat[j])))
+        return out
+
+    # without the prior: the circle of the whole frame
+    found = refine(pick(np.arange(n_hough))) if n_hough else []
+    free = _choose(edges, found, rmax) if found else None
+    if prior is None:
+        return free, free
+    # with it: the candidates that agree with it (Hough's, the search's and the free circle itself), ranked
+    # by the edge ratio less PRIOR_WEIGHT x the squared centre offset (in expected radii)
+    near = [i for i in range(len(c)) if i >= n_hough or prior.agrees(Circle((c[i, 0], c[i, 1]), c[i, 2], 0.0))]
+    pool = [f for f in refine(pick(np.asarray(near, int)) if near else []) + found + ([free] if free else [])
+            if prior.agrees(f)]
+    if not pool:
+        return free, free
+    # (no nested-ring rule: the prior's radius already rules out the outline of the retracted opening, and
+    # the search finds small rings in the floor's texture that the rule would prefer)
+    chosen = _choose(edges, pool, rmax, key=lambda f: f.edge_ratio - PRIOR_WEIGHT * prior.offset(f)[0] ** 2,
+                     nested=False)
+    return chosen, free
+
+
+#: a ring that disagrees with the prior but has an edge ratio this much above the one chosen with it
+#: contradicts the prior (uncertain); the blood rings beside the hole that the prior corrects were at most
+#: 0.18 above the hole's own ring on tuning seeds 112-125
+PRIOR_CONFLICT_MARGIN = 0.2
+#: the prior's say in the ranking of circles that agree with it: a circle half an expected radius (~2.5 mm)
+#: farther from the expected centre than another must have an edge ratio 0.25 higher to win
+PRIOR_WEIGHT = 0.3
+
+
+def _choose(edges: np.ndarray, found: list[Circle], rmax: int, key=None, nested: bool = True) -> Circle:
+    """The best ratio wins (thesis), but a ring nearly as good (>= NESTED_RATIO of it) lying inside it
+    is the hole and the outer one the outline of the retracted opening around it (which, with the
+    blood-stained lip, can be as complete a ring as the rim); tried and dropped: preferring rings with
+    a concentric partner (19 vs 12 wrong circles of 150 on tuning seed 101). ``key``: the ranking of the
+    first choice (default the edge ratio)."""
+    best = max(found, key=key or (lambda f: f.edge_ratio))
+    while nested:
         inner = [f for f in found if f.edge_ratio >= NESTED_RATIO * best.edge_ratio
                  and f.radius_px <= 0.85 * best.radius_px
                  and np.hypot(f.center_px[0] - best.center_px[0], f.center_px[1] - best.center_px[1])
@@ -1125,17 +1285,27 @@ def load_default_model() -> BurrHoleModel:
 
 #: weak evidence: a circle with fewer edge pixels than this on its perimeter, or most of the floor hidden
 WEAK_EDGE_RATIO, MAX_OCCLUDED = 0.25, 0.5
-def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient") -> dict:
+def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, method: str = "gradient",
+                     prior: HolePrior | None = None) -> dict:
     """Detect the burr hole and classify it. Returns the contract dict of ``misen inspect burrhole`` plus
-    ``outcome`` (complete | incomplete | uncertain; uncertain is never complete)."""
+    ``outcome`` (complete | incomplete | uncertain; uncertain is never complete). ``prior``: the plan's
+    expected circle (:class:`HolePrior`); the circle is chosen with it (:func:`locate_circle`), the result's
+    ``prior`` key says whether the circle agrees with it, and a circle that does not is 'uncertain' whatever
+    the classifier says (the hole is not where the robot drilled: look again)."""
     if model is None:
         model = load_default_model()
-    circle = detect_circle(image, scaled_radius_range(np.shape(image), model.radius_range_px), method=method)
+    circle, free = locate_circle(image, scaled_radius_range(np.shape(image), model.radius_range_px),
+                                 method=method, prior=prior)
     warnings: list[str] = []
+    prior_info = None
+    if prior is not None:
+        prior_info = prior.describe(circle, free)
+        if free is not None and free is not circle:
+            prior_info["best_circle_without_prior"] = free.to_dict()
     if circle is None:
         return {"complete": False, "outcome": "uncertain", "score": 0.0, "circle": None, "features": {},
                 "confidence": 0.0, "reason": f"no circle with edge-pixel/perimeter ratio >= {EDGE_RATIO_MIN:.0%}",
-                "warnings": ["no burr hole found in the image"]}
+                "warnings": ["no burr hole found in the image"], "prior": prior_info}
     feats = hole_features(image, circle, thesis=needs_thesis_features(model.features))
     x = feature_vector(feats, model.features)
     a = model.assess(x)   # once per frame: the outcome, the guard and the score follow from it
@@ -1152,6 +1322,19 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                            f"{nov['shrink']}); limit: the {nov['quantile']:.1%} quantile of their leave-one-out "
                            "distances"}
         nov_text = novelty_reason(a["distance"], a["limit"]) if novel else ""
+    off_plan = prior_info is not None and not prior_info["agrees"]
+    if off_plan:
+        outcome = "uncertain"   # not the hole the robot drilled, or the plan is wrong: either way, look again
+        if prior_info["better_circle_elsewhere"]:
+            warnings.append("a clearly better ring than the one at the plan's expected hole is elsewhere in the "
+                            f"image (edge ratio {free.edge_ratio:.2f} vs {circle.edge_ratio:.2f}): look again")
+        else:
+            warnings.append(f"the circle found is not where the plan expects the hole (centre "
+                            f"{prior_info.get('center_offset_px', float('nan')):.0f} px from the expected one, radius "
+                            f"{prior_info.get('radius_ratio', float('nan')):.2f} x the expected; agreement: within "
+                            f"{prior.center_tol:.2f} expected radii and {prior.radius_tol[0]:.2f}-"
+                            f"{prior.radius_tol[1]:.2f} x the radius), and no circle that agrees with the plan was "
+                            "found: look again")
     if outcome == "complete" and warnings:
         outcome = "uncertain"   # weak evidence never passes the gate
     if novel and outcome != "uncertain":   # uncertain: said in the reason (the pane shows it, then the warnings)
@@ -1164,6 +1347,8 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
         conf = 0.0
         warnings.append("out of the training distribution (the reason says how far): look again, by eye or "
                         "from another view")
+    elif outcome == "uncertain" and off_plan:
+        conf = 0.0
     elif outcome == "uncertain":
         conf = 0.0
         warnings.append(f"uncertain ({margin}, above the bare zero-FP point {model.threshold_cut:.2f} or weak "
@@ -1179,5 +1364,6 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
                       "tail_k": model.tail_k, "pos_quantile": model.pos_quantile},
             "reason": {"complete": "dura visible (", "incomplete": "no dura (",
                        "uncertain": "not shown complete ("}[outcome] + margin
-                      + (f"; {nov_text}" if novel and outcome == "uncertain" else "") + ")",
-            "novelty": novelty, "warnings": warnings}
+                      + (f"; {nov_text}" if novel and outcome == "uncertain" else "")
+                      + ("; the circle disagrees with the plan's expected hole" if off_plan else "") + ")",
+            "novelty": novelty, "prior": prior_info, "warnings": warnings}

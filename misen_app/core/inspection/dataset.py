@@ -8,7 +8,13 @@
   ``lit_top``/``lit_bottom`` (directional-light images) and ``subtype`` (superficial|marginal|complete);
 - retraction: ``planned_diameter_mm``, ``prong_spacing_mm``, optional ``incision_angle_deg``, and for
   evaluation ``true_diameter_mm``;
-- burrhole: optional ``center_x,center_y,radius_px`` (ground-truth circle) and ``subtype``.
+- burrhole: optional ``center_x,center_y,radius_px`` (ground-truth circle, for evaluation only) and
+  ``subtype``; optional ``expected_center_x,expected_center_y,expected_radius_px`` (pixels): the plan's
+  prior of the hole -- the robot drilled at the planned entry with the planned drill and the camera is
+  calibrated, so this is where the hole should be, up to the robot's and the calibration's error (the
+  generator draws it with such an error, never the truth). The inspector uses it to choose the circle
+  and answers 'uncertain' when the hole it finds disagrees with it (``misen inspect burrhole
+  --expect-center``/``--expect-radius``); empty or absent: no prior.
 
 ``dataset.json`` records where the set came from (generator, seed) and the format version.
 """

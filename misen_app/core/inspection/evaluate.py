@@ -105,21 +105,37 @@ def eval_retraction(ds: LabelledSet, progress=None, **kw) -> dict:
     return out
 
 
-def burrhole_features(ds: LabelledSet, progress=None) -> tuple[list[dict], np.ndarray, np.ndarray, list[dict]]:
+def prior_of(item: LabelledImage):
+    """The plan's prior of a burr-hole row (``expected_center_x/y``, ``expected_radius_px``), or None."""
+    from misen_app.core.inspection.burrhole import HolePrior
+
+    if not all(item.has(k) for k in ("expected_center_x", "expected_center_y", "expected_radius_px")):
+        return None
+    return HolePrior((item.float("expected_center_x"), item.float("expected_center_y")),
+                     item.float("expected_radius_px"))
+
+
+def burrhole_features(ds: LabelledSet, progress=None, use_prior: bool = True
+                      ) -> tuple[list[dict], np.ndarray, np.ndarray, list[dict]]:
     """Features of every sample whose circle was found; samples without a circle are returned in the
-    last list (they count as 'incomplete' predictions, never as complete)."""
-    from misen_app.core.inspection.burrhole import detect_circle, hole_features
+    last list (they count as 'incomplete' predictions, never as complete). ``use_prior``: rows with the
+    plan's prior (:func:`prior_of`) have their circle chosen with it, and ``prior`` (its agreement with the
+    circle, :meth:`~misen_app.core.inspection.burrhole.HolePrior.describe`) in their features."""
+    from misen_app.core.inspection.burrhole import hole_features, locate_circle
 
     feats, y, lv, missed = [], [], [], []
     for i, it in enumerate(ds.items):
         img = it.image()
-        c = detect_circle(img)
+        prior = prior_of(it) if use_prior else None
+        c, free = locate_circle(img, prior=prior)
         if c is None:
             missed.append({"image": it.row["image"], "truth": it.complete, "difficulty": it.difficulty,
                            "subtype": it.row.get("subtype")})
         else:
             f = hole_features(img, c)
             f["circle"] = c.to_dict()
+            if prior is not None:
+                f["prior"] = prior.describe(c, free)
             f["image"], f["subtype"] = it.row["image"], it.row.get("subtype")
             if it.has("center_x"):
                 f["circle_error_px"] = float(np.hypot(c.center_px[0] - it.float("center_x"),
@@ -144,7 +160,8 @@ def _corpus_of(model, X: np.ndarray):
 
 
 def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features: str | None = None,
-                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0) -> dict:
+                  tables: bool = False, iterations: int = 3, progress=None, tables_seed: int = 0,
+                  use_prior: bool = True) -> dict:
     """Leave-one-out on the set, a model and its operating threshold fitted per fold.
 
     Operating protocol (``loocv_error``, ``false_positives``): the operating classifier (``kind``; default
@@ -154,7 +171,9 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     (one odd image of the set cannot lift it over the set's complete holes).
     ``in_set``: the same with the set alone as training (the thesis protocol: 99 images per fold).
     ``model_on_set``: the frozen model on the set (a pure held-out test). Samples without a circle are
-    predicted not complete (uncertain)."""
+    predicted not complete (uncertain). ``use_prior`` (default): rows with the plan's prior have their circle
+    chosen with it, and a circle that disagrees with it is 'uncertain' (never complete), as
+    :func:`~misen_app.core.inspection.burrhole.inspect_burrhole` answers."""
     from misen_app.core.inspection import burrhole as B
 
     if model is None and (kind in (None, B.OPERATING_KIND)) and B.default_model_path().is_file():
@@ -162,15 +181,18 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     kind = kind or (model.kind if model is not None else B.OPERATING_KIND)
     features = features or (model.features if model is not None and model.kind == kind else
                             (B.OPERATING_FEATURES if kind in (B.OPERATING_KIND, "logreg") else B.DEFAULT_FEATURES))
-    feats, y, lv, missed = burrhole_features(ds, progress)
+    feats, y, lv, missed = burrhole_features(ds, progress, use_prior=use_prior)
     X = np.stack([B.feature_vector(f, features) for f in feats])
     corpus, dropped = (_corpus_of(model, X) if (model is not None and model.features == features)
                        else (None, 0))
+    # the plan's prior: a circle that disagrees with it is never complete (uncertain), in every protocol
+    off_plan = np.array([not f["prior"]["agrees"] if "prior" in f else False for f in feats], bool)
     lo = B.loocv_at_zero_fp_threshold(X, y, kind, extra=corpus, novelty=True)
-    pred, unc = lo["predicted"], lo["uncertain"]
+    pred, unc = lo["predicted"] & ~off_plan, lo["uncertain"] | off_plan
     rows = [{"image": f.get("image"), "truth": bool(t), "predicted_loocv": bool(p_), "uncertain": bool(u),
              "loocv_logit": float(z), "loocv_threshold": float(th), "subtype": f.get("subtype"),
-             "difficulty": int(l), "circle": f.get("circle"), "novelty_distance": float(dn), "out_of_distribution": bool(nv)}
+             "difficulty": int(l), "circle": f.get("circle"), "novelty_distance": float(dn), "out_of_distribution": bool(nv),
+             **({"prior": f["prior"]} if "prior" in f else {})}
             for f, t, p_, u, z, th, l, dn, nv in zip(feats, y, pred, unc, lo["logits"], lo["thresholds"], lv,
                                                      lo["distances"], lo["novel"])]
     y_all = np.concatenate([y, [int(m["truth"]) for m in missed]]).astype(bool)
@@ -180,8 +202,14 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
         return np.concatenate([np.asarray(v, bool), np.zeros(len(missed), bool)])
 
     p_all, u_all = pad(pred), np.concatenate([unc, np.ones(len(missed), bool)])
+    n_prior = sum("prior" in f for f in feats)
     out: dict[str, Any] = {"action": "burrhole", "classifier": kind, "features": features,
-                           "n": int(len(y_all)), "circles_found": int(len(y)), "circles_missed": missed}
+                           "n": int(len(y_all)), "circles_found": int(len(y)), "circles_missed": missed,
+                           "prior": {"used": bool(use_prior), "rows_with_prior": int(n_prior),
+                                     "circle_disagrees": int(off_plan.sum()),
+                                     "complete_disagrees": int(np.sum(off_plan & (y == 1))),
+                                     "rule": "the circle is chosen among those agreeing with the plan's prior "
+                                             "when the best one does not; a circle that disagrees is uncertain"}}
     n_corpus = 0 if corpus is None else int(len(corpus[1]))
     out["loocv_protocol"] = (f"leave-one-out on this set; each fold trained on the other {len(y_all) - 1} images"
                              + (f" plus the model's training corpus ({n_corpus} images"
@@ -231,7 +259,8 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     # the thesis protocol: the set alone
     if corpus is not None:
         li = B.loocv_at_zero_fp_threshold(X, y, kind, novelty=True)
-        pi, ui = pad(li["predicted"]), np.concatenate([li["uncertain"], np.ones(len(missed), bool)])
+        pi = pad(li["predicted"] & ~off_plan)
+        ui = np.concatenate([li["uncertain"] | off_plan, np.ones(len(missed), bool)])
         ci = confusion(y_all, pi)
         out["in_set"] = {"loocv_error": float(np.mean(pi != y_all)), "false_positives": ci["false_positives"],
                          "false_negatives": ci["false_negatives"], "uncertain": int(ui.sum()),
@@ -243,7 +272,7 @@ def eval_burrhole(ds: LabelledSet, model=None, kind: str | None = None, features
     out["loocv_error_bayes_rule"] = "thesis: LDA on mean L*a*b*, Bayes decision (P >= 0.5), set alone"
     if model is not None and model.features == features:
         assessed = [model.assess(x) for x in X]
-        pm = pad([a["outcome"] == "complete" for a in assessed])
+        pm = pad([a["outcome"] == "complete" and not o for a, o in zip(assessed, off_plan)])
         cm = confusion(y_all, pm)
         for row, a in zip(rows, assessed):
             row["model_logit"], row["model_outcome"] = a["logit"], a["outcome"]
@@ -305,10 +334,14 @@ def evaluate(action: str, dataset: str, model_path: str | None = None, **kw) -> 
 
 
 def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: bool = True,
-             actions: Sequence[str] = ("burrhole", "incision", "retraction")) -> dict:
+             actions: Sequence[str] = ("burrhole", "incision", "retraction"), prior: str = "yes") -> dict:
     """Generate fresh labelled sets (``seed``; the burr-hole tuning seeds were 100-139, the shipped model is
     trained on 100-111) and evaluate every action;
-    with ``tables`` also the burr-hole error tables of thesis Tables 7-13 (key ``tables``)."""
+    with ``tables`` also the burr-hole error tables of thesis Tables 7-13 (key ``tables``). ``prior``: the
+    burr hole with the plan's prior of the hole ("yes", the generator writes it), without it ("no"), or
+    both on the same images ("both": the key ``burrhole_no_prior`` holds the figures without it)."""
+    if prior not in ("yes", "no", "both"):
+        raise ValueError(f"prior must be yes, no or both, not {prior!r}")
     import tempfile
     from pathlib import Path
 
@@ -321,17 +354,19 @@ def run_demo(seed: int = 0, n: int = 100, workdir=None, progress=None, tables: b
             write_dataset(action, d, n, seed)
             ds = load_set(d, action)
             if action == "burrhole":
-                r = eval_burrhole(ds, tables=tables)
-                if tables:
-                    out["tables"] = r["tables"]
-                out["burrhole"] = {"loocv_error": r["loocv_error"], "false_positives": r["false_positives"],
-                                   "n": r["n"], "false_negatives": r["false_negatives"],
-                                   "uncertain": r["uncertain"], "loocv_protocol": r["loocv_protocol"],
-                                   "loocv_error_bayes": r["loocv_error_bayes"],
-                                   "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
-                                   "features": r["features"], "per_difficulty": r["per_difficulty"],
-                                   "per_subtype": r["per_subtype"], "novelty_guard": r["novelty_guard"],
-                                   **{k: r[k] for k in ("in_set", "model_on_set") if k in r}}
+                for key, use in ((("burrhole", True), ("burrhole_no_prior", False)) if prior == "both"
+                                 else (("burrhole", prior == "yes"),)):
+                    r = eval_burrhole(ds, tables=tables and key == "burrhole", use_prior=use)
+                    if "tables" in r:
+                        out["tables"] = r["tables"]
+                    out[key] = {"loocv_error": r["loocv_error"], "false_positives": r["false_positives"],
+                                "n": r["n"], "false_negatives": r["false_negatives"],
+                                "uncertain": r["uncertain"], "loocv_protocol": r["loocv_protocol"],
+                                "loocv_error_bayes": r["loocv_error_bayes"],
+                                "fp_rate_upper_95": r["fp_rate_upper_95"], "classifier": r["classifier"],
+                                "features": r["features"], "per_difficulty": r["per_difficulty"],
+                                "per_subtype": r["per_subtype"], "novelty_guard": r["novelty_guard"],
+                                "prior": r["prior"], **{k: r[k] for k in ("in_set", "model_on_set") if k in r}}
             elif action == "incision":
                 r = eval_incision(ds)
                 out["incision"] = {"correct_fraction": r["correct_fraction"], "false_positives": r["false_positives"],

@@ -2,7 +2,7 @@
 
 :func:`inspect_frame` takes a :class:`misen_app.io.cameras.Frame` and an :class:`InspectionContext`
 (what the robot knows: the incision's start/end, the before-image, the planned burr-hole size, the prong
-spacing) and returns a :class:`~misen_app.core.inspection.verdict.Verdict` that names the camera and frame.
+spacing, the plan's expected burr-hole circle in the image) and returns a :class:`~misen_app.core.inspection.verdict.Verdict` that names the camera and frame.
 ``details["overlay"]`` holds what to draw: incision line points, the inscribed circle, the burr-hole circle.
 """
 
@@ -28,6 +28,10 @@ class InspectionContext:
     prong_spacing_mm: float = 5.0
     incision_angle_deg: float = 0.0
     burrhole_model: Any = None
+    # the plan's prior of the burr hole in this camera's image (pixels): the planned entry through the
+    # calibrated camera and the planned drill's radius; None when the plan does not give it
+    burrhole_expected_center_px: tuple[float, float] | None = None
+    burrhole_expected_radius_px: float | None = None
     # the retraction k-means centres of the previous frame: the next frame of a live stream starts from
     # them instead of re-seeding from the colour histogram (reset when the retractor is not found)
     retraction_centres: np.ndarray | None = field(default=None, repr=False)
@@ -66,9 +70,17 @@ def inspect_image(action: str, image: np.ndarray, ctx: InspectionContext, source
     elif action == "burrhole":
         from misen_app.core.inspection.burrhole import inspect_burrhole
 
-        d = inspect_burrhole(image, ctx.burrhole_model)
+        prior = None
+        if ctx.burrhole_expected_center_px is not None and ctx.burrhole_expected_radius_px is not None:
+            from misen_app.core.inspection.burrhole import HolePrior
+
+            prior = HolePrior(ctx.burrhole_expected_center_px, ctx.burrhole_expected_radius_px)
+        d = inspect_burrhole(image, ctx.burrhole_model, prior=prior)
         d = {k: v for k, v in d.items()}
         d["overlay"] = {"burrhole_circle": d["circle"]}
+        if d.get("prior"):
+            d["overlay"]["expected_circle"] = {"center_px": d["prior"]["expected_center_px"],
+                                               "radius_px": d["prior"]["expected_radius_px"]}
         v = Verdict("burrhole", d["complete"], d["score"], d.get("confidence", 0.0), source, d, list(d["warnings"]),
                     outcome="" if d["circle"] else "not_found")
     else:

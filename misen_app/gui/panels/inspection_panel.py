@@ -174,6 +174,10 @@ class FrameView(QtWidgets.QLabel):
         for x, y in ov.get("segments", []):
             p.setPen(QtGui.QPen(QtGui.QColor(80, 200, 255), 1))
             p.drawEllipse(QtCore.QPointF(x, y), 2.0, 2.0)
+        if ov.get("expected_circle"):   # the plan's prior of the burr hole: dashed
+            (cx, cy), r = ov["expected_circle"]["center_px"], ov["expected_circle"]["radius_px"]
+            p.setPen(QtGui.QPen(QtGui.QColor(255, 215, 0, 200), 1, QtCore.Qt.PenStyle.DashLine))
+            p.drawEllipse(QtCore.QPointF(cx, cy), r, r)
         p.setPen(QtGui.QPen(col, 2))
         for x, y in ov.get("line_points", []):
             p.drawLine(QtCore.QPointF(x - 4, y), QtCore.QPointF(x + 4, y))
@@ -634,6 +638,9 @@ class InspectionPanel(QtWidgets.QWidget):
             self.context.lit_top, self.context.lit_bottom = info["lit_top"], info["lit_bottom"]
         else:
             self.context.lit_top = self.context.lit_bottom = None
+        # the plan's prior of the burr hole (the simulated robot drilled where the scene says, with its error)
+        self.context.burrhole_expected_center_px = info.get("expected_center_px") if action == "burrhole" else None
+        self.context.burrhole_expected_radius_px = info.get("expected_radius_px") if action == "burrhole" else None
         if action == "retraction":
             self.context.incision_angle_deg = info["incision_angle_deg"]
             self.context.prong_spacing_mm = info["prong_spacing_mm"]
