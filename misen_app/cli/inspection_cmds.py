@@ -165,11 +165,12 @@ def cmd_train_burrhole(args) -> int:
     from misen_app.core.inspection.evaluate import burrhole_features
 
     ds = load_set(args.dataset, "burrhole")
-    feats, y, _lv, missed = burrhole_features(ds)
+    feats, y, _lv, missed = burrhole_features(ds, use_prior=not args.no_prior)
     model = train_model(feats, y, kind=args.classifier, features=args.features,
                         margin_z=args.margin_z, tail_k=args.tail_k, pos_quantile=args.pos_quantile,
                         trained_on={"dataset": str(Path(args.dataset).resolve()), "n_images": len(ds),
-                                    "circles_missed": len(missed), **{k: ds.meta[k] for k in ("seed", "seeds", "n_per_seed",
+                                    "circles_missed": len(missed),
+                                    "circles_with_prior": sum("prior" in f for f in feats), **{k: ds.meta[k] for k in ("seed", "seeds", "n_per_seed",
                                                                                                "generator",
                                                                                                "generator_version",
                                                                                                "burrhole_generator_version")
@@ -442,6 +443,8 @@ def register(sub, bench) -> None:
                    help="tail margin: threshold >= top + k (top - 10th) of the incomplete logits (default 1 for logreg)")
     p.add_argument("--pos-quantile", type=float, default=None,
                    help="threshold >= this quantile of the complete holes' logits (default 0.01 for lda, else 0)")
+    p.add_argument("--no-prior", action="store_true",
+                   help="choose the circles without the plan's prior columns (expected_center_x/y, expected_radius_px)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train_burrhole)
 

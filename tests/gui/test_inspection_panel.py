@@ -76,6 +76,8 @@ def test_complete_sequence(qtbot, panel, tmp_path):
     assert panel.start_current() and panel.finish_current()
     v = _inspect(qtbot, panel, "burrhole", True)
     assert v.complete and panel.view.overlay["burrhole_circle"]["radius_px"] > 20
+    # the simulated robot's plan gives the expected hole: drawn, and the circle agrees with it
+    assert v.details["prior"]["agrees"] and panel.view.overlay["expected_circle"]["radius_px"] > 20
     assert panel.report_vision()
     _robot(panel)
     assert m.step("drilling").state is StepState.CONFIRMED

@@ -1365,5 +1365,7 @@ def inspect_burrhole(image: np.ndarray, model: BurrHoleModel | None = None, *, m
             "reason": {"complete": "dura visible (", "incomplete": "no dura (",
                        "uncertain": "not shown complete ("}[outcome] + margin
                       + (f"; {nov_text}" if novel and outcome == "uncertain" else "")
-                      + ("; the circle disagrees with the plan's expected hole" if off_plan else "") + ")",
+                      + ("; the circle disagrees with the plan's expected hole" if off_plan else
+                         f"; at the plan's expected hole ({prior_info['center_offset_px']:.0f} px off)"
+                         if prior_info is not None else "") + ")",
             "novelty": novelty, "prior": prior_info, "warnings": warnings}
