@@ -133,3 +133,14 @@ def test_eval_never_counts_an_off_plan_circle_complete(tmp_path):
     assert r["model_on_set"]["false_positives"] == 0 and r["model_on_set"]["matrix"][1][1] == 0
     free = eval_burrhole(load_set(tmp_path), use_prior=False)
     assert free["prior"]["rows_with_prior"] == 0 and free["confusion_matrix"][1][1] >= 1
+
+
+def test_demo_reports_with_and_without_the_prior(capsys):
+    from misen_app.cli import main
+
+    rc = main(["demo", "inspection", "--seed", "913", "--n", "3", "--action", "burrhole", "--no-tables",
+               "--compare-prior", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["burrhole"]["prior"]["used"] and not out["burrhole_no_prior"]["prior"]["used"]
+    assert out["burrhole"]["prior"]["rows_with_prior"] == out["burrhole"]["n"] == 3
+    assert set(out["burrhole_no_prior"]) >= {"loocv_error", "false_positives", "n", "per_difficulty"}

@@ -70,8 +70,11 @@
    opening's outline). A circle that does not agree, or one contradicted by a clearly better ring elsewhere
    (edge ratio > 0.2 higher, :meth:`HolePrior.conflict`), is 'uncertain', never complete. Without a prior
    every step is as before (the same circle, the same verdict). Measured on tuning seeds 112-125 (1400
-   images): wrong circles (> 10 px off the truth) 45 without the prior -> 9 with it (the nine mostly floor
-   edges inside the hole); a first version that restricted the candidates with a 0.5-radius tolerance and
+   images, shipped model of 100-111 unchanged): wrong circles (> 10 px off the truth) 45 without the prior
+   -> 9 with it (mostly floor edges inside the hole); missed complete holes of 700 (leave-one-out with the
+   corpus, the demo protocol) 17 -> 11 (level 2: 12 -> 7), the frozen model 17 -> 10, 0 FP either way; the
+   eleven: 5 dura under heavy blood turned uncertain by the guard, 4 just under the threshold, 1 circle
+   chosen wrong under a worse prior (3 mm off), 1 contradicted by a better ring elsewhere. A first version that restricted the candidates with a 0.5-radius tolerance and
    a penalty of 1.0 took small rings in the floor's texture over a perfect rim when the prior was one of
    the one-in-ten worse ones (seed 113: 1 -> 4 % LOOCV error) -- hence the wide tolerance, the small
    penalty and the rim-sized search.
