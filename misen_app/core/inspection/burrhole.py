@@ -77,7 +77,8 @@
    chosen wrong under a worse prior (3 mm off), 1 contradicted by a better ring elsewhere. A first version that restricted the candidates with a 0.5-radius tolerance and
    a penalty of 1.0 took small rings in the floor's texture over a perfect rim when the prior was one of
    the one-in-ten worse ones (seed 113: 1 -> 4 % LOOCV error) -- hence the wide tolerance, the small
-   penalty and the rim-sized search.
+   penalty and the rim-sized search. Held-out seeds 350-359 (README): 1.6 % with the prior, 2.0 % without,
+   1 FP in either (the leave-one-out protocol's, a pin-hole breakthrough; the frozen model: uncertain).
 """
 
 from __future__ import annotations
