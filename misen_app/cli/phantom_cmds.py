@@ -1,4 +1,4 @@
-"""CLI commands of the phantom area: ``misen phantom head|skull OUTDIR``, ``misen phantom rendered ACTION
+"""CLI commands of the phantom area: ``misen phantom head|skull|alt-head OUTDIR``, ``misen phantom rendered ACTION
 OUTDIR`` and ``misen bench phantom``."""
 
 from __future__ import annotations
@@ -75,6 +75,20 @@ def register(sub, bench) -> None:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_rendered)
 
+    ah = ps.add_parser("alt-head", help="an independent head CT phantom (misen_app.phantoms.alt_head): DICOM series "
+                                        "in OUTDIR/dicom and ground_truth.json (LPS mm)")
+    ah.add_argument("outdir")
+    ah.add_argument("--seed", type=int, default=0, help="anatomy, pose and scan settings are drawn from it")
+    ah.add_argument("--spacing", type=float, default=None, help="in-plane pixel spacing, mm (default: drawn 0.4-0.6)")
+    ah.add_argument("--slice", type=float, default=None, help="slice spacing, mm (default: drawn 0.5-1.25)")
+    ah.add_argument("--rows", type=int, default=None, help="rows = columns (default 512)")
+    ah.add_argument("--yaw", type=float, default=None, help="degrees (default: drawn within +-15)")
+    ah.add_argument("--pitch", type=float, default=None)
+    ah.add_argument("--roll", type=float, default=None)
+    ah.add_argument("--eyes", choices=("open", "partial", "closed"), default=None)
+    ah.add_argument("--json", action="store_true")
+    ah.set_defaults(func=_alt_head)
+
     b = bench.add_parser("phantom", help="head phantom generation time and peak memory (512x512x400)")
     b.add_argument("--rows", type=int, default=512)
     b.add_argument("--columns", type=int, default=512)
@@ -106,6 +120,28 @@ def _head(args) -> int:
     def text() -> str:
         lines = [f"head phantom written to {args.outdir} ({ph.volume.shape[0]} slices of "
                  f"{ph.volume.shape[1]}x{ph.volume.shape[2]})"]
+        for name, p in gt["landmarks"].items():
+            vis = "" if gt["landmark_visibility"][name] else "  (not in scan)"
+            lines.append(f"  {name:22s} {p[0]:8.2f} {p[1]:8.2f} {p[2]:8.2f}{vis}")
+        return "\n".join(lines)
+
+    emit(args, payload, text)
+    return 0
+
+
+def _alt_head(args) -> int:
+    from misen_app.cli._output import emit
+    from misen_app.phantoms.alt_head import generate_alt_head, write_alt_head
+
+    case = generate_alt_head(args.seed, spacing_mm=args.spacing, slice_mm=args.slice, rows=args.rows,
+                             columns=args.rows, yaw=args.yaw, pitch=args.pitch, roll=args.roll, eyes=args.eyes)
+    files = write_alt_head(case, args.outdir)
+    gt = case.ground_truth
+    payload = {"outdir": args.outdir, "files": files, "shape": gt["shape"], "landmarks": gt["landmarks"],
+               "landmark_visibility": gt["landmark_visibility"], "scan": gt["scan"]}
+
+    def text() -> str:
+        lines = [f"alt head (seed {args.seed}) written to {args.outdir}: {files['n_slices']} slices in {files['dicom']}"]
         for name, p in gt["landmarks"].items():
             vis = "" if gt["landmark_visibility"][name] else "  (not in scan)"
             lines.append(f"  {name:22s} {p[0]:8.2f} {p[1]:8.2f} {p[2]:8.2f}{vis}")
