@@ -3,6 +3,8 @@
 - ``misen landmarks PATH [--json]``: automatic medial canthi and tragi of a CT (anything
   ``misen_app.io.loader.load_volume`` reads), ``{"landmarks": {name: {"position", "confidence",
   "status", "evidence"}}, "missing": {name: reason}, "timings_s": {step: s}}``.
+- ``misen bench landmarks --generator alt [--first F] [--cases N]``: the finder on independently built heads
+  (``misen_app.pipelines.alt_landmark_bench``; report seeds 0-39, after-fix seeds 100-119).
 - ``misen bench landmarks [--split heldout|tuning] [--cases N]``: varied head phantoms (per-side anatomy,
   asymmetry, lid folds, artefacts, poses, partial field of view) against their anatomical ground truth;
   the held-out seeds by default, with the split printed (``misen_app.pipelines.landmark_bench``: the
@@ -43,6 +45,14 @@ def register(sub, bench) -> None:
     b.add_argument("--timing", action="store_true",
                    help="instead: one 512x512x300 phantom at 0.5 mm, time per step and peak memory of the "
                         "pipeline (own process), against the named alternative of a native-resolution mesh")
+    b.add_argument("--generator", choices=("ours", "alt"), default="ours",
+                   help="alt: heads built independently (misen_app.phantoms.alt_head), written as DICOM and run "
+                        "through `misen landmarks DIR --json`; seeds --first .. --first+--cases-1 (default 0-39, "
+                        "the report seeds; 100-119 the after-fix seeds)")
+    b.add_argument("--workdir", default=None, help="alt: where the series are written (default: a temp dir; each "
+                                                   "series is deleted after its case)")
+    b.add_argument("--rows-jsonl", default=None, metavar="FILE",
+                   help="alt: append every case's row (errors, error vectors, flags) to FILE as it completes")
     b.add_argument("--json", action="store_true", help="machine-readable output")
     b.set_defaults(func=_bench)
 
@@ -172,6 +182,8 @@ def _bench(args: argparse.Namespace) -> int:
     """Held-out (default) or tuning split of the landmark bench (``misen_app.pipelines.landmark_bench``)."""
     if getattr(args, "timing", False):
         return _timing(args)
+    if getattr(args, "generator", "ours") == "alt":
+        return _bench_alt(args)
     import resource
 
     from misen_app.cli._output import emit
@@ -205,4 +217,33 @@ def _bench(args: argparse.Namespace) -> int:
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     emit(args, out, lambda: format_report(out, f"{args.split} seeds {seeds.start}-{seeds.stop - 1}"
                                           + (f" (voxels forced to {args.spacing} mm)" if args.spacing else "")))
+    return 0
+
+
+def _bench_alt(args: argparse.Namespace) -> int:
+    """The finder on heads built by someone else (``misen_app.pipelines.alt_landmark_bench``)."""
+    import tempfile
+
+    from misen_app.cli._output import emit
+    from misen_app.pipelines.alt_landmark_bench import format_report, format_row, run_alt_bench
+
+    first = int(args.first) if args.first is not None else 0
+    seeds = range(first, first + int(args.cases))
+    overrides = {"spacing_mm": args.spacing, "rows": args.rows, "columns": args.rows}
+
+    def on_case(row):
+        if args.rows_jsonl:
+            import json
+
+            with open(args.rows_jsonl, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(row) + "\n")
+        if not args.json:
+            print(format_row(row), flush=True)
+
+    if args.workdir:
+        out = run_alt_bench(seeds, args.workdir, on_case=on_case, **overrides)
+    else:
+        with tempfile.TemporaryDirectory(prefix="misen-alt-") as tmp:
+            out = run_alt_bench(seeds, tmp, on_case=on_case, **overrides)
+    emit(args, out, lambda: format_report(out))
     return 0
