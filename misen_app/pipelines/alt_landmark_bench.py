@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 WRONG_MM = 3.0
+GROSS_MM = 10.0  # a found landmark this far off is a failed search, not a definition offset
 NAMES = ("right_medial_canthus", "left_medial_canthus", "right_tragus", "left_tragus")
 REPORT_SEEDS = range(0, 40)
 AFTER_FIX_SEEDS = range(100, 120)
@@ -85,7 +86,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         found = [x for x in recs if "error_mm" in x]
         unfl = [x for x in found if not x["flagged"]]
         e = np.array([x["error_mm"] for x in unfl]) if unfl else np.zeros(0)
-        eh = np.array([x["error_head"] for x in found]) if found else np.zeros((0, 3))
+        # the offset/scatter split over the found landmarks that are not gross failures (< GROSS_MM)
+        near = [x for x in found if x["error_mm"] < GROSS_MM]
+        eh = np.array([x["error_head"] for x in near]) if near else np.zeros((0, 3))
         wrong = [r["seed"] for r, x in zip(rows, recs) if "error_mm" in x and not x["flagged"]
                  and x["error_mm"] > WRONG_MM]
         per[n] = {
@@ -104,6 +107,11 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "offset_norm_mm": float(np.linalg.norm(eh.mean(0))) if len(eh) else None,
             "scatter_rms_mm": float(np.sqrt(((eh - eh.mean(0)) ** 2).sum(1).mean())) if len(eh) else None,
             "median_head_mm": np.median(eh, 0).tolist() if len(eh) else None,
+            "offset_n": len(near), "gross_seeds": [r["seed"] for r, x in zip(rows, recs)
+                                                   if "error_mm" in x and x["error_mm"] >= GROSS_MM],
+            # mean error of all found (flagged too) that are not gross, and with the offset removed
+            "found_mean_mm": float(np.linalg.norm(eh, axis=1).mean()) if len(eh) else None,
+            "found_mean_minus_offset_mm": float(np.linalg.norm(eh - eh.mean(0), axis=1).mean()) if len(eh) else None,
         }
     return per
 
@@ -139,7 +147,8 @@ def format_report(out: dict[str, Any]) -> str:
     lines = [f"alt-head generator, seeds {out['seeds'][0]}-{out['seeds'][-1]} ({len(out['seeds'])} heads); "
              f"errors of unflagged landmarks (mm); > {out['wrong_mm']:.0f} mm unflagged = confidently wrong",
              f"{'landmark':22s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'>3mm':>5s} {'flag':>5s} {'miss':>5s}   "
-             f"offset head frame (lat, post, sup)  |offset|  scatter"]
+             f"offset head frame (lat, post, sup)  |offset|  scatter  (offset over found < {GROSS_MM:.0f} mm, "
+             f"flagged too; lat = away from the midline)"]
     for n, p in out["per_landmark"].items():
         f = (lambda v: f"{v:6.2f}" if v is not None else "     -")
         off = p["offset_head_mm"]
@@ -147,6 +156,10 @@ def format_report(out: dict[str, Any]) -> str:
         lines.append(f"{n:22s} {f(p['mean_mm'])} {f(p['p95_mm'])} {f(p['max_mm'])} {p['unflagged_over_3mm']:5d} "
                      f"{p['flagged']:5d} {p['missing_visible']:5d}   {offs:30s} {f(p['offset_norm_mm'])} "
                      f"{f(p['scatter_rms_mm'])}")
+        if p["gross_seeds"]:
+            lines.append(f"    found >= {GROSS_MM:.0f} mm off (failed search): seeds {p['gross_seeds']}")
+        if p["missing_seeds"]:
+            lines.append(f"    missing: seeds {p['missing_seeds']}")
         if p["unflagged_over_3mm_seeds"]:
             lines.append(f"    confidently wrong (> 3 mm, unflagged): seeds {p['unflagged_over_3mm_seeds']}")
     return "\n".join(lines)
