@@ -115,3 +115,12 @@ def test_finder_on_a_small_alt_head(small_case, written, capsys):
         # never confidently wrong: > 3 mm must be flagged (on this head both canthi are 2.2 mm off, flagged:
         # no eyeball was accepted in the alt head's orbit, see README "Heads built by someone else")
         assert err < 3.0 or lm["evidence"].get("flagged"), (name, err)
+
+
+def test_cli_parses_the_alt_commands():
+    from misen_app.cli import build_parser
+
+    a = build_parser().parse_args(["phantom", "alt-head", "out", "--seed", "3", "--json"])
+    assert (a.seed, a.outdir, a.json) == (3, "out", True)
+    b = build_parser().parse_args(["bench", "landmarks", "--generator", "alt", "--first", "100", "--cases", "20"])
+    assert (b.generator, b.first, b.cases) == ("alt", 100, 20)
