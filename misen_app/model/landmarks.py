@@ -272,7 +272,8 @@ class LandmarkSet:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "LandmarkSet":
         """The inverse of :meth:`to_dict` (status, who, when, the finder's position and how it was moved
-        come back; the undo history does not). Raises ``LandmarkEditError`` on a malformed entry."""
+        come back -- not known for a set saved before that was recorded: :meth:`LandmarkEntry.from_dict`;
+        the undo history does not). Raises ``LandmarkEditError`` on a malformed entry."""
         order = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
         entries = []
         items = (d or {}).get("landmarks")
@@ -281,27 +282,7 @@ class LandmarkSet:
         for name, e in items.items():
             if not isinstance(e, dict):
                 raise LandmarkEditError(f"{name}: not an object")
-
-            def point(key):
-                v = e.get(key)
-                if v is None:
-                    return None
-                a = np.asarray(v, dtype=float).reshape(3)
-                if not np.all(np.isfinite(a)):
-                    raise LandmarkEditError(f"{name}: {key} is not finite")
-                return a
-
-            status = str(e.get("status", ""))
-            if status not in STATUSES:
-                raise LandmarkEditError(f"{name}: unknown status {status!r}")
-            pos = point("position")
-            if pos is None and status != "missing":
-                raise LandmarkEditError(f"{name}: {status} without a position")
-            conf = e.get("confidence")
-            entries.append(LandmarkEntry(str(name), pos, status, None if conf is None else float(conf),
-                                         str(e.get("who") or ""), str(e.get("when") or ""),
-                                         dict(e.get("evidence") or {}), str(e.get("reason") or ""),
-                                         point("auto_position"), str(e.get("moved_by") or "")))
+            entries.append(LandmarkEntry.from_dict({**e, "name": str(name)}))   # an old file: moved_by honest
         entries.sort(key=lambda x: order.index(x.name) if x.name in order else 99)
         return cls(entries)
 

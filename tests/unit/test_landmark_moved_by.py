@@ -43,3 +43,24 @@ def test_new_entries_round_trip_and_unknown_stays_unknown():
         LandmarkEntry.from_dict({**_old("auto", (1, 2, 3)), "status": "guessed"})
     with pytest.raises(LandmarkEditError, match="corrected without a position"):
         LandmarkEntry.from_dict(_old("corrected", None))
+
+
+def test_a_kept_set_saved_before_moved_by_is_read_with_moves_not_known(tmp_path, monkeypatch):
+    """The landmark store (reviewed sets kept per CT) reads a file of the earlier format: its corrected
+    failed search is 'moved, how not known' (so it stays marked), not 'never moved'."""
+    from misen_app.model import landmark_store
+    from misen_app.model.identity import VolumeIdentity
+
+    monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path))
+    ident = VolumeIdentity("1.2.3", "ab" * 32, None, (4, 5, 6), "CT")
+    s = LandmarkSet([LandmarkEntry("left_tragus", np.array([4.0, 2.0, 3.0]), "corrected", 0.4,
+                                   auto_position_lps=np.array([1.0, 2.0, 3.0]), moved_by="drag")])
+    s.volume_identity = ident
+    path = landmark_store.save(s)
+    import json
+
+    doc = json.loads(path.read_text())
+    del doc["landmarks"]["left_tragus"]["moved_by"]          # as written before moved_by existed
+    path.write_text(json.dumps(doc))
+    e = landmark_store.load(ident).get("left_tragus")
+    assert e.status == "corrected" and e.moved_by is None and e.maybe_dragged
