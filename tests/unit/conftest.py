@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import time
 
 import pytest
 
@@ -47,6 +49,18 @@ def misen_json(capsys):
         return rc, json.loads(capsys.readouterr().out)
 
     return run
+
+
+@pytest.fixture
+def touch_now():
+    """``touch_now(path)``: the file's modification time set just after now. ``os.utime(path)`` takes the
+    kernel's coarse clock, a few ms behind ``time.time()``: a file "taken" right after a gate's 'finish'
+    could seem older than it on a fast machine (a test that failed now and then)."""
+    def touch(path):
+        t = time.time() + 0.05
+        os.utime(path, (t, t))
+
+    return touch
 
 
 @pytest.fixture(scope="session")

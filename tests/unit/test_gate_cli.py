@@ -4,11 +4,10 @@ commands, real `misen inspect` verdicts of generated images with known labels.""
 from __future__ import annotations
 
 import json
-import os
 
 
-def _inspect(run, d, row, out):
-    os.utime(d / row["image"])   # a new picture of the cut (a file older than 'finish' shows it before its end)
+def _inspect(run, touch, d, row, out):
+    touch(d / row["image"])   # a new picture of the cut (a file older than 'finish' shows it before its end)
     rc, v = run("inspect", "incision", d / row["before"], d / row["image"],
                  f"--start={row['start_x']},{row['start_y']}", f"--end={row['end_x']},{row['end_y']}")
     assert rc == 0
@@ -16,7 +15,7 @@ def _inspect(run, d, row, out):
     return v
 
 
-def test_gate_sequence_headless(misen_json, tmp_path, monkeypatch, incisions_seed7):
+def test_gate_sequence_headless(misen_json, touch_now, tmp_path, monkeypatch, incisions_seed7):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, rows = incisions_seed7
     st = tmp_path / "run.json"
@@ -28,7 +27,7 @@ def test_gate_sequence_headless(misen_json, tmp_path, monkeypatch, incisions_see
     assert misen_json("gate", "start", st)[0] == 0
     assert misen_json("gate", "finish", st)[1]["steps"][0]["state"] == "awaiting confirmation"
     # the incomplete cut: vision says incomplete -> failed; retraction may not start
-    v = _inspect(misen_json, d, rows[1], tmp_path / "v_bad.json")
+    v = _inspect(misen_json, touch_now, d, rows[1], tmp_path / "v_bad.json")
     assert not v["complete"]
     rc, out = misen_json("gate", "verdict", st, tmp_path / "v_bad.json")
     assert rc == 0 and out["steps"][0]["state"] == "failed"
@@ -40,7 +39,7 @@ def test_gate_sequence_headless(misen_json, tmp_path, monkeypatch, incisions_see
     # retry, the complete cut, the encoder: confirmed, retraction ready
     for args in (("retry",), ("finish",)):
         assert misen_json("gate", *args, st)[0] == 0
-    _inspect(misen_json, d, rows[0], tmp_path / "v_ok.json")
+    _inspect(misen_json, touch_now, d, rows[0], tmp_path / "v_ok.json")
     rc, out = misen_json("gate", "verdict", st, tmp_path / "v_ok.json")
     assert rc == 0 and out["steps"][0]["reports"]["vision"]["outcome"] == "complete"
     assert out["steps"][0]["state"] == "awaiting confirmation"        # the encoder is missing
@@ -68,7 +67,7 @@ def test_gate_sequence_headless(misen_json, tmp_path, monkeypatch, incisions_see
     assert rc == 0 and out["current"] == "retraction"
 
 
-def test_gate_bad_files_and_camera_sessions(misen_json, tmp_path, monkeypatch, incisions_seed7):
+def test_gate_bad_files_and_camera_sessions(misen_json, touch_now, tmp_path, monkeypatch, incisions_seed7):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, rows = incisions_seed7
     bad = tmp_path / "broken.json"
@@ -79,7 +78,7 @@ def test_gate_bad_files_and_camera_sessions(misen_json, tmp_path, monkeypatch, i
     assert misen_json("gate", "new", st, "--camera", "cam0", "--session", "S1")[0] == 0
     for args in (("start",), ("finish",)):
         assert misen_json("gate", *args, st)[0] == 0
-    _inspect(misen_json, d, rows[0], tmp_path / "v_ok.json")
+    _inspect(misen_json, touch_now, d, rows[0], tmp_path / "v_ok.json")
     rc, out = misen_json("gate", "verdict", st, tmp_path / "v_ok.json")   # an image file, not camera cam0
     assert rc == 1 and "image file" in out["error"]
     rc, out = misen_json("gate", "verdict", st, bad)

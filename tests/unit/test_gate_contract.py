@@ -70,7 +70,7 @@ def test_verdict_action_explicit_checked_or_guessed(tmp_path, monkeypatch):
     assert GatingMachine.from_dict(m.to_dict()).step("incision").reports["vision"].note == rep.note
 
 
-def test_inspect_json_names_its_action_and_hashes_what_it_read(misen_json, tmp_path, monkeypatch, scenes):
+def test_inspect_json_names_its_action_and_hashes_what_it_read(misen_json, touch_now, tmp_path, monkeypatch, scenes):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, info = scenes
     rc, v = misen_json("inspect", "retraction", d / "retraction.png", "--angle", info["retraction"]["incision_angle_deg"])
@@ -82,7 +82,7 @@ def test_inspect_json_names_its_action_and_hashes_what_it_read(misen_json, tmp_p
     for args in (("new", st, "--sensors", "vision"), ("start", st), ("finish", st)):
         assert misen_json("gate", *args)[0] == 0
     s, e = info["incision"]["incision_start"], info["incision"]["incision_end"]
-    os.utime(d / "incision.png")     # a picture taken after 'finish'
+    touch_now(d / "incision.png")    # a picture taken after 'finish'
     rc, i = misen_json("inspect", "incision", d / "before.png", d / "incision.png", "--start=%s,%s" % s,
                  "--end=%s,%s" % e)
     assert rc == 0 and i["action"] == "incision" and {"complete", "segments_with_line", "residual"} <= set(i)
@@ -94,7 +94,7 @@ def test_inspect_json_names_its_action_and_hashes_what_it_read(misen_json, tmp_p
     assert rc == 0 and "guessed" in out["warnings"][0] and "guessed" in out["steps"][0]["reports"]["vision"]["note"]
 
 
-def test_override_audits_the_hash_taken_with_the_verdict(misen_json, tmp_path, monkeypatch, scenes):
+def test_override_audits_the_hash_taken_with_the_verdict(misen_json, touch_now, tmp_path, monkeypatch, scenes):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, _info = scenes
     img = tmp_path / "burrhole.png"
@@ -108,7 +108,7 @@ def test_override_audits_the_hash_taken_with_the_verdict(misen_json, tmp_path, m
     (tmp_path / "g.json").write_text(json.dumps({"format": "misen-gating-1", "machine": m.to_dict()}))
     for args in (("start", st), ("finish", st)):
         assert misen_json("gate", *args)[0] == 0
-    os.utime(img)                    # the picture is taken after 'finish'
+    touch_now(img)                   # the picture is taken after 'finish'
     rc, v = misen_json("inspect", "burrhole", img)
     (tmp_path / "v.json").write_text(json.dumps({**v, "complete": False, "outcome": "incomplete"}))
     assert misen_json("gate", "verdict", st, tmp_path / "v.json")[0] == 0

@@ -121,7 +121,8 @@ def test_a_procedure_begun_with_no_ct_is_not_bound_to_a_ct_given_later():
 
 
 # ------------------------------------------------------------------------------------------ 5. image time
-def test_the_image_time_is_checked_not_the_verdict_time(misen_json, tmp_path, monkeypatch, incisions_seed7):
+def test_the_image_time_is_checked_not_the_verdict_time(misen_json, touch_now, tmp_path, monkeypatch,
+                                                        incisions_seed7):
     monkeypatch.setenv("MISEN_DATA_DIR", str(tmp_path / "data"))
     d, (row, _) = incisions_seed7
     m = GatingMachine(("vision",))
@@ -166,7 +167,7 @@ def test_the_image_time_is_checked_not_the_verdict_time(misen_json, tmp_path, mo
     for args in (("new", st2, "--sensors", "vision"), ("start", st2), ("finish", st2)):
         assert misen_json("gate", *args)[0] == 0
     for key in ("image", "lit_top", "lit_bottom"):
-        os.utime(d / row[key])
+        touch_now(d / row[key])
     rc, out = misen_json(*_incision_args(d, row))
     (tmp_path / "v.json").write_text(json.dumps(out))
     rc, res = misen_json("gate", "verdict", st2, tmp_path / "v.json")
