@@ -394,3 +394,29 @@ def test_a_3d_label_of_a_point_inside_the_surface_is_tied_to_where_it_is(shared_
         w.case.remove_layer("m8 points")
         w.case.remove_layer("m8 lines")
         qapp.processEvents()
+
+
+def test_send_refuses_the_plan_record_of_a_session_registration_that_lost_its_transform(planning, tmp_path,
+                                                                                         monkeypatch):
+    """Review: the record saved with the plan was copied from this session's registration; re-triangulated
+    with two landmarks after the patient moved, the session has no transform, and Send offered the old
+    record as "the plan file's" (the pre-movement transform went to the robot once confirmed)."""
+    from .helpers import landmark_result
+    w, (lmp, reg, plan) = planning
+    lmp.set_result(landmark_result({k: np.asarray(v, float)
+                                    for k, v in w.case.extras["ground_truth"]["landmarks"].items()}))
+    w.case.landmarks.validate_all()
+    assert reg.simulate_measurement()
+    sent = _fake_send(monkeypatch)
+    monkeypatch.setattr(plan, "confirm_send_simulated", lambda: True, raising=False)
+    plan.add_trajectory(entry=np.array([-60.0, 0.0, 40.0]), target=np.array([-10.0, 0.0, 10.0]))
+    plan.save_plan_to(tmp_path / "p.json")
+    assert plan.plan.registration is not None
+    keys = list(reg.session.pairs)
+    reg.session.set_fixed_points({k: reg.session.pairs[k].fixed + 5.0 for k in keys[:2]}, replace_all=True)
+    assert reg.session.ct_to_patient is None
+    asked = []
+    monkeypatch.setattr(plan, "confirm_send_file_registration", lambda text: asked.append(text) or True)
+    assert plan.send_to_robot() is None
+    assert not sent and not asked
+    assert "no longer valid" in w.notifications[-1][1]

@@ -121,6 +121,7 @@ class PlanningPanel(QtWidgets.QWidget):
         self._last_plan: Plan | None = None  # the plan of the open CT (the case drops it on a volume change)
         self._unsaved: dict[int, Plan] = {}  # plans (any CT of this session) changed since saved or opened
         self._made_from: dict[int, list] = {}  # id(preset trajectory) -> the landmarks it was planned from
+        self._session_registration: dict[int, int] = {}  # id(plan) -> id(its registration copied this session)
         self._autosave_timer = QtCore.QTimer(self)
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.timeout.connect(self._do_autosave)
@@ -1048,6 +1049,8 @@ class PlanningPanel(QtWidgets.QWidget):
             datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         plan.registration = reg
         plan.registration_info = info
+        # remembered so that Send knows this record came from this session, not from the plan file
+        self._session_registration[id(plan)] = id(reg)
         return not same
 
     def save_plan_as_dialog(self) -> Path | None:
@@ -1149,6 +1152,15 @@ class PlanningPanel(QtWidgets.QWidget):
         host, port, frame = self.host.text().strip(), int(self.port.value()), self.frame.currentText()
         from misen_app.core.planning.igtl import registration_record, registration_simulated, send_plan
 
+        if registration_from_case(self.case.registration) is None and plan.registration is not None and \
+                self._session_registration.get(id(plan)) == id(plan.registration):
+            # the plan's record was copied from this session's registration, which has since lost its
+            # transform (e.g. re-triangulated with too few landmarks after the patient moved): the record
+            # describes the patient before that, so it is not sent (before: offered as "the plan file's")
+            self.window.notify("Not sent: the registration made in this session is no longer valid (its patient "
+                               "points changed since it was recorded with the plan). Register again in the "
+                               "Registration panel.", "error")
+            return None
         if registration_from_case(self.case.registration) is None and plan.registration is not None:
             # none made in this session: the plan file's own goes with the plan (its transform in any frame);
             # the user sees which one it is and confirms; another CT's is refused (before: sent silently)
