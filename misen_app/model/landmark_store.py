@@ -4,7 +4,7 @@ validation or correction.
 Before, a validated and corrected landmark set lived only in memory: Quit did not mention it, and after a
 restart the same CT opened with no landmarks at all (the finder ran again and every check and drag had to
 be redone, and a hurried user could validate the finder's uncorrected positions instead). Now every edit is
-written (atomically, :mod:`misen_app.io.atomic`) to ``<data folder>/landmarks/<voxel sha256>.json`` with
+written (atomically, :mod:`misen_app.io.atomic`) to ``<data folder>/landmarks/<voxel sha256>-<series hash>.json`` with
 the volume's identity, and :func:`load` hands a set back only to a volume whose identity matches (the key
 is the voxel hash and the series UID is compared too): never to another CT.
 
@@ -38,10 +38,16 @@ def store_dir() -> Path:
 
 
 def path_for(identity: VolumeIdentity) -> Path | None:
+    """``<voxel sha256>-<sha256 of the series UID, 12 hex>.json``: two series with the same voxels (a
+    de-identified export, a re-send from PACS) keep two sets (before: the voxel hash alone named the file,
+    and a finder run on the copy overwrote the original's validated set)."""
+    import hashlib
+
     sha = str(getattr(identity, "sha256", "") or "")
     if not re.fullmatch(r"[0-9a-fA-F]{16,128}", sha):
         return None
-    return store_dir() / f"{sha.lower()}.json"
+    series = hashlib.sha256(str(getattr(identity, "series_uid", "") or "").encode()).hexdigest()[:12]
+    return store_dir() / f"{sha.lower()}-{series}.json"
 
 
 def _plain(o):

@@ -89,6 +89,9 @@ def test_the_landmark_store_refuses_a_file_of_another_series_and_a_broken_file(t
     s.volume_identity = stored_uid
     landmark_store.save(s)
     assert landmark_store.load(other) is None
+    # review: the copy's set was written over the original's (one file per voxel hash)
+    kept = landmark_store.load(ident)
+    assert kept is not None and kept.to_dict() == back.to_dict()
     path.write_text("{not json")
     assert landmark_store.load(ident) is None       # said in the log, never half-read
 
