@@ -8,8 +8,9 @@ by a SHA-256 over the path, the series asked for and the (relative name, size, m
 of every file the loader may read: the file itself (NIfTI, NRRD, MetaImage), or every file under the
 folder (a DICOM folder; a DICOM file or DICOMDIR: its folder, whose other files it may name). A file
 added, removed, rewritten or touched changes the key, so the CT is loaded and hashed again. Keys are hashes:
-the cache file holds no path or folder name (no patient name), only identities (series UID, voxel hash,
-shape, description).
+the cache file holds no path, folder or file name (no patient name), only identities (series UID, study UID,
+voxel hash, shape; not the description, which for a NIfTI/NRRD/MetaImage file is its file name). The key
+also covers the app's version and the key format, so an upgraded loader never serves an older hash.
 
 The standard library does the work (``os.scandir``, ``hashlib``, ``json``); what is written here is only
 what the key covers.
@@ -29,6 +30,7 @@ from misen_app.model.identity import VolumeIdentity, identity_of
 _FILE = "identities.json"
 _MAX_ENTRIES = 256
 _SITK_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
+_KEY_FORMAT = 2  # bumped whenever the key or what the loader hashes changes
 
 
 def _files(p: Path):
@@ -57,7 +59,10 @@ def identity_key(path, series: str | None = None) -> str | None:
     if not p.exists():
         return None  # the loader says what is wrong with it
     try:
+        from misen_app import __version__
+
         h = hashlib.sha256()
+        h.update(f"{_KEY_FORMAT}\0{__version__}\0".encode())
         h.update(f"{p.resolve()}\0{series or ''}\0".encode("utf-8", "surrogateescape"))
         for name, size, mtime in _files(p):
             h.update(f"{name}\0{size}\0{mtime}\n".encode("utf-8", "surrogateescape"))
@@ -107,6 +112,7 @@ def cached_identity(path, series: str | None, load: Callable[[], object]) -> tup
     ident = identity_of(load())
     if key:
         entries = _read()  # another process may have written meanwhile
-        entries[key] = {"identity": ident.to_dict(), "used": time.time()}
+        kept = {k: v for k, v in ident.to_dict().items() if k != "description"}  # a file name may name the patient
+        entries[key] = {"identity": kept, "used": time.time()}
         _write(entries)
     return ident, False

@@ -115,7 +115,7 @@ def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(misen_json, tmp
     real = _ct.load_ct
     monkeypatch.setattr(_ct, "load_ct", lambda *a, **k: loads.append(a) or real(*a, **k))
     (tmp_path / "DOE JOHN").mkdir()
-    ct = _mha(_vol(6, 20), tmp_path / "DOE JOHN" / "head.mha")
+    ct = _mha(_vol(6, 20), tmp_path / "DOE JOHN" / "smith_jane_1961.mha")  # the file name is a patient's
     st = tmp_path / "g.json"
     code, first = misen_json("gate", "new", st, "--sensors", "vision", "--volume", ct)
     assert code == 0 and len(loads) == 1
@@ -123,7 +123,8 @@ def test_gate_hashes_the_ct_once_and_again_when_its_file_changes(misen_json, tmp
     assert len(loads) == 1                                   # the identity came from the cache
     cache = (tmp_path / "data" / "cache" / "identities.json").read_text()
     assert first["case"]["sha256"] in cache
-    assert "DOE" not in cache and str(tmp_path) not in cache  # no path in it (the description is the file name)
+    assert "DOE" not in cache and str(tmp_path) not in cache  # no path in it
+    assert "smith" not in cache.lower()  # nor the description (a MetaImage's is its file name)
     # the file is rewritten with other voxels (same size): re-hashed, and the procedure refuses that CT
     st_before = ct.stat()
     _mha(_vol(6, 21), ct)
