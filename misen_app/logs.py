@@ -45,7 +45,10 @@ _PATH = re.compile(r"""(?<![\w.~/\\-])((?:~|[A-Za-z]:)?[/\\][^\s'"<>|,;:*?()\[\]
 #: away, none starting a new absolute path, none crossing a clause's end (": ", comma, quote, bracket)
 _PATH_WORD = re.compile(r"""[ ]+(?![/\\~]|[A-Za-z]:[/\\])[^\s'"<>|,;:*?()\[\]{}]+""")
 _TAG = re.compile(r"<path#[0-9a-f]{8}(?:\.[A-Za-z0-9]{1,6})?>")
-_SUFFIX = re.compile(r"\.[A-Za-z0-9]{1,6}$")
+#: the file types a tag keeps (a known list: any dotted last part kept before, so a folder "jane.smith" or a
+#: file "ct.SMITH" left the name's last part in the tag)
+_SUFFIX = re.compile(r"\.(?:dcm|dicom|ima|img|nii|nii\.gz|gz|nrrd|nhdr|mha|mhd|raw|json|csv|tsv|txt|log|png|jpe?g"
+                     r"|tiff?|bmp|html?|pdf|zip|npy|npz|mp4|avi|mkv|db|sqlite|xml|ya?ml|toml|ini|cfg|py)$", re.I)
 #: a path in quotes, as an OSError or a repr() writes it: up to the closing quote, spaces included (a folder
 #: "SMITH JANE" would otherwise be cut at the space and leave "JANE ..." in the report)
 _QUOTED_PATH = re.compile(r"""(?<=['"])((?:~|[A-Za-z]:)?[/\\][^'"\n<>|]*)(?=['"])""")

@@ -127,3 +127,17 @@ def test_registered_strings_do_not_break_path_tags():
     out = logs.scrub("Could not load /home/u/path/DOE JOHN/x.dcm: path refused")
     assert out.startswith("Could not load <path#") and out.count("<path#") == 1 and "JOHN" not in out, out
     assert out.endswith(" refused") and ": <redacted#" in out, out
+
+
+@pytest.mark.parametrize("text, leak", [
+    ("scanning /data/Patients/jane.smith", "smith"),
+    ("read /data/ct.SMITH: bad", "SMITH"),
+    ("opened /home/u/Studies/J.SMITH JANE", "JANE"),
+])
+def test_a_dotted_folder_or_file_name_keeps_no_part_of_itself_in_the_tag(text, leak):
+    """Review: any dotted last part was kept as the tag's "file type", so a folder 'jane.smith' logged as
+    '<path#....smith>'; only known file types are kept now."""
+    logs.register_sensitive("/data/Patients/jane.smith", "SMITH^JANE")
+    out = logs.scrub(text)
+    assert leak.lower() not in out.lower(), out
+    assert logs.scrub("saved /home/u/plans/p1.json").endswith(".json>")  # a real file type still shows
