@@ -296,3 +296,28 @@ def test_a_simulation_after_a_camera_registration_does_not_keep_the_cameras_fle(
     assert s.pairs["a"].fle_mm == 0.3
     s.simulate_patient_measurement(2.0, seed=1)
     assert all(s.pairs[k].fle_mm is None for k in fid)
+
+
+def test_a_search_finishing_after_the_landmarks_were_reviewed_meanwhile_does_not_replace_them(
+        shared_window, head, qapp):
+    """Review: the 'replace the reviewed landmarks?' question was asked only when the search started; the
+    table stays editable while it runs, and a validation made meanwhile was thrown away unasked."""
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp = panels[0]
+    try:
+        lmp.set_result(landmark_result(lm))
+        before = lmp._set.to_dict()                       # the search starts on the unreviewed set
+        w.case.landmarks.validate("right_tragus")         # ... and the user validates while it runs
+        moved = {k: np.asarray(v, float) + 2.0 for k, v in lm.items()}
+        lmp._on_search_done(landmark_result(moved), w.case.volume_identity, before)   # a quiet window: no
+        assert w.case.landmarks.get("right_tragus").status == "validated"
+        assert np.allclose(w.case.landmarks.get("left_tragus").position_lps, lm["left_tragus"])
+        assert "kept" in w.notifications[-1][1]
+        # nothing changed meanwhile: the result is installed (the user agreed when it started)
+        before = lmp._set.to_dict()
+        lmp._on_search_done(landmark_result(moved), w.case.volume_identity, before)
+        assert np.allclose(w.case.landmarks.get("left_tragus").position_lps, moved["left_tragus"])
+    finally:
+        close_panels(w, qapp, panels)

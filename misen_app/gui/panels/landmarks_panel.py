@@ -217,6 +217,7 @@ class LandmarksPanel(QtWidgets.QWidget):
 
         volume = self.case.volume
         ident = self.case.volume_identity
+        before = self._set.to_dict() if self._set is not None else None  # what the user agreed to replace
 
         def fn(progress, cancel):
             return run_isolated(landmarks_job, volume, progress=progress, cancel=cancel)
@@ -225,8 +226,8 @@ class LandmarksPanel(QtWidgets.QWidget):
             self._set_running(False)
             self.window.notify(f"Find landmarks failed: {exc}", "error")
 
-        self.job = self.window.run_job("Find landmarks", fn, lambda r: self._on_result(r, ident), failed,
-                                       bind_volume=True)
+        self.job = self.window.run_job("Find landmarks", fn, lambda r: self._on_search_done(r, ident, before),
+                                       failed, bind_volume=True)
         self._set_running(True)
         return self.job
 
@@ -254,6 +255,19 @@ class LandmarksPanel(QtWidgets.QWidget):
     def set_result(self, result, volume_identity=None) -> None:
         """Show a ``LandmarkResult`` (also used by tests and scripts) found on the volume with
         ``volume_identity`` (default: the open one). A result of another volume is refused."""
+        self._on_result(result, volume_identity)
+
+    def _on_search_done(self, result, volume_identity, before) -> None:
+        """A finished search replaces the set only if nobody reviewed it while the search ran (the table
+        stays editable meanwhile; before, validations made during the run were thrown away unasked)."""
+        if self._set is not None and self._set.user_edited() and self._set.to_dict() != before:
+            text = ("The landmarks were changed while the search ran (validated or corrected). The search's "
+                    "result replaces them, unvalidated, and cannot be undone.")
+            if not self.confirm_search_again(text):
+                self._set_running(False)
+                self.window.notify("Find landmarks: result not used, the landmarks changed while it ran are kept.",
+                                   "info")
+                return
         self._on_result(result, volume_identity)
 
     def _on_result(self, result, volume_identity=None) -> None:
