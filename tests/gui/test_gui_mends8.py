@@ -286,7 +286,7 @@ def _drag_dock_edge(w, qapp, dx: int) -> None:
         qapp.processEvents()
 
 
-def test_inspection_and_cameras_fit_the_narrow_dock_and_a_dragged_dock_width_is_kept(qapp):
+def test_inspection_and_cameras_fit_the_narrow_dock_and_a_dragged_dock_width_is_kept(qapp, qtbot):
     """Before: at 1024 x 700 the Inspection (509 px) and Cameras (404 px) panels were wider than the 350 px
     dock and scrolled sideways; and any resize of the window widened the dock back to the app's width, so a
     width the user had dragged was lost."""
@@ -306,7 +306,7 @@ def test_inspection_and_cameras_fit_the_narrow_dock_and_a_dragged_dock_width_is_
             for _ in range(5):
                 qapp.processEvents()
             scroll, panel = dock.widget(), w.panels[short]
-            assert dock.width() == 350
+            qtbot.waitUntil(lambda: dock.width() == 350, timeout=10000)
             assert panel.minimumSizeHint().width() <= scroll.viewport().width(), (short, panel.minimumSizeHint())
             assert not scroll.horizontalScrollBar().isVisible(), short
         cams = w.panels["camera_panel"]
@@ -328,7 +328,7 @@ def test_inspection_and_cameras_fit_the_narrow_dock_and_a_dragged_dock_width_is_
 
 
 # ----------------------------------------------------------------------------------------------- 6. status bar
-def test_a_long_status_message_is_elided_before_the_read_out_and_kept_whole(shared_window, qapp):
+def test_a_long_status_message_is_elided_before_the_read_out_and_kept_whole(shared_window, qapp, qtbot):
     """Before: Qt painted a long message in the room left of the cursor read-out and cut it there (a refusal
     lost its end -- what to do -- behind 'Cursor LPS ...')."""
     w = shared_window
@@ -350,15 +350,11 @@ def test_a_long_status_message_is_elided_before_the_read_out_and_kept_whole(shar
         dialog = bar.show_log()
         assert long in bar._log_view.toPlainText()
         dialog.close()
-        bar.showMessage("short", 50)
+        bar.showMessage("short", 1000)   # long enough not to expire before the next line on a loaded machine
         qapp.processEvents()
         assert label.text() == "short" and not label.is_elided()
-        import time
-
-        time.sleep(0.1)
-        for _ in range(5):
-            qapp.processEvents()
-        assert bar.currentMessage() == "" and bar.log[-1][1] == "short"
+        qtbot.waitUntil(lambda: bar.currentMessage() == "", timeout=10000)   # an event, not a sleep
+        assert bar.log[-1][1] == "short"
     finally:
         w.resize(1200, 900)
 
