@@ -39,6 +39,8 @@ def run_case(seed: int, workdir: Path, keep: bool = False, **overrides) -> dict[
     t0 = time.perf_counter()
     case = generate_alt_head(seed, **overrides)
     cdir = Path(workdir) / f"alt_{seed:04d}"
+    if cdir.exists():   # never written over, nor deleted below: it may be the user's (review)
+        raise FileExistsError(f"{cdir}: already exists; give --workdir an empty folder")
     files = write_alt_head(case, cdir)
     gt = case.ground_truth
     del case

@@ -116,10 +116,10 @@ def registration_record(plan: Plan, open_volume: dict | None = None) -> Registra
     recorded = when or f"not dated (the plan was last modified {plan.modified})"
     refusal = None
     if open_volume is not None and block:
-        diffs = compare_identity(block, open_volume)
+        diffs = compare_identity(block, open_volume, labels=("registration", "open CT"))
         if diffs:
             refusal = (f"the registration in the plan was made on another CT ({describe_ct(block)}) than the open one "
-                       f"({describe_ct(open_volume)}): " + "; ".join(diffs).replace("(plan ", "(registration "))
+                       f"({describe_ct(open_volume)}): " + "; ".join(diffs))
     fre = float(reg.fre_mm) if np.isfinite(reg.fre_mm) else None
     return RegistrationRecord(ct, recorded, registration_simulated(plan), str(reg.source or ""), fre, refusal)
 
