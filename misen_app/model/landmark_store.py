@@ -73,8 +73,9 @@ def save(lmset: LandmarkSet) -> Path | None:
 
 
 def load(identity: VolumeIdentity | None) -> LandmarkSet | None:
-    """The set last saved for the volume ``identity`` (stamped with it), or None: none kept, an unreadable
-    file (logged, left in place) or one kept for another series under the same hash."""
+    """The set last saved for the volume ``identity`` (stamped with it), or None: none kept, one kept for
+    another volume, or an unreadable file or one of another format version (logged and renamed aside, so
+    the next save cannot write over it)."""
     if not isinstance(identity, VolumeIdentity):
         return None
     path = path_for(identity)
@@ -90,10 +91,25 @@ def load(identity: VolumeIdentity | None) -> LandmarkSet | None:
             return None
         out = LandmarkSet.from_dict(doc)
     except (OSError, ValueError, TypeError, LandmarkEditError) as exc:
-        log.warning("kept landmarks %s not read: %s", path.name, exc)
+        aside = _set_aside(path)   # the next save must not destroy what could not be read (a newer version's)
+        log.warning("kept landmarks %s not read (%s); %s", path.name, exc,
+                    f"kept as {aside.name}" if aside else "left in place")
         return None
     out.volume_identity = identity
     return out
+
+
+def _set_aside(path: Path) -> Path | None:
+    """Rename an unreadable store file to ``<name>.unreadable-<UTC time>`` (None if that fails)."""
+    import datetime
+
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    aside = path.with_name(f"{path.name}.unreadable-{stamp}")
+    try:
+        path.rename(aside)
+    except OSError:
+        return None
+    return aside
 
 
 def discard(identity: VolumeIdentity | None) -> None:

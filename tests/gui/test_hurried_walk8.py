@@ -94,6 +94,9 @@ def test_the_landmark_store_refuses_a_file_of_another_series_and_a_broken_file(t
     assert kept is not None and kept.to_dict() == back.to_dict()
     path.write_text("{not json")
     assert landmark_store.load(ident) is None       # said in the log, never half-read
+    # review: ... and kept aside, so the next save does not write over it (a newer version's file, say)
+    aside = list(path.parent.glob(path.name + ".unreadable-*"))
+    assert len(aside) == 1 and aside[0].read_text() == "{not json" and not path.exists()
 
 
 def test_a_landmark_not_triangulated_again_keeps_no_patient_point_of_the_earlier_measurement(
