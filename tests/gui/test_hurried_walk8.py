@@ -203,6 +203,10 @@ def test_a_landmark_corrected_after_kocher_makes_its_trajectory_stale_in_the_pan
         (warn,) = plan.stale_preset_warnings()
         assert "Kocher right" in warn and "L tragus moved 4.0 mm" in warn and "plan it again" in warn
         assert plan.plan_warnings.isVisibleTo(plan) and "L tragus moved 4.0 mm" in plan.plan_warnings.text()
+        # review: a 1 mm nudge of the entry (an edited copy of the trajectory) dropped the warning
+        t = plan.plan.trajectories[0]
+        plan.set_point("entry", np.asarray(t.entry_lps) + [0.0, 0.0, 1.0])
+        assert plan.plan.trajectories[0] is not t and len(plan.stale_preset_warnings()) == 1
         doc = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
         assert any("L tragus moved 4.0 mm" in x for x in doc["warnings"])
         # and the robot is told with the plan (its PlanInfo carries the plan's warnings)

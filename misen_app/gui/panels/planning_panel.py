@@ -419,8 +419,16 @@ class PlanningPanel(QtWidgets.QWidget):
         except TrajectoryError as exc:
             self.window.notify(str(exc), "warning")
             return
-        self.plan.replace(t.name, new)
+        self._replace_trajectory(t, new)
         self._changed()
+
+    def _replace_trajectory(self, t, new) -> None:
+        """``new`` (an edited copy of ``t``) in ``t``'s place; a preset planned from landmarks since changed
+        stays stale through the edit (before: tracked by ``id(t)``, the copy lost it, and a 1 mm nudge of the
+        entry dropped the warning while the target was still the old landmarks')."""
+        self.plan.replace(t.name, new)
+        if id(t) in self._made_from:
+            self._made_from[id(new)] = self._made_from.pop(id(t))
 
     def _picked_cursor(self, what: str):
         """The point the user clicked (used up), or None after saying why (:meth:`CaseModel.take_picked_cursor`,
@@ -459,7 +467,7 @@ class PlanningPanel(QtWidgets.QWidget):
             self.window.notify(str(exc), "warning")
             self._sync_spins()
             return
-        self.plan.replace(t.name, new)
+        self._replace_trajectory(t, new)
         self._changed()
 
     def _on_drag(self, label: str, new_lps) -> None:
