@@ -544,7 +544,7 @@ class View3D(QtWidgets.QWidget):
         had = bool(self._layer_actors.get(name)) or bool(self._layer_widgets.get(name))
         self._remove_layer_actors(name)
         visible = layer is not None and layer.visible and layer.show_in_3d
-        if not (visible and isinstance(layer, PointsLayer) and layer.draggable):
+        if not (visible and isinstance(layer, PointsLayer) and layer.draggable and layer.drag_in_3d):
             self._remove_layer_widgets(name)
         self._label_specs.pop(name, None)
         if not visible:
@@ -576,7 +576,7 @@ class View3D(QtWidgets.QWidget):
             return []
         pts = np.array([np.asarray(layer.points_lps[k], float) for k in labels])
         actors = []
-        if layer.draggable:
+        if layer.draggable and layer.drag_in_3d:
             widgets = self._layer_widgets.get(layer.name, {})
             if set(widgets) != set(labels):
                 self._remove_layer_widgets(layer.name)

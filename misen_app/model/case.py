@@ -78,6 +78,7 @@ class PointsLayer(Layer):
     draggable: bool = False
     on_drag: Callable[[str, np.ndarray], None] | None = None
     drag_surface: Any = None  # pyvista.PolyData the 3D glyphs slide on, or None
+    drag_in_3d: bool = True   # False: draggable in the slices only (no surface to keep a 3D drag on the skin)
     display_names: dict[str, str] = field(default_factory=dict)  # label -> short text shown in the views
 
 

@@ -61,6 +61,11 @@ def test_reviewed_landmarks_survive_quitting_and_come_back_only_on_their_ct(shar
         assert sorted(got.validated()) == ["left_medial_canthus", "right_tragus"]
         assert got.get("right_medial_canthus").status == "auto"
         assert any("restored from your last session (2 validated, 1 corrected" in m for _l, m in w2.notifications)
+        # review: no skin surface is kept, so a 3D drag would leave the point in mid-air: slices only
+        from misen_app.gui.panels.landmarks_panel import LAYER_POINTS
+
+        layer = w2.case.layers[LAYER_POINTS]
+        assert layer.draggable and not layer.drag_in_3d and layer.drag_surface is None
         # a second search would throw the review away: asked first (the quiet window answers no)
         assert p2.find_landmarks() is None and w2.case.landmarks is got
         assert any("not run, the reviewed landmarks are kept" in m for _l, m in w2.notifications)

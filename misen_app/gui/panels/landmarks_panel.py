@@ -333,7 +333,8 @@ class LandmarksPanel(QtWidgets.QWidget):
                 return
             n_val, n_cor = len(lms.validated()), sum(e.status == "corrected" for e in lms.entries())
             self.window.notify(f"Landmarks of this CT restored from your last session ({n_val} validated, "
-                               f"{n_cor} corrected and not validated)", "info")
+                               f"{n_cor} corrected and not validated); drag them in the slices (3D dragging on "
+                               "the skin comes back after Find landmarks)", "info")
             return
         lms, result = kept
         if self._install(lms, result):
@@ -551,6 +552,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         skin = self.result.skin_mesh if self.result is not None else None
         self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
                                         draggable=True, on_drag=self.on_drag, drag_surface=skin,
+                                        # restored from disk (no skin surface kept): a 3D drag would leave
+                                        # the point off the skin, so it is dragged in the slices only
+                                        drag_in_3d=skin is not None,
                                         color=(1.0, 0.85, 0.1), volume_identity=self._set.volume_identity,
                                         display_names={e.name: display_name(e.name)
                                                        + LABEL_SUFFIX.get(self._kind(e), "")
