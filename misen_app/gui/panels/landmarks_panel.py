@@ -552,9 +552,9 @@ class LandmarksPanel(QtWidgets.QWidget):
         skin = self.result.skin_mesh if self.result is not None else None
         self.case.set_layer(PointsLayer(name=LAYER_POINTS, points_lps=pts, colors=colors, radius_mm=2.0,
                                         draggable=True, on_drag=self.on_drag, drag_surface=skin,
-                                        # restored from disk (no skin surface kept): a 3D drag would leave
-                                        # the point off the skin, so it is dragged in the slices only
-                                        drag_in_3d=skin is not None,
+                                        # restored from disk (no finder result, no skin surface kept): a 3D
+                                        # drag would leave the point off the skin, so slices only
+                                        drag_in_3d=self.result is not None,
                                         color=(1.0, 0.85, 0.1), volume_identity=self._set.volume_identity,
                                         display_names={e.name: display_name(e.name)
                                                        + LABEL_SUFFIX.get(self._kind(e), "")
