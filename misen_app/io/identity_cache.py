@@ -5,8 +5,8 @@ the open CT (:func:`misen_app.model.identity.identity_of`: the SHA-256 of all vo
 Loading and hashing a 512 x 512 x 300 CT again at every call costs seconds; its identity is the same as
 long as its files are. :func:`cached_identity` keeps it in ``<data folder>/cache/identities.json``, keyed
 by a SHA-256 over the path, the series asked for and the (relative name, size, modification time in ns)
-of every file the loader may read: the file itself (NIfTI, NRRD, MetaImage), or every file under the
-folder (a DICOM folder; a DICOM file or DICOMDIR: its folder, whose other files it may name). A file
+of every file the loader may read (:func:`_files`: the loader's own folder listing; a single file alone;
+a detached header with the files beside it, where its voxels are). A file
 added, removed, rewritten or touched changes the key, so the CT is loaded and hashed again. Keys are hashes:
 the cache file holds no path, folder or file name (no patient name), only identities (series UID, study UID,
 voxel hash, shape; not the description, which for a NIfTI/NRRD/MetaImage file is its file name). The key
@@ -29,27 +29,32 @@ from misen_app.model.identity import VolumeIdentity, identity_of
 
 _FILE = "identities.json"
 _MAX_ENTRIES = 256
-_SITK_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
-_KEY_FORMAT = 2  # bumped whenever the key or what the loader hashes changes
+_KEY_FORMAT = 3  # bumped whenever the key or what the loader hashes changes
+_DETACHED = (".mhd", ".nhdr", ".hdr")  # headers whose voxels are in another file beside them
+_TOUCH_S = 86400.0  # a hit's "used" time is rewritten at most daily (not a write at every gate call)
 
 
 def _files(p: Path):
-    """(relative name, size, mtime_ns) of every file the loader may read for ``p``, sorted."""
-    if p.is_file() and str(p).lower().endswith(_SITK_SUFFIXES):
-        st = p.stat()
-        return [(p.name, st.st_size, st.st_mtime_ns)]
-    root = p if p.is_dir() else p.parent
+    """(relative name, size, mtime_ns) of every file the loader may read for ``p``, sorted: the loader's
+    own listing (:func:`misen_app.io.loader._list_files`, dot-files skipped) of a folder, or of a
+    DICOMDIR's folder; a single-file image or a plain DICOM file alone; a detached header (.mhd, .nhdr,
+    .hdr) with every file beside it (its data file may have any name)."""
+    from misen_app.io.loader import _is_dicomdir, _list_files
+
+    if p.is_dir():
+        root, paths = p, _list_files(p)
+    elif _is_dicomdir(p):
+        root = p.parent
+        paths = _list_files(root)
+    elif p.name.lower().endswith(_DETACHED):
+        root = p.parent
+        paths = [e.path for e in os.scandir(root) if e.is_file() and not e.name.startswith(".")]
+    else:  # NIfTI, NRRD, MetaImage, or one DICOM file (the loader reads only that file)
+        root, paths = p.parent, [str(p)]
     out = []
-    stack = [root]
-    while stack:
-        d = stack.pop()
-        with os.scandir(d) as it:
-            for e in it:
-                if e.is_dir(follow_symlinks=False):
-                    stack.append(Path(e.path))
-                elif e.is_file():
-                    st = e.stat()
-                    out.append((os.path.relpath(e.path, root), st.st_size, st.st_mtime_ns))
+    for f in paths:
+        st = os.stat(f)
+        out.append((os.path.relpath(f, root), st.st_size, st.st_mtime_ns))
     return sorted(out)
 
 
@@ -106,8 +111,9 @@ def cached_identity(path, series: str | None, load: Callable[[], object]) -> tup
     hit = entries.get(key) if key else None
     if isinstance(hit, dict) and isinstance(hit.get("identity"), dict) and hit["identity"].get("sha256"):
         ident = VolumeIdentity.from_dict(hit["identity"])
-        hit["used"] = time.time()
-        _write(entries)
+        if time.time() - float(hit.get("used", 0)) > _TOUCH_S:  # for the least-recently-used trim only
+            hit["used"] = time.time()
+            _write(entries)
         return ident, True
     ident = identity_of(load())
     if key:

@@ -157,3 +157,26 @@ def test_a_dicom_folder_is_hashed_again_when_a_file_is_added_or_changed(two_seri
     os.utime(some, ns=(st.st_atime_ns, st.st_mtime_ns + 1000))
     assert identity_key(folder, None) != k1
     assert identity_key(tmp_path / "missing", None) is None
+
+
+def test_a_detached_header_is_keyed_with_its_data_file_and_a_dicom_file_alone(two_series, tmp_path):
+    """Review: the key of a .mhd covered the header only (its .raw rewritten: the old voxel hash served),
+    and one DICOM file walked its whole parent folder (the loader reads that file alone)."""
+    import os
+
+    from misen_app.io.identity_cache import identity_key
+
+    (tmp_path / "ct").mkdir()
+    hdr = _mha(_vol(6, 20), tmp_path / "ct" / "head.mhd")
+    raw = tmp_path / "ct" / "head.raw"
+    assert raw.is_file()
+    k0 = identity_key(hdr, None)
+    st = raw.stat()
+    os.utime(raw, ns=(st.st_atime_ns, st.st_mtime_ns + 1000))
+    assert identity_key(hdr, None) != k0
+    one = sorted((two_series / "bone").iterdir())[0]
+    k1 = identity_key(one, None)
+    (one.parent.parent / "unrelated.txt").write_text("x")     # beside the folder: not read for one file
+    (one.parent / "other.dcm").write_bytes(one.read_bytes())  # beside the file: not read either
+    assert identity_key(one, None) == k1
+    assert identity_key(two_series, None) != identity_key(one, None)
