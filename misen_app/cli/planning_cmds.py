@@ -408,7 +408,6 @@ def _plan_kocher(args) -> int:
                "warnings": warnings, "volume": volume_identity(volume)}   # the CT it was planned on
     if args.out:
         plan = Plan.for_volume(volume)
-        prop.check_volume(plan.volume)
         plan.landmarks = list(plan_landmarks)
         for w in list(checked.warnings) + list(prop.warnings):
             plan.add_warning(w)
@@ -458,7 +457,6 @@ def _plan_haematoma(args) -> int:
                "warnings": lm_warnings + list(prop.warnings) + notes, "volume": volume_identity(volume)}
     if args.out:
         plan = Plan.for_volume(volume)
-        prop.check_volume(plan.volume)
         plan.landmarks = list(plan_landmarks)
         for w in lm_warnings + list(prop.warnings):
             plan.add_warning(w)

@@ -30,10 +30,6 @@ class Hinted:
     def gui_text(self) -> str:
         return _join(self.message, self.gui_hint)
 
-    @property
-    def cli_text(self) -> str:
-        return _join(self.message, self.cli_hint)
-
 
 class Refusal(Hinted, str):
     """A refusal that is returned, not raised (e.g. ``GatingMachine.case_refusal``): a ``str`` (the CLI's

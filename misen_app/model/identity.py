@@ -107,8 +107,7 @@ def check_result(result, target, what: str = "the result") -> None:
         have = target
         ok = ident is not None and ident.matches(have)
     elif isinstance(target, dict):
-        have = VolumeIdentity(target.get("series_uid"), str(target.get("sha256", "")), target.get("study_uid"),
-                              tuple(target.get("shape") or ()), str(target.get("description") or ""))
+        have = VolumeIdentity.from_dict(target)
         ok = ident is not None and bool(target.get("sha256")) and ident.matches_plan_volume(target)
     else:
         have = identity_of(target)

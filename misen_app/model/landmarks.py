@@ -29,6 +29,8 @@ import numpy as np
 from misen_app.model.events import Event
 
 STATUSES = ("auto", "corrected", "validated", "missing")
+#: the order a set lists its landmarks in (the registration's fiducial order, thesis Table 2: 1, 3, 4, 7)
+ORDER = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
 
 
 class LandmarkEditError(ValueError):
@@ -114,6 +116,10 @@ class LandmarkEntry:
                    str(d.get("when") or ""), dict(d.get("evidence") or {}), str(d.get("reason") or ""), auto, moved)
 
 
+def _order_key(entry) -> int:
+    return ORDER.index(entry.name) if entry.name in ORDER else 99
+
+
 class LandmarkSet:
     """Ordered landmarks with an undo/redo stack and a ``changed(names)`` event."""
 
@@ -137,9 +143,7 @@ class LandmarkSet:
                                          "", pos.copy()))
         for name, reason in result.missing.items():
             entries.append(LandmarkEntry(name, None, "missing", None, who, when, {}, str(reason), None))
-        order = {n: i for i, n in enumerate(("right_tragus", "right_medial_canthus", "left_medial_canthus",
-                                             "left_tragus"))}
-        entries.sort(key=lambda e: order.get(e.name, 99))
+        entries.sort(key=_order_key)
         out = cls(entries)
         out.volume_identity = volume_identity
         return out
@@ -274,7 +278,6 @@ class LandmarkSet:
         """The inverse of :meth:`to_dict` (status, who, when, the finder's position and how it was moved
         come back -- not known for a set saved before that was recorded: :meth:`LandmarkEntry.from_dict`;
         the undo history does not). Raises ``LandmarkEditError`` on a malformed entry."""
-        order = ("right_tragus", "right_medial_canthus", "left_medial_canthus", "left_tragus")
         entries = []
         items = (d or {}).get("landmarks")
         if not isinstance(items, dict):
@@ -283,7 +286,7 @@ class LandmarkSet:
             if not isinstance(e, dict):
                 raise LandmarkEditError(f"{name}: not an object")
             entries.append(LandmarkEntry.from_dict({**e, "name": str(name)}))   # an old file: moved_by honest
-        entries.sort(key=lambda x: order.index(x.name) if x.name in order else 99)
+        entries.sort(key=_order_key)
         return cls(entries)
 
     def user_edited(self) -> bool:
