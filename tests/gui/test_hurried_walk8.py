@@ -212,6 +212,10 @@ def test_a_landmark_corrected_after_kocher_makes_its_trajectory_stale_in_the_pan
         t = plan.plan.trajectories[0]
         plan.set_point("entry", np.asarray(t.entry_lps) + [0.0, 0.0, 1.0])
         assert plan.plan.trajectories[0] is not t and len(plan.stale_preset_warnings()) == 1
+        plan.rename_trajectory(t.name, "Kocher R (renamed)")   # review: a rename lost it the same way
+        (warn,) = plan.stale_preset_warnings()
+        assert warn.startswith("Kocher R (renamed)")
+        plan.rename_trajectory("Kocher R (renamed)", t.name)
         doc = json.loads(plan.save_plan_to(tmp_path / "p.json").read_text())
         assert any("L tragus moved 4.0 mm" in x for x in doc["warnings"])
         # and the robot is told with the plan (its PlanInfo carries the plan's warnings)

@@ -965,7 +965,6 @@ class InspectionPanel(QtWidgets.QWidget):
 
     def _refresh_steps(self) -> None:
         self._refresh_timer.stop()
-        self.table_rebuilds = getattr(self, "table_rebuilds", 0) + 1
         cur = self.machine.current
         for i, st in enumerate(self.machine.steps):
             words = ", ".join(f"{s} {SENSOR_MARK.get(st.reports[s].outcome, '?')} {st.reports[s].outcome}"

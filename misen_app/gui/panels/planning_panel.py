@@ -385,7 +385,7 @@ class PlanningPanel(QtWidgets.QWidget):
     def rename_trajectory(self, old: str, new: str) -> None:
         plan = self.ensure_plan()
         t = plan.get(old)
-        plan.replace(old, t.copy(name=new))
+        self._replace_trajectory(t, t.copy(name=new))   # a stale preset stays stale under its new name
         if self.current == old:
             self.current = new.strip()
         self._changed()
