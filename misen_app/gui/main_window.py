@@ -871,6 +871,10 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         self.cancel_jobs()
         self._pool.waitForDone(3000)
+        for panel in self.panels.values():   # writes a panel holds back a moment (the landmark store)
+            flush = getattr(panel, "flush_pending", None)
+            if callable(flush):
+                flush()
         for v in self.mpr_views.values():
             v.detach()
         self.view3d.detach()

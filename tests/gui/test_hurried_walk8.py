@@ -337,3 +337,32 @@ def test_a_search_finishing_after_the_landmarks_were_reviewed_meanwhile_does_not
         assert np.allclose(w.case.landmarks.get("left_tragus").position_lps, moved["left_tragus"])
     finally:
         close_panels(w, qapp, panels)
+
+
+def test_landmark_edits_in_a_row_are_kept_with_one_write_and_a_pending_one_is_written_on_detach(
+        shared_window, head, qapp, qtbot, monkeypatch):
+    """Review: every edit wrote the store (an atomic write: two fsyncs) on the GUI thread; Validate all,
+    a drag and undo/redo in a row wrote it several times."""
+    from misen_app.model import landmark_store
+
+    vol, lm, _ = head
+    w = shared_window
+    panels = open_with_panels(w, qapp, vol, lm)
+    lmp = panels[0]
+    writes = []
+    real = landmark_store.save
+    monkeypatch.setattr(landmark_store, "save", lambda s: writes.append(s.to_dict()) or real(s))
+    try:
+        lmp.set_result(landmark_result(lm))
+        assert len(writes) == 1                      # a new result is kept at once
+        for k in lm:
+            w.case.landmarks.validate(k)
+        assert len(writes) == 1                      # ... the edits a moment later, together
+        qtbot.waitUntil(lambda: len(writes) == 2, timeout=5000)
+        assert all(e["status"] == "validated" for e in writes[-1]["landmarks"].values())
+        w.case.landmarks.unvalidate("left_tragus")   # pending when the panel goes: written, not lost
+    finally:
+        close_panels(w, qapp, panels)
+    assert len(writes) == 3 and writes[-1]["landmarks"]["left_tragus"]["status"] != "validated"
+    back = landmark_store.load(w.case.volume_identity)
+    assert back is not None and back.get("left_tragus").status != "validated"

@@ -41,6 +41,7 @@ from misen_app.model.landmarks import LandmarkEditError, LandmarkSet
 log = logging.getLogger(__name__)
 
 LAYER_POINTS = "Landmarks"
+SAVE_DELAY_MS = 300  # the landmark store is written this long after the last edit
 LAYER_CURVATURE = "Skin curvature"
 LAYER_CANDIDATES = "Landmark candidates"
 STATUS_COLORS = {"auto": (1.0, 0.85, 0.1), "corrected": (1.0, 0.5, 0.0), "validated": (0.1, 0.85, 0.2)}
@@ -78,6 +79,13 @@ class LandmarksPanel(QtWidgets.QWidget):
         self.job = None
         self._set: LandmarkSet | None = None
         self._kept = KeptByVolume()  # landmarks of the CTs opened before in this session
+        # the store is written a moment after the last edit, not at each (an atomic write is two fsyncs on
+        # the GUI thread; a drag, a Validate all or undo/redo in a row made several); flushed before the set
+        # changes hands (another CT, a new result), on detach and when the window closes (flush_pending)
+        self._save_timer = QtCore.QTimer(self)
+        self._save_timer.setSingleShot(True)
+        self._save_timer.setInterval(SAVE_DELAY_MS)
+        self._save_timer.timeout.connect(self._save_kept)
         self._build()
         self.case.volume_changed.connect(self._on_volume_changed)
         self.find_action = None
@@ -106,8 +114,15 @@ class LandmarksPanel(QtWidgets.QWidget):
         self._set_running(False)  # "Find landmarks" waits for a CT
         self.refresh()
 
+    def flush_pending(self) -> None:
+        """Write an edit still waiting for the store (the window calls this when it closes)."""
+        if self._save_timer.isActive():
+            self._save_timer.stop()
+            self._save_kept()
+
     def detach(self) -> None:
         """Stop listening to the case and the landmark set (before the panel goes away)."""
+        self.flush_pending()
         self.case.volume_changed.disconnect(self._on_volume_changed)
         if hasattr(self.window, "job_finished"):
             try:
@@ -288,6 +303,7 @@ class LandmarksPanel(QtWidgets.QWidget):
     def _install(self, new: LandmarkSet, result, save: bool = True) -> bool:
         """Make ``new`` (found as ``result``) the case's landmark set; False if it belongs to another CT.
         ``save``: keep it on disk for the next session (:mod:`misen_app.model.landmark_store`)."""
+        self.flush_pending()   # the set being replaced is kept as it was
         try:
             self.case.landmarks = new  # refuses a set found on another volume
         except VolumeMismatchError as exc:
@@ -337,7 +353,7 @@ class LandmarksPanel(QtWidgets.QWidget):
                                "the skin comes back after Find landmarks)", "info")
             return
         lms, result = kept
-        if self._install(lms, result):
+        if self._install(lms, result, save=False):   # as it was when it went, and as it is on disk
             n_val = len(lms.validated())
             self.window.notify(f"Landmarks of this CT restored as you left them ({n_val} validated)", "info")
 
@@ -520,12 +536,13 @@ class LandmarksPanel(QtWidgets.QWidget):
 
     # ------------------------------------------------------------------ model -> views
     def _on_set_changed(self, names=None) -> None:
-        self._save_kept()
+        self._save_timer.start()
         self._update_points_layer()
         self.refresh()
         self.case.landmarks_changed.emit()
 
     def _on_volume_changed(self, volume) -> None:
+        self.flush_pending()
         if self._set is not None:
             self._set.changed.disconnect(self._on_set_changed)
             self._kept.keep(self._set.volume_identity, (self._set, self.result))
